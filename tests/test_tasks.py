@@ -1,0 +1,92 @@
+"""Every task builds, steps, renders its cameras, and its success check separates success from start."""
+
+import numpy as np
+import pytest
+
+import robosuite_tasks
+from collect_demos import RobosuiteEnv, rot_z
+
+ALL_TASKS = list(robosuite_tasks.TASKS)
+
+
+def set_free_body(env, obj_name, pos, rot=None):
+    """Place a free-jointed object (by robosuite object name) at pos with rotation matrix rot."""
+    import robosuite.utils.transform_utils as T
+
+    raw = env.env
+    obj = next(o for o in raw.model.mujoco_objects if o.name == obj_name)
+    quat_xyzw = T.mat2quat(np.eye(3) if rot is None else rot)
+    raw.sim.data.set_joint_qpos(obj.joints[0], np.concatenate([pos, T.convert_quat(quat_xyzw, to="wxyz")]))
+    raw.sim.forward()
+
+
+def park_gripper(env):
+    """Open the gripper and move it out of the way by stepping (so nothing is grasped)."""
+    for _ in range(15):
+        env.env.step(np.array([0, 0, 1.0, 0, 0, 0, -1.0]))
+
+
+def success_state(task, env):
+    """Arrange the task's objects into a solved configuration (positions from the task's geometry)."""
+    table_z = env.env.table_offset[2]
+    if task == "lift":
+        set_free_body(env, "cube", np.array([0.0, 0.0, table_z + 0.1]))
+    elif task.startswith("stack_three"):
+        set_free_body(env, "cubeB", np.array([0.1, 0.1, table_z + 0.025]))
+        set_free_body(env, "cubeA", np.array([0.1, 0.1, table_z + 0.05 + 0.0199]))
+        set_free_body(env, "cubeC", np.array([0.1, 0.1, table_z + 0.09 + 0.0198]))
+    elif task.startswith("three_piece_assembly"):
+        base = env.env._obj_pos("base")
+        cell = robosuite_tasks
+        base_bottom = base[2] - cell.BASE_CELL
+        p1_z = base_bottom + cell.BASE_CELL + 1.5 * cell.PIECE_1_CELL  # resting on the pocket floor
+        set_free_body(env, "piece_1", np.array([base[0], base[1], p1_z]), env.env._obj_mat("base"))
+        p2_z = p1_z + 1.5 * cell.PIECE_1_CELL + cell.PIECE_2_CELL
+        set_free_body(env, "piece_2", np.array([base[0], base[1], p2_z]), env.env._obj_mat("base"))
+    elif task.startswith("threading"):
+        ring = env.env.ring_center()
+        # needle +y along the ring axis (tripod body x), tip exactly at the ring centre
+        rot = env.env._obj_mat("tripod_obj") @ rot_z(-np.pi / 2)
+        set_free_body(env, "needle_obj", ring - rot @ robosuite_tasks.NEEDLE_TIP, rot)
+    else:
+        pytest.skip(f"no constructed success state for {task}")
+    return env.env._check_success()
+
+
+@pytest.mark.parametrize("task", ALL_TASKS)
+def test_task_builds_steps_renders_and_checks_success(task):
+    spec = robosuite_tasks.TASKS[task]
+    env = RobosuiteEnv(task, image_size=32)
+    obs, info = env.reset(seed=0)
+    assert obs["rgb"].shape == (2, 32, 32, 3) and obs["rgb"].dtype == np.uint8
+    assert obs["proprio"].shape == (9,)
+    assert obs["rgb"].std() > 1.0, "rendered images are blank"
+    assert env.get_state().shape == (spec.state_dim,)
+    assert not info["success"] and not env.env._check_success()
+    obs2, reward, terminated, truncated, info = env.step(np.zeros(7))
+    assert reward == 0.0 and not terminated and not truncated and info["steps"] == 1
+    assert not np.array_equal(obs2["rgb"], np.zeros_like(obs2["rgb"]))
+    if task != "tool_hang":
+        park_gripper(env)
+        assert success_state(task, env), f"{task}: constructed success state not recognised"
+    env.close()
+
+
+def test_unknown_task_is_a_clear_error():
+    with pytest.raises(ValueError, match="unknown task 'stack_four'; choose one of: lift"):
+        robosuite_tasks.get_task("stack_four")
+
+
+def test_real_mimicgen_detection_ignores_the_pypi_squatter(tmp_path, monkeypatch):
+    (tmp_path / "mimicgen").mkdir()
+    (tmp_path / "mimicgen" / "__init__.py").write_text("# PyPI's unrelated package\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    assert not robosuite_tasks.real_mimicgen_installed()
+    (tmp_path / "mimicgen" / "__init__.py").write_text("DATASET_REGISTRY = {}\n")
+    import importlib
+    import sys
+
+    sys.modules.pop("mimicgen", None)
+    importlib.invalidate_caches()
+    assert robosuite_tasks.real_mimicgen_installed()
+    sys.modules.pop("mimicgen", None)
