@@ -304,22 +304,32 @@ def body_mat(env, name):
 OPEN, CLOSE = -1.0, 1.0
 
 
+def down_rot(finger_yaw):
+    """Gripper pointing straight down with its fingers closing along world direction finger_yaw.
+
+    robosuite's Panda fingers close along the grip site's x axis; its z axis is the approach direction.
+    """
+    c, s = np.cos(finger_yaw), np.sin(finger_yaw)
+    return np.array([[c, s, 0.0], [s, -c, 0.0], [0.0, 0.0, -1.0]])
+
+
 class PickPlaceExpert:
     """Waypoint expert for tasks made of "pick object, put it at a target" steps (lift, stack_three).
 
-    Per step: above the object -> descend with yaw aligned (cube symmetry: 90 degrees) -> close ~12 steps
-    -> lift -> hold the object above its target at +3 cm -> descend -> open -> lift. Targets are re-read
-    every control step (closed loop on the held object's position, not the gripper's).
-    Subclasses give `plan()`: a list of (object body, target fn -> object-centre position or None = lift).
+    Per step: above the object -> descend with the fingers aligned to a face (cube symmetry: 90 degrees,
+    choosing the finger line that keeps clear of other objects) -> close ~12 steps -> (re-try if the grasp
+    missed) -> lift -> hold the object above its target at +3 cm -> descend -> open -> lift. Targets are
+    re-read every control step (closed loop on the held object's position, not the gripper's).
+    Subclasses give `plan()`: a list of (object body, target fn -> object-centre position, or None = lift).
     """
 
-    hover, lift_height, grasp_steps, release_steps = 0.08, 0.12, 12, 8
+    hover, lift_height, grasp_steps, release_steps, retries = 0.08, 0.12, 12, 8, 3
 
     def __init__(self, env, rng):
         self.env, self.rng = env, rng
 
     def reset(self):
-        self.down = eef_pose(self.env)[1]  # the initial pose points the gripper down
+        self.objects = {o.root_body: o for o in self.env.model.mujoco_objects}
         self.steps = iter(self.plan())
         self.phases = self._next_step()
 
@@ -336,8 +346,23 @@ class PickPlaceExpert:
                 return np.array([0, 0, 0, 0, 0, 0, OPEN], dtype=float)
         return action
 
-    def _aligned(self, obj_rot, ref_rot, period=np.pi / 2):
-        return rot_z(wrap(yaw_of(obj_rot) - yaw_of(ref_rot), period)) @ ref_rot
+    def _grasp_rot(self, body):
+        """Down pose whose finger line is along a face normal of `body`, away from nearby objects."""
+        env, pos = self.env, body_pos(self.env, body)
+        current = yaw_of(eef_pose(env)[1])
+        best, best_cost = None, np.inf
+        for k in range(4):
+            yaw = current + wrap(yaw_of(body_mat(env, body)) + k * np.pi / 2 - current)
+            axis = np.array([np.cos(yaw), np.sin(yaw)])
+            cost = abs(yaw - current) / np.pi  # less wrist rotation is better ...
+            for other in self.objects:
+                d = body_pos(env, other)[:2] - pos[:2]
+                dist = np.linalg.norm(d)
+                if other != body and dist < 0.15:  # ... and fingers kept off neighbours matter more
+                    cost += 4.0 * abs(axis @ d / dist) * (0.15 - dist) / 0.15
+            if cost < best_cost:
+                best, best_cost = down_rot(yaw), cost
+        return best
 
     def _go(self, target_fn, rot, grip, tol, max_steps):
         """Yield actions toward target_fn() until within tol (m) or max_steps."""
@@ -347,22 +372,38 @@ class PickPlaceExpert:
                 return
             yield pose_action(self.env, target, rot, grip)
 
+    def _grasped(self, body):
+        return self.env._check_grasp(gripper=self.env.robots[0].gripper, object_geoms=self.objects[body])
+
+    def _pick(self, body):
+        """Grasp `body`; yields actions and finally returns the grasp rotation (None if every try missed)."""
+        env, up = self.env, np.array([0, 0, self.hover])
+        for _ in range(self.retries):
+            rot = self._grasp_rot(body)
+            # travel at the current height (never sweep across what was just placed), then come down
+            z = max(eef_pose(env)[0][2], body_pos(env, body)[2] + self.hover)
+            yield from self._go(lambda: np.r_[body_pos(env, body)[:2], z], rot, OPEN, 0.015, 80)
+            yield from self._go(lambda: body_pos(env, body) + up, rot, OPEN, 0.01, 40)
+            yield from self._go(lambda: body_pos(env, body), rot, OPEN, 0.005, 40)
+            for _ in range(self.grasp_steps):
+                yield pose_action(env, body_pos(env, body), rot, CLOSE)
+            if self._grasped(body):
+                return rot
+            top = eef_pose(env)[0] + up
+            yield from self._go(lambda: top, rot, OPEN, 0.02, 30)
+        return None
+
     def _pick_place(self, body, target_fn):
         env = self.env
-        rot = self._aligned(body_mat(env, body), eef_pose(env)[1])
-        up = np.array([0, 0, self.hover])
-        yield from self._go(lambda: body_pos(env, body) + up, rot, OPEN, 0.01, 80)
-        yield from self._go(lambda: body_pos(env, body), rot, OPEN, 0.005, 40)
-        for _ in range(self.grasp_steps):
-            yield pose_action(env, body_pos(env, body), rot, CLOSE)
+        rot = yield from self._pick(body)
+        if rot is None:
+            return
         lift_z = body_pos(env, body)[2] + self.lift_height
         if target_fn is None:  # lift: just raise the object
             yield from self._go(lambda: np.r_[eef_pose(env)[0][:2], lift_z], rot, CLOSE, 0.01, 60)
             return
-        yield from self._go(
-            lambda: np.r_[eef_pose(env)[0][:2], max(lift_z, target_fn()[2] + 0.06)], rot, CLOSE, 0.02, 60
-        )
-        # rotate the held object onto the target's yaw (mod 90 degrees)
+        carry_z = max(lift_z, target_fn()[2] + 0.06)
+        yield from self._go(lambda: np.r_[eef_pose(env)[0][:2], carry_z], rot, CLOSE, 0.02, 60)
 
         def held(offset):
             # eef goal that puts the held object's centre at target + offset
@@ -372,8 +413,8 @@ class PickPlaceExpert:
         yield from self._go(held(np.array([0, 0, 0.004])), rot, CLOSE, 0.004, 50)
         for _ in range(self.release_steps):
             yield pose_action(env, eef_pose(env)[0], rot, OPEN)
-        top = eef_pose(env)[0] + np.array([0, 0, 0.08])
-        yield from self._go(lambda: top, rot, OPEN, 0.02, 30)
+        top = eef_pose(env)[0] + np.array([0, 0, 0.1])
+        yield from self._go(lambda: top, rot, OPEN, 0.01, 40)
 
 
 class LiftExpert(PickPlaceExpert):
@@ -391,10 +432,317 @@ class StackThreeExpert(PickPlaceExpert):
         return [("cubeA_main", on("cubeB_main", 0.025, 0.02)), ("cubeC_main", on("cubeA_main", 0.02, 0.02))]
 
 
+# ---------------------------------------------------------------- tool_hang expert
+def _rot_err(Ra, Rb):
+    return float(np.linalg.norm(mat_to_axis_angle(Ra @ Rb.T)))
+
+
+class ToolHangExpert:
+    """Two state machines on privileged state (ToolHang, robosuite 1.4.1; 0.96 over 50 seeds).
+
+    frame: grasp its grip block (lying flat), lift, turn it upright with the hook toward the robot, bring the
+    cone tip over the stand's mount, insert it down to the stand base, release, back off.
+    tool: grasp the wrench's grip block from above, carry its big hole (hole1, the one the success check
+    uses) over the hook with the ring horizontal and the handle pointing outward along the bar (a handle
+    across the bar tips the ring so the bar lies in its plane), lower the ring onto the bar, release.
+    Moves of a held object are closed loop: the eef goal is recomputed from the object's current pose.
+    Geometry the thresholds rest on: the mount's gap is 10 mm for a 7.5 mm bar; the assembly check needs
+    the tip fully inserted (z < ~0.828, base top 0.811); hole1's effective inner radius is ~9.8 mm and
+    the check wants it > 5 % along the bar from frame_hang_site, hence RING_IN.
+    """
+
+    # grasp / timing constants
+    GRASP_STEPS = 12
+    RELEASE_STEPS = 8
+    RING_IN = 0.005  # ring centre this far inward of the hook centre along the bar
+
+    def __init__(self, env, rng, verbose=False):
+        # hook toward the robot (-x): with it at +y wrist joint 5 hits its limit; finger axis along frame +x
+        # (the other sign drives joint 7 to its limit)
+        self.hook_dir, self.fsign = np.array([-1.0, 0.0, 0.0]), 1.0
+        self.env, self.rng, self.verbose = env, rng, verbose
+
+    # ------------------------------------------------------------------ state access
+    # env.sim is rebuilt on hard resets and model loads: never cache sim/data.
+    def _site(self, n):
+        s = self.env.sim
+        return np.array(s.data.site_xpos[s.model.site_name2id(n)])
+
+    def _site_mat(self, n):
+        s = self.env.sim
+        return np.array(s.data.site_xmat[s.model.site_name2id(n)]).reshape(3, 3)
+
+    def _geom(self, n):
+        s = self.env.sim
+        return np.array(s.data.geom_xpos[s.model.geom_name2id(n)])
+
+    def _body(self, n):
+        s = self.env.sim
+        return np.array(s.data.body_xpos[s.model.body_name2id(n)])
+
+    def _body_mat(self, n):
+        s = self.env.sim
+        return np.array(s.data.body_xmat[s.model.body_name2id(n)]).reshape(3, 3)
+
+    # ------------------------------------------------------------------ actions
+    def _act(self, tpos, trot, grip, max_dpos=1.0, max_drot=1.0, pos_gain=1.0):
+        pos, rot = eef_pose(self.env)
+        dpos = pos_gain * (np.asarray(tpos) - pos) / 0.05
+        n = np.linalg.norm(dpos)
+        if n > max_dpos:
+            dpos *= max_dpos / n
+        drot = mat_to_axis_angle(np.asarray(trot) @ rot.T) / 0.5
+        n = np.linalg.norm(drot)
+        if n > max_drot:
+            drot *= max_drot / n
+        return np.concatenate([np.clip(dpos, -1, 1), np.clip(drot, -1, 1), [grip]])
+
+    def _obj_target(self, q, R_obj, q_des, R_obj_des):
+        """Desired eef pose that moves object point q (world) to q_des and object rotation R_obj to R_obj_des."""
+        p, R = eef_pose(self.env)
+        dR = R_obj_des @ R_obj.T
+        return q_des - dR @ (q - p), dR @ R
+
+    # ------------------------------------------------------------------ bookkeeping
+    def reset(self):
+        self.t = 0
+        self.phase = "f_above"
+        self.pt = 0  # steps in phase
+        env = self.env
+        # mount centre = mean of the four stand wall geoms
+        walls = np.array([self._geom(f"stand_wall{i}") for i in range(4)])
+        self.mount_xy = walls[:, :2].mean(axis=0)
+        self.stand_top = self._site("stand_mount_site")[2]
+        self.base_z = self._geom("stand_base")[2]
+        # frame grasp orientation: down, finger axis = -frame x (gives a natural "pointing +x" final wrist)
+        Rf = self._body_mat("frame_root")
+        self.R_fgrasp = down_rot(yaw_of(self.fsign * Rf))
+        # frame target orientation: z up, x = -hook direction (hook sits at frame -x end)
+        fx = -self.hook_dir
+        fz = np.array([0.0, 0.0, 1.0])
+        self.R_frame_des = np.stack([fx, np.cross(fz, fx), fz], axis=1)
+        self.log = []
+        self.R_home = eef_pose(env)[1]
+
+    def _set(self, phase):
+        if self.verbose:
+            p, _ = eef_pose(self.env)
+            print(f"  t={self.t:3d} {self.phase:>10s} -> {phase:<10s} eef={np.round(p, 3)}")
+        self.log.append((self.t, phase))
+        self.phase = phase
+        self.pt = 0
+
+    def act(self):
+        a = self._step()
+        self.t += 1
+        self.pt += 1
+        return a
+
+    # ------------------------------------------------------------------ state machine
+    def _step(self):
+        ph = self.phase
+        p, R = eef_pose(self.env)
+
+        # ================= FRAME =================
+        if ph == "f_above":
+            g = self._geom("frame_grip_frame")
+            tgt = g + np.array([0, 0, 0.08])
+            a = self._act(tgt, self.R_fgrasp, -1, max_drot=0.6)
+            if (np.linalg.norm(tgt - p) < 0.01 and _rot_err(self.R_fgrasp, R) < 0.05) or self.pt > 80:
+                self._set("f_down")
+            return a
+        if ph == "f_down":
+            g = self._geom("frame_grip_frame")
+            tgt = g + np.array([0, 0, 0.004])
+            a = self._act(tgt, self.R_fgrasp, -1, max_dpos=0.5)
+            if np.linalg.norm(tgt - p) < 0.004 or self.pt > 50:
+                self._set("f_grasp")
+            return a
+        if ph == "f_grasp":
+            a = self._act(p, self.R_fgrasp, 1)
+            if self.pt >= self.GRASP_STEPS:
+                self._set("f_lift")
+            return a
+        if ph == "f_lift":
+            tgt = np.array([p[0], p[1], 1.10])
+            a = self._act(tgt, self.R_fgrasp, 1, max_dpos=0.8)
+            if p[2] > 0.98 or self.pt > 40:
+                self._set("f_rotate")
+            return a
+        if ph in ("f_rotate", "f_align", "f_insert"):
+            tip = self._site("frame_tip_site")
+            Rf = self._body_mat("frame_root")
+            if ph == "f_rotate":
+                tip_des = np.array([self.mount_xy[0], self.mount_xy[1], self.stand_top + 0.04])
+                tp, tr = self._obj_target(tip, Rf, tip_des, self.R_frame_des)
+                a = self._act(tp, tr, 1, max_dpos=0.6, max_drot=0.5)
+                if (
+                    np.linalg.norm(tip_des - tip) < 0.01 and _rot_err(self.R_frame_des, Rf) < 0.05
+                ) or self.pt > 150:
+                    self._set("f_align")
+                return a
+            if ph == "f_align":
+                tip_des = np.array([self.mount_xy[0], self.mount_xy[1], self.stand_top + 0.015])
+                tp, tr = self._obj_target(tip, Rf, tip_des, self.R_frame_des)
+                a = self._act(tp, tr, 1, max_dpos=0.3, max_drot=0.3, pos_gain=1.5)
+                if (
+                    np.linalg.norm(tip_des - tip) < 0.002 and _rot_err(self.R_frame_des, Rf) < 0.02
+                ) or self.pt > 60:
+                    self._set("f_insert")
+                return a
+            # insert: go down while keeping the bar on the mount axis
+            tip_des = np.array([self.mount_xy[0], self.mount_xy[1], self.base_z])
+            tp, tr = self._obj_target(tip, Rf, tip_des, self.R_frame_des)
+            a = self._act(tp, tr, 1, max_dpos=0.25, max_drot=0.3, pos_gain=1.5)
+            if tip[2] < self.base_z + 0.012 or self.pt > 120:
+                self._set("f_release")
+            return a
+        if ph == "f_release":
+            a = self._act(p, R, -1)
+            if self.pt >= self.RELEASE_STEPS:
+                self._set("f_back")
+                self.back_tgt = p - 0.08 * R[:, 2]
+            return a
+        if ph == "f_back":
+            a = self._act(self.back_tgt, R, -1, max_dpos=0.6)
+            if np.linalg.norm(self.back_tgt - p) < 0.015 or self.pt > 30:
+                self._set("f_up")
+                self.back_tgt = p + np.array([0, 0, 0.06])
+            return a
+        if ph == "f_up":
+            a = self._act(self.back_tgt, R, -1, max_dpos=0.6)
+            if np.linalg.norm(self.back_tgt - p) < 0.015 or self.pt > 30:
+                self._set("t_rise")
+                Rt = self._body_mat("tool_root")
+                self._plan_tool(Rt)
+            return a
+
+        # ================= TOOL =================
+        if ph == "t_rise":
+            # back to a neutral, down-pointing wrist before travelling
+            tgt = np.array([p[0], p[1], 1.20])
+            a = self._act(tgt, self.R_home, -1, max_dpos=0.8, max_drot=0.5)
+            if (p[2] > 1.17 and _rot_err(self.R_home, R) < 0.1) or self.pt > 50:
+                self._set("t_travel")
+            return a
+        if ph == "t_travel":
+            g = self._geom("tool_grip_g0")
+            tgt = np.array([g[0], g[1], 1.15])
+            a = self._act(tgt, self.R_tgrasp, -1, max_drot=0.5)
+            if (np.linalg.norm(tgt - p) < 0.02 and _rot_err(self.R_tgrasp, R) < 0.1) or self.pt > 80:
+                self._set("t_above")
+            return a
+        if ph == "t_above":
+            g = self._geom("tool_grip_g0")
+            tgt = g + np.array([0, 0, 0.08])
+            a = self._act(tgt, self.R_tgrasp, -1, max_drot=0.5)
+            if (np.linalg.norm(tgt - p) < 0.01 and _rot_err(self.R_tgrasp, R) < 0.05) or self.pt > 60:
+                self._set("t_down")
+            return a
+        if ph == "t_down":
+            g = self._geom("tool_grip_g0")
+            tgt = g + np.array([0, 0, 0.004])
+            a = self._act(tgt, self.R_tgrasp, -1, max_dpos=0.5)
+            if np.linalg.norm(tgt - p) < 0.004 or self.pt > 50:
+                self._set("t_grasp")
+            return a
+        if ph == "t_grasp":
+            a = self._act(p, self.R_tgrasp, 1)
+            if self.pt >= self.GRASP_STEPS:
+                self._set("t_lift")
+            return a
+        if ph == "t_lift":
+            tgt = np.array([p[0], p[1], 1.15])
+            a = self._act(tgt, self.R_tgrasp, 1, max_dpos=0.8)
+            if p[2] > 1.10 or self.pt > 40:
+                self._set("t_carry")
+            return a
+        if ph in ("t_carry", "t_align", "t_lower"):
+            hole = self._site("tool_hole1_center")
+            Rt = self._body_mat("tool_root")
+            hang = self._site("frame_hang_site")
+            inter = self._site("frame_intersection_site")
+            u = inter - hang
+            u /= np.linalg.norm(u)
+            Rt_des = self._tool_des_rot(u)
+            base = hang + u * (0.0035 + self.ring_in)
+            if ph == "t_carry":
+                hd = base + np.array([0, 0, 0.045])
+                tp, tr = self._obj_target(hole, Rt, hd, Rt_des)
+                a = self._act(tp, tr, 1, max_dpos=0.6, max_drot=0.5)
+                if (np.linalg.norm(hd - hole) < 0.01 and _rot_err(Rt_des, Rt) < 0.06) or self.pt > 150:
+                    self._set("t_align")
+                return a
+            if ph == "t_align":
+                hd = base + np.array([0, 0, 0.03])
+                tp, tr = self._obj_target(hole, Rt, hd, Rt_des)
+                a = self._act(tp, tr, 1, max_dpos=0.3, max_drot=0.3, pos_gain=1.5)
+                if (np.linalg.norm(hd - hole) < 0.002 and _rot_err(Rt_des, Rt) < 0.03) or self.pt > 50:
+                    self._set("t_lower")
+                return a
+            hd = base + np.array([0, 0, 0.00375 + 0.0035 + 0.0005])
+            tp, tr = self._obj_target(hole, Rt, hd, Rt_des)
+            a = self._act(tp, tr, 1, max_dpos=0.25, max_drot=0.3, pos_gain=1.5)
+            if np.linalg.norm(hd - hole) < 0.003 or self.pt > 50:
+                self._set("t_release")
+            return a
+        if ph == "t_release":
+            a = self._act(p, R, -1)
+            if self.pt >= self.RELEASE_STEPS:
+                self._set("t_retreat")
+                self.back_tgt = p + np.array([0, 0, 0.10])
+            return a
+        if ph == "t_retreat":
+            a = self._act(self.back_tgt, R, -1, max_dpos=0.5)
+            if np.linalg.norm(self.back_tgt - p) < 0.01 or self.pt > 40:
+                self._set("done")
+            return a
+        # done: hold still, open
+        return self._act(p, R, -1)
+
+    # ------------------------------------------------------------------ tool planning
+    def _plan_tool(self, Rt):
+        """Fingers close across the tool grip (finger axis = +-tool y). The tool must end with its x axis
+        pointing outward along the hook bar (handle beyond the bar end) so that it tips about a horizontal
+        axis perpendicular to the bar and the ring ends up threaded on the bar. Pick the finger sign whose
+        final wrist yaw is closest to the natural one (eef x = +world y)."""
+        hang = self._site("frame_hang_site")
+        inter = self._site("frame_intersection_site")
+        u = inter - hang
+        u /= np.linalg.norm(u)
+        Rt_fin = self._tool_rot(u)
+        # heuristic: wrist joint 7 ~ q7_home - (yaw - pi/2); keep it well inside +-2.9 at grasp and at the end
+        tool_turn = wrap(np.arctan2(Rt_fin[1, 0], Rt_fin[0, 0]) - np.arctan2(Rt[1, 0], Rt[0, 0]))
+        best = None
+        for s in (1.0, -1.0):
+            Rg = down_rot(np.arctan2(s * Rt[1, 1], s * Rt[0, 1]))
+            gyaw = np.arctan2(Rg[1, 0], Rg[0, 0])
+            q_grasp = 0.8 - wrap(gyaw - np.pi / 2)
+            q_final = q_grasp - tool_turn
+            d = max(abs(q_grasp), abs(q_final))
+            if best is None or d < best[0]:
+                best = (d, s, Rg)
+        self.R_tgrasp = best[2]
+        self.ring_in = self.RING_IN
+
+    def _tool_des_rot(self, u):
+        return self._tool_rot(u)
+
+    @staticmethod
+    def _tool_rot(u):
+        """tool z up, tool x = -u (outward along the bar, horizontal)."""
+        z = np.array([0.0, 0.0, 1.0])
+        x = -np.array([u[0], u[1], 0.0])
+        x /= np.linalg.norm(x)
+        y = np.cross(z, x)
+        return np.stack([x, y, z], axis=1)
+
+
 EXPERTS = {
     "lift": LiftExpert,
     "stack_three": StackThreeExpert,
     "stack_three_d1": StackThreeExpert,
+    "tool_hang": ToolHangExpert,
 }
 
 

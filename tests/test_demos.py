@@ -1,0 +1,169 @@
+"""collect_demos.py: robomimic-format output, replay round trip, conversion, clear errors, atomic writes."""
+
+import json
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+
+import collect_demos
+from collect_demos import Args, DatasetError, RobosuiteEnv, collect, convert
+
+
+def robosuite_lift_demo():
+    """robosuite ships one raw teleoperation file (Lift, recorded with robosuite 1.4.0)."""
+    import robosuite
+
+    return Path(robosuite.__file__).parent / "models/assets/demonstrations/lift/demo.hdf5"
+
+
+@pytest.fixture(scope="module")
+def lift_file(tmp_path_factory):
+    out = tmp_path_factory.mktemp("data") / "lift.hdf5"
+    collect(
+        Args(task="lift", num_demos=2, image_size=32, fast_render=True, output=str(out), valid_fraction=0.5)
+    )
+    return out
+
+
+def assert_images_match(a, b):
+    """Equal up to rounding: a model reloaded from its saved XML (printed with finite precision) moves a
+    few edge pixels; anything visible (a moved object, another camera, another render setting) fails."""
+    diff = np.abs(np.asarray(a, np.int16) - np.asarray(b, np.int16))
+    assert diff.mean() < 0.1 and (diff > 2).mean() < 0.005, (
+        f"mean diff {diff.mean():.3f}, {(diff > 2).mean():.2%}"
+    )
+
+
+def load_demo(f, name):
+    g = f["data"][name]
+    return (
+        {k: np.array(v) for k, v in g["obs"].items()},
+        {k: np.array(v) for k, v in g["next_obs"].items()},
+        g,
+    )
+
+
+def test_layout_is_robomimic(lift_file):
+    with h5py.File(lift_file, "r") as f:
+        meta = json.loads(f["data"].attrs["env_args"])
+        assert meta["env_name"] == "Lift" and meta["type"] == 1
+        assert meta["env_kwargs"]["camera_names"] == ["agentview", "robot0_eye_in_hand"]
+        assert meta["render"]["fast_render"] is True and meta["render"]["image_size"] == 32
+        demos = sorted(f["data"].keys())
+        assert demos == ["demo_0", "demo_1"]
+        masks = sorted(x.decode() for k in ("train", "valid") for x in f[f"mask/{k}"][:])
+        assert masks == demos and len(f["mask/valid"]) == 1
+        total = 0
+        for name in demos:
+            obs, next_obs, g = load_demo(f, name)
+            n = g.attrs["num_samples"]
+            total += n
+            assert g["states"].shape == (n, 32) and g["actions"].shape == (n, 7)
+            assert np.abs(g["actions"][:]).max() <= 1.0
+            assert obs["agentview_image"].shape == (n, 32, 32, 3) and obs["agentview_image"].dtype == np.uint8
+            assert obs["robot0_eef_pos"].shape == (n, 3) and obs["robot0_gripper_qpos"].shape == (n, 2)
+            for k in obs:  # next_obs is obs shifted by one step
+                np.testing.assert_array_equal(next_obs[k][:-1], obs[k][1:])
+            assert g["rewards"][-1] == 1.0 and g["rewards"][:-1].sum() == 0  # the episode ends at success
+            assert g["dones"][-1] == 1
+            assert "<mujoco" in g.attrs["model_file"]
+        assert f["data"].attrs["total"] == total
+
+
+def test_replaying_states_reproduces_observations(lift_file):
+    with h5py.File(lift_file, "r") as f:
+        render = json.loads(f["data"].attrs["env_args"])["render"]
+        env = RobosuiteEnv("lift", render["cameras"], render["image_size"], render["fast_render"])
+        obs, _, g = load_demo(f, "demo_1")
+        env.load_model(g.attrs["model_file"])
+        for t in range(0, len(g["states"]), 7):
+            env.set_state(g["states"][t])
+            o = env.observe()
+            assert_images_match(o["rgb"][0], obs["agentview_image"][t])
+            assert_images_match(o["rgb"][1], obs["robot0_eye_in_hand_image"][t])
+            np.testing.assert_allclose(o["proprio"][:3], obs["robot0_eef_pos"][t], atol=1e-6)
+        # the recorded actions are the executed ones: replaying them from the first state succeeds
+        env.set_state(g["states"][0])
+        for a in g["actions"]:
+            env.env.step(a)
+        assert env.env._check_success()
+        env.close()
+
+
+def test_convert_reproduces_a_robomimic_file(lift_file, tmp_path):
+    out = tmp_path / "converted.hdf5"
+    convert(Args(task="lift", convert=str(lift_file), image_size=32, fast_render=True, output=str(out)))
+    with h5py.File(lift_file, "r") as a, h5py.File(out, "r") as b:
+        for name in ("demo_0", "demo_1"):
+            obs_a, _, ga = load_demo(a, name)
+            obs_b, _, gb = load_demo(b, name)
+            np.testing.assert_array_equal(ga["states"][:], gb["states"][:])
+            for k in obs_a:
+                if k.endswith("_image"):
+                    assert_images_match(obs_a[k], obs_b[k])
+                else:
+                    np.testing.assert_allclose(obs_a[k], obs_b[k], atol=1e-6, err_msg=k)
+
+
+def raw_robosuite_file(path, steps=30):
+    """The first `steps` of robosuite's own raw demo, in robosuite's raw format (states, actions, model)."""
+    with h5py.File(robosuite_lift_demo(), "r") as src, h5py.File(path, "w") as dst:
+        dst.create_group("data")
+        for k, v in src["data"].attrs.items():
+            dst["data"].attrs[k] = v
+        g = dst.create_group("data/demo_1")
+        g.attrs["model_file"] = src["data/demo_1"].attrs["model_file"]
+        g.create_dataset("states", data=src["data/demo_1/states"][:steps])
+        g.create_dataset("actions", data=src["data/demo_1/actions"][:steps])
+    return path
+
+
+def test_convert_robosuite_raw_demos(tmp_path):
+    raw = raw_robosuite_file(tmp_path / "raw.hdf5")
+    out = tmp_path / "out.hdf5"
+    with pytest.raises(DatasetError, match="does not load in robosuite 1.4.1.*--no-use-model-file"):
+        convert(Args(task="lift", convert=str(raw), image_size=32, output=str(out)))
+    assert not out.exists()
+    convert(Args(task="lift", convert=str(raw), image_size=32, output=str(out), use_model_file=False))
+    with h5py.File(out, "r") as f, h5py.File(raw, "r") as r:
+        obs, next_obs, g = load_demo(f, "demo_0")
+        np.testing.assert_array_equal(g["states"][:], r["data/demo_1/states"][:])
+        assert obs["agentview_image"].shape == (30, 32, 32, 3) and next_obs["agentview_image"].shape == (
+            30,
+            32,
+            32,
+            3,
+        )
+        assert np.abs(g["actions"][:]).max() <= 1.0
+
+
+@pytest.mark.parametrize("damage", ["garbage", "truncated", "missing"])
+def test_broken_input_is_a_one_line_error(lift_file, tmp_path, damage):
+    bad = tmp_path / "bad.hdf5"
+    if damage == "garbage":
+        bad.write_bytes(b"not an hdf5 file at all" * 100)
+    elif damage == "truncated":
+        data = lift_file.read_bytes()
+        bad.write_bytes(data[: len(data) // 3])
+    with pytest.raises(DatasetError) as e:
+        convert(Args(task="lift", convert=str(bad), output=str(tmp_path / "o.hdf5")))
+    assert "\n" not in str(e.value) and str(bad) in str(e.value)
+    assert not (tmp_path / "o.hdf5").exists()
+
+
+def test_task_mismatch_is_refused(lift_file, tmp_path):
+    with pytest.raises(DatasetError, match="holds Lift demos, but --task stack_three is StackThree_D0"):
+        convert(Args(task="stack_three", convert=str(lift_file), output=str(tmp_path / "o.hdf5")))
+
+
+def test_failed_collection_leaves_no_file(tmp_path, monkeypatch):
+    def always_fails(env, expert, seed, action_noise=0.0, rng=None):
+        return False, np.zeros((2, 32)), np.zeros((1, 7))
+
+    monkeypatch.setattr(collect_demos, "rollout_expert", always_fails)
+    out = tmp_path / "lift.hdf5"
+    with pytest.raises(SystemExit, match="only 0 successes in 2 attempts; nothing written"):
+        collect(Args(task="lift", num_demos=1, max_attempts_factor=2, image_size=32, output=str(out)))
+    assert list(tmp_path.iterdir()) == []
