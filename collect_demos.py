@@ -127,12 +127,17 @@ class RobosuiteEnv(gym.Env):
             ignore_done=True,  # the wrapper owns episode ends
             reward_shaping=False,
         )
+        # robosuite draws some model parameters when it builds the model (Lift's cube size): draw them from
+        # a fixed seed so that every env of a task, in every process, simulates the same objects
+        rng_state = np.random.get_state()
+        np.random.seed(0)
         self.env = robosuite.make(self.spec_.env_name, **self.env_kwargs)
         self.env.has_offscreen_renderer = bool(self.cameras) or video_camera is not None
         if self.fast_render:
             self.env.set_xml_processor(fast_render_xml)
         self.env.reset()  # the one hard reset (new model, render context: seconds on a CPU) ...
         self.env.hard_reset = False  # ... then soft resets (~0.03 s), so every seeded reset draws alike
+        np.random.set_state(rng_state)
         self._loaded_xml = None
         n = self.image_size
         self.observation_space = gym.spaces.Dict(
@@ -430,6 +435,267 @@ class StackThreeExpert(PickPlaceExpert):
             return lambda: body_pos(env, body) + np.array([0, 0, half_below + half_above])
 
         return [("cubeA_main", on("cubeB_main", 0.025, 0.02)), ("cubeC_main", on("cubeA_main", 0.02, 0.02))]
+
+
+# ---------------------------------------------------------------- threading expert
+NEEDLE_BODY, TRIPOD_BODY, BASE_BODY = "needle_obj_root", "tripod_obj_root", "robot0_base"
+# body-frame geometry of robosuite_tasks.Threading: handle centre in the needle frame, tip-to-handle
+# distance along the needle, tripod top above its body origin
+HANDLE_CENTER = np.array([0.0, -0.06, 0.0])
+TIP_TO_HANDLE = 0.14
+TRIPOD_TOP = 0.06
+# a clean top-down grasp orientation: eef z = world -z, finger axis (eef x) = world y at yaw 0
+R_DOWN = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
+# Measured on the Panda: joint 7 ~= 0.8 - (eef yaw - azimuth of the eef seen from the base) (+-0.4),
+# joint limits +-2.9. Keep w = yaw - azimuth in this window (at the grasp and at insertion).
+WRIST_W = (-2.05, 2.4)
+WRIST_W_MID = 0.25
+MAX_REACH = 0.75  # horizontal base-to-eef distance beyond which the ring-height pose is not held
+YAW_RATE = 0.1  # rad per step for the yaw ramps
+
+
+def _heading(v):
+    return float(np.arctan2(v[1], v[0]))
+
+
+def _needle_rot(yaw):
+    """Level needle pose with body +y pointing at world yaw `yaw`, body +z up."""
+    y = np.array([np.cos(yaw), np.sin(yaw), 0.0])
+    z = np.array([0.0, 0.0, 1.0])
+    return np.stack([np.cross(y, z), y, z], axis=1)
+
+
+def _eef_yaw(R):
+    """Yaw phi such that R ~= rot_z(phi) @ R_DOWN (from the finger axis, eef x = (-sin phi, cos phi))."""
+    return float(np.arctan2(-R[0, 0], R[1, 0]))
+
+
+class ThreadingExpert:
+    """Threading_D0 / _D1 on privileged state (1.00 over 50 seeds each).
+
+    Phases (each with a tolerance check and a step timeout; a timeout just moves on):
+      approach  eef 8 cm above the handle; wrist yaw ramps to the grasp yaw (fingers close across the
+                needle: eef x = needle body x); gripper open
+      descend   eef down to the handle centre (xy held tight, z only lowered while xy is aligned)
+      close     hold the pose and close the gripper (12 steps); then the grasp is measured
+      lift      straight up until the needle clears the tripod top, keeping the needle pose
+      transport tip to a point above the pre-insertion point, needle yaw ramping onto the ring axis
+      lower     tip down to the pre-insertion point (ring axis, ring height, 3-5 cm in front of the ring)
+      insert    tip slowly along the ring axis to the ring centre (moving target, closed loop on the tip)
+      hold      keep the tip at the ring centre (the caller stops at success anyway)
+
+    From "lift" on every step reads the actual needle pose and the actual tip offset in the eef frame,
+    so the commanded eef pose is the desired needle pose composed with the measured needle-to-eef grasp,
+    i.e. the loop is closed on the needle tip (slip in the fingers is corrected).
+
+    Approach side: the needle ends up pointing along u = +ring axis or -ring axis. We take the one that
+    needs the least yaw, unless the eef pose at insertion would be out of reach or would need a wrist
+    (joint 7) angle out of range, in which case the other side is used.
+    """
+
+    def __init__(self, env, rng: np.random.Generator, verbose=False):
+        self.env = env
+        self.rng = rng
+        self.verbose = verbose
+
+    # ------------------------------------------------------------------ state access
+    def _body(self, name):
+        sim = self.env.sim
+        i = sim.model.body_name2id(name)
+        return np.array(sim.data.body_xpos[i]), np.array(sim.data.body_xmat[i]).reshape(3, 3)
+
+    def _tip(self):
+        return np.array(self.env.needle_tip())
+
+    def _handle_center(self):
+        p_n, R_n = self._body(NEEDLE_BODY)
+        return p_n + R_n @ HANDLE_CENTER
+
+    def _needle_yaw(self):
+        return _heading(self._body(NEEDLE_BODY)[1][:, 1])
+
+    # ------------------------------------------------------------------ actions
+    def _action(self, target_pos, target_rot, grip, max_xy=1.0, max_z=1.0, max_r=0.4, gain=1.0):
+        pos, rot = eef_pose(self.env)
+        dpos = gain * (np.asarray(target_pos) - pos) / 0.05
+        n = np.linalg.norm(dpos[:2])
+        if n > max_xy:
+            dpos[:2] *= max_xy / n
+        dpos[2] = np.clip(dpos[2], -max_z, max_z)
+        drot = mat_to_axis_angle(np.asarray(target_rot) @ rot.T) / 0.5
+        n = np.linalg.norm(drot)
+        if n > max_r:
+            drot *= max_r / n
+        return np.clip(np.concatenate([dpos, drot, [grip]]), -1.0, 1.0)
+
+    def _tip_action(self, tip_target, R_needle_goal, grip=1.0, **kw):
+        """eef command bringing the measured tip to tip_target and the needle to R_needle_goal."""
+        p_e, R_e = eef_pose(self.env)
+        _, R_n = self._body(NEEDLE_BODY)
+        R_e_goal = R_needle_goal @ (R_n.T @ R_e)  # measured grasp: eef in the needle frame
+        o = R_e.T @ (self._tip() - p_e)  # measured tip in the eef frame
+        return self._action(np.asarray(tip_target) - R_e_goal @ o, R_e_goal, grip, **kw)
+
+    # ------------------------------------------------------------------ planning
+    # penalties (in "degrees of yaw") for leaving the wrist window / the reach limit
+    WRIST_PENALTY = (300.0, 3000.0)  # constant + per rad outside WRIST_W
+    REACH_PENALTY = (300.0, 3000.0)  # constant + per m beyond MAX_REACH
+
+    def _plan_cost(self, dyaw, w, reach):
+        cost = np.rad2deg(abs(dyaw)) + 0.1 * np.rad2deg(max(abs(x - WRIST_W_MID) for x in w))
+        out = max(max(WRIST_W[0] - x, x - WRIST_W[1], 0.0) for x in w)
+        if out > 0:
+            cost += self.WRIST_PENALTY[0] + self.WRIST_PENALTY[1] * out
+        if reach > MAX_REACH:
+            cost += self.REACH_PENALTY[0] + self.REACH_PENALTY[1] * (reach - MAX_REACH)
+        return cost
+
+    def reset(self):
+        self.t = 0
+        self.phase = "approach"
+        self.phase_t = 0
+        p_n, R_n = self._body(NEEDLE_BODY)
+        p_t, R_t = self._body(TRIPOD_BODY)
+        self.ring = np.array(self.env.ring_center())
+        base_xy = self._body(BASE_BODY)[0][:2]
+
+        def azimuth(xy):
+            return _heading(np.asarray(xy) - base_xy)
+
+        axis = R_t[:, 0].copy()
+        axis[2] = 0.0
+        axis /= np.linalg.norm(axis)
+        needle_yaw = _heading(R_n[:, 1])
+        psi = _heading(R_n[:, 0])  # the finger axis goes along the needle body x: two yaws (mod pi)
+        handle = p_n + R_n @ HANDLE_CENTER
+        az_grasp = azimuth(handle[:2])
+        best = None
+        for u in (axis, -axis):
+            eef_goal = self.ring[:2] - TIP_TO_HANDLE * u[:2]
+            reach = float(np.linalg.norm(eef_goal - base_xy))
+            az_goal = azimuth(eef_goal)
+            d0 = wrap(_heading(u) - needle_yaw)
+            for dyaw in (d0, d0 - 2 * np.pi * np.sign(d0)):  # short way, long way round
+                for phi in (wrap(psi - np.pi / 2), wrap(psi + np.pi / 2)):
+                    w0 = wrap(phi - az_grasp)
+                    w = (w0, w0 + dyaw + wrap(az_grasp - az_goal))
+                    cost = self._plan_cost(dyaw, w, reach)
+                    if best is None or cost < best[0]:
+                        best = (cost, u, dyaw, phi, reach, w)
+        _, self.u, self.dyaw, self.phi, reach, w = best
+        self.final_yaw = _heading(self.u)
+        self.R_needle_final = _needle_rot(self.final_yaw)
+        self.grasp_yaw_ramp = _eef_yaw(eef_pose(self.env)[1])
+
+        # waypoints (small random variation for demo diversity)
+        self.pre_dist = self.rng.uniform(0.03, 0.05)
+        self.grasp_dz = self.rng.uniform(-0.002, 0.004)
+        self.pre = self.ring - self.pre_dist * self.u
+        self.safe_tip_z = p_t[2] + TRIPOD_TOP + 0.045 + self.rng.uniform(0.0, 0.02)
+        self.above_pre = np.array([self.pre[0], self.pre[1], self.safe_tip_z])
+        self.ins_s = 0.0
+        if self.verbose:
+            print(
+                f"[reset] needle {p_n.round(3)} ring {self.ring.round(3)} u {self.u.round(3)} "
+                f"dyaw {np.rad2deg(self.dyaw):.0f} grasp yaw {np.rad2deg(self.phi):.0f} "
+                f"wrist w {np.round(w, 2)} reach {reach:.3f}"
+            )
+
+    def _goto(self, phase):
+        if self.verbose:
+            tip = self._tip()
+            print(
+                f"[t={self.t:3d}] {self.phase} -> {phase} ({self.phase_t} steps) tip {tip.round(4)} "
+                f"|tip-ring| {np.linalg.norm(tip - self.ring):.4f}"
+            )
+        self.phase = phase
+        self.phase_t = 0
+
+    @staticmethod
+    def _ramp(cur, goal, rate, direction=None):
+        d = wrap(goal - cur)
+        if direction is not None and abs(d) > np.pi / 2 and np.sign(d) != np.sign(direction):
+            d += 2 * np.pi * np.sign(direction)  # keep turning the planned way (wrist limits)
+        return cur + np.clip(d, -rate, rate)
+
+    def act(self) -> np.ndarray:
+        a = self._act()
+        self.t += 1
+        self.phase_t += 1
+        return a.astype(np.float64)
+
+    def _act(self):
+        ph, pt = self.phase, self.phase_t
+        p_e, R_e = eef_pose(self.env)
+
+        if ph == "approach":
+            self.grasp_yaw_ramp = self._ramp(self.grasp_yaw_ramp, self.phi, YAW_RATE)
+            R_goal = rot_z(self.grasp_yaw_ramp) @ R_DOWN
+            target = self._handle_center() + np.array([0.0, 0.0, 0.08])
+            rot_err = np.linalg.norm(mat_to_axis_angle(rot_z(self.phi) @ R_DOWN @ R_e.T))
+            if (np.linalg.norm(target - p_e) < 0.01 and rot_err < 0.05) or pt > 70:
+                self.R_grasp = rot_z(self.phi) @ R_DOWN
+                self._goto("descend")
+                return self._act()
+            return self._action(target, R_goal, -1.0)
+
+        if ph == "descend":
+            h = self._handle_center() + np.array([0.0, 0.0, self.grasp_dz])
+            err_xy = np.linalg.norm(h[:2] - p_e[:2])
+            if (err_xy < 0.004 and abs(h[2] - p_e[2]) < 0.005) or pt > 50:
+                self._goto("close")
+                return self._act()
+            # lower only while xy is aligned (the fingers straddle the handle with ~2 cm each side)
+            z = h[2] if err_xy < 0.006 else p_e[2]
+            return self._action([h[0], h[1], z], self.R_grasp, -1.0, max_xy=1.0, max_z=0.5, gain=1.5)
+
+        if ph == "close":
+            if pt == 0:
+                self.close_pos = self._handle_center() + np.array([0.0, 0.0, self.grasp_dz])
+            if pt >= 12:
+                self.lift_yaw = self._needle_yaw()
+                self.lift_tip = self._tip()
+                self.lift_tip[2] = self.safe_tip_z
+                self._goto("lift")
+                return self._act()
+            return self._action(self.close_pos, self.R_grasp, 1.0, max_xy=0.5, max_z=0.5)
+
+        if ph == "lift":
+            if self._tip()[2] > self.safe_tip_z - 0.015 or pt > 40:
+                self.yaw_ramp = self._needle_yaw()
+                self._goto("transport")
+                return self._act()
+            return self._tip_action(self.lift_tip, _needle_rot(self.lift_yaw), max_xy=0.5, max_z=0.8)
+
+        if ph == "transport":
+            self.yaw_ramp = self._ramp(self.yaw_ramp, self.final_yaw, YAW_RATE, self.dyaw)
+            tip = self._tip()
+            rot_err = np.linalg.norm(mat_to_axis_angle(self.R_needle_final @ self._body(NEEDLE_BODY)[1].T))
+            if (np.linalg.norm(tip - self.above_pre) < 0.01 and rot_err < 0.05) or pt > 100:
+                self._goto("lower")
+                return self._act()
+            return self._tip_action(self.above_pre, _needle_rot(self.yaw_ramp), max_xy=0.8, max_z=0.8)
+
+        if ph == "lower":
+            if np.linalg.norm(self._tip() - self.pre) < 0.004 or pt > 60:
+                self._goto("insert")
+                return self._act()
+            return self._tip_action(self.pre, self.R_needle_final, max_xy=0.5, max_z=0.5)
+
+        if ph == "insert":
+            tip = self._tip()
+            if np.linalg.norm(tip - self.ring) < 0.004 or pt > 80:
+                self._goto("hold")
+                return self._act()
+            # moving target along the axis, at most 1 cm ahead of the tip
+            self.ins_s = min(self.pre_dist, self.ins_s + 0.002)
+            s = min(self.ins_s, (tip - self.pre) @ self.u + 0.01)
+            return self._tip_action(
+                self.pre + s * self.u, self.R_needle_final, max_xy=0.3, max_z=0.3, gain=1.5
+            )
+
+        # hold
+        return self._tip_action(self.ring, self.R_needle_final, max_xy=0.2, max_z=0.2, gain=1.5)
 
 
 # ---------------------------------------------------------------- tool_hang expert
@@ -742,6 +1008,8 @@ EXPERTS = {
     "lift": LiftExpert,
     "stack_three": StackThreeExpert,
     "stack_three_d1": StackThreeExpert,
+    "threading": ThreadingExpert,
+    "threading_d1": ThreadingExpert,
     "tool_hang": ToolHangExpert,
 }
 

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 import robosuite_tasks
-from collect_demos import RobosuiteEnv, rot_z
+from collect_demos import RobosuiteEnv, ToolHangExpert, rot_z
 
 ALL_TASKS = list(robosuite_tasks.TASKS)
 
@@ -48,8 +48,14 @@ def success_state(task, env):
         # needle +y along the ring axis (tripod body x), tip exactly at the ring centre
         rot = env.env._obj_mat("tripod_obj") @ rot_z(-np.pi / 2)
         set_free_body(env, "needle_obj", ring - rot @ robosuite_tasks.NEEDLE_TIP, rot)
-    else:
-        pytest.skip(f"no constructed success state for {task}")
+    elif task == "tool_hang":
+        # hanging a wrench by hand-placed poses needs the contact solution; let the scripted expert build it
+        expert = ToolHangExpert(env.env, np.random.default_rng(0))
+        expert.reset()
+        for _ in range(env.horizon):
+            env.env.step(expert.act())
+            if env.env._check_success():
+                break
     return env.env._check_success()
 
 
@@ -68,7 +74,7 @@ def test_task_builds_steps_renders_and_checks_success(task):
     assert not np.array_equal(obs2["rgb"], np.zeros_like(obs2["rgb"]))
     if task != "tool_hang":
         park_gripper(env)
-        assert success_state(task, env), f"{task}: constructed success state not recognised"
+    assert success_state(task, env), f"{task}: constructed success state not recognised"
     env.close()
 
 
@@ -90,3 +96,12 @@ def test_real_mimicgen_detection_ignores_the_pypi_squatter(tmp_path, monkeypatch
     importlib.invalidate_caches()
     assert robosuite_tasks.real_mimicgen_installed()
     sys.modules.pop("mimicgen", None)
+
+
+def test_expert_geometry_constants_match_the_tasks():
+    """The threading expert's body-frame constants are derived from robosuite_tasks' geometry."""
+    import collect_demos as cd
+
+    np.testing.assert_allclose(cd.HANDLE_CENTER, [0.0, -robosuite_tasks.NEEDLE_HALF[1], 0.0])
+    assert np.isclose(cd.TIP_TO_HANDLE, robosuite_tasks.NEEDLE_TIP[1] - cd.HANDLE_CENTER[1])
+    assert np.isclose(cd.TRIPOD_TOP, robosuite_tasks.TRIPOD_HALF[2])

@@ -1,0 +1,93 @@
+"""The ENV SETUP block: chunked stepping, episode ends, seeding, render control, vector envs."""
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+from collect_demos import RobosuiteEnv, fast_render_xml, make_env
+
+
+@pytest.fixture(scope="module")
+def lift():
+    env = RobosuiteEnv("lift", image_size=32, chunk=8)
+    yield env
+    env.close()
+
+
+def lift_cube(env):
+    obj = env.env.cube
+    qpos = env.env.sim.data.get_joint_qpos(obj.joints[0]).copy()
+    qpos[2] += 0.1
+    env.env.sim.data.set_joint_qpos(obj.joints[0], qpos)
+    env.env.sim.forward()
+
+
+def test_a_chunk_runs_eight_steps_and_renders_once_at_its_end(lift):
+    obs, info = lift.reset(seed=0)
+    assert lift.action_space.shape == (8, 7)
+    obs, reward, terminated, truncated, info = lift.step(np.zeros((8, 7)))
+    assert info["steps"] == 8 and lift.t == 8 and info["rewards"].shape == (8,)
+    assert obs["rgb"].shape == (2, 32, 32, 3)
+    np.testing.assert_array_equal(obs["rgb"], lift.render_images())  # the frame of the chunk's last state
+
+
+def test_success_ends_the_episode_inside_a_chunk(lift):
+    lift.reset(seed=0)
+    lift_cube(lift)
+    _, reward, terminated, truncated, info = lift.step(np.zeros((8, 7)))
+    assert terminated and not truncated and reward == 1.0 and info["success"] and info["steps"] == 1
+
+
+def test_horizon_truncates_and_is_not_a_termination(lift):
+    lift.reset(seed=0)
+    horizon, lift.horizon = lift.horizon, 10
+    try:
+        _, _, terminated, truncated, info = lift.step(np.zeros((8, 7)))
+        assert not terminated and not truncated and info["steps"] == 8
+        _, _, terminated, truncated, info = lift.step(np.zeros((8, 7)))
+        assert not terminated and truncated and info["steps"] == 2
+    finally:
+        lift.horizon = horizon
+
+
+def test_seeded_resets_repeat_and_differ(lift):
+    lift.reset(seed=3)
+    a = lift.get_state()
+    lift.step(np.full((8, 7), 0.5))
+    lift.reset(seed=3)
+    np.testing.assert_array_equal(lift.get_state(), a)
+    lift.reset(seed=4)
+    assert not np.allclose(lift.get_state()[1:], a[1:])
+
+
+def test_render_false_skips_the_frame(lift):
+    lift.reset(seed=0)
+    obs, *_ = lift.step(np.zeros((8, 7)), render=False)
+    assert obs["rgb"] is None and obs["proprio"].shape == (9,)
+
+
+def test_fast_render_changes_the_model_and_the_images():
+    xml = '<mujoco><asset><material name="m" reflectance="0.8"/></asset><worldbody/></mujoco>'
+    fast = fast_render_xml(xml)
+    assert fast_render_xml(fast) == fast  # idempotent: safe on XMLs stored by fast-render datasets
+    assert 'reflectance="0"' in fast and 'offsamples="0"' in fast and 'shadowsize="1024"' in fast
+    default, quick = RobosuiteEnv("lift", image_size=64), RobosuiteEnv("lift", image_size=64, fast_render=True)
+    a, b = default.reset(seed=0)[0]["rgb"], quick.reset(seed=0)[0]["rgb"]
+    np.testing.assert_array_equal(default.get_state(), quick.get_state())  # same scene ...
+    assert np.abs(a.astype(int) - b).mean() > 0.5  # ... rendered differently
+    assert quick.render_settings()["fast_render"] and not default.render_settings()["fast_render"]
+    default.close(), quick.close()
+
+
+def test_async_vector_env_builds_simulators_in_workers():
+    fns = [make_env("lift", seed=i, image_size=32, chunk=8) for i in range(2)]
+    # spawn, not fork: this process already holds OpenGL contexts, and forked children inherit them broken
+    envs = gym.vector.AsyncVectorEnv(fns, context="spawn")
+    try:
+        obs, _ = envs.reset(seed=[0, 1])
+        assert obs["rgb"].shape == (2, 2, 32, 32, 3) and obs["proprio"].shape == (2, 9)
+        assert not np.allclose(obs["proprio"][0], obs["proprio"][1])  # different seeds, different starts
+        obs, rewards, terminated, truncated, infos = envs.step(np.zeros((2, 8, 7)))
+        assert rewards.shape == (2,) and list(infos["steps"]) == [8, 8]
+    finally:
+        envs.close()
