@@ -247,6 +247,45 @@ def make_env(task, seed, cameras=None, image_size=None, fast_render=False, chunk
     return thunk
 
 
+def make_vector_env(task, seed, num_envs, **kwargs):
+    """num_envs workers (one in-process env when 1) that never reset themselves: `run_episodes` resets each
+    worker with the next fixed seed, so evaluation episodes are the same whatever the worker count.
+    Workers are spawned, not forked: a forked child inherits the parent's OpenGL state broken."""
+    fns = [make_env(task, seed + i, **kwargs) for i in range(num_envs)]
+    if num_envs == 1:
+        return gym.vector.SyncVectorEnv(fns, autoreset_mode=gym.vector.AutoresetMode.DISABLED)
+    return gym.vector.AsyncVectorEnv(fns, context="spawn", autoreset_mode=gym.vector.AutoresetMode.DISABLED)
+
+
+def run_episodes(envs, act, seeds):
+    """One episode per seed, workers refilled from the seed queue as their episodes end.
+
+    act(obs) -> actions [num_envs, ...] for the batched obs. Returns [(seed, success, steps, return)].
+    """
+    n, queue, results = envs.num_envs, list(seeds), []
+    current = [queue.pop(0) if queue else None for _ in range(n)]
+    steps, returns = np.zeros(n, int), np.zeros(n)
+    obs, _ = envs.reset(seed=[0 if c is None else c for c in current])
+    while any(c is not None for c in current):
+        obs, reward, terminated, truncated, info = envs.step(act(obs))
+        obs = {k: np.array(v) for k, v in obs.items()}  # copy out of shared memory before a partial reset
+        done = np.zeros(n, bool)
+        for i in range(n):
+            if current[i] is None:
+                continue
+            steps[i] += info["steps"][i]
+            returns[i] += reward[i]
+            if terminated[i] or truncated[i]:
+                results.append((current[i], bool(terminated[i]), int(steps[i]), float(returns[i])))
+                current[i], steps[i], returns[i] = (queue.pop(0) if queue else None), 0, 0.0
+                done[i] = current[i] is not None
+        if done.any():
+            fresh, _ = envs.reset(seed=[0 if c is None else c for c in current], options={"reset_mask": done})
+            for k in obs:
+                obs[k][done] = fresh[k][done]
+    return sorted(results)
+
+
 # ==== END ENV SETUP ====
 
 
@@ -435,6 +474,355 @@ class StackThreeExpert(PickPlaceExpert):
             return lambda: body_pos(env, body) + np.array([0, 0, half_below + half_above])
 
         return [("cubeA_main", on("cubeB_main", 0.025, 0.02)), ("cubeC_main", on("cubeA_main", 0.02, 0.02))]
+
+
+# ---------------------------------------------------------------- three_piece_assembly expert
+# geometry of robosuite_tasks.ThreePieceAssembly (cell edges; tests/test_tasks.py checks they agree)
+BASE_CELL, P1_CELL, P2_CELL = 0.019, 0.017, 0.02
+P1_HALF, P2_HALF = 1.5 * P1_CELL, 1.0 * P2_CELL  # half edge of the cubes
+BASE_TOP = BASE_CELL  # base top above base centre (base is 2 cells tall)
+POCKET_FLOOR = 0.0  # pocket floor relative to base centre
+
+# grasp offsets: eef site height above the piece centre. Fingertips reach ~1.1 cm below the eef
+# site; the fingers must stay above the base's ring top (piece_1) / piece_1's top (piece_2) when
+# the piece is seated.
+GRASP_DZ = {"piece_1": 0.012, "piece_2": 0.004}
+HALF = {"piece_1": P1_HALF, "piece_2": P2_HALF}
+
+# open fingers: centre ~5 cm from the eef axis along the closing direction, ~1.2 cm collision radius
+FINGER_REACH, FINGER_RADIUS = 0.05, 0.012
+
+GRASP_STEPS = 12
+# hover height of the eef above the piece centre. Descending from well above keeps the elbow bent for
+# far pieces (x ~ +0.2 is near the Panda's reach): approaching low drives joint 4 past its
+# maximum-reach angle, after which OSC straightens it into its limit and the arm gets stuck.
+HOVER_DZ = 0.12
+CLEAR = 0.03  # carry clearance between the piece's bottom and the target's top
+LOWER_SPEED = 0.006  # m per step while lowering onto the target
+XY_TOL_PLACE = 0.0015
+YAW_TOL_PLACE = np.deg2rad(2.0)
+
+# Panda joint 4 (elbow): the arm's reach is maximal near q4 = -0.47 rad (limit -0.07). Far pieces
+# (x ~ 0.2) drive it past that angle; OSC then straightens it into the limit when asked to move
+# toward the robot and the arm stalls. Escape: push outward until the elbow bends again.
+Q4_STRAIGHT, Q4_BENT = -0.30, -0.45
+
+TIMEOUT = {
+    "unstick": 30,
+    "hover": 60,
+    "descend": 40,
+    "grasp": GRASP_STEPS,
+    "lift": 30,
+    "carry": 80,
+    "lower": 60,
+    "release": 30,
+    "retreat": 25,
+    "done": 10**9,
+}
+
+
+class ThreePieceAssemblyExpert:
+    """ThreePieceAssembly_D0 / _D1 on privileged state (1.00 over 50 seeds each).
+
+    For each piece (piece_1 -> base pocket, then piece_2 -> top of piece_1):
+
+      hover     above the piece at a safe height, gripper yaw aligned with the piece (mod 90 deg); of the
+                two finger axes the one whose open fingers clear the neighbouring objects
+      descend   straight down to the grasp height (fingers tracking the piece's xy)
+      grasp     close for GRASP_STEPS steps
+      lift      straight up to the carry height; a failed grasp goes back to `hover`
+      carry     move so that the *held piece* (not the gripper) is over the target at
+                combined height + 3 cm, and align the piece's yaw with the target's (mod 90 deg)
+      lower     descend slowly while correcting the piece's xy; stop when the piece stalls or
+                reaches its seat height
+      release   open until the fingers are clear of the piece
+      retreat   lift straight up, then check the placement; a misplaced piece is picked again
+
+      done      hold still, open
+
+      unstick   (any of hover / carry / lower) far targets (x ~ +0.2) can drive the Panda's elbow past
+                its maximum-reach angle; OSC then straightens it into its joint limit and the arm
+                stalls. Push radially outward until the elbow bends again, then resume the phase.
+
+    All positions are re-read every step (closed loop). Every phase has a step timeout.
+    """
+
+    def __init__(self, env, rng: np.random.Generator, verbose=False):
+        self.env = env
+        self.rng = rng
+        self.verbose = verbose
+
+    # ------------------------------------------------------------------ state access
+    def _pos(self, name):
+        return self.env._obj_pos(name)
+
+    def _piece_yaw(self, name):
+        return yaw_of(self.env._obj_mat(name))
+
+    def _q4(self):
+        r = self.env.robots[0]
+        return float(self.env.sim.data.qpos[r._ref_joint_pos_indexes[3]])
+
+    def _grasped(self, name):
+        return self.env._grasped(getattr(self.env, name))
+
+    def _target(self, piece):
+        """(xy, seat centre z, top z of the thing below, target yaw) for `piece`."""
+        if piece == "piece_1":
+            b = self._pos("base")
+            return b[:2], b[2] + POCKET_FLOOR + P1_HALF, b[2] + BASE_TOP, self._piece_yaw("base")
+        p1 = self._pos("piece_1")
+        return p1[:2], p1[2] + P1_HALF + P2_HALF, p1[2] + P1_HALF, self._piece_yaw("piece_1")
+
+    # ------------------------------------------------------------------ orientation
+    def _down(self, yaw):
+        return rot_z(yaw) @ self.R_down
+
+    def _grip_yaw(self):
+        _, R = eef_pose(self.env)
+        # yaw of the gripper relative to the reference down pose
+        return yaw_of(R @ self.R_down.T)
+
+    def _aligned_yaw(self, obj_yaw, ref=None):
+        """Gripper yaw (relative to R_down) matching obj_yaw mod 90 deg, closest to `ref` (default: current)."""
+        g = self._grip_yaw() if ref is None else ref
+        return g + wrap(obj_yaw - self.yaw_ref_obj - g, np.pi / 2)
+
+    def _finger_clearance(self, piece, g):
+        """Smallest xy clearance between the open fingers (gripper yaw g, centred on `piece`) and the
+        footprints of the other objects."""
+        p = self._pos(piece)[:2]
+        axis = (rot_z(g) @ self.R_down[:, 0])[:2]  # the fingers sit along the eef site x axis
+        halves = {"base": 2.5 * BASE_CELL, "piece_1": P1_HALF, "piece_2": P2_HALF}
+        best = np.inf
+        for other in ("base", "piece_1", "piece_2"):
+            if other == piece:
+                continue
+            c, yaw = self._pos(other)[:2], self._piece_yaw(other)
+            for sgn in (-1.0, 1.0):
+                f = p + sgn * FINGER_REACH * axis - c
+                local = rot_z(-yaw)[:2, :2] @ f  # footprint frame of `other`
+                out = np.maximum(np.abs(local) - halves[other], 0.0)
+                best = min(best, float(np.linalg.norm(out)) - FINGER_RADIUS)
+        return best
+
+    def _choose_grasp_yaw(self, piece):
+        """Aligned gripper yaw for grasping `piece`: the one closest to the current yaw unless its
+        fingers would come down on a neighbouring object, in which case the one rotated by 90 deg."""
+        g0 = self._aligned_yaw(self._piece_yaw(piece))
+        c0 = self._finger_clearance(piece, g0)
+        if c0 > 0.01:
+            return g0
+        g1 = g0 + np.pi / 2 if g0 < 0 else g0 - np.pi / 2  # same finger axis either way: rotate less
+        return g1 if self._finger_clearance(piece, g1) > c0 else g0
+
+    # ------------------------------------------------------------------ interface
+    def reset(self):
+        _, R = eef_pose(self.env)
+        # reference "pointing down" pose: the reset orientation with its tilt removed
+        # (z axis exactly -world z, x axis = the reset x axis projected onto the table plane)
+        x = R[:, 0].copy()
+        x[2] = 0.0
+        x /= np.linalg.norm(x)
+        z = np.array([0.0, 0.0, -1.0])
+        y = np.cross(z, x)
+        self.R_down = np.stack([x, y, z], axis=1)
+        # world yaw of the gripper at relative yaw 0 (objects are aligned with it mod 90 deg)
+        self.yaw_ref_obj = yaw_of(self.R_down)
+        self.piece = "piece_1"
+        self.phase = "hover"
+        self.t = 0
+        self.k = 0  # steps in the current phase
+        self.grip = -1.0
+        self.yaw_cmd = 0.0
+        self.z_cmd = None
+        self.stall = 0
+        self.retries = {"piece_1": 0, "piece_2": 0}
+        self.eef_hist = []
+        self.robot_xy = np.array(self.env.robots[0].base_pos[:2])
+        # small per-episode variation of the waypoints
+        self.hover_dz = HOVER_DZ + self.rng.uniform(-0.01, 0.01)
+        self.clear = CLEAR + self.rng.uniform(-0.005, 0.005)
+
+    def _set(self, phase):
+        if self.verbose:
+            p = self._pos(self.piece)
+            e, _ = eef_pose(self.env)
+            print(f"t={self.t:3d} {self.piece} {self.phase}->{phase} eef={e.round(4)} piece={p.round(4)}")
+        self.phase, self.k = phase, -1  # act() increments: the new phase starts at k = 0
+        self.z_cmd = None
+        self.stall = 0
+
+    def act(self) -> np.ndarray:
+        self.eef_hist.append(eef_pose(self.env)[0])
+        del self.eef_hist[:-10]
+        a = self._act()
+        self.t += 1
+        self.k += 1
+        return np.clip(a, -1.0, 1.0)
+
+    def _act(self):
+        env, piece, ph = self.env, self.piece, self.phase
+        e, _ = eef_pose(env)
+        p = self._pos(piece)
+        timed_out = self.k >= TIMEOUT[ph]
+
+        # hover / lower far from the robot can stall with the elbow over-extended: same escape as in
+        # carry, triggered when the gripper has stopped moving
+        stalled = len(self.eef_hist) >= 10 and np.linalg.norm(self.eef_hist[-1] - self.eef_hist[0]) < 0.004
+        if ph in ("hover", "lower") and self.k >= 10 and stalled and self._q4() > Q4_STRAIGHT:
+            self.resume_phase, self.unstick_z = ph, e[2]
+            self.grip = -1.0 if ph == "hover" else 1.0
+            self._set("unstick")
+            return pose_action(env, e, self._down(self.yaw_cmd), self.grip)
+
+        if ph == "done":
+            return pose_action(env, self.final_pos, self._down(self.yaw_cmd), -1.0)
+
+        if ph == "hover":
+            if self.k == 0:
+                self.grasp_yaw = self._choose_grasp_yaw(piece)
+            yaw = self._aligned_yaw(self._piece_yaw(piece), self.grasp_yaw)
+            tgt = np.array([p[0], p[1], p[2] + self.hover_dz])
+            # go up first when low, so the fingers do not sweep through objects
+            if e[2] < tgt[2] - 0.02 and np.linalg.norm(e[:2] - tgt[:2]) > 0.02:
+                tgt = np.array([e[0], e[1], tgt[2]])
+            yaw_err = abs(yaw - self._grip_yaw())
+            if (np.linalg.norm(e - tgt) < 0.01 and yaw_err < np.deg2rad(3)) or timed_out:
+                self.yaw_cmd = yaw
+                self._set("descend")
+            return pose_action(env, tgt, self._down(yaw), -1.0)
+
+        if ph == "descend":
+            self.yaw_cmd = self._aligned_yaw(self._piece_yaw(piece), self.grasp_yaw)
+            z = p[2] + GRASP_DZ[piece]
+            tgt = np.array([p[0], p[1], max(z, e[2] - 0.03)])
+            if abs(e[2] - z) < 0.004 and np.linalg.norm(e[:2] - p[:2]) < 0.004 or timed_out:
+                self._set("grasp")
+            return pose_action(env, tgt, self._down(self.yaw_cmd), -1.0)
+
+        if ph == "grasp":
+            tgt = np.array([p[0], p[1], p[2] + GRASP_DZ[piece]]) if self.k < 2 else e
+            if timed_out:
+                self.grasp_z = e[2]
+                self._set("lift")
+            return pose_action(env, tgt, self._down(self.yaw_cmd), 1.0)
+
+        _, seat_z, below_top, tyaw = self._target(piece)
+        carry_z_piece = below_top + self.clear + HALF[piece]  # piece centre while carrying
+
+        # (only once the piece is well off the table: dragging it on the table tilts it in the hand)
+        if ph == "carry" and self._q4() > Q4_STRAIGHT:
+            self.resume_phase, self.unstick_z, self.grip = ph, e[2], 1.0
+            self._set("unstick")
+            return pose_action(env, e, self._down(self.yaw_cmd), 1.0)
+
+        if ph == "lift":
+            off = e[2] - p[2]  # eef above piece centre while held
+            z = carry_z_piece + off
+            # drift toward the target while lifting (mostly vertical): pulling in early keeps far
+            # grasps out of the over-extended arm configuration
+            txy = self._target(piece)[0]
+            dxy = txy - p[:2]
+            n = np.linalg.norm(dxy)
+            drift = n > 1e-6 and self.k >= 3 and self._q4() < Q4_STRAIGHT
+            step = dxy * min(1.0, 0.006 / n) if drift else np.zeros(2)
+            tgt = np.array([e[0] + step[0], e[1] + step[1], min(z, e[2] + 0.03)])
+            lifted = p[2] > self.grasp_z - GRASP_DZ[piece] + 0.02
+            if self.k > 5 and not self._grasped(piece) and not lifted:
+                self._fail("lost grasp while lifting")
+            elif abs(e[2] - z) < 0.01 or timed_out:
+                if self._grasped(piece):
+                    self._set("carry")
+                else:
+                    self._fail("no grasp after lift")
+            return pose_action(env, tgt, self._down(self.yaw_cmd), 1.0)
+
+        if ph in ("carry", "lower"):
+            if not self._grasped(piece) and self.k > 3:
+                self._fail(f"dropped during {ph}")
+                return pose_action(env, e, self._down(self.yaw_cmd), -1.0)
+            txy, _, _, _ = self._target(piece)
+            err_xy = txy - p[:2]
+            yaw_err = wrap(tyaw - self._piece_yaw(piece), np.pi / 2)
+            self.yaw_cmd = self._grip_yaw() + yaw_err
+            off = e[2] - p[2]
+            if ph == "carry":
+                z = carry_z_piece + off
+                tgt = np.array([e[0] + err_xy[0], e[1] + err_xy[1], z])
+                ok = (
+                    np.linalg.norm(err_xy) < XY_TOL_PLACE
+                    and abs(yaw_err) < YAW_TOL_PLACE
+                    and abs(e[2] - z) < 0.006
+                )
+                if ok and self.k > 3 or timed_out:
+                    self._set("lower")
+                    self.z_cmd = e[2]
+                return pose_action(env, tgt, self._down(self.yaw_cmd), 1.0)
+            # lower: slow descent with xy correction; pause while the xy error is large
+            z_goal = seat_z + off + 0.002
+            if self.z_cmd is None:  # resumed after `unstick`
+                self.z_cmd = e[2]
+            if np.linalg.norm(err_xy) < 0.003:
+                self.z_cmd = max(z_goal - 0.004, self.z_cmd - LOWER_SPEED)
+            tgt = np.array([e[0] + err_xy[0], e[1] + err_xy[1], self.z_cmd])
+            if p[2] < seat_z + 0.004:
+                self.stall += 1
+            if self.stall >= 2 or timed_out:
+                self._set("release")
+            return pose_action(env, tgt, self._down(self.yaw_cmd), 1.0)
+
+        if ph == "unstick":
+            # push radially away from the robot until the elbow is bent past its max-reach angle
+            u = e[:2] - self.robot_xy
+            u /= np.linalg.norm(u)
+            tgt = np.array([e[0] + 0.03 * u[0], e[1] + 0.03 * u[1], self.unstick_z])
+            if self._q4() < Q4_BENT or timed_out:
+                self._set(self.resume_phase)
+            return pose_action(env, tgt, self._down(self.yaw_cmd), self.grip)
+
+        if ph == "release":
+            # wait until the fingers are well clear of the piece before moving away
+            q = self.env.sim.data.qpos[self.env.robots[0]._ref_gripper_joint_pos_indexes]
+            if (self.k >= 4 and q[0] - q[1] > 2 * (HALF[piece] + 0.01)) or timed_out:
+                self.retreat_z = e[2] + 0.06
+                self._set("retreat")
+            return pose_action(env, e, self._down(self.yaw_cmd), -1.0)
+
+        if ph == "retreat":
+            tgt = np.array([e[0], e[1], min(self.retreat_z, e[2] + 0.01)])
+            if abs(e[2] - tgt[2]) < 0.01 or timed_out:
+                self._check_placed()
+            return pose_action(env, tgt, self._down(self.yaw_cmd), -1.0)
+
+        raise RuntimeError(ph)
+
+    # ------------------------------------------------------------------ transitions
+    def _placed(self, piece):
+        txy, seat_z, _, _ = self._target(piece)
+        p = self._pos(piece)
+        return np.linalg.norm(p[:2] - txy) < 0.01 and abs(p[2] - seat_z) < 0.008
+
+    def _check_placed(self):
+        piece = self.piece
+        if self._placed(piece):
+            if piece == "piece_1":
+                self._set("hover")
+                self.piece = "piece_2"
+            else:
+                self._set("done")
+                self.final_pos = eef_pose(self.env)[0]
+        else:
+            self._fail("misplaced")
+
+    def _fail(self, why):
+        if self.verbose:
+            print(f"t={self.t:3d} {self.piece} FAIL in {self.phase}: {why}")
+        self.retries[self.piece] += 1
+        # piece_2 may have knocked piece_1 out of the pocket: redo piece_1 first
+        if self.piece == "piece_2" and not self._placed("piece_1"):
+            self.piece = "piece_1"
+        self._set("hover")
 
 
 # ---------------------------------------------------------------- threading expert
@@ -1008,6 +1396,8 @@ EXPERTS = {
     "lift": LiftExpert,
     "stack_three": StackThreeExpert,
     "stack_three_d1": StackThreeExpert,
+    "three_piece_assembly": ThreePieceAssemblyExpert,
+    "three_piece_assembly_d1": ThreePieceAssemblyExpert,
     "threading": ThreadingExpert,
     "threading_d1": ThreadingExpert,
     "tool_hang": ToolHangExpert,

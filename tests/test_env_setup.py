@@ -91,3 +91,16 @@ def test_async_vector_env_builds_simulators_in_workers():
         assert rewards.shape == (2,) and list(infos["steps"]) == [8, 8]
     finally:
         envs.close()
+
+
+def test_run_episodes_gives_every_seed_one_full_episode_whatever_the_worker_count():
+    from collect_demos import make_vector_env, run_episodes
+
+    def act(obs):  # open the gripper and move up: never succeeds, so every episode runs to the horizon
+        return np.tile(np.r_[0, 0, 0.3, 0, 0, 0, -1.0], (len(obs["proprio"]), 8, 1))
+
+    for num_envs in (1, 2):
+        envs = make_vector_env("lift", 0, num_envs, cameras=(), chunk=8)  # physics only: fast
+        results = run_episodes(envs, act, [10, 11, 12])
+        envs.close()
+        assert [(seed, success, steps) for seed, success, steps, _ in results] == [(s, False, 200) for s in (10, 11, 12)]

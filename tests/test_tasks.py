@@ -99,9 +99,13 @@ def test_real_mimicgen_detection_ignores_the_pypi_squatter(tmp_path, monkeypatch
 
 
 def test_expert_geometry_constants_match_the_tasks():
-    """The threading expert's body-frame constants are derived from robosuite_tasks' geometry."""
+    """The experts' geometry constants agree with robosuite_tasks' objects."""
     import collect_demos as cd
 
     np.testing.assert_allclose(cd.HANDLE_CENTER, [0.0, -robosuite_tasks.NEEDLE_HALF[1], 0.0])
     assert np.isclose(cd.TIP_TO_HANDLE, robosuite_tasks.NEEDLE_TIP[1] - cd.HANDLE_CENTER[1])
     assert np.isclose(cd.TRIPOD_TOP, robosuite_tasks.TRIPOD_HALF[2])
+    np.testing.assert_allclose(
+        [cd.BASE_CELL, cd.P1_CELL, cd.P2_CELL],
+        [robosuite_tasks.BASE_CELL, robosuite_tasks.PIECE_1_CELL, robosuite_tasks.PIECE_2_CELL],
+    )

@@ -1,0 +1,962 @@
+"""Behaviour-cloning pretraining of the frozen base policy that every HiRE RL script finetunes.
+
+HiRE (paper Sec. 3 and Table "Policy architecture") starts RL from a diffusion policy trained on
+demonstrations; tool_hang uses a flow-matching policy. This script trains that base policy on a
+robomimic-format HDF5 (ours from `collect_demos.py`, or real robomimic / MimicGen files with images) and
+writes a self-describing checkpoint. The block `# ==== BASE POLICY ====` is carried byte-identically by
+the RL scripts: they load the checkpoint with `load_base_policy` and use `BasePolicy.features` (the 137-D
+state) and `BasePolicy.sample` (the deterministic map from an initial noise chunk z to an action chunk).
+
+    python bc_pretrain.py --task stack_three                      # paper-scale defaults
+    python bc_pretrain.py --task lift --cpu-scale                 # the README's CPU-scale run
+    python bc_pretrain.py --task lift --evaluate --checkpoint checkpoints/lift_diffusion_bc.pt --eval-episodes 50
+
+Departures from the paper, all deliberate:
+- GroupNorm (16 groups) instead of BatchNorm in ResNet-18, as in diffusion policy: the EMA copy of a
+  BatchNorm network carries stale running statistics, and batch statistics are noisy at small batches.
+- The optimiser is AdamW (decoupled weight decay 1e-6), diffusion policy's choice for "Adam + decay".
+- The DDIM sampler keeps the model's epsilon after clamping x0 (diffusers' default) and ends at
+  alpha_bar = 1 (`set_alpha_to_one`).
+- `--cpu-scale` shrinks the networks (ResNet width 16, UNet base 64) and the schedule so that a base
+  policy trains on a 2-core CPU in under an hour; it is logged as a departure.
+"""
+
+import copy
+import json
+import math
+import os
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal, Optional
+
+import gymnasium as gym
+import h5py
+import numpy as np
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+import tyro
+
+
+@dataclass
+class Args:
+    task: str = "stack_three"
+    """task id (see robosuite_tasks.TASKS)"""
+    seed: int = 1
+    """seed of training, noise and evaluation episodes"""
+    exp_name: str = "bc_pretrain"
+    """name of this experiment (run directory runs/{task}__{exp_name}__{seed}__{time})"""
+    track: bool = False
+    """also log to Weights & Biases (if installed)"""
+    wandb_project_name: str = "hire"
+    """W&B project"""
+    policy: Optional[Literal["diffusion", "flow"]] = None
+    """diffusion (DDPM + DDIM) or flow matching; default: flow for tool_hang (as the paper), else diffusion"""
+    dataset: Optional[str] = None
+    """robomimic-format HDF5 with images (default: data/{task}.hdf5)"""
+    output: Optional[str] = None
+    """checkpoint path (default: checkpoints/{task}_{policy}_bc.pt)"""
+    num_demos: Optional[int] = None
+    """use only the first N training demos (default: all in mask/train, or all demos)"""
+    train_steps: int = 100_000
+    """gradient steps"""
+    batch_size: int = 256
+    """samples per gradient step"""
+    lr: float = 1e-4
+    """AdamW learning rate (cosine schedule after a linear warm-up)"""
+    weight_decay: float = 1e-6
+    """AdamW weight decay"""
+    warmup_steps: int = 500
+    """linear learning-rate warm-up steps"""
+    ema_decay: float = 0.995
+    """EMA decay of the weights; the EMA weights are the policy"""
+    crop_ratio: float = 0.9
+    """random-crop size / image size during training (centre crop at inference)"""
+    resnet_width: int = 64
+    """ResNet-18 base width (64 = the standard network)"""
+    unet_base: int = 128
+    """UNet base width (multipliers 1, 2, 2)"""
+    log_every: int = 100
+    """print and log the loss every N steps"""
+    eval_every: int = 10_000
+    """roll out the EMA policy every N steps (0: only at the end)"""
+    eval_episodes: int = 50
+    """episodes per evaluation (fixed seeds seed + 10000 + i)"""
+    num_eval_envs: int = 2
+    """parallel evaluation envs (spawned worker processes)"""
+    save_every: int = 5_000
+    """write the checkpoint every N steps"""
+    threads: int = 0
+    """torch CPU threads (0: torch's default)"""
+    cpu_scale: bool = False
+    """small networks and a short schedule for a 2-core CPU (see the README)"""
+    resume: Optional[str] = None
+    """continue training from this checkpoint"""
+    evaluate: bool = False
+    """only evaluate --checkpoint"""
+    checkpoint: Optional[str] = None
+    """checkpoint to evaluate"""
+
+
+CPU_SCALE = dict(
+    resnet_width=16,
+    unet_base=64,
+    batch_size=64,
+    train_steps=3000,
+    eval_every=0,
+    save_every=500,
+    log_every=50,
+    threads=1,  # with other processes on the cores, 2 torch threads ran ~10x slower than 1 (spin-waiting)
+)
+"""What --cpu-scale changes (each logged as a departure from the paper's defaults)."""
+
+
+# ==== ENV SETUP ====
+# Every script of this project builds its environments with this block (kept byte-identical by
+# tests/test_shared_blocks.py). A robosuite task becomes a gymnasium env with 7-D OSC_POSE delta actions in
+# [-1, 1] (robosuite's OSC_POSE: 0.05 m and 0.5 rad per step at full scale, world frame; gripper +1 closes)
+# and observations {"rgb": (n_cam, H, W, 3) uint8 upright, "proprio": (9,) float32} with proprio =
+# eef_pos (3) + eef_quat (4, xyzw) + gripper_qpos (2). Episodes end at the first success (terminated) or at
+# the task's horizon (truncated: never bootstrap through it as if it were a terminal state).
+#
+# Rendering dominates the cost of everything on a CPU (~20-100 ms per two-camera frame vs ~6 ms of physics),
+# so frames are rendered only when observed: `chunk=k` executes k actions per `step` (the policy acts in
+# chunks of T_a = 8, paper Sec. 3) and renders once at the end; `step(action, render=False)` skips it.
+PROPRIO_KEYS = ("robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos")
+PROPRIO_DIM = 9
+
+
+def fast_render_xml(xml: str) -> str:
+    """Cheaper rendering of a MuJoCo model: no multisample anti-aliasing, no reflections, 1024 shadow maps.
+
+    Images differ from default rendering, so the setting is stored with every image dataset and checkpoint.
+    Idempotent, so it can be applied to model XMLs stored in datasets made either way.
+    """
+    import xml.etree.ElementTree as ET
+
+    root = ET.fromstring(xml)
+    visual = root.find("visual")
+    if visual is None:
+        visual = ET.SubElement(root, "visual")
+    quality = visual.find("quality")
+    if quality is None:
+        quality = ET.SubElement(visual, "quality")
+    quality.set("offsamples", "0")
+    quality.set("shadowsize", "1024")
+    for material in root.iter("material"):
+        material.set("reflectance", "0")
+    return ET.tostring(root, encoding="unicode")
+
+
+class RobosuiteEnv(gym.Env):
+    """A task of robosuite_tasks.TASKS as a gymnasium env (images + proprio, sparse success reward).
+
+    The simulator is created here, so vector-env workers each build their own (an OpenGL context created
+    before fork crashes the children). `cameras=()` gives a physics-only env (no render context).
+    """
+
+    def __init__(self, task, cameras=None, image_size=None, fast_render=False, chunk=1, video_camera=None):
+        os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering on CPU (Mesa) and GPU machines
+        import robosuite
+        import robosuite_tasks
+
+        self.spec_ = robosuite_tasks.get_task(task)
+        self.task, self.fast_render, self.chunk = task, bool(fast_render), int(chunk)
+        self.cameras = tuple(self.spec_.cameras if cameras is None else cameras)
+        self.image_size = int(image_size or self.spec_.image_size)
+        self.video_camera = video_camera
+        self.horizon = self.spec_.horizon
+        self.env_kwargs = dict(
+            robots="Panda",
+            controller_configs=robosuite.load_controller_config(default_controller="OSC_POSE"),
+            has_renderer=False,
+            has_offscreen_renderer=False,  # switched on below, so only one render context is ever made
+            use_camera_obs=False,  # we render ourselves, only the frames that are observed
+            use_object_obs=True,
+            control_freq=20,
+            horizon=self.horizon,
+            ignore_done=True,  # the wrapper owns episode ends
+            reward_shaping=False,
+        )
+        # robosuite draws some model parameters when it builds the model (Lift's cube size): draw them from
+        # a fixed seed so that every env of a task, in every process, simulates the same objects
+        rng_state = np.random.get_state()
+        np.random.seed(0)
+        self.env = robosuite.make(self.spec_.env_name, **self.env_kwargs)
+        self.env.has_offscreen_renderer = bool(self.cameras) or video_camera is not None
+        if self.fast_render:
+            self.env.set_xml_processor(fast_render_xml)
+        self.env.reset()  # the one hard reset (new model, render context: seconds on a CPU) ...
+        self.env.hard_reset = False  # ... then soft resets (~0.03 s), so every seeded reset draws alike
+        np.random.set_state(rng_state)
+        self._loaded_xml = None
+        n = self.image_size
+        self.observation_space = gym.spaces.Dict(
+            {
+                "rgb": gym.spaces.Box(0, 255, (len(self.cameras), n, n, 3), np.uint8),
+                "proprio": gym.spaces.Box(-np.inf, np.inf, (PROPRIO_DIM,), np.float32),
+            }
+        )
+        shape = (7,) if self.chunk == 1 else (self.chunk, 7)
+        self.action_space = gym.spaces.Box(-1.0, 1.0, shape, np.float32)
+        self.t = 0
+
+    # -- observations
+    def render_images(self, cameras=None, size=None):
+        """(n_cam, H, W, 3) uint8, upright (MuJoCo renders upside down; robomimic stores img[::-1])."""
+        size = size or self.image_size
+        cams = self.cameras if cameras is None else cameras
+        frames = [self.env.sim.render(camera_name=c, width=size, height=size)[::-1] for c in cams]
+        return np.stack(frames) if frames else np.zeros((0, size, size, 3), np.uint8)
+
+    def robot_obs(self):
+        """robosuite's observation dict (proprio and object state; no images)."""
+        return self.env._get_observations(force_update=True)
+
+    def observe(self, render=True, robot_obs=None):
+        robot_obs = self.robot_obs() if robot_obs is None else robot_obs
+        proprio = np.concatenate([robot_obs[k] for k in PROPRIO_KEYS]).astype(np.float32)
+        return {"rgb": self.render_images() if render else None, "proprio": proprio}
+
+    # -- gymnasium API
+    def reset(self, seed=None, options=None):
+        if seed is not None:
+            np.random.seed(seed)  # robosuite draws placements and joint noise from numpy's global RNG
+        super().reset(seed=seed)
+        self.env.reset()
+        self.t = 0
+        return self.observe(), {"success": False}
+
+    def step(self, action, render=True):
+        """Execute one action (7,) or one chunk (chunk, 7); render once, after the last executed action.
+
+        A chunk stops early at success or the horizon; info["steps"] says how many actions ran and
+        info["rewards"] holds their rewards (sparse: 1.0 on the success step).
+        """
+        actions = np.clip(np.asarray(action, dtype=np.float64).reshape(-1, 7), -1.0, 1.0)
+        rewards, video, success, robot_obs = [], [], False, None
+        for a in actions:
+            robot_obs, _, _, _ = self.env.step(a)
+            self.t += 1
+            success = bool(self.env._check_success())
+            rewards.append(float(success))
+            if self.video_camera is not None:
+                video.append(self.render_images((self.video_camera,))[0])
+            if success or self.t >= self.horizon:
+                break
+        info = {"success": success, "steps": len(rewards), "rewards": np.array(rewards, np.float32)}
+        if video:
+            info["video"] = np.stack(video)
+        obs = self.observe(render=render, robot_obs=robot_obs)
+        return obs, float(sum(rewards)), success, (not success) and self.t >= self.horizon, info
+
+    def close(self):
+        self.env.close()
+
+    # -- simulator state (replay of datasets)
+    def get_state(self):
+        """Flattened simulator state [time, qpos, qvel] (robomimic's `states`)."""
+        return np.array(self.env.sim.get_state().flatten())
+
+    def model_xml(self):
+        return self.env.sim.model.get_xml()
+
+    def load_model(self, xml):
+        """Load a model XML stored in a dataset (asset paths fixed to this robosuite install).
+
+        Reloading makes a new render context (seconds on a CPU), so an XML equal to the loaded one is skipped.
+        """
+        if xml != self._loaded_xml:
+            self.env.reset_from_xml_string(self.env.edit_model_xml(xml))
+            self._loaded_xml = xml
+
+    def set_state(self, state):
+        self.env.sim.set_state_from_flattened(np.asarray(state))
+        self.env.sim.forward()
+
+    def render_settings(self):
+        """What determines the images: stored with every image dataset and checkpoint, checked on load."""
+        import mujoco
+
+        return {
+            "task": self.task,
+            "cameras": list(self.cameras),
+            "image_size": self.image_size,
+            "fast_render": self.fast_render,
+            "mujoco": mujoco.__version__,
+        }
+
+
+def make_env(task, seed, cameras=None, image_size=None, fast_render=False, chunk=1, video_camera=None):
+    """Thunk for gymnasium's vector envs: the simulator is built inside the worker that calls it."""
+
+    def thunk():
+        env = RobosuiteEnv(task, cameras, image_size, fast_render, chunk, video_camera)
+        env.action_space.seed(seed)
+        return env
+
+    return thunk
+
+
+def make_vector_env(task, seed, num_envs, **kwargs):
+    """num_envs workers (one in-process env when 1) that never reset themselves: `run_episodes` resets each
+    worker with the next fixed seed, so evaluation episodes are the same whatever the worker count.
+    Workers are spawned, not forked: a forked child inherits the parent's OpenGL state broken."""
+    fns = [make_env(task, seed + i, **kwargs) for i in range(num_envs)]
+    if num_envs == 1:
+        return gym.vector.SyncVectorEnv(fns, autoreset_mode=gym.vector.AutoresetMode.DISABLED)
+    return gym.vector.AsyncVectorEnv(fns, context="spawn", autoreset_mode=gym.vector.AutoresetMode.DISABLED)
+
+
+def run_episodes(envs, act, seeds):
+    """One episode per seed, workers refilled from the seed queue as their episodes end.
+
+    act(obs) -> actions [num_envs, ...] for the batched obs. Returns [(seed, success, steps, return)].
+    """
+    n, queue, results = envs.num_envs, list(seeds), []
+    current = [queue.pop(0) if queue else None for _ in range(n)]
+    steps, returns = np.zeros(n, int), np.zeros(n)
+    obs, _ = envs.reset(seed=[0 if c is None else c for c in current])
+    while any(c is not None for c in current):
+        obs, reward, terminated, truncated, info = envs.step(act(obs))
+        obs = {k: np.array(v) for k, v in obs.items()}  # copy out of shared memory before a partial reset
+        done = np.zeros(n, bool)
+        for i in range(n):
+            if current[i] is None:
+                continue
+            steps[i] += info["steps"][i]
+            returns[i] += reward[i]
+            if terminated[i] or truncated[i]:
+                results.append((current[i], bool(terminated[i]), int(steps[i]), float(returns[i])))
+                current[i], steps[i], returns[i] = (queue.pop(0) if queue else None), 0, 0.0
+                done[i] = current[i] is not None
+        if done.any():
+            fresh, _ = envs.reset(seed=[0 if c is None else c for c in current], options={"reset_mask": done})
+            for k in obs:
+                obs[k][done] = fresh[k][done]
+    return sorted(results)
+
+
+# ==== END ENV SETUP ====
+
+# ==== BASE POLICY ====
+# The frozen base policy pi_b (paper Table "Policy architecture"; ../shared/spec/ALGORITHMS.md Sec. 4),
+# carried byte-identically by bc_pretrain.py and the RL scripts (tests/test_shared_blocks.py).
+# Per camera ResNet-18 -> spatial softmax (32 keypoints) -> 64-D; cameras fused to 128-D; with the
+# min-max normalised 9-D proprio this is the 137-D state s. A 1-D conditional UNet (FiLM) maps a noisy
+# 8 x 7 action chunk to epsilon (diffusion) or a velocity (flow matching), conditioned on s.
+ACTION_DIM, CHUNK, FEATURE_DIM = 7, 8, 128
+
+
+class BasicBlock(nn.Module):
+    """ResNet basic block; GroupNorm instead of BatchNorm (EMA weights + small batches, see the docstring)."""
+
+    def __init__(self, c_in, c_out, stride):
+        super().__init__()
+        g = max(1, c_out // 16)
+        self.conv1, self.n1 = nn.Conv2d(c_in, c_out, 3, stride, 1, bias=False), nn.GroupNorm(g, c_out)
+        self.conv2, self.n2 = nn.Conv2d(c_out, c_out, 3, 1, 1, bias=False), nn.GroupNorm(g, c_out)
+        self.skip = nn.Identity()
+        if stride != 1 or c_in != c_out:
+            self.skip = nn.Sequential(nn.Conv2d(c_in, c_out, 1, stride, bias=False), nn.GroupNorm(g, c_out))
+
+    def forward(self, x):
+        y = F.relu(self.n1(self.conv1(x)))
+        return F.relu(self.n2(self.conv2(y)) + self.skip(x))
+
+
+class ResNet18(nn.Module):
+    """ResNet-18 trunk (no pooling / classifier): x [B, 3, H, W] -> [B, 8 * width, H / 32, W / 32]."""
+
+    def __init__(self, width=64):
+        super().__init__()
+        w = width
+        self.stem = nn.Sequential(
+            nn.Conv2d(3, w, 7, 2, 3, bias=False),
+            nn.GroupNorm(max(1, w // 16), w),
+            nn.ReLU(),
+            nn.MaxPool2d(3, 2, 1),
+        )
+        layers, c = [], w
+        for i, c_out in enumerate((w, 2 * w, 4 * w, 8 * w)):
+            layers += [BasicBlock(c, c_out, 1 if i == 0 else 2), BasicBlock(c_out, c_out, 1)]
+            c = c_out
+        self.layers = nn.Sequential(*layers)
+        self.out_channels = c
+
+    def forward(self, x):
+        return self.layers(self.stem(x))
+
+
+class SpatialSoftmax(nn.Module):
+    """Expected image coordinates of K learned keypoints: [B, C, H, W] -> [B, 2K] in [-1, 1]."""
+
+    def __init__(self, channels, keypoints=32):
+        super().__init__()
+        self.keypoints = nn.Conv2d(channels, keypoints, 1)
+
+    def forward(self, x):
+        b, _, h, w = x.shape
+        attn = F.softmax(self.keypoints(x).flatten(2), dim=-1)  # [B, K, H*W]
+        ys, xs = torch.meshgrid(
+            torch.linspace(-1, 1, h, device=x.device),
+            torch.linspace(-1, 1, w, device=x.device),
+            indexing="ij",
+        )
+        grid = torch.stack([xs.flatten(), ys.flatten()], dim=-1)  # [H*W, 2]
+        return (attn @ grid).flatten(1)
+
+
+class CameraEncoder(nn.Module):
+    """One camera: ResNet-18 -> spatial softmax (32 keypoints) -> Linear + LayerNorm + ReLU to 64-D."""
+
+    def __init__(self, width=64, keypoints=32, out_dim=64):
+        super().__init__()
+        self.trunk = ResNet18(width)
+        self.pool = SpatialSoftmax(self.trunk.out_channels, keypoints)
+        self.proj = nn.Sequential(nn.Linear(2 * keypoints, out_dim), nn.LayerNorm(out_dim), nn.ReLU())
+
+    def forward(self, x):
+        return self.proj(self.pool(self.trunk(x)))
+
+
+def sinusoidal_embedding(t, dim):
+    """t [B] (float: diffusion step or flow time * 1000) -> [B, dim]."""
+    half = dim // 2
+    freqs = torch.exp(-math.log(10000.0) * torch.arange(half, device=t.device) / (half - 1))
+    args = t.float()[:, None] * freqs[None]
+    return torch.cat([args.sin(), args.cos()], dim=-1)
+
+
+class ConvBlock1d(nn.Sequential):
+    def __init__(self, c_in, c_out, kernel=5, groups=8):
+        super().__init__(
+            nn.Conv1d(c_in, c_out, kernel, padding=kernel // 2), nn.GroupNorm(groups, c_out), nn.Mish()
+        )
+
+
+class FiLMResBlock1d(nn.Module):
+    """Two conv blocks; the conditioning vector scales and shifts the first one's output (FiLM)."""
+
+    def __init__(self, c_in, c_out, cond_dim):
+        super().__init__()
+        self.block1, self.block2 = ConvBlock1d(c_in, c_out), ConvBlock1d(c_out, c_out)
+        self.film = nn.Sequential(nn.Mish(), nn.Linear(cond_dim, 2 * c_out))
+        self.skip = nn.Conv1d(c_in, c_out, 1) if c_in != c_out else nn.Identity()
+
+    def forward(self, x, cond):
+        scale, shift = self.film(cond).unsqueeze(-1).chunk(2, dim=1)
+        return self.block2(scale * self.block1(x) + shift) + self.skip(x)
+
+
+class ConditionalUnet1D(nn.Module):
+    """x [B, T, A] noisy chunk, t [B] step, cond [B, D] -> [B, T, A]. Widths base * (1, 2, 2), T halved twice."""
+
+    def __init__(self, action_dim, cond_dim, base=128, mults=(1, 2, 2)):
+        super().__init__()
+        widths = [base * m for m in mults]
+        self.step_dim = base
+        self.step_mlp = nn.Sequential(nn.Linear(base, 4 * base), nn.Mish(), nn.Linear(4 * base, base))
+        c = base + cond_dim
+        self.down, self.downsample = nn.ModuleList(), nn.ModuleList()
+        c_in = action_dim
+        for i, w in enumerate(widths):
+            self.down.append(nn.ModuleList([FiLMResBlock1d(c_in, w, c), FiLMResBlock1d(w, w, c)]))
+            last = i == len(widths) - 1
+            self.downsample.append(nn.Identity() if last else nn.Conv1d(w, w, 3, 2, 1))
+            c_in = w
+        self.mid = nn.ModuleList(
+            [FiLMResBlock1d(widths[-1], widths[-1], c), FiLMResBlock1d(widths[-1], widths[-1], c)]
+        )
+        self.up, self.upsample = nn.ModuleList(), nn.ModuleList()
+        for i in reversed(range(len(widths) - 1)):  # back up to each shallower level, with its skip
+            self.upsample.append(nn.ConvTranspose1d(widths[i + 1], widths[i + 1], 4, 2, 1))
+            self.up.append(
+                nn.ModuleList(
+                    [
+                        FiLMResBlock1d(widths[i + 1] + widths[i], widths[i], c),
+                        FiLMResBlock1d(widths[i], widths[i], c),
+                    ]
+                )
+            )
+        self.final = nn.Sequential(ConvBlock1d(widths[0], widths[0]), nn.Conv1d(widths[0], action_dim, 1))
+
+    def forward(self, x, t, cond):
+        cond = torch.cat([self.step_mlp(sinusoidal_embedding(t, self.step_dim)), cond], dim=-1)
+        x, skips = x.transpose(1, 2), []
+        for (res1, res2), down in zip(self.down, self.downsample):
+            x = res2(res1(x, cond), cond)
+            skips.append(x)
+            x = down(x)
+        skips.pop()  # the deepest level's skip is the mid blocks' own input
+        for res in self.mid:
+            x = res(x, cond)
+        for (res1, res2), up in zip(self.up, self.upsample):
+            x = torch.cat([up(x), skips.pop()], dim=1)
+            x = res2(res1(x, cond), cond)
+        return self.final(x).transpose(1, 2)
+
+
+def squared_cosine_alpha_bar(steps, s=0.008, max_beta=0.999):
+    """alpha_bar_t, t = 0 .. steps - 1, of the squared-cosine schedule (Nichol & Dhariwal), betas clipped."""
+    f = lambda t: math.cos((t / steps + s) / (1 + s) * math.pi / 2) ** 2  # noqa: E731
+    betas = [min(1 - f(i + 1) / f(i), max_beta) for i in range(steps)]
+    return torch.cumprod(1 - torch.tensor(betas, dtype=torch.float64), 0)
+
+
+class BasePolicy(nn.Module):
+    """pi_b(s, z): images + proprio -> 137-D state s; (s, initial noise chunk z) -> action chunk.
+
+    cfg keys: policy ('diffusion' | 'flow'), cameras, image_size, crop_ratio, resnet_width, unet_base,
+    ddpm_steps (50), ddim_steps (10), flow_steps (20). Proprio min-max statistics are buffers, so they
+    travel with the weights.
+    """
+
+    def __init__(self, cfg):
+        super().__init__()
+        self.cfg = dict(cfg)
+        n_cam = len(cfg["cameras"])
+        self.crop = int(round(cfg["crop_ratio"] * cfg["image_size"]))
+        self.encoders = nn.ModuleList(CameraEncoder(cfg["resnet_width"]) for _ in range(n_cam))
+        self.fuse = nn.Sequential(nn.Linear(64 * n_cam, FEATURE_DIM), nn.LayerNorm(FEATURE_DIM), nn.ReLU())
+        self.state_dim = PROPRIO_DIM + FEATURE_DIM
+        self.unet = ConditionalUnet1D(ACTION_DIM, self.state_dim, cfg["unet_base"])
+        self.register_buffer("proprio_min", -torch.ones(PROPRIO_DIM))
+        self.register_buffer("proprio_max", torch.ones(PROPRIO_DIM))
+        self.register_buffer("alpha_bar", squared_cosine_alpha_bar(cfg["ddpm_steps"]).float())
+
+    # -- normalisation
+    def set_proprio_stats(self, lo, hi):
+        self.proprio_min.copy_(torch.as_tensor(lo, dtype=torch.float32))
+        self.proprio_max.copy_(torch.as_tensor(hi, dtype=torch.float32))
+
+    def normalize_proprio(self, p):
+        """Min-max to [-1, 1]; a range below 1e-4 (a joint that never moved) counts as 1e-4."""
+        span = (self.proprio_max - self.proprio_min).clamp_min(1e-4)
+        return 2 * (p - self.proprio_min) / span - 1
+
+    def unnormalize_proprio(self, p):
+        span = (self.proprio_max - self.proprio_min).clamp_min(1e-4)
+        return (p + 1) / 2 * span + self.proprio_min
+
+    # -- state
+    def preprocess(self, rgb, train=False):
+        """rgb uint8 [B, n_cam, H, W, 3] -> float [B, n_cam, 3, crop, crop] in [-1, 1]; random crop if train."""
+        x = torch.as_tensor(rgb).permute(0, 1, 4, 2, 3).float() / 127.5 - 1
+        size, c = x.shape[-1], self.crop
+        if not train:
+            o = (size - c) // 2
+            return x[..., o : o + c, o : o + c]
+        off = torch.randint(0, size - c + 1, (x.shape[0], 2))
+        return torch.stack([x[i, :, :, oy : oy + c, ox : ox + c] for i, (oy, ox) in enumerate(off.tolist())])
+
+    def features(self, rgb, proprio, train=False):
+        """The RL state s = concat(normalised proprio [B, 9], visual feature [B, 128]) -> [B, 137]."""
+        x = self.preprocess(rgb, train)
+        visual = self.fuse(torch.cat([enc(x[:, i]) for i, enc in enumerate(self.encoders)], dim=-1))
+        return torch.cat(
+            [self.normalize_proprio(torch.as_tensor(proprio, dtype=torch.float32)), visual], dim=-1
+        )
+
+    # -- training objective
+    def loss(self, s, actions):
+        """s [B, 137], actions [B, 8, 7] in [-1, 1] -> denoising (epsilon) or flow-matching (velocity) MSE."""
+        noise = torch.randn_like(actions)
+        b = actions.shape[0]
+        if self.cfg["policy"] == "diffusion":
+            t = torch.randint(0, self.cfg["ddpm_steps"], (b,), device=actions.device)
+            ab = self.alpha_bar[t][:, None, None]
+            noisy = ab.sqrt() * actions + (1 - ab).sqrt() * noise
+            return F.mse_loss(self.unet(noisy, t, s), noise)
+        t = torch.rand(b, device=actions.device)
+        x_t = (1 - t[:, None, None]) * noise + t[:, None, None] * actions  # noise at t = 0, data at t = 1
+        return F.mse_loss(self.unet(x_t, 1000 * t, s), actions - noise)
+
+    # -- the deterministic map z -> action chunk used by DICE-RL
+    def ddim_timesteps(self):
+        """DDIM steps over the 50 training steps, 'leading' spacing: 45, 40, ..., 0."""
+        ratio = self.cfg["ddpm_steps"] // self.cfg["ddim_steps"]
+        return list(range(0, self.cfg["ddpm_steps"], ratio))[::-1]
+
+    @torch.no_grad()
+    def sample(self, s, z):
+        """s [B, 137], z [B, 8, 7] initial noise -> action chunk [B, 8, 7] in [-1, 1]; deterministic in z.
+
+        diffusion: DDIM (eta = 0) over 10 steps, predicted x0 clamped to [-1, 1]; flow: 20 Euler steps.
+        """
+        x = z
+        if self.cfg["policy"] == "flow":
+            n = self.cfg["flow_steps"]
+            for k in range(n):
+                t = torch.full((x.shape[0],), k / n, device=x.device)
+                x = x + self.unet(x, 1000 * t, s) / n
+            return x.clamp(-1, 1)
+        steps = self.ddim_timesteps()
+        for i, t in enumerate(steps):
+            ab = self.alpha_bar[t]
+            ab_prev = self.alpha_bar[steps[i + 1]] if i + 1 < len(steps) else torch.ones(())
+            eps = self.unet(x, torch.full((x.shape[0],), t, device=x.device), s)
+            x0 = ((x - (1 - ab).sqrt() * eps) / ab.sqrt()).clamp(-1, 1)
+            x = ab_prev.sqrt() * x0 + (1 - ab_prev).sqrt() * eps
+        return x
+
+    def act(self, rgb, proprio, z):
+        """Observation batch + noise -> action chunk (numpy [B, 8, 7])."""
+        with torch.no_grad():
+            return self.sample(self.features(rgb, proprio), z).numpy()
+
+
+class CheckpointError(ValueError):
+    """A checkpoint that does not fit: the message says why and what to do."""
+
+
+def load_base_policy(path, task=None, cameras=None, image_size=None, fast_render=None):
+    """Load a bc_pretrain.py checkpoint's EMA policy (eval mode, frozen); refuse one made for other settings.
+
+    Returns (policy, checkpoint dict).
+    """
+    if not Path(path).is_file():
+        cmd = f"python bc_pretrain.py --task {task}" if task else "python bc_pretrain.py --task TASK"
+        raise CheckpointError(f"no base policy at {path}: train one with `{cmd}`")
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=False)
+        meta = ckpt["meta"]
+    except Exception as e:  # a truncated or foreign file
+        raise CheckpointError(
+            f"{path} is not a bc_pretrain.py checkpoint ({type(e).__name__}: {e})"
+        ) from None
+    wanted = {"task": task, "cameras": None if cameras is None else list(cameras), "image_size": image_size}
+    wanted["fast_render"] = fast_render
+    for key, value in wanted.items():
+        if value is not None and meta["render"][key] != value:
+            raise CheckpointError(
+                f"{path} was trained with {key}={meta['render'][key]!r}, but this run uses {key}={value!r}: "
+                f"train a base policy for these settings or run with the checkpoint's"
+            )
+    policy = BasePolicy(meta["config"])
+    policy.load_state_dict(ckpt["ema"], strict=True)
+    policy.eval().requires_grad_(False)
+    return policy, ckpt
+
+
+def save_atomic(obj, path):
+    """torch.save to a temp file in the same directory, then rename: a crash never leaves half a file."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    torch.save(obj, tmp)
+    os.replace(tmp, path)
+
+
+# ==== END BASE POLICY ====
+
+
+# ---------------------------------------------------------------- data
+class DatasetError(ValueError):
+    """A dataset that cannot be used; the message says what to do."""
+
+
+def open_hdf5(path):
+    """Open a dataset read-only, turning h5py's deep errors into one line."""
+    try:
+        return h5py.File(path, "r")
+    except OSError as e:
+        raise DatasetError(f"{path}: not a readable HDF5 file (corrupt or truncated?): {e}") from None
+
+
+class DemoDataset:
+    """All (observation, next-8-actions) samples of a robomimic-format file, in memory.
+
+    The chunk at step t is a_t .. a_{t+7}; past the demo's end it repeats the last action (diffusion
+    policy's padding). Images stay uint8 until a batch is drawn.
+    """
+
+    def __init__(self, path, task, num_demos=None):
+        import robosuite_tasks
+
+        spec = robosuite_tasks.get_task(task)
+        if not Path(path).is_file():
+            raise DatasetError(
+                f"no dataset at {path}: make one with `python collect_demos.py --task {task} --output {path}`"
+            )
+        with open_hdf5(path) as f:
+            try:
+                meta = json.loads(f["data"].attrs["env_args"])
+            except KeyError:
+                raise DatasetError(
+                    f"{path} has no env_args: render it with collect_demos.py --convert"
+                ) from None
+            if meta["env_name"] != spec.env_name:
+                raise DatasetError(
+                    f"{path} holds {meta['env_name']} demos, but --task {task} is {spec.env_name}"
+                )
+            cams = list(meta.get("render", {}).get("cameras") or meta["env_kwargs"]["camera_names"])
+            names = sorted(f["data"].keys(), key=lambda n: int(n.split("_")[-1]))
+            if "mask/train" in f:
+                train = {x.decode() for x in f["mask/train"][:]}
+                names = [n for n in names if n in train]
+            names = names[:num_demos] if num_demos else names
+            images, proprio, actions, starts = {c: [] for c in cams}, [], [], []
+            for n in names:
+                g = f["data"][n]
+                missing = [f"obs/{c}_image" for c in cams if f"{c}_image" not in g["obs"]]
+                if missing:
+                    raise DatasetError(
+                        f"{path}: {n} lacks {missing[0]}; render images with collect_demos.py --convert"
+                    )
+                starts.append(sum(len(a) for a in actions))
+                actions.append(np.array(g["actions"], np.float32))
+                proprio.append(
+                    np.concatenate([np.array(g["obs"][k], np.float32) for k in PROPRIO_KEYS], axis=1)
+                )
+                for c in cams:
+                    images[c].append(np.array(g["obs"][f"{c}_image"]))
+        if not names:
+            raise DatasetError(f"{path}: no demos")
+        self.actions = np.concatenate(actions)
+        # denoising clips samples to [-1, 1], so actions outside it could never be reproduced
+        assert np.abs(self.actions).max() <= 1.0, f"{path}: actions outside [-1, 1]"
+        self.proprio = np.concatenate(proprio)
+        self.images = np.stack([np.concatenate(images[c]) for c in cams], axis=1)  # [N, n_cam, H, W, 3]
+        self.meta, self.cameras, self.num_demos = meta, cams, len(names)
+        self.image_size = int(self.images.shape[2])
+        self.fast_render = bool(meta.get("render", {}).get("fast_render", False))
+        ends = np.array(starts[1:] + [len(self.actions)])
+        demo_of = np.repeat(np.arange(len(names)), np.diff(np.r_[starts, len(self.actions)]))
+        # chunk indices: t, t+1, ..., t+7 clipped to the last step of t's demo
+        self.chunk_idx = np.minimum(
+            np.arange(len(self.actions))[:, None] + np.arange(CHUNK), ends[demo_of][:, None] - 1
+        )
+
+    def __len__(self):
+        return len(self.actions)
+
+    def batch(self, idx):
+        """idx [B] -> (rgb uint8 [B, n_cam, H, W, 3], proprio [B, 9], action chunks [B, 8, 7])."""
+        return (
+            self.images[idx],
+            torch.from_numpy(self.proprio[idx]),
+            torch.from_numpy(self.actions[self.chunk_idx[idx]]),
+        )
+
+
+# ---------------------------------------------------------------- evaluation
+def evaluate(policy, task, episodes, seed, num_envs, fast_render):
+    """Success of the policy over episodes with fixed seeds seed + 10000 + i (noise from its own generator)."""
+    cfg = policy.cfg
+    envs = make_vector_env(
+        task,
+        seed + 10000,
+        min(num_envs, episodes),
+        cameras=cfg["cameras"],
+        image_size=cfg["image_size"],
+        fast_render=fast_render,
+        chunk=CHUNK,
+    )
+    gen = torch.Generator().manual_seed(seed)
+
+    def act(obs):
+        z = torch.randn((len(obs["proprio"]), CHUNK, ACTION_DIM), generator=gen)
+        return policy.act(obs["rgb"], obs["proprio"], z)
+
+    try:
+        results = run_episodes(envs, act, [seed + 10000 + i for i in range(episodes)])
+    finally:
+        envs.close()
+    return results
+
+
+def print_success(results):
+    wins = sum(r[1] for r in results)
+    print(f"success rate: {wins / len(results):.2f} ({wins}/{len(results)})", flush=True)
+    return wins / len(results)
+
+
+# ---------------------------------------------------------------- training
+def policy_config(args, data):
+    return dict(
+        policy=args.policy,
+        cameras=list(data.cameras),
+        image_size=data.image_size,
+        crop_ratio=args.crop_ratio,
+        resnet_width=args.resnet_width,
+        unet_base=args.unet_base,
+        ddpm_steps=50,
+        ddim_steps=10,
+        flow_steps=20,
+    )
+
+
+def cosine_with_warmup(step, warmup, total):
+    if step < warmup:
+        return (step + 1) / warmup
+    return 0.5 * (1 + math.cos(math.pi * min(1.0, (step - warmup) / max(1, total - warmup))))
+
+
+def train(args):
+    args = finalize_args(args)
+    dataset_path = args.dataset or f"data/{args.task}.hdf5"
+    output = args.output or f"checkpoints/{args.task}_{args.policy}_bc.pt"
+    data = DemoDataset(dataset_path, args.task, args.num_demos)
+    if len(data) < args.batch_size:
+        raise SystemExit(
+            f"error: {dataset_path} has {len(data)} samples, fewer than one batch of {args.batch_size}"
+        )
+    torch.manual_seed(args.seed)
+    rng = np.random.default_rng(args.seed)
+    cfg = policy_config(args, data)
+    model = BasePolicy(cfg)
+    lo, hi = data.proprio.min(0), data.proprio.max(0)
+    model.set_proprio_stats(lo, hi)
+    ema = copy.deepcopy(model).requires_grad_(False)
+    optim = torch.optim.AdamW(model.parameters(), lr=args.lr, weight_decay=args.weight_decay)
+    sched = torch.optim.lr_scheduler.LambdaLR(
+        optim, lambda s: cosine_with_warmup(s, args.warmup_steps, args.train_steps)
+    )
+    step = 0
+    if args.resume:
+        ckpt = torch.load(args.resume, map_location="cpu", weights_only=False)
+        if ckpt["meta"]["config"] != cfg:
+            raise SystemExit(
+                f"error: {args.resume} has another architecture or dataset than this run: {ckpt['meta']['config']}"
+            )
+        model.load_state_dict(ckpt["model"])
+        ema.load_state_dict(ckpt["ema"])
+        optim.load_state_dict(ckpt["optim"])
+        sched.load_state_dict(ckpt["sched"])
+        rng.bit_generator.state = ckpt["rng"]
+        torch.set_rng_state(ckpt["torch_rng"])
+        step = ckpt["step"]
+        print(f"resumed {args.resume} at step {step}")
+
+    run_name = f"{args.task}__{args.exp_name}__{args.seed}__{int(time.time())}"
+    writer = make_writer(args, run_name)
+    meta = dict(
+        task=args.task,
+        config=cfg,
+        render=dict(
+            data.meta.get("render", {}),
+            cameras=list(data.cameras),
+            image_size=data.image_size,
+            fast_render=data.fast_render,
+        ),
+        env_args=data.meta,
+        normalizer=dict(proprio_min=lo.tolist(), proprio_max=hi.tolist(), proprio_keys=list(PROPRIO_KEYS)),
+        dataset=str(dataset_path),
+        num_demos=data.num_demos,
+        num_samples=len(data),
+        args=vars(args),
+    )
+
+    def save(path):
+        save_atomic(
+            dict(
+                meta=meta,
+                step=step,
+                ema=ema.state_dict(),
+                model=model.state_dict(),
+                optim=optim.state_dict(),
+                sched=sched.state_dict(),
+                rng=rng.bit_generator.state,
+                torch_rng=torch.get_rng_state(),
+            ),
+            path,
+        )
+
+    print(f"{data.num_demos} demos, {len(data)} samples, images {data.image_size}px, cameras {data.cameras}")
+    print(f"base policy: {sum(p.numel() for p in model.parameters()) / 1e6:.2f} M parameters -> {output}")
+    start, t_log, last_loss = time.time(), time.time(), float("nan")
+    while step < args.train_steps:
+        rgb, proprio, actions = data.batch(rng.integers(0, len(data), args.batch_size))
+        loss = model.loss(model.features(rgb, proprio, train=True), actions)
+        optim.zero_grad(set_to_none=True)
+        loss.backward()
+        optim.step()
+        sched.step()
+        with torch.no_grad():  # EMA of the weights; the buffers (normaliser, schedule) are copied
+            for pe, p in zip(ema.parameters(), model.parameters()):
+                pe.lerp_(p, 1 - args.ema_decay)
+        step += 1
+        last_loss = loss.item()
+        if step % args.log_every == 0 or step == args.train_steps:
+            sps = args.log_every * args.batch_size / (time.time() - t_log)
+            t_log = time.time()
+            print(
+                f"step {step}/{args.train_steps} loss {last_loss:.4f} lr {sched.get_last_lr()[0]:.2e} | {sps:.0f} samples/s | {time.time() - start:.0f} s",
+                flush=True,
+            )
+            writer.add_scalar("losses/bc_loss", last_loss, step)
+            writer.add_scalar("charts/learning_rate", sched.get_last_lr()[0], step)
+            writer.add_scalar("charts/SPS", sps, step)
+        if step % args.save_every == 0:
+            save(output)
+        if args.eval_every and step % args.eval_every == 0 and step < args.train_steps:
+            rate = print_success(
+                evaluate(ema, args.task, args.eval_episodes, args.seed, args.num_eval_envs, data.fast_render)
+            )
+            writer.add_scalar("charts/success_rate", rate, step)
+    save(output)
+    train_time = time.time() - start
+    print(f"trained {step} steps in {train_time / 60:.1f} min -> {output}")
+    writer.add_scalar("charts/train_minutes", train_time / 60, step)
+    if args.eval_episodes > 0:
+        rate = print_success(
+            evaluate(ema, args.task, args.eval_episodes, args.seed, args.num_eval_envs, data.fast_render)
+        )
+        writer.add_scalar("charts/success_rate", rate, step)
+    writer.close()
+    return output
+
+
+def make_writer(args, run_name):
+    from torch.utils.tensorboard import SummaryWriter
+
+    if args.track:
+        try:
+            import wandb
+
+            wandb.init(
+                project=args.wandb_project_name, name=run_name, config=vars(args), sync_tensorboard=True
+            )
+        except ImportError:
+            print("--track: wandb is not installed; logging to TensorBoard only")
+    writer = SummaryWriter(f"runs/{run_name}")
+    table = "\n".join(f"|{k}|{v}|" for k, v in vars(args).items())
+    writer.add_text("hyperparameters", f"|param|value|\n|-|-|\n{table}")
+    return writer
+
+
+def finalize_args(args):
+    """Task-dependent defaults, and --cpu-scale: the CPU_SCALE values for fields left at their defaults."""
+    args.policy = args.policy or ("flow" if args.task == "tool_hang" else "diffusion")
+    if args.cpu_scale:
+        for k, v in CPU_SCALE.items():
+            if getattr(args, k) == getattr(Args, k) != v:  # flags given explicitly win
+                print(f"--cpu-scale: {k} = {v} (paper default {getattr(Args, k)})")
+                setattr(args, k, v)
+    return args
+
+
+if __name__ == "__main__":
+    args = finalize_args(tyro.cli(Args))
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    try:
+        if args.evaluate:
+            path = args.checkpoint or f"checkpoints/{args.task}_{args.policy}_bc.pt"
+            policy, ckpt = load_base_policy(path, task=args.task)
+            results = evaluate(
+                policy,
+                args.task,
+                args.eval_episodes,
+                args.seed,
+                args.num_eval_envs,
+                ckpt["meta"]["render"]["fast_render"],
+            )
+            print_success(results)
+        else:
+            train(args)
+    except (DatasetError, CheckpointError, ValueError) as e:
+        sys.exit(f"error: {e}")
