@@ -18,15 +18,6 @@ def robosuite_lift_demo():
     return Path(robosuite.__file__).parent / "models/assets/demonstrations/lift/demo.hdf5"
 
 
-@pytest.fixture(scope="module")
-def lift_file(tmp_path_factory):
-    out = tmp_path_factory.mktemp("data") / "lift.hdf5"
-    collect(
-        Args(task="lift", num_demos=2, image_size=32, fast_render=True, output=str(out), valid_fraction=0.5)
-    )
-    return out
-
-
 def assert_images_match(a, b):
     """Equal up to rounding: a model reloaded from its saved XML (printed with finite precision) moves a
     few edge pixels; anything visible (a moved object, another camera, another render setting) fails."""

@@ -71,7 +71,10 @@ def test_fast_render_changes_the_model_and_the_images():
     fast = fast_render_xml(xml)
     assert fast_render_xml(fast) == fast  # idempotent: safe on XMLs stored by fast-render datasets
     assert 'reflectance="0"' in fast and 'offsamples="0"' in fast and 'shadowsize="1024"' in fast
-    default, quick = RobosuiteEnv("lift", image_size=64), RobosuiteEnv("lift", image_size=64, fast_render=True)
+    default, quick = (
+        RobosuiteEnv("lift", image_size=64),
+        RobosuiteEnv("lift", image_size=64, fast_render=True),
+    )
     a, b = default.reset(seed=0)[0]["rgb"], quick.reset(seed=0)[0]["rgb"]
     np.testing.assert_array_equal(default.get_state(), quick.get_state())  # same scene ...
     assert np.abs(a.astype(int) - b).mean() > 0.5  # ... rendered differently
@@ -103,4 +106,6 @@ def test_run_episodes_gives_every_seed_one_full_episode_whatever_the_worker_coun
         envs = make_vector_env("lift", 0, num_envs, cameras=(), chunk=8)  # physics only: fast
         results = run_episodes(envs, act, [10, 11, 12])
         envs.close()
-        assert [(seed, success, steps) for seed, success, steps, _ in results] == [(s, False, 200) for s in (10, 11, 12)]
+        assert [(seed, success, steps) for seed, success, steps, _ in results] == [
+            (s, False, 200) for s in (10, 11, 12)
+        ]

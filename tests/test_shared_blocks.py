@@ -39,3 +39,17 @@ def test_env_setup_block_is_identical_everywhere():
     assert "class RobosuiteEnv" in reference and "def make_env" in reference
     for name in present[1:]:
         assert marked_block((ROOT / name).read_text(), "ENV SETUP") == reference, f"{name}: ENV SETUP drifted"
+
+
+BASE_POLICY_FILES = ["bc_pretrain.py", "sparse_dice_rl.py", "hire_dice_rl.py", "gcr_dice_rl.py"]
+
+
+def test_base_policy_block_is_identical_everywhere():
+    present = [f for f in BASE_POLICY_FILES if (ROOT / f).exists()]
+    assert "bc_pretrain.py" in present
+    reference = marked_block((ROOT / "bc_pretrain.py").read_text(), "BASE POLICY")
+    assert "class BasePolicy" in reference and "def load_base_policy" in reference
+    for name in present[1:]:
+        assert marked_block((ROOT / name).read_text(), "BASE POLICY") == reference, (
+            f"{name}: BASE POLICY drifted"
+        )

@@ -1,0 +1,197 @@
+"""bc_pretrain.py: samplers against slow references, the UNet, normalisation, checkpoints, a smoke run."""
+
+import numpy as np
+import pytest
+import torch
+
+import bc_pretrain as bc
+
+TINY = dict(
+    policy="diffusion",
+    cameras=["agentview", "robot0_eye_in_hand"],
+    image_size=32,
+    crop_ratio=0.9,
+    resnet_width=8,
+    unet_base=16,
+    ddpm_steps=50,
+    ddim_steps=10,
+    flow_steps=20,
+)
+
+
+def tiny_policy(**overrides):
+    torch.manual_seed(0)
+    return bc.BasePolicy(dict(TINY, **overrides)).eval()
+
+
+def test_squared_cosine_schedule_is_decreasing_and_starts_near_one():
+    ab = bc.squared_cosine_alpha_bar(50)
+    assert ab.shape == (50,) and 0.99 < ab[0] < 1 and ab[-1] < 1e-3
+    assert torch.all(ab[1:] < ab[:-1])
+
+
+def slow_ddim(policy, s, z):
+    """Reference DDIM (eta = 0): one sample at a time, float64 update arithmetic, schedule from betas."""
+    steps = policy.cfg["ddpm_steps"]
+    f = [np.cos(((t / steps) + 0.008) / 1.008 * np.pi / 2) ** 2 for t in range(steps + 1)]
+    alpha_bar = np.cumprod([1 - min(1 - f[t + 1] / f[t], 0.999) for t in range(steps)])
+    ts = list(range(45, -1, -5))
+    out = []
+    for b in range(len(z)):
+        x = z[b : b + 1].double()
+        for i, t in enumerate(ts):
+            eps = policy.unet(x.float(), torch.tensor([t]), s[b : b + 1]).double()
+            x0 = ((x - np.sqrt(1 - alpha_bar[t]) * eps) / np.sqrt(alpha_bar[t])).clamp(-1, 1)
+            prev = alpha_bar[ts[i + 1]] if i + 1 < len(ts) else 1.0
+            x = np.sqrt(prev) * x0 + np.sqrt(1 - prev) * eps
+        out.append(x.float())
+    return torch.cat(out)
+
+
+def test_ddim_map_is_deterministic_in_the_noise_and_matches_the_reference():
+    policy = tiny_policy()
+    assert policy.ddim_timesteps() == [45, 40, 35, 30, 25, 20, 15, 10, 5, 0]
+    s, z = torch.randn(3, 137), torch.randn(3, 8, 7)
+    a1, a2 = policy.sample(s, z), policy.sample(s, z.clone())
+    torch.testing.assert_close(a1, a2, rtol=0, atol=0)
+    torch.testing.assert_close(a1, slow_ddim(policy, s, z), rtol=1e-4, atol=1e-4)
+    assert not torch.allclose(a1, policy.sample(s, torch.randn(3, 8, 7)))  # other noise, other chunk
+    assert a1.abs().max() <= 1.0 + 1e-6
+
+
+class ConstantPlusLinear(torch.nn.Module):
+    """v(x, t) = c - x: Euler with step 1/n gives x_n = c + (1 - 1/n)^n (z - c)."""
+
+    def __init__(self, c):
+        super().__init__()
+        self.c = c
+
+    def forward(self, x, t, cond):
+        return self.c - x
+
+
+def test_flow_sampler_integrates_a_known_velocity_field():
+    policy = tiny_policy(policy="flow")
+    policy.unet = ConstantPlusLinear(0.3)
+    z = torch.randn(4, 8, 7) * 0.5
+    expected = 0.3 + (1 - 1 / 20) ** 20 * (z - 0.3)
+    torch.testing.assert_close(policy.sample(torch.zeros(4, 137), z), expected, rtol=1e-5, atol=1e-5)
+
+
+def test_unet_shape_and_conditioning():
+    torch.manual_seed(0)
+    unet = bc.ConditionalUnet1D(7, 137, base=16)
+    x, t, c = torch.randn(5, 8, 7), torch.randint(0, 50, (5,)), torch.randn(5, 137)
+    y = unet(x, t, c)
+    assert y.shape == (5, 8, 7)
+    assert not torch.allclose(y, unet(x, t, torch.randn(5, 137)), atol=1e-4)  # FiLM conditioning acts
+    assert not torch.allclose(y, unet(x, (t + 7) % 50, c), atol=1e-4)  # the step embedding acts
+    torch.testing.assert_close(unet(x[:2], t[:2], c[:2]), y[:2], rtol=1e-4, atol=1e-5)  # per-sample
+
+
+def test_proprio_normalisation_round_trip():
+    policy = tiny_policy()
+    lo, hi = torch.randn(9) - 2, torch.randn(9) + 2
+    hi[4] = lo[4]  # a dimension that never moved
+    policy.set_proprio_stats(lo, hi)
+    p = lo + torch.rand(6, 9) * (hi - lo)
+    torch.testing.assert_close(policy.unnormalize_proprio(policy.normalize_proprio(p)), p)
+    n = policy.normalize_proprio(torch.stack([lo, hi]))
+    assert torch.allclose(n[0], -torch.ones(9)) and torch.allclose(n[1, [0, 1, 2, 3, 5]], torch.ones(5))
+
+
+def test_features_are_137_dimensional_and_crops_are_random_only_in_training():
+    policy = tiny_policy()
+    rgb = np.random.default_rng(0).integers(0, 256, (2, 2, 32, 32, 3), dtype=np.uint8)
+    s = policy.features(rgb, torch.zeros(2, 9))
+    assert s.shape == (2, 137)
+    torch.testing.assert_close(policy.features(rgb, torch.zeros(2, 9)), s)
+    torch.manual_seed(1)
+    a = policy.preprocess(rgb, train=True)
+    torch.manual_seed(2)
+    assert a.shape == (2, 2, 3, 29, 29) and not torch.equal(a, policy.preprocess(rgb, train=True))
+
+
+def test_dataset_chunks_are_padded_with_the_last_action(lift_file):
+    data = bc.DemoDataset(str(lift_file), "lift")
+    assert data.num_demos == 1  # mask/train holds one of the two demos
+    _, _, chunks = data.batch(np.array([len(data) - 1, 0]))
+    last = torch.from_numpy(data.actions[-1])
+    assert torch.equal(chunks[0], last.expand(8, 7))  # the final step repeats its action
+    torch.testing.assert_close(chunks[1], torch.from_numpy(data.actions[:8]))
+
+
+def test_missing_dataset_names_the_command_that_makes_it(tmp_path):
+    with pytest.raises(bc.DatasetError, match="python collect_demos.py --task lift --output"):
+        bc.DemoDataset(str(tmp_path / "nope.hdf5"), "lift")
+
+
+@pytest.fixture(scope="module")
+def trained(lift_file, tmp_path_factory):
+    out = tmp_path_factory.mktemp("ckpt") / "lift_bc.pt"
+    args = bc.Args(
+        task="lift",
+        dataset=str(lift_file),
+        output=str(out),
+        train_steps=3,
+        batch_size=8,
+        resnet_width=8,
+        unet_base=16,
+        warmup_steps=1,
+        log_every=1,
+        eval_episodes=1,
+        num_eval_envs=1,
+        save_every=2,
+    )
+    bc.train(args)
+    return out, args
+
+
+def test_checkpoint_round_trip_gives_identical_actions(trained):
+    path, _ = trained
+    policy, ckpt = bc.load_base_policy(
+        path, task="lift", cameras=["agentview", "robot0_eye_in_hand"], image_size=32
+    )
+    meta = ckpt["meta"]
+    assert meta["task"] == "lift" and meta["render"]["fast_render"] is True and meta["num_demos"] == 1
+    assert meta["config"]["image_size"] == 32 and ckpt["step"] == 3 and meta["dataset"].endswith("lift.hdf5")
+    reference = bc.BasePolicy(meta["config"]).eval()
+    reference.load_state_dict(ckpt["ema"])
+    rgb = np.random.default_rng(0).integers(0, 256, (2, 2, 32, 32, 3), dtype=np.uint8)
+    proprio, z = torch.randn(2, 9), torch.randn(2, 8, 7)
+    np.testing.assert_array_equal(policy.act(rgb, proprio, z), reference.act(rgb, proprio, z))
+    torch.testing.assert_close(policy.proprio_min, torch.tensor(meta["normalizer"]["proprio_min"]))
+
+
+@pytest.mark.parametrize(
+    "kwargs, message",
+    [
+        (dict(task="stack_three"), "task='lift'"),
+        (dict(cameras=["agentview"]), "cameras="),
+        (dict(image_size=96), "image_size=32"),
+        (dict(fast_render=False), "fast_render=True"),
+    ],
+)
+def test_checkpoint_for_other_settings_is_refused(trained, kwargs, message):
+    with pytest.raises(bc.CheckpointError, match=message):
+        bc.load_base_policy(trained[0], **kwargs)
+
+
+def test_missing_or_broken_checkpoint_is_a_clear_error(tmp_path):
+    with pytest.raises(bc.CheckpointError, match="train one with `python bc_pretrain.py --task lift`"):
+        bc.load_base_policy(tmp_path / "none.pt", task="lift")
+    (tmp_path / "bad.pt").write_bytes(b"garbage")
+    with pytest.raises(bc.CheckpointError, match="not a bc_pretrain.py checkpoint"):
+        bc.load_base_policy(tmp_path / "bad.pt")
+
+
+def test_resume_continues_where_training_stopped(trained, tmp_path):
+    path, args = trained
+    resumed = tmp_path / "resumed.pt"
+    import shutil
+
+    shutil.copy(path, resumed)
+    bc.train(
+        bc.Args(**dict(vars(args), resume=str(resumed), output=str(resumed), train_steps=5, eval_episodes=0))
+    )
+    assert torch.load(resumed, weights_only=False)["step"] == 5
