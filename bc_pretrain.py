@@ -233,7 +233,7 @@ class RobosuiteEnv(gym.Env):
         """Execute one action (7,) or one chunk (chunk, 7); render once, after the last executed action.
 
         A chunk stops early at success or the horizon; info["steps"] says how many actions ran and
-        info["rewards"] holds their rewards (sparse: 1.0 on the success step).
+        info["rewards"][:steps] holds their rewards (sparse: 1.0 on the success step).
         """
         actions = np.clip(np.asarray(action, dtype=np.float64).reshape(-1, 7), -1.0, 1.0)
         rewards, video, success, robot_obs = [], [], False, None
@@ -246,9 +246,11 @@ class RobosuiteEnv(gym.Env):
                 video.append(self.render_images((self.video_camera,))[0])
             if success or self.t >= self.horizon:
                 break
-        info = {"success": success, "steps": len(rewards), "rewards": np.array(rewards, np.float32)}
+        # fixed-size entries (vector envs stack infos): rewards padded with 0, video with its last frame
+        info = {"success": success, "steps": len(rewards), "rewards": np.zeros(self.chunk, np.float32)}
+        info["rewards"][: len(rewards)] = rewards
         if video:
-            info["video"] = np.stack(video)
+            info["video"] = np.stack(video + video[-1:] * (self.chunk - len(video)))
         obs = self.observe(render=render, robot_obs=robot_obs)
         return obs, float(sum(rewards)), success, (not success) and self.t >= self.horizon, info
 

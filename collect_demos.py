@@ -180,7 +180,7 @@ class RobosuiteEnv(gym.Env):
         """Execute one action (7,) or one chunk (chunk, 7); render once, after the last executed action.
 
         A chunk stops early at success or the horizon; info["steps"] says how many actions ran and
-        info["rewards"] holds their rewards (sparse: 1.0 on the success step).
+        info["rewards"][:steps] holds their rewards (sparse: 1.0 on the success step).
         """
         actions = np.clip(np.asarray(action, dtype=np.float64).reshape(-1, 7), -1.0, 1.0)
         rewards, video, success, robot_obs = [], [], False, None
@@ -193,9 +193,11 @@ class RobosuiteEnv(gym.Env):
                 video.append(self.render_images((self.video_camera,))[0])
             if success or self.t >= self.horizon:
                 break
-        info = {"success": success, "steps": len(rewards), "rewards": np.array(rewards, np.float32)}
+        # fixed-size entries (vector envs stack infos): rewards padded with 0, video with its last frame
+        info = {"success": success, "steps": len(rewards), "rewards": np.zeros(self.chunk, np.float32)}
+        info["rewards"][: len(rewards)] = rewards
         if video:
-            info["video"] = np.stack(video)
+            info["video"] = np.stack(video + video[-1:] * (self.chunk - len(video)))
         obs = self.observe(render=render, robot_obs=robot_obs)
         return obs, float(sum(rewards)), success, (not success) and self.t >= self.horizon, info
 
@@ -1193,36 +1195,37 @@ class ToolHangExpert:
         return a
 
     # ------------------------------------------------------------------ state machine
+    def _pick(self, prefix, geom, rot, above_steps, max_drot, lift_z, lifted_z, then):
+        """Phases {prefix}above -> down -> grasp -> lift of the grip geom `geom`, then phase `then`."""
+        stage, (p, R) = self.phase[len(prefix) :], eef_pose(self.env)
+        if stage in ("above", "down"):
+            tgt = self._geom(geom) + np.array([0, 0, 0.08 if stage == "above" else 0.004])
+            if stage == "above":
+                a = self._act(tgt, rot, -1, max_drot=max_drot)
+                if (np.linalg.norm(tgt - p) < 0.01 and _rot_err(rot, R) < 0.05) or self.pt > above_steps:
+                    self._set(prefix + "down")
+                return a
+            a = self._act(tgt, rot, -1, max_dpos=0.5)
+            if np.linalg.norm(tgt - p) < 0.004 or self.pt > 50:
+                self._set(prefix + "grasp")
+            return a
+        if stage == "grasp":
+            a = self._act(p, rot, 1)
+            if self.pt >= self.GRASP_STEPS:
+                self._set(prefix + "lift")
+            return a
+        a = self._act(np.array([p[0], p[1], lift_z]), rot, 1, max_dpos=0.8)
+        if p[2] > lifted_z or self.pt > 40:
+            self._set(then)
+        return a
+
     def _step(self):
         ph = self.phase
         p, R = eef_pose(self.env)
 
         # ================= FRAME =================
-        if ph == "f_above":
-            g = self._geom("frame_grip_frame")
-            tgt = g + np.array([0, 0, 0.08])
-            a = self._act(tgt, self.R_fgrasp, -1, max_drot=0.6)
-            if (np.linalg.norm(tgt - p) < 0.01 and _rot_err(self.R_fgrasp, R) < 0.05) or self.pt > 80:
-                self._set("f_down")
-            return a
-        if ph == "f_down":
-            g = self._geom("frame_grip_frame")
-            tgt = g + np.array([0, 0, 0.004])
-            a = self._act(tgt, self.R_fgrasp, -1, max_dpos=0.5)
-            if np.linalg.norm(tgt - p) < 0.004 or self.pt > 50:
-                self._set("f_grasp")
-            return a
-        if ph == "f_grasp":
-            a = self._act(p, self.R_fgrasp, 1)
-            if self.pt >= self.GRASP_STEPS:
-                self._set("f_lift")
-            return a
-        if ph == "f_lift":
-            tgt = np.array([p[0], p[1], 1.10])
-            a = self._act(tgt, self.R_fgrasp, 1, max_dpos=0.8)
-            if p[2] > 0.98 or self.pt > 40:
-                self._set("f_rotate")
-            return a
+        if ph in ("f_above", "f_down", "f_grasp", "f_lift"):
+            return self._pick("f_", "frame_grip_frame", self.R_fgrasp, 80, 0.6, 1.10, 0.98, "f_rotate")
         if ph in ("f_rotate", "f_align", "f_insert"):
             tip = self._site("frame_tip_site")
             Rf = self._body_mat("frame_root")
@@ -1286,31 +1289,8 @@ class ToolHangExpert:
             if (np.linalg.norm(tgt - p) < 0.02 and _rot_err(self.R_tgrasp, R) < 0.1) or self.pt > 80:
                 self._set("t_above")
             return a
-        if ph == "t_above":
-            g = self._geom("tool_grip_g0")
-            tgt = g + np.array([0, 0, 0.08])
-            a = self._act(tgt, self.R_tgrasp, -1, max_drot=0.5)
-            if (np.linalg.norm(tgt - p) < 0.01 and _rot_err(self.R_tgrasp, R) < 0.05) or self.pt > 60:
-                self._set("t_down")
-            return a
-        if ph == "t_down":
-            g = self._geom("tool_grip_g0")
-            tgt = g + np.array([0, 0, 0.004])
-            a = self._act(tgt, self.R_tgrasp, -1, max_dpos=0.5)
-            if np.linalg.norm(tgt - p) < 0.004 or self.pt > 50:
-                self._set("t_grasp")
-            return a
-        if ph == "t_grasp":
-            a = self._act(p, self.R_tgrasp, 1)
-            if self.pt >= self.GRASP_STEPS:
-                self._set("t_lift")
-            return a
-        if ph == "t_lift":
-            tgt = np.array([p[0], p[1], 1.15])
-            a = self._act(tgt, self.R_tgrasp, 1, max_dpos=0.8)
-            if p[2] > 1.10 or self.pt > 40:
-                self._set("t_carry")
-            return a
+        if ph in ("t_above", "t_down", "t_grasp", "t_lift"):
+            return self._pick("t_", "tool_grip_g0", self.R_tgrasp, 60, 0.5, 1.15, 1.10, "t_carry")
         if ph in ("t_carry", "t_align", "t_lower"):
             hole = self._site("tool_hole1_center")
             Rt = self._body_mat("tool_root")

@@ -36,6 +36,23 @@ def test_success_ends_the_episode_inside_a_chunk(lift):
     lift_cube(lift)
     _, reward, terminated, truncated, info = lift.step(np.zeros((8, 7)))
     assert terminated and not truncated and reward == 1.0 and info["success"] and info["steps"] == 1
+    np.testing.assert_array_equal(info["rewards"], [1, 0, 0, 0, 0, 0, 0, 0])  # fixed size, padded
+
+
+def test_vector_envs_stack_infos_of_chunks_that_end_early():
+    envs = gym.vector.SyncVectorEnv(
+        [lambda: RobosuiteEnv("lift", cameras=(), chunk=8)] * 2,
+        autoreset_mode=gym.vector.AutoresetMode.DISABLED,
+    )
+    envs.reset(seed=[0, 1])
+    lift_cube(envs.envs[0])  # env 0 succeeds on its first step, env 1 runs the whole chunk
+    _, rewards, terminated, _, info = envs.step(np.zeros((2, 8, 7)))
+    assert (
+        list(terminated) == [True, False]
+        and list(info["steps"]) == [1, 8]
+        and info["rewards"].shape == (2, 8)
+    )
+    envs.close()
 
 
 def test_horizon_truncates_and_is_not_a_termination(lift):
