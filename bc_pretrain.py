@@ -312,10 +312,11 @@ def make_vector_env(task, seed, num_envs, **kwargs):
     return gym.vector.AsyncVectorEnv(fns, context="spawn", autoreset_mode=gym.vector.AutoresetMode.DISABLED)
 
 
-def run_episodes(envs, act, seeds):
+def run_episodes(envs, act, seeds, on_episode=None):
     """One episode per seed, workers refilled from the seed queue as their episodes end.
 
-    act(obs) -> actions [num_envs, ...] for the batched obs. Returns [(seed, success, steps, return)].
+    act(obs) -> actions [num_envs, ...] for the batched obs; on_episode(results so far) after each episode
+    (progress). Returns [(seed, success, steps, return)] sorted by seed.
     """
     n, queue, results = envs.num_envs, list(seeds), []
     current = [queue.pop(0) if queue else None for _ in range(n)]
@@ -332,6 +333,8 @@ def run_episodes(envs, act, seeds):
             returns[i] += reward[i]
             if terminated[i] or truncated[i]:
                 results.append((current[i], bool(terminated[i]), int(steps[i]), float(returns[i])))
+                if on_episode is not None:
+                    on_episode(results)
                 current[i], steps[i], returns[i] = (queue.pop(0) if queue else None), 0, 0.0
                 done[i] = current[i] is not None
         if done.any():
@@ -763,8 +766,19 @@ def evaluate(policy, task, episodes, seed, num_envs, fast_render):
         z = torch.randn((len(obs["proprio"]), CHUNK, ACTION_DIM), generator=gen)
         return policy.act(obs["rgb"], obs["proprio"], z)
 
+    start = time.time()
+
+    def progress(results):
+        seed_k, success, steps, _ = results[-1]
+        wins = sum(r[1] for r in results)
+        print(
+            f"eval episode {len(results)}/{episodes} seed {seed_k}: {'success' if success else 'failure'} in {steps}"
+            f" steps | success {wins / len(results):.2f} | {time.time() - start:.0f} s",
+            flush=True,
+        )
+
     try:
-        results = run_episodes(envs, act, [seed + 10000 + i for i in range(episodes)])
+        results = run_episodes(envs, act, [seed + 10000 + i for i in range(episodes)], progress)
     finally:
         envs.close()
     return results

@@ -259,10 +259,11 @@ def make_vector_env(task, seed, num_envs, **kwargs):
     return gym.vector.AsyncVectorEnv(fns, context="spawn", autoreset_mode=gym.vector.AutoresetMode.DISABLED)
 
 
-def run_episodes(envs, act, seeds):
+def run_episodes(envs, act, seeds, on_episode=None):
     """One episode per seed, workers refilled from the seed queue as their episodes end.
 
-    act(obs) -> actions [num_envs, ...] for the batched obs. Returns [(seed, success, steps, return)].
+    act(obs) -> actions [num_envs, ...] for the batched obs; on_episode(results so far) after each episode
+    (progress). Returns [(seed, success, steps, return)] sorted by seed.
     """
     n, queue, results = envs.num_envs, list(seeds), []
     current = [queue.pop(0) if queue else None for _ in range(n)]
@@ -279,6 +280,8 @@ def run_episodes(envs, act, seeds):
             returns[i] += reward[i]
             if terminated[i] or truncated[i]:
                 results.append((current[i], bool(terminated[i]), int(steps[i]), float(returns[i])))
+                if on_episode is not None:
+                    on_episode(results)
                 current[i], steps[i], returns[i] = (queue.pop(0) if queue else None), 0, 0.0
                 done[i] = current[i] is not None
         if done.any():
