@@ -1541,16 +1541,21 @@ class DemoWriter:
         self.tmp.unlink(missing_ok=True)
 
 
-def write_demo(writer, env, states, actions, model_xml):
+def write_demo(writer, env, states, actions, model_xml, final_action=None):
     """Render a demo's observations from its states and add it: obs_t = o(s_t), next_obs_t = o(s_{t+1}),
-    reward r(s_{t+1}) = success, done at success or the last step. states: [T + 1, D], actions: [T, 7]."""
-    obs_all, success = replay_observations(env, states)
+    reward r(s_{t+1}) = success, done at success or the last step.
+
+    states: [T + 1, D] ending with the state after the last action, or [T, D] with final_action given:
+    then the state after the last action is made by executing it (files that store no final state).
+    """
+    obs_all, success = replay_observations(env, states, final_action)
     obs = {k: v[:-1] for k, v in obs_all.items()}
     next_obs = {k: v[1:] for k, v in obs_all.items()}
-    rewards = success[1:].astype(np.float64)
     dones = success[1:].astype(np.int64)
     dones[-1] = 1
-    writer.add(states[:-1], actions, obs, next_obs, rewards, dones, model_xml)
+    writer.add(
+        states[: len(actions)], actions, obs, next_obs, success[1:].astype(np.float64), dones, model_xml
+    )
 
 
 def collect(args):
@@ -1667,14 +1672,7 @@ def convert(args):
                             f"{robosuite_version()} ({str(e)[:120]}...); files recorded with another robosuite "
                             "version can be replayed in this version's own model with --no-use-model-file"
                         ) from None
-                obs_all, success = replay_observations(env, states, final_action=actions[-1])
-                obs = {k: v[:-1] for k, v in obs_all.items()}
-                next_obs = {k: v[1:] for k, v in obs_all.items()}
-                dones = success[1:].astype(np.int64)
-                dones[-1] = 1
-                writer.add(
-                    states, actions, obs, next_obs, success[1:].astype(np.float64), dones, env.model_xml()
-                )
+                write_demo(writer, env, states, actions, env.model_xml(), final_action=actions[-1])
                 print(
                     f"[{i + 1}/{len(demos)}] {demo}: {len(actions)} steps | {time.time() - start:.0f} s",
                     flush=True,

@@ -13,6 +13,7 @@ ENV_SETUP_FILES = [
     "hire_dice_rl.py",
     "gcr_dice_rl.py",
 ]
+BASE_POLICY_FILES = ["bc_pretrain.py", "sparse_dice_rl.py", "hire_dice_rl.py", "gcr_dice_rl.py"]
 
 
 def marked_block(text, name):
@@ -32,24 +33,17 @@ def test_marked_block_extraction_detects_drift():
         marked_block("no block here\n", "ENV SETUP")
 
 
-def test_env_setup_block_is_identical_everywhere():
-    present = [f for f in ENV_SETUP_FILES if (ROOT / f).exists()]
-    assert "collect_demos.py" in present
-    reference = marked_block((ROOT / "collect_demos.py").read_text(), "ENV SETUP")
-    assert "class RobosuiteEnv" in reference and "def make_env" in reference
+@pytest.mark.parametrize(
+    "block, files, must_define",
+    [
+        ("ENV SETUP", ENV_SETUP_FILES, ("class RobosuiteEnv", "def make_env", "def run_episodes")),
+        ("BASE POLICY", BASE_POLICY_FILES, ("class BasePolicy", "def load_base_policy")),
+    ],
+)
+def test_shared_block_is_identical_everywhere(block, files, must_define):
+    present = [f for f in files if (ROOT / f).exists()]
+    assert present[0] == files[0], f"{files[0]} (the block's home) is missing"
+    reference = marked_block((ROOT / files[0]).read_text(), block)
+    assert all(name in reference for name in must_define)
     for name in present[1:]:
-        assert marked_block((ROOT / name).read_text(), "ENV SETUP") == reference, f"{name}: ENV SETUP drifted"
-
-
-BASE_POLICY_FILES = ["bc_pretrain.py", "sparse_dice_rl.py", "hire_dice_rl.py", "gcr_dice_rl.py"]
-
-
-def test_base_policy_block_is_identical_everywhere():
-    present = [f for f in BASE_POLICY_FILES if (ROOT / f).exists()]
-    assert "bc_pretrain.py" in present
-    reference = marked_block((ROOT / "bc_pretrain.py").read_text(), "BASE POLICY")
-    assert "class BasePolicy" in reference and "def load_base_policy" in reference
-    for name in present[1:]:
-        assert marked_block((ROOT / name).read_text(), "BASE POLICY") == reference, (
-            f"{name}: BASE POLICY drifted"
-        )
+        assert marked_block((ROOT / name).read_text(), block) == reference, f"{name}: {block} drifted"
