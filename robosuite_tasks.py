@@ -15,6 +15,11 @@ Departures from MimicGen that a user replaying MimicGen data should know (geomet
   same contacts.
 - threading: the ring is 16 boxes on a circle of inner radius 0.012 m (MimicGen: a 6x6 box pattern).
 - `agentview_full` pose: our own wider view (same orientation as `agentview`, further and higher).
+- Body names are those robosuite derives from the object names: `cubeA_main` (BoxObject) and
+  `needle_obj_root`, `tripod_obj_root`, `base_root`, `piece_1_root`, `piece_2_root` (CompositeObject).
+- The success checks are the specification's. Two consequences to know: threading's "tip within 0.012 m
+  of the ring centre" is met a few mm before the tip enters the ring; in three_piece_assembly a seated
+  piece_2 sits 0.071 m above the base centre, inside the check's 0.08 +- 0.02 window but near its edge.
 
 Importing this module registers the environments with robosuite (by class name); it has no other side
 effects.
