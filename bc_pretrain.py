@@ -222,12 +222,13 @@ class RobosuiteEnv(gym.Env):
 
     # -- gymnasium API
     def reset(self, seed=None, options=None):
+        """options={"render": False} skips the first frame (a caller that renders by replay later)."""
         if seed is not None:
             np.random.seed(seed)  # robosuite draws placements and joint noise from numpy's global RNG
         super().reset(seed=seed)
         self.env.reset()
         self.t = 0
-        return self.observe(), {"success": False}
+        return self.observe(render=(options or {}).get("render", True)), {"success": False}
 
     def step(self, action, render=True):
         """Execute one action (7,) or one chunk (chunk, 7); render once, after the last executed action.

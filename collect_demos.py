@@ -169,12 +169,13 @@ class RobosuiteEnv(gym.Env):
 
     # -- gymnasium API
     def reset(self, seed=None, options=None):
+        """options={"render": False} skips the first frame (a caller that renders by replay later)."""
         if seed is not None:
             np.random.seed(seed)  # robosuite draws placements and joint noise from numpy's global RNG
         super().reset(seed=seed)
         self.env.reset()
         self.t = 0
-        return self.observe(), {"success": False}
+        return self.observe(render=(options or {}).get("render", True)), {"success": False}
 
     def step(self, action, render=True):
         """Execute one action (7,) or one chunk (chunk, 7); render once, after the last executed action.
@@ -1395,7 +1396,7 @@ def make_expert(task, env, rng):
 
 def rollout_expert(env, expert, seed, action_noise=0.0, rng=None):
     """One physics-only expert episode. Returns (success, states (T+1, D), actions (T, 7))."""
-    env.reset(seed=seed)
+    env.reset(seed=seed, options={"render": False})  # frames come later, from replaying successes
     expert.reset()
     states, actions = [env.get_state()], []
     for _ in range(env.horizon):

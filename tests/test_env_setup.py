@@ -78,7 +78,8 @@ def test_seeded_resets_repeat_and_differ(lift):
 
 
 def test_render_false_skips_the_frame(lift):
-    lift.reset(seed=0)
+    obs, _ = lift.reset(seed=0, options={"render": False})
+    assert obs["rgb"] is None and obs["proprio"].shape == (9,)
     obs, *_ = lift.step(np.zeros((8, 7)), render=False)
     assert obs["rgb"] is None and obs["proprio"].shape == (9,)
 
