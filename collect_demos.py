@@ -1181,14 +1181,12 @@ class ToolHangExpert:
         fx = -self.hook_dir
         fz = np.array([0.0, 0.0, 1.0])
         self.R_frame_des = np.stack([fx, np.cross(fz, fx), fz], axis=1)
-        self.log = []
         self.R_home = eef_pose(env)[1]
 
     def _set(self, phase):
         if self.verbose:
             p, _ = eef_pose(self.env)
             print(f"  t={self.t:3d} {self.phase:>10s} -> {phase:<10s} eef={np.round(p, 3)}")
-        self.log.append((self.t, phase))
         self.phase = phase
         self.pt = 0
 
@@ -1302,7 +1300,7 @@ class ToolHangExpert:
             inter = self._site("frame_intersection_site")
             u = inter - hang
             u /= np.linalg.norm(u)
-            Rt_des = self._tool_des_rot(u)
+            Rt_des = self._tool_rot(u)
             base = hang + u * (0.0035 + self.ring_in)
             if ph == "t_carry":
                 hd = base + np.array([0, 0, 0.045])
@@ -1362,9 +1360,6 @@ class ToolHangExpert:
                 best = (d, s, Rg)
         self.R_tgrasp = best[2]
         self.ring_in = self.RING_IN
-
-    def _tool_des_rot(self, u):
-        return self._tool_rot(u)
 
     @staticmethod
     def _tool_rot(u):

@@ -37,11 +37,10 @@ def success_state(task, env):
         set_free_body(env, "cubeC", np.array([0.1, 0.1, table_z + 0.09 + 0.0198]))
     elif task.startswith("three_piece_assembly"):
         base = env.env._obj_pos("base")
-        cell = robosuite_tasks
-        base_bottom = base[2] - cell.BASE_CELL
-        p1_z = base_bottom + cell.BASE_CELL + 1.5 * cell.PIECE_1_CELL  # resting on the pocket floor
+        rt = robosuite_tasks
+        p1_z = base[2] + 1.5 * rt.PIECE_1_CELL  # resting on the pocket floor (the base's mid-plane)
         set_free_body(env, "piece_1", np.array([base[0], base[1], p1_z]), env.env._obj_mat("base"))
-        p2_z = p1_z + 1.5 * cell.PIECE_1_CELL + cell.PIECE_2_CELL
+        p2_z = p1_z + 1.5 * rt.PIECE_1_CELL + rt.PIECE_2_CELL
         set_free_body(env, "piece_2", np.array([base[0], base[1], p2_z]), env.env._obj_mat("base"))
     elif task.startswith("threading"):
         ring = env.env.ring_center()
