@@ -1,4 +1,6 @@
-"""Tests of the GCR(SC) reward parts (spec section 5). CPU, one thread, small images and widths."""
+"""gcr_dice_rl.py: the GCR(SC) reward model (encoder layouts, --reward-init loading, VIP loss against a loop
+reference, goal contrast, reward rule, state dict) and the recipe on the real pipeline (spec section 5).
+CPU, one thread, small images and widths."""
 
 import math
 
@@ -7,7 +9,8 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from gcr_parts import (
+import gcr_dice_rl as gc
+from gcr_dice_rl import (
     CLIPAttentionPool,
     GCRReward,
     ResNetEncoder,
@@ -426,3 +429,114 @@ def test_load_reward_init_mismatch_is_one_clear_line(tmp_path):
         load_reward_init(ResNetEncoder(depth=18, width=8), tmp_path / "junk.pt")
     with pytest.raises(RewardInitError, match="no such file"):
         load_reward_init(ResNetEncoder(depth=18, width=8), tmp_path / "missing.pt")
+
+
+def test_reward_init_file_picks_the_encoder_layout(tmp_path):
+    clip = ResNetEncoder(depth=50, layout="clip", width=8, image_size=64)
+    torch.save(
+        {"liv": {f"module.model.visual.{k}": v for k, v in clip.state_dict().items()}}, tmp_path / "l.pt"
+    )
+    state, info = gc.read_reward_init(tmp_path / "l.pt")
+    model = gc.reward_encoder_for(state, depth=18, width=64)  # the file decides: LIV's tower, its grid
+    assert (model.layout, model.depth, model.width, model.image_size) == ("clip", 50, 8, 64)
+    load_reward_init(model, tmp_path / "l.pt", state, info)
+    vip = ResNetEncoder(depth=18, width=8, out_dim=24)
+    torch.save({"vip": {f"module.convnet.{k}": v for k, v in vip.state_dict().items()}}, tmp_path / "v.pt")
+    model = gc.reward_encoder_for(gc.read_reward_init(tmp_path / "v.pt")[0], depth=18, width=8)
+    assert (model.layout, model.out_dim) == ("torchvision", 24)
+    assert gc.reward_encoder_for(None, depth=50, width=16).out_dim == 16 * 32  # from scratch: 2048 at 64
+
+
+# ---------------------------------------------------------------- the recipe on the real pipeline
+TINY_GCR = dict(reward_backbone="resnet18", reward_width=8, reward_batch_size=4, reward_pretrain_steps=3)
+
+
+@pytest.fixture()
+def recipe_parts(trained):
+    base, ckpt = gc.load_base_policy(trained[0], task="lift")
+    expert = gc.ExpertDemos(ckpt["meta"]["dataset"], "lift", None, base, ckpt["meta"]["render"])
+    return base, expert
+
+
+def test_defaults_resolve_for_paper_and_cpu_scale(recipe_parts, capsys):
+    base, expert = recipe_parts
+    args = gc.Args(task="lift", cpu_scale=True, reward_pretrain_steps=2)
+    recipe = gc.RewardRecipe(args, 1, base, expert)
+    assert (args.reward_backbone, args.reward_width, args.reward_lr) == ("resnet18", 16, 1e-4)
+    assert recipe.gcr.steps == 2 and "GCR pretrain 2/2" in capsys.readouterr().out  # explicit flag wins
+    assert gc.GCR_DEFAULTS["reward_backbone"] == "resnet50" and gc.GCR_DEFAULTS["reward_width"] == 64
+
+
+def test_recipe_reward_goals_failures_and_resume(recipe_parts):
+    base, expert = recipe_parts
+    args = gc.Args(task="lift", fail_segment=2, **TINY_GCR)
+    recipe = gc.RewardRecipe(args, 2, base, expert)
+    assert recipe.gcr.steps == 3 and len(recipe.gcr.demos) == len(expert.names)  # pretrained at start-up
+    finals = {d[-1].tobytes() for d in recipe.gcr.demos}
+    rng = np.random.default_rng(0)
+    frames = lambda: {"rgb": rng.integers(0, 256, (2, 2, 32, 32, 3), dtype=np.uint8)}  # noqa: E731
+    obs = frames()
+    recipe.reset(obs, np.array([True, True]))
+    goal = recipe.goal.copy()
+    assert all(g.tobytes() in finals for g in goal)
+    nxt = frames()
+    want = 10 * (
+        np.array([1.0, 0.0]) + recipe.gcr.phi(nxt["rgb"][:, 0], goal) - recipe.gcr.phi(obs["rgb"][:, 0], goal)
+    )
+    r = recipe(nxt, np.array([1.0, 0.0]), np.array([True, False]), np.array([False, False]))
+    np.testing.assert_allclose(r, want, rtol=1e-5, atol=1e-5)
+    assert len(recipe.gcr.failures) == 0  # no episode ended in failure yet
+    third = frames()
+    recipe(third, np.zeros(2), np.array([False, False]), np.array([False, True]))  # env 1 times out
+    assert len(recipe.gcr.failures) == 2  # its last fail_segment frames (chunk boundaries)
+    np.testing.assert_array_equal(recipe.gcr.failures[-1], third["rgb"][1, 0])
+    np.testing.assert_array_equal(recipe.gcr.failures[0], nxt["rgb"][1, 0])
+    recipe.reset(third, np.array([False, True]))
+    np.testing.assert_array_equal(recipe.goal[0], goal[0])  # the running episode keeps its goal
+    np.testing.assert_array_equal(recipe.expert_rewards(np.array([0.0, 1.0])), [0.0, 10.0])
+    stats = recipe.update(0, [0.0])
+    assert recipe.gcr.steps == 4 and stats["gcr/neg"] > 0 and stats["gcr/failure_frames"] == 2
+
+    again = gc.RewardRecipe(gc.Args(task="lift", fail_segment=2, resume="x", **TINY_GCR), 2, base, expert)
+    assert again.gcr.steps == 0  # a resumed run does not pretrain again: the state comes from the file
+    again.load_state_dict(recipe.state_dict())
+    probe = frames()
+    done = np.array([False, False])
+    np.testing.assert_array_equal(
+        again(probe, np.zeros(2), done, done), recipe(probe, np.zeros(2), done, done)
+    )
+    assert again.update(1, [])["gcr/loss"] == pytest.approx(recipe.update(1, [])["gcr/loss"])
+
+
+def tiny_args(base_path, **kw):
+    return gc.Args(**dict(
+        task="lift", base_policy=str(base_path), num_envs=2, num_eval_envs=1, batch_size=8,
+        updates_per_iteration=2, hidden_dim=32, num_critics=3, random_z_iterations=2, eval_every=0,
+        eval_episodes=0, log_every=5, save_every=5, buffer_size=1000, expert_share_iterations=5,
+        total_iterations=10, **TINY_GCR,
+    ) | kw)  # fmt: skip
+
+
+def test_smoke_run_of_gcr_on_lift_evaluates(trained, tmp_path, capsys):
+    out = tmp_path / "gcr.pt"
+    gc.train(tiny_args(trained[0], eval_episodes=1, output=str(out)))
+    ckpt = torch.load(out, weights_only=False)
+    assert ckpt["iteration"] == 10 and ckpt["meta"]["args"]["reward_backbone"] == "resnet18"
+    assert ckpt["recipe"]["gcr"]["steps"] == 3 + 10  # offline steps + one online step per iteration
+    assert ckpt["learner"]["critic_updates"] > 0
+    rate = gc.evaluate_checkpoint(gc.Args(task="lift", evaluate=True, checkpoint=str(out), eval_episodes=1,
+                                          num_eval_envs=1))  # fmt: skip
+    assert "success rate: " in capsys.readouterr().out and 0.0 <= rate <= 1.0
+
+
+def test_resumed_gcr_run_equals_uninterrupted_run(trained, tmp_path):
+    a, b = tmp_path / "a.pt", tmp_path / "b.pt"
+    gc.train(tiny_args(trained[0], output=str(a)))
+    gc.train(tiny_args(trained[0], total_iterations=5, output=str(b)))
+    gc.train(tiny_args(trained[0], output=str(b), resume=str(b)))
+    ca, cb = torch.load(a, weights_only=False), torch.load(b, weights_only=False)
+    np.testing.assert_array_equal(ca["replay"]["rewards"], cb["replay"]["rewards"])  # the learned rewards
+    for k, v in ca["recipe"]["gcr"]["model"].items():
+        assert torch.equal(v, cb["recipe"]["gcr"]["model"][k]), f"reward model {k} differs after resume"
+    for k, v in ca["learner"]["actor"].items():
+        assert torch.equal(v, cb["learner"]["actor"][k]), f"actor {k} differs after resume"

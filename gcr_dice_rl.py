@@ -1,0 +1,2421 @@
+"""GCR(SC) baseline: DICE-RL finetuning with a learned goal-contrastive reward (Biza et al., ICRA 2025).
+
+`sparse_dice_rl.py` with the GCR reward recipe in its `# ==== REWARD RECIPE ====` block, the reward model's
+training inside it, and its arguments appended to `Args`; everything else is byte-identical
+(tests/test_shared_blocks.py). The paper's learned-reward comparison (appendix "GCR",
+../shared/spec/ALGORITHMS.md section 5): a ResNet image encoder e(.) on the base camera, Phi(s; g) =
+(cos(e(s), e(g)) + 1) / 2, trained with the VIP temporal loss plus a simple goal contrast, first offline on
+the demonstrations and then online as failures arrive; per episode a fixed successful goal frame g and
+
+    r = 10 (r_sparse + Phi(s'; g) - Phi(s; g)),   expert chunks 10 r_sparse.
+
+    python gcr_dice_rl.py --task stack_three --reward-init liv/model.pt   # paper scale, LIV initialisation
+    python gcr_dice_rl.py --task lift --cpu-scale --num-demos 10          # 2-core run, ResNet-18 from scratch
+    python gcr_dice_rl.py --task lift --evaluate --checkpoint runs/RUN/checkpoint.pt
+
+`--reward-init`: LIV's released model.pt is {"liv": state dict of DataParallel(LIV)}; its image tower is
+CLIP's ModifiedResNet-50 under "module.model.visual.*" (3-conv stem, anti-aliasing average pools, attention
+pool to 1024-D), not torchvision's ResNet-50. A file with an attention pool builds that tower key for key
+(224 px input, CLIP mean / std) and loads it strictly; any other file must be a torchvision-layout ResNet
+state dict (VIP's model.pt {"vip": "module.convnet.*"} with its fc 2048 -> 1024 included). A mismatch is
+refused with one line naming the first missing / unexpected / mis-shaped keys.
+
+Backbone departures: see sparse_dice_rl.py's docstring (identical code). GCR choices and departures (no
+official GCR code is public):
+- VIP loss as the spec writes it (V = -L2 distance, gamma 0.98, exact log-mean-exp instead of the releases'
+  log(1e-8 + mean exp), no embedding-norm penalties); tuples (o_0, o_t, o_t+1, g) from one demo, g = its
+  final frame, frames at the chunk boundaries so one VIP step is one chunk.
+- Goal contrast: L_pos = mean(1 - Phi(g, g')) over final frames of two different demos, L_neg = mean
+  Phi(f, g) over frames f of the last 4 chunk boundaries of failed training episodes (FIFO of 512 frames);
+  both lie in [0, 1] with optimum 0, so weights 1 / 1 / 1 (VIP / pos / neg) weigh the terms evenly.
+- Adam 1e-5 when initialised from LIV (LIV's finetuning rate), 1e-4 from scratch (VIP's); 2000 offline
+  steps and one online step per iteration, batch 32 (ours: the paper gives no numbers).
+- BatchNorm as in both pretrained towers: train mode for updates, eval mode (running statistics) for
+  rewards, so a reward never depends on the other rows of its batch.
+- --cpu-scale also picks ResNet-18 at width 16 from scratch and 500 offline steps (printed at start-up).
+"""
+
+import copy
+import json
+import math
+import os
+import sys
+import time
+from collections import deque
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal, Optional
+
+import gymnasium as gym
+import h5py
+import numpy as np
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+import tyro
+
+
+@dataclass
+class Args:
+    task: str = "stack_three"
+    """task id (see robosuite_tasks.TASKS)"""
+    seed: int = 1
+    """seed of the run (networks, noises, training episodes); evaluation seeds are seed + 10000 + i"""
+    exp_name: str = os.path.basename(__file__)[: -len(".py")]
+    """name of this experiment (run directory runs/{task}__{exp_name}__{seed}__{time})"""
+    track: bool = False
+    """also log to Weights & Biases (if installed)"""
+    wandb_project_name: str = "hire"
+    """W&B project"""
+    base_policy: Optional[str] = None
+    """frozen base policy from bc_pretrain.py (default: checkpoints/{task}_{policy}_bc.pt)"""
+    policy: Optional[Literal["diffusion", "flow"]] = None
+    """base policy type, for the default path (default: flow for tool_hang, else diffusion)"""
+    dataset: Optional[str] = None
+    """demonstrations for the expert replay (default: the base policy's dataset)"""
+    num_demos: Optional[int] = None
+    """use the first N training demos (default: the base policy's demo count)"""
+    total_iterations: int = 30_000
+    """iterations; each executes one chunk in every env, then runs the gradient steps"""
+    num_envs: int = 8
+    """parallel training envs (spawned worker processes)"""
+    num_eval_envs: int = 8
+    """parallel evaluation envs (their own workers)"""
+    gamma: float = 0.99
+    """discount per chunk"""
+    n_step: int = 5
+    """n-step returns over n non-overlapping chunks"""
+    tau: float = 0.01
+    """Polyak rate of the target critic"""
+    num_critics: int = 10
+    """critic ensemble size"""
+    num_candidates: int = 16
+    """candidate chunks scored per state (max_q_min selection) and noises per state in the actor loss"""
+    num_target_samples: int = 4
+    """next-state chunks averaged in the critic target"""
+    random_z_iterations: int = 3000
+    """iterations at the start that act with one random z instead of max_q_min"""
+    updates_per_iteration: Optional[int] = None
+    """gradient steps per iteration (default: 10 for tool_hang, else 20)"""
+    batch_size: int = 256
+    """transitions per gradient step"""
+    actor_every: int = 2
+    """actor and target updates every N critic updates (the paper's 1:2)"""
+    lr: float = 1e-4
+    """Adam learning rate (actor and critic)"""
+    min_lr: float = 1e-6
+    """learning rate at the end of each cosine cycle"""
+    weight_decay: float = 1e-5
+    """Adam weight decay"""
+    lr_warmup: int = 10
+    """linear warm-up updates at the start of each cosine cycle"""
+    lr_period: int = 1000
+    """updates per cosine cycle (the schedule restarts)"""
+    max_grad_norm: float = 1.0
+    """gradient-norm clip"""
+    hidden_dim: int = 1024
+    """width of the three hidden layers of actor and critics"""
+    bc_weight: Optional[float] = None
+    """beta, weight of the residual-size penalty (default: 100 for tool_hang, else 50)"""
+    buffer_size: int = 2_000_000
+    """online replay capacity in chunks"""
+    expert_share_start: float = 0.5
+    """share of expert chunks in a batch at the start ..."""
+    expert_share_end: float = 0.1
+    """... decaying linearly to this share ..."""
+    expert_share_iterations: int = 10_000
+    """... over this many iterations"""
+    base_action_cache: bool = True
+    """reuse the (z, pi_b(s, z)) pairs computed when acting (off: fresh noises and base passes per update)"""
+    eval_every: int = 200
+    """evaluate every N iterations (0: only at the start and the end)"""
+    eval_episodes: int = 100
+    """episodes per evaluation, fixed seeds seed + 10000 + i"""
+    log_every: int = 10
+    """print and log every N iterations"""
+    save_every: int = 1000
+    """write the resumable checkpoint every N iterations"""
+    capture_video: bool = False
+    """save the first evaluation episode of every evaluation (videos/{run}/iter_N.npz, uint8 frames)"""
+    output: Optional[str] = None
+    """checkpoint path (default: runs/{run}/checkpoint.pt)"""
+    threads: int = 0
+    """torch CPU threads (0: torch's default)"""
+    cpu_scale: bool = False
+    """the README's 2-core configuration (CPU_SCALE; each change is printed and logged)"""
+    resume: Optional[str] = None
+    """continue this checkpoint's run (its settings; --total-iterations may extend it)"""
+    evaluate: bool = False
+    """only evaluate --checkpoint (the finetuned policy with max_q_min)"""
+    checkpoint: Optional[str] = None
+    """RL checkpoint to evaluate"""
+    # ==== REWARD RECIPE ARGS: GCR ====
+    reward_backbone: Optional[Literal["resnet50", "resnet18"]] = None
+    """reward encoder e(.) on the base camera (default: resnet50; resnet18 with --cpu-scale)"""
+    reward_init: Optional[str] = None
+    """initialise e(.) from this file: LIV's model.pt (CLIP RN50 tower) or a torchvision/VIP ResNet state dict; default: from scratch"""
+    reward_width: Optional[int] = None
+    """base channel count of e(.) (default: 64, the standard ResNet; 16 with --cpu-scale)"""
+    reward_lr: Optional[float] = None
+    """Adam learning rate of e(.) (default: 1e-5 with --reward-init, LIV's finetuning rate; 1e-4 from scratch, VIP's)"""
+    reward_batch_size: Optional[int] = None
+    """VIP tuples (and as many positive / negative goal pairs) per reward-model step (default: 32)"""
+    reward_pretrain_steps: Optional[int] = None
+    """offline finetuning steps on the demonstrations before RL starts (default: 2000; 500 with --cpu-scale)"""
+    reward_updates_per_iter: int = 1
+    """online reward-model steps per iteration (VIP + goal contrast with the failure frames so far)"""
+    reward_scale: float = 10.0
+    """r = scale * (r_sparse + Phi(s'; g) - Phi(s; g)); expert chunks scale * r_sparse (paper appendix)"""
+    vip_gamma: float = 0.98
+    """discount of the VIP temporal loss"""
+    vip_weight: float = 1.0
+    """weight of the VIP temporal loss"""
+    contrast_pos_weight: float = 1.0
+    """weight of the goal-goal term (successful goals of different demos pulled together)"""
+    contrast_neg_weight: float = 1.0
+    """weight of the goal-failure term (goals vs terminal-segment frames of failed episodes pushed apart)"""
+    fail_segment: int = 4
+    """chunk-boundary frames at the end of each failed training episode that become negatives"""
+    fail_capacity: int = 512
+    """FIFO capacity of the failure frames (512 = 128 failed episodes, HiRE's B- capacity)"""
+    # ==== END REWARD RECIPE ARGS ====
+
+
+CPU_SCALE = dict(
+    num_envs=4,
+    num_eval_envs=2,
+    total_iterations=1200,
+    batch_size=64,
+    updates_per_iteration=4,
+    hidden_dim=128,
+    random_z_iterations=100,
+    expert_share_iterations=1000,
+    buffer_size=200_000,
+    eval_every=300,
+    eval_episodes=30,
+    save_every=300,
+    threads=1,  # with other processes on the cores, 2 torch threads ran ~10x slower than 1 (spin-waiting)
+)
+"""What --cpu-scale changes (each logged as a departure from the paper's defaults)."""
+
+
+# ==== ENV SETUP ====
+# Every script of this project builds its environments with this block (kept byte-identical by
+# tests/test_shared_blocks.py). A robosuite task becomes a gymnasium env with 7-D OSC_POSE delta actions in
+# [-1, 1] (robosuite's OSC_POSE: 0.05 m and 0.5 rad per step at full scale, world frame; gripper +1 closes)
+# and observations {"rgb": (n_cam, H, W, 3) uint8 upright, "proprio": (9,) float32} with proprio =
+# eef_pos (3) + eef_quat (4, xyzw) + gripper_qpos (2). Episodes end at the first success (terminated) or at
+# the task's horizon (truncated: never bootstrap through it as if it were a terminal state).
+#
+# Rendering dominates the cost of everything on a CPU (~20-100 ms per two-camera frame vs ~6 ms of physics),
+# so frames are rendered only when observed: `chunk=k` executes k actions per `step` (the policy acts in
+# chunks of T_a = 8, paper Sec. 3) and renders once at the end; `step(action, render=False)` skips it.
+PROPRIO_KEYS = ("robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos")
+PROPRIO_DIM = 9
+CONTROLLER_STATE = ("initial_joint", "initial_ee_pos", "initial_ee_ori_mat")  # set at reset, used every step
+
+
+def fast_render_xml(xml: str) -> str:
+    """Cheaper rendering of a MuJoCo model: no multisample anti-aliasing, no reflections, 1024 shadow maps.
+
+    Images differ from default rendering, so the setting is stored with every image dataset and checkpoint.
+    Idempotent, so it can be applied to model XMLs stored in datasets made either way.
+    """
+    import xml.etree.ElementTree as ET
+
+    root = ET.fromstring(xml)
+    visual = root.find("visual")
+    if visual is None:
+        visual = ET.SubElement(root, "visual")
+    quality = visual.find("quality")
+    if quality is None:
+        quality = ET.SubElement(visual, "quality")
+    quality.set("offsamples", "0")
+    quality.set("shadowsize", "1024")
+    for material in root.iter("material"):
+        material.set("reflectance", "0")
+    return ET.tostring(root, encoding="unicode")
+
+
+class RobosuiteEnv(gym.Env):
+    """A task of robosuite_tasks.TASKS as a gymnasium env (images + proprio, sparse success reward).
+
+    The simulator is created here, so vector-env workers each build their own (an OpenGL context created
+    before fork crashes the children). `cameras=()` gives a physics-only env (no render context).
+    """
+
+    def __init__(self, task, cameras=None, image_size=None, fast_render=False, chunk=1, video_camera=None):
+        os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering on CPU (Mesa) and GPU machines
+        import robosuite
+        import robosuite_tasks
+
+        self.spec_ = robosuite_tasks.get_task(task)
+        self.task, self.fast_render, self.chunk = task, bool(fast_render), int(chunk)
+        self.cameras = tuple(self.spec_.cameras if cameras is None else cameras)
+        self.image_size = int(image_size or self.spec_.image_size)
+        self.video_camera = video_camera
+        self.horizon = self.spec_.horizon
+        self.env_kwargs = dict(
+            robots="Panda",
+            controller_configs=robosuite.load_controller_config(default_controller="OSC_POSE"),
+            has_renderer=False,
+            has_offscreen_renderer=False,  # switched on below, so only one render context is ever made
+            use_camera_obs=False,  # we render ourselves, only the frames that are observed
+            use_object_obs=True,
+            control_freq=20,
+            horizon=self.horizon,
+            ignore_done=True,  # the wrapper owns episode ends
+            reward_shaping=False,
+        )
+        # robosuite draws some model parameters when it builds the model (Lift's cube size): draw them from
+        # a fixed seed so that every env of a task, in every process, simulates the same objects
+        rng_state = np.random.get_state()
+        np.random.seed(0)
+        self.env = robosuite.make(self.spec_.env_name, **self.env_kwargs)
+        self.env.has_offscreen_renderer = bool(self.cameras) or video_camera is not None
+        if self.fast_render:
+            self.env.set_xml_processor(fast_render_xml)
+        self.env.reset()  # the one hard reset (new model, render context: seconds on a CPU) ...
+        self.env.hard_reset = False  # ... then soft resets (~0.03 s), so every seeded reset draws alike
+        np.random.set_state(rng_state)
+        self._loaded_xml = None
+        n = self.image_size
+        self.observation_space = gym.spaces.Dict(
+            {
+                "rgb": gym.spaces.Box(0, 255, (len(self.cameras), n, n, 3), np.uint8),
+                "proprio": gym.spaces.Box(-np.inf, np.inf, (PROPRIO_DIM,), np.float32),
+            }
+        )
+        shape = (7,) if self.chunk == 1 else (self.chunk, 7)
+        self.action_space = gym.spaces.Box(-1.0, 1.0, shape, np.float32)
+        self.t = 0
+
+    # -- observations
+    def render_images(self, cameras=None, size=None):
+        """(n_cam, H, W, 3) uint8, upright (MuJoCo renders upside down; robomimic stores img[::-1])."""
+        size = size or self.image_size
+        cams = self.cameras if cameras is None else cameras
+        frames = [self.env.sim.render(camera_name=c, width=size, height=size)[::-1] for c in cams]
+        return np.stack(frames) if frames else np.zeros((0, size, size, 3), np.uint8)
+
+    def robot_obs(self):
+        """robosuite's observation dict (proprio and object state; no images)."""
+        return self.env._get_observations(force_update=True)
+
+    def observe(self, render=True, robot_obs=None):
+        robot_obs = self.robot_obs() if robot_obs is None else robot_obs
+        proprio = np.concatenate([robot_obs[k] for k in PROPRIO_KEYS]).astype(np.float32)
+        return {"rgb": self.render_images() if render else None, "proprio": proprio}
+
+    # -- gymnasium API
+    def reset(self, seed=None, options=None):
+        """options={"render": False} skips the first frame (a caller that renders by replay later)."""
+        if seed is not None:
+            np.random.seed(seed)  # robosuite draws placements and joint noise from numpy's global RNG
+        super().reset(seed=seed)
+        self.env.reset()
+        self.t = 0
+        return self.observe(render=(options or {}).get("render", True)), {"success": False}
+
+    def step(self, action, render=True):
+        """Execute one action (7,) or one chunk (chunk, 7); render once, after the last executed action.
+
+        A chunk stops early at success or the horizon; info["steps"] says how many actions ran and
+        info["rewards"][:steps] holds their rewards (sparse: 1.0 on the success step).
+        """
+        actions = np.clip(np.asarray(action, dtype=np.float64).reshape(-1, 7), -1.0, 1.0)
+        rewards, video, success, robot_obs = [], [], False, None
+        for a in actions:
+            robot_obs, _, _, _ = self.env.step(a)
+            self.t += 1
+            success = bool(self.env._check_success())
+            rewards.append(float(success))
+            if self.video_camera is not None:
+                video.append(self.render_images((self.video_camera,))[0])
+            if success or self.t >= self.horizon:
+                break
+        # fixed-size entries (vector envs stack infos): rewards padded with 0, video with its last frame
+        info = {"success": success, "steps": len(rewards), "rewards": np.zeros(self.chunk, np.float32)}
+        info["rewards"][: len(rewards)] = rewards
+        if video:
+            info["video"] = np.stack(video + video[-1:] * (self.chunk - len(video)))
+        obs = self.observe(render=render, robot_obs=robot_obs)
+        return obs, float(sum(rewards)), success, (not success) and self.t >= self.horizon, info
+
+    def close(self):
+        self.env.close()
+
+    # -- simulator state (replay of datasets)
+    def get_state(self):
+        """Flattened simulator state [time, qpos, qvel] (robomimic's `states`)."""
+        return np.array(self.env.sim.get_state().flatten())
+
+    def model_xml(self):
+        return self.env.sim.model.get_xml()
+
+    def load_model(self, xml):
+        """Load a model XML stored in a dataset (asset paths fixed to this robosuite install).
+
+        Reloading makes a new render context (seconds on a CPU), so an XML equal to the loaded one is skipped.
+        """
+        if xml != self._loaded_xml:
+            self.env.reset_from_xml_string(self.env.edit_model_xml(xml))
+            self._loaded_xml = xml
+
+    def set_state(self, state):
+        self.env.sim.set_state_from_flattened(np.asarray(state))
+        self.env.sim.forward()
+
+    @property
+    def snapshot_state(self):
+        """Everything needed to continue the current episode exactly (resume of RL runs): MuJoCo's full
+        integration state (warm start included, so the next steps are bit-identical), the step counters and
+        the gripper's internal command (robosuite's Panda gripper integrates its actions)."""
+        import mujoco
+
+        m, d = self.env.sim.model._model, self.env.sim.data._data
+        state = np.empty(mujoco.mj_stateSize(m, mujoco.mjtState.mjSTATE_INTEGRATION))
+        mujoco.mj_getState(m, d, state, mujoco.mjtState.mjSTATE_INTEGRATION)
+        grippers = [np.array(r.gripper.current_action) for r in self.env.robots]
+        # OSC's nullspace term pulls toward the episode's initial joints, drawn with noise at reset
+        controllers = [
+            {k: np.array(getattr(r.controller, k)) for k in CONTROLLER_STATE} for r in self.env.robots
+        ]
+        return {
+            "controllers": controllers,
+            "mj_state": state,
+            "t": self.t,
+            "timestep": self.env.timestep,
+            "cur_time": self.env.cur_time,
+            "grippers": grippers,
+        }
+
+    @snapshot_state.setter
+    def snapshot_state(self, snap):
+        """Restore a `snapshot_state` (a setter, so vector envs restore per worker with `set_attr`)."""
+        import mujoco
+
+        m, d = self.env.sim.model._model, self.env.sim.data._data
+        mujoco.mj_setState(m, d, np.asarray(snap["mj_state"]), mujoco.mjtState.mjSTATE_INTEGRATION)
+        mujoco.mj_forward(m, d)
+        self.t, self.env.timestep, self.env.cur_time = snap["t"], snap["timestep"], snap["cur_time"]
+        for r, g in zip(self.env.robots, snap["grippers"]):
+            r.gripper.current_action = np.array(g)
+            r.controller.new_update = True  # the controller caches the arm's kinematics: refresh at next use
+        for r, c in zip(self.env.robots, snap["controllers"]):
+            for k, v in c.items():
+                setattr(r.controller, k, np.array(v))
+        self.robot_obs()  # as after a step: robosuite's observables keep state that the next step reads
+
+    def render_settings(self):
+        """What determines the images: stored with every image dataset and checkpoint, checked on load."""
+        import mujoco
+
+        return {
+            "task": self.task,
+            "cameras": list(self.cameras),
+            "image_size": self.image_size,
+            "fast_render": self.fast_render,
+            "mujoco": mujoco.__version__,
+        }
+
+
+def make_env(task, seed, cameras=None, image_size=None, fast_render=False, chunk=1, video_camera=None):
+    """Thunk for gymnasium's vector envs: the simulator is built inside the worker that calls it."""
+
+    def thunk():
+        env = RobosuiteEnv(task, cameras, image_size, fast_render, chunk, video_camera)
+        env.action_space.seed(seed)
+        return env
+
+    return thunk
+
+
+def make_vector_env(task, seed, num_envs, **kwargs):
+    """num_envs workers (one in-process env when 1) that never reset themselves: `run_episodes` resets each
+    worker with the next fixed seed, so evaluation episodes are the same whatever the worker count.
+    Workers are spawned, not forked: a forked child inherits the parent's OpenGL state broken."""
+    fns = [make_env(task, seed + i, **kwargs) for i in range(num_envs)]
+    if num_envs == 1:
+        return gym.vector.SyncVectorEnv(fns, autoreset_mode=gym.vector.AutoresetMode.DISABLED)
+    return gym.vector.AsyncVectorEnv(fns, context="spawn", autoreset_mode=gym.vector.AutoresetMode.DISABLED)
+
+
+def run_episodes(envs, act, seeds, on_episode=None, on_step=None):
+    """One episode per seed, workers refilled from the seed queue as their episodes end.
+
+    act(obs) -> actions [num_envs, ...] for the batched obs; on_episode(results so far) after each episode
+    (progress); on_step(obs, info, current) after the first reset (info {}) and after every step, before
+    finished workers are refilled (current: the seed each worker runs). Returns [(seed, success, steps,
+    return)] sorted by seed.
+    """
+    n, queue, results = envs.num_envs, list(seeds), []
+    current = [queue.pop(0) if queue else None for _ in range(n)]
+    steps, returns = np.zeros(n, int), np.zeros(n)
+    obs, _ = envs.reset(seed=[0 if c is None else c for c in current])
+    if on_step is not None:
+        on_step(obs, {}, list(current))
+    while any(c is not None for c in current):
+        obs, reward, terminated, truncated, info = envs.step(act(obs))
+        obs = {k: np.array(v) for k, v in obs.items()}  # copy out of shared memory before a partial reset
+        if on_step is not None:
+            on_step(obs, info, list(current))
+        done = np.zeros(n, bool)
+        for i in range(n):
+            if current[i] is None:
+                continue
+            steps[i] += info["steps"][i]
+            returns[i] += reward[i]
+            if terminated[i] or truncated[i]:
+                results.append((current[i], bool(terminated[i]), int(steps[i]), float(returns[i])))
+                if on_episode is not None:
+                    on_episode(results)
+                current[i], steps[i], returns[i] = (queue.pop(0) if queue else None), 0, 0.0
+                done[i] = current[i] is not None
+        if done.any():
+            fresh, _ = envs.reset(seed=[0 if c is None else c for c in current], options={"reset_mask": done})
+            for k in obs:
+                obs[k][done] = fresh[k][done]
+    return sorted(results)
+
+
+# ==== END ENV SETUP ====
+
+# ==== BASE POLICY ====
+# The frozen base policy pi_b (paper Table "Policy architecture"; ../shared/spec/ALGORITHMS.md Sec. 4),
+# carried byte-identically by bc_pretrain.py and the RL scripts (tests/test_shared_blocks.py).
+# Per camera ResNet-18 -> spatial softmax (32 keypoints) -> 64-D; cameras fused to 128-D; with the
+# min-max normalised 9-D proprio this is the 137-D state s. A 1-D conditional UNet (FiLM) maps a noisy
+# 8 x 7 action chunk to epsilon (diffusion) or a velocity (flow matching), conditioned on s.
+ACTION_DIM, CHUNK, FEATURE_DIM = 7, 8, 128
+
+
+class BasicBlock(nn.Module):
+    """ResNet basic block; GroupNorm instead of BatchNorm (EMA weights + small batches, see the docstring)."""
+
+    def __init__(self, c_in, c_out, stride):
+        super().__init__()
+        g = max(1, c_out // 16)
+        self.conv1, self.n1 = nn.Conv2d(c_in, c_out, 3, stride, 1, bias=False), nn.GroupNorm(g, c_out)
+        self.conv2, self.n2 = nn.Conv2d(c_out, c_out, 3, 1, 1, bias=False), nn.GroupNorm(g, c_out)
+        self.skip = nn.Identity()
+        if stride != 1 or c_in != c_out:
+            self.skip = nn.Sequential(nn.Conv2d(c_in, c_out, 1, stride, bias=False), nn.GroupNorm(g, c_out))
+
+    def forward(self, x):
+        y = F.relu(self.n1(self.conv1(x)))
+        return F.relu(self.n2(self.conv2(y)) + self.skip(x))
+
+
+class ResNet18(nn.Module):
+    """ResNet-18 trunk (no pooling / classifier): x [B, 3, H, W] -> [B, 8 * width, H / 32, W / 32]."""
+
+    def __init__(self, width=64):
+        super().__init__()
+        w = width
+        self.stem = nn.Sequential(
+            nn.Conv2d(3, w, 7, 2, 3, bias=False),
+            nn.GroupNorm(max(1, w // 16), w),
+            nn.ReLU(),
+            nn.MaxPool2d(3, 2, 1),
+        )
+        layers, c = [], w
+        for i, c_out in enumerate((w, 2 * w, 4 * w, 8 * w)):
+            layers += [BasicBlock(c, c_out, 1 if i == 0 else 2), BasicBlock(c_out, c_out, 1)]
+            c = c_out
+        self.layers = nn.Sequential(*layers)
+        self.out_channels = c
+
+    def forward(self, x):
+        return self.layers(self.stem(x))
+
+
+class SpatialSoftmax(nn.Module):
+    """Expected image coordinates of K learned keypoints: [B, C, H, W] -> [B, 2K] in [-1, 1]."""
+
+    def __init__(self, channels, keypoints=32):
+        super().__init__()
+        self.keypoints = nn.Conv2d(channels, keypoints, 1)
+
+    def forward(self, x):
+        b, _, h, w = x.shape
+        attn = F.softmax(self.keypoints(x).flatten(2), dim=-1)  # [B, K, H*W]
+        ys, xs = torch.meshgrid(
+            torch.linspace(-1, 1, h, device=x.device),
+            torch.linspace(-1, 1, w, device=x.device),
+            indexing="ij",
+        )
+        grid = torch.stack([xs.flatten(), ys.flatten()], dim=-1)  # [H*W, 2]
+        return (attn @ grid).flatten(1)
+
+
+class CameraEncoder(nn.Module):
+    """One camera: ResNet-18 -> spatial softmax (32 keypoints) -> Linear + LayerNorm + ReLU to 64-D."""
+
+    def __init__(self, width=64, keypoints=32, out_dim=64):
+        super().__init__()
+        self.trunk = ResNet18(width)
+        self.pool = SpatialSoftmax(self.trunk.out_channels, keypoints)
+        self.proj = nn.Sequential(nn.Linear(2 * keypoints, out_dim), nn.LayerNorm(out_dim), nn.ReLU())
+
+    def forward(self, x):
+        return self.proj(self.pool(self.trunk(x)))
+
+
+def sinusoidal_embedding(t, dim):
+    """t [B] (float: diffusion step or flow time * 1000) -> [B, dim]."""
+    half = dim // 2
+    freqs = torch.exp(-math.log(10000.0) * torch.arange(half, device=t.device) / (half - 1))
+    args = t.float()[:, None] * freqs[None]
+    return torch.cat([args.sin(), args.cos()], dim=-1)
+
+
+class ConvBlock1d(nn.Sequential):
+    def __init__(self, c_in, c_out, kernel=5, groups=8):
+        super().__init__(
+            nn.Conv1d(c_in, c_out, kernel, padding=kernel // 2), nn.GroupNorm(groups, c_out), nn.Mish()
+        )
+
+
+class FiLMResBlock1d(nn.Module):
+    """Two conv blocks; the conditioning vector scales and shifts the first one's output (FiLM)."""
+
+    def __init__(self, c_in, c_out, cond_dim):
+        super().__init__()
+        self.block1, self.block2 = ConvBlock1d(c_in, c_out), ConvBlock1d(c_out, c_out)
+        self.film = nn.Sequential(nn.Mish(), nn.Linear(cond_dim, 2 * c_out))
+        self.skip = nn.Conv1d(c_in, c_out, 1) if c_in != c_out else nn.Identity()
+
+    def forward(self, x, cond):
+        scale, shift = self.film(cond).unsqueeze(-1).chunk(2, dim=1)
+        return self.block2(scale * self.block1(x) + shift) + self.skip(x)
+
+
+class ConditionalUnet1D(nn.Module):
+    """x [B, T, A] noisy chunk, t [B] step, cond [B, D] -> [B, T, A]. Widths base * (1, 2, 2), T halved twice."""
+
+    def __init__(self, action_dim, cond_dim, base=128, mults=(1, 2, 2)):
+        super().__init__()
+        widths = [base * m for m in mults]
+        self.step_dim = base
+        self.step_mlp = nn.Sequential(nn.Linear(base, 4 * base), nn.Mish(), nn.Linear(4 * base, base))
+        c = base + cond_dim
+        self.down, self.downsample = nn.ModuleList(), nn.ModuleList()
+        c_in = action_dim
+        for i, w in enumerate(widths):
+            self.down.append(nn.ModuleList([FiLMResBlock1d(c_in, w, c), FiLMResBlock1d(w, w, c)]))
+            last = i == len(widths) - 1
+            self.downsample.append(nn.Identity() if last else nn.Conv1d(w, w, 3, 2, 1))
+            c_in = w
+        self.mid = nn.ModuleList(
+            [FiLMResBlock1d(widths[-1], widths[-1], c), FiLMResBlock1d(widths[-1], widths[-1], c)]
+        )
+        self.up, self.upsample = nn.ModuleList(), nn.ModuleList()
+        for i in reversed(range(len(widths) - 1)):  # back up to each shallower level, with its skip
+            self.upsample.append(nn.ConvTranspose1d(widths[i + 1], widths[i + 1], 4, 2, 1))
+            self.up.append(
+                nn.ModuleList(
+                    [
+                        FiLMResBlock1d(widths[i + 1] + widths[i], widths[i], c),
+                        FiLMResBlock1d(widths[i], widths[i], c),
+                    ]
+                )
+            )
+        self.final = nn.Sequential(ConvBlock1d(widths[0], widths[0]), nn.Conv1d(widths[0], action_dim, 1))
+
+    def forward(self, x, t, cond):
+        cond = torch.cat([self.step_mlp(sinusoidal_embedding(t, self.step_dim)), cond], dim=-1)
+        x, skips = x.transpose(1, 2), []
+        for (res1, res2), down in zip(self.down, self.downsample):
+            x = res2(res1(x, cond), cond)
+            skips.append(x)
+            x = down(x)
+        skips.pop()  # the deepest level's skip is the mid blocks' own input
+        for res in self.mid:
+            x = res(x, cond)
+        for (res1, res2), up in zip(self.up, self.upsample):
+            x = torch.cat([up(x), skips.pop()], dim=1)
+            x = res2(res1(x, cond), cond)
+        return self.final(x).transpose(1, 2)
+
+
+def squared_cosine_alpha_bar(steps, s=0.008, max_beta=0.999):
+    """alpha_bar_t, t = 0 .. steps - 1, of the squared-cosine schedule (Nichol & Dhariwal), betas clipped."""
+    f = lambda t: math.cos((t / steps + s) / (1 + s) * math.pi / 2) ** 2  # noqa: E731
+    betas = [min(1 - f(i + 1) / f(i), max_beta) for i in range(steps)]
+    return torch.cumprod(1 - torch.tensor(betas, dtype=torch.float64), 0)
+
+
+class BasePolicy(nn.Module):
+    """pi_b(s, z): images + proprio -> 137-D state s; (s, initial noise chunk z) -> action chunk.
+
+    cfg keys: policy ('diffusion' | 'flow'), cameras, image_size, crop_ratio, resnet_width, unet_base,
+    ddpm_steps (50), ddim_steps (10), flow_steps (20). Proprio min-max statistics are buffers, so they
+    travel with the weights.
+    """
+
+    def __init__(self, cfg):
+        super().__init__()
+        self.cfg = dict(cfg)
+        n_cam = len(cfg["cameras"])
+        self.crop = int(round(cfg["crop_ratio"] * cfg["image_size"]))
+        self.encoders = nn.ModuleList(CameraEncoder(cfg["resnet_width"]) for _ in range(n_cam))
+        self.fuse = nn.Sequential(nn.Linear(64 * n_cam, FEATURE_DIM), nn.LayerNorm(FEATURE_DIM), nn.ReLU())
+        self.state_dim = PROPRIO_DIM + FEATURE_DIM
+        self.unet = ConditionalUnet1D(ACTION_DIM, self.state_dim, cfg["unet_base"])
+        self.register_buffer("proprio_min", -torch.ones(PROPRIO_DIM))
+        self.register_buffer("proprio_max", torch.ones(PROPRIO_DIM))
+        self.register_buffer("alpha_bar", squared_cosine_alpha_bar(cfg["ddpm_steps"]).float())
+
+    # -- normalisation
+    def set_proprio_stats(self, lo, hi):
+        self.proprio_min.copy_(torch.as_tensor(lo, dtype=torch.float32))
+        self.proprio_max.copy_(torch.as_tensor(hi, dtype=torch.float32))
+
+    def normalize_proprio(self, p):
+        """Min-max to [-1, 1]; a range below 1e-4 (a joint that never moved) counts as 1e-4."""
+        span = (self.proprio_max - self.proprio_min).clamp_min(1e-4)
+        return 2 * (p - self.proprio_min) / span - 1
+
+    def unnormalize_proprio(self, p):
+        span = (self.proprio_max - self.proprio_min).clamp_min(1e-4)
+        return (p + 1) / 2 * span + self.proprio_min
+
+    # -- state
+    def preprocess(self, rgb, train=False):
+        """rgb uint8 [B, n_cam, H, W, 3] -> float [B, n_cam, 3, crop, crop] in [-1, 1]; random crop if train."""
+        x = torch.as_tensor(rgb).permute(0, 1, 4, 2, 3).float() / 127.5 - 1
+        size, c = x.shape[-1], self.crop
+        if not train:
+            o = (size - c) // 2
+            return x[..., o : o + c, o : o + c]
+        off = torch.randint(0, size - c + 1, (x.shape[0], 2))
+        return torch.stack([x[i, :, :, oy : oy + c, ox : ox + c] for i, (oy, ox) in enumerate(off.tolist())])
+
+    def features(self, rgb, proprio, train=False):
+        """The RL state s = concat(normalised proprio [B, 9], visual feature [B, 128]) -> [B, 137]."""
+        x = self.preprocess(rgb, train)
+        visual = self.fuse(torch.cat([enc(x[:, i]) for i, enc in enumerate(self.encoders)], dim=-1))
+        return torch.cat(
+            [self.normalize_proprio(torch.as_tensor(proprio, dtype=torch.float32)), visual], dim=-1
+        )
+
+    # -- training objective
+    def loss(self, s, actions):
+        """s [B, 137], actions [B, 8, 7] in [-1, 1] -> denoising (epsilon) or flow-matching (velocity) MSE."""
+        noise = torch.randn_like(actions)
+        b = actions.shape[0]
+        if self.cfg["policy"] == "diffusion":
+            t = torch.randint(0, self.cfg["ddpm_steps"], (b,), device=actions.device)
+            ab = self.alpha_bar[t][:, None, None]
+            noisy = ab.sqrt() * actions + (1 - ab).sqrt() * noise
+            return F.mse_loss(self.unet(noisy, t, s), noise)
+        t = torch.rand(b, device=actions.device)
+        x_t = (1 - t[:, None, None]) * noise + t[:, None, None] * actions  # noise at t = 0, data at t = 1
+        return F.mse_loss(self.unet(x_t, 1000 * t, s), actions - noise)
+
+    # -- the deterministic map z -> action chunk used by DICE-RL
+    def ddim_timesteps(self):
+        """DDIM steps over the 50 training steps, 'leading' spacing: 45, 40, ..., 0."""
+        ratio = self.cfg["ddpm_steps"] // self.cfg["ddim_steps"]
+        return list(range(0, self.cfg["ddpm_steps"], ratio))[::-1]
+
+    @torch.no_grad()
+    def sample(self, s, z):
+        """s [B, 137], z [B, 8, 7] initial noise -> action chunk [B, 8, 7] in [-1, 1]; deterministic in z.
+
+        diffusion: DDIM (eta = 0) over 10 steps, predicted x0 clamped to [-1, 1]; flow: 20 Euler steps.
+        """
+        x = z
+        if self.cfg["policy"] == "flow":
+            n = self.cfg["flow_steps"]
+            for k in range(n):
+                t = torch.full((x.shape[0],), k / n, device=x.device)
+                x = x + self.unet(x, 1000 * t, s) / n
+            return x.clamp(-1, 1)
+        steps = self.ddim_timesteps()
+        for i, t in enumerate(steps):
+            ab = self.alpha_bar[t]
+            ab_prev = self.alpha_bar[steps[i + 1]] if i + 1 < len(steps) else torch.ones(())
+            eps = self.unet(x, torch.full((x.shape[0],), t, device=x.device), s)
+            x0 = ((x - (1 - ab).sqrt() * eps) / ab.sqrt()).clamp(-1, 1)
+            x = ab_prev.sqrt() * x0 + (1 - ab_prev).sqrt() * eps
+        return x
+
+    def act(self, rgb, proprio, z):
+        """Observation batch + noise -> action chunk (numpy [B, 8, 7])."""
+        with torch.no_grad():
+            return self.sample(self.features(rgb, proprio), z).numpy()
+
+
+class CheckpointError(ValueError):
+    """A checkpoint that does not fit: the message says why and what to do."""
+
+
+def load_base_policy(path, task=None, cameras=None, image_size=None, fast_render=None):
+    """Load a bc_pretrain.py checkpoint's EMA policy (eval mode, frozen); refuse one made for other settings.
+
+    Returns (policy, checkpoint dict).
+    """
+    if not Path(path).is_file():
+        cmd = f"python bc_pretrain.py --task {task}" if task else "python bc_pretrain.py --task TASK"
+        raise CheckpointError(f"no base policy at {path}: train one with `{cmd}`")
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=False)
+        meta = ckpt["meta"]
+    except Exception as e:  # a truncated or foreign file
+        raise CheckpointError(
+            f"{path} is not a bc_pretrain.py checkpoint ({type(e).__name__}: {e})"
+        ) from None
+    wanted = {"task": task, "cameras": None if cameras is None else list(cameras), "image_size": image_size}
+    wanted["fast_render"] = fast_render
+    for key, value in wanted.items():
+        if value is not None and meta["render"][key] != value:
+            raise CheckpointError(
+                f"{path} was trained with {key}={meta['render'][key]!r}, but this run uses {key}={value!r}: "
+                f"train a base policy for these settings or run with the checkpoint's"
+            )
+    policy = BasePolicy(meta["config"])
+    policy.load_state_dict(ckpt["ema"], strict=True)
+    policy.eval().requires_grad_(False)
+    return policy, ckpt
+
+
+def save_atomic(obj, path):
+    """torch.save to a temp file in the same directory, then rename: a crash never leaves half a file."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    torch.save(obj, tmp)
+    os.replace(tmp, path)
+
+
+# ==== END BASE POLICY ====
+
+
+# ---------------------------------------------------------------- actor and critics (paper Table "DICE-RL")
+NOISE_DIM = CHUNK * ACTION_DIM  # z and action chunks are flattened to 56 numbers
+
+
+def mlp(d_in, d_out, hidden, layers=3):
+    """[d_in -> hidden x layers -> d_out], LayerNorm then GELU on hidden layers, linear output."""
+    mods, d = [], d_in
+    for _ in range(layers):
+        mods += [nn.Linear(d, hidden), nn.LayerNorm(hidden), nn.GELU()]
+        d = hidden
+    return nn.Sequential(*mods, nn.Linear(d, d_out))
+
+
+class ResidualActor(nn.Module):
+    """mu_theta(s, z): state [..., 137] and flattened noise [..., 56] -> residual chunk [..., 56]."""
+
+    def __init__(self, state_dim, hidden):
+        super().__init__()
+        self.net = mlp(state_dim + NOISE_DIM, NOISE_DIM, hidden)
+        nn.init.zeros_(self.net[-1].weight)  # start exactly at the base policy (ours; see the docstring)
+        nn.init.zeros_(self.net[-1].bias)
+
+    def forward(self, s, z):
+        return self.net(torch.cat([s, z], dim=-1))
+
+
+class EnsembleLinear(nn.Module):
+    """E independent linear layers applied as one batched matmul: x [E, M, d_in] -> [E, M, d_out]."""
+
+    def __init__(self, num, d_in, d_out):
+        super().__init__()
+        bound = 1 / math.sqrt(d_in)  # nn.Linear's default initialisation, per member
+        self.weight = nn.Parameter(torch.empty(num, d_in, d_out).uniform_(-bound, bound))
+        self.bias = nn.Parameter(torch.empty(num, 1, d_out).uniform_(-bound, bound))
+
+    def forward(self, x):
+        return torch.baddbmm(self.bias, x, self.weight)
+
+
+class EnsembleNorm(nn.Module):
+    """LayerNorm with its own affine parameters per ensemble member: x [E, M, d]."""
+
+    def __init__(self, num, d):
+        super().__init__()
+        self.weight = nn.Parameter(torch.ones(num, 1, d))
+        self.bias = nn.Parameter(torch.zeros(num, 1, d))
+
+    def forward(self, x):
+        return F.layer_norm(x, x.shape[-1:]) * self.weight + self.bias
+
+
+class EnsembleCritic(nn.Module):
+    """E independent Q_i(s, A) MLPs [137 + 56 -> hidden x 3 -> 1] (LayerNorm, GELU), evaluated together.
+
+    s [..., 137], A [..., 56] (same leading shape) -> Q [E, ...].
+    """
+
+    def __init__(self, num, state_dim, hidden):
+        super().__init__()
+        layers, d = [], state_dim + NOISE_DIM
+        for _ in range(3):
+            layers += [EnsembleLinear(num, d, hidden), EnsembleNorm(num, hidden), nn.GELU()]
+            d = hidden
+        self.net = nn.Sequential(*layers, EnsembleLinear(num, d, 1))
+        self.num = num
+
+    def forward(self, s, a):
+        x = torch.cat([s, a], dim=-1)
+        lead = x.shape[:-1]
+        x = x.reshape(1, -1, x.shape[-1]).expand(self.num, -1, -1)
+        return self.net(x).reshape(self.num, *lead)
+
+
+def base_chunks(base, s, z):
+    """pi_b(s, z) for K noises per state: s [B, 137], z [B, K, 56] -> [B, K, 56] (the frozen, deterministic map)."""
+    b, k = z.shape[:2]
+    flat = base.sample(s.repeat_interleave(k, 0), z.reshape(b * k, CHUNK, ACTION_DIM))
+    return flat.reshape(b, k, NOISE_DIM)
+
+
+def candidate_chunks(actor, s, z, base_a):
+    """A = clip(pi_b(s, z) + mu(s, z), -1, 1): s [B, 137], z and base_a [B, K, 56] -> (A, mu) [B, K, 56]."""
+    mu = actor(s[:, None].expand(-1, z.shape[1], -1), z)
+    return (base_a + mu).clamp(-1, 1), mu
+
+
+def select_max_q_min(critics, s, cand):
+    """max_q_min: s [B, 137], candidates [B, K, 56] -> index [B] of argmax_k min_i Q_i(s, A_k)."""
+    q = critics(s[:, None].expand(-1, cand.shape[1], -1), cand).min(0).values  # [B, K]
+    return q.argmax(1)
+
+
+@torch.no_grad()
+def act(base, actor, critics, s, gen, num_candidates, random_z=False):
+    """Choose one chunk per state. s [B, 137] -> (chunk [B, 56], noises z [B, K, 56], base chunks [B, K, 56]).
+
+    All K noises and their base chunks are returned for the base-action cache; with random_z the first
+    (random) candidate is executed instead of the max_q_min choice (the first iterations of training).
+    """
+    z = torch.randn((len(s), num_candidates, NOISE_DIM), generator=gen)
+    base_a = base_chunks(base, s, z)
+    cand, _ = candidate_chunks(actor, s, z, base_a)
+    pick = torch.zeros(len(s), dtype=torch.long) if random_z else select_max_q_min(critics, s, cand)
+    return cand[torch.arange(len(s)), pick], z, base_a
+
+
+# ---------------------------------------------------------------- replay of chunk transitions
+class ChunkReplay:
+    """Chunk transitions in a ring of [T, num_envs] rows: an env's consecutive chunks are consecutive rows.
+
+    Per chunk: state s (137 float32, computed once when the frame was observed), executed chunk A (56
+    float32), stored reward, done; with the base-action cache the K noises and base chunks at s (float16).
+    Arrays are allocated lazily by the OS (np.zeros), so an unused capacity costs no memory.
+    """
+
+    def __init__(self, capacity, num_envs, state_dim, cache_k, cache_dtype=np.float16):
+        t = max(1, capacity // num_envs)
+        self.capacity, self.num_envs, self.total = t, num_envs, 0
+        self.states = np.zeros((t, num_envs, state_dim), np.float32)
+        self.actions = np.zeros((t, num_envs, NOISE_DIM), np.float32)
+        self.rewards = np.zeros((t, num_envs), np.float32)
+        self.dones = np.zeros((t, num_envs), bool)
+        self.cache_k = cache_k
+        if cache_k:
+            self.z = np.zeros((t, num_envs, cache_k, NOISE_DIM), cache_dtype)
+            self.base = np.zeros((t, num_envs, cache_k, NOISE_DIM), cache_dtype)
+
+    @staticmethod
+    def bytes_per_chunk(state_dim, cache_k, cache_itemsize=2):
+        return 4 * state_dim + 4 * NOISE_DIM + 4 + 1 + 2 * cache_k * NOISE_DIM * cache_itemsize
+
+    def add(self, s, a, r, done, z=None, base_a=None):
+        """One row: s [E, 137], a [E, 56], r [E], done [E], z and base_a [E, K, 56]."""
+        i = self.total % self.capacity
+        self.states[i], self.actions[i], self.rewards[i], self.dones[i] = s, a, r, done
+        if self.cache_k:
+            self.z[i], self.base[i] = z, base_a
+        self.total += 1
+
+    @property
+    def rows(self):
+        return min(self.total, self.capacity)
+
+    def phys(self, t):
+        """Logical row (0 = oldest kept) -> physical row."""
+        return (t + max(0, self.total - self.capacity)) % self.capacity
+
+    def num_valid(self, n_step, closed=False):
+        """Rows that can start a transition: their n-chunk window is complete (or `closed`: ends in done)."""
+        return self.rows if closed else max(0, self.rows - n_step)
+
+    def sample(self, count, n_step, gamma, rng, closed=False):
+        """count transitions (uniform) -> dict of numpy arrays (see n_step_window)."""
+        t = rng.integers(0, self.num_valid(n_step, closed), count)
+        e = rng.integers(0, self.num_envs, count)
+        return self.n_step_window(t, e, n_step, gamma)
+
+    def n_step_window(self, t, e, n_step, gamma):
+        """Chunk-level n-step transitions from logical rows t [B] of envs e [B].
+
+        R = sum_{k<m} gamma^k r_{t+k} over the next m <= n non-overlapping chunks, stopping at the first done
+        (ALGORITHMS.md section 3); s' is the state after the m-th chunk, i.e. row t+m; discount = gamma^m.
+        """
+        ret, disc = np.zeros(len(t), np.float32), np.ones(len(t), np.float32)
+        alive, done, m = np.ones(len(t), bool), np.zeros(len(t), bool), np.zeros(len(t), int)
+        for k in range(n_step):
+            row = self.phys(t + k)
+            ret += np.where(alive, disc * self.rewards[row, e], 0)
+            m += alive
+            disc = np.where(alive, disc * gamma, disc)
+            d = alive & self.dones[row, e]
+            done |= d
+            alive &= ~d
+        now, nxt = self.phys(t), self.phys(np.minimum(t + m, self.rows - 1))  # s' only used when not done
+        out = dict(s=self.states[now, e], a=self.actions[now, e], ret=ret, disc=disc, done=done)
+        out["s_next"] = self.states[nxt, e]
+        if self.cache_k:
+            out.update(z=self.z[now, e], base=self.base[now, e], z_next=self.z[nxt, e])
+            out["base_next"] = self.base[nxt, e]
+        return out
+
+    def _keys(self):
+        return ("states", "actions", "rewards", "dones") + (("z", "base") if self.cache_k else ())
+
+    def state_dict(self):
+        """The kept rows in logical order (oldest first)."""
+        keep = self.phys(np.arange(self.rows))
+        return dict({k: getattr(self, k)[keep] for k in self._keys()}, total=self.total)
+
+    def load_state_dict(self, d):
+        rows = len(d["states"])
+        for k in self._keys():
+            getattr(self, k)[:rows] = d[k]
+        self.total = min(d["total"], self.capacity)  # same logical rows, stored from physical row 0
+
+
+# ---------------------------------------------------------------- schedules
+def expert_share(iteration, start, end, iterations):
+    """Share of expert chunks in a batch: linear from start to end over `iterations` (RLPD-style)."""
+    return start + (end - start) * min(1.0, iteration / max(1, iterations))
+
+
+def cosine_restart_lr(update, lr, min_lr, warmup, period):
+    """Cosine schedule with linear warm-up that restarts every `period` updates (paper: "cosine warm-up")."""
+    k = update % period
+    if k < warmup:
+        return lr * (k + 1) / warmup
+    return min_lr + 0.5 * (lr - min_lr) * (1 + math.cos(math.pi * (k - warmup) / max(1, period - warmup)))
+
+
+def polyak(target, source, tau):
+    with torch.no_grad():
+        for pt, p in zip(target.parameters(), source.parameters()):
+            pt.lerp_(p, tau)
+
+
+# ---------------------------------------------------------------- expert demonstrations
+class DatasetError(ValueError):
+    """A dataset that cannot be used; the message says what to do."""
+
+
+class ExpertDemos:
+    """The demonstrations as chunk transitions (non-overlapping chunks t = 0, 8, 16, ... of each demo).
+
+    Each demo is one successful episode: its last chunk has reward 1 and done; a last chunk shorter than 8
+    repeats the final action (never executed: the episode ended inside the chunk). States are the frozen
+    encoder's features of the chunk-start frames, computed once here.
+    """
+
+    def __init__(self, path, task, num_demos, base, render):
+        import robosuite_tasks
+
+        spec = robosuite_tasks.get_task(task)
+        if not Path(path).is_file():
+            raise DatasetError(
+                f"no dataset at {path}: make one with `python collect_demos.py --task {task} --output {path}`"
+            )
+        try:
+            f = h5py.File(path, "r")
+        except OSError as e:
+            raise DatasetError(f"{path}: not a readable HDF5 file (corrupt or truncated?): {e}") from None
+        with f:
+            meta = json.loads(f["data"].attrs.get("env_args", "{}"))
+            if meta.get("env_name") != spec.env_name:
+                raise DatasetError(
+                    f"{path} holds {meta.get('env_name')} demos, but --task {task} is {spec.env_name}"
+                )
+            cams = list(meta.get("render", {}).get("cameras") or meta["env_kwargs"]["camera_names"])
+            names = sorted(f["data"].keys(), key=lambda n: int(n.split("_")[-1]))
+            if "mask/train" in f:
+                train = {x.decode() for x in f["mask/train"][:]}
+                names = [n for n in names if n in train]
+            names = names[:num_demos] if num_demos else names
+            if cams != list(render["cameras"]):
+                raise DatasetError(
+                    f"{path} has cameras {cams}, the base policy {render['cameras']}: use the base policy's dataset"
+                )
+            rows = []  # per demo: (image frames at chunk starts, proprio, chunks, rewards)
+            for n in names:
+                g = f["data"][n]
+                if f"{cams[0]}_image" not in g["obs"]:
+                    raise DatasetError(
+                        f"{path}: {n} has no images; render them with collect_demos.py --convert"
+                    )
+                actions = np.array(g["actions"], np.float32)
+                starts = np.arange(0, len(actions), CHUNK)
+                idx = np.minimum(starts[:, None] + np.arange(CHUNK), len(actions) - 1)
+                rgb = np.stack([np.array(g["obs"][f"{c}_image"][starts]) for c in cams], axis=1)
+                if rgb.shape[2] != render["image_size"]:
+                    raise DatasetError(
+                        f"{path} has {rgb.shape[2]} px images, the base policy {render['image_size']} px"
+                    )
+                proprio = np.concatenate([np.array(g["obs"][k][starts], np.float32) for k in PROPRIO_KEYS], 1)
+                rows.append((rgb, proprio, actions[idx].reshape(len(starts), NOISE_DIM)))
+        if not names:
+            raise DatasetError(f"{path}: no demos")
+        self.path, self.names, self.cameras, self.meta = str(path), names, cams, meta
+        self.num_chunks = sum(len(r[2]) for r in rows)
+        self.replay = ChunkReplay(self.num_chunks, 1, base.state_dim, 0)
+        with torch.no_grad():
+            for rgb, proprio, chunks in rows:
+                s = torch.cat(
+                    [base.features(rgb[i : i + 64], proprio[i : i + 64]) for i in range(0, len(rgb), 64)]
+                )
+                r = np.zeros(len(chunks), np.float32)
+                r[-1] = 1.0
+                for k in range(len(chunks)):
+                    self.replay.add(s[k : k + 1].numpy(), chunks[k : k + 1], r[k : k + 1], r[k : k + 1] > 0)
+        assert np.abs(self.replay.actions).max() <= 1.0, f"{path}: actions outside [-1, 1]"
+
+    def fill_cache(self, base, k, gen):
+        """The base-action cache of the expert states, once at start-up: K noises and pi_b chunks each."""
+        rep = self.replay
+        rep.cache_k = k
+        rep.z = np.zeros((rep.capacity, 1, k, NOISE_DIM), np.float16)
+        rep.base = np.zeros_like(rep.z)
+        with torch.no_grad():
+            for i in range(0, rep.rows, 64):
+                s = torch.from_numpy(rep.states[i : i + 64, 0])
+                z = torch.randn((len(s), k, NOISE_DIM), generator=gen)
+                rep.z[i : i + 64, 0], rep.base[i : i + 64, 0] = z.numpy(), base_chunks(base, s, z).numpy()
+
+
+# ==== REWARD RECIPE: GCR ====
+from collections import OrderedDict  # noqa: E402  (only the GCR recipe needs these)
+from typing import Sequence  # noqa: E402
+
+# Input normalisation after /255: the statistics the pretrained weights of each layout were trained with.
+IMAGENET_MEAN, IMAGENET_STD = (0.485, 0.456, 0.406), (0.229, 0.224, 0.225)  # torchvision, VIP
+CLIP_MEAN, CLIP_STD = (0.48145466, 0.4578275, 0.40821073), (0.26862954, 0.26130258, 0.27577711)  # CLIP, LIV
+
+
+class ResNetBasicBlock(nn.Module):
+    """torchvision's BasicBlock (ResNet-18): x [B, C_in, H, W] -> [B, planes, H / stride, W / stride]."""
+
+    expansion = 1
+
+    def __init__(self, inplanes, planes, stride=1):
+        super().__init__()
+        self.conv1 = nn.Conv2d(inplanes, planes, 3, stride, 1, bias=False)
+        self.bn1 = nn.BatchNorm2d(planes)
+        self.conv2 = nn.Conv2d(planes, planes, 3, 1, 1, bias=False)
+        self.bn2 = nn.BatchNorm2d(planes)
+        self.downsample = None
+        if stride != 1 or inplanes != planes:
+            self.downsample = nn.Sequential(
+                nn.Conv2d(inplanes, planes, 1, stride, bias=False), nn.BatchNorm2d(planes)
+            )
+
+    def forward(self, x):
+        y = self.bn2(self.conv2(F.relu(self.bn1(self.conv1(x)))))
+        return F.relu(y + (x if self.downsample is None else self.downsample(x)))
+
+
+class ResNetBottleneck(nn.Module):
+    """torchvision's Bottleneck (v1.5, stride on the 3x3 conv): [B, C_in, H, W] -> [B, 4 planes, H/s, W/s]."""
+
+    expansion = 4
+
+    def __init__(self, inplanes, planes, stride=1):
+        super().__init__()
+        self.conv1 = nn.Conv2d(inplanes, planes, 1, bias=False)
+        self.bn1 = nn.BatchNorm2d(planes)
+        self.conv2 = nn.Conv2d(planes, planes, 3, stride, 1, bias=False)
+        self.bn2 = nn.BatchNorm2d(planes)
+        self.conv3 = nn.Conv2d(planes, 4 * planes, 1, bias=False)
+        self.bn3 = nn.BatchNorm2d(4 * planes)
+        self.downsample = None
+        if stride != 1 or inplanes != 4 * planes:
+            self.downsample = nn.Sequential(
+                nn.Conv2d(inplanes, 4 * planes, 1, stride, bias=False), nn.BatchNorm2d(4 * planes)
+            )
+
+    def forward(self, x):
+        y = F.relu(self.bn1(self.conv1(x)))
+        y = self.bn3(self.conv3(F.relu(self.bn2(self.conv2(y)))))
+        return F.relu(y + (x if self.downsample is None else self.downsample(x)))
+
+
+class CLIPBottleneck(nn.Module):
+    """CLIP ModifiedResNet bottleneck (LIV's tower): [B, C_in, H, W] -> [B, 4 planes, H / s, W / s].
+
+    All convs have stride 1; downsampling is an AvgPool2d(stride) after the 3x3 conv and in front of the
+    1x1 shortcut conv (CLIP's anti-aliasing). The shortcut's children are named "-1", "0", "1" as in CLIP,
+    so the parameter keys are downsample.0.* (conv) and downsample.1.* (BN).
+    """
+
+    expansion = 4
+
+    def __init__(self, inplanes, planes, stride=1):
+        super().__init__()
+        self.conv1 = nn.Conv2d(inplanes, planes, 1, bias=False)
+        self.bn1 = nn.BatchNorm2d(planes)
+        self.conv2 = nn.Conv2d(planes, planes, 3, padding=1, bias=False)
+        self.bn2 = nn.BatchNorm2d(planes)
+        self.avgpool = nn.AvgPool2d(stride) if stride > 1 else nn.Identity()
+        self.conv3 = nn.Conv2d(planes, 4 * planes, 1, bias=False)
+        self.bn3 = nn.BatchNorm2d(4 * planes)
+        self.downsample = None
+        if stride > 1 or inplanes != 4 * planes:
+            pool = nn.AvgPool2d(stride) if stride > 1 else nn.Identity()
+            conv = nn.Conv2d(inplanes, 4 * planes, 1, bias=False)
+            self.downsample = nn.Sequential(
+                OrderedDict([("-1", pool), ("0", conv), ("1", nn.BatchNorm2d(4 * planes))])
+            )
+
+    def forward(self, x):
+        y = F.relu(self.bn1(self.conv1(x)))
+        y = self.avgpool(F.relu(self.bn2(self.conv2(y))))
+        y = self.bn3(self.conv3(y))
+        return F.relu(y + (x if self.downsample is None else self.downsample(x)))
+
+
+class CLIPAttentionPool(nn.Module):
+    """CLIP's QKV attention pooling: x [B, C, h, w] -> [B, out_dim].
+
+    One query, the mean token, attends over [mean token, h*w tokens] (+ a learned positional embedding
+    [h*w + 1, C]); separate q/k/v projections, `heads` heads, output projection c_proj (C -> out_dim).
+    """
+
+    def __init__(self, grid, embed_dim, heads, out_dim):
+        super().__init__()
+        self.positional_embedding = nn.Parameter(torch.randn(grid * grid + 1, embed_dim) / embed_dim**0.5)
+        self.k_proj = nn.Linear(embed_dim, embed_dim)
+        self.q_proj = nn.Linear(embed_dim, embed_dim)
+        self.v_proj = nn.Linear(embed_dim, embed_dim)
+        self.c_proj = nn.Linear(embed_dim, out_dim)
+        self.heads = heads
+
+    def forward(self, x):
+        tokens = x.flatten(2).transpose(1, 2)  # [B, h*w, C]
+        tokens = torch.cat([tokens.mean(dim=1, keepdim=True), tokens], dim=1)  # [B, h*w + 1, C]
+        if tokens.shape[1] != self.positional_embedding.shape[0]:
+            raise ValueError(
+                f"attention pool built for {self.positional_embedding.shape[0] - 1} feature cells, got "
+                f"{tokens.shape[1] - 1}: the input must be resized to the encoder's image_size"
+            )
+        tokens = tokens + self.positional_embedding.to(tokens.dtype)
+        b, n, c = tokens.shape
+        h = self.heads
+
+        def heads_first(t):  # [B, L, C] -> [B, heads, L, C / heads]
+            return t.reshape(b, t.shape[1], h, c // h).transpose(1, 2)
+
+        q = heads_first(self.q_proj(tokens[:, :1]))
+        k, v = heads_first(self.k_proj(tokens)), heads_first(self.v_proj(tokens))
+        out = F.scaled_dot_product_attention(
+            q, k, v
+        )  # softmax(q k^T / sqrt(C / heads)) v: [B, heads, 1, C/h]
+        return self.c_proj(out.transpose(1, 2).reshape(b, c))
+
+
+class ResNetEncoder(nn.Module):
+    """GCR's image encoder e(.): uint8 images [B, H, W, 3] -> embedding [B, out_dim] (spec section 5).
+
+    layout="torchvision": torchvision's ResNet-18 (BasicBlock, [2, 2, 2, 2]) or ResNet-50 (Bottleneck,
+        [3, 4, 6, 3]) with torchvision's key names (conv1, bn1, layer1.0.conv1, ..., fc). Output: the
+        global-average-pooled feature (512-D / 2048-D), or fc's output when out_dim is given (VIP: 1024).
+        ImageNet mean / std. No resizing unless image_size is given (adaptive pooling takes any size).
+    layout="clip": CLIP's ModifiedResNet-50, the tower of LIV's released checkpoint, key for key (depth 50
+        only). Output: the attention pool's out_dim (1024, LIV's embedding). Images are resized (shorter
+        side, bilinear) and centre-cropped to image_size (224, LIV's resolution: the attention pool's
+        positional embedding is fixed to the (image_size / 32)^2 grid). CLIP mean / std.
+    width: base channel count (64 = the standard networks); smaller widths are for CPU-scale tests.
+    BatchNorm throughout, as in both pretrained towers: the reward model trains in train mode and scores
+    rewards in eval mode (GCRReward).
+    """
+
+    def __init__(self, depth=50, layout="torchvision", width=64, out_dim=None, image_size=None):
+        super().__init__()
+        if depth not in (18, 50):
+            raise ValueError(f"depth must be 18 or 50, got {depth}")
+        if layout not in ("torchvision", "clip"):
+            raise ValueError(f"layout must be 'torchvision' or 'clip', got {layout!r}")
+        if layout == "clip" and depth != 50:
+            raise ValueError("layout='clip' (LIV's CLIP ModifiedResNet) exists only for depth=50")
+        self.depth, self.layout, self.width = depth, layout, width
+        if layout == "torchvision":
+            block = ResNetBasicBlock if depth == 18 else ResNetBottleneck
+            self.conv1 = nn.Conv2d(3, width, 7, 2, 3, bias=False)
+            self.bn1 = nn.BatchNorm2d(width)
+            mean, std = IMAGENET_MEAN, IMAGENET_STD
+        else:
+            block = CLIPBottleneck
+            self.conv1 = nn.Conv2d(3, width // 2, 3, 2, 1, bias=False)
+            self.bn1 = nn.BatchNorm2d(width // 2)
+            self.conv2 = nn.Conv2d(width // 2, width // 2, 3, padding=1, bias=False)
+            self.bn2 = nn.BatchNorm2d(width // 2)
+            self.conv3 = nn.Conv2d(width // 2, width, 3, padding=1, bias=False)
+            self.bn3 = nn.BatchNorm2d(width)
+            mean, std = CLIP_MEAN, CLIP_STD
+            image_size = 224 if image_size is None else image_size
+        inplanes = width
+        for i, blocks in enumerate((2, 2, 2, 2) if depth == 18 else (3, 4, 6, 3)):
+            planes = width * 2**i
+            layer = [block(inplanes, planes, 1 if i == 0 else 2)]
+            inplanes = planes * block.expansion
+            layer += [block(inplanes, planes) for _ in range(blocks - 1)]
+            setattr(self, f"layer{i + 1}", nn.Sequential(*layer))
+        self.feature_dim = inplanes  # 512 (ResNet-18) or 2048 (ResNet-50) at width 64
+        self.image_size = image_size
+        if layout == "clip":
+            if image_size % 32:
+                raise ValueError(f"layout='clip' needs image_size divisible by 32, got {image_size}")
+            self.out_dim = 1024 if out_dim is None else out_dim  # CLIP RN50's embed_dim
+            # CLIP: heads = width * 32 / 64 (32 for RN50).
+            self.attnpool = CLIPAttentionPool(image_size // 32, inplanes, inplanes // 64, self.out_dim)
+        else:
+            self.fc = None if out_dim is None else nn.Linear(inplanes, out_dim)
+            self.out_dim = inplanes if out_dim is None else out_dim
+        # Not persistent: the statistics belong to the layout, and the state dict keeps the checkpoint's keys.
+        self.register_buffer("pixel_mean", torch.tensor(mean).view(3, 1, 1), persistent=False)
+        self.register_buffer("pixel_std", torch.tensor(std).view(3, 1, 1), persistent=False)
+        self._init_weights()
+
+    def _init_weights(self):
+        if self.layout == "torchvision":  # torchvision's init
+            for m in self.modules():
+                if isinstance(m, nn.Conv2d):
+                    nn.init.kaiming_normal_(m.weight, mode="fan_out", nonlinearity="relu")
+            return
+        pool = self.attnpool  # CLIP's init (only matters without --reward-init)
+        std = pool.c_proj.in_features**-0.5
+        for proj in (pool.q_proj, pool.k_proj, pool.v_proj, pool.c_proj):
+            nn.init.normal_(proj.weight, std=std)
+        for name, p in self.named_parameters():
+            if name.startswith("layer") and name.endswith("bn3.weight"):
+                nn.init.zeros_(p)
+
+    def preprocess(self, images):
+        """images uint8 [B, H, W, 3] (numpy or torch) -> float [B, 3, S, S], normalised (layout's stats)."""
+        x = torch.as_tensor(images, device=self.pixel_mean.device)
+        if x.dtype != torch.uint8 or x.ndim != 4 or x.shape[-1] != 3:
+            raise ValueError(f"expected uint8 images [B, H, W, 3], got {x.dtype} {tuple(x.shape)}")
+        x = x.permute(0, 3, 1, 2).float() / 255.0
+        s = self.image_size
+        if s is not None and tuple(x.shape[-2:]) != (s, s):
+            # LIV: Resize(s) on the shorter side, then CenterCrop(s). Antialiasing only acts when shrinking.
+            h, w = x.shape[-2:]
+            nh, nw = max(s, round(h * s / min(h, w))), max(s, round(w * s / min(h, w)))
+            x = F.interpolate(x, size=(nh, nw), mode="bilinear", align_corners=False, antialias=True)
+            top, left = (nh - s) // 2, (nw - s) // 2
+            x = x[..., top : top + s, left : left + s]
+        return (x - self.pixel_mean) / self.pixel_std
+
+    def forward(self, images):
+        """images uint8 [B, H, W, 3] -> e(images) [B, out_dim] (not normalised; Phi takes the cosine)."""
+        x = self.preprocess(images)
+        if self.layout == "torchvision":
+            x = F.max_pool2d(F.relu(self.bn1(self.conv1(x))), 3, 2, 1)
+        else:
+            x = F.relu(self.bn1(self.conv1(x)))
+            x = F.relu(self.bn2(self.conv2(x)))
+            x = F.avg_pool2d(F.relu(self.bn3(self.conv3(x))), 2)
+        x = self.layer4(self.layer3(self.layer2(self.layer1(x))))
+        if self.layout == "clip":
+            return self.attnpool(x)
+        x = x.mean(dim=(2, 3))
+        return x if self.fc is None else self.fc(x)
+
+
+class RewardInitError(ValueError):
+    """A --reward-init file that does not fit the reward encoder; the one-line message says what fits."""
+
+
+# Where a checkpoint may keep its state dict, and which backbone prefix (after "module.") to strip:
+# LIV's model.pt {"liv": {"module.model.visual.*"}}, a raw CLIP state dict ("visual.*"), VIP's model.pt
+# {"vip": {"module.convnet.*"}}. Keys outside the prefix (LIV's text tower) are dropped.
+REWARD_INIT_CONTAINERS = ("liv", "vip", "state_dict", "model")
+REWARD_INIT_PREFIXES = ("model.visual.", "visual.", "convnet.")
+
+
+def expected_reward_init_layout(model):
+    """One-line description of the checkpoint layout `load_reward_init` accepts for this encoder."""
+    if model.layout == "clip":
+        return (
+            "expected LIV's model.pt ({'liv': state dict} with keys module.model.visual.conv1.weight, "
+            "...conv3.weight, ...layer1.0.downsample.0.weight, ...attnpool.c_proj.weight; text tower "
+            "ignored) or the bare CLIP RN50 visual keys (conv1.weight, conv2.weight, conv3.weight, "
+            f"layer1.0.conv1.weight, attnpool.*) at image_size {model.image_size}, out_dim {model.out_dim}"
+        )
+    fc = f"fc.weight [{model.out_dim}, {model.feature_dim}]" if model.fc is not None else "no fc"
+    return (
+        f"expected a torchvision-layout ResNet-{model.depth} state dict (conv1.weight, bn1.*, "
+        f"layer1.0.conv1.weight, ..., {fc}), bare or under 'state_dict'/'vip'/'model', optional 'module.' "
+        "and 'convnet.' prefixes (VIP's model.pt needs out_dim=1024)"
+    )
+
+
+def read_reward_init(path):
+    """Read `--reward-init PATH` into a bare state dict {name: tensor}; returns (state, info).
+
+    Accepted layouts: a state dict directly, or under one of the keys "liv", "vip", "state_dict", "model"
+    (first found). A leading "module." (DataParallel) is stripped from every key; then, if keys start with a
+    known backbone prefix ("model.visual." LIV, "visual." CLIP, "convnet." VIP), only those keys are kept,
+    prefix stripped (this drops LIV's text tower). Anything else raises RewardInitError in one line.
+    """
+    where = f"--reward-init {path}"
+    if not Path(path).is_file():
+        raise RewardInitError(
+            f"{where}: no such file (LIV's model.pt, or a ResNet state dict saved with torch.save)"
+        )
+    try:
+        obj = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:  # a truncated file, or one with pickled objects beyond tensors and containers
+        msg = str(e).strip().splitlines()[0] if str(e).strip() else ""
+        raise RewardInitError(
+            f"{where}: not a torch tensor checkpoint ({type(e).__name__}: {msg[:200]})"
+        ) from None
+    container, state = None, obj
+    if isinstance(obj, dict):
+        for key in REWARD_INIT_CONTAINERS:
+            if isinstance(obj.get(key), dict):
+                container, state = key, obj[key]
+                break
+    if not isinstance(state, dict) or not state or not all(torch.is_tensor(v) for v in state.values()):
+        top = list(obj)[:6] if isinstance(obj, dict) else type(obj).__name__
+        raise RewardInitError(
+            f"{where}: no state dict found (top level: {top}); expected LIV's model.pt ({{'liv': state dict}}) "
+            "or a ResNet state dict, bare or under 'state_dict' / 'vip' / 'model'"
+        )
+    state = {(k[len("module.") :] if k.startswith("module.") else k): v for k, v in state.items()}
+    prefix, n_in = None, len(state)
+    for p in REWARD_INIT_PREFIXES:
+        if any(k.startswith(p) for k in state):
+            prefix = p
+            state = {k[len(p) :]: v for k, v in state.items() if k.startswith(p)}
+            break
+    return state, {
+        "container": container,
+        "prefix": prefix,
+        "loaded": len(state),
+        "dropped": n_in - len(state),
+    }
+
+
+def reward_encoder_for(state, depth, width):
+    """The ResNetEncoder a --reward-init state dict (None: from scratch) fits.
+
+    An attention pool (attnpool.*) means LIV's / CLIP's ModifiedResNet-50 (layout "clip", 224 px); otherwise
+    torchvision's layout, with VIP's fc (Linear(2048, 1024)) when the file has an fc.
+    """
+    if state is not None and "attnpool.c_proj.weight" in state:
+        grid = math.isqrt(state["attnpool.positional_embedding"].shape[0] - 1)  # LIV: 7 x 7 cells at 224 px
+        width, out_dim = state["conv3.weight"].shape[0], state["attnpool.c_proj.weight"].shape[0]
+        return ResNetEncoder(50, layout="clip", width=width, out_dim=out_dim, image_size=32 * grid)
+    out_dim = state["fc.weight"].shape[0] if state is not None and "fc.weight" in state else None
+    return ResNetEncoder(depth, layout="torchvision", width=width, out_dim=out_dim)
+
+
+def load_reward_init(model, path, state=None, info=None):
+    """Load pretrained weights into a ResNetEncoder from `--reward-init PATH`, strictly; returns a summary.
+
+    The file is read by read_reward_init (or `state, info` from it are given). The result must match the
+    encoder's own keys and shapes exactly: LIV's model.pt fits ResNetEncoder(50, layout="clip") (image_size
+    224), VIP's fits ResNetEncoder(50, out_dim=1024), a torchvision resnet50 state dict fits
+    ResNetEncoder(50, out_dim=1000) (or drop fc.* first for the 2048-D feature). float16 tensors (LIV's GPU
+    weights) are cast by load_state_dict. Any mismatch raises RewardInitError with one line naming the first
+    missing / unexpected / mis-shaped keys and the expected layout.
+    """
+    where = f"--reward-init {path}"
+    if state is None:
+        state, info = read_reward_init(path)
+    own = model.state_dict()
+    missing = [k for k in own if k not in state]
+    unexpected = [k for k in state if k not in own]
+    mis_shaped = [
+        f"{k} {list(state[k].shape)} vs {list(v.shape)}"
+        for k, v in own.items()
+        if k in state and state[k].shape != v.shape
+    ]
+    if missing or unexpected or mis_shaped:
+        found = ", ".join(
+            f"{len(keys)} {what} ({', '.join(keys[:4])}{', ...' if len(keys) > 4 else ''})"
+            for what, keys in (("missing", missing), ("unexpected", unexpected), ("mis-shaped", mis_shaped))
+            if keys
+        )
+        hint = ""
+        if model.layout == "torchvision" and "attnpool.c_proj.weight" in state:
+            hint = "this file holds a CLIP/LIV ResNet-50: use ResNetEncoder(depth=50, layout='clip'); "
+        elif any(m.startswith("attnpool.positional_embedding") for m in mis_shaped):
+            hint = "the attention pool's grid differs (LIV's is 7x7, image_size 224); "
+        raise RewardInitError(
+            f"{where} does not fit ResNetEncoder(depth={model.depth}, layout='{model.layout}', "
+            f"out_dim={model.out_dim}): {found}; {hint}{expected_reward_init_layout(model)}"
+        )
+    model.load_state_dict(state, strict=True)
+    return info
+
+
+def phi(e_s, e_g):
+    """GCR potential Phi(s; g) = (cos(e(s), e(g)) + 1) / 2 in [0, 1] (spec 5): e_s, e_g [N, D] -> [N]."""
+    return (F.cosine_similarity(e_s, e_g, dim=-1) + 1) / 2
+
+
+def vip_value(e_o, e_g):
+    """VIP's value V(o; g) = -||e(o) - e(g)||_2: e_o, e_g [B, D] -> [B]."""
+    return -torch.linalg.vector_norm(e_o - e_g, dim=-1)
+
+
+def vip_loss(e_0, e_t, e_t1, e_g, r, gamma=0.98):
+    """VIP temporal loss (Ma et al. 2022; spec section 5) on B demonstration tuples (o_0, o_t, o_{t+1}, g).
+
+    e_0, e_t, e_t1, e_g: embeddings [B, D]; r: [B], -1 (0 where o_t is the goal). Returns a scalar:
+        L = (1 - gamma) * E[-V(o_0; g)] + log E[exp(-(r + gamma * V(o_{t+1}; g) - V(o_t; g)))].
+    The log-mean-exp is logsumexp - log B (exact and overflow-free; the releases add 1e-8 inside the log).
+    """
+    x = -(r + gamma * vip_value(e_t1, e_g) - vip_value(e_t, e_g))
+    return (1 - gamma) * (-vip_value(e_0, e_g)).mean() + torch.logsumexp(x, dim=0) - math.log(x.shape[0])
+
+
+def goal_contrast_loss(e_goal_a, e_goal_b, e_goal_n=None, e_fail=None, pos_weight=1.0, neg_weight=1.0):
+    """GCR(SC)'s simple goal contrast: returns (pos_weight * L_pos + neg_weight * L_neg, L_pos, L_neg).
+
+    e_goal_a, e_goal_b [P, D]: successful goal frames of two *different* demonstrations (positive pairs);
+    L_pos = mean(1 - Phi(g_a; g_b)) raises their cosine. e_goal_n, e_fail [N, D]: a successful goal and a
+    frame from the terminal segment of a failed online episode (negative pairs); L_neg = mean Phi(f; g_n)
+    lowers their cosine; 0 when there are no failures yet (N = 0 or None). P = 0 likewise gives L_pos = 0.
+    Both terms lie in [0, 1]; Phi is the reward's own potential, so the contrast acts on what is rewarded.
+    """
+    zero = e_goal_a.new_zeros(())
+    l_pos = (1 - phi(e_goal_a, e_goal_b)).mean() if len(e_goal_a) else zero
+    l_neg = phi(e_fail, e_goal_n).mean() if e_fail is not None and len(e_fail) else zero
+    return pos_weight * l_pos + neg_weight * l_neg, l_pos, l_neg
+
+
+def sample_vip_tuples(demos, batch_size, rng):
+    """Draw VIP training tuples from demonstration frames (spec section 5).
+
+    demos: list of uint8 [T_i, H, W, 3] base-camera frames of successful demos; rng: np.random.Generator.
+    Returns o_0, o_t, o_t1, g (uint8 [B, H, W, 3]) and r (float32 [B]). Per tuple: a demo uniformly; g = its
+    last frame (the successful goal, as the spec says; VIP itself samples a sub-trajectory with a random
+    later goal); o_0 = its first frame; t uniform in {0, ..., T-1}; o_t1 = frame min(t + 1, T - 1); r = 0
+    when o_t is the goal (t = T - 1), else -1.
+    """
+    idx = rng.integers(len(demos), size=batch_size)
+    lengths = np.array([len(demos[i]) for i in idx])
+    t = rng.integers(lengths)  # uniform in [0, T_i)
+    t1 = np.minimum(t + 1, lengths - 1)
+    o_0 = np.stack([demos[i][0] for i in idx])
+    o_t = np.stack([demos[i][k] for i, k in zip(idx, t)])
+    o_t1 = np.stack([demos[i][k] for i, k in zip(idx, t1)])
+    g = np.stack([demos[i][-1] for i in idx])
+    r = np.where(t == lengths - 1, 0.0, -1.0).astype(np.float32)
+    return o_0, o_t, o_t1, g, r
+
+
+class GCRReward:
+    """The GCR(SC) reward model with its data, optimiser and reward rule (spec section 5).
+
+    model: ResNetEncoder (already loaded with load_reward_init, or from scratch); demos: list of uint8
+    [T_i, H, W, 3] base-camera frames of the successful demonstrations (best at the rate the policy sees
+    frames, so one VIP step is one chunk). Successful goals are each demo's last `goal_segment` frames
+    (default 1: demos end at the first success, so earlier frames are not certain successes). Negatives:
+    a FIFO of `fail_capacity` frames, the last `fail_segment` observed frames of each failed episode
+    (defaults 4 and 512: 128 failed episodes, HiRE's B- capacity). Every gradient step draws batch_size
+    VIP tuples, batch_size positive pairs and (online, once failures exist) batch_size negative pairs and
+    encodes them in one forward pass in train mode. Adam, lr 1e-5: LIV's config trains its pretrained tower
+    at 1e-5 (VIP's 1e-4 is for training from scratch); raise it for from-scratch CPU-scale runs.
+    """
+
+    def __init__(
+        self,
+        model,
+        demos: Sequence[np.ndarray],
+        lr: float = 1e-5,
+        batch_size: int = 32,
+        gamma: float = 0.98,
+        vip_weight: float = 1.0,
+        contrast_pos_weight: float = 1.0,
+        contrast_neg_weight: float = 1.0,
+        goal_segment: int = 1,
+        fail_segment: int = 4,
+        fail_capacity: int = 512,
+        reward_scale: float = 10.0,
+        max_grad_norm: Optional[float] = None,
+        device="cpu",
+        seed: int = 0,
+    ):
+        self.demos = [np.ascontiguousarray(d, dtype=np.uint8) for d in demos]
+        if not self.demos or any(d.ndim != 4 or len(d) == 0 for d in self.demos):
+            raise ValueError("GCRReward needs at least one demonstration of uint8 frames [T, H, W, 3]")
+        self.frame_shape = self.demos[0].shape[1:]
+        if any(d.shape[1:] != self.frame_shape for d in self.demos):
+            raise ValueError("all demonstration frames must have the same [H, W, 3] shape")
+        self.device = torch.device(device)
+        self.model = model.to(self.device)
+        self.optimizer = torch.optim.Adam(self.model.parameters(), lr=lr)
+        self.batch_size, self.max_grad_norm = batch_size, max_grad_norm
+        self.config = dict(
+            gamma=gamma, vip_weight=vip_weight, contrast_pos_weight=contrast_pos_weight,
+            contrast_neg_weight=contrast_neg_weight, goal_segment=goal_segment, fail_segment=fail_segment,
+            fail_capacity=fail_capacity, reward_scale=reward_scale,
+        )  # fmt: skip
+        self.gamma, self.reward_scale = gamma, reward_scale
+        self.goal_segment, self.fail_segment = goal_segment, fail_segment
+        self.failures = deque(maxlen=fail_capacity)  # uint8 [H, W, 3] frames, oldest first
+        self.rng = np.random.default_rng(seed)
+        self.steps = 0
+
+    # -- data
+    def add_failed_episode(self, frames):
+        """Store the terminal segment (last fail_segment of frames uint8 [T, H, W, 3]) of a failed episode."""
+        frames = np.asarray(frames, dtype=np.uint8)
+        if frames.ndim != 4 or frames.shape[1:] != self.frame_shape:
+            raise ValueError(f"failed-episode frames must be [T, {', '.join(map(str, self.frame_shape))}]")
+        self.failures.extend(np.array(f) for f in frames[-self.fail_segment :])
+
+    def _goal_frames(self, demo_idx):
+        """Demo indices [n] -> a successful goal frame of each, uint8 [n, H, W, 3] (uniform in its tail)."""
+        out = []
+        for i in demo_idx:
+            d = self.demos[i]
+            k = min(self.goal_segment, len(d))
+            out.append(d[len(d) - 1 - self.rng.integers(k)])
+        return np.stack(out) if out else np.zeros((0, *self.frame_shape), np.uint8)
+
+    def sample_goals(self, n):
+        """Goals for n new episodes: uint8 [n, H, W, 3], each a successful goal frame of a uniform demo."""
+        return self._goal_frames(self.rng.integers(len(self.demos), size=n))
+
+    def resample_goals(self, goals, new_episode):
+        """goals uint8 [N, H, W, 3], new_episode bool [N] -> goals with fresh ones where an episode starts.
+
+        Each episode keeps the goal it was given at its start (paper appendix), so only the rows of episodes
+        that (re)start are replaced.
+        """
+        goals, new_episode = np.array(goals, copy=True), np.asarray(new_episode, dtype=bool)
+        goals[new_episode] = self.sample_goals(int(new_episode.sum()))
+        return goals
+
+    # -- training
+    def _step(self, use_failures):
+        b, cfg = self.batch_size, self.config
+        o_0, o_t, o_t1, g, r = sample_vip_tuples(self.demos, b, self.rng)
+        parts = [o_0, o_t, o_t1, g]
+        n_pos = b if len(self.demos) >= 2 else 0  # positives need two different demonstrations
+        if n_pos:
+            i = self.rng.integers(len(self.demos), size=n_pos)
+            j = self.rng.integers(len(self.demos) - 1, size=n_pos)
+            j = j + (j >= i)  # uniform over the other demos
+            parts += [self._goal_frames(i), self._goal_frames(j)]
+        n_neg = b if use_failures and self.failures else 0
+        if n_neg:
+            parts.append(self._goal_frames(self.rng.integers(len(self.demos), size=n_neg)))
+            parts.append(
+                np.stack([self.failures[k] for k in self.rng.integers(len(self.failures), size=n_neg)])
+            )
+        self.model.train()
+        # One forward over every image: one set of BatchNorm batch statistics and one pass for the step.
+        e = self.model(torch.from_numpy(np.concatenate(parts)).to(self.device))
+        e_0, e_t, e_t1, e_g = e[: 4 * b].split(b)
+        l_vip = vip_loss(e_0, e_t, e_t1, e_g, torch.from_numpy(r).to(self.device), self.gamma)
+        rest = e[4 * b :]
+        e_a, e_b = rest[:n_pos], rest[n_pos : 2 * n_pos]
+        e_n, e_f = rest[2 * n_pos : 2 * n_pos + n_neg], rest[2 * n_pos + n_neg :]
+        l_con, l_pos, l_neg = goal_contrast_loss(
+            e_a, e_b, e_n, e_f, cfg["contrast_pos_weight"], cfg["contrast_neg_weight"]
+        )
+        loss = cfg["vip_weight"] * l_vip + l_con
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        if self.max_grad_norm is not None:
+            nn.utils.clip_grad_norm_(self.model.parameters(), self.max_grad_norm)
+        self.optimizer.step()
+        self.steps += 1
+        return {"loss": loss.item(), "vip": l_vip.item(), "pos": l_pos.item(), "neg": l_neg.item()}
+
+    def _run(self, n, use_failures):
+        logs = [self._step(use_failures) for _ in range(n)]
+        return {k: float(np.mean([m[k] for m in logs])) for k in logs[0]} if logs else {}
+
+    def pretrain(self, steps):
+        """Offline finetuning on the demonstrations (VIP + positive pairs); returns the steps' mean losses."""
+        return self._run(steps, use_failures=False)
+
+    def update(self, n):
+        """n online gradient steps (VIP, positives, negatives from the failure FIFO); returns mean losses."""
+        return self._run(n, use_failures=True)
+
+    # -- reward
+    @torch.no_grad()
+    def _embed_snapshot(self, *images):
+        """Encode several uint8 [N_i, H, W, 3] arrays in ONE eval-mode forward pass -> list of [N_i, D]."""
+        was_training = self.model.training
+        self.model.eval()  # BatchNorm running statistics: a row's embedding does not depend on its batch
+        try:
+            # uint8 is checked by the model's preprocess.
+            e = self.model(torch.cat([torch.as_tensor(a, device=self.device) for a in images])).float()
+        finally:
+            self.model.train(was_training)
+        return list(e.split([len(a) for a in images]))
+
+    def phi(self, obs, goal):
+        """Phi(s; g) for obs, goal uint8 [N, H, W, 3] -> float32 [N] (eval mode, no grad)."""
+        e_s, e_g = self._embed_snapshot(obs, goal)
+        return phi(e_s, e_g).cpu().numpy().astype(np.float32)
+
+    def expert_reward(self, r_sparse):
+        """Expert demonstration chunks keep the sparse reward, scaled alike: 10 * r_sparse, float32 [N]."""
+        return (self.reward_scale * np.asarray(r_sparse, dtype=np.float32)).astype(np.float32)
+
+    def reward(self, obs_chunk_start, obs_chunk_end, r_sparse, goal, expert=None):
+        """Online chunk reward r = 10 * (r_sparse + Phi(s'; g) - Phi(s; g)) (paper appendix, GCR).
+
+        obs_chunk_start (s), obs_chunk_end (s'), goal (the episode's goal g): uint8 [N, H, W, 3];
+        r_sparse: [N]; expert: optional bool [N], rows that are expert chunks get 10 * r_sparse.
+        Returns float32 [N]. s, s' and g are encoded in a single eval-mode, no-grad forward pass, so both
+        Phi terms come from one predictor snapshot (and the same BatchNorm statistics).
+        """
+        e_s, e_s1, e_g = self._embed_snapshot(obs_chunk_start, obs_chunk_end, goal)
+        shaping = (phi(e_s1, e_g) - phi(e_s, e_g)).cpu().numpy()
+        r_sparse = np.asarray(r_sparse, dtype=np.float32)
+        r = self.reward_scale * (r_sparse + shaping)
+        if expert is not None:
+            r = np.where(np.asarray(expert, dtype=bool), self.expert_reward(r_sparse), r)
+        return r.astype(np.float32)
+
+    # -- checkpointing
+    def state_dict(self):
+        """What a resumed run needs except the demos (reloaded from the dataset): tensors and builtins."""
+        frames = np.stack(self.failures) if self.failures else np.zeros((0, *self.frame_shape), np.uint8)
+        return {
+            "model": self.model.state_dict(),
+            "optimizer": self.optimizer.state_dict(),
+            "failures": torch.from_numpy(frames),  # uint8 [K, H, W, 3], oldest first
+            "rng": self.rng.bit_generator.state,
+            "steps": self.steps,
+            "config": dict(self.config),
+        }
+
+    def load_state_dict(self, state):
+        """Restore model, optimiser, failure FIFO, sampling RNG and step count; refuse other settings."""
+        differs = {k: (v, self.config.get(k)) for k, v in state["config"].items() if self.config.get(k) != v}
+        if differs:
+            raise ValueError(f"GCR reward state was saved with other settings (saved, now): {differs}")
+        self.model.load_state_dict(state["model"], strict=True)
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.failures.clear()
+        self.failures.extend(np.array(f) for f in state["failures"].numpy())
+        self.rng.bit_generator.state = state["rng"]
+        self.steps = int(state["steps"])
+
+
+def demo_frames(path, names, camera):
+    """Base-camera frames of each demo at the chunk boundaries the policy observes (t = 0, 8, ...) and its
+    final (successful) frame: list of uint8 [T_i, H, W, 3]. One VIP step is then one chunk, as online."""
+    out = []
+    with h5py.File(path, "r") as f:
+        for n in names:
+            images = f["data"][n]["obs"][f"{camera}_image"]
+            t = np.unique(np.append(np.arange(0, len(images), CHUNK), len(images) - 1))
+            out.append(np.array(images[t]))
+    return out
+
+
+# Paper-scale defaults of the Optional GCR fields, and what --cpu-scale uses instead (a from-scratch
+# ResNet-18 at width 16 costs ~0.1 s per reward-model step on one core; ResNet-50 at 224 px ~40x more).
+GCR_DEFAULTS = dict(
+    reward_backbone="resnet50", reward_width=64, reward_batch_size=32, reward_pretrain_steps=2000
+)
+GCR_CPU_SCALE = dict(
+    reward_backbone="resnet18", reward_width=16, reward_batch_size=32, reward_pretrain_steps=500
+)
+
+
+class RewardRecipe:
+    """GCR(SC): r = 10 (r_sparse + Phi(s'; g) - Phi(s; g)), Phi = (cos(e(s), e(g)) + 1) / 2, e trained online.
+
+    e(.) is a ResNet on the base camera, finetuned with the VIP temporal loss and the simple goal contrast,
+    first offline on the demonstrations (--reward-pretrain-steps), then online every iteration with the
+    terminal-segment frames of failed training episodes as negatives (paper appendix, ALGORITHMS.md
+    section 5). Each training episode keeps one successful goal frame g drawn at its start; both Phi terms
+    of a reward come from one model snapshot; expert chunks store 10 r_sparse; evaluation episodes never
+    feed the failure frames. Interface: see sparse_dice_rl.py's RewardRecipe.
+    """
+
+    def __init__(self, args, num_envs, base, expert):
+        for k, v in (GCR_CPU_SCALE if args.cpu_scale else GCR_DEFAULTS).items():
+            if getattr(args, k) is None:
+                setattr(args, k, v)
+                if args.cpu_scale and v != GCR_DEFAULTS[k]:
+                    print(f"--cpu-scale: {k} = {v} (paper-scale default {GCR_DEFAULTS[k]})")
+        if args.reward_lr is None:
+            args.reward_lr = 1e-5 if args.reward_init else 1e-4
+        self.args, self.num_envs = args, num_envs
+        self.camera = expert.cameras[0]  # the base (third-person) camera, first in every task's camera list
+        state = info = None
+        if args.reward_init:
+            state, info = read_reward_init(args.reward_init)
+        depth = 50 if args.reward_backbone == "resnet50" else 18
+        model = reward_encoder_for(state, depth, args.reward_width)
+        if state is not None:
+            load_reward_init(model, args.reward_init, state, info)
+        demos = demo_frames(expert.path, expert.names, self.camera)
+        self.gcr = GCRReward(
+            model, demos, lr=args.reward_lr, batch_size=args.reward_batch_size, gamma=args.vip_gamma,
+            vip_weight=args.vip_weight, contrast_pos_weight=args.contrast_pos_weight,
+            contrast_neg_weight=args.contrast_neg_weight, fail_segment=args.fail_segment,
+            fail_capacity=args.fail_capacity, reward_scale=args.reward_scale,
+            seed=args.seed,
+        )  # fmt: skip
+        shape = (num_envs, *self.gcr.frame_shape)
+        self.goal, self.prev = np.zeros(shape, np.uint8), np.zeros(shape, np.uint8)  # g and s of each env
+        self.history = [deque(maxlen=args.fail_segment) for _ in range(num_envs)]
+        self.last, self.seconds, self.updates = {}, 0.0, 0
+        n_par = sum(p.numel() for p in model.parameters()) / 1e6
+        source = f"{args.reward_init} ({info['loaded']} tensors)" if info else "from scratch"
+        print(
+            f"GCR: ResNet-{model.depth} ({model.layout}, width {model.width}, {n_par:.2f} M parameters) "
+            f"{source}, camera {self.camera}, {len(demos)} demos, lr {args.reward_lr}"
+        )
+        if not args.resume:  # a resumed run restores the finetuned model instead
+            self.pretrain(args.reward_pretrain_steps)
+
+    def pretrain(self, steps, every=100):
+        t0 = time.time()
+        for done in range(0, steps, every):
+            n = min(every, steps - done)
+            losses = self.gcr.pretrain(n)
+            print(
+                f"GCR pretrain {done + n}/{steps} | loss {losses['loss']:.4f} vip {losses['vip']:.4f} "
+                f"pos {losses['pos']:.4f} | {(done + n) / (time.time() - t0):.1f} steps/s",
+                flush=True,
+            )
+            self.last = {f"gcr/pretrain_{k}": v for k, v in losses.items()}
+
+    def frames(self, obs):
+        return np.asarray(obs["rgb"])[:, 0]  # base camera (index of self.camera in the render cameras)
+
+    def reset(self, obs, mask):
+        idx = np.flatnonzero(mask)
+        self.goal[idx] = self.gcr.sample_goals(len(idx))  # kept for the whole episode (paper appendix)
+        self.prev[idx] = self.frames(obs)[idx]
+        for i in idx:
+            self.history[i].clear()
+            self.history[i].append(self.prev[i].copy())
+
+    def __call__(self, next_obs, r_sparse, terminated, truncated):
+        t0 = time.time()
+        frames = self.frames(next_obs)
+        r = self.gcr.reward(self.prev, frames, r_sparse, self.goal)
+        self.last["gcr/reward"] = float(r.mean())
+        self.last["gcr/shaping"] = float((r - self.args.reward_scale * np.asarray(r_sparse)).mean())
+        for i in range(self.num_envs):
+            self.history[i].append(frames[i].copy())
+            if truncated[i] and not terminated[i]:  # a timeout is a failure: its terminal segment
+                self.gcr.add_failed_episode(np.stack(self.history[i]))
+        self.prev = frames.copy()  # reset() overwrites the envs that start a new episode
+        self.seconds += time.time() - t0
+        return r
+
+    def expert_rewards(self, r_sparse):
+        return self.gcr.expert_reward(r_sparse)  # 10 r_sparse (paper appendix)
+
+    def update(self, iteration, recent):
+        t0 = time.time()
+        losses = self.gcr.update(self.args.reward_updates_per_iter)
+        self.seconds += time.time() - t0
+        self.updates += self.args.reward_updates_per_iter
+        out = dict(self.last, **{f"gcr/{k}": v for k, v in losses.items()})
+        out["gcr/failure_frames"] = len(self.gcr.failures)
+        out["gcr/seconds_total"] = self.seconds
+        return out
+
+    def on_evaluation(self, frames, writer, step):
+        """Phi(s; g) along one evaluation episode (g: the first demo's final frame) as an image."""
+        if not frames:
+            return
+        x = np.stack(frames)[:, 0]
+        g = np.repeat(self.gcr.demos[0][-1:], len(x), axis=0)
+        writer.add_image("gcr/reward_landscape", line_plot([self.gcr.phi(x, g)]), step, dataformats="HWC")
+
+    def state_dict(self):
+        return {"gcr": self.gcr.state_dict(), "goal": torch.from_numpy(self.goal.copy()),
+                "prev": torch.from_numpy(self.prev.copy()), "seconds": self.seconds, "updates": self.updates,
+                "history": [torch.from_numpy(np.stack(h)) if h else None for h in self.history]}  # fmt: skip
+
+    def load_state_dict(self, state):
+        self.gcr.load_state_dict(state["gcr"])
+        self.goal, self.prev = state["goal"].numpy().copy(), state["prev"].numpy().copy()
+        self.seconds, self.updates = state["seconds"], state["updates"]
+        for h, saved in zip(self.history, state["history"]):
+            h.clear()
+            h.extend([] if saved is None else list(saved.numpy()))
+
+
+def line_plot(series, height=160, width=320):
+    """Curves (each rescaled to the plot's height) as an RGB uint8 image [H, W, 3]: blue = first, red = second."""
+    img = np.full((height, width, 3), 255, np.uint8)
+    colours = [(31, 119, 180), (214, 39, 40), (44, 160, 44)]
+    for y, colour in zip(series, colours):
+        y = np.asarray(y, np.float64)
+        lo, hi = y.min(), y.max()
+        xs = np.linspace(0, width - 1, max(2, 8 * len(y)))
+        ys = np.interp(np.linspace(0, len(y) - 1, len(xs)), np.arange(len(y)), y)
+        rows = ((1 - (ys - lo) / max(hi - lo, 1e-9)) * (height - 11) + 5).astype(int)
+        for dx in (-1, 0, 1):
+            img[np.clip(rows + dx, 0, height - 1), xs.astype(int)] = colour
+    return img
+
+
+# ==== END REWARD RECIPE ====
+
+
+# ---------------------------------------------------------------- losses (ALGORITHMS.md section 3)
+def to_torch(batch):
+    return {k: torch.as_tensor(np.asarray(v, np.float32) if v.dtype != bool else v) for k, v in batch.items()}
+
+
+def next_noises(batch, args, base, gen):
+    """(z', pi_b(s', z')) [B, 4, 56] for the critic target: 4 of the cached 16 at s', or fresh ones."""
+    if args.base_action_cache:
+        k = batch["z_next"].shape[1]
+        pick = torch.stack(
+            [torch.randperm(k, generator=gen)[: args.num_target_samples] for _ in batch["ret"]]
+        )
+        rows = torch.arange(len(pick))[:, None]
+        return batch["z_next"][rows, pick], batch["base_next"][rows, pick]
+    z = torch.randn((len(batch["ret"]), args.num_target_samples, NOISE_DIM), generator=gen)
+    return z, base_chunks(base, batch["s_next"], z)
+
+
+def actor_noises(batch, args, base, gen):
+    """(z, pi_b(s, z)) [B, 16, 56] for the actor loss: the cached 16 at s, or fresh ones."""
+    if args.base_action_cache:
+        return batch["z"], batch["base"]
+    z = torch.randn((len(batch["ret"]), args.num_candidates, NOISE_DIM), generator=gen)
+    return z, base_chunks(base, batch["s"], z)
+
+
+def critic_loss(critics, target, actor, batch, z_next, base_next):
+    """Sum_i MSE(Q_i(s, A), y), y = R + gamma^m (1 - done) mean_j min_i Qbar_i(s', clip(pi_b + mu)(s', z_j)).
+
+    batch tensors: s, s_next [B, 137], a [B, 56], ret, disc [B] (disc = gamma^m), done [B] bool;
+    z_next, base_next [B, J, 56]. Returns (loss, Q [E, B]).
+    """
+    with torch.no_grad():
+        a_next, _ = candidate_chunks(actor, batch["s_next"], z_next, base_next)
+        s_next = batch["s_next"][:, None].expand(-1, z_next.shape[1], -1)
+        q_next = target(s_next, a_next).min(0).values.mean(1)  # [B]
+        y = batch["ret"] + batch["disc"] * (~batch["done"]).float() * q_next
+    q = critics(batch["s"], batch["a"])
+    return ((q - y) ** 2).mean(1).sum(), q
+
+
+def actor_loss(actor, critics, batch, z, base_a, online, bc_weight):
+    """L = L_Q + beta * L_BC. L_Q = -mean min_i Q_i(s, A_k) over online rows / mean|Q| (detached);
+    L_BC = mean ||mu(s, z_k)||^2 over all rows. z, base_a [B, K, 56]; online [B] bool. -> (loss, L_Q, L_BC)."""
+    cand, mu = candidate_chunks(actor, batch["s"], z, base_a)
+    q = critics(batch["s"][:, None].expand(-1, z.shape[1], -1), cand).min(0).values  # [B, K]
+    q_on = q[online]
+    loss_q = -q_on.mean() / q_on.abs().mean().detach().clamp_min(1e-6) if len(q_on) else q.sum() * 0
+    loss_bc = (mu**2).sum(-1).mean()
+    return loss_q + bc_weight * loss_bc, loss_q, loss_bc
+
+
+class Learner:
+    """Actor, critic ensemble, target critic, their optimisers and schedules: one `update` per iteration."""
+
+    def __init__(self, args, state_dim):
+        self.args = args
+        self.actor = ResidualActor(state_dim, args.hidden_dim)
+        self.critics = EnsembleCritic(args.num_critics, state_dim, args.hidden_dim)
+        self.target = copy.deepcopy(self.critics).requires_grad_(False)
+        self.actor_optim = torch.optim.Adam(
+            self.actor.parameters(), lr=args.lr, weight_decay=args.weight_decay
+        )
+        self.critic_optim = torch.optim.Adam(
+            self.critics.parameters(), lr=args.lr, weight_decay=args.weight_decay
+        )
+        self.critic_updates = self.actor_updates = 0
+
+    def set_lr(self, optim, updates):
+        a = self.args
+        for group in optim.param_groups:
+            group["lr"] = cosine_restart_lr(updates, a.lr, a.min_lr, a.lr_warmup, a.lr_period)
+
+    def step(self, optim, loss, params):
+        optim.zero_grad(set_to_none=True)
+        loss.backward()
+        nn.utils.clip_grad_norm_(params, self.args.max_grad_norm)
+        optim.step()
+
+    def update(self, batch, online, base, gen):
+        """One gradient step of the critics; every actor_every-th also the actor and the Polyak target."""
+        a = self.args
+        z_next, base_next = next_noises(batch, a, base, gen)
+        self.set_lr(self.critic_optim, self.critic_updates)
+        loss_c, q = critic_loss(self.critics, self.target, self.actor, batch, z_next, base_next)
+        self.step(self.critic_optim, loss_c, self.critics.parameters())
+        self.critic_updates += 1
+        stats = {"losses/critic_loss": loss_c.item(), "losses/q_mean": q.mean().item()}
+        stats.update({"losses/q_min": q.min().item(), "losses/q_max": q.max().item()})
+        if self.critic_updates % a.actor_every == 0:
+            z, base_a = actor_noises(batch, a, base, gen)
+            self.set_lr(self.actor_optim, self.actor_updates)
+            loss_a, loss_q, loss_bc = actor_loss(
+                self.actor, self.critics, batch, z, base_a, online, a.bc_weight
+            )
+            self.step(self.actor_optim, loss_a, self.actor.parameters())
+            self.actor_updates += 1
+            polyak(self.target, self.critics, a.tau)
+            stats.update({"losses/actor_loss": loss_a.item(), "losses/actor_q_loss": loss_q.item()})
+            stats["losses/residual_sq_norm"] = loss_bc.item()
+        stats["charts/learning_rate"] = self.critic_optim.param_groups[0]["lr"]
+        return stats
+
+    def state_dict(self):
+        return {
+            k: getattr(self, k).state_dict()
+            for k in ("actor", "critics", "target", "actor_optim", "critic_optim")
+        } | {"critic_updates": self.critic_updates, "actor_updates": self.actor_updates}
+
+    def load_state_dict(self, d):
+        for k in ("actor", "critics", "target", "actor_optim", "critic_optim"):
+            getattr(self, k).load_state_dict(d[k])
+        self.critic_updates, self.actor_updates = d["critic_updates"], d["actor_updates"]
+
+
+def sample_batch(online_replay, expert_replay, share, args, rng):
+    """A batch with round(share * B) expert rows (RLPD-style mixing) -> (torch batch, online mask [B])."""
+    n_exp = int(round(share * args.batch_size))
+    parts = [
+        online_replay.sample(args.batch_size - n_exp, args.n_step, args.gamma, rng),
+        expert_replay.sample(n_exp, args.n_step, args.gamma, rng, closed=True),
+    ]
+    batch = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+    online = torch.zeros(args.batch_size, dtype=torch.bool)
+    online[: args.batch_size - n_exp] = True
+    return to_torch(batch), online
+
+
+# ---------------------------------------------------------------- evaluation
+def evaluate(policy_fn, base, task, episodes, seed, num_envs, render, on_step=None):
+    """Episodes on fixed seeds seed + 10000 + i; policy_fn(s [B, 137]) -> chunks [B, 56]. -> results."""
+    envs = make_vector_env(
+        task,
+        seed + 10000,
+        min(num_envs, episodes),
+        cameras=render["cameras"],
+        image_size=render["image_size"],
+        fast_render=render["fast_render"],
+        chunk=CHUNK,
+        video_camera=render.get("video_camera"),
+    )
+    start = time.time()
+
+    def act_fn(obs):
+        with torch.no_grad():
+            s = base.features(obs["rgb"], obs["proprio"])
+        return policy_fn(s).reshape(-1, CHUNK, ACTION_DIM).numpy()
+
+    def progress(results):
+        if len(results) % 10 == 0 or len(results) == episodes:
+            wins = sum(r[1] for r in results)
+            print(
+                f"  eval {len(results)}/{episodes} success {wins / len(results):.2f} | {time.time() - start:.0f} s"
+            )
+
+    try:
+        return run_episodes(envs, act_fn, [seed + 10000 + i for i in range(episodes)], progress, on_step)
+    finally:
+        envs.close()
+
+
+def success_rate(results):
+    return sum(r[1] for r in results) / max(1, len(results))
+
+
+def print_success(results):
+    wins = sum(r[1] for r in results)
+    print(f"success rate: {wins / len(results):.2f} ({wins}/{len(results)})", flush=True)
+    return wins / len(results)
+
+
+class EpisodeRecorder:
+    """on_step hook of run_episodes: the chunk-boundary frames (and video) of the first evaluation episode."""
+
+    def __init__(self, first_seed):
+        self.first_seed, self.frames, self.video, self.done = first_seed, [], [], False
+
+    def __call__(self, obs, info, current):
+        if self.done or current[0] != self.first_seed:
+            self.done = self.done or bool(self.frames)
+            return
+        self.frames.append(np.array(obs["rgb"][0]))
+        if "video" in info:
+            self.video.extend(np.array(info["video"][0][: info["steps"][0]]))
+
+
+# ---------------------------------------------------------------- checkpoints and logging
+def make_writer(args, run_name):
+    from torch.utils.tensorboard import SummaryWriter
+
+    if args.track:
+        try:
+            import wandb
+
+            wandb.init(
+                project=args.wandb_project_name, name=run_name, config=vars(args), sync_tensorboard=True
+            )
+        except ImportError:
+            print("--track: wandb is not installed; logging to TensorBoard only")
+    writer = SummaryWriter(f"runs/{run_name}")
+    table = "\n".join(f"|{k}|{v}|" for k, v in vars(args).items())
+    writer.add_text("hyperparameters", f"|param|value|\n|-|-|\n{table}")
+    return writer
+
+
+def finalize_args(args):
+    """Task-dependent defaults, and --cpu-scale: the CPU_SCALE values for fields left at their defaults.
+
+    Returns the list of settings that differ from the paper's defaults (printed and logged)."""
+    args.policy = args.policy or ("flow" if args.task == "tool_hang" else "diffusion")
+    args.updates_per_iteration = args.updates_per_iteration or (10 if args.task == "tool_hang" else 20)
+    args.bc_weight = (
+        args.bc_weight if args.bc_weight is not None else (100.0 if args.task == "tool_hang" else 50.0)
+    )
+    args.base_policy = args.base_policy or f"checkpoints/{args.task}_{args.policy}_bc.pt"
+    if args.cpu_scale:
+        for k, v in CPU_SCALE.items():
+            if getattr(args, k) in (getattr(Args, k), None):  # flags given explicitly win
+                setattr(args, k, v)
+    paper = {f: getattr(Args, f) for f in Args.__dataclass_fields__}
+    paper.update(updates_per_iteration=10 if args.task == "tool_hang" else 20)
+    paper.update(bc_weight=100.0 if args.task == "tool_hang" else 50.0)
+    skip = {
+        "seed",
+        "exp_name",
+        "track",
+        "wandb_project_name",
+        "base_policy",
+        "policy",
+        "dataset",
+        "num_demos",
+        "output",
+        "resume",
+        "evaluate",
+        "checkpoint",
+        "capture_video",
+        "task",
+    }
+    return [
+        f"{k} = {getattr(args, k)} (paper {v})"
+        for k, v in paper.items()
+        if k not in skip and getattr(args, k) != v
+    ]
+
+
+def load_rl_checkpoint(path, task):
+    if not Path(path).is_file():
+        raise CheckpointError(
+            f"no RL checkpoint at {path}: train one with `python {Path(__file__).name} --task {task}`"
+        )
+    ckpt = torch.load(path, map_location="cpu", weights_only=False)
+    if ckpt.get("meta", {}).get("script") != Path(__file__).name or ckpt["meta"]["task"] != task:
+        raise CheckpointError(
+            f"{path} is not a {Path(__file__).name} checkpoint for --task {task} "
+            f"(it is {ckpt.get('meta', {}).get('script')} / {ckpt.get('meta', {}).get('task')})"
+        )
+    return ckpt
+
+
+def print_row(it, env_steps, sps, timers, stats, extra):
+    print(
+        f"iter {it} | env steps {env_steps} | SPS {sps:.0f} | {extra} | critic {stats.get('losses/critic_loss', float('nan')):.4f}"
+        f" | time env {timers['env']:.0f}s policy {timers['policy']:.0f}s update {timers['update']:.0f}s"
+        f" reward {timers['reward']:.0f}s",
+        flush=True,
+    )
+
+
+# ---------------------------------------------------------------- training
+def train(args):
+    import robosuite_tasks
+
+    robosuite_tasks.get_task(args.task)  # an unknown task fails here, in one line
+    resume = torch.load(args.resume, map_location="cpu", weights_only=False) if args.resume else None
+    if resume is not None:
+        if resume["meta"].get("script") != Path(__file__).name:
+            raise CheckpointError(
+                f"{args.resume} was written by {resume['meta'].get('script')}, not this script"
+            )
+        total, path = args.total_iterations, args.resume
+        args = Args(**resume["meta"]["args"])
+        args.total_iterations, args.resume = max(total, args.total_iterations), path
+    departures = finalize_args(args)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    base, base_ckpt = load_base_policy(args.base_policy, task=args.task)
+    render = dict(base_ckpt["meta"]["render"])
+    dataset = args.dataset or base_ckpt["meta"]["dataset"]
+    num_demos = args.num_demos or base_ckpt["meta"]["num_demos"]
+    torch.manual_seed(args.seed)
+    rng = np.random.default_rng(args.seed)
+    gen = torch.Generator().manual_seed(args.seed)  # acting noises and fresh update noises
+    expert = ExpertDemos(dataset, args.task, num_demos, base, render)
+    n_exp = int(round(args.expert_share_start * args.batch_size))
+    if expert.num_chunks < max(1, n_exp):
+        raise DatasetError(
+            f"{dataset}: {expert.num_chunks} expert chunks from {len(expert.names)} demos, fewer than the "
+            f"{n_exp} expert rows of one batch: use more demos (--num-demos) or a smaller --batch-size"
+        )
+    k_cache = args.num_candidates if args.base_action_cache else 0
+    if k_cache:
+        expert.fill_cache(base, k_cache, gen)
+    recipe = RewardRecipe(args, args.num_envs, base, expert)
+    expert.replay.rewards[:] = recipe.expert_rewards(expert.replay.rewards)
+    replay = ChunkReplay(args.buffer_size, args.num_envs, base.state_dim, k_cache)
+    learner = Learner(args, base.state_dim)
+
+    run_name = f"{args.task}__{args.exp_name}__{args.seed}__{int(time.time())}"
+    output = args.output or f"runs/{run_name}/checkpoint.pt"
+    writer = make_writer(args, run_name)
+    for d in departures:
+        print(f"departure from the paper's defaults: {d}")
+    writer.add_text("departures", "\n".join(departures) or "none")
+    per_chunk = ChunkReplay.bytes_per_chunk(base.state_dim, k_cache)
+    print(
+        f"replay: {per_chunk} bytes per chunk ({per_chunk * args.buffer_size / 2**30:.2f} GiB at capacity "
+        f"{args.buffer_size}); expert replay: {expert.num_chunks} chunks from {len(expert.names)} demos of {dataset}"
+    )
+
+    envs = make_vector_env(
+        args.task,
+        args.seed,
+        args.num_envs,
+        cameras=render["cameras"],
+        image_size=render["image_size"],
+        fast_render=render["fast_render"],
+        chunk=CHUNK,
+    )
+    eval_render = dict(render, video_camera=render["cameras"][0] if args.capture_video else None)
+    iteration, env_steps, evals = 0, 0, []
+    recent = deque(maxlen=100)  # successes of the last 100 completed training episodes
+    ep_return, ep_len = np.zeros(args.num_envs), np.zeros(args.num_envs, int)
+    timers = dict(env=0.0, policy=0.0, update=0.0, reward=0.0)
+    if resume is None:
+        obs, _ = envs.reset(seed=[int(x) for x in rng.integers(0, 2**31, args.num_envs)])
+        recipe.reset(obs, np.ones(args.num_envs, bool))
+        with torch.no_grad():
+            s = base.features(obs["rgb"], obs["proprio"])
+    else:
+        learner.load_state_dict(resume["learner"])
+        replay.load_state_dict(resume["replay"])
+        recipe.load_state_dict(resume["recipe"])
+        envs.set_attr("snapshot_state", list(resume["envs"]))
+        s = resume["s"]
+        rng.bit_generator.state, _ = resume["rng"], gen.set_state(resume["gen"])
+        torch.set_rng_state(resume["torch_rng"])
+        iteration, env_steps, evals = resume["iteration"], resume["env_steps"], resume["evals"]
+        recent.extend(resume["recent"])
+        ep_return, ep_len = resume["ep_return"], resume["ep_len"]
+        print(f"resumed {args.resume} at iteration {iteration}")
+
+    meta = dict(
+        script=Path(__file__).name,
+        task=args.task,
+        args=vars(args),
+        render=render,
+        base_policy=args.base_policy,
+        base_config=base.cfg,
+        dataset=dataset,
+        num_demos=len(expert.names),
+        normalizer=base_ckpt["meta"]["normalizer"],
+        reward_recipe=RewardRecipe.__doc__.split("\n")[0],
+    )
+
+    def save():
+        snapshot = dict(
+            meta=meta,
+            iteration=iteration,
+            env_steps=env_steps,
+            evals=evals,
+            learner=learner.state_dict(),
+            replay=replay.state_dict(),
+            recipe=recipe.state_dict(),
+            envs=envs.get_attr("snapshot_state"),
+            s=s,
+            rng=rng.bit_generator.state,
+            gen=gen.get_state(),
+            torch_rng=torch.get_rng_state(),
+            recent=list(recent),
+            ep_return=ep_return,
+            ep_len=ep_len,
+        )
+        save_atomic(snapshot, output)
+
+    def run_evaluation(use_base=False):
+        recorder = EpisodeRecorder(args.seed + 10000)
+        egen = torch.Generator().manual_seed(args.seed + iteration)  # own noises: training RNG untouched
+
+        def policy_fn(s_eval):
+            if use_base:
+                z = torch.randn((len(s_eval), CHUNK, ACTION_DIM), generator=egen)
+                return base.sample(s_eval, z).reshape(len(s_eval), -1)
+            return act(base, learner.actor, learner.critics, s_eval, egen, args.num_candidates)[0]
+
+        results = evaluate(
+            policy_fn,
+            base,
+            args.task,
+            args.eval_episodes,
+            args.seed,
+            args.num_eval_envs,
+            eval_render,
+            recorder,
+        )
+        rate = success_rate(results)
+        tag = "charts/base_success_rate" if use_base else "charts/success_rate"
+        writer.add_scalar(tag, rate, env_steps)
+        if not use_base:
+            writer.add_scalar("charts/eval_return", np.mean([r[3] for r in results]), env_steps)
+        recipe.on_evaluation(recorder.frames, writer, env_steps)
+        if args.capture_video and recorder.video:
+            path = Path(f"videos/{run_name}/iter_{iteration}.npz")
+            path.parent.mkdir(parents=True, exist_ok=True)
+            np.savez_compressed(path, frames=np.stack(recorder.video))
+        evals.append((iteration, env_steps, rate))
+        print(
+            f"{'base policy' if use_base else 'eval'} at iteration {iteration}: success rate {rate:.2f} "
+            f"({sum(r[1] for r in results)}/{len(results)})",
+            flush=True,
+        )
+        return rate
+
+    if resume is None and args.eval_episodes > 0:
+        run_evaluation(use_base=True)  # the base policy once, on the same seeds
+    start, start_steps, stats = time.time(), env_steps, {}
+    try:
+        while iteration < args.total_iterations:
+            share = expert_share(
+                iteration, args.expert_share_start, args.expert_share_end, args.expert_share_iterations
+            )
+            t0 = time.time()
+            chunk, z, base_a = act(
+                base,
+                learner.actor,
+                learner.critics,
+                s,
+                gen,
+                args.num_candidates,
+                random_z=iteration < args.random_z_iterations,
+            )
+            t1 = time.time()
+            next_obs, _, terminated, truncated, info = envs.step(chunk.reshape(-1, CHUNK, ACTION_DIM).numpy())
+            next_obs = {k: np.array(v) for k, v in next_obs.items()}  # out of shared memory before a reset
+            t2 = time.time()
+            r_sparse = terminated.astype(np.float32)  # success inside the chunk (episodes end at success)
+            rewards = recipe(next_obs, r_sparse, terminated, truncated)
+            t3 = time.time()
+            done = terminated | truncated  # a timeout is a failure: done, no bootstrap through the time limit
+            replay.add(
+                s.numpy(), chunk.numpy(), rewards, done, *((z.numpy(), base_a.numpy()) if k_cache else ())
+            )
+            env_steps += int(info["steps"].sum())
+            ep_return += rewards
+            ep_len += info["steps"]
+            for i in np.flatnonzero(done):
+                recent.append(float(terminated[i]))
+                writer.add_scalar("charts/episodic_return", ep_return[i], env_steps)
+                writer.add_scalar("charts/episodic_length", ep_len[i], env_steps)
+                ep_return[i], ep_len[i] = 0.0, 0
+            if done.any():
+                seeds = [int(x) for x in rng.integers(0, 2**31, args.num_envs)]
+                fresh, _ = envs.reset(seed=seeds, options={"reset_mask": done})
+                for k in next_obs:
+                    next_obs[k][done] = fresh[k][done]
+                recipe.reset(next_obs, done)
+            t4 = time.time()
+            with torch.no_grad():
+                s = base.features(next_obs["rgb"], next_obs["proprio"])
+            train_success = float(np.mean(recent)) if recent else 0.0
+            stats = dict(recipe.update(iteration, list(recent)))
+            t5 = time.time()
+            if (
+                replay.num_valid(args.n_step) * args.num_envs >= args.batch_size
+            ):  # no updates before one batch
+                for _ in range(args.updates_per_iteration):
+                    batch, online = sample_batch(replay, expert.replay, share, args, rng)
+                    stats.update(learner.update(batch, online, base, gen))
+            t6 = time.time()
+            timers["policy"] += (t1 - t0) + (t5 - t4)
+            timers["env"] += t2 - t1
+            timers["reward"] += t3 - t2
+            timers["update"] += t6 - t5
+            iteration += 1
+            if iteration % args.log_every == 0 or iteration == args.total_iterations:
+                sps = (env_steps - start_steps) / max(1e-9, time.time() - start)
+                extra = f"train success {train_success:.2f} ({len(recent)} eps) | expert share {share:.2f}"
+                print_row(iteration, env_steps, sps, timers, stats, extra)
+                writer.add_scalar("charts/SPS", sps, env_steps)
+                writer.add_scalar("charts/train_success_rate", train_success, env_steps)
+                writer.add_scalar("charts/expert_share", share, env_steps)
+                writer.add_scalar("charts/iteration", iteration, env_steps)
+                for k, v in stats.items():
+                    writer.add_scalar(k, v, env_steps)
+                for k, v in timers.items():
+                    writer.add_scalar(f"time/{k}_seconds", v, env_steps)
+            if args.eval_every and iteration % args.eval_every == 0 and iteration < args.total_iterations:
+                run_evaluation()
+            if iteration % args.save_every == 0 or iteration == args.total_iterations:
+                save()
+        if args.eval_episodes > 0:
+            run_evaluation()
+    finally:
+        envs.close()
+        writer.close()
+    print(
+        f"{iteration} iterations, {env_steps} env steps in {(time.time() - start) / 60:.1f} min -> {output}"
+    )
+    return output, evals
+
+
+def evaluate_checkpoint(args):
+    finalize_args(args)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    path = args.checkpoint or args.resume
+    if path is None:
+        raise CheckpointError("--evaluate needs --checkpoint PATH (an RL checkpoint from this script)")
+    ckpt = load_rl_checkpoint(path, args.task)
+    run_args = Args(**ckpt["meta"]["args"])
+    base, _ = load_base_policy(run_args.base_policy, task=args.task)
+    learner = Learner(run_args, base.state_dim)
+    learner.load_state_dict(ckpt["learner"])
+    gen = torch.Generator().manual_seed(args.seed)
+    results = evaluate(
+        lambda s: act(base, learner.actor, learner.critics, s, gen, run_args.num_candidates)[0],
+        base,
+        args.task,
+        args.eval_episodes,
+        args.seed,
+        args.num_eval_envs,
+        ckpt["meta"]["render"],
+    )
+    return print_success(results)
+
+
+if __name__ == "__main__":
+    args = tyro.cli(Args)
+    try:
+        evaluate_checkpoint(args) if args.evaluate else train(args)
+    except (DatasetError, CheckpointError, ValueError) as e:
+        sys.exit(f"error: {e}")
