@@ -32,7 +32,8 @@ official GCR code is public):
   steps and one online step per iteration, batch 32 (ours: the paper gives no numbers).
 - BatchNorm as in both pretrained towers: train mode for updates, eval mode (running statistics) for
   rewards, so a reward never depends on the other rows of its batch.
-- --cpu-scale also picks ResNet-18 at width 16 from scratch and 500 offline steps (printed at start-up).
+- --cpu-scale also picks ResNet-18 at width 16 from scratch, batch 16 and 500 offline steps (printed at
+  start-up).
 """
 
 import copy
@@ -1730,12 +1731,13 @@ def demo_frames(path, names, camera):
 
 
 # Paper-scale defaults of the Optional GCR fields, and what --cpu-scale uses instead (a from-scratch
-# ResNet-18 at width 16 costs ~0.1 s per reward-model step on one core; ResNet-50 at 224 px ~40x more).
+# ResNet-18 at width 16, 64 px, batch 16 (128 images per step) costs ~0.2 s per reward-model step on one
+# core, ~10 % of a CPU-scale iteration).
 GCR_DEFAULTS = dict(
     reward_backbone="resnet50", reward_width=64, reward_batch_size=32, reward_pretrain_steps=2000
 )
 GCR_CPU_SCALE = dict(
-    reward_backbone="resnet18", reward_width=16, reward_batch_size=32, reward_pretrain_steps=500
+    reward_backbone="resnet18", reward_width=16, reward_batch_size=16, reward_pretrain_steps=500
 )
 
 
