@@ -732,9 +732,10 @@ class DemoDataset:
 
         spec = robosuite_tasks.get_task(task)
         if not Path(path).is_file():
-            raise DatasetError(
-                f"no dataset at {path}: make one with `python collect_demos.py --task {task} --output {path}`"
-            )
+            make = f"python collect_demos.py --task {task} --output {path}"
+            if task in robosuite_tasks.REAL_TASKS:
+                make = f"python real_yam.py --mode teleop-record --task {task}"
+            raise DatasetError(f"no dataset at {path}: make one with `{make}`")
         with open_hdf5(path) as f:
             try:
                 meta = json.loads(f["data"].attrs["env_args"])
@@ -1001,6 +1002,13 @@ def finalize_args(args):
             if getattr(args, k) == getattr(Args, k) != v:  # flags given explicitly win
                 print(f"--cpu-scale: {k} = {v} (paper default {getattr(Args, k)})")
                 setattr(args, k, v)
+    import robosuite_tasks
+
+    if args.task in robosuite_tasks.REAL_TASKS and (args.eval_every or args.eval_episodes):
+        print(
+            f"{args.task} is a real-robot task: no simulated rollouts (evaluate with real_yam.py --mode evaluate)"
+        )
+        args.eval_every, args.eval_episodes = 0, 0
     return args
 
 

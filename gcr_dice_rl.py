@@ -794,6 +794,9 @@ def save_atomic(obj, path):
 # ==== END BASE POLICY ====
 
 
+# ==== DICE-RL ====
+# The DICE-RL backbone (actor, critics, acting, replay, schedules) that every RL script and real_yam.py
+# carry byte-identically (tests/test_shared_blocks.py).
 # ---------------------------------------------------------------- actor and critics (paper Table "DICE-RL")
 NOISE_DIM = CHUNK * ACTION_DIM  # z and action chunks are flattened to 56 numbers
 
@@ -1008,6 +1011,9 @@ def polyak(target, source, tau):
     with torch.no_grad():
         for pt, p in zip(target.parameters(), source.parameters()):
             pt.lerp_(p, tau)
+
+
+# ==== END DICE-RL ====
 
 
 # ---------------------------------------------------------------- expert demonstrations
@@ -1880,6 +1886,7 @@ def line_plot(series, height=160, width=320):
 # ==== END REWARD RECIPE ====
 
 
+# ==== DICE-RL UPDATES ====
 # ---------------------------------------------------------------- losses (ALGORITHMS.md section 3)
 def to_torch(batch):
     return {k: torch.as_tensor(np.asarray(v, np.float32) if v.dtype != bool else v) for k, v in batch.items()}
@@ -2006,6 +2013,9 @@ def sample_batch(online_replay, expert_replay, share, args, rng):
     online = torch.zeros(args.batch_size, dtype=torch.bool)
     online[: args.batch_size - n_exp] = True
     return to_torch(batch), online
+
+
+# ==== END DICE-RL UPDATES ====
 
 
 # ---------------------------------------------------------------- evaluation

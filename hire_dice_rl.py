@@ -787,6 +787,9 @@ def save_atomic(obj, path):
 # ==== END BASE POLICY ====
 
 
+# ==== DICE-RL ====
+# The DICE-RL backbone (actor, critics, acting, replay, schedules) that every RL script and real_yam.py
+# carry byte-identically (tests/test_shared_blocks.py).
 # ---------------------------------------------------------------- actor and critics (paper Table "DICE-RL")
 NOISE_DIM = CHUNK * ACTION_DIM  # z and action chunks are flattened to 56 numbers
 
@@ -1003,6 +1006,9 @@ def polyak(target, source, tau):
             pt.lerp_(p, tau)
 
 
+# ==== END DICE-RL ====
+
+
 # ---------------------------------------------------------------- expert demonstrations
 class DatasetError(ValueError):
     """A dataset that cannot be used; the message says what to do."""
@@ -1091,6 +1097,8 @@ class ExpertDemos:
 
 
 # ==== REWARD RECIPE: HiRE ====
+# ==== HIRE POTENTIAL ====
+# Encoders, potential, buffers and shaping: carried byte-identically by real_yam.py (tests/test_shared_blocks.py).
 import hashlib  # noqa: E402  (only the HiRE recipe needs these)
 import struct  # noqa: E402
 import urllib.request  # noqa: E402
@@ -2012,6 +2020,9 @@ def shaped_reward(
     return r_sparse + (w_dense / chunk_len) * phi_next
 
 
+# ==== END HIRE POTENTIAL ====
+
+
 class RewardRecipe:
     """HiRE: r = r_sparse + (w_dense / T_a)(gamma Phi(s_{t+h}) - Phi(s_t)), Phi = L+_B+ - lambda L-_B- (Eq. 6-8).
 
@@ -2170,6 +2181,7 @@ def line_plot(series, height=160, width=320):
 # ==== END REWARD RECIPE ====
 
 
+# ==== DICE-RL UPDATES ====
 # ---------------------------------------------------------------- losses (ALGORITHMS.md section 3)
 def to_torch(batch):
     return {k: torch.as_tensor(np.asarray(v, np.float32) if v.dtype != bool else v) for k, v in batch.items()}
@@ -2296,6 +2308,9 @@ def sample_batch(online_replay, expert_replay, share, args, rng):
     online = torch.zeros(args.batch_size, dtype=torch.bool)
     online[: args.batch_size - n_exp] = True
     return to_torch(batch), online
+
+
+# ==== END DICE-RL UPDATES ====
 
 
 # ---------------------------------------------------------------- evaluation

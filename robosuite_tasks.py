@@ -65,11 +65,20 @@ TASKS = {
 }
 
 
+# The real-robot tasks of the paper (Sec. 5.3, an I2RT YAM arm; real_yam.py, which keeps the same table):
+# no simulator, so bc_pretrain.py trains on their teleoperated demos without rollouts. Cameras: RealSense
+# base (top) and wrist views. Horizon in 10 Hz control steps (ours: the paper gives none).
+REAL_TASKS = {
+    "yam_bottle_pick_place": TaskSpec("YAM_BottlePickPlace", 400, ("base", "wrist"), 96, 0),
+    "yam_towers_of_hanoi": TaskSpec("YAM_TowersOfHanoi", 800, ("base", "wrist"), 96, 0),
+}
+
+
 def get_task(task: str) -> TaskSpec:
-    """The registry entry of `task`, or a one-line error listing the known ids."""
-    if task not in TASKS:
-        raise ValueError(f"unknown task {task!r}; choose one of: {', '.join(TASKS)}")
-    return TASKS[task]
+    """The registry entry of `task` (simulated or real), or a one-line error listing the known ids."""
+    if task not in TASKS and task not in REAL_TASKS:
+        raise ValueError(f"unknown task {task!r}; choose one of: {', '.join([*TASKS, *REAL_TASKS])}")
+    return TASKS.get(task) or REAL_TASKS[task]
 
 
 def real_mimicgen_installed() -> bool:

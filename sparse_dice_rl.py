@@ -760,6 +760,9 @@ def save_atomic(obj, path):
 # ==== END BASE POLICY ====
 
 
+# ==== DICE-RL ====
+# The DICE-RL backbone (actor, critics, acting, replay, schedules) that every RL script and real_yam.py
+# carry byte-identically (tests/test_shared_blocks.py).
 # ---------------------------------------------------------------- actor and critics (paper Table "DICE-RL")
 NOISE_DIM = CHUNK * ACTION_DIM  # z and action chunks are flattened to 56 numbers
 
@@ -976,6 +979,9 @@ def polyak(target, source, tau):
             pt.lerp_(p, tau)
 
 
+# ==== END DICE-RL ====
+
+
 # ---------------------------------------------------------------- expert demonstrations
 class DatasetError(ValueError):
     """A dataset that cannot be used; the message says what to do."""
@@ -1102,6 +1108,7 @@ class RewardRecipe:
 # ==== END REWARD RECIPE ====
 
 
+# ==== DICE-RL UPDATES ====
 # ---------------------------------------------------------------- losses (ALGORITHMS.md section 3)
 def to_torch(batch):
     return {k: torch.as_tensor(np.asarray(v, np.float32) if v.dtype != bool else v) for k, v in batch.items()}
@@ -1228,6 +1235,9 @@ def sample_batch(online_replay, expert_replay, share, args, rng):
     online = torch.zeros(args.batch_size, dtype=torch.bool)
     online[: args.batch_size - n_exp] = True
     return to_torch(batch), online
+
+
+# ==== END DICE-RL UPDATES ====
 
 
 # ---------------------------------------------------------------- evaluation
