@@ -1099,8 +1099,7 @@ class ExpertDemos:
 # ==== REWARD RECIPE: HiRE ====
 # ==== HIRE POTENTIAL ====
 # Encoders, potential, buffers and shaping: carried byte-identically by real_yam.py (tests/test_shared_blocks.py).
-import hashlib  # noqa: E402  (only the HiRE recipe needs these)
-import struct  # noqa: E402
+import struct  # noqa: E402  (only the HiRE recipe needs these)
 import urllib.request  # noqa: E402
 import warnings  # noqa: E402
 
@@ -2021,6 +2020,7 @@ def shaped_reward(
 
 
 # ==== END HIRE POTENTIAL ====
+import hashlib  # noqa: E402  (the offline-reference cache key)
 
 
 class RewardRecipe:

@@ -13,7 +13,8 @@ ENV_SETUP_FILES = [
     "hire_dice_rl.py",
     "gcr_dice_rl.py",
 ]
-BASE_POLICY_FILES = ["bc_pretrain.py", "sparse_dice_rl.py", "hire_dice_rl.py", "gcr_dice_rl.py"]
+BASE_POLICY_FILES = ["bc_pretrain.py", "sparse_dice_rl.py", "hire_dice_rl.py", "gcr_dice_rl.py", "real_yam.py"]
+DICE_RL_FILES = ["sparse_dice_rl.py", "hire_dice_rl.py", "gcr_dice_rl.py", "real_yam.py"]
 
 
 def marked_block(text, name):
@@ -38,6 +39,9 @@ def test_marked_block_extraction_detects_drift():
     [
         ("ENV SETUP", ENV_SETUP_FILES, ("class RobosuiteEnv", "def make_env", "def run_episodes")),
         ("BASE POLICY", BASE_POLICY_FILES, ("class BasePolicy", "def load_base_policy")),
+        ("DICE-RL", DICE_RL_FILES, ("class ResidualActor", "class EnsembleCritic", "class ChunkReplay")),
+        ("DICE-RL UPDATES", DICE_RL_FILES, ("def critic_loss", "def actor_loss", "class Learner")),
+        ("HIRE POTENTIAL", ["hire_dice_rl.py", "real_yam.py"], ("def hire_potential", "class DinoV2")),
     ],
 )
 def test_shared_block_is_identical_everywhere(block, files, must_define):

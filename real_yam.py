@@ -1,0 +1,3588 @@
+"""HiRE finetuning on a real I2RT YAM arm (paper Sec. 5.3 and appendix "Real-world experiments").
+
+One standalone script for the paper's real-robot pipeline: leader-follower teleoperation into a
+robomimic-format dataset (for bc_pretrain.py), then HiRE + DICE-RL finetuning with a human who labels
+every episode, then a per-initial-position evaluation. The same loop runs without hardware:
+`--backend sim` (a MuJoCo YAM scene, or i2rt's simulated robot where installed) and `--backend fake` (a
+numpy arm with a lag and synthetic frames) - the tests run whole sessions on the fake backend.
+
+    python real_yam.py --mode check --backend real --camera-serials 123 456          # read-only checks
+    python real_yam.py --mode teleop-record --backend real --num-demos 20             # -> data/{task}.hdf5
+    python bc_pretrain.py --task yam_bottle_pick_place                                 # base policy
+    python real_yam.py --mode finetune --backend real                                  # warm-up + rounds
+    python real_yam.py --mode evaluate --backend real                                  # per-position table
+
+Facts: ../shared/spec/REAL_YAM.md. The reward recipe is HiRE's, with the code of hire_dice_rl.py's
+HIRE POTENTIAL block (byte-identical, tests/test_shared_blocks.py), and the learner is DICE-RL with the code
+of the simulated scripts' DICE-RL blocks. Real-robot settings of the paper's appendix: 20 warm-up episodes
+spread over the initial positions P1..P6, then 2,000 training steps at batch 256 with 10 new episodes after
+every 1,000 steps; B+ = all (chunk-boundary) frames of online successes, FIFO 4096; B- = the last 16 frames
+of online failures, FIFO 320; kappa+ 10, kappa- 1, lambda 0.1.
+
+Nothing is lost: each episode (frames, joint states, executed and base actions, noises, timestamps, safety
+events, label) is written atomically to the session directory before it enters any buffer; a restarted
+session re-reads its episodes, rebuilds buffers and replay in the same order (same rewards) and continues
+from the last learner checkpoint.
+
+Departures and choices (ours where the paper is silent):
+- Actions are 7-D in [-1, 1]: joint-position deltas in units of the per-step safety cap, and a gripper
+  command with robosuite's sign (+1 closes); proprio = end-effector pose (forward kinematics) + gripper,
+  the 9-D layout of the simulated tasks, so bc_pretrain.py trains on the teleop data unchanged.
+- Rewards and buffers use the chunk-boundary frames the policy observes (one frame per 8 control steps).
+- w_dense = 1 - success rate of the last 100 labelled training episodes, as in simulation.
+- The replay holds whole labelled episodes, so every n-step window is closed (ends at its episode's end).
+- The expert share of a batch decays over training steps (simulation: over iterations).
+"""
+
+import atexit
+import copy
+import json
+import math
+import os
+import select
+import sys
+import threading
+import time
+import zlib
+from collections import deque
+from dataclasses import dataclass, field
+from functools import lru_cache
+from pathlib import Path
+from typing import Literal, Optional
+
+import h5py
+import mujoco
+import numpy as np
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+import tyro
+
+
+@dataclass
+class Args:
+    mode: Literal["check", "teleop-record", "finetune", "evaluate"] = "check"
+    """check (read-only) | teleop-record (demos) | finetune (HiRE + DICE-RL) | evaluate (per-position table)"""
+    task: Literal["yam_bottle_pick_place", "yam_towers_of_hanoi"] = "yam_bottle_pick_place"
+    """real-robot task (paper Sec. 5.3)"""
+    backend: Literal["real", "sim", "fake"] = "real"
+    """real: I2RT driver + RealSense; sim: MuJoCo YAM scene; fake: numpy arm and synthetic frames (tests)"""
+    seed: int = 1
+    """seed of networks, noises and sampling"""
+    exp_name: str = os.path.basename(__file__)[: -len(".py")]
+    """name of this experiment (TensorBoard run name {task}__{exp_name}__{seed}__{time})"""
+    session: Optional[str] = None
+    """session directory: episodes, learner checkpoint, evaluations (default: sessions/{task})"""
+    track: bool = False
+    """also log to Weights & Biases (if installed)"""
+    wandb_project_name: str = "hire"
+    """W&B project"""
+    # hardware
+    can_channel: str = "can0"
+    """CAN interface of the follower arm (`ip link set can0 up type can bitrate 1000000`)"""
+    leader_channel: str = "can1"
+    """CAN interface of the leader arm (teaching handle) for teleop-record"""
+    camera_serials: Optional[tuple[str, str]] = None
+    """RealSense serial numbers of the base (top) and wrist cameras (`rs-enumerate-devices -s`)"""
+    robot_xml: Optional[str] = None
+    """MJCF of the arm for forward kinematics and --backend sim (default: the i2rt package's YAM model)"""
+    control_hz: float = 10.0
+    """control rate: one joint target per step, 8 steps per chunk"""
+    horizon: Optional[int] = None
+    """episode length in control steps (default: the task's)"""
+    image_size: Optional[int] = None
+    """policy image size (default: the task's; must match the base policy's)"""
+    scripted_labels: Optional[str] = None
+    """comma-separated labels (success,failure,discard,abort) instead of the keyboard (tests, dry runs)"""
+    # teleop-record
+    num_demos: int = 10
+    """demonstrations to record in this call (appended to the session's demo episodes)"""
+    dataset: Optional[str] = None
+    """robomimic-format HDF5 of the demos (default: data/{task}.hdf5); finetune uses it as expert replay"""
+    # finetune schedule (paper appendix)
+    base_policy: Optional[str] = None
+    """frozen base policy from bc_pretrain.py (default: checkpoints/{task}_diffusion_bc.pt)"""
+    num_positions: int = 6
+    """initial object positions P1..Pn the episodes cycle through (paper: six, +-10 cm)"""
+    warmup_episodes: int = 20
+    """base-policy episodes (random noise, no candidate selection) before training"""
+    train_steps: int = 2000
+    """gradient steps of the whole session"""
+    episodes_every: int = 1000
+    """collect --new-episodes after every this many gradient steps"""
+    new_episodes: int = 10
+    """episodes per collection round"""
+    eval_trials_per_position: int = 5
+    """evaluation trials per initial position (paper: 5 x 6 = 30)"""
+    eval_policy: Literal["finetuned", "base"] = "finetuned"
+    """evaluate the finetuned policy (max_q_min over candidates) or the frozen base policy"""
+    # DICE-RL (names and defaults of the simulated scripts)
+    gamma: float = 0.99
+    """discount per chunk"""
+    n_step: int = 5
+    """n-step returns over n non-overlapping chunks"""
+    tau: float = 0.01
+    """Polyak rate of the target critic"""
+    num_critics: int = 10
+    """critic ensemble size"""
+    num_candidates: int = 16
+    """candidate chunks scored per state and noises per state in the actor loss"""
+    num_target_samples: int = 4
+    """next-state chunks averaged in the critic target"""
+    batch_size: int = 256
+    """transitions per gradient step (paper appendix)"""
+    actor_every: int = 2
+    """actor and target updates every N critic updates"""
+    lr: float = 1e-4
+    """Adam learning rate (actor and critic)"""
+    min_lr: float = 1e-6
+    """learning rate at the end of each cosine cycle"""
+    weight_decay: float = 1e-5
+    """Adam weight decay"""
+    lr_warmup: int = 10
+    """linear warm-up updates at the start of each cosine cycle"""
+    lr_period: int = 1000
+    """updates per cosine cycle"""
+    max_grad_norm: float = 1.0
+    """gradient-norm clip"""
+    hidden_dim: int = 1024
+    """width of the three hidden layers of actor and critics"""
+    bc_weight: float = 50.0
+    """beta, weight of the residual-size penalty"""
+    buffer_size: int = 200_000
+    """online replay capacity in chunks"""
+    expert_share_start: float = 0.5
+    """share of demo chunks in a batch at the start ..."""
+    expert_share_end: float = 0.1
+    """... decaying linearly to this share ..."""
+    expert_share_iterations: int = 2000
+    """... over this many gradient steps"""
+    base_action_cache: bool = True
+    """reuse the (z, pi_b(s, z)) pairs computed when acting (stored with each episode)"""
+    save_every: int = 250
+    """write the learner checkpoint every N gradient steps (and after every round)"""
+    log_every: int = 50
+    """print and log every N gradient steps"""
+    threads: int = 0
+    """torch CPU threads (0: torch's default)"""
+    # HiRE (real-robot values of the paper's appendix)
+    encoder: Literal["dinov2_vits14", "siglip_vitb16", "pixel_patches"] = "dinov2_vits14"
+    """frozen patch encoder of the reward (pixel_patches: training-free stand-in for offline tests)"""
+    encoder_weights: Optional[str] = None
+    """encoder weights file, or 'random' (loudly) - see hire_dice_rl.py for the loading rules"""
+    kappa_pos: float = 10.0
+    """vMF concentration kappa+ of the success buffer"""
+    kappa_neg: float = 1.0
+    """vMF concentration kappa- of the failure buffer (paper appendix, real robot)"""
+    contrast_weight: float = 0.1
+    """lambda, weight of the failure term (paper appendix, real robot)"""
+    pos_capacity: int = 4096
+    """FIFO capacity of B+ (all chunk-boundary frames of successful episodes)"""
+    neg_capacity: int = 320
+    """FIFO capacity of B- (the last frames of failed episodes)"""
+    neg_frames_per_failure: int = 16
+    """frames at the end of each failed episode that enter B-"""
+    encoder_batch: int = 64
+    """frames per encoder forward pass"""
+
+
+# The real-robot tasks; robosuite_tasks.REAL_TASKS holds the same rows for bc_pretrain.py (a test checks).
+# (env name, horizon in control steps, cameras (first = base), image size)
+YAM_TASKS = {
+    "yam_bottle_pick_place": ("YAM_BottlePickPlace", 400, ("base", "wrist"), 96),
+    "yam_towers_of_hanoi": ("YAM_TowersOfHanoi", 800, ("base", "wrist"), 96),
+}
+
+
+def task_settings(args):
+    """(env name, horizon, cameras, image size) of args.task, with --horizon / --image-size applied."""
+    env_name, horizon, cameras, image_size = YAM_TASKS[args.task]
+    return env_name, args.horizon or horizon, cameras, args.image_size or image_size
+
+
+# ---------------------------------------------------------------- YAM FACTS
+# Joint names of the YAM MJCF (i2rt robot_models/arm/yam/v1/yam.xml); joint 7 is the gripper's slide
+# joint (robot_models/gripper/linear_4310/linear_4310.xml, `joint7`, range 0 .. 0.0475 m).
+ARM_JOINTS = ("joint1", "joint2", "joint3", "joint4", "joint5", "joint6")
+GRIPPER_JOINT = "joint7"
+# Model joint ranges (rad), from the `range` attributes of i2rt 1.3.6
+# robot_models/arm/yam/v1/yam.xml (the driver reads the same attributes, get_robot.py
+# `_load_joint_limits_from_xml`, and clips commands at these +- 0.15 rad).
+YAM_JOINT_LO = (-2.61799, 0.0, 0.0, -1.69297, -1.5708, -2.0944)
+YAM_JOINT_HI = (3.14159, 3.66519, 3.14159, 1.5708, 1.5708, 2.0944)
+# Gripper, driver convention (REAL_YAM.md): 0 = closed ... 1 = open.
+GRIPPER_CLOSED, GRIPPER_OPEN = 0.0, 1.0
+# A raised working pose (TCP ~0.33 m in front of the base, ~0.33 m up, gripper open). The arm rests
+# folded at all-zero joints, which sits ON the model's lower limits of joints 2 and 3 (outside our
+# tighter limits), so episodes start here instead, reached with the driver's ramp.
+YAM_HOME = (0.0, 0.8, 0.8, 0.0, 0.0, 0.0, 1.0)
+YAM_REST = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0)
+YAM_EE_SITE = "grasp_site"  # tool centre between the finger tips (linear_4310.xml)
+CAMERAS = ("base", "wrist")
+ACTION_DIM = 7
+PROPRIO_DIM = 9
+# Action convention (shared with the learner): a = 7-D in [-1, 1]; a[:6] * max_joint_step = joint delta
+# (rad) for one control step, a[6] = gripper with +1 = close, -1 = open (robosuite's sign), i.e. the
+# gripper target g = (1 - a[6]) / 2. Proprio (9-D, as in our simulated tasks) = eef pos (3, m, base
+# frame) + eef quat (4, xyzw) + gripper "qpos" (2) = (g, -g).
+
+
+def gripper_from_action(a_grip):
+    """Gripper action (+1 close, -1 open) -> driver target g in [0, 1] (0 closed, 1 open)."""
+    return (1.0 - np.clip(a_grip, -1.0, 1.0)) / 2.0
+
+
+def action_from_gripper(g):
+    """Inverse of gripper_from_action: g in [0, 1] -> action in [-1, 1]."""
+    return 1.0 - 2.0 * np.asarray(g, dtype=np.float64)
+
+
+def make_proprio(ee_pos, ee_quat_xyzw, g):
+    """(3,), (4,), scalar -> proprio float32 [9] = pos + quat xyzw + (g, -g)."""
+    return np.concatenate([ee_pos, ee_quat_xyzw, [g, -g]]).astype(np.float32)
+
+
+# A stand-in arm for the fake and sim backends when no YAM model is at hand (no i2rt installed, no
+# --robot-xml): 6 hinges + the gripper slide with the YAM's joint names and ranges, ~0.2 m links, position
+# actuators, and the two cameras. Not the YAM's geometry: forward kinematics and renders are only plausible.
+TOY_ARM_XML = """
+<mujoco model="toy_yam">
+  <compiler angle="radian"/>
+  <option timestep="0.002" gravity="0 0 0"/>
+  <default>
+    <joint damping="2" armature="0.01"/>
+    <geom contype="0" conaffinity="0" rgba="0.6 0.6 0.7 1"/>
+    <position kp="60"/>
+  </default>
+  <worldbody>
+    <light pos="0 0 2"/>
+    <geom name="floor" type="plane" size="1 1 0.01" rgba="0.3 0.3 0.3 1"/>
+    <camera name="base" pos="1.2 0 0.8" xyaxes="0 1 0 -0.55 0 0.83"/>
+    <body name="link1" pos="0 0 0.1">
+      <joint name="joint1" axis="0 0 1" range="-2.6 3.1"/>
+      <geom type="cylinder" size="0.04 0.025" mass="0.5"/>
+      <body name="link2" pos="0 0 0.05">
+        <joint name="joint2" axis="0 -1 0" range="0 3.6"/>
+        <geom type="capsule" fromto="0 0 0 0.22 0 0" size="0.025" mass="0.5"/>
+        <body name="link3" pos="0.22 0 0">
+          <joint name="joint3" axis="0 1 0" range="0 3.1"/>
+          <geom type="capsule" fromto="0 0 0 0.22 0 0" size="0.02" mass="0.4"/>
+          <body name="link4" pos="0.22 0 0">
+            <joint name="joint4" axis="0 1 0" range="-1.6 1.5"/>
+            <geom type="capsule" fromto="0 0 0 0.05 0 0" size="0.02" mass="0.2"/>
+            <body name="link5" pos="0.05 0 0">
+              <joint name="joint5" axis="0 0 1" range="-1.5 1.5"/>
+              <geom type="sphere" size="0.02" mass="0.1"/>
+              <body name="link6" pos="0.03 0 0">
+                <joint name="joint6" axis="1 0 0" range="-2 2"/>
+                <geom type="box" size="0.02 0.04 0.02" mass="0.1"/>
+                <camera name="wrist" pos="0 0 0.06" xyaxes="0 -1 0 0.5 0 0.87"/>
+                <site name="grasp_site" pos="0.1 0 0" size="0.01"/>
+                <body name="finger" pos="0.05 0 0">
+                  <joint name="joint7" type="slide" axis="0 1 0" range="0 0.04"/>
+                  <geom type="box" size="0.01 0.005 0.03" mass="0.05"/>
+                </body>
+              </body>
+            </body>
+          </body>
+        </body>
+      </body>
+    </body>
+  </worldbody>
+  <actuator>
+    <position joint="joint1"/>
+    <position joint="joint2"/>
+    <position joint="joint3"/>
+    <position joint="joint4"/>
+    <position joint="joint5"/>
+    <position joint="joint6"/>
+    <position joint="joint7" kp="200" ctrlrange="0 0.04"/>
+  </actuator>
+</mujoco>
+"""
+
+
+def toy_arm_xml_path():
+    """TOY_ARM_XML written once to the temp directory (atomically) -> its path (MuJoCo loads files)."""
+    import tempfile
+
+    path = Path(tempfile.gettempdir()) / f"real_yam_toy_arm_{zlib.crc32(TOY_ARM_XML.encode()):08x}.xml"
+    if not path.is_file():
+        tmp = path.with_suffix(f".{os.getpid()}.tmp")
+        tmp.write_text(TOY_ARM_XML)
+        os.replace(tmp, path)
+    return path
+
+
+# ---------------------------------------------------------------- IMAGES
+@lru_cache(maxsize=32)
+def _resize_weights(n_in, n_out):
+    """Resampling matrix [n_out, n_in]: area averaging when shrinking (no aliasing), bilinear when growing."""
+    if n_out <= n_in:
+        edges = np.linspace(0.0, n_in, n_out + 1)
+        j = np.arange(n_in)
+        lo = np.maximum(edges[:-1, None], j[None, :])
+        hi = np.minimum(edges[1:, None], j[None, :] + 1)
+        w = np.clip(hi - lo, 0.0, None) / (edges[1:] - edges[:-1])[:, None]
+    else:
+        x = np.clip((np.arange(n_out) + 0.5) * n_in / n_out - 0.5, 0.0, n_in - 1)
+        i0 = np.floor(x).astype(int)
+        i1 = np.minimum(i0 + 1, n_in - 1)
+        frac = x - i0
+        w = np.zeros((n_out, n_in))
+        np.add.at(w, (np.arange(n_out), i0), 1.0 - frac)
+        np.add.at(w, (np.arange(n_out), i1), frac)
+    return w.astype(np.float32)
+
+
+def center_crop_resize(img, size):
+    """uint8 [H, W, 3] -> uint8 [size, size, 3]: centre square crop, then area / bilinear resize.
+
+    Two matrix products (rows, then columns) keep a 480x480 -> 96 resize at a few ms in numpy.
+    """
+    h, w = img.shape[:2]
+    s = min(h, w)
+    y0, x0 = (h - s) // 2, (w - s) // 2
+    crop = np.asarray(img[y0 : y0 + s, x0 : x0 + s], dtype=np.float32)
+    if s == size:
+        return np.ascontiguousarray(crop.astype(np.uint8))
+    wy = _resize_weights(s, size)
+    rows = (wy @ crop.reshape(s, -1)).reshape(size, s, 3)  # [size, s, 3]
+    cols = (wy @ rows.transpose(1, 0, 2).reshape(s, -1)).reshape(size, size, 3).transpose(1, 0, 2)
+    return np.clip(np.rint(cols), 0, 255).astype(np.uint8)
+
+
+# ---------------------------------------------------------------- KINEMATICS
+class Kinematics:
+    """Forward kinematics of an MJCF arm with MuJoCo (`mj_kinematics`: no dynamics, ~10 us a call).
+
+    For the real arm the model is i2rt's YAM + linear_4310 (see `yam_model_xml`) or `--robot-xml`;
+    `ee_site` names a site (preferred) or a body. Only the joints in `joint_names` are set; the
+    others stay at the model's qpos0 (the fingers do not move the tool centre).
+    """
+
+    def __init__(self, xml_path, ee_site=YAM_EE_SITE, joint_names=ARM_JOINTS):
+        self.xml_path = str(xml_path)
+        self.model = mujoco.MjModel.from_xml_path(self.xml_path)
+        self.data = mujoco.MjData(self.model)
+        self.qadr = np.array([self.model.jnt_qposadr[self.model.joint(n).id] for n in joint_names])
+        try:
+            self._site, self._body = self.model.site(ee_site).id, None
+        except KeyError:
+            self._site, self._body = None, self.model.body(ee_site).id  # KeyError if neither: say so
+        self.ee_site = ee_site
+
+    def ee_pose(self, q7):
+        """q7 [>= 6] (arm joints first) -> (position [3] m, quaternion xyzw [4]) in the base frame."""
+        self.data.qpos[self.qadr] = np.asarray(q7, dtype=np.float64)[: len(self.qadr)]
+        mujoco.mj_kinematics(self.model, self.data)
+        if self._site is not None:
+            pos = self.data.site_xpos[self._site].copy()
+            wxyz = np.empty(4)
+            mujoco.mju_mat2Quat(wxyz, self.data.site_xmat[self._site])
+        else:
+            pos = self.data.xpos[self._body].copy()
+            wxyz = self.data.xquat[self._body].copy()
+        # q and -q are one rotation: fix the hemisphere (w >= 0) so that teleop data and policy rollouts
+        # see the same sign for the same pose
+        if wxyz[0] < 0:
+            wxyz = -wxyz
+        return pos, wxyz[[1, 2, 3, 0]]
+
+    def ee_pos(self, q7):
+        """q7 -> end-effector position [3] (m, base frame)."""
+        return self.ee_pose(q7)[0]
+
+    def proprio(self, q7):
+        """q7 (gripper last, 0 closed .. 1 open) -> proprio float32 [9]."""
+        pos, quat = self.ee_pose(q7)
+        return make_proprio(pos, quat, float(q7[6]))
+
+
+def yam_model_xml():
+    """Path of i2rt's combined YAM + linear_4310 MJCF (imports i2rt: real / sim backends only)."""
+    from i2rt.robots.utils import ArmType, GripperType, combine_arm_and_gripper_xml
+
+    return combine_arm_and_gripper_xml(ArmType.YAM, GripperType.LINEAR_4310)
+
+
+# ---------------------------------------------------------------- SAFETY
+JOINT_MARGIN = 0.05  # rad inside the model limits (the driver only clips at model limits + 0.15 rad)
+
+
+@dataclass(frozen=True)
+class SafetyLimits:
+    """Every command passes these; defaults for a YAM on a table at hz = 10 (see comments)."""
+
+    joint_lo: tuple = tuple(lo + JOINT_MARGIN for lo in YAM_JOINT_LO)
+    """arm joint lower limits (rad): yam.xml ranges shrunk by 0.05 rad, 0.2 rad inside the driver's clip"""
+    joint_hi: tuple = tuple(hi - JOINT_MARGIN for hi in YAM_JOINT_HI)
+    """arm joint upper limits (rad)"""
+    max_joint_step: float = 0.05
+    """max |dq| per joint per control step (rad): 0.5 rad/s at 10 Hz, <= ~25 cm/s at the tool for the
+    ~0.5 m arm; per step, so scale it with 1/hz. The driver has no step or velocity limit."""
+    gripper_lo: float = GRIPPER_CLOSED
+    """gripper command range (driver units, 0 closed)"""
+    gripper_hi: float = GRIPPER_OPEN
+    """gripper command range (1 open)"""
+    workspace_lo: tuple = (0.15, -0.35, 0.01)
+    """tool-centre box, lower corner (m, base frame): in front of the base, 1 cm above the table top;
+    measure it for each setup"""
+    workspace_hi: tuple = (0.60, 0.35, 0.50)
+    """tool-centre box, upper corner (m); the YAM TCP reaches ~0.88 m"""
+    max_frame_age_s: float = 0.25
+    """refuse camera frames older than this: RealSense latency is 60-130 ms plus a 33 ms frame period"""
+    max_joint_age_s: float = 0.1
+    """refuse joint states older than this: the driver loop runs at 250 Hz and motors damp after 400 ms"""
+
+
+def clamp_joint_limits(q6, limits):
+    """Arm joints [6] -> [6] clipped into [joint_lo, joint_hi]."""
+    return np.clip(np.asarray(q6, dtype=np.float64), limits.joint_lo, limits.joint_hi)
+
+
+def cap_joint_step(q6_target, q6_now, limits):
+    """[6], [6] -> [6]: the step toward the target, scaled down (direction kept) so that no joint moves
+    more than max_joint_step. Scaling instead of clipping per joint keeps the tool on the straight
+    joint-space line toward the target (a follower catching up with the leader does not swerve)."""
+    q6_now = np.asarray(q6_now, dtype=np.float64)
+    delta = np.asarray(q6_target, dtype=np.float64) - q6_now
+    biggest = np.abs(delta).max()
+    if biggest > limits.max_joint_step:
+        delta = delta * (limits.max_joint_step / biggest)
+    return q6_now + delta
+
+
+def clip_gripper(g, limits):
+    """Gripper command (scalar) -> clipped into [gripper_lo, gripper_hi]."""
+    return float(np.clip(g, limits.gripper_lo, limits.gripper_hi))
+
+
+def in_workspace(ee_pos, limits):
+    """End-effector position [3] -> True when inside the box [workspace_lo, workspace_hi]."""
+    p = np.asarray(ee_pos, dtype=np.float64)
+    return bool(np.all(p >= limits.workspace_lo) and np.all(p <= limits.workspace_hi))
+
+
+def is_stale(t_now, t_sample, max_age):
+    """True when a sample stamped t_sample is older than max_age at t_now (or has no valid stamp).
+
+    A stamp from the future by more than max_age also counts as stale: it means two clocks are mixed.
+    """
+    age = t_now - t_sample
+    return not math.isfinite(age) or age > max_age or age < -max_age
+
+
+def safe_command(q_target7, q_now7, limits, fk):
+    """The safety filter on every command: (q_target7 [7], q_now7 [7]) -> (q_cmd7 [7], events).
+
+    In order: non-finite targets hold; gripper clipped; arm joints clamped to the limits; the step
+    capped; then if the capped command's tool centre `fk(q7) -> pos [3]` leaves the box, the arm
+    HOLDS (q_cmd[:6] = q_now[:6]; the gripper command still applies). A command moving back into the
+    box from outside it is allowed, so an arm outside the box can be brought back in.
+    """
+    q_target7 = np.asarray(q_target7, dtype=np.float64)
+    q_now7 = np.asarray(q_now7, dtype=np.float64)
+    events = []
+    if not np.all(np.isfinite(q_target7)):
+        return q_now7.copy(), ["non_finite_target_hold"]
+    g = clip_gripper(q_target7[6], limits)
+    if g != q_target7[6]:
+        events.append(f"clip_gripper {q_target7[6]:.3f}->{g:.3f}")
+    q6 = clamp_joint_limits(q_target7[:6], limits)
+    if np.any(q6 != q_target7[:6]):
+        events.append(f"clamp_joint_limits joints {np.flatnonzero(q6 != q_target7[:6]).tolist()}")
+    capped = cap_joint_step(q6, q_now7[:6], limits)
+    if np.any(capped != q6):
+        events.append(f"cap_joint_step max|dq| {np.abs(q6 - q_now7[:6]).max():.3f} rad")
+    q_cmd = np.concatenate([capped, [g]])
+    pos = np.asarray(fk(q_cmd), dtype=np.float64)
+    if not in_workspace(pos, limits):
+        events.append(f"workspace_hold ee {np.round(pos, 3).tolist()}")
+        q_cmd[:6] = q_now7[:6]
+    return q_cmd, events
+
+
+def action_to_target(a7, q_now7, limits):
+    """Policy action [7] in [-1, 1] -> joint target [7]: q_now[:6] + a[:6] * max_joint_step, gripper
+    g = (1 - a[6]) / 2 (+1 closes). Actions outside [-1, 1] are clipped (the denoiser's range)."""
+    a7 = np.asarray(a7, dtype=np.float64)
+    q = np.asarray(q_now7, dtype=np.float64).copy()
+    q[:6] = q[:6] + np.clip(a7[:6], -1.0, 1.0) * limits.max_joint_step
+    q[6] = gripper_from_action(a7[6])
+    return q
+
+
+def target_to_action(q_cmd7, q_now7, limits):
+    """Inverse of action_to_target: a joint command [7] -> the action [7] that produces it (clipped)."""
+    a = np.empty(ACTION_DIM)
+    a[:6] = (np.asarray(q_cmd7[:6], np.float64) - np.asarray(q_now7[:6], np.float64)) / limits.max_joint_step
+    a[6] = action_from_gripper(q_cmd7[6])
+    return np.clip(a, -1.0, 1.0)
+
+
+# ---------------------------------------------------------------- BACKENDS
+class FakeClock:
+    """time() / sleep() on virtual time: sleep advances it at once (tests run an episode in ms)."""
+
+    def __init__(self, t0=1000.0):
+        self.t = float(t0)
+
+    def time(self):
+        return self.t
+
+    def sleep(self, dt):
+        self.t += max(0.0, float(dt))
+
+
+def _ramp(arm, q7, duration_s, hz, clock):
+    """Linear joint ramp from the current pose to q7 in round(duration_s * hz) commands."""
+    q0 = arm.read()[0]
+    n = max(1, round(duration_s * hz))
+    for i in range(1, n + 1):
+        arm.command(q0 + (np.asarray(q7, np.float64) - q0) * i / n)
+        clock.sleep(1.0 / hz)
+
+
+class FakeArm:
+    """numpy arm: a first-order lag toward the last command (time constant tau_steps control steps of
+    dt seconds), integrated on the injected clock. Records every command and hold for tests."""
+
+    def __init__(self, home=YAM_HOME, tau_steps=2.0, dt=0.1, clock=time):
+        self.q = np.array(home, dtype=np.float64)
+        self.q_cmd = self.q.copy()
+        self.tau_s = tau_steps * dt
+        self.clock = clock
+        self.t_last = clock.time()
+        self.frozen = False
+        self.commands, self.holds = [], 0
+
+    def connect(self):
+        self.t_last = self.clock.time()
+
+    def _advance(self):
+        if self.frozen:  # a dead CAN loop: neither the state nor its stamp advance
+            return
+        now = self.clock.time()
+        alpha = 1.0 - math.exp(-max(0.0, now - self.t_last) / self.tau_s)
+        self.q += alpha * (self.q_cmd - self.q)
+        self.t_last = now
+
+    def read(self):
+        """-> (q7 float64 [7], timestamp)."""
+        self._advance()
+        return self.q.copy(), self.t_last
+
+    def command(self, q7):
+        self._advance()
+        self.commands.append(np.array(q7, dtype=np.float64))
+        self.q_cmd = np.array(q7, dtype=np.float64)
+
+    def hold(self):
+        """Target the measured pose (what a position-controlled arm does to stop)."""
+        self._advance()
+        self.holds += 1
+        self.q_cmd = self.q.copy()
+
+    def move_to(self, q7, duration_s=2.0, hz=10.0):
+        _ramp(self, q7, duration_s, hz, self.clock)
+
+    def freeze(self):
+        """Test hook: joint state stops updating (stale timestamps)."""
+        self._advance()
+        self.frozen = True
+
+    def disconnect(self):
+        pass
+
+
+class SimArm:
+    """MuJoCo arm with position actuators, one control step (1/hz s of physics) per command.
+
+    With `xml_path`: a scene whose joints are named ARM_JOINTS + GRIPPER_JOINT, each driven by a position
+    actuator; the gripper target g in [0, 1] maps linearly onto the slide joint's range (0 = closed).
+    Without it: i2rt's own `get_yam_robot(sim=True)` SimRobot (kinematic: commands teleport the joints).
+    """
+
+    def __init__(self, xml_path=None, hz=10.0, clock=time, home=YAM_HOME):
+        self.hz, self.clock, self.i2rt_robot = float(hz), clock, None
+        self.home = np.array(home, dtype=np.float64)
+        if xml_path is None:
+            from i2rt.robots.get_robot import get_yam_robot
+            from i2rt.robots.utils import GripperType
+
+            self.i2rt_robot = get_yam_robot(gripper_type=GripperType.LINEAR_4310, sim=True)
+            # SimRobot keeps its MjModel / MjData private; cameras render the same scene
+            self.model, self.data = self.i2rt_robot._model, self.i2rt_robot._data
+            self.xml_path = self.i2rt_robot.xml_path
+            self.i2rt_robot.command_joint_pos(self.home)
+            return
+        self.xml_path = str(xml_path)
+        self.model = mujoco.MjModel.from_xml_path(self.xml_path)
+        self.data = mujoco.MjData(self.model)
+        names = ARM_JOINTS + (GRIPPER_JOINT,)
+        jids = [self.model.joint(n).id for n in names]
+        self.qadr = np.array([self.model.jnt_qposadr[j] for j in jids])
+        act_of = {int(self.model.actuator_trnid[a, 0]): a for a in range(self.model.nu)}
+        missing = [n for n, j in zip(names, jids) if j not in act_of]
+        if missing:
+            raise ValueError(f"{xml_path}: no position actuator on {missing}")
+        self.act = np.array([act_of[j] for j in jids])
+        self.g_lo, self.g_hi = self.model.jnt_range[jids[6]]
+        self.n_sub = max(1, round(1.0 / (self.hz * self.model.opt.timestep)))
+        self.data.qpos[self.qadr] = self._to_mj(self.home)
+        self.data.ctrl[self.act] = self._to_mj(self.home)
+        mujoco.mj_forward(self.model, self.data)
+
+    def _to_mj(self, q7):
+        q = np.array(q7, dtype=np.float64)
+        q[6] = self.g_lo + q[6] * (self.g_hi - self.g_lo)
+        return q
+
+    def connect(self):
+        pass
+
+    def read(self):
+        """-> (q7 float64 [7], timestamp). Simulation is never stale: stamped now."""
+        if self.i2rt_robot is not None:
+            return np.array(self.i2rt_robot.get_joint_pos(), dtype=np.float64), self.clock.time()
+        q = self.data.qpos[self.qadr].copy()
+        q[6] = (q[6] - self.g_lo) / (self.g_hi - self.g_lo)
+        return q, self.clock.time()
+
+    def command(self, q7):
+        if self.i2rt_robot is not None:
+            self.i2rt_robot.command_joint_pos(np.array(q7, dtype=np.float64))
+            return
+        self.data.ctrl[self.act] = self._to_mj(q7)
+        for _ in range(self.n_sub):
+            mujoco.mj_step(self.model, self.data)
+
+    def hold(self):
+        self.command(self.read()[0])
+
+    def move_to(self, q7, duration_s=2.0, hz=10.0):
+        _ramp(self, q7, duration_s, hz, FakeClock())  # sim time is stepped by command(); no waiting
+
+    def disconnect(self):
+        if self.i2rt_robot is not None:
+            self.i2rt_robot.close()
+
+
+class I2RTArm:
+    """The real YAM + linear_4310 gripper over CAN, through i2rt's MotorChainRobot.
+
+    Started with zero_gravity_mode=False: the driver then holds the current pose with its PD gains
+    (zero-gravity / zero-torque with the arm in the air lets it drop). `disconnect` ramps to the folded
+    rest pose before closing, because closing the driver sets all torques to zero.
+    """
+
+    def __init__(self, channel="can0", clock=time):
+        self.channel, self.clock, self.robot, self.q_last = channel, clock, None, None
+
+    def connect(self):
+        from i2rt.robots.get_robot import get_yam_robot
+        from i2rt.robots.utils import GripperType
+
+        self.robot = get_yam_robot(
+            channel=self.channel, gripper_type=GripperType.LINEAR_4310, zero_gravity_mode=False
+        )
+
+    def read(self):
+        """-> (q7 float64 [7], timestamp of the motor feedback, time.time() clock)."""
+        # one reference to the driver's latest JointStates: position and stamp of the same CAN read.
+        # get_joint_pos() alone has no stamp, and a dead CAN loop keeps returning its last value.
+        js = getattr(self.robot, "_joint_state", None)
+        if js is not None and hasattr(js, "timestamp"):
+            q, t = np.array(js.pos, dtype=np.float64), float(js.timestamp)
+        else:  # an i2rt without the attribute: no staleness detection possible beyond our own read time
+            q, t = np.array(self.robot.get_joint_pos(), dtype=np.float64), self.clock.time()
+        self.q_last = q
+        return q.copy(), t
+
+    def command(self, q7):
+        # the driver clips its argument in place: pass a copy
+        self.robot.command_joint_pos(np.array(q7, dtype=np.float64))
+
+    def hold(self):
+        q = self.q_last if self.q_last is not None else self.read()[0]
+        self.command(q)
+
+    def move_to(self, q7, duration_s=3.0, hz=10.0):
+        """The driver's own 50-point linear ramp (move_joints) to q7 over duration_s."""
+        self.robot.move_joints(np.array(q7, dtype=np.float64), time_interval_s=duration_s)
+
+    def disconnect(self, rest=YAM_REST, duration_s=4.0):
+        if self.robot is None:
+            return
+        print(f"YAM: ramping to the rest pose {rest} before the driver drops torque")
+        self.move_to(rest, duration_s)
+        self.robot.close()
+        self.robot = None
+
+
+class FakeCamera:
+    """Synthetic frames that follow the arm: a coloured disc whose position tracks joints (1, 2) for
+    "base" ((4, 5) for the others) and whose radius grows with the gripper opening, on a fixed noise
+    background drawn from (seed, name). Frame stamps are quantised to `fps` like a real camera's."""
+
+    def __init__(self, name, arm, image_size, seed=0, clock=time, fps=30.0):
+        self.name, self.arm, self.size, self.clock, self.fps = name, arm, int(image_size), clock, fps
+        rng = np.random.default_rng([seed, zlib.crc32(name.encode())])
+        h, w = self.size, self.size * 4 // 3  # 4:3 like the RealSense stream, so read() crops
+        self.background = rng.integers(0, 60, (h, w, 3)).astype(np.uint8)
+        self.color = rng.integers(120, 256, 3).astype(np.uint8)
+        self.frozen_at = None
+
+    def connect(self):
+        pass
+
+    def render(self, q7):
+        """q7 [7] -> uint8 [image_size, image_size, 3]."""
+        img = self.background.copy()
+        h, w = img.shape[:2]
+        j = (0, 1) if self.name == "base" else (3, 4)
+        cx = w / 2 * (1 + 0.6 * math.sin(q7[j[0]]))
+        cy = h / 2 * (1 + 0.6 * math.sin(q7[j[1]] - 0.8))
+        r = max(1.0, h * (0.05 + 0.1 * float(np.clip(q7[6], 0, 1))))
+        yy, xx = np.mgrid[0:h, 0:w]
+        img[(yy - cy) ** 2 + (xx - cx) ** 2 <= r * r] = self.color
+        return center_crop_resize(img, self.size)
+
+    def read(self):
+        """-> (uint8 [image_size, image_size, 3], timestamp)."""
+        if self.frozen_at is not None:
+            return self.frozen_at
+        t = math.floor(self.clock.time() * self.fps) / self.fps
+        return self.render(self.arm.q), t  # the true arm state: the camera sees the arm, not its encoders
+
+    def freeze(self):
+        """Test hook: keep returning the current frame and stamp (a stalled camera)."""
+        self.frozen_at = self.read()
+
+    def disconnect(self):
+        pass
+
+
+class SimCamera:
+    """A named camera of the SimArm's MuJoCo scene, rendered only when read (rendering dominates CPU)."""
+
+    def __init__(self, name, sim_arm, image_size, clock=time):
+        os.environ.setdefault("MUJOCO_GL", "egl")  # headless; must precede the first GL context
+        self.name, self.arm, self.size, self.clock = name, sim_arm, int(image_size), clock
+        model = sim_arm.model
+        model.vis.global_.offwidth = max(model.vis.global_.offwidth, self.size)
+        model.vis.global_.offheight = max(model.vis.global_.offheight, self.size)
+        self.renderer = mujoco.Renderer(model, self.size, self.size)
+        try:
+            self.camera = model.camera(name).id
+        except KeyError:  # i2rt's YAM models carry no cameras: a free view of the arm instead
+            print(f"SimCamera: no camera {name!r} in {sim_arm.xml_path}; rendering the free camera")
+            self.camera = -1
+
+    def connect(self):
+        pass
+
+    def read(self):
+        """-> (uint8 [image_size, image_size, 3], timestamp)."""
+        self.renderer.update_scene(self.arm.data, camera=self.camera)
+        return self.renderer.render().copy(), self.clock.time()
+
+    def disconnect(self):
+        self.renderer.close()
+
+
+class RealSenseCamera:
+    """One RealSense colour stream (640x480 rgb8 @ 30) in its own pipeline; a background thread keeps
+    only the latest frame and its stamp, so read() never blocks and never returns a queued old frame."""
+
+    def __init__(self, serial, image_size, width=640, height=480, fps=30):
+        self.serial, self.size, self.width, self.height, self.fps = (
+            serial,
+            int(image_size),
+            width,
+            height,
+            fps,
+        )
+        self.pipe, self.thread, self.latest = None, None, None
+        self.lock, self.stop = threading.Lock(), threading.Event()
+
+    def connect(self):
+        import pyrealsense2 as rs
+
+        self.rs = rs
+        self.pipe = rs.pipeline()
+        cfg = rs.config()
+        cfg.enable_device(self.serial)
+        cfg.enable_stream(rs.stream.color, self.width, self.height, rs.format.rgb8, self.fps)
+        self.pipe.start(cfg)
+        self.thread = threading.Thread(target=self._loop, name=f"realsense-{self.serial}", daemon=True)
+        self.thread.start()
+
+    def _loop(self):
+        while not self.stop.is_set():
+            ok, frames = self.pipe.try_wait_for_frames(1000)
+            if not ok:
+                continue
+            color = frames.get_color_frame()
+            if not color:
+                continue
+            img = np.asanyarray(color.get_data()).copy()
+            # global_time is the host clock (ms) at capture, so the age includes the camera latency;
+            # other domains are device clocks: fall back to the arrival time (age then underestimates)
+            if color.get_frame_timestamp_domain() == self.rs.timestamp_domain.global_time:
+                t = color.get_timestamp() / 1000.0
+            else:
+                t = time.time()
+            with self.lock:
+                self.latest = (img, t)
+
+    def read(self):
+        """-> (uint8 [image_size, image_size, 3], timestamp); stamp -inf before the first frame."""
+        with self.lock:
+            latest = self.latest
+        if latest is None:
+            return np.zeros((self.size, self.size, 3), np.uint8), -math.inf
+        return center_crop_resize(latest[0], self.size), latest[1]
+
+    def disconnect(self):
+        self.stop.set()
+        if self.thread is not None:
+            self.thread.join(timeout=2.0)
+        if self.pipe is not None:
+            self.pipe.stop()
+
+
+LABEL_KEYS = {"s": "success", "f": "failure", "d": "discard", "a": "abort", "q": "abort"}
+LABEL_HELP = (
+    "label: [s] success (kept)  [f] failure (kept)  [d] discard (dropped, not learned from)  "
+    "[a]/[q] abort the session"
+)
+
+
+class TerminalLabeller:
+    """The operator at a terminal (also over SSH): single keys in cbreak mode when stdin is a tty,
+    one line per answer otherwise (piped input, some IDE consoles)."""
+
+    def __init__(self, stdin=None, stdout=None):
+        self.stdin, self.stdout = stdin or sys.stdin, stdout or sys.stdout
+        try:
+            self.fd = self.stdin.fileno()
+            self.tty = os.isatty(self.fd)
+        except (AttributeError, OSError, ValueError):
+            self.fd, self.tty = None, False
+        self._saved = None
+
+    def _cbreak(self):
+        if self.tty and self._saved is None:
+            import termios
+            import tty
+
+            self._saved = termios.tcgetattr(self.fd)
+            tty.setcbreak(self.fd)  # keys arrive one by one, no Enter; Ctrl-C still interrupts
+            atexit.register(self.close)
+
+    def _ready(self, timeout):
+        if self.fd is None:
+            return False
+        return bool(select.select([self.fd], [], [], timeout)[0])
+
+    def _key(self):
+        """One key (tty) or the first character of one line (otherwise); None at end of input."""
+        if self.tty:
+            ch = os.read(self.fd, 1).decode(errors="ignore")
+        else:
+            line = self.stdin.readline()
+            if not line:
+                return None
+            ch = line.strip()[:1]
+        return ch.lower()
+
+    def poll_abort(self):
+        """Non-blocking: True if the operator pressed a / q since the last poll (other keys ignored)."""
+        self._cbreak()
+        while self._ready(0.0):
+            ch = self._key()
+            if ch is None:
+                return False
+            if ch in ("a", "q"):
+                return True
+        return False
+
+    def label(self, episode_info):
+        """Show the episode summary, wait for s / f / d / a (q) -> "success"|"failure"|"discard"|"abort"."""
+        self._cbreak()
+        if self.tty:
+            import termios
+
+            termios.tcflush(self.fd, termios.TCIFLUSH)  # keys pressed during the episode are not labels
+        print(f"episode: {json.dumps(episode_info, default=str)}", file=self.stdout)
+        print(LABEL_HELP, file=self.stdout, flush=True)
+        while True:
+            ch = self._key()
+            if ch is None:
+                return "abort"  # input closed: nobody can label, stop rather than guess
+            if ch in LABEL_KEYS:
+                print(f"-> {LABEL_KEYS[ch]}", file=self.stdout, flush=True)
+                return LABEL_KEYS[ch]
+            print(f"unknown key {ch!r}; {LABEL_HELP}", file=self.stdout, flush=True)
+
+    def close(self):
+        if self._saved is not None:
+            import termios
+
+            termios.tcsetattr(self.fd, termios.TCSADRAIN, self._saved)
+            self._saved = None
+
+
+class ScriptedLabeller:
+    """Labels from a list (then "abort"); poll_abort() turns True at its abort_at-th call (0-based)."""
+
+    def __init__(self, labels, abort_at=None):
+        self.labels, self.abort_at, self.polls, self.labelled = list(labels), abort_at, 0, []
+
+    def poll_abort(self):
+        hit = self.abort_at is not None and self.polls >= self.abort_at
+        self.polls += 1
+        return hit
+
+    def label(self, episode_info):
+        self.labelled.append(episode_info)
+        return self.labels.pop(0) if self.labels else "abort"
+
+    def close(self):
+        pass
+
+
+class FakeLeader:
+    """Scripted leader arm: each read() returns the next row of trajectory [N, 7] (then the last)."""
+
+    def __init__(self, trajectory, clock=time):
+        self.traj, self.clock, self.i = np.asarray(trajectory, dtype=np.float64), clock, 0
+
+    def connect(self):
+        pass
+
+    def read(self):
+        """-> (q7 [7], timestamp)."""
+        q = self.traj[min(self.i, len(self.traj) - 1)].copy()
+        self.i += 1
+        return q, self.clock.time()
+
+    def disconnect(self):
+        pass
+
+
+class I2RTLeader:
+    """The YAM teaching handle on can1: six joints plus a trigger (driver's passive encoder, 0 released
+    .. 1 pressed) that closes the follower's gripper: g = 1 - trigger. Runs in gravity compensation so
+    the operator can move it (it is held by hand; the follower never uses this mode)."""
+
+    def __init__(self, channel="can1", clock=time):
+        self.channel, self.clock, self.robot = channel, clock, None
+
+    def connect(self):
+        from i2rt.robots.get_robot import get_yam_robot
+        from i2rt.robots.utils import GripperType
+
+        self.robot = get_yam_robot(
+            channel=self.channel, gripper_type=GripperType.YAM_TEACHING_HANDLE, zero_gravity_mode=True
+        )
+
+    def read(self):
+        """-> (q7 [7] with the gripper target last, timestamp)."""
+        js = self.robot._joint_state  # position + stamp of one CAN read (see I2RTArm.read)
+        enc = self.robot.motor_chain.get_same_bus_device_states()  # cached by the driver loop
+        trigger = float(enc[0].position) if enc else 0.0
+        return np.r_[np.asarray(js.pos, np.float64)[:6], 1.0 - trigger], float(js.timestamp)
+
+    def disconnect(self):
+        if self.robot is not None:
+            self.robot.close()
+
+
+@dataclass
+class Robot:
+    """Everything run_episode / teleop_record / check need: arm, cameras (in order), FK, operator."""
+
+    arm: object
+    cameras: dict
+    kinematics: Kinematics
+    labeller: object
+    clock: object = time
+    image_size: int = 96
+    backend: str = "fake"
+    meta: dict = field(default_factory=dict)
+
+    def connect(self):
+        self.arm.connect()
+        for cam in self.cameras.values():
+            cam.connect()
+
+    def disconnect(self):
+        for cam in self.cameras.values():
+            cam.disconnect()
+        self.arm.disconnect()
+        self.labeller.close()
+
+
+def make_backend(
+    backend,
+    cameras=CAMERAS,
+    image_size=96,
+    seed=0,
+    robot_xml=None,
+    camera_serials=None,
+    can_channel="can0",
+    labels=None,
+    hz=10.0,
+    clock=time,
+    ee_site=YAM_EE_SITE,
+):
+    """Build a Robot: "real" (I2RT arm + RealSense, serials in camera order), "sim" (MuJoCo scene
+    `robot_xml` with cameras named as `cameras`, or i2rt's sim YAM), "fake" (numpy arm + synthetic
+    frames; FK from `robot_xml`, else the toy stand-in arm, never i2rt's model, which would import i2rt).
+    `labels` (a list) gives a ScriptedLabeller, otherwise the operator's terminal is used."""
+    cameras = tuple(cameras)
+    labeller = ScriptedLabeller(labels) if labels is not None else TerminalLabeller()
+    if backend == "fake":
+        arm = FakeArm(dt=1.0 / hz, clock=clock)
+        cams = {c: FakeCamera(c, arm, image_size, seed, clock) for c in cameras}
+        kin = Kinematics(robot_xml or toy_arm_xml_path(), ee_site)  # never i2rt's model: no i2rt import
+    elif backend == "sim":
+        if robot_xml is None:
+            try:
+                import i2rt  # noqa: F401  (its simulated YAM, where installed)
+            except ImportError:
+                print(
+                    "sim backend: i2rt is not installed and no --robot-xml given: using the toy stand-in arm"
+                )
+                robot_xml = toy_arm_xml_path()
+        arm = SimArm(robot_xml, hz, clock)
+        cams = {c: SimCamera(c, arm, image_size, clock) for c in cameras}
+        kin = Kinematics(arm.xml_path, ee_site)
+    elif backend == "real":
+        if camera_serials is None or len(camera_serials) != len(cameras):
+            raise ValueError(f"the real backend needs one RealSense serial per camera {cameras}")
+        if clock is not time:
+            raise ValueError("the real backend stamps with time.time(): do not inject a clock")
+        arm = I2RTArm(can_channel, clock)
+        cams = {c: RealSenseCamera(s, image_size) for c, s in zip(cameras, camera_serials)}
+        kin = Kinematics(robot_xml or yam_model_xml(), ee_site)
+    else:
+        raise ValueError(f"backend must be real, sim or fake, not {backend!r}")
+    return Robot(arm, cams, kin, labeller, clock, int(image_size), backend, {"seed": seed, "hz": hz})
+
+
+# ---------------------------------------------------------------- EPISODES
+def pace(clock, t_next, dt):
+    """Sleep until the deadline t_next; return the next one. A late loop does not catch up in a burst
+    of back-to-back commands (that would multiply the per-step cap into a speed spike)."""
+    clock.sleep(max(0.0, t_next - clock.time()))
+    return max(t_next, clock.time()) + dt
+
+
+def read_sample(robot, limits):
+    """Joints and every camera, with staleness: -> (q7 [7], rgb uint8 [n_cam, H, W, 3], stamps, stale).
+
+    stamps = {"t": now, "joint": t_q, "frames": [n_cam]}; stale lists what was too old ([] = usable).
+    """
+    q, t_q = robot.arm.read()
+    frames, t_frames = zip(*(cam.read() for cam in robot.cameras.values()))
+    now = robot.clock.time()
+    stale = [] if not is_stale(now, t_q, limits.max_joint_age_s) else ["joints"]
+    stale += [c for c, t in zip(robot.cameras, t_frames) if is_stale(now, t, limits.max_frame_age_s)]
+    return q, np.stack(frames), {"t": now, "joint": t_q, "frames": list(t_frames)}, stale
+
+
+def fresh_sample(robot, limits, hz, retries, events):
+    """read_sample until nothing is stale: hold the pose and wait one control step between tries.
+
+    -> (q7, rgb, stamps) or None after `retries` failed retries (never act on stale data).
+    """
+    for attempt in range(retries + 1):
+        q, rgb, stamps, stale = read_sample(robot, limits)
+        if not stale:
+            return q, rgb, stamps
+        robot.arm.hold()
+        events.append(f"stale {stale} at t={stamps['t']:.3f} (try {attempt + 1}/{retries + 1}): hold")
+        robot.clock.sleep(1.0 / hz)
+    return None
+
+
+def run_episode(robot, policy_fn, limits, hz, max_chunks, chunk=8, clock=None, stale_retries=5):
+    """One policy episode: observe at each chunk boundary, act `chunk` steps at `hz`, through safety.
+
+    policy_fn(obs) -> (chunk_actions float32 [chunk, 7] in [-1, 1], base_actions float32 [chunk, 7]),
+    obs = {"rgb": uint8 [n_cam, H, W, 3], "proprio": float32 [9]}. Stale samples hold the pose and are
+    retried; persisting, the episode ends "aborted_stale"; the operator's abort holds and ends it
+    "aborted". clock (time() / sleep()) defaults to robot.clock, which stamps the backend's samples.
+
+    Returns T complete chunks (each with its before and after frame): rgb uint8 [T+1, n_cam, H, W, 3],
+    proprio [T+1, 9], joints [T+1, 7], timestamps [T+1], frame_timestamps [T+1, n_cam],
+    actions [T, chunk, 7] (executed, after safety, action units), base_actions [T, chunk, 7],
+    commands [T*chunk, 7] (joint targets sent), partial_commands [m, 7] (targets sent in an
+    interrupted chunk, which has no after-frame), safety_events (list of str), status.
+    """
+    clock = robot.clock if clock is None else clock
+    dt = 1.0 / hz
+    rgb, proprio, joints, stamps, frame_stamps = [], [], [], [], []
+    actions, base_actions, commands, events = [], [], [], []
+    partial, status = [], "ok"
+    for k in range(max_chunks + 1):
+        sample = fresh_sample(robot, limits, hz, stale_retries, events)
+        if sample is None:
+            status = "aborted_stale"
+            if actions:  # the last chunk never got its after-frame: it is not a transition
+                partial = commands[-chunk:]
+                del actions[-1], base_actions[-1], commands[-chunk:]
+            break
+        q, frames, st = sample
+        rgb.append(frames)
+        proprio.append(robot.kinematics.proprio(q))
+        joints.append(q)
+        stamps.append(st["t"])
+        frame_stamps.append(st["frames"])
+        if k == max_chunks:
+            break
+        a_chunk, a_base = policy_fn({"rgb": frames, "proprio": proprio[-1]})
+        a_chunk = np.asarray(a_chunk, dtype=np.float64).reshape(chunk, ACTION_DIM)
+        a_base = np.asarray(a_base, dtype=np.float32).reshape(chunk, ACTION_DIM)
+        if clock.time() - st["t"] > dt:  # the chunk acts on an observation older than one control step
+            events.append(f"chunk {k}: policy took {clock.time() - st['t']:.3f} s")
+        executed, sent = [], []
+        t_next = clock.time() + dt
+        for i in range(chunk):
+            if robot.labeller.poll_abort():
+                robot.arm.hold()
+                status = "aborted"
+                events.append(f"chunk {k} step {i}: operator abort: hold")
+                break
+            q_now, t_q = robot.arm.read()
+            if is_stale(clock.time(), t_q, limits.max_joint_age_s):
+                robot.arm.hold()
+                status = "aborted_stale"
+                events.append(f"chunk {k} step {i}: stale joints (t_q={t_q:.3f}): hold")
+                break
+            target = action_to_target(a_chunk[i], q_now, limits)
+            q_cmd, ev = safe_command(target, q_now, limits, robot.kinematics.ee_pos)
+            events += [f"chunk {k} step {i}: {e}" for e in ev]
+            robot.arm.command(q_cmd)
+            executed.append(target_to_action(q_cmd, q_now, limits))
+            sent.append(q_cmd)
+            t_next = pace(clock, t_next, dt)
+        if status != "ok":
+            partial = sent
+            break
+        actions.append(np.array(executed, np.float32))
+        base_actions.append(a_base)
+        commands += sent
+    n_cam = len(robot.cameras)
+    size = robot.image_size
+    return {
+        "rgb": np.array(rgb, np.uint8).reshape(-1, n_cam, size, size, 3),
+        "proprio": np.array(proprio, np.float32).reshape(-1, PROPRIO_DIM),
+        "joints": np.array(joints, np.float64).reshape(-1, 7),
+        "timestamps": np.array(stamps, np.float64),
+        "frame_timestamps": np.array(frame_stamps, np.float64).reshape(-1, n_cam),
+        "actions": np.array(actions, np.float32).reshape(-1, chunk, ACTION_DIM),
+        "base_actions": np.array(base_actions, np.float32).reshape(-1, chunk, ACTION_DIM),
+        "commands": np.array(commands, np.float64).reshape(-1, 7),
+        "partial_commands": np.array(partial, np.float64).reshape(-1, 7),
+        "safety_events": events,
+        "status": status,
+    }
+
+
+def move_to_start(robot, q_start7, limits, duration_s=3.0, hz=10.0):
+    """Ramp to a start pose after checking it against the safety limits (raises if it is unsafe)."""
+    q = np.asarray(q_start7, dtype=np.float64)
+    if np.any(clamp_joint_limits(q[:6], limits) != q[:6]) or not in_workspace(
+        robot.kinematics.ee_pos(q), limits
+    ):
+        raise ValueError(f"start pose {q.tolist()} is outside the safety limits")
+    robot.arm.move_to(q, duration_s, hz)
+
+
+class EpisodeStore:
+    """episode_{k:05d}.npz files under root, each written atomically (temp file in the same directory,
+    flush + fsync, os.replace, fsync of the directory): a crash leaves either the whole new file or
+    none, never a half file under a final name, and never touches earlier episodes."""
+
+    PREFIX, SUFFIX = "episode_", ".npz"
+
+    def __init__(self, root):
+        self.root = Path(root)
+        self.root.mkdir(parents=True, exist_ok=True)
+        self.skipped = []
+
+    def _finals(self):
+        out = []
+        for p in self.root.iterdir():
+            stem = p.name[len(self.PREFIX) : -len(self.SUFFIX)]
+            if p.name.startswith(self.PREFIX) and p.name.endswith(self.SUFFIX) and stem.isdigit():
+                out.append((int(stem), p))
+        return sorted(out)
+
+    @property
+    def next_index(self):
+        finals = self._finals()
+        return finals[-1][0] + 1 if finals else 0
+
+    def save(self, episode, label, meta):
+        """episode dict (arrays, safety_events list, status str) + label + meta (JSON) -> final path."""
+        k = self.next_index
+        final = self.root / f"{self.PREFIX}{k:05d}{self.SUFFIX}"
+        tmp = self.root / f".{final.name}.tmp-{os.getpid()}"
+        skip = ("safety_events", "status", "label", "meta", "path")  # the last three: a re-saved loaded one
+        arrays = {key: np.asarray(v) for key, v in episode.items() if key not in skip}
+        arrays["safety_events"] = np.array(json.dumps(list(episode.get("safety_events", []))))
+        arrays["status"] = np.array(str(episode.get("status", "ok")))
+        arrays["label"] = np.array(str(label))
+        arrays["meta"] = np.array(json.dumps({**meta, "index": k}, default=str))
+        try:
+            with open(tmp, "wb") as f:
+                np.savez(f, **arrays)  # uncompressed: images are small and a save must not stall the arm
+                f.flush()
+                os.fsync(f.fileno())
+            os.replace(tmp, final)
+        except BaseException:
+            tmp.unlink(missing_ok=True)
+            raise
+        dir_fd = os.open(self.root, os.O_RDONLY)  # make the rename itself durable
+        try:
+            os.fsync(dir_fd)
+        finally:
+            os.close(dir_fd)
+        return final
+
+    @staticmethod
+    def load(path):
+        """One file -> dict of arrays, with safety_events (list), status, label (str) and meta (dict)."""
+        with np.load(path, allow_pickle=False) as z:
+            ep = {k: z[k] for k in z.files}
+        ep["safety_events"] = json.loads(str(ep["safety_events"]))
+        ep["meta"] = json.loads(str(ep["meta"]))
+        for k in ("status", "label"):
+            ep[k] = str(ep[k])
+        ep["path"] = str(path)
+        return ep
+
+    def load_all(self):
+        """Every saved episode in index order; temp leftovers of a crash are skipped and reported."""
+        self.skipped = sorted(p for p in self.root.iterdir() if p.name.startswith(f".{self.PREFIX}"))
+        for p in self.skipped:
+            print(f"EpisodeStore: skipping {p.name} (temp file of an interrupted save)")
+        return [self.load(p) for _, p in self._finals()]
+
+
+def export_robomimic(
+    episodes, path, cameras, task_name, env_name="YAM", hz=10.0, valid_fraction=0.1, seed=0, extra_attrs=None
+):
+    """Per-step demos (rgb [T+1, n_cam, H, W, 3], proprio [T+1, 9], joints [T+1, 7], actions [T, 7])
+    -> robomimic-layout HDF5 exactly as collect_demos.DemoWriter writes it (what bc_pretrain's
+    DemoDataset reads): data/demo_i/{actions, rewards, dones, obs/*, next_obs/*}, attrs num_samples,
+    data.attrs env_args (JSON) and total, mask/train and mask/valid. There are no simulator states or
+    model files on a real robot; obs/robot0_joint_pos [T, 6] is added. Written atomically."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    cams = list(cameras)
+    size = int(episodes[0]["rgb"].shape[2]) if episodes else 0
+    env_meta = {
+        "env_name": env_name,
+        "env_version": "real",
+        "type": None,  # robomimic has no env type for a real robot (1 = robosuite)
+        "env_kwargs": {
+            "camera_names": cams,
+            "camera_heights": size,
+            "camera_widths": size,
+            "control_freq": hz,
+            "action_convention": "a[:6]*max_joint_step = joint delta (rad); a[6] +1 closes",
+        },
+        "render": {
+            "task": task_name,
+            "cameras": cams,
+            "image_size": size,
+            "fast_render": False,
+            "real": True,
+        },
+    }
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    names, total = [], 0
+    try:
+        with h5py.File(tmp, "w") as f:
+            data = f.create_group("data")
+            data.attrs["env_args"] = json.dumps(env_meta)
+            for k, v in (extra_attrs or {}).items():
+                data.attrs[k] = v
+            for ep in episodes:
+                actions = np.asarray(ep["actions"], np.float64)
+                if actions.ndim != 2 or actions.shape[1] != ACTION_DIM:
+                    raise ValueError(f"export_robomimic needs per-step actions [T, 7], got {actions.shape}")
+                assert np.abs(actions).max() <= 1.0, (
+                    "actions outside [-1, 1] cannot be reproduced by denoising"
+                )
+                n = len(actions)
+                rows = {
+                    "robot0_eef_pos": np.asarray(ep["proprio"][:, 0:3], np.float64),
+                    "robot0_eef_quat": np.asarray(ep["proprio"][:, 3:7], np.float64),
+                    "robot0_gripper_qpos": np.asarray(ep["proprio"][:, 7:9], np.float64),
+                    "robot0_joint_pos": np.asarray(ep["joints"][:, :6], np.float64),
+                }
+                for ci, c in enumerate(cams):
+                    rows[f"{c}_image"] = np.asarray(ep["rgb"][:, ci], np.uint8)
+                g = data.create_group(f"demo_{len(names)}")
+                g.attrs["num_samples"] = n
+                g.create_dataset("actions", data=actions)
+                rewards = np.zeros(n)
+                rewards[-1] = 1.0  # a kept demo ends in success
+                dones = np.zeros(n, np.int64)
+                dones[-1] = 1
+                g.create_dataset("rewards", data=rewards)
+                g.create_dataset("dones", data=dones)
+                for group, sl in (("obs", slice(0, n)), ("next_obs", slice(1, n + 1))):
+                    for k, v in rows.items():
+                        v = v[sl]
+                        if v.dtype == np.uint8:  # images: one chunk per frame, light compression
+                            kw = dict(chunks=(1, *v.shape[1:]), compression="gzip", compression_opts=1)
+                            g.create_dataset(f"{group}/{k}", data=v, **kw)
+                        else:
+                            g.create_dataset(f"{group}/{k}", data=v)
+                names.append(g.name.split("/")[-1])
+                total += n
+            data.attrs["total"] = total
+            n_valid = int(round(valid_fraction * len(names)))
+            order = np.random.default_rng(seed).permutation(len(names))
+            valid = sorted(names[i] for i in order[:n_valid])
+            train = [n for n in names if n not in valid]
+            f.create_dataset("mask/train", data=np.array(train, dtype="S"))
+            f.create_dataset("mask/valid", data=np.array(valid, dtype="S"))
+            f.flush()
+        with open(tmp, "rb+") as fh:
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    return path
+
+
+def _sync_follower(robot, leader, limits, hz, tol, max_steps):
+    """Bring the follower to the leader's pose at the capped step rate (not recorded). -> synced?"""
+    for _ in range(max_steps):
+        q_l, t_l = leader.read()
+        q_f, t_f = robot.arm.read()
+        now = robot.clock.time()
+        if is_stale(now, t_l, limits.max_joint_age_s) or is_stale(now, t_f, limits.max_joint_age_s):
+            robot.arm.hold()
+        else:
+            if np.abs(q_l[:6] - q_f[:6]).max() < tol:
+                return True
+            robot.arm.command(safe_command(q_l, q_f, limits, robot.kinematics.ee_pos)[0])
+        robot.clock.sleep(1.0 / hz)
+    robot.arm.hold()
+    return False
+
+
+def record_demo(robot, leader, limits, hz, max_steps):
+    """One leader-follower demo at hz, per-step rows: rgb uint8 [T+1, n_cam, H, W, 3], proprio [T+1, 9],
+    joints [T+1, 7], timestamps [T+1], actions [T, 7] (executed, action units), commands [T, 7],
+    leader [T, 7], safety_events, status. The operator's stop key (labeller.poll_abort) ends it."""
+    rgb, proprio, joints, stamps, actions, commands, lead, events = [], [], [], [], [], [], [], []
+    status, dt = "ok", 1.0 / hz
+    t_next = robot.clock.time() + dt
+    for i in range(max_steps + 1):
+        q, frames, st, stale = read_sample(robot, limits)
+        if stale:
+            robot.arm.hold()
+            status = "aborted_stale"
+            events.append(f"step {i}: stale {stale}: hold")
+            break
+        rgb.append(frames)
+        proprio.append(robot.kinematics.proprio(q))
+        joints.append(q)
+        stamps.append(st["t"])
+        if i == max_steps or robot.labeller.poll_abort():
+            break
+        q_l, t_l = leader.read()
+        if is_stale(robot.clock.time(), t_l, limits.max_joint_age_s):
+            robot.arm.hold()
+            status = "aborted_stale"
+            events.append(f"step {i}: stale leader: hold")
+            break
+        q_cmd, ev = safe_command(q_l, q, limits, robot.kinematics.ee_pos)
+        events += [f"step {i}: {e}" for e in ev]
+        robot.arm.command(q_cmd)
+        actions.append(target_to_action(q_cmd, q, limits))
+        commands.append(q_cmd)
+        lead.append(q_l)
+        t_next = pace(robot.clock, t_next, dt)
+    robot.arm.hold()
+    n = len(rgb) - 1  # an action whose after-frame is missing (stale) is no transition
+    n_cam, size = len(robot.cameras), robot.image_size
+    return {
+        "rgb": np.array(rgb, np.uint8).reshape(-1, n_cam, size, size, 3),
+        "proprio": np.array(proprio, np.float32).reshape(-1, PROPRIO_DIM),
+        "joints": np.array(joints, np.float64).reshape(-1, 7),
+        "timestamps": np.array(stamps, np.float64),
+        "actions": np.array(actions[: max(n, 0)], np.float32).reshape(-1, ACTION_DIM),
+        "commands": np.array(commands[: max(n, 0)], np.float64).reshape(-1, 7),
+        "leader": np.array(lead[: max(n, 0)], np.float64).reshape(-1, 7),
+        "safety_events": events,
+        "status": status,
+    }
+
+
+def teleop_record(
+    robot,
+    leader,
+    limits,
+    hz,
+    store,
+    num_demos,
+    max_steps,
+    task_name="yam",
+    export_path=None,
+    sync_tol=0.05,
+    max_sync_steps=300,
+    env_name="YAM",
+):
+    """Leader-follower demonstrations: for each demo, sync the follower to the leader, record until the
+    operator's stop key (or max_steps), hold, ask for a label. success and failure are saved to
+    `store` (kind "teleop"); discard, unsynced and stale demos are dropped; abort ends the session.
+    The stored successes (all teleop sessions in store) are then exported to `export_path`.
+    -> {"saved": [paths], "kept": n_success, "dropped": n, "export": path or None}."""
+    saved, dropped, kept = [], 0, 0
+    while kept < num_demos:
+        print(f"demo {kept + 1}/{num_demos}: syncing the follower to the leader ...", flush=True)
+        if not _sync_follower(robot, leader, limits, hz, sync_tol, max_sync_steps):
+            print("follower could not reach the leader (limits / workspace box): move the leader back")
+            dropped += 1
+            if robot.labeller.label({"status": "not_synced"}) == "abort":
+                break
+            continue
+        print("recording: move the leader; press [a] to stop the demo", flush=True)
+        ep = record_demo(robot, leader, limits, hz, max_steps)
+        info = {
+            "steps": len(ep["actions"]),
+            "status": ep["status"],
+            "safety_events": len(ep["safety_events"]),
+        }
+        label = robot.labeller.label(info)
+        if label == "abort":
+            break
+        if label in ("success", "failure") and ep["status"] == "ok" and len(ep["actions"]) > 0:
+            meta = {"kind": "teleop", "task": task_name, "hz": hz, "cameras": list(robot.cameras)}
+            saved.append(store.save(ep, label, meta))
+            kept += label == "success"
+        else:
+            dropped += 1
+    demos = [e for e in store.load_all() if e["meta"].get("kind") == "teleop" and e["label"] == "success"]
+    out = None
+    if export_path is not None and demos:
+        out = export_robomimic(demos, export_path, list(robot.cameras), task_name, env_name=env_name, hz=hz)
+        print(f"exported {len(demos)} demos to {out}")
+    return {"saved": saved, "kept": kept, "dropped": dropped, "export": out}
+
+
+def check(robot, limits, duration_s=1.0):
+    """Read-only health report (sends no command): frames arrive (size, age, fps), joint state fresh,
+    every joint inside the safety limits, tool centre inside the box. Prints a table, returns a dict
+    with "ok" and per-item details."""
+    clock = robot.clock
+    stamps = {c: [] for c in robot.cameras}
+    shapes = {}
+    t_end = clock.time() + duration_s
+    while True:
+        for c, cam in robot.cameras.items():
+            img, t = cam.read()
+            shapes[c] = tuple(img.shape)
+            stamps[c].append(t)
+        if clock.time() >= t_end:
+            break
+        clock.sleep(1.0 / 100)
+    now = clock.time()
+    report = {"cameras": {}}
+    for c, ts in stamps.items():
+        uniq = sorted(set(t for t in ts if math.isfinite(t)))
+        fps = (len(uniq) - 1) / (uniq[-1] - uniq[0]) if len(uniq) > 1 and uniq[-1] > uniq[0] else 0.0
+        age = now - ts[-1]
+        ok = shapes[c] == (robot.image_size, robot.image_size, 3) and not is_stale(
+            now, ts[-1], limits.max_frame_age_s
+        )
+        report["cameras"][c] = {"shape": shapes[c], "age_s": age, "fps": fps, "ok": bool(ok)}
+    q, t_q = robot.arm.read()
+    inside = (q[:6] >= np.asarray(limits.joint_lo)) & (q[:6] <= np.asarray(limits.joint_hi))
+    ee = robot.kinematics.ee_pos(q)
+    report["joints"] = {
+        "q": q.tolist(),
+        "age_s": clock.time() - t_q,
+        "fresh": not is_stale(clock.time(), t_q, limits.max_joint_age_s),
+        "inside_limits": inside.tolist(),
+        "gripper_ok": bool(limits.gripper_lo - 0.05 <= q[6] <= limits.gripper_hi + 0.05),
+    }
+    report["ee"] = {"pos": ee.tolist(), "in_workspace": in_workspace(ee, limits)}
+    report["ok"] = bool(
+        all(v["ok"] for v in report["cameras"].values())
+        and report["joints"]["fresh"]
+        and inside.all()
+        and report["joints"]["gripper_ok"]
+        and report["ee"]["in_workspace"]
+    )
+    print(f"{'item':<14}{'value':<58}{'ok':>4}")
+    for c, v in report["cameras"].items():
+        desc = f"{v['shape']} age {v['age_s'] * 1000:.0f} ms  {v['fps']:.1f} fps"
+        print(f"{'camera ' + c:<14}{desc:<58}{'yes' if v['ok'] else 'NO':>4}")
+    j = report["joints"]
+    desc = f"age {j['age_s'] * 1000:.0f} ms"
+    print(f"{'joint state':<14}{desc:<58}{'yes' if j['fresh'] else 'NO':>4}")
+    for i, name in enumerate(ARM_JOINTS):
+        desc = f"{q[i]:+.3f} rad in [{limits.joint_lo[i]:+.3f}, {limits.joint_hi[i]:+.3f}]"
+        print(f"{name:<14}{desc:<58}{'yes' if inside[i] else 'NO':>4}")
+    print(f"{'gripper':<14}{f'{q[6]:.3f} (0 closed, 1 open)':<58}{'yes' if j['gripper_ok'] else 'NO':>4}")
+    box = f"{np.round(ee, 3).tolist()} in {list(limits.workspace_lo)}..{list(limits.workspace_hi)}"
+    print(f"{'tool centre':<14}{box:<58}{'yes' if report['ee']['in_workspace'] else 'NO':>4}")
+    print(f"check: {'all ok' if report['ok'] else 'PROBLEMS above'}", flush=True)
+    return report
+
+
+# ==== BASE POLICY ====
+# The frozen base policy pi_b (paper Table "Policy architecture"; ../shared/spec/ALGORITHMS.md Sec. 4),
+# carried byte-identically by bc_pretrain.py and the RL scripts (tests/test_shared_blocks.py).
+# Per camera ResNet-18 -> spatial softmax (32 keypoints) -> 64-D; cameras fused to 128-D; with the
+# min-max normalised 9-D proprio this is the 137-D state s. A 1-D conditional UNet (FiLM) maps a noisy
+# 8 x 7 action chunk to epsilon (diffusion) or a velocity (flow matching), conditioned on s.
+ACTION_DIM, CHUNK, FEATURE_DIM = 7, 8, 128
+
+
+class BasicBlock(nn.Module):
+    """ResNet basic block; GroupNorm instead of BatchNorm (EMA weights + small batches, see the docstring)."""
+
+    def __init__(self, c_in, c_out, stride):
+        super().__init__()
+        g = max(1, c_out // 16)
+        self.conv1, self.n1 = nn.Conv2d(c_in, c_out, 3, stride, 1, bias=False), nn.GroupNorm(g, c_out)
+        self.conv2, self.n2 = nn.Conv2d(c_out, c_out, 3, 1, 1, bias=False), nn.GroupNorm(g, c_out)
+        self.skip = nn.Identity()
+        if stride != 1 or c_in != c_out:
+            self.skip = nn.Sequential(nn.Conv2d(c_in, c_out, 1, stride, bias=False), nn.GroupNorm(g, c_out))
+
+    def forward(self, x):
+        y = F.relu(self.n1(self.conv1(x)))
+        return F.relu(self.n2(self.conv2(y)) + self.skip(x))
+
+
+class ResNet18(nn.Module):
+    """ResNet-18 trunk (no pooling / classifier): x [B, 3, H, W] -> [B, 8 * width, H / 32, W / 32]."""
+
+    def __init__(self, width=64):
+        super().__init__()
+        w = width
+        self.stem = nn.Sequential(
+            nn.Conv2d(3, w, 7, 2, 3, bias=False),
+            nn.GroupNorm(max(1, w // 16), w),
+            nn.ReLU(),
+            nn.MaxPool2d(3, 2, 1),
+        )
+        layers, c = [], w
+        for i, c_out in enumerate((w, 2 * w, 4 * w, 8 * w)):
+            layers += [BasicBlock(c, c_out, 1 if i == 0 else 2), BasicBlock(c_out, c_out, 1)]
+            c = c_out
+        self.layers = nn.Sequential(*layers)
+        self.out_channels = c
+
+    def forward(self, x):
+        return self.layers(self.stem(x))
+
+
+class SpatialSoftmax(nn.Module):
+    """Expected image coordinates of K learned keypoints: [B, C, H, W] -> [B, 2K] in [-1, 1]."""
+
+    def __init__(self, channels, keypoints=32):
+        super().__init__()
+        self.keypoints = nn.Conv2d(channels, keypoints, 1)
+
+    def forward(self, x):
+        b, _, h, w = x.shape
+        attn = F.softmax(self.keypoints(x).flatten(2), dim=-1)  # [B, K, H*W]
+        ys, xs = torch.meshgrid(
+            torch.linspace(-1, 1, h, device=x.device),
+            torch.linspace(-1, 1, w, device=x.device),
+            indexing="ij",
+        )
+        grid = torch.stack([xs.flatten(), ys.flatten()], dim=-1)  # [H*W, 2]
+        return (attn @ grid).flatten(1)
+
+
+class CameraEncoder(nn.Module):
+    """One camera: ResNet-18 -> spatial softmax (32 keypoints) -> Linear + LayerNorm + ReLU to 64-D."""
+
+    def __init__(self, width=64, keypoints=32, out_dim=64):
+        super().__init__()
+        self.trunk = ResNet18(width)
+        self.pool = SpatialSoftmax(self.trunk.out_channels, keypoints)
+        self.proj = nn.Sequential(nn.Linear(2 * keypoints, out_dim), nn.LayerNorm(out_dim), nn.ReLU())
+
+    def forward(self, x):
+        return self.proj(self.pool(self.trunk(x)))
+
+
+def sinusoidal_embedding(t, dim):
+    """t [B] (float: diffusion step or flow time * 1000) -> [B, dim]."""
+    half = dim // 2
+    freqs = torch.exp(-math.log(10000.0) * torch.arange(half, device=t.device) / (half - 1))
+    args = t.float()[:, None] * freqs[None]
+    return torch.cat([args.sin(), args.cos()], dim=-1)
+
+
+class ConvBlock1d(nn.Sequential):
+    def __init__(self, c_in, c_out, kernel=5, groups=8):
+        super().__init__(
+            nn.Conv1d(c_in, c_out, kernel, padding=kernel // 2), nn.GroupNorm(groups, c_out), nn.Mish()
+        )
+
+
+class FiLMResBlock1d(nn.Module):
+    """Two conv blocks; the conditioning vector scales and shifts the first one's output (FiLM)."""
+
+    def __init__(self, c_in, c_out, cond_dim):
+        super().__init__()
+        self.block1, self.block2 = ConvBlock1d(c_in, c_out), ConvBlock1d(c_out, c_out)
+        self.film = nn.Sequential(nn.Mish(), nn.Linear(cond_dim, 2 * c_out))
+        self.skip = nn.Conv1d(c_in, c_out, 1) if c_in != c_out else nn.Identity()
+
+    def forward(self, x, cond):
+        scale, shift = self.film(cond).unsqueeze(-1).chunk(2, dim=1)
+        return self.block2(scale * self.block1(x) + shift) + self.skip(x)
+
+
+class ConditionalUnet1D(nn.Module):
+    """x [B, T, A] noisy chunk, t [B] step, cond [B, D] -> [B, T, A]. Widths base * (1, 2, 2), T halved twice."""
+
+    def __init__(self, action_dim, cond_dim, base=128, mults=(1, 2, 2)):
+        super().__init__()
+        widths = [base * m for m in mults]
+        self.step_dim = base
+        self.step_mlp = nn.Sequential(nn.Linear(base, 4 * base), nn.Mish(), nn.Linear(4 * base, base))
+        c = base + cond_dim
+        self.down, self.downsample = nn.ModuleList(), nn.ModuleList()
+        c_in = action_dim
+        for i, w in enumerate(widths):
+            self.down.append(nn.ModuleList([FiLMResBlock1d(c_in, w, c), FiLMResBlock1d(w, w, c)]))
+            last = i == len(widths) - 1
+            self.downsample.append(nn.Identity() if last else nn.Conv1d(w, w, 3, 2, 1))
+            c_in = w
+        self.mid = nn.ModuleList(
+            [FiLMResBlock1d(widths[-1], widths[-1], c), FiLMResBlock1d(widths[-1], widths[-1], c)]
+        )
+        self.up, self.upsample = nn.ModuleList(), nn.ModuleList()
+        for i in reversed(range(len(widths) - 1)):  # back up to each shallower level, with its skip
+            self.upsample.append(nn.ConvTranspose1d(widths[i + 1], widths[i + 1], 4, 2, 1))
+            self.up.append(
+                nn.ModuleList(
+                    [
+                        FiLMResBlock1d(widths[i + 1] + widths[i], widths[i], c),
+                        FiLMResBlock1d(widths[i], widths[i], c),
+                    ]
+                )
+            )
+        self.final = nn.Sequential(ConvBlock1d(widths[0], widths[0]), nn.Conv1d(widths[0], action_dim, 1))
+
+    def forward(self, x, t, cond):
+        cond = torch.cat([self.step_mlp(sinusoidal_embedding(t, self.step_dim)), cond], dim=-1)
+        x, skips = x.transpose(1, 2), []
+        for (res1, res2), down in zip(self.down, self.downsample):
+            x = res2(res1(x, cond), cond)
+            skips.append(x)
+            x = down(x)
+        skips.pop()  # the deepest level's skip is the mid blocks' own input
+        for res in self.mid:
+            x = res(x, cond)
+        for (res1, res2), up in zip(self.up, self.upsample):
+            x = torch.cat([up(x), skips.pop()], dim=1)
+            x = res2(res1(x, cond), cond)
+        return self.final(x).transpose(1, 2)
+
+
+def squared_cosine_alpha_bar(steps, s=0.008, max_beta=0.999):
+    """alpha_bar_t, t = 0 .. steps - 1, of the squared-cosine schedule (Nichol & Dhariwal), betas clipped."""
+    f = lambda t: math.cos((t / steps + s) / (1 + s) * math.pi / 2) ** 2  # noqa: E731
+    betas = [min(1 - f(i + 1) / f(i), max_beta) for i in range(steps)]
+    return torch.cumprod(1 - torch.tensor(betas, dtype=torch.float64), 0)
+
+
+class BasePolicy(nn.Module):
+    """pi_b(s, z): images + proprio -> 137-D state s; (s, initial noise chunk z) -> action chunk.
+
+    cfg keys: policy ('diffusion' | 'flow'), cameras, image_size, crop_ratio, resnet_width, unet_base,
+    ddpm_steps (50), ddim_steps (10), flow_steps (20). Proprio min-max statistics are buffers, so they
+    travel with the weights.
+    """
+
+    def __init__(self, cfg):
+        super().__init__()
+        self.cfg = dict(cfg)
+        n_cam = len(cfg["cameras"])
+        self.crop = int(round(cfg["crop_ratio"] * cfg["image_size"]))
+        self.encoders = nn.ModuleList(CameraEncoder(cfg["resnet_width"]) for _ in range(n_cam))
+        self.fuse = nn.Sequential(nn.Linear(64 * n_cam, FEATURE_DIM), nn.LayerNorm(FEATURE_DIM), nn.ReLU())
+        self.state_dim = PROPRIO_DIM + FEATURE_DIM
+        self.unet = ConditionalUnet1D(ACTION_DIM, self.state_dim, cfg["unet_base"])
+        self.register_buffer("proprio_min", -torch.ones(PROPRIO_DIM))
+        self.register_buffer("proprio_max", torch.ones(PROPRIO_DIM))
+        self.register_buffer("alpha_bar", squared_cosine_alpha_bar(cfg["ddpm_steps"]).float())
+
+    # -- normalisation
+    def set_proprio_stats(self, lo, hi):
+        self.proprio_min.copy_(torch.as_tensor(lo, dtype=torch.float32))
+        self.proprio_max.copy_(torch.as_tensor(hi, dtype=torch.float32))
+
+    def normalize_proprio(self, p):
+        """Min-max to [-1, 1]; a range below 1e-4 (a joint that never moved) counts as 1e-4."""
+        span = (self.proprio_max - self.proprio_min).clamp_min(1e-4)
+        return 2 * (p - self.proprio_min) / span - 1
+
+    def unnormalize_proprio(self, p):
+        span = (self.proprio_max - self.proprio_min).clamp_min(1e-4)
+        return (p + 1) / 2 * span + self.proprio_min
+
+    # -- state
+    def preprocess(self, rgb, train=False):
+        """rgb uint8 [B, n_cam, H, W, 3] -> float [B, n_cam, 3, crop, crop] in [-1, 1]; random crop if train."""
+        x = torch.as_tensor(rgb).permute(0, 1, 4, 2, 3).float() / 127.5 - 1
+        size, c = x.shape[-1], self.crop
+        if not train:
+            o = (size - c) // 2
+            return x[..., o : o + c, o : o + c]
+        off = torch.randint(0, size - c + 1, (x.shape[0], 2))
+        return torch.stack([x[i, :, :, oy : oy + c, ox : ox + c] for i, (oy, ox) in enumerate(off.tolist())])
+
+    def features(self, rgb, proprio, train=False):
+        """The RL state s = concat(normalised proprio [B, 9], visual feature [B, 128]) -> [B, 137]."""
+        x = self.preprocess(rgb, train)
+        visual = self.fuse(torch.cat([enc(x[:, i]) for i, enc in enumerate(self.encoders)], dim=-1))
+        return torch.cat(
+            [self.normalize_proprio(torch.as_tensor(proprio, dtype=torch.float32)), visual], dim=-1
+        )
+
+    # -- training objective
+    def loss(self, s, actions):
+        """s [B, 137], actions [B, 8, 7] in [-1, 1] -> denoising (epsilon) or flow-matching (velocity) MSE."""
+        noise = torch.randn_like(actions)
+        b = actions.shape[0]
+        if self.cfg["policy"] == "diffusion":
+            t = torch.randint(0, self.cfg["ddpm_steps"], (b,), device=actions.device)
+            ab = self.alpha_bar[t][:, None, None]
+            noisy = ab.sqrt() * actions + (1 - ab).sqrt() * noise
+            return F.mse_loss(self.unet(noisy, t, s), noise)
+        t = torch.rand(b, device=actions.device)
+        x_t = (1 - t[:, None, None]) * noise + t[:, None, None] * actions  # noise at t = 0, data at t = 1
+        return F.mse_loss(self.unet(x_t, 1000 * t, s), actions - noise)
+
+    # -- the deterministic map z -> action chunk used by DICE-RL
+    def ddim_timesteps(self):
+        """DDIM steps over the 50 training steps, 'leading' spacing: 45, 40, ..., 0."""
+        ratio = self.cfg["ddpm_steps"] // self.cfg["ddim_steps"]
+        return list(range(0, self.cfg["ddpm_steps"], ratio))[::-1]
+
+    @torch.no_grad()
+    def sample(self, s, z):
+        """s [B, 137], z [B, 8, 7] initial noise -> action chunk [B, 8, 7] in [-1, 1]; deterministic in z.
+
+        diffusion: DDIM (eta = 0) over 10 steps, predicted x0 clamped to [-1, 1]; flow: 20 Euler steps.
+        """
+        x = z
+        if self.cfg["policy"] == "flow":
+            n = self.cfg["flow_steps"]
+            for k in range(n):
+                t = torch.full((x.shape[0],), k / n, device=x.device)
+                x = x + self.unet(x, 1000 * t, s) / n
+            return x.clamp(-1, 1)
+        steps = self.ddim_timesteps()
+        for i, t in enumerate(steps):
+            ab = self.alpha_bar[t]
+            ab_prev = self.alpha_bar[steps[i + 1]] if i + 1 < len(steps) else torch.ones(())
+            eps = self.unet(x, torch.full((x.shape[0],), t, device=x.device), s)
+            x0 = ((x - (1 - ab).sqrt() * eps) / ab.sqrt()).clamp(-1, 1)
+            x = ab_prev.sqrt() * x0 + (1 - ab_prev).sqrt() * eps
+        return x
+
+    def act(self, rgb, proprio, z):
+        """Observation batch + noise -> action chunk (numpy [B, 8, 7])."""
+        with torch.no_grad():
+            return self.sample(self.features(rgb, proprio), z).numpy()
+
+
+class CheckpointError(ValueError):
+    """A checkpoint that does not fit: the message says why and what to do."""
+
+
+def load_base_policy(path, task=None, cameras=None, image_size=None, fast_render=None):
+    """Load a bc_pretrain.py checkpoint's EMA policy (eval mode, frozen); refuse one made for other settings.
+
+    Returns (policy, checkpoint dict).
+    """
+    if not Path(path).is_file():
+        cmd = f"python bc_pretrain.py --task {task}" if task else "python bc_pretrain.py --task TASK"
+        raise CheckpointError(f"no base policy at {path}: train one with `{cmd}`")
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=False)
+        meta = ckpt["meta"]
+    except Exception as e:  # a truncated or foreign file
+        raise CheckpointError(
+            f"{path} is not a bc_pretrain.py checkpoint ({type(e).__name__}: {e})"
+        ) from None
+    wanted = {"task": task, "cameras": None if cameras is None else list(cameras), "image_size": image_size}
+    wanted["fast_render"] = fast_render
+    for key, value in wanted.items():
+        if value is not None and meta["render"][key] != value:
+            raise CheckpointError(
+                f"{path} was trained with {key}={meta['render'][key]!r}, but this run uses {key}={value!r}: "
+                f"train a base policy for these settings or run with the checkpoint's"
+            )
+    policy = BasePolicy(meta["config"])
+    policy.load_state_dict(ckpt["ema"], strict=True)
+    policy.eval().requires_grad_(False)
+    return policy, ckpt
+
+
+def save_atomic(obj, path):
+    """torch.save to a temp file in the same directory, then rename: a crash never leaves half a file."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    torch.save(obj, tmp)
+    os.replace(tmp, path)
+
+
+# ==== END BASE POLICY ====
+
+
+# ==== DICE-RL ====
+# The DICE-RL backbone (actor, critics, acting, replay, schedules) that every RL script and real_yam.py
+# carry byte-identically (tests/test_shared_blocks.py).
+# ---------------------------------------------------------------- actor and critics (paper Table "DICE-RL")
+NOISE_DIM = CHUNK * ACTION_DIM  # z and action chunks are flattened to 56 numbers
+
+
+def mlp(d_in, d_out, hidden, layers=3):
+    """[d_in -> hidden x layers -> d_out], LayerNorm then GELU on hidden layers, linear output."""
+    mods, d = [], d_in
+    for _ in range(layers):
+        mods += [nn.Linear(d, hidden), nn.LayerNorm(hidden), nn.GELU()]
+        d = hidden
+    return nn.Sequential(*mods, nn.Linear(d, d_out))
+
+
+class ResidualActor(nn.Module):
+    """mu_theta(s, z): state [..., 137] and flattened noise [..., 56] -> residual chunk [..., 56]."""
+
+    def __init__(self, state_dim, hidden):
+        super().__init__()
+        self.net = mlp(state_dim + NOISE_DIM, NOISE_DIM, hidden)
+        nn.init.zeros_(self.net[-1].weight)  # start exactly at the base policy (ours; see the docstring)
+        nn.init.zeros_(self.net[-1].bias)
+
+    def forward(self, s, z):
+        return self.net(torch.cat([s, z], dim=-1))
+
+
+class EnsembleLinear(nn.Module):
+    """E independent linear layers applied as one batched matmul: x [E, M, d_in] -> [E, M, d_out]."""
+
+    def __init__(self, num, d_in, d_out):
+        super().__init__()
+        bound = 1 / math.sqrt(d_in)  # nn.Linear's default initialisation, per member
+        self.weight = nn.Parameter(torch.empty(num, d_in, d_out).uniform_(-bound, bound))
+        self.bias = nn.Parameter(torch.empty(num, 1, d_out).uniform_(-bound, bound))
+
+    def forward(self, x):
+        return torch.baddbmm(self.bias, x, self.weight)
+
+
+class EnsembleNorm(nn.Module):
+    """LayerNorm with its own affine parameters per ensemble member: x [E, M, d]."""
+
+    def __init__(self, num, d):
+        super().__init__()
+        self.weight = nn.Parameter(torch.ones(num, 1, d))
+        self.bias = nn.Parameter(torch.zeros(num, 1, d))
+
+    def forward(self, x):
+        return F.layer_norm(x, x.shape[-1:]) * self.weight + self.bias
+
+
+class EnsembleCritic(nn.Module):
+    """E independent Q_i(s, A) MLPs [137 + 56 -> hidden x 3 -> 1] (LayerNorm, GELU), evaluated together.
+
+    s [..., 137], A [..., 56] (same leading shape) -> Q [E, ...].
+    """
+
+    def __init__(self, num, state_dim, hidden):
+        super().__init__()
+        layers, d = [], state_dim + NOISE_DIM
+        for _ in range(3):
+            layers += [EnsembleLinear(num, d, hidden), EnsembleNorm(num, hidden), nn.GELU()]
+            d = hidden
+        self.net = nn.Sequential(*layers, EnsembleLinear(num, d, 1))
+        self.num = num
+
+    def forward(self, s, a):
+        x = torch.cat([s, a], dim=-1)
+        lead = x.shape[:-1]
+        x = x.reshape(1, -1, x.shape[-1]).expand(self.num, -1, -1)
+        return self.net(x).reshape(self.num, *lead)
+
+
+def base_chunks(base, s, z):
+    """pi_b(s, z) for K noises per state: s [B, 137], z [B, K, 56] -> [B, K, 56] (the frozen, deterministic map)."""
+    b, k = z.shape[:2]
+    flat = base.sample(s.repeat_interleave(k, 0), z.reshape(b * k, CHUNK, ACTION_DIM))
+    return flat.reshape(b, k, NOISE_DIM)
+
+
+def candidate_chunks(actor, s, z, base_a):
+    """A = clip(pi_b(s, z) + mu(s, z), -1, 1): s [B, 137], z and base_a [B, K, 56] -> (A, mu) [B, K, 56]."""
+    mu = actor(s[:, None].expand(-1, z.shape[1], -1), z)
+    return (base_a + mu).clamp(-1, 1), mu
+
+
+def select_max_q_min(critics, s, cand):
+    """max_q_min: s [B, 137], candidates [B, K, 56] -> index [B] of argmax_k min_i Q_i(s, A_k)."""
+    q = critics(s[:, None].expand(-1, cand.shape[1], -1), cand).min(0).values  # [B, K]
+    return q.argmax(1)
+
+
+@torch.no_grad()
+def act(base, actor, critics, s, gen, num_candidates, random_z=False):
+    """Choose one chunk per state. s [B, 137] -> (chunk [B, 56], noises z [B, K, 56], base chunks [B, K, 56]).
+
+    All K noises and their base chunks are returned for the base-action cache; with random_z the first
+    (random) candidate is executed instead of the max_q_min choice (the first iterations of training).
+    """
+    z = torch.randn((len(s), num_candidates, NOISE_DIM), generator=gen)
+    base_a = base_chunks(base, s, z)
+    cand, _ = candidate_chunks(actor, s, z, base_a)
+    pick = torch.zeros(len(s), dtype=torch.long) if random_z else select_max_q_min(critics, s, cand)
+    return cand[torch.arange(len(s)), pick], z, base_a
+
+
+# ---------------------------------------------------------------- replay of chunk transitions
+class ChunkReplay:
+    """Chunk transitions in a ring of [T, num_envs] rows: an env's consecutive chunks are consecutive rows.
+
+    Per chunk: state s (137 float32, computed once when the frame was observed), executed chunk A (56
+    float32), stored reward, done; with the base-action cache the K noises and base chunks at s (float16).
+    Arrays are allocated lazily by the OS (np.zeros), so an unused capacity costs no memory.
+    """
+
+    def __init__(self, capacity, num_envs, state_dim, cache_k, cache_dtype=np.float16):
+        t = max(1, capacity // num_envs)
+        self.capacity, self.num_envs, self.total = t, num_envs, 0
+        self.states = np.zeros((t, num_envs, state_dim), np.float32)
+        self.actions = np.zeros((t, num_envs, NOISE_DIM), np.float32)
+        self.rewards = np.zeros((t, num_envs), np.float32)
+        self.dones = np.zeros((t, num_envs), bool)
+        self.cache_k = cache_k
+        if cache_k:
+            self.z = np.zeros((t, num_envs, cache_k, NOISE_DIM), cache_dtype)
+            self.base = np.zeros((t, num_envs, cache_k, NOISE_DIM), cache_dtype)
+
+    @staticmethod
+    def bytes_per_chunk(state_dim, cache_k, cache_itemsize=2):
+        return 4 * state_dim + 4 * NOISE_DIM + 4 + 1 + 2 * cache_k * NOISE_DIM * cache_itemsize
+
+    def add(self, s, a, r, done, z=None, base_a=None):
+        """One row: s [E, 137], a [E, 56], r [E], done [E], z and base_a [E, K, 56]."""
+        i = self.total % self.capacity
+        self.states[i], self.actions[i], self.rewards[i], self.dones[i] = s, a, r, done
+        if self.cache_k:
+            self.z[i], self.base[i] = z, base_a
+        self.total += 1
+
+    @property
+    def rows(self):
+        return min(self.total, self.capacity)
+
+    def phys(self, t):
+        """Logical row (0 = oldest kept) -> physical row."""
+        return (t + max(0, self.total - self.capacity)) % self.capacity
+
+    def num_valid(self, n_step, closed=False):
+        """Rows that can start a transition: their n-chunk window is complete (or `closed`: ends in done)."""
+        return self.rows if closed else max(0, self.rows - n_step)
+
+    def sample(self, count, n_step, gamma, rng, closed=False):
+        """count transitions (uniform) -> dict of numpy arrays (see n_step_window)."""
+        t = rng.integers(0, self.num_valid(n_step, closed), count)
+        e = rng.integers(0, self.num_envs, count)
+        return self.n_step_window(t, e, n_step, gamma)
+
+    def n_step_window(self, t, e, n_step, gamma):
+        """Chunk-level n-step transitions from logical rows t [B] of envs e [B].
+
+        R = sum_{k<m} gamma^k r_{t+k} over the next m <= n non-overlapping chunks, stopping at the first done
+        (ALGORITHMS.md section 3); s' is the state after the m-th chunk, i.e. row t+m; discount = gamma^m.
+        """
+        ret, disc = np.zeros(len(t), np.float32), np.ones(len(t), np.float32)
+        alive, done, m = np.ones(len(t), bool), np.zeros(len(t), bool), np.zeros(len(t), int)
+        for k in range(n_step):
+            row = self.phys(t + k)
+            ret += np.where(alive, disc * self.rewards[row, e], 0)
+            m += alive
+            disc = np.where(alive, disc * gamma, disc)
+            d = alive & self.dones[row, e]
+            done |= d
+            alive &= ~d
+        now, nxt = self.phys(t), self.phys(np.minimum(t + m, self.rows - 1))  # s' only used when not done
+        out = dict(s=self.states[now, e], a=self.actions[now, e], ret=ret, disc=disc, done=done)
+        out["s_next"] = self.states[nxt, e]
+        if self.cache_k:
+            out.update(z=self.z[now, e], base=self.base[now, e], z_next=self.z[nxt, e])
+            out["base_next"] = self.base[nxt, e]
+        return out
+
+    def _keys(self):
+        return ("states", "actions", "rewards", "dones") + (("z", "base") if self.cache_k else ())
+
+    def state_dict(self):
+        """The kept rows in logical order (oldest first)."""
+        keep = self.phys(np.arange(self.rows))
+        return dict({k: getattr(self, k)[keep] for k in self._keys()}, total=self.total)
+
+    def load_state_dict(self, d):
+        rows = len(d["states"])
+        for k in self._keys():
+            getattr(self, k)[:rows] = d[k]
+        self.total = min(d["total"], self.capacity)  # same logical rows, stored from physical row 0
+
+
+# ---------------------------------------------------------------- schedules
+def expert_share(iteration, start, end, iterations):
+    """Share of expert chunks in a batch: linear from start to end over `iterations` (RLPD-style)."""
+    return start + (end - start) * min(1.0, iteration / max(1, iterations))
+
+
+def cosine_restart_lr(update, lr, min_lr, warmup, period):
+    """Cosine schedule with linear warm-up that restarts every `period` updates (paper: "cosine warm-up")."""
+    k = update % period
+    if k < warmup:
+        return lr * (k + 1) / warmup
+    return min_lr + 0.5 * (lr - min_lr) * (1 + math.cos(math.pi * (k - warmup) / max(1, period - warmup)))
+
+
+def polyak(target, source, tau):
+    with torch.no_grad():
+        for pt, p in zip(target.parameters(), source.parameters()):
+            pt.lerp_(p, tau)
+
+
+# ==== END DICE-RL ====
+
+
+# ==== HIRE POTENTIAL ====
+# Encoders, potential, buffers and shaping: carried byte-identically by real_yam.py (tests/test_shared_blocks.py).
+import struct  # noqa: E402  (only the HiRE recipe needs these)
+import urllib.request  # noqa: E402
+import warnings  # noqa: E402
+
+# ---------------------------------------------------------------- FROZEN ENCODERS
+
+IMAGENET_MEAN = (0.485, 0.456, 0.406)
+IMAGENET_STD = (0.229, 0.224, 0.225)
+
+
+class FrozenPatchEncoder(nn.Module):
+    """Common interface of the reward encoders: uint8 camera frames in, patch tokens out.
+
+    Subclasses set `image_size`, `patch_size`, `embed_dim`, `mean`, `std`, `resize_mode` and implement
+    `forward(x: [B, 3, S, S] normalised float) -> [B, P, D]`.
+    """
+
+    image_size: int
+    patch_size: int
+    embed_dim: int
+    mean: tuple
+    std: tuple
+    resize_mode: str
+    weights_source: str = "unset"  # recorded in the run's config (ENCODERS.md: never silently random)
+
+    @property
+    def num_patches(self) -> int:
+        return (self.image_size // self.patch_size) ** 2
+
+    def preprocess(self, images: torch.Tensor) -> torch.Tensor:
+        """images: [B, H, W, 3] uint8 RGB -> [B, 3, S, S] float32, resized and normalised.
+
+        The paper resizes every frame to 224 x 224 (App. "HiRE reward"); no crop, so the whole view is
+        encoded. Antialiasing only matters when downsampling (e.g. tool_hang's 240 px frames).
+        """
+        images = torch.as_tensor(images)
+        assert images.dtype == torch.uint8 and images.ndim == 4 and images.shape[-1] == 3, images.shape
+        x = images.permute(0, 3, 1, 2).float().div_(255.0)
+        if x.shape[-2:] != (self.image_size, self.image_size):
+            x = F.interpolate(
+                x, size=(self.image_size, self.image_size), mode=self.resize_mode, antialias=True
+            )
+            x = x.clamp_(0.0, 1.0)  # bicubic overshoots; a resized uint8 image cannot
+        mean = torch.tensor(self.mean, device=x.device).view(1, 3, 1, 1)
+        std = torch.tensor(self.std, device=x.device).view(1, 3, 1, 1)
+        return (x - mean) / std
+
+    @torch.inference_mode()
+    def encode(self, images: torch.Tensor, amp_bf16: bool = False) -> torch.Tensor:
+        """images: [B, H, W, 3] uint8 -> patch tokens [B, P, D] float32 (not L2-normalised).
+
+        `amp_bf16` runs the ViT under bfloat16 autocast (about 4x faster on CPUs with AMX; cosine to the
+        float32 features >= 0.99999, ENCODERS.md).
+        """
+        device = next(self.buffers(), None)
+        device = next(self.parameters()).device if device is None else device.device
+        x = self.preprocess(torch.as_tensor(images).to(device))
+        with torch.autocast(device_type=device.type, dtype=torch.bfloat16, enabled=amp_bf16):
+            return self(x).float()
+
+
+def interpolate_pos_embed(pos_embed: torch.Tensor, h0: int, w0: int, offset: float = 0.1) -> torch.Tensor:
+    """DINOv2's position-embedding resize: [1, 1 + M*M, D] -> [1, 1 + h0*w0, D] (CLS entry kept).
+
+    DINOv2 resizes with a *scale factor* (h0 + 0.1) / M rather than `size=(h0, w0)`: PyTorch then maps
+    output pixels to input coordinates with 1 / scale_factor, so the table differs from a `size=` resize
+    (Hugging Face's Dinov2Model resizes with `size=`; its features differ by up to ~6e-2 at 224 px,
+    ENCODERS.md). The float32 cast and bicubic without antialias are DINOv2's too. Skipped when the grid
+    is already M x M.
+    """
+    n = pos_embed.shape[1] - 1
+    m = int(math.sqrt(n))
+    assert m * m == n, pos_embed.shape
+    if (h0, w0) == (m, m):
+        return pos_embed
+    dim = pos_embed.shape[-1]
+    pos = pos_embed.float()
+    patch_pos = pos[:, 1:].reshape(1, m, m, dim).permute(0, 3, 1, 2)  # [1, D, M, M]
+    patch_pos = F.interpolate(
+        patch_pos,
+        scale_factor=((h0 + offset) / m, (w0 + offset) / m),
+        mode="bicubic",
+        antialias=False,
+    )
+    assert patch_pos.shape[-2:] == (h0, w0), patch_pos.shape
+    patch_pos = patch_pos.permute(0, 2, 3, 1).reshape(1, h0 * w0, dim)
+    return torch.cat((pos[:, :1], patch_pos), dim=1).to(pos_embed.dtype)
+
+
+class DinoPatchEmbed(nn.Module):
+    """Conv2d stride 14: [B, 3, H, W] -> [B, (H/14)*(W/14), D], patches in row-major order."""
+
+    def __init__(self, patch_size: int, embed_dim: int):
+        super().__init__()
+        self.patch_size = patch_size
+        self.proj = nn.Conv2d(3, embed_dim, kernel_size=patch_size, stride=patch_size)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        assert x.shape[-2] % self.patch_size == 0 and x.shape[-1] % self.patch_size == 0, x.shape
+        return self.proj(x).flatten(2).transpose(1, 2)
+
+
+class DinoAttention(nn.Module):
+    """Fused-qkv multi-head self-attention: [B, N, D] -> [B, N, D]."""
+
+    def __init__(self, dim: int, num_heads: int):
+        super().__init__()
+        self.num_heads = num_heads
+        self.qkv = nn.Linear(dim, 3 * dim)
+        self.proj = nn.Linear(dim, dim)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        b, n, d = x.shape
+        # DINOv2's layout: (B, N, 3, heads, head_dim) -> q, k, v in that order.
+        qkv = self.qkv(x).reshape(b, n, 3, self.num_heads, d // self.num_heads).permute(2, 0, 3, 1, 4)
+        q, k, v = qkv.unbind(0)
+        x = F.scaled_dot_product_attention(q, k, v)  # scale head_dim^-0.5, as DINOv2
+        return self.proj(x.transpose(1, 2).reshape(b, n, d))
+
+
+class LayerScale(nn.Module):
+    """Per-channel learned scale `gamma` [D] on a residual branch (DINOv2's `ls1` / `ls2`)."""
+
+    def __init__(self, dim: int, init_value: float = 1e-5):
+        super().__init__()
+        self.gamma = nn.Parameter(torch.full((dim,), init_value))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return x * self.gamma
+
+
+class DinoMlp(nn.Module):
+    """fc1 -> exact (erf) GELU -> fc2: [B, N, D] -> [B, N, D]."""
+
+    def __init__(self, dim: int, hidden: int):
+        super().__init__()
+        self.fc1 = nn.Linear(dim, hidden)
+        self.fc2 = nn.Linear(hidden, dim)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.fc2(F.gelu(self.fc1(x)))
+
+
+class DinoBlock(nn.Module):
+    """Pre-norm block with LayerScale: x + ls1(attn(norm1(x))), then x + ls2(mlp(norm2(x)))."""
+
+    def __init__(self, dim: int, num_heads: int, mlp_ratio: int):
+        super().__init__()
+        self.norm1 = nn.LayerNorm(dim, eps=1e-6)
+        self.attn = DinoAttention(dim, num_heads)
+        self.ls1 = LayerScale(dim)
+        self.norm2 = nn.LayerNorm(dim, eps=1e-6)
+        self.mlp = DinoMlp(dim, dim * mlp_ratio)
+        self.ls2 = LayerScale(dim)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        x = x + self.ls1(self.attn(self.norm1(x)))
+        return x + self.ls2(self.mlp(self.norm2(x)))
+
+
+class DinoV2(FrozenPatchEncoder):
+    """DINOv2 ViT-S/14 (`dinov2_vits14`), state-dict compatible with `dinov2_vits14_pretrain.pth`.
+
+    175 keys, 22,056,576 parameters (ENCODERS.md); no register tokens. `mask_token` is unused at
+    inference but present so that the official checkpoint loads with strict=True.
+    forward(x: [B, 3, H, W] ImageNet-normalised, H, W multiples of 14) -> x_norm_patchtokens
+    [B, (H/14)*(W/14), 384]: every token after the final norm, CLS removed; [B, 256, 384] at 224 px.
+    """
+
+    def __init__(
+        self,
+        embed_dim: int = 384,
+        depth: int = 12,
+        num_heads: int = 6,
+        mlp_ratio: int = 4,
+        patch_size: int = 14,
+        pretrain_size: int = 518,
+        image_size: int = 224,
+    ):
+        super().__init__()
+        self.image_size, self.patch_size, self.embed_dim = image_size, patch_size, embed_dim
+        self.mean, self.std, self.resize_mode = IMAGENET_MEAN, IMAGENET_STD, "bilinear"
+        grid = self.pos_grid = pretrain_size // patch_size  # 37 for the 518 px pretraining resolution
+        self.cls_token = nn.Parameter(torch.zeros(1, 1, embed_dim))
+        self.pos_embed = nn.Parameter(torch.zeros(1, 1 + grid * grid, embed_dim))
+        self.mask_token = nn.Parameter(torch.zeros(1, embed_dim))
+        self.patch_embed = DinoPatchEmbed(patch_size, embed_dim)
+        self.blocks = nn.ModuleList([DinoBlock(embed_dim, num_heads, mlp_ratio) for _ in range(depth)])
+        self.norm = nn.LayerNorm(embed_dim, eps=1e-6)
+        self.reset_parameters()
+
+    def reset_parameters(self):
+        """DINOv2-style random init (only used with weights="random"; real runs load the checkpoint)."""
+        nn.init.trunc_normal_(self.pos_embed, std=0.02)
+        nn.init.normal_(self.cls_token, std=1e-6)
+        nn.init.zeros_(self.mask_token)
+        for mod in self.modules():
+            if isinstance(mod, nn.Linear):
+                nn.init.trunc_normal_(mod.weight, std=0.02)
+                nn.init.zeros_(mod.bias)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        h0, w0 = x.shape[-2] // self.patch_size, x.shape[-1] // self.patch_size
+        tokens = self.patch_embed(x)
+        # As DINOv2: joining the float32 CLS token promotes the tokens to float32 (so under bf16 autocast
+        # the residual stream stays float32), then pos_embed is added after the CLS token is joined on.
+        tokens = torch.cat((self.cls_token.expand(tokens.shape[0], -1, -1), tokens), dim=1)
+        tokens = tokens + interpolate_pos_embed(self.pos_embed, h0, w0).to(tokens.dtype)
+        for block in self.blocks:
+            tokens = block(tokens)
+        return self.norm(tokens)[:, 1:]
+
+
+class SiglipEmbeddings(nn.Module):
+    """Patch conv (stride 16) + learned position embedding: [B, 3, 224, 224] -> [B, 196, 768]."""
+
+    def __init__(self, embed_dim: int, patch_size: int, num_patches: int):
+        super().__init__()
+        self.patch_embedding = nn.Conv2d(3, embed_dim, kernel_size=patch_size, stride=patch_size)
+        self.position_embedding = nn.Embedding(num_patches, embed_dim)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        tokens = self.patch_embedding(x).flatten(2).transpose(1, 2)
+        assert tokens.shape[1] == self.position_embedding.num_embeddings, "SigLIP runs at 224 px only"
+        return tokens + self.position_embedding.weight.to(tokens.dtype)
+
+
+class SiglipAttention(nn.Module):
+    """Multi-head attention with separate q/k/v/out projections: [B, N, D] -> [B, N, D]."""
+
+    def __init__(self, dim: int, num_heads: int):
+        super().__init__()
+        self.num_heads = num_heads
+        self.q_proj, self.k_proj = nn.Linear(dim, dim), nn.Linear(dim, dim)
+        self.v_proj, self.out_proj = nn.Linear(dim, dim), nn.Linear(dim, dim)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        b, n, d = x.shape
+
+        def heads(t):  # [B, N, D] -> [B, heads, N, head_dim]
+            return t.reshape(b, n, self.num_heads, d // self.num_heads).transpose(1, 2)
+
+        out = F.scaled_dot_product_attention(
+            heads(self.q_proj(x)), heads(self.k_proj(x)), heads(self.v_proj(x))
+        )
+        return self.out_proj(out.transpose(1, 2).reshape(b, n, d))
+
+
+class SiglipMlp(nn.Module):
+    """fc1 -> tanh-approximate GELU -> fc2 (SigLIP's `gelu_pytorch_tanh`)."""
+
+    def __init__(self, dim: int, hidden: int):
+        super().__init__()
+        self.fc1 = nn.Linear(dim, hidden)
+        self.fc2 = nn.Linear(hidden, dim)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.fc2(F.gelu(self.fc1(x), approximate="tanh"))
+
+
+class SiglipLayer(nn.Module):
+    """Pre-norm encoder layer without LayerScale: [B, N, D] -> [B, N, D]."""
+
+    def __init__(self, dim: int, num_heads: int, mlp_dim: int):
+        super().__init__()
+        self.layer_norm1 = nn.LayerNorm(dim, eps=1e-6)
+        self.self_attn = SiglipAttention(dim, num_heads)
+        self.layer_norm2 = nn.LayerNorm(dim, eps=1e-6)
+        self.mlp = SiglipMlp(dim, mlp_dim)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        x = x + self.self_attn(self.layer_norm1(x))
+        return x + self.mlp(self.layer_norm2(x))
+
+
+class SiglipEncoder(nn.Module):
+    """The stack of layers, under the checkpoint's name `encoder.layers.N`."""
+
+    def __init__(self, dim: int, depth: int, num_heads: int, mlp_dim: int):
+        super().__init__()
+        self.layers = nn.ModuleList([SiglipLayer(dim, num_heads, mlp_dim) for _ in range(depth)])
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        for layer in self.layers:
+            x = layer(x)
+        return x
+
+
+class SiglipMapHead(nn.Module):
+    """Multi-head attention pooling (MAP): [B, N, D] tokens -> [B, D] pooled vector.
+
+    Not used by HiRE (which compares patch tokens), but part of the checkpoint's vision tower, so it is
+    needed for a strict load and gives the pooled embedding for free.
+    """
+
+    def __init__(self, dim: int, num_heads: int, mlp_dim: int):
+        super().__init__()
+        self.probe = nn.Parameter(torch.randn(1, 1, dim) * 0.02)
+        self.attention = nn.MultiheadAttention(dim, num_heads, batch_first=True)
+        self.layernorm = nn.LayerNorm(dim, eps=1e-6)
+        self.mlp = SiglipMlp(dim, mlp_dim)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        probe = self.probe.expand(x.shape[0], -1, -1).to(x.dtype)
+        pooled = self.attention(probe, x, x, need_weights=False)[0]
+        pooled = pooled + self.mlp(self.layernorm(pooled))
+        return pooled[:, 0]
+
+
+class SiglipViT(FrozenPatchEncoder):
+    """SigLIP / SigLIP 2 ViT-B/16 vision tower at 224 px (`google/siglip-base-patch16-224`).
+
+    State dict = the checkpoint's `vision_model.*` keys without that prefix: 208 keys, 92,884,224
+    parameters (ENCODERS.md). forward(x: [B, 3, 224, 224], mean/std 0.5) -> patch tokens [B, 196, 768]
+    (`post_layernorm` on every token; there is no CLS token). `pooled(x)` -> [B, 768] (MAP head).
+    """
+
+    def __init__(
+        self,
+        embed_dim: int = 768,
+        depth: int = 12,
+        num_heads: int = 12,
+        mlp_dim: int = 3072,
+        patch_size: int = 16,
+        image_size: int = 224,
+    ):
+        super().__init__()
+        self.image_size, self.patch_size, self.embed_dim = image_size, patch_size, embed_dim
+        # SigLIP's processor: bicubic resize to 224 x 224 without crop, mean 0.5, std 0.5.
+        self.mean, self.std, self.resize_mode = (0.5, 0.5, 0.5), (0.5, 0.5, 0.5), "bicubic"
+        self.embeddings = SiglipEmbeddings(embed_dim, patch_size, (image_size // patch_size) ** 2)
+        self.encoder = SiglipEncoder(embed_dim, depth, num_heads, mlp_dim)
+        self.post_layernorm = nn.LayerNorm(embed_dim, eps=1e-6)
+        self.head = SiglipMapHead(embed_dim, num_heads, mlp_dim)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.post_layernorm(self.encoder(self.embeddings(x)))
+
+    def pooled(self, x: torch.Tensor) -> torch.Tensor:
+        return self.head(self(x))
+
+
+class PixelPatches(FrozenPatchEncoder):
+    """Training-free stand-in encoder with DINOv2's patch layout (offline CPU runs only).
+
+    The frame is resized to `image_size` (224), split into 14 x 14 patches in row-major order, and each
+    patch's 3*14*14 = 588 RGB values in [0, 1] (channel-major) minus that patch's mean form its token:
+    [B, 3, S, S] -> [B, (S/14)^2, 588]. Removing the mean makes the cosine of two patches their
+    correlation (insensitive to brightness, sensitive to colour and edges); a uniform patch becomes a
+    zero token, i.e. similarity 0 to everything. It has no weights, so it works where the DINOv2
+    checkpoint cannot be downloaded; it is NOT the paper's reward encoder and knows no semantics.
+    """
+
+    def __init__(self, image_size: int = 224, patch_size: int = 14):
+        super().__init__()
+        self.image_size, self.patch_size, self.embed_dim = image_size, patch_size, 3 * patch_size**2
+        self.mean, self.std, self.resize_mode = (0.0, 0.0, 0.0), (1.0, 1.0, 1.0), "bilinear"
+        self.weights_source = "none (pixel patches)"
+        self.register_buffer("device_probe", torch.empty(0), persistent=False)  # no weights, but a device
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        patches = F.unfold(x, kernel_size=self.patch_size, stride=self.patch_size).transpose(1, 2)
+        return patches - patches.mean(dim=-1, keepdim=True)
+
+
+# ---- safetensors: 8-byte little-endian header length, JSON header, raw little-endian tensor bytes ----
+
+SAFETENSORS_DTYPES = {
+    "F64": torch.float64,
+    "F32": torch.float32,
+    "F16": torch.float16,
+    "BF16": torch.bfloat16,
+    "I64": torch.int64,
+    "I32": torch.int32,
+    "I16": torch.int16,
+    "I8": torch.int8,
+    "U8": torch.uint8,
+    "BOOL": torch.bool,
+}
+
+
+def read_safetensors(path: str | os.PathLike, prefix: str = "") -> dict[str, torch.Tensor]:
+    """Read a .safetensors file into {name: CPU tensor} without the `safetensors` package.
+
+    Only tensors whose names start with `prefix` are read (SigLIP's file also holds the text tower).
+
+    Format: u64 little-endian N, then N bytes of JSON {name: {"dtype", "shape", "data_offsets": [begin,
+    end]}, optional "__metadata__"}, then the data; offsets count from the first byte after the header.
+    """
+    assert sys.byteorder == "little", "safetensors data is little-endian"
+    with open(path, "rb") as f:
+        raw = f.read(8)
+        if len(raw) != 8:
+            raise ValueError(f"{path}: not a safetensors file (shorter than 8 bytes)")
+        (header_len,) = struct.unpack("<Q", raw)
+        size = os.fstat(f.fileno()).st_size
+        if header_len > size - 8:
+            raise ValueError(f"{path}: header length {header_len} exceeds the file size {size}")
+        header = json.loads(f.read(header_len))
+    data = np.memmap(path, dtype=np.uint8, mode="r", offset=8 + header_len)
+    tensors = {}
+    for name, info in header.items():
+        if name == "__metadata__" or not name.startswith(prefix):
+            continue
+        dtype = SAFETENSORS_DTYPES.get(info["dtype"])
+        if dtype is None:
+            raise ValueError(f"{path}: tensor {name} has unsupported dtype {info['dtype']}")
+        begin, end = info["data_offsets"]
+        shape = list(info["shape"])
+        nbytes = math.prod(shape) * torch.empty(0, dtype=dtype).element_size()
+        if end - begin != nbytes or end > data.shape[0]:
+            raise ValueError(f"{path}: tensor {name} has offsets {begin}..{end} for {nbytes} bytes")
+        # Copy out of the memory map: aligned, writable, and the file can be closed afterwards.
+        buf = torch.from_numpy(np.array(data[begin:end]))
+        tensors[name] = buf.view(dtype).reshape(shape) if nbytes else torch.empty(shape, dtype=dtype)
+    return tensors
+
+
+def write_safetensors(
+    tensors: dict[str, torch.Tensor], path: str | os.PathLike, metadata: dict | None = None
+):
+    """Write {name: tensor} as a .safetensors file (header padded with spaces to 8-byte alignment)."""
+    names = {v: k for k, v in SAFETENSORS_DTYPES.items()}
+    header, blobs, offset = {}, [], 0
+    for name in sorted(tensors):
+        t = tensors[name].detach().cpu().contiguous()
+        blob = t.reshape(-1).view(torch.uint8).numpy().tobytes() if t.numel() else b""
+        header[name] = {
+            "dtype": names[t.dtype],
+            "shape": list(t.shape),
+            "data_offsets": [offset, offset + len(blob)],
+        }
+        blobs.append(blob)
+        offset += len(blob)
+    if metadata:
+        header["__metadata__"] = {str(k): str(v) for k, v in metadata.items()}
+    text = json.dumps(header, separators=(",", ":")).encode()
+    text += b" " * (-len(text) % 8)
+    with open(path, "wb") as f:
+        f.write(struct.pack("<Q", len(text)))
+        f.write(text)
+        for blob in blobs:
+            f.write(blob)
+
+
+# ---- loading rules (ENCODERS.md "Loading rules for this project") ----
+
+ENCODER_WEIGHTS = {
+    # name: (official URL, cache file name, key prefix inside the file)
+    "dinov2_vits14": (
+        "https://dl.fbaipublicfiles.com/dinov2/dinov2_vits14/dinov2_vits14_pretrain.pth",
+        "dinov2_vits14_pretrain.pth",
+        "",
+    ),
+    "siglip_vitb16": (
+        "https://huggingface.co/google/siglip-base-patch16-224/resolve/main/model.safetensors",
+        "siglip-base-patch16-224.safetensors",
+        "vision_model.",
+    ),
+    "siglip2_vitb16": (
+        "https://huggingface.co/google/siglip2-base-patch16-224/resolve/main/model.safetensors",
+        "siglip2-base-patch16-224.safetensors",
+        "vision_model.",
+    ),
+}
+ENCODER_CLASSES = {"dinov2_vits14": DinoV2, "siglip_vitb16": SiglipViT, "siglip2_vitb16": SiglipViT}
+
+
+class EncoderWeightsMissing(RuntimeError):
+    """The checkpoint is neither given, cached nor downloadable; the message says where to put it."""
+
+
+class RandomEncoderWeightsWarning(UserWarning):
+    """The reward encoder runs with random weights: the potential is NOT the paper's."""
+
+
+def _download(url: str, dst: Path, timeout: float = 60.0):
+    """Fetch `url` to `dst` via a temporary file (an interrupted download never looks complete)."""
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    tmp = dst.with_name(dst.name + ".partial")
+    print(f"downloading {url} -> {dst}", file=sys.stderr)
+    try:
+        with urllib.request.urlopen(url, timeout=timeout) as response, open(tmp, "wb") as f:
+            while chunk := response.read(1 << 20):
+                f.write(chunk)
+        os.replace(tmp, dst)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def _cached_weights(name: str) -> list[Path]:
+    """Cache locations to look at, in order: torch.hub's checkpoint dir, then (SigLIP) the HF hub cache."""
+    url, filename, _ = ENCODER_WEIGHTS[name]
+    paths = [Path(torch.hub.get_dir()) / "checkpoints" / filename]
+    if "huggingface.co" in url:
+        repo = url.split("huggingface.co/")[1].split("/resolve/")[0]
+        hf_home = Path(os.environ.get("HF_HOME", Path.home() / ".cache" / "huggingface"))
+        hub = Path(os.environ.get("HF_HUB_CACHE", hf_home / "hub"))
+        paths += sorted(
+            (hub / f"models--{repo.replace('/', '--')}" / "snapshots").glob("*/model.safetensors")
+        )
+    return paths
+
+
+def read_state_dict(path: str | os.PathLike, prefix: str = "") -> dict[str, torch.Tensor]:
+    """A checkpoint (.pth state dict or .safetensors) -> {key without `prefix`: tensor}, other keys dropped.
+
+    torch.load with weights_only=True: a checkpoint is data, never code (ENCODERS.md).
+    """
+    path = Path(path)
+    if path.suffix == ".safetensors":
+        state = read_safetensors(path, prefix)
+    else:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    if prefix:
+        state = {k[len(prefix) :]: v for k, v in state.items() if k.startswith(prefix)}
+    return state
+
+
+def load_encoder(
+    name: str = "dinov2_vits14", weights: str | None = None, download: bool = True
+) -> FrozenPatchEncoder:
+    """Build a frozen reward encoder and load its weights by the project's rules.
+
+    name: "dinov2_vits14" (default), "siglip_vitb16", "siglip2_vitb16" or "pixel_patches".
+    weights: a checkpoint path (`--encoder-weights PATH`); None -> the cache
+        (torch.hub.get_dir()/checkpoints/<file>, for SigLIP also the Hugging Face hub cache) -> a download
+        from the official URL (if `download`); "random" -> random weights with a loud warning.
+    Returns the module in eval mode with requires_grad off; `weights_source` says what was loaded, for the
+    run's recorded config. Raises EncoderWeightsMissing (one line: what to fetch and where) when offline.
+    """
+    if name == "pixel_patches":
+        assert weights is None, "pixel_patches has no weights"
+        return PixelPatches().eval()
+    if name not in ENCODER_CLASSES:
+        raise ValueError(
+            f"unknown encoder {name!r}; choose from {sorted(ENCODER_CLASSES) + ['pixel_patches']}"
+        )
+    model = ENCODER_CLASSES[name]()
+    url, filename, prefix = ENCODER_WEIGHTS[name]
+    if weights == "random":
+        msg = (
+            f"RANDOM WEIGHTS for the reward encoder {name}: the HiRE potential is meaningless "
+            "(smoke test only; asked for with --encoder-weights random)"
+        )
+        warnings.warn(msg, RandomEncoderWeightsWarning, stacklevel=2)
+        model.weights_source = "random (NOT pretrained)"
+        return model.eval().requires_grad_(False)
+    if weights is not None:
+        path = Path(weights).expanduser()
+        if not path.is_file():
+            raise EncoderWeightsMissing(
+                f"--encoder-weights {weights}: no such file (the {name} checkpoint is {url})"
+            )
+    else:
+        path = next((p for p in _cached_weights(name) if p.is_file()), None)
+        if path is None:
+            path = _cached_weights(name)[0]
+            error = "downloads disabled"
+            if download:
+                try:
+                    _download(url, path)
+                    error = None
+                except Exception as exc:  # offline, DNS, HTTP, disk: every failure gets the same advice
+                    error = f"{type(exc).__name__}: {exc}"
+            if error is not None:
+                raise EncoderWeightsMissing(
+                    f"No weights for the reward encoder {name}: none given (--encoder-weights PATH), none "
+                    f"cached at {path}, and the download failed ({error}). Fetch {url} on a machine with "
+                    f"network access and put it at {path} (or pass --encoder-weights PATH); "
+                    "--encoder-weights random runs a smoke test with random weights (not the paper's reward)."
+                )
+    model.load_state_dict(read_state_dict(path, prefix), strict=True)
+    model.weights_source = str(path)
+    return model.eval().requires_grad_(False)
+
+
+# ---------------------------------------------------------------- HiRE POTENTIAL (Eq. 6-7; ALGORITHMS.md §1)
+
+
+def flatten_features(tokens: torch.Tensor) -> torch.Tensor:
+    """Patch tokens [B, C, P, D] of C cameras -> state features [B, C*P*D] bfloat16.
+
+    Each token is L2-normalised and scaled by 1/sqrt(C*P), so the inner product of two flattened
+    states is sim(s, g) = (1/C) sum_c (1/P) sum_p <u_cp(s), u_cp(g)>, the camera-averaged patch-averaged
+    cosine similarity of App. "HiRE reward". Stored in bfloat16 (half the memory; < 1e-3 error in sim).
+    """
+    b, c, p, d = tokens.shape
+    u = F.normalize(tokens.float(), dim=-1) * (c * p) ** -0.5
+    return u.reshape(b, c * p * d).to(torch.bfloat16)
+
+
+def similarity(x: torch.Tensor, refs: torch.Tensor, chunk_bytes: int = 1 << 28) -> torch.Tensor:
+    """sim of N states to M references: x [N, F], refs [M, F] (flatten_features) -> [N, M] float32.
+
+    One matrix product x @ refs^T, accumulated in float32. The product is evaluated in column blocks
+    of references upcast to float32 (`chunk_bytes` each): a bf16 GEMM would round its *output* to bf16
+    (error up to 2e-3 near sim = 1), and the CPU build has no bf16 x bf16 -> fp32 matmul.
+    """
+    n, m = x.shape[0], refs.shape[0]
+    out = torch.empty(n, m, dtype=torch.float32, device=x.device)
+    if m == 0:
+        return out
+    xf = x.float()
+    rows = max(1, chunk_bytes // (4 * refs.shape[1]))
+    for i in range(0, m, rows):
+        out[:, i : i + rows] = xf @ refs[i : i + rows].to(x.device, torch.float32).T
+    return out
+
+
+def log_mean_exp(sim: torch.Tensor, kappa: float) -> torch.Tensor:
+    """L^kappa_B = (1/kappa) log mean_g exp(kappa sim(s, g)): sim [N, M], M > 0 -> [N] (Eq. 7).
+
+    logsumexp minus log M: exact and stable for any kappa (kappa -> inf gives max_g sim).
+    """
+    assert sim.shape[-1] > 0, "log-mean-exp over an empty buffer"
+    return (torch.logsumexp(kappa * sim, dim=-1) - math.log(sim.shape[-1])) / kappa
+
+
+def mixture_log_mean_exp(sims: list[torch.Tensor], weights: list[float], kappa: float) -> torch.Tensor:
+    """(1/kappa) log sum_i w_i mean_{g in B_i} exp(kappa sim): sims [N, M_i] -> [N].
+
+    Empty parts (M_i = 0) and zero weights drop out and the remaining weights are renormalised, so the
+    online part of B+ gets weight rho only once it is non-empty (ALGORITHMS.md §1). All parts empty -> 0.
+    """
+    terms, total = [], 0.0
+    for sim, w in zip(sims, weights):
+        if sim.shape[-1] > 0 and w > 0:
+            terms.append(kappa * sim + math.log(w / sim.shape[-1]))
+            total += w
+    if not terms:
+        return torch.zeros(sims[0].shape[0], device=sims[0].device)
+    return (torch.logsumexp(torch.cat(terms, dim=-1), dim=-1) - math.log(total)) / kappa
+
+
+def hire_potential(
+    x: torch.Tensor,
+    pos_offline: torch.Tensor,
+    pos_online: torch.Tensor,
+    neg: torch.Tensor | None,
+    kappa_pos: float = 10.0,
+    contrast_weight: float = 0.9,
+    kappa_neg: float | None = None,
+    pos_online_weight: float = 0.5,
+) -> torch.Tensor:
+    """Phi_HiRE(s) = L^{kappa+}_{B+}(sim) - lambda L^{kappa-}_{B-}(sim) (Eq. 7), the exact expectation.
+
+    x [N, F] state features; pos_offline [M_off, F], pos_online [M_on, F], neg [M_neg, F] (or None)
+    reference features, all from flatten_features. Returns [N] float32.
+    B+ is the mixture (1 - rho) B+_off + rho B+_on, rho = pos_online_weight once B+_on is non-empty.
+    An empty (or None) B- contributes 0. kappa_neg defaults to lambda * kappa_pos, the paper's
+    lambda = kappa-/kappa+; both may be set independently for ablations.
+    """
+    kappa_neg = contrast_weight * kappa_pos if kappa_neg is None else kappa_neg
+    phi = mixture_log_mean_exp(
+        [similarity(x, pos_offline), similarity(x, pos_online)],
+        [1.0 - pos_online_weight, pos_online_weight],
+        kappa_pos,
+    )
+    if neg is not None and neg.shape[0] > 0 and contrast_weight != 0:
+        phi = phi - contrast_weight * log_mean_exp(similarity(x, neg), kappa_neg)
+    return phi
+
+
+def per_camera_similarity(x: torch.Tensor, refs: torch.Tensor, num_cameras: int) -> torch.Tensor:
+    """Per-camera sim: x [N, F], refs [K, F] (F = C*P*D) -> [N, C, K] float32, each (1/P) sum_p cos.
+
+    A camera's slice of a flattened state carries the factor 1/sqrt(C*P), so its products sum to
+    sim_c / C; multiplying by C restores the per-camera patch-averaged cosine.
+    """
+    n, k = x.shape[0], refs.shape[0]
+    xc = x.reshape(n, num_cameras, -1).float()
+    rc = refs.reshape(k, num_cameras, -1).to(x.device, torch.float32)
+    return torch.stack([xc[:, c] @ rc[:, c].T for c in range(num_cameras)], dim=1) * num_cameras
+
+
+def sampled_hire_potential(
+    x: torch.Tensor,
+    pos_offline: torch.Tensor,
+    pos_online: torch.Tensor,
+    neg: torch.Tensor | None,
+    ref_samples: int,
+    num_cameras: int,
+    kappa_pos: float = 10.0,
+    contrast_weight: float = 0.9,
+    pos_online_weight: float = 0.5,
+    generator: torch.Generator | None = None,
+) -> torch.Tensor:
+    """The HiRE release's sampled potential (`--ref-samples K`), for comparison only: x [N, F] -> [N].
+
+    Differences from Eq. 7 (ALGORITHMS.md §1): K references are drawn per buffer at every call (with
+    replacement, the same K for the whole batch; for B+, round(rho*K) from the online part once it is
+    non-empty and the rest from the offline part), ONE temperature kappa_pos for both buffers, no
+    -log K term, and the log-sum-exp is taken per camera and the cameras' potentials are averaged.
+    Phi is therefore noisy from call to call.
+    """
+
+    def draw(buf: torch.Tensor, count: int) -> torch.Tensor:
+        idx = torch.randint(buf.shape[0], (count,), generator=generator)
+        return buf[idx.to(buf.device)]
+
+    n_on = round(pos_online_weight * ref_samples) if pos_online.shape[0] > 0 else 0
+    parts = [draw(pos_online, n_on)] if n_on else []
+    if pos_offline.shape[0] > 0:
+        parts.append(draw(pos_offline, ref_samples - n_on))
+    elif pos_online.shape[0] > 0 and n_on < ref_samples:
+        parts.append(draw(pos_online, ref_samples - n_on))
+    phi = torch.zeros(x.shape[0], num_cameras, device=x.device)
+    if parts:
+        sim_pos = per_camera_similarity(x, torch.cat(parts), num_cameras)
+        phi = phi + torch.logsumexp(kappa_pos * sim_pos, dim=-1) / kappa_pos
+    if neg is not None and neg.shape[0] > 0 and contrast_weight != 0:
+        sim_neg = per_camera_similarity(x, draw(neg, ref_samples), num_cameras)
+        phi = phi - contrast_weight * torch.logsumexp(kappa_pos * sim_neg, dim=-1) / kappa_pos
+    return phi.mean(dim=1)
+
+
+def raw_similarity_potential(x: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
+    """Phi_raw(s) = sim(s, g*) (the `raw-similarity` ablation; Sec. 4.4): x [N, F], goal [F] -> [N]."""
+    return similarity(x, goal.reshape(1, -1))[:, 0]
+
+
+class FeatureFIFO:
+    """First-in-first-out store of reference features: at most `capacity` rows [capacity, dim] bfloat16.
+
+    B+_on and B- of ALGORITHMS.md §1 (capacity 128; 1024 for tool_hang's B- in the release).
+    Preallocated, so adding never reallocates; the oldest rows are overwritten first.
+    """
+
+    def __init__(self, capacity: int, dim: int, device: str | torch.device = "cpu"):
+        assert capacity > 0
+        self.capacity, self.dim = capacity, dim
+        self.data = torch.zeros(capacity, dim, dtype=torch.bfloat16, device=device)
+        self.next = 0  # slot of the next write
+        self.size = 0
+        self.total_added = 0
+
+    def __len__(self) -> int:
+        return self.size
+
+    def add(self, feats: torch.Tensor):
+        """Append rows feats [n, dim] (oldest first); beyond capacity the oldest stored rows are dropped."""
+        feats = feats.reshape(-1, self.dim)
+        self.total_added += feats.shape[0]
+        feats = feats[-self.capacity :]  # of one oversized batch only the newest rows survive
+        n = feats.shape[0]
+        idx = (self.next + torch.arange(n)) % self.capacity
+        self.data[idx.to(self.data.device)] = feats.to(self.data.device, torch.bfloat16)
+        self.next = (self.next + n) % self.capacity
+        self.size = min(self.size + n, self.capacity)
+
+    def features(self) -> torch.Tensor:
+        """The stored rows [size, dim] in storage order (a view, no copy; order is irrelevant to Phi)."""
+        return self.data[: self.size]
+
+    def ordered(self) -> torch.Tensor:
+        """The stored rows [size, dim], oldest first (a copy)."""
+        if self.size < self.capacity:
+            return self.data[: self.size].clone()
+        return torch.cat((self.data[self.next :], self.data[: self.next]))
+
+    def state_dict(self) -> dict:
+        return {"capacity": self.capacity, "features": self.ordered().cpu(), "total_added": self.total_added}
+
+    def load_state_dict(self, state: dict):
+        assert state["capacity"] == self.capacity, (state["capacity"], self.capacity)
+        self.next = self.size = 0
+        self.data.zero_()
+        self.add(state["features"])
+        self.total_added = state["total_added"]
+
+
+def offline_frame_indices(
+    demo_lengths: list[int], stride: int = 5, max_refs: int = 4096
+) -> list[tuple[int, int]]:
+    """(demo, frame) pairs of B+_off: every `stride`-th frame of each demo, first and last frame included.
+
+    Above `max_refs` (`--pos-offline-max`) the list is subsampled uniformly: evenly spaced over the
+    concatenated list, so every demo and every phase keeps its share, deterministically.
+    """
+    pairs = []
+    for demo, length in enumerate(demo_lengths):
+        if length <= 0:
+            continue
+        frames = list(range(0, length, stride))
+        if frames[-1] != length - 1:
+            frames.append(length - 1)
+        pairs += [(demo, t) for t in frames]
+    if len(pairs) > max_refs:
+        keep = np.round(np.linspace(0, len(pairs) - 1, max_refs)).astype(int)
+        pairs = [pairs[i] for i in keep]
+    return pairs
+
+
+class PositiveBuffer:
+    """B+ = B+_off (fixed expert-demo references [M_off, F]) + B+_on (FIFO of online success frames).
+
+    Only the online part is saved in state_dict: the offline part is re-encoded from the demos at start-up
+    (4096 references are 1.6 GB), and its size is checked on load.
+    """
+
+    def __init__(self, offline: torch.Tensor, online_capacity: int = 128):
+        self.offline = offline.to(torch.bfloat16)
+        self.online = FeatureFIFO(online_capacity, offline.shape[1], device=offline.device)
+
+    def __len__(self) -> int:
+        return self.offline.shape[0] + len(self.online)
+
+    def add_online(self, feats: torch.Tensor):
+        """feats [n, F]: terminal frames of successful training episodes."""
+        self.online.add(feats)
+
+    def state_dict(self) -> dict:
+        return {"offline_count": self.offline.shape[0], "online": self.online.state_dict()}
+
+    def load_state_dict(self, state: dict):
+        assert state["offline_count"] == self.offline.shape[0], (
+            "offline references differ from the checkpoint's"
+        )
+        self.online.load_state_dict(state["online"])
+
+
+def encode_states(
+    encoder: FrozenPatchEncoder, rgb: torch.Tensor, batch_size: int = 64, amp_bf16: bool = False
+) -> torch.Tensor:
+    """Camera frames [B, C, H, W, 3] uint8 -> state features [B, C*P*D] bfloat16 (flatten_features)."""
+    b, c = rgb.shape[:2]
+    frames = torch.as_tensor(rgb).reshape(b * c, *rgb.shape[2:])
+    tokens = torch.cat(
+        [encoder.encode(frames[i : i + batch_size], amp_bf16) for i in range(0, b * c, batch_size)]
+    )
+    return flatten_features(tokens.reshape(b, c, *tokens.shape[1:]))
+
+
+REWARD_MODES = ("hire", "positive-only", "no-pbrs", "raw-similarity")
+
+
+class HirePotential:
+    """Phi(s) for the chosen `--reward-mode`, over pos_buffer / neg_buffer: x [N, F] -> [N] float32.
+
+    hire / no-pbrs: Eq. 7; positive-only: the B- term dropped (App. "Buffer Design");
+    raw-similarity: sim(s, g*) with `goal` [F] = last frame of the first expert demo (App. "Reward
+    Composition"). ref_samples > 0 switches to the release's sampled variant (sampled_hire_potential).
+    """
+
+    def __init__(
+        self,
+        pos_buffer: PositiveBuffer,
+        neg_buffer: FeatureFIFO,
+        kappa_pos: float = 10.0,
+        contrast_weight: float = 0.9,
+        kappa_neg: float | None = None,
+        pos_online_weight: float = 0.5,
+        reward_mode: str = "hire",
+        ref_samples: int = 0,
+        num_cameras: int = 2,
+        goal: torch.Tensor | None = None,
+        seed: int = 0,
+    ):
+        assert reward_mode in REWARD_MODES, reward_mode
+        assert reward_mode != "raw-similarity" or goal is not None, "raw-similarity needs the goal frame"
+        self.pos_buffer, self.neg_buffer = pos_buffer, neg_buffer
+        self.kappa_pos, self.contrast_weight, self.kappa_neg = kappa_pos, contrast_weight, kappa_neg
+        self.pos_online_weight, self.reward_mode = pos_online_weight, reward_mode
+        self.ref_samples, self.num_cameras, self.goal = ref_samples, num_cameras, goal
+        self.generator = torch.Generator().manual_seed(seed)  # only the sampled variant draws
+
+    def __call__(self, x: torch.Tensor) -> torch.Tensor:
+        if self.reward_mode == "raw-similarity":
+            return raw_similarity_potential(x, self.goal)
+        neg = None if self.reward_mode == "positive-only" else self.neg_buffer.features()
+        pos_off, pos_on = self.pos_buffer.offline, self.pos_buffer.online.features()
+        if self.ref_samples > 0:
+            return sampled_hire_potential(
+                x, pos_off, pos_on, neg, self.ref_samples, self.num_cameras, self.kappa_pos,
+                self.contrast_weight, self.pos_online_weight, self.generator,
+            )  # fmt: skip
+        return hire_potential(
+            x, pos_off, pos_on, neg, self.kappa_pos, self.contrast_weight, self.kappa_neg,
+            self.pos_online_weight,
+        )  # fmt: skip
+
+    def state_dict(self) -> dict:
+        """Both buffers' online contents and the sampler's RNG, for an exact resume."""
+        pos, neg = self.pos_buffer.state_dict(), self.neg_buffer.state_dict()
+        return {"pos": pos, "neg": neg, "rng": self.generator.get_state()}
+
+    def load_state_dict(self, state: dict):
+        self.pos_buffer.load_state_dict(state["pos"])
+        self.neg_buffer.load_state_dict(state["neg"])
+        self.generator.set_state(state["rng"])
+
+
+# ---------------------------------------------------------------- SHAPING (Eq. 8 with w_dense / T_a; ALGORITHMS.md §2)
+
+
+def shaped_reward(
+    r_sparse: torch.Tensor | float,
+    phi: torch.Tensor | float,
+    phi_next: torch.Tensor | float,
+    w_dense: torch.Tensor | float,
+    gamma: float = 0.99,
+    chunk_len: int = 8,
+    reward_mode: str = "hire",
+) -> torch.Tensor | float:
+    """Reward stored for one chunk transition s_t -> s_{t+h}; all arguments broadcast, e.g. [num_envs].
+
+    hire / positive-only: r_sparse + (w_dense / T_a) (gamma Phi(s_{t+h}) - Phi(s_t)), exact PBRS of the
+    chunk-level MDP the critic learns (gamma is the critic's per-chunk discount).
+    no-pbrs / raw-similarity: r_sparse + (w_dense / T_a) Phi(s_{t+h}) (App. "Reward Composition").
+    Pass as `phi` the value computed when s_t was observed (the previous transition's `phi_next`), not a
+    recomputation with newer buffers, so the discounted chunk sum telescopes: for fixed w over K chunks,
+    sum_k gamma^k r_k = sum_k gamma^k r_sparse_k + (w / T_a) (gamma^K Phi(s_K) - Phi(s_0)).
+    """
+    assert reward_mode in REWARD_MODES, reward_mode
+    if reward_mode in ("hire", "positive-only"):
+        return r_sparse + (w_dense / chunk_len) * (gamma * phi_next - phi)
+    return r_sparse + (w_dense / chunk_len) * phi_next
+
+
+# ==== END HIRE POTENTIAL ====
+
+
+# ==== DICE-RL UPDATES ====
+# ---------------------------------------------------------------- losses (ALGORITHMS.md section 3)
+def to_torch(batch):
+    return {k: torch.as_tensor(np.asarray(v, np.float32) if v.dtype != bool else v) for k, v in batch.items()}
+
+
+def next_noises(batch, args, base, gen):
+    """(z', pi_b(s', z')) [B, 4, 56] for the critic target: 4 of the cached 16 at s', or fresh ones."""
+    if args.base_action_cache:
+        k = batch["z_next"].shape[1]
+        pick = torch.stack(
+            [torch.randperm(k, generator=gen)[: args.num_target_samples] for _ in batch["ret"]]
+        )
+        rows = torch.arange(len(pick))[:, None]
+        return batch["z_next"][rows, pick], batch["base_next"][rows, pick]
+    z = torch.randn((len(batch["ret"]), args.num_target_samples, NOISE_DIM), generator=gen)
+    return z, base_chunks(base, batch["s_next"], z)
+
+
+def actor_noises(batch, args, base, gen):
+    """(z, pi_b(s, z)) [B, 16, 56] for the actor loss: the cached 16 at s, or fresh ones."""
+    if args.base_action_cache:
+        return batch["z"], batch["base"]
+    z = torch.randn((len(batch["ret"]), args.num_candidates, NOISE_DIM), generator=gen)
+    return z, base_chunks(base, batch["s"], z)
+
+
+def critic_loss(critics, target, actor, batch, z_next, base_next):
+    """Sum_i MSE(Q_i(s, A), y), y = R + gamma^m (1 - done) mean_j min_i Qbar_i(s', clip(pi_b + mu)(s', z_j)).
+
+    batch tensors: s, s_next [B, 137], a [B, 56], ret, disc [B] (disc = gamma^m), done [B] bool;
+    z_next, base_next [B, J, 56]. Returns (loss, Q [E, B]).
+    """
+    with torch.no_grad():
+        a_next, _ = candidate_chunks(actor, batch["s_next"], z_next, base_next)
+        s_next = batch["s_next"][:, None].expand(-1, z_next.shape[1], -1)
+        q_next = target(s_next, a_next).min(0).values.mean(1)  # [B]
+        y = batch["ret"] + batch["disc"] * (~batch["done"]).float() * q_next
+    q = critics(batch["s"], batch["a"])
+    return ((q - y) ** 2).mean(1).sum(), q
+
+
+def actor_loss(actor, critics, batch, z, base_a, online, bc_weight):
+    """L = L_Q + beta * L_BC. L_Q = -mean min_i Q_i(s, A_k) over online rows / mean|Q| (detached);
+    L_BC = mean ||mu(s, z_k)||^2 over all rows. z, base_a [B, K, 56]; online [B] bool. -> (loss, L_Q, L_BC)."""
+    cand, mu = candidate_chunks(actor, batch["s"], z, base_a)
+    q = critics(batch["s"][:, None].expand(-1, z.shape[1], -1), cand).min(0).values  # [B, K]
+    q_on = q[online]
+    loss_q = -q_on.mean() / q_on.abs().mean().detach().clamp_min(1e-6) if len(q_on) else q.sum() * 0
+    loss_bc = (mu**2).sum(-1).mean()
+    return loss_q + bc_weight * loss_bc, loss_q, loss_bc
+
+
+class Learner:
+    """Actor, critic ensemble, target critic, their optimisers and schedules: one `update` per iteration."""
+
+    def __init__(self, args, state_dim):
+        self.args = args
+        self.actor = ResidualActor(state_dim, args.hidden_dim)
+        self.critics = EnsembleCritic(args.num_critics, state_dim, args.hidden_dim)
+        self.target = copy.deepcopy(self.critics).requires_grad_(False)
+        self.actor_optim = torch.optim.Adam(
+            self.actor.parameters(), lr=args.lr, weight_decay=args.weight_decay
+        )
+        self.critic_optim = torch.optim.Adam(
+            self.critics.parameters(), lr=args.lr, weight_decay=args.weight_decay
+        )
+        self.critic_updates = self.actor_updates = 0
+
+    def set_lr(self, optim, updates):
+        a = self.args
+        for group in optim.param_groups:
+            group["lr"] = cosine_restart_lr(updates, a.lr, a.min_lr, a.lr_warmup, a.lr_period)
+
+    def step(self, optim, loss, params):
+        optim.zero_grad(set_to_none=True)
+        loss.backward()
+        nn.utils.clip_grad_norm_(params, self.args.max_grad_norm)
+        optim.step()
+
+    def update(self, batch, online, base, gen):
+        """One gradient step of the critics; every actor_every-th also the actor and the Polyak target."""
+        a = self.args
+        z_next, base_next = next_noises(batch, a, base, gen)
+        self.set_lr(self.critic_optim, self.critic_updates)
+        loss_c, q = critic_loss(self.critics, self.target, self.actor, batch, z_next, base_next)
+        self.step(self.critic_optim, loss_c, self.critics.parameters())
+        self.critic_updates += 1
+        stats = {"losses/critic_loss": loss_c.item(), "losses/q_mean": q.mean().item()}
+        stats.update({"losses/q_min": q.min().item(), "losses/q_max": q.max().item()})
+        if self.critic_updates % a.actor_every == 0:
+            z, base_a = actor_noises(batch, a, base, gen)
+            self.set_lr(self.actor_optim, self.actor_updates)
+            loss_a, loss_q, loss_bc = actor_loss(
+                self.actor, self.critics, batch, z, base_a, online, a.bc_weight
+            )
+            self.step(self.actor_optim, loss_a, self.actor.parameters())
+            self.actor_updates += 1
+            polyak(self.target, self.critics, a.tau)
+            stats.update({"losses/actor_loss": loss_a.item(), "losses/actor_q_loss": loss_q.item()})
+            stats["losses/residual_sq_norm"] = loss_bc.item()
+        stats["charts/learning_rate"] = self.critic_optim.param_groups[0]["lr"]
+        return stats
+
+    def state_dict(self):
+        return {
+            k: getattr(self, k).state_dict()
+            for k in ("actor", "critics", "target", "actor_optim", "critic_optim")
+        } | {"critic_updates": self.critic_updates, "actor_updates": self.actor_updates}
+
+    def load_state_dict(self, d):
+        for k in ("actor", "critics", "target", "actor_optim", "critic_optim"):
+            getattr(self, k).load_state_dict(d[k])
+        self.critic_updates, self.actor_updates = d["critic_updates"], d["actor_updates"]
+
+
+def sample_batch(online_replay, expert_replay, share, args, rng):
+    """A batch with round(share * B) expert rows (RLPD-style mixing) -> (torch batch, online mask [B])."""
+    n_exp = int(round(share * args.batch_size))
+    parts = [
+        online_replay.sample(args.batch_size - n_exp, args.n_step, args.gamma, rng),
+        expert_replay.sample(n_exp, args.n_step, args.gamma, rng, closed=True),
+    ]
+    batch = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+    online = torch.zeros(args.batch_size, dtype=torch.bool)
+    online[: args.batch_size - n_exp] = True
+    return to_torch(batch), online
+
+
+# ==== END DICE-RL UPDATES ====
+
+
+# ---------------------------------------------------------------- demonstrations as expert replay
+class DatasetError(ValueError):
+    """A missing or unusable demo dataset; the one-line message says what to do."""
+
+
+def load_expert_replay(path, task, base, cameras, image_size):
+    """The teleop demos as chunk transitions (non-overlapping chunks t = 0, 8, ... of each demo; its last
+    chunk has reward 1 and done) in a ChunkReplay: states = the frozen base encoder's features."""
+    if not Path(path).is_file():
+        raise DatasetError(
+            f"no demo dataset at {path}: record one with `python real_yam.py --mode teleop-record --task {task}`"
+        )
+    rows = []
+    with h5py.File(path, "r") as f:
+        meta = json.loads(f["data"].attrs.get("env_args", "{}"))
+        if meta.get("env_name") != YAM_TASKS[task][0]:
+            raise DatasetError(
+                f"{path} holds {meta.get('env_name')} demos, not {YAM_TASKS[task][0]} ({task})"
+            )
+        names = sorted(f["data"].keys(), key=lambda n: int(n.split("_")[-1]))
+        for n in names:
+            g = f["data"][n]
+            actions = np.array(g["actions"], np.float32)
+            starts = np.arange(0, len(actions), CHUNK)
+            idx = np.minimum(starts[:, None] + np.arange(CHUNK), len(actions) - 1)
+            rgb = np.stack([np.array(g["obs"][f"{c}_image"][starts]) for c in cameras], axis=1)
+            if rgb.shape[2] != image_size:
+                raise DatasetError(f"{path} has {rgb.shape[2]} px images, the base policy {image_size} px")
+            keys = ("robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos")
+            proprio = np.concatenate([np.array(g["obs"][k][starts], np.float32) for k in keys], 1)
+            rows.append((rgb, proprio, actions[idx].reshape(len(starts), NOISE_DIM)))
+    if not rows:
+        raise DatasetError(f"{path}: no demos")
+    replay = ChunkReplay(sum(len(r[2]) for r in rows), 1, base.state_dim, 0)
+    with torch.no_grad():
+        for rgb, proprio, chunks in rows:
+            s = torch.cat(
+                [base.features(rgb[i : i + 64], proprio[i : i + 64]) for i in range(0, len(rgb), 64)]
+            )
+            r = np.zeros(len(chunks), np.float32)
+            r[-1] = 1.0
+            for k in range(len(chunks)):
+                replay.add(s[k : k + 1].numpy(), chunks[k : k + 1], r[k : k + 1], r[k : k + 1] > 0)
+    assert np.abs(replay.actions).max() <= 1.0, f"{path}: actions outside [-1, 1]"
+    return replay, len(rows)
+
+
+# ---------------------------------------------------------------- HiRE on labelled episodes
+class EpisodeHiRE:
+    """HiRE's hindsight editing for labelled real-robot episodes (paper Sec. 4, appendix "Real-world").
+
+    For an episode with chunk-boundary frames s_0 .. s_T and its human label, the stored rewards are
+    r_t = r_sparse_t + (w_dense / T_a)(gamma Phi(s_{t+1}) - Phi(s_t)), r_sparse = 1 on the last chunk of a
+    success, with Phi over the buffers as they were before the episode (rewards are never relabelled).
+    Then the episode edits the buffers: a success adds all its frames to B+, a failure its last K to B-.
+    """
+
+    def __init__(self, args, num_cameras, image_size):
+        self.args = args
+        self.encoder = load_encoder(args.encoder, args.encoder_weights)
+        probe = self.encode(np.zeros((1, num_cameras, image_size, image_size, 3), np.uint8))
+        dim = probe.shape[1]
+        self.pos_buffer = PositiveBuffer(torch.zeros(0, dim), args.pos_capacity)  # online successes only
+        self.neg_buffer = FeatureFIFO(args.neg_capacity, dim)
+        self.potential = HirePotential(
+            self.pos_buffer, self.neg_buffer, args.kappa_pos, args.contrast_weight, args.kappa_neg,
+            pos_online_weight=1.0, reward_mode="hire", num_cameras=num_cameras, seed=args.seed,
+        )  # fmt: skip
+        self.recent = deque(maxlen=100)  # labels of the last 100 training episodes (1 = success)
+
+    def encode(self, rgb):
+        """rgb uint8 [N, C, H, W, 3] -> flattened normalised patch features [N, C*P*D] bfloat16."""
+        return encode_states(self.encoder, torch.as_tensor(np.asarray(rgb)), self.args.encoder_batch)
+
+    @property
+    def w_dense(self):
+        return 1.0 - float(np.mean(self.recent)) if self.recent else 1.0
+
+    def edit(self, rgb, success):
+        """rgb uint8 [T+1, C, H, W, 3] chunk-boundary frames -> (rewards [T] float32, phi [T+1], w_dense)."""
+        x = self.encode(rgb)
+        phi, w = self.potential(x), self.w_dense
+        r_sparse = torch.zeros(len(rgb) - 1)
+        r_sparse[-1] = float(success)
+        r = shaped_reward(r_sparse, phi[:-1], phi[1:], w, self.args.gamma, CHUNK)
+        if success:
+            self.pos_buffer.add_online(x)
+        else:
+            self.neg_buffer.add(x[-self.args.neg_frames_per_failure :])
+        self.recent.append(float(success))
+        return r.numpy().astype(np.float32), phi.numpy(), w
+
+
+# ---------------------------------------------------------------- the session
+def session_dir(args):
+    return Path(args.session or f"sessions/{args.task}")
+
+
+def load_base(args):
+    _, _, cameras, image_size = task_settings(args)
+    path = args.base_policy or f"checkpoints/{args.task}_diffusion_bc.pt"
+    base, ckpt = load_base_policy(path, task=args.task, cameras=list(cameras), image_size=image_size)
+    return base, ckpt, path
+
+
+class Agent:
+    """The policy on the robot: frozen base policy + residual actor + critics (DICE-RL acting, Sec. 3)."""
+
+    def __init__(self, args, base, learner, gen):
+        self.args, self.base, self.learner, self.gen = args, base, learner, gen
+
+    def policy_fn(self, mode, record):
+        """obs -> (executed chunk [8, 7], its base chunk [8, 7]) for mode "random_z" (warm-up: the first
+        candidate, base + residual), "max_q_min" (DICE-RL's selection) or "base" (the frozen base policy).
+        The K noises and base chunks of every chunk go to `record` (the replay's base-action cache)."""
+
+        def fn(obs):
+            with torch.no_grad():
+                s = self.base.features(obs["rgb"][None], obs["proprio"][None])
+                z = torch.randn((1, self.args.num_candidates, NOISE_DIM), generator=self.gen)
+                base_a = base_chunks(self.base, s, z)
+                cand, _ = candidate_chunks(self.learner.actor, s, z, base_a)
+                pick = 0 if mode != "max_q_min" else int(select_max_q_min(self.learner.critics, s, cand)[0])
+            chunk = base_a[0, pick] if mode == "base" else cand[0, pick]
+            record.append((z[0].numpy(), base_a[0].numpy()))
+            return chunk.reshape(CHUNK, ACTION_DIM).numpy(), base_a[0, pick].reshape(
+                CHUNK, ACTION_DIM
+            ).numpy()
+
+        return fn
+
+
+class Session:
+    """Finetuning state rebuilt from disk: learner, replay, HiRE buffers, RNGs (the resumable part)."""
+
+    def __init__(self, args, base, base_ckpt):
+        _, _, self.cameras, self.image_size = task_settings(args)
+        self.args, self.base, self.dir = args, base, session_dir(args)
+        self.store = EpisodeStore(self.dir / "episodes")
+        dataset = args.dataset or base_ckpt["meta"]["dataset"]
+        self.expert, self.num_demos = load_expert_replay(
+            dataset, args.task, base, self.cameras, self.image_size
+        )
+        self.k_cache = args.num_candidates if args.base_action_cache else 0
+        torch.manual_seed(args.seed)
+        self.rng = np.random.default_rng(args.seed)
+        self.gen = torch.Generator().manual_seed(args.seed)
+        if self.k_cache:
+            fill_expert_cache(self.expert, base, self.k_cache, self.gen)
+        self.learner = Learner(args, base.state_dim)
+        self.replay = ChunkReplay(args.buffer_size, 1, base.state_dim, self.k_cache)
+        self.hire = EpisodeHiRE(args, len(self.cameras), self.image_size)
+        self.agent = Agent(args, base, self.learner, self.gen)
+        self.steps, self.train_episodes = 0, 0
+        for ep in self.store.load_all():  # the same order as they were labelled: the same rewards
+            if ep["meta"].get("kind") == "train" and ep["label"] in ("success", "failure"):
+                self.ingest(ep)
+        ckpt = self.dir / "checkpoint.pt"
+        if ckpt.is_file():
+            state = torch.load(ckpt, map_location="cpu", weights_only=False)
+            if state["meta"]["task"] != args.task:
+                raise CheckpointError(f"{ckpt} belongs to task {state['meta']['task']}, not {args.task}")
+            self.learner.load_state_dict(state["learner"])
+            self.steps = state["steps"]
+            self.rng.bit_generator.state, _ = state["rng"], self.gen.set_state(state["gen"])
+            print(f"resumed {ckpt}: {self.steps} gradient steps, {self.train_episodes} training episodes")
+
+    def ingest(self, ep):
+        """A labelled training episode -> HiRE rewards, buffers, replay rows (chunk states from its frames)."""
+        rewards, phi, w = self.hire.edit(ep["rgb"], ep["label"] == "success")
+        with torch.no_grad():
+            s = self.base.features(ep["rgb"], ep["proprio"]).numpy()  # [T+1, 137]
+        for t in range(len(rewards)):
+            done = np.array([t == len(rewards) - 1])  # success or failure: the episode ends here
+            extra = (ep["z"][t : t + 1], ep["base_cache"][t : t + 1]) if self.k_cache else ()
+            self.replay.add(
+                s[t : t + 1], ep["actions"][t].reshape(1, NOISE_DIM), rewards[t : t + 1], done, *extra
+            )
+        self.train_episodes += 1
+        return rewards, phi, w
+
+    def train_round(self, until, writer):
+        """Gradient steps up to `until`, checkpointing every save_every steps and at the end."""
+        a, t0, stats = self.args, time.time(), {}
+        start = self.steps
+        while self.steps < until:
+            share = expert_share(
+                self.steps, a.expert_share_start, a.expert_share_end, a.expert_share_iterations
+            )
+            batch, online = sample_closed_batch(self.replay, self.expert, share, a, self.rng)
+            stats = self.learner.update(batch, online, self.base, self.gen)
+            self.steps += 1
+            if self.steps % a.log_every == 0 or self.steps == until:
+                sps = (self.steps - start) / max(1e-9, time.time() - t0)
+                print(f"step {self.steps}/{a.train_steps} | {sps:.1f} updates/s | " + " ".join(
+                    f"{k.split('/')[-1]} {v:.4f}" for k, v in stats.items()), flush=True)  # fmt: skip
+                for k, v in stats.items():
+                    writer.add_scalar(k, v, self.steps)
+                writer.add_scalar("charts/updates_per_second", sps, self.steps)
+                writer.add_scalar("charts/expert_share", share, self.steps)
+            if self.steps % a.save_every == 0 or self.steps == until:
+                self.save()
+
+    def save(self):
+        save_atomic(
+            dict(
+                meta=dict(
+                    task=self.args.task,
+                    args=vars(self.args),
+                    cameras=list(self.cameras),
+                    image_size=self.image_size,
+                    base_policy=self.args.base_policy,
+                    script=Path(__file__).name,
+                ),
+                steps=self.steps,
+                learner=self.learner.state_dict(),
+                rng=self.rng.bit_generator.state,
+                gen=self.gen.get_state(),
+                train_episodes=self.train_episodes,
+            ),  # fmt: skip
+            self.dir / "checkpoint.pt",
+        )
+
+
+def fill_expert_cache(rep, base, k, gen):
+    """The base-action cache of the demo states, once at start-up: K noises and pi_b chunks each."""
+    rep.cache_k = k
+    rep.z = np.zeros((rep.capacity, 1, k, NOISE_DIM), np.float16)
+    rep.base = np.zeros_like(rep.z)
+    with torch.no_grad():
+        for i in range(0, rep.rows, 64):
+            s = torch.from_numpy(rep.states[i : i + 64, 0])
+            z = torch.randn((len(s), k, NOISE_DIM), generator=gen)
+            rep.z[i : i + 64, 0], rep.base[i : i + 64, 0] = z.numpy(), base_chunks(base, s, z).numpy()
+
+
+def sample_closed_batch(online_replay, expert_replay, share, args, rng):
+    """A batch of n-step transitions, `share` of them demo chunks; with no online chunks yet, all demo.
+
+    Every stored episode is complete, so every window is closed (ends at its episode's end at the latest).
+    """
+    n_exp = args.batch_size if online_replay.rows == 0 else int(round(share * args.batch_size))
+    parts = [expert_replay.sample(n_exp, args.n_step, args.gamma, rng, closed=True)]
+    if args.batch_size - n_exp:
+        parts.insert(
+            0, online_replay.sample(args.batch_size - n_exp, args.n_step, args.gamma, rng, closed=True)
+        )
+    batch = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+    online = torch.zeros(args.batch_size, dtype=torch.bool)
+    online[: args.batch_size - n_exp] = True
+    return to_torch(batch), online
+
+
+# ---------------------------------------------------------------- modes
+def make_robot(args, clock=time):
+    _, horizon, cameras, image_size = task_settings(args)
+    labels = args.scripted_labels.split(",") if args.scripted_labels else None
+    robot = make_backend(
+        args.backend, cameras, image_size, args.seed, args.robot_xml, args.camera_serials, args.can_channel,
+        labels, args.control_hz, clock,
+    )  # fmt: skip
+    return robot, robot_limits(robot)
+
+
+def robot_limits(robot):
+    """The safety limits; on the toy stand-in arm the workspace box is centred on its home tool centre."""
+    if Path(robot.kinematics.xml_path).name.startswith("real_yam_toy_arm"):
+        p = robot.kinematics.ee_pos(np.array(YAM_HOME))
+        return SafetyLimits(workspace_lo=tuple(p - 0.25), workspace_hi=tuple(p + 0.25))
+    return SafetyLimits()
+
+
+def make_writer(args, run_name):
+    from torch.utils.tensorboard import SummaryWriter
+
+    if args.track:
+        try:
+            import wandb
+
+            wandb.init(
+                project=args.wandb_project_name, name=run_name, config=vars(args), sync_tensorboard=True
+            )
+        except ImportError:
+            print("--track: wandb is not installed; logging to TensorBoard only")
+    writer = SummaryWriter(f"runs/{run_name}")
+    table = "\n".join(f"|{k}|{v}|" for k, v in vars(args).items())
+    writer.add_text("hyperparameters", f"|param|value|\n|-|-|\n{table}")
+    return writer
+
+
+def labelled_episode(robot, limits, agent, mode, store, meta, args):
+    """Run one episode, ask the operator for its label, write it to disk; -> (episode, label).
+
+    The file is written before the episode can enter any buffer (nothing is lost on a crash). An
+    interrupted episode (operator abort, stale sensors) is stored with the label "aborted" and never used.
+    """
+    print(
+        f"episode {store.next_index}: place the object at P{meta['position']} (+-10 cm); {mode} policy",
+        flush=True,
+    )
+    horizon = task_settings(args)[1]
+    move_to_start(robot, np.array(YAM_HOME), limits, hz=args.control_hz)
+    record = []
+    ep = run_episode(robot, agent.policy_fn(mode, record), limits, args.control_hz, horizon // CHUNK)
+    n = len(ep["actions"])
+    if agent.args.base_action_cache:
+        ep["z"] = np.stack([r[0] for r in record[:n]]).astype(np.float16)
+        ep["base_cache"] = np.stack([r[1] for r in record[:n]]).astype(np.float16)
+    label = (
+        robot.labeller.label({"index": store.next_index, **meta}) if ep["status"] == "ok" and n else "aborted"
+    )
+    path = store.save(ep, label, dict(meta, policy=mode, status=ep["status"], time=time.time()))
+    print(f"  -> {label} ({n} chunks, {len(ep['safety_events'])} safety events) saved {path}", flush=True)
+    return store.load(path), label  # learn from what is on disk: a restarted session sees the same data
+
+
+def finetune(args, robot=None, limits=None):
+    """The paper's real-robot schedule: warm-up episodes over the positions, then training rounds with
+    new episodes after every `episodes_every` steps; resumable at any point from the session directory."""
+    if robot is None:
+        robot, limits = make_robot(args)
+    base, base_ckpt, _ = load_base(args)
+    sess = Session(args, base, base_ckpt)
+    run_name = f"{args.task}__{args.exp_name}__{args.seed}__{int(time.time())}"
+    writer = make_writer(args, run_name)
+    print(f"session {sess.dir}: {sess.train_episodes} training episodes, {sess.steps} steps, "
+          f"{sess.num_demos} demos, B+ {len(sess.hire.pos_buffer)}, B- {len(sess.hire.neg_buffer)}")  # fmt: skip
+    robot.connect()
+    try:
+        while True:
+            need = args.warmup_episodes + (sess.steps // args.episodes_every) * args.new_episodes
+            if sess.train_episodes < need:
+                mode = "random_z" if sess.train_episodes < args.warmup_episodes else "max_q_min"
+                meta = dict(
+                    kind="train", position=sess.train_episodes % args.num_positions + 1, steps=sess.steps
+                )
+                ep, label = labelled_episode(robot, limits, sess.agent, mode, sess.store, meta, args)
+                if label == "abort":
+                    print("operator abort: session stopped (every labelled episode is on disk)")
+                    break
+                if label in ("success", "failure"):
+                    rewards, phi, w = sess.ingest(ep)
+                    k = sess.train_episodes
+                    writer.add_scalar("charts/episode_success", float(label == "success"), k)
+                    writer.add_scalar("charts/train_success_rate", 1.0 - sess.hire.w_dense, k)
+                    writer.add_scalar("charts/episodic_return", float(rewards.sum()), k)
+                    writer.add_scalar("hire/phi", float(phi.mean()), k)
+                    writer.add_scalar("hire/w_dense", w, k)
+                    writer.add_scalar("hire/pos_size", len(sess.hire.pos_buffer), k)
+                    writer.add_scalar("hire/neg_size", len(sess.hire.neg_buffer), k)
+            elif sess.steps < args.train_steps:
+                until = min(args.train_steps, (sess.steps // args.episodes_every + 1) * args.episodes_every)
+                sess.train_round(until, writer)
+            else:
+                print(f"done: {sess.steps} steps, {sess.train_episodes} training episodes -> {sess.dir}")
+                break
+    finally:
+        robot.disconnect()
+        writer.close()
+    return sess
+
+
+def evaluate(args, robot=None, limits=None):
+    """Per-initial-position success table (paper: 5 trials x 6 positions); episodes stored, never trained on."""
+    if robot is None:
+        robot, limits = make_robot(args)
+    base, _, _ = load_base(args)
+    learner = Learner(args, base.state_dim)
+    ckpt = session_dir(args) / "checkpoint.pt"
+    if args.eval_policy == "finetuned":
+        if not ckpt.is_file():
+            raise CheckpointError(
+                f"no finetuned policy at {ckpt}: run `python real_yam.py --mode finetune` first"
+            )
+        learner.load_state_dict(torch.load(ckpt, map_location="cpu", weights_only=False)["learner"])
+    agent = Agent(args, base, learner, torch.Generator().manual_seed(args.seed + 10000))
+    out = session_dir(args) / f"eval_{args.eval_policy}_{int(time.time())}"
+    store = EpisodeStore(out / "episodes")
+    mode = "max_q_min" if args.eval_policy == "finetuned" else "base"
+    table = {p: [] for p in range(1, args.num_positions + 1)}
+    robot.connect()
+    try:
+        for p in table:
+            while len(table[p]) < args.eval_trials_per_position:
+                _, label = labelled_episode(
+                    robot, limits, agent, mode, store, dict(kind="eval", position=p), args
+                )
+                if label == "abort":
+                    raise KeyboardInterrupt
+                if label in ("success", "failure"):
+                    table[p].append(label == "success")
+    except KeyboardInterrupt:
+        print("evaluation aborted: partial table")
+    finally:
+        robot.disconnect()
+    rows = [f"P{p}  {sum(v)}/{len(v)}" for p, v in table.items()]
+    total = [x for v in table.values() for x in v]
+    rate = sum(total) / max(1, len(total))
+    print(
+        "position  successes\n"
+        + "\n".join(rows)
+        + f"\ntotal  {sum(total)}/{len(total)}  success rate: {rate:.2f}"
+    )
+    save_atomic(
+        {"table": table, "rate": rate, "policy": args.eval_policy, "steps_checkpoint": str(ckpt)},
+        out / "table.pt",
+    )
+    return table
+
+
+def teleop(args, robot=None, limits=None, leader=None):
+    """Leader-follower demonstrations -> episodes on disk -> robomimic-format HDF5 for bc_pretrain.py."""
+    if robot is None:
+        robot, limits = make_robot(args)
+    if leader is None:
+        leader = I2RTLeader(args.leader_channel, robot.clock)
+    env_name, horizon, cameras, _ = task_settings(args)
+    dataset = args.dataset or f"data/{args.task}.hdf5"
+    store = EpisodeStore(session_dir(args) / "demos")
+    out = teleop_record(
+        robot, leader, limits, args.control_hz, store, args.num_demos, horizon, task_name=args.task,
+        export_path=dataset, env_name=env_name,
+    )  # fmt: skip
+    print(
+        f"{out['kept']} new demos -> {dataset}; next: python bc_pretrain.py --task {args.task} --dataset {dataset}"
+    )
+    return dataset
+
+
+if __name__ == "__main__":
+    args = tyro.cli(Args)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    try:
+        if args.mode == "check":
+            robot, limits = make_robot(args)
+            robot.connect()
+            try:
+                check(robot, limits)
+            finally:
+                robot.disconnect()
+        elif args.mode == "teleop-record":
+            teleop(args)
+        elif args.mode == "finetune":
+            finetune(args)
+        else:
+            evaluate(args)
+    except (DatasetError, CheckpointError, EncoderWeightsMissing, ValueError) as e:
+        sys.exit(f"error: {e}")
