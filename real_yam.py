@@ -92,6 +92,12 @@ class Args:
     """episode length in control steps (default: the task's)"""
     image_size: Optional[int] = None
     """policy image size (default: the task's; must match the base policy's)"""
+    max_joint_step: float = 0.05
+    """safety: max joint change per control step (rad; 0.5 rad/s at 10 Hz)"""
+    workspace_lo: Optional[tuple[float, float, float]] = None
+    """safety: tool-centre box lower corner (m, base frame; default (0.15, -0.35, 0.01): measure your table)"""
+    workspace_hi: Optional[tuple[float, float, float]] = None
+    """safety: tool-centre box upper corner (m, base frame; default (0.60, 0.35, 0.50))"""
     scripted_labels: Optional[str] = None
     """comma-separated labels (success,failure,discard,abort) instead of the keyboard (tests, dry runs)"""
     # teleop-record
@@ -498,9 +504,20 @@ def safe_command(q_target7, q_now7, limits, fk):
     q_cmd = np.concatenate([capped, [g]])
     pos = np.asarray(fk(q_cmd), dtype=np.float64)
     if not in_workspace(pos, limits):
-        events.append(f"workspace_hold ee {np.round(pos, 3).tolist()}")
-        q_cmd[:6] = q_now7[:6]
+        here = box_distance(fk(np.concatenate([q_now7[:6], [g]])), limits)
+        if box_distance(pos, limits) >= here:  # only a step that brings the tool closer to the box passes
+            events.append(f"workspace_hold ee {np.round(pos, 3).tolist()}")
+            q_cmd[:6] = q_now7[:6]
+        else:
+            events.append(f"workspace_return ee {np.round(pos, 3).tolist()}")
     return q_cmd, events
+
+
+def box_distance(ee_pos, limits):
+    """Distance (m) of an end-effector position [3] from the workspace box (0 inside)."""
+    p = np.asarray(ee_pos, dtype=np.float64)
+    lo, hi = np.asarray(limits.workspace_lo), np.asarray(limits.workspace_hi)
+    return float(np.linalg.norm(np.maximum(lo - p, 0.0) + np.maximum(p - hi, 0.0)))
 
 
 def action_to_target(a7, q_now7, limits):
@@ -3398,15 +3415,18 @@ def make_robot(args, clock=time):
         args.backend, cameras, image_size, args.seed, args.robot_xml, args.camera_serials, args.can_channel,
         labels, args.control_hz, clock,
     )  # fmt: skip
-    return robot, robot_limits(robot)
+    return robot, robot_limits(robot, args)
 
 
-def robot_limits(robot):
-    """The safety limits; on the toy stand-in arm the workspace box is centred on its home tool centre."""
+def robot_limits(robot, args):
+    """The safety limits of the run: --max-joint-step and the workspace box (on the toy stand-in arm the
+    default box is centred on its home tool centre; on the YAM it is SafetyLimits' table-top box)."""
+    lo, hi = args.workspace_lo, args.workspace_hi
     if Path(robot.kinematics.xml_path).name.startswith("real_yam_toy_arm"):
         p = robot.kinematics.ee_pos(np.array(YAM_HOME))
-        return SafetyLimits(workspace_lo=tuple(p - 0.25), workspace_hi=tuple(p + 0.25))
-    return SafetyLimits()
+        lo, hi = lo or tuple(p - 0.25), hi or tuple(p + 0.25)
+    box = {k: v for k, v in (("workspace_lo", lo), ("workspace_hi", hi)) if v is not None}
+    return SafetyLimits(max_joint_step=args.max_joint_step, **box)
 
 
 def make_writer(args, run_name):

@@ -140,6 +140,23 @@ def test_safe_command_holds_when_fk_leaves_box(limits, kin):
     assert ev == []
 
 
+def test_safe_command_lets_an_arm_outside_the_box_return(limits, kin):
+    p = kin.ee_pos(HOME)
+    box = yr.SafetyLimits(
+        workspace_lo=tuple(p - 0.3), workspace_hi=tuple(p + [0.3, 0.3, -0.05])
+    )  # HOME above it
+    assert yr.box_distance(p, box) == pytest.approx(0.05) and yr.box_distance(p - [0, 0, 0.1], box) == 0.0
+    down, up = HOME.copy(), HOME.copy()
+    down[1] -= box.max_joint_step  # lowers the tool: closer to the box, allowed although still outside
+    up[1] += box.max_joint_step  # raises it: farther away, held
+    q_down, ev_down = yr.safe_command(down, HOME, box, kin.ee_pos)
+    q_up, ev_up = yr.safe_command(up, HOME, box, kin.ee_pos)
+    np.testing.assert_array_equal(q_down, down)
+    assert any("workspace_return" in e for e in ev_down)
+    np.testing.assert_array_equal(q_up[:6], HOME[:6])
+    assert any("workspace_hold" in e for e in ev_up)
+
+
 def test_action_convention_and_gripper_sign(limits):
     a = np.array([1.0, -1.0, 0.5, 0, 0, 0, 1.0])
     q = yr.action_to_target(a, HOME, limits)
