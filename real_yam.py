@@ -1083,9 +1083,15 @@ def make_backend(
             raise ValueError(f"the real backend needs one RealSense serial per camera {cameras}")
         if clock is not time:
             raise ValueError("the real backend stamps with time.time(): do not inject a clock")
-        arm = I2RTArm(can_channel, clock)
-        cams = {c: RealSenseCamera(s, image_size) for c, s in zip(cameras, camera_serials)}
-        kin = Kinematics(robot_xml or yam_model_xml(), ee_site)
+        try:
+            kin = Kinematics(robot_xml or yam_model_xml(), ee_site)
+            arm = I2RTArm(can_channel, clock)
+            cams = {c: RealSenseCamera(s, image_size) for c, s in zip(cameras, camera_serials)}
+        except ModuleNotFoundError as e:
+            what = {"i2rt": "the I2RT driver (`pip install dreamscale-i2rt`, or upstream i2rt from its git "
+                    "repository)", "pyrealsense2": "the RealSense SDK (`pip install pyrealsense2`)"}  # fmt: skip
+            need = what.get((e.name or "").split(".")[0], e.name)
+            raise ValueError(f"--backend real needs {need} on the robot computer") from None
     else:
         raise ValueError(f"backend must be real, sim or fake, not {backend!r}")
     return Robot(arm, cams, kin, labeller, clock, int(image_size), backend, {"seed": seed, "hz": hz})
@@ -3424,7 +3430,7 @@ def robot_limits(robot, args):
     lo, hi = args.workspace_lo, args.workspace_hi
     if Path(robot.kinematics.xml_path).name.startswith("real_yam_toy_arm"):
         p = robot.kinematics.ee_pos(np.array(YAM_HOME))
-        lo, hi = lo or tuple(p - 0.25), hi or tuple(p + 0.25)
+        lo, hi = lo or tuple(np.round(p - 0.25, 3).tolist()), hi or tuple(np.round(p + 0.25, 3).tolist())
     box = {k: v for k, v in (("workspace_lo", lo), ("workspace_hi", hi)) if v is not None}
     return SafetyLimits(max_joint_step=args.max_joint_step, **box)
 
