@@ -51,7 +51,6 @@ from pathlib import Path
 from typing import Literal, Optional
 
 import h5py
-import mujoco
 import numpy as np
 import torch
 import torch.nn as nn
@@ -204,6 +203,12 @@ def task_settings(args):
     """(env name, horizon, cameras, image size) of args.task, with --horizon / --image-size applied."""
     env_name, horizon, cameras, image_size = YAM_TASKS[args.task]
     return env_name, args.horizon or horizon, cameras, args.image_size or image_size
+
+
+# Headless rendering for --backend sim (EGL; Mesa on CPU machines). MuJoCo picks its GL backend when it is
+# imported, so the default is set first; an explicit MUJOCO_GL wins.
+os.environ.setdefault("MUJOCO_GL", "egl")
+import mujoco  # noqa: E402
 
 
 # ---------------------------------------------------------------- YAM FACTS
@@ -785,7 +790,6 @@ class SimCamera:
     """A named camera of the SimArm's MuJoCo scene, rendered only when read (rendering dominates CPU)."""
 
     def __init__(self, name, sim_arm, image_size, clock=time):
-        os.environ.setdefault("MUJOCO_GL", "egl")  # headless; must precede the first GL context
         self.name, self.arm, self.size, self.clock = name, sim_arm, int(image_size), clock
         model = sim_arm.model
         model.vis.global_.offwidth = max(model.vis.global_.offwidth, self.size)

@@ -139,3 +139,22 @@ def test_episode_editing_follows_the_formula(setup):
     np.testing.assert_allclose(r, want.numpy(), atol=1e-6)  # w_dense = 1 - 1/1 = 0 after one success
     assert w == 0.0 and len(hire.neg_buffer) == 2 and hire.w_dense == 0.5
     torch.testing.assert_close(hire.neg_buffer.ordered(), x[-2:])
+
+
+def test_command_line_check_and_clear_errors():
+    import subprocess
+
+    def run(*flags):
+        cmd = [sys.executable, "real_yam.py", *flags]
+        return subprocess.run(
+            cmd, capture_output=True, text=True, timeout=300, cwd=ry.Path(ry.__file__).parent
+        )
+
+    ok = run("--mode", "check", "--backend", "fake")
+    assert ok.returncode == 0 and "check: all ok" in ok.stdout
+    bad = run("--mode", "check", "--backend", "real")
+    assert bad.returncode == 1 and bad.stderr.strip().splitlines()[-1].startswith(
+        "error: the real backend needs"
+    )
+    missing = run("--mode", "finetune", "--backend", "fake", "--base-policy", "nowhere.pt")
+    assert "error: no base policy at nowhere.pt: train one with `python bc_pretrain.py" in missing.stderr
