@@ -60,6 +60,8 @@ def main(args):
         mean = [np.mean([np.interp(s, *zip(*run)) for run in runs]) for s in steps]
         curves.append((label, runs, steps, mean))
         print(f"{label} ({len(runs)} runs): " + ", ".join(f"{s}: {m:.2f}" for s, m in zip(steps, mean)))
+        for path, run in zip(paths, runs):
+            print(f"  {path}: " + ", ".join(f"{s}: {v:.2f}" for s, v in run))
     w, h, pad = 720, 420, 60
     img = Image.new("RGB", (w, h), "white")
     d = ImageDraw.Draw(img)
