@@ -13,7 +13,13 @@ ENV_SETUP_FILES = [
     "hire_dice_rl.py",
     "gcr_dice_rl.py",
 ]
-BASE_POLICY_FILES = ["bc_pretrain.py", "sparse_dice_rl.py", "hire_dice_rl.py", "gcr_dice_rl.py", "real_yam.py"]
+BASE_POLICY_FILES = [
+    "bc_pretrain.py",
+    "sparse_dice_rl.py",
+    "hire_dice_rl.py",
+    "gcr_dice_rl.py",
+    "real_yam.py",
+]
 DICE_RL_FILES = ["sparse_dice_rl.py", "hire_dice_rl.py", "gcr_dice_rl.py", "real_yam.py"]
 
 
