@@ -1018,6 +1018,12 @@ if __name__ == "__main__":
         torch.set_num_threads(args.threads)
     try:
         if args.evaluate:
+            import robosuite_tasks
+
+            if args.task in robosuite_tasks.REAL_TASKS:
+                raise ValueError(
+                    f"{args.task} has no simulator: evaluate with `python real_yam.py --mode evaluate`"
+                )
             path = args.checkpoint or f"checkpoints/{args.task}_{args.policy}_bc.pt"
             policy, ckpt = load_base_policy(path, task=args.task)
             results = evaluate(

@@ -1601,16 +1601,6 @@ class GCRReward:
         """Goals for n new episodes: uint8 [n, H, W, 3], each a successful goal frame of a uniform demo."""
         return self._goal_frames(self.rng.integers(len(self.demos), size=n))
 
-    def resample_goals(self, goals, new_episode):
-        """goals uint8 [N, H, W, 3], new_episode bool [N] -> goals with fresh ones where an episode starts.
-
-        Each episode keeps the goal it was given at its start (paper appendix), so only the rows of episodes
-        that (re)start are replaced.
-        """
-        goals, new_episode = np.array(goals, copy=True), np.asarray(new_episode, dtype=bool)
-        goals[new_episode] = self.sample_goals(int(new_episode.sum()))
-        return goals
-
     # -- training
     def _step(self, use_failures):
         b, cfg = self.batch_size, self.config
@@ -1737,8 +1727,8 @@ def demo_frames(path, names, camera):
 
 
 # Paper-scale defaults of the Optional GCR fields, and what --cpu-scale uses instead (a from-scratch
-# ResNet-18 at width 16, 64 px, batch 16 (128 images per step) costs ~0.2 s per reward-model step on one
-# core, ~10 % of a CPU-scale iteration).
+# ResNet-18 at width 16, 64 px, batch 16 (128 images per step) took ~0.3 s per reward-model step on one
+# core, 10-15 % of the loop time in the CPU-scale lift runs).
 GCR_DEFAULTS = dict(
     reward_backbone="resnet50", reward_width=64, reward_batch_size=32, reward_pretrain_steps=2000
 )
@@ -1842,6 +1832,7 @@ class RewardRecipe:
         self.seconds += time.time() - t0
         self.updates += self.args.reward_updates_per_iter
         out = dict(self.last, **{f"gcr/{k}": v for k, v in losses.items()})
+        self.last = {k: v for k, v in self.last.items() if "pretrain" not in k}  # logged once, at the start
         out["gcr/failure_frames"] = len(self.gcr.failures)
         out["gcr/seconds_total"] = self.seconds
         return out

@@ -3285,9 +3285,9 @@ class Agent:
                 s = self.base.features(obs["rgb"][None], obs["proprio"][None])
                 z = torch.randn((1, self.args.num_candidates, NOISE_DIM), generator=self.gen)
                 base_a = base_chunks(self.base, s, z)
-                cand, _ = candidate_chunks(self.learner.actor, s, z, base_a)
+                cand = base_a if mode == "base" else candidate_chunks(self.learner.actor, s, z, base_a)[0]
                 pick = 0 if mode != "max_q_min" else int(select_max_q_min(self.learner.critics, s, cand)[0])
-            chunk = base_a[0, pick] if mode == "base" else cand[0, pick]
+            chunk = cand[0, pick]
             record.append((z[0].numpy(), base_a[0].numpy()))
             return chunk.reshape(CHUNK, ACTION_DIM).numpy(), base_a[0, pick].reshape(
                 CHUNK, ACTION_DIM

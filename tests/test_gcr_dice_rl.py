@@ -315,14 +315,11 @@ def test_reward_formula_expert_rows_and_one_snapshot():
     assert r0[0] == pytest.approx(r[0], abs=1e-5)
 
 
-def test_goals_are_successful_frames_fixed_per_episode():
+def test_goals_are_successful_frames():
     gcr = make_gcr()
     finals = {d[-1].tobytes() for d in gcr.demos}
     goals = gcr.sample_goals(6)
     assert goals.shape == (6, 16, 16, 3) and all(x.tobytes() in finals for x in goals)
-    new = gcr.resample_goals(goals, np.array([False, True, False, False, False, False]))
-    np.testing.assert_array_equal(np.delete(new, 1, 0), np.delete(goals, 1, 0))
-    assert new[1].tobytes() in finals
     seg = make_gcr(goal_segment=2)
     tails = {d[k].tobytes() for d in seg.demos for k in (-1, -2)}
     assert all(x.tobytes() in tails for x in seg.sample_goals(20))
