@@ -267,18 +267,32 @@ class StackThree(SingleArmEnv_MG):
         return self._sampler("ObjectSampler", self.objects, [-r, r], [-r, r], rotation=None)
 
     def _check_success(self):
+        stages = self.stages()
+        return stages["A_on_B"] and stages["C_on_A"]
+
+    def stages(self):
+        """Sub-goals that hold in the current state, in task order (partial progress of a policy).
+
+        A cube counts as placed when it is released, raised above the table by its support and touching
+        the cube below; success is both placements at once.
+        """
         table_z = self.table_offset[2]
-        a_ok = (
-            not self._grasped(self.cubeA)
-            and self._obj_pos("cubeA")[2] > table_z + 0.04
-            and self.check_contact(self.cubeA, self.cubeB)
-        )
-        c_ok = (
-            not self._grasped(self.cubeC)
-            and self._obj_pos("cubeC")[2] > table_z + 0.08
-            and self.check_contact(self.cubeC, self.cubeA)
-        )
-        return bool(a_ok and c_ok)
+        grasp_a, grasp_c = self._grasped(self.cubeA), self._grasped(self.cubeC)
+        return {
+            "grasp_A": bool(grasp_a),
+            "lift_A": bool(grasp_a and self._obj_pos("cubeA")[2] > table_z + 0.06),
+            "A_on_B": bool(
+                not grasp_a
+                and self._obj_pos("cubeA")[2] > table_z + 0.04
+                and self.check_contact(self.cubeA, self.cubeB)
+            ),
+            "grasp_C": bool(grasp_c),
+            "C_on_A": bool(
+                not grasp_c
+                and self._obj_pos("cubeC")[2] > table_z + 0.08
+                and self.check_contact(self.cubeC, self.cubeA)
+            ),
+        }
 
 
 class StackThree_D0(StackThree):

@@ -174,3 +174,21 @@ def test_resume_continues_where_training_stopped(trained, tmp_path):
         bc.Args(**dict(vars(args), resume=str(resumed), output=str(resumed), train_steps=5, eval_episodes=0))
     )
     assert torch.load(resumed, weights_only=False)["step"] == 5
+
+
+def test_stage_progress_reports_every_stack_three_stage_per_episode():
+    """benchmarks/stage_progress.py on an untrained policy: one record per episode, stages as flags."""
+    import importlib.util
+
+    from conftest import ROOT
+
+    spec = importlib.util.spec_from_file_location("stage_progress", ROOT / "benchmarks/stage_progress.py")
+    sp = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(sp)
+    results = list(sp.stage_progress(tiny_policy(), "stack_three", True, episodes=1, seed=1))
+    (seed, reached, success), *rest = results
+    assert not rest and seed == 10001
+    assert list(reached) == ["grasp_A", "lift_A", "A_on_B", "grasp_C", "C_on_A"]
+    assert all(isinstance(v, bool) for v in reached.values()) and success is False
+    with pytest.raises(SystemExit, match="defines no stages"):
+        next(sp.stage_progress(tiny_policy(), "lift", True, episodes=1, seed=1))

@@ -108,3 +108,29 @@ def test_expert_geometry_constants_match_the_tasks():
         [cd.BASE_CELL, cd.P1_CELL, cd.P2_CELL],
         [robosuite_tasks.BASE_CELL, robosuite_tasks.PIECE_1_CELL, robosuite_tasks.PIECE_2_CELL],
     )
+
+
+def test_stack_three_stages_follow_the_expert_in_order():
+    """stages() is all False at the start; the scripted expert reaches each stage, first in task order."""
+    from collect_demos import make_expert
+
+    env = RobosuiteEnv("stack_three", cameras=())
+    env.reset(seed=3, options={"render": False})
+    expert = make_expert("stack_three", env.env, np.random.default_rng(0))
+    expert.reset()
+    stages = env.env.stages()
+    assert list(stages) == ["grasp_A", "lift_A", "A_on_B", "grasp_C", "C_on_A"]
+    assert not any(stages.values())
+    first = {}
+    for t in range(env.horizon):
+        _, _, terminated, truncated, _ = env.step(expert.act(), render=False)
+        for name, holds in env.env.stages().items():
+            if holds:
+                first.setdefault(name, t)
+        if terminated or truncated:
+            break
+    assert terminated, "the expert should solve seed 3"
+    assert list(first) == list(stages), f"stages first reached in order {list(first)}"
+    assert sorted(first.values()) == list(first.values())
+    assert env.env.stages()["A_on_B"] and env.env.stages()["C_on_A"]
+    env.close()
