@@ -8,7 +8,8 @@ the RL scripts: they load the checkpoint with `load_base_policy` and use `BasePo
 state) and `BasePolicy.sample` (the deterministic map from an initial noise chunk z to an action chunk).
 
     python bc_pretrain.py --task stack_three                      # paper-scale defaults
-    python bc_pretrain.py --task lift --cpu-scale                 # the README's CPU-scale run
+    python bc_pretrain.py --task lift --cpu-scale --num-demos 5 --train-steps 1000      # CPU scale (README)
+    python bc_pretrain.py --task stack_three --cpu-scale --lr 1e-3 --train-steps 10000  # CPU scale (README)
     python bc_pretrain.py --task lift --evaluate --checkpoint checkpoints/lift_diffusion_bc.pt --eval-episodes 50
 
 Departures from the paper, all deliberate:
@@ -18,7 +19,8 @@ Departures from the paper, all deliberate:
 - The DDIM sampler keeps the model's epsilon after clamping x0 (diffusers' default) and ends at
   alpha_bar = 1 (`set_alpha_to_one`).
 - `--cpu-scale` shrinks the networks (ResNet width 16, UNet base 64) and the schedule so that a base
-  policy trains on a 2-core CPU in under an hour; it is logged as a departure.
+  policy trains on a 2-core CPU in under an hour; it is logged as a departure. At that budget stack_three
+  needs a larger learning rate than the paper's 1e-4 (the README's command uses `--lr 1e-3`).
 """
 
 import copy
