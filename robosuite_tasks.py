@@ -266,9 +266,16 @@ class StackThree(SingleArmEnv_MG):
         r = self.xy_range
         return self._sampler("ObjectSampler", self.objects, [-r, r], [-r, r], rotation=None)
 
-    def _check_success(self):
-        stages = self.stages()
-        return stages["A_on_B"] and stages["C_on_A"]
+    def _placed(self, cube, support, min_z):
+        """cube released, its centre min_z above the table, and touching the cube below it."""
+        return bool(
+            not self._grasped(cube)
+            and self._obj_pos(cube.name)[2] > self.table_offset[2] + min_z
+            and self.check_contact(cube, support)
+        )
+
+    def _check_success(self):  # every env step: short-circuits on the first placement
+        return self._placed(self.cubeA, self.cubeB, 0.04) and self._placed(self.cubeC, self.cubeA, 0.08)
 
     def stages(self):
         """Sub-goals that hold in the current state, in task order (partial progress of a policy).
@@ -276,22 +283,13 @@ class StackThree(SingleArmEnv_MG):
         A cube counts as placed when it is released, raised above the table by its support and touching
         the cube below; success is both placements at once.
         """
-        table_z = self.table_offset[2]
-        grasp_a, grasp_c = self._grasped(self.cubeA), self._grasped(self.cubeC)
+        grasp_a = self._grasped(self.cubeA)
         return {
             "grasp_A": bool(grasp_a),
-            "lift_A": bool(grasp_a and self._obj_pos("cubeA")[2] > table_z + 0.06),
-            "A_on_B": bool(
-                not grasp_a
-                and self._obj_pos("cubeA")[2] > table_z + 0.04
-                and self.check_contact(self.cubeA, self.cubeB)
-            ),
-            "grasp_C": bool(grasp_c),
-            "C_on_A": bool(
-                not grasp_c
-                and self._obj_pos("cubeC")[2] > table_z + 0.08
-                and self.check_contact(self.cubeC, self.cubeA)
-            ),
+            "lift_A": bool(grasp_a and self._obj_pos("cubeA")[2] > self.table_offset[2] + 0.06),
+            "A_on_B": self._placed(self.cubeA, self.cubeB, 0.04),
+            "grasp_C": bool(self._grasped(self.cubeC)),
+            "C_on_A": self._placed(self.cubeC, self.cubeA, 0.08),
         }
 
 

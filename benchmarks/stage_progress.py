@@ -39,10 +39,10 @@ def stage_progress(policy, task, fast_render, episodes, seed):
     """Yields (seed, {stage: held at any step}, success) per episode of the policy."""
     cfg = policy.cfg
     env = RobosuiteEnv(task, cfg["cameras"], cfg["image_size"], fast_render=fast_render)
-    if not hasattr(env.env, "stages"):
-        raise SystemExit(f"error: {type(env.env).__name__} defines no stages() (robosuite_tasks.py)")
     gen = torch.Generator().manual_seed(seed)
     try:
+        if not hasattr(env.env, "stages"):
+            raise SystemExit(f"error: {type(env.env).__name__} defines no stages() (robosuite_tasks.py)")
         for i in range(episodes):
             obs, _ = env.reset(seed=seed + 10000 + i)
             reached = dict.fromkeys(env.env.stages(), False)

@@ -130,7 +130,7 @@ def test_stack_three_stages_follow_the_expert_in_order():
         if terminated or truncated:
             break
     assert terminated, "the expert should solve seed 3"
+    # `first` holds stages in the order they first held (ties: stage order), so this checks reach and order
     assert list(first) == list(stages), f"stages first reached in order {list(first)}"
-    assert sorted(first.values()) == list(first.values())
     assert env.env.stages()["A_on_B"] and env.env.stages()["C_on_A"]
     env.close()
