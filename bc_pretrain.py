@@ -92,6 +92,8 @@ class Args:
     """write the checkpoint every N steps"""
     threads: int = 0
     """torch CPU threads (0: torch's default)"""
+    device: str = "auto"
+    """where the policy trains: auto (CUDA when available, else CPU), cpu, cuda or cuda:N"""
     cpu_scale: bool = False
     """small networks and a short schedule for a 2-core CPU (see the README)"""
     resume: Optional[str] = None
@@ -406,6 +408,54 @@ def run_episodes(envs, act, seeds, on_episode=None, on_step=None):
 ACTION_DIM, CHUNK, FEATURE_DIM = 7, 8, 128
 
 
+def resolve_device(name="auto"):
+    """--device: 'auto' (CUDA when available, else CPU), 'cpu', 'cuda' or 'cuda:N' -> torch.device.
+
+    A device this machine does not have is a ValueError with the fix in one line."""
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    try:
+        device = torch.device(name)
+    except RuntimeError:
+        device = None
+    if device is None or device.type not in ("cpu", "cuda"):
+        raise ValueError(f"--device {name}: use auto, cpu, cuda or cuda:N")
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise ValueError(f"--device {name}: this machine has no CUDA device; use --device cpu (or auto)")
+    if device.type == "cuda" and (device.index or 0) >= torch.cuda.device_count():
+        raise ValueError(f"--device {name}: only {torch.cuda.device_count()} CUDA device(s) here")
+    return device
+
+
+def setup_torch(device, threads=0):
+    """Process-wide speed settings, once at start-up: CPU threads, TF32 matmuls and convolutions on CUDA
+    (float32 storage, 10-bit-mantissa products), and on the CPU glibc's allocator told to keep freed memory.
+
+    Without the last, every gradient step hands its tens of MiB of activation buffers back to the OS
+    and page-faults them in again (measured: ~58,000 minor faults/s, the step 1.2-3x slower)."""
+    if threads:
+        torch.set_num_threads(threads)
+    if device.type == "cuda":
+        torch.cuda.set_device(device)
+        torch.backends.cuda.matmul.allow_tf32 = True
+        torch.backends.cudnn.allow_tf32 = True
+    else:
+        keep_freed_memory()
+
+
+def keep_freed_memory():
+    """glibc mallopt: blocks up to 32 MiB (glibc's maximum) come from the heap, never from mmap, and the
+    heap is trimmed only above 1 GiB free, so freed activations are reused. -> True if glibc accepted it."""
+    import ctypes
+
+    try:
+        libc = ctypes.CDLL("libc.so.6")
+    except OSError:  # not glibc (macOS, musl): their allocators do not have this problem to that degree
+        return False
+    m_trim_threshold, m_mmap_threshold = -1, -3
+    return bool(libc.mallopt(m_mmap_threshold, 32 << 20)) and bool(libc.mallopt(m_trim_threshold, 1 << 30))
+
+
 class BasicBlock(nn.Module):
     """ResNet basic block; GroupNorm instead of BatchNorm (EMA weights + small batches, see the docstring)."""
 
@@ -583,6 +633,10 @@ class BasePolicy(nn.Module):
         self.register_buffer("proprio_max", torch.ones(PROPRIO_DIM))
         self.register_buffer("alpha_bar", squared_cosine_alpha_bar(cfg["ddpm_steps"]).float())
 
+    @property
+    def device(self):
+        return self.alpha_bar.device
+
     # -- normalisation
     def set_proprio_stats(self, lo, hi):
         self.proprio_min.copy_(torch.as_tensor(lo, dtype=torch.float32))
@@ -600,7 +654,7 @@ class BasePolicy(nn.Module):
     # -- state
     def preprocess(self, rgb, train=False):
         """rgb uint8 [B, n_cam, H, W, 3] -> float [B, n_cam, 3, crop, crop] in [-1, 1]; random crop if train."""
-        x = torch.as_tensor(rgb).permute(0, 1, 4, 2, 3).float() / 127.5 - 1
+        x = torch.as_tensor(rgb, device=self.device).permute(0, 1, 4, 2, 3).float() / 127.5 - 1
         size, c = x.shape[-1], self.crop
         if not train:
             o = (size - c) // 2
@@ -613,7 +667,11 @@ class BasePolicy(nn.Module):
         x = self.preprocess(rgb, train)
         visual = self.fuse(torch.cat([enc(x[:, i]) for i, enc in enumerate(self.encoders)], dim=-1))
         return torch.cat(
-            [self.normalize_proprio(torch.as_tensor(proprio, dtype=torch.float32)), visual], dim=-1
+            [
+                self.normalize_proprio(torch.as_tensor(proprio, dtype=torch.float32, device=self.device)),
+                visual,
+            ],
+            dim=-1,
         )
 
     # -- training objective
@@ -652,24 +710,25 @@ class BasePolicy(nn.Module):
         steps = self.ddim_timesteps()
         for i, t in enumerate(steps):
             ab = self.alpha_bar[t]
-            ab_prev = self.alpha_bar[steps[i + 1]] if i + 1 < len(steps) else torch.ones(())
+            ab_prev = self.alpha_bar[steps[i + 1]] if i + 1 < len(steps) else torch.ones((), device=x.device)
             eps = self.unet(x, torch.full((x.shape[0],), t, device=x.device), s)
             x0 = ((x - (1 - ab).sqrt() * eps) / ab.sqrt()).clamp(-1, 1)
             x = ab_prev.sqrt() * x0 + (1 - ab_prev).sqrt() * eps
         return x
 
     def act(self, rgb, proprio, z):
-        """Observation batch + noise -> action chunk (numpy [B, 8, 7])."""
+        """Observation batch + noise (any device) -> action chunk (numpy [B, 8, 7])."""
         with torch.no_grad():
-            return self.sample(self.features(rgb, proprio), z).numpy()
+            return self.sample(self.features(rgb, proprio), z.to(self.device)).cpu().numpy()
 
 
 class CheckpointError(ValueError):
     """A checkpoint that does not fit: the message says why and what to do."""
 
 
-def load_base_policy(path, task=None, cameras=None, image_size=None, fast_render=None):
-    """Load a bc_pretrain.py checkpoint's EMA policy (eval mode, frozen); refuse one made for other settings.
+def load_base_policy(path, task=None, cameras=None, image_size=None, fast_render=None, device="cpu"):
+    """Load a bc_pretrain.py checkpoint's EMA policy (eval mode, frozen, on `device`); refuse one made for
+    other settings. Checkpoints are read onto the CPU first, so one saved on any device loads anywhere.
 
     Returns (policy, checkpoint dict).
     """
@@ -679,10 +738,12 @@ def load_base_policy(path, task=None, cameras=None, image_size=None, fast_render
     try:
         ckpt = torch.load(path, map_location="cpu", weights_only=False)
         meta = ckpt["meta"]
-    except Exception as e:  # a truncated or foreign file
+    except Exception as e:  # a truncated or foreign file, or an RL checkpoint
         raise CheckpointError(
             f"{path} is not a bc_pretrain.py checkpoint ({type(e).__name__}: {e})"
         ) from None
+    if "config" not in meta or "ema" not in ckpt:
+        raise CheckpointError(f"{path} is not a bc_pretrain.py checkpoint (it has no base-policy config)")
     wanted = {"task": task, "cameras": None if cameras is None else list(cameras), "image_size": image_size}
     wanted["fast_render"] = fast_render
     for key, value in wanted.items():
@@ -694,7 +755,7 @@ def load_base_policy(path, task=None, cameras=None, image_size=None, fast_render
     policy = BasePolicy(meta["config"])
     policy.load_state_dict(ckpt["ema"], strict=True)
     policy.eval().requires_grad_(False)
-    return policy, ckpt
+    return policy.to(device), ckpt
 
 
 def save_atomic(obj, path):
@@ -872,12 +933,15 @@ def train(args):
         raise SystemExit(
             f"error: {dataset_path} has {len(data)} samples, fewer than one batch of {args.batch_size}"
         )
+    device = resolve_device(args.device)
+    setup_torch(device, args.threads)
     torch.manual_seed(args.seed)
     rng = np.random.default_rng(args.seed)
     cfg = policy_config(args, data)
     model = BasePolicy(cfg)
     lo, hi = data.proprio.min(0), data.proprio.max(0)
     model.set_proprio_stats(lo, hi)
+    model.to(device)
     ema = copy.deepcopy(model).requires_grad_(False)
     optim = torch.optim.AdamW(model.parameters(), lr=args.lr, weight_decay=args.weight_decay)
     sched = torch.optim.lr_scheduler.LambdaLR(
@@ -938,17 +1002,16 @@ def train(args):
     start, t_log, last_loss = time.time(), time.time(), float("nan")
     while step < args.train_steps:
         rgb, proprio, actions = data.batch(rng.integers(0, len(data), args.batch_size))
-        loss = model.loss(model.features(rgb, proprio, train=True), actions)
+        loss = model.loss(model.features(rgb, proprio, train=True), actions.to(device, non_blocking=True))
         optim.zero_grad(set_to_none=True)
         loss.backward()
         optim.step()
         sched.step()
         with torch.no_grad():  # EMA of the weights; the buffers (normaliser, schedule) are copied
-            for pe, p in zip(ema.parameters(), model.parameters()):
-                pe.lerp_(p, 1 - args.ema_decay)
+            torch._foreach_lerp_(list(ema.parameters()), list(model.parameters()), 1 - args.ema_decay)
         step += 1
-        last_loss = loss.item()
         if step % args.log_every == 0 or step == args.train_steps:
+            last_loss = loss.item()  # reading the loss waits for the GPU: only when logging
             sps = args.log_every * args.batch_size / (time.time() - t_log)
             t_log = time.time()
             print(
@@ -1016,10 +1079,9 @@ def finalize_args(args):
 
 if __name__ == "__main__":
     args = finalize_args(tyro.cli(Args))
-    if args.threads:
-        torch.set_num_threads(args.threads)
     try:
         if args.evaluate:
+            setup_torch(resolve_device(args.device), args.threads)
             import robosuite_tasks
 
             if args.task in robosuite_tasks.REAL_TASKS:
@@ -1027,7 +1089,7 @@ if __name__ == "__main__":
                     f"{args.task} has no simulator: evaluate with `python real_yam.py --mode evaluate`"
                 )
             path = args.checkpoint or f"checkpoints/{args.task}_{args.policy}_bc.pt"
-            policy, ckpt = load_base_policy(path, task=args.task)
+            policy, ckpt = load_base_policy(path, task=args.task, device=resolve_device(args.device))
             results = evaluate(
                 policy,
                 args.task,

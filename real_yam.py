@@ -170,6 +170,8 @@ class Args:
     """print and log every N gradient steps"""
     threads: int = 0
     """torch CPU threads (0: torch's default)"""
+    device: str = "auto"
+    """where the networks run: auto (CUDA when available, else CPU), cpu, cuda or cuda:N (paper: one RTX 5090)"""
     # HiRE (real-robot values of the paper's appendix)
     encoder: Literal["dinov2_vits14", "siglip_vitb16", "pixel_patches"] = "dinov2_vits14"
     """frozen patch encoder of the reward (pixel_patches: training-free stand-in for offline tests)"""
@@ -1582,6 +1584,54 @@ def check(robot, limits, duration_s=1.0):
 ACTION_DIM, CHUNK, FEATURE_DIM = 7, 8, 128
 
 
+def resolve_device(name="auto"):
+    """--device: 'auto' (CUDA when available, else CPU), 'cpu', 'cuda' or 'cuda:N' -> torch.device.
+
+    A device this machine does not have is a ValueError with the fix in one line."""
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    try:
+        device = torch.device(name)
+    except RuntimeError:
+        device = None
+    if device is None or device.type not in ("cpu", "cuda"):
+        raise ValueError(f"--device {name}: use auto, cpu, cuda or cuda:N")
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise ValueError(f"--device {name}: this machine has no CUDA device; use --device cpu (or auto)")
+    if device.type == "cuda" and (device.index or 0) >= torch.cuda.device_count():
+        raise ValueError(f"--device {name}: only {torch.cuda.device_count()} CUDA device(s) here")
+    return device
+
+
+def setup_torch(device, threads=0):
+    """Process-wide speed settings, once at start-up: CPU threads, TF32 matmuls and convolutions on CUDA
+    (float32 storage, 10-bit-mantissa products), and on the CPU glibc's allocator told to keep freed memory.
+
+    Without the last, every gradient step hands its tens of MiB of activation buffers back to the OS
+    and page-faults them in again (measured: ~58,000 minor faults/s, the step 1.2-3x slower)."""
+    if threads:
+        torch.set_num_threads(threads)
+    if device.type == "cuda":
+        torch.cuda.set_device(device)
+        torch.backends.cuda.matmul.allow_tf32 = True
+        torch.backends.cudnn.allow_tf32 = True
+    else:
+        keep_freed_memory()
+
+
+def keep_freed_memory():
+    """glibc mallopt: blocks up to 32 MiB (glibc's maximum) come from the heap, never from mmap, and the
+    heap is trimmed only above 1 GiB free, so freed activations are reused. -> True if glibc accepted it."""
+    import ctypes
+
+    try:
+        libc = ctypes.CDLL("libc.so.6")
+    except OSError:  # not glibc (macOS, musl): their allocators do not have this problem to that degree
+        return False
+    m_trim_threshold, m_mmap_threshold = -1, -3
+    return bool(libc.mallopt(m_mmap_threshold, 32 << 20)) and bool(libc.mallopt(m_trim_threshold, 1 << 30))
+
+
 class BasicBlock(nn.Module):
     """ResNet basic block; GroupNorm instead of BatchNorm (EMA weights + small batches, see the docstring)."""
 
@@ -1759,6 +1809,10 @@ class BasePolicy(nn.Module):
         self.register_buffer("proprio_max", torch.ones(PROPRIO_DIM))
         self.register_buffer("alpha_bar", squared_cosine_alpha_bar(cfg["ddpm_steps"]).float())
 
+    @property
+    def device(self):
+        return self.alpha_bar.device
+
     # -- normalisation
     def set_proprio_stats(self, lo, hi):
         self.proprio_min.copy_(torch.as_tensor(lo, dtype=torch.float32))
@@ -1776,7 +1830,7 @@ class BasePolicy(nn.Module):
     # -- state
     def preprocess(self, rgb, train=False):
         """rgb uint8 [B, n_cam, H, W, 3] -> float [B, n_cam, 3, crop, crop] in [-1, 1]; random crop if train."""
-        x = torch.as_tensor(rgb).permute(0, 1, 4, 2, 3).float() / 127.5 - 1
+        x = torch.as_tensor(rgb, device=self.device).permute(0, 1, 4, 2, 3).float() / 127.5 - 1
         size, c = x.shape[-1], self.crop
         if not train:
             o = (size - c) // 2
@@ -1789,7 +1843,11 @@ class BasePolicy(nn.Module):
         x = self.preprocess(rgb, train)
         visual = self.fuse(torch.cat([enc(x[:, i]) for i, enc in enumerate(self.encoders)], dim=-1))
         return torch.cat(
-            [self.normalize_proprio(torch.as_tensor(proprio, dtype=torch.float32)), visual], dim=-1
+            [
+                self.normalize_proprio(torch.as_tensor(proprio, dtype=torch.float32, device=self.device)),
+                visual,
+            ],
+            dim=-1,
         )
 
     # -- training objective
@@ -1828,24 +1886,25 @@ class BasePolicy(nn.Module):
         steps = self.ddim_timesteps()
         for i, t in enumerate(steps):
             ab = self.alpha_bar[t]
-            ab_prev = self.alpha_bar[steps[i + 1]] if i + 1 < len(steps) else torch.ones(())
+            ab_prev = self.alpha_bar[steps[i + 1]] if i + 1 < len(steps) else torch.ones((), device=x.device)
             eps = self.unet(x, torch.full((x.shape[0],), t, device=x.device), s)
             x0 = ((x - (1 - ab).sqrt() * eps) / ab.sqrt()).clamp(-1, 1)
             x = ab_prev.sqrt() * x0 + (1 - ab_prev).sqrt() * eps
         return x
 
     def act(self, rgb, proprio, z):
-        """Observation batch + noise -> action chunk (numpy [B, 8, 7])."""
+        """Observation batch + noise (any device) -> action chunk (numpy [B, 8, 7])."""
         with torch.no_grad():
-            return self.sample(self.features(rgb, proprio), z).numpy()
+            return self.sample(self.features(rgb, proprio), z.to(self.device)).cpu().numpy()
 
 
 class CheckpointError(ValueError):
     """A checkpoint that does not fit: the message says why and what to do."""
 
 
-def load_base_policy(path, task=None, cameras=None, image_size=None, fast_render=None):
-    """Load a bc_pretrain.py checkpoint's EMA policy (eval mode, frozen); refuse one made for other settings.
+def load_base_policy(path, task=None, cameras=None, image_size=None, fast_render=None, device="cpu"):
+    """Load a bc_pretrain.py checkpoint's EMA policy (eval mode, frozen, on `device`); refuse one made for
+    other settings. Checkpoints are read onto the CPU first, so one saved on any device loads anywhere.
 
     Returns (policy, checkpoint dict).
     """
@@ -1855,10 +1914,12 @@ def load_base_policy(path, task=None, cameras=None, image_size=None, fast_render
     try:
         ckpt = torch.load(path, map_location="cpu", weights_only=False)
         meta = ckpt["meta"]
-    except Exception as e:  # a truncated or foreign file
+    except Exception as e:  # a truncated or foreign file, or an RL checkpoint
         raise CheckpointError(
             f"{path} is not a bc_pretrain.py checkpoint ({type(e).__name__}: {e})"
         ) from None
+    if "config" not in meta or "ema" not in ckpt:
+        raise CheckpointError(f"{path} is not a bc_pretrain.py checkpoint (it has no base-policy config)")
     wanted = {"task": task, "cameras": None if cameras is None else list(cameras), "image_size": image_size}
     wanted["fast_render"] = fast_render
     for key, value in wanted.items():
@@ -1870,7 +1931,7 @@ def load_base_policy(path, task=None, cameras=None, image_size=None, fast_render
     policy = BasePolicy(meta["config"])
     policy.load_state_dict(ckpt["ema"], strict=True)
     policy.eval().requires_grad_(False)
-    return policy, ckpt
+    return policy.to(device), ckpt
 
 
 def save_atomic(obj, path):
@@ -1987,11 +2048,15 @@ def act(base, actor, critics, s, gen, num_candidates, random_z=False):
     All K noises and their base chunks are returned for the base-action cache; with random_z the first
     (random) candidate is executed instead of the max_q_min choice (the first iterations of training).
     """
-    z = torch.randn((len(s), num_candidates, NOISE_DIM), generator=gen)
+    # noises come from a CPU generator whatever the device: the same seed gives the same noises everywhere,
+    # and the generator's state is saved with the checkpoint
+    z = torch.randn((len(s), num_candidates, NOISE_DIM), generator=gen).to(s.device)
     base_a = base_chunks(base, s, z)
     cand, _ = candidate_chunks(actor, s, z, base_a)
-    pick = torch.zeros(len(s), dtype=torch.long) if random_z else select_max_q_min(critics, s, cand)
-    return cand[torch.arange(len(s)), pick], z, base_a
+    if random_z:
+        return cand[:, 0], z, base_a
+    pick = select_max_q_min(critics, s, cand)
+    return cand[torch.arange(len(s), device=s.device), pick], z, base_a
 
 
 # ---------------------------------------------------------------- replay of chunk transitions
@@ -2099,9 +2164,8 @@ def cosine_restart_lr(update, lr, min_lr, warmup, period):
 
 
 def polyak(target, source, tau):
-    with torch.no_grad():
-        for pt, p in zip(target.parameters(), source.parameters()):
-            pt.lerp_(p, tau)
+    with torch.no_grad():  # one fused call over all tensors (a kernel per tensor costs on CUDA)
+        torch._foreach_lerp_(list(target.parameters()), list(source.parameters()), tau)
 
 
 # ==== END DICE-RL ====
@@ -2701,22 +2765,28 @@ def flatten_features(tokens: torch.Tensor) -> torch.Tensor:
     return u.reshape(b, c * p * d).to(torch.bfloat16)
 
 
-def similarity(x: torch.Tensor, refs: torch.Tensor, chunk_bytes: int = 1 << 28) -> torch.Tensor:
-    """sim of N states to M references: x [N, F], refs [M, F] (flatten_features) -> [N, M] float32.
+def similarity(x: torch.Tensor, refs: torch.Tensor) -> torch.Tensor:
+    """sim of N states to M references: x [N, F], refs [M, F] (flatten_features, bf16) -> [N, M] float32.
 
-    One matrix product x @ refs^T, accumulated in float32. The product is evaluated in column blocks
-    of references upcast to float32 (`chunk_bytes` each): a bf16 GEMM would round its *output* to bf16
-    (error up to 2e-3 near sim = 1), and the CPU build has no bf16 x bf16 -> fp32 matmul.
+    x @ refs^T at bf16 GEMM speed with float32-level accuracy and no float32 copy of the store. A bf16
+    GEMM accumulates in float32 but rounds its *output* to bf16 (error up to 2e-3 near sim = 1, ~3e-4 in
+    Phi). On CUDA, where torch has it, one GEMM with a float32 output (`torch.mm(..., out_dtype=...)`);
+    elsewhere two bf16 GEMMs: y1 = x refs^T (rounded), then y2 = x refs^T - y1, whose subtraction happens
+    in float32 inside the second GEMM (addmm, beta = -1) before y2 is rounded relative to its own tiny size,
+    so y1 + y2 is good to ~1e-6 (benchmarks/potential.py; tests/test_device.py checks it against float64).
     """
     n, m = x.shape[0], refs.shape[0]
-    out = torch.empty(n, m, dtype=torch.float32, device=x.device)
     if m == 0:
-        return out
-    xf = x.float()
-    rows = max(1, chunk_bytes // (4 * refs.shape[1]))
-    for i in range(0, m, rows):
-        out[:, i : i + rows] = xf @ refs[i : i + rows].to(x.device, torch.float32).T
-    return out
+        return torch.empty(n, 0, dtype=torch.float32, device=x.device)
+    x = x.to(torch.bfloat16)
+    rt = refs.to(x.device, torch.bfloat16).T
+    if x.is_cuda:
+        try:
+            return torch.mm(x, rt, out_dtype=torch.float32)
+        except (TypeError, RuntimeError, NotImplementedError):
+            pass  # a torch without the mixed-precision GEMM: the two-GEMM form below
+    y1 = x @ rt
+    return y1.float() + torch.addmm(y1, x, rt, beta=-1).float()
 
 
 def log_mean_exp(sim: torch.Tensor, kappa: float) -> torch.Tensor:
@@ -3034,20 +3104,25 @@ def shaped_reward(
 
 # ==== DICE-RL UPDATES ====
 # ---------------------------------------------------------------- losses (ALGORITHMS.md section 3)
-def to_torch(batch):
-    return {k: torch.as_tensor(np.asarray(v, np.float32) if v.dtype != bool else v) for k, v in batch.items()}
+def to_torch(batch, device="cpu"):
+    """numpy batch -> float32 / bool tensors on `device`; to CUDA through pinned memory, without blocking."""
+    device = resolve_device(device)
+    out = {}
+    for k, v in batch.items():
+        t = torch.from_numpy(np.ascontiguousarray(v if v.dtype == bool else v.astype(np.float32, copy=False)))
+        out[k] = t.pin_memory().to(device, non_blocking=True) if device.type == "cuda" else t
+    return out
 
 
 def next_noises(batch, args, base, gen):
     """(z', pi_b(s', z')) [B, 4, 56] for the critic target: 4 of the cached 16 at s', or fresh ones."""
+    b, device = len(batch["ret"]), batch["ret"].device
     if args.base_action_cache:
-        k = batch["z_next"].shape[1]
-        pick = torch.stack(
-            [torch.randperm(k, generator=gen)[: args.num_target_samples] for _ in batch["ret"]]
-        )
-        rows = torch.arange(len(pick))[:, None]
+        k = batch["z_next"].shape[1]  # J distinct of the K per row: the first J of a random permutation
+        pick = torch.rand((b, k), generator=gen).argsort(1)[:, : args.num_target_samples].to(device)
+        rows = torch.arange(b, device=device)[:, None]
         return batch["z_next"][rows, pick], batch["base_next"][rows, pick]
-    z = torch.randn((len(batch["ret"]), args.num_target_samples, NOISE_DIM), generator=gen)
+    z = torch.randn((b, args.num_target_samples, NOISE_DIM), generator=gen).to(device)
     return z, base_chunks(base, batch["s_next"], z)
 
 
@@ -3056,7 +3131,7 @@ def actor_noises(batch, args, base, gen):
     if args.base_action_cache:
         return batch["z"], batch["base"]
     z = torch.randn((len(batch["ret"]), args.num_candidates, NOISE_DIM), generator=gen)
-    return z, base_chunks(base, batch["s"], z)
+    return z.to(batch["s"].device), base_chunks(base, batch["s"], z.to(batch["s"].device))
 
 
 def critic_loss(critics, target, actor, batch, z_next, base_next):
@@ -3079,27 +3154,37 @@ def actor_loss(actor, critics, batch, z, base_a, online, bc_weight):
     L_BC = mean ||mu(s, z_k)||^2 over all rows. z, base_a [B, K, 56]; online [B] bool. -> (loss, L_Q, L_BC)."""
     cand, mu = candidate_chunks(actor, batch["s"], z, base_a)
     q = critics(batch["s"][:, None].expand(-1, z.shape[1], -1), cand).min(0).values  # [B, K]
-    q_on = q[online]
-    loss_q = -q_on.mean() / q_on.abs().mean().detach().clamp_min(1e-6) if len(q_on) else q.sum() * 0
+    # means over the online rows as masked sums (no boolean indexing: it would wait for the GPU)
+    w = online.to(q.dtype)[:, None].expand_as(q)
+    count = w.sum().clamp_min(1.0)
+    q_mean, q_abs = (q * w).sum() / count, (q.abs() * w).sum() / count  # both 0 without online rows
+    loss_q = -q_mean / q_abs.detach().clamp_min(1e-6)
     loss_bc = (mu**2).sum(-1).mean()
     return loss_q + bc_weight * loss_bc, loss_q, loss_bc
 
 
 class Learner:
-    """Actor, critic ensemble, target critic, their optimisers and schedules: one `update` per iteration."""
+    """Actor, critic ensemble, target critic, their optimisers and schedules: one `update` per iteration.
+
+    Everything lives on `args.device`; `update` returns its statistics as tensors (reading a value waits
+    for the GPU, so the loop reads them only when it logs)."""
 
     def __init__(self, args, state_dim):
-        self.args = args
-        self.actor = ResidualActor(state_dim, args.hidden_dim)
-        self.critics = EnsembleCritic(args.num_critics, state_dim, args.hidden_dim)
+        self.args, self.device = args, resolve_device(args.device)
+        self.actor = ResidualActor(state_dim, args.hidden_dim).to(self.device)
+        self.critics = EnsembleCritic(args.num_critics, state_dim, args.hidden_dim).to(self.device)
         self.target = copy.deepcopy(self.critics).requires_grad_(False)
+        fused = self.device.type == "cuda"  # one kernel for the whole Adam step on CUDA
         self.actor_optim = torch.optim.Adam(
-            self.actor.parameters(), lr=args.lr, weight_decay=args.weight_decay
+            self.actor.parameters(), lr=args.lr, weight_decay=args.weight_decay, fused=fused
         )
         self.critic_optim = torch.optim.Adam(
-            self.critics.parameters(), lr=args.lr, weight_decay=args.weight_decay
+            self.critics.parameters(), lr=args.lr, weight_decay=args.weight_decay, fused=fused
         )
         self.critic_updates = self.actor_updates = 0
+        if getattr(args, "compile", False):
+            for m in (self.actor, self.critics, self.target):
+                m.compile()  # in place: state_dict keys stay those of the eager modules
 
     def set_lr(self, optim, updates):
         a = self.args
@@ -3120,19 +3205,26 @@ class Learner:
         loss_c, q = critic_loss(self.critics, self.target, self.actor, batch, z_next, base_next)
         self.step(self.critic_optim, loss_c, self.critics.parameters())
         self.critic_updates += 1
-        stats = {"losses/critic_loss": loss_c.item(), "losses/q_mean": q.mean().item()}
-        stats.update({"losses/q_min": q.min().item(), "losses/q_max": q.max().item()})
+        q = q.detach()
+        stats = {"losses/critic_loss": loss_c.detach(), "losses/q_mean": q.mean()}
+        stats.update({"losses/q_min": q.min(), "losses/q_max": q.max()})
         if self.critic_updates % a.actor_every == 0:
             z, base_a = actor_noises(batch, a, base, gen)
             self.set_lr(self.actor_optim, self.actor_updates)
-            loss_a, loss_q, loss_bc = actor_loss(
-                self.actor, self.critics, batch, z, base_a, online, a.bc_weight
-            )
+            # the actor loss needs dQ/dA only: with the critics' weights frozen for this pass, backward
+            # skips their weight gradients (which the actor step would throw away)
+            self.critics.requires_grad_(False)
+            try:
+                loss_a, loss_q, loss_bc = actor_loss(
+                    self.actor, self.critics, batch, z, base_a, online, a.bc_weight
+                )
+            finally:
+                self.critics.requires_grad_(True)
             self.step(self.actor_optim, loss_a, self.actor.parameters())
             self.actor_updates += 1
             polyak(self.target, self.critics, a.tau)
-            stats.update({"losses/actor_loss": loss_a.item(), "losses/actor_q_loss": loss_q.item()})
-            stats["losses/residual_sq_norm"] = loss_bc.item()
+            stats.update({"losses/actor_loss": loss_a.detach(), "losses/actor_q_loss": loss_q.detach()})
+            stats["losses/residual_sq_norm"] = loss_bc.detach()
         stats["charts/learning_rate"] = self.critic_optim.param_groups[0]["lr"]
         return stats
 
@@ -3158,7 +3250,8 @@ def sample_batch(online_replay, expert_replay, share, args, rng):
     batch = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
     online = torch.zeros(args.batch_size, dtype=torch.bool)
     online[: args.batch_size - n_exp] = True
-    return to_torch(batch), online
+    device = resolve_device(args.device)
+    return to_torch(batch, device), online.to(device)
 
 
 # ==== END DICE-RL UPDATES ====
@@ -3202,7 +3295,7 @@ def load_expert_replay(path, task, base, cameras, image_size):
         for rgb, proprio, chunks in rows:
             s = torch.cat(
                 [base.features(rgb[i : i + 64], proprio[i : i + 64]) for i in range(0, len(rgb), 64)]
-            )
+            ).cpu()
             r = np.zeros(len(chunks), np.float32)
             r[-1] = 1.0
             for k in range(len(chunks)):
@@ -3222,12 +3315,14 @@ class EpisodeHiRE:
     """
 
     def __init__(self, args, num_cameras, image_size):
-        self.args = args
-        self.encoder = load_encoder(args.encoder, args.encoder_weights)
+        self.args, self.device = args, resolve_device(args.device)
+        self.amp = self.device.type == "cuda"  # bf16 autocast of the encoder on CUDA (as hire_dice_rl.py)
+        self.encoder = load_encoder(args.encoder, args.encoder_weights).to(self.device)
         probe = self.encode(np.zeros((1, num_cameras, image_size, image_size, 3), np.uint8))
         dim = probe.shape[1]
-        self.pos_buffer = PositiveBuffer(torch.zeros(0, dim), args.pos_capacity)  # online successes only
-        self.neg_buffer = FeatureFIFO(args.neg_capacity, dim)
+        empty = torch.zeros(0, dim, device=self.device)
+        self.pos_buffer = PositiveBuffer(empty, args.pos_capacity)  # online successes only
+        self.neg_buffer = FeatureFIFO(args.neg_capacity, dim, device=self.device)
         self.potential = HirePotential(
             self.pos_buffer, self.neg_buffer, args.kappa_pos, args.contrast_weight, args.kappa_neg,
             pos_online_weight=1.0, reward_mode="hire", num_cameras=num_cameras, seed=args.seed,
@@ -3236,7 +3331,9 @@ class EpisodeHiRE:
 
     def encode(self, rgb):
         """rgb uint8 [N, C, H, W, 3] -> flattened normalised patch features [N, C*P*D] bfloat16."""
-        return encode_states(self.encoder, torch.as_tensor(np.asarray(rgb)), self.args.encoder_batch)
+        return encode_states(
+            self.encoder, torch.as_tensor(np.asarray(rgb)), self.args.encoder_batch, self.amp
+        )
 
     @property
     def w_dense(self):
@@ -3245,7 +3342,7 @@ class EpisodeHiRE:
     def edit(self, rgb, success):
         """rgb uint8 [T+1, C, H, W, 3] chunk-boundary frames -> (rewards [T] float32, phi [T+1], w_dense)."""
         x = self.encode(rgb)
-        phi, w = self.potential(x), self.w_dense
+        phi, w = self.potential(x).cpu(), self.w_dense
         r_sparse = torch.zeros(len(rgb) - 1)
         r_sparse[-1] = float(success)
         r = shaped_reward(r_sparse, phi[:-1], phi[1:], w, self.args.gamma, CHUNK)
@@ -3265,7 +3362,10 @@ def session_dir(args):
 def load_base(args):
     _, _, cameras, image_size = task_settings(args)
     path = args.base_policy or f"checkpoints/{args.task}_diffusion_bc.pt"
-    base, ckpt = load_base_policy(path, task=args.task, cameras=list(cameras), image_size=image_size)
+    device = resolve_device(args.device)
+    base, ckpt = load_base_policy(
+        path, task=args.task, cameras=list(cameras), image_size=image_size, device=device
+    )
     return base, ckpt, path
 
 
@@ -3283,11 +3383,11 @@ class Agent:
         def fn(obs):
             with torch.no_grad():
                 s = self.base.features(obs["rgb"][None], obs["proprio"][None])
-                z = torch.randn((1, self.args.num_candidates, NOISE_DIM), generator=self.gen)
+                z = torch.randn((1, self.args.num_candidates, NOISE_DIM), generator=self.gen).to(s.device)
                 base_a = base_chunks(self.base, s, z)
                 cand = base_a if mode == "base" else candidate_chunks(self.learner.actor, s, z, base_a)[0]
                 pick = 0 if mode != "max_q_min" else int(select_max_q_min(self.learner.critics, s, cand)[0])
-            chunk = cand[0, pick]
+            chunk, z, base_a = cand[0, pick].cpu(), z.cpu(), base_a.cpu()
             record.append((z[0].numpy(), base_a[0].numpy()))
             return chunk.reshape(CHUNK, ACTION_DIM).numpy(), base_a[0, pick].reshape(
                 CHUNK, ACTION_DIM
@@ -3335,7 +3435,7 @@ class Session:
         """A labelled training episode -> HiRE rewards, buffers, replay rows (chunk states from its frames)."""
         rewards, phi, w = self.hire.edit(ep["rgb"], ep["label"] == "success")
         with torch.no_grad():
-            s = self.base.features(ep["rgb"], ep["proprio"]).numpy()  # [T+1, 137]
+            s = self.base.features(ep["rgb"], ep["proprio"]).cpu().numpy()  # [T+1, 137]
         for t in range(len(rewards)):
             done = np.array([t == len(rewards) - 1])  # success or failure: the episode ends here
             extra = (ep["z"][t : t + 1], ep["base_cache"][t : t + 1]) if self.k_cache else ()
@@ -3358,6 +3458,7 @@ class Session:
             self.steps += 1
             if self.steps % a.log_every == 0 or self.steps == until:
                 sps = (self.steps - start) / max(1e-9, time.time() - t0)
+                stats = {k: float(v) for k, v in stats.items()}  # tensors until read (a GPU wait)
                 print(f"step {self.steps}/{a.train_steps} | {sps:.1f} updates/s | " + " ".join(
                     f"{k.split('/')[-1]} {v:.4f}" for k, v in stats.items()), flush=True)  # fmt: skip
                 for k, v in stats.items():
@@ -3395,9 +3496,10 @@ def fill_expert_cache(rep, base, k, gen):
     rep.base = np.zeros_like(rep.z)
     with torch.no_grad():
         for i in range(0, rep.rows, 64):
-            s = torch.from_numpy(rep.states[i : i + 64, 0])
+            s = torch.from_numpy(rep.states[i : i + 64, 0]).to(base.device)
             z = torch.randn((len(s), k, NOISE_DIM), generator=gen)
-            rep.z[i : i + 64, 0], rep.base[i : i + 64, 0] = z.numpy(), base_chunks(base, s, z).numpy()
+            rep.z[i : i + 64, 0] = z.numpy()
+            rep.base[i : i + 64, 0] = base_chunks(base, s, z.to(base.device)).cpu().numpy()
 
 
 def sample_closed_batch(online_replay, expert_replay, share, args, rng):
@@ -3414,7 +3516,8 @@ def sample_closed_batch(online_replay, expert_replay, share, args, rng):
     batch = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
     online = torch.zeros(args.batch_size, dtype=torch.bool)
     online[: args.batch_size - n_exp] = True
-    return to_torch(batch), online
+    device = resolve_device(args.device)
+    return to_torch(batch, device), online.to(device)
 
 
 # ---------------------------------------------------------------- modes
@@ -3598,9 +3701,8 @@ def teleop(args, robot=None, limits=None, leader=None):
 
 if __name__ == "__main__":
     args = tyro.cli(Args)
-    if args.threads:
-        torch.set_num_threads(args.threads)
     try:
+        setup_torch(resolve_device(args.device), args.threads)
         if args.mode == "check":
             robot, limits = make_robot(args)
             robot.connect()

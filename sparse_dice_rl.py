@@ -27,6 +27,13 @@ Departures, all deliberate:
 - Critic and actor each have their own cosine schedule, counted in their own updates.
 - `--total-iterations` (default 30,000, ~1.9M env steps with 8 envs) is ours; the paper gives curves only.
 - Training episodes draw their reset seeds from the run's generator; evaluation uses seed + 10000 + i.
+- Env steps overlap the gradient steps (`--overlap-env`, default): the workers simulate an iteration's
+  chunk while the learner runs that iteration's updates, which therefore sample the replay as it was before
+  the chunk (one chunk per env stale; an asynchronous actor-learner trade). `--no-overlap-env` is the
+  sequential loop (step, store, then update). Both are deterministic for a seed and resume bit-exactly.
+- `--device auto|cpu|cuda[:N]` (auto: CUDA when available) holds every network; TF32 matmuls on CUDA; the
+  noises come from a CPU generator on every device; replay rows stay in host memory and batches travel
+  through pinned memory. `--compile` compiles actor, critics and the base policy's UNet.
 """
 
 import copy
@@ -135,6 +142,12 @@ class Args:
     """checkpoint path (default: runs/{run}/checkpoint.pt)"""
     threads: int = 0
     """torch CPU threads (0: torch's default)"""
+    device: str = "auto"
+    """where the networks run: auto (CUDA when available, else CPU), cpu, cuda or cuda:N"""
+    compile: bool = False
+    """torch.compile the actor, the critics and the base policy's UNet (pays off on CUDA at paper scale)"""
+    overlap_env: bool = True
+    """step the envs while the learner updates (updates see the replay one chunk stale); off: sequential"""
     cpu_scale: bool = False
     """the README's 2-core configuration (CPU_SCALE; each change is printed and logged)"""
     resume: Optional[str] = None
@@ -457,6 +470,54 @@ def run_episodes(envs, act, seeds, on_episode=None, on_step=None):
 ACTION_DIM, CHUNK, FEATURE_DIM = 7, 8, 128
 
 
+def resolve_device(name="auto"):
+    """--device: 'auto' (CUDA when available, else CPU), 'cpu', 'cuda' or 'cuda:N' -> torch.device.
+
+    A device this machine does not have is a ValueError with the fix in one line."""
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    try:
+        device = torch.device(name)
+    except RuntimeError:
+        device = None
+    if device is None or device.type not in ("cpu", "cuda"):
+        raise ValueError(f"--device {name}: use auto, cpu, cuda or cuda:N")
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise ValueError(f"--device {name}: this machine has no CUDA device; use --device cpu (or auto)")
+    if device.type == "cuda" and (device.index or 0) >= torch.cuda.device_count():
+        raise ValueError(f"--device {name}: only {torch.cuda.device_count()} CUDA device(s) here")
+    return device
+
+
+def setup_torch(device, threads=0):
+    """Process-wide speed settings, once at start-up: CPU threads, TF32 matmuls and convolutions on CUDA
+    (float32 storage, 10-bit-mantissa products), and on the CPU glibc's allocator told to keep freed memory.
+
+    Without the last, every gradient step hands its tens of MiB of activation buffers back to the OS
+    and page-faults them in again (measured: ~58,000 minor faults/s, the step 1.2-3x slower)."""
+    if threads:
+        torch.set_num_threads(threads)
+    if device.type == "cuda":
+        torch.cuda.set_device(device)
+        torch.backends.cuda.matmul.allow_tf32 = True
+        torch.backends.cudnn.allow_tf32 = True
+    else:
+        keep_freed_memory()
+
+
+def keep_freed_memory():
+    """glibc mallopt: blocks up to 32 MiB (glibc's maximum) come from the heap, never from mmap, and the
+    heap is trimmed only above 1 GiB free, so freed activations are reused. -> True if glibc accepted it."""
+    import ctypes
+
+    try:
+        libc = ctypes.CDLL("libc.so.6")
+    except OSError:  # not glibc (macOS, musl): their allocators do not have this problem to that degree
+        return False
+    m_trim_threshold, m_mmap_threshold = -1, -3
+    return bool(libc.mallopt(m_mmap_threshold, 32 << 20)) and bool(libc.mallopt(m_trim_threshold, 1 << 30))
+
+
 class BasicBlock(nn.Module):
     """ResNet basic block; GroupNorm instead of BatchNorm (EMA weights + small batches, see the docstring)."""
 
@@ -634,6 +695,10 @@ class BasePolicy(nn.Module):
         self.register_buffer("proprio_max", torch.ones(PROPRIO_DIM))
         self.register_buffer("alpha_bar", squared_cosine_alpha_bar(cfg["ddpm_steps"]).float())
 
+    @property
+    def device(self):
+        return self.alpha_bar.device
+
     # -- normalisation
     def set_proprio_stats(self, lo, hi):
         self.proprio_min.copy_(torch.as_tensor(lo, dtype=torch.float32))
@@ -651,7 +716,7 @@ class BasePolicy(nn.Module):
     # -- state
     def preprocess(self, rgb, train=False):
         """rgb uint8 [B, n_cam, H, W, 3] -> float [B, n_cam, 3, crop, crop] in [-1, 1]; random crop if train."""
-        x = torch.as_tensor(rgb).permute(0, 1, 4, 2, 3).float() / 127.5 - 1
+        x = torch.as_tensor(rgb, device=self.device).permute(0, 1, 4, 2, 3).float() / 127.5 - 1
         size, c = x.shape[-1], self.crop
         if not train:
             o = (size - c) // 2
@@ -664,7 +729,11 @@ class BasePolicy(nn.Module):
         x = self.preprocess(rgb, train)
         visual = self.fuse(torch.cat([enc(x[:, i]) for i, enc in enumerate(self.encoders)], dim=-1))
         return torch.cat(
-            [self.normalize_proprio(torch.as_tensor(proprio, dtype=torch.float32)), visual], dim=-1
+            [
+                self.normalize_proprio(torch.as_tensor(proprio, dtype=torch.float32, device=self.device)),
+                visual,
+            ],
+            dim=-1,
         )
 
     # -- training objective
@@ -703,24 +772,25 @@ class BasePolicy(nn.Module):
         steps = self.ddim_timesteps()
         for i, t in enumerate(steps):
             ab = self.alpha_bar[t]
-            ab_prev = self.alpha_bar[steps[i + 1]] if i + 1 < len(steps) else torch.ones(())
+            ab_prev = self.alpha_bar[steps[i + 1]] if i + 1 < len(steps) else torch.ones((), device=x.device)
             eps = self.unet(x, torch.full((x.shape[0],), t, device=x.device), s)
             x0 = ((x - (1 - ab).sqrt() * eps) / ab.sqrt()).clamp(-1, 1)
             x = ab_prev.sqrt() * x0 + (1 - ab_prev).sqrt() * eps
         return x
 
     def act(self, rgb, proprio, z):
-        """Observation batch + noise -> action chunk (numpy [B, 8, 7])."""
+        """Observation batch + noise (any device) -> action chunk (numpy [B, 8, 7])."""
         with torch.no_grad():
-            return self.sample(self.features(rgb, proprio), z).numpy()
+            return self.sample(self.features(rgb, proprio), z.to(self.device)).cpu().numpy()
 
 
 class CheckpointError(ValueError):
     """A checkpoint that does not fit: the message says why and what to do."""
 
 
-def load_base_policy(path, task=None, cameras=None, image_size=None, fast_render=None):
-    """Load a bc_pretrain.py checkpoint's EMA policy (eval mode, frozen); refuse one made for other settings.
+def load_base_policy(path, task=None, cameras=None, image_size=None, fast_render=None, device="cpu"):
+    """Load a bc_pretrain.py checkpoint's EMA policy (eval mode, frozen, on `device`); refuse one made for
+    other settings. Checkpoints are read onto the CPU first, so one saved on any device loads anywhere.
 
     Returns (policy, checkpoint dict).
     """
@@ -730,10 +800,12 @@ def load_base_policy(path, task=None, cameras=None, image_size=None, fast_render
     try:
         ckpt = torch.load(path, map_location="cpu", weights_only=False)
         meta = ckpt["meta"]
-    except Exception as e:  # a truncated or foreign file
+    except Exception as e:  # a truncated or foreign file, or an RL checkpoint
         raise CheckpointError(
             f"{path} is not a bc_pretrain.py checkpoint ({type(e).__name__}: {e})"
         ) from None
+    if "config" not in meta or "ema" not in ckpt:
+        raise CheckpointError(f"{path} is not a bc_pretrain.py checkpoint (it has no base-policy config)")
     wanted = {"task": task, "cameras": None if cameras is None else list(cameras), "image_size": image_size}
     wanted["fast_render"] = fast_render
     for key, value in wanted.items():
@@ -745,7 +817,7 @@ def load_base_policy(path, task=None, cameras=None, image_size=None, fast_render
     policy = BasePolicy(meta["config"])
     policy.load_state_dict(ckpt["ema"], strict=True)
     policy.eval().requires_grad_(False)
-    return policy, ckpt
+    return policy.to(device), ckpt
 
 
 def save_atomic(obj, path):
@@ -862,11 +934,15 @@ def act(base, actor, critics, s, gen, num_candidates, random_z=False):
     All K noises and their base chunks are returned for the base-action cache; with random_z the first
     (random) candidate is executed instead of the max_q_min choice (the first iterations of training).
     """
-    z = torch.randn((len(s), num_candidates, NOISE_DIM), generator=gen)
+    # noises come from a CPU generator whatever the device: the same seed gives the same noises everywhere,
+    # and the generator's state is saved with the checkpoint
+    z = torch.randn((len(s), num_candidates, NOISE_DIM), generator=gen).to(s.device)
     base_a = base_chunks(base, s, z)
     cand, _ = candidate_chunks(actor, s, z, base_a)
-    pick = torch.zeros(len(s), dtype=torch.long) if random_z else select_max_q_min(critics, s, cand)
-    return cand[torch.arange(len(s)), pick], z, base_a
+    if random_z:
+        return cand[:, 0], z, base_a
+    pick = select_max_q_min(critics, s, cand)
+    return cand[torch.arange(len(s), device=s.device), pick], z, base_a
 
 
 # ---------------------------------------------------------------- replay of chunk transitions
@@ -974,9 +1050,8 @@ def cosine_restart_lr(update, lr, min_lr, warmup, period):
 
 
 def polyak(target, source, tau):
-    with torch.no_grad():
-        for pt, p in zip(target.parameters(), source.parameters()):
-            pt.lerp_(p, tau)
+    with torch.no_grad():  # one fused call over all tensors (a kernel per tensor costs on CUDA)
+        torch._foreach_lerp_(list(target.parameters()), list(source.parameters()), tau)
 
 
 # ==== END DICE-RL ====
@@ -1049,7 +1124,7 @@ class ExpertDemos:
             for rgb, proprio, chunks in rows:
                 s = torch.cat(
                     [base.features(rgb[i : i + 64], proprio[i : i + 64]) for i in range(0, len(rgb), 64)]
-                )
+                ).cpu()
                 r = np.zeros(len(chunks), np.float32)
                 r[-1] = 1.0
                 for k in range(len(chunks)):
@@ -1064,9 +1139,10 @@ class ExpertDemos:
         rep.base = np.zeros_like(rep.z)
         with torch.no_grad():
             for i in range(0, rep.rows, 64):
-                s = torch.from_numpy(rep.states[i : i + 64, 0])
+                s = torch.from_numpy(rep.states[i : i + 64, 0]).to(base.device)
                 z = torch.randn((len(s), k, NOISE_DIM), generator=gen)
-                rep.z[i : i + 64, 0], rep.base[i : i + 64, 0] = z.numpy(), base_chunks(base, s, z).numpy()
+                rep.z[i : i + 64, 0] = z.numpy()
+                rep.base[i : i + 64, 0] = base_chunks(base, s, z.to(base.device)).cpu().numpy()
 
 
 # ==== REWARD RECIPE: sparse ====
@@ -1110,20 +1186,25 @@ class RewardRecipe:
 
 # ==== DICE-RL UPDATES ====
 # ---------------------------------------------------------------- losses (ALGORITHMS.md section 3)
-def to_torch(batch):
-    return {k: torch.as_tensor(np.asarray(v, np.float32) if v.dtype != bool else v) for k, v in batch.items()}
+def to_torch(batch, device="cpu"):
+    """numpy batch -> float32 / bool tensors on `device`; to CUDA through pinned memory, without blocking."""
+    device = resolve_device(device)
+    out = {}
+    for k, v in batch.items():
+        t = torch.from_numpy(np.ascontiguousarray(v if v.dtype == bool else v.astype(np.float32, copy=False)))
+        out[k] = t.pin_memory().to(device, non_blocking=True) if device.type == "cuda" else t
+    return out
 
 
 def next_noises(batch, args, base, gen):
     """(z', pi_b(s', z')) [B, 4, 56] for the critic target: 4 of the cached 16 at s', or fresh ones."""
+    b, device = len(batch["ret"]), batch["ret"].device
     if args.base_action_cache:
-        k = batch["z_next"].shape[1]
-        pick = torch.stack(
-            [torch.randperm(k, generator=gen)[: args.num_target_samples] for _ in batch["ret"]]
-        )
-        rows = torch.arange(len(pick))[:, None]
+        k = batch["z_next"].shape[1]  # J distinct of the K per row: the first J of a random permutation
+        pick = torch.rand((b, k), generator=gen).argsort(1)[:, : args.num_target_samples].to(device)
+        rows = torch.arange(b, device=device)[:, None]
         return batch["z_next"][rows, pick], batch["base_next"][rows, pick]
-    z = torch.randn((len(batch["ret"]), args.num_target_samples, NOISE_DIM), generator=gen)
+    z = torch.randn((b, args.num_target_samples, NOISE_DIM), generator=gen).to(device)
     return z, base_chunks(base, batch["s_next"], z)
 
 
@@ -1132,7 +1213,7 @@ def actor_noises(batch, args, base, gen):
     if args.base_action_cache:
         return batch["z"], batch["base"]
     z = torch.randn((len(batch["ret"]), args.num_candidates, NOISE_DIM), generator=gen)
-    return z, base_chunks(base, batch["s"], z)
+    return z.to(batch["s"].device), base_chunks(base, batch["s"], z.to(batch["s"].device))
 
 
 def critic_loss(critics, target, actor, batch, z_next, base_next):
@@ -1155,27 +1236,37 @@ def actor_loss(actor, critics, batch, z, base_a, online, bc_weight):
     L_BC = mean ||mu(s, z_k)||^2 over all rows. z, base_a [B, K, 56]; online [B] bool. -> (loss, L_Q, L_BC)."""
     cand, mu = candidate_chunks(actor, batch["s"], z, base_a)
     q = critics(batch["s"][:, None].expand(-1, z.shape[1], -1), cand).min(0).values  # [B, K]
-    q_on = q[online]
-    loss_q = -q_on.mean() / q_on.abs().mean().detach().clamp_min(1e-6) if len(q_on) else q.sum() * 0
+    # means over the online rows as masked sums (no boolean indexing: it would wait for the GPU)
+    w = online.to(q.dtype)[:, None].expand_as(q)
+    count = w.sum().clamp_min(1.0)
+    q_mean, q_abs = (q * w).sum() / count, (q.abs() * w).sum() / count  # both 0 without online rows
+    loss_q = -q_mean / q_abs.detach().clamp_min(1e-6)
     loss_bc = (mu**2).sum(-1).mean()
     return loss_q + bc_weight * loss_bc, loss_q, loss_bc
 
 
 class Learner:
-    """Actor, critic ensemble, target critic, their optimisers and schedules: one `update` per iteration."""
+    """Actor, critic ensemble, target critic, their optimisers and schedules: one `update` per iteration.
+
+    Everything lives on `args.device`; `update` returns its statistics as tensors (reading a value waits
+    for the GPU, so the loop reads them only when it logs)."""
 
     def __init__(self, args, state_dim):
-        self.args = args
-        self.actor = ResidualActor(state_dim, args.hidden_dim)
-        self.critics = EnsembleCritic(args.num_critics, state_dim, args.hidden_dim)
+        self.args, self.device = args, resolve_device(args.device)
+        self.actor = ResidualActor(state_dim, args.hidden_dim).to(self.device)
+        self.critics = EnsembleCritic(args.num_critics, state_dim, args.hidden_dim).to(self.device)
         self.target = copy.deepcopy(self.critics).requires_grad_(False)
+        fused = self.device.type == "cuda"  # one kernel for the whole Adam step on CUDA
         self.actor_optim = torch.optim.Adam(
-            self.actor.parameters(), lr=args.lr, weight_decay=args.weight_decay
+            self.actor.parameters(), lr=args.lr, weight_decay=args.weight_decay, fused=fused
         )
         self.critic_optim = torch.optim.Adam(
-            self.critics.parameters(), lr=args.lr, weight_decay=args.weight_decay
+            self.critics.parameters(), lr=args.lr, weight_decay=args.weight_decay, fused=fused
         )
         self.critic_updates = self.actor_updates = 0
+        if getattr(args, "compile", False):
+            for m in (self.actor, self.critics, self.target):
+                m.compile()  # in place: state_dict keys stay those of the eager modules
 
     def set_lr(self, optim, updates):
         a = self.args
@@ -1196,19 +1287,26 @@ class Learner:
         loss_c, q = critic_loss(self.critics, self.target, self.actor, batch, z_next, base_next)
         self.step(self.critic_optim, loss_c, self.critics.parameters())
         self.critic_updates += 1
-        stats = {"losses/critic_loss": loss_c.item(), "losses/q_mean": q.mean().item()}
-        stats.update({"losses/q_min": q.min().item(), "losses/q_max": q.max().item()})
+        q = q.detach()
+        stats = {"losses/critic_loss": loss_c.detach(), "losses/q_mean": q.mean()}
+        stats.update({"losses/q_min": q.min(), "losses/q_max": q.max()})
         if self.critic_updates % a.actor_every == 0:
             z, base_a = actor_noises(batch, a, base, gen)
             self.set_lr(self.actor_optim, self.actor_updates)
-            loss_a, loss_q, loss_bc = actor_loss(
-                self.actor, self.critics, batch, z, base_a, online, a.bc_weight
-            )
+            # the actor loss needs dQ/dA only: with the critics' weights frozen for this pass, backward
+            # skips their weight gradients (which the actor step would throw away)
+            self.critics.requires_grad_(False)
+            try:
+                loss_a, loss_q, loss_bc = actor_loss(
+                    self.actor, self.critics, batch, z, base_a, online, a.bc_weight
+                )
+            finally:
+                self.critics.requires_grad_(True)
             self.step(self.actor_optim, loss_a, self.actor.parameters())
             self.actor_updates += 1
             polyak(self.target, self.critics, a.tau)
-            stats.update({"losses/actor_loss": loss_a.item(), "losses/actor_q_loss": loss_q.item()})
-            stats["losses/residual_sq_norm"] = loss_bc.item()
+            stats.update({"losses/actor_loss": loss_a.detach(), "losses/actor_q_loss": loss_q.detach()})
+            stats["losses/residual_sq_norm"] = loss_bc.detach()
         stats["charts/learning_rate"] = self.critic_optim.param_groups[0]["lr"]
         return stats
 
@@ -1234,7 +1332,8 @@ def sample_batch(online_replay, expert_replay, share, args, rng):
     batch = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
     online = torch.zeros(args.batch_size, dtype=torch.bool)
     online[: args.batch_size - n_exp] = True
-    return to_torch(batch), online
+    device = resolve_device(args.device)
+    return to_torch(batch, device), online.to(device)
 
 
 # ==== END DICE-RL UPDATES ====
@@ -1258,7 +1357,7 @@ def evaluate(policy_fn, base, task, episodes, seed, num_envs, render, on_step=No
     def act_fn(obs):
         with torch.no_grad():
             s = base.features(obs["rgb"], obs["proprio"])
-        return policy_fn(s).reshape(-1, CHUNK, ACTION_DIM).numpy()
+        return policy_fn(s).reshape(-1, CHUNK, ACTION_DIM).cpu().numpy()
 
     def progress(results):
         if len(results) % 10 == 0 or len(results) == episodes:
@@ -1321,16 +1420,17 @@ def finalize_args(args):
     """Task-dependent defaults, and --cpu-scale: the CPU_SCALE values for fields left at their defaults.
 
     Returns the list of settings that differ from the paper's defaults (printed and logged)."""
+    if args.cpu_scale:  # first: the task defaults below must not pre-empt CPU_SCALE's values
+        for k, v in CPU_SCALE.items():
+            if getattr(args, k) in (getattr(Args, k), None):  # flags given explicitly win
+                setattr(args, k, v)
     args.policy = args.policy or ("flow" if args.task == "tool_hang" else "diffusion")
     args.updates_per_iteration = args.updates_per_iteration or (10 if args.task == "tool_hang" else 20)
     args.bc_weight = (
         args.bc_weight if args.bc_weight is not None else (100.0 if args.task == "tool_hang" else 50.0)
     )
     args.base_policy = args.base_policy or f"checkpoints/{args.task}_{args.policy}_bc.pt"
-    if args.cpu_scale:
-        for k, v in CPU_SCALE.items():
-            if getattr(args, k) in (getattr(Args, k), None):  # flags given explicitly win
-                setattr(args, k, v)
+    args.device = str(resolve_device(args.device))  # 'auto' resolved once; recipes read args.device
     paper = {f: getattr(Args, f) for f in Args.__dataclass_fields__}
     paper.update(updates_per_iteration=10 if args.task == "tool_hang" else 20)
     paper.update(bc_weight=100.0 if args.task == "tool_hang" else 50.0)
@@ -1349,6 +1449,9 @@ def finalize_args(args):
         "checkpoint",
         "capture_video",
         "task",
+        "device",
+        "compile",
+        "overlap_env",
     }
     return [
         f"{k} = {getattr(args, k)} (paper {v})"
@@ -1391,13 +1494,16 @@ def train(args):
             raise CheckpointError(
                 f"{args.resume} was written by {resume['meta'].get('script')}, not this script"
             )
-        total, path = args.total_iterations, args.resume
+        total, path, device, compile_ = args.total_iterations, args.resume, args.device, args.compile
         args = Args(**resume["meta"]["args"])
         args.total_iterations, args.resume = max(total, args.total_iterations), path
+        args.device, args.compile = device, compile_  # a run may continue on another device
     departures = finalize_args(args)
-    if args.threads:
-        torch.set_num_threads(args.threads)
-    base, base_ckpt = load_base_policy(args.base_policy, task=args.task)
+    device = torch.device(args.device)
+    setup_torch(device, args.threads)
+    base, base_ckpt = load_base_policy(args.base_policy, task=args.task, device=device)
+    if args.compile:
+        base.unet.compile()
     render = dict(base_ckpt["meta"]["render"])
     dataset = args.dataset or base_ckpt["meta"]["dataset"]
     num_demos = args.num_demos or base_ckpt["meta"]["num_demos"]
@@ -1455,7 +1561,7 @@ def train(args):
         replay.load_state_dict(resume["replay"])
         recipe.load_state_dict(resume["recipe"])
         envs.set_attr("snapshot_state", list(resume["envs"]))
-        s = resume["s"]
+        s = resume["s"].to(device)
         rng.bit_generator.state, _ = resume["rng"], gen.set_state(resume["gen"])
         torch.set_rng_state(resume["torch_rng"])
         iteration, env_steps, evals = resume["iteration"], resume["env_steps"], resume["evals"]
@@ -1486,7 +1592,7 @@ def train(args):
             replay=replay.state_dict(),
             recipe=recipe.state_dict(),
             envs=envs.get_attr("snapshot_state"),
-            s=s,
+            s=s.cpu(),
             rng=rng.bit_generator.state,
             gen=gen.get_state(),
             torch_rng=torch.get_rng_state(),
@@ -1503,7 +1609,7 @@ def train(args):
         def policy_fn(s_eval):
             if use_base:
                 z = torch.randn((len(s_eval), CHUNK, ACTION_DIM), generator=egen)
-                return base.sample(s_eval, z).reshape(len(s_eval), -1)
+                return base.sample(s_eval, z.to(device)).reshape(len(s_eval), -1)
             return act(base, learner.actor, learner.critics, s_eval, egen, args.num_candidates)[0]
 
         results = evaluate(
@@ -1536,6 +1642,16 @@ def train(args):
 
     if resume is None and args.eval_episodes > 0:
         run_evaluation(use_base=True)  # the base policy once, on the same seeds
+
+    def run_updates(share):
+        """The iteration's gradient steps (none before the replay holds one batch) -> last stats."""
+        out = {}
+        if replay.num_valid(args.n_step) * args.num_envs >= args.batch_size:
+            for _ in range(args.updates_per_iteration):
+                batch, online = sample_batch(replay, expert.replay, share, args, rng)
+                out.update(learner.update(batch, online, base, gen))
+        return out
+
     start, start_steps, stats = time.time(), env_steps, {}
     try:
         while iteration < args.total_iterations:
@@ -1552,16 +1668,30 @@ def train(args):
                 args.num_candidates,
                 random_z=iteration < args.random_z_iterations,
             )
+            actions = chunk.reshape(-1, CHUNK, ACTION_DIM).cpu().numpy()
+            if hasattr(envs, "step_async"):  # the workers simulate from here ...
+                envs.step_async(actions)
             t1 = time.time()
-            next_obs, _, terminated, truncated, info = envs.step(chunk.reshape(-1, CHUNK, ACTION_DIM).numpy())
-            next_obs = {k: np.array(v) for k, v in next_obs.items()}  # out of shared memory before a reset
+            # ... while the learner updates from the replay as it was before this chunk (one chunk stale;
+            # --no-overlap-env updates after the chunk is stored, as a sequential loop does)
+            stats = run_updates(share) if args.overlap_env else {}
             t2 = time.time()
+            if hasattr(envs, "step_async"):
+                next_obs, _, terminated, truncated, info = envs.step_wait()
+            else:  # one in-process env
+                next_obs, _, terminated, truncated, info = envs.step(actions)
+            next_obs = {k: np.array(v) for k, v in next_obs.items()}  # out of shared memory before a reset
+            t3 = time.time()
             r_sparse = terminated.astype(np.float32)  # success inside the chunk (episodes end at success)
             rewards = recipe(next_obs, r_sparse, terminated, truncated)
-            t3 = time.time()
+            t4 = time.time()
             done = terminated | truncated  # a timeout is a failure: done, no bootstrap through the time limit
             replay.add(
-                s.numpy(), chunk.numpy(), rewards, done, *((z.numpy(), base_a.numpy()) if k_cache else ())
+                s.cpu().numpy(),
+                chunk.cpu().numpy(),
+                rewards,
+                done,
+                *((z.cpu().numpy(), base_a.cpu().numpy()) if k_cache else ()),
             )
             env_steps += int(info["steps"].sum())
             ep_return += rewards
@@ -1577,26 +1707,23 @@ def train(args):
                 for k in next_obs:
                     next_obs[k][done] = fresh[k][done]
                 recipe.reset(next_obs, done)
-            t4 = time.time()
+            t5 = time.time()
             with torch.no_grad():
                 s = base.features(next_obs["rgb"], next_obs["proprio"])
             train_success = float(np.mean(recent)) if recent else 0.0
-            stats = dict(recipe.update(iteration, list(recent)))
-            t5 = time.time()
-            if (
-                replay.num_valid(args.n_step) * args.num_envs >= args.batch_size
-            ):  # no updates before one batch
-                for _ in range(args.updates_per_iteration):
-                    batch, online = sample_batch(replay, expert.replay, share, args, rng)
-                    stats.update(learner.update(batch, online, base, gen))
+            stats.update(recipe.update(iteration, list(recent)))
             t6 = time.time()
-            timers["policy"] += (t1 - t0) + (t5 - t4)
-            timers["env"] += t2 - t1
-            timers["reward"] += t3 - t2
-            timers["update"] += t6 - t5
+            if not args.overlap_env:
+                stats.update(run_updates(share))
+            t7 = time.time()
+            timers["policy"] += (t1 - t0) + (t6 - t5)
+            timers["env"] += (t3 - t2) + (t5 - t4)  # waiting for the workers' steps and resets
+            timers["reward"] += t4 - t3
+            timers["update"] += (t2 - t1) + (t7 - t6)
             iteration += 1
             if iteration % args.log_every == 0 or iteration == args.total_iterations:
                 sps = (env_steps - start_steps) / max(1e-9, time.time() - start)
+                stats = {k: float(v) for k, v in stats.items()}  # the one wait for the GPU per log line
                 extra = f"train success {train_success:.2f} ({len(recent)} eps) | expert share {share:.2f}"
                 print_row(iteration, env_steps, sps, timers, stats, extra)
                 writer.add_scalar("charts/SPS", sps, env_steps)
@@ -1624,14 +1751,15 @@ def train(args):
 
 def evaluate_checkpoint(args):
     finalize_args(args)
-    if args.threads:
-        torch.set_num_threads(args.threads)
+    device = torch.device(args.device)
+    setup_torch(device, args.threads)
     path = args.checkpoint or args.resume
     if path is None:
         raise CheckpointError("--evaluate needs --checkpoint PATH (an RL checkpoint from this script)")
     ckpt = load_rl_checkpoint(path, args.task)
     run_args = Args(**ckpt["meta"]["args"])
-    base, _ = load_base_policy(run_args.base_policy, task=args.task)
+    run_args.device = args.device
+    base, _ = load_base_policy(run_args.base_policy, task=args.task, device=device)
     learner = Learner(run_args, base.state_dim)
     learner.load_state_dict(ckpt["learner"])
     gen = torch.Generator().manual_seed(args.seed)
