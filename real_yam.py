@@ -2785,8 +2785,12 @@ def similarity(x: torch.Tensor, refs: torch.Tensor) -> torch.Tensor:
             return torch.mm(x, rt, out_dtype=torch.float32)
         except (TypeError, RuntimeError, NotImplementedError):
             pass  # a torch without the mixed-precision GEMM: the two-GEMM form below
+    if n > 1 and x.numel() == 1_572_864:
+        # torch 2.13's CPU bf16 GEMM dies of SIGFPE (no traceback) when its left operand has exactly this
+        # many elements and more than one row, e.g. 8 DINOv2 states of 2 x 256 x 384: one zero row more
+        x = torch.cat([x, x.new_zeros(1, x.shape[1])])
     y1 = x @ rt
-    return y1.float() + torch.addmm(y1, x, rt, beta=-1).float()
+    return (y1.float() + torch.addmm(y1, x, rt, beta=-1).float())[:n]
 
 
 def log_mean_exp(sim: torch.Tensor, kappa: float) -> torch.Tensor:

@@ -7,11 +7,12 @@
 # by git, carried along by the device tool):
 #   pip download --only-binary=:all: --python-version 3.12 --platform manylinux2014_x86_64 \
 #       -d .gpu_wheels gymnasium==1.2.0 tyro==0.9.32 pytest==8.4.1
-# SIM_SECONDS: the simulator's seconds per paper-scale iteration measured on the CPU (8 stack_three envs,
-# one chunk each, one 96 px render per chunk: `python benchmarks/paper_scale.py --device cpu` prints it).
+# SIM_SECONDS: the simulator's seconds per paper-scale iteration, measured on the CPU (8 stack_three envs,
+# one chunk each, one 96 px render per chunk; `python benchmarks/paper_scale.py --device cpu` prints it):
+# 0.78 s on the project's 2-core machine (README, "Paper scale").
 set -euo pipefail
 cd "$(dirname "$0")/.."
-SIM_SECONDS="${SIM_SECONDS:-}"
+SIM_SECONDS="${SIM_SECONDS:-0.78}"
 
 if ! python -c "import gymnasium, tyro, pytest" 2>/dev/null; then
   if [ ! -d .gpu_wheels ]; then

@@ -248,3 +248,25 @@ def test_cpu_scale_sets_the_update_count_before_the_task_default():
     paper = rl.Args(task="tool_hang")
     rl.finalize_args(paper)
     assert paper.updates_per_iteration == 10 and paper.device in ("cpu", "cuda")
+
+
+def test_similarity_survives_the_shape_that_kills_torch_bf16_gemm():
+    """8 states x 196,608 features (2 DINOv2 cameras) crash torch 2.13's CPU bf16 GEMM with SIGFPE:
+    run in a child process, so a regression fails this test instead of killing the suite."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    code = (
+        "import torch, hire_dice_rl as h\n"
+        "g = torch.Generator().manual_seed(0)\n"
+        "x = torch.nn.functional.normalize(torch.randn(8, 196608, generator=g), dim=1).bfloat16()\n"
+        "r = torch.nn.functional.normalize(torch.randn(40, 196608, generator=g), dim=1).bfloat16()\n"
+        "err = (h.similarity(x, r).double() - x.double() @ r.double().T).abs().max().item()\n"
+        "print('max error', err)\n"
+        "assert err < 1e-5\n"
+    )
+    root = Path(__file__).resolve().parents[1]
+    out = subprocess.run([sys.executable, "-c", code], cwd=root, capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, f"similarity died (return code {out.returncode}): {out.stderr[-500:]}"
+    assert "max error" in out.stdout
