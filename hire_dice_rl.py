@@ -522,8 +522,9 @@ def setup_torch(device, threads=0):
     """Process-wide speed settings, once at start-up: CPU threads, TF32 matmuls and convolutions on CUDA
     (float32 storage, 10-bit-mantissa products), and on the CPU glibc's allocator told to keep freed memory.
 
-    Without the last, every gradient step hands its tens of MiB of activation buffers back to the OS
-    and page-faults them in again (measured: ~58,000 minor faults/s, the step 1.2-3x slower)."""
+    Without the last, every gradient step hands its activation buffers back to the OS and page-faults them
+    in again (benchmarks/update_cost.py --cpu-scale: 55,000-80,000 minor faults/s -> 600-12,000, the step
+    4-12 % faster on the project's 2-core machine)."""
     if threads:
         torch.set_num_threads(threads)
     if device.type == "cuda":

@@ -270,3 +270,18 @@ def test_similarity_survives_the_shape_that_kills_torch_bf16_gemm():
     out = subprocess.run([sys.executable, "-c", code], cwd=root, capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, f"similarity died (return code {out.returncode}): {out.stderr[-500:]}"
     assert "max error" in out.stdout
+
+
+@pytest.mark.parametrize("overlap, num_envs", [(True, 2), (False, 1)])  # async workers; the sequential loop
+def test_both_loops_resume_bit_exactly(trained, tmp_path, overlap, num_envs):
+    a, b = tmp_path / "a.pt", tmp_path / "b.pt"
+    kw = dict(overlap_env=overlap, num_envs=num_envs, total_iterations=12, save_every=6)
+    rl.train(tiny_args(trained[0], output=str(a), **kw))
+    rl.train(tiny_args(trained[0], output=str(b), **kw | dict(total_iterations=6)))
+    rl.train(tiny_args(trained[0], output=str(b), resume=str(b), **kw))
+    ca, cb = torch.load(a, weights_only=False), torch.load(b, weights_only=False)
+    assert ca["learner"]["critic_updates"] == cb["learner"]["critic_updates"] > 0
+    np.testing.assert_array_equal(ca["replay"]["states"], cb["replay"]["states"])
+    for part in ("actor", "critics", "target"):
+        for k, v in ca["learner"][part].items():
+            assert torch.equal(v, cb["learner"][part][k]), f"{part}.{k} differs after resume"
