@@ -11,18 +11,15 @@ import torch
 
 import hire_dice_rl as hire
 import sparse_dice_rl as rl
+from test_sparse_dice_rl import tiny_args as sparse_tiny_args
 
 torch.set_num_threads(1)
 cuda = pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA (benchmarks/gpu_check.sh)")
 
 
 def tiny_args(base_path, **kw):
-    return rl.Args(**dict(
-        task="lift", base_policy=str(base_path), num_envs=1, num_eval_envs=1, batch_size=4,
-        updates_per_iteration=2, hidden_dim=32, num_critics=3, random_z_iterations=2, eval_every=0,
-        eval_episodes=0, log_every=10, save_every=100, buffer_size=1000, expert_share_iterations=5,
-        total_iterations=12,
-    ) | kw)  # fmt: skip
+    """test_sparse_dice_rl's tiny lift run, shorter: updates start at iteration 9 (batch 4, one env)."""
+    return sparse_tiny_args(base_path, **dict(batch_size=4, total_iterations=12, save_every=100) | kw)
 
 
 def random_batch(state_dim, b=8, k=16, seed=0, device="cpu"):
