@@ -28,8 +28,10 @@ Backbone departures: see sparse_dice_rl.py's docstring (identical code). HiRE de
 - `--device auto|cpu|cuda[:N]` (auto: CUDA when available) holds every network; TF32 matmuls on CUDA; the
   noises come from a CPU generator on every device; replay rows stay in host memory and batches travel
   through pinned memory. `--compile` compiles actor, critics and the base policy's UNet.
-- On CUDA the reward encoder runs under bfloat16 autocast (features cosine >= 0.99999 to float32); Phi's
-  products and log-mean-exp stay float32 (a bf16 GEMM output would be off by ~5e-4 in Phi).
+- On CUDA the reward encoder runs under bfloat16 autocast (features cosine >= 0.99999 to float32). Phi's
+  products keep float32 accuracy from the bf16 store: on the CPU two bf16 GEMMs, the second recovering the
+  first one's output rounding (< 1e-6 in Phi; one bf16 GEMM alone is off by up to ~4e-4), on CUDA one GEMM
+  with a float32 output; the log-mean-exp is float32.
 """
 
 import copy
