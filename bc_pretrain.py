@@ -400,7 +400,7 @@ def run_episodes(envs, act, seeds, on_episode=None, on_step=None):
 # ==== END ENV SETUP ====
 
 # ==== BASE POLICY ====
-# The frozen base policy pi_b (paper Table "Policy architecture"; ../shared/spec/ALGORITHMS.md Sec. 4),
+# The frozen base policy pi_b (paper appendix Table "Policy architecture"),
 # carried byte-identically by bc_pretrain.py and the RL scripts (tests/test_shared_blocks.py).
 # Per camera ResNet-18 -> spatial softmax (32 keypoints) -> 64-D; cameras fused to 128-D; with the
 # min-max normalised 9-D proprio this is the 137-D state s. A 1-D conditional UNet (FiLM) maps a noisy

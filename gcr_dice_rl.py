@@ -2,8 +2,7 @@
 
 `sparse_dice_rl.py` with the GCR reward recipe in its `# ==== REWARD RECIPE ====` block, the reward model's
 training inside it, and its arguments appended to `Args`; everything else is byte-identical
-(tests/test_shared_blocks.py). The paper's learned-reward comparison (appendix "GCR",
-../shared/spec/ALGORITHMS.md section 5): a ResNet image encoder e(.) on the base camera, Phi(s; g) =
+(tests/test_shared_blocks.py). The paper's learned-reward comparison (appendix "GCR"): a ResNet image encoder e(.) on the base camera, Phi(s; g) =
 (cos(e(s), e(g)) + 1) / 2, trained with the VIP temporal loss plus a simple goal contrast, first offline on
 the demonstrations and then online as failures arrive; per episode a fixed successful goal frame g and
 
@@ -498,7 +497,7 @@ def run_episodes(envs, act, seeds, on_episode=None, on_step=None):
 # ==== END ENV SETUP ====
 
 # ==== BASE POLICY ====
-# The frozen base policy pi_b (paper Table "Policy architecture"; ../shared/spec/ALGORITHMS.md Sec. 4),
+# The frozen base policy pi_b (paper appendix Table "Policy architecture"),
 # carried byte-identically by bc_pretrain.py and the RL scripts (tests/test_shared_blocks.py).
 # Per camera ResNet-18 -> spatial softmax (32 keypoints) -> 64-D; cameras fused to 128-D; with the
 # min-max normalised 9-D proprio this is the 137-D state s. A 1-D conditional UNet (FiLM) maps a noisy
@@ -1037,7 +1036,7 @@ class ChunkReplay:
         """Chunk-level n-step transitions from logical rows t [B] of envs e [B].
 
         R = sum_{k<m} gamma^k r_{t+k} over the next m <= n non-overlapping chunks, stopping at the first done
-        (ALGORITHMS.md section 3); s' is the state after the m-th chunk, i.e. row t+m; discount = gamma^m.
+        (see the module docstring); s' is the state after the m-th chunk, i.e. row t+m; discount = gamma^m.
         """
         ret, disc = np.zeros(len(t), np.float32), np.ones(len(t), np.float32)
         alive, done, m = np.ones(len(t), bool), np.zeros(len(t), bool), np.zeros(len(t), int)
@@ -1821,8 +1820,8 @@ class RewardRecipe:
 
     e(.) is a ResNet on the base camera, finetuned with the VIP temporal loss and the simple goal contrast,
     first offline on the demonstrations (--reward-pretrain-steps), then online every iteration with the
-    terminal-segment frames of failed training episodes as negatives (paper appendix, ALGORITHMS.md
-    section 5). Each training episode keeps one successful goal frame g drawn at its start; both Phi terms
+    terminal-segment frames of failed training episodes as negatives (paper appendix
+    "GCR"). Each training episode keeps one successful goal frame g drawn at its start; both Phi terms
     of a reward come from one model snapshot; expert chunks store 10 r_sparse; evaluation episodes never
     feed the failure frames. Interface: see sparse_dice_rl.py's RewardRecipe.
     """
@@ -1957,7 +1956,7 @@ def line_plot(series, height=160, width=320):
 
 
 # ==== DICE-RL UPDATES ====
-# ---------------------------------------------------------------- losses (ALGORITHMS.md section 3)
+# ---------------------------------------------------------------- losses (DICE-RL, paper Sec. 4.2)
 def to_torch(batch, device="cpu"):
     """numpy batch -> float32 / bool tensors on `device`; to CUDA through pinned memory, without blocking."""
     device = resolve_device(device)
@@ -1984,8 +1983,8 @@ def actor_noises(batch, args, base, gen):
     """(z, pi_b(s, z)) [B, 16, 56] for the actor loss: the cached 16 at s, or fresh ones."""
     if args.base_action_cache:
         return batch["z"], batch["base"]
-    z = torch.randn((len(batch["ret"]), args.num_candidates, NOISE_DIM), generator=gen)
-    return z.to(batch["s"].device), base_chunks(base, batch["s"], z.to(batch["s"].device))
+    z = torch.randn((len(batch["ret"]), args.num_candidates, NOISE_DIM), generator=gen).to(batch["s"].device)
+    return z, base_chunks(base, batch["s"], z)
 
 
 def critic_loss(critics, target, actor, batch, z_next, base_next):
@@ -2036,7 +2035,7 @@ class Learner:
             self.critics.parameters(), lr=args.lr, weight_decay=args.weight_decay, fused=fused
         )
         self.critic_updates = self.actor_updates = 0
-        if getattr(args, "compile", False):
+        if args.compile:
             for m in (self.actor, self.critics, self.target):
                 m.compile()  # in place: state_dict keys stay those of the eager modules
 

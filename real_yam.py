@@ -12,7 +12,7 @@ numpy arm with a lag and synthetic frames) - the tests run whole sessions on the
     python real_yam.py --mode finetune --backend real                                  # warm-up + rounds
     python real_yam.py --mode evaluate --backend real                                  # per-position table
 
-Facts: ../shared/spec/REAL_YAM.md. The reward recipe is HiRE's, with the code of hire_dice_rl.py's
+Setting: the paper's real-robot section and appendix. The reward recipe is HiRE's, with the code of hire_dice_rl.py's
 HIRE POTENTIAL block (byte-identical, tests/test_shared_blocks.py), and the learner is DICE-RL with the code
 of the simulated scripts' DICE-RL blocks. Real-robot settings of the paper's appendix: 20 warm-up episodes
 spread over the initial positions P1..P6, then 2,000 training steps at batch 256 with 10 new episodes after
@@ -172,6 +172,8 @@ class Args:
     """torch CPU threads (0: torch's default)"""
     device: str = "auto"
     """where the networks run: auto (CUDA when available, else CPU), cpu, cuda or cuda:N (paper: one RTX 5090)"""
+    compile: bool = False
+    """torch.compile the actor and the critics (pays off on CUDA)"""
     # HiRE (real-robot values of the paper's appendix)
     encoder: Literal["dinov2_vits14", "siglip_vitb16", "pixel_patches"] = "dinov2_vits14"
     """frozen patch encoder of the reward (pixel_patches: training-free stand-in for offline tests)"""
@@ -223,7 +225,7 @@ GRIPPER_JOINT = "joint7"
 # `_load_joint_limits_from_xml`, and clips commands at these +- 0.15 rad).
 YAM_JOINT_LO = (-2.61799, 0.0, 0.0, -1.69297, -1.5708, -2.0944)
 YAM_JOINT_HI = (3.14159, 3.66519, 3.14159, 1.5708, 1.5708, 2.0944)
-# Gripper, driver convention (REAL_YAM.md): 0 = closed ... 1 = open.
+# Gripper, I2RT driver convention: 0 = closed ... 1 = open.
 GRIPPER_CLOSED, GRIPPER_OPEN = 0.0, 1.0
 # A raised working pose (TCP ~0.33 m in front of the base, ~0.33 m up, gripper open). The arm rests
 # folded at all-zero joints, which sits ON the model's lower limits of joints 2 and 3 (outside our
@@ -1576,7 +1578,7 @@ def check(robot, limits, duration_s=1.0):
 
 
 # ==== BASE POLICY ====
-# The frozen base policy pi_b (paper Table "Policy architecture"; ../shared/spec/ALGORITHMS.md Sec. 4),
+# The frozen base policy pi_b (paper appendix Table "Policy architecture"),
 # carried byte-identically by bc_pretrain.py and the RL scripts (tests/test_shared_blocks.py).
 # Per camera ResNet-18 -> spatial softmax (32 keypoints) -> 64-D; cameras fused to 128-D; with the
 # min-max normalised 9-D proprio this is the 137-D state s. A 1-D conditional UNet (FiLM) maps a noisy
@@ -2115,7 +2117,7 @@ class ChunkReplay:
         """Chunk-level n-step transitions from logical rows t [B] of envs e [B].
 
         R = sum_{k<m} gamma^k r_{t+k} over the next m <= n non-overlapping chunks, stopping at the first done
-        (ALGORITHMS.md section 3); s' is the state after the m-th chunk, i.e. row t+m; discount = gamma^m.
+        (see the module docstring); s' is the state after the m-th chunk, i.e. row t+m; discount = gamma^m.
         """
         ret, disc = np.zeros(len(t), np.float32), np.ones(len(t), np.float32)
         alive, done, m = np.ones(len(t), bool), np.zeros(len(t), bool), np.zeros(len(t), int)
@@ -2197,7 +2199,7 @@ class FrozenPatchEncoder(nn.Module):
     mean: tuple
     std: tuple
     resize_mode: str
-    weights_source: str = "unset"  # recorded in the run's config (ENCODERS.md: never silently random)
+    weights_source: str = "unset"  # recorded in the run's config: never silently random
 
     @property
     def num_patches(self) -> int:
@@ -2226,7 +2228,7 @@ class FrozenPatchEncoder(nn.Module):
         """images: [B, H, W, 3] uint8 -> patch tokens [B, P, D] float32 (not L2-normalised).
 
         `amp_bf16` runs the ViT under bfloat16 autocast (about 4x faster on CPUs with AMX; cosine to the
-        float32 features >= 0.99999, ENCODERS.md).
+        float32 features >= 0.99999, measured on the official weights).
         """
         device = next(self.buffers(), None)
         device = next(self.parameters()).device if device is None else device.device
@@ -2241,7 +2243,7 @@ def interpolate_pos_embed(pos_embed: torch.Tensor, h0: int, w0: int, offset: flo
     DINOv2 resizes with a *scale factor* (h0 + 0.1) / M rather than `size=(h0, w0)`: PyTorch then maps
     output pixels to input coordinates with 1 / scale_factor, so the table differs from a `size=` resize
     (Hugging Face's Dinov2Model resizes with `size=`; its features differ by up to ~6e-2 at 224 px,
-    ENCODERS.md). The float32 cast and bicubic without antialias are DINOv2's too. Skipped when the grid
+    as the official code). The float32 cast and bicubic without antialias are DINOv2's too. Skipped when the grid
     is already M x M.
     """
     n = pos_embed.shape[1] - 1
@@ -2337,7 +2339,7 @@ class DinoBlock(nn.Module):
 class DinoV2(FrozenPatchEncoder):
     """DINOv2 ViT-S/14 (`dinov2_vits14`), state-dict compatible with `dinov2_vits14_pretrain.pth`.
 
-    175 keys, 22,056,576 parameters (ENCODERS.md); no register tokens. `mask_token` is unused at
+    175 keys, 22,056,576 parameters (the official checkpoint); no register tokens. `mask_token` is unused at
     inference but present so that the official checkpoint loads with strict=True.
     forward(x: [B, 3, H, W] ImageNet-normalised, H, W multiples of 14) -> x_norm_patchtokens
     [B, (H/14)*(W/14), 384]: every token after the final norm, CLS removed; [B, 256, 384] at 224 px.
@@ -2487,7 +2489,7 @@ class SiglipViT(FrozenPatchEncoder):
     """SigLIP / SigLIP 2 ViT-B/16 vision tower at 224 px (`google/siglip-base-patch16-224`).
 
     State dict = the checkpoint's `vision_model.*` keys without that prefix: 208 keys, 92,884,224
-    parameters (ENCODERS.md). forward(x: [B, 3, 224, 224], mean/std 0.5) -> patch tokens [B, 196, 768]
+    parameters (the official checkpoint). forward(x: [B, 3, 224, 224], mean/std 0.5) -> patch tokens [B, 196, 768]
     (`post_layernorm` on every token; there is no CLS token). `pooled(x)` -> [B, 768] (MAP head).
     """
 
@@ -2619,7 +2621,7 @@ def write_safetensors(
             f.write(blob)
 
 
-# ---- loading rules (ENCODERS.md "Loading rules for this project") ----
+# ---- loading rules: explicit path, then the cache, then a download; random only when asked ----
 
 ENCODER_WEIGHTS = {
     # name: (official URL, cache file name, key prefix inside the file)
@@ -2681,7 +2683,7 @@ def _cached_weights(name: str) -> list[Path]:
 def read_state_dict(path: str | os.PathLike, prefix: str = "") -> dict[str, torch.Tensor]:
     """A checkpoint (.pth state dict or .safetensors) -> {key without `prefix`: tensor}, other keys dropped.
 
-    torch.load with weights_only=True: a checkpoint is data, never code (ENCODERS.md).
+    torch.load with weights_only=True: a checkpoint is data, never code.
     """
     path = Path(path)
     if path.suffix == ".safetensors":
@@ -2751,7 +2753,7 @@ def load_encoder(
     return model.eval().requires_grad_(False)
 
 
-# ---------------------------------------------------------------- HiRE POTENTIAL (Eq. 6-7; ALGORITHMS.md §1)
+# ---------------------------------------------------------------- HiRE POTENTIAL (paper Eq. 5)
 
 
 def flatten_features(tokens: torch.Tensor) -> torch.Tensor:
@@ -2795,7 +2797,7 @@ def similarity(x: torch.Tensor, refs: torch.Tensor) -> torch.Tensor:
 
 
 def log_mean_exp(sim: torch.Tensor, kappa: float) -> torch.Tensor:
-    """L^kappa_B = (1/kappa) log mean_g exp(kappa sim(s, g)): sim [N, M], M > 0 -> [N] (Eq. 7).
+    """L^kappa_B = (1/kappa) log mean_g exp(kappa sim(s, g)): sim [N, M], M > 0 -> [N] (the operator L of paper Sec. 4.1).
 
     logsumexp minus log M: exact and stable for any kappa (kappa -> inf gives max_g sim).
     """
@@ -2807,7 +2809,7 @@ def mixture_log_mean_exp(sims: list[torch.Tensor], weights: list[float], kappa: 
     """(1/kappa) log sum_i w_i mean_{g in B_i} exp(kappa sim): sims [N, M_i] -> [N].
 
     Empty parts (M_i = 0) and zero weights drop out and the remaining weights are renormalised, so the
-    online part of B+ gets weight rho only once it is non-empty (ALGORITHMS.md §1). All parts empty -> 0.
+    online part of B+ gets weight rho only once it is non-empty (paper Sec. 4.2). All parts empty -> 0.
     """
     terms, total = [], 0.0
     for sim, w in zip(sims, weights):
@@ -2829,7 +2831,7 @@ def hire_potential(
     kappa_neg: float | None = None,
     pos_online_weight: float = 0.5,
 ) -> torch.Tensor:
-    """Phi_HiRE(s) = L^{kappa+}_{B+}(sim) - lambda L^{kappa-}_{B-}(sim) (Eq. 7), the exact expectation.
+    """Phi_HiRE(s) = L^{kappa+}_{B+}(sim) - lambda L^{kappa-}_{B-}(sim) (Eq. 5), the exact expectation.
 
     x [N, F] state features; pos_offline [M_off, F], pos_online [M_on, F], neg [M_neg, F] (or None)
     reference features, all from flatten_features. Returns [N] float32.
@@ -2874,7 +2876,7 @@ def sampled_hire_potential(
 ) -> torch.Tensor:
     """The HiRE release's sampled potential (`--ref-samples K`), for comparison only: x [N, F] -> [N].
 
-    Differences from Eq. 7 (ALGORITHMS.md §1): K references are drawn per buffer at every call (with
+    Differences from Eq. 5: K references are drawn per buffer at every call (with
     replacement, the same K for the whole batch; for B+, round(rho*K) from the online part once it is
     non-empty and the rest from the offline part), ONE temperature kappa_pos for both buffers, no
     -log K term, and the log-sum-exp is taken per camera and the cameras' potentials are averaged.
@@ -2902,14 +2904,14 @@ def sampled_hire_potential(
 
 
 def raw_similarity_potential(x: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
-    """Phi_raw(s) = sim(s, g*) (the `raw-similarity` ablation; Sec. 4.4): x [N, F], goal [F] -> [N]."""
+    """Phi_raw(s) = sim(s, g*) (the `raw-similarity` ablation; Sec. 5.4): x [N, F], goal [F] -> [N]."""
     return similarity(x, goal.reshape(1, -1))[:, 0]
 
 
 class FeatureFIFO:
     """First-in-first-out store of reference features: at most `capacity` rows [capacity, dim] bfloat16.
 
-    B+_on and B- of ALGORITHMS.md §1 (capacity 128; 1024 for tool_hang's B- in the release).
+    B+_on and B- of paper Sec. 4.2 (capacity 128; 1024 for tool_hang's B- in the release).
     Preallocated, so adding never reallocates; the oldest rows are overwritten first.
     """
 
@@ -3024,7 +3026,7 @@ REWARD_MODES = ("hire", "positive-only", "no-pbrs", "raw-similarity")
 class HirePotential:
     """Phi(s) for the chosen `--reward-mode`, over pos_buffer / neg_buffer: x [N, F] -> [N] float32.
 
-    hire / no-pbrs: Eq. 7; positive-only: the B- term dropped (App. "Buffer Design");
+    hire / no-pbrs: Eq. 5; positive-only: the B- term dropped (App. "Buffer Design");
     raw-similarity: sim(s, g*) with `goal` [F] = last frame of the first expert demo (App. "Reward
     Composition"). ref_samples > 0 switches to the release's sampled variant (sampled_hire_potential).
     """
@@ -3077,7 +3079,7 @@ class HirePotential:
         self.generator.set_state(state["rng"])
 
 
-# ---------------------------------------------------------------- SHAPING (Eq. 8 with w_dense / T_a; ALGORITHMS.md §2)
+# ---------------------------------------------------------------- SHAPING (Eq. 6 with w = w_dense / T_a)
 
 
 def shaped_reward(
@@ -3108,7 +3110,7 @@ def shaped_reward(
 
 
 # ==== DICE-RL UPDATES ====
-# ---------------------------------------------------------------- losses (ALGORITHMS.md section 3)
+# ---------------------------------------------------------------- losses (DICE-RL, paper Sec. 4.2)
 def to_torch(batch, device="cpu"):
     """numpy batch -> float32 / bool tensors on `device`; to CUDA through pinned memory, without blocking."""
     device = resolve_device(device)
@@ -3135,8 +3137,8 @@ def actor_noises(batch, args, base, gen):
     """(z, pi_b(s, z)) [B, 16, 56] for the actor loss: the cached 16 at s, or fresh ones."""
     if args.base_action_cache:
         return batch["z"], batch["base"]
-    z = torch.randn((len(batch["ret"]), args.num_candidates, NOISE_DIM), generator=gen)
-    return z.to(batch["s"].device), base_chunks(base, batch["s"], z.to(batch["s"].device))
+    z = torch.randn((len(batch["ret"]), args.num_candidates, NOISE_DIM), generator=gen).to(batch["s"].device)
+    return z, base_chunks(base, batch["s"], z)
 
 
 def critic_loss(critics, target, actor, batch, z_next, base_next):
@@ -3187,7 +3189,7 @@ class Learner:
             self.critics.parameters(), lr=args.lr, weight_decay=args.weight_decay, fused=fused
         )
         self.critic_updates = self.actor_updates = 0
-        if getattr(args, "compile", False):
+        if args.compile:
             for m in (self.actor, self.critics, self.target):
                 m.compile()  # in place: state_dict keys stay those of the eager modules
 

@@ -4,8 +4,8 @@
 flattened simulator-state size. `lift` and `tool_hang` are robosuite 1.4.1's own `Lift` and `ToolHang`.
 `stack_three`, `three_piece_assembly` and `threading` (and their `_d1` variants with wider initial-state
 distributions) are MimicGen tasks (Mandlekar et al., CoRL 2023). MimicGen is source-only and
-non-commercially licensed, so this file re-implements them from the specification in
-`../shared/spec/TASKS.md`, keeping MimicGen's class, object and body names and its state layout so that
+non-commercially licensed, so this file re-implements them from a written description of
+the tasks (facts only, no MimicGen code), keeping MimicGen's class, object and body names and its state layout so that
 MimicGen datasets load. When the real MimicGen is installed its classes are used instead of ours.
 
 Departures from MimicGen that a user replaying MimicGen data should know (geometry we could not read):

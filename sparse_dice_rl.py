@@ -11,10 +11,10 @@ critic scores 16 candidates and the best (max over candidates of the min over th
     python sparse_dice_rl.py --task lift --cpu-scale              # the README's 2-core run
     python sparse_dice_rl.py --task lift --evaluate --checkpoint runs/RUN/checkpoint.pt
 
-Exact algorithm: ../shared/spec/ALGORITHMS.md section 3. Where the DICE-RL release is wrong we follow the
-spec: n-step returns sum rewards of n non-overlapping consecutive chunks (the release sums overlapping chunks
-shifted by one step, which counts a dense reward up to 8 times), and a timeout ends the episode as a failure
-(done, no bootstrap through the time limit).
+Algorithm: paper Sec. 4.2 and its appendix table "DICE-RL finetuning hyperparameters". Where the DICE-RL
+release is wrong we follow the chunk-level MDP instead: n-step returns sum rewards of n non-overlapping
+consecutive chunks (the release sums overlapping chunks shifted by one step, which counts a dense reward up to
+8 times), and a timeout ends the episode as a failure (done, no bootstrap through the time limit).
 
 Departures, all deliberate:
 - One chunk per env per iteration (8 envs -> 64 simulator steps), as the spec says; the paper's table says
@@ -462,7 +462,7 @@ def run_episodes(envs, act, seeds, on_episode=None, on_step=None):
 # ==== END ENV SETUP ====
 
 # ==== BASE POLICY ====
-# The frozen base policy pi_b (paper Table "Policy architecture"; ../shared/spec/ALGORITHMS.md Sec. 4),
+# The frozen base policy pi_b (paper appendix Table "Policy architecture"),
 # carried byte-identically by bc_pretrain.py and the RL scripts (tests/test_shared_blocks.py).
 # Per camera ResNet-18 -> spatial softmax (32 keypoints) -> 64-D; cameras fused to 128-D; with the
 # min-max normalised 9-D proprio this is the 137-D state s. A 1-D conditional UNet (FiLM) maps a noisy
@@ -1001,7 +1001,7 @@ class ChunkReplay:
         """Chunk-level n-step transitions from logical rows t [B] of envs e [B].
 
         R = sum_{k<m} gamma^k r_{t+k} over the next m <= n non-overlapping chunks, stopping at the first done
-        (ALGORITHMS.md section 3); s' is the state after the m-th chunk, i.e. row t+m; discount = gamma^m.
+        (see the module docstring); s' is the state after the m-th chunk, i.e. row t+m; discount = gamma^m.
         """
         ret, disc = np.zeros(len(t), np.float32), np.ones(len(t), np.float32)
         alive, done, m = np.ones(len(t), bool), np.zeros(len(t), bool), np.zeros(len(t), int)
@@ -1186,7 +1186,7 @@ class RewardRecipe:
 
 
 # ==== DICE-RL UPDATES ====
-# ---------------------------------------------------------------- losses (ALGORITHMS.md section 3)
+# ---------------------------------------------------------------- losses (DICE-RL, paper Sec. 4.2)
 def to_torch(batch, device="cpu"):
     """numpy batch -> float32 / bool tensors on `device`; to CUDA through pinned memory, without blocking."""
     device = resolve_device(device)
@@ -1213,8 +1213,8 @@ def actor_noises(batch, args, base, gen):
     """(z, pi_b(s, z)) [B, 16, 56] for the actor loss: the cached 16 at s, or fresh ones."""
     if args.base_action_cache:
         return batch["z"], batch["base"]
-    z = torch.randn((len(batch["ret"]), args.num_candidates, NOISE_DIM), generator=gen)
-    return z.to(batch["s"].device), base_chunks(base, batch["s"], z.to(batch["s"].device))
+    z = torch.randn((len(batch["ret"]), args.num_candidates, NOISE_DIM), generator=gen).to(batch["s"].device)
+    return z, base_chunks(base, batch["s"], z)
 
 
 def critic_loss(critics, target, actor, batch, z_next, base_next):
@@ -1265,7 +1265,7 @@ class Learner:
             self.critics.parameters(), lr=args.lr, weight_decay=args.weight_decay, fused=fused
         )
         self.critic_updates = self.actor_updates = 0
-        if getattr(args, "compile", False):
+        if args.compile:
             for m in (self.actor, self.critics, self.target):
                 m.compile()  # in place: state_dict keys stay those of the eager modules
 

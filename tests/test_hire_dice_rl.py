@@ -61,7 +61,7 @@ def randomize_(model: torch.nn.Module, seed: int, scale: float = 0.05) -> dict:
 
 
 def expected_dinov2_shapes() -> dict:
-    """The official dinov2_vits14_pretrain.pth layout, written out from ENCODERS.md."""
+    """The official dinov2_vits14_pretrain.pth layout, written out from its documented key list."""
     d, h = 384, 1536
     shapes = {
         "cls_token": (1, 1, d),
@@ -178,7 +178,7 @@ def manual_patches(x, weight, bias, patch):
 
 
 def manual_dinov2(s, x, heads, depth, patch=14):
-    """DINOv2 forward written out from ENCODERS.md, independent of the module code."""
+    """DINOv2 forward written out from the official architecture, independent of the module code."""
     b = x.shape[0]
     h0, w0 = x.shape[-2] // patch, x.shape[-1] // patch
     t = manual_patches(x, s["patch_embed.proj.weight"], s["patch_embed.proj.bias"], patch)
@@ -448,7 +448,7 @@ def ref_sim64(a, b):
 
 
 def ref_potential64(s, off, on, neg, kappa_pos, lam, kappa_neg, rho):
-    """Eq. 7 for one state, looping over references in float64 (the slow, obvious reference)."""
+    """Eq. 5 for one state, looping over references in float64 (the slow, obvious reference)."""
 
     def mean_exp(buf, kappa):
         return sum(math.exp(kappa * ref_sim64(s, g)) for g in buf) / len(buf)
