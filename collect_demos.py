@@ -1672,6 +1672,59 @@ def sorted_demos(group):
     return sorted(group.keys(), key=lambda n: int(n.split("_")[-1]) if n.split("_")[-1].isdigit() else n)
 
 
+def object_geoms(xml, bodies):
+    """{geom name: (type, size, pos, quat)} of the geoms in (and below) the named bodies of a model XML.
+
+    MuJoCo writes omitted attributes as their defaults, so those are filled in before comparing."""
+    import xml.etree.ElementTree as ET
+
+    root, out = ET.fromstring(xml), {}
+    defaults = {"type": "sphere", "size": "0 0 0", "pos": "0 0 0", "quat": "1 0 0 0"}
+    for body in root.iter("body"):
+        if body.get("name") in bodies:
+            for g in body.iter("geom"):
+                a = {k: g.get(k, v) for k, v in defaults.items()}
+                nums = tuple(np.array(a[k].split(), dtype=float) for k in ("size", "pos", "quat"))
+                out[g.get("name")] = (a["type"], *nums)
+    return out
+
+
+# tasks whose object geometry is drawn when the model is built, so files differ from our model legitimately
+DRAWN_GEOMETRY = {"Lift": "robosuite draws the cube's half size in [0.020, 0.022] m per build"}
+
+
+def check_object_geometry(env, xml, demo, path, use_model_file):
+    """One-line DatasetError unless the file's objects can be replayed here.
+
+    With the file's model (use_model_file) robosuite looks up every geom name of our object models in it,
+    so the names must match. Replaying states in our own model additionally needs the same geometry:
+    otherwise the states put differently shaped objects in the same poses and the success labels are wrong.
+    """
+    bodies = {obj.root_body for obj in env.env.model.mujoco_objects}
+    ours, theirs = object_geoms(env.model_xml(), bodies), object_geoms(xml, bodies)
+    missing = sorted(set(ours) - set(theirs))
+    if missing:
+        extra = sorted(set(theirs) - set(ours))
+        raise DatasetError(
+            f"{path}: the objects in the model_file of {demo} name their geoms differently from this "
+            f"{env.spec_.env_name} ({len(missing)} of ours missing, e.g. {', '.join(missing[:3])}; the file has "
+            f"{', '.join(extra[:3]) or 'no others'}): it was recorded with another build of the task, whose "
+            "states cannot be replayed with this one"
+        )
+    if use_model_file or env.spec_.env_name in DRAWN_GEOMETRY:
+        return
+    for name, (kind, *values) in ours.items():
+        other_kind, *other = theirs[name]
+        if kind != other_kind or any(
+            a.shape != b.shape or not np.allclose(a, b, atol=1e-6) for a, b in zip(values, other)
+        ):
+            raise DatasetError(
+                f"{path}: geom {name} in the model_file of {demo} is not this {env.spec_.env_name}'s "
+                f"({other_kind} size {other[0]} at {other[1]} vs {kind} size {values[0]} at {values[1]}): its "
+                "states replayed in our model would get wrong success labels; leave out --no-use-model-file"
+            )
+
+
 def convert(args):
     """Render observations for a states-only file (robosuite raw demos, robomimic/MimicGen without images)."""
     output = args.output or f"data/{args.task}_converted.hdf5"
@@ -1707,9 +1760,11 @@ def convert(args):
                     # [-1, 1], so clipping here changes nothing that was executed
                     print(f"{demo}: clipping {int((np.abs(actions) > 1).sum())} action entries to [-1, 1]")
                     actions = np.clip(actions, -1.0, 1.0)
+                model_xml = model_xml if isinstance(model_xml, str) else model_xml.decode()
+                check_object_geometry(env, model_xml, demo, args.convert, args.use_model_file)
                 if args.use_model_file:
                     try:
-                        env.load_model(model_xml if isinstance(model_xml, str) else model_xml.decode())
+                        env.load_model(model_xml)
                     except (ValueError, RuntimeError) as e:
                         raise DatasetError(
                             f"{args.convert}: the model_file of {demo} does not load in robosuite "

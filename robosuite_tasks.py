@@ -4,25 +4,26 @@
 flattened simulator-state size. `lift` and `tool_hang` are robosuite 1.4.1's own `Lift` and `ToolHang`.
 `stack_three`, `three_piece_assembly` and `threading` (and their `_d1` variants with wider initial-state
 distributions) are MimicGen tasks (Mandlekar et al., CoRL 2023). MimicGen is source-only and
-non-commercially licensed, so this file re-implements them from a written description of
-the tasks (facts only, no MimicGen code), keeping MimicGen's class, object and body names and its state layout so that
-MimicGen datasets load. When the real MimicGen is installed its classes are used instead of ours.
+non-commercially licensed, so this file re-implements them from measured facts of MimicGen's classes
+(NVlabs/mimicgen @72bd767 with robosuite 1.4.1; no MimicGen code): the same objects box by box (names,
+sizes, densities, frictions, robosuite wood textures), the same samplers in the same order (so a seeded
+reset places every object where MimicGen's does), the same cameras, success checks, the hook methods that
+MimicGen's datasets and tools call (`_check_cubeA_stacked`, `_check_first_piece_is_assembled`,
+`_get_partial_task_metrics`, `staged_rewards`, ...) and the same `object-state` observables (39 / 42 /
+28-D). A MimicGen dataset of these tasks therefore loads with its stored model files and replays with
+MimicGen's success labels. Where NVlabs MimicGen is installed, its own classes are used instead of ours.
 
-Departures from MimicGen that a user replaying MimicGen data should know (geometry we could not read):
-- three_piece_assembly: base = 5x5 cells of 0.019 m with a 3x3 pocket on top, piece_1 = 3x3x3 cells of
-  0.017 m that drops into the pocket, piece_2 = 2x2x2 cells of 0.02 m that sits on piece_1. MimicGen's
-  box patterns differ in shape, so its demonstrations replay with the same state layout but not the
-  same contacts.
-- threading: the ring is 16 boxes on a circle of inner radius 0.012 m (MimicGen: a 6x6 box pattern).
-- `agentview_full` pose: our own wider view (same orientation as `agentview`, further and higher).
+No geometry departs from MimicGen's. What users should know about MimicGen's own checks:
+- threading succeeds when the needle's *centre* (6 cm behind its tip) is within 0.012 m of the ring centre,
+  so the needle has to pass about 6 cm through the ring.
+- three_piece_assembly: a seated piece_2 rests 0.099 m above the base centre; the check's window is
+  0.08 +- 0.02 m, so it holds with 1 mm to spare.
 - Body names are those robosuite derives from the object names: `cubeA_main` (BoxObject) and
   `needle_obj_root`, `tripod_obj_root`, `base_root`, `piece_1_root`, `piece_2_root` (CompositeObject).
-- The success checks are the specification's. Two consequences to know: threading's "tip within 0.012 m
-  of the ring centre" is met a few mm before the tip enters the ring; in three_piece_assembly a seated
-  piece_2 sits 0.071 m above the base centre, inside the check's 0.08 +- 0.02 window but near its edge.
 
-Importing this module registers the environments with robosuite (by class name); it has no other side
-effects.
+`task_stages(env)` reads a task's sub-goals (grasps, first placement, success) through those hooks only,
+so it works on MimicGen's classes too. Importing this module registers the environments with robosuite (by
+class name); it has no other side effects.
 """
 
 import importlib
@@ -35,7 +36,9 @@ from robosuite.models.arenas import TableArena
 from robosuite.models.objects import BoxObject, CompositeObject
 from robosuite.models.tasks import ManipulationTask
 from robosuite.utils.mjcf_utils import CustomMaterial
+from robosuite.utils.observables import Observable, sensor
 from robosuite.utils.placement_samplers import SequentialCompositeSampler, UniformRandomSampler
+import robosuite.utils.transform_utils as T
 
 
 @dataclass(frozen=True)
@@ -90,18 +93,39 @@ def real_mimicgen_installed() -> bool:
     return hasattr(mimicgen, "DATASET_REGISTRY")
 
 
-# Cameras of robosuite's table arena; `agentview_full` is MimicGen's extra wide view (our own pose).
+# Cameras of robosuite's table arena. `agentview_full` is MimicGen's wider view; some tasks exchange the two
+# poses (`swap_agentview`), so a policy's "agentview" is the wide view there.
 AGENTVIEW = ((0.5, 0.0, 1.35), (0.653, 0.271, 0.271, 0.653))
-AGENTVIEW_FULL = ((0.75, 0.0, 1.6), (0.653, 0.271, 0.271, 0.653))
+AGENTVIEW_FULL = (
+    (0.753078462147161, 2.062036796036723e-08, 1.5194726087166726),
+    (0.6432409286499023, 0.293668270111084, 0.2936684489250183, 0.6432408690452576),
+)
+
+
+def _make_sensor(name, modality, fn):
+    """A robosuite sensor called `name` (the observable's key) that returns fn()."""
+
+    @sensor(modality=modality)
+    def read(obs_cache):
+        return fn()
+
+    read.__name__ = name
+    return read
+
+
+def _relative_pose(pos_a, mat_a, pos_b, mat_b):
+    """Pose of frame b in frame a: position (3,) and quaternion (4, xyzw)."""
+    return mat_a.T @ (pos_b - pos_a), T.mat2quat(mat_a.T @ mat_b)
 
 
 class SingleArmEnv_MG(SingleArmEnv):
     """Table-top single-arm base shared by the MimicGen tasks: a 0.8 x 0.8 x 0.05 table at height 0.8.
 
-    Subclasses define `_make_objects()` (returning the objects), `_make_sampler()` and `_check_success()`.
+    Subclasses define `_make_objects()` (returning the objects in model order), `_make_sampler()`,
+    `_check_success()` and `_object_sensors()` (the `object-state` observables, in order).
     """
 
-    swap_agentview = False  # D1 variants of stack_three and three_piece_assembly swap the two poses
+    swap_agentview = False  # StackThree_D1 and both ThreePieceAssembly variants exchange the two poses
 
     def __init__(
         self,
@@ -201,7 +225,13 @@ class SingleArmEnv_MG(SingleArmEnv):
 
     def _setup_references(self):
         super()._setup_references()
-        self.obj_body_id = {obj.name: self.sim.model.body_name2id(obj.root_body) for obj in self.objects}
+        self.obj_body_id = {
+            key: self.sim.model.body_name2id(obj.root_body) for key, obj in self._objects_by_key().items()
+        }
+
+    def _objects_by_key(self):
+        """Objects under the keys of `obj_body_id` and of the observables (default: the object names)."""
+        return {obj.name: obj for obj in self.objects}
 
     def _reset_internal(self):
         super()._reset_internal()
@@ -211,16 +241,76 @@ class SingleArmEnv_MG(SingleArmEnv):
                     obj.joints[0], np.concatenate([np.array(obj_pos), np.array(obj_quat)])
                 )
 
-    def _obj_pos(self, name):
-        return np.array(self.sim.data.body_xpos[self.obj_body_id[name]])
+    def _setup_observables(self):
+        observables = super()._setup_observables()
+        if self.use_object_obs:
+            for modality, sensors in self._object_sensors().items():
+                for s in sensors:
+                    observables[s.__name__] = Observable(
+                        name=s.__name__,
+                        sensor=_make_sensor(s.__name__, modality, s),
+                        sampling_rate=self.control_freq,
+                    )
+            # two inactive helpers that tools read on demand: the world in the gripper frame and the eef
+            # pose, both as 4x4 homogeneous matrices
+            for name, fn in (
+                ("world_pose_in_gripper", self._world_in_eef),
+                ("eef_control_frame_pose", self._eef_pose),
+            ):
+                observables[name] = Observable(
+                    name=name,
+                    sensor=_make_sensor(name, "object", fn),
+                    sampling_rate=self.control_freq,
+                    active=False,
+                )
+        return observables
 
-    def _obj_mat(self, name):
-        return np.array(self.sim.data.body_xmat[self.obj_body_id[name]]).reshape(3, 3)
+    def _eef_pose(self):
+        pose = np.eye(4)
+        pose[:3, :3], pose[:3, 3] = np.array(self._eef_xmat).reshape(3, 3), self._eef_xpos
+        return pose
+
+    def _world_in_eef(self):
+        return np.linalg.inv(self._eef_pose())
+
+    def _pose_sensors(self, keys):
+        """For each key: `<key>_pos`, `<key>_quat` (xyzw) and the object's pose in the eef frame
+        `<key>_to_robot0_eef_pos` / `_quat` (the 14-D block per object of the assembly and threading tasks)."""
+        sensors = []
+        for key in keys:
+
+            def pos(key=key):
+                return self._obj_pos(key)
+
+            def quat(key=key):
+                return T.convert_quat(np.array(self.sim.data.body_xquat[self.obj_body_id[key]]), to="xyzw")
+
+            def in_eef(key=key):
+                return _relative_pose(self._eef_xpos, self._eef_mat(), self._obj_pos(key), self._obj_mat(key))
+
+            for suffix, fn in (
+                ("pos", pos),
+                ("quat", quat),
+                ("to_robot0_eef_pos", lambda f=in_eef: f()[0]),
+                ("to_robot0_eef_quat", lambda f=in_eef: f()[1]),
+            ):
+                fn.__name__ = f"{key}_{suffix}"
+                sensors.append(fn)
+        return sensors
+
+    def _eef_mat(self):
+        return np.array(self._eef_xmat).reshape(3, 3)
+
+    def _obj_pos(self, key):
+        return np.array(self.sim.data.body_xpos[self.obj_body_id[key]])
+
+    def _obj_mat(self, key):
+        return np.array(self.sim.data.body_xmat[self.obj_body_id[key]]).reshape(3, 3)
 
     def _grasped(self, obj):
         return self._check_grasp(gripper=self.robots[0].gripper, object_geoms=obj)
 
-    def _sampler(self, name, objects, x_range, y_range, rotation, z_offset=0.01):
+    def _sampler(self, name, objects, x_range, y_range, rotation, z_offset):
         return UniformRandomSampler(
             name=name,
             mujoco_objects=objects,
@@ -236,6 +326,7 @@ class SingleArmEnv_MG(SingleArmEnv):
 
 
 def _wood(texture, name):
+    """robosuite wood texture as a cube-mapped material (compiled as `<obj>_<name>` / `<obj>_<name>_mat`)."""
     return CustomMaterial(
         texture=texture,
         tex_name=name,
@@ -243,6 +334,31 @@ def _wood(texture, name):
         tex_attrib={"type": "cube"},
         mat_attrib={"texrepeat": "1 1", "specular": "0.4", "shininess": "0.1"},
     )
+
+
+def _composite(name, parts, half_size, material, density=100.0):
+    """A CompositeObject from parts (part name, geom type, size, centre, quat or None, friction or None).
+
+    Centres are in the object frame, whose origin is the bounding-box centre (half extents `half_size`).
+    Every part compiles to a collision geom `<name>_<part>` and a textured visual geom `<name>_<part>_vis`.
+    """
+    names, types, sizes, centres, quats, frictions = zip(*parts)
+    obj = CompositeObject(
+        name=name,
+        total_size=list(half_size),
+        geom_types=list(types),
+        geom_sizes=[list(s) for s in sizes],
+        geom_locations=[list(c) for c in centres],
+        geom_quats=list(quats),
+        geom_names=list(names),
+        geom_materials=[material.mat_attrib["name"]] * len(parts),
+        geom_frictions=list(frictions),
+        rgba=[0.5, 0.5, 0.5, 1.0],
+        density=density,
+        locations_relative_to_center=True,
+    )
+    obj.append_material(material)
+    return obj
 
 
 # ---------------------------------------------------------------- stack_three
@@ -264,32 +380,77 @@ class StackThree(SingleArmEnv_MG):
 
     def _make_sampler(self):
         r = self.xy_range
-        return self._sampler("ObjectSampler", self.objects, [-r, r], [-r, r], rotation=None)
+        return self._sampler("ObjectSampler", self.objects, [-r, r], [-r, r], None, 0.01)
 
-    def _placed(self, cube, support, min_z):
-        """cube released, its centre min_z above the table, and touching the cube below it."""
-        return bool(
-            not self._grasped(cube)
-            and self._obj_pos(cube.name)[2] > self.table_offset[2] + min_z
-            and self.check_contact(cube, support)
+    def _setup_references(self):
+        super()._setup_references()
+        self.cubeA_body_id, self.cubeB_body_id, self.cubeC_body_id = (
+            self.obj_body_id[k] for k in ("cubeA", "cubeB", "cubeC")
         )
 
-    def _check_success(self):  # every env step: short-circuits on the first placement
-        return self._placed(self.cubeA, self.cubeB, 0.04) and self._placed(self.cubeC, self.cubeA, 0.08)
+    # MimicGen's hooks (its datasets' subtask signals and tools call them)
+    def _check_lifted(self, body_id, margin=0.04):
+        return bool(self.sim.data.body_xpos[body_id][2] > self.table_offset[2] + margin)
 
-    def stages(self):
-        """Sub-goals that hold in the current state, in task order (partial progress of a policy).
+    def _check_cubeA_lifted(self):
+        return self._check_lifted(self.cubeA_body_id, margin=0.04)
 
-        A cube counts as placed when it is released, raised above the table by its support and touching
-        the cube below; success is both placements at once.
-        """
-        grasp_a = self._grasped(self.cubeA)
+    def _check_cubeC_lifted(self):
+        return self._check_lifted(self.cubeC_body_id, margin=0.08)
+
+    def _check_cubeA_stacked(self):
+        """cubeA released, raised by cubeB's height and touching cubeB."""
+        return bool(
+            not self._grasped(self.cubeA)
+            and self._check_cubeA_lifted()
+            and self.check_contact(self.cubeA, self.cubeB)
+        )
+
+    def _check_cubeC_stacked(self):
+        """cubeC released, raised by both cubes' height and touching cubeA."""
+        return bool(
+            not self._grasped(self.cubeC)
+            and self._check_cubeC_lifted()
+            and self.check_contact(self.cubeC, self.cubeA)
+        )
+
+    def staged_rewards(self):
+        """(0, 0, r_stack): the sparse stacking stage only, 1.0 when both cubes are stacked."""
+        r_stack = 1.0 if self._check_cubeA_stacked() and self._check_cubeC_stacked() else 0.0
+        return 0.0, 0.0, r_stack
+
+    def _check_success(self):  # every env step: the `and` above stops at the first unstacked cube
+        return self.staged_rewards()[2] > 0
+
+    def _object_sensors(self):
+        """`object-state`, 39-D, in MimicGen's order and sign conventions (note cubeB_to_cubeC = B - C)."""
+        p = self._obj_pos
+
+        def quat(key):
+            return lambda: T.convert_quat(
+                np.array(self.sim.data.body_xquat[self.obj_body_id[key]]), to="xyzw"
+            )
+
+        def named(name, fn):
+            fn.__name__ = name
+            return fn
+
+        eef = lambda: np.array(self._eef_xpos)  # noqa: E731
         return {
-            "grasp_A": bool(grasp_a),
-            "lift_A": bool(grasp_a and self._obj_pos("cubeA")[2] > self.table_offset[2] + 0.06),
-            "A_on_B": self._placed(self.cubeA, self.cubeB, 0.04),
-            "grasp_C": bool(self._grasped(self.cubeC)),
-            "C_on_A": self._placed(self.cubeC, self.cubeA, 0.08),
+            "object": [
+                named("cubeA_pos", lambda: p("cubeA")),
+                named("cubeA_quat", quat("cubeA")),
+                named("cubeB_pos", lambda: p("cubeB")),
+                named("cubeB_quat", quat("cubeB")),
+                named("gripper_to_cubeA", lambda: p("cubeA") - eef()),
+                named("gripper_to_cubeB", lambda: p("cubeB") - eef()),
+                named("cubeA_to_cubeB", lambda: p("cubeB") - p("cubeA")),
+                named("cubeC_pos", lambda: p("cubeC")),
+                named("cubeC_quat", quat("cubeC")),
+                named("gripper_to_cubeC", lambda: p("cubeC") - eef()),
+                named("cubeA_to_cubeC", lambda: p("cubeC") - p("cubeA")),
+                named("cubeB_to_cubeC", lambda: p("cubeB") - p("cubeC")),
+            ]
         }
 
 
@@ -303,71 +464,116 @@ class StackThree_D1(StackThree):
 
 
 # ---------------------------------------------------------------- three_piece_assembly
-def _box_pattern(name, cell, layers, rgba, density, joints="default"):
-    """A CompositeObject made of cubic cells: `layers` is a list (bottom first) of 2-D 0/1 grids.
-
-    cell: full edge length of one cell (m). The object's origin is the centre of its bounding box.
-    """
-    n_z, n_y, n_x = len(layers), len(layers[0]), len(layers[0][0])
-    half = np.array([n_x, n_y, n_z]) * cell / 2.0
-    types, sizes, locs, names = [], [], [], []
-    for k, grid in enumerate(layers):
-        for j, row in enumerate(grid):
-            for i, filled in enumerate(row):
-                if filled:
-                    types.append("box")
-                    sizes.append([cell / 2.0] * 3)
-                    locs.append([i * cell, j * cell, k * cell])
-                    names.append(f"g{k}_{j}_{i}")
-    return CompositeObject(
-        name=name,
-        total_size=half.tolist(),
-        geom_types=types,
-        geom_sizes=sizes,
-        geom_locations=locs,
-        geom_names=names,
-        rgba=rgba,
-        density=density,
-        joints=joints,
-        locations_relative_to_center=False,
-    )
+# Box patterns [k][i][j] (k = layer from the bottom, i = x index, j = y index; 1 = a full cube of half edge u).
+BASE_PATTERN = [[[1, 1, 1, 1, 1], [1, 0, 0, 0, 1], [1, 0, 0, 0, 1], [1, 0, 0, 0, 1], [1, 1, 1, 1, 1]]]
+_FULL3, _BAR3, _SLOT3, _KNOB3 = (
+    [[1] * 3] * 3,
+    [[0] * 3, [1] * 3, [0] * 3],
+    [[1] * 3, [0] * 3, [1] * 3],
+    [
+        [0] * 3,
+        [0, 1, 0],
+        [0] * 3,
+    ],
+)
+PIECE_1_PATTERN = [_FULL3, _BAR3, _BAR3]  # a plate carrying a bar along y, two cells high
+PIECE_2_PATTERN = [_SLOT3, _SLOT3, _FULL3, _KNOB3]  # a slot along y two cells high, a full layer, a knob
+BASE_SIZE, PIECE_1_SIZE, PIECE_2_SIZE = 0.019, 0.017, 0.02  # half edge u of each object's cubes
 
 
-BASE_CELL, PIECE_1_CELL, PIECE_2_CELL = 0.019, 0.017, 0.02
+def _pattern_object(name, u, pattern, density):
+    """Cubes of half edge u on a grid of pitch 2u; part `<k>_<i>_<j>`, ordered by k, then i, then j."""
+    n_z, n_x, n_y = len(pattern), len(pattern[0]), len(pattern[0][0])
+    half = np.array([n_x, n_y, n_z]) * u
+    parts = [
+        (f"{k}_{i}_{j}", "box", (u, u, u), tuple(2 * u * np.array([i, j, k]) - half + u), None, None)
+        for k in range(n_z)
+        for i in range(n_x)
+        for j in range(n_y)
+        if pattern[k][i][j] > 0
+    ]
+    return _composite(name, parts, half, _wood("WoodRed", "redwood"), density)
 
 
 class ThreePieceAssembly(SingleArmEnv_MG):
-    """Insert piece_1 into the base's pocket, then place piece_2 on piece_1."""
+    """Put piece_1 into the base's square hole, then piece_2 over piece_1's bar, resting on the base.
 
-    base_range = 0.0  # D0: base fixed at the table centre
+    base: a one-cell-high square frame (5 x 5 cells of 0.038 m) around a 0.114 m hole. piece_1: a 0.102 m
+    plate carrying a 0.034 m bar along its y axis; it rests on the table inside the hole. piece_2: a 0.12 m
+    block with a 0.04 x 0.08 m slot along its y axis under a full layer and a one-cell knob on top; seated
+    it straddles the bar and rests on the base (0.099 m above the base's centre).
+    """
+
+    swap_agentview = True
+    base_range = 0.0  # D0: the base at the table centre
+    base_size, piece_1_size, piece_2_size = BASE_SIZE, PIECE_1_SIZE, PIECE_2_SIZE
 
     def _make_objects(self):
-        full5 = [[1] * 5 for _ in range(5)]
-        ring5 = [[1 if i in (0, 4) or j in (0, 4) else 0 for i in range(5)] for j in range(5)]
-        self.base = _box_pattern("base", BASE_CELL, [full5, ring5], [0.5, 0.5, 0.5, 1], density=10000.0)
-        full3 = [[1] * 3 for _ in range(3)]
-        self.piece_1 = _box_pattern("piece_1", PIECE_1_CELL, [full3] * 3, [0.9, 0.3, 0.2, 1], density=300.0)
-        full2 = [[1] * 2 for _ in range(2)]
-        self.piece_2 = _box_pattern("piece_2", PIECE_2_CELL, [full2] * 2, [0.2, 0.4, 0.9, 1], density=300.0)
+        self.base = _pattern_object("base", BASE_SIZE, BASE_PATTERN, density=10000.0)
+        self.piece_1 = _pattern_object("piece_1", PIECE_1_SIZE, PIECE_1_PATTERN, density=100.0)
+        self.piece_2 = _pattern_object("piece_2", PIECE_2_SIZE, PIECE_2_PATTERN, density=100.0)
         return [self.base, self.piece_1, self.piece_2]
 
     def _make_sampler(self):
+        r, piece_range, yaw = self.base_range, (-0.22, 0.22), (1.5708, 1.5708)
         sampler = SequentialCompositeSampler(name="ObjectSampler")
-        r = self.base_range
-        sampler.append_sampler(self._sampler("BaseSampler", [self.base], [-r, r], [-r, r], np.pi / 2, 0.001))
-        pieces = [self.piece_1, self.piece_2]
-        sampler.append_sampler(self._sampler("PieceSampler", pieces, [-0.22, 0.22], [-0.22, 0.22], np.pi / 2))
+        sampler.append_sampler(self._sampler("BaseSampler", [self.base], (-r, r), (-r, r), (0.0, 0.0), 0.001))
+        sampler.append_sampler(
+            self._sampler("Piece1Sampler", [self.piece_1], piece_range, piece_range, yaw, 0.001)
+        )
+        sampler.append_sampler(
+            self._sampler("Piece2Sampler", [self.piece_2], piece_range, piece_range, yaw, 0.001)
+        )
         return sampler
 
-    def _check_success(self):
+    # MimicGen's hooks and success check
+    def _check_first_piece_is_assembled(self, xy_thresh=0.02):
+        """piece_1 centred on the base (in xy) and released."""
+        d_xy = np.linalg.norm(self._obj_pos("piece_1")[:2] - self._obj_pos("base")[:2])
+        return bool(d_xy < xy_thresh and not self._grasped(self.piece_1))
+
+    def _check_second_piece_is_assembled(self, xy_thresh=0.02, z_thresh=0.02):
+        """piece_1 assembled, piece_2 centred on piece_1 at its seat height (4 cells of piece_2 above the
+        base's centre, within z_thresh) and released."""
         base, p1, p2 = self._obj_pos("base"), self._obj_pos("piece_1"), self._obj_pos("piece_2")
-        p1_ok = np.linalg.norm(p1[:2] - base[:2]) < 0.02 and not self._grasped(self.piece_1)
-        p2_ok = (
-            np.linalg.norm(p2[:2] - p1[:2]) < 0.02
-            and abs(p2[2] - (base[2] + 4 * 0.02)) < 0.02
+        return bool(
+            self._check_first_piece_is_assembled(xy_thresh=xy_thresh)
+            and np.linalg.norm(p1[:2] - p2[:2]) < xy_thresh
+            and abs(p2[2] - (base[2] + 4 * self.piece_2_size)) < z_thresh
             and not self._grasped(self.piece_2)
         )
-        return bool(p1_ok and p2_ok)
+
+    def _get_partial_task_metrics(self):
+        return {
+            "first_piece_assembled": self._check_first_piece_is_assembled(),
+            "task": self._check_second_piece_is_assembled(),
+        }
+
+    def _check_success(self):
+        return self._get_partial_task_metrics()["task"]
+
+    def _object_sensors(self):
+        """`object-state` (42-D: pose and pose in the eef frame of base, piece_1, piece_2) and
+        `object_centric-state` (35-D: the eef in each object's frame, piece_1 in the base's, piece_2 in
+        piece_1's)."""
+
+        def rel(a, b, what):
+            # pose of b in the frame of a; "robot0_eef" is the end effector
+            def pose(key):
+                if key == "robot0_eef":
+                    return np.array(self._eef_xpos), self._eef_mat()
+                return self._obj_pos(key), self._obj_mat(key)
+
+            def fn():
+                return _relative_pose(*pose(a), *pose(b))[what]
+
+            fn.__name__ = f"{b}_{('pos', 'quat')[what]}_rel_{a}"
+            return fn
+
+        pairs = [("base", "robot0_eef"), ("piece_1", "robot0_eef"), ("piece_2", "robot0_eef")]
+        pairs += [("base", "piece_1"), ("piece_1", "piece_2")]
+        centric = [rel(a, b, what) for a, b in pairs for what in (0, 1)]
+        return {"object": self._pose_sensors(("base", "piece_1", "piece_2")), "object_centric": centric}
 
 
 class ThreePieceAssembly_D0(ThreePieceAssembly):
@@ -376,108 +582,88 @@ class ThreePieceAssembly_D0(ThreePieceAssembly):
 
 class ThreePieceAssembly_D1(ThreePieceAssembly):
     base_range = 0.22
-    swap_agentview = True
 
 
 # ---------------------------------------------------------------- threading
-NEEDLE_HANDLE_HALF, NEEDLE_HALF = 0.02, (0.005, 0.06, 0.005)
-# Needle tip in the needle body frame (origin = bounding-box centre; the needle points along +y).
-NEEDLE_TIP = np.array([0.0, NEEDLE_HANDLE_HALF + NEEDLE_HALF[1], 0.0])
-RING_RADIUS, RING_HEIGHT = 0.012, 0.10  # inner radius; centre height above the tripod's bottom
-# Ring centre in the tripod body frame (origin = bounding-box centre; the ring's axis is body x).
-TRIPOD_HALF = np.array([0.06, 0.06, (RING_HEIGHT + RING_RADIUS + 0.008) / 2.0])
-RING_CENTER = np.array([0.0, 0.0, RING_HEIGHT - TRIPOD_HALF[2]])
+_RING_Y = (-0.010, -0.006, -0.002, 0.002, 0.006, 0.010)
+_RING_Z = (0.078, 0.082, 0.086, 0.090, 0.094, 0.098)
+# the border of the 6 x 6 grid in the tripod's y-z plane, z layer by z layer, y ascending
+RING_CENTRES = [
+    (0.0, y, z) for z in _RING_Z for y in _RING_Y if z in (_RING_Z[0], _RING_Z[-1]) or abs(y) == 0.010
+]
+RING_SIZE = (0.005, 0.012, 0.012)  # (thickness, success radius, success radius) of the ring
 
 
 def _needle_object():
-    h, (nx, ny, nz) = NEEDLE_HANDLE_HALF, NEEDLE_HALF
-    # Bounding box centre sits between the handle's back face and the tip.
-    return CompositeObject(
-        name="needle_obj",
-        total_size=[h, h + ny, h],
-        geom_types=["box", "box"],
-        geom_sizes=[[h, h, h], [nx, ny, nz]],
-        geom_locations=[[0, -ny, 0], [0, h, 0]],
-        geom_names=["handle", "needle"],
-        geom_rgbas=[[0.9, 0.6, 0.1, 1], [0.7, 0.7, 0.7, 1]],
-        geom_frictions=[[0.3, 5e-3, 1e-4]] * 2,
-        density=[500.0, 500.0],
-        locations_relative_to_center=True,
-    )
+    """A 0.12 m needle pointing along body -y (tip at y = -0.08) with a 0.04 m cubic handle at its back."""
+    parts = [
+        ("needle", "box", (0.005, 0.06, 0.005), (0.0, -0.02, 0.0), None, (0.3, 5e-3, 1e-4)),
+        ("handle", "box", (0.02, 0.02, 0.02), (0.0, 0.06, 0.0), None, None),
+    ]
+    return _composite("needle_obj", parts, (0.02, 0.08, 0.02), _wood("WoodDark", "darkwood"))
 
 
 def _tripod_object():
-    """Three capsule legs and a post carrying a vertical ring whose axis is the body x axis."""
-    types, sizes, locs, quats, names = [], [], [], [], []
-    zb = -TRIPOD_HALF[2]  # bottom of the tripod
-    post_top = RING_CENTER[2] - RING_RADIUS - 0.006
-    for k, yaw in enumerate(np.deg2rad([90.0, 210.0, 330.0])):
-        # leg from the post (at height 0.04) down to the table at radius 0.05
-        top, foot = (
-            np.array([0, 0, zb + 0.04]),
-            np.array([0.05 * np.cos(yaw), 0.05 * np.sin(yaw), zb + 0.006]),
-        )
-        d = top - foot
-        length = np.linalg.norm(d)
-        axis = np.cross([0, 0, 1.0], d / length)
-        angle = np.arccos(d[2] / length)
-        q = np.concatenate([[np.cos(angle / 2)], np.sin(angle / 2) * axis / np.linalg.norm(axis)])
-        types.append("capsule"), sizes.append([0.006, length / 2]), locs.append(((top + foot) / 2).tolist())
-        quats.append(q.tolist()), names.append(f"leg{k}")
-    types.append("box"), sizes.append([0.006, 0.006, (post_top - (zb + 0.006)) / 2])
-    locs.append([0, 0, (post_top + zb + 0.006) / 2]), quats.append([1, 0, 0, 0]), names.append("post")
-    n_seg, thick = 16, 0.003
-    r_mid = RING_RADIUS + thick
-    for k in range(n_seg):
-        th = 2 * np.pi * k / n_seg
-        types.append("box")
-        sizes.append([0.004, thick, np.pi * r_mid / n_seg + 0.0005])  # (axial, radial, tangential)
-        locs.append([0, r_mid * np.cos(th), RING_CENTER[2] + r_mid * np.sin(th)])
-        quats.append([np.cos(th / 2), np.sin(th / 2), 0, 0])  # rotate about the ring axis (x)
-        names.append(f"ring{k}")
-    return CompositeObject(
-        name="tripod_obj",
-        total_size=TRIPOD_HALF.tolist(),
-        geom_types=types,
-        geom_sizes=sizes,
-        geom_locations=locs,
-        geom_quats=quats,
-        geom_names=names,
-        rgba=[0.3, 0.3, 0.35, 1],
-        density=20000.0,  # heavy: the needle must not push it around
-        locations_relative_to_center=True,
-    )
+    """Three tilted capsule legs, a plate and a column carrying a square ring whose axis is body +x.
+
+    The ring is 20 boxes around a 0.016 x 0.016 m opening centred 0.088 m above the body origin.
+    """
+    ring_friction = (0.3, 5e-3, 1e-4)
+    parts = [
+        (f"ring_{n}", "box", (0.005, 0.002, 0.002), c, None, ring_friction)
+        for n, c in enumerate(RING_CENTRES)
+    ]
+    legs = [
+        ((-0.04, -0.04, -0.06), (0.965926, -0.183013, 0.183013, 0.0)),
+        ((-0.04, 0.04, -0.06), (0.965926, 0.183013, 0.183013, 0.0)),
+        ((0.04, 0.0, -0.06), (0.965926, 0.0, -0.258819, 0.0)),
+    ]
+    parts += [(f"tripod_{n}", "capsule", (0.01, 0.03), c, q, None) for n, (c, q) in enumerate(legs)]
+    parts += [
+        ("post_0", "box", (0.05, 0.05, 0.005), (0.0, 0.0, -0.015), None, None),
+        ("post_1", "box", (0.005, 0.005, 0.043), (0.0, 0.0, 0.033), None, None),
+    ]
+    tripod = _composite("tripod_obj", parts, (0.05, 0.05, 0.1), _wood("WoodLight", "lightwood"))
+    tripod.num_ring_geoms, tripod.ring_size = len(RING_CENTRES), RING_SIZE
+    return tripod
 
 
 class Threading(SingleArmEnv_MG):
-    """Pick the needle by its handle and thread its tip through the tripod's ring."""
+    """Pick the needle and push it through the tripod's ring until the needle's centre is in the ring."""
 
-    needle_x, needle_y, needle_yaw = (-0.2, -0.05), (0.15, 0.25), (-120.0, -60.0)
-    tripod_x, tripod_y, tripod_yaw = (0.0, 0.0), (-0.15, -0.15), (90.0, 90.0)
+    # (x range, y range, yaw range, z offset) of the two samplers; the needle is placed first
+    needle_place = ((-0.2, -0.05), (0.15, 0.25), (-2 * np.pi / 3, -np.pi / 3), 0.0)
+    tripod_place = ((0.0, 0.0), (-0.15, -0.15), (np.pi / 2, np.pi / 2), 0.001)
 
     def _make_objects(self):
         self.needle, self.tripod = _needle_object(), _tripod_object()
         return [self.needle, self.tripod]
 
+    def _objects_by_key(self):
+        return {"needle": self.needle, "tripod": self.tripod}
+
     def _make_sampler(self):
         sampler = SequentialCompositeSampler(name="ObjectSampler")
-        yaw_t, yaw_n = np.deg2rad(self.tripod_yaw), np.deg2rad(self.needle_yaw)
-        tripod = self._sampler(
-            "TripodSampler", [self.tripod], self.tripod_x, self.tripod_y, tuple(yaw_t), 0.001
-        )
-        needle = self._sampler("NeedleSampler", [self.needle], self.needle_x, self.needle_y, tuple(yaw_n))
-        sampler.append_sampler(tripod)
-        sampler.append_sampler(needle)
+        sampler.append_sampler(self._sampler("NeedleSampler", [self.needle], *self.needle_place))
+        sampler.append_sampler(self._sampler("TripodSampler", [self.tripod], *self.tripod_place))
         return sampler
 
-    def needle_tip(self):
-        return self._obj_pos("needle_obj") + self._obj_mat("needle_obj") @ NEEDLE_TIP
-
-    def ring_center(self):
-        return self._obj_pos("tripod_obj") + self._obj_mat("tripod_obj") @ RING_CENTER
+    def _setup_references(self):
+        super()._setup_references()
+        self.needle_geom_id = self.sim.model.geom_name2id("needle_obj_needle")
+        self.ring_geom_ids = [
+            self.sim.model.geom_name2id(f"tripod_obj_ring_{n}") for n in range(len(RING_CENTRES))
+        ]
 
     def _check_success(self):
-        return bool(np.linalg.norm(self.needle_tip() - self.ring_center()) < RING_RADIUS)
+        """The needle's centre (not its tip, 6 cm ahead) within ring_size[1] of the ring's centre."""
+        needle = self.sim.data.geom_xpos[self.needle_geom_id]
+        ring = self.sim.data.geom_xpos[self.ring_geom_ids].mean(axis=0)
+        return bool(np.linalg.norm(needle - ring) < self.tripod.ring_size[1])
+
+    def _object_sensors(self):
+        """`object-state`, 28-D: pose and pose in the eef frame of the needle, then of the tripod."""
+        return {"object": self._pose_sensors(("needle", "tripod"))}
 
 
 class Threading_D0(Threading):
@@ -485,8 +671,43 @@ class Threading_D0(Threading):
 
 
 class Threading_D1(Threading):
-    needle_x, needle_yaw = (-0.2, 0.05), (-210.0, 30.0)
-    tripod_x, tripod_y, tripod_yaw = (-0.1, 0.15), (-0.2, -0.1), (30.0, 150.0)
+    needle_place = ((-0.2, 0.05), (0.15, 0.25), (-7 * np.pi / 6, np.pi / 6), 0.0)
+    tripod_place = ((-0.1, 0.15), (-0.2, -0.1), (np.pi / 6, 5 * np.pi / 6), 0.001)
+
+
+def task_stages(env):
+    """Sub-goals of a task that hold in env's current state, in task order (partial progress).
+
+    Built only from robosuite's `_check_grasp` and the hooks that MimicGen's own classes have too
+    (`_check_cubeA_stacked`, `_get_partial_task_metrics`, `_check_success`), so it works on theirs as well.
+    """
+
+    def grasp(obj):
+        return bool(env._check_grasp(gripper=env.robots[0].gripper, object_geoms=obj))
+
+    name = type(env).__name__
+    if name.startswith("StackThree"):
+        stages = {
+            "grasp_A": grasp(env.cubeA),
+            "A_on_B": bool(env._check_cubeA_stacked()),
+            "grasp_C": grasp(env.cubeC),
+        }
+    elif name.startswith("ThreePieceAssembly"):
+        metrics = env._get_partial_task_metrics()
+        stages = {
+            "grasp_piece_1": grasp(env.piece_1),
+            "piece_1_in": bool(metrics["first_piece_assembled"]),
+            "grasp_piece_2": grasp(env.piece_2),
+        }
+    elif name.startswith("Threading"):
+        stages = {"grasp_needle": grasp(env.needle)}
+    elif name == "Lift":
+        stages = {"grasp_cube": grasp(env.cube)}
+    elif name == "ToolHang":
+        stages = {"frame_assembled": bool(env._check_frame_assembled())}
+    else:
+        stages = {}
+    return {**stages, "success": bool(env._check_success())}
 
 
 OUR_ENVS = [

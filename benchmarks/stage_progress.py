@@ -5,8 +5,8 @@
 A success rate of 0 does not tell a policy that never reaches the first cube from one that stacks it and
 fumbles the second: RL needs the second kind. For every episode (fixed seeds seed + 10000 + i, the seeds
 of bc_pretrain.py's evaluation; one env, so the noise draws differ from its two-worker evaluation) this
-records which of the task's stages (`stages()` of the task class in robosuite_tasks.py, e.g. grasp_A,
-lift_A, A_on_B, grasp_C, C_on_A for stack_three) held at any control step, and prints one line per
+records which of the task's stages (`robosuite_tasks.task_stages`, built from the hooks MimicGen's classes
+have too: grasp_A, A_on_B, grasp_C, success for stack_three) held at any control step, and prints one line per
 episode and the fractions at the end. The base policy acts in 8-step chunks exactly as in evaluation.
 """
 
@@ -21,6 +21,7 @@ import tyro
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from bc_pretrain import ACTION_DIM, CHUNK, RobosuiteEnv, load_base_policy  # noqa: E402
+from robosuite_tasks import task_stages  # noqa: E402
 
 
 @dataclass
@@ -41,18 +42,16 @@ def stage_progress(policy, task, fast_render, episodes, seed):
     env = RobosuiteEnv(task, cfg["cameras"], cfg["image_size"], fast_render=fast_render)
     gen = torch.Generator().manual_seed(seed)
     try:
-        if not hasattr(env.env, "stages"):
-            raise SystemExit(f"error: {type(env.env).__name__} defines no stages() (robosuite_tasks.py)")
         for i in range(episodes):
             obs, _ = env.reset(seed=seed + 10000 + i)
-            reached = dict.fromkeys(env.env.stages(), False)
+            reached = dict.fromkeys(task_stages(env.env), False)
             success = truncated = False
             while not (success or truncated):
                 z = torch.randn((1, CHUNK, ACTION_DIM), generator=gen)
                 chunk = policy.act(obs["rgb"][None], obs["proprio"][None], z)[0]
                 for k, action in enumerate(chunk):  # every step's state counts; images at the chunk's end
                     obs, _, success, truncated, _ = env.step(action, render=k == CHUNK - 1)
-                    for name, holds in env.env.stages().items():
+                    for name, holds in task_stages(env.env).items():
                         reached[name] |= holds
                     if success or truncated:
                         break
@@ -73,11 +72,9 @@ if __name__ == "__main__":
         results.append((reached, success))
         flags = " ".join(f"{k}={int(v)}" for k, v in reached.items())
         print(
-            f"episode {len(results)}/{args.episodes} seed {seed_i}: {flags} success={int(success)}"
-            f" | {time.time() - start:.0f} s",
+            f"episode {len(results)}/{args.episodes} seed {seed_i}: {flags} | {time.time() - start:.0f} s",
             flush=True,
         )
     print(f"{args.checkpoint}: fraction of {len(results)} episodes reaching each stage")
     for name in results[0][0]:
         print(f"  {name:<8} {np.mean([r[0][name] for r in results]):.2f}")
-    print(f"  success  {np.mean([r[1] for r in results]):.2f}")

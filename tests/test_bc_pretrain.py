@@ -188,7 +188,5 @@ def test_stage_progress_reports_every_stack_three_stage_per_episode():
     results = list(sp.stage_progress(tiny_policy(), "stack_three", True, episodes=1, seed=1))
     (seed, reached, success), *rest = results
     assert not rest and seed == 10001
-    assert list(reached) == ["grasp_A", "lift_A", "A_on_B", "grasp_C", "C_on_A"]
-    assert all(isinstance(v, bool) for v in reached.values()) and success is False
-    with pytest.raises(SystemExit, match="defines no stages"):
-        next(sp.stage_progress(tiny_policy(), "lift", True, episodes=1, seed=1))
+    assert list(reached) == ["grasp_A", "A_on_B", "grasp_C", "success"]
+    assert all(isinstance(v, bool) for v in reached.values()) and success is False and not reached["success"]

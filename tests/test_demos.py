@@ -158,3 +158,77 @@ def test_failed_collection_leaves_no_file(tmp_path, monkeypatch):
     with pytest.raises(SystemExit, match="only 0 successes in 2 attempts; nothing written"):
         collect(Args(task="lift", num_demos=1, max_attempts_factor=2, image_size=32, output=str(out)))
     assert list(tmp_path.iterdir()) == []
+
+
+def mimicgen_style_file(path, xml_edit=lambda xml: xml):
+    """A states-only Threading_D0 file as MimicGen writes them (env_args, states, actions, model_file), made
+    from our env: a reset state, then a state with the needle's centre in the ring (success)."""
+    from test_mimicgen_tasks import body, set_pose
+
+    env = RobosuiteEnv("threading", cameras=())
+    env.reset(seed=0, options={"render": False})
+    start = env.get_state()
+    p_t, R_t = body(env, "tripod_obj_root")
+    R_n = R_t @ np.array([[0.0, -1, 0], [1, 0, 0], [0, 0, 1]])  # needle -y along the ring axis
+    set_pose(env, "needle_obj", p_t + R_t @ [0, 0, 0.088] - R_n @ [0, -0.02, 0], R_n)
+    assert env.env._check_success()
+    states, xml = np.stack([start, env.get_state()]), xml_edit(env.model_xml())
+    env.close()
+    with h5py.File(path, "w") as f:
+        f.create_group("data").attrs["env_args"] = json.dumps({"env_name": "Threading_D0", "type": 1})
+        g = f.create_group("data/demo_0")
+        g.attrs["model_file"] = xml
+        g.create_dataset("states", data=states)
+        g.create_dataset("actions", data=np.zeros((2, 7)))
+    return path
+
+
+@pytest.mark.parametrize("use_model_file", [True, False])
+def test_convert_a_mimicgen_file_keeps_its_success_labels(tmp_path, use_model_file):
+    src, out = mimicgen_style_file(tmp_path / "mg.hdf5"), tmp_path / "out.hdf5"
+    convert(
+        Args(
+            task="threading", convert=str(src), image_size=16, output=str(out), use_model_file=use_model_file
+        )
+    )
+    with h5py.File(out, "r") as f:
+        assert f["data/demo_0/rewards"][0] == 1.0  # r(s_1): the needle's centre is in the ring
+
+
+def test_convert_reports_geom_names_and_refuses_other_geometry(tmp_path):
+    import re
+
+    renamed = mimicgen_style_file(
+        tmp_path / "renamed.hdf5", lambda x: x.replace("tripod_obj_ring_", "tripod_obj_ring")
+    )
+    with pytest.raises(
+        DatasetError, match="name their geoms differently.*tripod_obj_ring_0.*tripod_obj_ring0"
+    ) as e:
+        convert(Args(task="threading", convert=str(renamed), image_size=16, output=str(tmp_path / "o.hdf5")))
+    assert "\n" not in str(e.value) and "robosuite 1.4" not in str(e.value)  # not blamed on the version
+
+    def longer_needle(xml):
+        edited, n = re.subn(
+            r'(name="needle_obj_needle"[^>]*size=")0.005 0.06 0.005"', r'\g<1>0.005 0.07 0.005"', xml
+        )
+        edited, m = re.subn(
+            r'(size=")0.005 0.06 0.005("[^>]*name="needle_obj_needle")', r"\g<1>0.005 0.07 0.005\2", edited
+        )
+        assert n + m == 1, "test setup: the needle geom was not found"
+        return edited
+
+    other = mimicgen_style_file(tmp_path / "other.hdf5", longer_needle)
+    with pytest.raises(DatasetError, match="geom needle_obj_needle .* wrong success labels") as e:
+        convert(
+            Args(
+                task="threading",
+                convert=str(other),
+                image_size=16,
+                output=str(tmp_path / "o.hdf5"),
+                use_model_file=False,
+            )
+        )
+    assert "\n" not in str(e.value) and not (tmp_path / "o.hdf5").exists()
+    # with its own model file the other geometry is simply what gets replayed
+    convert(Args(task="threading", convert=str(other), image_size=16, output=str(tmp_path / "o.hdf5")))
+    assert (tmp_path / "o.hdf5").exists()

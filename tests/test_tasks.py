@@ -20,6 +20,12 @@ def set_free_body(env, obj_name, pos, rot=None):
     raw.sim.forward()
 
 
+def body_pose(env, name):
+    sim = env.env.sim
+    i = sim.model.body_name2id(name)
+    return np.array(sim.data.body_xpos[i]), np.array(sim.data.body_xmat[i]).reshape(3, 3)
+
+
 def park_gripper(env):
     """Open the gripper and move it out of the way by stepping (so nothing is grasped)."""
     for _ in range(15):
@@ -36,17 +42,17 @@ def success_state(task, env):
         set_free_body(env, "cubeA", np.array([0.1, 0.1, table_z + 0.05 + 0.0199]))
         set_free_body(env, "cubeC", np.array([0.1, 0.1, table_z + 0.09 + 0.0198]))
     elif task.startswith("three_piece_assembly"):
-        base = env.env._obj_pos("base")
-        rt = robosuite_tasks
-        p1_z = base[2] + 1.5 * rt.PIECE_1_CELL  # resting on the pocket floor (the base's mid-plane)
-        set_free_body(env, "piece_1", np.array([base[0], base[1], p1_z]), env.env._obj_mat("base"))
-        p2_z = p1_z + 1.5 * rt.PIECE_1_CELL + rt.PIECE_2_CELL
-        set_free_body(env, "piece_2", np.array([base[0], base[1], p2_z]), env.env._obj_mat("base"))
+        base = body_pose(env, "base_root")[0]
+        set_free_body(env, "piece_1", np.array([base[0], base[1], table_z + 0.051]))  # plate on the table
+        set_free_body(
+            env, "piece_2", np.array([base[0], base[1], base[2] + 0.099])
+        )  # over the bar, on the base
     elif task.startswith("threading"):
-        ring = env.env.ring_center()
-        # needle +y along the ring axis (tripod body x), tip exactly at the ring centre
-        rot = env.env._obj_mat("tripod_obj") @ rot_z(-np.pi / 2)
-        set_free_body(env, "needle_obj", ring - rot @ robosuite_tasks.NEEDLE_TIP, rot)
+        p_t, R_t = body_pose(env, "tripod_obj_root")
+        rot = R_t @ rot_z(np.pi / 2)  # needle body -y (its pointing direction) along the ring axis, body x
+        set_free_body(
+            env, "needle_obj", p_t + R_t @ [0, 0, 0.088] - rot @ [0, -0.02, 0], rot
+        )  # centre in ring
     elif task == "tool_hang":
         # hanging a wrench by hand-placed poses needs the contact solution; let the scripted expert build it
         expert = ToolHangExpert(env.env, np.random.default_rng(0))
@@ -97,34 +103,21 @@ def test_real_mimicgen_detection_ignores_the_pypi_squatter(tmp_path, monkeypatch
     sys.modules.pop("mimicgen", None)
 
 
-def test_expert_geometry_constants_match_the_tasks():
-    """The experts' geometry constants agree with robosuite_tasks' objects."""
-    import collect_demos as cd
-
-    np.testing.assert_allclose(cd.HANDLE_CENTER, [0.0, -robosuite_tasks.NEEDLE_HALF[1], 0.0])
-    assert np.isclose(cd.TIP_TO_HANDLE, robosuite_tasks.NEEDLE_TIP[1] - cd.HANDLE_CENTER[1])
-    assert np.isclose(cd.TRIPOD_TOP, robosuite_tasks.TRIPOD_HALF[2])
-    np.testing.assert_allclose(
-        [cd.BASE_CELL, cd.P1_CELL, cd.P2_CELL],
-        [robosuite_tasks.BASE_CELL, robosuite_tasks.PIECE_1_CELL, robosuite_tasks.PIECE_2_CELL],
-    )
-
-
 def test_stack_three_stages_follow_the_expert_in_order():
-    """stages() is all False at the start; the scripted expert reaches each stage, first in task order."""
+    """task_stages() is all False at the start; the scripted expert reaches each stage, first in task order."""
     from collect_demos import make_expert
 
     env = RobosuiteEnv("stack_three", cameras=())
     env.reset(seed=3, options={"render": False})
     expert = make_expert("stack_three", env.env, np.random.default_rng(0))
     expert.reset()
-    stages = env.env.stages()
-    assert list(stages) == ["grasp_A", "lift_A", "A_on_B", "grasp_C", "C_on_A"]
+    stages = robosuite_tasks.task_stages(env.env)
+    assert list(stages) == ["grasp_A", "A_on_B", "grasp_C", "success"]
     assert not any(stages.values())
     first = {}
     for t in range(env.horizon):
         _, _, terminated, truncated, _ = env.step(expert.act(), render=False)
-        for name, holds in env.env.stages().items():
+        for name, holds in robosuite_tasks.task_stages(env.env).items():
             if holds:
                 first.setdefault(name, t)
         if terminated or truncated:
@@ -132,5 +125,6 @@ def test_stack_three_stages_follow_the_expert_in_order():
     assert terminated, "the expert should solve seed 3"
     # `first` holds stages in the order they first held (ties: stage order), so this checks reach and order
     assert list(first) == list(stages), f"stages first reached in order {list(first)}"
-    assert env.env.stages()["A_on_B"] and env.env.stages()["C_on_A"]
+    final = robosuite_tasks.task_stages(env.env)
+    assert final["A_on_B"] and final["success"] and not final["grasp_C"]
     env.close()
