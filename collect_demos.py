@@ -881,11 +881,15 @@ class ThreePieceAssemblyExpert:
 
 # ---------------------------------------------------------------- threading expert
 NEEDLE_BODY, TRIPOD_BODY, BASE_BODY = "needle_obj_root", "tripod_obj_root", "robot0_base"
-# body-frame geometry of robosuite_tasks.Threading: handle centre in the needle frame, tip-to-handle
-# distance along the needle, tripod top above its body origin
-HANDLE_CENTER = np.array([0.0, -0.06, 0.0])
-TIP_TO_HANDLE = 0.14
-TRIPOD_TOP = 0.06
+NEEDLE_GEOM = "needle_obj_needle"
+RING_GEOMS = tuple(f"tripod_obj_ring_{n}" for n in range(20))
+# body-frame geometry of the threading task's needle and tripod (the same in MimicGen's classes)
+HANDLE_CENTER = np.array([0.0, 0.06, 0.0])  # handle cube centre in the needle frame
+TIP = np.array([0.0, -0.08, 0.0])  # needle tip in the needle frame (the needle points along body -y)
+NEEDLE_CENTER = np.array([0.0, -0.02, 0.0])  # centre of the needle geom (the success point)
+CENTER_TO_TIP = 0.06
+HANDLE_TO_CENTER = 0.08  # handle centre (the grasp point) to needle centre, along the needle
+TRIPOD_TOP = 0.10  # ring top above the tripod body origin
 # a clean top-down grasp orientation: eef z = world -z, finger axis (eef x) = world y at yaw 0
 R_DOWN = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
 # Measured on the Panda: joint 7 ~= 0.8 - (eef yaw - azimuth of the eef seen from the base) (+-0.4),
@@ -901,8 +905,8 @@ def _heading(v):
 
 
 def _needle_rot(yaw):
-    """Level needle pose with body +y pointing at world yaw `yaw`, body +z up."""
-    y = np.array([np.cos(yaw), np.sin(yaw), 0.0])
+    """Level needle pose with the needle (body -y) pointing at world yaw `yaw`, body +z up."""
+    y = -np.array([np.cos(yaw), np.sin(yaw), 0.0])
     z = np.array([0.0, 0.0, 1.0])
     return np.stack([np.cross(y, z), y, z], axis=1)
 
@@ -913,26 +917,22 @@ def _eef_yaw(R):
 
 
 class ThreadingExpert:
-    """Threading_D0 / _D1 on privileged state (1.00 over 50 seeds each).
+    """Threading_D0 / _D1 on privileged state.
 
     Phases (each with a tolerance check and a step timeout; a timeout just moves on):
       approach  eef 8 cm above the handle; wrist yaw ramps to the grasp yaw (fingers close across the
                 needle: eef x = needle body x); gripper open
       descend   eef down to the handle centre (xy held tight, z only lowered while xy is aligned)
-      close     hold the pose and close the gripper (12 steps); then the grasp is measured
-      lift      straight up until the needle clears the tripod top, keeping the needle pose
+      close     hold the pose and close the gripper; then the grasp is checked (regrasp if it failed)
+      lift      straight up until the needle clears the ring top, keeping the needle pose
       transport tip to a point above the pre-insertion point, needle yaw ramping onto the ring axis
       lower     tip down to the pre-insertion point (ring axis, ring height, 3-5 cm in front of the ring)
-      insert    tip slowly along the ring axis to the ring centre (moving target, closed loop on the tip)
-      hold      keep the tip at the ring centre (the caller stops at success anyway)
+      insert    tip slowly along the ring axis until the needle centre is at the ring centre
+      hold      keep the needle centre at the ring centre (the caller stops at success anyway)
 
-    From "lift" on every step reads the actual needle pose and the actual tip offset in the eef frame,
-    so the commanded eef pose is the desired needle pose composed with the measured needle-to-eef grasp,
-    i.e. the loop is closed on the needle tip (slip in the fingers is corrected).
-
-    Approach side: the needle ends up pointing along u = +ring axis or -ring axis. We take the one that
-    needs the least yaw, unless the eef pose at insertion would be out of reach or would need a wrist
-    (joint 7) angle out of range, in which case the other side is used.
+    From "lift" on every step reads the actual needle pose, so the commanded eef pose is the desired
+    needle pose composed with the measured needle-to-eef grasp (closed loop on the needle, slip in the
+    fingers is corrected). The ring centre is re-read from the ring geoms every step.
     """
 
     def __init__(self, env, rng: np.random.Generator, verbose=False):
@@ -946,15 +946,31 @@ class ThreadingExpert:
         i = sim.model.body_name2id(name)
         return np.array(sim.data.body_xpos[i]), np.array(sim.data.body_xmat[i]).reshape(3, 3)
 
+    def _ring_center(self):
+        return np.array(self.env.sim.data.geom_xpos[self.ring_ids]).mean(axis=0)
+
+    def _ring_axis(self):
+        axis = self._body(TRIPOD_BODY)[1][:, 0].copy()
+        axis[2] = 0.0
+        return axis / np.linalg.norm(axis)
+
     def _tip(self):
-        return np.array(self.env.needle_tip())
+        p_n, R_n = self._body(NEEDLE_BODY)
+        return p_n + R_n @ TIP
+
+    def _needle_center(self):
+        return np.array(self.env.sim.data.geom_xpos[self.needle_id])
 
     def _handle_center(self):
         p_n, R_n = self._body(NEEDLE_BODY)
         return p_n + R_n @ HANDLE_CENTER
 
     def _needle_yaw(self):
-        return _heading(self._body(NEEDLE_BODY)[1][:, 1])
+        return _heading(-self._body(NEEDLE_BODY)[1][:, 1])
+
+    def _grasped(self):
+        env = self.env
+        return bool(env._check_grasp(gripper=env.robots[0].gripper, object_geoms=env.needle))
 
     # ------------------------------------------------------------------ actions
     def _action(self, target_pos, target_rot, grip, max_xy=1.0, max_z=1.0, max_r=0.4, gain=1.0):
@@ -981,7 +997,7 @@ class ThreadingExpert:
     # ------------------------------------------------------------------ planning
     # penalties (in "degrees of yaw") for leaving the wrist window / the reach limit
     WRIST_PENALTY = (300.0, 3000.0)  # constant + per rad outside WRIST_W
-    REACH_PENALTY = (300.0, 3000.0)  # constant + per m beyond MAX_REACH
+    REACH_PENALTY = (1500.0, 20000.0)  # constant + per m beyond MAX_REACH (out of reach: avoid)
 
     def _plan_cost(self, dyaw, w, reach):
         cost = np.rad2deg(abs(dyaw)) + 0.1 * np.rad2deg(max(abs(x - WRIST_W_MID) for x in w))
@@ -993,28 +1009,37 @@ class ThreadingExpert:
         return cost
 
     def reset(self):
+        sim = self.env.sim
+        self.needle_id = sim.model.geom_name2id(NEEDLE_GEOM)
+        self.ring_ids = [sim.model.geom_name2id(g) for g in RING_GEOMS]
         self.t = 0
         self.phase = "approach"
         self.phase_t = 0
+        self.regrasps = 0
         p_n, R_n = self._body(NEEDLE_BODY)
         p_t, R_t = self._body(TRIPOD_BODY)
-        self.ring = np.array(self.env.ring_center())
+        self.ring = self._ring_center()
         base_xy = self._body(BASE_BODY)[0][:2]
 
         def azimuth(xy):
             return _heading(np.asarray(xy) - base_xy)
 
-        axis = R_t[:, 0].copy()
-        axis[2] = 0.0
-        axis /= np.linalg.norm(axis)
-        needle_yaw = _heading(R_n[:, 1])
+        axis = self._ring_axis()
+        needle_yaw = _heading(-R_n[:, 1])
         psi = _heading(R_n[:, 0])  # the finger axis goes along the needle body x: two yaws (mod pi)
         handle = p_n + R_n @ HANDLE_CENTER
         az_grasp = azimuth(handle[:2])
+        # waypoints (small random variation for demo diversity)
+        self.pre_dist = self.rng.uniform(0.03, 0.05)
+        self.grasp_dz = self.rng.uniform(-0.002, 0.004)
+        self.safe_dz = TRIPOD_TOP + 0.045 + self.rng.uniform(0.0, 0.02)  # tip height above tripod origin
         best = None
-        for u in (axis, -axis):
-            eef_goal = self.ring[:2] - TIP_TO_HANDLE * u[:2]
-            reach = float(np.linalg.norm(eef_goal - base_xy))
+        for sgn in (1.0, -1.0):
+            u = sgn * axis
+            eef_goal = self.ring[:2] - HANDLE_TO_CENTER * u[:2]
+            # the eef is furthest out at the pre-insertion pose (tip pre_dist in front of the ring)
+            eef_pre = self.ring[:2] - (HANDLE_TO_CENTER + CENTER_TO_TIP + self.pre_dist) * u[:2]
+            reach = max(float(np.linalg.norm(e - base_xy)) for e in (eef_goal, eef_pre))
             az_goal = azimuth(eef_goal)
             d0 = wrap(_heading(u) - needle_yaw)
             for dyaw in (d0, d0 - 2 * np.pi * np.sign(d0)):  # short way, long way round
@@ -1022,20 +1047,16 @@ class ThreadingExpert:
                     w0 = wrap(phi - az_grasp)
                     w = (w0, w0 + dyaw + wrap(az_grasp - az_goal))
                     cost = self._plan_cost(dyaw, w, reach)
+                    if self.verbose:
+                        print(
+                            f"  plan u {np.round(u, 2)} dyaw {np.rad2deg(dyaw):.0f} w {np.round(w, 2)} reach {reach:.3f} cost {cost:.0f}"
+                        )
                     if best is None or cost < best[0]:
-                        best = (cost, u, dyaw, phi, reach, w)
-        _, self.u, self.dyaw, self.phi, reach, w = best
-        self.final_yaw = _heading(self.u)
-        self.R_needle_final = _needle_rot(self.final_yaw)
+                        best = (cost, sgn, dyaw, phi, reach, w)
+        _, self.sgn, self.dyaw, self.phi, reach, w = best
         self.grasp_yaw_ramp = _eef_yaw(eef_pose(self.env)[1])
-
-        # waypoints (small random variation for demo diversity)
-        self.pre_dist = self.rng.uniform(0.03, 0.05)
-        self.grasp_dz = self.rng.uniform(-0.002, 0.004)
-        self.pre = self.ring - self.pre_dist * self.u
-        self.safe_tip_z = p_t[2] + TRIPOD_TOP + 0.045 + self.rng.uniform(0.0, 0.02)
-        self.above_pre = np.array([self.pre[0], self.pre[1], self.safe_tip_z])
         self.ins_s = 0.0
+        self._update_goal()
         if self.verbose:
             print(
                 f"[reset] needle {p_n.round(3)} ring {self.ring.round(3)} u {self.u.round(3)} "
@@ -1043,12 +1064,23 @@ class ThreadingExpert:
                 f"wrist w {np.round(w, 2)} reach {reach:.3f}"
             )
 
+    def _update_goal(self):
+        """Ring centre, insertion direction and the waypoints derived from them (re-read every step)."""
+        self.ring = self._ring_center()
+        self.u = self.sgn * self._ring_axis()
+        self.final_yaw = _heading(self.u)
+        self.R_needle_final = _needle_rot(self.final_yaw)
+        self.pre = self.ring - self.pre_dist * self.u  # tip there before the insertion
+        self.goal_tip = self.ring + CENTER_TO_TIP * self.u  # tip there when the needle centre is in
+        self.safe_tip_z = self._body(TRIPOD_BODY)[0][2] + self.safe_dz
+        self.above_pre = np.array([self.pre[0], self.pre[1], self.safe_tip_z])
+
     def _goto(self, phase):
         if self.verbose:
-            tip = self._tip()
+            c = self._needle_center()
             print(
-                f"[t={self.t:3d}] {self.phase} -> {phase} ({self.phase_t} steps) tip {tip.round(4)} "
-                f"|tip-ring| {np.linalg.norm(tip - self.ring):.4f}"
+                f"[t={self.t:3d}] {self.phase} -> {phase} ({self.phase_t} steps) tip {self._tip().round(4)} "
+                f"|centre-ring| {np.linalg.norm(c - self.ring):.4f} grasp {self._grasped()}"
             )
         self.phase = phase
         self.phase_t = 0
@@ -1061,6 +1093,7 @@ class ThreadingExpert:
         return cur + np.clip(d, -rate, rate)
 
     def act(self) -> np.ndarray:
+        self._update_goal()
         a = self._act()
         self.t += 1
         self.phase_t += 1
@@ -1097,17 +1130,21 @@ class ThreadingExpert:
             if pt >= 12:
                 self.lift_yaw = self._needle_yaw()
                 self.lift_tip = self._tip()
-                self.lift_tip[2] = self.safe_tip_z
                 self._goto("lift")
                 return self._act()
             return self._action(self.close_pos, self.R_grasp, 1.0, max_xy=0.5, max_z=0.5)
 
         if ph == "lift":
+            lift_tip = np.array([self.lift_tip[0], self.lift_tip[1], self.safe_tip_z])
             if self._tip()[2] > self.safe_tip_z - 0.015 or pt > 40:
+                if not self._grasped() and self.regrasps < 2:
+                    self.regrasps += 1
+                    self._goto("approach")
+                    return self._act()
                 self.yaw_ramp = self._needle_yaw()
                 self._goto("transport")
                 return self._act()
-            return self._tip_action(self.lift_tip, _needle_rot(self.lift_yaw), max_xy=0.5, max_z=0.8)
+            return self._tip_action(lift_tip, _needle_rot(self.lift_yaw), max_xy=0.5, max_z=0.8)
 
         if ph == "transport":
             self.yaw_ramp = self._ramp(self.yaw_ramp, self.final_yaw, YAW_RATE, self.dyaw)
@@ -1119,25 +1156,26 @@ class ThreadingExpert:
             return self._tip_action(self.above_pre, _needle_rot(self.yaw_ramp), max_xy=0.8, max_z=0.8)
 
         if ph == "lower":
-            if np.linalg.norm(self._tip() - self.pre) < 0.004 or pt > 60:
+            if np.linalg.norm(self._tip() - self.pre) < 0.003 or pt > 60:
                 self._goto("insert")
                 return self._act()
             return self._tip_action(self.pre, self.R_needle_final, max_xy=0.5, max_z=0.5)
 
         if ph == "insert":
             tip = self._tip()
-            if np.linalg.norm(tip - self.ring) < 0.004 or pt > 80:
+            total = self.pre_dist + CENTER_TO_TIP
+            if np.linalg.norm(self._needle_center() - self.ring) < 0.004 or pt > 120:
                 self._goto("hold")
                 return self._act()
             # moving target along the axis, at most 1 cm ahead of the tip
-            self.ins_s = min(self.pre_dist, self.ins_s + 0.002)
+            self.ins_s = min(total, self.ins_s + 0.002)
             s = min(self.ins_s, (tip - self.pre) @ self.u + 0.01)
             return self._tip_action(
                 self.pre + s * self.u, self.R_needle_final, max_xy=0.3, max_z=0.3, gain=1.5
             )
 
         # hold
-        return self._tip_action(self.ring, self.R_needle_final, max_xy=0.2, max_z=0.2, gain=1.5)
+        return self._tip_action(self.goal_tip, self.R_needle_final, max_xy=0.2, max_z=0.2, gain=1.5)
 
 
 # ---------------------------------------------------------------- tool_hang expert
@@ -1702,9 +1740,9 @@ def check_object_geometry(env, xml, demo, path, use_model_file):
     """
     bodies = {obj.root_body for obj in env.env.model.mujoco_objects}
     ours, theirs = object_geoms(env.model_xml(), bodies), object_geoms(xml, bodies)
-    missing = sorted(set(ours) - set(theirs))
+    missing = [name for name in ours if name not in theirs]  # in model order
     if missing:
-        extra = sorted(set(theirs) - set(ours))
+        extra = [name for name in theirs if name not in ours]
         raise DatasetError(
             f"{path}: the objects in the model_file of {demo} name their geoms differently from this "
             f"{env.spec_.env_name} ({len(missing)} of ours missing, e.g. {', '.join(missing[:3])}; the file has "

@@ -307,3 +307,21 @@ def test_stack_three_hooks():
     set_pose(env, "cubeA", np.array([0.3, -0.3, TABLE_Z + 0.0699]), 0.0)  # floating away from cubeB
     assert not raw._check_cubeA_stacked() and not raw._check_success()
     env.close()
+
+
+def test_threading_expert_geometry_is_the_tasks():
+    """The expert's body-frame constants agree with the compiled needle and tripod."""
+    import collect_demos as cd
+
+    env = RobosuiteEnv("threading", cameras=())
+    m = env.env.sim.model
+    needle, handle = geom(env, "needle_obj_needle"), geom(env, "needle_obj_handle")
+    np.testing.assert_allclose(cd.NEEDLE_CENTER, m.geom_pos[needle], atol=1e-12)
+    np.testing.assert_allclose(cd.HANDLE_CENTER, m.geom_pos[handle], atol=1e-12)
+    np.testing.assert_allclose(cd.TIP, m.geom_pos[needle] - [0, m.geom_size[needle][1], 0], atol=1e-12)
+    assert cd.HANDLE_TO_CENTER == pytest.approx(cd.HANDLE_CENTER[1] - cd.NEEDLE_CENTER[1])
+    assert cd.CENTER_TO_TIP == pytest.approx(cd.NEEDLE_CENTER[1] - cd.TIP[1])
+    ring = [geom(env, name) for name in cd.RING_GEOMS]
+    assert len(ring) == env.env.tripod.num_ring_geoms
+    assert cd.TRIPOD_TOP == pytest.approx(max(m.geom_pos[i][2] + m.geom_size[i][2] for i in ring))
+    env.close()
