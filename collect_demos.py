@@ -531,44 +531,65 @@ class StackThreeExpert(PickPlaceExpert):
 
 
 # ---------------------------------------------------------------- three_piece_assembly expert
-# geometry of robosuite_tasks.ThreePieceAssembly (cell edges; tests/test_tasks.py checks they agree)
-BASE_CELL, P1_CELL, P2_CELL = 0.019, 0.017, 0.02
-P1_HALF, P2_HALF = 1.5 * P1_CELL, 1.0 * P2_CELL  # half edge of the cubes
-BASE_TOP = BASE_CELL  # base top above base centre (base is 2 cells tall)
-POCKET_FLOOR = 0.0  # pocket floor relative to base centre
+# geometry of the task's objects (the same in MimicGen's classes; tests/test_mimicgen_tasks.py checks it)
+BASE_U, P1_U, P2_U = 0.019, 0.017, 0.02  # half edge of each object's cubes
+BODY = {"base": "base_root", "piece_1": "piece_1_root", "piece_2": "piece_2_root"}
+# half extents (z) of each object: the body origin is the bounding-box centre
+TOP = {"base": BASE_U, "piece_1": 3 * P1_U, "piece_2": 4 * P2_U}  # top above the body centre
+BOTTOM = {"piece_1": 3 * P1_U, "piece_2": 4 * P2_U}  # bottom below the body centre
+RADIUS = {"base": 0.13435, "piece_1": 0.07212, "piece_2": 0.08485}  # horizontal bounding radius
+# seat heights relative to the base centre: piece_1's plate on the table inside the hole (the base's
+# bottom is on the table), piece_2 on the base's top (measured 0.099)
+SEAT_DZ = {"piece_1": -BASE_U + 3 * P1_U, "piece_2": 0.099}
+# width between the fingers when holding: piece_1's bar (along body y, 2 u wide in x), piece_2's knob
+GRIP_W = {"piece_1": 2 * P1_U, "piece_2": 2 * P2_U}
+# symmetry of the grasp: piece_1's fingers must close along its body x (across the bar): mod 180 deg;
+# piece_2's knob is a cube: mod 90 deg
+GRASP_PERIOD = {"piece_1": np.pi, "piece_2": np.pi / 2}
+# symmetry of the placement: piece_1's plate in the square hole (mod 90 deg relative to the base);
+# piece_2's slot along piece_1's bar (mod 180 deg relative to piece_1)
+PLACE_PERIOD = {"piece_1": np.pi / 2, "piece_2": np.pi}
 
-# grasp offsets: eef site height above the piece centre. Fingertips reach ~1.1 cm below the eef
-# site; the fingers must stay above the base's ring top (piece_1) / piece_1's top (piece_2) when
-# the piece is seated.
-GRASP_DZ = {"piece_1": 0.012, "piece_2": 0.004}
-HALF = {"piece_1": P1_HALF, "piece_2": P2_HALF}
+# grasp heights: eef site above the piece centre. The finger collision meshes reach ~1.1 cm below the
+# site. piece_1: fingers on the bar (body z -0.017 .. 0.051), kept ~1.3 cm above the plate top (-0.017);
+# piece_2: fingers on the knob (body z 0.04 .. 0.08), kept ~0.7 cm above the full layer (top 0.04).
+GRASP_DZ = {"piece_1": 0.008, "piece_2": 0.058}
 
-# open fingers: centre ~5 cm from the eef axis along the closing direction, ~1.2 cm collision radius
-FINGER_REACH, FINGER_RADIUS = 0.05, 0.012
+# open fingers: outer edges ~5 cm from the eef axis along the closing direction; their collision meshes reach
+# ~1.1 cm below the eef site
+FINGER_REACH, FINGER_DROP = 0.06, 0.011
+TRANSIT_CLEAR = 0.02  # fingertips above the tops of the objects passed over while travelling open
 
 GRASP_STEPS = 12
-# hover height of the eef above the piece centre. Descending from well above keeps the elbow bent for
+# hover height of the eef above the grasp height. Descending from well above keeps the elbow bent for
 # far pieces (x ~ +0.2 is near the Panda's reach): approaching low drives joint 4 past its
 # maximum-reach angle, after which OSC straightens it into its limit and the arm gets stuck.
-HOVER_DZ = 0.12
-CLEAR = 0.03  # carry clearance between the piece's bottom and the target's top
-LOWER_SPEED = 0.006  # m per step while lowering onto the target
-XY_TOL_PLACE = 0.0015
-YAW_TOL_PLACE = np.deg2rad(2.0)
+HOVER_DZ = 0.10
+CLEAR = 0.025  # carry clearance between the piece's bottom and the tops of the objects under its path
+LOWER_SPEED = 0.005  # m per step while lowering into the seat
+FAST_SPEED = 0.02  # m per step while lowering down to the entry height
+ENTRY_DZ = 0.015  # slow down this far above the height where the piece starts to engage
+XY_TOL_PLACE = {"piece_1": 0.002, "piece_2": 0.0012}
+XY_PAUSE = {"piece_1": 0.003, "piece_2": 0.0018}  # no descent while the xy error is larger
+YAW_TOL_PLACE = np.deg2rad(1.5)
 
 # Panda joint 4 (elbow): the arm's reach is maximal near q4 = -0.47 rad (limit -0.07). Far pieces
 # (x ~ 0.2) drive it past that angle; OSC then straightens it into the limit when asked to move
 # toward the robot and the arm stalls. Escape: push outward until the elbow bends again.
-Q4_STRAIGHT, Q4_BENT = -0.30, -0.45
+# Near the straight elbow (q4 ~ -0.47, a singularity) the arm can also stall without passing it: it cannot
+# move back toward the robot. Escape from both: outward and a little down until the elbow is bent to Q4_BENT.
+Q4_STRAIGHT, Q4_NEAR, Q4_BENT = -0.30, -0.75, -0.6
+R_SAFE = 0.72  # horizontal robot-base-to-gripper distance kept while carrying far from the target
+UNSTICK_DROP = {"hover": 0.03, "carry": 0.03, "lower": 0.0}  # how far unstick may go down
 
 TIMEOUT = {
     "unstick": 30,
-    "hover": 60,
+    "hover": 70,
     "descend": 40,
     "grasp": GRASP_STEPS,
     "lift": 30,
     "carry": 80,
-    "lower": 60,
+    "lower": 70,
     "release": 30,
     "retreat": 25,
     "done": 10**9,
@@ -576,19 +597,21 @@ TIMEOUT = {
 
 
 class ThreePieceAssemblyExpert:
-    """ThreePieceAssembly_D0 / _D1 on privileged state (1.00 over 50 seeds each).
+    """ThreePieceAssembly_D0 / _D1 on privileged state.
 
-    For each piece (piece_1 -> base pocket, then piece_2 -> top of piece_1):
+    For each piece (piece_1 -> into the base's hole, then piece_2 -> over piece_1's bar onto the base):
 
-      hover     above the piece at a safe height, gripper yaw aligned with the piece (mod 90 deg); of the
-                two finger axes the one whose open fingers clear the neighbouring objects
+      hover     above the piece at a safe height, gripper yaw aligned with the grasp (piece_1: fingers
+                closing across the bar, mod 180 deg; piece_2: on the knob, mod 90 deg)
       descend   straight down to the grasp height (fingers tracking the piece's xy)
       grasp     close for GRASP_STEPS steps
-      lift      straight up to the carry height; a failed grasp goes back to `hover`
-      carry     move so that the *held piece* (not the gripper) is over the target at
-                combined height + 3 cm, and align the piece's yaw with the target's (mod 90 deg)
-      lower     descend slowly while correcting the piece's xy; stop when the piece stalls or
-                reaches its seat height
+      lift      straight up to the carry height (the piece's bottom CLEAR above every object near its
+                path); a failed grasp goes back to `hover`
+      carry     move so that the *held piece* (not the gripper) is over the target, and align the piece's
+                yaw with the target's (piece_1: base mod 90 deg; piece_2: piece_1 mod 180 deg)
+      lower     descend fast to just above the engagement height, then slowly while correcting the
+                piece's xy (no descent while the xy error is large); a piece that hangs up above its
+                seat is raised a little and re-aligned; stop when the piece reaches its seat
       release   open until the fingers are clear of the piece
       retreat   lift straight up, then check the placement; a misplaced piece is picked again
 
@@ -606,27 +629,76 @@ class ThreePieceAssemblyExpert:
         self.rng = rng
         self.verbose = verbose
 
-    # ------------------------------------------------------------------ state access
+    # ------------------------------------------------------------------ state access (public sim only)
     def _pos(self, name):
-        return self.env._obj_pos(name)
+        env = self.env
+        return np.array(env.sim.data.body_xpos[env.sim.model.body_name2id(BODY[name])])
+
+    def _mat(self, name):
+        env = self.env
+        return np.array(env.sim.data.body_xmat[env.sim.model.body_name2id(BODY[name])]).reshape(3, 3)
 
     def _piece_yaw(self, name):
-        return yaw_of(self.env._obj_mat(name))
+        return yaw_of(self._mat(name))
 
     def _q4(self):
         r = self.env.robots[0]
         return float(self.env.sim.data.qpos[r._ref_joint_pos_indexes[3]])
 
     def _grasped(self, name):
-        return self.env._grasped(getattr(self.env, name))
+        env = self.env
+        return bool(env._check_grasp(gripper=env.robots[0].gripper, object_geoms=getattr(env, name)))
 
     def _target(self, piece):
-        """(xy, seat centre z, top z of the thing below, target yaw) for `piece`."""
+        """(xy, seat centre z, target yaw) for `piece`."""
+        b = self._pos("base")
         if piece == "piece_1":
-            b = self._pos("base")
-            return b[:2], b[2] + POCKET_FLOOR + P1_HALF, b[2] + BASE_TOP, self._piece_yaw("base")
-        p1 = self._pos("piece_1")
-        return p1[:2], p1[2] + P1_HALF + P2_HALF, p1[2] + P1_HALF, self._piece_yaw("piece_1")
+            return b[:2], b[2] + SEAT_DZ["piece_1"], self._piece_yaw("base")
+        return self._pos("piece_1")[:2], b[2] + SEAT_DZ["piece_2"], self._piece_yaw("piece_1")
+
+    def _engage_z(self, piece):
+        """Piece-centre height at which the piece starts to engage its seat."""
+        if piece == "piece_1":  # the plate's bottom at the base's top
+            return self._pos("base")[2] + TOP["base"] + BOTTOM["piece_1"]
+        # the slot's bottom at the bar's top
+        return self._pos("piece_1")[2] + TOP["piece_1"] + BOTTOM["piece_2"]
+
+    def _obstacle_top(self, piece):
+        """Highest top of the other objects whose footprint comes near the straight path of `piece` to
+        its target (the target itself included)."""
+        p = self._pos(piece)[:2]
+        t = self._target(piece)[0]
+        d = t - p
+        L2 = float(d @ d)
+        top = -np.inf
+        for other in ("base", "piece_1", "piece_2"):
+            if other == piece:
+                continue
+            c = self._pos(other)
+            s = 0.0 if L2 < 1e-9 else float(np.clip((c[:2] - p) @ d / L2, 0.0, 1.0))
+            dist = np.linalg.norm(p + s * d - c[:2])
+            if dist < RADIUS[other] + RADIUS[piece] + 0.01:
+                top = max(top, c[2] + TOP[other])
+        return top
+
+    def _transit(self, e, tgt, exclude):
+        """Waypoint toward `tgt` that keeps the open fingers above every object (but `exclude`) near the
+        straight path: rise first, travel at the safe height, then come down over the target."""
+        d = tgt[:2] - e[:2]
+        L2 = float(d @ d)
+        z_safe = tgt[2]
+        for other in ("base", "piece_1", "piece_2"):
+            if other == exclude:
+                continue
+            c = self._pos(other)
+            s = 0.0 if L2 < 1e-9 else float(np.clip((c[:2] - e[:2]) @ d / L2, 0.0, 1.0))
+            if np.linalg.norm(e[:2] + s * d - c[:2]) < RADIUS[other] + FINGER_REACH:
+                z_safe = max(z_safe, c[2] + TOP[other] + FINGER_DROP + TRANSIT_CLEAR)
+        if np.linalg.norm(d) < 0.02:
+            return tgt
+        if e[2] < z_safe - 0.01:
+            return np.array([e[0], e[1], z_safe + 0.005])
+        return np.array([tgt[0], tgt[1], z_safe])
 
     # ------------------------------------------------------------------ orientation
     def _down(self, yaw):
@@ -637,38 +709,11 @@ class ThreePieceAssemblyExpert:
         # yaw of the gripper relative to the reference down pose
         return yaw_of(R @ self.R_down.T)
 
-    def _aligned_yaw(self, obj_yaw, ref=None):
-        """Gripper yaw (relative to R_down) matching obj_yaw mod 90 deg, closest to `ref` (default: current)."""
+    def _aligned_yaw(self, obj_yaw, period, ref=None):
+        """Gripper yaw (relative to R_down) whose finger axis matches obj_yaw mod `period`, closest to `ref`
+        (default: the current yaw)."""
         g = self._grip_yaw() if ref is None else ref
-        return g + wrap(obj_yaw - self.yaw_ref_obj - g, np.pi / 2)
-
-    def _finger_clearance(self, piece, g):
-        """Smallest xy clearance between the open fingers (gripper yaw g, centred on `piece`) and the
-        footprints of the other objects."""
-        p = self._pos(piece)[:2]
-        axis = (rot_z(g) @ self.R_down[:, 0])[:2]  # the fingers sit along the eef site x axis
-        halves = {"base": 2.5 * BASE_CELL, "piece_1": P1_HALF, "piece_2": P2_HALF}
-        best = np.inf
-        for other in ("base", "piece_1", "piece_2"):
-            if other == piece:
-                continue
-            c, yaw = self._pos(other)[:2], self._piece_yaw(other)
-            for sgn in (-1.0, 1.0):
-                f = p + sgn * FINGER_REACH * axis - c
-                local = rot_z(-yaw)[:2, :2] @ f  # footprint frame of `other`
-                out = np.maximum(np.abs(local) - halves[other], 0.0)
-                best = min(best, float(np.linalg.norm(out)) - FINGER_RADIUS)
-        return best
-
-    def _choose_grasp_yaw(self, piece):
-        """Aligned gripper yaw for grasping `piece`: the one closest to the current yaw unless its
-        fingers would come down on a neighbouring object, in which case the one rotated by 90 deg."""
-        g0 = self._aligned_yaw(self._piece_yaw(piece))
-        c0 = self._finger_clearance(piece, g0)
-        if c0 > 0.01:
-            return g0
-        g1 = g0 + np.pi / 2 if g0 < 0 else g0 - np.pi / 2  # same finger axis either way: rotate less
-        return g1 if self._finger_clearance(piece, g1) > c0 else g0
+        return g + wrap(obj_yaw - self.yaw_ref_obj - g, period)
 
     # ------------------------------------------------------------------ interface
     def reset(self):
@@ -681,7 +726,7 @@ class ThreePieceAssemblyExpert:
         z = np.array([0.0, 0.0, -1.0])
         y = np.cross(z, x)
         self.R_down = np.stack([x, y, z], axis=1)
-        # world yaw of the gripper at relative yaw 0 (objects are aligned with it mod 90 deg)
+        # world yaw of the finger (closing) axis at relative yaw 0
         self.yaw_ref_obj = yaw_of(self.R_down)
         self.piece = "piece_1"
         self.phase = "hover"
@@ -691,12 +736,14 @@ class ThreePieceAssemblyExpert:
         self.yaw_cmd = 0.0
         self.z_cmd = None
         self.stall = 0
+        self.hangs = 0
         self.retries = {"piece_1": 0, "piece_2": 0}
         self.eef_hist = []
+        self.p_hist = []
         self.robot_xy = np.array(self.env.robots[0].base_pos[:2])
         # small per-episode variation of the waypoints
         self.hover_dz = HOVER_DZ + self.rng.uniform(-0.01, 0.01)
-        self.clear = CLEAR + self.rng.uniform(-0.005, 0.005)
+        self.clear = CLEAR + self.rng.uniform(-0.004, 0.004)
 
     def _set(self, phase):
         if self.verbose:
@@ -710,7 +757,15 @@ class ThreePieceAssemblyExpert:
     def act(self) -> np.ndarray:
         self.eef_hist.append(eef_pose(self.env)[0])
         del self.eef_hist[:-10]
+        self.p_hist.append(self._pos(self.piece))
+        del self.p_hist[:-10]
         a = self._act()
+        # stalled while asking to move, with the elbow near straight: unstick (next step)
+        stalled = len(self.eef_hist) >= 10 and np.linalg.norm(self.eef_hist[-1] - self.eef_hist[0]) < 0.004
+        ph = self.phase
+        if ph in UNSTICK_DROP and self.k >= 10 and stalled and np.linalg.norm(a[:3]) > 0.2:
+            if self._q4() > Q4_NEAR:
+                self._start_unstick(ph, a[6])
         self.t += 1
         self.k += 1
         return np.clip(a, -1.0, 1.0)
@@ -721,34 +776,22 @@ class ThreePieceAssemblyExpert:
         p = self._pos(piece)
         timed_out = self.k >= TIMEOUT[ph]
 
-        # hover / lower far from the robot can stall with the elbow over-extended: same escape as in
-        # carry, triggered when the gripper has stopped moving
-        stalled = len(self.eef_hist) >= 10 and np.linalg.norm(self.eef_hist[-1] - self.eef_hist[0]) < 0.004
-        if ph in ("hover", "lower") and self.k >= 10 and stalled and self._q4() > Q4_STRAIGHT:
-            self.resume_phase, self.unstick_z = ph, e[2]
-            self.grip = -1.0 if ph == "hover" else 1.0
-            self._set("unstick")
-            return pose_action(env, e, self._down(self.yaw_cmd), self.grip)
-
         if ph == "done":
             return pose_action(env, self.final_pos, self._down(self.yaw_cmd), -1.0)
 
         if ph == "hover":
             if self.k == 0:
-                self.grasp_yaw = self._choose_grasp_yaw(piece)
-            yaw = self._aligned_yaw(self._piece_yaw(piece), self.grasp_yaw)
-            tgt = np.array([p[0], p[1], p[2] + self.hover_dz])
-            # go up first when low, so the fingers do not sweep through objects
-            if e[2] < tgt[2] - 0.02 and np.linalg.norm(e[:2] - tgt[:2]) > 0.02:
-                tgt = np.array([e[0], e[1], tgt[2]])
+                self.grasp_yaw = self._aligned_yaw(self._piece_yaw(piece), GRASP_PERIOD[piece])
+            yaw = self._aligned_yaw(self._piece_yaw(piece), GRASP_PERIOD[piece], self.grasp_yaw)
+            tgt = np.array([p[0], p[1], p[2] + GRASP_DZ[piece] + self.hover_dz])
             yaw_err = abs(yaw - self._grip_yaw())
             if (np.linalg.norm(e - tgt) < 0.01 and yaw_err < np.deg2rad(3)) or timed_out:
                 self.yaw_cmd = yaw
                 self._set("descend")
-            return pose_action(env, tgt, self._down(yaw), -1.0)
+            return pose_action(env, self._transit(e, tgt, piece), self._down(yaw), -1.0)
 
         if ph == "descend":
-            self.yaw_cmd = self._aligned_yaw(self._piece_yaw(piece), self.grasp_yaw)
+            self.yaw_cmd = self._aligned_yaw(self._piece_yaw(piece), GRASP_PERIOD[piece], self.grasp_yaw)
             z = p[2] + GRASP_DZ[piece]
             tgt = np.array([p[0], p[1], max(z, e[2] - 0.03)])
             if abs(e[2] - z) < 0.004 and np.linalg.norm(e[:2] - p[:2]) < 0.004 or timed_out:
@@ -756,32 +799,38 @@ class ThreePieceAssemblyExpert:
             return pose_action(env, tgt, self._down(self.yaw_cmd), -1.0)
 
         if ph == "grasp":
-            tgt = np.array([p[0], p[1], p[2] + GRASP_DZ[piece]]) if self.k < 2 else e
+            # hold a fixed goal (a zero delta lets the arm sag and drift while the fingers close)
+            if self.k < 2:
+                self.hold = np.array([p[0], p[1], p[2] + GRASP_DZ[piece]])
+            tgt = self.hold
             if timed_out:
                 self.grasp_z = e[2]
+                self.lift_xy = e[:2].copy()
+                self.carry_bottom = self._obstacle_top(piece) + self.clear
                 self._set("lift")
             return pose_action(env, tgt, self._down(self.yaw_cmd), 1.0)
 
-        _, seat_z, below_top, tyaw = self._target(piece)
-        carry_z_piece = below_top + self.clear + HALF[piece]  # piece centre while carrying
+        txy, seat_z, tyaw = self._target(piece)
+        carry_z_piece = self.carry_bottom + BOTTOM[piece]  # piece centre while carrying
 
         # (only once the piece is well off the table: dragging it on the table tilts it in the hand)
         if ph == "carry" and self._q4() > Q4_STRAIGHT:
-            self.resume_phase, self.unstick_z, self.grip = ph, e[2], 1.0
-            self._set("unstick")
+            self._start_unstick(ph, 1.0)
             return pose_action(env, e, self._down(self.yaw_cmd), 1.0)
 
         if ph == "lift":
             off = e[2] - p[2]  # eef above piece centre while held
             z = carry_z_piece + off
             # drift toward the target while lifting (mostly vertical): pulling in early keeps far
-            # grasps out of the over-extended arm configuration
-            txy = self._target(piece)[0]
+            # grasps out of the over-extended arm configuration; only once the piece's bottom is above
+            # the objects near its path
             dxy = txy - p[:2]
             n = np.linalg.norm(dxy)
-            drift = n > 1e-6 and self.k >= 3 and self._q4() < Q4_STRAIGHT
-            step = dxy * min(1.0, 0.006 / n) if drift else np.zeros(2)
-            tgt = np.array([e[0] + step[0], e[1] + step[1], min(z, e[2] + 0.03)])
+            high = p[2] - BOTTOM[piece] > self.carry_bottom - self.clear + 0.005
+            drift = n > 1e-6 and self.k >= 3 and self._q4() < Q4_STRAIGHT and high
+            if drift:
+                self.lift_xy = self.lift_xy + dxy * min(1.0, 0.006 / n)
+            tgt = np.array([self.lift_xy[0], self.lift_xy[1], min(z, e[2] + 0.03)])
             lifted = p[2] > self.grasp_z - GRASP_DZ[piece] + 0.02
             if self.k > 5 and not self._grasped(piece) and not lifted:
                 self._fail("lost grasp while lifting")
@@ -796,16 +845,21 @@ class ThreePieceAssemblyExpert:
             if not self._grasped(piece) and self.k > 3:
                 self._fail(f"dropped during {ph}")
                 return pose_action(env, e, self._down(self.yaw_cmd), -1.0)
-            txy, _, _, _ = self._target(piece)
             err_xy = txy - p[:2]
-            yaw_err = wrap(tyaw - self._piece_yaw(piece), np.pi / 2)
+            yaw_err = wrap(tyaw - self._piece_yaw(piece), PLACE_PERIOD[piece])
             self.yaw_cmd = self._grip_yaw() + yaw_err
             off = e[2] - p[2]
             if ph == "carry":
                 z = carry_z_piece + off
                 tgt = np.array([e[0] + err_xy[0], e[1] + err_xy[1], z])
+                # far from the target: keep the gripper within R_SAFE of the robot (at the edge of the
+                # workspace the arm stalls when asked to move inward); the last few cm may go further
+                rel = tgt[:2] - self.robot_xy
+                r = np.linalg.norm(rel)
+                if np.linalg.norm(err_xy) > 0.05 and r > R_SAFE:
+                    tgt[:2] = self.robot_xy + rel * (R_SAFE / r)
                 ok = (
-                    np.linalg.norm(err_xy) < XY_TOL_PLACE
+                    np.linalg.norm(err_xy) < XY_TOL_PLACE[piece]
                     and abs(yaw_err) < YAW_TOL_PLACE
                     and abs(e[2] - z) < 0.006
                 )
@@ -813,12 +867,31 @@ class ThreePieceAssemblyExpert:
                     self._set("lower")
                     self.z_cmd = e[2]
                 return pose_action(env, tgt, self._down(self.yaw_cmd), 1.0)
-            # lower: slow descent with xy correction; pause while the xy error is large
+            # lower: fast to just above the engagement height, then slow with xy correction; pause
+            # while the xy error is large
             z_goal = seat_z + off + 0.002
             if self.z_cmd is None:  # resumed after `unstick`
                 self.z_cmd = e[2]
-            if np.linalg.norm(err_xy) < 0.003:
+            entry = self._engage_z(piece) + ENTRY_DZ + off
+            if self.z_cmd > entry + 0.001:
+                self.z_cmd = max(entry, self.z_cmd - FAST_SPEED)
+            elif np.linalg.norm(err_xy) < XY_PAUSE[piece] and abs(yaw_err) < 2 * YAW_TOL_PLACE:
                 self.z_cmd = max(z_goal - 0.004, self.z_cmd - LOWER_SPEED)
+            # hung up above the seat (the piece has stopped while the command went on down): back up
+            # and re-align
+            hung = (
+                self._q4() < Q4_NEAR
+                and len(self.p_hist) >= 6
+                and seat_z + 0.006 < p[2] < self._engage_z(piece) + 0.003
+                and abs(self.p_hist[-1][2] - self.p_hist[-6][2]) < 0.001
+                and self.z_cmd < e[2] - 0.008
+            )
+            if hung and self.k > 8:
+                self.hangs += 1
+                if self.verbose:
+                    print(f"t={self.t:3d} {piece} hung up at {p.round(4)}: back up")
+                self.z_cmd = e[2] + 0.012
+                self.p_hist.clear()
             tgt = np.array([e[0] + err_xy[0], e[1] + err_xy[1], self.z_cmd])
             if p[2] < seat_z + 0.004:
                 self.stall += 1
@@ -830,15 +903,16 @@ class ThreePieceAssemblyExpert:
             # push radially away from the robot until the elbow is bent past its max-reach angle
             u = e[:2] - self.robot_xy
             u /= np.linalg.norm(u)
-            tgt = np.array([e[0] + 0.03 * u[0], e[1] + 0.03 * u[1], self.unstick_z])
-            if self._q4() < Q4_BENT or timed_out:
+            z = max(self.unstick_z - UNSTICK_DROP[self.resume_phase], e[2] - 0.015)
+            tgt = np.array([e[0] + 0.03 * u[0], e[1] + 0.03 * u[1], z])
+            if (self.k >= 6 and self._q4() < Q4_BENT) or timed_out:
                 self._set(self.resume_phase)
             return pose_action(env, tgt, self._down(self.yaw_cmd), self.grip)
 
         if ph == "release":
             # wait until the fingers are well clear of the piece before moving away
             q = self.env.sim.data.qpos[self.env.robots[0]._ref_gripper_joint_pos_indexes]
-            if (self.k >= 4 and q[0] - q[1] > 2 * (HALF[piece] + 0.01)) or timed_out:
+            if (self.k >= 4 and q[0] - q[1] > GRIP_W[piece] + 0.02) or timed_out:
                 self.retreat_z = e[2] + 0.06
                 self._set("retreat")
             return pose_action(env, e, self._down(self.yaw_cmd), -1.0)
@@ -852,10 +926,18 @@ class ThreePieceAssemblyExpert:
         raise RuntimeError(ph)
 
     # ------------------------------------------------------------------ transitions
+    def _start_unstick(self, phase, grip):
+        if self.verbose:
+            print(f"t={self.t:3d} {self.piece} stalled in {phase} (q4 {self._q4():.2f}): unstick")
+        self.resume_phase, self.unstick_z, self.grip = phase, eef_pose(self.env)[0][2], float(grip)
+        if phase == "hover":
+            self.yaw_cmd = self._grip_yaw()
+        self._set("unstick")
+
     def _placed(self, piece):
-        txy, seat_z, _, _ = self._target(piece)
+        txy, seat_z, _ = self._target(piece)
         p = self._pos(piece)
-        return np.linalg.norm(p[:2] - txy) < 0.01 and abs(p[2] - seat_z) < 0.008
+        return np.linalg.norm(p[:2] - txy) < 0.01 and abs(p[2] - seat_z) < 0.006
 
     def _check_placed(self):
         piece = self.piece
@@ -873,9 +955,11 @@ class ThreePieceAssemblyExpert:
         if self.verbose:
             print(f"t={self.t:3d} {self.piece} FAIL in {self.phase}: {why}")
         self.retries[self.piece] += 1
-        # piece_2 may have knocked piece_1 out of the pocket: redo piece_1 first
+        # piece_2 may have knocked piece_1 out of the hole: redo piece_1 first (unless piece_2 lies on it)
         if self.piece == "piece_2" and not self._placed("piece_1"):
-            self.piece = "piece_1"
+            p1, p2 = self._pos("piece_1"), self._pos("piece_2")
+            if np.linalg.norm(p2[:2] - p1[:2]) > RADIUS["piece_1"] + RADIUS["piece_2"]:
+                self.piece = "piece_1"
         self._set("hover")
 
 

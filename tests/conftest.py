@@ -7,6 +7,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 
+import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
 
@@ -44,3 +45,33 @@ def trained(lift_file, tmp_path_factory):
     )
     bc.train(args)
     return out, args
+
+
+def assert_timeouts_are_done(replay, horizon_chunks):
+    """Every stored episode ends in a done within the task's horizon (a timeout is a done: no window of
+    n-step returns runs into the next episode), and at least one episode timed out."""
+    dones, rewards = np.asarray(replay["dones"]), np.asarray(replay["rewards"])
+    timeouts = 0
+    for e in range(dones.shape[1]):
+        run = 0
+        for t in range(dones.shape[0]):
+            run += 1
+            assert run <= horizon_chunks, (
+                f"env {e}: {run} chunks in one episode; a timeout was not stored as done"
+            )
+            if dones[t, e]:
+                timeouts += run == horizon_chunks and rewards[t, e] <= 0
+                run = 0
+    assert timeouts > 0, "no episode timed out: the test shows nothing"
+
+
+@pytest.fixture
+def short_lift(monkeypatch):
+    """lift with a 40-step horizon (5 chunks), so that a tiny in-process run sees timeouts."""
+    import dataclasses
+
+    import robosuite_tasks
+
+    spec = dataclasses.replace(robosuite_tasks.TASKS["lift"], horizon=40)
+    monkeypatch.setitem(robosuite_tasks.TASKS, "lift", spec)
+    return 5

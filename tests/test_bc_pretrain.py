@@ -78,6 +78,55 @@ def test_flow_sampler_integrates_a_known_velocity_field():
     torch.testing.assert_close(policy.sample(torch.zeros(4, 137), z), expected, rtol=1e-5, atol=1e-5)
 
 
+class TimeField(torch.nn.Module):
+    """v(x, t) = t / 1000 (the UNet is fed 1000 t): Euler at the left end of each step gives
+    x_n = z + (1/n) sum_k k/n = z + (n - 1) / (2n); the right end would give (n + 1) / (2n)."""
+
+    def forward(self, x, t, cond):
+        return (t / 1000.0)[:, None, None].expand_as(x)
+
+
+def test_flow_sampler_evaluates_each_step_at_its_start():
+    policy = tiny_policy(policy="flow")
+    policy.unet = TimeField()
+    z = torch.randn(3, 8, 7) * 0.1
+    torch.testing.assert_close(policy.sample(torch.zeros(3, 137), z), z + 19 / 40, rtol=0, atol=1e-6)
+
+
+class Probe(torch.nn.Module):
+    """A fixed, input-dependent stand-in for the UNet: f(x, t, s) = 0.5 x + t / 100 + mean(s)."""
+
+    def forward(self, x, t, cond):
+        return 0.5 * x + (t.float() / 100.0)[:, None, None] + cond.mean(1)[:, None, None]
+
+
+@pytest.mark.parametrize("kind", ["diffusion", "flow"])
+def test_training_losses_match_the_formulas(kind):
+    """epsilon-prediction MSE at a random DDPM step / velocity (data - noise) MSE at x_t = (1-t) noise + t data,
+    recomputed in float64 from the same random draws."""
+    policy = tiny_policy(policy=kind)
+    policy.unet = Probe()
+    s, actions = torch.randn(6, 137), torch.rand(6, 8, 7) * 2 - 1
+    torch.manual_seed(7)
+    loss = policy.loss(s, actions).item()
+    torch.manual_seed(7)
+    noise = torch.randn_like(actions).double()
+    a, c = actions.double(), s.double().mean(1)[:, None, None]
+    if kind == "diffusion":
+        t = torch.randint(0, 50, (6,))
+        f = [np.cos(((k / 50) + 0.008) / 1.008 * np.pi / 2) ** 2 for k in range(51)]
+        ab = torch.tensor(np.cumprod([1 - min(1 - f[k + 1] / f[k], 0.999) for k in range(50)]))[t][
+            :, None, None
+        ]
+        x = ab.sqrt() * a + (1 - ab).sqrt() * noise
+        ref = ((0.5 * x + t.double()[:, None, None] / 100 + c - noise) ** 2).mean()
+    else:
+        t = torch.rand(6).double()[:, None, None]
+        x = (1 - t) * noise + t * a
+        ref = ((0.5 * x + 1000 * t / 100 + c - (a - noise)) ** 2).mean()
+    assert loss == pytest.approx(ref.item(), rel=1e-5)
+
+
 def test_unet_shape_and_conditioning():
     torch.manual_seed(0)
     unet = bc.ConditionalUnet1D(7, 137, base=16)

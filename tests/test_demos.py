@@ -121,6 +121,7 @@ def test_convert_robosuite_raw_demos(tmp_path):
     with h5py.File(out, "r") as f, h5py.File(raw, "r") as r:
         obs, next_obs, g = load_demo(f, "demo_0")
         np.testing.assert_array_equal(g["states"][:], r["data/demo_1/states"][:])
+        assert g["rewards"][:].sum() == 0 and g["dones"][-1] == 1 and g["dones"][:-1].sum() == 0  # cut short
         assert obs["agentview_image"].shape == (30, 32, 32, 3) and next_obs["agentview_image"].shape == (
             30,
             32,

@@ -10,6 +10,7 @@ import torch
 import torch.nn.functional as F
 
 import gcr_dice_rl as gc
+from conftest import assert_timeouts_are_done
 from gcr_dice_rl import (
     CLIPAttentionPool,
     GCRReward,
@@ -537,3 +538,27 @@ def test_resumed_gcr_run_equals_uninterrupted_run(trained, tmp_path):
         assert torch.equal(v, cb["recipe"]["gcr"]["model"][k]), f"reward model {k} differs after resume"
     for k, v in ca["learner"]["actor"].items():
         assert torch.equal(v, cb["learner"]["actor"][k]), f"actor {k} differs after resume"
+
+
+def test_gcr_train_loop_stores_timeouts_as_done(trained, tmp_path, short_lift):
+    out = tmp_path / "gcr_short.pt"
+    gc.train(tiny_args(trained[0], num_envs=1, total_iterations=12, output=str(out)))
+    assert_timeouts_are_done(torch.load(out, weights_only=False)["replay"], short_lift)
+
+
+def test_defaults_are_the_papers():
+    """GCR(SC) as the paper's appendix gives it: reward scale 10, VIP's discount 0.98, the base camera,
+    and the DICE-RL backbone's defaults unchanged."""
+    args = gc.Args(task="stack_three", device="cpu")
+    assert (
+        args.reward_scale == 10.0
+        and args.vip_gamma == 0.98
+        and gc.GCR_DEFAULTS["reward_backbone"] == "resnet50"
+    )
+    assert (args.num_critics, args.num_candidates, args.tau, args.n_step, args.gamma) == (
+        10,
+        16,
+        0.01,
+        5,
+        0.99,
+    )

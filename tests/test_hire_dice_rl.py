@@ -14,6 +14,7 @@ import torch
 import torch.nn.functional as F
 
 import hire_dice_rl as hp
+from conftest import assert_timeouts_are_done
 from hire_dice_rl import (
     DinoV2,
     EncoderWeightsMissing,
@@ -464,27 +465,29 @@ def ref_potential64(s, off, on, neg, kappa_pos, lam, kappa_neg, rho):
 
 
 @pytest.mark.parametrize(
-    "n_off,n_on,n_neg,lam,kappa_neg",
+    "n_off,n_on,n_neg,lam,kappa_neg,rho",
     [
-        (13, 0, 0, 0.9, None),
-        (9, 4, 0, 0.9, None),
-        (7, 3, 11, 0.9, None),
-        (20, 1, 5, 0.3, 1.0),
-        (0, 6, 2, 0.1, None),
+        (13, 0, 0, 0.9, None, 0.5),
+        (9, 4, 0, 0.9, None, 0.5),
+        (7, 3, 11, 0.9, None, 0.5),
+        (20, 1, 5, 0.3, 1.0, 0.5),
+        (0, 6, 2, 0.1, None, 0.5),
+        (9, 4, 3, 0.9, None, 0.85),  # rho away from 0.5: the mixture's two weights are not interchangeable
+        (6, 8, 3, 0.3, None, 0.1),
     ],
 )
-def test_potential_matches_float64_loop(n_off, n_on, n_neg, lam, kappa_neg):
+def test_potential_matches_float64_loop(n_off, n_on, n_neg, lam, kappa_neg, rho):
     gen = torch.Generator().manual_seed(n_off * 100 + n_on * 10 + n_neg)
     c, p, d = 2, 6, 16
     shared = torch.randn(1, c, p, d, generator=gen)
     s, off, on, neg = (random_tokens(k, c, p, d, gen, shared) for k in (5, n_off, n_on, n_neg))
     phi = hire_potential(
         flatten_features(s), flatten_features(off), flatten_features(on), flatten_features(neg),
-        kappa_pos=10.0, contrast_weight=lam, kappa_neg=kappa_neg,
+        kappa_pos=10.0, contrast_weight=lam, kappa_neg=kappa_neg, pos_online_weight=rho,
     )  # fmt: skip
     kn = lam * 10.0 if kappa_neg is None else kappa_neg
     ref = torch.tensor(
-        [ref_potential64(s[i], off, on, neg, 10.0, lam, kn, 0.5) for i in range(5)], dtype=torch.float64
+        [ref_potential64(s[i], off, on, neg, 10.0, lam, kn, rho) for i in range(5)], dtype=torch.float64
     )
     assert phi.shape == (5,) and phi.dtype == torch.float32
     torch.testing.assert_close(phi.double(), ref, rtol=0, atol=1e-3)
@@ -826,3 +829,15 @@ def test_smoke_run_of_hire_on_lift(trained, tmp_path):
     ckpt = torch.load(out, weights_only=False)
     assert ckpt["iteration"] == 10 and ckpt["meta"]["args"]["encoder"] == "pixel_patches"
     assert ckpt["recipe"]["phi"].shape == (2,) and ckpt["learner"]["critic_updates"] > 0
+
+
+def test_hire_train_loop_stores_timeouts_as_done(trained, tmp_path, short_lift):
+    out = tmp_path / "hire_short.pt"
+    args = hp.Args(
+        task="lift", base_policy=str(trained[0]), num_envs=1, num_eval_envs=1, batch_size=8,
+        updates_per_iteration=1, hidden_dim=16, num_critics=2, random_z_iterations=2, eval_every=0,
+        eval_episodes=0, log_every=5, buffer_size=1000, expert_share_iterations=5, total_iterations=12,
+        encoder="pixel_patches", feature_cache=str(tmp_path / "cache"), output=str(out),
+    )  # fmt: skip
+    hp.train(args)
+    assert_timeouts_are_done(torch.load(out, weights_only=False)["replay"], short_lift)

@@ -150,7 +150,7 @@ def test_ring_centre_is_0189_above_the_table():
 def test_cameras_are_swapped_where_mimicgen_swaps_them(task, swapped):
     env = RobosuiteEnv(task, cameras=())
     m = env.env.sim.model
-    near, full = (robosuite_tasks.AGENTVIEW_FULL, robosuite_tasks.AGENTVIEW)[:: -1 if swapped else 1]
+    near, full = (robosuite_tasks.AGENTVIEW, robosuite_tasks.AGENTVIEW_FULL)[:: -1 if swapped else 1]
     for cam, pose in (("agentview", near), ("agentview_full", full)):
         np.testing.assert_allclose(m.cam_pos[m.camera_name2id(cam)], pose[0], atol=1e-6)
         np.testing.assert_allclose(m.cam_quat[m.camera_name2id(cam)], pose[1], atol=1e-3)
@@ -324,4 +324,24 @@ def test_threading_expert_geometry_is_the_tasks():
     ring = [geom(env, name) for name in cd.RING_GEOMS]
     assert len(ring) == env.env.tripod.num_ring_geoms
     assert cd.TRIPOD_TOP == pytest.approx(max(m.geom_pos[i][2] + m.geom_size[i][2] for i in ring))
+    env.close()
+
+
+def test_three_piece_expert_geometry_is_the_tasks():
+    """The expert's sizes, tops, bottoms and seat heights agree with the compiled objects."""
+    import collect_demos as cd
+
+    env = RobosuiteEnv("three_piece_assembly", cameras=())
+    raw, m = env.env, env.env.sim.model
+    assert (cd.BASE_U, cd.P1_U, cd.P2_U) == (raw.base_size, raw.piece_1_size, raw.piece_2_size)
+    for key, obj in (("base", raw.base), ("piece_1", raw.piece_1), ("piece_2", raw.piece_2)):
+        ids = [i for i in range(m.ngeom) if (m.geom_id2name(i) or "").startswith(obj.name + "_")]
+        top = max(m.geom_pos[i][2] + m.geom_size[i][2] for i in ids)
+        assert cd.TOP[key] == pytest.approx(top) and cd.BODY[key] == obj.root_body
+        assert cd.RADIUS[key] == pytest.approx(obj.horizontal_radius, abs=1e-5)
+        if key in cd.BOTTOM:
+            assert cd.BOTTOM[key] == pytest.approx(-min(m.geom_pos[i][2] - m.geom_size[i][2] for i in ids))
+    # seats: piece_1's plate on the table inside the hole, piece_2 on the base's top
+    assert cd.SEAT_DZ["piece_1"] == pytest.approx(-raw.base_size + cd.BOTTOM["piece_1"])
+    assert cd.SEAT_DZ["piece_2"] == pytest.approx(cd.TOP["base"] + cd.BOTTOM["piece_2"])
     env.close()

@@ -511,3 +511,49 @@ def test_sim_arm_and_cameras(toy_xml, limits):
     ep = yr.run_episode(robot, policy, limits, hz=10, max_chunks=1)
     assert ep["status"] == "ok" and ep["rgb"].shape == (2, 2, 32, 32, 3)
     robot.disconnect()
+
+
+class RunawayLeader:
+    """A leader that waits 4 step caps away from the follower (syncing must take capped steps) and, once the
+    follower has reached it, runs away at 3 step caps per read until the tool is far outside the box."""
+
+    def __init__(self, limits, clock, arm):
+        self.cap, self.clock, self.arm, self.runaway = limits.max_joint_step, clock, arm, 0
+
+    def connect(self):
+        pass
+
+    def read(self):
+        q = HOME.copy()
+        q[0] += 4 * self.cap
+        if self.runaway or abs(self.arm.q[0] - q[0]) < 0.02:
+            self.runaway += 1
+            q[0] += 3 * self.cap * self.runaway
+        return q, self.clock.time()
+
+
+def test_teleop_sends_only_filtered_commands(toy_xml, limits, kin, tmp_path):
+    """Whatever the leader does, every command the arm receives (syncing and recording) is step-capped,
+    inside the joint limits, and inside the box or a hold."""
+    robot = fake_robot(toy_xml, labels=["success"])
+    sent, command = [], robot.arm.command
+
+    def spy(q7):  # what the arm is sent, with the pose it measures when it is sent
+        sent.append((robot.arm.read()[0], np.array(q7, np.float64)))
+        command(q7)
+
+    robot.arm.command = spy
+    leader = RunawayLeader(limits, robot.clock, robot.arm)
+    res = yr.teleop_record(
+        robot, leader, limits, 10, yr.EpisodeStore(tmp_path / "t"), num_demos=1, max_steps=25
+    )
+    assert res["kept"] == 1 and leader.runaway >= 20  # synced, then recorded the runaway
+    lo, hi = np.array(limits.joint_lo), np.array(limits.joint_hi)
+    holds = 0
+    for q_now, q_cmd in sent:
+        assert np.abs(q_cmd[:6] - q_now[:6]).max() <= limits.max_joint_step + 1e-9
+        assert np.all(q_cmd[:6] >= lo - 1e-12) and np.all(q_cmd[:6] <= hi + 1e-12)
+        hold = np.array_equal(q_cmd[:6], q_now[:6])
+        assert hold or yr.in_workspace(kin.ee_pos(q_cmd), limits)
+        holds += hold
+    assert holds > 0, "the leader never drove the tool out of the box: the test shows nothing"

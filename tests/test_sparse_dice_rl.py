@@ -7,6 +7,7 @@ import pytest
 import torch
 
 import sparse_dice_rl as rl
+from conftest import assert_timeouts_are_done
 
 torch.set_num_threads(1)
 
@@ -223,6 +224,38 @@ def test_base_action_cache_and_fresh_noises_give_the_same_losses():
     assert np.abs(base_next.numpy().astype(np.float16).astype(np.float32) - fresh_next.numpy()).max() < 1e-3
 
 
+@pytest.mark.parametrize("share", [0.0, 0.25, 0.5, 1.0])
+def test_batch_online_mask_is_the_rows_provenance(share):
+    """online[i] is True exactly for the rows drawn from the online replay (tagged by their states)."""
+
+    def replay(sign):
+        rep = rl.ChunkReplay(40, 2, 3, 0)
+        for t in range(20):
+            rep.add(np.full((2, 3), sign * (t + 1), np.float32), np.zeros((2, rl.NOISE_DIM)), np.zeros(2),
+                    np.array([t % 7 == 6] * 2))  # fmt: skip
+        return rep
+
+    args = rl.Args(batch_size=12, n_step=5, gamma=0.99, device="cpu")
+    batch, online = rl.sample_batch(replay(+1.0), replay(-1.0), share, args, np.random.default_rng(0))
+    from_online = batch["s"][:, 0] > 0
+    assert torch.equal(online, from_online) and int(online.sum()) == 12 - round(share * 12)
+    if share == 1.0:  # demo windows are closed: the demos' last chunks (their successes) are drawn too
+        args.batch_size = 400
+        batch, _ = rl.sample_batch(replay(+1.0), replay(-1.0), share, args, np.random.default_rng(1))
+        assert -batch["s"][:, 0].min() == 20
+
+
+def test_defaults_are_the_papers():
+    """DICE-RL hyperparameters as the paper's appendix table gives them (resolved for a MimicGen task)."""
+    args = rl.Args(task="stack_three", device="cpu")
+    rl.finalize_args(args)
+    paper = dict(hidden_dim=1024, num_critics=10, num_candidates=16, num_envs=8, updates_per_iteration=20,
+                 batch_size=256, actor_every=2, tau=0.01, lr=1e-4, weight_decay=1e-5, n_step=5, gamma=0.99,
+                 buffer_size=2_000_000, eval_every=200, eval_episodes=100)  # fmt: skip
+    assert {k: getattr(args, k) for k in paper} == paper
+    assert rl.CHUNK == 8 and rl.NOISE_DIM == 56
+
+
 # ---------------------------------------------------------------- the script on the real simulator
 def tiny_args(base_path, **kw):
     return rl.Args(**dict(
@@ -259,6 +292,12 @@ def test_resumed_run_equals_uninterrupted_run(trained, tmp_path):
     for part in ("actor", "critics", "target"):
         for k, v in ca["learner"][part].items():
             assert torch.equal(v, cb["learner"][part][k]), f"{part}.{k} differs after resume"
+
+
+def test_train_loop_stores_timeouts_as_done(trained, tmp_path, short_lift):
+    out = tmp_path / "short.pt"
+    rl.train(tiny_args(trained[0], total_iterations=12, output=str(out)))
+    assert_timeouts_are_done(torch.load(out, weights_only=False)["replay"], short_lift)
 
 
 @pytest.mark.parametrize(

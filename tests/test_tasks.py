@@ -103,17 +103,26 @@ def test_real_mimicgen_detection_ignores_the_pypi_squatter(tmp_path, monkeypatch
     sys.modules.pop("mimicgen", None)
 
 
-def test_stack_three_stages_follow_the_expert_in_order():
-    """task_stages() is all False at the start; the scripted expert reaches each stage, first in task order."""
+STAGES = {
+    "stack_three": (3, ["grasp_A", "A_on_B", "grasp_C", "success"]),
+    "three_piece_assembly": (0, ["grasp_piece_1", "piece_1_in", "grasp_piece_2", "success"]),
+    "threading_d1": (0, ["grasp_needle", "success"]),
+}
+
+
+@pytest.mark.parametrize("task", list(STAGES))
+def test_the_experts_reach_every_stage_in_task_order(task):
+    """task_stages() is all False at the start; the scripted expert reaches each stage, first in task order,
+    and ends released with the task solved."""
     from collect_demos import make_expert
 
-    env = RobosuiteEnv("stack_three", cameras=())
-    env.reset(seed=3, options={"render": False})
-    expert = make_expert("stack_three", env.env, np.random.default_rng(0))
+    seed, names = STAGES[task]
+    env = RobosuiteEnv(task, cameras=())
+    env.reset(seed=seed, options={"render": False})
+    expert = make_expert(task, env.env, np.random.default_rng(0))
     expert.reset()
     stages = robosuite_tasks.task_stages(env.env)
-    assert list(stages) == ["grasp_A", "A_on_B", "grasp_C", "success"]
-    assert not any(stages.values())
+    assert list(stages) == names and not any(stages.values())
     first = {}
     for t in range(env.horizon):
         _, _, terminated, truncated, _ = env.step(expert.act(), render=False)
@@ -122,9 +131,9 @@ def test_stack_three_stages_follow_the_expert_in_order():
                 first.setdefault(name, t)
         if terminated or truncated:
             break
-    assert terminated, "the expert should solve seed 3"
+    assert terminated, f"the expert should solve seed {seed}"
     # `first` holds stages in the order they first held (ties: stage order), so this checks reach and order
-    assert list(first) == list(stages), f"stages first reached in order {list(first)}"
+    assert list(first) == names, f"stages first reached in order {list(first)}"
     final = robosuite_tasks.task_stages(env.env)
-    assert final["A_on_B"] and final["success"] and not final["grasp_C"]
+    assert final["success"] and (task.startswith("threading") or not final[names[2]])
     env.close()

@@ -1,0 +1,176 @@
+"""A light mutation check: plant known bugs one at a time and run the tests that must catch each.
+
+    python benchmarks/mutants.py              # every mutant (about 15 minutes on 2 CPU cores)
+    python benchmarks/mutants.py --only 1 4   # some of them, by number
+
+Each entry is (file, original text, mutant text, test selection, what the bug does). The repository's
+tracked files are copied to a temporary directory once; for each mutant the original text (which must
+occur exactly once) is replaced, the selected tests run there with this Python, and the file is restored.
+A mutant is *killed* when the selection fails, *survived* when it passes; the selection is first run on
+the unmodified copy, so a killed mutant is a test that can fail for the right reason. Exit status 1 when
+any mutant survives or any entry no longer matches its file. Not part of the default test run.
+"""
+
+import argparse
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@dataclass(frozen=True)
+class Mutant:
+    file: str
+    original: str
+    mutant: str
+    tests: str
+    bug: str
+
+
+def T(path):  # noqa: N802 - short helper for test ids
+    return f"tests/{path}"
+
+
+LOOP_ADD = "                rewards,\n                done,\n                *((z.cpu()"
+LOOP_ADD_BAD = "                rewards,\n                terminated,\n                *((z.cpu()"
+MUTANTS = [
+    # ---- wiring between tested functions (the cases that once survived)
+    Mutant("sparse_dice_rl.py", LOOP_ADD, LOOP_ADD_BAD,
+           T("test_sparse_dice_rl.py::test_train_loop_stores_timeouts_as_done"),
+           "replay stores terminated, not done: timeouts bootstrap, windows cross episodes"),
+    Mutant("hire_dice_rl.py", LOOP_ADD, LOOP_ADD_BAD,
+           T("test_hire_dice_rl.py::test_hire_train_loop_stores_timeouts_as_done"), "same, in HiRE's loop"),
+    Mutant("gcr_dice_rl.py", LOOP_ADD, LOOP_ADD_BAD,
+           T("test_gcr_dice_rl.py::test_gcr_train_loop_stores_timeouts_as_done"), "same, in GCR's loop"),
+    Mutant("sparse_dice_rl.py", "online[: args.batch_size - n_exp] = True", "online[n_exp:] = True",
+           T("test_sparse_dice_rl.py::test_batch_online_mask_is_the_rows_provenance"),
+           "the last rows marked online: the actor's Q term sees expert rows"),
+    Mutant("real_yam.py",
+           "            robot.arm.command(safe_command(q_l, q_f, limits, robot.kinematics.ee_pos)[0])",
+           "            robot.arm.command(q_l)",
+           T("test_real_yam_robot.py::test_teleop_sends_only_filtered_commands"),
+           "syncing sends the leader's joints unfiltered"),
+    Mutant("real_yam.py",
+           '        events += [f"step {i}: {e}" for e in ev]\n        robot.arm.command(q_cmd)',
+           '        events += [f"step {i}: {e}" for e in ev]\n        robot.arm.command(q_l)',
+           T("test_real_yam_robot.py::test_teleop_sends_only_filtered_commands"),
+           "teleop recording sends the leader's joints unfiltered"),
+    Mutant("bc_pretrain.py", "t = torch.full((x.shape[0],), k / n, device=x.device)",
+           "t = torch.full((x.shape[0],), (k + 1) / n, device=x.device)",
+           T("test_bc_pretrain.py::test_flow_sampler_evaluates_each_step_at_its_start"),
+           "flow sampler evaluates the field at the end of each step"),
+    Mutant("bc_pretrain.py", "self.unet(x_t, 1000 * t, s), actions - noise)", "self.unet(x_t, 1000 * t, s), noise - actions)",
+           T("test_bc_pretrain.py::test_training_losses_match_the_formulas"), "flow-matching target sign flipped"),
+    Mutant("hire_dice_rl.py", "[1.0 - pos_online_weight, pos_online_weight],",
+           "[pos_online_weight, 1.0 - pos_online_weight],",
+           T("test_hire_dice_rl.py::test_potential_matches_float64_loop"), "the B+ mixture weights swapped (rho)"),
+    Mutant("gcr_dice_rl.py", "    vip_gamma: float = 0.98", "    vip_gamma: float = 0.95",
+           T("test_gcr_dice_rl.py::test_defaults_are_the_papers"), "VIP's discount default changed"),
+    Mutant("sparse_dice_rl.py", "    tau: float = 0.01", "    tau: float = 0.005",
+           T("test_sparse_dice_rl.py::test_defaults_are_the_papers"), "Polyak rate default changed"),
+    # ---- our own: the train loop, the replay, recipes, safety and storage, the demo writer, the tasks
+    Mutant("sparse_dice_rl.py", "done = terminated | truncated  #", "done = terminated  #",
+           T("test_sparse_dice_rl.py::test_train_loop_stores_timeouts_as_done"), "a timeout is not a done"),
+    Mutant("sparse_dice_rl.py", "expert_replay.sample(n_exp, args.n_step, args.gamma, rng, closed=True)",
+           "expert_replay.sample(n_exp, args.n_step, args.gamma, rng, closed=False)",
+           T("test_sparse_dice_rl.py::test_batch_online_mask_is_the_rows_provenance"),
+           "the demos' last chunks (their successes) never sampled"),
+    Mutant("sparse_dice_rl.py", "            m += alive\n", "            m += 1\n",
+           T("test_sparse_dice_rl.py::test_n_step_windows_match_slow_reference"),
+           "s' taken n chunks ahead even after a done"),
+    Mutant("hire_dice_rl.py", "torch._foreach_lerp_(list(target.parameters()), list(source.parameters()), tau)",
+           "torch._foreach_lerp_(list(target.parameters()), list(source.parameters()), 1 - tau)",
+           T("test_shared_blocks.py"), "HiRE's copy of Polyak averaging moves the target by 1 - tau"),
+    Mutant("collect_demos.py", "    dones[-1] = 1\n", "",
+           T("test_demos.py::test_convert_robosuite_raw_demos"), "a converted demo that ends without success has no final done"),
+    Mutant("collect_demos.py", "success[1:].astype(np.float64), dones, model_xml", "success[:-1].astype(np.float64), dones, model_xml",
+           T("test_demos.py::test_layout_is_robomimic"), "rewards r(s) instead of r(s')"),
+    Mutant("collect_demos.py", "n_valid = int(round(valid_fraction * len(self.names)))", "n_valid = 0",
+           T("test_demos.py::test_layout_is_robomimic"), "no validation split"),
+    Mutant("collect_demos.py", "        check_object_geometry(env, model_xml, demo, args.convert, args.use_model_file)\n", "",
+           T("test_demos.py::test_convert_reports_geom_names_and_refuses_other_geometry"),
+           "--convert replays files of another task build silently"),
+    Mutant("real_yam.py", "    capped = cap_joint_step(q6, q_now7[:6], limits)", "    capped = q6",
+           T("test_real_yam_robot.py") + " -k safe_command", "the safety filter no longer caps the step"),
+    Mutant("real_yam.py", '        arrays["label"] = np.array(str(label))', '        arrays["label"] = np.array("success")',
+           T("test_real_yam_robot.py") + " -k 'store or teleop'", "every stored episode labelled a success"),
+    Mutant("robosuite_tasks.py", "< self.tripod.ring_size[1])", "< self.tripod.ring_size[0])",
+           T("test_mimicgen_tasks.py") + " -k threading_success", "threading's success radius is the ring's thickness"),
+    Mutant("robosuite_tasks.py", 'PIECE_2_PATTERN = [_SLOT3, _SLOT3, _FULL3, _KNOB3]', 'PIECE_2_PATTERN = [_SLOT3, _FULL3, _FULL3, _KNOB3]',
+           T("test_mimicgen_tasks.py") + " -k objects", "piece_2's slot one layer shallower"),
+]  # fmt: skip
+
+
+def copy_repo(dst):
+    """The repository's tracked and untracked-but-not-ignored files, copied to dst."""
+    files = subprocess.run(
+        ["git", "ls-files", "-co", "--exclude-standard"], cwd=ROOT, capture_output=True, text=True, check=True
+    ).stdout.split()
+    for f in files:
+        src = ROOT / f
+        if src.is_file():
+            (dst / f).parent.mkdir(parents=True, exist_ok=True)
+            shutil.copy2(src, dst / f)
+
+
+def run_tests(copy, selection, timeout):
+    """rc of pytest on the selection in the copy (124 on timeout)."""
+    cmd = f"{sys.executable} -m pytest -q -x -p no:cacheprovider {selection}"
+    try:
+        return subprocess.run(cmd, shell=True, cwd=copy, capture_output=True, timeout=timeout).returncode
+    except subprocess.TimeoutExpired:
+        return 124
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--only", type=int, nargs="*", help="mutant numbers (1-based) to run")
+    parser.add_argument("--timeout", type=int, default=600, help="seconds per test run")
+    args = parser.parse_args()
+    chosen = [(i, m) for i, m in enumerate(MUTANTS, 1) if not args.only or i in args.only]
+    with tempfile.TemporaryDirectory(prefix="mutants-") as tmp:
+        copy = Path(tmp)
+        copy_repo(copy)
+        selections = sorted({m.tests for _, m in chosen})
+        start = time.time()
+        baseline = [run_tests(copy, s, args.timeout) for s in selections]
+        broken = [s for s, rc in zip(selections, baseline) if rc != 0]
+        print(
+            f"baseline: {len(selections) - len(broken)}/{len(selections)} selections pass ({time.time() - start:.0f} s)"
+        )
+        if broken:
+            sys.exit(f"error: these selections fail without any mutant, fix them first: {broken}")
+        killed = survived = stale = 0
+        for i, m in chosen:
+            path = copy / m.file
+            text = path.read_text()
+            if text.count(m.original) != 1:
+                stale += 1
+                print(
+                    f"[{i:2d}/{len(MUTANTS)}] STALE    {m.file}: the original text occurs {text.count(m.original)} times"
+                )
+                continue
+            path.write_text(text.replace(m.original, m.mutant))
+            t0 = time.time()
+            rc = run_tests(copy, m.tests, args.timeout)
+            path.write_text(text)
+            verdict = "killed" if rc != 0 else "SURVIVED"
+            killed += rc != 0
+            survived += rc == 0
+            print(
+                f"[{i:2d}/{len(MUTANTS)}] {verdict:<8} {time.time() - t0:5.1f} s  {m.file}: {m.bug}",
+                flush=True,
+            )
+    print(
+        f"{killed} killed, {survived} survived, {stale} stale of {len(chosen)} mutants ({time.time() - start:.0f} s)"
+    )
+    sys.exit(1 if survived or stale else 0)
+
+
+if __name__ == "__main__":
+    main()
