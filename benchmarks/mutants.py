@@ -7,7 +7,8 @@ Each entry is (file, original text, mutant text, test selection, what the bug do
 tracked files are copied to a temporary directory once; for each mutant the original text (which must
 occur exactly once) is replaced, the selected tests run there with this Python, and the file is restored.
 A mutant is *killed* when the selection fails, *survived* when it passes; the selection is first run on
-the unmodified copy, so a killed mutant is a test that can fail for the right reason. Exit status 1 when
+the unmodified copy, and a mutant must still compile, so a killed mutant is a test that fails for the
+planted bug. Exit status 1 when
 any mutant survives or any entry no longer matches its file. Not part of the default test run.
 """
 
@@ -76,13 +77,24 @@ MUTANTS = [
     # ---- our own: the train loop, the replay, recipes, safety and storage, the demo writer, the tasks
     Mutant("sparse_dice_rl.py", "done = terminated | truncated  #", "done = terminated  #",
            T("test_sparse_dice_rl.py::test_train_loop_stores_timeouts_as_done"), "a timeout is not a done"),
+    Mutant("hire_dice_rl.py", "                recent.append(float(terminated[i]))", "                recent.append(float(done[i]))",
+           T("test_hire_dice_rl.py::test_hire_train_loop_stores_timeouts_as_done"),
+           "timeouts counted as successes: w_dense = 1 - SR collapses"),
+    Mutant("hire_dice_rl.py", "self.w_dense = 1.0 - float(np.mean(recent)) if recent else 1.0",
+           "self.w_dense = float(np.mean(recent)) if recent else 1.0",
+           T("test_hire_dice_rl.py") + " -k 'recipe or shaping or shaped'", "w_dense = SR instead of 1 - SR"),
+    Mutant("hire_dice_rl.py", "return r_sparse + (w_dense / chunk_len) * (gamma * phi_next - phi)",
+           "return r_sparse + w_dense * (gamma * phi_next - phi)",
+           T("test_hire_dice_rl.py") + " -k 'shaping or shaped'", "shaping not normalised by T_a"),
+    Mutant("gcr_dice_rl.py", "        return self.gcr.expert_reward(r_sparse)", "        return np.asarray(r_sparse, np.float32)",
+           T("test_gcr_dice_rl.py") + " -k 'reward_formula or expert_chunks'", "expert chunks not scaled by 10 like online ones"),
     Mutant("sparse_dice_rl.py", "expert_replay.sample(n_exp, args.n_step, args.gamma, rng, closed=True)",
            "expert_replay.sample(n_exp, args.n_step, args.gamma, rng, closed=False)",
            T("test_sparse_dice_rl.py::test_batch_online_mask_is_the_rows_provenance"),
            "the demos' last chunks (their successes) never sampled"),
-    Mutant("sparse_dice_rl.py", "            m += alive\n", "            m += 1\n",
+    Mutant("sparse_dice_rl.py", "disc = np.where(alive, disc * gamma, disc)", "disc = disc * gamma",
            T("test_sparse_dice_rl.py::test_n_step_windows_match_slow_reference"),
-           "s' taken n chunks ahead even after a done"),
+           "the discount keeps shrinking after a done"),
     Mutant("hire_dice_rl.py", "torch._foreach_lerp_(list(target.parameters()), list(source.parameters()), tau)",
            "torch._foreach_lerp_(list(target.parameters()), list(source.parameters()), 1 - tau)",
            T("test_shared_blocks.py"), "HiRE's copy of Polyak averaging moves the target by 1 - tau"),
@@ -92,7 +104,7 @@ MUTANTS = [
            T("test_demos.py::test_layout_is_robomimic"), "rewards r(s) instead of r(s')"),
     Mutant("collect_demos.py", "n_valid = int(round(valid_fraction * len(self.names)))", "n_valid = 0",
            T("test_demos.py::test_layout_is_robomimic"), "no validation split"),
-    Mutant("collect_demos.py", "        check_object_geometry(env, model_xml, demo, args.convert, args.use_model_file)\n", "",
+    Mutant("collect_demos.py", "\n                check_object_geometry(env, model_xml, demo, args.convert, args.use_model_file)\n", "\n",
            T("test_demos.py::test_convert_reports_geom_names_and_refuses_other_geometry"),
            "--convert replays files of another task build silently"),
     Mutant("real_yam.py", "    capped = cap_joint_step(q6, q_now7[:6], limits)", "    capped = q6",
@@ -156,6 +168,13 @@ def main():
                 )
                 continue
             path.write_text(text.replace(m.original, m.mutant))
+            try:  # a mutant that does not compile would be "killed" by any test: it is a broken entry
+                compile(path.read_text(), str(path), "exec")
+            except SyntaxError as e:
+                path.write_text(text)
+                stale += 1
+                print(f"[{i:2d}/{len(MUTANTS)}] INVALID  {m.file}: the mutant does not compile ({e.msg})")
+                continue
             t0 = time.time()
             rc = run_tests(copy, m.tests, args.timeout)
             path.write_text(text)
@@ -167,7 +186,7 @@ def main():
                 flush=True,
             )
     print(
-        f"{killed} killed, {survived} survived, {stale} stale of {len(chosen)} mutants ({time.time() - start:.0f} s)"
+        f"{killed} killed, {survived} survived, {stale} stale or invalid of {len(chosen)} mutants ({time.time() - start:.0f} s)"
     )
     sys.exit(1 if survived or stale else 0)
 

@@ -47,22 +47,24 @@ def trained(lift_file, tmp_path_factory):
     return out, args
 
 
-def assert_timeouts_are_done(replay, horizon_chunks):
-    """Every stored episode ends in a done within the task's horizon (a timeout is a done: no window of
-    n-step returns runs into the next episode), and at least one episode timed out."""
-    dones, rewards = np.asarray(replay["dones"]), np.asarray(replay["rewards"])
-    timeouts = 0
-    for e in range(dones.shape[1]):
-        run = 0
-        for t in range(dones.shape[0]):
-            run += 1
-            assert run <= horizon_chunks, (
-                f"env {e}: {run} chunks in one episode; a timeout was not stored as done"
-            )
-            if dones[t, e]:
-                timeouts += run == horizon_chunks and rewards[t, e] <= 0
-                run = 0
-    assert timeouts > 0, "no episode timed out: the test shows nothing"
+def assert_timeouts_are_done(ckpt, horizon_chunks):
+    """A run's checkpoint: every stored episode ends in a done within the task's horizon (a timeout is a
+    done: no n-step window runs into the next episode), at least one episode timed out, and the run's
+    record of episode outcomes (`recent`, which sets HiRE's w_dense) counts a timeout as a failure."""
+    replay = ckpt["replay"]
+    dones = np.asarray(replay["dones"])
+    assert dones.shape[1] == 1, "one env: episodes complete in row order"
+    outcomes, run = [], 0
+    for t in range(dones.shape[0]):
+        run += 1
+        assert run <= horizon_chunks, f"{run} chunks in one episode; a timeout was not stored as done"
+        if dones[t, 0]:
+            # an episode that ends early succeeded; one that reaches the horizon timed out (the shaped
+            # rewards cannot tell a success in the very last chunk apart: an untrained policy has none)
+            outcomes.append(float(run < horizon_chunks))
+            run = 0
+    assert 0.0 in outcomes, "no episode timed out: the test shows nothing"
+    assert list(ckpt["recent"]) == outcomes
 
 
 @pytest.fixture

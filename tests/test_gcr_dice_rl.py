@@ -465,6 +465,14 @@ def test_defaults_resolve_for_paper_and_cpu_scale(recipe_parts, capsys):
     assert gc.GCR_DEFAULTS["reward_backbone"] == "resnet50" and gc.GCR_DEFAULTS["reward_width"] == 64
 
 
+def test_recipe_scales_expert_chunks_like_online_ones(recipe_parts):
+    """Expert chunks store 10 r_sparse: the same scale as the online rewards 10 (r_sparse + dPhi)."""
+    base, expert = recipe_parts
+    recipe = gc.RewardRecipe(gc.Args(task="lift", **TINY_GCR), 1, base, expert)
+    r = np.array([0.0, 1.0, 0.0, 1.0], np.float32)
+    np.testing.assert_array_equal(recipe.expert_rewards(r), 10.0 * r)
+
+
 def test_recipe_reward_goals_failures_and_resume(recipe_parts):
     base, expert = recipe_parts
     args = gc.Args(task="lift", fail_segment=2, **TINY_GCR)
@@ -543,7 +551,7 @@ def test_resumed_gcr_run_equals_uninterrupted_run(trained, tmp_path):
 def test_gcr_train_loop_stores_timeouts_as_done(trained, tmp_path, short_lift):
     out = tmp_path / "gcr_short.pt"
     gc.train(tiny_args(trained[0], num_envs=1, total_iterations=12, output=str(out)))
-    assert_timeouts_are_done(torch.load(out, weights_only=False)["replay"], short_lift)
+    assert_timeouts_are_done(torch.load(out, weights_only=False), short_lift)
 
 
 def test_defaults_are_the_papers():

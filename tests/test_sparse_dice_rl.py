@@ -297,7 +297,7 @@ def test_resumed_run_equals_uninterrupted_run(trained, tmp_path):
 def test_train_loop_stores_timeouts_as_done(trained, tmp_path, short_lift):
     out = tmp_path / "short.pt"
     rl.train(tiny_args(trained[0], total_iterations=12, output=str(out)))
-    assert_timeouts_are_done(torch.load(out, weights_only=False)["replay"], short_lift)
+    assert_timeouts_are_done(torch.load(out, weights_only=False), short_lift)
 
 
 @pytest.mark.parametrize(
