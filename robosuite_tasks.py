@@ -251,31 +251,45 @@ class SingleArmEnv_MG(SingleArmEnv):
                         sensor=_make_sensor(s.__name__, modality, s),
                         sampling_rate=self.control_freq,
                     )
-            # two inactive helpers that tools read on demand: the world in the gripper frame and the eef
-            # pose, both as 4x4 homogeneous matrices
-            for name, fn in (
-                ("world_pose_in_gripper", self._world_in_eef),
-                ("eef_control_frame_pose", self._eef_pose),
-            ):
+            # inactive helpers that MimicGen's tools read on demand (4x4 homogeneous matrices)
+            helpers = {
+                "world_pose_in_gripper": self._world_in_gripper,
+                "eef_control_frame_pose": self._control_frame,
+            }
+            for name in self.inactive_helpers:
                 observables[name] = Observable(
                     name=name,
-                    sensor=_make_sensor(name, "object", fn),
+                    sensor=_make_sensor(name, "object", helpers[name]),
                     sampling_rate=self.control_freq,
                     active=False,
                 )
         return observables
 
-    def _eef_pose(self):
+    inactive_helpers = ()  # which of the two a task registers (as MimicGen's classes do)
+
+    def _gripper_pose(self):
+        """The eef pose that the `robot0_eef_pos` / `robot0_eef_quat` observations describe: the grip site's
+        position with the hand body's orientation (robosuite reads the quaternion from the hand body, which
+        is turned 90 degrees about z from the grip site). The `_to_robot0_eef` observables use this frame."""
+        hand = self.sim.model.body_name2id(self.robots[0].robot_model.eef_name)
+        return np.array(self._eef_xpos), np.array(self.sim.data.body_xmat[hand]).reshape(3, 3)
+
+    def _world_in_gripper(self):
+        pos, mat = self._gripper_pose()
         pose = np.eye(4)
-        pose[:3, :3], pose[:3, 3] = np.array(self._eef_xmat).reshape(3, 3), self._eef_xpos
+        pose[:3, :3], pose[:3, 3] = mat.T, -mat.T @ pos
         return pose
 
-    def _world_in_eef(self):
-        return np.linalg.inv(self._eef_pose())
+    def _control_frame(self):
+        """The grip site's pose (the frame OSC controls and `object_centric-state` uses)."""
+        pose = np.eye(4)
+        pose[:3, :3], pose[:3, 3] = self._eef_mat(), self._eef_xpos
+        return pose
 
     def _pose_sensors(self, keys):
-        """For each key: `<key>_pos`, `<key>_quat` (xyzw) and the object's pose in the eef frame
-        `<key>_to_robot0_eef_pos` / `_quat` (the 14-D block per object of the assembly and threading tasks)."""
+        """For each key: `<key>_pos`, `<key>_quat` (xyzw) and the object's pose in the gripper frame of the
+        eef observations (`_gripper_pose`), `<key>_to_robot0_eef_pos` / `_quat`: the 14-D block per object
+        of the assembly and threading tasks."""
         sensors = []
         for key in keys:
 
@@ -286,7 +300,7 @@ class SingleArmEnv_MG(SingleArmEnv):
                 return T.convert_quat(np.array(self.sim.data.body_xquat[self.obj_body_id[key]]), to="xyzw")
 
             def in_eef(key=key):
-                return _relative_pose(self._eef_xpos, self._eef_mat(), self._obj_pos(key), self._obj_mat(key))
+                return _relative_pose(*self._gripper_pose(), self._obj_pos(key), self._obj_mat(key))
 
             for suffix, fn in (
                 ("pos", pos),
@@ -458,7 +472,7 @@ class StackThree_D0(StackThree):
     pass
 
 
-class StackThree_D1(StackThree):
+class StackThree_D1(StackThree_D0):
     xy_range = 0.20
     swap_agentview = True
 
@@ -505,6 +519,7 @@ class ThreePieceAssembly(SingleArmEnv_MG):
     """
 
     swap_agentview = True
+    inactive_helpers = ("world_pose_in_gripper", "eef_control_frame_pose")
     base_range = 0.0  # D0: the base at the table centre
     base_size, piece_1_size, piece_2_size = BASE_SIZE, PIECE_1_SIZE, PIECE_2_SIZE
 
@@ -580,7 +595,7 @@ class ThreePieceAssembly_D0(ThreePieceAssembly):
     pass
 
 
-class ThreePieceAssembly_D1(ThreePieceAssembly):
+class ThreePieceAssembly_D1(ThreePieceAssembly_D0):
     base_range = 0.22
 
 
@@ -631,6 +646,7 @@ def _tripod_object():
 class Threading(SingleArmEnv_MG):
     """Pick the needle and push it through the tripod's ring until the needle's centre is in the ring."""
 
+    inactive_helpers = ("world_pose_in_gripper",)
     # (x range, y range, yaw range, z offset) of the two samplers; the needle is placed first
     needle_place = ((-0.2, -0.05), (0.15, 0.25), (-2 * np.pi / 3, -np.pi / 3), 0.0)
     tripod_place = ((0.0, 0.0), (-0.15, -0.15), (np.pi / 2, np.pi / 2), 0.001)
@@ -670,7 +686,7 @@ class Threading_D0(Threading):
     pass
 
 
-class Threading_D1(Threading):
+class Threading_D1(Threading_D0):
     needle_place = ((-0.2, 0.05), (0.15, 0.25), (-7 * np.pi / 6, np.pi / 6), 0.0)
     tripod_place = ((-0.1, 0.15), (-0.2, -0.1), (np.pi / 6, 5 * np.pi / 6), 0.001)
 

@@ -113,6 +113,9 @@ MUTANTS = [
            T("test_real_yam_robot.py") + " -k 'store or teleop'", "every stored episode labelled a success"),
     Mutant("robosuite_tasks.py", "< self.tripod.ring_size[1])", "< self.tripod.ring_size[0])",
            T("test_mimicgen_tasks.py") + " -k threading_success", "threading's success radius is the ring's thickness"),
+    Mutant("robosuite_tasks.py", "return _relative_pose(*self._gripper_pose(), self._obj_pos(key), self._obj_mat(key))",
+           "return _relative_pose(self._eef_xpos, self._eef_mat(), self._obj_pos(key), self._obj_mat(key))",
+           T("test_mimicgen_tasks.py") + " -k object_state", "object poses in the grip-site frame, not the eef observations'"),
     Mutant("robosuite_tasks.py", 'PIECE_2_PATTERN = [_SLOT3, _SLOT3, _FULL3, _KNOB3]', 'PIECE_2_PATTERN = [_SLOT3, _FULL3, _FULL3, _KNOB3]',
            T("test_mimicgen_tasks.py") + " -k objects", "piece_2's slot one layer shallower"),
 ]  # fmt: skip

@@ -256,7 +256,11 @@ def test_object_state_layouts_and_values():
         for _ in range(3):
             env.step(np.array([0.3, -0.2, 0.1, 0.1, 0.0, 0.2, -1.0]), render=False)
         raw, obs = env.env, env.robot_obs()
-        e_p, e_R = eef_pose(raw)
+        e_p, e_R = eef_pose(raw)  # the grip site: object_centric-state's frame
+        # the frame of the `_to_robot0_eef` observables: the eef observations' own (robot0_eef_quat is the
+        # hand body's orientation, 90 degrees about z from the grip site)
+        g_p, g_R = obs["robot0_eef_pos"], T.quat2mat(obs["robot0_eef_quat"])
+        assert np.abs(g_R - e_R).max() > 0.5
         assert obs["object-state"].shape == (dim,)
         if task == "stack_three":
             A, B, C = (body(env, f"cube{k}_main") for k in "ABC")
@@ -272,7 +276,7 @@ def test_object_state_layouts_and_values():
             parts = []
             for n in names:
                 p, R = body(env, f"{n}_root")
-                parts += [p, quat_xyzw(R), in_frame(e_p, e_R, p, R)]
+                parts += [p, quat_xyzw(R), in_frame(g_p, g_R, p, R)]
             want = np.concatenate(parts)
             keys = ("base", "piece_1", "piece_2") if task.startswith("three") else ("needle", "tripod")
             for k in keys:  # MimicGen's observable names, from obj_body_id's keys
@@ -289,6 +293,16 @@ def test_object_state_layouts_and_values():
             assert obs["object_centric-state"].shape == (35,)
             np.testing.assert_allclose(np.abs(obs["object_centric-state"]), np.abs(want), atol=1e-6)
             assert "world_pose_in_gripper" not in obs and "eef_control_frame_pose" in raw._observables
+        # inactive helpers, registered where MimicGen's classes have them
+        helpers = {"stack_three": set(), "threading": {"world_pose_in_gripper"}}
+        want = helpers.get(task, {"world_pose_in_gripper", "eef_control_frame_pose"})
+        have = {k for k in ("world_pose_in_gripper", "eef_control_frame_pose") if k in raw._observables}
+        assert have == want and not have & set(obs)
+        if "world_pose_in_gripper" in have:
+            world = raw._observables["world_pose_in_gripper"]._sensor(None)
+            gripper = np.eye(4)
+            gripper[:3, :3], gripper[:3, 3] = g_R, g_p
+            np.testing.assert_allclose(world @ gripper, np.eye(4), atol=1e-6)
         env.close()
 
 
