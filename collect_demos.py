@@ -971,8 +971,8 @@ RING_GEOMS = tuple(f"tripod_obj_ring_{n}" for n in range(20))
 HANDLE_CENTER = np.array([0.0, 0.06, 0.0])  # handle cube centre in the needle frame
 TIP = np.array([0.0, -0.08, 0.0])  # needle tip in the needle frame (the needle points along body -y)
 NEEDLE_CENTER = np.array([0.0, -0.02, 0.0])  # centre of the needle geom (the success point)
-CENTER_TO_TIP = 0.06
-HANDLE_TO_CENTER = 0.08  # handle centre (the grasp point) to needle centre, along the needle
+CENTER_TO_TIP = NEEDLE_CENTER[1] - TIP[1]  # 0.06
+HANDLE_TO_CENTER = HANDLE_CENTER[1] - NEEDLE_CENTER[1]  # 0.08: the grasp point to the success point
 TRIPOD_TOP = 0.10  # ring top above the tripod body origin
 # a clean top-down grasp orientation: eef z = world -z, finger axis (eef x) = world y at yaw 0
 R_DOWN = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
@@ -1815,15 +1815,19 @@ def object_geoms(xml, bodies):
 DRAWN_GEOMETRY = {"Lift": "robosuite draws the cube's half size in [0.020, 0.022] m per build"}
 
 
-def check_object_geometry(env, xml, demo, path, use_model_file):
-    """One-line DatasetError unless the file's objects can be replayed here.
+def own_object_geoms(env):
+    """object_geoms of the env's own model (read before any file's model is loaded into it)."""
+    return object_geoms(env.model_xml(), {obj.root_body for obj in env.env.model.mujoco_objects})
+
+
+def check_object_geometry(env, ours, xml, demo, path, use_model_file):
+    """One-line DatasetError unless the file's objects can be replayed here; ours = own_object_geoms(env).
 
     With the file's model (use_model_file) robosuite looks up every geom name of our object models in it,
     so the names must match. Replaying states in our own model additionally needs the same geometry:
     otherwise the states put differently shaped objects in the same poses and the success labels are wrong.
     """
-    bodies = {obj.root_body for obj in env.env.model.mujoco_objects}
-    ours, theirs = object_geoms(env.model_xml(), bodies), object_geoms(xml, bodies)
+    theirs = object_geoms(xml, {obj.root_body for obj in env.env.model.mujoco_objects})
     missing = [name for name in ours if name not in theirs]  # in model order
     if missing:
         extra = [name for name in theirs if name not in ours]
@@ -1851,6 +1855,7 @@ def convert(args):
     """Render observations for a states-only file (robosuite raw demos, robomimic/MimicGen without images)."""
     output = args.output or f"data/{args.task}_converted.hdf5"
     env = RobosuiteEnv(args.task, args.cameras, args.image_size, args.fast_render)
+    ours = own_object_geoms(env)  # once: loading a demo's model_file replaces the env's model
     with open_hdf5(args.convert) as f:
         name = source_env_name(f, args.convert)
         if name != env.spec_.env_name:
@@ -1883,7 +1888,7 @@ def convert(args):
                     print(f"{demo}: clipping {int((np.abs(actions) > 1).sum())} action entries to [-1, 1]")
                     actions = np.clip(actions, -1.0, 1.0)
                 model_xml = model_xml if isinstance(model_xml, str) else model_xml.decode()
-                check_object_geometry(env, model_xml, demo, args.convert, args.use_model_file)
+                check_object_geometry(env, ours, model_xml, demo, args.convert, args.use_model_file)
                 if args.use_model_file:
                     try:
                         env.load_model(model_xml)

@@ -122,7 +122,7 @@ class SingleArmEnv_MG(SingleArmEnv):
     """Table-top single-arm base shared by the MimicGen tasks: a 0.8 x 0.8 x 0.05 table at height 0.8.
 
     Subclasses define `_make_objects()` (returning the objects in model order), `_make_sampler()`,
-    `_check_success()` and `_object_sensors()` (the `object-state` observables, in order).
+    `_check_success()` and `_object_sensors()` ({modality: [(observable name, fn() -> array)]}, in order).
     """
 
     swap_agentview = False  # StackThree_D1 and both ThreePieceAssembly variants exchange the two poses
@@ -244,24 +244,21 @@ class SingleArmEnv_MG(SingleArmEnv):
     def _setup_observables(self):
         observables = super()._setup_observables()
         if self.use_object_obs:
-            for modality, sensors in self._object_sensors().items():
-                for s in sensors:
-                    observables[s.__name__] = Observable(
-                        name=s.__name__,
-                        sensor=_make_sensor(s.__name__, modality, s),
-                        sampling_rate=self.control_freq,
-                    )
-            # inactive helpers that MimicGen's tools read on demand (4x4 homogeneous matrices)
+            # the inactive ones are helpers that MimicGen's tools read on demand (4x4 homogeneous matrices)
             helpers = {
                 "world_pose_in_gripper": self._world_in_gripper,
                 "eef_control_frame_pose": self._control_frame,
             }
-            for name in self.inactive_helpers:
+            entries = [
+                (m, name, fn, True) for m, sensors in self._object_sensors().items() for name, fn in sensors
+            ]
+            entries += [("object", name, helpers[name], False) for name in self.inactive_helpers]
+            for modality, name, fn, active in entries:
                 observables[name] = Observable(
                     name=name,
-                    sensor=_make_sensor(name, "object", helpers[name]),
+                    sensor=_make_sensor(name, modality, fn),
                     sampling_rate=self.control_freq,
-                    active=False,
+                    active=active,
                 )
         return observables
 
@@ -287,29 +284,23 @@ class SingleArmEnv_MG(SingleArmEnv):
         return pose
 
     def _pose_sensors(self, keys):
-        """For each key: `<key>_pos`, `<key>_quat` (xyzw) and the object's pose in the gripper frame of the
-        eef observations (`_gripper_pose`), `<key>_to_robot0_eef_pos` / `_quat`: the 14-D block per object
-        of the assembly and threading tasks."""
+        """For each key, (name, fn) of `<key>_pos`, `<key>_quat` (xyzw) and the object's pose in the gripper
+        frame of the eef observations (`_gripper_pose`), `<key>_to_robot0_eef_pos` / `_quat`: the 14-D block
+        per object of the assembly and threading tasks."""
         sensors = []
         for key in keys:
 
-            def pos(key=key):
-                return self._obj_pos(key)
+            def in_eef(what, key=key):
+                return lambda: _relative_pose(*self._gripper_pose(), self._obj_pos(key), self._obj_mat(key))[
+                    what
+                ]
 
-            def quat(key=key):
-                return T.convert_quat(np.array(self.sim.data.body_xquat[self.obj_body_id[key]]), to="xyzw")
-
-            def in_eef(key=key):
-                return _relative_pose(*self._gripper_pose(), self._obj_pos(key), self._obj_mat(key))
-
-            for suffix, fn in (
-                ("pos", pos),
-                ("quat", quat),
-                ("to_robot0_eef_pos", lambda f=in_eef: f()[0]),
-                ("to_robot0_eef_quat", lambda f=in_eef: f()[1]),
-            ):
-                fn.__name__ = f"{key}_{suffix}"
-                sensors.append(fn)
+            sensors += [
+                (f"{key}_pos", lambda key=key: self._obj_pos(key)),
+                (f"{key}_quat", lambda key=key: self._obj_quat(key)),
+                (f"{key}_to_robot0_eef_pos", in_eef(0)),
+                (f"{key}_to_robot0_eef_quat", in_eef(1)),
+            ]
         return sensors
 
     def _eef_mat(self):
@@ -320,6 +311,10 @@ class SingleArmEnv_MG(SingleArmEnv):
 
     def _obj_mat(self, key):
         return np.array(self.sim.data.body_xmat[self.obj_body_id[key]]).reshape(3, 3)
+
+    def _obj_quat(self, key):
+        """(x, y, z, w), robosuite's observation convention."""
+        return T.convert_quat(np.array(self.sim.data.body_xquat[self.obj_body_id[key]]), to="xyzw")
 
     def _grasped(self, obj):
         return self._check_grasp(gripper=self.robots[0].gripper, object_geoms=obj)
@@ -438,32 +433,22 @@ class StackThree(SingleArmEnv_MG):
 
     def _object_sensors(self):
         """`object-state`, 39-D, in MimicGen's order and sign conventions (note cubeB_to_cubeC = B - C)."""
-        p = self._obj_pos
-
-        def quat(key):
-            return lambda: T.convert_quat(
-                np.array(self.sim.data.body_xquat[self.obj_body_id[key]]), to="xyzw"
-            )
-
-        def named(name, fn):
-            fn.__name__ = name
-            return fn
-
+        p, q = self._obj_pos, self._obj_quat
         eef = lambda: np.array(self._eef_xpos)  # noqa: E731
         return {
             "object": [
-                named("cubeA_pos", lambda: p("cubeA")),
-                named("cubeA_quat", quat("cubeA")),
-                named("cubeB_pos", lambda: p("cubeB")),
-                named("cubeB_quat", quat("cubeB")),
-                named("gripper_to_cubeA", lambda: p("cubeA") - eef()),
-                named("gripper_to_cubeB", lambda: p("cubeB") - eef()),
-                named("cubeA_to_cubeB", lambda: p("cubeB") - p("cubeA")),
-                named("cubeC_pos", lambda: p("cubeC")),
-                named("cubeC_quat", quat("cubeC")),
-                named("gripper_to_cubeC", lambda: p("cubeC") - eef()),
-                named("cubeA_to_cubeC", lambda: p("cubeC") - p("cubeA")),
-                named("cubeB_to_cubeC", lambda: p("cubeB") - p("cubeC")),
+                ("cubeA_pos", lambda: p("cubeA")),
+                ("cubeA_quat", lambda: q("cubeA")),
+                ("cubeB_pos", lambda: p("cubeB")),
+                ("cubeB_quat", lambda: q("cubeB")),
+                ("gripper_to_cubeA", lambda: p("cubeA") - eef()),
+                ("gripper_to_cubeB", lambda: p("cubeB") - eef()),
+                ("cubeA_to_cubeB", lambda: p("cubeB") - p("cubeA")),
+                ("cubeC_pos", lambda: p("cubeC")),
+                ("cubeC_quat", lambda: q("cubeC")),
+                ("gripper_to_cubeC", lambda: p("cubeC") - eef()),
+                ("cubeA_to_cubeC", lambda: p("cubeC") - p("cubeA")),
+                ("cubeB_to_cubeC", lambda: p("cubeB") - p("cubeC")),
             ]
         }
 
@@ -572,18 +557,13 @@ class ThreePieceAssembly(SingleArmEnv_MG):
         `object_centric-state` (35-D: the eef in each object's frame, piece_1 in the base's, piece_2 in
         piece_1's)."""
 
-        def rel(a, b, what):
-            # pose of b in the frame of a; "robot0_eef" is the end effector
-            def pose(key):
-                if key == "robot0_eef":
-                    return np.array(self._eef_xpos), self._eef_mat()
-                return self._obj_pos(key), self._obj_mat(key)
+        def pose(key):  # "robot0_eef" is the grip site
+            if key == "robot0_eef":
+                return np.array(self._eef_xpos), self._eef_mat()
+            return self._obj_pos(key), self._obj_mat(key)
 
-            def fn():
-                return _relative_pose(*pose(a), *pose(b))[what]
-
-            fn.__name__ = f"{b}_{('pos', 'quat')[what]}_rel_{a}"
-            return fn
+        def rel(a, b, what):  # pose of b in the frame of a
+            return f"{b}_{('pos', 'quat')[what]}_rel_{a}", lambda: _relative_pose(*pose(a), *pose(b))[what]
 
         pairs = [("base", "robot0_eef"), ("piece_1", "robot0_eef"), ("piece_2", "robot0_eef")]
         pairs += [("base", "piece_1"), ("piece_1", "piece_2")]

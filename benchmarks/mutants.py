@@ -104,7 +104,7 @@ MUTANTS = [
            T("test_demos.py::test_layout_is_robomimic"), "rewards r(s) instead of r(s')"),
     Mutant("collect_demos.py", "n_valid = int(round(valid_fraction * len(self.names)))", "n_valid = 0",
            T("test_demos.py::test_layout_is_robomimic"), "no validation split"),
-    Mutant("collect_demos.py", "\n                check_object_geometry(env, model_xml, demo, args.convert, args.use_model_file)\n", "\n",
+    Mutant("collect_demos.py", "\n                check_object_geometry(env, ours, model_xml, demo, args.convert, args.use_model_file)\n", "\n",
            T("test_demos.py::test_convert_reports_geom_names_and_refuses_other_geometry"),
            "--convert replays files of another task build silently"),
     Mutant("real_yam.py", "    capped = cap_joint_step(q6, q_now7[:6], limits)", "    capped = q6",

@@ -77,3 +77,28 @@ def short_lift(monkeypatch):
     spec = dataclasses.replace(robosuite_tasks.TASKS["lift"], horizon=40)
     monkeypatch.setitem(robosuite_tasks.TASKS, "lift", spec)
     return 5
+
+
+# ---------------------------------------------------------------- simulator helpers shared by the task tests
+def set_free_body(env, obj_name, pos, rot=None):
+    """Place a free-jointed object (by robosuite object name) at pos with rotation matrix rot."""
+    import robosuite.utils.transform_utils as T
+
+    raw = env.env
+    obj = next(o for o in raw.model.mujoco_objects if o.name == obj_name)
+    quat_xyzw = T.mat2quat(np.eye(3) if rot is None else rot)
+    raw.sim.data.set_joint_qpos(obj.joints[0], np.concatenate([pos, T.convert_quat(quat_xyzw, to="wxyz")]))
+    raw.sim.forward()
+
+
+def body_pose(env, name):
+    """World position (3,) and rotation (3, 3) of a body, by name."""
+    sim = env.env.sim
+    i = sim.model.body_name2id(name)
+    return np.array(sim.data.body_xpos[i]), np.array(sim.data.body_xmat[i]).reshape(3, 3)
+
+
+def park_gripper(env):
+    """Open the gripper and move it out of the way by stepping (so nothing is grasped)."""
+    for _ in range(15):
+        env.env.step(np.array([0, 0, 1.0, 0, 0, 0, -1.0]))

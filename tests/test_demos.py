@@ -161,26 +161,25 @@ def test_failed_collection_leaves_no_file(tmp_path, monkeypatch):
     assert list(tmp_path.iterdir()) == []
 
 
-def mimicgen_style_file(path, xml_edit=lambda xml: xml):
+def mimicgen_style_file(path, xml_edit=lambda xml: xml, edits=None):
     """A states-only Threading_D0 file as MimicGen writes them (env_args, states, actions, model_file), made
-    from our env: a reset state, then a state with the needle's centre in the ring (success)."""
-    from test_mimicgen_tasks import body, set_pose
+    from our env: a reset state, then a state with the needle's centre in the ring (success). One demo per
+    entry of `edits` (functions applied to the model XML; default: just xml_edit)."""
+    from test_tasks import success_state
 
     env = RobosuiteEnv("threading", cameras=())
     env.reset(seed=0, options={"render": False})
     start = env.get_state()
-    p_t, R_t = body(env, "tripod_obj_root")
-    R_n = R_t @ np.array([[0.0, -1, 0], [1, 0, 0], [0, 0, 1]])  # needle -y along the ring axis
-    set_pose(env, "needle_obj", p_t + R_t @ [0, 0, 0.088] - R_n @ [0, -0.02, 0], R_n)
-    assert env.env._check_success()
-    states, xml = np.stack([start, env.get_state()]), xml_edit(env.model_xml())
+    assert success_state("threading", env)
+    states, xml = np.stack([start, env.get_state()]), env.model_xml()
     env.close()
     with h5py.File(path, "w") as f:
         f.create_group("data").attrs["env_args"] = json.dumps({"env_name": "Threading_D0", "type": 1})
-        g = f.create_group("data/demo_0")
-        g.attrs["model_file"] = xml
-        g.create_dataset("states", data=states)
-        g.create_dataset("actions", data=np.zeros((2, 7)))
+        for k, edit in enumerate(edits or [xml_edit]):
+            g = f.create_group(f"data/demo_{k}")
+            g.attrs["model_file"] = edit(xml)
+            g.create_dataset("states", data=states)
+            g.create_dataset("actions", data=np.zeros((2, 7)))
     return path
 
 
@@ -207,6 +206,13 @@ def test_convert_reports_geom_names_and_refuses_other_geometry(tmp_path):
     ) as e:
         convert(Args(task="threading", convert=str(renamed), image_size=16, output=str(tmp_path / "o.hdf5")))
     assert "\n" not in str(e.value) and "robosuite 1.4" not in str(e.value)  # not blamed on the version
+    # every demo is checked, not only the first
+    second = mimicgen_style_file(
+        tmp_path / "second.hdf5",
+        edits=[lambda x: x, lambda x: x.replace("tripod_obj_ring_", "tripod_obj_ring")],
+    )
+    with pytest.raises(DatasetError, match="model_file of demo_1 name their geoms differently"):
+        convert(Args(task="threading", convert=str(second), image_size=16, output=str(tmp_path / "o.hdf5")))
 
     def longer_needle(xml):
         edited, n = re.subn(

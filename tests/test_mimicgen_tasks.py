@@ -10,7 +10,8 @@ import pytest
 import robosuite.utils.transform_utils as T
 
 import robosuite_tasks
-from collect_demos import RobosuiteEnv, pose_action, eef_pose, down_rot
+from collect_demos import RobosuiteEnv, down_rot, eef_pose, pose_action, rot_z
+from conftest import body_pose, park_gripper, set_free_body
 
 TABLE_Z = 0.8
 # compiled subtree mass (kg) of each object and its reset height
@@ -158,50 +159,32 @@ def test_cameras_are_swapped_where_mimicgen_swaps_them(task, swapped):
 
 
 # ---------------------------------------------------------------- success verdicts on constructed states
-def set_pose(env, name, pos, yaw_or_mat):
-    mat = rot_z(yaw_or_mat) if np.isscalar(yaw_or_mat) else yaw_or_mat
-    quat = T.convert_quat(T.mat2quat(mat), to="wxyz")
-    env.env.sim.data.set_joint_qpos(f"{name}_joint0", np.concatenate([pos, quat]))
-    env.env.sim.forward()
-
-
-def rot_z(yaw):
-    c, s = np.cos(yaw), np.sin(yaw)
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-
-
-def park(env):
-    for _ in range(15):
-        env.env.step(np.array([0, 0, 1.0, 0, 0, 0, -1.0]))
-
-
-def body(env, name):
-    i = env.env.sim.model.body_name2id(name)
-    return np.array(env.env.sim.data.body_xpos[i]), np.array(env.env.sim.data.body_xmat[i]).reshape(3, 3)
-
-
 @pytest.mark.parametrize("task", ["three_piece_assembly", "three_piece_assembly_d1"])
 def test_three_piece_success_needs_piece_2_seated_and_released(task):
     env = RobosuiteEnv(task, cameras=())
     env.reset(seed=1, options={"render": False})
-    park(env)
+    park_gripper(env)
     raw = env.env
-    base, _ = body(env, "base_root")
+    base, _ = body_pose(env, "base_root")
     yaw = 0.3  # any yaw shared by the pieces; the base's own yaw is 0
-    set_pose(env, "piece_1", np.r_[base[:2], TABLE_Z + 0.051], yaw)  # plate on the table in the hole
+    set_free_body(
+        env, "piece_1", np.r_[base[:2], TABLE_Z + 0.051], rot_z(yaw)
+    )  # plate on the table in the hole
     assert raw._check_first_piece_is_assembled() and not raw._check_success()
-    set_pose(env, "piece_2", np.r_[base[:2], base[2] + 0.099], yaw)  # straddling the bar, on the base
+    set_free_body(
+        env, "piece_2", np.r_[base[:2], base[2] + 0.099], rot_z(yaw)
+    )  # straddling the bar, on the base
     assert raw._get_partial_task_metrics() == {"first_piece_assembled": True, "task": True}
     seated = raw.sim.get_state().flatten()
     for _ in range(10):  # it is a resting state: physics keeps it seated
         raw.step(np.array([0, 0, 0, 0, 0, 0, -1.0]))
     assert raw._check_success()
-    set_pose(env, "piece_2", np.r_[base[:2], base[2] + 0.099 + 0.02], yaw)  # hovering 2 cm
+    set_free_body(env, "piece_2", np.r_[base[:2], base[2] + 0.099 + 0.02], rot_z(yaw))  # hovering 2 cm
     assert raw._check_first_piece_is_assembled() and not raw._check_success()
     # seated but grasped: bring the open gripper down onto the knob and close it
     raw.sim.set_state_from_flattened(seated)
     raw.sim.forward()
-    knob = lambda: body(env, "piece_2_root")[0] + np.array([0, 0, 0.062])  # noqa: E731
+    knob = lambda: body_pose(env, "piece_2_root")[0] + np.array([0, 0, 0.062])  # noqa: E731
     grip_rot = down_rot(yaw)
     for target, steps, grip in ((knob() + [0, 0, 0.08], 60, -1.0), (knob(), 50, -1.0), (knob(), 15, 1.0)):
         for _ in range(steps):
@@ -216,31 +199,29 @@ def test_three_piece_success_needs_piece_2_seated_and_released(task):
 def test_threading_success_is_the_needle_centre_in_the_ring(task):
     env = RobosuiteEnv(task, cameras=())
     env.reset(seed=2, options={"render": False})
-    park(env)
+    park_gripper(env)
     raw = env.env
-    p_t, R_t = body(env, "tripod_obj_root")
+    p_t, R_t = body_pose(env, "tripod_obj_root")
     ring = p_t + R_t @ np.array([0.0, 0.0, 0.088])
     # needle body -y (its pointing direction) along the ring axis, tripod body +x
     R_n = R_t @ rot_z(np.pi / 2)
     np.testing.assert_allclose(R_n @ [0, -1.0, 0], R_t[:, 0], atol=1e-12)
-    set_pose(env, "needle_obj", ring - R_n @ np.array([0.0, -0.02, 0.0]), R_n)  # needle centre at the ring
+    set_free_body(
+        env, "needle_obj", ring - R_n @ np.array([0.0, -0.02, 0.0]), R_n
+    )  # needle centre at the ring
     assert raw._check_success()
-    set_pose(env, "needle_obj", ring - R_n @ np.array([0.0, -0.08, 0.0]), R_n)  # tip at the ring only
+    set_free_body(env, "needle_obj", ring - R_n @ np.array([0.0, -0.08, 0.0]), R_n)  # tip at the ring only
     assert not raw._check_success()
-    set_pose(env, "needle_obj", ring - R_n @ np.array([0.0, -0.02 + 0.011, 0.0]), R_n)  # 1.1 cm short
+    set_free_body(env, "needle_obj", ring - R_n @ np.array([0.0, -0.02 + 0.011, 0.0]), R_n)  # 1.1 cm short
     assert raw._check_success()
-    set_pose(env, "needle_obj", ring - R_n @ np.array([0.0, -0.02 + 0.013, 0.0]), R_n)  # 1.3 cm short
+    set_free_body(env, "needle_obj", ring - R_n @ np.array([0.0, -0.02 + 0.013, 0.0]), R_n)  # 1.3 cm short
     assert not raw._check_success()
     env.close()
 
 
 # ---------------------------------------------------------------- hooks and observables
-def quat_xyzw(mat):
-    return T.mat2quat(mat)
-
-
 def in_frame(pa, Ra, pb, Rb):
-    return np.r_[Ra.T @ (pb - pa), quat_xyzw(Ra.T @ Rb)]
+    return np.r_[Ra.T @ (pb - pa), T.mat2quat(Ra.T @ Rb)]
 
 
 def test_object_state_layouts_and_values():
@@ -263,8 +244,8 @@ def test_object_state_layouts_and_values():
         assert np.abs(g_R - e_R).max() > 0.5
         assert obs["object-state"].shape == (dim,)
         if task == "stack_three":
-            A, B, C = (body(env, f"cube{k}_main") for k in "ABC")
-            q = [quat_xyzw(X[1]) for X in (A, B, C)]
+            A, B, C = (body_pose(env, f"cube{k}_main") for k in "ABC")
+            q = [T.mat2quat(X[1]) for X in (A, B, C)]
             want = np.concatenate(
                 [A[0], q[0], B[0], q[1], A[0] - e_p, B[0] - e_p, B[0] - A[0], C[0], q[2], C[0] - e_p]
                 + [C[0] - A[0], B[0] - C[0]]
@@ -275,8 +256,8 @@ def test_object_state_layouts_and_values():
             )
             parts = []
             for n in names:
-                p, R = body(env, f"{n}_root")
-                parts += [p, quat_xyzw(R), in_frame(g_p, g_R, p, R)]
+                p, R = body_pose(env, f"{n}_root")
+                parts += [p, T.mat2quat(R), in_frame(g_p, g_R, p, R)]
             want = np.concatenate(parts)
             keys = ("base", "piece_1", "piece_2") if task.startswith("three") else ("needle", "tripod")
             for k in keys:  # MimicGen's observable names, from obj_body_id's keys
@@ -285,7 +266,9 @@ def test_object_state_layouts_and_values():
                 )
         np.testing.assert_allclose(np.abs(obs["object-state"]), np.abs(want), atol=1e-6)  # quats: sign-free
         if task == "three_piece_assembly":
-            (pb, Rb), (p1, R1), (p2, R2) = (body(env, f"{n}_root") for n in ("base", "piece_1", "piece_2"))
+            (pb, Rb), (p1, R1), (p2, R2) = (
+                body_pose(env, f"{n}_root") for n in ("base", "piece_1", "piece_2")
+            )
             want = np.concatenate(
                 [in_frame(pb, Rb, e_p, e_R), in_frame(p1, R1, e_p, e_R), in_frame(p2, R2, e_p, e_R)]
                 + [in_frame(pb, Rb, p1, R1), in_frame(p1, R1, p2, R2)]
@@ -309,16 +292,18 @@ def test_object_state_layouts_and_values():
 def test_stack_three_hooks():
     env = RobosuiteEnv("stack_three", cameras=())
     env.reset(seed=0, options={"render": False})
-    park(env)
+    park_gripper(env)
     raw = env.env
     assert {raw.cubeA_body_id, raw.cubeB_body_id, raw.cubeC_body_id} == set(raw.obj_body_id.values())
-    set_pose(env, "cubeB", np.array([0.1, 0.1, TABLE_Z + 0.025]), 0.0)
-    set_pose(env, "cubeA", np.array([0.1, 0.1, TABLE_Z + 0.0699]), 0.0)
+    set_free_body(env, "cubeB", np.array([0.1, 0.1, TABLE_Z + 0.025]), rot_z(0.0))
+    set_free_body(env, "cubeA", np.array([0.1, 0.1, TABLE_Z + 0.0699]), rot_z(0.0))
     assert raw._check_cubeA_lifted() and not raw._check_cubeC_lifted() and raw._check_cubeA_stacked()
     assert raw.staged_rewards() == (0.0, 0.0, 0.0) and not raw._check_success()
-    set_pose(env, "cubeC", np.array([0.1, 0.1, TABLE_Z + 0.1098]), 0.0)
+    set_free_body(env, "cubeC", np.array([0.1, 0.1, TABLE_Z + 0.1098]), rot_z(0.0))
     assert raw._check_cubeC_stacked() and raw.staged_rewards() == (0.0, 0.0, 1.0) and raw._check_success()
-    set_pose(env, "cubeA", np.array([0.3, -0.3, TABLE_Z + 0.0699]), 0.0)  # floating away from cubeB
+    set_free_body(
+        env, "cubeA", np.array([0.3, -0.3, TABLE_Z + 0.0699]), rot_z(0.0)
+    )  # floating away from cubeB
     assert not raw._check_cubeA_stacked() and not raw._check_success()
     env.close()
 
@@ -333,8 +318,6 @@ def test_threading_expert_geometry_is_the_tasks():
     np.testing.assert_allclose(cd.NEEDLE_CENTER, m.geom_pos[needle], atol=1e-12)
     np.testing.assert_allclose(cd.HANDLE_CENTER, m.geom_pos[handle], atol=1e-12)
     np.testing.assert_allclose(cd.TIP, m.geom_pos[needle] - [0, m.geom_size[needle][1], 0], atol=1e-12)
-    assert cd.HANDLE_TO_CENTER == pytest.approx(cd.HANDLE_CENTER[1] - cd.NEEDLE_CENTER[1])
-    assert cd.CENTER_TO_TIP == pytest.approx(cd.NEEDLE_CENTER[1] - cd.TIP[1])
     ring = [geom(env, name) for name in cd.RING_GEOMS]
     assert len(ring) == env.env.tripod.num_ring_geoms
     assert cd.TRIPOD_TOP == pytest.approx(max(m.geom_pos[i][2] + m.geom_size[i][2] for i in ring))
