@@ -291,9 +291,10 @@ class SingleArmEnv_MG(SingleArmEnv):
         for key in keys:
 
             def in_eef(what, key=key):
-                return lambda: _relative_pose(*self._gripper_pose(), self._obj_pos(key), self._obj_mat(key))[
-                    what
-                ]
+                def fn():
+                    return _relative_pose(*self._gripper_pose(), self._obj_pos(key), self._obj_mat(key))[what]
+
+                return fn
 
             sensors += [
                 (f"{key}_pos", lambda key=key: self._obj_pos(key)),
