@@ -24,6 +24,7 @@ Departures from the paper, all deliberate:
 """
 
 import copy
+import errno
 import json
 import math
 import os
@@ -759,13 +760,30 @@ def load_base_policy(path, task=None, cameras=None, image_size=None, fast_render
     return policy.to(device), ckpt
 
 
-def save_atomic(obj, path):
-    """torch.save to a temp file in the same directory, then rename: a crash never leaves half a file."""
+def write_atomic(path, write):
+    """write(f) into a temp file beside `path`, flushed to disk, then renamed over `path`: a crash or a full
+    disk never leaves half a file, the previous file stays as it was and the temp file is removed."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    torch.save(obj, tmp)
-    os.replace(tmp, path)
+    try:
+        with open(tmp, "wb") as f:  # a file object: a full disk raises ENOSPC here, not a cryptic torch error
+            write(f)
+            f.flush()
+            os.fsync(f.fileno())  # on disk before the rename makes it the file
+        os.replace(tmp, path)
+    except BaseException as e:
+        tmp.unlink(missing_ok=True)
+        if isinstance(e, OSError) and e.errno in (errno.ENOSPC, errno.EDQUOT):
+            raise CheckpointError(
+                f"disk full at {path}: free space there (the previous file is intact)"
+            ) from None
+        raise
+
+
+def save_atomic(obj, path):
+    """torch.save through write_atomic."""
+    write_atomic(path, lambda f: torch.save(obj, f))
 
 
 # ==== END BASE POLICY ====

@@ -45,6 +45,7 @@ official GCR code is public):
 """
 
 import copy
+import errno
 import json
 import math
 import os
@@ -856,13 +857,30 @@ def load_base_policy(path, task=None, cameras=None, image_size=None, fast_render
     return policy.to(device), ckpt
 
 
-def save_atomic(obj, path):
-    """torch.save to a temp file in the same directory, then rename: a crash never leaves half a file."""
+def write_atomic(path, write):
+    """write(f) into a temp file beside `path`, flushed to disk, then renamed over `path`: a crash or a full
+    disk never leaves half a file, the previous file stays as it was and the temp file is removed."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    torch.save(obj, tmp)
-    os.replace(tmp, path)
+    try:
+        with open(tmp, "wb") as f:  # a file object: a full disk raises ENOSPC here, not a cryptic torch error
+            write(f)
+            f.flush()
+            os.fsync(f.fileno())  # on disk before the rename makes it the file
+        os.replace(tmp, path)
+    except BaseException as e:
+        tmp.unlink(missing_ok=True)
+        if isinstance(e, OSError) and e.errno in (errno.ENOSPC, errno.EDQUOT):
+            raise CheckpointError(
+                f"disk full at {path}: free space there (the previous file is intact)"
+            ) from None
+        raise
+
+
+def save_atomic(obj, path):
+    """torch.save through write_atomic."""
+    write_atomic(path, lambda f: torch.save(obj, f))
 
 
 # ==== END BASE POLICY ====
@@ -964,30 +982,74 @@ def select_max_q_min(critics, s, cand):
 
 
 @torch.no_grad()
-def act(base, actor, critics, s, gen, num_candidates, random_z=False):
-    """Choose one chunk per state. s [B, 137] -> (chunk [B, 56], noises z [B, K, 56], base chunks [B, K, 56]).
-
-    All K noises and their base chunks are returned for the base-action cache; with random_z the first
-    (random) candidate is executed instead of the max_q_min choice (the first iterations of training).
-    """
-    # noises come from a CPU generator whatever the device: the same seed gives the same noises everywhere,
-    # and the generator's state is saved with the checkpoint
-    z = torch.randn((len(s), num_candidates, NOISE_DIM), generator=gen).to(s.device)
+def act(base, actor, critics, s, z, random_z=False):
+    """Choose one chunk per state from K noises each. s [B, 137], z [B, K, 56] -> (chunk [B, 56], base
+    chunks [B, K, 56]); the base chunks are kept for the base-action cache. With random_z the first
+    (random) candidate is executed instead of the max_q_min choice (the first iterations of training)."""
     base_a = base_chunks(base, s, z)
     cand, _ = candidate_chunks(actor, s, z, base_a)
     if random_z:
-        return cand[:, 0], z, base_a
+        return cand[:, 0], base_a
     pick = select_max_q_min(critics, s, cand)
-    return cand[torch.arange(len(s), device=s.device), pick], z, base_a
+    return cand[torch.arange(len(s), device=s.device), pick], base_a
+
+
+# ---------------------------------------------------------------- counter-based noises
+# The replay does not store the K noises of a chunk: noise k of the chunk with id n is a pure function of
+# (seed, n, k), Philox4x32-10 (Salmon et al. 2011) on the counter (block, n_lo, n_hi, 0), block = 14 k + j
+# for the 14 blocks of 4 words that Box-Muller turns into 56 normals. Integer arithmetic is exact on every
+# device and the Box-Muller step runs in float64 before rounding to float32, so the noises regenerated for
+# an update are the ones the chunk was acted with (tests: Random123's known answers and the round trip).
+PHILOX_M, PHILOX_W, MASK32 = (0xD2511F53, 0xCD9E8D57), (0x9E3779B9, 0xBB67AE85), 0xFFFFFFFF
+EXPERT_NOISE_IDS = 1 << 40  # demo chunk i has noise id 2^40 + i; online chunks count up from 0
+
+
+def _mulhilo32(m, x):
+    """(hi, lo) 32-bit halves of m * x for int64 tensors x < 2^32, in 16-bit pieces so nothing overflows."""
+    p_lo, p_hi = (x & 0xFFFF) * m, (x >> 16) * m
+    q = ((p_hi & 0xFFFF) << 16) + p_lo
+    return (p_hi >> 16) + (q >> 32), q & MASK32
+
+
+def philox4x32(c, key):
+    """Philox4x32-10: four int64 tensors of 32-bit counter words and a (k0, k1) key -> four output words."""
+    c0, c1, c2, c3 = c
+    k0, k1 = key
+    for r in range(10):
+        if r:
+            k0, k1 = (k0 + PHILOX_W[0]) & MASK32, (k1 + PHILOX_W[1]) & MASK32
+        hi0, lo0 = _mulhilo32(PHILOX_M[0], c0)
+        hi1, lo1 = _mulhilo32(PHILOX_M[1], c2)
+        c0, c1, c2, c3 = hi1 ^ c1 ^ k0, lo1, hi0 ^ c3 ^ k1, lo0
+    return c0, c1, c2, c3
+
+
+def chunk_noises(seed, nid, k):
+    """The noises of chunks: nid [B] int64 noise ids, k = K (all K) or indices [B, J] -> z [B, K or J, 56]."""
+    if isinstance(k, int):
+        k = torch.arange(k, device=nid.device).expand(len(nid), -1)
+    blocks = NOISE_DIM // 4
+    c0 = k[..., None] * blocks + torch.arange(blocks, device=nid.device)  # [B, J, 14]
+    c1 = (nid & MASK32)[:, None, None].expand_as(c0)
+    c2 = (nid >> 32)[:, None, None].expand_as(c0)
+    w = philox4x32((c0, c1, c2, torch.zeros_like(c0)), (seed & MASK32, (seed >> 32) & MASK32))
+    u = [x.double() * 2.0**-32 for x in w]
+    r0, r1 = (-2 * torch.log1p(-u[0])).sqrt(), (-2 * torch.log1p(-u[2])).sqrt()  # 1 - u in (0, 1]
+    z = torch.stack([r0 * torch.cos(2 * math.pi * u[1]), r0 * torch.sin(2 * math.pi * u[1]),
+                     r1 * torch.cos(2 * math.pi * u[3]), r1 * torch.sin(2 * math.pi * u[3])], -1)  # fmt: skip
+    return z.reshape(*k.shape, NOISE_DIM).float()
 
 
 # ---------------------------------------------------------------- replay of chunk transitions
 class ChunkReplay:
-    """Chunk transitions in a ring of [T, num_envs] rows: an env's consecutive chunks are consecutive rows.
+    """Chunk transitions in a ring of [T, num_envs] rows: an env's consecutive chunks are consecutive rows;
+    row g (counted from the first) lives at physical row g mod T.
 
     Per chunk: state s (137 float32, computed once when the frame was observed), executed chunk A (56
-    float32), stored reward, done; with the base-action cache the K noises and base chunks at s (float16).
-    Arrays are allocated lazily by the OS (np.zeros), so an unused capacity costs no memory.
+    float32), stored reward, done, noise id; with the base-action cache the K base chunks pi_b(s, z_k) at s
+    (float16; the noises z_k are regenerated from the id by chunk_noises). Arrays are allocated lazily by
+    the OS (np.zeros), so an unused capacity costs no memory. Checkpoints store the rows as append-only
+    segment files (write_segment / load_segments): a save writes only the rows added since the last one.
     """
 
     def __init__(self, capacity, num_envs, state_dim, cache_k, cache_dtype=np.float16):
@@ -997,21 +1059,25 @@ class ChunkReplay:
         self.actions = np.zeros((t, num_envs, NOISE_DIM), np.float32)
         self.rewards = np.zeros((t, num_envs), np.float32)
         self.dones = np.zeros((t, num_envs), bool)
+        self.nids = np.zeros((t, num_envs), np.int64)
         self.cache_k = cache_k
         if cache_k:
-            self.z = np.zeros((t, num_envs, cache_k, NOISE_DIM), cache_dtype)
             self.base = np.zeros((t, num_envs, cache_k, NOISE_DIM), cache_dtype)
 
     @staticmethod
     def bytes_per_chunk(state_dim, cache_k, cache_itemsize=2):
-        return 4 * state_dim + 4 * NOISE_DIM + 4 + 1 + 2 * cache_k * NOISE_DIM * cache_itemsize
+        return 4 * state_dim + 4 * NOISE_DIM + 4 + 1 + 8 + cache_k * NOISE_DIM * cache_itemsize
 
-    def add(self, s, a, r, done, z=None, base_a=None):
-        """One row: s [E, 137], a [E, 56], r [E], done [E], z and base_a [E, K, 56]."""
+    def next_nids(self):
+        """Noise ids [num_envs] of the row the next `add` writes (online chunks: g * num_envs + env)."""
+        return self.total * self.num_envs + np.arange(self.num_envs)
+
+    def add(self, s, a, r, done, nid, base_a=None):
+        """One row: s [E, 137], a [E, 56], r [E], done [E], noise ids [E], base chunks [E, K, 56]."""
         i = self.total % self.capacity
-        self.states[i], self.actions[i], self.rewards[i], self.dones[i] = s, a, r, done
+        self.states[i], self.actions[i], self.rewards[i], self.dones[i], self.nids[i] = s, a, r, done, nid
         if self.cache_k:
-            self.z[i], self.base[i] = z, base_a
+            self.base[i] = base_a
         self.total += 1
 
     @property
@@ -1050,25 +1116,99 @@ class ChunkReplay:
             alive &= ~d
         now, nxt = self.phys(t), self.phys(np.minimum(t + m, self.rows - 1))  # s' only used when not done
         out = dict(s=self.states[now, e], a=self.actions[now, e], ret=ret, disc=disc, done=done)
-        out["s_next"] = self.states[nxt, e]
+        out.update(s_next=self.states[nxt, e], nid=self.nids[now, e], nid_next=self.nids[nxt, e])
         if self.cache_k:
-            out.update(z=self.z[now, e], base=self.base[now, e], z_next=self.z[nxt, e])
-            out["base_next"] = self.base[nxt, e]
+            out.update(base=self.base[now, e], base_next=self.base[nxt, e])
         return out
 
+    # ------------------------------------------------------------ checkpoints: append-only segment files
     def _keys(self):
-        return ("states", "actions", "rewards", "dones") + (("z", "base") if self.cache_k else ())
+        return ("states", "actions", "rewards", "dones", "nids") + (("base",) if self.cache_k else ())
 
-    def state_dict(self):
-        """The kept rows in logical order (oldest first)."""
-        keep = self.phys(np.arange(self.rows))
-        return dict({k: getattr(self, k)[keep] for k in self._keys()}, total=self.total)
+    def _record(self):
+        return np.dtype([(k, getattr(self, k).dtype, getattr(self, k).shape[2:]) for k in self._keys()])
 
-    def load_state_dict(self, d):
-        rows = len(d["states"])
-        for k in self._keys():
-            getattr(self, k)[:rows] = d[k]
-        self.total = min(d["total"], self.capacity)  # same logical rows, stored from physical row 0
+    def write_segment(self, directory, segments):
+        """Rows added since `segments` (a list of (file, first row, end row)) -> one new atomic .npy file in
+        `directory`; -> the segment list that holds the kept rows (those lost to the ring are dropped)."""
+        lo = max(0, self.total - self.capacity)
+        segments = [seg for seg in segments if seg[2] > lo]
+        first = max([lo] + [seg[2] for seg in segments])
+        if first < self.total:
+            rec = np.empty((self.total - first, self.num_envs), self._record())
+            for k in self._keys():
+                rec[k] = getattr(self, k)[np.arange(first, self.total) % self.capacity]
+            name = f"rows_{first:010d}_{self.total:010d}.npy"
+            write_atomic(Path(directory) / name, lambda f: np.save(f, rec))
+            segments = segments + [(name, first, self.total)]
+        return segments
+
+    def load_segments(self, directory, segments, total):
+        """The rows of a checkpoint: `segments` from `directory` (memory-mapped), up to row `total`."""
+        lo = max(0, total - self.capacity)
+        ends = [lo] + [end for _, first, end in segments if end > lo]
+        starts = [first for _, first, end in segments if end > lo]
+        if ends[-1] != total or any(s > e for s, e in zip(starts, ends)):
+            raise CheckpointError(f"the replay segments in {directory} do not cover rows {lo}..{total}")
+        for name, first, end in segments:
+            path = Path(directory) / name
+            try:
+                rec = np.load(path, mmap_mode="r")
+            except (OSError, ValueError) as e:
+                raise CheckpointError(f"replay segment {path} is missing or unreadable ({e}): the checkpoint "
+                                      f"needs it; copy the whole run directory") from None  # fmt: skip
+            if rec.dtype != self._record() or rec.shape != (end - first, self.num_envs):
+                raise CheckpointError(f"replay segment {path} does not match this run's replay layout")
+            a, b = max(first, lo), min(end, total)
+            for k in self._keys():
+                getattr(self, k)[np.arange(a, b) % self.capacity] = rec[k][a - first : b - first]
+        self.total = total
+
+    @staticmethod
+    def prune(directory, segments):
+        """Remove the segment files of `directory` that `segments` does not list (rows lost to the ring, or
+        written by a save whose checkpoint never landed). Run after the checkpoint that lists them is written."""
+        keep = {seg[0] for seg in segments}
+        for path in Path(directory).glob("rows_*.npy"):
+            if path.name not in keep:
+                path.unlink(missing_ok=True)
+
+    def load_legacy(self, d, base, seed):
+        """A single-file checkpoint of the earlier layout (kept rows in logical order, noises stored without
+        ids): the rows go back in place; the base-action cache is recomputed for regenerated noises."""
+        rows, total = len(d["states"]), d["total"]
+        g = np.arange(total - rows, total)
+        p = g % self.capacity
+        for k in ("states", "actions", "rewards", "dones"):
+            getattr(self, k)[p] = d[k]
+        self.nids[p] = g[:, None] * self.num_envs + np.arange(self.num_envs)
+        self.total = total
+        if self.cache_k:
+            print(
+                f"earlier checkpoint layout: recomputing the base-action cache of {rows} replay rows",
+                flush=True,
+            )
+            with torch.no_grad():
+                for i in range(0, rows, 16):
+                    pr = p[i : i + 16]
+                    s = torch.from_numpy(self.states[pr].reshape(-1, self.states.shape[-1])).to(base.device)
+                    nid = torch.from_numpy(self.nids[pr].reshape(-1)).to(base.device)
+                    z = chunk_noises(seed, nid, self.cache_k)
+                    self.base[pr] = base_chunks(base, s, z).cpu().numpy().reshape(self.base[pr].shape)
+
+    @staticmethod
+    def read_rows(checkpoint_path):
+        """The replay rows of a checkpoint, oldest first -> dict of arrays [rows, num_envs, ...] (tools, tests)."""
+        ckpt = torch.load(checkpoint_path, map_location="cpu", weights_only=False)
+        state = ckpt["replay"]
+        if "segments" not in state:  # the earlier single-file layout
+            return {k: v for k, v in state.items() if k != "total"}
+        parts = [
+            np.load(Path(checkpoint_path).parent / state["dir"] / name) for name, _, _ in state["segments"]
+        ]
+        lo = max(0, state["total"] - state["capacity"])
+        rec = np.concatenate(parts)[lo - state["segments"][0][1] :] if parts else None
+        return {k: np.ascontiguousarray(rec[k]) for k in rec.dtype.names} if parts else {}
 
 
 # ---------------------------------------------------------------- schedules
@@ -1164,21 +1304,22 @@ class ExpertDemos:
                 r = np.zeros(len(chunks), np.float32)
                 r[-1] = 1.0
                 for k in range(len(chunks)):
-                    self.replay.add(s[k : k + 1].numpy(), chunks[k : k + 1], r[k : k + 1], r[k : k + 1] > 0)
+                    nid = [EXPERT_NOISE_IDS + self.replay.total]
+                    self.replay.add(
+                        s[k : k + 1].numpy(), chunks[k : k + 1], r[k : k + 1], r[k : k + 1] > 0, nid
+                    )
         assert np.abs(self.replay.actions).max() <= 1.0, f"{path}: actions outside [-1, 1]"
 
-    def fill_cache(self, base, k, gen):
-        """The base-action cache of the expert states, once at start-up: K noises and pi_b chunks each."""
+    def fill_cache(self, base, k, seed):
+        """The base-action cache of the expert states, once at start-up: pi_b(s, z) for K noises each."""
         rep = self.replay
         rep.cache_k = k
-        rep.z = np.zeros((rep.capacity, 1, k, NOISE_DIM), np.float16)
-        rep.base = np.zeros_like(rep.z)
+        rep.base = np.zeros((rep.capacity, 1, k, NOISE_DIM), np.float16)
         with torch.no_grad():
             for i in range(0, rep.rows, 64):
                 s = torch.from_numpy(rep.states[i : i + 64, 0]).to(base.device)
-                z = torch.randn((len(s), k, NOISE_DIM), generator=gen)
-                rep.z[i : i + 64, 0] = z.numpy()
-                rep.base[i : i + 64, 0] = base_chunks(base, s, z.to(base.device)).cpu().numpy()
+                z = chunk_noises(seed, torch.from_numpy(rep.nids[i : i + 64, 0]).to(base.device), k)
+                rep.base[i : i + 64, 0] = base_chunks(base, s, z).cpu().numpy()
 
 
 # ==== REWARD RECIPE: GCR ====
@@ -1958,11 +2099,14 @@ def line_plot(series, height=160, width=320):
 # ==== DICE-RL UPDATES ====
 # ---------------------------------------------------------------- losses (DICE-RL, paper Sec. 4.2)
 def to_torch(batch, device="cpu"):
-    """numpy batch -> float32 / bool tensors on `device`; to CUDA through pinned memory, without blocking."""
+    """numpy batch -> float32 / bool / int64 tensors on `device`; to CUDA through pinned memory, without
+    blocking."""
     device = resolve_device(device)
     out = {}
     for k, v in batch.items():
-        t = torch.from_numpy(np.ascontiguousarray(v if v.dtype == bool else v.astype(np.float32, copy=False)))
+        t = torch.from_numpy(
+            np.ascontiguousarray(v if v.dtype.kind != "f" else v.astype(np.float32, copy=False))
+        )
         out[k] = t.pin_memory().to(device, non_blocking=True) if device.type == "cuda" else t
     return out
 
@@ -1971,10 +2115,10 @@ def next_noises(batch, args, base, gen):
     """(z', pi_b(s', z')) [B, 4, 56] for the critic target: 4 of the cached 16 at s', or fresh ones."""
     b, device = len(batch["ret"]), batch["ret"].device
     if args.base_action_cache:
-        k = batch["z_next"].shape[1]  # J distinct of the K per row: the first J of a random permutation
+        k = batch["base_next"].shape[1]  # J distinct of the K per row: the first J of a random permutation
         pick = torch.rand((b, k), generator=gen).argsort(1)[:, : args.num_target_samples].to(device)
         rows = torch.arange(b, device=device)[:, None]
-        return batch["z_next"][rows, pick], batch["base_next"][rows, pick]
+        return chunk_noises(args.seed, batch["nid_next"], pick), batch["base_next"][rows, pick]
     z = torch.randn((b, args.num_target_samples, NOISE_DIM), generator=gen).to(device)
     return z, base_chunks(base, batch["s_next"], z)
 
@@ -1982,7 +2126,7 @@ def next_noises(batch, args, base, gen):
 def actor_noises(batch, args, base, gen):
     """(z, pi_b(s, z)) [B, 16, 56] for the actor loss: the cached 16 at s, or fresh ones."""
     if args.base_action_cache:
-        return batch["z"], batch["base"]
+        return chunk_noises(args.seed, batch["nid"], batch["base"].shape[1]), batch["base"]
     z = torch.randn((len(batch["ret"]), args.num_candidates, NOISE_DIM), generator=gen).to(batch["s"].device)
     return z, base_chunks(base, batch["s"], z)
 
@@ -2169,7 +2313,7 @@ class EpisodeRecorder:
 
 
 # ---------------------------------------------------------------- checkpoints and logging
-def make_writer(args, run_name):
+def make_writer(args, run_name, purge_step=None):
     from torch.utils.tensorboard import SummaryWriter
 
     if args.track:
@@ -2181,7 +2325,9 @@ def make_writer(args, run_name):
             )
         except ImportError:
             print("--track: wandb is not installed; logging to TensorBoard only")
-    writer = SummaryWriter(f"runs/{run_name}")
+    writer = SummaryWriter(
+        f"runs/{run_name}", purge_step=purge_step
+    )  # resumed: drop events after the checkpoint
     table = "\n".join(f"|{k}|{v}|" for k, v in vars(args).items())
     writer.add_text("hyperparameters", f"|param|value|\n|-|-|\n{table}")
     return writer
@@ -2266,8 +2412,9 @@ def train(args):
                 f"{args.resume} was written by {resume['meta'].get('script')}, not this script"
             )
         total, path, device, compile_ = args.total_iterations, args.resume, args.device, args.compile
+        output = args.output or path  # the run continues in the checkpoint it resumes unless told otherwise
         args = Args(**resume["meta"]["args"])
-        args.total_iterations, args.resume = max(total, args.total_iterations), path
+        args.total_iterations, args.resume, args.output = max(total, args.total_iterations), path, output
         args.device, args.compile = device, compile_  # a run may continue on another device
     departures = finalize_args(args)
     device = torch.device(args.device)
@@ -2280,7 +2427,7 @@ def train(args):
     num_demos = args.num_demos or base_ckpt["meta"]["num_demos"]
     torch.manual_seed(args.seed)
     rng = np.random.default_rng(args.seed)
-    gen = torch.Generator().manual_seed(args.seed)  # acting noises and fresh update noises
+    gen = torch.Generator().manual_seed(args.seed)  # target-noise picks, fresh update noises
     expert = ExpertDemos(dataset, args.task, num_demos, base, render)
     n_exp = int(round(args.expert_share_start * args.batch_size))
     if expert.num_chunks < max(1, n_exp):
@@ -2290,15 +2437,19 @@ def train(args):
         )
     k_cache = args.num_candidates if args.base_action_cache else 0
     if k_cache:
-        expert.fill_cache(base, k_cache, gen)
+        expert.fill_cache(base, k_cache, args.seed)
     recipe = RewardRecipe(args, args.num_envs, base, expert)
     expert.replay.rewards[:] = recipe.expert_rewards(expert.replay.rewards)
     replay = ChunkReplay(args.buffer_size, args.num_envs, base.state_dim, k_cache)
     learner = Learner(args, base.state_dim)
 
-    run_name = f"{args.task}__{args.exp_name}__{args.seed}__{int(time.time())}"
-    output = args.output or f"runs/{run_name}/checkpoint.pt"
-    writer = make_writer(args, run_name)
+    if resume is None:
+        run_name = f"{args.task}__{args.exp_name}__{args.seed}__{int(time.time())}"
+    else:  # a resumed run continues in its own directory and TensorBoard run
+        run_name = resume["meta"].get("run_name") or Path(args.resume).parent.name
+    output = Path(args.output or f"runs/{run_name}/checkpoint.pt")
+    replay_dir = output.with_name(output.stem + "_replay")  # the replay's segment files beside the checkpoint
+    writer = make_writer(args, run_name, purge_step=resume["env_steps"] if resume is not None else None)
     for d in departures:
         print(f"departure from the paper's defaults: {d}")
     writer.add_text("departures", "\n".join(departures) or "none")
@@ -2318,7 +2469,7 @@ def train(args):
         chunk=CHUNK,
     )
     eval_render = dict(render, video_camera=render["cameras"][0] if args.capture_video else None)
-    iteration, env_steps, evals = 0, 0, []
+    iteration, env_steps, evals, segments = 0, 0, [], []  # segments: the replay files of the last save
     recent = deque(maxlen=100)  # successes of the last 100 completed training episodes
     ep_return, ep_len = np.zeros(args.num_envs), np.zeros(args.num_envs, int)
     timers = dict(env=0.0, policy=0.0, update=0.0, reward=0.0)
@@ -2329,7 +2480,13 @@ def train(args):
             s = base.features(obs["rgb"], obs["proprio"])
     else:
         learner.load_state_dict(resume["learner"])
-        replay.load_state_dict(resume["replay"])
+        state = resume["replay"]
+        if "segments" in state:
+            loaded_dir = Path(args.resume).parent / state["dir"]
+            replay.load_segments(loaded_dir, state["segments"], state["total"])
+            segments = state["segments"] if loaded_dir.resolve() == replay_dir.resolve() else []
+        else:
+            replay.load_legacy(state, base, args.seed)
         recipe.load_state_dict(resume["recipe"])
         envs.set_attr("snapshot_state", list(resume["envs"]))
         s = resume["s"].to(device)
@@ -2343,6 +2500,7 @@ def train(args):
     meta = dict(
         script=Path(__file__).name,
         task=args.task,
+        run_name=run_name,
         args=vars(args),
         render=render,
         base_policy=args.base_policy,
@@ -2354,13 +2512,15 @@ def train(args):
     )
 
     def save():
+        nonlocal segments
+        segments = replay.write_segment(replay_dir, segments)  # only the rows added since the last save
         snapshot = dict(
             meta=meta,
             iteration=iteration,
             env_steps=env_steps,
             evals=evals,
             learner=learner.state_dict(),
-            replay=replay.state_dict(),
+            replay=dict(dir=replay_dir.name, segments=segments, total=replay.total, capacity=replay.capacity),
             recipe=recipe.state_dict(),
             envs=envs.get_attr("snapshot_state"),
             s=s.cpu(),
@@ -2371,7 +2531,10 @@ def train(args):
             ep_return=ep_return,
             ep_len=ep_len,
         )
-        save_atomic(snapshot, output)
+        save_atomic(
+            snapshot, output
+        )  # the rows it lists are on disk already: a crash in between loses nothing
+        ChunkReplay.prune(replay_dir, segments)
 
     def run_evaluation(use_base=False):
         recorder = EpisodeRecorder(args.seed + 10000)
@@ -2381,7 +2544,8 @@ def train(args):
             if use_base:
                 z = torch.randn((len(s_eval), CHUNK, ACTION_DIM), generator=egen)
                 return base.sample(s_eval, z.to(device)).reshape(len(s_eval), -1)
-            return act(base, learner.actor, learner.critics, s_eval, egen, args.num_candidates)[0]
+            z = torch.randn((len(s_eval), args.num_candidates, NOISE_DIM), generator=egen).to(device)
+            return act(base, learner.actor, learner.critics, s_eval, z)[0]
 
         results = evaluate(
             policy_fn,
@@ -2430,14 +2594,10 @@ def train(args):
                 iteration, args.expert_share_start, args.expert_share_end, args.expert_share_iterations
             )
             t0 = time.time()
-            chunk, z, base_a = act(
-                base,
-                learner.actor,
-                learner.critics,
-                s,
-                gen,
-                args.num_candidates,
-                random_z=iteration < args.random_z_iterations,
+            nid = torch.from_numpy(replay.next_nids()).to(device)  # the chunks' noises follow from their ids
+            z = chunk_noises(args.seed, nid, args.num_candidates)
+            chunk, base_a = act(
+                base, learner.actor, learner.critics, s, z, random_z=iteration < args.random_z_iterations
             )
             actions = chunk.reshape(-1, CHUNK, ACTION_DIM).cpu().numpy()
             if hasattr(envs, "step_async"):  # the workers simulate from here ...
@@ -2462,7 +2622,8 @@ def train(args):
                 chunk.cpu().numpy(),
                 rewards,
                 done,
-                *((z.cpu().numpy(), base_a.cpu().numpy()) if k_cache else ()),
+                nid.cpu().numpy(),
+                *((base_a.cpu().numpy(),) if k_cache else ()),
             )
             env_steps += int(info["steps"].sum())
             ep_return += rewards
@@ -2534,8 +2695,12 @@ def evaluate_checkpoint(args):
     learner = Learner(run_args, base.state_dim)
     learner.load_state_dict(ckpt["learner"])
     gen = torch.Generator().manual_seed(args.seed)
+
+    def fresh_noises(b):
+        return torch.randn((b, run_args.num_candidates, NOISE_DIM), generator=gen).to(device)
+
     results = evaluate(
-        lambda s: act(base, learner.actor, learner.critics, s, gen, run_args.num_candidates)[0],
+        lambda s: act(base, learner.actor, learner.critics, s, fresh_noises(len(s)))[0],
         base,
         args.task,
         args.eval_episodes,

@@ -19,7 +19,7 @@ spread over the initial positions P1..P6, then 2,000 training steps at batch 256
 every 1,000 steps; B+ = all (chunk-boundary) frames of online successes, FIFO 4096; B- = the last 16 frames
 of online failures, FIFO 320; kappa+ 10, kappa- 1, lambda 0.1.
 
-Nothing is lost: each episode (frames, joint states, executed and base actions, noises, timestamps, safety
+Nothing is lost: each episode (frames, joint states, executed and base actions, noise ids, timestamps, safety
 events, label) is written atomically to the session directory before it enters any buffer; a restarted
 session re-reads its episodes, rebuilds buffers and replay in the same order (same rewards) and continues
 from the last learner checkpoint.
@@ -36,6 +36,7 @@ Departures and choices (ours where the paper is silent):
 
 import atexit
 import copy
+import errno
 import json
 import math
 import os
@@ -1937,13 +1938,30 @@ def load_base_policy(path, task=None, cameras=None, image_size=None, fast_render
     return policy.to(device), ckpt
 
 
-def save_atomic(obj, path):
-    """torch.save to a temp file in the same directory, then rename: a crash never leaves half a file."""
+def write_atomic(path, write):
+    """write(f) into a temp file beside `path`, flushed to disk, then renamed over `path`: a crash or a full
+    disk never leaves half a file, the previous file stays as it was and the temp file is removed."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    torch.save(obj, tmp)
-    os.replace(tmp, path)
+    try:
+        with open(tmp, "wb") as f:  # a file object: a full disk raises ENOSPC here, not a cryptic torch error
+            write(f)
+            f.flush()
+            os.fsync(f.fileno())  # on disk before the rename makes it the file
+        os.replace(tmp, path)
+    except BaseException as e:
+        tmp.unlink(missing_ok=True)
+        if isinstance(e, OSError) and e.errno in (errno.ENOSPC, errno.EDQUOT):
+            raise CheckpointError(
+                f"disk full at {path}: free space there (the previous file is intact)"
+            ) from None
+        raise
+
+
+def save_atomic(obj, path):
+    """torch.save through write_atomic."""
+    write_atomic(path, lambda f: torch.save(obj, f))
 
 
 # ==== END BASE POLICY ====
@@ -2045,30 +2063,74 @@ def select_max_q_min(critics, s, cand):
 
 
 @torch.no_grad()
-def act(base, actor, critics, s, gen, num_candidates, random_z=False):
-    """Choose one chunk per state. s [B, 137] -> (chunk [B, 56], noises z [B, K, 56], base chunks [B, K, 56]).
-
-    All K noises and their base chunks are returned for the base-action cache; with random_z the first
-    (random) candidate is executed instead of the max_q_min choice (the first iterations of training).
-    """
-    # noises come from a CPU generator whatever the device: the same seed gives the same noises everywhere,
-    # and the generator's state is saved with the checkpoint
-    z = torch.randn((len(s), num_candidates, NOISE_DIM), generator=gen).to(s.device)
+def act(base, actor, critics, s, z, random_z=False):
+    """Choose one chunk per state from K noises each. s [B, 137], z [B, K, 56] -> (chunk [B, 56], base
+    chunks [B, K, 56]); the base chunks are kept for the base-action cache. With random_z the first
+    (random) candidate is executed instead of the max_q_min choice (the first iterations of training)."""
     base_a = base_chunks(base, s, z)
     cand, _ = candidate_chunks(actor, s, z, base_a)
     if random_z:
-        return cand[:, 0], z, base_a
+        return cand[:, 0], base_a
     pick = select_max_q_min(critics, s, cand)
-    return cand[torch.arange(len(s), device=s.device), pick], z, base_a
+    return cand[torch.arange(len(s), device=s.device), pick], base_a
+
+
+# ---------------------------------------------------------------- counter-based noises
+# The replay does not store the K noises of a chunk: noise k of the chunk with id n is a pure function of
+# (seed, n, k), Philox4x32-10 (Salmon et al. 2011) on the counter (block, n_lo, n_hi, 0), block = 14 k + j
+# for the 14 blocks of 4 words that Box-Muller turns into 56 normals. Integer arithmetic is exact on every
+# device and the Box-Muller step runs in float64 before rounding to float32, so the noises regenerated for
+# an update are the ones the chunk was acted with (tests: Random123's known answers and the round trip).
+PHILOX_M, PHILOX_W, MASK32 = (0xD2511F53, 0xCD9E8D57), (0x9E3779B9, 0xBB67AE85), 0xFFFFFFFF
+EXPERT_NOISE_IDS = 1 << 40  # demo chunk i has noise id 2^40 + i; online chunks count up from 0
+
+
+def _mulhilo32(m, x):
+    """(hi, lo) 32-bit halves of m * x for int64 tensors x < 2^32, in 16-bit pieces so nothing overflows."""
+    p_lo, p_hi = (x & 0xFFFF) * m, (x >> 16) * m
+    q = ((p_hi & 0xFFFF) << 16) + p_lo
+    return (p_hi >> 16) + (q >> 32), q & MASK32
+
+
+def philox4x32(c, key):
+    """Philox4x32-10: four int64 tensors of 32-bit counter words and a (k0, k1) key -> four output words."""
+    c0, c1, c2, c3 = c
+    k0, k1 = key
+    for r in range(10):
+        if r:
+            k0, k1 = (k0 + PHILOX_W[0]) & MASK32, (k1 + PHILOX_W[1]) & MASK32
+        hi0, lo0 = _mulhilo32(PHILOX_M[0], c0)
+        hi1, lo1 = _mulhilo32(PHILOX_M[1], c2)
+        c0, c1, c2, c3 = hi1 ^ c1 ^ k0, lo1, hi0 ^ c3 ^ k1, lo0
+    return c0, c1, c2, c3
+
+
+def chunk_noises(seed, nid, k):
+    """The noises of chunks: nid [B] int64 noise ids, k = K (all K) or indices [B, J] -> z [B, K or J, 56]."""
+    if isinstance(k, int):
+        k = torch.arange(k, device=nid.device).expand(len(nid), -1)
+    blocks = NOISE_DIM // 4
+    c0 = k[..., None] * blocks + torch.arange(blocks, device=nid.device)  # [B, J, 14]
+    c1 = (nid & MASK32)[:, None, None].expand_as(c0)
+    c2 = (nid >> 32)[:, None, None].expand_as(c0)
+    w = philox4x32((c0, c1, c2, torch.zeros_like(c0)), (seed & MASK32, (seed >> 32) & MASK32))
+    u = [x.double() * 2.0**-32 for x in w]
+    r0, r1 = (-2 * torch.log1p(-u[0])).sqrt(), (-2 * torch.log1p(-u[2])).sqrt()  # 1 - u in (0, 1]
+    z = torch.stack([r0 * torch.cos(2 * math.pi * u[1]), r0 * torch.sin(2 * math.pi * u[1]),
+                     r1 * torch.cos(2 * math.pi * u[3]), r1 * torch.sin(2 * math.pi * u[3])], -1)  # fmt: skip
+    return z.reshape(*k.shape, NOISE_DIM).float()
 
 
 # ---------------------------------------------------------------- replay of chunk transitions
 class ChunkReplay:
-    """Chunk transitions in a ring of [T, num_envs] rows: an env's consecutive chunks are consecutive rows.
+    """Chunk transitions in a ring of [T, num_envs] rows: an env's consecutive chunks are consecutive rows;
+    row g (counted from the first) lives at physical row g mod T.
 
     Per chunk: state s (137 float32, computed once when the frame was observed), executed chunk A (56
-    float32), stored reward, done; with the base-action cache the K noises and base chunks at s (float16).
-    Arrays are allocated lazily by the OS (np.zeros), so an unused capacity costs no memory.
+    float32), stored reward, done, noise id; with the base-action cache the K base chunks pi_b(s, z_k) at s
+    (float16; the noises z_k are regenerated from the id by chunk_noises). Arrays are allocated lazily by
+    the OS (np.zeros), so an unused capacity costs no memory. Checkpoints store the rows as append-only
+    segment files (write_segment / load_segments): a save writes only the rows added since the last one.
     """
 
     def __init__(self, capacity, num_envs, state_dim, cache_k, cache_dtype=np.float16):
@@ -2078,21 +2140,25 @@ class ChunkReplay:
         self.actions = np.zeros((t, num_envs, NOISE_DIM), np.float32)
         self.rewards = np.zeros((t, num_envs), np.float32)
         self.dones = np.zeros((t, num_envs), bool)
+        self.nids = np.zeros((t, num_envs), np.int64)
         self.cache_k = cache_k
         if cache_k:
-            self.z = np.zeros((t, num_envs, cache_k, NOISE_DIM), cache_dtype)
             self.base = np.zeros((t, num_envs, cache_k, NOISE_DIM), cache_dtype)
 
     @staticmethod
     def bytes_per_chunk(state_dim, cache_k, cache_itemsize=2):
-        return 4 * state_dim + 4 * NOISE_DIM + 4 + 1 + 2 * cache_k * NOISE_DIM * cache_itemsize
+        return 4 * state_dim + 4 * NOISE_DIM + 4 + 1 + 8 + cache_k * NOISE_DIM * cache_itemsize
 
-    def add(self, s, a, r, done, z=None, base_a=None):
-        """One row: s [E, 137], a [E, 56], r [E], done [E], z and base_a [E, K, 56]."""
+    def next_nids(self):
+        """Noise ids [num_envs] of the row the next `add` writes (online chunks: g * num_envs + env)."""
+        return self.total * self.num_envs + np.arange(self.num_envs)
+
+    def add(self, s, a, r, done, nid, base_a=None):
+        """One row: s [E, 137], a [E, 56], r [E], done [E], noise ids [E], base chunks [E, K, 56]."""
         i = self.total % self.capacity
-        self.states[i], self.actions[i], self.rewards[i], self.dones[i] = s, a, r, done
+        self.states[i], self.actions[i], self.rewards[i], self.dones[i], self.nids[i] = s, a, r, done, nid
         if self.cache_k:
-            self.z[i], self.base[i] = z, base_a
+            self.base[i] = base_a
         self.total += 1
 
     @property
@@ -2131,25 +2197,99 @@ class ChunkReplay:
             alive &= ~d
         now, nxt = self.phys(t), self.phys(np.minimum(t + m, self.rows - 1))  # s' only used when not done
         out = dict(s=self.states[now, e], a=self.actions[now, e], ret=ret, disc=disc, done=done)
-        out["s_next"] = self.states[nxt, e]
+        out.update(s_next=self.states[nxt, e], nid=self.nids[now, e], nid_next=self.nids[nxt, e])
         if self.cache_k:
-            out.update(z=self.z[now, e], base=self.base[now, e], z_next=self.z[nxt, e])
-            out["base_next"] = self.base[nxt, e]
+            out.update(base=self.base[now, e], base_next=self.base[nxt, e])
         return out
 
+    # ------------------------------------------------------------ checkpoints: append-only segment files
     def _keys(self):
-        return ("states", "actions", "rewards", "dones") + (("z", "base") if self.cache_k else ())
+        return ("states", "actions", "rewards", "dones", "nids") + (("base",) if self.cache_k else ())
 
-    def state_dict(self):
-        """The kept rows in logical order (oldest first)."""
-        keep = self.phys(np.arange(self.rows))
-        return dict({k: getattr(self, k)[keep] for k in self._keys()}, total=self.total)
+    def _record(self):
+        return np.dtype([(k, getattr(self, k).dtype, getattr(self, k).shape[2:]) for k in self._keys()])
 
-    def load_state_dict(self, d):
-        rows = len(d["states"])
-        for k in self._keys():
-            getattr(self, k)[:rows] = d[k]
-        self.total = min(d["total"], self.capacity)  # same logical rows, stored from physical row 0
+    def write_segment(self, directory, segments):
+        """Rows added since `segments` (a list of (file, first row, end row)) -> one new atomic .npy file in
+        `directory`; -> the segment list that holds the kept rows (those lost to the ring are dropped)."""
+        lo = max(0, self.total - self.capacity)
+        segments = [seg for seg in segments if seg[2] > lo]
+        first = max([lo] + [seg[2] for seg in segments])
+        if first < self.total:
+            rec = np.empty((self.total - first, self.num_envs), self._record())
+            for k in self._keys():
+                rec[k] = getattr(self, k)[np.arange(first, self.total) % self.capacity]
+            name = f"rows_{first:010d}_{self.total:010d}.npy"
+            write_atomic(Path(directory) / name, lambda f: np.save(f, rec))
+            segments = segments + [(name, first, self.total)]
+        return segments
+
+    def load_segments(self, directory, segments, total):
+        """The rows of a checkpoint: `segments` from `directory` (memory-mapped), up to row `total`."""
+        lo = max(0, total - self.capacity)
+        ends = [lo] + [end for _, first, end in segments if end > lo]
+        starts = [first for _, first, end in segments if end > lo]
+        if ends[-1] != total or any(s > e for s, e in zip(starts, ends)):
+            raise CheckpointError(f"the replay segments in {directory} do not cover rows {lo}..{total}")
+        for name, first, end in segments:
+            path = Path(directory) / name
+            try:
+                rec = np.load(path, mmap_mode="r")
+            except (OSError, ValueError) as e:
+                raise CheckpointError(f"replay segment {path} is missing or unreadable ({e}): the checkpoint "
+                                      f"needs it; copy the whole run directory") from None  # fmt: skip
+            if rec.dtype != self._record() or rec.shape != (end - first, self.num_envs):
+                raise CheckpointError(f"replay segment {path} does not match this run's replay layout")
+            a, b = max(first, lo), min(end, total)
+            for k in self._keys():
+                getattr(self, k)[np.arange(a, b) % self.capacity] = rec[k][a - first : b - first]
+        self.total = total
+
+    @staticmethod
+    def prune(directory, segments):
+        """Remove the segment files of `directory` that `segments` does not list (rows lost to the ring, or
+        written by a save whose checkpoint never landed). Run after the checkpoint that lists them is written."""
+        keep = {seg[0] for seg in segments}
+        for path in Path(directory).glob("rows_*.npy"):
+            if path.name not in keep:
+                path.unlink(missing_ok=True)
+
+    def load_legacy(self, d, base, seed):
+        """A single-file checkpoint of the earlier layout (kept rows in logical order, noises stored without
+        ids): the rows go back in place; the base-action cache is recomputed for regenerated noises."""
+        rows, total = len(d["states"]), d["total"]
+        g = np.arange(total - rows, total)
+        p = g % self.capacity
+        for k in ("states", "actions", "rewards", "dones"):
+            getattr(self, k)[p] = d[k]
+        self.nids[p] = g[:, None] * self.num_envs + np.arange(self.num_envs)
+        self.total = total
+        if self.cache_k:
+            print(
+                f"earlier checkpoint layout: recomputing the base-action cache of {rows} replay rows",
+                flush=True,
+            )
+            with torch.no_grad():
+                for i in range(0, rows, 16):
+                    pr = p[i : i + 16]
+                    s = torch.from_numpy(self.states[pr].reshape(-1, self.states.shape[-1])).to(base.device)
+                    nid = torch.from_numpy(self.nids[pr].reshape(-1)).to(base.device)
+                    z = chunk_noises(seed, nid, self.cache_k)
+                    self.base[pr] = base_chunks(base, s, z).cpu().numpy().reshape(self.base[pr].shape)
+
+    @staticmethod
+    def read_rows(checkpoint_path):
+        """The replay rows of a checkpoint, oldest first -> dict of arrays [rows, num_envs, ...] (tools, tests)."""
+        ckpt = torch.load(checkpoint_path, map_location="cpu", weights_only=False)
+        state = ckpt["replay"]
+        if "segments" not in state:  # the earlier single-file layout
+            return {k: v for k, v in state.items() if k != "total"}
+        parts = [
+            np.load(Path(checkpoint_path).parent / state["dir"] / name) for name, _, _ in state["segments"]
+        ]
+        lo = max(0, state["total"] - state["capacity"])
+        rec = np.concatenate(parts)[lo - state["segments"][0][1] :] if parts else None
+        return {k: np.ascontiguousarray(rec[k]) for k in rec.dtype.names} if parts else {}
 
 
 # ---------------------------------------------------------------- schedules
@@ -3112,11 +3252,14 @@ def shaped_reward(
 # ==== DICE-RL UPDATES ====
 # ---------------------------------------------------------------- losses (DICE-RL, paper Sec. 4.2)
 def to_torch(batch, device="cpu"):
-    """numpy batch -> float32 / bool tensors on `device`; to CUDA through pinned memory, without blocking."""
+    """numpy batch -> float32 / bool / int64 tensors on `device`; to CUDA through pinned memory, without
+    blocking."""
     device = resolve_device(device)
     out = {}
     for k, v in batch.items():
-        t = torch.from_numpy(np.ascontiguousarray(v if v.dtype == bool else v.astype(np.float32, copy=False)))
+        t = torch.from_numpy(
+            np.ascontiguousarray(v if v.dtype.kind != "f" else v.astype(np.float32, copy=False))
+        )
         out[k] = t.pin_memory().to(device, non_blocking=True) if device.type == "cuda" else t
     return out
 
@@ -3125,10 +3268,10 @@ def next_noises(batch, args, base, gen):
     """(z', pi_b(s', z')) [B, 4, 56] for the critic target: 4 of the cached 16 at s', or fresh ones."""
     b, device = len(batch["ret"]), batch["ret"].device
     if args.base_action_cache:
-        k = batch["z_next"].shape[1]  # J distinct of the K per row: the first J of a random permutation
+        k = batch["base_next"].shape[1]  # J distinct of the K per row: the first J of a random permutation
         pick = torch.rand((b, k), generator=gen).argsort(1)[:, : args.num_target_samples].to(device)
         rows = torch.arange(b, device=device)[:, None]
-        return batch["z_next"][rows, pick], batch["base_next"][rows, pick]
+        return chunk_noises(args.seed, batch["nid_next"], pick), batch["base_next"][rows, pick]
     z = torch.randn((b, args.num_target_samples, NOISE_DIM), generator=gen).to(device)
     return z, base_chunks(base, batch["s_next"], z)
 
@@ -3136,7 +3279,7 @@ def next_noises(batch, args, base, gen):
 def actor_noises(batch, args, base, gen):
     """(z, pi_b(s, z)) [B, 16, 56] for the actor loss: the cached 16 at s, or fresh ones."""
     if args.base_action_cache:
-        return batch["z"], batch["base"]
+        return chunk_noises(args.seed, batch["nid"], batch["base"].shape[1]), batch["base"]
     z = torch.randn((len(batch["ret"]), args.num_candidates, NOISE_DIM), generator=gen).to(batch["s"].device)
     return z, base_chunks(base, batch["s"], z)
 
@@ -3306,7 +3449,8 @@ def load_expert_replay(path, task, base, cameras, image_size):
             r = np.zeros(len(chunks), np.float32)
             r[-1] = 1.0
             for k in range(len(chunks)):
-                replay.add(s[k : k + 1].numpy(), chunks[k : k + 1], r[k : k + 1], r[k : k + 1] > 0)
+                nid = [EXPERT_NOISE_IDS + replay.total]
+                replay.add(s[k : k + 1].numpy(), chunks[k : k + 1], r[k : k + 1], r[k : k + 1] > 0, nid)
     assert np.abs(replay.actions).max() <= 1.0, f"{path}: actions outside [-1, 1]"
     return replay, len(rows)
 
@@ -3379,23 +3523,25 @@ def load_base(args):
 class Agent:
     """The policy on the robot: frozen base policy + residual actor + critics (DICE-RL acting, Sec. 3)."""
 
-    def __init__(self, args, base, learner, gen):
-        self.args, self.base, self.learner, self.gen = args, base, learner, gen
+    def __init__(self, args, base, learner, noise_seed):
+        self.args, self.base, self.learner, self.noise_seed = args, base, learner, noise_seed
 
-    def policy_fn(self, mode, record):
+    def policy_fn(self, mode, record, episode_index):
         """obs -> (executed chunk [8, 7], its base chunk [8, 7]) for mode "random_z" (warm-up: the first
         candidate, base + residual), "max_q_min" (DICE-RL's selection) or "base" (the frozen base policy).
-        The K noises and base chunks of every chunk go to `record` (the replay's base-action cache)."""
+        Chunk t of episode k acts with the noises of id episode_noise_id(k, t) (chunk_noises); the ids and
+        the K base chunks of every chunk go to `record` (the replay's base-action cache)."""
 
         def fn(obs):
             with torch.no_grad():
                 s = self.base.features(obs["rgb"][None], obs["proprio"][None])
-                z = torch.randn((1, self.args.num_candidates, NOISE_DIM), generator=self.gen).to(s.device)
+                nid = torch.tensor([episode_noise_id(episode_index, len(record))], device=s.device)
+                z = chunk_noises(self.noise_seed, nid, self.args.num_candidates)
                 base_a = base_chunks(self.base, s, z)
                 cand = base_a if mode == "base" else candidate_chunks(self.learner.actor, s, z, base_a)[0]
                 pick = 0 if mode != "max_q_min" else int(select_max_q_min(self.learner.critics, s, cand)[0])
-            chunk, z, base_a = cand[0, pick].cpu(), z.cpu(), base_a.cpu()
-            record.append((z[0].numpy(), base_a[0].numpy()))
+            chunk, base_a = cand[0, pick].cpu(), base_a.cpu()
+            record.append((int(nid[0]), base_a[0].numpy()))
             return chunk.reshape(CHUNK, ACTION_DIM).numpy(), base_a[0, pick].reshape(
                 CHUNK, ACTION_DIM
             ).numpy()
@@ -3419,11 +3565,11 @@ class Session:
         self.rng = np.random.default_rng(args.seed)
         self.gen = torch.Generator().manual_seed(args.seed)
         if self.k_cache:
-            fill_expert_cache(self.expert, base, self.k_cache, self.gen)
+            fill_expert_cache(self.expert, base, self.k_cache, args.seed)
         self.learner = Learner(args, base.state_dim)
         self.replay = ChunkReplay(args.buffer_size, 1, base.state_dim, self.k_cache)
         self.hire = EpisodeHiRE(args, len(self.cameras), self.image_size)
-        self.agent = Agent(args, base, self.learner, self.gen)
+        self.agent = Agent(args, base, self.learner, args.seed)
         self.steps, self.train_episodes = 0, 0
         for ep in self.store.load_all():  # the same order as they were labelled: the same rewards
             if ep["meta"].get("kind") == "train" and ep["label"] in ("success", "failure"):
@@ -3443,11 +3589,30 @@ class Session:
         rewards, phi, w = self.hire.edit(ep["rgb"], ep["label"] == "success")
         with torch.no_grad():
             s = self.base.features(ep["rgb"], ep["proprio"]).cpu().numpy()  # [T+1, 137]
+        nids, cache = ep.get("noise_ids"), ep.get("base_cache")
+        if (
+            nids is None
+        ):  # written before noise ids: its noises are not reproducible, so new ones and their pi_b
+            nids = np.array(
+                [episode_noise_id(ep["meta"]["index"], t, legacy=True) for t in range(len(rewards))]
+            )
+            if self.k_cache:
+                with torch.no_grad():
+                    z = chunk_noises(
+                        self.args.seed, torch.from_numpy(nids).to(self.base.device), self.k_cache
+                    )
+                    s_t = torch.from_numpy(s[: len(rewards)]).to(self.base.device)
+                    cache = base_chunks(self.base, s_t, z).cpu().numpy()
         for t in range(len(rewards)):
             done = np.array([t == len(rewards) - 1])  # success or failure: the episode ends here
-            extra = (ep["z"][t : t + 1], ep["base_cache"][t : t + 1]) if self.k_cache else ()
+            extra = (cache[t : t + 1],) if self.k_cache else ()
             self.replay.add(
-                s[t : t + 1], ep["actions"][t].reshape(1, NOISE_DIM), rewards[t : t + 1], done, *extra
+                s[t : t + 1],
+                ep["actions"][t].reshape(1, NOISE_DIM),
+                rewards[t : t + 1],
+                done,
+                nids[t : t + 1],
+                *extra,
             )
         self.train_episodes += 1
         return rewards, phi, w
@@ -3496,17 +3661,21 @@ class Session:
         )
 
 
-def fill_expert_cache(rep, base, k, gen):
-    """The base-action cache of the demo states, once at start-up: K noises and pi_b chunks each."""
+def episode_noise_id(episode_index, t, legacy=False):
+    """Noise id of chunk t of the session's episode k: 2^41 + 2^16 k + t (2^41 + 2^39 + ... for episodes
+    recorded before noise ids); apart from the demo ids (2^40 + i)."""
+    return (1 << 41) + (legacy << 39) + (episode_index << 16) + t
+
+
+def fill_expert_cache(rep, base, k, seed):
+    """The base-action cache of the demo states, once at start-up: pi_b(s, z) for K noises each."""
     rep.cache_k = k
-    rep.z = np.zeros((rep.capacity, 1, k, NOISE_DIM), np.float16)
-    rep.base = np.zeros_like(rep.z)
+    rep.base = np.zeros((rep.capacity, 1, k, NOISE_DIM), np.float16)
     with torch.no_grad():
         for i in range(0, rep.rows, 64):
             s = torch.from_numpy(rep.states[i : i + 64, 0]).to(base.device)
-            z = torch.randn((len(s), k, NOISE_DIM), generator=gen)
-            rep.z[i : i + 64, 0] = z.numpy()
-            rep.base[i : i + 64, 0] = base_chunks(base, s, z.to(base.device)).cpu().numpy()
+            z = chunk_noises(seed, torch.from_numpy(rep.nids[i : i + 64, 0]).to(base.device), k)
+            rep.base[i : i + 64, 0] = base_chunks(base, s, z).cpu().numpy()
 
 
 def sample_closed_batch(online_replay, expert_replay, share, args, rng):
@@ -3580,10 +3749,12 @@ def labelled_episode(robot, limits, agent, mode, store, meta, args):
     horizon = task_settings(args)[1]
     move_to_start(robot, np.array(YAM_HOME), limits, hz=args.control_hz)
     record = []
-    ep = run_episode(robot, agent.policy_fn(mode, record), limits, args.control_hz, horizon // CHUNK)
+    ep = run_episode(
+        robot, agent.policy_fn(mode, record, store.next_index), limits, args.control_hz, horizon // CHUNK
+    )
     n = len(ep["actions"])
+    ep["noise_ids"] = np.array([r[0] for r in record[:n]], np.int64)
     if agent.args.base_action_cache:
-        ep["z"] = np.stack([r[0] for r in record[:n]]).astype(np.float16)
         ep["base_cache"] = np.stack([r[1] for r in record[:n]]).astype(np.float16)
     label = (
         robot.labeller.label({"index": store.next_index, **meta}) if ep["status"] == "ok" and n else "aborted"
@@ -3652,7 +3823,7 @@ def evaluate(args, robot=None, limits=None):
                 f"no finetuned policy at {ckpt}: run `python real_yam.py --mode finetune` first"
             )
         learner.load_state_dict(torch.load(ckpt, map_location="cpu", weights_only=False)["learner"])
-    agent = Agent(args, base, learner, torch.Generator().manual_seed(args.seed + 10000))
+    agent = Agent(args, base, learner, args.seed + 10000)  # its own noises: evaluation episodes
     out = session_dir(args) / f"eval_{args.eval_policy}_{int(time.time())}"
     store = EpisodeStore(out / "episodes")
     mode = "max_q_min" if args.eval_policy == "finetuned" else "base"

@@ -32,8 +32,10 @@ def random_batch(state_dim, b=8, k=16, seed=0, device="cpu"):
         "disc": torch.full((b,), 0.99**2),
         "done": torch.rand(b, generator=g) < 0.3,
     }
-    for key in ("z", "base", "z_next", "base_next"):
+    for key in ("base", "base_next"):
         batch[key] = torch.rand(b, k, rl.NOISE_DIM, generator=g) * 2 - 1
+    for key in ("nid", "nid_next"):
+        batch[key] = torch.randint(0, 2**40, (b,), generator=g)
     return {key: v.to(device) for key, v in batch.items()}
 
 
@@ -72,7 +74,8 @@ def test_device_cpu_and_auto_give_identical_runs(trained, tmp_path):
     for part in ("actor", "critics", "target"):
         for k, v in a["learner"][part].items():
             assert torch.equal(v, b["learner"][part][k]), f"{part}.{k}"
-    np.testing.assert_array_equal(a["replay"]["rewards"], b["replay"]["rewards"])
+    rows = [rl.ChunkReplay.read_rows(out[n]) for n in ("cpu", "auto")]
+    np.testing.assert_array_equal(rows[0]["rewards"], rows[1]["rewards"])
 
 
 def test_overlap_stales_the_replay_by_exactly_one_chunk(trained, tmp_path):
@@ -126,11 +129,12 @@ def test_actor_loss_gradient_is_unchanged_by_freezing_the_critics():
     lrn = rl.Learner(rl.Args(bc_weight=50.0, hidden_dim=16, num_critics=3), 20)
     torch.nn.init.normal_(lrn.actor.net[-1].weight, std=0.01)
     batch, online = random_batch(20), torch.arange(8) < 5
+    z = rl.chunk_noises(1, batch["nid"], 16)
     grads = []
     for frozen in (False, True):
         lrn.actor.zero_grad(set_to_none=True)
         lrn.critics.requires_grad_(not frozen)
-        rl.actor_loss(lrn.actor, lrn.critics, batch, batch["z"], batch["base"], online, 50.0)[0].backward()
+        rl.actor_loss(lrn.actor, lrn.critics, batch, z, batch["base"], online, 50.0)[0].backward()
         grads.append([p.grad.clone() for p in lrn.actor.parameters()])
     lrn.critics.requires_grad_(True)
     for a, b in zip(*grads):
@@ -278,7 +282,8 @@ def test_both_loops_resume_bit_exactly(trained, tmp_path, overlap, num_envs):
     rl.train(tiny_args(trained[0], output=str(b), resume=str(b), **kw))
     ca, cb = torch.load(a, weights_only=False), torch.load(b, weights_only=False)
     assert ca["learner"]["critic_updates"] == cb["learner"]["critic_updates"] > 0
-    np.testing.assert_array_equal(ca["replay"]["states"], cb["replay"]["states"])
+    ra, rb = rl.ChunkReplay.read_rows(a), rl.ChunkReplay.read_rows(b)
+    np.testing.assert_array_equal(ra["states"], rb["states"])
     for part in ("actor", "critics", "target"):
         for k, v in ca["learner"][part].items():
             assert torch.equal(v, cb["learner"][part][k]), f"{part}.{k} differs after resume"

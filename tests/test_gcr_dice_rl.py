@@ -541,7 +541,8 @@ def test_resumed_gcr_run_equals_uninterrupted_run(trained, tmp_path):
     gc.train(tiny_args(trained[0], total_iterations=5, output=str(b)))
     gc.train(tiny_args(trained[0], output=str(b), resume=str(b)))
     ca, cb = torch.load(a, weights_only=False), torch.load(b, weights_only=False)
-    np.testing.assert_array_equal(ca["replay"]["rewards"], cb["replay"]["rewards"])  # the learned rewards
+    ra, rb = gc.ChunkReplay.read_rows(a), gc.ChunkReplay.read_rows(b)
+    np.testing.assert_array_equal(ra["rewards"], rb["rewards"])  # the learned rewards
     for k, v in ca["recipe"]["gcr"]["model"].items():
         assert torch.equal(v, cb["recipe"]["gcr"]["model"][k]), f"reward model {k} differs after resume"
     for k, v in ca["learner"]["actor"].items():
@@ -551,7 +552,7 @@ def test_resumed_gcr_run_equals_uninterrupted_run(trained, tmp_path):
 def test_gcr_train_loop_stores_timeouts_as_done(trained, tmp_path, short_lift):
     out = tmp_path / "gcr_short.pt"
     gc.train(tiny_args(trained[0], num_envs=1, total_iterations=12, output=str(out)))
-    assert_timeouts_are_done(torch.load(out, weights_only=False), short_lift)
+    assert_timeouts_are_done(out, short_lift)
 
 
 def test_defaults_are_the_papers():

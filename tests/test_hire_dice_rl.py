@@ -840,4 +840,4 @@ def test_hire_train_loop_stores_timeouts_as_done(trained, tmp_path, short_lift):
         encoder="pixel_patches", feature_cache=str(tmp_path / "cache"), output=str(out),
     )  # fmt: skip
     hp.train(args)
-    assert_timeouts_are_done(torch.load(out, weights_only=False), short_lift)
+    assert_timeouts_are_done(out, short_lift)

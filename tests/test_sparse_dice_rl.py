@@ -1,6 +1,7 @@
 """sparse_dice_rl.py: the DICE-RL backbone against slow references, resume, and a smoke run on lift."""
 
 import copy
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -23,8 +24,9 @@ def filled_replay(rows, num_envs, capacity, seed=0, cache_k=0, cache_dtype=np.fl
             rng.uniform(-1, 1, (num_envs, rl.NOISE_DIM)).astype(np.float32),
             rng.normal(size=num_envs).astype(np.float32),
             rng.random(num_envs) < 0.25,
+            rep.next_nids(),
         )
-        cache = (rng.normal(size=(num_envs, cache_k, rl.NOISE_DIM)),) * 2 if cache_k else ()
+        cache = (rng.normal(size=(num_envs, cache_k, rl.NOISE_DIM)),) if cache_k else ()
         rep.add(*row, *cache)
         log.append(row)
     return rep, log[-rep.rows :]
@@ -57,14 +59,83 @@ def test_n_step_windows_match_slow_reference(rows, capacity):
             np.testing.assert_array_equal(out["s_next"][i], s_next)
 
 
-def test_replay_state_dict_round_trip_keeps_logical_order():
-    rep, log = filled_replay(80, num_envs=2, capacity=50, cache_k=3)
+def windows(rep, rows):
+    t, e = np.arange(rows).repeat(rep.num_envs), np.tile(np.arange(rep.num_envs), rows)
+    return rep.n_step_window(t, e, 5, 0.99)
+
+
+@pytest.mark.parametrize("saves", [[80], [30, 45, 80], [10, 75, 80, 80]])  # one save; several; none new
+def test_replay_segments_round_trip_and_append_only(tmp_path, saves):
+    """Saves at the given row counts: each writes only the rows added since the one before (or those still
+    in the ring), and loading the last list of segments restores the same windows (ring wrapped: 80 > 50)."""
+    rep, _ = filled_replay(0, num_envs=2, capacity=50, cache_k=3)
+    rng, segments, written = np.random.default_rng(1), [], []
+    for total in saves:
+        while rep.total < total:
+            rep.add(rng.normal(size=(2, 5)), rng.uniform(-1, 1, (2, rl.NOISE_DIM)), rng.normal(size=2),
+                    rng.random(2) < 0.25, rep.next_nids(), rng.normal(size=(2, 3, rl.NOISE_DIM)))  # fmt: skip
+        before = {p.name for p in tmp_path.glob("rows_*.npy")}
+        segments = rep.write_segment(tmp_path, segments)
+        new = {p.name for p in tmp_path.glob("rows_*.npy")} - before
+        written.append(sum(np.load(tmp_path / n).shape[0] for n in new))
+        rl.ChunkReplay.prune(tmp_path, segments)
+    expected = np.diff([0] + [min(s, 50) if i == 0 else s for i, s in enumerate(saves)])
+    expected = [min(int(x), 50) for x in expected]  # a save never writes more than the ring holds
+    assert written == expected
+    assert {p.name for p in tmp_path.glob("*")} == {s[0] for s in segments}  # pruned; no temp files
     copy_ = rl.ChunkReplay(100, 2, 5, 3)
-    copy_.load_state_dict(rep.state_dict())
-    t, e = np.arange(40).repeat(2), np.tile([0, 1], 40)
-    a, b = rep.n_step_window(t, e, 5, 0.99), copy_.n_step_window(t, e, 5, 0.99)
+    copy_.load_segments(tmp_path, segments, rep.total)
+    assert copy_.total == rep.total and copy_.rows == rep.rows == 50
+    a, b = windows(rep, 40), windows(copy_, 40)
     for k in a:
         np.testing.assert_array_equal(a[k], b[k])
+
+
+def test_replay_segments_refuse_a_missing_or_foreign_file(tmp_path):
+    rep, _ = filled_replay(20, num_envs=2, capacity=50, cache_k=3)
+    segments = rep.write_segment(tmp_path, [])
+    with pytest.raises(rl.CheckpointError, match="does not match this run's replay layout"):
+        rl.ChunkReplay(100, 2, 6, 3).load_segments(tmp_path, segments, 20)  # another state size
+    with pytest.raises(rl.CheckpointError, match="do not cover rows 0..25"):
+        rl.ChunkReplay(100, 2, 5, 3).load_segments(tmp_path, segments, 25)
+    (tmp_path / segments[0][0]).unlink()
+    with pytest.raises(rl.CheckpointError, match="is missing or unreadable"):
+        rl.ChunkReplay(100, 2, 5, 3).load_segments(tmp_path, segments, 20)
+
+
+def test_replay_row_is_under_2_6_kb_with_the_cache():
+    """The paper's layout: 137-D state, 16 cached base chunks (float16), noises regenerated, not stored."""
+    rep = rl.ChunkReplay(16, 8, 137, 16)
+    measured = sum(getattr(rep, k).nbytes for k in rep._keys()) / (rep.capacity * rep.num_envs)
+    assert measured == rl.ChunkReplay.bytes_per_chunk(137, 16) == 548 + 224 + 4 + 1 + 8 + 1792
+
+
+def test_philox_matches_random123_known_answers():
+    """Random123's tests/kat_vectors, philox4x32 10 (counter words, key words -> output words)."""
+    cases = [
+        ((0, 0, 0, 0), (0, 0), (0x6627E8D5, 0xE169C58D, 0xBC57AC4C, 0x9B00DBD8)),
+        ((0xFFFFFFFF,) * 4, (0xFFFFFFFF,) * 2, (0x408F276D, 0x41C83B0E, 0xA20BC7C6, 0x6D5451FD)),
+        ((0x243F6A88, 0x85A308D3, 0x13198A2E, 0x03707344), (0xA4093822, 0x299F31D0),
+         (0xD16CFE09, 0x94FDCCEB, 0x5001E420, 0x24126EA1)),
+    ]  # fmt: skip
+    for counter, key, expected in cases:
+        out = rl.philox4x32([torch.tensor([c]) for c in counter], key)
+        assert tuple(int(w) for w in out) == expected
+
+
+def test_chunk_noises_are_standard_normal_and_addressable():
+    nid = torch.arange(4000)
+    z = rl.chunk_noises(7, nid, 16)  # 3.6 M numbers
+    assert z.shape == (4000, 16, rl.NOISE_DIM) and z.dtype == torch.float32
+    assert abs(z.mean().item()) < 3e-3 and abs(z.std().item() - 1) < 3e-3
+    assert abs((z**4).mean().item() - 3) < 0.02  # a normal's kurtosis
+    flat = z.reshape(-1, 4)  # neighbouring words are not correlated
+    assert abs(torch.corrcoef(flat.T)[0, 1:].abs().max().item()) < 5e-3
+    pick = torch.tensor([[3, 0], [15, 15]])
+    torch.testing.assert_close(rl.chunk_noises(7, nid[[5, 9]], pick), z[[5, 9]][torch.arange(2)[:, None], pick],
+                               rtol=0, atol=0)  # fmt: skip
+    assert not torch.equal(rl.chunk_noises(8, nid[:2], 16), z[:2])  # the seed is the key
+    assert not torch.equal(z[0, 0], z[0, 1]) and not torch.equal(z[0], z[1])
 
 
 def test_ensemble_critic_members_are_independent_mlps():
@@ -183,7 +254,8 @@ def test_polyak_moves_the_target_by_tau():
 
 
 def test_base_action_cache_and_fresh_noises_give_the_same_losses():
-    """Given the same noises, reading (z, pi_b(s, z)) from the cache equals recomputing pi_b."""
+    """The noises regenerated from a row's id are the ones it was acted with, so reading pi_b(s, z) from
+    the cache equals recomputing pi_b from the regenerated noises."""
     import bc_pretrain as bc
 
     torch.manual_seed(4)
@@ -192,19 +264,22 @@ def test_base_action_cache_and_fresh_noises_give_the_same_losses():
     base = bc.BasePolicy(cfg).eval()
     state_dim = base.state_dim
     rep = rl.ChunkReplay(40, 2, state_dim, 16, cache_dtype=np.float32)
-    gen = torch.Generator().manual_seed(0)
+    acted = {}
     for _ in range(20):
-        s = torch.randn(2, state_dim)
-        _, z, base_a = rl.act(base, rl.ResidualActor(state_dim, 8), None, s, gen, 16, random_z=True)
-        rep.add(
-            s.numpy(), np.random.rand(2, rl.NOISE_DIM), np.random.rand(2), np.random.rand(2) < 0.2, z, base_a
-        )
+        s, nid = torch.randn(2, state_dim), torch.from_numpy(rep.next_nids())
+        z = rl.chunk_noises(1, nid, 16)
+        _, base_a = rl.act(base, rl.ResidualActor(state_dim, 8), None, s, z, random_z=True)
+        acted.update({int(n): z[i] for i, n in enumerate(nid)})
+        rep.add(s.numpy(), np.random.rand(2, rl.NOISE_DIM), np.random.rand(2), np.random.rand(2) < 0.2, nid.numpy(),
+                base_a.numpy())  # fmt: skip
     batch = rl.to_torch(rep.sample(8, 5, 0.99, np.random.default_rng(0)))
-    args = rl.Args(base_action_cache=True, num_candidates=16)
+    args = rl.Args(base_action_cache=True, num_candidates=16, seed=1)
     lrn = rl.Learner(rl.Args(hidden_dim=16, num_critics=3), state_dim)
     torch.nn.init.normal_(lrn.actor.net[-1].weight, std=0.01)
     z_next, base_next = rl.next_noises(batch, args, base, torch.Generator().manual_seed(1))
     z_a, base_cur = rl.actor_noises(batch, args, base, None)
+    for i, n in enumerate(batch["nid"].tolist()):  # exactly the acting noises, regenerated
+        assert torch.equal(z_a[i], acted[n])
     # the fresh-noise path, fed the same noises, recomputes pi_b
     fresh_next, fresh_cur = (
         rl.base_chunks(base, batch["s_next"], z_next),
@@ -232,7 +307,7 @@ def test_batch_online_mask_is_the_rows_provenance(share):
         rep = rl.ChunkReplay(40, 2, 3, 0)
         for t in range(20):
             rep.add(np.full((2, 3), sign * (t + 1), np.float32), np.zeros((2, rl.NOISE_DIM)), np.zeros(2),
-                    np.array([t % 7 == 6] * 2))  # fmt: skip
+                    np.array([t % 7 == 6] * 2), rep.next_nids())  # fmt: skip
         return rep
 
     args = rl.Args(batch_size=12, n_step=5, gamma=0.99, device="cpu")
@@ -280,24 +355,77 @@ def test_smoke_run_writes_a_checkpoint_that_evaluates(trained, tmp_path, capsys)
     assert "success rate: " in capsys.readouterr().out and 0.0 <= rate <= 1.0
 
 
-def test_resumed_run_equals_uninterrupted_run(trained, tmp_path):
+def test_run_killed_between_replay_segment_and_checkpoint_resumes_exactly(trained, tmp_path, monkeypatch):
+    """b is killed after the second save wrote its replay segment and before its checkpoint landed: the
+    checkpoint of iteration 15 stays consistent, and resuming it ends exactly where the uninterrupted a does;
+    each save wrote only its 15 new rows, and the orphaned segment was replaced, not doubled."""
     a, b = tmp_path / "a.pt", tmp_path / "b.pt"
     rl.train(tiny_args(trained[0], total_iterations=30, output=str(a)))
-    rl.train(tiny_args(trained[0], total_iterations=15, output=str(b)))
-    rl.train(tiny_args(trained[0], total_iterations=30, output=str(b), resume=str(b)))
+    save = rl.save_atomic
+
+    def killed_at_second_checkpoint(obj, path):
+        if obj["iteration"] == 30:
+            raise KeyboardInterrupt  # as a SIGINT / SIGKILL would, after the segment of rows 15..30
+        save(obj, path)
+
+    monkeypatch.setattr(rl, "save_atomic", killed_at_second_checkpoint)
+    with pytest.raises(KeyboardInterrupt):
+        rl.train(tiny_args(trained[0], total_iterations=30, output=str(b)))
+    monkeypatch.undo()
+    segments = tmp_path / "b_replay"
+    assert torch.load(b, weights_only=False)["iteration"] == 15
+    assert sorted(p.name for p in segments.iterdir()) == ["rows_0000000000_0000000015.npy",
+                                                        "rows_0000000015_0000000030.npy"]  # fmt: skip
+    rl.train(tiny_args(trained[0], total_iterations=30, resume=str(b)))  # continues into b and b_replay
     ca, cb = torch.load(a, weights_only=False), torch.load(b, weights_only=False)
     assert ca["iteration"] == cb["iteration"] == 30 and ca["env_steps"] == cb["env_steps"]
-    for k in ("states", "actions", "rewards", "dones", "z", "base"):
-        np.testing.assert_array_equal(ca["replay"][k], cb["replay"][k])
+    assert [s[1:] for s in cb["replay"]["segments"]] == [(0, 15), (15, 30)]
+    assert sorted(p.name for p in segments.iterdir()) == [s[0] for s in cb["replay"]["segments"]]
+    ra, rb = rl.ChunkReplay.read_rows(a), rl.ChunkReplay.read_rows(b)
+    assert set(ra) == {"states", "actions", "rewards", "dones", "nids", "base"} and len(ra["states"]) == 30
+    for k in ra:
+        np.testing.assert_array_equal(ra[k], rb[k])
     for part in ("actor", "critics", "target"):
         for k, v in ca["learner"][part].items():
             assert torch.equal(v, cb["learner"][part][k]), f"{part}.{k} differs after resume"
+    # the earlier single-file layout (noises stored, no ids) still resumes: rows back, cache recomputed
+    old = dict(cb, replay=dict({k: ra[k] for k in ("states", "actions", "rewards", "dones", "base")},
+                               z=np.zeros_like(ra["base"]), total=30))  # fmt: skip
+    old["meta"] = {k: v for k, v in cb["meta"].items() if k != "run_name"}
+    rl.save_atomic(old, tmp_path / "old" / "checkpoint.pt")
+    rl.train(tiny_args(trained[0], total_iterations=31, resume=str(tmp_path / "old" / "checkpoint.pt")))
+    rows = rl.ChunkReplay.read_rows(tmp_path / "old" / "checkpoint.pt")
+    assert len(rows["states"]) == 31
+    np.testing.assert_array_equal(rows["states"][:30], ra["states"])
+    np.testing.assert_array_equal(rows["nids"][:, 0], np.arange(31))
+    base, _ = rl.load_base_policy(trained[0])
+    with torch.no_grad():
+        z = rl.chunk_noises(1, torch.from_numpy(rows["nids"][:3, 0]), 16)
+        expected = rl.base_chunks(base, torch.from_numpy(rows["states"][:3, 0]), z).numpy().astype(np.float16)
+    np.testing.assert_array_equal(rows["base"][:3, 0], expected)
+
+
+def test_a_full_disk_keeps_the_previous_file_and_says_so(tmp_path):
+    if not Path("/dev/full").exists():
+        pytest.skip("needs /dev/full")
+    path = tmp_path / "checkpoint.pt"
+    rl.save_atomic({"iteration": 1}, path)
+
+    def write_to_a_full_disk(f):
+        f.write(b"partial")
+        with open("/dev/full", "wb") as full:
+            full.write(b"x" * 2**16)  # the kernel answers ENOSPC, as a full disk does
+
+    with pytest.raises(rl.CheckpointError, match=f"disk full at {path}"):
+        rl.write_atomic(path, write_to_a_full_disk)
+    assert torch.load(path, weights_only=False) == {"iteration": 1}
+    assert list(tmp_path.iterdir()) == [path]  # the temp file is gone
 
 
 def test_train_loop_stores_timeouts_as_done(trained, tmp_path, short_lift):
     out = tmp_path / "short.pt"
     rl.train(tiny_args(trained[0], total_iterations=12, output=str(out)))
-    assert_timeouts_are_done(torch.load(out, weights_only=False), short_lift)
+    assert_timeouts_are_done(out, short_lift)
 
 
 @pytest.mark.parametrize(
