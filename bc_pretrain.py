@@ -27,8 +27,11 @@ import copy
 import errno
 import json
 import math
+import multiprocessing
 import os
+import signal
 import sys
+import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -343,6 +346,8 @@ def make_env(task, seed, cameras=None, image_size=None, fast_render=False, chunk
     """Thunk for gymnasium's vector envs: the simulator is built inside the worker that calls it."""
 
     def thunk():
+        if multiprocessing.parent_process() is not None:  # in a spawned worker, not in-process
+            worker_follows_parent()
         env = RobosuiteEnv(task, cameras, image_size, fast_render, chunk, video_camera)
         env.action_space.seed(seed)
         return env
@@ -350,14 +355,43 @@ def make_env(task, seed, cameras=None, image_size=None, fast_render=False, chunk
     return thunk
 
 
+def worker_follows_parent():
+    """A worker ignores Ctrl-C (the parent handles it and closes its workers) and exits as soon as its parent
+    is gone, however the parent ended (even SIGKILL): no orphaned simulator holds a gigabyte."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    parent = os.getppid()
+
+    def watch():
+        while os.getppid() == parent:
+            time.sleep(0.5)
+        os._exit(1)
+
+    threading.Thread(target=watch, daemon=True).start()
+
+
 def make_vector_env(task, seed, num_envs, **kwargs):
     """num_envs workers (one in-process env when 1) that never reset themselves: `run_episodes` resets each
     worker with the next fixed seed, so evaluation episodes are the same whatever the worker count.
-    Workers are spawned, not forked: a forked child inherits the parent's OpenGL state broken."""
+    Workers are spawned, not forked: a forked child inherits the parent's OpenGL state broken. A worker
+    needs the simulator, not this script: the env code travels by value (cloudpickle) and the parent's main
+    module is hidden while the workers start, so they import robosuite but never torch (1,178 -> 1,006 MiB
+    resident per stack_three worker)."""
     fns = [make_env(task, seed + i, **kwargs) for i in range(num_envs)]
     if num_envs == 1:
         return gym.vector.SyncVectorEnv(fns, autoreset_mode=gym.vector.AutoresetMode.DISABLED)
-    return gym.vector.AsyncVectorEnv(fns, context="spawn", autoreset_mode=gym.vector.AutoresetMode.DISABLED)
+    import cloudpickle
+
+    if __name__ != "__main__":  # imported (tests, benchmarks): pickle this module's code by value too
+        cloudpickle.register_pickle_by_value(sys.modules[__name__])
+    main = sys.modules["__main__"]
+    main_file = main.__dict__.pop("__file__", None)  # spawn would re-run the main script in each worker
+    try:
+        return gym.vector.AsyncVectorEnv(
+            fns, context="spawn", autoreset_mode=gym.vector.AutoresetMode.DISABLED
+        )
+    finally:
+        if main_file is not None:
+            main.__file__ = main_file
 
 
 def run_episodes(envs, act, seeds, on_episode=None, on_step=None):
@@ -819,32 +853,64 @@ class DemoDataset:
                 make = f"python real_yam.py --mode teleop-record --task {task}"
             raise DatasetError(f"no dataset at {path}: make one with `{make}`")
         with open_hdf5(path) as f:
+            if "data" not in f:
+                raise DatasetError(
+                    f"{path} has no 'data' group: not a robomimic-format file (collect_demos.py)"
+                )
             try:
                 meta = json.loads(f["data"].attrs["env_args"])
-            except KeyError:
+            except (KeyError, ValueError):
                 raise DatasetError(
-                    f"{path} has no env_args: render it with collect_demos.py --convert"
+                    f"{path} has no readable env_args: render it with collect_demos.py --convert"
                 ) from None
-            if meta["env_name"] != spec.env_name:
+            if meta.get("env_name") != spec.env_name:
                 raise DatasetError(
-                    f"{path} holds {meta['env_name']} demos, but --task {task} is {spec.env_name}"
+                    f"{path} holds {meta.get('env_name')} demos, but --task {task} is {spec.env_name}"
                 )
-            cams = list(meta.get("render", {}).get("cameras") or meta["env_kwargs"]["camera_names"])
+            cams = meta.get("render", {}).get("cameras") or meta.get("env_kwargs", {}).get("camera_names")
+            if not cams:
+                raise DatasetError(
+                    f"{path}: data.attrs['env_args'] names no cameras (no env_kwargs.camera_names)"
+                )
+            cams = [cams] if isinstance(cams, str) else list(cams)
             names = sorted(f["data"].keys(), key=lambda n: int(n.split("_")[-1]))
             if "mask/train" in f:
                 train = {x.decode() for x in f["mask/train"][:]}
                 names = [n for n in names if n in train]
+            if num_demos and num_demos > len(names):
+                raise DatasetError(
+                    f"{path} has {len(names)} training demos, fewer than --num-demos {num_demos}: "
+                    f"use --num-demos {len(names)} or record more"
+                )
             names = names[:num_demos] if num_demos else names
             images, proprio, actions, starts = {c: [] for c in cams}, [], [], []
             for n in names:
                 g = f["data"][n]
+                missing = [k for k in ("actions", "obs") if k not in g]
+                missing += [f"obs/{k}" for k in PROPRIO_KEYS if "obs" in g and k not in g["obs"]]
+                if missing:
+                    raise DatasetError(
+                        f"{path}: {n} has no {', '.join(missing)}: not a dataset of collect_demos.py"
+                    )
                 missing = [f"obs/{c}_image" for c in cams if f"{c}_image" not in g["obs"]]
                 if missing:
                     raise DatasetError(
                         f"{path}: {n} lacks {missing[0]}; render images with collect_demos.py --convert"
                     )
-                starts.append(sum(len(a) for a in actions))
-                actions.append(np.array(g["actions"], np.float32))
+                a = np.array(g["actions"], np.float32)
+                # denoising clips samples to [-1, 1], so actions outside it could never be reproduced
+                if (
+                    a.ndim != 2
+                    or a.shape[1] != ACTION_DIM
+                    or not len(a)
+                    or not np.isfinite(a).all()
+                    or np.abs(a).max() > 1
+                ):
+                    raise DatasetError(
+                        f"{path}: {n}'s actions are not finite 7-D values in [-1, 1] (shape {a.shape}): re-make the file"
+                    )
+                starts.append(sum(len(x) for x in actions))
+                actions.append(a)
                 proprio.append(
                     np.concatenate([np.array(g["obs"][k], np.float32) for k in PROPRIO_KEYS], axis=1)
                 )
@@ -853,8 +919,6 @@ class DemoDataset:
         if not names:
             raise DatasetError(f"{path}: no demos")
         self.actions = np.concatenate(actions)
-        # denoising clips samples to [-1, 1], so actions outside it could never be reproduced
-        assert np.abs(self.actions).max() <= 1.0, f"{path}: actions outside [-1, 1]"
         self.proprio = np.concatenate(proprio)
         self.images = np.stack([np.concatenate(images[c]) for c in cams], axis=1)  # [N, n_cam, H, W, 3]
         self.meta, self.cameras, self.num_demos = meta, cams, len(names)
@@ -947,10 +1011,12 @@ def train(args):
     args = finalize_args(args)
     dataset_path = args.dataset or f"data/{args.task}.hdf5"
     output = args.output or f"checkpoints/{args.task}_{args.policy}_bc.pt"
+    check_args(args)
+    check_writable(output)
     data = DemoDataset(dataset_path, args.task, args.num_demos)
     if len(data) < args.batch_size:
-        raise SystemExit(
-            f"error: {dataset_path} has {len(data)} samples, fewer than one batch of {args.batch_size}"
+        raise DatasetError(
+            f"{dataset_path} has {len(data)} samples, fewer than one batch of {args.batch_size}"
         )
     device = resolve_device(args.device)
     setup_torch(device, args.threads)
@@ -968,10 +1034,18 @@ def train(args):
     )
     step = 0
     if args.resume:
-        ckpt = torch.load(args.resume, map_location="cpu", weights_only=False)
-        if ckpt["meta"]["config"] != cfg:
-            raise SystemExit(
-                f"error: {args.resume} has another architecture or dataset than this run: {ckpt['meta']['config']}"
+        if not Path(args.resume).is_file():
+            raise CheckpointError(f"no checkpoint to resume at {args.resume}")
+        try:
+            ckpt = torch.load(args.resume, map_location="cpu", weights_only=False)
+            config = ckpt["meta"]["config"]
+        except Exception as e:  # truncated, empty, another kind of file
+            raise CheckpointError(
+                f"{args.resume} is not a bc_pretrain.py checkpoint ({type(e).__name__})"
+            ) from None
+        if config != cfg:
+            raise CheckpointError(
+                f"{args.resume} has another architecture or dataset than this run: {config}"
             )
         model.load_state_dict(ckpt["model"])
         ema.load_state_dict(ckpt["ema"])
@@ -1078,6 +1152,46 @@ def make_writer(args, run_name):
     return writer
 
 
+class ArgumentError(ValueError):
+    """A flag value that cannot work: the message names the flag and what it accepts."""
+
+
+def check_args(args):
+    """Every numeric flag at the door, before the dataset is read; one ArgumentError lists the bad ones."""
+    rules = dict(train_steps=(1, None), batch_size=(1, None), warmup_steps=(0, None), resnet_width=(1, None),
+                 unet_base=(1, None), log_every=(1, None), eval_every=(0, None), eval_episodes=(0, None),
+                 num_eval_envs=(1, None), save_every=(1, None), threads=(0, None), num_demos=(1, None),
+                 lr=(0, None), weight_decay=(0, None), ema_decay=(0, 1), crop_ratio=(0, 1))  # fmt: skip
+    problems = []
+    for name, (lo, hi) in rules.items():
+        v = getattr(args, name)
+        if v is None and name == "num_demos":
+            continue
+        strict = name in ("lr", "crop_ratio")  # a zero learning rate or crop cannot train
+        ok = (
+            v is not None and math.isfinite(v) and (v > lo if strict else v >= lo) and (hi is None or v <= hi)
+        )
+        if not ok:
+            need = f"{'>' if strict else '>='} {lo}" + (f" and <= {hi}" if hi is not None else "")
+            problems.append(f"--{name.replace('_', '-')} {v}: must be a finite number {need}")
+    if problems:
+        raise ArgumentError("; ".join(problems))
+
+
+def check_writable(path):
+    """A file can be written at `path` (its directory made if needed), before any work starts."""
+    path = Path(path)
+    if path.is_dir():
+        raise ArgumentError(f"{path} is a directory: give a file path (e.g. {path / 'policy.pt'})")
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        probe = path.with_name(f".{path.name}.probe-{os.getpid()}")
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as e:
+        raise ArgumentError(f"cannot write {path}: {e.strerror or e}; choose another --output") from None
+
+
 def finalize_args(args):
     """Task-dependent defaults, and --cpu-scale: the CPU_SCALE values for fields left at their defaults."""
     args.policy = args.policy or ("flow" if args.task == "tool_hang" else "diffusion")
@@ -1097,9 +1211,11 @@ def finalize_args(args):
 
 
 if __name__ == "__main__":
-    args = finalize_args(tyro.cli(Args))
+    signal.signal(signal.SIGTERM, signal.default_int_handler)  # SIGTERM stops training as Ctrl-C does
     try:
+        args = finalize_args(tyro.cli(Args))  # an unknown --task is one line too
         if args.evaluate:
+            check_args(args)
             setup_torch(resolve_device(args.device), args.threads)
             import robosuite_tasks
 
@@ -1122,3 +1238,5 @@ if __name__ == "__main__":
             train(args)
     except (DatasetError, CheckpointError, ValueError) as e:
         sys.exit(f"error: {e}")
+    except KeyboardInterrupt:
+        sys.exit("interrupted: the last checkpoint (every --save-every steps) resumes it (--resume)")

@@ -15,9 +15,16 @@ discarded before anything is rendered.
 format (`collect_human_demonstrations.py`) or robomimic / MimicGen files.
 """
 
+import contextlib
+import errno
 import json
+import multiprocessing
 import os
+import re
+import signal
 import sys
+import tempfile
+import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -40,7 +47,7 @@ class Args:
     output: Optional[str] = None
     """output HDF5 path (default: data/{task}.hdf5)"""
     image_size: Optional[int] = None
-    """square image size (default: the task's policy image size)"""
+    """square image size, 1 to 1024 (default: the task's policy image size)"""
     cameras: Optional[tuple[str, ...]] = None
     """cameras to render (default: the task's cameras)"""
     fast_render: bool = False
@@ -285,6 +292,8 @@ def make_env(task, seed, cameras=None, image_size=None, fast_render=False, chunk
     """Thunk for gymnasium's vector envs: the simulator is built inside the worker that calls it."""
 
     def thunk():
+        if multiprocessing.parent_process() is not None:  # in a spawned worker, not in-process
+            worker_follows_parent()
         env = RobosuiteEnv(task, cameras, image_size, fast_render, chunk, video_camera)
         env.action_space.seed(seed)
         return env
@@ -292,14 +301,43 @@ def make_env(task, seed, cameras=None, image_size=None, fast_render=False, chunk
     return thunk
 
 
+def worker_follows_parent():
+    """A worker ignores Ctrl-C (the parent handles it and closes its workers) and exits as soon as its parent
+    is gone, however the parent ended (even SIGKILL): no orphaned simulator holds a gigabyte."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    parent = os.getppid()
+
+    def watch():
+        while os.getppid() == parent:
+            time.sleep(0.5)
+        os._exit(1)
+
+    threading.Thread(target=watch, daemon=True).start()
+
+
 def make_vector_env(task, seed, num_envs, **kwargs):
     """num_envs workers (one in-process env when 1) that never reset themselves: `run_episodes` resets each
     worker with the next fixed seed, so evaluation episodes are the same whatever the worker count.
-    Workers are spawned, not forked: a forked child inherits the parent's OpenGL state broken."""
+    Workers are spawned, not forked: a forked child inherits the parent's OpenGL state broken. A worker
+    needs the simulator, not this script: the env code travels by value (cloudpickle) and the parent's main
+    module is hidden while the workers start, so they import robosuite but never torch (1,178 -> 1,006 MiB
+    resident per stack_three worker)."""
     fns = [make_env(task, seed + i, **kwargs) for i in range(num_envs)]
     if num_envs == 1:
         return gym.vector.SyncVectorEnv(fns, autoreset_mode=gym.vector.AutoresetMode.DISABLED)
-    return gym.vector.AsyncVectorEnv(fns, context="spawn", autoreset_mode=gym.vector.AutoresetMode.DISABLED)
+    import cloudpickle
+
+    if __name__ != "__main__":  # imported (tests, benchmarks): pickle this module's code by value too
+        cloudpickle.register_pickle_by_value(sys.modules[__name__])
+    main = sys.modules["__main__"]
+    main_file = main.__dict__.pop("__file__", None)  # spawn would re-run the main script in each worker
+    try:
+        return gym.vector.AsyncVectorEnv(
+            fns, context="spawn", autoreset_mode=gym.vector.AutoresetMode.DISABLED
+        )
+    finally:
+        if main_file is not None:
+            main.__file__ = main_file
 
 
 def run_episodes(envs, act, seeds, on_episode=None, on_step=None):
@@ -1555,7 +1593,7 @@ EXPERTS = {
 
 def make_expert(task, env, rng):
     if task not in EXPERTS:
-        raise SystemExit(f"error: no scripted expert for task {task!r} yet (have: {', '.join(EXPERTS)})")
+        raise ArgumentError(f"no scripted expert for task {task!r} yet (have: {', '.join(EXPERTS)})")
     return EXPERTS[task](env, rng)
 
 
@@ -1596,11 +1634,182 @@ def evaluate_expert(task, episodes, seed=0):
     return successes, lengths
 
 
-# ---------------------------------------------------------------- robomimic-format HDF5
+# ---------------------------------------------------------------- errors reported in one line
+# The command line turns these into `error: ...` (the block under __main__); anything else is a bug and keeps
+# its traceback.
+class ArgumentError(ValueError):
+    """A command-line value that cannot work; raised at the door, before the simulator is built."""
+
+
 class DatasetError(ValueError):
     """A dataset file that cannot be used; the message says what to do."""
 
 
+class OutputError(ValueError):
+    """The output cannot be written: found before collecting, or a write failed (its temp file is gone)."""
+
+
+class CollectionError(ValueError):
+    """The expert succeeded too rarely; nothing was written."""
+
+
+# One demo is rendered in memory before it is written: horizon x cameras x size^2 x 3 bytes, 4.4 GB for
+# tool_hang at 1024 px (its policies use 240); MuJoCo's offscreen framebuffer fails outright around 16k.
+MAX_IMAGE_SIZE = 1024
+SEED_MAX = 2**32 - 1  # np.random.seed's range: attempt k of a run seeds with seed + k
+DISK_FULL = (errno.ENOSPC, errno.EDQUOT)
+
+
+def output_path(args):
+    """The file a run writes: --output, else data/{task}.hdf5 (data/{task}_converted.hdf5 with --convert)."""
+    if args.output is not None:
+        return args.output
+    return f"data/{args.task}_converted.hdf5" if args.convert is not None else f"data/{args.task}.hdf5"
+
+
+def temp_path(path):
+    """Where DemoWriter writes before renaming: beside `path`, so the rename stays on one filesystem."""
+    path = Path(path)
+    return path.with_name(f".{path.name}.tmp-{os.getpid()}")
+
+
+def write_error(e, path):
+    """OutputError in one line for a failed write: `disk full at PATH` for ENOSPC / EDQUOT, else the OS error.
+
+    h5py raises OSError or RuntimeError (from flushes and closes, without errno) carrying HDF5's multi-line
+    message, which quotes the OS error as `errno = N`: the last one quoted is the root cause."""
+    text = " ".join(str(e).split())
+    quoted = re.findall(r"errno = (\d+)", text)
+    code = int(quoted[-1]) if quoted else getattr(e, "errno", None)
+    if code in DISK_FULL or getattr(e, "errno", None) in DISK_FULL:
+        return OutputError(
+            f"disk full at {path}: free space there and run again (a previous file there is intact)"
+        )
+    reason = f"{os.strerror(code)} (errno {code})" if code else f"{type(e).__name__}: {text[:200]}"
+    return OutputError(f"cannot write {path}: {reason}")
+
+
+def check_output(path, source=None):
+    """OutputError unless DemoWriter can write `path`: not a directory, its missing parents creatable, a temp
+    file creatable beside it; `source` (the --convert input) is never overwritten.
+
+    Permission bits do not answer this (root passes them, read-only mounts and sysfs refuse anyway), so a
+    probe file is created in the nearest existing directory and removed at once."""
+    text = str(path)
+    if not text.strip():
+        raise OutputError("--output is empty: give a file path such as data/lift.hdf5")
+    p = Path(path)
+    if text.endswith(os.sep) or p.is_dir():
+        raise OutputError(f"--output {path} is a directory: give a file path, e.g. {p / 'demos.hdf5'}")
+    if p.exists() and not p.is_file():
+        raise OutputError(f"--output {path} exists and is not a regular file: it would be replaced")
+    if source is not None and p.exists() and os.path.samefile(p, source):
+        raise OutputError(
+            f"--output {path} is the --convert input: write the converted demos to another file"
+        )
+    missing, ancestor = [], p.parent
+    while not ancestor.exists():  # also false below a file (ENOTDIR): then the file is the ancestor
+        missing.append(ancestor.name)
+        ancestor = ancestor.parent
+    if not ancestor.is_dir():
+        raise OutputError(f"cannot write {path}: {ancestor} is a file, not a directory")
+    try:
+        name_max = os.pathconf(ancestor, "PC_NAME_MAX")
+    except (OSError, ValueError):
+        name_max = 255
+    for name in [*missing, temp_path(p).name]:  # the temp name is the longest: .NAME.tmp-PID
+        if len(os.fsencode(name)) > name_max:
+            raise OutputError(f"cannot write {path}: {name[:40]}... is longer than {name_max} bytes")
+    try:
+        fd, probe = tempfile.mkstemp(prefix=".probe-", dir=ancestor)
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as e:
+        raise write_error(e, path) from None
+
+
+def check_input(path):
+    """DatasetError unless `path` is an existing regular file (a fifo would block the HDF5 open)."""
+    p = Path(path)
+    if not p.exists():
+        raise DatasetError(f"{path}: no such file")
+    if not p.is_file():
+        raise DatasetError(f"{path} is not a file: give the HDF5 file to convert")
+
+
+def check_args(args):
+    """Refuse, in one line, every value of Args that cannot work, before the simulator is built or anything is
+    written: ArgumentError, or OutputError / DatasetError for the output and input paths. Camera names are
+    known only from the task's model: check_cameras runs once it is built, before any rollout."""
+    import robosuite_tasks
+
+    if args.task not in robosuite_tasks.TASKS:
+        if args.task in robosuite_tasks.REAL_TASKS:
+            raise ArgumentError(
+                f"--task {args.task} is a real-robot task without a simulator: record its demos with "
+                "`python real_yam.py --mode teleop-record`"
+            )
+        raise ArgumentError(
+            f"unknown --task {args.task!r}; choose one of: {', '.join(robosuite_tasks.TASKS)}"
+        )
+    if args.convert is None and args.task not in EXPERTS:
+        raise ArgumentError(f"no scripted expert for task {args.task!r} yet (have: {', '.join(EXPERTS)})")
+    if args.evaluate_expert < 0:
+        raise ArgumentError(
+            f"--evaluate-expert {args.evaluate_expert}: give a number of episodes >= 1 (0: off)"
+        )
+    if args.evaluate_expert and args.convert is not None:
+        raise ArgumentError("--evaluate-expert and --convert exclude each other: run them separately")
+    for flag, value in (("--num-demos", args.num_demos), ("--max-attempts-factor", args.max_attempts_factor)):
+        if value < 1:
+            raise ArgumentError(f"{flag} {value}: must be >= 1")
+    episodes = args.evaluate_expert or (
+        0 if args.convert is not None else args.num_demos * args.max_attempts_factor
+    )
+    if args.seed < 0 or args.seed + max(episodes - 1, 0) > SEED_MAX:
+        raise ArgumentError(
+            f"--seed {args.seed}: seeds of the run's {episodes} episodes must lie in [0, {SEED_MAX}] (numpy's range)"
+        )
+    if not (np.isfinite(args.action_noise) and args.action_noise >= 0):
+        raise ArgumentError(f"--action-noise {args.action_noise}: must be a finite std >= 0")
+    if not 0.0 <= args.valid_fraction <= 1.0:  # also refuses nan
+        raise ArgumentError(f"--valid-fraction {args.valid_fraction}: must lie in [0, 1]")
+    if args.image_size is not None and not 1 <= args.image_size <= MAX_IMAGE_SIZE:
+        raise ArgumentError(f"--image-size {args.image_size}: must lie in [1, {MAX_IMAGE_SIZE}] pixels")
+    if args.cameras is not None:
+        if not args.cameras:
+            raise ArgumentError(
+                "--cameras is empty: name at least one camera (or leave it out for the task's)"
+            )
+        repeated = sorted({c for c in args.cameras if args.cameras.count(c) > 1})
+        if repeated:
+            raise ArgumentError(
+                f"--cameras names {', '.join(repeated)} twice: each camera makes one image key"
+            )
+    if args.evaluate_expert:
+        return  # physics only: writes nothing, renders nothing
+    if args.convert is not None:
+        check_input(args.convert)
+    check_output(output_path(args), args.convert)
+
+
+def check_cameras(env, demo=None, path=None):
+    """Every camera of `env` exists in its current model: ArgumentError for the task's own model, DatasetError
+    naming the demo when a --convert file's model_file replaced it."""
+    have = env.env.sim.model.camera_names
+    unknown = [c for c in env.cameras if c not in have]
+    if not unknown:
+        return
+    names = ", ".join(unknown)
+    if demo is None:
+        raise ArgumentError(f"--cameras: no camera {names} in {env.spec_.env_name}; it has {', '.join(have)}")
+    raise DatasetError(
+        f"{path}: the model_file of {demo} has no camera {names} (it has {', '.join(have)}): choose --cameras "
+        "among those, or replay in this robosuite's model with --no-use-model-file"
+    )
+
+
+# ---------------------------------------------------------------- robomimic-format HDF5
 def replay_observations(env, states, final_action=None):
     """Render robomimic observations for each state by setting it and rendering (dataset_states_to_obs).
 
@@ -1653,58 +1862,116 @@ def env_args(env):
     }
 
 
+def create_hdf5(path):
+    """The one place DemoWriter's temp file is created (tests make its writes fail from here)."""
+    return h5py.File(path, "w")
+
+
+def put(group, name, **kwargs):
+    """create_dataset, flushed while this code holds it. HDF5 buffers raw data (sieve buffer, chunk cache)
+    and writes it when the dataset closes: for a dataset nobody holds that is in h5py's deallocation, where a
+    failed write (a full disk) is printed and ignored and the run goes on. Flushed here, it fails here."""
+    ds = group.create_dataset(name, **kwargs)
+    ds.id.flush()  # `ds` stays held by this frame (in the traceback) until DemoWriter.abort has closed it
+
+
 class DemoWriter:
-    """Writes demos into `path` atomically: everything goes to a temp file renamed on `close()`."""
+    """Writes demos into `path` atomically: everything goes to a temp file renamed on `close()`.
+
+    The first failed write stops the run with one line (OutputError: `disk full at PATH`, or the OS error):
+    the temp file is removed and a previous file at `path` stays as it was.
+    """
 
     def __init__(self, path, env_meta, extra_attrs=None):
-        self.path = Path(path)
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        self.tmp = self.path.with_name(f".{self.path.name}.tmp-{os.getpid()}")
-        self.f = h5py.File(self.tmp, "w")
-        self.data = self.f.create_group("data")
-        self.data.attrs["env_args"] = json.dumps(env_meta)
-        for k, v in (extra_attrs or {}).items():
-            self.data.attrs[k] = v
+        self.path, self.tmp, self.f = Path(path), temp_path(path), None
         self.names, self.total = [], 0
+        with self.writing():
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            self.f = create_hdf5(self.tmp)
+            self.data = self.f.create_group("data")
+            self.data.attrs["env_args"] = json.dumps(env_meta)
+            for k, v in (extra_attrs or {}).items():
+                self.data.attrs[k] = v
+
+    @contextlib.contextmanager
+    def writing(self):
+        """Any failure inside aborts (temp file removed); a failed write becomes write_error's one line."""
+        try:
+            yield
+        except BaseException as e:
+            self.abort()
+            if isinstance(e, (OSError, RuntimeError)):  # h5py reports some failed writes as RuntimeError
+                raise write_error(e, self.path) from None
+            raise
 
     def add(self, states, actions, obs, next_obs, rewards, dones, model_xml):
         name = f"demo_{len(self.names)}"
-        g = self.data.create_group(name)
-        g.attrs["num_samples"] = len(actions)
-        g.attrs["model_file"] = model_xml
-        g.create_dataset("states", data=np.asarray(states, np.float64))
-        g.create_dataset("actions", data=np.asarray(actions, np.float64))
-        g.create_dataset("rewards", data=np.asarray(rewards, np.float64))
-        g.create_dataset("dones", data=np.asarray(dones, np.int64))
-        for group, values in (("obs", obs), ("next_obs", next_obs)):
-            for k, v in values.items():
-                if v.dtype == np.uint8:  # images: one chunk per frame, light compression
-                    g.create_dataset(
-                        f"{group}/{k}",
-                        data=v,
-                        chunks=(1, *v.shape[1:]),
-                        compression="gzip",
-                        compression_opts=1,
-                    )
-                else:
-                    g.create_dataset(f"{group}/{k}", data=v)
+        with self.writing():
+            g = self.data.create_group(name)
+            g.attrs["num_samples"] = len(actions)
+            g.attrs["model_file"] = model_xml
+            put(g, "states", data=np.asarray(states, np.float64))
+            put(g, "actions", data=np.asarray(actions, np.float64))
+            put(g, "rewards", data=np.asarray(rewards, np.float64))
+            put(g, "dones", data=np.asarray(dones, np.int64))
+            for group, values in (("obs", obs), ("next_obs", next_obs)):
+                for k, v in values.items():
+                    if v.dtype == np.uint8:  # images: one chunk per frame, light compression
+                        put(
+                            g,
+                            f"{group}/{k}",
+                            data=v,
+                            chunks=(1, *v.shape[1:]),
+                            compression="gzip",
+                            compression_opts=1,
+                        )
+                    else:
+                        put(g, f"{group}/{k}", data=v)
+            self.f.flush()  # metadata too, so a full disk stops the run at the demo that fills it
         self.names.append(name)
         self.total += len(actions)
 
     def close(self, valid_fraction=0.1, seed=0):
-        self.data.attrs["total"] = self.total
-        n_valid = int(round(valid_fraction * len(self.names)))
-        order = np.random.default_rng(seed).permutation(len(self.names))
-        valid = sorted(self.names[i] for i in order[:n_valid])
-        train = [n for n in self.names if n not in valid]
-        self.f.create_dataset("mask/train", data=np.array(train, dtype="S"))
-        self.f.create_dataset("mask/valid", data=np.array(valid, dtype="S"))
-        self.f.close()
-        os.replace(self.tmp, self.path)
+        with self.writing():
+            self.data.attrs["total"] = self.total
+            n_valid = int(round(valid_fraction * len(self.names)))
+            order = np.random.default_rng(seed).permutation(len(self.names))
+            valid = sorted(self.names[i] for i in order[:n_valid])
+            train = [n for n in self.names if n not in valid]
+            put(self.f, "mask/train", data=np.array(train, dtype="S"))
+            put(self.f, "mask/valid", data=np.array(valid, dtype="S"))
+            f, self.f = self.f, None
+            f.close()
+            fd = os.open(self.tmp, os.O_RDONLY)
+            try:
+                os.fsync(fd)  # on disk before the rename makes it the file
+            finally:
+                os.close(fd)
+            os.replace(self.tmp, self.path)
 
     def abort(self):
-        self.f.close()
-        self.tmp.unlink(missing_ok=True)
+        """Close and delete the temp file (idempotent).
+
+        After a failed write HDF5 retries its pending writes when the file and each of its objects close; on a
+        full disk they fail again, and those failing in h5py's object deallocation print a traceback each and
+        keep the file open. The temp file is discarded anyway, so its descriptor is first pointed at
+        /dev/null: the retries succeed into nothing and the file closes cleanly."""
+        f, self.f = self.f, None
+        if f is not None:
+            with contextlib.suppress(Exception):  # only the default (sec2) driver has one descriptor
+                null = os.open(os.devnull, os.O_RDWR)
+                try:
+                    os.dup2(null, f.id.get_vfd_handle())
+                finally:
+                    os.close(null)
+            for _ in range(2):  # should the close fail all the same, a second one releases what is left
+                try:
+                    f.close()
+                    break
+                except Exception:
+                    pass
+        with contextlib.suppress(OSError):
+            self.tmp.unlink()
 
 
 def write_demo(writer, env, states, actions, model_xml, final_action=None):
@@ -1725,51 +1992,58 @@ def write_demo(writer, env, states, actions, model_xml, final_action=None):
 
 
 def collect(args):
-    output = args.output or f"data/{args.task}.hdf5"
+    check_args(args)
+    output = output_path(args)
     env = RobosuiteEnv(args.task, args.cameras, args.image_size, args.fast_render)
-    rng = np.random.default_rng(args.seed)
-    expert = make_expert(args.task, env.env, rng)
-    extra = {
-        "source": "collect_demos.py scripted expert",
-        "action_noise": args.action_noise,
-        "seed": args.seed,
-    }
-    writer = DemoWriter(output, env_args(env), extra)
-    attempts, start = 0, time.time()
     try:
-        while len(writer.names) < args.num_demos:
-            if attempts >= args.num_demos * args.max_attempts_factor:
-                raise SystemExit(
-                    f"error: only {len(writer.names)} successes in {attempts} attempts; nothing written"
+        check_cameras(env)
+        rng = np.random.default_rng(args.seed)
+        expert = make_expert(args.task, env.env, rng)
+        extra = {
+            "source": "collect_demos.py scripted expert",
+            "action_noise": args.action_noise,
+            "seed": args.seed,
+        }
+        writer = DemoWriter(output, env_args(env), extra)
+        attempts, start = 0, time.time()
+        try:
+            while len(writer.names) < args.num_demos:
+                if attempts >= args.num_demos * args.max_attempts_factor:
+                    raise CollectionError(
+                        f"only {len(writer.names)} successes in {attempts} attempts; nothing written (check the "
+                        "expert with --evaluate-expert, or raise --max-attempts-factor)"
+                    )
+                ok, states, actions = rollout_expert(
+                    env, expert, args.seed + attempts, args.action_noise, rng
                 )
-            ok, states, actions = rollout_expert(env, expert, args.seed + attempts, args.action_noise, rng)
-            attempts += 1
-            if ok:
-                write_demo(writer, env, states, actions, env.model_xml())
-            print(
-                f"[{len(writer.names)}/{args.num_demos} demos] attempt {attempts} {'ok' if ok else 'failed'}"
-                f" ({len(actions)} steps) | success {len(writer.names) / attempts:.2f}"
-                f" | {time.time() - start:.0f} s",
-                flush=True,
-            )
-        writer.close(args.valid_fraction, args.seed)
-    except BaseException:
-        writer.abort()
-        raise
-    env.close()
+                attempts += 1
+                if ok:
+                    write_demo(writer, env, states, actions, env.model_xml())
+                print(
+                    f"[{len(writer.names)}/{args.num_demos} demos] attempt {attempts} {'ok' if ok else 'failed'}"
+                    f" ({len(actions)} steps) | success {len(writer.names) / attempts:.2f}"
+                    f" | {time.time() - start:.0f} s",
+                    flush=True,
+                )
+            writer.close(args.valid_fraction, args.seed)
+        except BaseException:
+            writer.abort()
+            raise
+    finally:
+        env.close()
     print(f"wrote {output}: {len(writer.names)} demos, {writer.total} samples, {attempts} attempts")
     return output
 
 
 def open_hdf5(path):
     """Open a dataset read-only, turning h5py's deep errors into one line."""
-    if not Path(path).is_file():
-        raise DatasetError(f"{path}: no such file")
+    check_input(path)
     try:
         f = h5py.File(path, "r")
     except OSError as e:
-        raise DatasetError(f"{path}: not a readable HDF5 file (corrupt or truncated?): {e}") from None
-    if "data" not in f:
+        reason = " ".join(str(e).split())  # HDF5's messages span lines
+        raise DatasetError(f"{path}: not a readable HDF5 file (corrupt or truncated?): {reason}") from None
+    if not isinstance(f.get("data"), h5py.Group):
         f.close()
         raise DatasetError(f"{path}: no 'data' group: not a robomimic or robosuite demo file")
     return f
@@ -1791,7 +2065,69 @@ def source_env_name(f, path):
 
 
 def sorted_demos(group):
-    return sorted(group.keys(), key=lambda n: int(n.split("_")[-1]) if n.split("_")[-1].isdigit() else n)
+    """Names in numeric order (demo_2 before demo_10), other names after them: keys never compare int to str."""
+
+    def key(name):
+        suffix = name.split("_")[-1]
+        return (0, int(suffix), name) if suffix.isdigit() else (1, 0, name)
+
+    return sorted(group.keys(), key=key)
+
+
+def demo_model_xml(g, demo, path):
+    """The model_file attribute of a demo group (the MuJoCo model its states belong to), as text."""
+    try:
+        xml = g.attrs["model_file"] if "model_file" in g.attrs else None
+    except OSError as e:
+        raise DatasetError(
+            f"{path}: the model_file of {demo} cannot be read: {' '.join(str(e).split())}"
+        ) from None
+    if xml is None:
+        raise DatasetError(f"{path}: {demo} has no model_file attribute (the MuJoCo model of its states)")
+    if isinstance(xml, bytes):
+        xml = xml.decode("utf-8", errors="replace")
+    if not isinstance(xml, str) or "<mujoco" not in xml:
+        raise DatasetError(f"{path}: the model_file of {demo} is not a MuJoCo model XML")
+    return xml
+
+
+def read_demo(g, demo, path, task, state_dim):
+    """(states, actions, model_xml) of one demo of a --convert input, or a one-line DatasetError that names the
+    demo and what is wrong: a missing or unreadable key, a shape, non-numbers, NaN or infinite values."""
+    arrays = {}
+    for key in ("states", "actions"):
+        if not isinstance(g.get(key), h5py.Dataset):
+            raise DatasetError(f"{path}: {demo} has no '{key}' dataset")
+        try:
+            a = np.asarray(g[key][()])
+        except (OSError, ValueError, TypeError) as e:  # a damaged chunk in an otherwise readable file
+            reason = " ".join(str(e).split())
+            raise DatasetError(f"{path}: {demo}/{key} cannot be read (corrupt file?): {reason}") from None
+        if a.dtype.kind not in "fiu":
+            raise DatasetError(f"{path}: {demo}/{key} holds {a.dtype} values, not numbers")
+        arrays[key] = a
+    states, actions = arrays["states"], arrays["actions"]
+    if (
+        states.ndim != 2
+        or states.shape[1] != state_dim
+        or actions.ndim != 2
+        or actions.shape[1] != 7
+        or len(states) != len(actions)
+        or len(actions) == 0
+    ):
+        raise DatasetError(
+            f"{path}: {demo} has states {states.shape} and actions {actions.shape}; {task} needs "
+            f"(T, {state_dim}) states, one per (T, 7) action, T >= 1"
+        )
+    for key, a in arrays.items():
+        bad = ~np.isfinite(a)
+        if bad.any():  # would replay as garbage or be written as NaN training targets
+            step = int(np.argwhere(bad)[0][0])
+            raise DatasetError(
+                f"{path}: {demo}/{key} has {int(bad.sum())} NaN or infinite entries (first at step {step}); "
+                "nothing was converted"
+            )
+    return states.astype(np.float64), actions.astype(np.float64), demo_model_xml(g, demo, path)
 
 
 def object_geoms(xml, bodies):
@@ -1827,7 +2163,12 @@ def check_object_geometry(env, ours, xml, demo, path, use_model_file):
     so the names must match. Replaying states in our own model additionally needs the same geometry:
     otherwise the states put differently shaped objects in the same poses and the success labels are wrong.
     """
-    theirs = object_geoms(xml, {obj.root_body for obj in env.env.model.mujoco_objects})
+    import xml.etree.ElementTree as ET
+
+    try:
+        theirs = object_geoms(xml, {obj.root_body for obj in env.env.model.mujoco_objects})
+    except (ET.ParseError, ValueError) as e:  # not XML, or a geom size / pos that is not numbers
+        raise DatasetError(f"{path}: the model_file of {demo} is not a readable MuJoCo XML ({e})") from None
     missing = [name for name in ours if name not in theirs]  # in model order
     if missing:
         extra = [name for name in theirs if name not in ours]
@@ -1852,77 +2193,90 @@ def check_object_geometry(env, ours, xml, demo, path, use_model_file):
 
 
 def convert(args):
-    """Render observations for a states-only file (robosuite raw demos, robomimic/MimicGen without images)."""
-    output = args.output or f"data/{args.task}_converted.hdf5"
-    env = RobosuiteEnv(args.task, args.cameras, args.image_size, args.fast_render)
-    ours = own_object_geoms(env)  # once: loading a demo's model_file replaces the env's model
+    """Render observations for a states-only file (robosuite raw demos, robomimic/MimicGen without images).
+
+    Every demo is read and checked (keys, shapes, finite values) before the simulator is built, and its model's
+    objects before anything is written; only a model_file that does not load is found while writing (loading
+    takes seconds), and then the temp file is removed."""
+    import robosuite_tasks
+
+    check_args(args)
+    output, spec = output_path(args), robosuite_tasks.get_task(args.task)
     with open_hdf5(args.convert) as f:
         name = source_env_name(f, args.convert)
-        if name != env.spec_.env_name:
+        if name != spec.env_name:
             raise DatasetError(
-                f"{args.convert} holds {name} demos, but --task {args.task} is {env.spec_.env_name}"
+                f"{args.convert} holds {name} demos, but --task {args.task} is {spec.env_name}"
             )
-        demos = [n for n in sorted_demos(f["data"]) if isinstance(f["data"][n], h5py.Group)][: args.num_demos]
+        data = f["data"]
+        demos = [n for n in sorted_demos(data) if isinstance(data.get(n), h5py.Group)][: args.num_demos]
         if not demos:
             raise DatasetError(f"{args.convert}: no demos in 'data'")
-        writer = DemoWriter(output, env_args(env), {"source": f"converted from {Path(args.convert).name}"})
-        start = time.time()
+        for demo in demos:
+            read_demo(data[demo], demo, args.convert, args.task, spec.state_dim)
+        env = RobosuiteEnv(args.task, args.cameras, args.image_size, args.fast_render)
         try:
-            for i, demo in enumerate(demos):
-                g = f["data"][demo]
-                try:
-                    states, actions = np.array(g["states"]), np.array(g["actions"])
-                    model_xml = g.attrs["model_file"]
-                except (KeyError, OSError) as e:
-                    raise DatasetError(
-                        f"{args.convert}: {demo} lacks states, actions or model_file ({e})"
-                    ) from None
-                if states.ndim != 2 or states.shape[1] != env.spec_.state_dim or len(states) != len(actions):
-                    raise DatasetError(
-                        f"{args.convert}: {demo} has states {states.shape} and actions {actions.shape}; "
-                        f"{args.task} needs (T, {env.spec_.state_dim}) states, one per action"
-                    )
-                if np.abs(actions).max() > 1.0:
-                    # teleoperation files can exceed the range; the OSC controller clips its input to
-                    # [-1, 1], so clipping here changes nothing that was executed
-                    print(f"{demo}: clipping {int((np.abs(actions) > 1).sum())} action entries to [-1, 1]")
-                    actions = np.clip(actions, -1.0, 1.0)
-                model_xml = model_xml if isinstance(model_xml, str) else model_xml.decode()
+            check_cameras(env)
+            ours = own_object_geoms(env)  # once: loading a demo's model_file replaces the env's model
+            for demo in demos:
+                model_xml = demo_model_xml(data[demo], demo, args.convert)
                 check_object_geometry(env, ours, model_xml, demo, args.convert, args.use_model_file)
-                if args.use_model_file:
-                    try:
-                        env.load_model(model_xml)
-                    except (ValueError, RuntimeError) as e:
-                        raise DatasetError(
-                            f"{args.convert}: the model_file of {demo} does not load in robosuite "
-                            f"{robosuite_version()} ({str(e)[:120]}...); files recorded with another robosuite "
-                            "version can be replayed in this version's own model with --no-use-model-file"
-                        ) from None
-                write_demo(writer, env, states, actions, env.model_xml(), final_action=actions[-1])
-                print(
-                    f"[{i + 1}/{len(demos)}] {demo}: {len(actions)} steps | {time.time() - start:.0f} s",
-                    flush=True,
-                )
-            writer.close(args.valid_fraction, args.seed)
-        except BaseException:
-            writer.abort()
-            raise
-    env.close()
+            writer = DemoWriter(
+                output, env_args(env), {"source": f"converted from {Path(args.convert).name}"}
+            )
+            start = time.time()
+            try:
+                for i, demo in enumerate(demos):
+                    states, actions, model_xml = read_demo(
+                        data[demo], demo, args.convert, args.task, spec.state_dim
+                    )
+                    if np.abs(actions).max() > 1.0:
+                        # teleoperation files can exceed the range; the OSC controller clips its input to
+                        # [-1, 1], so clipping here changes nothing that was executed
+                        print(
+                            f"{demo}: clipping {int((np.abs(actions) > 1).sum())} action entries to [-1, 1]"
+                        )
+                        actions = np.clip(actions, -1.0, 1.0)
+                    if args.use_model_file:
+                        try:
+                            env.load_model(model_xml)
+                        except (ValueError, RuntimeError) as e:
+                            raise DatasetError(
+                                f"{args.convert}: the model_file of {demo} does not load in robosuite "
+                                f"{robosuite_version()} ({str(e)[:120]}...); files recorded with another robosuite "
+                                "version can be replayed in this version's own model with --no-use-model-file"
+                            ) from None
+                        check_cameras(env, demo, args.convert)
+                    write_demo(writer, env, states, actions, env.model_xml(), final_action=actions[-1])
+                    print(
+                        f"[{i + 1}/{len(demos)}] {demo}: {len(actions)} steps | {time.time() - start:.0f} s",
+                        flush=True,
+                    )
+                writer.close(args.valid_fraction, args.seed)
+            except BaseException:
+                writer.abort()
+                raise
+        finally:
+            env.close()
     print(f"wrote {output}: {len(demos)} demos, {writer.total} samples")
     return output
 
 
 if __name__ == "__main__":
+    signal.signal(signal.SIGTERM, signal.default_int_handler)  # SIGTERM stops a collection as Ctrl-C does
     args = tyro.cli(Args)
     try:
         if args.evaluate_expert > 0:
+            check_args(args)  # collect and convert check at their start
             successes, lengths = evaluate_expert(args.task, args.evaluate_expert, args.seed)
             n = args.evaluate_expert
             print(f"mean episode length: {np.mean(lengths):.0f} steps")
             print(f"expert success: {successes / n:.2f} ({successes}/{n})")
-        elif args.convert:
+        elif args.convert is not None:
             convert(args)
         else:
             collect(args)
-    except DatasetError as e:
+    except (ArgumentError, DatasetError, OutputError, CollectionError) as e:
         sys.exit(f"error: {e}")
+    except KeyboardInterrupt:  # the temp file was removed on the way out; a previous output is intact
+        sys.exit("interrupted: nothing was written (a previous file at --output is intact)")

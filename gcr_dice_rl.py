@@ -48,8 +48,11 @@ import copy
 import errno
 import json
 import math
+import multiprocessing
 import os
+import signal
 import sys
+import threading
 import time
 from collections import deque
 from dataclasses import dataclass
@@ -85,8 +88,9 @@ class Args:
     """demonstrations for the expert replay (default: the base policy's dataset)"""
     num_demos: Optional[int] = None
     """use the first N training demos (default: the base policy's demo count)"""
-    total_iterations: int = 30_000
-    """iterations; each executes one chunk in every env, then runs the gradient steps"""
+    total_iterations: Optional[int] = None
+    """iterations; each executes one chunk in every env, then runs the gradient steps (default: 30,000;
+    with --resume the run's own)"""
     num_envs: int = 8
     """parallel training envs (spawned worker processes)"""
     num_eval_envs: int = 8
@@ -440,6 +444,8 @@ def make_env(task, seed, cameras=None, image_size=None, fast_render=False, chunk
     """Thunk for gymnasium's vector envs: the simulator is built inside the worker that calls it."""
 
     def thunk():
+        if multiprocessing.parent_process() is not None:  # in a spawned worker, not in-process
+            worker_follows_parent()
         env = RobosuiteEnv(task, cameras, image_size, fast_render, chunk, video_camera)
         env.action_space.seed(seed)
         return env
@@ -447,14 +453,43 @@ def make_env(task, seed, cameras=None, image_size=None, fast_render=False, chunk
     return thunk
 
 
+def worker_follows_parent():
+    """A worker ignores Ctrl-C (the parent handles it and closes its workers) and exits as soon as its parent
+    is gone, however the parent ended (even SIGKILL): no orphaned simulator holds a gigabyte."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    parent = os.getppid()
+
+    def watch():
+        while os.getppid() == parent:
+            time.sleep(0.5)
+        os._exit(1)
+
+    threading.Thread(target=watch, daemon=True).start()
+
+
 def make_vector_env(task, seed, num_envs, **kwargs):
     """num_envs workers (one in-process env when 1) that never reset themselves: `run_episodes` resets each
     worker with the next fixed seed, so evaluation episodes are the same whatever the worker count.
-    Workers are spawned, not forked: a forked child inherits the parent's OpenGL state broken."""
+    Workers are spawned, not forked: a forked child inherits the parent's OpenGL state broken. A worker
+    needs the simulator, not this script: the env code travels by value (cloudpickle) and the parent's main
+    module is hidden while the workers start, so they import robosuite but never torch (1,178 -> 1,006 MiB
+    resident per stack_three worker)."""
     fns = [make_env(task, seed + i, **kwargs) for i in range(num_envs)]
     if num_envs == 1:
         return gym.vector.SyncVectorEnv(fns, autoreset_mode=gym.vector.AutoresetMode.DISABLED)
-    return gym.vector.AsyncVectorEnv(fns, context="spawn", autoreset_mode=gym.vector.AutoresetMode.DISABLED)
+    import cloudpickle
+
+    if __name__ != "__main__":  # imported (tests, benchmarks): pickle this module's code by value too
+        cloudpickle.register_pickle_by_value(sys.modules[__name__])
+    main = sys.modules["__main__"]
+    main_file = main.__dict__.pop("__file__", None)  # spawn would re-run the main script in each worker
+    try:
+        return gym.vector.AsyncVectorEnv(
+            fns, context="spawn", autoreset_mode=gym.vector.AutoresetMode.DISABLED
+        )
+    finally:
+        if main_file is not None:
+            main.__file__ = main_file
 
 
 def run_episodes(envs, act, seeds, on_episode=None, on_step=None):
@@ -1259,16 +1294,30 @@ class ExpertDemos:
         except OSError as e:
             raise DatasetError(f"{path}: not a readable HDF5 file (corrupt or truncated?): {e}") from None
         with f:
+            if "data" not in f:
+                raise DatasetError(
+                    f"{path} has no 'data' group: not a robomimic-format file (collect_demos.py)"
+                )
             meta = json.loads(f["data"].attrs.get("env_args", "{}"))
             if meta.get("env_name") != spec.env_name:
                 raise DatasetError(
                     f"{path} holds {meta.get('env_name')} demos, but --task {task} is {spec.env_name}"
                 )
-            cams = list(meta.get("render", {}).get("cameras") or meta["env_kwargs"]["camera_names"])
+            cams = meta.get("render", {}).get("cameras") or meta.get("env_kwargs", {}).get("camera_names")
+            if not cams:
+                raise DatasetError(
+                    f"{path}: data.attrs['env_args'] names no cameras (no env_kwargs.camera_names)"
+                )
+            cams = [cams] if isinstance(cams, str) else list(cams)
             names = sorted(f["data"].keys(), key=lambda n: int(n.split("_")[-1]))
             if "mask/train" in f:
                 train = {x.decode() for x in f["mask/train"][:]}
                 names = [n for n in names if n in train]
+            if num_demos and num_demos > len(names):
+                raise DatasetError(
+                    f"{path} has {len(names)} training demos, fewer than --num-demos {num_demos}: "
+                    f"use --num-demos {len(names)} or make more with collect_demos.py"
+                )
             names = names[:num_demos] if num_demos else names
             if cams != list(render["cameras"]):
                 raise DatasetError(
@@ -1277,11 +1326,26 @@ class ExpertDemos:
             rows = []  # per demo: (image frames at chunk starts, proprio, chunks, rewards)
             for n in names:
                 g = f["data"][n]
+                missing = [k for k in ("actions", "obs") if k not in g]
+                missing += [f"obs/{k}" for k in PROPRIO_KEYS if "obs" in g and k not in g["obs"]]
+                if missing:
+                    raise DatasetError(
+                        f"{path}: {n} has no {', '.join(missing)}: not a dataset of collect_demos.py"
+                    )
                 if f"{cams[0]}_image" not in g["obs"]:
                     raise DatasetError(
                         f"{path}: {n} has no images; render them with collect_demos.py --convert"
                     )
                 actions = np.array(g["actions"], np.float32)
+                if (
+                    actions.ndim != 2
+                    or not len(actions)
+                    or not np.isfinite(actions).all()
+                    or np.abs(actions).max() > 1
+                ):
+                    raise DatasetError(
+                        f"{path}: {n}'s actions are not finite 7-D values in [-1, 1] (shape {actions.shape}): re-make the file"
+                    )
                 starts = np.arange(0, len(actions), CHUNK)
                 idx = np.minimum(starts[:, None] + np.arange(CHUNK), len(actions) - 1)
                 rgb = np.stack([np.array(g["obs"][f"{c}_image"][starts]) for c in cams], axis=1)
@@ -1308,7 +1372,6 @@ class ExpertDemos:
                     self.replay.add(
                         s[k : k + 1].numpy(), chunks[k : k + 1], r[k : k + 1], r[k : k + 1] > 0, nid
                     )
-        assert np.abs(self.replay.actions).max() <= 1.0, f"{path}: actions outside [-1, 1]"
 
     def fill_cache(self, base, k, seed):
         """The base-action cache of the expert states, once at start-up: pi_b(s, z) for K noises each."""
@@ -1967,6 +2030,21 @@ class RewardRecipe:
     feed the failure frames. Interface: see sparse_dice_rl.py's RewardRecipe.
     """
 
+    @staticmethod
+    def check_args(args):
+        """Problems of GCR's flags (rates and scales finite and > 0, weights >= 0, counts >= 1)."""
+        problems = check_range(args, ["reward_lr"], lo=0, lo_open=True, optional=True)
+        problems += check_range(args, ["reward_batch_size", "reward_width"], lo=1, optional=True)
+        problems += check_range(args, ["reward_pretrain_steps"], lo=0, optional=True)
+        problems += check_range(args, ["reward_updates_per_iter", "vip_weight", "contrast_pos_weight",
+                                       "contrast_neg_weight"], lo=0)  # fmt: skip
+        problems += check_range(args, ["reward_scale"], lo=0, lo_open=True)
+        problems += check_range(args, ["vip_gamma"], lo=0, hi=1, lo_open=True, hi_open=True)
+        problems += check_range(args, ["fail_segment", "fail_capacity"], lo=1)
+        if args.reward_init and not Path(args.reward_init).expanduser().is_file():
+            problems.append(f"--reward-init {args.reward_init}: no such file")
+        return problems
+
     def __init__(self, args, num_envs, base, expert):
         for k, v in (GCR_CPU_SCALE if args.cpu_scale else GCR_DEFAULTS).items():
             if getattr(args, k) is None:
@@ -2341,6 +2419,7 @@ def finalize_args(args):
         for k, v in CPU_SCALE.items():
             if getattr(args, k) in (getattr(Args, k), None):  # flags given explicitly win
                 setattr(args, k, v)
+    args.total_iterations = args.total_iterations or 30_000
     args.policy = args.policy or ("flow" if args.task == "tool_hang" else "diffusion")
     args.updates_per_iteration = args.updates_per_iteration or (10 if args.task == "tool_hang" else 20)
     args.bc_weight = (
@@ -2349,7 +2428,7 @@ def finalize_args(args):
     args.base_policy = args.base_policy or f"checkpoints/{args.task}_{args.policy}_bc.pt"
     args.device = str(resolve_device(args.device))  # 'auto' resolved once; recipes read args.device
     paper = {f: getattr(Args, f) for f in Args.__dataclass_fields__}
-    paper.update(updates_per_iteration=10 if args.task == "tool_hang" else 20)
+    paper.update(updates_per_iteration=10 if args.task == "tool_hang" else 20, total_iterations=30_000)
     paper.update(bc_weight=100.0 if args.task == "tool_hang" else 50.0)
     skip = {
         "seed",
@@ -2377,12 +2456,112 @@ def finalize_args(args):
     ]
 
 
+class ArgumentError(ValueError):
+    """A flag value that cannot work: the message names the flag and what it accepts."""
+
+
+def flag(name):
+    return "--" + name.replace("_", "-")
+
+
+def check_range(args, names, lo=None, hi=None, lo_open=False, hi_open=False, optional=False):
+    """Problems of the flags `names`: each a finite number in the interval (ends open or closed)."""
+    problems = []
+    for name in names:
+        v = getattr(args, name)
+        if v is None and optional:
+            continue
+        low = lo is None or (v > lo if lo_open else v >= lo)
+        high = hi is None or (v < hi if hi_open else v <= hi)
+        if v is None or not math.isfinite(v) or not (low and high):
+            if hi is None:
+                need = f"{'>' if lo_open else '>='} {lo}"
+            else:
+                need = f"in {'(' if lo_open else '['}{lo}, {hi}{')' if hi_open else ']'}"
+            problems.append(f"{flag(name)} {v}: must be {'a finite number ' if v is not None else ''}{need}")
+    return problems
+
+
+def check_args(args):
+    """Every setting of a run at the door, after finalize_args and before anything is loaded or built; the
+    recipe checks its own (RewardRecipe.check_args). Raises one ArgumentError listing every bad flag."""
+    counts = ["num_envs", "num_eval_envs", "n_step", "num_critics", "num_candidates", "num_target_samples",
+              "batch_size", "actor_every", "hidden_dim", "buffer_size", "expert_share_iterations", "log_every",
+              "save_every", "lr_period", "total_iterations", "updates_per_iteration"]  # fmt: skip
+    problems = check_range(args, counts, lo=1)
+    problems += check_range(
+        args, ["random_z_iterations", "eval_every", "eval_episodes", "lr_warmup", "threads"], lo=0
+    )
+    problems += check_range(args, ["num_demos"], lo=1, optional=True)
+    problems += check_range(args, ["gamma", "tau"], lo=0, hi=1, lo_open=True)
+    problems += check_range(args, ["expert_share_start", "expert_share_end"], lo=0, hi=1)
+    problems += check_range(args, ["lr", "max_grad_norm"], lo=0, lo_open=True)
+    problems += check_range(args, ["min_lr", "weight_decay", "bc_weight"], lo=0)
+    if not problems and args.num_target_samples > args.num_candidates:
+        problems.append(f"--num-target-samples {args.num_target_samples}: at most --num-candidates "
+                        f"({args.num_candidates}), the distinct cached noises per state")  # fmt: skip
+    problems += RewardRecipe.check_args(args)
+    if problems:
+        raise ArgumentError("; ".join(problems))
+
+
+def check_writable(path):
+    """A file can be written at `path` (its directory made if needed), before any work starts."""
+    path = Path(path)
+    if path.is_dir():
+        raise ArgumentError(f"{path} is a directory: give a file path (e.g. {path / 'checkpoint.pt'})")
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        probe = path.with_name(f".{path.name}.probe-{os.getpid()}")
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as e:
+        raise ArgumentError(f"cannot write {path}: {e.strerror or e}; choose another --output") from None
+
+
+def resumed_args(args, ckpt):
+    """The settings of the run `ckpt` continues: its own, except --device, --compile, --threads, --output and
+    --total-iterations (default: the run's); any other flag given must agree with the run's."""
+    run = Args(**ckpt["meta"]["args"])
+    free = {"resume", "device", "compile", "threads", "output", "total_iterations"}
+    for name in Args.__dataclass_fields__:
+        given, default = getattr(args, name), getattr(Args, name)
+        if name not in free and given != default and given != getattr(run, name):
+            raise ArgumentError(
+                f"{args.resume} is a run with {flag(name)} {getattr(run, name)}, not {given}: a resumed run "
+                f"keeps its settings (drop {flag(name)}, or start a new run without --resume)"
+            )
+    if args.total_iterations is not None and args.total_iterations < ckpt["iteration"]:
+        raise ArgumentError(
+            f"--total-iterations {args.total_iterations}: {args.resume} is at iteration {ckpt['iteration']} already"
+        )
+    run.total_iterations = args.total_iterations or run.total_iterations
+    run.resume, run.output = args.resume, args.output or args.resume  # it continues in its own checkpoint
+    run.device, run.compile, run.threads = args.device, args.compile, args.threads
+    return run
+
+
+def read_checkpoint(path, what):
+    """torch.load of a checkpoint onto the CPU; a missing, truncated or foreign file is one CheckpointError."""
+    if not Path(path).is_file():
+        raise CheckpointError(f"no {what} at {path}")
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=False)
+    except Exception as e:  # truncated, empty or not a torch file at all
+        raise CheckpointError(
+            f"{path} is not a readable checkpoint (truncated or another file?): {type(e).__name__}"
+        ) from None
+    if not isinstance(ckpt, dict) or "meta" not in ckpt:
+        raise CheckpointError(f"{path} is not a checkpoint of this project (it has no meta)")
+    return ckpt
+
+
 def load_rl_checkpoint(path, task):
     if not Path(path).is_file():
         raise CheckpointError(
             f"no RL checkpoint at {path}: train one with `python {Path(__file__).name} --task {task}`"
         )
-    ckpt = torch.load(path, map_location="cpu", weights_only=False)
+    ckpt = read_checkpoint(path, "RL checkpoint")
     if ckpt.get("meta", {}).get("script") != Path(__file__).name or ckpt["meta"]["task"] != task:
         raise CheckpointError(
             f"{path} is not a {Path(__file__).name} checkpoint for --task {task} "
@@ -2402,21 +2581,19 @@ def print_row(it, env_steps, sps, timers, stats, extra):
 
 # ---------------------------------------------------------------- training
 def train(args):
+    resume = read_checkpoint(args.resume, "checkpoint to resume") if args.resume else None
+    if resume is not None:
+        if resume["meta"].get("script") != Path(__file__).name:
+            writer = resume["meta"].get("script") or ("bc_pretrain.py" if "ema" in resume else "another tool")
+            raise CheckpointError(
+                f"{args.resume} is not a {Path(__file__).name} checkpoint (it is {writer}'s)"
+            )
+        args = resumed_args(args, resume)  # a run may continue on another device
+    departures = finalize_args(args)
+    check_args(args)  # every flag before anything is imported, loaded or built
     import robosuite_tasks
 
     robosuite_tasks.get_task(args.task)  # an unknown task fails here, in one line
-    resume = torch.load(args.resume, map_location="cpu", weights_only=False) if args.resume else None
-    if resume is not None:
-        if resume["meta"].get("script") != Path(__file__).name:
-            raise CheckpointError(
-                f"{args.resume} was written by {resume['meta'].get('script')}, not this script"
-            )
-        total, path, device, compile_ = args.total_iterations, args.resume, args.device, args.compile
-        output = args.output or path  # the run continues in the checkpoint it resumes unless told otherwise
-        args = Args(**resume["meta"]["args"])
-        args.total_iterations, args.resume, args.output = max(total, args.total_iterations), path, output
-        args.device, args.compile = device, compile_  # a run may continue on another device
-    departures = finalize_args(args)
     device = torch.device(args.device)
     setup_torch(device, args.threads)
     base, base_ckpt = load_base_policy(args.base_policy, task=args.task, device=device)
@@ -2448,6 +2625,7 @@ def train(args):
     else:  # a resumed run continues in its own directory and TensorBoard run
         run_name = resume["meta"].get("run_name") or Path(args.resume).parent.name
     output = Path(args.output or f"runs/{run_name}/checkpoint.pt")
+    check_writable(output)
     replay_dir = output.with_name(output.stem + "_replay")  # the replay's segment files beside the checkpoint
     writer = make_writer(args, run_name, purge_step=resume["env_steps"] if resume is not None else None)
     for d in departures:
@@ -2683,6 +2861,7 @@ def train(args):
 
 def evaluate_checkpoint(args):
     finalize_args(args)
+    check_args(args)
     device = torch.device(args.device)
     setup_torch(device, args.threads)
     path = args.checkpoint or args.resume
@@ -2712,8 +2891,11 @@ def evaluate_checkpoint(args):
 
 
 if __name__ == "__main__":
+    signal.signal(signal.SIGTERM, signal.default_int_handler)  # SIGTERM stops a run as Ctrl-C does
     args = tyro.cli(Args)
     try:
         evaluate_checkpoint(args) if args.evaluate else train(args)
     except (DatasetError, CheckpointError, ValueError) as e:
         sys.exit(f"error: {e}")
+    except KeyboardInterrupt:  # the envs' workers were closed on the way out; the last checkpoint is whole
+        sys.exit("interrupted: the run stopped; its last checkpoint resumes it (--resume)")

@@ -35,12 +35,15 @@ Departures and choices (ours where the paper is silent):
 """
 
 import atexit
+import contextlib
 import copy
 import errno
+import io
 import json
 import math
 import os
 import select
+import signal
 import sys
 import threading
 import time
@@ -210,6 +213,22 @@ def task_settings(args):
     return env_name, args.horizon or horizon, cameras, args.image_size or image_size
 
 
+# The script's own errors: expected situations with a one-line message that names the fix. The block under
+# `if __name__ == "__main__":` turns exactly these into `error: ...` and exit status 1; anything else is a bug
+# and keeps its traceback.
+class ArgumentError(ValueError):
+    """A command-line value (or configuration) that cannot be used; the message names the flag."""
+
+
+class SafetyError(ValueError):
+    """The robot's state or a requested motion is unsafe and nothing was sent (e.g. a start pose outside
+    the limits, an unusable joint state before a ramp, a non-finite command reaching an arm)."""
+
+
+class HardwareError(RuntimeError):
+    """A device (CAN interface, RealSense camera) could not be opened; the message says what to check."""
+
+
 # Headless rendering for --backend sim (EGL; Mesa on CPU machines). MuJoCo picks its GL backend when it is
 # imported, so the default is set first; an explicit MUJOCO_GL wins.
 os.environ.setdefault("MUJOCO_GL", "egl")
@@ -369,6 +388,29 @@ def center_crop_resize(img, size):
 
 
 # ---------------------------------------------------------------- KINEMATICS
+def load_mjcf(path):
+    """MJCF file -> MjModel; an unreadable or invalid file is an ArgumentError naming --robot-xml (MuJoCo's
+    own message spans lines - what is wrong, then where: joined into the one line of the script's errors)."""
+    try:
+        return mujoco.MjModel.from_xml_path(str(path))
+    except ValueError as e:  # MuJoCo reports parse and compile errors as ValueError
+        why = "; ".join(line.strip() for line in str(e).splitlines() if line.strip()) or "invalid model"
+        raise ArgumentError(f"--robot-xml {path}: MuJoCo cannot load it ({why})") from None
+
+
+def mjcf_joint_ids(model, names, path):
+    """Joint ids of `names` in a model; a missing joint is an ArgumentError naming the model file."""
+    ids = []
+    for n in names:
+        try:
+            ids.append(model.joint(n).id)
+        except KeyError:
+            raise ArgumentError(
+                f"--robot-xml {path}: no joint {n!r} (the arm needs joints {', '.join(names)})"
+            ) from None
+    return ids
+
+
 class Kinematics:
     """Forward kinematics of an MJCF arm with MuJoCo (`mj_kinematics`: no dynamics, ~10 us a call).
 
@@ -379,13 +421,20 @@ class Kinematics:
 
     def __init__(self, xml_path, ee_site=YAM_EE_SITE, joint_names=ARM_JOINTS):
         self.xml_path = str(xml_path)
-        self.model = mujoco.MjModel.from_xml_path(self.xml_path)
+        self.model = load_mjcf(self.xml_path)
         self.data = mujoco.MjData(self.model)
-        self.qadr = np.array([self.model.jnt_qposadr[self.model.joint(n).id] for n in joint_names])
+        self.qadr = np.array(
+            [self.model.jnt_qposadr[j] for j in mjcf_joint_ids(self.model, joint_names, xml_path)]
+        )
         try:
             self._site, self._body = self.model.site(ee_site).id, None
         except KeyError:
-            self._site, self._body = None, self.model.body(ee_site).id  # KeyError if neither: say so
+            try:
+                self._site, self._body = None, self.model.body(ee_site).id
+            except KeyError:
+                raise ArgumentError(
+                    f"--robot-xml {xml_path}: no site or body named {ee_site!r} (the tool centre)"
+                ) from None
         self.ee_site = ee_site
 
     def ee_pose(self, q7):
@@ -424,11 +473,42 @@ def yam_model_xml():
 
 # ---------------------------------------------------------------- SAFETY
 JOINT_MARGIN = 0.05  # rad inside the model limits (the driver only clips at model limits + 0.15 rad)
+# Caps on what a user may configure (refused at start-up, see validate_args and SafetyLimits):
+# - a per-step cap above 0.2 rad is a torque jump of kp * step at the driver's joint PD (i2rt's
+#   get_yam_robot: kp = 80 N m/rad on joints 1-3, so 16 N m at 0.2 rad) in a single command;
+# - the step cap is per control step, so the joint speed is max_joint_step * control_hz: 1 rad/s is
+#   ~0.5 m/s at the tool of the ~0.5 m arm, twice the default (0.05 rad at 10 Hz), the most we let a
+#   learning policy move next to people;
+# - the control rate lies in [1, 250] Hz: below 1 Hz an 8-step chunk lasts over 8 s and every stale-sample
+#   retry waits 1/hz; the driver's loop runs at ~250 Hz, faster commands are never executed.
+MAX_JOINT_STEP_CAP = 0.2
+MAX_JOINT_SPEED = 1.0
+CONTROL_HZ_RANGE = (1.0, 250.0)
+# The YAM tool centre reaches ~0.88 m: a box corner beyond 2 m from the base is a unit mistake (mm?), and
+# such a box would not protect anything.
+WORKSPACE_BOUND_M = 2.0
+# A joint reading farther than this outside the safety limits (rad; the gripper in its 0..1 units) is not
+# a pose the arm can be in - the model limits are mechanical stops 0.05 rad beyond the safety limits - but a
+# sensor or CAN fault, as is any non-finite value: nothing is computed from it.
+MEASUREMENT_TOLERANCE = 0.5
+
+
+def _finite_vector(name, v, n):
+    """A config vector of n finite floats -> tuple, or an ArgumentError naming it."""
+    try:
+        a = np.asarray(v, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ArgumentError(f"{name} {v!r}: not {n} numbers") from None
+    if a.shape != (n,) or not np.all(np.isfinite(a)):
+        raise ArgumentError(f"{name} {v!r}: needs {n} finite numbers")
+    return a
 
 
 @dataclass(frozen=True)
 class SafetyLimits:
-    """Every command passes these; defaults for a YAM on a table at hz = 10 (see comments)."""
+    """Every command passes these; defaults for a YAM on a table at hz = 10 (see comments). Checked when
+    built: a box, joint range or step that cannot be enforced is an ArgumentError, never a silent no-op
+    (an inverted box, lo >= hi, would hold every step; a NaN step would disable the cap)."""
 
     joint_lo: tuple = tuple(lo + JOINT_MARGIN for lo in YAM_JOINT_LO)
     """arm joint lower limits (rad): yam.xml ranges shrunk by 0.05 rad, 0.2 rad inside the driver's clip"""
@@ -450,6 +530,41 @@ class SafetyLimits:
     """refuse camera frames older than this: RealSense latency is 60-130 ms plus a 33 ms frame period"""
     max_joint_age_s: float = 0.1
     """refuse joint states older than this: the driver loop runs at 250 Hz and motors damp after 400 ms"""
+
+    def __post_init__(self):
+        lo, hi = _finite_vector("joint_lo", self.joint_lo, 6), _finite_vector("joint_hi", self.joint_hi, 6)
+        if np.any(lo >= hi):
+            raise ArgumentError(f"joint limits: lo >= hi on joints {np.flatnonzero(lo >= hi).tolist()}")
+        try:
+            step = float(self.max_joint_step)
+        except (TypeError, ValueError):
+            step = math.nan
+        if not (math.isfinite(step) and 0 < step <= MAX_JOINT_STEP_CAP):
+            raise ArgumentError(
+                f"--max-joint-step {self.max_joint_step}: use a finite step in (0, {MAX_JOINT_STEP_CAP}] "
+                "rad per control step"
+            )
+        g = (self.gripper_lo, self.gripper_hi)
+        if not (all(math.isfinite(x) for x in g) and 0.0 <= g[0] < g[1] <= 1.0):
+            raise ArgumentError(f"gripper range {g}: needs 0 <= gripper_lo < gripper_hi <= 1")
+        box_lo = _finite_vector("--workspace-lo", self.workspace_lo, 3)
+        box_hi = _finite_vector("--workspace-hi", self.workspace_hi, 3)
+        if np.any(box_lo >= box_hi):
+            axes = ", ".join("xyz"[i] for i in np.flatnonzero(box_lo >= box_hi))
+            raise ArgumentError(
+                f"--workspace-lo {box_lo.tolist()} / --workspace-hi {box_hi.tolist()}: the box is empty on "
+                f"{axes} (lo >= hi); give the lower corner to --workspace-lo and the upper one to "
+                "--workspace-hi"
+            )
+        if np.any(np.abs(np.r_[box_lo, box_hi]) > WORKSPACE_BOUND_M):
+            raise ArgumentError(
+                f"--workspace-lo {box_lo.tolist()} / --workspace-hi {box_hi.tolist()}: corners beyond "
+                f"{WORKSPACE_BOUND_M} m from the base (the arm reaches ~0.88 m); the box is in metres"
+            )
+        for name in ("max_frame_age_s", "max_joint_age_s"):
+            age = getattr(self, name)
+            if not (math.isfinite(age) and age > 0):
+                raise ArgumentError(f"{name} {age}: needs a finite age > 0 s")
 
 
 def clamp_joint_limits(q6, limits):
@@ -475,7 +590,7 @@ def clip_gripper(g, limits):
 
 
 def in_workspace(ee_pos, limits):
-    """End-effector position [3] -> True when inside the box [workspace_lo, workspace_hi]."""
+    """End-effector position [3] -> True when inside the box [workspace_lo, workspace_hi] (False for NaN)."""
     p = np.asarray(ee_pos, dtype=np.float64)
     return bool(np.all(p >= limits.workspace_lo) and np.all(p <= limits.workspace_hi))
 
@@ -489,19 +604,61 @@ def is_stale(t_now, t_sample, max_age):
     return not math.isfinite(age) or age > max_age or age < -max_age
 
 
-def safe_command(q_target7, q_now7, limits, fk):
-    """The safety filter on every command: (q_target7 [7], q_now7 [7]) -> (q_cmd7 [7], events).
+def measurement_problem(q7, limits):
+    """None when a measured joint vector can be acted on, else the reason (the suffix of an episode's
+    "aborted_<reason>" status): "bad_measurement" (not 7 numbers), "nonfinite_measurement" (NaN / inf),
+    "implausible_measurement" (a joint more than MEASUREMENT_TOLERANCE outside the limits: a huge but
+    finite value is a sensor fault too, and a step "capped" from it would still be a huge command)."""
+    try:
+        q = np.asarray(q7, dtype=np.float64)
+    except (TypeError, ValueError):
+        return "bad_measurement"
+    if q.shape != (7,):
+        return "bad_measurement"
+    if not np.all(np.isfinite(q)):
+        return "nonfinite_measurement"
+    tol = MEASUREMENT_TOLERANCE
+    lo = np.r_[limits.joint_lo, limits.gripper_lo] - tol
+    hi = np.r_[limits.joint_hi, limits.gripper_hi] + tol
+    if np.any(q < lo) or np.any(q > hi):
+        return "implausible_measurement"
+    return None
 
-    In order: non-finite targets hold; gripper clipped; arm joints clamped to the limits; the step
-    capped; then if the capped command's tool centre `fk(q7) -> pos [3]` leaves the box, the arm
-    HOLDS (q_cmd[:6] = q_now[:6]; the gripper command still applies). A command moving back into the
-    box from outside it is allowed, so an arm outside the box can be brought back in.
+
+def check_command(q7):
+    """The last line before an arm: q7 -> float64 [7] copy, or SafetyError for anything but 7 finite numbers.
+
+    Every backend's command() calls it, so a non-finite target never reaches the driver (i2rt's
+    command_joint_pos clips with np.clip, which passes NaN through to the motors) whatever path sent it."""
+    q = np.array(q7, dtype=np.float64)
+    if q.shape != (7,) or not np.all(np.isfinite(q)):
+        raise SafetyError(f"refusing joint command {q.tolist()}: not 7 finite numbers (nothing was sent)")
+    return q
+
+
+def safe_command(q_target7, q_now7, limits, fk):
+    """The safety filter on every command: (q_target7 [7], q_now7 [7]) -> (q_cmd7 [7] or None, events).
+
+    In order: an unusable measurement q_now7 (measurement_problem: NaN, inf, huge, wrong shape) gives
+    q_cmd7 = None and events = [reason]: no command can be computed from it, the caller holds and ends
+    the episode (comparisons with NaN are all False, so every later rule would pass it through).
+    Non-finite targets hold (q_cmd = q_now, its gripper clipped into range); gripper clipped; arm joints
+    clamped to the limits; the step capped; then if the capped command's tool centre `fk(q7) -> pos [3]`
+    leaves the box (or FK is not finite), the arm HOLDS (q_cmd[:6] = q_now[:6]; the gripper command still
+    applies). A command moving back into the box from outside it is allowed, so an arm outside the box can
+    be brought back in. A returned q_cmd7 is always 7 finite numbers, its gripper in range, each joint at
+    most max_joint_step from q_now and never farther outside the joint limits than q_now.
     """
+    problem = measurement_problem(q_now7, limits)
+    if problem is not None:
+        return None, [problem]
     q_target7 = np.asarray(q_target7, dtype=np.float64)
     q_now7 = np.asarray(q_now7, dtype=np.float64)
     events = []
-    if not np.all(np.isfinite(q_target7)):
-        return q_now7.copy(), ["non_finite_target_hold"]
+    if q_target7.shape != (7,) or not np.all(np.isfinite(q_target7)):
+        hold = q_now7.copy()
+        hold[6] = clip_gripper(hold[6], limits)  # a measured gripper a little past its range: in range
+        return hold, ["non_finite_target_hold"]
     g = clip_gripper(q_target7[6], limits)
     if g != q_target7[6]:
         events.append(f"clip_gripper {q_target7[6]:.3f}->{g:.3f}")
@@ -515,7 +672,9 @@ def safe_command(q_target7, q_now7, limits, fk):
     pos = np.asarray(fk(q_cmd), dtype=np.float64)
     if not in_workspace(pos, limits):
         here = box_distance(fk(np.concatenate([q_now7[:6], [g]])), limits)
-        if box_distance(pos, limits) >= here:  # only a step that brings the tool closer to the box passes
+        # only a step that brings the tool closer to the box passes; written as "not closer" so that a
+        # NaN distance (FK failing) holds instead of passing
+        if not box_distance(pos, limits) < here:
             events.append(f"workspace_hold ee {np.round(pos, 3).tolist()}")
             q_cmd[:6] = q_now7[:6]
         else:
@@ -563,11 +722,17 @@ class FakeClock:
 
 
 def _ramp(arm, q7, duration_s, hz, clock):
-    """Linear joint ramp from the current pose to q7 in round(duration_s * hz) commands."""
-    q0 = arm.read()[0]
+    """Linear joint ramp from the current pose to q7 in round(duration_s * hz) commands.
+
+    A ramp interpolates from the measured pose: a non-finite measurement (or target) would make every
+    command of it non-finite, so either is a SafetyError before anything is sent."""
+    q0 = np.asarray(arm.read()[0], np.float64)
+    q7 = np.asarray(q7, np.float64)
+    if q0.shape != (7,) or q7.shape != (7,) or not (np.all(np.isfinite(q0)) and np.all(np.isfinite(q7))):
+        raise SafetyError(f"no ramp from {q0.tolist()} to {q7.tolist()}: not finite joint vectors")
     n = max(1, round(duration_s * hz))
     for i in range(1, n + 1):
-        arm.command(q0 + (np.asarray(q7, np.float64) - q0) * i / n)
+        arm.command(q0 + (q7 - q0) * i / n)
         clock.sleep(1.0 / hz)
 
 
@@ -602,8 +767,8 @@ class FakeArm:
 
     def command(self, q7):
         self._advance()
-        self.commands.append(np.array(q7, dtype=np.float64))
-        self.q_cmd = np.array(q7, dtype=np.float64)
+        self.commands.append(np.array(q7, dtype=np.float64))  # recorded first: tests see any attempt
+        self.q_cmd = check_command(q7)
 
     def hold(self):
         """Target the measured pose (what a position-controlled arm does to stop)."""
@@ -645,15 +810,15 @@ class SimArm:
             self.i2rt_robot.command_joint_pos(self.home)
             return
         self.xml_path = str(xml_path)
-        self.model = mujoco.MjModel.from_xml_path(self.xml_path)
+        self.model = load_mjcf(self.xml_path)
         self.data = mujoco.MjData(self.model)
         names = ARM_JOINTS + (GRIPPER_JOINT,)
-        jids = [self.model.joint(n).id for n in names]
+        jids = mjcf_joint_ids(self.model, names, xml_path)
         self.qadr = np.array([self.model.jnt_qposadr[j] for j in jids])
         act_of = {int(self.model.actuator_trnid[a, 0]): a for a in range(self.model.nu)}
         missing = [n for n, j in zip(names, jids) if j not in act_of]
         if missing:
-            raise ValueError(f"{xml_path}: no position actuator on {missing}")
+            raise ArgumentError(f"--robot-xml {xml_path}: no position actuator on {missing}")
         self.act = np.array([act_of[j] for j in jids])
         self.g_lo, self.g_hi = self.model.jnt_range[jids[6]]
         self.n_sub = max(1, round(1.0 / (self.hz * self.model.opt.timestep)))
@@ -678,22 +843,28 @@ class SimArm:
         return q, self.clock.time()
 
     def command(self, q7):
+        q7 = check_command(q7)
         if self.i2rt_robot is not None:
-            self.i2rt_robot.command_joint_pos(np.array(q7, dtype=np.float64))
+            self.i2rt_robot.command_joint_pos(q7)
             return
         self.data.ctrl[self.act] = self._to_mj(q7)
         for _ in range(self.n_sub):
             mujoco.mj_step(self.model, self.data)
 
     def hold(self):
-        self.command(self.read()[0])
+        """Target the measured pose; with a non-finite one send nothing (the actuators keep their last,
+        filtered, target - see I2RTArm.hold)."""
+        q = self.read()[0]
+        if np.all(np.isfinite(q)):
+            self.command(q)
 
     def move_to(self, q7, duration_s=2.0, hz=10.0):
         _ramp(self, q7, duration_s, hz, FakeClock())  # sim time is stepped by command(); no waiting
 
     def disconnect(self):
         if self.i2rt_robot is not None:
-            self.i2rt_robot.close()
+            robot, self.i2rt_robot = self.i2rt_robot, None
+            robot.close()
 
 
 class I2RTArm:
@@ -711,9 +882,15 @@ class I2RTArm:
         from i2rt.robots.get_robot import get_yam_robot
         from i2rt.robots.utils import GripperType
 
-        self.robot = get_yam_robot(
-            channel=self.channel, gripper_type=GripperType.LINEAR_4310, zero_gravity_mode=False
-        )
+        try:
+            self.robot = get_yam_robot(
+                channel=self.channel, gripper_type=GripperType.LINEAR_4310, zero_gravity_mode=False
+            )
+        except Exception as e:  # python-can / driver errors differ between i2rt versions: one message
+            raise HardwareError(
+                f"YAM arm on {self.channel}: {type(e).__name__}: {e}; check power and the CAN link "
+                f"(`ip link set {self.channel} up type can bitrate 1000000`, --can-channel)"
+            ) from e
 
     def read(self):
         """-> (q7 float64 [7], timestamp of the motor feedback, time.time() clock)."""
@@ -728,24 +905,42 @@ class I2RTArm:
         return q.copy(), t
 
     def command(self, q7):
-        # the driver clips its argument in place: pass a copy
-        self.robot.command_joint_pos(np.array(q7, dtype=np.float64))
+        # the driver clips its argument in place: pass a copy (check_command returns one)
+        self.robot.command_joint_pos(check_command(q7))
 
     def hold(self):
+        """Stop: target the last measured pose. With a non-finite last measurement send nothing: the
+        driver's loop keeps re-sending its last target at ~250 Hz, and that target passed safe_command (or
+        was a ramp point), so "nothing" holds the arm there - the safest thing with no trustworthy pose
+        to aim at (resending that same target would change nothing; any other target is a guess)."""
         q = self.q_last if self.q_last is not None else self.read()[0]
-        self.command(q)
+        if np.all(np.isfinite(q)):
+            self.command(q)
 
     def move_to(self, q7, duration_s=3.0, hz=10.0):
-        """The driver's own 50-point linear ramp (move_joints) to q7 over duration_s."""
-        self.robot.move_joints(np.array(q7, dtype=np.float64), time_interval_s=duration_s)
+        """The driver's own 50-point linear ramp (move_joints) to q7 over duration_s. move_joints
+        interpolates from the driver's latest joint state, so that state must be finite first."""
+        q_now = self.read()[0]
+        if not np.all(np.isfinite(q_now)):
+            raise SafetyError(f"YAM joint state {q_now.tolist()} is not finite: no ramp")
+        self.robot.move_joints(check_command(q7), time_interval_s=duration_s)
 
     def disconnect(self, rest=YAM_REST, duration_s=4.0):
+        """Ramp to the rest pose, then close the driver (stops its non-daemon loop thread, which would
+        otherwise keep the process alive). With an unusable joint state no ramp is tried (it would
+        interpolate from NaN); the driver is closed anyway - the arm then loses torque: support it."""
         if self.robot is None:
             return
-        print(f"YAM: ramping to the rest pose {rest} before the driver drops torque")
-        self.move_to(rest, duration_s)
-        self.robot.close()
-        self.robot = None
+        try:
+            print(f"YAM: ramping to the rest pose {rest} before the driver drops torque")
+            far = float(np.abs(np.asarray(rest, np.float64)[:6] - self.read()[0][:6]).max())
+            # no faster than the default episode speed (0.05 rad per step at 10 Hz); NaN -> move_to refuses
+            self.move_to(rest, max(duration_s, far / 0.5) if math.isfinite(far) else duration_s)
+        except SafetyError as e:
+            print(f"YAM: {e}; NOT ramping to rest - support the arm, the driver now drops torque")
+        finally:
+            robot, self.robot = self.robot, None
+            robot.close()
 
 
 class FakeCamera:
@@ -815,7 +1010,9 @@ class SimCamera:
         return self.renderer.render().copy(), self.clock.time()
 
     def disconnect(self):
-        self.renderer.close()
+        if self.renderer is not None:
+            renderer, self.renderer = self.renderer, None
+            renderer.close()
 
 
 class RealSenseCamera:
@@ -837,11 +1034,18 @@ class RealSenseCamera:
         import pyrealsense2 as rs
 
         self.rs = rs
-        self.pipe = rs.pipeline()
+        pipe = rs.pipeline()
         cfg = rs.config()
         cfg.enable_device(self.serial)
         cfg.enable_stream(rs.stream.color, self.width, self.height, rs.format.rgb8, self.fps)
-        self.pipe.start(cfg)
+        try:
+            pipe.start(cfg)
+        except RuntimeError as e:  # pyrealsense2 reports a missing device / busy stream as RuntimeError
+            raise HardwareError(
+                f"RealSense {self.serial}: {e}; list the connected serials with `rs-enumerate-devices -s` "
+                "(--camera-serials BASE WRIST)"
+            ) from None
+        self.pipe = pipe
         self.thread = threading.Thread(target=self._loop, name=f"realsense-{self.serial}", daemon=True)
         self.thread.start()
 
@@ -873,10 +1077,12 @@ class RealSenseCamera:
 
     def disconnect(self):
         self.stop.set()
-        if self.thread is not None:
+        if self.thread is not None:  # daemon, and its wait times out every 1 s: it ends within the join
             self.thread.join(timeout=2.0)
+            self.thread = None
         if self.pipe is not None:
-            self.pipe.stop()
+            pipe, self.pipe = self.pipe, None
+            pipe.stop()
 
 
 LABEL_KEYS = {"s": "success", "f": "failure", "d": "discard", "a": "abort", "q": "abort"}
@@ -1011,9 +1217,15 @@ class I2RTLeader:
         from i2rt.robots.get_robot import get_yam_robot
         from i2rt.robots.utils import GripperType
 
-        self.robot = get_yam_robot(
-            channel=self.channel, gripper_type=GripperType.YAM_TEACHING_HANDLE, zero_gravity_mode=True
-        )
+        try:
+            self.robot = get_yam_robot(
+                channel=self.channel, gripper_type=GripperType.YAM_TEACHING_HANDLE, zero_gravity_mode=True
+            )
+        except Exception as e:  # as I2RTArm.connect
+            raise HardwareError(
+                f"YAM leader on {self.channel}: {type(e).__name__}: {e}; check power and the CAN link "
+                f"(`ip link set {self.channel} up type can bitrate 1000000`, --leader-channel)"
+            ) from e
 
     def read(self):
         """-> (q7 [7] with the gripper target last, timestamp)."""
@@ -1023,8 +1235,23 @@ class I2RTLeader:
         return np.r_[np.asarray(js.pos, np.float64)[:6], 1.0 - trigger], float(js.timestamp)
 
     def disconnect(self):
-        if self.robot is not None:
-            self.robot.close()
+        if self.robot is not None:  # closing stops the driver's non-daemon loop thread
+            robot, self.robot = self.robot, None
+            robot.close()
+
+
+def call_all(closers):
+    """Call every closer, in order, even when one raises; then re-raise the first error.
+
+    One failing camera must not leave the arm's driver (a non-daemon thread holding the arm) running."""
+    first = None
+    for close in closers:
+        try:
+            close()
+        except BaseException as e:  # collected, re-raised below
+            first = first or e
+    if first is not None:
+        raise first
 
 
 @dataclass
@@ -1041,15 +1268,21 @@ class Robot:
     meta: dict = field(default_factory=dict)
 
     def connect(self):
-        self.arm.connect()
-        for cam in self.cameras.values():
-            cam.connect()
+        """Connect the arm, then the cameras; if any fails, what was connected is disconnected again (its
+        threads stopped) before the error propagates."""
+        done = []
+        try:
+            for part in (self.arm, *self.cameras.values()):
+                part.connect()
+                done.append(part)
+        except BaseException:
+            call_all([part.disconnect for part in reversed(done)])
+            raise
 
     def disconnect(self):
-        for cam in self.cameras.values():
-            cam.disconnect()
-        self.arm.disconnect()
-        self.labeller.close()
+        """Cameras, arm (ramp to rest, driver closed), operator terminal: each even if another fails.
+        Safe to call twice or without connect()."""
+        call_all([*(c.disconnect for c in self.cameras.values()), self.arm.disconnect, self.labeller.close])
 
 
 def make_backend(
@@ -1085,13 +1318,29 @@ def make_backend(
                 )
                 robot_xml = toy_arm_xml_path()
         arm = SimArm(robot_xml, hz, clock)
-        cams = {c: SimCamera(c, arm, image_size, clock) for c in cameras}
-        kin = Kinematics(arm.xml_path, ee_site)
+        cams = {}
+        try:  # a failure here must not leave the simulated robot (i2rt's may run threads) or renderers open
+            for c in cameras:
+                try:
+                    cams[c] = SimCamera(c, arm, image_size, clock)
+                except Exception as e:  # no offscreen GL context (EGL / OSMesa): an environment problem
+                    first = (str(e).strip().splitlines() or [""])[0]
+                    raise HardwareError(
+                        f"--backend sim: MuJoCo cannot render offscreen with MUJOCO_GL="
+                        f"{os.environ.get('MUJOCO_GL')} ({type(e).__name__}: {first}); try MUJOCO_GL=osmesa"
+                    ) from None
+            kin = Kinematics(arm.xml_path, ee_site)
+        except BaseException:
+            call_all([*(cam.disconnect for cam in cams.values()), arm.disconnect])
+            raise
     elif backend == "real":
         if camera_serials is None or len(camera_serials) != len(cameras):
-            raise ValueError(f"the real backend needs one RealSense serial per camera {cameras}")
+            raise ArgumentError(
+                f"the real backend needs one RealSense serial per camera {cameras}: --camera-serials "
+                "BASE WRIST (`rs-enumerate-devices -s` lists them)"
+            )
         if clock is not time:
-            raise ValueError("the real backend stamps with time.time(): do not inject a clock")
+            raise ArgumentError("the real backend stamps with time.time(): do not inject a clock")
         try:
             kin = Kinematics(robot_xml or yam_model_xml(), ee_site)
             arm = I2RTArm(can_channel, clock)
@@ -1100,9 +1349,9 @@ def make_backend(
             what = {"i2rt": "the I2RT driver (`pip install dreamscale-i2rt`, or upstream i2rt from its git "
                     "repository)", "pyrealsense2": "the RealSense SDK (`pip install pyrealsense2`)"}  # fmt: skip
             need = what.get((e.name or "").split(".")[0], e.name)
-            raise ValueError(f"--backend real needs {need} on the robot computer") from None
+            raise ArgumentError(f"--backend real needs {need} on the robot computer") from None
     else:
-        raise ValueError(f"backend must be real, sim or fake, not {backend!r}")
+        raise ArgumentError(f"backend must be real, sim or fake, not {backend!r}")
     return Robot(arm, cams, kin, labeller, clock, int(image_size), backend, {"seed": seed, "hz": hz})
 
 
@@ -1148,7 +1397,11 @@ def run_episode(robot, policy_fn, limits, hz, max_chunks, chunk=8, clock=None, s
     policy_fn(obs) -> (chunk_actions float32 [chunk, 7] in [-1, 1], base_actions float32 [chunk, 7]),
     obs = {"rgb": uint8 [n_cam, H, W, 3], "proprio": float32 [9]}. Stale samples hold the pose and are
     retried; persisting, the episode ends "aborted_stale"; the operator's abort holds and ends it
-    "aborted". clock (time() / sleep()) defaults to robot.clock, which stamps the backend's samples.
+    "aborted". An unusable joint measurement (NaN, inf, huge: measurement_problem) holds and ends it at
+    once "aborted_<reason>" (e.g. "aborted_nonfinite_measurement": a sensor fault is not retried), and a
+    policy chunk with a non-finite value holds and ends it "aborted_nonfinite_action" before any of its
+    steps is sent. Every command sent is 7 finite numbers that passed safe_command.
+    clock (time() / sleep()) defaults to robot.clock, which stamps the backend's samples.
 
     Returns T complete chunks (each with its before and after frame): rgb uint8 [T+1, n_cam, H, W, 3],
     proprio [T+1, 9], joints [T+1, 7], timestamps [T+1], frame_timestamps [T+1, n_cam],
@@ -1163,8 +1416,12 @@ def run_episode(robot, policy_fn, limits, hz, max_chunks, chunk=8, clock=None, s
     partial, status = [], "ok"
     for k in range(max_chunks + 1):
         sample = fresh_sample(robot, limits, hz, stale_retries, events)
-        if sample is None:
-            status = "aborted_stale"
+        problem = None if sample is None else measurement_problem(sample[0], limits)
+        if sample is None or problem is not None:
+            if problem is not None:  # (fresh_sample already held for a stale one)
+                robot.arm.hold()
+                events.append(f"chunk {k}: {problem} {np.asarray(sample[0]).tolist()}: hold")
+            status = "aborted_stale" if sample is None else f"aborted_{problem}"
             if actions:  # the last chunk never got its after-frame: it is not a transition
                 partial = commands[-chunk:]
                 del actions[-1], base_actions[-1], commands[-chunk:]
@@ -1180,6 +1437,13 @@ def run_episode(robot, policy_fn, limits, hz, max_chunks, chunk=8, clock=None, s
         a_chunk, a_base = policy_fn({"rgb": frames, "proprio": proprio[-1]})
         a_chunk = np.asarray(a_chunk, dtype=np.float64).reshape(chunk, ACTION_DIM)
         a_base = np.asarray(a_base, dtype=np.float32).reshape(chunk, ACTION_DIM)
+        if not (np.all(np.isfinite(a_chunk)) and np.all(np.isfinite(a_base))):
+            # np.clip keeps NaN, so such an action would become a NaN target; a policy that outputs one is
+            # broken: nothing of the chunk is sent and the episode (its frame k kept, no transition) ends
+            robot.arm.hold()
+            status = "aborted_nonfinite_action"
+            events.append(f"chunk {k}: non-finite policy action: hold")
+            break
         if clock.time() - st["t"] > dt:  # the chunk acts on an observation older than one control step
             events.append(f"chunk {k}: policy took {clock.time() - st['t']:.3f} s")
         executed, sent = [], []
@@ -1196,8 +1460,17 @@ def run_episode(robot, policy_fn, limits, hz, max_chunks, chunk=8, clock=None, s
                 status = "aborted_stale"
                 events.append(f"chunk {k} step {i}: stale joints (t_q={t_q:.3f}): hold")
                 break
-            target = action_to_target(a_chunk[i], q_now, limits)
-            q_cmd, ev = safe_command(target, q_now, limits, robot.kinematics.ee_pos)
+            problem = measurement_problem(q_now, limits)
+            if problem is None:
+                target = action_to_target(a_chunk[i], q_now, limits)
+                q_cmd, ev = safe_command(target, q_now, limits, robot.kinematics.ee_pos)
+            else:
+                q_cmd, ev = None, [problem]
+            if q_cmd is None:  # nothing can be computed from this measurement: hold, end the episode
+                robot.arm.hold()
+                status = f"aborted_{ev[0]}"
+                events.append(f"chunk {k} step {i}: {ev[0]} {np.asarray(q_now).tolist()}: hold")
+                break
             events += [f"chunk {k} step {i}: {e}" for e in ev]
             robot.arm.command(q_cmd)
             executed.append(target_to_action(q_cmd, q_now, limits))
@@ -1227,13 +1500,33 @@ def run_episode(robot, policy_fn, limits, hz, max_chunks, chunk=8, clock=None, s
 
 
 def move_to_start(robot, q_start7, limits, duration_s=3.0, hz=10.0):
-    """Ramp to a start pose after checking it against the safety limits (raises if it is unsafe)."""
+    """Ramp to a start pose after checking it against the safety limits and checking the measured joint
+    state (fresh, finite, plausible: a ramp interpolates from it); SafetyError (nothing sent) otherwise.
+
+    The ramp lasts at least as long as the step cap allows at `hz` (max|dq| / (max_joint_step * hz)), so
+    moving to the start is never faster than an episode's capped motion."""
     q = np.asarray(q_start7, dtype=np.float64)
-    if np.any(clamp_joint_limits(q[:6], limits) != q[:6]) or not in_workspace(
-        robot.kinematics.ee_pos(q), limits
+    if (
+        q.shape != (7,)
+        or not np.all(np.isfinite(q))
+        or np.any(clamp_joint_limits(q[:6], limits) != q[:6])
+        or clip_gripper(q[6], limits) != q[6]
+        or not in_workspace(robot.kinematics.ee_pos(q), limits)
     ):
-        raise ValueError(f"start pose {q.tolist()} is outside the safety limits")
-    robot.arm.move_to(q, duration_s, hz)
+        raise SafetyError(f"start pose {q.tolist()} is outside the safety limits")
+    q_now, t_q = robot.arm.read()
+    problem = measurement_problem(q_now, limits)
+    if problem is not None:
+        raise SafetyError(
+            f"joint state {np.asarray(q_now).tolist()} unusable ({problem}): not moving to the start pose; "
+            "check the arm's encoders and CAN link (`--mode check`)"
+        )
+    if is_stale(robot.clock.time(), t_q, limits.max_joint_age_s):
+        raise SafetyError(
+            "joint state is stale: not moving to the start pose; check the CAN link (`--mode check`)"
+        )
+    far = float(np.abs(q[:6] - np.asarray(q_now)[:6]).max())
+    robot.arm.move_to(q, max(duration_s, far / (limits.max_joint_step * hz)), hz)
 
 
 class EpisodeStore:
@@ -1408,6 +1701,11 @@ def _sync_follower(robot, leader, limits, hz, tol, max_steps):
         if is_stale(now, t_l, limits.max_joint_age_s) or is_stale(now, t_f, limits.max_joint_age_s):
             robot.arm.hold()
         else:
+            problem = measurement_problem(q_f, limits) or leader_problem(q_l)
+            if problem is not None:  # a sensor fault: no sync (the demo is dropped), hold
+                robot.arm.hold()
+                print(f"sync stopped: {problem}: hold")
+                return False
             if np.abs(q_l[:6] - q_f[:6]).max() < tol:
                 return True
             robot.arm.command(safe_command(q_l, q_f, limits, robot.kinematics.ee_pos)[0])
@@ -1416,10 +1714,20 @@ def _sync_follower(robot, leader, limits, hz, tol, max_steps):
     return False
 
 
+def leader_problem(q7):
+    """None for a usable leader reading (7 finite numbers), else "nonfinite_leader". Only finiteness: the
+    leader's values are targets, which safe_command clamps to the limits and step-caps, so a finite value
+    far outside them moves the follower no further than a limit at the capped rate."""
+    q = np.asarray(q7, dtype=np.float64)
+    return None if q.shape == (7,) and np.all(np.isfinite(q)) else "nonfinite_leader"
+
+
 def record_demo(robot, leader, limits, hz, max_steps):
     """One leader-follower demo at hz, per-step rows: rgb uint8 [T+1, n_cam, H, W, 3], proprio [T+1, 9],
     joints [T+1, 7], timestamps [T+1], actions [T, 7] (executed, action units), commands [T, 7],
-    leader [T, 7], safety_events, status. The operator's stop key (labeller.poll_abort) ends it."""
+    leader [T, 7], safety_events, status. The operator's stop key (labeller.poll_abort) ends it; a stale
+    sample ends it "aborted_stale", an unusable follower measurement "aborted_<reason>" (measurement_problem)
+    and a non-finite leader reading "aborted_nonfinite_leader", each after a hold."""
     rgb, proprio, joints, stamps, actions, commands, lead, events = [], [], [], [], [], [], [], []
     status, dt = "ok", 1.0 / hz
     t_next = robot.clock.time() + dt
@@ -1429,6 +1737,12 @@ def record_demo(robot, leader, limits, hz, max_steps):
             robot.arm.hold()
             status = "aborted_stale"
             events.append(f"step {i}: stale {stale}: hold")
+            break
+        problem = measurement_problem(q, limits)
+        if problem is not None:
+            robot.arm.hold()
+            status = f"aborted_{problem}"
+            events.append(f"step {i}: {problem} {np.asarray(q).tolist()}: hold")
             break
         rgb.append(frames)
         proprio.append(robot.kinematics.proprio(q))
@@ -1441,6 +1755,12 @@ def record_demo(robot, leader, limits, hz, max_steps):
             robot.arm.hold()
             status = "aborted_stale"
             events.append(f"step {i}: stale leader: hold")
+            break
+        problem = leader_problem(q_l)
+        if problem is not None:
+            robot.arm.hold()
+            status = f"aborted_{problem}"
+            events.append(f"step {i}: {problem} {np.asarray(q_l).tolist()}: hold")
             break
         q_cmd, ev = safe_command(q_l, q, limits, robot.kinematics.ee_pos)
         events += [f"step {i}: {e}" for e in ev]
@@ -2784,7 +3104,11 @@ ENCODER_WEIGHTS = {
 ENCODER_CLASSES = {"dinov2_vits14": DinoV2, "siglip_vitb16": SiglipViT, "siglip2_vitb16": SiglipViT}
 
 
-class EncoderWeightsMissing(RuntimeError):
+class EncoderWeightsError(ValueError):
+    """An encoder checkpoint that cannot be used (unreadable, or not this encoder's weights); one line."""
+
+
+class EncoderWeightsMissing(EncoderWeightsError):
     """The checkpoint is neither given, cached nor downloadable; the message says where to put it."""
 
 
@@ -2848,7 +3172,8 @@ def load_encoder(
     run's recorded config. Raises EncoderWeightsMissing (one line: what to fetch and where) when offline.
     """
     if name == "pixel_patches":
-        assert weights is None, "pixel_patches has no weights"
+        if weights is not None:
+            raise EncoderWeightsError("--encoder pixel_patches has no weights: drop --encoder-weights")
         return PixelPatches().eval()
     if name not in ENCODER_CLASSES:
         raise ValueError(
@@ -2888,7 +3213,22 @@ def load_encoder(
                     f"network access and put it at {path} (or pass --encoder-weights PATH); "
                     "--encoder-weights random runs a smoke test with random weights (not the paper's reward)."
                 )
-    model.load_state_dict(read_state_dict(path, prefix), strict=True)
+    try:
+        state = read_state_dict(path, prefix)
+    except Exception as e:  # empty, truncated, random bytes, a pickle that is not a state dict
+        reason = (str(e).splitlines() or [""])[0][:200]
+        raise EncoderWeightsError(
+            f"{path}: not a readable {name} checkpoint ({type(e).__name__}: {reason})"
+        ) from None
+    if not isinstance(state, dict):
+        raise EncoderWeightsError(f"{path}: holds a {type(state).__name__}, not a state dict of {name}")
+    try:
+        model.load_state_dict(state, strict=True)
+    except RuntimeError as e:  # torch lists missing / unexpected keys and shape mismatches, one per line
+        problems = [" ".join(line.split())[:160] for line in str(e).splitlines()[1:] if line.strip()]
+        raise EncoderWeightsError(
+            f"{path} does not hold {name}'s weights: {'; '.join(problems)}; the official file is {url}"
+        ) from None
     model.weights_source = str(path)
     return model.eval().requires_grad_(False)
 
@@ -3412,13 +3752,9 @@ class DatasetError(ValueError):
     """A missing or unusable demo dataset; the one-line message says what to do."""
 
 
-def load_expert_replay(path, task, base, cameras, image_size):
-    """The teleop demos as chunk transitions (non-overlapping chunks t = 0, 8, ... of each demo; its last
-    chunk has reward 1 and done) in a ChunkReplay: states = the frozen base encoder's features."""
-    if not Path(path).is_file():
-        raise DatasetError(
-            f"no demo dataset at {path}: record one with `python real_yam.py --mode teleop-record --task {task}`"
-        )
+def _read_demo_rows(path, task, cameras, image_size):
+    """The demos of a robomimic-layout HDF5 -> [(rgb [N, C, H, W, 3] at chunk starts, proprio [N, 9],
+    chunk actions [N, 56])]; checks task, image size and that actions are finite and in [-1, 1]."""
     rows = []
     with h5py.File(path, "r") as f:
         meta = json.loads(f["data"].attrs.get("env_args", "{}"))
@@ -3437,7 +3773,29 @@ def load_expert_replay(path, task, base, cameras, image_size):
                 raise DatasetError(f"{path} has {rgb.shape[2]} px images, the base policy {image_size} px")
             keys = ("robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos")
             proprio = np.concatenate([np.array(g["obs"][k][starts], np.float32) for k in keys], 1)
+            if not (np.all(np.isfinite(actions)) and np.all(np.abs(actions) <= 1.0)):
+                raise DatasetError(f"{path} {n}: actions not finite or outside [-1, 1]; re-export the demos")
+            if not np.all(np.isfinite(proprio)):
+                raise DatasetError(f"{path} {n}: non-finite proprio; re-export the demos")
             rows.append((rgb, proprio, actions[idx].reshape(len(starts), NOISE_DIM)))
+    return rows
+
+
+def load_expert_replay(path, task, base, cameras, image_size):
+    """The teleop demos as chunk transitions (non-overlapping chunks t = 0, 8, ... of each demo; its last
+    chunk has reward 1 and done) in a ChunkReplay: states = the frozen base encoder's features.
+    A missing, foreign or damaged file is a DatasetError (one line)."""
+    record = f"`python real_yam.py --mode teleop-record --task {task}`"
+    if not Path(path).is_file():
+        raise DatasetError(f"no demo dataset at {path}: record one with {record}")
+    try:
+        rows = _read_demo_rows(path, task, cameras, image_size)
+    except DatasetError:
+        raise
+    except (OSError, KeyError, ValueError, TypeError, IndexError) as e:  # not HDF5, truncated, other layout
+        raise DatasetError(
+            f"{path} is not a real_yam.py demo dataset ({type(e).__name__}: {e}); record one with {record}"
+        ) from None
     if not rows:
         raise DatasetError(f"{path}: no demos")
     replay = ChunkReplay(sum(len(r[2]) for r in rows), 1, base.state_dim, 0)
@@ -3468,6 +3826,7 @@ class EpisodeHiRE:
     def __init__(self, args, num_cameras, image_size):
         self.args, self.device = args, resolve_device(args.device)
         self.amp = self.device.type == "cuda"  # bf16 autocast of the encoder on CUDA (as hire_dice_rl.py)
+        # a file that is not this encoder's checkpoint is one EncoderWeightsError line (load_encoder)
         self.encoder = load_encoder(args.encoder, args.encoder_weights).to(self.device)
         probe = self.encode(np.zeros((1, num_cameras, image_size, image_size, 3), np.uint8))
         dim = probe.shape[1]
@@ -3576,10 +3935,8 @@ class Session:
                 self.ingest(ep)
         ckpt = self.dir / "checkpoint.pt"
         if ckpt.is_file():
-            state = torch.load(ckpt, map_location="cpu", weights_only=False)
-            if state["meta"]["task"] != args.task:
-                raise CheckpointError(f"{ckpt} belongs to task {state['meta']['task']}, not {args.task}")
-            self.learner.load_state_dict(state["learner"])
+            state = read_session_checkpoint(ckpt, args.task)
+            load_learner(self.learner, state, ckpt)
             self.steps = state["steps"]
             self.rng.bit_generator.state, _ = state["rng"], self.gen.set_state(state["gen"])
             print(f"resumed {ckpt}: {self.steps} gradient steps, {self.train_episodes} training episodes")
@@ -3661,6 +4018,35 @@ class Session:
         )
 
 
+def read_session_checkpoint(path, task):
+    """A session's checkpoint.pt -> its dict; a foreign, truncated or other-task file is a CheckpointError."""
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=False)
+        saved_task = state["meta"]["task"]
+        missing = [k for k in ("learner", "steps", "rng", "gen") if k not in state]  # what a resume reads
+        if missing:
+            raise KeyError(f"no {missing}")
+    except Exception as e:  # unpickling, truncation and missing keys: one message
+        raise CheckpointError(
+            f"{path} is not a real_yam.py session checkpoint ({type(e).__name__}: {e}); move it away to "
+            "start the session's learner afresh"
+        ) from None
+    if saved_task != task:
+        raise CheckpointError(f"{path} belongs to task {saved_task}, not {task}")
+    return state
+
+
+def load_learner(learner, state, path):
+    """Learner weights from a session checkpoint; other network sizes: a CheckpointError naming the flags."""
+    try:
+        learner.load_state_dict(state["learner"])
+    except (RuntimeError, KeyError) as e:  # size mismatch / missing entries
+        first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        raise CheckpointError(
+            f"{path} was written with other network settings (--hidden-dim, --num-critics): {first}"
+        ) from None
+
+
 def episode_noise_id(episode_index, t, legacy=False):
     """Noise id of chunk t of the session's episode k: 2^41 + 2^16 k + t (2^41 + 2^39 + ... for episodes
     recorded before noise ids); apart from the demo ids (2^40 + i)."""
@@ -3704,18 +4090,36 @@ def make_robot(args, clock=time):
         args.backend, cameras, image_size, args.seed, args.robot_xml, args.camera_serials, args.can_channel,
         labels, args.control_hz, clock,
     )  # fmt: skip
-    return robot, robot_limits(robot, args)
+    try:
+        return robot, robot_limits(robot, args)
+    except BaseException:
+        robot.disconnect()  # a sim backend may already hold a renderer / i2rt's simulated robot
+        raise
 
 
 def robot_limits(robot, args):
     """The safety limits of the run: --max-joint-step and the workspace box (on the toy stand-in arm the
-    default box is centred on its home tool centre; on the YAM it is SafetyLimits' table-top box)."""
+    default box is centred on its home tool centre; on the YAM it is SafetyLimits' table-top box).
+
+    SafetyLimits refuses an empty, non-finite or absurd box; for the modes that start every episode at
+    YAM_HOME (and the scripted leader, which starts there) its tool centre must also lie inside the box,
+    else every episode would be refused by move_to_start (or never sync) after the session has started."""
     lo, hi = args.workspace_lo, args.workspace_hi
     if Path(robot.kinematics.xml_path).name.startswith("real_yam_toy_arm"):
         p = robot.kinematics.ee_pos(np.array(YAM_HOME))
         lo, hi = lo or tuple(np.round(p - 0.25, 3).tolist()), hi or tuple(np.round(p + 0.25, 3).tolist())
     box = {k: v for k, v in (("workspace_lo", lo), ("workspace_hi", hi)) if v is not None}
-    return SafetyLimits(max_joint_step=args.max_joint_step, **box)
+    limits = SafetyLimits(max_joint_step=args.max_joint_step, **box)
+    starts_at_home = args.mode in ("finetune", "evaluate") or (
+        args.mode == "teleop-record" and robot.backend != "real"
+    )
+    home = robot.kinematics.ee_pos(np.array(YAM_HOME))
+    if starts_at_home and not in_workspace(home, limits):
+        raise ArgumentError(
+            f"the start pose's tool centre {np.round(home, 3).tolist()} is outside the workspace box "
+            f"{list(limits.workspace_lo)}..{list(limits.workspace_hi)}: widen --workspace-lo / --workspace-hi"
+        )
+    return limits
 
 
 def make_writer(args, run_name):
@@ -3734,6 +4138,14 @@ def make_writer(args, run_name):
     table = "\n".join(f"|{k}|{v}|" for k, v in vars(args).items())
     writer.add_text("hyperparameters", f"|param|value|\n|-|-|\n{table}")
     return writer
+
+
+def close_writer(writer):
+    """TensorBoard's writer thread, then W&B's run (its service process) if --track started one."""
+    writer.close()
+    wandb = sys.modules.get("wandb")
+    if wandb is not None and getattr(wandb, "run", None) is not None:
+        wandb.finish()
 
 
 def labelled_episode(robot, limits, agent, mode, store, meta, args):
@@ -3764,19 +4176,42 @@ def labelled_episode(robot, limits, agent, mode, store, meta, args):
     return store.load(path), label  # learn from what is on disk: a restarted session sees the same data
 
 
+class AbortedStreak:
+    """Stops a session whose episodes keep ending aborted_* (a dead camera, a faulty encoder, a policy
+    emitting NaN): each such episode is stored and skipped, so without a limit the loop would ramp to the
+    start pose and write an episode file again and again with nobody asked."""
+
+    LIMIT = 3
+
+    def __init__(self):
+        self.count = 0
+
+    def update(self, ep):
+        self.count = self.count + 1 if ep["status"].startswith("aborted_") else 0
+        if self.count >= self.LIMIT:
+            raise HardwareError(
+                f"{self.count} episodes in a row ended {ep['status']} (last: {ep['path']}): fix the robot or "
+                "the policy first (`--mode check` tests the sensors); the session resumes from disk"
+            )
+
+
 def finetune(args, robot=None, limits=None):
     """The paper's real-robot schedule: warm-up episodes over the positions, then training rounds with
     new episodes after every `episodes_every` steps; resumable at any point from the session directory."""
     if robot is None:
         robot, limits = make_robot(args)
-    base, base_ckpt, _ = load_base(args)
-    sess = Session(args, base, base_ckpt)
-    run_name = f"{args.task}__{args.exp_name}__{args.seed}__{int(time.time())}"
-    writer = make_writer(args, run_name)
-    print(f"session {sess.dir}: {sess.train_episodes} training episodes, {sess.steps} steps, "
-          f"{sess.num_demos} demos, B+ {len(sess.hire.pos_buffer)}, B- {len(sess.hire.neg_buffer)}")  # fmt: skip
-    robot.connect()
-    try:
+    writer = None
+    try:  # from here on the robot is disconnected (sim resources freed) whatever happens
+        base, base_ckpt, _ = load_base(args)
+        sess = Session(args, base, base_ckpt)
+        run_name = f"{args.task}__{args.exp_name}__{args.seed}__{int(time.time())}"
+        writer = make_writer(args, run_name)
+        print(
+            f"session {sess.dir}: {sess.train_episodes} training episodes, {sess.steps} steps, "
+            f"{sess.num_demos} demos, B+ {len(sess.hire.pos_buffer)}, B- {len(sess.hire.neg_buffer)}"
+        )
+        robot.connect()
+        aborted = AbortedStreak()
         while True:
             need = args.warmup_episodes + (sess.steps // args.episodes_every) * args.new_episodes
             if sess.train_episodes < need:
@@ -3785,6 +4220,7 @@ def finetune(args, robot=None, limits=None):
                     kind="train", position=sess.train_episodes % args.num_positions + 1, steps=sess.steps
                 )
                 ep, label = labelled_episode(robot, limits, sess.agent, mode, sess.store, meta, args)
+                aborted.update(ep)
                 if label == "abort":
                     print("operator abort: session stopped (every labelled episode is on disk)")
                     break
@@ -3805,8 +4241,7 @@ def finetune(args, robot=None, limits=None):
                 print(f"done: {sess.steps} steps, {sess.train_episodes} training episodes -> {sess.dir}")
                 break
     finally:
-        robot.disconnect()
-        writer.close()
+        call_all([robot.disconnect] + ([lambda: close_writer(writer)] if writer is not None else []))
     return sess
 
 
@@ -3814,33 +4249,36 @@ def evaluate(args, robot=None, limits=None):
     """Per-initial-position success table (paper: 5 trials x 6 positions); episodes stored, never trained on."""
     if robot is None:
         robot, limits = make_robot(args)
-    base, _, _ = load_base(args)
-    learner = Learner(args, base.state_dim)
-    ckpt = session_dir(args) / "checkpoint.pt"
-    if args.eval_policy == "finetuned":
-        if not ckpt.is_file():
-            raise CheckpointError(
-                f"no finetuned policy at {ckpt}: run `python real_yam.py --mode finetune` first"
-            )
-        learner.load_state_dict(torch.load(ckpt, map_location="cpu", weights_only=False)["learner"])
-    agent = Agent(args, base, learner, args.seed + 10000)  # its own noises: evaluation episodes
-    out = session_dir(args) / f"eval_{args.eval_policy}_{int(time.time())}"
-    store = EpisodeStore(out / "episodes")
-    mode = "max_q_min" if args.eval_policy == "finetuned" else "base"
-    table = {p: [] for p in range(1, args.num_positions + 1)}
-    robot.connect()
-    try:
-        for p in table:
-            while len(table[p]) < args.eval_trials_per_position:
-                _, label = labelled_episode(
-                    robot, limits, agent, mode, store, dict(kind="eval", position=p), args
+    try:  # from here on the robot is disconnected (sim resources freed) whatever happens
+        base, _, _ = load_base(args)
+        learner = Learner(args, base.state_dim)
+        ckpt = session_dir(args) / "checkpoint.pt"
+        if args.eval_policy == "finetuned":
+            if not ckpt.is_file():
+                raise CheckpointError(
+                    f"no finetuned policy at {ckpt}: run `python real_yam.py --mode finetune` first"
                 )
-                if label == "abort":
-                    raise KeyboardInterrupt
-                if label in ("success", "failure"):
-                    table[p].append(label == "success")
-    except KeyboardInterrupt:
-        print("evaluation aborted: partial table")
+            load_learner(learner, read_session_checkpoint(ckpt, args.task), ckpt)
+        agent = Agent(args, base, learner, args.seed + 10000)  # its own noises: evaluation episodes
+        out = session_dir(args) / f"eval_{args.eval_policy}_{int(time.time())}"
+        store = EpisodeStore(out / "episodes")
+        mode = "max_q_min" if args.eval_policy == "finetuned" else "base"
+        table = {p: [] for p in range(1, args.num_positions + 1)}
+        robot.connect()
+        aborted = AbortedStreak()
+        try:
+            for p in table:
+                while len(table[p]) < args.eval_trials_per_position:
+                    ep, label = labelled_episode(
+                        robot, limits, agent, mode, store, dict(kind="eval", position=p), args
+                    )
+                    aborted.update(ep)
+                    if label == "abort":
+                        raise KeyboardInterrupt
+                    if label in ("success", "failure"):
+                        table[p].append(label == "success")
+        except KeyboardInterrupt:
+            print("evaluation aborted: partial table")
     finally:
         robot.disconnect()
     rows = [f"P{p}  {sum(v)}/{len(v)}" for p, v in table.items()]
@@ -3858,41 +4296,320 @@ def evaluate(args, robot=None, limits=None):
     return table
 
 
+def scripted_leader_trajectory(limits, steps):
+    """The leader of a hardware-free teleop-record (--backend fake / sim): from the home pose joint 1 swings
+    +-0.3 rad at 60 % of the step cap (sinusoid), the gripper closes halfway; [steps + 1, 7]."""
+    amplitude = 0.3
+    period = math.ceil(2 * math.pi * amplitude / (0.6 * limits.max_joint_step))  # peak speed = 0.6 cap
+    t = np.arange(steps + 1)
+    traj = np.tile(np.array(YAM_HOME), (steps + 1, 1))
+    traj[:, 0] += amplitude * np.sin(2 * math.pi * t / period)
+    traj[(steps + 1) // 2 :, 6] = GRIPPER_CLOSED
+    return traj
+
+
 def teleop(args, robot=None, limits=None, leader=None):
-    """Leader-follower demonstrations -> episodes on disk -> robomimic-format HDF5 for bc_pretrain.py."""
+    """Leader-follower demonstrations -> episodes on disk -> robomimic-format HDF5 for bc_pretrain.py.
+
+    Only --backend real opens the leader arm (I2RTLeader on --leader-channel); the fake and sim backends
+    touch no hardware, so they follow a scripted leader (scripted_leader_trajectory). Robot and leader are
+    connected here and disconnected whatever happens."""
     if robot is None:
         robot, limits = make_robot(args)
-    if leader is None:
-        leader = I2RTLeader(args.leader_channel, robot.clock)
     env_name, horizon, cameras, _ = task_settings(args)
+    if leader is None:
+        if robot.backend == "real":
+            leader = I2RTLeader(args.leader_channel, robot.clock)
+        else:
+            print(f"--backend {robot.backend}: a scripted leader stands in for the leader arm (no hardware)")
+            leader = FakeLeader(scripted_leader_trajectory(limits, horizon), clock=robot.clock)
     dataset = args.dataset or f"data/{args.task}.hdf5"
-    store = EpisodeStore(session_dir(args) / "demos")
-    out = teleop_record(
-        robot, leader, limits, args.control_hz, store, args.num_demos, horizon, task_name=args.task,
-        export_path=dataset, env_name=env_name,
-    )  # fmt: skip
+    try:
+        store = EpisodeStore(session_dir(args) / "demos")
+        robot.connect()
+        leader.connect()
+        out = teleop_record(
+            robot, leader, limits, args.control_hz, store, args.num_demos, horizon, task_name=args.task,
+            export_path=dataset, env_name=env_name,
+        )  # fmt: skip
+    finally:
+        call_all([leader.disconnect, robot.disconnect])
     print(
         f"{out['kept']} new demos -> {dataset}; next: python bc_pretrain.py --task {args.task} --dataset {dataset}"
     )
     return dataset
 
 
-if __name__ == "__main__":
-    args = tyro.cli(Args)
+# ---------------------------------------------------------------- the command line
+LABELS = ("success", "failure", "discard", "abort")
+# Episode length cap (control steps): run_episode keeps its chunk-boundary frames and teleop-record every
+# frame in memory (20,000 steps at 96 px, two cameras: ~1.1 GB), and chunk t of an episode needs t < 2^16
+# for its noise id (episode_noise_id). The paper's tasks use 400 and 800 steps.
+MAX_HORIZON = 20_000
+CHANNEL_CHARS = frozenset("abcdefghijklmnopqrstuvwxyzABCDEFGHIJKLMNOPQRSTUVWXYZ0123456789_.-")
+
+
+def _flag(name):
+    return "--" + name.replace("_", "-")
+
+
+def _number(args, name, lo=None, hi=None, lo_open=False, integer=False, why=""):
+    """args.<name> must be a finite number (an int if `integer`) with lo <(=) value <= hi."""
+    v = getattr(args, name)
+    ok = isinstance(v, int) if integer else isinstance(v, (int, float))
+    ok = ok and not isinstance(v, bool) and math.isfinite(v)
+    ok = ok and (lo is None or (v > lo if lo_open else v >= lo)) and (hi is None or v <= hi)
+    if not ok:
+        kind = "an integer" if integer else "a finite number"
+        bounds = []
+        if lo is not None:
+            bounds.append(f"{'>' if lo_open else '>='} {lo}")
+        if hi is not None:
+            bounds.append(f"<= {hi}")
+        raise ArgumentError(f"{_flag(name)} {v}: use {kind} {' and '.join(bounds)}{why}")
+
+
+def _readable_file(flag, path, hint=""):
+    p = Path(path)  # as the run will open it (no ~ expansion there either)
+    if not p.is_file():
+        raise ArgumentError(f"{flag} {path}: no such file{hint}")
+    if not os.access(p, os.R_OK):
+        raise ArgumentError(f"{flag} {path}: not readable (permissions)")
+
+
+def _creatable(flag, path, is_dir):
+    """A directory (is_dir) or file that a run will write must be writable: probed by creating its missing
+    directories and a temp file in it, then removing what the probe made (os.access alone says yes to
+    root everywhere, /proc included)."""
+    import tempfile
+
+    p = Path(path).absolute()
+    if p.exists() and is_dir != p.is_dir():
+        raise ArgumentError(f"{flag} {path}: exists and is not a {'directory' if is_dir else 'file'}")
+    d = p if is_dir else p.parent
+    missing = []
+    for q in (d, *d.parents):
+        if q.exists():
+            break
+        missing.append(q)
     try:
-        setup_torch(resolve_device(args.device), args.threads)
-        if args.mode == "check":
-            robot, limits = make_robot(args)
-            robot.connect()
+        for q in reversed(missing):
+            q.mkdir()
+        with tempfile.TemporaryFile(dir=d):
+            pass
+    except OSError as e:
+        raise ArgumentError(f"{flag} {path}: cannot write there ({e.strerror or e})") from None
+    finally:
+        for q in missing:  # deepest first; rmdir removes only what is still empty
             try:
-                check(robot, limits)
-            finally:
-                robot.disconnect()
-        elif args.mode == "teleop-record":
-            teleop(args)
-        elif args.mode == "finetune":
-            finetune(args)
-        else:
-            evaluate(args)
-    except (DatasetError, CheckpointError, EncoderWeightsMissing, ValueError) as e:
-        sys.exit(f"error: {e}")
+                q.rmdir()
+            except OSError:
+                pass
+
+
+def validate_args(args):
+    """Every field of Args, before any work starts (no robot, file or network is touched before): an
+    ArgumentError names the flag and what is accepted. Paths: inputs readable, outputs creatable."""
+    a = args
+    # seed: numpy's Generator needs >= 0; evaluation adds 10000; 32 bits are plenty
+    _number(a, "seed", 0, 2**32 - 1 - 10000, integer=True)
+    if not a.exp_name or "/" in a.exp_name or "\0" in a.exp_name:
+        raise ArgumentError(
+            f"--exp-name {a.exp_name!r}: use a non-empty name without '/' (it names a run directory)"
+        )
+    if a.track and not a.wandb_project_name:
+        raise ArgumentError("--wandb-project-name: empty; name the W&B project (or drop --track)")
+    for name in ("can_channel", "leader_channel"):  # Linux interface names: 1-15 characters, no '/'
+        v = getattr(a, name)
+        if not (1 <= len(v) <= 15 and set(v) <= CHANNEL_CHARS):
+            raise ArgumentError(
+                f"{_flag(name)} {v!r}: not a network interface name (e.g. can0; `ip link` lists them)"
+            )
+    if a.mode == "teleop-record" and a.backend == "real" and a.can_channel == a.leader_channel:
+        raise ArgumentError(f"--leader-channel {a.leader_channel}: the follower is on it too (--can-channel)")
+    if a.camera_serials is not None:
+        serials = tuple(a.camera_serials)
+        if len(serials) != 2 or not all(s.isascii() and s.isalnum() for s in serials):
+            raise ArgumentError(
+                f"--camera-serials {' '.join(serials)}: give two serial numbers, base then wrist "
+                "(`rs-enumerate-devices -s`)"
+            )
+        if serials[0] == serials[1]:
+            raise ArgumentError(
+                f"--camera-serials {' '.join(serials)}: the base and wrist cameras need different serials"
+            )
+    elif a.backend == "real":
+        raise ArgumentError(
+            f"the real backend needs one RealSense serial per camera {CAMERAS}: --camera-serials BASE WRIST "
+            "(`rs-enumerate-devices -s` lists them)"
+        )
+    if a.robot_xml is not None:
+        _readable_file("--robot-xml", a.robot_xml)
+    lo_hz, hi_hz = CONTROL_HZ_RANGE
+    _number(a, "control_hz", lo_hz, hi_hz, why=" Hz (the driver's loop runs at ~250 Hz)")
+    if a.horizon is not None:
+        _number(a, "horizon", CHUNK, MAX_HORIZON, integer=True, why=" control steps (one chunk is 8)")
+    if a.image_size is not None:
+        _number(a, "image_size", 16, 480, integer=True, why=" px (the cameras stream 640x480)")
+    _number(a, "max_joint_step", 0.0, MAX_JOINT_STEP_CAP, lo_open=True, why=" rad per control step")
+    speed = a.max_joint_step * a.control_hz
+    if speed > MAX_JOINT_SPEED + 1e-12:
+        raise ArgumentError(
+            f"--max-joint-step {a.max_joint_step} at --control-hz {a.control_hz} is {speed:.3g} rad/s, "
+            f"above the {MAX_JOINT_SPEED} rad/s cap: use --max-joint-step <= "
+            f"{MAX_JOINT_SPEED / a.control_hz:.4g}"
+        )
+    # the corners given: finite and in metres; both given: lo < hi. With one, robot_limits checks the box it
+    # makes with the backend's default for the other (make_robot, still before any motion or file).
+    for name in ("workspace_lo", "workspace_hi"):
+        corner = getattr(a, name)
+        if corner is not None and np.any(np.abs(_finite_vector(_flag(name), corner, 3)) > WORKSPACE_BOUND_M):
+            raise ArgumentError(
+                f"{_flag(name)} {list(corner)}: beyond {WORKSPACE_BOUND_M} m from the base (the arm reaches "
+                "~0.88 m); the box is in metres"
+            )
+    if a.workspace_lo is not None and a.workspace_hi is not None:
+        SafetyLimits(
+            max_joint_step=a.max_joint_step, workspace_lo=a.workspace_lo, workspace_hi=a.workspace_hi
+        )
+    if a.scripted_labels is not None:
+        bad = [x for x in a.scripted_labels.split(",") if x not in LABELS]
+        if bad:
+            raise ArgumentError(
+                f"--scripted-labels {a.scripted_labels!r}: unknown {bad}; use {','.join(LABELS)}"
+            )
+    for name in ("num_demos", "num_positions", "episodes_every", "eval_trials_per_position", "n_step",
+                 "num_critics", "num_candidates", "num_target_samples", "batch_size", "actor_every",
+                 "lr_period", "hidden_dim", "buffer_size", "save_every", "log_every", "pos_capacity",
+                 "neg_capacity", "neg_frames_per_failure", "encoder_batch"):  # fmt: skip
+        _number(a, name, 1, integer=True)
+    for name in ("warmup_episodes", "train_steps", "new_episodes", "expert_share_iterations", "threads"):
+        _number(a, name, 0, integer=True)
+    _number(a, "lr_warmup", 0, a.lr_period - 1, integer=True, why=" (warm-up inside each cosine cycle)")
+    if a.base_action_cache and a.num_target_samples > a.num_candidates:
+        raise ArgumentError(
+            f"--num-target-samples {a.num_target_samples}: at most --num-candidates {a.num_candidates} "
+            "(the targets are drawn from the cached candidates)"
+        )
+    for name in ("gamma", "expert_share_start", "expert_share_end"):
+        _number(a, name, 0.0, 1.0)
+    _number(a, "tau", 0.0, 1.0, lo_open=True)
+    _number(a, "lr", 0.0, 1.0, lo_open=True)
+    _number(a, "min_lr", 0.0, a.lr, why=" (--lr)")
+    for name in ("weight_decay", "bc_weight", "contrast_weight"):
+        _number(a, name, 0.0)
+    for name in ("max_grad_norm", "kappa_pos", "kappa_neg"):
+        _number(a, name, 0.0, lo_open=True)
+    try:
+        resolve_device(a.device)
+    except ValueError as e:
+        raise ArgumentError(str(e)) from None
+    if a.encoder == "pixel_patches" and a.encoder_weights is not None:
+        raise ArgumentError("--encoder-weights: pixel_patches has no weights; drop the flag")
+    # paths, by mode: what a mode reads must be there, what it writes must be creatable
+    session = session_dir(a)
+    if a.mode != "check":
+        _creatable("--session", session, is_dir=True)
+    if a.mode == "teleop-record":
+        _creatable("--dataset", a.dataset or f"data/{a.task}.hdf5", is_dir=False)
+    if a.mode in ("finetune", "evaluate"):
+        path = a.base_policy or f"checkpoints/{a.task}_diffusion_bc.pt"
+        if not Path(path).is_file():  # load_base_policy's words (--base-policy picks another file)
+            raise ArgumentError(
+                f"no base policy at {path}: train one with `python bc_pretrain.py --task {a.task}`"
+            )
+        _readable_file("--base-policy", path)
+    if a.mode == "finetune":
+        if a.dataset is not None:
+            _readable_file(
+                "--dataset",
+                a.dataset,
+                f": record demos with `python real_yam.py --mode teleop-record --task {a.task}`",
+            )
+        if a.encoder_weights not in (None, "random"):
+            _readable_file("--encoder-weights", Path(a.encoder_weights).expanduser())  # as load_encoder
+        _creatable("runs/ (TensorBoard)", "runs", is_dir=True)
+    if a.mode == "evaluate" and a.eval_policy == "finetuned":
+        _readable_file(
+            "--session",
+            session / "checkpoint.pt",
+            " (no finetuned policy): run `python real_yam.py --mode finetune` first",
+        )
+
+
+def parse_args(argv=None):
+    """tyro.cli(Args) with tyro's boxed parse errors turned into the script's one line: `error: ...`,
+    exit status 2 (tyro's). --help is left as it is."""
+    captured = io.StringIO()
+    try:
+        with contextlib.redirect_stderr(captured):
+            return tyro.cli(Args, args=argv)
+    except SystemExit as e:
+        text = captured.getvalue()
+        body = []  # the first section of tyro's box: the message; later sections are help text
+        for line in text.splitlines()[1:]:
+            inner = line.strip().strip("│╰╯").strip()
+            if not inner or inner.startswith("─"):
+                break
+            body.append(inner)
+        if e.code in (0, None) or not body:  # help, or a layout we do not know: tyro's own output
+            sys.stderr.write(text)
+            raise
+        print(f"error: {' '.join(body)} (`python real_yam.py --help` lists the flags)", file=sys.stderr)
+        raise SystemExit(2) from None
+
+
+def _interrupt(signum, frame):
+    raise KeyboardInterrupt(signal.Signals(signum).name)
+
+
+def install_signal_handlers():
+    """SIGTERM (kill, a job scheduler) and SIGHUP (the SSH session dropping) end the run the way Ctrl-C does:
+    a KeyboardInterrupt in the main thread, so every `finally` runs - the arm ramps to rest and its driver's
+    non-daemon thread is closed, camera threads stop, the terminal leaves cbreak mode. Their default action
+    kills the process at once and skips all of that."""
+    for sig in (signal.SIGTERM, signal.SIGHUP):
+        signal.signal(sig, _interrupt)
+
+
+def run_mode(args):
+    """Run args.mode (validated args). check: read-only report, a HardwareError when something is wrong."""
+    setup_torch(resolve_device(args.device), args.threads)
+    if args.mode == "check":
+        robot, limits = make_robot(args)
+        try:
+            robot.connect()
+            report = check(robot, limits)
+        finally:
+            robot.disconnect()
+        if not report["ok"]:
+            raise HardwareError(
+                "check found problems (the rows marked NO above): fix them before moving the arm"
+            )
+    elif args.mode == "teleop-record":
+        teleop(args)
+    elif args.mode == "finetune":
+        finetune(args)
+    else:
+        evaluate(args)
+
+
+if __name__ == "__main__":
+    install_signal_handlers()
+    try:
+        args = parse_args()
+        validate_args(args)
+        run_mode(args)
+    except KeyboardInterrupt as e:
+        # Ctrl-C's KeyboardInterrupt has no message; the SIGTERM / SIGHUP handler's names its signal
+        print(f"interrupted ({str(e) or 'SIGINT'}): stopped after disconnecting the robot", file=sys.stderr)
+        sys.exit(130)
+    except (
+        ArgumentError,
+        SafetyError,
+        HardwareError,
+        CheckpointError,
+        DatasetError,
+        EncoderWeightsError,
+    ) as e:
+        sys.exit(f"error: {e}")  # the script's own errors; anything else is a bug and keeps its traceback

@@ -1,6 +1,6 @@
 """A light mutation check: plant known bugs one at a time and run the tests that must catch each.
 
-    python benchmarks/mutants.py              # every mutant (about 15 minutes on 2 CPU cores)
+    python benchmarks/mutants.py              # every mutant (about 7 minutes on 2 CPU cores)
     python benchmarks/mutants.py --only 1 4   # some of them, by number
 
 Each entry is (file, original text, mutant text, test selection, what the bug does). The repository's
@@ -37,8 +37,8 @@ def T(path):  # noqa: N802 - short helper for test ids
     return f"tests/{path}"
 
 
-LOOP_ADD = "                rewards,\n                done,\n                *((z.cpu()"
-LOOP_ADD_BAD = "                rewards,\n                terminated,\n                *((z.cpu()"
+LOOP_ADD = "                rewards,\n                done,\n                nid.cpu()"
+LOOP_ADD_BAD = "                rewards,\n                terminated,\n                nid.cpu()"
 MUTANTS = [
     # ---- wiring between tested functions (the cases that once survived)
     Mutant("sparse_dice_rl.py", LOOP_ADD, LOOP_ADD_BAD,
@@ -92,6 +92,13 @@ MUTANTS = [
            "expert_replay.sample(n_exp, args.n_step, args.gamma, rng, closed=False)",
            T("test_sparse_dice_rl.py::test_batch_online_mask_is_the_rows_provenance"),
            "the demos' last chunks (their successes) never sampled"),
+    Mutant("sparse_dice_rl.py", 'chunk_noises(args.seed, batch["nid_next"], pick)', 'chunk_noises(args.seed, batch["nid"], pick)',
+           T("test_sparse_dice_rl.py::test_base_action_cache_and_fresh_noises_give_the_same_losses"),
+           "the critic target regenerates the noises of s, not of s'"),
+    Mutant("sparse_dice_rl.py", "first = max([lo] + [seg[2] for seg in segments])", "first = lo",
+           T("test_sparse_dice_rl.py") + " -k segments", "every save rewrites the whole replay"),
+    Mutant("sparse_dice_rl.py", "(0x9E3779B9, 0xBB67AE85)", "(0x9E3779B9, 0xBB67AE86)",
+           T("test_sparse_dice_rl.py") + " -k philox", "a Philox key-schedule constant off by one"),
     Mutant("sparse_dice_rl.py", "disc = np.where(alive, disc * gamma, disc)", "disc = disc * gamma",
            T("test_sparse_dice_rl.py::test_n_step_windows_match_slow_reference"),
            "the discount keeps shrinking after a done"),

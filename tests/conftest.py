@@ -11,6 +11,17 @@ import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
 
+@pytest.fixture(scope="session", autouse=True)
+def _work_in_a_temp_dir(tmp_path_factory):
+    """The whole session runs in a temporary working directory (set first, and not through monkeypatch,
+    which a test may undo): what a script writes relative to it (runs/, videos/, cache/) never lands in
+    the repository."""
+    previous = os.getcwd()
+    os.chdir(tmp_path_factory.mktemp("cwd"))
+    yield
+    os.chdir(previous)
+
+
 @pytest.fixture(scope="session")
 def lift_file(tmp_path_factory):
     """Two scripted lift demos at 32 px with fast rendering (one in mask/train, one in mask/valid)."""

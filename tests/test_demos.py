@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 import collect_demos
-from collect_demos import Args, DatasetError, RobosuiteEnv, collect, convert
+from collect_demos import Args, CollectionError, DatasetError, RobosuiteEnv, collect, convert
 
 
 def robosuite_lift_demo():
@@ -156,7 +156,7 @@ def test_failed_collection_leaves_no_file(tmp_path, monkeypatch):
 
     monkeypatch.setattr(collect_demos, "rollout_expert", always_fails)
     out = tmp_path / "lift.hdf5"
-    with pytest.raises(SystemExit, match="only 0 successes in 2 attempts; nothing written"):
+    with pytest.raises(CollectionError, match="only 0 successes in 2 attempts; nothing written"):
         collect(Args(task="lift", num_demos=1, max_attempts_factor=2, image_size=32, output=str(out)))
     assert list(tmp_path.iterdir()) == []
 

@@ -141,7 +141,7 @@ def test_dinov2_strict_load_cache_and_download(tmp_path, monkeypatch):
     # strict=True: a checkpoint missing mask_token (e.g. a truncated export) is refused.
     del state["mask_token"]
     torch.save(state, ckpt)
-    with pytest.raises(RuntimeError, match="mask_token"):
+    with pytest.raises(hp.EncoderWeightsError, match="mask_token"):
         load_encoder("dinov2_vits14", weights=str(ckpt))
 
 
@@ -319,7 +319,7 @@ def test_siglip_strict_load_from_official_safetensors_layout(tmp_path):
     # A file without the vision tower's head is refused by the strict load.
     del file["vision_model.head.probe"]
     write_safetensors(file, path)
-    with pytest.raises(RuntimeError, match="head.probe"):
+    with pytest.raises(hp.EncoderWeightsError, match="head.probe"):
         load_encoder("siglip_vitb16", weights=str(path))
 
 

@@ -371,7 +371,7 @@ def test_run_killed_between_replay_segment_and_checkpoint_resumes_exactly(traine
     monkeypatch.setattr(rl, "save_atomic", killed_at_second_checkpoint)
     with pytest.raises(KeyboardInterrupt):
         rl.train(tiny_args(trained[0], total_iterations=30, output=str(b)))
-    monkeypatch.undo()
+    monkeypatch.setattr(rl, "save_atomic", save)
     segments = tmp_path / "b_replay"
     assert torch.load(b, weights_only=False)["iteration"] == 15
     assert sorted(p.name for p in segments.iterdir()) == ["rows_0000000000_0000000015.npy",
