@@ -117,3 +117,21 @@ def park_gripper(env):
     """Open the gripper and move it out of the way by stepping (so nothing is grasped)."""
     for _ in range(15):
         env.env.step(np.array([0, 0, 1.0, 0, 0, 0, -1.0]))
+
+
+# ---------------------------------------------------------------- the real-robot tests' toy arm
+@pytest.fixture(scope="module")
+def kin(toy_xml):
+    """Forward kinematics of the module's toy arm (each real-robot test module defines `toy_xml`)."""
+    import real_yam
+
+    return real_yam.Kinematics(toy_xml, "grasp_site")
+
+
+@pytest.fixture(scope="module")
+def limits(kin):
+    """The default joint limits and step, with a box of +- 0.15 m around the toy arm's home tool centre."""
+    import real_yam
+
+    p = kin.ee_pos(np.array(real_yam.YAM_HOME))
+    return real_yam.SafetyLimits(workspace_lo=tuple(p - 0.15), workspace_hi=tuple(p + 0.15))

@@ -30,18 +30,6 @@ def toy_xml(tmp_path_factory):
     return path
 
 
-@pytest.fixture(scope="module")
-def kin(toy_xml):
-    return yr.Kinematics(toy_xml, "grasp_site")
-
-
-@pytest.fixture(scope="module")
-def limits(kin):
-    """The default joint limits and step, with a box of +- 0.15 m around the toy arm's home tool centre."""
-    p = kin.ee_pos(HOME)
-    return yr.SafetyLimits(workspace_lo=tuple(p - 0.15), workspace_hi=tuple(p + 0.15))
-
-
 def fake_robot(toy_xml, labels=(), abort_at=None, image_size=32):
     clock = yr.FakeClock()
     robot = yr.make_backend(

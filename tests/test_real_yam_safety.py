@@ -29,18 +29,6 @@ def toy_xml():
     return yr.toy_arm_xml_path()
 
 
-@pytest.fixture(scope="module")
-def kin(toy_xml):
-    return yr.Kinematics(toy_xml, "grasp_site")
-
-
-@pytest.fixture(scope="module")
-def limits(kin):
-    """Default joint limits and step, a box of +- 0.15 m around the toy arm's home tool centre."""
-    p = kin.ee_pos(HOME)
-    return yr.SafetyLimits(workspace_lo=tuple(p - 0.15), workspace_hi=tuple(p + 0.15))
-
-
 def fake_robot(toy_xml, labels=()):
     robot = yr.make_backend(
         "fake", image_size=32, robot_xml=toy_xml, labels=list(labels), clock=yr.FakeClock()
