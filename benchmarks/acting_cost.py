@@ -38,7 +38,7 @@ def main():
                resnet_width=16, unet_base=64, ddpm_steps=50, ddim_steps=10, flow_steps=20)  # fmt: skip
     base = rl.BasePolicy(cfg).eval().requires_grad_(False)
     learner = rl.Learner(rl.Args(hidden_dim=128, device="cpu"), base.state_dim)
-    rng, gen = np.random.default_rng(0), torch.Generator().manual_seed(0)
+    rng = np.random.default_rng(0)
     rgb = rng.integers(0, 256, (4, 2, 64, 64, 3), dtype=np.uint8)
     proprio = np.zeros((4, rl.PROPRIO_DIM), np.float32)
     with torch.no_grad():
@@ -47,7 +47,9 @@ def main():
         calls = {
             "features (4 x 2 frames)": lambda: base.features(rgb, proprio),
             "DDIM, 64 candidates": lambda: rl.base_chunks(base, s, z),
-            "act (DDIM + max_q_min)": lambda: rl.act(base, learner.actor, learner.critics, s, gen, 16),
+            "act (noises, DDIM, max_q_min)": lambda: rl.act(
+                base, learner.actor, learner.critics, s, rl.chunk_noises(1, torch.arange(4), 16)
+            ),
         }
         for threads in (1, 2):
             torch.set_num_threads(threads)

@@ -102,7 +102,8 @@ def main():
     rows["policy: base encoder (8 x 2 frames)"], s = timed(features, device)
 
     def acting():
-        return rl.act(base, learner.actor, learner.critics, s, gen, args.num_candidates)
+        nid = torch.arange(NUM_ENVS, device=device)  # the chunks' noises are regenerated from their ids
+        return rl.act(base, learner.actor, learner.critics, s, rl.chunk_noises(1, nid, args.num_candidates))
 
     if warm:
         acting()
@@ -111,9 +112,9 @@ def main():
     # ---------------------------------------------------------------- replay and updates
     rep = rl.ChunkReplay(100_000, NUM_ENVS, base.state_dim, 16)
     for _ in range(200):
-        z = rng.normal(size=(NUM_ENVS, 16, rl.NOISE_DIM))
         rep.add(rng.normal(size=(NUM_ENVS, base.state_dim)), rng.uniform(-1, 1, (NUM_ENVS, rl.NOISE_DIM)),
-                rng.random(NUM_ENVS), rng.random(NUM_ENVS) < 0.05, z, rng.uniform(-1, 1, z.shape))  # fmt: skip
+                rng.random(NUM_ENVS), rng.random(NUM_ENVS) < 0.05, rep.next_nids(),
+                rng.uniform(-1, 1, (NUM_ENVS, 16, rl.NOISE_DIM)))  # fmt: skip
     rows["replay: sample 20 batches of 256"], batches = timed(
         lambda: [rl.sample_batch(rep, rep, 0.3, args, rng) for _ in range(a.updates)], device
     )

@@ -50,9 +50,8 @@ def main(a):
     rng = np.random.default_rng(0)
     rep = rl.ChunkReplay(4000, 8, base.state_dim, 16)
     for _ in range(400):
-        z = rng.normal(size=(8, 16, rl.NOISE_DIM))
         rep.add(rng.normal(size=(8, base.state_dim)), rng.uniform(-1, 1, (8, rl.NOISE_DIM)), rng.random(8),
-                rng.random(8) < 0.05, z, rng.uniform(-1, 1, z.shape))  # fmt: skip
+                rng.random(8) < 0.05, rep.next_nids(), rng.uniform(-1, 1, (8, 16, rl.NOISE_DIM)))  # fmt: skip
     print(f"batch {batch}, hidden {hidden}, 10 critics, UNet base {unet}, {a.threads} thread(s)")
     times = {}
     for cache in (True, False):
