@@ -23,8 +23,10 @@ Departures from the paper, all deliberate:
   needs a larger learning rate than the paper's 1e-4 (the README's command uses `--lr 1e-3`).
 """
 
+import contextlib
 import copy
 import errno
+import io
 import json
 import math
 import multiprocessing
@@ -367,6 +369,11 @@ def worker_follows_parent():
         os._exit(1)
 
     threading.Thread(target=watch, daemon=True).start()
+
+
+CLOSE_TIMEOUT = 10.0
+"""Seconds `envs.close` waits for a step the loop left pending (Ctrl-C can land between two workers'
+results, and a worker whose result was already read would be waited for forever); then it terminates them."""
 
 
 def make_vector_env(task, seed, num_envs, **kwargs):
@@ -976,7 +983,7 @@ def evaluate(policy, task, episodes, seed, num_envs, fast_render):
     try:
         results = run_episodes(envs, act, [seed + 10000 + i for i in range(episodes)], progress)
     finally:
-        envs.close()
+        envs.close(timeout=CLOSE_TIMEOUT)
     return results
 
 
@@ -1210,10 +1217,34 @@ def finalize_args(args):
     return args
 
 
+def parse_args(argv=None):
+    """tyro.cli(Args), with tyro's boxed parse error (a flag that does not parse, an unknown flag) turned
+    into the one `error: ...` line of every other bad input, exit status 2 as tyro's; --help unchanged."""
+    captured = io.StringIO()
+    try:
+        with contextlib.redirect_stderr(captured):
+            return tyro.cli(Args, args=argv)
+    except SystemExit as e:
+        text, message = captured.getvalue(), []
+        for line in text.splitlines()[1:]:  # the box's first section is the message, the rest is help
+            inner = line.strip().strip("│╰╯").strip()
+            if not inner or inner.startswith("─"):
+                break
+            message.append(inner)
+        if e.code in (0, None) or not message:  # --help, or a layout this does not know: tyro's own output
+            sys.stderr.write(text)
+            raise
+        print(
+            f"error: {' '.join(message)} (`python {Path(__file__).name} --help` lists the flags)",
+            file=sys.stderr,
+        )
+        raise SystemExit(2) from None
+
+
 if __name__ == "__main__":
     signal.signal(signal.SIGTERM, signal.default_int_handler)  # SIGTERM stops training as Ctrl-C does
     try:
-        args = finalize_args(tyro.cli(Args))  # an unknown --task is one line too
+        args = finalize_args(parse_args())  # an unknown --task is one line too
         if args.evaluate:
             check_args(args)
             setup_torch(resolve_device(args.device), args.threads)

@@ -17,6 +17,7 @@ format (`collect_human_demonstrations.py`) or robomimic / MimicGen files.
 
 import contextlib
 import errno
+import io
 import json
 import multiprocessing
 import os
@@ -313,6 +314,11 @@ def worker_follows_parent():
         os._exit(1)
 
     threading.Thread(target=watch, daemon=True).start()
+
+
+CLOSE_TIMEOUT = 10.0
+"""Seconds `envs.close` waits for a step the loop left pending (Ctrl-C can land between two workers'
+results, and a worker whose result was already read would be waited for forever); then it terminates them."""
 
 
 def make_vector_env(task, seed, num_envs, **kwargs):
@@ -2262,9 +2268,33 @@ def convert(args):
     return output
 
 
+def parse_args(argv=None):
+    """tyro.cli(Args), with tyro's boxed parse error (a flag that does not parse, an unknown flag) turned
+    into the one `error: ...` line of every other bad input, exit status 2 as tyro's; --help unchanged."""
+    captured = io.StringIO()
+    try:
+        with contextlib.redirect_stderr(captured):
+            return tyro.cli(Args, args=argv)
+    except SystemExit as e:
+        text, message = captured.getvalue(), []
+        for line in text.splitlines()[1:]:  # the box's first section is the message, the rest is help
+            inner = line.strip().strip("│╰╯").strip()
+            if not inner or inner.startswith("─"):
+                break
+            message.append(inner)
+        if e.code in (0, None) or not message:  # --help, or a layout this does not know: tyro's own output
+            sys.stderr.write(text)
+            raise
+        print(
+            f"error: {' '.join(message)} (`python {Path(__file__).name} --help` lists the flags)",
+            file=sys.stderr,
+        )
+        raise SystemExit(2) from None
+
+
 if __name__ == "__main__":
     signal.signal(signal.SIGTERM, signal.default_int_handler)  # SIGTERM stops a collection as Ctrl-C does
-    args = tyro.cli(Args)
+    args = parse_args()
     try:
         if args.evaluate_expert > 0:
             check_args(args)  # collect and convert check at their start

@@ -34,8 +34,10 @@ Backbone departures: see sparse_dice_rl.py's docstring (identical code). HiRE de
   with a float32 output; the log-mean-exp is float32.
 """
 
+import contextlib
 import copy
 import errno
+import io
 import json
 import math
 import multiprocessing
@@ -461,6 +463,11 @@ def worker_follows_parent():
         os._exit(1)
 
     threading.Thread(target=watch, daemon=True).start()
+
+
+CLOSE_TIMEOUT = 10.0
+"""Seconds `envs.close` waits for a step the loop left pending (Ctrl-C can land between two workers'
+results, and a worker whose result was already read would be waited for forever); then it terminates them."""
 
 
 def make_vector_env(task, seed, num_envs, **kwargs):
@@ -2706,7 +2713,7 @@ def evaluate(policy_fn, base, task, episodes, seed, num_envs, render, on_step=No
     try:
         return run_episodes(envs, act_fn, [seed + 10000 + i for i in range(episodes)], progress, on_step)
     finally:
-        envs.close()
+        envs.close(timeout=CLOSE_TIMEOUT)
 
 
 def success_rate(results):
@@ -3195,7 +3202,7 @@ def train(args):
         if args.eval_episodes > 0:
             run_evaluation()
     finally:
-        envs.close()
+        envs.close(timeout=CLOSE_TIMEOUT)
         writer.close()
     print(
         f"{iteration} iterations, {env_steps} env steps in {(time.time() - start) / 60:.1f} min -> {output}"
@@ -3234,9 +3241,33 @@ def evaluate_checkpoint(args):
     return print_success(results)
 
 
+def parse_args(argv=None):
+    """tyro.cli(Args), with tyro's boxed parse error (a flag that does not parse, an unknown flag) turned
+    into the one `error: ...` line of every other bad input, exit status 2 as tyro's; --help unchanged."""
+    captured = io.StringIO()
+    try:
+        with contextlib.redirect_stderr(captured):
+            return tyro.cli(Args, args=argv)
+    except SystemExit as e:
+        text, message = captured.getvalue(), []
+        for line in text.splitlines()[1:]:  # the box's first section is the message, the rest is help
+            inner = line.strip().strip("│╰╯").strip()
+            if not inner or inner.startswith("─"):
+                break
+            message.append(inner)
+        if e.code in (0, None) or not message:  # --help, or a layout this does not know: tyro's own output
+            sys.stderr.write(text)
+            raise
+        print(
+            f"error: {' '.join(message)} (`python {Path(__file__).name} --help` lists the flags)",
+            file=sys.stderr,
+        )
+        raise SystemExit(2) from None
+
+
 if __name__ == "__main__":
     signal.signal(signal.SIGTERM, signal.default_int_handler)  # SIGTERM stops a run as Ctrl-C does
-    args = tyro.cli(Args)
+    args = parse_args()
     try:
         evaluate_checkpoint(args) if args.evaluate else train(args)
     except (DatasetError, CheckpointError, ValueError) as e:

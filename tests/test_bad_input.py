@@ -26,6 +26,8 @@ ROOT = Path(__file__).resolve().parents[1]
 TINY = "--task lift --base-policy {base} --num-envs 1 --batch-size 8 --hidden-dim 32 --num-critics 3"
 CASES = [
     ("sparse_dice_rl.py", "--num-envs 0", "--num-envs 0: must be a finite number >= 1"),
+    ("sparse_dice_rl.py", "--num-envs abc", "Error parsing --num-envs"),
+    ("gcr_dice_rl.py", "--no-such-flag 1", "Unrecognized options: --no-such-flag"),
     ("sparse_dice_rl.py", "--batch-size 0 --gamma 1.5", "--batch-size 0: must be"),
     ("sparse_dice_rl.py", "--eval-episodes -1", "--eval-episodes -1: must be a finite number >= 0"),
     ("sparse_dice_rl.py", "--num-demos 0", "--num-demos 0: must be"),
@@ -89,6 +91,7 @@ CASES = [
     ("gcr_dice_rl.py", "--reward-scale 0 --fail-capacity 0", "--reward-scale 0.0: must be"),
     ("gcr_dice_rl.py", "--reward-init {missing}", "--reward-init"),
     ("bc_pretrain.py", "--task lift --train-steps 0 --lr 0", "--train-steps 0: must be a finite number >= 1"),
+    ("bc_pretrain.py", "--batch-size 1.5", "Error parsing --batch-size"),
     ("bc_pretrain.py", "--task lift --crop-ratio 1.5", "--crop-ratio 1.5: must be"),
     ("bc_pretrain.py", "--task lift --dataset {no_proprio} --output {out}", "has no obs/robot0_eef_pos"),
     ("bc_pretrain.py", "--task lift --dataset {nan_actions} --output {out}", "actions are not finite"),

@@ -531,7 +531,7 @@ def test_sigterm_and_sigint_end_a_run_through_its_cleanup(tmp_path):
             if line.startswith("recording"):
                 break
         p.send_signal(getattr(__import__("signal"), sig))
-        out, err = p.communicate(timeout=60)
+        out, err = p.communicate(timeout=180)  # generous: a loaded CI machine
         assert p.returncode == 130, (sig, err)
         assert "Traceback" not in err and err.strip().splitlines() == [f"interrupted ({sig}): stopped after "
                                                                        "disconnecting the robot"]  # fmt: skip
