@@ -135,3 +135,11 @@ def limits(kin):
 
     p = kin.ee_pos(np.array(real_yam.YAM_HOME))
     return real_yam.SafetyLimits(workspace_lo=tuple(p - 0.15), workspace_hi=tuple(p + 0.15))
+
+
+def default_sigint():
+    """preexec_fn for a child that must see Ctrl-C: a shell without job control starts background jobs
+    with SIGINT ignored, and Python then never raises KeyboardInterrupt; a test must not depend on that."""
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_DFL)

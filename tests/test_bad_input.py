@@ -19,6 +19,7 @@ import h5py
 import numpy as np
 import pytest
 import torch
+from conftest import default_sigint
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -245,7 +246,7 @@ def start_run(trained, tmp_path):
             "--eval-episodes", "0", "--log-every", "1", "--save-every", "2", "--buffer-size", "1000",
             "--expert-share-iterations", "5", "--total-iterations", "100000", "--output", str(tmp_path / "c.pt")]  # fmt: skip
     with open(log, "w") as f:
-        proc = subprocess.Popen(argv, cwd=tmp_path, stdout=f, stderr=subprocess.STDOUT, start_new_session=True,
+        proc = subprocess.Popen(argv, cwd=tmp_path, stdout=f, stderr=subprocess.STDOUT, start_new_session=True, preexec_fn=default_sigint,
                                 env=dict(os.environ, PYTHONPATH=str(ROOT)))  # fmt: skip
     deadline = time.time() + 180
     while "iter 3 " not in log.read_text():
@@ -258,8 +259,18 @@ def start_run(trained, tmp_path):
     return proc, log, workers
 
 
-def test_ctrl_c_stops_the_run_and_closes_its_workers(trained, tmp_path):
+@pytest.fixture
+def stopped(trained, tmp_path):
+    """start_run's run; whatever the test's outcome, its process group is killed at the end."""
     proc, log, workers = start_run(trained, tmp_path)
+    yield proc, log, workers
+    for pid in [proc.pid, *workers]:
+        if alive(pid):
+            os.kill(pid, signal.SIGKILL)
+
+
+def test_ctrl_c_stops_the_run_and_closes_its_workers(stopped, tmp_path):
+    proc, log, workers = stopped
     os.killpg(proc.pid, signal.SIGINT)  # a terminal's Ctrl-C reaches the whole process group
     assert proc.wait(timeout=120) != 0
     text = log.read_text()
@@ -271,8 +282,8 @@ def test_ctrl_c_stops_the_run_and_closes_its_workers(trained, tmp_path):
     assert torch.load(tmp_path / "c.pt", weights_only=False)["iteration"] >= 2  # the last checkpoint is whole
 
 
-def test_workers_end_with_a_killed_parent(trained, tmp_path):
-    proc, _, workers = start_run(trained, tmp_path)
+def test_workers_end_with_a_killed_parent(stopped):
+    proc, _, workers = stopped
     proc.kill()  # SIGKILL: no handler, no finally, no atexit runs in the parent
     proc.wait(timeout=30)
     deadline = time.time() + 15

@@ -18,6 +18,7 @@ import numpy as np
 import pytest
 
 import real_yam as yr
+from conftest import default_sigint
 
 ROOT = Path(yr.__file__).resolve().parent
 HOME = np.array(yr.YAM_HOME)
@@ -523,16 +524,21 @@ def test_sigterm_and_sigint_end_a_run_through_its_cleanup(tmp_path):
                  "--dataset", str(tmp_path / f"{sig}.hdf5"), "--scripted-labels", "success",
                  "--horizon", "5000"]  # fmt: skip
         procs[sig] = subprocess.Popen(
-            [sys.executable, "-u", "real_yam.py", *flags], cwd=ROOT, text=True,
+            [sys.executable, "-u", "real_yam.py", *flags], cwd=ROOT, text=True, preexec_fn=default_sigint,
             stdout=subprocess.PIPE, stderr=subprocess.PIPE,
         )  # fmt: skip
-    for sig, p in procs.items():
-        for line in p.stdout:  # wait until the demo is being recorded (the arm moving)
-            if line.startswith("recording"):
-                break
-        p.send_signal(getattr(__import__("signal"), sig))
-        out, err = p.communicate(timeout=180)  # generous: a loaded CI machine
-        assert p.returncode == 130, (sig, err)
-        assert "Traceback" not in err and err.strip().splitlines() == [f"interrupted ({sig}): stopped after "
-                                                                       "disconnecting the robot"]  # fmt: skip
-        assert not (tmp_path / f"{sig}.hdf5").exists()  # the interrupted demo was not exported
+    try:
+        for sig, p in procs.items():
+            for line in p.stdout:  # wait until the demo is being recorded (the arm moving)
+                if line.startswith("recording"):
+                    break
+            p.send_signal(getattr(__import__("signal"), sig))
+            out, err = p.communicate(timeout=180)  # generous: a loaded CI machine
+            assert p.returncode == 130, (sig, err)
+            assert "Traceback" not in err and err.strip().splitlines() == [f"interrupted ({sig}): stopped after "
+                                                                           "disconnecting the robot"]  # fmt: skip
+            assert not (tmp_path / f"{sig}.hdf5").exists()  # the interrupted demo was not exported
+    finally:
+        for p in procs.values():  # a failed test leaves no long teleop run behind
+            if p.poll() is None:
+                p.kill()
