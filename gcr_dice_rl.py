@@ -479,8 +479,8 @@ def make_vector_env(task, seed, num_envs, **kwargs):
     worker with the next fixed seed, so evaluation episodes are the same whatever the worker count.
     Workers are spawned, not forked: a forked child inherits the parent's OpenGL state broken. A worker
     needs the simulator, not this script: the env code travels by value (cloudpickle) and the parent's main
-    module is hidden while the workers start, so they import robosuite but never torch (1,178 -> 1,006 MiB
-    resident per stack_three worker)."""
+    module is hidden while the workers start, so they import robosuite but never torch (about 0.2 GiB
+    less per worker; README, "Bad input and faults")."""
     fns = [make_env(task, seed + i, **kwargs) for i in range(num_envs)]
     if num_envs == 1:
         return gym.vector.SyncVectorEnv(fns, autoreset_mode=gym.vector.AutoresetMode.DISABLED)

@@ -547,8 +547,8 @@ class SafetyLimits:
         g = (self.gripper_lo, self.gripper_hi)
         if not (all(math.isfinite(x) for x in g) and 0.0 <= g[0] < g[1] <= 1.0):
             raise ArgumentError(f"gripper range {g}: needs 0 <= gripper_lo < gripper_hi <= 1")
-        box_lo = _finite_vector("--workspace-lo", self.workspace_lo, 3)
-        box_hi = _finite_vector("--workspace-hi", self.workspace_hi, 3)
+        box_lo = workspace_corner("--workspace-lo", self.workspace_lo)
+        box_hi = workspace_corner("--workspace-hi", self.workspace_hi)
         if np.any(box_lo >= box_hi):
             axes = ", ".join("xyz"[i] for i in np.flatnonzero(box_lo >= box_hi))
             raise ArgumentError(
@@ -556,15 +556,21 @@ class SafetyLimits:
                 f"{axes} (lo >= hi); give the lower corner to --workspace-lo and the upper one to "
                 "--workspace-hi"
             )
-        if np.any(np.abs(np.r_[box_lo, box_hi]) > WORKSPACE_BOUND_M):
-            raise ArgumentError(
-                f"--workspace-lo {box_lo.tolist()} / --workspace-hi {box_hi.tolist()}: corners beyond "
-                f"{WORKSPACE_BOUND_M} m from the base (the arm reaches ~0.88 m); the box is in metres"
-            )
         for name in ("max_frame_age_s", "max_joint_age_s"):
             age = getattr(self, name)
             if not (math.isfinite(age) and age > 0):
                 raise ArgumentError(f"{name} {age}: needs a finite age > 0 s")
+
+
+def workspace_corner(flag, corner):
+    """A workspace-box corner: 3 finite numbers within WORKSPACE_BOUND_M of the base -> array (metres)."""
+    v = _finite_vector(flag, corner, 3)
+    if np.any(np.abs(v) > WORKSPACE_BOUND_M):
+        raise ArgumentError(
+            f"{flag} {v.tolist()}: beyond {WORKSPACE_BOUND_M} m from the base (the arm reaches ~0.88 m); "
+            "the box is in metres"
+        )
+    return v
 
 
 def clamp_joint_limits(q6, limits):
@@ -4451,26 +4457,21 @@ def validate_args(args):
         _number(a, "horizon", CHUNK, MAX_HORIZON, integer=True, why=" control steps (one chunk is 8)")
     if a.image_size is not None:
         _number(a, "image_size", 16, 480, integer=True, why=" px (the cameras stream 640x480)")
-    _number(a, "max_joint_step", 0.0, MAX_JOINT_STEP_CAP, lo_open=True, why=" rad per control step")
+    # the step cap and the box: SafetyLimits' own rules, the one place they are written. With one corner
+    # given, robot_limits checks the box it makes with the backend's default for the other (make_robot,
+    # still before any motion or file).
+    for name in ("workspace_lo", "workspace_hi"):
+        if getattr(a, name) is not None:
+            workspace_corner(_flag(name), getattr(a, name))
+    both = a.workspace_lo is not None and a.workspace_hi is not None
+    box = dict(workspace_lo=a.workspace_lo, workspace_hi=a.workspace_hi) if both else {}
+    SafetyLimits(max_joint_step=a.max_joint_step, **box)
     speed = a.max_joint_step * a.control_hz
     if speed > MAX_JOINT_SPEED + 1e-12:
         raise ArgumentError(
             f"--max-joint-step {a.max_joint_step} at --control-hz {a.control_hz} is {speed:.3g} rad/s, "
             f"above the {MAX_JOINT_SPEED} rad/s cap: use --max-joint-step <= "
             f"{MAX_JOINT_SPEED / a.control_hz:.4g}"
-        )
-    # the corners given: finite and in metres; both given: lo < hi. With one, robot_limits checks the box it
-    # makes with the backend's default for the other (make_robot, still before any motion or file).
-    for name in ("workspace_lo", "workspace_hi"):
-        corner = getattr(a, name)
-        if corner is not None and np.any(np.abs(_finite_vector(_flag(name), corner, 3)) > WORKSPACE_BOUND_M):
-            raise ArgumentError(
-                f"{_flag(name)} {list(corner)}: beyond {WORKSPACE_BOUND_M} m from the base (the arm reaches "
-                "~0.88 m); the box is in metres"
-            )
-    if a.workspace_lo is not None and a.workspace_hi is not None:
-        SafetyLimits(
-            max_joint_step=a.max_joint_step, workspace_lo=a.workspace_lo, workspace_hi=a.workspace_hi
         )
     if a.scripted_labels is not None:
         bad = [x for x in a.scripted_labels.split(",") if x not in LABELS]

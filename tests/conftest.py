@@ -143,3 +143,40 @@ def default_sigint():
     import signal
 
     signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
+# ---------------------------------------------------------------- bad-input cases run as subprocesses
+def assert_one_line_error(result, *expected):
+    """A failed CLI run: rc != 0, no traceback, the last stderr line `error: ...` holding every expected piece."""
+    lines = [line for line in result.stderr.splitlines() if line.strip()]
+    assert result.returncode != 0, f"accepted:\n{result.stdout[-2000:]}"
+    assert "Traceback" not in result.stderr and "Exception ignored" not in result.stderr, result.stderr[
+        -3000:
+    ]
+    assert lines and lines[-1].startswith("error: "), result.stderr[-2000:]
+    for piece in expected:
+        assert piece in lines[-1], lines[-1]
+    return lines[-1]
+
+
+def tree_snapshot(*roots):
+    """Every path under the roots with its content hash ("dir" for directories): a refused run leaves it equal."""
+    import hashlib
+
+    return {
+        str(p): "dir" if p.is_dir() else hashlib.sha256(p.read_bytes()).hexdigest()
+        for root in roots
+        for p in sorted(Path(root).rglob("*"))
+    }
+
+
+def fake_robot(toy_xml, labels=(), abort_at=None, image_size=32):
+    """A connected fake-backend YAM on the toy arm, with a fake clock and scripted labels."""
+    import real_yam
+
+    robot = real_yam.make_backend(
+        "fake", image_size=image_size, robot_xml=toy_xml, labels=list(labels), clock=real_yam.FakeClock()
+    )
+    robot.labeller.abort_at = abort_at
+    robot.connect()
+    return robot

@@ -19,7 +19,7 @@ import h5py
 import numpy as np
 import pytest
 import torch
-from conftest import default_sigint
+from conftest import assert_one_line_error, default_sigint, tree_snapshot
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -168,16 +168,6 @@ def make_inputs(root, base, lift):
     return files
 
 
-def snapshot(*dirs):
-    """(path, size, mtime) of every file under the directories."""
-    return sorted(
-        (str(p), p.stat().st_size, p.stat().st_mtime_ns)
-        for d in dirs
-        for p in Path(d).rglob("*")
-        if p.is_file()
-    )
-
-
 def run_case(case, files, cwd):
     script, argv, _ = case
     args = [a.format(**files) for a in argv.split()]
@@ -197,9 +187,9 @@ def outcomes(trained, lift_file, tmp_path_factory):
     def one(i):
         cwd = root / f"work_{i}"
         cwd.mkdir()
-        before = snapshot(root / "inputs", cwd)
+        before = tree_snapshot(root / "inputs", cwd)
         result = run_case(CASES[i], files, cwd)
-        return CASES[i], (result, before, snapshot(root / "inputs", cwd))
+        return CASES[i], (result, before, tree_snapshot(root / "inputs", cwd))
 
     with ThreadPoolExecutor(2) as pool:
         return dict(pool.map(one, range(len(CASES))))
@@ -208,11 +198,7 @@ def outcomes(trained, lift_file, tmp_path_factory):
 @pytest.mark.parametrize("case", CASES, ids=[f"{c[0].split('_')[0]}:{c[1][-40:]}" for c in CASES])
 def test_bad_input_is_one_line_and_changes_nothing(outcomes, case):
     result, before, after = outcomes[case]
-    lines = result.stderr.strip().splitlines()
-    assert result.returncode != 0, f"accepted: {case[1]}\n{result.stdout[-2000:]}"
-    assert "Traceback" not in result.stderr, result.stderr[-3000:]
-    assert lines and lines[-1].startswith("error: "), result.stderr[-2000:]
-    assert case[2] in lines[-1], lines[-1]
+    assert_one_line_error(result, case[2])
     assert after == before, "files were created or changed"
 
 

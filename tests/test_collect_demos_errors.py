@@ -3,7 +3,6 @@ the simulator is built or anything is collected), --convert inputs before anythi
 write stops the run at once, removes its temp file and keeps the previous file."""
 
 import errno
-import hashlib
 import json
 import os
 import subprocess
@@ -16,18 +15,10 @@ import pytest
 
 import collect_demos
 from collect_demos import Args, ArgumentError, DatasetError, OutputError, collect, convert
+from conftest import assert_one_line_error, tree_snapshot
 
 ROOT = Path(__file__).resolve().parents[1]
 LIFT_STATE_DIM = 32
-
-
-def snapshot(root):
-    """Every path under root with its content hash ("dir" for directories): a failed run leaves it equal."""
-    out = {}
-    for p in sorted(Path(root).rglob("*")):
-        rel = str(p.relative_to(root))
-        out[rel] = "dir" if p.is_dir() else hashlib.sha256(p.read_bytes()).hexdigest()
-    return out
 
 
 def run_cli(cwd, *argv, timeout=120):
@@ -40,19 +31,6 @@ def run_cli(cwd, *argv, timeout=120):
         text=True,
         timeout=timeout,
     )
-
-
-def assert_one_line_error(result, *expected):
-    """Failed, no traceback, and the last stderr line is `error: ...` containing every expected piece."""
-    lines = [line for line in result.stderr.splitlines() if line.strip()]
-    assert result.returncode != 0, result.stdout[-2000:]
-    assert "Traceback" not in result.stderr and "Exception ignored" not in result.stderr, result.stderr[
-        -3000:
-    ]
-    assert lines and lines[-1].startswith("error: "), result.stderr[-2000:]
-    for piece in expected:
-        assert piece in lines[-1], lines[-1]
-    return lines[-1]
 
 
 def demo_file(path, edit=None, n=2, steps=5):
@@ -208,9 +186,9 @@ def door_runs(tmp_path_factory):
         argv = make_inputs(tmp, files) + argv
         if "--output" not in argv and not case.startswith("default_output"):
             argv += ["--output", "out.hdf5"]
-        before = snapshot(tmp)
+        before = tree_snapshot(tmp)
         result = run_cli(tmp, *argv)
-        return case, (result, before, snapshot(tmp))
+        return case, (result, before, tree_snapshot(tmp))
 
     with ThreadPoolExecutor(max_workers=4) as pool:
         return dict(pool.map(run, CASES))
@@ -241,10 +219,10 @@ def unwritable_dir(tmp_path):
 
 def test_unwritable_output_is_refused_before_the_simulator(tmp_path, monkeypatch):
     d = unwritable_dir(tmp_path)
-    before = snapshot(tmp_path)
+    before = tree_snapshot(tmp_path)
     result = run_cli(tmp_path, "--task", "lift", "--output", str(d / "sub" / "lift.hdf5"))
     assert_one_line_error(result, f"cannot write {d / 'sub' / 'lift.hdf5'}: Permission denied")
-    assert snapshot(tmp_path) == before
+    assert tree_snapshot(tmp_path) == before
 
     def no_simulator(*a, **k):
         raise AssertionError("the simulator was built before the arguments were checked")
@@ -267,13 +245,13 @@ def test_model_checks_refuse_before_writing(tmp_path):
     broken = demo_file(
         tmp_path / "broken_xml.hdf5", lambda g, k: g.attrs.__setitem__("model_file", "<mujoco><a>")
     )
-    before = snapshot(tmp_path)
+    before = tree_snapshot(tmp_path)
     args = ["--task", "lift", "--image-size", "16", "--output", "out.hdf5"]
     result = run_cli(tmp_path, *args, "--convert", broken.name, "--cameras", "agentview", "nocam")
     assert_one_line_error(result, "--cameras: no camera nocam in Lift; it has", "robot0_eye_in_hand")
     result = run_cli(tmp_path, *args, "--convert", broken.name)
     assert_one_line_error(result, "the model_file of demo_0 is not a readable MuJoCo XML")
-    assert snapshot(tmp_path) == before
+    assert tree_snapshot(tmp_path) == before
 
 
 def redirect_writes(f, target):

@@ -18,6 +18,7 @@ import numpy as np
 import pytest
 
 import real_yam as yr
+from conftest import fake_robot
 
 TOY_ARM = yr.TOY_ARM_XML
 HOME = np.array(yr.YAM_HOME)
@@ -28,16 +29,6 @@ def toy_xml(tmp_path_factory):
     path = tmp_path_factory.mktemp("model") / "toy_yam.xml"
     path.write_text(TOY_ARM)
     return path
-
-
-def fake_robot(toy_xml, labels=(), abort_at=None, image_size=32):
-    clock = yr.FakeClock()
-    robot = yr.make_backend(
-        "fake", image_size=image_size, robot_xml=toy_xml, labels=list(labels), clock=clock
-    )
-    robot.labeller.abort_at = abort_at
-    robot.connect()
-    return robot
 
 
 def small_policy(chunk=8, delta=0.2):

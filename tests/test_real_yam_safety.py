@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 
 import real_yam as yr
-from conftest import default_sigint
+from conftest import assert_one_line_error, default_sigint, fake_robot
 
 ROOT = Path(yr.__file__).resolve().parent
 HOME = np.array(yr.YAM_HOME)
@@ -28,14 +28,6 @@ SPECIAL = (np.nan, np.inf, -np.inf, 1e300, -1e300, 1e9, -7.0)
 @pytest.fixture(scope="module")
 def toy_xml():
     return yr.toy_arm_xml_path()
-
-
-def fake_robot(toy_xml, labels=()):
-    robot = yr.make_backend(
-        "fake", image_size=32, robot_xml=toy_xml, labels=list(labels), clock=yr.FakeClock()
-    )
-    robot.connect()
-    return robot
 
 
 def corrupt_reads(arm, calls, value, joint=0):
@@ -486,10 +478,7 @@ def test_command_line_bad_inputs_are_one_line(tmp_path):
     with ThreadPoolExecutor(3) as pool:  # ~2 s of imports each; 3 at a time on a small machine
         results = list(pool.map(lambda c: run_cli(c[0]), cases))
     for (flags, match), r in zip(cases, results):
-        last = r.stderr.strip().splitlines()[-1] if r.stderr.strip() else ""
-        assert r.returncode != 0, (flags, r.stdout[-500:])
-        assert "Traceback" not in r.stderr, (flags, r.stderr)
-        assert last.startswith("error:") and match in last, (flags, r.stderr)
+        assert_one_line_error(r, match)
         assert len(r.stderr.strip().splitlines()) == 1, (flags, r.stderr)
 
 
