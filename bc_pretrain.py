@@ -1186,13 +1186,19 @@ def check_args(args):
 
 
 def check_writable(path):
-    """A file can be written at `path` (its directory made if needed), before any work starts."""
+    """A file can be written at `path` (its missing directories can be made there), before any work starts."""
     path = Path(path)
     if path.is_dir():
         raise ArgumentError(f"{path} is a directory: give a file path (e.g. {path / 'policy.pt'})")
+    home = path.parent  # the nearest directory that exists: nothing is created for a run that may fail
+    while not home.exists():
+        home = home.parent
+    if not home.is_dir():
+        raise ArgumentError(
+            f"cannot write {path}: {home} is a file, not a directory; choose another --output"
+        )
+    probe = home / f".{path.name}.probe-{os.getpid()}"
     try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        probe = path.with_name(f".{path.name}.probe-{os.getpid()}")
         probe.write_bytes(b"")
         probe.unlink()
     except OSError as e:
