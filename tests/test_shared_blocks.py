@@ -59,7 +59,9 @@ def test_shared_block_is_identical_everywhere(block, files, must_define):
         assert marked_block((ROOT / name).read_text(), block) == reference, f"{name}: {block} drifted"
 
 
-RL_SCRIPTS = ["sparse_dice_rl.py", "hire_dice_rl.py", "gcr_dice_rl.py"]
+RL_SCRIPTS = ["sparse_dice_rl.py"] + sorted(
+    p.name for p in ROOT.glob("*_dice_rl.py") if p.name != "sparse_dice_rl.py"
+)  # every recipe script; tools/sync_blocks.py rebuilds them from sparse_dice_rl.py
 
 
 def outside_reward_recipe(text):
