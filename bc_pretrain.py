@@ -439,6 +439,55 @@ def run_episodes(envs, act, seeds, on_episode=None, on_step=None):
     return sorted(results)
 
 
+def duration(seconds):
+    """12s, 3m05s, 2h07m: an ETA or elapsed time, short enough for a progress line."""
+    if not seconds < float("inf"):  # also NaN
+        return "?"
+    m, s = divmod(int(round(seconds)), 60)
+    h, m = divmod(m, 60)
+    return f"{h}h{m:02d}m" if h else f"{m}m{s:02d}s" if m else f"{s}s"
+
+
+class Progress:
+    """done/total, rate and ETA of a long loop (collection, conversion, BC steps, evaluation, feature caching).
+
+    On a terminal (stderr a TTY) a tqdm bar with the caller's line as its postfix; elsewhere (logs, pipes,
+    batch jobs) the caller's line with ` | RATE UNIT/s | ETA T` appended, at most one every `interval`
+    seconds and always the last. `initial` counts work done before this process (a resumed run)."""
+
+    def __init__(self, total, unit, initial=0, interval=0.0):
+        self.total, self.unit, self.initial, self.interval = total, unit, initial, interval
+        self.start, self.bar = time.time(), None
+        self.printed = (
+            self.start if interval else float("-inf")
+        )  # a throttled loop: first line after `interval`
+        if sys.stderr.isatty():
+            with contextlib.suppress(ImportError):
+                from tqdm import tqdm
+
+                self.bar = tqdm(
+                    total=total, initial=initial, unit=f" {unit}", dynamic_ncols=True, leave=False
+                )
+
+    def rate_eta(self, done):
+        elapsed = time.time() - self.start
+        rate = (done - self.initial) / elapsed if elapsed > 0 else 0.0
+        eta = (self.total - done) / rate if rate > 0 else float("inf")
+        return f"{rate:.3g} {self.unit}/s | ETA {duration(eta)}"
+
+    def update(self, done, line):
+        if self.bar is not None:
+            self.bar.set_postfix_str(line, refresh=False)
+            self.bar.update(done - self.bar.n)
+        elif done >= self.total or time.time() - self.printed >= self.interval:
+            self.printed = time.time()
+            print(f"{line} | {self.rate_eta(done)}", flush=True)
+
+    def close(self):
+        if self.bar is not None:
+            self.bar.close()
+
+
 # ==== END ENV SETUP ====
 
 # ==== BASE POLICY ====
@@ -969,20 +1018,21 @@ def evaluate(policy, task, episodes, seed, num_envs, fast_render):
         z = torch.randn((len(obs["proprio"]), CHUNK, ACTION_DIM), generator=gen)
         return policy.act(obs["rgb"], obs["proprio"], z)
 
-    start = time.time()
+    start, bar = time.time(), Progress(episodes, "episodes")
 
     def progress(results):
         seed_k, success, steps, _ = results[-1]
         wins = sum(r[1] for r in results)
-        print(
+        bar.update(
+            len(results),
             f"eval episode {len(results)}/{episodes} seed {seed_k}: {'success' if success else 'failure'} in {steps}"
             f" steps | success {wins / len(results):.2f} | {time.time() - start:.0f} s",
-            flush=True,
         )
 
     try:
         results = run_episodes(envs, act, [seed + 10000 + i for i in range(episodes)], progress)
     finally:
+        bar.close()
         envs.close(timeout=CLOSE_TIMEOUT)
     return results
 
@@ -1100,6 +1150,7 @@ def train(args):
     print(f"{data.num_demos} demos, {len(data)} samples, images {data.image_size}px, cameras {data.cameras}")
     print(f"base policy: {sum(p.numel() for p in model.parameters()) / 1e6:.2f} M parameters -> {output}")
     start, t_log, last_loss = time.time(), time.time(), float("nan")
+    progress = Progress(args.train_steps, "steps", initial=step)
     while step < args.train_steps:
         rgb, proprio, actions = data.batch(rng.integers(0, len(data), args.batch_size))
         loss = model.loss(model.features(rgb, proprio, train=True), actions.to(device, non_blocking=True))
@@ -1114,9 +1165,9 @@ def train(args):
             last_loss = loss.item()  # reading the loss waits for the GPU: only when logging
             sps = args.log_every * args.batch_size / (time.time() - t_log)
             t_log = time.time()
-            print(
+            progress.update(
+                step,
                 f"step {step}/{args.train_steps} loss {last_loss:.4f} lr {sched.get_last_lr()[0]:.2e} | {sps:.0f} samples/s | {time.time() - start:.0f} s",
-                flush=True,
             )
             writer.add_scalar("losses/bc_loss", last_loss, step)
             writer.add_scalar("charts/learning_rate", sched.get_last_lr()[0], step)
@@ -1128,6 +1179,7 @@ def train(args):
                 evaluate(ema, args.task, args.eval_episodes, args.seed, args.num_eval_envs, data.fast_render)
             )
             writer.add_scalar("charts/success_rate", rate, step)
+    progress.close()
     save(output)
     train_time = time.time() - start
     print(f"trained {step} steps in {train_time / 60:.1f} min -> {output}")

@@ -66,6 +66,21 @@ class Args:
     robosuite's own model of the task (for files recorded with another robosuite version)"""
     convert: Optional[str] = None
     """render observations for this states-only HDF5 (robosuite raw demos or robomimic/MimicGen) instead"""
+    cpu_scale: bool = False
+    """the README's 2-core data (CPU_SCALE: 64 px, fast rendering), as the RL scripts' --cpu-scale make it"""
+
+
+CPU_SCALE = dict(image_size=64, fast_render=True)
+"""What --cpu-scale changes (flags given explicitly win); the CPU-scale base policies train on such data."""
+
+
+def apply_cpu_scale(args):
+    """--cpu-scale: the CPU_SCALE values for the fields left at their defaults, each printed."""
+    for k, v in CPU_SCALE.items() if args.cpu_scale else ():
+        if getattr(args, k) == getattr(Args, k) != v:
+            print(f"--cpu-scale: {k} = {v} (default {getattr(Args, k)})")
+            setattr(args, k, v)
+    return args
 
 
 # ==== ENV SETUP ====
@@ -382,6 +397,55 @@ def run_episodes(envs, act, seeds, on_episode=None, on_step=None):
             for k in obs:
                 obs[k][done] = fresh[k][done]
     return sorted(results)
+
+
+def duration(seconds):
+    """12s, 3m05s, 2h07m: an ETA or elapsed time, short enough for a progress line."""
+    if not seconds < float("inf"):  # also NaN
+        return "?"
+    m, s = divmod(int(round(seconds)), 60)
+    h, m = divmod(m, 60)
+    return f"{h}h{m:02d}m" if h else f"{m}m{s:02d}s" if m else f"{s}s"
+
+
+class Progress:
+    """done/total, rate and ETA of a long loop (collection, conversion, BC steps, evaluation, feature caching).
+
+    On a terminal (stderr a TTY) a tqdm bar with the caller's line as its postfix; elsewhere (logs, pipes,
+    batch jobs) the caller's line with ` | RATE UNIT/s | ETA T` appended, at most one every `interval`
+    seconds and always the last. `initial` counts work done before this process (a resumed run)."""
+
+    def __init__(self, total, unit, initial=0, interval=0.0):
+        self.total, self.unit, self.initial, self.interval = total, unit, initial, interval
+        self.start, self.bar = time.time(), None
+        self.printed = (
+            self.start if interval else float("-inf")
+        )  # a throttled loop: first line after `interval`
+        if sys.stderr.isatty():
+            with contextlib.suppress(ImportError):
+                from tqdm import tqdm
+
+                self.bar = tqdm(
+                    total=total, initial=initial, unit=f" {unit}", dynamic_ncols=True, leave=False
+                )
+
+    def rate_eta(self, done):
+        elapsed = time.time() - self.start
+        rate = (done - self.initial) / elapsed if elapsed > 0 else 0.0
+        eta = (self.total - done) / rate if rate > 0 else float("inf")
+        return f"{rate:.3g} {self.unit}/s | ETA {duration(eta)}"
+
+    def update(self, done, line):
+        if self.bar is not None:
+            self.bar.set_postfix_str(line, refresh=False)
+            self.bar.update(done - self.bar.n)
+        elif done >= self.total or time.time() - self.printed >= self.interval:
+            self.printed = time.time()
+            print(f"{line} | {self.rate_eta(done)}", flush=True)
+
+    def close(self):
+        if self.bar is not None:
+            self.bar.close()
 
 
 # ==== END ENV SETUP ====
@@ -1998,6 +2062,7 @@ def write_demo(writer, env, states, actions, model_xml, final_action=None):
 
 
 def collect(args):
+    apply_cpu_scale(args)
     check_args(args)
     output = output_path(args)
     env = RobosuiteEnv(args.task, args.cameras, args.image_size, args.fast_render)
@@ -2011,7 +2076,7 @@ def collect(args):
             "seed": args.seed,
         }
         writer = DemoWriter(output, env_args(env), extra)
-        attempts, start = 0, time.time()
+        attempts, start, progress = 0, time.time(), Progress(args.num_demos, "demos")
         try:
             while len(writer.names) < args.num_demos:
                 if attempts >= args.num_demos * args.max_attempts_factor:
@@ -2025,12 +2090,13 @@ def collect(args):
                 attempts += 1
                 if ok:
                     write_demo(writer, env, states, actions, env.model_xml())
-                print(
+                progress.update(
+                    len(writer.names),
                     f"[{len(writer.names)}/{args.num_demos} demos] attempt {attempts} {'ok' if ok else 'failed'}"
                     f" ({len(actions)} steps) | success {len(writer.names) / attempts:.2f}"
                     f" | {time.time() - start:.0f} s",
-                    flush=True,
                 )
+            progress.close()
             writer.close(args.valid_fraction, args.seed)
         except BaseException:
             writer.abort()
@@ -2206,6 +2272,7 @@ def convert(args):
     takes seconds), and then the temp file is removed."""
     import robosuite_tasks
 
+    apply_cpu_scale(args)
     check_args(args)
     output, spec = output_path(args), robosuite_tasks.get_task(args.task)
     with open_hdf5(args.convert) as f:
@@ -2230,7 +2297,7 @@ def convert(args):
             writer = DemoWriter(
                 output, env_args(env), {"source": f"converted from {Path(args.convert).name}"}
             )
-            start = time.time()
+            start, progress = time.time(), Progress(len(demos), "demos")
             try:
                 for i, demo in enumerate(demos):
                     states, actions, model_xml = read_demo(
@@ -2254,10 +2321,11 @@ def convert(args):
                             ) from None
                         check_cameras(env, demo, args.convert)
                     write_demo(writer, env, states, actions, env.model_xml(), final_action=actions[-1])
-                    print(
+                    progress.update(
+                        i + 1,
                         f"[{i + 1}/{len(demos)}] {demo}: {len(actions)} steps | {time.time() - start:.0f} s",
-                        flush=True,
                     )
+                progress.close()
                 writer.close(args.valid_fraction, args.seed)
             except BaseException:
                 writer.abort()
