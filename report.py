@@ -1,0 +1,236 @@
+"""Results of a sweep (sweep.py): success at fixed env-step marks, and the paper-style figure.
+
+    python report.py --root runs/sweep                      # = python sweep.py --report
+    python report.py --root runs/sweep --marks 5000 10000 20000
+
+Reads every run directory `ROOT/{task}__{recipe}__{seed}` (its TensorBoard events: `charts/success_rate`
+at each evaluation, `charts/base_success_rate` at step 0) and writes
+- ROOT/report.md and ROOT/report.csv: per task and recipe, at each env-step mark, the mean success over
+  seeds, its 95 % bootstrap interval over seeds and every seed's value;
+- ROOT/success.png: success vs env steps, one panel per task, one line per recipe (mean over seeds) with
+  the spread over seeds shaded (mean +- one standard deviation, clipped to [0, 1]).
+
+A run's success at a mark is linearly interpolated between its two evaluations around the mark (evaluations
+fall every N iterations, whose env steps vary with episode ends); a mark past a run's last evaluation has
+no value for that run (never extrapolated), and the run is left out of that mark's mean. The bootstrap
+resamples seeds with replacement: exactly (all n^n resamples) up to 6 seeds, else 20,000 draws with a
+fixed seed; the interval is the 2.5 and 97.5 percentiles (numpy's linear interpolation) of the resampled
+means. With 3 seeds it is coarse: the smallest and largest means of 27 resamples bound it.
+"""
+
+import csv
+import itertools
+import math
+import re
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import tyro
+
+SUCCESS_TAG = "charts/success_rate"
+BASE_TAG = "charts/base_success_rate"
+RUN_NAME = re.compile(r"^(?P<task>.+)__(?P<recipe>[^_].*?)__(?P<seed>\d+)$")
+LABELS = {"sparse": "sparse", "hire": "HiRE", "gcr": "GCR"}
+
+
+@dataclass
+class Args:
+    root: str = "runs/sweep"
+    """the sweep's directory (one subdirectory per run: TASK__RECIPE__SEED)"""
+    marks: tuple[int, ...] = ()
+    """env-step marks of the table (default: 0 and the quarters of the shortest run, rounded down)"""
+    output: str = ""
+    """prefix of the outputs (default: ROOT/report -> report.md, report.csv; ROOT/success.png)"""
+
+
+class ReportError(ValueError):
+    """Nothing to report: the message says where it looked."""
+
+
+def read_curve(run_dir):
+    """[(env_steps, success)] of one run directory: the base policy at 0, then every evaluation, sorted."""
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    acc = EventAccumulator(str(run_dir), size_guidance={"scalars": 0})
+    acc.Reload()
+    tags = acc.Tags()["scalars"]
+    points = {}
+    if BASE_TAG in tags:
+        points.update({0: e.value for e in acc.Scalars(BASE_TAG)})
+    if SUCCESS_TAG in tags:
+        points.update({e.step: e.value for e in acc.Scalars(SUCCESS_TAG)})  # a resumed run's purge keeps one
+    return sorted(points.items())
+
+
+def value_at(curve, mark):
+    """The run's success at env step `mark`, interpolated between evaluations; NaN past its last one."""
+    if not curve or mark > curve[-1][0] or mark < curve[0][0]:
+        return math.nan
+    steps, values = zip(*curve)
+    return float(np.interp(mark, steps, values))
+
+
+def bootstrap_interval(values, level=0.95, draws=20_000, seed=0):
+    """Percentile bootstrap interval of the mean over seeds (exact enumeration up to 6 seeds)."""
+    v = np.asarray(values, float)
+    if len(v) == 0:
+        return math.nan, math.nan
+    if len(v) <= 6:
+        means = np.array([np.mean(c) for c in itertools.product(v, repeat=len(v))])
+    else:
+        means = np.random.default_rng(seed).choice(v, (draws, len(v))).mean(1)
+    tail = 100 * (1 - level) / 2
+    return float(np.percentile(means, tail)), float(np.percentile(means, 100 - tail))
+
+
+def find_runs(root):
+    """{(task, recipe): {seed: curve}} of the run directories under root; runs without a curve are named."""
+    root = Path(root)
+    if not root.is_dir():
+        raise ReportError(f"no sweep at {root}: run sweep.py first (or give --root)")
+    runs, empty = {}, []
+    for d in sorted(p for p in root.iterdir() if p.is_dir()):
+        m = RUN_NAME.match(d.name)
+        if not m:
+            continue
+        curve = read_curve(d)
+        if not curve:
+            empty.append(d.name)
+            continue
+        runs.setdefault((m["task"], m["recipe"]), {})[int(m["seed"])] = curve
+    for name in empty:
+        print(f"{name}: no {SUCCESS_TAG} yet (no evaluation logged), left out")
+    if not runs:
+        raise ReportError(f"no run under {root} has logged {SUCCESS_TAG} yet")
+    return runs
+
+
+def nice_floor(x):
+    """x rounded down to two significant digits (9571 -> 9500), so marks read well."""
+    if x <= 0:
+        return 0
+    scale = 10 ** max(0, int(math.floor(math.log10(x))) - 1)
+    return int(x // scale * scale)
+
+
+def default_marks(runs):
+    horizon = min(curve[-1][0] for seeds in runs.values() for curve in seeds.values())
+    return sorted({nice_floor(horizon * f) for f in (0, 0.25, 0.5, 0.75, 1.0)})
+
+
+def table(runs, marks):
+    """Rows (task, recipe, mark, n, mean, low, high, {seed: value}) for every task, recipe and mark."""
+    rows = []
+    for (task, recipe), seeds in sorted(runs.items()):
+        for mark in marks:
+            per_seed = {s: value_at(c, mark) for s, c in sorted(seeds.items())}
+            have = [v for v in per_seed.values() if not math.isnan(v)]
+            mean = float(np.mean(have)) if have else math.nan
+            low, high = bootstrap_interval(have)
+            rows.append((task, recipe, mark, len(have), mean, low, high, per_seed))
+    return rows
+
+
+def steps_label(x, _pos=None):
+    """10k, 1.5k, 2M: readable env-step ticks (never `0k 0k 1k` for small ranges)."""
+    for scale, suffix in ((1e6, "M"), (1e3, "k")):
+        if abs(x) >= scale:
+            return f"{x / scale:.4g}{suffix}"
+    return f"{x:.4g}"
+
+
+def fmt(v):
+    return "—" if math.isnan(v) else f"{v:.2f}"
+
+
+def write_markdown(rows, path):
+    lines = ["| task | recipe | env steps | seeds | mean success | 95 % bootstrap interval | per seed |",
+             "|---|---|---|---|---|---|---|"]  # fmt: skip
+    for task, recipe, mark, n, mean, low, high, per_seed in rows:
+        seeds = ", ".join(f"{s}: {fmt(v)}" for s, v in per_seed.items())
+        lines.append(
+            f"| {task} | {LABELS.get(recipe, recipe)} | {mark:,} | {n} | {fmt(mean)} | "
+            f"[{fmt(low)}, {fmt(high)}] | {seeds} |"
+        )
+    Path(path).write_text("\n".join(lines) + "\n")
+
+
+def write_csv(rows, path):
+    seeds = sorted({s for row in rows for s in row[7]})
+    with open(path, "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["task", "recipe", "env_steps", "n_seeds", "mean", "ci95_low", "ci95_high"]
+                   + [f"seed_{s}" for s in seeds])  # fmt: skip
+        for task, recipe, mark, n, mean, low, high, per_seed in rows:
+            cells = [per_seed.get(s, math.nan) for s in seeds]
+            w.writerow([task, recipe, mark, n, *(("" if math.isnan(v) else f"{v:.6g}") for v in
+                                                (mean, low, high, *cells))])  # fmt: skip
+
+
+def mean_curve(seeds):
+    """(steps, mean, std, n) over the seeds on the union of their evaluation steps (each within its range)."""
+    steps = sorted({s for c in seeds.values() for s, _ in c})
+    vals = np.array([[value_at(c, s) for s in steps] for c in seeds.values()])
+    n = (~np.isnan(vals)).sum(0)
+    keep = n > 0
+    vals = vals[:, keep]
+    return np.array(steps)[keep], np.nanmean(vals, 0), np.nanstd(vals, 0), n[keep]
+
+
+def plot(runs, path, title="Success rate vs environment steps"):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.ticker import FuncFormatter, MaxNLocator
+
+    tasks = sorted({t for t, _ in runs})
+    recipes = sorted({r for _, r in runs})
+    fig, axes = plt.subplots(1, len(tasks), figsize=(5 * len(tasks), 3.8), squeeze=False, sharey=True)
+    colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    for ax, task in zip(axes[0], tasks):
+        for i, recipe in enumerate(recipes):
+            if (task, recipe) not in runs:
+                continue
+            steps, mean, std, n = mean_curve(runs[(task, recipe)])
+            c = colours[i % len(colours)]
+            label = f"{LABELS.get(recipe, recipe)} ({len(runs[(task, recipe)])} seeds)"
+            ax.plot(steps, mean, color=c, lw=2, marker="o", ms=3, label=label)
+            ax.fill_between(steps, np.clip(mean - std, 0, 1), np.clip(mean + std, 0, 1), color=c, alpha=0.2)
+        ax.set_title(task.replace("_", " "))
+        ax.set_xlabel("environment steps")
+        ax.set_ylim(-0.02, 1.02)
+        ax.grid(alpha=0.3)
+        ax.xaxis.set_major_locator(MaxNLocator(nbins=6, steps=[1, 2, 2.5, 5, 10]))
+        ax.xaxis.set_major_formatter(FuncFormatter(steps_label))
+        ax.legend(loc="upper left", fontsize=8)
+    axes[0][0].set_ylabel("success rate (mean ± std over seeds)")
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=150)
+    plt.close(fig)
+
+
+def main(args):
+    runs = find_runs(args.root)
+    marks = sorted(args.marks) if args.marks else default_marks(runs)
+    rows = table(runs, marks)
+    prefix = Path(args.output) if args.output else Path(args.root) / "report"
+    prefix.parent.mkdir(parents=True, exist_ok=True)
+    md, csv_path = prefix.with_suffix(".md"), prefix.with_suffix(".csv")
+    png = prefix.with_name("success.png") if not args.output else prefix.with_suffix(".png")
+    write_markdown(rows, md)
+    write_csv(rows, csv_path)
+    plot(runs, png)
+    print(md.read_text(), end="")
+    print(f"wrote {md}, {csv_path}, {png}")
+    return 0
+
+
+if __name__ == "__main__":
+    try:
+        sys.exit(main(tyro.cli(Args)))
+    except ReportError as e:
+        sys.exit(f"error: {e}")
