@@ -235,7 +235,7 @@ def execute_run(run, proc_holder=None):
     with open(run.dir / "log.txt", "a") as log:
         log.write(f"$ {shlex.join(cmd)}\n")
         log.flush()
-        proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT)
+        proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=child_env())
         if proc_holder is not None:
             proc_holder.append(proc)
         try:
@@ -249,6 +249,15 @@ def execute_run(run, proc_holder=None):
         return run.name, "failed", rc
     print(f"{run.name}: finished", flush=True)
     return run.name, "finished", 0
+
+
+def child_env():
+    """The environment of the RL scripts and makers: submitit's jobs without GPUs set CUDA_VISIBLE_DEVICES to
+    "", on which robosuite's EGL device lookup fails (int("")): such a value is dropped."""
+    env = dict(os.environ)
+    if env.get("CUDA_VISIBLE_DEVICES") == "":
+        del env["CUDA_VISIBLE_DEVICES"]
+    return env
 
 
 def stop(proc, timeout=120):
@@ -265,6 +274,7 @@ def stop(proc, timeout=120):
 def load_script(path):
     spec = importlib.util.spec_from_file_location(Path(path).stem, path)
     mod = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = mod  # tyro reads the Args docstrings through inspect, which needs it registered
     spec.loader.exec_module(mod)
     return mod
 
@@ -274,6 +284,8 @@ def prepare_task(run, cwd=None):
     --policy, --collect-args, --bc-args apply); the script's lock makes them once."""
     if cwd is not None:
         os.chdir(cwd)
+    os.environ.clear()
+    os.environ.update(child_env())  # the makers inherit it
     mod = load_script(run.script)
     args = mod.parse_args(["--task", run.task, *run.argv])
     mod.finalize_args(args)
@@ -397,8 +409,13 @@ def run_slurm(runs, args):
     for job, run in zip(prep_jobs, prep):
         print(f"{run.task}: prerequisites job {job.job_id}", flush=True)
     if executor.cluster != "slurm":
-        for job in prep_jobs:
-            job.result()  # a local executor has no dependencies: wait for the stage
+        for job, run in zip(prep_jobs, prep):  # a local executor has no dependencies: wait for the stage
+            try:
+                job.result()
+            except Exception:
+                raise SweepError(
+                    f"{run.task}: the prerequisites job failed; see {job.paths.stderr}"
+                ) from None
     elif prep_jobs:
         deps = ":".join(sorted({j.job_id.split("_")[0] for j in prep_jobs}))
         extra = dict(slurm_parameters(args)["slurm_additional_parameters"], dependency=f"afterok:{deps}")
@@ -416,9 +433,9 @@ def run_slurm(runs, args):
         for job, run in zip(jobs, pending):
             try:
                 print(f"{run.name}: {job.result()[1]}", flush=True)
-            except Exception as e:
+            except Exception:
                 failed += 1
-                print(f"{run.name}: failed: {str(e).strip().splitlines()[-1]}", flush=True)
+                print(f"{run.name}: failed; see {run.dir / 'log.txt'} and {job.paths.stderr}", flush=True)
         return failed
     return 0
 

@@ -1,0 +1,111 @@
+"""report.py / sweep.py --report and plot_curves.py on synthetic TensorBoard event files (known numbers)."""
+
+import csv
+import itertools
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+from torch.utils.tensorboard import SummaryWriter
+
+import report
+import sweep
+from conftest import ROOT, assert_one_line_error
+
+# (task, recipe, seed) -> [(env steps, success)]: the base policy at 0, evaluations after
+CURVES = {
+    ("lift", "sparse", 1): [(0, 0.0), (1000, 0.2), (2000, 0.4)],
+    ("lift", "sparse", 2): [(0, 0.2), (1000, 0.4), (2000, 0.6)],
+    ("lift", "sparse", 3): [(0, 0.1), (1000, 0.3), (2000, 0.8)],
+    ("lift", "hire", 1): [(0, 0.0), (1000, 0.5), (2000, 1.0)],
+    ("lift", "hire", 2): [(0, 0.0), (1000, 0.5)],  # stopped early: no value at 2000
+    ("stack_three", "sparse", 1): [(0, 0.0), (1500, 0.3), (3000, 0.6)],
+}
+
+
+def write_run(path, curve):
+    w = SummaryWriter(str(path))
+    w.add_scalar("charts/base_success_rate", curve[0][1], 0)
+    for step, value in curve[1:]:
+        w.add_scalar("charts/success_rate", value, step)
+    w.add_scalar("charts/SPS", 10.0, 5)  # another tag: ignored
+    w.close()
+
+
+@pytest.fixture
+def root(tmp_path):
+    for (task, recipe, seed), curve in CURVES.items():
+        write_run(tmp_path / f"{task}__{recipe}__{seed}", curve)
+    (tmp_path / "lift__gcr__1").mkdir()  # a run that has logged nothing yet
+    SummaryWriter(str(tmp_path / "lift__gcr__1")).close()
+    return tmp_path
+
+
+def exact_bootstrap(values):
+    means = sorted(np.mean(c) for c in itertools.product(values, repeat=len(values)))
+    return np.percentile(means, 2.5), np.percentile(means, 97.5)
+
+
+def test_table_has_the_known_means_intervals_and_seeds(root, capsys):
+    assert report.main(report.Args(root=str(root), marks=(0, 500, 2000))) == 0
+    printed = capsys.readouterr().out
+    assert "lift__gcr__1: no charts/success_rate yet (no evaluation logged), left out" in printed
+    rows = {
+        (r["task"], r["recipe"], int(r["env_steps"])): r for r in csv.DictReader(open(root / "report.csv"))
+    }
+    assert len(rows) == 3 * 3  # (lift sparse, lift hire, stack_three sparse) x 3 marks
+    r = rows[("lift", "sparse", 2000)]
+    assert float(r["mean"]) == pytest.approx(0.6) and r["n_seeds"] == "3"
+    lo, hi = exact_bootstrap([0.4, 0.6, 0.8])
+    assert (float(r["ci95_low"]), float(r["ci95_high"])) == pytest.approx((lo, hi))
+    assert [float(r[f"seed_{s}"]) for s in (1, 2, 3)] == pytest.approx([0.4, 0.6, 0.8])
+    r = rows[("lift", "sparse", 500)]  # halfway between two evaluations: interpolated
+    assert [float(r[f"seed_{s}"]) for s in (1, 2, 3)] == pytest.approx([0.1, 0.3, 0.2])
+    r = rows[("lift", "hire", 2000)]  # seed 2 ended before 2000: left out, never extrapolated
+    assert r["n_seeds"] == "1" and float(r["mean"]) == 1.0 and r["seed_2"] == "" and r["seed_3"] == ""
+    assert float(r["ci95_low"]) == float(r["ci95_high"]) == 1.0
+    md = (root / "report.md").read_text()
+    assert "| lift | sparse | 2,000 | 3 | 0.60 | " in md and "1: 0.40, 2: 0.60, 3: 0.80 |" in md
+    assert "| lift | HiRE | 2,000 | 1 | 1.00 | [1.00, 1.00] | 1: 1.00, 2: — |" in md
+    assert (root / "success.png").stat().st_size > 10_000
+
+
+def test_default_marks_are_quarters_of_the_shortest_run(root):
+    runs = report.find_runs(root)
+    assert report.default_marks(runs) == [0, 250, 500, 750, 1000]  # lift hire seed 2 stops at 1000
+    assert report.nice_floor(9571) == 9500 and report.nice_floor(1_234_567) == 1_200_000
+
+
+def test_bootstrap_with_many_seeds_is_drawn_and_close_to_exact():
+    v = np.linspace(0, 1, 8)
+    lo, hi = report.bootstrap_interval(v)
+    means = np.random.default_rng(1).choice(v, (200_000, 8)).mean(1)
+    assert (lo, hi) == pytest.approx((np.percentile(means, 2.5), np.percentile(means, 97.5)), abs=0.01)
+    assert report.bootstrap_interval([0.3]) == (0.3, 0.3)
+
+
+def test_tick_labels_are_readable():
+    assert [report.steps_label(x) for x in (0, 250, 500, 1500, 10_000, 2_500_000)] == [
+        "0", "250", "500", "1.5k", "10k", "2.5M"]  # fmt: skip
+
+
+def test_sweep_report_writes_the_figure_and_an_empty_root_is_one_line(root, tmp_path_factory):
+    assert sweep.main(["--report", "--root", str(root)]) == 0
+    assert (root / "report.md").is_file() and (root / "success.png").is_file()
+    empty = tmp_path_factory.mktemp("empty")
+    r = subprocess.run([sys.executable, str(ROOT / "sweep.py"), "--report", "--root", str(empty)],
+                       capture_output=True, text=True)  # fmt: skip
+    assert_one_line_error(r, f"no run under {empty} has logged charts/success_rate yet")
+
+
+def test_plot_curves_names_a_run_without_a_curve_in_one_line(root, tmp_path):
+    out = tmp_path / "c.png"
+    cmd = [sys.executable, str(ROOT / "plot_curves.py"), "--output", str(out), "--runs"]
+    ok = subprocess.run([*cmd, f"sparse={root}/lift__sparse__*", f"gcr={root}/lift__hire__*,{root}/lift__gcr__1"],
+                        capture_output=True, text=True)  # fmt: skip
+    assert ok.returncode == 0, ok.stderr[-2000:]
+    assert f"{root}/lift__gcr__1: no charts/success_rate yet (no evaluation logged), left out" in ok.stdout
+    assert "sparse (3 runs): 0: 0.10, 1000: 0.30, 2000: 0.60" in ok.stdout and out.stat().st_size > 10_000
+    none = subprocess.run([*cmd, f"gcr={root}/lift__gcr__1"], capture_output=True, text=True)
+    assert_one_line_error(none, "gcr: no run in", "has logged charts/success_rate yet")
