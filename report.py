@@ -146,8 +146,10 @@ def fmt(v):
 
 
 def write_markdown(rows, path):
-    lines = ["| task | recipe | env steps | seeds | mean success | 95 % bootstrap interval | per seed |",
-             "|---|---|---|---|---|---|---|"]  # fmt: skip
+    lines = [
+        "| task | recipe | env steps | seeds | mean success | 95 % bootstrap interval | per seed |",
+        "|---|---|---|---|---|---|---|",
+    ]
     for task, recipe, mark, n, mean, low, high, per_seed in rows:
         seeds = ", ".join(f"{s}: {fmt(v)}" for s, v in per_seed.items())
         lines.append(
@@ -161,12 +163,21 @@ def write_csv(rows, path):
     seeds = sorted({s for row in rows for s in row[7]})
     with open(path, "w", newline="") as f:
         w = csv.writer(f)
-        w.writerow(["task", "recipe", "env_steps", "n_seeds", "mean", "ci95_low", "ci95_high"]
-                   + [f"seed_{s}" for s in seeds])  # fmt: skip
+        w.writerow(
+            ["task", "recipe", "env_steps", "n_seeds", "mean", "ci95_low", "ci95_high"]
+            + [f"seed_{s}" for s in seeds]
+        )
         for task, recipe, mark, n, mean, low, high, per_seed in rows:
             cells = [per_seed.get(s, math.nan) for s in seeds]
-            w.writerow([task, recipe, mark, n, *(("" if math.isnan(v) else f"{v:.6g}") for v in
-                                                (mean, low, high, *cells))])  # fmt: skip
+            w.writerow(
+                [
+                    task,
+                    recipe,
+                    mark,
+                    n,
+                    *(("" if math.isnan(v) else f"{v:.6g}") for v in (mean, low, high, *cells)),
+                ]
+            )
 
 
 def mean_curve(seeds):

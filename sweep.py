@@ -569,8 +569,10 @@ def main(argv=None):
     if args.dry_run:
         for run in runs:
             state, it = run_state(run)
-            print(f"{run.name}: {state}{f' at iteration {it}' if state == 'resume' else ''}: "
-                  f"{shlex.join(run_command(run, state))}")  # fmt: skip
+            print(
+                f"{run.name}: {state}{f' at iteration {it}' if state == 'resume' else ''}: "
+                f"{shlex.join(run_command(run, state))}"
+            )
         return 0
     if args.backend == "sbatch-script":
         write_sbatch_scripts(runs, args, extra)
@@ -579,8 +581,10 @@ def main(argv=None):
         return 1 if run_slurm(runs, args) else 0
     results = run_local(runs, args.workers)
     failed = [name for name, outcome, _ in results if outcome == "failed"]
-    print(f"sweep: {len(results) - len(failed)}/{len(results)} runs finished or skipped"
-          + (f"; failed: {', '.join(failed)} (re-invoke the sweep to resume them)" if failed else ""))  # fmt: skip
+    print(
+        f"sweep: {len(results) - len(failed)}/{len(results)} runs finished or skipped"
+        + (f"; failed: {', '.join(failed)} (re-invoke the sweep to resume them)" if failed else "")
+    )
     return 1 if failed else 0
 
 

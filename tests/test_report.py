@@ -87,23 +87,35 @@ def test_bootstrap_with_many_seeds_is_drawn_and_close_to_exact():
 
 def test_tick_labels_are_readable():
     assert [report.steps_label(x) for x in (0, 250, 500, 1500, 10_000, 2_500_000)] == [
-        "0", "250", "500", "1.5k", "10k", "2.5M"]  # fmt: skip
+        "0",
+        "250",
+        "500",
+        "1.5k",
+        "10k",
+        "2.5M",
+    ]
 
 
 def test_sweep_report_writes_the_figure_and_an_empty_root_is_one_line(root, tmp_path_factory):
     assert sweep.main(["--report", "--root", str(root)]) == 0
     assert (root / "report.md").is_file() and (root / "success.png").is_file()
     empty = tmp_path_factory.mktemp("empty")
-    r = subprocess.run([sys.executable, str(ROOT / "sweep.py"), "--report", "--root", str(empty)],
-                       capture_output=True, text=True)  # fmt: skip
+    r = subprocess.run(
+        [sys.executable, str(ROOT / "sweep.py"), "--report", "--root", str(empty)],
+        capture_output=True,
+        text=True,
+    )
     assert_one_line_error(r, f"no run under {empty} has logged charts/success_rate yet")
 
 
 def test_plot_curves_names_a_run_without_a_curve_in_one_line(root, tmp_path):
     out = tmp_path / "c.png"
     cmd = [sys.executable, str(ROOT / "plot_curves.py"), "--output", str(out), "--runs"]
-    ok = subprocess.run([*cmd, f"sparse={root}/lift__sparse__*", f"gcr={root}/lift__hire__*,{root}/lift__gcr__1"],
-                        capture_output=True, text=True)  # fmt: skip
+    ok = subprocess.run(
+        [*cmd, f"sparse={root}/lift__sparse__*", f"gcr={root}/lift__hire__*,{root}/lift__gcr__1"],
+        capture_output=True,
+        text=True,
+    )
     assert ok.returncode == 0, ok.stderr[-2000:]
     assert f"{root}/lift__gcr__1: no charts/success_rate yet (no evaluation logged), left out" in ok.stdout
     assert "sparse (3 runs): 0: 0.10, 1000: 0.30, 2000: 0.60" in ok.stdout and out.stat().st_size > 10_000

@@ -17,9 +17,11 @@ import sweep
 from conftest import ROOT, assert_one_line_error
 
 PY = sys.executable
-TINY = ("--num-envs 1 --num-eval-envs 1 --batch-size 8 --updates-per-iteration 2 --hidden-dim 32 --num-critics 3 "
-        "--random-z-iterations 2 --eval-every 0 --eval-episodes 0 --log-every 3 --buffer-size 1000 "
-        "--expert-share-iterations 5 --threads 1").split()  # fmt: skip
+TINY = (
+    "--num-envs 1 --num-eval-envs 1 --batch-size 8 --updates-per-iteration 2 --hidden-dim 32 --num-critics 3 "
+    "--random-z-iterations 2 --eval-every 0 --eval-episodes 0 --log-every 3 --buffer-size 1000 "
+    "--expert-share-iterations 5 --threads 1"
+).split()
 COLLECT = "--num-demos 2 --image-size 32 --fast-render --valid-fraction 0.5"
 BC = "--train-steps 3 --batch-size 8 --resnet-width 8 --unet-base 16 --warmup-steps 1 --eval-episodes 0 --threads 1"
 
@@ -39,9 +41,12 @@ def prepared(tmp_path_factory):
     refused = subprocess.run([*cmd, "--no-prepare"], cwd=work, env=env(), capture_output=True, text=True)
     made = subprocess.run(
         [*cmd, "--collect-args", COLLECT, "--bc-args", BC, "--track", "--wandb-project", "hire-test"],
-        cwd=work, env=env(WANDB_MODE="offline", WANDB_DIR=str(work), WANDB_SILENT="true"),
-        capture_output=True, text=True, timeout=300,
-    )  # fmt: skip
+        cwd=work,
+        env=env(WANDB_MODE="offline", WANDB_DIR=str(work), WANDB_SILENT="true"),
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     return work, refused, made
 
 
@@ -81,6 +86,7 @@ def test_explicit_missing_paths_stay_errors(tmp_path):
 
 
 def test_track_logs_to_wandb_offline(prepared):
+    pytest.importorskip("wandb")  # a test-only dependency (requirements-dev.txt); the scripts run without it
     work, _, made = prepared
     runs = list((work / "wandb").glob("offline-run-*"))
     assert len(runs) == 1, made.stdout[-2000:]
@@ -106,8 +112,10 @@ FAKE_MAKER = textwrap.dedent("""
 
 
 def make_in_subprocess(target, log, rc=0):
-    code = (f"import sparse_dice_rl as rl; rl.make_prerequisite({str(target)!r}, 'dataset', "
-            f"[{PY!r}, {str(log.parent / 'maker.py')!r}, {str(log)!r}, '{rc}'])")  # fmt: skip
+    code = (
+        f"import sparse_dice_rl as rl; rl.make_prerequisite({str(target)!r}, 'dataset', "
+        f"[{PY!r}, {str(log.parent / 'maker.py')!r}, {str(log)!r}, '{rc}'])"
+    )
     return subprocess.Popen([PY, "-c", code], cwd=ROOT, env=env(), stdout=subprocess.PIPE, text=True)
 
 
@@ -137,8 +145,13 @@ def test_a_failed_maker_leaves_nothing_and_says_so(tmp_path):
 
 # ---------------------------------------------------------------- the grid
 def test_grid_expands_tasks_recipes_seeds_with_stable_names():
-    args = sweep.Args(tasks=("lift", "stack_three"), recipes=("sparse", "hire"), seeds=(1, 2, 3), root="R",
-                      recipe_args=("hire=--encoder pixel_patches",))  # fmt: skip
+    args = sweep.Args(
+        tasks=("lift", "stack_three"),
+        recipes=("sparse", "hire"),
+        seeds=(1, 2, 3),
+        root="R",
+        recipe_args=("hire=--encoder pixel_patches",),
+    )
     runs = sweep.expand(args, ["--cpu-scale"])
     names = [r.name for r in runs]
     assert names == [
@@ -147,14 +160,26 @@ def test_grid_expands_tasks_recipes_seeds_with_stable_names():
     assert all(r.dir == Path("R") / r.name and r.checkpoint == r.dir / "checkpoint.pt" for r in runs)
     hire = next(r for r in runs if r.recipe == "hire")
     assert hire.argv == ["--cpu-scale", "--encoder", "pixel_patches"] and runs[0].argv == ["--cpu-scale"]
-    assert sweep.run_command(runs[0], "new")[2:] == ["--task", "lift", "--seed", "1", "--output",
-        str(Path("R/lift__sparse__1/checkpoint.pt")), "--log-dir", str(Path("R/lift__sparse__1")), "--cpu-scale"]  # fmt: skip
+    assert sweep.run_command(runs[0], "new")[2:] == [
+        "--task",
+        "lift",
+        "--seed",
+        "1",
+        "--output",
+        str(Path("R/lift__sparse__1/checkpoint.pt")),
+        "--log-dir",
+        str(Path("R/lift__sparse__1")),
+        "--cpu-scale",
+    ]
     assert sweep.run_command(runs[0], "resume")[2:] == ["--resume", str(runs[0].checkpoint), "--cpu-scale"]
     every = {p.name[: -len("_dice_rl.py")] for p in ROOT.glob("*_dice_rl.py")}
     default = sweep.expand(sweep.Args(tasks=("lift",), seeds=(1,)), [])
     assert {r.recipe for r in default} == every >= {"sparse", "hire", "gcr"} and default[0].recipe == "sparse"
-    for bad, message in [(dict(recipes=("nope",)), "unknown recipe 'nope'"),
-                         (dict(recipe_args=("hire",)), "give RECIPE=ARGS"), (dict(seeds=(1, 1)), "given twice")]:  # fmt: skip
+    for bad, message in [
+        (dict(recipes=("nope",)), "unknown recipe 'nope'"),
+        (dict(recipe_args=("hire",)), "give RECIPE=ARGS"),
+        (dict(seeds=(1, 1)), "given twice"),
+    ]:
         with pytest.raises(sweep.SweepError, match=message):
             sweep.expand(sweep.Args(**dict(dict(tasks=("lift",), recipes=("sparse", "hire")), **bad)), [])
 
@@ -168,16 +193,60 @@ def test_flag_value_reads_both_spellings():
 def test_sbatch_script_matches_its_template(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     root = tmp_path / "sw"
-    argv = ["--backend", "sbatch-script", "--root", str(root), "--tasks", "lift", "stack_three", "--recipes", "sparse",
-            "hire", "--seeds", "1", "2", "--partition", "gpu", "--time-min", "600", "--max-parallel", "4",
-            "--recipe-args", "hire=--encoder pixel_patches", "--", "--cpu-scale"]  # fmt: skip
+    argv = [
+        "--backend",
+        "sbatch-script",
+        "--root",
+        str(root),
+        "--tasks",
+        "lift",
+        "stack_three",
+        "--recipes",
+        "sparse",
+        "hire",
+        "--seeds",
+        "1",
+        "2",
+        "--partition",
+        "gpu",
+        "--time-min",
+        "600",
+        "--max-parallel",
+        "4",
+        "--recipe-args",
+        "hire=--encoder pixel_patches",
+        "--",
+        "--cpu-scale",
+    ]
     assert sweep.main(argv) == 0
     names = [f"{t}__{r}__{s}" for t in ("lift", "stack_three") for r in ("sparse", "hire") for s in (1, 2)]
-    flags = shlex.join(["--root", str(root), "--tasks", "lift", "stack_three", "--seeds", "1", "2", "--recipes",
-                        "sparse", "hire", "--recipe-args", "hire=--encoder pixel_patches"])  # fmt: skip
-    common = dict(sbatch="#SBATCH --time=600\n#SBATCH --cpus-per-task=10\n#SBATCH --mem=64G\n#SBATCH --gres=gpu:1\n"
-                  "#SBATCH --partition=gpu", logs=str(root / "slurm"), cwd=str(tmp_path), python=PY,
-                  sweep=str(ROOT / "sweep.py"), flags=flags, extra=" -- --cpu-scale")  # fmt: skip
+    flags = shlex.join(
+        [
+            "--root",
+            str(root),
+            "--tasks",
+            "lift",
+            "stack_three",
+            "--seeds",
+            "1",
+            "2",
+            "--recipes",
+            "sparse",
+            "hire",
+            "--recipe-args",
+            "hire=--encoder pixel_patches",
+        ]
+    )
+    common = dict(
+        sbatch="#SBATCH --time=600\n#SBATCH --cpus-per-task=10\n#SBATCH --mem=64G\n#SBATCH --gres=gpu:1\n"
+        "#SBATCH --partition=gpu",
+        logs=str(root / "slurm"),
+        cwd=str(tmp_path),
+        python=PY,
+        sweep=str(ROOT / "sweep.py"),
+        flags=flags,
+        extra=" -- --cpu-scale",
+    )
     rl_text = (root / "rl.sbatch").read_text()
     assert rl_text == sweep.RUNS_TEMPLATE.format(last=7, parallel="%4", runs=" ".join(names), **common)
     assert (root / "prepare.sbatch").read_text() == sweep.PREPARE_TEMPLATE.format(
@@ -205,14 +274,38 @@ def lift_dir(prepared, tmp_path):
 
 
 def sweep_cmd(*argv, seeds=("1",), total="12"):
-    return [PY, str(ROOT / "sweep.py"), "--root", "sw", "--tasks", "lift", "--recipes", "sparse", "--seeds", *seeds,
-            *argv, "--", *TINY, "--total-iterations", total, "--save-every", "3"]  # fmt: skip
+    return [
+        PY,
+        str(ROOT / "sweep.py"),
+        "--root",
+        "sw",
+        "--tasks",
+        "lift",
+        "--recipes",
+        "sparse",
+        "--seeds",
+        *seeds,
+        *argv,
+        "--",
+        *TINY,
+        "--total-iterations",
+        total,
+        "--save-every",
+        "3",
+    ]
 
 
 def test_local_sweep_resumes_a_killed_run_and_skips_a_finished_one(lift_dir):
     ckpt = lift_dir / "sw" / "lift__sparse__1" / "checkpoint.pt"
-    first = subprocess.Popen(sweep_cmd(), cwd=lift_dir, env=env(), start_new_session=True,
-                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)  # fmt: skip
+    first = subprocess.Popen(
+        sweep_cmd(),
+        cwd=lift_dir,
+        env=env(),
+        start_new_session=True,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
     deadline = time.time() + 240
     while not ckpt.exists() and first.poll() is None and time.time() < deadline:
         time.sleep(0.1)
@@ -243,10 +336,13 @@ def test_submitit_local_executor_runs_prepare_then_rl(lift_dir):
     pytest.importorskip("submitit")
     (lift_dir / "checkpoints" / "lift_diffusion_bc.pt").unlink()  # the prerequisites stage makes it again
     r = subprocess.run(
-        [*sweep_cmd("--backend", "slurm", "--cluster", "local", seeds=("2",), total="3"),
-         "--bc-args", BC],
-        cwd=lift_dir, env=env(), capture_output=True, text=True, timeout=300,
-    )  # fmt: skip
+        [*sweep_cmd("--backend", "slurm", "--cluster", "local", seeds=("2",), total="3"), "--bc-args", BC],
+        cwd=lift_dir,
+        env=env(),
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
     assert "lift: prerequisites job" in r.stdout and "lift__sparse__2: finished" in r.stdout
     assert (lift_dir / "checkpoints" / "lift_diffusion_bc.pt").is_file()
