@@ -68,6 +68,13 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 import tyro
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
+
+# ==== REWARD RECIPE IMPORTS: GCR ====
+from collections import OrderedDict
+from typing import Sequence
+# ==== END REWARD RECIPE IMPORTS ====
 
 
 @dataclass
@@ -219,6 +226,15 @@ CPU_SCALE = dict(
     threads=1,  # with other processes on the cores, 2 torch threads ran ~10x slower than 1 (spin-waiting)
 )
 """What --cpu-scale changes (each logged as a departure from the paper's defaults)."""
+
+TASK_DEFAULTS = {
+    # field: (paper value, {task: paper value where it differs}), for the fields Args leaves at None; read
+    # by finalize_args only (appendix table "DICE-RL finetuning hyperparameters": tool_hang differs)
+    "total_iterations": (30_000, {}),
+    "policy": ("diffusion", {"tool_hang": "flow"}),
+    "updates_per_iteration": (20, {"tool_hang": 10}),
+    "bc_weight": (50.0, {"tool_hang": 100.0}),
+}
 
 
 # ==== ENV SETUP ====
@@ -1393,8 +1409,6 @@ class ExpertDemos:
 
 
 # ==== REWARD RECIPE: GCR ====
-from collections import OrderedDict  # noqa: E402  (only the GCR recipe needs these)
-from typing import Sequence  # noqa: E402
 
 # Input normalisation after /255: the statistics the pretrained weights of each layout were trained with.
 IMAGENET_MEAN, IMAGENET_STD = (0.485, 0.456, 0.406), (0.229, 0.224, 0.225)  # torchvision, VIP
@@ -2037,6 +2051,8 @@ class RewardRecipe:
     feed the failure frames. Interface: see sparse_dice_rl.py's RewardRecipe.
     """
 
+    DEFAULTS = {}  # no task-dependent defaults of its own
+
     @staticmethod
     def check_args(args):
         """Problems of GCR's flags (rates and scales finite and > 0, weights >= 0, counts >= 1)."""
@@ -2141,13 +2157,14 @@ class RewardRecipe:
         out["gcr/seconds_total"] = self.seconds
         return out
 
-    def on_evaluation(self, frames, writer, step):
-        """Phi(s; g) along one evaluation episode (g: the first demo's final frame) as an image."""
+    def on_evaluation(self, frames, success, writer, step):
+        """Phi(s; g) along the first evaluation episode (g: the first demo's final frame)."""
         if not frames:
             return
         x = np.stack(frames)[:, 0]
         g = np.repeat(self.gcr.demos[0][-1:], len(x), axis=0)
-        writer.add_image("gcr/reward_landscape", line_plot([self.gcr.phi(x, g)]), step, dataformats="HWC")
+        curves = {"Phi(s; g), g = the first demo's last frame": self.gcr.phi(x, g)}
+        reward_landscape(writer, "gcr/reward_landscape", step, curves, success)
 
     def state_dict(self):
         return {"gcr": self.gcr.state_dict(), "goal": torch.from_numpy(self.goal.copy()),
@@ -2161,21 +2178,6 @@ class RewardRecipe:
         for h, saved in zip(self.history, state["history"]):
             h.clear()
             h.extend([] if saved is None else list(saved.numpy()))
-
-
-def line_plot(series, height=160, width=320):
-    """Curves (each rescaled to the plot's height) as an RGB uint8 image [H, W, 3]: blue = first, red = second."""
-    img = np.full((height, width, 3), 255, np.uint8)
-    colours = [(31, 119, 180), (214, 39, 40), (44, 160, 44)]
-    for y, colour in zip(series, colours):
-        y = np.asarray(y, np.float64)
-        lo, hi = y.min(), y.max()
-        xs = np.linspace(0, width - 1, max(2, 8 * len(y)))
-        ys = np.interp(np.linspace(0, len(y) - 1, len(xs)), np.arange(len(y)), y)
-        rows = ((1 - (ys - lo) / max(hi - lo, 1e-9)) * (height - 11) + 5).astype(int)
-        for dx in (-1, 0, 1):
-            img[np.clip(rows + dx, 0, height - 1), xs.astype(int)] = colour
-    return img
 
 
 # ==== END REWARD RECIPE ====
@@ -2382,6 +2384,29 @@ def print_success(results):
     return wins / len(results)
 
 
+def reward_landscape(writer, tag, step, curves, success):
+    """A recipe's reward along the first evaluation episode (the paper's reward-landscape figure).
+
+    curves: {label: values [T] at the episode's chunk-boundary frames}, drawn on one labelled axis; written
+    as `{tag}_{step}.png` (tag's "/" -> "_") in the run directory and logged as a TensorBoard image."""
+    fig = Figure(figsize=(6.4, 3.6), dpi=100)
+    canvas, ax = FigureCanvasAgg(fig), fig.add_subplot()
+    for label, y in curves.items():
+        ax.plot(np.arange(len(y)), np.asarray(y, np.float64), marker=".", label=label)
+    ax.set_xlabel(f"chunk boundary along the episode ({CHUNK} env steps each)")
+    ax.set_ylabel("reward signal")
+    ax.set_title(f"{tag} at {step:,} env steps, first evaluation episode: {'success' if success else 'failure'}",
+                 fontsize=9)  # fmt: skip
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    canvas.draw()
+    write_atomic(
+        Path(writer.log_dir) / f"{tag.replace('/', '_')}_{step}.png", lambda f: fig.savefig(f, format="png")
+    )
+    writer.add_image(tag, np.asarray(canvas.buffer_rgba())[..., :3].copy(), step, dataformats="HWC")
+
+
 class EpisodeRecorder:
     """on_step hook of run_episodes: the chunk-boundary frames (and video) of the first evaluation episode."""
 
@@ -2419,48 +2444,35 @@ def make_writer(args, run_name, purge_step=None):
 
 
 def finalize_args(args):
-    """Task-dependent defaults, and --cpu-scale: the CPU_SCALE values for fields left at their defaults.
+    """Fill the defaults that depend on the task (TASK_DEFAULTS, then the recipe's DEFAULTS), after
+    --cpu-scale put its values into the fields left at their defaults; resolves --device.
 
-    Returns the list of settings that differ from the paper's defaults (printed and logged)."""
+    Returns the settings that differ from the paper's for this task (printed and logged)."""
     if args.cpu_scale:  # first: the task defaults below must not pre-empt CPU_SCALE's values
         for k, v in CPU_SCALE.items():
             if getattr(args, k) in (getattr(Args, k), None):  # flags given explicitly win
                 setattr(args, k, v)
-    args.total_iterations = args.total_iterations or 30_000
-    args.policy = args.policy or ("flow" if args.task == "tool_hang" else "diffusion")
-    args.updates_per_iteration = args.updates_per_iteration or (10 if args.task == "tool_hang" else 20)
-    args.bc_weight = (
-        args.bc_weight if args.bc_weight is not None else (100.0 if args.task == "tool_hang" else 50.0)
-    )
+    fill_task_defaults(args)
     args.base_policy = args.base_policy or f"checkpoints/{args.task}_{args.policy}_bc.pt"
     args.device = str(resolve_device(args.device))  # 'auto' resolved once; recipes read args.device
-    paper = {f: getattr(Args, f) for f in Args.__dataclass_fields__}
-    paper.update(updates_per_iteration=10 if args.task == "tool_hang" else 20, total_iterations=30_000)
-    paper.update(bc_weight=100.0 if args.task == "tool_hang" else 50.0)
-    skip = {
-        "seed",
-        "exp_name",
-        "track",
-        "wandb_project_name",
-        "base_policy",
-        "policy",
-        "dataset",
-        "num_demos",
-        "output",
-        "resume",
-        "evaluate",
-        "checkpoint",
-        "capture_video",
-        "task",
-        "device",
-        "compile",
-        "overlap_env",
-    }
+    paper = fill_task_defaults(Args(task=args.task))
+    not_hyperparameters = {"seed", "exp_name", "track", "wandb_project_name", "base_policy", "policy", "dataset",
+                           "num_demos", "output", "resume", "evaluate", "checkpoint", "capture_video", "task",
+                           "device", "compile", "overlap_env"}  # fmt: skip
     return [
-        f"{k} = {getattr(args, k)} (paper {v})"
-        for k, v in paper.items()
-        if k not in skip and getattr(args, k) != v
+        f"{k} = {getattr(args, k)} (paper {getattr(paper, k)})"
+        for k in Args.__dataclass_fields__
+        if k not in not_hyperparameters and getattr(args, k) != getattr(paper, k)
     ]
+
+
+def fill_task_defaults(args):
+    """Every field still None gets its value from TASK_DEFAULTS or the recipe's DEFAULTS (in that order: a
+    recipe's rule may read a backbone value); returns args."""
+    for name, rule in {**TASK_DEFAULTS, **RewardRecipe.DEFAULTS}.items():
+        if getattr(args, name) is None:
+            setattr(args, name, rule(args) if callable(rule) else rule[1].get(args.task, rule[0]))
+    return args
 
 
 class ArgumentError(ValueError):
@@ -2753,7 +2765,7 @@ def train(args):
         writer.add_scalar(tag, rate, env_steps)
         if not use_base:
             writer.add_scalar("charts/eval_return", np.mean([r[3] for r in results]), env_steps)
-        recipe.on_evaluation(recorder.frames, writer, env_steps)
+        recipe.on_evaluation(recorder.frames, bool(results[0][1]), writer, env_steps)
         if args.capture_video and recorder.video:
             path = Path(f"videos/{run_name}/iter_{iteration}.npz")
             path.parent.mkdir(parents=True, exist_ok=True)

@@ -58,6 +58,14 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 import tyro
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
+
+# ==== REWARD RECIPE IMPORTS: HiRE ====
+import hashlib
+import struct
+import warnings
+# ==== END REWARD RECIPE IMPORTS ====
 
 
 @dataclass
@@ -215,6 +223,15 @@ CPU_SCALE = dict(
     threads=1,  # with other processes on the cores, 2 torch threads ran ~10x slower than 1 (spin-waiting)
 )
 """What --cpu-scale changes (each logged as a departure from the paper's defaults)."""
+
+TASK_DEFAULTS = {
+    # field: (paper value, {task: paper value where it differs}), for the fields Args leaves at None; read
+    # by finalize_args only (appendix table "DICE-RL finetuning hyperparameters": tool_hang differs)
+    "total_iterations": (30_000, {}),
+    "policy": ("diffusion", {"tool_hang": "flow"}),
+    "updates_per_iteration": (20, {"tool_hang": 10}),
+    "bc_weight": (50.0, {"tool_hang": 100.0}),
+}
 
 
 # ==== ENV SETUP ====
@@ -1389,14 +1406,553 @@ class ExpertDemos:
 
 
 # ==== REWARD RECIPE: HiRE ====
+class RewardRecipe:
+    """HiRE: r = r_sparse + (w_dense / T_a)(gamma Phi(s_{t+h}) - Phi(s_t)), Phi = L+_B+ - lambda L-_B- (Eq. 5-6).
+
+    Phi is computed on the chunk-boundary frames the policy observes, with the frozen patch encoder; B+ is
+    the offline demo frames (every 5th, capped) mixed at rho = 0.5 with a FIFO of the terminal frames of
+    successful training episodes, B- a FIFO of the terminal frame(s) of failed ones. w_dense = 1 - success
+    rate over the last 100 training episodes, refreshed once per iteration; stored rewards are never
+    relabelled; expert chunks keep the sparse reward; evaluation episodes never feed the buffers.
+    Interface: see sparse_dice_rl.py's RewardRecipe.
+    """
+
+    DEFAULTS = {
+        "contrast_weight": (0.9, {"tool_hang": 0.3}),  # lambda (appendix "HiRE hyperparameters")
+        "kappa_neg": lambda args: args.contrast_weight * args.kappa_pos,  # the paper's kappa- = lambda kappa+
+    }
+
+    @staticmethod
+    def check_args(args):
+        """Problems of HiRE's flags (kappas finite and > 0, lambda and rho in [0, 1], counts >= 1)."""
+        problems = check_range(args, ["kappa_pos"], lo=0, lo_open=True)
+        problems += check_range(args, ["kappa_neg"], lo=0, lo_open=True)
+        problems += check_range(args, ["contrast_weight"], lo=0, hi=1)
+        problems += check_range(args, ["pos_online_weight"], lo=0, hi=1)
+        counts = ["pos_offline_stride", "pos_offline_max", "pos_online_capacity", "neg_capacity",
+                  "neg_frames_per_failure", "encoder_batch"]  # fmt: skip
+        problems += check_range(args, counts, lo=1) + check_range(args, ["ref_samples"], lo=0)
+        if args.reward_mode not in REWARD_MODES:
+            problems.append(f"--reward-mode {args.reward_mode}: choose from {', '.join(REWARD_MODES)}")
+        weights = args.encoder_weights
+        if weights not in (None, "random") and not Path(weights).expanduser().is_file():
+            problems.append(f"--encoder-weights {weights}: no such file")
+        return problems
+
+    def __init__(self, args, num_envs, base, expert):
+        self.args, self.num_envs = args, num_envs
+        self.mode = args.reward_mode
+        # encoder, reference store and Phi on the run's device; on CUDA the encoder runs under bf16 autocast
+        # (patch features cosine >= 0.99999 to float32), the potential's products stay float32
+        self.device = resolve_device(args.device)
+        self.amp = self.device.type == "cuda"
+        self.encoder = load_encoder(args.encoder, args.encoder_weights).to(self.device)
+        self.cameras = list(expert.cameras)
+        offline, goal = self.offline_references(expert)
+        offline, goal = offline.to(self.device), goal.to(self.device)
+        self.pos_buffer = PositiveBuffer(offline, args.pos_online_capacity)
+        self.neg_buffer = FeatureFIFO(args.neg_capacity, offline.shape[1], device=self.device)
+        self.goal = goal  # g* = last frame of the first demo: Phi_raw (raw-similarity mode and the figure)
+        self.potential = HirePotential(
+            self.pos_buffer,
+            self.neg_buffer,
+            kappa_pos=args.kappa_pos,
+            contrast_weight=args.contrast_weight,
+            kappa_neg=args.kappa_neg,
+            pos_online_weight=args.pos_online_weight,
+            reward_mode=self.mode,
+            ref_samples=args.ref_samples,
+            num_cameras=len(self.cameras),
+            goal=goal,
+            seed=args.seed,
+        )
+        self.phi = torch.zeros(num_envs, device=self.device)  # Phi(s_t) of each env's frame, when observed
+        self.history = [deque(maxlen=args.neg_frames_per_failure) for _ in range(num_envs)]
+        self.w_dense, self.seconds, self.chunks, self.last = 1.0, 0.0, 0, {}
+        print(
+            f"HiRE: encoder {args.encoder} ({self.encoder.weights_source}), B+_off {len(offline)} frames, "
+            f"kappa+ {args.kappa_pos}, kappa- {args.kappa_neg}, lambda {args.contrast_weight}, "
+            f"mode {self.mode}"
+        )
+
+    def encode(self, rgb):
+        """rgb uint8 [N, C, H, W, 3] -> flattened normalised patch features [N, C*P*D] bfloat16."""
+        return encode_states(
+            self.encoder, torch.as_tensor(np.asarray(rgb)), self.args.encoder_batch, self.amp
+        )
+
+    def offline_references(self, expert):
+        """B+_off features (and the goal g*), from the on-disk cache keyed by dataset, encoder and weights."""
+        a = self.args
+        with h5py.File(expert.path, "r") as f:
+            lengths = [len(f["data"][n]["actions"]) for n in expert.names]
+            pairs = offline_frame_indices(lengths, a.pos_offline_stride, a.pos_offline_max)
+            st = os.stat(expert.path)
+            key = json.dumps([os.path.abspath(expert.path), st.st_size, st.st_mtime_ns, expert.names, a.encoder,
+                              self.encoder.weights_source, a.pos_offline_stride, a.pos_offline_max, self.cameras])  # fmt: skip
+            path = Path(a.feature_cache) / f"{hashlib.sha256(key.encode()).hexdigest()[:16]}.pt"
+            if path.is_file():
+                cached = torch.load(path, map_location="cpu", weights_only=True)
+                print(f"HiRE: offline references from the cache {path}")
+                return cached["offline"], cached["goal"]
+            t0, feats = time.time(), []
+            for demo, t in pairs + [(0, lengths[0] - 1)]:  # the last row is g*
+                g = f["data"][expert.names[demo]]["obs"]
+                feats.append(np.stack([g[f"{c}_image"][t] for c in self.cameras]))
+        rgb = np.stack(feats)
+        x = torch.cat([self.encode(rgb[i : i + 256]) for i in range(0, len(rgb), 256)])
+        print(
+            f"HiRE: encoded {len(rgb)} x {len(self.cameras)} reference frames in {time.time() - t0:.0f} s -> {path}"
+        )
+        x = x.cpu()
+        save_atomic({"offline": x[:-1].clone(), "goal": x[-1].clone(), "key": key}, path)
+        return x[:-1], x[-1]
+
+    def reset(self, obs, mask):
+        idx = np.flatnonzero(mask)
+        x = self.encode(obs["rgb"][idx])
+        self.phi[torch.as_tensor(idx, device=self.device)] = self.potential(x)
+        for k, i in enumerate(idx):
+            self.history[i].clear()
+            self.history[i].append(x[k])
+
+    def __call__(self, next_obs, r_sparse, terminated, truncated):
+        t0 = time.time()
+        x = self.encode(next_obs["rgb"])
+        phi_next = self.potential(x)
+        r_sparse_t = torch.as_tensor(r_sparse, device=self.device)
+        r = shaped_reward(r_sparse_t, self.phi, phi_next, self.w_dense, self.args.gamma, CHUNK, self.mode)
+        if self.args.sparse_successes:  # the release's tool_hang option: successes keep the sparse reward
+            r = torch.where(torch.as_tensor(terminated, device=self.device), r_sparse_t, r)
+        r = r.cpu()
+        self.last = {"hire/phi": phi_next.mean().item(), "hire/shaping": (r - r_sparse_t.cpu()).mean().item()}
+        for i in range(self.num_envs):
+            self.history[i].append(x[i])
+            if terminated[i]:  # the frame on which success was detected
+                self.pos_buffer.add_online(x[i : i + 1])
+            elif truncated[i]:  # a timeout is a failure: its last K frames
+                self.neg_buffer.add(torch.stack(list(self.history[i])))
+        self.phi = phi_next.clone()  # reset() overwrites the envs that start a new episode
+        self.seconds += time.time() - t0
+        self.chunks += self.num_envs
+        return r.numpy().astype(np.float32)
+
+    def expert_rewards(self, r_sparse):
+        return np.asarray(r_sparse, np.float32)  # sparse only (demonstrations need no shaping)
+
+    def update(self, iteration, recent):
+        self.w_dense = 1.0 - float(np.mean(recent)) if recent else 1.0
+        out = dict(
+            self.last, **{"hire/w_dense": self.w_dense, "hire/pos_online_size": len(self.pos_buffer.online)}
+        )
+        out["hire/neg_size"] = len(self.neg_buffer)
+        out["hire/pos_offline_size"] = len(self.pos_buffer.offline)
+        out["hire/seconds_per_chunk"] = self.seconds / max(1, self.chunks)
+        return out
+
+    def on_evaluation(self, frames, success, writer, step):
+        """Phi_raw (similarity to g*) and Phi_HiRE along the first evaluation episode (the paper's landscape)."""
+        if not frames:
+            return
+        x = self.encode(np.stack(frames))
+        raw, hire = raw_similarity_potential(x, self.goal).cpu(), self.potential(x).cpu()
+        curves = {"Phi_raw = sim(s, g*)": raw.numpy(), "Phi_HiRE (Eq. 5)": hire.numpy()}
+        reward_landscape(writer, "hire/reward_landscape", step, curves, success)
+        if self.args.save_buffers:
+            path = Path(writer.log_dir) / f"buffers_{step}.pt"
+            save_atomic({"pos_offline": self.pos_buffer.offline.cpu(), "pos_online": self.pos_buffer.online.ordered().cpu(),
+                         "neg": self.neg_buffer.ordered().cpu(), "episode": x.cpu()}, path)  # fmt: skip
+
+    def state_dict(self):
+        return {"potential": self.potential.state_dict(), "phi": self.phi.cpu(), "w_dense": self.w_dense,
+                "history": [torch.stack(list(h)).cpu() if h else None for h in self.history]}  # fmt: skip
+
+    def load_state_dict(self, state):
+        self.potential.load_state_dict(state["potential"])
+        self.phi, self.w_dense = state["phi"].to(self.device).clone(), state["w_dense"]
+        for h, saved in zip(self.history, state["history"]):
+            h.clear()
+            h.extend([] if saved is None else list(saved.to(self.device)))
+
+
 # ==== HIRE POTENTIAL ====
-# Encoders, potential, buffers and shaping: carried byte-identically by real_yam.py (tests/test_shared_blocks.py).
-import struct  # noqa: E402  (only the HiRE recipe needs these)
-import urllib.request  # noqa: E402
-import warnings  # noqa: E402
+# Shaping, potential and buffers of the paper's Sec. 4 (carried byte-identically by real_yam.py), read in
+# the paper's order: Eq. 6 first, then Phi (Eq. 5), then the buffers it is computed over.
+REWARD_MODES = ("hire", "positive-only", "no-pbrs", "raw-similarity")
 
-# ---------------------------------------------------------------- FROZEN ENCODERS
 
+# ---------------------------------------------------------------- SHAPING (Eq. 6 with w = w_dense / T_a)
+
+
+def shaped_reward(
+    r_sparse: torch.Tensor | float,
+    phi: torch.Tensor | float,
+    phi_next: torch.Tensor | float,
+    w_dense: torch.Tensor | float,
+    gamma: float,
+    chunk_len: int,
+    reward_mode: str,
+) -> torch.Tensor | float:
+    """Reward stored for one chunk transition s_t -> s_{t+h}; all arguments broadcast, e.g. [num_envs].
+
+    hire / positive-only: r_sparse + (w_dense / T_a) (gamma Phi(s_{t+h}) - Phi(s_t)), exact PBRS of the
+    chunk-level MDP the critic learns (gamma is the critic's per-chunk discount).
+    no-pbrs / raw-similarity: r_sparse + (w_dense / T_a) Phi(s_{t+h}) (App. "Reward Composition").
+    Pass as `phi` the value computed when s_t was observed (the previous transition's `phi_next`), not a
+    recomputation with newer buffers, so the discounted chunk sum telescopes: for fixed w over K chunks,
+    sum_k gamma^k r_k = sum_k gamma^k r_sparse_k + (w / T_a) (gamma^K Phi(s_K) - Phi(s_0)).
+    """
+    if reward_mode in ("hire", "positive-only"):
+        return r_sparse + (w_dense / chunk_len) * (gamma * phi_next - phi)
+    if reward_mode in ("no-pbrs", "raw-similarity"):
+        return r_sparse + (w_dense / chunk_len) * phi_next
+    raise ValueError(f"reward_mode {reward_mode!r}: not one of {REWARD_MODES}")
+
+
+# ---------------------------------------------------------------- HiRE POTENTIAL (paper Eq. 5)
+
+
+def flatten_features(tokens: torch.Tensor) -> torch.Tensor:
+    """Patch tokens [B, C, P, D] of C cameras -> state features [B, C*P*D] bfloat16.
+
+    Each token is L2-normalised and scaled by 1/sqrt(C*P), so the inner product of two flattened
+    states is sim(s, g) = (1/C) sum_c (1/P) sum_p <u_cp(s), u_cp(g)>, the camera-averaged patch-averaged
+    cosine similarity of App. "HiRE reward". Stored in bfloat16 (half the memory; < 1e-3 error in sim).
+    """
+    b, c, p, d = tokens.shape
+    u = F.normalize(tokens.float(), dim=-1) * (c * p) ** -0.5
+    return u.reshape(b, c * p * d).to(torch.bfloat16)
+
+
+def similarity(x: torch.Tensor, refs: torch.Tensor) -> torch.Tensor:
+    """sim of N states to M references: x [N, F], refs [M, F] (flatten_features, bf16) -> [N, M] float32.
+
+    x @ refs^T at bf16 GEMM speed with float32-level accuracy and no float32 copy of the store. A bf16
+    GEMM accumulates in float32 but rounds its *output* to bf16 (error up to 2e-3 near sim = 1, ~3e-4 in
+    Phi). On CUDA, where torch has it, one GEMM with a float32 output (`torch.mm(..., out_dtype=...)`);
+    elsewhere two bf16 GEMMs: y1 = x refs^T (rounded), then y2 = x refs^T - y1, whose subtraction happens
+    in float32 inside the second GEMM (addmm, beta = -1) before y2 is rounded relative to its own tiny size,
+    so y1 + y2 is good to ~1e-6 (benchmarks/potential.py; tests/test_device.py checks it against float64).
+    """
+    n, m = x.shape[0], refs.shape[0]
+    if m == 0:
+        return torch.empty(n, 0, dtype=torch.float32, device=x.device)
+    x = x.to(torch.bfloat16)
+    rt = refs.to(x.device, torch.bfloat16).T
+    if x.is_cuda:
+        try:
+            return torch.mm(x, rt, out_dtype=torch.float32)
+        except (TypeError, RuntimeError, NotImplementedError):
+            pass  # a torch without the mixed-precision GEMM: the two-GEMM form below
+    if n > 1 and x.numel() == 1_572_864:
+        # torch 2.13's CPU bf16 GEMM dies of SIGFPE (no traceback) when its left operand has exactly this
+        # many elements and more than one row, e.g. 8 DINOv2 states of 2 x 256 x 384: one zero row more
+        x = torch.cat([x, x.new_zeros(1, x.shape[1])])
+    y1 = x @ rt
+    return (y1.float() + torch.addmm(y1, x, rt, beta=-1).float())[:n]
+
+
+def log_mean_exp(sim: torch.Tensor, kappa: float) -> torch.Tensor:
+    """L^kappa_B = (1/kappa) log mean_g exp(kappa sim(s, g)): sim [N, M], M > 0 -> [N] (the operator L of paper Sec. 4.1).
+
+    logsumexp minus log M: exact and stable for any kappa (kappa -> inf gives max_g sim).
+    """
+    assert sim.shape[-1] > 0, "log-mean-exp over an empty buffer"
+    return (torch.logsumexp(kappa * sim, dim=-1) - math.log(sim.shape[-1])) / kappa
+
+
+def mixture_log_mean_exp(sims: list[torch.Tensor], weights: list[float], kappa: float) -> torch.Tensor:
+    """(1/kappa) log sum_i w_i mean_{g in B_i} exp(kappa sim): sims [N, M_i] -> [N].
+
+    Empty parts (M_i = 0) and zero weights drop out and the remaining weights are renormalised, so the
+    online part of B+ gets weight rho only once it is non-empty (paper Sec. 4.2). All parts empty -> 0.
+    """
+    terms, total = [], 0.0
+    for sim, w in zip(sims, weights):
+        if sim.shape[-1] > 0 and w > 0:
+            terms.append(kappa * sim + math.log(w / sim.shape[-1]))
+            total += w
+    if not terms:
+        return torch.zeros(sims[0].shape[0], device=sims[0].device)
+    return (torch.logsumexp(torch.cat(terms, dim=-1), dim=-1) - math.log(total)) / kappa
+
+
+def hire_potential(
+    x: torch.Tensor,
+    pos_offline: torch.Tensor,
+    pos_online: torch.Tensor,
+    neg: torch.Tensor | None,
+    *,
+    kappa_pos: float,
+    contrast_weight: float,
+    kappa_neg: float,
+    pos_online_weight: float,
+) -> torch.Tensor:
+    """Phi_HiRE(s) = L^{kappa+}_{B+}(sim) - lambda L^{kappa-}_{B-}(sim) (Eq. 5), the exact expectation.
+
+    x [N, F] state features; pos_offline [M_off, F], pos_online [M_on, F], neg [M_neg, F] (or None)
+    reference features, all from flatten_features. Returns [N] float32.
+    B+ is the mixture (1 - rho) B+_off + rho B+_on, rho = pos_online_weight once B+_on is non-empty.
+    An empty (or None) B- contributes 0. The paper derives kappa- = lambda * kappa+ (finalize_args resolves
+    it when --kappa-neg is not given); both may be set independently for ablations.
+    """
+    phi = mixture_log_mean_exp(
+        [similarity(x, pos_offline), similarity(x, pos_online)],
+        [1.0 - pos_online_weight, pos_online_weight],
+        kappa_pos,
+    )
+    if neg is not None and neg.shape[0] > 0 and contrast_weight != 0:
+        phi = phi - contrast_weight * log_mean_exp(similarity(x, neg), kappa_neg)
+    return phi
+
+
+def per_camera_similarity(x: torch.Tensor, refs: torch.Tensor, num_cameras: int) -> torch.Tensor:
+    """Per-camera sim: x [N, F], refs [K, F] (F = C*P*D) -> [N, C, K] float32, each (1/P) sum_p cos.
+
+    A camera's slice of a flattened state carries the factor 1/sqrt(C*P), so its products sum to
+    sim_c / C; multiplying by C restores the per-camera patch-averaged cosine.
+    """
+    n, k = x.shape[0], refs.shape[0]
+    xc = x.reshape(n, num_cameras, -1).float()
+    rc = refs.reshape(k, num_cameras, -1).to(x.device, torch.float32)
+    return torch.stack([xc[:, c] @ rc[:, c].T for c in range(num_cameras)], dim=1) * num_cameras
+
+
+def sampled_hire_potential(
+    x: torch.Tensor,
+    pos_offline: torch.Tensor,
+    pos_online: torch.Tensor,
+    neg: torch.Tensor | None,
+    ref_samples: int,
+    num_cameras: int,
+    *,
+    kappa_pos: float,
+    contrast_weight: float,
+    pos_online_weight: float,
+    generator: torch.Generator | None = None,
+) -> torch.Tensor:
+    """The HiRE release's sampled potential (`--ref-samples K`), for comparison only: x [N, F] -> [N].
+
+    Differences from Eq. 5: K references are drawn per buffer at every call (with
+    replacement, the same K for the whole batch; for B+, round(rho*K) from the online part once it is
+    non-empty and the rest from the offline part), ONE temperature kappa_pos for both buffers, no
+    -log K term, and the log-sum-exp is taken per camera and the cameras' potentials are averaged.
+    Phi is therefore noisy from call to call.
+    """
+
+    def draw(buf: torch.Tensor, count: int) -> torch.Tensor:
+        idx = torch.randint(buf.shape[0], (count,), generator=generator)
+        return buf[idx.to(buf.device)]
+
+    n_on = round(pos_online_weight * ref_samples) if pos_online.shape[0] > 0 else 0
+    parts = [draw(pos_online, n_on)] if n_on else []
+    if pos_offline.shape[0] > 0:
+        parts.append(draw(pos_offline, ref_samples - n_on))
+    elif pos_online.shape[0] > 0 and n_on < ref_samples:
+        parts.append(draw(pos_online, ref_samples - n_on))
+    phi = torch.zeros(x.shape[0], num_cameras, device=x.device)
+    if parts:
+        sim_pos = per_camera_similarity(x, torch.cat(parts), num_cameras)
+        phi = phi + torch.logsumexp(kappa_pos * sim_pos, dim=-1) / kappa_pos
+    if neg is not None and neg.shape[0] > 0 and contrast_weight != 0:
+        sim_neg = per_camera_similarity(x, draw(neg, ref_samples), num_cameras)
+        phi = phi - contrast_weight * torch.logsumexp(kappa_pos * sim_neg, dim=-1) / kappa_pos
+    return phi.mean(dim=1)
+
+
+def raw_similarity_potential(x: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
+    """Phi_raw(s) = sim(s, g*) (the `raw-similarity` ablation; Sec. 5.4): x [N, F], goal [F] -> [N]."""
+    return similarity(x, goal.reshape(1, -1))[:, 0]
+
+
+class HirePotential:
+    """Phi(s) for the chosen `--reward-mode`, over pos_buffer / neg_buffer: x [N, F] -> [N] float32.
+
+    hire / no-pbrs: Eq. 5; positive-only: the B- term dropped (App. "Buffer Design");
+    raw-similarity: sim(s, g*) with `goal` [F] = last frame of the first expert demo (App. "Reward
+    Composition"). ref_samples > 0 switches to the release's sampled variant (sampled_hire_potential).
+    """
+
+    def __init__(
+        self,
+        pos_buffer: "PositiveBuffer",
+        neg_buffer: "FeatureFIFO",
+        *,
+        kappa_pos: float,
+        contrast_weight: float,
+        kappa_neg: float,
+        pos_online_weight: float,
+        reward_mode: str,
+        ref_samples: int,
+        num_cameras: int,
+        goal: torch.Tensor | None,
+        seed: int,
+    ):
+        self.pos_buffer, self.neg_buffer = pos_buffer, neg_buffer
+        self.kappa_pos, self.contrast_weight, self.kappa_neg = kappa_pos, contrast_weight, kappa_neg
+        self.pos_online_weight, self.reward_mode = pos_online_weight, reward_mode
+        self.ref_samples, self.num_cameras, self.goal = ref_samples, num_cameras, goal
+        self.generator = torch.Generator().manual_seed(seed)  # only the sampled variant draws
+
+    def __call__(self, x: torch.Tensor) -> torch.Tensor:
+        if self.reward_mode == "raw-similarity":
+            return raw_similarity_potential(x, self.goal)
+        neg = None if self.reward_mode == "positive-only" else self.neg_buffer.features()
+        pos_off, pos_on = self.pos_buffer.offline, self.pos_buffer.online.features()
+        if self.ref_samples > 0:
+            return sampled_hire_potential(
+                x,
+                pos_off,
+                pos_on,
+                neg,
+                self.ref_samples,
+                self.num_cameras,
+                kappa_pos=self.kappa_pos,
+                contrast_weight=self.contrast_weight,
+                pos_online_weight=self.pos_online_weight,
+                generator=self.generator,
+            )
+        return hire_potential(
+            x,
+            pos_off,
+            pos_on,
+            neg,
+            kappa_pos=self.kappa_pos,
+            contrast_weight=self.contrast_weight,
+            kappa_neg=self.kappa_neg,
+            pos_online_weight=self.pos_online_weight,
+        )
+
+    def state_dict(self) -> dict:
+        """Both buffers' online contents and the sampler's RNG, for an exact resume."""
+        pos, neg = self.pos_buffer.state_dict(), self.neg_buffer.state_dict()
+        return {"pos": pos, "neg": neg, "rng": self.generator.get_state()}
+
+    def load_state_dict(self, state: dict):
+        self.pos_buffer.load_state_dict(state["pos"])
+        self.neg_buffer.load_state_dict(state["neg"])
+        self.generator.set_state(state["rng"])
+
+
+# ---------------------------------------------------------------- BUFFERS (B+ = B+_off mixed with B+_on, B-)
+class FeatureFIFO:
+    """First-in-first-out store of reference features: at most `capacity` rows [capacity, dim] bfloat16.
+
+    B+_on and B- of paper Sec. 4.2 (capacity 128; 1024 for tool_hang's B- in the release).
+    Preallocated, so adding never reallocates; the oldest rows are overwritten first.
+    """
+
+    def __init__(self, capacity: int, dim: int, device: str | torch.device = "cpu"):
+        assert capacity > 0
+        self.capacity, self.dim = capacity, dim
+        self.data = torch.zeros(capacity, dim, dtype=torch.bfloat16, device=device)
+        self.next = 0  # slot of the next write
+        self.size = 0
+        self.total_added = 0
+
+    def __len__(self) -> int:
+        return self.size
+
+    def add(self, feats: torch.Tensor):
+        """Append rows feats [n, dim] (oldest first); beyond capacity the oldest stored rows are dropped."""
+        feats = feats.reshape(-1, self.dim)
+        self.total_added += feats.shape[0]
+        feats = feats[-self.capacity :]  # of one oversized batch only the newest rows survive
+        n = feats.shape[0]
+        idx = (self.next + torch.arange(n)) % self.capacity
+        self.data[idx.to(self.data.device)] = feats.to(self.data.device, torch.bfloat16)
+        self.next = (self.next + n) % self.capacity
+        self.size = min(self.size + n, self.capacity)
+
+    def features(self) -> torch.Tensor:
+        """The stored rows [size, dim] in storage order (a view, no copy; order is irrelevant to Phi)."""
+        return self.data[: self.size]
+
+    def ordered(self) -> torch.Tensor:
+        """The stored rows [size, dim], oldest first (a copy)."""
+        if self.size < self.capacity:
+            return self.data[: self.size].clone()
+        return torch.cat((self.data[self.next :], self.data[: self.next]))
+
+    def state_dict(self) -> dict:
+        return {"capacity": self.capacity, "features": self.ordered().cpu(), "total_added": self.total_added}
+
+    def load_state_dict(self, state: dict):
+        assert state["capacity"] == self.capacity, (state["capacity"], self.capacity)
+        self.next = self.size = 0
+        self.data.zero_()
+        self.add(state["features"])
+        self.total_added = state["total_added"]
+
+
+def offline_frame_indices(
+    demo_lengths: list[int], stride: int = 5, max_refs: int = 4096
+) -> list[tuple[int, int]]:
+    """(demo, frame) pairs of B+_off: every `stride`-th frame of each demo, first and last frame included.
+
+    Above `max_refs` (`--pos-offline-max`) the list is subsampled uniformly: evenly spaced over the
+    concatenated list, so every demo and every phase keeps its share, deterministically.
+    """
+    pairs = []
+    for demo, length in enumerate(demo_lengths):
+        if length <= 0:
+            continue
+        frames = list(range(0, length, stride))
+        if frames[-1] != length - 1:
+            frames.append(length - 1)
+        pairs += [(demo, t) for t in frames]
+    if len(pairs) > max_refs:
+        keep = np.round(np.linspace(0, len(pairs) - 1, max_refs)).astype(int)
+        pairs = [pairs[i] for i in keep]
+    return pairs
+
+
+class PositiveBuffer:
+    """B+ = B+_off (fixed expert-demo references [M_off, F]) + B+_on (FIFO of online success frames).
+
+    Only the online part is saved in state_dict: the offline part is re-encoded from the demos at start-up
+    (4096 references are 1.6 GB), and its size is checked on load.
+    """
+
+    def __init__(self, offline: torch.Tensor, online_capacity: int = 128):
+        self.offline = offline.to(torch.bfloat16)
+        self.online = FeatureFIFO(online_capacity, offline.shape[1], device=offline.device)
+
+    def __len__(self) -> int:
+        return self.offline.shape[0] + len(self.online)
+
+    def add_online(self, feats: torch.Tensor):
+        """feats [n, F]: terminal frames of successful training episodes."""
+        self.online.add(feats)
+
+    def state_dict(self) -> dict:
+        return {"offline_count": self.offline.shape[0], "online": self.online.state_dict()}
+
+    def load_state_dict(self, state: dict):
+        assert state["offline_count"] == self.offline.shape[0], (
+            "offline references differ from the checkpoint's"
+        )
+        self.online.load_state_dict(state["online"])
+
+
+def encode_states(
+    encoder: "FrozenPatchEncoder", rgb: torch.Tensor, batch_size: int = 64, amp_bf16: bool = False
+) -> torch.Tensor:
+    """Camera frames [B, C, H, W, 3] uint8 -> state features [B, C*P*D] bfloat16 (flatten_features)."""
+    b, c = rgb.shape[:2]
+    frames = torch.as_tensor(rgb).reshape(b * c, *rgb.shape[2:])
+    tokens = torch.cat(
+        [encoder.encode(frames[i : i + batch_size], amp_bf16) for i in range(0, b * c, batch_size)]
+    )
+    return flatten_features(tokens.reshape(b, c, *tokens.shape[1:]))
+
+
+# ==== END HIRE POTENTIAL ====
+
+
+# ==== FROZEN ENCODERS ====
+# The frozen patch encoders the potential reads (paper Sec. 4.1: DINOv2 by default), their weights and
+# loading rules; nothing here is trained. Carried byte-identically by real_yam.py.
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 
@@ -1809,33 +2365,6 @@ def read_safetensors(path: str | os.PathLike, prefix: str = "") -> dict[str, tor
     return tensors
 
 
-def write_safetensors(
-    tensors: dict[str, torch.Tensor], path: str | os.PathLike, metadata: dict | None = None
-):
-    """Write {name: tensor} as a .safetensors file (header padded with spaces to 8-byte alignment)."""
-    names = {v: k for k, v in SAFETENSORS_DTYPES.items()}
-    header, blobs, offset = {}, [], 0
-    for name in sorted(tensors):
-        t = tensors[name].detach().cpu().contiguous()
-        blob = t.reshape(-1).view(torch.uint8).numpy().tobytes() if t.numel() else b""
-        header[name] = {
-            "dtype": names[t.dtype],
-            "shape": list(t.shape),
-            "data_offsets": [offset, offset + len(blob)],
-        }
-        blobs.append(blob)
-        offset += len(blob)
-    if metadata:
-        header["__metadata__"] = {str(k): str(v) for k, v in metadata.items()}
-    text = json.dumps(header, separators=(",", ":")).encode()
-    text += b" " * (-len(text) % 8)
-    with open(path, "wb") as f:
-        f.write(struct.pack("<Q", len(text)))
-        f.write(text)
-        for blob in blobs:
-            f.write(blob)
-
-
 # ---- loading rules: explicit path, then the cache, then a download; random only when asked ----
 
 ENCODER_WEIGHTS = {
@@ -1871,18 +2400,10 @@ class RandomEncoderWeightsWarning(UserWarning):
     """The reward encoder runs with random weights: the potential is NOT the paper's."""
 
 
-def _download(url: str, dst: Path, timeout: float = 60.0):
-    """Fetch `url` to `dst` via a temporary file (an interrupted download never looks complete)."""
+def _download(url: str, dst: Path):
+    """Fetch `url` to `dst` with torch.hub (it writes a temporary file and renames it when complete)."""
     dst.parent.mkdir(parents=True, exist_ok=True)
-    tmp = dst.with_name(dst.name + ".partial")
-    print(f"downloading {url} -> {dst}", file=sys.stderr)
-    try:
-        with urllib.request.urlopen(url, timeout=timeout) as response, open(tmp, "wb") as f:
-            while chunk := response.read(1 << 20):
-                f.write(chunk)
-        os.replace(tmp, dst)
-    finally:
-        tmp.unlink(missing_ok=True)
+    torch.hub.download_url_to_file(url, str(dst), progress=sys.stderr.isatty())
 
 
 def _cached_weights(name: str) -> list[Path]:
@@ -1988,538 +2509,7 @@ def load_encoder(
     return model.eval().requires_grad_(False)
 
 
-# ---------------------------------------------------------------- HiRE POTENTIAL (paper Eq. 5)
-
-
-def flatten_features(tokens: torch.Tensor) -> torch.Tensor:
-    """Patch tokens [B, C, P, D] of C cameras -> state features [B, C*P*D] bfloat16.
-
-    Each token is L2-normalised and scaled by 1/sqrt(C*P), so the inner product of two flattened
-    states is sim(s, g) = (1/C) sum_c (1/P) sum_p <u_cp(s), u_cp(g)>, the camera-averaged patch-averaged
-    cosine similarity of App. "HiRE reward". Stored in bfloat16 (half the memory; < 1e-3 error in sim).
-    """
-    b, c, p, d = tokens.shape
-    u = F.normalize(tokens.float(), dim=-1) * (c * p) ** -0.5
-    return u.reshape(b, c * p * d).to(torch.bfloat16)
-
-
-def similarity(x: torch.Tensor, refs: torch.Tensor) -> torch.Tensor:
-    """sim of N states to M references: x [N, F], refs [M, F] (flatten_features, bf16) -> [N, M] float32.
-
-    x @ refs^T at bf16 GEMM speed with float32-level accuracy and no float32 copy of the store. A bf16
-    GEMM accumulates in float32 but rounds its *output* to bf16 (error up to 2e-3 near sim = 1, ~3e-4 in
-    Phi). On CUDA, where torch has it, one GEMM with a float32 output (`torch.mm(..., out_dtype=...)`);
-    elsewhere two bf16 GEMMs: y1 = x refs^T (rounded), then y2 = x refs^T - y1, whose subtraction happens
-    in float32 inside the second GEMM (addmm, beta = -1) before y2 is rounded relative to its own tiny size,
-    so y1 + y2 is good to ~1e-6 (benchmarks/potential.py; tests/test_device.py checks it against float64).
-    """
-    n, m = x.shape[0], refs.shape[0]
-    if m == 0:
-        return torch.empty(n, 0, dtype=torch.float32, device=x.device)
-    x = x.to(torch.bfloat16)
-    rt = refs.to(x.device, torch.bfloat16).T
-    if x.is_cuda:
-        try:
-            return torch.mm(x, rt, out_dtype=torch.float32)
-        except (TypeError, RuntimeError, NotImplementedError):
-            pass  # a torch without the mixed-precision GEMM: the two-GEMM form below
-    if n > 1 and x.numel() == 1_572_864:
-        # torch 2.13's CPU bf16 GEMM dies of SIGFPE (no traceback) when its left operand has exactly this
-        # many elements and more than one row, e.g. 8 DINOv2 states of 2 x 256 x 384: one zero row more
-        x = torch.cat([x, x.new_zeros(1, x.shape[1])])
-    y1 = x @ rt
-    return (y1.float() + torch.addmm(y1, x, rt, beta=-1).float())[:n]
-
-
-def log_mean_exp(sim: torch.Tensor, kappa: float) -> torch.Tensor:
-    """L^kappa_B = (1/kappa) log mean_g exp(kappa sim(s, g)): sim [N, M], M > 0 -> [N] (the operator L of paper Sec. 4.1).
-
-    logsumexp minus log M: exact and stable for any kappa (kappa -> inf gives max_g sim).
-    """
-    assert sim.shape[-1] > 0, "log-mean-exp over an empty buffer"
-    return (torch.logsumexp(kappa * sim, dim=-1) - math.log(sim.shape[-1])) / kappa
-
-
-def mixture_log_mean_exp(sims: list[torch.Tensor], weights: list[float], kappa: float) -> torch.Tensor:
-    """(1/kappa) log sum_i w_i mean_{g in B_i} exp(kappa sim): sims [N, M_i] -> [N].
-
-    Empty parts (M_i = 0) and zero weights drop out and the remaining weights are renormalised, so the
-    online part of B+ gets weight rho only once it is non-empty (paper Sec. 4.2). All parts empty -> 0.
-    """
-    terms, total = [], 0.0
-    for sim, w in zip(sims, weights):
-        if sim.shape[-1] > 0 and w > 0:
-            terms.append(kappa * sim + math.log(w / sim.shape[-1]))
-            total += w
-    if not terms:
-        return torch.zeros(sims[0].shape[0], device=sims[0].device)
-    return (torch.logsumexp(torch.cat(terms, dim=-1), dim=-1) - math.log(total)) / kappa
-
-
-def hire_potential(
-    x: torch.Tensor,
-    pos_offline: torch.Tensor,
-    pos_online: torch.Tensor,
-    neg: torch.Tensor | None,
-    kappa_pos: float = 10.0,
-    contrast_weight: float = 0.9,
-    kappa_neg: float | None = None,
-    pos_online_weight: float = 0.5,
-) -> torch.Tensor:
-    """Phi_HiRE(s) = L^{kappa+}_{B+}(sim) - lambda L^{kappa-}_{B-}(sim) (Eq. 5), the exact expectation.
-
-    x [N, F] state features; pos_offline [M_off, F], pos_online [M_on, F], neg [M_neg, F] (or None)
-    reference features, all from flatten_features. Returns [N] float32.
-    B+ is the mixture (1 - rho) B+_off + rho B+_on, rho = pos_online_weight once B+_on is non-empty.
-    An empty (or None) B- contributes 0. kappa_neg defaults to lambda * kappa_pos, the paper's
-    lambda = kappa-/kappa+; both may be set independently for ablations.
-    """
-    kappa_neg = contrast_weight * kappa_pos if kappa_neg is None else kappa_neg
-    phi = mixture_log_mean_exp(
-        [similarity(x, pos_offline), similarity(x, pos_online)],
-        [1.0 - pos_online_weight, pos_online_weight],
-        kappa_pos,
-    )
-    if neg is not None and neg.shape[0] > 0 and contrast_weight != 0:
-        phi = phi - contrast_weight * log_mean_exp(similarity(x, neg), kappa_neg)
-    return phi
-
-
-def per_camera_similarity(x: torch.Tensor, refs: torch.Tensor, num_cameras: int) -> torch.Tensor:
-    """Per-camera sim: x [N, F], refs [K, F] (F = C*P*D) -> [N, C, K] float32, each (1/P) sum_p cos.
-
-    A camera's slice of a flattened state carries the factor 1/sqrt(C*P), so its products sum to
-    sim_c / C; multiplying by C restores the per-camera patch-averaged cosine.
-    """
-    n, k = x.shape[0], refs.shape[0]
-    xc = x.reshape(n, num_cameras, -1).float()
-    rc = refs.reshape(k, num_cameras, -1).to(x.device, torch.float32)
-    return torch.stack([xc[:, c] @ rc[:, c].T for c in range(num_cameras)], dim=1) * num_cameras
-
-
-def sampled_hire_potential(
-    x: torch.Tensor,
-    pos_offline: torch.Tensor,
-    pos_online: torch.Tensor,
-    neg: torch.Tensor | None,
-    ref_samples: int,
-    num_cameras: int,
-    kappa_pos: float = 10.0,
-    contrast_weight: float = 0.9,
-    pos_online_weight: float = 0.5,
-    generator: torch.Generator | None = None,
-) -> torch.Tensor:
-    """The HiRE release's sampled potential (`--ref-samples K`), for comparison only: x [N, F] -> [N].
-
-    Differences from Eq. 5: K references are drawn per buffer at every call (with
-    replacement, the same K for the whole batch; for B+, round(rho*K) from the online part once it is
-    non-empty and the rest from the offline part), ONE temperature kappa_pos for both buffers, no
-    -log K term, and the log-sum-exp is taken per camera and the cameras' potentials are averaged.
-    Phi is therefore noisy from call to call.
-    """
-
-    def draw(buf: torch.Tensor, count: int) -> torch.Tensor:
-        idx = torch.randint(buf.shape[0], (count,), generator=generator)
-        return buf[idx.to(buf.device)]
-
-    n_on = round(pos_online_weight * ref_samples) if pos_online.shape[0] > 0 else 0
-    parts = [draw(pos_online, n_on)] if n_on else []
-    if pos_offline.shape[0] > 0:
-        parts.append(draw(pos_offline, ref_samples - n_on))
-    elif pos_online.shape[0] > 0 and n_on < ref_samples:
-        parts.append(draw(pos_online, ref_samples - n_on))
-    phi = torch.zeros(x.shape[0], num_cameras, device=x.device)
-    if parts:
-        sim_pos = per_camera_similarity(x, torch.cat(parts), num_cameras)
-        phi = phi + torch.logsumexp(kappa_pos * sim_pos, dim=-1) / kappa_pos
-    if neg is not None and neg.shape[0] > 0 and contrast_weight != 0:
-        sim_neg = per_camera_similarity(x, draw(neg, ref_samples), num_cameras)
-        phi = phi - contrast_weight * torch.logsumexp(kappa_pos * sim_neg, dim=-1) / kappa_pos
-    return phi.mean(dim=1)
-
-
-def raw_similarity_potential(x: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
-    """Phi_raw(s) = sim(s, g*) (the `raw-similarity` ablation; Sec. 5.4): x [N, F], goal [F] -> [N]."""
-    return similarity(x, goal.reshape(1, -1))[:, 0]
-
-
-class FeatureFIFO:
-    """First-in-first-out store of reference features: at most `capacity` rows [capacity, dim] bfloat16.
-
-    B+_on and B- of paper Sec. 4.2 (capacity 128; 1024 for tool_hang's B- in the release).
-    Preallocated, so adding never reallocates; the oldest rows are overwritten first.
-    """
-
-    def __init__(self, capacity: int, dim: int, device: str | torch.device = "cpu"):
-        assert capacity > 0
-        self.capacity, self.dim = capacity, dim
-        self.data = torch.zeros(capacity, dim, dtype=torch.bfloat16, device=device)
-        self.next = 0  # slot of the next write
-        self.size = 0
-        self.total_added = 0
-
-    def __len__(self) -> int:
-        return self.size
-
-    def add(self, feats: torch.Tensor):
-        """Append rows feats [n, dim] (oldest first); beyond capacity the oldest stored rows are dropped."""
-        feats = feats.reshape(-1, self.dim)
-        self.total_added += feats.shape[0]
-        feats = feats[-self.capacity :]  # of one oversized batch only the newest rows survive
-        n = feats.shape[0]
-        idx = (self.next + torch.arange(n)) % self.capacity
-        self.data[idx.to(self.data.device)] = feats.to(self.data.device, torch.bfloat16)
-        self.next = (self.next + n) % self.capacity
-        self.size = min(self.size + n, self.capacity)
-
-    def features(self) -> torch.Tensor:
-        """The stored rows [size, dim] in storage order (a view, no copy; order is irrelevant to Phi)."""
-        return self.data[: self.size]
-
-    def ordered(self) -> torch.Tensor:
-        """The stored rows [size, dim], oldest first (a copy)."""
-        if self.size < self.capacity:
-            return self.data[: self.size].clone()
-        return torch.cat((self.data[self.next :], self.data[: self.next]))
-
-    def state_dict(self) -> dict:
-        return {"capacity": self.capacity, "features": self.ordered().cpu(), "total_added": self.total_added}
-
-    def load_state_dict(self, state: dict):
-        assert state["capacity"] == self.capacity, (state["capacity"], self.capacity)
-        self.next = self.size = 0
-        self.data.zero_()
-        self.add(state["features"])
-        self.total_added = state["total_added"]
-
-
-def offline_frame_indices(
-    demo_lengths: list[int], stride: int = 5, max_refs: int = 4096
-) -> list[tuple[int, int]]:
-    """(demo, frame) pairs of B+_off: every `stride`-th frame of each demo, first and last frame included.
-
-    Above `max_refs` (`--pos-offline-max`) the list is subsampled uniformly: evenly spaced over the
-    concatenated list, so every demo and every phase keeps its share, deterministically.
-    """
-    pairs = []
-    for demo, length in enumerate(demo_lengths):
-        if length <= 0:
-            continue
-        frames = list(range(0, length, stride))
-        if frames[-1] != length - 1:
-            frames.append(length - 1)
-        pairs += [(demo, t) for t in frames]
-    if len(pairs) > max_refs:
-        keep = np.round(np.linspace(0, len(pairs) - 1, max_refs)).astype(int)
-        pairs = [pairs[i] for i in keep]
-    return pairs
-
-
-class PositiveBuffer:
-    """B+ = B+_off (fixed expert-demo references [M_off, F]) + B+_on (FIFO of online success frames).
-
-    Only the online part is saved in state_dict: the offline part is re-encoded from the demos at start-up
-    (4096 references are 1.6 GB), and its size is checked on load.
-    """
-
-    def __init__(self, offline: torch.Tensor, online_capacity: int = 128):
-        self.offline = offline.to(torch.bfloat16)
-        self.online = FeatureFIFO(online_capacity, offline.shape[1], device=offline.device)
-
-    def __len__(self) -> int:
-        return self.offline.shape[0] + len(self.online)
-
-    def add_online(self, feats: torch.Tensor):
-        """feats [n, F]: terminal frames of successful training episodes."""
-        self.online.add(feats)
-
-    def state_dict(self) -> dict:
-        return {"offline_count": self.offline.shape[0], "online": self.online.state_dict()}
-
-    def load_state_dict(self, state: dict):
-        assert state["offline_count"] == self.offline.shape[0], (
-            "offline references differ from the checkpoint's"
-        )
-        self.online.load_state_dict(state["online"])
-
-
-def encode_states(
-    encoder: FrozenPatchEncoder, rgb: torch.Tensor, batch_size: int = 64, amp_bf16: bool = False
-) -> torch.Tensor:
-    """Camera frames [B, C, H, W, 3] uint8 -> state features [B, C*P*D] bfloat16 (flatten_features)."""
-    b, c = rgb.shape[:2]
-    frames = torch.as_tensor(rgb).reshape(b * c, *rgb.shape[2:])
-    tokens = torch.cat(
-        [encoder.encode(frames[i : i + batch_size], amp_bf16) for i in range(0, b * c, batch_size)]
-    )
-    return flatten_features(tokens.reshape(b, c, *tokens.shape[1:]))
-
-
-REWARD_MODES = ("hire", "positive-only", "no-pbrs", "raw-similarity")
-
-
-class HirePotential:
-    """Phi(s) for the chosen `--reward-mode`, over pos_buffer / neg_buffer: x [N, F] -> [N] float32.
-
-    hire / no-pbrs: Eq. 5; positive-only: the B- term dropped (App. "Buffer Design");
-    raw-similarity: sim(s, g*) with `goal` [F] = last frame of the first expert demo (App. "Reward
-    Composition"). ref_samples > 0 switches to the release's sampled variant (sampled_hire_potential).
-    """
-
-    def __init__(
-        self,
-        pos_buffer: PositiveBuffer,
-        neg_buffer: FeatureFIFO,
-        kappa_pos: float = 10.0,
-        contrast_weight: float = 0.9,
-        kappa_neg: float | None = None,
-        pos_online_weight: float = 0.5,
-        reward_mode: str = "hire",
-        ref_samples: int = 0,
-        num_cameras: int = 2,
-        goal: torch.Tensor | None = None,
-        seed: int = 0,
-    ):
-        assert reward_mode in REWARD_MODES, reward_mode
-        assert reward_mode != "raw-similarity" or goal is not None, "raw-similarity needs the goal frame"
-        self.pos_buffer, self.neg_buffer = pos_buffer, neg_buffer
-        self.kappa_pos, self.contrast_weight, self.kappa_neg = kappa_pos, contrast_weight, kappa_neg
-        self.pos_online_weight, self.reward_mode = pos_online_weight, reward_mode
-        self.ref_samples, self.num_cameras, self.goal = ref_samples, num_cameras, goal
-        self.generator = torch.Generator().manual_seed(seed)  # only the sampled variant draws
-
-    def __call__(self, x: torch.Tensor) -> torch.Tensor:
-        if self.reward_mode == "raw-similarity":
-            return raw_similarity_potential(x, self.goal)
-        neg = None if self.reward_mode == "positive-only" else self.neg_buffer.features()
-        pos_off, pos_on = self.pos_buffer.offline, self.pos_buffer.online.features()
-        if self.ref_samples > 0:
-            return sampled_hire_potential(
-                x, pos_off, pos_on, neg, self.ref_samples, self.num_cameras, self.kappa_pos,
-                self.contrast_weight, self.pos_online_weight, self.generator,
-            )  # fmt: skip
-        return hire_potential(
-            x, pos_off, pos_on, neg, self.kappa_pos, self.contrast_weight, self.kappa_neg,
-            self.pos_online_weight,
-        )  # fmt: skip
-
-    def state_dict(self) -> dict:
-        """Both buffers' online contents and the sampler's RNG, for an exact resume."""
-        pos, neg = self.pos_buffer.state_dict(), self.neg_buffer.state_dict()
-        return {"pos": pos, "neg": neg, "rng": self.generator.get_state()}
-
-    def load_state_dict(self, state: dict):
-        self.pos_buffer.load_state_dict(state["pos"])
-        self.neg_buffer.load_state_dict(state["neg"])
-        self.generator.set_state(state["rng"])
-
-
-# ---------------------------------------------------------------- SHAPING (Eq. 6 with w = w_dense / T_a)
-
-
-def shaped_reward(
-    r_sparse: torch.Tensor | float,
-    phi: torch.Tensor | float,
-    phi_next: torch.Tensor | float,
-    w_dense: torch.Tensor | float,
-    gamma: float = 0.99,
-    chunk_len: int = 8,
-    reward_mode: str = "hire",
-) -> torch.Tensor | float:
-    """Reward stored for one chunk transition s_t -> s_{t+h}; all arguments broadcast, e.g. [num_envs].
-
-    hire / positive-only: r_sparse + (w_dense / T_a) (gamma Phi(s_{t+h}) - Phi(s_t)), exact PBRS of the
-    chunk-level MDP the critic learns (gamma is the critic's per-chunk discount).
-    no-pbrs / raw-similarity: r_sparse + (w_dense / T_a) Phi(s_{t+h}) (App. "Reward Composition").
-    Pass as `phi` the value computed when s_t was observed (the previous transition's `phi_next`), not a
-    recomputation with newer buffers, so the discounted chunk sum telescopes: for fixed w over K chunks,
-    sum_k gamma^k r_k = sum_k gamma^k r_sparse_k + (w / T_a) (gamma^K Phi(s_K) - Phi(s_0)).
-    """
-    assert reward_mode in REWARD_MODES, reward_mode
-    if reward_mode in ("hire", "positive-only"):
-        return r_sparse + (w_dense / chunk_len) * (gamma * phi_next - phi)
-    return r_sparse + (w_dense / chunk_len) * phi_next
-
-
-# ==== END HIRE POTENTIAL ====
-import hashlib  # noqa: E402  (the offline-reference cache key)
-
-
-class RewardRecipe:
-    """HiRE: r = r_sparse + (w_dense / T_a)(gamma Phi(s_{t+h}) - Phi(s_t)), Phi = L+_B+ - lambda L-_B- (Eq. 5-6).
-
-    Phi is computed on the chunk-boundary frames the policy observes, with the frozen patch encoder; B+ is
-    the offline demo frames (every 5th, capped) mixed at rho = 0.5 with a FIFO of the terminal frames of
-    successful training episodes, B- a FIFO of the terminal frame(s) of failed ones. w_dense = 1 - success
-    rate over the last 100 training episodes, refreshed once per iteration; stored rewards are never
-    relabelled; expert chunks keep the sparse reward; evaluation episodes never feed the buffers.
-    Interface: see sparse_dice_rl.py's RewardRecipe.
-    """
-
-    @staticmethod
-    def check_args(args):
-        """Problems of HiRE's flags (kappas finite and > 0, lambda and rho in [0, 1], counts >= 1)."""
-        problems = check_range(args, ["kappa_pos"], lo=0, lo_open=True)
-        problems += check_range(args, ["kappa_neg"], lo=0, lo_open=True, optional=True)
-        problems += check_range(args, ["contrast_weight"], lo=0, hi=1, optional=True)
-        problems += check_range(args, ["pos_online_weight"], lo=0, hi=1)
-        counts = ["pos_offline_stride", "pos_offline_max", "pos_online_capacity", "neg_capacity",
-                  "neg_frames_per_failure", "encoder_batch"]  # fmt: skip
-        problems += check_range(args, counts, lo=1) + check_range(args, ["ref_samples"], lo=0)
-        if args.reward_mode not in REWARD_MODES:
-            problems.append(f"--reward-mode {args.reward_mode}: choose from {', '.join(REWARD_MODES)}")
-        weights = args.encoder_weights
-        if weights not in (None, "random") and not Path(weights).expanduser().is_file():
-            problems.append(f"--encoder-weights {weights}: no such file")
-        return problems
-
-    def __init__(self, args, num_envs, base, expert):
-        if args.contrast_weight is None:  # paper appendix: lambda = 0.9 (MimicGen), 0.3 (tool_hang)
-            args.contrast_weight = 0.3 if args.task == "tool_hang" else 0.9
-        self.args, self.num_envs = args, num_envs
-        self.mode = args.reward_mode
-        # encoder, reference store and Phi on the run's device; on CUDA the encoder runs under bf16 autocast
-        # (patch features cosine >= 0.99999 to float32), the potential's products stay float32
-        self.device = resolve_device(args.device)
-        self.amp = self.device.type == "cuda"
-        self.encoder = load_encoder(args.encoder, args.encoder_weights).to(self.device)
-        self.cameras = list(expert.cameras)
-        offline, goal = self.offline_references(expert)
-        offline, goal = offline.to(self.device), goal.to(self.device)
-        self.pos_buffer = PositiveBuffer(offline, args.pos_online_capacity)
-        self.neg_buffer = FeatureFIFO(args.neg_capacity, offline.shape[1], device=self.device)
-        self.goal = goal  # g* = last frame of the first demo: Phi_raw (raw-similarity mode and the figure)
-        self.potential = HirePotential(
-            self.pos_buffer, self.neg_buffer, args.kappa_pos, args.contrast_weight, args.kappa_neg,
-            args.pos_online_weight, self.mode, args.ref_samples, len(self.cameras), goal, args.seed,
-        )  # fmt: skip
-        self.phi = torch.zeros(num_envs, device=self.device)  # Phi(s_t) of each env's frame, when observed
-        self.history = [deque(maxlen=args.neg_frames_per_failure) for _ in range(num_envs)]
-        self.w_dense, self.seconds, self.chunks, self.last = 1.0, 0.0, 0, {}
-        print(
-            f"HiRE: encoder {args.encoder} ({self.encoder.weights_source}), B+_off {len(offline)} frames, "
-            f"kappa+ {args.kappa_pos}, kappa- {self.potential_kappa_neg()}, lambda {args.contrast_weight}, "
-            f"mode {self.mode}"
-        )
-
-    def potential_kappa_neg(self):
-        a = self.args
-        return a.kappa_neg if a.kappa_neg is not None else a.contrast_weight * a.kappa_pos
-
-    def encode(self, rgb):
-        """rgb uint8 [N, C, H, W, 3] -> flattened normalised patch features [N, C*P*D] bfloat16."""
-        return encode_states(
-            self.encoder, torch.as_tensor(np.asarray(rgb)), self.args.encoder_batch, self.amp
-        )
-
-    def offline_references(self, expert):
-        """B+_off features (and the goal g*), from the on-disk cache keyed by dataset, encoder and weights."""
-        a = self.args
-        with h5py.File(expert.path, "r") as f:
-            lengths = [len(f["data"][n]["actions"]) for n in expert.names]
-            pairs = offline_frame_indices(lengths, a.pos_offline_stride, a.pos_offline_max)
-            st = os.stat(expert.path)
-            key = json.dumps([os.path.abspath(expert.path), st.st_size, st.st_mtime_ns, expert.names, a.encoder,
-                              self.encoder.weights_source, a.pos_offline_stride, a.pos_offline_max, self.cameras])  # fmt: skip
-            path = Path(a.feature_cache) / f"{hashlib.sha256(key.encode()).hexdigest()[:16]}.pt"
-            if path.is_file():
-                cached = torch.load(path, map_location="cpu", weights_only=True)
-                print(f"HiRE: offline references from the cache {path}")
-                return cached["offline"], cached["goal"]
-            t0, feats = time.time(), []
-            for demo, t in pairs + [(0, lengths[0] - 1)]:  # the last row is g*
-                g = f["data"][expert.names[demo]]["obs"]
-                feats.append(np.stack([g[f"{c}_image"][t] for c in self.cameras]))
-        rgb = np.stack(feats)
-        x = torch.cat([self.encode(rgb[i : i + 256]) for i in range(0, len(rgb), 256)])
-        print(
-            f"HiRE: encoded {len(rgb)} x {len(self.cameras)} reference frames in {time.time() - t0:.0f} s -> {path}"
-        )
-        x = x.cpu()
-        save_atomic({"offline": x[:-1].clone(), "goal": x[-1].clone(), "key": key}, path)
-        return x[:-1], x[-1]
-
-    def reset(self, obs, mask):
-        idx = np.flatnonzero(mask)
-        x = self.encode(obs["rgb"][idx])
-        self.phi[torch.as_tensor(idx, device=self.device)] = self.potential(x)
-        for k, i in enumerate(idx):
-            self.history[i].clear()
-            self.history[i].append(x[k])
-
-    def __call__(self, next_obs, r_sparse, terminated, truncated):
-        t0 = time.time()
-        x = self.encode(next_obs["rgb"])
-        phi_next = self.potential(x)
-        r_sparse_t = torch.as_tensor(r_sparse, device=self.device)
-        r = shaped_reward(r_sparse_t, self.phi, phi_next, self.w_dense, self.args.gamma, CHUNK, self.mode)
-        if self.args.sparse_successes:  # the release's tool_hang option: successes keep the sparse reward
-            r = torch.where(torch.as_tensor(terminated, device=self.device), r_sparse_t, r)
-        r = r.cpu()
-        self.last = {"hire/phi": phi_next.mean().item(), "hire/shaping": (r - r_sparse_t.cpu()).mean().item()}
-        for i in range(self.num_envs):
-            self.history[i].append(x[i])
-            if terminated[i]:  # the frame on which success was detected
-                self.pos_buffer.add_online(x[i : i + 1])
-            elif truncated[i]:  # a timeout is a failure: its last K frames
-                self.neg_buffer.add(torch.stack(list(self.history[i])))
-        self.phi = phi_next.clone()  # reset() overwrites the envs that start a new episode
-        self.seconds += time.time() - t0
-        self.chunks += self.num_envs
-        return r.numpy().astype(np.float32)
-
-    def expert_rewards(self, r_sparse):
-        return np.asarray(r_sparse, np.float32)  # sparse only (demonstrations need no shaping)
-
-    def update(self, iteration, recent):
-        self.w_dense = 1.0 - float(np.mean(recent)) if recent else 1.0
-        out = dict(
-            self.last, **{"hire/w_dense": self.w_dense, "hire/pos_online_size": len(self.pos_buffer.online)}
-        )
-        out["hire/neg_size"] = len(self.neg_buffer)
-        out["hire/pos_offline_size"] = len(self.pos_buffer.offline)
-        out["hire/seconds_per_chunk"] = self.seconds / max(1, self.chunks)
-        return out
-
-    def on_evaluation(self, frames, writer, step):
-        """Phi_raw (similarity to g*) and Phi_HiRE along one evaluation episode as an image (paper's landscape)."""
-        if not frames:
-            return
-        x = self.encode(np.stack(frames))
-        raw, hire = raw_similarity_potential(x, self.goal).cpu(), self.potential(x).cpu()
-        writer.add_image(
-            "hire/reward_landscape", line_plot([raw.numpy(), hire.numpy()]), step, dataformats="HWC"
-        )
-        if self.args.save_buffers:
-            path = Path(writer.log_dir) / f"buffers_{step}.pt"
-            save_atomic({"pos_offline": self.pos_buffer.offline.cpu(), "pos_online": self.pos_buffer.online.ordered().cpu(),
-                         "neg": self.neg_buffer.ordered().cpu(), "episode": x.cpu()}, path)  # fmt: skip
-
-    def state_dict(self):
-        return {"potential": self.potential.state_dict(), "phi": self.phi.cpu(), "w_dense": self.w_dense,
-                "history": [torch.stack(list(h)).cpu() if h else None for h in self.history]}  # fmt: skip
-
-    def load_state_dict(self, state):
-        self.potential.load_state_dict(state["potential"])
-        self.phi, self.w_dense = state["phi"].to(self.device).clone(), state["w_dense"]
-        for h, saved in zip(self.history, state["history"]):
-            h.clear()
-            h.extend([] if saved is None else list(saved.to(self.device)))
-
-
-def line_plot(series, height=160, width=320):
-    """Curves (each rescaled to the plot's height) as an RGB uint8 image [H, W, 3]: blue = first, red = second."""
-    img = np.full((height, width, 3), 255, np.uint8)
-    colours = [(31, 119, 180), (214, 39, 40), (44, 160, 44)]
-    for y, colour in zip(series, colours):
-        y = np.asarray(y, np.float64)
-        lo, hi = y.min(), y.max()
-        xs = np.linspace(0, width - 1, max(2, 8 * len(y)))
-        ys = np.interp(np.linspace(0, len(y) - 1, len(xs)), np.arange(len(y)), y)
-        rows = ((1 - (ys - lo) / max(hi - lo, 1e-9)) * (height - 11) + 5).astype(int)
-        for dx in (-1, 0, 1):
-            img[np.clip(rows + dx, 0, height - 1), xs.astype(int)] = colour
-    return img
+# ==== END FROZEN ENCODERS ====
 
 
 # ==== END REWARD RECIPE ====
@@ -2726,6 +2716,29 @@ def print_success(results):
     return wins / len(results)
 
 
+def reward_landscape(writer, tag, step, curves, success):
+    """A recipe's reward along the first evaluation episode (the paper's reward-landscape figure).
+
+    curves: {label: values [T] at the episode's chunk-boundary frames}, drawn on one labelled axis; written
+    as `{tag}_{step}.png` (tag's "/" -> "_") in the run directory and logged as a TensorBoard image."""
+    fig = Figure(figsize=(6.4, 3.6), dpi=100)
+    canvas, ax = FigureCanvasAgg(fig), fig.add_subplot()
+    for label, y in curves.items():
+        ax.plot(np.arange(len(y)), np.asarray(y, np.float64), marker=".", label=label)
+    ax.set_xlabel(f"chunk boundary along the episode ({CHUNK} env steps each)")
+    ax.set_ylabel("reward signal")
+    ax.set_title(f"{tag} at {step:,} env steps, first evaluation episode: {'success' if success else 'failure'}",
+                 fontsize=9)  # fmt: skip
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    canvas.draw()
+    write_atomic(
+        Path(writer.log_dir) / f"{tag.replace('/', '_')}_{step}.png", lambda f: fig.savefig(f, format="png")
+    )
+    writer.add_image(tag, np.asarray(canvas.buffer_rgba())[..., :3].copy(), step, dataformats="HWC")
+
+
 class EpisodeRecorder:
     """on_step hook of run_episodes: the chunk-boundary frames (and video) of the first evaluation episode."""
 
@@ -2763,48 +2776,35 @@ def make_writer(args, run_name, purge_step=None):
 
 
 def finalize_args(args):
-    """Task-dependent defaults, and --cpu-scale: the CPU_SCALE values for fields left at their defaults.
+    """Fill the defaults that depend on the task (TASK_DEFAULTS, then the recipe's DEFAULTS), after
+    --cpu-scale put its values into the fields left at their defaults; resolves --device.
 
-    Returns the list of settings that differ from the paper's defaults (printed and logged)."""
+    Returns the settings that differ from the paper's for this task (printed and logged)."""
     if args.cpu_scale:  # first: the task defaults below must not pre-empt CPU_SCALE's values
         for k, v in CPU_SCALE.items():
             if getattr(args, k) in (getattr(Args, k), None):  # flags given explicitly win
                 setattr(args, k, v)
-    args.total_iterations = args.total_iterations or 30_000
-    args.policy = args.policy or ("flow" if args.task == "tool_hang" else "diffusion")
-    args.updates_per_iteration = args.updates_per_iteration or (10 if args.task == "tool_hang" else 20)
-    args.bc_weight = (
-        args.bc_weight if args.bc_weight is not None else (100.0 if args.task == "tool_hang" else 50.0)
-    )
+    fill_task_defaults(args)
     args.base_policy = args.base_policy or f"checkpoints/{args.task}_{args.policy}_bc.pt"
     args.device = str(resolve_device(args.device))  # 'auto' resolved once; recipes read args.device
-    paper = {f: getattr(Args, f) for f in Args.__dataclass_fields__}
-    paper.update(updates_per_iteration=10 if args.task == "tool_hang" else 20, total_iterations=30_000)
-    paper.update(bc_weight=100.0 if args.task == "tool_hang" else 50.0)
-    skip = {
-        "seed",
-        "exp_name",
-        "track",
-        "wandb_project_name",
-        "base_policy",
-        "policy",
-        "dataset",
-        "num_demos",
-        "output",
-        "resume",
-        "evaluate",
-        "checkpoint",
-        "capture_video",
-        "task",
-        "device",
-        "compile",
-        "overlap_env",
-    }
+    paper = fill_task_defaults(Args(task=args.task))
+    not_hyperparameters = {"seed", "exp_name", "track", "wandb_project_name", "base_policy", "policy", "dataset",
+                           "num_demos", "output", "resume", "evaluate", "checkpoint", "capture_video", "task",
+                           "device", "compile", "overlap_env"}  # fmt: skip
     return [
-        f"{k} = {getattr(args, k)} (paper {v})"
-        for k, v in paper.items()
-        if k not in skip and getattr(args, k) != v
+        f"{k} = {getattr(args, k)} (paper {getattr(paper, k)})"
+        for k in Args.__dataclass_fields__
+        if k not in not_hyperparameters and getattr(args, k) != getattr(paper, k)
     ]
+
+
+def fill_task_defaults(args):
+    """Every field still None gets its value from TASK_DEFAULTS or the recipe's DEFAULTS (in that order: a
+    recipe's rule may read a backbone value); returns args."""
+    for name, rule in {**TASK_DEFAULTS, **RewardRecipe.DEFAULTS}.items():
+        if getattr(args, name) is None:
+            setattr(args, name, rule(args) if callable(rule) else rule[1].get(args.task, rule[0]))
+    return args
 
 
 class ArgumentError(ValueError):
@@ -3097,7 +3097,7 @@ def train(args):
         writer.add_scalar(tag, rate, env_steps)
         if not use_base:
             writer.add_scalar("charts/eval_return", np.mean([r[3] for r in results]), env_steps)
-        recipe.on_evaluation(recorder.frames, writer, env_steps)
+        recipe.on_evaluation(recorder.frames, bool(results[0][1]), writer, env_steps)
         if args.capture_video and recorder.video:
             path = Path(f"videos/{run_name}/iter_{iteration}.npz")
             path.parent.mkdir(parents=True, exist_ok=True)

@@ -44,9 +44,11 @@ import math
 import os
 import select
 import signal
+import struct
 import sys
 import threading
 import time
+import warnings
 import zlib
 from collections import deque
 from dataclasses import dataclass, field
@@ -2641,13 +2643,383 @@ def polyak(target, source, tau):
 
 
 # ==== HIRE POTENTIAL ====
-# Encoders, potential, buffers and shaping: carried byte-identically by real_yam.py (tests/test_shared_blocks.py).
-import struct  # noqa: E402  (only the HiRE recipe needs these)
-import urllib.request  # noqa: E402
-import warnings  # noqa: E402
+# Shaping, potential and buffers of the paper's Sec. 4 (carried byte-identically by real_yam.py), read in
+# the paper's order: Eq. 6 first, then Phi (Eq. 5), then the buffers it is computed over.
+REWARD_MODES = ("hire", "positive-only", "no-pbrs", "raw-similarity")
 
-# ---------------------------------------------------------------- FROZEN ENCODERS
 
+# ---------------------------------------------------------------- SHAPING (Eq. 6 with w = w_dense / T_a)
+
+
+def shaped_reward(
+    r_sparse: torch.Tensor | float,
+    phi: torch.Tensor | float,
+    phi_next: torch.Tensor | float,
+    w_dense: torch.Tensor | float,
+    gamma: float,
+    chunk_len: int,
+    reward_mode: str,
+) -> torch.Tensor | float:
+    """Reward stored for one chunk transition s_t -> s_{t+h}; all arguments broadcast, e.g. [num_envs].
+
+    hire / positive-only: r_sparse + (w_dense / T_a) (gamma Phi(s_{t+h}) - Phi(s_t)), exact PBRS of the
+    chunk-level MDP the critic learns (gamma is the critic's per-chunk discount).
+    no-pbrs / raw-similarity: r_sparse + (w_dense / T_a) Phi(s_{t+h}) (App. "Reward Composition").
+    Pass as `phi` the value computed when s_t was observed (the previous transition's `phi_next`), not a
+    recomputation with newer buffers, so the discounted chunk sum telescopes: for fixed w over K chunks,
+    sum_k gamma^k r_k = sum_k gamma^k r_sparse_k + (w / T_a) (gamma^K Phi(s_K) - Phi(s_0)).
+    """
+    if reward_mode in ("hire", "positive-only"):
+        return r_sparse + (w_dense / chunk_len) * (gamma * phi_next - phi)
+    if reward_mode in ("no-pbrs", "raw-similarity"):
+        return r_sparse + (w_dense / chunk_len) * phi_next
+    raise ValueError(f"reward_mode {reward_mode!r}: not one of {REWARD_MODES}")
+
+
+# ---------------------------------------------------------------- HiRE POTENTIAL (paper Eq. 5)
+
+
+def flatten_features(tokens: torch.Tensor) -> torch.Tensor:
+    """Patch tokens [B, C, P, D] of C cameras -> state features [B, C*P*D] bfloat16.
+
+    Each token is L2-normalised and scaled by 1/sqrt(C*P), so the inner product of two flattened
+    states is sim(s, g) = (1/C) sum_c (1/P) sum_p <u_cp(s), u_cp(g)>, the camera-averaged patch-averaged
+    cosine similarity of App. "HiRE reward". Stored in bfloat16 (half the memory; < 1e-3 error in sim).
+    """
+    b, c, p, d = tokens.shape
+    u = F.normalize(tokens.float(), dim=-1) * (c * p) ** -0.5
+    return u.reshape(b, c * p * d).to(torch.bfloat16)
+
+
+def similarity(x: torch.Tensor, refs: torch.Tensor) -> torch.Tensor:
+    """sim of N states to M references: x [N, F], refs [M, F] (flatten_features, bf16) -> [N, M] float32.
+
+    x @ refs^T at bf16 GEMM speed with float32-level accuracy and no float32 copy of the store. A bf16
+    GEMM accumulates in float32 but rounds its *output* to bf16 (error up to 2e-3 near sim = 1, ~3e-4 in
+    Phi). On CUDA, where torch has it, one GEMM with a float32 output (`torch.mm(..., out_dtype=...)`);
+    elsewhere two bf16 GEMMs: y1 = x refs^T (rounded), then y2 = x refs^T - y1, whose subtraction happens
+    in float32 inside the second GEMM (addmm, beta = -1) before y2 is rounded relative to its own tiny size,
+    so y1 + y2 is good to ~1e-6 (benchmarks/potential.py; tests/test_device.py checks it against float64).
+    """
+    n, m = x.shape[0], refs.shape[0]
+    if m == 0:
+        return torch.empty(n, 0, dtype=torch.float32, device=x.device)
+    x = x.to(torch.bfloat16)
+    rt = refs.to(x.device, torch.bfloat16).T
+    if x.is_cuda:
+        try:
+            return torch.mm(x, rt, out_dtype=torch.float32)
+        except (TypeError, RuntimeError, NotImplementedError):
+            pass  # a torch without the mixed-precision GEMM: the two-GEMM form below
+    if n > 1 and x.numel() == 1_572_864:
+        # torch 2.13's CPU bf16 GEMM dies of SIGFPE (no traceback) when its left operand has exactly this
+        # many elements and more than one row, e.g. 8 DINOv2 states of 2 x 256 x 384: one zero row more
+        x = torch.cat([x, x.new_zeros(1, x.shape[1])])
+    y1 = x @ rt
+    return (y1.float() + torch.addmm(y1, x, rt, beta=-1).float())[:n]
+
+
+def log_mean_exp(sim: torch.Tensor, kappa: float) -> torch.Tensor:
+    """L^kappa_B = (1/kappa) log mean_g exp(kappa sim(s, g)): sim [N, M], M > 0 -> [N] (the operator L of paper Sec. 4.1).
+
+    logsumexp minus log M: exact and stable for any kappa (kappa -> inf gives max_g sim).
+    """
+    assert sim.shape[-1] > 0, "log-mean-exp over an empty buffer"
+    return (torch.logsumexp(kappa * sim, dim=-1) - math.log(sim.shape[-1])) / kappa
+
+
+def mixture_log_mean_exp(sims: list[torch.Tensor], weights: list[float], kappa: float) -> torch.Tensor:
+    """(1/kappa) log sum_i w_i mean_{g in B_i} exp(kappa sim): sims [N, M_i] -> [N].
+
+    Empty parts (M_i = 0) and zero weights drop out and the remaining weights are renormalised, so the
+    online part of B+ gets weight rho only once it is non-empty (paper Sec. 4.2). All parts empty -> 0.
+    """
+    terms, total = [], 0.0
+    for sim, w in zip(sims, weights):
+        if sim.shape[-1] > 0 and w > 0:
+            terms.append(kappa * sim + math.log(w / sim.shape[-1]))
+            total += w
+    if not terms:
+        return torch.zeros(sims[0].shape[0], device=sims[0].device)
+    return (torch.logsumexp(torch.cat(terms, dim=-1), dim=-1) - math.log(total)) / kappa
+
+
+def hire_potential(
+    x: torch.Tensor,
+    pos_offline: torch.Tensor,
+    pos_online: torch.Tensor,
+    neg: torch.Tensor | None,
+    *,
+    kappa_pos: float,
+    contrast_weight: float,
+    kappa_neg: float,
+    pos_online_weight: float,
+) -> torch.Tensor:
+    """Phi_HiRE(s) = L^{kappa+}_{B+}(sim) - lambda L^{kappa-}_{B-}(sim) (Eq. 5), the exact expectation.
+
+    x [N, F] state features; pos_offline [M_off, F], pos_online [M_on, F], neg [M_neg, F] (or None)
+    reference features, all from flatten_features. Returns [N] float32.
+    B+ is the mixture (1 - rho) B+_off + rho B+_on, rho = pos_online_weight once B+_on is non-empty.
+    An empty (or None) B- contributes 0. The paper derives kappa- = lambda * kappa+ (finalize_args resolves
+    it when --kappa-neg is not given); both may be set independently for ablations.
+    """
+    phi = mixture_log_mean_exp(
+        [similarity(x, pos_offline), similarity(x, pos_online)],
+        [1.0 - pos_online_weight, pos_online_weight],
+        kappa_pos,
+    )
+    if neg is not None and neg.shape[0] > 0 and contrast_weight != 0:
+        phi = phi - contrast_weight * log_mean_exp(similarity(x, neg), kappa_neg)
+    return phi
+
+
+def per_camera_similarity(x: torch.Tensor, refs: torch.Tensor, num_cameras: int) -> torch.Tensor:
+    """Per-camera sim: x [N, F], refs [K, F] (F = C*P*D) -> [N, C, K] float32, each (1/P) sum_p cos.
+
+    A camera's slice of a flattened state carries the factor 1/sqrt(C*P), so its products sum to
+    sim_c / C; multiplying by C restores the per-camera patch-averaged cosine.
+    """
+    n, k = x.shape[0], refs.shape[0]
+    xc = x.reshape(n, num_cameras, -1).float()
+    rc = refs.reshape(k, num_cameras, -1).to(x.device, torch.float32)
+    return torch.stack([xc[:, c] @ rc[:, c].T for c in range(num_cameras)], dim=1) * num_cameras
+
+
+def sampled_hire_potential(
+    x: torch.Tensor,
+    pos_offline: torch.Tensor,
+    pos_online: torch.Tensor,
+    neg: torch.Tensor | None,
+    ref_samples: int,
+    num_cameras: int,
+    *,
+    kappa_pos: float,
+    contrast_weight: float,
+    pos_online_weight: float,
+    generator: torch.Generator | None = None,
+) -> torch.Tensor:
+    """The HiRE release's sampled potential (`--ref-samples K`), for comparison only: x [N, F] -> [N].
+
+    Differences from Eq. 5: K references are drawn per buffer at every call (with
+    replacement, the same K for the whole batch; for B+, round(rho*K) from the online part once it is
+    non-empty and the rest from the offline part), ONE temperature kappa_pos for both buffers, no
+    -log K term, and the log-sum-exp is taken per camera and the cameras' potentials are averaged.
+    Phi is therefore noisy from call to call.
+    """
+
+    def draw(buf: torch.Tensor, count: int) -> torch.Tensor:
+        idx = torch.randint(buf.shape[0], (count,), generator=generator)
+        return buf[idx.to(buf.device)]
+
+    n_on = round(pos_online_weight * ref_samples) if pos_online.shape[0] > 0 else 0
+    parts = [draw(pos_online, n_on)] if n_on else []
+    if pos_offline.shape[0] > 0:
+        parts.append(draw(pos_offline, ref_samples - n_on))
+    elif pos_online.shape[0] > 0 and n_on < ref_samples:
+        parts.append(draw(pos_online, ref_samples - n_on))
+    phi = torch.zeros(x.shape[0], num_cameras, device=x.device)
+    if parts:
+        sim_pos = per_camera_similarity(x, torch.cat(parts), num_cameras)
+        phi = phi + torch.logsumexp(kappa_pos * sim_pos, dim=-1) / kappa_pos
+    if neg is not None and neg.shape[0] > 0 and contrast_weight != 0:
+        sim_neg = per_camera_similarity(x, draw(neg, ref_samples), num_cameras)
+        phi = phi - contrast_weight * torch.logsumexp(kappa_pos * sim_neg, dim=-1) / kappa_pos
+    return phi.mean(dim=1)
+
+
+def raw_similarity_potential(x: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
+    """Phi_raw(s) = sim(s, g*) (the `raw-similarity` ablation; Sec. 5.4): x [N, F], goal [F] -> [N]."""
+    return similarity(x, goal.reshape(1, -1))[:, 0]
+
+
+class HirePotential:
+    """Phi(s) for the chosen `--reward-mode`, over pos_buffer / neg_buffer: x [N, F] -> [N] float32.
+
+    hire / no-pbrs: Eq. 5; positive-only: the B- term dropped (App. "Buffer Design");
+    raw-similarity: sim(s, g*) with `goal` [F] = last frame of the first expert demo (App. "Reward
+    Composition"). ref_samples > 0 switches to the release's sampled variant (sampled_hire_potential).
+    """
+
+    def __init__(
+        self,
+        pos_buffer: "PositiveBuffer",
+        neg_buffer: "FeatureFIFO",
+        *,
+        kappa_pos: float,
+        contrast_weight: float,
+        kappa_neg: float,
+        pos_online_weight: float,
+        reward_mode: str,
+        ref_samples: int,
+        num_cameras: int,
+        goal: torch.Tensor | None,
+        seed: int,
+    ):
+        self.pos_buffer, self.neg_buffer = pos_buffer, neg_buffer
+        self.kappa_pos, self.contrast_weight, self.kappa_neg = kappa_pos, contrast_weight, kappa_neg
+        self.pos_online_weight, self.reward_mode = pos_online_weight, reward_mode
+        self.ref_samples, self.num_cameras, self.goal = ref_samples, num_cameras, goal
+        self.generator = torch.Generator().manual_seed(seed)  # only the sampled variant draws
+
+    def __call__(self, x: torch.Tensor) -> torch.Tensor:
+        if self.reward_mode == "raw-similarity":
+            return raw_similarity_potential(x, self.goal)
+        neg = None if self.reward_mode == "positive-only" else self.neg_buffer.features()
+        pos_off, pos_on = self.pos_buffer.offline, self.pos_buffer.online.features()
+        if self.ref_samples > 0:
+            return sampled_hire_potential(
+                x,
+                pos_off,
+                pos_on,
+                neg,
+                self.ref_samples,
+                self.num_cameras,
+                kappa_pos=self.kappa_pos,
+                contrast_weight=self.contrast_weight,
+                pos_online_weight=self.pos_online_weight,
+                generator=self.generator,
+            )
+        return hire_potential(
+            x,
+            pos_off,
+            pos_on,
+            neg,
+            kappa_pos=self.kappa_pos,
+            contrast_weight=self.contrast_weight,
+            kappa_neg=self.kappa_neg,
+            pos_online_weight=self.pos_online_weight,
+        )
+
+    def state_dict(self) -> dict:
+        """Both buffers' online contents and the sampler's RNG, for an exact resume."""
+        pos, neg = self.pos_buffer.state_dict(), self.neg_buffer.state_dict()
+        return {"pos": pos, "neg": neg, "rng": self.generator.get_state()}
+
+    def load_state_dict(self, state: dict):
+        self.pos_buffer.load_state_dict(state["pos"])
+        self.neg_buffer.load_state_dict(state["neg"])
+        self.generator.set_state(state["rng"])
+
+
+# ---------------------------------------------------------------- BUFFERS (B+ = B+_off mixed with B+_on, B-)
+class FeatureFIFO:
+    """First-in-first-out store of reference features: at most `capacity` rows [capacity, dim] bfloat16.
+
+    B+_on and B- of paper Sec. 4.2 (capacity 128; 1024 for tool_hang's B- in the release).
+    Preallocated, so adding never reallocates; the oldest rows are overwritten first.
+    """
+
+    def __init__(self, capacity: int, dim: int, device: str | torch.device = "cpu"):
+        assert capacity > 0
+        self.capacity, self.dim = capacity, dim
+        self.data = torch.zeros(capacity, dim, dtype=torch.bfloat16, device=device)
+        self.next = 0  # slot of the next write
+        self.size = 0
+        self.total_added = 0
+
+    def __len__(self) -> int:
+        return self.size
+
+    def add(self, feats: torch.Tensor):
+        """Append rows feats [n, dim] (oldest first); beyond capacity the oldest stored rows are dropped."""
+        feats = feats.reshape(-1, self.dim)
+        self.total_added += feats.shape[0]
+        feats = feats[-self.capacity :]  # of one oversized batch only the newest rows survive
+        n = feats.shape[0]
+        idx = (self.next + torch.arange(n)) % self.capacity
+        self.data[idx.to(self.data.device)] = feats.to(self.data.device, torch.bfloat16)
+        self.next = (self.next + n) % self.capacity
+        self.size = min(self.size + n, self.capacity)
+
+    def features(self) -> torch.Tensor:
+        """The stored rows [size, dim] in storage order (a view, no copy; order is irrelevant to Phi)."""
+        return self.data[: self.size]
+
+    def ordered(self) -> torch.Tensor:
+        """The stored rows [size, dim], oldest first (a copy)."""
+        if self.size < self.capacity:
+            return self.data[: self.size].clone()
+        return torch.cat((self.data[self.next :], self.data[: self.next]))
+
+    def state_dict(self) -> dict:
+        return {"capacity": self.capacity, "features": self.ordered().cpu(), "total_added": self.total_added}
+
+    def load_state_dict(self, state: dict):
+        assert state["capacity"] == self.capacity, (state["capacity"], self.capacity)
+        self.next = self.size = 0
+        self.data.zero_()
+        self.add(state["features"])
+        self.total_added = state["total_added"]
+
+
+def offline_frame_indices(
+    demo_lengths: list[int], stride: int = 5, max_refs: int = 4096
+) -> list[tuple[int, int]]:
+    """(demo, frame) pairs of B+_off: every `stride`-th frame of each demo, first and last frame included.
+
+    Above `max_refs` (`--pos-offline-max`) the list is subsampled uniformly: evenly spaced over the
+    concatenated list, so every demo and every phase keeps its share, deterministically.
+    """
+    pairs = []
+    for demo, length in enumerate(demo_lengths):
+        if length <= 0:
+            continue
+        frames = list(range(0, length, stride))
+        if frames[-1] != length - 1:
+            frames.append(length - 1)
+        pairs += [(demo, t) for t in frames]
+    if len(pairs) > max_refs:
+        keep = np.round(np.linspace(0, len(pairs) - 1, max_refs)).astype(int)
+        pairs = [pairs[i] for i in keep]
+    return pairs
+
+
+class PositiveBuffer:
+    """B+ = B+_off (fixed expert-demo references [M_off, F]) + B+_on (FIFO of online success frames).
+
+    Only the online part is saved in state_dict: the offline part is re-encoded from the demos at start-up
+    (4096 references are 1.6 GB), and its size is checked on load.
+    """
+
+    def __init__(self, offline: torch.Tensor, online_capacity: int = 128):
+        self.offline = offline.to(torch.bfloat16)
+        self.online = FeatureFIFO(online_capacity, offline.shape[1], device=offline.device)
+
+    def __len__(self) -> int:
+        return self.offline.shape[0] + len(self.online)
+
+    def add_online(self, feats: torch.Tensor):
+        """feats [n, F]: terminal frames of successful training episodes."""
+        self.online.add(feats)
+
+    def state_dict(self) -> dict:
+        return {"offline_count": self.offline.shape[0], "online": self.online.state_dict()}
+
+    def load_state_dict(self, state: dict):
+        assert state["offline_count"] == self.offline.shape[0], (
+            "offline references differ from the checkpoint's"
+        )
+        self.online.load_state_dict(state["online"])
+
+
+def encode_states(
+    encoder: "FrozenPatchEncoder", rgb: torch.Tensor, batch_size: int = 64, amp_bf16: bool = False
+) -> torch.Tensor:
+    """Camera frames [B, C, H, W, 3] uint8 -> state features [B, C*P*D] bfloat16 (flatten_features)."""
+    b, c = rgb.shape[:2]
+    frames = torch.as_tensor(rgb).reshape(b * c, *rgb.shape[2:])
+    tokens = torch.cat(
+        [encoder.encode(frames[i : i + batch_size], amp_bf16) for i in range(0, b * c, batch_size)]
+    )
+    return flatten_features(tokens.reshape(b, c, *tokens.shape[1:]))
+
+
+# ==== END HIRE POTENTIAL ====
+
+
+# ==== FROZEN ENCODERS ====
+# The frozen patch encoders the potential reads (paper Sec. 4.1: DINOv2 by default), their weights and
+# loading rules; nothing here is trained. Carried byte-identically by real_yam.py.
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 
@@ -3060,33 +3432,6 @@ def read_safetensors(path: str | os.PathLike, prefix: str = "") -> dict[str, tor
     return tensors
 
 
-def write_safetensors(
-    tensors: dict[str, torch.Tensor], path: str | os.PathLike, metadata: dict | None = None
-):
-    """Write {name: tensor} as a .safetensors file (header padded with spaces to 8-byte alignment)."""
-    names = {v: k for k, v in SAFETENSORS_DTYPES.items()}
-    header, blobs, offset = {}, [], 0
-    for name in sorted(tensors):
-        t = tensors[name].detach().cpu().contiguous()
-        blob = t.reshape(-1).view(torch.uint8).numpy().tobytes() if t.numel() else b""
-        header[name] = {
-            "dtype": names[t.dtype],
-            "shape": list(t.shape),
-            "data_offsets": [offset, offset + len(blob)],
-        }
-        blobs.append(blob)
-        offset += len(blob)
-    if metadata:
-        header["__metadata__"] = {str(k): str(v) for k, v in metadata.items()}
-    text = json.dumps(header, separators=(",", ":")).encode()
-    text += b" " * (-len(text) % 8)
-    with open(path, "wb") as f:
-        f.write(struct.pack("<Q", len(text)))
-        f.write(text)
-        for blob in blobs:
-            f.write(blob)
-
-
 # ---- loading rules: explicit path, then the cache, then a download; random only when asked ----
 
 ENCODER_WEIGHTS = {
@@ -3122,18 +3467,10 @@ class RandomEncoderWeightsWarning(UserWarning):
     """The reward encoder runs with random weights: the potential is NOT the paper's."""
 
 
-def _download(url: str, dst: Path, timeout: float = 60.0):
-    """Fetch `url` to `dst` via a temporary file (an interrupted download never looks complete)."""
+def _download(url: str, dst: Path):
+    """Fetch `url` to `dst` with torch.hub (it writes a temporary file and renames it when complete)."""
     dst.parent.mkdir(parents=True, exist_ok=True)
-    tmp = dst.with_name(dst.name + ".partial")
-    print(f"downloading {url} -> {dst}", file=sys.stderr)
-    try:
-        with urllib.request.urlopen(url, timeout=timeout) as response, open(tmp, "wb") as f:
-            while chunk := response.read(1 << 20):
-                f.write(chunk)
-        os.replace(tmp, dst)
-    finally:
-        tmp.unlink(missing_ok=True)
+    torch.hub.download_url_to_file(url, str(dst), progress=sys.stderr.isatty())
 
 
 def _cached_weights(name: str) -> list[Path]:
@@ -3239,360 +3576,7 @@ def load_encoder(
     return model.eval().requires_grad_(False)
 
 
-# ---------------------------------------------------------------- HiRE POTENTIAL (paper Eq. 5)
-
-
-def flatten_features(tokens: torch.Tensor) -> torch.Tensor:
-    """Patch tokens [B, C, P, D] of C cameras -> state features [B, C*P*D] bfloat16.
-
-    Each token is L2-normalised and scaled by 1/sqrt(C*P), so the inner product of two flattened
-    states is sim(s, g) = (1/C) sum_c (1/P) sum_p <u_cp(s), u_cp(g)>, the camera-averaged patch-averaged
-    cosine similarity of App. "HiRE reward". Stored in bfloat16 (half the memory; < 1e-3 error in sim).
-    """
-    b, c, p, d = tokens.shape
-    u = F.normalize(tokens.float(), dim=-1) * (c * p) ** -0.5
-    return u.reshape(b, c * p * d).to(torch.bfloat16)
-
-
-def similarity(x: torch.Tensor, refs: torch.Tensor) -> torch.Tensor:
-    """sim of N states to M references: x [N, F], refs [M, F] (flatten_features, bf16) -> [N, M] float32.
-
-    x @ refs^T at bf16 GEMM speed with float32-level accuracy and no float32 copy of the store. A bf16
-    GEMM accumulates in float32 but rounds its *output* to bf16 (error up to 2e-3 near sim = 1, ~3e-4 in
-    Phi). On CUDA, where torch has it, one GEMM with a float32 output (`torch.mm(..., out_dtype=...)`);
-    elsewhere two bf16 GEMMs: y1 = x refs^T (rounded), then y2 = x refs^T - y1, whose subtraction happens
-    in float32 inside the second GEMM (addmm, beta = -1) before y2 is rounded relative to its own tiny size,
-    so y1 + y2 is good to ~1e-6 (benchmarks/potential.py; tests/test_device.py checks it against float64).
-    """
-    n, m = x.shape[0], refs.shape[0]
-    if m == 0:
-        return torch.empty(n, 0, dtype=torch.float32, device=x.device)
-    x = x.to(torch.bfloat16)
-    rt = refs.to(x.device, torch.bfloat16).T
-    if x.is_cuda:
-        try:
-            return torch.mm(x, rt, out_dtype=torch.float32)
-        except (TypeError, RuntimeError, NotImplementedError):
-            pass  # a torch without the mixed-precision GEMM: the two-GEMM form below
-    if n > 1 and x.numel() == 1_572_864:
-        # torch 2.13's CPU bf16 GEMM dies of SIGFPE (no traceback) when its left operand has exactly this
-        # many elements and more than one row, e.g. 8 DINOv2 states of 2 x 256 x 384: one zero row more
-        x = torch.cat([x, x.new_zeros(1, x.shape[1])])
-    y1 = x @ rt
-    return (y1.float() + torch.addmm(y1, x, rt, beta=-1).float())[:n]
-
-
-def log_mean_exp(sim: torch.Tensor, kappa: float) -> torch.Tensor:
-    """L^kappa_B = (1/kappa) log mean_g exp(kappa sim(s, g)): sim [N, M], M > 0 -> [N] (the operator L of paper Sec. 4.1).
-
-    logsumexp minus log M: exact and stable for any kappa (kappa -> inf gives max_g sim).
-    """
-    assert sim.shape[-1] > 0, "log-mean-exp over an empty buffer"
-    return (torch.logsumexp(kappa * sim, dim=-1) - math.log(sim.shape[-1])) / kappa
-
-
-def mixture_log_mean_exp(sims: list[torch.Tensor], weights: list[float], kappa: float) -> torch.Tensor:
-    """(1/kappa) log sum_i w_i mean_{g in B_i} exp(kappa sim): sims [N, M_i] -> [N].
-
-    Empty parts (M_i = 0) and zero weights drop out and the remaining weights are renormalised, so the
-    online part of B+ gets weight rho only once it is non-empty (paper Sec. 4.2). All parts empty -> 0.
-    """
-    terms, total = [], 0.0
-    for sim, w in zip(sims, weights):
-        if sim.shape[-1] > 0 and w > 0:
-            terms.append(kappa * sim + math.log(w / sim.shape[-1]))
-            total += w
-    if not terms:
-        return torch.zeros(sims[0].shape[0], device=sims[0].device)
-    return (torch.logsumexp(torch.cat(terms, dim=-1), dim=-1) - math.log(total)) / kappa
-
-
-def hire_potential(
-    x: torch.Tensor,
-    pos_offline: torch.Tensor,
-    pos_online: torch.Tensor,
-    neg: torch.Tensor | None,
-    kappa_pos: float = 10.0,
-    contrast_weight: float = 0.9,
-    kappa_neg: float | None = None,
-    pos_online_weight: float = 0.5,
-) -> torch.Tensor:
-    """Phi_HiRE(s) = L^{kappa+}_{B+}(sim) - lambda L^{kappa-}_{B-}(sim) (Eq. 5), the exact expectation.
-
-    x [N, F] state features; pos_offline [M_off, F], pos_online [M_on, F], neg [M_neg, F] (or None)
-    reference features, all from flatten_features. Returns [N] float32.
-    B+ is the mixture (1 - rho) B+_off + rho B+_on, rho = pos_online_weight once B+_on is non-empty.
-    An empty (or None) B- contributes 0. kappa_neg defaults to lambda * kappa_pos, the paper's
-    lambda = kappa-/kappa+; both may be set independently for ablations.
-    """
-    kappa_neg = contrast_weight * kappa_pos if kappa_neg is None else kappa_neg
-    phi = mixture_log_mean_exp(
-        [similarity(x, pos_offline), similarity(x, pos_online)],
-        [1.0 - pos_online_weight, pos_online_weight],
-        kappa_pos,
-    )
-    if neg is not None and neg.shape[0] > 0 and contrast_weight != 0:
-        phi = phi - contrast_weight * log_mean_exp(similarity(x, neg), kappa_neg)
-    return phi
-
-
-def per_camera_similarity(x: torch.Tensor, refs: torch.Tensor, num_cameras: int) -> torch.Tensor:
-    """Per-camera sim: x [N, F], refs [K, F] (F = C*P*D) -> [N, C, K] float32, each (1/P) sum_p cos.
-
-    A camera's slice of a flattened state carries the factor 1/sqrt(C*P), so its products sum to
-    sim_c / C; multiplying by C restores the per-camera patch-averaged cosine.
-    """
-    n, k = x.shape[0], refs.shape[0]
-    xc = x.reshape(n, num_cameras, -1).float()
-    rc = refs.reshape(k, num_cameras, -1).to(x.device, torch.float32)
-    return torch.stack([xc[:, c] @ rc[:, c].T for c in range(num_cameras)], dim=1) * num_cameras
-
-
-def sampled_hire_potential(
-    x: torch.Tensor,
-    pos_offline: torch.Tensor,
-    pos_online: torch.Tensor,
-    neg: torch.Tensor | None,
-    ref_samples: int,
-    num_cameras: int,
-    kappa_pos: float = 10.0,
-    contrast_weight: float = 0.9,
-    pos_online_weight: float = 0.5,
-    generator: torch.Generator | None = None,
-) -> torch.Tensor:
-    """The HiRE release's sampled potential (`--ref-samples K`), for comparison only: x [N, F] -> [N].
-
-    Differences from Eq. 5: K references are drawn per buffer at every call (with
-    replacement, the same K for the whole batch; for B+, round(rho*K) from the online part once it is
-    non-empty and the rest from the offline part), ONE temperature kappa_pos for both buffers, no
-    -log K term, and the log-sum-exp is taken per camera and the cameras' potentials are averaged.
-    Phi is therefore noisy from call to call.
-    """
-
-    def draw(buf: torch.Tensor, count: int) -> torch.Tensor:
-        idx = torch.randint(buf.shape[0], (count,), generator=generator)
-        return buf[idx.to(buf.device)]
-
-    n_on = round(pos_online_weight * ref_samples) if pos_online.shape[0] > 0 else 0
-    parts = [draw(pos_online, n_on)] if n_on else []
-    if pos_offline.shape[0] > 0:
-        parts.append(draw(pos_offline, ref_samples - n_on))
-    elif pos_online.shape[0] > 0 and n_on < ref_samples:
-        parts.append(draw(pos_online, ref_samples - n_on))
-    phi = torch.zeros(x.shape[0], num_cameras, device=x.device)
-    if parts:
-        sim_pos = per_camera_similarity(x, torch.cat(parts), num_cameras)
-        phi = phi + torch.logsumexp(kappa_pos * sim_pos, dim=-1) / kappa_pos
-    if neg is not None and neg.shape[0] > 0 and contrast_weight != 0:
-        sim_neg = per_camera_similarity(x, draw(neg, ref_samples), num_cameras)
-        phi = phi - contrast_weight * torch.logsumexp(kappa_pos * sim_neg, dim=-1) / kappa_pos
-    return phi.mean(dim=1)
-
-
-def raw_similarity_potential(x: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
-    """Phi_raw(s) = sim(s, g*) (the `raw-similarity` ablation; Sec. 5.4): x [N, F], goal [F] -> [N]."""
-    return similarity(x, goal.reshape(1, -1))[:, 0]
-
-
-class FeatureFIFO:
-    """First-in-first-out store of reference features: at most `capacity` rows [capacity, dim] bfloat16.
-
-    B+_on and B- of paper Sec. 4.2 (capacity 128; 1024 for tool_hang's B- in the release).
-    Preallocated, so adding never reallocates; the oldest rows are overwritten first.
-    """
-
-    def __init__(self, capacity: int, dim: int, device: str | torch.device = "cpu"):
-        assert capacity > 0
-        self.capacity, self.dim = capacity, dim
-        self.data = torch.zeros(capacity, dim, dtype=torch.bfloat16, device=device)
-        self.next = 0  # slot of the next write
-        self.size = 0
-        self.total_added = 0
-
-    def __len__(self) -> int:
-        return self.size
-
-    def add(self, feats: torch.Tensor):
-        """Append rows feats [n, dim] (oldest first); beyond capacity the oldest stored rows are dropped."""
-        feats = feats.reshape(-1, self.dim)
-        self.total_added += feats.shape[0]
-        feats = feats[-self.capacity :]  # of one oversized batch only the newest rows survive
-        n = feats.shape[0]
-        idx = (self.next + torch.arange(n)) % self.capacity
-        self.data[idx.to(self.data.device)] = feats.to(self.data.device, torch.bfloat16)
-        self.next = (self.next + n) % self.capacity
-        self.size = min(self.size + n, self.capacity)
-
-    def features(self) -> torch.Tensor:
-        """The stored rows [size, dim] in storage order (a view, no copy; order is irrelevant to Phi)."""
-        return self.data[: self.size]
-
-    def ordered(self) -> torch.Tensor:
-        """The stored rows [size, dim], oldest first (a copy)."""
-        if self.size < self.capacity:
-            return self.data[: self.size].clone()
-        return torch.cat((self.data[self.next :], self.data[: self.next]))
-
-    def state_dict(self) -> dict:
-        return {"capacity": self.capacity, "features": self.ordered().cpu(), "total_added": self.total_added}
-
-    def load_state_dict(self, state: dict):
-        assert state["capacity"] == self.capacity, (state["capacity"], self.capacity)
-        self.next = self.size = 0
-        self.data.zero_()
-        self.add(state["features"])
-        self.total_added = state["total_added"]
-
-
-def offline_frame_indices(
-    demo_lengths: list[int], stride: int = 5, max_refs: int = 4096
-) -> list[tuple[int, int]]:
-    """(demo, frame) pairs of B+_off: every `stride`-th frame of each demo, first and last frame included.
-
-    Above `max_refs` (`--pos-offline-max`) the list is subsampled uniformly: evenly spaced over the
-    concatenated list, so every demo and every phase keeps its share, deterministically.
-    """
-    pairs = []
-    for demo, length in enumerate(demo_lengths):
-        if length <= 0:
-            continue
-        frames = list(range(0, length, stride))
-        if frames[-1] != length - 1:
-            frames.append(length - 1)
-        pairs += [(demo, t) for t in frames]
-    if len(pairs) > max_refs:
-        keep = np.round(np.linspace(0, len(pairs) - 1, max_refs)).astype(int)
-        pairs = [pairs[i] for i in keep]
-    return pairs
-
-
-class PositiveBuffer:
-    """B+ = B+_off (fixed expert-demo references [M_off, F]) + B+_on (FIFO of online success frames).
-
-    Only the online part is saved in state_dict: the offline part is re-encoded from the demos at start-up
-    (4096 references are 1.6 GB), and its size is checked on load.
-    """
-
-    def __init__(self, offline: torch.Tensor, online_capacity: int = 128):
-        self.offline = offline.to(torch.bfloat16)
-        self.online = FeatureFIFO(online_capacity, offline.shape[1], device=offline.device)
-
-    def __len__(self) -> int:
-        return self.offline.shape[0] + len(self.online)
-
-    def add_online(self, feats: torch.Tensor):
-        """feats [n, F]: terminal frames of successful training episodes."""
-        self.online.add(feats)
-
-    def state_dict(self) -> dict:
-        return {"offline_count": self.offline.shape[0], "online": self.online.state_dict()}
-
-    def load_state_dict(self, state: dict):
-        assert state["offline_count"] == self.offline.shape[0], (
-            "offline references differ from the checkpoint's"
-        )
-        self.online.load_state_dict(state["online"])
-
-
-def encode_states(
-    encoder: FrozenPatchEncoder, rgb: torch.Tensor, batch_size: int = 64, amp_bf16: bool = False
-) -> torch.Tensor:
-    """Camera frames [B, C, H, W, 3] uint8 -> state features [B, C*P*D] bfloat16 (flatten_features)."""
-    b, c = rgb.shape[:2]
-    frames = torch.as_tensor(rgb).reshape(b * c, *rgb.shape[2:])
-    tokens = torch.cat(
-        [encoder.encode(frames[i : i + batch_size], amp_bf16) for i in range(0, b * c, batch_size)]
-    )
-    return flatten_features(tokens.reshape(b, c, *tokens.shape[1:]))
-
-
-REWARD_MODES = ("hire", "positive-only", "no-pbrs", "raw-similarity")
-
-
-class HirePotential:
-    """Phi(s) for the chosen `--reward-mode`, over pos_buffer / neg_buffer: x [N, F] -> [N] float32.
-
-    hire / no-pbrs: Eq. 5; positive-only: the B- term dropped (App. "Buffer Design");
-    raw-similarity: sim(s, g*) with `goal` [F] = last frame of the first expert demo (App. "Reward
-    Composition"). ref_samples > 0 switches to the release's sampled variant (sampled_hire_potential).
-    """
-
-    def __init__(
-        self,
-        pos_buffer: PositiveBuffer,
-        neg_buffer: FeatureFIFO,
-        kappa_pos: float = 10.0,
-        contrast_weight: float = 0.9,
-        kappa_neg: float | None = None,
-        pos_online_weight: float = 0.5,
-        reward_mode: str = "hire",
-        ref_samples: int = 0,
-        num_cameras: int = 2,
-        goal: torch.Tensor | None = None,
-        seed: int = 0,
-    ):
-        assert reward_mode in REWARD_MODES, reward_mode
-        assert reward_mode != "raw-similarity" or goal is not None, "raw-similarity needs the goal frame"
-        self.pos_buffer, self.neg_buffer = pos_buffer, neg_buffer
-        self.kappa_pos, self.contrast_weight, self.kappa_neg = kappa_pos, contrast_weight, kappa_neg
-        self.pos_online_weight, self.reward_mode = pos_online_weight, reward_mode
-        self.ref_samples, self.num_cameras, self.goal = ref_samples, num_cameras, goal
-        self.generator = torch.Generator().manual_seed(seed)  # only the sampled variant draws
-
-    def __call__(self, x: torch.Tensor) -> torch.Tensor:
-        if self.reward_mode == "raw-similarity":
-            return raw_similarity_potential(x, self.goal)
-        neg = None if self.reward_mode == "positive-only" else self.neg_buffer.features()
-        pos_off, pos_on = self.pos_buffer.offline, self.pos_buffer.online.features()
-        if self.ref_samples > 0:
-            return sampled_hire_potential(
-                x, pos_off, pos_on, neg, self.ref_samples, self.num_cameras, self.kappa_pos,
-                self.contrast_weight, self.pos_online_weight, self.generator,
-            )  # fmt: skip
-        return hire_potential(
-            x, pos_off, pos_on, neg, self.kappa_pos, self.contrast_weight, self.kappa_neg,
-            self.pos_online_weight,
-        )  # fmt: skip
-
-    def state_dict(self) -> dict:
-        """Both buffers' online contents and the sampler's RNG, for an exact resume."""
-        pos, neg = self.pos_buffer.state_dict(), self.neg_buffer.state_dict()
-        return {"pos": pos, "neg": neg, "rng": self.generator.get_state()}
-
-    def load_state_dict(self, state: dict):
-        self.pos_buffer.load_state_dict(state["pos"])
-        self.neg_buffer.load_state_dict(state["neg"])
-        self.generator.set_state(state["rng"])
-
-
-# ---------------------------------------------------------------- SHAPING (Eq. 6 with w = w_dense / T_a)
-
-
-def shaped_reward(
-    r_sparse: torch.Tensor | float,
-    phi: torch.Tensor | float,
-    phi_next: torch.Tensor | float,
-    w_dense: torch.Tensor | float,
-    gamma: float = 0.99,
-    chunk_len: int = 8,
-    reward_mode: str = "hire",
-) -> torch.Tensor | float:
-    """Reward stored for one chunk transition s_t -> s_{t+h}; all arguments broadcast, e.g. [num_envs].
-
-    hire / positive-only: r_sparse + (w_dense / T_a) (gamma Phi(s_{t+h}) - Phi(s_t)), exact PBRS of the
-    chunk-level MDP the critic learns (gamma is the critic's per-chunk discount).
-    no-pbrs / raw-similarity: r_sparse + (w_dense / T_a) Phi(s_{t+h}) (App. "Reward Composition").
-    Pass as `phi` the value computed when s_t was observed (the previous transition's `phi_next`), not a
-    recomputation with newer buffers, so the discounted chunk sum telescopes: for fixed w over K chunks,
-    sum_k gamma^k r_k = sum_k gamma^k r_sparse_k + (w / T_a) (gamma^K Phi(s_K) - Phi(s_0)).
-    """
-    assert reward_mode in REWARD_MODES, reward_mode
-    if reward_mode in ("hire", "positive-only"):
-        return r_sparse + (w_dense / chunk_len) * (gamma * phi_next - phi)
-    return r_sparse + (w_dense / chunk_len) * phi_next
-
-
-# ==== END HIRE POTENTIAL ====
+# ==== END FROZEN ENCODERS ====
 
 
 # ==== DICE-RL UPDATES ====
@@ -3840,9 +3824,18 @@ class EpisodeHiRE:
         self.pos_buffer = PositiveBuffer(empty, args.pos_capacity)  # online successes only
         self.neg_buffer = FeatureFIFO(args.neg_capacity, dim, device=self.device)
         self.potential = HirePotential(
-            self.pos_buffer, self.neg_buffer, args.kappa_pos, args.contrast_weight, args.kappa_neg,
-            pos_online_weight=1.0, reward_mode="hire", num_cameras=num_cameras, seed=args.seed,
-        )  # fmt: skip
+            self.pos_buffer,
+            self.neg_buffer,
+            kappa_pos=args.kappa_pos,
+            contrast_weight=args.contrast_weight,
+            kappa_neg=args.kappa_neg,
+            pos_online_weight=1.0,  # B+ holds online successes only (no demos on the real robot)
+            reward_mode="hire",
+            ref_samples=0,
+            num_cameras=num_cameras,
+            goal=None,
+            seed=args.seed,
+        )
         self.recent = deque(maxlen=100)  # labels of the last 100 training episodes (1 = success)
 
     def encode(self, rgb):
@@ -3861,7 +3854,7 @@ class EpisodeHiRE:
         phi, w = self.potential(x).cpu(), self.w_dense
         r_sparse = torch.zeros(len(rgb) - 1)
         r_sparse[-1] = float(success)
-        r = shaped_reward(r_sparse, phi[:-1], phi[1:], w, self.args.gamma, CHUNK)
+        r = shaped_reward(r_sparse, phi[:-1], phi[1:], w, self.args.gamma, CHUNK, "hire")
         if success:
             self.pos_buffer.add_online(x)
         else:

@@ -66,6 +66,12 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 import tyro
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
+
+# ==== REWARD RECIPE IMPORTS: sparse ====
+# (none: the sparse reward needs only the backbone's imports)
+# ==== END REWARD RECIPE IMPORTS ====
 
 
 @dataclass
@@ -190,6 +196,15 @@ CPU_SCALE = dict(
     threads=1,  # with other processes on the cores, 2 torch threads ran ~10x slower than 1 (spin-waiting)
 )
 """What --cpu-scale changes (each logged as a departure from the paper's defaults)."""
+
+TASK_DEFAULTS = {
+    # field: (paper value, {task: paper value where it differs}), for the fields Args leaves at None; read
+    # by finalize_args only (appendix table "DICE-RL finetuning hyperparameters": tool_hang differs)
+    "total_iterations": (30_000, {}),
+    "policy": ("diffusion", {"tool_hang": "flow"}),
+    "updates_per_iteration": (20, {"tool_hang": 10}),
+    "bc_weight": (50.0, {"tool_hang": 100.0}),
+}
 
 
 # ==== ENV SETUP ====
@@ -1368,13 +1383,17 @@ class RewardRecipe:
     """The sparse success reward: r = 1 for the chunk in which the task succeeds, else 0 (paper Sec. 5).
 
     Interface shared by every recipe (the only block that differs between the RL scripts):
+    DEFAULTS, its task-dependent defaults in TASK_DEFAULTS' format (a callable of args for a derived value);
     check_args(args) -> problems of its own flags (at the door, with the backbone's); reset(obs, mask) when
     episodes start; __call__(next_obs, r_sparse, terminated, truncated) -> rewards to store for the chunks
     just executed; expert_rewards(r_sparse) for demonstration chunks; update(iteration, recent) once per
     iteration (recent: outcomes of the last 100 training episodes) -> scalars to log;
-    on_evaluation(frames, writer, step) with the frames of one evaluation episode; state_dict /
+    on_evaluation(frames, success, writer, step) with the frames and outcome of the first evaluation episode
+    (its reward landscape: reward_landscape); state_dict /
     load_state_dict for resume.
     """
+
+    DEFAULTS = {}  # the recipe's rows of TASK_DEFAULTS (none)
 
     def __init__(self, args, num_envs, base, expert):
         self.num_envs = num_envs
@@ -1395,7 +1414,7 @@ class RewardRecipe:
     def update(self, iteration, recent):
         return {}
 
-    def on_evaluation(self, frames, writer, step):
+    def on_evaluation(self, frames, success, writer, step):
         pass
 
     def state_dict(self):
@@ -1609,6 +1628,29 @@ def print_success(results):
     return wins / len(results)
 
 
+def reward_landscape(writer, tag, step, curves, success):
+    """A recipe's reward along the first evaluation episode (the paper's reward-landscape figure).
+
+    curves: {label: values [T] at the episode's chunk-boundary frames}, drawn on one labelled axis; written
+    as `{tag}_{step}.png` (tag's "/" -> "_") in the run directory and logged as a TensorBoard image."""
+    fig = Figure(figsize=(6.4, 3.6), dpi=100)
+    canvas, ax = FigureCanvasAgg(fig), fig.add_subplot()
+    for label, y in curves.items():
+        ax.plot(np.arange(len(y)), np.asarray(y, np.float64), marker=".", label=label)
+    ax.set_xlabel(f"chunk boundary along the episode ({CHUNK} env steps each)")
+    ax.set_ylabel("reward signal")
+    ax.set_title(f"{tag} at {step:,} env steps, first evaluation episode: {'success' if success else 'failure'}",
+                 fontsize=9)  # fmt: skip
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    canvas.draw()
+    write_atomic(
+        Path(writer.log_dir) / f"{tag.replace('/', '_')}_{step}.png", lambda f: fig.savefig(f, format="png")
+    )
+    writer.add_image(tag, np.asarray(canvas.buffer_rgba())[..., :3].copy(), step, dataformats="HWC")
+
+
 class EpisodeRecorder:
     """on_step hook of run_episodes: the chunk-boundary frames (and video) of the first evaluation episode."""
 
@@ -1646,48 +1688,35 @@ def make_writer(args, run_name, purge_step=None):
 
 
 def finalize_args(args):
-    """Task-dependent defaults, and --cpu-scale: the CPU_SCALE values for fields left at their defaults.
+    """Fill the defaults that depend on the task (TASK_DEFAULTS, then the recipe's DEFAULTS), after
+    --cpu-scale put its values into the fields left at their defaults; resolves --device.
 
-    Returns the list of settings that differ from the paper's defaults (printed and logged)."""
+    Returns the settings that differ from the paper's for this task (printed and logged)."""
     if args.cpu_scale:  # first: the task defaults below must not pre-empt CPU_SCALE's values
         for k, v in CPU_SCALE.items():
             if getattr(args, k) in (getattr(Args, k), None):  # flags given explicitly win
                 setattr(args, k, v)
-    args.total_iterations = args.total_iterations or 30_000
-    args.policy = args.policy or ("flow" if args.task == "tool_hang" else "diffusion")
-    args.updates_per_iteration = args.updates_per_iteration or (10 if args.task == "tool_hang" else 20)
-    args.bc_weight = (
-        args.bc_weight if args.bc_weight is not None else (100.0 if args.task == "tool_hang" else 50.0)
-    )
+    fill_task_defaults(args)
     args.base_policy = args.base_policy or f"checkpoints/{args.task}_{args.policy}_bc.pt"
     args.device = str(resolve_device(args.device))  # 'auto' resolved once; recipes read args.device
-    paper = {f: getattr(Args, f) for f in Args.__dataclass_fields__}
-    paper.update(updates_per_iteration=10 if args.task == "tool_hang" else 20, total_iterations=30_000)
-    paper.update(bc_weight=100.0 if args.task == "tool_hang" else 50.0)
-    skip = {
-        "seed",
-        "exp_name",
-        "track",
-        "wandb_project_name",
-        "base_policy",
-        "policy",
-        "dataset",
-        "num_demos",
-        "output",
-        "resume",
-        "evaluate",
-        "checkpoint",
-        "capture_video",
-        "task",
-        "device",
-        "compile",
-        "overlap_env",
-    }
+    paper = fill_task_defaults(Args(task=args.task))
+    not_hyperparameters = {"seed", "exp_name", "track", "wandb_project_name", "base_policy", "policy", "dataset",
+                           "num_demos", "output", "resume", "evaluate", "checkpoint", "capture_video", "task",
+                           "device", "compile", "overlap_env"}  # fmt: skip
     return [
-        f"{k} = {getattr(args, k)} (paper {v})"
-        for k, v in paper.items()
-        if k not in skip and getattr(args, k) != v
+        f"{k} = {getattr(args, k)} (paper {getattr(paper, k)})"
+        for k in Args.__dataclass_fields__
+        if k not in not_hyperparameters and getattr(args, k) != getattr(paper, k)
     ]
+
+
+def fill_task_defaults(args):
+    """Every field still None gets its value from TASK_DEFAULTS or the recipe's DEFAULTS (in that order: a
+    recipe's rule may read a backbone value); returns args."""
+    for name, rule in {**TASK_DEFAULTS, **RewardRecipe.DEFAULTS}.items():
+        if getattr(args, name) is None:
+            setattr(args, name, rule(args) if callable(rule) else rule[1].get(args.task, rule[0]))
+    return args
 
 
 class ArgumentError(ValueError):
@@ -1980,7 +2009,7 @@ def train(args):
         writer.add_scalar(tag, rate, env_steps)
         if not use_base:
             writer.add_scalar("charts/eval_return", np.mean([r[3] for r in results]), env_steps)
-        recipe.on_evaluation(recorder.frames, writer, env_steps)
+        recipe.on_evaluation(recorder.frames, bool(results[0][1]), writer, env_steps)
         if args.capture_video and recorder.video:
             path = Path(f"videos/{run_name}/iter_{iteration}.npz")
             path.parent.mkdir(parents=True, exist_ok=True)

@@ -147,7 +147,19 @@ def main():
     pos.add_online(refs[4096:4224])
     neg = hire.FeatureFIFO(128, f, device=device)
     neg.add(refs[4224:])
-    potential = hire.HirePotential(pos, neg, num_cameras=len(CAMERAS))
+    potential = hire.HirePotential(
+        pos,
+        neg,
+        kappa_pos=10.0,
+        contrast_weight=0.9,
+        kappa_neg=9.0,
+        pos_online_weight=0.5,
+        reward_mode="hire",
+        ref_samples=0,
+        num_cameras=len(CAMERAS),
+        goal=None,
+        seed=0,
+    )
     if warm:
         potential(x)
     rows["hire: Phi vs 4096 + 128 + 128 references"], _ = timed(lambda: potential(x), device)

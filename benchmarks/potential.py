@@ -24,6 +24,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from hire_dice_rl import flatten_features, hire_potential, log_mean_exp, mixture_log_mean_exp  # noqa: E402
 from sparse_dice_rl import resolve_device  # noqa: E402
 
+PAPER = dict(
+    kappa_pos=10.0, contrast_weight=0.9, kappa_neg=9.0, pos_online_weight=0.5
+)  # kappa- = lambda kappa+
+
 
 def tokens(count: int, seed: int, shared: torch.Tensor) -> torch.Tensor:
     """[count, C, P, D] float32 tokens around a shared per-patch direction (cosines spread over ~0.3-1)."""
@@ -89,7 +93,7 @@ def main():
         off, on, neg = torch.split(refs, sizes)
         for n in a.states:
             x = features(n, 10**9 + n, shared).to(device)
-            t_phi, phi = timed(lambda: hire_potential(x, off, on, neg, 10.0, 0.9), device, a.repeats)
+            t_phi, phi = timed(lambda: hire_potential(x, off, on, neg, **PAPER), device, a.repeats)
             t_old, _ = timed(lambda: upcast_similarity(x, refs), device, a.repeats)
             t_bf16, sim_bf16 = timed(lambda: x @ refs.T, device, a.repeats)
             xd = x.double().cpu()

@@ -168,7 +168,9 @@ def test_potential_on_similar_frames_equals_float64():
     s = [x.double() @ r.double().T for r in (off, on, neg)]
     assert s[0].min() > 0.8  # the regime that matters
     ref = hire.mixture_log_mean_exp(s[:2], [0.5, 0.5], 10.0) - 0.9 * hire.log_mean_exp(s[2], 9.0)
-    phi = hire.hire_potential(x, off, on, neg, kappa_pos=10.0, contrast_weight=0.9)
+    phi = hire.hire_potential(
+        x, off, on, neg, kappa_pos=10.0, contrast_weight=0.9, kappa_neg=9.0, pos_online_weight=0.5
+    )
     assert (phi.double() - ref).abs().max() < 2e-6  # a plain bf16 GEMM: ~3e-4
 
 

@@ -35,10 +35,50 @@ from hire_dice_rl import (
     sampled_hire_potential,
     shaped_reward,
     similarity,
-    write_safetensors,
 )
 
 torch.set_num_threads(1)
+
+
+def paper(**over) -> dict:
+    """hire_potential's hyperparameters at the paper's values (kappa- = lambda kappa+), with overrides."""
+    kw = {**dict(kappa_pos=10.0, contrast_weight=0.9, pos_online_weight=0.5), **over}
+    kw.setdefault("kappa_neg", kw["contrast_weight"] * kw["kappa_pos"])
+    return kw
+
+
+def modes(**over) -> dict:
+    """HirePotential's arguments: the paper's values, mode hire, exact expectation, 2 cameras."""
+    kw = dict(paper(), reward_mode="hire", ref_samples=0, num_cameras=2, goal=None, seed=0)
+    kw.update(over)
+    return kw
+
+
+def write_safetensors(tensors: dict[str, torch.Tensor], path, metadata: dict | None = None):
+    """Write {name: tensor} as a .safetensors file (header padded with spaces to 8-byte alignment).
+
+    Test-only: the scripts read safetensors (SigLIP's official format) but never write it."""
+    names = {v: k for k, v in hp.SAFETENSORS_DTYPES.items()}
+    header, blobs, offset = {}, [], 0
+    for name in sorted(tensors):
+        t = tensors[name].detach().cpu().contiguous()
+        blob = t.reshape(-1).view(torch.uint8).numpy().tobytes() if t.numel() else b""
+        header[name] = {
+            "dtype": names[t.dtype],
+            "shape": list(t.shape),
+            "data_offsets": [offset, offset + len(blob)],
+        }
+        blobs.append(blob)
+        offset += len(blob)
+    if metadata:
+        header["__metadata__"] = {str(k): str(v) for k, v in metadata.items()}
+    text = json.dumps(header, separators=(",", ":")).encode()
+    text += b" " * (-len(text) % 8)
+    with open(path, "wb") as f:
+        f.write(struct.pack("<Q", len(text)))
+        f.write(text)
+        for blob in blobs:
+            f.write(blob)
 
 
 def randomize_(model: torch.nn.Module, seed: int, scale: float = 0.05) -> dict:
@@ -481,11 +521,14 @@ def test_potential_matches_float64_loop(n_off, n_on, n_neg, lam, kappa_neg, rho)
     c, p, d = 2, 6, 16
     shared = torch.randn(1, c, p, d, generator=gen)
     s, off, on, neg = (random_tokens(k, c, p, d, gen, shared) for k in (5, n_off, n_on, n_neg))
+    kn = lam * 10.0 if kappa_neg is None else kappa_neg  # the paper's kappa- = lambda kappa+ unless given
     phi = hire_potential(
-        flatten_features(s), flatten_features(off), flatten_features(on), flatten_features(neg),
-        kappa_pos=10.0, contrast_weight=lam, kappa_neg=kappa_neg, pos_online_weight=rho,
-    )  # fmt: skip
-    kn = lam * 10.0 if kappa_neg is None else kappa_neg
+        *map(flatten_features, (s, off, on, neg)),
+        kappa_pos=10.0,
+        contrast_weight=lam,
+        kappa_neg=kn,
+        pos_online_weight=rho,
+    )
     ref = torch.tensor(
         [ref_potential64(s[i], off, on, neg, 10.0, lam, kn, rho) for i in range(5)], dtype=torch.float64
     )
@@ -511,13 +554,13 @@ def test_kappa_to_infinity_is_max_minus_lambda_max():
     shared = torch.randn(1, 2, 6, 16, generator=gen)
     s, pos, neg = (random_tokens(k, 2, 6, 16, gen, shared) for k in (7, 30, 12))
     x, fp, fn = flatten_features(s), flatten_features(pos), flatten_features(neg)
-    phi = hire_potential(x, fp[:20], fp[20:], fn, kappa_pos=1e5, contrast_weight=0.9)
+    phi = hire_potential(x, fp[:20], fp[20:], fn, **paper(kappa_pos=1e5))
     max_pos = torch.tensor([[max(ref_sim64(s[i], g) for g in pos)] for i in range(7)], dtype=torch.float64)
     max_neg = torch.tensor([[max(ref_sim64(s[i], g) for g in neg)] for i in range(7)], dtype=torch.float64)
     limit = (max_pos - 0.9 * max_neg)[:, 0]
     torch.testing.assert_close(phi.double(), limit, rtol=0, atol=1e-3)
     # ...while at kappa = 10 log-mean-exp is clearly below the max (the smooth version the paper uses).
-    smooth = hire_potential(x, fp[:20], fp[20:], None, kappa_pos=10.0)
+    smooth = hire_potential(x, fp[:20], fp[20:], None, **paper())
     assert (smooth.double() < max_pos[:, 0] - 0.02).all()
 
 
@@ -525,23 +568,25 @@ def test_kappa_neg_defaults_to_lambda_kappa_pos_and_mixture_weight():
     gen = torch.Generator().manual_seed(12)
     shared = torch.randn(1, 2, 4, 8, generator=gen)
     x, off, on, neg = (flatten_features(random_tokens(k, 2, 4, 8, gen, shared)) for k in (4, 9, 3, 5))
-    base = hire_potential(x, off, on, neg, kappa_pos=10.0, contrast_weight=0.3)
-    assert torch.equal(
-        base, hire_potential(x, off, on, neg, kappa_pos=10.0, contrast_weight=0.3, kappa_neg=3.0)
-    )
+    base = hire_potential(x, off, on, neg, **paper(contrast_weight=0.3))
+    assert torch.equal(base, hire_potential(x, off, on, neg, **paper(contrast_weight=0.3, kappa_neg=3.0)))
     assert not torch.allclose(
-        base, hire_potential(x, off, on, neg, kappa_pos=10.0, contrast_weight=0.3, kappa_neg=10.0)
+        base, hire_potential(x, off, on, neg, **paper(contrast_weight=0.3, kappa_neg=10.0))
     )
     # Empty online part: plain log-mean-exp over the offline part (rho is not applied).
     empty = on[:0]
-    torch.testing.assert_close(hire_potential(x, off, empty, None), log_mean_exp(similarity(x, off), 10.0))
+    torch.testing.assert_close(
+        hire_potential(x, off, empty, None, **paper()), log_mean_exp(similarity(x, off), 10.0)
+    )
     # rho = 0.5 weights the parts equally, whatever their sizes: duplicating the online rows changes nothing.
     torch.testing.assert_close(
-        hire_potential(x, off, torch.cat([on, on]), neg), hire_potential(x, off, on, neg)
+        hire_potential(x, off, torch.cat([on, on]), neg, **paper()),
+        hire_potential(x, off, on, neg, **paper()),
     )
     # ...but adding them to the offline part does.
     assert not torch.allclose(
-        hire_potential(x, torch.cat([off, on]), empty, neg), hire_potential(x, off, on, neg)
+        hire_potential(x, torch.cat([off, on]), empty, neg, **paper()),
+        hire_potential(x, off, on, neg, **paper()),
     )
 
 
@@ -576,7 +621,9 @@ def test_trap_state_raw_similarity_wrong_hire_right():
     failures = torch.stack([frame("dropped", "at_place", 0.3) for _ in range(6)])
     x = flatten_features(torch.stack([success_state, trap_state]))
     raw = similarity(x, flatten_features(goal[None]))[:, 0]
-    phi = hire_potential(x, flatten_features(demos), flatten_features(demos[:0]), flatten_features(failures))
+    phi = hire_potential(
+        x, flatten_features(demos), flatten_features(demos[:0]), flatten_features(failures), **paper()
+    )
     assert raw[1] > raw[0] + 0.1  # raw similarity prefers the trap
     assert phi[0] > phi[1] + 0.1  # HiRE prefers the real progress
 
@@ -591,8 +638,8 @@ def test_trap_needs_the_failure_buffer():
     failures = [frame("dropped", "at_place", 0.2) for _ in range(8)]
     x = flatten_features(torch.stack([progress, trap]))
     b_pos, b_neg = flatten_features(torch.stack(demos)), flatten_features(torch.stack(failures))
-    pos_only = hire_potential(x, b_pos, b_pos[:0], None)
-    full = hire_potential(x, b_pos, b_pos[:0], b_neg)
+    pos_only = hire_potential(x, b_pos, b_pos[:0], None, **paper())
+    full = hire_potential(x, b_pos, b_pos[:0], b_neg, **paper())
     assert pos_only[1] > pos_only[0] + 0.1  # attraction alone is fooled
     assert full[0] > full[1] + 0.1  # repulsion from the failures fixes the ranking
 
@@ -609,9 +656,17 @@ def test_sampled_variant_is_per_camera_without_log_k():
     off, on = flatten_features(a.expand(3, -1, -1, -1)), flatten_features(b.expand(2, -1, -1, -1))
     neg = flatten_features(neg_row.expand(4, -1, -1, -1))
     phi = sampled_hire_potential(
-        x, off, on, neg, ref_samples=12, num_cameras=c, kappa_pos=10.0, contrast_weight=0.3,
+        x,
+        off,
+        on,
+        neg,
+        12,
+        c,
+        kappa_pos=10.0,
+        contrast_weight=0.3,
+        pos_online_weight=0.5,
         generator=torch.Generator().manual_seed(0),
-    )  # fmt: skip
+    )
 
     def cam_sim(u, v, cam):
         return (
@@ -645,13 +700,14 @@ def test_sampled_variant_averages_camera_potentials_and_is_noisy():
     x, refs = flatten_features(s), flatten_features(torch.stack([ref_a, ref_b]))
     g = torch.Generator().manual_seed(0)
     sampled = sampled_hire_potential(
-        x, refs, refs[:0], None, ref_samples=64, num_cameras=c, kappa_pos=1e4, generator=g
+        x, refs, refs[:0], None, 64, c, kappa_pos=1e4, contrast_weight=0.9, pos_online_weight=0.5, generator=g
     )
-    exact = hire_potential(x, refs, refs[:0], None, kappa_pos=1e4)
+    exact = hire_potential(x, refs, refs[:0], None, **paper(kappa_pos=1e4))
     # Per camera the best reference matches exactly (sim 1); camera-averaged first, each scores about 0.5.
     assert abs(sampled.item() - 1.0) < 2e-3 and exact.item() < 0.7
+    sampled_kw = dict(kappa_pos=10.0, contrast_weight=0.9, pos_online_weight=0.5)
     many = torch.stack(
-        [sampled_hire_potential(x, refs, refs[:0], None, 2, c, 10.0, generator=g) for _ in range(20)]
+        [sampled_hire_potential(x, refs, refs[:0], None, 2, c, **sampled_kw, generator=g) for _ in range(20)]
     )
     assert many.std() > 1e-3  # references redrawn at every call: Phi is noisy
 
@@ -710,15 +766,17 @@ def test_positive_buffer_and_potential_modes():
     pos_buffer.add_online(on)  # capacity 2: rows 1, 2 remain
     neg_buffer.add(neg)
     assert len(pos_buffer) == 8
-    phi = HirePotential(pos_buffer, neg_buffer, contrast_weight=0.9)
-    torch.testing.assert_close(phi(x), hire_potential(x, off, on[1:], neg, contrast_weight=0.9))
-    pos_only = HirePotential(pos_buffer, neg_buffer, reward_mode="positive-only")
-    torch.testing.assert_close(pos_only(x), hire_potential(x, off, on[1:], None))
-    raw = HirePotential(pos_buffer, neg_buffer, reward_mode="raw-similarity", goal=off[-1])
+    phi = HirePotential(pos_buffer, neg_buffer, **modes())
+    torch.testing.assert_close(phi(x), hire_potential(x, off, on[1:], neg, **paper()))
+    pos_only = HirePotential(pos_buffer, neg_buffer, **modes(reward_mode="positive-only"))
+    torch.testing.assert_close(pos_only(x), hire_potential(x, off, on[1:], None, **paper()))
+    raw = HirePotential(pos_buffer, neg_buffer, **modes(reward_mode="raw-similarity", goal=off[-1]))
     torch.testing.assert_close(raw(x), similarity(x, off[-1:])[:, 0])
-    sampled = HirePotential(pos_buffer, neg_buffer, ref_samples=12, seed=3)
+    sampled = HirePotential(pos_buffer, neg_buffer, **modes(ref_samples=12, seed=3))
     assert sampled(x).shape == (5,)
-    resumed = HirePotential(PositiveBuffer(off, 2), FeatureFIFO(8, off.shape[1]), ref_samples=12, seed=99)
+    resumed = HirePotential(
+        PositiveBuffer(off, 2), FeatureFIFO(8, off.shape[1]), **modes(ref_samples=12, seed=99)
+    )
     resumed.load_state_dict(sampled.state_dict())
     assert torch.equal(resumed(x), sampled(x))  # same buffers, same RNG: the same draw
     restored = PositiveBuffer(off, online_capacity=2)
@@ -759,7 +817,7 @@ def test_shaped_reward_modes_and_w_dense():
         0.1 * (0.99 * 0.5 - 0.2)
     )
     assert shaped_reward(0.0, 0.2, 0.5, 0.8, 0.99, 8, "raw-similarity") == pytest.approx(0.1 * 0.5)
-    with pytest.raises(AssertionError):
+    with pytest.raises(ValueError, match="sparse"):
         shaped_reward(0.0, 0.2, 0.5, 0.8, 0.99, 8, "sparse")
 
 
@@ -768,11 +826,13 @@ def test_shaped_reward_modes_and_w_dense():
 def recipe_parts(trained, tmp_path):
     base, ckpt = hp.load_base_policy(trained[0], task="lift")
     expert = hp.ExpertDemos(ckpt["meta"]["dataset"], "lift", None, base, ckpt["meta"]["render"])
-    args = hp.Args(task="lift", encoder="pixel_patches", feature_cache=str(tmp_path / "cache"))
+    args = hp.fill_task_defaults(
+        hp.Args(task="lift", encoder="pixel_patches", feature_cache=str(tmp_path / "cache"))
+    )
     return args, base, expert
 
 
-def test_recipe_buffers_shaping_and_resume(recipe_parts, capsys):
+def test_recipe_buffers_shaping_and_resume(recipe_parts, capsys, tmp_path):
     args, base, expert = recipe_parts
     recipe = hp.RewardRecipe(args, 2, base, expert)
     assert args.contrast_weight == 0.9 and len(recipe.pos_buffer.offline) == 10  # 45 frames: 0, 5, .., 40, 44
@@ -789,7 +849,10 @@ def test_recipe_buffers_shaping_and_resume(recipe_parts, capsys):
     assert len(recipe.pos_buffer.online) == 1 and len(recipe.neg_buffer) == 1  # success -> B+, timeout -> B-
     assert recipe.update(0, [1.0, 0.0, 0.0, 0.0])["hire/w_dense"] == pytest.approx(0.75)
     assert recipe.update(0, [])["hire/w_dense"] == 1.0
-    recipe.on_evaluation([nxt["rgb"][0], obs["rgb"][0]], _NullWriter(), 0)  # evaluation feeds no buffer
+    writer = _NullWriter(tmp_path)
+    recipe.on_evaluation([nxt["rgb"][0], obs["rgb"][0]], True, writer, 0)  # evaluation feeds no buffer
+    png = tmp_path / "hire_reward_landscape_0.png"  # the landscape figure, beside the run's checkpoint
+    assert writer.images == ["hire/reward_landscape"] and png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert len(recipe.pos_buffer.online) == 1 and len(recipe.neg_buffer) == 1
     again = hp.RewardRecipe(args, 2, base, expert)  # offline references now come from the cache
     assert "from the cache" in capsys.readouterr().out
@@ -800,10 +863,8 @@ def test_recipe_buffers_shaping_and_resume(recipe_parts, capsys):
 
 
 class _NullWriter:
-    log_dir = "."
-
-    def __init__(self):
-        self.images = []
+    def __init__(self, log_dir):
+        self.log_dir, self.images = str(log_dir), []
 
     def add_image(self, tag, img, step, dataformats):
         assert img.ndim == 3 and img.shape[2] == 3 and img.dtype == np.uint8

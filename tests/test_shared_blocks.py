@@ -47,7 +47,8 @@ def test_marked_block_extraction_detects_drift():
         ("BASE POLICY", BASE_POLICY_FILES, ("class BasePolicy", "def load_base_policy")),
         ("DICE-RL", DICE_RL_FILES, ("class ResidualActor", "class EnsembleCritic", "class ChunkReplay")),
         ("DICE-RL UPDATES", DICE_RL_FILES, ("def critic_loss", "def actor_loss", "class Learner")),
-        ("HIRE POTENTIAL", ["hire_dice_rl.py", "real_yam.py"], ("def hire_potential", "class DinoV2")),
+        ("HIRE POTENTIAL", ["hire_dice_rl.py", "real_yam.py"], ("def shaped_reward", "def hire_potential")),
+        ("FROZEN ENCODERS", ["hire_dice_rl.py", "real_yam.py"], ("class DinoV2", "def load_encoder")),
     ],
 )
 def test_shared_block_is_identical_everywhere(block, files, must_define):
@@ -65,9 +66,9 @@ RL_SCRIPTS = ["sparse_dice_rl.py"] + sorted(
 
 
 def outside_reward_recipe(text):
-    """The script without its module docstring, its REWARD RECIPE block and its REWARD RECIPE ARGS block."""
+    """The script without its module docstring and its three variant blocks (imports, args, recipe)."""
     text = re.sub(r'\A""".*?"""\n', "", text, count=1, flags=re.S)
-    for name in ("REWARD RECIPE ARGS", "REWARD RECIPE"):
+    for name in ("REWARD RECIPE IMPORTS", "REWARD RECIPE ARGS", "REWARD RECIPE"):
         pattern = rf"^( *)# ==== {name}: [^\n]+ ====\n.*?^\1# ==== END {name} ====\n"
         text, n = re.subn(pattern, f"<{name}>\n", text, flags=re.S | re.M)
         assert n == 1, f"expected one '{name}' block, found {n}"
@@ -75,9 +76,15 @@ def outside_reward_recipe(text):
 
 
 def test_outside_reward_recipe_detects_drift():
-    a = '"""doc a"""\nx = 1\n    # ==== REWARD RECIPE ARGS: a ====\n    k: int = 1\n    # ==== END REWARD RECIPE ARGS ====\n'
+    a = '"""doc a"""\n# ==== REWARD RECIPE IMPORTS: a ====\nimport m\n# ==== END REWARD RECIPE IMPORTS ====\n'
+    a += "x = 1\n    # ==== REWARD RECIPE ARGS: a ====\n    k: int = 1\n    # ==== END REWARD RECIPE ARGS ====\n"
     a += "# ==== REWARD RECIPE: a ====\nr = 0\n# ==== END REWARD RECIPE ====\ny = 2\n"
-    b = a.replace("doc a", "doc b").replace("r = 0", "r = 1").replace("k: int = 1", "q: int = 2")
+    b = (
+        a.replace("doc a", "doc b")
+        .replace("r = 0", "r = 1")
+        .replace("import m", "import n")
+        .replace("k: int = 1", "q: int = 2")
+    )
     assert outside_reward_recipe(a) == outside_reward_recipe(b)
     assert outside_reward_recipe(a) != outside_reward_recipe(b.replace("y = 2", "y = 3"))
 

@@ -5,8 +5,9 @@
 
 Edit shared code in its home only, then run this:
 - every RL script `*_dice_rl.py` other than sparse_dice_rl.py is sparse_dice_rl.py with its own module
-  docstring, its own `# ==== REWARD RECIPE ARGS: name ====` block and its own `# ==== REWARD RECIPE: name ====`
-  block;
+  docstring and its own three variant blocks: `# ==== REWARD RECIPE IMPORTS: name ====` (after the shared
+  imports), `# ==== REWARD RECIPE ARGS: name ====` (the last fields of Args) and
+  `# ==== REWARD RECIPE: name ====`;
 - each marked block in BLOCKS is copied from its home (first file) into the other files that carry it.
 """
 
@@ -28,7 +29,7 @@ DOCSTRING = re.compile(r'\A""".*?"""\n', re.S)
 
 
 def variant_block(name):
-    """Pattern of one variant block (REWARD RECIPE ARGS or REWARD RECIPE), indentation included."""
+    """Pattern of one variant block (REWARD RECIPE IMPORTS / ARGS / plain), indentation included."""
     return re.compile(rf"^( *)# ==== {name}: [^\n]+ ====\n.*?^\1# ==== END {name} ====\n", re.S | re.M)
 
 
@@ -47,7 +48,7 @@ def one(pattern, text, what):
 def rebuild_rl_script(template, own, name):
     """The template with `own`'s docstring and recipe blocks put in place of the template's."""
     out = DOCSTRING.sub(lambda _: one(DOCSTRING, own, f"{name} docstring"), template, count=1)
-    for block in ("REWARD RECIPE ARGS", "REWARD RECIPE"):
+    for block in ("REWARD RECIPE IMPORTS", "REWARD RECIPE ARGS", "REWARD RECIPE"):
         pattern = variant_block(block)
         mine = one(pattern, own, f"{name}: {block}")
         out = pattern.sub(lambda _: mine, out, count=1)
