@@ -147,7 +147,6 @@ class RobosuiteEnv(gym.Env):
         self.env.reset()  # the one hard reset (new model, render context: seconds on a CPU) ...
         self.env.hard_reset = False  # ... then soft resets (~0.03 s), so every seeded reset draws alike
         np.random.set_state(rng_state)
-        self._loaded_xml = None
         n = self.image_size
         self.observation_space = gym.spaces.Dict(
             {
@@ -214,27 +213,6 @@ class RobosuiteEnv(gym.Env):
     def close(self):
         self.env.close()
 
-    # -- simulator state (replay of datasets)
-    def get_state(self):
-        """Flattened simulator state [time, qpos, qvel] (robomimic's `states`)."""
-        return np.array(self.env.sim.get_state().flatten())
-
-    def model_xml(self):
-        return self.env.sim.model.get_xml()
-
-    def load_model(self, xml):
-        """Load a model XML stored in a dataset (asset paths fixed to this robosuite install).
-
-        Reloading makes a new render context (seconds on a CPU), so an XML equal to the loaded one is skipped.
-        """
-        if xml != self._loaded_xml:
-            self.env.reset_from_xml_string(self.env.edit_model_xml(xml))
-            self._loaded_xml = xml
-
-    def set_state(self, state):
-        self.env.sim.set_state_from_flattened(np.asarray(state))
-        self.env.sim.forward()
-
     @property
     def snapshot_state(self):
         """Everything needed to continue the current episode exactly (resume of RL runs): MuJoCo's full
@@ -275,18 +253,6 @@ class RobosuiteEnv(gym.Env):
             for k, v in c.items():
                 setattr(r.controller, k, np.array(v))
         self.robot_obs()  # as after a step: robosuite's observables keep state that the next step reads
-
-    def render_settings(self):
-        """What determines the images: stored with every image dataset and checkpoint, checked on load."""
-        import mujoco
-
-        return {
-            "task": self.task,
-            "cameras": list(self.cameras),
-            "image_size": self.image_size,
-            "fast_render": self.fast_render,
-            "mujoco": mujoco.__version__,
-        }
 
 
 def make_env(task, seed, cameras=None, image_size=None, fast_render=False, chunk=1, video_camera=None):
@@ -385,6 +351,48 @@ def run_episodes(envs, act, seeds, on_episode=None, on_step=None):
 
 
 # ==== END ENV SETUP ====
+
+
+class DemoEnv(RobosuiteEnv):
+    """The env of the shared block plus what recording and replaying datasets needs (this file only):
+    robomimic's flattened states, the model XML stored with each demo, and the render settings."""
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self._loaded_xml = None  # the model XML loaded by load_model (a reload costs seconds)
+
+    # -- simulator state (replay of datasets)
+    def get_state(self):
+        """Flattened simulator state [time, qpos, qvel] (robomimic's `states`)."""
+        return np.array(self.env.sim.get_state().flatten())
+
+    def model_xml(self):
+        return self.env.sim.model.get_xml()
+
+    def load_model(self, xml):
+        """Load a model XML stored in a dataset (asset paths fixed to this robosuite install).
+
+        Reloading makes a new render context (seconds on a CPU), so an XML equal to the loaded one is skipped.
+        """
+        if xml != self._loaded_xml:
+            self.env.reset_from_xml_string(self.env.edit_model_xml(xml))
+            self._loaded_xml = xml
+
+    def set_state(self, state):
+        self.env.sim.set_state_from_flattened(np.asarray(state))
+        self.env.sim.forward()
+
+    def render_settings(self):
+        """What determines the images: stored with every image dataset and checkpoint, checked on load."""
+        import mujoco
+
+        return {
+            "task": self.task,
+            "cameras": list(self.cameras),
+            "image_size": self.image_size,
+            "fast_render": self.fast_render,
+            "mujoco": mujoco.__version__,
+        }
 
 
 # ---------------------------------------------------------------- scripted experts
@@ -1624,7 +1632,7 @@ def rollout_expert(env, expert, seed, action_noise=0.0, rng=None):
 
 def evaluate_expert(task, episodes, seed=0):
     """Success rate of the task's expert over seeded episodes (physics only)."""
-    env = RobosuiteEnv(task, cameras=())
+    env = DemoEnv(task, cameras=())
     expert = make_expert(task, env.env, np.random.default_rng(seed))
     successes, lengths, start = 0, [], time.time()
     for k in range(episodes):
@@ -2000,7 +2008,7 @@ def write_demo(writer, env, states, actions, model_xml, final_action=None):
 def collect(args):
     check_args(args)
     output = output_path(args)
-    env = RobosuiteEnv(args.task, args.cameras, args.image_size, args.fast_render)
+    env = DemoEnv(args.task, args.cameras, args.image_size, args.fast_render)
     try:
         check_cameras(env)
         rng = np.random.default_rng(args.seed)
@@ -2220,7 +2228,7 @@ def convert(args):
             raise DatasetError(f"{args.convert}: no demos in 'data'")
         for demo in demos:
             read_demo(data[demo], demo, args.convert, args.task, spec.state_dim)
-        env = RobosuiteEnv(args.task, args.cameras, args.image_size, args.fast_render)
+        env = DemoEnv(args.task, args.cameras, args.image_size, args.fast_render)
         try:
             check_cameras(env)
             ours = own_object_geoms(env)  # once: loading a demo's model_file replaces the env's model

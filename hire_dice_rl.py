@@ -313,7 +313,6 @@ class RobosuiteEnv(gym.Env):
         self.env.reset()  # the one hard reset (new model, render context: seconds on a CPU) ...
         self.env.hard_reset = False  # ... then soft resets (~0.03 s), so every seeded reset draws alike
         np.random.set_state(rng_state)
-        self._loaded_xml = None
         n = self.image_size
         self.observation_space = gym.spaces.Dict(
             {
@@ -380,27 +379,6 @@ class RobosuiteEnv(gym.Env):
     def close(self):
         self.env.close()
 
-    # -- simulator state (replay of datasets)
-    def get_state(self):
-        """Flattened simulator state [time, qpos, qvel] (robomimic's `states`)."""
-        return np.array(self.env.sim.get_state().flatten())
-
-    def model_xml(self):
-        return self.env.sim.model.get_xml()
-
-    def load_model(self, xml):
-        """Load a model XML stored in a dataset (asset paths fixed to this robosuite install).
-
-        Reloading makes a new render context (seconds on a CPU), so an XML equal to the loaded one is skipped.
-        """
-        if xml != self._loaded_xml:
-            self.env.reset_from_xml_string(self.env.edit_model_xml(xml))
-            self._loaded_xml = xml
-
-    def set_state(self, state):
-        self.env.sim.set_state_from_flattened(np.asarray(state))
-        self.env.sim.forward()
-
     @property
     def snapshot_state(self):
         """Everything needed to continue the current episode exactly (resume of RL runs): MuJoCo's full
@@ -441,18 +419,6 @@ class RobosuiteEnv(gym.Env):
             for k, v in c.items():
                 setattr(r.controller, k, np.array(v))
         self.robot_obs()  # as after a step: robosuite's observables keep state that the next step reads
-
-    def render_settings(self):
-        """What determines the images: stored with every image dataset and checkpoint, checked on load."""
-        import mujoco
-
-        return {
-            "task": self.task,
-            "cameras": list(self.cameras),
-            "image_size": self.image_size,
-            "fast_render": self.fast_render,
-            "mujoco": mujoco.__version__,
-        }
 
 
 def make_env(task, seed, cameras=None, image_size=None, fast_render=False, chunk=1, video_camera=None):

@@ -227,7 +227,7 @@ def test_unwritable_output_is_refused_before_the_simulator(tmp_path, monkeypatch
     def no_simulator(*a, **k):
         raise AssertionError("the simulator was built before the arguments were checked")
 
-    monkeypatch.setattr(collect_demos, "RobosuiteEnv", no_simulator)
+    monkeypatch.setattr(collect_demos, "DemoEnv", no_simulator)
     with pytest.raises(OutputError, match="Permission denied"):
         collect(Args(task="lift", output=str(d / "lift.hdf5")))
     with pytest.raises(ArgumentError, match="--image-size 0"):

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 import collect_demos
-from collect_demos import Args, CollectionError, DatasetError, RobosuiteEnv, collect, convert
+from collect_demos import Args, CollectionError, DatasetError, DemoEnv, collect, convert
 
 
 def robosuite_lift_demo():
@@ -66,7 +66,7 @@ def test_layout_is_robomimic(lift_file):
 def test_replaying_states_reproduces_observations(lift_file):
     with h5py.File(lift_file, "r") as f:
         render = json.loads(f["data"].attrs["env_args"])["render"]
-        env = RobosuiteEnv("lift", render["cameras"], render["image_size"], render["fast_render"])
+        env = DemoEnv("lift", render["cameras"], render["image_size"], render["fast_render"])
         obs, _, g = load_demo(f, "demo_1")
         env.load_model(g.attrs["model_file"])
         for t in range(0, len(g["states"]), 7):
@@ -167,7 +167,7 @@ def mimicgen_style_file(path, xml_edit=lambda xml: xml, edits=None):
     entry of `edits` (functions applied to the model XML; default: just xml_edit)."""
     from test_tasks import success_state
 
-    env = RobosuiteEnv("threading", cameras=())
+    env = DemoEnv("threading", cameras=())
     env.reset(seed=0, options={"render": False})
     start = env.get_state()
     assert success_state("threading", env)

@@ -4,12 +4,12 @@ import gymnasium as gym
 import numpy as np
 import pytest
 
-from collect_demos import RobosuiteEnv, fast_render_xml, make_env
+from collect_demos import DemoEnv, fast_render_xml, make_env
 
 
 @pytest.fixture(scope="module")
 def lift():
-    env = RobosuiteEnv("lift", image_size=32, chunk=8)
+    env = DemoEnv("lift", image_size=32, chunk=8)
     yield env
     env.close()
 
@@ -41,7 +41,7 @@ def test_success_ends_the_episode_inside_a_chunk(lift):
 
 def test_vector_envs_stack_infos_of_chunks_that_end_early():
     envs = gym.vector.SyncVectorEnv(
-        [lambda: RobosuiteEnv("lift", cameras=(), chunk=8)] * 2,
+        [lambda: DemoEnv("lift", cameras=(), chunk=8)] * 2,
         autoreset_mode=gym.vector.AutoresetMode.DISABLED,
     )
     envs.reset(seed=[0, 1])
@@ -90,8 +90,8 @@ def test_fast_render_changes_the_model_and_the_images():
     assert fast_render_xml(fast) == fast  # idempotent: safe on XMLs stored by fast-render datasets
     assert 'reflectance="0"' in fast and 'offsamples="0"' in fast and 'shadowsize="1024"' in fast
     default, quick = (
-        RobosuiteEnv("lift", image_size=64),
-        RobosuiteEnv("lift", image_size=64, fast_render=True),
+        DemoEnv("lift", image_size=64),
+        DemoEnv("lift", image_size=64, fast_render=True),
     )
     a, b = default.reset(seed=0)[0]["rgb"], quick.reset(seed=0)[0]["rgb"]
     np.testing.assert_array_equal(default.get_state(), quick.get_state())  # same scene ...

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 import robosuite_tasks
-from collect_demos import RobosuiteEnv, ToolHangExpert, rot_z
+from collect_demos import DemoEnv, ToolHangExpert, rot_z
 from conftest import body_pose, park_gripper, set_free_body
 
 ALL_TASKS = list(robosuite_tasks.TASKS)
@@ -45,7 +45,7 @@ def success_state(task, env):
 @pytest.mark.parametrize("task", ALL_TASKS)
 def test_task_builds_steps_renders_and_checks_success(task):
     spec = robosuite_tasks.TASKS[task]
-    env = RobosuiteEnv(task, image_size=32)
+    env = DemoEnv(task, image_size=32)
     obs, info = env.reset(seed=0)
     assert obs["rgb"].shape == (2, 32, 32, 3) and obs["rgb"].dtype == np.uint8
     assert obs["proprio"].shape == (9,)
@@ -95,7 +95,7 @@ def test_the_experts_reach_every_stage_in_task_order(task):
     from collect_demos import make_expert
 
     seed, names = STAGES[task]
-    env = RobosuiteEnv(task, cameras=())
+    env = DemoEnv(task, cameras=())
     env.reset(seed=seed, options={"render": False})
     expert = make_expert(task, env.env, np.random.default_rng(0))
     expert.reset()
