@@ -26,6 +26,7 @@ Departures from the paper, all deliberate:
 import contextlib
 import copy
 import errno
+import importlib
 import io
 import json
 import math
@@ -51,7 +52,7 @@ import tyro
 @dataclass
 class Args:
     task: str = "stack_three"
-    """task id (see robosuite_tasks.TASKS)"""
+    """task id (TASKS)"""
     seed: int = 1
     """seed of training, noise and evaluation episodes"""
     exp_name: str = "bc_pretrain"
@@ -139,6 +140,78 @@ PROPRIO_DIM = 9
 CONTROLLER_STATE = ("initial_joint", "initial_ee_pos", "initial_ee_ori_mat")  # set at reset, used every step
 
 
+@dataclass(frozen=True)
+class TaskSpec:
+    env_name: str
+    """robosuite environment class name"""
+    horizon: int
+    """episode length in env steps (paper Table 4)"""
+    cameras: tuple[str, ...]
+    """cameras the policy and the reward observe (first = base camera)"""
+    image_size: int
+    """default policy image size (square)"""
+    state_dim: int
+    """size of `env.sim.get_state().flatten()` = [time, qpos, qvel]"""
+
+
+TASK_CAMERAS = ("agentview", "robot0_eye_in_hand")
+TASKS = {
+    # The five simulated tasks (paper Sec. 5.1): lift and tool_hang are robosuite's own classes; the MimicGen
+    # tasks (and their _d1 variants, wider initial states) are NVlabs MimicGen's where it is installed, else
+    # this project's re-implementation in robosuite_tasks.py (register_task_env).
+    "lift": TaskSpec("Lift", 200, TASK_CAMERAS, 96, 32),
+    "stack_three": TaskSpec("StackThree_D0", 400, TASK_CAMERAS, 96, 58),
+    "stack_three_d1": TaskSpec("StackThree_D1", 400, TASK_CAMERAS, 96, 58),
+    "three_piece_assembly": TaskSpec("ThreePieceAssembly_D0", 500, TASK_CAMERAS, 96, 58),
+    "three_piece_assembly_d1": TaskSpec("ThreePieceAssembly_D1", 500, TASK_CAMERAS, 96, 58),
+    "threading": TaskSpec("Threading_D0", 400, TASK_CAMERAS, 96, 45),
+    "threading_d1": TaskSpec("Threading_D1", 400, TASK_CAMERAS, 96, 45),
+    "tool_hang": TaskSpec("ToolHang", 700, ("sideview", "robot0_eye_in_hand"), 240, 58),
+}
+REAL_TASKS = {
+    # The real-robot tasks (paper Sec. 5.3, an I2RT YAM arm; real_yam.py keeps the same rows): no simulator,
+    # so bc_pretrain.py trains on their teleoperated demos without rollouts. Horizon in 10 Hz control steps.
+    "yam_bottle_pick_place": TaskSpec("YAM_BottlePickPlace", 400, ("base", "wrist"), 96, 0),
+    "yam_towers_of_hanoi": TaskSpec("YAM_TowersOfHanoi", 800, ("base", "wrist"), 96, 0),
+}
+MIMICGEN_MODULES = (
+    "stack",
+    "three_piece_assembly",
+    "threading",
+)  # mimicgen.envs.robosuite.* define the classes
+
+
+def get_task(task):
+    """The registry entry of `task` (simulated or real), or a one-line error listing the known ids."""
+    if task not in TASKS and task not in REAL_TASKS:
+        raise ValueError(f"unknown task {task!r}; choose one of: {', '.join([*TASKS, *REAL_TASKS])}")
+    return TASKS.get(task) or REAL_TASKS[task]
+
+
+def register_task_env(task):
+    """Make the task's class known to robosuite before robosuite.make: robosuite's own, else NVlabs
+    MimicGen's (imported), else this project's robosuite_tasks.py beside the script; a one-line error when
+    neither is there."""
+    from robosuite.environments.base import REGISTERED_ENVS
+
+    name = get_task(task).env_name
+    for module in MIMICGEN_MODULES:
+        if name in REGISTERED_ENVS:
+            return
+        try:
+            importlib.import_module(f"mimicgen.envs.robosuite.{module}")
+        except ImportError:  # not installed, or PyPI's unrelated `mimicgen`
+            break
+    if name not in REGISTERED_ENVS:
+        try:
+            importlib.import_module("robosuite_tasks")
+        except ImportError:
+            raise ValueError(
+                f"--task {task} needs MimicGen's {name}: install NVlabs MimicGen, or copy robosuite_tasks.py "
+                "from this project beside the script"
+            ) from None
+
+
 def fast_render_xml(xml: str) -> str:
     """Cheaper rendering of a MuJoCo model: no multisample anti-aliasing, no reflections, 1024 shadow maps.
 
@@ -162,7 +235,7 @@ def fast_render_xml(xml: str) -> str:
 
 
 class RobosuiteEnv(gym.Env):
-    """A task of robosuite_tasks.TASKS as a gymnasium env (images + proprio, sparse success reward).
+    """A task of TASKS as a gymnasium env (images + proprio, sparse success reward).
 
     The simulator is created here, so vector-env workers each build their own (an OpenGL context created
     before fork crashes the children). `cameras=()` gives a physics-only env (no render context).
@@ -171,9 +244,9 @@ class RobosuiteEnv(gym.Env):
     def __init__(self, task, cameras=None, image_size=None, fast_render=False, chunk=1, video_camera=None):
         os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering on CPU (Mesa) and GPU machines
         import robosuite
-        import robosuite_tasks
 
-        self.spec_ = robosuite_tasks.get_task(task)
+        self.spec_ = get_task(task)
+        register_task_env(task)
         self.task, self.fast_render, self.chunk = task, bool(fast_render), int(chunk)
         self.cameras = tuple(self.spec_.cameras if cameras is None else cameras)
         self.image_size = int(image_size or self.spec_.image_size)
@@ -817,12 +890,10 @@ class DemoDataset:
     """
 
     def __init__(self, path, task, num_demos=None):
-        import robosuite_tasks
-
-        spec = robosuite_tasks.get_task(task)
+        spec = get_task(task)
         if not Path(path).is_file():
             make = f"python collect_demos.py --task {task} --output {path}"
-            if task in robosuite_tasks.REAL_TASKS:
+            if task in REAL_TASKS:
                 make = f"python real_yam.py --mode teleop-record --task {task}"
             raise DatasetError(f"no dataset at {path}: make one with `{make}`")
         with open_hdf5(path) as f:
@@ -1179,9 +1250,7 @@ def finalize_args(args):
             if getattr(args, k) == getattr(Args, k) != v:  # flags given explicitly win
                 print(f"--cpu-scale: {k} = {v} (paper default {getattr(Args, k)})")
                 setattr(args, k, v)
-    import robosuite_tasks
-
-    if args.task in robosuite_tasks.REAL_TASKS and (args.eval_every or args.eval_episodes):
+    if args.task in REAL_TASKS and (args.eval_every or args.eval_episodes):
         print(
             f"{args.task} is a real-robot task: no simulated rollouts (evaluate with real_yam.py --mode evaluate)"
         )
@@ -1220,9 +1289,7 @@ if __name__ == "__main__":
         if args.evaluate:
             check_args(args)
             setup_torch(resolve_device(args.device), args.threads)
-            import robosuite_tasks
-
-            if args.task in robosuite_tasks.REAL_TASKS:
+            if args.task in REAL_TASKS:
                 raise ValueError(
                     f"{args.task} has no simulator: evaluate with `python real_yam.py --mode evaluate`"
                 )

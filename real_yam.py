@@ -201,7 +201,7 @@ class Args:
     """frames per encoder forward pass"""
 
 
-# The real-robot tasks; robosuite_tasks.REAL_TASKS holds the same rows for bc_pretrain.py (a test checks).
+# The real-robot tasks; bc_pretrain.py's REAL_TASKS (ENV SETUP block) holds the same rows (a test checks).
 # (env name, horizon in control steps, cameras (first = base), image size)
 YAM_TASKS = {
     "yam_bottle_pick_place": ("YAM_BottlePickPlace", 400, ("base", "wrist"), 96),

@@ -1,7 +1,8 @@
-"""The five simulated tasks of HiRE (paper Sec. 5.1): one registry, plus MimicGen's tasks re-implemented.
+"""MimicGen's three tasks of HiRE (paper Sec. 5.1), re-implemented for robosuite 1.4.1.
 
-`TASKS` maps every task id to its robosuite environment, horizon, cameras, default policy image size and
-flattened simulator-state size. `lift` and `tool_hang` are robosuite 1.4.1's own `Lift` and `ToolHang`.
+The task table (every task id's robosuite class, horizon, cameras, image size and state size) lives in the
+scripts' ENV SETUP block (`TASKS`), which imports this module only for a MimicGen task on a machine without
+NVlabs MimicGen (`register_task_env`). `lift` and `tool_hang` are robosuite 1.4.1's own `Lift` and `ToolHang`.
 `stack_three`, `three_piece_assembly` and `threading` (and their `_d1` variants with wider initial-state
 distributions) are MimicGen tasks (Mandlekar et al., CoRL 2023). MimicGen is source-only and
 non-commercially licensed, so this file re-implements them from measured facts of MimicGen's classes
@@ -27,8 +28,6 @@ class name); it has no other side effects.
 """
 
 import importlib
-from dataclasses import dataclass
-
 import numpy as np
 from robosuite.environments.base import REGISTERED_ENVS
 from robosuite.environments.manipulation.single_arm_env import SingleArmEnv
@@ -39,49 +38,6 @@ from robosuite.utils.mjcf_utils import CustomMaterial
 from robosuite.utils.observables import Observable, sensor
 from robosuite.utils.placement_samplers import SequentialCompositeSampler, UniformRandomSampler
 import robosuite.utils.transform_utils as T
-
-
-@dataclass(frozen=True)
-class TaskSpec:
-    env_name: str
-    """robosuite environment class name"""
-    horizon: int
-    """episode length in env steps (paper Table 4)"""
-    cameras: tuple[str, ...]
-    """cameras the policy and the reward observe (first = base camera)"""
-    image_size: int
-    """default policy image size (square)"""
-    state_dim: int
-    """size of `env.sim.get_state().flatten()` = [time, qpos, qvel]"""
-
-
-_CAMS = ("agentview", "robot0_eye_in_hand")
-TASKS = {
-    "lift": TaskSpec("Lift", 200, _CAMS, 96, 32),
-    "stack_three": TaskSpec("StackThree_D0", 400, _CAMS, 96, 58),
-    "stack_three_d1": TaskSpec("StackThree_D1", 400, _CAMS, 96, 58),
-    "three_piece_assembly": TaskSpec("ThreePieceAssembly_D0", 500, _CAMS, 96, 58),
-    "three_piece_assembly_d1": TaskSpec("ThreePieceAssembly_D1", 500, _CAMS, 96, 58),
-    "threading": TaskSpec("Threading_D0", 400, _CAMS, 96, 45),
-    "threading_d1": TaskSpec("Threading_D1", 400, _CAMS, 96, 45),
-    "tool_hang": TaskSpec("ToolHang", 700, ("sideview", "robot0_eye_in_hand"), 240, 58),
-}
-
-
-# The real-robot tasks of the paper (Sec. 5.3, an I2RT YAM arm; real_yam.py, which keeps the same table):
-# no simulator, so bc_pretrain.py trains on their teleoperated demos without rollouts. Cameras: RealSense
-# base (top) and wrist views. Horizon in 10 Hz control steps (ours: the paper gives none).
-REAL_TASKS = {
-    "yam_bottle_pick_place": TaskSpec("YAM_BottlePickPlace", 400, ("base", "wrist"), 96, 0),
-    "yam_towers_of_hanoi": TaskSpec("YAM_TowersOfHanoi", 800, ("base", "wrist"), 96, 0),
-}
-
-
-def get_task(task: str) -> TaskSpec:
-    """The registry entry of `task` (simulated or real), or a one-line error listing the known ids."""
-    if task not in TASKS and task not in REAL_TASKS:
-        raise ValueError(f"unknown task {task!r}; choose one of: {', '.join([*TASKS, *REAL_TASKS])}")
-    return TASKS.get(task) or REAL_TASKS[task]
 
 
 def real_mimicgen_installed() -> bool:

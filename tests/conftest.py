@@ -84,13 +84,14 @@ def assert_timeouts_are_done(path, horizon_chunks):
 
 @pytest.fixture
 def short_lift(monkeypatch):
-    """lift with a 40-step horizon (5 chunks), so that a tiny in-process run sees timeouts."""
+    """lift with a 40-step horizon (5 chunks), so that a tiny in-process run sees timeouts (every script
+    carries its own TASKS; the env workers get the patched table with the script's code, pickled by value)."""
     import dataclasses
+    import importlib
 
-    import robosuite_tasks
-
-    spec = dataclasses.replace(robosuite_tasks.TASKS["lift"], horizon=40)
-    monkeypatch.setitem(robosuite_tasks.TASKS, "lift", spec)
+    for name in ("sparse_dice_rl", "hire_dice_rl", "gcr_dice_rl"):
+        tasks = importlib.import_module(name).TASKS
+        monkeypatch.setitem(tasks, "lift", dataclasses.replace(tasks["lift"], horizon=40))
     return 5
 
 

@@ -14,7 +14,6 @@ import torch
 
 import bc_pretrain
 import real_yam as ry
-import robosuite_tasks
 
 torch.set_num_threads(1)
 TASK = "yam_bottle_pick_place"
@@ -27,7 +26,7 @@ TINY = dict(
 
 def test_yam_tasks_match_the_registry_bc_pretrain_reads():
     for task, (env_name, horizon, cameras, size) in ry.YAM_TASKS.items():
-        spec = robosuite_tasks.get_task(task)
+        spec = bc_pretrain.get_task(task)
         assert (spec.env_name, spec.horizon, spec.cameras, spec.image_size) == (
             env_name,
             horizon,

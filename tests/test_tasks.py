@@ -1,13 +1,18 @@
 """Every task builds, steps, renders its cameras, and its success check separates success from start."""
 
+import os
+import subprocess
+import sys
+from pathlib import Path
+
 import numpy as np
 import pytest
 
 import robosuite_tasks
-from collect_demos import DemoEnv, ToolHangExpert, rot_z
+from collect_demos import TASKS, DemoEnv, ToolHangExpert, get_task, rot_z
 from conftest import body_pose, park_gripper, set_free_body
 
-ALL_TASKS = list(robosuite_tasks.TASKS)
+ALL_TASKS = list(TASKS)
 
 
 def success_state(task, env):
@@ -44,7 +49,7 @@ def success_state(task, env):
 
 @pytest.mark.parametrize("task", ALL_TASKS)
 def test_task_builds_steps_renders_and_checks_success(task):
-    spec = robosuite_tasks.TASKS[task]
+    spec = TASKS[task]
     env = DemoEnv(task, image_size=32)
     obs, info = env.reset(seed=0)
     assert obs["rgb"].shape == (2, 32, 32, 3) and obs["rgb"].dtype == np.uint8
@@ -63,7 +68,7 @@ def test_task_builds_steps_renders_and_checks_success(task):
 
 def test_unknown_task_is_a_clear_error():
     with pytest.raises(ValueError, match="unknown task 'stack_four'; choose one of: lift"):
-        robosuite_tasks.get_task("stack_four")
+        get_task("stack_four")
 
 
 def test_real_mimicgen_detection_ignores_the_pypi_squatter(tmp_path, monkeypatch):
@@ -115,3 +120,30 @@ def test_the_experts_reach_every_stage_in_task_order(task):
     final = robosuite_tasks.task_stages(env.env)
     assert final["success"] and (task.startswith("threading") or not final[names[2]])
     env.close()
+
+
+def test_scripts_use_installed_mimicgen_without_robosuite_tasks(tmp_path):
+    """With NVlabs MimicGen importable, register_task_env takes its classes and never imports robosuite_tasks;
+    with neither, it is one line that says what to copy."""
+    pkg = tmp_path / "mimicgen" / "envs" / "robosuite"
+    pkg.mkdir(parents=True)
+    for d in (tmp_path / "mimicgen", tmp_path / "mimicgen" / "envs", pkg):
+        (d / "__init__.py").write_text("")
+    (pkg / "stack.py").write_text(
+        "from robosuite.environments.base import REGISTERED_ENVS\nREGISTERED_ENVS['StackThree_D0'] = 'mimicgen'\n"
+    )
+    probe = (
+        "import sys; import sparse_dice_rl as rl; rl.register_task_env('stack_three')\n"
+        "from robosuite.environments.base import REGISTERED_ENVS\n"
+        "print(REGISTERED_ENVS['StackThree_D0'], 'robosuite_tasks' in sys.modules)\n"
+    )
+    root = Path(__file__).resolve().parents[1]
+    run = lambda code, path: subprocess.run(  # noqa: E731
+        [sys.executable, "-c", code], capture_output=True, text=True, env={**os.environ, "PYTHONPATH": path}
+    )
+    out = run(probe, f"{tmp_path}{os.pathsep}{root}")
+    assert out.returncode == 0 and out.stdout.split() == ["mimicgen", "False"], out.stderr
+    # neither MimicGen nor robosuite_tasks.py (a copied script alone): one line naming the file to copy
+    alone = "import sys; sys.modules['robosuite_tasks'] = None\n" + probe
+    out = run(alone, str(root))
+    assert out.returncode == 1 and "copy robosuite_tasks.py" in out.stderr.strip().splitlines()[-1]
