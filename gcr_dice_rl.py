@@ -21,7 +21,7 @@ refused with one line naming the first missing / unexpected / mis-shaped keys.
 
 Backbone departures: see sparse_dice_rl.py's docstring (identical code). GCR choices and departures (no
 official GCR code is public):
-- VIP loss as the spec writes it (V = -L2 distance, gamma 0.98, exact log-mean-exp instead of the releases'
+- VIP loss as docs/DESIGN.md §6 writes it (V = -L2 distance, gamma 0.98, exact log-mean-exp instead of the releases'
   log(1e-8 + mean exp), no embedding-norm penalties); tuples (o_0, o_t, o_t+1, g) from one demo, g = its
   final frame, frames at the chunk boundaries so one VIP step is one chunk.
 - Goal contrast: L_pos = mean(1 - Phi(g, g')) over final frames of two different demos, L_neg = mean
@@ -1573,7 +1573,7 @@ class CLIPAttentionPool(nn.Module):
 
 
 class ResNetEncoder(nn.Module):
-    """GCR's image encoder e(.): uint8 images [B, H, W, 3] -> embedding [B, out_dim] (spec section 5).
+    """GCR's image encoder e(.): uint8 images [B, H, W, 3] -> embedding [B, out_dim] (docs/DESIGN.md §6).
 
     layout="torchvision": torchvision's ResNet-18 (BasicBlock, [2, 2, 2, 2]) or ResNet-50 (Bottleneck,
         [3, 4, 6, 3]) with torchvision's key names (conv1, bn1, layer1.0.conv1, ..., fc). Output: the
@@ -1811,7 +1811,7 @@ def load_reward_init(model, path, state=None, info=None):
 
 
 def phi(e_s, e_g):
-    """GCR potential Phi(s; g) = (cos(e(s), e(g)) + 1) / 2 in [0, 1] (spec 5): e_s, e_g [N, D] -> [N]."""
+    """GCR potential Phi(s; g) = (cos(e(s), e(g)) + 1) / 2 in [0, 1] (docs/DESIGN.md §6): e_s, e_g [N, D] -> [N]."""
     return (F.cosine_similarity(e_s, e_g, dim=-1) + 1) / 2
 
 
@@ -1821,7 +1821,7 @@ def vip_value(e_o, e_g):
 
 
 def vip_loss(e_0, e_t, e_t1, e_g, r, gamma=0.98):
-    """VIP temporal loss (Ma et al. 2022; spec section 5) on B demonstration tuples (o_0, o_t, o_{t+1}, g).
+    """VIP temporal loss (Ma et al. 2022; docs/DESIGN.md §6) on B demonstration tuples (o_0, o_t, o_{t+1}, g).
 
     e_0, e_t, e_t1, e_g: embeddings [B, D]; r: [B], -1 (0 where o_t is the goal). Returns a scalar:
         L = (1 - gamma) * E[-V(o_0; g)] + log E[exp(-(r + gamma * V(o_{t+1}; g) - V(o_t; g)))].
@@ -1847,11 +1847,11 @@ def goal_contrast_loss(e_goal_a, e_goal_b, e_goal_n=None, e_fail=None, pos_weigh
 
 
 def sample_vip_tuples(demos, batch_size, rng):
-    """Draw VIP training tuples from demonstration frames (spec section 5).
+    """Draw VIP training tuples from demonstration frames (docs/DESIGN.md §6).
 
     demos: list of uint8 [T_i, H, W, 3] base-camera frames of successful demos; rng: np.random.Generator.
     Returns o_0, o_t, o_t1, g (uint8 [B, H, W, 3]) and r (float32 [B]). Per tuple: a demo uniformly; g = its
-    last frame (the successful goal, as the spec says; VIP itself samples a sub-trajectory with a random
+    last frame (the successful goal, as docs/DESIGN.md §6 says; VIP itself samples a sub-trajectory with a random
     later goal); o_0 = its first frame; t uniform in {0, ..., T-1}; o_t1 = frame min(t + 1, T - 1); r = 0
     when o_t is the goal (t = T - 1), else -1.
     """
@@ -1868,7 +1868,7 @@ def sample_vip_tuples(demos, batch_size, rng):
 
 
 class GCRReward:
-    """The GCR(SC) reward model with its data, optimiser and reward rule (spec section 5).
+    """The GCR(SC) reward model with its data, optimiser and reward rule (docs/DESIGN.md §6).
 
     model: ResNetEncoder (already loaded with load_reward_init, or from scratch); demos: list of uint8
     [T_i, H, W, 3] base-camera frames of the successful demonstrations (best at the rate the policy sees

@@ -173,7 +173,7 @@ class Args:
     # ==== REWARD RECIPE ARGS: HiRE ====
     reward_mode: Literal["hire", "positive-only", "no-pbrs", "raw-similarity"] = "hire"
     """hire (Eq. 6); ablations: positive-only (no B- term), no-pbrs (+ w/T_a Phi(s')), raw-similarity (Phi = sim to g*)"""
-    encoder: Literal["dinov2_vits14", "siglip_vitb16", "pixel_patches"] = "dinov2_vits14"
+    encoder: Literal["dinov2_vits14", "siglip_vitb16", "siglip2_vitb16", "pixel_patches"] = "dinov2_vits14"
     """frozen patch encoder of the potential (pixel_patches: training-free offline stand-in, no weights)"""
     encoder_weights: Optional[str] = None
     """encoder checkpoint path; default: the torch hub cache, then a download; 'random': smoke tests only"""

@@ -181,7 +181,7 @@ class Args:
     compile: bool = False
     """torch.compile the actor and the critics (pays off on CUDA)"""
     # HiRE (real-robot values of the paper's appendix)
-    encoder: Literal["dinov2_vits14", "siglip_vitb16", "pixel_patches"] = "dinov2_vits14"
+    encoder: Literal["dinov2_vits14", "siglip_vitb16", "siglip2_vitb16", "pixel_patches"] = "dinov2_vits14"
     """frozen patch encoder of the reward (pixel_patches: training-free stand-in for offline tests)"""
     encoder_weights: Optional[str] = None
     """encoder weights file, or 'random' (loudly) - see hire_dice_rl.py for the loading rules"""

@@ -11,14 +11,13 @@ critic scores 16 candidates and the best (max over candidates of the min over th
     python sparse_dice_rl.py --task lift --cpu-scale              # the README's 2-core run
     python sparse_dice_rl.py --task lift --evaluate --checkpoint runs/RUN/checkpoint.pt
 
-Algorithm: paper Sec. 4.2 and its appendix table "DICE-RL finetuning hyperparameters". Where the DICE-RL
-release is wrong we follow the chunk-level MDP instead: n-step returns sum rewards of n non-overlapping
-consecutive chunks (the release sums overlapping chunks shifted by one step, which counts a dense reward up to
+Algorithm: paper Sec. 4.2 and its appendix table "DICE-RL finetuning hyperparameters" (in full in
+docs/DESIGN.md §2). Where the DICE-RL release is wrong we follow the chunk-level MDP instead: n-step returns
+sum rewards of n non-overlapping consecutive chunks (the release sums overlapping chunks shifted by one step, which counts a dense reward up to
 8 times), and a timeout ends the episode as a failure (done, no bootstrap through the time limit).
 
 Departures, all deliberate:
-- One chunk per env per iteration (8 envs -> 64 simulator steps), as the spec says; the paper's table says
-  "100 steps/iter".
+- One chunk per env per iteration (8 envs -> 64 simulator steps); the paper's table says "100 steps/iter".
 - Base-action cache (default on, `--no-base-action-cache` for the fresh-noise reference): the 16 base chunks
   pi_b(s, z_k) computed when acting at s are stored with the chunk (float16, error < 1e-3) and reused by the
   critic target (4 of the 16 at s', drawn at random) and the actor loss (all 16 at s); noises per state

@@ -1,5 +1,5 @@
 """gcr_dice_rl.py: the GCR(SC) reward model (encoder layouts, --reward-init loading, VIP loss against a loop
-reference, goal contrast, reward rule, state dict) and the recipe on the real pipeline (spec section 5).
+reference, goal contrast, reward rule, state dict) and the recipe on the real pipeline (docs/DESIGN.md §6).
 CPU, one thread, small images and widths."""
 
 import math
