@@ -212,7 +212,7 @@ def register_task_env(task):
             ) from None
 
 
-def fast_render_xml(xml: str) -> str:
+def fast_render_xml(xml):
     """Cheaper rendering of a MuJoCo model: no multisample anti-aliasing, no reflections, 1024 shadow maps.
 
     Images differ from default rendering, so the setting is stored with every image dataset and checkpoint.
@@ -1202,10 +1202,24 @@ class ArgumentError(ValueError):
 
 def check_args(args):
     """Every numeric flag at the door, before the dataset is read; one ArgumentError lists the bad ones."""
-    rules = dict(train_steps=(1, None), batch_size=(1, None), warmup_steps=(0, None), resnet_width=(1, None),
-                 unet_base=(1, None), log_every=(1, None), eval_every=(0, None), eval_episodes=(0, None),
-                 num_eval_envs=(1, None), save_every=(1, None), threads=(0, None), num_demos=(1, None),
-                 lr=(0, None), weight_decay=(0, None), ema_decay=(0, 1), crop_ratio=(0, 1))  # fmt: skip
+    rules = dict(
+        train_steps=(1, None),
+        batch_size=(1, None),
+        warmup_steps=(0, None),
+        resnet_width=(1, None),
+        unet_base=(1, None),
+        log_every=(1, None),
+        eval_every=(0, None),
+        eval_episodes=(0, None),
+        num_eval_envs=(1, None),
+        save_every=(1, None),
+        threads=(0, None),
+        num_demos=(1, None),
+        lr=(0, None),
+        weight_decay=(0, None),
+        ema_decay=(0, 1),
+        crop_ratio=(0, 1),
+    )
     problems = []
     for name, (lo, hi) in rules.items():
         v = getattr(args, name)

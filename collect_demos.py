@@ -157,7 +157,7 @@ def register_task_env(task):
             ) from None
 
 
-def fast_render_xml(xml: str) -> str:
+def fast_render_xml(xml):
     """Cheaper rendering of a MuJoCo model: no multisample anti-aliasing, no reflections, 1024 shadow maps.
 
     Images differ from default rendering, so the setting is stored with every image dataset and checkpoint.
@@ -749,7 +749,7 @@ class ThreePieceAssemblyExpert:
     All positions are re-read every step (closed loop). Every phase has a step timeout.
     """
 
-    def __init__(self, env, rng: np.random.Generator, verbose=False):
+    def __init__(self, env, rng, verbose=False):
         self.env = env
         self.rng = rng
         self.verbose = verbose
@@ -879,7 +879,7 @@ class ThreePieceAssemblyExpert:
         self.z_cmd = None
         self.stall = 0
 
-    def act(self) -> np.ndarray:
+    def act(self):
         self.eef_hist.append(eef_pose(self.env)[0])
         del self.eef_hist[:-10]
         self.p_hist.append(self._pos(self.piece))
@@ -1144,7 +1144,7 @@ class ThreadingExpert:
     fingers is corrected). The ring centre is re-read from the ring geoms every step.
     """
 
-    def __init__(self, env, rng: np.random.Generator, verbose=False):
+    def __init__(self, env, rng, verbose=False):
         self.env = env
         self.rng = rng
         self.verbose = verbose
@@ -1301,7 +1301,7 @@ class ThreadingExpert:
             d += 2 * np.pi * np.sign(direction)  # keep turning the planned way (wrist limits)
         return cur + np.clip(d, -rate, rate)
 
-    def act(self) -> np.ndarray:
+    def act(self):
         self._update_goal()
         a = self._act()
         self.t += 1

@@ -74,7 +74,6 @@ from matplotlib.figure import Figure
 
 # ==== REWARD RECIPE IMPORTS: GCR ====
 from collections import OrderedDict
-from typing import Sequence
 # ==== END REWARD RECIPE IMPORTS ====
 
 
@@ -326,7 +325,7 @@ def register_task_env(task):
             ) from None
 
 
-def fast_render_xml(xml: str) -> str:
+def fast_render_xml(xml):
     """Cheaper rendering of a MuJoCo model: no multisample anti-aliasing, no reflections, 1024 shadow maps.
 
     Images differ from default rendering, so the setting is stored with every image dataset and checkpoint.
@@ -1132,8 +1131,15 @@ def chunk_noises(seed, nid, k):
     w = philox4x32((c0, c1, c2, torch.zeros_like(c0)), (seed & MASK32, (seed >> 32) & MASK32))
     u = [x.double() * 2.0**-32 for x in w]
     r0, r1 = (-2 * torch.log1p(-u[0])).sqrt(), (-2 * torch.log1p(-u[2])).sqrt()  # 1 - u in (0, 1]
-    z = torch.stack([r0 * torch.cos(2 * math.pi * u[1]), r0 * torch.sin(2 * math.pi * u[1]),
-                     r1 * torch.cos(2 * math.pi * u[3]), r1 * torch.sin(2 * math.pi * u[3])], -1)  # fmt: skip
+    z = torch.stack(
+        [
+            r0 * torch.cos(2 * math.pi * u[1]),
+            r0 * torch.sin(2 * math.pi * u[1]),
+            r1 * torch.cos(2 * math.pi * u[3]),
+            r1 * torch.sin(2 * math.pi * u[3]),
+        ],
+        -1,
+    )
     return z.reshape(*k.shape, NOISE_DIM).float()
 
 
@@ -1252,8 +1258,10 @@ class ChunkReplay:
             try:
                 rec = np.load(path, mmap_mode="r")
             except (OSError, ValueError) as e:
-                raise CheckpointError(f"replay segment {path} is missing or unreadable ({e}): the checkpoint "
-                                      f"needs it; copy the whole run directory") from None  # fmt: skip
+                raise CheckpointError(
+                    f"replay segment {path} is missing or unreadable ({e}): the checkpoint "
+                    f"needs it; copy the whole run directory"
+                ) from None
             if rec.dtype != self._record() or rec.shape != (end - first, self.num_envs):
                 raise CheckpointError(f"replay segment {path} does not match this run's replay layout")
             a, b = max(first, lo), min(end, total)
@@ -1884,20 +1892,20 @@ class GCRReward:
     def __init__(
         self,
         model,
-        demos: Sequence[np.ndarray],
-        lr: float = 1e-5,
-        batch_size: int = 32,
-        gamma: float = 0.98,
-        vip_weight: float = 1.0,
-        contrast_pos_weight: float = 1.0,
-        contrast_neg_weight: float = 1.0,
-        goal_segment: int = 1,
-        fail_segment: int = 4,
-        fail_capacity: int = 512,
-        reward_scale: float = 10.0,
-        max_grad_norm: Optional[float] = None,
+        demos,
+        lr=1e-5,
+        batch_size=32,
+        gamma=0.98,
+        vip_weight=1.0,
+        contrast_pos_weight=1.0,
+        contrast_neg_weight=1.0,
+        goal_segment=1,
+        fail_segment=4,
+        fail_capacity=512,
+        reward_scale=10.0,
+        max_grad_norm=None,
         device="cpu",
-        seed: int = 0,
+        seed=0,
     ):
         self.demos = [np.ascontiguousarray(d, dtype=np.uint8) for d in demos]
         if not self.demos or any(d.ndim != 4 or len(d) == 0 for d in self.demos):
@@ -1910,10 +1918,15 @@ class GCRReward:
         self.optimizer = torch.optim.Adam(self.model.parameters(), lr=lr)
         self.batch_size, self.max_grad_norm = batch_size, max_grad_norm
         self.config = dict(
-            gamma=gamma, vip_weight=vip_weight, contrast_pos_weight=contrast_pos_weight,
-            contrast_neg_weight=contrast_neg_weight, goal_segment=goal_segment, fail_segment=fail_segment,
-            fail_capacity=fail_capacity, reward_scale=reward_scale,
-        )  # fmt: skip
+            gamma=gamma,
+            vip_weight=vip_weight,
+            contrast_pos_weight=contrast_pos_weight,
+            contrast_neg_weight=contrast_neg_weight,
+            goal_segment=goal_segment,
+            fail_segment=fail_segment,
+            fail_capacity=fail_capacity,
+            reward_scale=reward_scale,
+        )
         self.gamma, self.reward_scale = gamma, reward_scale
         self.goal_segment, self.fail_segment = goal_segment, fail_segment
         self.failures = deque(maxlen=fail_capacity)  # uint8 [H, W, 3] frames, oldest first
@@ -2096,8 +2109,11 @@ class RewardRecipe:
         problems = check_range(args, ["reward_lr"], lo=0, lo_open=True, optional=True)
         problems += check_range(args, ["reward_batch_size", "reward_width"], lo=1, optional=True)
         problems += check_range(args, ["reward_pretrain_steps"], lo=0, optional=True)
-        problems += check_range(args, ["reward_updates_per_iter", "vip_weight", "contrast_pos_weight",
-                                       "contrast_neg_weight"], lo=0)  # fmt: skip
+        problems += check_range(
+            args,
+            ["reward_updates_per_iter", "vip_weight", "contrast_pos_weight", "contrast_neg_weight"],
+            lo=0,
+        )
         problems += check_range(args, ["reward_scale"], lo=0, lo_open=True)
         problems += check_range(args, ["vip_gamma"], lo=0, hi=1, lo_open=True, hi_open=True)
         problems += check_range(args, ["fail_segment", "fail_capacity"], lo=1)
@@ -2124,12 +2140,20 @@ class RewardRecipe:
             load_reward_init(model, args.reward_init, state, info)
         demos = demo_frames(expert.path, expert.names, self.camera)
         self.gcr = GCRReward(
-            model, demos, lr=args.reward_lr, batch_size=args.reward_batch_size, gamma=args.vip_gamma,
-            vip_weight=args.vip_weight, contrast_pos_weight=args.contrast_pos_weight,
-            contrast_neg_weight=args.contrast_neg_weight, fail_segment=args.fail_segment,
-            fail_capacity=args.fail_capacity, reward_scale=args.reward_scale,
-            seed=args.seed, device=resolve_device(args.device),
-        )  # fmt: skip
+            model,
+            demos,
+            lr=args.reward_lr,
+            batch_size=args.reward_batch_size,
+            gamma=args.vip_gamma,
+            vip_weight=args.vip_weight,
+            contrast_pos_weight=args.contrast_pos_weight,
+            contrast_neg_weight=args.contrast_neg_weight,
+            fail_segment=args.fail_segment,
+            fail_capacity=args.fail_capacity,
+            reward_scale=args.reward_scale,
+            seed=args.seed,
+            device=resolve_device(args.device),
+        )
         shape = (num_envs, *self.gcr.frame_shape)
         self.goal, self.prev = np.zeros(shape, np.uint8), np.zeros(shape, np.uint8)  # g and s of each env
         self.history = [deque(maxlen=args.fail_segment) for _ in range(num_envs)]
@@ -2204,9 +2228,14 @@ class RewardRecipe:
         reward_landscape(writer, "gcr/reward_landscape", step, curves, success)
 
     def state_dict(self):
-        return {"gcr": self.gcr.state_dict(), "goal": torch.from_numpy(self.goal.copy()),
-                "prev": torch.from_numpy(self.prev.copy()), "seconds": self.seconds, "updates": self.updates,
-                "history": [torch.from_numpy(np.stack(h)) if h else None for h in self.history]}  # fmt: skip
+        return {
+            "gcr": self.gcr.state_dict(),
+            "goal": torch.from_numpy(self.goal.copy()),
+            "prev": torch.from_numpy(self.prev.copy()),
+            "seconds": self.seconds,
+            "updates": self.updates,
+            "history": [torch.from_numpy(np.stack(h)) if h else None for h in self.history],
+        }
 
     def load_state_dict(self, state):
         self.gcr.load_state_dict(state["gcr"])
@@ -2432,8 +2461,10 @@ def reward_landscape(writer, tag, step, curves, success):
         ax.plot(np.arange(len(y)), np.asarray(y, np.float64), marker=".", label=label)
     ax.set_xlabel(f"chunk boundary along the episode ({CHUNK} env steps each)")
     ax.set_ylabel("reward signal")
-    ax.set_title(f"{tag} at {step:,} env steps, first evaluation episode: {'success' if success else 'failure'}",
-                 fontsize=9)  # fmt: skip
+    ax.set_title(
+        f"{tag} at {step:,} env steps, first evaluation episode: {'success' if success else 'failure'}",
+        fontsize=9,
+    )
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
     fig.tight_layout()
@@ -2493,9 +2524,25 @@ def finalize_args(args):
     args.base_policy = args.base_policy or f"checkpoints/{args.task}_{args.policy}_bc.pt"
     args.device = str(resolve_device(args.device))  # 'auto' resolved once; recipes read args.device
     paper = fill_task_defaults(Args(task=args.task))
-    not_hyperparameters = {"seed", "exp_name", "track", "wandb_project_name", "base_policy", "policy", "dataset",
-                           "num_demos", "output", "resume", "evaluate", "checkpoint", "capture_video", "task",
-                           "device", "compile", "overlap_env"}  # fmt: skip
+    not_hyperparameters = {
+        "seed",
+        "exp_name",
+        "track",
+        "wandb_project_name",
+        "base_policy",
+        "policy",
+        "dataset",
+        "num_demos",
+        "output",
+        "resume",
+        "evaluate",
+        "checkpoint",
+        "capture_video",
+        "task",
+        "device",
+        "compile",
+        "overlap_env",
+    }
     return [
         f"{k} = {getattr(args, k)} (paper {getattr(paper, k)})"
         for k in Args.__dataclass_fields__
@@ -2541,9 +2588,24 @@ def check_range(args, names, lo=None, hi=None, lo_open=False, hi_open=False, opt
 def check_args(args):
     """Every setting of a run at the door, after finalize_args and before anything is loaded or built; the
     recipe checks its own (RewardRecipe.check_args). Raises one ArgumentError listing every bad flag."""
-    counts = ["num_envs", "num_eval_envs", "n_step", "num_critics", "num_candidates", "num_target_samples",
-              "batch_size", "actor_every", "hidden_dim", "buffer_size", "expert_share_iterations", "log_every",
-              "save_every", "lr_period", "total_iterations", "updates_per_iteration"]  # fmt: skip
+    counts = [
+        "num_envs",
+        "num_eval_envs",
+        "n_step",
+        "num_critics",
+        "num_candidates",
+        "num_target_samples",
+        "batch_size",
+        "actor_every",
+        "hidden_dim",
+        "buffer_size",
+        "expert_share_iterations",
+        "log_every",
+        "save_every",
+        "lr_period",
+        "total_iterations",
+        "updates_per_iteration",
+    ]
     problems = check_range(args, counts, lo=1)
     problems += check_range(
         args, ["random_z_iterations", "eval_every", "eval_episodes", "lr_warmup", "threads"], lo=0
@@ -2554,8 +2616,10 @@ def check_args(args):
     problems += check_range(args, ["lr", "max_grad_norm"], lo=0, lo_open=True)
     problems += check_range(args, ["min_lr", "weight_decay", "bc_weight"], lo=0)
     if not problems and args.num_target_samples > args.num_candidates:
-        problems.append(f"--num-target-samples {args.num_target_samples}: at most --num-candidates "
-                        f"({args.num_candidates}), the distinct cached noises per state")  # fmt: skip
+        problems.append(
+            f"--num-target-samples {args.num_target_samples}: at most --num-candidates "
+            f"({args.num_candidates}), the distinct cached noises per state"
+        )
     problems += RewardRecipe.check_args(args)
     if problems:
         raise ArgumentError("; ".join(problems))

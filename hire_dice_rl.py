@@ -323,7 +323,7 @@ def register_task_env(task):
             ) from None
 
 
-def fast_render_xml(xml: str) -> str:
+def fast_render_xml(xml):
     """Cheaper rendering of a MuJoCo model: no multisample anti-aliasing, no reflections, 1024 shadow maps.
 
     Images differ from default rendering, so the setting is stored with every image dataset and checkpoint.
@@ -1129,8 +1129,15 @@ def chunk_noises(seed, nid, k):
     w = philox4x32((c0, c1, c2, torch.zeros_like(c0)), (seed & MASK32, (seed >> 32) & MASK32))
     u = [x.double() * 2.0**-32 for x in w]
     r0, r1 = (-2 * torch.log1p(-u[0])).sqrt(), (-2 * torch.log1p(-u[2])).sqrt()  # 1 - u in (0, 1]
-    z = torch.stack([r0 * torch.cos(2 * math.pi * u[1]), r0 * torch.sin(2 * math.pi * u[1]),
-                     r1 * torch.cos(2 * math.pi * u[3]), r1 * torch.sin(2 * math.pi * u[3])], -1)  # fmt: skip
+    z = torch.stack(
+        [
+            r0 * torch.cos(2 * math.pi * u[1]),
+            r0 * torch.sin(2 * math.pi * u[1]),
+            r1 * torch.cos(2 * math.pi * u[3]),
+            r1 * torch.sin(2 * math.pi * u[3]),
+        ],
+        -1,
+    )
     return z.reshape(*k.shape, NOISE_DIM).float()
 
 
@@ -1249,8 +1256,10 @@ class ChunkReplay:
             try:
                 rec = np.load(path, mmap_mode="r")
             except (OSError, ValueError) as e:
-                raise CheckpointError(f"replay segment {path} is missing or unreadable ({e}): the checkpoint "
-                                      f"needs it; copy the whole run directory") from None  # fmt: skip
+                raise CheckpointError(
+                    f"replay segment {path} is missing or unreadable ({e}): the checkpoint "
+                    f"needs it; copy the whole run directory"
+                ) from None
             if rec.dtype != self._record() or rec.shape != (end - first, self.num_envs):
                 raise CheckpointError(f"replay segment {path} does not match this run's replay layout")
             a, b = max(first, lo), min(end, total)
@@ -1466,8 +1475,14 @@ class RewardRecipe:
         problems += check_range(args, ["kappa_neg"], lo=0, lo_open=True)
         problems += check_range(args, ["contrast_weight"], lo=0, hi=1)
         problems += check_range(args, ["pos_online_weight"], lo=0, hi=1)
-        counts = ["pos_offline_stride", "pos_offline_max", "pos_online_capacity", "neg_capacity",
-                  "neg_frames_per_failure", "encoder_batch"]  # fmt: skip
+        counts = [
+            "pos_offline_stride",
+            "pos_offline_max",
+            "pos_online_capacity",
+            "neg_capacity",
+            "neg_frames_per_failure",
+            "encoder_batch",
+        ]
         problems += check_range(args, counts, lo=1) + check_range(args, ["ref_samples"], lo=0)
         if args.reward_mode not in REWARD_MODES:
             problems.append(f"--reward-mode {args.reward_mode}: choose from {', '.join(REWARD_MODES)}")
@@ -1525,8 +1540,19 @@ class RewardRecipe:
             lengths = [len(f["data"][n]["actions"]) for n in expert.names]
             pairs = offline_frame_indices(lengths, a.pos_offline_stride, a.pos_offline_max)
             st = os.stat(expert.path)
-            key = json.dumps([os.path.abspath(expert.path), st.st_size, st.st_mtime_ns, expert.names, a.encoder,
-                              self.encoder.weights_source, a.pos_offline_stride, a.pos_offline_max, self.cameras])  # fmt: skip
+            key = json.dumps(
+                [
+                    os.path.abspath(expert.path),
+                    st.st_size,
+                    st.st_mtime_ns,
+                    expert.names,
+                    a.encoder,
+                    self.encoder.weights_source,
+                    a.pos_offline_stride,
+                    a.pos_offline_max,
+                    self.cameras,
+                ]
+            )
             path = Path(a.feature_cache) / f"{hashlib.sha256(key.encode()).hexdigest()[:16]}.pt"
             if path.is_file():
                 cached = torch.load(path, map_location="cpu", weights_only=True)
@@ -1597,12 +1623,23 @@ class RewardRecipe:
         reward_landscape(writer, "hire/reward_landscape", step, curves, success)
         if self.args.save_buffers:
             path = Path(writer.log_dir) / f"buffers_{step}.pt"
-            save_atomic({"pos_offline": self.pos_buffer.offline.cpu(), "pos_online": self.pos_buffer.online.ordered().cpu(),
-                         "neg": self.neg_buffer.ordered().cpu(), "episode": x.cpu()}, path)  # fmt: skip
+            save_atomic(
+                {
+                    "pos_offline": self.pos_buffer.offline.cpu(),
+                    "pos_online": self.pos_buffer.online.ordered().cpu(),
+                    "neg": self.neg_buffer.ordered().cpu(),
+                    "episode": x.cpu(),
+                },
+                path,
+            )
 
     def state_dict(self):
-        return {"potential": self.potential.state_dict(), "phi": self.phi.cpu(), "w_dense": self.w_dense,
-                "history": [torch.stack(list(h)).cpu() if h else None for h in self.history]}  # fmt: skip
+        return {
+            "potential": self.potential.state_dict(),
+            "phi": self.phi.cpu(),
+            "w_dense": self.w_dense,
+            "history": [torch.stack(list(h)).cpu() if h else None for h in self.history],
+        }
 
     def load_state_dict(self, state):
         self.potential.load_state_dict(state["potential"])
@@ -1622,14 +1659,14 @@ REWARD_MODES = ("hire", "positive-only", "no-pbrs", "raw-similarity")
 
 
 def shaped_reward(
-    r_sparse: torch.Tensor | float,
-    phi: torch.Tensor | float,
-    phi_next: torch.Tensor | float,
-    w_dense: torch.Tensor | float,
-    gamma: float,
-    chunk_len: int,
-    reward_mode: str,
-) -> torch.Tensor | float:
+    r_sparse,
+    phi,
+    phi_next,
+    w_dense,
+    gamma,
+    chunk_len,
+    reward_mode,
+):
     """Reward stored for one chunk transition s_t -> s_{t+h}; all arguments broadcast, e.g. [num_envs].
 
     hire / positive-only: r_sparse + (w_dense / T_a) (gamma Phi(s_{t+h}) - Phi(s_t)), exact PBRS of the
@@ -1649,7 +1686,7 @@ def shaped_reward(
 # ---------------------------------------------------------------- HiRE POTENTIAL (paper Eq. 5)
 
 
-def flatten_features(tokens: torch.Tensor) -> torch.Tensor:
+def flatten_features(tokens):
     """Patch tokens [B, C, P, D] of C cameras -> state features [B, C*P*D] bfloat16.
 
     Each token is L2-normalised and scaled by 1/sqrt(C*P), so the inner product of two flattened
@@ -1661,7 +1698,7 @@ def flatten_features(tokens: torch.Tensor) -> torch.Tensor:
     return u.reshape(b, c * p * d).to(torch.bfloat16)
 
 
-def similarity(x: torch.Tensor, refs: torch.Tensor) -> torch.Tensor:
+def similarity(x, refs):
     """sim of N states to M references: x [N, F], refs [M, F] (flatten_features, bf16) -> [N, M] float32.
 
     x @ refs^T at bf16 GEMM speed with float32-level accuracy and no float32 copy of the store. A bf16
@@ -1689,7 +1726,7 @@ def similarity(x: torch.Tensor, refs: torch.Tensor) -> torch.Tensor:
     return (y1.float() + torch.addmm(y1, x, rt, beta=-1).float())[:n]
 
 
-def log_mean_exp(sim: torch.Tensor, kappa: float) -> torch.Tensor:
+def log_mean_exp(sim, kappa):
     """L^kappa_B = (1/kappa) log mean_g exp(kappa sim(s, g)): sim [N, M], M > 0 -> [N] (the operator L of paper Sec. 4.1).
 
     logsumexp minus log M: exact and stable for any kappa (kappa -> inf gives max_g sim).
@@ -1698,7 +1735,7 @@ def log_mean_exp(sim: torch.Tensor, kappa: float) -> torch.Tensor:
     return (torch.logsumexp(kappa * sim, dim=-1) - math.log(sim.shape[-1])) / kappa
 
 
-def mixture_log_mean_exp(sims: list[torch.Tensor], weights: list[float], kappa: float) -> torch.Tensor:
+def mixture_log_mean_exp(sims, weights, kappa):
     """(1/kappa) log sum_i w_i mean_{g in B_i} exp(kappa sim): sims [N, M_i] -> [N].
 
     Empty parts (M_i = 0) and zero weights drop out and the remaining weights are renormalised, so the
@@ -1715,16 +1752,16 @@ def mixture_log_mean_exp(sims: list[torch.Tensor], weights: list[float], kappa: 
 
 
 def hire_potential(
-    x: torch.Tensor,
-    pos_offline: torch.Tensor,
-    pos_online: torch.Tensor,
-    neg: torch.Tensor | None,
+    x,
+    pos_offline,
+    pos_online,
+    neg,
     *,
-    kappa_pos: float,
-    contrast_weight: float,
-    kappa_neg: float,
-    pos_online_weight: float,
-) -> torch.Tensor:
+    kappa_pos,
+    contrast_weight,
+    kappa_neg,
+    pos_online_weight,
+):
     """Phi_HiRE(s) = L^{kappa+}_{B+}(sim) - lambda L^{kappa-}_{B-}(sim) (Eq. 5), the exact expectation.
 
     x [N, F] state features; pos_offline [M_off, F], pos_online [M_on, F], neg [M_neg, F] (or None)
@@ -1743,7 +1780,7 @@ def hire_potential(
     return phi
 
 
-def per_camera_similarity(x: torch.Tensor, refs: torch.Tensor, num_cameras: int) -> torch.Tensor:
+def per_camera_similarity(x, refs, num_cameras):
     """Per-camera sim: x [N, F], refs [K, F] (F = C*P*D) -> [N, C, K] float32, each (1/P) sum_p cos.
 
     A camera's slice of a flattened state carries the factor 1/sqrt(C*P), so its products sum to
@@ -1756,18 +1793,18 @@ def per_camera_similarity(x: torch.Tensor, refs: torch.Tensor, num_cameras: int)
 
 
 def sampled_hire_potential(
-    x: torch.Tensor,
-    pos_offline: torch.Tensor,
-    pos_online: torch.Tensor,
-    neg: torch.Tensor | None,
-    ref_samples: int,
-    num_cameras: int,
+    x,
+    pos_offline,
+    pos_online,
+    neg,
+    ref_samples,
+    num_cameras,
     *,
-    kappa_pos: float,
-    contrast_weight: float,
-    pos_online_weight: float,
-    generator: torch.Generator | None = None,
-) -> torch.Tensor:
+    kappa_pos,
+    contrast_weight,
+    pos_online_weight,
+    generator=None,
+):
     """The HiRE release's sampled potential (`--ref-samples K`), for comparison only: x [N, F] -> [N].
 
     Differences from Eq. 5: K references are drawn per buffer at every call (with
@@ -1777,7 +1814,7 @@ def sampled_hire_potential(
     Phi is therefore noisy from call to call.
     """
 
-    def draw(buf: torch.Tensor, count: int) -> torch.Tensor:
+    def draw(buf, count):
         idx = torch.randint(buf.shape[0], (count,), generator=generator)
         return buf[idx.to(buf.device)]
 
@@ -1797,7 +1834,7 @@ def sampled_hire_potential(
     return phi.mean(dim=1)
 
 
-def raw_similarity_potential(x: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
+def raw_similarity_potential(x, goal):
     """Phi_raw(s) = sim(s, g*) (the `raw-similarity` ablation; Sec. 5.4): x [N, F], goal [F] -> [N]."""
     return similarity(x, goal.reshape(1, -1))[:, 0]
 
@@ -1812,18 +1849,18 @@ class HirePotential:
 
     def __init__(
         self,
-        pos_buffer: "PositiveBuffer",
-        neg_buffer: "FeatureFIFO",
+        pos_buffer,
+        neg_buffer,
         *,
-        kappa_pos: float,
-        contrast_weight: float,
-        kappa_neg: float,
-        pos_online_weight: float,
-        reward_mode: str,
-        ref_samples: int,
-        num_cameras: int,
-        goal: torch.Tensor | None,
-        seed: int,
+        kappa_pos,
+        contrast_weight,
+        kappa_neg,
+        pos_online_weight,
+        reward_mode,
+        ref_samples,
+        num_cameras,
+        goal,
+        seed,
     ):
         self.pos_buffer, self.neg_buffer = pos_buffer, neg_buffer
         self.kappa_pos, self.contrast_weight, self.kappa_neg = kappa_pos, contrast_weight, kappa_neg
@@ -1831,7 +1868,7 @@ class HirePotential:
         self.ref_samples, self.num_cameras, self.goal = ref_samples, num_cameras, goal
         self.generator = torch.Generator().manual_seed(seed)  # only the sampled variant draws
 
-    def __call__(self, x: torch.Tensor) -> torch.Tensor:
+    def __call__(self, x):
         if self.reward_mode == "raw-similarity":
             return raw_similarity_potential(x, self.goal)
         neg = None if self.reward_mode == "positive-only" else self.neg_buffer.features()
@@ -1860,12 +1897,12 @@ class HirePotential:
             pos_online_weight=self.pos_online_weight,
         )
 
-    def state_dict(self) -> dict:
+    def state_dict(self):
         """Both buffers' online contents and the sampler's RNG, for an exact resume."""
         pos, neg = self.pos_buffer.state_dict(), self.neg_buffer.state_dict()
         return {"pos": pos, "neg": neg, "rng": self.generator.get_state()}
 
-    def load_state_dict(self, state: dict):
+    def load_state_dict(self, state):
         self.pos_buffer.load_state_dict(state["pos"])
         self.neg_buffer.load_state_dict(state["neg"])
         self.generator.set_state(state["rng"])
@@ -1879,7 +1916,7 @@ class FeatureFIFO:
     Preallocated, so adding never reallocates; the oldest rows are overwritten first.
     """
 
-    def __init__(self, capacity: int, dim: int, device: str | torch.device = "cpu"):
+    def __init__(self, capacity, dim, device="cpu"):
         assert capacity > 0
         self.capacity, self.dim = capacity, dim
         self.data = torch.zeros(capacity, dim, dtype=torch.bfloat16, device=device)
@@ -1887,10 +1924,10 @@ class FeatureFIFO:
         self.size = 0
         self.total_added = 0
 
-    def __len__(self) -> int:
+    def __len__(self):
         return self.size
 
-    def add(self, feats: torch.Tensor):
+    def add(self, feats):
         """Append rows feats [n, dim] (oldest first); beyond capacity the oldest stored rows are dropped."""
         feats = feats.reshape(-1, self.dim)
         self.total_added += feats.shape[0]
@@ -1901,20 +1938,20 @@ class FeatureFIFO:
         self.next = (self.next + n) % self.capacity
         self.size = min(self.size + n, self.capacity)
 
-    def features(self) -> torch.Tensor:
+    def features(self):
         """The stored rows [size, dim] in storage order (a view, no copy; order is irrelevant to Phi)."""
         return self.data[: self.size]
 
-    def ordered(self) -> torch.Tensor:
+    def ordered(self):
         """The stored rows [size, dim], oldest first (a copy)."""
         if self.size < self.capacity:
             return self.data[: self.size].clone()
         return torch.cat((self.data[self.next :], self.data[: self.next]))
 
-    def state_dict(self) -> dict:
+    def state_dict(self):
         return {"capacity": self.capacity, "features": self.ordered().cpu(), "total_added": self.total_added}
 
-    def load_state_dict(self, state: dict):
+    def load_state_dict(self, state):
         assert state["capacity"] == self.capacity, (state["capacity"], self.capacity)
         self.next = self.size = 0
         self.data.zero_()
@@ -1922,9 +1959,7 @@ class FeatureFIFO:
         self.total_added = state["total_added"]
 
 
-def offline_frame_indices(
-    demo_lengths: list[int], stride: int = 5, max_refs: int = 4096
-) -> list[tuple[int, int]]:
+def offline_frame_indices(demo_lengths, stride=5, max_refs=4096):
     """(demo, frame) pairs of B+_off: every `stride`-th frame of each demo, first and last frame included.
 
     Above `max_refs` (`--pos-offline-max`) the list is subsampled uniformly: evenly spaced over the
@@ -1951,30 +1986,28 @@ class PositiveBuffer:
     (4096 references are 1.6 GB), and its size is checked on load.
     """
 
-    def __init__(self, offline: torch.Tensor, online_capacity: int = 128):
+    def __init__(self, offline, online_capacity=128):
         self.offline = offline.to(torch.bfloat16)
         self.online = FeatureFIFO(online_capacity, offline.shape[1], device=offline.device)
 
-    def __len__(self) -> int:
+    def __len__(self):
         return self.offline.shape[0] + len(self.online)
 
-    def add_online(self, feats: torch.Tensor):
+    def add_online(self, feats):
         """feats [n, F]: terminal frames of successful training episodes."""
         self.online.add(feats)
 
-    def state_dict(self) -> dict:
+    def state_dict(self):
         return {"offline_count": self.offline.shape[0], "online": self.online.state_dict()}
 
-    def load_state_dict(self, state: dict):
+    def load_state_dict(self, state):
         assert state["offline_count"] == self.offline.shape[0], (
             "offline references differ from the checkpoint's"
         )
         self.online.load_state_dict(state["online"])
 
 
-def encode_states(
-    encoder: "FrozenPatchEncoder", rgb: torch.Tensor, batch_size: int = 64, amp_bf16: bool = False
-) -> torch.Tensor:
+def encode_states(encoder, rgb, batch_size=64, amp_bf16=False):
     """Camera frames [B, C, H, W, 3] uint8 -> state features [B, C*P*D] bfloat16 (flatten_features)."""
     b, c = rgb.shape[:2]
     frames = torch.as_tensor(rgb).reshape(b * c, *rgb.shape[2:])
@@ -2010,10 +2043,10 @@ class FrozenPatchEncoder(nn.Module):
     weights_source: str = "unset"  # recorded in the run's config: never silently random
 
     @property
-    def num_patches(self) -> int:
+    def num_patches(self):
         return (self.image_size // self.patch_size) ** 2
 
-    def preprocess(self, images: torch.Tensor) -> torch.Tensor:
+    def preprocess(self, images):
         """images: [B, H, W, 3] uint8 RGB -> [B, 3, S, S] float32, resized and normalised.
 
         The paper resizes every frame to 224 x 224 (App. "HiRE reward"); no crop, so the whole view is
@@ -2032,7 +2065,7 @@ class FrozenPatchEncoder(nn.Module):
         return (x - mean) / std
 
     @torch.inference_mode()
-    def encode(self, images: torch.Tensor, amp_bf16: bool = False) -> torch.Tensor:
+    def encode(self, images, amp_bf16=False):
         """images: [B, H, W, 3] uint8 -> patch tokens [B, P, D] float32 (not L2-normalised).
 
         `amp_bf16` runs the ViT under bfloat16 autocast (about 4x faster on CPUs with AMX; cosine to the
@@ -2045,7 +2078,7 @@ class FrozenPatchEncoder(nn.Module):
             return self(x).float()
 
 
-def interpolate_pos_embed(pos_embed: torch.Tensor, h0: int, w0: int, offset: float = 0.1) -> torch.Tensor:
+def interpolate_pos_embed(pos_embed, h0, w0, offset=0.1):
     """DINOv2's position-embedding resize: [1, 1 + M*M, D] -> [1, 1 + h0*w0, D] (CLS entry kept).
 
     DINOv2 resizes with a *scale factor* (h0 + 0.1) / M rather than `size=(h0, w0)`: PyTorch then maps
@@ -2076,12 +2109,12 @@ def interpolate_pos_embed(pos_embed: torch.Tensor, h0: int, w0: int, offset: flo
 class DinoPatchEmbed(nn.Module):
     """Conv2d stride 14: [B, 3, H, W] -> [B, (H/14)*(W/14), D], patches in row-major order."""
 
-    def __init__(self, patch_size: int, embed_dim: int):
+    def __init__(self, patch_size, embed_dim):
         super().__init__()
         self.patch_size = patch_size
         self.proj = nn.Conv2d(3, embed_dim, kernel_size=patch_size, stride=patch_size)
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
+    def forward(self, x):
         assert x.shape[-2] % self.patch_size == 0 and x.shape[-1] % self.patch_size == 0, x.shape
         return self.proj(x).flatten(2).transpose(1, 2)
 
@@ -2089,13 +2122,13 @@ class DinoPatchEmbed(nn.Module):
 class DinoAttention(nn.Module):
     """Fused-qkv multi-head self-attention: [B, N, D] -> [B, N, D]."""
 
-    def __init__(self, dim: int, num_heads: int):
+    def __init__(self, dim, num_heads):
         super().__init__()
         self.num_heads = num_heads
         self.qkv = nn.Linear(dim, 3 * dim)
         self.proj = nn.Linear(dim, dim)
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
+    def forward(self, x):
         b, n, d = x.shape
         # DINOv2's layout: (B, N, 3, heads, head_dim) -> q, k, v in that order.
         qkv = self.qkv(x).reshape(b, n, 3, self.num_heads, d // self.num_heads).permute(2, 0, 3, 1, 4)
@@ -2107,30 +2140,30 @@ class DinoAttention(nn.Module):
 class LayerScale(nn.Module):
     """Per-channel learned scale `gamma` [D] on a residual branch (DINOv2's `ls1` / `ls2`)."""
 
-    def __init__(self, dim: int, init_value: float = 1e-5):
+    def __init__(self, dim, init_value=1e-5):
         super().__init__()
         self.gamma = nn.Parameter(torch.full((dim,), init_value))
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
+    def forward(self, x):
         return x * self.gamma
 
 
 class DinoMlp(nn.Module):
     """fc1 -> exact (erf) GELU -> fc2: [B, N, D] -> [B, N, D]."""
 
-    def __init__(self, dim: int, hidden: int):
+    def __init__(self, dim, hidden):
         super().__init__()
         self.fc1 = nn.Linear(dim, hidden)
         self.fc2 = nn.Linear(hidden, dim)
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
+    def forward(self, x):
         return self.fc2(F.gelu(self.fc1(x)))
 
 
 class DinoBlock(nn.Module):
     """Pre-norm block with LayerScale: x + ls1(attn(norm1(x))), then x + ls2(mlp(norm2(x)))."""
 
-    def __init__(self, dim: int, num_heads: int, mlp_ratio: int):
+    def __init__(self, dim, num_heads, mlp_ratio):
         super().__init__()
         self.norm1 = nn.LayerNorm(dim, eps=1e-6)
         self.attn = DinoAttention(dim, num_heads)
@@ -2139,7 +2172,7 @@ class DinoBlock(nn.Module):
         self.mlp = DinoMlp(dim, dim * mlp_ratio)
         self.ls2 = LayerScale(dim)
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
+    def forward(self, x):
         x = x + self.ls1(self.attn(self.norm1(x)))
         return x + self.ls2(self.mlp(self.norm2(x)))
 
@@ -2155,13 +2188,13 @@ class DinoV2(FrozenPatchEncoder):
 
     def __init__(
         self,
-        embed_dim: int = 384,
-        depth: int = 12,
-        num_heads: int = 6,
-        mlp_ratio: int = 4,
-        patch_size: int = 14,
-        pretrain_size: int = 518,
-        image_size: int = 224,
+        embed_dim=384,
+        depth=12,
+        num_heads=6,
+        mlp_ratio=4,
+        patch_size=14,
+        pretrain_size=518,
+        image_size=224,
     ):
         super().__init__()
         self.image_size, self.patch_size, self.embed_dim = image_size, patch_size, embed_dim
@@ -2185,7 +2218,7 @@ class DinoV2(FrozenPatchEncoder):
                 nn.init.trunc_normal_(mod.weight, std=0.02)
                 nn.init.zeros_(mod.bias)
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
+    def forward(self, x):
         h0, w0 = x.shape[-2] // self.patch_size, x.shape[-1] // self.patch_size
         tokens = self.patch_embed(x)
         # As DINOv2: joining the float32 CLS token promotes the tokens to float32 (so under bf16 autocast
@@ -2200,12 +2233,12 @@ class DinoV2(FrozenPatchEncoder):
 class SiglipEmbeddings(nn.Module):
     """Patch conv (stride 16) + learned position embedding: [B, 3, 224, 224] -> [B, 196, 768]."""
 
-    def __init__(self, embed_dim: int, patch_size: int, num_patches: int):
+    def __init__(self, embed_dim, patch_size, num_patches):
         super().__init__()
         self.patch_embedding = nn.Conv2d(3, embed_dim, kernel_size=patch_size, stride=patch_size)
         self.position_embedding = nn.Embedding(num_patches, embed_dim)
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
+    def forward(self, x):
         tokens = self.patch_embedding(x).flatten(2).transpose(1, 2)
         assert tokens.shape[1] == self.position_embedding.num_embeddings, "SigLIP runs at 224 px only"
         return tokens + self.position_embedding.weight.to(tokens.dtype)
@@ -2214,13 +2247,13 @@ class SiglipEmbeddings(nn.Module):
 class SiglipAttention(nn.Module):
     """Multi-head attention with separate q/k/v/out projections: [B, N, D] -> [B, N, D]."""
 
-    def __init__(self, dim: int, num_heads: int):
+    def __init__(self, dim, num_heads):
         super().__init__()
         self.num_heads = num_heads
         self.q_proj, self.k_proj = nn.Linear(dim, dim), nn.Linear(dim, dim)
         self.v_proj, self.out_proj = nn.Linear(dim, dim), nn.Linear(dim, dim)
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
+    def forward(self, x):
         b, n, d = x.shape
 
         def heads(t):  # [B, N, D] -> [B, heads, N, head_dim]
@@ -2235,26 +2268,26 @@ class SiglipAttention(nn.Module):
 class SiglipMlp(nn.Module):
     """fc1 -> tanh-approximate GELU -> fc2 (SigLIP's `gelu_pytorch_tanh`)."""
 
-    def __init__(self, dim: int, hidden: int):
+    def __init__(self, dim, hidden):
         super().__init__()
         self.fc1 = nn.Linear(dim, hidden)
         self.fc2 = nn.Linear(hidden, dim)
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
+    def forward(self, x):
         return self.fc2(F.gelu(self.fc1(x), approximate="tanh"))
 
 
 class SiglipLayer(nn.Module):
     """Pre-norm encoder layer without LayerScale: [B, N, D] -> [B, N, D]."""
 
-    def __init__(self, dim: int, num_heads: int, mlp_dim: int):
+    def __init__(self, dim, num_heads, mlp_dim):
         super().__init__()
         self.layer_norm1 = nn.LayerNorm(dim, eps=1e-6)
         self.self_attn = SiglipAttention(dim, num_heads)
         self.layer_norm2 = nn.LayerNorm(dim, eps=1e-6)
         self.mlp = SiglipMlp(dim, mlp_dim)
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
+    def forward(self, x):
         x = x + self.self_attn(self.layer_norm1(x))
         return x + self.mlp(self.layer_norm2(x))
 
@@ -2262,11 +2295,11 @@ class SiglipLayer(nn.Module):
 class SiglipEncoder(nn.Module):
     """The stack of layers, under the checkpoint's name `encoder.layers.N`."""
 
-    def __init__(self, dim: int, depth: int, num_heads: int, mlp_dim: int):
+    def __init__(self, dim, depth, num_heads, mlp_dim):
         super().__init__()
         self.layers = nn.ModuleList([SiglipLayer(dim, num_heads, mlp_dim) for _ in range(depth)])
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
+    def forward(self, x):
         for layer in self.layers:
             x = layer(x)
         return x
@@ -2279,14 +2312,14 @@ class SiglipMapHead(nn.Module):
     needed for a strict load and gives the pooled embedding for free.
     """
 
-    def __init__(self, dim: int, num_heads: int, mlp_dim: int):
+    def __init__(self, dim, num_heads, mlp_dim):
         super().__init__()
         self.probe = nn.Parameter(torch.randn(1, 1, dim) * 0.02)
         self.attention = nn.MultiheadAttention(dim, num_heads, batch_first=True)
         self.layernorm = nn.LayerNorm(dim, eps=1e-6)
         self.mlp = SiglipMlp(dim, mlp_dim)
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
+    def forward(self, x):
         probe = self.probe.expand(x.shape[0], -1, -1).to(x.dtype)
         pooled = self.attention(probe, x, x, need_weights=False)[0]
         pooled = pooled + self.mlp(self.layernorm(pooled))
@@ -2303,12 +2336,12 @@ class SiglipViT(FrozenPatchEncoder):
 
     def __init__(
         self,
-        embed_dim: int = 768,
-        depth: int = 12,
-        num_heads: int = 12,
-        mlp_dim: int = 3072,
-        patch_size: int = 16,
-        image_size: int = 224,
+        embed_dim=768,
+        depth=12,
+        num_heads=12,
+        mlp_dim=3072,
+        patch_size=16,
+        image_size=224,
     ):
         super().__init__()
         self.image_size, self.patch_size, self.embed_dim = image_size, patch_size, embed_dim
@@ -2319,10 +2352,10 @@ class SiglipViT(FrozenPatchEncoder):
         self.post_layernorm = nn.LayerNorm(embed_dim, eps=1e-6)
         self.head = SiglipMapHead(embed_dim, num_heads, mlp_dim)
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
+    def forward(self, x):
         return self.post_layernorm(self.encoder(self.embeddings(x)))
 
-    def pooled(self, x: torch.Tensor) -> torch.Tensor:
+    def pooled(self, x):
         return self.head(self(x))
 
 
@@ -2337,14 +2370,14 @@ class PixelPatches(FrozenPatchEncoder):
     checkpoint cannot be downloaded; it is NOT the paper's reward encoder and knows no semantics.
     """
 
-    def __init__(self, image_size: int = 224, patch_size: int = 14):
+    def __init__(self, image_size=224, patch_size=14):
         super().__init__()
         self.image_size, self.patch_size, self.embed_dim = image_size, patch_size, 3 * patch_size**2
         self.mean, self.std, self.resize_mode = (0.0, 0.0, 0.0), (1.0, 1.0, 1.0), "bilinear"
         self.weights_source = "none (pixel patches)"
         self.register_buffer("device_probe", torch.empty(0), persistent=False)  # no weights, but a device
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
+    def forward(self, x):
         patches = F.unfold(x, kernel_size=self.patch_size, stride=self.patch_size).transpose(1, 2)
         return patches - patches.mean(dim=-1, keepdim=True)
 
@@ -2365,7 +2398,7 @@ SAFETENSORS_DTYPES = {
 }
 
 
-def read_safetensors(path: str | os.PathLike, prefix: str = "") -> dict[str, torch.Tensor]:
+def read_safetensors(path, prefix=""):
     """Read a .safetensors file into {name: CPU tensor} without the `safetensors` package.
 
     Only tensors whose names start with `prefix` are read (SigLIP's file also holds the text tower).
@@ -2437,13 +2470,13 @@ class RandomEncoderWeightsWarning(UserWarning):
     """The reward encoder runs with random weights: the potential is NOT the paper's."""
 
 
-def _download(url: str, dst: Path):
+def _download(url, dst):
     """Fetch `url` to `dst` with torch.hub (it writes a temporary file and renames it when complete)."""
     dst.parent.mkdir(parents=True, exist_ok=True)
     torch.hub.download_url_to_file(url, str(dst), progress=sys.stderr.isatty())
 
 
-def _cached_weights(name: str) -> list[Path]:
+def _cached_weights(name):
     """Cache locations to look at, in order: torch.hub's checkpoint dir, then (SigLIP) the HF hub cache."""
     url, filename, _ = ENCODER_WEIGHTS[name]
     paths = [Path(torch.hub.get_dir()) / "checkpoints" / filename]
@@ -2457,7 +2490,7 @@ def _cached_weights(name: str) -> list[Path]:
     return paths
 
 
-def read_state_dict(path: str | os.PathLike, prefix: str = "") -> dict[str, torch.Tensor]:
+def read_state_dict(path, prefix=""):
     """A checkpoint (.pth state dict or .safetensors) -> {key without `prefix`: tensor}, other keys dropped.
 
     torch.load with weights_only=True: a checkpoint is data, never code.
@@ -2472,9 +2505,7 @@ def read_state_dict(path: str | os.PathLike, prefix: str = "") -> dict[str, torc
     return state
 
 
-def load_encoder(
-    name: str = "dinov2_vits14", weights: str | None = None, download: bool = True
-) -> FrozenPatchEncoder:
+def load_encoder(name="dinov2_vits14", weights=None, download=True):
     """Build a frozen reward encoder and load its weights by the project's rules.
 
     name: "dinov2_vits14" (default), "siglip_vitb16", "siglip2_vitb16" or "pixel_patches".
@@ -2764,8 +2795,10 @@ def reward_landscape(writer, tag, step, curves, success):
         ax.plot(np.arange(len(y)), np.asarray(y, np.float64), marker=".", label=label)
     ax.set_xlabel(f"chunk boundary along the episode ({CHUNK} env steps each)")
     ax.set_ylabel("reward signal")
-    ax.set_title(f"{tag} at {step:,} env steps, first evaluation episode: {'success' if success else 'failure'}",
-                 fontsize=9)  # fmt: skip
+    ax.set_title(
+        f"{tag} at {step:,} env steps, first evaluation episode: {'success' if success else 'failure'}",
+        fontsize=9,
+    )
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
     fig.tight_layout()
@@ -2825,9 +2858,25 @@ def finalize_args(args):
     args.base_policy = args.base_policy or f"checkpoints/{args.task}_{args.policy}_bc.pt"
     args.device = str(resolve_device(args.device))  # 'auto' resolved once; recipes read args.device
     paper = fill_task_defaults(Args(task=args.task))
-    not_hyperparameters = {"seed", "exp_name", "track", "wandb_project_name", "base_policy", "policy", "dataset",
-                           "num_demos", "output", "resume", "evaluate", "checkpoint", "capture_video", "task",
-                           "device", "compile", "overlap_env"}  # fmt: skip
+    not_hyperparameters = {
+        "seed",
+        "exp_name",
+        "track",
+        "wandb_project_name",
+        "base_policy",
+        "policy",
+        "dataset",
+        "num_demos",
+        "output",
+        "resume",
+        "evaluate",
+        "checkpoint",
+        "capture_video",
+        "task",
+        "device",
+        "compile",
+        "overlap_env",
+    }
     return [
         f"{k} = {getattr(args, k)} (paper {getattr(paper, k)})"
         for k in Args.__dataclass_fields__
@@ -2873,9 +2922,24 @@ def check_range(args, names, lo=None, hi=None, lo_open=False, hi_open=False, opt
 def check_args(args):
     """Every setting of a run at the door, after finalize_args and before anything is loaded or built; the
     recipe checks its own (RewardRecipe.check_args). Raises one ArgumentError listing every bad flag."""
-    counts = ["num_envs", "num_eval_envs", "n_step", "num_critics", "num_candidates", "num_target_samples",
-              "batch_size", "actor_every", "hidden_dim", "buffer_size", "expert_share_iterations", "log_every",
-              "save_every", "lr_period", "total_iterations", "updates_per_iteration"]  # fmt: skip
+    counts = [
+        "num_envs",
+        "num_eval_envs",
+        "n_step",
+        "num_critics",
+        "num_candidates",
+        "num_target_samples",
+        "batch_size",
+        "actor_every",
+        "hidden_dim",
+        "buffer_size",
+        "expert_share_iterations",
+        "log_every",
+        "save_every",
+        "lr_period",
+        "total_iterations",
+        "updates_per_iteration",
+    ]
     problems = check_range(args, counts, lo=1)
     problems += check_range(
         args, ["random_z_iterations", "eval_every", "eval_episodes", "lr_warmup", "threads"], lo=0
@@ -2886,8 +2950,10 @@ def check_args(args):
     problems += check_range(args, ["lr", "max_grad_norm"], lo=0, lo_open=True)
     problems += check_range(args, ["min_lr", "weight_decay", "bc_weight"], lo=0)
     if not problems and args.num_target_samples > args.num_candidates:
-        problems.append(f"--num-target-samples {args.num_target_samples}: at most --num-candidates "
-                        f"({args.num_candidates}), the distinct cached noises per state")  # fmt: skip
+        problems.append(
+            f"--num-target-samples {args.num_target_samples}: at most --num-candidates "
+            f"({args.num_candidates}), the distinct cached noises per state"
+        )
     problems += RewardRecipe.check_args(args)
     if problems:
         raise ArgumentError("; ".join(problems))

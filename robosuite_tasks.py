@@ -40,7 +40,7 @@ from robosuite.utils.placement_samplers import SequentialCompositeSampler, Unifo
 import robosuite.utils.transform_utils as T
 
 
-def real_mimicgen_installed() -> bool:
+def real_mimicgen_installed():
     """True only for NVlabs MimicGen (PyPI's `mimicgen` is an unrelated package: check DATASET_REGISTRY)."""
     try:
         mimicgen = importlib.import_module("mimicgen")

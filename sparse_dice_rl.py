@@ -295,7 +295,7 @@ def register_task_env(task):
             ) from None
 
 
-def fast_render_xml(xml: str) -> str:
+def fast_render_xml(xml):
     """Cheaper rendering of a MuJoCo model: no multisample anti-aliasing, no reflections, 1024 shadow maps.
 
     Images differ from default rendering, so the setting is stored with every image dataset and checkpoint.
@@ -1101,8 +1101,15 @@ def chunk_noises(seed, nid, k):
     w = philox4x32((c0, c1, c2, torch.zeros_like(c0)), (seed & MASK32, (seed >> 32) & MASK32))
     u = [x.double() * 2.0**-32 for x in w]
     r0, r1 = (-2 * torch.log1p(-u[0])).sqrt(), (-2 * torch.log1p(-u[2])).sqrt()  # 1 - u in (0, 1]
-    z = torch.stack([r0 * torch.cos(2 * math.pi * u[1]), r0 * torch.sin(2 * math.pi * u[1]),
-                     r1 * torch.cos(2 * math.pi * u[3]), r1 * torch.sin(2 * math.pi * u[3])], -1)  # fmt: skip
+    z = torch.stack(
+        [
+            r0 * torch.cos(2 * math.pi * u[1]),
+            r0 * torch.sin(2 * math.pi * u[1]),
+            r1 * torch.cos(2 * math.pi * u[3]),
+            r1 * torch.sin(2 * math.pi * u[3]),
+        ],
+        -1,
+    )
     return z.reshape(*k.shape, NOISE_DIM).float()
 
 
@@ -1221,8 +1228,10 @@ class ChunkReplay:
             try:
                 rec = np.load(path, mmap_mode="r")
             except (OSError, ValueError) as e:
-                raise CheckpointError(f"replay segment {path} is missing or unreadable ({e}): the checkpoint "
-                                      f"needs it; copy the whole run directory") from None  # fmt: skip
+                raise CheckpointError(
+                    f"replay segment {path} is missing or unreadable ({e}): the checkpoint "
+                    f"needs it; copy the whole run directory"
+                ) from None
             if rec.dtype != self._record() or rec.shape != (end - first, self.num_envs):
                 raise CheckpointError(f"replay segment {path} does not match this run's replay layout")
             a, b = max(first, lo), min(end, total)
@@ -1675,8 +1684,10 @@ def reward_landscape(writer, tag, step, curves, success):
         ax.plot(np.arange(len(y)), np.asarray(y, np.float64), marker=".", label=label)
     ax.set_xlabel(f"chunk boundary along the episode ({CHUNK} env steps each)")
     ax.set_ylabel("reward signal")
-    ax.set_title(f"{tag} at {step:,} env steps, first evaluation episode: {'success' if success else 'failure'}",
-                 fontsize=9)  # fmt: skip
+    ax.set_title(
+        f"{tag} at {step:,} env steps, first evaluation episode: {'success' if success else 'failure'}",
+        fontsize=9,
+    )
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
     fig.tight_layout()
@@ -1736,9 +1747,25 @@ def finalize_args(args):
     args.base_policy = args.base_policy or f"checkpoints/{args.task}_{args.policy}_bc.pt"
     args.device = str(resolve_device(args.device))  # 'auto' resolved once; recipes read args.device
     paper = fill_task_defaults(Args(task=args.task))
-    not_hyperparameters = {"seed", "exp_name", "track", "wandb_project_name", "base_policy", "policy", "dataset",
-                           "num_demos", "output", "resume", "evaluate", "checkpoint", "capture_video", "task",
-                           "device", "compile", "overlap_env"}  # fmt: skip
+    not_hyperparameters = {
+        "seed",
+        "exp_name",
+        "track",
+        "wandb_project_name",
+        "base_policy",
+        "policy",
+        "dataset",
+        "num_demos",
+        "output",
+        "resume",
+        "evaluate",
+        "checkpoint",
+        "capture_video",
+        "task",
+        "device",
+        "compile",
+        "overlap_env",
+    }
     return [
         f"{k} = {getattr(args, k)} (paper {getattr(paper, k)})"
         for k in Args.__dataclass_fields__
@@ -1784,9 +1811,24 @@ def check_range(args, names, lo=None, hi=None, lo_open=False, hi_open=False, opt
 def check_args(args):
     """Every setting of a run at the door, after finalize_args and before anything is loaded or built; the
     recipe checks its own (RewardRecipe.check_args). Raises one ArgumentError listing every bad flag."""
-    counts = ["num_envs", "num_eval_envs", "n_step", "num_critics", "num_candidates", "num_target_samples",
-              "batch_size", "actor_every", "hidden_dim", "buffer_size", "expert_share_iterations", "log_every",
-              "save_every", "lr_period", "total_iterations", "updates_per_iteration"]  # fmt: skip
+    counts = [
+        "num_envs",
+        "num_eval_envs",
+        "n_step",
+        "num_critics",
+        "num_candidates",
+        "num_target_samples",
+        "batch_size",
+        "actor_every",
+        "hidden_dim",
+        "buffer_size",
+        "expert_share_iterations",
+        "log_every",
+        "save_every",
+        "lr_period",
+        "total_iterations",
+        "updates_per_iteration",
+    ]
     problems = check_range(args, counts, lo=1)
     problems += check_range(
         args, ["random_z_iterations", "eval_every", "eval_episodes", "lr_warmup", "threads"], lo=0
@@ -1797,8 +1839,10 @@ def check_args(args):
     problems += check_range(args, ["lr", "max_grad_norm"], lo=0, lo_open=True)
     problems += check_range(args, ["min_lr", "weight_decay", "bc_weight"], lo=0)
     if not problems and args.num_target_samples > args.num_candidates:
-        problems.append(f"--num-target-samples {args.num_target_samples}: at most --num-candidates "
-                        f"({args.num_candidates}), the distinct cached noises per state")  # fmt: skip
+        problems.append(
+            f"--num-target-samples {args.num_target_samples}: at most --num-candidates "
+            f"({args.num_candidates}), the distinct cached noises per state"
+        )
     problems += RewardRecipe.check_args(args)
     if problems:
         raise ArgumentError("; ".join(problems))
