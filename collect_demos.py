@@ -289,13 +289,66 @@ class RobosuiteEnv(gym.Env):
         }
 
 
-def make_env(task, seed, cameras=None, image_size=None, fast_render=False, chunk=1, video_camera=None):
-    """Thunk for gymnasium's vector envs: the simulator is built inside the worker that calls it."""
+class ReleaseEnv(RobosuiteEnv):
+    """RobosuiteEnv as the HiRE release's policies expect it (`policy_env`: ReleasePolicy.env_side()).
+
+    Those policies act in a min-max normalised action space: each action is de-normalised as
+    (a + 1) / 2 (max - min) + min before the simulator sees it (the release clips nothing itself; robosuite
+    clips its controller inputs to [-1, 1], which RobosuiteEnv.step does here). `camera_overrides` moves
+    cameras as the release's tool_hang model XML does (pos, quat, fovy), on the loaded model, so every
+    rendered frame (and no physics) changes."""
+
+    def __init__(
+        self,
+        task,
+        cameras=None,
+        image_size=None,
+        fast_render=False,
+        chunk=1,
+        video_camera=None,
+        policy_env=None,
+    ):
+        super().__init__(task, cameras, image_size, fast_render, chunk, video_camera)
+        self.policy_env = dict(policy_env)
+        self.action_min = np.asarray(policy_env["action_min"], np.float64)
+        self.action_max = np.asarray(policy_env["action_max"], np.float64)
+        self.override_cameras()
+
+    def override_cameras(self):
+        model = self.env.sim.model
+        for name, cam in (self.policy_env.get("camera_overrides") or {}).items():
+            i = model.camera_name2id(name)
+            model.cam_pos[i] = cam["pos"]
+            quat = np.asarray(cam["quat"], np.float64)
+            model.cam_quat[i] = quat / np.linalg.norm(quat)  # MuJoCo normalises an XML quat when it compiles
+            if "fovy" in cam:
+                model.cam_fovy[i] = cam["fovy"]
+
+    def step(self, action, render=True):
+        a = np.asarray(action, dtype=np.float64).reshape(-1, 7)
+        return super().step((a + 1) / 2 * (self.action_max - self.action_min) + self.action_min, render)
+
+    def load_model(self, xml):
+        super().load_model(xml)
+        self.override_cameras()  # a reloaded model has the XML's cameras again
+
+    def render_settings(self):
+        return dict(super().render_settings(), policy_env=self.policy_env)
+
+
+def make_env(
+    task, seed, cameras=None, image_size=None, fast_render=False, chunk=1, video_camera=None, policy_env=None
+):
+    """Thunk for gymnasium's vector envs: the simulator is built inside the worker that calls it. `policy_env`
+    (a base policy's env_side()) makes it a ReleaseEnv."""
 
     def thunk():
         if multiprocessing.parent_process() is not None:  # in a spawned worker, not in-process
             worker_follows_parent()
-        env = RobosuiteEnv(task, cameras, image_size, fast_render, chunk, video_camera)
+        if policy_env is None:
+            env = RobosuiteEnv(task, cameras, image_size, fast_render, chunk, video_camera)
+        else:
+            env = ReleaseEnv(task, cameras, image_size, fast_render, chunk, video_camera, policy_env)
         env.action_space.seed(seed)
         return env
 

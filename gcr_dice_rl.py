@@ -442,13 +442,66 @@ class RobosuiteEnv(gym.Env):
         }
 
 
-def make_env(task, seed, cameras=None, image_size=None, fast_render=False, chunk=1, video_camera=None):
-    """Thunk for gymnasium's vector envs: the simulator is built inside the worker that calls it."""
+class ReleaseEnv(RobosuiteEnv):
+    """RobosuiteEnv as the HiRE release's policies expect it (`policy_env`: ReleasePolicy.env_side()).
+
+    Those policies act in a min-max normalised action space: each action is de-normalised as
+    (a + 1) / 2 (max - min) + min before the simulator sees it (the release clips nothing itself; robosuite
+    clips its controller inputs to [-1, 1], which RobosuiteEnv.step does here). `camera_overrides` moves
+    cameras as the release's tool_hang model XML does (pos, quat, fovy), on the loaded model, so every
+    rendered frame (and no physics) changes."""
+
+    def __init__(
+        self,
+        task,
+        cameras=None,
+        image_size=None,
+        fast_render=False,
+        chunk=1,
+        video_camera=None,
+        policy_env=None,
+    ):
+        super().__init__(task, cameras, image_size, fast_render, chunk, video_camera)
+        self.policy_env = dict(policy_env)
+        self.action_min = np.asarray(policy_env["action_min"], np.float64)
+        self.action_max = np.asarray(policy_env["action_max"], np.float64)
+        self.override_cameras()
+
+    def override_cameras(self):
+        model = self.env.sim.model
+        for name, cam in (self.policy_env.get("camera_overrides") or {}).items():
+            i = model.camera_name2id(name)
+            model.cam_pos[i] = cam["pos"]
+            quat = np.asarray(cam["quat"], np.float64)
+            model.cam_quat[i] = quat / np.linalg.norm(quat)  # MuJoCo normalises an XML quat when it compiles
+            if "fovy" in cam:
+                model.cam_fovy[i] = cam["fovy"]
+
+    def step(self, action, render=True):
+        a = np.asarray(action, dtype=np.float64).reshape(-1, 7)
+        return super().step((a + 1) / 2 * (self.action_max - self.action_min) + self.action_min, render)
+
+    def load_model(self, xml):
+        super().load_model(xml)
+        self.override_cameras()  # a reloaded model has the XML's cameras again
+
+    def render_settings(self):
+        return dict(super().render_settings(), policy_env=self.policy_env)
+
+
+def make_env(
+    task, seed, cameras=None, image_size=None, fast_render=False, chunk=1, video_camera=None, policy_env=None
+):
+    """Thunk for gymnasium's vector envs: the simulator is built inside the worker that calls it. `policy_env`
+    (a base policy's env_side()) makes it a ReleaseEnv."""
 
     def thunk():
         if multiprocessing.parent_process() is not None:  # in a spawned worker, not in-process
             worker_follows_parent()
-        env = RobosuiteEnv(task, cameras, image_size, fast_render, chunk, video_camera)
+        if policy_env is None:
+            env = RobosuiteEnv(task, cameras, image_size, fast_render, chunk, video_camera)
+        else:
+            env = ReleaseEnv(task, cameras, image_size, fast_render, chunk, video_camera, policy_env)
         env.action_space.seed(seed)
         return env
 
@@ -862,6 +915,356 @@ class BasePolicy(nn.Module):
         with torch.no_grad():
             return self.sample(self.features(rgb, proprio), z.to(self.device)).cpu().numpy()
 
+    def policy_actions(self, a):
+        """Dataset actions -> the policy's action space: the env's own for this architecture."""
+        return np.asarray(a, np.float32)
+
+    def env_side(self):
+        """Nothing for the env to do for this policy (see ReleasePolicy.env_side)."""
+        return None
+
+
+# ---------------------------------------------------------------- arch "release": the HiRE release's network
+# The behaviour-cloning policies the HiRE authors released (stack_three, three_piece_assembly, threading:
+# diffusion; tool_hang: flow matching) use another network than BasePolicy above, so load_base_policy picks the
+# class by the checkpoint's meta["arch"]. Module names are the release's own (a release state dict, without its
+# `network.` prefix, loads into ReleasePolicy.network strictly: 344 entries, 25,932,423 parameters at 84 px
+# crops), and every operation keeps the release's order, so float32 outputs are the release's.
+# The interface is BasePolicy's: features(rgb, proprio) -> s [B, 137], sample(s, z) -> chunk [B, 8, 7], loss,
+# act, state_dim, unet, device; plus policy_actions (dataset actions -> the policy's action space) and
+# env_side (what the env must do for this policy: action de-normalisation, tool_hang's camera).
+RELEASE_TOOL_HANG_CAMERAS = {
+    # The release renders tool_hang through a modified model XML; these are its two camera elements
+    # (MuJoCo conventions: pos in the parent body's frame, quat w x y z, fovy in degrees).
+    "robot0_eye_in_hand": {"pos": [0.1, 0.0, -0.03], "quat": [0.0, 0.707107, 0.707107, 0.0], "fovy": 90.0},
+    "sideview": {"pos": [0.483728, 0.250558, 1.21394], "quat": [0.397133, 0.278075, 0.501661, 0.716446]},
+}
+
+
+class ReleaseBasicBlock(nn.Module):
+    """torchvision's ResNet basic block with BatchNorm (names conv1/bn1/conv2/bn2/downsample as torchvision's).
+
+    x [B, c_in, H, W] -> [B, c_out, H / stride, W / stride]."""
+
+    def __init__(self, c_in, c_out, stride):
+        super().__init__()
+        self.conv1, self.bn1 = nn.Conv2d(c_in, c_out, 3, stride, 1, bias=False), nn.BatchNorm2d(c_out)
+        self.conv2, self.bn2 = nn.Conv2d(c_out, c_out, 3, 1, 1, bias=False), nn.BatchNorm2d(c_out)
+        self.downsample = None
+        if stride != 1 or c_in != c_out:
+            self.downsample = nn.Sequential(
+                nn.Conv2d(c_in, c_out, 1, stride, bias=False), nn.BatchNorm2d(c_out)
+            )
+
+    def forward(self, x):
+        h = F.relu(self.bn1(self.conv1(x)))
+        h = self.bn2(self.conv2(h))
+        return F.relu(h + (x if self.downsample is None else self.downsample(x)))
+
+
+def release_resnet18():
+    """torchvision resnet18 without pooling and classifier, as one Sequential (the release's `backbone.0..7`):
+    x [B, 3, H, W] -> [B, 512, H / 32, W / 32]."""
+    layers = [nn.Conv2d(3, 64, 7, 2, 3, bias=False), nn.BatchNorm2d(64), nn.ReLU(), nn.MaxPool2d(3, 2, 1)]
+    c = 64
+    for i, c_out in enumerate((64, 128, 256, 512)):
+        layers.append(
+            nn.Sequential(ReleaseBasicBlock(c, c_out, 1 if i == 0 else 2), ReleaseBasicBlock(c_out, c_out, 1))
+        )
+        c = c_out
+    return nn.Sequential(*layers)
+
+
+class ReleaseSpatialSoftmax(nn.Module):
+    """robomimic's spatial softmax: [B, 512, h, w] -> keypoints [B, 2K], interleaved (x0, y0, x1, y1, ...).
+
+    The coordinate grids are buffers of the release's file (pos_x [1, h * w] holds x = linspace(-1, 1, w) along
+    each row), so their size is also the check that a file was made for this crop."""
+
+    def __init__(self, h, w, keypoints=32):
+        super().__init__()
+        self.nets = nn.Conv2d(512, keypoints, 1)
+        self.register_buffer("temperature", torch.ones(1))
+        ys, xs = torch.meshgrid(
+            torch.linspace(-1, 1, h, dtype=torch.float64),
+            torch.linspace(-1, 1, w, dtype=torch.float64),
+            indexing="ij",
+        )
+        self.register_buffer("pos_x", xs.reshape(1, h * w).float())
+        self.register_buffer("pos_y", ys.reshape(1, h * w).float())
+
+    def forward(self, x):
+        b, _, h, w = x.shape
+        attn = F.softmax(self.nets(x).reshape(-1, h * w) / self.temperature, dim=-1)  # [B * K, h * w]
+        xy = torch.cat(
+            [(self.pos_x * attn).sum(1, keepdim=True), (self.pos_y * attn).sum(1, keepdim=True)], 1
+        )
+        return xy.reshape(b, -1)
+
+
+class ReleaseCameraEncoder(nn.Module):
+    """One camera: crop -> x / 255 -> (x - 0.5) / 0.5 -> BatchNorm ResNet-18 -> spatial softmax -> 64-D head.
+
+    x float [B, 3, H, W] in 0..255 -> [B, 64]. The crop is random while the module trains, else central."""
+
+    def __init__(self, crop, keypoints=32, out_dim=64):
+        super().__init__()
+        self.crop = crop
+        self.backbone = release_resnet18()
+        side = -(-crop // 32)  # the trunk halves five times, rounding up (84 -> 3, 216 -> 7)
+        self.spatial_softmax = ReleaseSpatialSoftmax(side, side, keypoints)
+        self.head = nn.Sequential(
+            nn.Linear(2 * keypoints, out_dim), nn.LayerNorm(out_dim), nn.ReLU(), nn.Dropout(0.05)
+        )
+
+    def forward(self, x):
+        c, (h, w) = self.crop, x.shape[-2:]
+        if self.training:  # one random offset per sample (the release's augmentation)
+            oy = torch.randint(0, h - c + 1, (x.shape[0],)).tolist()
+            ox = torch.randint(0, w - c + 1, (x.shape[0],)).tolist()
+            x = torch.stack([x[i, :, oy[i] : oy[i] + c, ox[i] : ox[i] + c] for i in range(x.shape[0])])
+        else:
+            oy, ox = int(round((h - c) / 2)), int(round((w - c) / 2))  # 6 at 96 -> 84, 12 at 240 -> 216
+            x = x[..., oy : oy + c, ox : ox + c]
+        x = (x / 255.0 - 0.5) / 0.5
+        return self.head(self.spatial_softmax(self.backbone(x)))
+
+
+class ReleaseSinusoidal(nn.Module):
+    """t [B] (integer diffusion step, or raw flow time in [0, 1]) -> [B, dim]: [sin(t f_i), cos(t f_i)],
+    f_i = exp(-i ln(1e4) / (dim / 2 - 1))."""
+
+    def __init__(self, dim):
+        super().__init__()
+        self.dim = dim
+
+    def forward(self, t):
+        half = self.dim // 2
+        freqs = torch.exp(torch.arange(half, device=t.device) * -(math.log(10000) / (half - 1)))
+        args = t[:, None] * freqs[None, :]
+        return torch.cat([args.sin(), args.cos()], dim=-1)
+
+
+class ReleaseResBlock1d(nn.Module):
+    """Pre-norm residual block at constant width C, FiLM-conditioned with (1 + scale):
+    x [B, C, T], c = cat(temb, cond) [B, 192] -> x + conv2(drop(SiLU(GN(conv1(SiLU(GN(x))) (1 + scale) + shift))))."""
+
+    def __init__(self, channels, cond_dim, dropout):
+        super().__init__()
+        self.norm1, self.norm2 = (
+            nn.GroupNorm(min(8, channels), channels),
+            nn.GroupNorm(min(8, channels), channels),
+        )
+        self.conv1, self.conv2 = (
+            nn.Conv1d(channels, channels, 3, padding=1),
+            nn.Conv1d(channels, channels, 3, padding=1),
+        )
+        self.dropout = nn.Dropout(dropout)
+        self.mlp = nn.Sequential(
+            nn.Linear(cond_dim, 2 * channels), nn.SiLU(), nn.Linear(2 * channels, 2 * channels)
+        )
+
+    def forward(self, x, c):
+        scale, shift = self.mlp(c).chunk(2, dim=1)
+        h = self.conv1(F.silu(self.norm1(x)))
+        h = h * (1 + scale.unsqueeze(-1)) + shift.unsqueeze(-1)
+        return x + self.conv2(self.dropout(F.silu(self.norm2(h))))
+
+
+class ReleaseUnet1d(nn.Module):
+    """The release's ActionUNet1D: x [B, 8, 7], c [B, 192] -> [B, 8, 7]. One block per level (widths 128,
+    256, 256 over T = 8, 4, 2), strided-conv down, transposed-conv up, skips added (not concatenated), no mid."""
+
+    def __init__(self, action_dim=ACTION_DIM, cond_dim=192, base=128, mults=(1, 2, 2), dropout=0.0):
+        super().__init__()
+        w = [base * m for m in mults]
+        self.in_proj = nn.Conv1d(action_dim, w[0], 1)
+        self.down_resblocks = nn.ModuleList(ReleaseResBlock1d(c, cond_dim, dropout) for c in w)
+        self.down_samples = nn.ModuleList(nn.Conv1d(w[i - 1], w[i], 4, 2, 1) for i in range(1, len(w)))
+        self.up_samples = nn.ModuleList(
+            nn.ConvTranspose1d(w[i], w[i - 1], 4, 2, 1) for i in reversed(range(1, len(w)))
+        )
+        self.up_resblocks = nn.ModuleList(
+            ReleaseResBlock1d(w[i - 1], cond_dim, dropout) for i in reversed(range(1, len(w)))
+        )
+        self.out_norm, self.out_proj = nn.GroupNorm(min(8, w[0]), w[0]), nn.Conv1d(w[0], action_dim, 1)
+
+    def forward(self, x, c):
+        h = self.down_resblocks[0](self.in_proj(x.permute(0, 2, 1)), c)
+        skips = [h]
+        for down, block in zip(self.down_samples, self.down_resblocks[1:]):
+            h = block(down(h), c)
+            skips.append(h)
+        for up, block, skip in zip(self.up_samples, self.up_resblocks, reversed(skips[:-1])):
+            h = block(up(h) + skip, c)
+        return self.out_proj(F.silu(self.out_norm(h))).permute(0, 2, 1)
+
+
+class ReleaseNetwork(nn.Module):
+    """The release's `network`: cameras -> visual feature v [B, 128]; (x, t, s = cat(state, v) [B, 137]) ->
+    epsilon or velocity [B, 8, 7], conditioned on cat(time_embedding(t) [64], cond_proj(s) [128])."""
+
+    def __init__(self, n_cam, crop, dropout):
+        super().__init__()
+        self.encoders = nn.ModuleList(ReleaseCameraEncoder(crop) for _ in range(n_cam))
+        self.visual_proj = nn.Sequential(
+            nn.Linear(64 * n_cam, FEATURE_DIM), nn.LayerNorm(FEATURE_DIM), nn.ReLU(), nn.Dropout(dropout)
+        )
+        self.time_embedding = nn.Sequential(
+            ReleaseSinusoidal(64), nn.Linear(64, 128), nn.GELU(), nn.Linear(128, 64)
+        )
+        state_dim = PROPRIO_DIM + FEATURE_DIM
+        self.cond_proj = nn.Sequential(
+            nn.Linear(state_dim, 128), nn.LayerNorm(128), nn.ReLU(), nn.Dropout(dropout)
+        )
+        self.unet = ReleaseUnet1d(cond_dim=64 + 128, dropout=dropout)
+
+    def visual(self, rgb):
+        """rgb float [B, n_cam, 3, H, W] in 0..255 -> [B, 128]."""
+        return self.visual_proj(torch.cat([enc(rgb[:, i]) for i, enc in enumerate(self.encoders)], dim=-1))
+
+    def forward(self, x, t, s):
+        """x [B, 8, 7], t [B] (step or raw time, no scaling), s [B, 137] -> [B, 8, 7]."""
+        return self.unet(x, torch.cat([self.time_embedding(t), self.cond_proj(s)], dim=-1))
+
+
+def release_alpha_bar(steps, s=0.008):
+    """alpha_bar_t, t = 0 .. steps - 1, as the release computes it: cosine betas in float64, clipped to
+    [0, 0.999], cast to float32, then the cumulative product in float32 (within 1.2e-7 of
+    squared_cosine_alpha_bar; the rounding is the release's)."""
+    n = steps + 1  # the release's grid: linspace(0, T + 1, T + 1) / (T + 1), not i / T
+    x = np.linspace(0, n, n)
+    f = np.cos((x / n + s) / (1 + s) * np.pi * 0.5) ** 2
+    betas = np.clip(1 - (f / f[0])[1:] / (f / f[0])[:-1], 0, 0.999)
+    return torch.cumprod(1 - torch.tensor(betas, dtype=torch.float32), 0)
+
+
+class ReleasePolicy(nn.Module):
+    """pi_b of the HiRE release (arch "release"): same interface as BasePolicy.
+
+    cfg keys: policy ('diffusion' | 'flow'), cameras, image_size, crop, dropout, ddpm_steps (50), ddim_steps
+    (10), denoised_clip (1.0), flow_steps (20), camera_overrides (tool_hang's modified cameras, or None).
+    Buffers obs_min/obs_max (9) and action_min/action_max (7) are the release's normaliser, float64 as its
+    normalization.npz: proprio is normalised as 2 ((x - min) / (max - min + 1e-6) - 0.5) and the policy's
+    actions live in the normalised space (the env de-normalises them, env_side()).
+    """
+
+    def __init__(self, cfg):
+        super().__init__()
+        self.cfg = dict(cfg)
+        self.network = ReleaseNetwork(len(cfg["cameras"]), cfg["crop"], cfg["dropout"])
+        self.state_dim = PROPRIO_DIM + FEATURE_DIM
+        for name, n, value in (("obs_min", PROPRIO_DIM, -1), ("obs_max", PROPRIO_DIM, 1)) + (
+            ("action_min", ACTION_DIM, -1),
+            ("action_max", ACTION_DIM, 1),
+        ):
+            self.register_buffer(name, torch.full((n,), float(value), dtype=torch.float64))
+        self.register_buffer("alpha_bar", release_alpha_bar(cfg["ddpm_steps"]))
+
+    @property
+    def device(self):
+        return self.alpha_bar.device
+
+    @property
+    def unet(self):
+        """The denoiser's UNet (what --compile compiles)."""
+        return self.network.unet
+
+    def set_normalizer(self, obs_min, obs_max, action_min, action_max):
+        for name, v in zip(
+            ("obs_min", "obs_max", "action_min", "action_max"), (obs_min, obs_max, action_min, action_max)
+        ):
+            getattr(self, name).copy_(torch.as_tensor(np.asarray(v, np.float64)))
+
+    def _mode(self, train):
+        if self.network.training != train:  # BatchNorm, dropout and the random crop follow the mode
+            self.network.train(train)
+
+    # -- actions: the policy's space is the release's min-max normalised one
+    def normalize_actions(self, a):
+        """Dataset actions [..., 7] -> 2 (a - min) / (max - min + 1e-6) - 1 (the release's training data)."""
+        lo, hi = self.action_min.to(a.device), self.action_max.to(a.device)
+        return (2 * (a.double() - lo) / (hi - lo + 1e-6) - 1).to(a.dtype)
+
+    def policy_actions(self, a):
+        """Dataset actions numpy [..., 7] -> the same in the policy's action space (numpy float32)."""
+        return self.normalize_actions(torch.as_tensor(np.asarray(a, np.float32))).numpy()
+
+    def env_side(self):
+        """What the env does for this policy (ENV SETUP's release_env): de-normalise each action as
+        (a + 1) / 2 (max - min) + min, and render through the modified cameras if any."""
+        return {
+            "action_min": self.action_min.tolist(),
+            "action_max": self.action_max.tolist(),
+            "camera_overrides": self.cfg.get("camera_overrides"),
+        }
+
+    # -- state
+    def features(self, rgb, proprio, train=False):
+        """rgb uint8 [B, n_cam, H, W, 3], proprio [B, 9] -> s = cat(normalised proprio, v) [B, 137].
+
+        The proprio normalisation runs in float64 (the release normalises in numpy float64)."""
+        self._mode(train)
+        dtype = self.network.cond_proj[0].weight.dtype
+        x = torch.as_tensor(rgb, device=self.device).permute(0, 1, 4, 2, 3).to(dtype)
+        p = torch.as_tensor(proprio, device=self.device).double()
+        state = 2 * ((p - self.obs_min) / (self.obs_max - self.obs_min + 1e-6) - 0.5)
+        return torch.cat([state.to(dtype), self.network.visual(x)], dim=-1)
+
+    # -- training objective (bc_pretrain.py --arch release)
+    def loss(self, s, actions):
+        """s [B, 137], dataset actions [B, 8, 7] -> epsilon MSE (t ~ U{0..49}) or flow-matching MSE
+        (t ~ U(0, 1) clamped to [1e-5, 1 - 1e-5], x_t = t a + (1 - t) noise, target a - noise)."""
+        a = self.normalize_actions(actions)
+        noise, b = torch.randn_like(a), a.shape[0]
+        if self.cfg["policy"] == "diffusion":
+            t = torch.randint(0, self.cfg["ddpm_steps"], (b,), device=a.device)
+            ab = self.alpha_bar[t][:, None, None]
+            return F.mse_loss(self.network(ab.sqrt() * a + (1 - ab).sqrt() * noise, t, s), noise)
+        t = torch.rand(b, device=a.device).clamp(1e-5, 1 - 1e-5)
+        x_t = t[:, None, None] * a + (1 - t[:, None, None]) * noise
+        return F.mse_loss(self.network(x_t, t, s), a - noise)
+
+    # -- the deterministic map z -> action chunk used by DICE-RL
+    def ddim_timesteps(self):
+        """'leading' spacing over the 50 training steps: 45, 40, ..., 0."""
+        ratio = self.cfg["ddpm_steps"] // self.cfg["ddim_steps"]
+        return [i * ratio for i in range(self.cfg["ddim_steps"])][::-1]
+
+    @torch.no_grad()
+    def sample(self, s, z):
+        """s [B, 137], z [B, 8, 7] initial noise -> chunk [B, 8, 7] in the policy's (normalised) action space.
+
+        diffusion: DDIM (eta = 0), x0 clamped to +-denoised_clip and epsilon recomputed from the clamped x0
+        (without the recomputation outputs differ by up to 2.0); flow: Euler on the float32 grid
+        linspace(0, 1, n + 1), the raw time fed to the embedding, no final clamp."""
+        self._mode(False)
+        x, b = z, z.shape[0]
+        if self.cfg["policy"] == "flow":
+            grid = torch.linspace(0, 1, self.cfg["flow_steps"] + 1, device=x.device).to(x.dtype)
+            for k in range(self.cfg["flow_steps"]):
+                x = x + (grid[k + 1] - grid[k]) * self.network(x, grid[k].expand(b), s)
+            return x
+        steps, clip = self.ddim_timesteps(), self.cfg["denoised_clip"]
+        for i, t in enumerate(steps):
+            alpha = self.alpha_bar[t]
+            alpha_prev = self.alpha_bar[steps[i + 1]] if i + 1 < len(steps) else torch.ones_like(alpha)
+            sqrt_one_minus = (1.0 - alpha) ** 0.5
+            eps = self.network(x, torch.full((b,), t, device=x.device), s)
+            x0 = ((x - sqrt_one_minus * eps) / alpha**0.5).clamp(-clip, clip)
+            eps = (x - alpha**0.5 * x0) / sqrt_one_minus
+            x = alpha_prev**0.5 * x0 + (1.0 - alpha_prev).sqrt() * eps
+        return x
+
+    def act(self, rgb, proprio, z):
+        """Observation batch + noise (any device) -> action chunk (numpy [B, 8, 7], policy space)."""
+        with torch.no_grad():
+            return self.sample(self.features(rgb, proprio), z.to(self.device)).cpu().numpy()
+
+
+BASE_POLICY_ARCHS = {"project": BasePolicy, "release": ReleasePolicy}
+"""meta["arch"] -> class; checkpoints without meta["arch"] are "project"."""
+
 
 class CheckpointError(ValueError):
     """A checkpoint that does not fit: the message says why and what to do."""
@@ -893,7 +1296,12 @@ def load_base_policy(path, task=None, cameras=None, image_size=None, fast_render
                 f"{path} was trained with {key}={meta['render'][key]!r}, but this run uses {key}={value!r}: "
                 f"train a base policy for these settings or run with the checkpoint's"
             )
-    policy = BasePolicy(meta["config"])
+    arch = meta.get("arch", "project")
+    if arch not in BASE_POLICY_ARCHS:
+        raise CheckpointError(
+            f"{path} has arch {arch!r}, which this script does not know (it knows {', '.join(BASE_POLICY_ARCHS)})"
+        )
+    policy = BASE_POLICY_ARCHS[arch](meta["config"])
     policy.load_state_dict(ckpt["ema"], strict=True)
     policy.eval().requires_grad_(False)
     return policy.to(device), ckpt
@@ -1361,7 +1769,8 @@ class ExpertDemos:
                         f"{path} has {rgb.shape[2]} px images, the base policy {render['image_size']} px"
                     )
                 proprio = np.concatenate([np.array(g["obs"][k][starts], np.float32) for k in PROPRIO_KEYS], 1)
-                rows.append((rgb, proprio, actions[idx].reshape(len(starts), NOISE_DIM)))
+                chunks = base.policy_actions(actions[idx])  # the space the base policy acts in
+                rows.append((rgb, proprio, chunks.reshape(len(starts), NOISE_DIM)))
         if not names:
             raise DatasetError(f"{path}: no demos")
         self.path, self.names, self.cameras, self.meta = str(path), names, cams, meta
@@ -2351,6 +2760,7 @@ def evaluate(policy_fn, base, task, episodes, seed, num_envs, render, on_step=No
         fast_render=render["fast_render"],
         chunk=CHUNK,
         video_camera=render.get("video_camera"),
+        policy_env=base.env_side(),
     )
     start = time.time()
 
@@ -2658,6 +3068,7 @@ def train(args):
         image_size=render["image_size"],
         fast_render=render["fast_render"],
         chunk=CHUNK,
+        policy_env=base.env_side(),
     )
     eval_render = dict(render, video_camera=render["cameras"][0] if args.capture_video else None)
     iteration, env_steps, evals, segments = 0, 0, [], []  # segments: the replay files of the last save

@@ -413,13 +413,66 @@ class RobosuiteEnv(gym.Env):
         }
 
 
-def make_env(task, seed, cameras=None, image_size=None, fast_render=False, chunk=1, video_camera=None):
-    """Thunk for gymnasium's vector envs: the simulator is built inside the worker that calls it."""
+class ReleaseEnv(RobosuiteEnv):
+    """RobosuiteEnv as the HiRE release's policies expect it (`policy_env`: ReleasePolicy.env_side()).
+
+    Those policies act in a min-max normalised action space: each action is de-normalised as
+    (a + 1) / 2 (max - min) + min before the simulator sees it (the release clips nothing itself; robosuite
+    clips its controller inputs to [-1, 1], which RobosuiteEnv.step does here). `camera_overrides` moves
+    cameras as the release's tool_hang model XML does (pos, quat, fovy), on the loaded model, so every
+    rendered frame (and no physics) changes."""
+
+    def __init__(
+        self,
+        task,
+        cameras=None,
+        image_size=None,
+        fast_render=False,
+        chunk=1,
+        video_camera=None,
+        policy_env=None,
+    ):
+        super().__init__(task, cameras, image_size, fast_render, chunk, video_camera)
+        self.policy_env = dict(policy_env)
+        self.action_min = np.asarray(policy_env["action_min"], np.float64)
+        self.action_max = np.asarray(policy_env["action_max"], np.float64)
+        self.override_cameras()
+
+    def override_cameras(self):
+        model = self.env.sim.model
+        for name, cam in (self.policy_env.get("camera_overrides") or {}).items():
+            i = model.camera_name2id(name)
+            model.cam_pos[i] = cam["pos"]
+            quat = np.asarray(cam["quat"], np.float64)
+            model.cam_quat[i] = quat / np.linalg.norm(quat)  # MuJoCo normalises an XML quat when it compiles
+            if "fovy" in cam:
+                model.cam_fovy[i] = cam["fovy"]
+
+    def step(self, action, render=True):
+        a = np.asarray(action, dtype=np.float64).reshape(-1, 7)
+        return super().step((a + 1) / 2 * (self.action_max - self.action_min) + self.action_min, render)
+
+    def load_model(self, xml):
+        super().load_model(xml)
+        self.override_cameras()  # a reloaded model has the XML's cameras again
+
+    def render_settings(self):
+        return dict(super().render_settings(), policy_env=self.policy_env)
+
+
+def make_env(
+    task, seed, cameras=None, image_size=None, fast_render=False, chunk=1, video_camera=None, policy_env=None
+):
+    """Thunk for gymnasium's vector envs: the simulator is built inside the worker that calls it. `policy_env`
+    (a base policy's env_side()) makes it a ReleaseEnv."""
 
     def thunk():
         if multiprocessing.parent_process() is not None:  # in a spawned worker, not in-process
             worker_follows_parent()
-        env = RobosuiteEnv(task, cameras, image_size, fast_render, chunk, video_camera)
+        if policy_env is None:
+            env = RobosuiteEnv(task, cameras, image_size, fast_render, chunk, video_camera)
+        else:
+            env = ReleaseEnv(task, cameras, image_size, fast_render, chunk, video_camera, policy_env)
         env.action_space.seed(seed)
         return env
 
@@ -1687,7 +1740,8 @@ class ExpertDemos:
                         f"{path} has {rgb.shape[2]} px images, the base policy {render['image_size']} px"
                     )
                 proprio = np.concatenate([np.array(g["obs"][k][starts], np.float32) for k in PROPRIO_KEYS], 1)
-                rows.append((rgb, proprio, actions[idx].reshape(len(starts), NOISE_DIM)))
+                chunks = base.policy_actions(actions[idx])  # the space the base policy acts in
+                rows.append((rgb, proprio, chunks.reshape(len(starts), NOISE_DIM)))
         if not names:
             raise DatasetError(f"{path}: no demos")
         self.path, self.names, self.cameras, self.meta = str(path), names, cams, meta
@@ -1933,6 +1987,7 @@ def evaluate(policy_fn, base, task, episodes, seed, num_envs, render, on_step=No
         fast_render=render["fast_render"],
         chunk=CHUNK,
         video_camera=render.get("video_camera"),
+        policy_env=base.env_side(),
     )
     start = time.time()
 
@@ -2240,6 +2295,7 @@ def train(args):
         image_size=render["image_size"],
         fast_render=render["fast_render"],
         chunk=CHUNK,
+        policy_env=base.env_side(),
     )
     eval_render = dict(render, video_camera=render["cameras"][0] if args.capture_video else None)
     iteration, env_steps, evals, segments = 0, 0, [], []  # segments: the replay files of the last save
