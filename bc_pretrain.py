@@ -108,6 +108,13 @@ class Args:
     """only evaluate --checkpoint"""
     checkpoint: Optional[str] = None
     """checkpoint to evaluate"""
+    arch: Literal["project", "release"] = "project"
+    """network: the project's (GroupNorm ResNet-18, 8.7 M UNet) or the HiRE release's (BatchNorm, 3.5 M UNet)"""
+    import_release: Optional[str] = None
+    """convert the HiRE release's state_E.pt into a project checkpoint at --output (with --release-config,
+    --dataset); trains nothing"""
+    release_config: Optional[str] = None
+    """the release run's .hydra/config.yaml (for --import-release)"""
 
 
 CPU_SCALE = dict(
@@ -942,7 +949,9 @@ class ReleaseSinusoidal(nn.Module):
 
     def forward(self, t):
         half = self.dim // 2
-        freqs = torch.exp(torch.arange(half, device=t.device) * -(math.log(10000) / (half - 1)))
+        freqs = torch.exp(
+            torch.arange(half, device=t.device, dtype=t.dtype) * -(math.log(10000) / (half - 1))
+        )
         args = t[:, None] * freqs[None, :]
         return torch.cat([args.sin(), args.cos()], dim=-1)
 
@@ -1027,6 +1036,9 @@ class ReleaseNetwork(nn.Module):
 
     def forward(self, x, t, s):
         """x [B, 8, 7], t [B] (step or raw time, no scaling), s [B, 137] -> [B, 8, 7]."""
+        t = t.to(
+            self.cond_proj[0].weight.dtype
+        )  # an integer step is exact in float32, as the release casts it
         return self.unet(x, torch.cat([self.time_embedding(t), self.cond_proj(s)], dim=-1))
 
 
@@ -1417,6 +1429,448 @@ def policy_config(args, data):
     )
 
 
+# ---------------------------------------------------------------- the HiRE release's checkpoints (--import-release)
+RELEASE_TASKS = {  # task -> (model class, image size, crop, demos the release normalised over)
+    "stack_three": ("DiffusionModel", 96, 84, 200),
+    "three_piece_assembly": ("DiffusionModel", 96, 84, 200),
+    "threading": ("DiffusionModel", 96, 84, 30),
+    "tool_hang": ("FlowMatchingModel", 240, 216, 20),
+}
+RELEASE_CROP = {96: 84, 240: 216}
+"""image size -> crop of the release's policies (--arch release keeps them unless --crop-ratio is given)."""
+
+
+class ReleaseConfigError(ValueError):
+    """A release config.yaml this reader cannot read or that does not fit; the message says which key."""
+
+
+UNREADABLE = object()
+"""A YAML value this reader does not parse (anchors, block scalars, nested flow): fatal only if a needed key."""
+
+
+def yaml_scalar(text):
+    """One YAML scalar (plain, 'single' or "double" quoted, or a one-level [flow, list]) -> Python value."""
+    text = text.strip()
+    if text.startswith("'"):
+        return text[1:-1].replace("''", "'") if text.endswith("'") and len(text) > 1 else UNREADABLE
+    if text.startswith('"'):
+        return json.loads(text) if text.endswith('"') and len(text) > 1 else UNREADABLE
+    if text.startswith("[") and text.endswith("]"):
+        inner = text[1:-1].strip()
+        if any(c in inner for c in "[]{}'\""):
+            return UNREADABLE
+        return [yaml_scalar(x) for x in inner.split(",")] if inner else []
+    if text == "{}":
+        return {}
+    if text[:1] in "{&*|>!":
+        return UNREADABLE
+    if text in ("null", "~", ""):
+        return None
+    if text in ("true", "True"):
+        return True
+    if text in ("false", "False"):
+        return False
+    for kind in (int, float):
+        try:
+            return kind(text)
+        except ValueError:
+            pass
+    return text
+
+
+def strip_comment(line):
+    """A line without its ` # comment` (a '#' inside quotes stays)."""
+    quote = None
+    for i, c in enumerate(line):
+        if quote:
+            quote = None if c == quote else quote
+        elif c in "'\"":
+            quote = c
+        elif c == "#" and (i == 0 or line[i - 1] in " \t"):
+            return line[:i].rstrip()
+    return line.rstrip()
+
+
+def read_yaml(path):
+    """The block-style YAML that Hydra writes (.hydra/config.yaml): nested mappings, `- item` lists and
+    scalars -> dicts and lists. Parts it cannot read become UNREADABLE; a file it cannot follow at all is one
+    ReleaseConfigError."""
+    try:
+        lines = [(n + 1, strip_comment(x)) for n, x in enumerate(Path(path).read_text().splitlines())]
+    except (OSError, UnicodeDecodeError) as e:
+        raise ReleaseConfigError(f"cannot read {path}: {e}") from None
+    lines = [(n, x) for n, x in lines if x.strip() and x.strip() not in ("---", "...")]
+    pos = 0
+
+    def block(indent):
+        nonlocal pos
+        first = lines[pos][1]
+        is_list = first.lstrip().startswith("- ") or first.strip() == "-"
+        out = [] if is_list else {}
+        while pos < len(lines):
+            n, line = lines[pos]
+            ind = len(line) - len(line.lstrip())
+            if ind < indent:
+                break
+            if ind > indent:
+                raise ReleaseConfigError(f"{path}: line {n} is indented where no block opens")
+            body = line.strip()
+            if is_list:
+                if not (
+                    body.startswith("- ") or body == "-"
+                ):  # Hydra writes a key's list at the key's indent
+                    break
+                item = body[1:].strip()
+                if not item or ": " in item or item.endswith(":"):  # a nested block or a mapping item
+                    if item:  # `- key: value`: the mapping continues two columns in
+                        lines[pos] = (n, " " * (indent + 2) + item)
+                        out.append(block(indent + 2))
+                        continue
+                    pos += 1
+                    out.append(
+                        block(len(lines[pos][1]) - len(lines[pos][1].lstrip())) if pos < len(lines) else None
+                    )
+                    continue
+                out.append(yaml_scalar(item))
+                pos += 1
+                continue
+            key, sep, rest = body.partition(":")
+            if not sep or (rest and not rest.startswith(" ")):
+                raise ReleaseConfigError(f"{path}: line {n} is not `key: value`")
+            key = yaml_scalar(key) if key[:1] in "'\"" else key
+            pos += 1
+            if rest.strip():
+                out[key] = yaml_scalar(rest)
+            elif pos < len(lines) and (
+                len(lines[pos][1]) - len(lines[pos][1].lstrip()) > indent
+                or lines[pos][1].lstrip().startswith("- ")
+            ):
+                out[key] = block(len(lines[pos][1]) - len(lines[pos][1].lstrip()))
+            else:
+                out[key] = None
+        return out
+
+    if not lines:
+        raise ReleaseConfigError(f"{path} is empty: give the run's .hydra/config.yaml")
+    root = block(0)
+    if pos != len(lines) or not isinstance(root, dict):
+        raise ReleaseConfigError(
+            f"{path}: line {lines[min(pos, len(lines) - 1)][0]} cannot be read as Hydra YAML"
+        )
+    return root
+
+
+def config_value(cfg, key, default=KeyError):
+    """cfg's dotted `key` with Hydra's interpolations resolved (${a.b}, ${eval:'...'} of numbers and + - * /)."""
+    import ast
+    import re
+
+    def lookup(k, depth):
+        node = cfg
+        for part in k.split("."):
+            if not isinstance(node, dict) or part not in node:
+                if default is not KeyError and depth == 0:
+                    return default
+                raise ReleaseConfigError(f"the release config has no {k}")
+            node = node[part]
+        return resolve(node, k, depth)
+
+    import operator
+
+    ops = {ast.Add: operator.add, ast.Sub: operator.sub, ast.Mult: operator.mul, ast.Div: operator.truediv,
+           ast.FloorDiv: operator.floordiv}  # fmt: skip
+
+    def arithmetic(expr, k):
+        def ev(n):
+            if isinstance(n, ast.Constant) and type(n.value) in (int, float):
+                return n.value
+            if isinstance(n, ast.BinOp) and type(n.op) in ops:
+                return ops[type(n.op)](ev(n.left), ev(n.right))
+            if isinstance(n, ast.UnaryOp) and isinstance(n.op, ast.USub):
+                return -ev(n.operand)
+            raise ValueError
+
+        try:
+            return ev(ast.parse(expr, mode="eval").body)
+        except (SyntaxError, ValueError, ZeroDivisionError):
+            raise ReleaseConfigError(
+                f"the release config's {k} = ${{eval:{expr!r}}} is not arithmetic on numbers"
+            ) from None
+
+    def resolve(v, k, depth):
+        if v is UNREADABLE:
+            raise ReleaseConfigError(
+                f"the release config's {k} is written in YAML this reader does not parse"
+            )
+        if not isinstance(v, str) or "${" not in v:
+            return v
+        if depth > 20:
+            raise ReleaseConfigError(f"the release config's {k} interpolates itself")
+        m = re.fullmatch(r"\$\{eval:'(.*)'\}", v, re.S) or re.fullmatch(r"\$\{eval:\"(.*)\"\}", v, re.S)
+        if m:
+            inner = re.sub(r"\$\{([^${}]+)\}", lambda g: repr(lookup(g.group(1), depth + 1)), m.group(1))
+            return arithmetic(inner, k)
+        m = re.fullmatch(r"\$\{([A-Za-z_][\w.]*)\}", v)
+        if m:
+            return lookup(m.group(1), depth + 1)
+        if re.search(r"\$\{(?![A-Za-z_][\w.]*\})", v):
+            raise ReleaseConfigError(
+                f"the release config's {k} = {v!r} uses an interpolation this reader does not resolve"
+            )
+        return re.sub(r"\$\{([A-Za-z_][\w.]*)\}", lambda g: str(lookup(g.group(1), depth + 1)), v)
+
+    return lookup(key, 0)
+
+
+def release_normalizer(path, num_demos):
+    """The release's normalization.npz from a dataset: over the first `num_demos` demos by index (before
+    any train/valid split), elementwise min and max of the 9 proprio values and the 7 actions over every
+    step, both started at 0 (so each range holds 0). -> dict of float64 arrays."""
+    with open_hdf5(path) as f:
+        names = sorted(f["data"].keys(), key=lambda n: int(n.split("_")[-1]))
+        if len(names) < num_demos:
+            raise DatasetError(
+                f"{path} has {len(names)} demos; the release normalised over the first {num_demos}: "
+                f"use the release's dataset (or --num-demos {len(names)}, which gives another normaliser)"
+            )
+        out = {
+            k: np.zeros(n) for k, n in (("obs_min", 9), ("obs_max", 9), ("action_min", 7), ("action_max", 7))
+        }
+        for n in names[:num_demos]:
+            g = f["data"][n]
+            obs = np.concatenate([np.asarray(g["obs"][k], np.float64) for k in PROPRIO_KEYS], axis=1)
+            act = np.asarray(g["actions"], np.float64)
+            out["obs_min"], out["obs_max"] = (
+                np.minimum(out["obs_min"], obs.min(0)),
+                np.maximum(out["obs_max"], obs.max(0)),
+            )
+            out["action_min"] = np.minimum(out["action_min"], act.min(0))
+            out["action_max"] = np.maximum(out["action_max"], act.max(0))
+    return out
+
+
+def release_policy_config(policy, cameras, image_size, crop, dropout, ddpm_steps=50, ddim_steps=10,
+                          denoised_clip=1.0, flow_steps=20, camera_overrides=None):  # fmt: skip
+    """ReleasePolicy's cfg (see its docstring)."""
+    return dict(policy=policy, cameras=list(cameras), image_size=int(image_size), crop=int(crop),
+                dropout=float(dropout), ddpm_steps=int(ddpm_steps), ddim_steps=int(ddim_steps),
+                denoised_clip=float(denoised_clip), flow_steps=int(flow_steps),
+                camera_overrides=camera_overrides)  # fmt: skip
+
+
+def read_release_config(path, task):
+    """The settings of a release run's config.yaml that the port needs, checked against --task -> dict."""
+    if not Path(path).is_file():
+        raise ReleaseConfigError(
+            f"no release config at {path}: give the run's .hydra/config.yaml (--release-config)"
+        )
+    cfg = read_yaml(path)
+    family, size, crop, demos = RELEASE_TASKS[task]
+    target = str(config_value(cfg, "model._target_")).split(".")[-1]
+    if target not in ("DiffusionModel", "FlowMatchingModel"):
+        raise ReleaseConfigError(
+            f"{path}: model._target_ {target} is neither DiffusionModel nor FlowMatchingModel"
+        )
+    if target != family:
+        raise ReleaseConfigError(
+            f"{path} is a {target} run, but --task {task}'s release policy is a {family}: give that task's files or its --task"
+        )
+    want = dict(
+        obs_dim=PROPRIO_DIM, action_dim=ACTION_DIM, horizon_steps=CHUNK, cond_steps=1, act_steps=CHUNK
+    )
+    for k, v in want.items():
+        if config_value(cfg, k) != v:
+            raise ReleaseConfigError(f"{path}: {k} is {config_value(cfg, k)!r}, the port needs {v}")
+    wrap = "env.wrappers.robomimic_image"
+    low_dim = config_value(cfg, f"{wrap}.low_dim_keys")
+    if list(low_dim or []) != list(PROPRIO_KEYS):
+        raise ReleaseConfigError(f"{path}: {wrap}.low_dim_keys {low_dim} are not {list(PROPRIO_KEYS)}")
+    images = [str(k).removesuffix("_image") for k in config_value(cfg, f"{wrap}.image_keys") or []]
+    import robosuite_tasks
+
+    if images != list(robosuite_tasks.get_task(task).cameras):
+        raise ReleaseConfigError(
+            f"{path}: cameras {images}, but {task} observes {list(robosuite_tasks.get_task(task).cameras)}"
+        )
+    m = lambda k, d=KeyError: config_value(cfg, f"model.{k}", d)  # noqa: E731
+    out = dict(
+        policy="diffusion" if family == "DiffusionModel" else "flow",
+        cameras=images,
+        image_size=size,
+        crop=crop,
+    )
+    if out["policy"] == "diffusion":
+        if m("predict_epsilon", True) is not True:
+            raise ReleaseConfigError(
+                f"{path}: model.predict_epsilon is false; the port samples epsilon models only"
+            )
+        out.update(dropout=0.0, ddpm_steps=m("denoising_steps"), ddim_steps=m("ddim_steps", None) or 10,
+                   denoised_clip=m("denoised_clip_value", 1.0))  # fmt: skip
+        if out["ddpm_steps"] % out["ddim_steps"]:
+            raise ReleaseConfigError(
+                f"{path}: {out['ddim_steps']} DDIM steps do not divide {out['ddpm_steps']}"
+            )
+    else:
+        method, scale = m("integration_method", "euler"), m("init_scale", 1.0)
+        if method != "euler" or scale not in (1, 1.0, None):
+            raise ReleaseConfigError(
+                f"{path}: model.integration_method {method!r}, init_scale {scale!r}; the port integrates euler from unscaled noise"
+            )
+        out.update(dropout=0.1, flow_steps=m("flow_steps"))
+    out["camera_overrides"] = RELEASE_TOOL_HANG_CAMERAS if task == "tool_hang" else None
+    return out, demos
+
+
+def read_release_checkpoint(path, policy):
+    """state_E.pt -> its `model` weights without the `network.` prefix, checked entry by entry against
+    policy.network (names, shapes, float32); the first mismatches are named in one CheckpointError."""
+    if not Path(path).is_file():
+        raise CheckpointError(
+            f"no release checkpoint at {path}: download {{task}}/checkpoint/state_E.pt (README)"
+        )
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:
+        raise CheckpointError(f"{path} is not a readable torch file ({type(e).__name__})") from None
+    if not isinstance(ckpt, dict) or not isinstance(ckpt.get("model"), dict):
+        keys = sorted(ckpt)[:5] if isinstance(ckpt, dict) else type(ckpt).__name__
+        raise CheckpointError(f"{path} is not a release checkpoint {{epoch, model, ema}} (it has {keys})")
+    got = {k.removeprefix("network."): v for k, v in ckpt["model"].items()}
+    want = policy.network.state_dict()
+
+    def names(ks):
+        ks = sorted(ks)
+        return ", ".join(f"network.{k}" for k in ks[:3]) + (f" and {len(ks) - 3} more" if len(ks) > 3 else "")
+
+    missing, extra = set(want) - set(got), set(got) - set(want)
+    if not all(k.startswith("network.") for k in ckpt["model"]):
+        raise CheckpointError(f"{path}: model keys without the `network.` prefix (not a release file)")
+    if missing or extra:
+        parts = ([f"missing {len(missing)} keys ({names(missing)})"] if missing else []) + (
+            [f"unexpected {len(extra)} keys ({names(extra)})"] if extra else []
+        )
+        raise CheckpointError(f"{path} does not fit the release's network: {'; '.join(parts)}")
+    bad = [k for k in want if tuple(got[k].shape) != tuple(want[k].shape)]
+    if bad:
+        k = bad[0]
+        raise CheckpointError(
+            f"{path}: network.{k} is {list(got[k].shape)}, the {policy.cfg['crop']} px crop needs "
+            f"{list(want[k].shape)} ({len(bad)} entries differ): is it another task's file?"
+        )
+    wrong = [k for k in want if want[k].is_floating_point() and got[k].dtype != torch.float32]
+    if wrong:
+        raise CheckpointError(f"{path}: network.{wrong[0]} is {got[wrong[0]].dtype}, not float32")
+    return got, ckpt.get("epoch")
+
+
+def check_release_dataset(path, task, cfg):
+    """The dataset must be the task's, with the policy's cameras at the policy's image size (the RL scripts'
+    expert replay encodes its images) -> (env_args meta, fast_render)."""
+    import robosuite_tasks
+
+    spec = robosuite_tasks.get_task(task)
+    if not Path(path).is_file():
+        raise DatasetError(
+            f"no dataset at {path}: give the task's demos (--dataset), rendered at {cfg['image_size']} px"
+        )
+    with open_hdf5(path) as f:
+        try:
+            meta = json.loads(f["data"].attrs["env_args"])
+            first = sorted(f["data"].keys(), key=lambda n: int(n.split("_")[-1]))[0]
+            obs = f["data"][first]["obs"]
+            sizes = {c: obs[f"{c}_image"].shape[1] for c in cfg["cameras"] if f"{c}_image" in obs}
+        except (KeyError, ValueError, IndexError):
+            raise DatasetError(f"{path} is not a robomimic-format dataset with env_args and demos") from None
+    if meta.get("env_name") != spec.env_name:
+        raise DatasetError(f"{path} holds {meta.get('env_name')} demos, but --task {task} is {spec.env_name}")
+    missing = [c for c in cfg["cameras"] if c not in sizes]
+    if missing:
+        raise DatasetError(
+            f"{path} has no {missing[0]}_image: the release's policy sees cameras {cfg['cameras']}"
+        )
+    wrong = {c: s for c, s in sizes.items() if s != cfg["image_size"]}
+    if wrong:
+        c = next(iter(wrong))
+        raise DatasetError(
+            f"{path} has {wrong[c]} px {c} images, the release's {task} policy sees {cfg['image_size']} px: "
+            f"render them with `python collect_demos.py --task {task} --convert {path} --image-size {cfg['image_size']}`"
+        )
+    return meta, bool(meta.get("render", {}).get("fast_render", False))
+
+
+def import_release(args):
+    """--import-release state_E.pt --release-config config.yaml --dataset DATA -> a project checkpoint
+    (arch "release") at --output; its `ema` and `model` are both the file's `model` (the release's `ema` copy
+    keeps BatchNorm's initial statistics). Also writes the release's normalization.npz beside it."""
+    import robosuite_tasks
+
+    robosuite_tasks.get_task(args.task)
+    if args.task not in RELEASE_TASKS:
+        raise ArgumentError(
+            f"--task {args.task}: the release has policies for {', '.join(RELEASE_TASKS)} only"
+        )
+    if not args.release_config or not args.dataset:
+        raise ArgumentError(
+            "--import-release needs --release-config (the run's .hydra/config.yaml) and --dataset"
+        )
+    policy_name = "diffusion" if RELEASE_TASKS[args.task][0] == "DiffusionModel" else "flow"
+    output = args.output or f"checkpoints/{args.task}_{policy_name}_bc.pt"  # the RL scripts' default path
+    check_writable(output)
+    settings, demos = read_release_config(args.release_config, args.task)
+    cfg = release_policy_config(**settings)
+    policy = ReleasePolicy(cfg)
+    weights, epoch = read_release_checkpoint(args.import_release, policy)
+    env_args, fast_render = check_release_dataset(args.dataset, args.task, cfg)
+    num_demos = args.num_demos or demos
+    norm = release_normalizer(args.dataset, num_demos)
+    policy.network.load_state_dict(weights, strict=True)
+    policy.set_normalizer(norm["obs_min"], norm["obs_max"], norm["action_min"], norm["action_max"])
+    render = dict(
+        task=args.task, cameras=cfg["cameras"], image_size=cfg["image_size"], fast_render=fast_render
+    )
+    render["policy_env"] = policy.env_side()
+    meta = dict(
+        task=args.task,
+        arch="release",
+        config=cfg,
+        render=render,
+        env_args=env_args,
+        normalizer={k: v.tolist() for k, v in norm.items()} | dict(proprio_keys=list(PROPRIO_KEYS)),
+        dataset=str(args.dataset),
+        num_demos=num_demos,
+        release=dict(checkpoint=str(args.import_release), config=str(args.release_config), epoch=epoch),
+        args=vars(args),
+    )
+    state = policy.state_dict()
+    save_atomic(dict(meta=meta, step=0, ema=state, model=copy.deepcopy(state)), output)
+    npz = Path(output).with_name(Path(output).stem + "_normalization.npz")
+    write_atomic(npz, lambda f: np.savez(f, **norm))
+    print(
+        f"imported {args.import_release} (epoch {epoch}, {cfg['policy']}, {len(weights)} entries) -> {output}; "
+        f"normaliser over the first {num_demos} demos of {args.dataset} -> {npz}"
+    )
+    return output
+
+
+def export_release(policy, epoch=0):
+    """A project checkpoint's ReleasePolicy -> the release's file layout {epoch, model, ema} (the round trip)."""
+    model = {f"network.{k}": v.detach().clone() for k, v in policy.network.state_dict().items()}
+    return dict(epoch=epoch, model=model, ema={k: v.clone() for k, v in model.items()})
+
+
+def new_release_policy(args, data, dataset_path):
+    """--arch release: a fresh ReleasePolicy for this dataset (the release's crop for 96 / 240 px images unless
+    --crop-ratio is given; its dropout) and the release's normaliser -> (cfg, policy, normaliser)."""
+    size = data.image_size
+    crop = RELEASE_CROP.get(size) if args.crop_ratio == Args.crop_ratio else None
+    crop = crop or int(round(args.crop_ratio * size))
+    cfg = release_policy_config(args.policy, data.cameras, size, crop, 0.1 if args.policy == "flow" else 0.0)
+    norm = release_normalizer(dataset_path, data.num_demos)
+    model = ReleasePolicy(cfg)
+    model.set_normalizer(norm["obs_min"], norm["obs_max"], norm["action_min"], norm["action_max"])
+    return cfg, model, norm
+
+
 def cosine_with_warmup(step, warmup, total):
     if step < warmup:
         return (step + 1) / warmup
@@ -1442,6 +1896,8 @@ def train(args):
     model = BasePolicy(cfg)
     lo, hi = data.proprio.min(0), data.proprio.max(0)
     model.set_proprio_stats(lo, hi)
+    if args.arch == "release":  # replaces the project's policy (kept above as it was, for one code path)
+        cfg, model, release_norm = new_release_policy(args, data, dataset_path)
     model.to(device)
     ema = copy.deepcopy(model).requires_grad_(False)
     optim = torch.optim.AdamW(model.parameters(), lr=args.lr, weight_decay=args.weight_decay)
@@ -1490,6 +1946,9 @@ def train(args):
         num_samples=len(data),
         args=vars(args),
     )
+    if args.arch == "release":  # the release's normaliser; the env de-normalises the policy's actions
+        meta.update(arch="release", normalizer={k: v.tolist() for k, v in release_norm.items()})
+        meta["render"]["policy_env"] = model.env_side()
 
     def save(path):
         save_atomic(
@@ -1518,6 +1977,10 @@ def train(args):
         sched.step()
         with torch.no_grad():  # EMA of the weights; the buffers (normaliser, schedule) are copied
             torch._foreach_lerp_(list(ema.parameters()), list(model.parameters()), 1 - args.ema_decay)
+            if (
+                args.arch == "release"
+            ):  # BatchNorm's running statistics are buffers: the EMA policy takes them
+                torch._foreach_copy_(list(ema.buffers()), list(model.buffers()))
         step += 1
         if step % args.log_every == 0 or step == args.train_steps:
             last_loss = loss.item()  # reading the loss waits for the GPU: only when logging
@@ -1660,7 +2123,9 @@ if __name__ == "__main__":
     signal.signal(signal.SIGTERM, signal.default_int_handler)  # SIGTERM stops training as Ctrl-C does
     try:
         args = finalize_args(parse_args())  # an unknown --task is one line too
-        if args.evaluate:
+        if args.import_release:
+            import_release(args)
+        elif args.evaluate:
             check_args(args)
             setup_torch(resolve_device(args.device), args.threads)
             import robosuite_tasks

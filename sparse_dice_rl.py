@@ -1011,7 +1011,9 @@ class ReleaseSinusoidal(nn.Module):
 
     def forward(self, t):
         half = self.dim // 2
-        freqs = torch.exp(torch.arange(half, device=t.device) * -(math.log(10000) / (half - 1)))
+        freqs = torch.exp(
+            torch.arange(half, device=t.device, dtype=t.dtype) * -(math.log(10000) / (half - 1))
+        )
         args = t[:, None] * freqs[None, :]
         return torch.cat([args.sin(), args.cos()], dim=-1)
 
@@ -1096,6 +1098,9 @@ class ReleaseNetwork(nn.Module):
 
     def forward(self, x, t, s):
         """x [B, 8, 7], t [B] (step or raw time, no scaling), s [B, 137] -> [B, 8, 7]."""
+        t = t.to(
+            self.cond_proj[0].weight.dtype
+        )  # an integer step is exact in float32, as the release casts it
         return self.unet(x, torch.cat([self.time_embedding(t), self.cond_proj(s)], dim=-1))
 
 
