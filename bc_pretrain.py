@@ -11,6 +11,9 @@ state) and `BasePolicy.sample` (the deterministic map from an initial noise chun
     python bc_pretrain.py --task lift --cpu-scale --num-demos 5 --train-steps 1000      # CPU scale (README)
     python bc_pretrain.py --task stack_three --cpu-scale --lr 1e-3 --train-steps 10000  # CPU scale (README)
     python bc_pretrain.py --task lift --evaluate --checkpoint checkpoints/lift_diffusion_bc.pt --eval-episodes 50
+    python bc_pretrain.py --task stack_three --import-release state_75.pt --release-config config.yaml \
+        --dataset data/stack_three_96.hdf5          # the HiRE release's policy -> checkpoints/stack_three_diffusion_bc.pt
+    python bc_pretrain.py --task stack_three --arch release   # the release's network, trained here from scratch
 
 Departures from the paper, all deliberate:
 - GroupNorm (16 groups) instead of BatchNorm in ResNet-18, as in diffusion policy: the EMA copy of a
@@ -18,6 +21,13 @@ Departures from the paper, all deliberate:
 - The optimiser is AdamW (decoupled weight decay 1e-6), diffusion policy's choice for "Adam + decay".
 - The DDIM sampler keeps the model's epsilon after clamping x0 (diffusers' default) and ends at
   alpha_bar = 1 (`set_alpha_to_one`).
+- `--arch release` / `--import-release` (the HiRE release's network, BASE POLICY block's ReleasePolicy): the
+  EMA policy takes the model's BatchNorm running statistics at every step (the release's EMA walks only the
+  parameters, so its `ema` copy keeps BatchNorm's initial statistics); an imported checkpoint's `ema` and
+  `model` are both the release file's `model`. tool_hang's modified cameras are set on the loaded MuJoCo model
+  (pos, quat, fovy of the release's XML) instead of reloading that XML. The env's proprio is float32 (the
+  release normalises robosuite's float64 values), a difference below 1e-7 relative. Images of other sizes than
+  96 / 240 px are cropped to --crop-ratio.
 - `--cpu-scale` shrinks the networks (ResNet width 16, UNet base 64) and the schedule so that a base
   policy trains on a 2-core CPU in under an hour; it is logged as a departure. At that budget stack_three
   needs a larger learning rate than the paper's 1e-4 (the README's command uses `--lr 1e-3`).
@@ -1821,6 +1831,13 @@ def import_release(args):
     policy = ReleasePolicy(cfg)
     weights, epoch = read_release_checkpoint(args.import_release, policy)
     env_args, fast_render = check_release_dataset(args.dataset, args.task, cfg)
+    if cfg["camera_overrides"] and not (env_args.get("render", {}).get("policy_env") or {}).get(
+        "camera_overrides"
+    ):
+        print(  # the RL scripts' expert replay encodes these images; online frames come through the new cameras
+            f"warning: {args.dataset} was not rendered through the release's modified tool_hang cameras, which "
+            "the env applies online: its expert states will differ from the online ones"
+        )
     num_demos = args.num_demos or demos
     norm = release_normalizer(args.dataset, num_demos)
     policy.network.load_state_dict(weights, strict=True)
