@@ -11,6 +11,9 @@ state) and `BasePolicy.sample` (the deterministic map from an initial noise chun
     python bc_pretrain.py --task lift --cpu-scale --num-demos 5 --train-steps 1000      # CPU scale (README)
     python bc_pretrain.py --task stack_three --cpu-scale --lr 1e-3 --train-steps 10000  # CPU scale (README)
     python bc_pretrain.py --task lift --evaluate --checkpoint checkpoints/lift_diffusion_bc.pt --eval-episodes 50
+    python bc_pretrain.py --task stack_three --import-release state_75.pt --release-config config.yaml \
+        --dataset data/stack_three_96.hdf5          # the HiRE release's policy -> checkpoints/stack_three_diffusion_bc.pt
+    python bc_pretrain.py --task stack_three --arch release   # the release's network, trained here from scratch
 
 Departures from the paper, all deliberate:
 - GroupNorm (16 groups) instead of BatchNorm in ResNet-18, as in diffusion policy: the EMA copy of a
@@ -18,6 +21,13 @@ Departures from the paper, all deliberate:
 - The optimiser is AdamW (decoupled weight decay 1e-6), diffusion policy's choice for "Adam + decay".
 - The DDIM sampler keeps the model's epsilon after clamping x0 (diffusers' default) and ends at
   alpha_bar = 1 (`set_alpha_to_one`).
+- `--arch release` / `--import-release` (the HiRE release's network, BASE POLICY block's ReleasePolicy): the
+  EMA policy takes the model's BatchNorm running statistics at every step (the release's EMA walks only the
+  parameters, so its `ema` copy keeps BatchNorm's initial statistics); an imported checkpoint's `ema` and
+  `model` are both the release file's `model`. tool_hang's modified cameras are set on the loaded MuJoCo model
+  (pos, quat, fovy of the release's XML) instead of reloading that XML. The env's proprio is float32 (the
+  release normalises robosuite's float64 values), a difference below 1e-7 relative. Images of other sizes than
+  96 / 240 px are cropped to --crop-ratio.
 - `--cpu-scale` shrinks the networks (ResNet width 16, UNet base 64) and the schedule so that a base
   policy trains on a 2-core CPU in under an hour; it is logged as a departure. At that budget stack_three
   needs a larger learning rate than the paper's 1e-4 (the README's command uses `--lr 1e-3`).
@@ -109,6 +119,13 @@ class Args:
     """only evaluate --checkpoint"""
     checkpoint: Optional[str] = None
     """checkpoint to evaluate"""
+    arch: Literal["project", "release"] = "project"
+    """network: the project's (GroupNorm ResNet-18, 8.7 M UNet) or the HiRE release's (BatchNorm, 3.5 M UNet)"""
+    import_release: Optional[str] = None
+    """convert the HiRE release's state_E.pt into a project checkpoint at --output (with --release-config,
+    --dataset); trains nothing"""
+    release_config: Optional[str] = None
+    """the release run's .hydra/config.yaml (for --import-release)"""
 
 
 CPU_SCALE = dict(
@@ -383,13 +400,66 @@ class RobosuiteEnv(gym.Env):
         self.robot_obs()  # as after a step: robosuite's observables keep state that the next step reads
 
 
-def make_env(task, seed, cameras=None, image_size=None, fast_render=False, chunk=1, video_camera=None):
-    """Thunk for gymnasium's vector envs: the simulator is built inside the worker that calls it."""
+class ReleaseEnv(RobosuiteEnv):
+    """RobosuiteEnv as the HiRE release's policies expect it (`policy_env`: ReleasePolicy.env_side()).
+
+    Those policies act in a min-max normalised action space: each action is de-normalised as
+    (a + 1) / 2 (max - min) + min before the simulator sees it (the release clips nothing itself; robosuite
+    clips its controller inputs to [-1, 1], which RobosuiteEnv.step does here). `camera_overrides` moves
+    cameras as the release's tool_hang model XML does (pos, quat, fovy), on the loaded model, so every
+    rendered frame (and no physics) changes."""
+
+    def __init__(
+        self,
+        task,
+        cameras=None,
+        image_size=None,
+        fast_render=False,
+        chunk=1,
+        video_camera=None,
+        policy_env=None,
+    ):
+        super().__init__(task, cameras, image_size, fast_render, chunk, video_camera)
+        self.policy_env = dict(policy_env)
+        self.action_min = np.asarray(policy_env["action_min"], np.float64)
+        self.action_max = np.asarray(policy_env["action_max"], np.float64)
+        self.override_cameras()
+
+    def override_cameras(self):
+        model = self.env.sim.model
+        for name, cam in (self.policy_env.get("camera_overrides") or {}).items():
+            i = model.camera_name2id(name)
+            model.cam_pos[i] = cam["pos"]
+            quat = np.asarray(cam["quat"], np.float64)
+            model.cam_quat[i] = quat / np.linalg.norm(quat)  # MuJoCo normalises an XML quat when it compiles
+            if "fovy" in cam:
+                model.cam_fovy[i] = cam["fovy"]
+
+    def step(self, action, render=True):
+        a = np.asarray(action, dtype=np.float64).reshape(-1, 7)
+        return super().step((a + 1) / 2 * (self.action_max - self.action_min) + self.action_min, render)
+
+    def load_model(self, xml):
+        super().load_model(xml)
+        self.override_cameras()  # a reloaded model has the XML's cameras again
+
+    def render_settings(self):
+        return dict(super().render_settings(), policy_env=self.policy_env)
+
+
+def make_env(
+    task, seed, cameras=None, image_size=None, fast_render=False, chunk=1, video_camera=None, policy_env=None
+):
+    """Thunk for gymnasium's vector envs: the simulator is built inside the worker that calls it. `policy_env`
+    (a base policy's env_side()) makes it a ReleaseEnv."""
 
     def thunk():
         if multiprocessing.parent_process() is not None:  # in a spawned worker, not in-process
             worker_follows_parent()
-        env = RobosuiteEnv(task, cameras, image_size, fast_render, chunk, video_camera)
+        if policy_env is None:
+            env = RobosuiteEnv(task, cameras, image_size, fast_render, chunk, video_camera)
+        else:
+            env = ReleaseEnv(task, cameras, image_size, fast_render, chunk, video_camera, policy_env)
         env.action_space.seed(seed)
         return env
 
@@ -803,6 +873,361 @@ class BasePolicy(nn.Module):
         with torch.no_grad():
             return self.sample(self.features(rgb, proprio), z.to(self.device)).cpu().numpy()
 
+    def policy_actions(self, a):
+        """Dataset actions -> the policy's action space: the env's own for this architecture."""
+        return np.asarray(a, np.float32)
+
+    def env_side(self):
+        """Nothing for the env to do for this policy (see ReleasePolicy.env_side)."""
+        return None
+
+
+# ---------------------------------------------------------------- arch "release": the HiRE release's network
+# The behaviour-cloning policies the HiRE authors released (stack_three, three_piece_assembly, threading:
+# diffusion; tool_hang: flow matching) use another network than BasePolicy above, so load_base_policy picks the
+# class by the checkpoint's meta["arch"]. Module names are the release's own (a release state dict, without its
+# `network.` prefix, loads into ReleasePolicy.network strictly: 344 entries, 25,932,423 parameters at 84 px
+# crops), and every operation keeps the release's order, so float32 outputs are the release's.
+# The interface is BasePolicy's: features(rgb, proprio) -> s [B, 137], sample(s, z) -> chunk [B, 8, 7], loss,
+# act, state_dim, unet, device; plus policy_actions (dataset actions -> the policy's action space) and
+# env_side (what the env must do for this policy: action de-normalisation, tool_hang's camera).
+RELEASE_TOOL_HANG_CAMERAS = {
+    # The release renders tool_hang through a modified model XML; these are its two camera elements
+    # (MuJoCo conventions: pos in the parent body's frame, quat w x y z, fovy in degrees).
+    "robot0_eye_in_hand": {"pos": [0.1, 0.0, -0.03], "quat": [0.0, 0.707107, 0.707107, 0.0], "fovy": 90.0},
+    "sideview": {"pos": [0.483728, 0.250558, 1.21394], "quat": [0.397133, 0.278075, 0.501661, 0.716446]},
+}
+
+
+class ReleaseBasicBlock(nn.Module):
+    """torchvision's ResNet basic block with BatchNorm (names conv1/bn1/conv2/bn2/downsample as torchvision's).
+
+    x [B, c_in, H, W] -> [B, c_out, H / stride, W / stride]."""
+
+    def __init__(self, c_in, c_out, stride):
+        super().__init__()
+        self.conv1, self.bn1 = nn.Conv2d(c_in, c_out, 3, stride, 1, bias=False), nn.BatchNorm2d(c_out)
+        self.conv2, self.bn2 = nn.Conv2d(c_out, c_out, 3, 1, 1, bias=False), nn.BatchNorm2d(c_out)
+        self.downsample = None
+        if stride != 1 or c_in != c_out:
+            self.downsample = nn.Sequential(
+                nn.Conv2d(c_in, c_out, 1, stride, bias=False), nn.BatchNorm2d(c_out)
+            )
+
+    def forward(self, x):
+        h = F.relu(self.bn1(self.conv1(x)))
+        h = self.bn2(self.conv2(h))
+        return F.relu(h + (x if self.downsample is None else self.downsample(x)))
+
+
+def release_resnet18():
+    """torchvision resnet18 without pooling and classifier, as one Sequential (the release's `backbone.0..7`):
+    x [B, 3, H, W] -> [B, 512, H / 32, W / 32]."""
+    layers = [nn.Conv2d(3, 64, 7, 2, 3, bias=False), nn.BatchNorm2d(64), nn.ReLU(), nn.MaxPool2d(3, 2, 1)]
+    c = 64
+    for i, c_out in enumerate((64, 128, 256, 512)):
+        layers.append(
+            nn.Sequential(ReleaseBasicBlock(c, c_out, 1 if i == 0 else 2), ReleaseBasicBlock(c_out, c_out, 1))
+        )
+        c = c_out
+    return nn.Sequential(*layers)
+
+
+class ReleaseSpatialSoftmax(nn.Module):
+    """robomimic's spatial softmax: [B, 512, h, w] -> keypoints [B, 2K], interleaved (x0, y0, x1, y1, ...).
+
+    The coordinate grids are buffers of the release's file (pos_x [1, h * w] holds x = linspace(-1, 1, w) along
+    each row), so their size is also the check that a file was made for this crop."""
+
+    def __init__(self, h, w, keypoints=32):
+        super().__init__()
+        self.nets = nn.Conv2d(512, keypoints, 1)
+        self.register_buffer("temperature", torch.ones(1))
+        ys, xs = torch.meshgrid(
+            torch.linspace(-1, 1, h, dtype=torch.float64),
+            torch.linspace(-1, 1, w, dtype=torch.float64),
+            indexing="ij",
+        )
+        self.register_buffer("pos_x", xs.reshape(1, h * w).float())
+        self.register_buffer("pos_y", ys.reshape(1, h * w).float())
+
+    def forward(self, x):
+        b, _, h, w = x.shape
+        attn = F.softmax(self.nets(x).reshape(-1, h * w) / self.temperature, dim=-1)  # [B * K, h * w]
+        xy = torch.cat(
+            [(self.pos_x * attn).sum(1, keepdim=True), (self.pos_y * attn).sum(1, keepdim=True)], 1
+        )
+        return xy.reshape(b, -1)
+
+
+class ReleaseCameraEncoder(nn.Module):
+    """One camera: crop -> x / 255 -> (x - 0.5) / 0.5 -> BatchNorm ResNet-18 -> spatial softmax -> 64-D head.
+
+    x float [B, 3, H, W] in 0..255 -> [B, 64]. The crop is random while the module trains, else central."""
+
+    def __init__(self, crop, keypoints=32, out_dim=64):
+        super().__init__()
+        self.crop = crop
+        self.backbone = release_resnet18()
+        side = -(-crop // 32)  # the trunk halves five times, rounding up (84 -> 3, 216 -> 7)
+        self.spatial_softmax = ReleaseSpatialSoftmax(side, side, keypoints)
+        self.head = nn.Sequential(
+            nn.Linear(2 * keypoints, out_dim), nn.LayerNorm(out_dim), nn.ReLU(), nn.Dropout(0.05)
+        )
+
+    def forward(self, x):
+        c, (h, w) = self.crop, x.shape[-2:]
+        if self.training:  # one random offset per sample (the release's augmentation)
+            oy = torch.randint(0, h - c + 1, (x.shape[0],)).tolist()
+            ox = torch.randint(0, w - c + 1, (x.shape[0],)).tolist()
+            x = torch.stack([x[i, :, oy[i] : oy[i] + c, ox[i] : ox[i] + c] for i in range(x.shape[0])])
+        else:
+            oy, ox = int(round((h - c) / 2)), int(round((w - c) / 2))  # 6 at 96 -> 84, 12 at 240 -> 216
+            x = x[..., oy : oy + c, ox : ox + c]
+        x = (x / 255.0 - 0.5) / 0.5
+        return self.head(self.spatial_softmax(self.backbone(x)))
+
+
+class ReleaseSinusoidal(nn.Module):
+    """t [B] (integer diffusion step, or raw flow time in [0, 1]) -> [B, dim]: [sin(t f_i), cos(t f_i)],
+    f_i = exp(-i ln(1e4) / (dim / 2 - 1))."""
+
+    def __init__(self, dim):
+        super().__init__()
+        self.dim = dim
+
+    def forward(self, t):
+        half = self.dim // 2
+        freqs = torch.exp(
+            torch.arange(half, device=t.device, dtype=t.dtype) * -(math.log(10000) / (half - 1))
+        )
+        args = t[:, None] * freqs[None, :]
+        return torch.cat([args.sin(), args.cos()], dim=-1)
+
+
+class ReleaseResBlock1d(nn.Module):
+    """Pre-norm residual block at constant width C, FiLM-conditioned with (1 + scale):
+    x [B, C, T], c = cat(temb, cond) [B, 192] -> x + conv2(drop(SiLU(GN(conv1(SiLU(GN(x))) (1 + scale) + shift))))."""
+
+    def __init__(self, channels, cond_dim, dropout):
+        super().__init__()
+        self.norm1, self.norm2 = (
+            nn.GroupNorm(min(8, channels), channels),
+            nn.GroupNorm(min(8, channels), channels),
+        )
+        self.conv1, self.conv2 = (
+            nn.Conv1d(channels, channels, 3, padding=1),
+            nn.Conv1d(channels, channels, 3, padding=1),
+        )
+        self.dropout = nn.Dropout(dropout)
+        self.mlp = nn.Sequential(
+            nn.Linear(cond_dim, 2 * channels), nn.SiLU(), nn.Linear(2 * channels, 2 * channels)
+        )
+
+    def forward(self, x, c):
+        scale, shift = self.mlp(c).chunk(2, dim=1)
+        h = self.conv1(F.silu(self.norm1(x)))
+        h = h * (1 + scale.unsqueeze(-1)) + shift.unsqueeze(-1)
+        return x + self.conv2(self.dropout(F.silu(self.norm2(h))))
+
+
+class ReleaseUnet1d(nn.Module):
+    """The release's ActionUNet1D: x [B, 8, 7], c [B, 192] -> [B, 8, 7]. One block per level (widths 128,
+    256, 256 over T = 8, 4, 2), strided-conv down, transposed-conv up, skips added (not concatenated), no mid."""
+
+    def __init__(self, action_dim=ACTION_DIM, cond_dim=192, base=128, mults=(1, 2, 2), dropout=0.0):
+        super().__init__()
+        w = [base * m for m in mults]
+        self.in_proj = nn.Conv1d(action_dim, w[0], 1)
+        self.down_resblocks = nn.ModuleList(ReleaseResBlock1d(c, cond_dim, dropout) for c in w)
+        self.down_samples = nn.ModuleList(nn.Conv1d(w[i - 1], w[i], 4, 2, 1) for i in range(1, len(w)))
+        self.up_samples = nn.ModuleList(
+            nn.ConvTranspose1d(w[i], w[i - 1], 4, 2, 1) for i in reversed(range(1, len(w)))
+        )
+        self.up_resblocks = nn.ModuleList(
+            ReleaseResBlock1d(w[i - 1], cond_dim, dropout) for i in reversed(range(1, len(w)))
+        )
+        self.out_norm, self.out_proj = nn.GroupNorm(min(8, w[0]), w[0]), nn.Conv1d(w[0], action_dim, 1)
+
+    def forward(self, x, c):
+        h = self.down_resblocks[0](self.in_proj(x.permute(0, 2, 1)), c)
+        skips = [h]
+        for down, block in zip(self.down_samples, self.down_resblocks[1:]):
+            h = block(down(h), c)
+            skips.append(h)
+        for up, block, skip in zip(self.up_samples, self.up_resblocks, reversed(skips[:-1])):
+            h = block(up(h) + skip, c)
+        return self.out_proj(F.silu(self.out_norm(h))).permute(0, 2, 1)
+
+
+class ReleaseNetwork(nn.Module):
+    """The release's `network`: cameras -> visual feature v [B, 128]; (x, t, s = cat(state, v) [B, 137]) ->
+    epsilon or velocity [B, 8, 7], conditioned on cat(time_embedding(t) [64], cond_proj(s) [128])."""
+
+    def __init__(self, n_cam, crop, dropout):
+        super().__init__()
+        self.encoders = nn.ModuleList(ReleaseCameraEncoder(crop) for _ in range(n_cam))
+        self.visual_proj = nn.Sequential(
+            nn.Linear(64 * n_cam, FEATURE_DIM), nn.LayerNorm(FEATURE_DIM), nn.ReLU(), nn.Dropout(dropout)
+        )
+        self.time_embedding = nn.Sequential(
+            ReleaseSinusoidal(64), nn.Linear(64, 128), nn.GELU(), nn.Linear(128, 64)
+        )
+        state_dim = PROPRIO_DIM + FEATURE_DIM
+        self.cond_proj = nn.Sequential(
+            nn.Linear(state_dim, 128), nn.LayerNorm(128), nn.ReLU(), nn.Dropout(dropout)
+        )
+        self.unet = ReleaseUnet1d(cond_dim=64 + 128, dropout=dropout)
+
+    def visual(self, rgb):
+        """rgb float [B, n_cam, 3, H, W] in 0..255 -> [B, 128]."""
+        return self.visual_proj(torch.cat([enc(rgb[:, i]) for i, enc in enumerate(self.encoders)], dim=-1))
+
+    def forward(self, x, t, s):
+        """x [B, 8, 7], t [B] (step or raw time, no scaling), s [B, 137] -> [B, 8, 7]."""
+        t = t.to(
+            self.cond_proj[0].weight.dtype
+        )  # an integer step is exact in float32, as the release casts it
+        return self.unet(x, torch.cat([self.time_embedding(t), self.cond_proj(s)], dim=-1))
+
+
+def release_alpha_bar(steps, s=0.008):
+    """alpha_bar_t, t = 0 .. steps - 1, as the release computes it: cosine betas in float64, clipped to
+    [0, 0.999], cast to float32, then the cumulative product in float32 (within 1.2e-7 of
+    squared_cosine_alpha_bar; the rounding is the release's)."""
+    n = steps + 1  # the release's grid: linspace(0, T + 1, T + 1) / (T + 1), not i / T
+    x = np.linspace(0, n, n)
+    f = np.cos((x / n + s) / (1 + s) * np.pi * 0.5) ** 2
+    betas = np.clip(1 - (f / f[0])[1:] / (f / f[0])[:-1], 0, 0.999)
+    return torch.cumprod(1 - torch.tensor(betas, dtype=torch.float32), 0)
+
+
+class ReleasePolicy(nn.Module):
+    """pi_b of the HiRE release (arch "release"): same interface as BasePolicy.
+
+    cfg keys: policy ('diffusion' | 'flow'), cameras, image_size, crop, dropout, ddpm_steps (50), ddim_steps
+    (10), denoised_clip (1.0), flow_steps (20), camera_overrides (tool_hang's modified cameras, or None).
+    Buffers obs_min/obs_max (9) and action_min/action_max (7) are the release's normaliser, float64 as its
+    normalization.npz: proprio is normalised as 2 ((x - min) / (max - min + 1e-6) - 0.5) and the policy's
+    actions live in the normalised space (the env de-normalises them, env_side()).
+    """
+
+    def __init__(self, cfg):
+        super().__init__()
+        self.cfg = dict(cfg)
+        self.network = ReleaseNetwork(len(cfg["cameras"]), cfg["crop"], cfg["dropout"])
+        self.state_dim = PROPRIO_DIM + FEATURE_DIM
+        for name, n, value in (("obs_min", PROPRIO_DIM, -1), ("obs_max", PROPRIO_DIM, 1)) + (
+            ("action_min", ACTION_DIM, -1),
+            ("action_max", ACTION_DIM, 1),
+        ):
+            self.register_buffer(name, torch.full((n,), float(value), dtype=torch.float64))
+        self.register_buffer("alpha_bar", release_alpha_bar(cfg["ddpm_steps"]))
+
+    @property
+    def device(self):
+        return self.alpha_bar.device
+
+    @property
+    def unet(self):
+        """The denoiser's UNet (what --compile compiles)."""
+        return self.network.unet
+
+    def set_normalizer(self, obs_min, obs_max, action_min, action_max):
+        for name, v in zip(
+            ("obs_min", "obs_max", "action_min", "action_max"), (obs_min, obs_max, action_min, action_max)
+        ):
+            getattr(self, name).copy_(torch.as_tensor(np.asarray(v, np.float64)))
+
+    def _mode(self, train):
+        if self.network.training != train:  # BatchNorm, dropout and the random crop follow the mode
+            self.network.train(train)
+
+    # -- actions: the policy's space is the release's min-max normalised one
+    def normalize_actions(self, a):
+        """Dataset actions [..., 7] -> 2 (a - min) / (max - min + 1e-6) - 1 (the release's training data)."""
+        lo, hi = self.action_min.to(a.device), self.action_max.to(a.device)
+        return (2 * (a.double() - lo) / (hi - lo + 1e-6) - 1).to(a.dtype)
+
+    def policy_actions(self, a):
+        """Dataset actions numpy [..., 7] -> the same in the policy's action space (numpy float32)."""
+        return self.normalize_actions(torch.as_tensor(np.asarray(a, np.float32))).numpy()
+
+    def env_side(self):
+        """What the env does for this policy (ENV SETUP's release_env): de-normalise each action as
+        (a + 1) / 2 (max - min) + min, and render through the modified cameras if any."""
+        return {
+            "action_min": self.action_min.tolist(),
+            "action_max": self.action_max.tolist(),
+            "camera_overrides": self.cfg.get("camera_overrides"),
+        }
+
+    # -- state
+    def features(self, rgb, proprio, train=False):
+        """rgb uint8 [B, n_cam, H, W, 3], proprio [B, 9] -> s = cat(normalised proprio, v) [B, 137].
+
+        The proprio normalisation runs in float64 (the release normalises in numpy float64)."""
+        self._mode(train)
+        dtype = self.network.cond_proj[0].weight.dtype
+        x = torch.as_tensor(rgb, device=self.device).permute(0, 1, 4, 2, 3).to(dtype)
+        p = torch.as_tensor(proprio, device=self.device).double()
+        state = 2 * ((p - self.obs_min) / (self.obs_max - self.obs_min + 1e-6) - 0.5)
+        return torch.cat([state.to(dtype), self.network.visual(x)], dim=-1)
+
+    # -- training objective (bc_pretrain.py --arch release)
+    def loss(self, s, actions):
+        """s [B, 137], dataset actions [B, 8, 7] -> epsilon MSE (t ~ U{0..49}) or flow-matching MSE
+        (t ~ U(0, 1) clamped to [1e-5, 1 - 1e-5], x_t = t a + (1 - t) noise, target a - noise)."""
+        a = self.normalize_actions(actions)
+        noise, b = torch.randn_like(a), a.shape[0]
+        if self.cfg["policy"] == "diffusion":
+            t = torch.randint(0, self.cfg["ddpm_steps"], (b,), device=a.device)
+            ab = self.alpha_bar[t][:, None, None]
+            return F.mse_loss(self.network(ab.sqrt() * a + (1 - ab).sqrt() * noise, t, s), noise)
+        t = torch.rand(b, device=a.device).clamp(1e-5, 1 - 1e-5)
+        x_t = t[:, None, None] * a + (1 - t[:, None, None]) * noise
+        return F.mse_loss(self.network(x_t, t, s), a - noise)
+
+    # -- the deterministic map z -> action chunk used by DICE-RL
+    def ddim_timesteps(self):
+        """'leading' spacing over the 50 training steps: 45, 40, ..., 0."""
+        ratio = self.cfg["ddpm_steps"] // self.cfg["ddim_steps"]
+        return [i * ratio for i in range(self.cfg["ddim_steps"])][::-1]
+
+    @torch.no_grad()
+    def sample(self, s, z):
+        """s [B, 137], z [B, 8, 7] initial noise -> chunk [B, 8, 7] in the policy's (normalised) action space.
+
+        diffusion: DDIM (eta = 0), x0 clamped to +-denoised_clip and epsilon recomputed from the clamped x0
+        (without the recomputation outputs differ by up to 2.0); flow: Euler on the float32 grid
+        linspace(0, 1, n + 1), the raw time fed to the embedding, no final clamp."""
+        self._mode(False)
+        x, b = z, z.shape[0]
+        if self.cfg["policy"] == "flow":
+            grid = torch.linspace(0, 1, self.cfg["flow_steps"] + 1, device=x.device).to(x.dtype)
+            for k in range(self.cfg["flow_steps"]):
+                x = x + (grid[k + 1] - grid[k]) * self.network(x, grid[k].expand(b), s)
+            return x
+        steps, clip = self.ddim_timesteps(), self.cfg["denoised_clip"]
+        for i, t in enumerate(steps):
+            alpha = self.alpha_bar[t]
+            alpha_prev = self.alpha_bar[steps[i + 1]] if i + 1 < len(steps) else torch.ones_like(alpha)
+            sqrt_one_minus = (1.0 - alpha) ** 0.5
+            eps = self.network(x, torch.full((b,), t, device=x.device), s)
+            x0 = ((x - sqrt_one_minus * eps) / alpha**0.5).clamp(-clip, clip)
+            eps = (x - alpha**0.5 * x0) / sqrt_one_minus
+            x = alpha_prev**0.5 * x0 + (1.0 - alpha_prev).sqrt() * eps
+        return x
+
+    def act(self, rgb, proprio, z):
+        """Observation batch + noise (any device) -> action chunk (numpy [B, 8, 7], policy space)."""
+        with torch.no_grad():
+            return self.sample(self.features(rgb, proprio), z.to(self.device)).cpu().numpy()
+
+
+BASE_POLICY_ARCHS = {"project": BasePolicy, "release": ReleasePolicy}
+"""meta["arch"] -> class; checkpoints without meta["arch"] are "project"."""
+
 
 class CheckpointError(ValueError):
     """A checkpoint that does not fit: the message says why and what to do."""
@@ -834,7 +1259,12 @@ def load_base_policy(path, task=None, cameras=None, image_size=None, fast_render
                 f"{path} was trained with {key}={meta['render'][key]!r}, but this run uses {key}={value!r}: "
                 f"train a base policy for these settings or run with the checkpoint's"
             )
-    policy = BasePolicy(meta["config"])
+    arch = meta.get("arch", "project")
+    if arch not in BASE_POLICY_ARCHS:
+        raise CheckpointError(
+            f"{path} has arch {arch!r}, which this script does not know (it knows {', '.join(BASE_POLICY_ARCHS)})"
+        )
+    policy = BASE_POLICY_ARCHS[arch](meta["config"])
     policy.load_state_dict(ckpt["ema"], strict=True)
     policy.eval().requires_grad_(False)
     return policy.to(device), ckpt
@@ -999,6 +1429,7 @@ def evaluate(policy, task, episodes, seed, num_envs, fast_render):
         image_size=cfg["image_size"],
         fast_render=fast_render,
         chunk=CHUNK,
+        policy_env=policy.env_side(),
     )
     gen = torch.Generator().manual_seed(seed)
 
@@ -1045,6 +1476,455 @@ def policy_config(args, data):
     )
 
 
+# ---------------------------------------------------------------- the HiRE release's checkpoints (--import-release)
+RELEASE_TASKS = {  # task -> (model class, image size, crop, demos the release normalised over)
+    "stack_three": ("DiffusionModel", 96, 84, 200),
+    "three_piece_assembly": ("DiffusionModel", 96, 84, 200),
+    "threading": ("DiffusionModel", 96, 84, 30),
+    "tool_hang": ("FlowMatchingModel", 240, 216, 20),
+}
+RELEASE_CROP = {96: 84, 240: 216}
+"""image size -> crop of the release's policies (--arch release keeps them unless --crop-ratio is given)."""
+
+
+class ReleaseConfigError(ValueError):
+    """A release config.yaml this reader cannot read or that does not fit; the message says which key."""
+
+
+UNREADABLE = object()
+"""A YAML value this reader does not parse (anchors, block scalars, nested flow): fatal only if a needed key."""
+
+
+def yaml_scalar(text):
+    """One YAML scalar (plain, 'single' or "double" quoted, or a one-level [flow, list]) -> Python value."""
+    text = text.strip()
+    if text.startswith("'"):
+        return text[1:-1].replace("''", "'") if text.endswith("'") and len(text) > 1 else UNREADABLE
+    if text.startswith('"'):
+        return json.loads(text) if text.endswith('"') and len(text) > 1 else UNREADABLE
+    if text.startswith("[") and text.endswith("]"):
+        inner = text[1:-1].strip()
+        if any(c in inner for c in "[]{}'\""):
+            return UNREADABLE
+        return [yaml_scalar(x) for x in inner.split(",")] if inner else []
+    if text == "{}":
+        return {}
+    if text[:1] in "{&*|>!":
+        return UNREADABLE
+    if text in ("null", "~", ""):
+        return None
+    if text in ("true", "True"):
+        return True
+    if text in ("false", "False"):
+        return False
+    for kind in (int, float):
+        try:
+            return kind(text)
+        except ValueError:
+            pass
+    return text
+
+
+def strip_comment(line):
+    """A line without its ` # comment` (a '#' inside quotes stays)."""
+    quote = None
+    for i, c in enumerate(line):
+        if quote:
+            quote = None if c == quote else quote
+        elif c in "'\"":
+            quote = c
+        elif c == "#" and (i == 0 or line[i - 1] in " \t"):
+            return line[:i].rstrip()
+    return line.rstrip()
+
+
+def read_yaml(path):
+    """The block-style YAML that Hydra writes (.hydra/config.yaml): nested mappings, `- item` lists and
+    scalars -> dicts and lists. Parts it cannot read become UNREADABLE; a file it cannot follow at all is one
+    ReleaseConfigError."""
+    try:
+        lines = [(n + 1, strip_comment(x)) for n, x in enumerate(Path(path).read_text().splitlines())]
+    except (OSError, UnicodeDecodeError) as e:
+        raise ReleaseConfigError(f"cannot read {path}: {e}") from None
+    lines = [(n, x) for n, x in lines if x.strip() and x.strip() not in ("---", "...")]
+    pos = 0
+
+    def block(indent):
+        nonlocal pos
+        first = lines[pos][1]
+        is_list = first.lstrip().startswith("- ") or first.strip() == "-"
+        out = [] if is_list else {}
+        while pos < len(lines):
+            n, line = lines[pos]
+            ind = len(line) - len(line.lstrip())
+            if ind < indent:
+                break
+            if ind > indent:
+                raise ReleaseConfigError(f"{path}: line {n} is indented where no block opens")
+            body = line.strip()
+            if is_list:
+                if not (
+                    body.startswith("- ") or body == "-"
+                ):  # Hydra writes a key's list at the key's indent
+                    break
+                item = body[1:].strip()
+                if not item or ": " in item or item.endswith(":"):  # a nested block or a mapping item
+                    if item:  # `- key: value`: the mapping continues two columns in
+                        lines[pos] = (n, " " * (indent + 2) + item)
+                        out.append(block(indent + 2))
+                        continue
+                    pos += 1
+                    out.append(
+                        block(len(lines[pos][1]) - len(lines[pos][1].lstrip())) if pos < len(lines) else None
+                    )
+                    continue
+                out.append(yaml_scalar(item))
+                pos += 1
+                continue
+            key, sep, rest = body.partition(":")
+            if not sep or (rest and not rest.startswith(" ")):
+                raise ReleaseConfigError(f"{path}: line {n} is not `key: value`")
+            key = yaml_scalar(key) if key[:1] in "'\"" else key
+            pos += 1
+            if rest.strip():
+                out[key] = yaml_scalar(rest)
+            elif pos < len(lines) and (
+                len(lines[pos][1]) - len(lines[pos][1].lstrip()) > indent
+                or lines[pos][1].lstrip().startswith("- ")
+            ):
+                out[key] = block(len(lines[pos][1]) - len(lines[pos][1].lstrip()))
+            else:
+                out[key] = None
+        return out
+
+    if not lines:
+        raise ReleaseConfigError(f"{path} is empty: give the run's .hydra/config.yaml")
+    root = block(0)
+    if pos != len(lines) or not isinstance(root, dict):
+        raise ReleaseConfigError(
+            f"{path}: line {lines[min(pos, len(lines) - 1)][0]} cannot be read as Hydra YAML"
+        )
+    return root
+
+
+def config_value(cfg, key, default=KeyError):
+    """cfg's dotted `key` with Hydra's interpolations resolved (${a.b}, ${eval:'...'} of numbers and + - * /)."""
+    import ast
+    import re
+
+    def lookup(k, depth):
+        node = cfg
+        for part in k.split("."):
+            if not isinstance(node, dict) or part not in node:
+                if default is not KeyError and depth == 0:
+                    return default
+                raise ReleaseConfigError(f"the release config has no {k}")
+            node = node[part]
+        return resolve(node, k, depth)
+
+    import operator
+
+    ops = {ast.Add: operator.add, ast.Sub: operator.sub, ast.Mult: operator.mul, ast.Div: operator.truediv,
+           ast.FloorDiv: operator.floordiv}  # fmt: skip
+
+    def arithmetic(expr, k):
+        def ev(n):
+            if isinstance(n, ast.Constant) and type(n.value) in (int, float):
+                return n.value
+            if isinstance(n, ast.BinOp) and type(n.op) in ops:
+                return ops[type(n.op)](ev(n.left), ev(n.right))
+            if isinstance(n, ast.UnaryOp) and isinstance(n.op, ast.USub):
+                return -ev(n.operand)
+            raise ValueError
+
+        try:
+            return ev(ast.parse(expr, mode="eval").body)
+        except (SyntaxError, ValueError, ZeroDivisionError):
+            raise ReleaseConfigError(
+                f"the release config's {k} = ${{eval:{expr!r}}} is not arithmetic on numbers"
+            ) from None
+
+    def resolve(v, k, depth):
+        if v is UNREADABLE:
+            raise ReleaseConfigError(
+                f"the release config's {k} is written in YAML this reader does not parse"
+            )
+        if not isinstance(v, str) or "${" not in v:
+            return v
+        if depth > 20:
+            raise ReleaseConfigError(f"the release config's {k} interpolates itself")
+        m = re.fullmatch(r"\$\{eval:'(.*)'\}", v, re.S) or re.fullmatch(r"\$\{eval:\"(.*)\"\}", v, re.S)
+        if m:
+            inner = re.sub(r"\$\{([^${}]+)\}", lambda g: repr(lookup(g.group(1), depth + 1)), m.group(1))
+            return arithmetic(inner, k)
+        m = re.fullmatch(r"\$\{([A-Za-z_][\w.]*)\}", v)
+        if m:
+            return lookup(m.group(1), depth + 1)
+        if re.search(r"\$\{(?![A-Za-z_][\w.]*\})", v):
+            raise ReleaseConfigError(
+                f"the release config's {k} = {v!r} uses an interpolation this reader does not resolve"
+            )
+        return re.sub(r"\$\{([A-Za-z_][\w.]*)\}", lambda g: str(lookup(g.group(1), depth + 1)), v)
+
+    return lookup(key, 0)
+
+
+def release_normalizer(path, num_demos):
+    """The release's normalization.npz from a dataset: over the first `num_demos` demos by index (before
+    any train/valid split), elementwise min and max of the 9 proprio values and the 7 actions over every
+    step, both started at 0 (so each range holds 0). -> dict of float64 arrays."""
+    with open_hdf5(path) as f:
+        names = sorted(f["data"].keys(), key=lambda n: int(n.split("_")[-1]))
+        if len(names) < num_demos:
+            raise DatasetError(
+                f"{path} has {len(names)} demos; the release normalised over the first {num_demos}: "
+                f"use the release's dataset (or --num-demos {len(names)}, which gives another normaliser)"
+            )
+        out = {
+            k: np.zeros(n) for k, n in (("obs_min", 9), ("obs_max", 9), ("action_min", 7), ("action_max", 7))
+        }
+        for n in names[:num_demos]:
+            g = f["data"][n]
+            obs = np.concatenate([np.asarray(g["obs"][k], np.float64) for k in PROPRIO_KEYS], axis=1)
+            act = np.asarray(g["actions"], np.float64)
+            out["obs_min"], out["obs_max"] = (
+                np.minimum(out["obs_min"], obs.min(0)),
+                np.maximum(out["obs_max"], obs.max(0)),
+            )
+            out["action_min"] = np.minimum(out["action_min"], act.min(0))
+            out["action_max"] = np.maximum(out["action_max"], act.max(0))
+    return out
+
+
+def release_policy_config(policy, cameras, image_size, crop, dropout, ddpm_steps=50, ddim_steps=10,
+                          denoised_clip=1.0, flow_steps=20, camera_overrides=None):  # fmt: skip
+    """ReleasePolicy's cfg (see its docstring)."""
+    return dict(policy=policy, cameras=list(cameras), image_size=int(image_size), crop=int(crop),
+                dropout=float(dropout), ddpm_steps=int(ddpm_steps), ddim_steps=int(ddim_steps),
+                denoised_clip=float(denoised_clip), flow_steps=int(flow_steps),
+                camera_overrides=camera_overrides)  # fmt: skip
+
+
+def read_release_config(path, task):
+    """The settings of a release run's config.yaml that the port needs, checked against --task -> dict."""
+    if not Path(path).is_file():
+        raise ReleaseConfigError(
+            f"no release config at {path}: give the run's .hydra/config.yaml (--release-config)"
+        )
+    cfg = read_yaml(path)
+    family, size, crop, demos = RELEASE_TASKS[task]
+    target = str(config_value(cfg, "model._target_")).split(".")[-1]
+    if target not in ("DiffusionModel", "FlowMatchingModel"):
+        raise ReleaseConfigError(
+            f"{path}: model._target_ {target} is neither DiffusionModel nor FlowMatchingModel"
+        )
+    if target != family:
+        raise ReleaseConfigError(
+            f"{path} is a {target} run, but --task {task}'s release policy is a {family}: give that task's files or its --task"
+        )
+    want = dict(
+        obs_dim=PROPRIO_DIM, action_dim=ACTION_DIM, horizon_steps=CHUNK, cond_steps=1, act_steps=CHUNK
+    )
+    for k, v in want.items():
+        if config_value(cfg, k) != v:
+            raise ReleaseConfigError(f"{path}: {k} is {config_value(cfg, k)!r}, the port needs {v}")
+    wrap = "env.wrappers.robomimic_image"
+    low_dim = config_value(cfg, f"{wrap}.low_dim_keys")
+    if list(low_dim or []) != list(PROPRIO_KEYS):
+        raise ReleaseConfigError(f"{path}: {wrap}.low_dim_keys {low_dim} are not {list(PROPRIO_KEYS)}")
+    images = [str(k).removesuffix("_image") for k in config_value(cfg, f"{wrap}.image_keys") or []]
+    import robosuite_tasks
+
+    if images != list(robosuite_tasks.get_task(task).cameras):
+        raise ReleaseConfigError(
+            f"{path}: cameras {images}, but {task} observes {list(robosuite_tasks.get_task(task).cameras)}"
+        )
+    m = lambda k, d=KeyError: config_value(cfg, f"model.{k}", d)  # noqa: E731
+    out = dict(
+        policy="diffusion" if family == "DiffusionModel" else "flow",
+        cameras=images,
+        image_size=size,
+        crop=crop,
+    )
+    if out["policy"] == "diffusion":
+        if m("predict_epsilon", True) is not True:
+            raise ReleaseConfigError(
+                f"{path}: model.predict_epsilon is false; the port samples epsilon models only"
+            )
+        out.update(dropout=0.0, ddpm_steps=m("denoising_steps"), ddim_steps=m("ddim_steps", None) or 10,
+                   denoised_clip=m("denoised_clip_value", 1.0))  # fmt: skip
+        if out["ddpm_steps"] % out["ddim_steps"]:
+            raise ReleaseConfigError(
+                f"{path}: {out['ddim_steps']} DDIM steps do not divide {out['ddpm_steps']}"
+            )
+    else:
+        method, scale = m("integration_method", "euler"), m("init_scale", 1.0)
+        if method != "euler" or scale not in (1, 1.0, None):
+            raise ReleaseConfigError(
+                f"{path}: model.integration_method {method!r}, init_scale {scale!r}; the port integrates euler from unscaled noise"
+            )
+        out.update(dropout=0.1, flow_steps=m("flow_steps"))
+    out["camera_overrides"] = RELEASE_TOOL_HANG_CAMERAS if task == "tool_hang" else None
+    return out, demos
+
+
+def read_release_checkpoint(path, policy):
+    """state_E.pt -> its `model` weights without the `network.` prefix, checked entry by entry against
+    policy.network (names, shapes, float32); the first mismatches are named in one CheckpointError."""
+    if not Path(path).is_file():
+        raise CheckpointError(
+            f"no release checkpoint at {path}: download {{task}}/checkpoint/state_E.pt (README)"
+        )
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:
+        raise CheckpointError(f"{path} is not a readable torch file ({type(e).__name__})") from None
+    if not isinstance(ckpt, dict) or not isinstance(ckpt.get("model"), dict):
+        keys = sorted(ckpt)[:5] if isinstance(ckpt, dict) else type(ckpt).__name__
+        raise CheckpointError(f"{path} is not a release checkpoint {{epoch, model, ema}} (it has {keys})")
+    got = {k.removeprefix("network."): v for k, v in ckpt["model"].items()}
+    want = policy.network.state_dict()
+
+    def names(ks):
+        ks = sorted(ks)
+        return ", ".join(f"network.{k}" for k in ks[:3]) + (f" and {len(ks) - 3} more" if len(ks) > 3 else "")
+
+    missing, extra = set(want) - set(got), set(got) - set(want)
+    if not all(k.startswith("network.") for k in ckpt["model"]):
+        raise CheckpointError(f"{path}: model keys without the `network.` prefix (not a release file)")
+    if missing or extra:
+        parts = ([f"missing {len(missing)} keys ({names(missing)})"] if missing else []) + (
+            [f"unexpected {len(extra)} keys ({names(extra)})"] if extra else []
+        )
+        raise CheckpointError(f"{path} does not fit the release's network: {'; '.join(parts)}")
+    bad = [k for k in want if tuple(got[k].shape) != tuple(want[k].shape)]
+    if bad:
+        k = bad[0]
+        raise CheckpointError(
+            f"{path}: network.{k} is {list(got[k].shape)}, the {policy.cfg['crop']} px crop needs "
+            f"{list(want[k].shape)} ({len(bad)} entries differ): is it another task's file?"
+        )
+    wrong = [k for k in want if want[k].is_floating_point() and got[k].dtype != torch.float32]
+    if wrong:
+        raise CheckpointError(f"{path}: network.{wrong[0]} is {got[wrong[0]].dtype}, not float32")
+    return got, ckpt.get("epoch")
+
+
+def check_release_dataset(path, task, cfg):
+    """The dataset must be the task's, with the policy's cameras at the policy's image size (the RL scripts'
+    expert replay encodes its images) -> (env_args meta, fast_render)."""
+    import robosuite_tasks
+
+    spec = robosuite_tasks.get_task(task)
+    if not Path(path).is_file():
+        raise DatasetError(
+            f"no dataset at {path}: give the task's demos (--dataset), rendered at {cfg['image_size']} px"
+        )
+    with open_hdf5(path) as f:
+        try:
+            meta = json.loads(f["data"].attrs["env_args"])
+            first = sorted(f["data"].keys(), key=lambda n: int(n.split("_")[-1]))[0]
+            obs = f["data"][first]["obs"]
+            sizes = {c: obs[f"{c}_image"].shape[1] for c in cfg["cameras"] if f"{c}_image" in obs}
+        except (KeyError, ValueError, IndexError):
+            raise DatasetError(f"{path} is not a robomimic-format dataset with env_args and demos") from None
+    if meta.get("env_name") != spec.env_name:
+        raise DatasetError(f"{path} holds {meta.get('env_name')} demos, but --task {task} is {spec.env_name}")
+    missing = [c for c in cfg["cameras"] if c not in sizes]
+    if missing:
+        raise DatasetError(
+            f"{path} has no {missing[0]}_image: the release's policy sees cameras {cfg['cameras']}"
+        )
+    wrong = {c: s for c, s in sizes.items() if s != cfg["image_size"]}
+    if wrong:
+        c = next(iter(wrong))
+        raise DatasetError(
+            f"{path} has {wrong[c]} px {c} images, the release's {task} policy sees {cfg['image_size']} px: "
+            f"render them with `python collect_demos.py --task {task} --convert {path} --image-size {cfg['image_size']}`"
+        )
+    return meta, bool(meta.get("render", {}).get("fast_render", False))
+
+
+def import_release(args):
+    """--import-release state_E.pt --release-config config.yaml --dataset DATA -> a project checkpoint
+    (arch "release") at --output; its `ema` and `model` are both the file's `model` (the release's `ema` copy
+    keeps BatchNorm's initial statistics). Also writes the release's normalization.npz beside it."""
+    import robosuite_tasks
+
+    robosuite_tasks.get_task(args.task)
+    if args.task not in RELEASE_TASKS:
+        raise ArgumentError(
+            f"--task {args.task}: the release has policies for {', '.join(RELEASE_TASKS)} only"
+        )
+    if not args.release_config or not args.dataset:
+        raise ArgumentError(
+            "--import-release needs --release-config (the run's .hydra/config.yaml) and --dataset"
+        )
+    policy_name = "diffusion" if RELEASE_TASKS[args.task][0] == "DiffusionModel" else "flow"
+    output = args.output or f"checkpoints/{args.task}_{policy_name}_bc.pt"  # the RL scripts' default path
+    check_writable(output)
+    settings, demos = read_release_config(args.release_config, args.task)
+    cfg = release_policy_config(**settings)
+    policy = ReleasePolicy(cfg)
+    weights, epoch = read_release_checkpoint(args.import_release, policy)
+    env_args, fast_render = check_release_dataset(args.dataset, args.task, cfg)
+    if cfg["camera_overrides"] and not (env_args.get("render", {}).get("policy_env") or {}).get(
+        "camera_overrides"
+    ):
+        print(  # the RL scripts' expert replay encodes these images; online frames come through the new cameras
+            f"warning: {args.dataset} was not rendered through the release's modified tool_hang cameras, which "
+            "the env applies online: its expert states will differ from the online ones"
+        )
+    num_demos = args.num_demos or demos
+    norm = release_normalizer(args.dataset, num_demos)
+    policy.network.load_state_dict(weights, strict=True)
+    policy.set_normalizer(norm["obs_min"], norm["obs_max"], norm["action_min"], norm["action_max"])
+    render = dict(
+        task=args.task, cameras=cfg["cameras"], image_size=cfg["image_size"], fast_render=fast_render
+    )
+    render["policy_env"] = policy.env_side()
+    meta = dict(
+        task=args.task,
+        arch="release",
+        config=cfg,
+        render=render,
+        env_args=env_args,
+        normalizer={k: v.tolist() for k, v in norm.items()} | dict(proprio_keys=list(PROPRIO_KEYS)),
+        dataset=str(args.dataset),
+        num_demos=num_demos,
+        release=dict(checkpoint=str(args.import_release), config=str(args.release_config), epoch=epoch),
+        args=vars(args),
+    )
+    state = policy.state_dict()
+    save_atomic(dict(meta=meta, step=0, ema=state, model=copy.deepcopy(state)), output)
+    npz = Path(output).with_name(Path(output).stem + "_normalization.npz")
+    write_atomic(npz, lambda f: np.savez(f, **norm))
+    print(
+        f"imported {args.import_release} (epoch {epoch}, {cfg['policy']}, {len(weights)} entries) -> {output}; "
+        f"normaliser over the first {num_demos} demos of {args.dataset} -> {npz}"
+    )
+    return output
+
+
+def export_release(policy, epoch=0):
+    """A project checkpoint's ReleasePolicy -> the release's file layout {epoch, model, ema} (the round trip)."""
+    model = {f"network.{k}": v.detach().clone() for k, v in policy.network.state_dict().items()}
+    return dict(epoch=epoch, model=model, ema={k: v.clone() for k, v in model.items()})
+
+
+def new_release_policy(args, data, dataset_path):
+    """--arch release: a fresh ReleasePolicy for this dataset (the release's crop for 96 / 240 px images unless
+    --crop-ratio is given; its dropout) and the release's normaliser -> (cfg, policy, normaliser)."""
+    size = data.image_size
+    crop = RELEASE_CROP.get(size) if args.crop_ratio == Args.crop_ratio else None
+    crop = crop or int(round(args.crop_ratio * size))
+    cfg = release_policy_config(args.policy, data.cameras, size, crop, 0.1 if args.policy == "flow" else 0.0)
+    norm = release_normalizer(dataset_path, data.num_demos)
+    model = ReleasePolicy(cfg)
+    model.set_normalizer(norm["obs_min"], norm["obs_max"], norm["action_min"], norm["action_max"])
+    return cfg, model, norm
+
+
 def cosine_with_warmup(step, warmup, total):
     if step < warmup:
         return (step + 1) / warmup
@@ -1070,6 +1950,8 @@ def train(args):
     model = BasePolicy(cfg)
     lo, hi = data.proprio.min(0), data.proprio.max(0)
     model.set_proprio_stats(lo, hi)
+    if args.arch == "release":  # replaces the project's policy (kept above as it was, for one code path)
+        cfg, model, release_norm = new_release_policy(args, data, dataset_path)
     model.to(device)
     ema = copy.deepcopy(model).requires_grad_(False)
     optim = torch.optim.AdamW(model.parameters(), lr=args.lr, weight_decay=args.weight_decay)
@@ -1118,6 +2000,9 @@ def train(args):
         num_samples=len(data),
         args=vars(args),
     )
+    if args.arch == "release":  # the release's normaliser; the env de-normalises the policy's actions
+        meta.update(arch="release", normalizer={k: v.tolist() for k, v in release_norm.items()})
+        meta["render"]["policy_env"] = model.env_side()
 
     def save(path):
         save_atomic(
@@ -1146,6 +2031,10 @@ def train(args):
         sched.step()
         with torch.no_grad():  # EMA of the weights; the buffers (normaliser, schedule) are copied
             torch._foreach_lerp_(list(ema.parameters()), list(model.parameters()), 1 - args.ema_decay)
+            if (
+                args.arch == "release"
+            ):  # BatchNorm's running statistics are buffers: the EMA policy takes them
+                torch._foreach_copy_(list(ema.buffers()), list(model.buffers()))
         step += 1
         if step % args.log_every == 0 or step == args.train_steps:
             last_loss = loss.item()  # reading the loss waits for the GPU: only when logging
@@ -1300,7 +2189,9 @@ if __name__ == "__main__":
     signal.signal(signal.SIGTERM, signal.default_int_handler)  # SIGTERM stops training as Ctrl-C does
     try:
         args = finalize_args(parse_args())  # an unknown --task is one line too
-        if args.evaluate:
+        if args.import_release:
+            import_release(args)
+        elif args.evaluate:
             check_args(args)
             setup_torch(resolve_device(args.device), args.threads)
             if args.task in REAL_TASKS:
