@@ -1624,8 +1624,13 @@ def config_value(cfg, key, default=KeyError):
 
     import operator
 
-    ops = {ast.Add: operator.add, ast.Sub: operator.sub, ast.Mult: operator.mul, ast.Div: operator.truediv,
-           ast.FloorDiv: operator.floordiv}  # fmt: skip
+    ops = {
+        ast.Add: operator.add,
+        ast.Sub: operator.sub,
+        ast.Mult: operator.mul,
+        ast.Div: operator.truediv,
+        ast.FloorDiv: operator.floordiv,
+    }
 
     def arithmetic(expr, k):
         def ev(n):
@@ -1696,13 +1701,31 @@ def release_normalizer(path, num_demos):
     return out
 
 
-def release_policy_config(policy, cameras, image_size, crop, dropout, ddpm_steps=50, ddim_steps=10,
-                          denoised_clip=1.0, flow_steps=20, camera_overrides=None):  # fmt: skip
+def release_policy_config(
+    policy,
+    cameras,
+    image_size,
+    crop,
+    dropout,
+    ddpm_steps=50,
+    ddim_steps=10,
+    denoised_clip=1.0,
+    flow_steps=20,
+    camera_overrides=None,
+):
     """ReleasePolicy's cfg (see its docstring)."""
-    return dict(policy=policy, cameras=list(cameras), image_size=int(image_size), crop=int(crop),
-                dropout=float(dropout), ddpm_steps=int(ddpm_steps), ddim_steps=int(ddim_steps),
-                denoised_clip=float(denoised_clip), flow_steps=int(flow_steps),
-                camera_overrides=camera_overrides)  # fmt: skip
+    return dict(
+        policy=policy,
+        cameras=list(cameras),
+        image_size=int(image_size),
+        crop=int(crop),
+        dropout=float(dropout),
+        ddpm_steps=int(ddpm_steps),
+        ddim_steps=int(ddim_steps),
+        denoised_clip=float(denoised_clip),
+        flow_steps=int(flow_steps),
+        camera_overrides=camera_overrides,
+    )
 
 
 def read_release_config(path, task):
@@ -1751,8 +1774,12 @@ def read_release_config(path, task):
             raise ReleaseConfigError(
                 f"{path}: model.predict_epsilon is false; the port samples epsilon models only"
             )
-        out.update(dropout=0.0, ddpm_steps=m("denoising_steps"), ddim_steps=m("ddim_steps", None) or 10,
-                   denoised_clip=m("denoised_clip_value", 1.0))  # fmt: skip
+        out.update(
+            dropout=0.0,
+            ddpm_steps=m("denoising_steps"),
+            ddim_steps=m("ddim_steps", None) or 10,
+            denoised_clip=m("denoised_clip_value", 1.0),
+        )
         if out["ddpm_steps"] % out["ddim_steps"]:
             raise ReleaseConfigError(
                 f"{path}: {out['ddim_steps']} DDIM steps do not divide {out['ddpm_steps']}"
