@@ -17,6 +17,7 @@ format (`collect_human_demonstrations.py`) or robomimic / MimicGen files.
 
 import contextlib
 import errno
+import importlib
 import io
 import json
 import multiprocessing
@@ -40,7 +41,7 @@ import tyro
 @dataclass
 class Args:
     task: str = "stack_three"
-    """task id (see robosuite_tasks.TASKS)"""
+    """task id (TASKS)"""
     seed: int = 0
     """first episode seed; attempt k uses seed + k"""
     num_demos: int = 100
@@ -99,7 +100,79 @@ PROPRIO_DIM = 9
 CONTROLLER_STATE = ("initial_joint", "initial_ee_pos", "initial_ee_ori_mat")  # set at reset, used every step
 
 
-def fast_render_xml(xml: str) -> str:
+@dataclass(frozen=True)
+class TaskSpec:
+    env_name: str
+    """robosuite environment class name"""
+    horizon: int
+    """episode length in env steps (paper Table 4)"""
+    cameras: tuple[str, ...]
+    """cameras the policy and the reward observe (first = base camera)"""
+    image_size: int
+    """default policy image size (square)"""
+    state_dim: int
+    """size of `env.sim.get_state().flatten()` = [time, qpos, qvel]"""
+
+
+TASK_CAMERAS = ("agentview", "robot0_eye_in_hand")
+TASKS = {
+    # The five simulated tasks (paper Sec. 5.1): lift and tool_hang are robosuite's own classes; the MimicGen
+    # tasks (and their _d1 variants, wider initial states) are NVlabs MimicGen's where it is installed, else
+    # this project's re-implementation in robosuite_tasks.py (register_task_env).
+    "lift": TaskSpec("Lift", 200, TASK_CAMERAS, 96, 32),
+    "stack_three": TaskSpec("StackThree_D0", 400, TASK_CAMERAS, 96, 58),
+    "stack_three_d1": TaskSpec("StackThree_D1", 400, TASK_CAMERAS, 96, 58),
+    "three_piece_assembly": TaskSpec("ThreePieceAssembly_D0", 500, TASK_CAMERAS, 96, 58),
+    "three_piece_assembly_d1": TaskSpec("ThreePieceAssembly_D1", 500, TASK_CAMERAS, 96, 58),
+    "threading": TaskSpec("Threading_D0", 400, TASK_CAMERAS, 96, 45),
+    "threading_d1": TaskSpec("Threading_D1", 400, TASK_CAMERAS, 96, 45),
+    "tool_hang": TaskSpec("ToolHang", 700, ("sideview", "robot0_eye_in_hand"), 240, 58),
+}
+REAL_TASKS = {
+    # The real-robot tasks (paper Sec. 5.3, an I2RT YAM arm; real_yam.py keeps the same rows): no simulator,
+    # so bc_pretrain.py trains on their teleoperated demos without rollouts. Horizon in 10 Hz control steps.
+    "yam_bottle_pick_place": TaskSpec("YAM_BottlePickPlace", 400, ("base", "wrist"), 96, 0),
+    "yam_towers_of_hanoi": TaskSpec("YAM_TowersOfHanoi", 800, ("base", "wrist"), 96, 0),
+}
+MIMICGEN_MODULES = (
+    "stack",
+    "three_piece_assembly",
+    "threading",
+)  # mimicgen.envs.robosuite.* define the classes
+
+
+def get_task(task):
+    """The registry entry of `task` (simulated or real), or a one-line error listing the known ids."""
+    if task not in TASKS and task not in REAL_TASKS:
+        raise ValueError(f"unknown task {task!r}; choose one of: {', '.join([*TASKS, *REAL_TASKS])}")
+    return TASKS.get(task) or REAL_TASKS[task]
+
+
+def register_task_env(task):
+    """Make the task's class known to robosuite before robosuite.make: robosuite's own, else NVlabs
+    MimicGen's (imported), else this project's robosuite_tasks.py beside the script; a one-line error when
+    neither is there."""
+    from robosuite.environments.base import REGISTERED_ENVS
+
+    name = get_task(task).env_name
+    for module in MIMICGEN_MODULES:
+        if name in REGISTERED_ENVS:
+            return
+        try:
+            importlib.import_module(f"mimicgen.envs.robosuite.{module}")
+        except ImportError:  # not installed, or PyPI's unrelated `mimicgen`
+            break
+    if name not in REGISTERED_ENVS:
+        try:
+            importlib.import_module("robosuite_tasks")
+        except ImportError:
+            raise ValueError(
+                f"--task {task} needs MimicGen's {name}: install NVlabs MimicGen, or copy robosuite_tasks.py "
+                "from this project beside the script"
+            ) from None
+
+
+def fast_render_xml(xml):
     """Cheaper rendering of a MuJoCo model: no multisample anti-aliasing, no reflections, 1024 shadow maps.
 
     Images differ from default rendering, so the setting is stored with every image dataset and checkpoint.
@@ -122,7 +195,7 @@ def fast_render_xml(xml: str) -> str:
 
 
 class RobosuiteEnv(gym.Env):
-    """A task of robosuite_tasks.TASKS as a gymnasium env (images + proprio, sparse success reward).
+    """A task of TASKS as a gymnasium env (images + proprio, sparse success reward).
 
     The simulator is created here, so vector-env workers each build their own (an OpenGL context created
     before fork crashes the children). `cameras=()` gives a physics-only env (no render context).
@@ -131,9 +204,9 @@ class RobosuiteEnv(gym.Env):
     def __init__(self, task, cameras=None, image_size=None, fast_render=False, chunk=1, video_camera=None):
         os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering on CPU (Mesa) and GPU machines
         import robosuite
-        import robosuite_tasks
 
-        self.spec_ = robosuite_tasks.get_task(task)
+        self.spec_ = get_task(task)
+        register_task_env(task)
         self.task, self.fast_render, self.chunk = task, bool(fast_render), int(chunk)
         self.cameras = tuple(self.spec_.cameras if cameras is None else cameras)
         self.image_size = int(image_size or self.spec_.image_size)
@@ -162,7 +235,6 @@ class RobosuiteEnv(gym.Env):
         self.env.reset()  # the one hard reset (new model, render context: seconds on a CPU) ...
         self.env.hard_reset = False  # ... then soft resets (~0.03 s), so every seeded reset draws alike
         np.random.set_state(rng_state)
-        self._loaded_xml = None
         n = self.image_size
         self.observation_space = gym.spaces.Dict(
             {
@@ -229,27 +301,6 @@ class RobosuiteEnv(gym.Env):
     def close(self):
         self.env.close()
 
-    # -- simulator state (replay of datasets)
-    def get_state(self):
-        """Flattened simulator state [time, qpos, qvel] (robomimic's `states`)."""
-        return np.array(self.env.sim.get_state().flatten())
-
-    def model_xml(self):
-        return self.env.sim.model.get_xml()
-
-    def load_model(self, xml):
-        """Load a model XML stored in a dataset (asset paths fixed to this robosuite install).
-
-        Reloading makes a new render context (seconds on a CPU), so an XML equal to the loaded one is skipped.
-        """
-        if xml != self._loaded_xml:
-            self.env.reset_from_xml_string(self.env.edit_model_xml(xml))
-            self._loaded_xml = xml
-
-    def set_state(self, state):
-        self.env.sim.set_state_from_flattened(np.asarray(state))
-        self.env.sim.forward()
-
     @property
     def snapshot_state(self):
         """Everything needed to continue the current episode exactly (resume of RL runs): MuJoCo's full
@@ -291,26 +342,67 @@ class RobosuiteEnv(gym.Env):
                 setattr(r.controller, k, np.array(v))
         self.robot_obs()  # as after a step: robosuite's observables keep state that the next step reads
 
+
+class ReleaseEnv(RobosuiteEnv):
+    """RobosuiteEnv as the HiRE release's policies expect it (`policy_env`: ReleasePolicy.env_side()).
+
+    Those policies act in a min-max normalised action space: each action is de-normalised as
+    (a + 1) / 2 (max - min) + min before the simulator sees it (the release clips nothing itself; robosuite
+    clips its controller inputs to [-1, 1], which RobosuiteEnv.step does here). `camera_overrides` moves
+    cameras as the release's tool_hang model XML does (pos, quat, fovy), on the loaded model, so every
+    rendered frame (and no physics) changes."""
+
+    def __init__(
+        self,
+        task,
+        cameras=None,
+        image_size=None,
+        fast_render=False,
+        chunk=1,
+        video_camera=None,
+        policy_env=None,
+    ):
+        super().__init__(task, cameras, image_size, fast_render, chunk, video_camera)
+        self.policy_env = dict(policy_env)
+        self.action_min = np.asarray(policy_env["action_min"], np.float64)
+        self.action_max = np.asarray(policy_env["action_max"], np.float64)
+        self.override_cameras()
+
+    def override_cameras(self):
+        model = self.env.sim.model
+        for name, cam in (self.policy_env.get("camera_overrides") or {}).items():
+            i = model.camera_name2id(name)
+            model.cam_pos[i] = cam["pos"]
+            quat = np.asarray(cam["quat"], np.float64)
+            model.cam_quat[i] = quat / np.linalg.norm(quat)  # MuJoCo normalises an XML quat when it compiles
+            if "fovy" in cam:
+                model.cam_fovy[i] = cam["fovy"]
+
+    def step(self, action, render=True):
+        a = np.asarray(action, dtype=np.float64).reshape(-1, 7)
+        return super().step((a + 1) / 2 * (self.action_max - self.action_min) + self.action_min, render)
+
+    def load_model(self, xml):
+        super().load_model(xml)
+        self.override_cameras()  # a reloaded model has the XML's cameras again
+
     def render_settings(self):
-        """What determines the images: stored with every image dataset and checkpoint, checked on load."""
-        import mujoco
-
-        return {
-            "task": self.task,
-            "cameras": list(self.cameras),
-            "image_size": self.image_size,
-            "fast_render": self.fast_render,
-            "mujoco": mujoco.__version__,
-        }
+        return dict(super().render_settings(), policy_env=self.policy_env)
 
 
-def make_env(task, seed, cameras=None, image_size=None, fast_render=False, chunk=1, video_camera=None):
-    """Thunk for gymnasium's vector envs: the simulator is built inside the worker that calls it."""
+def make_env(
+    task, seed, cameras=None, image_size=None, fast_render=False, chunk=1, video_camera=None, policy_env=None
+):
+    """Thunk for gymnasium's vector envs: the simulator is built inside the worker that calls it. `policy_env`
+    (a base policy's env_side()) makes it a ReleaseEnv."""
 
     def thunk():
         if multiprocessing.parent_process() is not None:  # in a spawned worker, not in-process
             worker_follows_parent()
-        env = RobosuiteEnv(task, cameras, image_size, fast_render, chunk, video_camera)
+        if policy_env is None:
+            env = RobosuiteEnv(task, cameras, image_size, fast_render, chunk, video_camera)
+        else:
+            env = ReleaseEnv(task, cameras, image_size, fast_render, chunk, video_camera, policy_env)
         env.action_space.seed(seed)
         return env
 
@@ -418,9 +510,8 @@ class Progress:
     def __init__(self, total, unit, initial=0, interval=0.0):
         self.total, self.unit, self.initial, self.interval = total, unit, initial, interval
         self.start, self.bar = time.time(), None
-        self.printed = (
-            self.start if interval else float("-inf")
-        )  # a throttled loop: first line after `interval`
+        # a throttled loop prints its first line after `interval`, so a short one prints only its last
+        self.printed = self.start if interval else float("-inf")
         if sys.stderr.isatty():
             with contextlib.suppress(ImportError):
                 from tqdm import tqdm
@@ -449,6 +540,48 @@ class Progress:
 
 
 # ==== END ENV SETUP ====
+
+
+class DemoEnv(RobosuiteEnv):
+    """The env of the shared block plus what recording and replaying datasets needs (this file only):
+    robomimic's flattened states, the model XML stored with each demo, and the render settings."""
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self._loaded_xml = None  # the model XML loaded by load_model (a reload costs seconds)
+
+    # -- simulator state (replay of datasets)
+    def get_state(self):
+        """Flattened simulator state [time, qpos, qvel] (robomimic's `states`)."""
+        return np.array(self.env.sim.get_state().flatten())
+
+    def model_xml(self):
+        return self.env.sim.model.get_xml()
+
+    def load_model(self, xml):
+        """Load a model XML stored in a dataset (asset paths fixed to this robosuite install).
+
+        Reloading makes a new render context (seconds on a CPU), so an XML equal to the loaded one is skipped.
+        """
+        if xml != self._loaded_xml:
+            self.env.reset_from_xml_string(self.env.edit_model_xml(xml))
+            self._loaded_xml = xml
+
+    def set_state(self, state):
+        self.env.sim.set_state_from_flattened(np.asarray(state))
+        self.env.sim.forward()
+
+    def render_settings(self):
+        """What determines the images: stored with every image dataset and checkpoint, checked on load."""
+        import mujoco
+
+        return {
+            "task": self.task,
+            "cameras": list(self.cameras),
+            "image_size": self.image_size,
+            "fast_render": self.fast_render,
+            "mujoco": mujoco.__version__,
+        }
 
 
 # ---------------------------------------------------------------- scripted experts
@@ -732,7 +865,7 @@ class ThreePieceAssemblyExpert:
     All positions are re-read every step (closed loop). Every phase has a step timeout.
     """
 
-    def __init__(self, env, rng: np.random.Generator, verbose=False):
+    def __init__(self, env, rng, verbose=False):
         self.env = env
         self.rng = rng
         self.verbose = verbose
@@ -862,7 +995,7 @@ class ThreePieceAssemblyExpert:
         self.z_cmd = None
         self.stall = 0
 
-    def act(self) -> np.ndarray:
+    def act(self):
         self.eef_hist.append(eef_pose(self.env)[0])
         del self.eef_hist[:-10]
         self.p_hist.append(self._pos(self.piece))
@@ -1127,7 +1260,7 @@ class ThreadingExpert:
     fingers is corrected). The ring centre is re-read from the ring geoms every step.
     """
 
-    def __init__(self, env, rng: np.random.Generator, verbose=False):
+    def __init__(self, env, rng, verbose=False):
         self.env = env
         self.rng = rng
         self.verbose = verbose
@@ -1284,7 +1417,7 @@ class ThreadingExpert:
             d += 2 * np.pi * np.sign(direction)  # keep turning the planned way (wrist limits)
         return cur + np.clip(d, -rate, rate)
 
-    def act(self) -> np.ndarray:
+    def act(self):
         self._update_goal()
         a = self._act()
         self.t += 1
@@ -1688,7 +1821,7 @@ def rollout_expert(env, expert, seed, action_noise=0.0, rng=None):
 
 def evaluate_expert(task, episodes, seed=0):
     """Success rate of the task's expert over seeded episodes (physics only)."""
-    env = RobosuiteEnv(task, cameras=())
+    env = DemoEnv(task, cameras=())
     expert = make_expert(task, env.env, np.random.default_rng(seed))
     successes, lengths, start = 0, [], time.time()
     for k in range(episodes):
@@ -1811,17 +1944,13 @@ def check_args(args):
     """Refuse, in one line, every value of Args that cannot work, before the simulator is built or anything is
     written: ArgumentError, or OutputError / DatasetError for the output and input paths. Camera names are
     known only from the task's model: check_cameras runs once it is built, before any rollout."""
-    import robosuite_tasks
-
-    if args.task not in robosuite_tasks.TASKS:
-        if args.task in robosuite_tasks.REAL_TASKS:
+    if args.task not in TASKS:
+        if args.task in REAL_TASKS:
             raise ArgumentError(
                 f"--task {args.task} is a real-robot task without a simulator: record its demos with "
                 "`python real_yam.py --mode teleop-record`"
             )
-        raise ArgumentError(
-            f"unknown --task {args.task!r}; choose one of: {', '.join(robosuite_tasks.TASKS)}"
-        )
+        raise ArgumentError(f"unknown --task {args.task!r}; choose one of: {', '.join(TASKS)}")
     if args.convert is None and args.task not in EXPERTS:
         raise ArgumentError(f"no scripted expert for task {args.task!r} yet (have: {', '.join(EXPERTS)})")
     if args.evaluate_expert < 0:
@@ -2065,7 +2194,7 @@ def collect(args):
     apply_cpu_scale(args)
     check_args(args)
     output = output_path(args)
-    env = RobosuiteEnv(args.task, args.cameras, args.image_size, args.fast_render)
+    env = DemoEnv(args.task, args.cameras, args.image_size, args.fast_render)
     try:
         check_cameras(env)
         rng = np.random.default_rng(args.seed)
@@ -2270,11 +2399,9 @@ def convert(args):
     Every demo is read and checked (keys, shapes, finite values) before the simulator is built, and its model's
     objects before anything is written; only a model_file that does not load is found while writing (loading
     takes seconds), and then the temp file is removed."""
-    import robosuite_tasks
-
     apply_cpu_scale(args)
     check_args(args)
-    output, spec = output_path(args), robosuite_tasks.get_task(args.task)
+    output, spec = output_path(args), get_task(args.task)
     with open_hdf5(args.convert) as f:
         name = source_env_name(f, args.convert)
         if name != spec.env_name:
@@ -2287,7 +2414,7 @@ def convert(args):
             raise DatasetError(f"{args.convert}: no demos in 'data'")
         for demo in demos:
             read_demo(data[demo], demo, args.convert, args.task, spec.state_dim)
-        env = RobosuiteEnv(args.task, args.cameras, args.image_size, args.fast_render)
+        env = DemoEnv(args.task, args.cameras, args.image_size, args.fast_render)
         try:
             check_cameras(env)
             ours = own_object_geoms(env)  # once: loading a demo's model_file replaces the env's model

@@ -37,6 +37,7 @@ Backbone departures: see sparse_dice_rl.py's docstring (identical code). HiRE de
 import contextlib
 import copy
 import errno
+import importlib
 import io
 import json
 import math
@@ -60,12 +61,20 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 import tyro
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
+
+# ==== REWARD RECIPE IMPORTS: HiRE ====
+import hashlib
+import struct
+import warnings
+# ==== END REWARD RECIPE IMPORTS ====
 
 
 @dataclass
 class Args:
     task: str = "stack_three"
-    """task id (see robosuite_tasks.TASKS)"""
+    """task id (TASKS)"""
     seed: int = 1
     """seed of the run (networks, noises, training episodes); evaluation seeds are seed + 10000 + i"""
     exp_name: str = os.path.basename(__file__)[: -len(".py")]
@@ -176,7 +185,7 @@ class Args:
     # ==== REWARD RECIPE ARGS: HiRE ====
     reward_mode: Literal["hire", "positive-only", "no-pbrs", "raw-similarity"] = "hire"
     """hire (Eq. 6); ablations: positive-only (no B- term), no-pbrs (+ w/T_a Phi(s')), raw-similarity (Phi = sim to g*)"""
-    encoder: Literal["dinov2_vits14", "siglip_vitb16", "pixel_patches"] = "dinov2_vits14"
+    encoder: Literal["dinov2_vits14", "siglip_vitb16", "siglip2_vitb16", "pixel_patches"] = "dinov2_vits14"
     """frozen patch encoder of the potential (pixel_patches: training-free offline stand-in, no weights)"""
     encoder_weights: Optional[str] = None
     """encoder checkpoint path; default: the torch hub cache, then a download; 'random': smoke tests only"""
@@ -228,6 +237,15 @@ CPU_SCALE = dict(
 )
 """What --cpu-scale changes (each logged as a departure from the paper's defaults)."""
 
+TASK_DEFAULTS = {
+    # field: (paper value, {task: paper value where it differs}), for the fields Args leaves at None; read
+    # by finalize_args only (appendix table "DICE-RL finetuning hyperparameters": tool_hang differs)
+    "total_iterations": (30_000, {}),
+    "policy": ("diffusion", {"tool_hang": "flow"}),
+    "updates_per_iteration": (20, {"tool_hang": 10}),
+    "bc_weight": (50.0, {"tool_hang": 100.0}),
+}
+
 
 # ==== ENV SETUP ====
 # Every script of this project builds its environments with this block (kept byte-identical by
@@ -245,7 +263,79 @@ PROPRIO_DIM = 9
 CONTROLLER_STATE = ("initial_joint", "initial_ee_pos", "initial_ee_ori_mat")  # set at reset, used every step
 
 
-def fast_render_xml(xml: str) -> str:
+@dataclass(frozen=True)
+class TaskSpec:
+    env_name: str
+    """robosuite environment class name"""
+    horizon: int
+    """episode length in env steps (paper Table 4)"""
+    cameras: tuple[str, ...]
+    """cameras the policy and the reward observe (first = base camera)"""
+    image_size: int
+    """default policy image size (square)"""
+    state_dim: int
+    """size of `env.sim.get_state().flatten()` = [time, qpos, qvel]"""
+
+
+TASK_CAMERAS = ("agentview", "robot0_eye_in_hand")
+TASKS = {
+    # The five simulated tasks (paper Sec. 5.1): lift and tool_hang are robosuite's own classes; the MimicGen
+    # tasks (and their _d1 variants, wider initial states) are NVlabs MimicGen's where it is installed, else
+    # this project's re-implementation in robosuite_tasks.py (register_task_env).
+    "lift": TaskSpec("Lift", 200, TASK_CAMERAS, 96, 32),
+    "stack_three": TaskSpec("StackThree_D0", 400, TASK_CAMERAS, 96, 58),
+    "stack_three_d1": TaskSpec("StackThree_D1", 400, TASK_CAMERAS, 96, 58),
+    "three_piece_assembly": TaskSpec("ThreePieceAssembly_D0", 500, TASK_CAMERAS, 96, 58),
+    "three_piece_assembly_d1": TaskSpec("ThreePieceAssembly_D1", 500, TASK_CAMERAS, 96, 58),
+    "threading": TaskSpec("Threading_D0", 400, TASK_CAMERAS, 96, 45),
+    "threading_d1": TaskSpec("Threading_D1", 400, TASK_CAMERAS, 96, 45),
+    "tool_hang": TaskSpec("ToolHang", 700, ("sideview", "robot0_eye_in_hand"), 240, 58),
+}
+REAL_TASKS = {
+    # The real-robot tasks (paper Sec. 5.3, an I2RT YAM arm; real_yam.py keeps the same rows): no simulator,
+    # so bc_pretrain.py trains on their teleoperated demos without rollouts. Horizon in 10 Hz control steps.
+    "yam_bottle_pick_place": TaskSpec("YAM_BottlePickPlace", 400, ("base", "wrist"), 96, 0),
+    "yam_towers_of_hanoi": TaskSpec("YAM_TowersOfHanoi", 800, ("base", "wrist"), 96, 0),
+}
+MIMICGEN_MODULES = (
+    "stack",
+    "three_piece_assembly",
+    "threading",
+)  # mimicgen.envs.robosuite.* define the classes
+
+
+def get_task(task):
+    """The registry entry of `task` (simulated or real), or a one-line error listing the known ids."""
+    if task not in TASKS and task not in REAL_TASKS:
+        raise ValueError(f"unknown task {task!r}; choose one of: {', '.join([*TASKS, *REAL_TASKS])}")
+    return TASKS.get(task) or REAL_TASKS[task]
+
+
+def register_task_env(task):
+    """Make the task's class known to robosuite before robosuite.make: robosuite's own, else NVlabs
+    MimicGen's (imported), else this project's robosuite_tasks.py beside the script; a one-line error when
+    neither is there."""
+    from robosuite.environments.base import REGISTERED_ENVS
+
+    name = get_task(task).env_name
+    for module in MIMICGEN_MODULES:
+        if name in REGISTERED_ENVS:
+            return
+        try:
+            importlib.import_module(f"mimicgen.envs.robosuite.{module}")
+        except ImportError:  # not installed, or PyPI's unrelated `mimicgen`
+            break
+    if name not in REGISTERED_ENVS:
+        try:
+            importlib.import_module("robosuite_tasks")
+        except ImportError:
+            raise ValueError(
+                f"--task {task} needs MimicGen's {name}: install NVlabs MimicGen, or copy robosuite_tasks.py "
+                "from this project beside the script"
+            ) from None
+
+
+def fast_render_xml(xml):
     """Cheaper rendering of a MuJoCo model: no multisample anti-aliasing, no reflections, 1024 shadow maps.
 
     Images differ from default rendering, so the setting is stored with every image dataset and checkpoint.
@@ -268,7 +358,7 @@ def fast_render_xml(xml: str) -> str:
 
 
 class RobosuiteEnv(gym.Env):
-    """A task of robosuite_tasks.TASKS as a gymnasium env (images + proprio, sparse success reward).
+    """A task of TASKS as a gymnasium env (images + proprio, sparse success reward).
 
     The simulator is created here, so vector-env workers each build their own (an OpenGL context created
     before fork crashes the children). `cameras=()` gives a physics-only env (no render context).
@@ -277,9 +367,9 @@ class RobosuiteEnv(gym.Env):
     def __init__(self, task, cameras=None, image_size=None, fast_render=False, chunk=1, video_camera=None):
         os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering on CPU (Mesa) and GPU machines
         import robosuite
-        import robosuite_tasks
 
-        self.spec_ = robosuite_tasks.get_task(task)
+        self.spec_ = get_task(task)
+        register_task_env(task)
         self.task, self.fast_render, self.chunk = task, bool(fast_render), int(chunk)
         self.cameras = tuple(self.spec_.cameras if cameras is None else cameras)
         self.image_size = int(image_size or self.spec_.image_size)
@@ -308,7 +398,6 @@ class RobosuiteEnv(gym.Env):
         self.env.reset()  # the one hard reset (new model, render context: seconds on a CPU) ...
         self.env.hard_reset = False  # ... then soft resets (~0.03 s), so every seeded reset draws alike
         np.random.set_state(rng_state)
-        self._loaded_xml = None
         n = self.image_size
         self.observation_space = gym.spaces.Dict(
             {
@@ -375,27 +464,6 @@ class RobosuiteEnv(gym.Env):
     def close(self):
         self.env.close()
 
-    # -- simulator state (replay of datasets)
-    def get_state(self):
-        """Flattened simulator state [time, qpos, qvel] (robomimic's `states`)."""
-        return np.array(self.env.sim.get_state().flatten())
-
-    def model_xml(self):
-        return self.env.sim.model.get_xml()
-
-    def load_model(self, xml):
-        """Load a model XML stored in a dataset (asset paths fixed to this robosuite install).
-
-        Reloading makes a new render context (seconds on a CPU), so an XML equal to the loaded one is skipped.
-        """
-        if xml != self._loaded_xml:
-            self.env.reset_from_xml_string(self.env.edit_model_xml(xml))
-            self._loaded_xml = xml
-
-    def set_state(self, state):
-        self.env.sim.set_state_from_flattened(np.asarray(state))
-        self.env.sim.forward()
-
     @property
     def snapshot_state(self):
         """Everything needed to continue the current episode exactly (resume of RL runs): MuJoCo's full
@@ -437,26 +505,67 @@ class RobosuiteEnv(gym.Env):
                 setattr(r.controller, k, np.array(v))
         self.robot_obs()  # as after a step: robosuite's observables keep state that the next step reads
 
+
+class ReleaseEnv(RobosuiteEnv):
+    """RobosuiteEnv as the HiRE release's policies expect it (`policy_env`: ReleasePolicy.env_side()).
+
+    Those policies act in a min-max normalised action space: each action is de-normalised as
+    (a + 1) / 2 (max - min) + min before the simulator sees it (the release clips nothing itself; robosuite
+    clips its controller inputs to [-1, 1], which RobosuiteEnv.step does here). `camera_overrides` moves
+    cameras as the release's tool_hang model XML does (pos, quat, fovy), on the loaded model, so every
+    rendered frame (and no physics) changes."""
+
+    def __init__(
+        self,
+        task,
+        cameras=None,
+        image_size=None,
+        fast_render=False,
+        chunk=1,
+        video_camera=None,
+        policy_env=None,
+    ):
+        super().__init__(task, cameras, image_size, fast_render, chunk, video_camera)
+        self.policy_env = dict(policy_env)
+        self.action_min = np.asarray(policy_env["action_min"], np.float64)
+        self.action_max = np.asarray(policy_env["action_max"], np.float64)
+        self.override_cameras()
+
+    def override_cameras(self):
+        model = self.env.sim.model
+        for name, cam in (self.policy_env.get("camera_overrides") or {}).items():
+            i = model.camera_name2id(name)
+            model.cam_pos[i] = cam["pos"]
+            quat = np.asarray(cam["quat"], np.float64)
+            model.cam_quat[i] = quat / np.linalg.norm(quat)  # MuJoCo normalises an XML quat when it compiles
+            if "fovy" in cam:
+                model.cam_fovy[i] = cam["fovy"]
+
+    def step(self, action, render=True):
+        a = np.asarray(action, dtype=np.float64).reshape(-1, 7)
+        return super().step((a + 1) / 2 * (self.action_max - self.action_min) + self.action_min, render)
+
+    def load_model(self, xml):
+        super().load_model(xml)
+        self.override_cameras()  # a reloaded model has the XML's cameras again
+
     def render_settings(self):
-        """What determines the images: stored with every image dataset and checkpoint, checked on load."""
-        import mujoco
-
-        return {
-            "task": self.task,
-            "cameras": list(self.cameras),
-            "image_size": self.image_size,
-            "fast_render": self.fast_render,
-            "mujoco": mujoco.__version__,
-        }
+        return dict(super().render_settings(), policy_env=self.policy_env)
 
 
-def make_env(task, seed, cameras=None, image_size=None, fast_render=False, chunk=1, video_camera=None):
-    """Thunk for gymnasium's vector envs: the simulator is built inside the worker that calls it."""
+def make_env(
+    task, seed, cameras=None, image_size=None, fast_render=False, chunk=1, video_camera=None, policy_env=None
+):
+    """Thunk for gymnasium's vector envs: the simulator is built inside the worker that calls it. `policy_env`
+    (a base policy's env_side()) makes it a ReleaseEnv."""
 
     def thunk():
         if multiprocessing.parent_process() is not None:  # in a spawned worker, not in-process
             worker_follows_parent()
-        env = RobosuiteEnv(task, cameras, image_size, fast_render, chunk, video_camera)
+        if policy_env is None:
+            env = RobosuiteEnv(task, cameras, image_size, fast_render, chunk, video_camera)
+        else:
+            env = ReleaseEnv(task, cameras, image_size, fast_render, chunk, video_camera, policy_env)
         env.action_space.seed(seed)
         return env
 
@@ -564,9 +673,8 @@ class Progress:
     def __init__(self, total, unit, initial=0, interval=0.0):
         self.total, self.unit, self.initial, self.interval = total, unit, initial, interval
         self.start, self.bar = time.time(), None
-        self.printed = (
-            self.start if interval else float("-inf")
-        )  # a throttled loop: first line after `interval`
+        # a throttled loop prints its first line after `interval`, so a short one prints only its last
+        self.printed = self.start if interval else float("-inf")
         if sys.stderr.isatty():
             with contextlib.suppress(ImportError):
                 from tqdm import tqdm
@@ -919,6 +1027,361 @@ class BasePolicy(nn.Module):
         with torch.no_grad():
             return self.sample(self.features(rgb, proprio), z.to(self.device)).cpu().numpy()
 
+    def policy_actions(self, a):
+        """Dataset actions -> the policy's action space: the env's own for this architecture."""
+        return np.asarray(a, np.float32)
+
+    def env_side(self):
+        """Nothing for the env to do for this policy (see ReleasePolicy.env_side)."""
+        return None
+
+
+# ---------------------------------------------------------------- arch "release": the HiRE release's network
+# The behaviour-cloning policies the HiRE authors released (stack_three, three_piece_assembly, threading:
+# diffusion; tool_hang: flow matching) use another network than BasePolicy above, so load_base_policy picks the
+# class by the checkpoint's meta["arch"]. Module names are the release's own (a release state dict, without its
+# `network.` prefix, loads into ReleasePolicy.network strictly: 344 entries, 25,932,423 parameters at 84 px
+# crops), and every operation keeps the release's order, so float32 outputs are the release's.
+# The interface is BasePolicy's: features(rgb, proprio) -> s [B, 137], sample(s, z) -> chunk [B, 8, 7], loss,
+# act, state_dim, unet, device; plus policy_actions (dataset actions -> the policy's action space) and
+# env_side (what the env must do for this policy: action de-normalisation, tool_hang's camera).
+RELEASE_TOOL_HANG_CAMERAS = {
+    # The release renders tool_hang through a modified model XML; these are its two camera elements
+    # (MuJoCo conventions: pos in the parent body's frame, quat w x y z, fovy in degrees).
+    "robot0_eye_in_hand": {"pos": [0.1, 0.0, -0.03], "quat": [0.0, 0.707107, 0.707107, 0.0], "fovy": 90.0},
+    "sideview": {"pos": [0.483728, 0.250558, 1.21394], "quat": [0.397133, 0.278075, 0.501661, 0.716446]},
+}
+
+
+class ReleaseBasicBlock(nn.Module):
+    """torchvision's ResNet basic block with BatchNorm (names conv1/bn1/conv2/bn2/downsample as torchvision's).
+
+    x [B, c_in, H, W] -> [B, c_out, H / stride, W / stride]."""
+
+    def __init__(self, c_in, c_out, stride):
+        super().__init__()
+        self.conv1, self.bn1 = nn.Conv2d(c_in, c_out, 3, stride, 1, bias=False), nn.BatchNorm2d(c_out)
+        self.conv2, self.bn2 = nn.Conv2d(c_out, c_out, 3, 1, 1, bias=False), nn.BatchNorm2d(c_out)
+        self.downsample = None
+        if stride != 1 or c_in != c_out:
+            self.downsample = nn.Sequential(
+                nn.Conv2d(c_in, c_out, 1, stride, bias=False), nn.BatchNorm2d(c_out)
+            )
+
+    def forward(self, x):
+        h = F.relu(self.bn1(self.conv1(x)))
+        h = self.bn2(self.conv2(h))
+        return F.relu(h + (x if self.downsample is None else self.downsample(x)))
+
+
+def release_resnet18():
+    """torchvision resnet18 without pooling and classifier, as one Sequential (the release's `backbone.0..7`):
+    x [B, 3, H, W] -> [B, 512, H / 32, W / 32]."""
+    layers = [nn.Conv2d(3, 64, 7, 2, 3, bias=False), nn.BatchNorm2d(64), nn.ReLU(), nn.MaxPool2d(3, 2, 1)]
+    c = 64
+    for i, c_out in enumerate((64, 128, 256, 512)):
+        layers.append(
+            nn.Sequential(ReleaseBasicBlock(c, c_out, 1 if i == 0 else 2), ReleaseBasicBlock(c_out, c_out, 1))
+        )
+        c = c_out
+    return nn.Sequential(*layers)
+
+
+class ReleaseSpatialSoftmax(nn.Module):
+    """robomimic's spatial softmax: [B, 512, h, w] -> keypoints [B, 2K], interleaved (x0, y0, x1, y1, ...).
+
+    The coordinate grids are buffers of the release's file (pos_x [1, h * w] holds x = linspace(-1, 1, w) along
+    each row), so their size is also the check that a file was made for this crop."""
+
+    def __init__(self, h, w, keypoints=32):
+        super().__init__()
+        self.nets = nn.Conv2d(512, keypoints, 1)
+        self.register_buffer("temperature", torch.ones(1))
+        ys, xs = torch.meshgrid(
+            torch.linspace(-1, 1, h, dtype=torch.float64),
+            torch.linspace(-1, 1, w, dtype=torch.float64),
+            indexing="ij",
+        )
+        self.register_buffer("pos_x", xs.reshape(1, h * w).float())
+        self.register_buffer("pos_y", ys.reshape(1, h * w).float())
+
+    def forward(self, x):
+        b, _, h, w = x.shape
+        attn = F.softmax(self.nets(x).reshape(-1, h * w) / self.temperature, dim=-1)  # [B * K, h * w]
+        xy = torch.cat(
+            [(self.pos_x * attn).sum(1, keepdim=True), (self.pos_y * attn).sum(1, keepdim=True)], 1
+        )
+        return xy.reshape(b, -1)
+
+
+class ReleaseCameraEncoder(nn.Module):
+    """One camera: crop -> x / 255 -> (x - 0.5) / 0.5 -> BatchNorm ResNet-18 -> spatial softmax -> 64-D head.
+
+    x float [B, 3, H, W] in 0..255 -> [B, 64]. The crop is random while the module trains, else central."""
+
+    def __init__(self, crop, keypoints=32, out_dim=64):
+        super().__init__()
+        self.crop = crop
+        self.backbone = release_resnet18()
+        side = -(-crop // 32)  # the trunk halves five times, rounding up (84 -> 3, 216 -> 7)
+        self.spatial_softmax = ReleaseSpatialSoftmax(side, side, keypoints)
+        self.head = nn.Sequential(
+            nn.Linear(2 * keypoints, out_dim), nn.LayerNorm(out_dim), nn.ReLU(), nn.Dropout(0.05)
+        )
+
+    def forward(self, x):
+        c, (h, w) = self.crop, x.shape[-2:]
+        if self.training:  # one random offset per sample (the release's augmentation)
+            oy = torch.randint(0, h - c + 1, (x.shape[0],)).tolist()
+            ox = torch.randint(0, w - c + 1, (x.shape[0],)).tolist()
+            x = torch.stack([x[i, :, oy[i] : oy[i] + c, ox[i] : ox[i] + c] for i in range(x.shape[0])])
+        else:
+            oy, ox = int(round((h - c) / 2)), int(round((w - c) / 2))  # 6 at 96 -> 84, 12 at 240 -> 216
+            x = x[..., oy : oy + c, ox : ox + c]
+        x = (x / 255.0 - 0.5) / 0.5
+        return self.head(self.spatial_softmax(self.backbone(x)))
+
+
+class ReleaseSinusoidal(nn.Module):
+    """t [B] (integer diffusion step, or raw flow time in [0, 1]) -> [B, dim]: [sin(t f_i), cos(t f_i)],
+    f_i = exp(-i ln(1e4) / (dim / 2 - 1))."""
+
+    def __init__(self, dim):
+        super().__init__()
+        self.dim = dim
+
+    def forward(self, t):
+        half = self.dim // 2
+        freqs = torch.exp(
+            torch.arange(half, device=t.device, dtype=t.dtype) * -(math.log(10000) / (half - 1))
+        )
+        args = t[:, None] * freqs[None, :]
+        return torch.cat([args.sin(), args.cos()], dim=-1)
+
+
+class ReleaseResBlock1d(nn.Module):
+    """Pre-norm residual block at constant width C, FiLM-conditioned with (1 + scale):
+    x [B, C, T], c = cat(temb, cond) [B, 192] -> x + conv2(drop(SiLU(GN(conv1(SiLU(GN(x))) (1 + scale) + shift))))."""
+
+    def __init__(self, channels, cond_dim, dropout):
+        super().__init__()
+        self.norm1, self.norm2 = (
+            nn.GroupNorm(min(8, channels), channels),
+            nn.GroupNorm(min(8, channels), channels),
+        )
+        self.conv1, self.conv2 = (
+            nn.Conv1d(channels, channels, 3, padding=1),
+            nn.Conv1d(channels, channels, 3, padding=1),
+        )
+        self.dropout = nn.Dropout(dropout)
+        self.mlp = nn.Sequential(
+            nn.Linear(cond_dim, 2 * channels), nn.SiLU(), nn.Linear(2 * channels, 2 * channels)
+        )
+
+    def forward(self, x, c):
+        scale, shift = self.mlp(c).chunk(2, dim=1)
+        h = self.conv1(F.silu(self.norm1(x)))
+        h = h * (1 + scale.unsqueeze(-1)) + shift.unsqueeze(-1)
+        return x + self.conv2(self.dropout(F.silu(self.norm2(h))))
+
+
+class ReleaseUnet1d(nn.Module):
+    """The release's ActionUNet1D: x [B, 8, 7], c [B, 192] -> [B, 8, 7]. One block per level (widths 128,
+    256, 256 over T = 8, 4, 2), strided-conv down, transposed-conv up, skips added (not concatenated), no mid."""
+
+    def __init__(self, action_dim=ACTION_DIM, cond_dim=192, base=128, mults=(1, 2, 2), dropout=0.0):
+        super().__init__()
+        w = [base * m for m in mults]
+        self.in_proj = nn.Conv1d(action_dim, w[0], 1)
+        self.down_resblocks = nn.ModuleList(ReleaseResBlock1d(c, cond_dim, dropout) for c in w)
+        self.down_samples = nn.ModuleList(nn.Conv1d(w[i - 1], w[i], 4, 2, 1) for i in range(1, len(w)))
+        self.up_samples = nn.ModuleList(
+            nn.ConvTranspose1d(w[i], w[i - 1], 4, 2, 1) for i in reversed(range(1, len(w)))
+        )
+        self.up_resblocks = nn.ModuleList(
+            ReleaseResBlock1d(w[i - 1], cond_dim, dropout) for i in reversed(range(1, len(w)))
+        )
+        self.out_norm, self.out_proj = nn.GroupNorm(min(8, w[0]), w[0]), nn.Conv1d(w[0], action_dim, 1)
+
+    def forward(self, x, c):
+        h = self.down_resblocks[0](self.in_proj(x.permute(0, 2, 1)), c)
+        skips = [h]
+        for down, block in zip(self.down_samples, self.down_resblocks[1:]):
+            h = block(down(h), c)
+            skips.append(h)
+        for up, block, skip in zip(self.up_samples, self.up_resblocks, reversed(skips[:-1])):
+            h = block(up(h) + skip, c)
+        return self.out_proj(F.silu(self.out_norm(h))).permute(0, 2, 1)
+
+
+class ReleaseNetwork(nn.Module):
+    """The release's `network`: cameras -> visual feature v [B, 128]; (x, t, s = cat(state, v) [B, 137]) ->
+    epsilon or velocity [B, 8, 7], conditioned on cat(time_embedding(t) [64], cond_proj(s) [128])."""
+
+    def __init__(self, n_cam, crop, dropout):
+        super().__init__()
+        self.encoders = nn.ModuleList(ReleaseCameraEncoder(crop) for _ in range(n_cam))
+        self.visual_proj = nn.Sequential(
+            nn.Linear(64 * n_cam, FEATURE_DIM), nn.LayerNorm(FEATURE_DIM), nn.ReLU(), nn.Dropout(dropout)
+        )
+        self.time_embedding = nn.Sequential(
+            ReleaseSinusoidal(64), nn.Linear(64, 128), nn.GELU(), nn.Linear(128, 64)
+        )
+        state_dim = PROPRIO_DIM + FEATURE_DIM
+        self.cond_proj = nn.Sequential(
+            nn.Linear(state_dim, 128), nn.LayerNorm(128), nn.ReLU(), nn.Dropout(dropout)
+        )
+        self.unet = ReleaseUnet1d(cond_dim=64 + 128, dropout=dropout)
+
+    def visual(self, rgb):
+        """rgb float [B, n_cam, 3, H, W] in 0..255 -> [B, 128]."""
+        return self.visual_proj(torch.cat([enc(rgb[:, i]) for i, enc in enumerate(self.encoders)], dim=-1))
+
+    def forward(self, x, t, s):
+        """x [B, 8, 7], t [B] (step or raw time, no scaling), s [B, 137] -> [B, 8, 7]."""
+        t = t.to(
+            self.cond_proj[0].weight.dtype
+        )  # an integer step is exact in float32, as the release casts it
+        return self.unet(x, torch.cat([self.time_embedding(t), self.cond_proj(s)], dim=-1))
+
+
+def release_alpha_bar(steps, s=0.008):
+    """alpha_bar_t, t = 0 .. steps - 1, as the release computes it: cosine betas in float64, clipped to
+    [0, 0.999], cast to float32, then the cumulative product in float32 (within 1.2e-7 of
+    squared_cosine_alpha_bar; the rounding is the release's)."""
+    n = steps + 1  # the release's grid: linspace(0, T + 1, T + 1) / (T + 1), not i / T
+    x = np.linspace(0, n, n)
+    f = np.cos((x / n + s) / (1 + s) * np.pi * 0.5) ** 2
+    betas = np.clip(1 - (f / f[0])[1:] / (f / f[0])[:-1], 0, 0.999)
+    return torch.cumprod(1 - torch.tensor(betas, dtype=torch.float32), 0)
+
+
+class ReleasePolicy(nn.Module):
+    """pi_b of the HiRE release (arch "release"): same interface as BasePolicy.
+
+    cfg keys: policy ('diffusion' | 'flow'), cameras, image_size, crop, dropout, ddpm_steps (50), ddim_steps
+    (10), denoised_clip (1.0), flow_steps (20), camera_overrides (tool_hang's modified cameras, or None).
+    Buffers obs_min/obs_max (9) and action_min/action_max (7) are the release's normaliser, float64 as its
+    normalization.npz: proprio is normalised as 2 ((x - min) / (max - min + 1e-6) - 0.5) and the policy's
+    actions live in the normalised space (the env de-normalises them, env_side()).
+    """
+
+    def __init__(self, cfg):
+        super().__init__()
+        self.cfg = dict(cfg)
+        self.network = ReleaseNetwork(len(cfg["cameras"]), cfg["crop"], cfg["dropout"])
+        self.state_dim = PROPRIO_DIM + FEATURE_DIM
+        for name, n, value in (("obs_min", PROPRIO_DIM, -1), ("obs_max", PROPRIO_DIM, 1)) + (
+            ("action_min", ACTION_DIM, -1),
+            ("action_max", ACTION_DIM, 1),
+        ):
+            self.register_buffer(name, torch.full((n,), float(value), dtype=torch.float64))
+        self.register_buffer("alpha_bar", release_alpha_bar(cfg["ddpm_steps"]))
+
+    @property
+    def device(self):
+        return self.alpha_bar.device
+
+    @property
+    def unet(self):
+        """The denoiser's UNet (what --compile compiles)."""
+        return self.network.unet
+
+    def set_normalizer(self, obs_min, obs_max, action_min, action_max):
+        for name, v in zip(
+            ("obs_min", "obs_max", "action_min", "action_max"), (obs_min, obs_max, action_min, action_max)
+        ):
+            getattr(self, name).copy_(torch.as_tensor(np.asarray(v, np.float64)))
+
+    def _mode(self, train):
+        if self.network.training != train:  # BatchNorm, dropout and the random crop follow the mode
+            self.network.train(train)
+
+    # -- actions: the policy's space is the release's min-max normalised one
+    def normalize_actions(self, a):
+        """Dataset actions [..., 7] -> 2 (a - min) / (max - min + 1e-6) - 1 (the release's training data)."""
+        lo, hi = self.action_min.to(a.device), self.action_max.to(a.device)
+        return (2 * (a.double() - lo) / (hi - lo + 1e-6) - 1).to(a.dtype)
+
+    def policy_actions(self, a):
+        """Dataset actions numpy [..., 7] -> the same in the policy's action space (numpy float32)."""
+        return self.normalize_actions(torch.as_tensor(np.asarray(a, np.float32))).numpy()
+
+    def env_side(self):
+        """What the env does for this policy (ENV SETUP's release_env): de-normalise each action as
+        (a + 1) / 2 (max - min) + min, and render through the modified cameras if any."""
+        return {
+            "action_min": self.action_min.tolist(),
+            "action_max": self.action_max.tolist(),
+            "camera_overrides": self.cfg.get("camera_overrides"),
+        }
+
+    # -- state
+    def features(self, rgb, proprio, train=False):
+        """rgb uint8 [B, n_cam, H, W, 3], proprio [B, 9] -> s = cat(normalised proprio, v) [B, 137].
+
+        The proprio normalisation runs in float64 (the release normalises in numpy float64)."""
+        self._mode(train)
+        dtype = self.network.cond_proj[0].weight.dtype
+        x = torch.as_tensor(rgb, device=self.device).permute(0, 1, 4, 2, 3).to(dtype)
+        p = torch.as_tensor(proprio, device=self.device).double()
+        state = 2 * ((p - self.obs_min) / (self.obs_max - self.obs_min + 1e-6) - 0.5)
+        return torch.cat([state.to(dtype), self.network.visual(x)], dim=-1)
+
+    # -- training objective (bc_pretrain.py --arch release)
+    def loss(self, s, actions):
+        """s [B, 137], dataset actions [B, 8, 7] -> epsilon MSE (t ~ U{0..49}) or flow-matching MSE
+        (t ~ U(0, 1) clamped to [1e-5, 1 - 1e-5], x_t = t a + (1 - t) noise, target a - noise)."""
+        a = self.normalize_actions(actions)
+        noise, b = torch.randn_like(a), a.shape[0]
+        if self.cfg["policy"] == "diffusion":
+            t = torch.randint(0, self.cfg["ddpm_steps"], (b,), device=a.device)
+            ab = self.alpha_bar[t][:, None, None]
+            return F.mse_loss(self.network(ab.sqrt() * a + (1 - ab).sqrt() * noise, t, s), noise)
+        t = torch.rand(b, device=a.device).clamp(1e-5, 1 - 1e-5)
+        x_t = t[:, None, None] * a + (1 - t[:, None, None]) * noise
+        return F.mse_loss(self.network(x_t, t, s), a - noise)
+
+    # -- the deterministic map z -> action chunk used by DICE-RL
+    def ddim_timesteps(self):
+        """'leading' spacing over the 50 training steps: 45, 40, ..., 0."""
+        ratio = self.cfg["ddpm_steps"] // self.cfg["ddim_steps"]
+        return [i * ratio for i in range(self.cfg["ddim_steps"])][::-1]
+
+    @torch.no_grad()
+    def sample(self, s, z):
+        """s [B, 137], z [B, 8, 7] initial noise -> chunk [B, 8, 7] in the policy's (normalised) action space.
+
+        diffusion: DDIM (eta = 0), x0 clamped to +-denoised_clip and epsilon recomputed from the clamped x0
+        (without the recomputation outputs differ by up to 2.0); flow: Euler on the float32 grid
+        linspace(0, 1, n + 1), the raw time fed to the embedding, no final clamp."""
+        self._mode(False)
+        x, b = z, z.shape[0]
+        if self.cfg["policy"] == "flow":
+            grid = torch.linspace(0, 1, self.cfg["flow_steps"] + 1, device=x.device).to(x.dtype)
+            for k in range(self.cfg["flow_steps"]):
+                x = x + (grid[k + 1] - grid[k]) * self.network(x, grid[k].expand(b), s)
+            return x
+        steps, clip = self.ddim_timesteps(), self.cfg["denoised_clip"]
+        for i, t in enumerate(steps):
+            alpha = self.alpha_bar[t]
+            alpha_prev = self.alpha_bar[steps[i + 1]] if i + 1 < len(steps) else torch.ones_like(alpha)
+            sqrt_one_minus = (1.0 - alpha) ** 0.5
+            eps = self.network(x, torch.full((b,), t, device=x.device), s)
+            x0 = ((x - sqrt_one_minus * eps) / alpha**0.5).clamp(-clip, clip)
+            eps = (x - alpha**0.5 * x0) / sqrt_one_minus
+            x = alpha_prev**0.5 * x0 + (1.0 - alpha_prev).sqrt() * eps
+        return x
+
+    def act(self, rgb, proprio, z):
+        """Observation batch + noise (any device) -> action chunk (numpy [B, 8, 7], policy space)."""
+        with torch.no_grad():
+            return self.sample(self.features(rgb, proprio), z.to(self.device)).cpu().numpy()
+
+
+BASE_POLICY_ARCHS = {"project": BasePolicy, "release": ReleasePolicy}
+"""meta["arch"] -> class; checkpoints without meta["arch"] are "project"."""
+
 
 class CheckpointError(ValueError):
     """A checkpoint that does not fit: the message says why and what to do."""
@@ -950,7 +1413,12 @@ def load_base_policy(path, task=None, cameras=None, image_size=None, fast_render
                 f"{path} was trained with {key}={meta['render'][key]!r}, but this run uses {key}={value!r}: "
                 f"train a base policy for these settings or run with the checkpoint's"
             )
-    policy = BasePolicy(meta["config"])
+    arch = meta.get("arch", "project")
+    if arch not in BASE_POLICY_ARCHS:
+        raise CheckpointError(
+            f"{path} has arch {arch!r}, which this script does not know (it knows {', '.join(BASE_POLICY_ARCHS)})"
+        )
+    policy = BASE_POLICY_ARCHS[arch](meta["config"])
     policy.load_state_dict(ckpt["ema"], strict=True)
     policy.eval().requires_grad_(False)
     return policy.to(device), ckpt
@@ -1134,8 +1602,15 @@ def chunk_noises(seed, nid, k):
     w = philox4x32((c0, c1, c2, torch.zeros_like(c0)), (seed & MASK32, (seed >> 32) & MASK32))
     u = [x.double() * 2.0**-32 for x in w]
     r0, r1 = (-2 * torch.log1p(-u[0])).sqrt(), (-2 * torch.log1p(-u[2])).sqrt()  # 1 - u in (0, 1]
-    z = torch.stack([r0 * torch.cos(2 * math.pi * u[1]), r0 * torch.sin(2 * math.pi * u[1]),
-                     r1 * torch.cos(2 * math.pi * u[3]), r1 * torch.sin(2 * math.pi * u[3])], -1)  # fmt: skip
+    z = torch.stack(
+        [
+            r0 * torch.cos(2 * math.pi * u[1]),
+            r0 * torch.sin(2 * math.pi * u[1]),
+            r1 * torch.cos(2 * math.pi * u[3]),
+            r1 * torch.sin(2 * math.pi * u[3]),
+        ],
+        -1,
+    )
     return z.reshape(*k.shape, NOISE_DIM).float()
 
 
@@ -1254,8 +1729,10 @@ class ChunkReplay:
             try:
                 rec = np.load(path, mmap_mode="r")
             except (OSError, ValueError) as e:
-                raise CheckpointError(f"replay segment {path} is missing or unreadable ({e}): the checkpoint "
-                                      f"needs it; copy the whole run directory") from None  # fmt: skip
+                raise CheckpointError(
+                    f"replay segment {path} is missing or unreadable ({e}): the checkpoint "
+                    f"needs it; copy the whole run directory"
+                ) from None
             if rec.dtype != self._record() or rec.shape != (end - first, self.num_envs):
                 raise CheckpointError(f"replay segment {path} does not match this run's replay layout")
             a, b = max(first, lo), min(end, total)
@@ -1346,9 +1823,7 @@ class ExpertDemos:
     """
 
     def __init__(self, path, task, num_demos, base, render):
-        import robosuite_tasks
-
-        spec = robosuite_tasks.get_task(task)
+        spec = get_task(task)
         if not Path(path).is_file():
             raise DatasetError(
                 f"no dataset at {path}: make one with `python collect_demos.py --task {task} --output {path}`"
@@ -1418,7 +1893,8 @@ class ExpertDemos:
                         f"{path} has {rgb.shape[2]} px images, the base policy {render['image_size']} px"
                     )
                 proprio = np.concatenate([np.array(g["obs"][k][starts], np.float32) for k in PROPRIO_KEYS], 1)
-                rows.append((rgb, proprio, actions[idx].reshape(len(starts), NOISE_DIM)))
+                chunks = base.policy_actions(actions[idx])  # the space the base policy acts in
+                rows.append((rgb, proprio, chunks.reshape(len(starts), NOISE_DIM)))
         if not names:
             raise DatasetError(f"{path}: no demos")
         self.path, self.names, self.cameras, self.meta = str(path), names, cams, meta
@@ -1453,14 +1929,583 @@ class ExpertDemos:
 
 
 # ==== REWARD RECIPE: HiRE ====
+class RewardRecipe:
+    """HiRE: r = r_sparse + (w_dense / T_a)(gamma Phi(s_{t+h}) - Phi(s_t)), Phi = L+_B+ - lambda L-_B- (Eq. 5-6).
+
+    Phi is computed on the chunk-boundary frames the policy observes, with the frozen patch encoder; B+ is
+    the offline demo frames (every 5th, capped) mixed at rho = 0.5 with a FIFO of the terminal frames of
+    successful training episodes, B- a FIFO of the terminal frame(s) of failed ones. w_dense = 1 - success
+    rate over the last 100 training episodes, refreshed once per iteration; stored rewards are never
+    relabelled; expert chunks keep the sparse reward; evaluation episodes never feed the buffers.
+    Interface: see sparse_dice_rl.py's RewardRecipe.
+    """
+
+    DEFAULTS = {
+        "contrast_weight": (0.9, {"tool_hang": 0.3}),  # lambda (appendix "HiRE hyperparameters")
+        "kappa_neg": lambda args: args.contrast_weight * args.kappa_pos,  # the paper's kappa- = lambda kappa+
+    }
+
+    @staticmethod
+    def check_args(args):
+        """Problems of HiRE's flags (kappas finite and > 0, lambda and rho in [0, 1], counts >= 1)."""
+        problems = check_range(args, ["kappa_pos"], lo=0, lo_open=True)
+        problems += check_range(args, ["kappa_neg"], lo=0, lo_open=True)
+        problems += check_range(args, ["contrast_weight"], lo=0, hi=1)
+        problems += check_range(args, ["pos_online_weight"], lo=0, hi=1)
+        counts = [
+            "pos_offline_stride",
+            "pos_offline_max",
+            "pos_online_capacity",
+            "neg_capacity",
+            "neg_frames_per_failure",
+            "encoder_batch",
+        ]
+        problems += check_range(args, counts, lo=1) + check_range(args, ["ref_samples"], lo=0)
+        if args.reward_mode not in REWARD_MODES:
+            problems.append(f"--reward-mode {args.reward_mode}: choose from {', '.join(REWARD_MODES)}")
+        weights = args.encoder_weights
+        if weights not in (None, "random") and not Path(weights).expanduser().is_file():
+            problems.append(f"--encoder-weights {weights}: no such file")
+        return problems
+
+    def __init__(self, args, num_envs, base, expert):
+        self.args, self.num_envs = args, num_envs
+        self.mode = args.reward_mode
+        # encoder, reference store and Phi on the run's device; on CUDA the encoder runs under bf16 autocast
+        # (patch features cosine >= 0.99999 to float32), the potential's products stay float32
+        self.device = resolve_device(args.device)
+        self.amp = self.device.type == "cuda"
+        self.encoder = load_encoder(args.encoder, args.encoder_weights).to(self.device)
+        self.cameras = list(expert.cameras)
+        offline, goal = self.offline_references(expert)
+        offline, goal = offline.to(self.device), goal.to(self.device)
+        self.pos_buffer = PositiveBuffer(offline, args.pos_online_capacity)
+        self.neg_buffer = FeatureFIFO(args.neg_capacity, offline.shape[1], device=self.device)
+        self.goal = goal  # g* = last frame of the first demo: Phi_raw (raw-similarity mode and the figure)
+        self.potential = HirePotential(
+            self.pos_buffer,
+            self.neg_buffer,
+            kappa_pos=args.kappa_pos,
+            contrast_weight=args.contrast_weight,
+            kappa_neg=args.kappa_neg,
+            pos_online_weight=args.pos_online_weight,
+            reward_mode=self.mode,
+            ref_samples=args.ref_samples,
+            num_cameras=len(self.cameras),
+            goal=goal,
+            seed=args.seed,
+        )
+        self.phi = torch.zeros(num_envs, device=self.device)  # Phi(s_t) of each env's frame, when observed
+        self.history = [deque(maxlen=args.neg_frames_per_failure) for _ in range(num_envs)]
+        self.w_dense, self.seconds, self.chunks, self.last = 1.0, 0.0, 0, {}
+        print(
+            f"HiRE: encoder {args.encoder} ({self.encoder.weights_source}), B+_off {len(offline)} frames, "
+            f"kappa+ {args.kappa_pos}, kappa- {args.kappa_neg}, lambda {args.contrast_weight}, "
+            f"mode {self.mode}"
+        )
+
+    def encode(self, rgb):
+        """rgb uint8 [N, C, H, W, 3] -> flattened normalised patch features [N, C*P*D] bfloat16."""
+        return encode_states(
+            self.encoder, torch.as_tensor(np.asarray(rgb)), self.args.encoder_batch, self.amp
+        )
+
+    def offline_references(self, expert):
+        """B+_off features (and the goal g*), from the on-disk cache keyed by dataset, encoder and weights."""
+        a = self.args
+        with h5py.File(expert.path, "r") as f:
+            lengths = [len(f["data"][n]["actions"]) for n in expert.names]
+            pairs = offline_frame_indices(lengths, a.pos_offline_stride, a.pos_offline_max)
+            st = os.stat(expert.path)
+            key = json.dumps(
+                [
+                    os.path.abspath(expert.path),
+                    st.st_size,
+                    st.st_mtime_ns,
+                    expert.names,
+                    a.encoder,
+                    self.encoder.weights_source,
+                    a.pos_offline_stride,
+                    a.pos_offline_max,
+                    self.cameras,
+                ]
+            )
+            path = Path(a.feature_cache) / f"{hashlib.sha256(key.encode()).hexdigest()[:16]}.pt"
+            if path.is_file():
+                cached = torch.load(path, map_location="cpu", weights_only=True)
+                print(f"HiRE: offline references from the cache {path}")
+                return cached["offline"], cached["goal"]
+            t0, feats = time.time(), []
+            for demo, t in pairs + [(0, lengths[0] - 1)]:  # the last row is g*
+                g = f["data"][expert.names[demo]]["obs"]
+                feats.append(np.stack([g[f"{c}_image"][t] for c in self.cameras]))
+        rgb = np.stack(feats)
+        bar, parts = Progress(len(rgb), "frames", interval=10.0), []
+        for i in range(0, len(rgb), 256):
+            parts.append(self.encode(rgb[i : i + 256]))
+            done = min(i + 256, len(rgb))
+            bar.update(done, f"HiRE: encoding reference frames {done}/{len(rgb)}")
+        bar.close()
+        x = torch.cat(parts)
+        print(
+            f"HiRE: encoded {len(rgb)} x {len(self.cameras)} reference frames in {time.time() - t0:.0f} s -> {path}"
+        )
+        x = x.cpu()
+        save_atomic({"offline": x[:-1].clone(), "goal": x[-1].clone(), "key": key}, path)
+        return x[:-1], x[-1]
+
+    def reset(self, obs, mask):
+        idx = np.flatnonzero(mask)
+        x = self.encode(obs["rgb"][idx])
+        self.phi[torch.as_tensor(idx, device=self.device)] = self.potential(x)
+        for k, i in enumerate(idx):
+            self.history[i].clear()
+            self.history[i].append(x[k])
+
+    def __call__(self, next_obs, r_sparse, terminated, truncated):
+        t0 = time.time()
+        x = self.encode(next_obs["rgb"])
+        phi_next = self.potential(x)
+        r_sparse_t = torch.as_tensor(r_sparse, device=self.device)
+        r = shaped_reward(r_sparse_t, self.phi, phi_next, self.w_dense, self.args.gamma, CHUNK, self.mode)
+        if self.args.sparse_successes:  # the release's tool_hang option: successes keep the sparse reward
+            r = torch.where(torch.as_tensor(terminated, device=self.device), r_sparse_t, r)
+        r = r.cpu()
+        self.last = {"hire/phi": phi_next.mean().item(), "hire/shaping": (r - r_sparse_t.cpu()).mean().item()}
+        for i in range(self.num_envs):
+            self.history[i].append(x[i])
+            if terminated[i]:  # the frame on which success was detected
+                self.pos_buffer.add_online(x[i : i + 1])
+            elif truncated[i]:  # a timeout is a failure: its last K frames
+                self.neg_buffer.add(torch.stack(list(self.history[i])))
+        self.phi = phi_next.clone()  # reset() overwrites the envs that start a new episode
+        self.seconds += time.time() - t0
+        self.chunks += self.num_envs
+        return r.numpy().astype(np.float32)
+
+    def expert_rewards(self, r_sparse):
+        return np.asarray(r_sparse, np.float32)  # sparse only (demonstrations need no shaping)
+
+    def update(self, iteration, recent):
+        self.w_dense = 1.0 - float(np.mean(recent)) if recent else 1.0
+        out = dict(
+            self.last, **{"hire/w_dense": self.w_dense, "hire/pos_online_size": len(self.pos_buffer.online)}
+        )
+        out["hire/neg_size"] = len(self.neg_buffer)
+        out["hire/pos_offline_size"] = len(self.pos_buffer.offline)
+        out["hire/seconds_per_chunk"] = self.seconds / max(1, self.chunks)
+        return out
+
+    def on_evaluation(self, frames, success, writer, step):
+        """Phi_raw (similarity to g*) and Phi_HiRE along the first evaluation episode (the paper's landscape)."""
+        if not frames:
+            return
+        x = self.encode(np.stack(frames))
+        raw, hire = raw_similarity_potential(x, self.goal).cpu(), self.potential(x).cpu()
+        curves = {"Phi_raw = sim(s, g*)": raw.numpy(), "Phi_HiRE (Eq. 5)": hire.numpy()}
+        reward_landscape(writer, "hire/reward_landscape", step, curves, success)
+        if self.args.save_buffers:
+            path = Path(writer.log_dir) / f"buffers_{step}.pt"
+            save_atomic(
+                {
+                    "pos_offline": self.pos_buffer.offline.cpu(),
+                    "pos_online": self.pos_buffer.online.ordered().cpu(),
+                    "neg": self.neg_buffer.ordered().cpu(),
+                    "episode": x.cpu(),
+                },
+                path,
+            )
+
+    def state_dict(self):
+        return {
+            "potential": self.potential.state_dict(),
+            "phi": self.phi.cpu(),
+            "w_dense": self.w_dense,
+            "history": [torch.stack(list(h)).cpu() if h else None for h in self.history],
+        }
+
+    def load_state_dict(self, state):
+        self.potential.load_state_dict(state["potential"])
+        self.phi, self.w_dense = state["phi"].to(self.device).clone(), state["w_dense"]
+        for h, saved in zip(self.history, state["history"]):
+            h.clear()
+            h.extend([] if saved is None else list(saved.to(self.device)))
+
+
 # ==== HIRE POTENTIAL ====
-# Encoders, potential, buffers and shaping: carried byte-identically by real_yam.py (tests/test_shared_blocks.py).
-import struct  # noqa: E402  (only the HiRE recipe needs these)
-import urllib.request  # noqa: E402
-import warnings  # noqa: E402
+# Shaping, potential and buffers of the paper's Sec. 4 (carried byte-identically by real_yam.py), read in
+# the paper's order: Eq. 6 first, then Phi (Eq. 5), then the buffers it is computed over.
+REWARD_MODES = ("hire", "positive-only", "no-pbrs", "raw-similarity")
 
-# ---------------------------------------------------------------- FROZEN ENCODERS
 
+# ---------------------------------------------------------------- SHAPING (Eq. 6 with w = w_dense / T_a)
+
+
+def shaped_reward(
+    r_sparse,
+    phi,
+    phi_next,
+    w_dense,
+    gamma,
+    chunk_len,
+    reward_mode,
+):
+    """Reward stored for one chunk transition s_t -> s_{t+h}; all arguments broadcast, e.g. [num_envs].
+
+    hire / positive-only: r_sparse + (w_dense / T_a) (gamma Phi(s_{t+h}) - Phi(s_t)), exact PBRS of the
+    chunk-level MDP the critic learns (gamma is the critic's per-chunk discount).
+    no-pbrs / raw-similarity: r_sparse + (w_dense / T_a) Phi(s_{t+h}) (App. "Reward Composition").
+    Pass as `phi` the value computed when s_t was observed (the previous transition's `phi_next`), not a
+    recomputation with newer buffers, so the discounted chunk sum telescopes: for fixed w over K chunks,
+    sum_k gamma^k r_k = sum_k gamma^k r_sparse_k + (w / T_a) (gamma^K Phi(s_K) - Phi(s_0)).
+    """
+    if reward_mode in ("hire", "positive-only"):
+        return r_sparse + (w_dense / chunk_len) * (gamma * phi_next - phi)
+    if reward_mode in ("no-pbrs", "raw-similarity"):
+        return r_sparse + (w_dense / chunk_len) * phi_next
+    raise ValueError(f"reward_mode {reward_mode!r}: not one of {REWARD_MODES}")
+
+
+# ---------------------------------------------------------------- HiRE POTENTIAL (paper Eq. 5)
+
+
+def flatten_features(tokens):
+    """Patch tokens [B, C, P, D] of C cameras -> state features [B, C*P*D] bfloat16.
+
+    Each token is L2-normalised and scaled by 1/sqrt(C*P), so the inner product of two flattened
+    states is sim(s, g) = (1/C) sum_c (1/P) sum_p <u_cp(s), u_cp(g)>, the camera-averaged patch-averaged
+    cosine similarity of App. "HiRE reward". Stored in bfloat16 (half the memory; < 1e-3 error in sim).
+    """
+    b, c, p, d = tokens.shape
+    u = F.normalize(tokens.float(), dim=-1) * (c * p) ** -0.5
+    return u.reshape(b, c * p * d).to(torch.bfloat16)
+
+
+def similarity(x, refs):
+    """sim of N states to M references: x [N, F], refs [M, F] (flatten_features, bf16) -> [N, M] float32.
+
+    x @ refs^T at bf16 GEMM speed with float32-level accuracy and no float32 copy of the store. A bf16
+    GEMM accumulates in float32 but rounds its *output* to bf16 (error up to 2e-3 near sim = 1, ~3e-4 in
+    Phi). On CUDA, where torch has it, one GEMM with a float32 output (`torch.mm(..., out_dtype=...)`);
+    elsewhere two bf16 GEMMs: y1 = x refs^T (rounded), then y2 = x refs^T - y1, whose subtraction happens
+    in float32 inside the second GEMM (addmm, beta = -1) before y2 is rounded relative to its own tiny size,
+    so y1 + y2 is good to ~1e-6 (benchmarks/potential.py; tests/test_device.py checks it against float64).
+    """
+    n, m = x.shape[0], refs.shape[0]
+    if m == 0:
+        return torch.empty(n, 0, dtype=torch.float32, device=x.device)
+    x = x.to(torch.bfloat16)
+    rt = refs.to(x.device, torch.bfloat16).T
+    if x.is_cuda:
+        try:
+            return torch.mm(x, rt, out_dtype=torch.float32)
+        except (TypeError, RuntimeError, NotImplementedError):
+            pass  # a torch without the mixed-precision GEMM: the two-GEMM form below
+    if n > 1 and x.numel() == 1_572_864:
+        # torch 2.13's CPU bf16 GEMM dies of SIGFPE (no traceback) when its left operand has exactly this
+        # many elements and more than one row, e.g. 8 DINOv2 states of 2 x 256 x 384: one zero row more
+        x = torch.cat([x, x.new_zeros(1, x.shape[1])])
+    y1 = x @ rt
+    return (y1.float() + torch.addmm(y1, x, rt, beta=-1).float())[:n]
+
+
+def log_mean_exp(sim, kappa):
+    """L^kappa_B = (1/kappa) log mean_g exp(kappa sim(s, g)): sim [N, M], M > 0 -> [N] (the operator L of paper Sec. 4.1).
+
+    logsumexp minus log M: exact and stable for any kappa (kappa -> inf gives max_g sim).
+    """
+    assert sim.shape[-1] > 0, "log-mean-exp over an empty buffer"
+    return (torch.logsumexp(kappa * sim, dim=-1) - math.log(sim.shape[-1])) / kappa
+
+
+def mixture_log_mean_exp(sims, weights, kappa):
+    """(1/kappa) log sum_i w_i mean_{g in B_i} exp(kappa sim): sims [N, M_i] -> [N].
+
+    Empty parts (M_i = 0) and zero weights drop out and the remaining weights are renormalised, so the
+    online part of B+ gets weight rho only once it is non-empty (paper Sec. 4.2). All parts empty -> 0.
+    """
+    terms, total = [], 0.0
+    for sim, w in zip(sims, weights):
+        if sim.shape[-1] > 0 and w > 0:
+            terms.append(kappa * sim + math.log(w / sim.shape[-1]))
+            total += w
+    if not terms:
+        return torch.zeros(sims[0].shape[0], device=sims[0].device)
+    return (torch.logsumexp(torch.cat(terms, dim=-1), dim=-1) - math.log(total)) / kappa
+
+
+def hire_potential(
+    x,
+    pos_offline,
+    pos_online,
+    neg,
+    *,
+    kappa_pos,
+    contrast_weight,
+    kappa_neg,
+    pos_online_weight,
+):
+    """Phi_HiRE(s) = L^{kappa+}_{B+}(sim) - lambda L^{kappa-}_{B-}(sim) (Eq. 5), the exact expectation.
+
+    x [N, F] state features; pos_offline [M_off, F], pos_online [M_on, F], neg [M_neg, F] (or None)
+    reference features, all from flatten_features. Returns [N] float32.
+    B+ is the mixture (1 - rho) B+_off + rho B+_on, rho = pos_online_weight once B+_on is non-empty.
+    An empty (or None) B- contributes 0. The paper derives kappa- = lambda * kappa+ (finalize_args resolves
+    it when --kappa-neg is not given); both may be set independently for ablations.
+    """
+    phi = mixture_log_mean_exp(
+        [similarity(x, pos_offline), similarity(x, pos_online)],
+        [1.0 - pos_online_weight, pos_online_weight],
+        kappa_pos,
+    )
+    if neg is not None and neg.shape[0] > 0 and contrast_weight != 0:
+        phi = phi - contrast_weight * log_mean_exp(similarity(x, neg), kappa_neg)
+    return phi
+
+
+def per_camera_similarity(x, refs, num_cameras):
+    """Per-camera sim: x [N, F], refs [K, F] (F = C*P*D) -> [N, C, K] float32, each (1/P) sum_p cos.
+
+    A camera's slice of a flattened state carries the factor 1/sqrt(C*P), so its products sum to
+    sim_c / C; multiplying by C restores the per-camera patch-averaged cosine.
+    """
+    n, k = x.shape[0], refs.shape[0]
+    xc = x.reshape(n, num_cameras, -1).float()
+    rc = refs.reshape(k, num_cameras, -1).to(x.device, torch.float32)
+    return torch.stack([xc[:, c] @ rc[:, c].T for c in range(num_cameras)], dim=1) * num_cameras
+
+
+def sampled_hire_potential(
+    x,
+    pos_offline,
+    pos_online,
+    neg,
+    ref_samples,
+    num_cameras,
+    *,
+    kappa_pos,
+    contrast_weight,
+    pos_online_weight,
+    generator=None,
+):
+    """The HiRE release's sampled potential (`--ref-samples K`), for comparison only: x [N, F] -> [N].
+
+    Differences from Eq. 5: K references are drawn per buffer at every call (with
+    replacement, the same K for the whole batch; for B+, round(rho*K) from the online part once it is
+    non-empty and the rest from the offline part), ONE temperature kappa_pos for both buffers, no
+    -log K term, and the log-sum-exp is taken per camera and the cameras' potentials are averaged.
+    Phi is therefore noisy from call to call.
+    """
+
+    def draw(buf, count):
+        idx = torch.randint(buf.shape[0], (count,), generator=generator)
+        return buf[idx.to(buf.device)]
+
+    n_on = round(pos_online_weight * ref_samples) if pos_online.shape[0] > 0 else 0
+    parts = [draw(pos_online, n_on)] if n_on else []
+    if pos_offline.shape[0] > 0:
+        parts.append(draw(pos_offline, ref_samples - n_on))
+    elif pos_online.shape[0] > 0 and n_on < ref_samples:
+        parts.append(draw(pos_online, ref_samples - n_on))
+    phi = torch.zeros(x.shape[0], num_cameras, device=x.device)
+    if parts:
+        sim_pos = per_camera_similarity(x, torch.cat(parts), num_cameras)
+        phi = phi + torch.logsumexp(kappa_pos * sim_pos, dim=-1) / kappa_pos
+    if neg is not None and neg.shape[0] > 0 and contrast_weight != 0:
+        sim_neg = per_camera_similarity(x, draw(neg, ref_samples), num_cameras)
+        phi = phi - contrast_weight * torch.logsumexp(kappa_pos * sim_neg, dim=-1) / kappa_pos
+    return phi.mean(dim=1)
+
+
+def raw_similarity_potential(x, goal):
+    """Phi_raw(s) = sim(s, g*) (the `raw-similarity` ablation; Sec. 5.4): x [N, F], goal [F] -> [N]."""
+    return similarity(x, goal.reshape(1, -1))[:, 0]
+
+
+class HirePotential:
+    """Phi(s) for the chosen `--reward-mode`, over pos_buffer / neg_buffer: x [N, F] -> [N] float32.
+
+    hire / no-pbrs: Eq. 5; positive-only: the B- term dropped (App. "Buffer Design");
+    raw-similarity: sim(s, g*) with `goal` [F] = last frame of the first expert demo (App. "Reward
+    Composition"). ref_samples > 0 switches to the release's sampled variant (sampled_hire_potential).
+    """
+
+    def __init__(
+        self,
+        pos_buffer,
+        neg_buffer,
+        *,
+        kappa_pos,
+        contrast_weight,
+        kappa_neg,
+        pos_online_weight,
+        reward_mode,
+        ref_samples,
+        num_cameras,
+        goal,
+        seed,
+    ):
+        self.pos_buffer, self.neg_buffer = pos_buffer, neg_buffer
+        self.kappa_pos, self.contrast_weight, self.kappa_neg = kappa_pos, contrast_weight, kappa_neg
+        self.pos_online_weight, self.reward_mode = pos_online_weight, reward_mode
+        self.ref_samples, self.num_cameras, self.goal = ref_samples, num_cameras, goal
+        self.generator = torch.Generator().manual_seed(seed)  # only the sampled variant draws
+
+    def __call__(self, x):
+        if self.reward_mode == "raw-similarity":
+            return raw_similarity_potential(x, self.goal)
+        neg = None if self.reward_mode == "positive-only" else self.neg_buffer.features()
+        pos_off, pos_on = self.pos_buffer.offline, self.pos_buffer.online.features()
+        if self.ref_samples > 0:
+            return sampled_hire_potential(
+                x,
+                pos_off,
+                pos_on,
+                neg,
+                self.ref_samples,
+                self.num_cameras,
+                kappa_pos=self.kappa_pos,
+                contrast_weight=self.contrast_weight,
+                pos_online_weight=self.pos_online_weight,
+                generator=self.generator,
+            )
+        return hire_potential(
+            x,
+            pos_off,
+            pos_on,
+            neg,
+            kappa_pos=self.kappa_pos,
+            contrast_weight=self.contrast_weight,
+            kappa_neg=self.kappa_neg,
+            pos_online_weight=self.pos_online_weight,
+        )
+
+    def state_dict(self):
+        """Both buffers' online contents and the sampler's RNG, for an exact resume."""
+        pos, neg = self.pos_buffer.state_dict(), self.neg_buffer.state_dict()
+        return {"pos": pos, "neg": neg, "rng": self.generator.get_state()}
+
+    def load_state_dict(self, state):
+        self.pos_buffer.load_state_dict(state["pos"])
+        self.neg_buffer.load_state_dict(state["neg"])
+        self.generator.set_state(state["rng"])
+
+
+# ---------------------------------------------------------------- BUFFERS (B+ = B+_off mixed with B+_on, B-)
+class FeatureFIFO:
+    """First-in-first-out store of reference features: at most `capacity` rows [capacity, dim] bfloat16.
+
+    B+_on and B- of paper Sec. 4.2 (capacity 128; 1024 for tool_hang's B- in the release).
+    Preallocated, so adding never reallocates; the oldest rows are overwritten first.
+    """
+
+    def __init__(self, capacity, dim, device="cpu"):
+        assert capacity > 0
+        self.capacity, self.dim = capacity, dim
+        self.data = torch.zeros(capacity, dim, dtype=torch.bfloat16, device=device)
+        self.next = 0  # slot of the next write
+        self.size = 0
+        self.total_added = 0
+
+    def __len__(self):
+        return self.size
+
+    def add(self, feats):
+        """Append rows feats [n, dim] (oldest first); beyond capacity the oldest stored rows are dropped."""
+        feats = feats.reshape(-1, self.dim)
+        self.total_added += feats.shape[0]
+        feats = feats[-self.capacity :]  # of one oversized batch only the newest rows survive
+        n = feats.shape[0]
+        idx = (self.next + torch.arange(n)) % self.capacity
+        self.data[idx.to(self.data.device)] = feats.to(self.data.device, torch.bfloat16)
+        self.next = (self.next + n) % self.capacity
+        self.size = min(self.size + n, self.capacity)
+
+    def features(self):
+        """The stored rows [size, dim] in storage order (a view, no copy; order is irrelevant to Phi)."""
+        return self.data[: self.size]
+
+    def ordered(self):
+        """The stored rows [size, dim], oldest first (a copy)."""
+        if self.size < self.capacity:
+            return self.data[: self.size].clone()
+        return torch.cat((self.data[self.next :], self.data[: self.next]))
+
+    def state_dict(self):
+        return {"capacity": self.capacity, "features": self.ordered().cpu(), "total_added": self.total_added}
+
+    def load_state_dict(self, state):
+        assert state["capacity"] == self.capacity, (state["capacity"], self.capacity)
+        self.next = self.size = 0
+        self.data.zero_()
+        self.add(state["features"])
+        self.total_added = state["total_added"]
+
+
+def offline_frame_indices(demo_lengths, stride=5, max_refs=4096):
+    """(demo, frame) pairs of B+_off: every `stride`-th frame of each demo, first and last frame included.
+
+    Above `max_refs` (`--pos-offline-max`) the list is subsampled uniformly: evenly spaced over the
+    concatenated list, so every demo and every phase keeps its share, deterministically.
+    """
+    pairs = []
+    for demo, length in enumerate(demo_lengths):
+        if length <= 0:
+            continue
+        frames = list(range(0, length, stride))
+        if frames[-1] != length - 1:
+            frames.append(length - 1)
+        pairs += [(demo, t) for t in frames]
+    if len(pairs) > max_refs:
+        keep = np.round(np.linspace(0, len(pairs) - 1, max_refs)).astype(int)
+        pairs = [pairs[i] for i in keep]
+    return pairs
+
+
+class PositiveBuffer:
+    """B+ = B+_off (fixed expert-demo references [M_off, F]) + B+_on (FIFO of online success frames).
+
+    Only the online part is saved in state_dict: the offline part is re-encoded from the demos at start-up
+    (4096 references are 1.6 GB), and its size is checked on load.
+    """
+
+    def __init__(self, offline, online_capacity=128):
+        self.offline = offline.to(torch.bfloat16)
+        self.online = FeatureFIFO(online_capacity, offline.shape[1], device=offline.device)
+
+    def __len__(self):
+        return self.offline.shape[0] + len(self.online)
+
+    def add_online(self, feats):
+        """feats [n, F]: terminal frames of successful training episodes."""
+        self.online.add(feats)
+
+    def state_dict(self):
+        return {"offline_count": self.offline.shape[0], "online": self.online.state_dict()}
+
+    def load_state_dict(self, state):
+        assert state["offline_count"] == self.offline.shape[0], (
+            "offline references differ from the checkpoint's"
+        )
+        self.online.load_state_dict(state["online"])
+
+
+def encode_states(encoder, rgb, batch_size=64, amp_bf16=False):
+    """Camera frames [B, C, H, W, 3] uint8 -> state features [B, C*P*D] bfloat16 (flatten_features)."""
+    b, c = rgb.shape[:2]
+    frames = torch.as_tensor(rgb).reshape(b * c, *rgb.shape[2:])
+    tokens = torch.cat(
+        [encoder.encode(frames[i : i + batch_size], amp_bf16) for i in range(0, b * c, batch_size)]
+    )
+    return flatten_features(tokens.reshape(b, c, *tokens.shape[1:]))
+
+
+# ==== END HIRE POTENTIAL ====
+
+
+# ==== FROZEN ENCODERS ====
+# The frozen patch encoders the potential reads (paper Sec. 4.1: DINOv2 by default), their weights and
+# loading rules; nothing here is trained. Carried byte-identically by real_yam.py.
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 
@@ -1481,10 +2526,10 @@ class FrozenPatchEncoder(nn.Module):
     weights_source: str = "unset"  # recorded in the run's config: never silently random
 
     @property
-    def num_patches(self) -> int:
+    def num_patches(self):
         return (self.image_size // self.patch_size) ** 2
 
-    def preprocess(self, images: torch.Tensor) -> torch.Tensor:
+    def preprocess(self, images):
         """images: [B, H, W, 3] uint8 RGB -> [B, 3, S, S] float32, resized and normalised.
 
         The paper resizes every frame to 224 x 224 (App. "HiRE reward"); no crop, so the whole view is
@@ -1503,7 +2548,7 @@ class FrozenPatchEncoder(nn.Module):
         return (x - mean) / std
 
     @torch.inference_mode()
-    def encode(self, images: torch.Tensor, amp_bf16: bool = False) -> torch.Tensor:
+    def encode(self, images, amp_bf16=False):
         """images: [B, H, W, 3] uint8 -> patch tokens [B, P, D] float32 (not L2-normalised).
 
         `amp_bf16` runs the ViT under bfloat16 autocast (about 4x faster on CPUs with AMX; cosine to the
@@ -1516,7 +2561,7 @@ class FrozenPatchEncoder(nn.Module):
             return self(x).float()
 
 
-def interpolate_pos_embed(pos_embed: torch.Tensor, h0: int, w0: int, offset: float = 0.1) -> torch.Tensor:
+def interpolate_pos_embed(pos_embed, h0, w0, offset=0.1):
     """DINOv2's position-embedding resize: [1, 1 + M*M, D] -> [1, 1 + h0*w0, D] (CLS entry kept).
 
     DINOv2 resizes with a *scale factor* (h0 + 0.1) / M rather than `size=(h0, w0)`: PyTorch then maps
@@ -1547,12 +2592,12 @@ def interpolate_pos_embed(pos_embed: torch.Tensor, h0: int, w0: int, offset: flo
 class DinoPatchEmbed(nn.Module):
     """Conv2d stride 14: [B, 3, H, W] -> [B, (H/14)*(W/14), D], patches in row-major order."""
 
-    def __init__(self, patch_size: int, embed_dim: int):
+    def __init__(self, patch_size, embed_dim):
         super().__init__()
         self.patch_size = patch_size
         self.proj = nn.Conv2d(3, embed_dim, kernel_size=patch_size, stride=patch_size)
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
+    def forward(self, x):
         assert x.shape[-2] % self.patch_size == 0 and x.shape[-1] % self.patch_size == 0, x.shape
         return self.proj(x).flatten(2).transpose(1, 2)
 
@@ -1560,13 +2605,13 @@ class DinoPatchEmbed(nn.Module):
 class DinoAttention(nn.Module):
     """Fused-qkv multi-head self-attention: [B, N, D] -> [B, N, D]."""
 
-    def __init__(self, dim: int, num_heads: int):
+    def __init__(self, dim, num_heads):
         super().__init__()
         self.num_heads = num_heads
         self.qkv = nn.Linear(dim, 3 * dim)
         self.proj = nn.Linear(dim, dim)
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
+    def forward(self, x):
         b, n, d = x.shape
         # DINOv2's layout: (B, N, 3, heads, head_dim) -> q, k, v in that order.
         qkv = self.qkv(x).reshape(b, n, 3, self.num_heads, d // self.num_heads).permute(2, 0, 3, 1, 4)
@@ -1578,30 +2623,30 @@ class DinoAttention(nn.Module):
 class LayerScale(nn.Module):
     """Per-channel learned scale `gamma` [D] on a residual branch (DINOv2's `ls1` / `ls2`)."""
 
-    def __init__(self, dim: int, init_value: float = 1e-5):
+    def __init__(self, dim, init_value=1e-5):
         super().__init__()
         self.gamma = nn.Parameter(torch.full((dim,), init_value))
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
+    def forward(self, x):
         return x * self.gamma
 
 
 class DinoMlp(nn.Module):
     """fc1 -> exact (erf) GELU -> fc2: [B, N, D] -> [B, N, D]."""
 
-    def __init__(self, dim: int, hidden: int):
+    def __init__(self, dim, hidden):
         super().__init__()
         self.fc1 = nn.Linear(dim, hidden)
         self.fc2 = nn.Linear(hidden, dim)
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
+    def forward(self, x):
         return self.fc2(F.gelu(self.fc1(x)))
 
 
 class DinoBlock(nn.Module):
     """Pre-norm block with LayerScale: x + ls1(attn(norm1(x))), then x + ls2(mlp(norm2(x)))."""
 
-    def __init__(self, dim: int, num_heads: int, mlp_ratio: int):
+    def __init__(self, dim, num_heads, mlp_ratio):
         super().__init__()
         self.norm1 = nn.LayerNorm(dim, eps=1e-6)
         self.attn = DinoAttention(dim, num_heads)
@@ -1610,7 +2655,7 @@ class DinoBlock(nn.Module):
         self.mlp = DinoMlp(dim, dim * mlp_ratio)
         self.ls2 = LayerScale(dim)
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
+    def forward(self, x):
         x = x + self.ls1(self.attn(self.norm1(x)))
         return x + self.ls2(self.mlp(self.norm2(x)))
 
@@ -1626,13 +2671,13 @@ class DinoV2(FrozenPatchEncoder):
 
     def __init__(
         self,
-        embed_dim: int = 384,
-        depth: int = 12,
-        num_heads: int = 6,
-        mlp_ratio: int = 4,
-        patch_size: int = 14,
-        pretrain_size: int = 518,
-        image_size: int = 224,
+        embed_dim=384,
+        depth=12,
+        num_heads=6,
+        mlp_ratio=4,
+        patch_size=14,
+        pretrain_size=518,
+        image_size=224,
     ):
         super().__init__()
         self.image_size, self.patch_size, self.embed_dim = image_size, patch_size, embed_dim
@@ -1656,7 +2701,7 @@ class DinoV2(FrozenPatchEncoder):
                 nn.init.trunc_normal_(mod.weight, std=0.02)
                 nn.init.zeros_(mod.bias)
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
+    def forward(self, x):
         h0, w0 = x.shape[-2] // self.patch_size, x.shape[-1] // self.patch_size
         tokens = self.patch_embed(x)
         # As DINOv2: joining the float32 CLS token promotes the tokens to float32 (so under bf16 autocast
@@ -1671,12 +2716,12 @@ class DinoV2(FrozenPatchEncoder):
 class SiglipEmbeddings(nn.Module):
     """Patch conv (stride 16) + learned position embedding: [B, 3, 224, 224] -> [B, 196, 768]."""
 
-    def __init__(self, embed_dim: int, patch_size: int, num_patches: int):
+    def __init__(self, embed_dim, patch_size, num_patches):
         super().__init__()
         self.patch_embedding = nn.Conv2d(3, embed_dim, kernel_size=patch_size, stride=patch_size)
         self.position_embedding = nn.Embedding(num_patches, embed_dim)
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
+    def forward(self, x):
         tokens = self.patch_embedding(x).flatten(2).transpose(1, 2)
         assert tokens.shape[1] == self.position_embedding.num_embeddings, "SigLIP runs at 224 px only"
         return tokens + self.position_embedding.weight.to(tokens.dtype)
@@ -1685,13 +2730,13 @@ class SiglipEmbeddings(nn.Module):
 class SiglipAttention(nn.Module):
     """Multi-head attention with separate q/k/v/out projections: [B, N, D] -> [B, N, D]."""
 
-    def __init__(self, dim: int, num_heads: int):
+    def __init__(self, dim, num_heads):
         super().__init__()
         self.num_heads = num_heads
         self.q_proj, self.k_proj = nn.Linear(dim, dim), nn.Linear(dim, dim)
         self.v_proj, self.out_proj = nn.Linear(dim, dim), nn.Linear(dim, dim)
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
+    def forward(self, x):
         b, n, d = x.shape
 
         def heads(t):  # [B, N, D] -> [B, heads, N, head_dim]
@@ -1706,26 +2751,26 @@ class SiglipAttention(nn.Module):
 class SiglipMlp(nn.Module):
     """fc1 -> tanh-approximate GELU -> fc2 (SigLIP's `gelu_pytorch_tanh`)."""
 
-    def __init__(self, dim: int, hidden: int):
+    def __init__(self, dim, hidden):
         super().__init__()
         self.fc1 = nn.Linear(dim, hidden)
         self.fc2 = nn.Linear(hidden, dim)
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
+    def forward(self, x):
         return self.fc2(F.gelu(self.fc1(x), approximate="tanh"))
 
 
 class SiglipLayer(nn.Module):
     """Pre-norm encoder layer without LayerScale: [B, N, D] -> [B, N, D]."""
 
-    def __init__(self, dim: int, num_heads: int, mlp_dim: int):
+    def __init__(self, dim, num_heads, mlp_dim):
         super().__init__()
         self.layer_norm1 = nn.LayerNorm(dim, eps=1e-6)
         self.self_attn = SiglipAttention(dim, num_heads)
         self.layer_norm2 = nn.LayerNorm(dim, eps=1e-6)
         self.mlp = SiglipMlp(dim, mlp_dim)
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
+    def forward(self, x):
         x = x + self.self_attn(self.layer_norm1(x))
         return x + self.mlp(self.layer_norm2(x))
 
@@ -1733,11 +2778,11 @@ class SiglipLayer(nn.Module):
 class SiglipEncoder(nn.Module):
     """The stack of layers, under the checkpoint's name `encoder.layers.N`."""
 
-    def __init__(self, dim: int, depth: int, num_heads: int, mlp_dim: int):
+    def __init__(self, dim, depth, num_heads, mlp_dim):
         super().__init__()
         self.layers = nn.ModuleList([SiglipLayer(dim, num_heads, mlp_dim) for _ in range(depth)])
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
+    def forward(self, x):
         for layer in self.layers:
             x = layer(x)
         return x
@@ -1750,14 +2795,14 @@ class SiglipMapHead(nn.Module):
     needed for a strict load and gives the pooled embedding for free.
     """
 
-    def __init__(self, dim: int, num_heads: int, mlp_dim: int):
+    def __init__(self, dim, num_heads, mlp_dim):
         super().__init__()
         self.probe = nn.Parameter(torch.randn(1, 1, dim) * 0.02)
         self.attention = nn.MultiheadAttention(dim, num_heads, batch_first=True)
         self.layernorm = nn.LayerNorm(dim, eps=1e-6)
         self.mlp = SiglipMlp(dim, mlp_dim)
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
+    def forward(self, x):
         probe = self.probe.expand(x.shape[0], -1, -1).to(x.dtype)
         pooled = self.attention(probe, x, x, need_weights=False)[0]
         pooled = pooled + self.mlp(self.layernorm(pooled))
@@ -1774,12 +2819,12 @@ class SiglipViT(FrozenPatchEncoder):
 
     def __init__(
         self,
-        embed_dim: int = 768,
-        depth: int = 12,
-        num_heads: int = 12,
-        mlp_dim: int = 3072,
-        patch_size: int = 16,
-        image_size: int = 224,
+        embed_dim=768,
+        depth=12,
+        num_heads=12,
+        mlp_dim=3072,
+        patch_size=16,
+        image_size=224,
     ):
         super().__init__()
         self.image_size, self.patch_size, self.embed_dim = image_size, patch_size, embed_dim
@@ -1790,10 +2835,10 @@ class SiglipViT(FrozenPatchEncoder):
         self.post_layernorm = nn.LayerNorm(embed_dim, eps=1e-6)
         self.head = SiglipMapHead(embed_dim, num_heads, mlp_dim)
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
+    def forward(self, x):
         return self.post_layernorm(self.encoder(self.embeddings(x)))
 
-    def pooled(self, x: torch.Tensor) -> torch.Tensor:
+    def pooled(self, x):
         return self.head(self(x))
 
 
@@ -1808,14 +2853,14 @@ class PixelPatches(FrozenPatchEncoder):
     checkpoint cannot be downloaded; it is NOT the paper's reward encoder and knows no semantics.
     """
 
-    def __init__(self, image_size: int = 224, patch_size: int = 14):
+    def __init__(self, image_size=224, patch_size=14):
         super().__init__()
         self.image_size, self.patch_size, self.embed_dim = image_size, patch_size, 3 * patch_size**2
         self.mean, self.std, self.resize_mode = (0.0, 0.0, 0.0), (1.0, 1.0, 1.0), "bilinear"
         self.weights_source = "none (pixel patches)"
         self.register_buffer("device_probe", torch.empty(0), persistent=False)  # no weights, but a device
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
+    def forward(self, x):
         patches = F.unfold(x, kernel_size=self.patch_size, stride=self.patch_size).transpose(1, 2)
         return patches - patches.mean(dim=-1, keepdim=True)
 
@@ -1836,7 +2881,7 @@ SAFETENSORS_DTYPES = {
 }
 
 
-def read_safetensors(path: str | os.PathLike, prefix: str = "") -> dict[str, torch.Tensor]:
+def read_safetensors(path, prefix=""):
     """Read a .safetensors file into {name: CPU tensor} without the `safetensors` package.
 
     Only tensors whose names start with `prefix` are read (SigLIP's file also holds the text tower).
@@ -1871,33 +2916,6 @@ def read_safetensors(path: str | os.PathLike, prefix: str = "") -> dict[str, tor
         buf = torch.from_numpy(np.array(data[begin:end]))
         tensors[name] = buf.view(dtype).reshape(shape) if nbytes else torch.empty(shape, dtype=dtype)
     return tensors
-
-
-def write_safetensors(
-    tensors: dict[str, torch.Tensor], path: str | os.PathLike, metadata: dict | None = None
-):
-    """Write {name: tensor} as a .safetensors file (header padded with spaces to 8-byte alignment)."""
-    names = {v: k for k, v in SAFETENSORS_DTYPES.items()}
-    header, blobs, offset = {}, [], 0
-    for name in sorted(tensors):
-        t = tensors[name].detach().cpu().contiguous()
-        blob = t.reshape(-1).view(torch.uint8).numpy().tobytes() if t.numel() else b""
-        header[name] = {
-            "dtype": names[t.dtype],
-            "shape": list(t.shape),
-            "data_offsets": [offset, offset + len(blob)],
-        }
-        blobs.append(blob)
-        offset += len(blob)
-    if metadata:
-        header["__metadata__"] = {str(k): str(v) for k, v in metadata.items()}
-    text = json.dumps(header, separators=(",", ":")).encode()
-    text += b" " * (-len(text) % 8)
-    with open(path, "wb") as f:
-        f.write(struct.pack("<Q", len(text)))
-        f.write(text)
-        for blob in blobs:
-            f.write(blob)
 
 
 # ---- loading rules: explicit path, then the cache, then a download; random only when asked ----
@@ -1935,21 +2953,13 @@ class RandomEncoderWeightsWarning(UserWarning):
     """The reward encoder runs with random weights: the potential is NOT the paper's."""
 
 
-def _download(url: str, dst: Path, timeout: float = 60.0):
-    """Fetch `url` to `dst` via a temporary file (an interrupted download never looks complete)."""
+def _download(url, dst):
+    """Fetch `url` to `dst` with torch.hub (it writes a temporary file and renames it when complete)."""
     dst.parent.mkdir(parents=True, exist_ok=True)
-    tmp = dst.with_name(dst.name + ".partial")
-    print(f"downloading {url} -> {dst}", file=sys.stderr)
-    try:
-        with urllib.request.urlopen(url, timeout=timeout) as response, open(tmp, "wb") as f:
-            while chunk := response.read(1 << 20):
-                f.write(chunk)
-        os.replace(tmp, dst)
-    finally:
-        tmp.unlink(missing_ok=True)
+    torch.hub.download_url_to_file(url, str(dst), progress=sys.stderr.isatty())
 
 
-def _cached_weights(name: str) -> list[Path]:
+def _cached_weights(name):
     """Cache locations to look at, in order: torch.hub's checkpoint dir, then (SigLIP) the HF hub cache."""
     url, filename, _ = ENCODER_WEIGHTS[name]
     paths = [Path(torch.hub.get_dir()) / "checkpoints" / filename]
@@ -1963,7 +2973,7 @@ def _cached_weights(name: str) -> list[Path]:
     return paths
 
 
-def read_state_dict(path: str | os.PathLike, prefix: str = "") -> dict[str, torch.Tensor]:
+def read_state_dict(path, prefix=""):
     """A checkpoint (.pth state dict or .safetensors) -> {key without `prefix`: tensor}, other keys dropped.
 
     torch.load with weights_only=True: a checkpoint is data, never code.
@@ -1978,9 +2988,7 @@ def read_state_dict(path: str | os.PathLike, prefix: str = "") -> dict[str, torc
     return state
 
 
-def load_encoder(
-    name: str = "dinov2_vits14", weights: str | None = None, download: bool = True
-) -> FrozenPatchEncoder:
+def load_encoder(name="dinov2_vits14", weights=None, download=True):
     """Build a frozen reward encoder and load its weights by the project's rules.
 
     name: "dinov2_vits14" (default), "siglip_vitb16", "siglip2_vitb16" or "pixel_patches".
@@ -2052,545 +3060,7 @@ def load_encoder(
     return model.eval().requires_grad_(False)
 
 
-# ---------------------------------------------------------------- HiRE POTENTIAL (paper Eq. 5)
-
-
-def flatten_features(tokens: torch.Tensor) -> torch.Tensor:
-    """Patch tokens [B, C, P, D] of C cameras -> state features [B, C*P*D] bfloat16.
-
-    Each token is L2-normalised and scaled by 1/sqrt(C*P), so the inner product of two flattened
-    states is sim(s, g) = (1/C) sum_c (1/P) sum_p <u_cp(s), u_cp(g)>, the camera-averaged patch-averaged
-    cosine similarity of App. "HiRE reward". Stored in bfloat16 (half the memory; < 1e-3 error in sim).
-    """
-    b, c, p, d = tokens.shape
-    u = F.normalize(tokens.float(), dim=-1) * (c * p) ** -0.5
-    return u.reshape(b, c * p * d).to(torch.bfloat16)
-
-
-def similarity(x: torch.Tensor, refs: torch.Tensor) -> torch.Tensor:
-    """sim of N states to M references: x [N, F], refs [M, F] (flatten_features, bf16) -> [N, M] float32.
-
-    x @ refs^T at bf16 GEMM speed with float32-level accuracy and no float32 copy of the store. A bf16
-    GEMM accumulates in float32 but rounds its *output* to bf16 (error up to 2e-3 near sim = 1, ~3e-4 in
-    Phi). On CUDA, where torch has it, one GEMM with a float32 output (`torch.mm(..., out_dtype=...)`);
-    elsewhere two bf16 GEMMs: y1 = x refs^T (rounded), then y2 = x refs^T - y1, whose subtraction happens
-    in float32 inside the second GEMM (addmm, beta = -1) before y2 is rounded relative to its own tiny size,
-    so y1 + y2 is good to ~1e-6 (benchmarks/potential.py; tests/test_device.py checks it against float64).
-    """
-    n, m = x.shape[0], refs.shape[0]
-    if m == 0:
-        return torch.empty(n, 0, dtype=torch.float32, device=x.device)
-    x = x.to(torch.bfloat16)
-    rt = refs.to(x.device, torch.bfloat16).T
-    if x.is_cuda:
-        try:
-            return torch.mm(x, rt, out_dtype=torch.float32)
-        except (TypeError, RuntimeError, NotImplementedError):
-            pass  # a torch without the mixed-precision GEMM: the two-GEMM form below
-    if n > 1 and x.numel() == 1_572_864:
-        # torch 2.13's CPU bf16 GEMM dies of SIGFPE (no traceback) when its left operand has exactly this
-        # many elements and more than one row, e.g. 8 DINOv2 states of 2 x 256 x 384: one zero row more
-        x = torch.cat([x, x.new_zeros(1, x.shape[1])])
-    y1 = x @ rt
-    return (y1.float() + torch.addmm(y1, x, rt, beta=-1).float())[:n]
-
-
-def log_mean_exp(sim: torch.Tensor, kappa: float) -> torch.Tensor:
-    """L^kappa_B = (1/kappa) log mean_g exp(kappa sim(s, g)): sim [N, M], M > 0 -> [N] (the operator L of paper Sec. 4.1).
-
-    logsumexp minus log M: exact and stable for any kappa (kappa -> inf gives max_g sim).
-    """
-    assert sim.shape[-1] > 0, "log-mean-exp over an empty buffer"
-    return (torch.logsumexp(kappa * sim, dim=-1) - math.log(sim.shape[-1])) / kappa
-
-
-def mixture_log_mean_exp(sims: list[torch.Tensor], weights: list[float], kappa: float) -> torch.Tensor:
-    """(1/kappa) log sum_i w_i mean_{g in B_i} exp(kappa sim): sims [N, M_i] -> [N].
-
-    Empty parts (M_i = 0) and zero weights drop out and the remaining weights are renormalised, so the
-    online part of B+ gets weight rho only once it is non-empty (paper Sec. 4.2). All parts empty -> 0.
-    """
-    terms, total = [], 0.0
-    for sim, w in zip(sims, weights):
-        if sim.shape[-1] > 0 and w > 0:
-            terms.append(kappa * sim + math.log(w / sim.shape[-1]))
-            total += w
-    if not terms:
-        return torch.zeros(sims[0].shape[0], device=sims[0].device)
-    return (torch.logsumexp(torch.cat(terms, dim=-1), dim=-1) - math.log(total)) / kappa
-
-
-def hire_potential(
-    x: torch.Tensor,
-    pos_offline: torch.Tensor,
-    pos_online: torch.Tensor,
-    neg: torch.Tensor | None,
-    kappa_pos: float = 10.0,
-    contrast_weight: float = 0.9,
-    kappa_neg: float | None = None,
-    pos_online_weight: float = 0.5,
-) -> torch.Tensor:
-    """Phi_HiRE(s) = L^{kappa+}_{B+}(sim) - lambda L^{kappa-}_{B-}(sim) (Eq. 5), the exact expectation.
-
-    x [N, F] state features; pos_offline [M_off, F], pos_online [M_on, F], neg [M_neg, F] (or None)
-    reference features, all from flatten_features. Returns [N] float32.
-    B+ is the mixture (1 - rho) B+_off + rho B+_on, rho = pos_online_weight once B+_on is non-empty.
-    An empty (or None) B- contributes 0. kappa_neg defaults to lambda * kappa_pos, the paper's
-    lambda = kappa-/kappa+; both may be set independently for ablations.
-    """
-    kappa_neg = contrast_weight * kappa_pos if kappa_neg is None else kappa_neg
-    phi = mixture_log_mean_exp(
-        [similarity(x, pos_offline), similarity(x, pos_online)],
-        [1.0 - pos_online_weight, pos_online_weight],
-        kappa_pos,
-    )
-    if neg is not None and neg.shape[0] > 0 and contrast_weight != 0:
-        phi = phi - contrast_weight * log_mean_exp(similarity(x, neg), kappa_neg)
-    return phi
-
-
-def per_camera_similarity(x: torch.Tensor, refs: torch.Tensor, num_cameras: int) -> torch.Tensor:
-    """Per-camera sim: x [N, F], refs [K, F] (F = C*P*D) -> [N, C, K] float32, each (1/P) sum_p cos.
-
-    A camera's slice of a flattened state carries the factor 1/sqrt(C*P), so its products sum to
-    sim_c / C; multiplying by C restores the per-camera patch-averaged cosine.
-    """
-    n, k = x.shape[0], refs.shape[0]
-    xc = x.reshape(n, num_cameras, -1).float()
-    rc = refs.reshape(k, num_cameras, -1).to(x.device, torch.float32)
-    return torch.stack([xc[:, c] @ rc[:, c].T for c in range(num_cameras)], dim=1) * num_cameras
-
-
-def sampled_hire_potential(
-    x: torch.Tensor,
-    pos_offline: torch.Tensor,
-    pos_online: torch.Tensor,
-    neg: torch.Tensor | None,
-    ref_samples: int,
-    num_cameras: int,
-    kappa_pos: float = 10.0,
-    contrast_weight: float = 0.9,
-    pos_online_weight: float = 0.5,
-    generator: torch.Generator | None = None,
-) -> torch.Tensor:
-    """The HiRE release's sampled potential (`--ref-samples K`), for comparison only: x [N, F] -> [N].
-
-    Differences from Eq. 5: K references are drawn per buffer at every call (with
-    replacement, the same K for the whole batch; for B+, round(rho*K) from the online part once it is
-    non-empty and the rest from the offline part), ONE temperature kappa_pos for both buffers, no
-    -log K term, and the log-sum-exp is taken per camera and the cameras' potentials are averaged.
-    Phi is therefore noisy from call to call.
-    """
-
-    def draw(buf: torch.Tensor, count: int) -> torch.Tensor:
-        idx = torch.randint(buf.shape[0], (count,), generator=generator)
-        return buf[idx.to(buf.device)]
-
-    n_on = round(pos_online_weight * ref_samples) if pos_online.shape[0] > 0 else 0
-    parts = [draw(pos_online, n_on)] if n_on else []
-    if pos_offline.shape[0] > 0:
-        parts.append(draw(pos_offline, ref_samples - n_on))
-    elif pos_online.shape[0] > 0 and n_on < ref_samples:
-        parts.append(draw(pos_online, ref_samples - n_on))
-    phi = torch.zeros(x.shape[0], num_cameras, device=x.device)
-    if parts:
-        sim_pos = per_camera_similarity(x, torch.cat(parts), num_cameras)
-        phi = phi + torch.logsumexp(kappa_pos * sim_pos, dim=-1) / kappa_pos
-    if neg is not None and neg.shape[0] > 0 and contrast_weight != 0:
-        sim_neg = per_camera_similarity(x, draw(neg, ref_samples), num_cameras)
-        phi = phi - contrast_weight * torch.logsumexp(kappa_pos * sim_neg, dim=-1) / kappa_pos
-    return phi.mean(dim=1)
-
-
-def raw_similarity_potential(x: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
-    """Phi_raw(s) = sim(s, g*) (the `raw-similarity` ablation; Sec. 5.4): x [N, F], goal [F] -> [N]."""
-    return similarity(x, goal.reshape(1, -1))[:, 0]
-
-
-class FeatureFIFO:
-    """First-in-first-out store of reference features: at most `capacity` rows [capacity, dim] bfloat16.
-
-    B+_on and B- of paper Sec. 4.2 (capacity 128; 1024 for tool_hang's B- in the release).
-    Preallocated, so adding never reallocates; the oldest rows are overwritten first.
-    """
-
-    def __init__(self, capacity: int, dim: int, device: str | torch.device = "cpu"):
-        assert capacity > 0
-        self.capacity, self.dim = capacity, dim
-        self.data = torch.zeros(capacity, dim, dtype=torch.bfloat16, device=device)
-        self.next = 0  # slot of the next write
-        self.size = 0
-        self.total_added = 0
-
-    def __len__(self) -> int:
-        return self.size
-
-    def add(self, feats: torch.Tensor):
-        """Append rows feats [n, dim] (oldest first); beyond capacity the oldest stored rows are dropped."""
-        feats = feats.reshape(-1, self.dim)
-        self.total_added += feats.shape[0]
-        feats = feats[-self.capacity :]  # of one oversized batch only the newest rows survive
-        n = feats.shape[0]
-        idx = (self.next + torch.arange(n)) % self.capacity
-        self.data[idx.to(self.data.device)] = feats.to(self.data.device, torch.bfloat16)
-        self.next = (self.next + n) % self.capacity
-        self.size = min(self.size + n, self.capacity)
-
-    def features(self) -> torch.Tensor:
-        """The stored rows [size, dim] in storage order (a view, no copy; order is irrelevant to Phi)."""
-        return self.data[: self.size]
-
-    def ordered(self) -> torch.Tensor:
-        """The stored rows [size, dim], oldest first (a copy)."""
-        if self.size < self.capacity:
-            return self.data[: self.size].clone()
-        return torch.cat((self.data[self.next :], self.data[: self.next]))
-
-    def state_dict(self) -> dict:
-        return {"capacity": self.capacity, "features": self.ordered().cpu(), "total_added": self.total_added}
-
-    def load_state_dict(self, state: dict):
-        assert state["capacity"] == self.capacity, (state["capacity"], self.capacity)
-        self.next = self.size = 0
-        self.data.zero_()
-        self.add(state["features"])
-        self.total_added = state["total_added"]
-
-
-def offline_frame_indices(
-    demo_lengths: list[int], stride: int = 5, max_refs: int = 4096
-) -> list[tuple[int, int]]:
-    """(demo, frame) pairs of B+_off: every `stride`-th frame of each demo, first and last frame included.
-
-    Above `max_refs` (`--pos-offline-max`) the list is subsampled uniformly: evenly spaced over the
-    concatenated list, so every demo and every phase keeps its share, deterministically.
-    """
-    pairs = []
-    for demo, length in enumerate(demo_lengths):
-        if length <= 0:
-            continue
-        frames = list(range(0, length, stride))
-        if frames[-1] != length - 1:
-            frames.append(length - 1)
-        pairs += [(demo, t) for t in frames]
-    if len(pairs) > max_refs:
-        keep = np.round(np.linspace(0, len(pairs) - 1, max_refs)).astype(int)
-        pairs = [pairs[i] for i in keep]
-    return pairs
-
-
-class PositiveBuffer:
-    """B+ = B+_off (fixed expert-demo references [M_off, F]) + B+_on (FIFO of online success frames).
-
-    Only the online part is saved in state_dict: the offline part is re-encoded from the demos at start-up
-    (4096 references are 1.6 GB), and its size is checked on load.
-    """
-
-    def __init__(self, offline: torch.Tensor, online_capacity: int = 128):
-        self.offline = offline.to(torch.bfloat16)
-        self.online = FeatureFIFO(online_capacity, offline.shape[1], device=offline.device)
-
-    def __len__(self) -> int:
-        return self.offline.shape[0] + len(self.online)
-
-    def add_online(self, feats: torch.Tensor):
-        """feats [n, F]: terminal frames of successful training episodes."""
-        self.online.add(feats)
-
-    def state_dict(self) -> dict:
-        return {"offline_count": self.offline.shape[0], "online": self.online.state_dict()}
-
-    def load_state_dict(self, state: dict):
-        assert state["offline_count"] == self.offline.shape[0], (
-            "offline references differ from the checkpoint's"
-        )
-        self.online.load_state_dict(state["online"])
-
-
-def encode_states(
-    encoder: FrozenPatchEncoder, rgb: torch.Tensor, batch_size: int = 64, amp_bf16: bool = False
-) -> torch.Tensor:
-    """Camera frames [B, C, H, W, 3] uint8 -> state features [B, C*P*D] bfloat16 (flatten_features)."""
-    b, c = rgb.shape[:2]
-    frames = torch.as_tensor(rgb).reshape(b * c, *rgb.shape[2:])
-    tokens = torch.cat(
-        [encoder.encode(frames[i : i + batch_size], amp_bf16) for i in range(0, b * c, batch_size)]
-    )
-    return flatten_features(tokens.reshape(b, c, *tokens.shape[1:]))
-
-
-REWARD_MODES = ("hire", "positive-only", "no-pbrs", "raw-similarity")
-
-
-class HirePotential:
-    """Phi(s) for the chosen `--reward-mode`, over pos_buffer / neg_buffer: x [N, F] -> [N] float32.
-
-    hire / no-pbrs: Eq. 5; positive-only: the B- term dropped (App. "Buffer Design");
-    raw-similarity: sim(s, g*) with `goal` [F] = last frame of the first expert demo (App. "Reward
-    Composition"). ref_samples > 0 switches to the release's sampled variant (sampled_hire_potential).
-    """
-
-    def __init__(
-        self,
-        pos_buffer: PositiveBuffer,
-        neg_buffer: FeatureFIFO,
-        kappa_pos: float = 10.0,
-        contrast_weight: float = 0.9,
-        kappa_neg: float | None = None,
-        pos_online_weight: float = 0.5,
-        reward_mode: str = "hire",
-        ref_samples: int = 0,
-        num_cameras: int = 2,
-        goal: torch.Tensor | None = None,
-        seed: int = 0,
-    ):
-        assert reward_mode in REWARD_MODES, reward_mode
-        assert reward_mode != "raw-similarity" or goal is not None, "raw-similarity needs the goal frame"
-        self.pos_buffer, self.neg_buffer = pos_buffer, neg_buffer
-        self.kappa_pos, self.contrast_weight, self.kappa_neg = kappa_pos, contrast_weight, kappa_neg
-        self.pos_online_weight, self.reward_mode = pos_online_weight, reward_mode
-        self.ref_samples, self.num_cameras, self.goal = ref_samples, num_cameras, goal
-        self.generator = torch.Generator().manual_seed(seed)  # only the sampled variant draws
-
-    def __call__(self, x: torch.Tensor) -> torch.Tensor:
-        if self.reward_mode == "raw-similarity":
-            return raw_similarity_potential(x, self.goal)
-        neg = None if self.reward_mode == "positive-only" else self.neg_buffer.features()
-        pos_off, pos_on = self.pos_buffer.offline, self.pos_buffer.online.features()
-        if self.ref_samples > 0:
-            return sampled_hire_potential(
-                x, pos_off, pos_on, neg, self.ref_samples, self.num_cameras, self.kappa_pos,
-                self.contrast_weight, self.pos_online_weight, self.generator,
-            )  # fmt: skip
-        return hire_potential(
-            x, pos_off, pos_on, neg, self.kappa_pos, self.contrast_weight, self.kappa_neg,
-            self.pos_online_weight,
-        )  # fmt: skip
-
-    def state_dict(self) -> dict:
-        """Both buffers' online contents and the sampler's RNG, for an exact resume."""
-        pos, neg = self.pos_buffer.state_dict(), self.neg_buffer.state_dict()
-        return {"pos": pos, "neg": neg, "rng": self.generator.get_state()}
-
-    def load_state_dict(self, state: dict):
-        self.pos_buffer.load_state_dict(state["pos"])
-        self.neg_buffer.load_state_dict(state["neg"])
-        self.generator.set_state(state["rng"])
-
-
-# ---------------------------------------------------------------- SHAPING (Eq. 6 with w = w_dense / T_a)
-
-
-def shaped_reward(
-    r_sparse: torch.Tensor | float,
-    phi: torch.Tensor | float,
-    phi_next: torch.Tensor | float,
-    w_dense: torch.Tensor | float,
-    gamma: float = 0.99,
-    chunk_len: int = 8,
-    reward_mode: str = "hire",
-) -> torch.Tensor | float:
-    """Reward stored for one chunk transition s_t -> s_{t+h}; all arguments broadcast, e.g. [num_envs].
-
-    hire / positive-only: r_sparse + (w_dense / T_a) (gamma Phi(s_{t+h}) - Phi(s_t)), exact PBRS of the
-    chunk-level MDP the critic learns (gamma is the critic's per-chunk discount).
-    no-pbrs / raw-similarity: r_sparse + (w_dense / T_a) Phi(s_{t+h}) (App. "Reward Composition").
-    Pass as `phi` the value computed when s_t was observed (the previous transition's `phi_next`), not a
-    recomputation with newer buffers, so the discounted chunk sum telescopes: for fixed w over K chunks,
-    sum_k gamma^k r_k = sum_k gamma^k r_sparse_k + (w / T_a) (gamma^K Phi(s_K) - Phi(s_0)).
-    """
-    assert reward_mode in REWARD_MODES, reward_mode
-    if reward_mode in ("hire", "positive-only"):
-        return r_sparse + (w_dense / chunk_len) * (gamma * phi_next - phi)
-    return r_sparse + (w_dense / chunk_len) * phi_next
-
-
-# ==== END HIRE POTENTIAL ====
-import hashlib  # noqa: E402  (the offline-reference cache key)
-
-
-class RewardRecipe:
-    """HiRE: r = r_sparse + (w_dense / T_a)(gamma Phi(s_{t+h}) - Phi(s_t)), Phi = L+_B+ - lambda L-_B- (Eq. 5-6).
-
-    Phi is computed on the chunk-boundary frames the policy observes, with the frozen patch encoder; B+ is
-    the offline demo frames (every 5th, capped) mixed at rho = 0.5 with a FIFO of the terminal frames of
-    successful training episodes, B- a FIFO of the terminal frame(s) of failed ones. w_dense = 1 - success
-    rate over the last 100 training episodes, refreshed once per iteration; stored rewards are never
-    relabelled; expert chunks keep the sparse reward; evaluation episodes never feed the buffers.
-    Interface: see sparse_dice_rl.py's RewardRecipe.
-    """
-
-    @staticmethod
-    def check_args(args):
-        """Problems of HiRE's flags (kappas finite and > 0, lambda and rho in [0, 1], counts >= 1)."""
-        problems = check_range(args, ["kappa_pos"], lo=0, lo_open=True)
-        problems += check_range(args, ["kappa_neg"], lo=0, lo_open=True, optional=True)
-        problems += check_range(args, ["contrast_weight"], lo=0, hi=1, optional=True)
-        problems += check_range(args, ["pos_online_weight"], lo=0, hi=1)
-        counts = ["pos_offline_stride", "pos_offline_max", "pos_online_capacity", "neg_capacity",
-                  "neg_frames_per_failure", "encoder_batch"]  # fmt: skip
-        problems += check_range(args, counts, lo=1) + check_range(args, ["ref_samples"], lo=0)
-        if args.reward_mode not in REWARD_MODES:
-            problems.append(f"--reward-mode {args.reward_mode}: choose from {', '.join(REWARD_MODES)}")
-        weights = args.encoder_weights
-        if weights not in (None, "random") and not Path(weights).expanduser().is_file():
-            problems.append(f"--encoder-weights {weights}: no such file")
-        return problems
-
-    def __init__(self, args, num_envs, base, expert):
-        if args.contrast_weight is None:  # paper appendix: lambda = 0.9 (MimicGen), 0.3 (tool_hang)
-            args.contrast_weight = 0.3 if args.task == "tool_hang" else 0.9
-        self.args, self.num_envs = args, num_envs
-        self.mode = args.reward_mode
-        # encoder, reference store and Phi on the run's device; on CUDA the encoder runs under bf16 autocast
-        # (patch features cosine >= 0.99999 to float32), the potential's products stay float32
-        self.device = resolve_device(args.device)
-        self.amp = self.device.type == "cuda"
-        self.encoder = load_encoder(args.encoder, args.encoder_weights).to(self.device)
-        self.cameras = list(expert.cameras)
-        offline, goal = self.offline_references(expert)
-        offline, goal = offline.to(self.device), goal.to(self.device)
-        self.pos_buffer = PositiveBuffer(offline, args.pos_online_capacity)
-        self.neg_buffer = FeatureFIFO(args.neg_capacity, offline.shape[1], device=self.device)
-        self.goal = goal  # g* = last frame of the first demo: Phi_raw (raw-similarity mode and the figure)
-        self.potential = HirePotential(
-            self.pos_buffer, self.neg_buffer, args.kappa_pos, args.contrast_weight, args.kappa_neg,
-            args.pos_online_weight, self.mode, args.ref_samples, len(self.cameras), goal, args.seed,
-        )  # fmt: skip
-        self.phi = torch.zeros(num_envs, device=self.device)  # Phi(s_t) of each env's frame, when observed
-        self.history = [deque(maxlen=args.neg_frames_per_failure) for _ in range(num_envs)]
-        self.w_dense, self.seconds, self.chunks, self.last = 1.0, 0.0, 0, {}
-        print(
-            f"HiRE: encoder {args.encoder} ({self.encoder.weights_source}), B+_off {len(offline)} frames, "
-            f"kappa+ {args.kappa_pos}, kappa- {self.potential_kappa_neg()}, lambda {args.contrast_weight}, "
-            f"mode {self.mode}"
-        )
-
-    def potential_kappa_neg(self):
-        a = self.args
-        return a.kappa_neg if a.kappa_neg is not None else a.contrast_weight * a.kappa_pos
-
-    def encode(self, rgb):
-        """rgb uint8 [N, C, H, W, 3] -> flattened normalised patch features [N, C*P*D] bfloat16."""
-        return encode_states(
-            self.encoder, torch.as_tensor(np.asarray(rgb)), self.args.encoder_batch, self.amp
-        )
-
-    def offline_references(self, expert):
-        """B+_off features (and the goal g*), from the on-disk cache keyed by dataset, encoder and weights."""
-        a = self.args
-        with h5py.File(expert.path, "r") as f:
-            lengths = [len(f["data"][n]["actions"]) for n in expert.names]
-            pairs = offline_frame_indices(lengths, a.pos_offline_stride, a.pos_offline_max)
-            st = os.stat(expert.path)
-            key = json.dumps([os.path.abspath(expert.path), st.st_size, st.st_mtime_ns, expert.names, a.encoder,
-                              self.encoder.weights_source, a.pos_offline_stride, a.pos_offline_max, self.cameras])  # fmt: skip
-            path = Path(a.feature_cache) / f"{hashlib.sha256(key.encode()).hexdigest()[:16]}.pt"
-            if path.is_file():
-                cached = torch.load(path, map_location="cpu", weights_only=True)
-                print(f"HiRE: offline references from the cache {path}")
-                return cached["offline"], cached["goal"]
-            t0, feats = time.time(), []
-            for demo, t in pairs + [(0, lengths[0] - 1)]:  # the last row is g*
-                g = f["data"][expert.names[demo]]["obs"]
-                feats.append(np.stack([g[f"{c}_image"][t] for c in self.cameras]))
-        rgb = np.stack(feats)
-        bar, parts = Progress(len(rgb), "frames", interval=10.0), []
-        for i in range(0, len(rgb), 256):
-            parts.append(self.encode(rgb[i : i + 256]))
-            bar.update(
-                min(i + 256, len(rgb)), f"HiRE: encoding reference frames {min(i + 256, len(rgb))}/{len(rgb)}"
-            )
-        bar.close()
-        x = torch.cat(parts)
-        print(
-            f"HiRE: encoded {len(rgb)} x {len(self.cameras)} reference frames in {time.time() - t0:.0f} s -> {path}"
-        )
-        x = x.cpu()
-        save_atomic({"offline": x[:-1].clone(), "goal": x[-1].clone(), "key": key}, path)
-        return x[:-1], x[-1]
-
-    def reset(self, obs, mask):
-        idx = np.flatnonzero(mask)
-        x = self.encode(obs["rgb"][idx])
-        self.phi[torch.as_tensor(idx, device=self.device)] = self.potential(x)
-        for k, i in enumerate(idx):
-            self.history[i].clear()
-            self.history[i].append(x[k])
-
-    def __call__(self, next_obs, r_sparse, terminated, truncated):
-        t0 = time.time()
-        x = self.encode(next_obs["rgb"])
-        phi_next = self.potential(x)
-        r_sparse_t = torch.as_tensor(r_sparse, device=self.device)
-        r = shaped_reward(r_sparse_t, self.phi, phi_next, self.w_dense, self.args.gamma, CHUNK, self.mode)
-        if self.args.sparse_successes:  # the release's tool_hang option: successes keep the sparse reward
-            r = torch.where(torch.as_tensor(terminated, device=self.device), r_sparse_t, r)
-        r = r.cpu()
-        self.last = {"hire/phi": phi_next.mean().item(), "hire/shaping": (r - r_sparse_t.cpu()).mean().item()}
-        for i in range(self.num_envs):
-            self.history[i].append(x[i])
-            if terminated[i]:  # the frame on which success was detected
-                self.pos_buffer.add_online(x[i : i + 1])
-            elif truncated[i]:  # a timeout is a failure: its last K frames
-                self.neg_buffer.add(torch.stack(list(self.history[i])))
-        self.phi = phi_next.clone()  # reset() overwrites the envs that start a new episode
-        self.seconds += time.time() - t0
-        self.chunks += self.num_envs
-        return r.numpy().astype(np.float32)
-
-    def expert_rewards(self, r_sparse):
-        return np.asarray(r_sparse, np.float32)  # sparse only (demonstrations need no shaping)
-
-    def update(self, iteration, recent):
-        self.w_dense = 1.0 - float(np.mean(recent)) if recent else 1.0
-        out = dict(
-            self.last, **{"hire/w_dense": self.w_dense, "hire/pos_online_size": len(self.pos_buffer.online)}
-        )
-        out["hire/neg_size"] = len(self.neg_buffer)
-        out["hire/pos_offline_size"] = len(self.pos_buffer.offline)
-        out["hire/seconds_per_chunk"] = self.seconds / max(1, self.chunks)
-        return out
-
-    def on_evaluation(self, frames, writer, step):
-        """Phi_raw (similarity to g*) and Phi_HiRE along one evaluation episode as an image (paper's landscape)."""
-        if not frames:
-            return
-        x = self.encode(np.stack(frames))
-        raw, hire = raw_similarity_potential(x, self.goal).cpu(), self.potential(x).cpu()
-        writer.add_image(
-            "hire/reward_landscape", line_plot([raw.numpy(), hire.numpy()]), step, dataformats="HWC"
-        )
-        if self.args.save_buffers:
-            path = Path(writer.log_dir) / f"buffers_{step}.pt"
-            save_atomic({"pos_offline": self.pos_buffer.offline.cpu(), "pos_online": self.pos_buffer.online.ordered().cpu(),
-                         "neg": self.neg_buffer.ordered().cpu(), "episode": x.cpu()}, path)  # fmt: skip
-
-    def state_dict(self):
-        return {"potential": self.potential.state_dict(), "phi": self.phi.cpu(), "w_dense": self.w_dense,
-                "history": [torch.stack(list(h)).cpu() if h else None for h in self.history]}  # fmt: skip
-
-    def load_state_dict(self, state):
-        self.potential.load_state_dict(state["potential"])
-        self.phi, self.w_dense = state["phi"].to(self.device).clone(), state["w_dense"]
-        for h, saved in zip(self.history, state["history"]):
-            h.clear()
-            h.extend([] if saved is None else list(saved.to(self.device)))
-
-
-def line_plot(series, height=160, width=320):
-    """Curves (each rescaled to the plot's height) as an RGB uint8 image [H, W, 3]: blue = first, red = second."""
-    img = np.full((height, width, 3), 255, np.uint8)
-    colours = [(31, 119, 180), (214, 39, 40), (44, 160, 44)]
-    for y, colour in zip(series, colours):
-        y = np.asarray(y, np.float64)
-        lo, hi = y.min(), y.max()
-        xs = np.linspace(0, width - 1, max(2, 8 * len(y)))
-        ys = np.interp(np.linspace(0, len(y) - 1, len(xs)), np.arange(len(y)), y)
-        rows = ((1 - (ys - lo) / max(hi - lo, 1e-9)) * (height - 11) + 5).astype(int)
-        for dx in (-1, 0, 1):
-            img[np.clip(rows + dx, 0, height - 1), xs.astype(int)] = colour
-    return img
+# ==== END FROZEN ENCODERS ====
 
 
 # ==== END REWARD RECIPE ====
@@ -2766,6 +3236,7 @@ def evaluate(policy_fn, base, task, episodes, seed, num_envs, render, on_step=No
         fast_render=render["fast_render"],
         chunk=CHUNK,
         video_camera=render.get("video_camera"),
+        policy_env=base.env_side(),
     )
     start = time.time()
 
@@ -2799,6 +3270,31 @@ def print_success(results):
     wins = sum(r[1] for r in results)
     print(f"success rate: {wins / len(results):.2f} ({wins}/{len(results)})", flush=True)
     return wins / len(results)
+
+
+def reward_landscape(writer, tag, step, curves, success):
+    """A recipe's reward along the first evaluation episode (the paper's reward-landscape figure).
+
+    curves: {label: values [T] at the episode's chunk-boundary frames}, drawn on one labelled axis; written
+    as `{tag}_{step}.png` (tag's "/" -> "_") in the run directory and logged as a TensorBoard image."""
+    fig = Figure(figsize=(6.4, 3.6), dpi=100)
+    canvas, ax = FigureCanvasAgg(fig), fig.add_subplot()
+    for label, y in curves.items():
+        ax.plot(np.arange(len(y)), np.asarray(y, np.float64), marker=".", label=label)
+    ax.set_xlabel(f"chunk boundary along the episode ({CHUNK} env steps each)")
+    ax.set_ylabel("reward signal")
+    ax.set_title(
+        f"{tag} at {step:,} env steps, first evaluation episode: {'success' if success else 'failure'}",
+        fontsize=9,
+    )
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    canvas.draw()
+    write_atomic(
+        Path(writer.log_dir) / f"{tag.replace('/', '_')}_{step}.png", lambda f: fig.savefig(f, format="png")
+    )
+    writer.add_image(tag, np.asarray(canvas.buffer_rgba())[..., :3].copy(), step, dataformats="HWC")
 
 
 class EpisodeRecorder:
@@ -2869,25 +3365,19 @@ def finish_tracking(run, timeout=WANDB_FINISH_TIMEOUT):
 
 
 def finalize_args(args):
-    """Task-dependent defaults, and --cpu-scale: the CPU_SCALE values for fields left at their defaults.
+    """Fill the defaults that depend on the task (TASK_DEFAULTS, then the recipe's DEFAULTS), after
+    --cpu-scale put its values into the fields left at their defaults; resolves --device.
 
-    Returns the list of settings that differ from the paper's defaults (printed and logged)."""
+    Returns the settings that differ from the paper's for this task (printed and logged)."""
     if args.cpu_scale:  # first: the task defaults below must not pre-empt CPU_SCALE's values
         for k, v in CPU_SCALE.items():
             if getattr(args, k) in (getattr(Args, k), None):  # flags given explicitly win
                 setattr(args, k, v)
-    args.total_iterations = args.total_iterations or 30_000
-    args.policy = args.policy or ("flow" if args.task == "tool_hang" else "diffusion")
-    args.updates_per_iteration = args.updates_per_iteration or (10 if args.task == "tool_hang" else 20)
-    args.bc_weight = (
-        args.bc_weight if args.bc_weight is not None else (100.0 if args.task == "tool_hang" else 50.0)
-    )
+    fill_task_defaults(args)
     args.base_policy = args.base_policy or f"checkpoints/{args.task}_{args.policy}_bc.pt"
     args.device = str(resolve_device(args.device))  # 'auto' resolved once; recipes read args.device
-    paper = {f: getattr(Args, f) for f in Args.__dataclass_fields__}
-    paper.update(updates_per_iteration=10 if args.task == "tool_hang" else 20, total_iterations=30_000)
-    paper.update(bc_weight=100.0 if args.task == "tool_hang" else 50.0)
-    skip = {
+    paper = fill_task_defaults(Args(task=args.task))
+    not_hyperparameters = {
         "seed",
         "exp_name",
         "track",
@@ -2912,10 +3402,19 @@ def finalize_args(args):
         "log_dir",
     }
     return [
-        f"{k} = {getattr(args, k)} (paper {v})"
-        for k, v in paper.items()
-        if k not in skip and getattr(args, k) != v
+        f"{k} = {getattr(args, k)} (paper {getattr(paper, k)})"
+        for k in Args.__dataclass_fields__
+        if k not in not_hyperparameters and getattr(args, k) != getattr(paper, k)
     ]
+
+
+def fill_task_defaults(args):
+    """Every field still None gets its value from TASK_DEFAULTS or the recipe's DEFAULTS (in that order: a
+    recipe's rule may read a backbone value); returns args."""
+    for name, rule in {**TASK_DEFAULTS, **RewardRecipe.DEFAULTS}.items():
+        if getattr(args, name) is None:
+            setattr(args, name, rule(args) if callable(rule) else rule[1].get(args.task, rule[0]))
+    return args
 
 
 class ArgumentError(ValueError):
@@ -2947,9 +3446,24 @@ def check_range(args, names, lo=None, hi=None, lo_open=False, hi_open=False, opt
 def check_args(args):
     """Every setting of a run at the door, after finalize_args and before anything is loaded or built; the
     recipe checks its own (RewardRecipe.check_args). Raises one ArgumentError listing every bad flag."""
-    counts = ["num_envs", "num_eval_envs", "n_step", "num_critics", "num_candidates", "num_target_samples",
-              "batch_size", "actor_every", "hidden_dim", "buffer_size", "expert_share_iterations", "log_every",
-              "save_every", "lr_period", "total_iterations", "updates_per_iteration"]  # fmt: skip
+    counts = [
+        "num_envs",
+        "num_eval_envs",
+        "n_step",
+        "num_critics",
+        "num_candidates",
+        "num_target_samples",
+        "batch_size",
+        "actor_every",
+        "hidden_dim",
+        "buffer_size",
+        "expert_share_iterations",
+        "log_every",
+        "save_every",
+        "lr_period",
+        "total_iterations",
+        "updates_per_iteration",
+    ]
     problems = check_range(args, counts, lo=1)
     problems += check_range(
         args, ["random_z_iterations", "eval_every", "eval_episodes", "lr_warmup", "threads"], lo=0
@@ -2960,8 +3474,10 @@ def check_args(args):
     problems += check_range(args, ["lr", "max_grad_norm"], lo=0, lo_open=True)
     problems += check_range(args, ["min_lr", "weight_decay", "bc_weight"], lo=0)
     if not problems and args.num_target_samples > args.num_candidates:
-        problems.append(f"--num-target-samples {args.num_target_samples}: at most --num-candidates "
-                        f"({args.num_candidates}), the distinct cached noises per state")  # fmt: skip
+        problems.append(
+            f"--num-target-samples {args.num_target_samples}: at most --num-candidates "
+            f"({args.num_candidates}), the distinct cached noises per state"
+        )
     problems += RewardRecipe.check_args(args)
     if problems:
         raise ArgumentError("; ".join(problems))
@@ -3149,9 +3665,7 @@ def train(args):
         args = resumed_args(args, resume)  # a run may continue on another device
     departures = finalize_args(args)
     check_args(args)  # every flag before anything is imported, loaded or built
-    import robosuite_tasks
-
-    robosuite_tasks.get_task(args.task)  # an unknown task fails here, in one line
+    register_task_env(args.task)  # an unknown task, or MimicGen's classes missing, fails here in one line
     prepare_prerequisites(args)  # a missing default dataset / base policy is made first (--no-prepare: not)
     device = torch.device(args.device)
     setup_torch(device, args.threads)
@@ -3204,6 +3718,7 @@ def train(args):
         image_size=render["image_size"],
         fast_render=render["fast_render"],
         chunk=CHUNK,
+        policy_env=base.env_side(),
     )
     eval_render = dict(render, video_camera=render["cameras"][0] if args.capture_video else None)
     iteration, env_steps, evals, segments = 0, 0, [], []  # segments: the replay files of the last save
@@ -3299,7 +3814,7 @@ def train(args):
         writer.add_scalar(tag, rate, env_steps)
         if not use_base:
             writer.add_scalar("charts/eval_return", np.mean([r[3] for r in results]), env_steps)
-        recipe.on_evaluation(recorder.frames, writer, env_steps)
+        recipe.on_evaluation(recorder.frames, bool(results[0][1]), writer, env_steps)
         if args.capture_video and recorder.video:
             path = Path(f"videos/{run_name}/iter_{iteration}.npz")
             path.parent.mkdir(parents=True, exist_ok=True)

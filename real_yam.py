@@ -44,9 +44,11 @@ import math
 import os
 import select
 import signal
+import struct
 import sys
 import threading
 import time
+import warnings
 import zlib
 from collections import deque
 from dataclasses import dataclass, field
@@ -179,7 +181,7 @@ class Args:
     compile: bool = False
     """torch.compile the actor and the critics (pays off on CUDA)"""
     # HiRE (real-robot values of the paper's appendix)
-    encoder: Literal["dinov2_vits14", "siglip_vitb16", "pixel_patches"] = "dinov2_vits14"
+    encoder: Literal["dinov2_vits14", "siglip_vitb16", "siglip2_vitb16", "pixel_patches"] = "dinov2_vits14"
     """frozen patch encoder of the reward (pixel_patches: training-free stand-in for offline tests)"""
     encoder_weights: Optional[str] = None
     """encoder weights file, or 'random' (loudly) - see hire_dice_rl.py for the loading rules"""
@@ -199,7 +201,7 @@ class Args:
     """frames per encoder forward pass"""
 
 
-# The real-robot tasks; robosuite_tasks.REAL_TASKS holds the same rows for bc_pretrain.py (a test checks).
+# The real-robot tasks; bc_pretrain.py's REAL_TASKS (ENV SETUP block) holds the same rows (a test checks).
 # (env name, horizon in control steps, cameras (first = base), image size)
 YAM_TASKS = {
     "yam_bottle_pick_place": ("YAM_BottlePickPlace", 400, ("base", "wrist"), 96),
@@ -1352,8 +1354,11 @@ def make_backend(
             arm = I2RTArm(can_channel, clock)
             cams = {c: RealSenseCamera(s, image_size) for c, s in zip(cameras, camera_serials)}
         except ModuleNotFoundError as e:
-            what = {"i2rt": "the I2RT driver (`pip install dreamscale-i2rt`, or upstream i2rt from its git "
-                    "repository)", "pyrealsense2": "the RealSense SDK (`pip install pyrealsense2`)"}  # fmt: skip
+            what = {
+                "i2rt": "the I2RT driver (`pip install dreamscale-i2rt`, or upstream i2rt from its git "
+                "repository)",
+                "pyrealsense2": "the RealSense SDK (`pip install pyrealsense2`)",
+            }
             need = what.get((e.name or "").split(".")[0], e.name)
             raise ArgumentError(f"--backend real needs {need} on the robot computer") from None
     else:
@@ -2227,6 +2232,361 @@ class BasePolicy(nn.Module):
         with torch.no_grad():
             return self.sample(self.features(rgb, proprio), z.to(self.device)).cpu().numpy()
 
+    def policy_actions(self, a):
+        """Dataset actions -> the policy's action space: the env's own for this architecture."""
+        return np.asarray(a, np.float32)
+
+    def env_side(self):
+        """Nothing for the env to do for this policy (see ReleasePolicy.env_side)."""
+        return None
+
+
+# ---------------------------------------------------------------- arch "release": the HiRE release's network
+# The behaviour-cloning policies the HiRE authors released (stack_three, three_piece_assembly, threading:
+# diffusion; tool_hang: flow matching) use another network than BasePolicy above, so load_base_policy picks the
+# class by the checkpoint's meta["arch"]. Module names are the release's own (a release state dict, without its
+# `network.` prefix, loads into ReleasePolicy.network strictly: 344 entries, 25,932,423 parameters at 84 px
+# crops), and every operation keeps the release's order, so float32 outputs are the release's.
+# The interface is BasePolicy's: features(rgb, proprio) -> s [B, 137], sample(s, z) -> chunk [B, 8, 7], loss,
+# act, state_dim, unet, device; plus policy_actions (dataset actions -> the policy's action space) and
+# env_side (what the env must do for this policy: action de-normalisation, tool_hang's camera).
+RELEASE_TOOL_HANG_CAMERAS = {
+    # The release renders tool_hang through a modified model XML; these are its two camera elements
+    # (MuJoCo conventions: pos in the parent body's frame, quat w x y z, fovy in degrees).
+    "robot0_eye_in_hand": {"pos": [0.1, 0.0, -0.03], "quat": [0.0, 0.707107, 0.707107, 0.0], "fovy": 90.0},
+    "sideview": {"pos": [0.483728, 0.250558, 1.21394], "quat": [0.397133, 0.278075, 0.501661, 0.716446]},
+}
+
+
+class ReleaseBasicBlock(nn.Module):
+    """torchvision's ResNet basic block with BatchNorm (names conv1/bn1/conv2/bn2/downsample as torchvision's).
+
+    x [B, c_in, H, W] -> [B, c_out, H / stride, W / stride]."""
+
+    def __init__(self, c_in, c_out, stride):
+        super().__init__()
+        self.conv1, self.bn1 = nn.Conv2d(c_in, c_out, 3, stride, 1, bias=False), nn.BatchNorm2d(c_out)
+        self.conv2, self.bn2 = nn.Conv2d(c_out, c_out, 3, 1, 1, bias=False), nn.BatchNorm2d(c_out)
+        self.downsample = None
+        if stride != 1 or c_in != c_out:
+            self.downsample = nn.Sequential(
+                nn.Conv2d(c_in, c_out, 1, stride, bias=False), nn.BatchNorm2d(c_out)
+            )
+
+    def forward(self, x):
+        h = F.relu(self.bn1(self.conv1(x)))
+        h = self.bn2(self.conv2(h))
+        return F.relu(h + (x if self.downsample is None else self.downsample(x)))
+
+
+def release_resnet18():
+    """torchvision resnet18 without pooling and classifier, as one Sequential (the release's `backbone.0..7`):
+    x [B, 3, H, W] -> [B, 512, H / 32, W / 32]."""
+    layers = [nn.Conv2d(3, 64, 7, 2, 3, bias=False), nn.BatchNorm2d(64), nn.ReLU(), nn.MaxPool2d(3, 2, 1)]
+    c = 64
+    for i, c_out in enumerate((64, 128, 256, 512)):
+        layers.append(
+            nn.Sequential(ReleaseBasicBlock(c, c_out, 1 if i == 0 else 2), ReleaseBasicBlock(c_out, c_out, 1))
+        )
+        c = c_out
+    return nn.Sequential(*layers)
+
+
+class ReleaseSpatialSoftmax(nn.Module):
+    """robomimic's spatial softmax: [B, 512, h, w] -> keypoints [B, 2K], interleaved (x0, y0, x1, y1, ...).
+
+    The coordinate grids are buffers of the release's file (pos_x [1, h * w] holds x = linspace(-1, 1, w) along
+    each row), so their size is also the check that a file was made for this crop."""
+
+    def __init__(self, h, w, keypoints=32):
+        super().__init__()
+        self.nets = nn.Conv2d(512, keypoints, 1)
+        self.register_buffer("temperature", torch.ones(1))
+        ys, xs = torch.meshgrid(
+            torch.linspace(-1, 1, h, dtype=torch.float64),
+            torch.linspace(-1, 1, w, dtype=torch.float64),
+            indexing="ij",
+        )
+        self.register_buffer("pos_x", xs.reshape(1, h * w).float())
+        self.register_buffer("pos_y", ys.reshape(1, h * w).float())
+
+    def forward(self, x):
+        b, _, h, w = x.shape
+        attn = F.softmax(self.nets(x).reshape(-1, h * w) / self.temperature, dim=-1)  # [B * K, h * w]
+        xy = torch.cat(
+            [(self.pos_x * attn).sum(1, keepdim=True), (self.pos_y * attn).sum(1, keepdim=True)], 1
+        )
+        return xy.reshape(b, -1)
+
+
+class ReleaseCameraEncoder(nn.Module):
+    """One camera: crop -> x / 255 -> (x - 0.5) / 0.5 -> BatchNorm ResNet-18 -> spatial softmax -> 64-D head.
+
+    x float [B, 3, H, W] in 0..255 -> [B, 64]. The crop is random while the module trains, else central."""
+
+    def __init__(self, crop, keypoints=32, out_dim=64):
+        super().__init__()
+        self.crop = crop
+        self.backbone = release_resnet18()
+        side = -(-crop // 32)  # the trunk halves five times, rounding up (84 -> 3, 216 -> 7)
+        self.spatial_softmax = ReleaseSpatialSoftmax(side, side, keypoints)
+        self.head = nn.Sequential(
+            nn.Linear(2 * keypoints, out_dim), nn.LayerNorm(out_dim), nn.ReLU(), nn.Dropout(0.05)
+        )
+
+    def forward(self, x):
+        c, (h, w) = self.crop, x.shape[-2:]
+        if self.training:  # one random offset per sample (the release's augmentation)
+            oy = torch.randint(0, h - c + 1, (x.shape[0],)).tolist()
+            ox = torch.randint(0, w - c + 1, (x.shape[0],)).tolist()
+            x = torch.stack([x[i, :, oy[i] : oy[i] + c, ox[i] : ox[i] + c] for i in range(x.shape[0])])
+        else:
+            oy, ox = int(round((h - c) / 2)), int(round((w - c) / 2))  # 6 at 96 -> 84, 12 at 240 -> 216
+            x = x[..., oy : oy + c, ox : ox + c]
+        x = (x / 255.0 - 0.5) / 0.5
+        return self.head(self.spatial_softmax(self.backbone(x)))
+
+
+class ReleaseSinusoidal(nn.Module):
+    """t [B] (integer diffusion step, or raw flow time in [0, 1]) -> [B, dim]: [sin(t f_i), cos(t f_i)],
+    f_i = exp(-i ln(1e4) / (dim / 2 - 1))."""
+
+    def __init__(self, dim):
+        super().__init__()
+        self.dim = dim
+
+    def forward(self, t):
+        half = self.dim // 2
+        freqs = torch.exp(
+            torch.arange(half, device=t.device, dtype=t.dtype) * -(math.log(10000) / (half - 1))
+        )
+        args = t[:, None] * freqs[None, :]
+        return torch.cat([args.sin(), args.cos()], dim=-1)
+
+
+class ReleaseResBlock1d(nn.Module):
+    """Pre-norm residual block at constant width C, FiLM-conditioned with (1 + scale):
+    x [B, C, T], c = cat(temb, cond) [B, 192] -> x + conv2(drop(SiLU(GN(conv1(SiLU(GN(x))) (1 + scale) + shift))))."""
+
+    def __init__(self, channels, cond_dim, dropout):
+        super().__init__()
+        self.norm1, self.norm2 = (
+            nn.GroupNorm(min(8, channels), channels),
+            nn.GroupNorm(min(8, channels), channels),
+        )
+        self.conv1, self.conv2 = (
+            nn.Conv1d(channels, channels, 3, padding=1),
+            nn.Conv1d(channels, channels, 3, padding=1),
+        )
+        self.dropout = nn.Dropout(dropout)
+        self.mlp = nn.Sequential(
+            nn.Linear(cond_dim, 2 * channels), nn.SiLU(), nn.Linear(2 * channels, 2 * channels)
+        )
+
+    def forward(self, x, c):
+        scale, shift = self.mlp(c).chunk(2, dim=1)
+        h = self.conv1(F.silu(self.norm1(x)))
+        h = h * (1 + scale.unsqueeze(-1)) + shift.unsqueeze(-1)
+        return x + self.conv2(self.dropout(F.silu(self.norm2(h))))
+
+
+class ReleaseUnet1d(nn.Module):
+    """The release's ActionUNet1D: x [B, 8, 7], c [B, 192] -> [B, 8, 7]. One block per level (widths 128,
+    256, 256 over T = 8, 4, 2), strided-conv down, transposed-conv up, skips added (not concatenated), no mid."""
+
+    def __init__(self, action_dim=ACTION_DIM, cond_dim=192, base=128, mults=(1, 2, 2), dropout=0.0):
+        super().__init__()
+        w = [base * m for m in mults]
+        self.in_proj = nn.Conv1d(action_dim, w[0], 1)
+        self.down_resblocks = nn.ModuleList(ReleaseResBlock1d(c, cond_dim, dropout) for c in w)
+        self.down_samples = nn.ModuleList(nn.Conv1d(w[i - 1], w[i], 4, 2, 1) for i in range(1, len(w)))
+        self.up_samples = nn.ModuleList(
+            nn.ConvTranspose1d(w[i], w[i - 1], 4, 2, 1) for i in reversed(range(1, len(w)))
+        )
+        self.up_resblocks = nn.ModuleList(
+            ReleaseResBlock1d(w[i - 1], cond_dim, dropout) for i in reversed(range(1, len(w)))
+        )
+        self.out_norm, self.out_proj = nn.GroupNorm(min(8, w[0]), w[0]), nn.Conv1d(w[0], action_dim, 1)
+
+    def forward(self, x, c):
+        h = self.down_resblocks[0](self.in_proj(x.permute(0, 2, 1)), c)
+        skips = [h]
+        for down, block in zip(self.down_samples, self.down_resblocks[1:]):
+            h = block(down(h), c)
+            skips.append(h)
+        for up, block, skip in zip(self.up_samples, self.up_resblocks, reversed(skips[:-1])):
+            h = block(up(h) + skip, c)
+        return self.out_proj(F.silu(self.out_norm(h))).permute(0, 2, 1)
+
+
+class ReleaseNetwork(nn.Module):
+    """The release's `network`: cameras -> visual feature v [B, 128]; (x, t, s = cat(state, v) [B, 137]) ->
+    epsilon or velocity [B, 8, 7], conditioned on cat(time_embedding(t) [64], cond_proj(s) [128])."""
+
+    def __init__(self, n_cam, crop, dropout):
+        super().__init__()
+        self.encoders = nn.ModuleList(ReleaseCameraEncoder(crop) for _ in range(n_cam))
+        self.visual_proj = nn.Sequential(
+            nn.Linear(64 * n_cam, FEATURE_DIM), nn.LayerNorm(FEATURE_DIM), nn.ReLU(), nn.Dropout(dropout)
+        )
+        self.time_embedding = nn.Sequential(
+            ReleaseSinusoidal(64), nn.Linear(64, 128), nn.GELU(), nn.Linear(128, 64)
+        )
+        state_dim = PROPRIO_DIM + FEATURE_DIM
+        self.cond_proj = nn.Sequential(
+            nn.Linear(state_dim, 128), nn.LayerNorm(128), nn.ReLU(), nn.Dropout(dropout)
+        )
+        self.unet = ReleaseUnet1d(cond_dim=64 + 128, dropout=dropout)
+
+    def visual(self, rgb):
+        """rgb float [B, n_cam, 3, H, W] in 0..255 -> [B, 128]."""
+        return self.visual_proj(torch.cat([enc(rgb[:, i]) for i, enc in enumerate(self.encoders)], dim=-1))
+
+    def forward(self, x, t, s):
+        """x [B, 8, 7], t [B] (step or raw time, no scaling), s [B, 137] -> [B, 8, 7]."""
+        t = t.to(
+            self.cond_proj[0].weight.dtype
+        )  # an integer step is exact in float32, as the release casts it
+        return self.unet(x, torch.cat([self.time_embedding(t), self.cond_proj(s)], dim=-1))
+
+
+def release_alpha_bar(steps, s=0.008):
+    """alpha_bar_t, t = 0 .. steps - 1, as the release computes it: cosine betas in float64, clipped to
+    [0, 0.999], cast to float32, then the cumulative product in float32 (within 1.2e-7 of
+    squared_cosine_alpha_bar; the rounding is the release's)."""
+    n = steps + 1  # the release's grid: linspace(0, T + 1, T + 1) / (T + 1), not i / T
+    x = np.linspace(0, n, n)
+    f = np.cos((x / n + s) / (1 + s) * np.pi * 0.5) ** 2
+    betas = np.clip(1 - (f / f[0])[1:] / (f / f[0])[:-1], 0, 0.999)
+    return torch.cumprod(1 - torch.tensor(betas, dtype=torch.float32), 0)
+
+
+class ReleasePolicy(nn.Module):
+    """pi_b of the HiRE release (arch "release"): same interface as BasePolicy.
+
+    cfg keys: policy ('diffusion' | 'flow'), cameras, image_size, crop, dropout, ddpm_steps (50), ddim_steps
+    (10), denoised_clip (1.0), flow_steps (20), camera_overrides (tool_hang's modified cameras, or None).
+    Buffers obs_min/obs_max (9) and action_min/action_max (7) are the release's normaliser, float64 as its
+    normalization.npz: proprio is normalised as 2 ((x - min) / (max - min + 1e-6) - 0.5) and the policy's
+    actions live in the normalised space (the env de-normalises them, env_side()).
+    """
+
+    def __init__(self, cfg):
+        super().__init__()
+        self.cfg = dict(cfg)
+        self.network = ReleaseNetwork(len(cfg["cameras"]), cfg["crop"], cfg["dropout"])
+        self.state_dim = PROPRIO_DIM + FEATURE_DIM
+        for name, n, value in (("obs_min", PROPRIO_DIM, -1), ("obs_max", PROPRIO_DIM, 1)) + (
+            ("action_min", ACTION_DIM, -1),
+            ("action_max", ACTION_DIM, 1),
+        ):
+            self.register_buffer(name, torch.full((n,), float(value), dtype=torch.float64))
+        self.register_buffer("alpha_bar", release_alpha_bar(cfg["ddpm_steps"]))
+
+    @property
+    def device(self):
+        return self.alpha_bar.device
+
+    @property
+    def unet(self):
+        """The denoiser's UNet (what --compile compiles)."""
+        return self.network.unet
+
+    def set_normalizer(self, obs_min, obs_max, action_min, action_max):
+        for name, v in zip(
+            ("obs_min", "obs_max", "action_min", "action_max"), (obs_min, obs_max, action_min, action_max)
+        ):
+            getattr(self, name).copy_(torch.as_tensor(np.asarray(v, np.float64)))
+
+    def _mode(self, train):
+        if self.network.training != train:  # BatchNorm, dropout and the random crop follow the mode
+            self.network.train(train)
+
+    # -- actions: the policy's space is the release's min-max normalised one
+    def normalize_actions(self, a):
+        """Dataset actions [..., 7] -> 2 (a - min) / (max - min + 1e-6) - 1 (the release's training data)."""
+        lo, hi = self.action_min.to(a.device), self.action_max.to(a.device)
+        return (2 * (a.double() - lo) / (hi - lo + 1e-6) - 1).to(a.dtype)
+
+    def policy_actions(self, a):
+        """Dataset actions numpy [..., 7] -> the same in the policy's action space (numpy float32)."""
+        return self.normalize_actions(torch.as_tensor(np.asarray(a, np.float32))).numpy()
+
+    def env_side(self):
+        """What the env does for this policy (ENV SETUP's release_env): de-normalise each action as
+        (a + 1) / 2 (max - min) + min, and render through the modified cameras if any."""
+        return {
+            "action_min": self.action_min.tolist(),
+            "action_max": self.action_max.tolist(),
+            "camera_overrides": self.cfg.get("camera_overrides"),
+        }
+
+    # -- state
+    def features(self, rgb, proprio, train=False):
+        """rgb uint8 [B, n_cam, H, W, 3], proprio [B, 9] -> s = cat(normalised proprio, v) [B, 137].
+
+        The proprio normalisation runs in float64 (the release normalises in numpy float64)."""
+        self._mode(train)
+        dtype = self.network.cond_proj[0].weight.dtype
+        x = torch.as_tensor(rgb, device=self.device).permute(0, 1, 4, 2, 3).to(dtype)
+        p = torch.as_tensor(proprio, device=self.device).double()
+        state = 2 * ((p - self.obs_min) / (self.obs_max - self.obs_min + 1e-6) - 0.5)
+        return torch.cat([state.to(dtype), self.network.visual(x)], dim=-1)
+
+    # -- training objective (bc_pretrain.py --arch release)
+    def loss(self, s, actions):
+        """s [B, 137], dataset actions [B, 8, 7] -> epsilon MSE (t ~ U{0..49}) or flow-matching MSE
+        (t ~ U(0, 1) clamped to [1e-5, 1 - 1e-5], x_t = t a + (1 - t) noise, target a - noise)."""
+        a = self.normalize_actions(actions)
+        noise, b = torch.randn_like(a), a.shape[0]
+        if self.cfg["policy"] == "diffusion":
+            t = torch.randint(0, self.cfg["ddpm_steps"], (b,), device=a.device)
+            ab = self.alpha_bar[t][:, None, None]
+            return F.mse_loss(self.network(ab.sqrt() * a + (1 - ab).sqrt() * noise, t, s), noise)
+        t = torch.rand(b, device=a.device).clamp(1e-5, 1 - 1e-5)
+        x_t = t[:, None, None] * a + (1 - t[:, None, None]) * noise
+        return F.mse_loss(self.network(x_t, t, s), a - noise)
+
+    # -- the deterministic map z -> action chunk used by DICE-RL
+    def ddim_timesteps(self):
+        """'leading' spacing over the 50 training steps: 45, 40, ..., 0."""
+        ratio = self.cfg["ddpm_steps"] // self.cfg["ddim_steps"]
+        return [i * ratio for i in range(self.cfg["ddim_steps"])][::-1]
+
+    @torch.no_grad()
+    def sample(self, s, z):
+        """s [B, 137], z [B, 8, 7] initial noise -> chunk [B, 8, 7] in the policy's (normalised) action space.
+
+        diffusion: DDIM (eta = 0), x0 clamped to +-denoised_clip and epsilon recomputed from the clamped x0
+        (without the recomputation outputs differ by up to 2.0); flow: Euler on the float32 grid
+        linspace(0, 1, n + 1), the raw time fed to the embedding, no final clamp."""
+        self._mode(False)
+        x, b = z, z.shape[0]
+        if self.cfg["policy"] == "flow":
+            grid = torch.linspace(0, 1, self.cfg["flow_steps"] + 1, device=x.device).to(x.dtype)
+            for k in range(self.cfg["flow_steps"]):
+                x = x + (grid[k + 1] - grid[k]) * self.network(x, grid[k].expand(b), s)
+            return x
+        steps, clip = self.ddim_timesteps(), self.cfg["denoised_clip"]
+        for i, t in enumerate(steps):
+            alpha = self.alpha_bar[t]
+            alpha_prev = self.alpha_bar[steps[i + 1]] if i + 1 < len(steps) else torch.ones_like(alpha)
+            sqrt_one_minus = (1.0 - alpha) ** 0.5
+            eps = self.network(x, torch.full((b,), t, device=x.device), s)
+            x0 = ((x - sqrt_one_minus * eps) / alpha**0.5).clamp(-clip, clip)
+            eps = (x - alpha**0.5 * x0) / sqrt_one_minus
+            x = alpha_prev**0.5 * x0 + (1.0 - alpha_prev).sqrt() * eps
+        return x
+
+    def act(self, rgb, proprio, z):
+        """Observation batch + noise (any device) -> action chunk (numpy [B, 8, 7], policy space)."""
+        with torch.no_grad():
+            return self.sample(self.features(rgb, proprio), z.to(self.device)).cpu().numpy()
+
+
+BASE_POLICY_ARCHS = {"project": BasePolicy, "release": ReleasePolicy}
+"""meta["arch"] -> class; checkpoints without meta["arch"] are "project"."""
+
 
 class CheckpointError(ValueError):
     """A checkpoint that does not fit: the message says why and what to do."""
@@ -2258,7 +2618,12 @@ def load_base_policy(path, task=None, cameras=None, image_size=None, fast_render
                 f"{path} was trained with {key}={meta['render'][key]!r}, but this run uses {key}={value!r}: "
                 f"train a base policy for these settings or run with the checkpoint's"
             )
-    policy = BasePolicy(meta["config"])
+    arch = meta.get("arch", "project")
+    if arch not in BASE_POLICY_ARCHS:
+        raise CheckpointError(
+            f"{path} has arch {arch!r}, which this script does not know (it knows {', '.join(BASE_POLICY_ARCHS)})"
+        )
+    policy = BASE_POLICY_ARCHS[arch](meta["config"])
     policy.load_state_dict(ckpt["ema"], strict=True)
     policy.eval().requires_grad_(False)
     return policy.to(device), ckpt
@@ -2442,8 +2807,15 @@ def chunk_noises(seed, nid, k):
     w = philox4x32((c0, c1, c2, torch.zeros_like(c0)), (seed & MASK32, (seed >> 32) & MASK32))
     u = [x.double() * 2.0**-32 for x in w]
     r0, r1 = (-2 * torch.log1p(-u[0])).sqrt(), (-2 * torch.log1p(-u[2])).sqrt()  # 1 - u in (0, 1]
-    z = torch.stack([r0 * torch.cos(2 * math.pi * u[1]), r0 * torch.sin(2 * math.pi * u[1]),
-                     r1 * torch.cos(2 * math.pi * u[3]), r1 * torch.sin(2 * math.pi * u[3])], -1)  # fmt: skip
+    z = torch.stack(
+        [
+            r0 * torch.cos(2 * math.pi * u[1]),
+            r0 * torch.sin(2 * math.pi * u[1]),
+            r1 * torch.cos(2 * math.pi * u[3]),
+            r1 * torch.sin(2 * math.pi * u[3]),
+        ],
+        -1,
+    )
     return z.reshape(*k.shape, NOISE_DIM).float()
 
 
@@ -2562,8 +2934,10 @@ class ChunkReplay:
             try:
                 rec = np.load(path, mmap_mode="r")
             except (OSError, ValueError) as e:
-                raise CheckpointError(f"replay segment {path} is missing or unreadable ({e}): the checkpoint "
-                                      f"needs it; copy the whole run directory") from None  # fmt: skip
+                raise CheckpointError(
+                    f"replay segment {path} is missing or unreadable ({e}): the checkpoint "
+                    f"needs it; copy the whole run directory"
+                ) from None
             if rec.dtype != self._record() or rec.shape != (end - first, self.num_envs):
                 raise CheckpointError(f"replay segment {path} does not match this run's replay layout")
             a, b = max(first, lo), min(end, total)
@@ -2641,13 +3015,379 @@ def polyak(target, source, tau):
 
 
 # ==== HIRE POTENTIAL ====
-# Encoders, potential, buffers and shaping: carried byte-identically by real_yam.py (tests/test_shared_blocks.py).
-import struct  # noqa: E402  (only the HiRE recipe needs these)
-import urllib.request  # noqa: E402
-import warnings  # noqa: E402
+# Shaping, potential and buffers of the paper's Sec. 4 (carried byte-identically by real_yam.py), read in
+# the paper's order: Eq. 6 first, then Phi (Eq. 5), then the buffers it is computed over.
+REWARD_MODES = ("hire", "positive-only", "no-pbrs", "raw-similarity")
 
-# ---------------------------------------------------------------- FROZEN ENCODERS
 
+# ---------------------------------------------------------------- SHAPING (Eq. 6 with w = w_dense / T_a)
+
+
+def shaped_reward(
+    r_sparse,
+    phi,
+    phi_next,
+    w_dense,
+    gamma,
+    chunk_len,
+    reward_mode,
+):
+    """Reward stored for one chunk transition s_t -> s_{t+h}; all arguments broadcast, e.g. [num_envs].
+
+    hire / positive-only: r_sparse + (w_dense / T_a) (gamma Phi(s_{t+h}) - Phi(s_t)), exact PBRS of the
+    chunk-level MDP the critic learns (gamma is the critic's per-chunk discount).
+    no-pbrs / raw-similarity: r_sparse + (w_dense / T_a) Phi(s_{t+h}) (App. "Reward Composition").
+    Pass as `phi` the value computed when s_t was observed (the previous transition's `phi_next`), not a
+    recomputation with newer buffers, so the discounted chunk sum telescopes: for fixed w over K chunks,
+    sum_k gamma^k r_k = sum_k gamma^k r_sparse_k + (w / T_a) (gamma^K Phi(s_K) - Phi(s_0)).
+    """
+    if reward_mode in ("hire", "positive-only"):
+        return r_sparse + (w_dense / chunk_len) * (gamma * phi_next - phi)
+    if reward_mode in ("no-pbrs", "raw-similarity"):
+        return r_sparse + (w_dense / chunk_len) * phi_next
+    raise ValueError(f"reward_mode {reward_mode!r}: not one of {REWARD_MODES}")
+
+
+# ---------------------------------------------------------------- HiRE POTENTIAL (paper Eq. 5)
+
+
+def flatten_features(tokens):
+    """Patch tokens [B, C, P, D] of C cameras -> state features [B, C*P*D] bfloat16.
+
+    Each token is L2-normalised and scaled by 1/sqrt(C*P), so the inner product of two flattened
+    states is sim(s, g) = (1/C) sum_c (1/P) sum_p <u_cp(s), u_cp(g)>, the camera-averaged patch-averaged
+    cosine similarity of App. "HiRE reward". Stored in bfloat16 (half the memory; < 1e-3 error in sim).
+    """
+    b, c, p, d = tokens.shape
+    u = F.normalize(tokens.float(), dim=-1) * (c * p) ** -0.5
+    return u.reshape(b, c * p * d).to(torch.bfloat16)
+
+
+def similarity(x, refs):
+    """sim of N states to M references: x [N, F], refs [M, F] (flatten_features, bf16) -> [N, M] float32.
+
+    x @ refs^T at bf16 GEMM speed with float32-level accuracy and no float32 copy of the store. A bf16
+    GEMM accumulates in float32 but rounds its *output* to bf16 (error up to 2e-3 near sim = 1, ~3e-4 in
+    Phi). On CUDA, where torch has it, one GEMM with a float32 output (`torch.mm(..., out_dtype=...)`);
+    elsewhere two bf16 GEMMs: y1 = x refs^T (rounded), then y2 = x refs^T - y1, whose subtraction happens
+    in float32 inside the second GEMM (addmm, beta = -1) before y2 is rounded relative to its own tiny size,
+    so y1 + y2 is good to ~1e-6 (benchmarks/potential.py; tests/test_device.py checks it against float64).
+    """
+    n, m = x.shape[0], refs.shape[0]
+    if m == 0:
+        return torch.empty(n, 0, dtype=torch.float32, device=x.device)
+    x = x.to(torch.bfloat16)
+    rt = refs.to(x.device, torch.bfloat16).T
+    if x.is_cuda:
+        try:
+            return torch.mm(x, rt, out_dtype=torch.float32)
+        except (TypeError, RuntimeError, NotImplementedError):
+            pass  # a torch without the mixed-precision GEMM: the two-GEMM form below
+    if n > 1 and x.numel() == 1_572_864:
+        # torch 2.13's CPU bf16 GEMM dies of SIGFPE (no traceback) when its left operand has exactly this
+        # many elements and more than one row, e.g. 8 DINOv2 states of 2 x 256 x 384: one zero row more
+        x = torch.cat([x, x.new_zeros(1, x.shape[1])])
+    y1 = x @ rt
+    return (y1.float() + torch.addmm(y1, x, rt, beta=-1).float())[:n]
+
+
+def log_mean_exp(sim, kappa):
+    """L^kappa_B = (1/kappa) log mean_g exp(kappa sim(s, g)): sim [N, M], M > 0 -> [N] (the operator L of paper Sec. 4.1).
+
+    logsumexp minus log M: exact and stable for any kappa (kappa -> inf gives max_g sim).
+    """
+    assert sim.shape[-1] > 0, "log-mean-exp over an empty buffer"
+    return (torch.logsumexp(kappa * sim, dim=-1) - math.log(sim.shape[-1])) / kappa
+
+
+def mixture_log_mean_exp(sims, weights, kappa):
+    """(1/kappa) log sum_i w_i mean_{g in B_i} exp(kappa sim): sims [N, M_i] -> [N].
+
+    Empty parts (M_i = 0) and zero weights drop out and the remaining weights are renormalised, so the
+    online part of B+ gets weight rho only once it is non-empty (paper Sec. 4.2). All parts empty -> 0.
+    """
+    terms, total = [], 0.0
+    for sim, w in zip(sims, weights):
+        if sim.shape[-1] > 0 and w > 0:
+            terms.append(kappa * sim + math.log(w / sim.shape[-1]))
+            total += w
+    if not terms:
+        return torch.zeros(sims[0].shape[0], device=sims[0].device)
+    return (torch.logsumexp(torch.cat(terms, dim=-1), dim=-1) - math.log(total)) / kappa
+
+
+def hire_potential(
+    x,
+    pos_offline,
+    pos_online,
+    neg,
+    *,
+    kappa_pos,
+    contrast_weight,
+    kappa_neg,
+    pos_online_weight,
+):
+    """Phi_HiRE(s) = L^{kappa+}_{B+}(sim) - lambda L^{kappa-}_{B-}(sim) (Eq. 5), the exact expectation.
+
+    x [N, F] state features; pos_offline [M_off, F], pos_online [M_on, F], neg [M_neg, F] (or None)
+    reference features, all from flatten_features. Returns [N] float32.
+    B+ is the mixture (1 - rho) B+_off + rho B+_on, rho = pos_online_weight once B+_on is non-empty.
+    An empty (or None) B- contributes 0. The paper derives kappa- = lambda * kappa+ (finalize_args resolves
+    it when --kappa-neg is not given); both may be set independently for ablations.
+    """
+    phi = mixture_log_mean_exp(
+        [similarity(x, pos_offline), similarity(x, pos_online)],
+        [1.0 - pos_online_weight, pos_online_weight],
+        kappa_pos,
+    )
+    if neg is not None and neg.shape[0] > 0 and contrast_weight != 0:
+        phi = phi - contrast_weight * log_mean_exp(similarity(x, neg), kappa_neg)
+    return phi
+
+
+def per_camera_similarity(x, refs, num_cameras):
+    """Per-camera sim: x [N, F], refs [K, F] (F = C*P*D) -> [N, C, K] float32, each (1/P) sum_p cos.
+
+    A camera's slice of a flattened state carries the factor 1/sqrt(C*P), so its products sum to
+    sim_c / C; multiplying by C restores the per-camera patch-averaged cosine.
+    """
+    n, k = x.shape[0], refs.shape[0]
+    xc = x.reshape(n, num_cameras, -1).float()
+    rc = refs.reshape(k, num_cameras, -1).to(x.device, torch.float32)
+    return torch.stack([xc[:, c] @ rc[:, c].T for c in range(num_cameras)], dim=1) * num_cameras
+
+
+def sampled_hire_potential(
+    x,
+    pos_offline,
+    pos_online,
+    neg,
+    ref_samples,
+    num_cameras,
+    *,
+    kappa_pos,
+    contrast_weight,
+    pos_online_weight,
+    generator=None,
+):
+    """The HiRE release's sampled potential (`--ref-samples K`), for comparison only: x [N, F] -> [N].
+
+    Differences from Eq. 5: K references are drawn per buffer at every call (with
+    replacement, the same K for the whole batch; for B+, round(rho*K) from the online part once it is
+    non-empty and the rest from the offline part), ONE temperature kappa_pos for both buffers, no
+    -log K term, and the log-sum-exp is taken per camera and the cameras' potentials are averaged.
+    Phi is therefore noisy from call to call.
+    """
+
+    def draw(buf, count):
+        idx = torch.randint(buf.shape[0], (count,), generator=generator)
+        return buf[idx.to(buf.device)]
+
+    n_on = round(pos_online_weight * ref_samples) if pos_online.shape[0] > 0 else 0
+    parts = [draw(pos_online, n_on)] if n_on else []
+    if pos_offline.shape[0] > 0:
+        parts.append(draw(pos_offline, ref_samples - n_on))
+    elif pos_online.shape[0] > 0 and n_on < ref_samples:
+        parts.append(draw(pos_online, ref_samples - n_on))
+    phi = torch.zeros(x.shape[0], num_cameras, device=x.device)
+    if parts:
+        sim_pos = per_camera_similarity(x, torch.cat(parts), num_cameras)
+        phi = phi + torch.logsumexp(kappa_pos * sim_pos, dim=-1) / kappa_pos
+    if neg is not None and neg.shape[0] > 0 and contrast_weight != 0:
+        sim_neg = per_camera_similarity(x, draw(neg, ref_samples), num_cameras)
+        phi = phi - contrast_weight * torch.logsumexp(kappa_pos * sim_neg, dim=-1) / kappa_pos
+    return phi.mean(dim=1)
+
+
+def raw_similarity_potential(x, goal):
+    """Phi_raw(s) = sim(s, g*) (the `raw-similarity` ablation; Sec. 5.4): x [N, F], goal [F] -> [N]."""
+    return similarity(x, goal.reshape(1, -1))[:, 0]
+
+
+class HirePotential:
+    """Phi(s) for the chosen `--reward-mode`, over pos_buffer / neg_buffer: x [N, F] -> [N] float32.
+
+    hire / no-pbrs: Eq. 5; positive-only: the B- term dropped (App. "Buffer Design");
+    raw-similarity: sim(s, g*) with `goal` [F] = last frame of the first expert demo (App. "Reward
+    Composition"). ref_samples > 0 switches to the release's sampled variant (sampled_hire_potential).
+    """
+
+    def __init__(
+        self,
+        pos_buffer,
+        neg_buffer,
+        *,
+        kappa_pos,
+        contrast_weight,
+        kappa_neg,
+        pos_online_weight,
+        reward_mode,
+        ref_samples,
+        num_cameras,
+        goal,
+        seed,
+    ):
+        self.pos_buffer, self.neg_buffer = pos_buffer, neg_buffer
+        self.kappa_pos, self.contrast_weight, self.kappa_neg = kappa_pos, contrast_weight, kappa_neg
+        self.pos_online_weight, self.reward_mode = pos_online_weight, reward_mode
+        self.ref_samples, self.num_cameras, self.goal = ref_samples, num_cameras, goal
+        self.generator = torch.Generator().manual_seed(seed)  # only the sampled variant draws
+
+    def __call__(self, x):
+        if self.reward_mode == "raw-similarity":
+            return raw_similarity_potential(x, self.goal)
+        neg = None if self.reward_mode == "positive-only" else self.neg_buffer.features()
+        pos_off, pos_on = self.pos_buffer.offline, self.pos_buffer.online.features()
+        if self.ref_samples > 0:
+            return sampled_hire_potential(
+                x,
+                pos_off,
+                pos_on,
+                neg,
+                self.ref_samples,
+                self.num_cameras,
+                kappa_pos=self.kappa_pos,
+                contrast_weight=self.contrast_weight,
+                pos_online_weight=self.pos_online_weight,
+                generator=self.generator,
+            )
+        return hire_potential(
+            x,
+            pos_off,
+            pos_on,
+            neg,
+            kappa_pos=self.kappa_pos,
+            contrast_weight=self.contrast_weight,
+            kappa_neg=self.kappa_neg,
+            pos_online_weight=self.pos_online_weight,
+        )
+
+    def state_dict(self):
+        """Both buffers' online contents and the sampler's RNG, for an exact resume."""
+        pos, neg = self.pos_buffer.state_dict(), self.neg_buffer.state_dict()
+        return {"pos": pos, "neg": neg, "rng": self.generator.get_state()}
+
+    def load_state_dict(self, state):
+        self.pos_buffer.load_state_dict(state["pos"])
+        self.neg_buffer.load_state_dict(state["neg"])
+        self.generator.set_state(state["rng"])
+
+
+# ---------------------------------------------------------------- BUFFERS (B+ = B+_off mixed with B+_on, B-)
+class FeatureFIFO:
+    """First-in-first-out store of reference features: at most `capacity` rows [capacity, dim] bfloat16.
+
+    B+_on and B- of paper Sec. 4.2 (capacity 128; 1024 for tool_hang's B- in the release).
+    Preallocated, so adding never reallocates; the oldest rows are overwritten first.
+    """
+
+    def __init__(self, capacity, dim, device="cpu"):
+        assert capacity > 0
+        self.capacity, self.dim = capacity, dim
+        self.data = torch.zeros(capacity, dim, dtype=torch.bfloat16, device=device)
+        self.next = 0  # slot of the next write
+        self.size = 0
+        self.total_added = 0
+
+    def __len__(self):
+        return self.size
+
+    def add(self, feats):
+        """Append rows feats [n, dim] (oldest first); beyond capacity the oldest stored rows are dropped."""
+        feats = feats.reshape(-1, self.dim)
+        self.total_added += feats.shape[0]
+        feats = feats[-self.capacity :]  # of one oversized batch only the newest rows survive
+        n = feats.shape[0]
+        idx = (self.next + torch.arange(n)) % self.capacity
+        self.data[idx.to(self.data.device)] = feats.to(self.data.device, torch.bfloat16)
+        self.next = (self.next + n) % self.capacity
+        self.size = min(self.size + n, self.capacity)
+
+    def features(self):
+        """The stored rows [size, dim] in storage order (a view, no copy; order is irrelevant to Phi)."""
+        return self.data[: self.size]
+
+    def ordered(self):
+        """The stored rows [size, dim], oldest first (a copy)."""
+        if self.size < self.capacity:
+            return self.data[: self.size].clone()
+        return torch.cat((self.data[self.next :], self.data[: self.next]))
+
+    def state_dict(self):
+        return {"capacity": self.capacity, "features": self.ordered().cpu(), "total_added": self.total_added}
+
+    def load_state_dict(self, state):
+        assert state["capacity"] == self.capacity, (state["capacity"], self.capacity)
+        self.next = self.size = 0
+        self.data.zero_()
+        self.add(state["features"])
+        self.total_added = state["total_added"]
+
+
+def offline_frame_indices(demo_lengths, stride=5, max_refs=4096):
+    """(demo, frame) pairs of B+_off: every `stride`-th frame of each demo, first and last frame included.
+
+    Above `max_refs` (`--pos-offline-max`) the list is subsampled uniformly: evenly spaced over the
+    concatenated list, so every demo and every phase keeps its share, deterministically.
+    """
+    pairs = []
+    for demo, length in enumerate(demo_lengths):
+        if length <= 0:
+            continue
+        frames = list(range(0, length, stride))
+        if frames[-1] != length - 1:
+            frames.append(length - 1)
+        pairs += [(demo, t) for t in frames]
+    if len(pairs) > max_refs:
+        keep = np.round(np.linspace(0, len(pairs) - 1, max_refs)).astype(int)
+        pairs = [pairs[i] for i in keep]
+    return pairs
+
+
+class PositiveBuffer:
+    """B+ = B+_off (fixed expert-demo references [M_off, F]) + B+_on (FIFO of online success frames).
+
+    Only the online part is saved in state_dict: the offline part is re-encoded from the demos at start-up
+    (4096 references are 1.6 GB), and its size is checked on load.
+    """
+
+    def __init__(self, offline, online_capacity=128):
+        self.offline = offline.to(torch.bfloat16)
+        self.online = FeatureFIFO(online_capacity, offline.shape[1], device=offline.device)
+
+    def __len__(self):
+        return self.offline.shape[0] + len(self.online)
+
+    def add_online(self, feats):
+        """feats [n, F]: terminal frames of successful training episodes."""
+        self.online.add(feats)
+
+    def state_dict(self):
+        return {"offline_count": self.offline.shape[0], "online": self.online.state_dict()}
+
+    def load_state_dict(self, state):
+        assert state["offline_count"] == self.offline.shape[0], (
+            "offline references differ from the checkpoint's"
+        )
+        self.online.load_state_dict(state["online"])
+
+
+def encode_states(encoder, rgb, batch_size=64, amp_bf16=False):
+    """Camera frames [B, C, H, W, 3] uint8 -> state features [B, C*P*D] bfloat16 (flatten_features)."""
+    b, c = rgb.shape[:2]
+    frames = torch.as_tensor(rgb).reshape(b * c, *rgb.shape[2:])
+    tokens = torch.cat(
+        [encoder.encode(frames[i : i + batch_size], amp_bf16) for i in range(0, b * c, batch_size)]
+    )
+    return flatten_features(tokens.reshape(b, c, *tokens.shape[1:]))
+
+
+# ==== END HIRE POTENTIAL ====
+
+
+# ==== FROZEN ENCODERS ====
+# The frozen patch encoders the potential reads (paper Sec. 4.1: DINOv2 by default), their weights and
+# loading rules; nothing here is trained. Carried byte-identically by real_yam.py.
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 
@@ -2668,10 +3408,10 @@ class FrozenPatchEncoder(nn.Module):
     weights_source: str = "unset"  # recorded in the run's config: never silently random
 
     @property
-    def num_patches(self) -> int:
+    def num_patches(self):
         return (self.image_size // self.patch_size) ** 2
 
-    def preprocess(self, images: torch.Tensor) -> torch.Tensor:
+    def preprocess(self, images):
         """images: [B, H, W, 3] uint8 RGB -> [B, 3, S, S] float32, resized and normalised.
 
         The paper resizes every frame to 224 x 224 (App. "HiRE reward"); no crop, so the whole view is
@@ -2690,7 +3430,7 @@ class FrozenPatchEncoder(nn.Module):
         return (x - mean) / std
 
     @torch.inference_mode()
-    def encode(self, images: torch.Tensor, amp_bf16: bool = False) -> torch.Tensor:
+    def encode(self, images, amp_bf16=False):
         """images: [B, H, W, 3] uint8 -> patch tokens [B, P, D] float32 (not L2-normalised).
 
         `amp_bf16` runs the ViT under bfloat16 autocast (about 4x faster on CPUs with AMX; cosine to the
@@ -2703,7 +3443,7 @@ class FrozenPatchEncoder(nn.Module):
             return self(x).float()
 
 
-def interpolate_pos_embed(pos_embed: torch.Tensor, h0: int, w0: int, offset: float = 0.1) -> torch.Tensor:
+def interpolate_pos_embed(pos_embed, h0, w0, offset=0.1):
     """DINOv2's position-embedding resize: [1, 1 + M*M, D] -> [1, 1 + h0*w0, D] (CLS entry kept).
 
     DINOv2 resizes with a *scale factor* (h0 + 0.1) / M rather than `size=(h0, w0)`: PyTorch then maps
@@ -2734,12 +3474,12 @@ def interpolate_pos_embed(pos_embed: torch.Tensor, h0: int, w0: int, offset: flo
 class DinoPatchEmbed(nn.Module):
     """Conv2d stride 14: [B, 3, H, W] -> [B, (H/14)*(W/14), D], patches in row-major order."""
 
-    def __init__(self, patch_size: int, embed_dim: int):
+    def __init__(self, patch_size, embed_dim):
         super().__init__()
         self.patch_size = patch_size
         self.proj = nn.Conv2d(3, embed_dim, kernel_size=patch_size, stride=patch_size)
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
+    def forward(self, x):
         assert x.shape[-2] % self.patch_size == 0 and x.shape[-1] % self.patch_size == 0, x.shape
         return self.proj(x).flatten(2).transpose(1, 2)
 
@@ -2747,13 +3487,13 @@ class DinoPatchEmbed(nn.Module):
 class DinoAttention(nn.Module):
     """Fused-qkv multi-head self-attention: [B, N, D] -> [B, N, D]."""
 
-    def __init__(self, dim: int, num_heads: int):
+    def __init__(self, dim, num_heads):
         super().__init__()
         self.num_heads = num_heads
         self.qkv = nn.Linear(dim, 3 * dim)
         self.proj = nn.Linear(dim, dim)
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
+    def forward(self, x):
         b, n, d = x.shape
         # DINOv2's layout: (B, N, 3, heads, head_dim) -> q, k, v in that order.
         qkv = self.qkv(x).reshape(b, n, 3, self.num_heads, d // self.num_heads).permute(2, 0, 3, 1, 4)
@@ -2765,30 +3505,30 @@ class DinoAttention(nn.Module):
 class LayerScale(nn.Module):
     """Per-channel learned scale `gamma` [D] on a residual branch (DINOv2's `ls1` / `ls2`)."""
 
-    def __init__(self, dim: int, init_value: float = 1e-5):
+    def __init__(self, dim, init_value=1e-5):
         super().__init__()
         self.gamma = nn.Parameter(torch.full((dim,), init_value))
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
+    def forward(self, x):
         return x * self.gamma
 
 
 class DinoMlp(nn.Module):
     """fc1 -> exact (erf) GELU -> fc2: [B, N, D] -> [B, N, D]."""
 
-    def __init__(self, dim: int, hidden: int):
+    def __init__(self, dim, hidden):
         super().__init__()
         self.fc1 = nn.Linear(dim, hidden)
         self.fc2 = nn.Linear(hidden, dim)
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
+    def forward(self, x):
         return self.fc2(F.gelu(self.fc1(x)))
 
 
 class DinoBlock(nn.Module):
     """Pre-norm block with LayerScale: x + ls1(attn(norm1(x))), then x + ls2(mlp(norm2(x)))."""
 
-    def __init__(self, dim: int, num_heads: int, mlp_ratio: int):
+    def __init__(self, dim, num_heads, mlp_ratio):
         super().__init__()
         self.norm1 = nn.LayerNorm(dim, eps=1e-6)
         self.attn = DinoAttention(dim, num_heads)
@@ -2797,7 +3537,7 @@ class DinoBlock(nn.Module):
         self.mlp = DinoMlp(dim, dim * mlp_ratio)
         self.ls2 = LayerScale(dim)
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
+    def forward(self, x):
         x = x + self.ls1(self.attn(self.norm1(x)))
         return x + self.ls2(self.mlp(self.norm2(x)))
 
@@ -2813,13 +3553,13 @@ class DinoV2(FrozenPatchEncoder):
 
     def __init__(
         self,
-        embed_dim: int = 384,
-        depth: int = 12,
-        num_heads: int = 6,
-        mlp_ratio: int = 4,
-        patch_size: int = 14,
-        pretrain_size: int = 518,
-        image_size: int = 224,
+        embed_dim=384,
+        depth=12,
+        num_heads=6,
+        mlp_ratio=4,
+        patch_size=14,
+        pretrain_size=518,
+        image_size=224,
     ):
         super().__init__()
         self.image_size, self.patch_size, self.embed_dim = image_size, patch_size, embed_dim
@@ -2843,7 +3583,7 @@ class DinoV2(FrozenPatchEncoder):
                 nn.init.trunc_normal_(mod.weight, std=0.02)
                 nn.init.zeros_(mod.bias)
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
+    def forward(self, x):
         h0, w0 = x.shape[-2] // self.patch_size, x.shape[-1] // self.patch_size
         tokens = self.patch_embed(x)
         # As DINOv2: joining the float32 CLS token promotes the tokens to float32 (so under bf16 autocast
@@ -2858,12 +3598,12 @@ class DinoV2(FrozenPatchEncoder):
 class SiglipEmbeddings(nn.Module):
     """Patch conv (stride 16) + learned position embedding: [B, 3, 224, 224] -> [B, 196, 768]."""
 
-    def __init__(self, embed_dim: int, patch_size: int, num_patches: int):
+    def __init__(self, embed_dim, patch_size, num_patches):
         super().__init__()
         self.patch_embedding = nn.Conv2d(3, embed_dim, kernel_size=patch_size, stride=patch_size)
         self.position_embedding = nn.Embedding(num_patches, embed_dim)
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
+    def forward(self, x):
         tokens = self.patch_embedding(x).flatten(2).transpose(1, 2)
         assert tokens.shape[1] == self.position_embedding.num_embeddings, "SigLIP runs at 224 px only"
         return tokens + self.position_embedding.weight.to(tokens.dtype)
@@ -2872,13 +3612,13 @@ class SiglipEmbeddings(nn.Module):
 class SiglipAttention(nn.Module):
     """Multi-head attention with separate q/k/v/out projections: [B, N, D] -> [B, N, D]."""
 
-    def __init__(self, dim: int, num_heads: int):
+    def __init__(self, dim, num_heads):
         super().__init__()
         self.num_heads = num_heads
         self.q_proj, self.k_proj = nn.Linear(dim, dim), nn.Linear(dim, dim)
         self.v_proj, self.out_proj = nn.Linear(dim, dim), nn.Linear(dim, dim)
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
+    def forward(self, x):
         b, n, d = x.shape
 
         def heads(t):  # [B, N, D] -> [B, heads, N, head_dim]
@@ -2893,26 +3633,26 @@ class SiglipAttention(nn.Module):
 class SiglipMlp(nn.Module):
     """fc1 -> tanh-approximate GELU -> fc2 (SigLIP's `gelu_pytorch_tanh`)."""
 
-    def __init__(self, dim: int, hidden: int):
+    def __init__(self, dim, hidden):
         super().__init__()
         self.fc1 = nn.Linear(dim, hidden)
         self.fc2 = nn.Linear(hidden, dim)
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
+    def forward(self, x):
         return self.fc2(F.gelu(self.fc1(x), approximate="tanh"))
 
 
 class SiglipLayer(nn.Module):
     """Pre-norm encoder layer without LayerScale: [B, N, D] -> [B, N, D]."""
 
-    def __init__(self, dim: int, num_heads: int, mlp_dim: int):
+    def __init__(self, dim, num_heads, mlp_dim):
         super().__init__()
         self.layer_norm1 = nn.LayerNorm(dim, eps=1e-6)
         self.self_attn = SiglipAttention(dim, num_heads)
         self.layer_norm2 = nn.LayerNorm(dim, eps=1e-6)
         self.mlp = SiglipMlp(dim, mlp_dim)
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
+    def forward(self, x):
         x = x + self.self_attn(self.layer_norm1(x))
         return x + self.mlp(self.layer_norm2(x))
 
@@ -2920,11 +3660,11 @@ class SiglipLayer(nn.Module):
 class SiglipEncoder(nn.Module):
     """The stack of layers, under the checkpoint's name `encoder.layers.N`."""
 
-    def __init__(self, dim: int, depth: int, num_heads: int, mlp_dim: int):
+    def __init__(self, dim, depth, num_heads, mlp_dim):
         super().__init__()
         self.layers = nn.ModuleList([SiglipLayer(dim, num_heads, mlp_dim) for _ in range(depth)])
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
+    def forward(self, x):
         for layer in self.layers:
             x = layer(x)
         return x
@@ -2937,14 +3677,14 @@ class SiglipMapHead(nn.Module):
     needed for a strict load and gives the pooled embedding for free.
     """
 
-    def __init__(self, dim: int, num_heads: int, mlp_dim: int):
+    def __init__(self, dim, num_heads, mlp_dim):
         super().__init__()
         self.probe = nn.Parameter(torch.randn(1, 1, dim) * 0.02)
         self.attention = nn.MultiheadAttention(dim, num_heads, batch_first=True)
         self.layernorm = nn.LayerNorm(dim, eps=1e-6)
         self.mlp = SiglipMlp(dim, mlp_dim)
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
+    def forward(self, x):
         probe = self.probe.expand(x.shape[0], -1, -1).to(x.dtype)
         pooled = self.attention(probe, x, x, need_weights=False)[0]
         pooled = pooled + self.mlp(self.layernorm(pooled))
@@ -2961,12 +3701,12 @@ class SiglipViT(FrozenPatchEncoder):
 
     def __init__(
         self,
-        embed_dim: int = 768,
-        depth: int = 12,
-        num_heads: int = 12,
-        mlp_dim: int = 3072,
-        patch_size: int = 16,
-        image_size: int = 224,
+        embed_dim=768,
+        depth=12,
+        num_heads=12,
+        mlp_dim=3072,
+        patch_size=16,
+        image_size=224,
     ):
         super().__init__()
         self.image_size, self.patch_size, self.embed_dim = image_size, patch_size, embed_dim
@@ -2977,10 +3717,10 @@ class SiglipViT(FrozenPatchEncoder):
         self.post_layernorm = nn.LayerNorm(embed_dim, eps=1e-6)
         self.head = SiglipMapHead(embed_dim, num_heads, mlp_dim)
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
+    def forward(self, x):
         return self.post_layernorm(self.encoder(self.embeddings(x)))
 
-    def pooled(self, x: torch.Tensor) -> torch.Tensor:
+    def pooled(self, x):
         return self.head(self(x))
 
 
@@ -2995,14 +3735,14 @@ class PixelPatches(FrozenPatchEncoder):
     checkpoint cannot be downloaded; it is NOT the paper's reward encoder and knows no semantics.
     """
 
-    def __init__(self, image_size: int = 224, patch_size: int = 14):
+    def __init__(self, image_size=224, patch_size=14):
         super().__init__()
         self.image_size, self.patch_size, self.embed_dim = image_size, patch_size, 3 * patch_size**2
         self.mean, self.std, self.resize_mode = (0.0, 0.0, 0.0), (1.0, 1.0, 1.0), "bilinear"
         self.weights_source = "none (pixel patches)"
         self.register_buffer("device_probe", torch.empty(0), persistent=False)  # no weights, but a device
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
+    def forward(self, x):
         patches = F.unfold(x, kernel_size=self.patch_size, stride=self.patch_size).transpose(1, 2)
         return patches - patches.mean(dim=-1, keepdim=True)
 
@@ -3023,7 +3763,7 @@ SAFETENSORS_DTYPES = {
 }
 
 
-def read_safetensors(path: str | os.PathLike, prefix: str = "") -> dict[str, torch.Tensor]:
+def read_safetensors(path, prefix=""):
     """Read a .safetensors file into {name: CPU tensor} without the `safetensors` package.
 
     Only tensors whose names start with `prefix` are read (SigLIP's file also holds the text tower).
@@ -3058,33 +3798,6 @@ def read_safetensors(path: str | os.PathLike, prefix: str = "") -> dict[str, tor
         buf = torch.from_numpy(np.array(data[begin:end]))
         tensors[name] = buf.view(dtype).reshape(shape) if nbytes else torch.empty(shape, dtype=dtype)
     return tensors
-
-
-def write_safetensors(
-    tensors: dict[str, torch.Tensor], path: str | os.PathLike, metadata: dict | None = None
-):
-    """Write {name: tensor} as a .safetensors file (header padded with spaces to 8-byte alignment)."""
-    names = {v: k for k, v in SAFETENSORS_DTYPES.items()}
-    header, blobs, offset = {}, [], 0
-    for name in sorted(tensors):
-        t = tensors[name].detach().cpu().contiguous()
-        blob = t.reshape(-1).view(torch.uint8).numpy().tobytes() if t.numel() else b""
-        header[name] = {
-            "dtype": names[t.dtype],
-            "shape": list(t.shape),
-            "data_offsets": [offset, offset + len(blob)],
-        }
-        blobs.append(blob)
-        offset += len(blob)
-    if metadata:
-        header["__metadata__"] = {str(k): str(v) for k, v in metadata.items()}
-    text = json.dumps(header, separators=(",", ":")).encode()
-    text += b" " * (-len(text) % 8)
-    with open(path, "wb") as f:
-        f.write(struct.pack("<Q", len(text)))
-        f.write(text)
-        for blob in blobs:
-            f.write(blob)
 
 
 # ---- loading rules: explicit path, then the cache, then a download; random only when asked ----
@@ -3122,21 +3835,13 @@ class RandomEncoderWeightsWarning(UserWarning):
     """The reward encoder runs with random weights: the potential is NOT the paper's."""
 
 
-def _download(url: str, dst: Path, timeout: float = 60.0):
-    """Fetch `url` to `dst` via a temporary file (an interrupted download never looks complete)."""
+def _download(url, dst):
+    """Fetch `url` to `dst` with torch.hub (it writes a temporary file and renames it when complete)."""
     dst.parent.mkdir(parents=True, exist_ok=True)
-    tmp = dst.with_name(dst.name + ".partial")
-    print(f"downloading {url} -> {dst}", file=sys.stderr)
-    try:
-        with urllib.request.urlopen(url, timeout=timeout) as response, open(tmp, "wb") as f:
-            while chunk := response.read(1 << 20):
-                f.write(chunk)
-        os.replace(tmp, dst)
-    finally:
-        tmp.unlink(missing_ok=True)
+    torch.hub.download_url_to_file(url, str(dst), progress=sys.stderr.isatty())
 
 
-def _cached_weights(name: str) -> list[Path]:
+def _cached_weights(name):
     """Cache locations to look at, in order: torch.hub's checkpoint dir, then (SigLIP) the HF hub cache."""
     url, filename, _ = ENCODER_WEIGHTS[name]
     paths = [Path(torch.hub.get_dir()) / "checkpoints" / filename]
@@ -3150,7 +3855,7 @@ def _cached_weights(name: str) -> list[Path]:
     return paths
 
 
-def read_state_dict(path: str | os.PathLike, prefix: str = "") -> dict[str, torch.Tensor]:
+def read_state_dict(path, prefix=""):
     """A checkpoint (.pth state dict or .safetensors) -> {key without `prefix`: tensor}, other keys dropped.
 
     torch.load with weights_only=True: a checkpoint is data, never code.
@@ -3165,9 +3870,7 @@ def read_state_dict(path: str | os.PathLike, prefix: str = "") -> dict[str, torc
     return state
 
 
-def load_encoder(
-    name: str = "dinov2_vits14", weights: str | None = None, download: bool = True
-) -> FrozenPatchEncoder:
+def load_encoder(name="dinov2_vits14", weights=None, download=True):
     """Build a frozen reward encoder and load its weights by the project's rules.
 
     name: "dinov2_vits14" (default), "siglip_vitb16", "siglip2_vitb16" or "pixel_patches".
@@ -3239,360 +3942,7 @@ def load_encoder(
     return model.eval().requires_grad_(False)
 
 
-# ---------------------------------------------------------------- HiRE POTENTIAL (paper Eq. 5)
-
-
-def flatten_features(tokens: torch.Tensor) -> torch.Tensor:
-    """Patch tokens [B, C, P, D] of C cameras -> state features [B, C*P*D] bfloat16.
-
-    Each token is L2-normalised and scaled by 1/sqrt(C*P), so the inner product of two flattened
-    states is sim(s, g) = (1/C) sum_c (1/P) sum_p <u_cp(s), u_cp(g)>, the camera-averaged patch-averaged
-    cosine similarity of App. "HiRE reward". Stored in bfloat16 (half the memory; < 1e-3 error in sim).
-    """
-    b, c, p, d = tokens.shape
-    u = F.normalize(tokens.float(), dim=-1) * (c * p) ** -0.5
-    return u.reshape(b, c * p * d).to(torch.bfloat16)
-
-
-def similarity(x: torch.Tensor, refs: torch.Tensor) -> torch.Tensor:
-    """sim of N states to M references: x [N, F], refs [M, F] (flatten_features, bf16) -> [N, M] float32.
-
-    x @ refs^T at bf16 GEMM speed with float32-level accuracy and no float32 copy of the store. A bf16
-    GEMM accumulates in float32 but rounds its *output* to bf16 (error up to 2e-3 near sim = 1, ~3e-4 in
-    Phi). On CUDA, where torch has it, one GEMM with a float32 output (`torch.mm(..., out_dtype=...)`);
-    elsewhere two bf16 GEMMs: y1 = x refs^T (rounded), then y2 = x refs^T - y1, whose subtraction happens
-    in float32 inside the second GEMM (addmm, beta = -1) before y2 is rounded relative to its own tiny size,
-    so y1 + y2 is good to ~1e-6 (benchmarks/potential.py; tests/test_device.py checks it against float64).
-    """
-    n, m = x.shape[0], refs.shape[0]
-    if m == 0:
-        return torch.empty(n, 0, dtype=torch.float32, device=x.device)
-    x = x.to(torch.bfloat16)
-    rt = refs.to(x.device, torch.bfloat16).T
-    if x.is_cuda:
-        try:
-            return torch.mm(x, rt, out_dtype=torch.float32)
-        except (TypeError, RuntimeError, NotImplementedError):
-            pass  # a torch without the mixed-precision GEMM: the two-GEMM form below
-    if n > 1 and x.numel() == 1_572_864:
-        # torch 2.13's CPU bf16 GEMM dies of SIGFPE (no traceback) when its left operand has exactly this
-        # many elements and more than one row, e.g. 8 DINOv2 states of 2 x 256 x 384: one zero row more
-        x = torch.cat([x, x.new_zeros(1, x.shape[1])])
-    y1 = x @ rt
-    return (y1.float() + torch.addmm(y1, x, rt, beta=-1).float())[:n]
-
-
-def log_mean_exp(sim: torch.Tensor, kappa: float) -> torch.Tensor:
-    """L^kappa_B = (1/kappa) log mean_g exp(kappa sim(s, g)): sim [N, M], M > 0 -> [N] (the operator L of paper Sec. 4.1).
-
-    logsumexp minus log M: exact and stable for any kappa (kappa -> inf gives max_g sim).
-    """
-    assert sim.shape[-1] > 0, "log-mean-exp over an empty buffer"
-    return (torch.logsumexp(kappa * sim, dim=-1) - math.log(sim.shape[-1])) / kappa
-
-
-def mixture_log_mean_exp(sims: list[torch.Tensor], weights: list[float], kappa: float) -> torch.Tensor:
-    """(1/kappa) log sum_i w_i mean_{g in B_i} exp(kappa sim): sims [N, M_i] -> [N].
-
-    Empty parts (M_i = 0) and zero weights drop out and the remaining weights are renormalised, so the
-    online part of B+ gets weight rho only once it is non-empty (paper Sec. 4.2). All parts empty -> 0.
-    """
-    terms, total = [], 0.0
-    for sim, w in zip(sims, weights):
-        if sim.shape[-1] > 0 and w > 0:
-            terms.append(kappa * sim + math.log(w / sim.shape[-1]))
-            total += w
-    if not terms:
-        return torch.zeros(sims[0].shape[0], device=sims[0].device)
-    return (torch.logsumexp(torch.cat(terms, dim=-1), dim=-1) - math.log(total)) / kappa
-
-
-def hire_potential(
-    x: torch.Tensor,
-    pos_offline: torch.Tensor,
-    pos_online: torch.Tensor,
-    neg: torch.Tensor | None,
-    kappa_pos: float = 10.0,
-    contrast_weight: float = 0.9,
-    kappa_neg: float | None = None,
-    pos_online_weight: float = 0.5,
-) -> torch.Tensor:
-    """Phi_HiRE(s) = L^{kappa+}_{B+}(sim) - lambda L^{kappa-}_{B-}(sim) (Eq. 5), the exact expectation.
-
-    x [N, F] state features; pos_offline [M_off, F], pos_online [M_on, F], neg [M_neg, F] (or None)
-    reference features, all from flatten_features. Returns [N] float32.
-    B+ is the mixture (1 - rho) B+_off + rho B+_on, rho = pos_online_weight once B+_on is non-empty.
-    An empty (or None) B- contributes 0. kappa_neg defaults to lambda * kappa_pos, the paper's
-    lambda = kappa-/kappa+; both may be set independently for ablations.
-    """
-    kappa_neg = contrast_weight * kappa_pos if kappa_neg is None else kappa_neg
-    phi = mixture_log_mean_exp(
-        [similarity(x, pos_offline), similarity(x, pos_online)],
-        [1.0 - pos_online_weight, pos_online_weight],
-        kappa_pos,
-    )
-    if neg is not None and neg.shape[0] > 0 and contrast_weight != 0:
-        phi = phi - contrast_weight * log_mean_exp(similarity(x, neg), kappa_neg)
-    return phi
-
-
-def per_camera_similarity(x: torch.Tensor, refs: torch.Tensor, num_cameras: int) -> torch.Tensor:
-    """Per-camera sim: x [N, F], refs [K, F] (F = C*P*D) -> [N, C, K] float32, each (1/P) sum_p cos.
-
-    A camera's slice of a flattened state carries the factor 1/sqrt(C*P), so its products sum to
-    sim_c / C; multiplying by C restores the per-camera patch-averaged cosine.
-    """
-    n, k = x.shape[0], refs.shape[0]
-    xc = x.reshape(n, num_cameras, -1).float()
-    rc = refs.reshape(k, num_cameras, -1).to(x.device, torch.float32)
-    return torch.stack([xc[:, c] @ rc[:, c].T for c in range(num_cameras)], dim=1) * num_cameras
-
-
-def sampled_hire_potential(
-    x: torch.Tensor,
-    pos_offline: torch.Tensor,
-    pos_online: torch.Tensor,
-    neg: torch.Tensor | None,
-    ref_samples: int,
-    num_cameras: int,
-    kappa_pos: float = 10.0,
-    contrast_weight: float = 0.9,
-    pos_online_weight: float = 0.5,
-    generator: torch.Generator | None = None,
-) -> torch.Tensor:
-    """The HiRE release's sampled potential (`--ref-samples K`), for comparison only: x [N, F] -> [N].
-
-    Differences from Eq. 5: K references are drawn per buffer at every call (with
-    replacement, the same K for the whole batch; for B+, round(rho*K) from the online part once it is
-    non-empty and the rest from the offline part), ONE temperature kappa_pos for both buffers, no
-    -log K term, and the log-sum-exp is taken per camera and the cameras' potentials are averaged.
-    Phi is therefore noisy from call to call.
-    """
-
-    def draw(buf: torch.Tensor, count: int) -> torch.Tensor:
-        idx = torch.randint(buf.shape[0], (count,), generator=generator)
-        return buf[idx.to(buf.device)]
-
-    n_on = round(pos_online_weight * ref_samples) if pos_online.shape[0] > 0 else 0
-    parts = [draw(pos_online, n_on)] if n_on else []
-    if pos_offline.shape[0] > 0:
-        parts.append(draw(pos_offline, ref_samples - n_on))
-    elif pos_online.shape[0] > 0 and n_on < ref_samples:
-        parts.append(draw(pos_online, ref_samples - n_on))
-    phi = torch.zeros(x.shape[0], num_cameras, device=x.device)
-    if parts:
-        sim_pos = per_camera_similarity(x, torch.cat(parts), num_cameras)
-        phi = phi + torch.logsumexp(kappa_pos * sim_pos, dim=-1) / kappa_pos
-    if neg is not None and neg.shape[0] > 0 and contrast_weight != 0:
-        sim_neg = per_camera_similarity(x, draw(neg, ref_samples), num_cameras)
-        phi = phi - contrast_weight * torch.logsumexp(kappa_pos * sim_neg, dim=-1) / kappa_pos
-    return phi.mean(dim=1)
-
-
-def raw_similarity_potential(x: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
-    """Phi_raw(s) = sim(s, g*) (the `raw-similarity` ablation; Sec. 5.4): x [N, F], goal [F] -> [N]."""
-    return similarity(x, goal.reshape(1, -1))[:, 0]
-
-
-class FeatureFIFO:
-    """First-in-first-out store of reference features: at most `capacity` rows [capacity, dim] bfloat16.
-
-    B+_on and B- of paper Sec. 4.2 (capacity 128; 1024 for tool_hang's B- in the release).
-    Preallocated, so adding never reallocates; the oldest rows are overwritten first.
-    """
-
-    def __init__(self, capacity: int, dim: int, device: str | torch.device = "cpu"):
-        assert capacity > 0
-        self.capacity, self.dim = capacity, dim
-        self.data = torch.zeros(capacity, dim, dtype=torch.bfloat16, device=device)
-        self.next = 0  # slot of the next write
-        self.size = 0
-        self.total_added = 0
-
-    def __len__(self) -> int:
-        return self.size
-
-    def add(self, feats: torch.Tensor):
-        """Append rows feats [n, dim] (oldest first); beyond capacity the oldest stored rows are dropped."""
-        feats = feats.reshape(-1, self.dim)
-        self.total_added += feats.shape[0]
-        feats = feats[-self.capacity :]  # of one oversized batch only the newest rows survive
-        n = feats.shape[0]
-        idx = (self.next + torch.arange(n)) % self.capacity
-        self.data[idx.to(self.data.device)] = feats.to(self.data.device, torch.bfloat16)
-        self.next = (self.next + n) % self.capacity
-        self.size = min(self.size + n, self.capacity)
-
-    def features(self) -> torch.Tensor:
-        """The stored rows [size, dim] in storage order (a view, no copy; order is irrelevant to Phi)."""
-        return self.data[: self.size]
-
-    def ordered(self) -> torch.Tensor:
-        """The stored rows [size, dim], oldest first (a copy)."""
-        if self.size < self.capacity:
-            return self.data[: self.size].clone()
-        return torch.cat((self.data[self.next :], self.data[: self.next]))
-
-    def state_dict(self) -> dict:
-        return {"capacity": self.capacity, "features": self.ordered().cpu(), "total_added": self.total_added}
-
-    def load_state_dict(self, state: dict):
-        assert state["capacity"] == self.capacity, (state["capacity"], self.capacity)
-        self.next = self.size = 0
-        self.data.zero_()
-        self.add(state["features"])
-        self.total_added = state["total_added"]
-
-
-def offline_frame_indices(
-    demo_lengths: list[int], stride: int = 5, max_refs: int = 4096
-) -> list[tuple[int, int]]:
-    """(demo, frame) pairs of B+_off: every `stride`-th frame of each demo, first and last frame included.
-
-    Above `max_refs` (`--pos-offline-max`) the list is subsampled uniformly: evenly spaced over the
-    concatenated list, so every demo and every phase keeps its share, deterministically.
-    """
-    pairs = []
-    for demo, length in enumerate(demo_lengths):
-        if length <= 0:
-            continue
-        frames = list(range(0, length, stride))
-        if frames[-1] != length - 1:
-            frames.append(length - 1)
-        pairs += [(demo, t) for t in frames]
-    if len(pairs) > max_refs:
-        keep = np.round(np.linspace(0, len(pairs) - 1, max_refs)).astype(int)
-        pairs = [pairs[i] for i in keep]
-    return pairs
-
-
-class PositiveBuffer:
-    """B+ = B+_off (fixed expert-demo references [M_off, F]) + B+_on (FIFO of online success frames).
-
-    Only the online part is saved in state_dict: the offline part is re-encoded from the demos at start-up
-    (4096 references are 1.6 GB), and its size is checked on load.
-    """
-
-    def __init__(self, offline: torch.Tensor, online_capacity: int = 128):
-        self.offline = offline.to(torch.bfloat16)
-        self.online = FeatureFIFO(online_capacity, offline.shape[1], device=offline.device)
-
-    def __len__(self) -> int:
-        return self.offline.shape[0] + len(self.online)
-
-    def add_online(self, feats: torch.Tensor):
-        """feats [n, F]: terminal frames of successful training episodes."""
-        self.online.add(feats)
-
-    def state_dict(self) -> dict:
-        return {"offline_count": self.offline.shape[0], "online": self.online.state_dict()}
-
-    def load_state_dict(self, state: dict):
-        assert state["offline_count"] == self.offline.shape[0], (
-            "offline references differ from the checkpoint's"
-        )
-        self.online.load_state_dict(state["online"])
-
-
-def encode_states(
-    encoder: FrozenPatchEncoder, rgb: torch.Tensor, batch_size: int = 64, amp_bf16: bool = False
-) -> torch.Tensor:
-    """Camera frames [B, C, H, W, 3] uint8 -> state features [B, C*P*D] bfloat16 (flatten_features)."""
-    b, c = rgb.shape[:2]
-    frames = torch.as_tensor(rgb).reshape(b * c, *rgb.shape[2:])
-    tokens = torch.cat(
-        [encoder.encode(frames[i : i + batch_size], amp_bf16) for i in range(0, b * c, batch_size)]
-    )
-    return flatten_features(tokens.reshape(b, c, *tokens.shape[1:]))
-
-
-REWARD_MODES = ("hire", "positive-only", "no-pbrs", "raw-similarity")
-
-
-class HirePotential:
-    """Phi(s) for the chosen `--reward-mode`, over pos_buffer / neg_buffer: x [N, F] -> [N] float32.
-
-    hire / no-pbrs: Eq. 5; positive-only: the B- term dropped (App. "Buffer Design");
-    raw-similarity: sim(s, g*) with `goal` [F] = last frame of the first expert demo (App. "Reward
-    Composition"). ref_samples > 0 switches to the release's sampled variant (sampled_hire_potential).
-    """
-
-    def __init__(
-        self,
-        pos_buffer: PositiveBuffer,
-        neg_buffer: FeatureFIFO,
-        kappa_pos: float = 10.0,
-        contrast_weight: float = 0.9,
-        kappa_neg: float | None = None,
-        pos_online_weight: float = 0.5,
-        reward_mode: str = "hire",
-        ref_samples: int = 0,
-        num_cameras: int = 2,
-        goal: torch.Tensor | None = None,
-        seed: int = 0,
-    ):
-        assert reward_mode in REWARD_MODES, reward_mode
-        assert reward_mode != "raw-similarity" or goal is not None, "raw-similarity needs the goal frame"
-        self.pos_buffer, self.neg_buffer = pos_buffer, neg_buffer
-        self.kappa_pos, self.contrast_weight, self.kappa_neg = kappa_pos, contrast_weight, kappa_neg
-        self.pos_online_weight, self.reward_mode = pos_online_weight, reward_mode
-        self.ref_samples, self.num_cameras, self.goal = ref_samples, num_cameras, goal
-        self.generator = torch.Generator().manual_seed(seed)  # only the sampled variant draws
-
-    def __call__(self, x: torch.Tensor) -> torch.Tensor:
-        if self.reward_mode == "raw-similarity":
-            return raw_similarity_potential(x, self.goal)
-        neg = None if self.reward_mode == "positive-only" else self.neg_buffer.features()
-        pos_off, pos_on = self.pos_buffer.offline, self.pos_buffer.online.features()
-        if self.ref_samples > 0:
-            return sampled_hire_potential(
-                x, pos_off, pos_on, neg, self.ref_samples, self.num_cameras, self.kappa_pos,
-                self.contrast_weight, self.pos_online_weight, self.generator,
-            )  # fmt: skip
-        return hire_potential(
-            x, pos_off, pos_on, neg, self.kappa_pos, self.contrast_weight, self.kappa_neg,
-            self.pos_online_weight,
-        )  # fmt: skip
-
-    def state_dict(self) -> dict:
-        """Both buffers' online contents and the sampler's RNG, for an exact resume."""
-        pos, neg = self.pos_buffer.state_dict(), self.neg_buffer.state_dict()
-        return {"pos": pos, "neg": neg, "rng": self.generator.get_state()}
-
-    def load_state_dict(self, state: dict):
-        self.pos_buffer.load_state_dict(state["pos"])
-        self.neg_buffer.load_state_dict(state["neg"])
-        self.generator.set_state(state["rng"])
-
-
-# ---------------------------------------------------------------- SHAPING (Eq. 6 with w = w_dense / T_a)
-
-
-def shaped_reward(
-    r_sparse: torch.Tensor | float,
-    phi: torch.Tensor | float,
-    phi_next: torch.Tensor | float,
-    w_dense: torch.Tensor | float,
-    gamma: float = 0.99,
-    chunk_len: int = 8,
-    reward_mode: str = "hire",
-) -> torch.Tensor | float:
-    """Reward stored for one chunk transition s_t -> s_{t+h}; all arguments broadcast, e.g. [num_envs].
-
-    hire / positive-only: r_sparse + (w_dense / T_a) (gamma Phi(s_{t+h}) - Phi(s_t)), exact PBRS of the
-    chunk-level MDP the critic learns (gamma is the critic's per-chunk discount).
-    no-pbrs / raw-similarity: r_sparse + (w_dense / T_a) Phi(s_{t+h}) (App. "Reward Composition").
-    Pass as `phi` the value computed when s_t was observed (the previous transition's `phi_next`), not a
-    recomputation with newer buffers, so the discounted chunk sum telescopes: for fixed w over K chunks,
-    sum_k gamma^k r_k = sum_k gamma^k r_sparse_k + (w / T_a) (gamma^K Phi(s_K) - Phi(s_0)).
-    """
-    assert reward_mode in REWARD_MODES, reward_mode
-    if reward_mode in ("hire", "positive-only"):
-        return r_sparse + (w_dense / chunk_len) * (gamma * phi_next - phi)
-    return r_sparse + (w_dense / chunk_len) * phi_next
-
-
-# ==== END HIRE POTENTIAL ====
+# ==== END FROZEN ENCODERS ====
 
 
 # ==== DICE-RL UPDATES ====
@@ -3840,9 +4190,18 @@ class EpisodeHiRE:
         self.pos_buffer = PositiveBuffer(empty, args.pos_capacity)  # online successes only
         self.neg_buffer = FeatureFIFO(args.neg_capacity, dim, device=self.device)
         self.potential = HirePotential(
-            self.pos_buffer, self.neg_buffer, args.kappa_pos, args.contrast_weight, args.kappa_neg,
-            pos_online_weight=1.0, reward_mode="hire", num_cameras=num_cameras, seed=args.seed,
-        )  # fmt: skip
+            self.pos_buffer,
+            self.neg_buffer,
+            kappa_pos=args.kappa_pos,
+            contrast_weight=args.contrast_weight,
+            kappa_neg=args.kappa_neg,
+            pos_online_weight=1.0,  # B+ holds online successes only (no demos on the real robot)
+            reward_mode="hire",
+            ref_samples=0,
+            num_cameras=num_cameras,
+            goal=None,
+            seed=args.seed,
+        )
         self.recent = deque(maxlen=100)  # labels of the last 100 training episodes (1 = success)
 
     def encode(self, rgb):
@@ -3861,7 +4220,7 @@ class EpisodeHiRE:
         phi, w = self.potential(x).cpu(), self.w_dense
         r_sparse = torch.zeros(len(rgb) - 1)
         r_sparse[-1] = float(success)
-        r = shaped_reward(r_sparse, phi[:-1], phi[1:], w, self.args.gamma, CHUNK)
+        r = shaped_reward(r_sparse, phi[:-1], phi[1:], w, self.args.gamma, CHUNK, "hire")
         if success:
             self.pos_buffer.add_online(x)
         else:
@@ -3994,8 +4353,11 @@ class Session:
             if self.steps % a.log_every == 0 or self.steps == until:
                 sps = (self.steps - start) / max(1e-9, time.time() - t0)
                 stats = {k: float(v) for k, v in stats.items()}  # tensors until read (a GPU wait)
-                print(f"step {self.steps}/{a.train_steps} | {sps:.1f} updates/s | " + " ".join(
-                    f"{k.split('/')[-1]} {v:.4f}" for k, v in stats.items()), flush=True)  # fmt: skip
+                print(
+                    f"step {self.steps}/{a.train_steps} | {sps:.1f} updates/s | "
+                    + " ".join(f"{k.split('/')[-1]} {v:.4f}" for k, v in stats.items()),
+                    flush=True,
+                )
                 for k, v in stats.items():
                     writer.add_scalar(k, v, self.steps)
                 writer.add_scalar("charts/updates_per_second", sps, self.steps)
@@ -4019,7 +4381,7 @@ class Session:
                 rng=self.rng.bit_generator.state,
                 gen=self.gen.get_state(),
                 train_episodes=self.train_episodes,
-            ),  # fmt: skip
+            ),
             self.dir / "checkpoint.pt",
         )
 
@@ -4093,9 +4455,17 @@ def make_robot(args, clock=time):
     _, horizon, cameras, image_size = task_settings(args)
     labels = args.scripted_labels.split(",") if args.scripted_labels else None
     robot = make_backend(
-        args.backend, cameras, image_size, args.seed, args.robot_xml, args.camera_serials, args.can_channel,
-        labels, args.control_hz, clock,
-    )  # fmt: skip
+        args.backend,
+        cameras,
+        image_size,
+        args.seed,
+        args.robot_xml,
+        args.camera_serials,
+        args.can_channel,
+        labels,
+        args.control_hz,
+        clock,
+    )
     try:
         return robot, robot_limits(robot, args)
     except BaseException:
@@ -4335,9 +4705,17 @@ def teleop(args, robot=None, limits=None, leader=None):
         robot.connect()
         leader.connect()
         out = teleop_record(
-            robot, leader, limits, args.control_hz, store, args.num_demos, horizon, task_name=args.task,
-            export_path=dataset, env_name=env_name,
-        )  # fmt: skip
+            robot,
+            leader,
+            limits,
+            args.control_hz,
+            store,
+            args.num_demos,
+            horizon,
+            task_name=args.task,
+            export_path=dataset,
+            env_name=env_name,
+        )
     finally:
         call_all([leader.disconnect, robot.disconnect])
     print(
@@ -4479,10 +4857,27 @@ def validate_args(args):
             raise ArgumentError(
                 f"--scripted-labels {a.scripted_labels!r}: unknown {bad}; use {','.join(LABELS)}"
             )
-    for name in ("num_demos", "num_positions", "episodes_every", "eval_trials_per_position", "n_step",
-                 "num_critics", "num_candidates", "num_target_samples", "batch_size", "actor_every",
-                 "lr_period", "hidden_dim", "buffer_size", "save_every", "log_every", "pos_capacity",
-                 "neg_capacity", "neg_frames_per_failure", "encoder_batch"):  # fmt: skip
+    for name in (
+        "num_demos",
+        "num_positions",
+        "episodes_every",
+        "eval_trials_per_position",
+        "n_step",
+        "num_critics",
+        "num_candidates",
+        "num_target_samples",
+        "batch_size",
+        "actor_every",
+        "lr_period",
+        "hidden_dim",
+        "buffer_size",
+        "save_every",
+        "log_every",
+        "pos_capacity",
+        "neg_capacity",
+        "neg_frames_per_failure",
+        "encoder_batch",
+    ):
         _number(a, name, 1, integer=True)
     for name in ("warmup_episodes", "train_steps", "new_episodes", "expert_share_iterations", "threads"):
         _number(a, name, 0, integer=True)

@@ -26,6 +26,7 @@ scripts' own `prepare_prerequisites`: collect_demos.py, bc_pretrain.py), then th
 success.png.
 """
 
+import functools
 import importlib.util
 import os
 import shlex
@@ -162,11 +163,10 @@ def expand(args, extra):
 
 
 def check_tasks(tasks):
-    import robosuite_tasks
-
+    known = load_script(HERE / "sparse_dice_rl.py").TASKS  # the simulated tasks (the RL scripts' table)
     for t in tasks:
-        if t not in robosuite_tasks.TASKS:
-            raise SweepError(f"unknown task {t!r}: one of {', '.join(robosuite_tasks.TASKS)}")
+        if t not in known:
+            raise SweepError(f"unknown task {t!r}: one of {', '.join(known)}")
 
 
 def flag_value(argv, name):
@@ -271,7 +271,11 @@ def stop(proc, timeout=120):
             proc.wait()
 
 
+@functools.cache
 def load_script(path):
+    loaded = sys.modules.get(Path(path).stem)  # already imported (tests): the same module, not a second copy
+    if loaded is not None and Path(getattr(loaded, "__file__", "")).resolve() == Path(path).resolve():
+        return loaded
     spec = importlib.util.spec_from_file_location(Path(path).stem, path)
     mod = importlib.util.module_from_spec(spec)
     sys.modules[spec.name] = mod  # tyro reads the Args docstrings through inspect, which needs it registered
