@@ -408,8 +408,11 @@ def run_slurm(runs, args):
     pending = [r for r in runs if run_state(r)[0] != "done"]
     tasks = {r.task for r in pending}
     prep = [r for r in first_runs(runs) if r.task in tasks]
+    # jobs pickle their callable by reference: from the module `sweep`, not from __main__ when run as a script
+    jobs_module = importlib.import_module("sweep")
+    as_module = lambda r: jobs_module.Run(r.task, r.recipe, r.seed, r.root, list(r.argv))  # noqa: E731
     with executor.batch():  # one job array per stage
-        prep_jobs = [executor.submit(prepare_task, run, cwd) for run in prep]
+        prep_jobs = [executor.submit(jobs_module.prepare_task, as_module(run), cwd) for run in prep]
     for job, run in zip(prep_jobs, prep):
         print(f"{run.task}: prerequisites job {job.job_id}", flush=True)
     if executor.cluster != "slurm":
@@ -426,7 +429,7 @@ def run_slurm(runs, args):
         executor.update_parameters(slurm_additional_parameters=extra)
     executor.update_parameters(name="sweep_rl")
     with executor.batch():
-        jobs = [executor.submit(RLRun(run, cwd)) for run in pending]
+        jobs = [executor.submit(jobs_module.RLRun(as_module(run), cwd)) for run in pending]
     for job, run in zip(jobs, pending):
         print(f"{run.name}: job {job.job_id} -> {run.dir / 'log.txt'}", flush=True)
     for run in runs:
