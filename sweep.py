@@ -30,6 +30,7 @@ import functools
 import importlib.util
 import os
 import shlex
+import shutil
 import signal
 import subprocess
 import sys
@@ -394,6 +395,11 @@ def run_slurm(runs, args):
     except ImportError:
         raise SweepError(
             "--backend slurm needs submitit: pip install submitit (or use --backend sbatch-script)"
+        )
+    if args.cluster is None and shutil.which("sbatch") is None:
+        raise SweepError(
+            "--backend slurm: no sbatch here (not a SLURM login node); use --backend local, "
+            "--backend sbatch-script to write scripts for the cluster, or --cluster local to try the jobs here"
         )
     cwd = os.getcwd()
     # the jobs unpickle sweep.py's functions by module name: make it importable where they start

@@ -353,3 +353,11 @@ def test_submitit_local_executor_runs_prepare_then_rl(lift_dir):
     again = job.checkpoint()
     assert isinstance(again.function, sweep.RLRun) and again.function.run.name == "lift__sparse__2"
     assert again.function.procs == [] and again.function is not job
+
+
+def test_slurm_backend_without_sbatch_is_one_clear_error(monkeypatch, tmp_path):
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setenv("PATH", str(tmp_path))  # no sbatch on it
+    with pytest.raises(sweep.SweepError, match="no sbatch here .* --backend sbatch-script"):
+        sweep.main(["--backend", "slurm", "--tasks", "lift", "--recipes", "sparse", "--seeds", "1"])
+    assert list(tmp_path.iterdir()) == []  # nothing submitted, nothing written
