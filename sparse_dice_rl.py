@@ -2476,6 +2476,10 @@ def prepare_prerequisites(args):
             return  # an explicit path: load_base_policy says it is missing
         if args.dataset is None:
             make_prerequisite(data, "dataset", collect_cmd + shlex.split(args.collect_args))
+        elif not Path(data).exists():  # an explicit --dataset is never made
+            raise DatasetError(
+                f"no dataset at {data}: make one with `python collect_demos.py --task {args.task} --output {data}`"
+            )
         bc = [sys.executable, str(Path(__file__).with_name("bc_pretrain.py")), "--task", args.task, *scale]
         bc += ["--policy", args.policy, "--dataset", data, *shlex.split(args.bc_args)]
         make_prerequisite(args.base_policy, "base policy", bc)
