@@ -262,9 +262,11 @@ def child_env():
 
 
 def stop(proc, timeout=120):
-    """Stop an RL process as Ctrl-C does (it closes its env workers; its last checkpoint stays whole)."""
+    """Stop an RL process as Ctrl-C does: SIGTERM, which the RL scripts turn into KeyboardInterrupt (they
+    close their env workers; the last checkpoint stays whole). Not SIGINT: a batch shell's background job,
+    and the processes it starts, ignore it."""
     if proc.poll() is None:
-        proc.send_signal(signal.SIGINT)
+        proc.send_signal(signal.SIGTERM)
         try:
             proc.wait(timeout=timeout)
         except subprocess.TimeoutExpired:
@@ -332,7 +334,7 @@ def run_local(runs, workers):
     except BaseException:  # Ctrl-C / SIGTERM: stop the runs; their last checkpoints resume them
         for p in procs:
             if p.poll() is None:
-                p.send_signal(signal.SIGINT)
+                p.send_signal(signal.SIGTERM)  # all at once, then wait for each
         for p in procs:
             stop(p)
         pool.shutdown(wait=False, cancel_futures=True)
@@ -466,7 +468,8 @@ exec {python} {sweep} {flags} --only-prepare "${{TASKS[$SLURM_ARRAY_TASK_ID]}}"{
 
 RUNS_TEMPLATE = """#!/bin/bash
 # The RL runs of the sweep, one array task each; written by sweep.py --backend sbatch-script. A task that is
-# preempted or reaches its time limit is requeued (signal 5 min before the limit) and resumes its checkpoint.
+# preempted or reaches its time limit is requeued (signal 5 min before the limit) and resumes its checkpoint;
+# SIGTERM stops the run (a background job of a batch shell ignores SIGINT).
 #SBATCH --job-name=sweep_rl
 #SBATCH --array=0-{last}{parallel}
 #SBATCH --output={logs}/rl_%a_%j.out
@@ -477,7 +480,7 @@ RUNS=({runs})
 cd {cwd}
 {python} {sweep} {flags} --only "${{RUNS[$SLURM_ARRAY_TASK_ID]}}"{extra} &
 PID=$!
-trap 'kill -INT $PID; wait $PID; scontrol requeue "${{SLURM_ARRAY_JOB_ID}}_${{SLURM_ARRAY_TASK_ID}}"' USR1
+trap 'kill -TERM $PID; wait $PID; scontrol requeue "${{SLURM_ARRAY_JOB_ID}}_${{SLURM_ARRAY_TASK_ID}}"' USR1
 wait $PID
 wait $PID
 """

@@ -361,3 +361,53 @@ def test_slurm_backend_without_sbatch_is_one_clear_error(monkeypatch, tmp_path):
     with pytest.raises(sweep.SweepError, match="no sbatch here .* --backend sbatch-script"):
         sweep.main(["--backend", "slurm", "--tasks", "lift", "--recipes", "sparse", "--seeds", "1"])
     assert list(tmp_path.iterdir()) == []  # nothing submitted, nothing written
+
+
+def test_sbatch_array_task_stops_and_requeues_on_the_time_limit_signal(lift_dir, monkeypatch):
+    """rl.sbatch as SLURM runs it: USR1 (sent 5 min before the limit) stops the run, whose last checkpoint
+    stays, and requeues the array task (a fake scontrol records the call); the requeued task resumes."""
+    monkeypatch.chdir(lift_dir)
+    passthrough = [*TINY, "--total-iterations", "60", "--save-every", "3"]
+    argv = [
+        "--backend",
+        "sbatch-script",
+        "--root",
+        "sw",
+        "--tasks",
+        "lift",
+        "--recipes",
+        "sparse",
+        "--seeds",
+        "1",
+    ]
+    assert sweep.main([*argv, "--", *passthrough]) == 0
+    fake = lift_dir / "bin"
+    fake.mkdir()
+    (fake / "scontrol").write_text(f'#!/bin/sh\necho "$@" >> {lift_dir / "scontrol.txt"}\n')
+    (fake / "scontrol").chmod(0o755)
+    job = subprocess.Popen(
+        ["bash", "sw/rl.sbatch"],
+        cwd=lift_dir,
+        env=env(SLURM_ARRAY_TASK_ID="0", SLURM_ARRAY_JOB_ID="77", PATH=f"{fake}:{os.environ['PATH']}"),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
+    ckpt = lift_dir / "sw" / "lift__sparse__1" / "checkpoint.pt"
+    deadline = time.time() + 240
+    while not ckpt.exists() and job.poll() is None and time.time() < deadline:
+        time.sleep(0.1)
+    job.send_signal(signal.SIGUSR1)  # what --signal=B:USR1@300 delivers to the batch shell
+    out = job.communicate(timeout=180)[0]
+    assert (lift_dir / "scontrol.txt").read_text() == "requeue 77_0\n", out[-3000:]
+    log = (ckpt.parent / "log.txt").read_text()
+    assert "interrupted: the run stopped" in log  # the RL script was stopped, not orphaned
+    assert 3 <= torch.load(ckpt, weights_only=False)["iteration"] < 60
+    requeued = subprocess.run(
+        [PY, str(ROOT / "sweep.py"), *argv, "--dry-run", "--", *passthrough],
+        cwd=lift_dir,
+        env=env(),
+        capture_output=True,
+        text=True,
+    )
+    assert "lift__sparse__1: resume at iteration" in requeued.stdout  # what the requeued task will do
