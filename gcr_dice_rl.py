@@ -2751,9 +2751,9 @@ class Learner:
                 m.compile()  # in place: state_dict keys stay those of the eager modules
 
     def set_lr(self, optim, updates):
-        a = self.args
+        hp = self.args  # hyperparameters (not `a`: the paper's symbol for an action)
         for group in optim.param_groups:
-            group["lr"] = cosine_restart_lr(updates, a.lr, a.min_lr, a.lr_warmup, a.lr_period)
+            group["lr"] = cosine_restart_lr(updates, hp.lr, hp.min_lr, hp.lr_warmup, hp.lr_period)
 
     def step(self, optim, loss, params):
         optim.zero_grad(set_to_none=True)
@@ -2763,8 +2763,8 @@ class Learner:
 
     def update(self, batch, online, base, gen):
         """One gradient step of the critics; every actor_every-th also the actor and the Polyak target."""
-        a = self.args
-        z_next, base_next = next_noises(batch, a, base, gen)
+        hp = self.args
+        z_next, base_next = next_noises(batch, hp, base, gen)
         self.set_lr(self.critic_optim, self.critic_updates)
         loss_c, q = critic_loss(self.critics, self.target, self.actor, batch, z_next, base_next)
         self.step(self.critic_optim, loss_c, self.critics.parameters())
@@ -2772,21 +2772,21 @@ class Learner:
         q = q.detach()
         stats = {"losses/critic_loss": loss_c.detach(), "losses/q_mean": q.mean()}
         stats.update({"losses/q_min": q.min(), "losses/q_max": q.max()})
-        if self.critic_updates % a.actor_every == 0:
-            z, base_a = actor_noises(batch, a, base, gen)
+        if self.critic_updates % hp.actor_every == 0:
+            z, base_a = actor_noises(batch, hp, base, gen)
             self.set_lr(self.actor_optim, self.actor_updates)
             # the actor loss needs dQ/dA only: with the critics' weights frozen for this pass, backward
             # skips their weight gradients (which the actor step would throw away)
             self.critics.requires_grad_(False)
             try:
                 loss_a, loss_q, loss_bc = actor_loss(
-                    self.actor, self.critics, batch, z, base_a, online, a.bc_weight
+                    self.actor, self.critics, batch, z, base_a, online, hp.bc_weight
                 )
             finally:
                 self.critics.requires_grad_(True)
             self.step(self.actor_optim, loss_a, self.actor.parameters())
             self.actor_updates += 1
-            polyak(self.target, self.critics, a.tau)
+            polyak(self.target, self.critics, hp.tau)
             stats.update({"losses/actor_loss": loss_a.detach(), "losses/actor_q_loss": loss_q.detach()})
             stats["losses/residual_sq_norm"] = loss_bc.detach()
         stats["charts/learning_rate"] = self.critic_optim.param_groups[0]["lr"]
@@ -2857,12 +2857,6 @@ def evaluate(policy_fn, base, task, episodes, seed, num_envs, render, on_step=No
 
 def success_rate(results):
     return sum(r[1] for r in results) / max(1, len(results))
-
-
-def print_success(results):
-    wins = sum(r[1] for r in results)
-    print(f"success rate: {wins / len(results):.2f} ({wins}/{len(results)})", flush=True)
-    return wins / len(results)
 
 
 def reward_landscape(writer, tag, step, curves, success):
@@ -3427,7 +3421,9 @@ def evaluate_checkpoint(args):
         args.num_eval_envs,
         ckpt["meta"]["render"],
     )
-    return print_success(results)
+    rate = success_rate(results)
+    print(f"success rate: {rate:.2f} ({sum(r[1] for r in results)}/{len(results)})", flush=True)
+    return rate
 
 
 def parse_args(argv=None):
