@@ -12,15 +12,26 @@ ENV_SETUP_FILES = [
     "sparse_dice_rl.py",
     "hire_dice_rl.py",
     "gcr_dice_rl.py",
+    "topreward_dice_rl.py",
+    "robometer_dice_rl.py",
 ]
 BASE_POLICY_FILES = [
     "bc_pretrain.py",
     "sparse_dice_rl.py",
     "hire_dice_rl.py",
     "gcr_dice_rl.py",
+    "topreward_dice_rl.py",
+    "robometer_dice_rl.py",
     "real_yam.py",
 ]
-DICE_RL_FILES = ["sparse_dice_rl.py", "hire_dice_rl.py", "gcr_dice_rl.py", "real_yam.py"]
+DICE_RL_FILES = [
+    "sparse_dice_rl.py",
+    "hire_dice_rl.py",
+    "gcr_dice_rl.py",
+    "topreward_dice_rl.py",
+    "robometer_dice_rl.py",
+    "real_yam.py",
+]
 
 
 def marked_block(text, name):
