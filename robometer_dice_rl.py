@@ -1,0 +1,2454 @@
+"""RoboMeter baseline: DICE-RL finetuning with RoboMeter's predicted task progress added to the sparse reward.
+
+`sparse_dice_rl.py` with the RoboMeter recipe in its `# ==== REWARD RECIPE ====` block and its arguments
+appended to `Args`; everything else is byte-identical (tests/test_shared_blocks.py). The paper's pretrained
+robotic reward model baseline (Sec. 5, RoboMeter-4B, Liang et al. 2026), queried over HTTP as the HiRE
+release does: the official RoboMeter evaluation server runs on a GPU machine and this script is its client
+(stdlib urllib, no new dependency). Every 4 chunks of an episode (and at its last chunk) the episode so far
+(at most 16 base-camera chunk-boundary frames, first and last kept, uint8 RGB) is sent as a progress sample
+and the predicted progress p of its last frame gives
+
+    r = r_sparse + w * clip(p(now) - p(previous query), 0, 1)   at the querying chunk, r_sparse otherwise,
+
+p(previous query) being, at an episode's first query, the predicted progress of its first frame.
+
+    python robometer_dice_rl.py --task stack_three --robometer-url http://GPU_HOST:8000   # paper scale
+    python robometer_dice_rl.py --task lift --cpu-scale --robometer-url http://127.0.0.1:8000
+    python robometer_dice_rl.py --task lift --evaluate --checkpoint runs/RUN/checkpoint.pt
+
+The server's API (GET /health; POST /evaluate_batch_npy, a multipart form with one JSON field sample_{i} per
+progress sample whose trajectory frames point at the .npy part sample_{i}_trajectory_frames, and
+use_frame_steps; reply outputs_progress.progress_pred per sample per frame, outputs_success.success_probs).
+A server that does not answer GET /health at start-up stops the run in one line.
+
+Backbone departures: see sparse_dice_rl.py's docstring (identical code). RoboMeter choices and departures:
+- Queries run for all due envs at once, `--robometer-batch-size` samples per request, at most
+  `--robometer-parallel` requests in flight, each bounded by `--robometer-timeout`; a failed request is
+  retried serially (`--robometer-retries`), and a query that still fails gives 0 shaping for its chunk and
+  leaves the baseline where it was (the next query covers the window). Failures are counted and logged
+  (robometer/failed_queries), never raised.
+- The schedule counts chunks per episode (a query at chunks 4, 8, ... of each episode) plus one at the
+  episode's last chunk, so every chunk of an episode lies in some query's window.
+- The weight w (default 1) and the first-query baseline are ours; the paper gives neither. Relative
+  progress is clipped to [0, 1] per query: a drop in predicted progress is not penalised.
+- Expert chunks keep the sparse reward (the demos are not sent to the server).
+- Per-task instruction sentences are ours (`TASK_INSTRUCTIONS`); `--robometer-task` overrides them.
+- Env steps overlap the gradient steps (`--overlap-env`, default), as in sparse_dice_rl.py; the queries
+  happen in the reward step, after the chunk.
+"""
+
+import contextlib
+import copy
+import errno
+import io
+import json
+import math
+import multiprocessing
+import os
+import signal
+import sys
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal, Optional
+
+import gymnasium as gym
+import h5py
+import numpy as np
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+import tyro
+
+
+@dataclass
+class Args:
+    task: str = "stack_three"
+    """task id (see robosuite_tasks.TASKS)"""
+    seed: int = 1
+    """seed of the run (networks, noises, training episodes); evaluation seeds are seed + 10000 + i"""
+    exp_name: str = os.path.basename(__file__)[: -len(".py")]
+    """name of this experiment (run directory runs/{task}__{exp_name}__{seed}__{time})"""
+    track: bool = False
+    """also log to Weights & Biases (if installed)"""
+    wandb_project_name: str = "hire"
+    """W&B project"""
+    base_policy: Optional[str] = None
+    """frozen base policy from bc_pretrain.py (default: checkpoints/{task}_{policy}_bc.pt)"""
+    policy: Optional[Literal["diffusion", "flow"]] = None
+    """base policy type, for the default path (default: flow for tool_hang, else diffusion)"""
+    dataset: Optional[str] = None
+    """demonstrations for the expert replay (default: the base policy's dataset)"""
+    num_demos: Optional[int] = None
+    """use the first N training demos (default: the base policy's demo count)"""
+    total_iterations: Optional[int] = None
+    """iterations; each executes one chunk in every env, then runs the gradient steps (default: 30,000;
+    with --resume the run's own)"""
+    num_envs: int = 8
+    """parallel training envs (spawned worker processes)"""
+    num_eval_envs: int = 8
+    """parallel evaluation envs (their own workers)"""
+    gamma: float = 0.99
+    """discount per chunk"""
+    n_step: int = 5
+    """n-step returns over n non-overlapping chunks"""
+    tau: float = 0.01
+    """Polyak rate of the target critic"""
+    num_critics: int = 10
+    """critic ensemble size"""
+    num_candidates: int = 16
+    """candidate chunks scored per state (max_q_min selection) and noises per state in the actor loss"""
+    num_target_samples: int = 4
+    """next-state chunks averaged in the critic target"""
+    random_z_iterations: int = 3000
+    """iterations at the start that act with one random z instead of max_q_min"""
+    updates_per_iteration: Optional[int] = None
+    """gradient steps per iteration (default: 10 for tool_hang, else 20)"""
+    batch_size: int = 256
+    """transitions per gradient step"""
+    actor_every: int = 2
+    """actor and target updates every N critic updates (the paper's 1:2)"""
+    lr: float = 1e-4
+    """Adam learning rate (actor and critic)"""
+    min_lr: float = 1e-6
+    """learning rate at the end of each cosine cycle"""
+    weight_decay: float = 1e-5
+    """Adam weight decay"""
+    lr_warmup: int = 10
+    """linear warm-up updates at the start of each cosine cycle"""
+    lr_period: int = 1000
+    """updates per cosine cycle (the schedule restarts)"""
+    max_grad_norm: float = 1.0
+    """gradient-norm clip"""
+    hidden_dim: int = 1024
+    """width of the three hidden layers of actor and critics"""
+    bc_weight: Optional[float] = None
+    """beta, weight of the residual-size penalty (default: 100 for tool_hang, else 50)"""
+    buffer_size: int = 2_000_000
+    """online replay capacity in chunks"""
+    expert_share_start: float = 0.5
+    """share of expert chunks in a batch at the start ..."""
+    expert_share_end: float = 0.1
+    """... decaying linearly to this share ..."""
+    expert_share_iterations: int = 10_000
+    """... over this many iterations"""
+    base_action_cache: bool = True
+    """reuse the (z, pi_b(s, z)) pairs computed when acting (off: fresh noises and base passes per update)"""
+    eval_every: int = 200
+    """evaluate every N iterations (0: only at the start and the end)"""
+    eval_episodes: int = 100
+    """episodes per evaluation, fixed seeds seed + 10000 + i"""
+    log_every: int = 10
+    """print and log every N iterations"""
+    save_every: int = 1000
+    """write the resumable checkpoint every N iterations"""
+    capture_video: bool = False
+    """save the first evaluation episode of every evaluation (videos/{run}/iter_N.npz, uint8 frames)"""
+    output: Optional[str] = None
+    """checkpoint path (default: runs/{run}/checkpoint.pt)"""
+    threads: int = 0
+    """torch CPU threads (0: torch's default)"""
+    device: str = "auto"
+    """where the networks run: auto (CUDA when available, else CPU), cpu, cuda or cuda:N"""
+    compile: bool = False
+    """torch.compile the actor, the critics and the base policy's UNet (pays off on CUDA at paper scale)"""
+    overlap_env: bool = True
+    """step the envs while the learner updates (updates see the replay one chunk stale); off: sequential"""
+    cpu_scale: bool = False
+    """the README's 2-core configuration (CPU_SCALE; each change is printed and logged)"""
+    resume: Optional[str] = None
+    """continue this checkpoint's run (its settings; --total-iterations may extend it)"""
+    evaluate: bool = False
+    """only evaluate --checkpoint (the finetuned policy with max_q_min)"""
+    checkpoint: Optional[str] = None
+    """RL checkpoint to evaluate"""
+    # ==== REWARD RECIPE ARGS: RoboMeter ====
+    robometer_url: str = "http://127.0.0.1:8000"
+    """base URL of the running RoboMeter evaluation server (GET /health, POST /evaluate_batch_npy)"""
+    robometer_task: Optional[str] = None
+    """task text sent with every query (default: this recipe's sentence for --task)"""
+    query_every: int = 4
+    """query the progress of each episode every N of its chunks (and at its last chunk)"""
+    robometer_max_frames: int = 16
+    """at most this many base-camera frames of the episode so far per query (first and last kept)"""
+    robometer_weight: float = 1.0
+    """r = r_sparse + weight * clip(progress(now) - progress(last query), 0, 1) at each query"""
+    robometer_batch_size: int = 8
+    """samples per HTTP request"""
+    robometer_parallel: int = 4
+    """HTTP requests in flight at once"""
+    robometer_timeout: float = 60.0
+    """seconds a request may take before it counts as failed"""
+    robometer_retries: int = 1
+    """serial retries of a failed request (after that its queries give 0 shaping)"""
+    use_frame_steps: bool = False
+    """ask the server to expand each trajectory into its prefixes (its `use_frame_steps`; slower)"""
+    # ==== END REWARD RECIPE ARGS ====
+
+
+CPU_SCALE = dict(
+    num_envs=4,
+    num_eval_envs=2,
+    total_iterations=1200,
+    batch_size=64,
+    updates_per_iteration=4,
+    hidden_dim=128,
+    random_z_iterations=100,
+    expert_share_iterations=1000,
+    buffer_size=200_000,
+    eval_every=300,
+    eval_episodes=30,
+    save_every=300,
+    threads=1,  # with other processes on the cores, 2 torch threads ran ~10x slower than 1 (spin-waiting)
+)
+"""What --cpu-scale changes (each logged as a departure from the paper's defaults)."""
+
+
+# ==== ENV SETUP ====
+# Every script of this project builds its environments with this block (kept byte-identical by
+# tests/test_shared_blocks.py). A robosuite task becomes a gymnasium env with 7-D OSC_POSE delta actions in
+# [-1, 1] (robosuite's OSC_POSE: 0.05 m and 0.5 rad per step at full scale, world frame; gripper +1 closes)
+# and observations {"rgb": (n_cam, H, W, 3) uint8 upright, "proprio": (9,) float32} with proprio =
+# eef_pos (3) + eef_quat (4, xyzw) + gripper_qpos (2). Episodes end at the first success (terminated) or at
+# the task's horizon (truncated: never bootstrap through it as if it were a terminal state).
+#
+# Rendering dominates the cost of everything on a CPU (~20-100 ms per two-camera frame vs ~6 ms of physics),
+# so frames are rendered only when observed: `chunk=k` executes k actions per `step` (the policy acts in
+# chunks of T_a = 8, paper Sec. 3) and renders once at the end; `step(action, render=False)` skips it.
+PROPRIO_KEYS = ("robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos")
+PROPRIO_DIM = 9
+CONTROLLER_STATE = ("initial_joint", "initial_ee_pos", "initial_ee_ori_mat")  # set at reset, used every step
+
+
+def fast_render_xml(xml: str) -> str:
+    """Cheaper rendering of a MuJoCo model: no multisample anti-aliasing, no reflections, 1024 shadow maps.
+
+    Images differ from default rendering, so the setting is stored with every image dataset and checkpoint.
+    Idempotent, so it can be applied to model XMLs stored in datasets made either way.
+    """
+    import xml.etree.ElementTree as ET
+
+    root = ET.fromstring(xml)
+    visual = root.find("visual")
+    if visual is None:
+        visual = ET.SubElement(root, "visual")
+    quality = visual.find("quality")
+    if quality is None:
+        quality = ET.SubElement(visual, "quality")
+    quality.set("offsamples", "0")
+    quality.set("shadowsize", "1024")
+    for material in root.iter("material"):
+        material.set("reflectance", "0")
+    return ET.tostring(root, encoding="unicode")
+
+
+class RobosuiteEnv(gym.Env):
+    """A task of robosuite_tasks.TASKS as a gymnasium env (images + proprio, sparse success reward).
+
+    The simulator is created here, so vector-env workers each build their own (an OpenGL context created
+    before fork crashes the children). `cameras=()` gives a physics-only env (no render context).
+    """
+
+    def __init__(self, task, cameras=None, image_size=None, fast_render=False, chunk=1, video_camera=None):
+        os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering on CPU (Mesa) and GPU machines
+        import robosuite
+        import robosuite_tasks
+
+        self.spec_ = robosuite_tasks.get_task(task)
+        self.task, self.fast_render, self.chunk = task, bool(fast_render), int(chunk)
+        self.cameras = tuple(self.spec_.cameras if cameras is None else cameras)
+        self.image_size = int(image_size or self.spec_.image_size)
+        self.video_camera = video_camera
+        self.horizon = self.spec_.horizon
+        self.env_kwargs = dict(
+            robots="Panda",
+            controller_configs=robosuite.load_controller_config(default_controller="OSC_POSE"),
+            has_renderer=False,
+            has_offscreen_renderer=False,  # switched on below, so only one render context is ever made
+            use_camera_obs=False,  # we render ourselves, only the frames that are observed
+            use_object_obs=True,
+            control_freq=20,
+            horizon=self.horizon,
+            ignore_done=True,  # the wrapper owns episode ends
+            reward_shaping=False,
+        )
+        # robosuite draws some model parameters when it builds the model (Lift's cube size): draw them from
+        # a fixed seed so that every env of a task, in every process, simulates the same objects
+        rng_state = np.random.get_state()
+        np.random.seed(0)
+        self.env = robosuite.make(self.spec_.env_name, **self.env_kwargs)
+        self.env.has_offscreen_renderer = bool(self.cameras) or video_camera is not None
+        if self.fast_render:
+            self.env.set_xml_processor(fast_render_xml)
+        self.env.reset()  # the one hard reset (new model, render context: seconds on a CPU) ...
+        self.env.hard_reset = False  # ... then soft resets (~0.03 s), so every seeded reset draws alike
+        np.random.set_state(rng_state)
+        self._loaded_xml = None
+        n = self.image_size
+        self.observation_space = gym.spaces.Dict(
+            {
+                "rgb": gym.spaces.Box(0, 255, (len(self.cameras), n, n, 3), np.uint8),
+                "proprio": gym.spaces.Box(-np.inf, np.inf, (PROPRIO_DIM,), np.float32),
+            }
+        )
+        shape = (7,) if self.chunk == 1 else (self.chunk, 7)
+        self.action_space = gym.spaces.Box(-1.0, 1.0, shape, np.float32)
+        self.t = 0
+
+    # -- observations
+    def render_images(self, cameras=None, size=None):
+        """(n_cam, H, W, 3) uint8, upright (MuJoCo renders upside down; robomimic stores img[::-1])."""
+        size = size or self.image_size
+        cams = self.cameras if cameras is None else cameras
+        frames = [self.env.sim.render(camera_name=c, width=size, height=size)[::-1] for c in cams]
+        return np.stack(frames) if frames else np.zeros((0, size, size, 3), np.uint8)
+
+    def robot_obs(self):
+        """robosuite's observation dict (proprio and object state; no images)."""
+        return self.env._get_observations(force_update=True)
+
+    def observe(self, render=True, robot_obs=None):
+        robot_obs = self.robot_obs() if robot_obs is None else robot_obs
+        proprio = np.concatenate([robot_obs[k] for k in PROPRIO_KEYS]).astype(np.float32)
+        return {"rgb": self.render_images() if render else None, "proprio": proprio}
+
+    # -- gymnasium API
+    def reset(self, seed=None, options=None):
+        """options={"render": False} skips the first frame (a caller that renders by replay later)."""
+        if seed is not None:
+            np.random.seed(seed)  # robosuite draws placements and joint noise from numpy's global RNG
+        super().reset(seed=seed)
+        self.env.reset()
+        self.t = 0
+        return self.observe(render=(options or {}).get("render", True)), {"success": False}
+
+    def step(self, action, render=True):
+        """Execute one action (7,) or one chunk (chunk, 7); render once, after the last executed action.
+
+        A chunk stops early at success or the horizon; info["steps"] says how many actions ran and
+        info["rewards"][:steps] holds their rewards (sparse: 1.0 on the success step).
+        """
+        actions = np.clip(np.asarray(action, dtype=np.float64).reshape(-1, 7), -1.0, 1.0)
+        rewards, video, success, robot_obs = [], [], False, None
+        for a in actions:
+            robot_obs, _, _, _ = self.env.step(a)
+            self.t += 1
+            success = bool(self.env._check_success())
+            rewards.append(float(success))
+            if self.video_camera is not None:
+                video.append(self.render_images((self.video_camera,))[0])
+            if success or self.t >= self.horizon:
+                break
+        # fixed-size entries (vector envs stack infos): rewards padded with 0, video with its last frame
+        info = {"success": success, "steps": len(rewards), "rewards": np.zeros(self.chunk, np.float32)}
+        info["rewards"][: len(rewards)] = rewards
+        if video:
+            info["video"] = np.stack(video + video[-1:] * (self.chunk - len(video)))
+        obs = self.observe(render=render, robot_obs=robot_obs)
+        return obs, float(sum(rewards)), success, (not success) and self.t >= self.horizon, info
+
+    def close(self):
+        self.env.close()
+
+    # -- simulator state (replay of datasets)
+    def get_state(self):
+        """Flattened simulator state [time, qpos, qvel] (robomimic's `states`)."""
+        return np.array(self.env.sim.get_state().flatten())
+
+    def model_xml(self):
+        return self.env.sim.model.get_xml()
+
+    def load_model(self, xml):
+        """Load a model XML stored in a dataset (asset paths fixed to this robosuite install).
+
+        Reloading makes a new render context (seconds on a CPU), so an XML equal to the loaded one is skipped.
+        """
+        if xml != self._loaded_xml:
+            self.env.reset_from_xml_string(self.env.edit_model_xml(xml))
+            self._loaded_xml = xml
+
+    def set_state(self, state):
+        self.env.sim.set_state_from_flattened(np.asarray(state))
+        self.env.sim.forward()
+
+    @property
+    def snapshot_state(self):
+        """Everything needed to continue the current episode exactly (resume of RL runs): MuJoCo's full
+        integration state (warm start included, so the next steps are bit-identical), the step counters and
+        the gripper's internal command (robosuite's Panda gripper integrates its actions)."""
+        import mujoco
+
+        m, d = self.env.sim.model._model, self.env.sim.data._data
+        state = np.empty(mujoco.mj_stateSize(m, mujoco.mjtState.mjSTATE_INTEGRATION))
+        mujoco.mj_getState(m, d, state, mujoco.mjtState.mjSTATE_INTEGRATION)
+        grippers = [np.array(r.gripper.current_action) for r in self.env.robots]
+        # OSC's nullspace term pulls toward the episode's initial joints, drawn with noise at reset
+        controllers = [
+            {k: np.array(getattr(r.controller, k)) for k in CONTROLLER_STATE} for r in self.env.robots
+        ]
+        return {
+            "controllers": controllers,
+            "mj_state": state,
+            "t": self.t,
+            "timestep": self.env.timestep,
+            "cur_time": self.env.cur_time,
+            "grippers": grippers,
+        }
+
+    @snapshot_state.setter
+    def snapshot_state(self, snap):
+        """Restore a `snapshot_state` (a setter, so vector envs restore per worker with `set_attr`)."""
+        import mujoco
+
+        m, d = self.env.sim.model._model, self.env.sim.data._data
+        mujoco.mj_setState(m, d, np.asarray(snap["mj_state"]), mujoco.mjtState.mjSTATE_INTEGRATION)
+        mujoco.mj_forward(m, d)
+        self.t, self.env.timestep, self.env.cur_time = snap["t"], snap["timestep"], snap["cur_time"]
+        for r, g in zip(self.env.robots, snap["grippers"]):
+            r.gripper.current_action = np.array(g)
+            r.controller.new_update = True  # the controller caches the arm's kinematics: refresh at next use
+        for r, c in zip(self.env.robots, snap["controllers"]):
+            for k, v in c.items():
+                setattr(r.controller, k, np.array(v))
+        self.robot_obs()  # as after a step: robosuite's observables keep state that the next step reads
+
+    def render_settings(self):
+        """What determines the images: stored with every image dataset and checkpoint, checked on load."""
+        import mujoco
+
+        return {
+            "task": self.task,
+            "cameras": list(self.cameras),
+            "image_size": self.image_size,
+            "fast_render": self.fast_render,
+            "mujoco": mujoco.__version__,
+        }
+
+
+def make_env(task, seed, cameras=None, image_size=None, fast_render=False, chunk=1, video_camera=None):
+    """Thunk for gymnasium's vector envs: the simulator is built inside the worker that calls it."""
+
+    def thunk():
+        if multiprocessing.parent_process() is not None:  # in a spawned worker, not in-process
+            worker_follows_parent()
+        env = RobosuiteEnv(task, cameras, image_size, fast_render, chunk, video_camera)
+        env.action_space.seed(seed)
+        return env
+
+    return thunk
+
+
+def worker_follows_parent():
+    """A worker ignores Ctrl-C (the parent handles it and closes its workers) and exits as soon as its parent
+    is gone, however the parent ended (even SIGKILL): no orphaned simulator holds a gigabyte."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    parent = os.getppid()
+
+    def watch():
+        while os.getppid() == parent:
+            time.sleep(0.5)
+        os._exit(1)
+
+    threading.Thread(target=watch, daemon=True).start()
+
+
+CLOSE_TIMEOUT = 10.0
+"""Seconds `envs.close` waits for a step the loop left pending (Ctrl-C can land between two workers'
+results, and a worker whose result was already read would be waited for forever); then it terminates them."""
+
+
+def make_vector_env(task, seed, num_envs, **kwargs):
+    """num_envs workers (one in-process env when 1) that never reset themselves: `run_episodes` resets each
+    worker with the next fixed seed, so evaluation episodes are the same whatever the worker count.
+    Workers are spawned, not forked: a forked child inherits the parent's OpenGL state broken. A worker
+    needs the simulator, not this script: the env code travels by value (cloudpickle) and the parent's main
+    module is hidden while the workers start, so they import robosuite but never torch (about 0.2 GiB
+    less per worker; README, "Bad input and faults")."""
+    fns = [make_env(task, seed + i, **kwargs) for i in range(num_envs)]
+    if num_envs == 1:
+        return gym.vector.SyncVectorEnv(fns, autoreset_mode=gym.vector.AutoresetMode.DISABLED)
+    import cloudpickle
+
+    if __name__ != "__main__":  # imported (tests, benchmarks): pickle this module's code by value too
+        cloudpickle.register_pickle_by_value(sys.modules[__name__])
+    main = sys.modules["__main__"]
+    main_file = main.__dict__.pop("__file__", None)  # spawn would re-run the main script in each worker
+    try:
+        return gym.vector.AsyncVectorEnv(
+            fns, context="spawn", autoreset_mode=gym.vector.AutoresetMode.DISABLED
+        )
+    finally:
+        if main_file is not None:
+            main.__file__ = main_file
+
+
+def run_episodes(envs, act, seeds, on_episode=None, on_step=None):
+    """One episode per seed, workers refilled from the seed queue as their episodes end.
+
+    act(obs) -> actions [num_envs, ...] for the batched obs; on_episode(results so far) after each episode
+    (progress); on_step(obs, info, current) after the first reset (info {}) and after every step, before
+    finished workers are refilled (current: the seed each worker runs). Returns [(seed, success, steps,
+    return)] sorted by seed.
+    """
+    n, queue, results = envs.num_envs, list(seeds), []
+    current = [queue.pop(0) if queue else None for _ in range(n)]
+    steps, returns = np.zeros(n, int), np.zeros(n)
+    obs, _ = envs.reset(seed=[0 if c is None else c for c in current])
+    if on_step is not None:
+        on_step(obs, {}, list(current))
+    while any(c is not None for c in current):
+        obs, reward, terminated, truncated, info = envs.step(act(obs))
+        obs = {k: np.array(v) for k, v in obs.items()}  # copy out of shared memory before a partial reset
+        if on_step is not None:
+            on_step(obs, info, list(current))
+        done = np.zeros(n, bool)
+        for i in range(n):
+            if current[i] is None:
+                continue
+            steps[i] += info["steps"][i]
+            returns[i] += reward[i]
+            if terminated[i] or truncated[i]:
+                results.append((current[i], bool(terminated[i]), int(steps[i]), float(returns[i])))
+                if on_episode is not None:
+                    on_episode(results)
+                current[i], steps[i], returns[i] = (queue.pop(0) if queue else None), 0, 0.0
+                done[i] = current[i] is not None
+        if done.any():
+            fresh, _ = envs.reset(seed=[0 if c is None else c for c in current], options={"reset_mask": done})
+            for k in obs:
+                obs[k][done] = fresh[k][done]
+    return sorted(results)
+
+
+# ==== END ENV SETUP ====
+
+# ==== BASE POLICY ====
+# The frozen base policy pi_b (paper appendix Table "Policy architecture"),
+# carried byte-identically by bc_pretrain.py and the RL scripts (tests/test_shared_blocks.py).
+# Per camera ResNet-18 -> spatial softmax (32 keypoints) -> 64-D; cameras fused to 128-D; with the
+# min-max normalised 9-D proprio this is the 137-D state s. A 1-D conditional UNet (FiLM) maps a noisy
+# 8 x 7 action chunk to epsilon (diffusion) or a velocity (flow matching), conditioned on s.
+ACTION_DIM, CHUNK, FEATURE_DIM = 7, 8, 128
+
+
+def resolve_device(name="auto"):
+    """--device: 'auto' (CUDA when available, else CPU), 'cpu', 'cuda' or 'cuda:N' -> torch.device.
+
+    A device this machine does not have is a ValueError with the fix in one line."""
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    try:
+        device = torch.device(name)
+    except RuntimeError:
+        device = None
+    if device is None or device.type not in ("cpu", "cuda"):
+        raise ValueError(f"--device {name}: use auto, cpu, cuda or cuda:N")
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise ValueError(f"--device {name}: this machine has no CUDA device; use --device cpu (or auto)")
+    if device.type == "cuda" and (device.index or 0) >= torch.cuda.device_count():
+        raise ValueError(f"--device {name}: only {torch.cuda.device_count()} CUDA device(s) here")
+    return device
+
+
+def setup_torch(device, threads=0):
+    """Process-wide speed settings, once at start-up: CPU threads, TF32 matmuls and convolutions on CUDA
+    (float32 storage, 10-bit-mantissa products), and on the CPU glibc's allocator told to keep freed memory.
+
+    Without the last, every gradient step hands its activation buffers back to the OS and page-faults them
+    in again (benchmarks/update_cost.py --cpu-scale: 55,000-80,000 minor faults/s -> 600-12,000, the step
+    4-12 % faster on the project's 2-core machine)."""
+    if threads:
+        torch.set_num_threads(threads)
+    if device.type == "cuda":
+        torch.cuda.set_device(device)
+        torch.backends.cuda.matmul.allow_tf32 = True
+        torch.backends.cudnn.allow_tf32 = True
+    else:
+        keep_freed_memory()
+
+
+def keep_freed_memory():
+    """glibc mallopt: blocks up to 32 MiB (glibc's maximum) come from the heap, never from mmap, and the
+    heap is trimmed only above 1 GiB free, so freed activations are reused. -> True if glibc accepted it."""
+    import ctypes
+
+    try:
+        libc = ctypes.CDLL("libc.so.6")
+    except OSError:  # not glibc (macOS, musl): their allocators do not have this problem to that degree
+        return False
+    m_trim_threshold, m_mmap_threshold = -1, -3
+    return bool(libc.mallopt(m_mmap_threshold, 32 << 20)) and bool(libc.mallopt(m_trim_threshold, 1 << 30))
+
+
+class BasicBlock(nn.Module):
+    """ResNet basic block; GroupNorm instead of BatchNorm (EMA weights + small batches, see the docstring)."""
+
+    def __init__(self, c_in, c_out, stride):
+        super().__init__()
+        g = max(1, c_out // 16)
+        self.conv1, self.n1 = nn.Conv2d(c_in, c_out, 3, stride, 1, bias=False), nn.GroupNorm(g, c_out)
+        self.conv2, self.n2 = nn.Conv2d(c_out, c_out, 3, 1, 1, bias=False), nn.GroupNorm(g, c_out)
+        self.skip = nn.Identity()
+        if stride != 1 or c_in != c_out:
+            self.skip = nn.Sequential(nn.Conv2d(c_in, c_out, 1, stride, bias=False), nn.GroupNorm(g, c_out))
+
+    def forward(self, x):
+        y = F.relu(self.n1(self.conv1(x)))
+        return F.relu(self.n2(self.conv2(y)) + self.skip(x))
+
+
+class ResNet18(nn.Module):
+    """ResNet-18 trunk (no pooling / classifier): x [B, 3, H, W] -> [B, 8 * width, H / 32, W / 32]."""
+
+    def __init__(self, width=64):
+        super().__init__()
+        w = width
+        self.stem = nn.Sequential(
+            nn.Conv2d(3, w, 7, 2, 3, bias=False),
+            nn.GroupNorm(max(1, w // 16), w),
+            nn.ReLU(),
+            nn.MaxPool2d(3, 2, 1),
+        )
+        layers, c = [], w
+        for i, c_out in enumerate((w, 2 * w, 4 * w, 8 * w)):
+            layers += [BasicBlock(c, c_out, 1 if i == 0 else 2), BasicBlock(c_out, c_out, 1)]
+            c = c_out
+        self.layers = nn.Sequential(*layers)
+        self.out_channels = c
+
+    def forward(self, x):
+        return self.layers(self.stem(x))
+
+
+class SpatialSoftmax(nn.Module):
+    """Expected image coordinates of K learned keypoints: [B, C, H, W] -> [B, 2K] in [-1, 1]."""
+
+    def __init__(self, channels, keypoints=32):
+        super().__init__()
+        self.keypoints = nn.Conv2d(channels, keypoints, 1)
+
+    def forward(self, x):
+        b, _, h, w = x.shape
+        attn = F.softmax(self.keypoints(x).flatten(2), dim=-1)  # [B, K, H*W]
+        ys, xs = torch.meshgrid(
+            torch.linspace(-1, 1, h, device=x.device),
+            torch.linspace(-1, 1, w, device=x.device),
+            indexing="ij",
+        )
+        grid = torch.stack([xs.flatten(), ys.flatten()], dim=-1)  # [H*W, 2]
+        return (attn @ grid).flatten(1)
+
+
+class CameraEncoder(nn.Module):
+    """One camera: ResNet-18 -> spatial softmax (32 keypoints) -> Linear + LayerNorm + ReLU to 64-D."""
+
+    def __init__(self, width=64, keypoints=32, out_dim=64):
+        super().__init__()
+        self.trunk = ResNet18(width)
+        self.pool = SpatialSoftmax(self.trunk.out_channels, keypoints)
+        self.proj = nn.Sequential(nn.Linear(2 * keypoints, out_dim), nn.LayerNorm(out_dim), nn.ReLU())
+
+    def forward(self, x):
+        return self.proj(self.pool(self.trunk(x)))
+
+
+def sinusoidal_embedding(t, dim):
+    """t [B] (float: diffusion step or flow time * 1000) -> [B, dim]."""
+    half = dim // 2
+    freqs = torch.exp(-math.log(10000.0) * torch.arange(half, device=t.device) / (half - 1))
+    args = t.float()[:, None] * freqs[None]
+    return torch.cat([args.sin(), args.cos()], dim=-1)
+
+
+class ConvBlock1d(nn.Sequential):
+    def __init__(self, c_in, c_out, kernel=5, groups=8):
+        super().__init__(
+            nn.Conv1d(c_in, c_out, kernel, padding=kernel // 2), nn.GroupNorm(groups, c_out), nn.Mish()
+        )
+
+
+class FiLMResBlock1d(nn.Module):
+    """Two conv blocks; the conditioning vector scales and shifts the first one's output (FiLM)."""
+
+    def __init__(self, c_in, c_out, cond_dim):
+        super().__init__()
+        self.block1, self.block2 = ConvBlock1d(c_in, c_out), ConvBlock1d(c_out, c_out)
+        self.film = nn.Sequential(nn.Mish(), nn.Linear(cond_dim, 2 * c_out))
+        self.skip = nn.Conv1d(c_in, c_out, 1) if c_in != c_out else nn.Identity()
+
+    def forward(self, x, cond):
+        scale, shift = self.film(cond).unsqueeze(-1).chunk(2, dim=1)
+        return self.block2(scale * self.block1(x) + shift) + self.skip(x)
+
+
+class ConditionalUnet1D(nn.Module):
+    """x [B, T, A] noisy chunk, t [B] step, cond [B, D] -> [B, T, A]. Widths base * (1, 2, 2), T halved twice."""
+
+    def __init__(self, action_dim, cond_dim, base=128, mults=(1, 2, 2)):
+        super().__init__()
+        widths = [base * m for m in mults]
+        self.step_dim = base
+        self.step_mlp = nn.Sequential(nn.Linear(base, 4 * base), nn.Mish(), nn.Linear(4 * base, base))
+        c = base + cond_dim
+        self.down, self.downsample = nn.ModuleList(), nn.ModuleList()
+        c_in = action_dim
+        for i, w in enumerate(widths):
+            self.down.append(nn.ModuleList([FiLMResBlock1d(c_in, w, c), FiLMResBlock1d(w, w, c)]))
+            last = i == len(widths) - 1
+            self.downsample.append(nn.Identity() if last else nn.Conv1d(w, w, 3, 2, 1))
+            c_in = w
+        self.mid = nn.ModuleList(
+            [FiLMResBlock1d(widths[-1], widths[-1], c), FiLMResBlock1d(widths[-1], widths[-1], c)]
+        )
+        self.up, self.upsample = nn.ModuleList(), nn.ModuleList()
+        for i in reversed(range(len(widths) - 1)):  # back up to each shallower level, with its skip
+            self.upsample.append(nn.ConvTranspose1d(widths[i + 1], widths[i + 1], 4, 2, 1))
+            self.up.append(
+                nn.ModuleList(
+                    [
+                        FiLMResBlock1d(widths[i + 1] + widths[i], widths[i], c),
+                        FiLMResBlock1d(widths[i], widths[i], c),
+                    ]
+                )
+            )
+        self.final = nn.Sequential(ConvBlock1d(widths[0], widths[0]), nn.Conv1d(widths[0], action_dim, 1))
+
+    def forward(self, x, t, cond):
+        cond = torch.cat([self.step_mlp(sinusoidal_embedding(t, self.step_dim)), cond], dim=-1)
+        x, skips = x.transpose(1, 2), []
+        for (res1, res2), down in zip(self.down, self.downsample):
+            x = res2(res1(x, cond), cond)
+            skips.append(x)
+            x = down(x)
+        skips.pop()  # the deepest level's skip is the mid blocks' own input
+        for res in self.mid:
+            x = res(x, cond)
+        for (res1, res2), up in zip(self.up, self.upsample):
+            x = torch.cat([up(x), skips.pop()], dim=1)
+            x = res2(res1(x, cond), cond)
+        return self.final(x).transpose(1, 2)
+
+
+def squared_cosine_alpha_bar(steps, s=0.008, max_beta=0.999):
+    """alpha_bar_t, t = 0 .. steps - 1, of the squared-cosine schedule (Nichol & Dhariwal), betas clipped."""
+    f = lambda t: math.cos((t / steps + s) / (1 + s) * math.pi / 2) ** 2  # noqa: E731
+    betas = [min(1 - f(i + 1) / f(i), max_beta) for i in range(steps)]
+    return torch.cumprod(1 - torch.tensor(betas, dtype=torch.float64), 0)
+
+
+class BasePolicy(nn.Module):
+    """pi_b(s, z): images + proprio -> 137-D state s; (s, initial noise chunk z) -> action chunk.
+
+    cfg keys: policy ('diffusion' | 'flow'), cameras, image_size, crop_ratio, resnet_width, unet_base,
+    ddpm_steps (50), ddim_steps (10), flow_steps (20). Proprio min-max statistics are buffers, so they
+    travel with the weights.
+    """
+
+    def __init__(self, cfg):
+        super().__init__()
+        self.cfg = dict(cfg)
+        n_cam = len(cfg["cameras"])
+        self.crop = int(round(cfg["crop_ratio"] * cfg["image_size"]))
+        self.encoders = nn.ModuleList(CameraEncoder(cfg["resnet_width"]) for _ in range(n_cam))
+        self.fuse = nn.Sequential(nn.Linear(64 * n_cam, FEATURE_DIM), nn.LayerNorm(FEATURE_DIM), nn.ReLU())
+        self.state_dim = PROPRIO_DIM + FEATURE_DIM
+        self.unet = ConditionalUnet1D(ACTION_DIM, self.state_dim, cfg["unet_base"])
+        self.register_buffer("proprio_min", -torch.ones(PROPRIO_DIM))
+        self.register_buffer("proprio_max", torch.ones(PROPRIO_DIM))
+        self.register_buffer("alpha_bar", squared_cosine_alpha_bar(cfg["ddpm_steps"]).float())
+
+    @property
+    def device(self):
+        return self.alpha_bar.device
+
+    # -- normalisation
+    def set_proprio_stats(self, lo, hi):
+        self.proprio_min.copy_(torch.as_tensor(lo, dtype=torch.float32))
+        self.proprio_max.copy_(torch.as_tensor(hi, dtype=torch.float32))
+
+    def normalize_proprio(self, p):
+        """Min-max to [-1, 1]; a range below 1e-4 (a joint that never moved) counts as 1e-4."""
+        span = (self.proprio_max - self.proprio_min).clamp_min(1e-4)
+        return 2 * (p - self.proprio_min) / span - 1
+
+    def unnormalize_proprio(self, p):
+        span = (self.proprio_max - self.proprio_min).clamp_min(1e-4)
+        return (p + 1) / 2 * span + self.proprio_min
+
+    # -- state
+    def preprocess(self, rgb, train=False):
+        """rgb uint8 [B, n_cam, H, W, 3] -> float [B, n_cam, 3, crop, crop] in [-1, 1]; random crop if train."""
+        x = torch.as_tensor(rgb, device=self.device).permute(0, 1, 4, 2, 3).float() / 127.5 - 1
+        size, c = x.shape[-1], self.crop
+        if not train:
+            o = (size - c) // 2
+            return x[..., o : o + c, o : o + c]
+        off = torch.randint(0, size - c + 1, (x.shape[0], 2))
+        return torch.stack([x[i, :, :, oy : oy + c, ox : ox + c] for i, (oy, ox) in enumerate(off.tolist())])
+
+    def features(self, rgb, proprio, train=False):
+        """The RL state s = concat(normalised proprio [B, 9], visual feature [B, 128]) -> [B, 137]."""
+        x = self.preprocess(rgb, train)
+        visual = self.fuse(torch.cat([enc(x[:, i]) for i, enc in enumerate(self.encoders)], dim=-1))
+        return torch.cat(
+            [
+                self.normalize_proprio(torch.as_tensor(proprio, dtype=torch.float32, device=self.device)),
+                visual,
+            ],
+            dim=-1,
+        )
+
+    # -- training objective
+    def loss(self, s, actions):
+        """s [B, 137], actions [B, 8, 7] in [-1, 1] -> denoising (epsilon) or flow-matching (velocity) MSE."""
+        noise = torch.randn_like(actions)
+        b = actions.shape[0]
+        if self.cfg["policy"] == "diffusion":
+            t = torch.randint(0, self.cfg["ddpm_steps"], (b,), device=actions.device)
+            ab = self.alpha_bar[t][:, None, None]
+            noisy = ab.sqrt() * actions + (1 - ab).sqrt() * noise
+            return F.mse_loss(self.unet(noisy, t, s), noise)
+        t = torch.rand(b, device=actions.device)
+        x_t = (1 - t[:, None, None]) * noise + t[:, None, None] * actions  # noise at t = 0, data at t = 1
+        return F.mse_loss(self.unet(x_t, 1000 * t, s), actions - noise)
+
+    # -- the deterministic map z -> action chunk used by DICE-RL
+    def ddim_timesteps(self):
+        """DDIM steps over the 50 training steps, 'leading' spacing: 45, 40, ..., 0."""
+        ratio = self.cfg["ddpm_steps"] // self.cfg["ddim_steps"]
+        return list(range(0, self.cfg["ddpm_steps"], ratio))[::-1]
+
+    @torch.no_grad()
+    def sample(self, s, z):
+        """s [B, 137], z [B, 8, 7] initial noise -> action chunk [B, 8, 7] in [-1, 1]; deterministic in z.
+
+        diffusion: DDIM (eta = 0) over 10 steps, predicted x0 clamped to [-1, 1]; flow: 20 Euler steps.
+        """
+        x = z
+        if self.cfg["policy"] == "flow":
+            n = self.cfg["flow_steps"]
+            for k in range(n):
+                t = torch.full((x.shape[0],), k / n, device=x.device)
+                x = x + self.unet(x, 1000 * t, s) / n
+            return x.clamp(-1, 1)
+        steps = self.ddim_timesteps()
+        for i, t in enumerate(steps):
+            ab = self.alpha_bar[t]
+            ab_prev = self.alpha_bar[steps[i + 1]] if i + 1 < len(steps) else torch.ones((), device=x.device)
+            eps = self.unet(x, torch.full((x.shape[0],), t, device=x.device), s)
+            x0 = ((x - (1 - ab).sqrt() * eps) / ab.sqrt()).clamp(-1, 1)
+            x = ab_prev.sqrt() * x0 + (1 - ab_prev).sqrt() * eps
+        return x
+
+    def act(self, rgb, proprio, z):
+        """Observation batch + noise (any device) -> action chunk (numpy [B, 8, 7])."""
+        with torch.no_grad():
+            return self.sample(self.features(rgb, proprio), z.to(self.device)).cpu().numpy()
+
+
+class CheckpointError(ValueError):
+    """A checkpoint that does not fit: the message says why and what to do."""
+
+
+def load_base_policy(path, task=None, cameras=None, image_size=None, fast_render=None, device="cpu"):
+    """Load a bc_pretrain.py checkpoint's EMA policy (eval mode, frozen, on `device`); refuse one made for
+    other settings. Checkpoints are read onto the CPU first, so one saved on any device loads anywhere.
+
+    Returns (policy, checkpoint dict).
+    """
+    if not Path(path).is_file():
+        cmd = f"python bc_pretrain.py --task {task}" if task else "python bc_pretrain.py --task TASK"
+        raise CheckpointError(f"no base policy at {path}: train one with `{cmd}`")
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=False)
+        meta = ckpt["meta"]
+    except Exception as e:  # a truncated or foreign file, or an RL checkpoint
+        raise CheckpointError(
+            f"{path} is not a bc_pretrain.py checkpoint ({type(e).__name__}: {e})"
+        ) from None
+    if "config" not in meta or "ema" not in ckpt:
+        raise CheckpointError(f"{path} is not a bc_pretrain.py checkpoint (it has no base-policy config)")
+    wanted = {"task": task, "cameras": None if cameras is None else list(cameras), "image_size": image_size}
+    wanted["fast_render"] = fast_render
+    for key, value in wanted.items():
+        if value is not None and meta["render"][key] != value:
+            raise CheckpointError(
+                f"{path} was trained with {key}={meta['render'][key]!r}, but this run uses {key}={value!r}: "
+                f"train a base policy for these settings or run with the checkpoint's"
+            )
+    policy = BasePolicy(meta["config"])
+    policy.load_state_dict(ckpt["ema"], strict=True)
+    policy.eval().requires_grad_(False)
+    return policy.to(device), ckpt
+
+
+def write_atomic(path, write):
+    """write(f) into a temp file beside `path`, flushed to disk, then renamed over `path`: a crash or a full
+    disk never leaves half a file, the previous file stays as it was and the temp file is removed."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    try:
+        with open(tmp, "wb") as f:  # a file object: a full disk raises ENOSPC here, not a cryptic torch error
+            write(f)
+            f.flush()
+            os.fsync(f.fileno())  # on disk before the rename makes it the file
+        os.replace(tmp, path)
+    except BaseException as e:
+        tmp.unlink(missing_ok=True)
+        if isinstance(e, OSError) and e.errno in (errno.ENOSPC, errno.EDQUOT):
+            raise CheckpointError(
+                f"disk full at {path}: free space there (the previous file is intact)"
+            ) from None
+        raise
+
+
+def save_atomic(obj, path):
+    """torch.save through write_atomic."""
+    write_atomic(path, lambda f: torch.save(obj, f))
+
+
+# ==== END BASE POLICY ====
+
+
+# ==== DICE-RL ====
+# The DICE-RL backbone (actor, critics, acting, replay, schedules) that every RL script and real_yam.py
+# carry byte-identically (tests/test_shared_blocks.py).
+# ---------------------------------------------------------------- actor and critics (paper Table "DICE-RL")
+NOISE_DIM = CHUNK * ACTION_DIM  # z and action chunks are flattened to 56 numbers
+
+
+def mlp(d_in, d_out, hidden, layers=3):
+    """[d_in -> hidden x layers -> d_out], LayerNorm then GELU on hidden layers, linear output."""
+    mods, d = [], d_in
+    for _ in range(layers):
+        mods += [nn.Linear(d, hidden), nn.LayerNorm(hidden), nn.GELU()]
+        d = hidden
+    return nn.Sequential(*mods, nn.Linear(d, d_out))
+
+
+class ResidualActor(nn.Module):
+    """mu_theta(s, z): state [..., 137] and flattened noise [..., 56] -> residual chunk [..., 56]."""
+
+    def __init__(self, state_dim, hidden):
+        super().__init__()
+        self.net = mlp(state_dim + NOISE_DIM, NOISE_DIM, hidden)
+        nn.init.zeros_(self.net[-1].weight)  # start exactly at the base policy (ours; see the docstring)
+        nn.init.zeros_(self.net[-1].bias)
+
+    def forward(self, s, z):
+        return self.net(torch.cat([s, z], dim=-1))
+
+
+class EnsembleLinear(nn.Module):
+    """E independent linear layers applied as one batched matmul: x [E, M, d_in] -> [E, M, d_out]."""
+
+    def __init__(self, num, d_in, d_out):
+        super().__init__()
+        bound = 1 / math.sqrt(d_in)  # nn.Linear's default initialisation, per member
+        self.weight = nn.Parameter(torch.empty(num, d_in, d_out).uniform_(-bound, bound))
+        self.bias = nn.Parameter(torch.empty(num, 1, d_out).uniform_(-bound, bound))
+
+    def forward(self, x):
+        return torch.baddbmm(self.bias, x, self.weight)
+
+
+class EnsembleNorm(nn.Module):
+    """LayerNorm with its own affine parameters per ensemble member: x [E, M, d]."""
+
+    def __init__(self, num, d):
+        super().__init__()
+        self.weight = nn.Parameter(torch.ones(num, 1, d))
+        self.bias = nn.Parameter(torch.zeros(num, 1, d))
+
+    def forward(self, x):
+        return F.layer_norm(x, x.shape[-1:]) * self.weight + self.bias
+
+
+class EnsembleCritic(nn.Module):
+    """E independent Q_i(s, A) MLPs [137 + 56 -> hidden x 3 -> 1] (LayerNorm, GELU), evaluated together.
+
+    s [..., 137], A [..., 56] (same leading shape) -> Q [E, ...].
+    """
+
+    def __init__(self, num, state_dim, hidden):
+        super().__init__()
+        layers, d = [], state_dim + NOISE_DIM
+        for _ in range(3):
+            layers += [EnsembleLinear(num, d, hidden), EnsembleNorm(num, hidden), nn.GELU()]
+            d = hidden
+        self.net = nn.Sequential(*layers, EnsembleLinear(num, d, 1))
+        self.num = num
+
+    def forward(self, s, a):
+        x = torch.cat([s, a], dim=-1)
+        lead = x.shape[:-1]
+        x = x.reshape(1, -1, x.shape[-1]).expand(self.num, -1, -1)
+        return self.net(x).reshape(self.num, *lead)
+
+
+def base_chunks(base, s, z):
+    """pi_b(s, z) for K noises per state: s [B, 137], z [B, K, 56] -> [B, K, 56] (the frozen, deterministic map)."""
+    b, k = z.shape[:2]
+    flat = base.sample(s.repeat_interleave(k, 0), z.reshape(b * k, CHUNK, ACTION_DIM))
+    return flat.reshape(b, k, NOISE_DIM)
+
+
+def candidate_chunks(actor, s, z, base_a):
+    """A = clip(pi_b(s, z) + mu(s, z), -1, 1): s [B, 137], z and base_a [B, K, 56] -> (A, mu) [B, K, 56]."""
+    mu = actor(s[:, None].expand(-1, z.shape[1], -1), z)
+    return (base_a + mu).clamp(-1, 1), mu
+
+
+def select_max_q_min(critics, s, cand):
+    """max_q_min: s [B, 137], candidates [B, K, 56] -> index [B] of argmax_k min_i Q_i(s, A_k)."""
+    q = critics(s[:, None].expand(-1, cand.shape[1], -1), cand).min(0).values  # [B, K]
+    return q.argmax(1)
+
+
+@torch.no_grad()
+def act(base, actor, critics, s, z, random_z=False):
+    """Choose one chunk per state from K noises each. s [B, 137], z [B, K, 56] -> (chunk [B, 56], base
+    chunks [B, K, 56]); the base chunks are kept for the base-action cache. With random_z the first
+    (random) candidate is executed instead of the max_q_min choice (the first iterations of training)."""
+    base_a = base_chunks(base, s, z)
+    cand, _ = candidate_chunks(actor, s, z, base_a)
+    if random_z:
+        return cand[:, 0], base_a
+    pick = select_max_q_min(critics, s, cand)
+    return cand[torch.arange(len(s), device=s.device), pick], base_a
+
+
+# ---------------------------------------------------------------- counter-based noises
+# The replay does not store the K noises of a chunk: noise k of the chunk with id n is a pure function of
+# (seed, n, k), Philox4x32-10 (Salmon et al. 2011) on the counter (block, n_lo, n_hi, 0), block = 14 k + j
+# for the 14 blocks of 4 words that Box-Muller turns into 56 normals. Integer arithmetic is exact on every
+# device and the Box-Muller step runs in float64 before rounding to float32, so the noises regenerated for
+# an update are the ones the chunk was acted with (tests: Random123's known answers and the round trip).
+PHILOX_M, PHILOX_W, MASK32 = (0xD2511F53, 0xCD9E8D57), (0x9E3779B9, 0xBB67AE85), 0xFFFFFFFF
+EXPERT_NOISE_IDS = 1 << 40  # demo chunk i has noise id 2^40 + i; online chunks count up from 0
+
+
+def _mulhilo32(m, x):
+    """(hi, lo) 32-bit halves of m * x for int64 tensors x < 2^32, in 16-bit pieces so nothing overflows."""
+    p_lo, p_hi = (x & 0xFFFF) * m, (x >> 16) * m
+    q = ((p_hi & 0xFFFF) << 16) + p_lo
+    return (p_hi >> 16) + (q >> 32), q & MASK32
+
+
+def philox4x32(c, key):
+    """Philox4x32-10: four int64 tensors of 32-bit counter words and a (k0, k1) key -> four output words."""
+    c0, c1, c2, c3 = c
+    k0, k1 = key
+    for r in range(10):
+        if r:
+            k0, k1 = (k0 + PHILOX_W[0]) & MASK32, (k1 + PHILOX_W[1]) & MASK32
+        hi0, lo0 = _mulhilo32(PHILOX_M[0], c0)
+        hi1, lo1 = _mulhilo32(PHILOX_M[1], c2)
+        c0, c1, c2, c3 = hi1 ^ c1 ^ k0, lo1, hi0 ^ c3 ^ k1, lo0
+    return c0, c1, c2, c3
+
+
+def chunk_noises(seed, nid, k):
+    """The noises of chunks: nid [B] int64 noise ids, k = K (all K) or indices [B, J] -> z [B, K or J, 56]."""
+    if isinstance(k, int):
+        k = torch.arange(k, device=nid.device).expand(len(nid), -1)
+    blocks = NOISE_DIM // 4
+    c0 = k[..., None] * blocks + torch.arange(blocks, device=nid.device)  # [B, J, 14]
+    c1 = (nid & MASK32)[:, None, None].expand_as(c0)
+    c2 = (nid >> 32)[:, None, None].expand_as(c0)
+    w = philox4x32((c0, c1, c2, torch.zeros_like(c0)), (seed & MASK32, (seed >> 32) & MASK32))
+    u = [x.double() * 2.0**-32 for x in w]
+    r0, r1 = (-2 * torch.log1p(-u[0])).sqrt(), (-2 * torch.log1p(-u[2])).sqrt()  # 1 - u in (0, 1]
+    z = torch.stack([r0 * torch.cos(2 * math.pi * u[1]), r0 * torch.sin(2 * math.pi * u[1]),
+                     r1 * torch.cos(2 * math.pi * u[3]), r1 * torch.sin(2 * math.pi * u[3])], -1)  # fmt: skip
+    return z.reshape(*k.shape, NOISE_DIM).float()
+
+
+# ---------------------------------------------------------------- replay of chunk transitions
+class ChunkReplay:
+    """Chunk transitions in a ring of [T, num_envs] rows: an env's consecutive chunks are consecutive rows;
+    row g (counted from the first) lives at physical row g mod T.
+
+    Per chunk: state s (137 float32, computed once when the frame was observed), executed chunk A (56
+    float32), stored reward, done, noise id; with the base-action cache the K base chunks pi_b(s, z_k) at s
+    (float16; the noises z_k are regenerated from the id by chunk_noises). Arrays are allocated lazily by
+    the OS (np.zeros), so an unused capacity costs no memory. Checkpoints store the rows as append-only
+    segment files (write_segment / load_segments): a save writes only the rows added since the last one.
+    """
+
+    def __init__(self, capacity, num_envs, state_dim, cache_k, cache_dtype=np.float16):
+        t = max(1, capacity // num_envs)
+        self.capacity, self.num_envs, self.total = t, num_envs, 0
+        self.states = np.zeros((t, num_envs, state_dim), np.float32)
+        self.actions = np.zeros((t, num_envs, NOISE_DIM), np.float32)
+        self.rewards = np.zeros((t, num_envs), np.float32)
+        self.dones = np.zeros((t, num_envs), bool)
+        self.nids = np.zeros((t, num_envs), np.int64)
+        self.cache_k = cache_k
+        if cache_k:
+            self.base = np.zeros((t, num_envs, cache_k, NOISE_DIM), cache_dtype)
+
+    @staticmethod
+    def bytes_per_chunk(state_dim, cache_k, cache_itemsize=2):
+        return 4 * state_dim + 4 * NOISE_DIM + 4 + 1 + 8 + cache_k * NOISE_DIM * cache_itemsize
+
+    def next_nids(self):
+        """Noise ids [num_envs] of the row the next `add` writes (online chunks: g * num_envs + env)."""
+        return self.total * self.num_envs + np.arange(self.num_envs)
+
+    def add(self, s, a, r, done, nid, base_a=None):
+        """One row: s [E, 137], a [E, 56], r [E], done [E], noise ids [E], base chunks [E, K, 56]."""
+        i = self.total % self.capacity
+        self.states[i], self.actions[i], self.rewards[i], self.dones[i], self.nids[i] = s, a, r, done, nid
+        if self.cache_k:
+            self.base[i] = base_a
+        self.total += 1
+
+    @property
+    def rows(self):
+        return min(self.total, self.capacity)
+
+    def phys(self, t):
+        """Logical row (0 = oldest kept) -> physical row."""
+        return (t + max(0, self.total - self.capacity)) % self.capacity
+
+    def num_valid(self, n_step, closed=False):
+        """Rows that can start a transition: their n-chunk window is complete (or `closed`: ends in done)."""
+        return self.rows if closed else max(0, self.rows - n_step)
+
+    def sample(self, count, n_step, gamma, rng, closed=False):
+        """count transitions (uniform) -> dict of numpy arrays (see n_step_window)."""
+        t = rng.integers(0, self.num_valid(n_step, closed), count)
+        e = rng.integers(0, self.num_envs, count)
+        return self.n_step_window(t, e, n_step, gamma)
+
+    def n_step_window(self, t, e, n_step, gamma):
+        """Chunk-level n-step transitions from logical rows t [B] of envs e [B].
+
+        R = sum_{k<m} gamma^k r_{t+k} over the next m <= n non-overlapping chunks, stopping at the first done
+        (see the module docstring); s' is the state after the m-th chunk, i.e. row t+m; discount = gamma^m.
+        """
+        ret, disc = np.zeros(len(t), np.float32), np.ones(len(t), np.float32)
+        alive, done, m = np.ones(len(t), bool), np.zeros(len(t), bool), np.zeros(len(t), int)
+        for k in range(n_step):
+            row = self.phys(t + k)
+            ret += np.where(alive, disc * self.rewards[row, e], 0)
+            m += alive
+            disc = np.where(alive, disc * gamma, disc)
+            d = alive & self.dones[row, e]
+            done |= d
+            alive &= ~d
+        now, nxt = self.phys(t), self.phys(np.minimum(t + m, self.rows - 1))  # s' only used when not done
+        out = dict(s=self.states[now, e], a=self.actions[now, e], ret=ret, disc=disc, done=done)
+        out.update(s_next=self.states[nxt, e], nid=self.nids[now, e], nid_next=self.nids[nxt, e])
+        if self.cache_k:
+            out.update(base=self.base[now, e], base_next=self.base[nxt, e])
+        return out
+
+    # ------------------------------------------------------------ checkpoints: append-only segment files
+    def _keys(self):
+        return ("states", "actions", "rewards", "dones", "nids") + (("base",) if self.cache_k else ())
+
+    def _record(self):
+        return np.dtype([(k, getattr(self, k).dtype, getattr(self, k).shape[2:]) for k in self._keys()])
+
+    def write_segment(self, directory, segments):
+        """Rows added since `segments` (a list of (file, first row, end row)) -> one new atomic .npy file in
+        `directory`; -> the segment list that holds the kept rows (those lost to the ring are dropped)."""
+        lo = max(0, self.total - self.capacity)
+        segments = [seg for seg in segments if seg[2] > lo]
+        first = max([lo] + [seg[2] for seg in segments])
+        if first < self.total:
+            rec = np.empty((self.total - first, self.num_envs), self._record())
+            for k in self._keys():
+                rec[k] = getattr(self, k)[np.arange(first, self.total) % self.capacity]
+            name = f"rows_{first:010d}_{self.total:010d}.npy"
+            write_atomic(Path(directory) / name, lambda f: np.save(f, rec))
+            segments = segments + [(name, first, self.total)]
+        return segments
+
+    def load_segments(self, directory, segments, total):
+        """The rows of a checkpoint: `segments` from `directory` (memory-mapped), up to row `total`."""
+        lo = max(0, total - self.capacity)
+        ends = [lo] + [end for _, first, end in segments if end > lo]
+        starts = [first for _, first, end in segments if end > lo]
+        if ends[-1] != total or any(s > e for s, e in zip(starts, ends)):
+            raise CheckpointError(f"the replay segments in {directory} do not cover rows {lo}..{total}")
+        for name, first, end in segments:
+            path = Path(directory) / name
+            try:
+                rec = np.load(path, mmap_mode="r")
+            except (OSError, ValueError) as e:
+                raise CheckpointError(f"replay segment {path} is missing or unreadable ({e}): the checkpoint "
+                                      f"needs it; copy the whole run directory") from None  # fmt: skip
+            if rec.dtype != self._record() or rec.shape != (end - first, self.num_envs):
+                raise CheckpointError(f"replay segment {path} does not match this run's replay layout")
+            a, b = max(first, lo), min(end, total)
+            for k in self._keys():
+                getattr(self, k)[np.arange(a, b) % self.capacity] = rec[k][a - first : b - first]
+        self.total = total
+
+    @staticmethod
+    def prune(directory, segments):
+        """Remove the segment files of `directory` that `segments` does not list (rows lost to the ring, or
+        written by a save whose checkpoint never landed). Run after the checkpoint that lists them is written."""
+        keep = {seg[0] for seg in segments}
+        for path in Path(directory).glob("rows_*.npy"):
+            if path.name not in keep:
+                path.unlink(missing_ok=True)
+
+    def load_legacy(self, d, base, seed):
+        """A single-file checkpoint of the earlier layout (kept rows in logical order, noises stored without
+        ids): the rows go back in place; the base-action cache is recomputed for regenerated noises."""
+        rows, total = len(d["states"]), d["total"]
+        g = np.arange(total - rows, total)
+        p = g % self.capacity
+        for k in ("states", "actions", "rewards", "dones"):
+            getattr(self, k)[p] = d[k]
+        self.nids[p] = g[:, None] * self.num_envs + np.arange(self.num_envs)
+        self.total = total
+        if self.cache_k:
+            print(
+                f"earlier checkpoint layout: recomputing the base-action cache of {rows} replay rows",
+                flush=True,
+            )
+            with torch.no_grad():
+                for i in range(0, rows, 16):
+                    pr = p[i : i + 16]
+                    s = torch.from_numpy(self.states[pr].reshape(-1, self.states.shape[-1])).to(base.device)
+                    nid = torch.from_numpy(self.nids[pr].reshape(-1)).to(base.device)
+                    z = chunk_noises(seed, nid, self.cache_k)
+                    self.base[pr] = base_chunks(base, s, z).cpu().numpy().reshape(self.base[pr].shape)
+
+    @staticmethod
+    def read_rows(checkpoint_path):
+        """The replay rows of a checkpoint, oldest first -> dict of arrays [rows, num_envs, ...] (tools, tests)."""
+        ckpt = torch.load(checkpoint_path, map_location="cpu", weights_only=False)
+        state = ckpt["replay"]
+        if "segments" not in state:  # the earlier single-file layout
+            return {k: v for k, v in state.items() if k != "total"}
+        parts = [
+            np.load(Path(checkpoint_path).parent / state["dir"] / name) for name, _, _ in state["segments"]
+        ]
+        lo = max(0, state["total"] - state["capacity"])
+        rec = np.concatenate(parts)[lo - state["segments"][0][1] :] if parts else None
+        return {k: np.ascontiguousarray(rec[k]) for k in rec.dtype.names} if parts else {}
+
+
+# ---------------------------------------------------------------- schedules
+def expert_share(iteration, start, end, iterations):
+    """Share of expert chunks in a batch: linear from start to end over `iterations` (RLPD-style)."""
+    return start + (end - start) * min(1.0, iteration / max(1, iterations))
+
+
+def cosine_restart_lr(update, lr, min_lr, warmup, period):
+    """Cosine schedule with linear warm-up that restarts every `period` updates (paper: "cosine warm-up")."""
+    k = update % period
+    if k < warmup:
+        return lr * (k + 1) / warmup
+    return min_lr + 0.5 * (lr - min_lr) * (1 + math.cos(math.pi * (k - warmup) / max(1, period - warmup)))
+
+
+def polyak(target, source, tau):
+    with torch.no_grad():  # one fused call over all tensors (a kernel per tensor costs on CUDA)
+        torch._foreach_lerp_(list(target.parameters()), list(source.parameters()), tau)
+
+
+# ==== END DICE-RL ====
+
+
+# ---------------------------------------------------------------- expert demonstrations
+class DatasetError(ValueError):
+    """A dataset that cannot be used; the message says what to do."""
+
+
+class ExpertDemos:
+    """The demonstrations as chunk transitions (non-overlapping chunks t = 0, 8, 16, ... of each demo).
+
+    Each demo is one successful episode: its last chunk has reward 1 and done; a last chunk shorter than 8
+    repeats the final action (never executed: the episode ended inside the chunk). States are the frozen
+    encoder's features of the chunk-start frames, computed once here.
+    """
+
+    def __init__(self, path, task, num_demos, base, render):
+        import robosuite_tasks
+
+        spec = robosuite_tasks.get_task(task)
+        if not Path(path).is_file():
+            raise DatasetError(
+                f"no dataset at {path}: make one with `python collect_demos.py --task {task} --output {path}`"
+            )
+        try:
+            f = h5py.File(path, "r")
+        except OSError as e:
+            raise DatasetError(f"{path}: not a readable HDF5 file (corrupt or truncated?): {e}") from None
+        with f:
+            if "data" not in f:
+                raise DatasetError(
+                    f"{path} has no 'data' group: not a robomimic-format file (collect_demos.py)"
+                )
+            meta = json.loads(f["data"].attrs.get("env_args", "{}"))
+            if meta.get("env_name") != spec.env_name:
+                raise DatasetError(
+                    f"{path} holds {meta.get('env_name')} demos, but --task {task} is {spec.env_name}"
+                )
+            cams = meta.get("render", {}).get("cameras") or meta.get("env_kwargs", {}).get("camera_names")
+            if not cams:
+                raise DatasetError(
+                    f"{path}: data.attrs['env_args'] names no cameras (no env_kwargs.camera_names)"
+                )
+            cams = [cams] if isinstance(cams, str) else list(cams)
+            names = sorted(f["data"].keys(), key=lambda n: int(n.split("_")[-1]))
+            if "mask/train" in f:
+                train = {x.decode() for x in f["mask/train"][:]}
+                names = [n for n in names if n in train]
+            if num_demos and num_demos > len(names):
+                raise DatasetError(
+                    f"{path} has {len(names)} training demos, fewer than --num-demos {num_demos}: "
+                    f"use --num-demos {len(names)} or make more with collect_demos.py"
+                )
+            names = names[:num_demos] if num_demos else names
+            if cams != list(render["cameras"]):
+                raise DatasetError(
+                    f"{path} has cameras {cams}, the base policy {render['cameras']}: use the base policy's dataset"
+                )
+            rows = []  # per demo: (image frames at chunk starts, proprio, chunks, rewards)
+            for n in names:
+                g = f["data"][n]
+                missing = [k for k in ("actions", "obs") if k not in g]
+                missing += [f"obs/{k}" for k in PROPRIO_KEYS if "obs" in g and k not in g["obs"]]
+                if missing:
+                    raise DatasetError(
+                        f"{path}: {n} has no {', '.join(missing)}: not a dataset of collect_demos.py"
+                    )
+                if f"{cams[0]}_image" not in g["obs"]:
+                    raise DatasetError(
+                        f"{path}: {n} has no images; render them with collect_demos.py --convert"
+                    )
+                actions = np.array(g["actions"], np.float32)
+                if (
+                    actions.ndim != 2
+                    or not len(actions)
+                    or not np.isfinite(actions).all()
+                    or np.abs(actions).max() > 1
+                ):
+                    raise DatasetError(
+                        f"{path}: {n}'s actions are not finite 7-D values in [-1, 1] (shape {actions.shape}): re-make the file"
+                    )
+                starts = np.arange(0, len(actions), CHUNK)
+                idx = np.minimum(starts[:, None] + np.arange(CHUNK), len(actions) - 1)
+                rgb = np.stack([np.array(g["obs"][f"{c}_image"][starts]) for c in cams], axis=1)
+                if rgb.shape[2] != render["image_size"]:
+                    raise DatasetError(
+                        f"{path} has {rgb.shape[2]} px images, the base policy {render['image_size']} px"
+                    )
+                proprio = np.concatenate([np.array(g["obs"][k][starts], np.float32) for k in PROPRIO_KEYS], 1)
+                rows.append((rgb, proprio, actions[idx].reshape(len(starts), NOISE_DIM)))
+        if not names:
+            raise DatasetError(f"{path}: no demos")
+        self.path, self.names, self.cameras, self.meta = str(path), names, cams, meta
+        self.num_chunks = sum(len(r[2]) for r in rows)
+        self.replay = ChunkReplay(self.num_chunks, 1, base.state_dim, 0)
+        with torch.no_grad():
+            for rgb, proprio, chunks in rows:
+                s = torch.cat(
+                    [base.features(rgb[i : i + 64], proprio[i : i + 64]) for i in range(0, len(rgb), 64)]
+                ).cpu()
+                r = np.zeros(len(chunks), np.float32)
+                r[-1] = 1.0
+                for k in range(len(chunks)):
+                    nid = [EXPERT_NOISE_IDS + self.replay.total]
+                    self.replay.add(
+                        s[k : k + 1].numpy(), chunks[k : k + 1], r[k : k + 1], r[k : k + 1] > 0, nid
+                    )
+
+    def fill_cache(self, base, k, seed):
+        """The base-action cache of the expert states, once at start-up: pi_b(s, z) for K noises each."""
+        rep = self.replay
+        rep.cache_k = k
+        rep.base = np.zeros((rep.capacity, 1, k, NOISE_DIM), np.float16)
+        with torch.no_grad():
+            for i in range(0, rep.rows, 64):
+                s = torch.from_numpy(rep.states[i : i + 64, 0]).to(base.device)
+                z = chunk_noises(seed, torch.from_numpy(rep.nids[i : i + 64, 0]).to(base.device), k)
+                rep.base[i : i + 64, 0] = base_chunks(base, s, z).cpu().numpy()
+
+
+# ==== REWARD RECIPE: RoboMeter ====
+# What the robot must do, per task id: the task text RoboMeter conditions its progress on (our wording of each
+# task's success condition; robosuite and MimicGen give no instructions). --robometer-task overrides it.
+TASK_INSTRUCTIONS = {
+    "lift": "Pick up the red cube and lift it above the table.",
+    "stack_three": "Stack the red cube on the green cube, then stack the blue cube on the red cube.",
+    "stack_three_d1": "Stack the red cube on the green cube, then stack the blue cube on the red cube.",
+    "three_piece_assembly": "Insert the first piece into the base, then insert the second piece on top of the "
+    "first piece.",
+    "three_piece_assembly_d1": "Insert the first piece into the base, then insert the second piece on top of "
+    "the first piece.",
+    "threading": "Pick up the needle and thread it through the ring of the tripod.",
+    "threading_d1": "Pick up the needle and thread it through the ring of the tripod.",
+    "tool_hang": "Insert the hook frame into the stand, then hang the wrench on the hook.",
+    "yam_bottle_pick_place": "Pick up the bottle and place it at the target location.",
+    "yam_towers_of_hanoi": "Move the tower of rings to another peg, one ring at a time, never a larger ring on "
+    "a smaller one.",
+}
+
+
+def query_indices(n, max_frames=16):
+    """Frames sent for an episode of n frames so far: all, or max_frames spread uniformly over [0, n - 1]
+    (first and last kept, strictly increasing)."""
+    if n <= max_frames:
+        return np.arange(n)
+    return np.floor(np.linspace(0, n - 1, max_frames) + 0.5).astype(int)
+
+
+def multipart_body(parts, boundary=None):
+    """multipart/form-data from [(name, bytes, filename or None)] -> (body, content type). Hand-built: the
+    project takes no HTTP dependency."""
+    import uuid
+
+    boundary = boundary or f"robometer-{uuid.uuid4().hex}"
+    out = []
+    for name, data, filename in parts:
+        head = f'Content-Disposition: form-data; name="{name}"'
+        if filename is not None:
+            head += f'; filename="{filename}"\r\nContent-Type: application/octet-stream'
+        out += [f"--{boundary}\r\n{head}\r\n\r\n".encode(), data, b"\r\n"]
+    out.append(f"--{boundary}--\r\n".encode())
+    return b"".join(out), f"multipart/form-data; boundary={boundary}"
+
+
+def progress_request(samples, use_frame_steps=False):
+    """The official server's /evaluate_batch_npy form for [(frames uint8 [T, H, W, 3], task, id)]: a JSON
+    field sample_{i} per progress sample whose frames point at the .npy file part sample_{i}_trajectory_frames,
+    and use_frame_steps. -> (body, content type)."""
+    parts = []
+    for i, (frames, task, sample_id) in enumerate(samples):
+        frames = np.ascontiguousarray(frames, dtype=np.uint8)
+        key = f"sample_{i}_trajectory_frames"
+        sample = {"sample_type": "progress", "trajectory": {
+            "frames": {"__numpy_file__": key}, "frames_shape": [int(x) for x in frames.shape], "task": task,
+            "id": str(sample_id), "metadata": {"subsequence_length": int(len(frames))}, "video_embeddings": None,
+        }}  # fmt: skip
+        buf = io.BytesIO()
+        np.save(buf, frames, allow_pickle=False)
+        parts += [(f"sample_{i}", json.dumps(sample).encode(), None), (key, buf.getvalue(), f"{key}.npy")]
+    parts.append(("use_frame_steps", b"true" if use_frame_steps else b"false", None))
+    return multipart_body(parts)
+
+
+def parse_progress_reply(reply, n):
+    """The server's JSON -> [(progress per frame float64 [T], success probability of the last frame or nan)]
+    for n samples; anything else raises ValueError (the batch then counts as failed)."""
+    progress = (reply.get("outputs_progress") or {}).get("progress_pred") if isinstance(reply, dict) else None
+    if not isinstance(progress, list) or len(progress) != n:
+        raise ValueError(f"outputs_progress.progress_pred holds {len(progress) if isinstance(progress, list) else 'no'} "
+                         f"trajectories, {n} were sent")  # fmt: skip
+    success = (reply.get("outputs_success") or {}).get("success_probs") or [None] * n
+    out = []
+    for p, s in zip(progress, success if len(success) == n else [None] * n):
+        p = np.asarray(p, np.float64).reshape(-1)
+        if not len(p) or not np.isfinite(p).all():
+            raise ValueError("a progress trajectory is empty or not finite")
+        s = np.asarray(s if s is not None else [np.nan], np.float64).reshape(-1)
+        out.append((p, float(s[-1]) if len(s) else float("nan")))
+    return out
+
+
+class RoboMeterUnavailable(ValueError):
+    """The RoboMeter server does not answer at start-up; the one-line message says how to start it."""
+
+
+class RoboMeterClient:
+    """HTTP client of the RoboMeter evaluation server (stdlib urllib): batched progress queries, at most
+    `parallel` requests in flight, each with a timeout, a failed request retried serially `retries` times;
+    a query that still fails is None (never an exception, never a wait beyond the timeouts)."""
+
+    def __init__(self, url, timeout=60.0, parallel=4, batch_size=8, retries=1, use_frame_steps=False):
+        self.url, self.timeout, self.parallel = url.rstrip("/"), float(timeout), int(parallel)
+        self.batch_size, self.retries, self.use_frame_steps = int(batch_size), int(retries), use_frame_steps
+        self.requests = self.failed_requests = 0
+        self.errors = []  # (reason) of the last failed requests, newest last
+
+    def health(self):
+        """GET /health; RoboMeterUnavailable (one line: how to start the server) unless it answers 200."""
+        import urllib.request
+
+        try:
+            with urllib.request.urlopen(f"{self.url}/health", timeout=min(self.timeout, 10.0)) as reply:
+                if reply.status != 200:
+                    raise OSError(f"HTTP {reply.status}")
+        except Exception as e:
+            raise RoboMeterUnavailable(
+                f"no RoboMeter server at {self.url} (GET /health: {type(e).__name__}: {str(e)[:120]}): start the "
+                "official evaluation server on a GPU machine (README, RoboMeter) and pass --robometer-url "
+                "http://HOST:PORT"
+            ) from None
+
+    def _post(self, samples):
+        import urllib.request
+
+        body, ctype = progress_request(samples, self.use_frame_steps)
+        request = urllib.request.Request(f"{self.url}/evaluate_batch_npy", data=body, method="POST",
+                                         headers={"Content-Type": ctype})  # fmt: skip
+        with urllib.request.urlopen(request, timeout=self.timeout) as reply:
+            return parse_progress_reply(json.loads(reply.read().decode()), len(samples))
+
+    def _try(self, samples):
+        self.requests += 1
+        try:
+            return self._post(samples), None
+        except Exception as e:  # refused, timed out, HTTP error, malformed reply
+            self.failed_requests += 1
+            return None, f"{type(e).__name__}: {str(e)[:160]}"
+
+    def progress(self, samples):
+        """[(frames, task, id)] -> per sample (progress per frame, last success probability) or None."""
+        from concurrent.futures import ThreadPoolExecutor
+
+        batches = [samples[i : i + self.batch_size] for i in range(0, len(samples), self.batch_size)]
+        with ThreadPoolExecutor(max_workers=max(1, min(self.parallel, len(batches)))) as pool:
+            results = list(pool.map(self._try, batches))
+        out = []
+        for batch, (replies, error) in zip(batches, results):
+            for _ in range(self.retries):  # one failed batch at a time: a struggling server gets no burst
+                if replies is not None:
+                    break
+                replies, error = self._try(batch)
+            if replies is None:
+                self.errors = (self.errors + [error])[-5:]
+            out += replies if replies is not None else [None] * len(batch)
+        return out
+
+
+def progress_shaping(prev, last, first, weight=1.0):
+    """weight * clip(p(last frame) - baseline, 0, 1) per query; baseline: the previous query's last-frame
+    progress of the episode, or (no previous query) this query's progress of the episode's first frame."""
+    base = np.where(np.isnan(prev), first, prev)
+    return (weight * np.clip(np.asarray(last) - base, 0.0, 1.0)).astype(np.float32)
+
+
+class RewardRecipe:
+    """RoboMeter: r = r_sparse + w clip(p(s_now) - p(s_last query), 0, 1) every 4 chunks, p = RoboMeter progress.
+
+    p is the progress the RoboMeter-4B evaluation server predicts for the last frame of the episode so far (at
+    most 16 base-camera chunk-boundary frames, first and last kept), queried over HTTP for every env whose
+    episode is at a multiple of --query-every chunks or at its end, in batched, bounded-parallel requests. A
+    failed query gives 0 shaping (its window is then covered by the next query) and is counted. Expert chunks
+    keep the sparse reward; evaluation episodes only feed the reward-landscape image. Interface: see
+    sparse_dice_rl.py's RewardRecipe.
+    """
+
+    @staticmethod
+    def check_args(args):
+        """Problems of RoboMeter's flags (an http(s) URL, counts >= 1, frames >= 2, timeout > 0, weight >= 0)."""
+        import re
+
+        import robosuite_tasks
+
+        problems = check_range(args, ["query_every", "robometer_batch_size", "robometer_parallel"], lo=1)
+        problems += check_range(args, ["robometer_max_frames"], lo=2)
+        problems += check_range(args, ["robometer_retries"], lo=0)
+        problems += check_range(args, ["robometer_timeout"], lo=0, lo_open=True)
+        problems += check_range(args, ["robometer_weight"], lo=0)
+        if not re.match(r"^https?://[^/\s]+", args.robometer_url or ""):
+            problems.append(f"--robometer-url {args.robometer_url}: give the server's http://HOST:PORT")
+        known = args.task in robosuite_tasks.TASKS or args.task in robosuite_tasks.REAL_TASKS
+        task = args.robometer_task if args.robometer_task is not None else TASK_INSTRUCTIONS.get(args.task)
+        if known and task is None:
+            problems.append(f"--task {args.task}: RoboMeter has no task text for it; pass --robometer-task "
+                            "'what the robot must do'")  # fmt: skip
+        elif task is not None and not task.strip():
+            problems.append("--robometer-task: empty; give the sentence that says what the robot must do")
+        return problems
+
+    def __init__(self, args, num_envs, base, expert):
+        self.args, self.num_envs = args, num_envs
+        self.task = args.robometer_task if args.robometer_task is not None else TASK_INSTRUCTIONS[args.task]
+        self.client = RoboMeterClient(args.robometer_url, args.robometer_timeout, args.robometer_parallel,
+                                      args.robometer_batch_size, args.robometer_retries, args.use_frame_steps)  # fmt: skip
+        self.client.health()  # a server that is down stops the run here, in one line
+        self.episodes = [[] for _ in range(num_envs)]  # base-camera frames at the chunk boundaries so far
+        self.chunks = np.zeros(num_envs, int)  # chunks of each env's episode so far (the query schedule)
+        self.prev = np.full(num_envs, np.nan)  # last-frame progress of the episode's last answered query
+        self.episode_ids = np.zeros(num_envs, int)  # episodes started per env (in the query ids)
+        self.queries = self.failed = self.chunks_total = 0
+        self.seconds, self.last = 0.0, {}
+        print(f"RoboMeter: server {args.robometer_url}, task {self.task!r}, every {args.query_every} chunks, "
+              f"<= {args.robometer_max_frames} frames, weight {args.robometer_weight}")  # fmt: skip
+
+    def frames(self, obs):
+        return np.asarray(obs["rgb"])[:, 0]  # base camera (first of the render cameras)
+
+    def reset(self, obs, mask):
+        frames = self.frames(obs)
+        for i in np.flatnonzero(mask):
+            self.episodes[i] = [frames[i].copy()]
+            self.chunks[i], self.prev[i] = 0, np.nan
+            self.episode_ids[i] += 1
+
+    def query(self, episodes, ids):
+        """Progress of several episodes so far -> (last-frame progress, first-frame progress, success prob),
+        nan where the query failed."""
+        samples = [(np.stack(e)[query_indices(len(e), self.args.robometer_max_frames)], self.task, q)
+                   for e, q in zip(episodes, ids)]  # fmt: skip
+        replies = self.client.progress(samples)
+        nan = (np.nan, np.nan, np.nan)
+        rows = [nan if r is None else (r[0][-1], r[0][0], r[1]) for r in replies]
+        return np.array(rows, np.float64).reshape(len(samples), 3).T
+
+    def __call__(self, next_obs, r_sparse, terminated, truncated):
+        t0 = time.time()
+        frames = self.frames(next_obs)
+        for i in range(self.num_envs):
+            self.episodes[i].append(frames[i].copy())
+        self.chunks += 1
+        due = np.flatnonzero((self.chunks % self.args.query_every == 0) | terminated | truncated)
+        shaping = np.zeros(self.num_envs, np.float32)
+        last = first = success = np.zeros(0)
+        if len(due):
+            ids = [f"env{i}_ep{self.episode_ids[i]}_chunk{self.chunks[i]}" for i in due]
+            last, first, success = self.query([self.episodes[i] for i in due], ids)
+            ok = ~np.isnan(last)
+            shaping[due[ok]] = progress_shaping(
+                self.prev[due[ok]], last[ok], first[ok], self.args.robometer_weight
+            )
+            self.prev[due[ok]] = last[ok]  # a failed query keeps the baseline: the next one covers its window
+            self.queries += len(due)
+            bad = int((~ok).sum())
+            self.failed += bad
+            if bad and (
+                self.failed - bad < 5 or self.failed // 100 > (self.failed - bad) // 100
+            ):  # not every time
+                print(f"RoboMeter: {bad} queries failed ({self.client.errors[-1]}); {self.failed} of "
+                      f"{self.queries} so far; their chunks get 0 shaping", flush=True)  # fmt: skip
+        dt = time.time() - t0
+        self.seconds, self.chunks_total = self.seconds + dt, self.chunks_total + self.num_envs
+        answered = ~np.isnan(last)
+        self.last = {"robometer/shaping": float(shaping.mean()), "robometer/query_seconds": dt,
+                     "robometer/queries": float(len(due))}  # fmt: skip
+        if answered.any():
+            self.last["robometer/progress"] = float(last[answered].mean())
+            if np.isfinite(success[answered]).any():
+                self.last["robometer/success_prob"] = float(np.nanmean(success[answered]))
+        return (np.asarray(r_sparse, np.float32) + shaping).astype(np.float32)
+
+    def expert_rewards(self, r_sparse):
+        return np.asarray(r_sparse, np.float32)  # demonstrations keep the sparse reward
+
+    def update(self, iteration, recent):
+        return dict(self.last, **{"robometer/failed_queries": float(self.failed),
+                                  "robometer/queries_total": float(self.queries),
+                                  "robometer/seconds_per_chunk": self.seconds / max(1, self.chunks_total)})  # fmt: skip
+
+    def on_evaluation(self, frames, writer, step):
+        """Progress of one evaluation episode at every query point of the training schedule (blue) and the
+        cumulative shaping it would have earned (red) as an image; nothing when every query failed."""
+        if len(frames) < 2:
+            return
+        episode = [f[0] for f in frames]
+        ends = sorted({*range(self.args.query_every, len(episode), self.args.query_every), len(episode) - 1})
+        last, first, _ = self.query([episode[: k + 1] for k in ends], [f"eval_{step}_{k}" for k in ends])
+        ok = ~np.isnan(last)
+        if not ok.any():
+            print(
+                f"RoboMeter: no reward landscape at step {step}: every query failed ({self.client.errors[-1]})"
+            )
+            return
+        last, first = last[ok], first[ok]
+        prev = np.concatenate([[np.nan], last[:-1]])
+        shaping = progress_shaping(prev, last, first, self.args.robometer_weight)
+        writer.add_image("robometer/reward_landscape", line_plot([last, np.cumsum(shaping)]), step,
+                         dataformats="HWC")  # fmt: skip
+        writer.add_scalar("robometer/eval_progress_final", float(last[-1]), step)
+
+    def state_dict(self):
+        return {"episodes": [torch.from_numpy(np.stack(e)) if e else None for e in self.episodes],
+                "chunks": self.chunks.copy(), "prev": self.prev.copy(), "episode_ids": self.episode_ids.copy(),
+                "queries": self.queries, "failed": self.failed, "seconds": self.seconds,
+                "chunks_total": self.chunks_total}  # fmt: skip
+
+    def load_state_dict(self, state):
+        self.episodes = [[] if e is None else list(e.numpy()) for e in state["episodes"]]
+        self.chunks, self.prev = state["chunks"].copy(), state["prev"].copy()
+        self.episode_ids = state["episode_ids"].copy()
+        self.queries, self.failed = state["queries"], state["failed"]
+        self.seconds, self.chunks_total = state["seconds"], state["chunks_total"]
+
+
+def line_plot(series, height=160, width=320):
+    """Curves (each rescaled to the plot's height) as an RGB uint8 image [H, W, 3]: blue = first, red = second."""
+    img = np.full((height, width, 3), 255, np.uint8)
+    colours = [(31, 119, 180), (214, 39, 40), (44, 160, 44)]
+    for y, colour in zip(series, colours):
+        y = np.asarray(y, np.float64)
+        lo, hi = y.min(), y.max()
+        xs = np.linspace(0, width - 1, max(2, 8 * len(y)))
+        ys = np.interp(np.linspace(0, len(y) - 1, len(xs)), np.arange(len(y)), y)
+        rows = ((1 - (ys - lo) / max(hi - lo, 1e-9)) * (height - 11) + 5).astype(int)
+        for dx in (-1, 0, 1):
+            img[np.clip(rows + dx, 0, height - 1), xs.astype(int)] = colour
+    return img
+
+
+# ==== END REWARD RECIPE ====
+
+
+# ==== DICE-RL UPDATES ====
+# ---------------------------------------------------------------- losses (DICE-RL, paper Sec. 4.2)
+def to_torch(batch, device="cpu"):
+    """numpy batch -> float32 / bool / int64 tensors on `device`; to CUDA through pinned memory, without
+    blocking."""
+    device = resolve_device(device)
+    out = {}
+    for k, v in batch.items():
+        t = torch.from_numpy(
+            np.ascontiguousarray(v if v.dtype.kind != "f" else v.astype(np.float32, copy=False))
+        )
+        out[k] = t.pin_memory().to(device, non_blocking=True) if device.type == "cuda" else t
+    return out
+
+
+def next_noises(batch, args, base, gen):
+    """(z', pi_b(s', z')) [B, 4, 56] for the critic target: 4 of the cached 16 at s', or fresh ones."""
+    b, device = len(batch["ret"]), batch["ret"].device
+    if args.base_action_cache:
+        k = batch["base_next"].shape[1]  # J distinct of the K per row: the first J of a random permutation
+        pick = torch.rand((b, k), generator=gen).argsort(1)[:, : args.num_target_samples].to(device)
+        rows = torch.arange(b, device=device)[:, None]
+        return chunk_noises(args.seed, batch["nid_next"], pick), batch["base_next"][rows, pick]
+    z = torch.randn((b, args.num_target_samples, NOISE_DIM), generator=gen).to(device)
+    return z, base_chunks(base, batch["s_next"], z)
+
+
+def actor_noises(batch, args, base, gen):
+    """(z, pi_b(s, z)) [B, 16, 56] for the actor loss: the cached 16 at s, or fresh ones."""
+    if args.base_action_cache:
+        return chunk_noises(args.seed, batch["nid"], batch["base"].shape[1]), batch["base"]
+    z = torch.randn((len(batch["ret"]), args.num_candidates, NOISE_DIM), generator=gen).to(batch["s"].device)
+    return z, base_chunks(base, batch["s"], z)
+
+
+def critic_loss(critics, target, actor, batch, z_next, base_next):
+    """Sum_i MSE(Q_i(s, A), y), y = R + gamma^m (1 - done) mean_j min_i Qbar_i(s', clip(pi_b + mu)(s', z_j)).
+
+    batch tensors: s, s_next [B, 137], a [B, 56], ret, disc [B] (disc = gamma^m), done [B] bool;
+    z_next, base_next [B, J, 56]. Returns (loss, Q [E, B]).
+    """
+    with torch.no_grad():
+        a_next, _ = candidate_chunks(actor, batch["s_next"], z_next, base_next)
+        s_next = batch["s_next"][:, None].expand(-1, z_next.shape[1], -1)
+        q_next = target(s_next, a_next).min(0).values.mean(1)  # [B]
+        y = batch["ret"] + batch["disc"] * (~batch["done"]).float() * q_next
+    q = critics(batch["s"], batch["a"])
+    return ((q - y) ** 2).mean(1).sum(), q
+
+
+def actor_loss(actor, critics, batch, z, base_a, online, bc_weight):
+    """L = L_Q + beta * L_BC. L_Q = -mean min_i Q_i(s, A_k) over online rows / mean|Q| (detached);
+    L_BC = mean ||mu(s, z_k)||^2 over all rows. z, base_a [B, K, 56]; online [B] bool. -> (loss, L_Q, L_BC)."""
+    cand, mu = candidate_chunks(actor, batch["s"], z, base_a)
+    q = critics(batch["s"][:, None].expand(-1, z.shape[1], -1), cand).min(0).values  # [B, K]
+    # means over the online rows as masked sums (no boolean indexing: it would wait for the GPU)
+    w = online.to(q.dtype)[:, None].expand_as(q)
+    count = w.sum().clamp_min(1.0)
+    q_mean, q_abs = (q * w).sum() / count, (q.abs() * w).sum() / count  # both 0 without online rows
+    loss_q = -q_mean / q_abs.detach().clamp_min(1e-6)
+    loss_bc = (mu**2).sum(-1).mean()
+    return loss_q + bc_weight * loss_bc, loss_q, loss_bc
+
+
+class Learner:
+    """Actor, critic ensemble, target critic, their optimisers and schedules: one `update` per iteration.
+
+    Everything lives on `args.device`; `update` returns its statistics as tensors (reading a value waits
+    for the GPU, so the loop reads them only when it logs)."""
+
+    def __init__(self, args, state_dim):
+        self.args, self.device = args, resolve_device(args.device)
+        self.actor = ResidualActor(state_dim, args.hidden_dim).to(self.device)
+        self.critics = EnsembleCritic(args.num_critics, state_dim, args.hidden_dim).to(self.device)
+        self.target = copy.deepcopy(self.critics).requires_grad_(False)
+        fused = self.device.type == "cuda"  # one kernel for the whole Adam step on CUDA
+        self.actor_optim = torch.optim.Adam(
+            self.actor.parameters(), lr=args.lr, weight_decay=args.weight_decay, fused=fused
+        )
+        self.critic_optim = torch.optim.Adam(
+            self.critics.parameters(), lr=args.lr, weight_decay=args.weight_decay, fused=fused
+        )
+        self.critic_updates = self.actor_updates = 0
+        if args.compile:
+            for m in (self.actor, self.critics, self.target):
+                m.compile()  # in place: state_dict keys stay those of the eager modules
+
+    def set_lr(self, optim, updates):
+        a = self.args
+        for group in optim.param_groups:
+            group["lr"] = cosine_restart_lr(updates, a.lr, a.min_lr, a.lr_warmup, a.lr_period)
+
+    def step(self, optim, loss, params):
+        optim.zero_grad(set_to_none=True)
+        loss.backward()
+        nn.utils.clip_grad_norm_(params, self.args.max_grad_norm)
+        optim.step()
+
+    def update(self, batch, online, base, gen):
+        """One gradient step of the critics; every actor_every-th also the actor and the Polyak target."""
+        a = self.args
+        z_next, base_next = next_noises(batch, a, base, gen)
+        self.set_lr(self.critic_optim, self.critic_updates)
+        loss_c, q = critic_loss(self.critics, self.target, self.actor, batch, z_next, base_next)
+        self.step(self.critic_optim, loss_c, self.critics.parameters())
+        self.critic_updates += 1
+        q = q.detach()
+        stats = {"losses/critic_loss": loss_c.detach(), "losses/q_mean": q.mean()}
+        stats.update({"losses/q_min": q.min(), "losses/q_max": q.max()})
+        if self.critic_updates % a.actor_every == 0:
+            z, base_a = actor_noises(batch, a, base, gen)
+            self.set_lr(self.actor_optim, self.actor_updates)
+            # the actor loss needs dQ/dA only: with the critics' weights frozen for this pass, backward
+            # skips their weight gradients (which the actor step would throw away)
+            self.critics.requires_grad_(False)
+            try:
+                loss_a, loss_q, loss_bc = actor_loss(
+                    self.actor, self.critics, batch, z, base_a, online, a.bc_weight
+                )
+            finally:
+                self.critics.requires_grad_(True)
+            self.step(self.actor_optim, loss_a, self.actor.parameters())
+            self.actor_updates += 1
+            polyak(self.target, self.critics, a.tau)
+            stats.update({"losses/actor_loss": loss_a.detach(), "losses/actor_q_loss": loss_q.detach()})
+            stats["losses/residual_sq_norm"] = loss_bc.detach()
+        stats["charts/learning_rate"] = self.critic_optim.param_groups[0]["lr"]
+        return stats
+
+    def state_dict(self):
+        return {
+            k: getattr(self, k).state_dict()
+            for k in ("actor", "critics", "target", "actor_optim", "critic_optim")
+        } | {"critic_updates": self.critic_updates, "actor_updates": self.actor_updates}
+
+    def load_state_dict(self, d):
+        for k in ("actor", "critics", "target", "actor_optim", "critic_optim"):
+            getattr(self, k).load_state_dict(d[k])
+        self.critic_updates, self.actor_updates = d["critic_updates"], d["actor_updates"]
+
+
+def sample_batch(online_replay, expert_replay, share, args, rng):
+    """A batch with round(share * B) expert rows (RLPD-style mixing) -> (torch batch, online mask [B])."""
+    n_exp = int(round(share * args.batch_size))
+    parts = [
+        online_replay.sample(args.batch_size - n_exp, args.n_step, args.gamma, rng),
+        expert_replay.sample(n_exp, args.n_step, args.gamma, rng, closed=True),
+    ]
+    batch = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+    online = torch.zeros(args.batch_size, dtype=torch.bool)
+    online[: args.batch_size - n_exp] = True
+    device = resolve_device(args.device)
+    return to_torch(batch, device), online.to(device)
+
+
+# ==== END DICE-RL UPDATES ====
+
+
+# ---------------------------------------------------------------- evaluation
+def evaluate(policy_fn, base, task, episodes, seed, num_envs, render, on_step=None):
+    """Episodes on fixed seeds seed + 10000 + i; policy_fn(s [B, 137]) -> chunks [B, 56]. -> results."""
+    envs = make_vector_env(
+        task,
+        seed + 10000,
+        min(num_envs, episodes),
+        cameras=render["cameras"],
+        image_size=render["image_size"],
+        fast_render=render["fast_render"],
+        chunk=CHUNK,
+        video_camera=render.get("video_camera"),
+    )
+    start = time.time()
+
+    def act_fn(obs):
+        with torch.no_grad():
+            s = base.features(obs["rgb"], obs["proprio"])
+        return policy_fn(s).reshape(-1, CHUNK, ACTION_DIM).cpu().numpy()
+
+    def progress(results):
+        if len(results) % 10 == 0 or len(results) == episodes:
+            wins = sum(r[1] for r in results)
+            print(
+                f"  eval {len(results)}/{episodes} success {wins / len(results):.2f} | {time.time() - start:.0f} s"
+            )
+
+    try:
+        return run_episodes(envs, act_fn, [seed + 10000 + i for i in range(episodes)], progress, on_step)
+    finally:
+        envs.close(timeout=CLOSE_TIMEOUT)
+
+
+def success_rate(results):
+    return sum(r[1] for r in results) / max(1, len(results))
+
+
+def print_success(results):
+    wins = sum(r[1] for r in results)
+    print(f"success rate: {wins / len(results):.2f} ({wins}/{len(results)})", flush=True)
+    return wins / len(results)
+
+
+class EpisodeRecorder:
+    """on_step hook of run_episodes: the chunk-boundary frames (and video) of the first evaluation episode."""
+
+    def __init__(self, first_seed):
+        self.first_seed, self.frames, self.video, self.done = first_seed, [], [], False
+
+    def __call__(self, obs, info, current):
+        if self.done or current[0] != self.first_seed:
+            self.done = self.done or bool(self.frames)
+            return
+        self.frames.append(np.array(obs["rgb"][0]))
+        if "video" in info:
+            self.video.extend(np.array(info["video"][0][: info["steps"][0]]))
+
+
+# ---------------------------------------------------------------- checkpoints and logging
+def make_writer(args, run_name, purge_step=None):
+    from torch.utils.tensorboard import SummaryWriter
+
+    if args.track:
+        try:
+            import wandb
+
+            wandb.init(
+                project=args.wandb_project_name, name=run_name, config=vars(args), sync_tensorboard=True
+            )
+        except ImportError:
+            print("--track: wandb is not installed; logging to TensorBoard only")
+    writer = SummaryWriter(
+        f"runs/{run_name}", purge_step=purge_step
+    )  # resumed: drop events after the checkpoint
+    table = "\n".join(f"|{k}|{v}|" for k, v in vars(args).items())
+    writer.add_text("hyperparameters", f"|param|value|\n|-|-|\n{table}")
+    return writer
+
+
+def finalize_args(args):
+    """Task-dependent defaults, and --cpu-scale: the CPU_SCALE values for fields left at their defaults.
+
+    Returns the list of settings that differ from the paper's defaults (printed and logged)."""
+    if args.cpu_scale:  # first: the task defaults below must not pre-empt CPU_SCALE's values
+        for k, v in CPU_SCALE.items():
+            if getattr(args, k) in (getattr(Args, k), None):  # flags given explicitly win
+                setattr(args, k, v)
+    args.total_iterations = args.total_iterations or 30_000
+    args.policy = args.policy or ("flow" if args.task == "tool_hang" else "diffusion")
+    args.updates_per_iteration = args.updates_per_iteration or (10 if args.task == "tool_hang" else 20)
+    args.bc_weight = (
+        args.bc_weight if args.bc_weight is not None else (100.0 if args.task == "tool_hang" else 50.0)
+    )
+    args.base_policy = args.base_policy or f"checkpoints/{args.task}_{args.policy}_bc.pt"
+    args.device = str(resolve_device(args.device))  # 'auto' resolved once; recipes read args.device
+    paper = {f: getattr(Args, f) for f in Args.__dataclass_fields__}
+    paper.update(updates_per_iteration=10 if args.task == "tool_hang" else 20, total_iterations=30_000)
+    paper.update(bc_weight=100.0 if args.task == "tool_hang" else 50.0)
+    skip = {
+        "seed",
+        "exp_name",
+        "track",
+        "wandb_project_name",
+        "base_policy",
+        "policy",
+        "dataset",
+        "num_demos",
+        "output",
+        "resume",
+        "evaluate",
+        "checkpoint",
+        "capture_video",
+        "task",
+        "device",
+        "compile",
+        "overlap_env",
+    }
+    return [
+        f"{k} = {getattr(args, k)} (paper {v})"
+        for k, v in paper.items()
+        if k not in skip and getattr(args, k) != v
+    ]
+
+
+class ArgumentError(ValueError):
+    """A flag value that cannot work: the message names the flag and what it accepts."""
+
+
+def flag(name):
+    return "--" + name.replace("_", "-")
+
+
+def check_range(args, names, lo=None, hi=None, lo_open=False, hi_open=False, optional=False):
+    """Problems of the flags `names`: each a finite number in the interval (ends open or closed)."""
+    problems = []
+    for name in names:
+        v = getattr(args, name)
+        if v is None and optional:
+            continue
+        low = lo is None or (v > lo if lo_open else v >= lo)
+        high = hi is None or (v < hi if hi_open else v <= hi)
+        if v is None or not math.isfinite(v) or not (low and high):
+            if hi is None:
+                need = f"{'>' if lo_open else '>='} {lo}"
+            else:
+                need = f"in {'(' if lo_open else '['}{lo}, {hi}{')' if hi_open else ']'}"
+            problems.append(f"{flag(name)} {v}: must be {'a finite number ' if v is not None else ''}{need}")
+    return problems
+
+
+def check_args(args):
+    """Every setting of a run at the door, after finalize_args and before anything is loaded or built; the
+    recipe checks its own (RewardRecipe.check_args). Raises one ArgumentError listing every bad flag."""
+    counts = ["num_envs", "num_eval_envs", "n_step", "num_critics", "num_candidates", "num_target_samples",
+              "batch_size", "actor_every", "hidden_dim", "buffer_size", "expert_share_iterations", "log_every",
+              "save_every", "lr_period", "total_iterations", "updates_per_iteration"]  # fmt: skip
+    problems = check_range(args, counts, lo=1)
+    problems += check_range(
+        args, ["random_z_iterations", "eval_every", "eval_episodes", "lr_warmup", "threads"], lo=0
+    )
+    problems += check_range(args, ["num_demos"], lo=1, optional=True)
+    problems += check_range(args, ["gamma", "tau"], lo=0, hi=1, lo_open=True)
+    problems += check_range(args, ["expert_share_start", "expert_share_end"], lo=0, hi=1)
+    problems += check_range(args, ["lr", "max_grad_norm"], lo=0, lo_open=True)
+    problems += check_range(args, ["min_lr", "weight_decay", "bc_weight"], lo=0)
+    if not problems and args.num_target_samples > args.num_candidates:
+        problems.append(f"--num-target-samples {args.num_target_samples}: at most --num-candidates "
+                        f"({args.num_candidates}), the distinct cached noises per state")  # fmt: skip
+    problems += RewardRecipe.check_args(args)
+    if problems:
+        raise ArgumentError("; ".join(problems))
+
+
+def check_writable(path):
+    """A file can be written at `path` (its missing directories can be made there), before any work starts."""
+    path = Path(path)
+    if path.is_dir():
+        raise ArgumentError(f"{path} is a directory: give a file path (e.g. {path / 'checkpoint.pt'})")
+    home = path.parent  # the nearest directory that exists: nothing is created for a run that may fail
+    while not home.exists():
+        home = home.parent
+    if not home.is_dir():
+        raise ArgumentError(
+            f"cannot write {path}: {home} is a file, not a directory; choose another --output"
+        )
+    probe = home / f".{path.name}.probe-{os.getpid()}"
+    try:
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as e:
+        raise ArgumentError(f"cannot write {path}: {e.strerror or e}; choose another --output") from None
+
+
+def resumed_args(args, ckpt):
+    """The settings of the run `ckpt` continues: its own, except --device, --compile, --threads, --output and
+    --total-iterations (default: the run's); any other flag given must agree with the run's."""
+    run = Args(**ckpt["meta"]["args"])
+    free = {"resume", "device", "compile", "threads", "output", "total_iterations"}
+    for name in Args.__dataclass_fields__:
+        given, default = getattr(args, name), getattr(Args, name)
+        if name not in free and given != default and given != getattr(run, name):
+            raise ArgumentError(
+                f"{args.resume} is a run with {flag(name)} {getattr(run, name)}, not {given}: a resumed run "
+                f"keeps its settings (drop {flag(name)}, or start a new run without --resume)"
+            )
+    if args.total_iterations is not None and args.total_iterations < ckpt["iteration"]:
+        raise ArgumentError(
+            f"--total-iterations {args.total_iterations}: {args.resume} is at iteration {ckpt['iteration']} already"
+        )
+    run.total_iterations = args.total_iterations or run.total_iterations
+    run.resume, run.output = args.resume, args.output or args.resume  # it continues in its own checkpoint
+    run.device, run.compile, run.threads = args.device, args.compile, args.threads
+    return run
+
+
+def read_checkpoint(path, what):
+    """torch.load of a checkpoint onto the CPU; a missing, truncated or foreign file is one CheckpointError."""
+    if not Path(path).is_file():
+        raise CheckpointError(f"no {what} at {path}")
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=False)
+    except Exception as e:  # truncated, empty or not a torch file at all
+        raise CheckpointError(
+            f"{path} is not a readable checkpoint (truncated or another file?): {type(e).__name__}"
+        ) from None
+    if not isinstance(ckpt, dict) or "meta" not in ckpt:
+        raise CheckpointError(f"{path} is not a checkpoint of this project (it has no meta)")
+    return ckpt
+
+
+def load_rl_checkpoint(path, task):
+    if not Path(path).is_file():
+        raise CheckpointError(
+            f"no RL checkpoint at {path}: train one with `python {Path(__file__).name} --task {task}`"
+        )
+    ckpt = read_checkpoint(path, "RL checkpoint")
+    if ckpt.get("meta", {}).get("script") != Path(__file__).name or ckpt["meta"]["task"] != task:
+        raise CheckpointError(
+            f"{path} is not a {Path(__file__).name} checkpoint for --task {task} "
+            f"(it is {ckpt.get('meta', {}).get('script')} / {ckpt.get('meta', {}).get('task')})"
+        )
+    return ckpt
+
+
+def print_row(it, env_steps, sps, timers, stats, extra):
+    print(
+        f"iter {it} | env steps {env_steps} | SPS {sps:.0f} | {extra} | critic {stats.get('losses/critic_loss', float('nan')):.4f}"
+        f" | time env {timers['env']:.0f}s policy {timers['policy']:.0f}s update {timers['update']:.0f}s"
+        f" reward {timers['reward']:.0f}s",
+        flush=True,
+    )
+
+
+# ---------------------------------------------------------------- training
+def train(args):
+    resume = read_checkpoint(args.resume, "checkpoint to resume") if args.resume else None
+    if resume is not None:
+        if resume["meta"].get("script") != Path(__file__).name:
+            writer = resume["meta"].get("script") or ("bc_pretrain.py" if "ema" in resume else "another tool")
+            raise CheckpointError(
+                f"{args.resume} is not a {Path(__file__).name} checkpoint (it is {writer}'s)"
+            )
+        args = resumed_args(args, resume)  # a run may continue on another device
+    departures = finalize_args(args)
+    check_args(args)  # every flag before anything is imported, loaded or built
+    import robosuite_tasks
+
+    robosuite_tasks.get_task(args.task)  # an unknown task fails here, in one line
+    device = torch.device(args.device)
+    setup_torch(device, args.threads)
+    base, base_ckpt = load_base_policy(args.base_policy, task=args.task, device=device)
+    if args.compile:
+        base.unet.compile()
+    render = dict(base_ckpt["meta"]["render"])
+    dataset = args.dataset or base_ckpt["meta"]["dataset"]
+    num_demos = args.num_demos or base_ckpt["meta"]["num_demos"]
+    torch.manual_seed(args.seed)
+    rng = np.random.default_rng(args.seed)
+    gen = torch.Generator().manual_seed(args.seed)  # target-noise picks, fresh update noises
+    expert = ExpertDemos(dataset, args.task, num_demos, base, render)
+    n_exp = int(round(args.expert_share_start * args.batch_size))
+    if expert.num_chunks < max(1, n_exp):
+        raise DatasetError(
+            f"{dataset}: {expert.num_chunks} expert chunks from {len(expert.names)} demos, fewer than the "
+            f"{n_exp} expert rows of one batch: use more demos (--num-demos) or a smaller --batch-size"
+        )
+    k_cache = args.num_candidates if args.base_action_cache else 0
+    if k_cache:
+        expert.fill_cache(base, k_cache, args.seed)
+    recipe = RewardRecipe(args, args.num_envs, base, expert)
+    expert.replay.rewards[:] = recipe.expert_rewards(expert.replay.rewards)
+    replay = ChunkReplay(args.buffer_size, args.num_envs, base.state_dim, k_cache)
+    learner = Learner(args, base.state_dim)
+
+    if resume is None:
+        run_name = f"{args.task}__{args.exp_name}__{args.seed}__{int(time.time())}"
+    else:  # a resumed run continues in its own directory and TensorBoard run
+        run_name = resume["meta"].get("run_name") or Path(args.resume).parent.name
+    output = Path(args.output or f"runs/{run_name}/checkpoint.pt")
+    check_writable(output)
+    replay_dir = output.with_name(output.stem + "_replay")  # the replay's segment files beside the checkpoint
+    writer = make_writer(args, run_name, purge_step=resume["env_steps"] if resume is not None else None)
+    for d in departures:
+        print(f"departure from the paper's defaults: {d}")
+    writer.add_text("departures", "\n".join(departures) or "none")
+    per_chunk = ChunkReplay.bytes_per_chunk(base.state_dim, k_cache)
+    print(
+        f"replay: {per_chunk} bytes per chunk ({per_chunk * args.buffer_size / 2**30:.2f} GiB at capacity "
+        f"{args.buffer_size}); expert replay: {expert.num_chunks} chunks from {len(expert.names)} demos of {dataset}"
+    )
+
+    envs = make_vector_env(
+        args.task,
+        args.seed,
+        args.num_envs,
+        cameras=render["cameras"],
+        image_size=render["image_size"],
+        fast_render=render["fast_render"],
+        chunk=CHUNK,
+    )
+    eval_render = dict(render, video_camera=render["cameras"][0] if args.capture_video else None)
+    iteration, env_steps, evals, segments = 0, 0, [], []  # segments: the replay files of the last save
+    recent = deque(maxlen=100)  # successes of the last 100 completed training episodes
+    ep_return, ep_len = np.zeros(args.num_envs), np.zeros(args.num_envs, int)
+    timers = dict(env=0.0, policy=0.0, update=0.0, reward=0.0)
+    if resume is None:
+        obs, _ = envs.reset(seed=[int(x) for x in rng.integers(0, 2**31, args.num_envs)])
+        recipe.reset(obs, np.ones(args.num_envs, bool))
+        with torch.no_grad():
+            s = base.features(obs["rgb"], obs["proprio"])
+    else:
+        learner.load_state_dict(resume["learner"])
+        state = resume["replay"]
+        if "segments" in state:
+            loaded_dir = Path(args.resume).parent / state["dir"]
+            replay.load_segments(loaded_dir, state["segments"], state["total"])
+            segments = state["segments"] if loaded_dir.resolve() == replay_dir.resolve() else []
+        else:
+            replay.load_legacy(state, base, args.seed)
+        recipe.load_state_dict(resume["recipe"])
+        envs.set_attr("snapshot_state", list(resume["envs"]))
+        s = resume["s"].to(device)
+        rng.bit_generator.state, _ = resume["rng"], gen.set_state(resume["gen"])
+        torch.set_rng_state(resume["torch_rng"])
+        iteration, env_steps, evals = resume["iteration"], resume["env_steps"], resume["evals"]
+        recent.extend(resume["recent"])
+        ep_return, ep_len = resume["ep_return"], resume["ep_len"]
+        print(f"resumed {args.resume} at iteration {iteration}")
+
+    meta = dict(
+        script=Path(__file__).name,
+        task=args.task,
+        run_name=run_name,
+        args=vars(args),
+        render=render,
+        base_policy=args.base_policy,
+        base_config=base.cfg,
+        dataset=dataset,
+        num_demos=len(expert.names),
+        normalizer=base_ckpt["meta"]["normalizer"],
+        reward_recipe=RewardRecipe.__doc__.split("\n")[0],
+    )
+
+    def save():
+        nonlocal segments
+        segments = replay.write_segment(replay_dir, segments)  # only the rows added since the last save
+        snapshot = dict(
+            meta=meta,
+            iteration=iteration,
+            env_steps=env_steps,
+            evals=evals,
+            learner=learner.state_dict(),
+            replay=dict(dir=replay_dir.name, segments=segments, total=replay.total, capacity=replay.capacity),
+            recipe=recipe.state_dict(),
+            envs=envs.get_attr("snapshot_state"),
+            s=s.cpu(),
+            rng=rng.bit_generator.state,
+            gen=gen.get_state(),
+            torch_rng=torch.get_rng_state(),
+            recent=list(recent),
+            ep_return=ep_return,
+            ep_len=ep_len,
+        )
+        save_atomic(
+            snapshot, output
+        )  # the rows it lists are on disk already: a crash in between loses nothing
+        ChunkReplay.prune(replay_dir, segments)
+
+    def run_evaluation(use_base=False):
+        recorder = EpisodeRecorder(args.seed + 10000)
+        egen = torch.Generator().manual_seed(args.seed + iteration)  # own noises: training RNG untouched
+
+        def policy_fn(s_eval):
+            if use_base:
+                z = torch.randn((len(s_eval), CHUNK, ACTION_DIM), generator=egen)
+                return base.sample(s_eval, z.to(device)).reshape(len(s_eval), -1)
+            z = torch.randn((len(s_eval), args.num_candidates, NOISE_DIM), generator=egen).to(device)
+            return act(base, learner.actor, learner.critics, s_eval, z)[0]
+
+        results = evaluate(
+            policy_fn,
+            base,
+            args.task,
+            args.eval_episodes,
+            args.seed,
+            args.num_eval_envs,
+            eval_render,
+            recorder,
+        )
+        rate = success_rate(results)
+        tag = "charts/base_success_rate" if use_base else "charts/success_rate"
+        writer.add_scalar(tag, rate, env_steps)
+        if not use_base:
+            writer.add_scalar("charts/eval_return", np.mean([r[3] for r in results]), env_steps)
+        recipe.on_evaluation(recorder.frames, writer, env_steps)
+        if args.capture_video and recorder.video:
+            path = Path(f"videos/{run_name}/iter_{iteration}.npz")
+            path.parent.mkdir(parents=True, exist_ok=True)
+            np.savez_compressed(path, frames=np.stack(recorder.video))
+        evals.append((iteration, env_steps, rate))
+        print(
+            f"{'base policy' if use_base else 'eval'} at iteration {iteration}: success rate {rate:.2f} "
+            f"({sum(r[1] for r in results)}/{len(results)})",
+            flush=True,
+        )
+        return rate
+
+    if resume is None and args.eval_episodes > 0:
+        run_evaluation(use_base=True)  # the base policy once, on the same seeds
+
+    def run_updates(share):
+        """The iteration's gradient steps (none before the replay holds one batch) -> last stats."""
+        out = {}
+        if replay.num_valid(args.n_step) * args.num_envs >= args.batch_size:
+            for _ in range(args.updates_per_iteration):
+                batch, online = sample_batch(replay, expert.replay, share, args, rng)
+                out.update(learner.update(batch, online, base, gen))
+        return out
+
+    start, start_steps, stats = time.time(), env_steps, {}
+    try:
+        while iteration < args.total_iterations:
+            share = expert_share(
+                iteration, args.expert_share_start, args.expert_share_end, args.expert_share_iterations
+            )
+            t0 = time.time()
+            nid = torch.from_numpy(replay.next_nids()).to(device)  # the chunks' noises follow from their ids
+            z = chunk_noises(args.seed, nid, args.num_candidates)
+            chunk, base_a = act(
+                base, learner.actor, learner.critics, s, z, random_z=iteration < args.random_z_iterations
+            )
+            actions = chunk.reshape(-1, CHUNK, ACTION_DIM).cpu().numpy()
+            if hasattr(envs, "step_async"):  # the workers simulate from here ...
+                envs.step_async(actions)
+            t1 = time.time()
+            # ... while the learner updates from the replay as it was before this chunk (one chunk stale;
+            # --no-overlap-env updates after the chunk is stored, as a sequential loop does)
+            stats = run_updates(share) if args.overlap_env else {}
+            t2 = time.time()
+            if hasattr(envs, "step_async"):
+                next_obs, _, terminated, truncated, info = envs.step_wait()
+            else:  # one in-process env
+                next_obs, _, terminated, truncated, info = envs.step(actions)
+            next_obs = {k: np.array(v) for k, v in next_obs.items()}  # out of shared memory before a reset
+            t3 = time.time()
+            r_sparse = terminated.astype(np.float32)  # success inside the chunk (episodes end at success)
+            rewards = recipe(next_obs, r_sparse, terminated, truncated)
+            t4 = time.time()
+            done = terminated | truncated  # a timeout is a failure: done, no bootstrap through the time limit
+            replay.add(
+                s.cpu().numpy(),
+                chunk.cpu().numpy(),
+                rewards,
+                done,
+                nid.cpu().numpy(),
+                *((base_a.cpu().numpy(),) if k_cache else ()),
+            )
+            env_steps += int(info["steps"].sum())
+            ep_return += rewards
+            ep_len += info["steps"]
+            for i in np.flatnonzero(done):
+                recent.append(float(terminated[i]))
+                writer.add_scalar("charts/episodic_return", ep_return[i], env_steps)
+                writer.add_scalar("charts/episodic_length", ep_len[i], env_steps)
+                ep_return[i], ep_len[i] = 0.0, 0
+            if done.any():
+                seeds = [int(x) for x in rng.integers(0, 2**31, args.num_envs)]
+                fresh, _ = envs.reset(seed=seeds, options={"reset_mask": done})
+                for k in next_obs:
+                    next_obs[k][done] = fresh[k][done]
+                recipe.reset(next_obs, done)
+            t5 = time.time()
+            with torch.no_grad():
+                s = base.features(next_obs["rgb"], next_obs["proprio"])
+            train_success = float(np.mean(recent)) if recent else 0.0
+            stats.update(recipe.update(iteration, list(recent)))
+            t6 = time.time()
+            if not args.overlap_env:
+                stats.update(run_updates(share))
+            t7 = time.time()
+            timers["policy"] += (t1 - t0) + (t6 - t5)
+            timers["env"] += (t3 - t2) + (t5 - t4)  # waiting for the workers' steps and resets
+            timers["reward"] += t4 - t3
+            timers["update"] += (t2 - t1) + (t7 - t6)
+            iteration += 1
+            if iteration % args.log_every == 0 or iteration == args.total_iterations:
+                sps = (env_steps - start_steps) / max(1e-9, time.time() - start)
+                stats = {k: float(v) for k, v in stats.items()}  # the one wait for the GPU per log line
+                extra = f"train success {train_success:.2f} ({len(recent)} eps) | expert share {share:.2f}"
+                print_row(iteration, env_steps, sps, timers, stats, extra)
+                writer.add_scalar("charts/SPS", sps, env_steps)
+                writer.add_scalar("charts/train_success_rate", train_success, env_steps)
+                writer.add_scalar("charts/expert_share", share, env_steps)
+                writer.add_scalar("charts/iteration", iteration, env_steps)
+                for k, v in stats.items():
+                    writer.add_scalar(k, v, env_steps)
+                for k, v in timers.items():
+                    writer.add_scalar(f"time/{k}_seconds", v, env_steps)
+            if args.eval_every and iteration % args.eval_every == 0 and iteration < args.total_iterations:
+                run_evaluation()
+            if iteration % args.save_every == 0 or iteration == args.total_iterations:
+                save()
+        if args.eval_episodes > 0:
+            run_evaluation()
+    finally:
+        envs.close(timeout=CLOSE_TIMEOUT)
+        writer.close()
+    print(
+        f"{iteration} iterations, {env_steps} env steps in {(time.time() - start) / 60:.1f} min -> {output}"
+    )
+    return output, evals
+
+
+def evaluate_checkpoint(args):
+    finalize_args(args)
+    check_args(args)
+    device = torch.device(args.device)
+    setup_torch(device, args.threads)
+    path = args.checkpoint or args.resume
+    if path is None:
+        raise CheckpointError("--evaluate needs --checkpoint PATH (an RL checkpoint from this script)")
+    ckpt = load_rl_checkpoint(path, args.task)
+    run_args = Args(**ckpt["meta"]["args"])
+    run_args.device = args.device
+    base, _ = load_base_policy(run_args.base_policy, task=args.task, device=device)
+    learner = Learner(run_args, base.state_dim)
+    learner.load_state_dict(ckpt["learner"])
+    gen = torch.Generator().manual_seed(args.seed)
+
+    def fresh_noises(b):
+        return torch.randn((b, run_args.num_candidates, NOISE_DIM), generator=gen).to(device)
+
+    results = evaluate(
+        lambda s: act(base, learner.actor, learner.critics, s, fresh_noises(len(s)))[0],
+        base,
+        args.task,
+        args.eval_episodes,
+        args.seed,
+        args.num_eval_envs,
+        ckpt["meta"]["render"],
+    )
+    return print_success(results)
+
+
+def parse_args(argv=None):
+    """tyro.cli(Args), with tyro's boxed parse error (a flag that does not parse, an unknown flag) turned
+    into the one `error: ...` line of every other bad input, exit status 2 as tyro's; --help unchanged."""
+    captured = io.StringIO()
+    try:
+        with contextlib.redirect_stderr(captured):
+            return tyro.cli(Args, args=argv)
+    except SystemExit as e:
+        text, message = captured.getvalue(), []
+        for line in text.splitlines()[1:]:  # the box's first section is the message, the rest is help
+            inner = line.strip().strip("│╰╯").strip()
+            if not inner or inner.startswith("─"):
+                break
+            message.append(inner)
+        if e.code in (0, None) or not message:  # --help, or a layout this does not know: tyro's own output
+            sys.stderr.write(text)
+            raise
+        print(
+            f"error: {' '.join(message)} (`python {Path(__file__).name} --help` lists the flags)",
+            file=sys.stderr,
+        )
+        raise SystemExit(2) from None
+
+
+if __name__ == "__main__":
+    signal.signal(signal.SIGTERM, signal.default_int_handler)  # SIGTERM stops a run as Ctrl-C does
+    args = parse_args()
+    try:
+        evaluate_checkpoint(args) if args.evaluate else train(args)
+    except (DatasetError, CheckpointError, ValueError) as e:
+        sys.exit(f"error: {e}")
+    except KeyboardInterrupt:  # the envs' workers were closed on the way out; the last checkpoint is whole
+        sys.exit("interrupted: the run stopped; its last checkpoint resumes it (--resume)")
