@@ -45,6 +45,7 @@ Backbone departures: see sparse_dice_rl.py's docstring (identical code). TOPRewa
 import contextlib
 import copy
 import errno
+import importlib
 import io
 import json
 import math
@@ -66,12 +67,17 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 import tyro
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
+
+# ==== REWARD RECIPE IMPORTS: TOPReward ====
+# ==== END REWARD RECIPE IMPORTS ====
 
 
 @dataclass
 class Args:
     task: str = "stack_three"
-    """task id (see robosuite_tasks.TASKS)"""
+    """task id (TASKS)"""
     seed: int = 1
     """seed of the run (networks, noises, training episodes); evaluation seeds are seed + 10000 + i"""
     exp_name: str = os.path.basename(__file__)[: -len(".py")]
@@ -209,6 +215,15 @@ CPU_SCALE = dict(
 )
 """What --cpu-scale changes (each logged as a departure from the paper's defaults)."""
 
+TASK_DEFAULTS = {
+    # field: (paper value, {task: paper value where it differs}), for the fields Args leaves at None; read
+    # by finalize_args only (appendix table "DICE-RL finetuning hyperparameters": tool_hang differs)
+    "total_iterations": (30_000, {}),
+    "policy": ("diffusion", {"tool_hang": "flow"}),
+    "updates_per_iteration": (20, {"tool_hang": 10}),
+    "bc_weight": (50.0, {"tool_hang": 100.0}),
+}
+
 
 # ==== ENV SETUP ====
 # Every script of this project builds its environments with this block (kept byte-identical by
@@ -226,7 +241,79 @@ PROPRIO_DIM = 9
 CONTROLLER_STATE = ("initial_joint", "initial_ee_pos", "initial_ee_ori_mat")  # set at reset, used every step
 
 
-def fast_render_xml(xml: str) -> str:
+@dataclass(frozen=True)
+class TaskSpec:
+    env_name: str
+    """robosuite environment class name"""
+    horizon: int
+    """episode length in env steps (paper Table 4)"""
+    cameras: tuple[str, ...]
+    """cameras the policy and the reward observe (first = base camera)"""
+    image_size: int
+    """default policy image size (square)"""
+    state_dim: int
+    """size of `env.sim.get_state().flatten()` = [time, qpos, qvel]"""
+
+
+TASK_CAMERAS = ("agentview", "robot0_eye_in_hand")
+TASKS = {
+    # The five simulated tasks (paper Sec. 5.1): lift and tool_hang are robosuite's own classes; the MimicGen
+    # tasks (and their _d1 variants, wider initial states) are NVlabs MimicGen's where it is installed, else
+    # this project's re-implementation in robosuite_tasks.py (register_task_env).
+    "lift": TaskSpec("Lift", 200, TASK_CAMERAS, 96, 32),
+    "stack_three": TaskSpec("StackThree_D0", 400, TASK_CAMERAS, 96, 58),
+    "stack_three_d1": TaskSpec("StackThree_D1", 400, TASK_CAMERAS, 96, 58),
+    "three_piece_assembly": TaskSpec("ThreePieceAssembly_D0", 500, TASK_CAMERAS, 96, 58),
+    "three_piece_assembly_d1": TaskSpec("ThreePieceAssembly_D1", 500, TASK_CAMERAS, 96, 58),
+    "threading": TaskSpec("Threading_D0", 400, TASK_CAMERAS, 96, 45),
+    "threading_d1": TaskSpec("Threading_D1", 400, TASK_CAMERAS, 96, 45),
+    "tool_hang": TaskSpec("ToolHang", 700, ("sideview", "robot0_eye_in_hand"), 240, 58),
+}
+REAL_TASKS = {
+    # The real-robot tasks (paper Sec. 5.3, an I2RT YAM arm; real_yam.py keeps the same rows): no simulator,
+    # so bc_pretrain.py trains on their teleoperated demos without rollouts. Horizon in 10 Hz control steps.
+    "yam_bottle_pick_place": TaskSpec("YAM_BottlePickPlace", 400, ("base", "wrist"), 96, 0),
+    "yam_towers_of_hanoi": TaskSpec("YAM_TowersOfHanoi", 800, ("base", "wrist"), 96, 0),
+}
+MIMICGEN_MODULES = (
+    "stack",
+    "three_piece_assembly",
+    "threading",
+)  # mimicgen.envs.robosuite.* define the classes
+
+
+def get_task(task):
+    """The registry entry of `task` (simulated or real), or a one-line error listing the known ids."""
+    if task not in TASKS and task not in REAL_TASKS:
+        raise ValueError(f"unknown task {task!r}; choose one of: {', '.join([*TASKS, *REAL_TASKS])}")
+    return TASKS.get(task) or REAL_TASKS[task]
+
+
+def register_task_env(task):
+    """Make the task's class known to robosuite before robosuite.make: robosuite's own, else NVlabs
+    MimicGen's (imported), else this project's robosuite_tasks.py beside the script; a one-line error when
+    neither is there."""
+    from robosuite.environments.base import REGISTERED_ENVS
+
+    name = get_task(task).env_name
+    for module in MIMICGEN_MODULES:
+        if name in REGISTERED_ENVS:
+            return
+        try:
+            importlib.import_module(f"mimicgen.envs.robosuite.{module}")
+        except ImportError:  # not installed, or PyPI's unrelated `mimicgen`
+            break
+    if name not in REGISTERED_ENVS:
+        try:
+            importlib.import_module("robosuite_tasks")
+        except ImportError:
+            raise ValueError(
+                f"--task {task} needs MimicGen's {name}: install NVlabs MimicGen, or copy robosuite_tasks.py "
+                "from this project beside the script"
+            ) from None
+
+
+def fast_render_xml(xml):
     """Cheaper rendering of a MuJoCo model: no multisample anti-aliasing, no reflections, 1024 shadow maps.
 
     Images differ from default rendering, so the setting is stored with every image dataset and checkpoint.
@@ -249,7 +336,7 @@ def fast_render_xml(xml: str) -> str:
 
 
 class RobosuiteEnv(gym.Env):
-    """A task of robosuite_tasks.TASKS as a gymnasium env (images + proprio, sparse success reward).
+    """A task of TASKS as a gymnasium env (images + proprio, sparse success reward).
 
     The simulator is created here, so vector-env workers each build their own (an OpenGL context created
     before fork crashes the children). `cameras=()` gives a physics-only env (no render context).
@@ -258,9 +345,9 @@ class RobosuiteEnv(gym.Env):
     def __init__(self, task, cameras=None, image_size=None, fast_render=False, chunk=1, video_camera=None):
         os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering on CPU (Mesa) and GPU machines
         import robosuite
-        import robosuite_tasks
 
-        self.spec_ = robosuite_tasks.get_task(task)
+        self.spec_ = get_task(task)
+        register_task_env(task)
         self.task, self.fast_render, self.chunk = task, bool(fast_render), int(chunk)
         self.cameras = tuple(self.spec_.cameras if cameras is None else cameras)
         self.image_size = int(image_size or self.spec_.image_size)
@@ -289,7 +376,6 @@ class RobosuiteEnv(gym.Env):
         self.env.reset()  # the one hard reset (new model, render context: seconds on a CPU) ...
         self.env.hard_reset = False  # ... then soft resets (~0.03 s), so every seeded reset draws alike
         np.random.set_state(rng_state)
-        self._loaded_xml = None
         n = self.image_size
         self.observation_space = gym.spaces.Dict(
             {
@@ -356,27 +442,6 @@ class RobosuiteEnv(gym.Env):
     def close(self):
         self.env.close()
 
-    # -- simulator state (replay of datasets)
-    def get_state(self):
-        """Flattened simulator state [time, qpos, qvel] (robomimic's `states`)."""
-        return np.array(self.env.sim.get_state().flatten())
-
-    def model_xml(self):
-        return self.env.sim.model.get_xml()
-
-    def load_model(self, xml):
-        """Load a model XML stored in a dataset (asset paths fixed to this robosuite install).
-
-        Reloading makes a new render context (seconds on a CPU), so an XML equal to the loaded one is skipped.
-        """
-        if xml != self._loaded_xml:
-            self.env.reset_from_xml_string(self.env.edit_model_xml(xml))
-            self._loaded_xml = xml
-
-    def set_state(self, state):
-        self.env.sim.set_state_from_flattened(np.asarray(state))
-        self.env.sim.forward()
-
     @property
     def snapshot_state(self):
         """Everything needed to continue the current episode exactly (resume of RL runs): MuJoCo's full
@@ -418,26 +483,67 @@ class RobosuiteEnv(gym.Env):
                 setattr(r.controller, k, np.array(v))
         self.robot_obs()  # as after a step: robosuite's observables keep state that the next step reads
 
+
+class ReleaseEnv(RobosuiteEnv):
+    """RobosuiteEnv as the HiRE release's policies expect it (`policy_env`: ReleasePolicy.env_side()).
+
+    Those policies act in a min-max normalised action space: each action is de-normalised as
+    (a + 1) / 2 (max - min) + min before the simulator sees it (the release clips nothing itself; robosuite
+    clips its controller inputs to [-1, 1], which RobosuiteEnv.step does here). `camera_overrides` moves
+    cameras as the release's tool_hang model XML does (pos, quat, fovy), on the loaded model, so every
+    rendered frame (and no physics) changes."""
+
+    def __init__(
+        self,
+        task,
+        cameras=None,
+        image_size=None,
+        fast_render=False,
+        chunk=1,
+        video_camera=None,
+        policy_env=None,
+    ):
+        super().__init__(task, cameras, image_size, fast_render, chunk, video_camera)
+        self.policy_env = dict(policy_env)
+        self.action_min = np.asarray(policy_env["action_min"], np.float64)
+        self.action_max = np.asarray(policy_env["action_max"], np.float64)
+        self.override_cameras()
+
+    def override_cameras(self):
+        model = self.env.sim.model
+        for name, cam in (self.policy_env.get("camera_overrides") or {}).items():
+            i = model.camera_name2id(name)
+            model.cam_pos[i] = cam["pos"]
+            quat = np.asarray(cam["quat"], np.float64)
+            model.cam_quat[i] = quat / np.linalg.norm(quat)  # MuJoCo normalises an XML quat when it compiles
+            if "fovy" in cam:
+                model.cam_fovy[i] = cam["fovy"]
+
+    def step(self, action, render=True):
+        a = np.asarray(action, dtype=np.float64).reshape(-1, 7)
+        return super().step((a + 1) / 2 * (self.action_max - self.action_min) + self.action_min, render)
+
+    def load_model(self, xml):
+        super().load_model(xml)
+        self.override_cameras()  # a reloaded model has the XML's cameras again
+
     def render_settings(self):
-        """What determines the images: stored with every image dataset and checkpoint, checked on load."""
-        import mujoco
-
-        return {
-            "task": self.task,
-            "cameras": list(self.cameras),
-            "image_size": self.image_size,
-            "fast_render": self.fast_render,
-            "mujoco": mujoco.__version__,
-        }
+        return dict(super().render_settings(), policy_env=self.policy_env)
 
 
-def make_env(task, seed, cameras=None, image_size=None, fast_render=False, chunk=1, video_camera=None):
-    """Thunk for gymnasium's vector envs: the simulator is built inside the worker that calls it."""
+def make_env(
+    task, seed, cameras=None, image_size=None, fast_render=False, chunk=1, video_camera=None, policy_env=None
+):
+    """Thunk for gymnasium's vector envs: the simulator is built inside the worker that calls it. `policy_env`
+    (a base policy's env_side()) makes it a ReleaseEnv."""
 
     def thunk():
         if multiprocessing.parent_process() is not None:  # in a spawned worker, not in-process
             worker_follows_parent()
-        env = RobosuiteEnv(task, cameras, image_size, fast_render, chunk, video_camera)
+        if policy_env is None:
+            env = RobosuiteEnv(task, cameras, image_size, fast_render, chunk, video_camera)
+        else:
+            env = ReleaseEnv(task, cameras, image_size, fast_render, chunk, video_camera, policy_env)
         env.action_space.seed(seed)
         return env
 
@@ -851,6 +957,361 @@ class BasePolicy(nn.Module):
         with torch.no_grad():
             return self.sample(self.features(rgb, proprio), z.to(self.device)).cpu().numpy()
 
+    def policy_actions(self, a):
+        """Dataset actions -> the policy's action space: the env's own for this architecture."""
+        return np.asarray(a, np.float32)
+
+    def env_side(self):
+        """Nothing for the env to do for this policy (see ReleasePolicy.env_side)."""
+        return None
+
+
+# ---------------------------------------------------------------- arch "release": the HiRE release's network
+# The behaviour-cloning policies the HiRE authors released (stack_three, three_piece_assembly, threading:
+# diffusion; tool_hang: flow matching) use another network than BasePolicy above, so load_base_policy picks the
+# class by the checkpoint's meta["arch"]. Module names are the release's own (a release state dict, without its
+# `network.` prefix, loads into ReleasePolicy.network strictly: 344 entries, 25,932,423 parameters at 84 px
+# crops), and every operation keeps the release's order, so float32 outputs are the release's.
+# The interface is BasePolicy's: features(rgb, proprio) -> s [B, 137], sample(s, z) -> chunk [B, 8, 7], loss,
+# act, state_dim, unet, device; plus policy_actions (dataset actions -> the policy's action space) and
+# env_side (what the env must do for this policy: action de-normalisation, tool_hang's camera).
+RELEASE_TOOL_HANG_CAMERAS = {
+    # The release renders tool_hang through a modified model XML; these are its two camera elements
+    # (MuJoCo conventions: pos in the parent body's frame, quat w x y z, fovy in degrees).
+    "robot0_eye_in_hand": {"pos": [0.1, 0.0, -0.03], "quat": [0.0, 0.707107, 0.707107, 0.0], "fovy": 90.0},
+    "sideview": {"pos": [0.483728, 0.250558, 1.21394], "quat": [0.397133, 0.278075, 0.501661, 0.716446]},
+}
+
+
+class ReleaseBasicBlock(nn.Module):
+    """torchvision's ResNet basic block with BatchNorm (names conv1/bn1/conv2/bn2/downsample as torchvision's).
+
+    x [B, c_in, H, W] -> [B, c_out, H / stride, W / stride]."""
+
+    def __init__(self, c_in, c_out, stride):
+        super().__init__()
+        self.conv1, self.bn1 = nn.Conv2d(c_in, c_out, 3, stride, 1, bias=False), nn.BatchNorm2d(c_out)
+        self.conv2, self.bn2 = nn.Conv2d(c_out, c_out, 3, 1, 1, bias=False), nn.BatchNorm2d(c_out)
+        self.downsample = None
+        if stride != 1 or c_in != c_out:
+            self.downsample = nn.Sequential(
+                nn.Conv2d(c_in, c_out, 1, stride, bias=False), nn.BatchNorm2d(c_out)
+            )
+
+    def forward(self, x):
+        h = F.relu(self.bn1(self.conv1(x)))
+        h = self.bn2(self.conv2(h))
+        return F.relu(h + (x if self.downsample is None else self.downsample(x)))
+
+
+def release_resnet18():
+    """torchvision resnet18 without pooling and classifier, as one Sequential (the release's `backbone.0..7`):
+    x [B, 3, H, W] -> [B, 512, H / 32, W / 32]."""
+    layers = [nn.Conv2d(3, 64, 7, 2, 3, bias=False), nn.BatchNorm2d(64), nn.ReLU(), nn.MaxPool2d(3, 2, 1)]
+    c = 64
+    for i, c_out in enumerate((64, 128, 256, 512)):
+        layers.append(
+            nn.Sequential(ReleaseBasicBlock(c, c_out, 1 if i == 0 else 2), ReleaseBasicBlock(c_out, c_out, 1))
+        )
+        c = c_out
+    return nn.Sequential(*layers)
+
+
+class ReleaseSpatialSoftmax(nn.Module):
+    """robomimic's spatial softmax: [B, 512, h, w] -> keypoints [B, 2K], interleaved (x0, y0, x1, y1, ...).
+
+    The coordinate grids are buffers of the release's file (pos_x [1, h * w] holds x = linspace(-1, 1, w) along
+    each row), so their size is also the check that a file was made for this crop."""
+
+    def __init__(self, h, w, keypoints=32):
+        super().__init__()
+        self.nets = nn.Conv2d(512, keypoints, 1)
+        self.register_buffer("temperature", torch.ones(1))
+        ys, xs = torch.meshgrid(
+            torch.linspace(-1, 1, h, dtype=torch.float64),
+            torch.linspace(-1, 1, w, dtype=torch.float64),
+            indexing="ij",
+        )
+        self.register_buffer("pos_x", xs.reshape(1, h * w).float())
+        self.register_buffer("pos_y", ys.reshape(1, h * w).float())
+
+    def forward(self, x):
+        b, _, h, w = x.shape
+        attn = F.softmax(self.nets(x).reshape(-1, h * w) / self.temperature, dim=-1)  # [B * K, h * w]
+        xy = torch.cat(
+            [(self.pos_x * attn).sum(1, keepdim=True), (self.pos_y * attn).sum(1, keepdim=True)], 1
+        )
+        return xy.reshape(b, -1)
+
+
+class ReleaseCameraEncoder(nn.Module):
+    """One camera: crop -> x / 255 -> (x - 0.5) / 0.5 -> BatchNorm ResNet-18 -> spatial softmax -> 64-D head.
+
+    x float [B, 3, H, W] in 0..255 -> [B, 64]. The crop is random while the module trains, else central."""
+
+    def __init__(self, crop, keypoints=32, out_dim=64):
+        super().__init__()
+        self.crop = crop
+        self.backbone = release_resnet18()
+        side = -(-crop // 32)  # the trunk halves five times, rounding up (84 -> 3, 216 -> 7)
+        self.spatial_softmax = ReleaseSpatialSoftmax(side, side, keypoints)
+        self.head = nn.Sequential(
+            nn.Linear(2 * keypoints, out_dim), nn.LayerNorm(out_dim), nn.ReLU(), nn.Dropout(0.05)
+        )
+
+    def forward(self, x):
+        c, (h, w) = self.crop, x.shape[-2:]
+        if self.training:  # one random offset per sample (the release's augmentation)
+            oy = torch.randint(0, h - c + 1, (x.shape[0],)).tolist()
+            ox = torch.randint(0, w - c + 1, (x.shape[0],)).tolist()
+            x = torch.stack([x[i, :, oy[i] : oy[i] + c, ox[i] : ox[i] + c] for i in range(x.shape[0])])
+        else:
+            oy, ox = int(round((h - c) / 2)), int(round((w - c) / 2))  # 6 at 96 -> 84, 12 at 240 -> 216
+            x = x[..., oy : oy + c, ox : ox + c]
+        x = (x / 255.0 - 0.5) / 0.5
+        return self.head(self.spatial_softmax(self.backbone(x)))
+
+
+class ReleaseSinusoidal(nn.Module):
+    """t [B] (integer diffusion step, or raw flow time in [0, 1]) -> [B, dim]: [sin(t f_i), cos(t f_i)],
+    f_i = exp(-i ln(1e4) / (dim / 2 - 1))."""
+
+    def __init__(self, dim):
+        super().__init__()
+        self.dim = dim
+
+    def forward(self, t):
+        half = self.dim // 2
+        freqs = torch.exp(
+            torch.arange(half, device=t.device, dtype=t.dtype) * -(math.log(10000) / (half - 1))
+        )
+        args = t[:, None] * freqs[None, :]
+        return torch.cat([args.sin(), args.cos()], dim=-1)
+
+
+class ReleaseResBlock1d(nn.Module):
+    """Pre-norm residual block at constant width C, FiLM-conditioned with (1 + scale):
+    x [B, C, T], c = cat(temb, cond) [B, 192] -> x + conv2(drop(SiLU(GN(conv1(SiLU(GN(x))) (1 + scale) + shift))))."""
+
+    def __init__(self, channels, cond_dim, dropout):
+        super().__init__()
+        self.norm1, self.norm2 = (
+            nn.GroupNorm(min(8, channels), channels),
+            nn.GroupNorm(min(8, channels), channels),
+        )
+        self.conv1, self.conv2 = (
+            nn.Conv1d(channels, channels, 3, padding=1),
+            nn.Conv1d(channels, channels, 3, padding=1),
+        )
+        self.dropout = nn.Dropout(dropout)
+        self.mlp = nn.Sequential(
+            nn.Linear(cond_dim, 2 * channels), nn.SiLU(), nn.Linear(2 * channels, 2 * channels)
+        )
+
+    def forward(self, x, c):
+        scale, shift = self.mlp(c).chunk(2, dim=1)
+        h = self.conv1(F.silu(self.norm1(x)))
+        h = h * (1 + scale.unsqueeze(-1)) + shift.unsqueeze(-1)
+        return x + self.conv2(self.dropout(F.silu(self.norm2(h))))
+
+
+class ReleaseUnet1d(nn.Module):
+    """The release's ActionUNet1D: x [B, 8, 7], c [B, 192] -> [B, 8, 7]. One block per level (widths 128,
+    256, 256 over T = 8, 4, 2), strided-conv down, transposed-conv up, skips added (not concatenated), no mid."""
+
+    def __init__(self, action_dim=ACTION_DIM, cond_dim=192, base=128, mults=(1, 2, 2), dropout=0.0):
+        super().__init__()
+        w = [base * m for m in mults]
+        self.in_proj = nn.Conv1d(action_dim, w[0], 1)
+        self.down_resblocks = nn.ModuleList(ReleaseResBlock1d(c, cond_dim, dropout) for c in w)
+        self.down_samples = nn.ModuleList(nn.Conv1d(w[i - 1], w[i], 4, 2, 1) for i in range(1, len(w)))
+        self.up_samples = nn.ModuleList(
+            nn.ConvTranspose1d(w[i], w[i - 1], 4, 2, 1) for i in reversed(range(1, len(w)))
+        )
+        self.up_resblocks = nn.ModuleList(
+            ReleaseResBlock1d(w[i - 1], cond_dim, dropout) for i in reversed(range(1, len(w)))
+        )
+        self.out_norm, self.out_proj = nn.GroupNorm(min(8, w[0]), w[0]), nn.Conv1d(w[0], action_dim, 1)
+
+    def forward(self, x, c):
+        h = self.down_resblocks[0](self.in_proj(x.permute(0, 2, 1)), c)
+        skips = [h]
+        for down, block in zip(self.down_samples, self.down_resblocks[1:]):
+            h = block(down(h), c)
+            skips.append(h)
+        for up, block, skip in zip(self.up_samples, self.up_resblocks, reversed(skips[:-1])):
+            h = block(up(h) + skip, c)
+        return self.out_proj(F.silu(self.out_norm(h))).permute(0, 2, 1)
+
+
+class ReleaseNetwork(nn.Module):
+    """The release's `network`: cameras -> visual feature v [B, 128]; (x, t, s = cat(state, v) [B, 137]) ->
+    epsilon or velocity [B, 8, 7], conditioned on cat(time_embedding(t) [64], cond_proj(s) [128])."""
+
+    def __init__(self, n_cam, crop, dropout):
+        super().__init__()
+        self.encoders = nn.ModuleList(ReleaseCameraEncoder(crop) for _ in range(n_cam))
+        self.visual_proj = nn.Sequential(
+            nn.Linear(64 * n_cam, FEATURE_DIM), nn.LayerNorm(FEATURE_DIM), nn.ReLU(), nn.Dropout(dropout)
+        )
+        self.time_embedding = nn.Sequential(
+            ReleaseSinusoidal(64), nn.Linear(64, 128), nn.GELU(), nn.Linear(128, 64)
+        )
+        state_dim = PROPRIO_DIM + FEATURE_DIM
+        self.cond_proj = nn.Sequential(
+            nn.Linear(state_dim, 128), nn.LayerNorm(128), nn.ReLU(), nn.Dropout(dropout)
+        )
+        self.unet = ReleaseUnet1d(cond_dim=64 + 128, dropout=dropout)
+
+    def visual(self, rgb):
+        """rgb float [B, n_cam, 3, H, W] in 0..255 -> [B, 128]."""
+        return self.visual_proj(torch.cat([enc(rgb[:, i]) for i, enc in enumerate(self.encoders)], dim=-1))
+
+    def forward(self, x, t, s):
+        """x [B, 8, 7], t [B] (step or raw time, no scaling), s [B, 137] -> [B, 8, 7]."""
+        t = t.to(
+            self.cond_proj[0].weight.dtype
+        )  # an integer step is exact in float32, as the release casts it
+        return self.unet(x, torch.cat([self.time_embedding(t), self.cond_proj(s)], dim=-1))
+
+
+def release_alpha_bar(steps, s=0.008):
+    """alpha_bar_t, t = 0 .. steps - 1, as the release computes it: cosine betas in float64, clipped to
+    [0, 0.999], cast to float32, then the cumulative product in float32 (within 1.2e-7 of
+    squared_cosine_alpha_bar; the rounding is the release's)."""
+    n = steps + 1  # the release's grid: linspace(0, T + 1, T + 1) / (T + 1), not i / T
+    x = np.linspace(0, n, n)
+    f = np.cos((x / n + s) / (1 + s) * np.pi * 0.5) ** 2
+    betas = np.clip(1 - (f / f[0])[1:] / (f / f[0])[:-1], 0, 0.999)
+    return torch.cumprod(1 - torch.tensor(betas, dtype=torch.float32), 0)
+
+
+class ReleasePolicy(nn.Module):
+    """pi_b of the HiRE release (arch "release"): same interface as BasePolicy.
+
+    cfg keys: policy ('diffusion' | 'flow'), cameras, image_size, crop, dropout, ddpm_steps (50), ddim_steps
+    (10), denoised_clip (1.0), flow_steps (20), camera_overrides (tool_hang's modified cameras, or None).
+    Buffers obs_min/obs_max (9) and action_min/action_max (7) are the release's normaliser, float64 as its
+    normalization.npz: proprio is normalised as 2 ((x - min) / (max - min + 1e-6) - 0.5) and the policy's
+    actions live in the normalised space (the env de-normalises them, env_side()).
+    """
+
+    def __init__(self, cfg):
+        super().__init__()
+        self.cfg = dict(cfg)
+        self.network = ReleaseNetwork(len(cfg["cameras"]), cfg["crop"], cfg["dropout"])
+        self.state_dim = PROPRIO_DIM + FEATURE_DIM
+        for name, n, value in (("obs_min", PROPRIO_DIM, -1), ("obs_max", PROPRIO_DIM, 1)) + (
+            ("action_min", ACTION_DIM, -1),
+            ("action_max", ACTION_DIM, 1),
+        ):
+            self.register_buffer(name, torch.full((n,), float(value), dtype=torch.float64))
+        self.register_buffer("alpha_bar", release_alpha_bar(cfg["ddpm_steps"]))
+
+    @property
+    def device(self):
+        return self.alpha_bar.device
+
+    @property
+    def unet(self):
+        """The denoiser's UNet (what --compile compiles)."""
+        return self.network.unet
+
+    def set_normalizer(self, obs_min, obs_max, action_min, action_max):
+        for name, v in zip(
+            ("obs_min", "obs_max", "action_min", "action_max"), (obs_min, obs_max, action_min, action_max)
+        ):
+            getattr(self, name).copy_(torch.as_tensor(np.asarray(v, np.float64)))
+
+    def _mode(self, train):
+        if self.network.training != train:  # BatchNorm, dropout and the random crop follow the mode
+            self.network.train(train)
+
+    # -- actions: the policy's space is the release's min-max normalised one
+    def normalize_actions(self, a):
+        """Dataset actions [..., 7] -> 2 (a - min) / (max - min + 1e-6) - 1 (the release's training data)."""
+        lo, hi = self.action_min.to(a.device), self.action_max.to(a.device)
+        return (2 * (a.double() - lo) / (hi - lo + 1e-6) - 1).to(a.dtype)
+
+    def policy_actions(self, a):
+        """Dataset actions numpy [..., 7] -> the same in the policy's action space (numpy float32)."""
+        return self.normalize_actions(torch.as_tensor(np.asarray(a, np.float32))).numpy()
+
+    def env_side(self):
+        """What the env does for this policy (ENV SETUP's release_env): de-normalise each action as
+        (a + 1) / 2 (max - min) + min, and render through the modified cameras if any."""
+        return {
+            "action_min": self.action_min.tolist(),
+            "action_max": self.action_max.tolist(),
+            "camera_overrides": self.cfg.get("camera_overrides"),
+        }
+
+    # -- state
+    def features(self, rgb, proprio, train=False):
+        """rgb uint8 [B, n_cam, H, W, 3], proprio [B, 9] -> s = cat(normalised proprio, v) [B, 137].
+
+        The proprio normalisation runs in float64 (the release normalises in numpy float64)."""
+        self._mode(train)
+        dtype = self.network.cond_proj[0].weight.dtype
+        x = torch.as_tensor(rgb, device=self.device).permute(0, 1, 4, 2, 3).to(dtype)
+        p = torch.as_tensor(proprio, device=self.device).double()
+        state = 2 * ((p - self.obs_min) / (self.obs_max - self.obs_min + 1e-6) - 0.5)
+        return torch.cat([state.to(dtype), self.network.visual(x)], dim=-1)
+
+    # -- training objective (bc_pretrain.py --arch release)
+    def loss(self, s, actions):
+        """s [B, 137], dataset actions [B, 8, 7] -> epsilon MSE (t ~ U{0..49}) or flow-matching MSE
+        (t ~ U(0, 1) clamped to [1e-5, 1 - 1e-5], x_t = t a + (1 - t) noise, target a - noise)."""
+        a = self.normalize_actions(actions)
+        noise, b = torch.randn_like(a), a.shape[0]
+        if self.cfg["policy"] == "diffusion":
+            t = torch.randint(0, self.cfg["ddpm_steps"], (b,), device=a.device)
+            ab = self.alpha_bar[t][:, None, None]
+            return F.mse_loss(self.network(ab.sqrt() * a + (1 - ab).sqrt() * noise, t, s), noise)
+        t = torch.rand(b, device=a.device).clamp(1e-5, 1 - 1e-5)
+        x_t = t[:, None, None] * a + (1 - t[:, None, None]) * noise
+        return F.mse_loss(self.network(x_t, t, s), a - noise)
+
+    # -- the deterministic map z -> action chunk used by DICE-RL
+    def ddim_timesteps(self):
+        """'leading' spacing over the 50 training steps: 45, 40, ..., 0."""
+        ratio = self.cfg["ddpm_steps"] // self.cfg["ddim_steps"]
+        return [i * ratio for i in range(self.cfg["ddim_steps"])][::-1]
+
+    @torch.no_grad()
+    def sample(self, s, z):
+        """s [B, 137], z [B, 8, 7] initial noise -> chunk [B, 8, 7] in the policy's (normalised) action space.
+
+        diffusion: DDIM (eta = 0), x0 clamped to +-denoised_clip and epsilon recomputed from the clamped x0
+        (without the recomputation outputs differ by up to 2.0); flow: Euler on the float32 grid
+        linspace(0, 1, n + 1), the raw time fed to the embedding, no final clamp."""
+        self._mode(False)
+        x, b = z, z.shape[0]
+        if self.cfg["policy"] == "flow":
+            grid = torch.linspace(0, 1, self.cfg["flow_steps"] + 1, device=x.device).to(x.dtype)
+            for k in range(self.cfg["flow_steps"]):
+                x = x + (grid[k + 1] - grid[k]) * self.network(x, grid[k].expand(b), s)
+            return x
+        steps, clip = self.ddim_timesteps(), self.cfg["denoised_clip"]
+        for i, t in enumerate(steps):
+            alpha = self.alpha_bar[t]
+            alpha_prev = self.alpha_bar[steps[i + 1]] if i + 1 < len(steps) else torch.ones_like(alpha)
+            sqrt_one_minus = (1.0 - alpha) ** 0.5
+            eps = self.network(x, torch.full((b,), t, device=x.device), s)
+            x0 = ((x - sqrt_one_minus * eps) / alpha**0.5).clamp(-clip, clip)
+            eps = (x - alpha**0.5 * x0) / sqrt_one_minus
+            x = alpha_prev**0.5 * x0 + (1.0 - alpha_prev).sqrt() * eps
+        return x
+
+    def act(self, rgb, proprio, z):
+        """Observation batch + noise (any device) -> action chunk (numpy [B, 8, 7], policy space)."""
+        with torch.no_grad():
+            return self.sample(self.features(rgb, proprio), z.to(self.device)).cpu().numpy()
+
+
+BASE_POLICY_ARCHS = {"project": BasePolicy, "release": ReleasePolicy}
+"""meta["arch"] -> class; checkpoints without meta["arch"] are "project"."""
+
 
 class CheckpointError(ValueError):
     """A checkpoint that does not fit: the message says why and what to do."""
@@ -882,7 +1343,12 @@ def load_base_policy(path, task=None, cameras=None, image_size=None, fast_render
                 f"{path} was trained with {key}={meta['render'][key]!r}, but this run uses {key}={value!r}: "
                 f"train a base policy for these settings or run with the checkpoint's"
             )
-    policy = BasePolicy(meta["config"])
+    arch = meta.get("arch", "project")
+    if arch not in BASE_POLICY_ARCHS:
+        raise CheckpointError(
+            f"{path} has arch {arch!r}, which this script does not know (it knows {', '.join(BASE_POLICY_ARCHS)})"
+        )
+    policy = BASE_POLICY_ARCHS[arch](meta["config"])
     policy.load_state_dict(ckpt["ema"], strict=True)
     policy.eval().requires_grad_(False)
     return policy.to(device), ckpt
@@ -1066,8 +1532,15 @@ def chunk_noises(seed, nid, k):
     w = philox4x32((c0, c1, c2, torch.zeros_like(c0)), (seed & MASK32, (seed >> 32) & MASK32))
     u = [x.double() * 2.0**-32 for x in w]
     r0, r1 = (-2 * torch.log1p(-u[0])).sqrt(), (-2 * torch.log1p(-u[2])).sqrt()  # 1 - u in (0, 1]
-    z = torch.stack([r0 * torch.cos(2 * math.pi * u[1]), r0 * torch.sin(2 * math.pi * u[1]),
-                     r1 * torch.cos(2 * math.pi * u[3]), r1 * torch.sin(2 * math.pi * u[3])], -1)  # fmt: skip
+    z = torch.stack(
+        [
+            r0 * torch.cos(2 * math.pi * u[1]),
+            r0 * torch.sin(2 * math.pi * u[1]),
+            r1 * torch.cos(2 * math.pi * u[3]),
+            r1 * torch.sin(2 * math.pi * u[3]),
+        ],
+        -1,
+    )
     return z.reshape(*k.shape, NOISE_DIM).float()
 
 
@@ -1186,8 +1659,10 @@ class ChunkReplay:
             try:
                 rec = np.load(path, mmap_mode="r")
             except (OSError, ValueError) as e:
-                raise CheckpointError(f"replay segment {path} is missing or unreadable ({e}): the checkpoint "
-                                      f"needs it; copy the whole run directory") from None  # fmt: skip
+                raise CheckpointError(
+                    f"replay segment {path} is missing or unreadable ({e}): the checkpoint "
+                    f"needs it; copy the whole run directory"
+                ) from None
             if rec.dtype != self._record() or rec.shape != (end - first, self.num_envs):
                 raise CheckpointError(f"replay segment {path} does not match this run's replay layout")
             a, b = max(first, lo), min(end, total)
@@ -1278,9 +1753,7 @@ class ExpertDemos:
     """
 
     def __init__(self, path, task, num_demos, base, render):
-        import robosuite_tasks
-
-        spec = robosuite_tasks.get_task(task)
+        spec = get_task(task)
         if not Path(path).is_file():
             raise DatasetError(
                 f"no dataset at {path}: make one with `python collect_demos.py --task {task} --output {path}`"
@@ -1350,7 +1823,8 @@ class ExpertDemos:
                         f"{path} has {rgb.shape[2]} px images, the base policy {render['image_size']} px"
                     )
                 proprio = np.concatenate([np.array(g["obs"][k][starts], np.float32) for k in PROPRIO_KEYS], 1)
-                rows.append((rgb, proprio, actions[idx].reshape(len(starts), NOISE_DIM)))
+                chunks = base.policy_actions(actions[idx])  # the space the base policy acts in
+                rows.append((rgb, proprio, chunks.reshape(len(starts), NOISE_DIM)))
         if not names:
             raise DatasetError(f"{path}: no demos")
         self.path, self.names, self.cameras, self.meta = str(path), names, cams, meta
@@ -1462,8 +1936,11 @@ def video_layout(model_dir, vision_config, image_size=224, fps=2.0):
         image_size=int(image_size),
         fps=float(fps),
     )
-    for key, field in (("patch_size", "patch_size"), ("temporal_patch_size", "temporal_patch_size"),
-                       ("merge_size", "merge_size")):  # fmt: skip
+    for key, field in (
+        ("patch_size", "patch_size"),
+        ("temporal_patch_size", "temporal_patch_size"),
+        ("merge_size", "merge_size"),
+    ):
         if key in cfg and int(cfg[key]) != getattr(layout, field):
             raise ValueError(
                 f"{path}: {key} {cfg[key]} disagrees with the model's vision config ({getattr(layout, field)})"
@@ -1533,8 +2010,12 @@ def frames_to_video_inputs(frames, layout):
     pixel_values = x.reshape(t * hh * ww, 3 * tp * p * p).contiguous()
     seconds = [i / layout.fps for i in index]
     timestamps = [(seconds[k * tp] + seconds[k * tp + tp - 1]) / 2 for k in range(t)]
-    return dict(pixel_values=pixel_values, grid_thw=(t, hh, ww), timestamps=timestamps,
-                tokens_per_block=hh * ww // (m * m))  # fmt: skip
+    return dict(
+        pixel_values=pixel_values,
+        grid_thw=(t, hh, ww),
+        timestamps=timestamps,
+        tokens_per_block=hh * ww // (m * m),
+    )
 
 
 def video_text(video):
@@ -1544,8 +2025,9 @@ def video_text(video):
     return "".join(f"<{t:.1f} seconds>{VISION_START}{pads}{VISION_END}" for t in video["timestamps"])
 
 
-def encode_prompts(videos, instruction, tokenizer, chat_template=False, padding_side="right", pad_id=0,
-                   video_token_id=None):  # fmt: skip
+def encode_prompts(
+    videos, instruction, tokenizer, chat_template=False, padding_side="right", pad_id=0, video_token_id=None
+):
     """Videos (frames_to_video_inputs) -> one padded batch of model inputs plus, per row, the position of
     the answer token and its id. The answer token is the last token of every row: right padding puts it at
     row length - 1, left padding at the end of the batch."""
@@ -1602,12 +2084,16 @@ def vlm_model_problem(name):
     if path.is_dir():
         missing = [f for f in ("config.json", "tokenizer.json") if not (path / f).is_file()]
         if missing:
-            return (f"--vlm-model {name}: the directory has no {' / '.join(missing)}; put the model's files "
-                    f"there (`huggingface-cli download Qwen/Qwen3-VL-8B-Instruct --local-dir {name}`)")  # fmt: skip
+            return (
+                f"--vlm-model {name}: the directory has no {' / '.join(missing)}; put the model's files "
+                f"there (`huggingface-cli download Qwen/Qwen3-VL-8B-Instruct --local-dir {name}`)"
+            )
         return None
     if path.exists() or not HUB_ID.match(name):
-        return (f"--vlm-model {name}: no such model directory; give a directory with the model's files "
-                "(`huggingface-cli download Qwen/Qwen3-VL-8B-Instruct --local-dir DIR`) or a Hugging Face id")  # fmt: skip
+        return (
+            f"--vlm-model {name}: no such model directory; give a directory with the model's files "
+            "(`huggingface-cli download Qwen/Qwen3-VL-8B-Instruct --local-dir DIR`) or a Hugging Face id"
+        )
     return None
 
 
@@ -1621,9 +2107,11 @@ def resolve_vlm_dir(name):
         return Path(name).expanduser()
     from huggingface_hub import constants, snapshot_download
 
-    where = (f"--vlm-model {name} is not in the Hugging Face cache ({constants.HF_HUB_CACHE}) and cannot be "
-             f"downloaded here: on a machine with internet run `huggingface-cli download {name} --local-dir "
-             "DIR`, copy DIR to this machine and pass --vlm-model DIR")  # fmt: skip
+    where = (
+        f"--vlm-model {name} is not in the Hugging Face cache ({constants.HF_HUB_CACHE}) and cannot be "
+        f"downloaded here: on a machine with internet run `huggingface-cli download {name} --local-dir "
+        "DIR`, copy DIR to this machine and pass --vlm-model DIR"
+    )
     try:
         path = Path(snapshot_download(name, local_files_only=True))
     except Exception:
@@ -1665,14 +2153,26 @@ class TopRewardScorer:
     The seam the tests use: `inputs(prefixes)` (frames -> model inputs, ours: transformers' video
     processor needs torchvision) and `answer_log_probs(model, inputs)` (inputs -> log-prob)."""
 
-    def __init__(self, model, tokenizer, layout, instruction, chat_template=False, max_frames=16,
-                 batch_size=8, padding_side="right"):  # fmt: skip
+    def __init__(
+        self,
+        model,
+        tokenizer,
+        layout,
+        instruction,
+        chat_template=False,
+        max_frames=16,
+        batch_size=8,
+        padding_side="right",
+    ):
         self.model, self.tokenizer, self.layout = model, tokenizer, layout
         self.instruction, self.chat_template = instruction, chat_template
         self.max_frames, self.batch_size, self.padding_side = max_frames, batch_size, padding_side
         cfg = model.config
-        for token, want in ((VIDEO_PAD, cfg.video_token_id), (VISION_START, cfg.vision_start_token_id),
-                            (VISION_END, cfg.vision_end_token_id)):  # fmt: skip
+        for token, want in (
+            (VIDEO_PAD, cfg.video_token_id),
+            (VISION_START, cfg.vision_start_token_id),
+            (VISION_END, cfg.vision_end_token_id),
+        ):
             if tokenizer.token_to_id(token) != want:
                 raise VLMError(
                     f"the tokenizer's {token} is id {tokenizer.token_to_id(token)}, the model's {want}: "
@@ -1683,15 +2183,26 @@ class TopRewardScorer:
         ids = tokenizer.encode(topreward_text(instruction, chat_template), add_special_tokens=False).ids
         self.answer_id, want = ids[-1], "True" if chat_template else " True"
         if tokenizer.decode([self.answer_id]) != want:
-            raise VLMError(f"the tokenizer does not end the prompt in one {want!r} token "
-                           f"(last token {tokenizer.decode([self.answer_id])!r}): not a Qwen tokenizer?")  # fmt: skip
+            raise VLMError(
+                f"the tokenizer does not end the prompt in one {want!r} token "
+                f"(last token {tokenizer.decode([self.answer_id])!r}): not a Qwen tokenizer?"
+            )
 
     def inputs(self, prefixes):
         """Episode prefixes (uint8 [n_i, H, W, 3] each) -> one padded batch (encode_prompts)."""
-        videos = [frames_to_video_inputs(np.asarray(p)[prefix_indices(len(p), self.max_frames)], self.layout)
-                  for p in prefixes]  # fmt: skip
-        batch = encode_prompts(videos, self.instruction, self.tokenizer, self.chat_template, self.padding_side,
-                               self.pad_id, self.video_token_id)  # fmt: skip
+        videos = [
+            frames_to_video_inputs(np.asarray(p)[prefix_indices(len(p), self.max_frames)], self.layout)
+            for p in prefixes
+        ]
+        batch = encode_prompts(
+            videos,
+            self.instruction,
+            self.tokenizer,
+            self.chat_template,
+            self.padding_side,
+            self.pad_id,
+            self.video_token_id,
+        )
         if not bool((batch["answer_id"] == self.answer_id).all()):
             raise VLMError(
                 "a prompt does not end in the answer token (the tokenizer merged it with the text)"
@@ -1700,8 +2211,10 @@ class TopRewardScorer:
 
     def score(self, prefixes):
         """l per prefix, float64 [B]: one forward pass per batch_size prefixes."""
-        out = [answer_log_probs(self.model, self.inputs(prefixes[i : i + self.batch_size]))
-               for i in range(0, len(prefixes), self.batch_size)]  # fmt: skip
+        out = [
+            answer_log_probs(self.model, self.inputs(prefixes[i : i + self.batch_size]))
+            for i in range(0, len(prefixes), self.batch_size)
+        ]
         return np.concatenate(out) if out else np.zeros(0)
 
 
@@ -1730,18 +2243,20 @@ class RewardRecipe:
     RewardRecipe.
     """
 
+    DEFAULTS = {}  # no task-dependent defaults of its own
+
     @staticmethod
     def check_args(args):
         """Problems of TOPReward's flags (counts >= 1, rates > 0, an instruction for the task, a model)."""
-        import robosuite_tasks
-
         problems = check_range(args, ["vlm_max_frames", "vlm_batch_size", "vlm_image_size"], lo=1)
         problems += check_range(args, ["vlm_fps", "topreward_scale", "topreward_clip"], lo=0, lo_open=True)
-        known = args.task in robosuite_tasks.TASKS or args.task in robosuite_tasks.REAL_TASKS
+        known = args.task in TASKS or args.task in REAL_TASKS
         instruction = instruction_for(args)
         if known and instruction is None:
-            problems.append(f"--task {args.task}: TOPReward has no instruction for it; pass --instruction "
-                            "'what the robot must do'")  # fmt: skip
+            problems.append(
+                f"--task {args.task}: TOPReward has no instruction for it; pass --instruction "
+                "'what the robot must do'"
+            )
         elif instruction is not None and not instruction.strip():
             problems.append("--instruction: empty; give the sentence that says what the robot must do")
         problem = vlm_model_problem(args.vlm_model)
@@ -1753,15 +2268,24 @@ class RewardRecipe:
         t0 = time.time()
         model, tokenizer, path = load_vlm(args.vlm_model, device)
         layout = video_layout(path, model.config.vision_config, args.vlm_image_size, args.vlm_fps)
-        self.scorer = TopRewardScorer(model, tokenizer, layout, instruction_for(args), args.chat_template,
-                                      args.vlm_max_frames, args.vlm_batch_size)  # fmt: skip
+        self.scorer = TopRewardScorer(
+            model,
+            tokenizer,
+            layout,
+            instruction_for(args),
+            args.chat_template,
+            args.vlm_max_frames,
+            args.vlm_batch_size,
+        )
         self.episodes = [[] for _ in range(num_envs)]  # base-camera frames at the chunk boundaries so far
         self.prev = np.full(num_envs, np.nan)  # l of each env's last query (nan: none yet this episode)
         self.seconds, self.chunks, self.last = 0.0, 0, {}
         n_par = sum(p.numel() for p in model.parameters()) / 1e9
-        print(f"TOPReward: {path} ({n_par:.2f} B parameters, {model.dtype}) in {time.time() - t0:.0f} s, "
-              f"instruction {instruction_for(args)!r}, {'chat-template' if args.chat_template else 'default'} "
-              f"prompt, <= {args.vlm_max_frames} frames at {args.vlm_fps} fps")  # fmt: skip
+        print(
+            f"TOPReward: {path} ({n_par:.2f} B parameters, {model.dtype}) in {time.time() - t0:.0f} s, "
+            f"instruction {instruction_for(args)!r}, {'chat-template' if args.chat_template else 'default'} "
+            f"prompt, <= {args.vlm_max_frames} frames at {args.vlm_fps} fps"
+        )
 
     def frames(self, obs):
         return np.asarray(obs["rgb"])[:, 0]  # base camera (first of the render cameras)
@@ -1783,9 +2307,13 @@ class RewardRecipe:
         dt = time.time() - t0
         self.seconds, self.chunks = self.seconds + dt, self.chunks + self.num_envs
         shown = [min(len(e), self.args.vlm_max_frames) for e in self.episodes]
-        self.last = {"topreward/score": float(score.mean()), "topreward/reward": float(r.mean()),
-                     "topreward/shaping": float((r - np.asarray(r_sparse)).mean()),
-                     "topreward/query_seconds": dt, "topreward/frames_per_query": float(np.mean(shown))}  # fmt: skip
+        self.last = {
+            "topreward/score": float(score.mean()),
+            "topreward/reward": float(r.mean()),
+            "topreward/shaping": float((r - np.asarray(r_sparse)).mean()),
+            "topreward/query_seconds": dt,
+            "topreward/frames_per_query": float(np.mean(shown)),
+        }
         return r
 
     def expert_rewards(self, r_sparse):
@@ -1794,42 +2322,31 @@ class RewardRecipe:
     def update(self, iteration, recent):
         return dict(self.last, **{"topreward/seconds_per_chunk": self.seconds / max(1, self.chunks)})
 
-    def on_evaluation(self, frames, writer, step):
-        """l of every prefix of one evaluation episode (blue) and the cumulative reward training would have
-        given along it (red) as an image."""
+    def on_evaluation(self, frames, success, writer, step):
+        """l of every prefix of the first evaluation episode and the cumulative reward training would have
+        given along it."""
         if not frames:
             return
         episode = [f[0] for f in frames]
         scores = self.scorer.score([np.stack(episode[: k + 1]) for k in range(len(episode))])
         prev = np.concatenate([[np.nan, np.nan], scores[1:-1]])[: len(scores)]  # chunk 1 is a first query
         r = topreward_rewards(prev, scores, self.args.topreward_scale, self.args.topreward_clip)
-        writer.add_image("topreward/reward_landscape", line_plot([scores, np.cumsum(r)]), step,
-                         dataformats="HWC")  # fmt: skip
+        curves = {"l = log p(True | video so far)": scores, "cumulative TOPReward reward": np.cumsum(r)}
+        reward_landscape(writer, "topreward/reward_landscape", step, curves, success)
         writer.add_scalar("topreward/eval_return", float(r.sum()), step)
 
     def state_dict(self):
-        return {"episodes": [torch.from_numpy(np.stack(e)) if e else None for e in self.episodes],
-                "prev": torch.from_numpy(self.prev.copy()), "seconds": self.seconds, "chunks": self.chunks}  # fmt: skip
+        return {
+            "episodes": [torch.from_numpy(np.stack(e)) if e else None for e in self.episodes],
+            "prev": torch.from_numpy(self.prev.copy()),
+            "seconds": self.seconds,
+            "chunks": self.chunks,
+        }
 
     def load_state_dict(self, state):
         self.episodes = [[] if e is None else list(e.numpy()) for e in state["episodes"]]
         self.prev = state["prev"].numpy().copy()
         self.seconds, self.chunks = state["seconds"], state["chunks"]
-
-
-def line_plot(series, height=160, width=320):
-    """Curves (each rescaled to the plot's height) as an RGB uint8 image [H, W, 3]: blue = first, red = second."""
-    img = np.full((height, width, 3), 255, np.uint8)
-    colours = [(31, 119, 180), (214, 39, 40), (44, 160, 44)]
-    for y, colour in zip(series, colours):
-        y = np.asarray(y, np.float64)
-        lo, hi = y.min(), y.max()
-        xs = np.linspace(0, width - 1, max(2, 8 * len(y)))
-        ys = np.interp(np.linspace(0, len(y) - 1, len(xs)), np.arange(len(y)), y)
-        rows = ((1 - (ys - lo) / max(hi - lo, 1e-9)) * (height - 11) + 5).astype(int)
-        for dx in (-1, 0, 1):
-            img[np.clip(rows + dx, 0, height - 1), xs.astype(int)] = colour
-    return img
 
 
 # ==== END REWARD RECIPE ====
@@ -1923,9 +2440,9 @@ class Learner:
                 m.compile()  # in place: state_dict keys stay those of the eager modules
 
     def set_lr(self, optim, updates):
-        a = self.args
+        hp = self.args  # hyperparameters (not `a`: the paper's symbol for an action)
         for group in optim.param_groups:
-            group["lr"] = cosine_restart_lr(updates, a.lr, a.min_lr, a.lr_warmup, a.lr_period)
+            group["lr"] = cosine_restart_lr(updates, hp.lr, hp.min_lr, hp.lr_warmup, hp.lr_period)
 
     def step(self, optim, loss, params):
         optim.zero_grad(set_to_none=True)
@@ -1935,8 +2452,8 @@ class Learner:
 
     def update(self, batch, online, base, gen):
         """One gradient step of the critics; every actor_every-th also the actor and the Polyak target."""
-        a = self.args
-        z_next, base_next = next_noises(batch, a, base, gen)
+        hp = self.args
+        z_next, base_next = next_noises(batch, hp, base, gen)
         self.set_lr(self.critic_optim, self.critic_updates)
         loss_c, q = critic_loss(self.critics, self.target, self.actor, batch, z_next, base_next)
         self.step(self.critic_optim, loss_c, self.critics.parameters())
@@ -1944,21 +2461,21 @@ class Learner:
         q = q.detach()
         stats = {"losses/critic_loss": loss_c.detach(), "losses/q_mean": q.mean()}
         stats.update({"losses/q_min": q.min(), "losses/q_max": q.max()})
-        if self.critic_updates % a.actor_every == 0:
-            z, base_a = actor_noises(batch, a, base, gen)
+        if self.critic_updates % hp.actor_every == 0:
+            z, base_a = actor_noises(batch, hp, base, gen)
             self.set_lr(self.actor_optim, self.actor_updates)
             # the actor loss needs dQ/dA only: with the critics' weights frozen for this pass, backward
             # skips their weight gradients (which the actor step would throw away)
             self.critics.requires_grad_(False)
             try:
                 loss_a, loss_q, loss_bc = actor_loss(
-                    self.actor, self.critics, batch, z, base_a, online, a.bc_weight
+                    self.actor, self.critics, batch, z, base_a, online, hp.bc_weight
                 )
             finally:
                 self.critics.requires_grad_(True)
             self.step(self.actor_optim, loss_a, self.actor.parameters())
             self.actor_updates += 1
-            polyak(self.target, self.critics, a.tau)
+            polyak(self.target, self.critics, hp.tau)
             stats.update({"losses/actor_loss": loss_a.detach(), "losses/actor_q_loss": loss_q.detach()})
             stats["losses/residual_sq_norm"] = loss_bc.detach()
         stats["charts/learning_rate"] = self.critic_optim.param_groups[0]["lr"]
@@ -2005,6 +2522,7 @@ def evaluate(policy_fn, base, task, episodes, seed, num_envs, render, on_step=No
         fast_render=render["fast_render"],
         chunk=CHUNK,
         video_camera=render.get("video_camera"),
+        policy_env=base.env_side(),
     )
     start = time.time()
 
@@ -2030,10 +2548,29 @@ def success_rate(results):
     return sum(r[1] for r in results) / max(1, len(results))
 
 
-def print_success(results):
-    wins = sum(r[1] for r in results)
-    print(f"success rate: {wins / len(results):.2f} ({wins}/{len(results)})", flush=True)
-    return wins / len(results)
+def reward_landscape(writer, tag, step, curves, success):
+    """A recipe's reward along the first evaluation episode (the paper's reward-landscape figure).
+
+    curves: {label: values [T] at the episode's chunk-boundary frames}, drawn on one labelled axis; written
+    as `{tag}_{step}.png` (tag's "/" -> "_") in the run directory and logged as a TensorBoard image."""
+    fig = Figure(figsize=(6.4, 3.6), dpi=100)
+    canvas, ax = FigureCanvasAgg(fig), fig.add_subplot()
+    for label, y in curves.items():
+        ax.plot(np.arange(len(y)), np.asarray(y, np.float64), marker=".", label=label)
+    ax.set_xlabel(f"chunk boundary along the episode ({CHUNK} env steps each)")
+    ax.set_ylabel("reward signal")
+    ax.set_title(
+        f"{tag} at {step:,} env steps, first evaluation episode: {'success' if success else 'failure'}",
+        fontsize=9,
+    )
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    canvas.draw()
+    write_atomic(
+        Path(writer.log_dir) / f"{tag.replace('/', '_')}_{step}.png", lambda f: fig.savefig(f, format="png")
+    )
+    writer.add_image(tag, np.asarray(canvas.buffer_rgba())[..., :3].copy(), step, dataformats="HWC")
 
 
 class EpisodeRecorder:
@@ -2073,25 +2610,19 @@ def make_writer(args, run_name, purge_step=None):
 
 
 def finalize_args(args):
-    """Task-dependent defaults, and --cpu-scale: the CPU_SCALE values for fields left at their defaults.
+    """Fill the defaults that depend on the task (TASK_DEFAULTS, then the recipe's DEFAULTS), after
+    --cpu-scale put its values into the fields left at their defaults; resolves --device.
 
-    Returns the list of settings that differ from the paper's defaults (printed and logged)."""
+    Returns the settings that differ from the paper's for this task (printed and logged)."""
     if args.cpu_scale:  # first: the task defaults below must not pre-empt CPU_SCALE's values
         for k, v in CPU_SCALE.items():
             if getattr(args, k) in (getattr(Args, k), None):  # flags given explicitly win
                 setattr(args, k, v)
-    args.total_iterations = args.total_iterations or 30_000
-    args.policy = args.policy or ("flow" if args.task == "tool_hang" else "diffusion")
-    args.updates_per_iteration = args.updates_per_iteration or (10 if args.task == "tool_hang" else 20)
-    args.bc_weight = (
-        args.bc_weight if args.bc_weight is not None else (100.0 if args.task == "tool_hang" else 50.0)
-    )
+    fill_task_defaults(args)
     args.base_policy = args.base_policy or f"checkpoints/{args.task}_{args.policy}_bc.pt"
     args.device = str(resolve_device(args.device))  # 'auto' resolved once; recipes read args.device
-    paper = {f: getattr(Args, f) for f in Args.__dataclass_fields__}
-    paper.update(updates_per_iteration=10 if args.task == "tool_hang" else 20, total_iterations=30_000)
-    paper.update(bc_weight=100.0 if args.task == "tool_hang" else 50.0)
-    skip = {
+    paper = fill_task_defaults(Args(task=args.task))
+    not_hyperparameters = {
         "seed",
         "exp_name",
         "track",
@@ -2111,10 +2642,19 @@ def finalize_args(args):
         "overlap_env",
     }
     return [
-        f"{k} = {getattr(args, k)} (paper {v})"
-        for k, v in paper.items()
-        if k not in skip and getattr(args, k) != v
+        f"{k} = {getattr(args, k)} (paper {getattr(paper, k)})"
+        for k in Args.__dataclass_fields__
+        if k not in not_hyperparameters and getattr(args, k) != getattr(paper, k)
     ]
+
+
+def fill_task_defaults(args):
+    """Every field still None gets its value from TASK_DEFAULTS or the recipe's DEFAULTS (in that order: a
+    recipe's rule may read a backbone value); returns args."""
+    for name, rule in {**TASK_DEFAULTS, **RewardRecipe.DEFAULTS}.items():
+        if getattr(args, name) is None:
+            setattr(args, name, rule(args) if callable(rule) else rule[1].get(args.task, rule[0]))
+    return args
 
 
 class ArgumentError(ValueError):
@@ -2146,9 +2686,24 @@ def check_range(args, names, lo=None, hi=None, lo_open=False, hi_open=False, opt
 def check_args(args):
     """Every setting of a run at the door, after finalize_args and before anything is loaded or built; the
     recipe checks its own (RewardRecipe.check_args). Raises one ArgumentError listing every bad flag."""
-    counts = ["num_envs", "num_eval_envs", "n_step", "num_critics", "num_candidates", "num_target_samples",
-              "batch_size", "actor_every", "hidden_dim", "buffer_size", "expert_share_iterations", "log_every",
-              "save_every", "lr_period", "total_iterations", "updates_per_iteration"]  # fmt: skip
+    counts = [
+        "num_envs",
+        "num_eval_envs",
+        "n_step",
+        "num_critics",
+        "num_candidates",
+        "num_target_samples",
+        "batch_size",
+        "actor_every",
+        "hidden_dim",
+        "buffer_size",
+        "expert_share_iterations",
+        "log_every",
+        "save_every",
+        "lr_period",
+        "total_iterations",
+        "updates_per_iteration",
+    ]
     problems = check_range(args, counts, lo=1)
     problems += check_range(
         args, ["random_z_iterations", "eval_every", "eval_episodes", "lr_warmup", "threads"], lo=0
@@ -2159,8 +2714,10 @@ def check_args(args):
     problems += check_range(args, ["lr", "max_grad_norm"], lo=0, lo_open=True)
     problems += check_range(args, ["min_lr", "weight_decay", "bc_weight"], lo=0)
     if not problems and args.num_target_samples > args.num_candidates:
-        problems.append(f"--num-target-samples {args.num_target_samples}: at most --num-candidates "
-                        f"({args.num_candidates}), the distinct cached noises per state")  # fmt: skip
+        problems.append(
+            f"--num-target-samples {args.num_target_samples}: at most --num-candidates "
+            f"({args.num_candidates}), the distinct cached noises per state"
+        )
     problems += RewardRecipe.check_args(args)
     if problems:
         raise ArgumentError("; ".join(problems))
@@ -2258,9 +2815,7 @@ def train(args):
         args = resumed_args(args, resume)  # a run may continue on another device
     departures = finalize_args(args)
     check_args(args)  # every flag before anything is imported, loaded or built
-    import robosuite_tasks
-
-    robosuite_tasks.get_task(args.task)  # an unknown task fails here, in one line
+    register_task_env(args.task)  # an unknown task, or MimicGen's classes missing, fails here in one line
     device = torch.device(args.device)
     setup_torch(device, args.threads)
     base, base_ckpt = load_base_policy(args.base_policy, task=args.task, device=device)
@@ -2312,6 +2867,7 @@ def train(args):
         image_size=render["image_size"],
         fast_render=render["fast_render"],
         chunk=CHUNK,
+        policy_env=base.env_side(),
     )
     eval_render = dict(render, video_camera=render["cameras"][0] if args.capture_video else None)
     iteration, env_steps, evals, segments = 0, 0, [], []  # segments: the replay files of the last save
@@ -2407,7 +2963,7 @@ def train(args):
         writer.add_scalar(tag, rate, env_steps)
         if not use_base:
             writer.add_scalar("charts/eval_return", np.mean([r[3] for r in results]), env_steps)
-        recipe.on_evaluation(recorder.frames, writer, env_steps)
+        recipe.on_evaluation(recorder.frames, bool(results[0][1]), writer, env_steps)
         if args.capture_video and recorder.video:
             path = Path(f"videos/{run_name}/iter_{iteration}.npz")
             path.parent.mkdir(parents=True, exist_ok=True)
@@ -2554,7 +3110,9 @@ def evaluate_checkpoint(args):
         args.num_eval_envs,
         ckpt["meta"]["render"],
     )
-    return print_success(results)
+    rate = success_rate(results)
+    print(f"success rate: {rate:.2f} ({sum(r[1] for r in results)}/{len(results)})", flush=True)
+    return rate
 
 
 def parse_args(argv=None):

@@ -89,8 +89,8 @@ def short_lift(monkeypatch):
     import dataclasses
     import importlib
 
-    for name in ("sparse_dice_rl", "hire_dice_rl", "gcr_dice_rl"):
-        tasks = importlib.import_module(name).TASKS
+    for script in sorted(ROOT.glob("*_dice_rl.py")):
+        tasks = importlib.import_module(script.stem).TASKS
         monkeypatch.setitem(tasks, "lift", dataclasses.replace(tasks["lift"], horizon=40))
     return 5
 

@@ -204,7 +204,7 @@ def obs_at(t, num_envs=2):
     return {"rgb": np.stack([np.stack([clip(1, t + i, seed=t)[0]] * 2) for i in range(num_envs)])}
 
 
-def test_recipe_queries_every_n_chunks_and_at_episode_end(stub):
+def test_recipe_queries_every_n_chunks_and_at_episode_end(stub, tmp_path):
     recipe = recipe_for(stub.url, query_every=3, robometer_max_frames=4)
     no = np.zeros(2, bool)
     recipe.reset(obs_at(0), np.ones(2, bool))
@@ -242,11 +242,12 @@ def test_recipe_queries_every_n_chunks_and_at_episode_end(stub):
     assert [len(r["samples"]) for r in stub.requests] == [2, 1, 1, 1]
     np.testing.assert_array_equal(stub.requests[-1]["samples"][0][1], stub.requests[-2]["samples"][0][1])
 
-    writer = types.SimpleNamespace(images=[], scalars=[])
+    writer = types.SimpleNamespace(images=[], scalars=[], log_dir=str(tmp_path))
     writer.add_image = lambda tag, img, step, dataformats: writer.images.append((tag, img.shape, img.dtype))
     writer.add_scalar = lambda tag, v, step: writer.scalars.append(tag)
-    recipe.on_evaluation([obs_at(t)["rgb"][0] for t in range(8)], writer, 0)
-    assert writer.images == [("robometer/reward_landscape", (160, 320, 3), np.uint8)]
+    recipe.on_evaluation([obs_at(t)["rgb"][0] for t in range(8)], True, writer, 0)
+    assert writer.images == [("robometer/reward_landscape", (360, 640, 3), np.uint8)]
+    assert (tmp_path / "robometer_reward_landscape_0.png").is_file()  # the figure beside the run's checkpoint
     assert [len(s[1]) for s in stub.requests[-1]["samples"]] == [4, 4, 4]  # at chunks 3, 6 and the end
 
 
@@ -262,8 +263,10 @@ def test_failed_queries_give_zero_shaping_and_are_counted(stub, capsys):
         and "2 queries failed" in capsys.readouterr().out
     )
     assert np.isnan(recipe.prev).all()  # the baseline stays: the next answered query covers the window
-    writer = types.SimpleNamespace(add_image=lambda *a, **k: pytest.fail("no image without answers"))
-    recipe.on_evaluation([obs_at(t)["rgb"][0] for t in range(3)], writer, 0)
+    writer = types.SimpleNamespace(
+        add_image=lambda *a, **k: pytest.fail("no image without answers"), log_dir="."
+    )
+    recipe.on_evaluation([obs_at(t)["rgb"][0] for t in range(3)], True, writer, 0)
 
 
 def test_server_down_at_start_is_one_line(trained, tmp_path):

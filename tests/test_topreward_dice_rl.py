@@ -195,7 +195,7 @@ class FakeScorer:
         return np.array([0.1 * len(p) + float(p[-1].mean()) / 255 for p in prefixes])
 
 
-def test_recipe_queries_every_env_per_chunk_and_resumes(tiny_vlm):
+def test_recipe_queries_every_env_per_chunk_and_resumes(tiny_vlm, tmp_path):
     args = tr.Args(task="lift", vlm_model=str(tiny_vlm), vlm_image_size=32, device="cpu")
     recipe = tr.RewardRecipe(args, 2, None, None)
     recipe.scorer = fake = FakeScorer()
@@ -224,11 +224,12 @@ def test_recipe_queries_every_env_per_chunk_and_resumes(tiny_vlm):
     np.testing.assert_array_equal(again(probe, np.zeros(2), no, no), recipe(probe, np.zeros(2), no, no))
     assert again.scorer.calls[-1] == [2, 4]
 
-    writer = types.SimpleNamespace(images=[], scalars=[])
+    writer = types.SimpleNamespace(images=[], scalars=[], log_dir=str(tmp_path))
     writer.add_image = lambda tag, img, step, dataformats: writer.images.append((tag, img.shape, img.dtype))
     writer.add_scalar = lambda tag, v, step: writer.scalars.append(tag)
-    recipe.on_evaluation([o["rgb"][0] for o in (obs(), obs(), obs())], writer, 0)
-    assert writer.images == [("topreward/reward_landscape", (160, 320, 3), np.uint8)]
+    recipe.on_evaluation([o["rgb"][0] for o in (obs(), obs(), obs())], True, writer, 0)
+    assert writer.images == [("topreward/reward_landscape", (360, 640, 3), np.uint8)]
+    assert (tmp_path / "topreward_reward_landscape_0.png").is_file()  # the figure beside the run's checkpoint
     assert fake.calls[-1] == [1, 2, 3]  # every prefix of the evaluation episode
 
 
@@ -330,9 +331,7 @@ def test_pixel_patches_timestamps_and_tokens_equal_the_processors(vlm):
 
 # ---------------------------------------------------------------- bad input
 def test_every_task_has_an_instruction_and_a_missing_one_is_named(monkeypatch):
-    import robosuite_tasks
-
-    assert set(robosuite_tasks.TASKS) | set(robosuite_tasks.REAL_TASKS) <= set(tr.TASK_INSTRUCTIONS)
+    assert set(tr.TASKS) | set(tr.REAL_TASKS) <= set(tr.TASK_INSTRUCTIONS)
     monkeypatch.delitem(tr.TASK_INSTRUCTIONS, "lift")
     problems = tr.RewardRecipe.check_args(tr.Args(task="lift"))
     assert any("--instruction" in p and "lift" in p for p in problems)
