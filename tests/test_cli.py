@@ -46,15 +46,22 @@ def run(script, *flags, timeout=600):
     )
 
 
-@pytest.mark.parametrize("script", sorted(RECIPE_FLAGS))
+HELP_FLAG = {name: flag for name, (_, flag) in RECIPE_FLAGS.items()} | {
+    # their tiny runs need a tiny VLM / a stub server: tests/test_topreward_dice_rl.py, test_robometer_dice_rl.py
+    "topreward_dice_rl.py": "--vlm-model",
+    "robometer_dice_rl.py": "--robometer-url",
+}
+
+
+def test_every_rl_script_is_covered():
+    assert sorted(HELP_FLAG) == sorted(p.name for p in ROOT.glob("*_dice_rl.py"))
+
+
+@pytest.mark.parametrize("script", sorted(HELP_FLAG))
 def test_help_lists_the_backbone_and_the_recipe_flags(script):
     out = run(script, "--help")
     assert out.returncode == 0, out.stderr
-    assert (
-        "--task" in out.stdout
-        and "--total-iterations" in out.stdout
-        and RECIPE_FLAGS[script][1] in out.stdout
-    )
+    assert "--task" in out.stdout and "--total-iterations" in out.stdout and HELP_FLAG[script] in out.stdout
 
 
 @pytest.mark.parametrize("script", sorted(RECIPE_FLAGS))
