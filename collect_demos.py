@@ -236,6 +236,9 @@ class RobosuiteEnv(gym.Env):
         """(n_cam, H, W, 3) uint8, upright (MuJoCo renders upside down; robomimic stores img[::-1])."""
         size = size or self.image_size
         cams = self.cameras if cameras is None else cameras
+        context = getattr(self.env.sim, "_render_context_offscreen", None)
+        if cams and context is not None:  # robosuite renders into whichever GL context is current: with two
+            context.gl_ctx.make_current()  # envs in one process (1 train + 1 eval env), closing one unbinds ours
         frames = [self.env.sim.render(camera_name=c, width=size, height=size)[::-1] for c in cams]
         return np.stack(frames) if frames else np.zeros((0, size, size, 3), np.uint8)
 

@@ -127,3 +127,20 @@ def test_run_episodes_gives_every_seed_one_full_episode_whatever_the_worker_coun
         assert [(seed, success, steps) for seed, success, steps, _ in results] == [
             (s, False, 200) for s in (10, 11, 12)
         ]
+
+
+def test_closing_another_in_process_env_leaves_this_ones_frames_intact():
+    """1 training + 1 evaluation env both live in the test process (SyncVectorEnv): closing one released
+    the GL context the other renders into, and its frames turned to garbage until it made its own current."""
+    from collect_demos import make_vector_env
+
+    kw = dict(cameras=("agentview", "robot0_eye_in_hand"), image_size=32, fast_render=True, chunk=8)
+    train = make_vector_env("lift", 1, 1, **kw)
+    try:
+        before = np.array(train.reset(seed=[3])[0]["rgb"])
+        other = make_vector_env("lift", 2, 1, **kw)
+        other.reset(seed=[5])
+        other.close()
+        np.testing.assert_array_equal(np.array(train.reset(seed=[3])[0]["rgb"]), before)
+    finally:
+        train.close()
