@@ -51,14 +51,16 @@ import json
 import math
 import multiprocessing
 import os
+import shlex
 import signal
+import subprocess
 import sys
 import threading
 import time
 from collections import deque
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal, Optional
+from typing import Annotated, Literal, Optional
 
 import gymnasium as gym
 import h5py
@@ -84,8 +86,10 @@ class Args:
     """name of this experiment (run directory runs/{task}__{exp_name}__{seed}__{time})"""
     track: bool = False
     """also log to Weights & Biases (if installed)"""
-    wandb_project_name: str = "hire"
+    wandb_project_name: Annotated[str, tyro.conf.arg(aliases=["--wandb-project"])] = "hire"
     """W&B project"""
+    wandb_mode: Optional[Literal["online", "offline", "disabled"]] = None
+    """W&B mode with --track (default: $WANDB_MODE, else online; offline runs sync later with `wandb sync`)"""
     base_policy: Optional[str] = None
     """frozen base policy from bc_pretrain.py (default: checkpoints/{task}_{policy}_bc.pt)"""
     policy: Optional[Literal["diffusion", "flow"]] = None
@@ -169,6 +173,14 @@ class Args:
     """step the envs while the learner updates (updates see the replay one chunk stale); off: sequential"""
     cpu_scale: bool = False
     """the README's 2-core configuration (CPU_SCALE; each change is printed and logged)"""
+    prepare: bool = True
+    """make a missing default dataset / base policy first (collect_demos.py, bc_pretrain.py); off: an error"""
+    collect_args: str = ""
+    """extra flags for collect_demos.py when it makes the default dataset (e.g. "--num-demos 50")"""
+    bc_args: str = ""
+    """extra flags for bc_pretrain.py when it makes the default base policy (e.g. "--train-steps 1000")"""
+    log_dir: Optional[str] = None
+    """TensorBoard run directory (default: runs/{run}; a resumed run keeps its own)"""
     resume: Optional[str] = None
     """continue this checkpoint's run (its settings; --total-iterations may extend it)"""
     evaluate: bool = False
@@ -633,6 +645,54 @@ def run_episodes(envs, act, seeds, on_episode=None, on_step=None):
             for k in obs:
                 obs[k][done] = fresh[k][done]
     return sorted(results)
+
+
+def duration(seconds):
+    """12s, 3m05s, 2h07m: an ETA or elapsed time, short enough for a progress line."""
+    if not seconds < float("inf"):  # also NaN
+        return "?"
+    m, s = divmod(int(round(seconds)), 60)
+    h, m = divmod(m, 60)
+    return f"{h}h{m:02d}m" if h else f"{m}m{s:02d}s" if m else f"{s}s"
+
+
+class Progress:
+    """done/total, rate and ETA of a long loop (collection, conversion, BC steps, evaluation, feature caching).
+
+    On a terminal (stderr a TTY) a tqdm bar with the caller's line as its postfix; elsewhere (logs, pipes,
+    batch jobs) the caller's line with ` | RATE UNIT/s | ETA T` appended, at most one every `interval`
+    seconds and always the last. `initial` counts work done before this process (a resumed run)."""
+
+    def __init__(self, total, unit, initial=0, interval=0.0):
+        self.total, self.unit, self.initial, self.interval = total, unit, initial, interval
+        self.start, self.bar = time.time(), None
+        # a throttled loop prints its first line after `interval`, so a short one prints only its last
+        self.printed = self.start if interval else float("-inf")
+        if sys.stderr.isatty():
+            with contextlib.suppress(ImportError):
+                from tqdm import tqdm
+
+                self.bar = tqdm(
+                    total=total, initial=initial, unit=f" {unit}", dynamic_ncols=True, leave=False
+                )
+
+    def rate_eta(self, done):
+        elapsed = time.time() - self.start
+        rate = (done - self.initial) / elapsed if elapsed > 0 else 0.0
+        eta = (self.total - done) / rate if rate > 0 else float("inf")
+        return f"{rate:.3g} {self.unit}/s | ETA {duration(eta)}"
+
+    def update(self, done, line):
+        if self.bar is not None:
+            self.bar.set_postfix_str(line, refresh=False)
+            self.bar.update(done - self.bar.n)
+        elif done >= self.total or time.time() - self.printed >= self.interval:
+            self.printed = time.time()
+            print(f"{line} | {self.rate_eta(done)}", flush=True)
+
+    def close(self):
+        if self.bar is not None:
+            self.bar.close()
 
 
 # ==== END ENV SETUP ====
@@ -1833,8 +1893,9 @@ class ExpertDemos:
         self.path, self.names, self.cameras, self.meta = str(path), names, cams, meta
         self.num_chunks = sum(len(r[2]) for r in rows)
         self.replay = ChunkReplay(self.num_chunks, 1, base.state_dim, 0)
+        bar = Progress(len(rows), "demos", interval=10.0)
         with torch.no_grad():
-            for rgb, proprio, chunks in rows:
+            for d, (rgb, proprio, chunks) in enumerate(rows):
                 s = torch.cat(
                     [base.features(rgb[i : i + 64], proprio[i : i + 64]) for i in range(0, len(rgb), 64)]
                 ).cpu()
@@ -1845,6 +1906,8 @@ class ExpertDemos:
                     self.replay.add(
                         s[k : k + 1].numpy(), chunks[k : k + 1], r[k : k + 1], r[k : k + 1] > 0, nid
                     )
+                bar.update(d + 1, f"expert replay: encoded demo {d + 1}/{len(rows)} of {path}")
+        bar.close()
 
     def fill_cache(self, base, k, seed):
         """The base-action cache of the expert states, once at start-up: pi_b(s, z) for K noises each."""
@@ -2534,16 +2597,20 @@ def evaluate(policy_fn, base, task, episodes, seed, num_envs, render, on_step=No
             s = base.features(obs["rgb"], obs["proprio"])
         return policy_fn(s).reshape(-1, CHUNK, ACTION_DIM).cpu().numpy()
 
+    bar = Progress(episodes, "episodes")
+
     def progress(results):
         if len(results) % 10 == 0 or len(results) == episodes:
             wins = sum(r[1] for r in results)
-            print(
-                f"  eval {len(results)}/{episodes} success {wins / len(results):.2f} | {time.time() - start:.0f} s"
+            bar.update(
+                len(results),
+                f"  eval {len(results)}/{episodes} success {wins / len(results):.2f} | {time.time() - start:.0f} s",
             )
 
     try:
         return run_episodes(envs, act_fn, [seed + 10000 + i for i in range(episodes)], progress, on_step)
     finally:
+        bar.close()
         envs.close(timeout=CLOSE_TIMEOUT)
 
 
@@ -2595,21 +2662,52 @@ class EpisodeRecorder:
 def make_writer(args, run_name, purge_step=None):
     from torch.utils.tensorboard import SummaryWriter
 
-    if args.track:
-        try:
-            import wandb
-
-            wandb.init(
-                project=args.wandb_project_name, name=run_name, config=vars(args), sync_tensorboard=True
-            )
-        except ImportError:
-            print("--track: wandb is not installed; logging to TensorBoard only")
+    run = start_tracking(args, run_name) if args.track else None  # before the writer: W&B patches it
     writer = SummaryWriter(
-        f"runs/{run_name}", purge_step=purge_step
+        args.log_dir or f"runs/{run_name}", purge_step=purge_step
     )  # resumed: drop events after the checkpoint
     table = "\n".join(f"|{k}|{v}|" for k, v in vars(args).items())
     writer.add_text("hyperparameters", f"|param|value|\n|-|-|\n{table}")
+    if run is not None:  # closing the writer (train's `finally`) also ends the W&B run
+        close = writer.close
+        writer.close = lambda: (close(), finish_tracking(run))
     return writer
+
+
+WANDB_FINISH_TIMEOUT = 60.0  # seconds the end of a run waits for W&B's upload; the files stay on disk
+
+
+def start_tracking(args, run_name):
+    """--track: a W&B run mirroring the TensorBoard events (as CleanRL does), or None without wandb."""
+    try:
+        import wandb
+    except ImportError:
+        print("--track: wandb is not installed (pip install wandb); logging to TensorBoard only")
+        return None
+    try:
+        return wandb.init(
+            project=args.wandb_project_name,
+            name=run_name,
+            config=vars(args),
+            sync_tensorboard=True,
+            mode=args.wandb_mode,  # None: $WANDB_MODE, else online
+        )
+    except Exception as e:  # no login, no network: one line, before the run spends anything more
+        raise ArgumentError(
+            f"--track: W&B did not start ({type(e).__name__}: {str(e).splitlines()[0][:160] if str(e) else ''}); "
+            "log in with `wandb login`, or use --wandb-mode offline and `wandb sync` later"
+        ) from None
+
+
+def finish_tracking(run, timeout=WANDB_FINISH_TIMEOUT):
+    """End the W&B run without letting a slow or dead network hold the process: wait at most `timeout`."""
+    done = threading.Thread(target=run.finish, daemon=True)
+    done.start()
+    done.join(timeout)
+    if done.is_alive():
+        print(
+            f"--track: W&B still uploading after {timeout:.0f} s; its files stay in {run.dir} (`wandb sync`)"
+        )
 
 
 def finalize_args(args):
@@ -2643,6 +2741,11 @@ def finalize_args(args):
         "device",
         "compile",
         "overlap_env",
+        "wandb_mode",
+        "prepare",
+        "collect_args",
+        "bc_args",
+        "log_dir",
     }
     return [
         f"{k} = {getattr(args, k)} (paper {getattr(paper, k)})"
@@ -2797,13 +2900,107 @@ def load_rl_checkpoint(path, task):
     return ckpt
 
 
-def print_row(it, env_steps, sps, timers, stats, extra):
+def print_row(it, env_steps, sps, timers, stats, extra, total=None):
+    # ETA: the remaining iterations at this run's mean env steps per iteration and its current SPS
+    eta = (total - it) * env_steps / max(1, it) / sps if total and sps > 0 else math.inf
+    done = f" / {total} | ETA {duration(eta)}" if total else ""
     print(
-        f"iter {it} | env steps {env_steps} | SPS {sps:.0f} | {extra} | critic {stats.get('losses/critic_loss', float('nan')):.4f}"
+        f"iter {it}{done} | env steps {env_steps} | SPS {sps:.0f} | {extra} | critic {stats.get('losses/critic_loss', float('nan')):.4f}"
         f" | time env {timers['env']:.0f}s policy {timers['policy']:.0f}s update {timers['update']:.0f}s"
         f" reward {timers['reward']:.0f}s",
         flush=True,
     )
+
+
+# ---------------------------------------------------------------- prerequisites on demand
+class PrepareError(ValueError):
+    """A prerequisite (dataset, base policy) could not be made: the message says what ran and what to do."""
+
+
+def prepare_prerequisites(args):
+    """Make what a run needs and does not have, when it would be found at its default path: the base policy
+    (checkpoints/{task}_{policy}_bc.pt, by bc_pretrain.py) and the dataset it trains on (bc_pretrain.py's
+    default data/{task}.hdf5, by collect_demos.py), with this run's task and --cpu-scale. An explicit
+    --base-policy or --dataset that is missing stays the loader's one-line error; --no-prepare turns this off
+    and a resumed run never prepares (its files were there when it started). Called after finalize_args."""
+    if not args.prepare or args.resume:
+        return
+    scale = ["--cpu-scale"] if args.cpu_scale else []
+    collect_cmd = [
+        sys.executable,
+        str(Path(__file__).with_name("collect_demos.py")),
+        "--task",
+        args.task,
+        *scale,
+    ]
+    data = args.dataset or f"data/{args.task}.hdf5"  # bc_pretrain.py's default dataset
+    if not Path(args.base_policy).exists():
+        if args.base_policy != f"checkpoints/{args.task}_{args.policy}_bc.pt":
+            return  # an explicit path: load_base_policy says it is missing
+        if args.dataset is None:
+            make_prerequisite(data, "dataset", collect_cmd + shlex.split(args.collect_args))
+        elif not Path(data).exists():  # an explicit --dataset is never made
+            raise DatasetError(
+                f"no dataset at {data}: make one with `python collect_demos.py --task {args.task} --output {data}`"
+            )
+        bc = [sys.executable, str(Path(__file__).with_name("bc_pretrain.py")), "--task", args.task, *scale]
+        bc += ["--policy", args.policy, "--dataset", data, *shlex.split(args.bc_args)]
+        make_prerequisite(args.base_policy, "base policy", bc)
+    elif (
+        args.dataset is None
+    ):  # the default dataset is the base policy's own: remade only at the default path
+        meta = read_checkpoint(args.base_policy, "base policy")["meta"]
+        if meta.get("dataset") == data and not Path(data).exists():
+            render = meta.get("render", {})  # the images the base policy was trained on
+            collect_cmd += ["--image-size", str(render["image_size"]), "--cameras", *render["cameras"]]
+            collect_cmd += ["--fast-render"] if render.get("fast_render") else []
+            make_prerequisite(data, "dataset", collect_cmd + shlex.split(args.collect_args))
+
+
+def make_prerequisite(target, what, command):
+    """Run `command --output TEMP` and rename TEMP to `target`, once across concurrent runs: the first run
+    takes an exclusive lock (fcntl.flock on .{name}.lock beside the target) and makes it; the others wait on
+    the lock and then find the target made. The rename is atomic, so a target is never half written; a
+    failed or interrupted maker leaves its temp file removed and no target."""
+    import fcntl
+
+    target = Path(target)
+    if target.exists():
+        return
+    target.parent.mkdir(parents=True, exist_ok=True)
+    lock_path = target.with_name(f".{target.name}.lock")
+    with open(lock_path, "a") as lock:
+        try:
+            fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            print(
+                f"prepare: waiting for another run that is making the {what} {target} ({lock_path})",
+                flush=True,
+            )
+            fcntl.flock(lock, fcntl.LOCK_EX)
+        if target.exists():  # made by the run that held the lock
+            return
+        temp = target.with_name(f".{target.name}.making-{os.getpid()}{target.suffix}")
+        command = [*command, "--output", str(temp)]
+        script = Path(command[1]).name
+        shown = " ".join(["python", script, *map(shlex.quote, command[2:-2])])
+        print(
+            f"prepare: no {what} at {target}: making it with `{shown}` (--no-prepare turns this off)",
+            flush=True,
+        )
+        try:
+            rc = subprocess.run(command).returncode
+            if rc == 0 and temp.is_file():
+                os.replace(temp, target)
+        finally:
+            temp.unlink(missing_ok=True)
+        if rc != 0 or not target.is_file():
+            raise PrepareError(
+                f"making the {what} {target} failed ({script} exit status {rc}, its output is above); "
+                f"make it yourself with `{shown} --output {target}`"
+            )
+        lock_path.unlink(missing_ok=True)  # made: later runs find the target before they look for a lock
+    print(f"prepare: made the {what} {target}", flush=True)
 
 
 # ---------------------------------------------------------------- training
@@ -2819,6 +3016,7 @@ def train(args):
     departures = finalize_args(args)
     check_args(args)  # every flag before anything is imported, loaded or built
     register_task_env(args.task)  # an unknown task, or MimicGen's classes missing, fails here in one line
+    prepare_prerequisites(args)  # a missing default dataset / base policy is made first (--no-prepare: not)
     device = torch.device(args.device)
     setup_torch(device, args.threads)
     base, base_ckpt = load_base_policy(args.base_policy, task=args.task, device=device)
@@ -3061,7 +3259,7 @@ def train(args):
                 sps = (env_steps - start_steps) / max(1e-9, time.time() - start)
                 stats = {k: float(v) for k, v in stats.items()}  # the one wait for the GPU per log line
                 extra = f"train success {train_success:.2f} ({len(recent)} eps) | expert share {share:.2f}"
-                print_row(iteration, env_steps, sps, timers, stats, extra)
+                print_row(iteration, env_steps, sps, timers, stats, extra, args.total_iterations)
                 writer.add_scalar("charts/SPS", sps, env_steps)
                 writer.add_scalar("charts/train_success_rate", train_success, env_steps)
                 writer.add_scalar("charts/expert_share", share, env_steps)
