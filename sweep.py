@@ -1,6 +1,6 @@
 """The paper's protocol in one command: tasks x reward recipes x seeds, on this machine or a SLURM cluster.
 
-    python sweep.py --tasks lift --seeds 1 2 3 --recipe-args "hire=--encoder pixel_patches" -- --cpu-scale
+    python sweep.py --tasks lift --recipes sparse hire gcr --recipe-args "hire=--encoder pixel_patches" -- --cpu-scale
     python sweep.py --tasks stack_three threading --backend slurm --partition gpu --time-min 2880
     python sweep.py --tasks lift --backend sbatch-script            # writes ROOT/submit.sh and two array scripts
     python sweep.py --report                                        # table (Markdown, CSV) and figure (PNG)
