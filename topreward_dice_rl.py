@@ -2900,6 +2900,22 @@ def load_rl_checkpoint(path, task):
     return ckpt
 
 
+class PhaseClock:
+    """Wall time of the loop per phase (env, policy, update, reward): clock(phase) charges the time since
+    the previous call (or start()) to that phase; totals feeds the log line and TensorBoard."""
+
+    def __init__(self):
+        self.totals, self.last = dict(env=0.0, policy=0.0, update=0.0, reward=0.0), time.time()
+
+    def start(self):
+        self.last = time.time()
+
+    def __call__(self, phase):
+        now = time.time()
+        self.totals[phase] += now - self.last
+        self.last = now
+
+
 def print_row(it, env_steps, sps, timers, stats, extra, total=None):
     # ETA: the remaining iterations at this run's mean env steps per iteration and its current SPS
     eta = (total - it) * env_steps / max(1, it) / sps if total and sps > 0 else math.inf
@@ -3074,7 +3090,8 @@ def train(args):
     iteration, env_steps, evals, segments = 0, 0, [], []  # segments: the replay files of the last save
     recent = deque(maxlen=100)  # successes of the last 100 completed training episodes
     ep_return, ep_len = np.zeros(args.num_envs), np.zeros(args.num_envs, int)
-    timers = dict(env=0.0, policy=0.0, update=0.0, reward=0.0)
+    clock = PhaseClock()
+    timers = clock.totals
     if resume is None:
         obs, _ = envs.reset(seed=[int(x) for x in rng.integers(0, 2**31, args.num_envs)])
         recipe.reset(obs, np.ones(args.num_envs, bool))
@@ -3195,7 +3212,7 @@ def train(args):
             share = expert_share(
                 iteration, args.expert_share_start, args.expert_share_end, args.expert_share_iterations
             )
-            t0 = time.time()
+            clock.start()
             nid = torch.from_numpy(replay.next_nids()).to(device)  # the chunks' noises follow from their ids
             z = chunk_noises(args.seed, nid, args.num_candidates)
             chunk, base_a = act(
@@ -3204,20 +3221,20 @@ def train(args):
             actions = chunk.reshape(-1, CHUNK, ACTION_DIM).cpu().numpy()
             if hasattr(envs, "step_async"):  # the workers simulate from here ...
                 envs.step_async(actions)
-            t1 = time.time()
+            clock("policy")
             # ... while the learner updates from the replay as it was before this chunk (one chunk stale;
             # --no-overlap-env updates after the chunk is stored, as a sequential loop does)
             stats = run_updates(share) if args.overlap_env else {}
-            t2 = time.time()
+            clock("update")
             if hasattr(envs, "step_async"):
                 next_obs, _, terminated, truncated, info = envs.step_wait()
             else:  # one in-process env
                 next_obs, _, terminated, truncated, info = envs.step(actions)
             next_obs = {k: np.array(v) for k, v in next_obs.items()}  # out of shared memory before a reset
-            t3 = time.time()
+            clock("env")  # waiting for the workers' steps
             r_sparse = terminated.astype(np.float32)  # success inside the chunk (episodes end at success)
             rewards = recipe(next_obs, r_sparse, terminated, truncated)
-            t4 = time.time()
+            clock("reward")
             done = terminated | truncated  # a timeout is a failure: done, no bootstrap through the time limit
             replay.add(
                 s.cpu().numpy(),
@@ -3241,19 +3258,15 @@ def train(args):
                 for k in next_obs:
                     next_obs[k][done] = fresh[k][done]
                 recipe.reset(next_obs, done)
-            t5 = time.time()
+            clock("env")  # storing the chunk, the workers' resets
             with torch.no_grad():
                 s = base.features(next_obs["rgb"], next_obs["proprio"])
             train_success = float(np.mean(recent)) if recent else 0.0
             stats.update(recipe.update(iteration, list(recent)))
-            t6 = time.time()
+            clock("policy")
             if not args.overlap_env:
                 stats.update(run_updates(share))
-            t7 = time.time()
-            timers["policy"] += (t1 - t0) + (t6 - t5)
-            timers["env"] += (t3 - t2) + (t5 - t4)  # waiting for the workers' steps and resets
-            timers["reward"] += t4 - t3
-            timers["update"] += (t2 - t1) + (t7 - t6)
+            clock("update")
             iteration += 1
             if iteration % args.log_every == 0 or iteration == args.total_iterations:
                 sps = (env_steps - start_steps) / max(1e-9, time.time() - start)
