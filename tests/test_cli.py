@@ -74,6 +74,6 @@ def test_tiny_run_then_evaluate_from_the_command_line(script, trained, tmp_path)
     assert ckpt["iteration"] == 4 and ckpt["meta"]["script"] == script
     assert "iter 4" in train.stdout or "iteration 4" in train.stdout, train.stdout[-1000:]
     evaluate = run(script, "--task", "lift", "--evaluate", "--checkpoint", str(out), "--eval-episodes", "1",
-                   "--num-eval-envs", "1")  # fmt: skip
+                   "--num-eval-envs", "1", "--threads", "1")  # fmt: skip
     assert evaluate.returncode == 0, evaluate.stderr[-2000:]
     assert "success rate: " in evaluate.stdout
