@@ -45,12 +45,16 @@ Metrics per recipe:
   deviation) over episodes; 1 = Phi rises monotonically towards success. Episodes whose Phi is constant
   have no rho and are counted apart.
 - AUC: ROC AUC of Phi at the terminal frames, successes (positives) against failures; 0.5 = no separation.
+  Once against the held-out demos, and once against the base policy's own successful rollouts (up to
+  --successes of them, where there are any): scripted demos move unlike the policy, so the second is the
+  fairer test of "success vs failure" and not of "expert vs policy".
 - traps: failure frames (every chunk-boundary frame of every evaluated failure) scored strictly above the
   median Phi of all success frames; a policy that climbs such a Phi is lured away from success.
 Spearman and AUC are computed here (average ranks for ties, no scipy).
 
 Output (--output-dir, default runs/reward_quality/{task}__{encoder}): table.md, table.csv, curves.png (Phi
-along every evaluated episode, one panel per recipe; success blue, failure red, the trap threshold dashed)
+along every evaluated episode, one panel per recipe; demos blue, failures red, policy successes green, the
+trap threshold dashed)
 and curves.npz (the values).
 """
 
@@ -192,17 +196,21 @@ def trap_count(success_curves, failure_curves):
     return int((fail > threshold).sum()), int(fail.size), threshold
 
 
-def score_recipe(success_curves, failure_curves):
-    """Metrics of one recipe from its Phi along each success and failure episode (lists of [T_i] arrays)."""
+def score_recipe(success_curves, failure_curves, policy_success_curves=()):
+    """Metrics of one recipe from its Phi along each success and failure episode (lists of [T_i] arrays);
+    auc_policy: the terminal AUC of the base policy's own successes against the same failures (nan if none)."""
     rhos = np.array([spearman(c, np.arange(len(c))) for c in success_curves])
     ok = np.isfinite(rhos)
     auc = roc_auc([c[-1] for c in success_curves], [c[-1] for c in failure_curves])
+    auc_policy = roc_auc([c[-1] for c in policy_success_curves], [c[-1] for c in failure_curves])
     traps, frames, threshold = trap_count(success_curves, failure_curves)
     return dict(
         rho=float(rhos[ok].mean()) if ok.any() else float("nan"),
         rho_sd=float(rhos[ok].std()) if ok.any() else float("nan"),
         rho_undefined=int((~ok).sum()),
         auc=auc,
+        auc_policy=auc_policy,
+        policy_successes=len(policy_success_curves),
         traps=traps,
         failure_frames=frames,
         trap_fraction=traps / max(1, frames),
@@ -611,20 +619,28 @@ COLUMNS = (
 
 
 def markdown_table(rows, header):
-    lines = [header, "", "| recipe | encoder | Spearman rho (mean ± sd over successes) | terminal AUC | traps (failure frames > median success frame) |", "|---|---|---|---|---|"]  # fmt: skip
+    lines = [header, "", "| recipe | encoder | Spearman rho (mean ± sd over demo successes) | terminal AUC, demos vs failures | terminal AUC, policy successes vs failures | traps (failure frames > median demo frame) |", "|---|---|---|---|---|---|"]  # fmt: skip
     for r in rows:
         rho = f"{r['rho']:.3f} ± {r['rho_sd']:.3f}" + (
             f" ({r['rho_undefined']} constant)" if r["rho_undefined"] else ""
         )
+        policy = f"{r['auc_policy']:.3f} ({r['policy_successes']})" if r["policy_successes"] else "– (none)"
         lines.append(
-            f"| {r['recipe']} | {r['encoder']} | {rho} | {r['auc']:.3f} | "
+            f"| {r['recipe']} | {r['encoder']} | {rho} | {r['auc']:.3f} | {policy} | "
             f"{r['traps']} / {r['failure_frames']} ({r['trap_fraction']:.2f}) |"
         )
     return "\n".join(lines) + "\n"
 
 
-def plot_curves(path, curves, success_flags, title):
-    """One panel per recipe: Phi along each episode against its chunk index; successes blue, failures red."""
+KIND_STYLE = {
+    "demo": ("tab:blue", "success (held-out scripted demo)"),
+    "failure": ("tab:red", "failure (base-policy rollout)"),
+    "policy": ("tab:green", "success (base-policy rollout)"),
+}
+
+
+def plot_curves(path, curves, kinds, title):
+    """One panel per recipe: Phi along each episode against its chunk index, coloured by episode kind."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
     from matplotlib.lines import Line2D
@@ -634,22 +650,23 @@ def plot_curves(path, curves, success_flags, title):
     rows = math.ceil(len(names) / cols)
     fig = Figure(figsize=(4.6 * cols, 3.4 * rows + 0.6))
     FigureCanvasAgg(fig)
+    order = sorted(range(len(kinds)), key=lambda i: ["failure", "policy", "demo"].index(kinds[i]))
     for k, name in enumerate(names):
         ax = fig.add_subplot(rows, cols, k + 1)
-        for c, ok in zip(curves[name], success_flags):
-            ax.plot(np.arange(len(c)), c, color="tab:blue" if ok else "tab:red", alpha=0.55, lw=1.2)
-        success = [c for c, ok in zip(curves[name], success_flags) if ok]
-        ax.axhline(np.median(np.concatenate(success)), color="k", ls="--", lw=0.9)
+        for i in order:  # failures first, so the fewer successes stay visible on top
+            c = curves[name][i]
+            ax.plot(np.arange(len(c)), c, color=KIND_STYLE[kinds[i]][0], alpha=0.55, lw=1.2)
+        demos = [c for c, kind in zip(curves[name], kinds) if kind == "demo"]
+        ax.axhline(np.median(np.concatenate(demos)), color="k", ls="--", lw=0.9)
         ax.set_title(name, fontsize=10)
         ax.set_xlabel("chunk boundary (8 env steps)")
         ax.set_ylabel("potential Phi")
         ax.grid(alpha=0.3)
     handles = [
-        Line2D([], [], color="tab:blue", label="success (held-out scripted demo)"),
-        Line2D([], [], color="tab:red", label="failure (base-policy rollout)"),
-        Line2D([], [], color="k", ls="--", label="median success frame (trap threshold)"),
+        Line2D([], [], color=KIND_STYLE[k][0], label=KIND_STYLE[k][1]) for k in KIND_STYLE if k in kinds
     ]
-    fig.legend(handles=handles, loc="lower center", ncol=3, fontsize=9, frameon=False)
+    handles.append(Line2D([], [], color="k", ls="--", label="median demo frame (trap threshold)"))
+    fig.legend(handles=handles, loc="lower center", ncol=len(handles), fontsize=9, frameon=False)
     fig.suptitle(title, fontsize=11)
     fig.tight_layout(rect=(0, 0.06, 1, 0.95))
     buf = io.BytesIO()
@@ -736,11 +753,18 @@ def run(args):
             f"{len(successes)} held-out successes and {len(failures)} failures to evaluate (need >= 2 each; "
             f"{roll_path} has {len(failed)} failures of {len(rollouts)} rollouts): raise --max-rollouts or delete {data_dir}"
         )
-    episodes = successes + failures
-    success_flags = [True] * len(successes) + [False] * len(failures)
+    policy_wins = [r for r, ok in zip(rollouts, flags) if ok][: args.successes]
+    episodes = successes + failures + policy_wins
+    kinds = ["demo"] * len(successes) + ["failure"] * len(failures) + ["policy"] * len(policy_wins)
+
+    def score(c):  # the curves of one recipe, in the order of `episodes`
+        s, f = len(successes), len(successes) + len(failures)
+        return score_recipe(c[:s], c[s:f], c[f:])
+
     print(
         f"evaluating {len(successes)} held-out successes and {len(failures)} failures of the base policy "
-        f"({len(neg_eps)} more failures feed B-); references: {len(names)} demos of {dataset}"
+        f"({len(neg_eps)} more failures feed B-) and {len(policy_wins)} successes of the base policy; "
+        f"references: {len(names)} demos of {dataset}"
     )
 
     curves, rows, notes = {}, [], {}
@@ -769,7 +793,7 @@ def run(args):
                 dict(
                     recipe=label[m],
                     encoder=args.encoder,
-                    **score_recipe(hc[m][: len(successes)], hc[m][len(successes) :]),
+                    **score(hc[m]),
                 )
             )
     if "gcr" in args.recipes:
@@ -777,9 +801,7 @@ def run(args):
         notes["gcr"] = info
         curves["gcr"] = gc
         enc = f"own ResNet-18 w{args.gcr_width}, {args.gcr_pretrain_steps} steps"
-        rows.append(
-            dict(recipe="gcr", encoder=enc, **score_recipe(gc[: len(successes)], gc[len(successes) :]))
-        )
+        rows.append(dict(recipe="gcr", encoder=enc, **score(gc)))
     for recipe, flag_value, fn, flag in (
         ("topreward", args.vlm_model, lambda: topreward_curves(args, episodes, device), "--vlm-model"),
         ("robometer", args.robometer_url, lambda: robometer_curves(args, episodes), "--robometer-url"),
@@ -791,9 +813,7 @@ def run(args):
             continue
         c = fn()
         curves[recipe] = c
-        rows.append(
-            dict(recipe=recipe, encoder=flag_value, **score_recipe(c[: len(successes)], c[len(successes) :]))
-        )
+        rows.append(dict(recipe=recipe, encoder=flag_value, **score(c)))
 
     header = (
         f"reward quality on {args.task}: {len(successes)} held-out scripted successes, {len(failures)} failed rollouts "
@@ -812,11 +832,9 @@ def run(args):
     w.writerows(rows)
     backbone.write_atomic(out_dir / "table.csv", lambda f: f.write(text.getvalue().encode()))
     if curves:
-        plot_curves(out_dir / "curves.png", curves, success_flags, header.split(";")[0])
+        plot_curves(out_dir / "curves.png", curves, kinds, header.split(";")[0])
         arrays = {f"{name}/{i}": c for name, cs in curves.items() for i, c in enumerate(cs)}
-        backbone.write_atomic(
-            out_dir / "curves.npz", lambda f: np.savez(f, success=np.array(success_flags), **arrays)
-        )
+        backbone.write_atomic(out_dir / "curves.npz", lambda f: np.savez(f, kinds=np.array(kinds), **arrays))
     info = dict(
         args=dataclasses.asdict(args),
         notes=notes,
@@ -828,7 +846,7 @@ def run(args):
         out_dir / "info.json", lambda f: f.write(json.dumps(info, indent=1, default=str).encode())
     )
     print(f"wrote {out_dir}/table.md, table.csv, curves.png, info.json")
-    return rows, curves, success_flags, out_dir
+    return rows, curves, kinds, out_dir
 
 
 def main(argv=None):

@@ -55,6 +55,10 @@ def test_score_recipe_on_synthetic_curves():
     m = rq.score_recipe(success, failure)
     assert m["rho"] == pytest.approx(1.0) and m["rho_sd"] == pytest.approx(0.0) and m["rho_undefined"] == 0
     assert m["auc"] == pytest.approx(1.0)  # success terminal 1.0 > both failure terminals
+    assert math.isnan(m["auc_policy"]) and m["policy_successes"] == 0
+    with_policy = rq.score_recipe(success, failure, [np.array([0.0, 0.5]), np.array([0.3, 0.95])])
+    assert with_policy["auc_policy"] == pytest.approx(0.75)  # 0.5: beats 0.2, not 0.9; 0.95 beats both
+    assert with_policy["policy_successes"] == 2 and with_policy["traps"] == m["traps"]
     median = np.median(np.concatenate(success))
     assert m["traps"] == 10 * (0.2 > median) + 10 * (0.9 > median) and m["failure_frames"] == 20
     flat = rq.score_recipe([np.ones(4), np.linspace(1, 0, 4)], failure)
@@ -108,9 +112,10 @@ def test_end_to_end_on_lift(lift_file, trained, short_lift, tmp_path, capsys):
     assert "skipping robometer: no --robometer-url given" in printed
     assert "NOT a foundation model" in printed
     assert [r["recipe"] for r in rows] == ["hire (B- 1 failures)", "positive-only", "raw-similarity", "gcr"]
-    assert flags == [True, True, False, False]
+    assert flags == ["demo", "demo", "failure", "failure"]  # a 3-step policy never succeeds
     for r in rows:
         assert -1.0 <= r["rho"] <= 1.0 and 0.0 <= r["auc"] <= 1.0, r
+        assert math.isnan(r["auc_policy"]) and r["policy_successes"] == 0, r
         assert 0 <= r["traps"] <= r["failure_frames"] and r["failure_frames"] > 0, r
     for name, cs in curves.items():  # one value per chunk-boundary frame, all finite
         assert len(cs) == 4 and all(np.isfinite(c).all() and len(c) >= 2 for c in cs), name
