@@ -52,6 +52,18 @@ Metrics per recipe:
   median Phi of all success frames; a policy that climbs such a Phi is lured away from success.
 Spearman and AUC are computed here (average ranks for ties, no scipy).
 
+Choices and departures (ours; the paper has no such offline benchmark):
+- B+_on stays empty and B- holds one frame per failure (hire_dice_rl.py's --neg-frames-per-failure 1): no
+  RL has run, so there are no online successes; the N failures that fill B- are never evaluated.
+- GCR is scored with Phi(s; g) averaged over its demos' final frames instead of one goal drawn per episode,
+  and trained at CPU scale (ResNet-18 width 16 from scratch, lr 1e-4, --gcr-pretrain-steps 300 rather than
+  the RL script's 500 at --cpu-scale); its VIP training sees the base camera only, as the recipe.
+- The held-out successes are the scripted expert's, the expert that also made B+_off, so a similarity
+  recipe is favoured on them; hence the second AUC against the base policy's own successes.
+- Failures run to the horizon, successes stop at success: terminal frames also differ in time.
+- The topreward / robometer code paths reuse those scripts' scorer and client; they have not been run here
+  (no model or server on the project's machines).
+
 Output (--output-dir, default runs/reward_quality/{task}__{encoder}): table.md, table.csv, curves.png (Phi
 along every evaluated episode, one panel per recipe; demos blue, failures red, policy successes green, the
 trap threshold dashed)
@@ -612,6 +624,8 @@ COLUMNS = (
     "rho_sd",
     "rho_undefined",
     "auc",
+    "auc_policy",
+    "policy_successes",
     "traps",
     "failure_frames",
     "trap_fraction",
@@ -670,7 +684,7 @@ def plot_curves(path, curves, kinds, title):
     fig.suptitle(title, fontsize=11)
     fig.tight_layout(rect=(0, 0.06, 1, 0.95))
     buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=80)
+    fig.savefig(buf, format="png", dpi=72)
     backbone.write_atomic(path, lambda f: f.write(buf.getvalue()))
 
 

@@ -124,6 +124,7 @@ def test_end_to_end_on_lift(lift_file, trained, short_lift, tmp_path, capsys):
         table = list(csv.DictReader(f))
     assert [r["recipe"] for r in table] == [r["recipe"] for r in rows]
     assert float(table[0]["auc"]) == pytest.approx(rows[0]["auc"])
+    assert set(rq.COLUMNS) <= set(table[0]) and table[0]["policy_successes"] == "0"
     assert (out / "table.md").read_text().count("\n| ") == len(rows) + 1  # header row + one per recipe
     assert (out / "curves.png").stat().st_size > 1000
     # made once: a second run reuses the saved episodes (and scores them the same)
