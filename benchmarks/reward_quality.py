@@ -633,7 +633,15 @@ COLUMNS = (
 
 
 def markdown_table(rows, header):
-    lines = [header, "", "| recipe | encoder | Spearman rho (mean ± sd over demo successes) | terminal AUC, demos vs failures | terminal AUC, policy successes vs failures | traps (failure frames > median demo frame) |", "|---|---|---|---|---|---|"]  # fmt: skip
+    columns = (
+        "recipe",
+        "encoder",
+        "Spearman rho (mean ± sd over demo successes)",
+        "terminal AUC, demos vs failures",
+        "terminal AUC, policy successes vs failures",
+        "traps (failure frames > median demo frame)",
+    )
+    lines = [header, "", "| " + " | ".join(columns) + " |", "|" + "---|" * len(columns)]
     for r in rows:
         rho = f"{r['rho']:.3f} ± {r['rho_sd']:.3f}" + (
             f" ({r['rho_undefined']} constant)" if r["rho_undefined"] else ""
