@@ -442,13 +442,6 @@ class ReleaseEnv(RobosuiteEnv):
         a = np.asarray(action, dtype=np.float64).reshape(-1, 7)
         return super().step((a + 1) / 2 * (self.action_max - self.action_min) + self.action_min, render)
 
-    def load_model(self, xml):
-        super().load_model(xml)
-        self.override_cameras()  # a reloaded model has the XML's cameras again
-
-    def render_settings(self):
-        return dict(super().render_settings(), policy_env=self.policy_env)
-
 
 def make_env(
     task, seed, cameras=None, image_size=None, fast_render=False, chunk=1, video_camera=None, policy_env=None
@@ -1808,11 +1801,9 @@ def read_release_config(path, task):
     if list(low_dim or []) != list(PROPRIO_KEYS):
         raise ReleaseConfigError(f"{path}: {wrap}.low_dim_keys {low_dim} are not {list(PROPRIO_KEYS)}")
     images = [str(k).removesuffix("_image") for k in config_value(cfg, f"{wrap}.image_keys") or []]
-    import robosuite_tasks
-
-    if images != list(robosuite_tasks.get_task(task).cameras):
+    if images != list(get_task(task).cameras):
         raise ReleaseConfigError(
-            f"{path}: cameras {images}, but {task} observes {list(robosuite_tasks.get_task(task).cameras)}"
+            f"{path}: cameras {images}, but {task} observes {list(get_task(task).cameras)}"
         )
     m = lambda k, d=KeyError: config_value(cfg, f"model.{k}", d)  # noqa: E731
     out = dict(
@@ -1892,9 +1883,7 @@ def read_release_checkpoint(path, policy):
 def check_release_dataset(path, task, cfg):
     """The dataset must be the task's, with the policy's cameras at the policy's image size (the RL scripts'
     expert replay encodes its images) -> (env_args meta, fast_render)."""
-    import robosuite_tasks
-
-    spec = robosuite_tasks.get_task(task)
+    spec = get_task(task)
     if not Path(path).is_file():
         raise DatasetError(
             f"no dataset at {path}: give the task's demos (--dataset), rendered at {cfg['image_size']} px"
@@ -1928,9 +1917,7 @@ def import_release(args):
     """--import-release state_E.pt --release-config config.yaml --dataset DATA -> a project checkpoint
     (arch "release") at --output; its `ema` and `model` are both the file's `model` (the release's `ema` copy
     keeps BatchNorm's initial statistics). Also writes the release's normalization.npz beside it."""
-    import robosuite_tasks
-
-    robosuite_tasks.get_task(args.task)
+    get_task(args.task)
     if args.task not in RELEASE_TASKS:
         raise ArgumentError(
             f"--task {args.task}: the release has policies for {', '.join(RELEASE_TASKS)} only"

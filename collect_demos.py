@@ -385,13 +385,6 @@ class ReleaseEnv(RobosuiteEnv):
         a = np.asarray(action, dtype=np.float64).reshape(-1, 7)
         return super().step((a + 1) / 2 * (self.action_max - self.action_min) + self.action_min, render)
 
-    def load_model(self, xml):
-        super().load_model(xml)
-        self.override_cameras()  # a reloaded model has the XML's cameras again
-
-    def render_settings(self):
-        return dict(super().render_settings(), policy_env=self.policy_env)
-
 
 def make_env(
     task, seed, cameras=None, image_size=None, fast_render=False, chunk=1, video_camera=None, policy_env=None

@@ -49,7 +49,7 @@ HERE = Path(__file__).resolve().parent
 @dataclass
 class Args:
     tasks: tuple[str, ...] = ("lift",)
-    """tasks (robosuite_tasks.TASKS)"""
+    """tasks (the TASKS table of the RL scripts)"""
     recipes: tuple[str, ...] = ()
     """reward recipes, i.e. RL scripts {recipe}_dice_rl.py (default: every one beside sweep.py)"""
     seeds: tuple[int, ...] = (1, 2, 3)

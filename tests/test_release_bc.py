@@ -451,7 +451,7 @@ def test_release_env_denormalises_actions_and_moves_the_camera():
         model = env.env.sim.model
         i = model.camera_name2id("robot0_eye_in_hand")
         assert model.cam_fovy[i] == 90 and np.allclose(model.cam_pos[i], [0.1, 0, -0.03])
-        assert env.render_settings()["policy_env"] == policy_env
+        assert env.policy_env == policy_env
         a = np.random.default_rng(5).uniform(-1, 1, 7)
         env.reset(seed=7), plain.reset(seed=7)
         lo, hi = np.array(policy_env["action_min"]), np.array(policy_env["action_max"])
