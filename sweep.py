@@ -26,8 +26,10 @@ scripts' own `prepare_prerequisites`: collect_demos.py, bc_pretrain.py), then th
 success.png.
 """
 
+import contextlib
 import functools
 import importlib.util
+import io
 import os
 import shlex
 import shutil
@@ -558,9 +560,30 @@ def split_argv(argv):
     return argv, []
 
 
+def parse_args(argv):
+    """tyro.cli(Args), with tyro's boxed parse error (a flag that does not parse, an unknown flag) turned into
+    one `error: ...` line, exit status 2 as tyro's; --help unchanged."""
+    captured = io.StringIO()
+    try:
+        with contextlib.redirect_stderr(captured):
+            return tyro.cli(Args, args=argv)
+    except SystemExit as e:
+        text, message = captured.getvalue(), []
+        for line in text.splitlines()[1:]:  # the box's first section is the message, the rest is help
+            inner = line.strip().strip("│╰╯").strip()
+            if not inner or inner.startswith("─"):
+                break
+            message.append(inner)
+        if e.code in (0, None) or not message:  # --help, or a layout this does not know: tyro's own output
+            sys.stderr.write(text)
+            raise
+        print(f"error: {' '.join(message)} (`python sweep.py --help` lists the flags)", file=sys.stderr)
+        raise SystemExit(2) from None
+
+
 def main(argv=None):
     own, extra = split_argv(sys.argv[1:] if argv is None else list(argv))
-    args = tyro.cli(Args, args=own)
+    args = parse_args(own)
     if args.report:
         import report
 

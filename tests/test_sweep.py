@@ -411,3 +411,13 @@ def test_sbatch_array_task_stops_and_requeues_on_the_time_limit_signal(lift_dir,
         text=True,
     )
     assert "lift__sparse__1: resume at iteration" in requeued.stdout  # what the requeued task will do
+
+
+def test_a_flag_that_does_not_parse_is_one_line():
+    from conftest import assert_one_line_error
+
+    out = subprocess.run(
+        [sys.executable, str(ROOT / "sweep.py"), "--workers", "two"], capture_output=True, text=True
+    )
+    assert out.returncode == 2
+    assert_one_line_error(out, "--workers", "sweep.py --help")
