@@ -2955,11 +2955,11 @@ def prepare_prerequisites(args):
         bc = [sys.executable, str(Path(__file__).with_name("bc_pretrain.py")), "--task", args.task, *scale]
         bc += ["--policy", args.policy, "--dataset", data, *shlex.split(args.bc_args)]
         make_prerequisite(args.base_policy, "base policy", bc)
-    elif (
-        args.dataset is None
-    ):  # the default dataset is the base policy's own: remade only at the default path
+    elif args.dataset is None and not Path(data).exists():
+        # the base policy's own dataset is missing: remade only when it is the default path (the checkpoint
+        # is read for that only then; train() loads it anyway)
         meta = read_checkpoint(args.base_policy, "base policy")["meta"]
-        if meta.get("dataset") == data and not Path(data).exists():
+        if meta.get("dataset") == data:
             render = meta.get("render", {})  # the images the base policy was trained on
             collect_cmd += ["--image-size", str(render["image_size"]), "--cameras", *render["cameras"]]
             collect_cmd += ["--fast-render"] if render.get("fast_render") else []

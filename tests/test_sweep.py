@@ -367,20 +367,7 @@ def test_sbatch_array_task_stops_and_requeues_on_the_time_limit_signal(lift_dir,
     """rl.sbatch as SLURM runs it: USR1 (sent 5 min before the limit) stops the run, whose last checkpoint
     stays, and requeues the array task (a fake scontrol records the call); the requeued task resumes."""
     monkeypatch.chdir(lift_dir)
-    passthrough = [*TINY, "--total-iterations", "60", "--save-every", "3"]
-    argv = [
-        "--backend",
-        "sbatch-script",
-        "--root",
-        "sw",
-        "--tasks",
-        "lift",
-        "--recipes",
-        "sparse",
-        "--seeds",
-        "1",
-    ]
-    assert sweep.main([*argv, "--", *passthrough]) == 0
+    assert sweep.main(sweep_cmd("--backend", "sbatch-script", total="60")[2:]) == 0  # without python sweep.py
     fake = lift_dir / "bin"
     fake.mkdir()
     (fake / "scontrol").write_text(f'#!/bin/sh\necho "$@" >> {lift_dir / "scontrol.txt"}\n')
@@ -404,7 +391,7 @@ def test_sbatch_array_task_stops_and_requeues_on_the_time_limit_signal(lift_dir,
     assert "interrupted: the run stopped" in log  # the RL script was stopped, not orphaned
     assert 3 <= torch.load(ckpt, weights_only=False)["iteration"] < 60
     requeued = subprocess.run(
-        [PY, str(ROOT / "sweep.py"), *argv, "--dry-run", "--", *passthrough],
+        sweep_cmd("--backend", "sbatch-script", "--dry-run", total="60"),
         cwd=lift_dir,
         env=env(),
         capture_output=True,
