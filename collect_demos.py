@@ -172,6 +172,41 @@ def register_task_env(task):
             ) from None
 
 
+def task_stages(env):
+    """The sub-goals of a task that hold in the robosuite env's current state, in task order, then success.
+
+    Built only from robosuite's `_check_grasp` and hooks that NVlabs MimicGen's classes share with
+    robosuite_tasks.py (`_check_cubeA_stacked`, `_get_partial_task_metrics`, `_check_frame_assembled`), so it
+    reads either. A task without known stages reports success alone."""
+
+    def grasp(obj):
+        return bool(env._check_grasp(gripper=env.robots[0].gripper, object_geoms=obj))
+
+    name = type(env).__name__
+    if name.startswith("StackThree"):
+        stages = {
+            "grasp_A": grasp(env.cubeA),
+            "A_on_B": bool(env._check_cubeA_stacked()),
+            "grasp_C": grasp(env.cubeC),
+        }
+    elif name.startswith("ThreePieceAssembly"):
+        metrics = env._get_partial_task_metrics()
+        stages = {
+            "grasp_piece_1": grasp(env.piece_1),
+            "piece_1_in": bool(metrics["first_piece_assembled"]),
+            "grasp_piece_2": grasp(env.piece_2),
+        }
+    elif name.startswith("Threading"):
+        stages = {"grasp_needle": grasp(env.needle)}
+    elif name == "Lift":
+        stages = {"grasp_cube": grasp(env.cube)}
+    elif name == "ToolHang":
+        stages = {"frame_assembled": bool(env._check_frame_assembled())}
+    else:
+        stages = {}
+    return {**stages, "success": bool(env._check_success())}
+
+
 def fast_render_xml(xml):
     """Cheaper rendering of a MuJoCo model: no multisample anti-aliasing, no reflections, 1024 shadow maps.
 
@@ -201,7 +236,16 @@ class RobosuiteEnv(gym.Env):
     before fork crashes the children). `cameras=()` gives a physics-only env (no render context).
     """
 
-    def __init__(self, task, cameras=None, image_size=None, fast_render=False, chunk=1, video_camera=None):
+    def __init__(
+        self,
+        task,
+        cameras=None,
+        image_size=None,
+        fast_render=False,
+        chunk=1,
+        video_camera=None,
+        track_stages=False,
+    ):
         os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering on CPU (Mesa) and GPU machines
         import robosuite
 
@@ -212,6 +256,9 @@ class RobosuiteEnv(gym.Env):
         self.image_size = int(image_size or self.spec_.image_size)
         self.video_camera = video_camera
         self.horizon = self.spec_.horizon
+        # evaluation envs record which sub-goals (task_stages) held at any step of the episode: partial
+        # progress of a multi-stage task, visible where full success is rare
+        self.track_stages, self.reached = bool(track_stages), {}
         self.env_kwargs = dict(
             robots="Panda",
             controller_configs=robosuite.load_controller_config(default_controller="OSC_POSE"),
@@ -274,6 +321,8 @@ class RobosuiteEnv(gym.Env):
         super().reset(seed=seed)
         self.env.reset()
         self.t = 0
+        if self.track_stages:
+            self.reached = task_stages(self.env)
         return self.observe(render=(options or {}).get("render", True)), {"success": False}
 
     def step(self, action, render=True):
@@ -289,6 +338,9 @@ class RobosuiteEnv(gym.Env):
             self.t += 1
             success = bool(self.env._check_success())
             rewards.append(float(success))
+            if self.track_stages:
+                for name, holds in task_stages(self.env).items():
+                    self.reached[name] |= holds
             if self.video_camera is not None:
                 video.append(self.render_images((self.video_camera,))[0])
             if success or self.t >= self.horizon:
@@ -296,6 +348,8 @@ class RobosuiteEnv(gym.Env):
         # fixed-size entries (vector envs stack infos): rewards padded with 0, video with its last frame
         info = {"success": success, "steps": len(rewards), "rewards": np.zeros(self.chunk, np.float32)}
         info["rewards"][: len(rewards)] = rewards
+        if self.track_stages:
+            info["stages"] = dict(self.reached)  # {stage: held at some step of this episode so far}
         if video:
             info["video"] = np.stack(video + video[-1:] * (self.chunk - len(video)))
         obs = self.observe(render=render, robot_obs=robot_obs)
@@ -364,8 +418,9 @@ class ReleaseEnv(RobosuiteEnv):
         chunk=1,
         video_camera=None,
         policy_env=None,
+        track_stages=False,
     ):
-        super().__init__(task, cameras, image_size, fast_render, chunk, video_camera)
+        super().__init__(task, cameras, image_size, fast_render, chunk, video_camera, track_stages)
         self.policy_env = dict(policy_env)
         self.action_min = np.asarray(policy_env["action_min"], np.float64)
         self.action_max = np.asarray(policy_env["action_max"], np.float64)
@@ -387,18 +442,27 @@ class ReleaseEnv(RobosuiteEnv):
 
 
 def make_env(
-    task, seed, cameras=None, image_size=None, fast_render=False, chunk=1, video_camera=None, policy_env=None
+    task,
+    seed,
+    cameras=None,
+    image_size=None,
+    fast_render=False,
+    chunk=1,
+    video_camera=None,
+    policy_env=None,
+    track_stages=False,
 ):
     """Thunk for gymnasium's vector envs: the simulator is built inside the worker that calls it. `policy_env`
-    (a base policy's env_side()) makes it a ReleaseEnv."""
+    (a base policy's env_side()) makes it a ReleaseEnv; `track_stages` reports info["stages"]."""
 
     def thunk():
         if multiprocessing.parent_process() is not None:  # in a spawned worker, not in-process
             worker_follows_parent()
+        view = (task, cameras, image_size, fast_render, chunk, video_camera)
         if policy_env is None:
-            env = RobosuiteEnv(task, cameras, image_size, fast_render, chunk, video_camera)
+            env = RobosuiteEnv(*view, track_stages=track_stages)
         else:
-            env = ReleaseEnv(task, cameras, image_size, fast_render, chunk, video_camera, policy_env)
+            env = ReleaseEnv(*view, policy_env, track_stages=track_stages)
         env.action_space.seed(seed)
         return env
 

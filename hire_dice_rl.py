@@ -185,8 +185,11 @@ class Args:
     # ==== REWARD RECIPE ARGS: HiRE ====
     reward_mode: Literal["hire", "positive-only", "no-pbrs", "raw-similarity"] = "hire"
     """hire (Eq. 6); ablations: positive-only (no B- term), no-pbrs (+ w/T_a Phi(s')), raw-similarity (Phi = sim to g*)"""
-    encoder: Literal["dinov2_vits14", "siglip_vitb16", "siglip2_vitb16", "pixel_patches"] = "dinov2_vits14"
-    """frozen patch encoder of the potential (pixel_patches: training-free offline stand-in, no weights)"""
+    encoder: Literal["dinov2_vits14", "siglip_vitb16", "siglip2_vitb16", "pixel_patches", "base_resnet"] = (
+        "dinov2_vits14"
+    )
+    """frozen patch encoder of the potential (offline stand-ins, not foundation models: pixel_patches, raw
+    pixels; base_resnet, the frozen base policy's own BC-trained ResNet feature maps)"""
     encoder_weights: Optional[str] = None
     """encoder checkpoint path; default: the torch hub cache, then a download; 'random': smoke tests only"""
     kappa_pos: float = 10.0
@@ -335,6 +338,41 @@ def register_task_env(task):
             ) from None
 
 
+def task_stages(env):
+    """The sub-goals of a task that hold in the robosuite env's current state, in task order, then success.
+
+    Built only from robosuite's `_check_grasp` and hooks that NVlabs MimicGen's classes share with
+    robosuite_tasks.py (`_check_cubeA_stacked`, `_get_partial_task_metrics`, `_check_frame_assembled`), so it
+    reads either. A task without known stages reports success alone."""
+
+    def grasp(obj):
+        return bool(env._check_grasp(gripper=env.robots[0].gripper, object_geoms=obj))
+
+    name = type(env).__name__
+    if name.startswith("StackThree"):
+        stages = {
+            "grasp_A": grasp(env.cubeA),
+            "A_on_B": bool(env._check_cubeA_stacked()),
+            "grasp_C": grasp(env.cubeC),
+        }
+    elif name.startswith("ThreePieceAssembly"):
+        metrics = env._get_partial_task_metrics()
+        stages = {
+            "grasp_piece_1": grasp(env.piece_1),
+            "piece_1_in": bool(metrics["first_piece_assembled"]),
+            "grasp_piece_2": grasp(env.piece_2),
+        }
+    elif name.startswith("Threading"):
+        stages = {"grasp_needle": grasp(env.needle)}
+    elif name == "Lift":
+        stages = {"grasp_cube": grasp(env.cube)}
+    elif name == "ToolHang":
+        stages = {"frame_assembled": bool(env._check_frame_assembled())}
+    else:
+        stages = {}
+    return {**stages, "success": bool(env._check_success())}
+
+
 def fast_render_xml(xml):
     """Cheaper rendering of a MuJoCo model: no multisample anti-aliasing, no reflections, 1024 shadow maps.
 
@@ -364,7 +402,16 @@ class RobosuiteEnv(gym.Env):
     before fork crashes the children). `cameras=()` gives a physics-only env (no render context).
     """
 
-    def __init__(self, task, cameras=None, image_size=None, fast_render=False, chunk=1, video_camera=None):
+    def __init__(
+        self,
+        task,
+        cameras=None,
+        image_size=None,
+        fast_render=False,
+        chunk=1,
+        video_camera=None,
+        track_stages=False,
+    ):
         os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering on CPU (Mesa) and GPU machines
         import robosuite
 
@@ -375,6 +422,9 @@ class RobosuiteEnv(gym.Env):
         self.image_size = int(image_size or self.spec_.image_size)
         self.video_camera = video_camera
         self.horizon = self.spec_.horizon
+        # evaluation envs record which sub-goals (task_stages) held at any step of the episode: partial
+        # progress of a multi-stage task, visible where full success is rare
+        self.track_stages, self.reached = bool(track_stages), {}
         self.env_kwargs = dict(
             robots="Panda",
             controller_configs=robosuite.load_controller_config(default_controller="OSC_POSE"),
@@ -437,6 +487,8 @@ class RobosuiteEnv(gym.Env):
         super().reset(seed=seed)
         self.env.reset()
         self.t = 0
+        if self.track_stages:
+            self.reached = task_stages(self.env)
         return self.observe(render=(options or {}).get("render", True)), {"success": False}
 
     def step(self, action, render=True):
@@ -452,6 +504,9 @@ class RobosuiteEnv(gym.Env):
             self.t += 1
             success = bool(self.env._check_success())
             rewards.append(float(success))
+            if self.track_stages:
+                for name, holds in task_stages(self.env).items():
+                    self.reached[name] |= holds
             if self.video_camera is not None:
                 video.append(self.render_images((self.video_camera,))[0])
             if success or self.t >= self.horizon:
@@ -459,6 +514,8 @@ class RobosuiteEnv(gym.Env):
         # fixed-size entries (vector envs stack infos): rewards padded with 0, video with its last frame
         info = {"success": success, "steps": len(rewards), "rewards": np.zeros(self.chunk, np.float32)}
         info["rewards"][: len(rewards)] = rewards
+        if self.track_stages:
+            info["stages"] = dict(self.reached)  # {stage: held at some step of this episode so far}
         if video:
             info["video"] = np.stack(video + video[-1:] * (self.chunk - len(video)))
         obs = self.observe(render=render, robot_obs=robot_obs)
@@ -527,8 +584,9 @@ class ReleaseEnv(RobosuiteEnv):
         chunk=1,
         video_camera=None,
         policy_env=None,
+        track_stages=False,
     ):
-        super().__init__(task, cameras, image_size, fast_render, chunk, video_camera)
+        super().__init__(task, cameras, image_size, fast_render, chunk, video_camera, track_stages)
         self.policy_env = dict(policy_env)
         self.action_min = np.asarray(policy_env["action_min"], np.float64)
         self.action_max = np.asarray(policy_env["action_max"], np.float64)
@@ -550,18 +608,27 @@ class ReleaseEnv(RobosuiteEnv):
 
 
 def make_env(
-    task, seed, cameras=None, image_size=None, fast_render=False, chunk=1, video_camera=None, policy_env=None
+    task,
+    seed,
+    cameras=None,
+    image_size=None,
+    fast_render=False,
+    chunk=1,
+    video_camera=None,
+    policy_env=None,
+    track_stages=False,
 ):
     """Thunk for gymnasium's vector envs: the simulator is built inside the worker that calls it. `policy_env`
-    (a base policy's env_side()) makes it a ReleaseEnv."""
+    (a base policy's env_side()) makes it a ReleaseEnv; `track_stages` reports info["stages"]."""
 
     def thunk():
         if multiprocessing.parent_process() is not None:  # in a spawned worker, not in-process
             worker_follows_parent()
+        view = (task, cameras, image_size, fast_render, chunk, video_camera)
         if policy_env is None:
-            env = RobosuiteEnv(task, cameras, image_size, fast_render, chunk, video_camera)
+            env = RobosuiteEnv(*view, track_stages=track_stages)
         else:
-            env = ReleaseEnv(task, cameras, image_size, fast_render, chunk, video_camera, policy_env)
+            env = ReleaseEnv(*view, policy_env, track_stages=track_stages)
         env.action_space.seed(seed)
         return env
 
@@ -1971,7 +2038,7 @@ class RewardRecipe:
         # (patch features cosine >= 0.99999 to float32), the potential's products stay float32
         self.device = resolve_device(args.device)
         self.amp = self.device.type == "cuda"
-        self.encoder = load_encoder(args.encoder, args.encoder_weights).to(self.device)
+        self.encoder = load_encoder(args.encoder, args.encoder_weights, base=base).to(self.device)
         self.cameras = list(expert.cameras)
         offline, goal = self.offline_references(expert)
         offline, goal = offline.to(self.device), goal.to(self.device)
@@ -2487,9 +2554,18 @@ class PositiveBuffer:
 
 
 def encode_states(encoder, rgb, batch_size=64, amp_bf16=False):
-    """Camera frames [B, C, H, W, 3] uint8 -> state features [B, C*P*D] bfloat16 (flatten_features)."""
+    """Camera frames [B, C, H, W, 3] uint8 -> state features [B, C*P*D] bfloat16 (flatten_features).
+
+    One encoder for every camera, or one per camera (an encoder with `per_camera`, as base_resnet)."""
+    rgb = torch.as_tensor(rgb)
     b, c = rgb.shape[:2]
-    frames = torch.as_tensor(rgb).reshape(b * c, *rgb.shape[2:])
+    if hasattr(encoder, "per_camera"):
+        tokens = [
+            torch.cat([enc.encode(rgb[i : i + batch_size, k], amp_bf16) for i in range(0, b, batch_size)])
+            for k, enc in enumerate(encoder.per_camera)
+        ]
+        return flatten_features(torch.stack(tokens, dim=1))
+    frames = rgb.reshape(b * c, *rgb.shape[2:])
     tokens = torch.cat(
         [encoder.encode(frames[i : i + batch_size], amp_bf16) for i in range(0, b * c, batch_size)]
     )
@@ -2861,6 +2937,67 @@ class PixelPatches(FrozenPatchEncoder):
         return patches - patches.mean(dim=-1, keepdim=True)
 
 
+class BaseResNetPatches(FrozenPatchEncoder):
+    """One camera's trunk of the frozen base policy as a patch encoder: uint8 [B, H, W, 3] -> [B, h*w, C].
+
+    The policy's own evaluation preprocessing (centre crop, [-1, 1]), its ResNet trunk, and the feature map
+    its spatial softmax reads, each of the h x w cells one token of C channels. Training-free for the reward
+    (nothing is fitted to it), but the weights were fitted by behaviour cloning on the task's demos: it
+    carries the task's geometry and is NOT a foundation model or the paper's encoder.
+    """
+
+    def __init__(self, policy, camera_index):
+        super().__init__()
+        self.trunk = policy.encoders[camera_index].trunk
+        self.size, self.crop = int(policy.cfg["image_size"]), int(policy.crop)
+        self.image_size, self.embed_dim = self.crop, self.trunk.out_channels
+        self.mean, self.std, self.resize_mode = (0.5, 0.5, 0.5), (0.5, 0.5, 0.5), "none"
+        with torch.no_grad():
+            probe = torch.zeros(1, 3, self.crop, self.crop, device=next(self.trunk.parameters()).device)
+            self.cells = tuple(self.trunk(probe).shape[-2:])
+        self.patch_size = max(1, self.crop // self.cells[0])
+
+    @property
+    def num_patches(self):
+        return self.cells[0] * self.cells[1]
+
+    def preprocess(self, images):
+        """[B, H, W, 3] uint8 at the policy's image size -> [B, 3, crop, crop] in [-1, 1] (as BasePolicy)."""
+        images = torch.as_tensor(images)
+        assert images.dtype == torch.uint8 and images.ndim == 4 and images.shape[1] == self.size, images.shape
+        x = images.permute(0, 3, 1, 2).float() / 127.5 - 1
+        o = (self.size - self.crop) // 2
+        return x[..., o : o + self.crop, o : o + self.crop]
+
+    def forward(self, x):
+        return self.trunk(x).flatten(2).transpose(1, 2)  # [B, C, h, w] -> [B, h*w, C]
+
+
+class BasePolicyPatches(nn.Module):
+    """`--encoder base_resnet`: every camera's BaseResNetPatches (the base policy has one trunk per camera).
+
+    The trunks are the base policy's own modules (shared, not copied; the base policy is frozen in RL).
+    `weights_source` carries a digest of their weights, so cached reference features follow a retrained
+    base policy."""
+
+    def __init__(self, policy):
+        super().__init__()
+        encoders = getattr(policy, "encoders", None)
+        if encoders is None or not all(hasattr(e, "trunk") for e in encoders):
+            raise EncoderWeightsError(
+                "--encoder base_resnet needs a base policy of this project's architecture (bc_pretrain.py "
+                "--arch project); the release's network has another image encoder"
+            )
+        self.per_camera = nn.ModuleList(BaseResNetPatches(policy, c) for c in range(len(encoders)))
+        digest = hashlib.sha256()
+        for p in self.per_camera.parameters():
+            digest.update(p.detach().float().cpu().numpy().tobytes())
+        self.weights_source = (
+            f"the base policy's own BC-trained ResNet trunks (weights sha256 {digest.hexdigest()[:16]}; "
+            "not a foundation model)"
+        )
+
+
 # ---- safetensors: 8-byte little-endian header length, JSON header, raw little-endian tensor bytes ----
 
 SAFETENSORS_DTYPES = {
@@ -2984,10 +3121,11 @@ def read_state_dict(path, prefix=""):
     return state
 
 
-def load_encoder(name="dinov2_vits14", weights=None, download=True):
+def load_encoder(name="dinov2_vits14", weights=None, download=True, base=None):
     """Build a frozen reward encoder and load its weights by the project's rules.
 
-    name: "dinov2_vits14" (default), "siglip_vitb16", "siglip2_vitb16" or "pixel_patches".
+    name: "dinov2_vits14" (default), "siglip_vitb16", "siglip2_vitb16", "pixel_patches" or "base_resnet"
+        (the frozen base policy `base`'s own trunks: an offline stand-in, not a foundation model).
     weights: a checkpoint path (`--encoder-weights PATH`); None -> the cache
         (torch.hub.get_dir()/checkpoints/<file>, for SigLIP also the Hugging Face hub cache) -> a download
         from the official URL (if `download`); "random" -> random weights with a loud warning.
@@ -2998,9 +3136,19 @@ def load_encoder(name="dinov2_vits14", weights=None, download=True):
         if weights is not None:
             raise EncoderWeightsError("--encoder pixel_patches has no weights: drop --encoder-weights")
         return PixelPatches().eval()
+    if name == "base_resnet":
+        if weights is not None:
+            raise EncoderWeightsError(
+                "--encoder base_resnet reads the base policy's weights: drop --encoder-weights"
+            )
+        if base is None:
+            raise EncoderWeightsError(
+                "--encoder base_resnet needs the base policy (load_encoder(..., base=))"
+            )
+        return BasePolicyPatches(base)  # the base policy's modules: its train/eval mode and flags untouched
     if name not in ENCODER_CLASSES:
         raise ValueError(
-            f"unknown encoder {name!r}; choose from {sorted(ENCODER_CLASSES) + ['pixel_patches']}"
+            f"unknown encoder {name!r}; choose from {sorted(ENCODER_CLASSES) + ['pixel_patches', 'base_resnet']}"
         )
     model = ENCODER_CLASSES[name]()
     url, filename, prefix = ENCODER_WEIGHTS[name]
@@ -3233,6 +3381,7 @@ def evaluate(policy_fn, base, task, episodes, seed, num_envs, render, on_step=No
         chunk=CHUNK,
         video_camera=render.get("video_camera"),
         policy_env=base.env_side(),
+        track_stages=True,
     )
     start = time.time()
 
@@ -3262,6 +3411,12 @@ def success_rate(results):
     return sum(r[1] for r in results) / max(1, len(results))
 
 
+def stage_summary(fractions):
+    """' | stages reached: grasp_A 0.70, A_on_B 0.50, ...' (success is reported already), or ''."""
+    parts = [f"{k} {v:.2f}" for k, v in fractions.items() if k != "success"]
+    return f" | stages reached: {', '.join(parts)}" if parts else ""
+
+
 def reward_landscape(writer, tag, step, curves, success):
     """A recipe's reward along the first evaluation episode (the paper's reward-landscape figure).
 
@@ -3288,12 +3443,24 @@ def reward_landscape(writer, tag, step, curves, success):
 
 
 class EpisodeRecorder:
-    """on_step hook of run_episodes: the chunk-boundary frames (and video) of the first evaluation episode."""
+    """on_step hook of run_episodes: the chunk-boundary frames (and video) of the first evaluation episode,
+    and the stages every episode reached (the envs' info["stages"], {stage: held at some step so far})."""
 
     def __init__(self, first_seed):
         self.first_seed, self.frames, self.video, self.done = first_seed, [], [], False
+        self.stages = {}  # episode seed -> {stage: reached}; a seed's last write is at its episode's end
+
+    def stage_fractions(self):
+        """{stage: fraction of the recorded episodes that reached it}, in task order."""
+        names = next(iter(self.stages.values()), {})
+        return {k: float(np.mean([ep[k] for ep in self.stages.values()])) for k in names}
 
     def __call__(self, obs, info, current):
+        for i, seed in enumerate(current):
+            if seed is not None and "stages" in info:
+                self.stages[seed] = {
+                    k: bool(v[i]) for k, v in info["stages"].items() if not k.startswith("_")
+                }
         if self.done or current[0] != self.first_seed:
             self.done = self.done or bool(self.frames)
             return
@@ -3823,6 +3990,9 @@ def train(args):
         rate = success_rate(results)
         tag = "charts/base_success_rate" if use_base else "charts/success_rate"
         writer.add_scalar(tag, rate, env_steps)
+        stages = recorder.stage_fractions()
+        for name, fraction in stages.items():  # partial progress: report.py --metric NAME reads these
+            writer.add_scalar(f"{'stages_base' if use_base else 'stages'}/{name}", fraction, env_steps)
         if not use_base:
             writer.add_scalar("charts/eval_return", np.mean([r[3] for r in results]), env_steps)
         recipe.on_evaluation(recorder.frames, bool(results[0][1]), writer, env_steps)
@@ -3833,7 +4003,7 @@ def train(args):
         evals.append((iteration, env_steps, rate))
         print(
             f"{'base policy' if use_base else 'eval'} at iteration {iteration}: success rate {rate:.2f} "
-            f"({sum(r[1] for r in results)}/{len(results)})",
+            f"({sum(r[1] for r in results)}/{len(results)}){stage_summary(stages)}",
             flush=True,
         )
         return rate
@@ -3959,6 +4129,7 @@ def evaluate_checkpoint(args):
     def fresh_noises(b):
         return torch.randn((b, run_args.num_candidates, NOISE_DIM), generator=gen).to(device)
 
+    recorder = EpisodeRecorder(args.seed + 10000)
     results = evaluate(
         lambda s: act(base, learner.actor, learner.critics, s, fresh_noises(len(s)))[0],
         base,
@@ -3967,9 +4138,11 @@ def evaluate_checkpoint(args):
         args.seed,
         args.num_eval_envs,
         ckpt["meta"]["render"],
+        recorder,
     )
     rate = success_rate(results)
-    print(f"success rate: {rate:.2f} ({sum(r[1] for r in results)}/{len(results)})", flush=True)
+    stages = stage_summary(recorder.stage_fractions())
+    print(f"success rate: {rate:.2f} ({sum(r[1] for r in results)}/{len(results)}){stages}", flush=True)
     return rate
 
 

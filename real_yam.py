@@ -38,6 +38,7 @@ import atexit
 import contextlib
 import copy
 import errno
+import hashlib
 import io
 import json
 import math
@@ -3373,9 +3374,18 @@ class PositiveBuffer:
 
 
 def encode_states(encoder, rgb, batch_size=64, amp_bf16=False):
-    """Camera frames [B, C, H, W, 3] uint8 -> state features [B, C*P*D] bfloat16 (flatten_features)."""
+    """Camera frames [B, C, H, W, 3] uint8 -> state features [B, C*P*D] bfloat16 (flatten_features).
+
+    One encoder for every camera, or one per camera (an encoder with `per_camera`, as base_resnet)."""
+    rgb = torch.as_tensor(rgb)
     b, c = rgb.shape[:2]
-    frames = torch.as_tensor(rgb).reshape(b * c, *rgb.shape[2:])
+    if hasattr(encoder, "per_camera"):
+        tokens = [
+            torch.cat([enc.encode(rgb[i : i + batch_size, k], amp_bf16) for i in range(0, b, batch_size)])
+            for k, enc in enumerate(encoder.per_camera)
+        ]
+        return flatten_features(torch.stack(tokens, dim=1))
+    frames = rgb.reshape(b * c, *rgb.shape[2:])
     tokens = torch.cat(
         [encoder.encode(frames[i : i + batch_size], amp_bf16) for i in range(0, b * c, batch_size)]
     )
@@ -3747,6 +3757,67 @@ class PixelPatches(FrozenPatchEncoder):
         return patches - patches.mean(dim=-1, keepdim=True)
 
 
+class BaseResNetPatches(FrozenPatchEncoder):
+    """One camera's trunk of the frozen base policy as a patch encoder: uint8 [B, H, W, 3] -> [B, h*w, C].
+
+    The policy's own evaluation preprocessing (centre crop, [-1, 1]), its ResNet trunk, and the feature map
+    its spatial softmax reads, each of the h x w cells one token of C channels. Training-free for the reward
+    (nothing is fitted to it), but the weights were fitted by behaviour cloning on the task's demos: it
+    carries the task's geometry and is NOT a foundation model or the paper's encoder.
+    """
+
+    def __init__(self, policy, camera_index):
+        super().__init__()
+        self.trunk = policy.encoders[camera_index].trunk
+        self.size, self.crop = int(policy.cfg["image_size"]), int(policy.crop)
+        self.image_size, self.embed_dim = self.crop, self.trunk.out_channels
+        self.mean, self.std, self.resize_mode = (0.5, 0.5, 0.5), (0.5, 0.5, 0.5), "none"
+        with torch.no_grad():
+            probe = torch.zeros(1, 3, self.crop, self.crop, device=next(self.trunk.parameters()).device)
+            self.cells = tuple(self.trunk(probe).shape[-2:])
+        self.patch_size = max(1, self.crop // self.cells[0])
+
+    @property
+    def num_patches(self):
+        return self.cells[0] * self.cells[1]
+
+    def preprocess(self, images):
+        """[B, H, W, 3] uint8 at the policy's image size -> [B, 3, crop, crop] in [-1, 1] (as BasePolicy)."""
+        images = torch.as_tensor(images)
+        assert images.dtype == torch.uint8 and images.ndim == 4 and images.shape[1] == self.size, images.shape
+        x = images.permute(0, 3, 1, 2).float() / 127.5 - 1
+        o = (self.size - self.crop) // 2
+        return x[..., o : o + self.crop, o : o + self.crop]
+
+    def forward(self, x):
+        return self.trunk(x).flatten(2).transpose(1, 2)  # [B, C, h, w] -> [B, h*w, C]
+
+
+class BasePolicyPatches(nn.Module):
+    """`--encoder base_resnet`: every camera's BaseResNetPatches (the base policy has one trunk per camera).
+
+    The trunks are the base policy's own modules (shared, not copied; the base policy is frozen in RL).
+    `weights_source` carries a digest of their weights, so cached reference features follow a retrained
+    base policy."""
+
+    def __init__(self, policy):
+        super().__init__()
+        encoders = getattr(policy, "encoders", None)
+        if encoders is None or not all(hasattr(e, "trunk") for e in encoders):
+            raise EncoderWeightsError(
+                "--encoder base_resnet needs a base policy of this project's architecture (bc_pretrain.py "
+                "--arch project); the release's network has another image encoder"
+            )
+        self.per_camera = nn.ModuleList(BaseResNetPatches(policy, c) for c in range(len(encoders)))
+        digest = hashlib.sha256()
+        for p in self.per_camera.parameters():
+            digest.update(p.detach().float().cpu().numpy().tobytes())
+        self.weights_source = (
+            f"the base policy's own BC-trained ResNet trunks (weights sha256 {digest.hexdigest()[:16]}; "
+            "not a foundation model)"
+        )
+
+
 # ---- safetensors: 8-byte little-endian header length, JSON header, raw little-endian tensor bytes ----
 
 SAFETENSORS_DTYPES = {
@@ -3870,10 +3941,11 @@ def read_state_dict(path, prefix=""):
     return state
 
 
-def load_encoder(name="dinov2_vits14", weights=None, download=True):
+def load_encoder(name="dinov2_vits14", weights=None, download=True, base=None):
     """Build a frozen reward encoder and load its weights by the project's rules.
 
-    name: "dinov2_vits14" (default), "siglip_vitb16", "siglip2_vitb16" or "pixel_patches".
+    name: "dinov2_vits14" (default), "siglip_vitb16", "siglip2_vitb16", "pixel_patches" or "base_resnet"
+        (the frozen base policy `base`'s own trunks: an offline stand-in, not a foundation model).
     weights: a checkpoint path (`--encoder-weights PATH`); None -> the cache
         (torch.hub.get_dir()/checkpoints/<file>, for SigLIP also the Hugging Face hub cache) -> a download
         from the official URL (if `download`); "random" -> random weights with a loud warning.
@@ -3884,9 +3956,19 @@ def load_encoder(name="dinov2_vits14", weights=None, download=True):
         if weights is not None:
             raise EncoderWeightsError("--encoder pixel_patches has no weights: drop --encoder-weights")
         return PixelPatches().eval()
+    if name == "base_resnet":
+        if weights is not None:
+            raise EncoderWeightsError(
+                "--encoder base_resnet reads the base policy's weights: drop --encoder-weights"
+            )
+        if base is None:
+            raise EncoderWeightsError(
+                "--encoder base_resnet needs the base policy (load_encoder(..., base=))"
+            )
+        return BasePolicyPatches(base)  # the base policy's modules: its train/eval mode and flags untouched
     if name not in ENCODER_CLASSES:
         raise ValueError(
-            f"unknown encoder {name!r}; choose from {sorted(ENCODER_CLASSES) + ['pixel_patches']}"
+            f"unknown encoder {name!r}; choose from {sorted(ENCODER_CLASSES) + ['pixel_patches', 'base_resnet']}"
         )
     model = ENCODER_CLASSES[name]()
     url, filename, prefix = ENCODER_WEIGHTS[name]

@@ -2,6 +2,7 @@
 
     python report.py --root runs/sweep                      # = python sweep.py --report
     python report.py --root runs/sweep --marks 5000 10000 20000
+    python report.py --root runs/sweep --metric A_on_B         # a stage: fraction of episodes reaching it
 
 Reads every run directory `ROOT/{task}__{recipe}__{seed}` (its TensorBoard events: `charts/success_rate`
 at each evaluation, `charts/base_success_rate` at step 0) and writes
@@ -16,6 +17,10 @@ no value for that run (never extrapolated), and the run is left out of that mark
 resamples seeds with replacement: exactly (all n^n resamples) up to 6 seeds, else 20,000 draws with a
 fixed seed; the interval is the 2.5 and 97.5 percentiles (numpy's linear interpolation) of the resampled
 means. With 3 seeds it is coarse: the smallest and largest means of 27 resamples bound it.
+
+`--metric STAGE` reports a sub-goal instead of success (the fraction of evaluation episodes in which the
+stage held at some step; the RL scripts log `stages/STAGE` and `stages_base/STAGE`, stack_three's are
+grasp_A, A_on_B, grasp_C) into ROOT/report_STAGE.md, .csv and ROOT/STAGE.png.
 """
 
 import csv
@@ -43,24 +48,34 @@ class Args:
     """env-step marks of the table (default: 0 and the quarters of the shortest run, rounded down)"""
     output: str = ""
     """prefix of the outputs (default: ROOT/report -> report.md, report.csv; ROOT/success.png)"""
+    metric: str = "success"
+    """success, or a stage the runs log (stages/NAME, e.g. stack_three's A_on_B)"""
 
 
 class ReportError(ValueError):
     """Nothing to report: the message says where it looked."""
 
 
-def read_curve(run_dir):
-    """[(env_steps, success)] of one run directory: the base policy at 0, then every evaluation, sorted."""
+def metric_tags(metric):
+    """(tag of the evaluations, tag of the base policy's evaluation at step 0) of a metric."""
+    if metric == "success":
+        return SUCCESS_TAG, BASE_TAG
+    return f"stages/{metric}", f"stages_base/{metric}"
+
+
+def read_curve(run_dir, metric="success"):
+    """[(env_steps, value)] of one run directory: the base policy at 0, then every evaluation, sorted."""
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
     acc = EventAccumulator(str(run_dir), size_guidance={"scalars": 0})
     acc.Reload()
     tags = acc.Tags()["scalars"]
+    tag, base_tag = metric_tags(metric)
     points = {}
-    if BASE_TAG in tags:
-        points.update({0: e.value for e in acc.Scalars(BASE_TAG)})
-    if SUCCESS_TAG in tags:
-        points.update({e.step: e.value for e in acc.Scalars(SUCCESS_TAG)})  # a resumed run's purge keeps one
+    if base_tag in tags:
+        points.update({0: e.value for e in acc.Scalars(base_tag)})
+    if tag in tags:
+        points.update({e.step: e.value for e in acc.Scalars(tag)})  # a resumed run's purge keeps one
     return sorted(points.items())
 
 
@@ -85,7 +100,7 @@ def bootstrap_interval(values, level=0.95, draws=20_000, seed=0):
     return float(np.percentile(means, tail)), float(np.percentile(means, 100 - tail))
 
 
-def find_runs(root):
+def find_runs(root, metric="success"):
     """{(task, recipe): {seed: curve}} of the run directories under root; runs without a curve are named."""
     root = Path(root)
     if not root.is_dir():
@@ -95,15 +110,16 @@ def find_runs(root):
         m = RUN_NAME.match(d.name)
         if not m:
             continue
-        curve = read_curve(d)
+        curve = read_curve(d, metric)
         if not curve:
             empty.append(d.name)
             continue
         runs.setdefault((m["task"], m["recipe"]), {})[int(m["seed"])] = curve
+    tag = metric_tags(metric)[0]
     for name in empty:
-        print(f"{name}: no {SUCCESS_TAG} yet (no evaluation logged), left out")
+        print(f"{name}: no {tag} yet (no evaluation logged), left out")
     if not runs:
-        raise ReportError(f"no run under {root} has logged {SUCCESS_TAG} yet")
+        raise ReportError(f"no run under {root} has logged {tag} yet")
     return runs
 
 
@@ -145,9 +161,10 @@ def fmt(v):
     return "—" if math.isnan(v) else f"{v:.2f}"
 
 
-def write_markdown(rows, path):
+def write_markdown(rows, path, metric="success"):
+    what = "success" if metric == "success" else f"{metric} reached"
     lines = [
-        "| task | recipe | env steps | seeds | mean success | 95 % bootstrap interval | per seed |",
+        f"| task | recipe | env steps | seeds | mean {what} | 95 % bootstrap interval | per seed |",
         "|---|---|---|---|---|---|---|",
     ]
     for task, recipe, mark, n, mean, low, high, per_seed in rows:
@@ -190,7 +207,7 @@ def mean_curve(seeds):
     return np.array(steps)[keep], np.nanmean(vals, 0), np.nanstd(vals, 0), n[keep]
 
 
-def plot(runs, path, title="Success rate vs environment steps"):
+def plot(runs, path, title="Success rate vs environment steps", ylabel="success rate"):
     import matplotlib
 
     matplotlib.use("Agg")
@@ -217,7 +234,7 @@ def plot(runs, path, title="Success rate vs environment steps"):
         ax.xaxis.set_major_locator(MaxNLocator(nbins=6, steps=[1, 2, 2.5, 5, 10]))
         ax.xaxis.set_major_formatter(FuncFormatter(steps_label))
         ax.legend(loc="upper left", fontsize=8)
-    axes[0][0].set_ylabel("success rate (mean ± std over seeds)")
+    axes[0][0].set_ylabel(f"{ylabel} (mean ± std over seeds)")
     fig.suptitle(title)
     fig.tight_layout()
     fig.savefig(path, dpi=150)
@@ -225,16 +242,22 @@ def plot(runs, path, title="Success rate vs environment steps"):
 
 
 def main(args):
-    runs = find_runs(args.root)
+    runs = find_runs(args.root, args.metric)
     marks = sorted(args.marks) if args.marks else default_marks(runs)
     rows = table(runs, marks)
-    prefix = Path(args.output) if args.output else Path(args.root) / "report"
+    stage = args.metric != "success"
+    default = Path(args.root) / (f"report_{args.metric}" if stage else "report")
+    prefix = Path(args.output) if args.output else default
     prefix.parent.mkdir(parents=True, exist_ok=True)
     md, csv_path = prefix.with_suffix(".md"), prefix.with_suffix(".csv")
-    png = prefix.with_name("success.png") if not args.output else prefix.with_suffix(".png")
-    write_markdown(rows, md)
+    png = prefix.with_name(f"{args.metric}.png") if not args.output else prefix.with_suffix(".png")
+    write_markdown(rows, md, args.metric)
     write_csv(rows, csv_path)
-    plot(runs, png)
+    if stage:
+        what = f"fraction of episodes reaching {args.metric}"
+        plot(runs, png, f"Stage {args.metric} reached vs environment steps", what)
+    else:
+        plot(runs, png)
     print(md.read_text(), end="")
     print(f"wrote {md}, {csv_path}, {png}")
     return 0

@@ -22,8 +22,8 @@ No geometry departs from MimicGen's. What users should know about MimicGen's own
 - Body names are those robosuite derives from the object names: `cubeA_main` (BoxObject) and
   `needle_obj_root`, `tripod_obj_root`, `base_root`, `piece_1_root`, `piece_2_root` (CompositeObject).
 
-`task_stages(env)` reads a task's sub-goals (grasps, first placement, success) through those hooks only,
-so it works on MimicGen's classes too. Importing this module registers the environments with robosuite (by
+The RL scripts' `task_stages(env)` (ENV SETUP) reads a task's sub-goals through those hooks only, so it
+works on MimicGen's classes too. Importing this module registers the environments with robosuite (by
 class name); it has no other side effects.
 """
 
@@ -626,41 +626,6 @@ class Threading_D0(Threading):
 class Threading_D1(Threading_D0):
     needle_place = ((-0.2, 0.05), (0.15, 0.25), (-7 * np.pi / 6, np.pi / 6), 0.0)
     tripod_place = ((-0.1, 0.15), (-0.2, -0.1), (np.pi / 6, 5 * np.pi / 6), 0.001)
-
-
-def task_stages(env):
-    """Sub-goals of a task that hold in env's current state, in task order (partial progress).
-
-    Built only from robosuite's `_check_grasp` and the hooks that MimicGen's own classes have too
-    (`_check_cubeA_stacked`, `_get_partial_task_metrics`, `_check_success`), so it works on theirs as well.
-    """
-
-    def grasp(obj):
-        return bool(env._check_grasp(gripper=env.robots[0].gripper, object_geoms=obj))
-
-    name = type(env).__name__
-    if name.startswith("StackThree"):
-        stages = {
-            "grasp_A": grasp(env.cubeA),
-            "A_on_B": bool(env._check_cubeA_stacked()),
-            "grasp_C": grasp(env.cubeC),
-        }
-    elif name.startswith("ThreePieceAssembly"):
-        metrics = env._get_partial_task_metrics()
-        stages = {
-            "grasp_piece_1": grasp(env.piece_1),
-            "piece_1_in": bool(metrics["first_piece_assembled"]),
-            "grasp_piece_2": grasp(env.piece_2),
-        }
-    elif name.startswith("Threading"):
-        stages = {"grasp_needle": grasp(env.needle)}
-    elif name == "Lift":
-        stages = {"grasp_cube": grasp(env.cube)}
-    elif name == "ToolHang":
-        stages = {"frame_assembled": bool(env._check_frame_assembled())}
-    else:
-        stages = {}
-    return {**stages, "success": bool(env._check_success())}
 
 
 OUR_ENVS = [

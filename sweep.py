@@ -70,6 +70,8 @@ class Args:
     """only write the report of the runs under --root (report.py)"""
     marks: tuple[int, ...] = ()
     """report: env-step marks of the table (default: 0 and quarters of the shortest run, rounded)"""
+    metric: str = "success"
+    """report: success, or a stage the runs log (e.g. stack_three's A_on_B; report.py --help)"""
     only: Optional[str] = None
     """run this one run (NAME) in the foreground, as the sbatch array tasks do"""
     only_prepare: Optional[str] = None
@@ -587,7 +589,7 @@ def main(argv=None):
     if args.report:
         import report
 
-        return report.main(report.Args(root=args.root, marks=args.marks))
+        return report.main(report.Args(root=args.root, marks=args.marks, metric=args.metric))
     if args.workers < 1:
         raise SweepError(f"--workers {args.workers}: must be >= 1")
     check_tasks(args.tasks)

@@ -90,12 +90,11 @@ import tyro
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import sparse_dice_rl as backbone  # noqa: E402  (env code and base-policy loading of the RL scripts)
 from hire_dice_rl import (  # noqa: E402
+    EncoderWeightsError,
     FeatureFIFO,
-    FrozenPatchEncoder,
     HirePotential,
     PositiveBuffer,
     encode_states,
-    flatten_features,
     load_encoder,
     offline_frame_indices,
 )
@@ -230,82 +229,27 @@ def score_recipe(success_curves, failure_curves, policy_success_curves=()):
     )
 
 
-# ---------------------------------------------------------------- the base policy's ResNet as a patch encoder
-class BaseResNetPatches(FrozenPatchEncoder):
-    """One camera's trunk of the frozen base policy as a patch encoder: uint8 [B, H, W, 3] -> [B, h*w, C].
-
-    The policy's own preprocessing (centre crop of crop_ratio, [-1, 1] scaling), its GroupNorm ResNet-18, and
-    the feature map that its spatial softmax would read, each of the h x w cells one token of C channels.
-    Trained by behaviour cloning on the task's demos; NOT a foundation model and not the paper's encoder.
-    """
-
-    def __init__(self, policy, camera_index):
-        super().__init__()
-        if not hasattr(policy, "encoders") or not hasattr(policy.encoders[camera_index], "trunk"):
-            raise BenchmarkError(
-                "--encoder base_resnet needs a base policy of this project's architecture (bc_pretrain.py "
-                "--arch project); the release's network has another encoder"
-            )
-        self.trunk = policy.encoders[camera_index].trunk
-        self.crop, self.size = policy.crop, int(policy.cfg["image_size"])
-        self.image_size = self.crop  # the input the trunk sees
-        self.embed_dim = self.trunk.out_channels
-        self.mean, self.std, self.resize_mode = (0.5, 0.5, 0.5), (0.5, 0.5, 0.5), "none"
-        self.weights_source = "the base policy's own ResNet-18 (behaviour cloning; not a foundation model)"
-        with torch.no_grad():
-            cells = self.trunk(torch.zeros(1, 3, self.crop, self.crop, device=policy.device)).shape[-2:]
-        self.cells = tuple(cells)
-        self.patch_size = max(1, self.crop // cells[0])
-
-    @property
-    def num_patches(self):
-        return self.cells[0] * self.cells[1]
-
-    def preprocess(self, images):
-        """images [B, H, W, 3] uint8 at the policy's image size -> [B, 3, crop, crop] in [-1, 1] (BasePolicy's)."""
-        images = torch.as_tensor(images)
-        assert images.dtype == torch.uint8 and images.ndim == 4 and images.shape[1] == self.size, images.shape
-        x = images.permute(0, 3, 1, 2).float() / 127.5 - 1
-        o = (self.size - self.crop) // 2
-        return x[..., o : o + self.crop, o : o + self.crop]
-
-    def forward(self, x):
-        return self.trunk(x).flatten(2).transpose(1, 2)  # [B, C, h, w] -> [B, h*w, C]
-
-
 class StateEncoder:
-    """Camera frames [N, C, H, W, 3] uint8 -> flattened state features [N, F] (flatten_features), any encoder."""
+    """Camera frames [N, C, H, W, 3] uint8 -> flattened state features [N, F] (flatten_features), any encoder
+    (hire_dice_rl.load_encoder; base_resnet: the base policy's own trunks, one per camera)."""
 
     def __init__(self, name, weights, policy, num_cameras, batch, device):
         self.name, self.batch, self.device = name, batch, device
-        if name == "base_resnet":
-            self.per_camera = [BaseResNetPatches(policy, c).eval() for c in range(num_cameras)]
-            self.encoder = None
-            self.source = self.per_camera[0].weights_source
-            self.layout = f"{num_cameras} cameras x {self.per_camera[0].cells[0]}x{self.per_camera[0].cells[1]} cells x {self.per_camera[0].embed_dim}"
+        try:
+            self.encoder = load_encoder(name, weights, base=policy).to(device)
+        except EncoderWeightsError as e:
+            raise BenchmarkError(str(e)) from None
+        self.source = self.encoder.weights_source
+        if hasattr(self.encoder, "per_camera"):
+            first = self.encoder.per_camera[0]
+            tokens = f"{first.cells[0]}x{first.cells[1]} cells"
         else:
-            self.encoder = load_encoder(name, weights).to(device)
-            self.per_camera = None
-            self.source = self.encoder.weights_source
-            self.layout = (
-                f"{num_cameras} cameras x {self.encoder.num_patches} patches x {self.encoder.embed_dim}"
-            )
+            first, tokens = self.encoder, f"{self.encoder.num_patches} patches"
+        self.layout = f"{num_cameras} cameras x {tokens} x {first.embed_dim}"
 
     def __call__(self, rgb):
-        rgb = torch.as_tensor(np.asarray(rgb))
         amp = self.device.type == "cuda"
-        if self.encoder is not None:
-            return encode_states(self.encoder, rgb, self.batch, amp).cpu()
-        tokens = torch.stack(
-            [
-                torch.cat(
-                    [enc.encode(rgb[i : i + self.batch, c], amp) for i in range(0, len(rgb), self.batch)]
-                )
-                for c, enc in enumerate(self.per_camera)
-            ],
-            dim=1,
-        )  # [N, C, P, D]
-        return flatten_features(tokens).cpu()
+        return encode_states(self.encoder, torch.as_tensor(np.asarray(rgb)), self.batch, amp).cpu()
 
 
 # ---------------------------------------------------------------- held-out data (made once)

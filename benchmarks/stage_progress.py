@@ -5,7 +5,7 @@
 A success rate of 0 does not tell a policy that never reaches the first cube from one that stacks it and
 fumbles the second: RL needs the second kind. For every episode (fixed seeds seed + 10000 + i, the seeds
 of bc_pretrain.py's evaluation; one env, so the noise draws differ from its two-worker evaluation) this
-records which of the task's stages (`robosuite_tasks.task_stages`, built from the hooks MimicGen's classes
+records which of the task's stages (`task_stages` of the scripts' ENV SETUP, built from the hooks MimicGen's classes
 have too: grasp_A, A_on_B, grasp_C, success for stack_three) held at any control step, and prints one line per
 episode and the fractions at the end. The base policy acts in 8-step chunks exactly as in evaluation.
 """
@@ -20,8 +20,7 @@ import torch
 import tyro
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from bc_pretrain import ACTION_DIM, CHUNK, RobosuiteEnv, load_base_policy  # noqa: E402
-from robosuite_tasks import task_stages  # noqa: E402
+from bc_pretrain import ACTION_DIM, CHUNK, RobosuiteEnv, load_base_policy, task_stages  # noqa: E402
 
 
 @dataclass

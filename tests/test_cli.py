@@ -77,3 +77,4 @@ def test_tiny_run_then_evaluate_from_the_command_line(script, trained, tmp_path)
                    "--num-eval-envs", "1", "--threads", "1")  # fmt: skip
     assert evaluate.returncode == 0, evaluate.stderr[-2000:]
     assert "success rate: " in evaluate.stdout
+    assert "stages reached: grasp_cube " in evaluate.stdout, evaluate.stdout[-1000:]

@@ -862,6 +862,30 @@ def test_recipe_buffers_shaping_and_resume(recipe_parts, capsys, tmp_path):
     torch.testing.assert_close(again.phi, recipe.phi)
 
 
+def test_base_resnet_encoder_is_the_base_policys_trunks(recipe_parts):
+    """--encoder base_resnet: each camera's tokens are that camera's own trunk feature cells (normalised as
+    every encoder's), the base policy is shared and untouched, and the weights digest follows its weights."""
+    args, base, expert = recipe_parts
+    args.encoder = "base_resnet"
+    recipe = hp.RewardRecipe(args, 2, base, expert)
+    assert recipe.encoder.per_camera[0].trunk is base.encoders[0].trunk
+    rgb = torch.randint(0, 256, (3, 2, 32, 32, 3), dtype=torch.uint8)
+    x = recipe.encode(rgb)
+    with torch.no_grad():
+        cells = [
+            base.encoders[c].trunk(base.preprocess(rgb)[:, c]).flatten(2).transpose(1, 2) for c in (0, 1)
+        ]
+    expected = hp.flatten_features(torch.stack(cells, dim=1))
+    torch.testing.assert_close(x.float(), expected.float(), atol=2e-3, rtol=0)
+    assert recipe.potential(x).shape == (3,)
+    source = recipe.encoder.weights_source
+    with torch.no_grad():
+        base.encoders[1].trunk.stem[0].weight.add_(1.0)  # a retrained base policy: another digest
+    assert hp.load_encoder("base_resnet", base=base).weights_source != source
+    with pytest.raises(hp.EncoderWeightsError, match="drop --encoder-weights"):
+        hp.load_encoder("base_resnet", "w.pt", base=base)
+
+
 class _NullWriter:
     def __init__(self, log_dir):
         self.log_dir, self.images = str(log_dir), []
@@ -878,17 +902,18 @@ def test_expert_chunks_keep_the_sparse_reward(recipe_parts):
     np.testing.assert_array_equal(recipe.expert_rewards(r), r)
 
 
-def test_smoke_run_of_hire_on_lift(trained, tmp_path):
+@pytest.mark.parametrize("encoder", ["pixel_patches", "base_resnet"])
+def test_smoke_run_of_hire_on_lift(trained, tmp_path, encoder):
     out = tmp_path / "hire.pt"
     args = hp.Args(
         task="lift", base_policy=str(trained[0]), num_envs=2, num_eval_envs=1, batch_size=8,
         updates_per_iteration=2, hidden_dim=32, num_critics=3, random_z_iterations=2, eval_every=0,
         eval_episodes=1, log_every=5, buffer_size=1000, expert_share_iterations=5, total_iterations=10,
-        encoder="pixel_patches", feature_cache=str(tmp_path / "cache"), output=str(out),
+        encoder=encoder, feature_cache=str(tmp_path / "cache"), output=str(out),
     )  # fmt: skip
     hp.train(args)
     ckpt = torch.load(out, weights_only=False)
-    assert ckpt["iteration"] == 10 and ckpt["meta"]["args"]["encoder"] == "pixel_patches"
+    assert ckpt["iteration"] == 10 and ckpt["meta"]["args"]["encoder"] == encoder
     assert ckpt["recipe"]["phi"].shape == (2,) and ckpt["learner"]["critic_updates"] > 0
 
 

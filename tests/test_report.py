@@ -25,10 +25,13 @@ CURVES = {
 
 
 def write_run(path, curve):
+    """Success as logged; the stage A_on_B as logged by a stack_three run: success + 0.25 (known values)."""
     w = SummaryWriter(str(path))
     w.add_scalar("charts/base_success_rate", curve[0][1], 0)
+    w.add_scalar("stages_base/A_on_B", curve[0][1] + 0.25, 0)
     for step, value in curve[1:]:
         w.add_scalar("charts/success_rate", value, step)
+        w.add_scalar("stages/A_on_B", value + 0.25, step)
     w.add_scalar("charts/SPS", 10.0, 5)  # another tag: ignored
     w.close()
 
@@ -69,6 +72,21 @@ def test_table_has_the_known_means_intervals_and_seeds(root, capsys):
     assert "| lift | sparse | 2,000 | 3 | 0.60 | " in md and "1: 0.40, 2: 0.60, 3: 0.80 |" in md
     assert "| lift | HiRE | 2,000 | 1 | 1.00 | [1.00, 1.00] | 1: 1.00, 2: — |" in md
     assert (root / "success.png").stat().st_size > 10_000
+
+
+def test_a_stage_metric_reads_its_own_tags_into_its_own_files(root, capsys):
+    assert report.main(report.Args(root=str(root), marks=(0, 2000), metric="A_on_B")) == 0
+    assert "lift__gcr__1: no stages/A_on_B yet" in capsys.readouterr().out
+    rows = {
+        (r["task"], r["recipe"], int(r["env_steps"])): r
+        for r in csv.DictReader(open(root / "report_A_on_B.csv"))
+    }
+    assert float(rows[("lift", "sparse", 0)]["mean"]) == pytest.approx(0.1 + 0.25)  # stages_base at 0
+    assert float(rows[("lift", "sparse", 2000)]["mean"]) == pytest.approx(0.6 + 0.25)
+    assert "mean A_on_B reached" in (root / "report_A_on_B.md").read_text()
+    assert (root / "A_on_B.png").stat().st_size > 10_000 and not (root / "report.csv").exists()
+    with pytest.raises(report.ReportError, match="has logged stages/grasp_C"):
+        report.find_runs(root, "grasp_C")
 
 
 def test_default_marks_are_quarters_of_the_shortest_run(root):

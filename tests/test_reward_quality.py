@@ -67,11 +67,12 @@ def test_score_recipe_on_synthetic_curves():
 
 # ---------------------------------------------------------------- base_resnet
 def test_base_resnet_tokens_are_the_trunks_feature_cells(trained):
+    import hire_dice_rl
     import sparse_dice_rl
 
     path, _ = trained
     policy, _ = sparse_dice_rl.load_base_policy(str(path))
-    enc = rq.BaseResNetPatches(policy, 1)
+    enc = hire_dice_rl.BaseResNetPatches(policy, 1)
     rgb = torch.randint(0, 256, (3, 32, 32, 3), dtype=torch.uint8)
     tokens = enc.encode(rgb)
     fmap = policy.encoders[1].trunk(policy.preprocess(rgb[:, None])[:, 0])  # [B, C, h, w]

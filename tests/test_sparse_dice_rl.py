@@ -449,3 +449,29 @@ def test_dataset_of_another_task_is_refused(trained, tmp_path):
         f.create_group("data").attrs["env_args"] = '{"env_name": "StackThree_D0"}'
     with pytest.raises(rl.DatasetError, match="holds StackThree_D0 demos"):
         rl.train(tiny_args(trained[0], dataset=str(other)))
+
+
+def test_episode_recorder_keeps_each_episodes_stages_at_its_end():
+    """Stage fractions count each evaluation episode once, with the flags of its last step (gymnasium's
+    `_name` mask entries and idle workers ignored), and the summary line leaves success out."""
+    rec = rl.EpisodeRecorder(first_seed=7)
+    frame = {"rgb": np.zeros((2, 1, 4, 4, 3), np.uint8)}
+
+    def info(grasp, placed):
+        return {
+            "stages": {"grasp_A": np.array(grasp), "_grasp_A": np.ones(2, bool), "A_on_B": np.array(placed)}
+        }
+
+    rec(frame, {}, [7, 8])  # the first reset carries no info
+    rec(frame, info([True, False], [False, False]), [7, 8])
+    rec(frame, info([True, True], [True, False]), [7, 8])  # episode 7 ends here, worker 0 takes seed 9
+    rec(frame, info([False, True], [False, True]), [9, 8])  # episode 8 ends here; worker 1 goes idle
+    rec(frame, info([False, False], [False, False]), [9, None])
+    assert rec.stages == {
+        7: {"grasp_A": True, "A_on_B": True},
+        8: {"grasp_A": True, "A_on_B": True},
+        9: {"grasp_A": False, "A_on_B": False},
+    }
+    assert rec.stage_fractions() == pytest.approx({"grasp_A": 2 / 3, "A_on_B": 2 / 3})
+    assert rl.stage_summary({"grasp_A": 0.5, "success": 0.25}) == " | stages reached: grasp_A 0.50"
+    assert rl.stage_summary({}) == ""

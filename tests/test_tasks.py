@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 import robosuite_tasks
-from collect_demos import TASKS, DemoEnv, ToolHangExpert, get_task, rot_z
+from collect_demos import TASKS, DemoEnv, ToolHangExpert, get_task, rot_z, task_stages
 from conftest import body_pose, park_gripper, set_free_body
 
 ALL_TASKS = list(TASKS)
@@ -100,16 +100,17 @@ def test_the_experts_reach_every_stage_in_task_order(task):
     from collect_demos import make_expert
 
     seed, names = STAGES[task]
-    env = DemoEnv(task, cameras=())
+    env = DemoEnv(task, cameras=(), track_stages=True)
     env.reset(seed=seed, options={"render": False})
     expert = make_expert(task, env.env, np.random.default_rng(0))
     expert.reset()
-    stages = robosuite_tasks.task_stages(env.env)
+    stages = task_stages(env.env)
     assert list(stages) == names and not any(stages.values())
     first = {}
     for t in range(env.horizon):
-        _, _, terminated, truncated, _ = env.step(expert.act(), render=False)
-        for name, holds in robosuite_tasks.task_stages(env.env).items():
+        _, _, terminated, truncated, info = env.step(expert.act(), render=False)
+        assert info["stages"] == env.reached, "the info reports the episode's stages so far"
+        for name, holds in task_stages(env.env).items():
             if holds:
                 first.setdefault(name, t)
         if terminated or truncated:
@@ -117,8 +118,10 @@ def test_the_experts_reach_every_stage_in_task_order(task):
     assert terminated, f"the expert should solve seed {seed}"
     # `first` holds stages in the order they first held (ties: stage order), so this checks reach and order
     assert list(first) == names, f"stages first reached in order {list(first)}"
-    final = robosuite_tasks.task_stages(env.env)
+    final = task_stages(env.env)
     assert final["success"] and (task.startswith("threading") or not final[names[2]])
+    # evaluation's record: every stage held at some step, also the grasp released at the end
+    assert env.reached == dict.fromkeys(names, True)
     env.close()
 
 
