@@ -477,7 +477,7 @@ def hire_curves(args, encode, ref_rgb, goal_rgb, neg_rgb, episodes, num_cameras,
     if len(neg_rgb):
         neg.add(encode(neg_rgb))  # the last frame of each of the N failures B- has seen (Eq. 5's B-)
     feats = encode_all(encode, episodes, "evaluated episode")
-    out = {}
+    out, done, bar = {}, 0, Progress("Phi of the HiRE modes (episodes)", len(modes) * len(feats))
     for mode in modes:
         potential = HirePotential(
             pos,
@@ -492,7 +492,11 @@ def hire_curves(args, encode, ref_rgb, goal_rgb, neg_rgb, episodes, num_cameras,
             goal=goal,
             seed=args.seed,
         )
-        out[mode] = [potential(x).numpy().astype(np.float64) for x in feats]
+        out[mode] = []
+        for x in feats:
+            out[mode].append(potential(x).numpy().astype(np.float64))
+            done += 1
+            bar(done, mode)
     info = dict(offline=len(offline), neg=len(neg), **hp)
     return out, info
 
