@@ -2676,7 +2676,9 @@ def train(args):
     output = Path(args.output or f"runs/{run_name}/checkpoint.pt")
     check_writable(output)
     replay_dir = output.with_name(output.stem + "_replay")  # the replay's segment files beside the checkpoint
-    writer = make_writer(args, run_name, purge_step=resume["env_steps"] if resume is not None else None)
+    # a resumed run drops the events written after its checkpoint; those of the checkpoint's own iteration
+    # (its log row and its evaluation, both written before the save, at the same env step) are kept: +1
+    writer = make_writer(args, run_name, purge_step=resume["env_steps"] + 1 if resume is not None else None)
     for d in departures:
         print(f"departure from the paper's defaults: {d}")
     writer.add_text("departures", "\n".join(departures) or "none")

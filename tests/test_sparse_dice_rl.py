@@ -475,3 +475,20 @@ def test_episode_recorder_keeps_each_episodes_stages_at_its_end():
     assert rec.stage_fractions() == pytest.approx({"grasp_A": 2 / 3, "A_on_B": 2 / 3})
     assert rl.stage_summary({"grasp_A": 0.5, "success": 0.25}) == " | stages reached: grasp_A 0.50"
     assert rl.stage_summary({}) == ""
+
+
+def test_a_resumed_run_keeps_the_evaluation_of_its_checkpoint_iteration(trained, tmp_path):
+    """The evaluation at a checkpoint's iteration is written before the save, at the checkpoint's env step;
+    the resumed run does not repeat it, so its TensorBoard purge must keep it (and drop only later events)."""
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    out, logs = tmp_path / "rl.pt", tmp_path / "tb"
+    kw = dict(num_envs=1, eval_every=3, eval_episodes=1, save_every=3, log_dir=str(logs), output=str(out))
+    rl.train(tiny_args(trained[0], total_iterations=3, **kw))  # ends with its evaluation at iteration 3
+    at_3 = torch.load(out, weights_only=False)["env_steps"]
+    rl.train(tiny_args(trained[0], total_iterations=6, resume=str(out), **kw))
+    acc = EventAccumulator(str(logs), size_guidance={"scalars": 0})
+    acc.Reload()
+    steps = [e.step for e in acc.Scalars("charts/success_rate")]
+    assert steps == [at_3, torch.load(out, weights_only=False)["env_steps"]], steps
+    assert [e.step for e in acc.Scalars("stages/grasp_cube")] == steps
