@@ -6,7 +6,8 @@ A success rate of 0 does not tell a policy that never reaches the first cube fro
 fumbles the second: RL needs the second kind. For every episode (fixed seeds seed + 10000 + i, the seeds
 of bc_pretrain.py's evaluation; one env, so the noise draws differ from its two-worker evaluation) this
 records which of the task's stages (`task_stages` of the scripts' ENV SETUP, built from the hooks MimicGen's classes
-have too: grasp_A, A_on_B, grasp_C, success for stack_three) held at any control step, and prints one line per
+have too: grasp_A, A_on_B, grasp_C, success for stack_three) held at any control step, through the same
+`RobosuiteEnv(track_stages=True)` that the RL scripts evaluate with, and prints one line per
 episode and the fractions at the end. The base policy acts in 8-step chunks exactly as in evaluation.
 """
 
@@ -20,7 +21,7 @@ import torch
 import tyro
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from bc_pretrain import ACTION_DIM, CHUNK, RobosuiteEnv, load_base_policy, task_stages  # noqa: E402
+from bc_pretrain import ACTION_DIM, CHUNK, RobosuiteEnv, load_base_policy  # noqa: E402
 
 
 @dataclass
@@ -38,23 +39,20 @@ class Args:
 def stage_progress(policy, task, fast_render, episodes, seed):
     """Yields (seed, {stage: held at any step}, success) per episode of the policy."""
     cfg = policy.cfg
-    env = RobosuiteEnv(task, cfg["cameras"], cfg["image_size"], fast_render=fast_render)
+    # the evaluation env of the RL scripts: whole chunks per step, stages ORed over every control step
+    env = RobosuiteEnv(
+        task, cfg["cameras"], cfg["image_size"], fast_render=fast_render, chunk=CHUNK, track_stages=True
+    )
     gen = torch.Generator().manual_seed(seed)
     try:
         for i in range(episodes):
             obs, _ = env.reset(seed=seed + 10000 + i)
-            reached = dict.fromkeys(task_stages(env.env), False)
             success = truncated = False
             while not (success or truncated):
                 z = torch.randn((1, CHUNK, ACTION_DIM), generator=gen)
                 chunk = policy.act(obs["rgb"][None], obs["proprio"][None], z)[0]
-                for k, action in enumerate(chunk):  # every step's state counts; images at the chunk's end
-                    obs, _, success, truncated, _ = env.step(action, render=k == CHUNK - 1)
-                    for name, holds in task_stages(env.env).items():
-                        reached[name] |= holds
-                    if success or truncated:
-                        break
-            yield seed + 10000 + i, reached, success
+                obs, _, success, truncated, info = env.step(chunk)
+            yield seed + 10000 + i, info["stages"], success
     finally:
         env.close()
 
