@@ -30,7 +30,8 @@ Departures from the paper, all deliberate:
   96 / 240 px are cropped to --crop-ratio.
 - `--cpu-scale` shrinks the networks (ResNet width 16, UNet base 64) and the schedule so that a base
   policy trains on a 2-core CPU in under an hour; it is logged as a departure. At that budget stack_three
-  needs a larger learning rate than the paper's 1e-4 (the README's command uses `--lr 1e-3`).
+  needs a larger learning rate than the paper's 1e-4: `--cpu-scale` sets lr 1e-3 and 10000 steps for it
+  (CPU_SCALE_TASKS).
 """
 
 import contextlib
@@ -139,6 +140,10 @@ CPU_SCALE = dict(
     threads=1,  # with other processes on the cores, 2 torch threads ran ~10x slower than 1 (spin-waiting)
 )
 """What --cpu-scale changes (each logged as a departure from the paper's defaults)."""
+CPU_SCALE_TASKS = {"stack_three": dict(lr=1e-3, train_steps=10_000)}
+"""--cpu-scale's additions per task, measured (README, CPU-scale base policies): stack_three's base policy
+stayed at 0 % success at lr 1e-4 (the paper's, meant for 100k+ steps) for 3000-5000 steps and reached
+4 % (grasp_A 0.70, A_on_B 0.50 of 20 episodes) with lr 1e-3 for 10000 steps."""
 
 
 # ==== ENV SETUP ====
@@ -2278,10 +2283,11 @@ def check_writable(path):
 
 
 def finalize_args(args):
-    """Task-dependent defaults, and --cpu-scale: the CPU_SCALE values for fields left at their defaults."""
+    """Task-dependent defaults, and --cpu-scale: the CPU_SCALE values (and the task's CPU_SCALE_TASKS) for
+    fields left at their defaults."""
     args.policy = args.policy or ("flow" if args.task == "tool_hang" else "diffusion")
     if args.cpu_scale:
-        for k, v in CPU_SCALE.items():
+        for k, v in {**CPU_SCALE, **CPU_SCALE_TASKS.get(args.task, {})}.items():
             if getattr(args, k) == getattr(Args, k) != v:  # flags given explicitly win
                 print(f"--cpu-scale: {k} = {v} (paper default {getattr(Args, k)})")
                 setattr(args, k, v)

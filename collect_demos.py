@@ -73,11 +73,16 @@ class Args:
 
 CPU_SCALE = dict(image_size=64, fast_render=True)
 """What --cpu-scale changes (flags given explicitly win); the CPU-scale base policies train on such data."""
+CPU_SCALE_TASKS = {"stack_three": dict(num_demos=200)}
+"""--cpu-scale's additions per task (measured in the README's CPU-scale base policies: stack_three's base
+policy stayed at 0 % success from 50 demos and came alive from 180 training demos of 200)."""
 
 
 def apply_cpu_scale(args):
-    """--cpu-scale: the CPU_SCALE values for the fields left at their defaults, each printed."""
-    for k, v in CPU_SCALE.items() if args.cpu_scale else ():
+    """--cpu-scale: the CPU_SCALE values (and the task's CPU_SCALE_TASKS) for the fields left at their
+    defaults, each printed."""
+    changes = {**CPU_SCALE, **CPU_SCALE_TASKS.get(args.task, {})} if args.cpu_scale else {}
+    for k, v in changes.items():
         if getattr(args, k) == getattr(Args, k) != v:
             print(f"--cpu-scale: {k} = {v} (default {getattr(Args, k)})")
             setattr(args, k, v)

@@ -239,3 +239,16 @@ def test_stage_progress_reports_every_stack_three_stage_per_episode():
     assert not rest and seed == 10001
     assert list(reached) == ["grasp_A", "A_on_B", "grasp_C", "success"]
     assert all(isinstance(v, bool) for v in reached.values()) and success is False and not reached["success"]
+
+
+def test_cpu_scale_gives_stack_three_its_measured_schedule_and_explicit_flags_win():
+    """--cpu-scale on stack_three: lr 1e-3 and 10000 steps (its base policy is dead at the paper's 1e-4 in a
+    CPU-scale schedule); other tasks keep the paper's lr; an explicit --lr is never overridden."""
+    stack = bc.finalize_args(bc.parse_args(["--task", "stack_three", "--cpu-scale"]))
+    assert (stack.lr, stack.train_steps, stack.batch_size) == (1e-3, 10_000, bc.CPU_SCALE["batch_size"])
+    lift = bc.finalize_args(bc.parse_args(["--task", "lift", "--cpu-scale"]))
+    assert (lift.lr, lift.train_steps) == (bc.Args.lr, bc.CPU_SCALE["train_steps"])
+    explicit = bc.finalize_args(bc.parse_args(["--task", "stack_three", "--cpu-scale", "--lr", "5e-4"]))
+    assert (explicit.lr, explicit.train_steps) == (5e-4, 10_000)
+    paper = bc.finalize_args(bc.parse_args(["--task", "stack_three"]))
+    assert (paper.lr, paper.train_steps) == (bc.Args.lr, bc.Args.train_steps)

@@ -161,6 +161,20 @@ def test_failed_collection_leaves_no_file(tmp_path, monkeypatch):
     assert list(tmp_path.iterdir()) == []
 
 
+def test_cpu_scale_collects_the_demo_count_stack_three_needs_and_explicit_flags_win():
+    """--cpu-scale: 64 px fast-render for every task, 200 demos for stack_three (its CPU-scale base policy
+    was dead from 50); an explicit --num-demos or --image-size is kept."""
+    stack = collect_demos.apply_cpu_scale(Args(task="stack_three", cpu_scale=True))
+    assert (stack.num_demos, stack.image_size, stack.fast_render) == (200, 64, True)
+    lift = collect_demos.apply_cpu_scale(Args(task="lift", cpu_scale=True))
+    assert (lift.num_demos, lift.image_size) == (Args.num_demos, 64)
+    explicit = collect_demos.apply_cpu_scale(
+        Args(task="stack_three", cpu_scale=True, num_demos=7, image_size=32)
+    )
+    assert (explicit.num_demos, explicit.image_size) == (7, 32)
+    assert collect_demos.apply_cpu_scale(Args(task="stack_three")).num_demos == Args.num_demos
+
+
 def mimicgen_style_file(path, xml_edit=lambda xml: xml, edits=None):
     """A states-only Threading_D0 file as MimicGen writes them (env_args, states, actions, model_file), made
     from our env: a reset state, then a state with the needle's centre in the ring (success). One demo per
