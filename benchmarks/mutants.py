@@ -125,6 +125,10 @@ MUTANTS = [
            T("test_mimicgen_tasks.py") + " -k object_state", "object poses in the grip-site frame, not the eef observations'"),
     Mutant("robosuite_tasks.py", 'PIECE_2_PATTERN = [_SLOT3, _SLOT3, _FULL3, _KNOB3]', 'PIECE_2_PATTERN = [_SLOT3, _FULL3, _FULL3, _KNOB3]',
            T("test_mimicgen_tasks.py") + " -k objects", "piece_2's slot one layer shallower"),
+    Mutant("bc_pretrain.py", "{**CPU_SCALE, **CPU_SCALE_TASKS.get(args.task, {})}.items()", "CPU_SCALE.items()",
+           T("test_bc_pretrain.py") + " -k cpu_scale", "--cpu-scale trains stack_three's dead base policy"),
+    Mutant("bc_pretrain.py", "self.reached[name] |= holds", "self.reached[name] = holds",
+           T("test_tasks.py") + " -k stage", "a stage counts only if it holds at the episode's last step"),
 ]  # fmt: skip
 
 
