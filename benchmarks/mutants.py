@@ -8,12 +8,14 @@ tracked files are copied to a temporary directory once; for each mutant the orig
 occur exactly once) is replaced, the selected tests run there with this Python, and the file is restored.
 A mutant is *killed* when the selection fails, *survived* when it passes; the selection is first run on
 the unmodified copy, and a mutant must still compile, so a killed mutant is a test that fails for the
-planted bug. Exit status 1 when
-any mutant survives or any entry no longer matches its file. Not part of the default test run.
+planted bug; a selection that runs past --timeout counts as a timeout, not a kill. Exit status 1 when
+any mutant survives or times out, or any entry no longer matches its file. Not part of the default test run.
 """
 
 import argparse
+import shlex
 import shutil
+import signal
 import subprocess
 import sys
 import tempfile
@@ -145,12 +147,18 @@ def copy_repo(dst):
 
 
 def run_tests(copy, selection, timeout):
-    """rc of pytest on the selection in the copy (124 on timeout)."""
-    cmd = f"{sys.executable} -m pytest -q -x -p no:cacheprovider {selection}"
+    """rc of pytest on the selection in the copy, None on timeout (no shell between: a timeout or an
+    interrupt kills pytest itself, not a shell that would leave it running)."""
+    cmd = [sys.executable, "-m", "pytest", "-q", "-x", "-p", "no:cacheprovider", *shlex.split(selection)]
     try:
-        return subprocess.run(cmd, shell=True, cwd=copy, capture_output=True, timeout=timeout).returncode
+        return subprocess.run(cmd, cwd=copy, capture_output=True, timeout=timeout).returncode
     except subprocess.TimeoutExpired:
-        return 124
+        return None
+
+
+def stop_on_sigterm(signum, frame):
+    """SIGTERM (a batch system's stop) ends the run like Ctrl-C: the temporary copy is removed."""
+    raise SystemExit(128 + signum)
 
 
 def main():
@@ -158,6 +166,7 @@ def main():
     parser.add_argument("--only", type=int, nargs="*", help="mutant numbers (1-based) to run")
     parser.add_argument("--timeout", type=int, default=600, help="seconds per test run")
     args = parser.parse_args()
+    signal.signal(signal.SIGTERM, stop_on_sigterm)
     chosen = [(i, m) for i, m in enumerate(MUTANTS, 1) if not args.only or i in args.only]
     with tempfile.TemporaryDirectory(prefix="mutants-") as tmp:
         copy = Path(tmp)
@@ -165,13 +174,13 @@ def main():
         selections = sorted({m.tests for _, m in chosen})
         start = time.time()
         baseline = [run_tests(copy, s, args.timeout) for s in selections]
-        broken = [s for s, rc in zip(selections, baseline) if rc != 0]
+        broken = [s for s, rc in zip(selections, baseline) if rc != 0]  # None (timeout) included
         print(
             f"baseline: {len(selections) - len(broken)}/{len(selections)} selections pass ({time.time() - start:.0f} s)"
         )
         if broken:
             sys.exit(f"error: these selections fail without any mutant, fix them first: {broken}")
-        killed = survived = stale = 0
+        killed = survived = stale = timeouts = 0
         for i, m in chosen:
             path = copy / m.file
             text = path.read_text()
@@ -192,17 +201,20 @@ def main():
             t0 = time.time()
             rc = run_tests(copy, m.tests, args.timeout)
             path.write_text(text)
-            verdict = "killed" if rc != 0 else "SURVIVED"
-            killed += rc != 0
-            survived += rc == 0
+            # a timeout proves nothing (a loaded machine, not the planted bug): counted apart, as a failure
+            verdict = "TIMEOUT" if rc is None else "killed" if rc != 0 else "SURVIVED"
+            killed += verdict == "killed"
+            survived += verdict == "SURVIVED"
+            timeouts += verdict == "TIMEOUT"
             print(
                 f"[{i:2d}/{len(MUTANTS)}] {verdict:<8} {time.time() - t0:5.1f} s  {m.file}: {m.bug}",
                 flush=True,
             )
     print(
-        f"{killed} killed, {survived} survived, {stale} stale or invalid of {len(chosen)} mutants ({time.time() - start:.0f} s)"
+        f"{killed} killed, {survived} survived, {timeouts} timed out, {stale} stale or invalid of {len(chosen)} "
+        f"mutants ({time.time() - start:.0f} s)"
     )
-    sys.exit(1 if survived or stale else 0)
+    sys.exit(1 if survived or stale or timeouts else 0)
 
 
 if __name__ == "__main__":
