@@ -129,7 +129,7 @@ MUTANTS = [
            T("test_mimicgen_tasks.py") + " -k objects", "piece_2's slot one layer shallower"),
     Mutant("bc_pretrain.py", "{**CPU_SCALE, **CPU_SCALE_TASKS.get(args.task, {})}.items()", "CPU_SCALE.items()",
            T("test_bc_pretrain.py") + " -k cpu_scale", "--cpu-scale trains stack_three's dead base policy"),
-    Mutant("bc_pretrain.py", "self.reached[name] |= holds", "self.reached[name] = holds",
+    Mutant("collect_demos.py", "self.reached[name] |= holds", "self.reached[name] = holds",
            T("test_tasks.py") + " -k stage", "a stage counts only if it holds at the episode's last step"),
 ]  # fmt: skip
 
