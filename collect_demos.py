@@ -74,8 +74,8 @@ class Args:
 CPU_SCALE = dict(image_size=64, fast_render=True)
 """What --cpu-scale changes (flags given explicitly win); the CPU-scale base policies train on such data."""
 CPU_SCALE_TASKS = {"stack_three": dict(num_demos=200)}
-"""--cpu-scale's additions per task (measured in the README's CPU-scale base policies: stack_three's base
-policy stayed at 0 % success from 50 demos and came alive from 180 training demos of 200)."""
+"""--cpu-scale's additions per task: the data of the README's live CPU-scale stack_three base policy (180
+training demos of 200, with bc_pretrain.py's lr 1e-3 for 10000 steps; 50 demos at lr 1e-4 gave 0 %)."""
 
 
 def apply_cpu_scale(args):
