@@ -78,7 +78,8 @@ def main(args):
     ax.set_title(args.title)
     ax.legend(loc="upper left")
     fig.tight_layout()
-    fig.savefig(args.output, dpi=150)
+    with report.atomic(args.output) as tmp:  # a stopped run never leaves half a figure
+        fig.savefig(tmp, dpi=150)
     plt.close(fig)
     print(f"wrote {args.output}")
 

@@ -3,6 +3,7 @@
     python report.py --root runs/sweep                      # = python sweep.py --report
     python report.py --root runs/sweep --marks 5000 10000 20000
     python report.py --root runs/sweep --metric A_on_B         # a stage: fraction of episodes reaching it
+    python report.py --root runs/sweep --at evaluations        # the evaluations themselves, no interpolation
 
 Reads every run directory `ROOT/{task}__{recipe}__{seed}` (its TensorBoard events: `charts/success_rate`
 at each evaluation, `charts/base_success_rate` at step 0) and writes
@@ -18,14 +19,22 @@ resamples seeds with replacement: exactly (all n^n resamples) up to 6 seeds, els
 fixed seed; the interval is the 2.5 and 97.5 percentiles (numpy's linear interpolation) of the resampled
 means. With 3 seeds it is coarse: the smallest and largest means of 27 resamples bound it.
 
+`--at evaluations` tabulates the evaluations themselves instead of marks: row k is every seed's k-th
+evaluation (k = 0 the base policy; the RL scripts evaluate every `--eval-every` iterations, so the k-th
+evaluation is the same iteration in every run of a sweep), its values exactly as logged, and its env-step
+column the mean over those seeds of where each evaluated (they differ a little with episode ends). A run
+with fewer evaluations is left out of the later rows.
+
 `--metric STAGE` reports a sub-goal instead of success (the fraction of evaluation episodes in which the
 stage held at some step; the RL scripts log `stages/STAGE` and `stages_base/STAGE`, stack_three's are
 grasp_A, A_on_B, grasp_C) into ROOT/report_STAGE.md, .csv and ROOT/STAGE.png.
 """
 
+import contextlib
 import csv
 import itertools
 import math
+import os
 import re
 import sys
 from dataclasses import dataclass
@@ -50,10 +59,25 @@ class Args:
     """prefix of the outputs (default: ROOT/report -> report.md, report.csv; ROOT/success.png)"""
     metric: str = "success"
     """success, or a stage the runs log (stages/NAME, e.g. stack_three's A_on_B)"""
+    at: str = "marks"
+    """marks (values at env-step marks, interpolated) or evaluations (each evaluation as logged, aligned by number)"""
 
 
 class ReportError(ValueError):
     """Nothing to report: the message says where it looked."""
+
+
+@contextlib.contextmanager
+def atomic(path):
+    """Yields a temporary name beside `path`, renamed onto it on success and removed on failure, so a
+    stopped report never leaves a half-written table or figure over the last good one."""
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}{path.suffix}")
+    try:
+        yield tmp
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
 
 
 def metric_tags(metric):
@@ -145,7 +169,21 @@ def table(runs, marks):
             have = [v for v in per_seed.values() if not math.isnan(v)]
             mean = float(np.mean(have)) if have else math.nan
             low, high = bootstrap_interval(have)
-            rows.append((task, recipe, mark, len(have), mean, low, high, per_seed))
+            rows.append((task, recipe, mark, len(have), mean, low, high, per_seed, None))
+    return rows
+
+
+def table_at_evaluations(runs):
+    """Rows as table()'s, one per evaluation number k: every seed's k-th evaluation exactly, mean env steps."""
+    rows = []
+    for (task, recipe), seeds in sorted(runs.items()):
+        for k in range(max(len(c) for c in seeds.values())):
+            have = {s: c[k] for s, c in sorted(seeds.items()) if k < len(c)}
+            per_seed = {s: have[s][1] if s in have else math.nan for s in sorted(seeds)}
+            values = [v for _, v in have.values()]
+            steps = int(round(np.mean([step for step, _ in have.values()])))
+            low, high = bootstrap_interval(values)
+            rows.append((task, recipe, steps, len(values), float(np.mean(values)), low, high, per_seed, k))
     return rows
 
 
@@ -163,37 +201,41 @@ def fmt(v):
 
 def write_markdown(rows, path, metric="success"):
     what = "success" if metric == "success" else f"{metric} reached"
+    by_evaluation = any(row[8] is not None for row in rows)
+    head = "evaluation | env steps (mean over seeds)" if by_evaluation else "env steps"
     lines = [
-        f"| task | recipe | env steps | seeds | mean {what} | 95 % bootstrap interval | per seed |",
-        "|---|---|---|---|---|---|---|",
+        f"| task | recipe | {head} | seeds | mean {what} | 95 % bootstrap interval | per seed |",
+        "|---|---|---|---|---|---|---|" + ("---|" if by_evaluation else ""),
     ]
-    for task, recipe, mark, n, mean, low, high, per_seed in rows:
+    for task, recipe, mark, n, mean, low, high, per_seed, k in rows:
         seeds = ", ".join(f"{s}: {fmt(v)}" for s, v in per_seed.items())
+        where = (f"{k} (base policy)" if k == 0 else f"{k}") + " | " if by_evaluation else ""
         lines.append(
-            f"| {task} | {LABELS.get(recipe, recipe)} | {mark:,} | {n} | {fmt(mean)} | "
+            f"| {task} | {LABELS.get(recipe, recipe)} | {where}{mark:,} | {n} | {fmt(mean)} | "
             f"[{fmt(low)}, {fmt(high)}] | {seeds} |"
         )
-    Path(path).write_text("\n".join(lines) + "\n")
+    with atomic(path) as tmp:
+        tmp.write_text("\n".join(lines) + "\n")
 
 
 def write_csv(rows, path):
     seeds = sorted({s for row in rows for s in row[7]})
-    with open(path, "w", newline="") as f:
+    by_evaluation = any(row[8] is not None for row in rows)
+    with atomic(path) as tmp, open(tmp, "w", newline="") as f:
         w = csv.writer(f)
         w.writerow(
-            ["task", "recipe", "env_steps", "n_seeds", "mean", "ci95_low", "ci95_high"]
+            ["task", "recipe"]
+            + (["evaluation"] if by_evaluation else [])
+            + ["env_steps", "n_seeds", "mean", "ci95_low", "ci95_high"]
             + [f"seed_{s}" for s in seeds]
         )
-        for task, recipe, mark, n, mean, low, high, per_seed in rows:
+        for task, recipe, mark, n, mean, low, high, per_seed, k in rows:
             cells = [per_seed.get(s, math.nan) for s in seeds]
             w.writerow(
-                [
-                    task,
-                    recipe,
-                    mark,
-                    n,
-                    *(("" if math.isnan(v) else f"{v:.6g}") for v in (mean, low, high, *cells)),
-                ]
+                [task, recipe]
+                + ([k] if by_evaluation else [])
+                + [mark, n]
+                + [("" if math.isnan(v) else f"{v:.6g}") for v in (mean, low, high, *cells)]
             )
 
 
@@ -237,16 +279,24 @@ def plot(runs, path, title="Success rate vs environment steps", ylabel="success 
     axes[0][0].set_ylabel(f"{ylabel} (mean ± std over seeds)")
     fig.suptitle(title)
     fig.tight_layout()
-    fig.savefig(path, dpi=150)
+    with atomic(path) as tmp:
+        fig.savefig(tmp, dpi=150)
     plt.close(fig)
 
 
 def main(args):
+    if args.at not in ("marks", "evaluations"):
+        raise ReportError(f"--at {args.at}: give --at marks or --at evaluations")
+    if args.at == "evaluations" and args.marks:
+        raise ReportError("--marks belongs to --at marks; --at evaluations tabulates every evaluation")
     runs = find_runs(args.root, args.metric)
-    marks = sorted(args.marks) if args.marks else default_marks(runs)
-    rows = table(runs, marks)
+    if args.at == "evaluations":
+        rows = table_at_evaluations(runs)
+    else:
+        rows = table(runs, sorted(args.marks) if args.marks else default_marks(runs))
     stage = args.metric != "success"
-    default = Path(args.root) / (f"report_{args.metric}" if stage else "report")
+    name = f"report_{args.metric}" if stage else "report"
+    default = Path(args.root) / (name + ("_evaluations" if args.at == "evaluations" else ""))
     prefix = Path(args.output) if args.output else default
     prefix.parent.mkdir(parents=True, exist_ok=True)
     md, csv_path = prefix.with_suffix(".md"), prefix.with_suffix(".csv")

@@ -89,6 +89,49 @@ def test_a_stage_metric_reads_its_own_tags_into_its_own_files(root, capsys):
         report.find_runs(root, "grasp_C")
 
 
+def test_at_evaluations_tabulates_each_evaluation_exactly_where_marks_interpolate(tmp_path):
+    # three seeds that evaluated a little apart (episode ends differ); seed 3 stopped after one evaluation
+    curves = {
+        1: [(0, 0.1), (1010, 0.3), (2030, 0.5)],
+        2: [(0, 0.1), (990, 0.5), (1990, 0.9)],
+        3: [(0, 0.1), (1000, 0.2)],
+    }
+    for seed, curve in curves.items():
+        write_run(tmp_path / f"stack_three__hire__{seed}", curve)
+    assert report.main(report.Args(root=str(tmp_path), at="evaluations")) == 0
+    rows = {int(r["evaluation"]): r for r in csv.DictReader(open(tmp_path / "report_evaluations.csv"))}
+    assert sorted(rows) == [0, 1, 2]
+    assert [float(rows[1][f"seed_{s}"]) for s in (1, 2, 3)] == pytest.approx([0.3, 0.5, 0.2])  # as logged
+    assert int(rows[1]["env_steps"]) == 1000 and float(rows[1]["mean"]) == pytest.approx(1.0 / 3)
+    assert rows[2]["n_seeds"] == "2" and rows[2]["seed_3"] == "" and int(rows[2]["env_steps"]) == 2010
+    assert float(rows[2]["mean"]) == pytest.approx(0.7)
+    md = (tmp_path / "report_evaluations.md").read_text()
+    assert "| evaluation | env steps (mean over seeds) |" in md
+    assert "| stack_three | HiRE | 0 (base policy) | 0 | 3 | 0.10 |" in md
+    # the same runs at the mark 1000: seeds 1 and 2 interpolated between their evaluations, not as logged
+    report.main(report.Args(root=str(tmp_path), marks=(1000,)))
+    (row,) = csv.DictReader(open(tmp_path / "report.csv"))
+    assert float(row["seed_1"]) == pytest.approx(0.1 + 0.2 * 1000 / 1010)
+    assert float(row["seed_2"]) == pytest.approx(0.5 + 0.4 * 10 / 1000)
+    assert not list(tmp_path.glob(".*tmp*")), "temporary files left beside the outputs"
+    with pytest.raises(report.ReportError, match="give --at marks or --at evaluations"):
+        report.main(report.Args(root=str(tmp_path), at="evaluation"))
+    with pytest.raises(report.ReportError, match="--marks belongs to --at marks"):
+        report.main(report.Args(root=str(tmp_path), at="evaluations", marks=(1000,)))
+
+
+def test_a_failed_write_keeps_the_last_good_file_and_leaves_no_temporary(tmp_path):
+    good = tmp_path / "report.md"
+    good.write_text("last good table\n")
+    with pytest.raises(RuntimeError):
+        with report.atomic(good) as tmp:
+            tmp.write_text("half a tab")
+            raise RuntimeError("stopped mid-write")
+    assert good.read_text() == "last good table\n" and sorted(p.name for p in tmp_path.iterdir()) == [
+        "report.md"
+    ]
+
+
 def test_default_marks_are_quarters_of_the_shortest_run(root):
     runs = report.find_runs(root)
     assert report.default_marks(runs) == [0, 250, 500, 750, 1000]  # lift hire seed 2 stops at 1000
