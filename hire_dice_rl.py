@@ -18,6 +18,14 @@ Backbone departures: see sparse_dice_rl.py's docstring (identical code). HiRE de
 - Phi is computed only at chunk boundaries, on the frames the policy observes (the release computes it at
   every simulator step); the exact expectation over all references (the release samples 12 per call:
   `--ref-samples 12`), kappa- = lambda * kappa+ and cameras averaged before the log-mean-exp, as the paper.
+- The state an episode ends in (success or timeout, where the critic stops bootstrapping) has potential 0:
+  the last chunk's shaping is -Phi(s_t), so an episode's shaped return is its sparse return minus
+  (w/T_a) Phi(s_0), and the optimal policy is unchanged, as the paper claims (Ng et al. 1999). Eq. 6 read
+  literally on the last chunk adds gamma Phi(s_T), a bonus for ending in a state that looks like success:
+  `--terminal-potential keep`.
+- `--sparse-successes` (the release's tool_hang option, off) stores the success chunk with the sparse reward;
+  the episode's earlier chunks were stored shaped (the replay never relabels), where the release, storing
+  whole episodes at their end, stores all of them sparse.
 - DINOv2 images are resized bilinearly (antialiased) to 224 px and ImageNet-normalised.
 - `--encoder pixel_patches` (normalised raw 14x14 patches, the same patch layout) exists because DINOv2
   weights cannot be downloaded on the project's offline machines; it is not the paper's encoder.
@@ -26,8 +34,8 @@ Backbone departures: see sparse_dice_rl.py's docstring (identical code). HiRE de
   the chunk (one chunk per env stale; an asynchronous actor-learner trade). `--no-overlap-env` is the
   sequential loop (step, store, then update). Both are deterministic for a seed and resume bit-exactly.
 - `--device auto|cpu|cuda[:N]` (auto: CUDA when available) holds every network; TF32 matmuls on CUDA; the
-  noises come from a CPU generator on every device; replay rows stay in host memory and batches travel
-  through pinned memory. `--compile` compiles actor, critics and the base policy's UNet.
+  acting noises are counter-based (Philox on the device, the same numbers everywhere); replay rows stay in
+  host memory and batches travel through pinned memory. `--compile` compiles actor, critics and the base policy's UNet.
 - On CUDA the reward encoder runs under bfloat16 autocast (features cosine >= 0.99999 to float32). Phi's
   products keep float32 accuracy from the bf16 store: on the CPU two bf16 GEMMs, the second recovering the
   first one's output rounding (< 1e-6 in Phi; one bf16 GEMM alone is off by up to ~4e-4), on CUDA one GEMM
@@ -213,7 +221,11 @@ class Args:
     ref_samples: int = 0
     """K > 0: the HiRE release's sampled variant (K random references per buffer per call)"""
     sparse_successes: bool = False
-    """the release's tool_hang option: successful training episodes store the sparse reward only"""
+    """the release's tool_hang option, as far as a replay that never relabels allows: the chunk in which
+    success is detected stores the sparse reward only (the episode's earlier chunks were stored shaped)"""
+    terminal_potential: Literal["zero", "keep"] = "zero"
+    """zero: Phi of the state an episode ends in is 0, exact PBRS (Eq. 6 with Ng et al.'s absorbing state);
+    keep: Eq. 6 literally on the last chunk too, an end-of-episode bonus gamma Phi(s_T)"""
     encoder_batch: int = 64
     """frames per encoder forward pass"""
     feature_cache: str = "cache/hire_features"
@@ -2130,8 +2142,12 @@ class RewardRecipe:
         x = self.encode(next_obs["rgb"])
         phi_next = self.potential(x)
         r_sparse_t = torch.as_tensor(r_sparse, device=self.device)
-        r = shaped_reward(r_sparse_t, self.phi, phi_next, self.w_dense, self.args.gamma, CHUNK, self.mode)
-        if self.args.sparse_successes:  # the release's tool_hang option: successes keep the sparse reward
+        ended = np.logical_or(terminated, truncated) if self.args.terminal_potential == "zero" else 0.0
+        done = torch.as_tensor(ended, dtype=phi_next.dtype, device=self.device)
+        r = shaped_reward(
+            r_sparse_t, self.phi, phi_next, done, self.w_dense, self.args.gamma, CHUNK, self.mode
+        )
+        if self.args.sparse_successes:  # the success chunk only: earlier chunks are stored, never relabelled
             r = torch.where(torch.as_tensor(terminated, device=self.device), r_sparse_t, r)
         r = r.cpu()
         self.last = {"hire/phi": phi_next.mean().item(), "hire/shaping": (r - r_sparse_t.cpu()).mean().item()}
@@ -2208,6 +2224,7 @@ def shaped_reward(
     r_sparse,
     phi,
     phi_next,
+    done,
     w_dense,
     gamma,
     chunk_len,
@@ -2215,15 +2232,20 @@ def shaped_reward(
 ):
     """Reward stored for one chunk transition s_t -> s_{t+h}; all arguments broadcast, e.g. [num_envs].
 
-    hire / positive-only: r_sparse + (w_dense / T_a) (gamma Phi(s_{t+h}) - Phi(s_t)), exact PBRS of the
-    chunk-level MDP the critic learns (gamma is the critic's per-chunk discount).
+    hire / positive-only: r_sparse + (w_dense / T_a) (gamma (1 - done) Phi(s_{t+h}) - Phi(s_t)) (Eq. 6),
+    exact PBRS of the chunk-level MDP the critic learns: gamma is the critic's per-chunk discount, and the
+    state an episode ends in (success or timeout, `done`: the critic does not bootstrap from it either) is
+    the absorbing state whose potential is 0 (Ng et al. 1999, whose invariance the paper claims). Pass
+    done = 0 everywhere for the literal Eq. 6 on the last chunk too (`--terminal-potential keep`).
     no-pbrs / raw-similarity: r_sparse + (w_dense / T_a) Phi(s_{t+h}) (App. "Reward Composition").
     Pass as `phi` the value computed when s_t was observed (the previous transition's `phi_next`), not a
-    recomputation with newer buffers, so the discounted chunk sum telescopes: for fixed w over K chunks,
-    sum_k gamma^k r_k = sum_k gamma^k r_sparse_k + (w / T_a) (gamma^K Phi(s_K) - Phi(s_0)).
+    recomputation with newer buffers, so the discounted chunk sum telescopes: for fixed w over an episode
+    of K chunks, sum_k gamma^k r_k = sum_k gamma^k r_sparse_k - (w / T_a) Phi(s_0) (with done = 0 on the
+    last chunk: + (w / T_a) gamma^K Phi(s_K), an end-of-episode bonus that favours ending in states that
+    look like success, and so changes which policy is optimal).
     """
     if reward_mode in ("hire", "positive-only"):
-        return r_sparse + (w_dense / chunk_len) * (gamma * phi_next - phi)
+        return r_sparse + (w_dense / chunk_len) * (gamma * (1 - done) * phi_next - phi)
     if reward_mode in ("no-pbrs", "raw-similarity"):
         return r_sparse + (w_dense / chunk_len) * phi_next
     raise ValueError(f"reward_mode {reward_mode!r}: not one of {REWARD_MODES}")
@@ -2284,12 +2306,16 @@ def log_mean_exp(sim, kappa):
 def mixture_log_mean_exp(sims, weights, kappa):
     """(1/kappa) log sum_i w_i mean_{g in B_i} exp(kappa sim): sims [N, M_i] -> [N].
 
-    Empty parts (M_i = 0) and zero weights drop out and the remaining weights are renormalised, so the
-    online part of B+ gets weight rho only once it is non-empty (paper Sec. 4.2). All parts empty -> 0.
+    Empty parts (M_i = 0) drop out and the remaining weights are renormalised, so the online part of B+
+    gets weight rho only once it is non-empty (paper Sec. 4.2); then zero weights drop out. If every
+    non-empty part has weight 0 (rho = 1 before the first success), they count equally. All empty -> 0.
     """
+    parts = [(sim, w) for sim, w in zip(sims, weights) if sim.shape[-1] > 0]
+    if parts and sum(w for _, w in parts) <= 0:
+        parts = [(sim, 1.0) for sim, _ in parts]
     terms, total = [], 0.0
-    for sim, w in zip(sims, weights):
-        if sim.shape[-1] > 0 and w > 0:
+    for sim, w in parts:
+        if w > 0:
             terms.append(kappa * sim + math.log(w / sim.shape[-1]))
             total += w
     if not terms:

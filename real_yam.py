@@ -3028,6 +3028,7 @@ def shaped_reward(
     r_sparse,
     phi,
     phi_next,
+    done,
     w_dense,
     gamma,
     chunk_len,
@@ -3035,15 +3036,20 @@ def shaped_reward(
 ):
     """Reward stored for one chunk transition s_t -> s_{t+h}; all arguments broadcast, e.g. [num_envs].
 
-    hire / positive-only: r_sparse + (w_dense / T_a) (gamma Phi(s_{t+h}) - Phi(s_t)), exact PBRS of the
-    chunk-level MDP the critic learns (gamma is the critic's per-chunk discount).
+    hire / positive-only: r_sparse + (w_dense / T_a) (gamma (1 - done) Phi(s_{t+h}) - Phi(s_t)) (Eq. 6),
+    exact PBRS of the chunk-level MDP the critic learns: gamma is the critic's per-chunk discount, and the
+    state an episode ends in (success or timeout, `done`: the critic does not bootstrap from it either) is
+    the absorbing state whose potential is 0 (Ng et al. 1999, whose invariance the paper claims). Pass
+    done = 0 everywhere for the literal Eq. 6 on the last chunk too (`--terminal-potential keep`).
     no-pbrs / raw-similarity: r_sparse + (w_dense / T_a) Phi(s_{t+h}) (App. "Reward Composition").
     Pass as `phi` the value computed when s_t was observed (the previous transition's `phi_next`), not a
-    recomputation with newer buffers, so the discounted chunk sum telescopes: for fixed w over K chunks,
-    sum_k gamma^k r_k = sum_k gamma^k r_sparse_k + (w / T_a) (gamma^K Phi(s_K) - Phi(s_0)).
+    recomputation with newer buffers, so the discounted chunk sum telescopes: for fixed w over an episode
+    of K chunks, sum_k gamma^k r_k = sum_k gamma^k r_sparse_k - (w / T_a) Phi(s_0) (with done = 0 on the
+    last chunk: + (w / T_a) gamma^K Phi(s_K), an end-of-episode bonus that favours ending in states that
+    look like success, and so changes which policy is optimal).
     """
     if reward_mode in ("hire", "positive-only"):
-        return r_sparse + (w_dense / chunk_len) * (gamma * phi_next - phi)
+        return r_sparse + (w_dense / chunk_len) * (gamma * (1 - done) * phi_next - phi)
     if reward_mode in ("no-pbrs", "raw-similarity"):
         return r_sparse + (w_dense / chunk_len) * phi_next
     raise ValueError(f"reward_mode {reward_mode!r}: not one of {REWARD_MODES}")
@@ -3104,12 +3110,16 @@ def log_mean_exp(sim, kappa):
 def mixture_log_mean_exp(sims, weights, kappa):
     """(1/kappa) log sum_i w_i mean_{g in B_i} exp(kappa sim): sims [N, M_i] -> [N].
 
-    Empty parts (M_i = 0) and zero weights drop out and the remaining weights are renormalised, so the
-    online part of B+ gets weight rho only once it is non-empty (paper Sec. 4.2). All parts empty -> 0.
+    Empty parts (M_i = 0) drop out and the remaining weights are renormalised, so the online part of B+
+    gets weight rho only once it is non-empty (paper Sec. 4.2); then zero weights drop out. If every
+    non-empty part has weight 0 (rho = 1 before the first success), they count equally. All empty -> 0.
     """
+    parts = [(sim, w) for sim, w in zip(sims, weights) if sim.shape[-1] > 0]
+    if parts and sum(w for _, w in parts) <= 0:
+        parts = [(sim, 1.0) for sim, _ in parts]
     terms, total = [], 0.0
-    for sim, w in zip(sims, weights):
-        if sim.shape[-1] > 0 and w > 0:
+    for sim, w in parts:
+        if w > 0:
             terms.append(kappa * sim + math.log(w / sim.shape[-1]))
             total += w
     if not terms:
@@ -4300,9 +4310,9 @@ class EpisodeHiRE:
         """rgb uint8 [T+1, C, H, W, 3] chunk-boundary frames -> (rewards [T] float32, phi [T+1], w_dense)."""
         x = self.encode(rgb)
         phi, w = self.potential(x).cpu(), self.w_dense
-        r_sparse = torch.zeros(len(rgb) - 1)
-        r_sparse[-1] = float(success)
-        r = shaped_reward(r_sparse, phi[:-1], phi[1:], w, self.args.gamma, CHUNK, "hire")
+        r_sparse, done = torch.zeros(len(rgb) - 1), torch.zeros(len(rgb) - 1)
+        r_sparse[-1], done[-1] = float(success), 1.0  # the episode's end: potential 0 (exact PBRS, Eq. 6)
+        r = shaped_reward(r_sparse, phi[:-1], phi[1:], done, w, self.args.gamma, CHUNK, "hire")
         if success:
             self.pos_buffer.add_online(x)
         else:

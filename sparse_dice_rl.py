@@ -37,8 +37,8 @@ Departures, all deliberate:
   the chunk (one chunk per env stale; an asynchronous actor-learner trade). `--no-overlap-env` is the
   sequential loop (step, store, then update). Both are deterministic for a seed and resume bit-exactly.
 - `--device auto|cpu|cuda[:N]` (auto: CUDA when available) holds every network; TF32 matmuls on CUDA; the
-  noises come from a CPU generator on every device; replay rows stay in host memory and batches travel
-  through pinned memory. `--compile` compiles actor, critics and the base policy's UNet.
+  acting noises are counter-based (Philox on the device, the same numbers everywhere); replay rows stay in
+  host memory and batches travel through pinned memory. `--compile` compiles actor, critics and the base policy's UNet.
 """
 
 import contextlib

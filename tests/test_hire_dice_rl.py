@@ -3,6 +3,7 @@ the HiRE potential against a slow float64 reference, buffers, and the PBRS ident
 
 """
 
+import dataclasses
 import json
 import math
 import struct
@@ -588,6 +589,15 @@ def test_kappa_neg_defaults_to_lambda_kappa_pos_and_mixture_weight():
         hire_potential(x, torch.cat([off, on]), empty, neg, **paper()),
         hire_potential(x, off, on, neg, **paper()),
     )
+    # rho = 1 before the first success: B+ is B+_off alone (not an empty mixture, whose potential is 0)
+    torch.testing.assert_close(
+        hire_potential(x, off, empty, None, **paper(pos_online_weight=1.0)),
+        log_mean_exp(similarity(x, off), 10.0),
+    )
+    torch.testing.assert_close(  # ...and once B+_on is non-empty, rho = 1 is B+_on alone
+        hire_potential(x, off, on, None, **paper(pos_online_weight=1.0)),
+        log_mean_exp(similarity(x, on), 10.0),
+    )
 
 
 def trap_tokens(gen, n_obj=4, n_arm=4, d=64):
@@ -790,35 +800,68 @@ def test_positive_buffer_and_potential_modes():
 
 
 def test_shaping_telescopes_over_an_episode():
-    """Chunk-level PBRS: with r_k = r_sparse_k + (w/T_a)(gamma phi_{k+1} - phi_k) for k = 0..K-1,
+    """Chunk-level PBRS: with r_k = r_sparse_k + (w/T_a)(gamma (1 - done_k) phi_{k+1} - phi_k), k = 0..K-1,
+    and done only on the last chunk (the episode's end, Phi = 0 there),
 
-    sum_k gamma^k r_k = sum_k gamma^k r_sparse_k + (w/T_a) sum_k (gamma^{k+1} phi_{k+1} - gamma^k phi_k)
-                      = sum_k gamma^k r_sparse_k + (w/T_a) (gamma^K phi_K - phi_0).
+    sum_k gamma^k r_k = sum_k gamma^k r_sparse_k + (w/T_a) sum_{k<K-1} (gamma^{k+1} phi_{k+1} - gamma^k phi_k)
+                        - (w/T_a) gamma^{K-1} phi_{K-1}
+                      = sum_k gamma^k r_sparse_k - (w/T_a) phi_0;
+    with done = 0 throughout (the literal Eq. 6, --terminal-potential keep): + (w/T_a) gamma^K phi_K.
     """
     gen = torch.Generator().manual_seed(18)
     for episode_len, success in ((7, True), (25, False)):
         phi = torch.randn(episode_len + 1, generator=gen, dtype=torch.float64)  # Phi(s_0) .. Phi(s_K)
-        r_sparse = torch.zeros(episode_len, dtype=torch.float64)
-        r_sparse[-1] = float(success)
+        r_sparse, done = (
+            torch.zeros(episode_len, dtype=torch.float64),
+            torch.zeros(episode_len, dtype=torch.float64),
+        )
+        r_sparse[-1], done[-1] = float(success), 1.0
         w, gamma, t_a = 0.7, 0.99, 8
-        r = shaped_reward(r_sparse, phi[:-1], phi[1:], w, gamma, t_a, "hire")
         disc = gamma ** torch.arange(episode_len, dtype=torch.float64)
-        lhs = (disc * r).sum()
-        rhs = (disc * r_sparse).sum() + (w / t_a) * (gamma**episode_len * phi[-1] - phi[0])
-        torch.testing.assert_close(lhs, rhs, rtol=0, atol=1e-12)
-        no_pbrs = shaped_reward(r_sparse, phi[:-1], phi[1:], w, gamma, t_a, "no-pbrs")
+        sparse_return = (disc * r_sparse).sum()
+        r = shaped_reward(r_sparse, phi[:-1], phi[1:], done, w, gamma, t_a, "hire")
+        torch.testing.assert_close((disc * r).sum(), sparse_return - (w / t_a) * phi[0], rtol=0, atol=1e-12)
+        keep = shaped_reward(r_sparse, phi[:-1], phi[1:], 0.0, w, gamma, t_a, "hire")
+        rhs = sparse_return + (w / t_a) * (gamma**episode_len * phi[-1] - phi[0])
+        torch.testing.assert_close((disc * keep).sum(), rhs, rtol=0, atol=1e-12)
+        torch.testing.assert_close(r[:-1], keep[:-1])  # only the last chunk differs
+        no_pbrs = shaped_reward(r_sparse, phi[:-1], phi[1:], done, w, gamma, t_a, "no-pbrs")
         torch.testing.assert_close(no_pbrs, r_sparse + (w / t_a) * phi[1:])
         assert abs((disc * no_pbrs).sum() - rhs) > 1e-3  # direct addition does not telescope
 
 
+def test_the_end_state_cannot_buy_return_so_the_sparse_optimum_stays_optimal():
+    """Two failed episodes from the same start, one ending where it looks like success (high Phi), one far
+    from it: with Phi(end) = 0 their shaped returns are equal, as their sparse returns are (0); the literal
+    Eq. 6 pays the first one (w/T_a) gamma^K (Phi_high - Phi_low) more, a reward for looking successful."""
+    w, gamma, t_a, k = 1.0, 0.99, 8, 12
+    disc = gamma ** torch.arange(k, dtype=torch.float64)
+    start = torch.linspace(-0.5, 0.1, k, dtype=torch.float64)
+    done = torch.zeros(k, dtype=torch.float64)
+    done[-1] = 1.0
+    returns = {}
+    for end in (0.9, -0.8):
+        phi = torch.cat([start, torch.tensor([end], dtype=torch.float64)])
+        for mode, d in (("zero", done), ("keep", 0.0)):
+            r = shaped_reward(
+                torch.zeros(k, dtype=torch.float64), phi[:-1], phi[1:], d, w, gamma, t_a, "hire"
+            )
+            returns[mode, end] = float((disc * r).sum())
+    assert returns["zero", 0.9] == pytest.approx(returns["zero", -0.8], abs=1e-12)
+    assert returns["keep", 0.9] - returns["keep", -0.8] == pytest.approx(w / t_a * gamma**k * 1.7, abs=1e-12)
+
+
 def test_shaped_reward_modes_and_w_dense():
-    assert shaped_reward(1.0, 0.2, 0.5, 0.8, 0.99, 8, "hire") == pytest.approx(1.0 + 0.1 * (0.99 * 0.5 - 0.2))
-    assert shaped_reward(0.0, 0.2, 0.5, 0.8, 0.99, 8, "positive-only") == pytest.approx(
+    assert shaped_reward(1.0, 0.2, 0.5, 0.0, 0.8, 0.99, 8, "hire") == pytest.approx(
+        1.0 + 0.1 * (0.99 * 0.5 - 0.2)
+    )
+    assert shaped_reward(1.0, 0.2, 0.5, 1.0, 0.8, 0.99, 8, "hire") == pytest.approx(1.0 - 0.1 * 0.2)
+    assert shaped_reward(0.0, 0.2, 0.5, 0.0, 0.8, 0.99, 8, "positive-only") == pytest.approx(
         0.1 * (0.99 * 0.5 - 0.2)
     )
-    assert shaped_reward(0.0, 0.2, 0.5, 0.8, 0.99, 8, "raw-similarity") == pytest.approx(0.1 * 0.5)
+    assert shaped_reward(0.0, 0.2, 0.5, 1.0, 0.8, 0.99, 8, "raw-similarity") == pytest.approx(0.1 * 0.5)
     with pytest.raises(ValueError, match="sparse"):
-        shaped_reward(0.0, 0.2, 0.5, 0.8, 0.99, 8, "sparse")
+        shaped_reward(0.0, 0.2, 0.5, 0.0, 0.8, 0.99, 8, "sparse")
 
 
 # ---------------------------------------------------------------- the recipe on the real pipeline
@@ -844,8 +887,14 @@ def test_recipe_buffers_shaping_and_resume(recipe_parts, capsys, tmp_path):
     nxt = frames()
     phi1 = recipe.potential(recipe.encode(nxt["rgb"]))  # with the buffers before this chunk's frames enter
     r = recipe(nxt, np.array([1.0, 0.0]), np.array([True, False]), np.array([False, True]))
-    expected = hp.shaped_reward(torch.tensor([1.0, 0.0]), phi0, phi1, 1.0, args.gamma, 8, "hire")
-    np.testing.assert_allclose(r, expected.numpy(), rtol=1e-5, atol=1e-6)
+    # both episodes end (a success, a timeout): the end state's potential is 0, r = r_sparse - Phi(s_t) / T_a
+    np.testing.assert_allclose(r, np.array([1.0, 0.0]) - phi0.numpy() / 8, rtol=1e-5, atol=1e-6)
+    assert np.abs(phi1.numpy()).min() > 1e-3  # so the literal Eq. 6 would have differed
+    keep = hp.RewardRecipe(dataclasses.replace(args, terminal_potential="keep"), 2, base, expert)
+    keep.reset(obs, np.array([True, True]))
+    r_keep = keep(nxt, np.array([1.0, 0.0]), np.array([True, False]), np.array([False, True]))
+    expected = hp.shaped_reward(torch.tensor([1.0, 0.0]), phi0, phi1, 0.0, 1.0, args.gamma, 8, "hire")
+    np.testing.assert_allclose(r_keep, expected.numpy(), rtol=1e-5, atol=1e-6)
     assert len(recipe.pos_buffer.online) == 1 and len(recipe.neg_buffer) == 1  # success -> B+, timeout -> B-
     assert recipe.update(0, [1.0, 0.0, 0.0, 0.0])["hire/w_dense"] == pytest.approx(0.75)
     assert recipe.update(0, [])["hire/w_dense"] == 1.0

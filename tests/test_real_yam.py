@@ -134,10 +134,15 @@ def test_episode_editing_follows_the_formula(setup):
     x = hire.encode(bad)
     phi_before = hire.potential(x)  # the buffers before the episode edits them
     r, phi, w = hire.edit(bad, success=False)
-    want = ry.shaped_reward(torch.zeros(4), phi_before[:-1], phi_before[1:], 0.0, args.gamma, 8, "hire")
+    end = torch.tensor([0.0, 0.0, 0.0, 1.0])  # the episode's last chunk: potential 0 at its end
+    want = ry.shaped_reward(torch.zeros(4), phi_before[:-1], phi_before[1:], end, 0.0, args.gamma, 8, "hire")
     np.testing.assert_allclose(r, want.numpy(), atol=1e-6)  # w_dense = 1 - 1/1 = 0 after one success
     assert w == 0.0 and len(hire.neg_buffer) == 2 and hire.w_dense == 0.5
     torch.testing.assert_close(hire.neg_buffer.ordered(), x[-2:])
+    r, phi, w = hire.edit(frames(3), success=False)  # w_dense 0.5: the last chunk ends the episode
+    assert w == 0.5 and abs(phi[-1]) > 1e-3  # Phi(s_T) != 0, yet it does not enter: potential 0 at the end
+    assert r[-1] == pytest.approx(-w / 8 * phi[-2], abs=1e-6)
+    assert r[0] == pytest.approx(w / 8 * (args.gamma * phi[1] - phi[0]), abs=1e-6)
 
 
 def test_command_line_check_and_clear_errors():
