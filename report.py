@@ -266,7 +266,8 @@ def plot(runs, path, title="Success rate vs environment steps", ylabel="success 
                 continue
             steps, mean, std, n = mean_curve(runs[(task, recipe)])
             c = colours[i % len(colours)]
-            label = f"{LABELS.get(recipe, recipe)} ({len(runs[(task, recipe)])} seeds)"
+            n_seeds = len(runs[(task, recipe)])
+            label = f"{LABELS.get(recipe, recipe)} ({n_seeds} seed{'' if n_seeds == 1 else 's'})"
             ax.plot(steps, mean, color=c, lw=2, marker="o", ms=3, label=label)
             ax.fill_between(steps, np.clip(mean - std, 0, 1), np.clip(mean + std, 0, 1), color=c, alpha=0.2)
         ax.set_title(task.replace("_", " "))
