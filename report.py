@@ -240,7 +240,11 @@ def write_csv(rows, path):
 
 
 def mean_curve(seeds):
-    """(steps, mean, std, n) over the seeds on the union of their evaluation steps (each within its range)."""
+    """(steps, mean, std, n) over the seeds on the union of their evaluation steps (each within its range).
+
+    A step that only some seeds have reached (a run still going) is averaged over those, n says how many;
+    the std is the population one (ddof 0), the band the figure shades around the mean.
+    """
     steps = sorted({s for c in seeds.values() for s, _ in c})
     vals = np.array([[value_at(c, s) for s in steps] for c in seeds.values()])
     n = (~np.isnan(vals)).sum(0)

@@ -132,6 +132,27 @@ def test_a_failed_write_keeps_the_last_good_file_and_leaves_no_temporary(tmp_pat
     ]
 
 
+def test_the_figure_band_is_the_mean_and_std_over_the_seeds_that_reached_each_step():
+    # hire seeds 1 and 2 of CURVES: both reached 0 and 1000, only seed 1 reached 2000
+    seeds = {s: CURVES[("lift", "hire", s)] for s in (1, 2)}
+    steps, mean, std, n = report.mean_curve(seeds)
+    assert steps.tolist() == [0, 1000, 2000]
+    assert n.tolist() == [2, 2, 1]
+    np.testing.assert_allclose(mean, [0.0, 0.5, 1.0])
+    np.testing.assert_allclose(std, [0.0, 0.0, 0.0])
+    # sparse's three seeds: population std (ddof 0) of known values at every step
+    seeds = {s: CURVES[("lift", "sparse", s)] for s in (1, 2, 3)}
+    steps, mean, std, n = report.mean_curve(seeds)
+    np.testing.assert_allclose(mean, [0.1, 0.3, 0.6])
+    np.testing.assert_allclose(
+        std, [np.std([0.0, 0.2, 0.1]), np.std([0.2, 0.4, 0.3]), np.std([0.4, 0.6, 0.8])]
+    )
+    # a step between evaluations is interpolated in each seed before averaging
+    steps, mean, _, _ = report.mean_curve({1: [(0, 0.0), (1000, 0.2)], 2: [(500, 0.4), (1000, 0.6)]})
+    assert steps.tolist() == [0, 500, 1000]
+    np.testing.assert_allclose(mean, [0.0, 0.25, 0.4])
+
+
 def test_default_marks_are_quarters_of_the_shortest_run(root):
     runs = report.find_runs(root)
     assert report.default_marks(runs) == [0, 250, 500, 750, 1000]  # lift hire seed 2 stops at 1000
