@@ -33,6 +33,7 @@ grasp_A, A_on_B, grasp_C) into ROOT/report_STAGE.md, .csv and ROOT/STAGE.png.
 import contextlib
 import csv
 import itertools
+import logging
 import math
 import os
 import re
@@ -91,6 +92,10 @@ def read_curve(run_dir, metric="success"):
     """[(env_steps, value)] of one run directory: the base policy at 0, then every evaluation, sorted."""
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
+    # A resumed run starts a new event file; TensorBoard then drops the old file's points past the resume
+    # step (the iterations redone after the checkpoint) and warns about "a TensorFlow restart" for each. That
+    # drop is what we want, so its warning is not shown.
+    logging.getLogger("tensorboard").setLevel(logging.ERROR)
     acc = EventAccumulator(str(run_dir), size_guidance={"scalars": 0})
     acc.Reload()
     tags = acc.Tags()["scalars"]

@@ -153,6 +153,24 @@ def test_the_figure_band_is_the_mean_and_std_over_the_seeds_that_reached_each_st
     np.testing.assert_allclose(mean, [0.0, 0.25, 0.4])
 
 
+def test_a_resumed_run_drops_the_points_logged_after_its_checkpoint_quietly(tmp_path, caplog):
+    # first sitting: evaluations at 1000 and 2000, the 2000 one after the last checkpoint (1500); the
+    # resumed sitting redoes 1500.. in a new event file and stops before evaluating at 2000 again
+    run = tmp_path / "lift__sparse__1"
+    w = SummaryWriter(str(run))
+    w.add_scalar("charts/base_success_rate", 0.1, 0)
+    w.add_scalar("charts/success_rate", 0.2, 1000)
+    w.add_scalar("charts/success_rate", 0.9, 2000)
+    w.close()
+    w = SummaryWriter(str(run), purge_step=1500)  # as the RL scripts resume
+    w.add_scalar("charts/SPS", 10.0, 1500)
+    w.close()
+    assert len(list(run.glob("events.out.tfevents.*"))) == 2
+    with caplog.at_level("WARNING"):
+        assert report.read_curve(run) == [(0, pytest.approx(0.1)), (1000, pytest.approx(0.2))]
+    assert not [r for r in caplog.records if "restart" in r.getMessage()]
+
+
 def test_default_marks_are_quarters_of_the_shortest_run(root):
     runs = report.find_runs(root)
     assert report.default_marks(runs) == [0, 250, 500, 750, 1000]  # lift hire seed 2 stops at 1000
