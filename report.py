@@ -245,12 +245,15 @@ def write_csv(rows, path):
 
 
 def mean_curve(seeds):
-    """(steps, mean, std, n) over the seeds on the union of their evaluation steps (each within its range).
+    """(steps, mean, std, n) over the seeds, on the union of their evaluation steps up to the shortest seed's end.
 
-    A step that only some seeds have reached (a run still going) is averaged over those, n says how many;
-    the std is the population one (ddof 0), the band the figure shades around the mean.
+    Every seed is interpolated at every step, so each point is a mean over all of them (n = the seed count).
+    Seeds end a few env steps apart (episodes end at different times), and a run still going ends earlier:
+    past the shortest seed's last evaluation the mean would be over fewer seeds and jump, so the curve stops
+    there. The std is the population one (ddof 0), the band the figure shades around the mean.
     """
-    steps = sorted({s for c in seeds.values() for s, _ in c})
+    end = min(c[-1][0] for c in seeds.values())
+    steps = sorted({s for c in seeds.values() for s, _ in c if s <= end})
     vals = np.array([[value_at(c, s) for s in steps] for c in seeds.values()])
     n = (~np.isnan(vals)).sum(0)
     keep = n > 0
@@ -286,7 +289,7 @@ def plot(runs, path, title="Success rate vs environment steps", ylabel="success 
         ax.xaxis.set_major_locator(MaxNLocator(nbins=6, steps=[1, 2, 2.5, 5, 10]))
         ax.xaxis.set_major_formatter(FuncFormatter(steps_label))
         ax.legend(loc="upper left", fontsize=8)
-    axes[0][0].set_ylabel(f"{ylabel} (mean ± std over seeds)")
+    axes[0][0].set_ylabel(f"{ylabel}\n(mean ± std over seeds)")
     fig.suptitle(title)
     fig.tight_layout()
     with atomic(path) as tmp:

@@ -132,14 +132,18 @@ def test_a_failed_write_keeps_the_last_good_file_and_leaves_no_temporary(tmp_pat
     ]
 
 
-def test_the_figure_band_is_the_mean_and_std_over_the_seeds_that_reached_each_step():
-    # hire seeds 1 and 2 of CURVES: both reached 0 and 1000, only seed 1 reached 2000
+def test_the_figure_band_is_the_mean_and_std_over_every_seed_up_to_the_shortest():
+    # hire seeds 1 and 2 of CURVES: both reached 0 and 1000, only seed 1 reached 2000: the curve stops at 1000
     seeds = {s: CURVES[("lift", "hire", s)] for s in (1, 2)}
     steps, mean, std, n = report.mean_curve(seeds)
-    assert steps.tolist() == [0, 1000, 2000]
-    assert n.tolist() == [2, 2, 1]
-    np.testing.assert_allclose(mean, [0.0, 0.5, 1.0])
-    np.testing.assert_allclose(std, [0.0, 0.0, 0.0])
+    assert steps.tolist() == [0, 1000]
+    assert n.tolist() == [2, 2]
+    np.testing.assert_allclose(mean, [0.0, 0.5])
+    np.testing.assert_allclose(std, [0.0, 0.0])
+    # seeds ending a few steps apart (as real runs do): the last point is the shorter one's, both seeds in it
+    steps, mean, _, n = report.mean_curve({1: [(0, 0.0), (1010, 0.2)], 2: [(0, 0.0), (990, 0.4)]})
+    assert steps.tolist() == [0, 990] and n.tolist() == [2, 2]
+    np.testing.assert_allclose(mean, [0.0, (0.2 * 990 / 1010 + 0.4) / 2])
     # sparse's three seeds: population std (ddof 0) of known values at every step
     seeds = {s: CURVES[("lift", "sparse", s)] for s in (1, 2, 3)}
     steps, mean, std, n = report.mean_curve(seeds)
