@@ -247,7 +247,8 @@ def write_csv(rows, path):
 def mean_curve(seeds):
     """(steps, mean, std, n) over the seeds, on the union of their evaluation steps up to the shortest seed's end.
 
-    Every seed is interpolated at every step, so each point is a mean over all of them (n = the seed count).
+    Every seed is interpolated at every step inside its own range, so each point is a mean over every seed
+    (n, the seeds with a value there, is the seed count unless a seed's first evaluation comes later than 0).
     Seeds end a few env steps apart (episodes end at different times), and a run still going ends earlier:
     past the shortest seed's last evaluation the mean would be over fewer seeds and jump, so the curve stops
     there. The std is the population one (ddof 0), the band the figure shades around the mean.
