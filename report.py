@@ -256,10 +256,9 @@ def mean_curve(seeds):
     end = min(c[-1][0] for c in seeds.values())
     steps = sorted({s for c in seeds.values() for s, _ in c if s <= end})
     vals = np.array([[value_at(c, s) for s in steps] for c in seeds.values()])
+    # every step is some seed's own evaluation, so n >= 1 everywhere
     n = (~np.isnan(vals)).sum(0)
-    keep = n > 0
-    vals = vals[:, keep]
-    return np.array(steps)[keep], np.nanmean(vals, 0), np.nanstd(vals, 0), n[keep]
+    return np.array(steps), np.nanmean(vals, 0), np.nanstd(vals, 0), n
 
 
 def plot(runs, path, title="Success rate vs environment steps", ylabel="success rate"):
