@@ -675,9 +675,13 @@ ACTION_DIM, CHUNK, FEATURE_DIM = 7, 8, 128
 def resolve_device(name="auto"):
     """--device: 'auto' (CUDA when available, else CPU), 'cpu', 'cuda' or 'cuda:N' -> torch.device.
 
-    A device this machine does not have is a ValueError with the fix in one line."""
+    CUDA always comes back indexed ('cuda' -> 'cuda:N', N the current device): torch.cuda.set_device and
+    the checkpoints' recorded device need the index. A device this machine does not have is a ValueError
+    with the fix in one line."""
+    if isinstance(name, torch.device):
+        name = str(name)
     if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+        name = "cuda" if torch.cuda.is_available() else "cpu"
     try:
         device = torch.device(name)
     except RuntimeError:
@@ -688,6 +692,8 @@ def resolve_device(name="auto"):
         raise ValueError(f"--device {name}: this machine has no CUDA device; use --device cpu (or auto)")
     if device.type == "cuda" and (device.index or 0) >= torch.cuda.device_count():
         raise ValueError(f"--device {name}: only {torch.cuda.device_count()} CUDA device(s) here")
+    if device.type == "cuda" and device.index is None:
+        device = torch.device("cuda", torch.cuda.current_device())
     return device
 
 
@@ -2060,6 +2066,22 @@ def new_release_policy(args, data, dataset_path):
     return cfg, model, norm
 
 
+def torch_rng_state(device):
+    """torch's random states that the BC loss draws from: the CPU's, and on CUDA the device's (its noise,
+    timesteps and dropout are drawn there). -> {"cpu": ByteTensor, "cuda": ByteTensor or None}."""
+    cuda = torch.cuda.get_rng_state(device) if device.type == "cuda" else None
+    return {"cpu": torch.get_rng_state(), "cuda": cuda}
+
+
+def set_torch_rng_state(state, device):
+    """Restore torch_rng_state(device). The device's stream continues only on a device of the same kind
+    (a CUDA stream cannot go on on a CPU, nor the other way); older checkpoints hold the CPU state alone."""
+    state = state if isinstance(state, dict) else {"cpu": state, "cuda": None}
+    torch.set_rng_state(state["cpu"])
+    if device.type == "cuda" and state["cuda"] is not None:
+        torch.cuda.set_rng_state(state["cuda"], device)
+
+
 def cosine_with_warmup(step, warmup, total):
     if step < warmup:
         return (step + 1) / warmup
@@ -2113,7 +2135,7 @@ def train(args):
         optim.load_state_dict(ckpt["optim"])
         sched.load_state_dict(ckpt["sched"])
         rng.bit_generator.state = ckpt["rng"]
-        torch.set_rng_state(ckpt["torch_rng"])
+        set_torch_rng_state(ckpt["torch_rng"], device)
         step = ckpt["step"]
         print(f"resumed {args.resume} at step {step}")
 
@@ -2149,7 +2171,7 @@ def train(args):
                 optim=optim.state_dict(),
                 sched=sched.state_dict(),
                 rng=rng.bit_generator.state,
-                torch_rng=torch.get_rng_state(),
+                torch_rng=torch_rng_state(device),
             ),
             path,
         )

@@ -152,8 +152,9 @@ class Args:
     """... decaying linearly to this share ..."""
     expert_share_iterations: int = 10_000
     """... over this many iterations"""
-    base_action_cache: bool = True
-    """reuse the (z, pi_b(s, z)) pairs computed when acting (off: fresh noises and base passes per update)"""
+    base_action_cache: Optional[bool] = None
+    """reuse the (z, pi_b(s, z)) pairs computed when acting; off: fresh noises and base passes at every
+    gradient step, as the releases (default: off, on at --cpu-scale, where it is measured harmless)"""
     eval_every: int = 200
     """evaluate every N iterations (0: only at the start and the end)"""
     eval_episodes: int = 100
@@ -210,12 +211,13 @@ class Args:
     """rho, weight of the online successes in B+ once there are any"""
     pos_offline_stride: int = 5
     """every N-th demo frame (first and last included) enters B+_off"""
-    pos_offline_max: int = 4096
-    """cap of B+_off (uniform subsample)"""
+    pos_offline_max: Optional[int] = None
+    """cap of B+_off (uniform subsample; 0: none). Default: none, as the release; 4096 at --cpu-scale (its
+    pixel_patches features take 0.6 MB a frame in memory)"""
     pos_online_capacity: int = 128
     """FIFO capacity of B+_on (terminal frames of successful training episodes)"""
-    neg_capacity: int = 128
-    """FIFO capacity of B- (the release used 1024 for tool_hang)"""
+    neg_capacity: Optional[int] = None
+    """FIFO capacity of B- (default: 128; 1024 for tool_hang, as the release)"""
     neg_frames_per_failure: int = 1
     """frames of a failed episode that enter B-: its last K chunk-boundary frames (K = 16 on the real robot)"""
     ref_samples: int = 0
@@ -223,9 +225,16 @@ class Args:
     sparse_successes: bool = False
     """the release's tool_hang option, as far as a replay that never relabels allows: the chunk in which
     success is detected stores the sparse reward only (the episode's earlier chunks were stored shaped)"""
-    terminal_potential: Literal["zero", "keep"] = "zero"
-    """zero: Phi of the state an episode ends in is 0, exact PBRS (Eq. 6 with Ng et al.'s absorbing state);
-    keep: Eq. 6 literally on the last chunk too, an end-of-episode bonus gamma Phi(s_T)"""
+    terminal_potential: Literal["zero", "keep"] = "keep"
+    """keep: Eq. 6 literally on the last chunk too (gamma Phi(s_T), as the release); zero: Phi of the state
+    an episode ends in is 0, exact PBRS (Ng et al.'s absorbing state; the end-of-episode bonus dropped)"""
+    shaping_scale: Literal["release", "appendix"] = "release"
+    """release: per chunk w_dense c (gamma^T_a Phi(s') - Phi(s)), c = ((n-1) T_a + 1) / (n T_a), the n-step
+    target the release's per-step shaping and overlapping chunks give (docs/DESIGN.md); appendix:
+    (w_dense / T_a)(gamma Phi(s') - Phi(s)), the formula as printed, ~7x weaker against the sparse reward"""
+    eval_feeds_buffers: bool = True
+    """evaluation episodes feed B- and B+_on, as in the release (the base policy's evaluation seeds B-
+    before the first update)"""
     encoder_batch: int = 64
     """frames per encoder forward pass"""
     feature_cache: str = "cache/hire_features"
@@ -249,6 +258,7 @@ CPU_SCALE = dict(
     eval_episodes=30,
     save_every=300,
     threads=1,  # with other processes on the cores, 2 torch threads ran ~10x slower than 1 (spin-waiting)
+    base_action_cache=True,  # 10 UNet passes on B x 20 noises per gradient step saved (README, CPU scale)
 )
 """What --cpu-scale changes (each logged as a departure from the paper's defaults)."""
 
@@ -259,6 +269,7 @@ TASK_DEFAULTS = {
     "policy": ("diffusion", {"tool_hang": "flow"}),
     "updates_per_iteration": (20, {"tool_hang": 10}),
     "bc_weight": (50.0, {"tool_hang": 100.0}),
+    "base_action_cache": (False, {}),  # the releases draw fresh noises at every gradient step
 }
 
 
@@ -791,9 +802,13 @@ ACTION_DIM, CHUNK, FEATURE_DIM = 7, 8, 128
 def resolve_device(name="auto"):
     """--device: 'auto' (CUDA when available, else CPU), 'cpu', 'cuda' or 'cuda:N' -> torch.device.
 
-    A device this machine does not have is a ValueError with the fix in one line."""
+    CUDA always comes back indexed ('cuda' -> 'cuda:N', N the current device): torch.cuda.set_device and
+    the checkpoints' recorded device need the index. A device this machine does not have is a ValueError
+    with the fix in one line."""
+    if isinstance(name, torch.device):
+        name = str(name)
     if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+        name = "cuda" if torch.cuda.is_available() else "cpu"
     try:
         device = torch.device(name)
     except RuntimeError:
@@ -804,6 +819,8 @@ def resolve_device(name="auto"):
         raise ValueError(f"--device {name}: this machine has no CUDA device; use --device cpu (or auto)")
     if device.type == "cuda" and (device.index or 0) >= torch.cuda.device_count():
         raise ValueError(f"--device {name}: only {torch.cuda.device_count()} CUDA device(s) here")
+    if device.type == "cuda" and device.index is None:
+        device = torch.device("cuda", torch.cuda.current_device())
     return device
 
 
@@ -2018,6 +2035,8 @@ class RewardRecipe:
     DEFAULTS = {
         "contrast_weight": (0.9, {"tool_hang": 0.3}),  # lambda (appendix "HiRE hyperparameters")
         "kappa_neg": lambda args: args.contrast_weight * args.kappa_pos,  # the paper's kappa- = lambda kappa+
+        "neg_capacity": (128, {"tool_hang": 1024}),  # experiment/tool_hang_finetune.yaml of the release
+        "pos_offline_max": lambda args: 4096 if args.cpu_scale else 0,  # the release: no cap
     }
 
     @staticmethod
@@ -2029,13 +2048,14 @@ class RewardRecipe:
         problems += check_range(args, ["pos_online_weight"], lo=0, hi=1)
         counts = [
             "pos_offline_stride",
-            "pos_offline_max",
             "pos_online_capacity",
             "neg_capacity",
             "neg_frames_per_failure",
             "encoder_batch",
         ]
-        problems += check_range(args, counts, lo=1) + check_range(args, ["ref_samples"], lo=0)
+        problems += check_range(args, counts, lo=1) + check_range(
+            args, ["ref_samples", "pos_offline_max"], lo=0
+        )
         if args.reward_mode not in REWARD_MODES:
             problems.append(f"--reward-mode {args.reward_mode}: choose from {', '.join(REWARD_MODES)}")
         weights = args.encoder_weights
@@ -2052,10 +2072,18 @@ class RewardRecipe:
         self.amp = self.device.type == "cuda"
         self.encoder = load_encoder(args.encoder, args.encoder_weights, base=base).to(self.device)
         self.cameras = list(expert.cameras)
+        dim = len(self.cameras) * self.encoder.num_patches * self.encoder.embed_dim
+        offline_rows = expert.num_chunks * CHUNK // args.pos_offline_stride + len(expert.names)  # about
+        rows = (
+            min(offline_rows, args.pos_offline_max or offline_rows)
+            + args.pos_online_capacity
+            + args.neg_capacity
+        )
+        self.dtype, why = feature_dtype(self.device, 4 * dim * rows)
         offline, goal = self.offline_references(expert)
-        offline, goal = offline.to(self.device), goal.to(self.device)
+        offline, goal = offline.to(self.device, self.dtype), goal.to(self.device, self.dtype)
         self.pos_buffer = PositiveBuffer(offline, args.pos_online_capacity)
-        self.neg_buffer = FeatureFIFO(args.neg_capacity, offline.shape[1], device=self.device)
+        self.neg_buffer = FeatureFIFO(args.neg_capacity, dim, self.device, self.dtype)
         self.goal = goal  # g* = last frame of the first demo: Phi_raw (raw-similarity mode and the figure)
         self.potential = HirePotential(
             self.pos_buffer,
@@ -2073,17 +2101,19 @@ class RewardRecipe:
         self.phi = torch.zeros(num_envs, device=self.device)  # Phi(s_t) of each env's frame, when observed
         self.history = [deque(maxlen=args.neg_frames_per_failure) for _ in range(num_envs)]
         self.w_dense, self.seconds, self.chunks, self.last = 1.0, 0.0, 0, {}
+        self.eval_frames = args.neg_frames_per_failure if args.eval_feeds_buffers else 0
+        self.episode_shaping = np.zeros(num_envs)  # shaping summed over each env's running episode
+        self.shaping_sums = deque(maxlen=100)  # |shaping summed over an episode|, the last 100 episodes
         print(
             f"HiRE: encoder {args.encoder} ({self.encoder.weights_source}), B+_off {len(offline)} frames, "
             f"kappa+ {args.kappa_pos}, kappa- {args.kappa_neg}, lambda {args.contrast_weight}, "
-            f"mode {self.mode}"
+            f"mode {self.mode}, feature store {str(self.dtype)[6:]} ({why})"
         )
 
     def encode(self, rgb):
-        """rgb uint8 [N, C, H, W, 3] -> flattened normalised patch features [N, C*P*D] bfloat16."""
-        return encode_states(
-            self.encoder, torch.as_tensor(np.asarray(rgb)), self.args.encoder_batch, self.amp
-        )
+        """rgb uint8 [N, C, H, W, 3] -> flattened normalised patch features [N, C*P*D] (the store's dtype)."""
+        rgb = torch.as_tensor(np.asarray(rgb))
+        return encode_states(self.encoder, rgb, self.args.encoder_batch, self.amp, self.dtype)
 
     def offline_references(self, expert):
         """B+_off features (and the goal g*), from the on-disk cache keyed by dataset, encoder and weights."""
@@ -2103,6 +2133,7 @@ class RewardRecipe:
                     hp.pos_offline_stride,
                     hp.pos_offline_max,
                     self.cameras,
+                    str(self.dtype),
                 ]
             )
             path = Path(hp.feature_cache) / f"{hashlib.sha256(key.encode()).hexdigest()[:16]}.pt"
@@ -2144,13 +2175,17 @@ class RewardRecipe:
         r_sparse_t = torch.as_tensor(r_sparse, device=self.device)
         ended = np.logical_or(terminated, truncated) if self.args.terminal_potential == "zero" else 0.0
         done = torch.as_tensor(ended, dtype=phi_next.dtype, device=self.device)
-        r = shaped_reward(
-            r_sparse_t, self.phi, phi_next, done, self.w_dense, self.args.gamma, CHUNK, self.mode
-        )
+        c, g = shaping_constants(self.args.shaping_scale, self.args.gamma, CHUNK, self.args.n_step)
+        r = shaped_reward(r_sparse_t, self.phi, phi_next, done, self.w_dense * c, g, self.mode)
         if self.args.sparse_successes:  # the success chunk only: earlier chunks are stored, never relabelled
             r = torch.where(torch.as_tensor(terminated, device=self.device), r_sparse_t, r)
         r = r.cpu()
-        self.last = {"hire/phi": phi_next.mean().item(), "hire/shaping": (r - r_sparse_t.cpu()).mean().item()}
+        shaping = (r - r_sparse_t.cpu()).numpy()
+        self.last = {"hire/phi": phi_next.mean().item(), "hire/shaping": float(shaping.mean())}
+        self.episode_shaping += shaping
+        for i in np.flatnonzero(np.logical_or(terminated, truncated)):
+            self.shaping_sums.append(abs(float(self.episode_shaping[i])))
+            self.episode_shaping[i] = 0.0
         for i in range(self.num_envs):
             self.history[i].append(x[i])
             if terminated[i]:  # the frame on which success was detected
@@ -2173,10 +2208,22 @@ class RewardRecipe:
         out["hire/neg_size"] = len(self.neg_buffer)
         out["hire/pos_offline_size"] = len(self.pos_buffer.offline)
         out["hire/seconds_per_chunk"] = self.seconds / max(1, self.chunks)
+        if self.shaping_sums:  # the log line's gate: this over mean |Q|
+            out["reward/episode_shaping_abs"] = float(np.mean(self.shaping_sums))
         return out
 
-    def on_evaluation(self, frames, success, writer, step):
-        """Phi_raw (similarity to g*) and Phi_HiRE along the first evaluation episode (the paper's landscape)."""
+    def on_evaluation(self, frames, success, writer, step, endings):
+        """Evaluation episodes feed B+_on (the success frame) and B- (the last K frames of a failure), as
+        the release's reward adapter does (--no-eval-feeds-buffers: not); then Phi_raw (similarity to g*)
+        and Phi_HiRE along the first evaluation episode (the paper's landscape), with the updated buffers."""
+        if endings:
+            x = self.encode(np.concatenate([last for _, last in endings]))
+            for won, last in endings:
+                x_ep, x = x[: len(last)], x[len(last) :]
+                if won:
+                    self.pos_buffer.add_online(x_ep[-1:])
+                else:
+                    self.neg_buffer.add(x_ep)
         if not frames:
             return
         x = self.encode(np.stack(frames))
@@ -2201,11 +2248,15 @@ class RewardRecipe:
             "phi": self.phi.cpu(),
             "w_dense": self.w_dense,
             "history": [torch.stack(list(h)).cpu() if h else None for h in self.history],
+            "episode_shaping": self.episode_shaping.copy(),
+            "shaping_sums": list(self.shaping_sums),
         }
 
     def load_state_dict(self, state):
         self.potential.load_state_dict(state["potential"])
         self.phi, self.w_dense = state["phi"].to(self.device).clone(), state["w_dense"]
+        self.episode_shaping = np.array(state.get("episode_shaping", np.zeros(self.num_envs)))
+        self.shaping_sums.extend(state.get("shaping_sums", []))
         for h, saved in zip(self.history, state["history"]):
             h.clear()
             h.extend([] if saved is None else list(saved.to(self.device)))
@@ -2220,50 +2271,78 @@ REWARD_MODES = ("hire", "positive-only", "no-pbrs", "raw-similarity")
 # ---------------------------------------------------------------- SHAPING (Eq. 6 with w = w_dense / T_a)
 
 
-def shaped_reward(
-    r_sparse,
-    phi,
-    phi_next,
-    done,
-    w_dense,
-    gamma,
-    chunk_len,
-    reward_mode,
-):
+def shaping_constants(scale, gamma, chunk_len, n_step):
+    """(weight c, discount g) of the per-chunk shaping w_dense c (g Phi(s') - Phi(s)) for --shaping-scale.
+
+    appendix: (1 / T_a, gamma), Eq. 6 with the appendix's w_dense / T_a, exact PBRS of the chunk MDP.
+    release: what the release's runs optimised, carried to this project's non-overlapping n-step target.
+    The release shapes every simulator step, w (gamma Phi_i - Phi_{i-1}) / T_a, and sums the undiscounted
+    rewards of the chunks starting at each of the (n - 1) T_a + 1 offsets of the n-step window, so a
+    slowly varying Phi enters as w (Phi_end - Phi_start) (each difference counted (n - 1) T_a + 1 times over
+    a window of n T_a steps) minus w (1 - gamma) ((n - 1) T_a + 1) mean(Phi). Matching both terms per chunk
+    gives c = ((n - 1) T_a + 1) / (n T_a) (33/40 at n = 5, T_a = 8) and g = gamma^T_a, the per-step
+    discount over a chunk (docs/DESIGN.md, "Shaping magnitude", derives it; tests check the sums).
+    """
+    if scale == "appendix":
+        return 1.0 / chunk_len, gamma
+    if scale == "release":
+        return ((n_step - 1) * chunk_len + 1) / (n_step * chunk_len), gamma**chunk_len
+    raise ValueError(f"shaping scale {scale!r}: release or appendix")
+
+
+def shaped_reward(r_sparse, phi, phi_next, done, weight, gamma, reward_mode):
     """Reward stored for one chunk transition s_t -> s_{t+h}; all arguments broadcast, e.g. [num_envs].
 
-    hire / positive-only: r_sparse + (w_dense / T_a) (gamma (1 - done) Phi(s_{t+h}) - Phi(s_t)) (Eq. 6),
-    exact PBRS of the chunk-level MDP the critic learns: gamma is the critic's per-chunk discount, and the
-    state an episode ends in (success or timeout, `done`: the critic does not bootstrap from it either) is
-    the absorbing state whose potential is 0 (Ng et al. 1999, whose invariance the paper claims). Pass
-    done = 0 everywhere for the literal Eq. 6 on the last chunk too (`--terminal-potential keep`).
-    no-pbrs / raw-similarity: r_sparse + (w_dense / T_a) Phi(s_{t+h}) (App. "Reward Composition").
+    hire / positive-only: r_sparse + weight (gamma (1 - done) Phi(s_{t+h}) - Phi(s_t)) (Eq. 6), weight =
+    w_dense c and gamma from shaping_constants. With the appendix's constants (w_dense / T_a, the critic's
+    per-chunk gamma) and done = 1 where an episode ends (`--terminal-potential zero`) it is exact PBRS of the
+    chunk-level MDP (the end state absorbing, potential 0; Ng et al. 1999). done = 0 everywhere is the
+    literal Eq. 6 on the last chunk too (`keep`, the release): + weight gamma Phi(s_T) at the end, a bonus
+    for ending in states that look like success.
+    no-pbrs / raw-similarity: r_sparse + weight Phi(s_{t+h}) (App. "Reward Composition").
     Pass as `phi` the value computed when s_t was observed (the previous transition's `phi_next`), not a
-    recomputation with newer buffers, so the discounted chunk sum telescopes: for fixed w over an episode
-    of K chunks, sum_k gamma^k r_k = sum_k gamma^k r_sparse_k - (w / T_a) Phi(s_0) (with done = 0 on the
-    last chunk: + (w / T_a) gamma^K Phi(s_K), an end-of-episode bonus that favours ending in states that
-    look like success, and so changes which policy is optimal).
+    recomputation with newer buffers, so the discounted chunk sum telescopes.
     """
     if reward_mode in ("hire", "positive-only"):
-        return r_sparse + (w_dense / chunk_len) * (gamma * (1 - done) * phi_next - phi)
+        return r_sparse + weight * (gamma * (1 - done) * phi_next - phi)
     if reward_mode in ("no-pbrs", "raw-similarity"):
-        return r_sparse + (w_dense / chunk_len) * phi_next
+        return r_sparse + weight * phi_next
     raise ValueError(f"reward_mode {reward_mode!r}: not one of {REWARD_MODES}")
 
 
 # ---------------------------------------------------------------- HiRE POTENTIAL (paper Eq. 5)
 
 
-def flatten_features(tokens):
-    """Patch tokens [B, C, P, D] of C cameras -> state features [B, C*P*D] bfloat16.
+def feature_dtype(device, store_bytes=0):
+    """(dtype, reason) of the reference store and Phi's products on `device`: bfloat16 where the hardware
+    multiplies it (CUDA; CPUs with AVX512-BF16 or AMX), else float32 while the float32 store
+    (`store_bytes` of it) takes under a quarter of the free memory. On a CPU without bf16 units torch
+    emulates the bf16 GEMM, several times slower than float32 (benchmarks/potential.py --store)."""
+    if device.type == "cuda":
+        return torch.bfloat16, "CUDA"
+    try:
+        info = Path("/proc/cpuinfo").read_text()
+        free = int(Path("/proc/meminfo").read_text().split("MemAvailable:")[1].split()[0]) * 1024
+    except (OSError, IndexError, ValueError):  # not Linux: no flags to read, float32 (no emulation risk)
+        return torch.float32, "CPU flags unknown"
+    flags = set(next((ln for ln in info.splitlines() if ln.startswith("flags")), "").split())
+    if flags & {"avx512_bf16", "amx_bf16"}:
+        return torch.bfloat16, "CPU with bf16 units"
+    if store_bytes > free / 4:
+        return torch.bfloat16, "CPU without bf16 units; a float32 store would not fit (emulated bf16)"
+    return torch.float32, "CPU without bf16 units"
+
+
+def flatten_features(tokens, dtype=torch.bfloat16):
+    """Patch tokens [B, C, P, D] of C cameras -> state features [B, C*P*D] in `dtype` (feature_dtype).
 
     Each token is L2-normalised and scaled by 1/sqrt(C*P), so the inner product of two flattened
     states is sim(s, g) = (1/C) sum_c (1/P) sum_p <u_cp(s), u_cp(g)>, the camera-averaged patch-averaged
-    cosine similarity of App. "HiRE reward". Stored in bfloat16 (half the memory; < 1e-3 error in sim).
+    cosine similarity of App. "HiRE reward". bfloat16 halves the memory (< 1e-3 error in sim).
     """
     b, c, p, d = tokens.shape
     u = F.normalize(tokens.float(), dim=-1) * (c * p) ** -0.5
-    return u.reshape(b, c * p * d).to(torch.bfloat16)
+    return u.reshape(b, c * p * d).to(dtype)
 
 
 def similarity(x, refs):
@@ -2279,6 +2358,8 @@ def similarity(x, refs):
     n, m = x.shape[0], refs.shape[0]
     if m == 0:
         return torch.empty(n, 0, dtype=torch.float32, device=x.device)
+    if refs.dtype == torch.float32:  # a float32 store (feature_dtype): one plain GEMM
+        return x.float() @ refs.to(x.device).T
     x = x.to(torch.bfloat16)
     rt = refs.to(x.device, torch.bfloat16).T
     if x.is_cuda:
@@ -2482,16 +2563,17 @@ class HirePotential:
 
 # ---------------------------------------------------------------- BUFFERS (B+ = B+_off mixed with B+_on, B-)
 class FeatureFIFO:
-    """First-in-first-out store of reference features: at most `capacity` rows [capacity, dim] bfloat16.
+    """First-in-first-out store of reference features: at most `capacity` rows [capacity, dim] (bfloat16 or
+    float32, feature_dtype).
 
     B+_on and B- of paper Sec. 4.2 (capacity 128; 1024 for tool_hang's B- in the release).
     Preallocated, so adding never reallocates; the oldest rows are overwritten first.
     """
 
-    def __init__(self, capacity, dim, device="cpu"):
+    def __init__(self, capacity, dim, device="cpu", dtype=torch.bfloat16):
         assert capacity > 0
         self.capacity, self.dim = capacity, dim
-        self.data = torch.zeros(capacity, dim, dtype=torch.bfloat16, device=device)
+        self.data = torch.zeros(capacity, dim, dtype=dtype, device=device)
         self.next = 0  # slot of the next write
         self.size = 0
         self.total_added = 0
@@ -2506,7 +2588,7 @@ class FeatureFIFO:
         feats = feats[-self.capacity :]  # of one oversized batch only the newest rows survive
         n = feats.shape[0]
         idx = (self.next + torch.arange(n)) % self.capacity
-        self.data[idx.to(self.data.device)] = feats.to(self.data.device, torch.bfloat16)
+        self.data[idx.to(self.data.device)] = feats.to(self.data.device, self.data.dtype)
         self.next = (self.next + n) % self.capacity
         self.size = min(self.size + n, self.capacity)
 
@@ -2534,7 +2616,7 @@ class FeatureFIFO:
 def offline_frame_indices(demo_lengths, stride=5, max_refs=4096):
     """(demo, frame) pairs of B+_off: every `stride`-th frame of each demo, first and last frame included.
 
-    Above `max_refs` (`--pos-offline-max`) the list is subsampled uniformly: evenly spaced over the
+    Above `max_refs` (`--pos-offline-max`; 0: no cap) the list is subsampled uniformly: evenly spaced over the
     concatenated list, so every demo and every phase keeps its share, deterministically.
     """
     pairs = []
@@ -2545,7 +2627,7 @@ def offline_frame_indices(demo_lengths, stride=5, max_refs=4096):
         if frames[-1] != length - 1:
             frames.append(length - 1)
         pairs += [(demo, t) for t in frames]
-    if len(pairs) > max_refs:
+    if max_refs and len(pairs) > max_refs:
         keep = np.round(np.linspace(0, len(pairs) - 1, max_refs)).astype(int)
         pairs = [pairs[i] for i in keep]
     return pairs
@@ -2559,8 +2641,8 @@ class PositiveBuffer:
     """
 
     def __init__(self, offline, online_capacity=128):
-        self.offline = offline.to(torch.bfloat16)
-        self.online = FeatureFIFO(online_capacity, offline.shape[1], device=offline.device)
+        self.offline = offline  # its dtype is the store's (feature_dtype)
+        self.online = FeatureFIFO(online_capacity, offline.shape[1], offline.device, offline.dtype)
 
     def __len__(self):
         return self.offline.shape[0] + len(self.online)
@@ -2579,8 +2661,8 @@ class PositiveBuffer:
         self.online.load_state_dict(state["online"])
 
 
-def encode_states(encoder, rgb, batch_size=64, amp_bf16=False):
-    """Camera frames [B, C, H, W, 3] uint8 -> state features [B, C*P*D] bfloat16 (flatten_features).
+def encode_states(encoder, rgb, batch_size=64, amp_bf16=False, dtype=torch.bfloat16):
+    """Camera frames [B, C, H, W, 3] uint8 -> state features [B, C*P*D] in `dtype` (flatten_features).
 
     One encoder for every camera, or one per camera (an encoder with `per_camera`, as base_resnet)."""
     rgb = torch.as_tensor(rgb)
@@ -2590,12 +2672,12 @@ def encode_states(encoder, rgb, batch_size=64, amp_bf16=False):
             torch.cat([enc.encode(rgb[i : i + batch_size, k], amp_bf16) for i in range(0, b, batch_size)])
             for k, enc in enumerate(encoder.per_camera)
         ]
-        return flatten_features(torch.stack(tokens, dim=1))
+        return flatten_features(torch.stack(tokens, dim=1), dtype)
     frames = rgb.reshape(b * c, *rgb.shape[2:])
     tokens = torch.cat(
         [encoder.encode(frames[i : i + batch_size], amp_bf16) for i in range(0, b * c, batch_size)]
     )
-    return flatten_features(tokens.reshape(b, c, *tokens.shape[1:]))
+    return flatten_features(tokens.reshape(b, c, *tokens.shape[1:]), dtype)
 
 
 # ==== END HIRE POTENTIAL ====
@@ -2641,9 +2723,14 @@ class FrozenPatchEncoder(nn.Module):
                 x, size=(self.image_size, self.image_size), mode=self.resize_mode, antialias=True
             )
             x = x.clamp_(0.0, 1.0)  # bicubic overshoots; a resized uint8 image cannot
-        mean = torch.tensor(self.mean, device=x.device).view(1, 3, 1, 1)
-        std = torch.tensor(self.std, device=x.device).view(1, 3, 1, 1)
-        return (x - mean) / std
+        return (x - self.pixel_mean) / self.pixel_std
+
+    def set_normaliser(self, mean, std, resize_mode):
+        """Per-channel mean and std (also as non-persistent buffers, so they sit on the encoder's device and
+        no batch makes them again) and the resize mode."""
+        self.mean, self.std, self.resize_mode = mean, std, resize_mode
+        self.register_buffer("pixel_mean", torch.tensor(mean).view(1, 3, 1, 1), persistent=False)
+        self.register_buffer("pixel_std", torch.tensor(std).view(1, 3, 1, 1), persistent=False)
 
     @torch.inference_mode()
     def encode(self, images, amp_bf16=False):
@@ -2779,7 +2866,7 @@ class DinoV2(FrozenPatchEncoder):
     ):
         super().__init__()
         self.image_size, self.patch_size, self.embed_dim = image_size, patch_size, embed_dim
-        self.mean, self.std, self.resize_mode = IMAGENET_MEAN, IMAGENET_STD, "bilinear"
+        self.set_normaliser(IMAGENET_MEAN, IMAGENET_STD, "bilinear")
         grid = self.pos_grid = pretrain_size // patch_size  # 37 for the 518 px pretraining resolution
         self.cls_token = nn.Parameter(torch.zeros(1, 1, embed_dim))
         self.pos_embed = nn.Parameter(torch.zeros(1, 1 + grid * grid, embed_dim))
@@ -2927,7 +3014,7 @@ class SiglipViT(FrozenPatchEncoder):
         super().__init__()
         self.image_size, self.patch_size, self.embed_dim = image_size, patch_size, embed_dim
         # SigLIP's processor: bicubic resize to 224 x 224 without crop, mean 0.5, std 0.5.
-        self.mean, self.std, self.resize_mode = (0.5, 0.5, 0.5), (0.5, 0.5, 0.5), "bicubic"
+        self.set_normaliser((0.5, 0.5, 0.5), (0.5, 0.5, 0.5), "bicubic")
         self.embeddings = SiglipEmbeddings(embed_dim, patch_size, (image_size // patch_size) ** 2)
         self.encoder = SiglipEncoder(embed_dim, depth, num_heads, mlp_dim)
         self.post_layernorm = nn.LayerNorm(embed_dim, eps=1e-6)
@@ -2954,9 +3041,8 @@ class PixelPatches(FrozenPatchEncoder):
     def __init__(self, image_size=224, patch_size=14):
         super().__init__()
         self.image_size, self.patch_size, self.embed_dim = image_size, patch_size, 3 * patch_size**2
-        self.mean, self.std, self.resize_mode = (0.0, 0.0, 0.0), (1.0, 1.0, 1.0), "bilinear"
+        self.set_normaliser((0.0, 0.0, 0.0), (1.0, 1.0, 1.0), "bilinear")
         self.weights_source = "none (pixel patches)"
-        self.register_buffer("device_probe", torch.empty(0), persistent=False)  # no weights, but a device
 
     def forward(self, x):
         patches = F.unfold(x, kernel_size=self.patch_size, stride=self.patch_size).transpose(1, 2)
@@ -2977,7 +3063,7 @@ class BaseResNetPatches(FrozenPatchEncoder):
         self.trunk = policy.encoders[camera_index].trunk
         self.size, self.crop = int(policy.cfg["image_size"]), int(policy.crop)
         self.image_size, self.embed_dim = self.crop, self.trunk.out_channels
-        self.mean, self.std, self.resize_mode = (0.5, 0.5, 0.5), (0.5, 0.5, 0.5), "none"
+        self.set_normaliser((0.5, 0.5, 0.5), (0.5, 0.5, 0.5), "none")
         with torch.no_grad():
             probe = torch.zeros(1, 3, self.crop, self.crop, device=next(self.trunk.parameters()).device)
             self.cells = tuple(self.trunk(probe).shape[-2:])
@@ -3022,6 +3108,14 @@ class BasePolicyPatches(nn.Module):
             f"the base policy's own BC-trained ResNet trunks (weights sha256 {digest.hexdigest()[:16]}; "
             "not a foundation model)"
         )
+
+    @property
+    def num_patches(self):  # per camera, as every encoder's
+        return self.per_camera[0].num_patches
+
+    @property
+    def embed_dim(self):
+        return self.per_camera[0].embed_dim
 
 
 # ---- safetensors: 8-byte little-endian header length, JSON header, raw little-endian tensor bytes ----
@@ -3238,16 +3332,19 @@ def load_encoder(name="dinov2_vits14", weights=None, download=True, base=None):
 
 # ==== DICE-RL UPDATES ====
 # ---------------------------------------------------------------- losses (DICE-RL, paper Sec. 4.2)
+def to_device(t, device):
+    """A CPU tensor on `device`; to CUDA through pinned memory, without blocking (no wait for the GPU)."""
+    return t.pin_memory().to(device, non_blocking=True) if device.type == "cuda" else t
+
+
 def to_torch(batch, device="cpu"):
-    """numpy batch -> float32 / bool / int64 tensors on `device`; to CUDA through pinned memory, without
-    blocking."""
+    """numpy batch -> float32 / bool / int64 tensors on `device`. float16 arrays (the base-action cache)
+    cross to the device as float16, half the bytes, and become float32 there."""
     device = resolve_device(device)
     out = {}
     for k, v in batch.items():
-        t = torch.from_numpy(
-            np.ascontiguousarray(v if v.dtype.kind != "f" else v.astype(np.float32, copy=False))
-        )
-        out[k] = t.pin_memory().to(device, non_blocking=True) if device.type == "cuda" else t
+        t = to_device(torch.from_numpy(np.ascontiguousarray(v)), device)
+        out[k] = t.float() if t.is_floating_point() else t
     return out
 
 
@@ -3256,10 +3353,10 @@ def next_noises(batch, args, base, gen):
     b, device = len(batch["ret"]), batch["ret"].device
     if args.base_action_cache:
         k = batch["base_next"].shape[1]  # J distinct of the K per row: the first J of a random permutation
-        pick = torch.rand((b, k), generator=gen).argsort(1)[:, : args.num_target_samples].to(device)
+        pick = to_device(torch.rand((b, k), generator=gen).argsort(1)[:, : args.num_target_samples], device)
         rows = torch.arange(b, device=device)[:, None]
         return chunk_noises(args.seed, batch["nid_next"], pick), batch["base_next"][rows, pick]
-    z = torch.randn((b, args.num_target_samples, NOISE_DIM), generator=gen).to(device)
+    z = to_device(torch.randn((b, args.num_target_samples, NOISE_DIM), generator=gen), device)
     return z, base_chunks(base, batch["s_next"], z)
 
 
@@ -3267,7 +3364,8 @@ def actor_noises(batch, args, base, gen):
     """(z, pi_b(s, z)) [B, 16, 56] for the actor loss: the cached 16 at s, or fresh ones."""
     if args.base_action_cache:
         return chunk_noises(args.seed, batch["nid"], batch["base"].shape[1]), batch["base"]
-    z = torch.randn((len(batch["ret"]), args.num_candidates, NOISE_DIM), generator=gen).to(batch["s"].device)
+    z = torch.randn((len(batch["ret"]), args.num_candidates, NOISE_DIM), generator=gen)
+    z = to_device(z, batch["s"].device)
     return z, base_chunks(base, batch["s"], z)
 
 
@@ -3287,16 +3385,18 @@ def critic_loss(critics, target, actor, batch, z_next, base_next):
 
 
 def actor_loss(actor, critics, batch, z, base_a, online, bc_weight):
-    """L = L_Q + beta * L_BC. L_Q = -mean min_i Q_i(s, A_k) over online rows / mean|Q| (detached);
-    L_BC = mean ||mu(s, z_k)||^2 over all rows. z, base_a [B, K, 56]; online [B] bool. -> (loss, L_Q, L_BC)."""
+    """L = L_Q + beta * L_BC, as both releases' `actor_loss` (distill_residual_rl.py) weigh them:
+    L_Q = -(1/B) sum_rows online * mean_k min_i Q_i(s, A_k) / mean|Q| over the online rows (detached): a mean
+    over the whole batch, so the online fraction f_online scales it (-f_online * mean_online(Q) / ...);
+    L_BC = mu(s, z_k)^2 averaged per element (over the 8 x 7 chunk), then over k and every row.
+    z, base_a [B, K, 56]; online [B] bool. -> (loss, L_Q, L_BC)."""
     cand, mu = candidate_chunks(actor, batch["s"], z, base_a)
     q = critics(batch["s"][:, None].expand(-1, z.shape[1], -1), cand).min(0).values  # [B, K]
-    # means over the online rows as masked sums (no boolean indexing: it would wait for the GPU)
+    # masked sums, not boolean indexing (which would wait for the GPU)
     w = online.to(q.dtype)[:, None].expand_as(q)
-    count = w.sum().clamp_min(1.0)
-    q_mean, q_abs = (q * w).sum() / count, (q.abs() * w).sum() / count  # both 0 without online rows
-    loss_q = -q_mean / q_abs.detach().clamp_min(1e-6)
-    loss_bc = (mu**2).sum(-1).mean()
+    q_abs = (q.abs() * w).sum() / w.sum().clamp_min(1.0)  # 0 without online rows
+    loss_q = -(q * w).mean() / q_abs.detach().clamp_min(1e-6)
+    loss_bc = (mu**2).mean()
     return loss_q + bc_weight * loss_bc, loss_q, loss_bc
 
 
@@ -3343,7 +3443,11 @@ class Learner:
         self.step(self.critic_optim, loss_c, self.critics.parameters())
         self.critic_updates += 1
         q = q.detach()
-        stats = {"losses/critic_loss": loss_c.detach(), "losses/q_mean": q.mean()}
+        stats = {
+            "losses/critic_loss": loss_c.detach(),
+            "losses/q_mean": q.mean(),
+            "losses/q_abs": q.abs().mean(),
+        }
         stats.update({"losses/q_min": q.min(), "losses/q_max": q.max()})
         if self.critic_updates % hp.actor_every == 0:
             z, base_a = actor_noises(batch, hp, base, gen)
@@ -3361,7 +3465,7 @@ class Learner:
             self.actor_updates += 1
             polyak(self.target, self.critics, hp.tau)
             stats.update({"losses/actor_loss": loss_a.detach(), "losses/actor_q_loss": loss_q.detach()})
-            stats["losses/residual_sq_norm"] = loss_bc.detach()
+            stats["losses/residual_rms"] = loss_bc.detach().sqrt()  # per chunk element, in action units
         stats["charts/learning_rate"] = self.critic_optim.param_groups[0]["lr"]
         return stats
 
@@ -3372,8 +3476,14 @@ class Learner:
         } | {"critic_updates": self.critic_updates, "actor_updates": self.actor_updates}
 
     def load_state_dict(self, d):
-        for k in ("actor", "critics", "target", "actor_optim", "critic_optim"):
+        for k in ("actor", "critics", "target"):
             getattr(self, k).load_state_dict(d[k])
+        for k in ("actor_optim", "critic_optim"):
+            # a saved optimiser's settings replace the new one's: 'fused' must stay this device's (a CPU
+            # checkpoint resumed on CUDA keeps the fused step; torch then puts Adam's step counts there)
+            fused = getattr(self, k).param_groups[0]["fused"]
+            groups = [g | {"fused": fused} for g in d[k]["param_groups"]]
+            getattr(self, k).load_state_dict(d[k] | {"param_groups": groups})
         self.critic_updates, self.actor_updates = d["critic_updates"], d["actor_updates"]
 
 
@@ -3385,10 +3495,9 @@ def sample_batch(online_replay, expert_replay, share, args, rng):
         expert_replay.sample(n_exp, args.n_step, args.gamma, rng, closed=True),
     ]
     batch = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
-    online = torch.zeros(args.batch_size, dtype=torch.bool)
-    online[: args.batch_size - n_exp] = True
     device = resolve_device(args.device)
-    return to_torch(batch, device), online.to(device)
+    online = torch.arange(args.batch_size, device=device) < args.batch_size - n_exp  # made there: no copy
+    return to_torch(batch, device), online
 
 
 # ==== END DICE-RL UPDATES ====
@@ -3470,11 +3579,17 @@ def reward_landscape(writer, tag, step, curves, success):
 
 class EpisodeRecorder:
     """on_step hook of run_episodes: the chunk-boundary frames (and video) of the first evaluation episode,
-    and the stages every episode reached (the envs' info["stages"], {stage: held at some step so far})."""
+    the stages every episode reached (the envs' info["stages"], {stage: held at some step so far}) and the
+    last `keep_last` chunk-boundary frames of every episode (the recipe's buffers may take them)."""
 
-    def __init__(self, first_seed):
+    def __init__(self, first_seed, keep_last=0):
         self.first_seed, self.frames, self.video, self.done = first_seed, [], [], False
         self.stages = {}  # episode seed -> {stage: reached}; a seed's last write is at its episode's end
+        self.keep_last, self.last = keep_last, {}  # episode seed -> deque of its latest frames
+
+    def endings(self, results):
+        """[(success, last frames [K, C, H, W, 3])] of run_episodes' results, in their (seed) order."""
+        return [(success, np.stack(self.last[seed])) for seed, success, *_ in results]
 
     def stage_fractions(self):
         """{stage: fraction of the recorded episodes that reached it}, in task order."""
@@ -3487,6 +3602,8 @@ class EpisodeRecorder:
                 self.stages[seed] = {
                     k: bool(v[i]) for k, v in info["stages"].items() if not k.startswith("_")
                 }
+            if seed is not None and self.keep_last:
+                self.last.setdefault(seed, deque(maxlen=self.keep_last)).append(np.array(obs["rgb"][i]))
         if self.done or current[0] != self.first_seed:
             self.done = self.done or bool(self.frames)
             return
@@ -3754,11 +3871,20 @@ class PhaseClock:
 
 
 def print_row(it, env_steps, sps, timers, stats, extra, total=None):
+    """One log line. With a shaping recipe it carries the gate: mean |shaping summed over an episode| (the
+    recipe's `reward/episode_shaping_abs`) over mean |Q| of the last batch: near 0 the shaping cannot
+    matter against the values the critic learns."""
     # ETA: the remaining iterations at this run's mean env steps per iteration and its current SPS
     eta = (total - it) * env_steps / max(1, it) / sps if total and sps > 0 else math.inf
     done = f" / {total} | ETA {duration(eta)}" if total else ""
+    nan = float("nan")
+    gate = ""
+    if "reward/episode_shaping_abs" in stats:
+        ratio = stats["reward/episode_shaping_abs"] / max(stats.get("losses/q_abs", nan), 1e-9)
+        gate = f" | shaping/|Q| {ratio:.3f}"
     print(
-        f"iter {it}{done} | env steps {env_steps} | SPS {sps:.0f} | {extra} | critic {stats.get('losses/critic_loss', float('nan')):.4f}"
+        f"iter {it}{done} | env steps {env_steps} | SPS {sps:.0f} | {extra} | critic {stats.get('losses/critic_loss', nan):.4f}"
+        f" | residual rms {stats.get('losses/residual_rms', nan):.4f}{gate}"
         f" | time env {timers['env']:.0f}s policy {timers['policy']:.0f}s update {timers['update']:.0f}s"
         f" reward {timers['reward']:.0f}s",
         flush=True,
@@ -3995,7 +4121,7 @@ def train(args):
         ChunkReplay.prune(replay_dir, segments)
 
     def run_evaluation(use_base=False):
-        recorder = EpisodeRecorder(args.seed + 10000)
+        recorder = EpisodeRecorder(args.seed + 10000, recipe.eval_frames)
         egen = torch.Generator().manual_seed(args.seed + iteration)  # own noises: training RNG untouched
 
         def policy_fn(s_eval):
@@ -4023,7 +4149,8 @@ def train(args):
             writer.add_scalar(f"{'stages_base' if use_base else 'stages'}/{name}", fraction, env_steps)
         if not use_base:
             writer.add_scalar("charts/eval_return", np.mean([r[3] for r in results]), env_steps)
-        recipe.on_evaluation(recorder.frames, bool(results[0][1]), writer, env_steps)
+        endings = recorder.endings(results) if recipe.eval_frames else []
+        recipe.on_evaluation(recorder.frames, bool(results[0][1]), writer, env_steps, endings)
         if args.capture_video and recorder.video:
             path = Path(f"videos/{run_name}/iter_{iteration}.npz")
             path.parent.mkdir(parents=True, exist_ok=True)

@@ -149,8 +149,9 @@ class Args:
     """... decaying linearly to this share ..."""
     expert_share_iterations: int = 10_000
     """... over this many iterations"""
-    base_action_cache: bool = True
-    """reuse the (z, pi_b(s, z)) pairs computed when acting (off: fresh noises and base passes per update)"""
+    base_action_cache: Optional[bool] = None
+    """reuse the (z, pi_b(s, z)) pairs computed when acting; off: fresh noises and base passes at every
+    gradient step, as the releases (default: off, on at --cpu-scale, where it is measured harmless)"""
     eval_every: int = 200
     """evaluate every N iterations (0: only at the start and the end)"""
     eval_episodes: int = 100
@@ -224,6 +225,7 @@ CPU_SCALE = dict(
     eval_episodes=30,
     save_every=300,
     threads=1,  # with other processes on the cores, 2 torch threads ran ~10x slower than 1 (spin-waiting)
+    base_action_cache=True,  # 10 UNet passes on B x 20 noises per gradient step saved (README, CPU scale)
 )
 """What --cpu-scale changes (each logged as a departure from the paper's defaults)."""
 
@@ -234,6 +236,7 @@ TASK_DEFAULTS = {
     "policy": ("diffusion", {"tool_hang": "flow"}),
     "updates_per_iteration": (20, {"tool_hang": 10}),
     "bc_weight": (50.0, {"tool_hang": 100.0}),
+    "base_action_cache": (False, {}),  # the releases draw fresh noises at every gradient step
 }
 
 
@@ -766,9 +769,13 @@ ACTION_DIM, CHUNK, FEATURE_DIM = 7, 8, 128
 def resolve_device(name="auto"):
     """--device: 'auto' (CUDA when available, else CPU), 'cpu', 'cuda' or 'cuda:N' -> torch.device.
 
-    A device this machine does not have is a ValueError with the fix in one line."""
+    CUDA always comes back indexed ('cuda' -> 'cuda:N', N the current device): torch.cuda.set_device and
+    the checkpoints' recorded device need the index. A device this machine does not have is a ValueError
+    with the fix in one line."""
+    if isinstance(name, torch.device):
+        name = str(name)
     if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+        name = "cuda" if torch.cuda.is_available() else "cpu"
     try:
         device = torch.device(name)
     except RuntimeError:
@@ -779,6 +786,8 @@ def resolve_device(name="auto"):
         raise ValueError(f"--device {name}: this machine has no CUDA device; use --device cpu (or auto)")
     if device.type == "cuda" and (device.index or 0) >= torch.cuda.device_count():
         raise ValueError(f"--device {name}: only {torch.cuda.device_count()} CUDA device(s) here")
+    if device.type == "cuda" and device.index is None:
+        device = torch.device("cuda", torch.cuda.current_device())
     return device
 
 
@@ -2445,7 +2454,7 @@ class RewardRecipe:
     def update(self, iteration, recent):
         return dict(self.last, **{"topreward/seconds_per_chunk": self.seconds / max(1, self.chunks)})
 
-    def on_evaluation(self, frames, success, writer, step):
+    def on_evaluation(self, frames, success, writer, step, endings):
         """l of every prefix of the first evaluation episode and the cumulative reward training would have
         given along it."""
         if not frames:
@@ -2477,16 +2486,19 @@ class RewardRecipe:
 
 # ==== DICE-RL UPDATES ====
 # ---------------------------------------------------------------- losses (DICE-RL, paper Sec. 4.2)
+def to_device(t, device):
+    """A CPU tensor on `device`; to CUDA through pinned memory, without blocking (no wait for the GPU)."""
+    return t.pin_memory().to(device, non_blocking=True) if device.type == "cuda" else t
+
+
 def to_torch(batch, device="cpu"):
-    """numpy batch -> float32 / bool / int64 tensors on `device`; to CUDA through pinned memory, without
-    blocking."""
+    """numpy batch -> float32 / bool / int64 tensors on `device`. float16 arrays (the base-action cache)
+    cross to the device as float16, half the bytes, and become float32 there."""
     device = resolve_device(device)
     out = {}
     for k, v in batch.items():
-        t = torch.from_numpy(
-            np.ascontiguousarray(v if v.dtype.kind != "f" else v.astype(np.float32, copy=False))
-        )
-        out[k] = t.pin_memory().to(device, non_blocking=True) if device.type == "cuda" else t
+        t = to_device(torch.from_numpy(np.ascontiguousarray(v)), device)
+        out[k] = t.float() if t.is_floating_point() else t
     return out
 
 
@@ -2495,10 +2507,10 @@ def next_noises(batch, args, base, gen):
     b, device = len(batch["ret"]), batch["ret"].device
     if args.base_action_cache:
         k = batch["base_next"].shape[1]  # J distinct of the K per row: the first J of a random permutation
-        pick = torch.rand((b, k), generator=gen).argsort(1)[:, : args.num_target_samples].to(device)
+        pick = to_device(torch.rand((b, k), generator=gen).argsort(1)[:, : args.num_target_samples], device)
         rows = torch.arange(b, device=device)[:, None]
         return chunk_noises(args.seed, batch["nid_next"], pick), batch["base_next"][rows, pick]
-    z = torch.randn((b, args.num_target_samples, NOISE_DIM), generator=gen).to(device)
+    z = to_device(torch.randn((b, args.num_target_samples, NOISE_DIM), generator=gen), device)
     return z, base_chunks(base, batch["s_next"], z)
 
 
@@ -2506,7 +2518,8 @@ def actor_noises(batch, args, base, gen):
     """(z, pi_b(s, z)) [B, 16, 56] for the actor loss: the cached 16 at s, or fresh ones."""
     if args.base_action_cache:
         return chunk_noises(args.seed, batch["nid"], batch["base"].shape[1]), batch["base"]
-    z = torch.randn((len(batch["ret"]), args.num_candidates, NOISE_DIM), generator=gen).to(batch["s"].device)
+    z = torch.randn((len(batch["ret"]), args.num_candidates, NOISE_DIM), generator=gen)
+    z = to_device(z, batch["s"].device)
     return z, base_chunks(base, batch["s"], z)
 
 
@@ -2526,16 +2539,18 @@ def critic_loss(critics, target, actor, batch, z_next, base_next):
 
 
 def actor_loss(actor, critics, batch, z, base_a, online, bc_weight):
-    """L = L_Q + beta * L_BC. L_Q = -mean min_i Q_i(s, A_k) over online rows / mean|Q| (detached);
-    L_BC = mean ||mu(s, z_k)||^2 over all rows. z, base_a [B, K, 56]; online [B] bool. -> (loss, L_Q, L_BC)."""
+    """L = L_Q + beta * L_BC, as both releases' `actor_loss` (distill_residual_rl.py) weigh them:
+    L_Q = -(1/B) sum_rows online * mean_k min_i Q_i(s, A_k) / mean|Q| over the online rows (detached): a mean
+    over the whole batch, so the online fraction f_online scales it (-f_online * mean_online(Q) / ...);
+    L_BC = mu(s, z_k)^2 averaged per element (over the 8 x 7 chunk), then over k and every row.
+    z, base_a [B, K, 56]; online [B] bool. -> (loss, L_Q, L_BC)."""
     cand, mu = candidate_chunks(actor, batch["s"], z, base_a)
     q = critics(batch["s"][:, None].expand(-1, z.shape[1], -1), cand).min(0).values  # [B, K]
-    # means over the online rows as masked sums (no boolean indexing: it would wait for the GPU)
+    # masked sums, not boolean indexing (which would wait for the GPU)
     w = online.to(q.dtype)[:, None].expand_as(q)
-    count = w.sum().clamp_min(1.0)
-    q_mean, q_abs = (q * w).sum() / count, (q.abs() * w).sum() / count  # both 0 without online rows
-    loss_q = -q_mean / q_abs.detach().clamp_min(1e-6)
-    loss_bc = (mu**2).sum(-1).mean()
+    q_abs = (q.abs() * w).sum() / w.sum().clamp_min(1.0)  # 0 without online rows
+    loss_q = -(q * w).mean() / q_abs.detach().clamp_min(1e-6)
+    loss_bc = (mu**2).mean()
     return loss_q + bc_weight * loss_bc, loss_q, loss_bc
 
 
@@ -2582,7 +2597,11 @@ class Learner:
         self.step(self.critic_optim, loss_c, self.critics.parameters())
         self.critic_updates += 1
         q = q.detach()
-        stats = {"losses/critic_loss": loss_c.detach(), "losses/q_mean": q.mean()}
+        stats = {
+            "losses/critic_loss": loss_c.detach(),
+            "losses/q_mean": q.mean(),
+            "losses/q_abs": q.abs().mean(),
+        }
         stats.update({"losses/q_min": q.min(), "losses/q_max": q.max()})
         if self.critic_updates % hp.actor_every == 0:
             z, base_a = actor_noises(batch, hp, base, gen)
@@ -2600,7 +2619,7 @@ class Learner:
             self.actor_updates += 1
             polyak(self.target, self.critics, hp.tau)
             stats.update({"losses/actor_loss": loss_a.detach(), "losses/actor_q_loss": loss_q.detach()})
-            stats["losses/residual_sq_norm"] = loss_bc.detach()
+            stats["losses/residual_rms"] = loss_bc.detach().sqrt()  # per chunk element, in action units
         stats["charts/learning_rate"] = self.critic_optim.param_groups[0]["lr"]
         return stats
 
@@ -2611,8 +2630,14 @@ class Learner:
         } | {"critic_updates": self.critic_updates, "actor_updates": self.actor_updates}
 
     def load_state_dict(self, d):
-        for k in ("actor", "critics", "target", "actor_optim", "critic_optim"):
+        for k in ("actor", "critics", "target"):
             getattr(self, k).load_state_dict(d[k])
+        for k in ("actor_optim", "critic_optim"):
+            # a saved optimiser's settings replace the new one's: 'fused' must stay this device's (a CPU
+            # checkpoint resumed on CUDA keeps the fused step; torch then puts Adam's step counts there)
+            fused = getattr(self, k).param_groups[0]["fused"]
+            groups = [g | {"fused": fused} for g in d[k]["param_groups"]]
+            getattr(self, k).load_state_dict(d[k] | {"param_groups": groups})
         self.critic_updates, self.actor_updates = d["critic_updates"], d["actor_updates"]
 
 
@@ -2624,10 +2649,9 @@ def sample_batch(online_replay, expert_replay, share, args, rng):
         expert_replay.sample(n_exp, args.n_step, args.gamma, rng, closed=True),
     ]
     batch = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
-    online = torch.zeros(args.batch_size, dtype=torch.bool)
-    online[: args.batch_size - n_exp] = True
     device = resolve_device(args.device)
-    return to_torch(batch, device), online.to(device)
+    online = torch.arange(args.batch_size, device=device) < args.batch_size - n_exp  # made there: no copy
+    return to_torch(batch, device), online
 
 
 # ==== END DICE-RL UPDATES ====
@@ -2709,11 +2733,17 @@ def reward_landscape(writer, tag, step, curves, success):
 
 class EpisodeRecorder:
     """on_step hook of run_episodes: the chunk-boundary frames (and video) of the first evaluation episode,
-    and the stages every episode reached (the envs' info["stages"], {stage: held at some step so far})."""
+    the stages every episode reached (the envs' info["stages"], {stage: held at some step so far}) and the
+    last `keep_last` chunk-boundary frames of every episode (the recipe's buffers may take them)."""
 
-    def __init__(self, first_seed):
+    def __init__(self, first_seed, keep_last=0):
         self.first_seed, self.frames, self.video, self.done = first_seed, [], [], False
         self.stages = {}  # episode seed -> {stage: reached}; a seed's last write is at its episode's end
+        self.keep_last, self.last = keep_last, {}  # episode seed -> deque of its latest frames
+
+    def endings(self, results):
+        """[(success, last frames [K, C, H, W, 3])] of run_episodes' results, in their (seed) order."""
+        return [(success, np.stack(self.last[seed])) for seed, success, *_ in results]
 
     def stage_fractions(self):
         """{stage: fraction of the recorded episodes that reached it}, in task order."""
@@ -2726,6 +2756,8 @@ class EpisodeRecorder:
                 self.stages[seed] = {
                     k: bool(v[i]) for k, v in info["stages"].items() if not k.startswith("_")
                 }
+            if seed is not None and self.keep_last:
+                self.last.setdefault(seed, deque(maxlen=self.keep_last)).append(np.array(obs["rgb"][i]))
         if self.done or current[0] != self.first_seed:
             self.done = self.done or bool(self.frames)
             return
@@ -2993,11 +3025,20 @@ class PhaseClock:
 
 
 def print_row(it, env_steps, sps, timers, stats, extra, total=None):
+    """One log line. With a shaping recipe it carries the gate: mean |shaping summed over an episode| (the
+    recipe's `reward/episode_shaping_abs`) over mean |Q| of the last batch: near 0 the shaping cannot
+    matter against the values the critic learns."""
     # ETA: the remaining iterations at this run's mean env steps per iteration and its current SPS
     eta = (total - it) * env_steps / max(1, it) / sps if total and sps > 0 else math.inf
     done = f" / {total} | ETA {duration(eta)}" if total else ""
+    nan = float("nan")
+    gate = ""
+    if "reward/episode_shaping_abs" in stats:
+        ratio = stats["reward/episode_shaping_abs"] / max(stats.get("losses/q_abs", nan), 1e-9)
+        gate = f" | shaping/|Q| {ratio:.3f}"
     print(
-        f"iter {it}{done} | env steps {env_steps} | SPS {sps:.0f} | {extra} | critic {stats.get('losses/critic_loss', float('nan')):.4f}"
+        f"iter {it}{done} | env steps {env_steps} | SPS {sps:.0f} | {extra} | critic {stats.get('losses/critic_loss', nan):.4f}"
+        f" | residual rms {stats.get('losses/residual_rms', nan):.4f}{gate}"
         f" | time env {timers['env']:.0f}s policy {timers['policy']:.0f}s update {timers['update']:.0f}s"
         f" reward {timers['reward']:.0f}s",
         flush=True,
@@ -3234,7 +3275,7 @@ def train(args):
         ChunkReplay.prune(replay_dir, segments)
 
     def run_evaluation(use_base=False):
-        recorder = EpisodeRecorder(args.seed + 10000)
+        recorder = EpisodeRecorder(args.seed + 10000, recipe.eval_frames)
         egen = torch.Generator().manual_seed(args.seed + iteration)  # own noises: training RNG untouched
 
         def policy_fn(s_eval):
@@ -3262,7 +3303,8 @@ def train(args):
             writer.add_scalar(f"{'stages_base' if use_base else 'stages'}/{name}", fraction, env_steps)
         if not use_base:
             writer.add_scalar("charts/eval_return", np.mean([r[3] for r in results]), env_steps)
-        recipe.on_evaluation(recorder.frames, bool(results[0][1]), writer, env_steps)
+        endings = recorder.endings(results) if recipe.eval_frames else []
+        recipe.on_evaluation(recorder.frames, bool(results[0][1]), writer, env_steps, endings)
         if args.capture_video and recorder.video:
             path = Path(f"videos/{run_name}/iter_{iteration}.npz")
             path.parent.mkdir(parents=True, exist_ok=True)

@@ -14,6 +14,7 @@ Prints one table: seconds per iteration for each component and script, and env s
 """
 
 import argparse
+import dataclasses
 import sys
 import time
 import warnings
@@ -86,7 +87,7 @@ def main():
     cfg = dict(policy="diffusion", cameras=CAMERAS, image_size=IMAGE, crop_ratio=0.9, resnet_width=64,
                unet_base=128, ddpm_steps=50, ddim_steps=10, flow_steps=20)  # fmt: skip
     base = rl.BasePolicy(cfg).eval().requires_grad_(False).to(device)
-    args = rl.Args(device=str(device), compile=False, bc_weight=50.0)
+    args = rl.Args(device=str(device), compile=False, bc_weight=50.0, base_action_cache=False)  # the default
     learner = rl.Learner(args, base.state_dim)
     gen = torch.Generator().manual_seed(0)
     rgb = rng.integers(0, 256, (NUM_ENVS, len(CAMERAS), IMAGE, IMAGE, 3), dtype=np.uint8)
@@ -123,14 +124,26 @@ def main():
         for b, online in batches:
             lrn.update(b, online, base, gen)
 
+    # the base-action cache (--base-action-cache, the CPU-scale default) against the paper scale's fresh
+    # noises and base passes at every gradient step (16 per s for the actor, 4 per s' for the target)
+    cached = rl.Learner(dataclasses.replace(args, base_action_cache=True), base.state_dim)
+    if warm:
+        updates(cached)
+    rows[f"update: {a.updates} gradient steps (eager, base-action cache)"], _ = timed(
+        lambda: updates(cached), device
+    )
     if warm:
         updates(learner)
-    rows[f"update: {a.updates} gradient steps (eager)"], _ = timed(lambda: updates(learner), device)
+    rows[f"update: {a.updates} gradient steps (eager, fresh noises)"], _ = timed(
+        lambda: updates(learner), device
+    )
     if a.compile:
-        compiled = rl.Learner(rl.Args(device=str(device), compile=True, bc_weight=50.0), base.state_dim)
+        compiled = rl.Learner(dataclasses.replace(args, compile=True), base.state_dim)
         t_first, _ = timed(lambda: updates(compiled), device)
         print(f"torch.compile: first {a.updates} steps (compilation) {t_first:.1f} s", flush=True)
-        rows[f"update: {a.updates} gradient steps (compiled)"], _ = timed(lambda: updates(compiled), device)
+        rows[f"update: {a.updates} gradient steps (compiled, fresh noises)"], _ = timed(
+            lambda: updates(compiled), device
+        )
 
     # ---------------------------------------------------------------- HiRE reward
     with warnings.catch_warnings():

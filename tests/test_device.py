@@ -90,7 +90,9 @@ def test_overlap_stales_the_replay_by_exactly_one_chunk(trained, tmp_path):
 
 
 def test_learner_checkpoint_loads_on_a_fresh_learner_with_map_location(tmp_path):
-    args = rl.Args(bc_weight=50.0, hidden_dim=16, num_critics=3, device="cpu", actor_every=1)
+    args = rl.Args(
+        base_action_cache=True, bc_weight=50.0, hidden_dim=16, num_critics=3, device="cpu", actor_every=1
+    )
     lrn = rl.Learner(args, 20)
     lrn.update(random_batch(20), torch.ones(8, dtype=torch.bool), None, torch.Generator().manual_seed(0))
     torch.save(lrn.state_dict(), tmp_path / "l.pt")
@@ -104,11 +106,82 @@ def test_learner_checkpoint_loads_on_a_fresh_learner_with_map_location(tmp_path)
         assert torch.equal(v, fresh.critics.state_dict()[k])
 
 
+def test_learner_resume_keeps_this_devices_fused_adam(tmp_path):
+    """A checkpoint of an unfused (CPU) optimiser resumed where Adam is fused (CUDA) stays fused: the
+    saved settings would otherwise replace the new ones. Fused Adam also runs on the CPU, so this is real."""
+    args = rl.Args(
+        base_action_cache=True, bc_weight=50.0, hidden_dim=16, num_critics=3, device="cpu", actor_every=1
+    )
+    gen = torch.Generator().manual_seed(0)
+    lrn = rl.Learner(args, 20)
+    lrn.update(random_batch(20), torch.ones(8, dtype=torch.bool), None, gen)
+    fused = rl.Learner(args, 20)
+    for optim in (fused.actor_optim, fused.critic_optim):
+        for group in optim.param_groups:
+            group["fused"] = True  # as a CUDA learner builds it
+    fused.load_state_dict(lrn.state_dict())
+    for optim in (fused.actor_optim, fused.critic_optim):
+        assert all(g["fused"] for g in optim.param_groups)
+        assert all(s["step"].dtype == torch.float32 for s in optim.state.values())
+    fused.update(random_batch(20, seed=1), torch.ones(8, dtype=torch.bool), None, gen)  # the fused step runs
+    back = rl.Learner(args, 20)
+    back.load_state_dict(fused.state_dict())  # and a fused checkpoint resumes unfused on the CPU
+    assert not any(g["fused"] for g in back.actor_optim.param_groups)
+
+
+def test_batches_cross_to_the_device_in_their_storage_dtype():
+    """to_torch: the float16 base-action cache arrives as float32 with the same values; float64 -> float32."""
+    cache = np.random.default_rng(0).uniform(-1, 1, (4, 16, 56)).astype(np.float16)
+    out = rl.to_torch({"base": cache, "ret": np.ones(4), "done": np.zeros(4, bool)})
+    assert out["base"].dtype == torch.float32 and torch.equal(out["base"], torch.from_numpy(cache).float())
+    assert out["ret"].dtype == torch.float32 and out["done"].dtype == torch.bool
+
+
+def test_bc_random_state_round_trips_and_reads_old_checkpoints():
+    import bc_pretrain as bc
+
+    cpu = torch.device("cpu")
+    state = bc.torch_rng_state(cpu)
+    assert state["cuda"] is None  # a CPU run has no device stream; on CUDA it is saved beside the CPU's
+    first = torch.rand(5)
+    bc.set_torch_rng_state(state, cpu)
+    assert torch.equal(torch.rand(5), first)
+    bc.set_torch_rng_state(state["cpu"], cpu)  # a checkpoint from before: the CPU state alone
+    assert torch.equal(torch.rand(5), first)
+
+
+def test_float32_store_is_chosen_without_bf16_units_and_is_exact(monkeypatch, tmp_path):
+    """feature_dtype reads the CPU's flags; a float32 store gives Phi's products in one float32 GEMM."""
+    cpuinfo, meminfo = tmp_path / "cpuinfo", tmp_path / "meminfo"
+    meminfo.write_text("MemTotal: 1000 kB\nMemAvailable: 4000000 kB\n")
+    real_path = hire.Path
+    files = {"/proc/cpuinfo": cpuinfo, "/proc/meminfo": meminfo}
+    monkeypatch.setattr(hire, "Path", lambda p: real_path(files.get(str(p), p)))
+    for flags, store, dtype in [
+        ("fpu avx2 fma", 0, torch.float32),
+        ("fpu avx2 avx512_bf16", 0, torch.bfloat16),
+        ("fpu avx2 amx_bf16 amx_tile", 0, torch.bfloat16),
+        ("fpu avx2 fma", 4 * 10**9, torch.bfloat16),  # 4 GB of float32 store, 4 GB free: bf16 after all
+    ]:
+        cpuinfo.write_text(f"processor: 0\nflags\t\t: {flags}\n")
+        assert hire.feature_dtype(torch.device("cpu"), store)[0] == dtype, flags
+    g = torch.Generator().manual_seed(3)
+    x = torch.nn.functional.normalize(torch.randn(4, 300, generator=g), dim=1)
+    refs = torch.nn.functional.normalize(x[:1] + 0.2 * torch.randn(9, 300, generator=g), dim=1)
+    fifo = hire.FeatureFIFO(16, 300, dtype=torch.float32)
+    fifo.add(refs)
+    got = hire.similarity(x, fifo.features())
+    assert fifo.features().dtype == torch.float32
+    assert (got.double() - x.double() @ refs.double().T).abs().max() < 1e-6
+
+
 # ---------------------------------------------------------------- speed-ups that keep results
 def test_actor_pass_accumulates_no_critic_weight_gradients():
     """One update with an actor step: every critic parameter receives exactly one gradient (the critic
     loss's); the actor still gets its gradient through the critics."""
-    lrn = rl.Learner(rl.Args(bc_weight=50.0, hidden_dim=16, num_critics=3, actor_every=1), 20)
+    lrn = rl.Learner(
+        rl.Args(base_action_cache=True, bc_weight=50.0, hidden_dim=16, num_critics=3, actor_every=1), 20
+    )
     torch.nn.init.normal_(lrn.actor.net[-1].weight, std=0.01)
     calls = {id(p): 0 for p in lrn.critics.parameters()}
     hooks = [
@@ -126,7 +199,7 @@ def test_actor_pass_accumulates_no_critic_weight_gradients():
 
 
 def test_actor_loss_gradient_is_unchanged_by_freezing_the_critics():
-    lrn = rl.Learner(rl.Args(bc_weight=50.0, hidden_dim=16, num_critics=3), 20)
+    lrn = rl.Learner(rl.Args(base_action_cache=True, bc_weight=50.0, hidden_dim=16, num_critics=3), 20)
     torch.nn.init.normal_(lrn.actor.net[-1].weight, std=0.01)
     batch, online = random_batch(20), torch.arange(8) < 5
     z = rl.chunk_noises(1, batch["nid"], 16)
@@ -178,8 +251,18 @@ def test_potential_on_similar_frames_equals_float64():
 @cuda
 def test_cuda_learner_update_matches_cpu():
     torch.backends.cuda.matmul.allow_tf32 = False
-    cpu = rl.Learner(rl.Args(bc_weight=50.0, hidden_dim=64, num_critics=4, actor_every=1, device="cpu"), 20)
-    gpu = rl.Learner(rl.Args(bc_weight=50.0, hidden_dim=64, num_critics=4, actor_every=1, device="cuda"), 20)
+    cpu = rl.Learner(
+        rl.Args(
+            base_action_cache=True, bc_weight=50.0, hidden_dim=64, num_critics=4, actor_every=1, device="cpu"
+        ),
+        20,
+    )
+    gpu = rl.Learner(
+        rl.Args(
+            base_action_cache=True, bc_weight=50.0, hidden_dim=64, num_critics=4, actor_every=1, device="cuda"
+        ),
+        20,
+    )
     gpu.load_state_dict(cpu.state_dict())
     online = torch.arange(8) < 6
     out = []
@@ -196,11 +279,18 @@ def test_cuda_learner_update_matches_cpu():
 
 @cuda
 def test_cuda_checkpoint_loads_on_cpu(tmp_path):
-    gpu = rl.Learner(rl.Args(bc_weight=50.0, hidden_dim=16, num_critics=3, device="cuda", actor_every=1), 20)
+    gpu = rl.Learner(
+        rl.Args(
+            base_action_cache=True, bc_weight=50.0, hidden_dim=16, num_critics=3, device="cuda", actor_every=1
+        ),
+        20,
+    )
     gpu.update(random_batch(20, device="cuda"), torch.ones(8, dtype=torch.bool, device="cuda"), None,
                torch.Generator().manual_seed(0))  # fmt: skip
     rl.save_atomic(gpu.state_dict(), tmp_path / "g.pt")
-    cpu = rl.Learner(rl.Args(bc_weight=50.0, hidden_dim=16, num_critics=3, device="cpu"), 20)
+    cpu = rl.Learner(
+        rl.Args(base_action_cache=True, bc_weight=50.0, hidden_dim=16, num_critics=3, device="cpu"), 20
+    )
     cpu.load_state_dict(torch.load(tmp_path / "g.pt", map_location="cpu", weights_only=False))
     for k, v in gpu.critics.state_dict().items():
         assert torch.equal(cpu.critics.state_dict()[k], v.cpu())
@@ -227,7 +317,9 @@ def test_cuda_similarity_and_base_policy_match_cpu():
 
 @cuda
 def test_cuda_compiled_learner_matches_eager():
-    args = rl.Args(bc_weight=50.0, hidden_dim=64, num_critics=4, actor_every=1, device="cuda")
+    args = rl.Args(
+        base_action_cache=True, bc_weight=50.0, hidden_dim=64, num_critics=4, actor_every=1, device="cuda"
+    )
     eager, compiled = rl.Learner(args, 20), rl.Learner(rl.Args(**vars(args) | {"compile": True}), 20)
     compiled.load_state_dict(eager.state_dict())
     online = torch.ones(8, dtype=torch.bool, device="cuda")

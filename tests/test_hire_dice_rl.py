@@ -819,13 +819,13 @@ def test_shaping_telescopes_over_an_episode():
         w, gamma, t_a = 0.7, 0.99, 8
         disc = gamma ** torch.arange(episode_len, dtype=torch.float64)
         sparse_return = (disc * r_sparse).sum()
-        r = shaped_reward(r_sparse, phi[:-1], phi[1:], done, w, gamma, t_a, "hire")
+        r = shaped_reward(r_sparse, phi[:-1], phi[1:], done, w / t_a, gamma, "hire")
         torch.testing.assert_close((disc * r).sum(), sparse_return - (w / t_a) * phi[0], rtol=0, atol=1e-12)
-        keep = shaped_reward(r_sparse, phi[:-1], phi[1:], 0.0, w, gamma, t_a, "hire")
+        keep = shaped_reward(r_sparse, phi[:-1], phi[1:], 0.0, w / t_a, gamma, "hire")
         rhs = sparse_return + (w / t_a) * (gamma**episode_len * phi[-1] - phi[0])
         torch.testing.assert_close((disc * keep).sum(), rhs, rtol=0, atol=1e-12)
         torch.testing.assert_close(r[:-1], keep[:-1])  # only the last chunk differs
-        no_pbrs = shaped_reward(r_sparse, phi[:-1], phi[1:], done, w, gamma, t_a, "no-pbrs")
+        no_pbrs = shaped_reward(r_sparse, phi[:-1], phi[1:], done, w / t_a, gamma, "no-pbrs")
         torch.testing.assert_close(no_pbrs, r_sparse + (w / t_a) * phi[1:])
         assert abs((disc * no_pbrs).sum() - rhs) > 1e-3  # direct addition does not telescope
 
@@ -844,7 +844,7 @@ def test_the_end_state_cannot_buy_return_so_the_sparse_optimum_stays_optimal():
         phi = torch.cat([start, torch.tensor([end], dtype=torch.float64)])
         for mode, d in (("zero", done), ("keep", 0.0)):
             r = shaped_reward(
-                torch.zeros(k, dtype=torch.float64), phi[:-1], phi[1:], d, w, gamma, t_a, "hire"
+                torch.zeros(k, dtype=torch.float64), phi[:-1], phi[1:], d, w / t_a, gamma, "hire"
             )
             returns[mode, end] = float((disc * r).sum())
     assert returns["zero", 0.9] == pytest.approx(returns["zero", -0.8], abs=1e-12)
@@ -852,16 +852,16 @@ def test_the_end_state_cannot_buy_return_so_the_sparse_optimum_stays_optimal():
 
 
 def test_shaped_reward_modes_and_w_dense():
-    assert shaped_reward(1.0, 0.2, 0.5, 0.0, 0.8, 0.99, 8, "hire") == pytest.approx(
+    assert shaped_reward(1.0, 0.2, 0.5, 0.0, 0.1, 0.99, "hire") == pytest.approx(
         1.0 + 0.1 * (0.99 * 0.5 - 0.2)
     )
-    assert shaped_reward(1.0, 0.2, 0.5, 1.0, 0.8, 0.99, 8, "hire") == pytest.approx(1.0 - 0.1 * 0.2)
-    assert shaped_reward(0.0, 0.2, 0.5, 0.0, 0.8, 0.99, 8, "positive-only") == pytest.approx(
+    assert shaped_reward(1.0, 0.2, 0.5, 1.0, 0.1, 0.99, "hire") == pytest.approx(1.0 - 0.1 * 0.2)
+    assert shaped_reward(0.0, 0.2, 0.5, 0.0, 0.1, 0.99, "positive-only") == pytest.approx(
         0.1 * (0.99 * 0.5 - 0.2)
     )
-    assert shaped_reward(0.0, 0.2, 0.5, 1.0, 0.8, 0.99, 8, "raw-similarity") == pytest.approx(0.1 * 0.5)
+    assert shaped_reward(0.0, 0.2, 0.5, 1.0, 0.1, 0.99, "raw-similarity") == pytest.approx(0.1 * 0.5)
     with pytest.raises(ValueError, match="sparse"):
-        shaped_reward(0.0, 0.2, 0.5, 0.0, 0.8, 0.99, 8, "sparse")
+        shaped_reward(0.0, 0.2, 0.5, 0.0, 0.1, 0.99, "sparse")
 
 
 # ---------------------------------------------------------------- the recipe on the real pipeline
@@ -877,7 +877,9 @@ def recipe_parts(trained, tmp_path):
 
 def test_recipe_buffers_shaping_and_resume(recipe_parts, capsys, tmp_path):
     args, base, expert = recipe_parts
-    recipe = hp.RewardRecipe(args, 2, base, expert)
+    recipe = hp.RewardRecipe(
+        dataclasses.replace(args, terminal_potential="zero", shaping_scale="appendix"), 2, base, expert
+    )
     assert args.contrast_weight == 0.9 and len(recipe.pos_buffer.offline) == 10  # 45 frames: 0, 5, .., 40, 44
     rng = np.random.default_rng(0)
     frames = lambda: {"rgb": rng.integers(0, 256, (2, 2, 32, 32, 3), dtype=np.uint8)}  # noqa: E731
@@ -890,16 +892,18 @@ def test_recipe_buffers_shaping_and_resume(recipe_parts, capsys, tmp_path):
     # both episodes end (a success, a timeout): the end state's potential is 0, r = r_sparse - Phi(s_t) / T_a
     np.testing.assert_allclose(r, np.array([1.0, 0.0]) - phi0.numpy() / 8, rtol=1e-5, atol=1e-6)
     assert np.abs(phi1.numpy()).min() > 1e-3  # so the literal Eq. 6 would have differed
-    keep = hp.RewardRecipe(dataclasses.replace(args, terminal_potential="keep"), 2, base, expert)
+    keep = hp.RewardRecipe(args, 2, base, expert)  # the defaults: the release's magnitude, Phi(s_T) kept
     keep.reset(obs, np.array([True, True]))
     r_keep = keep(nxt, np.array([1.0, 0.0]), np.array([True, False]), np.array([False, True]))
-    expected = hp.shaped_reward(torch.tensor([1.0, 0.0]), phi0, phi1, 0.0, 1.0, args.gamma, 8, "hire")
+    c, g = hp.shaping_constants("release", args.gamma, 8, args.n_step)
+    assert (c, g) == (pytest.approx(33 / 40), pytest.approx(0.99**8))
+    expected = hp.shaped_reward(torch.tensor([1.0, 0.0]), phi0, phi1, 0.0, c, g, "hire")
     np.testing.assert_allclose(r_keep, expected.numpy(), rtol=1e-5, atol=1e-6)
     assert len(recipe.pos_buffer.online) == 1 and len(recipe.neg_buffer) == 1  # success -> B+, timeout -> B-
     assert recipe.update(0, [1.0, 0.0, 0.0, 0.0])["hire/w_dense"] == pytest.approx(0.75)
     assert recipe.update(0, [])["hire/w_dense"] == 1.0
     writer = _NullWriter(tmp_path)
-    recipe.on_evaluation([nxt["rgb"][0], obs["rgb"][0]], True, writer, 0)  # evaluation feeds no buffer
+    recipe.on_evaluation([nxt["rgb"][0], obs["rgb"][0]], True, writer, 0, [])  # no episode endings given
     png = tmp_path / "hire_reward_landscape_0.png"  # the landscape figure, beside the run's checkpoint
     assert writer.images == ["hire/reward_landscape"] and png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert len(recipe.pos_buffer.online) == 1 and len(recipe.neg_buffer) == 1

@@ -135,7 +135,7 @@ def test_episode_editing_follows_the_formula(setup):
     phi_before = hire.potential(x)  # the buffers before the episode edits them
     r, phi, w = hire.edit(bad, success=False)
     end = torch.tensor([0.0, 0.0, 0.0, 1.0])  # the episode's last chunk: potential 0 at its end
-    want = ry.shaped_reward(torch.zeros(4), phi_before[:-1], phi_before[1:], end, 0.0, args.gamma, 8, "hire")
+    want = ry.shaped_reward(torch.zeros(4), phi_before[:-1], phi_before[1:], end, 0.0, args.gamma, "hire")
     np.testing.assert_allclose(r, want.numpy(), atol=1e-6)  # w_dense = 1 - 1/1 = 0 after one success
     assert w == 0.0 and len(hire.neg_buffer) == 2 and hire.w_dense == 0.5
     torch.testing.assert_close(hire.neg_buffer.ordered(), x[-2:])

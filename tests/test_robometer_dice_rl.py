@@ -245,7 +245,7 @@ def test_recipe_queries_every_n_chunks_and_at_episode_end(stub, tmp_path):
     writer = types.SimpleNamespace(images=[], scalars=[], log_dir=str(tmp_path))
     writer.add_image = lambda tag, img, step, dataformats: writer.images.append((tag, img.shape, img.dtype))
     writer.add_scalar = lambda tag, v, step: writer.scalars.append(tag)
-    recipe.on_evaluation([obs_at(t)["rgb"][0] for t in range(8)], True, writer, 0)
+    recipe.on_evaluation([obs_at(t)["rgb"][0] for t in range(8)], True, writer, 0, [])
     assert writer.images == [("robometer/reward_landscape", (360, 640, 3), np.uint8)]
     assert (tmp_path / "robometer_reward_landscape_0.png").is_file()  # the figure beside the run's checkpoint
     assert [len(s[1]) for s in stub.requests[-1]["samples"]] == [4, 4, 4]  # at chunks 3, 6 and the end
@@ -266,7 +266,7 @@ def test_failed_queries_give_zero_shaping_and_are_counted(stub, capsys):
     writer = types.SimpleNamespace(
         add_image=lambda *a, **k: pytest.fail("no image without answers"), log_dir="."
     )
-    recipe.on_evaluation([obs_at(t)["rgb"][0] for t in range(3)], True, writer, 0)
+    recipe.on_evaluation([obs_at(t)["rgb"][0] for t in range(3)], True, writer, 0, [])
 
 
 def test_server_down_at_start_is_one_line(trained, tmp_path):

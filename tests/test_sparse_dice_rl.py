@@ -189,10 +189,10 @@ def test_actor_loss_masks_expert_rows_and_normalises_q():
         for k in range(4):
             mu = actor(batch["s"][b], z[b, k])
             a = (base_a[b, k] + mu).clamp(-1, 1)
-            norms.append((mu**2).sum().item())
+            norms.append((mu**2).mean().item())  # per element of the 8 x 7 chunk (the releases)
             if online[b]:
                 qs.append(min(critics(batch["s"][b], a)[i].item() for i in range(3)))
-    ref_q = -np.mean(qs) / np.mean(np.abs(qs))
+    ref_q = -(3 / 6) * np.mean(qs) / np.mean(np.abs(qs))  # the online fraction 3/6 scales the Q term
     assert loss_q.item() == pytest.approx(ref_q, rel=1e-4) and loss_bc.item() == pytest.approx(
         np.mean(norms), 1e-4
     )
@@ -337,7 +337,7 @@ def tiny_args(base_path, **kw):
         task="lift", base_policy=str(base_path), num_envs=1, num_eval_envs=1, batch_size=8,
         updates_per_iteration=2, hidden_dim=32, num_critics=3, random_z_iterations=2, eval_every=0,
         eval_episodes=0, log_every=10, save_every=15, buffer_size=1000, expert_share_iterations=5,
-        total_iterations=30,
+        total_iterations=30, base_action_cache=True,
     ) | kw)  # fmt: skip
 
 

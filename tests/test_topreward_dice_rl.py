@@ -227,7 +227,7 @@ def test_recipe_queries_every_env_per_chunk_and_resumes(tiny_vlm, tmp_path):
     writer = types.SimpleNamespace(images=[], scalars=[], log_dir=str(tmp_path))
     writer.add_image = lambda tag, img, step, dataformats: writer.images.append((tag, img.shape, img.dtype))
     writer.add_scalar = lambda tag, v, step: writer.scalars.append(tag)
-    recipe.on_evaluation([o["rgb"][0] for o in (obs(), obs(), obs())], True, writer, 0)
+    recipe.on_evaluation([o["rgb"][0] for o in (obs(), obs(), obs())], True, writer, 0, [])
     assert writer.images == [("topreward/reward_landscape", (360, 640, 3), np.uint8)]
     assert (tmp_path / "topreward_reward_landscape_0.png").is_file()  # the figure beside the run's checkpoint
     assert fake.calls[-1] == [1, 2, 3]  # every prefix of the evaluation episode
