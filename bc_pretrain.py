@@ -2100,6 +2100,7 @@ def train(args):
             f"{dataset_path} has {len(data)} samples, fewer than one batch of {args.batch_size}"
         )
     device = resolve_device(args.device)
+    args.device = str(device)  # 'auto' / 'cuda' resolved once: what the checkpoint records
     setup_torch(device, args.threads)
     torch.manual_seed(args.seed)
     rng = np.random.default_rng(args.seed)

@@ -5,10 +5,13 @@ appended to `Args`; everything else is byte-identical (tests/test_shared_blocks.
 hire_dice_rl.py`). The reward is the sparse success plus potential-based shaping (paper Sec. 4,
 Eq. 5-6):
 
-    r = r_sparse + (w_dense / T_a) (gamma Phi(s_{t+h}) - Phi(s_t)),   Phi(s) = L+_{B+}(s) - lambda L-_{B-}(s)
+    r = r_sparse + w_dense c (g Phi(s_{t+h}) - Phi(s_t)),   Phi(s) = L+_{B+}(s) - lambda L-_{B-}(s)
 
 with L the vMF log-mean-exp of the patch-averaged, camera-averaged cosine similarity of frozen DINOv2
-patch features to a success buffer B+ (demo frames + online successes) and a failure buffer B-.
+patch features to a success buffer B+ (demo frames + online successes) and a failure buffer B-. The paper's
+appendix writes c = 1/T_a, g = gamma; the paper's runs (the HiRE release) shaped every simulator step and
+summed overlapping chunks, which this project's non-overlapping n-step target reproduces with c = 33/40 and
+g = gamma^T_a (the default, `--shaping-scale release`; `appendix` is the printed formula; docs/DESIGN.md).
 
     python hire_dice_rl.py --task stack_three                            # paper-scale defaults
     python hire_dice_rl.py --task lift --cpu-scale --encoder pixel_patches  # 2-core run, offline stand-in
@@ -18,11 +21,13 @@ Backbone departures: see sparse_dice_rl.py's docstring (identical code). HiRE de
 - Phi is computed only at chunk boundaries, on the frames the policy observes (the release computes it at
   every simulator step); the exact expectation over all references (the release samples 12 per call:
   `--ref-samples 12`), kappa- = lambda * kappa+ and cameras averaged before the log-mean-exp, as the paper.
-- The state an episode ends in (success or timeout, where the critic stops bootstrapping) has potential 0:
-  the last chunk's shaping is -Phi(s_t), so an episode's shaped return is its sparse return minus
-  (w/T_a) Phi(s_0), and the optimal policy is unchanged, as the paper claims (Ng et al. 1999). Eq. 6 read
-  literally on the last chunk adds gamma Phi(s_T), a bonus for ending in a state that looks like success:
-  `--terminal-potential keep`.
+- The release's magnitudes are the default (what the paper's numbers were made with): the shaping above,
+  the last chunk keeping g Phi(s_T) (literal Eq. 6; `--terminal-potential zero` gives the end state
+  potential 0, exact PBRS with the appendix's scale: the optimal policy unchanged, as the paper claims),
+  evaluation episodes feeding B- and B+_on (so the base policy's evaluation seeds B- before the first update;
+  `--no-eval-feeds-buffers`), B+_off uncapped (4096 at `--cpu-scale`), tool_hang's B- 1024.
+- The feature store is bfloat16 where the hardware multiplies it (CUDA, CPUs with AVX512-BF16 or AMX), else
+  float32 while it fits in a quarter of the free memory (torch emulates bf16 GEMMs elsewhere).
 - `--sparse-successes` (the release's tool_hang option, off) stores the success chunk with the sparse reward;
   the episode's earlier chunks were stored shaped (the replay never relabels), where the release, storing
   whole episodes at their end, stores all of them sparse.
@@ -33,7 +38,8 @@ Backbone departures: see sparse_dice_rl.py's docstring (identical code). HiRE de
   chunk while the learner runs that iteration's updates, which therefore sample the replay as it was before
   the chunk (one chunk per env stale; an asynchronous actor-learner trade). `--no-overlap-env` is the
   sequential loop (step, store, then update). Both are deterministic for a seed and resume bit-exactly.
-- `--device auto|cpu|cuda[:N]` (auto: CUDA when available) holds every network; TF32 matmuls on CUDA; the
+- `--device auto|cpu|cuda[:N]` (auto: CUDA when available; resolved once to an indexed `cuda:N`) holds every
+  network; TF32 matmuls on CUDA; the
   acting noises are counter-based (Philox on the device, the same numbers everywhere); replay rows stay in
   host memory and batches travel through pinned memory. `--compile` compiles actor, critics and the base policy's UNet.
 - On CUDA the reward encoder runs under bfloat16 autocast (features cosine >= 0.99999 to float32). Phi's
@@ -2022,13 +2028,13 @@ class ExpertDemos:
 
 # ==== REWARD RECIPE: HiRE ====
 class RewardRecipe:
-    """HiRE: r = r_sparse + (w_dense / T_a)(gamma Phi(s_{t+h}) - Phi(s_t)), Phi = L+_B+ - lambda L-_B- (Eq. 5-6).
+    """HiRE: r = r_sparse + w_dense c (g Phi(s_{t+h}) - Phi(s_t)), Phi = L+_B+ - lambda L-_B- (Eq. 5-6).
 
     Phi is computed on the chunk-boundary frames the policy observes, with the frozen patch encoder; B+ is
     the offline demo frames (every 5th, capped) mixed at rho = 0.5 with a FIFO of the terminal frames of
     successful training episodes, B- a FIFO of the terminal frame(s) of failed ones. w_dense = 1 - success
     rate over the last 100 training episodes, refreshed once per iteration; stored rewards are never
-    relabelled; expert chunks keep the sparse reward; evaluation episodes never feed the buffers.
+    relabelled; expert chunks keep the sparse reward; evaluation episodes feed B+_on / B- (the release's).
     Interface: see sparse_dice_rl.py's RewardRecipe.
     """
 

@@ -5054,7 +5054,7 @@ def validate_args(args):
     for name in ("max_grad_norm", "kappa_pos", "kappa_neg"):
         _number(a, name, 0.0, lo_open=True)
     try:
-        resolve_device(a.device)
+        a.device = str(resolve_device(a.device))  # 'auto' / 'cuda' -> 'cuda:N' once, for every mode
     except ValueError as e:
         raise ArgumentError(str(e)) from None
     if a.encoder == "pixel_patches" and a.encoder_weights is not None:

@@ -14,11 +14,17 @@ critic scores 16 candidates and the best (max over candidates of the min over th
 Algorithm: paper Sec. 4.2 and its appendix table "DICE-RL finetuning hyperparameters" (in full in
 docs/DESIGN.md §2). Where the DICE-RL release is wrong we follow the chunk-level MDP instead: n-step returns
 sum rewards of n non-overlapping consecutive chunks (the release sums overlapping chunks shifted by one step, which counts a dense reward up to
-8 times), and a timeout ends the episode as a failure (done, no bootstrap through the time limit).
+8 times), and a timeout ends the episode as a failure (done, no bootstrap through the time limit). The actor
+loss weighs its terms as both releases' `actor_loss` does: the BC term a per-element mean of the residual's
+square over the 8 x 7 chunk, the Q term a mean over the whole batch of the online rows' Q (so the online
+fraction scales it) divided by mean |Q| of the online rows.
 
 Departures, all deliberate:
+- One chunk transition per executed chunk; the release stores one starting at every simulator step (T_a x
+  more (s, A) pairs from the same env steps). Not built yet.
 - One chunk per env per iteration (8 envs -> 64 simulator steps); the paper's table says "100 steps/iter".
-- Base-action cache (default on, `--no-base-action-cache` for the fresh-noise reference): the 16 base chunks
+- Base-action cache (on at `--cpu-scale` only, where it makes a gradient step 31x cheaper; at paper scale the
+  losses draw fresh noises and base passes at every gradient step, as the releases): the 16 base chunks
   pi_b(s, z_k) computed when acting at s are stored with the chunk (float16, error < 1e-3) and reused by the
   critic target (4 of the 16 at s', drawn at random) and the actor loss (all 16 at s); noises per state
   come from this fixed bank of 16 instead of being redrawn every gradient step. The noises themselves are
@@ -36,7 +42,8 @@ Departures, all deliberate:
   chunk while the learner runs that iteration's updates, which therefore sample the replay as it was before
   the chunk (one chunk per env stale; an asynchronous actor-learner trade). `--no-overlap-env` is the
   sequential loop (step, store, then update). Both are deterministic for a seed and resume bit-exactly.
-- `--device auto|cpu|cuda[:N]` (auto: CUDA when available) holds every network; TF32 matmuls on CUDA; the
+- `--device auto|cpu|cuda[:N]` (auto: CUDA when available; resolved once to an indexed `cuda:N`) holds every
+  network; TF32 matmuls on CUDA; the
   acting noises are counter-based (Philox on the device, the same numbers everywhere); replay rows stay in
   host memory and batches travel through pinned memory. `--compile` compiles actor, critics and the base policy's UNet.
 """

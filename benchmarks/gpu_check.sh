@@ -20,6 +20,7 @@ set -uo pipefail
 cd "$(dirname "$0")/.."
 SIM_SECONDS="${SIM_SECONDS:-0.78}"
 UPDATES="${UPDATES:-20}"  # gradient steps timed per variant (a CPU dry run: UPDATES=2)
+LIMIT="${LIMIT:-1}"  # multiplies every step's time limit (a CPU dry run: LIMIT=4)
 PY="${PYTHON:-python}"
 
 if ! "$PY" -c "import gymnasium, tyro, pytest" 2>/dev/null; then
@@ -42,7 +43,7 @@ failed=()
 step() {  # step NAME SECONDS CMD...: run, report its status, go on
   local name=$1 limit=$2; shift 2
   echo "== $name"
-  timeout "$limit" "$@"
+  timeout "$((limit * LIMIT))" "$@"
   local rc=$?
   [ "$rc" -eq 0 ] && echo "== $name: ok" || { echo "== $name: FAILED (exit $rc)"; failed+=("$name"); }
 }

@@ -61,8 +61,8 @@ def start(mod, device_name):
     base = mod.BasePolicy(BASE_CONFIG).eval().requires_grad_(False).to(device)
     learner = mod.Learner(args, base.state_dim)
     gen = torch.Generator().manual_seed(0)
-    batch = random_batch(base.state_dim, 32, args.num_candidates, device, gen)
-    online = torch.arange(32, device=device) < 16
+    batch = random_batch(base.state_dim, 8, args.num_candidates, device, gen)
+    online = torch.arange(8, device=device) < 4
     args.actor_every = 1  # this one step runs the actor loss too
     stats = learner.update(batch, online, base, gen)
     z = torch.randn(4, args.num_candidates, rl.NOISE_DIM, generator=gen).to(device)
