@@ -2376,6 +2376,7 @@ class RewardRecipe:
     """
 
     DEFAULTS = {}  # no task-dependent defaults of its own
+    eval_frames = 0  # evaluation episodes feed nothing of this recipe's
 
     @staticmethod
     def check_args(args):

@@ -422,16 +422,14 @@ def read_rollouts(path):
 
 # ---------------------------------------------------------------- recipes
 def hire_defaults(task):
-    """The paper's HiRE constants (hire_dice_rl.py's Args and DEFAULTS): kappa+, lambda, kappa-, rho."""
+    """The paper's HiRE constants for `task` (hire_dice_rl.py's Args with its task DEFAULTS filled)."""
     import hire_dice_rl
 
-    a = hire_dice_rl.Args
-    contrast, per_task = hire_dice_rl.RewardRecipe.DEFAULTS["contrast_weight"]
-    lam = per_task.get(task, contrast)
+    a = hire_dice_rl.fill_task_defaults(hire_dice_rl.Args(task=task))
     return dict(
         kappa_pos=a.kappa_pos,
-        contrast_weight=lam,
-        kappa_neg=lam * a.kappa_pos,
+        contrast_weight=a.contrast_weight,
+        kappa_neg=a.kappa_neg,
         pos_online_weight=a.pos_online_weight,
         stride=a.pos_offline_stride,
         max_refs=a.pos_offline_max,

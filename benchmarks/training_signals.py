@@ -86,7 +86,8 @@ def main():
         recipe = RUN_NAME.match(d.name)["recipe"]
         shaping = episode_shaping(d / "checkpoint.pt", a.horizon_chunks) if recipe != "sparse" else 0.0
         gate = shaping / q if q > 0 else float("nan")
-        per_recipe.setdefault(recipe, []).append((thirds[-1], gate))
+        if np.isfinite(thirds[-1]):  # a run still before its first actor update has nothing to add
+            per_recipe.setdefault(recipe, []).append((thirds[-1], gate))
         print(
             f"| {d.name} | {' / '.join(f'{t:.4f}' for t in thirds)} | {q:.3f} | {shaping:.4f} | {gate:.4f} |"
         )

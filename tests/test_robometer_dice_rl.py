@@ -205,7 +205,9 @@ def obs_at(t, num_envs=2):
 
 
 def test_recipe_queries_every_n_chunks_and_at_episode_end(stub, tmp_path):
-    recipe = recipe_for(stub.url, query_every=3, robometer_max_frames=4)
+    # by default a query's gain counts ((n - 1) T_a + 1) / n = 6.6 times (the release's overlapping sums)
+    assert recipe_for(stub.url).weight == pytest.approx(33 / 5)
+    recipe = recipe_for(stub.url, query_every=3, robometer_max_frames=4, robometer_scale="per-chunk")
     no = np.zeros(2, bool)
     recipe.reset(obs_at(0), np.ones(2, bool))
     rewards = [recipe(obs_at(5 * t), np.zeros(2), no, no) for t in range(1, 3)]
@@ -234,7 +236,7 @@ def test_recipe_queries_every_n_chunks_and_at_episode_end(stub, tmp_path):
     stats = recipe.update(0, [])
     assert stats["robometer/failed_queries"] == 0 and stats["robometer/queries_total"] == 3
 
-    again = recipe_for(stub.url, query_every=3, robometer_max_frames=4)
+    again = recipe_for(stub.url, query_every=3, robometer_max_frames=4, robometer_scale="per-chunk")
     again.load_state_dict(recipe.state_dict())
     for t in (25, 30):  # env 1 reaches chunk 6 (a query) at the second of these, in both
         a, b = again(obs_at(t), np.zeros(2), no, no), recipe(obs_at(t), np.zeros(2), no, no)
