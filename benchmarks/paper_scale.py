@@ -116,7 +116,7 @@ def main():
         rep.add(rng.normal(size=(NUM_ENVS, base.state_dim)), rng.uniform(-1, 1, (NUM_ENVS, rl.NOISE_DIM)),
                 rng.random(NUM_ENVS), rng.random(NUM_ENVS) < 0.05, rep.next_nids(),
                 rng.uniform(-1, 1, (NUM_ENVS, 16, rl.NOISE_DIM)))  # fmt: skip
-    rows["replay: sample 20 batches of 256"], batches = timed(
+    rows[f"replay: sample {a.updates} batches of 256"], batches = timed(
         lambda: [rl.sample_batch(rep, rep, 0.3, args, rng) for _ in range(a.updates)], device
     )
 

@@ -175,7 +175,8 @@ def test_defaults_are_the_releases():
     assert paper.terminal_potential == "keep" and paper.shaping_scale == "release"
     assert paper.eval_feeds_buffers and paper.pos_offline_max == 0 and paper.neg_capacity == 128
     assert hp.fill_task_defaults(hp.Args(task="tool_hang")).neg_capacity == 1024
-    assert paper.base_action_cache is False  # fresh noises at every gradient step, as the releases
+    for mod in (hp, rl):  # fresh noises at every gradient step, as the releases; the cache at --cpu-scale
+        assert mod.fill_task_defaults(mod.Args(task="stack_three")).base_action_cache is False
     cpu = hp.Args(task="lift", cpu_scale=True)
     hp.finalize_args(cpu)
     assert cpu.base_action_cache is True and cpu.pos_offline_max == 4096
