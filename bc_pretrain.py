@@ -307,6 +307,7 @@ class RobosuiteEnv(gym.Env):
         chunk=1,
         video_camera=None,
         track_stages=False,
+        step_obs=False,
     ):
         os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering on CPU (Mesa) and GPU machines
         import robosuite
@@ -314,6 +315,7 @@ class RobosuiteEnv(gym.Env):
         self.spec_ = get_task(task)
         register_task_env(task)
         self.task, self.fast_render, self.chunk = task, bool(fast_render), int(chunk)
+        self.step_obs = bool(step_obs)  # every step's frame and proprio too (--chunk-starts every-step)
         self.cameras = tuple(self.spec_.cameras if cameras is None else cameras)
         self.image_size = int(image_size or self.spec_.image_size)
         self.video_camera = video_camera
@@ -345,12 +347,14 @@ class RobosuiteEnv(gym.Env):
         self.env.hard_reset = False  # ... then soft resets (~0.03 s), so every seeded reset draws alike
         np.random.set_state(rng_state)
         n = self.image_size
-        self.observation_space = gym.spaces.Dict(
-            {
-                "rgb": gym.spaces.Box(0, 255, (len(self.cameras), n, n, 3), np.uint8),
-                "proprio": gym.spaces.Box(-np.inf, np.inf, (PROPRIO_DIM,), np.float32),
-            }
-        )
+        spaces = {
+            "rgb": gym.spaces.Box(0, 255, (len(self.cameras), n, n, 3), np.uint8),
+            "proprio": gym.spaces.Box(-np.inf, np.inf, (PROPRIO_DIM,), np.float32),
+        }
+        if self.step_obs:  # after each action of a chunk; padded with the last frame after an episode's end
+            spaces["rgb_steps"] = gym.spaces.Box(0, 255, (self.chunk, len(self.cameras), n, n, 3), np.uint8)
+            spaces["proprio_steps"] = gym.spaces.Box(-np.inf, np.inf, (self.chunk, PROPRIO_DIM), np.float32)
+        self.observation_space = gym.spaces.Dict(spaces)
         shape = (7,) if self.chunk == 1 else (self.chunk, 7)
         self.action_space = gym.spaces.Box(-1.0, 1.0, shape, np.float32)
         self.t = 0
@@ -385,7 +389,13 @@ class RobosuiteEnv(gym.Env):
         self.t = 0
         if self.track_stages:
             self.reached = task_stages(self.env)
-        return self.observe(render=(options or {}).get("render", True)), {"success": False}
+        obs = self.observe(render=(options or {}).get("render", True))
+        if self.step_obs:
+            obs.update(
+                rgb_steps=np.stack([obs["rgb"]] * self.chunk),
+                proprio_steps=np.stack([obs["proprio"]] * self.chunk),
+            )
+        return obs, {"success": False}
 
     def step(self, action, render=True):
         """Execute one action (7,) or one chunk (chunk, 7); render once, after the last executed action.
@@ -394,10 +404,12 @@ class RobosuiteEnv(gym.Env):
         info["rewards"][:steps] holds their rewards (sparse: 1.0 on the success step).
         """
         actions = np.clip(np.asarray(action, dtype=np.float64).reshape(-1, 7), -1.0, 1.0)
-        rewards, video, success, robot_obs = [], [], False, None
+        rewards, video, success, robot_obs, steps = [], [], False, None, []
         for a in actions:
             robot_obs, _, _, _ = self.env.step(a)
             self.t += 1
+            if self.step_obs and render:
+                steps.append(self.observe(robot_obs=robot_obs))
             success = bool(self.env._check_success())
             rewards.append(float(success))
             if self.track_stages:
@@ -414,7 +426,10 @@ class RobosuiteEnv(gym.Env):
             info["stages"] = dict(self.reached)  # {stage: held at some step of this episode so far}
         if video:
             info["video"] = np.stack(video + video[-1:] * (self.chunk - len(video)))
-        obs = self.observe(render=render, robot_obs=robot_obs)
+        obs = steps[-1] if steps else self.observe(render=render, robot_obs=robot_obs)
+        if steps:
+            steps += steps[-1:] * (self.chunk - len(steps))
+            obs = dict(obs, **{f"{k}_steps": np.stack([o[k] for o in steps]) for k in ("rgb", "proprio")})
         return obs, float(sum(rewards)), success, (not success) and self.t >= self.horizon, info
 
     def close(self):
@@ -481,8 +496,9 @@ class ReleaseEnv(RobosuiteEnv):
         video_camera=None,
         policy_env=None,
         track_stages=False,
+        step_obs=False,
     ):
-        super().__init__(task, cameras, image_size, fast_render, chunk, video_camera, track_stages)
+        super().__init__(task, cameras, image_size, fast_render, chunk, video_camera, track_stages, step_obs)
         self.policy_env = dict(policy_env)
         self.action_min = np.asarray(policy_env["action_min"], np.float64)
         self.action_max = np.asarray(policy_env["action_max"], np.float64)
@@ -513,18 +529,20 @@ def make_env(
     video_camera=None,
     policy_env=None,
     track_stages=False,
+    step_obs=False,
 ):
     """Thunk for gymnasium's vector envs: the simulator is built inside the worker that calls it. `policy_env`
-    (a base policy's env_side()) makes it a ReleaseEnv; `track_stages` reports info["stages"]."""
+    (a base policy's env_side()) makes it a ReleaseEnv; `track_stages` reports info["stages"]; `step_obs`
+    adds every step's observation (rgb_steps, proprio_steps)."""
 
     def thunk():
         if multiprocessing.parent_process() is not None:  # in a spawned worker, not in-process
             worker_follows_parent()
         view = (task, cameras, image_size, fast_render, chunk, video_camera)
         if policy_env is None:
-            env = RobosuiteEnv(*view, track_stages=track_stages)
+            env = RobosuiteEnv(*view, track_stages=track_stages, step_obs=step_obs)
         else:
-            env = ReleaseEnv(*view, policy_env, track_stages=track_stages)
+            env = ReleaseEnv(*view, policy_env, track_stages=track_stages, step_obs=step_obs)
         env.action_space.seed(seed)
         return env
 

@@ -2836,9 +2836,11 @@ class ChunkReplay:
     (float16; the noises z_k are regenerated from the id by chunk_noises). Arrays are allocated lazily by
     the OS (np.zeros), so an unused capacity costs no memory. Checkpoints store the rows as append-only
     segment files (write_segment / load_segments): a save writes only the rows added since the last one.
+    With `holes` a row may be marked as no transition (`invalid`): never sampled, and never inside a window
+    (every-step chunk starts: a hole only follows a done row).
     """
 
-    def __init__(self, capacity, num_envs, state_dim, cache_k, cache_dtype=np.float16):
+    def __init__(self, capacity, num_envs, state_dim, cache_k, cache_dtype=np.float16, holes=False):
         t = max(1, capacity // num_envs)
         self.capacity, self.num_envs, self.total = t, num_envs, 0
         self.states = np.zeros((t, num_envs, state_dim), np.float32)
@@ -2849,6 +2851,7 @@ class ChunkReplay:
         self.cache_k = cache_k
         if cache_k:
             self.base = np.zeros((t, num_envs, cache_k, NOISE_DIM), cache_dtype)
+        self.invalid = np.zeros((t, num_envs), bool) if holes else None
 
     @staticmethod
     def bytes_per_chunk(state_dim, cache_k, cache_itemsize=2):
@@ -2858,12 +2861,14 @@ class ChunkReplay:
         """Noise ids [num_envs] of the row the next `add` writes (online chunks: g * num_envs + env)."""
         return self.total * self.num_envs + np.arange(self.num_envs)
 
-    def add(self, s, a, r, done, nid, base_a=None):
-        """One row: s [E, 137], a [E, 56], r [E], done [E], noise ids [E], base chunks [E, K, 56]."""
+    def add(self, s, a, r, done, nid, base_a=None, invalid=None):
+        """One row: s [E, 137], a [E, 56], r [E], done [E], noise ids [E], base chunks [E, K, 56], holes [E]."""
         i = self.total % self.capacity
         self.states[i], self.actions[i], self.rewards[i], self.dones[i], self.nids[i] = s, a, r, done, nid
         if self.cache_k:
             self.base[i] = base_a
+        if self.invalid is not None:
+            self.invalid[i] = False if invalid is None else invalid
         self.total += 1
 
     @property
@@ -2882,6 +2887,9 @@ class ChunkReplay:
         """count transitions (uniform) -> dict of numpy arrays (see n_step_window)."""
         t = rng.integers(0, self.num_valid(n_step, closed), count)
         e = rng.integers(0, self.num_envs, count)
+        while self.invalid is not None and (hole := self.invalid[self.phys(t), e]).any():  # draw them again
+            t[hole] = rng.integers(0, self.num_valid(n_step, closed), int(hole.sum()))
+            e[hole] = rng.integers(0, self.num_envs, int(hole.sum()))
         return self.n_step_window(t, e, n_step, gamma)
 
     def n_step_window(self, t, e, n_step, gamma):
@@ -2909,7 +2917,8 @@ class ChunkReplay:
 
     # ------------------------------------------------------------ checkpoints: append-only segment files
     def _keys(self):
-        return ("states", "actions", "rewards", "dones", "nids") + (("base",) if self.cache_k else ())
+        keys = ("states", "actions", "rewards", "dones", "nids") + (("base",) if self.cache_k else ())
+        return keys + (("invalid",) if self.invalid is not None else ())
 
     def _record(self):
         return np.dtype([(k, getattr(self, k).dtype, getattr(self, k).shape[2:]) for k in self._keys()])

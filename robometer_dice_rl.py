@@ -152,6 +152,10 @@ class Args:
     base_action_cache: Optional[bool] = None
     """reuse the (z, pi_b(s, z)) pairs computed when acting; off: fresh noises and base passes at every
     gradient step, as the releases (default: off, on at --cpu-scale, where it is measured harmless)"""
+    chunk_starts: Optional[str] = None
+    """every-step: a chunk transition from every simulator step, as the release's replay (T_a x the rows,
+    an observation rendered and encoded at every step); per-chunk: one per executed chunk (default:
+    every-step, per-chunk at --cpu-scale: README, "Chunk starts")"""
     eval_every: int = 200
     """evaluate every N iterations (0: only at the start and the end)"""
     eval_episodes: int = 100
@@ -230,6 +234,7 @@ CPU_SCALE = dict(
     save_every=300,
     threads=1,  # with other processes on the cores, 2 torch threads ran ~10x slower than 1 (spin-waiting)
     base_action_cache=True,  # 10 UNet passes on B x 20 noises per gradient step saved (README, CPU scale)
+    chunk_starts="per-chunk",  # 8x the renders and encoder passes per env step (README, "Chunk starts")
 )
 """What --cpu-scale changes (each logged as a departure from the paper's defaults)."""
 
@@ -241,7 +246,9 @@ TASK_DEFAULTS = {
     "updates_per_iteration": (20, {"tool_hang": 10}),
     "bc_weight": (50.0, {"tool_hang": 100.0}),
     "base_action_cache": (False, {}),  # the releases draw fresh noises at every gradient step
+    "chunk_starts": ("every-step", {}),  # the release's replay: a chunk from every start step
 }
+CHUNK_STARTS = ("every-step", "per-chunk")
 
 
 # ==== ENV SETUP ====
@@ -405,6 +412,7 @@ class RobosuiteEnv(gym.Env):
         chunk=1,
         video_camera=None,
         track_stages=False,
+        step_obs=False,
     ):
         os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering on CPU (Mesa) and GPU machines
         import robosuite
@@ -412,6 +420,7 @@ class RobosuiteEnv(gym.Env):
         self.spec_ = get_task(task)
         register_task_env(task)
         self.task, self.fast_render, self.chunk = task, bool(fast_render), int(chunk)
+        self.step_obs = bool(step_obs)  # every step's frame and proprio too (--chunk-starts every-step)
         self.cameras = tuple(self.spec_.cameras if cameras is None else cameras)
         self.image_size = int(image_size or self.spec_.image_size)
         self.video_camera = video_camera
@@ -443,12 +452,14 @@ class RobosuiteEnv(gym.Env):
         self.env.hard_reset = False  # ... then soft resets (~0.03 s), so every seeded reset draws alike
         np.random.set_state(rng_state)
         n = self.image_size
-        self.observation_space = gym.spaces.Dict(
-            {
-                "rgb": gym.spaces.Box(0, 255, (len(self.cameras), n, n, 3), np.uint8),
-                "proprio": gym.spaces.Box(-np.inf, np.inf, (PROPRIO_DIM,), np.float32),
-            }
-        )
+        spaces = {
+            "rgb": gym.spaces.Box(0, 255, (len(self.cameras), n, n, 3), np.uint8),
+            "proprio": gym.spaces.Box(-np.inf, np.inf, (PROPRIO_DIM,), np.float32),
+        }
+        if self.step_obs:  # after each action of a chunk; padded with the last frame after an episode's end
+            spaces["rgb_steps"] = gym.spaces.Box(0, 255, (self.chunk, len(self.cameras), n, n, 3), np.uint8)
+            spaces["proprio_steps"] = gym.spaces.Box(-np.inf, np.inf, (self.chunk, PROPRIO_DIM), np.float32)
+        self.observation_space = gym.spaces.Dict(spaces)
         shape = (7,) if self.chunk == 1 else (self.chunk, 7)
         self.action_space = gym.spaces.Box(-1.0, 1.0, shape, np.float32)
         self.t = 0
@@ -483,7 +494,13 @@ class RobosuiteEnv(gym.Env):
         self.t = 0
         if self.track_stages:
             self.reached = task_stages(self.env)
-        return self.observe(render=(options or {}).get("render", True)), {"success": False}
+        obs = self.observe(render=(options or {}).get("render", True))
+        if self.step_obs:
+            obs.update(
+                rgb_steps=np.stack([obs["rgb"]] * self.chunk),
+                proprio_steps=np.stack([obs["proprio"]] * self.chunk),
+            )
+        return obs, {"success": False}
 
     def step(self, action, render=True):
         """Execute one action (7,) or one chunk (chunk, 7); render once, after the last executed action.
@@ -492,10 +509,12 @@ class RobosuiteEnv(gym.Env):
         info["rewards"][:steps] holds their rewards (sparse: 1.0 on the success step).
         """
         actions = np.clip(np.asarray(action, dtype=np.float64).reshape(-1, 7), -1.0, 1.0)
-        rewards, video, success, robot_obs = [], [], False, None
+        rewards, video, success, robot_obs, steps = [], [], False, None, []
         for a in actions:
             robot_obs, _, _, _ = self.env.step(a)
             self.t += 1
+            if self.step_obs and render:
+                steps.append(self.observe(robot_obs=robot_obs))
             success = bool(self.env._check_success())
             rewards.append(float(success))
             if self.track_stages:
@@ -512,7 +531,10 @@ class RobosuiteEnv(gym.Env):
             info["stages"] = dict(self.reached)  # {stage: held at some step of this episode so far}
         if video:
             info["video"] = np.stack(video + video[-1:] * (self.chunk - len(video)))
-        obs = self.observe(render=render, robot_obs=robot_obs)
+        obs = steps[-1] if steps else self.observe(render=render, robot_obs=robot_obs)
+        if steps:
+            steps += steps[-1:] * (self.chunk - len(steps))
+            obs = dict(obs, **{f"{k}_steps": np.stack([o[k] for o in steps]) for k in ("rgb", "proprio")})
         return obs, float(sum(rewards)), success, (not success) and self.t >= self.horizon, info
 
     def close(self):
@@ -579,8 +601,9 @@ class ReleaseEnv(RobosuiteEnv):
         video_camera=None,
         policy_env=None,
         track_stages=False,
+        step_obs=False,
     ):
-        super().__init__(task, cameras, image_size, fast_render, chunk, video_camera, track_stages)
+        super().__init__(task, cameras, image_size, fast_render, chunk, video_camera, track_stages, step_obs)
         self.policy_env = dict(policy_env)
         self.action_min = np.asarray(policy_env["action_min"], np.float64)
         self.action_max = np.asarray(policy_env["action_max"], np.float64)
@@ -611,18 +634,20 @@ def make_env(
     video_camera=None,
     policy_env=None,
     track_stages=False,
+    step_obs=False,
 ):
     """Thunk for gymnasium's vector envs: the simulator is built inside the worker that calls it. `policy_env`
-    (a base policy's env_side()) makes it a ReleaseEnv; `track_stages` reports info["stages"]."""
+    (a base policy's env_side()) makes it a ReleaseEnv; `track_stages` reports info["stages"]; `step_obs`
+    adds every step's observation (rgb_steps, proprio_steps)."""
 
     def thunk():
         if multiprocessing.parent_process() is not None:  # in a spawned worker, not in-process
             worker_follows_parent()
         view = (task, cameras, image_size, fast_render, chunk, video_camera)
         if policy_env is None:
-            env = RobosuiteEnv(*view, track_stages=track_stages)
+            env = RobosuiteEnv(*view, track_stages=track_stages, step_obs=step_obs)
         else:
-            env = ReleaseEnv(*view, policy_env, track_stages=track_stages)
+            env = ReleaseEnv(*view, policy_env, track_stages=track_stages, step_obs=step_obs)
         env.action_space.seed(seed)
         return env
 
@@ -1687,9 +1712,11 @@ class ChunkReplay:
     (float16; the noises z_k are regenerated from the id by chunk_noises). Arrays are allocated lazily by
     the OS (np.zeros), so an unused capacity costs no memory. Checkpoints store the rows as append-only
     segment files (write_segment / load_segments): a save writes only the rows added since the last one.
+    With `holes` a row may be marked as no transition (`invalid`): never sampled, and never inside a window
+    (every-step chunk starts: a hole only follows a done row).
     """
 
-    def __init__(self, capacity, num_envs, state_dim, cache_k, cache_dtype=np.float16):
+    def __init__(self, capacity, num_envs, state_dim, cache_k, cache_dtype=np.float16, holes=False):
         t = max(1, capacity // num_envs)
         self.capacity, self.num_envs, self.total = t, num_envs, 0
         self.states = np.zeros((t, num_envs, state_dim), np.float32)
@@ -1700,6 +1727,7 @@ class ChunkReplay:
         self.cache_k = cache_k
         if cache_k:
             self.base = np.zeros((t, num_envs, cache_k, NOISE_DIM), cache_dtype)
+        self.invalid = np.zeros((t, num_envs), bool) if holes else None
 
     @staticmethod
     def bytes_per_chunk(state_dim, cache_k, cache_itemsize=2):
@@ -1709,12 +1737,14 @@ class ChunkReplay:
         """Noise ids [num_envs] of the row the next `add` writes (online chunks: g * num_envs + env)."""
         return self.total * self.num_envs + np.arange(self.num_envs)
 
-    def add(self, s, a, r, done, nid, base_a=None):
-        """One row: s [E, 137], a [E, 56], r [E], done [E], noise ids [E], base chunks [E, K, 56]."""
+    def add(self, s, a, r, done, nid, base_a=None, invalid=None):
+        """One row: s [E, 137], a [E, 56], r [E], done [E], noise ids [E], base chunks [E, K, 56], holes [E]."""
         i = self.total % self.capacity
         self.states[i], self.actions[i], self.rewards[i], self.dones[i], self.nids[i] = s, a, r, done, nid
         if self.cache_k:
             self.base[i] = base_a
+        if self.invalid is not None:
+            self.invalid[i] = False if invalid is None else invalid
         self.total += 1
 
     @property
@@ -1733,6 +1763,9 @@ class ChunkReplay:
         """count transitions (uniform) -> dict of numpy arrays (see n_step_window)."""
         t = rng.integers(0, self.num_valid(n_step, closed), count)
         e = rng.integers(0, self.num_envs, count)
+        while self.invalid is not None and (hole := self.invalid[self.phys(t), e]).any():  # draw them again
+            t[hole] = rng.integers(0, self.num_valid(n_step, closed), int(hole.sum()))
+            e[hole] = rng.integers(0, self.num_envs, int(hole.sum()))
         return self.n_step_window(t, e, n_step, gamma)
 
     def n_step_window(self, t, e, n_step, gamma):
@@ -1760,7 +1793,8 @@ class ChunkReplay:
 
     # ------------------------------------------------------------ checkpoints: append-only segment files
     def _keys(self):
-        return ("states", "actions", "rewards", "dones", "nids") + (("base",) if self.cache_k else ())
+        keys = ("states", "actions", "rewards", "dones", "nids") + (("base",) if self.cache_k else ())
+        return keys + (("invalid",) if self.invalid is not None else ())
 
     def _record(self):
         return np.dtype([(k, getattr(self, k).dtype, getattr(self, k).shape[2:]) for k in self._keys()])
@@ -1882,10 +1916,11 @@ class ExpertDemos:
 
     Each demo is one successful episode: its last chunk has reward 1 and done; a last chunk shorter than 8
     repeats the final action (never executed: the episode ended inside the chunk). States are the frozen
-    encoder's features of the chunk-start frames, computed once here.
+    encoder's features of the chunk-start frames, computed once here. With `lanes` = T_a (every-step chunk
+    starts) a chunk starts at every step t, in column t mod T_a of the replay (see ChunkStarts).
     """
 
-    def __init__(self, path, task, num_demos, base, render):
+    def __init__(self, path, task, num_demos, base, render, lanes=1):
         spec = get_task(task)
         if not Path(path).is_file():
             raise DatasetError(
@@ -1925,8 +1960,9 @@ class ExpertDemos:
                 raise DatasetError(
                     f"{path} has cameras {cams}, the base policy {render['cameras']}: use the base policy's dataset"
                 )
-            rows = []  # per demo: (image frames at chunk starts, proprio, chunks, rewards)
-            for n in names:
+            lane_rows, steps = [[] for _ in range(lanes)], 0  # per lane: (states, chunks, dones) of each demo
+            bar = Progress(len(names), "demos", interval=10.0)
+            for d, n in enumerate(names):
                 g = f["data"][n]
                 missing = [k for k in ("actions", "obs") if k not in g]
                 missing += [f"obs/{k}" for k in PROPRIO_KEYS if "obs" in g and k not in g["obs"]]
@@ -1948,7 +1984,7 @@ class ExpertDemos:
                     raise DatasetError(
                         f"{path}: {n}'s actions are not finite 7-D values in [-1, 1] (shape {actions.shape}): re-make the file"
                     )
-                starts = np.arange(0, len(actions), CHUNK)
+                starts = np.arange(0, len(actions), CHUNK // lanes)
                 idx = np.minimum(starts[:, None] + np.arange(CHUNK), len(actions) - 1)
                 rgb = np.stack([np.array(g["obs"][f"{c}_image"][starts]) for c in cams], axis=1)
                 if rgb.shape[2] != render["image_size"]:
@@ -1956,28 +1992,34 @@ class ExpertDemos:
                         f"{path} has {rgb.shape[2]} px images, the base policy {render['image_size']} px"
                     )
                 proprio = np.concatenate([np.array(g["obs"][k][starts], np.float32) for k in PROPRIO_KEYS], 1)
-                chunks = base.policy_actions(actions[idx])  # the space the base policy acts in
-                rows.append((rgb, proprio, chunks.reshape(len(starts), NOISE_DIM)))
+                chunks = base.policy_actions(actions[idx]).reshape(
+                    len(starts), NOISE_DIM
+                )  # the policy's space
+                with torch.no_grad():
+                    s = torch.cat(
+                        [base.features(rgb[i : i + 64], proprio[i : i + 64]) for i in range(0, len(rgb), 64)]
+                    ).cpu()
+                done = starts + CHUNK >= len(actions)  # the chunk holds the demo's last (success) step
+                steps += len(actions)
+                for o in range(lanes):
+                    lane_rows[o].append((s[o::lanes].numpy(), chunks[o::lanes], done[o::lanes]))
+                bar.update(d + 1, f"expert replay: encoded demo {d + 1}/{len(names)} of {path}")
+            bar.close()
         if not names:
             raise DatasetError(f"{path}: no demos")
         self.path, self.names, self.cameras, self.meta = str(path), names, cams, meta
-        self.num_chunks = sum(len(r[2]) for r in rows)
-        self.replay = ChunkReplay(self.num_chunks, 1, base.state_dim, 0)
-        bar = Progress(len(rows), "demos", interval=10.0)
-        with torch.no_grad():
-            for d, (rgb, proprio, chunks) in enumerate(rows):
-                s = torch.cat(
-                    [base.features(rgb[i : i + 64], proprio[i : i + 64]) for i in range(0, len(rgb), 64)]
-                ).cpu()
-                r = np.zeros(len(chunks), np.float32)
-                r[-1] = 1.0
-                for k in range(len(chunks)):
-                    nid = [EXPERT_NOISE_IDS + self.replay.total]
-                    self.replay.add(
-                        s[k : k + 1].numpy(), chunks[k : k + 1], r[k : k + 1], r[k : k + 1] > 0, nid
-                    )
-                bar.update(d + 1, f"expert replay: encoded demo {d + 1}/{len(rows)} of {path}")
-        bar.close()
+        lanes_cat = [[np.concatenate(x) for x in zip(*rows)] for rows in lane_rows]
+        self.num_chunks = sum(len(s) for s, _, _ in lanes_cat)
+        self.num_steps = steps  # demo frames
+        length = max(len(s) for s, _, _ in lanes_cat)
+        rep = self.replay = ChunkReplay(length * lanes, lanes, base.state_dim, 0, holes=lanes > 1)
+        for o, (s, chunks, done) in enumerate(lanes_cat):  # the columns, written whole
+            rep.states[: len(s), o], rep.actions[: len(s), o], rep.dones[: len(s), o] = s, chunks, done
+            rep.rewards[: len(s), o] = done
+            if lanes > 1:
+                rep.invalid[len(s) :, o] = True
+        rep.nids[:] = EXPERT_NOISE_IDS + np.arange(length)[:, None] * lanes + np.arange(lanes)
+        rep.total = length
 
     def fill_cache(self, base, k, seed):
         """The base-action cache of the expert states, once at start-up: pi_b(s, z) for K noises each."""
@@ -1989,6 +2031,125 @@ class ExpertDemos:
                 s = torch.from_numpy(rep.states[i : i + 64, 0]).to(base.device)
                 z = chunk_noises(seed, torch.from_numpy(rep.nids[i : i + 64, 0]).to(base.device), k)
                 rep.base[i : i + 64, 0] = base_chunks(base, s, z).cpu().numpy()
+
+
+class ChunkStarts:
+    """The replay rows one executed chunk adds, and the recipe's rewards for them.
+
+    per-chunk (lanes = 1): one row per env, the executed chunk s_t -> s_{t+T_a}. every-step (lanes = T_a,
+    the release's replay): a chunk transition from every simulator step, in lane o = t mod T_a of the env
+    (replay column e T_a + o). A lane holds the chunks starting at steps o, o + T_a, ... of an episode: each
+    column is a sequence of consecutive non-overlapping chunks, so the n-step target stays this project's.
+    The chunk starting at step T_a (c - 1) + o (o >= 1) spans executed chunks c - 1 and c: its row is written
+    after chunk c, one chunk late. An episode that ends at step T inside chunk c leaves the starts
+    T_a c + o < T: their rows (done; the actions after the last commanded one repeat it, as a demo's last
+    chunk does) fill the lane's slot of the next episode's first chunk, which has none of its own; a slot
+    with no row is a hole. The recipe sees each lane as an env of its own (lane v = e T_a + o: rewards on
+    the lane's chunk boundaries) and fills its buffers from lane 0, the executed chunks.
+    """
+
+    def __init__(self, num_envs, lanes, state_dim):
+        self.num_envs, self.lanes, e, d = num_envs, lanes, num_envs, state_dim
+        self.prev_s = np.zeros(
+            (e, lanes, state_dim), np.float32
+        )  # states after steps 1..T_a of the last chunk
+        self.prev_a = np.zeros((e, NOISE_DIM), np.float32)  # the last executed chunk
+        self.ep_chunk = np.zeros(e, np.int64)  # chunks of the running episode executed before this one
+        self.pending = dict(
+            s=np.zeros((e, lanes, d), np.float32),
+            a=np.zeros((e, lanes, NOISE_DIM), np.float32),
+            r=np.zeros((e, lanes), np.float32),
+            hole=np.ones((e, lanes), bool),
+        )
+
+    def lane_zero(self, obs, mask):
+        """An env-level obs dict and mask [E] -> the same at lane 0 of each env [E * lanes] (recipe.reset)."""
+        if self.lanes == 1:
+            return obs, mask
+        out = {}
+        for k in ("rgb", "proprio"):
+            out[k] = np.zeros((self.num_envs * self.lanes, *obs[k].shape[1:]), obs[k].dtype)
+            out[k][:: self.lanes] = obs[k]
+        wide = np.zeros(self.num_envs * self.lanes, bool)
+        wide[:: self.lanes] = mask
+        return out, wide
+
+    def step_states(self, base, obs):
+        """Features of the frames after steps 1..T_a - 1 of the chunk [E, T_a, 137] (every-step; else None)."""
+        if self.lanes == 1:
+            return None
+        rgb, proprio = obs["rgb_steps"][:, :-1], obs["proprio_steps"][:, :-1]
+        with torch.no_grad():
+            s = base.features(rgb.reshape(-1, *rgb.shape[2:]), proprio.reshape(-1, proprio.shape[-1]))
+        s = s.cpu().numpy().reshape(self.num_envs, self.lanes - 1, -1)
+        return np.concatenate([s, np.zeros_like(s[:, :1])], 1)  # [:, o - 1]: the state after step o
+
+    def __call__(self, recipe, s, chunk, step_s, obs, terminated, truncated, steps):
+        """Rows of this chunk -> (s, a, r, done, hole) for ChunkReplay.add [E * lanes, ...], lane-0 rewards [E].
+
+        s [E, 137] and chunk [E, 56]: the executed chunk's start state and actions; step_s from step_states;
+        obs: the env's observation after the chunk (before any reset); steps [E]: actions executed."""
+        r_sparse = terminated.astype(np.float32)  # success inside the chunk (episodes end at success)
+        if self.lanes == 1:
+            r = recipe(obs, r_sparse, terminated, truncated)
+            return (s, chunk, r, terminated | truncated, None), r
+        E, L, A = self.num_envs, self.lanes, ACTION_DIM
+        done, o = terminated | truncated, np.arange(L)
+        end = np.where(o == 0, L, o)  # the step of the chunk where lane o's row ends (lane 0: the last)
+        inside = done[:, None] & (steps[:, None] <= end)  # [E, L]: the episode ends inside the row's chunk
+        regular = (self.ep_chunk[:, None] > 0) | (
+            o == 0
+        )  # a row of this episode (lane o >= 1: not the first)
+        k = np.minimum(end, steps[:, None]) - 1  # the frame a row ends on: its end step or the episode's last
+        ev, ov = np.nonzero(regular)
+        rows = {key: obs[f"{key}_steps"][ev, k[ev, ov]] for key in ("rgb", "proprio")}
+        ended = inside[ev, ov]
+        r_reg = recipe(rows, r_sparse[ev] * ended, terminated[ev] & ended, truncated[ev] & ended, ev * L + ov)
+        # lanes o >= 1 of an episode's first chunk start now, on the frame after step o
+        first = (self.ep_chunk[:, None] == 0) & (o >= 1) & (o < steps[:, None])
+        if first.any():
+            fe, fo = np.nonzero(first)
+            wide = {key: np.zeros((E * L, *obs[key].shape[1:]), obs[key].dtype) for key in ("rgb", "proprio")}
+            for key in wide:
+                wide[key][fe * L + fo] = obs[f"{key}_steps"][fe, fo - 1]
+            mask = np.zeros(E * L, bool)
+            mask[fe * L + fo] = True
+            recipe.reset(wide, mask)
+        # this chunk's rows: lane 0 the executed chunk, lanes o >= 1 the chunks started in the last one
+        # (or, in an episode's first chunk, the last episode's final starts held back)
+        out_s, out_a = self.prev_s[:, np.maximum(o - 1, 0)].copy(), np.zeros((E, L, NOISE_DIM), np.float32)
+        out_s[:, 0] = s
+        for j in range(L):
+            out_a[:, j] = np.concatenate([self.prev_a[:, j * A :], chunk[:, : j * A]], 1)
+        out_a[:, 0] = chunk
+        out_r, out_done, hole = np.zeros((E, L), np.float32), inside.copy(), np.zeros((E, L), bool)
+        out_r[ev, ov] = r_reg
+        held = ~regular
+        out_s[held], out_a[held], out_r[held] = (self.pending[k][held] for k in ("s", "a", "r"))
+        hole[held], out_done[held] = self.pending["hole"][held], True
+        # the final starts of an episode that ended in this chunk: rewards now, rows in the next chunk
+        final = done[:, None] & (o >= 1) & (o < steps[:, None])
+        self.pending["hole"][:] = True
+        if final.any():
+            fe, fo = np.nonzero(final)
+            last = {key: obs[key][fe] for key in ("rgb", "proprio")}
+            r_fin = recipe(last, r_sparse[fe], terminated[fe], truncated[fe], fe * L + fo)
+            tail = chunk[fe].reshape(-1, L, A)
+            for n, (e, j) in enumerate(zip(fe, fo)):
+                a = np.concatenate([tail[n, j:], np.repeat(tail[n, -1:], j, 0)])
+                self.pending["s"][e, j], self.pending["a"][e, j] = step_s[e, j - 1], a.reshape(-1)
+            self.pending["r"][fe, fo], self.pending["hole"][fe, fo] = r_fin, False
+        self.prev_s, self.prev_a = step_s, chunk.copy()
+        self.ep_chunk = np.where(done, 0, self.ep_chunk + 1)
+        flat = lambda x: x.reshape(E * L, *x.shape[2:])  # noqa: E731
+        return (flat(out_s), flat(out_a), flat(out_r), flat(out_done), flat(hole)), out_r[:, 0]
+
+    def state_dict(self):
+        return dict(prev_s=self.prev_s, prev_a=self.prev_a, ep_chunk=self.ep_chunk, pending=self.pending)
+
+    def load_state_dict(self, state):
+        self.prev_s, self.prev_a, self.ep_chunk = state["prev_s"], state["prev_a"], state["ep_chunk"]
+        self.pending = {k: np.array(v) for k, v in state["pending"].items()}
 
 
 # ==== REWARD RECIPE: RoboMeter ====
@@ -2230,21 +2391,23 @@ class RewardRecipe:
         rows = [nan if r is None else (r[0][-1], r[0][0], r[1]) for r in replies]
         return np.array(rows, np.float64).reshape(len(samples), 3).T
 
-    def __call__(self, next_obs, r_sparse, terminated, truncated):
+    def __call__(self, next_obs, r_sparse, terminated, truncated, idx=None):
         t0 = time.time()
+        idx = np.arange(self.num_envs) if idx is None else np.asarray(idx)
         frames = self.frames(next_obs)
-        for i in range(self.num_envs):
-            self.episodes[i].append(frames[i].copy())
-        self.chunks += 1
-        due = np.flatnonzero((self.chunks % self.args.query_every == 0) | terminated | truncated)
-        shaping = np.zeros(self.num_envs, np.float32)
+        for k, i in enumerate(idx):  # with every-step chunk starts: each lane's own chunk-boundary video
+            self.episodes[i].append(frames[k].copy())
+        self.chunks[idx] += 1
+        due = np.flatnonzero((self.chunks[idx] % self.args.query_every == 0) | terminated | truncated)
+        shaping = np.zeros(len(idx), np.float32)
         last = first = success = np.zeros(0)
         if len(due):
-            ids = [f"env{i}_ep{self.episode_ids[i]}_chunk{self.chunks[i]}" for i in due]
-            last, first, success = self.query([self.episodes[i] for i in due], ids)
+            env = idx[due]
+            ids = [f"env{i}_ep{self.episode_ids[i]}_chunk{self.chunks[i]}" for i in env]
+            last, first, success = self.query([self.episodes[i] for i in env], ids)
             ok = ~np.isnan(last)
-            shaping[due[ok]] = progress_shaping(self.prev[due[ok]], last[ok], first[ok], self.weight)
-            self.prev[due[ok]] = last[ok]  # a failed query keeps the baseline: the next one covers its window
+            shaping[due[ok]] = progress_shaping(self.prev[env[ok]], last[ok], first[ok], self.weight)
+            self.prev[env[ok]] = last[ok]  # a failed query keeps the baseline: the next one covers its window
             self.queries += len(due)
             bad = int((~ok).sum())
             self.failed += bad
@@ -2257,7 +2420,7 @@ class RewardRecipe:
                     flush=True,
                 )
         dt = time.time() - t0
-        self.seconds, self.chunks_total = self.seconds + dt, self.chunks_total + self.num_envs
+        self.seconds, self.chunks_total = self.seconds + dt, self.chunks_total + len(idx)
         answered = ~np.isnan(last)
         self.last = {
             "robometer/shaping": float(shaping.mean()),
@@ -2775,6 +2938,13 @@ def check_args(args):
             f"--num-target-samples {args.num_target_samples}: at most --num-candidates "
             f"({args.num_candidates}), the distinct cached noises per state"
         )
+    if args.chunk_starts not in CHUNK_STARTS:
+        problems.append(f"--chunk-starts {args.chunk_starts}: choose from {', '.join(CHUNK_STARTS)}")
+    elif args.chunk_starts == "every-step" and args.base_action_cache:
+        problems.append(
+            "--chunk-starts every-step draws fresh noises (a cache would hold K base chunks per step): "
+            "add --no-base-action-cache, or use --chunk-starts per-chunk"
+        )
     problems += RewardRecipe.check_args(args)
     if problems:
         raise ArgumentError("; ".join(problems))
@@ -3004,7 +3174,8 @@ def train(args):
     torch.manual_seed(args.seed)
     rng = np.random.default_rng(args.seed)
     gen = torch.Generator().manual_seed(args.seed)  # target-noise picks, fresh update noises
-    expert = ExpertDemos(dataset, args.task, num_demos, base, render)
+    lanes = CHUNK if args.chunk_starts == "every-step" else 1  # replay columns per env (ChunkStarts)
+    expert = ExpertDemos(dataset, args.task, num_demos, base, render, lanes)
     n_exp = int(round(args.expert_share_start * args.batch_size))
     if expert.num_chunks < max(1, n_exp):
         raise DatasetError(
@@ -3014,9 +3185,10 @@ def train(args):
     k_cache = args.num_candidates if args.base_action_cache else 0
     if k_cache:
         expert.fill_cache(base, k_cache, args.seed)
-    recipe = RewardRecipe(args, args.num_envs, base, expert)
+    recipe = RewardRecipe(args, args.num_envs * lanes, base, expert)
     expert.replay.rewards[:] = recipe.expert_rewards(expert.replay.rewards)
-    replay = ChunkReplay(args.buffer_size, args.num_envs, base.state_dim, k_cache)
+    replay = ChunkReplay(args.buffer_size, args.num_envs * lanes, base.state_dim, k_cache, holes=lanes > 1)
+    starts = ChunkStarts(args.num_envs, lanes, base.state_dim)
     learner = Learner(args, base.state_dim)
 
     if resume is None:
@@ -3047,6 +3219,7 @@ def train(args):
         fast_render=render["fast_render"],
         chunk=CHUNK,
         policy_env=base.env_side(),
+        step_obs=lanes > 1,
     )
     eval_render = dict(render, video_camera=render["cameras"][0] if args.capture_video else None)
     iteration, env_steps, evals, segments = 0, 0, [], []  # segments: the replay files of the last save
@@ -3056,7 +3229,7 @@ def train(args):
     timers = clock.totals
     if resume is None:
         obs, _ = envs.reset(seed=[int(x) for x in rng.integers(0, 2**31, args.num_envs)])
-        recipe.reset(obs, np.ones(args.num_envs, bool))
+        recipe.reset(*starts.lane_zero(obs, np.ones(args.num_envs, bool)))
         with torch.no_grad():
             s = base.features(obs["rgb"], obs["proprio"])
     else:
@@ -3069,6 +3242,8 @@ def train(args):
         else:
             replay.load_legacy(state, base, args.seed)
         recipe.load_state_dict(resume["recipe"])
+        if "starts" in resume:
+            starts.load_state_dict(resume["starts"])
         envs.set_attr("snapshot_state", list(resume["envs"]))
         s = resume["s"].to(device)
         rng.bit_generator.state, _ = resume["rng"], gen.set_state(resume["gen"])
@@ -3103,6 +3278,7 @@ def train(args):
             learner=learner.state_dict(),
             replay=dict(dir=replay_dir.name, segments=segments, total=replay.total, capacity=replay.capacity),
             recipe=recipe.state_dict(),
+            starts=starts.state_dict(),
             envs=envs.get_attr("snapshot_state"),
             s=s.cpu(),
             rng=rng.bit_generator.state,
@@ -3166,7 +3342,7 @@ def train(args):
     def run_updates(share):
         """The iteration's gradient steps (none before the replay holds one batch) -> last stats."""
         out = {}
-        if replay.num_valid(args.n_step) * args.num_envs >= args.batch_size:
+        if replay.num_valid(args.n_step) * replay.num_envs >= args.batch_size:
             for _ in range(args.updates_per_iteration):
                 batch, online = sample_batch(replay, expert.replay, share, args, rng)
                 out.update(learner.update(batch, online, base, gen))
@@ -3179,7 +3355,8 @@ def train(args):
                 iteration, args.expert_share_start, args.expert_share_end, args.expert_share_iterations
             )
             clock.start()
-            nid = torch.from_numpy(replay.next_nids()).to(device)  # the chunks' noises follow from their ids
+            nids = replay.next_nids()  # the chunks' noises follow from their ids (lane 0: the executed chunk)
+            nid = torch.from_numpy(nids[::lanes]).to(device)
             z = chunk_noises(args.seed, nid, args.num_candidates)
             chunk, base_a = act(
                 base, learner.actor, learner.critics, s, z, random_z=iteration < args.random_z_iterations
@@ -3198,18 +3375,17 @@ def train(args):
                 next_obs, _, terminated, truncated, info = envs.step(actions)
             next_obs = {k: np.array(v) for k, v in next_obs.items()}  # out of shared memory before a reset
             clock("env")  # waiting for the workers' steps
-            r_sparse = terminated.astype(np.float32)  # success inside the chunk (episodes end at success)
-            rewards = recipe(next_obs, r_sparse, terminated, truncated)
+            step_s = starts.step_states(base, next_obs)
+            clock("policy")
+            s_np, chunk_np = s.cpu().numpy(), chunk.cpu().numpy()
+            rows, rewards = starts(
+                recipe, s_np, chunk_np, step_s, next_obs, terminated, truncated, info["steps"]
+            )
             clock("reward")
             done = terminated | truncated  # a timeout is a failure: done, no bootstrap through the time limit
-            replay.add(
-                s.cpu().numpy(),
-                chunk.cpu().numpy(),
-                rewards,
-                done,
-                nid.cpu().numpy(),
-                *((base_a.cpu().numpy(),) if k_cache else ()),
-            )
+            s_rows, a_rows, r_rows, done_rows, holes = rows
+            cache = base_a.cpu().numpy() if k_cache else None
+            replay.add(s_rows, a_rows, r_rows, done_rows, nids, cache, holes)
             env_steps += int(info["steps"].sum())
             ep_return += rewards
             ep_len += info["steps"]
@@ -3223,7 +3399,7 @@ def train(args):
                 fresh, _ = envs.reset(seed=seeds, options={"reset_mask": done})
                 for k in next_obs:
                     next_obs[k][done] = fresh[k][done]
-                recipe.reset(next_obs, done)
+                recipe.reset(*starts.lane_zero(next_obs, done))
             clock("env")  # storing the chunk, the workers' resets
             with torch.no_grad():
                 s = base.features(next_obs["rgb"], next_obs["proprio"])
@@ -3329,5 +3505,8 @@ if __name__ == "__main__":
         evaluate_checkpoint(args) if args.evaluate else train(args)
     except (DatasetError, CheckpointError, ValueError) as e:
         sys.exit(f"error: {e}")
-    except KeyboardInterrupt:  # the envs' workers were closed on the way out; the last checkpoint is whole
+    except (KeyboardInterrupt, SystemError) as e:  # the envs' workers were closed on the way out
+        # (SystemError: the interrupt landed inside the simulator's compiled code, an in-process env)
+        if isinstance(e, SystemError) and not isinstance(e.__cause__ or e.__context__, KeyboardInterrupt):
+            raise
         sys.exit("interrupted: the run stopped; its last checkpoint resumes it (--resume)")

@@ -39,8 +39,8 @@ def T(path):  # noqa: N802 - short helper for test ids
     return f"tests/{path}"
 
 
-LOOP_ADD = "                rewards,\n                done,\n                nid.cpu()"
-LOOP_ADD_BAD = "                rewards,\n                terminated,\n                nid.cpu()"
+LOOP_ADD = "            return (s, chunk, r, terminated | truncated, None), r"
+LOOP_ADD_BAD = "            return (s, chunk, r, terminated, None), r"
 MUTANTS = [
     # ---- wiring between tested functions (the cases that once survived)
     Mutant("sparse_dice_rl.py", LOOP_ADD, LOOP_ADD_BAD,
@@ -158,6 +158,20 @@ MUTANTS = [
     Mutant("sparse_dice_rl.py", '            groups = [g | {"fused": fused} for g in d[k]["param_groups"]]',
            '            groups = d[k]["param_groups"]',
            T("test_device.py") + " -k fused", "a CPU checkpoint resumed on CUDA drops fused Adam"),
+    # issue 34, item 6: chunk starts
+    Mutant("sparse_dice_rl.py", '"chunk_starts": ("every-step", {}),', '"chunk_starts": ("per-chunk", {}),',
+           T("test_chunk_starts.py") + " -k paper_scale", "paper scale stores one chunk start per executed chunk"),
+    Mutant("sparse_dice_rl.py", 'lanes = CHUNK if args.chunk_starts == "every-step" else 1  # replay',
+           'lanes = 1  # replay', T("test_sparse_dice_rl.py") + " -k every_step",
+           "--chunk-starts every-step stores one chunk start per executed chunk"),
+    Mutant("sparse_dice_rl.py", 'hole[held], out_done[held] = self.pending["hole"][held], True',
+           "hole[held], out_done[held] = True, True", T("test_chunk_starts.py") + " -k own_chunk",
+           "an episode's last starts are dropped"),
+    Mutant("sparse_dice_rl.py", "out_a[:, j] = np.concatenate([self.prev_a[:, j * A :], chunk[:, : j * A]], 1)",
+           "out_a[:, j] = chunk", T("test_chunk_starts.py") + " -k own_chunk",
+           "a lane's chunk stores the executed chunk's actions, not its own"),
+    Mutant("hire_dice_rl.py", "            if i % self.lanes:\n                continue\n", "",
+           T("test_chunk_starts.py") + " -k lane_zero", "every lane feeds B+_on and B- (each frame 8 times)"),
 ]  # fmt: skip
 
 

@@ -9,8 +9,11 @@ with ResNet-18 width 64 and UNet base 128 on two 96 px cameras, DINOv2 ViT-S/14 
 128 + 128 references, GCR's ResNet-50 with batch 32) through the scripts' own classes, with random weights
 and synthetic frames: the cost does not depend on the values, and no weights or simulator are needed (the
 accelerator machines have neither). The simulator's share is measured with robosuite when it is installed
-(8 envs stepping one 8-step chunk of `--task`, rendering once per chunk), else taken from `--sim-seconds`.
-Prints one table: seconds per iteration for each component and script, and env steps per second.
+(8 envs stepping one 8-step chunk of `--task`, rendering once per chunk, and after every step for
+every-step chunk starts), else taken from `--sim-seconds` (per-chunk; every-step then has no simulator row).
+Prints one table: seconds per iteration for each component and script, and env steps per second, for
+per-chunk starts and for every-step starts (the paper-scale default: the base encoder on every step's
+frames, HiRE's and GCR's rewards on all 8 lanes, a render per step).
 """
 
 import argparse
@@ -43,9 +46,11 @@ def timed(fn, device, repeats=1):
     return (time.perf_counter() - t) / repeats, out
 
 
-def simulator_seconds(task, iterations=3):
-    """Seconds for 8 spawned envs to execute one chunk each (physics + one render per chunk)."""
-    envs = rl.make_vector_env(task, 0, NUM_ENVS, image_size=IMAGE, fast_render=False, chunk=rl.CHUNK)
+def simulator_seconds(task, iterations=3, step_obs=False):
+    """Seconds for 8 spawned envs to execute one chunk each (physics + one render per chunk, or per step)."""
+    envs = rl.make_vector_env(
+        task, 0, NUM_ENVS, image_size=IMAGE, fast_render=False, chunk=rl.CHUNK, step_obs=step_obs
+    )
     try:
         envs.reset(seed=list(range(NUM_ENVS)))
         rng = np.random.default_rng(0)
@@ -101,6 +106,16 @@ def main():
     if warm:
         features()
     rows["policy: base encoder (8 x 2 frames)"], s = timed(features, device)
+    rgb_steps = np.repeat(rgb, rl.CHUNK - 1, axis=0)  # every-step: the 7 frames inside each env's chunk
+    proprio_steps = np.repeat(proprio, rl.CHUNK - 1, axis=0)
+
+    def step_features():
+        with torch.no_grad():
+            return base.features(rgb_steps, proprio_steps)
+
+    if warm:
+        step_features()
+    rows["every-step: base encoder on 8 x 7 more x 2 frames"], _ = timed(step_features, device)
 
     def acting():
         nid = torch.arange(NUM_ENVS, device=device)  # the chunks' noises are regenerated from their ids
@@ -176,6 +191,11 @@ def main():
     if warm:
         potential(x)
     rows["hire: Phi vs 4096 + 128 + 128 references"], _ = timed(lambda: potential(x), device)
+    rgb_lanes = torch.as_tensor(np.repeat(rgb, rl.CHUNK, axis=0))  # every-step: all 8 lanes of each env
+    lanes = lambda: potential(hire.encode_states(encoder, rgb_lanes, 64, amp))  # noqa: E731
+    if warm:
+        lanes()
+    rows["every-step hire: DINOv2 + Phi on 8 x 8 lanes x 2 frames"], _ = timed(lanes, device)
 
     # ---------------------------------------------------------------- GCR reward
     model = gcr.reward_encoder_for(None, 50, 64)
@@ -190,16 +210,22 @@ def main():
         r_fn()
         reward.update(1)
     rows["gcr: ResNet-50 reward (s, s', g of 8 envs)"], _ = timed(r_fn, device)
+    f64, g64 = np.repeat(frames, rl.CHUNK, axis=0), np.repeat(goal, rl.CHUNK, axis=0)
+    r_lanes = lambda: reward.reward(f64, f64, np.zeros(len(f64), np.float32), g64)  # noqa: E731
+    if warm:
+        r_lanes()
+    rows["every-step gcr: ResNet-50 reward on 8 x 8 lanes"], _ = timed(r_lanes, device)
     rows["gcr: 1 reward-model step (batch 32)"], _ = timed(lambda: reward.update(1), device)
 
     # ---------------------------------------------------------------- simulator
-    sim = a.sim_seconds
+    sim, sim_steps = a.sim_seconds, None
     sim_note = "given with --sim-seconds"
     if sim is None:
         try:
             import robosuite  # noqa: F401
 
             sim, sim_note = simulator_seconds(a.task), f"measured here, {a.task}, 8 envs"
+            sim_steps = simulator_seconds(a.task, step_obs=True)
         except ImportError:
             sim_note = "no simulator here and no --sim-seconds"
 
@@ -211,6 +237,13 @@ def main():
         "hire": [k for k in rows if k.startswith("hire")],
         "gcr": [k for k in rows if k.startswith("gcr")],
     }
+    # every-step: the extra base-encoder pass; a recipe's reward on all lanes instead of on one
+    every = {
+        "sparse": [],
+        "hire": [k for k in rows if k.startswith("every-step hire")],
+        "gcr": [k for k in rows if k.startswith(("every-step gcr", "gcr: 1"))],
+    }
+    every_shared = shared + ["every-step: base encoder on 8 x 7 more x 2 frames"]
     print(
         f"\none paper-scale iteration ({NUM_ENVS} envs x 1 chunk = {NUM_ENVS * rl.CHUNK} env steps) on {name}"
     )
@@ -218,15 +251,26 @@ def main():
     print(f"|---|---|{'---|' * len(recipe)}")
     for k, v in rows.items():
         used = ["x" if (k in shared or k in keys) else "" for keys in recipe.values()]
+        if k.startswith("every-step"):
+            used = ["e" if (k in every_shared or k in keys) else "" for keys in every.values()]
         print(f"| {k} | {v:.4f} | {' | '.join(used)} |")
     print(f"| simulator ({sim_note}) | {'n/a' if sim is None else f'{sim:.4f}'} | x | x | x |")
-    totals = {r: sum(rows[k] for k in shared + keys) for r, keys in recipe.items()}
-    print(f"| **learner + reward per iteration** | | {' | '.join(f'{t:.3f}' for t in totals.values())} |")
-    if sim is not None:
-        seq = {r: t + sim for r, t in totals.items()}
-        print(f"| **with the simulator, sequential** | | {' | '.join(f'{t:.3f}' for t in seq.values())} |")
-        sps = " | ".join(f"{NUM_ENVS * rl.CHUNK / t:.3g}" for t in seq.values())
-        print(f"| env steps/s, sequential | | {sps} |")
+    if sim_steps is not None:
+        print(f"| every-step: simulator, a render per step | {sim_steps:.4f} | e | e | e |")
+    for label, base_keys, keys_of, sim_s in (
+        ("per-chunk starts", shared, recipe, sim),
+        ("every-step starts (policy, replay, update + e rows)", every_shared, every, sim_steps),
+    ):
+        totals = {r: sum(rows[k] for k in base_keys + keys) for r, keys in keys_of.items()}
+        line = " | ".join(f"{t:.3f}" for t in totals.values())
+        print(f"| **learner + reward per iteration, {label}** | | {line} |")
+        if sim_s is not None:
+            seq = {r: t + sim_s for r, t in totals.items()}
+            print(
+                f"| **with the simulator, sequential, {label}** | | {' | '.join(f'{t:.3f}' for t in seq.values())} |"
+            )
+            sps = " | ".join(f"{NUM_ENVS * rl.CHUNK / t:.3g}" for t in seq.values())
+            print(f"| env steps/s, sequential, {label} | | {sps} |")
     if device.type == "cuda":
         print(f"peak GPU memory: {torch.cuda.max_memory_allocated(device) / 2**30:.2f} GiB")
 

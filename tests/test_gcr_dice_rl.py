@@ -519,7 +519,7 @@ def tiny_args(base_path, **kw):
         task="lift", base_policy=str(base_path), num_envs=2, num_eval_envs=1, batch_size=8,
         updates_per_iteration=2, hidden_dim=32, num_critics=3, random_z_iterations=2, eval_every=0,
         eval_episodes=0, log_every=5, save_every=5, buffer_size=1000, expert_share_iterations=5,
-        total_iterations=10, **TINY_GCR,
+        total_iterations=10, chunk_starts="per-chunk", base_action_cache=True, **TINY_GCR,
     ) | kw)  # fmt: skip
 
 

@@ -870,7 +870,12 @@ def recipe_parts(trained, tmp_path):
     base, ckpt = hp.load_base_policy(trained[0], task="lift")
     expert = hp.ExpertDemos(ckpt["meta"]["dataset"], "lift", None, base, ckpt["meta"]["render"])
     args = hp.fill_task_defaults(
-        hp.Args(task="lift", encoder="pixel_patches", feature_cache=str(tmp_path / "cache"))
+        hp.Args(
+            task="lift",
+            encoder="pixel_patches",
+            feature_cache=str(tmp_path / "cache"),
+            chunk_starts="per-chunk",
+        )
     )
     return args, base, expert
 
@@ -967,7 +972,8 @@ def test_smoke_run_of_hire_on_lift(trained, tmp_path, encoder):
     hp.train(args)
     ckpt = torch.load(out, weights_only=False)
     assert ckpt["iteration"] == 10 and ckpt["meta"]["args"]["encoder"] == encoder
-    assert ckpt["recipe"]["phi"].shape == (2,) and ckpt["learner"]["critic_updates"] > 0
+    # the paper-scale default, every-step chunk starts: Phi of each of the 2 envs' 8 lanes
+    assert ckpt["recipe"]["phi"].shape == (2 * hp.CHUNK,) and ckpt["learner"]["critic_updates"] > 0
 
 
 def test_hire_train_loop_stores_timeouts_as_done(trained, tmp_path, short_lift):
@@ -976,7 +982,8 @@ def test_hire_train_loop_stores_timeouts_as_done(trained, tmp_path, short_lift):
         task="lift", base_policy=str(trained[0]), num_envs=1, num_eval_envs=1, batch_size=8,
         updates_per_iteration=1, hidden_dim=16, num_critics=2, random_z_iterations=2, eval_every=0,
         eval_episodes=0, log_every=5, buffer_size=1000, expert_share_iterations=5, total_iterations=12,
-        encoder="pixel_patches", feature_cache=str(tmp_path / "cache"), output=str(out),
+        encoder="pixel_patches", feature_cache=str(tmp_path / "cache"), output=str(out), chunk_starts="per-chunk",
+        base_action_cache=True,
     )  # fmt: skip
     hp.train(args)
     assert_timeouts_are_done(out, short_lift)

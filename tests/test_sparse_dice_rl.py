@@ -337,7 +337,7 @@ def tiny_args(base_path, **kw):
         task="lift", base_policy=str(base_path), num_envs=1, num_eval_envs=1, batch_size=8,
         updates_per_iteration=2, hidden_dim=32, num_critics=3, random_z_iterations=2, eval_every=0,
         eval_episodes=0, log_every=10, save_every=15, buffer_size=1000, expert_share_iterations=5,
-        total_iterations=30, base_action_cache=True,
+        total_iterations=30, base_action_cache=True, chunk_starts="per-chunk",
     ) | kw)  # fmt: skip
 
 
@@ -403,6 +403,42 @@ def test_run_killed_between_replay_segment_and_checkpoint_resumes_exactly(traine
         z = rl.chunk_noises(1, torch.from_numpy(rows["nids"][:3, 0]), 16)
         expected = rl.base_chunks(base, torch.from_numpy(rows["states"][:3, 0]), z).numpy().astype(np.float16)
     np.testing.assert_array_equal(rows["base"][:3, 0], expected)
+
+
+def test_every_step_run_resumes_exactly_with_its_pending_rows(trained, tmp_path, short_lift, monkeypatch):
+    """--chunk-starts every-step on the simulator (40-step episodes: timeouts): 8 lanes per env, every start
+    step of every episode one row, holes only after a done; a run killed at its second save and resumed
+    from the first (its held-back rows of an episode's last chunk inside the checkpoint) ends exactly where
+    the uninterrupted one does."""
+    kw = dict(chunk_starts="every-step", base_action_cache=False, total_iterations=14, save_every=7)
+    a, b = tmp_path / "a.pt", tmp_path / "b.pt"
+    rl.train(tiny_args(trained[0], output=str(a), **kw))
+    save = rl.save_atomic
+
+    def killed_at_second_checkpoint(obj, path):
+        if obj["iteration"] == 14:
+            raise KeyboardInterrupt
+        save(obj, path)
+
+    monkeypatch.setattr(rl, "save_atomic", killed_at_second_checkpoint)
+    with pytest.raises(KeyboardInterrupt):
+        rl.train(tiny_args(trained[0], output=str(b), **kw))
+    monkeypatch.setattr(rl, "save_atomic", save)
+    rl.train(tiny_args(trained[0], resume=str(b), **kw))
+    ca, cb = torch.load(a, weights_only=False), torch.load(b, weights_only=False)
+    ra, rb = rl.ChunkReplay.read_rows(a), rl.ChunkReplay.read_rows(b)
+    assert ra["states"].shape[:2] == (14, rl.CHUNK) and set(ra) >= {"invalid"}
+    for k in ra:
+        np.testing.assert_array_equal(ra[k], rb[k])
+    for part in ("actor", "critics", "target"):
+        for k, v in ca["learner"][part].items():
+            assert torch.equal(v, cb["learner"][part][k]), f"{part}.{k} differs after resume"
+    assert list(ca["recent"]) == [0.0, 0.0], "the counts below assume two 40-step timeouts"
+    holes, dones = ra["invalid"], ra["dones"]
+    assert holes[0, 1:].all() and not holes[:, 0].any()  # the first chunk: lane 0 only
+    assert (dones[:-1][holes[1:]]).all(), "a hole follows a done"
+    assert (~holes).sum() == 14 * rl.CHUNK - (rl.CHUNK - 1)  # 40 = 5 chunks: the final starts fill the slots
+    assert dones[:, 0].sum() == 2 and dones[~holes].sum() == 2 * rl.CHUNK  # each lane ends each episode once
 
 
 def test_a_full_disk_keeps_the_previous_file_and_says_so(tmp_path):

@@ -364,7 +364,8 @@ def tiny_args(base_path, vlm_dir, **kw):
         task="lift", base_policy=str(base_path), num_envs=1, num_eval_envs=1, batch_size=8,
         updates_per_iteration=1, hidden_dim=16, num_critics=2, random_z_iterations=2, eval_every=0,
         eval_episodes=0, log_every=5, save_every=5, buffer_size=1000, expert_share_iterations=5,
-        total_iterations=8, vlm_model=str(vlm_dir), vlm_image_size=32, device="cpu",
+        total_iterations=8, vlm_model=str(vlm_dir), vlm_image_size=32, device="cpu", chunk_starts="per-chunk",
+        base_action_cache=True,
     ) | kw)  # fmt: skip
 
 
