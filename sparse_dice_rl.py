@@ -2751,9 +2751,13 @@ def print_row(it, env_steps, sps, timers, stats, extra, total=None):
     if "reward/episode_shaping_abs" in stats:
         ratio = stats["reward/episode_shaping_abs"] / max(stats.get("losses/q_abs", nan), 1e-9)
         gate = f" | shaping/|Q| {ratio:.3f}"
+    learner = (
+        f"critic {stats['losses/critic_loss']:.4f} | residual rms {stats.get('losses/residual_rms', nan):.4f}"
+        if "losses/critic_loss" in stats
+        else "no update yet (the replay holds less than one batch)"
+    )
     print(
-        f"iter {it}{done} | env steps {env_steps} | SPS {sps:.0f} | {extra} | critic {stats.get('losses/critic_loss', nan):.4f}"
-        f" | residual rms {stats.get('losses/residual_rms', nan):.4f}{gate}"
+        f"iter {it}{done} | env steps {env_steps} | SPS {sps:.0f} | {extra} | {learner}{gate}"
         f" | time env {timers['env']:.0f}s policy {timers['policy']:.0f}s update {timers['update']:.0f}s"
         f" reward {timers['reward']:.0f}s",
         flush=True,
@@ -2840,18 +2844,21 @@ def make_prerequisite(target, what, command):
             rc = subprocess.run(command).returncode
             if rc == 0 and temp.is_file():
                 os.replace(temp, target)
-        finally:
+        finally:  # made, failed or interrupted: no temp file and no lock file stay behind
             temp.unlink(missing_ok=True)
+            lock_path.unlink(missing_ok=True)
         if rc != 0 or not target.is_file():
             raise PrepareError(
                 f"making the {what} {target} failed ({script} exit status {rc}, its output is above); "
                 f"make it yourself with `{shown} --output {target}`"
             )
-        lock_path.unlink(missing_ok=True)  # made: later runs find the target before they look for a lock
     print(f"prepare: made the {what} {target}", flush=True)
 
 
 # ---------------------------------------------------------------- training
+LAST_CHECKPOINT = {}  # {"path": the checkpoint this process last wrote or resumed}: what Ctrl-C can point at
+
+
 def train(args):
     resume = read_checkpoint(args.resume, "checkpoint to resume") if args.resume else None
     if resume is not None:
@@ -2900,41 +2907,14 @@ def train(args):
     output = Path(args.output or f"runs/{run_name}/checkpoint.pt")
     check_writable(output)
     replay_dir = output.with_name(output.stem + "_replay")  # the replay's segment files beside the checkpoint
-    # a resumed run drops the events written after its checkpoint; those of the checkpoint's own iteration
-    # (its log row and its evaluation, both written before the save, at the same env step) are kept: +1
-    writer = make_writer(args, run_name, purge_step=resume["env_steps"] + 1 if resume is not None else None)
-    for d in departures:
-        print(f"departure from the paper's defaults: {d}")
-    writer.add_text("departures", "\n".join(departures) or "none")
-    per_chunk = ChunkReplay.bytes_per_chunk(base.state_dim, k_cache)
-    print(
-        f"replay: {per_chunk} bytes per chunk ({per_chunk * args.buffer_size / 2**30:.2f} GiB at capacity "
-        f"{args.buffer_size}); expert replay: {expert.num_chunks} chunks from {len(expert.names)} demos of {dataset}"
-    )
 
-    envs = make_vector_env(
-        args.task,
-        args.seed,
-        args.num_envs,
-        cameras=render["cameras"],
-        image_size=render["image_size"],
-        fast_render=render["fast_render"],
-        chunk=CHUNK,
-        policy_env=base.env_side(),
-        step_obs=lanes > 1,
-    )
     eval_render = dict(render, video_camera=render["cameras"][0] if args.capture_video else None)
     iteration, env_steps, evals, segments = 0, 0, [], []  # segments: the replay files of the last save
     recent = deque(maxlen=100)  # successes of the last 100 completed training episodes
     ep_return, ep_len = np.zeros(args.num_envs), np.zeros(args.num_envs, int)
     clock = PhaseClock()
     timers = clock.totals
-    if resume is None:
-        obs, _ = envs.reset(seed=[int(x) for x in rng.integers(0, 2**31, args.num_envs)])
-        recipe.reset(*starts.lane_zero(obs, np.ones(args.num_envs, bool)))
-        with torch.no_grad():
-            s = base.features(obs["rgb"], obs["proprio"])
-    else:
+    if resume is not None:  # everything the checkpoint holds is read before the envs exist
         learner.load_state_dict(resume["learner"])
         state = resume["replay"]
         if "segments" in state:
@@ -2946,7 +2926,6 @@ def train(args):
         recipe.load_state_dict(resume["recipe"])
         if "starts" in resume:
             starts.load_state_dict(resume["starts"])
-        envs.set_attr("snapshot_state", list(resume["envs"]))
         s = resume["s"].to(device)
         rng.bit_generator.state, _ = resume["rng"], gen.set_state(resume["gen"])
         torch.set_rng_state(resume["torch_rng"])
@@ -2954,6 +2933,19 @@ def train(args):
         recent.extend(resume["recent"])
         ep_return, ep_len = resume["ep_return"], resume["ep_len"]
         print(f"resumed {args.resume} at iteration {iteration}")
+        LAST_CHECKPOINT["path"] = str(args.resume)
+
+    # a resumed run drops the events written after its checkpoint; those of the checkpoint's own iteration
+    # (its log row and its evaluation, both written before the save, at the same env step) are kept: +1
+    writer = make_writer(args, run_name, purge_step=resume["env_steps"] + 1 if resume is not None else None)
+    for d in departures:
+        print(f"departure from the paper's defaults: {d}")
+    writer.add_text("departures", "\n".join(departures) or "none")
+    per_chunk = ChunkReplay.bytes_per_chunk(base.state_dim, k_cache)
+    print(
+        f"replay: {per_chunk} bytes per chunk ({per_chunk * args.buffer_size / 2**30:.2f} GiB at capacity "
+        f"{args.buffer_size}); expert replay: {expert.num_chunks} chunks from {len(expert.names)} demos of {dataset}"
+    )
 
     meta = dict(
         script=Path(__file__).name,
@@ -2993,6 +2985,7 @@ def train(args):
         save_atomic(
             snapshot, output
         )  # the rows it lists are on disk already: a crash in between loses nothing
+        LAST_CHECKPOINT["path"] = str(output)
         ChunkReplay.prune(replay_dir, segments)
 
     def run_evaluation(use_base=False):
@@ -3038,9 +3031,6 @@ def train(args):
         )
         return rate
 
-    if resume is None and args.eval_episodes > 0:
-        run_evaluation(use_base=True)  # the base policy once, on the same seeds
-
     def run_updates(share):
         """The iteration's gradient steps (none before the replay holds one batch) -> last stats."""
         out = {}
@@ -3050,8 +3040,28 @@ def train(args):
                 out.update(learner.update(batch, online, base, gen))
         return out
 
-    start, start_steps, stats = time.time(), env_steps, {}
-    try:
+    envs = make_vector_env(
+        args.task,
+        args.seed,
+        args.num_envs,
+        cameras=render["cameras"],
+        image_size=render["image_size"],
+        fast_render=render["fast_render"],
+        chunk=CHUNK,
+        policy_env=base.env_side(),
+        step_obs=lanes > 1,
+    )
+    try:  # from here on the envs exist: every way out closes them
+        if resume is None:
+            obs, _ = envs.reset(seed=[int(x) for x in rng.integers(0, 2**31, args.num_envs)])
+            recipe.reset(*starts.lane_zero(obs, np.ones(args.num_envs, bool)))
+            with torch.no_grad():
+                s = base.features(obs["rgb"], obs["proprio"])
+            if args.eval_episodes > 0:
+                run_evaluation(use_base=True)  # the base policy once, on the same seeds
+        else:
+            envs.set_attr("snapshot_state", list(resume["envs"]))
+        start, start_steps, stats = time.time(), env_steps, {}
         while iteration < args.total_iterations:
             share = expert_share(
                 iteration, args.expert_share_start, args.expert_share_end, args.expert_share_iterations
@@ -3211,4 +3221,9 @@ if __name__ == "__main__":
         # (SystemError: the interrupt landed inside the simulator's compiled code, an in-process env)
         if isinstance(e, SystemError) and not isinstance(e.__cause__ or e.__context__, KeyboardInterrupt):
             raise
-        sys.exit("interrupted: the run stopped; its last checkpoint resumes it (--resume)")
+        path = LAST_CHECKPOINT.get("path")
+        if path is None:
+            sys.exit(
+                "interrupted before the run's first checkpoint: nothing to resume; run the command again"
+            )
+        sys.exit(f"interrupted: the run stopped; its last checkpoint resumes it (--resume {path})")

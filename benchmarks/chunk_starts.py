@@ -5,8 +5,9 @@
 1. env steps/s of the training envs (`--num-envs` spawned workers, `--task`, the base policy's cameras and
    image size) stepping random chunks, rendering once per chunk (per-chunk) or after every step
    (`step_obs`, every-step), both in this process, alternating, `--chunks` chunks each.
-2. loop env steps/s of `--script`'s train() at --cpu-scale for `--iterations` iterations (no evaluation),
-   three settings one after the other in this process: per-chunk with the base-action cache (the CPU-scale
+2. loop env steps/s of `--script`'s train() at --cpu-scale (no evaluation), measured from its log line at
+   iteration `--warmup` (every setting updates by then) to its last, `--iterations`; three settings one
+   after the other in this process: per-chunk with the base-action cache (the CPU-scale
    default), per-chunk with fresh noises, every-step (fresh noises: it has no cache). The last two differ
    only in the chunk starts; the first two only in the noises.
 Prints one table. Run it with nothing else on the machine: the numbers are wall-clock rates.
@@ -55,7 +56,8 @@ def main():
     p.add_argument("--script", default="sparse_dice_rl.py", help="the RL script whose loop is timed")
     p.add_argument("--num-envs", type=int, default=4, help="the CPU-scale env count")
     p.add_argument("--chunks", type=int, default=40)
-    p.add_argument("--iterations", type=int, default=60)
+    p.add_argument("--iterations", type=int, default=35)
+    p.add_argument("--warmup", type=int, default=25, help="iterations before the loop's rate is measured")
     p.add_argument("--extra", default="", help="more flags for the script, e.g. '--encoder pixel_patches'")
     a = p.parse_args()
     mod = importlib.import_module(Path(a.script).stem)
@@ -85,14 +87,22 @@ def main():
         with tempfile.TemporaryDirectory() as tmp:
             argv = ["--task", a.task, "--cpu-scale", "--base-policy", a.base_policy, "--no-prepare"]
             argv += ["--dataset", a.dataset] if a.dataset else []
-            argv += ["--total-iterations", str(a.iterations), "--eval-episodes", "0", "--log-every", "20"]
+            argv += ["--total-iterations", str(a.iterations), "--eval-episodes", "0", "--log-every", "5"]
             argv += ["--output", f"{tmp}/c.pt", "--log-dir", f"{tmp}/tb"] + a.extra.split()
             args = dataclasses.replace(mod.parse_args(argv), **kw)
-            t0 = time.perf_counter()
-            mod.train(args)
-            seconds = time.perf_counter() - t0
-            ckpt = torch.load(f"{tmp}/c.pt", map_location="cpu", weights_only=False)
-            rows.append((name, ckpt["env_steps"] / seconds))
+            marks, print_row = [], mod.print_row
+
+            def mark(it, env_steps, *rest):  # the wall time of each log line
+                marks.append((it, env_steps, time.perf_counter()))
+                print_row(it, env_steps, *rest)
+
+            mod.print_row = mark
+            try:
+                mod.train(args)
+            finally:
+                mod.print_row = print_row
+            (_, s0, t0), (_, s1, t1) = next(m for m in marks if m[0] >= a.warmup), marks[-1]
+            rows.append((name, (s1 - s0) / (t1 - t0)))
     print(f"\n| {a.script} on {a.task}, {a.num_envs} envs | env steps/s |\n|---|---|")
     for name, rate in rows:
         print(f"| {name} | {rate:.1f} |")

@@ -91,6 +91,13 @@ CASES = [
     ("gcr_dice_rl.py", "--vip-gamma 1", "--vip-gamma 1.0: must be a finite number in (0, 1)"),
     ("gcr_dice_rl.py", "--reward-scale 0 --fail-capacity 0", "--reward-scale 0.0: must be"),
     ("gcr_dice_rl.py", "--reward-init {missing}", "--reward-init"),
+    # read before anything is made: in a fresh folder, without these checks, the default base policy's
+    # demos and BC would be prepared first (28 minutes at paper scale)
+    ("hire_dice_rl.py", "--task lift --encoder-weights {empty}", "not a readable dinov2_vits14 checkpoint"),
+    ("gcr_dice_rl.py", "--task lift --reward-init {empty}", "not a torch tensor checkpoint"),
+    # a run whose replay segments are lost or damaged: refused before any env or log exists
+    ("sparse_dice_rl.py", "--resume {no_segments}", "is missing or unreadable"),
+    ("sparse_dice_rl.py", "--resume {bad_segments}", "is missing or unreadable"),
     ("bc_pretrain.py", "--task lift --train-steps 0 --lr 0", "--train-steps 0: must be a finite number >= 1"),
     ("bc_pretrain.py", "--batch-size 1.5", "Error parsing --batch-size"),
     ("bc_pretrain.py", "--task lift --crop-ratio 1.5", "--crop-ratio 1.5: must be"),
@@ -165,6 +172,14 @@ def make_inputs(root, base, lift):
     torch.save({"fc.weight": torch.zeros(3, 3)}, files["foreign_weights"])
     files["damaged_weights"] = root / "damaged.pth"
     torch.save({k: v for k, v in state.items() if k != "norm.bias"}, files["damaged_weights"])
+    from test_sparse_dice_rl import tiny_args
+
+    for name in ("no_segments", "bad_segments"):  # a real run's checkpoint, then its replay segments broken
+        files[name] = root / name / "checkpoint.pt"
+        rl.train(tiny_args(base, total_iterations=2, save_every=2, output=str(files[name])))
+    shutil.rmtree(root / "no_segments" / "checkpoint_replay")
+    for segment in (root / "bad_segments" / "checkpoint_replay").iterdir():
+        segment.write_bytes(b"garbled")
     return files
 
 
@@ -301,3 +316,31 @@ if __name__ == "__main__":  # the README table: python tests/test_bad_input.py
             print(
                 f"| {case[0]} | `{shown}` | {last.replace('|', '/')} (rc {result.returncode}) |", flush=True
             )
+
+
+def test_ctrl_c_while_preparing_says_there_is_nothing_to_resume_and_leaves_no_lock(tmp_path):
+    """A fresh folder: the run starts making its demos (collect_demos.py); Ctrl-C there ends it with a line
+    that points at no checkpoint (none exists), and the dataset's lock and temp files are gone."""
+    log = tmp_path / "log.txt"
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    with open(log, "w") as out:
+        proc = subprocess.Popen([sys.executable, str(ROOT / "sparse_dice_rl.py"), "--task", "lift", "--num-envs", "1"],
+                                cwd=tmp_path, stdout=out, stderr=subprocess.STDOUT, env=env,
+                                start_new_session=True)  # fmt: skip
+    try:
+        deadline = time.time() + 120
+        while "prepare: no dataset" not in log.read_text() and time.time() < deadline:
+            time.sleep(0.2)
+        assert "prepare: no dataset" in log.read_text(), log.read_text()[-2000:]
+        time.sleep(3)  # collect_demos.py is running
+        os.killpg(proc.pid, signal.SIGINT)  # a terminal's Ctrl-C reaches the whole process group
+        assert proc.wait(timeout=120) != 0
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+    lines = [line for line in log.read_text().splitlines() if line.strip()]
+    assert (
+        lines[-1] == "interrupted before the run's first checkpoint: nothing to resume; run the command again"
+    )
+    assert "Traceback" not in log.read_text()
+    assert sorted(p.name for p in (tmp_path / "data").iterdir()) == [], "a lock or temp file stayed"

@@ -441,6 +441,16 @@ def test_every_step_run_resumes_exactly_with_its_pending_rows(trained, tmp_path,
     assert dones[:, 0].sum() == 2 and dones[~holes].sum() == 2 * rl.CHUNK  # each lane ends each episode once
 
 
+def test_the_log_line_before_the_first_update_says_so(capsys):
+    timers = dict(env=1.0, policy=2.0, update=0.0, reward=0.0)
+    rl.print_row(10, 320, 40.0, timers, {}, "train success 0.00", 100)
+    before = capsys.readouterr().out
+    assert "no update yet" in before and "nan" not in before
+    rl.print_row(40, 1280, 40.0, timers, {"losses/critic_loss": 0.25, "losses/residual_rms": 0.01}, "x", 100)
+    after = capsys.readouterr().out
+    assert "critic 0.2500 | residual rms 0.0100" in after and "no update yet" not in after
+
+
 def test_a_full_disk_keeps_the_previous_file_and_says_so(tmp_path):
     if not Path("/dev/full").exists():
         pytest.skip("needs /dev/full")
