@@ -8,8 +8,8 @@ the RL scripts: they load the checkpoint with `load_base_policy` and use `BasePo
 state) and `BasePolicy.sample` (the deterministic map from an initial noise chunk z to an action chunk).
 
     python bc_pretrain.py --task stack_three                      # paper-scale defaults
-    python bc_pretrain.py --task lift --cpu-scale --num-demos 5 --train-steps 1000      # CPU scale (README)
-    python bc_pretrain.py --task stack_three --cpu-scale --lr 1e-3 --train-steps 10000  # CPU scale (README)
+    python bc_pretrain.py --task lift --cpu-scale --num-demos 5 --train-steps 1000      # CPU scale (docs/tasks_and_data.md)
+    python bc_pretrain.py --task stack_three --cpu-scale --lr 1e-3 --train-steps 10000  # CPU scale (docs/tasks_and_data.md)
     python bc_pretrain.py --task lift --evaluate --checkpoint checkpoints/lift_diffusion_bc.pt --eval-episodes 50
     python bc_pretrain.py --task stack_three --import-release state_75.pt --release-config config.yaml \
         --dataset data/stack_three_96.hdf5          # the HiRE release's policy -> checkpoints/stack_three_diffusion_bc.pt
@@ -113,7 +113,7 @@ class Args:
     device: str = "auto"
     """where the policy trains: auto (CUDA when available, else CPU), cpu, cuda or cuda:N"""
     cpu_scale: bool = False
-    """small networks and a short schedule for a 2-core CPU (see the README)"""
+    """small networks and a short schedule for a 2-core CPU (docs/tasks_and_data.md, "CPU-scale base policies")"""
     resume: Optional[str] = None
     """continue training from this checkpoint"""
     evaluate: bool = False
@@ -141,7 +141,7 @@ CPU_SCALE = dict(
 )
 """What --cpu-scale changes (each logged as a departure from the paper's defaults)."""
 CPU_SCALE_TASKS = {"stack_three": dict(lr=1e-3, train_steps=10_000)}
-"""--cpu-scale's additions per task, measured (README, CPU-scale base policies): stack_three's base policy
+"""--cpu-scale's additions per task, measured (docs/tasks_and_data.md, CPU-scale base policies): stack_three's base policy
 stayed at 0 % success at lr 1e-4 (the paper's, meant for 100k+ steps) for 3000-5000 steps and reached
 4 % (grasp_A 0.70, A_on_B 0.50 of 20 episodes) with lr 1e-3 for 10000 steps."""
 
@@ -574,7 +574,7 @@ def make_vector_env(task, seed, num_envs, **kwargs):
     Workers are spawned, not forked: a forked child inherits the parent's OpenGL state broken. A worker
     needs the simulator, not this script: the env code travels by value (cloudpickle) and the parent's main
     module is hidden while the workers start, so they import robosuite but never torch (about 0.2 GiB
-    less per worker; README, "Bad input and faults")."""
+    less per worker; docs/faults.md)."""
     fns = [make_env(task, seed + i, **kwargs) for i in range(num_envs)]
     if num_envs == 1:
         return gym.vector.SyncVectorEnv(fns, autoreset_mode=gym.vector.AutoresetMode.DISABLED)
@@ -1936,7 +1936,7 @@ def read_release_checkpoint(path, policy):
     policy.network (names, shapes, float32); the first mismatches are named in one CheckpointError."""
     if not Path(path).is_file():
         raise CheckpointError(
-            f"no release checkpoint at {path}: download {{task}}/checkpoint/state_E.pt (README)"
+            f"no release checkpoint at {path}: download {{task}}/checkpoint/state_E.pt (docs/release_policies.md)"
         )
     try:
         ckpt = torch.load(path, map_location="cpu", weights_only=True)

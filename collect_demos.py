@@ -517,7 +517,7 @@ def make_vector_env(task, seed, num_envs, **kwargs):
     Workers are spawned, not forked: a forked child inherits the parent's OpenGL state broken. A worker
     needs the simulator, not this script: the env code travels by value (cloudpickle) and the parent's main
     module is hidden while the workers start, so they import robosuite but never torch (about 0.2 GiB
-    less per worker; README, "Bad input and faults")."""
+    less per worker; docs/faults.md)."""
     fns = [make_env(task, seed + i, **kwargs) for i in range(num_envs)]
     if num_envs == 1:
         return gym.vector.SyncVectorEnv(fns, autoreset_mode=gym.vector.AutoresetMode.DISABLED)

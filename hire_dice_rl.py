@@ -31,7 +31,9 @@ Backbone departures: see sparse_dice_rl.py's docstring (identical code). HiRE de
 - `--sparse-successes` (the release's tool_hang option, off) stores the success chunk with the sparse reward;
   the episode's earlier chunks were stored shaped (the replay never relabels), where the release, storing
   whole episodes at their end, stores all of them sparse.
-- DINOv2 images are resized bilinearly (antialiased) to 224 px and ImageNet-normalised.
+- DINOv2 images are resized bilinearly (antialiased) to 224 px and ImageNet-normalised. The encoders are
+  transformers' models (DINOv2: `facebook/dinov2-small`); DINOv2's position table is resized once to the
+  16 x 16 grid the official way, not by transformers at every call (HubPatchEncoder).
 - `--encoder pixel_patches` (normalised raw 14x14 patches, the same patch layout) exists because DINOv2
   weights cannot be downloaded on the project's offline machines; it is not the paper's encoder.
 - Env steps overlap the gradient steps (`--overlap-env`, default): the workers simulate an iteration's
@@ -80,7 +82,6 @@ from matplotlib.figure import Figure
 
 # ==== REWARD RECIPE IMPORTS: HiRE ====
 import hashlib
-import struct
 import warnings
 # ==== END REWARD RECIPE IMPORTS ====
 
@@ -164,7 +165,7 @@ class Args:
     chunk_starts: Optional[str] = None
     """every-step: a chunk transition from every simulator step, as the release's replay (T_a x the rows,
     an observation rendered and encoded at every step); per-chunk: one per executed chunk (default:
-    every-step, per-chunk at --cpu-scale: README, "Chunk starts")"""
+    every-step, per-chunk at --cpu-scale: docs/scripts.md, "Chunk starts")"""
     eval_every: int = 200
     """evaluate every N iterations (0: only at the start and the end)"""
     eval_episodes: int = 100
@@ -210,7 +211,8 @@ class Args:
     """frozen patch encoder of the potential (offline stand-ins, not foundation models: pixel_patches, raw
     pixels; base_resnet, the frozen base policy's own BC-trained ResNet feature maps)"""
     encoder_weights: Optional[str] = None
-    """encoder checkpoint path; default: the torch hub cache, then a download; 'random': smoke tests only"""
+    """encoder weights: a transformers model folder (save_pretrained, or a Hub snapshot); default: the
+    Hugging Face cache, then a download; 'random': smoke tests only"""
     kappa_pos: float = 10.0
     """vMF concentration kappa+ of the success buffer"""
     contrast_weight: Optional[float] = None
@@ -268,8 +270,8 @@ CPU_SCALE = dict(
     eval_episodes=30,
     save_every=300,
     threads=1,  # with other processes on the cores, 2 torch threads ran ~10x slower than 1 (spin-waiting)
-    base_action_cache=True,  # 10 UNet passes on B x 20 noises per gradient step saved (README, CPU scale)
-    chunk_starts="per-chunk",  # 8x the renders and encoder passes per env step (README, "Chunk starts")
+    base_action_cache=True,  # 10 UNet passes on B x 20 noises per gradient step saved (docs/scripts.md, "Base-action cache")
+    chunk_starts="per-chunk",  # 8x the renders and encoder passes per env step (docs/scripts.md, "Chunk starts")
 )
 """What --cpu-scale changes (each logged as a departure from the paper's defaults)."""
 
@@ -714,7 +716,7 @@ def make_vector_env(task, seed, num_envs, **kwargs):
     Workers are spawned, not forked: a forked child inherits the parent's OpenGL state broken. A worker
     needs the simulator, not this script: the env code travels by value (cloudpickle) and the parent's main
     module is hidden while the workers start, so they import robosuite but never torch (about 0.2 GiB
-    less per worker; README, "Bad input and faults")."""
+    less per worker; docs/faults.md)."""
     fns = [make_env(task, seed + i, **kwargs) for i in range(num_envs)]
     if num_envs == 1:
         return gym.vector.SyncVectorEnv(fns, autoreset_mode=gym.vector.AutoresetMode.DISABLED)
@@ -2227,8 +2229,8 @@ class RewardRecipe:
         if args.reward_mode not in REWARD_MODES:
             problems.append(f"--reward-mode {args.reward_mode}: choose from {', '.join(REWARD_MODES)}")
         weights = args.encoder_weights
-        if weights not in (None, "random") and not Path(weights).expanduser().is_file():
-            problems.append(f"--encoder-weights {weights}: no such file")
+        if weights not in (None, "random") and not Path(weights).expanduser().exists():
+            problems.append(f"--encoder-weights {weights}: no such folder")
         elif weights not in (None, "random"):  # read now, before anything is made (base policy, demos)
             try:
                 load_encoder(args.encoder, weights, download=False)
@@ -2954,257 +2956,72 @@ def interpolate_pos_embed(pos_embed, h0, w0, offset=0.1):
     return torch.cat((pos[:, :1], patch_pos), dim=1).to(pos_embed.dtype)
 
 
-class DinoPatchEmbed(nn.Module):
-    """Conv2d stride 14: [B, 3, H, W] -> [B, (H/14)*(W/14), D], patches in row-major order."""
-
-    def __init__(self, patch_size, embed_dim):
-        super().__init__()
-        self.patch_size = patch_size
-        self.proj = nn.Conv2d(3, embed_dim, kernel_size=patch_size, stride=patch_size)
-
-    def forward(self, x):
-        assert x.shape[-2] % self.patch_size == 0 and x.shape[-1] % self.patch_size == 0, x.shape
-        return self.proj(x).flatten(2).transpose(1, 2)
-
-
-class DinoAttention(nn.Module):
-    """Fused-qkv multi-head self-attention: [B, N, D] -> [B, N, D]."""
-
-    def __init__(self, dim, num_heads):
-        super().__init__()
-        self.num_heads = num_heads
-        self.qkv = nn.Linear(dim, 3 * dim)
-        self.proj = nn.Linear(dim, dim)
-
-    def forward(self, x):
-        b, n, d = x.shape
-        # DINOv2's layout: (B, N, 3, heads, head_dim) -> q, k, v in that order.
-        qkv = self.qkv(x).reshape(b, n, 3, self.num_heads, d // self.num_heads).permute(2, 0, 3, 1, 4)
-        q, k, v = qkv.unbind(0)
-        x = F.scaled_dot_product_attention(q, k, v)  # scale head_dim^-0.5, as DINOv2
-        return self.proj(x.transpose(1, 2).reshape(b, n, d))
-
-
-class LayerScale(nn.Module):
-    """Per-channel learned scale `gamma` [D] on a residual branch (DINOv2's `ls1` / `ls2`)."""
-
-    def __init__(self, dim, init_value=1e-5):
-        super().__init__()
-        self.gamma = nn.Parameter(torch.full((dim,), init_value))
-
-    def forward(self, x):
-        return x * self.gamma
-
-
-class DinoMlp(nn.Module):
-    """fc1 -> exact (erf) GELU -> fc2: [B, N, D] -> [B, N, D]."""
-
-    def __init__(self, dim, hidden):
-        super().__init__()
-        self.fc1 = nn.Linear(dim, hidden)
-        self.fc2 = nn.Linear(hidden, dim)
-
-    def forward(self, x):
-        return self.fc2(F.gelu(self.fc1(x)))
+HUB_ENCODERS = {
+    # --encoder: (Hugging Face model, transformers class, its architecture (for --encoder-weights random),
+    # the processor's mean and std, resize filter)
+    "dinov2_vits14": (
+        "facebook/dinov2-small",
+        "Dinov2Model",
+        dict(hidden_size=384, num_hidden_layers=12, num_attention_heads=6, patch_size=14, image_size=518),
+        IMAGENET_MEAN,
+        IMAGENET_STD,
+        "bilinear",
+    ),
+    "siglip_vitb16": (
+        "google/siglip-base-patch16-224",
+        "SiglipVisionModel",
+        dict(
+            hidden_size=768,
+            intermediate_size=3072,
+            num_hidden_layers=12,
+            num_attention_heads=12,
+            patch_size=16,
+        ),
+        (0.5, 0.5, 0.5),
+        (0.5, 0.5, 0.5),
+        "bicubic",
+    ),
+    "siglip2_vitb16": (  # SigLIP 2's fixed-resolution ViT-B/16: SigLIP's architecture
+        "google/siglip2-base-patch16-224",
+        "SiglipVisionModel",
+        dict(
+            hidden_size=768,
+            intermediate_size=3072,
+            num_hidden_layers=12,
+            num_attention_heads=12,
+            patch_size=16,
+        ),
+        (0.5, 0.5, 0.5),
+        (0.5, 0.5, 0.5),
+        "bicubic",
+    ),
+}
 
 
-class DinoBlock(nn.Module):
-    """Pre-norm block with LayerScale: x + ls1(attn(norm1(x))), then x + ls2(mlp(norm2(x)))."""
+class HubPatchEncoder(FrozenPatchEncoder):
+    """A transformers vision model as the reward's patch encoder at 224 px: DINOv2's patch tokens after its
+    final norm (CLS dropped; [B, 256, 384]), SigLIP's after `post_layernorm` (no CLS; [B, 196, 768]).
 
-    def __init__(self, dim, num_heads, mlp_ratio):
-        super().__init__()
-        self.norm1 = nn.LayerNorm(dim, eps=1e-6)
-        self.attn = DinoAttention(dim, num_heads)
-        self.ls1 = LayerScale(dim)
-        self.norm2 = nn.LayerNorm(dim, eps=1e-6)
-        self.mlp = DinoMlp(dim, dim * mlp_ratio)
-        self.ls2 = LayerScale(dim)
-
-    def forward(self, x):
-        x = x + self.ls1(self.attn(self.norm1(x)))
-        return x + self.ls2(self.mlp(self.norm2(x)))
-
-
-class DinoV2(FrozenPatchEncoder):
-    """DINOv2 ViT-S/14 (`dinov2_vits14`), state-dict compatible with `dinov2_vits14_pretrain.pth`.
-
-    175 keys, 22,056,576 parameters (the official checkpoint); no register tokens. `mask_token` is unused at
-    inference but present so that the official checkpoint loads with strict=True.
-    forward(x: [B, 3, H, W] ImageNet-normalised, H, W multiples of 14) -> x_norm_patchtokens
-    [B, (H/14)*(W/14), 384]: every token after the final norm, CLS removed; [B, 256, 384] at 224 px.
+    DINOv2 was pretrained at 518 px: its position table is resized once, here, to the 16 x 16 grid the way
+    the official code does (interpolate_pos_embed); transformers' own resize (with `size=`) moves the patch
+    features by up to ~6e-2. With it, the tokens equal the official model's (tests/encoder_reference.py).
     """
 
-    def __init__(
-        self,
-        embed_dim=384,
-        depth=12,
-        num_heads=6,
-        mlp_ratio=4,
-        patch_size=14,
-        pretrain_size=518,
-        image_size=224,
-    ):
+    def __init__(self, name, model, image_size=224):
         super().__init__()
-        self.image_size, self.patch_size, self.embed_dim = image_size, patch_size, embed_dim
-        self.set_normaliser(IMAGENET_MEAN, IMAGENET_STD, "bilinear")
-        grid = self.pos_grid = pretrain_size // patch_size  # 37 for the 518 px pretraining resolution
-        self.cls_token = nn.Parameter(torch.zeros(1, 1, embed_dim))
-        self.pos_embed = nn.Parameter(torch.zeros(1, 1 + grid * grid, embed_dim))
-        self.mask_token = nn.Parameter(torch.zeros(1, embed_dim))
-        self.patch_embed = DinoPatchEmbed(patch_size, embed_dim)
-        self.blocks = nn.ModuleList([DinoBlock(embed_dim, num_heads, mlp_ratio) for _ in range(depth)])
-        self.norm = nn.LayerNorm(embed_dim, eps=1e-6)
-        self.reset_parameters()
-
-    def reset_parameters(self):
-        """DINOv2-style random init (only used with weights="random"; real runs load the checkpoint)."""
-        nn.init.trunc_normal_(self.pos_embed, std=0.02)
-        nn.init.normal_(self.cls_token, std=1e-6)
-        nn.init.zeros_(self.mask_token)
-        for mod in self.modules():
-            if isinstance(mod, nn.Linear):
-                nn.init.trunc_normal_(mod.weight, std=0.02)
-                nn.init.zeros_(mod.bias)
+        *_, mean, std, resize = HUB_ENCODERS[name]
+        self.model, self.has_cls = model, model.config.model_type == "dinov2"
+        self.image_size, self.patch_size = image_size, model.config.patch_size
+        self.embed_dim = model.config.hidden_size
+        self.set_normaliser(mean, std, resize)
+        if self.has_cls:
+            grid, emb = image_size // self.patch_size, model.embeddings
+            table = interpolate_pos_embed(emb.position_embeddings.detach(), grid, grid)
+            emb.position_embeddings = nn.Parameter(table, requires_grad=False)
 
     def forward(self, x):
-        h0, w0 = x.shape[-2] // self.patch_size, x.shape[-1] // self.patch_size
-        tokens = self.patch_embed(x)
-        # As DINOv2: joining the float32 CLS token promotes the tokens to float32 (so under bf16 autocast
-        # the residual stream stays float32), then pos_embed is added after the CLS token is joined on.
-        tokens = torch.cat((self.cls_token.expand(tokens.shape[0], -1, -1), tokens), dim=1)
-        tokens = tokens + interpolate_pos_embed(self.pos_embed, h0, w0).to(tokens.dtype)
-        for block in self.blocks:
-            tokens = block(tokens)
-        return self.norm(tokens)[:, 1:]
-
-
-class SiglipEmbeddings(nn.Module):
-    """Patch conv (stride 16) + learned position embedding: [B, 3, 224, 224] -> [B, 196, 768]."""
-
-    def __init__(self, embed_dim, patch_size, num_patches):
-        super().__init__()
-        self.patch_embedding = nn.Conv2d(3, embed_dim, kernel_size=patch_size, stride=patch_size)
-        self.position_embedding = nn.Embedding(num_patches, embed_dim)
-
-    def forward(self, x):
-        tokens = self.patch_embedding(x).flatten(2).transpose(1, 2)
-        assert tokens.shape[1] == self.position_embedding.num_embeddings, "SigLIP runs at 224 px only"
-        return tokens + self.position_embedding.weight.to(tokens.dtype)
-
-
-class SiglipAttention(nn.Module):
-    """Multi-head attention with separate q/k/v/out projections: [B, N, D] -> [B, N, D]."""
-
-    def __init__(self, dim, num_heads):
-        super().__init__()
-        self.num_heads = num_heads
-        self.q_proj, self.k_proj = nn.Linear(dim, dim), nn.Linear(dim, dim)
-        self.v_proj, self.out_proj = nn.Linear(dim, dim), nn.Linear(dim, dim)
-
-    def forward(self, x):
-        b, n, d = x.shape
-
-        def heads(t):  # [B, N, D] -> [B, heads, N, head_dim]
-            return t.reshape(b, n, self.num_heads, d // self.num_heads).transpose(1, 2)
-
-        out = F.scaled_dot_product_attention(
-            heads(self.q_proj(x)), heads(self.k_proj(x)), heads(self.v_proj(x))
-        )
-        return self.out_proj(out.transpose(1, 2).reshape(b, n, d))
-
-
-class SiglipMlp(nn.Module):
-    """fc1 -> tanh-approximate GELU -> fc2 (SigLIP's `gelu_pytorch_tanh`)."""
-
-    def __init__(self, dim, hidden):
-        super().__init__()
-        self.fc1 = nn.Linear(dim, hidden)
-        self.fc2 = nn.Linear(hidden, dim)
-
-    def forward(self, x):
-        return self.fc2(F.gelu(self.fc1(x), approximate="tanh"))
-
-
-class SiglipLayer(nn.Module):
-    """Pre-norm encoder layer without LayerScale: [B, N, D] -> [B, N, D]."""
-
-    def __init__(self, dim, num_heads, mlp_dim):
-        super().__init__()
-        self.layer_norm1 = nn.LayerNorm(dim, eps=1e-6)
-        self.self_attn = SiglipAttention(dim, num_heads)
-        self.layer_norm2 = nn.LayerNorm(dim, eps=1e-6)
-        self.mlp = SiglipMlp(dim, mlp_dim)
-
-    def forward(self, x):
-        x = x + self.self_attn(self.layer_norm1(x))
-        return x + self.mlp(self.layer_norm2(x))
-
-
-class SiglipEncoder(nn.Module):
-    """The stack of layers, under the checkpoint's name `encoder.layers.N`."""
-
-    def __init__(self, dim, depth, num_heads, mlp_dim):
-        super().__init__()
-        self.layers = nn.ModuleList([SiglipLayer(dim, num_heads, mlp_dim) for _ in range(depth)])
-
-    def forward(self, x):
-        for layer in self.layers:
-            x = layer(x)
-        return x
-
-
-class SiglipMapHead(nn.Module):
-    """Multi-head attention pooling (MAP): [B, N, D] tokens -> [B, D] pooled vector.
-
-    Not used by HiRE (which compares patch tokens), but part of the checkpoint's vision tower, so it is
-    needed for a strict load and gives the pooled embedding for free.
-    """
-
-    def __init__(self, dim, num_heads, mlp_dim):
-        super().__init__()
-        self.probe = nn.Parameter(torch.randn(1, 1, dim) * 0.02)
-        self.attention = nn.MultiheadAttention(dim, num_heads, batch_first=True)
-        self.layernorm = nn.LayerNorm(dim, eps=1e-6)
-        self.mlp = SiglipMlp(dim, mlp_dim)
-
-    def forward(self, x):
-        probe = self.probe.expand(x.shape[0], -1, -1).to(x.dtype)
-        pooled = self.attention(probe, x, x, need_weights=False)[0]
-        pooled = pooled + self.mlp(self.layernorm(pooled))
-        return pooled[:, 0]
-
-
-class SiglipViT(FrozenPatchEncoder):
-    """SigLIP / SigLIP 2 ViT-B/16 vision tower at 224 px (`google/siglip-base-patch16-224`).
-
-    State dict = the checkpoint's `vision_model.*` keys without that prefix: 208 keys, 92,884,224
-    parameters (the official checkpoint). forward(x: [B, 3, 224, 224], mean/std 0.5) -> patch tokens [B, 196, 768]
-    (`post_layernorm` on every token; there is no CLS token). `pooled(x)` -> [B, 768] (MAP head).
-    """
-
-    def __init__(
-        self,
-        embed_dim=768,
-        depth=12,
-        num_heads=12,
-        mlp_dim=3072,
-        patch_size=16,
-        image_size=224,
-    ):
-        super().__init__()
-        self.image_size, self.patch_size, self.embed_dim = image_size, patch_size, embed_dim
-        # SigLIP's processor: bicubic resize to 224 x 224 without crop, mean 0.5, std 0.5.
-        self.set_normaliser((0.5, 0.5, 0.5), (0.5, 0.5, 0.5), "bicubic")
-        self.embeddings = SiglipEmbeddings(embed_dim, patch_size, (image_size // patch_size) ** 2)
-        self.encoder = SiglipEncoder(embed_dim, depth, num_heads, mlp_dim)
-        self.post_layernorm = nn.LayerNorm(embed_dim, eps=1e-6)
-        self.head = SiglipMapHead(embed_dim, num_heads, mlp_dim)
-
-    def forward(self, x):
-        return self.post_layernorm(self.encoder(self.embeddings(x)))
-
-    def pooled(self, x):
-        return self.head(self(x))
+        tokens = self.model(pixel_values=x).last_hidden_state
+        return tokens[:, 1:] if self.has_cls else tokens
 
 
 class PixelPatches(FrozenPatchEncoder):
@@ -3298,139 +3115,26 @@ class BasePolicyPatches(nn.Module):
         return self.per_camera[0].embed_dim
 
 
-# ---- safetensors: 8-byte little-endian header length, JSON header, raw little-endian tensor bytes ----
-
-SAFETENSORS_DTYPES = {
-    "F64": torch.float64,
-    "F32": torch.float32,
-    "F16": torch.float16,
-    "BF16": torch.bfloat16,
-    "I64": torch.int64,
-    "I32": torch.int32,
-    "I16": torch.int16,
-    "I8": torch.int8,
-    "U8": torch.uint8,
-    "BOOL": torch.bool,
-}
-
-
-def read_safetensors(path, prefix=""):
-    """Read a .safetensors file into {name: CPU tensor} without the `safetensors` package.
-
-    Only tensors whose names start with `prefix` are read (SigLIP's file also holds the text tower).
-
-    Format: u64 little-endian N, then N bytes of JSON {name: {"dtype", "shape", "data_offsets": [begin,
-    end]}, optional "__metadata__"}, then the data; offsets count from the first byte after the header.
-    """
-    assert sys.byteorder == "little", "safetensors data is little-endian"
-    with open(path, "rb") as f:
-        raw = f.read(8)
-        if len(raw) != 8:
-            raise ValueError(f"{path}: not a safetensors file (shorter than 8 bytes)")
-        (header_len,) = struct.unpack("<Q", raw)
-        size = os.fstat(f.fileno()).st_size
-        if header_len > size - 8:
-            raise ValueError(f"{path}: header length {header_len} exceeds the file size {size}")
-        header = json.loads(f.read(header_len))
-    data = np.memmap(path, dtype=np.uint8, mode="r", offset=8 + header_len)
-    tensors = {}
-    for name, info in header.items():
-        if name == "__metadata__" or not name.startswith(prefix):
-            continue
-        dtype = SAFETENSORS_DTYPES.get(info["dtype"])
-        if dtype is None:
-            raise ValueError(f"{path}: tensor {name} has unsupported dtype {info['dtype']}")
-        begin, end = info["data_offsets"]
-        shape = list(info["shape"])
-        nbytes = math.prod(shape) * torch.empty(0, dtype=dtype).element_size()
-        if end - begin != nbytes or end > data.shape[0]:
-            raise ValueError(f"{path}: tensor {name} has offsets {begin}..{end} for {nbytes} bytes")
-        # Copy out of the memory map: aligned, writable, and the file can be closed afterwards.
-        buf = torch.from_numpy(np.array(data[begin:end]))
-        tensors[name] = buf.view(dtype).reshape(shape) if nbytes else torch.empty(shape, dtype=dtype)
-    return tensors
-
-
-# ---- loading rules: explicit path, then the cache, then a download; random only when asked ----
-
-ENCODER_WEIGHTS = {
-    # name: (official URL, cache file name, key prefix inside the file)
-    "dinov2_vits14": (
-        "https://dl.fbaipublicfiles.com/dinov2/dinov2_vits14/dinov2_vits14_pretrain.pth",
-        "dinov2_vits14_pretrain.pth",
-        "",
-    ),
-    "siglip_vitb16": (
-        "https://huggingface.co/google/siglip-base-patch16-224/resolve/main/model.safetensors",
-        "siglip-base-patch16-224.safetensors",
-        "vision_model.",
-    ),
-    "siglip2_vitb16": (
-        "https://huggingface.co/google/siglip2-base-patch16-224/resolve/main/model.safetensors",
-        "siglip2-base-patch16-224.safetensors",
-        "vision_model.",
-    ),
-}
-ENCODER_CLASSES = {"dinov2_vits14": DinoV2, "siglip_vitb16": SiglipViT, "siglip2_vitb16": SiglipViT}
-
-
 class EncoderWeightsError(ValueError):
-    """An encoder checkpoint that cannot be used (unreadable, or not this encoder's weights); one line."""
+    """Encoder weights that cannot be used (unreadable, or not this encoder's); the message is one line."""
 
 
 class EncoderWeightsMissing(EncoderWeightsError):
-    """The checkpoint is neither given, cached nor downloadable; the message says where to put it."""
+    """The weights are neither given, in the Hugging Face cache, nor downloadable; the message says what to do."""
 
 
 class RandomEncoderWeightsWarning(UserWarning):
     """The reward encoder runs with random weights: the potential is NOT the paper's."""
 
 
-def _download(url, dst):
-    """Fetch `url` to `dst` with torch.hub (it writes a temporary file and renames it when complete)."""
-    dst.parent.mkdir(parents=True, exist_ok=True)
-    torch.hub.download_url_to_file(url, str(dst), progress=sys.stderr.isatty())
-
-
-def _cached_weights(name):
-    """Cache locations to look at, in order: torch.hub's checkpoint dir, then (SigLIP) the HF hub cache."""
-    url, filename, _ = ENCODER_WEIGHTS[name]
-    paths = [Path(torch.hub.get_dir()) / "checkpoints" / filename]
-    if "huggingface.co" in url:
-        repo = url.split("huggingface.co/")[1].split("/resolve/")[0]
-        hf_home = Path(os.environ.get("HF_HOME", Path.home() / ".cache" / "huggingface"))
-        hub = Path(os.environ.get("HF_HUB_CACHE", hf_home / "hub"))
-        paths += sorted(
-            (hub / f"models--{repo.replace('/', '--')}" / "snapshots").glob("*/model.safetensors")
-        )
-    return paths
-
-
-def read_state_dict(path, prefix=""):
-    """A checkpoint (.pth state dict or .safetensors) -> {key without `prefix`: tensor}, other keys dropped.
-
-    torch.load with weights_only=True: a checkpoint is data, never code.
-    """
-    path = Path(path)
-    if path.suffix == ".safetensors":
-        state = read_safetensors(path, prefix)
-    else:
-        state = torch.load(path, map_location="cpu", weights_only=True)
-    if prefix:
-        state = {k[len(prefix) :]: v for k, v in state.items() if k.startswith(prefix)}
-    return state
-
-
 def load_encoder(name="dinov2_vits14", weights=None, download=True, base=None):
-    """Build a frozen reward encoder and load its weights by the project's rules.
+    """A frozen reward encoder in eval mode, requires_grad off; `weights_source` says what was loaded.
 
-    name: "dinov2_vits14" (default), "siglip_vitb16", "siglip2_vitb16", "pixel_patches" or "base_resnet"
-        (the frozen base policy `base`'s own trunks: an offline stand-in, not a foundation model).
-    weights: a checkpoint path (`--encoder-weights PATH`); None -> the cache
-        (torch.hub.get_dir()/checkpoints/<file>, for SigLIP also the Hugging Face hub cache) -> a download
-        from the official URL (if `download`); "random" -> random weights with a loud warning.
-    Returns the module in eval mode with requires_grad off; `weights_source` says what was loaded, for the
-    run's recorded config. Raises EncoderWeightsMissing (one line: what to fetch and where) when offline.
+    name: "dinov2_vits14" (default), "siglip_vitb16", "siglip2_vitb16" (transformers models, HUB_ENCODERS),
+        "pixel_patches" or "base_resnet" (the frozen base policy `base`'s own trunks; offline stand-ins).
+    weights: None -> the model from the Hugging Face cache, else downloaded (when `download`); a directory
+        (`--encoder-weights DIR`: a `save_pretrained` folder or a Hub snapshot); "random" -> random weights,
+        with a loud warning. Raises EncoderWeightsMissing (one line: what to fetch) when offline.
     """
     if name == "pixel_patches":
         if weights is not None:
@@ -3446,62 +3150,61 @@ def load_encoder(name="dinov2_vits14", weights=None, download=True, base=None):
                 "--encoder base_resnet needs the base policy (load_encoder(..., base=))"
             )
         return BasePolicyPatches(base)  # the base policy's modules: its train/eval mode and flags untouched
-    if name not in ENCODER_CLASSES:
+    if name not in HUB_ENCODERS:
         raise ValueError(
-            f"unknown encoder {name!r}; choose from {sorted(ENCODER_CLASSES) + ['pixel_patches', 'base_resnet']}"
+            f"unknown encoder {name!r}; choose from {sorted(HUB_ENCODERS) + ['pixel_patches', 'base_resnet']}"
         )
-    model = ENCODER_CLASSES[name]()
-    url, filename, prefix = ENCODER_WEIGHTS[name]
+    import transformers
+
+    transformers.logging.set_verbosity_error()  # its load reports and progress bars: our one line instead
+    transformers.logging.disable_progress_bar()
+    model_id, cls_name, arch, *_ = HUB_ENCODERS[name]
+    cls = getattr(transformers, cls_name)
     if weights == "random":
         msg = (
             f"RANDOM WEIGHTS for the reward encoder {name}: the HiRE potential is meaningless "
             "(smoke test only; asked for with --encoder-weights random)"
         )
         warnings.warn(msg, RandomEncoderWeightsWarning, stacklevel=2)
-        model.weights_source = "random (NOT pretrained)"
-        return model.eval().requires_grad_(False)
-    if weights is not None:
-        path = Path(weights).expanduser()
-        if not path.is_file():
-            raise EncoderWeightsMissing(
-                f"--encoder-weights {weights}: no such file (the {name} checkpoint is {url})"
-            )
-    else:
-        path = next((p for p in _cached_weights(name) if p.is_file()), None)
-        if path is None:
-            path = _cached_weights(name)[0]
-            error = "downloads disabled"
-            if download:
-                try:
-                    _download(url, path)
-                    error = None
-                except Exception as exc:  # offline, DNS, HTTP, disk: every failure gets the same advice
-                    error = f"{type(exc).__name__}: {exc}"
-            if error is not None:
-                raise EncoderWeightsMissing(
-                    f"No weights for the reward encoder {name}: none given (--encoder-weights PATH), none "
-                    f"cached at {path}, and the download failed ({error}). Fetch {url} on a machine with "
-                    f"network access and put it at {path} (or pass --encoder-weights PATH); "
-                    "--encoder-weights random runs a smoke test with random weights (not the paper's reward)."
-                )
+        model = cls(getattr(transformers, cls_name.replace("Model", "Config"))(**arch))
+        encoder = HubPatchEncoder(name, model)
+        encoder.weights_source = "random (NOT pretrained)"
+        return encoder.eval().requires_grad_(False)
+    source = str(Path(weights).expanduser()) if weights is not None else model_id
     try:
-        state = read_state_dict(path, prefix)
-    except Exception as e:  # empty, truncated, random bytes, a pickle that is not a state dict
-        reason = (str(e).splitlines() or [""])[0][:200]
-        raise EncoderWeightsError(
-            f"{path}: not a readable {name} checkpoint ({type(e).__name__}: {reason})"
+        try:  # the cache first: no network round trip when the files are there
+            model, info = cls.from_pretrained(source, local_files_only=True, output_loading_info=True)
+        except OSError:
+            if weights is not None or not download:
+                raise
+            model, info = cls.from_pretrained(source, output_loading_info=True)
+    except OSError as e:  # offline, not in the cache, not a model folder, unreadable files
+        reason = " ".join(str(e).split())[:300]
+        if weights is not None:
+            raise EncoderWeightsError(
+                f"--encoder-weights {weights}: not a readable {name} model folder ({reason}); give a "
+                f"folder written by save_pretrained, or the Hub's snapshot of {model_id}"
+            ) from None
+        raise EncoderWeightsMissing(
+            f"No weights for the reward encoder {name}: {model_id} is not in the Hugging Face cache and "
+            f"could not be downloaded ({reason}). On a machine with network access run `huggingface-cli "
+            f"download {model_id}` and copy its cache folder here (HF_HOME), or pass --encoder-weights DIR; "
+            "--encoder-weights random runs a smoke test with random weights (not the paper's reward)."
         ) from None
-    if not isinstance(state, dict):
-        raise EncoderWeightsError(f"{path}: holds a {type(state).__name__}, not a state dict of {name}")
-    try:
-        model.load_state_dict(state, strict=True)
-    except RuntimeError as e:  # torch lists missing / unexpected keys and shape mismatches, one per line
-        problems = [" ".join(line.split())[:160] for line in str(e).splitlines()[1:] if line.strip()]
+    except ValueError as e:  # a folder of another model type
         raise EncoderWeightsError(
-            f"{path} does not hold {name}'s weights: {'; '.join(problems)}; the official file is {url}"
-        ) from None
-    model.weights_source = str(path)
-    return model.eval().requires_grad_(False)
+            f"{source} does not hold {name}'s weights ({' '.join(str(e).split())[:200]})"
+        )
+    config = model.config
+    wrong = {k: getattr(config, k, None) for k, v in arch.items() if getattr(config, k, None) != v}
+    wrong.pop("image_size", None)  # DINOv2's pretraining size; the encoder runs at 224 px either way
+    bad = sorted(map(str, info["missing_keys"])) + sorted(map(str, info["mismatched_keys"]))
+    if wrong or bad:
+        what = f"architecture {wrong}" if wrong else f"missing or mismatched weights {bad[:3]}"
+        raise EncoderWeightsError(f"{source} does not hold {name}'s weights: {what}; the model is {model_id}")
+    encoder = HubPatchEncoder(name, model)
+    encoder.weights_source = source
+    return encoder.eval().requires_grad_(False)
 
 
 # ==== END FROZEN ENCODERS ====

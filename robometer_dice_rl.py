@@ -155,7 +155,7 @@ class Args:
     chunk_starts: Optional[str] = None
     """every-step: a chunk transition from every simulator step, as the release's replay (T_a x the rows,
     an observation rendered and encoded at every step); per-chunk: one per executed chunk (default:
-    every-step, per-chunk at --cpu-scale: README, "Chunk starts")"""
+    every-step, per-chunk at --cpu-scale: docs/scripts.md, "Chunk starts")"""
     eval_every: int = 200
     """evaluate every N iterations (0: only at the start and the end)"""
     eval_episodes: int = 100
@@ -233,8 +233,8 @@ CPU_SCALE = dict(
     eval_episodes=30,
     save_every=300,
     threads=1,  # with other processes on the cores, 2 torch threads ran ~10x slower than 1 (spin-waiting)
-    base_action_cache=True,  # 10 UNet passes on B x 20 noises per gradient step saved (README, CPU scale)
-    chunk_starts="per-chunk",  # 8x the renders and encoder passes per env step (README, "Chunk starts")
+    base_action_cache=True,  # 10 UNet passes on B x 20 noises per gradient step saved (docs/scripts.md, "Base-action cache")
+    chunk_starts="per-chunk",  # 8x the renders and encoder passes per env step (docs/scripts.md, "Chunk starts")
 )
 """What --cpu-scale changes (each logged as a departure from the paper's defaults)."""
 
@@ -679,7 +679,7 @@ def make_vector_env(task, seed, num_envs, **kwargs):
     Workers are spawned, not forked: a forked child inherits the parent's OpenGL state broken. A worker
     needs the simulator, not this script: the env code travels by value (cloudpickle) and the parent's main
     module is hidden while the workers start, so they import robosuite but never torch (about 0.2 GiB
-    less per worker; README, "Bad input and faults")."""
+    less per worker; docs/faults.md)."""
     fns = [make_env(task, seed + i, **kwargs) for i in range(num_envs)]
     if num_envs == 1:
         return gym.vector.SyncVectorEnv(fns, autoreset_mode=gym.vector.AutoresetMode.DISABLED)
@@ -2264,7 +2264,7 @@ class RoboMeterClient:
         except Exception as e:
             raise RoboMeterUnavailable(
                 f"no RoboMeter server at {self.url} (GET /health: {type(e).__name__}: {str(e)[:120]}): start the "
-                "official evaluation server on a GPU machine (README, RoboMeter) and pass --robometer-url "
+                "official evaluation server on a GPU machine (docs/scripts.md, RoboMeter) and pass --robometer-url "
                 "http://HOST:PORT"
             ) from None
 

@@ -138,7 +138,7 @@ class Args:
     )
     """frozen patch encoder of the HiRE rows (base_resnet: the base policy's own ResNet, not a foundation model)"""
     encoder_weights: Optional[str] = None
-    """encoder checkpoint path (DINOv2 / SigLIP); default: the torch hub cache"""
+    """encoder weights: a transformers model folder (DINOv2 / SigLIP); default: the Hugging Face cache"""
     encoder_batch: int = 32
     """frames per encoder forward pass"""
     gcr_pretrain_steps: int = 300
@@ -664,8 +664,8 @@ def check_args(args):
         problems.append(f"--recipes {' '.join(unknown)}: choose from {', '.join(RECIPES)}")
     if args.task not in backbone.TASKS:
         problems.append(f"--task {args.task}: choose one of {', '.join(backbone.TASKS)}")
-    if args.encoder_weights is not None and not Path(args.encoder_weights).expanduser().is_file():
-        problems.append(f"--encoder-weights {args.encoder_weights}: no such file")
+    if args.encoder_weights is not None and not Path(args.encoder_weights).expanduser().exists():
+        problems.append(f"--encoder-weights {args.encoder_weights}: no such folder (a transformers model)")
     if problems:
         raise BenchmarkError("; ".join(problems))
 

@@ -1,7 +1,7 @@
 """Bad input and faults, as a user meets them: every case runs the script as a subprocess.
 
 Each case must end with return code != 0, no traceback, a last stderr line "error: ..." that names the
-problem, and no file created or changed. `python tests/test_bad_input.py` prints the README's table
+problem, and no file created or changed. `python tests/test_bad_input.py` prints the table of docs/faults.md
 (section "Bad input and faults") from the same cases. Also: a run stopped by Ctrl-C or SIGKILL leaves no
 env worker behind.
 """
@@ -75,8 +75,8 @@ CASES = [
     ("hire_dice_rl.py", "--neg-capacity 0", "--neg-capacity 0: must be a finite number >= 1"),
     ("hire_dice_rl.py", "--pos-online-weight -0.1", "--pos-online-weight -0.1: must be"),
     ("hire_dice_rl.py", "--encoder-weights {missing}", "--encoder-weights"),
-    ("hire_dice_rl.py", f"{TINY} --encoder-weights {{empty}}", "not a readable dinov2_vits14 checkpoint"),
-    ("hire_dice_rl.py", f"{TINY} --encoder-weights {{random}}", "not a readable dinov2_vits14 checkpoint"),
+    ("hire_dice_rl.py", f"{TINY} --encoder-weights {{empty}}", "not a readable dinov2_vits14 model folder"),
+    ("hire_dice_rl.py", f"{TINY} --encoder-weights {{random}}", "not a readable dinov2_vits14 model folder"),
     (
         "hire_dice_rl.py",
         f"{TINY} --encoder-weights {{foreign_weights}}",
@@ -85,7 +85,7 @@ CASES = [
     (
         "hire_dice_rl.py",
         f"{TINY} --encoder-weights {{damaged_weights}}",
-        'Missing key(s) in state_dict: "norm.bias"',
+        "missing or mismatched weights ['layernorm.bias']",
     ),
     ("hire_dice_rl.py", f"{TINY} --encoder pixel_patches --encoder-weights {{empty}}", "has no weights"),
     ("gcr_dice_rl.py", "--vip-gamma 1", "--vip-gamma 1.0: must be a finite number in (0, 1)"),
@@ -93,7 +93,7 @@ CASES = [
     ("gcr_dice_rl.py", "--reward-init {missing}", "--reward-init"),
     # read before anything is made: in a fresh folder, without these checks, the default base policy's
     # demos and BC would be prepared first (28 minutes at paper scale)
-    ("hire_dice_rl.py", "--task lift --encoder-weights {empty}", "not a readable dinov2_vits14 checkpoint"),
+    ("hire_dice_rl.py", "--task lift --encoder-weights {empty}", "not a readable dinov2_vits14 model folder"),
     ("gcr_dice_rl.py", "--task lift --reward-init {empty}", "not a torch tensor checkpoint"),
     # a run whose replay segments are lost or damaged: refused before any env or log exists
     ("sparse_dice_rl.py", "--resume {no_segments}", "is missing or unreadable"),
@@ -167,11 +167,20 @@ def make_inputs(root, base, lift):
     dataset("nan_actions", set_action(np.nan))
     dataset("big_actions", set_action(3.0))
     dataset("no_cameras", no_cameras)
-    state = hire.ENCODER_CLASSES["dinov2_vits14"]().state_dict()
-    files["foreign_weights"] = root / "foreign.pth"
-    torch.save({"fc.weight": torch.zeros(3, 3)}, files["foreign_weights"])
-    files["damaged_weights"] = root / "damaged.pth"
-    torch.save({k: v for k, v in state.items() if k != "norm.bias"}, files["damaged_weights"])
+    import safetensors.torch
+    import transformers
+
+    files["foreign_weights"] = root / "foreign"  # a transformers folder of another model
+    small = transformers.SiglipVisionConfig(hidden_size=32, intermediate_size=64, num_hidden_layers=1,
+                                            num_attention_heads=2, patch_size=16, image_size=32)  # fmt: skip
+    transformers.SiglipVisionModel(small).save_pretrained(files["foreign_weights"])
+    files["damaged_weights"] = root / "damaged"  # DINOv2's folder with one tensor missing
+    dino = transformers.Dinov2Config(**hire.HUB_ENCODERS["dinov2_vits14"][2])
+    transformers.Dinov2Model(dino).save_pretrained(files["damaged_weights"])
+    weights = files["damaged_weights"] / "model.safetensors"
+    state = safetensors.torch.load_file(weights)
+    del state["layernorm.bias"]
+    safetensors.torch.save_file(state, weights, metadata={"format": "pt"})
     from test_sparse_dice_rl import tiny_args
 
     for name in ("no_segments", "bad_segments"):  # a real run's checkpoint, then its replay segments broken
@@ -293,31 +302,6 @@ def test_workers_end_with_a_killed_parent(stopped):
     assert not any(alive(w) for w in workers), "orphaned env workers"
 
 
-if __name__ == "__main__":  # the README table: python tests/test_bad_input.py
-    import tempfile
-
-    sys.path.insert(0, str(ROOT))
-    base, lift = (
-        sys.argv[1:3] if len(sys.argv) > 2 else ("checkpoints/lift_diffusion_bc.pt", "data/lift.hdf5")
-    )
-    with tempfile.TemporaryDirectory() as tmp:
-        files = make_inputs(Path(tmp) / "inputs", Path(base).resolve(), Path(lift).resolve())
-        print(f"TINY = `{TINY}`\n\n| script | arguments | message (stderr's last line) |\n|---|---|---|")
-        cwd = Path(tmp) / "work"
-        cwd.mkdir()
-        for name in ("data", "checkpoints"):  # the README's default paths, read-only use
-            (cwd / name).symlink_to(ROOT / name)
-        for case in CASES:
-            result = run_case(case, files, cwd)
-            last = (result.stderr.strip().splitlines() or ["(nothing)"])[-1]
-            for name, path in files.items():
-                last = last.replace(str(path), f"{{{name}}}")
-            shown = case[1].replace(TINY, "TINY")
-            print(
-                f"| {case[0]} | `{shown}` | {last.replace('|', '/')} (rc {result.returncode}) |", flush=True
-            )
-
-
 def test_ctrl_c_while_preparing_says_there_is_nothing_to_resume_and_leaves_no_lock(tmp_path):
     """A fresh folder: the run starts making its demos (collect_demos.py); Ctrl-C there ends it with a line
     that points at no checkpoint (none exists), and the dataset's lock and temp files are gone."""
@@ -344,3 +328,28 @@ def test_ctrl_c_while_preparing_says_there_is_nothing_to_resume_and_leaves_no_lo
     )
     assert "Traceback" not in log.read_text()
     assert sorted(p.name for p in (tmp_path / "data").iterdir()) == [], "a lock or temp file stayed"
+
+
+if __name__ == "__main__":  # the table of docs/faults.md: python tests/test_bad_input.py
+    import tempfile
+
+    sys.path.insert(0, str(ROOT))
+    base, lift = (
+        sys.argv[1:3] if len(sys.argv) > 2 else ("checkpoints/lift_diffusion_bc.pt", "data/lift.hdf5")
+    )
+    with tempfile.TemporaryDirectory() as tmp:
+        files = make_inputs(Path(tmp) / "inputs", Path(base).resolve(), Path(lift).resolve())
+        print(f"TINY = `{TINY}`\n\n| script | arguments | message (stderr's last line) |\n|---|---|---|")
+        cwd = Path(tmp) / "work"
+        cwd.mkdir()
+        for name in ("data", "checkpoints"):  # the README's default paths, read-only use
+            (cwd / name).symlink_to(ROOT / name)
+        for case in CASES:
+            result = run_case(case, files, cwd)
+            last = (result.stderr.strip().splitlines() or ["(nothing)"])[-1]
+            for name, path in files.items():
+                last = last.replace(str(path), f"{{{name}}}")
+            shown = case[1].replace(TINY, "TINY")
+            print(
+                f"| {case[0]} | `{shown}` | {last.replace('|', '/')} (rc {result.returncode}) |", flush=True
+            )

@@ -1,30 +1,24 @@
-"""hire_dice_rl.py: encoders (layout, strict loads, reference forwards), safetensors, loading rules,
-the HiRE potential against a slow float64 reference, buffers, and the PBRS identity.
-
-"""
+"""hire_dice_rl.py: the transformers encoders against the reference ones (tests/encoder_reference.py) and
+their loading rules, the HiRE potential against a slow float64 reference, buffers, and the PBRS identity."""
 
 import dataclasses
-import json
 import math
-import struct
-import urllib.error
 
 import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F
 
+import encoder_reference as er
 import hire_dice_rl as hp
 from conftest import assert_timeouts_are_done
 from hire_dice_rl import (
-    DinoV2,
     EncoderWeightsMissing,
     FeatureFIFO,
     HirePotential,
     PixelPatches,
     PositiveBuffer,
     RandomEncoderWeightsWarning,
-    SiglipViT,
     encode_states,
     flatten_features,
     hire_potential,
@@ -32,7 +26,6 @@ from hire_dice_rl import (
     load_encoder,
     log_mean_exp,
     offline_frame_indices,
-    read_safetensors,
     sampled_hire_potential,
     shaped_reward,
     similarity,
@@ -55,33 +48,6 @@ def modes(**over) -> dict:
     return kw
 
 
-def write_safetensors(tensors: dict[str, torch.Tensor], path, metadata: dict | None = None):
-    """Write {name: tensor} as a .safetensors file (header padded with spaces to 8-byte alignment).
-
-    Test-only: the scripts read safetensors (SigLIP's official format) but never write it."""
-    names = {v: k for k, v in hp.SAFETENSORS_DTYPES.items()}
-    header, blobs, offset = {}, [], 0
-    for name in sorted(tensors):
-        t = tensors[name].detach().cpu().contiguous()
-        blob = t.reshape(-1).view(torch.uint8).numpy().tobytes() if t.numel() else b""
-        header[name] = {
-            "dtype": names[t.dtype],
-            "shape": list(t.shape),
-            "data_offsets": [offset, offset + len(blob)],
-        }
-        blobs.append(blob)
-        offset += len(blob)
-    if metadata:
-        header["__metadata__"] = {str(k): str(v) for k, v in metadata.items()}
-    text = json.dumps(header, separators=(",", ":")).encode()
-    text += b" " * (-len(text) % 8)
-    with open(path, "wb") as f:
-        f.write(struct.pack("<Q", len(text)))
-        f.write(text)
-        for blob in blobs:
-            f.write(blob)
-
-
 def randomize_(model: torch.nn.Module, seed: int, scale: float = 0.05) -> dict:
     """Fill every tensor of the state dict with fresh random values (so a load is visible); returns it."""
     g = torch.Generator().manual_seed(seed)
@@ -99,91 +65,124 @@ def randomize_(model: torch.nn.Module, seed: int, scale: float = 0.05) -> dict:
     return state
 
 
-# ---------------------------------------------------------------- DINOv2
+# ---------------------------------------------------------------- the transformers encoders
+def reference_folder(kind, path, seed=0):
+    """A transformers model folder (save_pretrained) holding the reference encoder's random weights, at
+    the paper's architecture -> (folder, the reference model)."""
+    import transformers
+
+    if kind == "dinov2":
+        ref = er.DinoV2().eval()
+        model = transformers.Dinov2Model(transformers.Dinov2Config(**hp.HUB_ENCODERS["dinov2_vits14"][2]))
+        model.load_state_dict(er.to_transformers_dinov2(randomize_(ref, seed)), strict=True)
+    else:
+        ref = er.SiglipViT().eval()
+        model = transformers.SiglipVisionModel(
+            transformers.SiglipVisionConfig(**hp.HUB_ENCODERS["siglip_vitb16"][2])
+        )
+        model.load_state_dict(er.to_transformers_siglip(randomize_(ref, seed)), strict=True)
+    model.save_pretrained(path)
+    return path, ref
 
 
-def expected_dinov2_shapes() -> dict:
-    """The official dinov2_vits14_pretrain.pth layout, written out from its documented key list."""
-    d, h = 384, 1536
-    shapes = {
-        "cls_token": (1, 1, d),
-        "pos_embed": (1, 1370, d),
-        "mask_token": (1, d),
-        "patch_embed.proj.weight": (d, 3, 14, 14),
-        "patch_embed.proj.bias": (d,),
-        "norm.weight": (d,),
-        "norm.bias": (d,),
-    }
-    for i in range(12):
-        b = f"blocks.{i}."
-        for n in ("norm1", "norm2"):
-            shapes[b + n + ".weight"], shapes[b + n + ".bias"] = (d,), (d,)
-        shapes[b + "attn.qkv.weight"], shapes[b + "attn.qkv.bias"] = (3 * d, d), (3 * d,)
-        shapes[b + "attn.proj.weight"], shapes[b + "attn.proj.bias"] = (d, d), (d,)
-        shapes[b + "ls1.gamma"], shapes[b + "ls2.gamma"] = (d,), (d,)
-        shapes[b + "mlp.fc1.weight"], shapes[b + "mlp.fc1.bias"] = (h, d), (h,)
-        shapes[b + "mlp.fc2.weight"], shapes[b + "mlp.fc2.bias"] = (d, h), (d,)
-    return shapes
+def test_transformers_dinov2_equals_the_reference_with_the_table_resized_once(tmp_path):
+    """Dinov2Model from a folder gives the reference's patch tokens exactly at 224 px; left to resize its
+    position table itself (size=, at every call) it would not."""
+    import transformers
 
-
-def test_dinov2_official_layout():
-    state = DinoV2().state_dict()
-    assert {k: tuple(v.shape) for k, v in state.items()} == expected_dinov2_shapes()
-    assert len(state) == 175
-    assert sum(v.numel() for v in state.values()) == 22_056_576
-
-
-def test_dinov2_strict_load_cache_and_download(tmp_path, monkeypatch):
-    """Random official-format weights load strictly from an explicit path, the hub cache and a download."""
-    src = DinoV2()
-    state = randomize_(src, seed=0)
-    ckpt = tmp_path / "given" / "dinov2_vits14_pretrain.pth"
-    ckpt.parent.mkdir()
-    torch.save(state, ckpt)
-
-    model = load_encoder("dinov2_vits14", weights=str(ckpt))
-    assert model.weights_source == str(ckpt) and not model.training
-    loaded = model.state_dict()
-    assert loaded.keys() == state.keys() and all(torch.equal(loaded[k], state[k]) for k in state)
-    x = torch.randn(1, 3, 224, 224)
+    folder, ref = reference_folder("dinov2", tmp_path / "dinov2")
+    enc = load_encoder("dinov2_vits14", weights=str(folder))
+    assert enc.weights_source == str(folder) and not enc.training
+    assert not any(p.requires_grad for p in enc.parameters())
+    img = torch.randint(0, 256, (2, 96, 80, 3), dtype=torch.uint8, generator=torch.Generator().manual_seed(1))
     with torch.inference_mode():
-        out = model(x)
-        assert out.shape == (1, 256, 384)
-        assert torch.equal(out, src.eval()(x))
-    # x_norm_patchtokens: the final LayerNorm output (zero mean per token before the affine part).
-    assert torch.isfinite(out).all()
+        x = ref.preprocess(img)
+        out, want = enc.encode(img), ref(x)
+        assert out.shape == (2, 256, 384)
+        torch.testing.assert_close(out, want, rtol=0, atol=0)
+        own = transformers.Dinov2Model.from_pretrained(folder).eval()(pixel_values=x).last_hidden_state[:, 1:]
+        assert (own - want).abs().max() > 1e-3
 
-    # Cache: torch.hub.get_dir()/checkpoints/<official file name>; the download must not be tried.
-    hub = tmp_path / "hub"
-    monkeypatch.setattr(torch.hub, "get_dir", lambda: str(hub))
-    (hub / "checkpoints").mkdir(parents=True)
-    (hub / "checkpoints" / "dinov2_vits14_pretrain.pth").write_bytes(ckpt.read_bytes())
 
-    def no_download(url, dst):
-        raise AssertionError("download attempted although the file is cached")
+def test_transformers_siglip_equals_the_reference(tmp_path):
+    folder, ref = reference_folder("siglip", tmp_path / "siglip")
+    enc = load_encoder("siglip_vitb16", weights=str(folder))
+    img = torch.randint(0, 256, (1, 96, 96, 3), dtype=torch.uint8, generator=torch.Generator().manual_seed(6))
+    with torch.inference_mode():
+        out = enc.encode(img)
+        assert out.shape == (1, 196, 768)
+        torch.testing.assert_close(out, ref(ref.preprocess(img)), rtol=0, atol=0)
 
-    monkeypatch.setattr(hp, "_download", no_download)
-    model = load_encoder("dinov2_vits14")
-    assert model.weights_source == str(hub / "checkpoints" / "dinov2_vits14_pretrain.pth")
-    assert torch.equal(model.state_dict()["pos_embed"], state["pos_embed"])
 
-    # Download (a file:// URL stands in for the official one): lands in the cache, then loads.
-    (hub / "checkpoints" / "dinov2_vits14_pretrain.pth").unlink()
-    monkeypatch.undo()
-    monkeypatch.setattr(torch.hub, "get_dir", lambda: str(hub))
-    monkeypatch.setitem(
-        hp.ENCODER_WEIGHTS, "dinov2_vits14", (ckpt.as_uri(), "dinov2_vits14_pretrain.pth", "")
-    )
-    model = load_encoder("dinov2_vits14")
-    assert (hub / "checkpoints" / "dinov2_vits14_pretrain.pth").is_file()
-    assert not list((hub / "checkpoints").glob("*.partial"))
-    assert torch.equal(model.state_dict()["blocks.11.mlp.fc2.weight"], state["blocks.11.mlp.fc2.weight"])
+def test_hub_cache_is_read_without_a_download(tmp_path, monkeypatch):
+    """weights=None: the model from the Hugging Face cache (its snapshot layout), no network needed."""
+    import huggingface_hub.constants
 
-    # strict=True: a checkpoint missing mask_token (e.g. a truncated export) is refused.
-    del state["mask_token"]
-    torch.save(state, ckpt)
-    with pytest.raises(hp.EncoderWeightsError, match="mask_token"):
-        load_encoder("dinov2_vits14", weights=str(ckpt))
+    repo = tmp_path / "hub" / "models--facebook--dinov2-small"
+    reference_folder("dinov2", repo / "snapshots" / "0123abc", seed=3)
+    (repo / "refs").mkdir()
+    (repo / "refs" / "main").write_text("0123abc")
+    monkeypatch.setattr(huggingface_hub.constants, "HF_HUB_CACHE", str(tmp_path / "hub"))
+    monkeypatch.setattr(huggingface_hub.constants, "HF_HUB_OFFLINE", True)
+    enc = load_encoder("dinov2_vits14")
+    assert enc.weights_source == "facebook/dinov2-small"
+    folder_enc = load_encoder("dinov2_vits14", weights=str(repo / "snapshots" / "0123abc"))
+    for a, b in zip(enc.parameters(), folder_enc.parameters()):
+        assert torch.equal(a, b)
+
+
+def test_missing_weights_offline_gives_one_clear_line(tmp_path, monkeypatch):
+    import huggingface_hub.constants
+
+    monkeypatch.setattr(huggingface_hub.constants, "HF_HUB_CACHE", str(tmp_path / "empty"))
+    monkeypatch.setattr(huggingface_hub.constants, "HF_HUB_OFFLINE", True)
+    for name, repo in (
+        ("dinov2_vits14", "facebook/dinov2-small"),
+        ("siglip_vitb16", "google/siglip-base-patch16-224"),
+    ):
+        with pytest.raises(EncoderWeightsMissing) as err:
+            load_encoder(name)
+        msg = str(err.value)
+        assert "\n" not in msg and repo in msg and "--encoder-weights" in msg and "huggingface-cli" in msg
+
+
+def test_a_damaged_or_foreign_folder_is_refused_in_one_line(tmp_path):
+    import safetensors.torch
+
+    folder, _ = reference_folder("dinov2", tmp_path / "damaged")
+    state = safetensors.torch.load_file(folder / "model.safetensors")
+    del state["layernorm.bias"]
+    safetensors.torch.save_file(state, folder / "model.safetensors", metadata={"format": "pt"})
+    with pytest.raises(hp.EncoderWeightsError, match="layernorm.bias"):
+        load_encoder("dinov2_vits14", weights=str(folder))
+    with pytest.raises(hp.EncoderWeightsError, match="does not hold siglip_vitb16's weights: architecture"):
+        load_encoder("siglip_vitb16", weights=str(reference_folder("dinov2", tmp_path / "dino")[0]))
+    (tmp_path / "file.pt").write_bytes(b"")
+    with pytest.raises(hp.EncoderWeightsError, match="not a readable dinov2_vits14 model folder"):
+        load_encoder("dinov2_vits14", weights=str(tmp_path / "file.pt"))
+
+
+def test_random_weights_only_when_asked_and_loudly():
+    with pytest.warns(RandomEncoderWeightsWarning, match="RANDOM WEIGHTS"):
+        model = load_encoder("dinov2_vits14", weights="random")
+    assert model.weights_source.startswith("random")
+    assert not any(p.requires_grad for p in model.parameters())
+
+
+def test_preprocess_resize_and_imagenet_normalisation():
+    with pytest.warns(RandomEncoderWeightsWarning):
+        model = load_encoder("dinov2_vits14", weights="random")
+    img = torch.zeros(2, 96, 80, 3, dtype=torch.uint8)
+    img[..., 0], img[..., 1], img[..., 2] = 255, 128, 0
+    x = model.preprocess(img)
+    assert x.shape == (2, 3, 224, 224)
+    expect = [(1.0 - 0.485) / 0.229, (128 / 255 - 0.456) / 0.224, (0.0 - 0.406) / 0.225]
+    for c in range(3):
+        torch.testing.assert_close(x[:, c], torch.full((2, 224, 224), expect[c]), rtol=0, atol=1e-5)
+    assert model.encode(img).shape == (2, 256, 384)
+    bf16 = model.encode(img, amp_bf16=True)  # bf16 autocast: float32 out, close to the float32 features
+    assert bf16.dtype == torch.float32
+    assert F.cosine_similarity(bf16, model.encode(img), dim=-1).min() > 0.99
 
 
 def test_pos_embed_interpolation_is_dinov2_offset_bicubic():
@@ -199,249 +198,6 @@ def test_pos_embed_interpolation_is_dinov2_offset_bicubic():
     assert (out[:, 1:] - by_size.reshape(1, 256, 384)).abs().max() > 1e-2  # size= is NOT DINOv2
     assert interpolate_pos_embed(pos, 37, 37) is pos  # native grid: untouched
     assert interpolate_pos_embed(pos, 16, 20).shape == (1, 1 + 16 * 20, 384)  # rows, then columns
-
-
-def manual_layer_norm(x, w, b, eps=1e-6):
-    mu = x.mean(-1, keepdim=True)
-    var = ((x - mu) ** 2).mean(-1, keepdim=True)
-    return (x - mu) / torch.sqrt(var + eps) * w + b
-
-
-def manual_attention(q, k, v):
-    """q [B, H, Nq, d], k, v [B, H, N, d] -> [B, H, Nq, d], written out."""
-    att = torch.softmax(q @ k.transpose(-1, -2) / math.sqrt(q.shape[-1]), dim=-1)
-    return att @ v
-
-
-def manual_patches(x, weight, bias, patch):
-    """Conv2d with stride = kernel as unfold + matmul: [B, 3, H, W] -> [B, L, D], row-major patches."""
-    cols = F.unfold(x, kernel_size=patch, stride=patch)  # [B, 3*p*p, L]
-    return (weight.reshape(weight.shape[0], -1) @ cols).transpose(1, 2) + bias
-
-
-def manual_dinov2(s, x, heads, depth, patch=14):
-    """DINOv2 forward written out from the official architecture, independent of the module code."""
-    b = x.shape[0]
-    h0, w0 = x.shape[-2] // patch, x.shape[-1] // patch
-    t = manual_patches(x, s["patch_embed.proj.weight"], s["patch_embed.proj.bias"], patch)
-    t = torch.cat([s["cls_token"].expand(b, -1, -1), t], dim=1)
-    pos = s["pos_embed"]
-    if (h0, w0) != (37, 37):
-        grid = pos[:, 1:].float().reshape(1, 37, 37, -1).permute(0, 3, 1, 2)  # DINOv2 resizes in float32
-        grid = F.interpolate(
-            grid, scale_factor=((h0 + 0.1) / 37, (w0 + 0.1) / 37), mode="bicubic", antialias=False
-        )
-        pos = torch.cat([pos[:, :1], grid.permute(0, 2, 3, 1).reshape(1, h0 * w0, -1).to(pos.dtype)], dim=1)
-    t = t + pos
-    n, d = t.shape[1], t.shape[2]
-    for i in range(depth):
-        p = f"blocks.{i}."
-        y = manual_layer_norm(t, s[p + "norm1.weight"], s[p + "norm1.bias"])
-        qkv = (y @ s[p + "attn.qkv.weight"].T + s[p + "attn.qkv.bias"]).reshape(b, n, 3, heads, d // heads)
-        q, k, v = (qkv[:, :, j].transpose(1, 2) for j in range(3))
-        o = manual_attention(q, k, v).transpose(1, 2).reshape(b, n, d)
-        t = t + s[p + "ls1.gamma"] * (o @ s[p + "attn.proj.weight"].T + s[p + "attn.proj.bias"])
-        y = manual_layer_norm(t, s[p + "norm2.weight"], s[p + "norm2.bias"])
-        y = y @ s[p + "mlp.fc1.weight"].T + s[p + "mlp.fc1.bias"]
-        y = 0.5 * y * (1 + torch.erf(y / math.sqrt(2)))  # exact GELU
-        t = t + s[p + "ls2.gamma"] * (y @ s[p + "mlp.fc2.weight"].T + s[p + "mlp.fc2.bias"])
-    return manual_layer_norm(t, s["norm.weight"], s["norm.bias"])[:, 1:]
-
-
-@pytest.mark.parametrize("size", [(28, 42), (518, 518)])
-def test_dinov2_matches_written_out_forward(size):
-    model = DinoV2(embed_dim=32, depth=2, num_heads=2).double().eval()
-    state = {k: v.double() for k, v in randomize_(model, seed=2, scale=0.3).items()}
-    model.load_state_dict(state)
-    x = torch.randn(2, 3, *size, dtype=torch.float64, generator=torch.Generator().manual_seed(3))
-    with torch.inference_mode():
-        out = model(x)
-    ref = manual_dinov2(state, x, heads=2, depth=2)
-    assert out.shape == (2, (size[0] // 14) * (size[1] // 14), 32)
-    torch.testing.assert_close(out, ref, rtol=0, atol=1e-10)
-
-
-def test_dinov2_preprocess_resize_and_imagenet_normalisation():
-    model = DinoV2(embed_dim=32, depth=1, num_heads=2)
-    img = torch.zeros(2, 96, 80, 3, dtype=torch.uint8)
-    img[..., 0], img[..., 1], img[..., 2] = 255, 128, 0
-    x = model.preprocess(img)
-    assert x.shape == (2, 3, 224, 224)
-    expect = [(1.0 - 0.485) / 0.229, (128 / 255 - 0.456) / 0.224, (0.0 - 0.406) / 0.225]
-    for c in range(3):
-        torch.testing.assert_close(x[:, c], torch.full((2, 224, 224), expect[c]), rtol=0, atol=1e-5)
-    assert model.encode(img).shape == (2, 256, 32)
-    bf16 = model.encode(img, amp_bf16=True)  # bf16 autocast: float32 out, close to the float32 features
-    assert bf16.dtype == torch.float32
-    assert F.cosine_similarity(bf16, model.encode(img), dim=-1).min() > 0.99
-
-
-# ---------------------------------------------------------------- SigLIP
-
-
-def manual_siglip(s, x, heads, depth, patch):
-    """SigLIP vision tower written out (tanh GELU, separate q/k/v, MAP head): -> tokens, pooled."""
-    b = x.shape[0]
-    t = manual_patches(x, s["embeddings.patch_embedding.weight"], s["embeddings.patch_embedding.bias"], patch)
-    t = t + s["embeddings.position_embedding.weight"]
-    n, d = t.shape[1], t.shape[2]
-
-    def split(v, m):
-        return v.reshape(b, m, heads, d // heads).transpose(1, 2)
-
-    def mlp(y, p):
-        y = y @ s[p + "fc1.weight"].T + s[p + "fc1.bias"]
-        y = 0.5 * y * (1 + torch.tanh(math.sqrt(2 / math.pi) * (y + 0.044715 * y**3)))
-        return y @ s[p + "fc2.weight"].T + s[p + "fc2.bias"]
-
-    for i in range(depth):
-        p = f"encoder.layers.{i}."
-        y = manual_layer_norm(t, s[p + "layer_norm1.weight"], s[p + "layer_norm1.bias"])
-        q, k, v = (
-            split(y @ s[p + f"self_attn.{j}_proj.weight"].T + s[p + f"self_attn.{j}_proj.bias"], n)
-            for j in "qkv"
-        )
-        o = manual_attention(q, k, v).transpose(1, 2).reshape(b, n, d)
-        t = t + o @ s[p + "self_attn.out_proj.weight"].T + s[p + "self_attn.out_proj.bias"]
-        y = manual_layer_norm(t, s[p + "layer_norm2.weight"], s[p + "layer_norm2.bias"])
-        t = t + mlp(y, p + "mlp.")
-    tokens = manual_layer_norm(t, s["post_layernorm.weight"], s["post_layernorm.bias"])
-    wq, wk, wv = s["head.attention.in_proj_weight"].chunk(3)
-    bq, bk, bv = s["head.attention.in_proj_bias"].chunk(3)
-    q = split(s["head.probe"].expand(b, -1, -1) @ wq.T + bq, 1)
-    o = (
-        manual_attention(q, split(tokens @ wk.T + bk, n), split(tokens @ wv.T + bv, n))
-        .transpose(1, 2)
-        .reshape(b, 1, d)
-    )
-    o = o @ s["head.attention.out_proj.weight"].T + s["head.attention.out_proj.bias"]
-    o = o + mlp(manual_layer_norm(o, s["head.layernorm.weight"], s["head.layernorm.bias"]), "head.mlp.")
-    return tokens, o[:, 0]
-
-
-def test_siglip_matches_written_out_forward():
-    model = (
-        SiglipViT(embed_dim=32, depth=2, num_heads=4, mlp_dim=64, patch_size=16, image_size=64)
-        .double()
-        .eval()
-    )
-    state = {k: v.double() for k, v in randomize_(model, seed=4, scale=0.3).items()}
-    model.load_state_dict(state)
-    x = torch.randn(2, 3, 64, 64, dtype=torch.float64, generator=torch.Generator().manual_seed(5))
-    with torch.inference_mode():
-        tokens, pooled = model(x), model.pooled(x)
-    ref_tokens, ref_pooled = manual_siglip(state, x, heads=4, depth=2, patch=16)
-    torch.testing.assert_close(tokens, ref_tokens, rtol=0, atol=1e-10)
-    torch.testing.assert_close(pooled, ref_pooled, rtol=0, atol=1e-10)
-
-
-def test_siglip_strict_load_from_official_safetensors_layout(tmp_path):
-    src = SiglipViT()
-    state = src.state_dict()
-    assert len(state) == 208 and sum(v.numel() for v in state.values()) == 92_884_224
-    assert tuple(state["embeddings.patch_embedding.weight"].shape) == (768, 3, 16, 16)
-    assert tuple(state["embeddings.position_embedding.weight"].shape) == (196, 768)
-    assert tuple(state["head.attention.in_proj_weight"].shape) == (3 * 768, 768)
-    assert tuple(state["head.probe"].shape) == (1, 1, 768)
-    # model.safetensors of google/siglip-base-patch16-224: vision keys prefixed, beside the text tower.
-    file = {"vision_model." + k: v for k, v in state.items()}
-    file["text_model.embeddings.token_embedding.weight"] = torch.randn(10, 768)
-    file["logit_scale"], file["logit_bias"] = torch.ones(1), torch.zeros(1)
-    path = tmp_path / "model.safetensors"
-    write_safetensors(file, path, metadata={"format": "pt"})
-    model = load_encoder("siglip_vitb16", weights=str(path))
-    loaded = model.state_dict()
-    assert all(torch.equal(loaded[k], state[k]) for k in state)
-    img = torch.randint(0, 256, (1, 96, 96, 3), dtype=torch.uint8, generator=torch.Generator().manual_seed(6))
-    out = model.encode(img)
-    assert out.shape == (1, 196, 768)
-    with torch.inference_mode():
-        torch.testing.assert_close(out, src.eval()(src.preprocess(img)), rtol=0, atol=0)
-    # A file without the vision tower's head is refused by the strict load.
-    del file["vision_model.head.probe"]
-    write_safetensors(file, path)
-    with pytest.raises(hp.EncoderWeightsError, match="head.probe"):
-        load_encoder("siglip_vitb16", weights=str(path))
-
-
-# ---------------------------------------------------------------- safetensors
-
-
-def test_safetensors_round_trip(tmp_path):
-    g = torch.Generator().manual_seed(7)
-    tensors = {
-        "a.f32": torch.randn(3, 5, generator=g),
-        "b.f16": torch.randn(7, generator=g).half(),
-        "c.bf16": torch.randn(2, 3, 4, generator=g).bfloat16(),
-        "d.i64": torch.arange(-5, 6),
-        "e.u8": torch.randint(0, 256, (9,), dtype=torch.uint8, generator=g),
-        "f.bool": torch.tensor([True, False, True]),
-        "g.scalar": torch.tensor(3.5, dtype=torch.float64),
-        "h.empty": torch.zeros(0, 4),
-        "i.strided": torch.randn(4, 6, generator=g).T,  # non-contiguous input
-    }
-    path = tmp_path / "x.safetensors"
-    write_safetensors(tensors, path, metadata={"format": "pt"})
-    raw = path.read_bytes()
-    (n,) = struct.unpack("<Q", raw[:8])
-    assert (8 + n) % 8 == 0  # data starts 8-byte aligned
-    header = json.loads(raw[8 : 8 + n])
-    assert header["__metadata__"] == {"format": "pt"}
-    assert header["c.bf16"]["dtype"] == "BF16" and header["c.bf16"]["shape"] == [2, 3, 4]
-    back = read_safetensors(path)
-    assert back.keys() == tensors.keys()
-    for k, v in tensors.items():
-        assert back[k].dtype == v.dtype and back[k].shape == v.shape and torch.equal(back[k], v), k
-
-
-def test_safetensors_reads_a_hand_built_file(tmp_path):
-    """Bytes laid out by hand from the format description, independent of write_safetensors."""
-    a = np.array([[1.5, -2.0], [0.25, 8.0]], dtype="<f4")
-    b = np.array([7, -1, 3], dtype="<i8")
-    header = {
-        "b": {"dtype": "I64", "shape": [3], "data_offsets": [16, 40]},
-        "a": {"dtype": "F32", "shape": [2, 2], "data_offsets": [0, 16]},
-    }
-    text = json.dumps(header).encode()
-    path = tmp_path / "hand.safetensors"
-    path.write_bytes(struct.pack("<Q", len(text)) + text + a.tobytes() + b.tobytes())
-    back = read_safetensors(path)
-    assert torch.equal(back["a"], torch.from_numpy(a)) and torch.equal(back["b"], torch.from_numpy(b))
-    path.write_bytes(struct.pack("<Q", len(text)) + text + a.tobytes())  # truncated data
-    with pytest.raises(ValueError, match="offsets"):
-        read_safetensors(path)
-
-
-# ---------------------------------------------------------------- loading rules
-
-
-def test_missing_weights_offline_gives_one_clear_line(tmp_path, monkeypatch):
-    monkeypatch.setattr(torch.hub, "get_dir", lambda: str(tmp_path / "hub"))
-    monkeypatch.setenv("HF_HOME", str(tmp_path / "hf"))
-    monkeypatch.delenv("HF_HUB_CACHE", raising=False)
-
-    def offline(url, dst):
-        raise urllib.error.URLError("[Errno -3] Temporary failure in name resolution")
-
-    monkeypatch.setattr(hp, "_download", offline)
-    with pytest.raises(EncoderWeightsMissing) as err:
-        load_encoder("dinov2_vits14")
-    msg = str(err.value)
-    dst = tmp_path / "hub" / "checkpoints" / "dinov2_vits14_pretrain.pth"
-    assert "\n" not in msg
-    assert "https://dl.fbaipublicfiles.com/dinov2/dinov2_vits14/dinov2_vits14_pretrain.pth" in msg
-    assert str(dst) in msg and "name resolution" in msg and "--encoder-weights" in msg
-    with pytest.raises(EncoderWeightsMissing, match="siglip-base-patch16-224"):
-        load_encoder("siglip_vitb16", download=False)
-    with pytest.raises(EncoderWeightsMissing, match="no such file"):
-        load_encoder("dinov2_vits14", weights=str(tmp_path / "nope.pth"))
-
-
-def test_random_weights_only_when_asked_and_loudly():
-    with pytest.warns(RandomEncoderWeightsWarning, match="RANDOM WEIGHTS"):
-        model = load_encoder("dinov2_vits14", weights="random")
-    assert model.weights_source.startswith("random")
-    assert not any(p.requires_grad for p in model.parameters())
 
 
 # ---------------------------------------------------------------- PixelPatches

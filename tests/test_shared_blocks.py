@@ -59,7 +59,11 @@ def test_marked_block_extraction_detects_drift():
         ("DICE-RL", DICE_RL_FILES, ("class ResidualActor", "class EnsembleCritic", "class ChunkReplay")),
         ("DICE-RL UPDATES", DICE_RL_FILES, ("def critic_loss", "def actor_loss", "class Learner")),
         ("HIRE POTENTIAL", ["hire_dice_rl.py", "real_yam.py"], ("def shaped_reward", "def hire_potential")),
-        ("FROZEN ENCODERS", ["hire_dice_rl.py", "real_yam.py"], ("class DinoV2", "def load_encoder")),
+        (
+            "FROZEN ENCODERS",
+            ["hire_dice_rl.py", "real_yam.py"],
+            ("class HubPatchEncoder", "def load_encoder"),
+        ),
     ],
 )
 def test_shared_block_is_identical_everywhere(block, files, must_define):

@@ -140,7 +140,7 @@ def test_a_failed_maker_leaves_nothing_and_says_so(tmp_path):
         rl.PrepareError, match=r"making the dataset .*lift.hdf5 failed \(maker.py exit status 3"
     ):
         rl.make_prerequisite(target, "dataset", [PY, str(tmp_path / "maker.py"), str(tmp_path / "log"), "3"])
-    assert [p.name for p in target.parent.iterdir()] == [".lift.hdf5.lock"]  # no target, no temp file
+    assert [p.name for p in target.parent.iterdir()] == []  # no target, no temp file, no lock file
 
 
 # ---------------------------------------------------------------- the grid
