@@ -2178,8 +2178,8 @@ class ChunkStarts:
             self.pending["r"][fe, fo], self.pending["hole"][fe, fo] = r_fin, False
         self.prev_s, self.prev_a = step_s, chunk.copy()
         self.ep_chunk = np.where(done, 0, self.ep_chunk + 1)
-        flat = lambda x: x.reshape(E * L, *x.shape[2:])  # noqa: E731
-        return (flat(out_s), flat(out_a), flat(out_r), flat(out_done), flat(hole)), out_r[:, 0]
+        flat = tuple(x.reshape(E * L, *x.shape[2:]) for x in (out_s, out_a, out_r, out_done, hole))
+        return flat, out_r[:, 0]
 
     def state_dict(self):
         return dict(prev_s=self.prev_s, prev_a=self.prev_a, ep_chunk=self.ep_chunk, pending=self.pending)
