@@ -251,6 +251,7 @@ class RobosuiteEnv(gym.Env):
         video_camera=None,
         track_stages=False,
         step_obs=False,
+        policy_env=None,
     ):
         os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering on CPU (Mesa) and GPU machines
         import robosuite
@@ -301,6 +302,17 @@ class RobosuiteEnv(gym.Env):
         shape = (7,) if self.chunk == 1 else (self.chunk, 7)
         self.action_space = gym.spaces.Box(-1.0, 1.0, shape, np.float32)
         self.t = 0
+        # the base policy's actions are min-max normalised (BasePolicy.env_side): de-normalised in step
+        self.policy_env = dict(policy_env or {})
+        self.action_min = np.asarray(self.policy_env.get("action_min", -1.0), np.float64)
+        self.action_max = np.asarray(self.policy_env.get("action_max", 1.0), np.float64)
+        model = self.env.sim.model  # cameras moved as the release's tool_hang XML does, on the loaded model
+        for name, cam in (self.policy_env.get("camera_overrides") or {}).items():
+            i = model.camera_name2id(name)
+            model.cam_pos[i] = cam["pos"]
+            model.cam_quat[i] = np.asarray(cam["quat"], np.float64) / np.linalg.norm(cam["quat"])  # as MuJoCo
+            if "fovy" in cam:
+                model.cam_fovy[i] = cam["fovy"]
 
     # -- observations
     def render_images(self, cameras=None, size=None):
@@ -346,7 +358,10 @@ class RobosuiteEnv(gym.Env):
         A chunk stops early at success or the horizon; info["steps"] says how many actions ran and
         info["rewards"][:steps] holds their rewards (sparse: 1.0 on the success step).
         """
-        actions = np.clip(np.asarray(action, dtype=np.float64).reshape(-1, 7), -1.0, 1.0)
+        actions = np.asarray(action, dtype=np.float64).reshape(-1, 7)
+        if self.policy_env:
+            actions = (actions + 1) / 2 * (self.action_max - self.action_min) + self.action_min
+        actions = np.clip(actions, -1.0, 1.0)  # robosuite clips its controller inputs there too
         rewards, video, success, robot_obs, steps = [], [], False, None, []
         for a in actions:
             robot_obs, _, _, _ = self.env.step(a)
@@ -420,48 +435,6 @@ class RobosuiteEnv(gym.Env):
         self.robot_obs()  # as after a step: robosuite's observables keep state that the next step reads
 
 
-class ReleaseEnv(RobosuiteEnv):
-    """RobosuiteEnv as the HiRE release's policies expect it (`policy_env`: ReleasePolicy.env_side()).
-
-    Those policies act in a min-max normalised action space: each action is de-normalised as
-    (a + 1) / 2 (max - min) + min before the simulator sees it (the release clips nothing itself; robosuite
-    clips its controller inputs to [-1, 1], which RobosuiteEnv.step does here). `camera_overrides` moves
-    cameras as the release's tool_hang model XML does (pos, quat, fovy), on the loaded model, so every
-    rendered frame (and no physics) changes."""
-
-    def __init__(
-        self,
-        task,
-        cameras=None,
-        image_size=None,
-        fast_render=False,
-        chunk=1,
-        video_camera=None,
-        policy_env=None,
-        track_stages=False,
-        step_obs=False,
-    ):
-        super().__init__(task, cameras, image_size, fast_render, chunk, video_camera, track_stages, step_obs)
-        self.policy_env = dict(policy_env)
-        self.action_min = np.asarray(policy_env["action_min"], np.float64)
-        self.action_max = np.asarray(policy_env["action_max"], np.float64)
-        self.override_cameras()
-
-    def override_cameras(self):
-        model = self.env.sim.model
-        for name, cam in (self.policy_env.get("camera_overrides") or {}).items():
-            i = model.camera_name2id(name)
-            model.cam_pos[i] = cam["pos"]
-            quat = np.asarray(cam["quat"], np.float64)
-            model.cam_quat[i] = quat / np.linalg.norm(quat)  # MuJoCo normalises an XML quat when it compiles
-            if "fovy" in cam:
-                model.cam_fovy[i] = cam["fovy"]
-
-    def step(self, action, render=True):
-        a = np.asarray(action, dtype=np.float64).reshape(-1, 7)
-        return super().step((a + 1) / 2 * (self.action_max - self.action_min) + self.action_min, render)
-
-
 def make_env(
     task,
     seed,
@@ -475,17 +448,24 @@ def make_env(
     step_obs=False,
 ):
     """Thunk for gymnasium's vector envs: the simulator is built inside the worker that calls it. `policy_env`
-    (a base policy's env_side()) makes it a ReleaseEnv; `track_stages` reports info["stages"]; `step_obs`
-    adds every step's observation (rgb_steps, proprio_steps)."""
+    is a base policy's env_side(); `track_stages` reports info["stages"]; `step_obs` adds every step's
+    observation (rgb_steps, proprio_steps)."""
 
     def thunk():
         if multiprocessing.parent_process() is not None:  # in a spawned worker, not in-process
             worker_follows_parent()
-        view = (task, cameras, image_size, fast_render, chunk, video_camera)
-        if policy_env is None:
-            env = RobosuiteEnv(*view, track_stages=track_stages, step_obs=step_obs)
-        else:
-            env = ReleaseEnv(*view, policy_env, track_stages=track_stages, step_obs=step_obs)
+        view = (
+            task,
+            cameras,
+            image_size,
+            fast_render,
+            chunk,
+            video_camera,
+            track_stages,
+            step_obs,
+            policy_env,
+        )
+        env = RobosuiteEnv(*view)
         env.action_space.seed(seed)
         return env
 

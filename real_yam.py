@@ -1910,11 +1910,11 @@ def check(robot, limits, duration_s=1.0):
 
 
 # ==== BASE POLICY ====
-# The frozen base policy pi_b (paper appendix Table "Policy architecture"),
-# carried byte-identically by bc_pretrain.py and the RL scripts (tests/test_shared_blocks.py).
-# Per camera ResNet-18 -> spatial softmax (32 keypoints) -> 64-D; cameras fused to 128-D; with the
-# min-max normalised 9-D proprio this is the 137-D state s. A 1-D conditional UNet (FiLM) maps a noisy
-# 8 x 7 action chunk to epsilon (diffusion) or a velocity (flow matching), conditioned on s.
+# The frozen base policy pi_b (paper appendix Table "Policy architecture"), carried byte-identically by
+# bc_pretrain.py, the RL scripts and real_yam.py (tests/test_shared_blocks.py). Per camera a ResNet-18 ->
+# spatial softmax (32 keypoints) -> 64-D; cameras fused to 128-D; with the min-max normalised 9-D proprio
+# this is the 137-D state s. A 1-D UNet (FiLM) maps a noisy 8 x 7 action chunk to epsilon (diffusion) or a
+# velocity (flow matching), conditioned on s and the time.
 ACTION_DIM, CHUNK, FEATURE_DIM = 7, 8, 128
 
 
@@ -1973,289 +1973,11 @@ def keep_freed_memory():
     return bool(libc.mallopt(m_mmap_threshold, 32 << 20)) and bool(libc.mallopt(m_trim_threshold, 1 << 30))
 
 
-class BasicBlock(nn.Module):
-    """ResNet basic block; GroupNorm instead of BatchNorm (EMA weights + small batches, see the docstring)."""
-
-    def __init__(self, c_in, c_out, stride):
-        super().__init__()
-        g = max(1, c_out // 16)
-        self.conv1, self.n1 = nn.Conv2d(c_in, c_out, 3, stride, 1, bias=False), nn.GroupNorm(g, c_out)
-        self.conv2, self.n2 = nn.Conv2d(c_out, c_out, 3, 1, 1, bias=False), nn.GroupNorm(g, c_out)
-        self.skip = nn.Identity()
-        if stride != 1 or c_in != c_out:
-            self.skip = nn.Sequential(nn.Conv2d(c_in, c_out, 1, stride, bias=False), nn.GroupNorm(g, c_out))
-
-    def forward(self, x):
-        y = F.relu(self.n1(self.conv1(x)))
-        return F.relu(self.n2(self.conv2(y)) + self.skip(x))
-
-
-class ResNet18(nn.Module):
-    """ResNet-18 trunk (no pooling / classifier): x [B, 3, H, W] -> [B, 8 * width, H / 32, W / 32]."""
-
-    def __init__(self, width=64):
-        super().__init__()
-        w = width
-        self.stem = nn.Sequential(
-            nn.Conv2d(3, w, 7, 2, 3, bias=False),
-            nn.GroupNorm(max(1, w // 16), w),
-            nn.ReLU(),
-            nn.MaxPool2d(3, 2, 1),
-        )
-        layers, c = [], w
-        for i, c_out in enumerate((w, 2 * w, 4 * w, 8 * w)):
-            layers += [BasicBlock(c, c_out, 1 if i == 0 else 2), BasicBlock(c_out, c_out, 1)]
-            c = c_out
-        self.layers = nn.Sequential(*layers)
-        self.out_channels = c
-
-    def forward(self, x):
-        return self.layers(self.stem(x))
-
-
-class SpatialSoftmax(nn.Module):
-    """Expected image coordinates of K learned keypoints: [B, C, H, W] -> [B, 2K] in [-1, 1]."""
-
-    def __init__(self, channels, keypoints=32):
-        super().__init__()
-        self.keypoints = nn.Conv2d(channels, keypoints, 1)
-
-    def forward(self, x):
-        b, _, h, w = x.shape
-        attn = F.softmax(self.keypoints(x).flatten(2), dim=-1)  # [B, K, H*W]
-        ys, xs = torch.meshgrid(
-            torch.linspace(-1, 1, h, device=x.device),
-            torch.linspace(-1, 1, w, device=x.device),
-            indexing="ij",
-        )
-        grid = torch.stack([xs.flatten(), ys.flatten()], dim=-1)  # [H*W, 2]
-        return (attn @ grid).flatten(1)
-
-
-class CameraEncoder(nn.Module):
-    """One camera: ResNet-18 -> spatial softmax (32 keypoints) -> Linear + LayerNorm + ReLU to 64-D."""
-
-    def __init__(self, width=64, keypoints=32, out_dim=64):
-        super().__init__()
-        self.trunk = ResNet18(width)
-        self.pool = SpatialSoftmax(self.trunk.out_channels, keypoints)
-        self.proj = nn.Sequential(nn.Linear(2 * keypoints, out_dim), nn.LayerNorm(out_dim), nn.ReLU())
-
-    def forward(self, x):
-        return self.proj(self.pool(self.trunk(x)))
-
-
-def sinusoidal_embedding(t, dim):
-    """t [B] (float: diffusion step or flow time * 1000) -> [B, dim]."""
-    half = dim // 2
-    freqs = torch.exp(-math.log(10000.0) * torch.arange(half, device=t.device) / (half - 1))
-    args = t.float()[:, None] * freqs[None]
-    return torch.cat([args.sin(), args.cos()], dim=-1)
-
-
-class ConvBlock1d(nn.Sequential):
-    def __init__(self, c_in, c_out, kernel=5, groups=8):
-        super().__init__(
-            nn.Conv1d(c_in, c_out, kernel, padding=kernel // 2), nn.GroupNorm(groups, c_out), nn.Mish()
-        )
-
-
-class FiLMResBlock1d(nn.Module):
-    """Two conv blocks; the conditioning vector scales and shifts the first one's output (FiLM)."""
-
-    def __init__(self, c_in, c_out, cond_dim):
-        super().__init__()
-        self.block1, self.block2 = ConvBlock1d(c_in, c_out), ConvBlock1d(c_out, c_out)
-        self.film = nn.Sequential(nn.Mish(), nn.Linear(cond_dim, 2 * c_out))
-        self.skip = nn.Conv1d(c_in, c_out, 1) if c_in != c_out else nn.Identity()
-
-    def forward(self, x, cond):
-        scale, shift = self.film(cond).unsqueeze(-1).chunk(2, dim=1)
-        return self.block2(scale * self.block1(x) + shift) + self.skip(x)
-
-
-class ConditionalUnet1D(nn.Module):
-    """x [B, T, A] noisy chunk, t [B] step, cond [B, D] -> [B, T, A]. Widths base * (1, 2, 2), T halved twice."""
-
-    def __init__(self, action_dim, cond_dim, base=128, mults=(1, 2, 2)):
-        super().__init__()
-        widths = [base * m for m in mults]
-        self.step_dim = base
-        self.step_mlp = nn.Sequential(nn.Linear(base, 4 * base), nn.Mish(), nn.Linear(4 * base, base))
-        c = base + cond_dim
-        self.down, self.downsample = nn.ModuleList(), nn.ModuleList()
-        c_in = action_dim
-        for i, w in enumerate(widths):
-            self.down.append(nn.ModuleList([FiLMResBlock1d(c_in, w, c), FiLMResBlock1d(w, w, c)]))
-            last = i == len(widths) - 1
-            self.downsample.append(nn.Identity() if last else nn.Conv1d(w, w, 3, 2, 1))
-            c_in = w
-        self.mid = nn.ModuleList(
-            [FiLMResBlock1d(widths[-1], widths[-1], c), FiLMResBlock1d(widths[-1], widths[-1], c)]
-        )
-        self.up, self.upsample = nn.ModuleList(), nn.ModuleList()
-        for i in reversed(range(len(widths) - 1)):  # back up to each shallower level, with its skip
-            self.upsample.append(nn.ConvTranspose1d(widths[i + 1], widths[i + 1], 4, 2, 1))
-            self.up.append(
-                nn.ModuleList(
-                    [
-                        FiLMResBlock1d(widths[i + 1] + widths[i], widths[i], c),
-                        FiLMResBlock1d(widths[i], widths[i], c),
-                    ]
-                )
-            )
-        self.final = nn.Sequential(ConvBlock1d(widths[0], widths[0]), nn.Conv1d(widths[0], action_dim, 1))
-
-    def forward(self, x, t, cond):
-        cond = torch.cat([self.step_mlp(sinusoidal_embedding(t, self.step_dim)), cond], dim=-1)
-        x, skips = x.transpose(1, 2), []
-        for (res1, res2), down in zip(self.down, self.downsample):
-            x = res2(res1(x, cond), cond)
-            skips.append(x)
-            x = down(x)
-        skips.pop()  # the deepest level's skip is the mid blocks' own input
-        for res in self.mid:
-            x = res(x, cond)
-        for (res1, res2), up in zip(self.up, self.upsample):
-            x = torch.cat([up(x), skips.pop()], dim=1)
-            x = res2(res1(x, cond), cond)
-        return self.final(x).transpose(1, 2)
-
-
-def squared_cosine_alpha_bar(steps, s=0.008, max_beta=0.999):
-    """alpha_bar_t, t = 0 .. steps - 1, of the squared-cosine schedule (Nichol & Dhariwal), betas clipped."""
-    f = lambda t: math.cos((t / steps + s) / (1 + s) * math.pi / 2) ** 2  # noqa: E731
-    betas = [min(1 - f(i + 1) / f(i), max_beta) for i in range(steps)]
-    return torch.cumprod(1 - torch.tensor(betas, dtype=torch.float64), 0)
-
-
-class BasePolicy(nn.Module):
-    """pi_b(s, z): images + proprio -> 137-D state s; (s, initial noise chunk z) -> action chunk.
-
-    cfg keys: policy ('diffusion' | 'flow'), cameras, image_size, crop_ratio, resnet_width, unet_base,
-    ddpm_steps (50), ddim_steps (10), flow_steps (20). Proprio min-max statistics are buffers, so they
-    travel with the weights.
-    """
-
-    def __init__(self, cfg):
-        super().__init__()
-        self.cfg = dict(cfg)
-        n_cam = len(cfg["cameras"])
-        self.crop = int(round(cfg["crop_ratio"] * cfg["image_size"]))
-        self.encoders = nn.ModuleList(CameraEncoder(cfg["resnet_width"]) for _ in range(n_cam))
-        self.fuse = nn.Sequential(nn.Linear(64 * n_cam, FEATURE_DIM), nn.LayerNorm(FEATURE_DIM), nn.ReLU())
-        self.state_dim = PROPRIO_DIM + FEATURE_DIM
-        self.unet = ConditionalUnet1D(ACTION_DIM, self.state_dim, cfg["unet_base"])
-        self.register_buffer("proprio_min", -torch.ones(PROPRIO_DIM))
-        self.register_buffer("proprio_max", torch.ones(PROPRIO_DIM))
-        self.register_buffer("alpha_bar", squared_cosine_alpha_bar(cfg["ddpm_steps"]).float())
-
-    @property
-    def device(self):
-        return self.alpha_bar.device
-
-    # -- normalisation
-    def set_proprio_stats(self, lo, hi):
-        self.proprio_min.copy_(torch.as_tensor(lo, dtype=torch.float32))
-        self.proprio_max.copy_(torch.as_tensor(hi, dtype=torch.float32))
-
-    def normalize_proprio(self, p):
-        """Min-max to [-1, 1]; a range below 1e-4 (a joint that never moved) counts as 1e-4."""
-        span = (self.proprio_max - self.proprio_min).clamp_min(1e-4)
-        return 2 * (p - self.proprio_min) / span - 1
-
-    def unnormalize_proprio(self, p):
-        span = (self.proprio_max - self.proprio_min).clamp_min(1e-4)
-        return (p + 1) / 2 * span + self.proprio_min
-
-    # -- state
-    def preprocess(self, rgb, train=False):
-        """rgb uint8 [B, n_cam, H, W, 3] -> float [B, n_cam, 3, crop, crop] in [-1, 1]; random crop if train."""
-        x = torch.as_tensor(rgb, device=self.device).permute(0, 1, 4, 2, 3).float() / 127.5 - 1
-        size, c = x.shape[-1], self.crop
-        if not train:
-            o = (size - c) // 2
-            return x[..., o : o + c, o : o + c]
-        off = torch.randint(0, size - c + 1, (x.shape[0], 2))
-        return torch.stack([x[i, :, :, oy : oy + c, ox : ox + c] for i, (oy, ox) in enumerate(off.tolist())])
-
-    def features(self, rgb, proprio, train=False):
-        """The RL state s = concat(normalised proprio [B, 9], visual feature [B, 128]) -> [B, 137]."""
-        x = self.preprocess(rgb, train)
-        visual = self.fuse(torch.cat([enc(x[:, i]) for i, enc in enumerate(self.encoders)], dim=-1))
-        return torch.cat(
-            [
-                self.normalize_proprio(torch.as_tensor(proprio, dtype=torch.float32, device=self.device)),
-                visual,
-            ],
-            dim=-1,
-        )
-
-    # -- training objective
-    def loss(self, s, actions):
-        """s [B, 137], actions [B, 8, 7] in [-1, 1] -> denoising (epsilon) or flow-matching (velocity) MSE."""
-        noise = torch.randn_like(actions)
-        b = actions.shape[0]
-        if self.cfg["policy"] == "diffusion":
-            t = torch.randint(0, self.cfg["ddpm_steps"], (b,), device=actions.device)
-            ab = self.alpha_bar[t][:, None, None]
-            noisy = ab.sqrt() * actions + (1 - ab).sqrt() * noise
-            return F.mse_loss(self.unet(noisy, t, s), noise)
-        t = torch.rand(b, device=actions.device)
-        x_t = (1 - t[:, None, None]) * noise + t[:, None, None] * actions  # noise at t = 0, data at t = 1
-        return F.mse_loss(self.unet(x_t, 1000 * t, s), actions - noise)
-
-    # -- the deterministic map z -> action chunk used by DICE-RL
-    def ddim_timesteps(self):
-        """DDIM steps over the 50 training steps, 'leading' spacing: 45, 40, ..., 0."""
-        ratio = self.cfg["ddpm_steps"] // self.cfg["ddim_steps"]
-        return list(range(0, self.cfg["ddpm_steps"], ratio))[::-1]
-
-    @torch.no_grad()
-    def sample(self, s, z):
-        """s [B, 137], z [B, 8, 7] initial noise -> action chunk [B, 8, 7] in [-1, 1]; deterministic in z.
-
-        diffusion: DDIM (eta = 0) over 10 steps, predicted x0 clamped to [-1, 1]; flow: 20 Euler steps.
-        """
-        x = z
-        if self.cfg["policy"] == "flow":
-            n = self.cfg["flow_steps"]
-            for k in range(n):
-                t = torch.full((x.shape[0],), k / n, device=x.device)
-                x = x + self.unet(x, 1000 * t, s) / n
-            return x.clamp(-1, 1)
-        steps = self.ddim_timesteps()
-        for i, t in enumerate(steps):
-            ab = self.alpha_bar[t]
-            ab_prev = self.alpha_bar[steps[i + 1]] if i + 1 < len(steps) else torch.ones((), device=x.device)
-            eps = self.unet(x, torch.full((x.shape[0],), t, device=x.device), s)
-            x0 = ((x - (1 - ab).sqrt() * eps) / ab.sqrt()).clamp(-1, 1)
-            x = ab_prev.sqrt() * x0 + (1 - ab_prev).sqrt() * eps
-        return x
-
-    def act(self, rgb, proprio, z):
-        """Observation batch + noise (any device) -> action chunk (numpy [B, 8, 7])."""
-        with torch.no_grad():
-            return self.sample(self.features(rgb, proprio), z.to(self.device)).cpu().numpy()
-
-    def policy_actions(self, a):
-        """Dataset actions -> the policy's action space: the env's own for this architecture."""
-        return np.asarray(a, np.float32)
-
-    def env_side(self):
-        """Nothing for the env to do for this policy (see ReleasePolicy.env_side)."""
-        return None
-
-
-# ---------------------------------------------------------------- arch "release": the HiRE release's network
-# The behaviour-cloning policies the HiRE authors released (stack_three, three_piece_assembly, threading:
-# diffusion; tool_hang: flow matching) use another network than BasePolicy above, so load_base_policy picks the
-# class by the checkpoint's meta["arch"]. Module names are the release's own (a release state dict, without its
-# `network.` prefix, loads into ReleasePolicy.network strictly: 344 entries, 25,932,423 parameters at 84 px
-# crops), and every operation keeps the release's order, so float32 outputs are the release's.
-# The interface is BasePolicy's: features(rgb, proprio) -> s [B, 137], sample(s, z) -> chunk [B, 8, 7], loss,
-# act, state_dim, unet, device; plus policy_actions (dataset actions -> the policy's action space) and
-# env_side (what the env must do for this policy: action de-normalisation, tool_hang's camera).
+# The network is the HiRE release's (paper Table "Policy architecture"; stack_three, three_piece_assembly,
+# threading: diffusion; tool_hang: flow matching). Module names are the release's own, so a release state
+# dict (without its `network.` prefix) loads strictly (344 entries, 25,932,423 parameters at 84 px crops,
+# bc_pretrain.py --import-release), and every operation keeps the release's order, so float32 outputs are
+# the release's. `resnet_width` and `unet_base` (64 and 128 in the release) shrink it at --cpu-scale.
 RELEASE_TOOL_HANG_CAMERAS = {
     # The release renders tool_hang through a modified model XML; these are its two camera elements
     # (MuJoCo conventions: pos in the parent body's frame, quat w x y z, fovy in degrees).
@@ -2264,8 +1986,8 @@ RELEASE_TOOL_HANG_CAMERAS = {
 }
 
 
-class ReleaseBasicBlock(nn.Module):
-    """torchvision's ResNet basic block with BatchNorm (names conv1/bn1/conv2/bn2/downsample as torchvision's).
+class BasicBlock(nn.Module):
+    """torchvision's ResNet basic block (names conv1/bn1/conv2/bn2/downsample as torchvision's).
 
     x [B, c_in, H, W] -> [B, c_out, H / stride, W / stride]."""
 
@@ -2280,33 +2002,29 @@ class ReleaseBasicBlock(nn.Module):
             )
 
     def forward(self, x):
-        h = F.relu(self.bn1(self.conv1(x)))
-        h = self.bn2(self.conv2(h))
+        h = self.bn2(self.conv2(F.relu(self.bn1(self.conv1(x)))))
         return F.relu(h + (x if self.downsample is None else self.downsample(x)))
 
 
-def release_resnet18():
-    """torchvision resnet18 without pooling and classifier, as one Sequential (the release's `backbone.0..7`):
-    x [B, 3, H, W] -> [B, 512, H / 32, W / 32]."""
-    layers = [nn.Conv2d(3, 64, 7, 2, 3, bias=False), nn.BatchNorm2d(64), nn.ReLU(), nn.MaxPool2d(3, 2, 1)]
-    c = 64
-    for i, c_out in enumerate((64, 128, 256, 512)):
-        layers.append(
-            nn.Sequential(ReleaseBasicBlock(c, c_out, 1 if i == 0 else 2), ReleaseBasicBlock(c_out, c_out, 1))
-        )
+def resnet18(w=64):
+    """torchvision's resnet18 without pooling and classifier, one Sequential (the release's `backbone.0..7`):
+    x [B, 3, H, W] -> [B, 8 w, H / 32, W / 32]."""
+    layers, c = [nn.Conv2d(3, w, 7, 2, 3, bias=False), nn.BatchNorm2d(w), nn.ReLU(), nn.MaxPool2d(3, 2, 1)], w
+    for i, c_out in enumerate((w, 2 * w, 4 * w, 8 * w)):
+        layers.append(nn.Sequential(BasicBlock(c, c_out, 1 if i == 0 else 2), BasicBlock(c_out, c_out, 1)))
         c = c_out
     return nn.Sequential(*layers)
 
 
-class ReleaseSpatialSoftmax(nn.Module):
-    """robomimic's spatial softmax: [B, 512, h, w] -> keypoints [B, 2K], interleaved (x0, y0, x1, y1, ...).
+class SpatialSoftmax(nn.Module):
+    """robomimic's spatial softmax: [B, C, h, w] -> keypoints [B, 2K], interleaved (x0, y0, x1, y1, ...).
 
-    The coordinate grids are buffers of the release's file (pos_x [1, h * w] holds x = linspace(-1, 1, w) along
-    each row), so their size is also the check that a file was made for this crop."""
+    The coordinate grids are buffers of the release's file (pos_x [1, h * w] holds x = linspace(-1, 1, w)
+    along each row), so their size is also the check that a file was made for this crop."""
 
-    def __init__(self, h, w, keypoints=32):
+    def __init__(self, channels, h, w, keypoints=32):
         super().__init__()
-        self.nets = nn.Conv2d(512, keypoints, 1)
+        self.nets = nn.Conv2d(channels, keypoints, 1)
         self.register_buffer("temperature", torch.ones(1))
         ys, xs = torch.meshgrid(
             torch.linspace(-1, 1, h, dtype=torch.float64),
@@ -2325,35 +2043,38 @@ class ReleaseSpatialSoftmax(nn.Module):
         return xy.reshape(b, -1)
 
 
-class ReleaseCameraEncoder(nn.Module):
-    """One camera: crop -> x / 255 -> (x - 0.5) / 0.5 -> BatchNorm ResNet-18 -> spatial softmax -> 64-D head.
+class CameraEncoder(nn.Module):
+    """One camera: crop -> x / 255 -> (x - 0.5) / 0.5 -> ResNet-18 -> spatial softmax -> 64-D head.
 
     x float [B, 3, H, W] in 0..255 -> [B, 64]. The crop is random while the module trains, else central."""
 
-    def __init__(self, crop, keypoints=32, out_dim=64):
+    def __init__(self, crop, width=64, keypoints=32, out_dim=64):
         super().__init__()
         self.crop = crop
-        self.backbone = release_resnet18()
+        self.backbone = resnet18(width)
         side = -(-crop // 32)  # the trunk halves five times, rounding up (84 -> 3, 216 -> 7)
-        self.spatial_softmax = ReleaseSpatialSoftmax(side, side, keypoints)
+        self.spatial_softmax = SpatialSoftmax(8 * width, side, side, keypoints)
         self.head = nn.Sequential(
             nn.Linear(2 * keypoints, out_dim), nn.LayerNorm(out_dim), nn.ReLU(), nn.Dropout(0.05)
         )
 
-    def forward(self, x):
+    def preprocess(self, x):
+        """The crop (random in training: one offset per sample, the release's augmentation) and [-1, 1]."""
         c, (h, w) = self.crop, x.shape[-2:]
-        if self.training:  # one random offset per sample (the release's augmentation)
+        if self.training:
             oy = torch.randint(0, h - c + 1, (x.shape[0],)).tolist()
             ox = torch.randint(0, w - c + 1, (x.shape[0],)).tolist()
             x = torch.stack([x[i, :, oy[i] : oy[i] + c, ox[i] : ox[i] + c] for i in range(x.shape[0])])
         else:
             oy, ox = int(round((h - c) / 2)), int(round((w - c) / 2))  # 6 at 96 -> 84, 12 at 240 -> 216
             x = x[..., oy : oy + c, ox : ox + c]
-        x = (x / 255.0 - 0.5) / 0.5
-        return self.head(self.spatial_softmax(self.backbone(x)))
+        return (x / 255.0 - 0.5) / 0.5
+
+    def forward(self, x):
+        return self.head(self.spatial_softmax(self.backbone(self.preprocess(x))))
 
 
-class ReleaseSinusoidal(nn.Module):
+class SinusoidalEmbedding(nn.Module):
     """t [B] (integer diffusion step, or raw flow time in [0, 1]) -> [B, dim]: [sin(t f_i), cos(t f_i)],
     f_i = exp(-i ln(1e4) / (dim / 2 - 1))."""
 
@@ -2370,20 +2091,14 @@ class ReleaseSinusoidal(nn.Module):
         return torch.cat([args.sin(), args.cos()], dim=-1)
 
 
-class ReleaseResBlock1d(nn.Module):
-    """Pre-norm residual block at constant width C, FiLM-conditioned with (1 + scale):
-    x [B, C, T], c = cat(temb, cond) [B, 192] -> x + conv2(drop(SiLU(GN(conv1(SiLU(GN(x))) (1 + scale) + shift))))."""
+class ResBlock1d(nn.Module):
+    """Pre-norm residual block at constant width C, FiLM-conditioned with (1 + scale): x [B, C, T],
+    c = cat(temb, cond) [B, 192] -> x + conv2(drop(SiLU(GN(conv1(SiLU(GN(x))) (1 + scale) + shift))))."""
 
     def __init__(self, channels, cond_dim, dropout):
         super().__init__()
-        self.norm1, self.norm2 = (
-            nn.GroupNorm(min(8, channels), channels),
-            nn.GroupNorm(min(8, channels), channels),
-        )
-        self.conv1, self.conv2 = (
-            nn.Conv1d(channels, channels, 3, padding=1),
-            nn.Conv1d(channels, channels, 3, padding=1),
-        )
+        self.norm1, self.norm2 = (nn.GroupNorm(min(8, channels), channels) for _ in range(2))
+        self.conv1, self.conv2 = (nn.Conv1d(channels, channels, 3, padding=1) for _ in range(2))
         self.dropout = nn.Dropout(dropout)
         self.mlp = nn.Sequential(
             nn.Linear(cond_dim, 2 * channels), nn.SiLU(), nn.Linear(2 * channels, 2 * channels)
@@ -2396,22 +2111,19 @@ class ReleaseResBlock1d(nn.Module):
         return x + self.conv2(self.dropout(F.silu(self.norm2(h))))
 
 
-class ReleaseUnet1d(nn.Module):
-    """The release's ActionUNet1D: x [B, 8, 7], c [B, 192] -> [B, 8, 7]. One block per level (widths 128,
-    256, 256 over T = 8, 4, 2), strided-conv down, transposed-conv up, skips added (not concatenated), no mid."""
+class Unet1d(nn.Module):
+    """The release's ActionUNet1D: x [B, 8, 7], c [B, 192] -> [B, 8, 7]. One block per level (widths base x
+    (1, 2, 2) over T = 8, 4, 2), strided-conv down, transposed-conv up, skips added (not concatenated)."""
 
     def __init__(self, action_dim=ACTION_DIM, cond_dim=192, base=128, mults=(1, 2, 2), dropout=0.0):
         super().__init__()
         w = [base * m for m in mults]
         self.in_proj = nn.Conv1d(action_dim, w[0], 1)
-        self.down_resblocks = nn.ModuleList(ReleaseResBlock1d(c, cond_dim, dropout) for c in w)
+        self.down_resblocks = nn.ModuleList(ResBlock1d(c, cond_dim, dropout) for c in w)
         self.down_samples = nn.ModuleList(nn.Conv1d(w[i - 1], w[i], 4, 2, 1) for i in range(1, len(w)))
-        self.up_samples = nn.ModuleList(
-            nn.ConvTranspose1d(w[i], w[i - 1], 4, 2, 1) for i in reversed(range(1, len(w)))
-        )
-        self.up_resblocks = nn.ModuleList(
-            ReleaseResBlock1d(w[i - 1], cond_dim, dropout) for i in reversed(range(1, len(w)))
-        )
+        up = list(reversed(range(1, len(w))))
+        self.up_samples = nn.ModuleList(nn.ConvTranspose1d(w[i], w[i - 1], 4, 2, 1) for i in up)
+        self.up_resblocks = nn.ModuleList(ResBlock1d(w[i - 1], cond_dim, dropout) for i in up)
         self.out_norm, self.out_proj = nn.GroupNorm(min(8, w[0]), w[0]), nn.Conv1d(w[0], action_dim, 1)
 
     def forward(self, x, c):
@@ -2425,24 +2137,24 @@ class ReleaseUnet1d(nn.Module):
         return self.out_proj(F.silu(self.out_norm(h))).permute(0, 2, 1)
 
 
-class ReleaseNetwork(nn.Module):
-    """The release's `network`: cameras -> visual feature v [B, 128]; (x, t, s = cat(state, v) [B, 137]) ->
+class PolicyNetwork(nn.Module):
+    """The release's `network`: cameras -> visual feature v [B, 128]; (x, t, s = cat(proprio, v) [B, 137]) ->
     epsilon or velocity [B, 8, 7], conditioned on cat(time_embedding(t) [64], cond_proj(s) [128])."""
 
-    def __init__(self, n_cam, crop, dropout):
+    def __init__(self, n_cam, crop, dropout, resnet_width=64, unet_base=128):
         super().__init__()
-        self.encoders = nn.ModuleList(ReleaseCameraEncoder(crop) for _ in range(n_cam))
+        self.encoders = nn.ModuleList(CameraEncoder(crop, resnet_width) for _ in range(n_cam))
         self.visual_proj = nn.Sequential(
             nn.Linear(64 * n_cam, FEATURE_DIM), nn.LayerNorm(FEATURE_DIM), nn.ReLU(), nn.Dropout(dropout)
         )
         self.time_embedding = nn.Sequential(
-            ReleaseSinusoidal(64), nn.Linear(64, 128), nn.GELU(), nn.Linear(128, 64)
+            SinusoidalEmbedding(64), nn.Linear(64, 128), nn.GELU(), nn.Linear(128, 64)
         )
         state_dim = PROPRIO_DIM + FEATURE_DIM
         self.cond_proj = nn.Sequential(
             nn.Linear(state_dim, 128), nn.LayerNorm(128), nn.ReLU(), nn.Dropout(dropout)
         )
-        self.unet = ReleaseUnet1d(cond_dim=64 + 128, dropout=dropout)
+        self.unet = Unet1d(cond_dim=64 + 128, base=unet_base, dropout=dropout)
 
     def visual(self, rgb):
         """rgb float [B, n_cam, 3, H, W] in 0..255 -> [B, 128]."""
@@ -2456,38 +2168,40 @@ class ReleaseNetwork(nn.Module):
         return self.unet(x, torch.cat([self.time_embedding(t), self.cond_proj(s)], dim=-1))
 
 
-def release_alpha_bar(steps, s=0.008):
-    """alpha_bar_t, t = 0 .. steps - 1, as the release computes it: cosine betas in float64, clipped to
-    [0, 0.999], cast to float32, then the cumulative product in float32 (within 1.2e-7 of
-    squared_cosine_alpha_bar; the rounding is the release's)."""
-    n = steps + 1  # the release's grid: linspace(0, T + 1, T + 1) / (T + 1), not i / T
+def cosine_alpha_bar(steps, s=0.008):
+    """alpha_bar_t, t = 0 .. steps - 1, as the release computes it (squared-cosine schedule, Nichol &
+    Dhariwal): betas in float64 on the grid linspace(0, T + 1, T + 1) / (T + 1), clipped to [0, 0.999],
+    cast to float32, then the cumulative product in float32."""
+    n = steps + 1
     x = np.linspace(0, n, n)
     f = np.cos((x / n + s) / (1 + s) * np.pi * 0.5) ** 2
     betas = np.clip(1 - (f / f[0])[1:] / (f / f[0])[:-1], 0, 0.999)
     return torch.cumprod(1 - torch.tensor(betas, dtype=torch.float32), 0)
 
 
-class ReleasePolicy(nn.Module):
-    """pi_b of the HiRE release (arch "release"): same interface as BasePolicy.
+class BasePolicy(nn.Module):
+    """pi_b(s, z): images + proprio -> 137-D state s; (s, initial noise chunk z) -> action chunk.
 
-    cfg keys: policy ('diffusion' | 'flow'), cameras, image_size, crop, dropout, ddpm_steps (50), ddim_steps
-    (10), denoised_clip (1.0), flow_steps (20), camera_overrides (tool_hang's modified cameras, or None).
-    Buffers obs_min/obs_max (9) and action_min/action_max (7) are the release's normaliser, float64 as its
-    normalization.npz: proprio is normalised as 2 ((x - min) / (max - min + 1e-6) - 0.5) and the policy's
-    actions live in the normalised space (the env de-normalises them, env_side()).
+    cfg keys: policy ('diffusion' | 'flow'), cameras, image_size, crop, dropout, resnet_width (64),
+    unet_base (128), ddpm_steps (50), ddim_steps (10), denoised_clip (1.0), flow_steps (20),
+    camera_overrides (tool_hang's modified cameras, or None). Buffers obs_min/obs_max (9) and
+    action_min/action_max (7) are the min-max normaliser, float64 as the release's normalization.npz:
+    proprio is normalised as 2 ((x - min) / (max - min + 1e-6) - 0.5), and the policy's actions live in the
+    normalised space (the env de-normalises them, env_side()), so the residual actor does too.
     """
 
     def __init__(self, cfg):
         super().__init__()
         self.cfg = dict(cfg)
-        self.network = ReleaseNetwork(len(cfg["cameras"]), cfg["crop"], cfg["dropout"])
+        widths = {k: cfg[k] for k in ("resnet_width", "unet_base") if k in cfg}
+        self.network = PolicyNetwork(len(cfg["cameras"]), cfg["crop"], cfg["dropout"], **widths)
         self.state_dim = PROPRIO_DIM + FEATURE_DIM
         for name, n, value in (("obs_min", PROPRIO_DIM, -1), ("obs_max", PROPRIO_DIM, 1)) + (
             ("action_min", ACTION_DIM, -1),
             ("action_max", ACTION_DIM, 1),
         ):
             self.register_buffer(name, torch.full((n,), float(value), dtype=torch.float64))
-        self.register_buffer("alpha_bar", release_alpha_bar(cfg["ddpm_steps"]))
+        self.register_buffer("alpha_bar", cosine_alpha_bar(cfg["ddpm_steps"]))
 
     @property
     def device(self):
@@ -2497,6 +2211,11 @@ class ReleasePolicy(nn.Module):
     def unet(self):
         """The denoiser's UNet (what --compile compiles)."""
         return self.network.unet
+
+    @property
+    def encoders(self):
+        """One CameraEncoder per camera (HiRE's `--encoder base_resnet` reads their trunks)."""
+        return self.network.encoders
 
     def set_normalizer(self, obs_min, obs_max, action_min, action_max):
         for name, v in zip(
@@ -2508,7 +2227,7 @@ class ReleasePolicy(nn.Module):
         if self.network.training != train:  # BatchNorm, dropout and the random crop follow the mode
             self.network.train(train)
 
-    # -- actions: the policy's space is the release's min-max normalised one
+    # -- actions: the policy's space is the min-max normalised one
     def normalize_actions(self, a):
         """Dataset actions [..., 7] -> 2 (a - min) / (max - min + 1e-6) - 1 (the release's training data)."""
         lo, hi = self.action_min.to(a.device), self.action_max.to(a.device)
@@ -2519,7 +2238,7 @@ class ReleasePolicy(nn.Module):
         return self.normalize_actions(torch.as_tensor(np.asarray(a, np.float32))).numpy()
 
     def env_side(self):
-        """What the env does for this policy (ENV SETUP's release_env): de-normalise each action as
+        """What the env does for this policy (RobosuiteEnv's policy_env): de-normalise each action as
         (a + 1) / 2 (max - min) + min, and render through the modified cameras if any."""
         return {
             "action_min": self.action_min.tolist(),
@@ -2539,7 +2258,7 @@ class ReleasePolicy(nn.Module):
         state = 2 * ((p - self.obs_min) / (self.obs_max - self.obs_min + 1e-6) - 0.5)
         return torch.cat([state.to(dtype), self.network.visual(x)], dim=-1)
 
-    # -- training objective (bc_pretrain.py --arch release)
+    # -- training objective (bc_pretrain.py)
     def loss(self, s, actions):
         """s [B, 137], dataset actions [B, 8, 7] -> epsilon MSE (t ~ U{0..49}) or flow-matching MSE
         (t ~ U(0, 1) clamped to [1e-5, 1 - 1e-5], x_t = t a + (1 - t) noise, target a - noise)."""
@@ -2590,10 +2309,6 @@ class ReleasePolicy(nn.Module):
             return self.sample(self.features(rgb, proprio), z.to(self.device)).cpu().numpy()
 
 
-BASE_POLICY_ARCHS = {"project": BasePolicy, "release": ReleasePolicy}
-"""meta["arch"] -> class; checkpoints without meta["arch"] are "project"."""
-
-
 class CheckpointError(ValueError):
     """A checkpoint that does not fit: the message says why and what to do."""
 
@@ -2624,12 +2339,12 @@ def load_base_policy(path, task=None, cameras=None, image_size=None, fast_render
                 f"{path} was trained with {key}={meta['render'][key]!r}, but this run uses {key}={value!r}: "
                 f"train a base policy for these settings or run with the checkpoint's"
             )
-    arch = meta.get("arch", "project")
-    if arch not in BASE_POLICY_ARCHS:
+    if meta.get("arch", "project") != "release":  # the network this project trained before it had one
         raise CheckpointError(
-            f"{path} has arch {arch!r}, which this script does not know (it knows {', '.join(BASE_POLICY_ARCHS)})"
+            f"{path} holds a network of an earlier version of this project: retrain it with "
+            f"`python bc_pretrain.py --task {task or 'TASK'}` (a release checkpoint: --import-release)"
         )
-    policy = BASE_POLICY_ARCHS[arch](meta["config"])
+    policy = BasePolicy(meta["config"])
     policy.load_state_dict(ckpt["ema"], strict=True)
     policy.eval().requires_grad_(False)
     return policy.to(device), ckpt
@@ -2969,36 +2684,11 @@ class ChunkReplay:
             if path.name not in keep:
                 path.unlink(missing_ok=True)
 
-    def load_legacy(self, d, base, seed):
-        """A single-file checkpoint of the earlier layout (kept rows in logical order, noises stored without
-        ids): the rows go back in place; the base-action cache is recomputed for regenerated noises."""
-        rows, total = len(d["states"]), d["total"]
-        g = np.arange(total - rows, total)
-        p = g % self.capacity
-        for k in ("states", "actions", "rewards", "dones"):
-            getattr(self, k)[p] = d[k]
-        self.nids[p] = g[:, None] * self.num_envs + np.arange(self.num_envs)
-        self.total = total
-        if self.cache_k:
-            print(
-                f"earlier checkpoint layout: recomputing the base-action cache of {rows} replay rows",
-                flush=True,
-            )
-            with torch.no_grad():
-                for i in range(0, rows, 16):
-                    pr = p[i : i + 16]
-                    s = torch.from_numpy(self.states[pr].reshape(-1, self.states.shape[-1])).to(base.device)
-                    nid = torch.from_numpy(self.nids[pr].reshape(-1)).to(base.device)
-                    z = chunk_noises(seed, nid, self.cache_k)
-                    self.base[pr] = base_chunks(base, s, z).cpu().numpy().reshape(self.base[pr].shape)
-
     @staticmethod
     def read_rows(checkpoint_path):
         """The replay rows of a checkpoint, oldest first -> dict of arrays [rows, num_envs, ...] (tools, tests)."""
         ckpt = torch.load(checkpoint_path, map_location="cpu", weights_only=False)
         state = ckpt["replay"]
-        if "segments" not in state:  # the earlier single-file layout
-            return {k: v for k, v in state.items() if k != "total"}
         parts = [
             np.load(Path(checkpoint_path).parent / state["dir"] / name) for name, _, _ in state["segments"]
         ]
@@ -3642,13 +3332,12 @@ class BaseResNetPatches(FrozenPatchEncoder):
 
     def __init__(self, policy, camera_index):
         super().__init__()
-        self.trunk = policy.encoders[camera_index].trunk
-        self.size, self.crop = int(policy.cfg["image_size"]), int(policy.crop)
-        self.image_size, self.embed_dim = self.crop, self.trunk.out_channels
+        camera = policy.encoders[camera_index]
+        self.trunk = camera.backbone
+        self.size, self.crop = int(policy.cfg["image_size"]), int(camera.crop)
+        self.image_size, self.embed_dim = self.crop, camera.spatial_softmax.nets.in_channels
         self.set_normaliser((0.5, 0.5, 0.5), (0.5, 0.5, 0.5), "none")
-        with torch.no_grad():
-            probe = torch.zeros(1, 3, self.crop, self.crop, device=next(self.trunk.parameters()).device)
-            self.cells = tuple(self.trunk(probe).shape[-2:])
+        self.cells = (-(-self.crop // 32),) * 2  # the trunk halves five times, rounding up
         self.patch_size = max(1, self.crop // self.cells[0])
 
     @property
@@ -3659,9 +3348,9 @@ class BaseResNetPatches(FrozenPatchEncoder):
         """[B, H, W, 3] uint8 at the policy's image size -> [B, 3, crop, crop] in [-1, 1] (as BasePolicy)."""
         images = torch.as_tensor(images)
         assert images.dtype == torch.uint8 and images.ndim == 4 and images.shape[1] == self.size, images.shape
-        x = images.permute(0, 3, 1, 2).float() / 127.5 - 1
-        o = (self.size - self.crop) // 2
-        return x[..., o : o + self.crop, o : o + self.crop]
+        o = int(round((self.size - self.crop) / 2))
+        x = images.permute(0, 3, 1, 2).float()[..., o : o + self.crop, o : o + self.crop]
+        return (x / 255.0 - 0.5) / 0.5
 
     def forward(self, x):
         return self.trunk(x).flatten(2).transpose(1, 2)  # [B, C, h, w] -> [B, h*w, C]
@@ -3676,15 +3365,9 @@ class BasePolicyPatches(nn.Module):
 
     def __init__(self, policy):
         super().__init__()
-        encoders = getattr(policy, "encoders", None)
-        if encoders is None or not all(hasattr(e, "trunk") for e in encoders):
-            raise EncoderWeightsError(
-                "--encoder base_resnet needs a base policy of this project's architecture (bc_pretrain.py "
-                "--arch project); the release's network has another image encoder"
-            )
-        self.per_camera = nn.ModuleList(BaseResNetPatches(policy, c) for c in range(len(encoders)))
+        self.per_camera = nn.ModuleList(BaseResNetPatches(policy, c) for c in range(len(policy.encoders)))
         digest = hashlib.sha256()
-        for p in self.per_camera.parameters():
+        for p in self.per_camera.state_dict().values():  # BatchNorm's statistics too
             digest.update(p.detach().float().cpu().numpy().tobytes())
         self.weights_source = (
             f"the base policy's own BC-trained ResNet trunks (weights sha256 {digest.hexdigest()[:16]}; "

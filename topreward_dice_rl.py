@@ -409,6 +409,7 @@ class RobosuiteEnv(gym.Env):
         video_camera=None,
         track_stages=False,
         step_obs=False,
+        policy_env=None,
     ):
         os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering on CPU (Mesa) and GPU machines
         import robosuite
@@ -459,6 +460,17 @@ class RobosuiteEnv(gym.Env):
         shape = (7,) if self.chunk == 1 else (self.chunk, 7)
         self.action_space = gym.spaces.Box(-1.0, 1.0, shape, np.float32)
         self.t = 0
+        # the base policy's actions are min-max normalised (BasePolicy.env_side): de-normalised in step
+        self.policy_env = dict(policy_env or {})
+        self.action_min = np.asarray(self.policy_env.get("action_min", -1.0), np.float64)
+        self.action_max = np.asarray(self.policy_env.get("action_max", 1.0), np.float64)
+        model = self.env.sim.model  # cameras moved as the release's tool_hang XML does, on the loaded model
+        for name, cam in (self.policy_env.get("camera_overrides") or {}).items():
+            i = model.camera_name2id(name)
+            model.cam_pos[i] = cam["pos"]
+            model.cam_quat[i] = np.asarray(cam["quat"], np.float64) / np.linalg.norm(cam["quat"])  # as MuJoCo
+            if "fovy" in cam:
+                model.cam_fovy[i] = cam["fovy"]
 
     # -- observations
     def render_images(self, cameras=None, size=None):
@@ -504,7 +516,10 @@ class RobosuiteEnv(gym.Env):
         A chunk stops early at success or the horizon; info["steps"] says how many actions ran and
         info["rewards"][:steps] holds their rewards (sparse: 1.0 on the success step).
         """
-        actions = np.clip(np.asarray(action, dtype=np.float64).reshape(-1, 7), -1.0, 1.0)
+        actions = np.asarray(action, dtype=np.float64).reshape(-1, 7)
+        if self.policy_env:
+            actions = (actions + 1) / 2 * (self.action_max - self.action_min) + self.action_min
+        actions = np.clip(actions, -1.0, 1.0)  # robosuite clips its controller inputs there too
         rewards, video, success, robot_obs, steps = [], [], False, None, []
         for a in actions:
             robot_obs, _, _, _ = self.env.step(a)
@@ -578,48 +593,6 @@ class RobosuiteEnv(gym.Env):
         self.robot_obs()  # as after a step: robosuite's observables keep state that the next step reads
 
 
-class ReleaseEnv(RobosuiteEnv):
-    """RobosuiteEnv as the HiRE release's policies expect it (`policy_env`: ReleasePolicy.env_side()).
-
-    Those policies act in a min-max normalised action space: each action is de-normalised as
-    (a + 1) / 2 (max - min) + min before the simulator sees it (the release clips nothing itself; robosuite
-    clips its controller inputs to [-1, 1], which RobosuiteEnv.step does here). `camera_overrides` moves
-    cameras as the release's tool_hang model XML does (pos, quat, fovy), on the loaded model, so every
-    rendered frame (and no physics) changes."""
-
-    def __init__(
-        self,
-        task,
-        cameras=None,
-        image_size=None,
-        fast_render=False,
-        chunk=1,
-        video_camera=None,
-        policy_env=None,
-        track_stages=False,
-        step_obs=False,
-    ):
-        super().__init__(task, cameras, image_size, fast_render, chunk, video_camera, track_stages, step_obs)
-        self.policy_env = dict(policy_env)
-        self.action_min = np.asarray(policy_env["action_min"], np.float64)
-        self.action_max = np.asarray(policy_env["action_max"], np.float64)
-        self.override_cameras()
-
-    def override_cameras(self):
-        model = self.env.sim.model
-        for name, cam in (self.policy_env.get("camera_overrides") or {}).items():
-            i = model.camera_name2id(name)
-            model.cam_pos[i] = cam["pos"]
-            quat = np.asarray(cam["quat"], np.float64)
-            model.cam_quat[i] = quat / np.linalg.norm(quat)  # MuJoCo normalises an XML quat when it compiles
-            if "fovy" in cam:
-                model.cam_fovy[i] = cam["fovy"]
-
-    def step(self, action, render=True):
-        a = np.asarray(action, dtype=np.float64).reshape(-1, 7)
-        return super().step((a + 1) / 2 * (self.action_max - self.action_min) + self.action_min, render)
-
-
 def make_env(
     task,
     seed,
@@ -633,17 +606,24 @@ def make_env(
     step_obs=False,
 ):
     """Thunk for gymnasium's vector envs: the simulator is built inside the worker that calls it. `policy_env`
-    (a base policy's env_side()) makes it a ReleaseEnv; `track_stages` reports info["stages"]; `step_obs`
-    adds every step's observation (rgb_steps, proprio_steps)."""
+    is a base policy's env_side(); `track_stages` reports info["stages"]; `step_obs` adds every step's
+    observation (rgb_steps, proprio_steps)."""
 
     def thunk():
         if multiprocessing.parent_process() is not None:  # in a spawned worker, not in-process
             worker_follows_parent()
-        view = (task, cameras, image_size, fast_render, chunk, video_camera)
-        if policy_env is None:
-            env = RobosuiteEnv(*view, track_stages=track_stages, step_obs=step_obs)
-        else:
-            env = ReleaseEnv(*view, policy_env, track_stages=track_stages, step_obs=step_obs)
+        view = (
+            task,
+            cameras,
+            image_size,
+            fast_render,
+            chunk,
+            video_camera,
+            track_stages,
+            step_obs,
+            policy_env,
+        )
+        env = RobosuiteEnv(*view)
         env.action_space.seed(seed)
         return env
 
@@ -783,11 +763,11 @@ class Progress:
 # ==== END ENV SETUP ====
 
 # ==== BASE POLICY ====
-# The frozen base policy pi_b (paper appendix Table "Policy architecture"),
-# carried byte-identically by bc_pretrain.py and the RL scripts (tests/test_shared_blocks.py).
-# Per camera ResNet-18 -> spatial softmax (32 keypoints) -> 64-D; cameras fused to 128-D; with the
-# min-max normalised 9-D proprio this is the 137-D state s. A 1-D conditional UNet (FiLM) maps a noisy
-# 8 x 7 action chunk to epsilon (diffusion) or a velocity (flow matching), conditioned on s.
+# The frozen base policy pi_b (paper appendix Table "Policy architecture"), carried byte-identically by
+# bc_pretrain.py, the RL scripts and real_yam.py (tests/test_shared_blocks.py). Per camera a ResNet-18 ->
+# spatial softmax (32 keypoints) -> 64-D; cameras fused to 128-D; with the min-max normalised 9-D proprio
+# this is the 137-D state s. A 1-D UNet (FiLM) maps a noisy 8 x 7 action chunk to epsilon (diffusion) or a
+# velocity (flow matching), conditioned on s and the time.
 ACTION_DIM, CHUNK, FEATURE_DIM = 7, 8, 128
 
 
@@ -846,289 +826,11 @@ def keep_freed_memory():
     return bool(libc.mallopt(m_mmap_threshold, 32 << 20)) and bool(libc.mallopt(m_trim_threshold, 1 << 30))
 
 
-class BasicBlock(nn.Module):
-    """ResNet basic block; GroupNorm instead of BatchNorm (EMA weights + small batches, see the docstring)."""
-
-    def __init__(self, c_in, c_out, stride):
-        super().__init__()
-        g = max(1, c_out // 16)
-        self.conv1, self.n1 = nn.Conv2d(c_in, c_out, 3, stride, 1, bias=False), nn.GroupNorm(g, c_out)
-        self.conv2, self.n2 = nn.Conv2d(c_out, c_out, 3, 1, 1, bias=False), nn.GroupNorm(g, c_out)
-        self.skip = nn.Identity()
-        if stride != 1 or c_in != c_out:
-            self.skip = nn.Sequential(nn.Conv2d(c_in, c_out, 1, stride, bias=False), nn.GroupNorm(g, c_out))
-
-    def forward(self, x):
-        y = F.relu(self.n1(self.conv1(x)))
-        return F.relu(self.n2(self.conv2(y)) + self.skip(x))
-
-
-class ResNet18(nn.Module):
-    """ResNet-18 trunk (no pooling / classifier): x [B, 3, H, W] -> [B, 8 * width, H / 32, W / 32]."""
-
-    def __init__(self, width=64):
-        super().__init__()
-        w = width
-        self.stem = nn.Sequential(
-            nn.Conv2d(3, w, 7, 2, 3, bias=False),
-            nn.GroupNorm(max(1, w // 16), w),
-            nn.ReLU(),
-            nn.MaxPool2d(3, 2, 1),
-        )
-        layers, c = [], w
-        for i, c_out in enumerate((w, 2 * w, 4 * w, 8 * w)):
-            layers += [BasicBlock(c, c_out, 1 if i == 0 else 2), BasicBlock(c_out, c_out, 1)]
-            c = c_out
-        self.layers = nn.Sequential(*layers)
-        self.out_channels = c
-
-    def forward(self, x):
-        return self.layers(self.stem(x))
-
-
-class SpatialSoftmax(nn.Module):
-    """Expected image coordinates of K learned keypoints: [B, C, H, W] -> [B, 2K] in [-1, 1]."""
-
-    def __init__(self, channels, keypoints=32):
-        super().__init__()
-        self.keypoints = nn.Conv2d(channels, keypoints, 1)
-
-    def forward(self, x):
-        b, _, h, w = x.shape
-        attn = F.softmax(self.keypoints(x).flatten(2), dim=-1)  # [B, K, H*W]
-        ys, xs = torch.meshgrid(
-            torch.linspace(-1, 1, h, device=x.device),
-            torch.linspace(-1, 1, w, device=x.device),
-            indexing="ij",
-        )
-        grid = torch.stack([xs.flatten(), ys.flatten()], dim=-1)  # [H*W, 2]
-        return (attn @ grid).flatten(1)
-
-
-class CameraEncoder(nn.Module):
-    """One camera: ResNet-18 -> spatial softmax (32 keypoints) -> Linear + LayerNorm + ReLU to 64-D."""
-
-    def __init__(self, width=64, keypoints=32, out_dim=64):
-        super().__init__()
-        self.trunk = ResNet18(width)
-        self.pool = SpatialSoftmax(self.trunk.out_channels, keypoints)
-        self.proj = nn.Sequential(nn.Linear(2 * keypoints, out_dim), nn.LayerNorm(out_dim), nn.ReLU())
-
-    def forward(self, x):
-        return self.proj(self.pool(self.trunk(x)))
-
-
-def sinusoidal_embedding(t, dim):
-    """t [B] (float: diffusion step or flow time * 1000) -> [B, dim]."""
-    half = dim // 2
-    freqs = torch.exp(-math.log(10000.0) * torch.arange(half, device=t.device) / (half - 1))
-    args = t.float()[:, None] * freqs[None]
-    return torch.cat([args.sin(), args.cos()], dim=-1)
-
-
-class ConvBlock1d(nn.Sequential):
-    def __init__(self, c_in, c_out, kernel=5, groups=8):
-        super().__init__(
-            nn.Conv1d(c_in, c_out, kernel, padding=kernel // 2), nn.GroupNorm(groups, c_out), nn.Mish()
-        )
-
-
-class FiLMResBlock1d(nn.Module):
-    """Two conv blocks; the conditioning vector scales and shifts the first one's output (FiLM)."""
-
-    def __init__(self, c_in, c_out, cond_dim):
-        super().__init__()
-        self.block1, self.block2 = ConvBlock1d(c_in, c_out), ConvBlock1d(c_out, c_out)
-        self.film = nn.Sequential(nn.Mish(), nn.Linear(cond_dim, 2 * c_out))
-        self.skip = nn.Conv1d(c_in, c_out, 1) if c_in != c_out else nn.Identity()
-
-    def forward(self, x, cond):
-        scale, shift = self.film(cond).unsqueeze(-1).chunk(2, dim=1)
-        return self.block2(scale * self.block1(x) + shift) + self.skip(x)
-
-
-class ConditionalUnet1D(nn.Module):
-    """x [B, T, A] noisy chunk, t [B] step, cond [B, D] -> [B, T, A]. Widths base * (1, 2, 2), T halved twice."""
-
-    def __init__(self, action_dim, cond_dim, base=128, mults=(1, 2, 2)):
-        super().__init__()
-        widths = [base * m for m in mults]
-        self.step_dim = base
-        self.step_mlp = nn.Sequential(nn.Linear(base, 4 * base), nn.Mish(), nn.Linear(4 * base, base))
-        c = base + cond_dim
-        self.down, self.downsample = nn.ModuleList(), nn.ModuleList()
-        c_in = action_dim
-        for i, w in enumerate(widths):
-            self.down.append(nn.ModuleList([FiLMResBlock1d(c_in, w, c), FiLMResBlock1d(w, w, c)]))
-            last = i == len(widths) - 1
-            self.downsample.append(nn.Identity() if last else nn.Conv1d(w, w, 3, 2, 1))
-            c_in = w
-        self.mid = nn.ModuleList(
-            [FiLMResBlock1d(widths[-1], widths[-1], c), FiLMResBlock1d(widths[-1], widths[-1], c)]
-        )
-        self.up, self.upsample = nn.ModuleList(), nn.ModuleList()
-        for i in reversed(range(len(widths) - 1)):  # back up to each shallower level, with its skip
-            self.upsample.append(nn.ConvTranspose1d(widths[i + 1], widths[i + 1], 4, 2, 1))
-            self.up.append(
-                nn.ModuleList(
-                    [
-                        FiLMResBlock1d(widths[i + 1] + widths[i], widths[i], c),
-                        FiLMResBlock1d(widths[i], widths[i], c),
-                    ]
-                )
-            )
-        self.final = nn.Sequential(ConvBlock1d(widths[0], widths[0]), nn.Conv1d(widths[0], action_dim, 1))
-
-    def forward(self, x, t, cond):
-        cond = torch.cat([self.step_mlp(sinusoidal_embedding(t, self.step_dim)), cond], dim=-1)
-        x, skips = x.transpose(1, 2), []
-        for (res1, res2), down in zip(self.down, self.downsample):
-            x = res2(res1(x, cond), cond)
-            skips.append(x)
-            x = down(x)
-        skips.pop()  # the deepest level's skip is the mid blocks' own input
-        for res in self.mid:
-            x = res(x, cond)
-        for (res1, res2), up in zip(self.up, self.upsample):
-            x = torch.cat([up(x), skips.pop()], dim=1)
-            x = res2(res1(x, cond), cond)
-        return self.final(x).transpose(1, 2)
-
-
-def squared_cosine_alpha_bar(steps, s=0.008, max_beta=0.999):
-    """alpha_bar_t, t = 0 .. steps - 1, of the squared-cosine schedule (Nichol & Dhariwal), betas clipped."""
-    f = lambda t: math.cos((t / steps + s) / (1 + s) * math.pi / 2) ** 2  # noqa: E731
-    betas = [min(1 - f(i + 1) / f(i), max_beta) for i in range(steps)]
-    return torch.cumprod(1 - torch.tensor(betas, dtype=torch.float64), 0)
-
-
-class BasePolicy(nn.Module):
-    """pi_b(s, z): images + proprio -> 137-D state s; (s, initial noise chunk z) -> action chunk.
-
-    cfg keys: policy ('diffusion' | 'flow'), cameras, image_size, crop_ratio, resnet_width, unet_base,
-    ddpm_steps (50), ddim_steps (10), flow_steps (20). Proprio min-max statistics are buffers, so they
-    travel with the weights.
-    """
-
-    def __init__(self, cfg):
-        super().__init__()
-        self.cfg = dict(cfg)
-        n_cam = len(cfg["cameras"])
-        self.crop = int(round(cfg["crop_ratio"] * cfg["image_size"]))
-        self.encoders = nn.ModuleList(CameraEncoder(cfg["resnet_width"]) for _ in range(n_cam))
-        self.fuse = nn.Sequential(nn.Linear(64 * n_cam, FEATURE_DIM), nn.LayerNorm(FEATURE_DIM), nn.ReLU())
-        self.state_dim = PROPRIO_DIM + FEATURE_DIM
-        self.unet = ConditionalUnet1D(ACTION_DIM, self.state_dim, cfg["unet_base"])
-        self.register_buffer("proprio_min", -torch.ones(PROPRIO_DIM))
-        self.register_buffer("proprio_max", torch.ones(PROPRIO_DIM))
-        self.register_buffer("alpha_bar", squared_cosine_alpha_bar(cfg["ddpm_steps"]).float())
-
-    @property
-    def device(self):
-        return self.alpha_bar.device
-
-    # -- normalisation
-    def set_proprio_stats(self, lo, hi):
-        self.proprio_min.copy_(torch.as_tensor(lo, dtype=torch.float32))
-        self.proprio_max.copy_(torch.as_tensor(hi, dtype=torch.float32))
-
-    def normalize_proprio(self, p):
-        """Min-max to [-1, 1]; a range below 1e-4 (a joint that never moved) counts as 1e-4."""
-        span = (self.proprio_max - self.proprio_min).clamp_min(1e-4)
-        return 2 * (p - self.proprio_min) / span - 1
-
-    def unnormalize_proprio(self, p):
-        span = (self.proprio_max - self.proprio_min).clamp_min(1e-4)
-        return (p + 1) / 2 * span + self.proprio_min
-
-    # -- state
-    def preprocess(self, rgb, train=False):
-        """rgb uint8 [B, n_cam, H, W, 3] -> float [B, n_cam, 3, crop, crop] in [-1, 1]; random crop if train."""
-        x = torch.as_tensor(rgb, device=self.device).permute(0, 1, 4, 2, 3).float() / 127.5 - 1
-        size, c = x.shape[-1], self.crop
-        if not train:
-            o = (size - c) // 2
-            return x[..., o : o + c, o : o + c]
-        off = torch.randint(0, size - c + 1, (x.shape[0], 2))
-        return torch.stack([x[i, :, :, oy : oy + c, ox : ox + c] for i, (oy, ox) in enumerate(off.tolist())])
-
-    def features(self, rgb, proprio, train=False):
-        """The RL state s = concat(normalised proprio [B, 9], visual feature [B, 128]) -> [B, 137]."""
-        x = self.preprocess(rgb, train)
-        visual = self.fuse(torch.cat([enc(x[:, i]) for i, enc in enumerate(self.encoders)], dim=-1))
-        return torch.cat(
-            [
-                self.normalize_proprio(torch.as_tensor(proprio, dtype=torch.float32, device=self.device)),
-                visual,
-            ],
-            dim=-1,
-        )
-
-    # -- training objective
-    def loss(self, s, actions):
-        """s [B, 137], actions [B, 8, 7] in [-1, 1] -> denoising (epsilon) or flow-matching (velocity) MSE."""
-        noise = torch.randn_like(actions)
-        b = actions.shape[0]
-        if self.cfg["policy"] == "diffusion":
-            t = torch.randint(0, self.cfg["ddpm_steps"], (b,), device=actions.device)
-            ab = self.alpha_bar[t][:, None, None]
-            noisy = ab.sqrt() * actions + (1 - ab).sqrt() * noise
-            return F.mse_loss(self.unet(noisy, t, s), noise)
-        t = torch.rand(b, device=actions.device)
-        x_t = (1 - t[:, None, None]) * noise + t[:, None, None] * actions  # noise at t = 0, data at t = 1
-        return F.mse_loss(self.unet(x_t, 1000 * t, s), actions - noise)
-
-    # -- the deterministic map z -> action chunk used by DICE-RL
-    def ddim_timesteps(self):
-        """DDIM steps over the 50 training steps, 'leading' spacing: 45, 40, ..., 0."""
-        ratio = self.cfg["ddpm_steps"] // self.cfg["ddim_steps"]
-        return list(range(0, self.cfg["ddpm_steps"], ratio))[::-1]
-
-    @torch.no_grad()
-    def sample(self, s, z):
-        """s [B, 137], z [B, 8, 7] initial noise -> action chunk [B, 8, 7] in [-1, 1]; deterministic in z.
-
-        diffusion: DDIM (eta = 0) over 10 steps, predicted x0 clamped to [-1, 1]; flow: 20 Euler steps.
-        """
-        x = z
-        if self.cfg["policy"] == "flow":
-            n = self.cfg["flow_steps"]
-            for k in range(n):
-                t = torch.full((x.shape[0],), k / n, device=x.device)
-                x = x + self.unet(x, 1000 * t, s) / n
-            return x.clamp(-1, 1)
-        steps = self.ddim_timesteps()
-        for i, t in enumerate(steps):
-            ab = self.alpha_bar[t]
-            ab_prev = self.alpha_bar[steps[i + 1]] if i + 1 < len(steps) else torch.ones((), device=x.device)
-            eps = self.unet(x, torch.full((x.shape[0],), t, device=x.device), s)
-            x0 = ((x - (1 - ab).sqrt() * eps) / ab.sqrt()).clamp(-1, 1)
-            x = ab_prev.sqrt() * x0 + (1 - ab_prev).sqrt() * eps
-        return x
-
-    def act(self, rgb, proprio, z):
-        """Observation batch + noise (any device) -> action chunk (numpy [B, 8, 7])."""
-        with torch.no_grad():
-            return self.sample(self.features(rgb, proprio), z.to(self.device)).cpu().numpy()
-
-    def policy_actions(self, a):
-        """Dataset actions -> the policy's action space: the env's own for this architecture."""
-        return np.asarray(a, np.float32)
-
-    def env_side(self):
-        """Nothing for the env to do for this policy (see ReleasePolicy.env_side)."""
-        return None
-
-
-# ---------------------------------------------------------------- arch "release": the HiRE release's network
-# The behaviour-cloning policies the HiRE authors released (stack_three, three_piece_assembly, threading:
-# diffusion; tool_hang: flow matching) use another network than BasePolicy above, so load_base_policy picks the
-# class by the checkpoint's meta["arch"]. Module names are the release's own (a release state dict, without its
-# `network.` prefix, loads into ReleasePolicy.network strictly: 344 entries, 25,932,423 parameters at 84 px
-# crops), and every operation keeps the release's order, so float32 outputs are the release's.
-# The interface is BasePolicy's: features(rgb, proprio) -> s [B, 137], sample(s, z) -> chunk [B, 8, 7], loss,
-# act, state_dim, unet, device; plus policy_actions (dataset actions -> the policy's action space) and
-# env_side (what the env must do for this policy: action de-normalisation, tool_hang's camera).
+# The network is the HiRE release's (paper Table "Policy architecture"; stack_three, three_piece_assembly,
+# threading: diffusion; tool_hang: flow matching). Module names are the release's own, so a release state
+# dict (without its `network.` prefix) loads strictly (344 entries, 25,932,423 parameters at 84 px crops,
+# bc_pretrain.py --import-release), and every operation keeps the release's order, so float32 outputs are
+# the release's. `resnet_width` and `unet_base` (64 and 128 in the release) shrink it at --cpu-scale.
 RELEASE_TOOL_HANG_CAMERAS = {
     # The release renders tool_hang through a modified model XML; these are its two camera elements
     # (MuJoCo conventions: pos in the parent body's frame, quat w x y z, fovy in degrees).
@@ -1137,8 +839,8 @@ RELEASE_TOOL_HANG_CAMERAS = {
 }
 
 
-class ReleaseBasicBlock(nn.Module):
-    """torchvision's ResNet basic block with BatchNorm (names conv1/bn1/conv2/bn2/downsample as torchvision's).
+class BasicBlock(nn.Module):
+    """torchvision's ResNet basic block (names conv1/bn1/conv2/bn2/downsample as torchvision's).
 
     x [B, c_in, H, W] -> [B, c_out, H / stride, W / stride]."""
 
@@ -1153,33 +855,29 @@ class ReleaseBasicBlock(nn.Module):
             )
 
     def forward(self, x):
-        h = F.relu(self.bn1(self.conv1(x)))
-        h = self.bn2(self.conv2(h))
+        h = self.bn2(self.conv2(F.relu(self.bn1(self.conv1(x)))))
         return F.relu(h + (x if self.downsample is None else self.downsample(x)))
 
 
-def release_resnet18():
-    """torchvision resnet18 without pooling and classifier, as one Sequential (the release's `backbone.0..7`):
-    x [B, 3, H, W] -> [B, 512, H / 32, W / 32]."""
-    layers = [nn.Conv2d(3, 64, 7, 2, 3, bias=False), nn.BatchNorm2d(64), nn.ReLU(), nn.MaxPool2d(3, 2, 1)]
-    c = 64
-    for i, c_out in enumerate((64, 128, 256, 512)):
-        layers.append(
-            nn.Sequential(ReleaseBasicBlock(c, c_out, 1 if i == 0 else 2), ReleaseBasicBlock(c_out, c_out, 1))
-        )
+def resnet18(w=64):
+    """torchvision's resnet18 without pooling and classifier, one Sequential (the release's `backbone.0..7`):
+    x [B, 3, H, W] -> [B, 8 w, H / 32, W / 32]."""
+    layers, c = [nn.Conv2d(3, w, 7, 2, 3, bias=False), nn.BatchNorm2d(w), nn.ReLU(), nn.MaxPool2d(3, 2, 1)], w
+    for i, c_out in enumerate((w, 2 * w, 4 * w, 8 * w)):
+        layers.append(nn.Sequential(BasicBlock(c, c_out, 1 if i == 0 else 2), BasicBlock(c_out, c_out, 1)))
         c = c_out
     return nn.Sequential(*layers)
 
 
-class ReleaseSpatialSoftmax(nn.Module):
-    """robomimic's spatial softmax: [B, 512, h, w] -> keypoints [B, 2K], interleaved (x0, y0, x1, y1, ...).
+class SpatialSoftmax(nn.Module):
+    """robomimic's spatial softmax: [B, C, h, w] -> keypoints [B, 2K], interleaved (x0, y0, x1, y1, ...).
 
-    The coordinate grids are buffers of the release's file (pos_x [1, h * w] holds x = linspace(-1, 1, w) along
-    each row), so their size is also the check that a file was made for this crop."""
+    The coordinate grids are buffers of the release's file (pos_x [1, h * w] holds x = linspace(-1, 1, w)
+    along each row), so their size is also the check that a file was made for this crop."""
 
-    def __init__(self, h, w, keypoints=32):
+    def __init__(self, channels, h, w, keypoints=32):
         super().__init__()
-        self.nets = nn.Conv2d(512, keypoints, 1)
+        self.nets = nn.Conv2d(channels, keypoints, 1)
         self.register_buffer("temperature", torch.ones(1))
         ys, xs = torch.meshgrid(
             torch.linspace(-1, 1, h, dtype=torch.float64),
@@ -1198,35 +896,38 @@ class ReleaseSpatialSoftmax(nn.Module):
         return xy.reshape(b, -1)
 
 
-class ReleaseCameraEncoder(nn.Module):
-    """One camera: crop -> x / 255 -> (x - 0.5) / 0.5 -> BatchNorm ResNet-18 -> spatial softmax -> 64-D head.
+class CameraEncoder(nn.Module):
+    """One camera: crop -> x / 255 -> (x - 0.5) / 0.5 -> ResNet-18 -> spatial softmax -> 64-D head.
 
     x float [B, 3, H, W] in 0..255 -> [B, 64]. The crop is random while the module trains, else central."""
 
-    def __init__(self, crop, keypoints=32, out_dim=64):
+    def __init__(self, crop, width=64, keypoints=32, out_dim=64):
         super().__init__()
         self.crop = crop
-        self.backbone = release_resnet18()
+        self.backbone = resnet18(width)
         side = -(-crop // 32)  # the trunk halves five times, rounding up (84 -> 3, 216 -> 7)
-        self.spatial_softmax = ReleaseSpatialSoftmax(side, side, keypoints)
+        self.spatial_softmax = SpatialSoftmax(8 * width, side, side, keypoints)
         self.head = nn.Sequential(
             nn.Linear(2 * keypoints, out_dim), nn.LayerNorm(out_dim), nn.ReLU(), nn.Dropout(0.05)
         )
 
-    def forward(self, x):
+    def preprocess(self, x):
+        """The crop (random in training: one offset per sample, the release's augmentation) and [-1, 1]."""
         c, (h, w) = self.crop, x.shape[-2:]
-        if self.training:  # one random offset per sample (the release's augmentation)
+        if self.training:
             oy = torch.randint(0, h - c + 1, (x.shape[0],)).tolist()
             ox = torch.randint(0, w - c + 1, (x.shape[0],)).tolist()
             x = torch.stack([x[i, :, oy[i] : oy[i] + c, ox[i] : ox[i] + c] for i in range(x.shape[0])])
         else:
             oy, ox = int(round((h - c) / 2)), int(round((w - c) / 2))  # 6 at 96 -> 84, 12 at 240 -> 216
             x = x[..., oy : oy + c, ox : ox + c]
-        x = (x / 255.0 - 0.5) / 0.5
-        return self.head(self.spatial_softmax(self.backbone(x)))
+        return (x / 255.0 - 0.5) / 0.5
+
+    def forward(self, x):
+        return self.head(self.spatial_softmax(self.backbone(self.preprocess(x))))
 
 
-class ReleaseSinusoidal(nn.Module):
+class SinusoidalEmbedding(nn.Module):
     """t [B] (integer diffusion step, or raw flow time in [0, 1]) -> [B, dim]: [sin(t f_i), cos(t f_i)],
     f_i = exp(-i ln(1e4) / (dim / 2 - 1))."""
 
@@ -1243,20 +944,14 @@ class ReleaseSinusoidal(nn.Module):
         return torch.cat([args.sin(), args.cos()], dim=-1)
 
 
-class ReleaseResBlock1d(nn.Module):
-    """Pre-norm residual block at constant width C, FiLM-conditioned with (1 + scale):
-    x [B, C, T], c = cat(temb, cond) [B, 192] -> x + conv2(drop(SiLU(GN(conv1(SiLU(GN(x))) (1 + scale) + shift))))."""
+class ResBlock1d(nn.Module):
+    """Pre-norm residual block at constant width C, FiLM-conditioned with (1 + scale): x [B, C, T],
+    c = cat(temb, cond) [B, 192] -> x + conv2(drop(SiLU(GN(conv1(SiLU(GN(x))) (1 + scale) + shift))))."""
 
     def __init__(self, channels, cond_dim, dropout):
         super().__init__()
-        self.norm1, self.norm2 = (
-            nn.GroupNorm(min(8, channels), channels),
-            nn.GroupNorm(min(8, channels), channels),
-        )
-        self.conv1, self.conv2 = (
-            nn.Conv1d(channels, channels, 3, padding=1),
-            nn.Conv1d(channels, channels, 3, padding=1),
-        )
+        self.norm1, self.norm2 = (nn.GroupNorm(min(8, channels), channels) for _ in range(2))
+        self.conv1, self.conv2 = (nn.Conv1d(channels, channels, 3, padding=1) for _ in range(2))
         self.dropout = nn.Dropout(dropout)
         self.mlp = nn.Sequential(
             nn.Linear(cond_dim, 2 * channels), nn.SiLU(), nn.Linear(2 * channels, 2 * channels)
@@ -1269,22 +964,19 @@ class ReleaseResBlock1d(nn.Module):
         return x + self.conv2(self.dropout(F.silu(self.norm2(h))))
 
 
-class ReleaseUnet1d(nn.Module):
-    """The release's ActionUNet1D: x [B, 8, 7], c [B, 192] -> [B, 8, 7]. One block per level (widths 128,
-    256, 256 over T = 8, 4, 2), strided-conv down, transposed-conv up, skips added (not concatenated), no mid."""
+class Unet1d(nn.Module):
+    """The release's ActionUNet1D: x [B, 8, 7], c [B, 192] -> [B, 8, 7]. One block per level (widths base x
+    (1, 2, 2) over T = 8, 4, 2), strided-conv down, transposed-conv up, skips added (not concatenated)."""
 
     def __init__(self, action_dim=ACTION_DIM, cond_dim=192, base=128, mults=(1, 2, 2), dropout=0.0):
         super().__init__()
         w = [base * m for m in mults]
         self.in_proj = nn.Conv1d(action_dim, w[0], 1)
-        self.down_resblocks = nn.ModuleList(ReleaseResBlock1d(c, cond_dim, dropout) for c in w)
+        self.down_resblocks = nn.ModuleList(ResBlock1d(c, cond_dim, dropout) for c in w)
         self.down_samples = nn.ModuleList(nn.Conv1d(w[i - 1], w[i], 4, 2, 1) for i in range(1, len(w)))
-        self.up_samples = nn.ModuleList(
-            nn.ConvTranspose1d(w[i], w[i - 1], 4, 2, 1) for i in reversed(range(1, len(w)))
-        )
-        self.up_resblocks = nn.ModuleList(
-            ReleaseResBlock1d(w[i - 1], cond_dim, dropout) for i in reversed(range(1, len(w)))
-        )
+        up = list(reversed(range(1, len(w))))
+        self.up_samples = nn.ModuleList(nn.ConvTranspose1d(w[i], w[i - 1], 4, 2, 1) for i in up)
+        self.up_resblocks = nn.ModuleList(ResBlock1d(w[i - 1], cond_dim, dropout) for i in up)
         self.out_norm, self.out_proj = nn.GroupNorm(min(8, w[0]), w[0]), nn.Conv1d(w[0], action_dim, 1)
 
     def forward(self, x, c):
@@ -1298,24 +990,24 @@ class ReleaseUnet1d(nn.Module):
         return self.out_proj(F.silu(self.out_norm(h))).permute(0, 2, 1)
 
 
-class ReleaseNetwork(nn.Module):
-    """The release's `network`: cameras -> visual feature v [B, 128]; (x, t, s = cat(state, v) [B, 137]) ->
+class PolicyNetwork(nn.Module):
+    """The release's `network`: cameras -> visual feature v [B, 128]; (x, t, s = cat(proprio, v) [B, 137]) ->
     epsilon or velocity [B, 8, 7], conditioned on cat(time_embedding(t) [64], cond_proj(s) [128])."""
 
-    def __init__(self, n_cam, crop, dropout):
+    def __init__(self, n_cam, crop, dropout, resnet_width=64, unet_base=128):
         super().__init__()
-        self.encoders = nn.ModuleList(ReleaseCameraEncoder(crop) for _ in range(n_cam))
+        self.encoders = nn.ModuleList(CameraEncoder(crop, resnet_width) for _ in range(n_cam))
         self.visual_proj = nn.Sequential(
             nn.Linear(64 * n_cam, FEATURE_DIM), nn.LayerNorm(FEATURE_DIM), nn.ReLU(), nn.Dropout(dropout)
         )
         self.time_embedding = nn.Sequential(
-            ReleaseSinusoidal(64), nn.Linear(64, 128), nn.GELU(), nn.Linear(128, 64)
+            SinusoidalEmbedding(64), nn.Linear(64, 128), nn.GELU(), nn.Linear(128, 64)
         )
         state_dim = PROPRIO_DIM + FEATURE_DIM
         self.cond_proj = nn.Sequential(
             nn.Linear(state_dim, 128), nn.LayerNorm(128), nn.ReLU(), nn.Dropout(dropout)
         )
-        self.unet = ReleaseUnet1d(cond_dim=64 + 128, dropout=dropout)
+        self.unet = Unet1d(cond_dim=64 + 128, base=unet_base, dropout=dropout)
 
     def visual(self, rgb):
         """rgb float [B, n_cam, 3, H, W] in 0..255 -> [B, 128]."""
@@ -1329,38 +1021,40 @@ class ReleaseNetwork(nn.Module):
         return self.unet(x, torch.cat([self.time_embedding(t), self.cond_proj(s)], dim=-1))
 
 
-def release_alpha_bar(steps, s=0.008):
-    """alpha_bar_t, t = 0 .. steps - 1, as the release computes it: cosine betas in float64, clipped to
-    [0, 0.999], cast to float32, then the cumulative product in float32 (within 1.2e-7 of
-    squared_cosine_alpha_bar; the rounding is the release's)."""
-    n = steps + 1  # the release's grid: linspace(0, T + 1, T + 1) / (T + 1), not i / T
+def cosine_alpha_bar(steps, s=0.008):
+    """alpha_bar_t, t = 0 .. steps - 1, as the release computes it (squared-cosine schedule, Nichol &
+    Dhariwal): betas in float64 on the grid linspace(0, T + 1, T + 1) / (T + 1), clipped to [0, 0.999],
+    cast to float32, then the cumulative product in float32."""
+    n = steps + 1
     x = np.linspace(0, n, n)
     f = np.cos((x / n + s) / (1 + s) * np.pi * 0.5) ** 2
     betas = np.clip(1 - (f / f[0])[1:] / (f / f[0])[:-1], 0, 0.999)
     return torch.cumprod(1 - torch.tensor(betas, dtype=torch.float32), 0)
 
 
-class ReleasePolicy(nn.Module):
-    """pi_b of the HiRE release (arch "release"): same interface as BasePolicy.
+class BasePolicy(nn.Module):
+    """pi_b(s, z): images + proprio -> 137-D state s; (s, initial noise chunk z) -> action chunk.
 
-    cfg keys: policy ('diffusion' | 'flow'), cameras, image_size, crop, dropout, ddpm_steps (50), ddim_steps
-    (10), denoised_clip (1.0), flow_steps (20), camera_overrides (tool_hang's modified cameras, or None).
-    Buffers obs_min/obs_max (9) and action_min/action_max (7) are the release's normaliser, float64 as its
-    normalization.npz: proprio is normalised as 2 ((x - min) / (max - min + 1e-6) - 0.5) and the policy's
-    actions live in the normalised space (the env de-normalises them, env_side()).
+    cfg keys: policy ('diffusion' | 'flow'), cameras, image_size, crop, dropout, resnet_width (64),
+    unet_base (128), ddpm_steps (50), ddim_steps (10), denoised_clip (1.0), flow_steps (20),
+    camera_overrides (tool_hang's modified cameras, or None). Buffers obs_min/obs_max (9) and
+    action_min/action_max (7) are the min-max normaliser, float64 as the release's normalization.npz:
+    proprio is normalised as 2 ((x - min) / (max - min + 1e-6) - 0.5), and the policy's actions live in the
+    normalised space (the env de-normalises them, env_side()), so the residual actor does too.
     """
 
     def __init__(self, cfg):
         super().__init__()
         self.cfg = dict(cfg)
-        self.network = ReleaseNetwork(len(cfg["cameras"]), cfg["crop"], cfg["dropout"])
+        widths = {k: cfg[k] for k in ("resnet_width", "unet_base") if k in cfg}
+        self.network = PolicyNetwork(len(cfg["cameras"]), cfg["crop"], cfg["dropout"], **widths)
         self.state_dim = PROPRIO_DIM + FEATURE_DIM
         for name, n, value in (("obs_min", PROPRIO_DIM, -1), ("obs_max", PROPRIO_DIM, 1)) + (
             ("action_min", ACTION_DIM, -1),
             ("action_max", ACTION_DIM, 1),
         ):
             self.register_buffer(name, torch.full((n,), float(value), dtype=torch.float64))
-        self.register_buffer("alpha_bar", release_alpha_bar(cfg["ddpm_steps"]))
+        self.register_buffer("alpha_bar", cosine_alpha_bar(cfg["ddpm_steps"]))
 
     @property
     def device(self):
@@ -1370,6 +1064,11 @@ class ReleasePolicy(nn.Module):
     def unet(self):
         """The denoiser's UNet (what --compile compiles)."""
         return self.network.unet
+
+    @property
+    def encoders(self):
+        """One CameraEncoder per camera (HiRE's `--encoder base_resnet` reads their trunks)."""
+        return self.network.encoders
 
     def set_normalizer(self, obs_min, obs_max, action_min, action_max):
         for name, v in zip(
@@ -1381,7 +1080,7 @@ class ReleasePolicy(nn.Module):
         if self.network.training != train:  # BatchNorm, dropout and the random crop follow the mode
             self.network.train(train)
 
-    # -- actions: the policy's space is the release's min-max normalised one
+    # -- actions: the policy's space is the min-max normalised one
     def normalize_actions(self, a):
         """Dataset actions [..., 7] -> 2 (a - min) / (max - min + 1e-6) - 1 (the release's training data)."""
         lo, hi = self.action_min.to(a.device), self.action_max.to(a.device)
@@ -1392,7 +1091,7 @@ class ReleasePolicy(nn.Module):
         return self.normalize_actions(torch.as_tensor(np.asarray(a, np.float32))).numpy()
 
     def env_side(self):
-        """What the env does for this policy (ENV SETUP's release_env): de-normalise each action as
+        """What the env does for this policy (RobosuiteEnv's policy_env): de-normalise each action as
         (a + 1) / 2 (max - min) + min, and render through the modified cameras if any."""
         return {
             "action_min": self.action_min.tolist(),
@@ -1412,7 +1111,7 @@ class ReleasePolicy(nn.Module):
         state = 2 * ((p - self.obs_min) / (self.obs_max - self.obs_min + 1e-6) - 0.5)
         return torch.cat([state.to(dtype), self.network.visual(x)], dim=-1)
 
-    # -- training objective (bc_pretrain.py --arch release)
+    # -- training objective (bc_pretrain.py)
     def loss(self, s, actions):
         """s [B, 137], dataset actions [B, 8, 7] -> epsilon MSE (t ~ U{0..49}) or flow-matching MSE
         (t ~ U(0, 1) clamped to [1e-5, 1 - 1e-5], x_t = t a + (1 - t) noise, target a - noise)."""
@@ -1463,10 +1162,6 @@ class ReleasePolicy(nn.Module):
             return self.sample(self.features(rgb, proprio), z.to(self.device)).cpu().numpy()
 
 
-BASE_POLICY_ARCHS = {"project": BasePolicy, "release": ReleasePolicy}
-"""meta["arch"] -> class; checkpoints without meta["arch"] are "project"."""
-
-
 class CheckpointError(ValueError):
     """A checkpoint that does not fit: the message says why and what to do."""
 
@@ -1497,12 +1192,12 @@ def load_base_policy(path, task=None, cameras=None, image_size=None, fast_render
                 f"{path} was trained with {key}={meta['render'][key]!r}, but this run uses {key}={value!r}: "
                 f"train a base policy for these settings or run with the checkpoint's"
             )
-    arch = meta.get("arch", "project")
-    if arch not in BASE_POLICY_ARCHS:
+    if meta.get("arch", "project") != "release":  # the network this project trained before it had one
         raise CheckpointError(
-            f"{path} has arch {arch!r}, which this script does not know (it knows {', '.join(BASE_POLICY_ARCHS)})"
+            f"{path} holds a network of an earlier version of this project: retrain it with "
+            f"`python bc_pretrain.py --task {task or 'TASK'}` (a release checkpoint: --import-release)"
         )
-    policy = BASE_POLICY_ARCHS[arch](meta["config"])
+    policy = BasePolicy(meta["config"])
     policy.load_state_dict(ckpt["ema"], strict=True)
     policy.eval().requires_grad_(False)
     return policy.to(device), ckpt
@@ -1842,36 +1537,11 @@ class ChunkReplay:
             if path.name not in keep:
                 path.unlink(missing_ok=True)
 
-    def load_legacy(self, d, base, seed):
-        """A single-file checkpoint of the earlier layout (kept rows in logical order, noises stored without
-        ids): the rows go back in place; the base-action cache is recomputed for regenerated noises."""
-        rows, total = len(d["states"]), d["total"]
-        g = np.arange(total - rows, total)
-        p = g % self.capacity
-        for k in ("states", "actions", "rewards", "dones"):
-            getattr(self, k)[p] = d[k]
-        self.nids[p] = g[:, None] * self.num_envs + np.arange(self.num_envs)
-        self.total = total
-        if self.cache_k:
-            print(
-                f"earlier checkpoint layout: recomputing the base-action cache of {rows} replay rows",
-                flush=True,
-            )
-            with torch.no_grad():
-                for i in range(0, rows, 16):
-                    pr = p[i : i + 16]
-                    s = torch.from_numpy(self.states[pr].reshape(-1, self.states.shape[-1])).to(base.device)
-                    nid = torch.from_numpy(self.nids[pr].reshape(-1)).to(base.device)
-                    z = chunk_noises(seed, nid, self.cache_k)
-                    self.base[pr] = base_chunks(base, s, z).cpu().numpy().reshape(self.base[pr].shape)
-
     @staticmethod
     def read_rows(checkpoint_path):
         """The replay rows of a checkpoint, oldest first -> dict of arrays [rows, num_envs, ...] (tools, tests)."""
         ckpt = torch.load(checkpoint_path, map_location="cpu", weights_only=False)
         state = ckpt["replay"]
-        if "segments" not in state:  # the earlier single-file layout
-            return {k: v for k, v in state.items() if k != "total"}
         parts = [
             np.load(Path(checkpoint_path).parent / state["dir"] / name) for name, _, _ in state["segments"]
         ]
@@ -3314,6 +2984,266 @@ def make_prerequisite(target, what, command):
 LAST_CHECKPOINT = {}  # {"path": the checkpoint this process last wrote or resumed}: what Ctrl-C can point at
 
 
+class Run:
+    """One training run: what it learns from (base policy, expert replay, recipe), what it learns (Learner),
+    its online replay and counters, and the loop's steps as methods. Everything a checkpoint holds is read
+    before the envs exist (`envs` is set by train, which closes them on every way out)."""
+
+    def __init__(self, args, resume, departures):
+        self.args, self.envs = args, None
+        self.device = device = torch.device(args.device)
+        setup_torch(device, args.threads)
+        self.base, base_ckpt = load_base_policy(args.base_policy, task=args.task, device=device)
+        if args.compile:
+            self.base.unet.compile()
+        self.render = dict(base_ckpt["meta"]["render"])
+        dataset = args.dataset or base_ckpt["meta"]["dataset"]
+        torch.manual_seed(args.seed)
+        self.rng = np.random.default_rng(args.seed)
+        self.gen = torch.Generator().manual_seed(args.seed)  # target-noise picks, fresh update noises
+        self.lanes = CHUNK if args.chunk_starts == "every-step" else 1  # replay columns per env (ChunkStarts)
+        self.expert = ExpertDemos(
+            dataset,
+            args.task,
+            args.num_demos or base_ckpt["meta"]["num_demos"],
+            self.base,
+            self.render,
+            self.lanes,
+        )
+        n_exp = int(round(args.expert_share_start * args.batch_size))
+        if self.expert.num_chunks < max(1, n_exp):
+            raise DatasetError(
+                f"{dataset}: {self.expert.num_chunks} expert chunks from {len(self.expert.names)} demos, fewer "
+                f"than the {n_exp} expert rows of one batch: use more demos (--num-demos) or a smaller --batch-size"
+            )
+        self.k_cache = args.num_candidates if args.base_action_cache else 0
+        if self.k_cache:
+            self.expert.fill_cache(self.base, self.k_cache, args.seed)
+        columns = args.num_envs * self.lanes
+        self.recipe = RewardRecipe(args, columns, self.base, self.expert)
+        self.expert.replay.rewards[:] = self.recipe.expert_rewards(self.expert.replay.rewards)
+        self.replay = ChunkReplay(
+            args.buffer_size, columns, self.base.state_dim, self.k_cache, holes=self.lanes > 1
+        )
+        self.starts = ChunkStarts(args.num_envs, self.lanes, self.base.state_dim)
+        self.learner = Learner(args, self.base.state_dim)
+        if resume is None:
+            self.run_name = f"{args.task}__{args.exp_name}__{args.seed}__{int(time.time())}"
+        else:  # a resumed run continues in its own directory and TensorBoard run
+            self.run_name = resume["meta"].get("run_name") or Path(args.resume).parent.name
+        self.output = Path(args.output or f"runs/{self.run_name}/checkpoint.pt")
+        check_writable(self.output)
+        self.replay_dir = self.output.with_name(self.output.stem + "_replay")  # segment files beside it
+        self.iteration, self.env_steps, self.evals, self.segments = 0, 0, [], []  # segments: the last save's
+        self.recent = deque(maxlen=100)  # successes of the last 100 completed training episodes
+        self.ep_return, self.ep_len = np.zeros(args.num_envs), np.zeros(args.num_envs, int)
+        self.clock, self.s, self.envs_state = PhaseClock(), None, None  # envs_state: a resumed run's envs
+        if resume is not None:
+            self.restore(resume)
+        self.meta = dict(
+            script=Path(__file__).name,
+            task=args.task,
+            run_name=self.run_name,
+            args=vars(args),
+            render=self.render,
+            base_policy=args.base_policy,
+            base_config=self.base.cfg,
+            dataset=dataset,
+            num_demos=len(self.expert.names),
+            normalizer=base_ckpt["meta"]["normalizer"],
+            reward_recipe=RewardRecipe.__doc__.split("\n")[0],
+        )
+        # a resumed run drops the events written after its checkpoint; those of the checkpoint's own
+        # iteration (its log row and its evaluation, both written before the save, at the same env step) stay
+        self.writer = make_writer(
+            args, self.run_name, purge_step=self.env_steps + 1 if resume is not None else None
+        )
+        for d in departures:
+            print(f"departure from the paper's defaults: {d}")
+        self.writer.add_text("departures", "\n".join(departures) or "none")
+        per_chunk = ChunkReplay.bytes_per_chunk(self.base.state_dim, self.k_cache)
+        print(
+            f"replay: {per_chunk} bytes per chunk ({per_chunk * args.buffer_size / 2**30:.2f} GiB at capacity "
+            f"{args.buffer_size}); expert replay: {self.expert.num_chunks} chunks from {len(self.expert.names)} "
+            f"demos of {dataset}"
+        )
+
+    def restore(self, resume):
+        """The state of a checkpoint's run (what `save` wrote)."""
+        self.learner.load_state_dict(resume["learner"])
+        state = resume["replay"]
+        loaded_dir = Path(self.args.resume).parent / state["dir"]
+        self.replay.load_segments(loaded_dir, state["segments"], state["total"])
+        self.segments = state["segments"] if loaded_dir.resolve() == self.replay_dir.resolve() else []
+        self.recipe.load_state_dict(resume["recipe"])
+        self.starts.load_state_dict(resume["starts"])
+        self.s, self.envs_state = resume["s"].to(self.device), list(resume["envs"])
+        self.rng.bit_generator.state, _ = resume["rng"], self.gen.set_state(resume["gen"])
+        torch.set_rng_state(resume["torch_rng"])
+        self.iteration, self.env_steps, self.evals = resume["iteration"], resume["env_steps"], resume["evals"]
+        self.recent.extend(resume["recent"])
+        self.ep_return, self.ep_len = resume["ep_return"], resume["ep_len"]
+        print(f"resumed {self.args.resume} at iteration {self.iteration}")
+        LAST_CHECKPOINT["path"] = str(self.args.resume)
+
+    def save(self):
+        """The rows added since the last save as a segment file, then the checkpoint that lists them (a crash
+        in between loses nothing), then the segments no checkpoint lists any more are removed."""
+        self.segments = self.replay.write_segment(self.replay_dir, self.segments)
+        replay = dict(dir=self.replay_dir.name, segments=self.segments, total=self.replay.total)
+        snapshot = dict(meta=self.meta, replay=dict(replay, capacity=self.replay.capacity))
+        for name in ("iteration", "env_steps", "evals", "ep_return", "ep_len"):
+            snapshot[name] = getattr(self, name)
+        snapshot.update(learner=self.learner.state_dict(), recipe=self.recipe.state_dict())
+        snapshot.update(
+            starts=self.starts.state_dict(), envs=self.envs.get_attr("snapshot_state"), s=self.s.cpu()
+        )
+        snapshot.update(rng=self.rng.bit_generator.state, gen=self.gen.get_state(), recent=list(self.recent))
+        save_atomic(dict(snapshot, torch_rng=torch.get_rng_state()), self.output)
+        LAST_CHECKPOINT["path"] = str(self.output)
+        ChunkReplay.prune(self.replay_dir, self.segments)
+
+    def start(self):
+        """Reset the envs and evaluate the base policy (a new run), or put them back as they were (resumed)."""
+        if self.envs_state is not None:
+            self.envs.set_attr("snapshot_state", self.envs_state)
+            return
+        obs, _ = self.envs.reset(seed=[int(x) for x in self.rng.integers(0, 2**31, self.args.num_envs)])
+        self.recipe.reset(*self.starts.lane_zero(obs, np.ones(self.args.num_envs, bool)))
+        with torch.no_grad():
+            self.s = self.base.features(obs["rgb"], obs["proprio"])
+        if self.args.eval_episodes > 0:
+            self.evaluate(use_base=True)  # the base policy once, on the same seeds
+
+    def evaluate(self, use_base=False):
+        """Evaluation episodes of the finetuned policy (max_q_min), or of the base policy alone: logged,
+        printed, shown to the recipe (its buffers may take them) -> success rate."""
+        args, base, writer, env_steps = self.args, self.base, self.writer, self.env_steps
+        recorder = EpisodeRecorder(args.seed + 10000, self.recipe.eval_frames)
+        egen = torch.Generator().manual_seed(args.seed + self.iteration)  # own noises: training RNG untouched
+
+        def policy_fn(s_eval):
+            if use_base:
+                z = torch.randn((len(s_eval), CHUNK, ACTION_DIM), generator=egen)
+                return base.sample(s_eval, z.to(self.device)).reshape(len(s_eval), -1)
+            z = torch.randn((len(s_eval), args.num_candidates, NOISE_DIM), generator=egen).to(self.device)
+            return act(base, self.learner.actor, self.learner.critics, s_eval, z)[0]
+
+        render = dict(self.render, video_camera=self.render["cameras"][0] if args.capture_video else None)
+        results = evaluate(
+            policy_fn, base, args.task, args.eval_episodes, args.seed, args.num_eval_envs, render, recorder
+        )
+        rate, stages = success_rate(results), recorder.stage_fractions()
+        writer.add_scalar("charts/base_success_rate" if use_base else "charts/success_rate", rate, env_steps)
+        for name, fraction in stages.items():  # partial progress: report.py --metric NAME reads these
+            writer.add_scalar(f"{'stages_base' if use_base else 'stages'}/{name}", fraction, env_steps)
+        if not use_base:
+            writer.add_scalar("charts/eval_return", np.mean([r[3] for r in results]), env_steps)
+        endings = recorder.endings(results) if self.recipe.eval_frames else []
+        self.recipe.on_evaluation(recorder.frames, bool(results[0][1]), writer, env_steps, endings)
+        if args.capture_video and recorder.video:
+            path = Path(f"videos/{self.run_name}/iter_{self.iteration}.npz")
+            path.parent.mkdir(parents=True, exist_ok=True)
+            np.savez_compressed(path, frames=np.stack(recorder.video))
+        self.evals.append((self.iteration, env_steps, rate))
+        print(
+            f"{'base policy' if use_base else 'eval'} at iteration {self.iteration}: success rate {rate:.2f} "
+            f"({sum(r[1] for r in results)}/{len(results)}){stage_summary(stages)}",
+            flush=True,
+        )
+        return rate
+
+    def updates(self, share):
+        """The iteration's gradient steps (none before the replay holds one batch) -> last stats."""
+        out, args = {}, self.args
+        if self.replay.num_valid(args.n_step) * self.replay.num_envs >= args.batch_size:
+            for _ in range(args.updates_per_iteration):
+                batch, online = sample_batch(self.replay, self.expert.replay, share, args, self.rng)
+                out.update(self.learner.update(batch, online, self.base, self.gen))
+        return out
+
+    def iterate(self):
+        """One iteration: act (one chunk per env), update (while the envs step, with --overlap-env), store
+        the chunk transitions with the recipe's rewards, reset ended episodes -> (stats, share)."""
+        args, base, envs, clock = self.args, self.base, self.envs, self.clock
+        share = expert_share(
+            self.iteration, args.expert_share_start, args.expert_share_end, args.expert_share_iterations
+        )
+        clock.start()
+        nids = (
+            self.replay.next_nids()
+        )  # the chunks' noises follow from their ids (lane 0: the executed chunk)
+        z = chunk_noises(
+            args.seed, torch.from_numpy(nids[:: self.lanes]).to(self.device), args.num_candidates
+        )
+        random_z = self.iteration < args.random_z_iterations
+        chunk, base_a = act(base, self.learner.actor, self.learner.critics, self.s, z, random_z=random_z)
+        actions = chunk.reshape(-1, CHUNK, ACTION_DIM).cpu().numpy()
+        if hasattr(envs, "step_async"):  # the workers simulate from here ...
+            envs.step_async(actions)
+        clock("policy")
+        # ... while the learner updates from the replay as it was before this chunk (one chunk stale;
+        # --no-overlap-env updates after the chunk is stored, as a sequential loop does)
+        stats = self.updates(share) if args.overlap_env else {}
+        clock("update")
+        if hasattr(envs, "step_async"):
+            next_obs, _, terminated, truncated, info = envs.step_wait()
+        else:  # one in-process env
+            next_obs, _, terminated, truncated, info = envs.step(actions)
+        next_obs = {k: np.array(v) for k, v in next_obs.items()}  # out of shared memory before a reset
+        clock("env")  # waiting for the workers' steps
+        step_s = self.starts.step_states(base, next_obs)
+        clock("policy")
+        s_np, chunk_np = self.s.cpu().numpy(), chunk.cpu().numpy()
+        rows, rewards = self.starts(
+            self.recipe, s_np, chunk_np, step_s, next_obs, terminated, truncated, info["steps"]
+        )
+        clock("reward")
+        done = terminated | truncated  # a timeout is a failure: done, no bootstrap through the time limit
+        self.replay.add(*rows[:4], nids, base_a.cpu().numpy() if self.k_cache else None, rows[4])
+        self.env_steps += int(info["steps"].sum())
+        self.ep_return += rewards
+        self.ep_len += info["steps"]
+        for i in np.flatnonzero(done):
+            self.recent.append(float(terminated[i]))
+            self.writer.add_scalar("charts/episodic_return", self.ep_return[i], self.env_steps)
+            self.writer.add_scalar("charts/episodic_length", self.ep_len[i], self.env_steps)
+            self.ep_return[i], self.ep_len[i] = 0.0, 0
+        if done.any():
+            seeds = [int(x) for x in self.rng.integers(0, 2**31, args.num_envs)]
+            fresh, _ = envs.reset(seed=seeds, options={"reset_mask": done})
+            for k in next_obs:
+                next_obs[k][done] = fresh[k][done]
+            self.recipe.reset(*self.starts.lane_zero(next_obs, done))
+        clock("env")  # storing the chunk, the workers' resets
+        with torch.no_grad():
+            self.s = base.features(next_obs["rgb"], next_obs["proprio"])
+        stats.update(self.recipe.update(self.iteration, list(self.recent)))
+        clock("policy")
+        if not args.overlap_env:
+            stats.update(self.updates(share))
+        clock("update")
+        self.iteration += 1
+        return stats, share
+
+    def log(self, stats, share, sps):
+        """The log line and the TensorBoard scalars of this iteration."""
+        stats = {k: float(v) for k, v in stats.items()}  # the one wait for the GPU per log line
+        train_success = float(np.mean(self.recent)) if self.recent else 0.0
+        extra = f"train success {train_success:.2f} ({len(self.recent)} eps) | expert share {share:.2f}"
+        timers = self.clock.totals
+        print_row(self.iteration, self.env_steps, sps, timers, stats, extra, self.args.total_iterations)
+        scalars = {
+            "charts/SPS": sps,
+            "charts/train_success_rate": train_success,
+            "charts/expert_share": share,
+        }
+        scalars.update({"charts/iteration": self.iteration, **stats})
+        scalars.update({f"time/{k}_seconds": v for k, v in timers.items()})
+        for k, v in scalars.items():
+            self.writer.add_scalar(k, v, self.env_steps)
+
+
 def train(args):
     resume = read_checkpoint(args.resume, "checkpoint to resume") if args.resume else None
     if resume is not None:
@@ -3327,282 +3257,43 @@ def train(args):
     check_args(args)  # every flag before anything is imported, loaded or built
     register_task_env(args.task)  # an unknown task, or MimicGen's classes missing, fails here in one line
     prepare_prerequisites(args)  # a missing default dataset / base policy is made first (--no-prepare: not)
-    device = torch.device(args.device)
-    setup_torch(device, args.threads)
-    base, base_ckpt = load_base_policy(args.base_policy, task=args.task, device=device)
-    if args.compile:
-        base.unet.compile()
-    render = dict(base_ckpt["meta"]["render"])
-    dataset = args.dataset or base_ckpt["meta"]["dataset"]
-    num_demos = args.num_demos or base_ckpt["meta"]["num_demos"]
-    torch.manual_seed(args.seed)
-    rng = np.random.default_rng(args.seed)
-    gen = torch.Generator().manual_seed(args.seed)  # target-noise picks, fresh update noises
-    lanes = CHUNK if args.chunk_starts == "every-step" else 1  # replay columns per env (ChunkStarts)
-    expert = ExpertDemos(dataset, args.task, num_demos, base, render, lanes)
-    n_exp = int(round(args.expert_share_start * args.batch_size))
-    if expert.num_chunks < max(1, n_exp):
-        raise DatasetError(
-            f"{dataset}: {expert.num_chunks} expert chunks from {len(expert.names)} demos, fewer than the "
-            f"{n_exp} expert rows of one batch: use more demos (--num-demos) or a smaller --batch-size"
-        )
-    k_cache = args.num_candidates if args.base_action_cache else 0
-    if k_cache:
-        expert.fill_cache(base, k_cache, args.seed)
-    recipe = RewardRecipe(args, args.num_envs * lanes, base, expert)
-    expert.replay.rewards[:] = recipe.expert_rewards(expert.replay.rewards)
-    replay = ChunkReplay(args.buffer_size, args.num_envs * lanes, base.state_dim, k_cache, holes=lanes > 1)
-    starts = ChunkStarts(args.num_envs, lanes, base.state_dim)
-    learner = Learner(args, base.state_dim)
-
-    if resume is None:
-        run_name = f"{args.task}__{args.exp_name}__{args.seed}__{int(time.time())}"
-    else:  # a resumed run continues in its own directory and TensorBoard run
-        run_name = resume["meta"].get("run_name") or Path(args.resume).parent.name
-    output = Path(args.output or f"runs/{run_name}/checkpoint.pt")
-    check_writable(output)
-    replay_dir = output.with_name(output.stem + "_replay")  # the replay's segment files beside the checkpoint
-
-    eval_render = dict(render, video_camera=render["cameras"][0] if args.capture_video else None)
-    iteration, env_steps, evals, segments = 0, 0, [], []  # segments: the replay files of the last save
-    recent = deque(maxlen=100)  # successes of the last 100 completed training episodes
-    ep_return, ep_len = np.zeros(args.num_envs), np.zeros(args.num_envs, int)
-    clock = PhaseClock()
-    timers = clock.totals
-    if resume is not None:  # everything the checkpoint holds is read before the envs exist
-        learner.load_state_dict(resume["learner"])
-        state = resume["replay"]
-        if "segments" in state:
-            loaded_dir = Path(args.resume).parent / state["dir"]
-            replay.load_segments(loaded_dir, state["segments"], state["total"])
-            segments = state["segments"] if loaded_dir.resolve() == replay_dir.resolve() else []
-        else:
-            replay.load_legacy(state, base, args.seed)
-        recipe.load_state_dict(resume["recipe"])
-        if "starts" in resume:
-            starts.load_state_dict(resume["starts"])
-        s = resume["s"].to(device)
-        rng.bit_generator.state, _ = resume["rng"], gen.set_state(resume["gen"])
-        torch.set_rng_state(resume["torch_rng"])
-        iteration, env_steps, evals = resume["iteration"], resume["env_steps"], resume["evals"]
-        recent.extend(resume["recent"])
-        ep_return, ep_len = resume["ep_return"], resume["ep_len"]
-        print(f"resumed {args.resume} at iteration {iteration}")
-        LAST_CHECKPOINT["path"] = str(args.resume)
-
-    # a resumed run drops the events written after its checkpoint; those of the checkpoint's own iteration
-    # (its log row and its evaluation, both written before the save, at the same env step) are kept: +1
-    writer = make_writer(args, run_name, purge_step=resume["env_steps"] + 1 if resume is not None else None)
-    for d in departures:
-        print(f"departure from the paper's defaults: {d}")
-    writer.add_text("departures", "\n".join(departures) or "none")
-    per_chunk = ChunkReplay.bytes_per_chunk(base.state_dim, k_cache)
-    print(
-        f"replay: {per_chunk} bytes per chunk ({per_chunk * args.buffer_size / 2**30:.2f} GiB at capacity "
-        f"{args.buffer_size}); expert replay: {expert.num_chunks} chunks from {len(expert.names)} demos of {dataset}"
-    )
-
-    meta = dict(
-        script=Path(__file__).name,
-        task=args.task,
-        run_name=run_name,
-        args=vars(args),
-        render=render,
-        base_policy=args.base_policy,
-        base_config=base.cfg,
-        dataset=dataset,
-        num_demos=len(expert.names),
-        normalizer=base_ckpt["meta"]["normalizer"],
-        reward_recipe=RewardRecipe.__doc__.split("\n")[0],
-    )
-
-    def save():
-        nonlocal segments
-        segments = replay.write_segment(replay_dir, segments)  # only the rows added since the last save
-        snapshot = dict(
-            meta=meta,
-            iteration=iteration,
-            env_steps=env_steps,
-            evals=evals,
-            learner=learner.state_dict(),
-            replay=dict(dir=replay_dir.name, segments=segments, total=replay.total, capacity=replay.capacity),
-            recipe=recipe.state_dict(),
-            starts=starts.state_dict(),
-            envs=envs.get_attr("snapshot_state"),
-            s=s.cpu(),
-            rng=rng.bit_generator.state,
-            gen=gen.get_state(),
-            torch_rng=torch.get_rng_state(),
-            recent=list(recent),
-            ep_return=ep_return,
-            ep_len=ep_len,
-        )
-        save_atomic(
-            snapshot, output
-        )  # the rows it lists are on disk already: a crash in between loses nothing
-        LAST_CHECKPOINT["path"] = str(output)
-        ChunkReplay.prune(replay_dir, segments)
-
-    def run_evaluation(use_base=False):
-        recorder = EpisodeRecorder(args.seed + 10000, recipe.eval_frames)
-        egen = torch.Generator().manual_seed(args.seed + iteration)  # own noises: training RNG untouched
-
-        def policy_fn(s_eval):
-            if use_base:
-                z = torch.randn((len(s_eval), CHUNK, ACTION_DIM), generator=egen)
-                return base.sample(s_eval, z.to(device)).reshape(len(s_eval), -1)
-            z = torch.randn((len(s_eval), args.num_candidates, NOISE_DIM), generator=egen).to(device)
-            return act(base, learner.actor, learner.critics, s_eval, z)[0]
-
-        results = evaluate(
-            policy_fn,
-            base,
+    run = Run(args, resume, departures)
+    render = run.render
+    view = dict(cameras=render["cameras"], image_size=render["image_size"], fast_render=render["fast_render"])
+    try:  # from here on the envs may exist: every way out closes them
+        run.envs = make_vector_env(
             args.task,
-            args.eval_episodes,
             args.seed,
-            args.num_eval_envs,
-            eval_render,
-            recorder,
+            args.num_envs,
+            **view,
+            chunk=CHUNK,
+            policy_env=run.base.env_side(),
+            step_obs=run.lanes > 1,
         )
-        rate = success_rate(results)
-        tag = "charts/base_success_rate" if use_base else "charts/success_rate"
-        writer.add_scalar(tag, rate, env_steps)
-        stages = recorder.stage_fractions()
-        for name, fraction in stages.items():  # partial progress: report.py --metric NAME reads these
-            writer.add_scalar(f"{'stages_base' if use_base else 'stages'}/{name}", fraction, env_steps)
-        if not use_base:
-            writer.add_scalar("charts/eval_return", np.mean([r[3] for r in results]), env_steps)
-        endings = recorder.endings(results) if recipe.eval_frames else []
-        recipe.on_evaluation(recorder.frames, bool(results[0][1]), writer, env_steps, endings)
-        if args.capture_video and recorder.video:
-            path = Path(f"videos/{run_name}/iter_{iteration}.npz")
-            path.parent.mkdir(parents=True, exist_ok=True)
-            np.savez_compressed(path, frames=np.stack(recorder.video))
-        evals.append((iteration, env_steps, rate))
-        print(
-            f"{'base policy' if use_base else 'eval'} at iteration {iteration}: success rate {rate:.2f} "
-            f"({sum(r[1] for r in results)}/{len(results)}){stage_summary(stages)}",
-            flush=True,
-        )
-        return rate
-
-    def run_updates(share):
-        """The iteration's gradient steps (none before the replay holds one batch) -> last stats."""
-        out = {}
-        if replay.num_valid(args.n_step) * replay.num_envs >= args.batch_size:
-            for _ in range(args.updates_per_iteration):
-                batch, online = sample_batch(replay, expert.replay, share, args, rng)
-                out.update(learner.update(batch, online, base, gen))
-        return out
-
-    envs = make_vector_env(
-        args.task,
-        args.seed,
-        args.num_envs,
-        cameras=render["cameras"],
-        image_size=render["image_size"],
-        fast_render=render["fast_render"],
-        chunk=CHUNK,
-        policy_env=base.env_side(),
-        step_obs=lanes > 1,
-    )
-    try:  # from here on the envs exist: every way out closes them
-        if resume is None:
-            obs, _ = envs.reset(seed=[int(x) for x in rng.integers(0, 2**31, args.num_envs)])
-            recipe.reset(*starts.lane_zero(obs, np.ones(args.num_envs, bool)))
-            with torch.no_grad():
-                s = base.features(obs["rgb"], obs["proprio"])
-            if args.eval_episodes > 0:
-                run_evaluation(use_base=True)  # the base policy once, on the same seeds
-        else:
-            envs.set_attr("snapshot_state", list(resume["envs"]))
-        start, start_steps, stats = time.time(), env_steps, {}
-        while iteration < args.total_iterations:
-            share = expert_share(
-                iteration, args.expert_share_start, args.expert_share_end, args.expert_share_iterations
-            )
-            clock.start()
-            nids = replay.next_nids()  # the chunks' noises follow from their ids (lane 0: the executed chunk)
-            nid = torch.from_numpy(nids[::lanes]).to(device)
-            z = chunk_noises(args.seed, nid, args.num_candidates)
-            chunk, base_a = act(
-                base, learner.actor, learner.critics, s, z, random_z=iteration < args.random_z_iterations
-            )
-            actions = chunk.reshape(-1, CHUNK, ACTION_DIM).cpu().numpy()
-            if hasattr(envs, "step_async"):  # the workers simulate from here ...
-                envs.step_async(actions)
-            clock("policy")
-            # ... while the learner updates from the replay as it was before this chunk (one chunk stale;
-            # --no-overlap-env updates after the chunk is stored, as a sequential loop does)
-            stats = run_updates(share) if args.overlap_env else {}
-            clock("update")
-            if hasattr(envs, "step_async"):
-                next_obs, _, terminated, truncated, info = envs.step_wait()
-            else:  # one in-process env
-                next_obs, _, terminated, truncated, info = envs.step(actions)
-            next_obs = {k: np.array(v) for k, v in next_obs.items()}  # out of shared memory before a reset
-            clock("env")  # waiting for the workers' steps
-            step_s = starts.step_states(base, next_obs)
-            clock("policy")
-            s_np, chunk_np = s.cpu().numpy(), chunk.cpu().numpy()
-            rows, rewards = starts(
-                recipe, s_np, chunk_np, step_s, next_obs, terminated, truncated, info["steps"]
-            )
-            clock("reward")
-            done = terminated | truncated  # a timeout is a failure: done, no bootstrap through the time limit
-            s_rows, a_rows, r_rows, done_rows, holes = rows
-            cache = base_a.cpu().numpy() if k_cache else None
-            replay.add(s_rows, a_rows, r_rows, done_rows, nids, cache, holes)
-            env_steps += int(info["steps"].sum())
-            ep_return += rewards
-            ep_len += info["steps"]
-            for i in np.flatnonzero(done):
-                recent.append(float(terminated[i]))
-                writer.add_scalar("charts/episodic_return", ep_return[i], env_steps)
-                writer.add_scalar("charts/episodic_length", ep_len[i], env_steps)
-                ep_return[i], ep_len[i] = 0.0, 0
-            if done.any():
-                seeds = [int(x) for x in rng.integers(0, 2**31, args.num_envs)]
-                fresh, _ = envs.reset(seed=seeds, options={"reset_mask": done})
-                for k in next_obs:
-                    next_obs[k][done] = fresh[k][done]
-                recipe.reset(*starts.lane_zero(next_obs, done))
-            clock("env")  # storing the chunk, the workers' resets
-            with torch.no_grad():
-                s = base.features(next_obs["rgb"], next_obs["proprio"])
-            train_success = float(np.mean(recent)) if recent else 0.0
-            stats.update(recipe.update(iteration, list(recent)))
-            clock("policy")
-            if not args.overlap_env:
-                stats.update(run_updates(share))
-            clock("update")
-            iteration += 1
-            if iteration % args.log_every == 0 or iteration == args.total_iterations:
-                sps = (env_steps - start_steps) / max(1e-9, time.time() - start)
-                stats = {k: float(v) for k, v in stats.items()}  # the one wait for the GPU per log line
-                extra = f"train success {train_success:.2f} ({len(recent)} eps) | expert share {share:.2f}"
-                print_row(iteration, env_steps, sps, timers, stats, extra, args.total_iterations)
-                writer.add_scalar("charts/SPS", sps, env_steps)
-                writer.add_scalar("charts/train_success_rate", train_success, env_steps)
-                writer.add_scalar("charts/expert_share", share, env_steps)
-                writer.add_scalar("charts/iteration", iteration, env_steps)
-                for k, v in stats.items():
-                    writer.add_scalar(k, v, env_steps)
-                for k, v in timers.items():
-                    writer.add_scalar(f"time/{k}_seconds", v, env_steps)
-            if args.eval_every and iteration % args.eval_every == 0 and iteration < args.total_iterations:
-                run_evaluation()
-            if iteration % args.save_every == 0 or iteration == args.total_iterations:
-                save()
+        run.start()
+        start, start_steps = time.time(), run.env_steps
+        while run.iteration < args.total_iterations:
+            stats, share = run.iterate()
+            if run.iteration % args.log_every == 0 or run.iteration == args.total_iterations:
+                run.log(stats, share, (run.env_steps - start_steps) / max(1e-9, time.time() - start))
+            if (
+                args.eval_every
+                and run.iteration % args.eval_every == 0
+                and run.iteration < args.total_iterations
+            ):
+                run.evaluate()
+            if run.iteration % args.save_every == 0 or run.iteration == args.total_iterations:
+                run.save()
         if args.eval_episodes > 0:
-            run_evaluation()
+            run.evaluate()
     finally:
-        envs.close(timeout=CLOSE_TIMEOUT)
-        writer.close()
+        if run.envs is not None:
+            run.envs.close(timeout=CLOSE_TIMEOUT)
+        run.writer.close()
     print(
-        f"{iteration} iterations, {env_steps} env steps in {(time.time() - start) / 60:.1f} min -> {output}"
+        f"{run.iteration} iterations, {run.env_steps} env steps in {(time.time() - start) / 60:.1f} min -> {run.output}"
     )
-    return output, evals
+    return run.output, run.evals
 
 
 def evaluate_checkpoint(args):

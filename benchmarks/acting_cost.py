@@ -34,7 +34,7 @@ def main():
     p.add_argument("--no-compile", action="store_true", help="skip the torch.compile'd UNet (~40 s to build)")
     a = p.parse_args()
     torch.manual_seed(0)
-    cfg = dict(policy="diffusion", cameras=["agentview", "robot0_eye_in_hand"], image_size=64, crop_ratio=0.9,
+    cfg = dict(policy="diffusion", cameras=["agentview", "robot0_eye_in_hand"], image_size=64, crop=58, dropout=0.0, denoised_clip=1.0,
                resnet_width=16, unet_base=64, ddpm_steps=50, ddim_steps=10, flow_steps=20)  # fmt: skip
     base = rl.BasePolicy(cfg).eval().requires_grad_(False)
     learner = rl.Learner(rl.Args(hidden_dim=128, device="cpu"), base.state_dim)

@@ -89,7 +89,7 @@ def main():
     warm = device.type == "cuda"  # first CUDA calls pay for initialisation and autotuning: one untimed run
 
     # ---------------------------------------------------------------- acting (shared by all scripts)
-    cfg = dict(policy="diffusion", cameras=CAMERAS, image_size=IMAGE, crop_ratio=0.9, resnet_width=64,
+    cfg = dict(policy="diffusion", cameras=CAMERAS, image_size=IMAGE, crop=int(round(0.9 * IMAGE)), dropout=0.0, denoised_clip=1.0, resnet_width=64,
                unet_base=128, ddpm_steps=50, ddim_steps=10, flow_steps=20)  # fmt: skip
     base = rl.BasePolicy(cfg).eval().requires_grad_(False).to(device)
     args = rl.Args(device=str(device), compile=False, bc_weight=50.0, base_action_cache=False)  # the default

@@ -43,7 +43,7 @@ def main(a):
     if a.allocator == "keep":
         print(f"mallopt accepted: {rl.keep_freed_memory()}")
     batch, hidden, unet = (64, 128, 64) if a.cpu_scale else (256, 1024, 128)
-    cfg = dict(policy="diffusion", cameras=["agentview", "robot0_eye_in_hand"], image_size=84, crop_ratio=0.9,
+    cfg = dict(policy="diffusion", cameras=["agentview", "robot0_eye_in_hand"], image_size=84, crop=76, dropout=0.0, denoised_clip=1.0,
                resnet_width=16 if a.cpu_scale else 64, unet_base=unet, ddpm_steps=50, ddim_steps=10, flow_steps=20)  # fmt: skip
     torch.manual_seed(0)
     base = rl.BasePolicy(cfg).eval().requires_grad_(False)

@@ -10,12 +10,15 @@ TINY = dict(
     policy="diffusion",
     cameras=["agentview", "robot0_eye_in_hand"],
     image_size=32,
-    crop_ratio=0.9,
+    crop=29,
+    dropout=0.0,
     resnet_width=8,
     unet_base=16,
     ddpm_steps=50,
     ddim_steps=10,
+    denoised_clip=1.0,
     flow_steps=20,
+    camera_overrides=None,
 )
 
 
@@ -25,38 +28,20 @@ def tiny_policy(**overrides):
 
 
 def test_squared_cosine_schedule_is_decreasing_and_starts_near_one():
-    ab = bc.squared_cosine_alpha_bar(50)
+    ab = bc.cosine_alpha_bar(50)
     assert ab.shape == (50,) and 0.99 < ab[0] < 1 and ab[-1] < 1e-3
     assert torch.all(ab[1:] < ab[:-1])
 
 
-def slow_ddim(policy, s, z):
-    """Reference DDIM (eta = 0): one sample at a time, float64 update arithmetic, schedule from betas."""
-    steps = policy.cfg["ddpm_steps"]
-    f = [np.cos(((t / steps) + 0.008) / 1.008 * np.pi / 2) ** 2 for t in range(steps + 1)]
-    alpha_bar = np.cumprod([1 - min(1 - f[t + 1] / f[t], 0.999) for t in range(steps)])
-    ts = list(range(45, -1, -5))
-    out = []
-    for b in range(len(z)):
-        x = z[b : b + 1].double()
-        for i, t in enumerate(ts):
-            eps = policy.unet(x.float(), torch.tensor([t]), s[b : b + 1]).double()
-            x0 = ((x - np.sqrt(1 - alpha_bar[t]) * eps) / np.sqrt(alpha_bar[t])).clamp(-1, 1)
-            prev = alpha_bar[ts[i + 1]] if i + 1 < len(ts) else 1.0
-            x = np.sqrt(prev) * x0 + np.sqrt(1 - prev) * eps
-        out.append(x.float())
-    return torch.cat(out)
-
-
-def test_ddim_map_is_deterministic_in_the_noise_and_matches_the_reference():
+def test_ddim_map_is_deterministic_in_the_noise():
+    """(tests/test_release_bc.py checks the sampler against a float64 reference of the release's maths.)"""
     policy = tiny_policy()
     assert policy.ddim_timesteps() == [45, 40, 35, 30, 25, 20, 15, 10, 5, 0]
     s, z = torch.randn(3, 137), torch.randn(3, 8, 7)
     a1, a2 = policy.sample(s, z), policy.sample(s, z.clone())
     torch.testing.assert_close(a1, a2, rtol=0, atol=0)
-    torch.testing.assert_close(a1, slow_ddim(policy, s, z), rtol=1e-4, atol=1e-4)
     assert not torch.allclose(a1, policy.sample(s, torch.randn(3, 8, 7)))  # other noise, other chunk
-    assert a1.abs().max() <= 1.0 + 1e-6
+    assert a1.abs().max() <= 1.0 + 1e-6  # x0 clamped, and the last step lands on x0
 
 
 class ConstantPlusLinear(torch.nn.Module):
@@ -72,29 +57,29 @@ class ConstantPlusLinear(torch.nn.Module):
 
 def test_flow_sampler_integrates_a_known_velocity_field():
     policy = tiny_policy(policy="flow")
-    policy.unet = ConstantPlusLinear(0.3)
+    policy.network = ConstantPlusLinear(0.3)
     z = torch.randn(4, 8, 7) * 0.5
     expected = 0.3 + (1 - 1 / 20) ** 20 * (z - 0.3)
     torch.testing.assert_close(policy.sample(torch.zeros(4, 137), z), expected, rtol=1e-5, atol=1e-5)
 
 
 class TimeField(torch.nn.Module):
-    """v(x, t) = t / 1000 (the UNet is fed 1000 t): Euler at the left end of each step gives
-    x_n = z + (1/n) sum_k k/n = z + (n - 1) / (2n); the right end would give (n + 1) / (2n)."""
+    """v(x, t) = t (the raw flow time): Euler at the left end of each step gives x_n = z + (1/n) sum_k k/n =
+    z + (n - 1) / (2n); the right end would give (n + 1) / (2n)."""
 
     def forward(self, x, t, cond):
-        return (t / 1000.0)[:, None, None].expand_as(x)
+        return t[:, None, None].expand_as(x)
 
 
 def test_flow_sampler_evaluates_each_step_at_its_start():
     policy = tiny_policy(policy="flow")
-    policy.unet = TimeField()
+    policy.network = TimeField()
     z = torch.randn(3, 8, 7) * 0.1
     torch.testing.assert_close(policy.sample(torch.zeros(3, 137), z), z + 19 / 40, rtol=0, atol=1e-6)
 
 
 class Probe(torch.nn.Module):
-    """A fixed, input-dependent stand-in for the UNet: f(x, t, s) = 0.5 x + t / 100 + mean(s)."""
+    """A fixed, input-dependent stand-in for the network: f(x, t, s) = 0.5 x + t / 100 + mean(s)."""
 
     def forward(self, x, t, cond):
         return 0.5 * x + (t.float() / 100.0)[:, None, None] + cond.mean(1)[:, None, None]
@@ -102,16 +87,17 @@ class Probe(torch.nn.Module):
 
 @pytest.mark.parametrize("kind", ["diffusion", "flow"])
 def test_training_losses_match_the_formulas(kind):
-    """epsilon-prediction MSE at a random DDPM step / velocity (data - noise) MSE at x_t = (1-t) noise + t data,
-    recomputed in float64 from the same random draws."""
+    """epsilon-prediction MSE at a random DDPM step / velocity (data - noise) MSE at x_t = (1-t) noise + t data
+    on the min-max normalised actions, recomputed in float64 from the same random draws."""
     policy = tiny_policy(policy=kind)
-    policy.unet = Probe()
-    s, actions = torch.randn(6, 137), torch.rand(6, 8, 7) * 2 - 1
+    policy.set_normalizer(-np.ones(9), np.ones(9), np.full(7, -0.5), np.full(7, 2.0))
+    policy.network = Probe()
+    s, actions = torch.randn(6, 137), torch.rand(6, 8, 7) * 2.5 - 0.5
     torch.manual_seed(7)
     loss = policy.loss(s, actions).item()
     torch.manual_seed(7)
+    a, c = 2 * (actions.double() + 0.5) / (2.5 + 1e-6) - 1, s.double().mean(1)[:, None, None]
     noise = torch.randn_like(actions).double()
-    a, c = actions.double(), s.double().mean(1)[:, None, None]
     if kind == "diffusion":
         t = torch.randint(0, 50, (6,))
         f = [np.cos(((k / 50) + 0.008) / 1.008 * np.pi / 2) ** 2 for k in range(51)]
@@ -121,32 +107,32 @@ def test_training_losses_match_the_formulas(kind):
         x = ab.sqrt() * a + (1 - ab).sqrt() * noise
         ref = ((0.5 * x + t.double()[:, None, None] / 100 + c - noise) ** 2).mean()
     else:
-        t = torch.rand(6).double()[:, None, None]
+        t = torch.rand(6).double().clamp(1e-5, 1 - 1e-5)[:, None, None]
         x = (1 - t) * noise + t * a
-        ref = ((0.5 * x + 1000 * t / 100 + c - (a - noise)) ** 2).mean()
+        ref = ((0.5 * x + t / 100 + c - (a - noise)) ** 2).mean()
     assert loss == pytest.approx(ref.item(), rel=1e-5)
 
 
-def test_unet_shape_and_conditioning():
+def test_network_shape_and_conditioning():
     torch.manual_seed(0)
-    unet = bc.ConditionalUnet1D(7, 137, base=16)
+    net = bc.PolicyNetwork(n_cam=1, crop=16, dropout=0.0, resnet_width=8, unet_base=16).eval()
     x, t, c = torch.randn(5, 8, 7), torch.randint(0, 50, (5,)), torch.randn(5, 137)
-    y = unet(x, t, c)
+    y = net(x, t, c)
     assert y.shape == (5, 8, 7)
-    assert not torch.allclose(y, unet(x, t, torch.randn(5, 137)), atol=1e-4)  # FiLM conditioning acts
-    assert not torch.allclose(y, unet(x, (t + 7) % 50, c), atol=1e-4)  # the step embedding acts
-    torch.testing.assert_close(unet(x[:2], t[:2], c[:2]), y[:2], rtol=1e-4, atol=1e-5)  # per-sample
+    assert not torch.allclose(y, net(x, t, torch.randn(5, 137)), atol=1e-4)  # FiLM conditioning acts
+    assert not torch.allclose(y, net(x, (t + 7) % 50, c), atol=1e-4)  # the step embedding acts
+    torch.testing.assert_close(net(x[:2], t[:2], c[:2]), y[:2], rtol=1e-4, atol=1e-5)  # per-sample
 
 
-def test_proprio_normalisation_round_trip():
+def test_proprio_normalisation_is_the_release_formula():
     policy = tiny_policy()
-    lo, hi = torch.randn(9) - 2, torch.randn(9) + 2
+    lo, hi = torch.randn(9).double() - 2, torch.randn(9).double() + 2
     hi[4] = lo[4]  # a dimension that never moved
-    policy.set_proprio_stats(lo, hi)
-    p = lo + torch.rand(6, 9) * (hi - lo)
-    torch.testing.assert_close(policy.unnormalize_proprio(policy.normalize_proprio(p)), p)
-    n = policy.normalize_proprio(torch.stack([lo, hi]))
-    assert torch.allclose(n[0], -torch.ones(9)) and torch.allclose(n[1, [0, 1, 2, 3, 5]], torch.ones(5))
+    policy.set_normalizer(lo, hi, -np.ones(7), np.ones(7))
+    p = lo + torch.rand(6, 9).double() * (hi - lo)
+    rgb = np.zeros((6, 2, 32, 32, 3), np.uint8)
+    ref = 2 * ((p - lo) / (hi - lo + 1e-6) - 0.5)
+    torch.testing.assert_close(policy.features(rgb, p)[:, :9], ref.float())
 
 
 def test_features_are_137_dimensional_and_crops_are_random_only_in_training():
@@ -155,10 +141,13 @@ def test_features_are_137_dimensional_and_crops_are_random_only_in_training():
     s = policy.features(rgb, torch.zeros(2, 9))
     assert s.shape == (2, 137)
     torch.testing.assert_close(policy.features(rgb, torch.zeros(2, 9)), s)
+    camera, x = policy.encoders[0], torch.as_tensor(rgb[:, 0]).permute(0, 3, 1, 2).float()
+    assert torch.equal(camera.eval().preprocess(x), camera.preprocess(x))
+    camera.train()
     torch.manual_seed(1)
-    a = policy.preprocess(rgb, train=True)
+    a = camera.preprocess(x)
     torch.manual_seed(2)
-    assert a.shape == (2, 2, 3, 29, 29) and not torch.equal(a, policy.preprocess(rgb, train=True))
+    assert a.shape == (2, 3, 29, 29) and not torch.equal(a, camera.preprocess(x))
 
 
 def test_dataset_chunks_are_padded_with_the_last_action(lift_file):
@@ -188,7 +177,9 @@ def test_checkpoint_round_trip_gives_identical_actions(trained):
     rgb = np.random.default_rng(0).integers(0, 256, (2, 2, 32, 32, 3), dtype=np.uint8)
     proprio, z = torch.randn(2, 9), torch.randn(2, 8, 7)
     np.testing.assert_array_equal(policy.act(rgb, proprio, z), reference.act(rgb, proprio, z))
-    torch.testing.assert_close(policy.proprio_min, torch.tensor(meta["normalizer"]["proprio_min"]))
+    torch.testing.assert_close(
+        policy.obs_min, torch.tensor(meta["normalizer"]["obs_min"], dtype=torch.float64)
+    )
 
 
 @pytest.mark.parametrize(

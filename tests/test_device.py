@@ -304,7 +304,7 @@ def test_cuda_similarity_and_base_policy_match_cpu():
     refs = refs.bfloat16()
     ref = x.double() @ refs.double().T
     assert (hire.similarity(x.cuda(), refs.cuda()).cpu().double() - ref).abs().max() < 1e-5
-    cfg = dict(policy="diffusion", cameras=["a"], image_size=32, crop_ratio=0.9, resnet_width=8, unet_base=16,
+    cfg = dict(policy="diffusion", cameras=["a"], image_size=32, crop=29, dropout=0.0, denoised_clip=1.0, resnet_width=8, unet_base=16,
                ddpm_steps=50, ddim_steps=10, flow_steps=20)  # fmt: skip
     torch.backends.cudnn.allow_tf32 = False
     base = rl.BasePolicy(cfg).eval()

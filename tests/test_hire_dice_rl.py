@@ -682,19 +682,21 @@ def test_base_resnet_encoder_is_the_base_policys_trunks(recipe_parts):
     args, base, expert = recipe_parts
     args.encoder = "base_resnet"
     recipe = hp.RewardRecipe(args, 2, base, expert)
-    assert recipe.encoder.per_camera[0].trunk is base.encoders[0].trunk
+    assert recipe.encoder.per_camera[0].trunk is base.encoders[0].backbone
     rgb = torch.randint(0, 256, (3, 2, 32, 32, 3), dtype=torch.uint8)
     x = recipe.encode(rgb)
     with torch.no_grad():
-        cells = [
-            base.encoders[c].trunk(base.preprocess(rgb)[:, c]).flatten(2).transpose(1, 2) for c in (0, 1)
-        ]
+        cells = []
+        for c in (0, 1):  # the policy's own evaluation crop and scaling, then its ResNet trunk
+            camera = base.encoders[c].eval()
+            cells.append(camera.backbone(camera.preprocess(rgb[:, c].permute(0, 3, 1, 2).float())))
+        cells = [cell.flatten(2).transpose(1, 2) for cell in cells]
     expected = hp.flatten_features(torch.stack(cells, dim=1))
     torch.testing.assert_close(x.float(), expected.float(), atol=2e-3, rtol=0)
     assert recipe.potential(x).shape == (3,)
     source = recipe.encoder.weights_source
     with torch.no_grad():
-        base.encoders[1].trunk.stem[0].weight.add_(1.0)  # a retrained base policy: another digest
+        base.encoders[1].backbone[0].weight.add_(1.0)  # a retrained base policy: another digest
     assert hp.load_encoder("base_resnet", base=base).weights_source != source
     with pytest.raises(hp.EncoderWeightsError, match="drop --encoder-weights"):
         hp.load_encoder("base_resnet", "w.pt", base=base)

@@ -1,4 +1,4 @@
-"""arch "release" (the HiRE release's BC policies): layout, import, float64 reference, env side, refusals, smoke.
+"""The HiRE release's BC policies (the base-policy network): layout, import, float64 reference, env side, refusals, smoke.
 
 The release's files cannot be downloaded here, so its layout is rebuilt from the port with random weights (and
 random BatchNorm statistics); `features` and `sample` of an imported, strictly loaded checkpoint are compared
@@ -82,7 +82,7 @@ def mimicgen_cfg(**kw):
 def random_release_file(cfg, path, seed=0):
     """A state_E.pt in the release's layout: the port's network with random weights and BatchNorm statistics."""
     torch.manual_seed(seed)
-    net = rl.ReleasePolicy(cfg).network
+    net = rl.BasePolicy(cfg).network
     with torch.no_grad():  # BatchNorm that is not the identity: random statistics and affine parameters
         for m in net.modules():
             if isinstance(m, torch.nn.BatchNorm2d):
@@ -276,7 +276,7 @@ def double_sd(policy):
 
 # ---------------------------------------------------------------- tests
 def test_release_layout_has_the_releases_entries_and_parameters():
-    net = rl.ReleasePolicy(mimicgen_cfg()).network
+    net = rl.BasePolicy(mimicgen_cfg()).network
     sd = net.state_dict()
     assert len(sd) == 344 and sum(p.numel() for p in net.parameters()) == 25_932_423
     assert sum(p.numel() for p in net.encoders[0].backbone.parameters()) == 11_176_512
@@ -286,13 +286,12 @@ def test_release_layout_has_the_releases_entries_and_parameters():
         sd["encoders.0.spatial_softmax.pos_x"].shape == (1, 9)
         and sd["encoders.1.spatial_softmax.temperature"] == 1
     )
-    flow = rl.ReleasePolicy(
+    flow = rl.BasePolicy(
         mimicgen_cfg(policy="flow", image_size=240, crop=216, dropout=0.1)
     ).network.state_dict()
     assert flow["encoders.0.spatial_softmax.pos_y"].shape == (1, 49) and len(flow) == 344
-    ab = rl.release_alpha_bar(50)
+    ab = rl.cosine_alpha_bar(50)
     assert ab.dtype == torch.float32 and np.array_equal(ab.numpy(), ref_alpha_bar())
-    assert (ab.double() - rl.squared_cosine_alpha_bar(50)).abs().max() < 1.2e-7
 
 
 def test_yaml_reader_resolves_hydra_interpolations(tmp_path):
@@ -357,7 +356,7 @@ def test_import_loads_strictly_and_matches_the_float64_reference(release):
 
 def test_flow_sampler_feeds_raw_time_and_does_not_clamp():
     cfg = mimicgen_cfg(policy="flow", image_size=240, crop=216, dropout=0.1)
-    policy = rl.ReleasePolicy(cfg).eval().double()
+    policy = rl.BasePolicy(cfg).eval().double()
     torch.manual_seed(3)
     with torch.no_grad():
         policy.network.unet.out_proj.weight.mul_(30)  # velocities large enough to leave [-1, 1]
@@ -445,7 +444,7 @@ def test_mismatches_are_refused_in_one_line(release, bad_inputs, tmp_path, case)
 def test_release_env_denormalises_actions_and_moves_the_camera():
     policy_env = {"action_min": [-0.5] * 6 + [-1.0], "action_max": [0.25] * 6 + [1.0],
                   "camera_overrides": rl.RELEASE_TOOL_HANG_CAMERAS}  # fmt: skip
-    env = rl.ReleaseEnv("lift", cameras=(), policy_env=policy_env)
+    env = rl.RobosuiteEnv("lift", cameras=(), policy_env=policy_env)
     plain = rl.RobosuiteEnv("lift", cameras=())
     try:
         model = env.env.sim.model
@@ -464,12 +463,12 @@ def test_release_env_denormalises_actions_and_moves_the_camera():
         env.close(), plain.close()
 
 
-def test_arch_release_trains_and_an_rl_script_finetunes_it(lift_file, tmp_path):
+def test_bc_pretrain_trains_the_release_network_and_an_rl_script_finetunes_it(lift_file, tmp_path):
     out = tmp_path / "lift_release.pt"
-    bc.train(bc.Args(task="lift", arch="release", dataset=str(lift_file), output=str(out), train_steps=2,
+    bc.train(bc.Args(task="lift", dataset=str(lift_file), output=str(out), train_steps=2,
                      batch_size=4, warmup_steps=1, log_every=1, eval_episodes=0, save_every=2))  # fmt: skip
     policy, ckpt = rl.load_base_policy(str(out), task="lift")
-    assert isinstance(policy, rl.ReleasePolicy) and ckpt["meta"]["arch"] == "release"
+    assert isinstance(policy, rl.BasePolicy) and ckpt["meta"]["arch"] == "release"
     assert ckpt["meta"]["config"]["crop"] == 29  # 0.9 of 32 px (the release's crops are for 96 / 240 px)
     ema_bn = ckpt["ema"]["network.encoders.0.backbone.1.running_mean"]
     assert (

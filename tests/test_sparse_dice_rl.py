@@ -259,7 +259,7 @@ def test_base_action_cache_and_fresh_noises_give_the_same_losses():
     import bc_pretrain as bc
 
     torch.manual_seed(4)
-    cfg = dict(policy="diffusion", cameras=["agentview"], image_size=16, crop_ratio=1.0, resnet_width=8,
+    cfg = dict(policy="diffusion", cameras=["agentview"], image_size=16, crop=16, dropout=0.0, denoised_clip=1.0, resnet_width=8,
                unet_base=16, ddpm_steps=50, ddim_steps=10, flow_steps=20)  # fmt: skip
     base = bc.BasePolicy(cfg).eval()
     state_dim = base.state_dim
