@@ -34,6 +34,7 @@ Departures from the paper, all deliberate:
   (CPU_SCALE_TASKS).
 """
 
+import ast
 import contextlib
 import copy
 import errno
@@ -42,6 +43,7 @@ import io
 import json
 import math
 import multiprocessing
+import operator
 import os
 import signal
 import sys
@@ -1626,190 +1628,38 @@ RELEASE_CROP = {96: 84, 240: 216}
 
 
 class ReleaseConfigError(ValueError):
-    """A release config.yaml this reader cannot read or that does not fit; the message says which key."""
+    """A release config.yaml that cannot be read or does not fit; the message says which key."""
 
 
-UNREADABLE = object()
-"""A YAML value this reader does not parse (anchors, block scalars, nested flow): fatal only if a needed key."""
-
-
-def yaml_scalar(text):
-    """One YAML scalar (plain, 'single' or "double" quoted, or a one-level [flow, list]) -> Python value."""
-    text = text.strip()
-    if text.startswith("'"):
-        return text[1:-1].replace("''", "'") if text.endswith("'") and len(text) > 1 else UNREADABLE
-    if text.startswith('"'):
-        return json.loads(text) if text.endswith('"') and len(text) > 1 else UNREADABLE
-    if text.startswith("[") and text.endswith("]"):
-        inner = text[1:-1].strip()
-        if any(c in inner for c in "[]{}'\""):
-            return UNREADABLE
-        return [yaml_scalar(x) for x in inner.split(",")] if inner else []
-    if text == "{}":
-        return {}
-    if text[:1] in "{&*|>!":
-        return UNREADABLE
-    if text in ("null", "~", ""):
-        return None
-    if text in ("true", "True"):
-        return True
-    if text in ("false", "False"):
-        return False
-    for kind in (int, float):
-        try:
-            return kind(text)
-        except ValueError:
-            pass
-    return text
-
-
-def strip_comment(line):
-    """A line without its ` # comment` (a '#' inside quotes stays)."""
-    quote = None
-    for i, c in enumerate(line):
-        if quote:
-            quote = None if c == quote else quote
-        elif c in "'\"":
-            quote = c
-        elif c == "#" and (i == 0 or line[i - 1] in " \t"):
-            return line[:i].rstrip()
-    return line.rstrip()
-
-
-def read_yaml(path):
-    """The block-style YAML that Hydra writes (.hydra/config.yaml): nested mappings, `- item` lists and
-    scalars -> dicts and lists. Parts it cannot read become UNREADABLE; a file it cannot follow at all is one
-    ReleaseConfigError."""
-    try:
-        lines = [(n + 1, strip_comment(x)) for n, x in enumerate(Path(path).read_text().splitlines())]
-    except (OSError, UnicodeDecodeError) as e:
-        raise ReleaseConfigError(f"cannot read {path}: {e}") from None
-    lines = [(n, x) for n, x in lines if x.strip() and x.strip() not in ("---", "...")]
-    pos = 0
-
-    def block(indent):
-        nonlocal pos
-        first = lines[pos][1]
-        is_list = first.lstrip().startswith("- ") or first.strip() == "-"
-        out = [] if is_list else {}
-        while pos < len(lines):
-            n, line = lines[pos]
-            ind = len(line) - len(line.lstrip())
-            if ind < indent:
-                break
-            if ind > indent:
-                raise ReleaseConfigError(f"{path}: line {n} is indented where no block opens")
-            body = line.strip()
-            if is_list:
-                if not (
-                    body.startswith("- ") or body == "-"
-                ):  # Hydra writes a key's list at the key's indent
-                    break
-                item = body[1:].strip()
-                if not item or ": " in item or item.endswith(":"):  # a nested block or a mapping item
-                    if item:  # `- key: value`: the mapping continues two columns in
-                        lines[pos] = (n, " " * (indent + 2) + item)
-                        out.append(block(indent + 2))
-                        continue
-                    pos += 1
-                    out.append(
-                        block(len(lines[pos][1]) - len(lines[pos][1].lstrip())) if pos < len(lines) else None
-                    )
-                    continue
-                out.append(yaml_scalar(item))
-                pos += 1
-                continue
-            key, sep, rest = body.partition(":")
-            if not sep or (rest and not rest.startswith(" ")):
-                raise ReleaseConfigError(f"{path}: line {n} is not `key: value`")
-            key = yaml_scalar(key) if key[:1] in "'\"" else key
-            pos += 1
-            if rest.strip():
-                out[key] = yaml_scalar(rest)
-            elif pos < len(lines) and (
-                len(lines[pos][1]) - len(lines[pos][1].lstrip()) > indent
-                or lines[pos][1].lstrip().startswith("- ")
-            ):
-                out[key] = block(len(lines[pos][1]) - len(lines[pos][1].lstrip()))
-            else:
-                out[key] = None
-        return out
-
-    if not lines:
-        raise ReleaseConfigError(f"{path} is empty: give the run's .hydra/config.yaml")
-    root = block(0)
-    if pos != len(lines) or not isinstance(root, dict):
-        raise ReleaseConfigError(
-            f"{path}: line {lines[min(pos, len(lines) - 1)][0]} cannot be read as Hydra YAML"
-        )
-    return root
-
-
-def config_value(cfg, key, default=KeyError):
-    """cfg's dotted `key` with Hydra's interpolations resolved (${a.b}, ${eval:'...'} of numbers and + - * /)."""
-    import ast
-    import re
-
-    def lookup(k, depth):
-        node = cfg
-        for part in k.split("."):
-            if not isinstance(node, dict) or part not in node:
-                if default is not KeyError and depth == 0:
-                    return default
-                raise ReleaseConfigError(f"the release config has no {k}")
-            node = node[part]
-        return resolve(node, k, depth)
-
-    import operator
-
+def eval_arithmetic(expr):
+    """The `eval` resolver of the release's Hydra configs (`${eval:'${obs_dim} * ${cond_steps}'}`), safely:
+    numbers, + - * / // ** and parentheses only (no names, calls or attributes; bounded powers)."""
     ops = {
         ast.Add: operator.add,
         ast.Sub: operator.sub,
         ast.Mult: operator.mul,
         ast.Div: operator.truediv,
         ast.FloorDiv: operator.floordiv,
+        ast.Pow: operator.pow,
+        ast.UAdd: operator.pos,
+        ast.USub: operator.neg,
     }
 
-    def arithmetic(expr, k):
-        def ev(n):
-            if isinstance(n, ast.Constant) and type(n.value) in (int, float):
-                return n.value
-            if isinstance(n, ast.BinOp) and type(n.op) in ops:
-                return ops[type(n.op)](ev(n.left), ev(n.right))
-            if isinstance(n, ast.UnaryOp) and isinstance(n.op, ast.USub):
-                return -ev(n.operand)
-            raise ValueError
+    def ev(n):
+        if isinstance(n, ast.Constant) and type(n.value) in (int, float):
+            return n.value
+        if isinstance(n, ast.UnaryOp) and type(n.op) in ops:
+            return ops[type(n.op)](ev(n.operand))
+        if isinstance(n, ast.BinOp) and type(n.op) in ops:
+            a, b = ev(n.left), ev(n.right)
+            if type(n.op) is not ast.Pow or (abs(a) <= 1e6 and abs(b) <= 64):  # 9 ** 9 ** 9 would hang
+                return ops[type(n.op)](a, b)
+        raise ValueError
 
-        try:
-            return ev(ast.parse(expr, mode="eval").body)
-        except (SyntaxError, ValueError, ZeroDivisionError):
-            raise ReleaseConfigError(
-                f"the release config's {k} = ${{eval:{expr!r}}} is not arithmetic on numbers"
-            ) from None
-
-    def resolve(v, k, depth):
-        if v is UNREADABLE:
-            raise ReleaseConfigError(
-                f"the release config's {k} is written in YAML this reader does not parse"
-            )
-        if not isinstance(v, str) or "${" not in v:
-            return v
-        if depth > 20:
-            raise ReleaseConfigError(f"the release config's {k} interpolates itself")
-        m = re.fullmatch(r"\$\{eval:'(.*)'\}", v, re.S) or re.fullmatch(r"\$\{eval:\"(.*)\"\}", v, re.S)
-        if m:
-            inner = re.sub(r"\$\{([^${}]+)\}", lambda g: repr(lookup(g.group(1), depth + 1)), m.group(1))
-            return arithmetic(inner, k)
-        m = re.fullmatch(r"\$\{([A-Za-z_][\w.]*)\}", v)
-        if m:
-            return lookup(m.group(1), depth + 1)
-        if re.search(r"\$\{(?![A-Za-z_][\w.]*\})", v):
-            raise ReleaseConfigError(
-                f"the release config's {k} = {v!r} uses an interpolation this reader does not resolve"
-            )
-        return re.sub(r"\$\{([A-Za-z_][\w.]*)\}", lambda g: str(lookup(g.group(1), depth + 1)), v)
-
-    return lookup(key, 0)
+    try:
+        return ev(ast.parse(str(expr), mode="eval").body)
+    except (SyntaxError, ValueError, ArithmeticError):
+        raise ValueError(f"${{eval:{expr!r}}} is not arithmetic on numbers (+ - * / // **)") from None
 
 
 def release_normalizer(path, num_demos):
@@ -1867,14 +1717,38 @@ def release_policy_config(
 
 
 def read_release_config(path, task):
-    """The settings of a release run's config.yaml that the port needs, checked against --task -> dict."""
+    """The settings of a release run's config.yaml that the port needs, checked against --task -> dict.
+    Interpolations are resolved by omegaconf, only in the keys read (a Hydra config may hold ${now:...})."""
+    from omegaconf import OmegaConf  # only --import-release needs it
+    from omegaconf.errors import OmegaConfBaseException
+
     if not Path(path).is_file():
         raise ReleaseConfigError(
             f"no release config at {path}: give the run's .hydra/config.yaml (--release-config)"
         )
-    cfg = read_yaml(path)
+    OmegaConf.register_new_resolver("eval", eval_arithmetic, replace=True)
+    try:
+        cfg = OmegaConf.load(path)
+        why = None if OmegaConf.is_dict(cfg) else "a list, not a mapping"
+    except Exception as e:  # YAML's, omegaconf's or the file's (unreadable, not UTF-8)
+        why = " ".join(str(e).split())
+    if why:
+        raise ReleaseConfigError(f"{path} is not Hydra YAML ({why}): give the run's .hydra/config.yaml")
+
+    def value(key, default=KeyError):  # the dotted key, its interpolations resolved, as plain Python
+        try:
+            v = OmegaConf.select(cfg, key, default=default)
+            v = OmegaConf.to_container(v, resolve=True) if OmegaConf.is_config(v) else v
+        except OmegaConfBaseException as e:
+            raise ReleaseConfigError(
+                f"{path}: {key} cannot be resolved ({str(e).splitlines()[0]}): write its value in the file"
+            ) from None
+        if v is KeyError:
+            raise ReleaseConfigError(f"{path} has no {key}: give the run's .hydra/config.yaml")
+        return v
+
     family, size, crop, demos = RELEASE_TASKS[task]
-    target = str(config_value(cfg, "model._target_")).split(".")[-1]
+    target = str(value("model._target_")).split(".")[-1]
     if target not in ("DiffusionModel", "FlowMatchingModel"):
         raise ReleaseConfigError(
             f"{path}: model._target_ {target} is neither DiffusionModel nor FlowMatchingModel"
@@ -1887,18 +1761,18 @@ def read_release_config(path, task):
         obs_dim=PROPRIO_DIM, action_dim=ACTION_DIM, horizon_steps=CHUNK, cond_steps=1, act_steps=CHUNK
     )
     for k, v in want.items():
-        if config_value(cfg, k) != v:
-            raise ReleaseConfigError(f"{path}: {k} is {config_value(cfg, k)!r}, the port needs {v}")
+        if value(k) != v:
+            raise ReleaseConfigError(f"{path}: {k} is {value(k)!r}, the port needs {v}")
     wrap = "env.wrappers.robomimic_image"
-    low_dim = config_value(cfg, f"{wrap}.low_dim_keys")
+    low_dim = value(f"{wrap}.low_dim_keys")
     if list(low_dim or []) != list(PROPRIO_KEYS):
         raise ReleaseConfigError(f"{path}: {wrap}.low_dim_keys {low_dim} are not {list(PROPRIO_KEYS)}")
-    images = [str(k).removesuffix("_image") for k in config_value(cfg, f"{wrap}.image_keys") or []]
+    images = [str(k).removesuffix("_image") for k in value(f"{wrap}.image_keys") or []]
     if images != list(get_task(task).cameras):
         raise ReleaseConfigError(
             f"{path}: cameras {images}, but {task} observes {list(get_task(task).cameras)}"
         )
-    m = lambda k, d=KeyError: config_value(cfg, f"model.{k}", d)  # noqa: E731
+    m = lambda k, d=KeyError: value(f"model.{k}", d)  # noqa: E731
     out = dict(
         policy="diffusion" if family == "DiffusionModel" else "flow",
         cameras=images,

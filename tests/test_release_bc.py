@@ -29,11 +29,12 @@ obs_dim: 9
 action_dim: 7
 horizon_steps: 8
 cond_steps: 1
-act_steps: 8
+act_steps: ${{horizon_steps}}
+denoising_steps: 50
 name: stack_three_diffusion  # a comment
 model:
   _target_: {target}
-  denoising_steps: 50
+  denoising_steps: ${{denoising_steps}}
   predict_epsilon: true
   denoised_clip_value: 1.0
   final_action_clip_value: null
@@ -295,22 +296,32 @@ def test_release_layout_has_the_releases_entries_and_parameters():
     assert (ab.double() - rl.squared_cosine_alpha_bar(50)).abs().max() < 1.2e-7
 
 
-def test_yaml_reader_resolves_hydra_interpolations(tmp_path):
-    cfg = bc.read_yaml(write_config(tmp_path / "c.yaml"))
-    assert bc.config_value(cfg, "model.network.cond_dim") == 9 and bc.config_value(cfg, "model.obs_dim") == 9
-    assert (
-        bc.config_value(cfg, "env.wrappers.robomimic_image.normalization_path")
-        == "/data/StackThree_D0/normalization.npz"
-    )
-    assert (
-        cfg["model"]["network"]["unet_channel_mults"] == [1, 2, 2]
-        and cfg["model"]["final_action_clip_value"] is None
-    )
-    assert (
-        cfg["train"] == {"lr": 1e-4, "items": [{"a": 1, "b": 2}, "plain"]}
-        and cfg["name"] == "stack_three_diffusion"
-    )
-    assert bc.config_value(cfg, "model.ddim_steps", None) is None
+def test_release_config_resolves_hydra_interpolations(tmp_path):
+    """act_steps is ${horizon_steps}, model.denoising_steps ${denoising_steps}; model.ddim_steps is absent (10)."""
+    settings, demos = bc.read_release_config(write_config(tmp_path / "c.yaml"), "stack_three")
+    want = dict(policy="diffusion", cameras=CAMS, image_size=96, crop=84, dropout=0.0, ddpm_steps=50,
+                ddim_steps=10, denoised_clip=1.0, camera_overrides=None)  # fmt: skip
+    assert settings == want and type(settings["ddpm_steps"]) is int and demos == 200
+    assert bc.release_policy_config(**settings)["ddpm_steps"] == 50
+
+
+def test_eval_resolver_does_arithmetic_and_nothing_else(tmp_path):
+    def config(ddim):  # the CONFIG with model.ddim_steps: {ddim}
+        text = write_config(tmp_path / "c.yaml").read_text()
+        (tmp_path / "e.yaml").write_text(
+            text.replace("  predict_epsilon", f"  ddim_steps: {ddim}\n  predict_epsilon")
+        )
+        return tmp_path / "e.yaml"
+
+    ok = config("${eval:'(${denoising_steps} + 10) // 2 ** 2 - -(-10) * 4 / 4'}")  # 60 // 4 - 10.0
+    assert bc.read_release_config(ok, "stack_three")[0]["ddim_steps"] == 5
+    marker = tmp_path / "marker"
+    for bad in (f"__import__('os').system('touch {marker}')", "(1).__class__", "9 ** 9 ** 9", "5 % 3"):
+        with pytest.raises(bc.ReleaseConfigError) as e:
+            bc.read_release_config(config(f'${{eval:"{bad}"}}'), "stack_three")
+        msg, want = str(e.value), ("e.yaml: model.ddim_steps cannot be resolved", "not arithmetic on numbers")
+        assert "\n" not in msg and all(p in msg for p in want), msg
+    assert not marker.exists()
 
 
 def test_release_normaliser_is_reproduced(release):
@@ -398,8 +409,9 @@ def bad_inputs(release, tmp_path_factory):
     )
     write_config(d / "cams.yaml", cam0="frontview_image")
     write_config(d / "flow.yaml", target="FlowMatchingModel")
-    (d / "unread.yaml").write_text(
-        write_config(d / "u.yaml").read_text().replace("  _target_: hire", "  _target_: &a hire")
+    write_config(d / "unresolved.yaml", target="${now:%Y-%m-%d}")  # a Hydra resolver, not the release's
+    (d / "broken.yaml").write_text(
+        write_config(d / "b.yaml").read_text().replace("  _target_: hire", "  _target_: [hire")
     )
     write_dataset(d / "small.hdf5", size=84, names=("demo_0", "demo_1", "demo_2"), steps=2)
     write_dataset(d / "other.hdf5", env_name="Threading_D0", size=96, names=("demo_0",), steps=2)
@@ -412,7 +424,8 @@ CASES = {
     "size": (dict(data="small.hdf5"), ["84 px agentview images", "96 px", "collect_demos.py"]),
     "cams": (dict(config="cams.yaml"), ["cameras ['frontview', 'robot0_eye_in_hand']"]),
     "env": (dict(data="other.hdf5"), ["Threading_D0"]),
-    "unread": (dict(config="unread.yaml"), ["model._target_", "does not parse"]),
+    "unresolved": (dict(config="unresolved.yaml"), ["model._target_ cannot be resolved", "type now"]),
+    "yaml": (dict(config="broken.yaml"), ["broken.yaml is not Hydra YAML", "line 9", ".hydra/config.yaml"]),
 }
 
 
@@ -433,7 +446,7 @@ def test_mismatches_are_refused_in_one_line_by_the_cli(release, bad_inputs, tmp_
     assert not (tmp_path / "x.pt").exists()
 
 
-@pytest.mark.parametrize("case", ["cams", "env", "unread"])
+@pytest.mark.parametrize("case", ["cams", "env", "unresolved", "yaml"])
 def test_mismatches_are_refused_in_one_line(release, bad_inputs, tmp_path, case):
     """The same refusals in-process (each CLI run costs seconds of imports): one line, nothing written."""
     with pytest.raises((bc.DatasetError, bc.CheckpointError, ValueError)) as e:
