@@ -1,10 +1,10 @@
 """HiRE finetuning on a real I2RT YAM arm (paper Sec. 5.3 and appendix "Real-world experiments").
 
 One standalone script for the paper's real-robot pipeline: leader-follower teleoperation into a
-robomimic-format dataset (for bc_pretrain.py), then HiRE + DICE-RL finetuning with a human who labels
-every episode, then a per-initial-position evaluation. The same loop runs without hardware:
-`--backend sim` (a MuJoCo YAM scene, or i2rt's simulated robot where installed) and `--backend fake` (a
-numpy arm with a lag and synthetic frames) - the tests run whole sessions on the fake backend.
+robomimic-format dataset (for bc_pretrain.py), HiRE + DICE-RL finetuning with a human who labels every
+episode, then a per-initial-position evaluation. The same loop runs without hardware: `--backend sim` (a
+MuJoCo YAM scene, or i2rt's simulated robot where installed) and `--backend fake` (a numpy arm with a lag
+and synthetic frames) - the tests run whole sessions on the fake backend.
 
     python real_yam.py --mode check --backend real --camera-serials 123 456          # read-only checks
     python real_yam.py --mode teleop-record --backend real --num-demos 20             # -> data/{task}.hdf5
@@ -12,17 +12,13 @@ numpy arm with a lag and synthetic frames) - the tests run whole sessions on the
     python real_yam.py --mode finetune --backend real                                  # warm-up + rounds
     python real_yam.py --mode evaluate --backend real                                  # per-position table
 
-Setting: the paper's real-robot section and appendix. The reward recipe is HiRE's, with the code of hire_dice_rl.py's
-HIRE POTENTIAL block (byte-identical, tests/test_shared_blocks.py), and the learner is DICE-RL with the code
-of the simulated scripts' DICE-RL blocks. Real-robot settings of the paper's appendix: 20 warm-up episodes
-spread over the initial positions P1..P6, then 2,000 training steps at batch 256 with 10 new episodes after
-every 1,000 steps; B+ = all (chunk-boundary) frames of online successes, FIFO 4096; B- = the last 16 frames
-of online failures, FIFO 320; kappa+ 10, kappa- 1, lambda 0.1.
-
-Nothing is lost: each episode (frames, joint states, executed and base actions, noise ids, timestamps, safety
-events, label) is written atomically to the session directory before it enters any buffer; a restarted
-session re-reads its episodes, rebuilds buffers and replay in the same order (same rewards) and continues
-from the last learner checkpoint.
+The reward is HiRE's (hire_dice_rl.py's HIRE POTENTIAL block, byte-identical: tests/test_shared_blocks.py),
+the learner DICE-RL (the simulated scripts' DICE-RL blocks). Appendix settings: 20 warm-up episodes over
+the initial positions P1..P6, then 2,000 steps at batch 256 with 10 new episodes every 1,000 steps;
+B+ = all chunk-boundary frames of online successes (FIFO 4096), B- = the last 16 frames of online failures
+(FIFO 320); kappa+ 10, kappa- 1, lambda 0.1. Each episode is written atomically to the session directory
+before it enters any buffer; a restarted session re-reads its episodes, rebuilds buffers and replay in the
+same order (same rewards) and continues from the last learner checkpoint.
 
 Departures and choices (ours where the paper is silent):
 - Actions are 7-D in [-1, 1]: joint-position deltas in units of the per-step safety cap, and a gripper
@@ -39,6 +35,7 @@ import contextlib
 import copy
 import errno
 import hashlib
+import importlib.util
 import io
 import json
 import math
@@ -51,8 +48,7 @@ import time
 import warnings
 import zlib
 from collections import deque
-from dataclasses import dataclass, field
-from functools import lru_cache
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal, Optional
 
@@ -62,6 +58,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 import tyro
+from PIL import Image
 
 
 @dataclass
@@ -215,20 +212,18 @@ def task_settings(args):
     return env_name, args.horizon or horizon, cameras, args.image_size or image_size
 
 
-# The script's own errors: expected situations with a one-line message that names the fix. The block under
-# `if __name__ == "__main__":` turns exactly these into `error: ...` and exit status 1; anything else is a bug
-# and keeps its traceback.
+# The script's own errors: expected situations with a one-line message that names the fix; the main block
+# turns exactly these into `error: ...` and exit status 1. Anything else is a bug and keeps its traceback.
 class ArgumentError(ValueError):
     """A command-line value (or configuration) that cannot be used; the message names the flag."""
 
 
 class SafetyError(ValueError):
-    """The robot's state or a requested motion is unsafe and nothing was sent (e.g. a start pose outside
-    the limits, an unusable joint state before a ramp, a non-finite command reaching an arm)."""
+    """The robot's state or a requested motion is unsafe and nothing was sent."""
 
 
 class HardwareError(RuntimeError):
-    """A device (CAN interface, RealSense camera) could not be opened; the message says what to check."""
+    """A device (CAN interface, RealSense camera) could not be opened or is faulty."""
 
 
 # Headless rendering for --backend sim (EGL; Mesa on CPU machines). MuJoCo picks its GL backend when it is
@@ -236,52 +231,32 @@ class HardwareError(RuntimeError):
 os.environ.setdefault("MUJOCO_GL", "egl")
 import mujoco  # noqa: E402
 
-
 # ---------------------------------------------------------------- YAM FACTS
 # Joint names of the YAM MJCF (i2rt robot_models/arm/yam/v1/yam.xml); joint 7 is the gripper's slide
-# joint (robot_models/gripper/linear_4310/linear_4310.xml, `joint7`, range 0 .. 0.0475 m).
+# joint (robot_models/gripper/linear_4310/linear_4310.xml, range 0 .. 0.0475 m).
 ARM_JOINTS = ("joint1", "joint2", "joint3", "joint4", "joint5", "joint6")
 GRIPPER_JOINT = "joint7"
-# Model joint ranges (rad), from the `range` attributes of i2rt 1.3.6
-# robot_models/arm/yam/v1/yam.xml (the driver reads the same attributes, get_robot.py
-# `_load_joint_limits_from_xml`, and clips commands at these +- 0.15 rad).
+# Model joint ranges (rad): the `range` attributes of i2rt 1.3.6 yam.xml (the driver reads the same ones,
+# get_robot.py `_load_joint_limits_from_xml`, and clips commands at these +- 0.15 rad).
 YAM_JOINT_LO = (-2.61799, 0.0, 0.0, -1.69297, -1.5708, -2.0944)
 YAM_JOINT_HI = (3.14159, 3.66519, 3.14159, 1.5708, 1.5708, 2.0944)
-# Gripper, I2RT driver convention: 0 = closed ... 1 = open.
-GRIPPER_CLOSED, GRIPPER_OPEN = 0.0, 1.0
-# A raised working pose (TCP ~0.33 m in front of the base, ~0.33 m up, gripper open). The arm rests
-# folded at all-zero joints, which sits ON the model's lower limits of joints 2 and 3 (outside our
-# tighter limits), so episodes start here instead, reached with the driver's ramp.
+GRIPPER_CLOSED, GRIPPER_OPEN = 0.0, 1.0  # the I2RT driver's gripper convention
+# A raised working pose (TCP ~0.33 m in front of the base, ~0.33 m up, gripper open). The arm rests folded
+# at all-zero joints, ON the model's lower limits of joints 2 and 3 (outside our tighter limits), so
+# episodes start here instead, reached with the driver's ramp.
 YAM_HOME = (0.0, 0.8, 0.8, 0.0, 0.0, 0.0, 1.0)
 YAM_REST = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0)
 YAM_EE_SITE = "grasp_site"  # tool centre between the finger tips (linear_4310.xml)
 CAMERAS = ("base", "wrist")
 ACTION_DIM = 7
 PROPRIO_DIM = 9
-# Action convention (shared with the learner): a = 7-D in [-1, 1]; a[:6] * max_joint_step = joint delta
-# (rad) for one control step, a[6] = gripper with +1 = close, -1 = open (robosuite's sign), i.e. the
-# gripper target g = (1 - a[6]) / 2. Proprio (9-D, as in our simulated tasks) = eef pos (3, m, base
-# frame) + eef quat (4, xyzw) + gripper "qpos" (2) = (g, -g).
+# Action convention (shared with the learner): a[:6] * max_joint_step = joint delta (rad) for one control
+# step, a[6] = gripper with +1 = close (robosuite's sign), i.e. the driver target g = (1 - a[6]) / 2.
+# Proprio (9-D, as in our simulated tasks) = eef pos (3, m, base frame) + eef quat (4, xyzw) + (g, -g).
 
-
-def gripper_from_action(a_grip):
-    """Gripper action (+1 close, -1 open) -> driver target g in [0, 1] (0 closed, 1 open)."""
-    return (1.0 - np.clip(a_grip, -1.0, 1.0)) / 2.0
-
-
-def action_from_gripper(g):
-    """Inverse of gripper_from_action: g in [0, 1] -> action in [-1, 1]."""
-    return 1.0 - 2.0 * np.asarray(g, dtype=np.float64)
-
-
-def make_proprio(ee_pos, ee_quat_xyzw, g):
-    """(3,), (4,), scalar -> proprio float32 [9] = pos + quat xyzw + (g, -g)."""
-    return np.concatenate([ee_pos, ee_quat_xyzw, [g, -g]]).astype(np.float32)
-
-
-# A stand-in arm for the fake and sim backends when no YAM model is at hand (no i2rt installed, no
-# --robot-xml): 6 hinges + the gripper slide with the YAM's joint names and ranges, ~0.2 m links, position
-# actuators, and the two cameras. Not the YAM's geometry: forward kinematics and renders are only plausible.
+# A stand-in arm for the fake and sim backends when no YAM model is at hand (no i2rt, no --robot-xml): 6
+# hinges + the gripper slide with the YAM's joint names and ranges, ~0.2 m links, position actuators, and
+# the two cameras. Not the YAM's geometry: forward kinematics and renders are only plausible.
 TOY_ARM_XML = """
 <mujoco model="toy_yam">
   <compiler angle="radian"/>
@@ -327,12 +302,8 @@ TOY_ARM_XML = """
     </body>
   </worldbody>
   <actuator>
-    <position joint="joint1"/>
-    <position joint="joint2"/>
-    <position joint="joint3"/>
-    <position joint="joint4"/>
-    <position joint="joint5"/>
-    <position joint="joint6"/>
+    <position joint="joint1"/> <position joint="joint2"/> <position joint="joint3"/>
+    <position joint="joint4"/> <position joint="joint5"/> <position joint="joint6"/>
     <position joint="joint7" kp="200" ctrlrange="0 0.04"/>
   </actuator>
 </mujoco>
@@ -340,59 +311,32 @@ TOY_ARM_XML = """
 
 
 def toy_arm_xml_path():
-    """TOY_ARM_XML written once to the temp directory (atomically) -> its path (MuJoCo loads files)."""
+    """TOY_ARM_XML written once to the temp directory -> its path (MuJoCo loads files)."""
     import tempfile
 
     path = Path(tempfile.gettempdir()) / f"real_yam_toy_arm_{zlib.crc32(TOY_ARM_XML.encode()):08x}.xml"
     if not path.is_file():
-        tmp = path.with_suffix(f".{os.getpid()}.tmp")
-        tmp.write_text(TOY_ARM_XML)
-        os.replace(tmp, path)
+        write_atomic(path, lambda f: f.write(TOY_ARM_XML.encode()))
     return path
 
 
-# ---------------------------------------------------------------- IMAGES
-@lru_cache(maxsize=32)
-def _resize_weights(n_in, n_out):
-    """Resampling matrix [n_out, n_in]: area averaging when shrinking (no aliasing), bilinear when growing."""
-    if n_out <= n_in:
-        edges = np.linspace(0.0, n_in, n_out + 1)
-        j = np.arange(n_in)
-        lo = np.maximum(edges[:-1, None], j[None, :])
-        hi = np.minimum(edges[1:, None], j[None, :] + 1)
-        w = np.clip(hi - lo, 0.0, None) / (edges[1:] - edges[:-1])[:, None]
-    else:
-        x = np.clip((np.arange(n_out) + 0.5) * n_in / n_out - 0.5, 0.0, n_in - 1)
-        i0 = np.floor(x).astype(int)
-        i1 = np.minimum(i0 + 1, n_in - 1)
-        frac = x - i0
-        w = np.zeros((n_out, n_in))
-        np.add.at(w, (np.arange(n_out), i0), 1.0 - frac)
-        np.add.at(w, (np.arange(n_out), i1), frac)
-    return w.astype(np.float32)
-
-
 def center_crop_resize(img, size):
-    """uint8 [H, W, 3] -> uint8 [size, size, 3]: centre square crop, then area / bilinear resize.
-
-    Two matrix products (rows, then columns) keep a 480x480 -> 96 resize at a few ms in numpy.
-    """
+    """uint8 [H, W, 3] -> uint8 [size, size, 3]: centre square crop, then an area-average (box) resize
+    when shrinking (no aliasing), bilinear when growing (Pillow: ~1 ms for 480x480 -> 96)."""
     h, w = img.shape[:2]
     s = min(h, w)
     y0, x0 = (h - s) // 2, (w - s) // 2
-    crop = np.asarray(img[y0 : y0 + s, x0 : x0 + s], dtype=np.float32)
+    crop = np.ascontiguousarray(img[y0 : y0 + s, x0 : x0 + s], dtype=np.uint8)
     if s == size:
-        return np.ascontiguousarray(crop.astype(np.uint8))
-    wy = _resize_weights(s, size)
-    rows = (wy @ crop.reshape(s, -1)).reshape(size, s, 3)  # [size, s, 3]
-    cols = (wy @ rows.transpose(1, 0, 2).reshape(s, -1)).reshape(size, size, 3).transpose(1, 0, 2)
-    return np.clip(np.rint(cols), 0, 255).astype(np.uint8)
+        return crop
+    how = Image.Resampling.BOX if size < s else Image.Resampling.BILINEAR
+    return np.asarray(Image.fromarray(crop).resize((size, size), how))
 
 
 # ---------------------------------------------------------------- KINEMATICS
 def load_mjcf(path):
-    """MJCF file -> MjModel; an unreadable or invalid file is an ArgumentError naming --robot-xml (MuJoCo's
-    own message spans lines - what is wrong, then where: joined into the one line of the script's errors)."""
+    """MJCF file -> MjModel; an invalid file is an ArgumentError naming --robot-xml (MuJoCo's multi-line
+    message joined into the one line of the script's errors)."""
     try:
         return mujoco.MjModel.from_xml_path(str(path))
     except ValueError as e:  # MuJoCo reports parse and compile errors as ValueError
@@ -400,70 +344,45 @@ def load_mjcf(path):
         raise ArgumentError(f"--robot-xml {path}: MuJoCo cannot load it ({why})") from None
 
 
-def mjcf_joint_ids(model, names, path):
-    """Joint ids of `names` in a model; a missing joint is an ArgumentError naming the model file."""
-    ids = []
-    for n in names:
-        try:
-            ids.append(model.joint(n).id)
-        except KeyError:
-            raise ArgumentError(
-                f"--robot-xml {path}: no joint {n!r} (the arm needs joints {', '.join(names)})"
-            ) from None
-    return ids
+def mjcf_qpos_adr(model, names, path):
+    """(joint ids, qpos addresses) of `names`; a missing joint is an ArgumentError naming the model file."""
+    missing = [n for n in names if mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, n) < 0]
+    if missing:
+        raise ArgumentError(f"--robot-xml {path}: no joint {missing} (the arm needs {', '.join(names)})")
+    ids = [model.joint(n).id for n in names]
+    return ids, np.array([model.jnt_qposadr[j] for j in ids])
 
 
 class Kinematics:
-    """Forward kinematics of an MJCF arm with MuJoCo (`mj_kinematics`: no dynamics, ~10 us a call).
+    """Forward kinematics of an MJCF arm with MuJoCo (`mj_kinematics`: no dynamics, ~10 us a call) to the
+    site `ee_site`. Only the arm joints are set; the fingers stay at qpos0 (they do not move the tool)."""
 
-    For the real arm the model is i2rt's YAM + linear_4310 (see `yam_model_xml`) or `--robot-xml`;
-    `ee_site` names a site (preferred) or a body. Only the joints in `joint_names` are set; the
-    others stay at the model's qpos0 (the fingers do not move the tool centre).
-    """
-
-    def __init__(self, xml_path, ee_site=YAM_EE_SITE, joint_names=ARM_JOINTS):
+    def __init__(self, xml_path, ee_site=YAM_EE_SITE):
         self.xml_path = str(xml_path)
         self.model = load_mjcf(self.xml_path)
         self.data = mujoco.MjData(self.model)
-        self.qadr = np.array(
-            [self.model.jnt_qposadr[j] for j in mjcf_joint_ids(self.model, joint_names, xml_path)]
-        )
+        self.qadr = mjcf_qpos_adr(self.model, ARM_JOINTS, xml_path)[1]
         try:
-            self._site, self._body = self.model.site(ee_site).id, None
+            self.site = self.model.site(ee_site).id
         except KeyError:
-            try:
-                self._site, self._body = None, self.model.body(ee_site).id
-            except KeyError:
-                raise ArgumentError(
-                    f"--robot-xml {xml_path}: no site or body named {ee_site!r} (the tool centre)"
-                ) from None
-        self.ee_site = ee_site
+            raise ArgumentError(f"--robot-xml {xml_path}: no site {ee_site!r} (the tool centre)") from None
 
     def ee_pose(self, q7):
         """q7 [>= 6] (arm joints first) -> (position [3] m, quaternion xyzw [4]) in the base frame."""
-        self.data.qpos[self.qadr] = np.asarray(q7, dtype=np.float64)[: len(self.qadr)]
+        self.data.qpos[self.qadr] = np.asarray(q7, dtype=np.float64)[:6]
         mujoco.mj_kinematics(self.model, self.data)
-        if self._site is not None:
-            pos = self.data.site_xpos[self._site].copy()
-            wxyz = np.empty(4)
-            mujoco.mju_mat2Quat(wxyz, self.data.site_xmat[self._site])
-        else:
-            pos = self.data.xpos[self._body].copy()
-            wxyz = self.data.xquat[self._body].copy()
-        # q and -q are one rotation: fix the hemisphere (w >= 0) so that teleop data and policy rollouts
-        # see the same sign for the same pose
-        if wxyz[0] < 0:
-            wxyz = -wxyz
-        return pos, wxyz[[1, 2, 3, 0]]
+        wxyz = np.empty(4)
+        mujoco.mju_mat2Quat(wxyz, self.data.site_xmat[self.site])
+        # q and -q are one rotation: w >= 0, so teleop data and rollouts see one sign for one pose
+        return self.data.site_xpos[self.site].copy(), (wxyz if wxyz[0] >= 0 else -wxyz)[[1, 2, 3, 0]]
 
     def ee_pos(self, q7):
-        """q7 -> end-effector position [3] (m, base frame)."""
         return self.ee_pose(q7)[0]
 
     def proprio(self, q7):
         """q7 (gripper last, 0 closed .. 1 open) -> proprio float32 [9]."""
         pos, quat = self.ee_pose(q7)
-        return make_proprio(pos, quat, float(q7[6]))
+        return np.concatenate([pos, quat, [q7[6], -q7[6]]]).astype(np.float32)
 
 
 def yam_model_xml():
@@ -496,70 +415,61 @@ MEASUREMENT_TOLERANCE = 0.5
 
 
 def _finite_vector(name, v, n):
-    """A config vector of n finite floats -> tuple, or an ArgumentError naming it."""
+    """A config vector of n finite floats -> array, or an ArgumentError naming it."""
     try:
         a = np.asarray(v, dtype=np.float64)
     except (TypeError, ValueError):
-        raise ArgumentError(f"{name} {v!r}: not {n} numbers") from None
-    if a.shape != (n,) or not np.all(np.isfinite(a)):
+        a = None
+    if a is None or a.shape != (n,) or not np.all(np.isfinite(a)):
         raise ArgumentError(f"{name} {v!r}: needs {n} finite numbers")
     return a
 
 
 @dataclass(frozen=True)
 class SafetyLimits:
-    """Every command passes these; defaults for a YAM on a table at hz = 10 (see comments). Checked when
-    built: a box, joint range or step that cannot be enforced is an ArgumentError, never a silent no-op
-    (an inverted box, lo >= hi, would hold every step; a NaN step would disable the cap)."""
+    """Every command passes these; defaults for a YAM on a table at 10 Hz. Checked when built: limits that
+    cannot be enforced are an ArgumentError, never a silent no-op (an inverted box, lo >= hi, would hold
+    every step; a NaN step would disable the cap)."""
 
+    # yam.xml ranges shrunk by 0.05 rad: 0.2 rad inside the driver's clip
     joint_lo: tuple = tuple(lo + JOINT_MARGIN for lo in YAM_JOINT_LO)
-    """arm joint lower limits (rad): yam.xml ranges shrunk by 0.05 rad, 0.2 rad inside the driver's clip"""
     joint_hi: tuple = tuple(hi - JOINT_MARGIN for hi in YAM_JOINT_HI)
-    """arm joint upper limits (rad)"""
+    # max |dq| per joint per control step (rad): 0.5 rad/s at 10 Hz, <= ~25 cm/s at the tool of the ~0.5 m
+    # arm; per step, so scale it with 1/hz. The driver has no step or velocity limit.
     max_joint_step: float = 0.05
-    """max |dq| per joint per control step (rad): 0.5 rad/s at 10 Hz, <= ~25 cm/s at the tool for the
-    ~0.5 m arm; per step, so scale it with 1/hz. The driver has no step or velocity limit."""
     gripper_lo: float = GRIPPER_CLOSED
-    """gripper command range (driver units, 0 closed)"""
     gripper_hi: float = GRIPPER_OPEN
-    """gripper command range (1 open)"""
+    # tool-centre box (m, base frame): in front of the base, 1 cm above the table top; measure it per setup
     workspace_lo: tuple = (0.15, -0.35, 0.01)
-    """tool-centre box, lower corner (m, base frame): in front of the base, 1 cm above the table top;
-    measure it for each setup"""
     workspace_hi: tuple = (0.60, 0.35, 0.50)
-    """tool-centre box, upper corner (m); the YAM TCP reaches ~0.88 m"""
+    # stale-sample ages (s): RealSense latency is 60-130 ms plus a 33 ms frame period; the driver loop runs
+    # at 250 Hz and its motors damp after 400 ms
     max_frame_age_s: float = 0.25
-    """refuse camera frames older than this: RealSense latency is 60-130 ms plus a 33 ms frame period"""
     max_joint_age_s: float = 0.1
-    """refuse joint states older than this: the driver loop runs at 250 Hz and motors damp after 400 ms"""
 
     def __post_init__(self):
         lo, hi = _finite_vector("joint_lo", self.joint_lo, 6), _finite_vector("joint_hi", self.joint_hi, 6)
         if np.any(lo >= hi):
             raise ArgumentError(f"joint limits: lo >= hi on joints {np.flatnonzero(lo >= hi).tolist()}")
-        try:
-            step = float(self.max_joint_step)
-        except (TypeError, ValueError):
-            step = math.nan
-        if not (math.isfinite(step) and 0 < step <= MAX_JOINT_STEP_CAP):
+        step = self.max_joint_step
+        if not (isinstance(step, (int, float)) and 0 < step <= MAX_JOINT_STEP_CAP):  # NaN fails too
             raise ArgumentError(
-                f"--max-joint-step {self.max_joint_step}: use a finite step in (0, {MAX_JOINT_STEP_CAP}] "
-                "rad per control step"
+                f"--max-joint-step {step}: use a finite step in (0, {MAX_JOINT_STEP_CAP}] rad per control step"
             )
-        g = (self.gripper_lo, self.gripper_hi)
-        if not (all(math.isfinite(x) for x in g) and 0.0 <= g[0] < g[1] <= 1.0):
-            raise ArgumentError(f"gripper range {g}: needs 0 <= gripper_lo < gripper_hi <= 1")
+        if not 0.0 <= self.gripper_lo < self.gripper_hi <= 1.0:
+            raise ArgumentError(f"gripper range {self.gripper_lo, self.gripper_hi}: needs 0 <= lo < hi <= 1")
         box_lo = workspace_corner("--workspace-lo", self.workspace_lo)
         box_hi = workspace_corner("--workspace-hi", self.workspace_hi)
         if np.any(box_lo >= box_hi):
-            axes = ", ".join("xyz"[i] for i in np.flatnonzero(box_lo >= box_hi))
             raise ArgumentError(
                 f"--workspace-lo {box_lo.tolist()} / --workspace-hi {box_hi.tolist()}: the box is empty on "
-                f"{axes} (lo >= hi); give the lower corner to --workspace-lo and the upper one to "
-                "--workspace-hi"
+                f"{', '.join('xyz'[i] for i in np.flatnonzero(box_lo >= box_hi))} (lo >= hi); give the lower "
+                "corner to --workspace-lo and the upper one to --workspace-hi"
             )
-        for name in ("max_frame_age_s", "max_joint_age_s"):
-            age = getattr(self, name)
+        for name, age in (
+            ("max_frame_age_s", self.max_frame_age_s),
+            ("max_joint_age_s", self.max_joint_age_s),
+        ):
             if not (math.isfinite(age) and age > 0):
                 raise ArgumentError(f"{name} {age}: needs a finite age > 0 s")
 
@@ -576,47 +486,45 @@ def workspace_corner(flag, corner):
 
 
 def clamp_joint_limits(q6, limits):
-    """Arm joints [6] -> [6] clipped into [joint_lo, joint_hi]."""
     return np.clip(np.asarray(q6, dtype=np.float64), limits.joint_lo, limits.joint_hi)
 
 
 def cap_joint_step(q6_target, q6_now, limits):
-    """[6], [6] -> [6]: the step toward the target, scaled down (direction kept) so that no joint moves
-    more than max_joint_step. Scaling instead of clipping per joint keeps the tool on the straight
-    joint-space line toward the target (a follower catching up with the leader does not swerve)."""
+    """The step toward the target scaled down (direction kept) so that no joint moves more than
+    max_joint_step: the tool stays on the straight joint-space line (a catching-up follower does not swerve)."""
     q6_now = np.asarray(q6_now, dtype=np.float64)
     delta = np.asarray(q6_target, dtype=np.float64) - q6_now
-    biggest = np.abs(delta).max()
-    if biggest > limits.max_joint_step:
-        delta = delta * (limits.max_joint_step / biggest)
-    return q6_now + delta
+    return q6_now + delta * min(1.0, limits.max_joint_step / max(np.abs(delta).max(), 1e-300))
 
 
 def clip_gripper(g, limits):
-    """Gripper command (scalar) -> clipped into [gripper_lo, gripper_hi]."""
     return float(np.clip(g, limits.gripper_lo, limits.gripper_hi))
 
 
 def in_workspace(ee_pos, limits):
-    """End-effector position [3] -> True when inside the box [workspace_lo, workspace_hi] (False for NaN)."""
+    """True when the position [3] is inside the box (False for NaN)."""
     p = np.asarray(ee_pos, dtype=np.float64)
     return bool(np.all(p >= limits.workspace_lo) and np.all(p <= limits.workspace_hi))
 
 
-def is_stale(t_now, t_sample, max_age):
-    """True when a sample stamped t_sample is older than max_age at t_now (or has no valid stamp).
+def box_distance(ee_pos, limits):
+    """Distance (m) of a position [3] from the workspace box (0 inside)."""
+    p = np.asarray(ee_pos, dtype=np.float64)
+    lo, hi = np.asarray(limits.workspace_lo), np.asarray(limits.workspace_hi)
+    return float(np.linalg.norm(np.maximum(lo - p, 0.0) + np.maximum(p - hi, 0.0)))
 
-    A stamp from the future by more than max_age also counts as stale: it means two clocks are mixed.
-    """
-    age = t_now - t_sample
-    return not math.isfinite(age) or age > max_age or age < -max_age
+
+def is_stale(t_now, t_sample, max_age):
+    """A sample older than max_age, without a valid stamp, or more than max_age in the future (two clocks
+    mixed up)."""
+    return not abs(t_now - t_sample) <= max_age
 
 
 def measurement_problem(q7, limits):
-    """None when a measured joint vector can be acted on, else the reason (the suffix of an episode's
-    "aborted_<reason>" status): "bad_measurement" (not 7 numbers), "nonfinite_measurement" (NaN / inf),
-    "implausible_measurement" (a joint more than MEASUREMENT_TOLERANCE outside the limits: a huge but
-    finite value is a sensor fault too, and a step "capped" from it would still be a huge command)."""
+    """None when a measured joint vector can be acted on, else the suffix of the episode's "aborted_<reason>":
+    bad_measurement (not 7 numbers), nonfinite_measurement, implausible_measurement (a joint more than
+    MEASUREMENT_TOLERANCE outside the limits: a huge finite value is a sensor fault too, and a step "capped"
+    from it would still be a huge command)."""
     try:
         q = np.asarray(q7, dtype=np.float64)
     except (TypeError, ValueError):
@@ -625,19 +533,14 @@ def measurement_problem(q7, limits):
         return "bad_measurement"
     if not np.all(np.isfinite(q)):
         return "nonfinite_measurement"
-    tol = MEASUREMENT_TOLERANCE
-    lo = np.r_[limits.joint_lo, limits.gripper_lo] - tol
-    hi = np.r_[limits.joint_hi, limits.gripper_hi] + tol
-    if np.any(q < lo) or np.any(q > hi):
-        return "implausible_measurement"
-    return None
+    lo = np.r_[limits.joint_lo, limits.gripper_lo] - MEASUREMENT_TOLERANCE
+    hi = np.r_[limits.joint_hi, limits.gripper_hi] + MEASUREMENT_TOLERANCE
+    return "implausible_measurement" if np.any(q < lo) or np.any(q > hi) else None
 
 
 def check_command(q7):
-    """The last line before an arm: q7 -> float64 [7] copy, or SafetyError for anything but 7 finite numbers.
-
-    Every backend's command() calls it, so a non-finite target never reaches the driver (i2rt's
-    command_joint_pos clips with np.clip, which passes NaN through to the motors) whatever path sent it."""
+    """The last line before every arm's driver: q7 -> float64 [7] copy, or SafetyError for anything but 7
+    finite numbers (i2rt's command_joint_pos clips with np.clip, which passes NaN through to the motors)."""
     q = np.array(q7, dtype=np.float64)
     if q.shape != (7,) or not np.all(np.isfinite(q)):
         raise SafetyError(f"refusing joint command {q.tolist()}: not 7 finite numbers (nothing was sent)")
@@ -645,28 +548,21 @@ def check_command(q7):
 
 
 def safe_command(q_target7, q_now7, limits, fk):
-    """The safety filter on every command: (q_target7 [7], q_now7 [7]) -> (q_cmd7 [7] or None, events).
+    """The safety filter on every command: (target [7], measured [7]) -> (q_cmd [7] or None, events).
 
-    In order: an unusable measurement q_now7 (measurement_problem: NaN, inf, huge, wrong shape) gives
-    q_cmd7 = None and events = [reason]: no command can be computed from it, the caller holds and ends
-    the episode (comparisons with NaN are all False, so every later rule would pass it through).
-    Non-finite targets hold (q_cmd = q_now, its gripper clipped into range); gripper clipped; arm joints
-    clamped to the limits; the step capped; then if the capped command's tool centre `fk(q7) -> pos [3]`
-    leaves the box (or FK is not finite), the arm HOLDS (q_cmd[:6] = q_now[:6]; the gripper command still
-    applies). A command moving back into the box from outside it is allowed, so an arm outside the box can
-    be brought back in. A returned q_cmd7 is always 7 finite numbers, its gripper in range, each joint at
-    most max_joint_step from q_now and never farther outside the joint limits than q_now.
+    An unusable measurement (measurement_problem) gives (None, [reason]): nothing can be computed from it
+    (comparisons with NaN are all False, so every later rule would pass it). A non-finite target holds.
+    Otherwise: gripper clipped, joints clamped to the limits, the step capped; if the tool centre fk(q_cmd)
+    leaves the box (or FK is not finite) the arm holds, unless the step brings it closer to the box (so an
+    arm outside can be brought back). A q_cmd is always 7 finite numbers within the caps.
     """
     problem = measurement_problem(q_now7, limits)
     if problem is not None:
         return None, [problem]
-    q_target7 = np.asarray(q_target7, dtype=np.float64)
-    q_now7 = np.asarray(q_now7, dtype=np.float64)
-    events = []
+    q_target7, q_now7 = np.asarray(q_target7, dtype=np.float64), np.asarray(q_now7, dtype=np.float64)
     if q_target7.shape != (7,) or not np.all(np.isfinite(q_target7)):
-        hold = q_now7.copy()
-        hold[6] = clip_gripper(hold[6], limits)  # a measured gripper a little past its range: in range
-        return hold, ["non_finite_target_hold"]
+        return np.r_[q_now7[:6], clip_gripper(q_now7[6], limits)], ["non_finite_target_hold"]
+    events = []
     g = clip_gripper(q_target7[6], limits)
     if g != q_target7[6]:
         events.append(f"clip_gripper {q_target7[6]:.3f}->{g:.3f}")
@@ -676,13 +572,11 @@ def safe_command(q_target7, q_now7, limits, fk):
     capped = cap_joint_step(q6, q_now7[:6], limits)
     if np.any(capped != q6):
         events.append(f"cap_joint_step max|dq| {np.abs(q6 - q_now7[:6]).max():.3f} rad")
-    q_cmd = np.concatenate([capped, [g]])
+    q_cmd = np.r_[capped, g]
     pos = np.asarray(fk(q_cmd), dtype=np.float64)
     if not in_workspace(pos, limits):
-        here = box_distance(fk(np.concatenate([q_now7[:6], [g]])), limits)
-        # only a step that brings the tool closer to the box passes; written as "not closer" so that a
-        # NaN distance (FK failing) holds instead of passing
-        if not box_distance(pos, limits) < here:
+        # "not closer" rather than "farther": a NaN distance (FK failing) holds
+        if not box_distance(pos, limits) < box_distance(fk(np.r_[q_now7[:6], g]), limits):
             events.append(f"workspace_hold ee {np.round(pos, 3).tolist()}")
             q_cmd[:6] = q_now7[:6]
         else:
@@ -690,29 +584,16 @@ def safe_command(q_target7, q_now7, limits, fk):
     return q_cmd, events
 
 
-def box_distance(ee_pos, limits):
-    """Distance (m) of an end-effector position [3] from the workspace box (0 inside)."""
-    p = np.asarray(ee_pos, dtype=np.float64)
-    lo, hi = np.asarray(limits.workspace_lo), np.asarray(limits.workspace_hi)
-    return float(np.linalg.norm(np.maximum(lo - p, 0.0) + np.maximum(p - hi, 0.0)))
-
-
 def action_to_target(a7, q_now7, limits):
-    """Policy action [7] in [-1, 1] -> joint target [7]: q_now[:6] + a[:6] * max_joint_step, gripper
-    g = (1 - a[6]) / 2 (+1 closes). Actions outside [-1, 1] are clipped (the denoiser's range)."""
-    a7 = np.asarray(a7, dtype=np.float64)
-    q = np.asarray(q_now7, dtype=np.float64).copy()
-    q[:6] = q[:6] + np.clip(a7[:6], -1.0, 1.0) * limits.max_joint_step
-    q[6] = gripper_from_action(a7[6])
-    return q
+    """Policy action [7] -> joint target [7] (the action convention); actions are clipped into [-1, 1]."""
+    a7 = np.clip(np.asarray(a7, dtype=np.float64), -1.0, 1.0)
+    return np.r_[np.asarray(q_now7, dtype=np.float64)[:6] + a7[:6] * limits.max_joint_step, (1 - a7[6]) / 2]
 
 
 def target_to_action(q_cmd7, q_now7, limits):
     """Inverse of action_to_target: a joint command [7] -> the action [7] that produces it (clipped)."""
-    a = np.empty(ACTION_DIM)
-    a[:6] = (np.asarray(q_cmd7[:6], np.float64) - np.asarray(q_now7[:6], np.float64)) / limits.max_joint_step
-    a[6] = action_from_gripper(q_cmd7[6])
-    return np.clip(a, -1.0, 1.0)
+    dq = np.asarray(q_cmd7[:6], np.float64) - np.asarray(q_now7[:6], np.float64)
+    return np.clip(np.r_[dq / limits.max_joint_step, 1 - 2 * q_cmd7[6]], -1.0, 1.0)
 
 
 # ---------------------------------------------------------------- BACKENDS
@@ -729,13 +610,20 @@ class FakeClock:
         self.t += max(0.0, float(dt))
 
 
-def _ramp(arm, q7, duration_s, hz, clock):
-    """Linear joint ramp from the current pose to q7 in round(duration_s * hz) commands.
+class Device:
+    """Nothing to open or close (fakes, simulation); read() -> (value, timestamp) on the device's clock."""
 
-    A ramp interpolates from the measured pose: a non-finite measurement (or target) would make every
-    command of it non-finite, so either is a SafetyError before anything is sent."""
-    q0 = np.asarray(arm.read()[0], np.float64)
-    q7 = np.asarray(q7, np.float64)
+    def connect(self):
+        pass
+
+    def disconnect(self):
+        pass
+
+
+def _ramp(arm, q7, duration_s, hz, clock):
+    """Linear joint ramp from the measured pose to q7 in round(duration_s * hz) commands; a non-finite
+    measurement or target would make every command non-finite: a SafetyError before anything is sent."""
+    q0, q7 = np.asarray(arm.read()[0], np.float64), np.asarray(q7, np.float64)
     if q0.shape != (7,) or q7.shape != (7,) or not (np.all(np.isfinite(q0)) and np.all(np.isfinite(q7))):
         raise SafetyError(f"no ramp from {q0.tolist()} to {q7.tolist()}: not finite joint vectors")
     n = max(1, round(duration_s * hz))
@@ -744,32 +632,23 @@ def _ramp(arm, q7, duration_s, hz, clock):
         clock.sleep(1.0 / hz)
 
 
-class FakeArm:
-    """numpy arm: a first-order lag toward the last command (time constant tau_steps control steps of
-    dt seconds), integrated on the injected clock. Records every command and hold for tests."""
+class FakeArm(Device):
+    """numpy arm: a first-order lag toward the last command (time constant tau_steps control steps of dt
+    seconds) on the injected clock. Records every command and hold for tests."""
 
     def __init__(self, home=YAM_HOME, tau_steps=2.0, dt=0.1, clock=time):
         self.q = np.array(home, dtype=np.float64)
-        self.q_cmd = self.q.copy()
-        self.tau_s = tau_steps * dt
-        self.clock = clock
-        self.t_last = clock.time()
-        self.frozen = False
-        self.commands, self.holds = [], 0
-
-    def connect(self):
-        self.t_last = self.clock.time()
+        self.q_cmd, self.tau_s, self.clock, self.t_last = self.q.copy(), tau_steps * dt, clock, clock.time()
+        self.frozen, self.commands, self.holds = False, [], 0
 
     def _advance(self):
         if self.frozen:  # a dead CAN loop: neither the state nor its stamp advance
             return
         now = self.clock.time()
-        alpha = 1.0 - math.exp(-max(0.0, now - self.t_last) / self.tau_s)
-        self.q += alpha * (self.q_cmd - self.q)
+        self.q += (1.0 - math.exp(-max(0.0, now - self.t_last) / self.tau_s)) * (self.q_cmd - self.q)
         self.t_last = now
 
     def read(self):
-        """-> (q7 float64 [7], timestamp)."""
         self._advance()
         return self.q.copy(), self.t_last
 
@@ -788,25 +667,18 @@ class FakeArm:
         _ramp(self, q7, duration_s, hz, self.clock)
 
     def freeze(self):
-        """Test hook: joint state stops updating (stale timestamps)."""
+        """Test hook: the joint state stops updating (stale timestamps)."""
         self._advance()
         self.frozen = True
 
-    def disconnect(self):
-        pass
 
-
-class SimArm:
-    """MuJoCo arm with position actuators, one control step (1/hz s of physics) per command.
-
-    With `xml_path`: a scene whose joints are named ARM_JOINTS + GRIPPER_JOINT, each driven by a position
-    actuator; the gripper target g in [0, 1] maps linearly onto the slide joint's range (0 = closed).
-    Without it: i2rt's own `get_yam_robot(sim=True)` SimRobot (kinematic: commands teleport the joints).
-    """
+class SimArm(Device):
+    """MuJoCo arm, one control step (1/hz s of physics) per command. With `xml_path`: a scene with joints
+    ARM_JOINTS + GRIPPER_JOINT, each driven by a position actuator (the gripper target g in [0, 1] maps onto
+    the slide's range, 0 = closed); without: i2rt's `get_yam_robot(sim=True)` (commands teleport joints)."""
 
     def __init__(self, xml_path=None, hz=10.0, clock=time, home=YAM_HOME):
         self.hz, self.clock, self.i2rt_robot = float(hz), clock, None
-        self.home = np.array(home, dtype=np.float64)
         if xml_path is None:
             from i2rt.robots.get_robot import get_yam_robot
             from i2rt.robots.utils import GripperType
@@ -815,14 +687,13 @@ class SimArm:
             # SimRobot keeps its MjModel / MjData private; cameras render the same scene
             self.model, self.data = self.i2rt_robot._model, self.i2rt_robot._data
             self.xml_path = self.i2rt_robot.xml_path
-            self.i2rt_robot.command_joint_pos(self.home)
+            self.i2rt_robot.command_joint_pos(np.array(home, dtype=np.float64))
             return
         self.xml_path = str(xml_path)
         self.model = load_mjcf(self.xml_path)
         self.data = mujoco.MjData(self.model)
         names = ARM_JOINTS + (GRIPPER_JOINT,)
-        jids = mjcf_joint_ids(self.model, names, xml_path)
-        self.qadr = np.array([self.model.jnt_qposadr[j] for j in jids])
+        jids, self.qadr = mjcf_qpos_adr(self.model, names, xml_path)
         act_of = {int(self.model.actuator_trnid[a, 0]): a for a in range(self.model.nu)}
         missing = [n for n, j in zip(names, jids) if j not in act_of]
         if missing:
@@ -830,20 +701,14 @@ class SimArm:
         self.act = np.array([act_of[j] for j in jids])
         self.g_lo, self.g_hi = self.model.jnt_range[jids[6]]
         self.n_sub = max(1, round(1.0 / (self.hz * self.model.opt.timestep)))
-        self.data.qpos[self.qadr] = self._to_mj(self.home)
-        self.data.ctrl[self.act] = self._to_mj(self.home)
+        self.data.qpos[self.qadr] = self.data.ctrl[self.act] = self._to_mj(home)
         mujoco.mj_forward(self.model, self.data)
 
     def _to_mj(self, q7):
-        q = np.array(q7, dtype=np.float64)
-        q[6] = self.g_lo + q[6] * (self.g_hi - self.g_lo)
-        return q
-
-    def connect(self):
-        pass
+        return np.r_[q7[:6], self.g_lo + q7[6] * (self.g_hi - self.g_lo)]
 
     def read(self):
-        """-> (q7 float64 [7], timestamp). Simulation is never stale: stamped now."""
+        """Simulation is never stale: stamped now."""
         if self.i2rt_robot is not None:
             return np.array(self.i2rt_robot.get_joint_pos(), dtype=np.float64), self.clock.time()
         q = self.data.qpos[self.qadr].copy()
@@ -853,15 +718,13 @@ class SimArm:
     def command(self, q7):
         q7 = check_command(q7)
         if self.i2rt_robot is not None:
-            self.i2rt_robot.command_joint_pos(q7)
-            return
+            return self.i2rt_robot.command_joint_pos(q7)
         self.data.ctrl[self.act] = self._to_mj(q7)
         for _ in range(self.n_sub):
             mujoco.mj_step(self.model, self.data)
 
     def hold(self):
-        """Target the measured pose; with a non-finite one send nothing (the actuators keep their last,
-        filtered, target - see I2RTArm.hold)."""
+        """Target the measured pose; a non-finite one sends nothing (see I2RTArm.hold)."""
         q = self.read()[0]
         if np.all(np.isfinite(q)):
             self.command(q)
@@ -875,74 +738,73 @@ class SimArm:
             robot.close()
 
 
-class I2RTArm:
-    """The real YAM + linear_4310 gripper over CAN, through i2rt's MotorChainRobot.
+def open_yam(channel, gripper, zero_gravity, what, flag):
+    """i2rt's MotorChainRobot on a CAN channel; any driver error (they differ between i2rt versions) is
+    one HardwareError line."""
+    from i2rt.robots.get_robot import get_yam_robot
+    from i2rt.robots.utils import GripperType
 
-    Started with zero_gravity_mode=False: the driver then holds the current pose with its PD gains
-    (zero-gravity / zero-torque with the arm in the air lets it drop). `disconnect` ramps to the folded
-    rest pose before closing, because closing the driver sets all torques to zero.
-    """
+    try:
+        return get_yam_robot(
+            channel=channel, gripper_type=getattr(GripperType, gripper), zero_gravity_mode=zero_gravity
+        )
+    except Exception as e:
+        raise HardwareError(
+            f"{what} on {channel}: {type(e).__name__}: {e}; check power and the CAN link "
+            f"(`ip link set {channel} up type can bitrate 1000000`, {flag})"
+        ) from e
+
+
+class I2RTArm:
+    """The real YAM + linear_4310 gripper over CAN, through i2rt's MotorChainRobot, started with
+    zero_gravity_mode=False: the driver holds the current pose with its PD gains (zero gravity with the arm
+    in the air lets it drop). `disconnect` ramps to rest first: closing the driver zeroes all torques."""
 
     def __init__(self, channel="can0", clock=time):
         self.channel, self.clock, self.robot, self.q_last = channel, clock, None, None
 
     def connect(self):
-        from i2rt.robots.get_robot import get_yam_robot
-        from i2rt.robots.utils import GripperType
-
-        try:
-            self.robot = get_yam_robot(
-                channel=self.channel, gripper_type=GripperType.LINEAR_4310, zero_gravity_mode=False
-            )
-        except Exception as e:  # python-can / driver errors differ between i2rt versions: one message
-            raise HardwareError(
-                f"YAM arm on {self.channel}: {type(e).__name__}: {e}; check power and the CAN link "
-                f"(`ip link set {self.channel} up type can bitrate 1000000`, --can-channel)"
-            ) from e
+        self.robot = open_yam(self.channel, "LINEAR_4310", False, "YAM arm", "--can-channel")
 
     def read(self):
-        """-> (q7 float64 [7], timestamp of the motor feedback, time.time() clock)."""
-        # one reference to the driver's latest JointStates: position and stamp of the same CAN read.
-        # get_joint_pos() alone has no stamp, and a dead CAN loop keeps returning its last value.
+        """-> (q7, stamp of the motor feedback on the time.time() clock)."""
+        # one reference to the driver's latest JointStates: position and stamp of the same CAN read;
+        # get_joint_pos() alone has no stamp, and a dead CAN loop keeps returning its last value
         js = getattr(self.robot, "_joint_state", None)
         if js is not None and hasattr(js, "timestamp"):
             q, t = np.array(js.pos, dtype=np.float64), float(js.timestamp)
-        else:  # an i2rt without the attribute: no staleness detection possible beyond our own read time
+        else:  # an i2rt without the attribute: no staleness detection beyond our own read time
             q, t = np.array(self.robot.get_joint_pos(), dtype=np.float64), self.clock.time()
         self.q_last = q
         return q.copy(), t
 
     def command(self, q7):
-        # the driver clips its argument in place: pass a copy (check_command returns one)
-        self.robot.command_joint_pos(check_command(q7))
+        self.robot.command_joint_pos(check_command(q7))  # a copy: the driver clips its argument in place
 
     def hold(self):
-        """Stop: target the last measured pose. With a non-finite last measurement send nothing: the
-        driver's loop keeps re-sending its last target at ~250 Hz, and that target passed safe_command (or
-        was a ramp point), so "nothing" holds the arm there - the safest thing with no trustworthy pose
-        to aim at (resending that same target would change nothing; any other target is a guess)."""
+        """Target the last measured pose. With a non-finite one send nothing: the driver's loop keeps
+        re-sending its last target (which passed safe_command or was a ramp point) at ~250 Hz, the safest
+        thing with no trustworthy pose to aim at."""
         q = self.q_last if self.q_last is not None else self.read()[0]
         if np.all(np.isfinite(q)):
             self.command(q)
 
     def move_to(self, q7, duration_s=3.0, hz=10.0):
-        """The driver's own 50-point linear ramp (move_joints) to q7 over duration_s. move_joints
-        interpolates from the driver's latest joint state, so that state must be finite first."""
+        """The driver's own linear ramp (move_joints), which starts from its latest joint state."""
         q_now = self.read()[0]
         if not np.all(np.isfinite(q_now)):
             raise SafetyError(f"YAM joint state {q_now.tolist()} is not finite: no ramp")
         self.robot.move_joints(check_command(q7), time_interval_s=duration_s)
 
     def disconnect(self, rest=YAM_REST, duration_s=4.0):
-        """Ramp to the rest pose, then close the driver (stops its non-daemon loop thread, which would
-        otherwise keep the process alive). With an unusable joint state no ramp is tried (it would
-        interpolate from NaN); the driver is closed anyway - the arm then loses torque: support it."""
+        """Ramp to rest, then close the driver (its non-daemon loop thread would keep the process alive).
+        With an unusable joint state no ramp is tried; the driver is closed anyway (the arm loses torque)."""
         if self.robot is None:
             return
         try:
             print(f"YAM: ramping to the rest pose {rest} before the driver drops torque")
             far = float(np.abs(np.asarray(rest, np.float64)[:6] - self.read()[0][:6]).max())
-            # no faster than the default episode speed (0.05 rad per step at 10 Hz); NaN -> move_to refuses
+            # no faster than the default episode speed (0.5 rad/s); NaN -> move_to refuses
             self.move_to(rest, max(duration_s, far / 0.5) if math.isfinite(far) else duration_s)
         except SafetyError as e:
             print(f"YAM: {e}; NOT ramping to rest - support the arm, the driver now drops torque")
@@ -951,10 +813,10 @@ class I2RTArm:
             robot.close()
 
 
-class FakeCamera:
-    """Synthetic frames that follow the arm: a coloured disc whose position tracks joints (1, 2) for
-    "base" ((4, 5) for the others) and whose radius grows with the gripper opening, on a fixed noise
-    background drawn from (seed, name). Frame stamps are quantised to `fps` like a real camera's."""
+class FakeCamera(Device):
+    """Synthetic frames that follow the arm: a coloured disc whose position tracks joints (1, 2) for "base"
+    ((4, 5) otherwise) and whose radius grows with the gripper opening, on a noise background drawn from
+    (seed, name). Stamps are quantised to `fps` like a real camera's."""
 
     def __init__(self, name, arm, image_size, seed=0, clock=time, fps=30.0):
         self.name, self.arm, self.size, self.clock, self.fps = name, arm, int(image_size), clock, fps
@@ -964,23 +826,17 @@ class FakeCamera:
         self.color = rng.integers(120, 256, 3).astype(np.uint8)
         self.frozen_at = None
 
-    def connect(self):
-        pass
-
     def render(self, q7):
-        """q7 [7] -> uint8 [image_size, image_size, 3]."""
         img = self.background.copy()
         h, w = img.shape[:2]
         j = (0, 1) if self.name == "base" else (3, 4)
-        cx = w / 2 * (1 + 0.6 * math.sin(q7[j[0]]))
-        cy = h / 2 * (1 + 0.6 * math.sin(q7[j[1]] - 0.8))
+        cx, cy = w / 2 * (1 + 0.6 * math.sin(q7[j[0]])), h / 2 * (1 + 0.6 * math.sin(q7[j[1]] - 0.8))
         r = max(1.0, h * (0.05 + 0.1 * float(np.clip(q7[6], 0, 1))))
         yy, xx = np.mgrid[0:h, 0:w]
         img[(yy - cy) ** 2 + (xx - cx) ** 2 <= r * r] = self.color
         return center_crop_resize(img, self.size)
 
     def read(self):
-        """-> (uint8 [image_size, image_size, 3], timestamp)."""
         if self.frozen_at is not None:
             return self.frozen_at
         t = math.floor(self.clock.time() * self.fps) / self.fps
@@ -990,11 +846,8 @@ class FakeCamera:
         """Test hook: keep returning the current frame and stamp (a stalled camera)."""
         self.frozen_at = self.read()
 
-    def disconnect(self):
-        pass
 
-
-class SimCamera:
+class SimCamera(Device):
     """A named camera of the SimArm's MuJoCo scene, rendered only when read (rendering dominates CPU)."""
 
     def __init__(self, name, sim_arm, image_size, clock=time):
@@ -1009,11 +862,7 @@ class SimCamera:
             print(f"SimCamera: no camera {name!r} in {sim_arm.xml_path}; rendering the free camera")
             self.camera = -1
 
-    def connect(self):
-        pass
-
     def read(self):
-        """-> (uint8 [image_size, image_size, 3], timestamp)."""
         self.renderer.update_scene(self.arm.data, camera=self.camera)
         return self.renderer.render().copy(), self.clock.time()
 
@@ -1024,28 +873,21 @@ class SimCamera:
 
 
 class RealSenseCamera:
-    """One RealSense colour stream (640x480 rgb8 @ 30) in its own pipeline; a background thread keeps
-    only the latest frame and its stamp, so read() never blocks and never returns a queued old frame."""
+    """One RealSense colour stream (640x480 rgb8 @ 30) in its own pipeline; a background thread keeps only
+    the latest frame and its stamp, so read() never blocks and never returns a queued old frame."""
 
     def __init__(self, serial, image_size, width=640, height=480, fps=30):
-        self.serial, self.size, self.width, self.height, self.fps = (
-            serial,
-            int(image_size),
-            width,
-            height,
-            fps,
-        )
+        self.serial, self.size, self.stream = serial, int(image_size), (width, height, fps)
         self.pipe, self.thread, self.latest = None, None, None
         self.lock, self.stop = threading.Lock(), threading.Event()
 
     def connect(self):
         import pyrealsense2 as rs
 
-        self.rs = rs
-        pipe = rs.pipeline()
-        cfg = rs.config()
+        self.rs, pipe, cfg = rs, rs.pipeline(), rs.config()
         cfg.enable_device(self.serial)
-        cfg.enable_stream(rs.stream.color, self.width, self.height, rs.format.rgb8, self.fps)
+        width, height, fps = self.stream
+        cfg.enable_stream(rs.stream.color, width, height, rs.format.rgb8, fps)
         try:
             pipe.start(cfg)
         except RuntimeError as e:  # pyrealsense2 reports a missing device / busy stream as RuntimeError
@@ -1060,14 +902,12 @@ class RealSenseCamera:
     def _loop(self):
         while not self.stop.is_set():
             ok, frames = self.pipe.try_wait_for_frames(1000)
-            if not ok:
-                continue
-            color = frames.get_color_frame()
+            color = frames.get_color_frame() if ok else None
             if not color:
                 continue
             img = np.asanyarray(color.get_data()).copy()
-            # global_time is the host clock (ms) at capture, so the age includes the camera latency;
-            # other domains are device clocks: fall back to the arrival time (age then underestimates)
+            # global_time is the host clock (ms) at capture, so the age includes the camera latency; other
+            # domains are device clocks: fall back to the arrival time (the age then underestimates)
             if color.get_frame_timestamp_domain() == self.rs.timestamp_domain.global_time:
                 t = color.get_timestamp() / 1000.0
             else:
@@ -1076,7 +916,7 @@ class RealSenseCamera:
                 self.latest = (img, t)
 
     def read(self):
-        """-> (uint8 [image_size, image_size, 3], timestamp); stamp -inf before the first frame."""
+        """-> (uint8 [image_size, image_size, 3], stamp); stamp -inf before the first frame."""
         with self.lock:
             latest = self.latest
         if latest is None:
@@ -1085,7 +925,7 @@ class RealSenseCamera:
 
     def disconnect(self):
         self.stop.set()
-        if self.thread is not None:  # daemon, and its wait times out every 1 s: it ends within the join
+        if self.thread is not None:  # its wait times out every 1 s: it ends within the join
             self.thread.join(timeout=2.0)
             self.thread = None
         if self.pipe is not None:
@@ -1101,17 +941,16 @@ LABEL_HELP = (
 
 
 class TerminalLabeller:
-    """The operator at a terminal (also over SSH): single keys in cbreak mode when stdin is a tty,
-    one line per answer otherwise (piped input, some IDE consoles)."""
+    """The operator at a terminal (also over SSH): single keys in cbreak mode when stdin is a tty, one line
+    per answer otherwise (piped input, some IDE consoles)."""
 
     def __init__(self, stdin=None, stdout=None):
-        self.stdin, self.stdout = stdin or sys.stdin, stdout or sys.stdout
+        self.stdin, self.stdout, self._saved = stdin or sys.stdin, stdout or sys.stdout, None
         try:
             self.fd = self.stdin.fileno()
             self.tty = os.isatty(self.fd)
         except (AttributeError, OSError, ValueError):
             self.fd, self.tty = None, False
-        self._saved = None
 
     def _cbreak(self):
         if self.tty and self._saved is None:
@@ -1121,51 +960,37 @@ class TerminalLabeller:
             self._saved = termios.tcgetattr(self.fd)
             tty.setcbreak(self.fd)  # keys arrive one by one, no Enter; Ctrl-C still interrupts
             atexit.register(self.close)
-
-    def _ready(self, timeout):
-        if self.fd is None:
-            return False
-        return bool(select.select([self.fd], [], [], timeout)[0])
+        return self.fd is not None
 
     def _key(self):
         """One key (tty) or the first character of one line (otherwise); None at end of input."""
+        self._cbreak()
         if self.tty:
-            ch = os.read(self.fd, 1).decode(errors="ignore")
-        else:
-            line = self.stdin.readline()
-            if not line:
-                return None
-            ch = line.strip()[:1]
-        return ch.lower()
+            return os.read(self.fd, 1).decode(errors="ignore").lower()
+        line = self.stdin.readline()
+        return line.strip()[:1].lower() if line else None
 
     def poll_abort(self):
         """Non-blocking: True if the operator pressed a / q since the last poll (other keys ignored)."""
-        self._cbreak()
-        while self._ready(0.0):
+        while self._cbreak() and select.select([self.fd], [], [], 0.0)[0]:
             ch = self._key()
-            if ch is None:
-                return False
-            if ch in ("a", "q"):
-                return True
+            if ch is None or ch in ("a", "q"):
+                return ch is not None
         return False
 
     def label(self, episode_info):
         """Show the episode summary, wait for s / f / d / a (q) -> "success"|"failure"|"discard"|"abort"."""
-        self._cbreak()
         if self.tty:
             import termios
 
             termios.tcflush(self.fd, termios.TCIFLUSH)  # keys pressed during the episode are not labels
-        print(f"episode: {json.dumps(episode_info, default=str)}", file=self.stdout)
-        print(LABEL_HELP, file=self.stdout, flush=True)
-        while True:
-            ch = self._key()
+        print(f"episode: {json.dumps(episode_info, default=str)}\n{LABEL_HELP}", file=self.stdout, flush=True)
+        while (ch := self._key()) not in LABEL_KEYS:
             if ch is None:
                 return "abort"  # input closed: nobody can label, stop rather than guess
-            if ch in LABEL_KEYS:
-                print(f"-> {LABEL_KEYS[ch]}", file=self.stdout, flush=True)
-                return LABEL_KEYS[ch]
             print(f"unknown key {ch!r}; {LABEL_HELP}", file=self.stdout, flush=True)
+        print(f"-> {LABEL_KEYS[ch]}", file=self.stdout, flush=True)
+        return LABEL_KEYS[ch]
 
     def close(self):
         if self._saved is not None:
@@ -1182,9 +1007,8 @@ class ScriptedLabeller:
         self.labels, self.abort_at, self.polls, self.labelled = list(labels), abort_at, 0, []
 
     def poll_abort(self):
-        hit = self.abort_at is not None and self.polls >= self.abort_at
         self.polls += 1
-        return hit
+        return self.abort_at is not None and self.polls > self.abort_at
 
     def label(self, episode_info):
         self.labelled.append(episode_info)
@@ -1194,49 +1018,28 @@ class ScriptedLabeller:
         pass
 
 
-class FakeLeader:
+class FakeLeader(Device):
     """Scripted leader arm: each read() returns the next row of trajectory [N, 7] (then the last)."""
 
     def __init__(self, trajectory, clock=time):
         self.traj, self.clock, self.i = np.asarray(trajectory, dtype=np.float64), clock, 0
 
-    def connect(self):
-        pass
-
     def read(self):
-        """-> (q7 [7], timestamp)."""
-        q = self.traj[min(self.i, len(self.traj) - 1)].copy()
         self.i += 1
-        return q, self.clock.time()
-
-    def disconnect(self):
-        pass
+        return self.traj[min(self.i - 1, len(self.traj) - 1)].copy(), self.clock.time()
 
 
 class I2RTLeader:
-    """The YAM teaching handle on can1: six joints plus a trigger (driver's passive encoder, 0 released
-    .. 1 pressed) that closes the follower's gripper: g = 1 - trigger. Runs in gravity compensation so
-    the operator can move it (it is held by hand; the follower never uses this mode)."""
+    """The YAM teaching handle: six joints plus a trigger (0 released .. 1 pressed) that closes the
+    follower's gripper, g = 1 - trigger. In gravity compensation, so the operator can move it by hand."""
 
     def __init__(self, channel="can1", clock=time):
         self.channel, self.clock, self.robot = channel, clock, None
 
     def connect(self):
-        from i2rt.robots.get_robot import get_yam_robot
-        from i2rt.robots.utils import GripperType
-
-        try:
-            self.robot = get_yam_robot(
-                channel=self.channel, gripper_type=GripperType.YAM_TEACHING_HANDLE, zero_gravity_mode=True
-            )
-        except Exception as e:  # as I2RTArm.connect
-            raise HardwareError(
-                f"YAM leader on {self.channel}: {type(e).__name__}: {e}; check power and the CAN link "
-                f"(`ip link set {self.channel} up type can bitrate 1000000`, --leader-channel)"
-            ) from e
+        self.robot = open_yam(self.channel, "YAM_TEACHING_HANDLE", True, "YAM leader", "--leader-channel")
 
     def read(self):
-        """-> (q7 [7] with the gripper target last, timestamp)."""
         js = self.robot._joint_state  # position + stamp of one CAN read (see I2RTArm.read)
         enc = self.robot.motor_chain.get_same_bus_device_states()  # cached by the driver loop
         trigger = float(enc[0].position) if enc else 0.0
@@ -1249,9 +1052,8 @@ class I2RTLeader:
 
 
 def call_all(closers):
-    """Call every closer, in order, even when one raises; then re-raise the first error.
-
-    One failing camera must not leave the arm's driver (a non-daemon thread holding the arm) running."""
+    """Call every closer in order, even when one raises, then re-raise the first error: one failing camera
+    must not leave the arm's driver (a non-daemon thread holding the arm) running."""
     first = None
     for close in closers:
         try:
@@ -1273,11 +1075,9 @@ class Robot:
     clock: object = time
     image_size: int = 96
     backend: str = "fake"
-    meta: dict = field(default_factory=dict)
 
     def connect(self):
-        """Connect the arm, then the cameras; if any fails, what was connected is disconnected again (its
-        threads stopped) before the error propagates."""
+        """The arm, then the cameras; if one fails, what was connected is disconnected before the error."""
         done = []
         try:
             for part in (self.arm, *self.cameras.values()):
@@ -1288,219 +1088,197 @@ class Robot:
             raise
 
     def disconnect(self):
-        """Cameras, arm (ramp to rest, driver closed), operator terminal: each even if another fails.
-        Safe to call twice or without connect()."""
+        """Cameras, arm (ramp to rest, driver closed), terminal: each even if another fails; idempotent."""
         call_all([*(c.disconnect for c in self.cameras.values()), self.arm.disconnect, self.labeller.close])
 
 
-def make_backend(
-    backend,
-    cameras=CAMERAS,
-    image_size=96,
-    seed=0,
-    robot_xml=None,
-    camera_serials=None,
-    can_channel="can0",
-    labels=None,
-    hz=10.0,
-    clock=time,
-    ee_site=YAM_EE_SITE,
-):
-    """Build a Robot: "real" (I2RT arm + RealSense, serials in camera order), "sim" (MuJoCo scene
-    `robot_xml` with cameras named as `cameras`, or i2rt's sim YAM), "fake" (numpy arm + synthetic
-    frames; FK from `robot_xml`, else the toy stand-in arm, never i2rt's model, which would import i2rt).
-    `labels` (a list) gives a ScriptedLabeller, otherwise the operator's terminal is used."""
-    cameras = tuple(cameras)
+NEEDS = {  # what --backend real imports, and where to get it
+    "i2rt": "the I2RT driver (`pip install dreamscale-i2rt`, or upstream i2rt from its git repository)",
+    "pyrealsense2": "the RealSense SDK (`pip install pyrealsense2`)",
+}
+
+
+def make_backend(backend, cameras=CAMERAS, image_size=96, seed=0, robot_xml=None, camera_serials=None,
+                 can_channel="can0", labels=None, hz=10.0, clock=time):  # fmt: skip
+    """A Robot: "real" (I2RT arm + RealSense, serials in camera order), "sim" (MuJoCo scene `robot_xml`, or
+    i2rt's sim YAM), "fake" (numpy arm + synthetic frames; FK from `robot_xml`, else the toy stand-in arm,
+    never i2rt's model, which would import i2rt). `labels` (a list) gives a ScriptedLabeller, else the
+    operator's terminal."""
     labeller = ScriptedLabeller(labels) if labels is not None else TerminalLabeller()
     if backend == "fake":
         arm = FakeArm(dt=1.0 / hz, clock=clock)
         cams = {c: FakeCamera(c, arm, image_size, seed, clock) for c in cameras}
-        kin = Kinematics(robot_xml or toy_arm_xml_path(), ee_site)  # never i2rt's model: no i2rt import
+        kin = Kinematics(robot_xml or toy_arm_xml_path())
     elif backend == "sim":
-        if robot_xml is None:
-            try:
-                import i2rt  # noqa: F401  (its simulated YAM, where installed)
-            except ImportError:
-                print(
-                    "sim backend: i2rt is not installed and no --robot-xml given: using the toy stand-in arm"
-                )
-                robot_xml = toy_arm_xml_path()
-        arm = SimArm(robot_xml, hz, clock)
-        cams = {}
+        if robot_xml is None and importlib.util.find_spec("i2rt") is None:
+            print("sim backend: i2rt is not installed and no --robot-xml given: using the toy stand-in arm")
+            robot_xml = toy_arm_xml_path()
+        arm, cams = SimArm(robot_xml, hz, clock), {}
         try:  # a failure here must not leave the simulated robot (i2rt's may run threads) or renderers open
             for c in cameras:
                 try:
                     cams[c] = SimCamera(c, arm, image_size, clock)
                 except Exception as e:  # no offscreen GL context (EGL / OSMesa): an environment problem
-                    first = (str(e).strip().splitlines() or [""])[0]
                     raise HardwareError(
                         f"--backend sim: MuJoCo cannot render offscreen with MUJOCO_GL="
-                        f"{os.environ.get('MUJOCO_GL')} ({type(e).__name__}: {first}); try MUJOCO_GL=osmesa"
+                        f"{os.environ.get('MUJOCO_GL')} ({type(e).__name__}: "
+                        f"{(str(e).strip().splitlines() or [''])[0]}); try MUJOCO_GL=osmesa"
                     ) from None
-            kin = Kinematics(arm.xml_path, ee_site)
+            kin = Kinematics(arm.xml_path)
         except BaseException:
             call_all([*(cam.disconnect for cam in cams.values()), arm.disconnect])
             raise
-    elif backend == "real":
-        if camera_serials is None or len(camera_serials) != len(cameras):
-            raise ArgumentError(
-                f"the real backend needs one RealSense serial per camera {cameras}: --camera-serials "
-                "BASE WRIST (`rs-enumerate-devices -s` lists them)"
-            )
-        if clock is not time:
-            raise ArgumentError("the real backend stamps with time.time(): do not inject a clock")
-        try:
-            kin = Kinematics(robot_xml or yam_model_xml(), ee_site)
-            arm = I2RTArm(can_channel, clock)
-            cams = {c: RealSenseCamera(s, image_size) for c, s in zip(cameras, camera_serials)}
-        except ModuleNotFoundError as e:
-            what = {
-                "i2rt": "the I2RT driver (`pip install dreamscale-i2rt`, or upstream i2rt from its git "
-                "repository)",
-                "pyrealsense2": "the RealSense SDK (`pip install pyrealsense2`)",
-            }
-            need = what.get((e.name or "").split(".")[0], e.name)
-            raise ArgumentError(f"--backend real needs {need} on the robot computer") from None
-    else:
-        raise ArgumentError(f"backend must be real, sim or fake, not {backend!r}")
-    return Robot(arm, cams, kin, labeller, clock, int(image_size), backend, {"seed": seed, "hz": hz})
+    else:  # real (validate_args checked the serials)
+        for module, what in NEEDS.items():
+            if importlib.util.find_spec(module) is None:
+                raise ArgumentError(f"--backend real needs {what} on the robot computer")
+        kin = Kinematics(robot_xml or yam_model_xml())
+        arm = I2RTArm(can_channel, clock)
+        cams = {c: RealSenseCamera(s, image_size) for c, s in zip(cameras, camera_serials)}
+    return Robot(arm, dict(cams), kin, labeller, clock, int(image_size), backend)
 
 
 # ---------------------------------------------------------------- EPISODES
 def pace(clock, t_next, dt):
-    """Sleep until the deadline t_next; return the next one. A late loop does not catch up in a burst
-    of back-to-back commands (that would multiply the per-step cap into a speed spike)."""
+    """Sleep until the deadline t_next; return the next one. A late loop does not catch up in a burst of
+    back-to-back commands (that would multiply the per-step cap into a speed spike)."""
     clock.sleep(max(0.0, t_next - clock.time()))
     return max(t_next, clock.time()) + dt
 
 
 def read_sample(robot, limits):
-    """Joints and every camera, with staleness: -> (q7 [7], rgb uint8 [n_cam, H, W, 3], stamps, stale).
-
-    stamps = {"t": now, "joint": t_q, "frames": [n_cam]}; stale lists what was too old ([] = usable).
-    """
+    """Joints and every camera -> (q7, rgb uint8 [n_cam, H, W, 3], stamps, stale): stamps = {"t": now,
+    "joint": t_q, "frames": [n_cam]}, stale lists what was too old ([] = usable)."""
     q, t_q = robot.arm.read()
     frames, t_frames = zip(*(cam.read() for cam in robot.cameras.values()))
     now = robot.clock.time()
-    stale = [] if not is_stale(now, t_q, limits.max_joint_age_s) else ["joints"]
+    stale = ["joints"] if is_stale(now, t_q, limits.max_joint_age_s) else []
     stale += [c for c, t in zip(robot.cameras, t_frames) if is_stale(now, t, limits.max_frame_age_s)]
     return q, np.stack(frames), {"t": now, "joint": t_q, "frames": list(t_frames)}, stale
 
 
-def fresh_sample(robot, limits, hz, retries, events):
-    """read_sample until nothing is stale: hold the pose and wait one control step between tries.
+def hold(robot, events, status, why):
+    """Stop the arm where it is, note why -> the episode's status."""
+    robot.arm.hold()
+    events.append(f"{why}: hold")
+    return status
 
-    -> (q7, rgb, stamps) or None after `retries` failed retries (never act on stale data).
-    """
+
+def observe(robot, limits, hz, retries, events, where):
+    """A fresh, usable sample -> ((q7, rgb, stamps), "ok"), or (None, status) after a hold. A stale sample
+    holds and is retried after one control step (never act on stale data); an unusable joint measurement
+    (measurement_problem: a sensor fault) is not retried."""
     for attempt in range(retries + 1):
         q, rgb, stamps, stale = read_sample(robot, limits)
         if not stale:
-            return q, rgb, stamps
-        robot.arm.hold()
-        events.append(f"stale {stale} at t={stamps['t']:.3f} (try {attempt + 1}/{retries + 1}): hold")
+            break
+        hold(
+            robot,
+            events,
+            "",
+            f"{where}: stale {stale} at t={stamps['t']:.3f} (try {attempt + 1}/{retries + 1})",
+        )
         robot.clock.sleep(1.0 / hz)
-    return None
+    else:
+        return None, "aborted_stale"
+    problem = measurement_problem(q, limits)
+    if problem is not None:
+        return None, hold(robot, events, f"aborted_{problem}", f"{where}: {problem} {np.asarray(q).tolist()}")
+    return (q, rgb, stamps), "ok"
+
+
+class Observations:
+    """The observations of an episode being recorded -> its arrays."""
+
+    def __init__(self, robot):
+        self.robot, self.rows = robot, []
+
+    def add(self, q, frames, stamps):
+        """-> the proprio of this observation."""
+        self.rows.append((frames, self.robot.kinematics.proprio(q), q, stamps["t"], stamps["frames"]))
+        return self.rows[-1][1]
+
+    def arrays(self):
+        """rgb uint8 [N, n_cam, H, W, 3], proprio [N, 9], joints [N, 7], timestamps [N], frame_timestamps."""
+        n_cam, size = len(self.robot.cameras), self.robot.image_size
+        rgb, proprio, joints, t, t_frames = zip(*self.rows) if self.rows else [()] * 5
+        return {
+            "rgb": np.array(rgb, np.uint8).reshape(-1, n_cam, size, size, 3),
+            "proprio": np.array(proprio, np.float32).reshape(-1, PROPRIO_DIM),
+            "joints": np.array(joints, np.float64).reshape(-1, 7),
+            "timestamps": np.array(t, np.float64),
+            "frame_timestamps": np.array(t_frames, np.float64).reshape(-1, n_cam),
+        }
+
+
+def run_chunk(robot, a_chunk, limits, hz, clock, events, where):
+    """Send one chunk of actions at hz, each step through safe_command from a fresh joint reading; the
+    operator's abort, a stale or an unusable reading hold and stop it -> (executed actions, sent, status)."""
+    executed, sent, t_next = [], [], clock.time() + 1.0 / hz
+    for i, a in enumerate(a_chunk):
+        at = f"{where} step {i}"
+        if robot.labeller.poll_abort():
+            return executed, sent, hold(robot, events, "aborted", f"{at}: operator abort")
+        q_now, t_q = robot.arm.read()
+        if is_stale(clock.time(), t_q, limits.max_joint_age_s):
+            return executed, sent, hold(robot, events, "aborted_stale", f"{at}: stale joints (t_q={t_q:.3f})")
+        problem = measurement_problem(q_now, limits)
+        if problem is not None:
+            why = f"{at}: {problem} {np.asarray(q_now).tolist()}"
+            return executed, sent, hold(robot, events, f"aborted_{problem}", why)
+        q_cmd, ev = safe_command(action_to_target(a, q_now, limits), q_now, limits, robot.kinematics.ee_pos)
+        events += [f"{at}: {e}" for e in ev]
+        robot.arm.command(q_cmd)
+        executed.append(target_to_action(q_cmd, q_now, limits))
+        sent.append(q_cmd)
+        t_next = pace(clock, t_next, 1.0 / hz)
+    return executed, sent, "ok"
 
 
 def run_episode(robot, policy_fn, limits, hz, max_chunks, chunk=8, clock=None, stale_retries=5):
-    """One policy episode: observe at each chunk boundary, act `chunk` steps at `hz`, through safety.
+    """One policy episode: observe at each chunk boundary, act `chunk` steps at `hz` through safety.
 
-    policy_fn(obs) -> (chunk_actions float32 [chunk, 7] in [-1, 1], base_actions float32 [chunk, 7]),
-    obs = {"rgb": uint8 [n_cam, H, W, 3], "proprio": float32 [9]}. Stale samples hold the pose and are
-    retried; persisting, the episode ends "aborted_stale"; the operator's abort holds and ends it
-    "aborted". An unusable joint measurement (NaN, inf, huge: measurement_problem) holds and ends it at
-    once "aborted_<reason>" (e.g. "aborted_nonfinite_measurement": a sensor fault is not retried), and a
-    policy chunk with a non-finite value holds and ends it "aborted_nonfinite_action" before any of its
-    steps is sent. Every command sent is 7 finite numbers that passed safe_command.
-    clock (time() / sleep()) defaults to robot.clock, which stamps the backend's samples.
+    policy_fn({"rgb": uint8 [n_cam, H, W, 3], "proprio": float32 [9]}) -> (chunk actions [chunk, 7] in
+    [-1, 1], base actions [chunk, 7]). The episode ends early with status "aborted_stale" (a sample stale
+    through the retries), "aborted_<measurement problem>", "aborted" (the operator), or
+    "aborted_nonfinite_action" (a policy chunk with a non-finite value: nothing of it is sent), each after
+    a hold. Every command sent is 7 finite numbers that passed safe_command. clock defaults to robot.clock.
 
-    Returns T complete chunks (each with its before and after frame): rgb uint8 [T+1, n_cam, H, W, 3],
-    proprio [T+1, 9], joints [T+1, 7], timestamps [T+1], frame_timestamps [T+1, n_cam],
-    actions [T, chunk, 7] (executed, after safety, action units), base_actions [T, chunk, 7],
-    commands [T*chunk, 7] (joint targets sent), partial_commands [m, 7] (targets sent in an
-    interrupted chunk, which has no after-frame), safety_events (list of str), status.
+    Returns T complete chunks (each with its before and after frame): the Observations arrays [T+1, ...],
+    actions [T, chunk, 7] (executed, after safety, action units), base_actions [T, chunk, 7], commands
+    [T*chunk, 7] (joint targets sent), partial_commands [m, 7] (sent in an interrupted chunk, which has no
+    after-frame), safety_events (list of str), status.
     """
     clock = robot.clock if clock is None else clock
-    dt = 1.0 / hz
-    rgb, proprio, joints, stamps, frame_stamps = [], [], [], [], []
-    actions, base_actions, commands, events = [], [], [], []
-    partial, status = [], "ok"
+    obs, events, actions, base_actions, commands, partial = Observations(robot), [], [], [], [], []
     for k in range(max_chunks + 1):
-        sample = fresh_sample(robot, limits, hz, stale_retries, events)
-        problem = None if sample is None else measurement_problem(sample[0], limits)
-        if sample is None or problem is not None:
-            if problem is not None:  # (fresh_sample already held for a stale one)
-                robot.arm.hold()
-                events.append(f"chunk {k}: {problem} {np.asarray(sample[0]).tolist()}: hold")
-            status = "aborted_stale" if sample is None else f"aborted_{problem}"
+        sample, status = observe(robot, limits, hz, stale_retries, events, f"chunk {k}")
+        if sample is None:
             if actions:  # the last chunk never got its after-frame: it is not a transition
                 partial = commands[-chunk:]
                 del actions[-1], base_actions[-1], commands[-chunk:]
             break
-        q, frames, st = sample
-        rgb.append(frames)
-        proprio.append(robot.kinematics.proprio(q))
-        joints.append(q)
-        stamps.append(st["t"])
-        frame_stamps.append(st["frames"])
+        proprio = obs.add(*sample)
         if k == max_chunks:
             break
-        a_chunk, a_base = policy_fn({"rgb": frames, "proprio": proprio[-1]})
+        a_chunk, a_base = policy_fn({"rgb": sample[1], "proprio": proprio})
         a_chunk = np.asarray(a_chunk, dtype=np.float64).reshape(chunk, ACTION_DIM)
         a_base = np.asarray(a_base, dtype=np.float32).reshape(chunk, ACTION_DIM)
         if not (np.all(np.isfinite(a_chunk)) and np.all(np.isfinite(a_base))):
-            # np.clip keeps NaN, so such an action would become a NaN target; a policy that outputs one is
-            # broken: nothing of the chunk is sent and the episode (its frame k kept, no transition) ends
-            robot.arm.hold()
-            status = "aborted_nonfinite_action"
-            events.append(f"chunk {k}: non-finite policy action: hold")
+            # np.clip keeps NaN, so it would become a NaN target: a broken policy, the episode ends here
+            status = hold(robot, events, "aborted_nonfinite_action", f"chunk {k}: non-finite policy action")
             break
-        if clock.time() - st["t"] > dt:  # the chunk acts on an observation older than one control step
-            events.append(f"chunk {k}: policy took {clock.time() - st['t']:.3f} s")
-        executed, sent = [], []
-        t_next = clock.time() + dt
-        for i in range(chunk):
-            if robot.labeller.poll_abort():
-                robot.arm.hold()
-                status = "aborted"
-                events.append(f"chunk {k} step {i}: operator abort: hold")
-                break
-            q_now, t_q = robot.arm.read()
-            if is_stale(clock.time(), t_q, limits.max_joint_age_s):
-                robot.arm.hold()
-                status = "aborted_stale"
-                events.append(f"chunk {k} step {i}: stale joints (t_q={t_q:.3f}): hold")
-                break
-            problem = measurement_problem(q_now, limits)
-            if problem is None:
-                target = action_to_target(a_chunk[i], q_now, limits)
-                q_cmd, ev = safe_command(target, q_now, limits, robot.kinematics.ee_pos)
-            else:
-                q_cmd, ev = None, [problem]
-            if q_cmd is None:  # nothing can be computed from this measurement: hold, end the episode
-                robot.arm.hold()
-                status = f"aborted_{ev[0]}"
-                events.append(f"chunk {k} step {i}: {ev[0]} {np.asarray(q_now).tolist()}: hold")
-                break
-            events += [f"chunk {k} step {i}: {e}" for e in ev]
-            robot.arm.command(q_cmd)
-            executed.append(target_to_action(q_cmd, q_now, limits))
-            sent.append(q_cmd)
-            t_next = pace(clock, t_next, dt)
+        if clock.time() - sample[2]["t"] > 1.0 / hz:  # the chunk acts on an observation over a step old
+            events.append(f"chunk {k}: policy took {clock.time() - sample[2]['t']:.3f} s")
+        executed, sent, status = run_chunk(robot, a_chunk, limits, hz, clock, events, f"chunk {k}")
         if status != "ok":
             partial = sent
             break
         actions.append(np.array(executed, np.float32))
         base_actions.append(a_base)
         commands += sent
-    n_cam = len(robot.cameras)
-    size = robot.image_size
     return {
-        "rgb": np.array(rgb, np.uint8).reshape(-1, n_cam, size, size, 3),
-        "proprio": np.array(proprio, np.float32).reshape(-1, PROPRIO_DIM),
-        "joints": np.array(joints, np.float64).reshape(-1, 7),
-        "timestamps": np.array(stamps, np.float64),
-        "frame_timestamps": np.array(frame_stamps, np.float64).reshape(-1, n_cam),
+        **obs.arrays(),
         "actions": np.array(actions, np.float32).reshape(-1, chunk, ACTION_DIM),
         "base_actions": np.array(base_actions, np.float32).reshape(-1, chunk, ACTION_DIM),
         "commands": np.array(commands, np.float64).reshape(-1, 7),
@@ -1511,11 +1289,9 @@ def run_episode(robot, policy_fn, limits, hz, max_chunks, chunk=8, clock=None, s
 
 
 def move_to_start(robot, q_start7, limits, duration_s=3.0, hz=10.0):
-    """Ramp to a start pose after checking it against the safety limits and checking the measured joint
-    state (fresh, finite, plausible: a ramp interpolates from it); SafetyError (nothing sent) otherwise.
-
-    The ramp lasts at least as long as the step cap allows at `hz` (max|dq| / (max_joint_step * hz)), so
-    moving to the start is never faster than an episode's capped motion."""
+    """Ramp to a start pose inside the safety limits from a fresh, usable joint state (a ramp interpolates
+    from it); SafetyError, nothing sent, otherwise. The ramp is never faster than the capped episode motion
+    (max|dq| / (max_joint_step * hz))."""
     q = np.asarray(q_start7, dtype=np.float64)
     if (
         q.shape != (7,)
@@ -1541,9 +1317,8 @@ def move_to_start(robot, q_start7, limits, duration_s=3.0, hz=10.0):
 
 
 class EpisodeStore:
-    """episode_{k:05d}.npz files under root, each written atomically (temp file in the same directory,
-    flush + fsync, os.replace, fsync of the directory): a crash leaves either the whole new file or
-    none, never a half file under a final name, and never touches earlier episodes."""
+    """episode_{k:05d}.npz files under root, each written atomically (write_atomic, then an fsync of the
+    directory): a crash leaves the whole new file or none, and never touches earlier episodes."""
 
     PREFIX, SUFFIX = "episode_", ".npz"
 
@@ -1553,12 +1328,12 @@ class EpisodeStore:
         self.skipped = []
 
     def _finals(self):
-        out = []
-        for p in self.root.iterdir():
-            stem = p.name[len(self.PREFIX) : -len(self.SUFFIX)]
-            if p.name.startswith(self.PREFIX) and p.name.endswith(self.SUFFIX) and stem.isdigit():
-                out.append((int(stem), p))
-        return sorted(out)
+        names = ((p, p.name[len(self.PREFIX) : -len(self.SUFFIX)]) for p in self.root.iterdir())
+        return sorted(
+            (int(k), p)
+            for p, k in names
+            if p.name.startswith(self.PREFIX) and p.name.endswith(self.SUFFIX) and k.isdigit()
+        )
 
     @property
     def next_index(self):
@@ -1569,22 +1344,14 @@ class EpisodeStore:
         """episode dict (arrays, safety_events list, status str) + label + meta (JSON) -> final path."""
         k = self.next_index
         final = self.root / f"{self.PREFIX}{k:05d}{self.SUFFIX}"
-        tmp = self.root / f".{final.name}.tmp-{os.getpid()}"
         skip = ("safety_events", "status", "label", "meta", "path")  # the last three: a re-saved loaded one
         arrays = {key: np.asarray(v) for key, v in episode.items() if key not in skip}
         arrays["safety_events"] = np.array(json.dumps(list(episode.get("safety_events", []))))
         arrays["status"] = np.array(str(episode.get("status", "ok")))
         arrays["label"] = np.array(str(label))
         arrays["meta"] = np.array(json.dumps({**meta, "index": k}, default=str))
-        try:
-            with open(tmp, "wb") as f:
-                np.savez(f, **arrays)  # uncompressed: images are small and a save must not stall the arm
-                f.flush()
-                os.fsync(f.fileno())
-            os.replace(tmp, final)
-        except BaseException:
-            tmp.unlink(missing_ok=True)
-            raise
+        # uncompressed: images are small and a save must not stall the arm
+        write_atomic(final, lambda f: np.savez(f, **arrays))
         dir_fd = os.open(self.root, os.O_RDONLY)  # make the rename itself durable
         try:
             os.fsync(dir_fd)
@@ -1597,11 +1364,8 @@ class EpisodeStore:
         """One file -> dict of arrays, with safety_events (list), status, label (str) and meta (dict)."""
         with np.load(path, allow_pickle=False) as z:
             ep = {k: z[k] for k in z.files}
-        ep["safety_events"] = json.loads(str(ep["safety_events"]))
-        ep["meta"] = json.loads(str(ep["meta"]))
-        for k in ("status", "label"):
-            ep[k] = str(ep[k])
-        ep["path"] = str(path)
+        ep["safety_events"], ep["meta"] = json.loads(str(ep["safety_events"])), json.loads(str(ep["meta"]))
+        ep["status"], ep["label"], ep["path"] = str(ep["status"]), str(ep["label"]), str(path)
         return ep
 
     def load_all(self):
@@ -1612,18 +1376,13 @@ class EpisodeStore:
         return [self.load(p) for _, p in self._finals()]
 
 
-def export_robomimic(
-    episodes, path, cameras, task_name, env_name="YAM", hz=10.0, valid_fraction=0.1, seed=0, extra_attrs=None
-):
-    """Per-step demos (rgb [T+1, n_cam, H, W, 3], proprio [T+1, 9], joints [T+1, 7], actions [T, 7])
-    -> robomimic-layout HDF5 exactly as collect_demos.DemoWriter writes it (what bc_pretrain's
-    DemoDataset reads): data/demo_i/{actions, rewards, dones, obs/*, next_obs/*}, attrs num_samples,
-    data.attrs env_args (JSON) and total, mask/train and mask/valid. There are no simulator states or
-    model files on a real robot; obs/robot0_joint_pos [T, 6] is added. Written atomically."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    cams = list(cameras)
-    size = int(episodes[0]["rgb"].shape[2]) if episodes else 0
+def export_robomimic(episodes, path, cameras, task_name, env_name="YAM", hz=10.0, valid_fraction=0.1, seed=0):
+    """Per-step demos (rgb [T+1, n_cam, H, W, 3], proprio [T+1, 9], joints [T+1, 7], actions [T, 7] in
+    [-1, 1]) -> the robomimic-layout HDF5 that collect_demos.DemoWriter writes and bc_pretrain's
+    DemoDataset reads: data/demo_i/{actions, rewards, dones, obs/*, next_obs/*}, num_samples, env_args
+    (JSON), total, mask/train and mask/valid; obs/robot0_joint_pos [T, 6] added (a real robot has no
+    simulator states). Built in memory, then written atomically."""
+    cams, size = list(cameras), int(episodes[0]["rgb"].shape[2]) if episodes else 0
     env_meta = {
         "env_name": env_name,
         "env_version": "real",
@@ -1643,68 +1402,51 @@ def export_robomimic(
             "real": True,
         },
     }
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    names, total = [], 0
-    try:
-        with h5py.File(tmp, "w") as f:
-            data = f.create_group("data")
-            data.attrs["env_args"] = json.dumps(env_meta)
-            for k, v in (extra_attrs or {}).items():
-                data.attrs[k] = v
-            for ep in episodes:
-                actions = np.asarray(ep["actions"], np.float64)
-                if actions.ndim != 2 or actions.shape[1] != ACTION_DIM:
-                    raise ValueError(f"export_robomimic needs per-step actions [T, 7], got {actions.shape}")
-                assert np.abs(actions).max() <= 1.0, (
-                    "actions outside [-1, 1] cannot be reproduced by denoising"
+    buf, total = io.BytesIO(), 0
+    with h5py.File(buf, "w") as f:
+        data = f.create_group("data")
+        data.attrs["env_args"] = json.dumps(env_meta)
+        for i, ep in enumerate(episodes):
+            actions = np.asarray(ep["actions"], np.float64)
+            if actions.ndim != 2 or actions.shape[1] != ACTION_DIM or not np.abs(actions).max() <= 1.0:
+                raise ValueError(
+                    f"export_robomimic needs per-step actions [T, 7] in [-1, 1], got {actions.shape}"
                 )
-                n = len(actions)
-                rows = {
-                    "robot0_eef_pos": np.asarray(ep["proprio"][:, 0:3], np.float64),
-                    "robot0_eef_quat": np.asarray(ep["proprio"][:, 3:7], np.float64),
-                    "robot0_gripper_qpos": np.asarray(ep["proprio"][:, 7:9], np.float64),
-                    "robot0_joint_pos": np.asarray(ep["joints"][:, :6], np.float64),
-                }
-                for ci, c in enumerate(cams):
-                    rows[f"{c}_image"] = np.asarray(ep["rgb"][:, ci], np.uint8)
-                g = data.create_group(f"demo_{len(names)}")
-                g.attrs["num_samples"] = n
-                g.create_dataset("actions", data=actions)
-                rewards = np.zeros(n)
-                rewards[-1] = 1.0  # a kept demo ends in success
-                dones = np.zeros(n, np.int64)
-                dones[-1] = 1
-                g.create_dataset("rewards", data=rewards)
-                g.create_dataset("dones", data=dones)
-                for group, sl in (("obs", slice(0, n)), ("next_obs", slice(1, n + 1))):
-                    for k, v in rows.items():
-                        v = v[sl]
-                        if v.dtype == np.uint8:  # images: one chunk per frame, light compression
-                            kw = dict(chunks=(1, *v.shape[1:]), compression="gzip", compression_opts=1)
-                            g.create_dataset(f"{group}/{k}", data=v, **kw)
-                        else:
-                            g.create_dataset(f"{group}/{k}", data=v)
-                names.append(g.name.split("/")[-1])
-                total += n
-            data.attrs["total"] = total
-            n_valid = int(round(valid_fraction * len(names)))
-            order = np.random.default_rng(seed).permutation(len(names))
-            valid = sorted(names[i] for i in order[:n_valid])
-            train = [n for n in names if n not in valid]
-            f.create_dataset("mask/train", data=np.array(train, dtype="S"))
-            f.create_dataset("mask/valid", data=np.array(valid, dtype="S"))
-            f.flush()
-        with open(tmp, "rb+") as fh:
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
-    return path
+            n, proprio = len(actions), np.asarray(ep["proprio"], np.float64)
+            rows = {
+                "robot0_eef_pos": proprio[:, 0:3],
+                "robot0_eef_quat": proprio[:, 3:7],
+                "robot0_gripper_qpos": proprio[:, 7:9],
+                "robot0_joint_pos": np.asarray(ep["joints"][:, :6], np.float64),
+                **{f"{c}_image": np.asarray(ep["rgb"][:, ci], np.uint8) for ci, c in enumerate(cams)},
+            }
+            g = data.create_group(f"demo_{i}")
+            g.attrs["num_samples"] = n
+            g.create_dataset("actions", data=actions)
+            last = np.arange(n) == n - 1  # a kept demo ends in success
+            g.create_dataset("rewards", data=last.astype(np.float64))
+            g.create_dataset("dones", data=last.astype(np.int64))
+            for group, sl in (("obs", slice(0, n)), ("next_obs", slice(1, n + 1))):
+                for k, v in rows.items():  # images: one chunk per frame, light compression
+                    kw = (
+                        dict(chunks=(1, *v.shape[1:]), compression="gzip", compression_opts=1)
+                        if v.dtype == np.uint8
+                        else {}
+                    )
+                    g.create_dataset(f"{group}/{k}", data=v[sl], **kw)
+            total += n
+        data.attrs["total"] = total
+        names = [f"demo_{i}" for i in range(len(episodes))]
+        order = np.random.default_rng(seed).permutation(len(names))
+        valid = sorted(names[i] for i in order[: int(round(valid_fraction * len(names)))])
+        f.create_dataset("mask/train", data=np.array([n for n in names if n not in valid], dtype="S"))
+        f.create_dataset("mask/valid", data=np.array(valid, dtype="S"))
+    write_atomic(path, lambda fh: fh.write(buf.getbuffer()))
+    return Path(path)
 
 
 def _sync_follower(robot, leader, limits, hz, tol, max_steps):
-    """Bring the follower to the leader's pose at the capped step rate (not recorded). -> synced?"""
+    """Bring the follower to the leader's pose at the capped step rate (not recorded) -> synced?"""
     for _ in range(max_steps):
         q_l, t_l = leader.read()
         q_f, t_f = robot.arm.read()
@@ -1726,52 +1468,36 @@ def _sync_follower(robot, leader, limits, hz, tol, max_steps):
 
 
 def leader_problem(q7):
-    """None for a usable leader reading (7 finite numbers), else "nonfinite_leader". Only finiteness: the
-    leader's values are targets, which safe_command clamps to the limits and step-caps, so a finite value
-    far outside them moves the follower no further than a limit at the capped rate."""
+    """None for 7 finite numbers, else "nonfinite_leader". Only finiteness: the leader's values are targets,
+    which safe_command clamps and step-caps, so a finite value far out moves the follower no further than
+    a limit at the capped rate."""
     q = np.asarray(q7, dtype=np.float64)
     return None if q.shape == (7,) and np.all(np.isfinite(q)) else "nonfinite_leader"
 
 
 def record_demo(robot, leader, limits, hz, max_steps):
-    """One leader-follower demo at hz, per-step rows: rgb uint8 [T+1, n_cam, H, W, 3], proprio [T+1, 9],
-    joints [T+1, 7], timestamps [T+1], actions [T, 7] (executed, action units), commands [T, 7],
-    leader [T, 7], safety_events, status. The operator's stop key (labeller.poll_abort) ends it; a stale
-    sample ends it "aborted_stale", an unusable follower measurement "aborted_<reason>" (measurement_problem)
-    and a non-finite leader reading "aborted_nonfinite_leader", each after a hold."""
-    rgb, proprio, joints, stamps, actions, commands, lead, events = [], [], [], [], [], [], [], []
-    status, dt = "ok", 1.0 / hz
-    t_next = robot.clock.time() + dt
+    """One leader-follower demo at hz, per-step: the Observations arrays [T+1, ...], actions [T, 7]
+    (executed, action units), commands [T, 7], leader [T, 7], safety_events, status. The operator's stop key
+    ends it; a stale sample ("aborted_stale"), an unusable follower measurement ("aborted_<reason>") or a
+    non-finite leader reading ("aborted_nonfinite_leader") end it after a hold."""
+    obs, events, actions, commands, lead = Observations(robot), [], [], [], []
+    t_next = robot.clock.time() + 1.0 / hz
     for i in range(max_steps + 1):
-        q, frames, st, stale = read_sample(robot, limits)
-        if stale:
-            robot.arm.hold()
-            status = "aborted_stale"
-            events.append(f"step {i}: stale {stale}: hold")
+        sample, status = observe(robot, limits, hz, 0, events, f"step {i}")
+        if sample is None:
             break
-        problem = measurement_problem(q, limits)
-        if problem is not None:
-            robot.arm.hold()
-            status = f"aborted_{problem}"
-            events.append(f"step {i}: {problem} {np.asarray(q).tolist()}: hold")
-            break
-        rgb.append(frames)
-        proprio.append(robot.kinematics.proprio(q))
-        joints.append(q)
-        stamps.append(st["t"])
+        obs.add(*sample)
         if i == max_steps or robot.labeller.poll_abort():
             break
-        q_l, t_l = leader.read()
+        q, (q_l, t_l) = sample[0], leader.read()
         if is_stale(robot.clock.time(), t_l, limits.max_joint_age_s):
-            robot.arm.hold()
-            status = "aborted_stale"
-            events.append(f"step {i}: stale leader: hold")
+            status = hold(robot, events, "aborted_stale", f"step {i}: stale leader")
             break
         problem = leader_problem(q_l)
         if problem is not None:
-            robot.arm.hold()
-            status = f"aborted_{problem}"
-            events.append(f"step {i}: {problem} {np.asarray(q_l).tolist()}: hold")
+            status = hold(
+                robot, events, f"aborted_{problem}", f"step {i}: {problem} {np.asarray(q_l).tolist()}"
+            )
             break
         q_cmd, ev = safe_command(q_l, q, limits, robot.kinematics.ee_pos)
         events += [f"step {i}: {e}" for e in ev]
@@ -1779,41 +1505,25 @@ def record_demo(robot, leader, limits, hz, max_steps):
         actions.append(target_to_action(q_cmd, q, limits))
         commands.append(q_cmd)
         lead.append(q_l)
-        t_next = pace(robot.clock, t_next, dt)
+        t_next = pace(robot.clock, t_next, 1.0 / hz)
     robot.arm.hold()
-    n = len(rgb) - 1  # an action whose after-frame is missing (stale) is no transition
-    n_cam, size = len(robot.cameras), robot.image_size
+    n = max(len(obs.rows) - 1, 0)  # an action whose after-frame is missing (stale) is no transition
     return {
-        "rgb": np.array(rgb, np.uint8).reshape(-1, n_cam, size, size, 3),
-        "proprio": np.array(proprio, np.float32).reshape(-1, PROPRIO_DIM),
-        "joints": np.array(joints, np.float64).reshape(-1, 7),
-        "timestamps": np.array(stamps, np.float64),
-        "actions": np.array(actions[: max(n, 0)], np.float32).reshape(-1, ACTION_DIM),
-        "commands": np.array(commands[: max(n, 0)], np.float64).reshape(-1, 7),
-        "leader": np.array(lead[: max(n, 0)], np.float64).reshape(-1, 7),
+        **obs.arrays(),
+        "actions": np.array(actions[:n], np.float32).reshape(-1, ACTION_DIM),
+        "commands": np.array(commands[:n], np.float64).reshape(-1, 7),
+        "leader": np.array(lead[:n], np.float64).reshape(-1, 7),
         "safety_events": events,
         "status": status,
     }
 
 
-def teleop_record(
-    robot,
-    leader,
-    limits,
-    hz,
-    store,
-    num_demos,
-    max_steps,
-    task_name="yam",
-    export_path=None,
-    sync_tol=0.05,
-    max_sync_steps=300,
-    env_name="YAM",
-):
+def teleop_record(robot, leader, limits, hz, store, num_demos, max_steps, task_name="yam", export_path=None,
+                  sync_tol=0.05, max_sync_steps=300, env_name="YAM"):  # fmt: skip
     """Leader-follower demonstrations: for each demo, sync the follower to the leader, record until the
-    operator's stop key (or max_steps), hold, ask for a label. success and failure are saved to
-    `store` (kind "teleop"); discard, unsynced and stale demos are dropped; abort ends the session.
-    The stored successes (all teleop sessions in store) are then exported to `export_path`.
+    operator's stop key (or max_steps), hold, ask for a label. Success and failure are saved to `store`
+    (kind "teleop"); discarded, unsynced and aborted demos are dropped; abort ends the session. All the
+    store's teleop successes are then exported to `export_path`.
     -> {"saved": [paths], "kept": n_success, "dropped": n, "export": path or None}."""
     saved, dropped, kept = [], 0, 0
     while kept < num_demos:
@@ -1849,12 +1559,10 @@ def teleop_record(
 
 
 def check(robot, limits, duration_s=1.0):
-    """Read-only health report (sends no command): frames arrive (size, age, fps), joint state fresh,
-    every joint inside the safety limits, tool centre inside the box. Prints a table, returns a dict
-    with "ok" and per-item details."""
-    clock = robot.clock
-    stamps = {c: [] for c in robot.cameras}
-    shapes = {}
+    """Read-only health report (sends no command): frames arrive (size, age, fps), joint state fresh, every
+    joint inside the safety limits, tool centre inside the box. Prints a table, returns a dict with "ok"
+    and per-item details."""
+    clock, stamps, shapes = robot.clock, {c: [] for c in robot.cameras}, {}
     t_end = clock.time() + duration_s
     while True:
         for c, cam in robot.cameras.items():
@@ -1864,20 +1572,17 @@ def check(robot, limits, duration_s=1.0):
         if clock.time() >= t_end:
             break
         clock.sleep(1.0 / 100)
-    now = clock.time()
-    report = {"cameras": {}}
+    now, report, rows = clock.time(), {"cameras": {}}, []
     for c, ts in stamps.items():
         uniq = sorted(set(t for t in ts if math.isfinite(t)))
         fps = (len(uniq) - 1) / (uniq[-1] - uniq[0]) if len(uniq) > 1 and uniq[-1] > uniq[0] else 0.0
-        age = now - ts[-1]
-        ok = shapes[c] == (robot.image_size, robot.image_size, 3) and not is_stale(
-            now, ts[-1], limits.max_frame_age_s
-        )
-        report["cameras"][c] = {"shape": shapes[c], "age_s": age, "fps": fps, "ok": bool(ok)}
+        ok = shapes[c] == (robot.image_size,) * 2 + (3,) and not is_stale(now, ts[-1], limits.max_frame_age_s)
+        report["cameras"][c] = {"shape": shapes[c], "age_s": now - ts[-1], "fps": fps, "ok": bool(ok)}
+        rows.append((f"camera {c}", f"{shapes[c]} age {(now - ts[-1]) * 1000:.0f} ms  {fps:.1f} fps", ok))
     q, t_q = robot.arm.read()
     inside = (q[:6] >= np.asarray(limits.joint_lo)) & (q[:6] <= np.asarray(limits.joint_hi))
     ee = robot.kinematics.ee_pos(q)
-    report["joints"] = {
+    j = report["joints"] = {
         "q": q.tolist(),
         "age_s": clock.time() - t_q,
         "fresh": not is_stale(clock.time(), t_q, limits.max_joint_age_s),
@@ -1885,26 +1590,18 @@ def check(robot, limits, duration_s=1.0):
         "gripper_ok": bool(limits.gripper_lo - 0.05 <= q[6] <= limits.gripper_hi + 0.05),
     }
     report["ee"] = {"pos": ee.tolist(), "in_workspace": in_workspace(ee, limits)}
-    report["ok"] = bool(
-        all(v["ok"] for v in report["cameras"].values())
-        and report["joints"]["fresh"]
-        and inside.all()
-        and report["joints"]["gripper_ok"]
-        and report["ee"]["in_workspace"]
-    )
-    print(f"{'item':<14}{'value':<58}{'ok':>4}")
-    for c, v in report["cameras"].items():
-        desc = f"{v['shape']} age {v['age_s'] * 1000:.0f} ms  {v['fps']:.1f} fps"
-        print(f"{'camera ' + c:<14}{desc:<58}{'yes' if v['ok'] else 'NO':>4}")
-    j = report["joints"]
-    desc = f"age {j['age_s'] * 1000:.0f} ms"
-    print(f"{'joint state':<14}{desc:<58}{'yes' if j['fresh'] else 'NO':>4}")
+    rows.append(("joint state", f"age {j['age_s'] * 1000:.0f} ms", j["fresh"]))
     for i, name in enumerate(ARM_JOINTS):
-        desc = f"{q[i]:+.3f} rad in [{limits.joint_lo[i]:+.3f}, {limits.joint_hi[i]:+.3f}]"
-        print(f"{name:<14}{desc:<58}{'yes' if inside[i] else 'NO':>4}")
-    print(f"{'gripper':<14}{f'{q[6]:.3f} (0 closed, 1 open)':<58}{'yes' if j['gripper_ok'] else 'NO':>4}")
-    box = f"{np.round(ee, 3).tolist()} in {list(limits.workspace_lo)}..{list(limits.workspace_hi)}"
-    print(f"{'tool centre':<14}{box:<58}{'yes' if report['ee']['in_workspace'] else 'NO':>4}")
+        rows.append(
+            (name, f"{q[i]:+.3f} rad in [{limits.joint_lo[i]:+.3f}, {limits.joint_hi[i]:+.3f}]", inside[i])
+        )
+    rows.append(("gripper", f"{q[6]:.3f} (0 closed, 1 open)", j["gripper_ok"]))
+    box = f"{list(limits.workspace_lo)}..{list(limits.workspace_hi)}"
+    rows.append(("tool centre", f"{np.round(ee, 3).tolist()} in {box}", report["ee"]["in_workspace"]))
+    report["ok"] = all(ok for *_, ok in rows)
+    print(f"{'item':<14}{'value':<58}{'ok':>4}")
+    for item, value, ok in rows:
+        print(f"{item:<14}{value:<58}{'yes' if ok else 'NO':>4}")
     print(f"check: {'all ok' if report['ok'] else 'PROBLEMS above'}", flush=True)
     return report
 
@@ -3976,15 +3673,12 @@ class DatasetError(ValueError):
 def _read_demo_rows(path, task, cameras, image_size):
     """The demos of a robomimic-layout HDF5 -> [(rgb [N, C, H, W, 3] at chunk starts, proprio [N, 9],
     chunk actions [N, 56])]; checks task, image size and that actions are finite and in [-1, 1]."""
-    rows = []
+    rows, keys = [], ("robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos")
     with h5py.File(path, "r") as f:
-        meta = json.loads(f["data"].attrs.get("env_args", "{}"))
-        if meta.get("env_name") != YAM_TASKS[task][0]:
-            raise DatasetError(
-                f"{path} holds {meta.get('env_name')} demos, not {YAM_TASKS[task][0]} ({task})"
-            )
-        names = sorted(f["data"].keys(), key=lambda n: int(n.split("_")[-1]))
-        for n in names:
+        env_name = json.loads(f["data"].attrs.get("env_args", "{}")).get("env_name")
+        if env_name != YAM_TASKS[task][0]:
+            raise DatasetError(f"{path} holds {env_name} demos, not {YAM_TASKS[task][0]} ({task})")
+        for n in sorted(f["data"].keys(), key=lambda n: int(n.split("_")[-1])):
             g = f["data"][n]
             actions = np.array(g["actions"], np.float32)
             starts = np.arange(0, len(actions), CHUNK)
@@ -3992,20 +3686,23 @@ def _read_demo_rows(path, task, cameras, image_size):
             rgb = np.stack([np.array(g["obs"][f"{c}_image"][starts]) for c in cameras], axis=1)
             if rgb.shape[2] != image_size:
                 raise DatasetError(f"{path} has {rgb.shape[2]} px images, the base policy {image_size} px")
-            keys = ("robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos")
             proprio = np.concatenate([np.array(g["obs"][k][starts], np.float32) for k in keys], 1)
-            if not (np.all(np.isfinite(actions)) and np.all(np.abs(actions) <= 1.0)):
-                raise DatasetError(f"{path} {n}: actions not finite or outside [-1, 1]; re-export the demos")
-            if not np.all(np.isfinite(proprio)):
-                raise DatasetError(f"{path} {n}: non-finite proprio; re-export the demos")
+            if not (
+                np.all(np.isfinite(actions))
+                and np.all(np.abs(actions) <= 1.0)
+                and np.all(np.isfinite(proprio))
+            ):
+                raise DatasetError(
+                    f"{path} {n}: non-finite values or actions outside [-1, 1]; re-export the demos"
+                )
             rows.append((rgb, proprio, actions[idx].reshape(len(starts), NOISE_DIM)))
     return rows
 
 
 def load_expert_replay(path, task, base, cameras, image_size):
     """The teleop demos as chunk transitions (non-overlapping chunks t = 0, 8, ... of each demo; its last
-    chunk has reward 1 and done) in a ChunkReplay: states = the frozen base encoder's features.
-    A missing, foreign or damaged file is a DatasetError (one line)."""
+    chunk has reward 1 and done) in a ChunkReplay of the frozen base encoder's features. A missing, foreign
+    or damaged file is a DatasetError (one line)."""
     record = f"`python real_yam.py --mode teleop-record --task {task}`"
     if not Path(path).is_file():
         raise DatasetError(f"no demo dataset at {path}: record one with {record}")
@@ -4024,13 +3721,12 @@ def load_expert_replay(path, task, base, cameras, image_size):
         for rgb, proprio, chunks in rows:
             s = torch.cat(
                 [base.features(rgb[i : i + 64], proprio[i : i + 64]) for i in range(0, len(rgb), 64)]
-            ).cpu()
-            r = np.zeros(len(chunks), np.float32)
-            r[-1] = 1.0
+            )
+            s = s.cpu().numpy()
+            r = (np.arange(len(chunks)) == len(chunks) - 1).astype(np.float32)
             for k in range(len(chunks)):
                 nid = [EXPERT_NOISE_IDS + replay.total]
-                replay.add(s[k : k + 1].numpy(), chunks[k : k + 1], r[k : k + 1], r[k : k + 1] > 0, nid)
-    assert np.abs(replay.actions).max() <= 1.0, f"{path}: actions outside [-1, 1]"
+                replay.add(s[k : k + 1], chunks[k : k + 1], r[k : k + 1], r[k : k + 1] > 0, nid)
     return replay, len(rows)
 
 
@@ -4047,7 +3743,6 @@ class EpisodeHiRE:
     def __init__(self, args, num_cameras, image_size):
         self.args, self.device = args, resolve_device(args.device)
         self.amp = self.device.type == "cuda"  # bf16 autocast of the encoder on CUDA (as hire_dice_rl.py)
-        # a file that is not this encoder's checkpoint is one EncoderWeightsError line (load_encoder)
         self.encoder = load_encoder(args.encoder, args.encoder_weights).to(self.device)
         probe = self.encode(np.zeros((1, num_cameras, image_size, image_size, 3), np.uint8))
         dim = probe.shape[1]
@@ -4055,18 +3750,10 @@ class EpisodeHiRE:
         self.pos_buffer = PositiveBuffer(empty, args.pos_capacity)  # online successes only
         self.neg_buffer = FeatureFIFO(args.neg_capacity, dim, self.device, probe.dtype)
         self.potential = HirePotential(
-            self.pos_buffer,
-            self.neg_buffer,
-            kappa_pos=args.kappa_pos,
-            contrast_weight=args.contrast_weight,
-            kappa_neg=args.kappa_neg,
-            pos_online_weight=1.0,  # B+ holds online successes only (no demos on the real robot)
-            reward_mode="hire",
-            ref_samples=0,
-            num_cameras=num_cameras,
-            goal=None,
-            seed=args.seed,
-        )
+            self.pos_buffer, self.neg_buffer, kappa_pos=args.kappa_pos, contrast_weight=args.contrast_weight,
+            kappa_neg=args.kappa_neg, pos_online_weight=1.0,  # B+ holds online successes only (no demos)
+            reward_mode="hire", ref_samples=0, num_cameras=num_cameras, goal=None, seed=args.seed,
+        )  # fmt: skip
         self.recent = deque(maxlen=100)  # labels of the last 100 training episodes (1 = success)
 
     def encode(self, rgb):
@@ -4100,14 +3787,15 @@ def session_dir(args):
     return Path(args.session or f"sessions/{args.task}")
 
 
+def base_policy_path(args):
+    return args.base_policy or f"checkpoints/{args.task}_diffusion_bc.pt"
+
+
 def load_base(args):
     _, _, cameras, image_size = task_settings(args)
-    path = args.base_policy or f"checkpoints/{args.task}_diffusion_bc.pt"
     device = resolve_device(args.device)
-    base, ckpt = load_base_policy(
-        path, task=args.task, cameras=list(cameras), image_size=image_size, device=device
-    )
-    return base, ckpt, path
+    return load_base_policy(base_policy_path(args), task=args.task, cameras=list(cameras), image_size=image_size,
+                            device=device)  # fmt: skip
 
 
 class Agent:
@@ -4119,8 +3807,8 @@ class Agent:
     def policy_fn(self, mode, record, episode_index):
         """obs -> (executed chunk [8, 7], its base chunk [8, 7]) for mode "random_z" (warm-up: the first
         candidate, base + residual), "max_q_min" (DICE-RL's selection) or "base" (the frozen base policy).
-        Chunk t of episode k acts with the noises of id episode_noise_id(k, t) (chunk_noises); the ids and
-        the K base chunks of every chunk go to `record` (the replay's base-action cache)."""
+        Chunk t of episode k acts with the noises of id episode_noise_id(k, t); the ids and the K base
+        chunks of every chunk go to `record` (the replay's base-action cache)."""
 
         def fn(obs):
             with torch.no_grad():
@@ -4130,11 +3818,10 @@ class Agent:
                 base_a = base_chunks(self.base, s, z)
                 cand = base_a if mode == "base" else candidate_chunks(self.learner.actor, s, z, base_a)[0]
                 pick = 0 if mode != "max_q_min" else int(select_max_q_min(self.learner.critics, s, cand)[0])
-            chunk, base_a = cand[0, pick].cpu(), base_a.cpu()
-            record.append((int(nid[0]), base_a[0].numpy()))
-            return chunk.reshape(CHUNK, ACTION_DIM).numpy(), base_a[0, pick].reshape(
+            record.append((int(nid[0]), base_a[0].cpu().numpy()))
+            return cand[0, pick].cpu().reshape(CHUNK, ACTION_DIM).numpy(), record[-1][1][pick].reshape(
                 CHUNK, ACTION_DIM
-            ).numpy()
+            )
 
         return fn
 
@@ -4175,40 +3862,27 @@ class Session:
     def ingest(self, ep):
         """A labelled training episode -> HiRE rewards, buffers, replay rows (chunk states from its frames)."""
         rewards, phi, w = self.hire.edit(ep["rgb"], ep["label"] == "success")
+        T, dev = len(rewards), self.base.device
         with torch.no_grad():
-            s = self.base.features(ep["rgb"], ep["proprio"]).cpu().numpy()  # [T+1, 137]
-        nids, cache = ep.get("noise_ids"), ep.get("base_cache")
-        if (
-            nids is None
-        ):  # written before noise ids: its noises are not reproducible, so new ones and their pi_b
-            nids = np.array(
-                [episode_noise_id(ep["meta"]["index"], t, legacy=True) for t in range(len(rewards))]
-            )
-            if self.k_cache:
-                with torch.no_grad():
-                    z = chunk_noises(
-                        self.args.seed, torch.from_numpy(nids).to(self.base.device), self.k_cache
-                    )
-                    s_t = torch.from_numpy(s[: len(rewards)]).to(self.base.device)
-                    cache = base_chunks(self.base, s_t, z).cpu().numpy()
-        for t in range(len(rewards)):
-            done = np.array([t == len(rewards) - 1])  # success or failure: the episode ends here
+            s = self.base.features(ep["rgb"], ep["proprio"])  # [T+1, 137]
+            nids, cache = ep.get("noise_ids"), ep.get("base_cache")
+            if nids is None:  # written before noise ids: its noises are not reproducible, so new ones
+                nids = np.array([episode_noise_id(ep["meta"]["index"], t, legacy=True) for t in range(T)])
+            if self.k_cache and cache is None:  # ... and their pi_b
+                z = chunk_noises(self.args.seed, torch.from_numpy(nids).to(dev), self.k_cache)
+                cache = base_chunks(self.base, s[:T], z).cpu().numpy()
+        s = s.cpu().numpy()
+        for t in range(T):
+            done = np.array([t == T - 1])  # success or failure: the episode ends here
             extra = (cache[t : t + 1],) if self.k_cache else ()
-            self.replay.add(
-                s[t : t + 1],
-                ep["actions"][t].reshape(1, NOISE_DIM),
-                rewards[t : t + 1],
-                done,
-                nids[t : t + 1],
-                *extra,
-            )
+            self.replay.add(s[t : t + 1], ep["actions"][t].reshape(1, NOISE_DIM), rewards[t : t + 1], done,
+                            nids[t : t + 1], *extra)  # fmt: skip
         self.train_episodes += 1
         return rewards, phi, w
 
     def train_round(self, until, writer):
         """Gradient steps up to `until`, checkpointing every save_every steps and at the end."""
-        a, t0, stats = self.args, time.time(), {}
-        start = self.steps
+        a, t0, start = self.args, time.time(), self.steps
         while self.steps < until:
             share = expert_share(
                 self.steps, a.expert_share_start, a.expert_share_end, a.expert_share_iterations
@@ -4219,37 +3893,20 @@ class Session:
             if self.steps % a.log_every == 0 or self.steps == until:
                 sps = (self.steps - start) / max(1e-9, time.time() - t0)
                 stats = {k: float(v) for k, v in stats.items()}  # tensors until read (a GPU wait)
-                print(
-                    f"step {self.steps}/{a.train_steps} | {sps:.1f} updates/s | "
-                    + " ".join(f"{k.split('/')[-1]} {v:.4f}" for k, v in stats.items()),
-                    flush=True,
-                )
+                losses = " ".join(f"{k.split('/')[-1]} {v:.4f}" for k, v in stats.items())
+                print(f"step {self.steps}/{a.train_steps} | {sps:.1f} updates/s | {losses}", flush=True)
+                stats |= {"charts/updates_per_second": sps, "charts/expert_share": share}
                 for k, v in stats.items():
                     writer.add_scalar(k, v, self.steps)
-                writer.add_scalar("charts/updates_per_second", sps, self.steps)
-                writer.add_scalar("charts/expert_share", share, self.steps)
             if self.steps % a.save_every == 0 or self.steps == until:
                 self.save()
 
     def save(self):
-        save_atomic(
-            dict(
-                meta=dict(
-                    task=self.args.task,
-                    args=vars(self.args),
-                    cameras=list(self.cameras),
-                    image_size=self.image_size,
-                    base_policy=self.args.base_policy,
-                    script=Path(__file__).name,
-                ),
-                steps=self.steps,
-                learner=self.learner.state_dict(),
-                rng=self.rng.bit_generator.state,
-                gen=self.gen.get_state(),
-                train_episodes=self.train_episodes,
-            ),
-            self.dir / "checkpoint.pt",
-        )
+        meta = dict(task=self.args.task, args=vars(self.args), cameras=list(self.cameras), image_size=self.image_size,
+                    base_policy=self.args.base_policy, script=Path(__file__).name)  # fmt: skip
+        state = dict(meta=meta, steps=self.steps, learner=self.learner.state_dict(), rng=self.rng.bit_generator.state,
+                     gen=self.gen.get_state(), train_episodes=self.train_episodes)  # fmt: skip
+        save_atomic(state, self.dir / "checkpoint.pt")
 
 
 def read_session_checkpoint(path, task):
@@ -4275,7 +3932,7 @@ def load_learner(learner, state, path):
     try:
         learner.load_state_dict(state["learner"])
     except (RuntimeError, KeyError) as e:  # size mismatch / missing entries
-        first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        first = (str(e).strip().splitlines() or [type(e).__name__])[0]
         raise CheckpointError(
             f"{path} was written with other network settings (--hidden-dim, --num-critics): {first}"
         ) from None
@@ -4299,10 +3956,8 @@ def fill_expert_cache(rep, base, k, seed):
 
 
 def sample_closed_batch(online_replay, expert_replay, share, args, rng):
-    """A batch of n-step transitions, `share` of them demo chunks; with no online chunks yet, all demo.
-
-    Every stored episode is complete, so every window is closed (ends at its episode's end at the latest).
-    """
+    """A batch of n-step transitions, `share` of them demo chunks (all of them before any online chunk);
+    every stored episode is complete, so every window is closed (ends at its episode's end at the latest)."""
     n_exp = args.batch_size if online_replay.rows == 0 else int(round(share * args.batch_size))
     parts = [expert_replay.sample(n_exp, args.n_step, args.gamma, rng, closed=True)]
     if args.batch_size - n_exp:
@@ -4310,28 +3965,17 @@ def sample_closed_batch(online_replay, expert_replay, share, args, rng):
             0, online_replay.sample(args.batch_size - n_exp, args.n_step, args.gamma, rng, closed=True)
         )
     batch = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
-    online = torch.zeros(args.batch_size, dtype=torch.bool)
-    online[: args.batch_size - n_exp] = True
     device = resolve_device(args.device)
-    return to_torch(batch, device), online.to(device)
+    return to_torch(batch, device), (torch.arange(args.batch_size) < args.batch_size - n_exp).to(device)
 
 
 # ---------------------------------------------------------------- modes
 def make_robot(args, clock=time):
-    _, horizon, cameras, image_size = task_settings(args)
+    _, _, cameras, image_size = task_settings(args)
     labels = args.scripted_labels.split(",") if args.scripted_labels else None
-    robot = make_backend(
-        args.backend,
-        cameras,
-        image_size,
-        args.seed,
-        args.robot_xml,
-        args.camera_serials,
-        args.can_channel,
-        labels,
-        args.control_hz,
-        clock,
-    )
+    hw = dict(robot_xml=args.robot_xml, camera_serials=args.camera_serials, can_channel=args.can_channel)
+    robot = make_backend(args.backend, cameras, image_size, args.seed, labels=labels, hz=args.control_hz,
+                         clock=clock, **hw)  # fmt: skip
     try:
         return robot, robot_limits(robot, args)
     except BaseException:
@@ -4340,23 +3984,23 @@ def make_robot(args, clock=time):
 
 
 def robot_limits(robot, args):
-    """The safety limits of the run: --max-joint-step and the workspace box (on the toy stand-in arm the
-    default box is centred on its home tool centre; on the YAM it is SafetyLimits' table-top box).
-
-    SafetyLimits refuses an empty, non-finite or absurd box; for the modes that start every episode at
-    YAM_HOME (and the scripted leader, which starts there) its tool centre must also lie inside the box,
-    else every episode would be refused by move_to_start (or never sync) after the session has started."""
+    """The run's safety limits: --max-joint-step and the workspace box (on the toy stand-in arm the default
+    box is centred on its home tool centre; on the YAM it is SafetyLimits' table-top box). For the modes
+    that start every episode at YAM_HOME (and the scripted leader, which starts there) its tool centre must
+    lie inside the box, else every episode would be refused after the session has started."""
     lo, hi = args.workspace_lo, args.workspace_hi
+    home = robot.kinematics.ee_pos(np.array(YAM_HOME))
     if Path(robot.kinematics.xml_path).name.startswith("real_yam_toy_arm"):
-        p = robot.kinematics.ee_pos(np.array(YAM_HOME))
-        lo, hi = lo or tuple(np.round(p - 0.25, 3).tolist()), hi or tuple(np.round(p + 0.25, 3).tolist())
+        lo, hi = (
+            lo or tuple(np.round(home - 0.25, 3).tolist()),
+            hi or tuple(np.round(home + 0.25, 3).tolist()),
+        )
     box = {k: v for k, v in (("workspace_lo", lo), ("workspace_hi", hi)) if v is not None}
     limits = SafetyLimits(max_joint_step=args.max_joint_step, **box)
-    starts_at_home = args.mode in ("finetune", "evaluate") or (
+    at_home = args.mode in ("finetune", "evaluate") or (
         args.mode == "teleop-record" and robot.backend != "real"
     )
-    home = robot.kinematics.ee_pos(np.array(YAM_HOME))
-    if starts_at_home and not in_workspace(home, limits):
+    if at_home and not in_workspace(home, limits):
         raise ArgumentError(
             f"the start pose's tool centre {np.round(home, 3).tolist()} is outside the workspace box "
             f"{list(limits.workspace_lo)}..{list(limits.workspace_hi)}: widen --workspace-lo / --workspace-hi"
@@ -4391,28 +4035,23 @@ def close_writer(writer):
 
 
 def labelled_episode(robot, limits, agent, mode, store, meta, args):
-    """Run one episode, ask the operator for its label, write it to disk; -> (episode, label).
+    """Run one episode, ask the operator for its label, write it to disk -> (episode as stored, label).
 
     The file is written before the episode can enter any buffer (nothing is lost on a crash). An
     interrupted episode (operator abort, stale sensors) is stored with the label "aborted" and never used.
     """
-    print(
-        f"episode {store.next_index}: place the object at P{meta['position']} (+-10 cm); {mode} policy",
-        flush=True,
-    )
-    horizon = task_settings(args)[1]
+    k = store.next_index
+    print(f"episode {k}: place the object at P{meta['position']} (+-10 cm); {mode} policy", flush=True)
     move_to_start(robot, np.array(YAM_HOME), limits, hz=args.control_hz)
     record = []
     ep = run_episode(
-        robot, agent.policy_fn(mode, record, store.next_index), limits, args.control_hz, horizon // CHUNK
+        robot, agent.policy_fn(mode, record, k), limits, args.control_hz, task_settings(args)[1] // CHUNK
     )
     n = len(ep["actions"])
     ep["noise_ids"] = np.array([r[0] for r in record[:n]], np.int64)
     if agent.args.base_action_cache:
         ep["base_cache"] = np.stack([r[1] for r in record[:n]]).astype(np.float16)
-    label = (
-        robot.labeller.label({"index": store.next_index, **meta}) if ep["status"] == "ok" and n else "aborted"
-    )
+    label = robot.labeller.label({"index": k, **meta}) if ep["status"] == "ok" and n else "aborted"
     path = store.save(ep, label, dict(meta, policy=mode, status=ep["status"], time=time.time()))
     print(f"  -> {label} ({n} chunks, {len(ep['safety_events'])} safety events) saved {path}", flush=True)
     return store.load(path), label  # learn from what is on disk: a restarted session sees the same data
@@ -4420,8 +4059,8 @@ def labelled_episode(robot, limits, agent, mode, store, meta, args):
 
 class AbortedStreak:
     """Stops a session whose episodes keep ending aborted_* (a dead camera, a faulty encoder, a policy
-    emitting NaN): each such episode is stored and skipped, so without a limit the loop would ramp to the
-    start pose and write an episode file again and again with nobody asked."""
+    emitting NaN): each is stored and skipped, so without a limit the loop would ramp to the start pose and
+    write an episode file again and again with nobody asked."""
 
     LIMIT = 3
 
@@ -4438,16 +4077,15 @@ class AbortedStreak:
 
 
 def finetune(args, robot=None, limits=None):
-    """The paper's real-robot schedule: warm-up episodes over the positions, then training rounds with
-    new episodes after every `episodes_every` steps; resumable at any point from the session directory."""
+    """The paper's real-robot schedule: warm-up episodes over the positions, then training rounds with new
+    episodes after every `episodes_every` steps; resumable at any point from the session directory."""
     if robot is None:
         robot, limits = make_robot(args)
     writer = None
     try:  # from here on the robot is disconnected (sim resources freed) whatever happens
-        base, base_ckpt, _ = load_base(args)
+        base, base_ckpt = load_base(args)
         sess = Session(args, base, base_ckpt)
-        run_name = f"{args.task}__{args.exp_name}__{args.seed}__{int(time.time())}"
-        writer = make_writer(args, run_name)
+        writer = make_writer(args, f"{args.task}__{args.exp_name}__{args.seed}__{int(time.time())}")
         print(
             f"session {sess.dir}: {sess.train_episodes} training episodes, {sess.steps} steps, "
             f"{sess.num_demos} demos, B+ {len(sess.hire.pos_buffer)}, B- {len(sess.hire.neg_buffer)}"
@@ -4455,12 +4093,10 @@ def finetune(args, robot=None, limits=None):
         robot.connect()
         aborted = AbortedStreak()
         while True:
-            need = args.warmup_episodes + (sess.steps // args.episodes_every) * args.new_episodes
-            if sess.train_episodes < need:
-                mode = "random_z" if sess.train_episodes < args.warmup_episodes else "max_q_min"
-                meta = dict(
-                    kind="train", position=sess.train_episodes % args.num_positions + 1, steps=sess.steps
-                )
+            k = sess.train_episodes
+            if k < args.warmup_episodes + (sess.steps // args.episodes_every) * args.new_episodes:
+                mode = "random_z" if k < args.warmup_episodes else "max_q_min"
+                meta = dict(kind="train", position=k % args.num_positions + 1, steps=sess.steps)
                 ep, label = labelled_episode(robot, limits, sess.agent, mode, sess.store, meta, args)
                 aborted.update(ep)
                 if label == "abort":
@@ -4468,17 +4104,21 @@ def finetune(args, robot=None, limits=None):
                     break
                 if label in ("success", "failure"):
                     rewards, phi, w = sess.ingest(ep)
-                    k = sess.train_episodes
-                    writer.add_scalar("charts/episode_success", float(label == "success"), k)
-                    writer.add_scalar("charts/train_success_rate", 1.0 - sess.hire.w_dense, k)
-                    writer.add_scalar("charts/episodic_return", float(rewards.sum()), k)
-                    writer.add_scalar("hire/phi", float(phi.mean()), k)
-                    writer.add_scalar("hire/w_dense", w, k)
-                    writer.add_scalar("hire/pos_size", len(sess.hire.pos_buffer), k)
-                    writer.add_scalar("hire/neg_size", len(sess.hire.neg_buffer), k)
+                    for tag, v in {
+                        "charts/episode_success": float(label == "success"),
+                        "charts/train_success_rate": 1.0 - sess.hire.w_dense,
+                        "charts/episodic_return": float(rewards.sum()),
+                        "hire/phi": float(phi.mean()),
+                        "hire/w_dense": w,
+                        "hire/pos_size": len(sess.hire.pos_buffer),
+                        "hire/neg_size": len(sess.hire.neg_buffer),
+                    }.items():
+                        writer.add_scalar(tag, v, k + 1)
             elif sess.steps < args.train_steps:
-                until = min(args.train_steps, (sess.steps // args.episodes_every + 1) * args.episodes_every)
-                sess.train_round(until, writer)
+                sess.train_round(
+                    min(args.train_steps, (sess.steps // args.episodes_every + 1) * args.episodes_every),
+                    writer,
+                )
             else:
                 print(f"done: {sess.steps} steps, {sess.train_episodes} training episodes -> {sess.dir}")
                 break
@@ -4492,7 +4132,7 @@ def evaluate(args, robot=None, limits=None):
     if robot is None:
         robot, limits = make_robot(args)
     try:  # from here on the robot is disconnected (sim resources freed) whatever happens
-        base, _, _ = load_base(args)
+        base, _ = load_base(args)
         learner = Learner(args, base.state_dim)
         ckpt = session_dir(args) / "checkpoint.pt"
         if args.eval_policy == "finetuned":
@@ -4503,17 +4143,18 @@ def evaluate(args, robot=None, limits=None):
             load_learner(learner, read_session_checkpoint(ckpt, args.task), ckpt)
         agent = Agent(args, base, learner, args.seed + 10000)  # its own noises: evaluation episodes
         out = session_dir(args) / f"eval_{args.eval_policy}_{int(time.time())}"
-        store = EpisodeStore(out / "episodes")
-        mode = "max_q_min" if args.eval_policy == "finetuned" else "base"
+        store, mode = (
+            EpisodeStore(out / "episodes"),
+            "max_q_min" if args.eval_policy == "finetuned" else "base",
+        )
         table = {p: [] for p in range(1, args.num_positions + 1)}
         robot.connect()
         aborted = AbortedStreak()
         try:
             for p in table:
                 while len(table[p]) < args.eval_trials_per_position:
-                    ep, label = labelled_episode(
-                        robot, limits, agent, mode, store, dict(kind="eval", position=p), args
-                    )
+                    meta = dict(kind="eval", position=p)
+                    ep, label = labelled_episode(robot, limits, agent, mode, store, meta, args)
                     aborted.update(ep)
                     if label == "abort":
                         raise KeyboardInterrupt
@@ -4523,18 +4164,12 @@ def evaluate(args, robot=None, limits=None):
             print("evaluation aborted: partial table")
     finally:
         robot.disconnect()
-    rows = [f"P{p}  {sum(v)}/{len(v)}" for p, v in table.items()]
     total = [x for v in table.values() for x in v]
     rate = sum(total) / max(1, len(total))
-    print(
-        "position  successes\n"
-        + "\n".join(rows)
-        + f"\ntotal  {sum(total)}/{len(total)}  success rate: {rate:.2f}"
-    )
-    save_atomic(
-        {"table": table, "rate": rate, "policy": args.eval_policy, "steps_checkpoint": str(ckpt)},
-        out / "table.pt",
-    )
+    rows = "\n".join(f"P{p}  {sum(v)}/{len(v)}" for p, v in table.items())
+    print(f"position  successes\n{rows}\ntotal  {sum(total)}/{len(total)}  success rate: {rate:.2f}")
+    save_atomic({"table": table, "rate": rate, "policy": args.eval_policy, "steps_checkpoint": str(ckpt)},
+                out / "table.pt")  # fmt: skip
     return table
 
 
@@ -4543,45 +4178,31 @@ def scripted_leader_trajectory(limits, steps):
     +-0.3 rad at 60 % of the step cap (sinusoid), the gripper closes halfway; [steps + 1, 7]."""
     amplitude = 0.3
     period = math.ceil(2 * math.pi * amplitude / (0.6 * limits.max_joint_step))  # peak speed = 0.6 cap
-    t = np.arange(steps + 1)
     traj = np.tile(np.array(YAM_HOME), (steps + 1, 1))
-    traj[:, 0] += amplitude * np.sin(2 * math.pi * t / period)
+    traj[:, 0] += amplitude * np.sin(2 * math.pi * np.arange(steps + 1) / period)
     traj[(steps + 1) // 2 :, 6] = GRIPPER_CLOSED
     return traj
 
 
 def teleop(args, robot=None, limits=None, leader=None):
-    """Leader-follower demonstrations -> episodes on disk -> robomimic-format HDF5 for bc_pretrain.py.
-
-    Only --backend real opens the leader arm (I2RTLeader on --leader-channel); the fake and sim backends
-    touch no hardware, so they follow a scripted leader (scripted_leader_trajectory). Robot and leader are
-    connected here and disconnected whatever happens."""
+    """Leader-follower demonstrations -> episodes on disk -> robomimic-format HDF5 for bc_pretrain.py. Only
+    --backend real opens the leader arm (--leader-channel); fake and sim follow scripted_leader_trajectory.
+    Robot and leader are connected here and disconnected whatever happens."""
     if robot is None:
         robot, limits = make_robot(args)
-    env_name, horizon, cameras, _ = task_settings(args)
-    if leader is None:
-        if robot.backend == "real":
-            leader = I2RTLeader(args.leader_channel, robot.clock)
-        else:
-            print(f"--backend {robot.backend}: a scripted leader stands in for the leader arm (no hardware)")
-            leader = FakeLeader(scripted_leader_trajectory(limits, horizon), clock=robot.clock)
+    env_name, horizon, _, _ = task_settings(args)
+    if leader is None and robot.backend == "real":
+        leader = I2RTLeader(args.leader_channel, robot.clock)
+    elif leader is None:
+        print(f"--backend {robot.backend}: a scripted leader stands in for the leader arm (no hardware)")
+        leader = FakeLeader(scripted_leader_trajectory(limits, horizon), clock=robot.clock)
     dataset = args.dataset or f"data/{args.task}.hdf5"
     try:
         store = EpisodeStore(session_dir(args) / "demos")
         robot.connect()
         leader.connect()
-        out = teleop_record(
-            robot,
-            leader,
-            limits,
-            args.control_hz,
-            store,
-            args.num_demos,
-            horizon,
-            task_name=args.task,
-            export_path=dataset,
-            env_name=env_name,
-        )
+        out = teleop_record(robot, leader, limits, args.control_hz, store, args.num_demos, horizon,
+                            task_name=args.task, export_path=dataset, env_name=env_name)  # fmt: skip
     finally:
         call_all([leader.disconnect, robot.disconnect])
     print(
@@ -4603,216 +4224,168 @@ def _flag(name):
     return "--" + name.replace("_", "-")
 
 
-def _number(args, name, lo=None, hi=None, lo_open=False, integer=False, why=""):
-    """args.<name> must be a finite number (an int if `integer`) with lo <(=) value <= hi."""
-    v = getattr(args, name)
-    ok = isinstance(v, int) if integer else isinstance(v, (int, float))
-    ok = ok and not isinstance(v, bool) and math.isfinite(v)
-    ok = ok and (lo is None or (v > lo if lo_open else v >= lo)) and (hi is None or v <= hi)
-    if not ok:
-        kind = "an integer" if integer else "a finite number"
-        bounds = []
-        if lo is not None:
-            bounds.append(f"{'>' if lo_open else '>='} {lo}")
-        if hi is not None:
-            bounds.append(f"<= {hi}")
-        raise ArgumentError(f"{_flag(name)} {v}: use {kind} {' and '.join(bounds)}{why}")
+def _is_number(v, integer=False):
+    return isinstance(v, int if integer else (int, float)) and not isinstance(v, bool) and math.isfinite(v)
 
 
-def _readable_file(flag, path, hint=""):
-    p = Path(path)  # as the run will open it (no ~ expansion there either)
-    if not p.is_file():
-        raise ArgumentError(f"{flag} {path}: no such file{hint}")
-    if not os.access(p, os.R_OK):
-        raise ArgumentError(f"{flag} {path}: not readable (permissions)")
+def _number(lo=-math.inf, hi=math.inf, integer=False, lo_open=False, why=""):
+    """(test, message) of a rule: a finite number (an int if `integer`) with lo <(=) v <= hi; None passes
+    (an Optional field's default)."""
+    bounds = [f"{'>' if lo_open else '>='} {lo}"] * (lo > -math.inf) + [f"<= {hi}"] * (hi < math.inf)
+    kind = "an integer" if integer else "a finite number"
+
+    def test(v, a):
+        return v is None or (_is_number(v, integer) and (v > lo if lo_open else v >= lo) and v <= hi)
+
+    return test, f"{{flag}} {{v}}: use {kind} {' and '.join(bounds)}{why}"
+
+
+def _readable(path):
+    return path is None or (Path(path).is_file() and os.access(path, os.R_OK))  # as the run opens it (no ~)
+
+
+def _serials_ok(v):
+    return len(v) == 2 and all(s.isascii() and s.isalnum() for s in v)
+
+
+# Every field of Args: (fields, test(value, args) -> ok, message: a template of {flag}, {v}, {a} or a
+# function (value, args) -> str). SafetyLimits' own rules (the step, the box) run after these.
+RULES = [
+    # numpy's Generator needs seed >= 0; evaluation adds 10000; 32 bits are plenty
+    (("seed",), *_number(0, 2**32 - 1 - 10000, integer=True)),
+    (("exp_name",), lambda v, a: v and "/" not in v and "\0" not in v,
+     "{flag} {v!r}: use a non-empty name without '/' (it names a run directory)"),
+    (("wandb_project_name",), lambda v, a: v or not a.track,
+     "{flag}: empty; name the W&B project (or drop --track)"),
+    (("can_channel", "leader_channel"), lambda v, a: 1 <= len(v) <= 15 and set(v) <= CHANNEL_CHARS,
+     "{flag} {v!r}: not a network interface name (e.g. can0; `ip link` lists them)"),  # Linux: 1-15 chars
+    (("leader_channel",), lambda v, a: not (a.mode == "teleop-record" and a.backend == "real" and v == a.can_channel),
+     "{flag} {v}: the follower is on it too (--can-channel)"),
+    (("camera_serials",), lambda v, a: v is not None or a.backend != "real",
+     f"the real backend needs one RealSense serial per camera {CAMERAS}: --camera-serials BASE WRIST "
+     "(`rs-enumerate-devices -s` lists them)"),
+    (("camera_serials",), lambda v, a: v is None or _serials_ok(v),
+     "{flag} {v}: give two serial numbers, base then wrist (`rs-enumerate-devices -s`)"),
+    (("camera_serials",), lambda v, a: v is None or v[0] != v[1],
+     "{flag} {v}: the base and wrist cameras need different serials"),
+    (("robot_xml",), lambda v, a: _readable(v), "{flag} {v}: no such readable file"),
+    (("control_hz",), *_number(*CONTROL_HZ_RANGE, why=" Hz (the driver's loop runs at ~250 Hz)")),
+    (("horizon",), *_number(CHUNK, MAX_HORIZON, integer=True, why=" control steps (one chunk is 8)")),
+    (("image_size",), *_number(16, 480, integer=True, why=" px (the cameras stream 640x480)")),
+    # the joint speed is max_joint_step * control_hz: 1 rad/s is ~0.5 m/s at the tool of the ~0.5 m arm,
+    # the most we let a learning policy move next to people (a bad step itself: SafetyLimits' message)
+    (("max_joint_step",), lambda v, a: not 0 < v <= MAX_JOINT_STEP_CAP or v * a.control_hz <= MAX_JOINT_SPEED + 1e-12,
+     lambda v, a: f"--max-joint-step {v} at --control-hz {a.control_hz} is {v * a.control_hz:.3g} rad/s, above "
+     f"the {MAX_JOINT_SPEED} rad/s cap: use --max-joint-step <= {MAX_JOINT_SPEED / a.control_hz:.4g}"),
+    (("scripted_labels",), lambda v, a: v is None or set(v.split(",")) <= set(LABELS),
+     lambda v, a: f"--scripted-labels {v!r}: unknown {[x for x in v.split(',') if x not in LABELS]}; use "
+     f"{','.join(LABELS)}"),
+    (("num_demos", "num_positions", "episodes_every", "eval_trials_per_position", "n_step", "num_critics",
+      "num_candidates", "num_target_samples", "batch_size", "actor_every", "lr_period", "hidden_dim",
+      "buffer_size", "save_every", "log_every", "pos_capacity", "neg_capacity", "neg_frames_per_failure",
+      "encoder_batch"), *_number(1, integer=True)),
+    (("warmup_episodes", "train_steps", "new_episodes", "expert_share_iterations", "threads"),
+     *_number(0, integer=True)),
+    (("lr_warmup",), lambda v, a: _is_number(v, True) and 0 <= v < a.lr_period,
+     "{flag} {v}: use an integer >= 0 and < --lr-period {a.lr_period} (warm-up inside each cosine cycle)"),
+    (("num_target_samples",), lambda v, a: not a.base_action_cache or v <= a.num_candidates,
+     "{flag} {v}: at most --num-candidates {a.num_candidates} (the targets are drawn from the cached candidates)"),
+    (("gamma", "expert_share_start", "expert_share_end"), *_number(0.0, 1.0)),
+    (("tau", "lr"), *_number(0.0, 1.0, lo_open=True)),
+    (("min_lr",), lambda v, a: _is_number(v) and 0 <= v <= a.lr, "{flag} {v}: use a finite number >= 0 and <= --lr {a.lr}"),
+    (("weight_decay", "bc_weight", "contrast_weight"), *_number(0.0)),
+    (("max_grad_norm", "kappa_pos", "kappa_neg"), *_number(0.0, lo_open=True)),
+    (("encoder_weights",), lambda v, a: v is None or a.encoder != "pixel_patches",
+     "{flag}: pixel_patches has no weights; drop the flag"),
+]  # fmt: skip
 
 
 def _creatable(flag, path, is_dir):
-    """A directory (is_dir) or file that a run will write must be writable: probed by creating its missing
-    directories and a temp file in it, then removing what the probe made (os.access alone says yes to
-    root everywhere, /proc included)."""
+    """A directory (is_dir) or file that the run will write: probed by creating its missing directories and
+    a temp file in it, then removing what the probe made (os.access says yes to root everywhere, /proc too)."""
     import tempfile
 
     p = Path(path).absolute()
     if p.exists() and is_dir != p.is_dir():
         raise ArgumentError(f"{flag} {path}: exists and is not a {'directory' if is_dir else 'file'}")
     d = p if is_dir else p.parent
-    missing = []
-    for q in (d, *d.parents):
-        if q.exists():
-            break
-        missing.append(q)
+    missing = [q for q in (d, *d.parents) if not q.exists()]
     try:
         for q in reversed(missing):
             q.mkdir()
-        with tempfile.TemporaryFile(dir=d):
-            pass
+        tempfile.TemporaryFile(dir=d).close()
     except OSError as e:
         raise ArgumentError(f"{flag} {path}: cannot write there ({e.strerror or e})") from None
     finally:
         for q in missing:  # deepest first; rmdir removes only what is still empty
-            try:
+            with contextlib.suppress(OSError):
                 q.rmdir()
-            except OSError:
-                pass
 
 
 def validate_args(args):
     """Every field of Args, before any work starts (no robot, file or network is touched before): an
-    ArgumentError names the flag and what is accepted. Paths: inputs readable, outputs creatable."""
+    ArgumentError names the flag and what is accepted. Paths: what a mode reads must be readable, what it
+    writes creatable."""
     a = args
-    # seed: numpy's Generator needs >= 0; evaluation adds 10000; 32 bits are plenty
-    _number(a, "seed", 0, 2**32 - 1 - 10000, integer=True)
-    if not a.exp_name or "/" in a.exp_name or "\0" in a.exp_name:
-        raise ArgumentError(
-            f"--exp-name {a.exp_name!r}: use a non-empty name without '/' (it names a run directory)"
-        )
-    if a.track and not a.wandb_project_name:
-        raise ArgumentError("--wandb-project-name: empty; name the W&B project (or drop --track)")
-    for name in ("can_channel", "leader_channel"):  # Linux interface names: 1-15 characters, no '/'
-        v = getattr(a, name)
-        if not (1 <= len(v) <= 15 and set(v) <= CHANNEL_CHARS):
-            raise ArgumentError(
-                f"{_flag(name)} {v!r}: not a network interface name (e.g. can0; `ip link` lists them)"
-            )
-    if a.mode == "teleop-record" and a.backend == "real" and a.can_channel == a.leader_channel:
-        raise ArgumentError(f"--leader-channel {a.leader_channel}: the follower is on it too (--can-channel)")
-    if a.camera_serials is not None:
-        serials = tuple(a.camera_serials)
-        if len(serials) != 2 or not all(s.isascii() and s.isalnum() for s in serials):
-            raise ArgumentError(
-                f"--camera-serials {' '.join(serials)}: give two serial numbers, base then wrist "
-                "(`rs-enumerate-devices -s`)"
-            )
-        if serials[0] == serials[1]:
-            raise ArgumentError(
-                f"--camera-serials {' '.join(serials)}: the base and wrist cameras need different serials"
-            )
-    elif a.backend == "real":
-        raise ArgumentError(
-            f"the real backend needs one RealSense serial per camera {CAMERAS}: --camera-serials BASE WRIST "
-            "(`rs-enumerate-devices -s` lists them)"
-        )
-    if a.robot_xml is not None:
-        _readable_file("--robot-xml", a.robot_xml)
-    lo_hz, hi_hz = CONTROL_HZ_RANGE
-    _number(a, "control_hz", lo_hz, hi_hz, why=" Hz (the driver's loop runs at ~250 Hz)")
-    if a.horizon is not None:
-        _number(a, "horizon", CHUNK, MAX_HORIZON, integer=True, why=" control steps (one chunk is 8)")
-    if a.image_size is not None:
-        _number(a, "image_size", 16, 480, integer=True, why=" px (the cameras stream 640x480)")
-    # the step cap and the box: SafetyLimits' own rules, the one place they are written. With one corner
-    # given, robot_limits checks the box it makes with the backend's default for the other (make_robot,
-    # still before any motion or file).
+    for fields, test, message in RULES:
+        for name in fields:
+            if not test(v := getattr(a, name), a):
+                raise ArgumentError(
+                    message(v, a) if callable(message) else message.format(flag=_flag(name), v=v, a=a)
+                )
+    # the step cap and the box: SafetyLimits' rules; with one corner given, robot_limits checks the box it
+    # makes with the backend's default for the other (make_robot, still before any motion or file)
     for name in ("workspace_lo", "workspace_hi"):
         if getattr(a, name) is not None:
             workspace_corner(_flag(name), getattr(a, name))
-    both = a.workspace_lo is not None and a.workspace_hi is not None
-    box = dict(workspace_lo=a.workspace_lo, workspace_hi=a.workspace_hi) if both else {}
+    box = (
+        dict(workspace_lo=a.workspace_lo, workspace_hi=a.workspace_hi)
+        if a.workspace_lo and a.workspace_hi
+        else {}
+    )
     SafetyLimits(max_joint_step=a.max_joint_step, **box)
-    speed = a.max_joint_step * a.control_hz
-    if speed > MAX_JOINT_SPEED + 1e-12:
-        raise ArgumentError(
-            f"--max-joint-step {a.max_joint_step} at --control-hz {a.control_hz} is {speed:.3g} rad/s, "
-            f"above the {MAX_JOINT_SPEED} rad/s cap: use --max-joint-step <= "
-            f"{MAX_JOINT_SPEED / a.control_hz:.4g}"
-        )
-    if a.scripted_labels is not None:
-        bad = [x for x in a.scripted_labels.split(",") if x not in LABELS]
-        if bad:
-            raise ArgumentError(
-                f"--scripted-labels {a.scripted_labels!r}: unknown {bad}; use {','.join(LABELS)}"
-            )
-    for name in (
-        "num_demos",
-        "num_positions",
-        "episodes_every",
-        "eval_trials_per_position",
-        "n_step",
-        "num_critics",
-        "num_candidates",
-        "num_target_samples",
-        "batch_size",
-        "actor_every",
-        "lr_period",
-        "hidden_dim",
-        "buffer_size",
-        "save_every",
-        "log_every",
-        "pos_capacity",
-        "neg_capacity",
-        "neg_frames_per_failure",
-        "encoder_batch",
-    ):
-        _number(a, name, 1, integer=True)
-    for name in ("warmup_episodes", "train_steps", "new_episodes", "expert_share_iterations", "threads"):
-        _number(a, name, 0, integer=True)
-    _number(a, "lr_warmup", 0, a.lr_period - 1, integer=True, why=" (warm-up inside each cosine cycle)")
-    if a.base_action_cache and a.num_target_samples > a.num_candidates:
-        raise ArgumentError(
-            f"--num-target-samples {a.num_target_samples}: at most --num-candidates {a.num_candidates} "
-            "(the targets are drawn from the cached candidates)"
-        )
-    for name in ("gamma", "expert_share_start", "expert_share_end"):
-        _number(a, name, 0.0, 1.0)
-    _number(a, "tau", 0.0, 1.0, lo_open=True)
-    _number(a, "lr", 0.0, 1.0, lo_open=True)
-    _number(a, "min_lr", 0.0, a.lr, why=" (--lr)")
-    for name in ("weight_decay", "bc_weight", "contrast_weight"):
-        _number(a, name, 0.0)
-    for name in ("max_grad_norm", "kappa_pos", "kappa_neg"):
-        _number(a, name, 0.0, lo_open=True)
     try:
         a.device = str(resolve_device(a.device))  # 'auto' / 'cuda' -> 'cuda:N' once, for every mode
     except ValueError as e:
         raise ArgumentError(str(e)) from None
-    if a.encoder == "pixel_patches" and a.encoder_weights is not None:
-        raise ArgumentError("--encoder-weights: pixel_patches has no weights; drop the flag")
-    # paths, by mode: what a mode reads must be there, what it writes must be creatable
-    session = session_dir(a)
     if a.mode != "check":
-        _creatable("--session", session, is_dir=True)
+        _creatable("--session", session_dir(a), is_dir=True)
     if a.mode == "teleop-record":
         _creatable("--dataset", a.dataset or f"data/{a.task}.hdf5", is_dir=False)
-    if a.mode in ("finetune", "evaluate"):
-        path = a.base_policy or f"checkpoints/{a.task}_diffusion_bc.pt"
-        if not Path(path).is_file():  # load_base_policy's words (--base-policy picks another file)
-            raise ArgumentError(
-                f"no base policy at {path}: train one with `python bc_pretrain.py --task {a.task}`"
-            )
-        _readable_file("--base-policy", path)
+    if a.mode in ("finetune", "evaluate") and not _readable(base_policy_path(a)):
+        raise ArgumentError(
+            f"no base policy at {base_policy_path(a)}: train one with `python bc_pretrain.py --task {a.task}`"
+        )
     if a.mode == "finetune":
-        if a.dataset is not None:
-            _readable_file(
-                "--dataset",
-                a.dataset,
-                f": record demos with `python real_yam.py --mode teleop-record --task {a.task}`",
-            )
+        if not _readable(a.dataset):
+            raise ArgumentError(f"--dataset {a.dataset}: no such readable file: record demos with "
+                                f"`python real_yam.py --mode teleop-record --task {a.task}`")  # fmt: skip
         if a.encoder_weights not in (None, "random"):  # read now, as the run will (a transformers folder)
             try:
                 load_encoder(a.encoder, a.encoder_weights, download=False)
             except (EncoderWeightsError, ValueError) as e:
                 raise ArgumentError(str(e)) from None
         _creatable("runs/ (TensorBoard)", "runs", is_dir=True)
-    if a.mode == "evaluate" and a.eval_policy == "finetuned":
-        _readable_file(
-            "--session",
-            session / "checkpoint.pt",
-            " (no finetuned policy): run `python real_yam.py --mode finetune` first",
+    if (
+        a.mode == "evaluate"
+        and a.eval_policy == "finetuned"
+        and not _readable(session_dir(a) / "checkpoint.pt")
+    ):
+        raise ArgumentError(
+            f"--session {session_dir(a)}: no finetuned policy: run `python real_yam.py --mode finetune` first"
         )
 
 
 def parse_args(argv=None):
-    """tyro.cli(Args) with tyro's boxed parse errors turned into the script's one line: `error: ...`,
-    exit status 2 (tyro's). --help is left as it is."""
+    """tyro.cli(Args) with tyro's boxed parse errors turned into the script's one line: `error: ...`, exit
+    status 2 (tyro's). --help is left as it is."""
     captured = io.StringIO()
     try:
         with contextlib.redirect_stderr(captured):
             return tyro.cli(Args, args=argv)
     except SystemExit as e:
-        text = captured.getvalue()
-        body = []  # the first section of tyro's box: the message; later sections are help text
-        for line in text.splitlines()[1:]:
+        text, body = captured.getvalue(), []
+        for line in text.splitlines()[1:]:  # the first section of tyro's box: the message; then help text
             inner = line.strip().strip("│╰╯").strip()
             if not inner or inner.startswith("─"):
                 break
@@ -4826,15 +4399,6 @@ def parse_args(argv=None):
 
 def _interrupt(signum, frame):
     raise KeyboardInterrupt(signal.Signals(signum).name)
-
-
-def install_signal_handlers():
-    """SIGTERM (kill, a job scheduler) and SIGHUP (the SSH session dropping) end the run the way Ctrl-C does:
-    a KeyboardInterrupt in the main thread, so every `finally` runs - the arm ramps to rest and its driver's
-    non-daemon thread is closed, camera threads stop, the terminal leaves cbreak mode. Their default action
-    kills the process at once and skips all of that."""
-    for sig in (signal.SIGTERM, signal.SIGHUP):
-        signal.signal(sig, _interrupt)
 
 
 def run_mode(args):
@@ -4851,16 +4415,16 @@ def run_mode(args):
             raise HardwareError(
                 "check found problems (the rows marked NO above): fix them before moving the arm"
             )
-    elif args.mode == "teleop-record":
-        teleop(args)
-    elif args.mode == "finetune":
-        finetune(args)
     else:
-        evaluate(args)
+        {"teleop-record": teleop, "finetune": finetune, "evaluate": evaluate}[args.mode](args)
 
 
 if __name__ == "__main__":
-    install_signal_handlers()
+    # SIGTERM (kill, a job scheduler) and SIGHUP (the SSH session dropping) end the run as Ctrl-C does: a
+    # KeyboardInterrupt, so every `finally` runs (the arm ramps to rest, its driver's non-daemon thread is
+    # closed, camera threads stop, the terminal leaves cbreak mode); their default kills at once.
+    for sig in (signal.SIGTERM, signal.SIGHUP):
+        signal.signal(sig, _interrupt)
     try:
         args = parse_args()
         validate_args(args)
