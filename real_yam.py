@@ -40,9 +40,11 @@ import io
 import json
 import math
 import os
+import re
 import select
 import signal
 import sys
+import tempfile
 import threading
 import time
 import warnings
@@ -69,33 +71,25 @@ class Args:
     """real-robot task (paper Sec. 5.3)"""
     backend: Literal["real", "sim", "fake"] = "real"
     """real: I2RT driver + RealSense; sim: MuJoCo YAM scene; fake: numpy arm and synthetic frames (tests)"""
-    seed: int = 1
-    """seed of networks, noises and sampling"""
+    seed: int = 1  # seed of networks, noises and sampling
     exp_name: str = os.path.basename(__file__)[: -len(".py")]
     """name of this experiment (TensorBoard run name {task}__{exp_name}__{seed}__{time})"""
     session: Optional[str] = None
     """session directory: episodes, learner checkpoint, evaluations (default: sessions/{task})"""
-    track: bool = False
-    """also log to Weights & Biases (if installed)"""
-    wandb_project_name: str = "hire"
-    """W&B project"""
+    track: bool = False  # also log to Weights & Biases (if installed)
+    wandb_project_name: str = "hire"  # W&B project
     # hardware
     can_channel: str = "can0"
     """CAN interface of the follower arm (`ip link set can0 up type can bitrate 1000000`)"""
-    leader_channel: str = "can1"
-    """CAN interface of the leader arm (teaching handle) for teleop-record"""
+    leader_channel: str = "can1"  # CAN interface of the leader arm (teaching handle) for teleop-record
     camera_serials: Optional[tuple[str, str]] = None
     """RealSense serial numbers of the base (top) and wrist cameras (`rs-enumerate-devices -s`)"""
     robot_xml: Optional[str] = None
     """MJCF of the arm for forward kinematics and --backend sim (default: the i2rt package's YAM model)"""
-    control_hz: float = 10.0
-    """control rate: one joint target per step, 8 steps per chunk"""
-    horizon: Optional[int] = None
-    """episode length in control steps (default: the task's)"""
-    image_size: Optional[int] = None
-    """policy image size (default: the task's; must match the base policy's)"""
-    max_joint_step: float = 0.05
-    """safety: max joint change per control step (rad; 0.5 rad/s at 10 Hz)"""
+    control_hz: float = 10.0  # control rate: one joint target per step, 8 steps per chunk
+    horizon: Optional[int] = None  # episode length in control steps (default: the task's)
+    image_size: Optional[int] = None  # policy image size (default: the task's; must match the base policy's)
+    max_joint_step: float = 0.05  # safety: max joint change per control step (rad; 0.5 rad/s at 10 Hz)
     workspace_lo: Optional[tuple[float, float, float]] = None
     """safety: tool-centre box lower corner (m, base frame; default (0.15, -0.35, 0.01): measure your table)"""
     workspace_hi: Optional[tuple[float, float, float]] = None
@@ -103,99 +97,63 @@ class Args:
     scripted_labels: Optional[str] = None
     """comma-separated labels (success,failure,discard,abort) instead of the keyboard (tests, dry runs)"""
     # teleop-record
-    num_demos: int = 10
-    """demonstrations to record in this call (appended to the session's demo episodes)"""
+    num_demos: int = 10  # demonstrations to record in this call (appended to the session's demo episodes)
     dataset: Optional[str] = None
     """robomimic-format HDF5 of the demos (default: data/{task}.hdf5); finetune uses it as expert replay"""
     # finetune schedule (paper appendix)
     base_policy: Optional[str] = None
     """frozen base policy from bc_pretrain.py (default: checkpoints/{task}_diffusion_bc.pt)"""
-    num_positions: int = 6
-    """initial object positions P1..Pn the episodes cycle through (paper: six, +-10 cm)"""
-    warmup_episodes: int = 20
-    """base-policy episodes (random noise, no candidate selection) before training"""
-    train_steps: int = 2000
-    """gradient steps of the whole session"""
-    episodes_every: int = 1000
-    """collect --new-episodes after every this many gradient steps"""
-    new_episodes: int = 10
-    """episodes per collection round"""
-    eval_trials_per_position: int = 5
-    """evaluation trials per initial position (paper: 5 x 6 = 30)"""
+    num_positions: int = 6  # initial object positions P1..Pn the episodes cycle through (paper: six, +-10 cm)
+    warmup_episodes: int = 20  # base-policy episodes (random noise, no candidate selection) before training
+    train_steps: int = 2000  # gradient steps of the whole session
+    episodes_every: int = 1000  # collect --new-episodes after every this many gradient steps
+    new_episodes: int = 10  # episodes per collection round
+    eval_trials_per_position: int = 5  # evaluation trials per initial position (paper: 5 x 6 = 30)
     eval_policy: Literal["finetuned", "base"] = "finetuned"
     """evaluate the finetuned policy (max_q_min over candidates) or the frozen base policy"""
     # DICE-RL (names and defaults of the simulated scripts)
-    gamma: float = 0.99
-    """discount per chunk"""
-    n_step: int = 5
-    """n-step returns over n non-overlapping chunks"""
-    tau: float = 0.01
-    """Polyak rate of the target critic"""
-    num_critics: int = 10
-    """critic ensemble size"""
-    num_candidates: int = 16
-    """candidate chunks scored per state and noises per state in the actor loss"""
-    num_target_samples: int = 4
-    """next-state chunks averaged in the critic target"""
-    batch_size: int = 256
-    """transitions per gradient step (paper appendix)"""
-    actor_every: int = 2
-    """actor and target updates every N critic updates"""
-    lr: float = 1e-4
-    """Adam learning rate (actor and critic)"""
-    min_lr: float = 1e-6
-    """learning rate at the end of each cosine cycle"""
-    weight_decay: float = 1e-5
-    """Adam weight decay"""
-    lr_warmup: int = 10
-    """linear warm-up updates at the start of each cosine cycle"""
-    lr_period: int = 1000
-    """updates per cosine cycle"""
-    max_grad_norm: float = 1.0
-    """gradient-norm clip"""
-    hidden_dim: int = 1024
-    """width of the three hidden layers of actor and critics"""
-    bc_weight: float = 50.0
-    """beta, weight of the residual-size penalty"""
-    buffer_size: int = 200_000
-    """online replay capacity in chunks"""
-    expert_share_start: float = 0.5
-    """share of demo chunks in a batch at the start ..."""
+    gamma: float = 0.99  # discount per chunk
+    n_step: int = 5  # n-step returns over n non-overlapping chunks
+    tau: float = 0.01  # Polyak rate of the target critic
+    num_critics: int = 10  # critic ensemble size
+    num_candidates: int = 16  # candidate chunks scored per state and noises per state in the actor loss
+    num_target_samples: int = 4  # next-state chunks averaged in the critic target
+    batch_size: int = 256  # transitions per gradient step (paper appendix)
+    actor_every: int = 2  # actor and target updates every N critic updates
+    lr: float = 1e-4  # Adam learning rate (actor and critic)
+    min_lr: float = 1e-6  # learning rate at the end of each cosine cycle
+    weight_decay: float = 1e-5  # Adam weight decay
+    lr_warmup: int = 10  # linear warm-up updates at the start of each cosine cycle
+    lr_period: int = 1000  # updates per cosine cycle
+    max_grad_norm: float = 1.0  # gradient-norm clip
+    hidden_dim: int = 1024  # width of the three hidden layers of actor and critics
+    bc_weight: float = 50.0  # beta, weight of the residual-size penalty
+    buffer_size: int = 200_000  # online replay capacity in chunks
+    expert_share_start: float = 0.5  # share of demo chunks in a batch at the start ...
     expert_share_end: float = 0.1
     """... decaying linearly to this share ..."""
     expert_share_iterations: int = 2000
     """... over this many gradient steps"""
     base_action_cache: bool = True
     """reuse the (z, pi_b(s, z)) pairs computed when acting (stored with each episode)"""
-    save_every: int = 250
-    """write the learner checkpoint every N gradient steps (and after every round)"""
-    log_every: int = 50
-    """print and log every N gradient steps"""
-    threads: int = 0
-    """torch CPU threads (0: torch's default)"""
+    save_every: int = 250  # write the learner checkpoint every N gradient steps (and after every round)
+    log_every: int = 50  # print and log every N gradient steps
+    threads: int = 0  # torch CPU threads (0: torch's default)
     device: str = "auto"
     """where the networks run: auto (CUDA when available, else CPU), cpu, cuda or cuda:N (paper: one RTX 5090)"""
-    compile: bool = False
-    """torch.compile the actor and the critics (pays off on CUDA)"""
+    compile: bool = False  # torch.compile the actor and the critics (pays off on CUDA)
     # HiRE (real-robot values of the paper's appendix)
     encoder: Literal["dinov2_vits14", "siglip_vitb16", "siglip2_vitb16", "pixel_patches"] = "dinov2_vits14"
     """frozen patch encoder of the reward (pixel_patches: training-free stand-in for offline tests)"""
     encoder_weights: Optional[str] = None
     """encoder weights: a transformers model folder, or 'random' (loudly); default: the Hugging Face cache"""
-    kappa_pos: float = 10.0
-    """vMF concentration kappa+ of the success buffer"""
-    kappa_neg: float = 1.0
-    """vMF concentration kappa- of the failure buffer (paper appendix, real robot)"""
-    contrast_weight: float = 0.1
-    """lambda, weight of the failure term (paper appendix, real robot)"""
-    pos_capacity: int = 4096
-    """FIFO capacity of B+ (all chunk-boundary frames of successful episodes)"""
-    neg_capacity: int = 320
-    """FIFO capacity of B- (the last frames of failed episodes)"""
-    neg_frames_per_failure: int = 16
-    """frames at the end of each failed episode that enter B-"""
-    encoder_batch: int = 64
-    """frames per encoder forward pass"""
+    kappa_pos: float = 10.0  # vMF concentration kappa+ of the success buffer
+    kappa_neg: float = 1.0  # vMF concentration kappa- of the failure buffer (paper appendix, real robot)
+    contrast_weight: float = 0.1  # lambda, weight of the failure term (paper appendix, real robot)
+    pos_capacity: int = 4096  # FIFO capacity of B+ (all chunk-boundary frames of successful episodes)
+    neg_capacity: int = 320  # FIFO capacity of B- (the last frames of failed episodes)
+    neg_frames_per_failure: int = 16  # frames at the end of each failed episode that enter B-
+    encoder_batch: int = 64  # frames per encoder forward pass
 
 
 # The real-robot tasks; bc_pretrain.py's REAL_TASKS (ENV SETUP block) holds the same rows (a test checks).
@@ -262,44 +220,29 @@ TOY_ARM_XML = """
   <compiler angle="radian"/>
   <option timestep="0.002" gravity="0 0 0"/>
   <default>
-    <joint damping="2" armature="0.01"/>
-    <geom contype="0" conaffinity="0" rgba="0.6 0.6 0.7 1"/>
+    <joint damping="2" armature="0.01"/> <geom contype="0" conaffinity="0" rgba="0.6 0.6 0.7 1"/>
     <position kp="60"/>
   </default>
   <worldbody>
-    <light pos="0 0 2"/>
-    <geom name="floor" type="plane" size="1 1 0.01" rgba="0.3 0.3 0.3 1"/>
+    <light pos="0 0 2"/> <geom name="floor" type="plane" size="1 1 0.01" rgba="0.3 0.3 0.3 1"/>
     <camera name="base" pos="1.2 0 0.8" xyaxes="0 1 0 -0.55 0 0.83"/>
-    <body name="link1" pos="0 0 0.1">
-      <joint name="joint1" axis="0 0 1" range="-2.6 3.1"/>
+    <body name="link1" pos="0 0 0.1"> <joint name="joint1" axis="0 0 1" range="-2.6 3.1"/>
       <geom type="cylinder" size="0.04 0.025" mass="0.5"/>
-      <body name="link2" pos="0 0 0.05">
-        <joint name="joint2" axis="0 -1 0" range="0 3.6"/>
-        <geom type="capsule" fromto="0 0 0 0.22 0 0" size="0.025" mass="0.5"/>
-        <body name="link3" pos="0.22 0 0">
-          <joint name="joint3" axis="0 1 0" range="0 3.1"/>
-          <geom type="capsule" fromto="0 0 0 0.22 0 0" size="0.02" mass="0.4"/>
-          <body name="link4" pos="0.22 0 0">
-            <joint name="joint4" axis="0 1 0" range="-1.6 1.5"/>
-            <geom type="capsule" fromto="0 0 0 0.05 0 0" size="0.02" mass="0.2"/>
-            <body name="link5" pos="0.05 0 0">
-              <joint name="joint5" axis="0 0 1" range="-1.5 1.5"/>
-              <geom type="sphere" size="0.02" mass="0.1"/>
-              <body name="link6" pos="0.03 0 0">
-                <joint name="joint6" axis="1 0 0" range="-2 2"/>
-                <geom type="box" size="0.02 0.04 0.02" mass="0.1"/>
-                <camera name="wrist" pos="0 0 0.06" xyaxes="0 -1 0 0.5 0 0.87"/>
-                <site name="grasp_site" pos="0.1 0 0" size="0.01"/>
-                <body name="finger" pos="0.05 0 0">
-                  <joint name="joint7" type="slide" axis="0 1 0" range="0 0.04"/>
-                  <geom type="box" size="0.01 0.005 0.03" mass="0.05"/>
-                </body>
-              </body>
-            </body>
-          </body>
-        </body>
-      </body>
-    </body>
+    <body name="link2" pos="0 0 0.05"> <joint name="joint2" axis="0 -1 0" range="0 3.6"/>
+      <geom type="capsule" fromto="0 0 0 0.22 0 0" size="0.025" mass="0.5"/>
+    <body name="link3" pos="0.22 0 0"> <joint name="joint3" axis="0 1 0" range="0 3.1"/>
+      <geom type="capsule" fromto="0 0 0 0.22 0 0" size="0.02" mass="0.4"/>
+    <body name="link4" pos="0.22 0 0"> <joint name="joint4" axis="0 1 0" range="-1.6 1.5"/>
+      <geom type="capsule" fromto="0 0 0 0.05 0 0" size="0.02" mass="0.2"/>
+    <body name="link5" pos="0.05 0 0"> <joint name="joint5" axis="0 0 1" range="-1.5 1.5"/>
+      <geom type="sphere" size="0.02" mass="0.1"/>
+    <body name="link6" pos="0.03 0 0"> <joint name="joint6" axis="1 0 0" range="-2 2"/>
+      <geom type="box" size="0.02 0.04 0.02" mass="0.1"/>
+      <camera name="wrist" pos="0 0 0.06" xyaxes="0 -1 0 0.5 0 0.87"/>
+      <site name="grasp_site" pos="0.1 0 0" size="0.01"/>
+    <body name="finger" pos="0.05 0 0"> <joint name="joint7" type="slide" axis="0 1 0" range="0 0.04"/>
+      <geom type="box" size="0.01 0.005 0.03" mass="0.05"/>
+    </body> </body> </body> </body> </body> </body> </body>
   </worldbody>
   <actuator>
     <position joint="joint1"/> <position joint="joint2"/> <position joint="joint3"/>
@@ -312,8 +255,6 @@ TOY_ARM_XML = """
 
 def toy_arm_xml_path():
     """TOY_ARM_XML written once to the temp directory -> its path (MuJoCo loads files)."""
-    import tempfile
-
     path = Path(tempfile.gettempdir()) / f"real_yam_toy_arm_{zlib.crc32(TOY_ARM_XML.encode()):08x}.xml"
     if not path.is_file():
         write_atomic(path, lambda f: f.write(TOY_ARM_XML.encode()))
@@ -383,13 +324,6 @@ class Kinematics:
         """q7 (gripper last, 0 closed .. 1 open) -> proprio float32 [9]."""
         pos, quat = self.ee_pose(q7)
         return np.concatenate([pos, quat, [q7[6], -q7[6]]]).astype(np.float32)
-
-
-def yam_model_xml():
-    """Path of i2rt's combined YAM + linear_4310 MJCF (imports i2rt: real / sim backends only)."""
-    from i2rt.robots.utils import ArmType, GripperType, combine_arm_and_gripper_xml
-
-    return combine_arm_and_gripper_xml(ArmType.YAM, GripperType.LINEAR_4310)
 
 
 # ---------------------------------------------------------------- SAFETY
@@ -1098,12 +1032,13 @@ NEEDS = {  # what --backend real imports, and where to get it
 }
 
 
-def make_backend(backend, cameras=CAMERAS, image_size=96, seed=0, robot_xml=None, camera_serials=None,
-                 can_channel="can0", labels=None, hz=10.0, clock=time):  # fmt: skip
-    """A Robot: "real" (I2RT arm + RealSense, serials in camera order), "sim" (MuJoCo scene `robot_xml`, or
-    i2rt's sim YAM), "fake" (numpy arm + synthetic frames; FK from `robot_xml`, else the toy stand-in arm,
-    never i2rt's model, which would import i2rt). `labels` (a list) gives a ScriptedLabeller, else the
-    operator's terminal."""
+def make_backend(
+    backend, cameras=CAMERAS, image_size=96, seed=0, robot_xml=None, labels=None, hz=10.0, clock=time, **real
+):
+    """A Robot: "real" (I2RT arm on `can_channel` + RealSense `camera_serials` in camera order), "sim"
+    (MuJoCo scene `robot_xml`, or i2rt's sim YAM), "fake" (numpy arm + synthetic frames; FK from
+    `robot_xml`, else the toy stand-in arm, never i2rt's model, which would import i2rt). `labels` (a list)
+    gives a ScriptedLabeller, else the operator's terminal."""
     labeller = ScriptedLabeller(labels) if labels is not None else TerminalLabeller()
     if backend == "fake":
         arm = FakeArm(dt=1.0 / hz, clock=clock)
@@ -1132,9 +1067,11 @@ def make_backend(backend, cameras=CAMERAS, image_size=96, seed=0, robot_xml=None
         for module, what in NEEDS.items():
             if importlib.util.find_spec(module) is None:
                 raise ArgumentError(f"--backend real needs {what} on the robot computer")
-        kin = Kinematics(robot_xml or yam_model_xml())
-        arm = I2RTArm(can_channel, clock)
-        cams = {c: RealSenseCamera(s, image_size) for c, s in zip(cameras, camera_serials)}
+        from i2rt.robots.utils import ArmType, GripperType, combine_arm_and_gripper_xml
+
+        kin = Kinematics(robot_xml or combine_arm_and_gripper_xml(ArmType.YAM, GripperType.LINEAR_4310))
+        arm = I2RTArm(real.get("can_channel", "can0"), clock)
+        cams = {c: RealSenseCamera(s, image_size) for c, s in zip(cameras, real["camera_serials"])}
     return Robot(arm, dict(cams), kin, labeller, clock, int(image_size), backend)
 
 
@@ -1146,17 +1083,6 @@ def pace(clock, t_next, dt):
     return max(t_next, clock.time()) + dt
 
 
-def read_sample(robot, limits):
-    """Joints and every camera -> (q7, rgb uint8 [n_cam, H, W, 3], stamps, stale): stamps = {"t": now,
-    "joint": t_q, "frames": [n_cam]}, stale lists what was too old ([] = usable)."""
-    q, t_q = robot.arm.read()
-    frames, t_frames = zip(*(cam.read() for cam in robot.cameras.values()))
-    now = robot.clock.time()
-    stale = ["joints"] if is_stale(now, t_q, limits.max_joint_age_s) else []
-    stale += [c for c, t in zip(robot.cameras, t_frames) if is_stale(now, t, limits.max_frame_age_s)]
-    return q, np.stack(frames), {"t": now, "joint": t_q, "frames": list(t_frames)}, stale
-
-
 def hold(robot, events, status, why):
     """Stop the arm where it is, note why -> the episode's status."""
     robot.arm.hold()
@@ -1165,26 +1091,26 @@ def hold(robot, events, status, why):
 
 
 def observe(robot, limits, hz, retries, events, where):
-    """A fresh, usable sample -> ((q7, rgb, stamps), "ok"), or (None, status) after a hold. A stale sample
-    holds and is retried after one control step (never act on stale data); an unusable joint measurement
-    (measurement_problem: a sensor fault) is not retried."""
+    """Joints and every camera -> ((q7, rgb uint8 [n_cam, H, W, 3], stamps), "ok") with stamps = {"t": now,
+    "joint": t_q, "frames": [n_cam]}, or (None, status) after a hold. A stale sample holds and is retried
+    after one control step (never act on stale data); an unusable joint measurement (measurement_problem:
+    a sensor fault) is not retried."""
     for attempt in range(retries + 1):
-        q, rgb, stamps, stale = read_sample(robot, limits)
+        q, t_q = robot.arm.read()
+        frames, t_frames = zip(*(cam.read() for cam in robot.cameras.values()))
+        now = robot.clock.time()
+        stale = ["joints"] if is_stale(now, t_q, limits.max_joint_age_s) else []
+        stale += [c for c, t in zip(robot.cameras, t_frames) if is_stale(now, t, limits.max_frame_age_s)]
         if not stale:
             break
-        hold(
-            robot,
-            events,
-            "",
-            f"{where}: stale {stale} at t={stamps['t']:.3f} (try {attempt + 1}/{retries + 1})",
-        )
+        hold(robot, events, "", f"{where}: stale {stale} at t={now:.3f} (try {attempt + 1}/{retries + 1})")
         robot.clock.sleep(1.0 / hz)
     else:
         return None, "aborted_stale"
     problem = measurement_problem(q, limits)
     if problem is not None:
         return None, hold(robot, events, f"aborted_{problem}", f"{where}: {problem} {np.asarray(q).tolist()}")
-    return (q, rgb, stamps), "ok"
+    return (q, np.stack(frames), {"t": now, "joint": t_q, "frames": list(t_frames)}), "ok"
 
 
 class Observations:
@@ -1293,13 +1219,7 @@ def move_to_start(robot, q_start7, limits, duration_s=3.0, hz=10.0):
     from it); SafetyError, nothing sent, otherwise. The ramp is never faster than the capped episode motion
     (max|dq| / (max_joint_step * hz))."""
     q = np.asarray(q_start7, dtype=np.float64)
-    if (
-        q.shape != (7,)
-        or not np.all(np.isfinite(q))
-        or np.any(clamp_joint_limits(q[:6], limits) != q[:6])
-        or clip_gripper(q[6], limits) != q[6]
-        or not in_workspace(robot.kinematics.ee_pos(q), limits)
-    ):
+    if safe_command(q, q, limits, robot.kinematics.ee_pos)[1]:  # it would be clipped, clamped or held
         raise SafetyError(f"start pose {q.tolist()} is outside the safety limits")
     q_now, t_q = robot.arm.read()
     problem = measurement_problem(q_now, limits)
@@ -1328,12 +1248,11 @@ class EpisodeStore:
         self.skipped = []
 
     def _finals(self):
-        names = ((p, p.name[len(self.PREFIX) : -len(self.SUFFIX)]) for p in self.root.iterdir())
-        return sorted(
-            (int(k), p)
-            for p, k in names
-            if p.name.startswith(self.PREFIX) and p.name.endswith(self.SUFFIX) and k.isdigit()
+        found = (
+            (re.fullmatch(rf"{self.PREFIX}(\d+){re.escape(self.SUFFIX)}", p.name), p)
+            for p in self.root.iterdir()
         )
+        return sorted((int(m[1]), p) for m, p in found if m)
 
     @property
     def next_index(self):
@@ -1383,25 +1302,11 @@ def export_robomimic(episodes, path, cameras, task_name, env_name="YAM", hz=10.0
     (JSON), total, mask/train and mask/valid; obs/robot0_joint_pos [T, 6] added (a real robot has no
     simulator states). Built in memory, then written atomically."""
     cams, size = list(cameras), int(episodes[0]["rgb"].shape[2]) if episodes else 0
-    env_meta = {
-        "env_name": env_name,
-        "env_version": "real",
-        "type": None,  # robomimic has no env type for a real robot (1 = robosuite)
-        "env_kwargs": {
-            "camera_names": cams,
-            "camera_heights": size,
-            "camera_widths": size,
-            "control_freq": hz,
-            "action_convention": "a[:6]*max_joint_step = joint delta (rad); a[6] +1 closes",
-        },
-        "render": {
-            "task": task_name,
-            "cameras": cams,
-            "image_size": size,
-            "fast_render": False,
-            "real": True,
-        },
-    }
+    kwargs = dict(camera_names=cams, camera_heights=size, camera_widths=size, control_freq=hz)
+    kwargs["action_convention"] = "a[:6]*max_joint_step = joint delta (rad); a[6] +1 closes"
+    render = dict(task=task_name, cameras=cams, image_size=size, fast_render=False, real=True)
+    # robomimic has no env type for a real robot (1 = robosuite)
+    env_meta = dict(env_name=env_name, env_version="real", type=None, env_kwargs=kwargs, render=render)
     buf, total = io.BytesIO(), 0
     with h5py.File(buf, "w") as f:
         data = f.create_group("data")
@@ -1409,9 +1314,7 @@ def export_robomimic(episodes, path, cameras, task_name, env_name="YAM", hz=10.0
         for i, ep in enumerate(episodes):
             actions = np.asarray(ep["actions"], np.float64)
             if actions.ndim != 2 or actions.shape[1] != ACTION_DIM or not np.abs(actions).max() <= 1.0:
-                raise ValueError(
-                    f"export_robomimic needs per-step actions [T, 7] in [-1, 1], got {actions.shape}"
-                )
+                raise ValueError(f"export_robomimic needs actions [T, 7] in [-1, 1], got {actions.shape}")
             n, proprio = len(actions), np.asarray(ep["proprio"], np.float64)
             rows = {
                 "robot0_eef_pos": proprio[:, 0:3],
@@ -1426,14 +1329,10 @@ def export_robomimic(episodes, path, cameras, task_name, env_name="YAM", hz=10.0
             last = np.arange(n) == n - 1  # a kept demo ends in success
             g.create_dataset("rewards", data=last.astype(np.float64))
             g.create_dataset("dones", data=last.astype(np.int64))
-            for group, sl in (("obs", slice(0, n)), ("next_obs", slice(1, n + 1))):
-                for k, v in rows.items():  # images: one chunk per frame, light compression
-                    kw = (
-                        dict(chunks=(1, *v.shape[1:]), compression="gzip", compression_opts=1)
-                        if v.dtype == np.uint8
-                        else {}
-                    )
-                    g.create_dataset(f"{group}/{k}", data=v[sl], **kw)
+            for k, v in rows.items():  # images: one chunk per frame, light compression
+                kw = dict(chunks=(1, *v.shape[1:]), compression="gzip", compression_opts=1)
+                for group, sl in (("obs", slice(0, n)), ("next_obs", slice(1, n + 1))):
+                    g.create_dataset(f"{group}/{k}", data=v[sl], **(kw if v.dtype == np.uint8 else {}))
             total += n
         data.attrs["total"] = total
         names = [f"demo_{i}" for i in range(len(episodes))]
@@ -1518,8 +1417,9 @@ def record_demo(robot, leader, limits, hz, max_steps):
     }
 
 
-def teleop_record(robot, leader, limits, hz, store, num_demos, max_steps, task_name="yam", export_path=None,
-                  sync_tol=0.05, max_sync_steps=300, env_name="YAM"):  # fmt: skip
+def teleop_record(
+    robot, leader, limits, hz, store, num_demos, max_steps, task_name="yam", export_path=None, env_name="YAM"
+):
     """Leader-follower demonstrations: for each demo, sync the follower to the leader, record until the
     operator's stop key (or max_steps), hold, ask for a label. Success and failure are saved to `store`
     (kind "teleop"); discarded, unsynced and aborted demos are dropped; abort ends the session. All the
@@ -1528,7 +1428,7 @@ def teleop_record(robot, leader, limits, hz, store, num_demos, max_steps, task_n
     saved, dropped, kept = [], 0, 0
     while kept < num_demos:
         print(f"demo {kept + 1}/{num_demos}: syncing the follower to the leader ...", flush=True)
-        if not _sync_follower(robot, leader, limits, hz, sync_tol, max_sync_steps):
+        if not _sync_follower(robot, leader, limits, hz, tol=0.05, max_steps=300):
             print("follower could not reach the leader (limits / workspace box): move the leader back")
             dropped += 1
             if robot.labeller.label({"status": "not_synced"}) == "abort":
@@ -3749,11 +3649,13 @@ class EpisodeHiRE:
         empty = torch.zeros(0, dim, device=self.device, dtype=probe.dtype)
         self.pos_buffer = PositiveBuffer(empty, args.pos_capacity)  # online successes only
         self.neg_buffer = FeatureFIFO(args.neg_capacity, dim, self.device, probe.dtype)
+        weights = dict(
+            kappa_pos=args.kappa_pos, contrast_weight=args.contrast_weight, kappa_neg=args.kappa_neg
+        )
+        fixed = dict(pos_online_weight=1.0, reward_mode="hire", ref_samples=0, goal=None)  # B+: online only
         self.potential = HirePotential(
-            self.pos_buffer, self.neg_buffer, kappa_pos=args.kappa_pos, contrast_weight=args.contrast_weight,
-            kappa_neg=args.kappa_neg, pos_online_weight=1.0,  # B+ holds online successes only (no demos)
-            reward_mode="hire", ref_samples=0, num_cameras=num_cameras, goal=None, seed=args.seed,
-        )  # fmt: skip
+            self.pos_buffer, self.neg_buffer, **weights, **fixed, num_cameras=num_cameras, seed=args.seed
+        )
         self.recent = deque(maxlen=100)  # labels of the last 100 training episodes (1 = success)
 
     def encode(self, rgb):
@@ -3792,10 +3694,9 @@ def base_policy_path(args):
 
 
 def load_base(args):
-    _, _, cameras, image_size = task_settings(args)
-    device = resolve_device(args.device)
-    return load_base_policy(base_policy_path(args), task=args.task, cameras=list(cameras), image_size=image_size,
-                            device=device)  # fmt: skip
+    _, _, cameras, size = task_settings(args)
+    kw = dict(task=args.task, cameras=list(cameras), image_size=size, device=resolve_device(args.device))
+    return load_base_policy(base_policy_path(args), **kw)
 
 
 class Agent:
@@ -3871,12 +3772,11 @@ class Session:
             if self.k_cache and cache is None:  # ... and their pi_b
                 z = chunk_noises(self.args.seed, torch.from_numpy(nids).to(dev), self.k_cache)
                 cache = base_chunks(self.base, s[:T], z).cpu().numpy()
-        s = s.cpu().numpy()
+        s, a = s.cpu().numpy(), ep["actions"].reshape(T, 1, NOISE_DIM)
+        done = np.arange(T) == T - 1  # success or failure: the episode ends here
         for t in range(T):
-            done = np.array([t == T - 1])  # success or failure: the episode ends here
             extra = (cache[t : t + 1],) if self.k_cache else ()
-            self.replay.add(s[t : t + 1], ep["actions"][t].reshape(1, NOISE_DIM), rewards[t : t + 1], done,
-                            nids[t : t + 1], *extra)  # fmt: skip
+            self.replay.add(s[t : t + 1], a[t], rewards[t : t + 1], done[t : t + 1], nids[t : t + 1], *extra)
         self.train_episodes += 1
         return rewards, phi, w
 
@@ -3902,10 +3802,13 @@ class Session:
                 self.save()
 
     def save(self):
-        meta = dict(task=self.args.task, args=vars(self.args), cameras=list(self.cameras), image_size=self.image_size,
-                    base_policy=self.args.base_policy, script=Path(__file__).name)  # fmt: skip
-        state = dict(meta=meta, steps=self.steps, learner=self.learner.state_dict(), rng=self.rng.bit_generator.state,
-                     gen=self.gen.get_state(), train_episodes=self.train_episodes)  # fmt: skip
+        a = self.args
+        meta = dict(task=a.task, args=vars(a), cameras=list(self.cameras), image_size=self.image_size)
+        meta |= dict(base_policy=a.base_policy, script=Path(__file__).name)
+        state = dict(
+            meta=meta, steps=self.steps, learner=self.learner.state_dict(), train_episodes=self.train_episodes
+        )
+        state |= dict(rng=self.rng.bit_generator.state, gen=self.gen.get_state())
         save_atomic(state, self.dir / "checkpoint.pt")
 
 
@@ -3971,11 +3874,10 @@ def sample_closed_batch(online_replay, expert_replay, share, args, rng):
 
 # ---------------------------------------------------------------- modes
 def make_robot(args, clock=time):
-    _, _, cameras, image_size = task_settings(args)
-    labels = args.scripted_labels.split(",") if args.scripted_labels else None
-    hw = dict(robot_xml=args.robot_xml, camera_serials=args.camera_serials, can_channel=args.can_channel)
-    robot = make_backend(args.backend, cameras, image_size, args.seed, labels=labels, hz=args.control_hz,
-                         clock=clock, **hw)  # fmt: skip
+    a, (_, _, cameras, size) = args, task_settings(args)
+    labels = a.scripted_labels.split(",") if a.scripted_labels else None
+    hw = dict(camera_serials=a.camera_serials, can_channel=a.can_channel)
+    robot = make_backend(a.backend, cameras, size, a.seed, a.robot_xml, labels, a.control_hz, clock, **hw)
     try:
         return robot, robot_limits(robot, args)
     except BaseException:
@@ -4115,10 +4017,8 @@ def finetune(args, robot=None, limits=None):
                     }.items():
                         writer.add_scalar(tag, v, k + 1)
             elif sess.steps < args.train_steps:
-                sess.train_round(
-                    min(args.train_steps, (sess.steps // args.episodes_every + 1) * args.episodes_every),
-                    writer,
-                )
+                next_round = (sess.steps // args.episodes_every + 1) * args.episodes_every
+                sess.train_round(min(args.train_steps, next_round), writer)
             else:
                 print(f"done: {sess.steps} steps, {sess.train_episodes} training episodes -> {sess.dir}")
                 break
@@ -4135,18 +4035,12 @@ def evaluate(args, robot=None, limits=None):
         base, _ = load_base(args)
         learner = Learner(args, base.state_dim)
         ckpt = session_dir(args) / "checkpoint.pt"
-        if args.eval_policy == "finetuned":
-            if not ckpt.is_file():
-                raise CheckpointError(
-                    f"no finetuned policy at {ckpt}: run `python real_yam.py --mode finetune` first"
-                )
+        if args.eval_policy == "finetuned":  # (validate_args checked that there is one)
             load_learner(learner, read_session_checkpoint(ckpt, args.task), ckpt)
         agent = Agent(args, base, learner, args.seed + 10000)  # its own noises: evaluation episodes
         out = session_dir(args) / f"eval_{args.eval_policy}_{int(time.time())}"
-        store, mode = (
-            EpisodeStore(out / "episodes"),
-            "max_q_min" if args.eval_policy == "finetuned" else "base",
-        )
+        store = EpisodeStore(out / "episodes")
+        mode = "max_q_min" if args.eval_policy == "finetuned" else "base"
         table = {p: [] for p in range(1, args.num_positions + 1)}
         robot.connect()
         aborted = AbortedStreak()
@@ -4168,8 +4062,8 @@ def evaluate(args, robot=None, limits=None):
     rate = sum(total) / max(1, len(total))
     rows = "\n".join(f"P{p}  {sum(v)}/{len(v)}" for p, v in table.items())
     print(f"position  successes\n{rows}\ntotal  {sum(total)}/{len(total)}  success rate: {rate:.2f}")
-    save_atomic({"table": table, "rate": rate, "policy": args.eval_policy, "steps_checkpoint": str(ckpt)},
-                out / "table.pt")  # fmt: skip
+    summary = {"table": table, "rate": rate, "policy": args.eval_policy, "steps_checkpoint": str(ckpt)}
+    save_atomic(summary, out / "table.pt")
     return table
 
 
@@ -4201,8 +4095,10 @@ def teleop(args, robot=None, limits=None, leader=None):
         store = EpisodeStore(session_dir(args) / "demos")
         robot.connect()
         leader.connect()
-        out = teleop_record(robot, leader, limits, args.control_hz, store, args.num_demos, horizon,
-                            task_name=args.task, export_path=dataset, env_name=env_name)  # fmt: skip
+        a = args
+        out = teleop_record(
+            robot, leader, limits, a.control_hz, store, a.num_demos, horizon, a.task, dataset, env_name
+        )
     finally:
         call_all([leader.disconnect, robot.disconnect])
     print(
@@ -4303,8 +4199,6 @@ RULES = [
 def _creatable(flag, path, is_dir):
     """A directory (is_dir) or file that the run will write: probed by creating its missing directories and
     a temp file in it, then removing what the probe made (os.access says yes to root everywhere, /proc too)."""
-    import tempfile
-
     p = Path(path).absolute()
     if p.exists() and is_dir != p.is_dir():
         raise ArgumentError(f"{flag} {path}: exists and is not a {'directory' if is_dir else 'file'}")
@@ -4358,8 +4252,8 @@ def validate_args(args):
         )
     if a.mode == "finetune":
         if not _readable(a.dataset):
-            raise ArgumentError(f"--dataset {a.dataset}: no such readable file: record demos with "
-                                f"`python real_yam.py --mode teleop-record --task {a.task}`")  # fmt: skip
+            record = f"`python real_yam.py --mode teleop-record --task {a.task}`"
+            raise ArgumentError(f"--dataset {a.dataset}: no such readable file: record demos with {record}")
         if a.encoder_weights not in (None, "random"):  # read now, as the run will (a transformers folder)
             try:
                 load_encoder(a.encoder, a.encoder_weights, download=False)
