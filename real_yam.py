@@ -484,11 +484,10 @@ def check_command(q7):
 def safe_command(q_target7, q_now7, limits, fk):
     """The safety filter on every command: (target [7], measured [7]) -> (q_cmd [7] or None, events).
 
-    An unusable measurement (measurement_problem) gives (None, [reason]): nothing can be computed from it
-    (comparisons with NaN are all False, so every later rule would pass it). A non-finite target holds.
-    Otherwise: gripper clipped, joints clamped to the limits, the step capped; if the tool centre fk(q_cmd)
-    leaves the box (or FK is not finite) the arm holds, unless the step brings it closer to the box (so an
-    arm outside can be brought back). A q_cmd is always 7 finite numbers within the caps.
+    An unusable measurement gives (None, [reason]): nothing can be computed from it (comparisons with NaN
+    are all False, so every later rule would pass it). A non-finite target holds. Otherwise: gripper
+    clipped, joints clamped, the step capped; if the tool centre fk(q_cmd) leaves the box (or FK is not
+    finite) the arm holds, unless the step brings it closer to the box (so an arm outside can come back).
     """
     problem = measurement_problem(q_now7, limits)
     if problem is not None:
@@ -702,8 +701,8 @@ class I2RTArm:
 
     def read(self):
         """-> (q7, stamp of the motor feedback on the time.time() clock)."""
-        # one reference to the driver's latest JointStates: position and stamp of the same CAN read;
-        # get_joint_pos() alone has no stamp, and a dead CAN loop keeps returning its last value
+        # the driver's latest JointStates: position and stamp of one CAN read (get_joint_pos() has no stamp,
+        # and a dead CAN loop keeps returning its last value)
         js = getattr(self.robot, "_joint_state", None)
         if js is not None and hasattr(js, "timestamp"):
             q, t = np.array(js.pos, dtype=np.float64), float(js.timestamp)
@@ -1164,16 +1163,12 @@ def run_chunk(robot, a_chunk, limits, hz, clock, events, where):
 def run_episode(robot, policy_fn, limits, hz, max_chunks, chunk=8, clock=None, stale_retries=5):
     """One policy episode: observe at each chunk boundary, act `chunk` steps at `hz` through safety.
 
-    policy_fn({"rgb": uint8 [n_cam, H, W, 3], "proprio": float32 [9]}) -> (chunk actions [chunk, 7] in
-    [-1, 1], base actions [chunk, 7]). The episode ends early with status "aborted_stale" (a sample stale
-    through the retries), "aborted_<measurement problem>", "aborted" (the operator), or
-    "aborted_nonfinite_action" (a policy chunk with a non-finite value: nothing of it is sent), each after
-    a hold. Every command sent is 7 finite numbers that passed safe_command. clock defaults to robot.clock.
-
-    Returns T complete chunks (each with its before and after frame): the Observations arrays [T+1, ...],
-    actions [T, chunk, 7] (executed, after safety, action units), base_actions [T, chunk, 7], commands
-    [T*chunk, 7] (joint targets sent), partial_commands [m, 7] (sent in an interrupted chunk, which has no
-    after-frame), safety_events (list of str), status.
+    policy_fn({"rgb": [n_cam, H, W, 3], "proprio": [9]}) -> (chunk actions [chunk, 7] in [-1, 1], base
+    actions). Ends early, after a hold, "aborted_stale", "aborted_<measurement problem>", "aborted" (the
+    operator) or "aborted_nonfinite_action" (nothing of that chunk is sent). Returns T complete chunks:
+    the Observations arrays [T+1, ...], actions [T, chunk, 7] (executed, after safety), base_actions,
+    commands [T*chunk, 7] (sent), partial_commands (sent in a chunk without after-frame), safety_events,
+    status.
     """
     clock = robot.clock if clock is None else clock
     obs, events, actions, base_actions, commands, partial = Observations(robot), [], [], [], [], []
@@ -1215,9 +1210,8 @@ def run_episode(robot, policy_fn, limits, hz, max_chunks, chunk=8, clock=None, s
 
 
 def move_to_start(robot, q_start7, limits, duration_s=3.0, hz=10.0):
-    """Ramp to a start pose inside the safety limits from a fresh, usable joint state (a ramp interpolates
-    from it); SafetyError, nothing sent, otherwise. The ramp is never faster than the capped episode motion
-    (max|dq| / (max_joint_step * hz))."""
+    """Ramp to a start pose inside the safety limits from a fresh, usable joint state; SafetyError,
+    nothing sent, otherwise. Never faster than the capped episode motion (max|dq| / (max_joint_step * hz))."""
     q = np.asarray(q_start7, dtype=np.float64)
     if safe_command(q, q, limits, robot.kinematics.ee_pos)[1]:  # it would be clipped, clamped or held
         raise SafetyError(f"start pose {q.tolist()} is outside the safety limits")
@@ -1296,11 +1290,9 @@ class EpisodeStore:
 
 
 def export_robomimic(episodes, path, cameras, task_name, env_name="YAM", hz=10.0, valid_fraction=0.1, seed=0):
-    """Per-step demos (rgb [T+1, n_cam, H, W, 3], proprio [T+1, 9], joints [T+1, 7], actions [T, 7] in
-    [-1, 1]) -> the robomimic-layout HDF5 that collect_demos.DemoWriter writes and bc_pretrain's
-    DemoDataset reads: data/demo_i/{actions, rewards, dones, obs/*, next_obs/*}, num_samples, env_args
-    (JSON), total, mask/train and mask/valid; obs/robot0_joint_pos [T, 6] added (a real robot has no
-    simulator states). Built in memory, then written atomically."""
+    """Per-step demos -> the robomimic-layout HDF5 that collect_demos.DemoWriter writes and
+    bc_pretrain's DemoDataset reads, plus obs/robot0_joint_pos [T, 6] (a real robot has no simulator
+    states). Built in memory, then written atomically."""
     cams, size = list(cameras), int(episodes[0]["rgb"].shape[2]) if episodes else 0
     kwargs = dict(camera_names=cams, camera_heights=size, camera_widths=size, control_freq=hz)
     kwargs["action_convention"] = "a[:6]*max_joint_step = joint delta (rad); a[6] +1 closes"
@@ -1375,10 +1367,9 @@ def leader_problem(q7):
 
 
 def record_demo(robot, leader, limits, hz, max_steps):
-    """One leader-follower demo at hz, per-step: the Observations arrays [T+1, ...], actions [T, 7]
-    (executed, action units), commands [T, 7], leader [T, 7], safety_events, status. The operator's stop key
-    ends it; a stale sample ("aborted_stale"), an unusable follower measurement ("aborted_<reason>") or a
-    non-finite leader reading ("aborted_nonfinite_leader") end it after a hold."""
+    """One leader-follower demo at hz, per step: the Observations arrays [T+1, ...], actions [T, 7]
+    (executed), commands, leader, safety_events, status; ended by the operator's stop key, or after a hold
+    by a stale sample, an unusable follower measurement or a non-finite leader reading."""
     obs, events, actions, commands, lead = Observations(robot), [], [], [], []
     t_next = robot.clock.time() + 1.0 / hz
     for i in range(max_steps + 1):
@@ -1420,11 +1411,9 @@ def record_demo(robot, leader, limits, hz, max_steps):
 def teleop_record(
     robot, leader, limits, hz, store, num_demos, max_steps, task_name="yam", export_path=None, env_name="YAM"
 ):
-    """Leader-follower demonstrations: for each demo, sync the follower to the leader, record until the
-    operator's stop key (or max_steps), hold, ask for a label. Success and failure are saved to `store`
-    (kind "teleop"); discarded, unsynced and aborted demos are dropped; abort ends the session. All the
-    store's teleop successes are then exported to `export_path`.
-    -> {"saved": [paths], "kept": n_success, "dropped": n, "export": path or None}."""
+    """Leader-follower demos: sync the follower to the leader, record until the operator's stop key
+    (or max_steps), ask for a label; successes and failures are saved to `store`, the rest dropped, abort
+    ends the session. The store's teleop successes are then exported to `export_path`."""
     saved, dropped, kept = [], 0, 0
     while kept < num_demos:
         print(f"demo {kept + 1}/{num_demos}: syncing the follower to the leader ...", flush=True)
@@ -1459,9 +1448,8 @@ def teleop_record(
 
 
 def check(robot, limits, duration_s=1.0):
-    """Read-only health report (sends no command): frames arrive (size, age, fps), joint state fresh, every
-    joint inside the safety limits, tool centre inside the box. Prints a table, returns a dict with "ok"
-    and per-item details."""
+    """Read-only health report (sends no command): frames (size, age, fps), joint state fresh, joints
+    inside the limits, tool centre inside the box. Prints a table -> dict with "ok" and the details."""
     clock, stamps, shapes = robot.clock, {c: [] for c in robot.cameras}, {}
     t_end = clock.time() + duration_s
     while True:
@@ -3706,10 +3694,9 @@ class Agent:
         self.args, self.base, self.learner, self.noise_seed = args, base, learner, noise_seed
 
     def policy_fn(self, mode, record, episode_index):
-        """obs -> (executed chunk [8, 7], its base chunk [8, 7]) for mode "random_z" (warm-up: the first
-        candidate, base + residual), "max_q_min" (DICE-RL's selection) or "base" (the frozen base policy).
-        Chunk t of episode k acts with the noises of id episode_noise_id(k, t); the ids and the K base
-        chunks of every chunk go to `record` (the replay's base-action cache)."""
+        """obs -> (executed chunk [8, 7], its base chunk) for mode "random_z" (warm-up: the first
+        candidate), "max_q_min" (DICE-RL's selection) or "base". Chunk t of episode k acts with the noises of
+        id episode_noise_id(k, t); the ids and K base chunks go to `record` (the base-action cache)."""
 
         def fn(obs):
             with torch.no_grad():
@@ -3742,8 +3729,14 @@ class Session:
         torch.manual_seed(args.seed)
         self.rng = np.random.default_rng(args.seed)
         self.gen = torch.Generator().manual_seed(args.seed)
-        if self.k_cache:
-            fill_expert_cache(self.expert, base, self.k_cache, args.seed)
+        if self.k_cache:  # the demo states' base-action cache, once: pi_b(s, z) for K noises each
+            rep, k = self.expert, self.k_cache
+            rep.cache_k, rep.base = k, np.zeros((rep.capacity, 1, k, NOISE_DIM), np.float16)
+            with torch.no_grad():
+                for i in range(0, rep.rows, 64):
+                    z = chunk_noises(args.seed, torch.from_numpy(rep.nids[i : i + 64, 0]).to(base.device), k)
+                    s = torch.from_numpy(rep.states[i : i + 64, 0]).to(base.device)
+                    rep.base[i : i + 64, 0] = base_chunks(base, s, z).cpu().numpy()
         self.learner = Learner(args, base.state_dim)
         self.replay = ChunkReplay(args.buffer_size, 1, base.state_dim, self.k_cache)
         self.hire = EpisodeHiRE(args, len(self.cameras), self.image_size)
@@ -3847,17 +3840,6 @@ def episode_noise_id(episode_index, t, legacy=False):
     return (1 << 41) + (legacy << 39) + (episode_index << 16) + t
 
 
-def fill_expert_cache(rep, base, k, seed):
-    """The base-action cache of the demo states, once at start-up: pi_b(s, z) for K noises each."""
-    rep.cache_k = k
-    rep.base = np.zeros((rep.capacity, 1, k, NOISE_DIM), np.float16)
-    with torch.no_grad():
-        for i in range(0, rep.rows, 64):
-            s = torch.from_numpy(rep.states[i : i + 64, 0]).to(base.device)
-            z = chunk_noises(seed, torch.from_numpy(rep.nids[i : i + 64, 0]).to(base.device), k)
-            rep.base[i : i + 64, 0] = base_chunks(base, s, z).cpu().numpy()
-
-
 def sample_closed_batch(online_replay, expert_replay, share, args, rng):
     """A batch of n-step transitions, `share` of them demo chunks (all of them before any online chunk);
     every stored episode is complete, so every window is closed (ends at its episode's end at the latest)."""
@@ -3886,10 +3868,8 @@ def make_robot(args, clock=time):
 
 
 def robot_limits(robot, args):
-    """The run's safety limits: --max-joint-step and the workspace box (on the toy stand-in arm the default
-    box is centred on its home tool centre; on the YAM it is SafetyLimits' table-top box). For the modes
-    that start every episode at YAM_HOME (and the scripted leader, which starts there) its tool centre must
-    lie inside the box, else every episode would be refused after the session has started."""
+    """The run's safety limits (on the toy stand-in arm the default box is centred on its home tool
+    centre). When episodes start at YAM_HOME its tool centre must lie in the box, or every one is refused."""
     lo, hi = args.workspace_lo, args.workspace_hi
     home = robot.kinematics.ee_pos(np.array(YAM_HOME))
     if Path(robot.kinematics.xml_path).name.startswith("real_yam_toy_arm"):
@@ -3937,11 +3917,8 @@ def close_writer(writer):
 
 
 def labelled_episode(robot, limits, agent, mode, store, meta, args):
-    """Run one episode, ask the operator for its label, write it to disk -> (episode as stored, label).
-
-    The file is written before the episode can enter any buffer (nothing is lost on a crash). An
-    interrupted episode (operator abort, stale sensors) is stored with the label "aborted" and never used.
-    """
+    """Run one episode, ask for its label, write it to disk (before it can enter any buffer: nothing
+    is lost on a crash) -> (episode as stored, label). An interrupted episode is stored "aborted", never used."""
     k = store.next_index
     print(f"episode {k}: place the object at P{meta['position']} (+-10 cm); {mode} policy", flush=True)
     move_to_start(robot, np.array(YAM_HOME), limits, hz=args.control_hz)
@@ -3960,9 +3937,8 @@ def labelled_episode(robot, limits, agent, mode, store, meta, args):
 
 
 class AbortedStreak:
-    """Stops a session whose episodes keep ending aborted_* (a dead camera, a faulty encoder, a policy
-    emitting NaN): each is stored and skipped, so without a limit the loop would ramp to the start pose and
-    write an episode file again and again with nobody asked."""
+    """Stops a session whose episodes keep ending aborted_* (a dead camera, a faulty encoder, a NaN
+    policy), which would otherwise ramp to the start pose and write episode files again and again."""
 
     LIMIT = 3
 
@@ -4079,9 +4055,8 @@ def scripted_leader_trajectory(limits, steps):
 
 
 def teleop(args, robot=None, limits=None, leader=None):
-    """Leader-follower demonstrations -> episodes on disk -> robomimic-format HDF5 for bc_pretrain.py. Only
-    --backend real opens the leader arm (--leader-channel); fake and sim follow scripted_leader_trajectory.
-    Robot and leader are connected here and disconnected whatever happens."""
+    """Leader-follower demonstrations -> episodes on disk -> robomimic HDF5 for bc_pretrain.py. Only
+    --backend real opens the leader arm; fake and sim follow scripted_leader_trajectory."""
     if robot is None:
         robot, limits = make_robot(args)
     env_name, horizon, _, _ = task_settings(args)
@@ -4140,10 +4115,6 @@ def _readable(path):
     return path is None or (Path(path).is_file() and os.access(path, os.R_OK))  # as the run opens it (no ~)
 
 
-def _serials_ok(v):
-    return len(v) == 2 and all(s.isascii() and s.isalnum() for s in v)
-
-
 # Every field of Args: (fields, test(value, args) -> ok, message: a template of {flag}, {v}, {a} or a
 # function (value, args) -> str). SafetyLimits' own rules (the step, the box) run after these.
 RULES = [
@@ -4160,7 +4131,7 @@ RULES = [
     (("camera_serials",), lambda v, a: v is not None or a.backend != "real",
      f"the real backend needs one RealSense serial per camera {CAMERAS}: --camera-serials BASE WRIST "
      "(`rs-enumerate-devices -s` lists them)"),
-    (("camera_serials",), lambda v, a: v is None or _serials_ok(v),
+    (("camera_serials",), lambda v, a: v is None or (len(v) == 2 and all(s.isascii() and s.isalnum() for s in v)),
      "{flag} {v}: give two serial numbers, base then wrist (`rs-enumerate-devices -s`)"),
     (("camera_serials",), lambda v, a: v is None or v[0] != v[1],
      "{flag} {v}: the base and wrist cameras need different serials"),
@@ -4217,9 +4188,8 @@ def _creatable(flag, path, is_dir):
 
 
 def validate_args(args):
-    """Every field of Args, before any work starts (no robot, file or network is touched before): an
-    ArgumentError names the flag and what is accepted. Paths: what a mode reads must be readable, what it
-    writes creatable."""
+    """Every field of Args, before any robot, file or network is touched: an ArgumentError names the
+    flag and what is accepted. What a mode reads must be readable, what it writes creatable."""
     a = args
     for fields, test, message in RULES:
         for name in fields:
