@@ -1641,44 +1641,8 @@ class ExpertDemos:
             lane_rows, steps = [[] for _ in range(lanes)], 0  # per lane: (states, chunks, dones) of each demo
             bar = Progress(len(names), "demos", interval=10.0)
             for d, n in enumerate(names):
-                g = f["data"][n]
-                missing = [k for k in ("actions", "obs") if k not in g]
-                missing += [f"obs/{k}" for k in PROPRIO_KEYS if "obs" in g and k not in g["obs"]]
-                if missing:
-                    raise DatasetError(
-                        f"{path}: {n} has no {', '.join(missing)}: not a dataset of collect_demos.py"
-                    )
-                if f"{cams[0]}_image" not in g["obs"]:
-                    raise DatasetError(
-                        f"{path}: {n} has no images; render them with collect_demos.py --convert"
-                    )
-                actions = np.array(g["actions"], np.float32)
-                if (
-                    actions.ndim != 2
-                    or not len(actions)
-                    or not np.isfinite(actions).all()
-                    or np.abs(actions).max() > 1
-                ):
-                    raise DatasetError(
-                        f"{path}: {n}'s actions are not finite 7-D values in [-1, 1] (shape {actions.shape}): re-make the file"
-                    )
-                starts = np.arange(0, len(actions), CHUNK // lanes)
-                idx = np.minimum(starts[:, None] + np.arange(CHUNK), len(actions) - 1)
-                rgb = np.stack([np.array(g["obs"][f"{c}_image"][starts]) for c in cams], axis=1)
-                if rgb.shape[2] != render["image_size"]:
-                    raise DatasetError(
-                        f"{path} has {rgb.shape[2]} px images, the base policy {render['image_size']} px"
-                    )
-                proprio = np.concatenate([np.array(g["obs"][k][starts], np.float32) for k in PROPRIO_KEYS], 1)
-                chunks = base.policy_actions(actions[idx]).reshape(
-                    len(starts), NOISE_DIM
-                )  # the policy's space
-                with torch.no_grad():
-                    s = torch.cat(
-                        [base.features(rgb[i : i + 64], proprio[i : i + 64]) for i in range(0, len(rgb), 64)]
-                    ).cpu()
-                done = starts + CHUNK >= len(actions)  # the chunk holds the demo's last (success) step
-                steps += len(actions)
+                s, chunks, done, length = self.read_demo(path, f["data"][n], n, cams, base, render, lanes)
+                steps += length
                 for o in range(lanes):
                     lane_rows[o].append((s[o::lanes].numpy(), chunks[o::lanes], done[o::lanes]))
                 bar.update(d + 1, f"expert replay: encoded demo {d + 1}/{len(names)} of {path}")
@@ -1698,6 +1662,42 @@ class ExpertDemos:
                 rep.invalid[len(s) :, o] = True
         rep.nids[:] = EXPERT_NOISE_IDS + np.arange(length)[:, None] * lanes + np.arange(lanes)
         rep.total = length
+
+    @staticmethod
+    def read_demo(path, g, n, cams, base, render, lanes):
+        """One demo group -> (states [N, 137], chunks [N, 56] in the policy's space, done [N], its length):
+        the chunks starting every T_a / lanes steps, checked as a dataset of collect_demos.py."""
+        missing = [k for k in ("actions", "obs") if k not in g]
+        missing += [f"obs/{k}" for k in PROPRIO_KEYS if "obs" in g and k not in g["obs"]]
+        if missing:
+            raise DatasetError(f"{path}: {n} has no {', '.join(missing)}: not a dataset of collect_demos.py")
+        if f"{cams[0]}_image" not in g["obs"]:
+            raise DatasetError(f"{path}: {n} has no images; render them with collect_demos.py --convert")
+        actions = np.array(g["actions"], np.float32)
+        if (
+            actions.ndim != 2
+            or not len(actions)
+            or not np.isfinite(actions).all()
+            or np.abs(actions).max() > 1
+        ):
+            raise DatasetError(
+                f"{path}: {n}'s actions are not finite 7-D values in [-1, 1] (shape {actions.shape}): re-make the file"
+            )
+        starts = np.arange(0, len(actions), CHUNK // lanes)
+        idx = np.minimum(starts[:, None] + np.arange(CHUNK), len(actions) - 1)
+        rgb = np.stack([np.array(g["obs"][f"{c}_image"][starts]) for c in cams], axis=1)
+        if rgb.shape[2] != render["image_size"]:
+            raise DatasetError(
+                f"{path} has {rgb.shape[2]} px images, the base policy {render['image_size']} px"
+            )
+        proprio = np.concatenate([np.array(g["obs"][k][starts], np.float32) for k in PROPRIO_KEYS], 1)
+        chunks = base.policy_actions(actions[idx]).reshape(len(starts), NOISE_DIM)  # the policy's space
+        with torch.no_grad():
+            s = torch.cat(
+                [base.features(rgb[i : i + 64], proprio[i : i + 64]) for i in range(0, len(rgb), 64)]
+            ).cpu()
+        done = starts + CHUNK >= len(actions)  # the chunk holds the demo's last (success) step
+        return s, chunks, done, len(actions)
 
     def fill_cache(self, base, k, seed):
         """The base-action cache of the expert states, once at start-up: pi_b(s, z) for K noises each."""
@@ -2921,38 +2921,30 @@ class EpisodeRecorder:
 
 # ---------------------------------------------------------------- checkpoints and logging
 def make_writer(args, run_name, purge_step=None):
+    """The run's TensorBoard writer (purge_step: a resumed run drops the events after its checkpoint) with the
+    hyperparameter table; with --track also a W&B run mirroring it (as CleanRL does), ended on close."""
     from torch.utils.tensorboard import SummaryWriter
 
     run = start_tracking(args, run_name) if args.track else None  # before the writer: W&B patches it
-    writer = SummaryWriter(
-        args.log_dir or f"runs/{run_name}", purge_step=purge_step
-    )  # resumed: drop events after the checkpoint
+    writer = SummaryWriter(args.log_dir or f"runs/{run_name}", purge_step=purge_step)
     table = "\n".join(f"|{k}|{v}|" for k, v in vars(args).items())
     writer.add_text("hyperparameters", f"|param|value|\n|-|-|\n{table}")
-    if run is not None:  # closing the writer (train's `finally`) also ends the W&B run
+    if run is not None:
         close = writer.close
         writer.close = lambda: (close(), finish_tracking(run))
     return writer
 
 
-WANDB_FINISH_TIMEOUT = 60.0  # seconds the end of a run waits for W&B's upload; the files stay on disk
-
-
 def start_tracking(args, run_name):
-    """--track: a W&B run mirroring the TensorBoard events (as CleanRL does), or None without wandb."""
+    """--track: a W&B run (sync_tensorboard), or None without wandb; a W&B that does not start is one line."""
     try:
         import wandb
     except ImportError:
         print("--track: wandb is not installed (pip install wandb); logging to TensorBoard only")
         return None
-    try:
-        return wandb.init(
-            project=args.wandb_project_name,
-            name=run_name,
-            config=vars(args),
-            sync_tensorboard=True,
-            mode=args.wandb_mode,  # None: $WANDB_MODE, else online
-        )
+    try:  # mode None: $WANDB_MODE, else online
+        kw = dict(name=run_name, config=vars(args), sync_tensorboard=True, mode=args.wandb_mode)
+        return wandb.init(project=args.wandb_project_name, **kw)
     except Exception as e:  # no login, no network: one line, before the run spends anything more
         raise ArgumentError(
             f"--track: W&B did not start ({type(e).__name__}: {str(e).splitlines()[0][:160] if str(e) else ''}); "
@@ -2960,8 +2952,8 @@ def start_tracking(args, run_name):
         ) from None
 
 
-def finish_tracking(run, timeout=WANDB_FINISH_TIMEOUT):
-    """End the W&B run without letting a slow or dead network hold the process: wait at most `timeout`."""
+def finish_tracking(run, timeout=60.0):
+    """End the W&B run without letting a slow or dead network hold the process: wait at most `timeout` s."""
     done = threading.Thread(target=run.finish, daemon=True)
     done.start()
     done.join(timeout)
@@ -2984,35 +2976,17 @@ def finalize_args(args):
     args.base_policy = args.base_policy or f"checkpoints/{args.task}_{args.policy}_bc.pt"
     args.device = str(resolve_device(args.device))  # 'auto' resolved once; recipes read args.device
     paper = fill_task_defaults(Args(task=args.task))
-    not_hyperparameters = {
-        "seed",
-        "exp_name",
-        "track",
-        "wandb_project_name",
-        "base_policy",
-        "policy",
-        "dataset",
-        "num_demos",
-        "output",
-        "resume",
-        "evaluate",
-        "checkpoint",
-        "capture_video",
-        "task",
-        "device",
-        "compile",
-        "overlap_env",
-        "wandb_mode",
-        "prepare",
-        "collect_args",
-        "bc_args",
-        "log_dir",
-    }
+    not_hyperparameters = set(NOT_HYPERPARAMETERS.split())
     return [
         f"{k} = {getattr(args, k)} (paper {getattr(paper, k)})"
         for k in Args.__dataclass_fields__
         if k not in not_hyperparameters and getattr(args, k) != getattr(paper, k)
     ]
+
+
+NOT_HYPERPARAMETERS = """seed exp_name track wandb_project_name wandb_mode base_policy policy dataset num_demos output
+resume evaluate checkpoint capture_video task device compile overlap_env prepare collect_args bc_args log_dir"""
+"""Args fields that are not the paper's hyperparameters (finalize_args does not report them as departures)."""
 
 
 def fill_task_defaults(args):
@@ -3050,36 +3024,23 @@ def check_range(args, names, lo=None, hi=None, lo_open=False, hi_open=False, opt
     return problems
 
 
+ARG_RANGES = (  # (flags, range) of every numeric flag of the backbone, checked at the door (check_range)
+    ("num_envs num_eval_envs n_step num_critics num_candidates num_target_samples batch_size actor_every "
+     "hidden_dim buffer_size expert_share_iterations log_every save_every lr_period total_iterations "
+     "updates_per_iteration", dict(lo=1)),
+    ("random_z_iterations eval_every eval_episodes lr_warmup threads", dict(lo=0)),
+    ("num_demos", dict(lo=1, optional=True)),
+    ("gamma tau", dict(lo=0, hi=1, lo_open=True)),
+    ("expert_share_start expert_share_end", dict(lo=0, hi=1)),
+    ("lr max_grad_norm", dict(lo=0, lo_open=True)),
+    ("min_lr weight_decay bc_weight", dict(lo=0)),
+)  # fmt: skip
+
+
 def check_args(args):
     """Every setting of a run at the door, after finalize_args and before anything is loaded or built; the
     recipe checks its own (RewardRecipe.check_args). Raises one ArgumentError listing every bad flag."""
-    counts = [
-        "num_envs",
-        "num_eval_envs",
-        "n_step",
-        "num_critics",
-        "num_candidates",
-        "num_target_samples",
-        "batch_size",
-        "actor_every",
-        "hidden_dim",
-        "buffer_size",
-        "expert_share_iterations",
-        "log_every",
-        "save_every",
-        "lr_period",
-        "total_iterations",
-        "updates_per_iteration",
-    ]
-    problems = check_range(args, counts, lo=1)
-    problems += check_range(
-        args, ["random_z_iterations", "eval_every", "eval_episodes", "lr_warmup", "threads"], lo=0
-    )
-    problems += check_range(args, ["num_demos"], lo=1, optional=True)
-    problems += check_range(args, ["gamma", "tau"], lo=0, hi=1, lo_open=True)
-    problems += check_range(args, ["expert_share_start", "expert_share_end"], lo=0, hi=1)
-    problems += check_range(args, ["lr", "max_grad_norm"], lo=0, lo_open=True)
-    problems += check_range(args, ["min_lr", "weight_decay", "bc_weight"], lo=0)
+    problems = [p for names, rule in ARG_RANGES for p in check_range(args, names.split(), **rule)]
     if not problems and args.num_target_samples > args.num_candidates:
         problems.append(
             f"--num-target-samples {args.num_target_samples}: at most --num-candidates "
@@ -3215,50 +3176,42 @@ class PrepareError(ValueError):
 
 
 def prepare_prerequisites(args):
-    """Make what a run needs and does not have, when it would be found at its default path: the base policy
-    (checkpoints/{task}_{policy}_bc.pt, by bc_pretrain.py) and the dataset it trains on (bc_pretrain.py's
-    default data/{task}.hdf5, by collect_demos.py), with this run's task and --cpu-scale. An explicit
-    --base-policy or --dataset that is missing stays the loader's one-line error; --no-prepare turns this off
-    and a resumed run never prepares (its files were there when it started). Called after finalize_args."""
+    """Make what a run needs and does not have, at its default paths: the base policy
+    (checkpoints/{task}_{policy}_bc.pt, by bc_pretrain.py) and the dataset it trains on (data/{task}.hdf5,
+    by collect_demos.py), with this run's task and --cpu-scale. An explicit path that is missing stays the
+    loader's one-line error; --no-prepare turns this off; a resumed run never prepares."""
     if not args.prepare or args.resume:
         return
-    scale = ["--cpu-scale"] if args.cpu_scale else []
-    collect_cmd = [
-        sys.executable,
-        str(Path(__file__).with_name("collect_demos.py")),
-        "--task",
-        args.task,
-        *scale,
-    ]
+    here, scale = Path(__file__).parent, ["--task", args.task] + (["--cpu-scale"] if args.cpu_scale else [])
+    collect, extra = [sys.executable, str(here / "collect_demos.py"), *scale], shlex.split(args.collect_args)
     data = args.dataset or f"data/{args.task}.hdf5"  # bc_pretrain.py's default dataset
     if not Path(args.base_policy).exists():
         if args.base_policy != f"checkpoints/{args.task}_{args.policy}_bc.pt":
             return  # an explicit path: load_base_policy says it is missing
         if args.dataset is None:
-            make_prerequisite(data, "dataset", collect_cmd + shlex.split(args.collect_args))
+            make_prerequisite(data, "dataset", collect + extra)
         elif not Path(data).exists():  # an explicit --dataset is never made
             raise DatasetError(
                 f"no dataset at {data}: make one with `python collect_demos.py --task {args.task} --output {data}`"
             )
-        bc = [sys.executable, str(Path(__file__).with_name("bc_pretrain.py")), "--task", args.task, *scale]
-        bc += ["--policy", args.policy, "--dataset", data, *shlex.split(args.bc_args)]
+        bc = [sys.executable, str(here / "bc_pretrain.py"), *scale, "--policy", args.policy]
+        bc += ["--dataset", data, *shlex.split(args.bc_args)]
         make_prerequisite(args.base_policy, "base policy", bc)
-    elif args.dataset is None and not Path(data).exists():
-        # the base policy's own dataset is missing: remade only when it is the default path (the checkpoint
-        # is read for that only then; train() loads it anyway)
+    elif args.dataset is None and not Path(data).exists():  # the base policy's own default dataset is gone
         meta = read_checkpoint(args.base_policy, "base policy")["meta"]
-        if meta.get("dataset") == data:
-            render = meta.get("render", {})  # the images the base policy was trained on
-            collect_cmd += ["--image-size", str(render["image_size"]), "--cameras", *render["cameras"]]
-            collect_cmd += ["--fast-render"] if render.get("fast_render") else []
-            make_prerequisite(data, "dataset", collect_cmd + shlex.split(args.collect_args))
+        if meta.get("dataset") == data:  # remade with the images the base policy was trained on
+            render = meta.get("render", {})
+            collect += ["--image-size", str(render["image_size"]), "--cameras", *render["cameras"]]
+            make_prerequisite(
+                data, "dataset", collect + (["--fast-render"] if render.get("fast_render") else [])
+            )
 
 
 def make_prerequisite(target, what, command):
-    """Run `command --output TEMP` and rename TEMP to `target`, once across concurrent runs: the first run
-    takes an exclusive lock (fcntl.flock on .{name}.lock beside the target) and makes it; the others wait on
-    the lock and then find the target made. The rename is atomic, so a target is never half written; a
-    failed or interrupted maker leaves its temp file removed and no target."""
+    """Run `command --output TEMP` and rename TEMP to `target` (atomic: never half a file), once across
+    concurrent runs: the first takes an exclusive lock (fcntl.flock on .{name}.lock beside the target), the
+    others wait on it and find the target made. A failed or interrupted maker leaves no temp file, no lock
+    file and no target."""
     import fcntl
 
     target = Path(target)
@@ -3278,15 +3231,13 @@ def make_prerequisite(target, what, command):
         if target.exists():  # made by the run that held the lock
             return
         temp = target.with_name(f".{target.name}.making-{os.getpid()}{target.suffix}")
-        command = [*command, "--output", str(temp)]
-        script = Path(command[1]).name
-        shown = " ".join(["python", script, *map(shlex.quote, command[2:-2])])
+        shown = " ".join(["python", Path(command[1]).name, *map(shlex.quote, command[2:])])
         print(
             f"prepare: no {what} at {target}: making it with `{shown}` (--no-prepare turns this off)",
             flush=True,
         )
         try:
-            rc = subprocess.run(command).returncode
+            rc = subprocess.run([*command, "--output", str(temp)]).returncode
             if rc == 0 and temp.is_file():
                 os.replace(temp, target)
         finally:  # made, failed or interrupted: no temp file and no lock file stay behind
@@ -3294,8 +3245,8 @@ def make_prerequisite(target, what, command):
             lock_path.unlink(missing_ok=True)
         if rc != 0 or not target.is_file():
             raise PrepareError(
-                f"making the {what} {target} failed ({script} exit status {rc}, its output is above); "
-                f"make it yourself with `{shown} --output {target}`"
+                f"making the {what} {target} failed ({Path(command[1]).name} exit status {rc}, its output is "
+                f"above); make it yourself with `{shown} --output {target}`"
             )
     print(f"prepare: made the {what} {target}", flush=True)
 

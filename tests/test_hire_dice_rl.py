@@ -739,9 +739,18 @@ def test_hire_train_loop_stores_timeouts_as_done(trained, tmp_path, short_lift):
     args = hp.Args(
         task="lift", base_policy=str(trained[0]), num_envs=1, num_eval_envs=1, batch_size=8,
         updates_per_iteration=1, hidden_dim=16, num_critics=2, random_z_iterations=2, eval_every=0,
-        eval_episodes=0, log_every=5, buffer_size=1000, expert_share_iterations=5, total_iterations=12,
+        eval_episodes=0, buffer_size=1000, expert_share_iterations=5, total_iterations=12,
         encoder="pixel_patches", feature_cache=str(tmp_path / "cache"), output=str(out), chunk_starts="per-chunk",
-        base_action_cache=True,
+        base_action_cache=True, log_dir=str(tmp_path / "tb"), log_every=1,
     )  # fmt: skip
     hp.train(args)
     assert_timeouts_are_done(out, short_lift)
+    # w_dense = 1 - the success rate of the last 100 training episodes, read back from the run's log
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    acc = EventAccumulator(str(tmp_path / "tb"), size_guidance={"scalars": 0})
+    acc.Reload()
+    w_dense, success = (
+        np.array([e.value for e in acc.Scalars(t)]) for t in ("hire/w_dense", "charts/train_success_rate")
+    )
+    assert len(w_dense) == 12 and np.allclose(w_dense, 1 - success)

@@ -388,21 +388,6 @@ def test_run_killed_between_replay_segment_and_checkpoint_resumes_exactly(traine
     for part in ("actor", "critics", "target"):
         for k, v in ca["learner"][part].items():
             assert torch.equal(v, cb["learner"][part][k]), f"{part}.{k} differs after resume"
-    # the earlier single-file layout (noises stored, no ids) still resumes: rows back, cache recomputed
-    old = dict(cb, replay=dict({k: ra[k] for k in ("states", "actions", "rewards", "dones", "base")},
-                               z=np.zeros_like(ra["base"]), total=30))  # fmt: skip
-    old["meta"] = {k: v for k, v in cb["meta"].items() if k != "run_name"}
-    rl.save_atomic(old, tmp_path / "old" / "checkpoint.pt")
-    rl.train(tiny_args(trained[0], total_iterations=31, resume=str(tmp_path / "old" / "checkpoint.pt")))
-    rows = rl.ChunkReplay.read_rows(tmp_path / "old" / "checkpoint.pt")
-    assert len(rows["states"]) == 31
-    np.testing.assert_array_equal(rows["states"][:30], ra["states"])
-    np.testing.assert_array_equal(rows["nids"][:, 0], np.arange(31))
-    base, _ = rl.load_base_policy(trained[0])
-    with torch.no_grad():
-        z = rl.chunk_noises(1, torch.from_numpy(rows["nids"][:3, 0]), 16)
-        expected = rl.base_chunks(base, torch.from_numpy(rows["states"][:3, 0]), z).numpy().astype(np.float16)
-    np.testing.assert_array_equal(rows["base"][:3, 0], expected)
 
 
 def test_every_step_run_resumes_exactly_with_its_pending_rows(trained, tmp_path, short_lift, monkeypatch):
@@ -521,6 +506,46 @@ def test_episode_recorder_keeps_each_episodes_stages_at_its_end():
     assert rec.stage_fractions() == pytest.approx({"grasp_A": 2 / 3, "A_on_B": 2 / 3})
     assert rl.stage_summary({"grasp_A": 0.5, "success": 0.25}) == " | stages reached: grasp_A 0.50"
     assert rl.stage_summary({}) == ""
+
+
+def test_the_loop_applies_every_schedule_as_its_formula(trained, tmp_path):
+    """Read back from a tiny run's TensorBoard log and checkpoint, against the schedules' formulas: the
+    expert share of every iteration, the critic's learning rate of every update logged (cosine restarts,
+    counted in critic updates), the actor/target update ratio, and the random-z warm-up (its chunks are the
+    first candidate's; afterwards the max_q_min choice among the 16)."""
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    out, logs = tmp_path / "rl.pt", tmp_path / "tb"
+    kw = dict(num_envs=2, total_iterations=14, log_every=1, save_every=14, random_z_iterations=4, actor_every=3,
+              expert_share_iterations=6, lr_warmup=2, lr_period=5, log_dir=str(logs), output=str(out))  # fmt: skip
+    args = tiny_args(trained[0], **kw)
+    rl.train(args)
+    acc = EventAccumulator(str(logs), size_guidance={"scalars": 0})
+    acc.Reload()
+    iterations = [int(e.value) for e in acc.Scalars("charts/iteration")]
+    assert iterations == list(range(1, 15))
+    shares = [e.value for e in acc.Scalars("charts/expert_share")]  # logged after iteration i - 1 ran
+    assert shares == pytest.approx([rl.expert_share(i - 1, 0.5, 0.1, 6) for i in iterations], abs=1e-7)
+    lrs = [e.value for e in acc.Scalars("charts/learning_rate")]  # the last update's: 2 per iteration
+    expected = [rl.cosine_restart_lr(2 * k - 1, args.lr, args.min_lr, 2, 5) for k in range(1, len(lrs) + 1)]
+    assert len(lrs) >= 3 and lrs == pytest.approx(expected, rel=1e-6)
+    learner = torch.load(out, weights_only=False)["learner"]
+    assert (
+        learner["critic_updates"] == 2 * len(lrs)
+        and learner["actor_updates"] == learner["critic_updates"] // 3
+    )
+    base, _ = rl.load_base_policy(trained[0])
+    rows = rl.ChunkReplay.read_rows(out)
+    picks = []
+    for t in range(8):  # no update before iteration 9 (the replay holds one batch of complete windows then)
+        s, nid = torch.from_numpy(rows["states"][t]), torch.from_numpy(rows["nids"][t])
+        cand = rl.base_chunks(base, s, rl.chunk_noises(args.seed, nid, 16)).clamp(
+            -1, 1
+        )  # the actor is still 0
+        dist = (cand - torch.from_numpy(rows["actions"][t])[:, None]).abs().amax(-1)  # [E, 16]
+        assert (dist.min(1).values < 1e-5).all()  # every executed chunk is one of its 16 candidates
+        picks += dist.argmin(1).tolist()
+    assert picks[:8] == [0] * 8 and any(p != 0 for p in picks[8:])  # warm-up: candidate 0, then max_q_min
 
 
 def test_a_resumed_run_keeps_the_evaluation_of_its_checkpoint_iteration(trained, tmp_path):
