@@ -1095,159 +1095,170 @@ class ThreePieceAssemblyExpert:
         return np.clip(a, -1.0, 1.0)
 
     def _act(self):
-        env, piece, ph = self.env, self.piece, self.phase
-        e, _ = eef_pose(env)
-        p = self._pos(piece)
-        timed_out = self.k >= TIMEOUT[ph]
+        """The phase's action (each phase is a method of the same name); p: the current piece's centre."""
+        e, _ = eef_pose(self.env)
+        return getattr(self, f"_{self.phase}")(
+            self.piece, e, self._pos(self.piece), self.k >= TIMEOUT[self.phase]
+        )
 
-        if ph == "done":
-            return pose_action(env, self.final_pos, self._down(self.yaw_cmd), -1.0)
+    def _cmd(self, tgt, grip):
+        return pose_action(self.env, tgt, self._down(self.yaw_cmd), grip)
 
-        if ph == "hover":
-            if self.k == 0:
-                self.grasp_yaw = self._aligned_yaw(self._piece_yaw(piece), GRASP_PERIOD[piece])
-            yaw = self._aligned_yaw(self._piece_yaw(piece), GRASP_PERIOD[piece], self.grasp_yaw)
-            tgt = np.array([p[0], p[1], p[2] + GRASP_DZ[piece] + self.hover_dz])
-            yaw_err = abs(yaw - self._grip_yaw())
-            if (np.linalg.norm(e - tgt) < 0.01 and yaw_err < np.deg2rad(3)) or timed_out:
-                self.yaw_cmd = yaw
-                self._set("descend")
-            return pose_action(env, self._transit(e, tgt, piece), self._down(yaw), -1.0)
+    def _done(self, piece, e, p, timed_out):
+        return self._cmd(self.final_pos, -1.0)
 
-        if ph == "descend":
-            self.yaw_cmd = self._aligned_yaw(self._piece_yaw(piece), GRASP_PERIOD[piece], self.grasp_yaw)
-            z = p[2] + GRASP_DZ[piece]
-            tgt = np.array([p[0], p[1], max(z, e[2] - 0.03)])
-            if abs(e[2] - z) < 0.004 and np.linalg.norm(e[:2] - p[:2]) < 0.004 or timed_out:
-                self._set("grasp")
-            return pose_action(env, tgt, self._down(self.yaw_cmd), -1.0)
+    def _hover(self, piece, e, p, timed_out):
+        if self.k == 0:
+            self.grasp_yaw = self._aligned_yaw(self._piece_yaw(piece), GRASP_PERIOD[piece])
+        yaw = self._aligned_yaw(self._piece_yaw(piece), GRASP_PERIOD[piece], self.grasp_yaw)
+        tgt = np.array([p[0], p[1], p[2] + GRASP_DZ[piece] + self.hover_dz])
+        yaw_err = abs(yaw - self._grip_yaw())
+        if (np.linalg.norm(e - tgt) < 0.01 and yaw_err < np.deg2rad(3)) or timed_out:
+            self.yaw_cmd = yaw
+            self._set("descend")
+        return pose_action(self.env, self._transit(e, tgt, piece), self._down(yaw), -1.0)
 
-        if ph == "grasp":
-            # hold a fixed goal (a zero delta lets the arm sag and drift while the fingers close)
-            if self.k < 2:
-                self.hold = np.array([p[0], p[1], p[2] + GRASP_DZ[piece]])
-            tgt = self.hold
-            if timed_out:
-                self.grasp_z = e[2]
-                self.lift_xy = e[:2].copy()
-                self.carry_bottom = self._obstacle_top(piece) + self.clear
-                self._set("lift")
-            return pose_action(env, tgt, self._down(self.yaw_cmd), 1.0)
+    def _descend(self, piece, e, p, timed_out):
+        self.yaw_cmd = self._aligned_yaw(self._piece_yaw(piece), GRASP_PERIOD[piece], self.grasp_yaw)
+        z = p[2] + GRASP_DZ[piece]
+        tgt = np.array([p[0], p[1], max(z, e[2] - 0.03)])
+        if abs(e[2] - z) < 0.004 and np.linalg.norm(e[:2] - p[:2]) < 0.004 or timed_out:
+            self._set("grasp")
+        return self._cmd(tgt, -1.0)
 
-        txy, seat_z, tyaw = self._target(piece)
-        carry_z_piece = self.carry_bottom + BOTTOM[piece]  # piece centre while carrying
+    def _grasp(self, piece, e, p, timed_out):
+        # hold a fixed goal (a zero delta lets the arm sag and drift while the fingers close)
+        if self.k < 2:
+            self.hold = np.array([p[0], p[1], p[2] + GRASP_DZ[piece]])
+        if timed_out:
+            self.grasp_z = e[2]
+            self.lift_xy = e[:2].copy()
+            self.carry_bottom = self._obstacle_top(piece) + self.clear
+            self._set("lift")
+        return self._cmd(self.hold, 1.0)
 
+    def _lift(self, piece, e, p, timed_out):
+        txy = self._target(piece)[0]
+        carry_z = self.carry_bottom + BOTTOM[piece]  # piece centre while carrying
+        z = carry_z + (e[2] - p[2])
+        # drift toward the target while lifting (mostly vertical): pulling in early keeps far
+        # grasps out of the over-extended arm configuration; only once the piece's bottom is above
+        # the objects near its path
+        dxy = txy - p[:2]
+        n = np.linalg.norm(dxy)
+        high = p[2] - BOTTOM[piece] > self.carry_bottom - self.clear + 0.005
+        if n > 1e-6 and self.k >= 3 and self._q4() < Q4_STRAIGHT and high:
+            self.lift_xy = self.lift_xy + dxy * min(1.0, 0.006 / n)
+        tgt = np.array([self.lift_xy[0], self.lift_xy[1], min(z, e[2] + 0.03)])
+        lifted = p[2] > self.grasp_z - GRASP_DZ[piece] + 0.02
+        if self.k > 5 and not self._grasped(piece) and not lifted:
+            self._fail("lost grasp while lifting")
+        elif abs(e[2] - z) < 0.01 or timed_out:
+            if self._grasped(piece):
+                self._set("carry")
+            else:
+                self._fail("no grasp after lift")
+        return self._cmd(tgt, 1.0)
+
+    def _align(self, piece, p):
+        """(target, xy error, yaw error) of the held piece, or None once it was dropped (then a retry is
+        started); the gripper yaw command turns the piece onto the target's yaw."""
+        if not self._grasped(piece) and self.k > 3:
+            self._fail(f"dropped during {self.phase}")
+            return None
+        target = self._target(piece)
+        yaw_err = wrap(target[2] - self._piece_yaw(piece), PLACE_PERIOD[piece])
+        self.yaw_cmd = self._grip_yaw() + yaw_err
+        return target, target[0] - p[:2], yaw_err
+
+    def _carry(self, piece, e, p, timed_out):
         # (only once the piece is well off the table: dragging it on the table tilts it in the hand)
-        if ph == "carry" and self._q4() > Q4_STRAIGHT:
-            self._start_unstick(ph, 1.0)
-            return pose_action(env, e, self._down(self.yaw_cmd), 1.0)
+        if self._q4() > Q4_STRAIGHT:
+            self._start_unstick("carry", 1.0)
+            return self._cmd(e, 1.0)
+        aligned = self._align(piece, p)
+        if aligned is None:
+            return self._cmd(e, -1.0)
+        _, err_xy, yaw_err = aligned
+        carry_z = self.carry_bottom + BOTTOM[piece]
+        z = carry_z + (e[2] - p[2])
+        tgt = np.array([e[0] + err_xy[0], e[1] + err_xy[1], z])
+        # far from the target: keep the gripper within R_SAFE of the robot (at the edge of the
+        # workspace the arm stalls when asked to move inward); the last few cm may go further
+        rel = tgt[:2] - self.robot_xy
+        r = np.linalg.norm(rel)
+        if np.linalg.norm(err_xy) > 0.05 and r > R_SAFE:
+            tgt[:2] = self.robot_xy + rel * (R_SAFE / r)
+        ok = (
+            np.linalg.norm(err_xy) < XY_TOL_PLACE[piece]
+            and abs(yaw_err) < YAW_TOL_PLACE
+            and abs(e[2] - z) < 0.006
+        )
+        if ok and self.k > 3 or timed_out:
+            self._set("lower")
+            self.z_cmd = e[2]
+        return self._cmd(tgt, 1.0)
 
-        if ph == "lift":
-            off = e[2] - p[2]  # eef above piece centre while held
-            z = carry_z_piece + off
-            # drift toward the target while lifting (mostly vertical): pulling in early keeps far
-            # grasps out of the over-extended arm configuration; only once the piece's bottom is above
-            # the objects near its path
-            dxy = txy - p[:2]
-            n = np.linalg.norm(dxy)
-            high = p[2] - BOTTOM[piece] > self.carry_bottom - self.clear + 0.005
-            drift = n > 1e-6 and self.k >= 3 and self._q4() < Q4_STRAIGHT and high
-            if drift:
-                self.lift_xy = self.lift_xy + dxy * min(1.0, 0.006 / n)
-            tgt = np.array([self.lift_xy[0], self.lift_xy[1], min(z, e[2] + 0.03)])
-            lifted = p[2] > self.grasp_z - GRASP_DZ[piece] + 0.02
-            if self.k > 5 and not self._grasped(piece) and not lifted:
-                self._fail("lost grasp while lifting")
-            elif abs(e[2] - z) < 0.01 or timed_out:
-                if self._grasped(piece):
-                    self._set("carry")
-                else:
-                    self._fail("no grasp after lift")
-            return pose_action(env, tgt, self._down(self.yaw_cmd), 1.0)
+    def _lower(self, piece, e, p, timed_out):
+        """Fast to just above the engagement height, then slow with xy correction; no descent while the xy
+        error is large."""
+        aligned = self._align(piece, p)
+        if aligned is None:
+            return self._cmd(e, -1.0)
+        (_, seat_z, _), err_xy, yaw_err = aligned
+        off = e[2] - p[2]
+        z_goal = seat_z + off + 0.002
+        if self.z_cmd is None:  # resumed after `unstick`
+            self.z_cmd = e[2]
+        entry = self._engage_z(piece) + ENTRY_DZ + off
+        if self.z_cmd > entry + 0.001:
+            self.z_cmd = max(entry, self.z_cmd - FAST_SPEED)
+        elif np.linalg.norm(err_xy) < XY_PAUSE[piece] and abs(yaw_err) < 2 * YAW_TOL_PLACE:
+            self.z_cmd = max(z_goal - 0.004, self.z_cmd - LOWER_SPEED)
+        # hung up above the seat (the piece has stopped while the command went on down): back up and re-align
+        hung = (
+            self._q4() < Q4_NEAR
+            and len(self.p_hist) >= 6
+            and seat_z + 0.006 < p[2] < self._engage_z(piece) + 0.003
+            and abs(self.p_hist[-1][2] - self.p_hist[-6][2]) < 0.001
+            and self.z_cmd < e[2] - 0.008
+        )
+        if hung and self.k > 8:
+            self.hangs += 1
+            if self.verbose:
+                print(f"t={self.t:3d} {piece} hung up at {p.round(4)}: back up")
+            self.z_cmd = e[2] + 0.012
+            self.p_hist.clear()
+        tgt = np.array([e[0] + err_xy[0], e[1] + err_xy[1], self.z_cmd])
+        if p[2] < seat_z + 0.004:
+            self.stall += 1
+        if self.stall >= 2 or timed_out:
+            self._set("release")
+        return self._cmd(tgt, 1.0)
 
-        if ph in ("carry", "lower"):
-            if not self._grasped(piece) and self.k > 3:
-                self._fail(f"dropped during {ph}")
-                return pose_action(env, e, self._down(self.yaw_cmd), -1.0)
-            err_xy = txy - p[:2]
-            yaw_err = wrap(tyaw - self._piece_yaw(piece), PLACE_PERIOD[piece])
-            self.yaw_cmd = self._grip_yaw() + yaw_err
-            off = e[2] - p[2]
-            if ph == "carry":
-                z = carry_z_piece + off
-                tgt = np.array([e[0] + err_xy[0], e[1] + err_xy[1], z])
-                # far from the target: keep the gripper within R_SAFE of the robot (at the edge of the
-                # workspace the arm stalls when asked to move inward); the last few cm may go further
-                rel = tgt[:2] - self.robot_xy
-                r = np.linalg.norm(rel)
-                if np.linalg.norm(err_xy) > 0.05 and r > R_SAFE:
-                    tgt[:2] = self.robot_xy + rel * (R_SAFE / r)
-                ok = (
-                    np.linalg.norm(err_xy) < XY_TOL_PLACE[piece]
-                    and abs(yaw_err) < YAW_TOL_PLACE
-                    and abs(e[2] - z) < 0.006
-                )
-                if ok and self.k > 3 or timed_out:
-                    self._set("lower")
-                    self.z_cmd = e[2]
-                return pose_action(env, tgt, self._down(self.yaw_cmd), 1.0)
-            # lower: fast to just above the engagement height, then slow with xy correction; pause
-            # while the xy error is large
-            z_goal = seat_z + off + 0.002
-            if self.z_cmd is None:  # resumed after `unstick`
-                self.z_cmd = e[2]
-            entry = self._engage_z(piece) + ENTRY_DZ + off
-            if self.z_cmd > entry + 0.001:
-                self.z_cmd = max(entry, self.z_cmd - FAST_SPEED)
-            elif np.linalg.norm(err_xy) < XY_PAUSE[piece] and abs(yaw_err) < 2 * YAW_TOL_PLACE:
-                self.z_cmd = max(z_goal - 0.004, self.z_cmd - LOWER_SPEED)
-            # hung up above the seat (the piece has stopped while the command went on down): back up
-            # and re-align
-            hung = (
-                self._q4() < Q4_NEAR
-                and len(self.p_hist) >= 6
-                and seat_z + 0.006 < p[2] < self._engage_z(piece) + 0.003
-                and abs(self.p_hist[-1][2] - self.p_hist[-6][2]) < 0.001
-                and self.z_cmd < e[2] - 0.008
-            )
-            if hung and self.k > 8:
-                self.hangs += 1
-                if self.verbose:
-                    print(f"t={self.t:3d} {piece} hung up at {p.round(4)}: back up")
-                self.z_cmd = e[2] + 0.012
-                self.p_hist.clear()
-            tgt = np.array([e[0] + err_xy[0], e[1] + err_xy[1], self.z_cmd])
-            if p[2] < seat_z + 0.004:
-                self.stall += 1
-            if self.stall >= 2 or timed_out:
-                self._set("release")
-            return pose_action(env, tgt, self._down(self.yaw_cmd), 1.0)
+    def _unstick(self, piece, e, p, timed_out):
+        # push radially away from the robot until the elbow is bent past its max-reach angle
+        u = e[:2] - self.robot_xy
+        u /= np.linalg.norm(u)
+        z = max(self.unstick_z - UNSTICK_DROP[self.resume_phase], e[2] - 0.015)
+        tgt = np.array([e[0] + 0.03 * u[0], e[1] + 0.03 * u[1], z])
+        if (self.k >= 6 and self._q4() < Q4_BENT) or timed_out:
+            self._set(self.resume_phase)
+        return self._cmd(tgt, self.grip)
 
-        if ph == "unstick":
-            # push radially away from the robot until the elbow is bent past its max-reach angle
-            u = e[:2] - self.robot_xy
-            u /= np.linalg.norm(u)
-            z = max(self.unstick_z - UNSTICK_DROP[self.resume_phase], e[2] - 0.015)
-            tgt = np.array([e[0] + 0.03 * u[0], e[1] + 0.03 * u[1], z])
-            if (self.k >= 6 and self._q4() < Q4_BENT) or timed_out:
-                self._set(self.resume_phase)
-            return pose_action(env, tgt, self._down(self.yaw_cmd), self.grip)
+    def _release(self, piece, e, p, timed_out):
+        # wait until the fingers are well clear of the piece before moving away
+        q = self.env.sim.data.qpos[self.env.robots[0]._ref_gripper_joint_pos_indexes]
+        if (self.k >= 4 and q[0] - q[1] > GRIP_W[piece] + 0.02) or timed_out:
+            self.retreat_z = e[2] + 0.06
+            self._set("retreat")
+        return self._cmd(e, -1.0)
 
-        if ph == "release":
-            # wait until the fingers are well clear of the piece before moving away
-            q = self.env.sim.data.qpos[self.env.robots[0]._ref_gripper_joint_pos_indexes]
-            if (self.k >= 4 and q[0] - q[1] > GRIP_W[piece] + 0.02) or timed_out:
-                self.retreat_z = e[2] + 0.06
-                self._set("retreat")
-            return pose_action(env, e, self._down(self.yaw_cmd), -1.0)
-
-        if ph == "retreat":
-            tgt = np.array([e[0], e[1], min(self.retreat_z, e[2] + 0.01)])
-            if abs(e[2] - tgt[2]) < 0.01 or timed_out:
-                self._check_placed()
-            return pose_action(env, tgt, self._down(self.yaw_cmd), -1.0)
-
-        raise RuntimeError(ph)
+    def _retreat(self, piece, e, p, timed_out):
+        tgt = np.array([e[0], e[1], min(self.retreat_z, e[2] + 0.01)])
+        if abs(e[2] - tgt[2]) < 0.01 or timed_out:
+            self._check_placed()
+        return self._cmd(tgt, -1.0)
 
     # ------------------------------------------------------------------ transitions
     def _start_unstick(self, phase, grip):
@@ -1609,6 +1620,8 @@ class ToolHangExpert:
     GRASP_STEPS = 12
     RELEASE_STEPS = 8
     RING_IN = 0.005  # ring centre this far inward of the hook centre along the bar
+    FINE = dict(max_dpos=0.3, max_drot=0.3, pos_gain=1.5)  # action limits of the last alignment
+    INSERT = dict(max_dpos=0.25, max_drot=0.3, pos_gain=1.5)  # ... and of the final descent
 
     def __init__(self, env, rng, verbose=False):
         # hook toward the robot (-x): with it at +y wrist joint 5 hits its limit; finger axis along frame +x
@@ -1717,60 +1730,32 @@ class ToolHangExpert:
 
     def _step(self):
         ph = self.phase
-        p, R = eef_pose(self.env)
-
-        # ================= FRAME =================
-        if ph in ("f_above", "f_down", "f_grasp", "f_lift"):
-            return self._pick("f_", "frame_grip_frame", self.R_fgrasp, 80, 0.6, 1.10, 0.98, "f_rotate")
+        if ph[2:] in ("above", "down", "grasp", "lift"):
+            if ph.startswith("f_"):
+                return self._pick("f_", "frame_grip_frame", self.R_fgrasp, 80, 0.6, 1.10, 0.98, "f_rotate")
+            return self._pick("t_", "tool_grip_g0", self.R_tgrasp, 60, 0.5, 1.15, 1.10, "t_carry")
         if ph in ("f_rotate", "f_align", "f_insert"):
-            tip = self._site("frame_tip_site")
-            Rf = self._body_mat("frame_root")
-            if ph == "f_rotate":
-                tip_des = np.array([self.mount_xy[0], self.mount_xy[1], self.stand_top + 0.04])
-                tp, tr = self._obj_target(tip, Rf, tip_des, self.R_frame_des)
-                a = self._act(tp, tr, 1, max_dpos=0.6, max_drot=0.5)
-                if (
-                    np.linalg.norm(tip_des - tip) < 0.01 and _rot_err(self.R_frame_des, Rf) < 0.05
-                ) or self.pt > 150:
-                    self._set("f_align")
-                return a
-            if ph == "f_align":
-                tip_des = np.array([self.mount_xy[0], self.mount_xy[1], self.stand_top + 0.015])
-                tp, tr = self._obj_target(tip, Rf, tip_des, self.R_frame_des)
-                a = self._act(tp, tr, 1, max_dpos=0.3, max_drot=0.3, pos_gain=1.5)
-                if (
-                    np.linalg.norm(tip_des - tip) < 0.002 and _rot_err(self.R_frame_des, Rf) < 0.02
-                ) or self.pt > 60:
-                    self._set("f_insert")
-                return a
-            # insert: go down while keeping the bar on the mount axis
-            tip_des = np.array([self.mount_xy[0], self.mount_xy[1], self.base_z])
-            tp, tr = self._obj_target(tip, Rf, tip_des, self.R_frame_des)
-            a = self._act(tp, tr, 1, max_dpos=0.25, max_drot=0.3, pos_gain=1.5)
-            if tip[2] < self.base_z + 0.012 or self.pt > 120:
-                self._set("f_release")
-            return a
-        if ph == "f_release":
-            a = self._act(p, R, -1)
+            return self._place_frame(ph)
+        if ph in ("t_carry", "t_align", "t_lower"):
+            return self._place_tool(ph)
+        p, R = eef_pose(self.env)
+        if ph in ("f_release", "t_release"):
             if self.pt >= self.RELEASE_STEPS:
-                self._set("f_back")
-                self.back_tgt = p - 0.08 * R[:, 2]
+                frame = ph == "f_release"
+                self._set("f_back" if frame else "t_retreat")
+                # the frame: back off along the approach axis first; the tool: straight up
+                self.back_tgt = p - 0.08 * R[:, 2] if frame else p + np.array([0, 0, 0.10])
+            return self._act(p, R, -1)
+        if ph in ("f_back", "f_up", "t_retreat"):
+            a = self._act(self.back_tgt, R, -1, max_dpos=0.5 if ph == "t_retreat" else 0.6)
+            tol, steps = (0.01, 40) if ph == "t_retreat" else (0.015, 30)
+            if np.linalg.norm(self.back_tgt - p) < tol or self.pt > steps:
+                self._set({"f_back": "f_up", "f_up": "t_rise", "t_retreat": "done"}[ph])
+                if ph == "f_back":
+                    self.back_tgt = p + np.array([0, 0, 0.06])
+                elif ph == "f_up":
+                    self._plan_tool(self._body_mat("tool_root"))
             return a
-        if ph == "f_back":
-            a = self._act(self.back_tgt, R, -1, max_dpos=0.6)
-            if np.linalg.norm(self.back_tgt - p) < 0.015 or self.pt > 30:
-                self._set("f_up")
-                self.back_tgt = p + np.array([0, 0, 0.06])
-            return a
-        if ph == "f_up":
-            a = self._act(self.back_tgt, R, -1, max_dpos=0.6)
-            if np.linalg.norm(self.back_tgt - p) < 0.015 or self.pt > 30:
-                self._set("t_rise")
-                Rt = self._body_mat("tool_root")
-                self._plan_tool(Rt)
-            return a
-
-        # ================= TOOL =================
         if ph == "t_rise":
             # back to a neutral, down-pointing wrist before travelling
             tgt = np.array([p[0], p[1], 1.20])
@@ -1785,50 +1770,59 @@ class ToolHangExpert:
             if (np.linalg.norm(tgt - p) < 0.02 and _rot_err(self.R_tgrasp, R) < 0.1) or self.pt > 80:
                 self._set("t_above")
             return a
-        if ph in ("t_above", "t_down", "t_grasp", "t_lift"):
-            return self._pick("t_", "tool_grip_g0", self.R_tgrasp, 60, 0.5, 1.15, 1.10, "t_carry")
-        if ph in ("t_carry", "t_align", "t_lower"):
-            hole = self._site("tool_hole1_center")
-            Rt = self._body_mat("tool_root")
-            hang = self._site("frame_hang_site")
-            inter = self._site("frame_intersection_site")
-            u = inter - hang
-            u /= np.linalg.norm(u)
-            Rt_des = self._tool_rot(u)
-            base = hang + u * (0.0035 + self.ring_in)
-            if ph == "t_carry":
-                hd = base + np.array([0, 0, 0.045])
-                tp, tr = self._obj_target(hole, Rt, hd, Rt_des)
-                a = self._act(tp, tr, 1, max_dpos=0.6, max_drot=0.5)
-                if (np.linalg.norm(hd - hole) < 0.01 and _rot_err(Rt_des, Rt) < 0.06) or self.pt > 150:
-                    self._set("t_align")
-                return a
-            if ph == "t_align":
-                hd = base + np.array([0, 0, 0.03])
-                tp, tr = self._obj_target(hole, Rt, hd, Rt_des)
-                a = self._act(tp, tr, 1, max_dpos=0.3, max_drot=0.3, pos_gain=1.5)
-                if (np.linalg.norm(hd - hole) < 0.002 and _rot_err(Rt_des, Rt) < 0.03) or self.pt > 50:
-                    self._set("t_lower")
-                return a
-            hd = base + np.array([0, 0, 0.00375 + 0.0035 + 0.0005])
-            tp, tr = self._obj_target(hole, Rt, hd, Rt_des)
-            a = self._act(tp, tr, 1, max_dpos=0.25, max_drot=0.3, pos_gain=1.5)
-            if np.linalg.norm(hd - hole) < 0.003 or self.pt > 50:
-                self._set("t_release")
-            return a
-        if ph == "t_release":
-            a = self._act(p, R, -1)
-            if self.pt >= self.RELEASE_STEPS:
-                self._set("t_retreat")
-                self.back_tgt = p + np.array([0, 0, 0.10])
-            return a
-        if ph == "t_retreat":
-            a = self._act(self.back_tgt, R, -1, max_dpos=0.5)
-            if np.linalg.norm(self.back_tgt - p) < 0.01 or self.pt > 40:
-                self._set("done")
-            return a
-        # done: hold still, open
-        return self._act(p, R, -1)
+        return self._act(p, R, -1)  # done: hold still, open
+
+    def _move_held(self, q, R_obj, q_des, R_des, arrived, steps, then, **limits):
+        """Action that moves the held object's point q to q_des and its rotation R_obj to R_des; phase `then`
+        once arrived or after `steps` steps."""
+        tp, tr = self._obj_target(q, R_obj, q_des, R_des)
+        if arrived or self.pt > steps:
+            self._set(then)
+        return self._act(tp, tr, 1, **limits)
+
+    def _place_frame(self, ph):
+        """The frame upright with its cone tip 4 cm (f_rotate), then 1.5 cm (f_align) over the mount, then
+        down to the stand base keeping the bar on the mount axis (f_insert)."""
+        tip, Rf, R_des = self._site("frame_tip_site"), self._body_mat("frame_root"), self.R_frame_des
+        x, y = self.mount_xy
+        if ph == "f_rotate":
+            tip_des = np.array([x, y, self.stand_top + 0.04])
+            arrived = np.linalg.norm(tip_des - tip) < 0.01 and _rot_err(R_des, Rf) < 0.05
+            return self._move_held(
+                tip, Rf, tip_des, R_des, arrived, 150, "f_align", max_dpos=0.6, max_drot=0.5
+            )
+        if ph == "f_align":
+            tip_des = np.array([x, y, self.stand_top + 0.015])
+            arrived = np.linalg.norm(tip_des - tip) < 0.002 and _rot_err(R_des, Rf) < 0.02
+            return self._move_held(tip, Rf, tip_des, R_des, arrived, 60, "f_insert", **self.FINE)
+        tip_des = np.array([x, y, self.base_z])
+        arrived = tip[2] < self.base_z + 0.012
+        return self._move_held(tip, Rf, tip_des, R_des, arrived, 120, "f_release", **self.INSERT)
+
+    def _place_tool(self, ph):
+        """Hole1 4.5 cm (t_carry), then 3 cm (t_align) over the bar, ring horizontal and handle outward along
+        the bar, then down onto the bar (t_lower)."""
+        hole, Rt = self._site("tool_hole1_center"), self._body_mat("tool_root")
+        hang, u = self._bar()
+        Rt_des = self._tool_rot(u)
+        base = hang + u * (0.0035 + self.RING_IN)
+        if ph == "t_carry":
+            hd = base + np.array([0, 0, 0.045])
+            arrived = np.linalg.norm(hd - hole) < 0.01 and _rot_err(Rt_des, Rt) < 0.06
+            return self._move_held(hole, Rt, hd, Rt_des, arrived, 150, "t_align", max_dpos=0.6, max_drot=0.5)
+        if ph == "t_align":
+            hd = base + np.array([0, 0, 0.03])
+            arrived = np.linalg.norm(hd - hole) < 0.002 and _rot_err(Rt_des, Rt) < 0.03
+            return self._move_held(hole, Rt, hd, Rt_des, arrived, 50, "t_lower", **self.FINE)
+        hd = base + np.array([0, 0, 0.00375 + 0.0035 + 0.0005])
+        arrived = np.linalg.norm(hd - hole) < 0.003
+        return self._move_held(hole, Rt, hd, Rt_des, arrived, 50, "t_release", **self.INSERT)
+
+    def _bar(self):
+        """frame_hang_site and the unit direction from it along the hook bar."""
+        hang = self._site("frame_hang_site")
+        u = self._site("frame_intersection_site") - hang
+        return hang, u / np.linalg.norm(u)
 
     # ------------------------------------------------------------------ tool planning
     def _plan_tool(self, Rt):
@@ -1836,11 +1830,7 @@ class ToolHangExpert:
         pointing outward along the hook bar (handle beyond the bar end) so that it tips about a horizontal
         axis perpendicular to the bar and the ring ends up threaded on the bar. Pick the finger sign whose
         final wrist yaw is closest to the natural one (eef x = +world y)."""
-        hang = self._site("frame_hang_site")
-        inter = self._site("frame_intersection_site")
-        u = inter - hang
-        u /= np.linalg.norm(u)
-        Rt_fin = self._tool_rot(u)
+        Rt_fin = self._tool_rot(self._bar()[1])
         # heuristic: wrist joint 7 ~ q7_home - (yaw - pi/2); keep it well inside +-2.9 at grasp and at the end
         tool_turn = wrap(np.arctan2(Rt_fin[1, 0], Rt_fin[0, 0]) - np.arctan2(Rt[1, 0], Rt[0, 0]))
         best = None
@@ -1853,7 +1843,6 @@ class ToolHangExpert:
             if best is None or d < best[0]:
                 best = (d, s, Rg)
         self.R_tgrasp = best[2]
-        self.ring_in = self.RING_IN
 
     @staticmethod
     def _tool_rot(u):
