@@ -920,6 +920,13 @@ TIMEOUT = {
 }
 
 
+def segment_dist(a, d, c):
+    """Distance from point c to the segment from a to a + d."""
+    L2 = float(d @ d)
+    s = 0.0 if L2 < 1e-9 else float(np.clip((c - a) @ d / L2, 0.0, 1.0))
+    return np.linalg.norm(a + s * d - c)
+
+
 class ThreePieceAssemblyExpert:
     """ThreePieceAssembly_D0 / _D1 on privileged state.
 
@@ -948,22 +955,15 @@ class ThreePieceAssemblyExpert:
     All positions are re-read every step (closed loop). Every phase has a step timeout.
     """
 
-    def __init__(self, env, rng, verbose=False):
-        self.env = env
-        self.rng = rng
-        self.verbose = verbose
+    def __init__(self, env, rng):
+        self.env, self.rng = env, rng
 
     # ------------------------------------------------------------------ state access (public sim only)
     def _pos(self, name):
-        env = self.env
-        return np.array(env.sim.data.body_xpos[env.sim.model.body_name2id(BODY[name])])
-
-    def _mat(self, name):
-        env = self.env
-        return np.array(env.sim.data.body_xmat[env.sim.model.body_name2id(BODY[name])]).reshape(3, 3)
+        return body_pos(self.env, BODY[name])
 
     def _piece_yaw(self, name):
-        return yaw_of(self._mat(name))
+        return yaw_of(body_mat(self.env, BODY[name]))
 
     def _q4(self):
         r = self.env.robots[0]
@@ -992,16 +992,12 @@ class ThreePieceAssemblyExpert:
         its target (the target itself included)."""
         p = self._pos(piece)[:2]
         t = self._target(piece)[0]
-        d = t - p
-        L2 = float(d @ d)
         top = -np.inf
         for other in ("base", "piece_1", "piece_2"):
             if other == piece:
                 continue
             c = self._pos(other)
-            s = 0.0 if L2 < 1e-9 else float(np.clip((c[:2] - p) @ d / L2, 0.0, 1.0))
-            dist = np.linalg.norm(p + s * d - c[:2])
-            if dist < RADIUS[other] + RADIUS[piece] + 0.01:
+            if segment_dist(p, t - p, c[:2]) < RADIUS[other] + RADIUS[piece] + 0.01:
                 top = max(top, c[2] + TOP[other])
         return top
 
@@ -1009,14 +1005,12 @@ class ThreePieceAssemblyExpert:
         """Waypoint toward `tgt` that keeps the open fingers above every object (but `exclude`) near the
         straight path: rise first, travel at the safe height, then come down over the target."""
         d = tgt[:2] - e[:2]
-        L2 = float(d @ d)
         z_safe = tgt[2]
         for other in ("base", "piece_1", "piece_2"):
             if other == exclude:
                 continue
             c = self._pos(other)
-            s = 0.0 if L2 < 1e-9 else float(np.clip((c[:2] - e[:2]) @ d / L2, 0.0, 1.0))
-            if np.linalg.norm(e[:2] + s * d - c[:2]) < RADIUS[other] + FINGER_REACH:
+            if segment_dist(e[:2], d, c[:2]) < RADIUS[other] + FINGER_REACH:
                 z_safe = max(z_safe, c[2] + TOP[other] + FINGER_DROP + TRANSIT_CLEAR)
         if np.linalg.norm(d) < 0.02:
             return tgt
@@ -1054,14 +1048,11 @@ class ThreePieceAssemblyExpert:
         self.yaw_ref_obj = yaw_of(self.R_down)
         self.piece = "piece_1"
         self.phase = "hover"
-        self.t = 0
         self.k = 0  # steps in the current phase
         self.grip = -1.0
         self.yaw_cmd = 0.0
         self.z_cmd = None
         self.stall = 0
-        self.hangs = 0
-        self.retries = {"piece_1": 0, "piece_2": 0}
         self.eef_hist = []
         self.p_hist = []
         self.robot_xy = np.array(self.env.robots[0].base_pos[:2])
@@ -1070,10 +1061,6 @@ class ThreePieceAssemblyExpert:
         self.clear = CLEAR + self.rng.uniform(-0.004, 0.004)
 
     def _set(self, phase):
-        if self.verbose:
-            p = self._pos(self.piece)
-            e, _ = eef_pose(self.env)
-            print(f"t={self.t:3d} {self.piece} {self.phase}->{phase} eef={e.round(4)} piece={p.round(4)}")
         self.phase, self.k = phase, -1  # act() increments: the new phase starts at k = 0
         self.z_cmd = None
         self.stall = 0
@@ -1090,7 +1077,6 @@ class ThreePieceAssemblyExpert:
         if ph in UNSTICK_DROP and self.k >= 10 and stalled and np.linalg.norm(a[:3]) > 0.2:
             if self._q4() > Q4_NEAR:
                 self._start_unstick(ph, a[6])
-        self.t += 1
         self.k += 1
         return np.clip(a, -1.0, 1.0)
 
@@ -1224,9 +1210,6 @@ class ThreePieceAssemblyExpert:
             and self.z_cmd < e[2] - 0.008
         )
         if hung and self.k > 8:
-            self.hangs += 1
-            if self.verbose:
-                print(f"t={self.t:3d} {piece} hung up at {p.round(4)}: back up")
             self.z_cmd = e[2] + 0.012
             self.p_hist.clear()
         tgt = np.array([e[0] + err_xy[0], e[1] + err_xy[1], self.z_cmd])
@@ -1262,8 +1245,6 @@ class ThreePieceAssemblyExpert:
 
     # ------------------------------------------------------------------ transitions
     def _start_unstick(self, phase, grip):
-        if self.verbose:
-            print(f"t={self.t:3d} {self.piece} stalled in {phase} (q4 {self._q4():.2f}): unstick")
         self.resume_phase, self.unstick_z, self.grip = phase, eef_pose(self.env)[0][2], float(grip)
         if phase == "hover":
             self.yaw_cmd = self._grip_yaw()
@@ -1287,9 +1268,6 @@ class ThreePieceAssemblyExpert:
             self._fail("misplaced")
 
     def _fail(self, why):
-        if self.verbose:
-            print(f"t={self.t:3d} {self.piece} FAIL in {self.phase}: {why}")
-        self.retries[self.piece] += 1
         # piece_2 may have knocked piece_1 out of the hole: redo piece_1 first (unless piece_2 lies on it)
         if self.piece == "piece_2" and not self._placed("piece_1"):
             p1, p2 = self._pos("piece_1"), self._pos("piece_2")
@@ -1354,10 +1332,8 @@ class ThreadingExpert:
     fingers is corrected). The ring centre is re-read from the ring geoms every step.
     """
 
-    def __init__(self, env, rng, verbose=False):
-        self.env = env
-        self.rng = rng
-        self.verbose = verbose
+    def __init__(self, env, rng):
+        self.env, self.rng = env, rng
 
     # ------------------------------------------------------------------ state access
     def _body(self, name):
@@ -1431,12 +1407,10 @@ class ThreadingExpert:
         sim = self.env.sim
         self.needle_id = sim.model.geom_name2id(NEEDLE_GEOM)
         self.ring_ids = [sim.model.geom_name2id(g) for g in RING_GEOMS]
-        self.t = 0
         self.phase = "approach"
         self.phase_t = 0
         self.regrasps = 0
         p_n, R_n = self._body(NEEDLE_BODY)
-        p_t, R_t = self._body(TRIPOD_BODY)
         self.ring = self._ring_center()
         base_xy = self._body(BASE_BODY)[0][:2]
 
@@ -1466,22 +1440,12 @@ class ThreadingExpert:
                     w0 = wrap(phi - az_grasp)
                     w = (w0, w0 + dyaw + wrap(az_grasp - az_goal))
                     cost = self._plan_cost(dyaw, w, reach)
-                    if self.verbose:
-                        print(
-                            f"  plan u {np.round(u, 2)} dyaw {np.rad2deg(dyaw):.0f} w {np.round(w, 2)} reach {reach:.3f} cost {cost:.0f}"
-                        )
                     if best is None or cost < best[0]:
-                        best = (cost, sgn, dyaw, phi, reach, w)
-        _, self.sgn, self.dyaw, self.phi, reach, w = best
+                        best = (cost, sgn, dyaw, phi)
+        _, self.sgn, self.dyaw, self.phi = best
         self.grasp_yaw_ramp = _eef_yaw(eef_pose(self.env)[1])
         self.ins_s = 0.0
         self._update_goal()
-        if self.verbose:
-            print(
-                f"[reset] needle {p_n.round(3)} ring {self.ring.round(3)} u {self.u.round(3)} "
-                f"dyaw {np.rad2deg(self.dyaw):.0f} grasp yaw {np.rad2deg(self.phi):.0f} "
-                f"wrist w {np.round(w, 2)} reach {reach:.3f}"
-            )
 
     def _update_goal(self):
         """Ring centre, insertion direction and the waypoints derived from them (re-read every step)."""
@@ -1495,12 +1459,6 @@ class ThreadingExpert:
         self.above_pre = np.array([self.pre[0], self.pre[1], self.safe_tip_z])
 
     def _goto(self, phase):
-        if self.verbose:
-            c = self._needle_center()
-            print(
-                f"[t={self.t:3d}] {self.phase} -> {phase} ({self.phase_t} steps) tip {self._tip().round(4)} "
-                f"|centre-ring| {np.linalg.norm(c - self.ring):.4f} grasp {self._grasped()}"
-            )
         self.phase = phase
         self.phase_t = 0
 
@@ -1514,7 +1472,6 @@ class ThreadingExpert:
     def act(self):
         self._update_goal()
         a = self._act()
-        self.t += 1
         self.phase_t += 1
         return a.astype(np.float64)
 
@@ -1623,11 +1580,11 @@ class ToolHangExpert:
     FINE = dict(max_dpos=0.3, max_drot=0.3, pos_gain=1.5)  # action limits of the last alignment
     INSERT = dict(max_dpos=0.25, max_drot=0.3, pos_gain=1.5)  # ... and of the final descent
 
-    def __init__(self, env, rng, verbose=False):
+    def __init__(self, env, rng):
         # hook toward the robot (-x): with it at +y wrist joint 5 hits its limit; finger axis along frame +x
         # (the other sign drives joint 7 to its limit)
         self.hook_dir, self.fsign = np.array([-1.0, 0.0, 0.0]), 1.0
-        self.env, self.rng, self.verbose = env, rng, verbose
+        self.env, self.rng = env, rng
 
     # ------------------------------------------------------------------ state access
     # env.sim is rebuilt on hard resets and model loads: never cache sim/data.
@@ -1635,21 +1592,9 @@ class ToolHangExpert:
         s = self.env.sim
         return np.array(s.data.site_xpos[s.model.site_name2id(n)])
 
-    def _site_mat(self, n):
-        s = self.env.sim
-        return np.array(s.data.site_xmat[s.model.site_name2id(n)]).reshape(3, 3)
-
     def _geom(self, n):
         s = self.env.sim
         return np.array(s.data.geom_xpos[s.model.geom_name2id(n)])
-
-    def _body(self, n):
-        s = self.env.sim
-        return np.array(s.data.body_xpos[s.model.body_name2id(n)])
-
-    def _body_mat(self, n):
-        s = self.env.sim
-        return np.array(s.data.body_xmat[s.model.body_name2id(n)]).reshape(3, 3)
 
     # ------------------------------------------------------------------ actions
     def _act(self, tpos, trot, grip, max_dpos=1.0, max_drot=1.0, pos_gain=1.0):
@@ -1672,7 +1617,6 @@ class ToolHangExpert:
 
     # ------------------------------------------------------------------ bookkeeping
     def reset(self):
-        self.t = 0
         self.phase = "f_above"
         self.pt = 0  # steps in phase
         env = self.env
@@ -1682,7 +1626,7 @@ class ToolHangExpert:
         self.stand_top = self._site("stand_mount_site")[2]
         self.base_z = self._geom("stand_base")[2]
         # frame grasp orientation: down, finger axis = -frame x (gives a natural "pointing +x" final wrist)
-        Rf = self._body_mat("frame_root")
+        Rf = body_mat(self.env, "frame_root")
         self.R_fgrasp = down_rot(yaw_of(self.fsign * Rf))
         # frame target orientation: z up, x = -hook direction (hook sits at frame -x end)
         fx = -self.hook_dir
@@ -1691,15 +1635,11 @@ class ToolHangExpert:
         self.R_home = eef_pose(env)[1]
 
     def _set(self, phase):
-        if self.verbose:
-            p, _ = eef_pose(self.env)
-            print(f"  t={self.t:3d} {self.phase:>10s} -> {phase:<10s} eef={np.round(p, 3)}")
         self.phase = phase
         self.pt = 0
 
     def act(self):
         a = self._step()
-        self.t += 1
         self.pt += 1
         return a
 
@@ -1754,7 +1694,7 @@ class ToolHangExpert:
                 if ph == "f_back":
                     self.back_tgt = p + np.array([0, 0, 0.06])
                 elif ph == "f_up":
-                    self._plan_tool(self._body_mat("tool_root"))
+                    self._plan_tool(body_mat(self.env, "tool_root"))
             return a
         if ph == "t_rise":
             # back to a neutral, down-pointing wrist before travelling
@@ -1783,7 +1723,7 @@ class ToolHangExpert:
     def _place_frame(self, ph):
         """The frame upright with its cone tip 4 cm (f_rotate), then 1.5 cm (f_align) over the mount, then
         down to the stand base keeping the bar on the mount axis (f_insert)."""
-        tip, Rf, R_des = self._site("frame_tip_site"), self._body_mat("frame_root"), self.R_frame_des
+        tip, Rf, R_des = self._site("frame_tip_site"), body_mat(self.env, "frame_root"), self.R_frame_des
         x, y = self.mount_xy
         if ph == "f_rotate":
             tip_des = np.array([x, y, self.stand_top + 0.04])
@@ -1802,7 +1742,7 @@ class ToolHangExpert:
     def _place_tool(self, ph):
         """Hole1 4.5 cm (t_carry), then 3 cm (t_align) over the bar, ring horizontal and handle outward along
         the bar, then down onto the bar (t_lower)."""
-        hole, Rt = self._site("tool_hole1_center"), self._body_mat("tool_root")
+        hole, Rt = self._site("tool_hole1_center"), body_mat(self.env, "tool_root")
         hang, u = self._bar()
         Rt_des = self._tool_rot(u)
         base = hang + u * (0.0035 + self.RING_IN)
