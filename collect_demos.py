@@ -885,9 +885,8 @@ FINGER_REACH, FINGER_DROP = 0.06, 0.011
 TRANSIT_CLEAR = 0.02  # fingertips above the tops of the objects passed over while travelling open
 
 GRASP_STEPS = 12
-# hover height of the eef above the grasp height. Descending from well above keeps the elbow bent for
-# far pieces (x ~ +0.2 is near the Panda's reach): approaching low drives joint 4 past its
-# maximum-reach angle, after which OSC straightens it into its limit and the arm gets stuck.
+# hover height of the eef above the grasp height: descending from well above keeps the elbow bent for
+# far pieces (x ~ +0.2 is near the Panda's reach; approaching low gets the arm stuck, see Q4_STRAIGHT)
 HOVER_DZ = 0.10
 CLEAR = 0.025  # carry clearance between the piece's bottom and the tops of the objects under its path
 LOWER_SPEED = 0.005  # m per step while lowering into the seat
