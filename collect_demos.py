@@ -865,9 +865,8 @@ FINGER_REACH, FINGER_DROP = 0.06, 0.011
 TRANSIT_CLEAR = 0.02  # fingertips above the tops of the objects passed over while travelling open
 
 GRASP_STEPS = 12
-# hover height of the eef above the grasp height. Descending from well above keeps the elbow bent for
-# far pieces (x ~ +0.2 is near the Panda's reach): approaching low drives joint 4 past its
-# maximum-reach angle, after which OSC straightens it into its limit and the arm gets stuck.
+# hover height of the eef above the grasp height: descending from well above keeps the elbow bent for
+# far pieces (x ~ +0.2 is near the Panda's reach; approaching low gets the arm stuck, see Q4_STRAIGHT)
 HOVER_DZ = 0.10
 CLEAR = 0.025  # carry clearance between the piece's bottom and the tops of the objects under its path
 LOWER_SPEED = 0.005  # m per step while lowering into the seat
@@ -900,6 +899,13 @@ TIMEOUT = {
 }
 
 
+def segment_dist(a, d, c):
+    """Distance from point c to the segment from a to a + d."""
+    L2 = float(d @ d)
+    s = 0.0 if L2 < 1e-9 else float(np.clip((c - a) @ d / L2, 0.0, 1.0))
+    return np.linalg.norm(a + s * d - c)
+
+
 class ThreePieceAssemblyExpert:
     """ThreePieceAssembly_D0 / _D1 on privileged state.
 
@@ -928,22 +934,15 @@ class ThreePieceAssemblyExpert:
     All positions are re-read every step (closed loop). Every phase has a step timeout.
     """
 
-    def __init__(self, env, rng, verbose=False):
-        self.env = env
-        self.rng = rng
-        self.verbose = verbose
+    def __init__(self, env, rng):
+        self.env, self.rng = env, rng
 
     # ------------------------------------------------------------------ state access (public sim only)
     def _pos(self, name):
-        env = self.env
-        return np.array(env.sim.data.body_xpos[env.sim.model.body_name2id(BODY[name])])
-
-    def _mat(self, name):
-        env = self.env
-        return np.array(env.sim.data.body_xmat[env.sim.model.body_name2id(BODY[name])]).reshape(3, 3)
+        return body_pos(self.env, BODY[name])
 
     def _piece_yaw(self, name):
-        return yaw_of(self._mat(name))
+        return yaw_of(body_mat(self.env, BODY[name]))
 
     def _q4(self):
         r = self.env.robots[0]
@@ -972,16 +971,12 @@ class ThreePieceAssemblyExpert:
         its target (the target itself included)."""
         p = self._pos(piece)[:2]
         t = self._target(piece)[0]
-        d = t - p
-        L2 = float(d @ d)
         top = -np.inf
         for other in ("base", "piece_1", "piece_2"):
             if other == piece:
                 continue
             c = self._pos(other)
-            s = 0.0 if L2 < 1e-9 else float(np.clip((c[:2] - p) @ d / L2, 0.0, 1.0))
-            dist = np.linalg.norm(p + s * d - c[:2])
-            if dist < RADIUS[other] + RADIUS[piece] + 0.01:
+            if segment_dist(p, t - p, c[:2]) < RADIUS[other] + RADIUS[piece] + 0.01:
                 top = max(top, c[2] + TOP[other])
         return top
 
@@ -989,14 +984,12 @@ class ThreePieceAssemblyExpert:
         """Waypoint toward `tgt` that keeps the open fingers above every object (but `exclude`) near the
         straight path: rise first, travel at the safe height, then come down over the target."""
         d = tgt[:2] - e[:2]
-        L2 = float(d @ d)
         z_safe = tgt[2]
         for other in ("base", "piece_1", "piece_2"):
             if other == exclude:
                 continue
             c = self._pos(other)
-            s = 0.0 if L2 < 1e-9 else float(np.clip((c[:2] - e[:2]) @ d / L2, 0.0, 1.0))
-            if np.linalg.norm(e[:2] + s * d - c[:2]) < RADIUS[other] + FINGER_REACH:
+            if segment_dist(e[:2], d, c[:2]) < RADIUS[other] + FINGER_REACH:
                 z_safe = max(z_safe, c[2] + TOP[other] + FINGER_DROP + TRANSIT_CLEAR)
         if np.linalg.norm(d) < 0.02:
             return tgt
@@ -1034,14 +1027,11 @@ class ThreePieceAssemblyExpert:
         self.yaw_ref_obj = yaw_of(self.R_down)
         self.piece = "piece_1"
         self.phase = "hover"
-        self.t = 0
         self.k = 0  # steps in the current phase
         self.grip = -1.0
         self.yaw_cmd = 0.0
         self.z_cmd = None
         self.stall = 0
-        self.hangs = 0
-        self.retries = {"piece_1": 0, "piece_2": 0}
         self.eef_hist = []
         self.p_hist = []
         self.robot_xy = np.array(self.env.robots[0].base_pos[:2])
@@ -1050,10 +1040,6 @@ class ThreePieceAssemblyExpert:
         self.clear = CLEAR + self.rng.uniform(-0.004, 0.004)
 
     def _set(self, phase):
-        if self.verbose:
-            p = self._pos(self.piece)
-            e, _ = eef_pose(self.env)
-            print(f"t={self.t:3d} {self.piece} {self.phase}->{phase} eef={e.round(4)} piece={p.round(4)}")
         self.phase, self.k = phase, -1  # act() increments: the new phase starts at k = 0
         self.z_cmd = None
         self.stall = 0
@@ -1070,169 +1056,174 @@ class ThreePieceAssemblyExpert:
         if ph in UNSTICK_DROP and self.k >= 10 and stalled and np.linalg.norm(a[:3]) > 0.2:
             if self._q4() > Q4_NEAR:
                 self._start_unstick(ph, a[6])
-        self.t += 1
         self.k += 1
         return np.clip(a, -1.0, 1.0)
 
     def _act(self):
-        env, piece, ph = self.env, self.piece, self.phase
-        e, _ = eef_pose(env)
-        p = self._pos(piece)
-        timed_out = self.k >= TIMEOUT[ph]
+        """The phase's action (each phase is a method of the same name); p: the current piece's centre."""
+        e, _ = eef_pose(self.env)
+        return getattr(self, f"_{self.phase}")(
+            self.piece, e, self._pos(self.piece), self.k >= TIMEOUT[self.phase]
+        )
 
-        if ph == "done":
-            return pose_action(env, self.final_pos, self._down(self.yaw_cmd), -1.0)
+    def _cmd(self, tgt, grip):
+        return pose_action(self.env, tgt, self._down(self.yaw_cmd), grip)
 
-        if ph == "hover":
-            if self.k == 0:
-                self.grasp_yaw = self._aligned_yaw(self._piece_yaw(piece), GRASP_PERIOD[piece])
-            yaw = self._aligned_yaw(self._piece_yaw(piece), GRASP_PERIOD[piece], self.grasp_yaw)
-            tgt = np.array([p[0], p[1], p[2] + GRASP_DZ[piece] + self.hover_dz])
-            yaw_err = abs(yaw - self._grip_yaw())
-            if (np.linalg.norm(e - tgt) < 0.01 and yaw_err < np.deg2rad(3)) or timed_out:
-                self.yaw_cmd = yaw
-                self._set("descend")
-            return pose_action(env, self._transit(e, tgt, piece), self._down(yaw), -1.0)
+    def _done(self, piece, e, p, timed_out):
+        return self._cmd(self.final_pos, -1.0)
 
-        if ph == "descend":
-            self.yaw_cmd = self._aligned_yaw(self._piece_yaw(piece), GRASP_PERIOD[piece], self.grasp_yaw)
-            z = p[2] + GRASP_DZ[piece]
-            tgt = np.array([p[0], p[1], max(z, e[2] - 0.03)])
-            if abs(e[2] - z) < 0.004 and np.linalg.norm(e[:2] - p[:2]) < 0.004 or timed_out:
-                self._set("grasp")
-            return pose_action(env, tgt, self._down(self.yaw_cmd), -1.0)
+    def _hover(self, piece, e, p, timed_out):
+        if self.k == 0:
+            self.grasp_yaw = self._aligned_yaw(self._piece_yaw(piece), GRASP_PERIOD[piece])
+        yaw = self._aligned_yaw(self._piece_yaw(piece), GRASP_PERIOD[piece], self.grasp_yaw)
+        tgt = np.array([p[0], p[1], p[2] + GRASP_DZ[piece] + self.hover_dz])
+        yaw_err = abs(yaw - self._grip_yaw())
+        if (np.linalg.norm(e - tgt) < 0.01 and yaw_err < np.deg2rad(3)) or timed_out:
+            self.yaw_cmd = yaw
+            self._set("descend")
+        return pose_action(self.env, self._transit(e, tgt, piece), self._down(yaw), -1.0)
 
-        if ph == "grasp":
-            # hold a fixed goal (a zero delta lets the arm sag and drift while the fingers close)
-            if self.k < 2:
-                self.hold = np.array([p[0], p[1], p[2] + GRASP_DZ[piece]])
-            tgt = self.hold
-            if timed_out:
-                self.grasp_z = e[2]
-                self.lift_xy = e[:2].copy()
-                self.carry_bottom = self._obstacle_top(piece) + self.clear
-                self._set("lift")
-            return pose_action(env, tgt, self._down(self.yaw_cmd), 1.0)
+    def _descend(self, piece, e, p, timed_out):
+        self.yaw_cmd = self._aligned_yaw(self._piece_yaw(piece), GRASP_PERIOD[piece], self.grasp_yaw)
+        z = p[2] + GRASP_DZ[piece]
+        tgt = np.array([p[0], p[1], max(z, e[2] - 0.03)])
+        if abs(e[2] - z) < 0.004 and np.linalg.norm(e[:2] - p[:2]) < 0.004 or timed_out:
+            self._set("grasp")
+        return self._cmd(tgt, -1.0)
 
-        txy, seat_z, tyaw = self._target(piece)
-        carry_z_piece = self.carry_bottom + BOTTOM[piece]  # piece centre while carrying
+    def _grasp(self, piece, e, p, timed_out):
+        # hold a fixed goal (a zero delta lets the arm sag and drift while the fingers close)
+        if self.k < 2:
+            self.hold = np.array([p[0], p[1], p[2] + GRASP_DZ[piece]])
+        if timed_out:
+            self.grasp_z = e[2]
+            self.lift_xy = e[:2].copy()
+            self.carry_bottom = self._obstacle_top(piece) + self.clear
+            self._set("lift")
+        return self._cmd(self.hold, 1.0)
 
+    def _lift(self, piece, e, p, timed_out):
+        txy = self._target(piece)[0]
+        carry_z = self.carry_bottom + BOTTOM[piece]  # piece centre while carrying
+        z = carry_z + (e[2] - p[2])
+        # drift toward the target while lifting (mostly vertical): pulling in early keeps far
+        # grasps out of the over-extended arm configuration; only once the piece's bottom is above
+        # the objects near its path
+        dxy = txy - p[:2]
+        n = np.linalg.norm(dxy)
+        high = p[2] - BOTTOM[piece] > self.carry_bottom - self.clear + 0.005
+        if n > 1e-6 and self.k >= 3 and self._q4() < Q4_STRAIGHT and high:
+            self.lift_xy = self.lift_xy + dxy * min(1.0, 0.006 / n)
+        tgt = np.array([self.lift_xy[0], self.lift_xy[1], min(z, e[2] + 0.03)])
+        lifted = p[2] > self.grasp_z - GRASP_DZ[piece] + 0.02
+        if self.k > 5 and not self._grasped(piece) and not lifted:
+            self._fail("lost grasp while lifting")
+        elif abs(e[2] - z) < 0.01 or timed_out:
+            if self._grasped(piece):
+                self._set("carry")
+            else:
+                self._fail("no grasp after lift")
+        return self._cmd(tgt, 1.0)
+
+    def _align(self, piece, p):
+        """(target, xy error, yaw error) of the held piece, or None once it was dropped (then a retry is
+        started); the gripper yaw command turns the piece onto the target's yaw."""
+        if not self._grasped(piece) and self.k > 3:
+            self._fail(f"dropped during {self.phase}")
+            return None
+        target = self._target(piece)
+        yaw_err = wrap(target[2] - self._piece_yaw(piece), PLACE_PERIOD[piece])
+        self.yaw_cmd = self._grip_yaw() + yaw_err
+        return target, target[0] - p[:2], yaw_err
+
+    def _carry(self, piece, e, p, timed_out):
         # (only once the piece is well off the table: dragging it on the table tilts it in the hand)
-        if ph == "carry" and self._q4() > Q4_STRAIGHT:
-            self._start_unstick(ph, 1.0)
-            return pose_action(env, e, self._down(self.yaw_cmd), 1.0)
+        if self._q4() > Q4_STRAIGHT:
+            self._start_unstick("carry", 1.0)
+            return self._cmd(e, 1.0)
+        aligned = self._align(piece, p)
+        if aligned is None:
+            return self._cmd(e, -1.0)
+        _, err_xy, yaw_err = aligned
+        carry_z = self.carry_bottom + BOTTOM[piece]
+        z = carry_z + (e[2] - p[2])
+        tgt = np.array([e[0] + err_xy[0], e[1] + err_xy[1], z])
+        # far from the target: keep the gripper within R_SAFE of the robot (at the edge of the
+        # workspace the arm stalls when asked to move inward); the last few cm may go further
+        rel = tgt[:2] - self.robot_xy
+        r = np.linalg.norm(rel)
+        if np.linalg.norm(err_xy) > 0.05 and r > R_SAFE:
+            tgt[:2] = self.robot_xy + rel * (R_SAFE / r)
+        ok = (
+            np.linalg.norm(err_xy) < XY_TOL_PLACE[piece]
+            and abs(yaw_err) < YAW_TOL_PLACE
+            and abs(e[2] - z) < 0.006
+        )
+        if ok and self.k > 3 or timed_out:
+            self._set("lower")
+            self.z_cmd = e[2]
+        return self._cmd(tgt, 1.0)
 
-        if ph == "lift":
-            off = e[2] - p[2]  # eef above piece centre while held
-            z = carry_z_piece + off
-            # drift toward the target while lifting (mostly vertical): pulling in early keeps far
-            # grasps out of the over-extended arm configuration; only once the piece's bottom is above
-            # the objects near its path
-            dxy = txy - p[:2]
-            n = np.linalg.norm(dxy)
-            high = p[2] - BOTTOM[piece] > self.carry_bottom - self.clear + 0.005
-            drift = n > 1e-6 and self.k >= 3 and self._q4() < Q4_STRAIGHT and high
-            if drift:
-                self.lift_xy = self.lift_xy + dxy * min(1.0, 0.006 / n)
-            tgt = np.array([self.lift_xy[0], self.lift_xy[1], min(z, e[2] + 0.03)])
-            lifted = p[2] > self.grasp_z - GRASP_DZ[piece] + 0.02
-            if self.k > 5 and not self._grasped(piece) and not lifted:
-                self._fail("lost grasp while lifting")
-            elif abs(e[2] - z) < 0.01 or timed_out:
-                if self._grasped(piece):
-                    self._set("carry")
-                else:
-                    self._fail("no grasp after lift")
-            return pose_action(env, tgt, self._down(self.yaw_cmd), 1.0)
+    def _lower(self, piece, e, p, timed_out):
+        """Fast to just above the engagement height, then slow with xy correction; no descent while the xy
+        error is large."""
+        aligned = self._align(piece, p)
+        if aligned is None:
+            return self._cmd(e, -1.0)
+        (_, seat_z, _), err_xy, yaw_err = aligned
+        off = e[2] - p[2]
+        z_goal = seat_z + off + 0.002
+        if self.z_cmd is None:  # resumed after `unstick`
+            self.z_cmd = e[2]
+        entry = self._engage_z(piece) + ENTRY_DZ + off
+        if self.z_cmd > entry + 0.001:
+            self.z_cmd = max(entry, self.z_cmd - FAST_SPEED)
+        elif np.linalg.norm(err_xy) < XY_PAUSE[piece] and abs(yaw_err) < 2 * YAW_TOL_PLACE:
+            self.z_cmd = max(z_goal - 0.004, self.z_cmd - LOWER_SPEED)
+        # hung up above the seat (the piece has stopped while the command went on down): back up and re-align
+        hung = (
+            self._q4() < Q4_NEAR
+            and len(self.p_hist) >= 6
+            and seat_z + 0.006 < p[2] < self._engage_z(piece) + 0.003
+            and abs(self.p_hist[-1][2] - self.p_hist[-6][2]) < 0.001
+            and self.z_cmd < e[2] - 0.008
+        )
+        if hung and self.k > 8:
+            self.z_cmd = e[2] + 0.012
+            self.p_hist.clear()
+        tgt = np.array([e[0] + err_xy[0], e[1] + err_xy[1], self.z_cmd])
+        if p[2] < seat_z + 0.004:
+            self.stall += 1
+        if self.stall >= 2 or timed_out:
+            self._set("release")
+        return self._cmd(tgt, 1.0)
 
-        if ph in ("carry", "lower"):
-            if not self._grasped(piece) and self.k > 3:
-                self._fail(f"dropped during {ph}")
-                return pose_action(env, e, self._down(self.yaw_cmd), -1.0)
-            err_xy = txy - p[:2]
-            yaw_err = wrap(tyaw - self._piece_yaw(piece), PLACE_PERIOD[piece])
-            self.yaw_cmd = self._grip_yaw() + yaw_err
-            off = e[2] - p[2]
-            if ph == "carry":
-                z = carry_z_piece + off
-                tgt = np.array([e[0] + err_xy[0], e[1] + err_xy[1], z])
-                # far from the target: keep the gripper within R_SAFE of the robot (at the edge of the
-                # workspace the arm stalls when asked to move inward); the last few cm may go further
-                rel = tgt[:2] - self.robot_xy
-                r = np.linalg.norm(rel)
-                if np.linalg.norm(err_xy) > 0.05 and r > R_SAFE:
-                    tgt[:2] = self.robot_xy + rel * (R_SAFE / r)
-                ok = (
-                    np.linalg.norm(err_xy) < XY_TOL_PLACE[piece]
-                    and abs(yaw_err) < YAW_TOL_PLACE
-                    and abs(e[2] - z) < 0.006
-                )
-                if ok and self.k > 3 or timed_out:
-                    self._set("lower")
-                    self.z_cmd = e[2]
-                return pose_action(env, tgt, self._down(self.yaw_cmd), 1.0)
-            # lower: fast to just above the engagement height, then slow with xy correction; pause
-            # while the xy error is large
-            z_goal = seat_z + off + 0.002
-            if self.z_cmd is None:  # resumed after `unstick`
-                self.z_cmd = e[2]
-            entry = self._engage_z(piece) + ENTRY_DZ + off
-            if self.z_cmd > entry + 0.001:
-                self.z_cmd = max(entry, self.z_cmd - FAST_SPEED)
-            elif np.linalg.norm(err_xy) < XY_PAUSE[piece] and abs(yaw_err) < 2 * YAW_TOL_PLACE:
-                self.z_cmd = max(z_goal - 0.004, self.z_cmd - LOWER_SPEED)
-            # hung up above the seat (the piece has stopped while the command went on down): back up
-            # and re-align
-            hung = (
-                self._q4() < Q4_NEAR
-                and len(self.p_hist) >= 6
-                and seat_z + 0.006 < p[2] < self._engage_z(piece) + 0.003
-                and abs(self.p_hist[-1][2] - self.p_hist[-6][2]) < 0.001
-                and self.z_cmd < e[2] - 0.008
-            )
-            if hung and self.k > 8:
-                self.hangs += 1
-                if self.verbose:
-                    print(f"t={self.t:3d} {piece} hung up at {p.round(4)}: back up")
-                self.z_cmd = e[2] + 0.012
-                self.p_hist.clear()
-            tgt = np.array([e[0] + err_xy[0], e[1] + err_xy[1], self.z_cmd])
-            if p[2] < seat_z + 0.004:
-                self.stall += 1
-            if self.stall >= 2 or timed_out:
-                self._set("release")
-            return pose_action(env, tgt, self._down(self.yaw_cmd), 1.0)
+    def _unstick(self, piece, e, p, timed_out):
+        # push radially away from the robot until the elbow is bent past its max-reach angle
+        u = e[:2] - self.robot_xy
+        u /= np.linalg.norm(u)
+        z = max(self.unstick_z - UNSTICK_DROP[self.resume_phase], e[2] - 0.015)
+        tgt = np.array([e[0] + 0.03 * u[0], e[1] + 0.03 * u[1], z])
+        if (self.k >= 6 and self._q4() < Q4_BENT) or timed_out:
+            self._set(self.resume_phase)
+        return self._cmd(tgt, self.grip)
 
-        if ph == "unstick":
-            # push radially away from the robot until the elbow is bent past its max-reach angle
-            u = e[:2] - self.robot_xy
-            u /= np.linalg.norm(u)
-            z = max(self.unstick_z - UNSTICK_DROP[self.resume_phase], e[2] - 0.015)
-            tgt = np.array([e[0] + 0.03 * u[0], e[1] + 0.03 * u[1], z])
-            if (self.k >= 6 and self._q4() < Q4_BENT) or timed_out:
-                self._set(self.resume_phase)
-            return pose_action(env, tgt, self._down(self.yaw_cmd), self.grip)
+    def _release(self, piece, e, p, timed_out):
+        # wait until the fingers are well clear of the piece before moving away
+        q = self.env.sim.data.qpos[self.env.robots[0]._ref_gripper_joint_pos_indexes]
+        if (self.k >= 4 and q[0] - q[1] > GRIP_W[piece] + 0.02) or timed_out:
+            self.retreat_z = e[2] + 0.06
+            self._set("retreat")
+        return self._cmd(e, -1.0)
 
-        if ph == "release":
-            # wait until the fingers are well clear of the piece before moving away
-            q = self.env.sim.data.qpos[self.env.robots[0]._ref_gripper_joint_pos_indexes]
-            if (self.k >= 4 and q[0] - q[1] > GRIP_W[piece] + 0.02) or timed_out:
-                self.retreat_z = e[2] + 0.06
-                self._set("retreat")
-            return pose_action(env, e, self._down(self.yaw_cmd), -1.0)
-
-        if ph == "retreat":
-            tgt = np.array([e[0], e[1], min(self.retreat_z, e[2] + 0.01)])
-            if abs(e[2] - tgt[2]) < 0.01 or timed_out:
-                self._check_placed()
-            return pose_action(env, tgt, self._down(self.yaw_cmd), -1.0)
-
-        raise RuntimeError(ph)
+    def _retreat(self, piece, e, p, timed_out):
+        tgt = np.array([e[0], e[1], min(self.retreat_z, e[2] + 0.01)])
+        if abs(e[2] - tgt[2]) < 0.01 or timed_out:
+            self._check_placed()
+        return self._cmd(tgt, -1.0)
 
     # ------------------------------------------------------------------ transitions
     def _start_unstick(self, phase, grip):
-        if self.verbose:
-            print(f"t={self.t:3d} {self.piece} stalled in {phase} (q4 {self._q4():.2f}): unstick")
         self.resume_phase, self.unstick_z, self.grip = phase, eef_pose(self.env)[0][2], float(grip)
         if phase == "hover":
             self.yaw_cmd = self._grip_yaw()
@@ -1256,9 +1247,6 @@ class ThreePieceAssemblyExpert:
             self._fail("misplaced")
 
     def _fail(self, why):
-        if self.verbose:
-            print(f"t={self.t:3d} {self.piece} FAIL in {self.phase}: {why}")
-        self.retries[self.piece] += 1
         # piece_2 may have knocked piece_1 out of the hole: redo piece_1 first (unless piece_2 lies on it)
         if self.piece == "piece_2" and not self._placed("piece_1"):
             p1, p2 = self._pos("piece_1"), self._pos("piece_2")
@@ -1323,10 +1311,8 @@ class ThreadingExpert:
     fingers is corrected). The ring centre is re-read from the ring geoms every step.
     """
 
-    def __init__(self, env, rng, verbose=False):
-        self.env = env
-        self.rng = rng
-        self.verbose = verbose
+    def __init__(self, env, rng):
+        self.env, self.rng = env, rng
 
     # ------------------------------------------------------------------ state access
     def _body(self, name):
@@ -1400,12 +1386,10 @@ class ThreadingExpert:
         sim = self.env.sim
         self.needle_id = sim.model.geom_name2id(NEEDLE_GEOM)
         self.ring_ids = [sim.model.geom_name2id(g) for g in RING_GEOMS]
-        self.t = 0
         self.phase = "approach"
         self.phase_t = 0
         self.regrasps = 0
         p_n, R_n = self._body(NEEDLE_BODY)
-        p_t, R_t = self._body(TRIPOD_BODY)
         self.ring = self._ring_center()
         base_xy = self._body(BASE_BODY)[0][:2]
 
@@ -1435,22 +1419,12 @@ class ThreadingExpert:
                     w0 = wrap(phi - az_grasp)
                     w = (w0, w0 + dyaw + wrap(az_grasp - az_goal))
                     cost = self._plan_cost(dyaw, w, reach)
-                    if self.verbose:
-                        print(
-                            f"  plan u {np.round(u, 2)} dyaw {np.rad2deg(dyaw):.0f} w {np.round(w, 2)} reach {reach:.3f} cost {cost:.0f}"
-                        )
                     if best is None or cost < best[0]:
-                        best = (cost, sgn, dyaw, phi, reach, w)
-        _, self.sgn, self.dyaw, self.phi, reach, w = best
+                        best = (cost, sgn, dyaw, phi)
+        _, self.sgn, self.dyaw, self.phi = best
         self.grasp_yaw_ramp = _eef_yaw(eef_pose(self.env)[1])
         self.ins_s = 0.0
         self._update_goal()
-        if self.verbose:
-            print(
-                f"[reset] needle {p_n.round(3)} ring {self.ring.round(3)} u {self.u.round(3)} "
-                f"dyaw {np.rad2deg(self.dyaw):.0f} grasp yaw {np.rad2deg(self.phi):.0f} "
-                f"wrist w {np.round(w, 2)} reach {reach:.3f}"
-            )
 
     def _update_goal(self):
         """Ring centre, insertion direction and the waypoints derived from them (re-read every step)."""
@@ -1464,12 +1438,6 @@ class ThreadingExpert:
         self.above_pre = np.array([self.pre[0], self.pre[1], self.safe_tip_z])
 
     def _goto(self, phase):
-        if self.verbose:
-            c = self._needle_center()
-            print(
-                f"[t={self.t:3d}] {self.phase} -> {phase} ({self.phase_t} steps) tip {self._tip().round(4)} "
-                f"|centre-ring| {np.linalg.norm(c - self.ring):.4f} grasp {self._grasped()}"
-            )
         self.phase = phase
         self.phase_t = 0
 
@@ -1483,7 +1451,6 @@ class ThreadingExpert:
     def act(self):
         self._update_goal()
         a = self._act()
-        self.t += 1
         self.phase_t += 1
         return a.astype(np.float64)
 
@@ -1589,12 +1556,14 @@ class ToolHangExpert:
     GRASP_STEPS = 12
     RELEASE_STEPS = 8
     RING_IN = 0.005  # ring centre this far inward of the hook centre along the bar
+    FINE = dict(max_dpos=0.3, max_drot=0.3, pos_gain=1.5)  # action limits of the last alignment
+    INSERT = dict(max_dpos=0.25, max_drot=0.3, pos_gain=1.5)  # ... and of the final descent
 
-    def __init__(self, env, rng, verbose=False):
+    def __init__(self, env, rng):
         # hook toward the robot (-x): with it at +y wrist joint 5 hits its limit; finger axis along frame +x
         # (the other sign drives joint 7 to its limit)
         self.hook_dir, self.fsign = np.array([-1.0, 0.0, 0.0]), 1.0
-        self.env, self.rng, self.verbose = env, rng, verbose
+        self.env, self.rng = env, rng
 
     # ------------------------------------------------------------------ state access
     # env.sim is rebuilt on hard resets and model loads: never cache sim/data.
@@ -1602,21 +1571,9 @@ class ToolHangExpert:
         s = self.env.sim
         return np.array(s.data.site_xpos[s.model.site_name2id(n)])
 
-    def _site_mat(self, n):
-        s = self.env.sim
-        return np.array(s.data.site_xmat[s.model.site_name2id(n)]).reshape(3, 3)
-
     def _geom(self, n):
         s = self.env.sim
         return np.array(s.data.geom_xpos[s.model.geom_name2id(n)])
-
-    def _body(self, n):
-        s = self.env.sim
-        return np.array(s.data.body_xpos[s.model.body_name2id(n)])
-
-    def _body_mat(self, n):
-        s = self.env.sim
-        return np.array(s.data.body_xmat[s.model.body_name2id(n)]).reshape(3, 3)
 
     # ------------------------------------------------------------------ actions
     def _act(self, tpos, trot, grip, max_dpos=1.0, max_drot=1.0, pos_gain=1.0):
@@ -1639,7 +1596,6 @@ class ToolHangExpert:
 
     # ------------------------------------------------------------------ bookkeeping
     def reset(self):
-        self.t = 0
         self.phase = "f_above"
         self.pt = 0  # steps in phase
         env = self.env
@@ -1649,7 +1605,7 @@ class ToolHangExpert:
         self.stand_top = self._site("stand_mount_site")[2]
         self.base_z = self._geom("stand_base")[2]
         # frame grasp orientation: down, finger axis = -frame x (gives a natural "pointing +x" final wrist)
-        Rf = self._body_mat("frame_root")
+        Rf = body_mat(self.env, "frame_root")
         self.R_fgrasp = down_rot(yaw_of(self.fsign * Rf))
         # frame target orientation: z up, x = -hook direction (hook sits at frame -x end)
         fx = -self.hook_dir
@@ -1658,15 +1614,11 @@ class ToolHangExpert:
         self.R_home = eef_pose(env)[1]
 
     def _set(self, phase):
-        if self.verbose:
-            p, _ = eef_pose(self.env)
-            print(f"  t={self.t:3d} {self.phase:>10s} -> {phase:<10s} eef={np.round(p, 3)}")
         self.phase = phase
         self.pt = 0
 
     def act(self):
         a = self._step()
-        self.t += 1
         self.pt += 1
         return a
 
@@ -1697,60 +1649,32 @@ class ToolHangExpert:
 
     def _step(self):
         ph = self.phase
-        p, R = eef_pose(self.env)
-
-        # ================= FRAME =================
-        if ph in ("f_above", "f_down", "f_grasp", "f_lift"):
-            return self._pick("f_", "frame_grip_frame", self.R_fgrasp, 80, 0.6, 1.10, 0.98, "f_rotate")
+        if ph[2:] in ("above", "down", "grasp", "lift"):
+            if ph.startswith("f_"):
+                return self._pick("f_", "frame_grip_frame", self.R_fgrasp, 80, 0.6, 1.10, 0.98, "f_rotate")
+            return self._pick("t_", "tool_grip_g0", self.R_tgrasp, 60, 0.5, 1.15, 1.10, "t_carry")
         if ph in ("f_rotate", "f_align", "f_insert"):
-            tip = self._site("frame_tip_site")
-            Rf = self._body_mat("frame_root")
-            if ph == "f_rotate":
-                tip_des = np.array([self.mount_xy[0], self.mount_xy[1], self.stand_top + 0.04])
-                tp, tr = self._obj_target(tip, Rf, tip_des, self.R_frame_des)
-                a = self._act(tp, tr, 1, max_dpos=0.6, max_drot=0.5)
-                if (
-                    np.linalg.norm(tip_des - tip) < 0.01 and _rot_err(self.R_frame_des, Rf) < 0.05
-                ) or self.pt > 150:
-                    self._set("f_align")
-                return a
-            if ph == "f_align":
-                tip_des = np.array([self.mount_xy[0], self.mount_xy[1], self.stand_top + 0.015])
-                tp, tr = self._obj_target(tip, Rf, tip_des, self.R_frame_des)
-                a = self._act(tp, tr, 1, max_dpos=0.3, max_drot=0.3, pos_gain=1.5)
-                if (
-                    np.linalg.norm(tip_des - tip) < 0.002 and _rot_err(self.R_frame_des, Rf) < 0.02
-                ) or self.pt > 60:
-                    self._set("f_insert")
-                return a
-            # insert: go down while keeping the bar on the mount axis
-            tip_des = np.array([self.mount_xy[0], self.mount_xy[1], self.base_z])
-            tp, tr = self._obj_target(tip, Rf, tip_des, self.R_frame_des)
-            a = self._act(tp, tr, 1, max_dpos=0.25, max_drot=0.3, pos_gain=1.5)
-            if tip[2] < self.base_z + 0.012 or self.pt > 120:
-                self._set("f_release")
-            return a
-        if ph == "f_release":
-            a = self._act(p, R, -1)
+            return self._place_frame(ph)
+        if ph in ("t_carry", "t_align", "t_lower"):
+            return self._place_tool(ph)
+        p, R = eef_pose(self.env)
+        if ph in ("f_release", "t_release"):
             if self.pt >= self.RELEASE_STEPS:
-                self._set("f_back")
-                self.back_tgt = p - 0.08 * R[:, 2]
+                frame = ph == "f_release"
+                self._set("f_back" if frame else "t_retreat")
+                # the frame: back off along the approach axis first; the tool: straight up
+                self.back_tgt = p - 0.08 * R[:, 2] if frame else p + np.array([0, 0, 0.10])
+            return self._act(p, R, -1)
+        if ph in ("f_back", "f_up", "t_retreat"):
+            a = self._act(self.back_tgt, R, -1, max_dpos=0.5 if ph == "t_retreat" else 0.6)
+            tol, steps = (0.01, 40) if ph == "t_retreat" else (0.015, 30)
+            if np.linalg.norm(self.back_tgt - p) < tol or self.pt > steps:
+                self._set({"f_back": "f_up", "f_up": "t_rise", "t_retreat": "done"}[ph])
+                if ph == "f_back":
+                    self.back_tgt = p + np.array([0, 0, 0.06])
+                elif ph == "f_up":
+                    self._plan_tool(body_mat(self.env, "tool_root"))
             return a
-        if ph == "f_back":
-            a = self._act(self.back_tgt, R, -1, max_dpos=0.6)
-            if np.linalg.norm(self.back_tgt - p) < 0.015 or self.pt > 30:
-                self._set("f_up")
-                self.back_tgt = p + np.array([0, 0, 0.06])
-            return a
-        if ph == "f_up":
-            a = self._act(self.back_tgt, R, -1, max_dpos=0.6)
-            if np.linalg.norm(self.back_tgt - p) < 0.015 or self.pt > 30:
-                self._set("t_rise")
-                Rt = self._body_mat("tool_root")
-                self._plan_tool(Rt)
-            return a
-
-        # ================= TOOL =================
         if ph == "t_rise":
             # back to a neutral, down-pointing wrist before travelling
             tgt = np.array([p[0], p[1], 1.20])
@@ -1765,50 +1689,59 @@ class ToolHangExpert:
             if (np.linalg.norm(tgt - p) < 0.02 and _rot_err(self.R_tgrasp, R) < 0.1) or self.pt > 80:
                 self._set("t_above")
             return a
-        if ph in ("t_above", "t_down", "t_grasp", "t_lift"):
-            return self._pick("t_", "tool_grip_g0", self.R_tgrasp, 60, 0.5, 1.15, 1.10, "t_carry")
-        if ph in ("t_carry", "t_align", "t_lower"):
-            hole = self._site("tool_hole1_center")
-            Rt = self._body_mat("tool_root")
-            hang = self._site("frame_hang_site")
-            inter = self._site("frame_intersection_site")
-            u = inter - hang
-            u /= np.linalg.norm(u)
-            Rt_des = self._tool_rot(u)
-            base = hang + u * (0.0035 + self.ring_in)
-            if ph == "t_carry":
-                hd = base + np.array([0, 0, 0.045])
-                tp, tr = self._obj_target(hole, Rt, hd, Rt_des)
-                a = self._act(tp, tr, 1, max_dpos=0.6, max_drot=0.5)
-                if (np.linalg.norm(hd - hole) < 0.01 and _rot_err(Rt_des, Rt) < 0.06) or self.pt > 150:
-                    self._set("t_align")
-                return a
-            if ph == "t_align":
-                hd = base + np.array([0, 0, 0.03])
-                tp, tr = self._obj_target(hole, Rt, hd, Rt_des)
-                a = self._act(tp, tr, 1, max_dpos=0.3, max_drot=0.3, pos_gain=1.5)
-                if (np.linalg.norm(hd - hole) < 0.002 and _rot_err(Rt_des, Rt) < 0.03) or self.pt > 50:
-                    self._set("t_lower")
-                return a
-            hd = base + np.array([0, 0, 0.00375 + 0.0035 + 0.0005])
-            tp, tr = self._obj_target(hole, Rt, hd, Rt_des)
-            a = self._act(tp, tr, 1, max_dpos=0.25, max_drot=0.3, pos_gain=1.5)
-            if np.linalg.norm(hd - hole) < 0.003 or self.pt > 50:
-                self._set("t_release")
-            return a
-        if ph == "t_release":
-            a = self._act(p, R, -1)
-            if self.pt >= self.RELEASE_STEPS:
-                self._set("t_retreat")
-                self.back_tgt = p + np.array([0, 0, 0.10])
-            return a
-        if ph == "t_retreat":
-            a = self._act(self.back_tgt, R, -1, max_dpos=0.5)
-            if np.linalg.norm(self.back_tgt - p) < 0.01 or self.pt > 40:
-                self._set("done")
-            return a
-        # done: hold still, open
-        return self._act(p, R, -1)
+        return self._act(p, R, -1)  # done: hold still, open
+
+    def _move_held(self, q, R_obj, q_des, R_des, arrived, steps, then, **limits):
+        """Action that moves the held object's point q to q_des and its rotation R_obj to R_des; phase `then`
+        once arrived or after `steps` steps."""
+        tp, tr = self._obj_target(q, R_obj, q_des, R_des)
+        if arrived or self.pt > steps:
+            self._set(then)
+        return self._act(tp, tr, 1, **limits)
+
+    def _place_frame(self, ph):
+        """The frame upright with its cone tip 4 cm (f_rotate), then 1.5 cm (f_align) over the mount, then
+        down to the stand base keeping the bar on the mount axis (f_insert)."""
+        tip, Rf, R_des = self._site("frame_tip_site"), body_mat(self.env, "frame_root"), self.R_frame_des
+        x, y = self.mount_xy
+        if ph == "f_rotate":
+            tip_des = np.array([x, y, self.stand_top + 0.04])
+            arrived = np.linalg.norm(tip_des - tip) < 0.01 and _rot_err(R_des, Rf) < 0.05
+            return self._move_held(
+                tip, Rf, tip_des, R_des, arrived, 150, "f_align", max_dpos=0.6, max_drot=0.5
+            )
+        if ph == "f_align":
+            tip_des = np.array([x, y, self.stand_top + 0.015])
+            arrived = np.linalg.norm(tip_des - tip) < 0.002 and _rot_err(R_des, Rf) < 0.02
+            return self._move_held(tip, Rf, tip_des, R_des, arrived, 60, "f_insert", **self.FINE)
+        tip_des = np.array([x, y, self.base_z])
+        arrived = tip[2] < self.base_z + 0.012
+        return self._move_held(tip, Rf, tip_des, R_des, arrived, 120, "f_release", **self.INSERT)
+
+    def _place_tool(self, ph):
+        """Hole1 4.5 cm (t_carry), then 3 cm (t_align) over the bar, ring horizontal and handle outward along
+        the bar, then down onto the bar (t_lower)."""
+        hole, Rt = self._site("tool_hole1_center"), body_mat(self.env, "tool_root")
+        hang, u = self._bar()
+        Rt_des = self._tool_rot(u)
+        base = hang + u * (0.0035 + self.RING_IN)
+        if ph == "t_carry":
+            hd = base + np.array([0, 0, 0.045])
+            arrived = np.linalg.norm(hd - hole) < 0.01 and _rot_err(Rt_des, Rt) < 0.06
+            return self._move_held(hole, Rt, hd, Rt_des, arrived, 150, "t_align", max_dpos=0.6, max_drot=0.5)
+        if ph == "t_align":
+            hd = base + np.array([0, 0, 0.03])
+            arrived = np.linalg.norm(hd - hole) < 0.002 and _rot_err(Rt_des, Rt) < 0.03
+            return self._move_held(hole, Rt, hd, Rt_des, arrived, 50, "t_lower", **self.FINE)
+        hd = base + np.array([0, 0, 0.00375 + 0.0035 + 0.0005])
+        arrived = np.linalg.norm(hd - hole) < 0.003
+        return self._move_held(hole, Rt, hd, Rt_des, arrived, 50, "t_release", **self.INSERT)
+
+    def _bar(self):
+        """frame_hang_site and the unit direction from it along the hook bar."""
+        hang = self._site("frame_hang_site")
+        u = self._site("frame_intersection_site") - hang
+        return hang, u / np.linalg.norm(u)
 
     # ------------------------------------------------------------------ tool planning
     def _plan_tool(self, Rt):
@@ -1816,11 +1749,7 @@ class ToolHangExpert:
         pointing outward along the hook bar (handle beyond the bar end) so that it tips about a horizontal
         axis perpendicular to the bar and the ring ends up threaded on the bar. Pick the finger sign whose
         final wrist yaw is closest to the natural one (eef x = +world y)."""
-        hang = self._site("frame_hang_site")
-        inter = self._site("frame_intersection_site")
-        u = inter - hang
-        u /= np.linalg.norm(u)
-        Rt_fin = self._tool_rot(u)
+        Rt_fin = self._tool_rot(self._bar()[1])
         # heuristic: wrist joint 7 ~ q7_home - (yaw - pi/2); keep it well inside +-2.9 at grasp and at the end
         tool_turn = wrap(np.arctan2(Rt_fin[1, 0], Rt_fin[0, 0]) - np.arctan2(Rt[1, 0], Rt[0, 0]))
         best = None
@@ -1833,7 +1762,6 @@ class ToolHangExpert:
             if best is None or d < best[0]:
                 best = (d, s, Rg)
         self.R_tgrasp = best[2]
-        self.ring_in = self.RING_IN
 
     @staticmethod
     def _tool_rot(u):
