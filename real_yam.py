@@ -1,33 +1,16 @@
 """HiRE finetuning on a real I2RT YAM arm (paper Sec. 5.3 and appendix "Real-world experiments").
 
-One standalone script for the paper's real-robot pipeline: leader-follower teleoperation into a
-robomimic-format dataset (for bc_pretrain.py), HiRE + DICE-RL finetuning with a human who labels every
-episode, then a per-initial-position evaluation. The same loop runs without hardware: `--backend sim` (a
-MuJoCo YAM scene, or i2rt's simulated robot where installed) and `--backend fake` (a numpy arm with a lag
-and synthetic frames) - the tests run whole sessions on the fake backend.
+Leader-follower teleoperation into a robomimic-format dataset (for bc_pretrain.py), HiRE + DICE-RL finetuning
+with a human who labels every episode, then a per-position evaluation. `--backend sim` (MuJoCo) and
+`--backend fake` (numpy arm, synthetic frames: the tests) run the same loop without hardware. The HiRE,
+DICE-RL and base-policy blocks are byte-identical to the simulated scripts' (tests/test_shared_blocks.py).
+Setup, keys, schedule, safety limits and our departures from the paper: docs/real_robot.md.
 
     python real_yam.py --mode check --backend real --camera-serials 123 456          # read-only checks
     python real_yam.py --mode teleop-record --backend real --num-demos 20             # -> data/{task}.hdf5
     python bc_pretrain.py --task yam_bottle_pick_place                                 # base policy
     python real_yam.py --mode finetune --backend real                                  # warm-up + rounds
     python real_yam.py --mode evaluate --backend real                                  # per-position table
-
-The reward is HiRE's (hire_dice_rl.py's HIRE POTENTIAL block, byte-identical: tests/test_shared_blocks.py),
-the learner DICE-RL (the simulated scripts' DICE-RL blocks). Appendix settings: 20 warm-up episodes over
-the initial positions P1..P6, then 2,000 steps at batch 256 with 10 new episodes every 1,000 steps;
-B+ = all chunk-boundary frames of online successes (FIFO 4096), B- = the last 16 frames of online failures
-(FIFO 320); kappa+ 10, kappa- 1, lambda 0.1. Each episode is written atomically to the session directory
-before it enters any buffer; a restarted session re-reads its episodes, rebuilds buffers and replay in the
-same order (same rewards) and continues from the last learner checkpoint.
-
-Departures and choices (ours where the paper is silent):
-- Actions are 7-D in [-1, 1]: joint-position deltas in units of the per-step safety cap, and a gripper
-  command with robosuite's sign (+1 closes); proprio = end-effector pose (forward kinematics) + gripper,
-  the 9-D layout of the simulated tasks, so bc_pretrain.py trains on the teleop data unchanged.
-- Rewards and buffers use the chunk-boundary frames the policy observes (one frame per 8 control steps).
-- w_dense = 1 - success rate of the last 100 labelled training episodes, as in simulation.
-- The replay holds whole labelled episodes, so every n-step window is closed (ends at its episode's end).
-- The expert share of a batch decays over training steps (simulation: over iterations).
 """
 
 import atexit
@@ -40,13 +23,14 @@ import io
 import json
 import math
 import os
-import re
 import select
 import signal
 import sys
 import tempfile
+import termios
 import threading
 import time
+import tty
 import warnings
 import zlib
 from collections import deque
@@ -130,10 +114,8 @@ class Args:
     bc_weight: float = 50.0  # beta, weight of the residual-size penalty
     buffer_size: int = 200_000  # online replay capacity in chunks
     expert_share_start: float = 0.5  # share of demo chunks in a batch at the start ...
-    expert_share_end: float = 0.1
-    """... decaying linearly to this share ..."""
-    expert_share_iterations: int = 2000
-    """... over this many gradient steps"""
+    expert_share_end: float = 0.1  # ... decaying linearly to this share ...
+    expert_share_iterations: int = 2000  # ... over this many gradient steps
     base_action_cache: bool = True
     """reuse the (z, pi_b(s, z)) pairs computed when acting (stored with each episode)"""
     save_every: int = 250  # write the learner checkpoint every N gradient steps (and after every round)
@@ -164,16 +146,14 @@ YAM_TASKS = {
 }
 
 
-def task_settings(args):
-    """(env name, horizon, cameras, image size) of args.task, with --horizon / --image-size applied."""
+def task_settings(args):  # with --horizon / --image-size applied
     env_name, horizon, cameras, image_size = YAM_TASKS[args.task]
     return env_name, args.horizon or horizon, cameras, args.image_size or image_size
 
 
-# The script's own errors: expected situations with a one-line message that names the fix; the main block
-# turns exactly these into `error: ...` and exit status 1. Anything else is a bug and keeps its traceback.
+# The script's own errors (one line naming the fix; the main block prints them as `error: ...`, exit 1).
 class ArgumentError(ValueError):
-    """A command-line value (or configuration) that cannot be used; the message names the flag."""
+    """A command-line value that cannot be used; the message names the flag."""
 
 
 class SafetyError(ValueError):
@@ -190,31 +170,26 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 import mujoco  # noqa: E402
 
 # ---------------------------------------------------------------- YAM FACTS
-# Joint names of the YAM MJCF (i2rt robot_models/arm/yam/v1/yam.xml); joint 7 is the gripper's slide
-# joint (robot_models/gripper/linear_4310/linear_4310.xml, range 0 .. 0.0475 m).
+# Joint names and ranges (rad) of i2rt 1.3.6's yam.xml (the driver clips commands at these +- 0.15 rad);
+# joint 7 is the gripper's slide (linear_4310.xml).
 ARM_JOINTS = ("joint1", "joint2", "joint3", "joint4", "joint5", "joint6")
 GRIPPER_JOINT = "joint7"
-# Model joint ranges (rad): the `range` attributes of i2rt 1.3.6 yam.xml (the driver reads the same ones,
-# get_robot.py `_load_joint_limits_from_xml`, and clips commands at these +- 0.15 rad).
 YAM_JOINT_LO = (-2.61799, 0.0, 0.0, -1.69297, -1.5708, -2.0944)
 YAM_JOINT_HI = (3.14159, 3.66519, 3.14159, 1.5708, 1.5708, 2.0944)
 GRIPPER_CLOSED, GRIPPER_OPEN = 0.0, 1.0  # the I2RT driver's gripper convention
-# A raised working pose (TCP ~0.33 m in front of the base, ~0.33 m up, gripper open). The arm rests folded
-# at all-zero joints, ON the model's lower limits of joints 2 and 3 (outside our tighter limits), so
-# episodes start here instead, reached with the driver's ramp.
+# Episodes start at a raised pose (tool ~0.33 m ahead, ~0.33 m up): the folded rest pose lies ON the model's
+# lower limits of joints 2 and 3, outside our tighter ones.
 YAM_HOME = (0.0, 0.8, 0.8, 0.0, 0.0, 0.0, 1.0)
 YAM_REST = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0)
 YAM_EE_SITE = "grasp_site"  # tool centre between the finger tips (linear_4310.xml)
 CAMERAS = ("base", "wrist")
 ACTION_DIM = 7
 PROPRIO_DIM = 9
-# Action convention (shared with the learner): a[:6] * max_joint_step = joint delta (rad) for one control
-# step, a[6] = gripper with +1 = close (robosuite's sign), i.e. the driver target g = (1 - a[6]) / 2.
-# Proprio (9-D, as in our simulated tasks) = eef pos (3, m, base frame) + eef quat (4, xyzw) + (g, -g).
+# Actions: a[:6] * max_joint_step = joint delta (rad) per control step, a[6] = +1 closes (robosuite's sign),
+# i.e. the driver's target g = (1 - a[6]) / 2. Proprio = eef pos (m) + eef quat (xyzw) + (g, -g).
 
-# A stand-in arm for the fake and sim backends when no YAM model is at hand (no i2rt, no --robot-xml): 6
-# hinges + the gripper slide with the YAM's joint names and ranges, ~0.2 m links, position actuators, and
-# the two cameras. Not the YAM's geometry: forward kinematics and renders are only plausible.
+# The fake and sim backends' arm when no YAM model is at hand: the YAM's joint names and ranges on ~0.2 m
+# links, position actuators, two cameras. Not the YAM's geometry: FK and renders are only plausible.
 TOY_ARM_XML = """
 <mujoco model="toy_yam">
   <compiler angle="radian"/>
@@ -253,8 +228,7 @@ TOY_ARM_XML = """
 """
 
 
-def toy_arm_xml_path():
-    """TOY_ARM_XML written once to the temp directory -> its path (MuJoCo loads files)."""
+def toy_arm_xml_path():  # MuJoCo loads files
     path = Path(tempfile.gettempdir()) / f"real_yam_toy_arm_{zlib.crc32(TOY_ARM_XML.encode()):08x}.xml"
     if not path.is_file():
         write_atomic(path, lambda f: f.write(TOY_ARM_XML.encode()))
@@ -262,8 +236,7 @@ def toy_arm_xml_path():
 
 
 def center_crop_resize(img, size):
-    """uint8 [H, W, 3] -> uint8 [size, size, 3]: centre square crop, then an area-average (box) resize
-    when shrinking (no aliasing), bilinear when growing (Pillow: ~1 ms for 480x480 -> 96)."""
+    """uint8 [H, W, 3] -> [size, size, 3]: centre square crop; box resize when shrinking (no aliasing)."""
     h, w = img.shape[:2]
     s = min(h, w)
     y0, x0 = (h - s) // 2, (w - s) // 2
@@ -275,41 +248,35 @@ def center_crop_resize(img, size):
 
 
 # ---------------------------------------------------------------- KINEMATICS
-def load_mjcf(path):
-    """MJCF file -> MjModel; an invalid file is an ArgumentError naming --robot-xml (MuJoCo's multi-line
-    message joined into the one line of the script's errors)."""
+def load_mjcf(path, joints):
+    """MJCF file -> (MjModel, ids and qpos addresses of `joints`); an unusable file is an ArgumentError
+    naming --robot-xml (MuJoCo's multi-line message joined into one line)."""
     try:
-        return mujoco.MjModel.from_xml_path(str(path))
+        model = mujoco.MjModel.from_xml_path(str(path))
     except ValueError as e:  # MuJoCo reports parse and compile errors as ValueError
         why = "; ".join(line.strip() for line in str(e).splitlines() if line.strip()) or "invalid model"
         raise ArgumentError(f"--robot-xml {path}: MuJoCo cannot load it ({why})") from None
-
-
-def mjcf_qpos_adr(model, names, path):
-    """(joint ids, qpos addresses) of `names`; a missing joint is an ArgumentError naming the model file."""
-    missing = [n for n in names if mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, n) < 0]
+    missing = [n for n in joints if mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, n) < 0]
     if missing:
-        raise ArgumentError(f"--robot-xml {path}: no joint {missing} (the arm needs {', '.join(names)})")
-    ids = [model.joint(n).id for n in names]
-    return ids, np.array([model.jnt_qposadr[j] for j in ids])
+        raise ArgumentError(f"--robot-xml {path}: no joint {missing} (the arm needs {', '.join(joints)})")
+    ids = [model.joint(n).id for n in joints]
+    return model, ids, np.array([model.jnt_qposadr[j] for j in ids])
 
 
 class Kinematics:
-    """Forward kinematics of an MJCF arm with MuJoCo (`mj_kinematics`: no dynamics, ~10 us a call) to the
-    site `ee_site`. Only the arm joints are set; the fingers stay at qpos0 (they do not move the tool)."""
+    """Forward kinematics (mj_kinematics, ~10 us a call) to the site `ee_site`; the fingers stay at qpos0."""
 
     def __init__(self, xml_path, ee_site=YAM_EE_SITE):
         self.xml_path = str(xml_path)
-        self.model = load_mjcf(self.xml_path)
+        self.model, _, self.qadr = load_mjcf(xml_path, ARM_JOINTS)
         self.data = mujoco.MjData(self.model)
-        self.qadr = mjcf_qpos_adr(self.model, ARM_JOINTS, xml_path)[1]
         try:
             self.site = self.model.site(ee_site).id
         except KeyError:
             raise ArgumentError(f"--robot-xml {xml_path}: no site {ee_site!r} (the tool centre)") from None
 
     def ee_pose(self, q7):
-        """q7 [>= 6] (arm joints first) -> (position [3] m, quaternion xyzw [4]) in the base frame."""
+        """q7 (arm joints first) -> (position [3] m, quaternion xyzw [4]) in the base frame."""
         self.data.qpos[self.qadr] = np.asarray(q7, dtype=np.float64)[:6]
         mujoco.mj_kinematics(self.model, self.data)
         wxyz = np.empty(4)
@@ -321,56 +288,33 @@ class Kinematics:
         return self.ee_pose(q7)[0]
 
     def proprio(self, q7):
-        """q7 (gripper last, 0 closed .. 1 open) -> proprio float32 [9]."""
         pos, quat = self.ee_pose(q7)
         return np.concatenate([pos, quat, [q7[6], -q7[6]]]).astype(np.float32)
 
 
 # ---------------------------------------------------------------- SAFETY
 JOINT_MARGIN = 0.05  # rad inside the model limits (the driver only clips at model limits + 0.15 rad)
-# Caps on what a user may configure (refused at start-up, see validate_args and SafetyLimits):
-# - a per-step cap above 0.2 rad is a torque jump of kp * step at the driver's joint PD (i2rt's
-#   get_yam_robot: kp = 80 N m/rad on joints 1-3, so 16 N m at 0.2 rad) in a single command;
-# - the step cap is per control step, so the joint speed is max_joint_step * control_hz: 1 rad/s is
-#   ~0.5 m/s at the tool of the ~0.5 m arm, twice the default (0.05 rad at 10 Hz), the most we let a
-#   learning policy move next to people;
-# - the control rate lies in [1, 250] Hz: below 1 Hz an 8-step chunk lasts over 8 s and every stale-sample
-#   retry waits 1/hz; the driver's loop runs at ~250 Hz, faster commands are never executed.
+# Refused at start-up: a step above 0.2 rad is a 16 N m torque jump at the driver's PD (kp 80 N m/rad on
+# joints 1-3) in one command; above 1 rad/s (step * hz) the ~0.5 m arm's tool moves ~0.5 m/s, the most we
+# let a learning policy move next to people; below 1 Hz a chunk lasts 8 s, above 250 Hz (the driver's loop)
+# commands are never executed.
 MAX_JOINT_STEP_CAP = 0.2
 MAX_JOINT_SPEED = 1.0
 CONTROL_HZ_RANGE = (1.0, 250.0)
-# The YAM tool centre reaches ~0.88 m: a box corner beyond 2 m from the base is a unit mistake (mm?), and
-# such a box would not protect anything.
-WORKSPACE_BOUND_M = 2.0
-# A joint reading farther than this outside the safety limits (rad; the gripper in its 0..1 units) is not
-# a pose the arm can be in - the model limits are mechanical stops 0.05 rad beyond the safety limits - but a
-# sensor or CAN fault, as is any non-finite value: nothing is computed from it.
+WORKSPACE_BOUND_M = 2.0  # the tool reaches ~0.88 m: a box corner beyond 2 m is a unit mistake (mm?)
+# A joint reading this far outside the limits (rad; gripper 0..1) is no pose the arm can be in (its stops
+# are 0.05 rad beyond the limits) but a sensor or CAN fault, as is any non-finite value.
 MEASUREMENT_TOLERANCE = 0.5
-
-
-def _finite_vector(name, v, n):
-    """A config vector of n finite floats -> array, or an ArgumentError naming it."""
-    try:
-        a = np.asarray(v, dtype=np.float64)
-    except (TypeError, ValueError):
-        a = None
-    if a is None or a.shape != (n,) or not np.all(np.isfinite(a)):
-        raise ArgumentError(f"{name} {v!r}: needs {n} finite numbers")
-    return a
 
 
 @dataclass(frozen=True)
 class SafetyLimits:
-    """Every command passes these; defaults for a YAM on a table at 10 Hz. Checked when built: limits that
-    cannot be enforced are an ArgumentError, never a silent no-op (an inverted box, lo >= hi, would hold
-    every step; a NaN step would disable the cap)."""
+    """Every command passes these; defaults for a YAM on a table at 10 Hz. A step or box that cannot be
+    enforced (a NaN step disables the cap, an inverted box holds every step) is an ArgumentError."""
 
-    # yam.xml ranges shrunk by 0.05 rad: 0.2 rad inside the driver's clip
     joint_lo: tuple = tuple(lo + JOINT_MARGIN for lo in YAM_JOINT_LO)
     joint_hi: tuple = tuple(hi - JOINT_MARGIN for hi in YAM_JOINT_HI)
-    # max |dq| per joint per control step (rad): 0.5 rad/s at 10 Hz, <= ~25 cm/s at the tool of the ~0.5 m
-    # arm; per step, so scale it with 1/hz. The driver has no step or velocity limit.
-    max_joint_step: float = 0.05
+    max_joint_step: float = 0.05  # max |dq| per joint per control step (rad); the driver has no such limit
     gripper_lo: float = GRIPPER_CLOSED
     gripper_hi: float = GRIPPER_OPEN
     # tool-centre box (m, base frame): in front of the base, 1 cm above the table top; measure it per setup
@@ -382,16 +326,11 @@ class SafetyLimits:
     max_joint_age_s: float = 0.1
 
     def __post_init__(self):
-        lo, hi = _finite_vector("joint_lo", self.joint_lo, 6), _finite_vector("joint_hi", self.joint_hi, 6)
-        if np.any(lo >= hi):
-            raise ArgumentError(f"joint limits: lo >= hi on joints {np.flatnonzero(lo >= hi).tolist()}")
         step = self.max_joint_step
         if not (isinstance(step, (int, float)) and 0 < step <= MAX_JOINT_STEP_CAP):  # NaN fails too
             raise ArgumentError(
                 f"--max-joint-step {step}: use a finite step in (0, {MAX_JOINT_STEP_CAP}] rad per control step"
             )
-        if not 0.0 <= self.gripper_lo < self.gripper_hi <= 1.0:
-            raise ArgumentError(f"gripper range {self.gripper_lo, self.gripper_hi}: needs 0 <= lo < hi <= 1")
         box_lo = workspace_corner("--workspace-lo", self.workspace_lo)
         box_hi = workspace_corner("--workspace-hi", self.workspace_hi)
         if np.any(box_lo >= box_hi):
@@ -400,17 +339,13 @@ class SafetyLimits:
                 f"{', '.join('xyz'[i] for i in np.flatnonzero(box_lo >= box_hi))} (lo >= hi); give the lower "
                 "corner to --workspace-lo and the upper one to --workspace-hi"
             )
-        for name, age in (
-            ("max_frame_age_s", self.max_frame_age_s),
-            ("max_joint_age_s", self.max_joint_age_s),
-        ):
-            if not (math.isfinite(age) and age > 0):
-                raise ArgumentError(f"{name} {age}: needs a finite age > 0 s")
 
 
 def workspace_corner(flag, corner):
-    """A workspace-box corner: 3 finite numbers within WORKSPACE_BOUND_M of the base -> array (metres)."""
-    v = _finite_vector(flag, corner, 3)
+    """A box corner: 3 finite numbers within WORKSPACE_BOUND_M of the base -> array (metres)."""
+    v = np.asarray(corner, dtype=np.float64)
+    if v.shape != (3,) or not np.all(np.isfinite(v)):
+        raise ArgumentError(f"{flag} {corner!r}: needs 3 finite numbers")
     if np.any(np.abs(v) > WORKSPACE_BOUND_M):
         raise ArgumentError(
             f"{flag} {v.tolist()}: beyond {WORKSPACE_BOUND_M} m from the base (the arm reaches ~0.88 m); "
@@ -424,8 +359,7 @@ def clamp_joint_limits(q6, limits):
 
 
 def cap_joint_step(q6_target, q6_now, limits):
-    """The step toward the target scaled down (direction kept) so that no joint moves more than
-    max_joint_step: the tool stays on the straight joint-space line (a catching-up follower does not swerve)."""
+    """The step scaled down, direction kept (a catching-up follower does not swerve), to max_joint_step."""
     q6_now = np.asarray(q6_now, dtype=np.float64)
     delta = np.asarray(q6_target, dtype=np.float64) - q6_now
     return q6_now + delta * min(1.0, limits.max_joint_step / max(np.abs(delta).max(), 1e-300))
@@ -436,33 +370,26 @@ def clip_gripper(g, limits):
 
 
 def in_workspace(ee_pos, limits):
-    """True when the position [3] is inside the box (False for NaN)."""
+    """False for NaN."""
     p = np.asarray(ee_pos, dtype=np.float64)
     return bool(np.all(p >= limits.workspace_lo) and np.all(p <= limits.workspace_hi))
 
 
 def box_distance(ee_pos, limits):
-    """Distance (m) of a position [3] from the workspace box (0 inside)."""
     p = np.asarray(ee_pos, dtype=np.float64)
     lo, hi = np.asarray(limits.workspace_lo), np.asarray(limits.workspace_hi)
     return float(np.linalg.norm(np.maximum(lo - p, 0.0) + np.maximum(p - hi, 0.0)))
 
 
 def is_stale(t_now, t_sample, max_age):
-    """A sample older than max_age, without a valid stamp, or more than max_age in the future (two clocks
-    mixed up)."""
+    """Older than max_age, no valid stamp, or more than max_age in the future (two clocks mixed up)."""
     return not abs(t_now - t_sample) <= max_age
 
 
 def measurement_problem(q7, limits):
-    """None when a measured joint vector can be acted on, else the suffix of the episode's "aborted_<reason>":
-    bad_measurement (not 7 numbers), nonfinite_measurement, implausible_measurement (a joint more than
-    MEASUREMENT_TOLERANCE outside the limits: a huge finite value is a sensor fault too, and a step "capped"
-    from it would still be a huge command)."""
-    try:
-        q = np.asarray(q7, dtype=np.float64)
-    except (TypeError, ValueError):
-        return "bad_measurement"
+    """None when a joint measurement can be acted on, else the <reason> of the episode's "aborted_<reason>"
+    (a huge finite value is a sensor fault too: a step "capped" from it would still be a huge command)."""
+    q = np.asarray(q7, dtype=np.float64)
     if q.shape != (7,):
         return "bad_measurement"
     if not np.all(np.isfinite(q)):
@@ -473,8 +400,7 @@ def measurement_problem(q7, limits):
 
 
 def check_command(q7):
-    """The last line before every arm's driver: q7 -> float64 [7] copy, or SafetyError for anything but 7
-    finite numbers (i2rt's command_joint_pos clips with np.clip, which passes NaN through to the motors)."""
+    """The last line before every arm's driver -> a float64 copy: i2rt's np.clip passes NaN to the motors."""
     q = np.array(q7, dtype=np.float64)
     if q.shape != (7,) or not np.all(np.isfinite(q)):
         raise SafetyError(f"refusing joint command {q.tolist()}: not 7 finite numbers (nothing was sent)")
@@ -484,11 +410,9 @@ def check_command(q7):
 def safe_command(q_target7, q_now7, limits, fk):
     """The safety filter on every command: (target [7], measured [7]) -> (q_cmd [7] or None, events).
 
-    An unusable measurement gives (None, [reason]): nothing can be computed from it (comparisons with NaN
-    are all False, so every later rule would pass it). A non-finite target holds. Otherwise: gripper
-    clipped, joints clamped, the step capped; if the tool centre fk(q_cmd) leaves the box (or FK is not
-    finite) the arm holds, unless the step brings it closer to the box (so an arm outside can come back).
-    """
+    An unusable measurement gives (None, [reason]) (comparisons with NaN are False: every rule would pass
+    it); a non-finite target holds. Gripper clipped, joints clamped, step capped; a step whose tool centre
+    leaves the box holds unless it brings the tool closer (so an arm outside can come back)."""
     problem = measurement_problem(q_now7, limits)
     if problem is not None:
         return None, [problem]
@@ -518,13 +442,13 @@ def safe_command(q_target7, q_now7, limits, fk):
 
 
 def action_to_target(a7, q_now7, limits):
-    """Policy action [7] -> joint target [7] (the action convention); actions are clipped into [-1, 1]."""
+    """Policy action [7] (clipped into [-1, 1]) -> joint target [7]."""
     a7 = np.clip(np.asarray(a7, dtype=np.float64), -1.0, 1.0)
     return np.r_[np.asarray(q_now7, dtype=np.float64)[:6] + a7[:6] * limits.max_joint_step, (1 - a7[6]) / 2]
 
 
 def target_to_action(q_cmd7, q_now7, limits):
-    """Inverse of action_to_target: a joint command [7] -> the action [7] that produces it (clipped)."""
+    """Inverse of action_to_target (clipped)."""
     dq = np.asarray(q_cmd7[:6], np.float64) - np.asarray(q_now7[:6], np.float64)
     return np.clip(np.r_[dq / limits.max_joint_step, 1 - 2 * q_cmd7[6]], -1.0, 1.0)
 
@@ -554,8 +478,7 @@ class Device:
 
 
 def _ramp(arm, q7, duration_s, hz, clock):
-    """Linear joint ramp from the measured pose to q7 in round(duration_s * hz) commands; a non-finite
-    measurement or target would make every command non-finite: a SafetyError before anything is sent."""
+    """Linear joint ramp from the measured pose in round(duration_s * hz) commands (both ends finite)."""
     q0, q7 = np.asarray(arm.read()[0], np.float64), np.asarray(q7, np.float64)
     if q0.shape != (7,) or q7.shape != (7,) or not (np.all(np.isfinite(q0)) and np.all(np.isfinite(q7))):
         raise SafetyError(f"no ramp from {q0.tolist()} to {q7.tolist()}: not finite joint vectors")
@@ -566,8 +489,8 @@ def _ramp(arm, q7, duration_s, hz, clock):
 
 
 class FakeArm(Device):
-    """numpy arm: a first-order lag toward the last command (time constant tau_steps control steps of dt
-    seconds) on the injected clock. Records every command and hold for tests."""
+    """numpy arm: a first-order lag (tau_steps control steps of dt s) toward the last command on the
+    injected clock; records every command and hold for tests."""
 
     def __init__(self, home=YAM_HOME, tau_steps=2.0, dt=0.1, clock=time):
         self.q = np.array(home, dtype=np.float64)
@@ -590,8 +513,7 @@ class FakeArm(Device):
         self.commands.append(np.array(q7, dtype=np.float64))  # recorded first: tests see any attempt
         self.q_cmd = check_command(q7)
 
-    def hold(self):
-        """Target the measured pose (what a position-controlled arm does to stop)."""
+    def hold(self):  # target the measured pose: a position-controlled arm stops
         self._advance()
         self.holds += 1
         self.q_cmd = self.q.copy()
@@ -599,49 +521,43 @@ class FakeArm(Device):
     def move_to(self, q7, duration_s=2.0, hz=10.0):
         _ramp(self, q7, duration_s, hz, self.clock)
 
-    def freeze(self):
-        """Test hook: the joint state stops updating (stale timestamps)."""
+    def freeze(self):  # test hook: stale timestamps
         self._advance()
         self.frozen = True
 
 
 class SimArm(Device):
-    """MuJoCo arm, one control step (1/hz s of physics) per command. With `xml_path`: a scene with joints
-    ARM_JOINTS + GRIPPER_JOINT, each driven by a position actuator (the gripper target g in [0, 1] maps onto
-    the slide's range, 0 = closed); without: i2rt's `get_yam_robot(sim=True)` (commands teleport joints)."""
+    """MuJoCo arm, 1/hz s of physics per command: the scene `xml_path` (joints ARM_JOINTS + GRIPPER_JOINT on
+    position actuators; the gripper's 0..1 spans the slide's range), or i2rt's `get_yam_robot(sim=True)`."""
 
     def __init__(self, xml_path=None, hz=10.0, clock=time, home=YAM_HOME):
-        self.hz, self.clock, self.i2rt_robot = float(hz), clock, None
+        self.clock, self.i2rt_robot = clock, None
         if xml_path is None:
             from i2rt.robots.get_robot import get_yam_robot
             from i2rt.robots.utils import GripperType
 
-            self.i2rt_robot = get_yam_robot(gripper_type=GripperType.LINEAR_4310, sim=True)
+            self.i2rt_robot = robot = get_yam_robot(gripper_type=GripperType.LINEAR_4310, sim=True)
             # SimRobot keeps its MjModel / MjData private; cameras render the same scene
-            self.model, self.data = self.i2rt_robot._model, self.i2rt_robot._data
-            self.xml_path = self.i2rt_robot.xml_path
-            self.i2rt_robot.command_joint_pos(np.array(home, dtype=np.float64))
+            self.model, self.data, self.xml_path = robot._model, robot._data, robot.xml_path
+            robot.command_joint_pos(np.array(home, dtype=np.float64))
             return
-        self.xml_path = str(xml_path)
-        self.model = load_mjcf(self.xml_path)
+        names, self.xml_path = ARM_JOINTS + (GRIPPER_JOINT,), str(xml_path)
+        self.model, jids, self.qadr = load_mjcf(xml_path, names)
         self.data = mujoco.MjData(self.model)
-        names = ARM_JOINTS + (GRIPPER_JOINT,)
-        jids, self.qadr = mjcf_qpos_adr(self.model, names, xml_path)
         act_of = {int(self.model.actuator_trnid[a, 0]): a for a in range(self.model.nu)}
         missing = [n for n, j in zip(names, jids) if j not in act_of]
         if missing:
             raise ArgumentError(f"--robot-xml {xml_path}: no position actuator on {missing}")
         self.act = np.array([act_of[j] for j in jids])
         self.g_lo, self.g_hi = self.model.jnt_range[jids[6]]
-        self.n_sub = max(1, round(1.0 / (self.hz * self.model.opt.timestep)))
+        self.n_sub = max(1, round(1.0 / (hz * self.model.opt.timestep)))
         self.data.qpos[self.qadr] = self.data.ctrl[self.act] = self._to_mj(home)
         mujoco.mj_forward(self.model, self.data)
 
     def _to_mj(self, q7):
         return np.r_[q7[:6], self.g_lo + q7[6] * (self.g_hi - self.g_lo)]
 
-    def read(self):
-        """Simulation is never stale: stamped now."""
+    def read(self):  # simulation is never stale: stamped now
         if self.i2rt_robot is not None:
             return np.array(self.i2rt_robot.get_joint_pos(), dtype=np.float64), self.clock.time()
         q = self.data.qpos[self.qadr].copy()
@@ -656,8 +572,7 @@ class SimArm(Device):
         for _ in range(self.n_sub):
             mujoco.mj_step(self.model, self.data)
 
-    def hold(self):
-        """Target the measured pose; a non-finite one sends nothing (see I2RTArm.hold)."""
+    def hold(self):  # a non-finite pose sends nothing (see I2RTArm.hold)
         q = self.read()[0]
         if np.all(np.isfinite(q)):
             self.command(q)
@@ -689,9 +604,9 @@ def open_yam(channel, gripper, zero_gravity, what, flag):
 
 
 class I2RTArm:
-    """The real YAM + linear_4310 gripper over CAN, through i2rt's MotorChainRobot, started with
-    zero_gravity_mode=False: the driver holds the current pose with its PD gains (zero gravity with the arm
-    in the air lets it drop). `disconnect` ramps to rest first: closing the driver zeroes all torques."""
+    """The real YAM + linear_4310 gripper over CAN, without zero-gravity mode (the driver holds the pose
+    with its PD gains; zero gravity would drop an arm in the air). Closing the driver zeroes all torques,
+    so `disconnect` ramps to rest first."""
 
     def __init__(self, channel="can0", clock=time):
         self.channel, self.clock, self.robot, self.q_last = channel, clock, None, None
@@ -701,8 +616,7 @@ class I2RTArm:
 
     def read(self):
         """-> (q7, stamp of the motor feedback on the time.time() clock)."""
-        # the driver's latest JointStates: position and stamp of one CAN read (get_joint_pos() has no stamp,
-        # and a dead CAN loop keeps returning its last value)
+        # the driver's latest JointStates (get_joint_pos() has no stamp; a dead CAN loop repeats its value)
         js = getattr(self.robot, "_joint_state", None)
         if js is not None and hasattr(js, "timestamp"):
             q, t = np.array(js.pos, dtype=np.float64), float(js.timestamp)
@@ -715,23 +629,21 @@ class I2RTArm:
         self.robot.command_joint_pos(check_command(q7))  # a copy: the driver clips its argument in place
 
     def hold(self):
-        """Target the last measured pose. With a non-finite one send nothing: the driver's loop keeps
-        re-sending its last target (which passed safe_command or was a ramp point) at ~250 Hz, the safest
-        thing with no trustworthy pose to aim at."""
+        """Target the last measured pose; a non-finite one sends nothing: the driver's loop keeps re-sending
+        its last target (which passed safe_command or was a ramp point)."""
         q = self.q_last if self.q_last is not None else self.read()[0]
         if np.all(np.isfinite(q)):
             self.command(q)
 
-    def move_to(self, q7, duration_s=3.0, hz=10.0):
-        """The driver's own linear ramp (move_joints), which starts from its latest joint state."""
+    def move_to(self, q7, duration_s=3.0, hz=10.0):  # the driver's own ramp, from its latest joint state
         q_now = self.read()[0]
         if not np.all(np.isfinite(q_now)):
             raise SafetyError(f"YAM joint state {q_now.tolist()} is not finite: no ramp")
         self.robot.move_joints(check_command(q7), time_interval_s=duration_s)
 
     def disconnect(self, rest=YAM_REST, duration_s=4.0):
-        """Ramp to rest, then close the driver (its non-daemon loop thread would keep the process alive).
-        With an unusable joint state no ramp is tried; the driver is closed anyway (the arm loses torque)."""
+        """Ramp to rest (not from an unusable joint state), then close the driver: its non-daemon loop thread
+        would keep the process alive."""
         if self.robot is None:
             return
         try:
@@ -747,9 +659,8 @@ class I2RTArm:
 
 
 class FakeCamera(Device):
-    """Synthetic frames that follow the arm: a coloured disc whose position tracks joints (1, 2) for "base"
-    ((4, 5) otherwise) and whose radius grows with the gripper opening, on a noise background drawn from
-    (seed, name). Stamps are quantised to `fps` like a real camera's."""
+    """Synthetic frames that follow the arm: a disc placed by joints (1, 2) for "base" ((4, 5) otherwise),
+    its radius growing with the gripper opening, on a noise background from (seed, name); stamps at `fps`."""
 
     def __init__(self, name, arm, image_size, seed=0, clock=time, fps=30.0):
         self.name, self.arm, self.size, self.clock, self.fps = name, arm, int(image_size), clock, fps
@@ -759,36 +670,37 @@ class FakeCamera(Device):
         self.color = rng.integers(120, 256, 3).astype(np.uint8)
         self.frozen_at = None
 
-    def render(self, q7):
-        img = self.background.copy()
+    def read(self):
+        if self.frozen_at is not None:
+            return self.frozen_at
+        q7, img = self.arm.q, self.background.copy()  # the true arm state: the camera sees the arm
         h, w = img.shape[:2]
         j = (0, 1) if self.name == "base" else (3, 4)
         cx, cy = w / 2 * (1 + 0.6 * math.sin(q7[j[0]])), h / 2 * (1 + 0.6 * math.sin(q7[j[1]] - 0.8))
         r = max(1.0, h * (0.05 + 0.1 * float(np.clip(q7[6], 0, 1))))
         yy, xx = np.mgrid[0:h, 0:w]
         img[(yy - cy) ** 2 + (xx - cx) ** 2 <= r * r] = self.color
-        return center_crop_resize(img, self.size)
+        return center_crop_resize(img, self.size), math.floor(self.clock.time() * self.fps) / self.fps
 
-    def read(self):
-        if self.frozen_at is not None:
-            return self.frozen_at
-        t = math.floor(self.clock.time() * self.fps) / self.fps
-        return self.render(self.arm.q), t  # the true arm state: the camera sees the arm, not its encoders
-
-    def freeze(self):
-        """Test hook: keep returning the current frame and stamp (a stalled camera)."""
+    def freeze(self):  # test hook: a stalled camera repeats its frame and stamp
         self.frozen_at = self.read()
 
 
 class SimCamera(Device):
-    """A named camera of the SimArm's MuJoCo scene, rendered only when read (rendering dominates CPU)."""
+    """A named camera of the SimArm's scene, rendered only when read (rendering dominates CPU)."""
 
     def __init__(self, name, sim_arm, image_size, clock=time):
         self.name, self.arm, self.size, self.clock = name, sim_arm, int(image_size), clock
         model = sim_arm.model
         model.vis.global_.offwidth = max(model.vis.global_.offwidth, self.size)
         model.vis.global_.offheight = max(model.vis.global_.offheight, self.size)
-        self.renderer = mujoco.Renderer(model, self.size, self.size)
+        try:
+            self.renderer = mujoco.Renderer(model, self.size, self.size)
+        except Exception as e:  # no offscreen GL context (EGL / OSMesa): an environment problem
+            raise HardwareError(
+                f"--backend sim: MuJoCo cannot render offscreen with MUJOCO_GL={os.environ.get('MUJOCO_GL')} "
+                f"({type(e).__name__}: {(str(e).strip().splitlines() or [''])[0]}); try MUJOCO_GL=osmesa"
+            ) from None
         try:
             self.camera = model.camera(name).id
         except KeyError:  # i2rt's YAM models carry no cameras: a free view of the arm instead
@@ -806,8 +718,8 @@ class SimCamera(Device):
 
 
 class RealSenseCamera:
-    """One RealSense colour stream (640x480 rgb8 @ 30) in its own pipeline; a background thread keeps only
-    the latest frame and its stamp, so read() never blocks and never returns a queued old frame."""
+    """One RealSense colour stream (640x480 rgb8 @ 30); a thread keeps only the latest frame and its stamp,
+    so read() never blocks and never returns a queued old frame."""
 
     def __init__(self, serial, image_size, width=640, height=480, fps=30):
         self.serial, self.size, self.stream = serial, int(image_size), (width, height, fps)
@@ -848,8 +760,7 @@ class RealSenseCamera:
             with self.lock:
                 self.latest = (img, t)
 
-    def read(self):
-        """-> (uint8 [image_size, image_size, 3], stamp); stamp -inf before the first frame."""
+    def read(self):  # stamp -inf before the first frame
         with self.lock:
             latest = self.latest
         if latest is None:
@@ -878,44 +789,33 @@ class TerminalLabeller:
     per answer otherwise (piped input, some IDE consoles)."""
 
     def __init__(self, stdin=None, stdout=None):
-        self.stdin, self.stdout, self._saved = stdin or sys.stdin, stdout or sys.stdout, None
+        self.stdin, self.stdout, self.saved = stdin or sys.stdin, stdout or sys.stdout, None
         try:
             self.fd = self.stdin.fileno()
-            self.tty = os.isatty(self.fd)
         except (AttributeError, OSError, ValueError):
-            self.fd, self.tty = None, False
-
-    def _cbreak(self):
-        if self.tty and self._saved is None:
-            import termios
-            import tty
-
-            self._saved = termios.tcgetattr(self.fd)
-            tty.setcbreak(self.fd)  # keys arrive one by one, no Enter; Ctrl-C still interrupts
+            self.fd = None
+        self.tty = self.fd is not None and os.isatty(self.fd)
+        if self.tty:  # keys arrive one by one, no Enter; Ctrl-C still interrupts
+            self.saved = termios.tcgetattr(self.fd)
+            tty.setcbreak(self.fd)
             atexit.register(self.close)
-        return self.fd is not None
 
-    def _key(self):
-        """One key (tty) or the first character of one line (otherwise); None at end of input."""
-        self._cbreak()
+    def _key(self):  # None at end of input
         if self.tty:
             return os.read(self.fd, 1).decode(errors="ignore").lower()
         line = self.stdin.readline()
         return line.strip()[:1].lower() if line else None
 
     def poll_abort(self):
-        """Non-blocking: True if the operator pressed a / q since the last poll (other keys ignored)."""
-        while self._cbreak() and select.select([self.fd], [], [], 0.0)[0]:
-            ch = self._key()
-            if ch is None or ch in ("a", "q"):
+        """Non-blocking: True if a / q was pressed since the last poll (other keys ignored)."""
+        while self.fd is not None and select.select([self.fd], [], [], 0.0)[0]:
+            if (ch := self._key()) in (None, "a", "q"):
                 return ch is not None
         return False
 
     def label(self, episode_info):
         """Show the episode summary, wait for s / f / d / a (q) -> "success"|"failure"|"discard"|"abort"."""
         if self.tty:
-            import termios
-
             termios.tcflush(self.fd, termios.TCIFLUSH)  # keys pressed during the episode are not labels
         print(f"episode: {json.dumps(episode_info, default=str)}\n{LABEL_HELP}", file=self.stdout, flush=True)
         while (ch := self._key()) not in LABEL_KEYS:
@@ -926,11 +826,9 @@ class TerminalLabeller:
         return LABEL_KEYS[ch]
 
     def close(self):
-        if self._saved is not None:
-            import termios
-
-            termios.tcsetattr(self.fd, termios.TCSADRAIN, self._saved)
-            self._saved = None
+        if self.saved is not None:
+            termios.tcsetattr(self.fd, termios.TCSADRAIN, self.saved)
+            self.saved = None
 
 
 class ScriptedLabeller:
@@ -963,8 +861,8 @@ class FakeLeader(Device):
 
 
 class I2RTLeader:
-    """The YAM teaching handle: six joints plus a trigger (0 released .. 1 pressed) that closes the
-    follower's gripper, g = 1 - trigger. In gravity compensation, so the operator can move it by hand."""
+    """The YAM teaching handle, in gravity compensation (moved by hand): six joints plus a trigger (0 released
+    .. 1 pressed) that closes the follower's gripper, g = 1 - trigger."""
 
     def __init__(self, channel="can1", clock=time):
         self.channel, self.clock, self.robot = channel, clock, None
@@ -985,8 +883,8 @@ class I2RTLeader:
 
 
 def call_all(closers):
-    """Call every closer in order, even when one raises, then re-raise the first error: one failing camera
-    must not leave the arm's driver (a non-daemon thread holding the arm) running."""
+    """Call every closer, even when one raises, then re-raise the first error: one failing camera must not
+    leave the arm's driver (a non-daemon thread holding the arm) running."""
     first = None
     for close in closers:
         try:
@@ -1020,8 +918,7 @@ class Robot:
             call_all([part.disconnect for part in reversed(done)])
             raise
 
-    def disconnect(self):
-        """Cameras, arm (ramp to rest, driver closed), terminal: each even if another fails; idempotent."""
+    def disconnect(self):  # each part even if another fails; idempotent
         call_all([*(c.disconnect for c in self.cameras.values()), self.arm.disconnect, self.labeller.close])
 
 
@@ -1034,33 +931,26 @@ NEEDS = {  # what --backend real imports, and where to get it
 def make_backend(
     backend, cameras=CAMERAS, image_size=96, seed=0, robot_xml=None, labels=None, hz=10.0, clock=time, **real
 ):
-    """A Robot: "real" (I2RT arm on `can_channel` + RealSense `camera_serials` in camera order), "sim"
-    (MuJoCo scene `robot_xml`, or i2rt's sim YAM), "fake" (numpy arm + synthetic frames; FK from
-    `robot_xml`, else the toy stand-in arm, never i2rt's model, which would import i2rt). `labels` (a list)
-    gives a ScriptedLabeller, else the operator's terminal."""
+    """A Robot: "real" (I2RT arm on `can_channel`, RealSense `camera_serials` in camera order), "sim"
+    (MuJoCo scene `robot_xml`, or i2rt's sim YAM) or "fake" (FK from `robot_xml`, else the toy arm: never
+    i2rt's model, which would import i2rt); labelled by the `labels` list, else the operator's terminal."""
     labeller = ScriptedLabeller(labels) if labels is not None else TerminalLabeller()
+    robot = Robot(None, {}, None, labeller, clock, int(image_size), backend)
     if backend == "fake":
-        arm = FakeArm(dt=1.0 / hz, clock=clock)
-        cams = {c: FakeCamera(c, arm, image_size, seed, clock) for c in cameras}
-        kin = Kinematics(robot_xml or toy_arm_xml_path())
+        robot.arm = FakeArm(dt=1.0 / hz, clock=clock)
+        robot.cameras = {c: FakeCamera(c, robot.arm, image_size, seed, clock) for c in cameras}
+        robot.kinematics = Kinematics(robot_xml or toy_arm_xml_path())
     elif backend == "sim":
         if robot_xml is None and importlib.util.find_spec("i2rt") is None:
             print("sim backend: i2rt is not installed and no --robot-xml given: using the toy stand-in arm")
             robot_xml = toy_arm_xml_path()
-        arm, cams = SimArm(robot_xml, hz, clock), {}
-        try:  # a failure here must not leave the simulated robot (i2rt's may run threads) or renderers open
+        robot.arm = SimArm(robot_xml, hz, clock)
+        try:  # a failure must not leave the simulated robot (i2rt's may run threads) or renderers open
             for c in cameras:
-                try:
-                    cams[c] = SimCamera(c, arm, image_size, clock)
-                except Exception as e:  # no offscreen GL context (EGL / OSMesa): an environment problem
-                    raise HardwareError(
-                        f"--backend sim: MuJoCo cannot render offscreen with MUJOCO_GL="
-                        f"{os.environ.get('MUJOCO_GL')} ({type(e).__name__}: "
-                        f"{(str(e).strip().splitlines() or [''])[0]}); try MUJOCO_GL=osmesa"
-                    ) from None
-            kin = Kinematics(arm.xml_path)
+                robot.cameras[c] = SimCamera(c, robot.arm, image_size, clock)
+            robot.kinematics = Kinematics(robot.arm.xml_path)
         except BaseException:
-            call_all([*(cam.disconnect for cam in cams.values()), arm.disconnect])
+            robot.disconnect()
             raise
     else:  # real (validate_args checked the serials)
         for module, what in NEEDS.items():
@@ -1068,10 +958,11 @@ def make_backend(
                 raise ArgumentError(f"--backend real needs {what} on the robot computer")
         from i2rt.robots.utils import ArmType, GripperType, combine_arm_and_gripper_xml
 
-        kin = Kinematics(robot_xml or combine_arm_and_gripper_xml(ArmType.YAM, GripperType.LINEAR_4310))
-        arm = I2RTArm(real.get("can_channel", "can0"), clock)
-        cams = {c: RealSenseCamera(s, image_size) for c, s in zip(cameras, real["camera_serials"])}
-    return Robot(arm, dict(cams), kin, labeller, clock, int(image_size), backend)
+        xml = robot_xml or combine_arm_and_gripper_xml(ArmType.YAM, GripperType.LINEAR_4310)
+        robot.kinematics = Kinematics(xml)
+        robot.arm = I2RTArm(real.get("can_channel", "can0"), clock)
+        robot.cameras = {c: RealSenseCamera(s, image_size) for c, s in zip(cameras, real["camera_serials"])}
+    return robot
 
 
 # ---------------------------------------------------------------- EPISODES
@@ -1089,11 +980,14 @@ def hold(robot, events, status, why):
     return status
 
 
+def joint_fault(q, t_q, now, limits):
+    """None when a joint reading can be acted on, else "stale" or measurement_problem's reason."""
+    return "stale" if is_stale(now, t_q, limits.max_joint_age_s) else measurement_problem(q, limits)
+
+
 def observe(robot, limits, hz, retries, events, where):
-    """Joints and every camera -> ((q7, rgb uint8 [n_cam, H, W, 3], stamps), "ok") with stamps = {"t": now,
-    "joint": t_q, "frames": [n_cam]}, or (None, status) after a hold. A stale sample holds and is retried
-    after one control step (never act on stale data); an unusable joint measurement (measurement_problem:
-    a sensor fault) is not retried."""
+    """Joints and every camera -> ((q7, rgb uint8 [n_cam, H, W, 3], stamps), "ok"), or (None, status) after a
+    hold. A stale sample holds and is retried after one control step; a faulty joint reading is not."""
     for attempt in range(retries + 1):
         q, t_q = robot.arm.read()
         frames, t_frames = zip(*(cam.read() for cam in robot.cameras.values()))
@@ -1118,8 +1012,7 @@ class Observations:
     def __init__(self, robot):
         self.robot, self.rows = robot, []
 
-    def add(self, q, frames, stamps):
-        """-> the proprio of this observation."""
+    def add(self, q, frames, stamps):  # -> its proprio
         self.rows.append((frames, self.robot.kinematics.proprio(q), q, stamps["t"], stamps["frames"]))
         return self.rows[-1][1]
 
@@ -1137,20 +1030,17 @@ class Observations:
 
 
 def run_chunk(robot, a_chunk, limits, hz, clock, events, where):
-    """Send one chunk of actions at hz, each step through safe_command from a fresh joint reading; the
-    operator's abort, a stale or an unusable reading hold and stop it -> (executed actions, sent, status)."""
+    """One chunk at hz, each step through safe_command from a fresh joint reading; the operator's abort or a
+    faulty reading holds and stops it -> (executed actions, sent commands, status)."""
     executed, sent, t_next = [], [], clock.time() + 1.0 / hz
     for i, a in enumerate(a_chunk):
         at = f"{where} step {i}"
         if robot.labeller.poll_abort():
             return executed, sent, hold(robot, events, "aborted", f"{at}: operator abort")
         q_now, t_q = robot.arm.read()
-        if is_stale(clock.time(), t_q, limits.max_joint_age_s):
-            return executed, sent, hold(robot, events, "aborted_stale", f"{at}: stale joints (t_q={t_q:.3f})")
-        problem = measurement_problem(q_now, limits)
-        if problem is not None:
-            why = f"{at}: {problem} {np.asarray(q_now).tolist()}"
-            return executed, sent, hold(robot, events, f"aborted_{problem}", why)
+        if fault := joint_fault(q_now, t_q, clock.time(), limits):
+            why = f"{at}: {fault} joints {np.asarray(q_now).tolist()} (t_q={t_q:.3f})"
+            return executed, sent, hold(robot, events, f"aborted_{fault}", why)
         q_cmd, ev = safe_command(action_to_target(a, q_now, limits), q_now, limits, robot.kinematics.ee_pos)
         events += [f"{at}: {e}" for e in ev]
         robot.arm.command(q_cmd)
@@ -1163,13 +1053,10 @@ def run_chunk(robot, a_chunk, limits, hz, clock, events, where):
 def run_episode(robot, policy_fn, limits, hz, max_chunks, chunk=8, clock=None, stale_retries=5):
     """One policy episode: observe at each chunk boundary, act `chunk` steps at `hz` through safety.
 
-    policy_fn({"rgb": [n_cam, H, W, 3], "proprio": [9]}) -> (chunk actions [chunk, 7] in [-1, 1], base
-    actions). Ends early, after a hold, "aborted_stale", "aborted_<measurement problem>", "aborted" (the
-    operator) or "aborted_nonfinite_action" (nothing of that chunk is sent). Returns T complete chunks:
-    the Observations arrays [T+1, ...], actions [T, chunk, 7] (executed, after safety), base_actions,
-    commands [T*chunk, 7] (sent), partial_commands (sent in a chunk without after-frame), safety_events,
-    status.
-    """
+    policy_fn({"rgb": [n_cam, H, W, 3], "proprio": [9]}) -> (chunk [chunk, 7] in [-1, 1], base chunk). Ends
+    early after a hold: "aborted[_<reason>]" (a non-finite action sends nothing of its chunk). -> T whole
+    chunks: Observations arrays [T+1, ...], actions (executed) and base_actions [T, chunk, 7], commands
+    [T*chunk, 7], partial_commands (sent in a chunk without after-frame), safety_events, status."""
     clock = robot.clock if clock is None else clock
     obs, events, actions, base_actions, commands, partial = Observations(robot), [], [], [], [], []
     for k in range(max_chunks + 1):
@@ -1210,66 +1097,56 @@ def run_episode(robot, policy_fn, limits, hz, max_chunks, chunk=8, clock=None, s
 
 
 def move_to_start(robot, q_start7, limits, duration_s=3.0, hz=10.0):
-    """Ramp to a start pose inside the safety limits from a fresh, usable joint state; SafetyError,
-    nothing sent, otherwise. Never faster than the capped episode motion (max|dq| / (max_joint_step * hz))."""
+    """Ramp to a start pose inside the limits from a usable joint state (else a SafetyError, nothing sent),
+    no faster than the capped episode motion."""
     q = np.asarray(q_start7, dtype=np.float64)
     if safe_command(q, q, limits, robot.kinematics.ee_pos)[1]:  # it would be clipped, clamped or held
         raise SafetyError(f"start pose {q.tolist()} is outside the safety limits")
     q_now, t_q = robot.arm.read()
-    problem = measurement_problem(q_now, limits)
-    if problem is not None:
+    if fault := joint_fault(q_now, t_q, robot.clock.time(), limits):
         raise SafetyError(
-            f"joint state {np.asarray(q_now).tolist()} unusable ({problem}): not moving to the start pose; "
+            f"joint state {np.asarray(q_now).tolist()} unusable ({fault}): not moving to the start pose; "
             "check the arm's encoders and CAN link (`--mode check`)"
-        )
-    if is_stale(robot.clock.time(), t_q, limits.max_joint_age_s):
-        raise SafetyError(
-            "joint state is stale: not moving to the start pose; check the CAN link (`--mode check`)"
         )
     far = float(np.abs(q[:6] - np.asarray(q_now)[:6]).max())
     robot.arm.move_to(q, max(duration_s, far / (limits.max_joint_step * hz)), hz)
 
 
 class EpisodeStore:
-    """episode_{k:05d}.npz files under root, each written atomically (write_atomic, then an fsync of the
-    directory): a crash leaves the whole new file or none, and never touches earlier episodes."""
-
-    PREFIX, SUFFIX = "episode_", ".npz"
+    """episode_{k:05d}.npz files under root, each written atomically and its rename fsynced: a crash leaves
+    the whole new file or none, and never touches earlier episodes."""
 
     def __init__(self, root):
         self.root = Path(root)
         self.root.mkdir(parents=True, exist_ok=True)
         self.skipped = []
 
-    def _finals(self):
-        found = (
-            (re.fullmatch(rf"{self.PREFIX}(\d+){re.escape(self.SUFFIX)}", p.name), p)
-            for p in self.root.iterdir()
-        )
-        return sorted((int(m[1]), p) for m, p in found if m)
+    def paths(self):
+        return sorted((p for p in self.root.glob("episode_*.npz") if p.stem[8:].isdigit()), key=self._index)
+
+    @staticmethod
+    def _index(path):
+        return int(path.stem[8:])
 
     @property
     def next_index(self):
-        finals = self._finals()
-        return finals[-1][0] + 1 if finals else 0
+        paths = self.paths()
+        return self._index(paths[-1]) + 1 if paths else 0
 
     def save(self, episode, label, meta):
         """episode dict (arrays, safety_events list, status str) + label + meta (JSON) -> final path."""
         k = self.next_index
-        final = self.root / f"{self.PREFIX}{k:05d}{self.SUFFIX}"
         skip = ("safety_events", "status", "label", "meta", "path")  # the last three: a re-saved loaded one
         arrays = {key: np.asarray(v) for key, v in episode.items() if key not in skip}
         arrays["safety_events"] = np.array(json.dumps(list(episode.get("safety_events", []))))
         arrays["status"] = np.array(str(episode.get("status", "ok")))
         arrays["label"] = np.array(str(label))
         arrays["meta"] = np.array(json.dumps({**meta, "index": k}, default=str))
-        # uncompressed: images are small and a save must not stall the arm
-        write_atomic(final, lambda f: np.savez(f, **arrays))
-        dir_fd = os.open(self.root, os.O_RDONLY)  # make the rename itself durable
-        try:
-            os.fsync(dir_fd)
-        finally:
-            os.close(dir_fd)
+        final = self.root / f"episode_{k:05d}.npz"
+        write_atomic(final, lambda f: np.savez(f, **arrays))  # uncompressed: a save must not stall the arm
+        fd = os.open(self.root, os.O_RDONLY)  # make the rename itself durable
+        os.fsync(fd)
+        os.close(fd)
         return final
 
     @staticmethod
@@ -1283,31 +1160,28 @@ class EpisodeStore:
 
     def load_all(self):
         """Every saved episode in index order; temp leftovers of a crash are skipped and reported."""
-        self.skipped = sorted(p for p in self.root.iterdir() if p.name.startswith(f".{self.PREFIX}"))
+        self.skipped = sorted(self.root.glob(".episode_*"))
         for p in self.skipped:
             print(f"EpisodeStore: skipping {p.name} (temp file of an interrupted save)")
-        return [self.load(p) for _, p in self._finals()]
+        return [self.load(p) for p in self.paths()]
 
 
 def export_robomimic(episodes, path, cameras, task_name, env_name="YAM", hz=10.0, valid_fraction=0.1, seed=0):
-    """Per-step demos -> the robomimic-layout HDF5 that collect_demos.DemoWriter writes and
-    bc_pretrain's DemoDataset reads, plus obs/robot0_joint_pos [T, 6] (a real robot has no simulator
-    states). Built in memory, then written atomically."""
+    """Per-step demos -> the robomimic layout of collect_demos.DemoWriter (read by bc_pretrain), plus
+    obs/robot0_joint_pos [T, 6] (a real robot has no simulator states); built in memory, written atomically."""
     cams, size = list(cameras), int(episodes[0]["rgb"].shape[2]) if episodes else 0
     kwargs = dict(camera_names=cams, camera_heights=size, camera_widths=size, control_freq=hz)
     kwargs["action_convention"] = "a[:6]*max_joint_step = joint delta (rad); a[6] +1 closes"
     render = dict(task=task_name, cameras=cams, image_size=size, fast_render=False, real=True)
     # robomimic has no env type for a real robot (1 = robosuite)
     env_meta = dict(env_name=env_name, env_version="real", type=None, env_kwargs=kwargs, render=render)
-    buf, total = io.BytesIO(), 0
+    buf, names = io.BytesIO(), [f"demo_{i}" for i in range(len(episodes))]
     with h5py.File(buf, "w") as f:
         data = f.create_group("data")
         data.attrs["env_args"] = json.dumps(env_meta)
-        for i, ep in enumerate(episodes):
-            actions = np.asarray(ep["actions"], np.float64)
-            if actions.ndim != 2 or actions.shape[1] != ACTION_DIM or not np.abs(actions).max() <= 1.0:
-                raise ValueError(f"export_robomimic needs actions [T, 7] in [-1, 1], got {actions.shape}")
-            n, proprio = len(actions), np.asarray(ep["proprio"], np.float64)
+        data.attrs["total"] = sum(len(ep["actions"]) for ep in episodes)
+        for name, ep in zip(names, episodes):
+            n, proprio = len(ep["actions"]), np.asarray(ep["proprio"], np.float64)
             rows = {
                 "robot0_eef_pos": proprio[:, 0:3],
                 "robot0_eef_quat": proprio[:, 3:7],
@@ -1315,9 +1189,9 @@ def export_robomimic(episodes, path, cameras, task_name, env_name="YAM", hz=10.0
                 "robot0_joint_pos": np.asarray(ep["joints"][:, :6], np.float64),
                 **{f"{c}_image": np.asarray(ep["rgb"][:, ci], np.uint8) for ci, c in enumerate(cams)},
             }
-            g = data.create_group(f"demo_{i}")
+            g = data.create_group(name)
             g.attrs["num_samples"] = n
-            g.create_dataset("actions", data=actions)
+            g.create_dataset("actions", data=np.asarray(ep["actions"], np.float64))
             last = np.arange(n) == n - 1  # a kept demo ends in success
             g.create_dataset("rewards", data=last.astype(np.float64))
             g.create_dataset("dones", data=last.astype(np.int64))
@@ -1325,9 +1199,6 @@ def export_robomimic(episodes, path, cameras, task_name, env_name="YAM", hz=10.0
                 kw = dict(chunks=(1, *v.shape[1:]), compression="gzip", compression_opts=1)
                 for group, sl in (("obs", slice(0, n)), ("next_obs", slice(1, n + 1))):
                     g.create_dataset(f"{group}/{k}", data=v[sl], **(kw if v.dtype == np.uint8 else {}))
-            total += n
-        data.attrs["total"] = total
-        names = [f"demo_{i}" for i in range(len(episodes))]
         order = np.random.default_rng(seed).permutation(len(names))
         valid = sorted(names[i] for i in order[: int(round(valid_fraction * len(names)))])
         f.create_dataset("mask/train", data=np.array([n for n in names if n not in valid], dtype="S"))
@@ -1336,40 +1207,38 @@ def export_robomimic(episodes, path, cameras, task_name, env_name="YAM", hz=10.0
     return Path(path)
 
 
+def leader_fault(q7, t, now, limits):
+    """None, "stale" or "nonfinite_leader": only finiteness, as the leader gives targets (safe_command
+    clamps and step-caps them)."""
+    if is_stale(now, t, limits.max_joint_age_s):
+        return "stale"
+    q = np.asarray(q7, dtype=np.float64)
+    return None if q.shape == (7,) and np.all(np.isfinite(q)) else "nonfinite_leader"
+
+
 def _sync_follower(robot, leader, limits, hz, tol, max_steps):
     """Bring the follower to the leader's pose at the capped step rate (not recorded) -> synced?"""
     for _ in range(max_steps):
-        q_l, t_l = leader.read()
-        q_f, t_f = robot.arm.read()
-        now = robot.clock.time()
-        if is_stale(now, t_l, limits.max_joint_age_s) or is_stale(now, t_f, limits.max_joint_age_s):
+        (q_l, t_l), (q_f, t_f), now = leader.read(), robot.arm.read(), robot.clock.time()
+        fault = joint_fault(q_f, t_f, now, limits) or leader_fault(q_l, t_l, now, limits)
+        if fault == "stale":
             robot.arm.hold()
+        elif fault:  # a sensor fault: no sync (the demo is dropped), hold
+            robot.arm.hold()
+            print(f"sync stopped: {fault}: hold")
+            return False
+        elif np.abs(q_l[:6] - q_f[:6]).max() < tol:
+            return True
         else:
-            problem = measurement_problem(q_f, limits) or leader_problem(q_l)
-            if problem is not None:  # a sensor fault: no sync (the demo is dropped), hold
-                robot.arm.hold()
-                print(f"sync stopped: {problem}: hold")
-                return False
-            if np.abs(q_l[:6] - q_f[:6]).max() < tol:
-                return True
             robot.arm.command(safe_command(q_l, q_f, limits, robot.kinematics.ee_pos)[0])
         robot.clock.sleep(1.0 / hz)
     robot.arm.hold()
     return False
 
 
-def leader_problem(q7):
-    """None for 7 finite numbers, else "nonfinite_leader". Only finiteness: the leader's values are targets,
-    which safe_command clamps and step-caps, so a finite value far out moves the follower no further than
-    a limit at the capped rate."""
-    q = np.asarray(q7, dtype=np.float64)
-    return None if q.shape == (7,) and np.all(np.isfinite(q)) else "nonfinite_leader"
-
-
 def record_demo(robot, leader, limits, hz, max_steps):
-    """One leader-follower demo at hz, per step: the Observations arrays [T+1, ...], actions [T, 7]
-    (executed), commands, leader, safety_events, status; ended by the operator's stop key, or after a hold
-    by a stale sample, an unusable follower measurement or a non-finite leader reading."""
+    """One leader-follower demo at hz until the operator's stop key, or a hold on a faulty sample: the
+    Observations arrays [T+1, ...], actions [T, 7] (executed), commands, leader, safety_events, status."""
     obs, events, actions, commands, lead = Observations(robot), [], [], [], []
     t_next = robot.clock.time() + 1.0 / hz
     for i in range(max_steps + 1):
@@ -1380,14 +1249,8 @@ def record_demo(robot, leader, limits, hz, max_steps):
         if i == max_steps or robot.labeller.poll_abort():
             break
         q, (q_l, t_l) = sample[0], leader.read()
-        if is_stale(robot.clock.time(), t_l, limits.max_joint_age_s):
-            status = hold(robot, events, "aborted_stale", f"step {i}: stale leader")
-            break
-        problem = leader_problem(q_l)
-        if problem is not None:
-            status = hold(
-                robot, events, f"aborted_{problem}", f"step {i}: {problem} {np.asarray(q_l).tolist()}"
-            )
+        if fault := leader_fault(q_l, t_l, robot.clock.time(), limits):
+            status = hold(robot, events, f"aborted_{fault}", f"step {i}: {fault} leader {q_l.tolist()}")
             break
         q_cmd, ev = safe_command(q_l, q, limits, robot.kinematics.ee_pos)
         events += [f"step {i}: {e}" for e in ev]
@@ -1411,9 +1274,8 @@ def record_demo(robot, leader, limits, hz, max_steps):
 def teleop_record(
     robot, leader, limits, hz, store, num_demos, max_steps, task_name="yam", export_path=None, env_name="YAM"
 ):
-    """Leader-follower demos: sync the follower to the leader, record until the operator's stop key
-    (or max_steps), ask for a label; successes and failures are saved to `store`, the rest dropped, abort
-    ends the session. The store's teleop successes are then exported to `export_path`."""
+    """Leader-follower demos: sync, record, label; successes and failures saved to `store`, the rest
+    dropped, abort ends the session; then the store's teleop successes are exported to `export_path`."""
     saved, dropped, kept = [], 0, 0
     while kept < num_demos:
         print(f"demo {kept + 1}/{num_demos}: syncing the follower to the leader ...", flush=True)
@@ -1425,11 +1287,7 @@ def teleop_record(
             continue
         print("recording: move the leader; press [a] to stop the demo", flush=True)
         ep = record_demo(robot, leader, limits, hz, max_steps)
-        info = {
-            "steps": len(ep["actions"]),
-            "status": ep["status"],
-            "safety_events": len(ep["safety_events"]),
-        }
+        info = {"steps": len(ep["actions"]), "status": ep["status"], "events": len(ep["safety_events"])}
         label = robot.labeller.label(info)
         if label == "abort":
             break
@@ -1450,40 +1308,29 @@ def teleop_record(
 def check(robot, limits, duration_s=1.0):
     """Read-only health report (sends no command): frames (size, age, fps), joint state fresh, joints
     inside the limits, tool centre inside the box. Prints a table -> dict with "ok" and the details."""
-    clock, stamps, shapes = robot.clock, {c: [] for c in robot.cameras}, {}
-    t_end = clock.time() + duration_s
-    while True:
+    clock, t_end = robot.clock, robot.clock.time() + duration_s
+    reads = {c: [cam.read()] for c, cam in robot.cameras.items()}
+    while clock.time() < t_end:
+        clock.sleep(0.01)
         for c, cam in robot.cameras.items():
-            img, t = cam.read()
-            shapes[c] = tuple(img.shape)
-            stamps[c].append(t)
-        if clock.time() >= t_end:
-            break
-        clock.sleep(1.0 / 100)
+            reads[c].append(cam.read())
     now, report, rows = clock.time(), {"cameras": {}}, []
-    for c, ts in stamps.items():
-        uniq = sorted(set(t for t in ts if math.isfinite(t)))
-        fps = (len(uniq) - 1) / (uniq[-1] - uniq[0]) if len(uniq) > 1 and uniq[-1] > uniq[0] else 0.0
-        ok = shapes[c] == (robot.image_size,) * 2 + (3,) and not is_stale(now, ts[-1], limits.max_frame_age_s)
-        report["cameras"][c] = {"shape": shapes[c], "age_s": now - ts[-1], "fps": fps, "ok": bool(ok)}
-        rows.append((f"camera {c}", f"{shapes[c]} age {(now - ts[-1]) * 1000:.0f} ms  {fps:.1f} fps", ok))
+    for c, r in reads.items():
+        (img, t), ts = r[-1], sorted({t for _, t in r if math.isfinite(t)})
+        fps = (len(ts) - 1) / (ts[-1] - ts[0]) if len(ts) > 1 else 0.0
+        ok = img.shape == (robot.image_size,) * 2 + (3,) and not is_stale(now, t, limits.max_frame_age_s)
+        report["cameras"][c] = {"shape": img.shape, "age_s": now - t, "fps": fps, "ok": ok}
+        rows.append((f"camera {c}", f"{img.shape} age {(now - t) * 1000:.0f} ms  {fps:.1f} fps", ok))
     q, t_q = robot.arm.read()
-    inside = (q[:6] >= np.asarray(limits.joint_lo)) & (q[:6] <= np.asarray(limits.joint_hi))
-    ee = robot.kinematics.ee_pos(q)
-    j = report["joints"] = {
-        "q": q.tolist(),
-        "age_s": clock.time() - t_q,
-        "fresh": not is_stale(clock.time(), t_q, limits.max_joint_age_s),
-        "inside_limits": inside.tolist(),
-        "gripper_ok": bool(limits.gripper_lo - 0.05 <= q[6] <= limits.gripper_hi + 0.05),
-    }
+    lo, hi, ee, age = limits.joint_lo, limits.joint_hi, robot.kinematics.ee_pos(q), clock.time() - t_q
+    inside, fresh = (lo <= q[:6]) & (q[:6] <= hi), not is_stale(clock.time(), t_q, limits.max_joint_age_s)
+    report["joints"] = {"q": q.tolist(), "age_s": age, "fresh": fresh, "inside_limits": inside.tolist()}
     report["ee"] = {"pos": ee.tolist(), "in_workspace": in_workspace(ee, limits)}
-    rows.append(("joint state", f"age {j['age_s'] * 1000:.0f} ms", j["fresh"]))
-    for i, name in enumerate(ARM_JOINTS):
-        rows.append(
-            (name, f"{q[i]:+.3f} rad in [{limits.joint_lo[i]:+.3f}, {limits.joint_hi[i]:+.3f}]", inside[i])
-        )
-    rows.append(("gripper", f"{q[6]:.3f} (0 closed, 1 open)", j["gripper_ok"]))
+    rows.append(("joint state", f"age {age * 1000:.0f} ms", fresh))
+    for i, n in enumerate(ARM_JOINTS):
+        rows.append((n, f"{q[i]:+.3f} rad in [{lo[i]:+.3f}, {hi[i]:+.3f}]", inside[i]))
+    gripper_ok = limits.gripper_lo - 0.05 <= q[6] <= limits.gripper_hi + 0.05
+    rows.append(("gripper", f"{q[6]:.3f} (0 closed, 1 open)", gripper_ok))
     box = f"{list(limits.workspace_lo)}..{list(limits.workspace_hi)}"
     rows.append(("tool centre", f"{np.round(ee, 3).tolist()} in {box}", report["ee"]["in_workspace"]))
     report["ok"] = all(ok for *_, ok in rows)
@@ -3241,99 +3088,71 @@ class DatasetError(ValueError):
     """A missing or unusable demo dataset; the one-line message says what to do."""
 
 
-def _read_demo_rows(path, task, cameras, image_size):
-    """The demos of a robomimic-layout HDF5 -> [(rgb [N, C, H, W, 3] at chunk starts, proprio [N, 9],
-    chunk actions [N, 56])]; checks task, image size and that actions are finite and in [-1, 1]."""
-    rows, keys = [], ("robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos")
-    with h5py.File(path, "r") as f:
-        env_name = json.loads(f["data"].attrs.get("env_args", "{}")).get("env_name")
-        if env_name != YAM_TASKS[task][0]:
-            raise DatasetError(f"{path} holds {env_name} demos, not {YAM_TASKS[task][0]} ({task})")
-        for n in sorted(f["data"].keys(), key=lambda n: int(n.split("_")[-1])):
-            g = f["data"][n]
-            actions = np.array(g["actions"], np.float32)
-            starts = np.arange(0, len(actions), CHUNK)
-            idx = np.minimum(starts[:, None] + np.arange(CHUNK), len(actions) - 1)
-            rgb = np.stack([np.array(g["obs"][f"{c}_image"][starts]) for c in cameras], axis=1)
-            if rgb.shape[2] != image_size:
-                raise DatasetError(f"{path} has {rgb.shape[2]} px images, the base policy {image_size} px")
-            proprio = np.concatenate([np.array(g["obs"][k][starts], np.float32) for k in keys], 1)
-            if not (
-                np.all(np.isfinite(actions))
-                and np.all(np.abs(actions) <= 1.0)
-                and np.all(np.isfinite(proprio))
-            ):
-                raise DatasetError(
-                    f"{path} {n}: non-finite values or actions outside [-1, 1]; re-export the demos"
-                )
-            rows.append((rgb, proprio, actions[idx].reshape(len(starts), NOISE_DIM)))
-    return rows
-
-
 def load_expert_replay(path, task, base, cameras, image_size):
-    """The teleop demos as chunk transitions (non-overlapping chunks t = 0, 8, ... of each demo; its last
-    chunk has reward 1 and done) in a ChunkReplay of the frozen base encoder's features. A missing, foreign
-    or damaged file is a DatasetError (one line)."""
-    record = f"`python real_yam.py --mode teleop-record --task {task}`"
+    """The teleop demos as non-overlapping chunk transitions (each demo's last chunk: reward 1, done) in a
+    ChunkReplay of the frozen base encoder's features -> (replay, number of demos)."""
+    record = f"record one with `python real_yam.py --mode teleop-record --task {task}`"
     if not Path(path).is_file():
-        raise DatasetError(f"no demo dataset at {path}: record one with {record}")
+        raise DatasetError(f"no demo dataset at {path}: {record}")
+    demos, keys = [], ("robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos")
     try:
-        rows = _read_demo_rows(path, task, cameras, image_size)
+        with h5py.File(path, "r") as f, torch.no_grad():
+            env_name = json.loads(f["data"].attrs.get("env_args", "{}")).get("env_name")
+            if env_name != YAM_TASKS[task][0]:
+                raise DatasetError(f"{path} holds {env_name} demos, not {YAM_TASKS[task][0]} ({task})")
+            for n in sorted(f["data"].keys(), key=lambda n: int(n.split("_")[-1])):
+                g = f["data"][n]
+                actions = np.array(g["actions"], np.float32)
+                starts = np.arange(0, len(actions), CHUNK)
+                rgb = np.stack([np.array(g["obs"][f"{c}_image"][starts]) for c in cameras], axis=1)
+                if rgb.shape[2] != image_size:
+                    raise DatasetError(
+                        f"{path} has {rgb.shape[2]} px images, the base policy {image_size} px"
+                    )
+                proprio = np.concatenate([np.array(g["obs"][k][starts], np.float32) for k in keys], 1)
+                if not (np.all(np.abs(actions) <= 1.0) and np.all(np.isfinite(proprio))):  # NaN fails too
+                    raise DatasetError(f"{path} {n}: non-finite values or actions outside [-1, 1]")
+                s = [base.features(rgb[i : i + 64], proprio[i : i + 64]) for i in range(0, len(rgb), 64)]
+                idx = np.minimum(starts[:, None] + np.arange(CHUNK), len(actions) - 1)
+                demos.append((torch.cat(s).cpu().numpy(), actions[idx].reshape(len(starts), NOISE_DIM)))
     except DatasetError:
         raise
     except (OSError, KeyError, ValueError, TypeError, IndexError) as e:  # not HDF5, truncated, other layout
         raise DatasetError(
-            f"{path} is not a real_yam.py demo dataset ({type(e).__name__}: {e}); record one with {record}"
+            f"{path} is not a real_yam.py demo dataset ({type(e).__name__}: {e}); {record}"
         ) from None
-    if not rows:
+    if not demos:
         raise DatasetError(f"{path}: no demos")
-    replay = ChunkReplay(sum(len(r[2]) for r in rows), 1, base.state_dim, 0)
-    with torch.no_grad():
-        for rgb, proprio, chunks in rows:
-            s = torch.cat(
-                [base.features(rgb[i : i + 64], proprio[i : i + 64]) for i in range(0, len(rgb), 64)]
-            )
-            s = s.cpu().numpy()
-            r = (np.arange(len(chunks)) == len(chunks) - 1).astype(np.float32)
-            for k in range(len(chunks)):
-                nid = [EXPERT_NOISE_IDS + replay.total]
-                replay.add(s[k : k + 1], chunks[k : k + 1], r[k : k + 1], r[k : k + 1] > 0, nid)
-    return replay, len(rows)
+    replay = ChunkReplay(sum(len(a) for _, a in demos), 1, base.state_dim, 0)
+    for s, chunks in demos:
+        r = (np.arange(len(chunks)) == len(chunks) - 1).astype(np.float32)
+        for k in range(len(chunks)):
+            nid = [EXPERT_NOISE_IDS + replay.total]
+            replay.add(s[k : k + 1], chunks[k : k + 1], r[k : k + 1], r[k : k + 1] > 0, nid)
+    return replay, len(demos)
 
 
 # ---------------------------------------------------------------- HiRE on labelled episodes
 class EpisodeHiRE:
-    """HiRE's hindsight editing for labelled real-robot episodes (paper Sec. 4, appendix "Real-world").
-
-    For an episode with chunk-boundary frames s_0 .. s_T and its human label, the stored rewards are
-    r_t = r_sparse_t + (w_dense / T_a)(gamma Phi(s_{t+1}) - Phi(s_t)), r_sparse = 1 on the last chunk of a
-    success, with Phi over the buffers as they were before the episode (rewards are never relabelled).
-    Then the episode edits the buffers: a success adds all its frames to B+, a failure its last K to B-.
-    """
+    """HiRE's hindsight editing of labelled episodes (paper Sec. 4, appendix "Real-world"): rewards from Phi
+    over the buffers as they were before the episode (never relabelled), r_sparse = 1 on a success's last
+    chunk; then a success adds all its chunk-boundary frames to B+, a failure its last K to B-."""
 
     def __init__(self, args, num_cameras, image_size):
         self.args, self.device = args, resolve_device(args.device)
         self.amp = self.device.type == "cuda"  # bf16 autocast of the encoder on CUDA (as hire_dice_rl.py)
         self.encoder = load_encoder(args.encoder, args.encoder_weights).to(self.device)
         probe = self.encode(np.zeros((1, num_cameras, image_size, image_size, 3), np.uint8))
-        dim = probe.shape[1]
-        empty = torch.zeros(0, dim, device=self.device, dtype=probe.dtype)
+        empty = torch.zeros(0, probe.shape[1], device=self.device, dtype=probe.dtype)
         self.pos_buffer = PositiveBuffer(empty, args.pos_capacity)  # online successes only
-        self.neg_buffer = FeatureFIFO(args.neg_capacity, dim, self.device, probe.dtype)
-        weights = dict(
-            kappa_pos=args.kappa_pos, contrast_weight=args.contrast_weight, kappa_neg=args.kappa_neg
-        )
-        fixed = dict(pos_online_weight=1.0, reward_mode="hire", ref_samples=0, goal=None)  # B+: online only
-        self.potential = HirePotential(
-            self.pos_buffer, self.neg_buffer, **weights, **fixed, num_cameras=num_cameras, seed=args.seed
-        )
+        self.neg_buffer = FeatureFIFO(args.neg_capacity, probe.shape[1], self.device, probe.dtype)
+        kw = dict(kappa_pos=args.kappa_pos, contrast_weight=args.contrast_weight, kappa_neg=args.kappa_neg)
+        kw |= dict(pos_online_weight=1.0, reward_mode="hire", ref_samples=0, goal=None, seed=args.seed)
+        self.potential = HirePotential(self.pos_buffer, self.neg_buffer, num_cameras=num_cameras, **kw)
         self.recent = deque(maxlen=100)  # labels of the last 100 training episodes (1 = success)
 
-    def encode(self, rgb):
-        """rgb uint8 [N, C, H, W, 3] -> flattened normalised patch features [N, C*P*D] bfloat16."""
-        return encode_states(
-            self.encoder, torch.as_tensor(np.asarray(rgb)), self.args.encoder_batch, self.amp
-        )
+    def encode(self, rgb):  # uint8 [N, C, H, W, 3] -> normalised patch features [N, C*P*D]
+        return encode_states(self.encoder, torch.as_tensor(rgb), self.args.encoder_batch, self.amp)
 
     @property
     def w_dense(self):
@@ -3377,9 +3196,9 @@ class Agent:
         self.args, self.base, self.learner, self.noise_seed = args, base, learner, noise_seed
 
     def policy_fn(self, mode, record, episode_index):
-        """obs -> (executed chunk [8, 7], its base chunk) for mode "random_z" (warm-up: the first
-        candidate), "max_q_min" (DICE-RL's selection) or "base". Chunk t of episode k acts with the noises of
-        id episode_noise_id(k, t); the ids and K base chunks go to `record` (the base-action cache)."""
+        """obs -> (chunk [8, 7], its base chunk) by "random_z" (warm-up: the first candidate), "max_q_min"
+        (DICE-RL's selection) or "base"; chunk t of episode k acts with the noises of id episode_noise_id(k,
+        t), whose ids and K base chunks go to `record` (the base-action cache)."""
 
         def fn(obs):
             with torch.no_grad():
@@ -3390,9 +3209,8 @@ class Agent:
                 cand = base_a if mode == "base" else candidate_chunks(self.learner.actor, s, z, base_a)[0]
                 pick = 0 if mode != "max_q_min" else int(select_max_q_min(self.learner.critics, s, cand)[0])
             record.append((int(nid[0]), base_a[0].cpu().numpy()))
-            return cand[0, pick].cpu().reshape(CHUNK, ACTION_DIM).numpy(), record[-1][1][pick].reshape(
-                CHUNK, ACTION_DIM
-            )
+            a = cand[0, pick].cpu().reshape(CHUNK, ACTION_DIM).numpy()
+            return a, record[-1][1][pick].reshape(CHUNK, ACTION_DIM)
 
         return fn
 
@@ -3405,9 +3223,7 @@ class Session:
         self.args, self.base, self.dir = args, base, session_dir(args)
         self.store = EpisodeStore(self.dir / "episodes")
         dataset = args.dataset or base_ckpt["meta"]["dataset"]
-        self.expert, self.num_demos = load_expert_replay(
-            dataset, args.task, base, self.cameras, self.image_size
-        )
+        self.expert, self.num_demos = load_expert_replay(dataset, args.task, base, *task_settings(args)[2:])
         self.k_cache = args.num_candidates if args.base_action_cache else 0
         torch.manual_seed(args.seed)
         self.rng = np.random.default_rng(args.seed)
@@ -3430,8 +3246,7 @@ class Session:
                 self.ingest(ep)
         ckpt = self.dir / "checkpoint.pt"
         if ckpt.is_file():
-            state = read_session_checkpoint(ckpt, args.task)
-            load_learner(self.learner, state, ckpt)
+            state = load_session_checkpoint(ckpt, args.task, self.learner)
             self.steps = state["steps"]
             self.rng.bit_generator.state, _ = state["rng"], self.gen.set_state(state["gen"])
             print(f"resumed {ckpt}: {self.steps} gradient steps, {self.train_episodes} training episodes")
@@ -3481,15 +3296,14 @@ class Session:
         a = self.args
         meta = dict(task=a.task, args=vars(a), cameras=list(self.cameras), image_size=self.image_size)
         meta |= dict(base_policy=a.base_policy, script=Path(__file__).name)
-        state = dict(
-            meta=meta, steps=self.steps, learner=self.learner.state_dict(), train_episodes=self.train_episodes
-        )
-        state |= dict(rng=self.rng.bit_generator.state, gen=self.gen.get_state())
+        state = dict(meta=meta, steps=self.steps, learner=self.learner.state_dict(), gen=self.gen.get_state())
+        state |= dict(rng=self.rng.bit_generator.state, train_episodes=self.train_episodes)
         save_atomic(state, self.dir / "checkpoint.pt")
 
 
-def read_session_checkpoint(path, task):
-    """A session's checkpoint.pt -> its dict; a foreign, truncated or other-task file is a CheckpointError."""
+def load_session_checkpoint(path, task, learner):
+    """A session's checkpoint.pt into `learner` -> its dict; a foreign, truncated, other-task or other-size
+    file is a CheckpointError."""
     try:
         state = torch.load(path, map_location="cpu", weights_only=False)
         saved_task = state["meta"]["task"]
@@ -3503,11 +3317,6 @@ def read_session_checkpoint(path, task):
         ) from None
     if saved_task != task:
         raise CheckpointError(f"{path} belongs to task {saved_task}, not {task}")
-    return state
-
-
-def load_learner(learner, state, path):
-    """Learner weights from a session checkpoint; other network sizes: a CheckpointError naming the flags."""
     try:
         learner.load_state_dict(state["learner"])
     except (RuntimeError, KeyError) as e:  # size mismatch / missing entries
@@ -3515,17 +3324,18 @@ def load_learner(learner, state, path):
         raise CheckpointError(
             f"{path} was written with other network settings (--hidden-dim, --num-critics): {first}"
         ) from None
+    return state
 
 
 def episode_noise_id(episode_index, t, legacy=False):
-    """Noise id of chunk t of the session's episode k: 2^41 + 2^16 k + t (2^41 + 2^39 + ... for episodes
-    recorded before noise ids); apart from the demo ids (2^40 + i)."""
+    """Noise id of chunk t of episode k: 2^41 + 2^16 k + t (+ 2^39 for episodes recorded before noise ids);
+    apart from the demo ids (2^40 + i)."""
     return (1 << 41) + (legacy << 39) + (episode_index << 16) + t
 
 
 def sample_closed_batch(online_replay, expert_replay, share, args, rng):
-    """A batch of n-step transitions, `share` of them demo chunks (all of them before any online chunk);
-    every stored episode is complete, so every window is closed (ends at its episode's end at the latest)."""
+    """`share` of the batch demo chunks (all before the first online episode); stored episodes are whole, so
+    every n-step window is closed."""
     n_exp = args.batch_size if online_replay.rows == 0 else int(round(share * args.batch_size))
     parts = [expert_replay.sample(n_exp, args.n_step, args.gamma, rng, closed=True)]
     if args.batch_size - n_exp:
@@ -3551,20 +3361,15 @@ def make_robot(args, clock=time):
 
 
 def robot_limits(robot, args):
-    """The run's safety limits (on the toy stand-in arm the default box is centred on its home tool
-    centre). When episodes start at YAM_HOME its tool centre must lie in the box, or every one is refused."""
+    """The run's safety limits (the toy stand-in arm's default box is centred on its home tool centre); when
+    episodes start at YAM_HOME its tool centre must lie in the box, or every one is refused."""
     lo, hi = args.workspace_lo, args.workspace_hi
     home = robot.kinematics.ee_pos(np.array(YAM_HOME))
     if Path(robot.kinematics.xml_path).name.startswith("real_yam_toy_arm"):
-        lo, hi = (
-            lo or tuple(np.round(home - 0.25, 3).tolist()),
-            hi or tuple(np.round(home + 0.25, 3).tolist()),
-        )
+        lo, hi = lo or tuple((home - 0.25).round(3).tolist()), hi or tuple((home + 0.25).round(3).tolist())
     box = {k: v for k, v in (("workspace_lo", lo), ("workspace_hi", hi)) if v is not None}
     limits = SafetyLimits(max_joint_step=args.max_joint_step, **box)
-    at_home = args.mode in ("finetune", "evaluate") or (
-        args.mode == "teleop-record" and robot.backend != "real"
-    )
+    at_home = args.mode != "check" and (args.mode != "teleop-record" or robot.backend != "real")
     if at_home and not in_workspace(home, limits):
         raise ArgumentError(
             f"the start pose's tool centre {np.round(home, 3).tolist()} is outside the workspace box "
@@ -3573,35 +3378,31 @@ def robot_limits(robot, args):
     return limits
 
 
-def make_writer(args, run_name):
+def make_writer(args, run_name):  # TensorBoard, synced to W&B with --track
     from torch.utils.tensorboard import SummaryWriter
 
-    if args.track:
-        try:
-            import wandb
+    if args.track and importlib.util.find_spec("wandb") is None:
+        print("--track: wandb is not installed; logging to TensorBoard only")
+    elif args.track:
+        import wandb
 
-            wandb.init(
-                project=args.wandb_project_name, name=run_name, config=vars(args), sync_tensorboard=True
-            )
-        except ImportError:
-            print("--track: wandb is not installed; logging to TensorBoard only")
+        wandb.init(project=args.wandb_project_name, name=run_name, config=vars(args), sync_tensorboard=True)
     writer = SummaryWriter(f"runs/{run_name}")
     table = "\n".join(f"|{k}|{v}|" for k, v in vars(args).items())
     writer.add_text("hyperparameters", f"|param|value|\n|-|-|\n{table}")
     return writer
 
 
-def close_writer(writer):
-    """TensorBoard's writer thread, then W&B's run (its service process) if --track started one."""
+def close_writer(writer):  # TensorBoard's thread, then W&B's run (its service process) if --track started one
     writer.close()
-    wandb = sys.modules.get("wandb")
-    if wandb is not None and getattr(wandb, "run", None) is not None:
-        wandb.finish()
+    if getattr(sys.modules.get("wandb"), "run", None) is not None:
+        sys.modules["wandb"].finish()
 
 
-def labelled_episode(robot, limits, agent, mode, store, meta, args):
-    """Run one episode, ask for its label, write it to disk (before it can enter any buffer: nothing
-    is lost on a crash) -> (episode as stored, label). An interrupted episode is stored "aborted", never used."""
+def labelled_episode(robot, limits, agent, mode, store, meta, args, streak):
+    """Run one episode, ask for its label, write it to disk before it can enter any buffer -> (episode as
+    stored, label); an interrupted one is stored "aborted", never used. `streak` holds the aborted_*
+    episodes in a row: the third (a dead camera, a faulty encoder, a NaN policy) stops the session."""
     k = store.next_index
     print(f"episode {k}: place the object at P{meta['position']} (+-10 cm); {mode} policy", flush=True)
     move_to_start(robot, np.array(YAM_HOME), limits, hz=args.control_hz)
@@ -3616,33 +3417,19 @@ def labelled_episode(robot, limits, agent, mode, store, meta, args):
     label = robot.labeller.label({"index": k, **meta}) if ep["status"] == "ok" and n else "aborted"
     path = store.save(ep, label, dict(meta, policy=mode, status=ep["status"], time=time.time()))
     print(f"  -> {label} ({n} chunks, {len(ep['safety_events'])} safety events) saved {path}", flush=True)
+    streak[:] = streak + [path] if ep["status"].startswith("aborted_") else []
+    if len(streak) >= 3:
+        raise HardwareError(
+            f"{len(streak)} episodes in a row ended {ep['status']} (last: {path}): fix the robot or the "
+            "policy first (`--mode check` tests the sensors); the session resumes from disk"
+        )
     return store.load(path), label  # learn from what is on disk: a restarted session sees the same data
 
 
-class AbortedStreak:
-    """Stops a session whose episodes keep ending aborted_* (a dead camera, a faulty encoder, a NaN
-    policy), which would otherwise ramp to the start pose and write episode files again and again."""
-
-    LIMIT = 3
-
-    def __init__(self):
-        self.count = 0
-
-    def update(self, ep):
-        self.count = self.count + 1 if ep["status"].startswith("aborted_") else 0
-        if self.count >= self.LIMIT:
-            raise HardwareError(
-                f"{self.count} episodes in a row ended {ep['status']} (last: {ep['path']}): fix the robot or "
-                "the policy first (`--mode check` tests the sensors); the session resumes from disk"
-            )
-
-
-def finetune(args, robot=None, limits=None):
+def finetune(args, robot, limits):
     """The paper's real-robot schedule: warm-up episodes over the positions, then training rounds with new
     episodes after every `episodes_every` steps; resumable at any point from the session directory."""
-    if robot is None:
-        robot, limits = make_robot(args)
-    writer = None
+    writer, streak = None, []
     try:  # from here on the robot is disconnected (sim resources freed) whatever happens
         base, base_ckpt = load_base(args)
         sess = Session(args, base, base_ckpt)
@@ -3652,28 +3439,21 @@ def finetune(args, robot=None, limits=None):
             f"{sess.num_demos} demos, B+ {len(sess.hire.pos_buffer)}, B- {len(sess.hire.neg_buffer)}"
         )
         robot.connect()
-        aborted = AbortedStreak()
         while True:
-            k = sess.train_episodes
+            k, hire = sess.train_episodes, sess.hire
             if k < args.warmup_episodes + (sess.steps // args.episodes_every) * args.new_episodes:
                 mode = "random_z" if k < args.warmup_episodes else "max_q_min"
                 meta = dict(kind="train", position=k % args.num_positions + 1, steps=sess.steps)
-                ep, label = labelled_episode(robot, limits, sess.agent, mode, sess.store, meta, args)
-                aborted.update(ep)
+                ep, label = labelled_episode(robot, limits, sess.agent, mode, sess.store, meta, args, streak)
                 if label == "abort":
                     print("operator abort: session stopped (every labelled episode is on disk)")
                     break
                 if label in ("success", "failure"):
-                    rewards, phi, w = sess.ingest(ep)
-                    for tag, v in {
-                        "charts/episode_success": float(label == "success"),
-                        "charts/train_success_rate": 1.0 - sess.hire.w_dense,
-                        "charts/episodic_return": float(rewards.sum()),
-                        "hire/phi": float(phi.mean()),
-                        "hire/w_dense": w,
-                        "hire/pos_size": len(sess.hire.pos_buffer),
-                        "hire/neg_size": len(sess.hire.neg_buffer),
-                    }.items():
+                    r, phi, w = sess.ingest(ep)
+                    logs = {"charts/episode_success": float(label == "success"), "hire/w_dense": w}
+                    logs |= {"charts/train_success_rate": 1.0 - hire.w_dense, "hire/phi": float(phi.mean())}
+                    logs |= {"charts/episodic_return": float(r.sum()), "hire/pos_size": len(hire.pos_buffer)}
+                    for tag, v in (logs | {"hire/neg_size": len(hire.neg_buffer)}).items():
                         writer.add_scalar(tag, v, k + 1)
             elif sess.steps < args.train_steps:
                 next_round = (sess.steps // args.episodes_every + 1) * args.episodes_every
@@ -3686,29 +3466,25 @@ def finetune(args, robot=None, limits=None):
     return sess
 
 
-def evaluate(args, robot=None, limits=None):
+def evaluate(args, robot, limits):
     """Per-initial-position success table (paper: 5 trials x 6 positions); episodes stored, never trained on."""
-    if robot is None:
-        robot, limits = make_robot(args)
     try:  # from here on the robot is disconnected (sim resources freed) whatever happens
         base, _ = load_base(args)
         learner = Learner(args, base.state_dim)
         ckpt = session_dir(args) / "checkpoint.pt"
         if args.eval_policy == "finetuned":  # (validate_args checked that there is one)
-            load_learner(learner, read_session_checkpoint(ckpt, args.task), ckpt)
+            load_session_checkpoint(ckpt, args.task, learner)
         agent = Agent(args, base, learner, args.seed + 10000)  # its own noises: evaluation episodes
         out = session_dir(args) / f"eval_{args.eval_policy}_{int(time.time())}"
-        store = EpisodeStore(out / "episodes")
+        store, streak = EpisodeStore(out / "episodes"), []
         mode = "max_q_min" if args.eval_policy == "finetuned" else "base"
         table = {p: [] for p in range(1, args.num_positions + 1)}
         robot.connect()
-        aborted = AbortedStreak()
         try:
             for p in table:
                 while len(table[p]) < args.eval_trials_per_position:
                     meta = dict(kind="eval", position=p)
-                    ep, label = labelled_episode(robot, limits, agent, mode, store, meta, args)
-                    aborted.update(ep)
+                    ep, label = labelled_episode(robot, limits, agent, mode, store, meta, args, streak)
                     if label == "abort":
                         raise KeyboardInterrupt
                     if label in ("success", "failure"):
@@ -3726,34 +3502,24 @@ def evaluate(args, robot=None, limits=None):
     return table
 
 
-def scripted_leader_trajectory(limits, steps):
-    """The leader of a hardware-free teleop-record (--backend fake / sim): from the home pose joint 1 swings
-    +-0.3 rad at 60 % of the step cap (sinusoid), the gripper closes halfway; [steps + 1, 7]."""
-    amplitude = 0.3
-    period = math.ceil(2 * math.pi * amplitude / (0.6 * limits.max_joint_step))  # peak speed = 0.6 cap
-    traj = np.tile(np.array(YAM_HOME), (steps + 1, 1))
-    traj[:, 0] += amplitude * np.sin(2 * math.pi * np.arange(steps + 1) / period)
-    traj[(steps + 1) // 2 :, 6] = GRIPPER_CLOSED
-    return traj
-
-
-def teleop(args, robot=None, limits=None, leader=None):
+def teleop(args, robot, limits, leader=None):
     """Leader-follower demonstrations -> episodes on disk -> robomimic HDF5 for bc_pretrain.py. Only
-    --backend real opens the leader arm; fake and sim follow scripted_leader_trajectory."""
-    if robot is None:
-        robot, limits = make_robot(args)
+    --backend real opens the leader arm; fake and sim follow a scripted leader."""
     env_name, horizon, _, _ = task_settings(args)
     if leader is None and robot.backend == "real":
         leader = I2RTLeader(args.leader_channel, robot.clock)
-    elif leader is None:
+    elif leader is None:  # joint 1 swings +-0.3 rad at 60 % of the step cap, the gripper closes halfway
         print(f"--backend {robot.backend}: a scripted leader stands in for the leader arm (no hardware)")
-        leader = FakeLeader(scripted_leader_trajectory(limits, horizon), clock=robot.clock)
-    dataset = args.dataset or f"data/{args.task}.hdf5"
+        period = math.ceil(2 * math.pi * 0.3 / (0.6 * limits.max_joint_step))
+        traj = np.tile(np.array(YAM_HOME), (horizon + 1, 1))
+        traj[:, 0] += 0.3 * np.sin(2 * math.pi * np.arange(horizon + 1) / period)
+        traj[(horizon + 1) // 2 :, 6] = GRIPPER_CLOSED
+        leader = FakeLeader(traj, clock=robot.clock)
+    dataset, a = args.dataset or f"data/{args.task}.hdf5", args
     try:
         store = EpisodeStore(session_dir(args) / "demos")
         robot.connect()
         leader.connect()
-        a = args
         out = teleop_record(
             robot, leader, limits, a.control_hz, store, a.num_demos, horizon, a.task, dataset, env_name
         )
@@ -3767,9 +3533,8 @@ def teleop(args, robot=None, limits=None, leader=None):
 
 # ---------------------------------------------------------------- the command line
 LABELS = ("success", "failure", "discard", "abort")
-# Episode length cap (control steps): run_episode keeps its chunk-boundary frames and teleop-record every
-# frame in memory (20,000 steps at 96 px, two cameras: ~1.1 GB), and chunk t of an episode needs t < 2^16
-# for its noise id (episode_noise_id). The paper's tasks use 400 and 800 steps.
+# Episode length cap (control steps; the paper's tasks: 400, 800): a teleop demo's frames stay in memory (at
+# 96 px, two cameras: ~1.1 GB), and a chunk's noise id needs t < 2^16 (episode_noise_id).
 MAX_HORIZON = 20_000
 CHANNEL_CHARS = frozenset("abcdefghijklmnopqrstuvwxyzABCDEFGHIJKLMNOPQRSTUVWXYZ0123456789_.-")
 
@@ -3783,8 +3548,8 @@ def _is_number(v, integer=False):
 
 
 def _number(lo=-math.inf, hi=math.inf, integer=False, lo_open=False, why=""):
-    """(test, message) of a rule: a finite number (an int if `integer`) with lo <(=) v <= hi; None passes
-    (an Optional field's default)."""
+    """(test, message) of a rule: a finite number (an int if `integer`) in [lo, hi] (lo_open: (lo, hi]);
+    None passes (an Optional field's default)."""
     bounds = [f"{'>' if lo_open else '>='} {lo}"] * (lo > -math.inf) + [f"<= {hi}"] * (hi < math.inf)
     kind = "an integer" if integer else "a finite number"
 
@@ -3851,8 +3616,8 @@ RULES = [
 
 
 def _creatable(flag, path, is_dir):
-    """A directory (is_dir) or file that the run will write: probed by creating its missing directories and
-    a temp file in it, then removing what the probe made (os.access says yes to root everywhere, /proc too)."""
+    """A directory (is_dir) or file that the run will write, probed by making its missing directories and a
+    temp file, then removing them (os.access says yes to root everywhere, /proc too)."""
     p = Path(path).absolute()
     if p.exists() and is_dir != p.is_dir():
         raise ArgumentError(f"{flag} {path}: exists and is not a {'directory' if is_dir else 'file'}")
@@ -3880,17 +3645,11 @@ def validate_args(args):
                 raise ArgumentError(
                     message(v, a) if callable(message) else message.format(flag=_flag(name), v=v, a=a)
                 )
-    # the step cap and the box: SafetyLimits' rules; with one corner given, robot_limits checks the box it
-    # makes with the backend's default for the other (make_robot, still before any motion or file)
-    for name in ("workspace_lo", "workspace_hi"):
-        if getattr(a, name) is not None:
-            workspace_corner(_flag(name), getattr(a, name))
-    box = (
-        dict(workspace_lo=a.workspace_lo, workspace_hi=a.workspace_hi)
-        if a.workspace_lo and a.workspace_hi
-        else {}
-    )
-    SafetyLimits(max_joint_step=a.max_joint_step, **box)
+    # the step and the box; with one corner given, robot_limits checks the box it makes with the default
+    box = {k: v for k in ("workspace_lo", "workspace_hi") if (v := getattr(a, k)) is not None}
+    for k, v in box.items():
+        workspace_corner(_flag(k), v)
+    SafetyLimits(max_joint_step=a.max_joint_step, **(box if len(box) == 2 else {}))
     try:
         a.device = str(resolve_device(a.device))  # 'auto' / 'cuda' -> 'cuda:N' once, for every mode
     except ValueError as e:
@@ -3913,19 +3672,15 @@ def validate_args(args):
             except (EncoderWeightsError, ValueError) as e:
                 raise ArgumentError(str(e)) from None
         _creatable("runs/ (TensorBoard)", "runs", is_dir=True)
-    if (
-        a.mode == "evaluate"
-        and a.eval_policy == "finetuned"
-        and not _readable(session_dir(a) / "checkpoint.pt")
-    ):
+    finetuned = a.mode == "evaluate" and a.eval_policy == "finetuned"
+    if finetuned and not _readable(session_dir(a) / "checkpoint.pt"):
         raise ArgumentError(
             f"--session {session_dir(a)}: no finetuned policy: run `python real_yam.py --mode finetune` first"
         )
 
 
 def parse_args(argv=None):
-    """tyro.cli(Args) with tyro's boxed parse errors turned into the script's one line: `error: ...`, exit
-    status 2 (tyro's). --help is left as it is."""
+    """tyro.cli(Args) with tyro's boxed parse errors turned into one line `error: ...` (exit status 2)."""
     captured = io.StringIO()
     try:
         with contextlib.redirect_stderr(captured):
@@ -3948,36 +3703,28 @@ def _interrupt(signum, frame):
     raise KeyboardInterrupt(signal.Signals(signum).name)
 
 
-def run_mode(args):
-    """Run args.mode (validated args). check: read-only report, a HardwareError when something is wrong."""
-    setup_torch(resolve_device(args.device), args.threads)
-    if args.mode == "check":
-        robot, limits = make_robot(args)
-        try:
-            robot.connect()
-            report = check(robot, limits)
-        finally:
-            robot.disconnect()
-        if not report["ok"]:
-            raise HardwareError(
-                "check found problems (the rows marked NO above): fix them before moving the arm"
-            )
-    else:
-        {"teleop-record": teleop, "finetune": finetune, "evaluate": evaluate}[args.mode](args)
+def check_mode(args, robot, limits):  # read-only; a HardwareError when something is wrong
+    try:
+        robot.connect()
+        report = check(robot, limits)
+    finally:
+        robot.disconnect()
+    if not report["ok"]:
+        raise HardwareError("check found problems (the rows marked NO above): fix them before moving the arm")
 
 
 if __name__ == "__main__":
-    # SIGTERM (kill, a job scheduler) and SIGHUP (the SSH session dropping) end the run as Ctrl-C does: a
-    # KeyboardInterrupt, so every `finally` runs (the arm ramps to rest, its driver's non-daemon thread is
-    # closed, camera threads stop, the terminal leaves cbreak mode); their default kills at once.
+    # SIGTERM (kill, a job scheduler) and SIGHUP (the SSH session dropping) end the run as Ctrl-C does, so
+    # every `finally` runs (the arm ramps to rest, driver and camera threads stop, the terminal is restored)
     for sig in (signal.SIGTERM, signal.SIGHUP):
         signal.signal(sig, _interrupt)
     try:
         args = parse_args()
         validate_args(args)
-        run_mode(args)
-    except KeyboardInterrupt as e:
-        # Ctrl-C's KeyboardInterrupt has no message; the SIGTERM / SIGHUP handler's names its signal
+        setup_torch(resolve_device(args.device), args.threads)
+        modes = {"check": check_mode, "teleop-record": teleop, "finetune": finetune, "evaluate": evaluate}
+        modes[args.mode](args, *make_robot(args))
+    except KeyboardInterrupt as e:  # Ctrl-C's has no message; the SIGTERM / SIGHUP handler's names its signal
         print(f"interrupted ({str(e) or 'SIGINT'}): stopped after disconnecting the robot", file=sys.stderr)
         sys.exit(130)
     except (

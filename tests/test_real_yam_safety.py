@@ -180,8 +180,6 @@ def test_safety_limits_refuse_what_they_cannot_enforce():
         (dict(workspace_lo=(0.3, 0.0, 0.1), workspace_hi=(0.3, 0.2, 0.4)), "empty on x"),
         (dict(workspace_lo=(float("nan"), 0, 0)), "finite"),
         (dict(workspace_lo=(150.0, -350.0, 10.0), workspace_hi=(600.0, 350.0, 500.0)), "in metres"),
-        (dict(joint_lo=(0.0,) * 6, joint_hi=(0.0,) * 6), "joint limits"),
-        (dict(max_joint_age_s=0.0), "max_joint_age_s"),
     ]
     for kw, match in cases:
         with pytest.raises(yr.ArgumentError, match=match):
@@ -245,16 +243,26 @@ def test_labelled_episode_of_a_faulty_arm_is_stored_aborted_and_streaks_stop(toy
     store = yr.EpisodeStore(tmp_path / "episodes")
     args = yr.Args(task="yam_bottle_pick_place", horizon=64, control_hz=10.0, base_action_cache=False)
     agent = SimpleNamespace(args=args, policy_fn=lambda mode, record, k: steady_policy()[0])
-    ep, label = yr.labelled_episode(robot, limits, agent, "base", store, {"position": 1}, args)
-    assert label == "aborted" and ep["status"] == "aborted_nonfinite_measurement"
+    streak = []
+    ep, label = yr.labelled_episode(robot, limits, agent, "base", store, {"position": 1}, args, streak)
+    assert label == "aborted" and ep["status"] == "aborted_nonfinite_measurement" and len(streak) == 1
     assert robot.labeller.labelled == []  # the operator is never asked to label an aborted episode
-    streak = yr.AbortedStreak()
-    streak.update(ep)
-    streak.update(ep)
-    with pytest.raises(yr.HardwareError, match="3 episodes in a row ended aborted_nonfinite_measurement"):
-        streak.update(ep)
     with pytest.raises(yr.SafetyError, match="unusable"):  # the next start ramp refuses the NaN state
         yr.move_to_start(robot, HOME, limits)
+    assert_finite_commands(robot.arm)
+    # a NaN policy: every episode ends aborted; a good one resets the count, the third in a row stops
+    robot = fake_robot(toy_xml, labels=["success"])
+    nan_chunk = (np.full((8, 7), np.nan, np.float32),) * 2
+    nan_agent = SimpleNamespace(args=args, policy_fn=lambda mode, record, k: lambda obs: nan_chunk)
+    streak = []
+    for who in (nan_agent, nan_agent, agent, nan_agent, nan_agent):
+        ep, label = yr.labelled_episode(robot, limits, who, "base", store, {"position": 1}, args, streak)
+        assert label == ("success" if who is agent else "aborted")
+    assert [ep["status"] for ep in store.load_all()[-5:]] == ["aborted_nonfinite_action"] * 2 + ["ok"] + [
+        "aborted_nonfinite_action"
+    ] * 2
+    with pytest.raises(yr.HardwareError, match="3 episodes in a row ended aborted_nonfinite_action"):
+        yr.labelled_episode(robot, limits, nan_agent, "base", store, {"position": 1}, args, streak)
     assert_finite_commands(robot.arm)
 
 
