@@ -51,20 +51,17 @@ from PIL import Image
 class Args:
     mode: Literal["check", "teleop-record", "finetune", "evaluate"] = "check"
     """check (read-only) | teleop-record (demos) | finetune (HiRE + DICE-RL) | evaluate (per-position table)"""
-    task: Literal["yam_bottle_pick_place", "yam_towers_of_hanoi"] = "yam_bottle_pick_place"
-    """real-robot task (paper Sec. 5.3)"""
+    task: Literal["yam_bottle_pick_place", "yam_towers_of_hanoi"] = "yam_bottle_pick_place"  # paper Sec. 5.3
     backend: Literal["real", "sim", "fake"] = "real"
     """real: I2RT driver + RealSense; sim: MuJoCo YAM scene; fake: numpy arm and synthetic frames (tests)"""
     seed: int = 1  # seed of networks, noises and sampling
     exp_name: str = os.path.basename(__file__)[: -len(".py")]
     """name of this experiment (TensorBoard run name {task}__{exp_name}__{seed}__{time})"""
-    session: Optional[str] = None
-    """session directory: episodes, learner checkpoint, evaluations (default: sessions/{task})"""
+    session: Optional[str] = None  # episodes, learner checkpoint, evaluations (default: sessions/{task})
     track: bool = False  # also log to Weights & Biases (if installed)
     wandb_project_name: str = "hire"  # W&B project
     # hardware
-    can_channel: str = "can0"
-    """CAN interface of the follower arm (`ip link set can0 up type can bitrate 1000000`)"""
+    can_channel: str = "can0"  # the follower arm's CAN (`ip link set can0 up type can bitrate 1000000`)
     leader_channel: str = "can1"  # CAN interface of the leader arm (teaching handle) for teleop-record
     camera_serials: Optional[tuple[str, str]] = None
     """RealSense serial numbers of the base (top) and wrist cameras (`rs-enumerate-devices -s`)"""
@@ -85,8 +82,7 @@ class Args:
     dataset: Optional[str] = None
     """robomimic-format HDF5 of the demos (default: data/{task}.hdf5); finetune uses it as expert replay"""
     # finetune schedule (paper appendix)
-    base_policy: Optional[str] = None
-    """frozen base policy from bc_pretrain.py (default: checkpoints/{task}_diffusion_bc.pt)"""
+    base_policy: Optional[str] = None  # bc_pretrain.py's policy (default: checkpoints/{task}_diffusion_bc.pt)
     num_positions: int = 6  # initial object positions P1..Pn the episodes cycle through (paper: six, +-10 cm)
     warmup_episodes: int = 20  # base-policy episodes (random noise, no candidate selection) before training
     train_steps: int = 2000  # gradient steps of the whole session
@@ -116,8 +112,9 @@ class Args:
     expert_share_start: float = 0.5  # share of demo chunks in a batch at the start ...
     expert_share_end: float = 0.1  # ... decaying linearly to this share ...
     expert_share_iterations: int = 2000  # ... over this many gradient steps
-    base_action_cache: bool = True
-    """reuse the (z, pi_b(s, z)) pairs computed when acting (stored with each episode)"""
+    base_action_cache: bool = (
+        True  # reuse the (z, pi_b(s, z)) computed when acting (stored with each episode)
+    )
     save_every: int = 250  # write the learner checkpoint every N gradient steps (and after every round)
     log_every: int = 50  # print and log every N gradient steps
     threads: int = 0  # torch CPU threads (0: torch's default)
@@ -185,19 +182,16 @@ YAM_EE_SITE = "grasp_site"  # tool centre between the finger tips (linear_4310.x
 CAMERAS = ("base", "wrist")
 ACTION_DIM = 7
 PROPRIO_DIM = 9
+PROPRIO_KEYS = ("robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos")  # the simulated tasks' 3 + 4 + 2
 # Actions: a[:6] * max_joint_step = joint delta (rad) per control step, a[6] = +1 closes (robosuite's sign),
 # i.e. the driver's target g = (1 - a[6]) / 2. Proprio = eef pos (m) + eef quat (xyzw) + (g, -g).
 
 # The fake and sim backends' arm when no YAM model is at hand: the YAM's joint names and ranges on ~0.2 m
 # links, position actuators, two cameras. Not the YAM's geometry: FK and renders are only plausible.
 TOY_ARM_XML = """
-<mujoco model="toy_yam">
-  <compiler angle="radian"/>
-  <option timestep="0.002" gravity="0 0 0"/>
-  <default>
-    <joint damping="2" armature="0.01"/> <geom contype="0" conaffinity="0" rgba="0.6 0.6 0.7 1"/>
-    <position kp="60"/>
-  </default>
+<mujoco model="toy_yam"> <compiler angle="radian"/> <option timestep="0.002" gravity="0 0 0"/>
+  <default> <joint damping="2" armature="0.01"/> <position kp="60"/>
+    <geom contype="0" conaffinity="0" rgba="0.6 0.6 0.7 1"/> </default>
   <worldbody>
     <light pos="0 0 2"/> <geom name="floor" type="plane" size="1 1 0.01" rgba="0.3 0.3 0.3 1"/>
     <camera name="base" pos="1.2 0 0.8" xyaxes="0 1 0 -0.55 0 0.83"/>
@@ -217,13 +211,10 @@ TOY_ARM_XML = """
       <site name="grasp_site" pos="0.1 0 0" size="0.01"/>
     <body name="finger" pos="0.05 0 0"> <joint name="joint7" type="slide" axis="0 1 0" range="0 0.04"/>
       <geom type="box" size="0.01 0.005 0.03" mass="0.05"/>
-    </body> </body> </body> </body> </body> </body> </body>
-  </worldbody>
-  <actuator>
-    <position joint="joint1"/> <position joint="joint2"/> <position joint="joint3"/>
+    </body> </body> </body> </body> </body> </body> </body> </worldbody>
+  <actuator> <position joint="joint1"/> <position joint="joint2"/> <position joint="joint3"/>
     <position joint="joint4"/> <position joint="joint5"/> <position joint="joint6"/>
-    <position joint="joint7" kp="200" ctrlrange="0 0.04"/>
-  </actuator>
+    <position joint="joint7" kp="200" ctrlrange="0 0.04"/> </actuator>
 </mujoco>
 """
 
@@ -249,8 +240,7 @@ def center_crop_resize(img, size):
 
 # ---------------------------------------------------------------- KINEMATICS
 def load_mjcf(path, joints):
-    """MJCF file -> (MjModel, ids and qpos addresses of `joints`); an unusable file is an ArgumentError
-    naming --robot-xml (MuJoCo's multi-line message joined into one line)."""
+    """MJCF file -> (MjModel, ids and qpos addresses of `joints`), or an ArgumentError naming --robot-xml."""
     try:
         model = mujoco.MjModel.from_xml_path(str(path))
     except ValueError as e:  # MuJoCo reports parse and compile errors as ValueError
@@ -309,8 +299,7 @@ MEASUREMENT_TOLERANCE = 0.5
 
 @dataclass(frozen=True)
 class SafetyLimits:
-    """Every command passes these; defaults for a YAM on a table at 10 Hz. A step or box that cannot be
-    enforced (a NaN step disables the cap, an inverted box holds every step) is an ArgumentError."""
+    """Every command passes these (defaults: a YAM on a table at 10 Hz); a NaN step, an empty box: refused."""
 
     joint_lo: tuple = tuple(lo + JOINT_MARGIN for lo in YAM_JOINT_LO)
     joint_hi: tuple = tuple(hi - JOINT_MARGIN for hi in YAM_JOINT_HI)
@@ -476,25 +465,29 @@ class Device:
     def disconnect(self):
         pass
 
+    def hold(self):  # target the measured pose; a non-finite one sends nothing (the driver keeps its target)
+        q = self.read()[0]
+        if np.all(np.isfinite(q)):
+            self.command(q)
 
-def _ramp(arm, q7, duration_s, hz, clock):
-    """Linear joint ramp from the measured pose in round(duration_s * hz) commands (both ends finite)."""
-    q0, q7 = np.asarray(arm.read()[0], np.float64), np.asarray(q7, np.float64)
-    if q0.shape != (7,) or q7.shape != (7,) or not (np.all(np.isfinite(q0)) and np.all(np.isfinite(q7))):
-        raise SafetyError(f"no ramp from {q0.tolist()} to {q7.tolist()}: not finite joint vectors")
-    n = max(1, round(duration_s * hz))
-    for i in range(1, n + 1):
-        arm.command(q0 + (q7 - q0) * i / n)
-        clock.sleep(1.0 / hz)
+    def move_to(self, q7, duration_s=2.0, hz=10.0):
+        """Linear joint ramp from the measured pose in round(duration_s * hz) commands (both ends finite)."""
+        q0, q7 = np.asarray(self.read()[0], np.float64), np.asarray(q7, np.float64)
+        if q0.shape != (7,) or q7.shape != (7,) or not (np.all(np.isfinite(q0)) and np.all(np.isfinite(q7))):
+            raise SafetyError(f"no ramp from {q0.tolist()} to {q7.tolist()}: not finite joint vectors")
+        n = max(1, round(duration_s * hz))
+        for i in range(1, n + 1):
+            self.command(q0 + (q7 - q0) * i / n)
+            self.ramp_clock.sleep(1.0 / hz)
 
 
 class FakeArm(Device):
-    """numpy arm: a first-order lag (tau_steps control steps of dt s) toward the last command on the
-    injected clock; records every command and hold for tests."""
+    """numpy arm: a first-order lag toward the last command on the injected clock; records commands, holds."""
 
     def __init__(self, home=YAM_HOME, tau_steps=2.0, dt=0.1, clock=time):
         self.q = np.array(home, dtype=np.float64)
         self.q_cmd, self.tau_s, self.clock, self.t_last = self.q.copy(), tau_steps * dt, clock, clock.time()
+        self.ramp_clock = clock
         self.frozen, self.commands, self.holds = False, [], 0
 
     def _advance(self):
@@ -518,17 +511,15 @@ class FakeArm(Device):
         self.holds += 1
         self.q_cmd = self.q.copy()
 
-    def move_to(self, q7, duration_s=2.0, hz=10.0):
-        _ramp(self, q7, duration_s, hz, self.clock)
-
     def freeze(self):  # test hook: stale timestamps
         self._advance()
         self.frozen = True
 
 
 class SimArm(Device):
-    """MuJoCo arm, 1/hz s of physics per command: the scene `xml_path` (joints ARM_JOINTS + GRIPPER_JOINT on
-    position actuators; the gripper's 0..1 spans the slide's range), or i2rt's `get_yam_robot(sim=True)`."""
+    """MuJoCo arm, 1/hz s of physics per command: the scene `xml_path` or i2rt's `get_yam_robot(sim=True)`."""
+
+    ramp_clock = FakeClock()  # sim time is stepped by command(): a ramp never waits
 
     def __init__(self, xml_path=None, hz=10.0, clock=time, home=YAM_HOME):
         self.clock, self.i2rt_robot = clock, None
@@ -572,14 +563,6 @@ class SimArm(Device):
         for _ in range(self.n_sub):
             mujoco.mj_step(self.model, self.data)
 
-    def hold(self):  # a non-finite pose sends nothing (see I2RTArm.hold)
-        q = self.read()[0]
-        if np.all(np.isfinite(q)):
-            self.command(q)
-
-    def move_to(self, q7, duration_s=2.0, hz=10.0):
-        _ramp(self, q7, duration_s, hz, FakeClock())  # sim time is stepped by command(); no waiting
-
     def disconnect(self):
         if self.i2rt_robot is not None:
             robot, self.i2rt_robot = self.i2rt_robot, None
@@ -587,8 +570,7 @@ class SimArm(Device):
 
 
 def open_yam(channel, gripper, zero_gravity, what, flag):
-    """i2rt's MotorChainRobot on a CAN channel; any driver error (they differ between i2rt versions) is
-    one HardwareError line."""
+    """i2rt's MotorChainRobot on a CAN channel; any driver error (they vary) is one HardwareError."""
     from i2rt.robots.get_robot import get_yam_robot
     from i2rt.robots.utils import GripperType
 
@@ -603,37 +585,21 @@ def open_yam(channel, gripper, zero_gravity, what, flag):
         ) from e
 
 
-class I2RTArm:
-    """The real YAM + linear_4310 gripper over CAN, without zero-gravity mode (the driver holds the pose
-    with its PD gains; zero gravity would drop an arm in the air). Closing the driver zeroes all torques,
-    so `disconnect` ramps to rest first."""
+class I2RTArm(Device):
+    """The real YAM over CAN, not in zero-gravity mode (it drops an arm in the air): the driver holds it."""
 
     def __init__(self, channel="can0", clock=time):
-        self.channel, self.clock, self.robot, self.q_last = channel, clock, None, None
+        self.channel, self.clock, self.robot = channel, clock, None
 
     def connect(self):
         self.robot = open_yam(self.channel, "LINEAR_4310", False, "YAM arm", "--can-channel")
 
-    def read(self):
-        """-> (q7, stamp of the motor feedback on the time.time() clock)."""
-        # the driver's latest JointStates (get_joint_pos() has no stamp; a dead CAN loop repeats its value)
-        js = getattr(self.robot, "_joint_state", None)
-        if js is not None and hasattr(js, "timestamp"):
-            q, t = np.array(js.pos, dtype=np.float64), float(js.timestamp)
-        else:  # an i2rt without the attribute: no staleness detection beyond our own read time
-            q, t = np.array(self.robot.get_joint_pos(), dtype=np.float64), self.clock.time()
-        self.q_last = q
-        return q.copy(), t
+    def read(self):  # the driver's latest CAN read and its stamp (get_joint_pos() has none)
+        js = self.robot._joint_state
+        return np.array(js.pos, dtype=np.float64), float(js.timestamp)
 
     def command(self, q7):
         self.robot.command_joint_pos(check_command(q7))  # a copy: the driver clips its argument in place
-
-    def hold(self):
-        """Target the last measured pose; a non-finite one sends nothing: the driver's loop keeps re-sending
-        its last target (which passed safe_command or was a ramp point)."""
-        q = self.q_last if self.q_last is not None else self.read()[0]
-        if np.all(np.isfinite(q)):
-            self.command(q)
 
     def move_to(self, q7, duration_s=3.0, hz=10.0):  # the driver's own ramp, from its latest joint state
         q_now = self.read()[0]
@@ -659,8 +625,7 @@ class I2RTArm:
 
 
 class FakeCamera(Device):
-    """Synthetic frames that follow the arm: a disc placed by joints (1, 2) for "base" ((4, 5) otherwise),
-    its radius growing with the gripper opening, on a noise background from (seed, name); stamps at `fps`."""
+    """Synthetic frames: a disc following the arm's joints and gripper on a noise background from the seed."""
 
     def __init__(self, name, arm, image_size, seed=0, clock=time, fps=30.0):
         self.name, self.arm, self.size, self.clock, self.fps = name, arm, int(image_size), clock, fps
@@ -718,12 +683,16 @@ class SimCamera(Device):
 
 
 class RealSenseCamera:
-    """One RealSense colour stream (640x480 rgb8 @ 30); a thread keeps only the latest frame and its stamp,
-    so read() never blocks and never returns a queued old frame."""
+    """One RealSense colour stream; a thread keeps only the latest frame, so read() never blocks or lags."""
 
-    def __init__(self, serial, image_size, width=640, height=480, fps=30):
-        self.serial, self.size, self.stream = serial, int(image_size), (width, height, fps)
-        self.pipe, self.thread, self.latest = None, None, None
+    def __init__(self, serial, image_size):
+        self.serial, self.size, self.pipe, self.thread, self.latest = (
+            serial,
+            int(image_size),
+            None,
+            None,
+            None,
+        )
         self.lock, self.stop = threading.Lock(), threading.Event()
 
     def connect(self):
@@ -731,8 +700,7 @@ class RealSenseCamera:
 
         self.rs, pipe, cfg = rs, rs.pipeline(), rs.config()
         cfg.enable_device(self.serial)
-        width, height, fps = self.stream
-        cfg.enable_stream(rs.stream.color, width, height, rs.format.rgb8, fps)
+        cfg.enable_stream(rs.stream.color, 640, 480, rs.format.rgb8, 30)
         try:
             pipe.start(cfg)
         except RuntimeError as e:  # pyrealsense2 reports a missing device / busy stream as RuntimeError
@@ -753,10 +721,8 @@ class RealSenseCamera:
             img = np.asanyarray(color.get_data()).copy()
             # global_time is the host clock (ms) at capture, so the age includes the camera latency; other
             # domains are device clocks: fall back to the arrival time (the age then underestimates)
-            if color.get_frame_timestamp_domain() == self.rs.timestamp_domain.global_time:
-                t = color.get_timestamp() / 1000.0
-            else:
-                t = time.time()
+            host_clock = color.get_frame_timestamp_domain() == self.rs.timestamp_domain.global_time
+            t = color.get_timestamp() / 1000.0 if host_clock else time.time()
             with self.lock:
                 self.latest = (img, t)
 
@@ -778,15 +744,11 @@ class RealSenseCamera:
 
 
 LABEL_KEYS = {"s": "success", "f": "failure", "d": "discard", "a": "abort", "q": "abort"}
-LABEL_HELP = (
-    "label: [s] success (kept)  [f] failure (kept)  [d] discard (dropped, not learned from)  "
-    "[a]/[q] abort the session"
-)
+LABEL_HELP = "label: [s] success  [f] failure  [d] discard (not learned from)  [a]/[q] abort the session"
 
 
 class TerminalLabeller:
-    """The operator at a terminal (also over SSH): single keys in cbreak mode when stdin is a tty, one line
-    per answer otherwise (piped input, some IDE consoles)."""
+    """The operator at a terminal (also over SSH): single keys on a tty, else one line per answer."""
 
     def __init__(self, stdin=None, stdout=None):
         self.stdin, self.stdout, self.saved = stdin or sys.stdin, stdout or sys.stdout, None
@@ -861,8 +823,7 @@ class FakeLeader(Device):
 
 
 class I2RTLeader:
-    """The YAM teaching handle, in gravity compensation (moved by hand): six joints plus a trigger (0 released
-    .. 1 pressed) that closes the follower's gripper, g = 1 - trigger."""
+    """The YAM teaching handle in gravity compensation: six joints and a trigger that closes the gripper."""
 
     def __init__(self, channel="can1", clock=time):
         self.channel, self.clock, self.robot = channel, clock, None
@@ -883,8 +844,7 @@ class I2RTLeader:
 
 
 def call_all(closers):
-    """Call every closer, even when one raises, then re-raise the first error: one failing camera must not
-    leave the arm's driver (a non-daemon thread holding the arm) running."""
+    """Call every closer even when one raises (a camera must not leave the arm's driver running), re-raise."""
     first = None
     for close in closers:
         try:
@@ -967,8 +927,7 @@ def make_backend(
 
 # ---------------------------------------------------------------- EPISODES
 def pace(clock, t_next, dt):
-    """Sleep until the deadline t_next; return the next one. A late loop does not catch up in a burst of
-    back-to-back commands (that would multiply the per-step cap into a speed spike)."""
+    """Sleep until t_next -> the next deadline; a late loop does not catch up in a burst (a speed spike)."""
     clock.sleep(max(0.0, t_next - clock.time()))
     return max(t_next, clock.time()) + dt
 
@@ -986,8 +945,9 @@ def joint_fault(q, t_q, now, limits):
 
 
 def observe(robot, limits, hz, retries, events, where):
-    """Joints and every camera -> ((q7, rgb uint8 [n_cam, H, W, 3], stamps), "ok"), or (None, status) after a
-    hold. A stale sample holds and is retried after one control step; a faulty joint reading is not."""
+    """Joints and every camera -> ((rgb uint8 [n_cam, H, W, 3], proprio, q7, t, frame stamps), "ok"), or
+    (None, status) after a hold. A stale sample holds and is retried after one control step; a faulty
+    joint reading is not."""
     for attempt in range(retries + 1):
         q, t_q = robot.arm.read()
         frames, t_frames = zip(*(cam.read() for cam in robot.cameras.values()))
@@ -1003,35 +963,24 @@ def observe(robot, limits, hz, retries, events, where):
     problem = measurement_problem(q, limits)
     if problem is not None:
         return None, hold(robot, events, f"aborted_{problem}", f"{where}: {problem} {np.asarray(q).tolist()}")
-    return (q, np.stack(frames), {"t": now, "joint": t_q, "frames": list(t_frames)}), "ok"
+    return (np.stack(frames), robot.kinematics.proprio(q), q, now, list(t_frames)), "ok"
 
 
-class Observations:
-    """The observations of an episode being recorded -> its arrays."""
-
-    def __init__(self, robot):
-        self.robot, self.rows = robot, []
-
-    def add(self, q, frames, stamps):  # -> its proprio
-        self.rows.append((frames, self.robot.kinematics.proprio(q), q, stamps["t"], stamps["frames"]))
-        return self.rows[-1][1]
-
-    def arrays(self):
-        """rgb uint8 [N, n_cam, H, W, 3], proprio [N, 9], joints [N, 7], timestamps [N], frame_timestamps."""
-        n_cam, size = len(self.robot.cameras), self.robot.image_size
-        rgb, proprio, joints, t, t_frames = zip(*self.rows) if self.rows else [()] * 5
-        return {
-            "rgb": np.array(rgb, np.uint8).reshape(-1, n_cam, size, size, 3),
-            "proprio": np.array(proprio, np.float32).reshape(-1, PROPRIO_DIM),
-            "joints": np.array(joints, np.float64).reshape(-1, 7),
-            "timestamps": np.array(t, np.float64),
-            "frame_timestamps": np.array(t_frames, np.float64).reshape(-1, n_cam),
-        }
+def episode_arrays(robot, rows):
+    """observe's samples -> rgb [N, n_cam, H, W, 3], proprio [N, 9], joints [N, 7], timestamps, frame stamps."""
+    n_cam, size = len(robot.cameras), robot.image_size
+    rgb, proprio, joints, t, t_frames = zip(*rows) if rows else [()] * 5
+    return {
+        "rgb": np.array(rgb, np.uint8).reshape(-1, n_cam, size, size, 3),
+        "proprio": np.array(proprio, np.float32).reshape(-1, PROPRIO_DIM),
+        "joints": np.array(joints, np.float64).reshape(-1, 7),
+        "timestamps": np.array(t, np.float64),
+        "frame_timestamps": np.array(t_frames, np.float64).reshape(-1, n_cam),
+    }
 
 
 def run_chunk(robot, a_chunk, limits, hz, clock, events, where):
-    """One chunk at hz, each step through safe_command from a fresh joint reading; the operator's abort or a
-    faulty reading holds and stops it -> (executed actions, sent commands, status)."""
+    """One chunk at hz through safe_command; an abort or faulty reading holds -> (executed, sent, status)."""
     executed, sent, t_next = [], [], clock.time() + 1.0 / hz
     for i, a in enumerate(a_chunk):
         at = f"{where} step {i}"
@@ -1055,10 +1004,10 @@ def run_episode(robot, policy_fn, limits, hz, max_chunks, chunk=8, clock=None, s
 
     policy_fn({"rgb": [n_cam, H, W, 3], "proprio": [9]}) -> (chunk [chunk, 7] in [-1, 1], base chunk). Ends
     early after a hold: "aborted[_<reason>]" (a non-finite action sends nothing of its chunk). -> T whole
-    chunks: Observations arrays [T+1, ...], actions (executed) and base_actions [T, chunk, 7], commands
+    chunks: episode_arrays [T+1, ...], actions (executed) and base_actions [T, chunk, 7], commands
     [T*chunk, 7], partial_commands (sent in a chunk without after-frame), safety_events, status."""
     clock = robot.clock if clock is None else clock
-    obs, events, actions, base_actions, commands, partial = Observations(robot), [], [], [], [], []
+    obs, events, actions, base_actions, commands, partial = [], [], [], [], [], []
     for k in range(max_chunks + 1):
         sample, status = observe(robot, limits, hz, stale_retries, events, f"chunk {k}")
         if sample is None:
@@ -1066,18 +1015,18 @@ def run_episode(robot, policy_fn, limits, hz, max_chunks, chunk=8, clock=None, s
                 partial = commands[-chunk:]
                 del actions[-1], base_actions[-1], commands[-chunk:]
             break
-        proprio = obs.add(*sample)
+        obs.append(sample)
         if k == max_chunks:
             break
-        a_chunk, a_base = policy_fn({"rgb": sample[1], "proprio": proprio})
+        a_chunk, a_base = policy_fn({"rgb": sample[0], "proprio": sample[1]})
         a_chunk = np.asarray(a_chunk, dtype=np.float64).reshape(chunk, ACTION_DIM)
         a_base = np.asarray(a_base, dtype=np.float32).reshape(chunk, ACTION_DIM)
         if not (np.all(np.isfinite(a_chunk)) and np.all(np.isfinite(a_base))):
             # np.clip keeps NaN, so it would become a NaN target: a broken policy, the episode ends here
             status = hold(robot, events, "aborted_nonfinite_action", f"chunk {k}: non-finite policy action")
             break
-        if clock.time() - sample[2]["t"] > 1.0 / hz:  # the chunk acts on an observation over a step old
-            events.append(f"chunk {k}: policy took {clock.time() - sample[2]['t']:.3f} s")
+        if clock.time() - sample[3] > 1.0 / hz:  # the chunk acts on an observation over a step old
+            events.append(f"chunk {k}: policy took {clock.time() - sample[3]:.3f} s")
         executed, sent, status = run_chunk(robot, a_chunk, limits, hz, clock, events, f"chunk {k}")
         if status != "ok":
             partial = sent
@@ -1086,7 +1035,7 @@ def run_episode(robot, policy_fn, limits, hz, max_chunks, chunk=8, clock=None, s
         base_actions.append(a_base)
         commands += sent
     return {
-        **obs.arrays(),
+        **episode_arrays(robot, obs),
         "actions": np.array(actions, np.float32).reshape(-1, chunk, ACTION_DIM),
         "base_actions": np.array(base_actions, np.float32).reshape(-1, chunk, ACTION_DIM),
         "commands": np.array(commands, np.float64).reshape(-1, 7),
@@ -1097,8 +1046,7 @@ def run_episode(robot, policy_fn, limits, hz, max_chunks, chunk=8, clock=None, s
 
 
 def move_to_start(robot, q_start7, limits, duration_s=3.0, hz=10.0):
-    """Ramp to a start pose inside the limits from a usable joint state (else a SafetyError, nothing sent),
-    no faster than the capped episode motion."""
+    """Ramp to a safe start pose from a usable joint state, no faster than the capped episode motion."""
     q = np.asarray(q_start7, dtype=np.float64)
     if safe_command(q, q, limits, robot.kinematics.ee_pos)[1]:  # it would be clipped, clamped or held
         raise SafetyError(f"start pose {q.tolist()} is outside the safety limits")
@@ -1113,25 +1061,21 @@ def move_to_start(robot, q_start7, limits, duration_s=3.0, hz=10.0):
 
 
 class EpisodeStore:
-    """episode_{k:05d}.npz files under root, each written atomically and its rename fsynced: a crash leaves
-    the whole new file or none, and never touches earlier episodes."""
+    """episode_{k:05d}.npz files, each written atomically, its rename fsynced: a crash loses no episode."""
 
     def __init__(self, root):
         self.root = Path(root)
         self.root.mkdir(parents=True, exist_ok=True)
         self.skipped = []
 
-    def paths(self):
-        return sorted((p for p in self.root.glob("episode_*.npz") if p.stem[8:].isdigit()), key=self._index)
-
-    @staticmethod
-    def _index(path):
-        return int(path.stem[8:])
+    def paths(self):  # index order
+        found = [p for p in self.root.glob("episode_*.npz") if p.stem[8:].isdigit()]
+        return sorted(found, key=lambda p: int(p.stem[8:]))
 
     @property
     def next_index(self):
         paths = self.paths()
-        return self._index(paths[-1]) + 1 if paths else 0
+        return int(paths[-1].stem[8:]) + 1 if paths else 0
 
     def save(self, episode, label, meta):
         """episode dict (arrays, safety_events list, status str) + label + meta (JSON) -> final path."""
@@ -1167,8 +1111,7 @@ class EpisodeStore:
 
 
 def export_robomimic(episodes, path, cameras, task_name, env_name="YAM", hz=10.0, valid_fraction=0.1, seed=0):
-    """Per-step demos -> the robomimic layout of collect_demos.DemoWriter (read by bc_pretrain), plus
-    obs/robot0_joint_pos [T, 6] (a real robot has no simulator states); built in memory, written atomically."""
+    """Demos -> collect_demos' robomimic layout (+ obs/robot0_joint_pos), built in memory, saved atomically"""
     cams, size = list(cameras), int(episodes[0]["rgb"].shape[2]) if episodes else 0
     kwargs = dict(camera_names=cams, camera_heights=size, camera_widths=size, control_freq=hz)
     kwargs["action_convention"] = "a[:6]*max_joint_step = joint delta (rad); a[6] +1 closes"
@@ -1182,13 +1125,9 @@ def export_robomimic(episodes, path, cameras, task_name, env_name="YAM", hz=10.0
         data.attrs["total"] = sum(len(ep["actions"]) for ep in episodes)
         for name, ep in zip(names, episodes):
             n, proprio = len(ep["actions"]), np.asarray(ep["proprio"], np.float64)
-            rows = {
-                "robot0_eef_pos": proprio[:, 0:3],
-                "robot0_eef_quat": proprio[:, 3:7],
-                "robot0_gripper_qpos": proprio[:, 7:9],
-                "robot0_joint_pos": np.asarray(ep["joints"][:, :6], np.float64),
-                **{f"{c}_image": np.asarray(ep["rgb"][:, ci], np.uint8) for ci, c in enumerate(cams)},
-            }
+            rows = dict(zip(PROPRIO_KEYS, np.split(proprio, [3, 7], axis=1)))
+            rows["robot0_joint_pos"] = np.asarray(ep["joints"][:, :6], np.float64)
+            rows |= {f"{c}_image": np.asarray(ep["rgb"][:, ci], np.uint8) for ci, c in enumerate(cams)}
             g = data.create_group(name)
             g.attrs["num_samples"] = n
             g.create_dataset("actions", data=np.asarray(ep["actions"], np.float64))
@@ -1208,8 +1147,7 @@ def export_robomimic(episodes, path, cameras, task_name, env_name="YAM", hz=10.0
 
 
 def leader_fault(q7, t, now, limits):
-    """None, "stale" or "nonfinite_leader": only finiteness, as the leader gives targets (safe_command
-    clamps and step-caps them)."""
+    """None, "stale" or "nonfinite_leader" (its targets pass safe_command: finite is enough)."""
     if is_stale(now, t, limits.max_joint_age_s):
         return "stale"
     q = np.asarray(q7, dtype=np.float64)
@@ -1237,18 +1175,17 @@ def _sync_follower(robot, leader, limits, hz, tol, max_steps):
 
 
 def record_demo(robot, leader, limits, hz, max_steps):
-    """One leader-follower demo at hz until the operator's stop key, or a hold on a faulty sample: the
-    Observations arrays [T+1, ...], actions [T, 7] (executed), commands, leader, safety_events, status."""
-    obs, events, actions, commands, lead = Observations(robot), [], [], [], []
+    """One leader-follower demo at hz until the stop key or a fault: episode_arrays, actions [T, 7], ...."""
+    obs, events, actions, commands, lead = [], [], [], [], []
     t_next = robot.clock.time() + 1.0 / hz
     for i in range(max_steps + 1):
         sample, status = observe(robot, limits, hz, 0, events, f"step {i}")
         if sample is None:
             break
-        obs.add(*sample)
+        obs.append(sample)
         if i == max_steps or robot.labeller.poll_abort():
             break
-        q, (q_l, t_l) = sample[0], leader.read()
+        q, (q_l, t_l) = sample[2], leader.read()
         if fault := leader_fault(q_l, t_l, robot.clock.time(), limits):
             status = hold(robot, events, f"aborted_{fault}", f"step {i}: {fault} leader {q_l.tolist()}")
             break
@@ -1260,9 +1197,9 @@ def record_demo(robot, leader, limits, hz, max_steps):
         lead.append(q_l)
         t_next = pace(robot.clock, t_next, 1.0 / hz)
     robot.arm.hold()
-    n = max(len(obs.rows) - 1, 0)  # an action whose after-frame is missing (stale) is no transition
+    n = max(len(obs) - 1, 0)  # an action whose after-frame is missing (stale) is no transition
     return {
-        **obs.arrays(),
+        **episode_arrays(robot, obs),
         "actions": np.array(actions[:n], np.float32).reshape(-1, ACTION_DIM),
         "commands": np.array(commands[:n], np.float64).reshape(-1, 7),
         "leader": np.array(lead[:n], np.float64).reshape(-1, 7),
@@ -1274,8 +1211,7 @@ def record_demo(robot, leader, limits, hz, max_steps):
 def teleop_record(
     robot, leader, limits, hz, store, num_demos, max_steps, task_name="yam", export_path=None, env_name="YAM"
 ):
-    """Leader-follower demos: sync, record, label; successes and failures saved to `store`, the rest
-    dropped, abort ends the session; then the store's teleop successes are exported to `export_path`."""
+    """Sync, record and label demos into `store`; its teleop successes are exported to `export_path`."""
     saved, dropped, kept = [], 0, 0
     while kept < num_demos:
         print(f"demo {kept + 1}/{num_demos}: syncing the follower to the leader ...", flush=True)
@@ -1306,8 +1242,7 @@ def teleop_record(
 
 
 def check(robot, limits, duration_s=1.0):
-    """Read-only health report (sends no command): frames (size, age, fps), joint state fresh, joints
-    inside the limits, tool centre inside the box. Prints a table -> dict with "ok" and the details."""
+    """Read-only health report (sends no command), printed as a table -> dict with "ok" and the details."""
     clock, t_end = robot.clock, robot.clock.time() + duration_s
     reads = {c: [cam.read()] for c, cam in robot.cameras.items()}
     while clock.time() < t_end:
@@ -3094,7 +3029,7 @@ def load_expert_replay(path, task, base, cameras, image_size):
     record = f"record one with `python real_yam.py --mode teleop-record --task {task}`"
     if not Path(path).is_file():
         raise DatasetError(f"no demo dataset at {path}: {record}")
-    demos, keys = [], ("robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos")
+    demos = []
     try:
         with h5py.File(path, "r") as f, torch.no_grad():
             env_name = json.loads(f["data"].attrs.get("env_args", "{}")).get("env_name")
@@ -3109,7 +3044,7 @@ def load_expert_replay(path, task, base, cameras, image_size):
                     raise DatasetError(
                         f"{path} has {rgb.shape[2]} px images, the base policy {image_size} px"
                     )
-                proprio = np.concatenate([np.array(g["obs"][k][starts], np.float32) for k in keys], 1)
+                proprio = np.concatenate([np.array(g["obs"][k][starts], np.float32) for k in PROPRIO_KEYS], 1)
                 if not (np.all(np.abs(actions) <= 1.0) and np.all(np.isfinite(proprio))):  # NaN fails too
                     raise DatasetError(f"{path} {n}: non-finite values or actions outside [-1, 1]")
                 s = [base.features(rgb[i : i + 64], proprio[i : i + 64]) for i in range(0, len(rgb), 64)]
@@ -3189,30 +3124,26 @@ def load_base(args):
     return load_base_policy(base_policy_path(args), **kw)
 
 
-class Agent:
-    """The policy on the robot: frozen base policy + residual actor + critics (DICE-RL acting, Sec. 3)."""
+def make_policy(args, base, learner, noise_seed):
+    """The policy on the robot (DICE-RL acting, Sec. 3) -> policy_fn(mode, record, k): obs -> (chunk [8, 7],
+    its base chunk) by "random_z" (warm-up: the first candidate), "max_q_min" or "base"; chunk t of episode k
+    acts with the noises of id episode_noise_id(k, t), whose ids and K base chunks go to `record`."""
 
-    def __init__(self, args, base, learner, noise_seed):
-        self.args, self.base, self.learner, self.noise_seed = args, base, learner, noise_seed
-
-    def policy_fn(self, mode, record, episode_index):
-        """obs -> (chunk [8, 7], its base chunk) by "random_z" (warm-up: the first candidate), "max_q_min"
-        (DICE-RL's selection) or "base"; chunk t of episode k acts with the noises of id episode_noise_id(k,
-        t), whose ids and K base chunks go to `record` (the base-action cache)."""
-
+    def policy_fn(mode, record, episode_index):
         def fn(obs):
             with torch.no_grad():
-                s = self.base.features(obs["rgb"][None], obs["proprio"][None])
+                s = base.features(obs["rgb"][None], obs["proprio"][None])
                 nid = torch.tensor([episode_noise_id(episode_index, len(record))], device=s.device)
-                z = chunk_noises(self.noise_seed, nid, self.args.num_candidates)
-                base_a = base_chunks(self.base, s, z)
-                cand = base_a if mode == "base" else candidate_chunks(self.learner.actor, s, z, base_a)[0]
-                pick = 0 if mode != "max_q_min" else int(select_max_q_min(self.learner.critics, s, cand)[0])
+                z = chunk_noises(noise_seed, nid, args.num_candidates)
+                base_a = base_chunks(base, s, z)
+                cand = base_a if mode == "base" else candidate_chunks(learner.actor, s, z, base_a)[0]
+                pick = 0 if mode != "max_q_min" else int(select_max_q_min(learner.critics, s, cand)[0])
             record.append((int(nid[0]), base_a[0].cpu().numpy()))
-            a = cand[0, pick].cpu().reshape(CHUNK, ACTION_DIM).numpy()
-            return a, record[-1][1][pick].reshape(CHUNK, ACTION_DIM)
+            return cand[0, pick].cpu().numpy(), record[-1][1][pick]  # flat: run_episode reshapes them
 
         return fn
+
+    return policy_fn
 
 
 class Session:
@@ -3239,7 +3170,7 @@ class Session:
         self.learner = Learner(args, base.state_dim)
         self.replay = ChunkReplay(args.buffer_size, 1, base.state_dim, self.k_cache)
         self.hire = EpisodeHiRE(args, len(self.cameras), self.image_size)
-        self.agent = Agent(args, base, self.learner, args.seed)
+        self.policy_fn = make_policy(args, base, self.learner, args.seed)
         self.steps, self.train_episodes = 0, 0
         for ep in self.store.load_all():  # the same order as they were labelled: the same rewards
             if ep["meta"].get("kind") == "train" and ep["label"] in ("success", "failure"):
@@ -3302,8 +3233,7 @@ class Session:
 
 
 def load_session_checkpoint(path, task, learner):
-    """A session's checkpoint.pt into `learner` -> its dict; a foreign, truncated, other-task or other-size
-    file is a CheckpointError."""
+    """A session's checkpoint.pt into `learner` -> its dict, or a CheckpointError."""
     try:
         state = torch.load(path, map_location="cpu", weights_only=False)
         saved_task = state["meta"]["task"]
@@ -3334,8 +3264,7 @@ def episode_noise_id(episode_index, t, legacy=False):
 
 
 def sample_closed_batch(online_replay, expert_replay, share, args, rng):
-    """`share` of the batch demo chunks (all before the first online episode); stored episodes are whole, so
-    every n-step window is closed."""
+    """`share` of the batch demo chunks (all before any online episode); every window is closed."""
     n_exp = args.batch_size if online_replay.rows == 0 else int(round(share * args.batch_size))
     parts = [expert_replay.sample(n_exp, args.n_step, args.gamma, rng, closed=True)]
     if args.batch_size - n_exp:
@@ -3361,8 +3290,7 @@ def make_robot(args, clock=time):
 
 
 def robot_limits(robot, args):
-    """The run's safety limits (the toy stand-in arm's default box is centred on its home tool centre); when
-    episodes start at YAM_HOME its tool centre must lie in the box, or every one is refused."""
+    """The run's limits (the toy arm's default box centred on its home); the start pose must lie inside."""
     lo, hi = args.workspace_lo, args.workspace_hi
     home = robot.kinematics.ee_pos(np.array(YAM_HOME))
     if Path(robot.kinematics.xml_path).name.startswith("real_yam_toy_arm"):
@@ -3399,7 +3327,7 @@ def close_writer(writer):  # TensorBoard's thread, then W&B's run (its service p
         sys.modules["wandb"].finish()
 
 
-def labelled_episode(robot, limits, agent, mode, store, meta, args, streak):
+def labelled_episode(robot, limits, policy_fn, mode, store, meta, args, streak):
     """Run one episode, ask for its label, write it to disk before it can enter any buffer -> (episode as
     stored, label); an interrupted one is stored "aborted", never used. `streak` holds the aborted_*
     episodes in a row: the third (a dead camera, a faulty encoder, a NaN policy) stops the session."""
@@ -3408,11 +3336,11 @@ def labelled_episode(robot, limits, agent, mode, store, meta, args, streak):
     move_to_start(robot, np.array(YAM_HOME), limits, hz=args.control_hz)
     record = []
     ep = run_episode(
-        robot, agent.policy_fn(mode, record, k), limits, args.control_hz, task_settings(args)[1] // CHUNK
+        robot, policy_fn(mode, record, k), limits, args.control_hz, task_settings(args)[1] // CHUNK
     )
     n = len(ep["actions"])
     ep["noise_ids"] = np.array([r[0] for r in record[:n]], np.int64)
-    if agent.args.base_action_cache:
+    if args.base_action_cache:
         ep["base_cache"] = np.stack([r[1] for r in record[:n]]).astype(np.float16)
     label = robot.labeller.label({"index": k, **meta}) if ep["status"] == "ok" and n else "aborted"
     path = store.save(ep, label, dict(meta, policy=mode, status=ep["status"], time=time.time()))
@@ -3427,8 +3355,7 @@ def labelled_episode(robot, limits, agent, mode, store, meta, args, streak):
 
 
 def finetune(args, robot, limits):
-    """The paper's real-robot schedule: warm-up episodes over the positions, then training rounds with new
-    episodes after every `episodes_every` steps; resumable at any point from the session directory."""
+    """The paper's schedule: warm-up episodes, then rounds of training and new episodes; resumable."""
     writer, streak = None, []
     try:  # from here on the robot is disconnected (sim resources freed) whatever happens
         base, base_ckpt = load_base(args)
@@ -3444,7 +3371,9 @@ def finetune(args, robot, limits):
             if k < args.warmup_episodes + (sess.steps // args.episodes_every) * args.new_episodes:
                 mode = "random_z" if k < args.warmup_episodes else "max_q_min"
                 meta = dict(kind="train", position=k % args.num_positions + 1, steps=sess.steps)
-                ep, label = labelled_episode(robot, limits, sess.agent, mode, sess.store, meta, args, streak)
+                ep, label = labelled_episode(
+                    robot, limits, sess.policy_fn, mode, sess.store, meta, args, streak
+                )
                 if label == "abort":
                     print("operator abort: session stopped (every labelled episode is on disk)")
                     break
@@ -3474,7 +3403,7 @@ def evaluate(args, robot, limits):
         ckpt = session_dir(args) / "checkpoint.pt"
         if args.eval_policy == "finetuned":  # (validate_args checked that there is one)
             load_session_checkpoint(ckpt, args.task, learner)
-        agent = Agent(args, base, learner, args.seed + 10000)  # its own noises: evaluation episodes
+        policy_fn = make_policy(args, base, learner, args.seed + 10000)  # its own noises: evaluation episodes
         out = session_dir(args) / f"eval_{args.eval_policy}_{int(time.time())}"
         store, streak = EpisodeStore(out / "episodes"), []
         mode = "max_q_min" if args.eval_policy == "finetuned" else "base"
@@ -3484,7 +3413,7 @@ def evaluate(args, robot, limits):
             for p in table:
                 while len(table[p]) < args.eval_trials_per_position:
                     meta = dict(kind="eval", position=p)
-                    ep, label = labelled_episode(robot, limits, agent, mode, store, meta, args, streak)
+                    ep, label = labelled_episode(robot, limits, policy_fn, mode, store, meta, args, streak)
                     if label == "abort":
                         raise KeyboardInterrupt
                     if label in ("success", "failure"):
@@ -3503,8 +3432,7 @@ def evaluate(args, robot, limits):
 
 
 def teleop(args, robot, limits, leader=None):
-    """Leader-follower demonstrations -> episodes on disk -> robomimic HDF5 for bc_pretrain.py. Only
-    --backend real opens the leader arm; fake and sim follow a scripted leader."""
+    """Leader-follower demos -> robomimic HDF5 for bc_pretrain.py (fake and sim: a scripted leader)."""
     env_name, horizon, _, _ = task_settings(args)
     if leader is None and robot.backend == "real":
         leader = I2RTLeader(args.leader_channel, robot.clock)
@@ -3636,8 +3564,7 @@ def _creatable(flag, path, is_dir):
 
 
 def validate_args(args):
-    """Every field of Args, before any robot, file or network is touched: an ArgumentError names the
-    flag and what is accepted. What a mode reads must be readable, what it writes creatable."""
+    """Every field of Args, before anything is touched; what a mode reads must be readable, writes creatable."""
     a = args
     for fields, test, message in RULES:
         for name in fields:

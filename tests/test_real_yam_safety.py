@@ -242,7 +242,7 @@ def test_labelled_episode_of_a_faulty_arm_is_stored_aborted_and_streaks_stop(toy
     corrupt_reads(robot.arm, set(range(40, 10_000)), np.nan)  # the start ramp reads once, then 39 good reads
     store = yr.EpisodeStore(tmp_path / "episodes")
     args = yr.Args(task="yam_bottle_pick_place", horizon=64, control_hz=10.0, base_action_cache=False)
-    agent = SimpleNamespace(args=args, policy_fn=lambda mode, record, k: steady_policy()[0])
+    agent = lambda mode, record, k: steady_policy()[0]  # noqa: E731
     streak = []
     ep, label = yr.labelled_episode(robot, limits, agent, "base", store, {"position": 1}, args, streak)
     assert label == "aborted" and ep["status"] == "aborted_nonfinite_measurement" and len(streak) == 1
@@ -253,7 +253,7 @@ def test_labelled_episode_of_a_faulty_arm_is_stored_aborted_and_streaks_stop(toy
     # a NaN policy: every episode ends aborted; a good one resets the count, the third in a row stops
     robot = fake_robot(toy_xml, labels=["success"])
     nan_chunk = (np.full((8, 7), np.nan, np.float32),) * 2
-    nan_agent = SimpleNamespace(args=args, policy_fn=lambda mode, record, k: lambda obs: nan_chunk)
+    nan_agent = lambda mode, record, k: lambda obs: nan_chunk  # noqa: E731
     streak = []
     for who in (nan_agent, nan_agent, agent, nan_agent, nan_agent):
         ep, label = yr.labelled_episode(robot, limits, who, "base", store, {"position": 1}, args, streak)
