@@ -4,13 +4,8 @@ Leader-follower teleoperation into a robomimic-format dataset (for bc_pretrain.p
 with a human who labels every episode, then a per-position evaluation. `--backend sim` (MuJoCo) and
 `--backend fake` (numpy arm, synthetic frames: the tests) run the same loop without hardware. The HiRE,
 DICE-RL and base-policy blocks are byte-identical to the simulated scripts' (tests/test_shared_blocks.py).
-Setup, keys, schedule, safety limits and our departures from the paper: docs/real_robot.md.
-
-    python real_yam.py --mode check --backend real --camera-serials 123 456          # read-only checks
-    python real_yam.py --mode teleop-record --backend real --num-demos 20             # -> data/{task}.hdf5
-    python bc_pretrain.py --task yam_bottle_pick_place                                 # base policy
-    python real_yam.py --mode finetune --backend real                                  # warm-up + rounds
-    python real_yam.py --mode evaluate --backend real                                  # per-position table
+Setup, commands (check, teleop-record, bc_pretrain.py, finetune, evaluate), keys, schedule, safety limits and
+our departures from the paper: docs/real_robot.md.
 """
 
 import atexit
@@ -135,8 +130,7 @@ class Args:
     encoder_batch: int = 64  # frames per encoder forward pass
 
 
-# The real-robot tasks; bc_pretrain.py's REAL_TASKS (ENV SETUP block) holds the same rows (a test checks).
-# (env name, horizon in control steps, cameras (first = base), image size)
+# (env name, horizon in control steps, cameras (first = base), image size): bc_pretrain.py's REAL_TASKS too
 YAM_TASKS = {
     "yam_bottle_pick_place": ("YAM_BottlePickPlace", 400, ("base", "wrist"), 96),
     "yam_towers_of_hanoi": ("YAM_TowersOfHanoi", 800, ("base", "wrist"), 96),
@@ -161,8 +155,7 @@ class HardwareError(RuntimeError):
     """A device (CAN interface, RealSense camera) could not be opened or is faulty."""
 
 
-# Headless rendering for --backend sim (EGL; Mesa on CPU machines). MuJoCo picks its GL backend when it is
-# imported, so the default is set first; an explicit MUJOCO_GL wins.
+# Headless rendering for --backend sim; MuJoCo picks its GL backend on import (an explicit MUJOCO_GL wins)
 os.environ.setdefault("MUJOCO_GL", "egl")
 import mujoco  # noqa: E402
 
@@ -180,7 +173,6 @@ YAM_HOME = (0.0, 0.8, 0.8, 0.0, 0.0, 0.0, 1.0)
 YAM_REST = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0)
 YAM_EE_SITE = "grasp_site"  # tool centre between the finger tips (linear_4310.xml)
 CAMERAS = ("base", "wrist")
-ACTION_DIM = 7
 PROPRIO_DIM = 9
 PROPRIO_KEYS = ("robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos")  # the simulated tasks' 3 + 4 + 2
 # Actions: a[:6] * max_joint_step = joint delta (rad) per control step, a[6] = +1 closes (robosuite's sign),
@@ -867,16 +859,12 @@ class Robot:
     image_size: int = 96
     backend: str = "fake"
 
-    def connect(self):
-        """The arm, then the cameras; if one fails, what was connected is disconnected before the error."""
-        done = []
-        try:
+    def connect(self):  # the arm, then the cameras; a failure disconnects what was connected
+        with contextlib.ExitStack() as undo:
             for part in (self.arm, *self.cameras.values()):
                 part.connect()
-                done.append(part)
-        except BaseException:
-            call_all([part.disconnect for part in reversed(done)])
-            raise
+                undo.callback(part.disconnect)
+            undo.pop_all()
 
     def disconnect(self):  # each part even if another fails; idempotent
         call_all([*(c.disconnect for c in self.cameras.values()), self.arm.disconnect, self.labeller.close])
@@ -3278,53 +3266,31 @@ def sample_closed_batch(online_replay, expert_replay, share, args, rng):
 
 # ---------------------------------------------------------------- modes
 def make_robot(args, clock=time):
+    """The backend's Robot and the run's limits (the toy arm's default box centred on its home); when episodes
+    start at YAM_HOME, its tool centre must lie in the box, or every one would be refused."""
     a, (_, _, cameras, size) = args, task_settings(args)
     labels = a.scripted_labels.split(",") if a.scripted_labels else None
     hw = dict(camera_serials=a.camera_serials, can_channel=a.can_channel)
     robot = make_backend(a.backend, cameras, size, a.seed, a.robot_xml, labels, a.control_hz, clock, **hw)
-    try:
-        return robot, robot_limits(robot, args)
+    try:  # a sim backend may already hold a renderer / i2rt's simulated robot
+        lo, hi, home = a.workspace_lo, a.workspace_hi, robot.kinematics.ee_pos(np.array(YAM_HOME))
+        if Path(robot.kinematics.xml_path).name.startswith("real_yam_toy_arm"):
+            lo, hi = (
+                lo or tuple((home - 0.25).round(3).tolist()),
+                hi or tuple((home + 0.25).round(3).tolist()),
+            )
+        box = {k: v for k, v in (("workspace_lo", lo), ("workspace_hi", hi)) if v is not None}
+        limits = SafetyLimits(max_joint_step=a.max_joint_step, **box)
+        at_home = a.mode != "check" and (a.mode != "teleop-record" or robot.backend != "real")
+        if at_home and not in_workspace(home, limits):
+            raise ArgumentError(
+                f"the start pose's tool centre {np.round(home, 3).tolist()} is outside the workspace box "
+                f"{list(limits.workspace_lo)}..{list(limits.workspace_hi)}: widen --workspace-lo / --workspace-hi"
+            )
     except BaseException:
-        robot.disconnect()  # a sim backend may already hold a renderer / i2rt's simulated robot
+        robot.disconnect()
         raise
-
-
-def robot_limits(robot, args):
-    """The run's limits (the toy arm's default box centred on its home); the start pose must lie inside."""
-    lo, hi = args.workspace_lo, args.workspace_hi
-    home = robot.kinematics.ee_pos(np.array(YAM_HOME))
-    if Path(robot.kinematics.xml_path).name.startswith("real_yam_toy_arm"):
-        lo, hi = lo or tuple((home - 0.25).round(3).tolist()), hi or tuple((home + 0.25).round(3).tolist())
-    box = {k: v for k, v in (("workspace_lo", lo), ("workspace_hi", hi)) if v is not None}
-    limits = SafetyLimits(max_joint_step=args.max_joint_step, **box)
-    at_home = args.mode != "check" and (args.mode != "teleop-record" or robot.backend != "real")
-    if at_home and not in_workspace(home, limits):
-        raise ArgumentError(
-            f"the start pose's tool centre {np.round(home, 3).tolist()} is outside the workspace box "
-            f"{list(limits.workspace_lo)}..{list(limits.workspace_hi)}: widen --workspace-lo / --workspace-hi"
-        )
-    return limits
-
-
-def make_writer(args, run_name):  # TensorBoard, synced to W&B with --track
-    from torch.utils.tensorboard import SummaryWriter
-
-    if args.track and importlib.util.find_spec("wandb") is None:
-        print("--track: wandb is not installed; logging to TensorBoard only")
-    elif args.track:
-        import wandb
-
-        wandb.init(project=args.wandb_project_name, name=run_name, config=vars(args), sync_tensorboard=True)
-    writer = SummaryWriter(f"runs/{run_name}")
-    table = "\n".join(f"|{k}|{v}|" for k, v in vars(args).items())
-    writer.add_text("hyperparameters", f"|param|value|\n|-|-|\n{table}")
-    return writer
-
-
-def close_writer(writer):  # TensorBoard's thread, then W&B's run (its service process) if --track started one
-    writer.close()
-    if getattr(sys.modules.get("wandb"), "run", None) is not None:
-        sys.modules["wandb"].finish()
+    return robot, limits
 
 
 def labelled_episode(robot, limits, policy_fn, mode, store, meta, args, streak):
@@ -3356,11 +3322,24 @@ def labelled_episode(robot, limits, policy_fn, mode, store, meta, args, streak):
 
 def finetune(args, robot, limits):
     """The paper's schedule: warm-up episodes, then rounds of training and new episodes; resumable."""
+    from torch.utils.tensorboard import SummaryWriter
+
     writer, streak = None, []
     try:  # from here on the robot is disconnected (sim resources freed) whatever happens
         base, base_ckpt = load_base(args)
         sess = Session(args, base, base_ckpt)
-        writer = make_writer(args, f"{args.task}__{args.exp_name}__{args.seed}__{int(time.time())}")
+        run_name = f"{args.task}__{args.exp_name}__{args.seed}__{int(time.time())}"
+        if args.track and importlib.util.find_spec("wandb") is None:
+            print("--track: wandb is not installed; logging to TensorBoard only")
+        elif args.track:
+            import wandb
+
+            wandb.init(
+                project=args.wandb_project_name, name=run_name, config=vars(args), sync_tensorboard=True
+            )
+        writer = SummaryWriter(f"runs/{run_name}")
+        table = "\n".join(f"|{k}|{v}|" for k, v in vars(args).items())
+        writer.add_text("hyperparameters", f"|param|value|\n|-|-|\n{table}")
         print(
             f"session {sess.dir}: {sess.train_episodes} training episodes, {sess.steps} steps, "
             f"{sess.num_demos} demos, B+ {len(sess.hire.pos_buffer)}, B- {len(sess.hire.neg_buffer)}"
@@ -3390,8 +3369,10 @@ def finetune(args, robot, limits):
             else:
                 print(f"done: {sess.steps} steps, {sess.train_episodes} training episodes -> {sess.dir}")
                 break
-    finally:
-        call_all([robot.disconnect] + ([lambda: close_writer(writer)] if writer is not None else []))
+    finally:  # the robot, TensorBoard's thread, W&B's run (its service process)
+        wandb = sys.modules.get("wandb")
+        finish = [wandb.finish] if getattr(wandb, "run", None) is not None else []
+        call_all([robot.disconnect] + ([writer.close] if writer is not None else []) + finish)
     return sess
 
 
@@ -3491,8 +3472,7 @@ def _readable(path):
     return path is None or (Path(path).is_file() and os.access(path, os.R_OK))  # as the run opens it (no ~)
 
 
-# Every field of Args: (fields, test(value, args) -> ok, message: a template of {flag}, {v}, {a} or a
-# function (value, args) -> str). SafetyLimits' own rules (the step, the box) run after these.
+# Every field of Args: (fields, test(value, args) -> ok, message: a {flag} {v} {a} template or (v, a) -> str)
 RULES = [
     # numpy's Generator needs seed >= 0; evaluation adds 10000; 32 bits are plenty
     (("seed",), *_number(0, 2**32 - 1 - 10000, integer=True)),
@@ -3515,8 +3495,6 @@ RULES = [
     (("control_hz",), *_number(*CONTROL_HZ_RANGE, why=" Hz (the driver's loop runs at ~250 Hz)")),
     (("horizon",), *_number(CHUNK, MAX_HORIZON, integer=True, why=" control steps (one chunk is 8)")),
     (("image_size",), *_number(16, 480, integer=True, why=" px (the cameras stream 640x480)")),
-    # the joint speed is max_joint_step * control_hz: 1 rad/s is ~0.5 m/s at the tool of the ~0.5 m arm,
-    # the most we let a learning policy move next to people (a bad step itself: SafetyLimits' message)
     (("max_joint_step",), lambda v, a: not 0 < v <= MAX_JOINT_STEP_CAP or v * a.control_hz <= MAX_JOINT_SPEED + 1e-12,
      lambda v, a: f"--max-joint-step {v} at --control-hz {a.control_hz} is {v * a.control_hz:.3g} rad/s, above "
      f"the {MAX_JOINT_SPEED} rad/s cap: use --max-joint-step <= {MAX_JOINT_SPEED / a.control_hz:.4g}"),
@@ -3572,7 +3550,7 @@ def validate_args(args):
                 raise ArgumentError(
                     message(v, a) if callable(message) else message.format(flag=_flag(name), v=v, a=a)
                 )
-    # the step and the box; with one corner given, robot_limits checks the box it makes with the default
+    # the step and the box; with one corner given, make_robot checks the box it makes with the default
     box = {k: v for k in ("workspace_lo", "workspace_hi") if (v := getattr(a, k)) is not None}
     for k, v in box.items():
         workspace_corner(_flag(k), v)
