@@ -15,6 +15,7 @@ import errno
 import hashlib
 import importlib.util
 import io
+import itertools
 import json
 import math
 import os
@@ -298,13 +299,10 @@ class SafetyLimits:
     max_joint_step: float = 0.05  # max |dq| per joint per control step (rad); the driver has no such limit
     gripper_lo: float = GRIPPER_CLOSED
     gripper_hi: float = GRIPPER_OPEN
-    # tool-centre box (m, base frame): in front of the base, 1 cm above the table top; measure it per setup
-    workspace_lo: tuple = (0.15, -0.35, 0.01)
-    workspace_hi: tuple = (0.60, 0.35, 0.50)
-    # stale-sample ages (s): RealSense latency is 60-130 ms plus a 33 ms frame period; the driver loop runs
-    # at 250 Hz and its motors damp after 400 ms
-    max_frame_age_s: float = 0.25
-    max_joint_age_s: float = 0.1
+    workspace_lo: tuple = (0.15, -0.35, 0.01)  # tool-centre box (m, base frame), 1 cm above the table
+    workspace_hi: tuple = (0.60, 0.35, 0.50)  # (measure it per setup)
+    max_frame_age_s: float = 0.25  # RealSense latency is 60-130 ms plus a 33 ms frame period
+    max_joint_age_s: float = 0.1  # the driver loop runs at 250 Hz; its motors damp after 400 ms
 
     def __post_init__(self):
         step = self.max_joint_step
@@ -600,8 +598,7 @@ class I2RTArm(Device):
         self.robot.move_joints(check_command(q7), time_interval_s=duration_s)
 
     def disconnect(self, rest=YAM_REST, duration_s=4.0):
-        """Ramp to rest (not from an unusable joint state), then close the driver: its non-daemon loop thread
-        would keep the process alive."""
+        """Ramp to rest (not from a non-finite state), then close the driver (its thread holds the process)."""
         if self.robot is None:
             return
         try:
@@ -678,14 +675,8 @@ class RealSenseCamera:
     """One RealSense colour stream; a thread keeps only the latest frame, so read() never blocks or lags."""
 
     def __init__(self, serial, image_size):
-        self.serial, self.size, self.pipe, self.thread, self.latest = (
-            serial,
-            int(image_size),
-            None,
-            None,
-            None,
-        )
-        self.lock, self.stop = threading.Lock(), threading.Event()
+        self.serial, self.size, self.stop = serial, int(image_size), threading.Event()
+        self.pipe = self.thread = self.latest = None  # latest: (frame, stamp), swapped whole (atomic)
 
     def connect(self):
         import pyrealsense2 as rs
@@ -711,17 +702,13 @@ class RealSenseCamera:
             if not color:
                 continue
             img = np.asanyarray(color.get_data()).copy()
-            # global_time is the host clock (ms) at capture, so the age includes the camera latency; other
-            # domains are device clocks: fall back to the arrival time (the age then underestimates)
+            # global_time: the host clock at capture (the age includes the latency); else the arrival time
             host_clock = color.get_frame_timestamp_domain() == self.rs.timestamp_domain.global_time
             t = color.get_timestamp() / 1000.0 if host_clock else time.time()
-            with self.lock:
-                self.latest = (img, t)
+            self.latest = (img, t)
 
     def read(self):  # stamp -inf before the first frame
-        with self.lock:
-            latest = self.latest
-        if latest is None:
+        if (latest := self.latest) is None:
             return np.zeros((self.size, self.size, 3), np.uint8), -math.inf
         return center_crop_resize(latest[0], self.size), latest[1]
 
@@ -3145,8 +3132,7 @@ class Session:
         self.expert, self.num_demos = load_expert_replay(dataset, args.task, base, *task_settings(args)[2:])
         self.k_cache = args.num_candidates if args.base_action_cache else 0
         torch.manual_seed(args.seed)
-        self.rng = np.random.default_rng(args.seed)
-        self.gen = torch.Generator().manual_seed(args.seed)
+        self.rng, self.gen = np.random.default_rng(args.seed), torch.Generator().manual_seed(args.seed)
         if self.k_cache:  # the demo states' base-action cache, once: pi_b(s, z) for K noises each
             rep, k = self.expert, self.k_cache
             rep.cache_k, rep.base = k, np.zeros((rep.capacity, 1, k, NOISE_DIM), np.float16)
@@ -3224,10 +3210,7 @@ def load_session_checkpoint(path, task, learner):
     """A session's checkpoint.pt into `learner` -> its dict, or a CheckpointError."""
     try:
         state = torch.load(path, map_location="cpu", weights_only=False)
-        saved_task = state["meta"]["task"]
-        missing = [k for k in ("learner", "steps", "rng", "gen") if k not in state]  # what a resume reads
-        if missing:
-            raise KeyError(f"no {missing}")
+        saved_task, _ = state["meta"]["task"], [state[k] for k in ("learner", "steps", "rng", "gen")]
     except Exception as e:  # unpickling, truncation and missing keys: one message
         raise CheckpointError(
             f"{path} is not a real_yam.py session checkpoint ({type(e).__name__}: {e}); move it away to "
@@ -3591,12 +3574,9 @@ def parse_args(argv=None):
         with contextlib.redirect_stderr(captured):
             return tyro.cli(Args, args=argv)
     except SystemExit as e:
-        text, body = captured.getvalue(), []
-        for line in text.splitlines()[1:]:  # the first section of tyro's box: the message; then help text
-            inner = line.strip().strip("│╰╯").strip()
-            if not inner or inner.startswith("─"):
-                break
-            body.append(inner)
+        text = captured.getvalue()  # the first section of tyro's box is the message, then help text
+        inner = (line.strip().strip("│╰╯").strip() for line in text.splitlines()[1:])
+        body = list(itertools.takewhile(lambda x: x and not x.startswith("─"), inner))
         if e.code in (0, None) or not body:  # help, or a layout we do not know: tyro's own output
             sys.stderr.write(text)
             raise
