@@ -142,16 +142,13 @@ stayed at 0 % success at lr 1e-4 (the paper's, meant for 100k+ steps) for 3000-5
 
 
 # ==== ENV SETUP ====
-# Every script of this project builds its environments with this block (kept byte-identical by
-# tests/test_shared_blocks.py). A robosuite task becomes a gymnasium env with 7-D OSC_POSE delta actions in
-# [-1, 1] (robosuite's OSC_POSE: 0.05 m and 0.5 rad per step at full scale, world frame; gripper +1 closes)
-# and observations {"rgb": (n_cam, H, W, 3) uint8 upright, "proprio": (9,) float32} with proprio =
-# eef_pos (3) + eef_quat (4, xyzw) + gripper_qpos (2). Episodes end at the first success (terminated) or at
-# the task's horizon (truncated: never bootstrap through it as if it were a terminal state).
-#
-# Rendering dominates the cost of everything on a CPU (~20-100 ms per two-camera frame vs ~6 ms of physics),
-# so frames are rendered only when observed: `chunk=k` executes k actions per `step` (the policy acts in
-# chunks of T_a = 8, paper Sec. 3) and renders once at the end; `step(action, render=False)` skips it.
+# Every script builds its environments with this block (byte-identical copies: tests/test_shared_blocks.py).
+# A robosuite task as a gymnasium env: 7-D OSC_POSE delta actions in [-1, 1] (0.05 m and 0.5 rad per step at
+# full scale, world frame; gripper +1 closes), observations {"rgb": (n_cam, H, W, 3) uint8 upright, "proprio":
+# (9,) float32 = eef_pos (3) + eef_quat (4, xyzw) + gripper_qpos (2)}. Episodes end at the first success
+# (terminated) or at the task's horizon (truncated: never bootstrap through it as if it were terminal).
+# Rendering dominates the cost on a CPU (~20-100 ms per two-camera frame vs ~6 ms of physics): `chunk=k`
+# executes k actions per `step` (T_a = 8, paper Sec. 3) and renders once, at the end (never: render=False).
 PROPRIO_KEYS = ("robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos")
 PROPRIO_DIM = 9
 CONTROLLER_STATE = ("initial_joint", "initial_ee_pos", "initial_ee_ori_mat")  # set at reset, used every step
@@ -159,16 +156,11 @@ CONTROLLER_STATE = ("initial_joint", "initial_ee_pos", "initial_ee_ori_mat")  # 
 
 @dataclass(frozen=True)
 class TaskSpec:
-    env_name: str
-    """robosuite environment class name"""
-    horizon: int
-    """episode length in env steps (paper Table 4)"""
-    cameras: tuple[str, ...]
-    """cameras the policy and the reward observe (first = base camera)"""
-    image_size: int
-    """default policy image size (square)"""
-    state_dim: int
-    """size of `env.sim.get_state().flatten()` = [time, qpos, qvel]"""
+    env_name: str  # robosuite environment class
+    horizon: int  # episode length in env steps (paper Table 4)
+    cameras: tuple[str, ...]  # what the policy and the reward observe, base camera first
+    image_size: int  # default policy image size (square)
+    state_dim: int  # size of `env.sim.get_state().flatten()` = [time, qpos, qvel]
 
 
 TASK_CAMERAS = ("agentview", "robot0_eye_in_hand")
@@ -191,15 +183,9 @@ REAL_TASKS = {
     "yam_bottle_pick_place": TaskSpec("YAM_BottlePickPlace", 400, ("base", "wrist"), 96, 0),
     "yam_towers_of_hanoi": TaskSpec("YAM_TowersOfHanoi", 800, ("base", "wrist"), 96, 0),
 }
-MIMICGEN_MODULES = (
-    "stack",
-    "three_piece_assembly",
-    "threading",
-)  # mimicgen.envs.robosuite.* define the classes
 
 
 def get_task(task):
-    """The registry entry of `task` (simulated or real), or a one-line error listing the known ids."""
     if task not in TASKS and task not in REAL_TASKS:
         raise ValueError(f"unknown task {task!r}; choose one of: {', '.join([*TASKS, *REAL_TASKS])}")
     return TASKS.get(task) or REAL_TASKS[task]
@@ -207,91 +193,67 @@ def get_task(task):
 
 def register_task_env(task):
     """Make the task's class known to robosuite before robosuite.make: robosuite's own, else NVlabs
-    MimicGen's (imported), else this project's robosuite_tasks.py beside the script; a one-line error when
-    neither is there."""
+    MimicGen's, else this project's robosuite_tasks.py beside the script; a one-line error when neither is."""
     from robosuite.environments.base import REGISTERED_ENVS
 
     name = get_task(task).env_name
-    for module in MIMICGEN_MODULES:
+    for module in ("stack", "three_piece_assembly", "threading", None):  # MimicGen's modules, then ours
         if name in REGISTERED_ENVS:
             return
-        try:
-            importlib.import_module(f"mimicgen.envs.robosuite.{module}")
-        except ImportError:  # not installed, or PyPI's unrelated `mimicgen`
-            break
+        with contextlib.suppress(ImportError):  # not installed, or PyPI's unrelated `mimicgen`
+            importlib.import_module(f"mimicgen.envs.robosuite.{module}" if module else "robosuite_tasks")
     if name not in REGISTERED_ENVS:
-        try:
-            importlib.import_module("robosuite_tasks")
-        except ImportError:
-            raise ValueError(
-                f"--task {task} needs MimicGen's {name}: install NVlabs MimicGen, or copy robosuite_tasks.py "
-                "from this project beside the script"
-            ) from None
+        raise ValueError(
+            f"--task {task} needs MimicGen's {name}: install NVlabs MimicGen, or copy robosuite_tasks.py "
+            "from this project beside the script"
+        )
 
 
 def task_stages(env):
     """The sub-goals of a task that hold in the robosuite env's current state, in task order, then success.
-
     Built only from robosuite's `_check_grasp` and hooks that NVlabs MimicGen's classes share with
-    robosuite_tasks.py (`_check_cubeA_stacked`, `_get_partial_task_metrics`, `_check_frame_assembled`), so it
-    reads either. A task without known stages reports success alone."""
+    robosuite_tasks.py, so it reads either. A task without known stages reports success alone."""
 
     def grasp(obj):
-        return bool(env._check_grasp(gripper=env.robots[0].gripper, object_geoms=obj))
+        return env._check_grasp(gripper=env.robots[0].gripper, object_geoms=obj)
 
-    name = type(env).__name__
+    name, stages = type(env).__name__, {}
     if name.startswith("StackThree"):
-        stages = {
-            "grasp_A": grasp(env.cubeA),
-            "A_on_B": bool(env._check_cubeA_stacked()),
-            "grasp_C": grasp(env.cubeC),
-        }
+        stages = dict(grasp_A=grasp(env.cubeA), A_on_B=env._check_cubeA_stacked(), grasp_C=grasp(env.cubeC))
     elif name.startswith("ThreePieceAssembly"):
-        metrics = env._get_partial_task_metrics()
-        stages = {
-            "grasp_piece_1": grasp(env.piece_1),
-            "piece_1_in": bool(metrics["first_piece_assembled"]),
-            "grasp_piece_2": grasp(env.piece_2),
-        }
+        stages = dict(grasp_piece_1=grasp(env.piece_1), grasp_piece_2=grasp(env.piece_2))
+        stages = dict(stages, piece_1_in=env._get_partial_task_metrics()["first_piece_assembled"])
     elif name.startswith("Threading"):
         stages = {"grasp_needle": grasp(env.needle)}
     elif name == "Lift":
         stages = {"grasp_cube": grasp(env.cube)}
     elif name == "ToolHang":
-        stages = {"frame_assembled": bool(env._check_frame_assembled())}
-    else:
-        stages = {}
-    return {**stages, "success": bool(env._check_success())}
+        stages = {"frame_assembled": env._check_frame_assembled()}
+    return {k: bool(v) for k, v in {**stages, "success": env._check_success()}.items()}
 
 
 def fast_render_xml(xml):
     """Cheaper rendering of a MuJoCo model: no multisample anti-aliasing, no reflections, 1024 shadow maps.
-
-    Images differ from default rendering, so the setting is stored with every image dataset and checkpoint.
-    Idempotent, so it can be applied to model XMLs stored in datasets made either way.
-    """
+    Images differ from default rendering, so the setting is stored with every image dataset and checkpoint;
+    idempotent, so it applies to model XMLs stored in datasets made either way."""
     import xml.etree.ElementTree as ET
 
-    root = ET.fromstring(xml)
-    visual = root.find("visual")
-    if visual is None:
-        visual = ET.SubElement(root, "visual")
-    quality = visual.find("quality")
-    if quality is None:
-        quality = ET.SubElement(visual, "quality")
-    quality.set("offsamples", "0")
-    quality.set("shadowsize", "1024")
+    node = root = ET.fromstring(xml)
+    for tag in ("visual", "quality"):  # found or added
+        node = node.find(tag) if node.find(tag) is not None else ET.SubElement(node, tag)
+    node.attrib.update(offsamples="0", shadowsize="1024")
     for material in root.iter("material"):
         material.set("reflectance", "0")
     return ET.tostring(root, encoding="unicode")
 
 
 class RobosuiteEnv(gym.Env):
-    """A task of TASKS as a gymnasium env (images + proprio, sparse success reward).
-
-    The simulator is created here, so vector-env workers each build their own (an OpenGL context created
-    before fork crashes the children). `cameras=()` gives a physics-only env (no render context).
-    """
+    """A task of TASKS as a gymnasium env (images + proprio, sparse success reward). The simulator is built
+    here, so vector-env workers each build their own (an OpenGL context created before fork crashes the
+    children); `cameras=()` is physics only (no render context). `video_camera` adds info["video"] (a frame
+    per step); `track_stages` info["stages"], the sub-goals (task_stages) held at any step of the episode:
+    partial progress, visible where full success is rare; `step_obs` every step's frame and proprio
+    (rgb_steps, proprio_steps: --chunk-starts every-step). `policy_env`: a base policy's env_side()."""
 
     def __init__(
         self,
@@ -308,29 +270,18 @@ class RobosuiteEnv(gym.Env):
         os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering on CPU (Mesa) and GPU machines
         import robosuite
 
-        self.spec_ = get_task(task)
+        self.task, self.spec_ = task, get_task(task)
         register_task_env(task)
-        self.task, self.fast_render, self.chunk = task, bool(fast_render), int(chunk)
-        self.step_obs = bool(step_obs)  # every step's frame and proprio too (--chunk-starts every-step)
         self.cameras = tuple(self.spec_.cameras if cameras is None else cameras)
-        self.image_size = int(image_size or self.spec_.image_size)
-        self.video_camera = video_camera
-        self.horizon = self.spec_.horizon
-        # evaluation envs record which sub-goals (task_stages) held at any step of the episode: partial
-        # progress of a multi-stage task, visible where full success is rare
-        self.track_stages, self.reached = bool(track_stages), {}
-        self.env_kwargs = dict(
-            robots="Panda",
-            controller_configs=robosuite.load_controller_config(default_controller="OSC_POSE"),
-            has_renderer=False,
-            has_offscreen_renderer=False,  # switched on below, so only one render context is ever made
-            use_camera_obs=False,  # we render ourselves, only the frames that are observed
-            use_object_obs=True,
-            control_freq=20,
-            horizon=self.horizon,
-            ignore_done=True,  # the wrapper owns episode ends
-            reward_shaping=False,
-        )
+        self.image_size, self.fast_render = int(image_size or self.spec_.image_size), bool(fast_render)
+        self.chunk, self.video_camera, self.horizon, self.t = int(chunk), video_camera, self.spec_.horizon, 0
+        self.track_stages, self.step_obs, self.reached = bool(track_stages), bool(step_obs), {}
+        # no camera observations (frames are rendered here, only those observed, in the one render context
+        # switched on below) and no episode ends (this wrapper owns them)
+        osc = robosuite.load_controller_config(default_controller="OSC_POSE")
+        self.env_kwargs = dict(robots="Panda", controller_configs=osc, use_object_obs=True)
+        self.env_kwargs.update(has_renderer=False, control_freq=20, horizon=self.horizon, ignore_done=True)
+        self.env_kwargs.update(has_offscreen_renderer=False, use_camera_obs=False, reward_shaping=False)
         # robosuite draws some model parameters when it builds the model (Lift's cube size): draw them from
         # a fixed seed so that every env of a task, in every process, simulates the same objects
         rng_state = np.random.get_state()
@@ -342,43 +293,36 @@ class RobosuiteEnv(gym.Env):
         self.env.reset()  # the one hard reset (new model, render context: seconds on a CPU) ...
         self.env.hard_reset = False  # ... then soft resets (~0.03 s), so every seeded reset draws alike
         np.random.set_state(rng_state)
-        n = self.image_size
-        spaces = {
-            "rgb": gym.spaces.Box(0, 255, (len(self.cameras), n, n, 3), np.uint8),
-            "proprio": gym.spaces.Box(-np.inf, np.inf, (PROPRIO_DIM,), np.float32),
-        }
+        rgb = gym.spaces.Box(0, 255, (len(self.cameras), self.image_size, self.image_size, 3), np.uint8)
+        spaces = dict(rgb=rgb, proprio=gym.spaces.Box(-np.inf, np.inf, (PROPRIO_DIM,), np.float32))
         if self.step_obs:  # after each action of a chunk; padded with the last frame after an episode's end
-            spaces["rgb_steps"] = gym.spaces.Box(0, 255, (self.chunk, len(self.cameras), n, n, 3), np.uint8)
+            spaces["rgb_steps"] = gym.spaces.Box(0, 255, (self.chunk, *rgb.shape), np.uint8)
             spaces["proprio_steps"] = gym.spaces.Box(-np.inf, np.inf, (self.chunk, PROPRIO_DIM), np.float32)
         self.observation_space = gym.spaces.Dict(spaces)
-        shape = (7,) if self.chunk == 1 else (self.chunk, 7)
-        self.action_space = gym.spaces.Box(-1.0, 1.0, shape, np.float32)
-        self.t = 0
+        self.action_space = gym.spaces.Box(-1, 1, (7,) if self.chunk == 1 else (self.chunk, 7), np.float32)
         # the base policy's actions are min-max normalised (BasePolicy.env_side): de-normalised in step
         self.policy_env = dict(policy_env or {})
         self.action_min = np.asarray(self.policy_env.get("action_min", -1.0), np.float64)
         self.action_max = np.asarray(self.policy_env.get("action_max", 1.0), np.float64)
         model = self.env.sim.model  # cameras moved as the release's tool_hang XML does, on the loaded model
         for name, cam in (self.policy_env.get("camera_overrides") or {}).items():
-            i = model.camera_name2id(name)
-            model.cam_pos[i] = cam["pos"]
-            model.cam_quat[i] = np.asarray(cam["quat"], np.float64) / np.linalg.norm(cam["quat"])  # as MuJoCo
-            if "fovy" in cam:
-                model.cam_fovy[i] = cam["fovy"]
+            i, quat = model.camera_name2id(name), np.asarray(cam["quat"], np.float64)
+            model.cam_pos[i], model.cam_quat[i] = (
+                cam["pos"],
+                quat / np.linalg.norm(quat),
+            )  # normalised as MuJoCo
+            model.cam_fovy[i] = cam.get("fovy", model.cam_fovy[i])
 
-    # -- observations
-    def render_images(self, cameras=None, size=None):
+    def render_images(self, cameras=None):
         """(n_cam, H, W, 3) uint8, upright (MuJoCo renders upside down; robomimic stores img[::-1])."""
-        size = size or self.image_size
-        cams = self.cameras if cameras is None else cameras
+        size, cams = self.image_size, self.cameras if cameras is None else cameras
         context = getattr(self.env.sim, "_render_context_offscreen", None)
         if cams and context is not None:  # robosuite renders into whichever GL context is current: with two
             context.gl_ctx.make_current()  # envs in one process (1 train + 1 eval env), closing one unbinds ours
         frames = [self.env.sim.render(camera_name=c, width=size, height=size)[::-1] for c in cams]
         return np.stack(frames) if frames else np.zeros((0, size, size, 3), np.uint8)
 
-    def robot_obs(self):
-        """robosuite's observation dict (proprio and object state; no images)."""
+    def robot_obs(self):  # robosuite's observation dict: proprio and object state, no images
         return self.env._get_observations(force_update=True)
 
     def observe(self, render=True, robot_obs=None):
@@ -386,42 +330,35 @@ class RobosuiteEnv(gym.Env):
         proprio = np.concatenate([robot_obs[k] for k in PROPRIO_KEYS]).astype(np.float32)
         return {"rgb": self.render_images() if render else None, "proprio": proprio}
 
-    # -- gymnasium API
+    def with_steps(self, steps):  # padded with the last after an episode's end: vector envs stack them
+        steps = steps + steps[-1:] * (self.chunk - len(steps))
+        return dict(steps[-1], **{f"{k}_steps": np.stack([o[k] for o in steps]) for k in ("rgb", "proprio")})
+
     def reset(self, seed=None, options=None):
         """options={"render": False} skips the first frame (a caller that renders by replay later)."""
         if seed is not None:
             np.random.seed(seed)  # robosuite draws placements and joint noise from numpy's global RNG
         super().reset(seed=seed)
         self.env.reset()
-        self.t = 0
-        if self.track_stages:
-            self.reached = task_stages(self.env)
+        self.t, self.reached = 0, task_stages(self.env) if self.track_stages else {}
         obs = self.observe(render=(options or {}).get("render", True))
-        if self.step_obs:
-            obs.update(
-                rgb_steps=np.stack([obs["rgb"]] * self.chunk),
-                proprio_steps=np.stack([obs["proprio"]] * self.chunk),
-            )
-        return obs, {"success": False}
+        return self.with_steps([obs]) if self.step_obs else obs, {"success": False}
 
     def step(self, action, render=True):
         """Execute one action (7,) or one chunk (chunk, 7); render once, after the last executed action.
-
-        A chunk stops early at success or the horizon; info["steps"] says how many actions ran and
-        info["rewards"][:steps] holds their rewards (sparse: 1.0 on the success step).
-        """
+        A chunk stops early at success or the horizon: info["steps"] actions ran, info["rewards"] holds their
+        rewards (sparse: 1.0 on the success step), padded with 0 to the chunk (vector envs stack infos)."""
         actions = np.asarray(action, dtype=np.float64).reshape(-1, 7)
         if self.policy_env:
             actions = (actions + 1) / 2 * (self.action_max - self.action_min) + self.action_min
         actions = np.clip(actions, -1.0, 1.0)  # robosuite clips its controller inputs there too
-        rewards, video, success, robot_obs, steps = [], [], False, None, []
+        t0, video, steps, success, robot_obs = self.t, [], [], False, None
         for a in actions:
-            robot_obs, _, _, _ = self.env.step(a)
+            robot_obs = self.env.step(a)[0]
             self.t += 1
             if self.step_obs and render:
                 steps.append(self.observe(robot_obs=robot_obs))
             success = bool(self.env._check_success())
-            rewards.append(float(success))
             if self.track_stages:
                 for name, holds in task_stages(self.env).items():
                     self.reached[name] |= holds
@@ -429,18 +366,14 @@ class RobosuiteEnv(gym.Env):
                 video.append(self.render_images((self.video_camera,))[0])
             if success or self.t >= self.horizon:
                 break
-        # fixed-size entries (vector envs stack infos): rewards padded with 0, video with its last frame
-        info = {"success": success, "steps": len(rewards), "rewards": np.zeros(self.chunk, np.float32)}
-        info["rewards"][: len(rewards)] = rewards
+        info = {"success": success, "steps": self.t - t0, "rewards": np.zeros(self.chunk, np.float32)}
+        info["rewards"][self.t - t0 - 1] = success
         if self.track_stages:
-            info["stages"] = dict(self.reached)  # {stage: held at some step of this episode so far}
+            info["stages"] = dict(self.reached)
         if video:
             info["video"] = np.stack(video + video[-1:] * (self.chunk - len(video)))
-        obs = steps[-1] if steps else self.observe(render=render, robot_obs=robot_obs)
-        if steps:
-            steps += steps[-1:] * (self.chunk - len(steps))
-            obs = dict(obs, **{f"{k}_steps": np.stack([o[k] for o in steps]) for k in ("rgb", "proprio")})
-        return obs, float(sum(rewards)), success, (not success) and self.t >= self.horizon, info
+        obs = self.with_steps(steps) if steps else self.observe(render, robot_obs)
+        return obs, float(success), success, (not success) and self.t >= self.horizon, info
 
     def close(self):
         self.env.close()
@@ -448,26 +381,18 @@ class RobosuiteEnv(gym.Env):
     @property
     def snapshot_state(self):
         """Everything needed to continue the current episode exactly (resume of RL runs): MuJoCo's full
-        integration state (warm start included, so the next steps are bit-identical), the step counters and
-        the gripper's internal command (robosuite's Panda gripper integrates its actions)."""
+        integration state (warm start included, so the next steps are bit-identical), the step counters, the
+        gripper's internal command (robosuite's Panda gripper integrates its actions) and the controller's
+        reset state (OSC's nullspace term pulls toward the initial joints, drawn with noise at reset)."""
         import mujoco
 
-        m, d = self.env.sim.model._model, self.env.sim.data._data
-        state = np.empty(mujoco.mj_stateSize(m, mujoco.mjtState.mjSTATE_INTEGRATION))
-        mujoco.mj_getState(m, d, state, mujoco.mjtState.mjSTATE_INTEGRATION)
+        m, d, kind = self.env.sim.model._model, self.env.sim.data._data, mujoco.mjtState.mjSTATE_INTEGRATION
+        state = np.empty(mujoco.mj_stateSize(m, kind))
+        mujoco.mj_getState(m, d, state, kind)
+        ctrl = [{k: np.array(getattr(r.controller, k)) for k in CONTROLLER_STATE} for r in self.env.robots]
         grippers = [np.array(r.gripper.current_action) for r in self.env.robots]
-        # OSC's nullspace term pulls toward the episode's initial joints, drawn with noise at reset
-        controllers = [
-            {k: np.array(getattr(r.controller, k)) for k in CONTROLLER_STATE} for r in self.env.robots
-        ]
-        return {
-            "controllers": controllers,
-            "mj_state": state,
-            "t": self.t,
-            "timestep": self.env.timestep,
-            "cur_time": self.env.cur_time,
-            "grippers": grippers,
-        }
+        clock = dict(t=self.t, timestep=self.env.timestep, cur_time=self.env.cur_time)
+        return dict(clock, mj_state=state, controllers=ctrl, grippers=grippers)
 
     @snapshot_state.setter
     def snapshot_state(self, snap):
@@ -478,81 +403,51 @@ class RobosuiteEnv(gym.Env):
         mujoco.mj_setState(m, d, np.asarray(snap["mj_state"]), mujoco.mjtState.mjSTATE_INTEGRATION)
         mujoco.mj_forward(m, d)
         self.t, self.env.timestep, self.env.cur_time = snap["t"], snap["timestep"], snap["cur_time"]
-        for r, g in zip(self.env.robots, snap["grippers"]):
-            r.gripper.current_action = np.array(g)
+        for r, gripper, controller in zip(self.env.robots, snap["grippers"], snap["controllers"]):
+            r.gripper.current_action = np.array(gripper)
             r.controller.new_update = True  # the controller caches the arm's kinematics: refresh at next use
-        for r, c in zip(self.env.robots, snap["controllers"]):
-            for k, v in c.items():
+            for k, v in controller.items():
                 setattr(r.controller, k, np.array(v))
         self.robot_obs()  # as after a step: robosuite's observables keep state that the next step reads
 
 
-def make_env(
-    task,
-    seed,
-    cameras=None,
-    image_size=None,
-    fast_render=False,
-    chunk=1,
-    video_camera=None,
-    policy_env=None,
-    track_stages=False,
-    step_obs=False,
-):
-    """Thunk for gymnasium's vector envs: the simulator is built inside the worker that calls it. `policy_env`
-    is a base policy's env_side(); `track_stages` reports info["stages"]; `step_obs` adds every step's
-    observation (rgb_steps, proprio_steps)."""
+def make_env(task, seed, **kwargs):
+    """Thunk for gymnasium's vector envs (kwargs: RobosuiteEnv's): the simulator is built in the worker. A
+    spawned worker ignores Ctrl-C (the parent handles it and closes its workers) and exits as soon as its
+    parent is gone, however the parent ended (even SIGKILL): no orphaned simulator holds a gigabyte."""
 
     def thunk():
-        if multiprocessing.parent_process() is not None:  # in a spawned worker, not in-process
-            worker_follows_parent()
-        view = (
-            task,
-            cameras,
-            image_size,
-            fast_render,
-            chunk,
-            video_camera,
-            track_stages,
-            step_obs,
-            policy_env,
-        )
-        env = RobosuiteEnv(*view)
+        if multiprocessing.parent_process() is not None:  # a spawned worker, not in-process
+            signal.signal(signal.SIGINT, signal.SIG_IGN)
+            threading.Thread(target=exit_with_parent, args=(os.getppid(),), daemon=True).start()
+        env = RobosuiteEnv(task, **kwargs)
         env.action_space.seed(seed)
         return env
 
     return thunk
 
 
-def worker_follows_parent():
-    """A worker ignores Ctrl-C (the parent handles it and closes its workers) and exits as soon as its parent
-    is gone, however the parent ended (even SIGKILL): no orphaned simulator holds a gigabyte."""
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-    parent = os.getppid()
-
-    def watch():
-        while os.getppid() == parent:
-            time.sleep(0.5)
-        os._exit(1)
-
-    threading.Thread(target=watch, daemon=True).start()
+def exit_with_parent(parent):
+    while os.getppid() == parent:
+        time.sleep(0.5)
+    os._exit(1)
 
 
+# Seconds `envs.close` waits for a step the loop left pending (Ctrl-C can land between two workers' results,
+# and a worker whose result was already read would be waited for forever); then it terminates them.
 CLOSE_TIMEOUT = 10.0
-"""Seconds `envs.close` waits for a step the loop left pending (Ctrl-C can land between two workers'
-results, and a worker whose result was already read would be waited for forever); then it terminates them."""
 
 
 def make_vector_env(task, seed, num_envs, **kwargs):
     """num_envs workers (one in-process env when 1) that never reset themselves: `run_episodes` resets each
-    worker with the next fixed seed, so evaluation episodes are the same whatever the worker count.
-    Workers are spawned, not forked: a forked child inherits the parent's OpenGL state broken. A worker
-    needs the simulator, not this script: the env code travels by value (cloudpickle) and the parent's main
-    module is hidden while the workers start, so they import robosuite but never torch (about 0.2 GiB
-    less per worker; docs/faults.md)."""
+    with the next fixed seed, so evaluation episodes are the same whatever the worker count. Spawned, not
+    forked (a forked child inherits the parent's OpenGL state broken); the env code travels by value
+    (cloudpickle) and the main module is hidden while they start, so workers import robosuite but never
+    torch (about 0.2 GiB less each; docs/faults.md)."""
     fns = [make_env(task, seed + i, **kwargs) for i in range(num_envs)]
+    mode = gym.vector.AutoresetMode.DISABLED
     if num_envs == 1:
-        return gym.vector.SyncVectorEnv(fns, autoreset_mode=gym.vector.AutoresetMode.DISABLED)
+        return gym.vector.SyncVectorEnv(fns, autoreset_mode=mode)
     import cloudpickle
 
     if __name__ != "__main__":  # imported (tests, benchmarks): pickle this module's code by value too
@@ -560,98 +455,74 @@ def make_vector_env(task, seed, num_envs, **kwargs):
     main = sys.modules["__main__"]
     main_file = main.__dict__.pop("__file__", None)  # spawn would re-run the main script in each worker
     try:
-        return gym.vector.AsyncVectorEnv(
-            fns, context="spawn", autoreset_mode=gym.vector.AutoresetMode.DISABLED
-        )
+        return gym.vector.AsyncVectorEnv(fns, context="spawn", autoreset_mode=mode)
     finally:
         if main_file is not None:
             main.__file__ = main_file
 
 
 def run_episodes(envs, act, seeds, on_episode=None, on_step=None):
-    """One episode per seed, workers refilled from the seed queue as their episodes end.
-
-    act(obs) -> actions [num_envs, ...] for the batched obs; on_episode(results so far) after each episode
-    (progress); on_step(obs, info, current) after the first reset (info {}) and after every step, before
-    finished workers are refilled (current: the seed each worker runs). Returns [(seed, success, steps,
-    return)] sorted by seed.
-    """
+    """One episode per seed, workers refilled from the seed queue as their episodes end. act(obs) -> actions
+    [num_envs, ...] for the batched obs; on_episode(results so far) after each episode (progress);
+    on_step(obs, info, current) after the first reset (info {}) and after every step, before finished workers
+    are refilled (current: the seed each worker runs). Returns [(seed, success, steps, return)] by seed."""
     n, queue, results = envs.num_envs, list(seeds), []
     current = [queue.pop(0) if queue else None for _ in range(n)]
     steps, returns = np.zeros(n, int), np.zeros(n)
-    obs, _ = envs.reset(seed=[0 if c is None else c for c in current])
-    if on_step is not None:
-        on_step(obs, {}, list(current))
+    on_step, on_episode = on_step or (lambda *_: None), on_episode or (lambda _: None)
+    obs, _ = envs.reset(seed=[c or 0 for c in current])
+    on_step(obs, {}, list(current))
     while any(c is not None for c in current):
         obs, reward, terminated, truncated, info = envs.step(act(obs))
         obs = {k: np.array(v) for k, v in obs.items()}  # copy out of shared memory before a partial reset
-        if on_step is not None:
-            on_step(obs, info, list(current))
-        done = np.zeros(n, bool)
-        for i in range(n):
-            if current[i] is None:
-                continue
-            steps[i] += info["steps"][i]
-            returns[i] += reward[i]
-            if terminated[i] or truncated[i]:
+        on_step(obs, info, list(current))
+        steps, returns, done = steps + info["steps"], returns + reward, np.zeros(n, bool)
+        for i in np.flatnonzero(terminated | truncated):
+            if current[i] is not None:
                 results.append((current[i], bool(terminated[i]), int(steps[i]), float(returns[i])))
-                if on_episode is not None:
-                    on_episode(results)
+                on_episode(results)
                 current[i], steps[i], returns[i] = (queue.pop(0) if queue else None), 0, 0.0
                 done[i] = current[i] is not None
         if done.any():
-            fresh, _ = envs.reset(seed=[0 if c is None else c for c in current], options={"reset_mask": done})
+            fresh, _ = envs.reset(seed=[c or 0 for c in current], options={"reset_mask": done})
             for k in obs:
                 obs[k][done] = fresh[k][done]
     return sorted(results)
 
 
 def duration(seconds):
-    """12s, 3m05s, 2h07m: an ETA or elapsed time, short enough for a progress line."""
-    if not seconds < float("inf"):  # also NaN
-        return "?"
-    m, s = divmod(int(round(seconds)), 60)
-    h, m = divmod(m, 60)
-    return f"{h}h{m:02d}m" if h else f"{m}m{s:02d}s" if m else f"{s}s"
+    """An ETA or elapsed time as tqdm writes it (05:07, 1:02:03); "?" when unknown."""
+    from tqdm import tqdm
+
+    return tqdm.format_interval(seconds) if seconds < float("inf") else "?"  # also NaN
 
 
 class Progress:
     """done/total, rate and ETA of a long loop (collection, conversion, BC steps, evaluation, feature caching).
-
     On a terminal (stderr a TTY) a tqdm bar with the caller's line as its postfix; elsewhere (logs, pipes,
     batch jobs) the caller's line with ` | RATE UNIT/s | ETA T` appended, at most one every `interval`
     seconds and always the last. `initial` counts work done before this process (a resumed run)."""
 
     def __init__(self, total, unit, initial=0, interval=0.0):
-        self.total, self.unit, self.initial, self.interval = total, unit, initial, interval
-        self.start, self.bar = time.time(), None
-        # a throttled loop prints its first line after `interval`, so a short one prints only its last
-        self.printed = self.start if interval else float("-inf")
-        if sys.stderr.isatty():
-            with contextlib.suppress(ImportError):
-                from tqdm import tqdm
+        from tqdm import tqdm
 
-                self.bar = tqdm(
-                    total=total, initial=initial, unit=f" {unit}", dynamic_ncols=True, leave=False
-                )
-
-    def rate_eta(self, done):
-        elapsed = time.time() - self.start
-        rate = (done - self.initial) / elapsed if elapsed > 0 else 0.0
-        eta = (self.total - done) / rate if rate > 0 else float("inf")
-        return f"{rate:.3g} {self.unit}/s | ETA {duration(eta)}"
+        tty = sys.stderr.isatty()
+        self.bar = tqdm(total=total, initial=initial, unit=f" {unit}", leave=False, disable=not tty)
+        self.unit, self.initial, self.interval = unit, initial, interval
+        self.start = self.printed = time.time()  # the first line after `interval`: a short loop's is its last
 
     def update(self, done, line):
-        if self.bar is not None:
+        if not self.bar.disable:
             self.bar.set_postfix_str(line, refresh=False)
             self.bar.update(done - self.bar.n)
-        elif done >= self.total or time.time() - self.printed >= self.interval:
+        elif done >= self.bar.total or time.time() - self.printed >= self.interval:
             self.printed = time.time()
-            print(f"{line} | {self.rate_eta(done)}", flush=True)
+            rate = (done - self.initial) / max(self.printed - self.start, 1e-9)
+            eta = duration((self.bar.total - done) / rate if rate > 0 else float("inf"))
+            print(f"{line} | {rate:.3g} {self.unit}/s | ETA {eta}", flush=True)
 
     def close(self):
-        if self.bar is not None:
-            self.bar.close()
+        self.bar.close()
 
 
 # ==== END ENV SETUP ====
