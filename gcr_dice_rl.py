@@ -260,13 +260,11 @@ CHUNK_STARTS = ("every-step", "per-chunk")
 
 
 # ==== ENV SETUP ====
-# Every script builds its environments with this block (byte-identical copies: tests/test_shared_blocks.py).
-# A robosuite task as a gymnasium env: 7-D OSC_POSE delta actions in [-1, 1] (0.05 m and 0.5 rad per step at
-# full scale, world frame; gripper +1 closes), observations {"rgb": (n_cam, H, W, 3) uint8 upright, "proprio":
-# (9,) float32 = eef_pos (3) + eef_quat (4, xyzw) + gripper_qpos (2)}. Episodes end at the first success
-# (terminated) or at the task's horizon (truncated: never bootstrap through it as if it were terminal).
-# Rendering dominates the cost on a CPU (~20-100 ms per two-camera frame vs ~6 ms of physics): `chunk=k`
-# executes k actions per `step` (T_a = 8, paper Sec. 3) and renders once, at the end (never: render=False).
+# Every script's envs (copies: tools/sync_blocks.py): a robosuite task as a gymnasium env, 7-D OSC_POSE delta
+# actions in [-1, 1] (0.05 m, 0.5 rad per step at full scale, world frame; gripper +1 closes), observations
+# {"rgb": (n_cam, H, W, 3) uint8 upright, "proprio": (9,) float32 = eef_pos, eef_quat (xyzw), gripper_qpos}.
+# An episode ends at success (terminated) or the horizon (truncated: never bootstrap through it). On a CPU
+# rendering 2 cameras costs ~20-100 ms (physics ~6 ms): `chunk=k` runs k actions per frame (T_a = 8, Sec. 3).
 PROPRIO_KEYS = ("robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos")
 PROPRIO_DIM = 9
 CONTROLLER_STATE = ("initial_joint", "initial_ee_pos", "initial_ee_ori_mat")  # set at reset, used every step
@@ -283,9 +281,8 @@ class TaskSpec:
 
 TASK_CAMERAS = ("agentview", "robot0_eye_in_hand")
 TASKS = {
-    # The five simulated tasks (paper Sec. 5.1): lift and tool_hang are robosuite's own classes; the MimicGen
-    # tasks (and their _d1 variants, wider initial states) are NVlabs MimicGen's where it is installed, else
-    # this project's re-implementation in robosuite_tasks.py (register_task_env).
+    # The five simulated tasks (paper Sec. 5.1): lift and tool_hang are robosuite's; the MimicGen ones (_d1:
+    # wider initial states) NVlabs MimicGen's where installed, else robosuite_tasks.py's (register_task_env).
     "lift": TaskSpec("Lift", 200, TASK_CAMERAS, 96, 32),
     "stack_three": TaskSpec("StackThree_D0", 400, TASK_CAMERAS, 96, 58),
     "stack_three_d1": TaskSpec("StackThree_D1", 400, TASK_CAMERAS, 96, 58),
@@ -316,21 +313,17 @@ def register_task_env(task):
 
     name = get_task(task).env_name
     for module in ("stack", "three_piece_assembly", "threading", None):  # MimicGen's modules, then ours
-        if name in REGISTERED_ENVS:
-            return
-        with contextlib.suppress(ImportError):  # not installed, or PyPI's unrelated `mimicgen`
-            importlib.import_module(f"mimicgen.envs.robosuite.{module}" if module else "robosuite_tasks")
+        if name not in REGISTERED_ENVS:
+            with contextlib.suppress(ImportError):  # not installed, or PyPI's unrelated `mimicgen`
+                importlib.import_module(f"mimicgen.envs.robosuite.{module}" if module else "robosuite_tasks")
     if name not in REGISTERED_ENVS:
-        raise ValueError(
-            f"--task {task} needs MimicGen's {name}: install NVlabs MimicGen, or copy robosuite_tasks.py "
-            "from this project beside the script"
-        )
+        hint = "install NVlabs MimicGen, or copy robosuite_tasks.py from this project beside the script"
+        raise ValueError(f"--task {task} needs MimicGen's {name}: {hint}")
 
 
 def task_stages(env):
-    """The sub-goals of a task that hold in the robosuite env's current state, in task order, then success.
-    Built only from robosuite's `_check_grasp` and hooks that NVlabs MimicGen's classes share with
-    robosuite_tasks.py, so it reads either. A task without known stages reports success alone."""
+    """The task's sub-goals that hold in the env's current state, in task order, then success (alone for a
+    task without known stages): hooks that NVlabs MimicGen's classes share with robosuite_tasks.py."""
 
     def grasp(obj):
         return env._check_grasp(gripper=env.robots[0].gripper, object_geoms=obj)
@@ -339,8 +332,8 @@ def task_stages(env):
     if name.startswith("StackThree"):
         stages = dict(grasp_A=grasp(env.cubeA), A_on_B=env._check_cubeA_stacked(), grasp_C=grasp(env.cubeC))
     elif name.startswith("ThreePieceAssembly"):
-        stages = dict(grasp_piece_1=grasp(env.piece_1), grasp_piece_2=grasp(env.piece_2))
-        stages = dict(stages, piece_1_in=env._get_partial_task_metrics()["first_piece_assembled"])
+        first_in = env._get_partial_task_metrics()["first_piece_assembled"]
+        stages = dict(grasp_piece_1=grasp(env.piece_1), piece_1_in=first_in, grasp_piece_2=grasp(env.piece_2))
     elif name.startswith("Threading"):
         stages = {"grasp_needle": grasp(env.needle)}
     elif name == "Lift":
@@ -351,9 +344,8 @@ def task_stages(env):
 
 
 def fast_render_xml(xml):
-    """Cheaper rendering of a MuJoCo model: no multisample anti-aliasing, no reflections, 1024 shadow maps.
-    Images differ from default rendering, so the setting is stored with every image dataset and checkpoint;
-    idempotent, so it applies to model XMLs stored in datasets made either way."""
+    """Cheaper rendering (no multisample anti-aliasing, no reflections, 1024 shadow maps): other images, so
+    the setting is stored with image datasets and checkpoints; idempotent, for XMLs stored either way."""
     import xml.etree.ElementTree as ET
 
     node = root = ET.fromstring(xml)
@@ -366,12 +358,11 @@ def fast_render_xml(xml):
 
 
 class RobosuiteEnv(gym.Env):
-    """A task of TASKS as a gymnasium env (images + proprio, sparse success reward). The simulator is built
-    here, so vector-env workers each build their own (an OpenGL context created before fork crashes the
-    children); `cameras=()` is physics only (no render context). `video_camera` adds info["video"] (a frame
-    per step); `track_stages` info["stages"], the sub-goals (task_stages) held at any step of the episode:
-    partial progress, visible where full success is rare; `step_obs` every step's frame and proprio
-    (rgb_steps, proprio_steps: --chunk-starts every-step). `policy_env`: a base policy's env_side()."""
+    """A task of TASKS as a gymnasium env (images + proprio, sparse success reward), its simulator built here
+    so that vector-env workers build their own (an OpenGL context created before fork crashes the children).
+    `cameras=()`: physics only. `video_camera` adds info["video"]; `track_stages` info["stages"], the
+    task_stages held at any step of the episode (partial progress where success is rare); `step_obs` each
+    step's frame and proprio (rgb_steps, proprio_steps). `policy_env`: a base policy's env_side()."""
 
     def __init__(
         self,
@@ -394,14 +385,12 @@ class RobosuiteEnv(gym.Env):
         self.image_size, self.fast_render = int(image_size or self.spec_.image_size), bool(fast_render)
         self.chunk, self.video_camera, self.horizon, self.t = int(chunk), video_camera, self.spec_.horizon, 0
         self.track_stages, self.step_obs, self.reached = bool(track_stages), bool(step_obs), {}
-        # no camera observations (frames are rendered here, only those observed, in the one render context
-        # switched on below) and no episode ends (this wrapper owns them)
+        # no camera obs (frames observed are rendered here, in one render context), no episode ends (ours)
         osc = robosuite.load_controller_config(default_controller="OSC_POSE")
         self.env_kwargs = dict(robots="Panda", controller_configs=osc, use_object_obs=True)
         self.env_kwargs.update(has_renderer=False, control_freq=20, horizon=self.horizon, ignore_done=True)
         self.env_kwargs.update(has_offscreen_renderer=False, use_camera_obs=False, reward_shaping=False)
-        # robosuite draws some model parameters when it builds the model (Lift's cube size): draw them from
-        # a fixed seed so that every env of a task, in every process, simulates the same objects
+        # model parameters drawn at build (Lift's cube size) from a fixed seed: the same objects in every env
         rng_state = np.random.get_state()
         np.random.seed(0)
         self.env = robosuite.make(self.spec_.env_name, **self.env_kwargs)
@@ -425,10 +414,7 @@ class RobosuiteEnv(gym.Env):
         model = self.env.sim.model  # cameras moved as the release's tool_hang XML does, on the loaded model
         for name, cam in (self.policy_env.get("camera_overrides") or {}).items():
             i, quat = model.camera_name2id(name), np.asarray(cam["quat"], np.float64)
-            model.cam_pos[i], model.cam_quat[i] = (
-                cam["pos"],
-                quat / np.linalg.norm(quat),
-            )  # normalised as MuJoCo
+            model.cam_pos[i], model.cam_quat[i] = cam["pos"], quat / np.linalg.norm(quat)  # as MuJoCo's
             model.cam_fovy[i] = cam.get("fovy", model.cam_fovy[i])
 
     def render_images(self, cameras=None):
@@ -436,7 +422,7 @@ class RobosuiteEnv(gym.Env):
         size, cams = self.image_size, self.cameras if cameras is None else cameras
         context = getattr(self.env.sim, "_render_context_offscreen", None)
         if cams and context is not None:  # robosuite renders into whichever GL context is current: with two
-            context.gl_ctx.make_current()  # envs in one process (1 train + 1 eval env), closing one unbinds ours
+            context.gl_ctx.make_current()  # envs in one process (train, eval): closing one unbinds ours
         frames = [self.env.sim.render(camera_name=c, width=size, height=size)[::-1] for c in cams]
         return np.stack(frames) if frames else np.zeros((0, size, size, 3), np.uint8)
 
@@ -463,9 +449,8 @@ class RobosuiteEnv(gym.Env):
         return self.with_steps([obs]) if self.step_obs else obs, {"success": False}
 
     def step(self, action, render=True):
-        """Execute one action (7,) or one chunk (chunk, 7); render once, after the last executed action.
-        A chunk stops early at success or the horizon: info["steps"] actions ran, info["rewards"] holds their
-        rewards (sparse: 1.0 on the success step), padded with 0 to the chunk (vector envs stack infos)."""
+        """One action (7,) or chunk (chunk, 7), rendered once, at the end; stops at success or the horizon:
+        info["steps"] actions ran, info["rewards"] their sparse rewards, 0-padded (vector envs stack them)."""
         actions = np.asarray(action, dtype=np.float64).reshape(-1, 7)
         if self.policy_env:
             actions = (actions + 1) / 2 * (self.action_max - self.action_min) + self.action_min
@@ -498,10 +483,9 @@ class RobosuiteEnv(gym.Env):
 
     @property
     def snapshot_state(self):
-        """Everything needed to continue the current episode exactly (resume of RL runs): MuJoCo's full
-        integration state (warm start included, so the next steps are bit-identical), the step counters, the
-        gripper's internal command (robosuite's Panda gripper integrates its actions) and the controller's
-        reset state (OSC's nullspace term pulls toward the initial joints, drawn with noise at reset)."""
+        """What continues the episode bit-identically (RL resume): MuJoCo's integration state (warm start
+        too), the step counters, the Panda gripper's integrated command and what OSC drew at reset (its
+        nullspace term pulls toward the noisy initial joints)."""
         import mujoco
 
         m, d, kind = self.env.sim.model._model, self.env.sim.data._data, mujoco.mjtState.mjSTATE_INTEGRATION
@@ -551,24 +535,22 @@ def exit_with_parent(parent):
     os._exit(1)
 
 
-# Seconds `envs.close` waits for a step the loop left pending (Ctrl-C can land between two workers' results,
-# and a worker whose result was already read would be waited for forever); then it terminates them.
+# envs.close(timeout=): after Ctrl-C between two workers' results it would wait forever for the read one's
 CLOSE_TIMEOUT = 10.0
 
 
 def make_vector_env(task, seed, num_envs, **kwargs):
-    """num_envs workers (one in-process env when 1) that never reset themselves: `run_episodes` resets each
-    with the next fixed seed, so evaluation episodes are the same whatever the worker count. Spawned, not
-    forked (a forked child inherits the parent's OpenGL state broken); the env code travels by value
-    (cloudpickle) and the main module is hidden while they start, so workers import robosuite but never
-    torch (about 0.2 GiB less each; docs/faults.md)."""
+    """num_envs workers (in-process when 1) that never reset themselves: `run_episodes` resets each with the
+    next fixed seed, the same episodes whatever the worker count. Spawned (a forked child inherits OpenGL
+    state broken), with the env code by value (cloudpickle) and the main module hidden: workers import
+    robosuite, never torch (about 0.2 GiB less each; docs/faults.md)."""
     fns = [make_env(task, seed + i, **kwargs) for i in range(num_envs)]
     mode = gym.vector.AutoresetMode.DISABLED
     if num_envs == 1:
         return gym.vector.SyncVectorEnv(fns, autoreset_mode=mode)
-    import cloudpickle
-
     if __name__ != "__main__":  # imported (tests, benchmarks): pickle this module's code by value too
+        import cloudpickle
+
         cloudpickle.register_pickle_by_value(sys.modules[__name__])
     main = sys.modules["__main__"]
     main_file = main.__dict__.pop("__file__", None)  # spawn would re-run the main script in each worker
@@ -580,10 +562,9 @@ def make_vector_env(task, seed, num_envs, **kwargs):
 
 
 def run_episodes(envs, act, seeds, on_episode=None, on_step=None):
-    """One episode per seed, workers refilled from the seed queue as their episodes end. act(obs) -> actions
-    [num_envs, ...] for the batched obs; on_episode(results so far) after each episode (progress);
-    on_step(obs, info, current) after the first reset (info {}) and after every step, before finished workers
-    are refilled (current: the seed each worker runs). Returns [(seed, success, steps, return)] by seed."""
+    """One episode per seed, workers refilled as their episodes end; act(obs) -> [num_envs, ...] actions.
+    on_episode(results so far) after each episode; on_step(obs, info, current seed of each worker) after the
+    first reset (info {}) and every step, before refills. Returns [(seed, success, steps, return)] by seed."""
     n, queue, results = envs.num_envs, list(seeds), []
     current = [queue.pop(0) if queue else None for _ in range(n)]
     steps, returns = np.zeros(n, int), np.zeros(n)
@@ -609,17 +590,15 @@ def run_episodes(envs, act, seeds, on_episode=None, on_step=None):
 
 
 def duration(seconds):
-    """An ETA or elapsed time as tqdm writes it (05:07, 1:02:03); "?" when unknown."""
     from tqdm import tqdm
 
-    return tqdm.format_interval(seconds) if seconds < float("inf") else "?"  # also NaN
+    return tqdm.format_interval(seconds) if seconds < float("inf") else "?"  # 05:07, 1:02:03; NaN: ?
 
 
 class Progress:
-    """done/total, rate and ETA of a long loop (collection, conversion, BC steps, evaluation, feature caching).
-    On a terminal (stderr a TTY) a tqdm bar with the caller's line as its postfix; elsewhere (logs, pipes,
-    batch jobs) the caller's line with ` | RATE UNIT/s | ETA T` appended, at most one every `interval`
-    seconds and always the last. `initial` counts work done before this process (a resumed run)."""
+    """done/total, rate and ETA of a long loop: on a terminal a tqdm bar with the caller's line as postfix;
+    in logs and pipes the line + ` | RATE UNIT/s | ETA T`, at most one per `interval` seconds and always the
+    last. `initial` counts work done before this process (a resumed run)."""
 
     def __init__(self, total, unit, initial=0, interval=0.0):
         from tqdm import tqdm
