@@ -2305,61 +2305,40 @@ def polyak(target, source, tau):
 
 
 # ==== HIRE POTENTIAL ====
-# Shaping, potential and buffers of the paper's Sec. 4 (carried byte-identically by real_yam.py), read in
-# the paper's order: Eq. 6 first, then Phi (Eq. 5), then the buffers it is computed over.
-REWARD_MODES = ("hire", "positive-only", "no-pbrs", "raw-similarity")
-
-
-# ---------------------------------------------------------------- SHAPING (Eq. 6 with w = w_dense / T_a)
+# Paper Sec. 4 in its order (carried byte-identically by real_yam.py): the shaping (Eq. 6), the potential
+# (Eq. 5), the buffers it is computed over. Derivations and measurements: docs/DESIGN.md §3 and §9.
 
 
 def shaping_constants(scale, gamma, chunk_len, n_step):
     """(weight c, discount g) of the per-chunk shaping w_dense c (g Phi(s') - Phi(s)) for --shaping-scale.
 
-    appendix: (1 / T_a, gamma), Eq. 6 with the appendix's w_dense / T_a, exact PBRS of the chunk MDP.
-    release: what the release's runs optimised, carried to this project's non-overlapping n-step target.
-    The release shapes every simulator step, w (gamma Phi_i - Phi_{i-1}) / T_a, and sums the undiscounted
-    rewards of the chunks starting at each of the (n - 1) T_a + 1 offsets of the n-step window, so a
-    slowly varying Phi enters as w (Phi_end - Phi_start) (each difference counted (n - 1) T_a + 1 times over
-    a window of n T_a steps) minus w (1 - gamma) ((n - 1) T_a + 1) mean(Phi). Matching both terms per chunk
-    gives c = ((n - 1) T_a + 1) / (n T_a) (33/40 at n = 5, T_a = 8) and g = gamma^T_a, the per-step
-    discount over a chunk (docs/DESIGN.md, "Shaping magnitude", derives it; tests check the sums).
-    """
+    appendix: Eq. 6 as printed, (1 / T_a, gamma), exact PBRS of the chunk MDP. release: the n-step target
+    of the release's per-step shaping summed over overlapping chunks, c = ((n - 1) T_a + 1) / (n T_a)
+    (33/40) and g = gamma^T_a (docs/DESIGN.md, "Shaping magnitude"; tests check the sums)."""
     if scale == "appendix":
         return 1.0 / chunk_len, gamma
-    if scale == "release":
-        return ((n_step - 1) * chunk_len + 1) / (n_step * chunk_len), gamma**chunk_len
-    raise ValueError(f"shaping scale {scale!r}: release or appendix")
+    return ((n_step - 1) * chunk_len + 1) / (n_step * chunk_len), gamma**chunk_len  # release
 
 
 def shaped_reward(r_sparse, phi, phi_next, done, weight, gamma, reward_mode):
-    """Reward stored for one chunk transition s_t -> s_{t+h}; all arguments broadcast, e.g. [num_envs].
+    """Reward of the chunk transition s_t -> s_{t+h} (arguments broadcast, e.g. [num_envs]).
 
-    hire / positive-only: r_sparse + weight (gamma (1 - done) Phi(s_{t+h}) - Phi(s_t)) (Eq. 6), weight =
-    w_dense c and gamma from shaping_constants. With the appendix's constants (w_dense / T_a, the critic's
-    per-chunk gamma) and done = 1 where an episode ends (`--terminal-potential zero`) it is exact PBRS of the
-    chunk-level MDP (the end state absorbing, potential 0; Ng et al. 1999). done = 0 everywhere is the
-    literal Eq. 6 on the last chunk too (`keep`, the release): + weight gamma Phi(s_T) at the end, a bonus
-    for ending in states that look like success.
-    no-pbrs / raw-similarity: r_sparse + weight Phi(s_{t+h}) (App. "Reward Composition").
-    Pass as `phi` the value computed when s_t was observed (the previous transition's `phi_next`), not a
-    recomputation with newer buffers, so the discounted chunk sum telescopes.
+    hire / positive-only: Eq. 6, r_sparse + weight (gamma (1 - done) Phi(s_{t+h}) - Phi(s_t)); done = 1 at
+    an episode's end gives its state potential 0 (with the appendix's constants exact PBRS, Ng et al. 1999),
+    done = 0 is Eq. 6 literally (the release). no-pbrs / raw-similarity: r_sparse + weight Phi(s_{t+h}).
+    `phi` is the value computed when s_t was observed, not recomputed with newer buffers: the sum telescopes.
     """
     if reward_mode in ("hire", "positive-only"):
         return r_sparse + weight * (gamma * (1 - done) * phi_next - phi)
     if reward_mode in ("no-pbrs", "raw-similarity"):
         return r_sparse + weight * phi_next
-    raise ValueError(f"reward_mode {reward_mode!r}: not one of {REWARD_MODES}")
-
-
-# ---------------------------------------------------------------- HiRE POTENTIAL (paper Eq. 5)
+    raise ValueError(f"reward_mode {reward_mode!r}: hire, positive-only, no-pbrs or raw-similarity")
 
 
 def feature_dtype(device, store_bytes=0):
-    """(dtype, reason) of the reference store and Phi's products on `device`: bfloat16 where the hardware
-    multiplies it (CUDA; CPUs with AVX512-BF16 or AMX), else float32 while the float32 store
-    (`store_bytes` of it) takes under a quarter of the free memory. On a CPU without bf16 units torch
-    emulates the bf16 GEMM, several times slower than float32 (benchmarks/potential.py --store)."""
+    """(dtype, reason) of the reference store: bfloat16 where the hardware multiplies it (CUDA, CPUs with
+    AVX512-BF16 or AMX), else float32 while a float32 store of `store_bytes` takes under a quarter of the
+    free memory (torch emulates bf16 GEMMs there, several times slower)."""
     if device.type == "cuda":
         return torch.bfloat16, "CUDA"
     try:
@@ -2378,25 +2357,19 @@ def feature_dtype(device, store_bytes=0):
 def flatten_features(tokens, dtype=torch.bfloat16):
     """Patch tokens [B, C, P, D] of C cameras -> state features [B, C*P*D] in `dtype` (feature_dtype).
 
-    Each token is L2-normalised and scaled by 1/sqrt(C*P), so the inner product of two flattened
-    states is sim(s, g) = (1/C) sum_c (1/P) sum_p <u_cp(s), u_cp(g)>, the camera-averaged patch-averaged
-    cosine similarity of App. "HiRE reward". bfloat16 halves the memory (< 1e-3 error in sim).
-    """
+    Tokens are L2-normalised and scaled by 1/sqrt(C*P), so the inner product of two states is the camera-
+    and patch-averaged cosine sim(s, g) of App. "HiRE reward": N states against M references are one GEMM."""
     b, c, p, d = tokens.shape
     u = F.normalize(tokens.float(), dim=-1) * (c * p) ** -0.5
     return u.reshape(b, c * p * d).to(dtype)
 
 
 def similarity(x, refs):
-    """sim of N states to M references: x [N, F], refs [M, F] (flatten_features, bf16) -> [N, M] float32.
+    """sim of N states to M references: x [N, F], refs [M, F] (flatten_features) -> [N, M] float32.
 
-    x @ refs^T at bf16 GEMM speed with float32-level accuracy and no float32 copy of the store. A bf16
-    GEMM accumulates in float32 but rounds its *output* to bf16 (error up to 2e-3 near sim = 1, ~3e-4 in
-    Phi). On CUDA, where torch has it, one GEMM with a float32 output (`torch.mm(..., out_dtype=...)`);
-    elsewhere two bf16 GEMMs: y1 = x refs^T (rounded), then y2 = x refs^T - y1, whose subtraction happens
-    in float32 inside the second GEMM (addmm, beta = -1) before y2 is rounded relative to its own tiny size,
-    so y1 + y2 is good to ~1e-6 (benchmarks/potential.py; tests/test_device.py checks it against float64).
-    """
+    A bf16 GEMM rounds its output to bf16 (up to 2e-3 near sim = 1). On CUDA one GEMM with a float32
+    output; on the CPU a second bf16 GEMM (addmm, beta = -1) computes the first one's rounding in float32
+    before rounding it relative to its own tiny size: y1 + y2 is good to ~1e-6."""
     n, m = x.shape[0], refs.shape[0]
     if m == 0:
         return torch.empty(n, 0, dtype=torch.float32, device=x.device)
@@ -2418,10 +2391,7 @@ def similarity(x, refs):
 
 
 def log_mean_exp(sim, kappa):
-    """L^kappa_B = (1/kappa) log mean_g exp(kappa sim(s, g)): sim [N, M], M > 0 -> [N] (the operator L of paper Sec. 4.1).
-
-    logsumexp minus log M: exact and stable for any kappa (kappa -> inf gives max_g sim).
-    """
+    """L^kappa_B = (1/kappa) log mean_g exp(kappa sim(s, g)) (paper Sec. 4.1): sim [N, M], M > 0 -> [N]."""
     assert sim.shape[-1] > 0, "log-mean-exp over an empty buffer"
     return (torch.logsumexp(kappa * sim, dim=-1) - math.log(sim.shape[-1])) / kappa
 
@@ -2429,44 +2399,24 @@ def log_mean_exp(sim, kappa):
 def mixture_log_mean_exp(sims, weights, kappa):
     """(1/kappa) log sum_i w_i mean_{g in B_i} exp(kappa sim): sims [N, M_i] -> [N].
 
-    Empty parts (M_i = 0) drop out and the remaining weights are renormalised, so the online part of B+
-    gets weight rho only once it is non-empty (paper Sec. 4.2); then zero weights drop out. If every
-    non-empty part has weight 0 (rho = 1 before the first success), they count equally. All empty -> 0.
-    """
+    Empty parts drop out and the weights are renormalised, so B+_on gets rho once it has rows (Sec. 4.2);
+    if the non-empty parts all weigh 0 (rho = 1 before the first success) they count equally; none -> 0."""
     parts = [(sim, w) for sim, w in zip(sims, weights) if sim.shape[-1] > 0]
     if parts and sum(w for _, w in parts) <= 0:
         parts = [(sim, 1.0) for sim, _ in parts]
-    terms, total = [], 0.0
-    for sim, w in parts:
-        if w > 0:
-            terms.append(kappa * sim + math.log(w / sim.shape[-1]))
-            total += w
+    terms = [kappa * sim + math.log(w / sim.shape[-1]) for sim, w in parts if w > 0]
     if not terms:
         return torch.zeros(sims[0].shape[0], device=sims[0].device)
+    total = sum(w for _, w in parts if w > 0)
     return (torch.logsumexp(torch.cat(terms, dim=-1), dim=-1) - math.log(total)) / kappa
 
 
-def hire_potential(
-    x,
-    pos_offline,
-    pos_online,
-    neg,
-    *,
-    kappa_pos,
-    contrast_weight,
-    kappa_neg,
-    pos_online_weight,
-):
-    """Phi_HiRE(s) = L^{kappa+}_{B+}(sim) - lambda L^{kappa-}_{B-}(sim) (Eq. 5), the exact expectation.
-
-    x [N, F] state features; pos_offline [M_off, F], pos_online [M_on, F], neg [M_neg, F] (or None)
-    reference features, all from flatten_features. Returns [N] float32.
-    B+ is the mixture (1 - rho) B+_off + rho B+_on, rho = pos_online_weight once B+_on is non-empty.
-    An empty (or None) B- contributes 0. The paper derives kappa- = lambda * kappa+ (finalize_args resolves
-    it when --kappa-neg is not given); both may be set independently for ablations.
-    """
+def hire_potential(x, pos_off, pos_on, neg, *, kappa_pos, contrast_weight, kappa_neg, pos_online_weight):
+    """Phi(s) = L^{kappa+}_{B+}(s) - lambda L^{kappa-}_{B-}(s) (Eq. 5), the exact expectation: x [N, F] and
+    the buffers' features [M, F] (flatten_features) -> [N] float32. B+ = (1 - rho) B+_off + rho B+_on; an
+    empty (or None) B- adds 0. kappa- = lambda kappa+ is the paper's default (RewardRecipe.DEFAULTS)."""
     phi = mixture_log_mean_exp(
-        [similarity(x, pos_offline), similarity(x, pos_online)],
+        [similarity(x, pos_off), similarity(x, pos_on)],
         [1.0 - pos_online_weight, pos_online_weight],
         kappa_pos,
     )
@@ -2476,49 +2426,40 @@ def hire_potential(
 
 
 def per_camera_similarity(x, refs, num_cameras):
-    """Per-camera sim: x [N, F], refs [K, F] (F = C*P*D) -> [N, C, K] float32, each (1/P) sum_p cos.
-
-    A camera's slice of a flattened state carries the factor 1/sqrt(C*P), so its products sum to
-    sim_c / C; multiplying by C restores the per-camera patch-averaged cosine.
-    """
-    n, k = x.shape[0], refs.shape[0]
-    xc = x.reshape(n, num_cameras, -1).float()
-    rc = refs.reshape(k, num_cameras, -1).to(x.device, torch.float32)
-    return torch.stack([xc[:, c] @ rc[:, c].T for c in range(num_cameras)], dim=1) * num_cameras
+    """x [N, F], refs [K, F] -> [N, C, K] float32, each camera's patch-averaged cosine (a camera's slice of
+    a flattened state carries 1/sqrt(C*P), so its products sum to sim_c / C)."""
+    xc = x.reshape(x.shape[0], num_cameras, -1).float()
+    rc = refs.reshape(refs.shape[0], num_cameras, -1).to(x.device, torch.float32)
+    return torch.einsum("ncf,kcf->nck", xc, rc) * num_cameras
 
 
 def sampled_hire_potential(
     x,
-    pos_offline,
-    pos_online,
+    pos_off,
+    pos_on,
     neg,
     ref_samples,
     num_cameras,
-    *,
     kappa_pos,
     contrast_weight,
     pos_online_weight,
     generator=None,
 ):
-    """The HiRE release's sampled potential (`--ref-samples K`), for comparison only: x [N, F] -> [N].
+    """The HiRE release's sampled Phi (`--ref-samples K`, for comparison): x [N, F] -> [N], noisy.
 
-    Differences from Eq. 5: K references are drawn per buffer at every call (with
-    replacement, the same K for the whole batch; for B+, round(rho*K) from the online part once it is
-    non-empty and the rest from the offline part), ONE temperature kappa_pos for both buffers, no
-    -log K term, and the log-sum-exp is taken per camera and the cameras' potentials are averaged.
-    Phi is therefore noisy from call to call.
-    """
+    Unlike Eq. 5: K references drawn per buffer at every call (with replacement, the same for the batch;
+    for B+ round(rho K) of them from B+_on once it has rows), kappa+ for both buffers, no -log K, and the
+    log-sum-exp taken per camera, the cameras' potentials averaged."""
 
     def draw(buf, count):
-        idx = torch.randint(buf.shape[0], (count,), generator=generator)
-        return buf[idx.to(buf.device)]
+        return buf[torch.randint(buf.shape[0], (count,), generator=generator).to(buf.device)]
 
-    n_on = round(pos_online_weight * ref_samples) if pos_online.shape[0] > 0 else 0
-    parts = [draw(pos_online, n_on)] if n_on else []
-    if pos_offline.shape[0] > 0:
-        parts.append(draw(pos_offline, ref_samples - n_on))
-    elif pos_online.shape[0] > 0 and n_on < ref_samples:
-        parts.append(draw(pos_online, ref_samples - n_on))
+    n_on = round(pos_online_weight * ref_samples) if pos_on.shape[0] > 0 else 0
+    parts = [draw(pos_on, n_on)] if n_on else []
+    if pos_off.shape[0] > 0:
+        parts.append(draw(pos_off, ref_samples - n_on))
+    elif pos_on.shape[0] > 0 and n_on < ref_samples:
+        parts.append(draw(pos_on, ref_samples - n_on))
     phi = torch.zeros(x.shape[0], num_cameras, device=x.device)
     if parts:
         sim_pos = per_camera_similarity(x, torch.cat(parts), num_cameras)
@@ -2535,61 +2476,26 @@ def raw_similarity_potential(x, goal):
 
 
 class HirePotential:
-    """Phi(s) for the chosen `--reward-mode`, over pos_buffer / neg_buffer: x [N, F] -> [N] float32.
+    """Phi for `--reward-mode` over pos_buffer / neg_buffer: x [N, F] -> [N] float32. hire / no-pbrs: Eq. 5;
+    positive-only: no B- term (App. "Buffer Design"); raw-similarity: sim(s, g*), `goal` [F] the first demo's
+    last frame (App. "Reward Composition"); ref_samples > 0: the release's sampled variant."""
 
-    hire / no-pbrs: Eq. 5; positive-only: the B- term dropped (App. "Buffer Design");
-    raw-similarity: sim(s, g*) with `goal` [F] = last frame of the first expert demo (App. "Reward
-    Composition"). ref_samples > 0 switches to the release's sampled variant (sampled_hire_potential).
-    """
-
-    def __init__(
-        self,
-        pos_buffer,
-        neg_buffer,
-        *,
-        kappa_pos,
-        contrast_weight,
-        kappa_neg,
-        pos_online_weight,
-        reward_mode,
-        ref_samples,
-        num_cameras,
-        goal,
-        seed,
-    ):
-        self.pos_buffer, self.neg_buffer = pos_buffer, neg_buffer
-        self.kappa_pos, self.contrast_weight, self.kappa_neg = kappa_pos, contrast_weight, kappa_neg
-        self.pos_online_weight, self.reward_mode = pos_online_weight, reward_mode
-        self.ref_samples, self.num_cameras, self.goal = ref_samples, num_cameras, goal
+    def __init__(self, pos_buffer, neg_buffer, *, reward_mode, ref_samples, num_cameras, goal, seed, **eq5):
+        self.pos_buffer, self.neg_buffer, self.eq5 = pos_buffer, neg_buffer, eq5  # hire_potential's kwargs
+        self.reward_mode, self.ref_samples, self.goal = reward_mode, ref_samples, goal
+        self.num_cameras = num_cameras
         self.generator = torch.Generator().manual_seed(seed)  # only the sampled variant draws
 
     def __call__(self, x):
         if self.reward_mode == "raw-similarity":
             return raw_similarity_potential(x, self.goal)
         neg = None if self.reward_mode == "positive-only" else self.neg_buffer.features()
-        pos_off, pos_on = self.pos_buffer.offline, self.pos_buffer.online.features()
-        if self.ref_samples > 0:
-            return sampled_hire_potential(
-                x,
-                pos_off,
-                pos_on,
-                neg,
-                self.ref_samples,
-                self.num_cameras,
-                kappa_pos=self.kappa_pos,
-                contrast_weight=self.contrast_weight,
-                pos_online_weight=self.pos_online_weight,
-                generator=self.generator,
-            )
-        return hire_potential(
-            x,
-            pos_off,
-            pos_on,
-            neg,
-            kappa_pos=self.kappa_pos,
-            contrast_weight=self.contrast_weight,
-            kappa_neg=self.kappa_neg,
-            pos_online_weight=self.pos_online_weight,
+        refs = (x, self.pos_buffer.offline, self.pos_buffer.online.features(), neg)
+        if self.ref_samples == 0:
+            return hire_potential(*refs, **self.eq5)
+        release = {k: v for k, v in self.eq5.items() if k != "kappa_neg"}  # kappa+ for both buffers
+        return sampled_hire_potential(
+            *refs, self.ref_samples, self.num_cameras, **release, generator=self.generator
         )
 
     def state_dict(self):
@@ -2603,46 +2509,36 @@ class HirePotential:
         self.generator.set_state(state["rng"])
 
 
-# ---------------------------------------------------------------- BUFFERS (B+ = B+_off mixed with B+_on, B-)
 class FeatureFIFO:
-    """First-in-first-out store of reference features: at most `capacity` rows [capacity, dim] (bfloat16 or
-    float32, feature_dtype).
-
-    B+_on and B- of paper Sec. 4.2 (capacity 128; 1024 for tool_hang's B- in the release).
-    Preallocated, so adding never reallocates; the oldest rows are overwritten first.
-    """
+    """B+_on or B- (paper Sec. 4.2): a preallocated FIFO of at most `capacity` feature rows [capacity, dim]
+    (the store's dtype, feature_dtype); the oldest rows are overwritten first."""
 
     def __init__(self, capacity, dim, device="cpu", dtype=torch.bfloat16):
         assert capacity > 0
         self.capacity, self.dim = capacity, dim
         self.data = torch.zeros(capacity, dim, dtype=dtype, device=device)
-        self.next = 0  # slot of the next write
-        self.size = 0
-        self.total_added = 0
+        self.next = self.size = self.total_added = 0  # next: the slot of the next write
 
     def __len__(self):
         return self.size
 
     def add(self, feats):
-        """Append rows feats [n, dim] (oldest first); beyond capacity the oldest stored rows are dropped."""
+        """Append rows feats [n, dim], oldest first (of a batch over capacity only its newest rows stay)."""
         feats = feats.reshape(-1, self.dim)
         self.total_added += feats.shape[0]
-        feats = feats[-self.capacity :]  # of one oversized batch only the newest rows survive
-        n = feats.shape[0]
-        idx = (self.next + torch.arange(n)) % self.capacity
+        feats = feats[-self.capacity :]
+        idx = (self.next + torch.arange(len(feats))) % self.capacity
         self.data[idx.to(self.data.device)] = feats.to(self.data.device, self.data.dtype)
-        self.next = (self.next + n) % self.capacity
-        self.size = min(self.size + n, self.capacity)
+        self.next = (self.next + len(feats)) % self.capacity
+        self.size = min(self.size + len(feats), self.capacity)
 
     def features(self):
-        """The stored rows [size, dim] in storage order (a view, no copy; order is irrelevant to Phi)."""
+        """The stored rows [size, dim] in storage order (a view; Phi does not depend on the order)."""
         return self.data[: self.size]
 
     def ordered(self):
-        """The stored rows [size, dim], oldest first (a copy)."""
-        if self.size < self.capacity:
-            return self.data[: self.size].clone()
-        return torch.cat((self.data[self.next :], self.data[: self.next]))
+        """The stored rows [size, dim], oldest first (a copy; until full, next == size)."""
+        return torch.cat((self.data[self.next : self.size], self.data[: self.next]))
 
     def state_dict(self):
         return {"capacity": self.capacity, "features": self.ordered().cpu(), "total_added": self.total_added}
@@ -2656,17 +2552,12 @@ class FeatureFIFO:
 
 
 def offline_frame_indices(demo_lengths, stride=5, max_refs=4096):
-    """(demo, frame) pairs of B+_off: every `stride`-th frame of each demo, first and last frame included.
-
-    Above `max_refs` (`--pos-offline-max`; 0: no cap) the list is subsampled uniformly: evenly spaced over the
-    concatenated list, so every demo and every phase keeps its share, deterministically.
-    """
+    """(demo, frame) pairs of B+_off: every `stride`-th frame of each demo, first and last included; above
+    `max_refs` (0: no cap) evenly spaced over the list, so every demo and phase keeps its share."""
     pairs = []
     for demo, length in enumerate(demo_lengths):
-        if length <= 0:
-            continue
         frames = list(range(0, length, stride))
-        if frames[-1] != length - 1:
+        if frames and frames[-1] != length - 1:
             frames.append(length - 1)
         pairs += [(demo, t) for t in frames]
     if max_refs and len(pairs) > max_refs:
@@ -2676,11 +2567,8 @@ def offline_frame_indices(demo_lengths, stride=5, max_refs=4096):
 
 
 class PositiveBuffer:
-    """B+ = B+_off (fixed expert-demo references [M_off, F]) + B+_on (FIFO of online success frames).
-
-    Only the online part is saved in state_dict: the offline part is re-encoded from the demos at start-up
-    (4096 references are 1.6 GB), and its size is checked on load.
-    """
+    """B+ = B+_off (fixed demo references [M_off, F]) + B+_on (a FIFO of online success frames). Only B+_on
+    is saved (B+_off is re-encoded or read from the feature cache at start-up; its size is checked)."""
 
     def __init__(self, offline, online_capacity=128):
         self.offline = offline  # its dtype is the store's (feature_dtype)
@@ -2690,7 +2578,6 @@ class PositiveBuffer:
         return self.offline.shape[0] + len(self.online)
 
     def add_online(self, feats):
-        """feats [n, F]: terminal frames of successful training episodes."""
         self.online.add(feats)
 
     def state_dict(self):
@@ -2704,180 +2591,118 @@ class PositiveBuffer:
 
 
 def encode_states(encoder, rgb, batch_size=64, amp_bf16=False, dtype=torch.bfloat16):
-    """Camera frames [B, C, H, W, 3] uint8 -> state features [B, C*P*D] in `dtype` (flatten_features).
-
-    One encoder for every camera, or one per camera (an encoder with `per_camera`, as base_resnet)."""
+    """Camera frames [B, C, H, W, 3] uint8 -> state features [B, C*P*D] in `dtype` (flatten_features), by
+    one encoder for every camera or one per camera (`per_camera`: base_resnet)."""
     rgb = torch.as_tensor(rgb)
-    b, c = rgb.shape[:2]
+
+    def run(enc, frames):
+        return torch.cat([enc.encode(part, amp_bf16) for part in frames.split(batch_size)])
+
     if hasattr(encoder, "per_camera"):
-        tokens = [
-            torch.cat([enc.encode(rgb[i : i + batch_size, k], amp_bf16) for i in range(0, b, batch_size)])
-            for k, enc in enumerate(encoder.per_camera)
-        ]
-        return flatten_features(torch.stack(tokens, dim=1), dtype)
-    frames = rgb.reshape(b * c, *rgb.shape[2:])
-    tokens = torch.cat(
-        [encoder.encode(frames[i : i + batch_size], amp_bf16) for i in range(0, b * c, batch_size)]
-    )
-    return flatten_features(tokens.reshape(b, c, *tokens.shape[1:]), dtype)
+        tokens = torch.stack([run(enc, rgb[:, k]) for k, enc in enumerate(encoder.per_camera)], dim=1)
+    else:  # every camera's frames in the same batches
+        tokens = run(encoder, rgb.flatten(0, 1)).unflatten(0, rgb.shape[:2])
+    return flatten_features(tokens, dtype)
 
 
 # ==== END HIRE POTENTIAL ====
 
 
 # ==== FROZEN ENCODERS ====
-# The frozen patch encoders the potential reads (paper Sec. 4.1: DINOv2 by default), their weights and
-# loading rules; nothing here is trained. Carried byte-identically by real_yam.py.
+# The frozen patch encoders Phi reads (paper Sec. 4.1: DINOv2 by default) and their loading rules; nothing
+# here is trained. Carried byte-identically by real_yam.py; docs/DESIGN.md §4.
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 
 
 class FrozenPatchEncoder(nn.Module):
-    """Common interface of the reward encoders: uint8 camera frames in, patch tokens out.
+    """uint8 camera frames [B, H, W, 3] -> patch tokens [B, P, D]. Subclasses set image_size, patch_size,
+    embed_dim and the normaliser, and implement forward([B, 3, S, S] normalised float) -> [B, P, D]."""
 
-    Subclasses set `image_size`, `patch_size`, `embed_dim`, `mean`, `std`, `resize_mode` and implement
-    `forward(x: [B, 3, S, S] normalised float) -> [B, P, D]`.
-    """
-
-    image_size: int
-    patch_size: int
-    embed_dim: int
-    mean: tuple
-    std: tuple
-    resize_mode: str
-    weights_source: str = "unset"  # recorded in the run's config: never silently random
+    weights_source = "unset"  # recorded in the run's config: never silently random
 
     @property
     def num_patches(self):
-        return (self.image_size // self.patch_size) ** 2
-
-    def preprocess(self, images):
-        """images: [B, H, W, 3] uint8 RGB -> [B, 3, S, S] float32, resized and normalised.
-
-        The paper resizes every frame to 224 x 224 (App. "HiRE reward"); no crop, so the whole view is
-        encoded. Antialiasing only matters when downsampling (e.g. tool_hang's 240 px frames).
-        """
-        images = torch.as_tensor(images)
-        assert images.dtype == torch.uint8 and images.ndim == 4 and images.shape[-1] == 3, images.shape
-        x = images.permute(0, 3, 1, 2).float().div_(255.0)
-        if x.shape[-2:] != (self.image_size, self.image_size):
-            x = F.interpolate(
-                x, size=(self.image_size, self.image_size), mode=self.resize_mode, antialias=True
-            )
-            x = x.clamp_(0.0, 1.0)  # bicubic overshoots; a resized uint8 image cannot
-        return (x - self.pixel_mean) / self.pixel_std
+        return (-(-self.image_size // self.patch_size)) ** 2  # rounded up, as base_resnet's trunk
 
     def set_normaliser(self, mean, std, resize_mode):
-        """Per-channel mean and std (also as non-persistent buffers, so they sit on the encoder's device and
-        no batch makes them again) and the resize mode."""
-        self.mean, self.std, self.resize_mode = mean, std, resize_mode
+        """Per-channel mean and std (non-persistent buffers: they follow the encoder's device) and how frames
+        reach image_size: an interpolation mode, or "crop" (the base policy's central crop)."""
+        self.resize_mode = resize_mode
         self.register_buffer("pixel_mean", torch.tensor(mean).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("pixel_std", torch.tensor(std).view(1, 3, 1, 1), persistent=False)
 
+    def preprocess(self, images):
+        """[B, H, W, 3] uint8 -> [B, 3, S, S] float32 normalised. The paper resizes the whole frame to 224 px
+        (App. "HiRE reward"), antialiased for downsampling (tool_hang's 240 px frames)."""
+        images = torch.as_tensor(images)
+        assert images.dtype == torch.uint8 and images.ndim == 4 and images.shape[-1] == 3, images.shape
+        x, s = images.permute(0, 3, 1, 2).float().div_(255.0), self.image_size
+        if self.resize_mode == "crop":
+            oy, ox = (int(round((n - s) / 2)) for n in x.shape[-2:])
+            x = x[..., oy : oy + s, ox : ox + s]
+        elif x.shape[-2:] != (s, s):  # clamped: bicubic overshoots, a resized uint8 image cannot
+            x = F.interpolate(x, size=(s, s), mode=self.resize_mode, antialias=True).clamp_(0.0, 1.0)
+        return (x - self.pixel_mean) / self.pixel_std
+
     @torch.inference_mode()
     def encode(self, images, amp_bf16=False):
-        """images: [B, H, W, 3] uint8 -> patch tokens [B, P, D] float32 (not L2-normalised).
-
-        `amp_bf16` runs the ViT under bfloat16 autocast (about 4x faster on CPUs with AMX; cosine to the
-        float32 features >= 0.99999, measured on the official weights).
-        """
-        device = next(self.buffers(), None)
-        device = next(self.parameters()).device if device is None else device.device
+        """[B, H, W, 3] uint8 -> patch tokens [B, P, D] float32; `amp_bf16`: the forward under bfloat16
+        autocast (cosine to the float32 tokens >= 0.99999 on the official weights)."""
+        device = self.pixel_mean.device
         x = self.preprocess(torch.as_tensor(images).to(device))
         with torch.autocast(device_type=device.type, dtype=torch.bfloat16, enabled=amp_bf16):
             return self(x).float()
 
 
 def interpolate_pos_embed(pos_embed, h0, w0, offset=0.1):
-    """DINOv2's position-embedding resize: [1, 1 + M*M, D] -> [1, 1 + h0*w0, D] (CLS entry kept).
-
-    DINOv2 resizes with a *scale factor* (h0 + 0.1) / M rather than `size=(h0, w0)`: PyTorch then maps
-    output pixels to input coordinates with 1 / scale_factor, so the table differs from a `size=` resize
-    (Hugging Face's Dinov2Model resizes with `size=`; its features differ by up to ~6e-2 at 224 px,
-    as the official code). The float32 cast and bicubic without antialias are DINOv2's too. Skipped when the grid
-    is already M x M.
-    """
-    n = pos_embed.shape[1] - 1
-    m = int(math.sqrt(n))
-    assert m * m == n, pos_embed.shape
+    """DINOv2's own resize of its position table, [1, 1 + M*M, D] -> [1, 1 + h0*w0, D] (CLS kept): bicubic
+    by the scale factor (h0 + 0.1) / M, no antialias, in float32; transformers' `size=` resize differs by
+    up to ~6e-2 in the features. The table itself when the grid is already M x M."""
+    m = math.isqrt(pos_embed.shape[1] - 1)
     if (h0, w0) == (m, m):
         return pos_embed
-    dim = pos_embed.shape[-1]
     pos = pos_embed.float()
-    patch_pos = pos[:, 1:].reshape(1, m, m, dim).permute(0, 3, 1, 2)  # [1, D, M, M]
-    patch_pos = F.interpolate(
-        patch_pos,
-        scale_factor=((h0 + offset) / m, (w0 + offset) / m),
-        mode="bicubic",
-        antialias=False,
-    )
-    assert patch_pos.shape[-2:] == (h0, w0), patch_pos.shape
-    patch_pos = patch_pos.permute(0, 2, 3, 1).reshape(1, h0 * w0, dim)
-    return torch.cat((pos[:, :1], patch_pos), dim=1).to(pos_embed.dtype)
+    grid = pos[:, 1:].reshape(1, m, m, -1).permute(0, 3, 1, 2)
+    scale = ((h0 + offset) / m, (w0 + offset) / m)
+    grid = F.interpolate(grid, scale_factor=scale, mode="bicubic", antialias=False)
+    return torch.cat((pos[:, :1], grid.flatten(2).transpose(1, 2)), dim=1).to(pos_embed.dtype)
 
 
+# --encoder: (Hugging Face model, transformers class, architecture: checked on load, built for 'random')
+VIT_S14 = dict(hidden_size=384, num_hidden_layers=12, num_attention_heads=6, patch_size=14, image_size=518)
+VIT_B16 = dict(
+    hidden_size=768, intermediate_size=3072, num_hidden_layers=12, num_attention_heads=12, patch_size=16
+)
 HUB_ENCODERS = {
-    # --encoder: (Hugging Face model, transformers class, its architecture (for --encoder-weights random),
-    # the processor's mean and std, resize filter)
-    "dinov2_vits14": (
-        "facebook/dinov2-small",
-        "Dinov2Model",
-        dict(hidden_size=384, num_hidden_layers=12, num_attention_heads=6, patch_size=14, image_size=518),
-        IMAGENET_MEAN,
-        IMAGENET_STD,
-        "bilinear",
-    ),
-    "siglip_vitb16": (
-        "google/siglip-base-patch16-224",
-        "SiglipVisionModel",
-        dict(
-            hidden_size=768,
-            intermediate_size=3072,
-            num_hidden_layers=12,
-            num_attention_heads=12,
-            patch_size=16,
-        ),
-        (0.5, 0.5, 0.5),
-        (0.5, 0.5, 0.5),
-        "bicubic",
-    ),
-    "siglip2_vitb16": (  # SigLIP 2's fixed-resolution ViT-B/16: SigLIP's architecture
+    "dinov2_vits14": ("facebook/dinov2-small", "Dinov2Model", VIT_S14),
+    "siglip_vitb16": ("google/siglip-base-patch16-224", "SiglipVisionModel", VIT_B16),
+    "siglip2_vitb16": (
         "google/siglip2-base-patch16-224",
         "SiglipVisionModel",
-        dict(
-            hidden_size=768,
-            intermediate_size=3072,
-            num_hidden_layers=12,
-            num_attention_heads=12,
-            patch_size=16,
-        ),
-        (0.5, 0.5, 0.5),
-        (0.5, 0.5, 0.5),
-        "bicubic",
-    ),
+        VIT_B16,
+    ),  # SigLIP's architecture
 }
 
 
 class HubPatchEncoder(FrozenPatchEncoder):
-    """A transformers vision model as the reward's patch encoder at 224 px: DINOv2's patch tokens after its
-    final norm (CLS dropped; [B, 256, 384]), SigLIP's after `post_layernorm` (no CLS; [B, 196, 768]).
+    """A transformers vision tower at 224 px: DINOv2's patch tokens after its final norm (CLS dropped,
+    [B, 256, 384]), SigLIP's after post_layernorm ([B, 196, 768]), each with its processor's normalisation.
+    DINOv2's 518 px position table is resized once here (interpolate_pos_embed), not by transformers at
+    every call: the tokens then equal the official model's (tests/encoder_reference.py)."""
 
-    DINOv2 was pretrained at 518 px: its position table is resized once, here, to the 16 x 16 grid the way
-    the official code does (interpolate_pos_embed); transformers' own resize (with `size=`) moves the patch
-    features by up to ~6e-2. With it, the tokens equal the official model's (tests/encoder_reference.py).
-    """
-
-    def __init__(self, name, model, image_size=224):
+    def __init__(self, model, image_size=224):
         super().__init__()
-        *_, mean, std, resize = HUB_ENCODERS[name]
         self.model, self.has_cls = model, model.config.model_type == "dinov2"
         self.image_size, self.patch_size = image_size, model.config.patch_size
         self.embed_dim = model.config.hidden_size
-        self.set_normaliser(mean, std, resize)
         if self.has_cls:
+            self.set_normaliser(IMAGENET_MEAN, IMAGENET_STD, "bilinear")
             grid, emb = image_size // self.patch_size, model.embeddings
             table = interpolate_pos_embed(emb.position_embeddings.detach(), grid, grid)
             emb.position_embeddings = nn.Parameter(table, requires_grad=False)
+        else:
+            self.set_normaliser((0.5, 0.5, 0.5), (0.5, 0.5, 0.5), "bicubic")
 
     def forward(self, x):
         tokens = self.model(pixel_values=x).last_hidden_state
@@ -2885,15 +2710,9 @@ class HubPatchEncoder(FrozenPatchEncoder):
 
 
 class PixelPatches(FrozenPatchEncoder):
-    """Training-free stand-in encoder with DINOv2's patch layout (offline CPU runs only).
-
-    The frame is resized to `image_size` (224), split into 14 x 14 patches in row-major order, and each
-    patch's 3*14*14 = 588 RGB values in [0, 1] (channel-major) minus that patch's mean form its token:
-    [B, 3, S, S] -> [B, (S/14)^2, 588]. Removing the mean makes the cosine of two patches their
-    correlation (insensitive to brightness, sensitive to colour and edges); a uniform patch becomes a
-    zero token, i.e. similarity 0 to everything. It has no weights, so it works where the DINOv2
-    checkpoint cannot be downloaded; it is NOT the paper's reward encoder and knows no semantics.
-    """
+    """`--encoder pixel_patches`, the weight-free offline stand-in (not the paper's encoder, no semantics):
+    DINOv2's 14 x 14 patch layout, each patch's 588 RGB values in [0, 1] (channel-major) minus their mean,
+    so a cosine is a correlation (blind to brightness; a uniform patch is a zero token)."""
 
     def __init__(self, image_size=224, patch_size=14):
         super().__init__()
@@ -2907,50 +2726,30 @@ class PixelPatches(FrozenPatchEncoder):
 
 
 class BaseResNetPatches(FrozenPatchEncoder):
-    """One camera's trunk of the frozen base policy as a patch encoder: uint8 [B, H, W, 3] -> [B, h*w, C].
-
-    The policy's own evaluation preprocessing (centre crop, [-1, 1]), its ResNet trunk, and the feature map
-    its spatial softmax reads, each of the h x w cells one token of C channels. Training-free for the reward
-    (nothing is fitted to it), but the weights were fitted by behaviour cloning on the task's demos: it
-    carries the task's geometry and is NOT a foundation model or the paper's encoder.
-    """
+    """One camera's trunk of the frozen base policy: its evaluation crop, [-1, 1], its ResNet trunk, each
+    cell of the feature map its spatial softmax reads a token: [B, h*w, C]. BC-trained on the task's demos:
+    an offline stand-in that knows the task's geometry, not a foundation model or the paper's encoder."""
 
     def __init__(self, policy, camera_index):
         super().__init__()
         camera = policy.encoders[camera_index]
-        self.trunk = camera.backbone
-        self.size, self.crop = int(policy.cfg["image_size"]), int(camera.crop)
-        self.image_size, self.embed_dim = self.crop, camera.spatial_softmax.nets.in_channels
-        self.set_normaliser((0.5, 0.5, 0.5), (0.5, 0.5, 0.5), "none")
-        self.cells = (-(-self.crop // 32),) * 2  # the trunk halves five times, rounding up
-        self.patch_size = max(1, self.crop // self.cells[0])
-
-    @property
-    def num_patches(self):
-        return self.cells[0] * self.cells[1]
-
-    def preprocess(self, images):
-        """[B, H, W, 3] uint8 at the policy's image size -> [B, 3, crop, crop] in [-1, 1] (as BasePolicy)."""
-        images = torch.as_tensor(images)
-        assert images.dtype == torch.uint8 and images.ndim == 4 and images.shape[1] == self.size, images.shape
-        o = int(round((self.size - self.crop) / 2))
-        x = images.permute(0, 3, 1, 2).float()[..., o : o + self.crop, o : o + self.crop]
-        return (x / 255.0 - 0.5) / 0.5
+        self.trunk, self.image_size, self.patch_size = camera.backbone, camera.crop, 32  # five halvings
+        self.embed_dim = camera.spatial_softmax.nets.in_channels
+        self.set_normaliser((0.5, 0.5, 0.5), (0.5, 0.5, 0.5), "crop")
 
     def forward(self, x):
         return self.trunk(x).flatten(2).transpose(1, 2)  # [B, C, h, w] -> [B, h*w, C]
 
 
 class BasePolicyPatches(nn.Module):
-    """`--encoder base_resnet`: every camera's BaseResNetPatches (the base policy has one trunk per camera).
-
-    The trunks are the base policy's own modules (shared, not copied; the base policy is frozen in RL).
-    `weights_source` carries a digest of their weights, so cached reference features follow a retrained
-    base policy."""
+    """`--encoder base_resnet`: every camera's BaseResNetPatches, the base policy's own modules (shared, not
+    copied; its mode untouched). `weights_source` digests their weights: cached references follow a
+    retrained base policy."""
 
     def __init__(self, policy):
         super().__init__()
         self.per_camera = nn.ModuleList(BaseResNetPatches(policy, c) for c in range(len(policy.encoders)))
+        self.num_patches, self.embed_dim = self.per_camera[0].num_patches, self.per_camera[0].embed_dim
         digest = hashlib.sha256()
         for p in self.per_camera.state_dict().values():  # BatchNorm's statistics too
             digest.update(p.detach().float().cpu().numpy().tobytes())
@@ -2959,21 +2758,13 @@ class BasePolicyPatches(nn.Module):
             "not a foundation model)"
         )
 
-    @property
-    def num_patches(self):  # per camera, as every encoder's
-        return self.per_camera[0].num_patches
-
-    @property
-    def embed_dim(self):
-        return self.per_camera[0].embed_dim
-
 
 class EncoderWeightsError(ValueError):
     """Encoder weights that cannot be used (unreadable, or not this encoder's); the message is one line."""
 
 
 class EncoderWeightsMissing(EncoderWeightsError):
-    """The weights are neither given, in the Hugging Face cache, nor downloadable; the message says what to do."""
+    """No weights given, none in the Hugging Face cache, no download; the message says what to do."""
 
 
 class RandomEncoderWeightsWarning(UserWarning):
@@ -2981,48 +2772,39 @@ class RandomEncoderWeightsWarning(UserWarning):
 
 
 def load_encoder(name="dinov2_vits14", weights=None, download=True, base=None):
-    """A frozen reward encoder in eval mode, requires_grad off; `weights_source` says what was loaded.
+    """A frozen reward encoder (eval mode, no gradients) whose `weights_source` says what was loaded.
 
-    name: "dinov2_vits14" (default), "siglip_vitb16", "siglip2_vitb16" (transformers models, HUB_ENCODERS),
-        "pixel_patches" or "base_resnet" (the frozen base policy `base`'s own trunks; offline stand-ins).
-    weights: None -> the model from the Hugging Face cache, else downloaded (when `download`); a directory
-        (`--encoder-weights DIR`: a `save_pretrained` folder or a Hub snapshot); "random" -> random weights,
-        with a loud warning. Raises EncoderWeightsMissing (one line: what to fetch) when offline.
-    """
+    name: a HUB_ENCODERS model, or an offline stand-in: "pixel_patches", "base_resnet" (the trunks of the
+    base policy `base`). weights: None -> the Hugging Face cache, else a download (when `download`); a
+    folder (save_pretrained or a Hub snapshot); "random" (smoke tests, with a warning)."""
+    if name in ("pixel_patches", "base_resnet") and weights is not None:
+        raise EncoderWeightsError(f"--encoder {name} has no weights of its own: drop --encoder-weights")
     if name == "pixel_patches":
-        if weights is not None:
-            raise EncoderWeightsError("--encoder pixel_patches has no weights: drop --encoder-weights")
         return PixelPatches().eval()
     if name == "base_resnet":
-        if weights is not None:
-            raise EncoderWeightsError(
-                "--encoder base_resnet reads the base policy's weights: drop --encoder-weights"
-            )
-        if base is None:
-            raise EncoderWeightsError(
-                "--encoder base_resnet needs the base policy (load_encoder(..., base=))"
-            )
-        return BasePolicyPatches(base)  # the base policy's modules: its train/eval mode and flags untouched
-    if name not in HUB_ENCODERS:
-        raise ValueError(
-            f"unknown encoder {name!r}; choose from {sorted(HUB_ENCODERS) + ['pixel_patches', 'base_resnet']}"
-        )
+        return BasePolicyPatches(base)
     import transformers
 
     transformers.logging.set_verbosity_error()  # its load reports and progress bars: our one line instead
     transformers.logging.disable_progress_bar()
-    model_id, cls_name, arch, *_ = HUB_ENCODERS[name]
+    model_id, cls_name, arch = HUB_ENCODERS[name]
     cls = getattr(transformers, cls_name)
     if weights == "random":
-        msg = (
-            f"RANDOM WEIGHTS for the reward encoder {name}: the HiRE potential is meaningless "
-            "(smoke test only; asked for with --encoder-weights random)"
-        )
+        msg = f"RANDOM WEIGHTS for the reward encoder {name}: the HiRE potential is meaningless (smoke test only)"
         warnings.warn(msg, RandomEncoderWeightsWarning, stacklevel=2)
         model = cls(getattr(transformers, cls_name.replace("Model", "Config"))(**arch))
-        encoder = HubPatchEncoder(name, model)
-        encoder.weights_source = "random (NOT pretrained)"
-        return encoder.eval().requires_grad_(False)
+        source = "random (NOT pretrained)"
+    else:
+        model, source = pretrained_model(name, cls, weights, download)
+    encoder = HubPatchEncoder(model)
+    encoder.weights_source = source
+    return encoder.eval().requires_grad_(False)
+
+
+def pretrained_model(name, cls, weights, download):
+    """(model, source) of `name` from the folder `weights`, else the Hugging Face cache, else a download;
+    refused in one line (EncoderWeightsMissing offline: what to fetch) if unreadable or not `name`'s."""
+    model_id, _, arch = HUB_ENCODERS[name]
     source = str(Path(weights).expanduser()) if weights is not None else model_id
     try:
         try:  # the cache first: no network round trip when the files are there
@@ -3045,9 +2827,8 @@ def load_encoder(name="dinov2_vits14", weights=None, download=True, base=None):
             "--encoder-weights random runs a smoke test with random weights (not the paper's reward)."
         ) from None
     except ValueError as e:  # a folder of another model type
-        raise EncoderWeightsError(
-            f"{source} does not hold {name}'s weights ({' '.join(str(e).split())[:200]})"
-        )
+        reason = " ".join(str(e).split())[:200]
+        raise EncoderWeightsError(f"{source} does not hold {name}'s weights ({reason})") from None
     config = model.config
     wrong = {k: getattr(config, k, None) for k, v in arch.items() if getattr(config, k, None) != v}
     wrong.pop("image_size", None)  # DINOv2's pretraining size; the encoder runs at 224 px either way
@@ -3055,9 +2836,7 @@ def load_encoder(name="dinov2_vits14", weights=None, download=True, base=None):
     if wrong or bad:
         what = f"architecture {wrong}" if wrong else f"missing or mismatched weights {bad[:3]}"
         raise EncoderWeightsError(f"{source} does not hold {name}'s weights: {what}; the model is {model_id}")
-    encoder = HubPatchEncoder(name, model)
-    encoder.weights_source = source
-    return encoder.eval().requires_grad_(False)
+    return model, source
 
 
 # ==== END FROZEN ENCODERS ====
