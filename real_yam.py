@@ -2426,24 +2426,14 @@ def hire_potential(x, pos_off, pos_on, neg, *, kappa_pos, contrast_weight, kappa
 
 
 def per_camera_similarity(x, refs, num_cameras):
-    """x [N, F], refs [K, F] -> [N, C, K] float32, each camera's patch-averaged cosine (a camera's slice of
-    a flattened state carries 1/sqrt(C*P), so its products sum to sim_c / C)."""
+    """x [N, F], refs [K, F] -> [N, C, K] float32: each camera's sim (its slice's products sum to sim_c / C)."""
     xc = x.reshape(x.shape[0], num_cameras, -1).float()
     rc = refs.reshape(refs.shape[0], num_cameras, -1).to(x.device, torch.float32)
     return torch.einsum("ncf,kcf->nck", xc, rc) * num_cameras
 
 
 def sampled_hire_potential(
-    x,
-    pos_off,
-    pos_on,
-    neg,
-    ref_samples,
-    num_cameras,
-    kappa_pos,
-    contrast_weight,
-    pos_online_weight,
-    generator=None,
+    x, pos_off, pos_on, neg, ref_samples, num_cameras, kappa_pos, contrast_weight, pos_online_weight, rng
 ):
     """The HiRE release's sampled Phi (`--ref-samples K`, for comparison): x [N, F] -> [N], noisy.
 
@@ -2452,7 +2442,7 @@ def sampled_hire_potential(
     log-sum-exp taken per camera, the cameras' potentials averaged."""
 
     def draw(buf, count):
-        return buf[torch.randint(buf.shape[0], (count,), generator=generator).to(buf.device)]
+        return buf[torch.randint(buf.shape[0], (count,), generator=rng).to(buf.device)]
 
     n_on = round(pos_online_weight * ref_samples) if pos_on.shape[0] > 0 else 0
     parts = [draw(pos_on, n_on)] if n_on else []
@@ -2495,7 +2485,7 @@ class HirePotential:
             return hire_potential(*refs, **self.eq5)
         release = {k: v for k, v in self.eq5.items() if k != "kappa_neg"}  # kappa+ for both buffers
         return sampled_hire_potential(
-            *refs, self.ref_samples, self.num_cameras, **release, generator=self.generator
+            *refs, self.ref_samples, self.num_cameras, **release, rng=self.generator
         )
 
     def state_dict(self):
@@ -2734,6 +2724,7 @@ class BaseResNetPatches(FrozenPatchEncoder):
         super().__init__()
         camera = policy.encoders[camera_index]
         self.trunk, self.image_size, self.patch_size = camera.backbone, camera.crop, 32  # five halvings
+        self.cells = (-(-camera.crop // 32),) * 2  # the feature map's h x w (rounded up, as num_patches)
         self.embed_dim = camera.spatial_softmax.nets.in_channels
         self.set_normaliser((0.5, 0.5, 0.5), (0.5, 0.5, 0.5), "crop")
 
@@ -2750,13 +2741,9 @@ class BasePolicyPatches(nn.Module):
         super().__init__()
         self.per_camera = nn.ModuleList(BaseResNetPatches(policy, c) for c in range(len(policy.encoders)))
         self.num_patches, self.embed_dim = self.per_camera[0].num_patches, self.per_camera[0].embed_dim
-        digest = hashlib.sha256()
-        for p in self.per_camera.state_dict().values():  # BatchNorm's statistics too
-            digest.update(p.detach().float().cpu().numpy().tobytes())
-        self.weights_source = (
-            f"the base policy's own BC-trained ResNet trunks (weights sha256 {digest.hexdigest()[:16]}; "
-            "not a foundation model)"
-        )
+        weights = [p.detach().float().cpu().numpy().tobytes() for p in self.per_camera.state_dict().values()]
+        digest = hashlib.sha256(b"".join(weights)).hexdigest()[:16]  # BatchNorm's statistics too
+        self.weights_source = f"the base policy's own BC-trained ResNet trunks (weights sha256 {digest})"
 
 
 class EncoderWeightsError(ValueError):

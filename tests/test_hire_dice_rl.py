@@ -431,7 +431,7 @@ def test_sampled_variant_is_per_camera_without_log_k():
         kappa_pos=10.0,
         contrast_weight=0.3,
         pos_online_weight=0.5,
-        generator=torch.Generator().manual_seed(0),
+        rng=torch.Generator().manual_seed(0),
     )
 
     def cam_sim(u, v, cam):
@@ -466,14 +466,14 @@ def test_sampled_variant_averages_camera_potentials_and_is_noisy():
     x, refs = flatten_features(s), flatten_features(torch.stack([ref_a, ref_b]))
     g = torch.Generator().manual_seed(0)
     sampled = sampled_hire_potential(
-        x, refs, refs[:0], None, 64, c, kappa_pos=1e4, contrast_weight=0.9, pos_online_weight=0.5, generator=g
+        x, refs, refs[:0], None, 64, c, kappa_pos=1e4, contrast_weight=0.9, pos_online_weight=0.5, rng=g
     )
     exact = hire_potential(x, refs, refs[:0], None, **paper(kappa_pos=1e4))
     # Per camera the best reference matches exactly (sim 1); camera-averaged first, each scores about 0.5.
     assert abs(sampled.item() - 1.0) < 2e-3 and exact.item() < 0.7
     sampled_kw = dict(kappa_pos=10.0, contrast_weight=0.9, pos_online_weight=0.5)
     many = torch.stack(
-        [sampled_hire_potential(x, refs, refs[:0], None, 2, c, **sampled_kw, generator=g) for _ in range(20)]
+        [sampled_hire_potential(x, refs, refs[:0], None, 2, c, **sampled_kw, rng=g) for _ in range(20)]
     )
     assert many.std() > 1e-3  # references redrawn at every call: Phi is noisy
 

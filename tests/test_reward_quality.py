@@ -75,7 +75,8 @@ def test_base_resnet_tokens_are_the_trunks_feature_cells(trained):
     enc = hire_dice_rl.BaseResNetPatches(policy, 1)
     rgb = torch.randint(0, 256, (3, 32, 32, 3), dtype=torch.uint8)
     tokens = enc.encode(rgb)
-    fmap = policy.encoders[1].trunk(policy.preprocess(rgb[:, None])[:, 0])  # [B, C, h, w]
+    camera = policy.encoders[1].eval()  # its evaluation (central) crop and [-1, 1], then its ResNet trunk
+    fmap = camera.backbone(camera.preprocess(rgb.permute(0, 3, 1, 2).float()))  # [B, C, h, w]
     assert (
         tokens.shape
         == (3, fmap.shape[2] * fmap.shape[3], fmap.shape[1])
