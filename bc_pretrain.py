@@ -1240,7 +1240,7 @@ def release_policy_config(
     flow_steps=20,
     camera_overrides=None,
 ):
-    """ReleasePolicy's cfg (see its docstring)."""
+    """BasePolicy's cfg (see its docstring)."""
     return dict(
         policy=policy,
         cameras=list(cameras),
