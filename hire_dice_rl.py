@@ -1099,13 +1099,10 @@ def save_atomic(obj, path):
 NOISE_DIM = CHUNK * ACTION_DIM  # z and action chunks are flattened to 56 numbers
 
 
-def mlp(d_in, d_out, hidden, layers=3):
-    """[d_in -> hidden x layers -> d_out], LayerNorm then GELU on hidden layers, linear output."""
-    mods, d = [], d_in
-    for _ in range(layers):
-        mods += [nn.Linear(d, hidden), nn.LayerNorm(hidden), nn.GELU()]
-        d = hidden
-    return nn.Sequential(*mods, nn.Linear(d, d_out))
+def mlp(d_in, d_out, hidden, linear=nn.Linear, norm=nn.LayerNorm):
+    """[d_in -> hidden x 3 -> d_out]: linear, norm, GELU on each hidden layer, a linear output."""
+    hid = [m for d in (d_in, hidden, hidden) for m in (linear(d, hidden), norm(hidden), nn.GELU())]
+    return nn.Sequential(*hid, linear(hidden, d_out))
 
 
 class ResidualActor(nn.Module):
@@ -1114,8 +1111,8 @@ class ResidualActor(nn.Module):
     def __init__(self, state_dim, hidden):
         super().__init__()
         self.net = mlp(state_dim + NOISE_DIM, NOISE_DIM, hidden)
-        nn.init.zeros_(self.net[-1].weight)  # start exactly at the base policy (ours; see the docstring)
-        nn.init.zeros_(self.net[-1].bias)
+        for p in self.net[-1].parameters():
+            nn.init.zeros_(p)  # start exactly at the base policy (ours; see the docstring)
 
     def forward(self, s, z):
         return self.net(torch.cat([s, z], dim=-1))
@@ -1139,40 +1136,32 @@ class EnsembleNorm(nn.Module):
 
     def __init__(self, num, d):
         super().__init__()
-        self.weight = nn.Parameter(torch.ones(num, 1, d))
-        self.bias = nn.Parameter(torch.zeros(num, 1, d))
+        self.weight, self.bias = nn.Parameter(torch.ones(num, 1, d)), nn.Parameter(torch.zeros(num, 1, d))
 
     def forward(self, x):
         return F.layer_norm(x, x.shape[-1:]) * self.weight + self.bias
 
 
 class EnsembleCritic(nn.Module):
-    """E independent Q_i(s, A) MLPs [137 + 56 -> hidden x 3 -> 1] (LayerNorm, GELU), evaluated together.
-
-    s [..., 137], A [..., 56] (same leading shape) -> Q [E, ...].
-    """
+    """E independent MLPs Q_i(s, A) [137 + 56 -> hidden x 3 -> 1]: s [..., 137], A [..., 56] -> Q [E, ...]."""
 
     def __init__(self, num, state_dim, hidden):
         super().__init__()
-        layers, d = [], state_dim + NOISE_DIM
-        for _ in range(3):
-            layers += [EnsembleLinear(num, d, hidden), EnsembleNorm(num, hidden), nn.GELU()]
-            d = hidden
-        self.net = nn.Sequential(*layers, EnsembleLinear(num, d, 1))
-        self.num = num
+        self.num, linear, norm = num, lambda i, o: EnsembleLinear(num, i, o), lambda d: EnsembleNorm(num, d)
+        self.net = mlp(state_dim + NOISE_DIM, 1, hidden, linear, norm)
 
     def forward(self, s, a):
         x = torch.cat([s, a], dim=-1)
-        lead = x.shape[:-1]
-        x = x.reshape(1, -1, x.shape[-1]).expand(self.num, -1, -1)
-        return self.net(x).reshape(self.num, *lead)
+        q = self.net(x.reshape(1, -1, x.shape[-1]).expand(self.num, -1, -1))  # [E, M, 1]
+        return q.reshape(self.num, *x.shape[:-1])
 
 
 def base_chunks(base, s, z):
-    """pi_b(s, z) for K noises per state: s [B, 137], z [B, K, 56] -> [B, K, 56] (the frozen, deterministic map)."""
+    """pi_b(s, z) (frozen, deterministic) for K noises per state: s [B, 137], z [B, K, 56] -> [B, K, 56]."""
     b, k = z.shape[:2]
-    flat = base.sample(s.repeat_interleave(k, 0), z.reshape(b * k, CHUNK, ACTION_DIM))
-    return flat.reshape(b, k, NOISE_DIM)
+    return base.sample(s.repeat_interleave(k, 0), z.reshape(b * k, CHUNK, ACTION_DIM)).reshape(
+        b, k, NOISE_DIM
+    )
 
 
 def candidate_chunks(actor, s, z, base_a):
@@ -1183,20 +1172,16 @@ def candidate_chunks(actor, s, z, base_a):
 
 def select_max_q_min(critics, s, cand):
     """max_q_min: s [B, 137], candidates [B, K, 56] -> index [B] of argmax_k min_i Q_i(s, A_k)."""
-    q = critics(s[:, None].expand(-1, cand.shape[1], -1), cand).min(0).values  # [B, K]
-    return q.argmax(1)
+    return critics(s[:, None].expand(-1, cand.shape[1], -1), cand).min(0).values.argmax(1)
 
 
 @torch.no_grad()
 def act(base, actor, critics, s, z, random_z=False):
-    """Choose one chunk per state from K noises each. s [B, 137], z [B, K, 56] -> (chunk [B, 56], base
-    chunks [B, K, 56]); the base chunks are kept for the base-action cache. With random_z the first
-    (random) candidate is executed instead of the max_q_min choice (the first iterations of training)."""
+    """One chunk per state from K noises each: s [B, 137], z [B, K, 56] -> (chunk [B, 56], base chunks
+    [B, K, 56] for the cache); max_q_min, or with random_z the first candidate (the first iterations)."""
     base_a = base_chunks(base, s, z)
     cand, _ = candidate_chunks(actor, s, z, base_a)
-    if random_z:
-        return cand[:, 0], base_a
-    pick = select_max_q_min(critics, s, cand)
+    pick = 0 if random_z else select_max_q_min(critics, s, cand)
     return cand[torch.arange(len(s), device=s.device), pick], base_a
 
 
@@ -1205,7 +1190,7 @@ def act(base, actor, critics, s, z, random_z=False):
 # (seed, n, k), Philox4x32-10 (Salmon et al. 2011) on the counter (block, n_lo, n_hi, 0), block = 14 k + j
 # for the 14 blocks of 4 words that Box-Muller turns into 56 normals. Integer arithmetic is exact on every
 # device and the Box-Muller step runs in float64 before rounding to float32, so the noises regenerated for
-# an update are the ones the chunk was acted with (tests: Random123's known answers and the round trip).
+# an update are the ones the chunk was acted with (tests: Random123's known answers, the round trip).
 PHILOX_M, PHILOX_W, MASK32 = (0xD2511F53, 0xCD9E8D57), (0x9E3779B9, 0xBB67AE85), 0xFFFFFFFF
 EXPERT_NOISE_IDS = 1 << 40  # demo chunk i has noise id 2^40 + i; online chunks count up from 0
 
@@ -1219,14 +1204,12 @@ def _mulhilo32(m, x):
 
 def philox4x32(c, key):
     """Philox4x32-10: four int64 tensors of 32-bit counter words and a (k0, k1) key -> four output words."""
-    c0, c1, c2, c3 = c
-    k0, k1 = key
-    for r in range(10):
-        if r:
-            k0, k1 = (k0 + PHILOX_W[0]) & MASK32, (k1 + PHILOX_W[1]) & MASK32
+    (c0, c1, c2, c3), (k0, k1) = c, key
+    for _ in range(10):  # the key bump after the last round is unused
         hi0, lo0 = _mulhilo32(PHILOX_M[0], c0)
         hi1, lo1 = _mulhilo32(PHILOX_M[1], c2)
         c0, c1, c2, c3 = hi1 ^ c1 ^ k0, lo1, hi0 ^ c3 ^ k1, lo0
+        k0, k1 = (k0 + PHILOX_W[0]) & MASK32, (k1 + PHILOX_W[1]) & MASK32
     return c0, c1, c2, c3
 
 
@@ -1234,62 +1217,47 @@ def chunk_noises(seed, nid, k):
     """The noises of chunks: nid [B] int64 noise ids, k = K (all K) or indices [B, J] -> z [B, K or J, 56]."""
     if isinstance(k, int):
         k = torch.arange(k, device=nid.device).expand(len(nid), -1)
-    blocks = NOISE_DIM // 4
-    c0 = k[..., None] * blocks + torch.arange(blocks, device=nid.device)  # [B, J, 14]
-    c1 = (nid & MASK32)[:, None, None].expand_as(c0)
-    c2 = (nid >> 32)[:, None, None].expand_as(c0)
+    c0 = k[..., None] * (NOISE_DIM // 4) + torch.arange(NOISE_DIM // 4, device=nid.device)  # [B, J, 14]
+    c1, c2 = (x[:, None, None].expand_as(c0) for x in (nid & MASK32, nid >> 32))
     w = philox4x32((c0, c1, c2, torch.zeros_like(c0)), (seed & MASK32, (seed >> 32) & MASK32))
     u = [x.double() * 2.0**-32 for x in w]
-    r0, r1 = (-2 * torch.log1p(-u[0])).sqrt(), (-2 * torch.log1p(-u[2])).sqrt()  # 1 - u in (0, 1]
-    z = torch.stack(
-        [
-            r0 * torch.cos(2 * math.pi * u[1]),
-            r0 * torch.sin(2 * math.pi * u[1]),
-            r1 * torch.cos(2 * math.pi * u[3]),
-            r1 * torch.sin(2 * math.pi * u[3]),
-        ],
-        -1,
-    )
+    polar = [((-2 * torch.log1p(-u[i])).sqrt(), 2 * math.pi * u[i + 1]) for i in (0, 2)]  # 1 - u in (0, 1]
+    z = torch.stack([r * f(t) for r, t in polar for f in (torch.cos, torch.sin)], -1)
     return z.reshape(*k.shape, NOISE_DIM).float()
 
 
 # ---------------------------------------------------------------- replay of chunk transitions
 class ChunkReplay:
     """Chunk transitions in a ring of [T, num_envs] rows: an env's consecutive chunks are consecutive rows;
-    row g (counted from the first) lives at physical row g mod T.
-
-    Per chunk: state s (137 float32, computed once when the frame was observed), executed chunk A (56
-    float32), stored reward, done, noise id; with the base-action cache the K base chunks pi_b(s, z_k) at s
-    (float16; the noises z_k are regenerated from the id by chunk_noises). Arrays are allocated lazily by
-    the OS (np.zeros), so an unused capacity costs no memory. Checkpoints store the rows as append-only
-    segment files (write_segment / load_segments): a save writes only the rows added since the last one.
-    With `holes` a row may be marked as no transition (`invalid`): never sampled, and never inside a window
-    (every-step chunk starts: a hole only follows a done row).
-    """
+    row g (counted from the first) lives at physical row g mod T. Per chunk see `layout`; the base-action
+    cache holds pi_b(s, z_k) in float16 (z_k regenerated from the noise id); an `invalid` row (`holes`) is
+    never sampled nor inside a window (every-step chunk starts: a hole only follows a done). np.zeros: an
+    unused capacity costs no memory. Checkpoints: append-only segment files, a save writes the new rows."""
 
     def __init__(self, capacity, num_envs, state_dim, cache_k, cache_dtype=np.float16, holes=False):
         t = max(1, capacity // num_envs)
-        self.capacity, self.num_envs, self.total = t, num_envs, 0
-        self.states = np.zeros((t, num_envs, state_dim), np.float32)
-        self.actions = np.zeros((t, num_envs, NOISE_DIM), np.float32)
-        self.rewards = np.zeros((t, num_envs), np.float32)
-        self.dones = np.zeros((t, num_envs), bool)
-        self.nids = np.zeros((t, num_envs), np.int64)
-        self.cache_k = cache_k
-        if cache_k:
-            self.base = np.zeros((t, num_envs, cache_k, NOISE_DIM), cache_dtype)
-        self.invalid = np.zeros((t, num_envs), bool) if holes else None
+        self.capacity, self.num_envs, self.total, self.cache_k, self.invalid = t, num_envs, 0, cache_k, None
+        self.record = self.layout(state_dim, cache_k, cache_dtype, holes)
+        for k in self.record.names:
+            setattr(self, k, np.zeros((t, num_envs), self.record[k]))  # [T, num_envs, *field shape]
 
     @staticmethod
-    def bytes_per_chunk(state_dim, cache_k, cache_itemsize=2):
-        return 4 * state_dim + 4 * NOISE_DIM + 4 + 1 + 8 + cache_k * NOISE_DIM * cache_itemsize
+    def layout(state_dim, cache_k, cache_dtype=np.float16, holes=False):
+        """One env's row as a numpy record: the arrays' fields, and the dtype of a segment file."""
+        f32, base = np.float32, [("base", cache_dtype, (cache_k, NOISE_DIM))] if cache_k else []
+        fields = [("states", f32, state_dim), ("actions", f32, NOISE_DIM), ("rewards", f32), ("dones", bool)]
+        return np.dtype(fields + [("nids", np.int64)] + base + [("invalid", bool)] * holes)
+
+    @staticmethod
+    def bytes_per_chunk(state_dim, cache_k):
+        return ChunkReplay.layout(state_dim, cache_k).itemsize
 
     def next_nids(self):
         """Noise ids [num_envs] of the row the next `add` writes (online chunks: g * num_envs + env)."""
         return self.total * self.num_envs + np.arange(self.num_envs)
 
     def add(self, s, a, r, done, nid, base_a=None, invalid=None):
-        """One row: s [E, 137], a [E, 56], r [E], done [E], noise ids [E], base chunks [E, K, 56], holes [E]."""
+        """One row of E envs: s [E, 137], a [E, 56], r, done, noise ids, holes [E], base chunks [E, K, 56]."""
         i = self.total % self.capacity
         self.states[i], self.actions[i], self.rewards[i], self.dones[i], self.nids[i] = s, a, r, done, nid
         if self.cache_k:
@@ -1312,58 +1280,42 @@ class ChunkReplay:
 
     def sample(self, count, n_step, gamma, rng, closed=False):
         """count transitions (uniform) -> dict of numpy arrays (see n_step_window)."""
-        t = rng.integers(0, self.num_valid(n_step, closed), count)
-        e = rng.integers(0, self.num_envs, count)
+        n = self.num_valid(n_step, closed)
+        t, e = rng.integers(0, n, count), rng.integers(0, self.num_envs, count)
         while self.invalid is not None and (hole := self.invalid[self.phys(t), e]).any():  # draw them again
-            t[hole] = rng.integers(0, self.num_valid(n_step, closed), int(hole.sum()))
-            e[hole] = rng.integers(0, self.num_envs, int(hole.sum()))
+            t[hole], e[hole] = rng.integers(0, n, hole.sum()), rng.integers(0, self.num_envs, hole.sum())
         return self.n_step_window(t, e, n_step, gamma)
 
     def n_step_window(self, t, e, n_step, gamma):
-        """Chunk-level n-step transitions from logical rows t [B] of envs e [B].
-
-        R = sum_{k<m} gamma^k r_{t+k} over the next m <= n non-overlapping chunks, stopping at the first done
-        (see the module docstring); s' is the state after the m-th chunk, i.e. row t+m; discount = gamma^m.
-        """
+        """Chunk-level n-step transitions from logical rows t [B] of envs e [B]: R = sum_{k<m} gamma^k r_{t+k}
+        over the next m <= n chunks, up to the first done (module docstring); s' = row t+m, disc = gamma^m."""
         ret, disc = np.zeros(len(t), np.float32), np.ones(len(t), np.float32)
-        alive, done, m = np.ones(len(t), bool), np.zeros(len(t), bool), np.zeros(len(t), int)
+        alive, m = np.ones(len(t), bool), np.zeros(len(t), int)
         for k in range(n_step):
             row = self.phys(t + k)
-            ret += np.where(alive, disc * self.rewards[row, e], 0)
-            m += alive
+            ret, m = ret + np.where(alive, disc * self.rewards[row, e], 0), m + alive
             disc = np.where(alive, disc * gamma, disc)
-            d = alive & self.dones[row, e]
-            done |= d
-            alive &= ~d
+            alive &= ~self.dones[row, e]
         now, nxt = self.phys(t), self.phys(np.minimum(t + m, self.rows - 1))  # s' only used when not done
-        out = dict(s=self.states[now, e], a=self.actions[now, e], ret=ret, disc=disc, done=done)
+        out = dict(s=self.states[now, e], a=self.actions[now, e], ret=ret, disc=disc, done=~alive)
         out.update(s_next=self.states[nxt, e], nid=self.nids[now, e], nid_next=self.nids[nxt, e])
-        if self.cache_k:
-            out.update(base=self.base[now, e], base_next=self.base[nxt, e])
-        return out
+        return out | (dict(base=self.base[now, e], base_next=self.base[nxt, e]) if self.cache_k else {})
 
     # ------------------------------------------------------------ checkpoints: append-only segment files
-    def _keys(self):
-        keys = ("states", "actions", "rewards", "dones", "nids") + (("base",) if self.cache_k else ())
-        return keys + (("invalid",) if self.invalid is not None else ())
-
-    def _record(self):
-        return np.dtype([(k, getattr(self, k).dtype, getattr(self, k).shape[2:]) for k in self._keys()])
-
     def write_segment(self, directory, segments):
         """Rows added since `segments` (a list of (file, first row, end row)) -> one new atomic .npy file in
         `directory`; -> the segment list that holds the kept rows (those lost to the ring are dropped)."""
         lo = max(0, self.total - self.capacity)
         segments = [seg for seg in segments if seg[2] > lo]
         first = max([lo] + [seg[2] for seg in segments])
-        if first < self.total:
-            rec = np.empty((self.total - first, self.num_envs), self._record())
-            for k in self._keys():
-                rec[k] = getattr(self, k)[np.arange(first, self.total) % self.capacity]
-            name = f"rows_{first:010d}_{self.total:010d}.npy"
-            write_atomic(Path(directory) / name, lambda f: np.save(f, rec))
-            segments = segments + [(name, first, self.total)]
-        return segments
+        if first == self.total:
+            return segments
+        rec, rows = np.empty((self.total - first, self.num_envs), self.record), np.arange(first, self.total)
+        for k in self.record.names:
+            rec[k] = getattr(self, k)[rows % self.capacity]
+        name = f"rows_{first:010d}_{self.total:010d}.npy"
+        write_atomic(Path(directory) / name, lambda f: np.save(f, rec))
+        return segments + [(name, first, self.total)]
 
     def load_segments(self, directory, segments, total):
         """The rows of a checkpoint: `segments` from `directory` (memory-mapped), up to row `total`."""
@@ -1377,37 +1329,21 @@ class ChunkReplay:
             try:
                 rec = np.load(path, mmap_mode="r")
             except (OSError, ValueError) as e:
-                raise CheckpointError(
-                    f"replay segment {path} is missing or unreadable ({e}): the checkpoint "
-                    f"needs it; copy the whole run directory"
-                ) from None
-            if rec.dtype != self._record() or rec.shape != (end - first, self.num_envs):
+                why = f"is missing or unreadable ({e}): the checkpoint needs it; copy the whole run directory"
+                raise CheckpointError(f"replay segment {path} {why}") from None
+            if rec.dtype != self.record or rec.shape != (end - first, self.num_envs):
                 raise CheckpointError(f"replay segment {path} does not match this run's replay layout")
             a, b = max(first, lo), min(end, total)
-            for k in self._keys():
+            for k in self.record.names:
                 getattr(self, k)[np.arange(a, b) % self.capacity] = rec[k][a - first : b - first]
         self.total = total
 
     @staticmethod
     def prune(directory, segments):
-        """Remove the segment files of `directory` that `segments` does not list (rows lost to the ring, or
-        written by a save whose checkpoint never landed). Run after the checkpoint that lists them is written."""
-        keep = {seg[0] for seg in segments}
-        for path in Path(directory).glob("rows_*.npy"):
-            if path.name not in keep:
-                path.unlink(missing_ok=True)
-
-    @staticmethod
-    def read_rows(checkpoint_path):
-        """The replay rows of a checkpoint, oldest first -> dict of arrays [rows, num_envs, ...] (tools, tests)."""
-        ckpt = torch.load(checkpoint_path, map_location="cpu", weights_only=False)
-        state = ckpt["replay"]
-        parts = [
-            np.load(Path(checkpoint_path).parent / state["dir"] / name) for name, _, _ in state["segments"]
-        ]
-        lo = max(0, state["total"] - state["capacity"])
-        rec = np.concatenate(parts)[lo - state["segments"][0][1] :] if parts else None
-        return {k: np.ascontiguousarray(rec[k]) for k in rec.dtype.names} if parts else {}
+        """Remove the segment files `segments` does not list (rows lost to the ring, or written by a save
+        whose checkpoint never landed); run after the checkpoint that lists them is written."""
+        for path in set(Path(directory).glob("rows_*.npy")) - {Path(directory) / seg[0] for seg in segments}:
+            path.unlink(missing_ok=True)
 
 
 # ---------------------------------------------------------------- schedules
@@ -2409,30 +2345,25 @@ def to_device(t, device):
 
 
 def to_torch(batch, device="cpu"):
-    """numpy batch -> float32 / bool / int64 tensors on `device`. float16 arrays (the base-action cache)
-    cross to the device as float16, half the bytes, and become float32 there."""
+    """numpy batch -> float32 / bool / int64 tensors on `device` (float16 crosses as such: half the bytes)."""
     device = resolve_device(device)
-    out = {}
-    for k, v in batch.items():
-        t = to_device(torch.from_numpy(np.ascontiguousarray(v)), device)
-        out[k] = t.float() if t.is_floating_point() else t
-    return out
+    moved = {k: to_device(torch.from_numpy(np.ascontiguousarray(v)), device) for k, v in batch.items()}
+    return {k: t.float() if t.is_floating_point() else t for k, t in moved.items()}
 
 
 def next_noises(batch, args, base, gen):
-    """(z', pi_b(s', z')) [B, 4, 56] for the critic target: 4 of the cached 16 at s', or fresh ones."""
-    b, device = len(batch["ret"]), batch["ret"].device
+    """(z', pi_b(s', z')) [B, J, 56] for the critic target: J = num_target_samples of the K cached, or new."""
+    b, j, device = len(batch["ret"]), args.num_target_samples, batch["ret"].device
     if args.base_action_cache:
-        k = batch["base_next"].shape[1]  # J distinct of the K per row: the first J of a random permutation
-        pick = to_device(torch.rand((b, k), generator=gen).argsort(1)[:, : args.num_target_samples], device)
+        pick = to_device(torch.rand(batch["base_next"].shape[:2], generator=gen).argsort(1)[:, :j], device)
         rows = torch.arange(b, device=device)[:, None]
         return chunk_noises(args.seed, batch["nid_next"], pick), batch["base_next"][rows, pick]
-    z = to_device(torch.randn((b, args.num_target_samples, NOISE_DIM), generator=gen), device)
+    z = to_device(torch.randn((b, j, NOISE_DIM), generator=gen), device)
     return z, base_chunks(base, batch["s_next"], z)
 
 
 def actor_noises(batch, args, base, gen):
-    """(z, pi_b(s, z)) [B, 16, 56] for the actor loss: the cached 16 at s, or fresh ones."""
+    """(z, pi_b(s, z)) [B, K, 56] for the actor loss: the K cached at s, or K = num_candidates fresh ones."""
     if args.base_action_cache:
         return chunk_noises(args.seed, batch["nid"], batch["base"].shape[1]), batch["base"]
     z = torch.randn((len(batch["ret"]), args.num_candidates, NOISE_DIM), generator=gen)
@@ -2441,11 +2372,8 @@ def actor_noises(batch, args, base, gen):
 
 
 def critic_loss(critics, target, actor, batch, z_next, base_next):
-    """Sum_i MSE(Q_i(s, A), y), y = R + gamma^m (1 - done) mean_j min_i Qbar_i(s', clip(pi_b + mu)(s', z_j)).
-
-    batch tensors: s, s_next [B, 137], a [B, 56], ret, disc [B] (disc = gamma^m), done [B] bool;
-    z_next, base_next [B, J, 56]. Returns (loss, Q [E, B]).
-    """
+    """Sum_i MSE(Q_i(s, A), y), y = R + gamma^m (1 - done) mean_j min_i Qbar_i(s', clip(pi_b + mu)(s', z_j)):
+    s, s_next [B, 137], a [B, 56], ret, disc, done [B]; z_next, base_next [B, J, 56] -> (loss, Q [E, B])."""
     with torch.no_grad():
         a_next, _ = candidate_chunks(actor, batch["s_next"], z_next, base_next)
         s_next = batch["s_next"][:, None].expand(-1, z_next.shape[1], -1)
@@ -2456,15 +2384,13 @@ def critic_loss(critics, target, actor, batch, z_next, base_next):
 
 
 def actor_loss(actor, critics, batch, z, base_a, online, bc_weight):
-    """L = L_Q + beta * L_BC, as both releases' `actor_loss` (distill_residual_rl.py) weigh them:
-    L_Q = -(1/B) sum_rows online * mean_k min_i Q_i(s, A_k) / mean|Q| over the online rows (detached): a mean
-    over the whole batch, so the online fraction f_online scales it (-f_online * mean_online(Q) / ...);
-    L_BC = mu(s, z_k)^2 averaged per element (over the 8 x 7 chunk), then over k and every row.
-    z, base_a [B, K, 56]; online [B] bool. -> (loss, L_Q, L_BC)."""
+    """L = L_Q + beta * L_BC, weighed as both releases' `actor_loss` (distill_residual_rl.py): L_Q = -(1/B)
+    sum_rows online * mean_k min_i Q_i(s, A_k) / mean|Q| over the online rows (detached), a mean over the
+    whole batch, so the online fraction scales it; L_BC = mu(s, z_k)^2 averaged per element (the 8 x 7
+    chunk), over k and every row. z, base_a [B, K, 56]; online [B] bool -> (loss, L_Q, L_BC)."""
     cand, mu = candidate_chunks(actor, batch["s"], z, base_a)
     q = critics(batch["s"][:, None].expand(-1, z.shape[1], -1), cand).min(0).values  # [B, K]
-    # masked sums, not boolean indexing (which would wait for the GPU)
-    w = online.to(q.dtype)[:, None].expand_as(q)
+    w = online.to(q.dtype)[:, None].expand_as(q)  # masked sums: boolean indexing would wait for the GPU
     q_abs = (q.abs() * w).sum() / w.sum().clamp_min(1.0)  # 0 without online rows
     loss_q = -(q * w).mean() / q_abs.detach().clamp_min(1e-6)
     loss_bc = (mu**2).mean()
@@ -2472,103 +2398,78 @@ def actor_loss(actor, critics, batch, z, base_a, online, bc_weight):
 
 
 class Learner:
-    """Actor, critic ensemble, target critic, their optimisers and schedules: one `update` per iteration.
+    """Actor, critic ensemble, target critic, their optimisers and schedules on `args.device`; `update`
+    returns its statistics as tensors (reading one waits for the GPU: the loop reads them when it logs)."""
 
-    Everything lives on `args.device`; `update` returns its statistics as tensors (reading a value waits
-    for the GPU, so the loop reads them only when it logs)."""
+    PARTS = ("actor", "critics", "target", "actor_optim", "critic_optim")
 
     def __init__(self, args, state_dim):
         self.args, self.device = args, resolve_device(args.device)
         self.actor = ResidualActor(state_dim, args.hidden_dim).to(self.device)
         self.critics = EnsembleCritic(args.num_critics, state_dim, args.hidden_dim).to(self.device)
         self.target = copy.deepcopy(self.critics).requires_grad_(False)
-        fused = self.device.type == "cuda"  # one kernel for the whole Adam step on CUDA
-        self.actor_optim = torch.optim.Adam(
-            self.actor.parameters(), lr=args.lr, weight_decay=args.weight_decay, fused=fused
-        )
-        self.critic_optim = torch.optim.Adam(
-            self.critics.parameters(), lr=args.lr, weight_decay=args.weight_decay, fused=fused
-        )
+        adam = dict(lr=args.lr, weight_decay=args.weight_decay, fused=self.device.type == "cuda")
+        self.actor_optim = torch.optim.Adam(self.actor.parameters(), **adam)
+        self.critic_optim = torch.optim.Adam(self.critics.parameters(), **adam)
         self.critic_updates = self.actor_updates = 0
-        if args.compile:
-            for m in (self.actor, self.critics, self.target):
-                m.compile()  # in place: state_dict keys stay those of the eager modules
+        for m in (self.actor, self.critics, self.target) if args.compile else ():
+            m.compile()  # in place: state_dict keys stay those of the eager modules
 
-    def set_lr(self, optim, updates):
+    def step(self, optim, updates, loss, params):
+        """One clipped gradient step on `loss` at the cosine-restart learning rate of update `updates`."""
         hp = self.args  # hyperparameters (not `a`: the paper's symbol for an action)
         for group in optim.param_groups:
             group["lr"] = cosine_restart_lr(updates, hp.lr, hp.min_lr, hp.lr_warmup, hp.lr_period)
-
-    def step(self, optim, loss, params):
         optim.zero_grad(set_to_none=True)
         loss.backward()
-        nn.utils.clip_grad_norm_(params, self.args.max_grad_norm)
+        nn.utils.clip_grad_norm_(params, hp.max_grad_norm)
         optim.step()
 
     def update(self, batch, online, base, gen):
         """One gradient step of the critics; every actor_every-th also the actor and the Polyak target."""
         hp = self.args
         z_next, base_next = next_noises(batch, hp, base, gen)
-        self.set_lr(self.critic_optim, self.critic_updates)
         loss_c, q = critic_loss(self.critics, self.target, self.actor, batch, z_next, base_next)
-        self.step(self.critic_optim, loss_c, self.critics.parameters())
-        self.critic_updates += 1
-        q = q.detach()
-        stats = {
-            "losses/critic_loss": loss_c.detach(),
-            "losses/q_mean": q.mean(),
-            "losses/q_abs": q.abs().mean(),
-        }
-        stats.update({"losses/q_min": q.min(), "losses/q_max": q.max()})
+        self.step(self.critic_optim, self.critic_updates, loss_c, self.critics.parameters())
+        self.critic_updates, q = self.critic_updates + 1, q.detach()
+        stats = dict(critic_loss=loss_c.detach(), q_mean=q.mean(), q_abs=q.abs().mean(), q_min=q.min())
+        stats["q_max"] = q.max()
         if self.critic_updates % hp.actor_every == 0:
             z, base_a = actor_noises(batch, hp, base, gen)
-            self.set_lr(self.actor_optim, self.actor_updates)
             # the actor loss needs dQ/dA only: with the critics' weights frozen for this pass, backward
             # skips their weight gradients (which the actor step would throw away)
             self.critics.requires_grad_(False)
-            try:
-                loss_a, loss_q, loss_bc = actor_loss(
-                    self.actor, self.critics, batch, z, base_a, online, hp.bc_weight
-                )
-            finally:
-                self.critics.requires_grad_(True)
-            self.step(self.actor_optim, loss_a, self.actor.parameters())
+            loss, q_loss, bc = actor_loss(self.actor, self.critics, batch, z, base_a, online, hp.bc_weight)
+            self.critics.requires_grad_(True)
+            self.step(self.actor_optim, self.actor_updates, loss, self.actor.parameters())
             self.actor_updates += 1
             polyak(self.target, self.critics, hp.tau)
-            stats.update({"losses/actor_loss": loss_a.detach(), "losses/actor_q_loss": loss_q.detach()})
-            stats["losses/residual_rms"] = loss_bc.detach().sqrt()  # per chunk element, in action units
-        stats["charts/learning_rate"] = self.critic_optim.param_groups[0]["lr"]
-        return stats
+            stats |= dict(actor_loss=loss.detach(), actor_q_loss=q_loss.detach())
+            stats["residual_rms"] = bc.detach().sqrt()  # per chunk element, in action units
+        lr = self.critic_optim.param_groups[0]["lr"]
+        return {f"losses/{k}": v for k, v in stats.items()} | {"charts/learning_rate": lr}
 
     def state_dict(self):
-        return {
-            k: getattr(self, k).state_dict()
-            for k in ("actor", "critics", "target", "actor_optim", "critic_optim")
-        } | {"critic_updates": self.critic_updates, "actor_updates": self.actor_updates}
+        counts = dict(critic_updates=self.critic_updates, actor_updates=self.actor_updates)
+        return {k: getattr(self, k).state_dict() for k in self.PARTS} | counts
 
     def load_state_dict(self, d):
-        for k in ("actor", "critics", "target"):
-            getattr(self, k).load_state_dict(d[k])
-        for k in ("actor_optim", "critic_optim"):
-            # a saved optimiser's settings replace the new one's: 'fused' must stay this device's (a CPU
-            # checkpoint resumed on CUDA keeps the fused step; torch then puts Adam's step counts there)
-            fused = getattr(self, k).param_groups[0]["fused"]
-            groups = [g | {"fused": fused} for g in d[k]["param_groups"]]
-            getattr(self, k).load_state_dict(d[k] | {"param_groups": groups})
+        # an optimiser keeps this device's 'fused' (a CPU checkpoint resumed on CUDA: fused Adam, steps there)
+        fused = self.critic_optim.param_groups[0]["fused"]
+        for k in self.PARTS:
+            groups = [g | {"fused": fused} for g in d[k]["param_groups"]] if "optim" in k else None
+            getattr(self, k).load_state_dict(d[k] | {"param_groups": groups} if groups else d[k])
         self.critic_updates, self.actor_updates = d["critic_updates"], d["actor_updates"]
 
 
 def sample_batch(online_replay, expert_replay, share, args, rng):
     """A batch with round(share * B) expert rows (RLPD-style mixing) -> (torch batch, online mask [B])."""
     n_exp = int(round(share * args.batch_size))
-    parts = [
-        online_replay.sample(args.batch_size - n_exp, args.n_step, args.gamma, rng),
-        expert_replay.sample(n_exp, args.n_step, args.gamma, rng, closed=True),
-    ]
-    batch = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+    on = online_replay.sample(args.batch_size - n_exp, args.n_step, args.gamma, rng)
+    ex = expert_replay.sample(n_exp, args.n_step, args.gamma, rng, closed=True)
     device = resolve_device(args.device)
     online = torch.arange(args.batch_size, device=device) < args.batch_size - n_exp  # made there: no copy
-    return to_torch(batch, device), online
+    return to_torch({k: np.concatenate([on[k], ex[k]]) for k in on}, device), online
 
 
 # ==== END DICE-RL UPDATES ====

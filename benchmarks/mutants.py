@@ -155,8 +155,8 @@ MUTANTS = [
            T("test_release_magnitudes.py") + " -k defaults", "the base-action cache on at paper scale"),
     Mutant("sparse_dice_rl.py", '        device = torch.device("cuda", torch.cuda.current_device())', "        pass",
            T("test_cuda_startup.py"), "--device cuda stays unindexed: set_device refuses it on a GPU"),
-    Mutant("sparse_dice_rl.py", '            groups = [g | {"fused": fused} for g in d[k]["param_groups"]]',
-           '            groups = d[k]["param_groups"]',
+    Mutant("sparse_dice_rl.py", 'groups = [g | {"fused": fused} for g in d[k]["param_groups"]] if "optim"',
+           'groups = d[k]["param_groups"] if "optim"',
            T("test_device.py") + " -k fused", "a CPU checkpoint resumed on CUDA drops fused Adam"),
     # issue 34, item 6: chunk starts
     Mutant("sparse_dice_rl.py", '"chunk_starts": ("every-step", {}),', '"chunk_starts": ("per-chunk", {}),',

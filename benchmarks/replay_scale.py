@@ -39,7 +39,7 @@ def legacy_rows(rows):
 
 def filled(rows, capacity_rows):
     rep = rl.ChunkReplay(capacity_rows * NUM_ENVS, NUM_ENVS, STATE_DIM, K)
-    for k in rep._keys():
+    for k in rep.record.names:
         getattr(rep, k)[:rows] = 1  # touch the pages: a real replay's rows are resident
     rep.total = rows
     return rep
@@ -71,11 +71,11 @@ def measure(fill, root):
     before_bytes, t_before, s_before = measure_before(rows, root)
     extra = SAVE_INTERVAL_CHUNKS // NUM_ENVS
     rep = filled(rows, rows + extra)
-    after_bytes = sum(getattr(rep, k)[:rows].nbytes for k in rep._keys()) / fill
+    after_bytes = sum(getattr(rep, k)[:rows].nbytes for k in rep.record.names) / fill
     seg_dir = root / "replay"
     t_full, segments = timed(lambda: rep.write_segment(seg_dir, []))
     s_full = size(seg_dir)
-    for k in rep._keys():
+    for k in rep.record.names:
         getattr(rep, k)[rows:] = 1
     rep.total = rows + extra
     t_inc, segments = timed(lambda: rep.write_segment(seg_dir, segments))

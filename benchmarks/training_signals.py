@@ -20,7 +20,6 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from report import RUN_NAME, bootstrap_interval  # noqa: E402
-from sparse_dice_rl import ChunkReplay  # noqa: E402
 
 
 def scalars(run_dir):
@@ -49,9 +48,23 @@ def residual_thirds(tags):
     return [float(part.mean()) for part in np.array_split(rms, 3)]
 
 
+def read_rows(checkpoint):
+    """The replay rows of a checkpoint (its segment files), oldest first -> dict of arrays [rows, num_envs,
+    ...]; {} before the first row. The tests read runs' replays with it too."""
+    import torch
+
+    state = torch.load(checkpoint, map_location="cpu", weights_only=False)["replay"]
+    folder, segments = Path(checkpoint).parent / state["dir"], state["segments"]
+    if not segments:
+        return {}
+    rec = np.concatenate([np.load(folder / name) for name, _, _ in segments])
+    rec = rec[max(0, state["total"] - state["capacity"]) - segments[0][1] :]
+    return {k: np.ascontiguousarray(rec[k]) for k in rec.dtype.names}
+
+
 def episode_shaping(checkpoint, horizon_chunks, last=100):
     """Mean |shaping summed over an episode| of the last `last` episodes in the checkpoint's replay rows."""
-    rows = ChunkReplay.read_rows(checkpoint)
+    rows = read_rows(checkpoint)
     rewards, dones = rows["rewards"], rows["dones"]
     sums = []
     for env in range(rewards.shape[1]):

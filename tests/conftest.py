@@ -58,16 +58,21 @@ def trained(lift_file, tmp_path_factory):
     return out, args
 
 
+def read_rows(checkpoint_path):
+    """A checkpoint's replay rows, oldest first (benchmarks/training_signals.py's `read_rows`)."""
+    from benchmarks.training_signals import read_rows
+
+    return read_rows(checkpoint_path)
+
+
 def assert_timeouts_are_done(path, horizon_chunks):
     """A run's checkpoint (path): every stored episode ends in a done within the task's horizon (a timeout is a
     done: no n-step window runs into the next episode), at least one episode timed out, and the run's
     record of episode outcomes (`recent`, which sets HiRE's w_dense) counts a timeout as a failure."""
     import torch
 
-    import sparse_dice_rl
-
     ckpt = torch.load(path, weights_only=False)
-    dones = sparse_dice_rl.ChunkReplay.read_rows(path)["dones"]
+    dones = read_rows(path)["dones"]
     assert dones.shape[1] == 1, "one env: episodes complete in row order"
     outcomes, run = [], 0
     for t in range(dones.shape[0]):

@@ -11,6 +11,7 @@ import torch
 
 import hire_dice_rl as hire
 import sparse_dice_rl as rl
+from conftest import read_rows
 from test_sparse_dice_rl import tiny_args as sparse_tiny_args
 
 torch.set_num_threads(1)
@@ -74,7 +75,7 @@ def test_device_cpu_and_auto_give_identical_runs(trained, tmp_path):
     for part in ("actor", "critics", "target"):
         for k, v in a["learner"][part].items():
             assert torch.equal(v, b["learner"][part][k]), f"{part}.{k}"
-    rows = [rl.ChunkReplay.read_rows(out[n]) for n in ("cpu", "auto")]
+    rows = [read_rows(out[n]) for n in ("cpu", "auto")]
     np.testing.assert_array_equal(rows[0]["rewards"], rows[1]["rewards"])
 
 
@@ -376,7 +377,7 @@ def test_both_loops_resume_bit_exactly(trained, tmp_path, overlap, num_envs):
     rl.train(tiny_args(trained[0], output=str(b), resume=str(b), **kw))
     ca, cb = torch.load(a, weights_only=False), torch.load(b, weights_only=False)
     assert ca["learner"]["critic_updates"] == cb["learner"]["critic_updates"] > 0
-    ra, rb = rl.ChunkReplay.read_rows(a), rl.ChunkReplay.read_rows(b)
+    ra, rb = read_rows(a), read_rows(b)
     np.testing.assert_array_equal(ra["states"], rb["states"])
     for part in ("actor", "critics", "target"):
         for k, v in ca["learner"][part].items():

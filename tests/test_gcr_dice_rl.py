@@ -10,7 +10,7 @@ import torch
 import torch.nn.functional as F
 
 import gcr_dice_rl as gc
-from conftest import assert_timeouts_are_done
+from conftest import assert_timeouts_are_done, read_rows
 from gcr_dice_rl import (
     CLIPAttentionPool,
     GCRReward,
@@ -541,7 +541,7 @@ def test_resumed_gcr_run_equals_uninterrupted_run(trained, tmp_path):
     gc.train(tiny_args(trained[0], total_iterations=5, output=str(b)))
     gc.train(tiny_args(trained[0], output=str(b), resume=str(b)))
     ca, cb = torch.load(a, weights_only=False), torch.load(b, weights_only=False)
-    ra, rb = gc.ChunkReplay.read_rows(a), gc.ChunkReplay.read_rows(b)
+    ra, rb = read_rows(a), read_rows(b)
     np.testing.assert_array_equal(ra["rewards"], rb["rewards"])  # the learned rewards
     for k, v in ca["recipe"]["gcr"]["model"].items():
         assert torch.equal(v, cb["recipe"]["gcr"]["model"][k]), f"reward model {k} differs after resume"

@@ -21,7 +21,7 @@ import pytest
 import torch
 
 import robometer_dice_rl as rm
-from conftest import ROOT, assert_one_line_error
+from conftest import ROOT, assert_one_line_error, read_rows
 
 
 def progress_of(frames):
@@ -305,7 +305,7 @@ def test_resumed_run_equals_uninterrupted_run(trained, stub, tmp_path, short_lif
     rm.train(tiny_args(trained[0], stub.url, total_iterations=4, output=str(b)))
     rm.train(tiny_args(trained[0], stub.url, output=str(b), resume=str(b)))
     ca, cb = torch.load(a, weights_only=False), torch.load(b, weights_only=False)
-    ra, rb = rm.ChunkReplay.read_rows(a), rm.ChunkReplay.read_rows(b)
+    ra, rb = read_rows(a), read_rows(b)
     np.testing.assert_array_equal(ra["rewards"], rb["rewards"])  # frame buffers and schedule restored
     assert len(stub.requests) == 2 * n_a and np.any(ra["rewards"] > 0)
     assert ca["recipe"]["chunks"].tolist() == cb["recipe"]["chunks"].tolist() == [3]

@@ -8,7 +8,7 @@ import pytest
 import torch
 
 import sparse_dice_rl as rl
-from conftest import assert_timeouts_are_done
+from conftest import assert_timeouts_are_done, read_rows
 
 torch.set_num_threads(1)
 
@@ -106,7 +106,7 @@ def test_replay_segments_refuse_a_missing_or_foreign_file(tmp_path):
 def test_replay_row_is_under_2_6_kb_with_the_cache():
     """The paper's layout: 137-D state, 16 cached base chunks (float16), noises regenerated, not stored."""
     rep = rl.ChunkReplay(16, 8, 137, 16)
-    measured = sum(getattr(rep, k).nbytes for k in rep._keys()) / (rep.capacity * rep.num_envs)
+    measured = sum(getattr(rep, k).nbytes for k in rep.record.names) / (rep.capacity * rep.num_envs)
     assert measured == rl.ChunkReplay.bytes_per_chunk(137, 16) == 548 + 224 + 4 + 1 + 8 + 1792
 
 
@@ -381,7 +381,7 @@ def test_run_killed_between_replay_segment_and_checkpoint_resumes_exactly(traine
     assert ca["iteration"] == cb["iteration"] == 30 and ca["env_steps"] == cb["env_steps"]
     assert [s[1:] for s in cb["replay"]["segments"]] == [(0, 15), (15, 30)]
     assert sorted(p.name for p in segments.iterdir()) == [s[0] for s in cb["replay"]["segments"]]
-    ra, rb = rl.ChunkReplay.read_rows(a), rl.ChunkReplay.read_rows(b)
+    ra, rb = read_rows(a), read_rows(b)
     assert set(ra) == {"states", "actions", "rewards", "dones", "nids", "base"} and len(ra["states"]) == 30
     for k in ra:
         np.testing.assert_array_equal(ra[k], rb[k])
@@ -411,7 +411,7 @@ def test_every_step_run_resumes_exactly_with_its_pending_rows(trained, tmp_path,
     monkeypatch.setattr(rl, "save_atomic", save)
     rl.train(tiny_args(trained[0], resume=str(b), **kw))
     ca, cb = torch.load(a, weights_only=False), torch.load(b, weights_only=False)
-    ra, rb = rl.ChunkReplay.read_rows(a), rl.ChunkReplay.read_rows(b)
+    ra, rb = read_rows(a), read_rows(b)
     assert ra["states"].shape[:2] == (14, rl.CHUNK) and set(ra) >= {"invalid"}
     for k in ra:
         np.testing.assert_array_equal(ra[k], rb[k])
@@ -535,7 +535,7 @@ def test_the_loop_applies_every_schedule_as_its_formula(trained, tmp_path):
         and learner["actor_updates"] == learner["critic_updates"] // 3
     )
     base, _ = rl.load_base_policy(trained[0])
-    rows = rl.ChunkReplay.read_rows(out)
+    rows = read_rows(out)
     picks = []
     for t in range(8):  # no update before iteration 9 (the replay holds one batch of complete windows then)
         s, nid = torch.from_numpy(rows["states"][t]), torch.from_numpy(rows["nids"][t])

@@ -20,7 +20,7 @@ import pytest
 import torch
 
 import topreward_dice_rl as tr
-from conftest import ROOT, assert_one_line_error
+from conftest import ROOT, assert_one_line_error, read_rows
 
 torch.set_num_threads(1)
 SPECIAL = ["<|endoftext|>", "<|im_start|>", "<|im_end|>", "<|vision_start|>", "<|vision_end|>", "<|video_pad|>",
@@ -378,7 +378,7 @@ def test_resumed_run_equals_uninterrupted_run(trained, tiny_vlm, tmp_path, short
     tr.train(tiny_args(trained[0], tiny_vlm, output=str(b), resume=str(b)))
     ca, cb = torch.load(a, weights_only=False), torch.load(b, weights_only=False)
     assert ca["iteration"] == cb["iteration"] == 8
-    ra, rb = tr.ChunkReplay.read_rows(a), tr.ChunkReplay.read_rows(b)
+    ra, rb = read_rows(a), read_rows(b)
     np.testing.assert_array_equal(
         ra["rewards"], rb["rewards"]
     )  # the frame buffers travelled with the checkpoint
