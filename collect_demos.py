@@ -137,8 +137,8 @@ def get_task(task):
 
 
 def register_task_env(task):
-    """Make the task's class known to robosuite before robosuite.make: robosuite's own, else NVlabs
-    MimicGen's, else this project's robosuite_tasks.py beside the script; a one-line error when neither is."""
+    """Make the task's class known to robosuite: robosuite's own, else NVlabs MimicGen's, else this project's
+    robosuite_tasks.py beside the script; a one-line error when neither is there."""
     from robosuite.environments.base import REGISTERED_ENVS
 
     name = get_task(task).env_name
@@ -152,8 +152,8 @@ def register_task_env(task):
 
 
 def task_stages(env):
-    """The task's sub-goals that hold in the env's current state, in task order, then success (alone for a
-    task without known stages): hooks that NVlabs MimicGen's classes share with robosuite_tasks.py."""
+    """{sub-goal: holds now} in task order, then success (alone for a task without known stages): hooks that
+    NVlabs MimicGen's classes share with robosuite_tasks.py."""
 
     def grasp(obj):
         return env._check_grasp(gripper=env.robots[0].gripper, object_geoms=obj)
@@ -194,18 +194,8 @@ class RobosuiteEnv(gym.Env):
     task_stages held at any step of the episode (partial progress where success is rare); `step_obs` each
     step's frame and proprio (rgb_steps, proprio_steps). `policy_env`: a base policy's env_side()."""
 
-    def __init__(
-        self,
-        task,
-        cameras=None,
-        image_size=None,
-        fast_render=False,
-        chunk=1,
-        video_camera=None,
-        track_stages=False,
-        step_obs=False,
-        policy_env=None,
-    ):
+    def __init__(self, task, cameras=None, image_size=None, fast_render=False, chunk=1, video_camera=None,
+                 track_stages=False, step_obs=False, policy_env=None):  # fmt: skip
         os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering on CPU (Mesa) and GPU machines
         import robosuite
 
@@ -292,9 +282,8 @@ class RobosuiteEnv(gym.Env):
             if self.step_obs and render:
                 steps.append(self.observe(robot_obs=robot_obs))
             success = bool(self.env._check_success())
-            if self.track_stages:
-                for name, holds in task_stages(self.env).items():
-                    self.reached[name] |= holds
+            for name, holds in (task_stages(self.env) if self.track_stages else {}).items():
+                self.reached[name] |= holds
             if self.video_camera is not None:
                 video.append(self.render_images((self.video_camera,))[0])
             if success or self.t >= self.horizon:
@@ -313,9 +302,9 @@ class RobosuiteEnv(gym.Env):
 
     @property
     def snapshot_state(self):
-        """What continues the episode bit-identically (RL resume): MuJoCo's integration state (warm start
-        too), the step counters, the Panda gripper's integrated command and what OSC drew at reset (its
-        nullspace term pulls toward the noisy initial joints)."""
+        """What continues the episode bit-identically (RL resume; the setter restores it, per worker with
+        set_attr): MuJoCo's integration state (warm start too), the step counters, the Panda gripper's
+        integrated command and what OSC drew at reset (its nullspace term pulls toward the initial joints)."""
         import mujoco
 
         m, d, kind = self.env.sim.model._model, self.env.sim.data._data, mujoco.mjtState.mjSTATE_INTEGRATION
@@ -328,7 +317,6 @@ class RobosuiteEnv(gym.Env):
 
     @snapshot_state.setter
     def snapshot_state(self, snap):
-        """Restore a `snapshot_state` (a setter, so vector envs restore per worker with `set_attr`)."""
         import mujoco
 
         m, d = self.env.sim.model._model, self.env.sim.data._data
@@ -348,6 +336,11 @@ def make_env(task, seed, **kwargs):
     spawned worker ignores Ctrl-C (the parent handles it and closes its workers) and exits as soon as its
     parent is gone, however the parent ended (even SIGKILL): no orphaned simulator holds a gigabyte."""
 
+    def exit_with_parent(parent):
+        while os.getppid() == parent:
+            time.sleep(0.5)
+        os._exit(1)
+
     def thunk():
         if multiprocessing.parent_process() is not None:  # a spawned worker, not in-process
             signal.signal(signal.SIGINT, signal.SIG_IGN)
@@ -359,14 +352,7 @@ def make_env(task, seed, **kwargs):
     return thunk
 
 
-def exit_with_parent(parent):
-    while os.getppid() == parent:
-        time.sleep(0.5)
-    os._exit(1)
-
-
-# envs.close(timeout=): after Ctrl-C between two workers' results it would wait forever for the read one's
-CLOSE_TIMEOUT = 10.0
+CLOSE_TIMEOUT = 10.0  # envs.close(timeout=): after Ctrl-C between two workers' results it waited forever
 
 
 def make_vector_env(task, seed, num_envs, **kwargs):
@@ -419,10 +405,10 @@ def run_episodes(envs, act, seeds, on_episode=None, on_step=None):
     return sorted(results)
 
 
-def duration(seconds):
+def duration(seconds):  # 05:07, 1:02:03; infinite or NaN: ?
     from tqdm import tqdm
 
-    return tqdm.format_interval(seconds) if seconds < float("inf") else "?"  # 05:07, 1:02:03; NaN: ?
+    return tqdm.format_interval(seconds) if seconds < float("inf") else "?"
 
 
 class Progress:

@@ -307,8 +307,8 @@ def get_task(task):
 
 
 def register_task_env(task):
-    """Make the task's class known to robosuite before robosuite.make: robosuite's own, else NVlabs
-    MimicGen's, else this project's robosuite_tasks.py beside the script; a one-line error when neither is."""
+    """Make the task's class known to robosuite: robosuite's own, else NVlabs MimicGen's, else this project's
+    robosuite_tasks.py beside the script; a one-line error when neither is there."""
     from robosuite.environments.base import REGISTERED_ENVS
 
     name = get_task(task).env_name
@@ -322,8 +322,8 @@ def register_task_env(task):
 
 
 def task_stages(env):
-    """The task's sub-goals that hold in the env's current state, in task order, then success (alone for a
-    task without known stages): hooks that NVlabs MimicGen's classes share with robosuite_tasks.py."""
+    """{sub-goal: holds now} in task order, then success (alone for a task without known stages): hooks that
+    NVlabs MimicGen's classes share with robosuite_tasks.py."""
 
     def grasp(obj):
         return env._check_grasp(gripper=env.robots[0].gripper, object_geoms=obj)
@@ -364,18 +364,8 @@ class RobosuiteEnv(gym.Env):
     task_stages held at any step of the episode (partial progress where success is rare); `step_obs` each
     step's frame and proprio (rgb_steps, proprio_steps). `policy_env`: a base policy's env_side()."""
 
-    def __init__(
-        self,
-        task,
-        cameras=None,
-        image_size=None,
-        fast_render=False,
-        chunk=1,
-        video_camera=None,
-        track_stages=False,
-        step_obs=False,
-        policy_env=None,
-    ):
+    def __init__(self, task, cameras=None, image_size=None, fast_render=False, chunk=1, video_camera=None,
+                 track_stages=False, step_obs=False, policy_env=None):  # fmt: skip
         os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering on CPU (Mesa) and GPU machines
         import robosuite
 
@@ -462,9 +452,8 @@ class RobosuiteEnv(gym.Env):
             if self.step_obs and render:
                 steps.append(self.observe(robot_obs=robot_obs))
             success = bool(self.env._check_success())
-            if self.track_stages:
-                for name, holds in task_stages(self.env).items():
-                    self.reached[name] |= holds
+            for name, holds in (task_stages(self.env) if self.track_stages else {}).items():
+                self.reached[name] |= holds
             if self.video_camera is not None:
                 video.append(self.render_images((self.video_camera,))[0])
             if success or self.t >= self.horizon:
@@ -483,9 +472,9 @@ class RobosuiteEnv(gym.Env):
 
     @property
     def snapshot_state(self):
-        """What continues the episode bit-identically (RL resume): MuJoCo's integration state (warm start
-        too), the step counters, the Panda gripper's integrated command and what OSC drew at reset (its
-        nullspace term pulls toward the noisy initial joints)."""
+        """What continues the episode bit-identically (RL resume; the setter restores it, per worker with
+        set_attr): MuJoCo's integration state (warm start too), the step counters, the Panda gripper's
+        integrated command and what OSC drew at reset (its nullspace term pulls toward the initial joints)."""
         import mujoco
 
         m, d, kind = self.env.sim.model._model, self.env.sim.data._data, mujoco.mjtState.mjSTATE_INTEGRATION
@@ -498,7 +487,6 @@ class RobosuiteEnv(gym.Env):
 
     @snapshot_state.setter
     def snapshot_state(self, snap):
-        """Restore a `snapshot_state` (a setter, so vector envs restore per worker with `set_attr`)."""
         import mujoco
 
         m, d = self.env.sim.model._model, self.env.sim.data._data
@@ -518,6 +506,11 @@ def make_env(task, seed, **kwargs):
     spawned worker ignores Ctrl-C (the parent handles it and closes its workers) and exits as soon as its
     parent is gone, however the parent ended (even SIGKILL): no orphaned simulator holds a gigabyte."""
 
+    def exit_with_parent(parent):
+        while os.getppid() == parent:
+            time.sleep(0.5)
+        os._exit(1)
+
     def thunk():
         if multiprocessing.parent_process() is not None:  # a spawned worker, not in-process
             signal.signal(signal.SIGINT, signal.SIG_IGN)
@@ -529,14 +522,7 @@ def make_env(task, seed, **kwargs):
     return thunk
 
 
-def exit_with_parent(parent):
-    while os.getppid() == parent:
-        time.sleep(0.5)
-    os._exit(1)
-
-
-# envs.close(timeout=): after Ctrl-C between two workers' results it would wait forever for the read one's
-CLOSE_TIMEOUT = 10.0
+CLOSE_TIMEOUT = 10.0  # envs.close(timeout=): after Ctrl-C between two workers' results it waited forever
 
 
 def make_vector_env(task, seed, num_envs, **kwargs):
@@ -589,10 +575,10 @@ def run_episodes(envs, act, seeds, on_episode=None, on_step=None):
     return sorted(results)
 
 
-def duration(seconds):
+def duration(seconds):  # 05:07, 1:02:03; infinite or NaN: ?
     from tqdm import tqdm
 
-    return tqdm.format_interval(seconds) if seconds < float("inf") else "?"  # 05:07, 1:02:03; NaN: ?
+    return tqdm.format_interval(seconds) if seconds < float("inf") else "?"
 
 
 class Progress:
@@ -634,19 +620,11 @@ ACTION_DIM, CHUNK, FEATURE_DIM = 7, 8, 128
 
 
 def resolve_device(name="auto"):
-    """--device: 'auto' (CUDA when available, else CPU), 'cpu', 'cuda' or 'cuda:N' -> torch.device.
-
-    CUDA always comes back indexed ('cuda' -> 'cuda:N', N the current device): torch.cuda.set_device and
-    the checkpoints' recorded device need the index. A device this machine does not have is a ValueError
-    with the fix in one line."""
-    if isinstance(name, torch.device):
-        name = str(name)
-    if name == "auto":
-        name = "cuda" if torch.cuda.is_available() else "cpu"
-    try:
+    """--device auto (CUDA when available, else CPU) | cpu | cuda | cuda:N -> torch.device, CUDA always with
+    its index (set_device and the checkpoints' recorded device need it); a device not here: a ValueError."""
+    name, device = {"auto": "cuda" if torch.cuda.is_available() else "cpu"}.get(str(name), str(name)), None
+    with contextlib.suppress(RuntimeError):  # not a device name ("cuda:x")
         device = torch.device(name)
-    except RuntimeError:
-        device = None
     if device is None or device.type not in ("cpu", "cuda"):
         raise ValueError(f"--device {name}: use auto, cpu, cuda or cuda:N")
     if device.type == "cuda" and not torch.cuda.is_available():
@@ -659,25 +637,22 @@ def resolve_device(name="auto"):
 
 
 def setup_torch(device, threads=0):
-    """Process-wide speed settings, once at start-up: CPU threads, TF32 matmuls and convolutions on CUDA
-    (float32 storage, 10-bit-mantissa products), and on the CPU glibc's allocator told to keep freed memory.
-
-    Without the last, every gradient step hands its activation buffers back to the OS and page-faults them
-    in again (benchmarks/update_cost.py --cpu-scale: 55,000-80,000 minor faults/s -> 600-12,000, the step
-    4-12 % faster on the project's 2-core machine)."""
+    """Process-wide speed settings, once at start-up: CPU threads; on CUDA TF32 matmuls and convolutions
+    (float32 storage, 10-bit-mantissa products); on the CPU keep_freed_memory."""
     if threads:
         torch.set_num_threads(threads)
     if device.type == "cuda":
         torch.cuda.set_device(device)
-        torch.backends.cuda.matmul.allow_tf32 = True
-        torch.backends.cudnn.allow_tf32 = True
+        torch.backends.cuda.matmul.allow_tf32 = torch.backends.cudnn.allow_tf32 = True
     else:
         keep_freed_memory()
 
 
 def keep_freed_memory():
-    """glibc mallopt: blocks up to 32 MiB (glibc's maximum) come from the heap, never from mmap, and the
-    heap is trimmed only above 1 GiB free, so freed activations are reused. -> True if glibc accepted it."""
+    """glibc's allocator keeps freed memory (-> True if glibc accepted): blocks up to 32 MiB (its maximum)
+    from the heap, never mmap, the heap trimmed only above 1 GiB free. Else every gradient step hands its
+    activations back to the OS and page-faults them in again (benchmarks/update_cost.py --cpu-scale: 55,000-
+    80,000 minor faults/s -> 600-12,000, the step 4-12 % faster on the project's 2-core machine)."""
     import ctypes
 
     try:
@@ -693,18 +668,8 @@ def keep_freed_memory():
 # dict (without its `network.` prefix) loads strictly (344 entries, 25,932,423 parameters at 84 px crops,
 # bc_pretrain.py --import-release), and every operation keeps the release's order, so float32 outputs are
 # the release's. `resnet_width` and `unet_base` (64 and 128 in the release) shrink it at --cpu-scale.
-RELEASE_TOOL_HANG_CAMERAS = {
-    # The release renders tool_hang through a modified model XML; these are its two camera elements
-    # (MuJoCo conventions: pos in the parent body's frame, quat w x y z, fovy in degrees).
-    "robot0_eye_in_hand": {"pos": [0.1, 0.0, -0.03], "quat": [0.0, 0.707107, 0.707107, 0.0], "fovy": 90.0},
-    "sideview": {"pos": [0.483728, 0.250558, 1.21394], "quat": [0.397133, 0.278075, 0.501661, 0.716446]},
-}
-
-
 class BasicBlock(nn.Module):
-    """torchvision's ResNet basic block (names conv1/bn1/conv2/bn2/downsample as torchvision's).
-
-    x [B, c_in, H, W] -> [B, c_out, H / stride, W / stride]."""
+    """torchvision's ResNet basic block, its names: [B, c_in, H, W] -> [B, c_out, H / stride, W / stride]."""
 
     def __init__(self, c_in, c_out, stride):
         super().__init__()
@@ -712,9 +677,8 @@ class BasicBlock(nn.Module):
         self.conv2, self.bn2 = nn.Conv2d(c_out, c_out, 3, 1, 1, bias=False), nn.BatchNorm2d(c_out)
         self.downsample = None
         if stride != 1 or c_in != c_out:
-            self.downsample = nn.Sequential(
-                nn.Conv2d(c_in, c_out, 1, stride, bias=False), nn.BatchNorm2d(c_out)
-            )
+            proj = nn.Conv2d(c_in, c_out, 1, stride, bias=False)
+            self.downsample = nn.Sequential(proj, nn.BatchNorm2d(c_out))
 
     def forward(self, x):
         h = self.bn2(self.conv2(F.relu(self.bn1(self.conv1(x)))))
@@ -741,21 +705,16 @@ class SpatialSoftmax(nn.Module):
         super().__init__()
         self.nets = nn.Conv2d(channels, keypoints, 1)
         self.register_buffer("temperature", torch.ones(1))
-        ys, xs = torch.meshgrid(
-            torch.linspace(-1, 1, h, dtype=torch.float64),
-            torch.linspace(-1, 1, w, dtype=torch.float64),
-            indexing="ij",
-        )
+        grids = (torch.linspace(-1, 1, n, dtype=torch.float64) for n in (h, w))
+        ys, xs = torch.meshgrid(*grids, indexing="ij")
         self.register_buffer("pos_x", xs.reshape(1, h * w).float())
         self.register_buffer("pos_y", ys.reshape(1, h * w).float())
 
     def forward(self, x):
         b, _, h, w = x.shape
         attn = F.softmax(self.nets(x).reshape(-1, h * w) / self.temperature, dim=-1)  # [B * K, h * w]
-        xy = torch.cat(
-            [(self.pos_x * attn).sum(1, keepdim=True), (self.pos_y * attn).sum(1, keepdim=True)], 1
-        )
-        return xy.reshape(b, -1)
+        kx, ky = ((pos * attn).sum(1, keepdim=True) for pos in (self.pos_x, self.pos_y))
+        return torch.cat([kx, ky], 1).reshape(b, -1)
 
 
 class CameraEncoder(nn.Module):
@@ -769,9 +728,8 @@ class CameraEncoder(nn.Module):
         self.backbone = resnet18(width)
         side = -(-crop // 32)  # the trunk halves five times, rounding up (84 -> 3, 216 -> 7)
         self.spatial_softmax = SpatialSoftmax(8 * width, side, side, keypoints)
-        self.head = nn.Sequential(
-            nn.Linear(2 * keypoints, out_dim), nn.LayerNorm(out_dim), nn.ReLU(), nn.Dropout(0.05)
-        )
+        d = out_dim
+        self.head = nn.Sequential(nn.Linear(2 * keypoints, d), nn.LayerNorm(d), nn.ReLU(), nn.Dropout(0.05))
 
     def preprocess(self, x):
         """The crop (random in training: one offset per sample, the release's augmentation) and [-1, 1]."""
@@ -799,10 +757,8 @@ class SinusoidalEmbedding(nn.Module):
 
     def forward(self, t):
         half = self.dim // 2
-        freqs = torch.exp(
-            torch.arange(half, device=t.device, dtype=t.dtype) * -(math.log(10000) / (half - 1))
-        )
-        args = t[:, None] * freqs[None, :]
+        i = torch.arange(half, device=t.device, dtype=t.dtype)
+        args = t[:, None] * torch.exp(i * -(math.log(10000) / (half - 1)))[None, :]
         return torch.cat([args.sin(), args.cos()], dim=-1)
 
 
@@ -815,9 +771,8 @@ class ResBlock1d(nn.Module):
         self.norm1, self.norm2 = (nn.GroupNorm(min(8, channels), channels) for _ in range(2))
         self.conv1, self.conv2 = (nn.Conv1d(channels, channels, 3, padding=1) for _ in range(2))
         self.dropout = nn.Dropout(dropout)
-        self.mlp = nn.Sequential(
-            nn.Linear(cond_dim, 2 * channels), nn.SiLU(), nn.Linear(2 * channels, 2 * channels)
-        )
+        c2 = 2 * channels
+        self.mlp = nn.Sequential(nn.Linear(cond_dim, c2), nn.SiLU(), nn.Linear(c2, c2))
 
     def forward(self, x, c):
         scale, shift = self.mlp(c).chunk(2, dim=1)
@@ -858,17 +813,12 @@ class PolicyNetwork(nn.Module):
 
     def __init__(self, n_cam, crop, dropout, resnet_width=64, unet_base=128):
         super().__init__()
+        f, p, state_dim = FEATURE_DIM, dropout, PROPRIO_DIM + FEATURE_DIM
         self.encoders = nn.ModuleList(CameraEncoder(crop, resnet_width) for _ in range(n_cam))
-        self.visual_proj = nn.Sequential(
-            nn.Linear(64 * n_cam, FEATURE_DIM), nn.LayerNorm(FEATURE_DIM), nn.ReLU(), nn.Dropout(dropout)
-        )
-        self.time_embedding = nn.Sequential(
-            SinusoidalEmbedding(64), nn.Linear(64, 128), nn.GELU(), nn.Linear(128, 64)
-        )
-        state_dim = PROPRIO_DIM + FEATURE_DIM
-        self.cond_proj = nn.Sequential(
-            nn.Linear(state_dim, 128), nn.LayerNorm(128), nn.ReLU(), nn.Dropout(dropout)
-        )
+        self.visual_proj = nn.Sequential(nn.Linear(64 * n_cam, f), nn.LayerNorm(f), nn.ReLU(), nn.Dropout(p))
+        t_mlp = (nn.Linear(64, 128), nn.GELU(), nn.Linear(128, 64))
+        self.time_embedding = nn.Sequential(SinusoidalEmbedding(64), *t_mlp)
+        self.cond_proj = nn.Sequential(nn.Linear(state_dim, 128), nn.LayerNorm(128), nn.ReLU(), nn.Dropout(p))
         self.unet = Unet1d(cond_dim=64 + 128, base=unet_base, dropout=dropout)
 
     def visual(self, rgb):
@@ -877,9 +827,7 @@ class PolicyNetwork(nn.Module):
 
     def forward(self, x, t, s):
         """x [B, 8, 7], t [B] (step or raw time, no scaling), s [B, 137] -> [B, 8, 7]."""
-        t = t.to(
-            self.cond_proj[0].weight.dtype
-        )  # an integer step is exact in float32, as the release casts it
+        t = t.to(self.cond_proj[0].weight.dtype)  # an integer step is exact in float32, as the release casts
         return self.unet(x, torch.cat([self.time_embedding(t), self.cond_proj(s)], dim=-1))
 
 
@@ -911,11 +859,9 @@ class BasePolicy(nn.Module):
         widths = {k: cfg[k] for k in ("resnet_width", "unet_base") if k in cfg}
         self.network = PolicyNetwork(len(cfg["cameras"]), cfg["crop"], cfg["dropout"], **widths)
         self.state_dim = PROPRIO_DIM + FEATURE_DIM
-        for name, n, value in (("obs_min", PROPRIO_DIM, -1), ("obs_max", PROPRIO_DIM, 1)) + (
-            ("action_min", ACTION_DIM, -1),
-            ("action_max", ACTION_DIM, 1),
-        ):
-            self.register_buffer(name, torch.full((n,), float(value), dtype=torch.float64))
+        for name, n in (("obs", PROPRIO_DIM), ("action", ACTION_DIM)):
+            self.register_buffer(f"{name}_min", torch.full((n,), -1.0, dtype=torch.float64))
+            self.register_buffer(f"{name}_max", torch.full((n,), 1.0, dtype=torch.float64))
         self.register_buffer("alpha_bar", cosine_alpha_bar(cfg["ddpm_steps"]))
 
     @property
@@ -932,12 +878,6 @@ class BasePolicy(nn.Module):
         """One CameraEncoder per camera (HiRE's `--encoder base_resnet` reads their trunks)."""
         return self.network.encoders
 
-    def set_normalizer(self, obs_min, obs_max, action_min, action_max):
-        for name, v in zip(
-            ("obs_min", "obs_max", "action_min", "action_max"), (obs_min, obs_max, action_min, action_max)
-        ):
-            getattr(self, name).copy_(torch.as_tensor(np.asarray(v, np.float64)))
-
     def _mode(self, train):
         if self.network.training != train:  # BatchNorm, dropout and the random crop follow the mode
             self.network.train(train)
@@ -953,13 +893,10 @@ class BasePolicy(nn.Module):
         return self.normalize_actions(torch.as_tensor(np.asarray(a, np.float32))).numpy()
 
     def env_side(self):
-        """What the env does for this policy (RobosuiteEnv's policy_env): de-normalise each action as
-        (a + 1) / 2 (max - min) + min, and render through the modified cameras if any."""
-        return {
-            "action_min": self.action_min.tolist(),
-            "action_max": self.action_max.tolist(),
-            "camera_overrides": self.cfg.get("camera_overrides"),
-        }
+        """RobosuiteEnv's policy_env for this policy: de-normalise each action as (a + 1) / 2 (max - min) +
+        min, and render through the modified cameras if any."""
+        lo, hi, cams = self.action_min.tolist(), self.action_max.tolist(), self.cfg.get("camera_overrides")
+        return {"action_min": lo, "action_max": hi, "camera_overrides": cams}
 
     # -- state
     def features(self, rgb, proprio, train=False):
@@ -973,21 +910,7 @@ class BasePolicy(nn.Module):
         state = 2 * ((p - self.obs_min) / (self.obs_max - self.obs_min + 1e-6) - 0.5)
         return torch.cat([state.to(dtype), self.network.visual(x)], dim=-1)
 
-    # -- training objective (bc_pretrain.py)
-    def loss(self, s, actions):
-        """s [B, 137], dataset actions [B, 8, 7] -> epsilon MSE (t ~ U{0..49}) or flow-matching MSE
-        (t ~ U(0, 1) clamped to [1e-5, 1 - 1e-5], x_t = t a + (1 - t) noise, target a - noise)."""
-        a = self.normalize_actions(actions)
-        noise, b = torch.randn_like(a), a.shape[0]
-        if self.cfg["policy"] == "diffusion":
-            t = torch.randint(0, self.cfg["ddpm_steps"], (b,), device=a.device)
-            ab = self.alpha_bar[t][:, None, None]
-            return F.mse_loss(self.network(ab.sqrt() * a + (1 - ab).sqrt() * noise, t, s), noise)
-        t = torch.rand(b, device=a.device).clamp(1e-5, 1 - 1e-5)
-        x_t = t[:, None, None] * a + (1 - t[:, None, None]) * noise
-        return F.mse_loss(self.network(x_t, t, s), a - noise)
-
-    # -- the deterministic map z -> action chunk used by DICE-RL
+    # -- the deterministic map z -> action chunk used by DICE-RL (training objective: bc_pretrain.bc_loss)
     def ddim_timesteps(self):
         """'leading' spacing over the 50 training steps: 45, 40, ..., 0."""
         ratio = self.cfg["ddpm_steps"] // self.cfg["ddim_steps"]
@@ -1029,40 +952,31 @@ class CheckpointError(ValueError):
 
 
 def load_base_policy(path, task=None, cameras=None, image_size=None, fast_render=None, device="cpu"):
-    """Load a bc_pretrain.py checkpoint's EMA policy (eval mode, frozen, on `device`); refuse one made for
-    other settings. Checkpoints are read onto the CPU first, so one saved on any device loads anywhere.
-
-    Returns (policy, checkpoint dict).
-    """
+    """A bc_pretrain.py checkpoint's EMA policy (eval mode, frozen, on `device`) -> (policy, checkpoint dict).
+    Read onto the CPU first (one saved on any device loads anywhere); one made for other settings: refused."""
+    retrain = f"`python bc_pretrain.py --task {task or 'TASK'}`"
+    not_bc = f"{path} is not a bc_pretrain.py checkpoint"
     if not Path(path).is_file():
-        cmd = f"python bc_pretrain.py --task {task}" if task else "python bc_pretrain.py --task TASK"
-        raise CheckpointError(f"no base policy at {path}: train one with `{cmd}`")
+        raise CheckpointError(f"no base policy at {path}: train one with {retrain}")
     try:
         ckpt = torch.load(path, map_location="cpu", weights_only=False)
         meta = ckpt["meta"]
     except Exception as e:  # a truncated or foreign file, or an RL checkpoint
-        raise CheckpointError(
-            f"{path} is not a bc_pretrain.py checkpoint ({type(e).__name__}: {e})"
-        ) from None
+        raise CheckpointError(f"{not_bc} ({type(e).__name__}: {e})") from None
     if "config" not in meta or "ema" not in ckpt:
-        raise CheckpointError(f"{path} is not a bc_pretrain.py checkpoint (it has no base-policy config)")
+        raise CheckpointError(f"{not_bc} (it has no base-policy config)")
     wanted = {"task": task, "cameras": None if cameras is None else list(cameras), "image_size": image_size}
-    wanted["fast_render"] = fast_render
-    for key, value in wanted.items():
-        if value is not None and meta["render"][key] != value:
-            raise CheckpointError(
-                f"{path} was trained with {key}={meta['render'][key]!r}, but this run uses {key}={value!r}: "
-                f"train a base policy for these settings or run with the checkpoint's"
-            )
+    fix = "train a base policy for these settings or run with the checkpoint's"
+    for key, value in {**wanted, "fast_render": fast_render}.items():
+        if value is not None and (have := meta["render"][key]) != value:
+            why = f"{path} was trained with {key}={have!r}, but this run uses {key}={value!r}"
+            raise CheckpointError(f"{why}: {fix}")
     if meta.get("arch", "project") != "release":  # the network this project trained before it had one
-        raise CheckpointError(
-            f"{path} holds a network of an earlier version of this project: retrain it with "
-            f"`python bc_pretrain.py --task {task or 'TASK'}` (a release checkpoint: --import-release)"
-        )
+        old = f"{path} holds a network of an earlier version of this project"
+        raise CheckpointError(f"{old}: retrain it with {retrain} (a release checkpoint: --import-release)")
     policy = BasePolicy(meta["config"])
     policy.load_state_dict(ckpt["ema"], strict=True)
-    policy.eval().requires_grad_(False)
-    return policy.to(device), ckpt
+    return policy.eval().requires_grad_(False).to(device), ckpt
 
 
 def write_atomic(path, write):
@@ -1080,9 +994,8 @@ def write_atomic(path, write):
     except BaseException as e:
         tmp.unlink(missing_ok=True)
         if isinstance(e, OSError) and e.errno in (errno.ENOSPC, errno.EDQUOT):
-            raise CheckpointError(
-                f"disk full at {path}: free space there (the previous file is intact)"
-            ) from None
+            full = f"disk full at {path}: free space there (the previous file is intact)"
+            raise CheckpointError(full) from None
         raise
 
 

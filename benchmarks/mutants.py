@@ -68,7 +68,7 @@ MUTANTS = [
            "x = x + (grid[k + 1] - grid[k]) * self.network(x, grid[k + 1].expand(b), s)",
            T("test_bc_pretrain.py::test_flow_sampler_evaluates_each_step_at_its_start"),
            "flow sampler evaluates the field at the end of each step"),
-    Mutant("bc_pretrain.py", "self.network(x_t, t, s), a - noise)", "self.network(x_t, t, s), noise - a)",
+    Mutant("bc_pretrain.py", "policy.network(x_t, t, s), a - noise)", "policy.network(x_t, t, s), noise - a)",
            T("test_bc_pretrain.py::test_training_losses_match_the_formulas"), "flow-matching target sign flipped"),
     Mutant("hire_dice_rl.py", "[1.0 - pos_online_weight, pos_online_weight],",
            "[pos_online_weight, 1.0 - pos_online_weight],",

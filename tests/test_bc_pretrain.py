@@ -90,11 +90,11 @@ def test_training_losses_match_the_formulas(kind):
     """epsilon-prediction MSE at a random DDPM step / velocity (data - noise) MSE at x_t = (1-t) noise + t data
     on the min-max normalised actions, recomputed in float64 from the same random draws."""
     policy = tiny_policy(policy=kind)
-    policy.set_normalizer(-np.ones(9), np.ones(9), np.full(7, -0.5), np.full(7, 2.0))
+    bc.set_normalizer(policy, -np.ones(9), np.ones(9), np.full(7, -0.5), np.full(7, 2.0))
     policy.network = Probe()
     s, actions = torch.randn(6, 137), torch.rand(6, 8, 7) * 2.5 - 0.5
     torch.manual_seed(7)
-    loss = policy.loss(s, actions).item()
+    loss = bc.bc_loss(policy, s, actions).item()
     torch.manual_seed(7)
     a, c = 2 * (actions.double() + 0.5) / (2.5 + 1e-6) - 1, s.double().mean(1)[:, None, None]
     noise = torch.randn_like(actions).double()
@@ -128,7 +128,7 @@ def test_proprio_normalisation_is_the_release_formula():
     policy = tiny_policy()
     lo, hi = torch.randn(9).double() - 2, torch.randn(9).double() + 2
     hi[4] = lo[4]  # a dimension that never moved
-    policy.set_normalizer(lo, hi, -np.ones(7), np.ones(7))
+    bc.set_normalizer(policy, lo, hi, -np.ones(7), np.ones(7))
     p = lo + torch.rand(6, 9).double() * (hi - lo)
     rgb = np.zeros((6, 2, 32, 32, 3), np.uint8)
     ref = 2 * ((p - lo) / (hi - lo + 1e-6) - 0.5)

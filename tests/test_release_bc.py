@@ -456,7 +456,7 @@ def test_mismatches_are_refused_in_one_line(release, bad_inputs, tmp_path, case)
 
 def test_release_env_denormalises_actions_and_moves_the_camera():
     policy_env = {"action_min": [-0.5] * 6 + [-1.0], "action_max": [0.25] * 6 + [1.0],
-                  "camera_overrides": rl.RELEASE_TOOL_HANG_CAMERAS}  # fmt: skip
+                  "camera_overrides": bc.RELEASE_TOOL_HANG_CAMERAS}  # fmt: skip
     env = rl.RobosuiteEnv("lift", cameras=(), policy_env=policy_env)
     plain = rl.RobosuiteEnv("lift", cameras=())
     try:
