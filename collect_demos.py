@@ -137,8 +137,7 @@ def get_task(task):
 
 
 def register_task_env(task):
-    """Make the task's class known to robosuite: robosuite's own, else NVlabs MimicGen's, else this project's
-    robosuite_tasks.py beside the script; a one-line error when neither is there."""
+    """Register the task's class: robosuite's, else NVlabs MimicGen's, else robosuite_tasks.py's beside us."""
     from robosuite.environments.base import REGISTERED_ENVS
 
     name = get_task(task).env_name
@@ -365,9 +364,7 @@ def make_vector_env(task, seed, num_envs, **kwargs):
     if num_envs == 1:
         return gym.vector.SyncVectorEnv(fns, autoreset_mode=mode)
     if __name__ != "__main__":  # imported (tests, benchmarks): pickle this module's code by value too
-        import cloudpickle
-
-        cloudpickle.register_pickle_by_value(sys.modules[__name__])
+        importlib.import_module("cloudpickle").register_pickle_by_value(sys.modules[__name__])
     main = sys.modules["__main__"]
     main_file = main.__dict__.pop("__file__", None)  # spawn would re-run the main script in each worker
     try:
@@ -412,15 +409,14 @@ def duration(seconds):  # 05:07, 1:02:03; infinite or NaN: ?
 
 
 class Progress:
-    """done/total, rate and ETA of a long loop: on a terminal a tqdm bar with the caller's line as postfix;
-    in logs and pipes the line + ` | RATE UNIT/s | ETA T`, at most one per `interval` seconds and always the
-    last. `initial` counts work done before this process (a resumed run)."""
+    """done/total, rate and ETA of a long loop: on a terminal a tqdm bar (disable=None: off elsewhere), the
+    caller's line as postfix; in logs and pipes the line + ` | RATE UNIT/s | ETA T`, at most one per
+    `interval` seconds and always the last. `initial` counts work done before this process (a resumed run)."""
 
     def __init__(self, total, unit, initial=0, interval=0.0):
         from tqdm import tqdm
 
-        tty = sys.stderr.isatty()
-        self.bar = tqdm(total=total, initial=initial, unit=f" {unit}", leave=False, disable=not tty)
+        self.bar = tqdm(total=total, initial=initial, unit=f" {unit}", leave=False, disable=None)
         self.unit, self.initial, self.interval = unit, initial, interval
         self.start = self.printed = time.time()  # the first line after `interval`: a short loop's is its last
 

@@ -271,8 +271,7 @@ def get_task(task):
 
 
 def register_task_env(task):
-    """Make the task's class known to robosuite: robosuite's own, else NVlabs MimicGen's, else this project's
-    robosuite_tasks.py beside the script; a one-line error when neither is there."""
+    """Register the task's class: robosuite's, else NVlabs MimicGen's, else robosuite_tasks.py's beside us."""
     from robosuite.environments.base import REGISTERED_ENVS
 
     name = get_task(task).env_name
@@ -499,9 +498,7 @@ def make_vector_env(task, seed, num_envs, **kwargs):
     if num_envs == 1:
         return gym.vector.SyncVectorEnv(fns, autoreset_mode=mode)
     if __name__ != "__main__":  # imported (tests, benchmarks): pickle this module's code by value too
-        import cloudpickle
-
-        cloudpickle.register_pickle_by_value(sys.modules[__name__])
+        importlib.import_module("cloudpickle").register_pickle_by_value(sys.modules[__name__])
     main = sys.modules["__main__"]
     main_file = main.__dict__.pop("__file__", None)  # spawn would re-run the main script in each worker
     try:
@@ -546,15 +543,14 @@ def duration(seconds):  # 05:07, 1:02:03; infinite or NaN: ?
 
 
 class Progress:
-    """done/total, rate and ETA of a long loop: on a terminal a tqdm bar with the caller's line as postfix;
-    in logs and pipes the line + ` | RATE UNIT/s | ETA T`, at most one per `interval` seconds and always the
-    last. `initial` counts work done before this process (a resumed run)."""
+    """done/total, rate and ETA of a long loop: on a terminal a tqdm bar (disable=None: off elsewhere), the
+    caller's line as postfix; in logs and pipes the line + ` | RATE UNIT/s | ETA T`, at most one per
+    `interval` seconds and always the last. `initial` counts work done before this process (a resumed run)."""
 
     def __init__(self, total, unit, initial=0, interval=0.0):
         from tqdm import tqdm
 
-        tty = sys.stderr.isatty()
-        self.bar = tqdm(total=total, initial=initial, unit=f" {unit}", leave=False, disable=not tty)
+        self.bar = tqdm(total=total, initial=initial, unit=f" {unit}", leave=False, disable=None)
         self.unit, self.initial, self.interval = unit, initial, interval
         self.start = self.printed = time.time()  # the first line after `interval`: a short loop's is its last
 
@@ -623,8 +619,7 @@ def keep_freed_memory():
         libc = ctypes.CDLL("libc.so.6")
     except OSError:  # not glibc (macOS, musl): their allocators do not have this problem to that degree
         return False
-    m_trim_threshold, m_mmap_threshold = -1, -3
-    return bool(libc.mallopt(m_mmap_threshold, 32 << 20)) and bool(libc.mallopt(m_trim_threshold, 1 << 30))
+    return bool(libc.mallopt(-3, 32 << 20)) and bool(libc.mallopt(-1, 1 << 30))  # M_MMAP_, M_TRIM_THRESHOLD
 
 
 # The network is the HiRE release's (paper Table "Policy architecture"; stack_three, three_piece_assembly,
@@ -660,10 +655,9 @@ def resnet18(w=64):
 
 
 class SpatialSoftmax(nn.Module):
-    """robomimic's spatial softmax: [B, C, h, w] -> keypoints [B, 2K], interleaved (x0, y0, x1, y1, ...).
-
-    The coordinate grids are buffers of the release's file (pos_x [1, h * w] holds x = linspace(-1, 1, w)
-    along each row), so their size is also the check that a file was made for this crop."""
+    """robomimic's spatial softmax: [B, C, h, w] -> keypoints [B, 2K], interleaved (x0, y0, x1, y1, ...). The
+    grids are buffers of the release's file (pos_x [1, h * w]: x = linspace(-1, 1, w) along each row), so
+    their size also checks that a file was made for this crop."""
 
     def __init__(self, channels, h, w, keypoints=32):
         super().__init__()
@@ -682,17 +676,15 @@ class SpatialSoftmax(nn.Module):
 
 
 class CameraEncoder(nn.Module):
-    """One camera: crop -> x / 255 -> (x - 0.5) / 0.5 -> ResNet-18 -> spatial softmax -> 64-D head.
-
-    x float [B, 3, H, W] in 0..255 -> [B, 64]. The crop is random while the module trains, else central."""
+    """One camera, x float [B, 3, H, W] in 0..255 -> [B, 64]: crop (random while the module trains, else
+    central) -> x / 255 -> (x - 0.5) / 0.5 -> ResNet-18 -> spatial softmax -> 64-D head."""
 
     def __init__(self, crop, width=64, keypoints=32, out_dim=64):
         super().__init__()
-        self.crop = crop
+        self.crop, d = crop, out_dim
         self.backbone = resnet18(width)
         side = -(-crop // 32)  # the trunk halves five times, rounding up (84 -> 3, 216 -> 7)
         self.spatial_softmax = SpatialSoftmax(8 * width, side, side, keypoints)
-        d = out_dim
         self.head = nn.Sequential(nn.Linear(2 * keypoints, d), nn.LayerNorm(d), nn.ReLU(), nn.Dropout(0.05))
 
     def preprocess(self, x):
@@ -807,15 +799,12 @@ def cosine_alpha_bar(steps, s=0.008):
 
 
 class BasePolicy(nn.Module):
-    """pi_b(s, z): images + proprio -> 137-D state s; (s, initial noise chunk z) -> action chunk.
-
-    cfg keys: policy ('diffusion' | 'flow'), cameras, image_size, crop, dropout, resnet_width (64),
-    unet_base (128), ddpm_steps (50), ddim_steps (10), denoised_clip (1.0), flow_steps (20),
-    camera_overrides (tool_hang's modified cameras, or None). Buffers obs_min/obs_max (9) and
-    action_min/action_max (7) are the min-max normaliser, float64 as the release's normalization.npz:
-    proprio is normalised as 2 ((x - min) / (max - min + 1e-6) - 0.5), and the policy's actions live in the
-    normalised space (the env de-normalises them, env_side()), so the residual actor does too.
-    """
+    """pi_b(s, z): images + proprio -> 137-D state s; (s, initial noise chunk z) -> action chunk. cfg keys:
+    policy ('diffusion' | 'flow'), cameras, image_size, crop, dropout, resnet_width (64), unet_base (128),
+    ddpm_steps (50), ddim_steps (10), denoised_clip (1.0), flow_steps (20), camera_overrides (tool_hang's
+    modified cameras, or None). Buffers obs_min/obs_max (9), action_min/action_max (7): the min-max
+    normaliser, float64 as the release's normalization.npz; the policy's actions live in the normalised
+    space (the env de-normalises them, env_side()), so the residual actor does too."""
 
     def __init__(self, cfg):
         super().__init__()
@@ -833,13 +822,11 @@ class BasePolicy(nn.Module):
         return self.alpha_bar.device
 
     @property
-    def unet(self):
-        """The denoiser's UNet (what --compile compiles)."""
+    def unet(self):  # the denoiser's UNet (what --compile compiles)
         return self.network.unet
 
     @property
-    def encoders(self):
-        """One CameraEncoder per camera (HiRE's `--encoder base_resnet` reads their trunks)."""
+    def encoders(self):  # one CameraEncoder per camera (HiRE's `--encoder base_resnet` reads their trunks)
         return self.network.encoders
 
     def _mode(self, train):
@@ -857,16 +844,14 @@ class BasePolicy(nn.Module):
         return self.normalize_actions(torch.as_tensor(np.asarray(a, np.float32))).numpy()
 
     def env_side(self):
-        """RobosuiteEnv's policy_env for this policy: de-normalise each action as (a + 1) / 2 (max - min) +
-        min, and render through the modified cameras if any."""
+        """RobosuiteEnv's policy_env: actions de-normalised as (a + 1) / 2 (max - min) + min; the cameras."""
         lo, hi, cams = self.action_min.tolist(), self.action_max.tolist(), self.cfg.get("camera_overrides")
         return {"action_min": lo, "action_max": hi, "camera_overrides": cams}
 
     # -- state
     def features(self, rgb, proprio, train=False):
-        """rgb uint8 [B, n_cam, H, W, 3], proprio [B, 9] -> s = cat(normalised proprio, v) [B, 137].
-
-        The proprio normalisation runs in float64 (the release normalises in numpy float64)."""
+        """rgb uint8 [B, n_cam, H, W, 3], proprio [B, 9] -> s = cat(normalised proprio, v) [B, 137]; proprio
+        normalised in float64 as 2 ((x - min) / (max - min + 1e-6) - 0.5), as the release's numpy float64."""
         self._mode(train)
         dtype = self.network.cond_proj[0].weight.dtype
         x = torch.as_tensor(rgb, device=self.device).permute(0, 1, 4, 2, 3).to(dtype)
@@ -883,10 +868,9 @@ class BasePolicy(nn.Module):
     @torch.no_grad()
     def sample(self, s, z):
         """s [B, 137], z [B, 8, 7] initial noise -> chunk [B, 8, 7] in the policy's (normalised) action space.
-
         diffusion: DDIM (eta = 0), x0 clamped to +-denoised_clip and epsilon recomputed from the clamped x0
-        (without the recomputation outputs differ by up to 2.0); flow: Euler on the float32 grid
-        linspace(0, 1, n + 1), the raw time fed to the embedding, no final clamp."""
+        (without, outputs differ by up to 2.0); flow: Euler on the float32 grid linspace(0, 1, n + 1), the
+        raw time fed to the embedding, no final clamp."""
         self._mode(False)
         x, b = z, z.shape[0]
         if self.cfg["policy"] == "flow":
