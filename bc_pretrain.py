@@ -489,11 +489,10 @@ class Progress:
 # ==== END ENV SETUP ====
 
 # ==== BASE POLICY ====
-# The frozen base policy pi_b (paper appendix Table "Policy architecture"), carried byte-identically by
-# bc_pretrain.py, the RL scripts and real_yam.py (tests/test_shared_blocks.py). Per camera a ResNet-18 ->
-# spatial softmax (32 keypoints) -> 64-D; cameras fused to 128-D; with the min-max normalised 9-D proprio
-# this is the 137-D state s. A 1-D UNet (FiLM) maps a noisy 8 x 7 action chunk to epsilon (diffusion) or a
-# velocity (flow matching), conditioned on s and the time.
+# The frozen base policy pi_b (paper appendix Table "Policy architecture"; copies: tools/sync_blocks.py). Per
+# camera a ResNet-18 -> spatial softmax (32 keypoints) -> 64-D; cameras fused to 128-D; with the min-max
+# normalised 9-D proprio the 137-D state s. A 1-D UNet (FiLM) maps a noisy 8 x 7 action chunk to epsilon
+# (diffusion) or a velocity (flow matching), conditioned on s and the time.
 ACTION_DIM, CHUNK, FEATURE_DIM = 7, 8, 128
 
 
@@ -609,8 +608,7 @@ class CameraEncoder(nn.Module):
         """The crop (random in training: one offset per sample, the release's augmentation) and [-1, 1]."""
         c, (h, w) = self.crop, x.shape[-2:]
         if self.training:
-            oy = torch.randint(0, h - c + 1, (x.shape[0],)).tolist()
-            ox = torch.randint(0, w - c + 1, (x.shape[0],)).tolist()
+            oy, ox = (torch.randint(0, n - c + 1, (x.shape[0],)).tolist() for n in (h, w))  # y first
             x = torch.stack([x[i, :, oy[i] : oy[i] + c, ox[i] : ox[i] + c] for i in range(x.shape[0])])
         else:
             oy, ox = int(round((h - c) / 2)), int(round((w - c) / 2))  # 6 at 96 -> 84, 12 at 240 -> 216
@@ -706,12 +704,10 @@ class PolicyNetwork(nn.Module):
 
 
 def cosine_alpha_bar(steps, s=0.008):
-    """alpha_bar_t, t = 0 .. steps - 1, as the release computes it (squared-cosine schedule, Nichol &
-    Dhariwal): betas in float64 on the grid linspace(0, T + 1, T + 1) / (T + 1), clipped to [0, 0.999],
-    cast to float32, then the cumulative product in float32."""
+    """alpha_bar_t, t < steps, as the release computes it (squared cosine, Nichol & Dhariwal): betas in
+    float64 on linspace(0, T + 1, T + 1) / (T + 1), clipped to [0, 0.999], cast, cumulated in float32."""
     n = steps + 1
-    x = np.linspace(0, n, n)
-    f = np.cos((x / n + s) / (1 + s) * np.pi * 0.5) ** 2
+    f = np.cos((np.linspace(0, n, n) / n + s) / (1 + s) * np.pi * 0.5) ** 2
     betas = np.clip(1 - (f / f[0])[1:] / (f / f[0])[:-1], 0, 0.999)
     return torch.cumprod(1 - torch.tensor(betas, dtype=torch.float32), 0)
 
