@@ -137,8 +137,7 @@ def get_task(task):
 
 
 def register_task_env(task):
-    """Make the task's class known to robosuite before robosuite.make: robosuite's own, else NVlabs
-    MimicGen's, else this project's robosuite_tasks.py beside the script; a one-line error when neither is."""
+    """Register the task's class: robosuite's, else NVlabs MimicGen's, else robosuite_tasks.py's beside us."""
     from robosuite.environments.base import REGISTERED_ENVS
 
     name = get_task(task).env_name
@@ -152,8 +151,8 @@ def register_task_env(task):
 
 
 def task_stages(env):
-    """The task's sub-goals that hold in the env's current state, in task order, then success (alone for a
-    task without known stages): hooks that NVlabs MimicGen's classes share with robosuite_tasks.py."""
+    """{sub-goal: holds now} in task order, then success (alone for a task without known stages): hooks that
+    NVlabs MimicGen's classes share with robosuite_tasks.py."""
 
     def grasp(obj):
         return env._check_grasp(gripper=env.robots[0].gripper, object_geoms=obj)
@@ -194,18 +193,8 @@ class RobosuiteEnv(gym.Env):
     task_stages held at any step of the episode (partial progress where success is rare); `step_obs` each
     step's frame and proprio (rgb_steps, proprio_steps). `policy_env`: a base policy's env_side()."""
 
-    def __init__(
-        self,
-        task,
-        cameras=None,
-        image_size=None,
-        fast_render=False,
-        chunk=1,
-        video_camera=None,
-        track_stages=False,
-        step_obs=False,
-        policy_env=None,
-    ):
+    def __init__(self, task, cameras=None, image_size=None, fast_render=False, chunk=1, video_camera=None,
+                 track_stages=False, step_obs=False, policy_env=None):  # fmt: skip
         os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering on CPU (Mesa) and GPU machines
         import robosuite
 
@@ -292,9 +281,8 @@ class RobosuiteEnv(gym.Env):
             if self.step_obs and render:
                 steps.append(self.observe(robot_obs=robot_obs))
             success = bool(self.env._check_success())
-            if self.track_stages:
-                for name, holds in task_stages(self.env).items():
-                    self.reached[name] |= holds
+            for name, holds in (task_stages(self.env) if self.track_stages else {}).items():
+                self.reached[name] |= holds
             if self.video_camera is not None:
                 video.append(self.render_images((self.video_camera,))[0])
             if success or self.t >= self.horizon:
@@ -313,9 +301,9 @@ class RobosuiteEnv(gym.Env):
 
     @property
     def snapshot_state(self):
-        """What continues the episode bit-identically (RL resume): MuJoCo's integration state (warm start
-        too), the step counters, the Panda gripper's integrated command and what OSC drew at reset (its
-        nullspace term pulls toward the noisy initial joints)."""
+        """What continues the episode bit-identically (RL resume; the setter restores it, per worker with
+        set_attr): MuJoCo's integration state (warm start too), the step counters, the Panda gripper's
+        integrated command and what OSC drew at reset (its nullspace term pulls toward the initial joints)."""
         import mujoco
 
         m, d, kind = self.env.sim.model._model, self.env.sim.data._data, mujoco.mjtState.mjSTATE_INTEGRATION
@@ -328,7 +316,6 @@ class RobosuiteEnv(gym.Env):
 
     @snapshot_state.setter
     def snapshot_state(self, snap):
-        """Restore a `snapshot_state` (a setter, so vector envs restore per worker with `set_attr`)."""
         import mujoco
 
         m, d = self.env.sim.model._model, self.env.sim.data._data
@@ -348,6 +335,11 @@ def make_env(task, seed, **kwargs):
     spawned worker ignores Ctrl-C (the parent handles it and closes its workers) and exits as soon as its
     parent is gone, however the parent ended (even SIGKILL): no orphaned simulator holds a gigabyte."""
 
+    def exit_with_parent(parent):
+        while os.getppid() == parent:
+            time.sleep(0.5)
+        os._exit(1)
+
     def thunk():
         if multiprocessing.parent_process() is not None:  # a spawned worker, not in-process
             signal.signal(signal.SIGINT, signal.SIG_IGN)
@@ -359,14 +351,7 @@ def make_env(task, seed, **kwargs):
     return thunk
 
 
-def exit_with_parent(parent):
-    while os.getppid() == parent:
-        time.sleep(0.5)
-    os._exit(1)
-
-
-# envs.close(timeout=): after Ctrl-C between two workers' results it would wait forever for the read one's
-CLOSE_TIMEOUT = 10.0
+CLOSE_TIMEOUT = 10.0  # envs.close(timeout=): after Ctrl-C between two workers' results it waited forever
 
 
 def make_vector_env(task, seed, num_envs, **kwargs):
@@ -379,9 +364,7 @@ def make_vector_env(task, seed, num_envs, **kwargs):
     if num_envs == 1:
         return gym.vector.SyncVectorEnv(fns, autoreset_mode=mode)
     if __name__ != "__main__":  # imported (tests, benchmarks): pickle this module's code by value too
-        import cloudpickle
-
-        cloudpickle.register_pickle_by_value(sys.modules[__name__])
+        importlib.import_module("cloudpickle").register_pickle_by_value(sys.modules[__name__])
     main = sys.modules["__main__"]
     main_file = main.__dict__.pop("__file__", None)  # spawn would re-run the main script in each worker
     try:
@@ -419,22 +402,21 @@ def run_episodes(envs, act, seeds, on_episode=None, on_step=None):
     return sorted(results)
 
 
-def duration(seconds):
+def duration(seconds):  # 05:07, 1:02:03; infinite or NaN: ?
     from tqdm import tqdm
 
-    return tqdm.format_interval(seconds) if seconds < float("inf") else "?"  # 05:07, 1:02:03; NaN: ?
+    return tqdm.format_interval(seconds) if seconds < float("inf") else "?"
 
 
 class Progress:
-    """done/total, rate and ETA of a long loop: on a terminal a tqdm bar with the caller's line as postfix;
-    in logs and pipes the line + ` | RATE UNIT/s | ETA T`, at most one per `interval` seconds and always the
-    last. `initial` counts work done before this process (a resumed run)."""
+    """done/total, rate and ETA of a long loop: on a terminal a tqdm bar (disable=None: off elsewhere), the
+    caller's line as postfix; in logs and pipes the line + ` | RATE UNIT/s | ETA T`, at most one per
+    `interval` seconds and always the last. `initial` counts work done before this process (a resumed run)."""
 
     def __init__(self, total, unit, initial=0, interval=0.0):
         from tqdm import tqdm
 
-        tty = sys.stderr.isatty()
-        self.bar = tqdm(total=total, initial=initial, unit=f" {unit}", leave=False, disable=not tty)
+        self.bar = tqdm(total=total, initial=initial, unit=f" {unit}", leave=False, disable=None)
         self.unit, self.initial, self.interval = unit, initial, interval
         self.start = self.printed = time.time()  # the first line after `interval`: a short loop's is its last
 
