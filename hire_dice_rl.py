@@ -1690,6 +1690,15 @@ class RewardRecipe:
         "neg_capacity": (128, {"tool_hang": 1024}),  # experiment/tool_hang_finetune.yaml of the release
         "pos_offline_max": lambda args: 4096 if args.cpu_scale else 0,  # the release: no cap
     }
+    EQ5 = [
+        "kappa_pos",
+        "contrast_weight",
+        "kappa_neg",
+        "pos_online_weight",
+        "reward_mode",
+        "ref_samples",
+        "seed",
+    ]
 
     def __init__(self, args, num_envs, base, expert):
         self.args, self.num_envs = args, num_envs
@@ -1703,11 +1712,9 @@ class RewardRecipe:
         rows = min(offline_rows, args.pos_offline_max or offline_rows) + args.pos_online_capacity
         self.dtype, why = feature_dtype(self.device, 4 * dim * (rows + args.neg_capacity))
         offline, self.goal = (t.to(self.device, self.dtype) for t in self.offline_references(expert))
-        self.pos_buffer = PositiveBuffer(offline, args.pos_online_capacity)
-        self.neg_buffer = FeatureFIFO(args.neg_capacity, dim, self.device, self.dtype)
-        names = ["kappa_pos", "contrast_weight", "kappa_neg", "pos_online_weight", "reward_mode"]
-        hyper = {k: getattr(args, k) for k in names + ["ref_samples", "seed"]}
-        hyper.update(num_cameras=len(self.cameras), goal=self.goal)
+        self.pos_buffer = PositiveBuffer(offline, args.pos_online_capacity)  # B+ = B+_off + B+_on
+        self.neg_buffer = FeatureFIFO(args.neg_capacity, dim, self.device, self.dtype)  # B-
+        hyper = dict({k: getattr(args, k) for k in self.EQ5}, num_cameras=len(self.cameras), goal=self.goal)
         self.potential = HirePotential(self.pos_buffer, self.neg_buffer, **hyper)
         self.phi = torch.zeros(num_envs, device=self.device)  # Phi(s_t) of each env's frame, when observed
         self.history = [deque(maxlen=args.neg_frames_per_failure) for _ in range(num_envs)]
@@ -1730,13 +1737,14 @@ class RewardRecipe:
         problems += check_range(args, counts + ["encoder_batch"], lo=1)
         problems += check_range(args, ["ref_samples", "pos_offline_max"], lo=0)
         weights = args.encoder_weights
-        if weights not in (None, "random") and not Path(weights).expanduser().exists():
-            problems.append(f"--encoder-weights {weights}: no such folder")
-        elif weights not in (None, "random"):
-            try:
-                load_encoder(args.encoder, weights, download=False)
-            except EncoderWeightsError as e:
-                problems.append(str(e))
+        if weights in (None, "random"):
+            return problems
+        if not Path(weights).expanduser().exists():
+            return problems + [f"--encoder-weights {weights}: no such folder"]
+        try:
+            load_encoder(args.encoder, weights, download=False)
+        except EncoderWeightsError as e:
+            problems.append(str(e))
         return problems
 
     def encode(self, rgb):
@@ -1782,6 +1790,8 @@ class RewardRecipe:
                 self.history[i].append(x[k])
 
     def __call__(self, next_obs, r_sparse, terminated, truncated, idx=None):
+        """Eq. 6 on each chunk just executed, then the buffers: a success's frame -> B+_on, a timeout's last
+        K frames -> B-. The shaping uses Phi(s_t) as computed when s_t was observed (it telescopes)."""
         t0, hp = time.time(), self.args
         idx = np.arange(self.num_envs) if idx is None else np.asarray(idx)
         at = torch.as_tensor(idx, device=self.device)
@@ -1835,33 +1845,22 @@ class RewardRecipe:
             x = self.encode(np.concatenate([last for _, last in endings]))
             for won, last in endings:
                 x_ep, x = x[: len(last)], x[len(last) :]
-                if won:
-                    self.pos_buffer.add_online(x_ep[-1:])
-                else:
-                    self.neg_buffer.add(x_ep)
+                self.pos_buffer.add_online(x_ep[-1:]) if won else self.neg_buffer.add(x_ep)
         if not frames:
             return
         x = self.encode(np.stack(frames))
         raw, hire = raw_similarity_potential(x, self.goal).cpu(), self.potential(x).cpu()
         curves = {"Phi_raw = sim(s, g*)": raw.numpy(), "Phi_HiRE (Eq. 5)": hire.numpy()}
         reward_landscape(writer, "hire/reward_landscape", step, curves, success)
-        if self.args.save_buffers:
-            pos = self.pos_buffer
-            out = dict(
-                pos_offline=pos.offline, pos_online=pos.online.ordered(), neg=self.neg_buffer.ordered()
-            )
-            out = {k: v.cpu() for k, v in dict(out, episode=x).items()}
-            save_atomic(out, Path(writer.log_dir) / f"buffers_{step}.pt")
+        if self.args.save_buffers:  # for the t-SNE analysis
+            pos, neg = self.pos_buffer, self.neg_buffer
+            out = dict(pos_offline=pos.offline, pos_online=pos.online.ordered(), neg=neg.ordered(), episode=x)
+            save_atomic({k: v.cpu() for k, v in out.items()}, Path(writer.log_dir) / f"buffers_{step}.pt")
 
     def state_dict(self):
-        return {
-            "potential": self.potential.state_dict(),
-            "phi": self.phi.cpu(),
-            "w_dense": self.w_dense,
-            "history": [torch.stack(list(h)).cpu() if h else None for h in self.history],
-            "episode_shaping": self.episode_shaping.copy(),
-            "shaping_sums": list(self.shaping_sums),
-        }
+        out = dict(potential=self.potential.state_dict(), phi=self.phi.cpu(), w_dense=self.w_dense)
+        out.update(episode_shaping=self.episode_shaping.copy(), shaping_sums=list(self.shaping_sums))
+        return dict(out, history=[torch.stack(list(h)).cpu() if h else None for h in self.history])
 
     def load_state_dict(self, state):
         self.potential.load_state_dict(state["potential"])
@@ -1936,21 +1935,16 @@ def flatten_features(tokens, dtype=torch.bfloat16):
 def similarity(x, refs):
     """sim of N states to M references: x [N, F], refs [M, F] (flatten_features) -> [N, M] float32.
 
-    A bf16 GEMM rounds its output to bf16 (up to 2e-3 near sim = 1). On CUDA one GEMM with a float32
-    output; on the CPU a second bf16 GEMM (addmm, beta = -1) computes the first one's rounding in float32
-    before rounding it relative to its own tiny size: y1 + y2 is good to ~1e-6."""
-    n, m = x.shape[0], refs.shape[0]
-    if m == 0:
-        return torch.empty(n, 0, dtype=torch.float32, device=x.device)
-    if refs.dtype == torch.float32:  # a float32 store (feature_dtype): one plain GEMM
-        return x.float() @ refs.to(x.device).T
-    x = x.to(torch.bfloat16)
-    rt = refs.to(x.device, torch.bfloat16).T
+    A bf16 GEMM rounds its output to bf16 (up to 2e-3 near sim = 1): on CUDA one GEMM with a float32
+    output; on the CPU a second bf16 GEMM (addmm, beta = -1) gives the first one's rounding in float32, so
+    y1 + y2 is good to ~1e-6. A float32 store (feature_dtype) is one plain GEMM."""
+    n = x.shape[0]
+    if refs.shape[0] == 0 or refs.dtype == torch.float32:
+        return x.float() @ refs.to(x.device, torch.float32).T
+    x, rt = x.to(torch.bfloat16), refs.to(x.device, torch.bfloat16).T
     if x.is_cuda:
-        try:
+        with contextlib.suppress(TypeError, RuntimeError, NotImplementedError):  # else the two-GEMM form
             return torch.mm(x, rt, out_dtype=torch.float32)
-        except (TypeError, RuntimeError, NotImplementedError):
-            pass  # a torch without the mixed-precision GEMM: the two-GEMM form below
     if n > 1 and x.numel() == 1_572_864:
         # torch 2.13's CPU bf16 GEMM dies of SIGFPE (no traceback) when its left operand has exactly this
         # many elements and more than one row, e.g. 8 DINOv2 states of 2 x 256 x 384: one zero row more
@@ -1971,34 +1965,24 @@ def mixture_log_mean_exp(sims, weights, kappa):
     Empty parts drop out and the weights are renormalised, so B+_on gets rho once it has rows (Sec. 4.2);
     if the non-empty parts all weigh 0 (rho = 1 before the first success) they count equally; none -> 0."""
     parts = [(sim, w) for sim, w in zip(sims, weights) if sim.shape[-1] > 0]
-    if parts and sum(w for _, w in parts) <= 0:
-        parts = [(sim, 1.0) for sim, _ in parts]
-    terms = [kappa * sim + math.log(w / sim.shape[-1]) for sim, w in parts if w > 0]
-    if not terms:
+    if not parts:
         return torch.zeros(sims[0].shape[0], device=sims[0].device)
-    total = sum(w for _, w in parts if w > 0)
-    return (torch.logsumexp(torch.cat(terms, dim=-1), dim=-1) - math.log(total)) / kappa
+    if sum(w for _, w in parts) <= 0:
+        parts = [(sim, 1.0) for sim, _ in parts]
+    parts = [(sim, w) for sim, w in parts if w > 0]
+    terms = torch.cat([kappa * sim + math.log(w / sim.shape[-1]) for sim, w in parts], dim=-1)
+    return (torch.logsumexp(terms, dim=-1) - math.log(sum(w for _, w in parts))) / kappa
 
 
 def hire_potential(x, pos_off, pos_on, neg, *, kappa_pos, contrast_weight, kappa_neg, pos_online_weight):
     """Phi(s) = L^{kappa+}_{B+}(s) - lambda L^{kappa-}_{B-}(s) (Eq. 5), the exact expectation: x [N, F] and
     the buffers' features [M, F] (flatten_features) -> [N] float32. B+ = (1 - rho) B+_off + rho B+_on; an
     empty (or None) B- adds 0. kappa- = lambda kappa+ is the paper's default (RewardRecipe.DEFAULTS)."""
-    phi = mixture_log_mean_exp(
-        [similarity(x, pos_off), similarity(x, pos_on)],
-        [1.0 - pos_online_weight, pos_online_weight],
-        kappa_pos,
-    )
+    sims = [similarity(x, pos_off), similarity(x, pos_on)]
+    phi = mixture_log_mean_exp(sims, [1.0 - pos_online_weight, pos_online_weight], kappa_pos)
     if neg is not None and neg.shape[0] > 0 and contrast_weight != 0:
         phi = phi - contrast_weight * log_mean_exp(similarity(x, neg), kappa_neg)
     return phi
-
-
-def per_camera_similarity(x, refs, num_cameras):
-    """x [N, F], refs [K, F] -> [N, C, K] float32: each camera's sim (its slice's products sum to sim_c / C)."""
-    xc = x.reshape(x.shape[0], num_cameras, -1).float()
-    rc = refs.reshape(refs.shape[0], num_cameras, -1).to(x.device, torch.float32)
-    return torch.einsum("ncf,kcf->nck", xc, rc) * num_cameras
 
 
 def sampled_hire_potential(
@@ -2013,19 +1997,20 @@ def sampled_hire_potential(
     def draw(buf, count):
         return buf[torch.randint(buf.shape[0], (count,), generator=rng).to(buf.device)]
 
+    def lse(refs):  # [N, C]: per camera, (1/kappa+) log sum_k exp(kappa+ sim_c(s, g_k))
+        xc, rc = (t.reshape(t.shape[0], num_cameras, -1).to(x.device, torch.float32) for t in (x, refs))
+        sim = torch.einsum("ncf,kcf->nck", xc, rc) * num_cameras  # a slice's products sum to sim_c / C
+        return torch.logsumexp(kappa_pos * sim, dim=-1) / kappa_pos
+
     n_on = round(pos_online_weight * ref_samples) if pos_on.shape[0] > 0 else 0
     parts = [draw(pos_on, n_on)] if n_on else []
     if pos_off.shape[0] > 0:
         parts.append(draw(pos_off, ref_samples - n_on))
     elif pos_on.shape[0] > 0 and n_on < ref_samples:
         parts.append(draw(pos_on, ref_samples - n_on))
-    phi = torch.zeros(x.shape[0], num_cameras, device=x.device)
-    if parts:
-        sim_pos = per_camera_similarity(x, torch.cat(parts), num_cameras)
-        phi = phi + torch.logsumexp(kappa_pos * sim_pos, dim=-1) / kappa_pos
+    phi = lse(torch.cat(parts)) if parts else torch.zeros(x.shape[0], num_cameras, device=x.device)
     if neg is not None and neg.shape[0] > 0 and contrast_weight != 0:
-        sim_neg = per_camera_similarity(x, draw(neg, ref_samples), num_cameras)
-        phi = phi - contrast_weight * torch.logsumexp(kappa_pos * sim_neg, dim=-1) / kappa_pos
+        phi = phi - contrast_weight * lse(draw(neg, ref_samples))
     return phi.mean(dim=1)
 
 
@@ -2041,8 +2026,12 @@ class HirePotential:
 
     def __init__(self, pos_buffer, neg_buffer, *, reward_mode, ref_samples, num_cameras, goal, seed, **eq5):
         self.pos_buffer, self.neg_buffer, self.eq5 = pos_buffer, neg_buffer, eq5  # hire_potential's kwargs
-        self.reward_mode, self.ref_samples, self.goal = reward_mode, ref_samples, goal
-        self.num_cameras = num_cameras
+        self.reward_mode, self.ref_samples, self.num_cameras, self.goal = (
+            reward_mode,
+            ref_samples,
+            num_cameras,
+            goal,
+        )
         self.generator = torch.Generator().manual_seed(seed)  # only the sampled variant draws
 
     def __call__(self, x):
@@ -2113,31 +2102,23 @@ class FeatureFIFO:
 def offline_frame_indices(demo_lengths, stride=5, max_refs=4096):
     """(demo, frame) pairs of B+_off: every `stride`-th frame of each demo, first and last included; above
     `max_refs` (0: no cap) evenly spaced over the list, so every demo and phase keeps its share."""
-    pairs = []
-    for demo, length in enumerate(demo_lengths):
-        frames = list(range(0, length, stride))
-        if frames and frames[-1] != length - 1:
-            frames.append(length - 1)
-        pairs += [(demo, t) for t in frames]
+    pairs = [(d, t) for d, n in enumerate(demo_lengths) if n for t in sorted({*range(0, n, stride), n - 1})]
     if max_refs and len(pairs) > max_refs:
-        keep = np.round(np.linspace(0, len(pairs) - 1, max_refs)).astype(int)
-        pairs = [pairs[i] for i in keep]
+        pairs = [pairs[i] for i in np.round(np.linspace(0, len(pairs) - 1, max_refs)).astype(int)]
     return pairs
 
 
 class PositiveBuffer:
-    """B+ = B+_off (fixed demo references [M_off, F]) + B+_on (a FIFO of online success frames). Only B+_on
-    is saved (B+_off is re-encoded or read from the feature cache at start-up; its size is checked)."""
+    """B+ = B+_off (fixed demo references [M_off, F], the store's dtype) + B+_on (a FIFO of online successes).
+    Only B+_on is saved (B+_off is re-encoded or read from the feature cache; its size is checked)."""
 
     def __init__(self, offline, online_capacity=128):
-        self.offline = offline  # its dtype is the store's (feature_dtype)
+        self.offline = offline
         self.online = FeatureFIFO(online_capacity, offline.shape[1], offline.device, offline.dtype)
+        self.add_online = self.online.add
 
     def __len__(self):
         return self.offline.shape[0] + len(self.online)
-
-    def add_online(self, feats):
-        self.online.add(feats)
 
     def state_dict(self):
         return {"offline_count": self.offline.shape[0], "online": self.online.state_dict()}
@@ -2168,10 +2149,16 @@ def encode_states(encoder, rgb, batch_size=64, amp_bf16=False, dtype=torch.bfloa
 
 
 # ==== FROZEN ENCODERS ====
-# The frozen patch encoders Phi reads (paper Sec. 4.1: DINOv2 by default) and their loading rules; nothing
-# here is trained. Carried byte-identically by real_yam.py; docs/DESIGN.md §4.
-IMAGENET_MEAN = (0.485, 0.456, 0.406)
-IMAGENET_STD = (0.229, 0.224, 0.225)
+# The frozen patch encoders Phi reads (paper Sec. 5: DINOv2 by default, SigLIP), transformers models loaded
+# from the Hugging Face cache; nothing here is trained. Carried byte-identically by real_yam.py (DESIGN §4).
+IMAGENET_MEAN, IMAGENET_STD, HALF = (0.485, 0.456, 0.406), (0.229, 0.224, 0.225), (0.5, 0.5, 0.5)
+VIT_S14 = dict(hidden_size=384, num_hidden_layers=12, num_attention_heads=6, patch_size=14, image_size=518)
+VIT_B16 = dict(hidden_size=768, intermediate_size=3072, num_hidden_layers=12, num_attention_heads=12)
+HUB_ENCODERS = {  # --encoder: (Hugging Face model, transformers class, architecture: checked on load)
+    "dinov2_vits14": ("facebook/dinov2-small", "Dinov2Model", VIT_S14),
+    "siglip_vitb16": ("google/siglip-base-patch16-224", "SiglipVisionModel", dict(VIT_B16, patch_size=16)),
+    "siglip2_vitb16": ("google/siglip2-base-patch16-224", "SiglipVisionModel", dict(VIT_B16, patch_size=16)),
+}
 
 
 class FrozenPatchEncoder(nn.Module):
@@ -2185,8 +2172,8 @@ class FrozenPatchEncoder(nn.Module):
         return (-(-self.image_size // self.patch_size)) ** 2  # rounded up, as base_resnet's trunk
 
     def set_normaliser(self, mean, std, resize_mode):
-        """Per-channel mean and std (non-persistent buffers: they follow the encoder's device) and how frames
-        reach image_size: an interpolation mode, or "crop" (the base policy's central crop)."""
+        """Per-channel mean and std (buffers that follow the device) and how frames reach image_size: an
+        interpolation mode, or "crop" (the base policy's central crop)."""
         self.resize_mode = resize_mode
         self.register_buffer("pixel_mean", torch.tensor(mean).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("pixel_std", torch.tensor(std).view(1, 3, 1, 1), persistent=False)
@@ -2221,27 +2208,9 @@ def interpolate_pos_embed(pos_embed, h0, w0, offset=0.1):
     m = math.isqrt(pos_embed.shape[1] - 1)
     if (h0, w0) == (m, m):
         return pos_embed
-    pos = pos_embed.float()
-    grid = pos[:, 1:].reshape(1, m, m, -1).permute(0, 3, 1, 2)
-    scale = ((h0 + offset) / m, (w0 + offset) / m)
-    grid = F.interpolate(grid, scale_factor=scale, mode="bicubic", antialias=False)
-    return torch.cat((pos[:, :1], grid.flatten(2).transpose(1, 2)), dim=1).to(pos_embed.dtype)
-
-
-# --encoder: (Hugging Face model, transformers class, architecture: checked on load, built for 'random')
-VIT_S14 = dict(hidden_size=384, num_hidden_layers=12, num_attention_heads=6, patch_size=14, image_size=518)
-VIT_B16 = dict(
-    hidden_size=768, intermediate_size=3072, num_hidden_layers=12, num_attention_heads=12, patch_size=16
-)
-HUB_ENCODERS = {
-    "dinov2_vits14": ("facebook/dinov2-small", "Dinov2Model", VIT_S14),
-    "siglip_vitb16": ("google/siglip-base-patch16-224", "SiglipVisionModel", VIT_B16),
-    "siglip2_vitb16": (
-        "google/siglip2-base-patch16-224",
-        "SiglipVisionModel",
-        VIT_B16,
-    ),  # SigLIP's architecture
-}
+    grid = pos_embed[:, 1:].float().reshape(1, m, m, -1).permute(0, 3, 1, 2)
+    grid = F.interpolate(grid, scale_factor=((h0 + offset) / m, (w0 + offset) / m), mode="bicubic")
+    return torch.cat((pos_embed[:, :1].float(), grid.flatten(2).transpose(1, 2)), 1).to(pos_embed.dtype)
 
 
 class HubPatchEncoder(FrozenPatchEncoder):
@@ -2250,18 +2219,17 @@ class HubPatchEncoder(FrozenPatchEncoder):
     DINOv2's 518 px position table is resized once here (interpolate_pos_embed), not by transformers at
     every call: the tokens then equal the official model's (tests/encoder_reference.py)."""
 
-    def __init__(self, model, image_size=224):
+    def __init__(self, model, weights_source, image_size=224):
         super().__init__()
-        self.model, self.has_cls = model, model.config.model_type == "dinov2"
-        self.image_size, self.patch_size = image_size, model.config.patch_size
-        self.embed_dim = model.config.hidden_size
+        config, self.model, self.weights_source = model.config, model, weights_source
+        self.image_size, self.patch_size, self.embed_dim = image_size, config.patch_size, config.hidden_size
+        self.has_cls = config.model_type == "dinov2"
+        norm = (IMAGENET_MEAN, IMAGENET_STD, "bilinear") if self.has_cls else (HALF, HALF, "bicubic")
+        self.set_normaliser(*norm)
         if self.has_cls:
-            self.set_normaliser(IMAGENET_MEAN, IMAGENET_STD, "bilinear")
-            grid, emb = image_size // self.patch_size, model.embeddings
+            emb, grid = model.embeddings, image_size // self.patch_size
             table = interpolate_pos_embed(emb.position_embeddings.detach(), grid, grid)
             emb.position_embeddings = nn.Parameter(table, requires_grad=False)
-        else:
-            self.set_normaliser((0.5, 0.5, 0.5), (0.5, 0.5, 0.5), "bicubic")
 
     def forward(self, x):
         tokens = self.model(pixel_values=x).last_hidden_state
@@ -2273,11 +2241,12 @@ class PixelPatches(FrozenPatchEncoder):
     DINOv2's 14 x 14 patch layout, each patch's 588 RGB values in [0, 1] (channel-major) minus their mean,
     so a cosine is a correlation (blind to brightness; a uniform patch is a zero token)."""
 
+    weights_source = "none (pixel patches)"
+
     def __init__(self, image_size=224, patch_size=14):
         super().__init__()
         self.image_size, self.patch_size, self.embed_dim = image_size, patch_size, 3 * patch_size**2
         self.set_normaliser((0.0, 0.0, 0.0), (1.0, 1.0, 1.0), "bilinear")
-        self.weights_source = "none (pixel patches)"
 
     def forward(self, x):
         patches = F.unfold(x, kernel_size=self.patch_size, stride=self.patch_size).transpose(1, 2)
@@ -2285,17 +2254,16 @@ class PixelPatches(FrozenPatchEncoder):
 
 
 class BaseResNetPatches(FrozenPatchEncoder):
-    """One camera's trunk of the frozen base policy: its evaluation crop, [-1, 1], its ResNet trunk, each
-    cell of the feature map its spatial softmax reads a token: [B, h*w, C]. BC-trained on the task's demos:
-    an offline stand-in that knows the task's geometry, not a foundation model or the paper's encoder."""
+    """One camera's trunk of the frozen base policy (`--encoder base_resnet`, an offline stand-in that knows
+    the task's geometry, not the paper's encoder): its evaluation crop, [-1, 1], its ResNet trunk; each
+    cell of the feature map that its spatial softmax reads is a token: [B, h*w, C]."""
 
     def __init__(self, policy, camera_index):
         super().__init__()
         camera = policy.encoders[camera_index]
         self.trunk, self.image_size, self.patch_size = camera.backbone, camera.crop, 32  # five halvings
-        self.cells = (-(-camera.crop // 32),) * 2  # the feature map's h x w (rounded up, as num_patches)
         self.embed_dim = camera.spatial_softmax.nets.in_channels
-        self.set_normaliser((0.5, 0.5, 0.5), (0.5, 0.5, 0.5), "crop")
+        self.set_normaliser(HALF, HALF, "crop")
 
     def forward(self, x):
         return self.trunk(x).flatten(2).transpose(1, 2)  # [B, C, h, w] -> [B, h*w, C]
@@ -2310,8 +2278,9 @@ class BasePolicyPatches(nn.Module):
         super().__init__()
         self.per_camera = nn.ModuleList(BaseResNetPatches(policy, c) for c in range(len(policy.encoders)))
         self.num_patches, self.embed_dim = self.per_camera[0].num_patches, self.per_camera[0].embed_dim
-        weights = [p.detach().float().cpu().numpy().tobytes() for p in self.per_camera.state_dict().values()]
-        digest = hashlib.sha256(b"".join(weights)).hexdigest()[:16]  # BatchNorm's statistics too
+        state = self.per_camera.state_dict().values()  # BatchNorm's statistics too
+        weights = b"".join(p.detach().float().cpu().numpy().tobytes() for p in state)
+        digest = hashlib.sha256(weights).hexdigest()[:16]
         self.weights_source = f"the base policy's own BC-trained ResNet trunks (weights sha256 {digest})"
 
 
@@ -2333,28 +2302,22 @@ def load_encoder(name="dinov2_vits14", weights=None, download=True, base=None):
     name: a HUB_ENCODERS model, or an offline stand-in: "pixel_patches", "base_resnet" (the trunks of the
     base policy `base`). weights: None -> the Hugging Face cache, else a download (when `download`); a
     folder (save_pretrained or a Hub snapshot); "random" (smoke tests, with a warning)."""
-    if name in ("pixel_patches", "base_resnet") and weights is not None:
-        raise EncoderWeightsError(f"--encoder {name} has no weights of its own: drop --encoder-weights")
-    if name == "pixel_patches":
-        return PixelPatches().eval()
-    if name == "base_resnet":
-        return BasePolicyPatches(base)
+    if name in ("pixel_patches", "base_resnet"):
+        if weights is not None:
+            raise EncoderWeightsError(f"--encoder {name} has no weights of its own: drop --encoder-weights")
+        return PixelPatches().eval() if name == "pixel_patches" else BasePolicyPatches(base)
     import transformers
 
     transformers.logging.set_verbosity_error()  # its load reports and progress bars: our one line instead
     transformers.logging.disable_progress_bar()
-    model_id, cls_name, arch = HUB_ENCODERS[name]
-    cls = getattr(transformers, cls_name)
+    cls = getattr(transformers, HUB_ENCODERS[name][1])
     if weights == "random":
         msg = f"RANDOM WEIGHTS for the reward encoder {name}: the HiRE potential is meaningless (smoke test only)"
         warnings.warn(msg, RandomEncoderWeightsWarning, stacklevel=2)
-        model = cls(getattr(transformers, cls_name.replace("Model", "Config"))(**arch))
-        source = "random (NOT pretrained)"
+        model, source = cls(cls.config_class(**HUB_ENCODERS[name][2])), "random (NOT pretrained)"
     else:
         model, source = pretrained_model(name, cls, weights, download)
-    encoder = HubPatchEncoder(model)
-    encoder.weights_source = source
-    return encoder.eval().requires_grad_(False)
+    return HubPatchEncoder(model, source).eval().requires_grad_(False)
 
 
 def pretrained_model(name, cls, weights, download):
@@ -2369,8 +2332,10 @@ def pretrained_model(name, cls, weights, download):
             if weights is not None or not download:
                 raise
             model, info = cls.from_pretrained(source, output_loading_info=True)
-    except OSError as e:  # offline, not in the cache, not a model folder, unreadable files
+    except (OSError, ValueError) as e:  # offline, not in the cache, unreadable files, another model type
         reason = " ".join(str(e).split())[:300]
+        if isinstance(e, ValueError):
+            raise EncoderWeightsError(f"{source} does not hold {name}'s weights ({reason[:200]})") from None
         if weights is not None:
             raise EncoderWeightsError(
                 f"--encoder-weights {weights}: not a readable {name} model folder ({reason}); give a "
@@ -2382,12 +2347,9 @@ def pretrained_model(name, cls, weights, download):
             f"download {model_id}` and copy its cache folder here (HF_HOME), or pass --encoder-weights DIR; "
             "--encoder-weights random runs a smoke test with random weights (not the paper's reward)."
         ) from None
-    except ValueError as e:  # a folder of another model type
-        reason = " ".join(str(e).split())[:200]
-        raise EncoderWeightsError(f"{source} does not hold {name}'s weights ({reason})") from None
-    config = model.config
-    wrong = {k: getattr(config, k, None) for k, v in arch.items() if getattr(config, k, None) != v}
-    wrong.pop("image_size", None)  # DINOv2's pretraining size; the encoder runs at 224 px either way
+    # DINOv2's image_size is its pretraining size; the encoder runs at 224 px either way
+    wrong = {k: getattr(model.config, k, None) for k, v in arch.items() if k != "image_size"}
+    wrong = {k: v for k, v in wrong.items() if v != arch[k]}
     bad = sorted(map(str, info["missing_keys"])) + sorted(map(str, info["mismatched_keys"]))
     if wrong or bad:
         what = f"architecture {wrong}" if wrong else f"missing or mismatched weights {bad[:3]}"
