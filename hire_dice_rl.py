@@ -1,30 +1,22 @@
 """HiRE: Hindsight Reward Editing for policy finetuning, on the DICE-RL backbone (CoRL 2026).
 
-`sparse_dice_rl.py` with the HiRE reward recipe in its `# ==== REWARD RECIPE ====` block and its arguments
-appended to `Args`; everything else is byte-identical (tests/test_shared_blocks.py). The reward is the sparse
-success plus potential-based shaping (paper Sec. 4, Eq. 5-6; docs/DESIGN.md §3-4):
+`sparse_dice_rl.py` with the HiRE reward recipe (paper Sec. 4, Eq. 5-6; docs/DESIGN.md §3-4) in its
+`# ==== REWARD RECIPE ====` blocks; everything else is byte-identical (tests/test_shared_blocks.py):
 
     r = r_sparse + w_dense c (g Phi(s_{t+h}) - Phi(s_t)),   Phi(s) = L+_{B+}(s) - lambda L-_{B-}(s)
 
-with L the vMF log-mean-exp of the patch-averaged, camera-averaged cosine similarity of frozen DINOv2
-patch features to a success buffer B+ (demo frames + online successes) and a failure buffer B-.
+with L the vMF log-mean-exp of the patch- and camera-averaged cosine similarity of frozen DINOv2 patch
+features to a success buffer B+ (demo frames + online successes) and a failure buffer B-.
 
     python hire_dice_rl.py --task stack_three                            # paper-scale defaults
     python hire_dice_rl.py --task lift --cpu-scale --encoder pixel_patches  # 2-core run, offline stand-in
-    python hire_dice_rl.py --task lift --evaluate --checkpoint runs/RUN/checkpoint.pt
 
-Backbone departures: sparse_dice_rl.py's docstring. HiRE departures, all deliberate:
-- Phi at chunk boundaries (every step with every-step chunk starts), the exact expectation over all
-  references; the release samples 12 per buffer per call (`--ref-samples 12`).
-- The release's magnitudes by default: c = 33/40, g = gamma^T_a (the appendix's 1/T_a, gamma:
-  `--shaping-scale appendix`), g Phi(s_T) kept on the last chunk (`--terminal-potential zero`: exact PBRS),
-  evaluation episodes feed B- and B+_on (`--no-eval-feeds-buffers`), B+_off uncapped, tool_hang's B- 1024.
-- `--sparse-successes` (the release's tool_hang option) stores only the success chunk sparse: the replay
-  never relabels the episode's earlier, shaped chunks.
-- The feature store is bfloat16 where the hardware multiplies it, else float32; Phi's products keep float32
-  accuracy either way. DINOv2's position table is resized once, the official way, not by transformers.
-- `--encoder pixel_patches` and `base_resnet` are offline stand-ins (no weights can be downloaded on the
-  project's machines), not the paper's encoder.
+HiRE departures, all deliberate (backbone ones: sparse_dice_rl.py): Phi at chunk boundaries, the exact
+expectation over all references (the release samples 12 per buffer: `--ref-samples 12`). The release's
+magnitudes by default: c = 33/40, g = gamma^T_a (the appendix's 1/T_a, gamma: `--shaping-scale appendix`),
+g Phi(s_T) kept on the last chunk (exact PBRS: `--terminal-potential zero`), evaluation episodes feed B- and
+B+_on, B+_off uncapped, tool_hang's B- 1024. The feature store is bfloat16 where the hardware multiplies it
+(Phi's products keep float32 accuracy). `--encoder pixel_patches` / `base_resnet`: offline stand-ins.
 """
 
 import contextlib
@@ -1730,7 +1722,7 @@ class RewardRecipe:
 
     @staticmethod
     def check_args(args):
-        """Problems of HiRE's flags; --encoder-weights is read now, before anything is made (demos, BC)."""
+        """Problems of HiRE's flags; --encoder-weights is read now, before demos or BC are made."""
         problems = check_range(args, ["kappa_pos", "kappa_neg"], lo=0, lo_open=True)
         problems += check_range(args, ["contrast_weight", "pos_online_weight"], lo=0, hi=1)
         counts = ["pos_offline_stride", "pos_online_capacity", "neg_capacity", "neg_frames_per_failure"]
@@ -1849,7 +1841,7 @@ class RewardRecipe:
         if not frames:
             return
         x = self.encode(np.stack(frames))
-        raw, hire = raw_similarity_potential(x, self.goal).cpu(), self.potential(x).cpu()
+        raw, hire = similarity(x, self.goal.reshape(1, -1))[:, 0].cpu(), self.potential(x).cpu()
         curves = {"Phi_raw = sim(s, g*)": raw.numpy(), "Phi_HiRE (Eq. 5)": hire.numpy()}
         reward_landscape(writer, "hire/reward_landscape", step, curves, success)
         if self.args.save_buffers:  # for the t-SNE analysis
@@ -1965,11 +1957,11 @@ def mixture_log_mean_exp(sims, weights, kappa):
     Empty parts drop out and the weights are renormalised, so B+_on gets rho once it has rows (Sec. 4.2);
     if the non-empty parts all weigh 0 (rho = 1 before the first success) they count equally; none -> 0."""
     parts = [(sim, w) for sim, w in zip(sims, weights) if sim.shape[-1] > 0]
-    if not parts:
-        return torch.zeros(sims[0].shape[0], device=sims[0].device)
     if sum(w for _, w in parts) <= 0:
         parts = [(sim, 1.0) for sim, _ in parts]
     parts = [(sim, w) for sim, w in parts if w > 0]
+    if not parts:
+        return torch.zeros(sims[0].shape[0], device=sims[0].device)
     terms = torch.cat([kappa * sim + math.log(w / sim.shape[-1]) for sim, w in parts], dim=-1)
     return (torch.logsumexp(terms, dim=-1) - math.log(sum(w for _, w in parts))) / kappa
 
@@ -2014,11 +2006,6 @@ def sampled_hire_potential(
     return phi.mean(dim=1)
 
 
-def raw_similarity_potential(x, goal):
-    """Phi_raw(s) = sim(s, g*) (the `raw-similarity` ablation; Sec. 5.4): x [N, F], goal [F] -> [N]."""
-    return similarity(x, goal.reshape(1, -1))[:, 0]
-
-
 class HirePotential:
     """Phi for `--reward-mode` over pos_buffer / neg_buffer: x [N, F] -> [N] float32. hire / no-pbrs: Eq. 5;
     positive-only: no B- term (App. "Buffer Design"); raw-similarity: sim(s, g*), `goal` [F] the first demo's
@@ -2035,19 +2022,17 @@ class HirePotential:
         self.generator = torch.Generator().manual_seed(seed)  # only the sampled variant draws
 
     def __call__(self, x):
-        if self.reward_mode == "raw-similarity":
-            return raw_similarity_potential(x, self.goal)
+        if self.reward_mode == "raw-similarity":  # Phi_raw(s) = sim(s, g*), Sec. 5.4
+            return similarity(x, self.goal.reshape(1, -1))[:, 0]
         neg = None if self.reward_mode == "positive-only" else self.neg_buffer.features()
         refs = (x, self.pos_buffer.offline, self.pos_buffer.online.features(), neg)
         if self.ref_samples == 0:
             return hire_potential(*refs, **self.eq5)
         release = {k: v for k, v in self.eq5.items() if k != "kappa_neg"}  # kappa+ for both buffers
-        return sampled_hire_potential(
-            *refs, self.ref_samples, self.num_cameras, **release, rng=self.generator
-        )
+        refs += (self.ref_samples, self.num_cameras)
+        return sampled_hire_potential(*refs, **release, rng=self.generator)
 
     def state_dict(self):
-        """Both buffers' online contents and the sampler's RNG, for an exact resume."""
         pos, neg = self.pos_buffer.state_dict(), self.neg_buffer.state_dict()
         return {"pos": pos, "neg": neg, "rng": self.generator.get_state()}
 
@@ -2081,11 +2066,11 @@ class FeatureFIFO:
         self.size = min(self.size + len(feats), self.capacity)
 
     def features(self):
-        """The stored rows [size, dim] in storage order (a view; Phi does not depend on the order)."""
+        """[size, dim] in storage order (a view; Phi does not depend on the order)."""
         return self.data[: self.size]
 
     def ordered(self):
-        """The stored rows [size, dim], oldest first (a copy; until full, next == size)."""
+        """[size, dim], oldest first (a copy)."""
         return torch.cat((self.data[self.next : self.size], self.data[: self.next]))
 
     def state_dict(self):
@@ -2172,8 +2157,7 @@ class FrozenPatchEncoder(nn.Module):
         return (-(-self.image_size // self.patch_size)) ** 2  # rounded up, as base_resnet's trunk
 
     def set_normaliser(self, mean, std, resize_mode):
-        """Per-channel mean and std (buffers that follow the device) and how frames reach image_size: an
-        interpolation mode, or "crop" (the base policy's central crop)."""
+        """Mean, std (buffers: they follow the device) and how frames reach image_size (a mode, or "crop")."""
         self.resize_mode = resize_mode
         self.register_buffer("pixel_mean", torch.tensor(mean).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("pixel_std", torch.tensor(std).view(1, 3, 1, 1), persistent=False)
@@ -2193,8 +2177,7 @@ class FrozenPatchEncoder(nn.Module):
 
     @torch.inference_mode()
     def encode(self, images, amp_bf16=False):
-        """[B, H, W, 3] uint8 -> patch tokens [B, P, D] float32; `amp_bf16`: the forward under bfloat16
-        autocast (cosine to the float32 tokens >= 0.99999 on the official weights)."""
+        """[B, H, W, 3] uint8 -> [B, P, D] float32 (`amp_bf16`: bf16 autocast, cosine >= 0.99999)."""
         device = self.pixel_mean.device
         x = self.preprocess(torch.as_tensor(images).to(device))
         with torch.autocast(device_type=device.type, dtype=torch.bfloat16, enabled=amp_bf16):
@@ -2297,11 +2280,9 @@ class RandomEncoderWeightsWarning(UserWarning):
 
 
 def load_encoder(name="dinov2_vits14", weights=None, download=True, base=None):
-    """A frozen reward encoder (eval mode, no gradients) whose `weights_source` says what was loaded.
-
-    name: a HUB_ENCODERS model, or an offline stand-in: "pixel_patches", "base_resnet" (the trunks of the
-    base policy `base`). weights: None -> the Hugging Face cache, else a download (when `download`); a
-    folder (save_pretrained or a Hub snapshot); "random" (smoke tests, with a warning)."""
+    """A frozen reward encoder (eval mode, no gradients; `weights_source` says what was loaded): a
+    HUB_ENCODERS model, "pixel_patches" or "base_resnet" (the base policy `base`'s trunks). weights: None
+    (the Hugging Face cache, else a download), a model folder, or "random" (smoke tests, with a warning)."""
     if name in ("pixel_patches", "base_resnet"):
         if weights is not None:
             raise EncoderWeightsError(f"--encoder {name} has no weights of its own: drop --encoder-weights")
@@ -2321,8 +2302,7 @@ def load_encoder(name="dinov2_vits14", weights=None, download=True, base=None):
 
 
 def pretrained_model(name, cls, weights, download):
-    """(model, source) of `name` from the folder `weights`, else the Hugging Face cache, else a download;
-    refused in one line (EncoderWeightsMissing offline: what to fetch) if unreadable or not `name`'s."""
+    """(model, source) from the folder `weights`, else the cache, else a download; else one line."""
     model_id, _, arch = HUB_ENCODERS[name]
     source = str(Path(weights).expanduser()) if weights is not None else model_id
     try:

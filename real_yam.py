@@ -2154,11 +2154,11 @@ def mixture_log_mean_exp(sims, weights, kappa):
     Empty parts drop out and the weights are renormalised, so B+_on gets rho once it has rows (Sec. 4.2);
     if the non-empty parts all weigh 0 (rho = 1 before the first success) they count equally; none -> 0."""
     parts = [(sim, w) for sim, w in zip(sims, weights) if sim.shape[-1] > 0]
-    if not parts:
-        return torch.zeros(sims[0].shape[0], device=sims[0].device)
     if sum(w for _, w in parts) <= 0:
         parts = [(sim, 1.0) for sim, _ in parts]
     parts = [(sim, w) for sim, w in parts if w > 0]
+    if not parts:
+        return torch.zeros(sims[0].shape[0], device=sims[0].device)
     terms = torch.cat([kappa * sim + math.log(w / sim.shape[-1]) for sim, w in parts], dim=-1)
     return (torch.logsumexp(terms, dim=-1) - math.log(sum(w for _, w in parts))) / kappa
 
@@ -2203,11 +2203,6 @@ def sampled_hire_potential(
     return phi.mean(dim=1)
 
 
-def raw_similarity_potential(x, goal):
-    """Phi_raw(s) = sim(s, g*) (the `raw-similarity` ablation; Sec. 5.4): x [N, F], goal [F] -> [N]."""
-    return similarity(x, goal.reshape(1, -1))[:, 0]
-
-
 class HirePotential:
     """Phi for `--reward-mode` over pos_buffer / neg_buffer: x [N, F] -> [N] float32. hire / no-pbrs: Eq. 5;
     positive-only: no B- term (App. "Buffer Design"); raw-similarity: sim(s, g*), `goal` [F] the first demo's
@@ -2224,19 +2219,17 @@ class HirePotential:
         self.generator = torch.Generator().manual_seed(seed)  # only the sampled variant draws
 
     def __call__(self, x):
-        if self.reward_mode == "raw-similarity":
-            return raw_similarity_potential(x, self.goal)
+        if self.reward_mode == "raw-similarity":  # Phi_raw(s) = sim(s, g*), Sec. 5.4
+            return similarity(x, self.goal.reshape(1, -1))[:, 0]
         neg = None if self.reward_mode == "positive-only" else self.neg_buffer.features()
         refs = (x, self.pos_buffer.offline, self.pos_buffer.online.features(), neg)
         if self.ref_samples == 0:
             return hire_potential(*refs, **self.eq5)
         release = {k: v for k, v in self.eq5.items() if k != "kappa_neg"}  # kappa+ for both buffers
-        return sampled_hire_potential(
-            *refs, self.ref_samples, self.num_cameras, **release, rng=self.generator
-        )
+        refs += (self.ref_samples, self.num_cameras)
+        return sampled_hire_potential(*refs, **release, rng=self.generator)
 
     def state_dict(self):
-        """Both buffers' online contents and the sampler's RNG, for an exact resume."""
         pos, neg = self.pos_buffer.state_dict(), self.neg_buffer.state_dict()
         return {"pos": pos, "neg": neg, "rng": self.generator.get_state()}
 
@@ -2270,11 +2263,11 @@ class FeatureFIFO:
         self.size = min(self.size + len(feats), self.capacity)
 
     def features(self):
-        """The stored rows [size, dim] in storage order (a view; Phi does not depend on the order)."""
+        """[size, dim] in storage order (a view; Phi does not depend on the order)."""
         return self.data[: self.size]
 
     def ordered(self):
-        """The stored rows [size, dim], oldest first (a copy; until full, next == size)."""
+        """[size, dim], oldest first (a copy)."""
         return torch.cat((self.data[self.next : self.size], self.data[: self.next]))
 
     def state_dict(self):
@@ -2361,8 +2354,7 @@ class FrozenPatchEncoder(nn.Module):
         return (-(-self.image_size // self.patch_size)) ** 2  # rounded up, as base_resnet's trunk
 
     def set_normaliser(self, mean, std, resize_mode):
-        """Per-channel mean and std (buffers that follow the device) and how frames reach image_size: an
-        interpolation mode, or "crop" (the base policy's central crop)."""
+        """Mean, std (buffers: they follow the device) and how frames reach image_size (a mode, or "crop")."""
         self.resize_mode = resize_mode
         self.register_buffer("pixel_mean", torch.tensor(mean).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("pixel_std", torch.tensor(std).view(1, 3, 1, 1), persistent=False)
@@ -2382,8 +2374,7 @@ class FrozenPatchEncoder(nn.Module):
 
     @torch.inference_mode()
     def encode(self, images, amp_bf16=False):
-        """[B, H, W, 3] uint8 -> patch tokens [B, P, D] float32; `amp_bf16`: the forward under bfloat16
-        autocast (cosine to the float32 tokens >= 0.99999 on the official weights)."""
+        """[B, H, W, 3] uint8 -> [B, P, D] float32 (`amp_bf16`: bf16 autocast, cosine >= 0.99999)."""
         device = self.pixel_mean.device
         x = self.preprocess(torch.as_tensor(images).to(device))
         with torch.autocast(device_type=device.type, dtype=torch.bfloat16, enabled=amp_bf16):
@@ -2486,11 +2477,9 @@ class RandomEncoderWeightsWarning(UserWarning):
 
 
 def load_encoder(name="dinov2_vits14", weights=None, download=True, base=None):
-    """A frozen reward encoder (eval mode, no gradients) whose `weights_source` says what was loaded.
-
-    name: a HUB_ENCODERS model, or an offline stand-in: "pixel_patches", "base_resnet" (the trunks of the
-    base policy `base`). weights: None -> the Hugging Face cache, else a download (when `download`); a
-    folder (save_pretrained or a Hub snapshot); "random" (smoke tests, with a warning)."""
+    """A frozen reward encoder (eval mode, no gradients; `weights_source` says what was loaded): a
+    HUB_ENCODERS model, "pixel_patches" or "base_resnet" (the base policy `base`'s trunks). weights: None
+    (the Hugging Face cache, else a download), a model folder, or "random" (smoke tests, with a warning)."""
     if name in ("pixel_patches", "base_resnet"):
         if weights is not None:
             raise EncoderWeightsError(f"--encoder {name} has no weights of its own: drop --encoder-weights")
@@ -2510,8 +2499,7 @@ def load_encoder(name="dinov2_vits14", weights=None, download=True, base=None):
 
 
 def pretrained_model(name, cls, weights, download):
-    """(model, source) of `name` from the folder `weights`, else the Hugging Face cache, else a download;
-    refused in one line (EncoderWeightsMissing offline: what to fetch) if unreadable or not `name`'s."""
+    """(model, source) from the folder `weights`, else the cache, else a download; else one line."""
     model_id, _, arch = HUB_ENCODERS[name]
     source = str(Path(weights).expanduser()) if weights is not None else model_id
     try:

@@ -134,7 +134,7 @@ MUTANTS = [
            T("test_tasks.py") + " -k stage", "a stage counts only if it holds at the episode's last step"),
     Mutant("hire_dice_rl.py", "(gamma * (1 - done) * phi_next - phi)", "(gamma * phi_next - phi)",
            T("test_hire_dice_rl.py") + " -k end_state", "Phi of the episode's end state enters: a bonus for looking successful"),
-    Mutant("hire_dice_rl.py", "if parts and sum(w for _, w in parts) <= 0:", "if False:",
+    Mutant("hire_dice_rl.py", "if sum(w for _, w in parts) <= 0:", "if False:",
            T("test_hire_dice_rl.py") + " -k kappa_neg_defaults", "rho = 1 before the first success: B+ empty, Phi's success term 0"),
     # ---- the release's effective magnitudes (issue 34) and the GPU start-up (issue 33)
     Mutant("sparse_dice_rl.py", "    loss_bc = (mu**2).mean()", "    loss_bc = (mu**2).sum(-1).mean()",
