@@ -242,7 +242,8 @@ class StateEncoder:
         self.source = self.encoder.weights_source
         if hasattr(self.encoder, "per_camera"):
             first = self.encoder.per_camera[0]
-            tokens = f"{first.cells[0]}x{first.cells[1]} cells"
+            side = math.isqrt(first.num_patches)  # the trunk's square feature map
+            tokens = f"{side}x{side} cells"
         else:
             first, tokens = self.encoder, f"{self.encoder.num_patches} patches"
         self.layout = f"{num_cameras} cameras x {tokens} x {first.embed_dim}"
