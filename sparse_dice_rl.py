@@ -1,38 +1,29 @@
 """DICE-RL finetuning of a frozen diffusion base policy with the sparse success reward.
 
-The reward baseline of the HiRE paper (CoRL 2026, Sec. 5 and Table "DICE-RL finetuning hyperparameters") and
-the template of every RL script here: the others are this file with their own `# ==== REWARD RECIPE ====`
-blocks, byte-identical elsewhere (tests/test_shared_blocks.py). The backbone is DICE-RL (Sun & Song 2026):
-the frozen base policy pi_b(s, z) proposes action chunks from noise z, a residual actor mu(s, z) corrects
-them, an ensemble critic scores 16 candidates and the best (max over candidates of the min over the
-ensemble) is executed.
+The reward baseline of the HiRE paper (CoRL 2026, Sec. 5) and the template of every RL script here: the others
+are this file with their own `# ==== REWARD RECIPE ====` blocks (tests/test_shared_blocks.py). DICE-RL (Sun &
+Song 2026; paper Sec. 4.2, docs/DESIGN.md §2): the frozen base policy pi_b(s, z) proposes action chunks from
+noise z, a residual actor mu(s, z) corrects them, and of 16 candidates the one with the largest
+min-over-the-ensemble Q is executed.
 
     python sparse_dice_rl.py --task stack_three                   # paper-scale defaults
     python sparse_dice_rl.py --task lift --cpu-scale              # the README's 2-core run
     python sparse_dice_rl.py --task lift --evaluate --checkpoint runs/RUN/checkpoint.pt
 
-Algorithm: paper Sec. 4.2 and its appendix table (docs/DESIGN.md §2). Where the DICE-RL release is wrong we
-follow the chunk-level MDP: n-step returns sum the rewards of n non-overlapping consecutive chunks (the
-release sums chunks shifted by one step, counting a dense reward up to 8 times), and a timeout ends the
-episode as a failure (done, no bootstrap through the time limit). The actor loss weighs its terms as both
-releases' `actor_loss`: the BC term a per-element mean of the residual's square, the Q term a mean over the
-whole batch of the online rows' Q (the online fraction scales it) over mean |Q| of the online rows.
-
 Departures, all deliberate (docs/DESIGN.md has the reasons and the measurements):
-- `--chunk-starts`: every-step at paper scale, as the release's replay (a chunk transition from every
-  simulator step, kept as T_a lanes of non-overlapping chunks, ChunkStarts); per-chunk at --cpu-scale.
+- n-step returns sum n non-overlapping chunks (the release's shifted-by-one sums count a dense reward 8x).
+- A timeout ends the episode as a failure (done: no bootstrap through the time limit).
+- Actor loss as both releases': BC = per-element mean of mu^2; Q = batch mean of online Q / online mean |Q|.
+- `--chunk-starts`: every-step, the release's replay as T_a lanes (ChunkStarts); per-chunk at --cpu-scale.
 - One chunk per env per iteration (8 envs -> 64 simulator steps); the paper's table says "100 steps/iter".
-- Base-action cache (on at --cpu-scale only, where it makes a gradient step 31x cheaper): the 16 base chunks
-  pi_b(s, z_k) computed when acting are stored with the chunk (float16) and reused by the losses; the
-  noises are a counter-based (Philox) function of (seed, chunk id, k), regenerated for every update.
+- Base-action cache (--cpu-scale only): acting's pi_b(s, z_k) reused, z_k = Philox(seed, chunk id, k).
 - The residual actor's output layer starts at zero, so finetuning starts exactly at the base policy.
 - Critic and actor each have their own cosine schedule, counted in their own updates.
 - `--total-iterations` (default 30,000, ~1.9M env steps with 8 envs) is ours; the paper gives curves only.
 - Training episodes draw their reset seeds from the run's generator; evaluation uses seed + 10000 + i.
-- `--overlap-env` (default): the workers simulate an iteration's chunk while the learner updates, from the
-  replay as it was before the chunk (one chunk stale); `--no-overlap-env` is the sequential loop.
-- Checkpoints keep the replay as append-only segment files beside them; a resumed run continues in its own
-  run directory and TensorBoard run, bit-exactly. `--device auto|cpu|cuda[:N]`, TF32 on CUDA, `--compile`.
+- `--overlap-env` (default): the envs simulate while the learner updates (one chunk stale); off: sequential.
+- The replay is checkpointed as append-only segment files; a resumed run continues its own run, bit-exactly.
+- `--device auto|cpu|cuda[:N]`, TF32 on CUDA, `--compile`.
 """
 
 import contextlib
@@ -93,8 +84,7 @@ class Args:
     num_demos: Optional[int] = None
     """use the first N training demos (default: the base policy's demo count)"""
     total_iterations: Optional[int] = None
-    """iterations; each executes one chunk in every env, then runs the gradient steps (default: 30,000;
-    with --resume the run's own)"""
+    """iterations: one chunk in every env, then the gradient steps (default: 30,000; resumed: the run's)"""
     num_envs: int = 8
     """parallel training envs (spawned worker processes)"""
     num_eval_envs: int = 8
@@ -144,12 +134,9 @@ class Args:
     expert_share_iterations: int = 10_000
     """... over this many iterations"""
     base_action_cache: Optional[bool] = None
-    """reuse the (z, pi_b(s, z)) pairs computed when acting; off: fresh noises and base passes at every
-    gradient step, as the releases (default: off, on at --cpu-scale, where it is measured harmless)"""
+    """reuse acting's (z, pi_b(s, z)) in the updates (default: off, as the releases; on at --cpu-scale)"""
     chunk_starts: Optional[str] = None
-    """every-step: a chunk transition from every simulator step, as the release's replay (T_a x the rows,
-    an observation rendered and encoded at every step); per-chunk: one per executed chunk (default:
-    every-step, per-chunk at --cpu-scale: docs/scripts.md, "Chunk starts")"""
+    """every-step: a chunk from every simulator step, as the release; per-chunk: one per executed chunk"""
     eval_every: int = 200
     """evaluate every N iterations (0: only at the start and the end)"""
     eval_episodes: int = 100
@@ -191,24 +178,14 @@ class Args:
     # ==== END REWARD RECIPE ARGS ====
 
 
-CPU_SCALE = dict(
-    num_envs=4,
-    num_eval_envs=2,
-    total_iterations=1200,
-    batch_size=64,
-    updates_per_iteration=4,
-    hidden_dim=128,
-    random_z_iterations=100,
-    expert_share_iterations=1000,
-    buffer_size=200_000,
-    eval_every=300,
-    eval_episodes=30,
-    save_every=300,
+CPU_SCALE = dict(  # what --cpu-scale changes, each printed and logged as a departure from the paper's values
+    num_envs=4, num_eval_envs=2, total_iterations=1200, batch_size=64, updates_per_iteration=4,
+    hidden_dim=128, random_z_iterations=100, expert_share_iterations=1000, buffer_size=200_000,
+    eval_every=300, eval_episodes=30, save_every=300,
     threads=1,  # with other processes on the cores, 2 torch threads ran ~10x slower than 1 (spin-waiting)
-    base_action_cache=True,  # 10 UNet passes on B x 20 noises per gradient step saved (docs/scripts.md, "Base-action cache")
-    chunk_starts="per-chunk",  # 8x the renders and encoder passes per env step (docs/scripts.md, "Chunk starts")
-)
-"""What --cpu-scale changes (each logged as a departure from the paper's defaults)."""
+    base_action_cache=True,  # 10 UNet passes on B x 20 noises saved per update (docs/scripts.md)
+    chunk_starts="per-chunk",  # 1/8 the renders and encoder passes (docs/scripts.md, "Chunk starts")
+)  # fmt: skip
 
 TASK_DEFAULTS = {
     # field: (paper value, {task: paper value where it differs}), for the fields Args leaves at None; read
@@ -1403,6 +1380,12 @@ class DatasetError(ValueError):
     """A dataset that cannot be used; the message says what to do."""
 
 
+def need(ok, message):
+    """The one-line DatasetError `message` unless ok."""
+    if not ok:
+        raise DatasetError(message)
+
+
 class ExpertDemos:
     """The demonstrations as chunk transitions (non-overlapping chunks t = 0, 8, 16, ... of each demo).
 
@@ -1413,63 +1396,46 @@ class ExpertDemos:
     """
 
     def __init__(self, path, task, num_demos, base, render, lanes=1):
-        spec = get_task(task)
-        if not Path(path).is_file():
-            raise DatasetError(
-                f"no dataset at {path}: make one with `python collect_demos.py --task {task} --output {path}`"
-            )
+        env_name = get_task(task).env_name
+        make = f"python collect_demos.py --task {task} --output {path}"
+        need(Path(path).is_file(), f"no dataset at {path}: make one with `{make}`")
         try:
             f = h5py.File(path, "r")
         except OSError as e:
             raise DatasetError(f"{path}: not a readable HDF5 file (corrupt or truncated?): {e}") from None
         with f:
-            if "data" not in f:
-                raise DatasetError(
-                    f"{path} has no 'data' group: not a robomimic-format file (collect_demos.py)"
-                )
+            need("data" in f, f"{path} has no 'data' group: not a robomimic-format file (collect_demos.py)")
             meta = json.loads(f["data"].attrs.get("env_args", "{}"))
-            if meta.get("env_name") != spec.env_name:
-                raise DatasetError(
-                    f"{path} holds {meta.get('env_name')} demos, but --task {task} is {spec.env_name}"
-                )
+            found = meta.get("env_name")
+            need(found == env_name, f"{path} holds {found} demos, but --task {task} is {env_name}")
             cams = meta.get("render", {}).get("cameras") or meta.get("env_kwargs", {}).get("camera_names")
-            if not cams:
-                raise DatasetError(
-                    f"{path}: data.attrs['env_args'] names no cameras (no env_kwargs.camera_names)"
-                )
+            need(cams, f"{path}: data.attrs['env_args'] names no cameras (no env_kwargs.camera_names)")
             cams = [cams] if isinstance(cams, str) else list(cams)
             names = sorted(f["data"].keys(), key=lambda n: int(n.split("_")[-1]))
             if "mask/train" in f:
                 train = {x.decode() for x in f["mask/train"][:]}
                 names = [n for n in names if n in train]
-            if num_demos and num_demos > len(names):
-                raise DatasetError(
-                    f"{path} has {len(names)} training demos, fewer than --num-demos {num_demos}: "
-                    f"use --num-demos {len(names)} or make more with collect_demos.py"
-                )
-            names = names[:num_demos] if num_demos else names
-            if cams != list(render["cameras"]):
-                raise DatasetError(
-                    f"{path} has cameras {cams}, the base policy {render['cameras']}: use the base policy's dataset"
-                )
-            lane_rows, steps = [[] for _ in range(lanes)], 0  # per lane: (states, chunks, dones) of each demo
+            k = len(names)
+            few = f"{path} has {k} training demos, fewer than --num-demos {num_demos}: use --num-demos {k}"
+            need(k >= (num_demos or 0), f"{few} or make more with collect_demos.py")
+            names = names[: num_demos or None]
+            theirs = f"the base policy {render['cameras']}: use the base policy's dataset"
+            need(cams == list(render["cameras"]), f"{path} has cameras {cams}, {theirs}")
+            need(names, f"{path}: no demos")
+            demos, self.num_steps = [], 0  # per demo: (states, chunks, dones) of its chunk starts; its frames
             bar = Progress(len(names), "demos", interval=10.0)
             for d, n in enumerate(names):
-                s, chunks, done, length = self.read_demo(path, f["data"][n], n, cams, base, render, lanes)
-                steps += length
-                for o in range(lanes):
-                    lane_rows[o].append((s[o::lanes].numpy(), chunks[o::lanes], done[o::lanes]))
+                *demo, length = self.read_demo(path, f["data"][n], n, cams, base, render, lanes)
+                demos.append(demo)
+                self.num_steps += length
                 bar.update(d + 1, f"expert replay: encoded demo {d + 1}/{len(names)} of {path}")
             bar.close()
-        if not names:
-            raise DatasetError(f"{path}: no demos")
-        self.path, self.names, self.cameras, self.meta = str(path), names, cams, meta
-        lanes_cat = [[np.concatenate(x) for x in zip(*rows)] for rows in lane_rows]
-        self.num_chunks = sum(len(s) for s, _, _ in lanes_cat)
-        self.num_steps = steps  # demo frames
-        length = max(len(s) for s, _, _ in lanes_cat)
+        self.path, self.names, self.cameras = str(path), names, cams
+        # column o: the lane-o chunks (starts o, o + T_a, ... of each demo) of every demo, one after another
+        cols = [[np.concatenate([x[o::lanes] for x in part]) for part in zip(*demos)] for o in range(lanes)]
+        self.num_chunks, length = sum(len(s) for s, _, _ in cols), max(len(s) for s, _, _ in cols)
         rep = self.replay = ChunkReplay(length * lanes, lanes, base.state_dim, 0, holes=lanes > 1)
-        for o, (s, chunks, done) in enumerate(lanes_cat):  # the columns, written whole
+        for o, (s, chunks, done) in enumerate(cols):
             rep.states[: len(s), o], rep.actions[: len(s), o], rep.dones[: len(s), o] = s, chunks, done
             rep.rewards[: len(s), o] = done
             if lanes > 1:
@@ -1483,35 +1449,24 @@ class ExpertDemos:
         the chunks starting every T_a / lanes steps, checked as a dataset of collect_demos.py."""
         missing = [k for k in ("actions", "obs") if k not in g]
         missing += [f"obs/{k}" for k in PROPRIO_KEYS if "obs" in g and k not in g["obs"]]
-        if missing:
-            raise DatasetError(f"{path}: {n} has no {', '.join(missing)}: not a dataset of collect_demos.py")
-        if f"{cams[0]}_image" not in g["obs"]:
-            raise DatasetError(f"{path}: {n} has no images; render them with collect_demos.py --convert")
+        need(not missing, f"{path}: {n} has no {', '.join(missing)}: not a dataset of collect_demos.py")
+        convert = "render them with collect_demos.py --convert"
+        need(f"{cams[0]}_image" in g["obs"], f"{path}: {n} has no images; {convert}")
         actions = np.array(g["actions"], np.float32)
-        if (
-            actions.ndim != 2
-            or not len(actions)
-            or not np.isfinite(actions).all()
-            or np.abs(actions).max() > 1
-        ):
-            raise DatasetError(
-                f"{path}: {n}'s actions are not finite 7-D values in [-1, 1] (shape {actions.shape}): re-make the file"
-            )
+        ok = actions.ndim == 2 and len(actions) and np.isfinite(actions).all() and np.abs(actions).max() <= 1
+        shape = f"(shape {actions.shape}): re-make the file"
+        need(ok, f"{path}: {n}'s actions are not finite 7-D values in [-1, 1] {shape}")
         starts = np.arange(0, len(actions), CHUNK // lanes)
         idx = np.minimum(starts[:, None] + np.arange(CHUNK), len(actions) - 1)
         rgb = np.stack([np.array(g["obs"][f"{c}_image"][starts]) for c in cams], axis=1)
-        if rgb.shape[2] != render["image_size"]:
-            raise DatasetError(
-                f"{path} has {rgb.shape[2]} px images, the base policy {render['image_size']} px"
-            )
+        px = render["image_size"]
+        need(rgb.shape[2] == px, f"{path} has {rgb.shape[2]} px images, the base policy {px} px")
         proprio = np.concatenate([np.array(g["obs"][k][starts], np.float32) for k in PROPRIO_KEYS], 1)
         chunks = base.policy_actions(actions[idx]).reshape(len(starts), NOISE_DIM)  # the policy's space
         with torch.no_grad():
-            s = torch.cat(
-                [base.features(rgb[i : i + 64], proprio[i : i + 64]) for i in range(0, len(rgb), 64)]
-            ).cpu()
+            s = [base.features(rgb[i : i + 64], proprio[i : i + 64]).cpu() for i in range(0, len(rgb), 64)]
         done = starts + CHUNK >= len(actions)  # the chunk holds the demo's last (success) step
-        return s, chunks, done, len(actions)
+        return torch.cat(s).numpy(), chunks, done, len(actions)
 
     def fill_cache(self, base, k, seed):
         """The base-action cache of the expert states, once at start-up: pi_b(s, z) for K noises each."""
