@@ -1496,30 +1496,31 @@ class ChunkStarts:
     """
 
     def __init__(self, num_envs, lanes, state_dim):
-        self.num_envs, self.lanes, e, d = num_envs, lanes, num_envs, state_dim
-        self.prev_s = np.zeros(
-            (e, lanes, state_dim), np.float32
-        )  # states after steps 1..T_a of the last chunk
+        self.num_envs, self.lanes, e = num_envs, lanes, num_envs
+        self.prev_s = np.zeros((e, lanes, state_dim), np.float32)  # after steps 1..T_a of the last chunk
         self.prev_a = np.zeros((e, NOISE_DIM), np.float32)  # the last executed chunk
         self.ep_chunk = np.zeros(e, np.int64)  # chunks of the running episode executed before this one
-        self.pending = dict(
-            s=np.zeros((e, lanes, d), np.float32),
+        self.pending = dict(  # the final starts of the episode that ended in the last chunk
+            s=np.zeros((e, lanes, state_dim), np.float32),
             a=np.zeros((e, lanes, NOISE_DIM), np.float32),
             r=np.zeros((e, lanes), np.float32),
             hole=np.ones((e, lanes), bool),
         )
 
+    def spread(self, obs, idx, values=True):
+        """Frames obs["rgb" / "proprio"] [N, ...] at lanes idx [N] of all E * T_a lanes (zeros elsewhere),
+        and the mask [E * T_a] with `values` there: the arguments of recipe.reset."""
+        n = self.num_envs * self.lanes
+        wide = {k: np.zeros((n, *obs[k].shape[1:]), obs[k].dtype) for k in ("rgb", "proprio")}
+        mask = np.zeros(n, bool)
+        for k in wide:
+            wide[k][idx] = obs[k]
+        mask[idx] = values
+        return wide, mask
+
     def lane_zero(self, obs, mask):
         """An env-level obs dict and mask [E] -> the same at lane 0 of each env [E * lanes] (recipe.reset)."""
-        if self.lanes == 1:
-            return obs, mask
-        out = {}
-        for k in ("rgb", "proprio"):
-            out[k] = np.zeros((self.num_envs * self.lanes, *obs[k].shape[1:]), obs[k].dtype)
-            out[k][:: self.lanes] = obs[k]
-        wide = np.zeros(self.num_envs * self.lanes, bool)
-        wide[:: self.lanes] = mask
-        return out, wide
+        return (obs, mask) if self.lanes == 1 else self.spread(obs, self.lanes * np.arange(len(mask)), mask)
 
     def step_states(self, base, obs):
         """Features of the frames after steps 1..T_a - 1 of the chunk [E, T_a, 137] (every-step; else None)."""
@@ -1540,28 +1541,21 @@ class ChunkStarts:
         if self.lanes == 1:
             r = recipe(obs, r_sparse, terminated, truncated)
             return (s, chunk, r, terminated | truncated, None), r
-        E, L, A = self.num_envs, self.lanes, ACTION_DIM
+        E, L, A, keys = self.num_envs, self.lanes, ACTION_DIM, ("rgb", "proprio")
         done, o = terminated | truncated, np.arange(L)
         end = np.where(o == 0, L, o)  # the step of the chunk where lane o's row ends (lane 0: the last)
         inside = done[:, None] & (steps[:, None] <= end)  # [E, L]: the episode ends inside the row's chunk
-        regular = (self.ep_chunk[:, None] > 0) | (
-            o == 0
-        )  # a row of this episode (lane o >= 1: not the first)
+        regular = (self.ep_chunk[:, None] > 0) | (o == 0)  # a row of this episode (o >= 1: not its first)
         k = np.minimum(end, steps[:, None]) - 1  # the frame a row ends on: its end step or the episode's last
         ev, ov = np.nonzero(regular)
-        rows = {key: obs[f"{key}_steps"][ev, k[ev, ov]] for key in ("rgb", "proprio")}
+        rows = {key: obs[f"{key}_steps"][ev, k[ev, ov]] for key in keys}
         ended = inside[ev, ov]
         r_reg = recipe(rows, r_sparse[ev] * ended, terminated[ev] & ended, truncated[ev] & ended, ev * L + ov)
         # lanes o >= 1 of an episode's first chunk start now, on the frame after step o
         first = (self.ep_chunk[:, None] == 0) & (o >= 1) & (o < steps[:, None])
         if first.any():
             fe, fo = np.nonzero(first)
-            wide = {key: np.zeros((E * L, *obs[key].shape[1:]), obs[key].dtype) for key in ("rgb", "proprio")}
-            for key in wide:
-                wide[key][fe * L + fo] = obs[f"{key}_steps"][fe, fo - 1]
-            mask = np.zeros(E * L, bool)
-            mask[fe * L + fo] = True
-            recipe.reset(wide, mask)
+            recipe.reset(*self.spread({key: obs[f"{key}_steps"][fe, fo - 1] for key in keys}, fe * L + fo))
         # this chunk's rows: lane 0 the executed chunk, lanes o >= 1 the chunks started in the last one
         # (or, in an episode's first chunk, the last episode's final starts held back)
         out_s, out_a = self.prev_s[:, np.maximum(o - 1, 0)].copy(), np.zeros((E, L, NOISE_DIM), np.float32)
@@ -1579,12 +1573,10 @@ class ChunkStarts:
         self.pending["hole"][:] = True
         if final.any():
             fe, fo = np.nonzero(final)
-            last = {key: obs[key][fe] for key in ("rgb", "proprio")}
+            last = {key: obs[key][fe] for key in keys}
             r_fin = recipe(last, r_sparse[fe], terminated[fe], truncated[fe], fe * L + fo)
-            tail = chunk[fe].reshape(-1, L, A)
-            for n, (e, j) in enumerate(zip(fe, fo)):
-                a = np.concatenate([tail[n, j:], np.repeat(tail[n, -1:], j, 0)])
-                self.pending["s"][e, j], self.pending["a"][e, j] = step_s[e, j - 1], a.reshape(-1)
+            tail = chunk.reshape(E, L, A)[fe[:, None], np.minimum(fo[:, None] + o, L - 1)]  # [F, L, A]
+            self.pending["s"][fe, fo], self.pending["a"][fe, fo] = step_s[fe, fo - 1], tail.reshape(-1, L * A)
             self.pending["r"][fe, fo], self.pending["hole"][fe, fo] = r_fin, False
         self.prev_s, self.prev_a = step_s, chunk.copy()
         self.ep_chunk = np.where(done, 0, self.ep_chunk + 1)
