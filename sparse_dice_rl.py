@@ -1436,10 +1436,10 @@ class ExpertDemos:
         self.num_chunks, length = sum(len(s) for s, _, _ in cols), max(len(s) for s, _, _ in cols)
         rep = self.replay = ChunkReplay(length * lanes, lanes, base.state_dim, 0, holes=lanes > 1)
         for o, (s, chunks, done) in enumerate(cols):
-            rep.states[: len(s), o], rep.actions[: len(s), o], rep.dones[: len(s), o] = s, chunks, done
-            rep.rewards[: len(s), o] = done
-            if lanes > 1:
-                rep.invalid[len(s) :, o] = True
+            for column, x in ((rep.states, s), (rep.actions, chunks), (rep.dones, done), (rep.rewards, done)):
+                column[: len(x), o] = x
+        if lanes > 1:  # the rows past a column's last chunk are holes
+            rep.invalid[:] = np.arange(length)[:, None] >= [len(s) for s, _, _ in cols]
         rep.nids[:] = EXPERT_NOISE_IDS + np.arange(length)[:, None] * lanes + np.arange(lanes)
         rep.total = length
 
@@ -1483,16 +1483,14 @@ class ExpertDemos:
 class ChunkStarts:
     """The replay rows one executed chunk adds, and the recipe's rewards for them.
 
-    per-chunk (lanes = 1): one row per env, the executed chunk s_t -> s_{t+T_a}. every-step (lanes = T_a,
-    the release's replay): a chunk transition from every simulator step, in lane o = t mod T_a of the env
-    (replay column e T_a + o). A lane holds the chunks starting at steps o, o + T_a, ... of an episode: each
-    column is a sequence of consecutive non-overlapping chunks, so the n-step target stays this project's.
-    The chunk starting at step T_a (c - 1) + o (o >= 1) spans executed chunks c - 1 and c: its row is written
-    after chunk c, one chunk late. An episode that ends at step T inside chunk c leaves the starts
-    T_a c + o < T: their rows (done; the actions after the last commanded one repeat it, as a demo's last
-    chunk does) fill the lane's slot of the next episode's first chunk, which has none of its own; a slot
-    with no row is a hole. The recipe sees each lane as an env of its own (lane v = e T_a + o: rewards on
-    the lane's chunk boundaries) and fills its buffers from lane 0, the executed chunks.
+    per-chunk (lanes = 1): one row per env, the executed chunk s_t -> s_{t+T_a}. every-step (lanes = T_a, the
+    release's replay): a chunk from every simulator step t, in lane o = t mod T_a (replay column e T_a + o), so
+    each column is a sequence of non-overlapping chunks and the n-step target stays this project's. The chunk
+    starting at step T_a (c - 1) + o (o >= 1) spans executed chunks c - 1 and c: its row is written after chunk
+    c. An episode that ends at step T inside chunk c leaves the starts T_a c + o < T: their rows (done; the
+    actions after the last commanded one repeat it, as in a demo's last chunk) fill the lane's slot of the next
+    episode's first chunk, which has none of its own; a slot with no row is a hole. The recipe sees each lane
+    as an env of its own (lane v = e T_a + o) and fills its buffers from lane 0, the executed chunks.
     """
 
     def __init__(self, num_envs, lanes, state_dim):
@@ -1500,12 +1498,9 @@ class ChunkStarts:
         self.prev_s = np.zeros((e, lanes, state_dim), np.float32)  # after steps 1..T_a of the last chunk
         self.prev_a = np.zeros((e, NOISE_DIM), np.float32)  # the last executed chunk
         self.ep_chunk = np.zeros(e, np.int64)  # chunks of the running episode executed before this one
-        self.pending = dict(  # the final starts of the episode that ended in the last chunk
-            s=np.zeros((e, lanes, state_dim), np.float32),
-            a=np.zeros((e, lanes, NOISE_DIM), np.float32),
-            r=np.zeros((e, lanes), np.float32),
-            hole=np.ones((e, lanes), bool),
-        )
+        # the rows of the final starts of the episode that ended in the last chunk (hole: none)
+        self.pending = dict(s=np.zeros_like(self.prev_s), a=np.zeros((e, lanes, NOISE_DIM), np.float32))
+        self.pending |= dict(r=np.zeros((e, lanes), np.float32), hole=np.ones((e, lanes), bool))
 
     def spread(self, obs, idx, values=True):
         """Frames obs["rgb" / "proprio"] [N, ...] at lanes idx [N] of all E * T_a lanes (zeros elsewhere),
@@ -1819,34 +1814,20 @@ def sample_batch(online_replay, expert_replay, share, args, rng):
 # ---------------------------------------------------------------- evaluation
 def evaluate(policy_fn, base, task, episodes, seed, num_envs, render, on_step=None):
     """Episodes on fixed seeds seed + 10000 + i; policy_fn(s [B, 137]) -> chunks [B, 56]. -> results."""
-    envs = make_vector_env(
-        task,
-        seed + 10000,
-        min(num_envs, episodes),
-        cameras=render["cameras"],
-        image_size=render["image_size"],
-        fast_render=render["fast_render"],
-        chunk=CHUNK,
-        video_camera=render.get("video_camera"),
-        policy_env=base.env_side(),
-        track_stages=True,
-    )
-    start = time.time()
+    kwargs = {k: render.get(k) for k in ("cameras", "image_size", "fast_render", "video_camera")}
+    kwargs |= dict(chunk=CHUNK, policy_env=base.env_side(), track_stages=True)
+    envs = make_vector_env(task, seed + 10000, min(num_envs, episodes), **kwargs)
+    start, bar = time.time(), Progress(episodes, "episodes")
 
     def act_fn(obs):
         with torch.no_grad():
             s = base.features(obs["rgb"], obs["proprio"])
         return policy_fn(s).reshape(-1, CHUNK, ACTION_DIM).cpu().numpy()
 
-    bar = Progress(episodes, "episodes")
-
     def progress(results):
-        if len(results) % 10 == 0 or len(results) == episodes:
-            wins = sum(r[1] for r in results)
-            bar.update(
-                len(results),
-                f"  eval {len(results)}/{episodes} success {wins / len(results):.2f} | {time.time() - start:.0f} s",
-            )
+        n, rate = len(results), success_rate(results)
+        if n % 10 == 0 or n == episodes:
+            bar.update(n, f"  eval {n}/{episodes} success {rate:.2f} | {time.time() - start:.0f} s")
 
     try:
         return run_episodes(envs, act_fn, [seed + 10000 + i for i in range(episodes)], progress, on_step)
@@ -1873,20 +1854,16 @@ def reward_landscape(writer, tag, step, curves, success):
     fig = Figure(figsize=(6.4, 3.6), dpi=100)
     canvas, ax = FigureCanvasAgg(fig), fig.add_subplot()
     for label, y in curves.items():
-        ax.plot(np.arange(len(y)), np.asarray(y, np.float64), marker=".", label=label)
-    ax.set_xlabel(f"chunk boundary along the episode ({CHUNK} env steps each)")
-    ax.set_ylabel("reward signal")
-    ax.set_title(
-        f"{tag} at {step:,} env steps, first evaluation episode: {'success' if success else 'failure'}",
-        fontsize=9,
-    )
+        ax.plot(np.asarray(y, np.float64), marker=".", label=label)
+    ax.set(xlabel=f"chunk boundary along the episode ({CHUNK} env steps each)", ylabel="reward signal")
+    outcome = "success" if success else "failure"
+    ax.set_title(f"{tag} at {step:,} env steps, first evaluation episode: {outcome}", fontsize=9)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
     fig.tight_layout()
     canvas.draw()
-    write_atomic(
-        Path(writer.log_dir) / f"{tag.replace('/', '_')}_{step}.png", lambda f: fig.savefig(f, format="png")
-    )
+    png = Path(writer.log_dir) / f"{tag.replace('/', '_')}_{step}.png"
+    write_atomic(png, lambda f: fig.savefig(f, format="png"))
     writer.add_image(tag, np.asarray(canvas.buffer_rgba())[..., :3].copy(), step, dataformats="HWC")
 
 
@@ -1910,11 +1887,10 @@ class EpisodeRecorder:
         return {k: float(np.mean([ep[k] for ep in self.stages.values()])) for k in names}
 
     def __call__(self, obs, info, current):
+        stages = {k: v for k, v in info.get("stages", {}).items() if not k.startswith("_")}  # "_k": masks
         for i, seed in enumerate(current):
             if seed is not None and "stages" in info:
-                self.stages[seed] = {
-                    k: bool(v[i]) for k, v in info["stages"].items() if not k.startswith("_")
-                }
+                self.stages[seed] = {k: bool(v[i]) for k, v in stages.items()}
             if seed is not None and self.keep_last:
                 self.last.setdefault(seed, deque(maxlen=self.keep_last)).append(np.array(obs["rgb"][i]))
         if self.done or current[0] != self.first_seed:

@@ -99,8 +99,7 @@ class Args:
     num_demos: Optional[int] = None
     """use the first N training demos (default: the base policy's demo count)"""
     total_iterations: Optional[int] = None
-    """iterations; each executes one chunk in every env, then runs the gradient steps (default: 30,000;
-    with --resume the run's own)"""
+    """iterations: one chunk in every env, then the gradient steps (default: 30,000; resumed: the run's)"""
     num_envs: int = 8
     """parallel training envs (spawned worker processes)"""
     num_eval_envs: int = 8
@@ -150,12 +149,9 @@ class Args:
     expert_share_iterations: int = 10_000
     """... over this many iterations"""
     base_action_cache: Optional[bool] = None
-    """reuse the (z, pi_b(s, z)) pairs computed when acting; off: fresh noises and base passes at every
-    gradient step, as the releases (default: off, on at --cpu-scale, where it is measured harmless)"""
+    """reuse acting's (z, pi_b(s, z)) in the updates (default: off, as the releases; on at --cpu-scale)"""
     chunk_starts: Optional[str] = None
-    """every-step: a chunk transition from every simulator step, as the release's replay (T_a x the rows,
-    an observation rendered and encoded at every step); per-chunk: one per executed chunk (default:
-    every-step, per-chunk at --cpu-scale: docs/scripts.md, "Chunk starts")"""
+    """every-step: a chunk from every simulator step, as the release; per-chunk: one per executed chunk"""
     eval_every: int = 200
     """evaluate every N iterations (0: only at the start and the end)"""
     eval_episodes: int = 100
@@ -215,24 +211,14 @@ class Args:
     # ==== END REWARD RECIPE ARGS ====
 
 
-CPU_SCALE = dict(
-    num_envs=4,
-    num_eval_envs=2,
-    total_iterations=1200,
-    batch_size=64,
-    updates_per_iteration=4,
-    hidden_dim=128,
-    random_z_iterations=100,
-    expert_share_iterations=1000,
-    buffer_size=200_000,
-    eval_every=300,
-    eval_episodes=30,
-    save_every=300,
+CPU_SCALE = dict(  # what --cpu-scale changes, each printed and logged as a departure from the paper's values
+    num_envs=4, num_eval_envs=2, total_iterations=1200, batch_size=64, updates_per_iteration=4,
+    hidden_dim=128, random_z_iterations=100, expert_share_iterations=1000, buffer_size=200_000,
+    eval_every=300, eval_episodes=30, save_every=300,
     threads=1,  # with other processes on the cores, 2 torch threads ran ~10x slower than 1 (spin-waiting)
-    base_action_cache=True,  # 10 UNet passes on B x 20 noises per gradient step saved (docs/scripts.md, "Base-action cache")
-    chunk_starts="per-chunk",  # 8x the renders and encoder passes per env step (docs/scripts.md, "Chunk starts")
-)
-"""What --cpu-scale changes (each logged as a departure from the paper's defaults)."""
+    base_action_cache=True,  # 10 UNet passes on B x 20 noises saved per update (docs/scripts.md)
+    chunk_starts="per-chunk",  # 1/8 the renders and encoder passes (docs/scripts.md, "Chunk starts")
+)  # fmt: skip
 
 TASK_DEFAULTS = {
     # field: (paper value, {task: paper value where it differs}), for the fields Args leaves at None; read
@@ -1427,6 +1413,12 @@ class DatasetError(ValueError):
     """A dataset that cannot be used; the message says what to do."""
 
 
+def need(ok, message):
+    """The one-line DatasetError `message` unless ok."""
+    if not ok:
+        raise DatasetError(message)
+
+
 class ExpertDemos:
     """The demonstrations as chunk transitions (non-overlapping chunks t = 0, 8, 16, ... of each demo).
 
@@ -1437,67 +1429,50 @@ class ExpertDemos:
     """
 
     def __init__(self, path, task, num_demos, base, render, lanes=1):
-        spec = get_task(task)
-        if not Path(path).is_file():
-            raise DatasetError(
-                f"no dataset at {path}: make one with `python collect_demos.py --task {task} --output {path}`"
-            )
+        env_name = get_task(task).env_name
+        make = f"python collect_demos.py --task {task} --output {path}"
+        need(Path(path).is_file(), f"no dataset at {path}: make one with `{make}`")
         try:
             f = h5py.File(path, "r")
         except OSError as e:
             raise DatasetError(f"{path}: not a readable HDF5 file (corrupt or truncated?): {e}") from None
         with f:
-            if "data" not in f:
-                raise DatasetError(
-                    f"{path} has no 'data' group: not a robomimic-format file (collect_demos.py)"
-                )
+            need("data" in f, f"{path} has no 'data' group: not a robomimic-format file (collect_demos.py)")
             meta = json.loads(f["data"].attrs.get("env_args", "{}"))
-            if meta.get("env_name") != spec.env_name:
-                raise DatasetError(
-                    f"{path} holds {meta.get('env_name')} demos, but --task {task} is {spec.env_name}"
-                )
+            found = meta.get("env_name")
+            need(found == env_name, f"{path} holds {found} demos, but --task {task} is {env_name}")
             cams = meta.get("render", {}).get("cameras") or meta.get("env_kwargs", {}).get("camera_names")
-            if not cams:
-                raise DatasetError(
-                    f"{path}: data.attrs['env_args'] names no cameras (no env_kwargs.camera_names)"
-                )
+            need(cams, f"{path}: data.attrs['env_args'] names no cameras (no env_kwargs.camera_names)")
             cams = [cams] if isinstance(cams, str) else list(cams)
             names = sorted(f["data"].keys(), key=lambda n: int(n.split("_")[-1]))
             if "mask/train" in f:
                 train = {x.decode() for x in f["mask/train"][:]}
                 names = [n for n in names if n in train]
-            if num_demos and num_demos > len(names):
-                raise DatasetError(
-                    f"{path} has {len(names)} training demos, fewer than --num-demos {num_demos}: "
-                    f"use --num-demos {len(names)} or make more with collect_demos.py"
-                )
-            names = names[:num_demos] if num_demos else names
-            if cams != list(render["cameras"]):
-                raise DatasetError(
-                    f"{path} has cameras {cams}, the base policy {render['cameras']}: use the base policy's dataset"
-                )
-            lane_rows, steps = [[] for _ in range(lanes)], 0  # per lane: (states, chunks, dones) of each demo
+            k = len(names)
+            few = f"{path} has {k} training demos, fewer than --num-demos {num_demos}: use --num-demos {k}"
+            need(k >= (num_demos or 0), f"{few} or make more with collect_demos.py")
+            names = names[: num_demos or None]
+            theirs = f"the base policy {render['cameras']}: use the base policy's dataset"
+            need(cams == list(render["cameras"]), f"{path} has cameras {cams}, {theirs}")
+            need(names, f"{path}: no demos")
+            demos, self.num_steps = [], 0  # per demo: (states, chunks, dones) of its chunk starts; its frames
             bar = Progress(len(names), "demos", interval=10.0)
             for d, n in enumerate(names):
-                s, chunks, done, length = self.read_demo(path, f["data"][n], n, cams, base, render, lanes)
-                steps += length
-                for o in range(lanes):
-                    lane_rows[o].append((s[o::lanes].numpy(), chunks[o::lanes], done[o::lanes]))
+                *demo, length = self.read_demo(path, f["data"][n], n, cams, base, render, lanes)
+                demos.append(demo)
+                self.num_steps += length
                 bar.update(d + 1, f"expert replay: encoded demo {d + 1}/{len(names)} of {path}")
             bar.close()
-        if not names:
-            raise DatasetError(f"{path}: no demos")
-        self.path, self.names, self.cameras, self.meta = str(path), names, cams, meta
-        lanes_cat = [[np.concatenate(x) for x in zip(*rows)] for rows in lane_rows]
-        self.num_chunks = sum(len(s) for s, _, _ in lanes_cat)
-        self.num_steps = steps  # demo frames
-        length = max(len(s) for s, _, _ in lanes_cat)
+        self.path, self.names, self.cameras = str(path), names, cams
+        # column o: the lane-o chunks (starts o, o + T_a, ... of each demo) of every demo, one after another
+        cols = [[np.concatenate([x[o::lanes] for x in part]) for part in zip(*demos)] for o in range(lanes)]
+        self.num_chunks, length = sum(len(s) for s, _, _ in cols), max(len(s) for s, _, _ in cols)
         rep = self.replay = ChunkReplay(length * lanes, lanes, base.state_dim, 0, holes=lanes > 1)
-        for o, (s, chunks, done) in enumerate(lanes_cat):  # the columns, written whole
-            rep.states[: len(s), o], rep.actions[: len(s), o], rep.dones[: len(s), o] = s, chunks, done
-            rep.rewards[: len(s), o] = done
-            if lanes > 1:
-                rep.invalid[len(s) :, o] = True
+        for o, (s, chunks, done) in enumerate(cols):
+            for column, x in ((rep.states, s), (rep.actions, chunks), (rep.dones, done), (rep.rewards, done)):
+                column[: len(x), o] = x
+        if lanes > 1:  # the rows past a column's last chunk are holes
+            rep.invalid[:] = np.arange(length)[:, None] >= [len(s) for s, _, _ in cols]
         rep.nids[:] = EXPERT_NOISE_IDS + np.arange(length)[:, None] * lanes + np.arange(lanes)
         rep.total = length
 
@@ -1507,35 +1482,24 @@ class ExpertDemos:
         the chunks starting every T_a / lanes steps, checked as a dataset of collect_demos.py."""
         missing = [k for k in ("actions", "obs") if k not in g]
         missing += [f"obs/{k}" for k in PROPRIO_KEYS if "obs" in g and k not in g["obs"]]
-        if missing:
-            raise DatasetError(f"{path}: {n} has no {', '.join(missing)}: not a dataset of collect_demos.py")
-        if f"{cams[0]}_image" not in g["obs"]:
-            raise DatasetError(f"{path}: {n} has no images; render them with collect_demos.py --convert")
+        need(not missing, f"{path}: {n} has no {', '.join(missing)}: not a dataset of collect_demos.py")
+        convert = "render them with collect_demos.py --convert"
+        need(f"{cams[0]}_image" in g["obs"], f"{path}: {n} has no images; {convert}")
         actions = np.array(g["actions"], np.float32)
-        if (
-            actions.ndim != 2
-            or not len(actions)
-            or not np.isfinite(actions).all()
-            or np.abs(actions).max() > 1
-        ):
-            raise DatasetError(
-                f"{path}: {n}'s actions are not finite 7-D values in [-1, 1] (shape {actions.shape}): re-make the file"
-            )
+        ok = actions.ndim == 2 and len(actions) and np.isfinite(actions).all() and np.abs(actions).max() <= 1
+        shape = f"(shape {actions.shape}): re-make the file"
+        need(ok, f"{path}: {n}'s actions are not finite 7-D values in [-1, 1] {shape}")
         starts = np.arange(0, len(actions), CHUNK // lanes)
         idx = np.minimum(starts[:, None] + np.arange(CHUNK), len(actions) - 1)
         rgb = np.stack([np.array(g["obs"][f"{c}_image"][starts]) for c in cams], axis=1)
-        if rgb.shape[2] != render["image_size"]:
-            raise DatasetError(
-                f"{path} has {rgb.shape[2]} px images, the base policy {render['image_size']} px"
-            )
+        px = render["image_size"]
+        need(rgb.shape[2] == px, f"{path} has {rgb.shape[2]} px images, the base policy {px} px")
         proprio = np.concatenate([np.array(g["obs"][k][starts], np.float32) for k in PROPRIO_KEYS], 1)
         chunks = base.policy_actions(actions[idx]).reshape(len(starts), NOISE_DIM)  # the policy's space
         with torch.no_grad():
-            s = torch.cat(
-                [base.features(rgb[i : i + 64], proprio[i : i + 64]) for i in range(0, len(rgb), 64)]
-            ).cpu()
+            s = [base.features(rgb[i : i + 64], proprio[i : i + 64]).cpu() for i in range(0, len(rgb), 64)]
         done = starts + CHUNK >= len(actions)  # the chunk holds the demo's last (success) step
-        return s, chunks, done, len(actions)
+        return torch.cat(s).numpy(), chunks, done, len(actions)
 
     def fill_cache(self, base, k, seed):
         """The base-action cache of the expert states, once at start-up: pi_b(s, z) for K noises each."""
@@ -1552,43 +1516,39 @@ class ExpertDemos:
 class ChunkStarts:
     """The replay rows one executed chunk adds, and the recipe's rewards for them.
 
-    per-chunk (lanes = 1): one row per env, the executed chunk s_t -> s_{t+T_a}. every-step (lanes = T_a,
-    the release's replay): a chunk transition from every simulator step, in lane o = t mod T_a of the env
-    (replay column e T_a + o). A lane holds the chunks starting at steps o, o + T_a, ... of an episode: each
-    column is a sequence of consecutive non-overlapping chunks, so the n-step target stays this project's.
-    The chunk starting at step T_a (c - 1) + o (o >= 1) spans executed chunks c - 1 and c: its row is written
-    after chunk c, one chunk late. An episode that ends at step T inside chunk c leaves the starts
-    T_a c + o < T: their rows (done; the actions after the last commanded one repeat it, as a demo's last
-    chunk does) fill the lane's slot of the next episode's first chunk, which has none of its own; a slot
-    with no row is a hole. The recipe sees each lane as an env of its own (lane v = e T_a + o: rewards on
-    the lane's chunk boundaries) and fills its buffers from lane 0, the executed chunks.
+    per-chunk (lanes = 1): one row per env, the executed chunk s_t -> s_{t+T_a}. every-step (lanes = T_a, the
+    release's replay): a chunk from every simulator step t, in lane o = t mod T_a (replay column e T_a + o), so
+    each column is a sequence of non-overlapping chunks and the n-step target stays this project's. The chunk
+    starting at step T_a (c - 1) + o (o >= 1) spans executed chunks c - 1 and c: its row is written after chunk
+    c. An episode that ends at step T inside chunk c leaves the starts T_a c + o < T: their rows (done; the
+    actions after the last commanded one repeat it, as in a demo's last chunk) fill the lane's slot of the next
+    episode's first chunk, which has none of its own; a slot with no row is a hole. The recipe sees each lane
+    as an env of its own (lane v = e T_a + o) and fills its buffers from lane 0, the executed chunks.
     """
 
     def __init__(self, num_envs, lanes, state_dim):
-        self.num_envs, self.lanes, e, d = num_envs, lanes, num_envs, state_dim
-        self.prev_s = np.zeros(
-            (e, lanes, state_dim), np.float32
-        )  # states after steps 1..T_a of the last chunk
+        self.num_envs, self.lanes, e = num_envs, lanes, num_envs
+        self.prev_s = np.zeros((e, lanes, state_dim), np.float32)  # after steps 1..T_a of the last chunk
         self.prev_a = np.zeros((e, NOISE_DIM), np.float32)  # the last executed chunk
         self.ep_chunk = np.zeros(e, np.int64)  # chunks of the running episode executed before this one
-        self.pending = dict(
-            s=np.zeros((e, lanes, d), np.float32),
-            a=np.zeros((e, lanes, NOISE_DIM), np.float32),
-            r=np.zeros((e, lanes), np.float32),
-            hole=np.ones((e, lanes), bool),
-        )
+        # the rows of the final starts of the episode that ended in the last chunk (hole: none)
+        self.pending = dict(s=np.zeros_like(self.prev_s), a=np.zeros((e, lanes, NOISE_DIM), np.float32))
+        self.pending |= dict(r=np.zeros((e, lanes), np.float32), hole=np.ones((e, lanes), bool))
+
+    def spread(self, obs, idx, values=True):
+        """Frames obs["rgb" / "proprio"] [N, ...] at lanes idx [N] of all E * T_a lanes (zeros elsewhere),
+        and the mask [E * T_a] with `values` there: the arguments of recipe.reset."""
+        n = self.num_envs * self.lanes
+        wide = {k: np.zeros((n, *obs[k].shape[1:]), obs[k].dtype) for k in ("rgb", "proprio")}
+        mask = np.zeros(n, bool)
+        for k in wide:
+            wide[k][idx] = obs[k]
+        mask[idx] = values
+        return wide, mask
 
     def lane_zero(self, obs, mask):
         """An env-level obs dict and mask [E] -> the same at lane 0 of each env [E * lanes] (recipe.reset)."""
-        if self.lanes == 1:
-            return obs, mask
-        out = {}
-        for k in ("rgb", "proprio"):
-            out[k] = np.zeros((self.num_envs * self.lanes, *obs[k].shape[1:]), obs[k].dtype)
-            out[k][:: self.lanes] = obs[k]
-        wide = np.zeros(self.num_envs * self.lanes, bool)
-        wide[:: self.lanes] = mask
-        return out, wide
+        return (obs, mask) if self.lanes == 1 else self.spread(obs, self.lanes * np.arange(len(mask)), mask)
 
     def step_states(self, base, obs):
         """Features of the frames after steps 1..T_a - 1 of the chunk [E, T_a, 137] (every-step; else None)."""
@@ -1609,28 +1569,21 @@ class ChunkStarts:
         if self.lanes == 1:
             r = recipe(obs, r_sparse, terminated, truncated)
             return (s, chunk, r, terminated | truncated, None), r
-        E, L, A = self.num_envs, self.lanes, ACTION_DIM
+        E, L, A, keys = self.num_envs, self.lanes, ACTION_DIM, ("rgb", "proprio")
         done, o = terminated | truncated, np.arange(L)
         end = np.where(o == 0, L, o)  # the step of the chunk where lane o's row ends (lane 0: the last)
         inside = done[:, None] & (steps[:, None] <= end)  # [E, L]: the episode ends inside the row's chunk
-        regular = (self.ep_chunk[:, None] > 0) | (
-            o == 0
-        )  # a row of this episode (lane o >= 1: not the first)
+        regular = (self.ep_chunk[:, None] > 0) | (o == 0)  # a row of this episode (o >= 1: not its first)
         k = np.minimum(end, steps[:, None]) - 1  # the frame a row ends on: its end step or the episode's last
         ev, ov = np.nonzero(regular)
-        rows = {key: obs[f"{key}_steps"][ev, k[ev, ov]] for key in ("rgb", "proprio")}
+        rows = {key: obs[f"{key}_steps"][ev, k[ev, ov]] for key in keys}
         ended = inside[ev, ov]
         r_reg = recipe(rows, r_sparse[ev] * ended, terminated[ev] & ended, truncated[ev] & ended, ev * L + ov)
         # lanes o >= 1 of an episode's first chunk start now, on the frame after step o
         first = (self.ep_chunk[:, None] == 0) & (o >= 1) & (o < steps[:, None])
         if first.any():
             fe, fo = np.nonzero(first)
-            wide = {key: np.zeros((E * L, *obs[key].shape[1:]), obs[key].dtype) for key in ("rgb", "proprio")}
-            for key in wide:
-                wide[key][fe * L + fo] = obs[f"{key}_steps"][fe, fo - 1]
-            mask = np.zeros(E * L, bool)
-            mask[fe * L + fo] = True
-            recipe.reset(wide, mask)
+            recipe.reset(*self.spread({key: obs[f"{key}_steps"][fe, fo - 1] for key in keys}, fe * L + fo))
         # this chunk's rows: lane 0 the executed chunk, lanes o >= 1 the chunks started in the last one
         # (or, in an episode's first chunk, the last episode's final starts held back)
         out_s, out_a = self.prev_s[:, np.maximum(o - 1, 0)].copy(), np.zeros((E, L, NOISE_DIM), np.float32)
@@ -1648,12 +1601,10 @@ class ChunkStarts:
         self.pending["hole"][:] = True
         if final.any():
             fe, fo = np.nonzero(final)
-            last = {key: obs[key][fe] for key in ("rgb", "proprio")}
+            last = {key: obs[key][fe] for key in keys}
             r_fin = recipe(last, r_sparse[fe], terminated[fe], truncated[fe], fe * L + fo)
-            tail = chunk[fe].reshape(-1, L, A)
-            for n, (e, j) in enumerate(zip(fe, fo)):
-                a = np.concatenate([tail[n, j:], np.repeat(tail[n, -1:], j, 0)])
-                self.pending["s"][e, j], self.pending["a"][e, j] = step_s[e, j - 1], a.reshape(-1)
+            tail = chunk.reshape(E, L, A)[fe[:, None], np.minimum(fo[:, None] + o, L - 1)]  # [F, L, A]
+            self.pending["s"][fe, fo], self.pending["a"][fe, fo] = step_s[fe, fo - 1], tail.reshape(-1, L * A)
             self.pending["r"][fe, fo], self.pending["hole"][fe, fo] = r_fin, False
         self.prev_s, self.prev_a = step_s, chunk.copy()
         self.ep_chunk = np.where(done, 0, self.ep_chunk + 1)
@@ -2343,34 +2294,20 @@ def sample_batch(online_replay, expert_replay, share, args, rng):
 # ---------------------------------------------------------------- evaluation
 def evaluate(policy_fn, base, task, episodes, seed, num_envs, render, on_step=None):
     """Episodes on fixed seeds seed + 10000 + i; policy_fn(s [B, 137]) -> chunks [B, 56]. -> results."""
-    envs = make_vector_env(
-        task,
-        seed + 10000,
-        min(num_envs, episodes),
-        cameras=render["cameras"],
-        image_size=render["image_size"],
-        fast_render=render["fast_render"],
-        chunk=CHUNK,
-        video_camera=render.get("video_camera"),
-        policy_env=base.env_side(),
-        track_stages=True,
-    )
-    start = time.time()
+    kwargs = {k: render.get(k) for k in ("cameras", "image_size", "fast_render", "video_camera")}
+    kwargs |= dict(chunk=CHUNK, policy_env=base.env_side(), track_stages=True)
+    envs = make_vector_env(task, seed + 10000, min(num_envs, episodes), **kwargs)
+    start, bar = time.time(), Progress(episodes, "episodes")
 
     def act_fn(obs):
         with torch.no_grad():
             s = base.features(obs["rgb"], obs["proprio"])
         return policy_fn(s).reshape(-1, CHUNK, ACTION_DIM).cpu().numpy()
 
-    bar = Progress(episodes, "episodes")
-
     def progress(results):
-        if len(results) % 10 == 0 or len(results) == episodes:
-            wins = sum(r[1] for r in results)
-            bar.update(
-                len(results),
-                f"  eval {len(results)}/{episodes} success {wins / len(results):.2f} | {time.time() - start:.0f} s",
-            )
+        n, rate = len(results), success_rate(results)
+        if n % 10 == 0 or n == episodes:
+            bar.update(n, f"  eval {n}/{episodes} success {rate:.2f} | {time.time() - start:.0f} s")
 
     try:
         return run_episodes(envs, act_fn, [seed + 10000 + i for i in range(episodes)], progress, on_step)
@@ -2397,20 +2334,16 @@ def reward_landscape(writer, tag, step, curves, success):
     fig = Figure(figsize=(6.4, 3.6), dpi=100)
     canvas, ax = FigureCanvasAgg(fig), fig.add_subplot()
     for label, y in curves.items():
-        ax.plot(np.arange(len(y)), np.asarray(y, np.float64), marker=".", label=label)
-    ax.set_xlabel(f"chunk boundary along the episode ({CHUNK} env steps each)")
-    ax.set_ylabel("reward signal")
-    ax.set_title(
-        f"{tag} at {step:,} env steps, first evaluation episode: {'success' if success else 'failure'}",
-        fontsize=9,
-    )
+        ax.plot(np.asarray(y, np.float64), marker=".", label=label)
+    ax.set(xlabel=f"chunk boundary along the episode ({CHUNK} env steps each)", ylabel="reward signal")
+    outcome = "success" if success else "failure"
+    ax.set_title(f"{tag} at {step:,} env steps, first evaluation episode: {outcome}", fontsize=9)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
     fig.tight_layout()
     canvas.draw()
-    write_atomic(
-        Path(writer.log_dir) / f"{tag.replace('/', '_')}_{step}.png", lambda f: fig.savefig(f, format="png")
-    )
+    png = Path(writer.log_dir) / f"{tag.replace('/', '_')}_{step}.png"
+    write_atomic(png, lambda f: fig.savefig(f, format="png"))
     writer.add_image(tag, np.asarray(canvas.buffer_rgba())[..., :3].copy(), step, dataformats="HWC")
 
 
@@ -2434,11 +2367,10 @@ class EpisodeRecorder:
         return {k: float(np.mean([ep[k] for ep in self.stages.values()])) for k in names}
 
     def __call__(self, obs, info, current):
+        stages = {k: v for k, v in info.get("stages", {}).items() if not k.startswith("_")}  # "_k": masks
         for i, seed in enumerate(current):
             if seed is not None and "stages" in info:
-                self.stages[seed] = {
-                    k: bool(v[i]) for k, v in info["stages"].items() if not k.startswith("_")
-                }
+                self.stages[seed] = {k: bool(v[i]) for k, v in stages.items()}
             if seed is not None and self.keep_last:
                 self.last.setdefault(seed, deque(maxlen=self.keep_last)).append(np.array(obs["rgb"][i]))
         if self.done or current[0] != self.first_seed:
