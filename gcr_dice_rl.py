@@ -33,10 +33,7 @@ official GCR code is public):
   rewards, so a reward never depends on the other rows of its batch.
 - --cpu-scale also picks ResNet-18 at width 16 from scratch, batch 16 and 500 offline steps (printed at
   start-up).
-- Env steps overlap the gradient steps (`--overlap-env`, default): the workers simulate an iteration's
-  chunk while the learner runs that iteration's updates, which therefore sample the replay as it was before
-  the chunk (one chunk per env stale; an asynchronous actor-learner trade). `--no-overlap-env` is the
-  sequential loop (step, store, then update). Both are deterministic for a seed and resume bit-exactly.
+- Env steps overlap the gradient steps (`--overlap-env`, default), as in sparse_dice_rl.py.
 - `--device auto|cpu|cuda[:N]` (auto: CUDA when available) holds every network; TF32 matmuls on CUDA; the
   acting noises are counter-based (Philox on the device, the same numbers everywhere); replay rows stay in
   host memory and batches travel through pinned memory. `--compile` compiles actor, critics and the base policy's UNet.
