@@ -40,7 +40,9 @@ import math
 import multiprocessing
 import operator
 import os
+import shlex
 import signal
+import subprocess
 import sys
 import threading
 import time
@@ -1634,6 +1636,87 @@ def evaluate_ema(args, ema, data, writer, step):
         evaluate(ema, args.task, args.eval_episodes, args.seed, args.num_eval_envs, data.fast_render)
     )
     writer.add_scalar("charts/success_rate", rate, step)
+
+
+# ---------------------------------------------------------------- prerequisites of the RL scripts
+class PrepareError(ValueError):
+    """A prerequisite (dataset, base policy) could not be made: the message says what ran and what to do."""
+
+
+def prepare(rl):
+    """Make what an RL run needs and does not have, at its default paths: the base policy
+    (checkpoints/{task}_{policy}_bc.pt, by this script) and the dataset it trains on (data/{task}.hdf5, by
+    collect_demos.py), with the run's task, --cpu-scale, --collect-args and --bc-args. `rl` is the RL script's
+    Args after its finalize_args; an explicit path that is missing stays the RL script's one-line error."""
+    scale = ["--task", rl.task] + (["--cpu-scale"] if rl.cpu_scale else [])
+    collect = [sys.executable, str(Path(__file__).with_name("collect_demos.py")), *scale]
+    data = rl.dataset or f"data/{rl.task}.hdf5"  # this script's default dataset
+    if not Path(rl.base_policy).exists():
+        if rl.base_policy != f"checkpoints/{rl.task}_{rl.policy}_bc.pt":
+            return  # an explicit path: the RL script's load_base_policy says it is missing
+        if rl.dataset is None:
+            make_prerequisite(data, "dataset", collect + shlex.split(rl.collect_args))
+        elif not Path(data).exists():  # an explicit --dataset is never made
+            raise DatasetError(
+                f"no dataset at {data}: make one with `python collect_demos.py --task {rl.task} --output {data}`"
+            )
+        bc = [sys.executable, str(Path(__file__)), *scale, "--policy", rl.policy, "--dataset", data]
+        make_prerequisite(rl.base_policy, "base policy", bc + shlex.split(rl.bc_args))
+    elif rl.dataset is None and not Path(data).exists():  # the base policy's own default dataset is gone
+        try:
+            meta = torch.load(rl.base_policy, map_location="cpu", weights_only=False)["meta"]
+        except Exception:  # not a base policy: the RL script's loader says so in one line
+            return
+        if meta.get("dataset") == data:  # remade with the images the base policy was trained on
+            render = meta.get("render", {})
+            collect += ["--image-size", str(render["image_size"]), "--cameras", *render["cameras"]]
+            make_prerequisite(
+                data, "dataset", collect + (["--fast-render"] if render.get("fast_render") else [])
+            )
+
+
+def make_prerequisite(target, what, command):
+    """Run `command --output TEMP` and rename TEMP to `target` (atomic: never half a file), once across
+    concurrent runs: the first takes an exclusive lock (fcntl.flock on .{name}.lock beside the target), the
+    others wait on it and find the target made. A failed or interrupted maker leaves no temp file, no lock
+    file and no target."""
+    import fcntl
+
+    target = Path(target)
+    if target.exists():
+        return
+    target.parent.mkdir(parents=True, exist_ok=True)
+    lock_path = target.with_name(f".{target.name}.lock")
+    with open(lock_path, "a") as lock:
+        try:
+            fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            print(
+                f"prepare: waiting for another run that is making the {what} {target} ({lock_path})",
+                flush=True,
+            )
+            fcntl.flock(lock, fcntl.LOCK_EX)
+        if target.exists():  # made by the run that held the lock
+            return
+        temp = target.with_name(f".{target.name}.making-{os.getpid()}{target.suffix}")
+        shown = " ".join(["python", Path(command[1]).name, *map(shlex.quote, command[2:])])
+        print(
+            f"prepare: no {what} at {target}: making it with `{shown}` (--no-prepare turns this off)",
+            flush=True,
+        )
+        try:
+            rc = subprocess.run([*command, "--output", str(temp)]).returncode
+            if rc == 0 and temp.is_file():
+                os.replace(temp, target)
+        finally:  # made, failed or interrupted: no temp file and no lock file stay behind
+            temp.unlink(missing_ok=True)
+            lock_path.unlink(missing_ok=True)
+        if rc != 0 or not target.is_file():
+            raise PrepareError(
+                f"making the {what} {target} failed ({Path(command[1]).name} exit status {rc}, its output is "
+                f"above); make it yourself with `{shown} --output {target}`"
+            )
+    print(f"prepare: made the {what} {target}", flush=True)
 
 
 def make_writer(args, run_name):

@@ -46,9 +46,7 @@ import json
 import math
 import multiprocessing
 import os
-import shlex
 import signal
-import subprocess
 import sys
 import threading
 import time
@@ -2295,10 +2293,24 @@ class EpisodeRecorder:
 # ---------------------------------------------------------------- checkpoints and logging
 def make_writer(args, run_name, purge_step=None):
     """The run's TensorBoard writer (purge_step: a resumed run drops the events after its checkpoint) with the
-    hyperparameter table; with --track also a W&B run mirroring it (as CleanRL does), ended on close."""
+    hyperparameter table; with --track also a W&B run mirroring it (as CleanRL does), ended on close. A W&B
+    that does not start is one line."""
     from torch.utils.tensorboard import SummaryWriter
 
-    run = start_tracking(args, run_name) if args.track else None  # before the writer: W&B patches it
+    run = None
+    if args.track:  # before the writer: W&B patches it
+        try:
+            import wandb
+        except ImportError:
+            wandb = None
+            print("--track: wandb is not installed (pip install wandb); logging to TensorBoard only")
+        try:  # mode None: $WANDB_MODE, else online
+            kw = dict(name=run_name, config=vars(args), sync_tensorboard=True, mode=args.wandb_mode)
+            run = wandb and wandb.init(project=args.wandb_project_name, **kw)
+        except Exception as e:  # no login, no network: one line, before the run spends anything more
+            why = f"{type(e).__name__}: {str(e).splitlines()[0][:160] if str(e) else ''}"
+            fix = "log in with `wandb login`, or use --wandb-mode offline and `wandb sync` later"
+            raise ArgumentError(f"--track: W&B did not start ({why}); {fix}") from None
     writer = SummaryWriter(args.log_dir or f"runs/{run_name}", purge_step=purge_step)
     table = "\n".join(f"|{k}|{v}|" for k, v in vars(args).items())
     writer.add_text("hyperparameters", f"|param|value|\n|-|-|\n{table}")
@@ -2308,23 +2320,6 @@ def make_writer(args, run_name, purge_step=None):
     return writer
 
 
-def start_tracking(args, run_name):
-    """--track: a W&B run (sync_tensorboard), or None without wandb; a W&B that does not start is one line."""
-    try:
-        import wandb
-    except ImportError:
-        print("--track: wandb is not installed (pip install wandb); logging to TensorBoard only")
-        return None
-    try:  # mode None: $WANDB_MODE, else online
-        kw = dict(name=run_name, config=vars(args), sync_tensorboard=True, mode=args.wandb_mode)
-        return wandb.init(project=args.wandb_project_name, **kw)
-    except Exception as e:  # no login, no network: one line, before the run spends anything more
-        raise ArgumentError(
-            f"--track: W&B did not start ({type(e).__name__}: {str(e).splitlines()[0][:160] if str(e) else ''}); "
-            "log in with `wandb login`, or use --wandb-mode offline and `wandb sync` later"
-        ) from None
-
-
 def finish_tracking(run, timeout=60.0):
     """End the W&B run without letting a slow or dead network hold the process: wait at most `timeout` s."""
     done = threading.Thread(target=run.finish, daemon=True)
@@ -2332,7 +2327,8 @@ def finish_tracking(run, timeout=60.0):
     done.join(timeout)
     if done.is_alive():
         print(
-            f"--track: W&B still uploading after {timeout:.0f} s; its files stay in {run.dir} (`wandb sync`)"
+            f"--track: W&B still uploading after {timeout:.0f} s; its files stay in {run.dir}",
+            "(`wandb sync`)",
         )
 
 
@@ -2349,17 +2345,14 @@ def finalize_args(args):
     args.base_policy = args.base_policy or f"checkpoints/{args.task}_{args.policy}_bc.pt"
     args.device = str(resolve_device(args.device))  # 'auto' resolved once; recipes read args.device
     paper = fill_task_defaults(Args(task=args.task))
-    not_hyperparameters = set(NOT_HYPERPARAMETERS.split())
-    return [
-        f"{k} = {getattr(args, k)} (paper {getattr(paper, k)})"
-        for k in Args.__dataclass_fields__
-        if k not in not_hyperparameters and getattr(args, k) != getattr(paper, k)
-    ]
+    hyper = [(k, getattr(args, k), getattr(paper, k)) for k in Args.__dataclass_fields__]
+    return [f"{k} = {v} (paper {p})" for k, v, p in hyper if v != p and k not in NOT_HYPERPARAMETERS]
 
 
-NOT_HYPERPARAMETERS = """seed exp_name track wandb_project_name wandb_mode base_policy policy dataset num_demos output
-resume evaluate checkpoint capture_video task device compile overlap_env prepare collect_args bc_args log_dir"""
-"""Args fields that are not the paper's hyperparameters (finalize_args does not report them as departures)."""
+# the Args fields that are not the paper's hyperparameters (finalize_args does not report them as departures)
+NOT_HYPERPARAMETERS = """seed exp_name track wandb_project_name wandb_mode base_policy policy dataset num_demos
+output resume evaluate checkpoint capture_video task device compile overlap_env prepare collect_args bc_args
+log_dir""".split()
 
 
 def fill_task_defaults(args):
@@ -2381,18 +2374,12 @@ def flag(name):
 
 def check_range(args, names, lo=None, hi=None, lo_open=False, hi_open=False, optional=False):
     """Problems of the flags `names`: each a finite number in the interval (ends open or closed)."""
-    problems = []
+    interval = f"in {'(' if lo_open else '['}{lo}, {hi}{')' if hi_open else ']'}"
+    need, problems = f"{'>' if lo_open else '>='} {lo}" if hi is None else interval, []
     for name in names:
         v = getattr(args, name)
-        if v is None and optional:
-            continue
-        low = lo is None or (v > lo if lo_open else v >= lo)
-        high = hi is None or (v < hi if hi_open else v <= hi)
-        if v is None or not math.isfinite(v) or not (low and high):
-            if hi is None:
-                need = f"{'>' if lo_open else '>='} {lo}"
-            else:
-                need = f"in {'(' if lo_open else '['}{lo}, {hi}{')' if hi_open else ']'}"
+        ok = v is not None and math.isfinite(v) and (lo is None or (v > lo if lo_open else v >= lo))
+        if (v is not None or not optional) and not (ok and (hi is None or (v < hi if hi_open else v <= hi))):
             problems.append(f"{flag(name)} {v}: must be {'a finite number ' if v is not None else ''}{need}")
     return problems
 
@@ -2439,21 +2426,21 @@ def check_writable(path):
     home = path.parent  # the nearest directory that exists: nothing is created for a run that may fail
     while not home.exists():
         home = home.parent
-    if not home.is_dir():
-        raise ArgumentError(
-            f"cannot write {path}: {home} is a file, not a directory; choose another --output"
-        )
     probe = home / f".{path.name}.probe-{os.getpid()}"
     try:
         probe.write_bytes(b"")
         probe.unlink()
     except OSError as e:
-        raise ArgumentError(f"cannot write {path}: {e.strerror or e}; choose another --output") from None
+        why = f"{home} is a file, not a directory" if not home.is_dir() else e.strerror or e
+        raise ArgumentError(f"cannot write {path}: {why}; choose another --output") from None
 
 
 def resumed_args(args, ckpt):
-    """The settings of the run `ckpt` continues: its own, except --device, --compile, --threads, --output and
-    --total-iterations (default: the run's); any other flag given must agree with the run's."""
+    """The settings of the run `ckpt` (this script's) continues: its own, except --device, --compile,
+    --threads, --output and --total-iterations (default: the run's); any other flag given must agree."""
+    if ckpt["meta"].get("script") != Path(__file__).name:
+        writer = ckpt["meta"].get("script") or ("bc_pretrain.py" if "ema" in ckpt else "another tool")
+        raise CheckpointError(f"{args.resume} is not a {Path(__file__).name} checkpoint (it is {writer}'s)")
     run = Args(**ckpt["meta"]["args"])
     free = {"resume", "device", "compile", "threads", "output", "total_iterations"}
     for name in Args.__dataclass_fields__:
@@ -2473,10 +2460,10 @@ def resumed_args(args, ckpt):
     return run
 
 
-def read_checkpoint(path, what):
+def read_checkpoint(path, what, hint=""):
     """torch.load of a checkpoint onto the CPU; a missing, truncated or foreign file is one CheckpointError."""
     if not Path(path).is_file():
-        raise CheckpointError(f"no {what} at {path}")
+        raise CheckpointError(f"no {what} at {path}{hint}")
     try:
         ckpt = torch.load(path, map_location="cpu", weights_only=False)
     except Exception as e:  # truncated, empty or not a torch file at all
@@ -2489,33 +2476,13 @@ def read_checkpoint(path, what):
 
 
 def load_rl_checkpoint(path, task):
-    if not Path(path).is_file():
-        raise CheckpointError(
-            f"no RL checkpoint at {path}: train one with `python {Path(__file__).name} --task {task}`"
-        )
-    ckpt = read_checkpoint(path, "RL checkpoint")
-    if ckpt.get("meta", {}).get("script") != Path(__file__).name or ckpt["meta"]["task"] != task:
-        raise CheckpointError(
-            f"{path} is not a {Path(__file__).name} checkpoint for --task {task} "
-            f"(it is {ckpt.get('meta', {}).get('script')} / {ckpt.get('meta', {}).get('task')})"
-        )
+    script = Path(__file__).name
+    ckpt = read_checkpoint(path, "RL checkpoint", f": train one with `python {script} --task {task}`")
+    meta = ckpt["meta"]
+    if (meta.get("script"), meta.get("task")) != (script, task):
+        it_is = f"it is {meta.get('script')} / {meta.get('task')}"
+        raise CheckpointError(f"{path} is not a {script} checkpoint for --task {task} ({it_is})")
     return ckpt
-
-
-class PhaseClock:
-    """Wall time of the loop per phase (env, policy, update, reward): clock(phase) charges the time since
-    the previous call (or start()) to that phase; totals feeds the log line and TensorBoard."""
-
-    def __init__(self):
-        self.totals, self.last = dict(env=0.0, policy=0.0, update=0.0, reward=0.0), time.time()
-
-    def start(self):
-        self.last = time.time()
-
-    def __call__(self, phase):
-        now = time.time()
-        self.totals[phase] += now - self.last
-        self.last = now
 
 
 def print_row(it, env_steps, sps, timers, stats, extra, total=None):
@@ -2525,107 +2492,41 @@ def print_row(it, env_steps, sps, timers, stats, extra, total=None):
     # ETA: the remaining iterations at this run's mean env steps per iteration and its current SPS
     eta = (total - it) * env_steps / max(1, it) / sps if total and sps > 0 else math.inf
     done = f" / {total} | ETA {duration(eta)}" if total else ""
-    nan = float("nan")
-    gate = ""
-    if "reward/episode_shaping_abs" in stats:
-        ratio = stats["reward/episode_shaping_abs"] / max(stats.get("losses/q_abs", nan), 1e-9)
-        gate = f" | shaping/|Q| {ratio:.3f}"
-    learner = (
-        f"critic {stats['losses/critic_loss']:.4f} | residual rms {stats.get('losses/residual_rms', nan):.4f}"
-        if "losses/critic_loss" in stats
-        else "no update yet (the replay holds less than one batch)"
-    )
-    print(
-        f"iter {it}{done} | env steps {env_steps} | SPS {sps:.0f} | {extra} | {learner}{gate}"
-        f" | time env {timers['env']:.0f}s policy {timers['policy']:.0f}s update {timers['update']:.0f}s"
-        f" reward {timers['reward']:.0f}s",
-        flush=True,
-    )
-
-
-# ---------------------------------------------------------------- prerequisites on demand
-class PrepareError(ValueError):
-    """A prerequisite (dataset, base policy) could not be made: the message says what ran and what to do."""
+    learner = "no update yet (the replay holds less than one batch)"
+    if "losses/critic_loss" in stats:
+        rms = stats.get("losses/residual_rms", math.nan)
+        learner = f"critic {stats['losses/critic_loss']:.4f} | residual rms {rms:.4f}"
+    if "reward/episode_shaping_abs" in stats:  # the gate
+        ratio = stats["reward/episode_shaping_abs"] / max(stats.get("losses/q_abs", math.nan), 1e-9)
+        learner += f" | shaping/|Q| {ratio:.3f}"
+    row = f"iter {it}{done} | env steps {env_steps} | SPS {sps:.0f} | {extra} | {learner}"
+    times = " ".join(f"{k} {timers[k]:.0f}s" for k in ("env", "policy", "update", "reward"))
+    print(f"{row} | time {times}", flush=True)
 
 
 def prepare_prerequisites(args):
-    """Make what a run needs and does not have, at its default paths: the base policy
-    (checkpoints/{task}_{policy}_bc.pt, by bc_pretrain.py) and the dataset it trains on (data/{task}.hdf5,
-    by collect_demos.py), with this run's task and --cpu-scale. An explicit path that is missing stays the
-    loader's one-line error; --no-prepare turns this off; a resumed run never prepares."""
-    if not args.prepare or args.resume:
-        return
-    here, scale = Path(__file__).parent, ["--task", args.task] + (["--cpu-scale"] if args.cpu_scale else [])
-    collect, extra = [sys.executable, str(here / "collect_demos.py"), *scale], shlex.split(args.collect_args)
-    data = args.dataset or f"data/{args.task}.hdf5"  # bc_pretrain.py's default dataset
-    if not Path(args.base_policy).exists():
-        if args.base_policy != f"checkpoints/{args.task}_{args.policy}_bc.pt":
-            return  # an explicit path: load_base_policy says it is missing
-        if args.dataset is None:
-            make_prerequisite(data, "dataset", collect + extra)
-        elif not Path(data).exists():  # an explicit --dataset is never made
-            raise DatasetError(
-                f"no dataset at {data}: make one with `python collect_demos.py --task {args.task} --output {data}`"
-            )
-        bc = [sys.executable, str(here / "bc_pretrain.py"), *scale, "--policy", args.policy]
-        bc += ["--dataset", data, *shlex.split(args.bc_args)]
-        make_prerequisite(args.base_policy, "base policy", bc)
-    elif args.dataset is None and not Path(data).exists():  # the base policy's own default dataset is gone
-        meta = read_checkpoint(args.base_policy, "base policy")["meta"]
-        if meta.get("dataset") == data:  # remade with the images the base policy was trained on
-            render = meta.get("render", {})
-            collect += ["--image-size", str(render["image_size"]), "--cameras", *render["cameras"]]
-            make_prerequisite(
-                data, "dataset", collect + (["--fast-render"] if render.get("fast_render") else [])
-            )
-
-
-def make_prerequisite(target, what, command):
-    """Run `command --output TEMP` and rename TEMP to `target` (atomic: never half a file), once across
-    concurrent runs: the first takes an exclusive lock (fcntl.flock on .{name}.lock beside the target), the
-    others wait on it and find the target made. A failed or interrupted maker leaves no temp file, no lock
-    file and no target."""
-    import fcntl
-
-    target = Path(target)
-    if target.exists():
-        return
-    target.parent.mkdir(parents=True, exist_ok=True)
-    lock_path = target.with_name(f".{target.name}.lock")
-    with open(lock_path, "a") as lock:
-        try:
-            fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            print(
-                f"prepare: waiting for another run that is making the {what} {target} ({lock_path})",
-                flush=True,
-            )
-            fcntl.flock(lock, fcntl.LOCK_EX)
-        if target.exists():  # made by the run that held the lock
-            return
-        temp = target.with_name(f".{target.name}.making-{os.getpid()}{target.suffix}")
-        shown = " ".join(["python", Path(command[1]).name, *map(shlex.quote, command[2:])])
-        print(
-            f"prepare: no {what} at {target}: making it with `{shown}` (--no-prepare turns this off)",
-            flush=True,
-        )
-        try:
-            rc = subprocess.run([*command, "--output", str(temp)]).returncode
-            if rc == 0 and temp.is_file():
-                os.replace(temp, target)
-        finally:  # made, failed or interrupted: no temp file and no lock file stay behind
-            temp.unlink(missing_ok=True)
-            lock_path.unlink(missing_ok=True)
-        if rc != 0 or not target.is_file():
-            raise PrepareError(
-                f"making the {what} {target} failed ({Path(command[1]).name} exit status {rc}, its output is "
-                f"above); make it yourself with `{shown} --output {target}`"
-            )
-    print(f"prepare: made the {what} {target}", flush=True)
+    """A missing default dataset or base policy is made first, by bc_pretrain.prepare (the tool that makes
+    them); --no-prepare turns this off, a resumed run never prepares."""
+    if args.prepare and not args.resume:
+        importlib.import_module("bc_pretrain").prepare(args)
 
 
 # ---------------------------------------------------------------- training
 LAST_CHECKPOINT = {}  # {"path": the checkpoint this process last wrote or resumed}: what Ctrl-C can point at
+
+
+def eval_policy(base, learner, num_candidates, gen, use_base=False):
+    """The evaluation policy s [B, 137] -> chunks [B, 56]: the finetuned one (max_q_min over num_candidates
+    fresh noises of `gen`), or the base policy alone; gen is its own (the training RNG stays untouched)."""
+
+    def policy_fn(s):
+        if use_base:
+            z = torch.randn((len(s), CHUNK, ACTION_DIM), generator=gen)
+            return base.sample(s, z.to(base.device)).reshape(len(s), -1)
+        z = torch.randn((len(s), num_candidates, NOISE_DIM), generator=gen).to(base.device)
+        return act(base, learner.actor, learner.critics, s, z)[0]
+
+    return policy_fn
 
 
 class Run:
@@ -2640,20 +2541,14 @@ class Run:
         self.base, base_ckpt = load_base_policy(args.base_policy, task=args.task, device=device)
         if args.compile:
             self.base.unet.compile()
-        self.render = dict(base_ckpt["meta"]["render"])
-        dataset = args.dataset or base_ckpt["meta"]["dataset"]
+        base_meta = base_ckpt["meta"]
+        self.render, dataset = dict(base_meta["render"]), args.dataset or base_meta["dataset"]
         torch.manual_seed(args.seed)
         self.rng = np.random.default_rng(args.seed)
         self.gen = torch.Generator().manual_seed(args.seed)  # target-noise picks, fresh update noises
         self.lanes = CHUNK if args.chunk_starts == "every-step" else 1  # replay columns per env (ChunkStarts)
-        self.expert = ExpertDemos(
-            dataset,
-            args.task,
-            args.num_demos or base_ckpt["meta"]["num_demos"],
-            self.base,
-            self.render,
-            self.lanes,
-        )
+        demos = args.num_demos or base_meta["num_demos"]
+        self.expert = ExpertDemos(dataset, args.task, demos, self.base, self.render, self.lanes)
         n_exp = int(round(args.expert_share_start * args.batch_size))
         if self.expert.num_chunks < max(1, n_exp):
             raise DatasetError(
@@ -2663,17 +2558,13 @@ class Run:
         self.k_cache = args.num_candidates if args.base_action_cache else 0
         if self.k_cache:
             self.expert.fill_cache(self.base, self.k_cache, args.seed)
-        columns = args.num_envs * self.lanes
+        columns, dim = args.num_envs * self.lanes, self.base.state_dim
         self.recipe = RewardRecipe(args, columns, self.base, self.expert)
         self.expert.replay.rewards[:] = self.recipe.expert_rewards(self.expert.replay.rewards)
-        self.replay = ChunkReplay(
-            args.buffer_size, columns, self.base.state_dim, self.k_cache, holes=self.lanes > 1
-        )
-        self.starts = ChunkStarts(args.num_envs, self.lanes, self.base.state_dim)
-        self.learner = Learner(args, self.base.state_dim)
-        if resume is None:
-            self.run_name = f"{args.task}__{args.exp_name}__{args.seed}__{int(time.time())}"
-        else:  # a resumed run continues in its own directory and TensorBoard run
+        self.replay = ChunkReplay(args.buffer_size, columns, dim, self.k_cache, holes=self.lanes > 1)
+        self.starts, self.learner = ChunkStarts(args.num_envs, self.lanes, dim), Learner(args, dim)
+        self.run_name = f"{args.task}__{args.exp_name}__{args.seed}__{int(time.time())}"
+        if resume is not None:  # a resumed run continues in its own directory and TensorBoard run
             self.run_name = resume["meta"].get("run_name") or Path(args.resume).parent.name
         self.output = Path(args.output or f"runs/{self.run_name}/checkpoint.pt")
         check_writable(self.output)
@@ -2681,36 +2572,33 @@ class Run:
         self.iteration, self.env_steps, self.evals, self.segments = 0, 0, [], []  # segments: the last save's
         self.recent = deque(maxlen=100)  # successes of the last 100 completed training episodes
         self.ep_return, self.ep_len = np.zeros(args.num_envs), np.zeros(args.num_envs, int)
-        self.clock, self.s, self.envs_state = PhaseClock(), None, None  # envs_state: a resumed run's envs
+        self.s, self.envs_state = None, None  # envs_state: a resumed run's envs
+        self.timers, self.last = dict(env=0.0, policy=0.0, update=0.0, reward=0.0), time.time()
         if resume is not None:
             self.restore(resume)
-        self.meta = dict(
-            script=Path(__file__).name,
-            task=args.task,
-            run_name=self.run_name,
-            args=vars(args),
-            render=self.render,
-            base_policy=args.base_policy,
-            base_config=self.base.cfg,
-            dataset=dataset,
-            num_demos=len(self.expert.names),
-            normalizer=base_ckpt["meta"]["normalizer"],
-            reward_recipe=RewardRecipe.__doc__.split("\n")[0],
-        )
+        meta = dict(script=Path(__file__).name, task=args.task, run_name=self.run_name, args=vars(args))
+        meta.update(render=self.render, base_policy=args.base_policy, base_config=self.base.cfg)
+        meta.update(dataset=dataset, num_demos=len(self.expert.names), normalizer=base_meta["normalizer"])
+        self.meta = dict(meta, reward_recipe=RewardRecipe.__doc__.split("\n")[0])
         # a resumed run drops the events written after its checkpoint; those of the checkpoint's own
         # iteration (its log row and its evaluation, both written before the save, at the same env step) stay
-        self.writer = make_writer(
-            args, self.run_name, purge_step=self.env_steps + 1 if resume is not None else None
-        )
+        purge_step = self.env_steps + 1 if resume is not None else None
+        self.writer = make_writer(args, self.run_name, purge_step=purge_step)
         for d in departures:
             print(f"departure from the paper's defaults: {d}")
         self.writer.add_text("departures", "\n".join(departures) or "none")
-        per_chunk = ChunkReplay.bytes_per_chunk(self.base.state_dim, self.k_cache)
-        print(
-            f"replay: {per_chunk} bytes per chunk ({per_chunk * args.buffer_size / 2**30:.2f} GiB at capacity "
-            f"{args.buffer_size}); expert replay: {self.expert.num_chunks} chunks from {len(self.expert.names)} "
-            f"demos of {dataset}"
-        )
+        per_chunk, n = ChunkReplay.bytes_per_chunk(dim, self.k_cache), args.buffer_size
+        expert = f"{self.expert.num_chunks} chunks from {len(self.expert.names)} demos of {dataset}"
+        print(f"replay: {per_chunk} bytes per chunk ({per_chunk * n / 2**30:.2f} GiB at capacity {n}); "
+              f"expert replay: {expert}")  # fmt: skip
+
+    def clock(self, phase=None):
+        """Charge the wall time since the previous call to the loop's `phase` (env, policy, update, reward;
+        None: to none); the totals feed the log line and TensorBoard."""
+        now = time.time()
+        if phase is not None:
+            self.timers[phase] += now - self.last
+        self.last = now
 
     def restore(self, resume):
         """The state of a checkpoint's run (what `save` wrote)."""
@@ -2736,14 +2624,11 @@ class Run:
         self.segments = self.replay.write_segment(self.replay_dir, self.segments)
         replay = dict(dir=self.replay_dir.name, segments=self.segments, total=self.replay.total)
         snapshot = dict(meta=self.meta, replay=dict(replay, capacity=self.replay.capacity))
-        for name in ("iteration", "env_steps", "evals", "ep_return", "ep_len"):
-            snapshot[name] = getattr(self, name)
+        snapshot |= {k: getattr(self, k) for k in ("iteration", "env_steps", "evals", "ep_return", "ep_len")}
         snapshot.update(learner=self.learner.state_dict(), recipe=self.recipe.state_dict())
-        snapshot.update(
-            starts=self.starts.state_dict(), envs=self.envs.get_attr("snapshot_state"), s=self.s.cpu()
-        )
-        snapshot.update(rng=self.rng.bit_generator.state, gen=self.gen.get_state(), recent=list(self.recent))
-        save_atomic(dict(snapshot, torch_rng=torch.get_rng_state()), self.output)
+        snapshot.update(starts=self.starts.state_dict(), envs=self.envs.get_attr("snapshot_state"))
+        snapshot.update(s=self.s.cpu(), rng=self.rng.bit_generator.state, gen=self.gen.get_state())
+        save_atomic(dict(snapshot, recent=list(self.recent), torch_rng=torch.get_rng_state()), self.output)
         LAST_CHECKPOINT["path"] = str(self.output)
         ChunkReplay.prune(self.replay_dir, self.segments)
 
@@ -2762,21 +2647,13 @@ class Run:
     def evaluate(self, use_base=False):
         """Evaluation episodes of the finetuned policy (max_q_min), or of the base policy alone: logged,
         printed, shown to the recipe (its buffers may take them) -> success rate."""
-        args, base, writer, env_steps = self.args, self.base, self.writer, self.env_steps
+        args, writer, env_steps = self.args, self.writer, self.env_steps
         recorder = EpisodeRecorder(args.seed + 10000, self.recipe.eval_frames)
         egen = torch.Generator().manual_seed(args.seed + self.iteration)  # own noises: training RNG untouched
-
-        def policy_fn(s_eval):
-            if use_base:
-                z = torch.randn((len(s_eval), CHUNK, ACTION_DIM), generator=egen)
-                return base.sample(s_eval, z.to(self.device)).reshape(len(s_eval), -1)
-            z = torch.randn((len(s_eval), args.num_candidates, NOISE_DIM), generator=egen).to(self.device)
-            return act(base, self.learner.actor, self.learner.critics, s_eval, z)[0]
-
+        policy_fn = eval_policy(self.base, self.learner, args.num_candidates, egen, use_base)
         render = dict(self.render, video_camera=self.render["cameras"][0] if args.capture_video else None)
-        results = evaluate(
-            policy_fn, base, args.task, args.eval_episodes, args.seed, args.num_eval_envs, render, recorder
-        )
+        episodes = (args.eval_episodes, args.seed, args.num_eval_envs, render, recorder)
+        results = evaluate(policy_fn, self.base, args.task, *episodes)
         rate, stages = success_rate(results), recorder.stage_fractions()
         writer.add_scalar("charts/base_success_rate" if use_base else "charts/success_rate", rate, env_steps)
         for name, fraction in stages.items():  # partial progress: report.py --metric NAME reads these
@@ -2790,11 +2667,9 @@ class Run:
             path.parent.mkdir(parents=True, exist_ok=True)
             np.savez_compressed(path, frames=np.stack(recorder.video))
         self.evals.append((self.iteration, env_steps, rate))
-        print(
-            f"{'base policy' if use_base else 'eval'} at iteration {self.iteration}: success rate {rate:.2f} "
-            f"({sum(r[1] for r in results)}/{len(results)}){stage_summary(stages)}",
-            flush=True,
-        )
+        wins = f"({sum(r[1] for r in results)}/{len(results)}){stage_summary(stages)}"
+        who = "base policy" if use_base else "eval"
+        print(f"{who} at iteration {self.iteration}: success rate {rate:.2f} {wins}", flush=True)
         return rate
 
     def updates(self, share):
@@ -2809,18 +2684,13 @@ class Run:
     def iterate(self):
         """One iteration: act (one chunk per env), update (while the envs step, with --overlap-env), store
         the chunk transitions with the recipe's rewards, reset ended episodes -> (stats, share)."""
-        args, base, envs, clock = self.args, self.base, self.envs, self.clock
-        share = expert_share(
-            self.iteration, args.expert_share_start, args.expert_share_end, args.expert_share_iterations
-        )
-        clock.start()
-        nids = (
-            self.replay.next_nids()
-        )  # the chunks' noises follow from their ids (lane 0: the executed chunk)
-        z = chunk_noises(
-            args.seed, torch.from_numpy(nids[:: self.lanes]).to(self.device), args.num_candidates
-        )
-        random_z = self.iteration < args.random_z_iterations
+        args, base, envs, clock, it = self.args, self.base, self.envs, self.clock, self.iteration
+        share = expert_share(it, args.expert_share_start, args.expert_share_end, args.expert_share_iterations)
+        clock()
+        nids = self.replay.next_nids()  # the chunks' noises follow from their ids (lane 0: the executed one)
+        executed = torch.from_numpy(nids[:: self.lanes]).to(self.device)
+        z = chunk_noises(args.seed, executed, args.num_candidates)
+        random_z = it < args.random_z_iterations
         chunk, base_a = act(base, self.learner.actor, self.learner.critics, self.s, z, random_z=random_z)
         actions = chunk.reshape(-1, CHUNK, ACTION_DIM).cpu().numpy()
         if hasattr(envs, "step_async"):  # the workers simulate from here ...
@@ -2838,10 +2708,8 @@ class Run:
         clock("env")  # waiting for the workers' steps
         step_s = self.starts.step_states(base, next_obs)
         clock("policy")
-        s_np, chunk_np = self.s.cpu().numpy(), chunk.cpu().numpy()
-        rows, rewards = self.starts(
-            self.recipe, s_np, chunk_np, step_s, next_obs, terminated, truncated, info["steps"]
-        )
+        ends = (step_s, next_obs, terminated, truncated, info["steps"])
+        rows, rewards = self.starts(self.recipe, self.s.cpu().numpy(), chunk.cpu().numpy(), *ends)
         clock("reward")
         done = terminated | truncated  # a timeout is a failure: done, no bootstrap through the time limit
         self.replay.add(*rows[:4], nids, base_a.cpu().numpy() if self.k_cache else None, rows[4])
@@ -2873,60 +2741,38 @@ class Run:
     def log(self, stats, share, sps):
         """The log line and the TensorBoard scalars of this iteration."""
         stats = {k: float(v) for k, v in stats.items()}  # the one wait for the GPU per log line
-        train_success = float(np.mean(self.recent)) if self.recent else 0.0
-        extra = f"train success {train_success:.2f} ({len(self.recent)} eps) | expert share {share:.2f}"
-        timers = self.clock.totals
-        print_row(self.iteration, self.env_steps, sps, timers, stats, extra, self.args.total_iterations)
-        scalars = {
-            "charts/SPS": sps,
-            "charts/train_success_rate": train_success,
-            "charts/expert_share": share,
-        }
+        success = float(np.mean(self.recent)) if self.recent else 0.0
+        extra = f"train success {success:.2f} ({len(self.recent)} eps) | expert share {share:.2f}"
+        print_row(self.iteration, self.env_steps, sps, self.timers, stats, extra, self.args.total_iterations)
+        scalars = {"charts/SPS": sps, "charts/train_success_rate": success, "charts/expert_share": share}
         scalars.update({"charts/iteration": self.iteration, **stats})
-        scalars.update({f"time/{k}_seconds": v for k, v in timers.items()})
+        scalars.update({f"time/{k}_seconds": v for k, v in self.timers.items()})
         for k, v in scalars.items():
             self.writer.add_scalar(k, v, self.env_steps)
 
 
 def train(args):
     resume = read_checkpoint(args.resume, "checkpoint to resume") if args.resume else None
-    if resume is not None:
-        if resume["meta"].get("script") != Path(__file__).name:
-            writer = resume["meta"].get("script") or ("bc_pretrain.py" if "ema" in resume else "another tool")
-            raise CheckpointError(
-                f"{args.resume} is not a {Path(__file__).name} checkpoint (it is {writer}'s)"
-            )
-        args = resumed_args(args, resume)  # a run may continue on another device
+    args = args if resume is None else resumed_args(args, resume)  # a run may continue on another device
     departures = finalize_args(args)
     check_args(args)  # every flag before anything is imported, loaded or built
     register_task_env(args.task)  # an unknown task, or MimicGen's classes missing, fails here in one line
     prepare_prerequisites(args)  # a missing default dataset / base policy is made first (--no-prepare: not)
     run = Run(args, resume, departures)
-    render = run.render
-    view = dict(cameras=render["cameras"], image_size=render["image_size"], fast_render=render["fast_render"])
     try:  # from here on the envs may exist: every way out closes them
-        run.envs = make_vector_env(
-            args.task,
-            args.seed,
-            args.num_envs,
-            **view,
-            chunk=CHUNK,
-            policy_env=run.base.env_side(),
-            step_obs=run.lanes > 1,
-        )
+        view = {k: run.render[k] for k in ("cameras", "image_size", "fast_render")}
+        view.update(chunk=CHUNK, policy_env=run.base.env_side(), step_obs=run.lanes > 1)
+        run.envs = make_vector_env(args.task, args.seed, args.num_envs, **view)
         run.start()
         start, start_steps = time.time(), run.env_steps
         while run.iteration < args.total_iterations:
             stats, share = run.iterate()
-            if run.iteration % args.log_every == 0 or run.iteration == args.total_iterations:
+            last = run.iteration == args.total_iterations
+            if run.iteration % args.log_every == 0 or last:
                 run.log(stats, share, (run.env_steps - start_steps) / max(1e-9, time.time() - start))
-            if (
-                args.eval_every
-                and run.iteration % args.eval_every == 0
-                and run.iteration < args.total_iterations
-            ):
+            if args.eval_every and run.iteration % args.eval_every == 0 and not last:
                 run.evaluate()
-            if run.iteration % args.save_every == 0 or run.iteration == args.total_iterations:
+            if run.iteration % args.save_every == 0 or last:
                 run.save()
         if args.eval_episodes > 0:
             run.evaluate()
@@ -2934,44 +2780,29 @@ def train(args):
         if run.envs is not None:
             run.envs.close(timeout=CLOSE_TIMEOUT)
         run.writer.close()
-    print(
-        f"{run.iteration} iterations, {run.env_steps} env steps in {(time.time() - start) / 60:.1f} min -> {run.output}"
-    )
+    minutes = (time.time() - start) / 60
+    print(f"{run.iteration} iterations, {run.env_steps} env steps in {minutes:.1f} min -> {run.output}")
     return run.output, run.evals
 
 
 def evaluate_checkpoint(args):
+    """--evaluate: the success rate of an RL checkpoint's finetuned policy, printed and returned."""
     finalize_args(args)
     check_args(args)
-    device = torch.device(args.device)
+    device, path = torch.device(args.device), args.checkpoint or args.resume
     setup_torch(device, args.threads)
-    path = args.checkpoint or args.resume
     if path is None:
         raise CheckpointError("--evaluate needs --checkpoint PATH (an RL checkpoint from this script)")
     ckpt = load_rl_checkpoint(path, args.task)
-    run_args = Args(**ckpt["meta"]["args"])
-    run_args.device = args.device
+    run_args = Args(**dict(ckpt["meta"]["args"], device=args.device))
     base, _ = load_base_policy(run_args.base_policy, task=args.task, device=device)
     learner = Learner(run_args, base.state_dim)
     learner.load_state_dict(ckpt["learner"])
-    gen = torch.Generator().manual_seed(args.seed)
-
-    def fresh_noises(b):
-        return torch.randn((b, run_args.num_candidates, NOISE_DIM), generator=gen).to(device)
-
+    policy_fn = eval_policy(base, learner, run_args.num_candidates, torch.Generator().manual_seed(args.seed))
     recorder = EpisodeRecorder(args.seed + 10000)
-    results = evaluate(
-        lambda s: act(base, learner.actor, learner.critics, s, fresh_noises(len(s)))[0],
-        base,
-        args.task,
-        args.eval_episodes,
-        args.seed,
-        args.num_eval_envs,
-        ckpt["meta"]["render"],
-        recorder,
-    )
-    rate = success_rate(results)
-    stages = stage_summary(recorder.stage_fractions())
+    episodes = (args.eval_episodes, args.seed, args.num_eval_envs, ckpt["meta"]["render"], recorder)
+    results = evaluate(policy_fn, base, args.task, *episodes)
+    rate, stages = success_rate(results), stage_summary(recorder.stage_fractions())
     print(f"success rate: {rate:.2f} ({sum(r[1] for r in results)}/{len(results)}){stages}", flush=True)
     return rate
 
@@ -2993,10 +2824,8 @@ def parse_args(argv=None):
         if e.code in (0, None) or not message:  # --help, or a layout this does not know: tyro's own output
             sys.stderr.write(text)
             raise
-        print(
-            f"error: {' '.join(message)} (`python {Path(__file__).name} --help` lists the flags)",
-            file=sys.stderr,
-        )
+        hint = f"(`python {Path(__file__).name} --help` lists the flags)"
+        print(f"error: {' '.join(message)} {hint}", file=sys.stderr)
         raise SystemExit(2) from None
 
 
@@ -3005,7 +2834,7 @@ if __name__ == "__main__":
     args = parse_args()
     try:
         evaluate_checkpoint(args) if args.evaluate else train(args)
-    except (DatasetError, CheckpointError, ValueError) as e:
+    except ValueError as e:  # DatasetError, CheckpointError, ArgumentError, PrepareError among them
         sys.exit(f"error: {e}")
     except (KeyboardInterrupt, SystemError) as e:  # the envs' workers were closed on the way out
         # (SystemError: the interrupt landed inside the simulator's compiled code, an in-process env)

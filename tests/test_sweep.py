@@ -12,7 +12,7 @@ from pathlib import Path
 import pytest
 import torch
 
-import sparse_dice_rl as rl
+import bc_pretrain as bc
 import sweep
 from conftest import ROOT, assert_one_line_error
 
@@ -113,7 +113,7 @@ FAKE_MAKER = textwrap.dedent("""
 
 def make_in_subprocess(target, log, rc=0):
     code = (
-        f"import sparse_dice_rl as rl; rl.make_prerequisite({str(target)!r}, 'dataset', "
+        f"import bc_pretrain as bc; bc.make_prerequisite({str(target)!r}, 'dataset', "
         f"[{PY!r}, {str(log.parent / 'maker.py')!r}, {str(log)!r}, '{rc}'])"
     )
     return subprocess.Popen([PY, "-c", code], cwd=ROOT, env=env(), stdout=subprocess.PIPE, text=True)
@@ -137,9 +137,9 @@ def test_a_failed_maker_leaves_nothing_and_says_so(tmp_path):
     (tmp_path / "maker.py").write_text(FAKE_MAKER)
     target = tmp_path / "data" / "lift.hdf5"
     with pytest.raises(
-        rl.PrepareError, match=r"making the dataset .*lift.hdf5 failed \(maker.py exit status 3"
+        bc.PrepareError, match=r"making the dataset .*lift.hdf5 failed \(maker.py exit status 3"
     ):
-        rl.make_prerequisite(target, "dataset", [PY, str(tmp_path / "maker.py"), str(tmp_path / "log"), "3"])
+        bc.make_prerequisite(target, "dataset", [PY, str(tmp_path / "maker.py"), str(tmp_path / "log"), "3"])
     assert [p.name for p in target.parent.iterdir()] == []  # no target, no temp file, no lock file
 
 
