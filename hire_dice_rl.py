@@ -2814,9 +2814,7 @@ def check_writable(path):
     path = Path(path)
     if path.is_dir():
         raise ArgumentError(f"{path} is a directory: give a file path (e.g. {path / 'checkpoint.pt'})")
-    home = path.parent  # the nearest directory that exists: nothing is created for a run that may fail
-    while not home.exists():
-        home = home.parent
+    home = next(p for p in path.parents if p.exists())  # nothing is created for a run that may fail
     probe = home / f".{path.name}.probe-{os.getpid()}"
     try:
         probe.write_bytes(b"")
@@ -2866,21 +2864,10 @@ def read_checkpoint(path, what, hint=""):
     return ckpt
 
 
-def load_rl_checkpoint(path, task):
-    script = Path(__file__).name
-    ckpt = read_checkpoint(path, "RL checkpoint", f": train one with `python {script} --task {task}`")
-    meta = ckpt["meta"]
-    if (meta.get("script"), meta.get("task")) != (script, task):
-        it_is = f"it is {meta.get('script')} / {meta.get('task')}"
-        raise CheckpointError(f"{path} is not a {script} checkpoint for --task {task} ({it_is})")
-    return ckpt
-
-
 def print_row(it, env_steps, sps, timers, stats, extra, total=None):
-    """One log line. With a shaping recipe it carries the gate: mean |shaping summed over an episode| (the
-    recipe's `reward/episode_shaping_abs`) over mean |Q| of the last batch: near 0 the shaping cannot
-    matter against the values the critic learns."""
-    # ETA: the remaining iterations at this run's mean env steps per iteration and its current SPS
+    """One log line; with a shaping recipe it carries the gate: mean |shaping summed over an episode| (the
+    recipe's `reward/episode_shaping_abs`) over mean |Q| of the last batch (near 0 the shaping cannot matter).
+    ETA: the remaining iterations at this run's mean env steps per iteration and its current SPS."""
     eta = (total - it) * env_steps / max(1, it) / sps if total and sps > 0 else math.inf
     done = f" / {total} | ETA {duration(eta)}" if total else ""
     learner = "no update yet (the replay holds less than one batch)"
@@ -2984,8 +2971,7 @@ class Run:
               f"expert replay: {expert}")  # fmt: skip
 
     def clock(self, phase=None):
-        """Charge the wall time since the previous call to the loop's `phase` (env, policy, update, reward;
-        None: to none); the totals feed the log line and TensorBoard."""
+        """Charge the wall time since the previous call to `phase` (env, policy, update, reward; None: none)."""
         now = time.time()
         if phase is not None:
             self.timers[phase] += now - self.last
@@ -3177,14 +3163,17 @@ def train(args):
 
 
 def evaluate_checkpoint(args):
-    """--evaluate: the success rate of an RL checkpoint's finetuned policy, printed and returned."""
+    """--evaluate: the success rate of an RL checkpoint's finetuned policy (this script's, for --task)."""
     finalize_args(args)
     check_args(args)
-    device, path = torch.device(args.device), args.checkpoint or args.resume
+    device, path, script = torch.device(args.device), args.checkpoint or args.resume, Path(__file__).name
     setup_torch(device, args.threads)
     if path is None:
         raise CheckpointError("--evaluate needs --checkpoint PATH (an RL checkpoint from this script)")
-    ckpt = load_rl_checkpoint(path, args.task)
+    ckpt = read_checkpoint(path, "RL checkpoint", f": train one with `python {script} --task {args.task}`")
+    if (ckpt["meta"].get("script"), ckpt["meta"].get("task")) != (script, args.task):
+        it_is = f"it is {ckpt['meta'].get('script')} / {ckpt['meta'].get('task')}"
+        raise CheckpointError(f"{path} is not a {script} checkpoint for --task {args.task} ({it_is})")
     run_args = Args(**dict(ckpt["meta"]["args"], device=args.device))
     base, _ = load_base_policy(run_args.base_policy, task=args.task, device=device)
     learner = Learner(run_args, base.state_dim)
@@ -3206,12 +3195,9 @@ def parse_args(argv=None):
         with contextlib.redirect_stderr(captured):
             return tyro.cli(Args, args=argv)
     except SystemExit as e:
-        text, message = captured.getvalue(), []
-        for line in text.splitlines()[1:]:  # the box's first section is the message, the rest is help
-            inner = line.strip().strip("│╰╯").strip()
-            if not inner or inner.startswith("─"):
-                break
-            message.append(inner)
+        text = captured.getvalue()  # the box's first section is the message, the rest is help
+        inner = [line.strip().strip("│╰╯").strip() for line in text.splitlines()[1:]] + [""]
+        message = inner[: next(i for i, s in enumerate(inner) if not s or s.startswith("─"))]
         if e.code in (0, None) or not message:  # --help, or a layout this does not know: tyro's own output
             sys.stderr.write(text)
             raise

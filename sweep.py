@@ -13,8 +13,9 @@ iterations) is skipped, a broken one (killed, preempted, timed out) continues fr
 `--resume`, a run that never wrote a checkpoint starts again. Arguments after `--` go to every RL run;
 `--recipe-args RECIPE=ARGS` to one recipe's runs only.
 
-Stages: first each task's prerequisites (the default dataset and base policy, made once per task through the
-RL scripts' `prepare_prerequisites` by bc_pretrain.prepare: collect_demos.py, bc_pretrain.py), then the RL runs.
+Stages: first each task's prerequisites (the default dataset and base policy, made once per task through
+the RL scripts' `prepare_prerequisites` by bc_pretrain.prepare: collect_demos.py, bc_pretrain.py), then the
+RL runs.
 - `--backend local` (default): a pool of `--workers` concurrent runs on this machine.
 - `--backend slurm` (submitit): one job array per stage, the RL array depending on the prerequisites
   array (`afterok`); a preempted or timed-out job is requeued and continues from its checkpoint
