@@ -66,8 +66,6 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 import tyro
-from matplotlib.backends.backend_agg import FigureCanvasAgg
-from matplotlib.figure import Figure
 
 # ==== REWARD RECIPE IMPORTS: GCR ====
 from collections import OrderedDict
@@ -2440,6 +2438,9 @@ def reward_landscape(writer, tag, step, curves, success):
 
     curves: {label: values [T] at the episode's chunk-boundary frames}, drawn on one labelled axis; written
     as `{tag}_{step}.png` (tag's "/" -> "_") in the run directory and logged as a TensorBoard image."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg  # here: every start of a script is faster
+    from matplotlib.figure import Figure
+
     fig = Figure(figsize=(6.4, 3.6), dpi=100)
     canvas, ax = FigureCanvasAgg(fig), fig.add_subplot()
     for label, y in curves.items():
@@ -2694,8 +2695,15 @@ def print_row(it, env_steps, sps, timers, stats, extra, total=None):
 def prepare_prerequisites(args):
     """A missing default dataset or base policy is made first, by bc_pretrain.prepare (the tool that makes
     them); --no-prepare turns this off, a resumed run never prepares."""
-    if args.prepare and not args.resume:
-        importlib.import_module("bc_pretrain").prepare(args)
+    if not args.prepare or args.resume:
+        return
+    try:
+        bc_pretrain = importlib.import_module("bc_pretrain")
+    except ModuleNotFoundError as e:  # this script copied alone: a missing input is the loader's error
+        if e.name != "bc_pretrain":
+            raise
+        return
+    bc_pretrain.prepare(args)
 
 
 # ---------------------------------------------------------------- training
