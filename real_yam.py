@@ -1925,13 +1925,9 @@ def shaping_constants(scale, gamma, chunk_len, n_step):
 
 
 def shaped_reward(r_sparse, phi, phi_next, done, weight, gamma, reward_mode):
-    """Reward of the chunk transition s_t -> s_{t+h} (arguments broadcast, e.g. [num_envs]).
-
-    hire / positive-only: Eq. 6, r_sparse + weight (gamma (1 - done) Phi(s_{t+h}) - Phi(s_t)); done = 1 at
-    an episode's end gives its state potential 0 (with the appendix's constants exact PBRS, Ng et al. 1999),
-    done = 0 is Eq. 6 literally (the release). no-pbrs / raw-similarity: r_sparse + weight Phi(s_{t+h}).
-    `phi` is the value computed when s_t was observed, not recomputed with newer buffers: the sum telescopes.
-    """
+    """Eq. 6 (hire, positive-only) for the chunk transition s_t -> s_{t+h}, arguments broadcast ([num_envs]):
+    done = 1 gives the end state potential 0 (exact PBRS with the appendix's constants, Ng et al. 1999), done
+    = 0 is Eq. 6 literally (the release). `phi` is Phi(s_t) as computed when s_t was observed (it telescopes)."""
     if reward_mode in ("hire", "positive-only"):
         return r_sparse + weight * (gamma * (1 - done) * phi_next - phi)
     if reward_mode in ("no-pbrs", "raw-similarity"):
@@ -2057,12 +2053,8 @@ class HirePotential:
 
     def __init__(self, pos_buffer, neg_buffer, *, reward_mode, ref_samples, num_cameras, goal, seed, **eq5):
         self.pos_buffer, self.neg_buffer, self.eq5 = pos_buffer, neg_buffer, eq5  # hire_potential's kwargs
-        self.reward_mode, self.ref_samples, self.num_cameras, self.goal = (
-            reward_mode,
-            ref_samples,
-            num_cameras,
-            goal,
-        )
+        self.reward_mode, self.ref_samples = reward_mode, ref_samples
+        self.num_cameras, self.goal = num_cameras, goal
         self.generator = torch.Generator().manual_seed(seed)  # only the sampled variant draws
 
     def __call__(self, x):
@@ -2072,9 +2064,8 @@ class HirePotential:
         refs = (x, self.pos_buffer.offline, self.pos_buffer.online.features(), neg)
         if self.ref_samples == 0:
             return hire_potential(*refs, **self.eq5)
-        release = {k: v for k, v in self.eq5.items() if k != "kappa_neg"}  # kappa+ for both buffers
-        refs += (self.ref_samples, self.num_cameras)
-        return sampled_hire_potential(*refs, **release, rng=self.generator)
+        kw = {k: v for k, v in self.eq5.items() if k != "kappa_neg"}  # the release: kappa+ for both buffers
+        return sampled_hire_potential(*refs, self.ref_samples, self.num_cameras, **kw, rng=self.generator)
 
     def state_dict(self):
         pos, neg = self.pos_buffer.state_dict(), self.neg_buffer.state_dict()
@@ -2088,7 +2079,8 @@ class HirePotential:
 
 class FeatureFIFO:
     """B+_on or B- (paper Sec. 4.2): a preallocated FIFO of at most `capacity` feature rows [capacity, dim]
-    (the store's dtype, feature_dtype); the oldest rows are overwritten first."""
+    (the store's dtype, feature_dtype); the oldest rows are overwritten first. features(): [size, dim] in
+    storage order (a view; Phi does not depend on the order); ordered(): oldest first (a copy)."""
 
     def __init__(self, capacity, dim, device="cpu", dtype=torch.bfloat16):
         assert capacity > 0
@@ -2110,11 +2102,9 @@ class FeatureFIFO:
         self.size = min(self.size + len(feats), self.capacity)
 
     def features(self):
-        """[size, dim] in storage order (a view; Phi does not depend on the order)."""
         return self.data[: self.size]
 
     def ordered(self):
-        """[size, dim], oldest first (a copy)."""
         return torch.cat((self.data[self.next : self.size], self.data[: self.next]))
 
     def state_dict(self):
@@ -2122,8 +2112,7 @@ class FeatureFIFO:
 
     def load_state_dict(self, state):
         assert state["capacity"] == self.capacity, (state["capacity"], self.capacity)
-        self.next = self.size = 0
-        self.data.zero_()
+        self.next = self.size = 0  # rows past size are never read
         self.add(state["features"])
         self.total_added = state["total_added"]
 
@@ -2153,9 +2142,8 @@ class PositiveBuffer:
         return {"offline_count": self.offline.shape[0], "online": self.online.state_dict()}
 
     def load_state_dict(self, state):
-        assert state["offline_count"] == self.offline.shape[0], (
-            "offline references differ from the checkpoint's"
-        )
+        same = state["offline_count"] == self.offline.shape[0]
+        assert same, "offline references differ from the checkpoint's"
         self.online.load_state_dict(state["online"])
 
 
@@ -2191,8 +2179,8 @@ HUB_ENCODERS = {  # --encoder: (Hugging Face model, transformers class, architec
 
 
 class FrozenPatchEncoder(nn.Module):
-    """uint8 camera frames [B, H, W, 3] -> patch tokens [B, P, D]. Subclasses set image_size, patch_size,
-    embed_dim and the normaliser, and implement forward([B, 3, S, S] normalised float) -> [B, P, D]."""
+    """uint8 camera frames [B, H, W, 3] -> patch tokens [B, P, D]. Subclasses pass the normaliser, set
+    image_size, patch_size and embed_dim, and implement forward([B, 3, S, S] normalised float) -> [B, P, D]."""
 
     weights_source = "unset"  # recorded in the run's config: never silently random
 
@@ -2200,8 +2188,9 @@ class FrozenPatchEncoder(nn.Module):
     def num_patches(self):
         return (-(-self.image_size // self.patch_size)) ** 2  # rounded up, as base_resnet's trunk
 
-    def set_normaliser(self, mean, std, resize_mode):
+    def __init__(self, mean, std, resize_mode):
         """Mean, std (buffers: they follow the device) and how frames reach image_size (a mode, or "crop")."""
+        super().__init__()
         self.resize_mode = resize_mode
         self.register_buffer("pixel_mean", torch.tensor(mean).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("pixel_std", torch.tensor(std).view(1, 3, 1, 1), persistent=False)
@@ -2247,12 +2236,10 @@ class HubPatchEncoder(FrozenPatchEncoder):
     every call: the tokens then equal the official model's (tests/encoder_reference.py)."""
 
     def __init__(self, model, weights_source, image_size=224):
-        super().__init__()
-        config, self.model, self.weights_source = model.config, model, weights_source
+        dino = model.config.model_type == "dinov2"
+        super().__init__(*((IMAGENET_MEAN, IMAGENET_STD, "bilinear") if dino else (HALF, HALF, "bicubic")))
+        config, self.model, self.weights_source, self.has_cls = model.config, model, weights_source, dino
         self.image_size, self.patch_size, self.embed_dim = image_size, config.patch_size, config.hidden_size
-        self.has_cls = config.model_type == "dinov2"
-        norm = (IMAGENET_MEAN, IMAGENET_STD, "bilinear") if self.has_cls else (HALF, HALF, "bicubic")
-        self.set_normaliser(*norm)
         if self.has_cls:
             emb, grid = model.embeddings, image_size // self.patch_size
             table = interpolate_pos_embed(emb.position_embeddings.detach(), grid, grid)
@@ -2271,9 +2258,8 @@ class PixelPatches(FrozenPatchEncoder):
     weights_source = "none (pixel patches)"
 
     def __init__(self, image_size=224, patch_size=14):
-        super().__init__()
+        super().__init__((0.0, 0.0, 0.0), (1.0, 1.0, 1.0), "bilinear")
         self.image_size, self.patch_size, self.embed_dim = image_size, patch_size, 3 * patch_size**2
-        self.set_normaliser((0.0, 0.0, 0.0), (1.0, 1.0, 1.0), "bilinear")
 
     def forward(self, x):
         patches = F.unfold(x, kernel_size=self.patch_size, stride=self.patch_size).transpose(1, 2)
@@ -2286,11 +2272,10 @@ class BaseResNetPatches(FrozenPatchEncoder):
     cell of the feature map that its spatial softmax reads is a token: [B, h*w, C]."""
 
     def __init__(self, policy, camera_index):
-        super().__init__()
+        super().__init__(HALF, HALF, "crop")
         camera = policy.encoders[camera_index]
         self.trunk, self.image_size, self.patch_size = camera.backbone, camera.crop, 32  # five halvings
         self.embed_dim = camera.spatial_softmax.nets.in_channels
-        self.set_normaliser(HALF, HALF, "crop")
 
     def forward(self, x):
         return self.trunk(x).flatten(2).transpose(1, 2)  # [B, C, h, w] -> [B, h*w, C]
@@ -2335,19 +2320,13 @@ def load_encoder(name="dinov2_vits14", weights=None, download=True, base=None):
 
     transformers.logging.set_verbosity_error()  # its load reports and progress bars: our one line instead
     transformers.logging.disable_progress_bar()
-    cls = getattr(transformers, HUB_ENCODERS[name][1])
+    model_id, class_name, arch = HUB_ENCODERS[name]
+    cls = getattr(transformers, class_name)
     if weights == "random":
         msg = f"RANDOM WEIGHTS for the reward encoder {name}: the HiRE potential is meaningless (smoke test only)"
         warnings.warn(msg, RandomEncoderWeightsWarning, stacklevel=2)
-        model, source = cls(cls.config_class(**HUB_ENCODERS[name][2])), "random (NOT pretrained)"
-    else:
-        model, source = pretrained_model(name, cls, weights, download)
-    return HubPatchEncoder(model, source).eval().requires_grad_(False)
-
-
-def pretrained_model(name, cls, weights, download):
-    """(model, source) from the folder `weights`, else the cache, else a download; else one line."""
-    model_id, _, arch = HUB_ENCODERS[name]
+        model = cls(cls.config_class(**arch))
+        return HubPatchEncoder(model, "random (NOT pretrained)").eval().requires_grad_(False)
     source = str(Path(weights).expanduser()) if weights is not None else model_id
     try:
         try:  # the cache first: no network round trip when the files are there
@@ -2378,7 +2357,7 @@ def pretrained_model(name, cls, weights, download):
     if wrong or bad:
         what = f"architecture {wrong}" if wrong else f"missing or mismatched weights {bad[:3]}"
         raise EncoderWeightsError(f"{source} does not hold {name}'s weights: {what}; the model is {model_id}")
-    return model, source
+    return HubPatchEncoder(model, source).eval().requires_grad_(False)
 
 
 # ==== END FROZEN ENCODERS ====

@@ -101,9 +101,8 @@ class DinoV2(FrozenPatchEncoder):
         pretrain_size=518,
         image_size=224,
     ):
-        super().__init__()
+        super().__init__(IMAGENET_MEAN, IMAGENET_STD, "bilinear")
         self.image_size, self.patch_size, self.embed_dim = image_size, patch_size, embed_dim
-        self.set_normaliser(IMAGENET_MEAN, IMAGENET_STD, "bilinear")
         grid = self.pos_grid = pretrain_size // patch_size  # 37 for the 518 px pretraining resolution
         self.cls_token = nn.Parameter(torch.zeros(1, 1, embed_dim))
         self.pos_embed = nn.Parameter(torch.zeros(1, 1 + grid * grid, embed_dim))
@@ -248,10 +247,9 @@ class SiglipViT(FrozenPatchEncoder):
         patch_size=16,
         image_size=224,
     ):
-        super().__init__()
-        self.image_size, self.patch_size, self.embed_dim = image_size, patch_size, embed_dim
         # SigLIP's processor: bicubic resize to 224 x 224 without crop, mean 0.5, std 0.5.
-        self.set_normaliser((0.5, 0.5, 0.5), (0.5, 0.5, 0.5), "bicubic")
+        super().__init__((0.5, 0.5, 0.5), (0.5, 0.5, 0.5), "bicubic")
+        self.image_size, self.patch_size, self.embed_dim = image_size, patch_size, embed_dim
         self.embeddings = SiglipEmbeddings(embed_dim, patch_size, (image_size // patch_size) ** 2)
         self.encoder = SiglipEncoder(embed_dim, depth, num_heads, mlp_dim)
         self.post_layernorm = nn.LayerNorm(embed_dim, eps=1e-6)
