@@ -1915,7 +1915,6 @@ def polyak(target, source, tau):
 
 def shaping_constants(scale, gamma, chunk_len, n_step):
     """(weight c, discount g) of the per-chunk shaping w_dense c (g Phi(s') - Phi(s)) for --shaping-scale.
-
     appendix: Eq. 6 as printed, (1 / T_a, gamma), exact PBRS of the chunk MDP. release: the n-step target
     of the release's per-step shaping summed over overlapping chunks, c = ((n - 1) T_a + 1) / (n T_a)
     (33/40) and g = gamma^T_a (docs/DESIGN.md, "Shaping magnitude"; tests check the sums)."""
@@ -1956,7 +1955,6 @@ def feature_dtype(device, store_bytes=0):
 
 def flatten_features(tokens, dtype=torch.bfloat16):
     """Patch tokens [B, C, P, D] of C cameras -> state features [B, C*P*D] in `dtype` (feature_dtype).
-
     Tokens are L2-normalised and scaled by 1/sqrt(C*P), so the inner product of two states is the camera-
     and patch-averaged cosine sim(s, g) of App. "HiRE reward": N states against M references are one GEMM."""
     b, c, p, d = tokens.shape
@@ -1966,7 +1964,6 @@ def flatten_features(tokens, dtype=torch.bfloat16):
 
 def similarity(x, refs):
     """sim of N states to M references: x [N, F], refs [M, F] (flatten_features) -> [N, M] float32.
-
     A bf16 GEMM rounds its output to bf16 (up to 2e-3 near sim = 1): on CUDA one GEMM with a float32
     output; on the CPU a second bf16 GEMM (addmm, beta = -1) gives the first one's rounding in float32, so
     y1 + y2 is good to ~1e-6. A float32 store (feature_dtype) is one plain GEMM."""
@@ -1993,7 +1990,6 @@ def log_mean_exp(sim, kappa):
 
 def mixture_log_mean_exp(sims, weights, kappa):
     """(1/kappa) log sum_i w_i mean_{g in B_i} exp(kappa sim): sims [N, M_i] -> [N].
-
     Empty parts drop out and the weights are renormalised, so B+_on gets rho once it has rows (Sec. 4.2);
     if the non-empty parts all weigh 0 (rho = 1 before the first success) they count equally; none -> 0."""
     parts = [(sim, w) for sim, w in zip(sims, weights) if sim.shape[-1] > 0]
@@ -2021,7 +2017,6 @@ def sampled_hire_potential(
     x, pos_off, pos_on, neg, ref_samples, num_cameras, kappa_pos, contrast_weight, pos_online_weight, rng
 ):
     """The HiRE release's sampled Phi (`--ref-samples K`, for comparison): x [N, F] -> [N], noisy.
-
     Unlike Eq. 5: K references drawn per buffer at every call (with replacement, the same for the batch;
     for B+ round(rho K) of them from B+_on once it has rows), kappa+ for both buffers, no -log K, and the
     log-sum-exp taken per camera, the cameras' potentials averaged."""
