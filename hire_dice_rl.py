@@ -1562,8 +1562,7 @@ class RewardRecipe:
         r = shaped_reward(r_sparse_t, self.phi[at], phi_next, done, self.w_dense * c, g, hp.reward_mode)
         if hp.sparse_successes:  # the success chunk only: earlier chunks are stored, never relabelled
             r = torch.where(torch.as_tensor(terminated, device=self.device), r_sparse_t, r)
-        r = r.cpu()
-        shaping = (r - r_sparse_t.cpu()).numpy()
+        shaping = (r - r_sparse_t).cpu().numpy()
         self.last = {"hire/phi": phi_next.mean().item(), "hire/shaping": float(shaping.mean())}
         self.episode_shaping[idx] += shaping
         for k, i in enumerate(idx):
@@ -1581,7 +1580,7 @@ class RewardRecipe:
         self.phi[at] = phi_next  # reset() overwrites the envs that start a new episode
         self.seconds += time.time() - t0
         self.chunks += len(idx)
-        return r.numpy().astype(np.float32)
+        return r.cpu().numpy().astype(np.float32)
 
     def expert_rewards(self, r_sparse):
         return np.asarray(r_sparse, np.float32)
@@ -2000,8 +1999,7 @@ class BaseResNetPatches(FrozenPatchEncoder):
 
 class BasePolicyPatches(nn.Module):
     """`--encoder base_resnet`: every camera's BaseResNetPatches, the base policy's own modules (shared, not
-    copied; its mode untouched). `weights_source` digests their weights: cached references follow a
-    retrained base policy."""
+    copied; mode untouched); `weights_source` digests their weights: cached references follow a retraining."""
 
     def __init__(self, policy):
         super().__init__()

@@ -2278,8 +2278,7 @@ class BaseResNetPatches(FrozenPatchEncoder):
 
 class BasePolicyPatches(nn.Module):
     """`--encoder base_resnet`: every camera's BaseResNetPatches, the base policy's own modules (shared, not
-    copied; its mode untouched). `weights_source` digests their weights: cached references follow a
-    retrained base policy."""
+    copied; mode untouched); `weights_source` digests their weights: cached references follow a retraining."""
 
     def __init__(self, policy):
         super().__init__()
