@@ -1925,8 +1925,8 @@ def shaping_constants(scale, gamma, chunk_len, n_step):
 
 def shaped_reward(r_sparse, phi, phi_next, done, weight, gamma, reward_mode):
     """Eq. 6 (hire, positive-only) for the chunk transition s_t -> s_{t+h}, arguments broadcast ([num_envs]):
-    done = 1 gives the end state potential 0 (exact PBRS with the appendix's constants, Ng et al. 1999), done
-    = 0 is Eq. 6 literally (the release). `phi` is Phi(s_t) as computed when s_t was observed (it telescopes)."""
+    done = 1 gives the end state potential 0 (exact PBRS with the appendix's constants, Ng et al. 1999),
+    done = 0 is Eq. 6 literally (the release). `phi`: Phi(s_t) as computed at s_t (the sum telescopes)."""
     if reward_mode in ("hire", "positive-only"):
         return r_sparse + weight * (gamma * (1 - done) * phi_next - phi)
     if reward_mode in ("no-pbrs", "raw-similarity"):
@@ -2143,17 +2143,12 @@ class PositiveBuffer:
 
 
 def encode_states(encoder, rgb, batch_size=64, amp_bf16=False, dtype=torch.bfloat16):
-    """Camera frames [B, C, H, W, 3] uint8 -> state features [B, C*P*D] in `dtype` (flatten_features), by
-    one encoder for every camera or one per camera (`per_camera`: base_resnet)."""
-    rgb = torch.as_tensor(rgb)
-
-    def run(enc, frames):
-        return torch.cat([enc.encode(part, amp_bf16) for part in frames.split(batch_size)])
-
-    if hasattr(encoder, "per_camera"):
-        tokens = torch.stack([run(enc, rgb[:, k]) for k, enc in enumerate(encoder.per_camera)], dim=1)
-    else:  # every camera's frames in the same batches
-        tokens = run(encoder, rgb.flatten(0, 1)).unflatten(0, rgb.shape[:2])
+    """Camera frames [B, C, H, W, 3] uint8 -> state features [B, C*P*D] in `dtype` (flatten_features): one
+    encoder for all cameras, all frames batched together, or one per camera (base_resnet's `per_camera`)."""
+    rgb, per_camera = torch.as_tensor(rgb), getattr(encoder, "per_camera", None)
+    jobs = list(zip(per_camera, rgb.unbind(1))) if per_camera else [(encoder, rgb.flatten(0, 1))]
+    tokens = [torch.cat([e.encode(b, amp_bf16) for b in frames.split(batch_size)]) for e, frames in jobs]
+    tokens = torch.stack(tokens, dim=1) if per_camera else tokens[0].unflatten(0, rgb.shape[:2])
     return flatten_features(tokens, dtype)
 
 
@@ -2175,7 +2170,7 @@ HUB_ENCODERS = {  # --encoder: (Hugging Face model, transformers class, architec
 
 class FrozenPatchEncoder(nn.Module):
     """uint8 camera frames [B, H, W, 3] -> patch tokens [B, P, D]. Subclasses pass the normaliser, set
-    image_size, patch_size and embed_dim, and implement forward([B, 3, S, S] normalised float) -> [B, P, D]."""
+    image_size, patch_size, embed_dim and implement forward([B, 3, S, S] normalised float) -> [B, P, D]."""
 
     weights_source = "unset"  # recorded in the run's config: never silently random
 
