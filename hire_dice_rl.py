@@ -1957,8 +1957,7 @@ class HubPatchEncoder(FrozenPatchEncoder):
             emb.position_embeddings = nn.Parameter(table, requires_grad=False)
 
     def forward(self, x):
-        tokens = self.model(pixel_values=x).last_hidden_state
-        return tokens[:, 1:] if self.has_cls else tokens
+        return self.model(pixel_values=x).last_hidden_state[:, int(self.has_cls) :]  # DINOv2's CLS dropped
 
 
 class PixelPatches(FrozenPatchEncoder):
