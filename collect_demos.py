@@ -151,8 +151,7 @@ def register_task_env(task):
 
 
 def task_stages(env):
-    """{sub-goal: holds now} in task order, then success (alone for a task without known stages): hooks that
-    NVlabs MimicGen's classes share with robosuite_tasks.py."""
+    """{sub-goal: holds now} in task order, then success: MimicGen's hooks (robosuite_tasks.py's too)."""
 
     def grasp(obj):
         return env._check_grasp(gripper=env.robots[0].gripper, object_geoms=obj)
@@ -173,8 +172,7 @@ def task_stages(env):
 
 
 def fast_render_xml(xml):
-    """Cheaper rendering (no multisample anti-aliasing, no reflections, 1024 shadow maps): other images, so
-    the setting is stored with image datasets and checkpoints; idempotent, for XMLs stored either way."""
+    """Cheaper rendering (no MSAA, no reflections, 1024 shadow maps): other images, so datasets store it."""
     import xml.etree.ElementTree as ET
 
     node = root = ET.fromstring(xml)
@@ -187,11 +185,9 @@ def fast_render_xml(xml):
 
 
 class RobosuiteEnv(gym.Env):
-    """A task of TASKS as a gymnasium env (images + proprio, sparse success reward), its simulator built here
-    so that vector-env workers build their own (an OpenGL context created before fork crashes the children).
-    `cameras=()`: physics only. `video_camera` adds info["video"]; `track_stages` info["stages"], the
-    task_stages held at any step of the episode (partial progress where success is rare); `step_obs` each
-    step's frame and proprio (rgb_steps, proprio_steps). `policy_env`: a base policy's env_side()."""
+    """A task of TASKS as a gymnasium env, its simulator built here so that each vector-env worker builds its
+    own. `cameras=()`: physics only; `video_camera` adds info["video"]; `track_stages` info["stages"] (the
+    task_stages held at any step so far); `step_obs` each step's rgb and proprio; `policy_env`: env_side()."""
 
     def __init__(self, task, cameras=None, image_size=None, fast_render=False, chunk=1, video_camera=None,
                  track_stages=False, step_obs=False, policy_env=None):  # fmt: skip
@@ -268,8 +264,7 @@ class RobosuiteEnv(gym.Env):
         return self.with_steps([obs]) if self.step_obs else obs, {"success": False}
 
     def step(self, action, render=True):
-        """One action (7,) or chunk (chunk, 7), rendered once, at the end; stops at success or the horizon:
-        info["steps"] actions ran, info["rewards"] their sparse rewards, 0-padded (vector envs stack them)."""
+        """Action (7,) or chunk (chunk, 7), rendered at the end: info["steps"] ran, their 0-padded rewards."""
         actions = np.asarray(action, dtype=np.float64).reshape(-1, 7)
         if self.policy_env:
             actions = (actions + 1) / 2 * (self.action_max - self.action_min) + self.action_min
@@ -301,9 +296,8 @@ class RobosuiteEnv(gym.Env):
 
     @property
     def snapshot_state(self):
-        """What continues the episode bit-identically (RL resume; the setter restores it, per worker with
-        set_attr): MuJoCo's integration state (warm start too), the step counters, the Panda gripper's
-        integrated command and what OSC drew at reset (its nullspace term pulls toward the initial joints)."""
+        """What continues the episode bit-identically (RL resume, via set_attr): MuJoCo's integration state,
+        the step counters, the gripper's integrated command and OSC's reset draws (its nullspace target)."""
         import mujoco
 
         m, d, kind = self.env.sim.model._model, self.env.sim.data._data, mujoco.mjtState.mjSTATE_INTEGRATION
@@ -331,9 +325,8 @@ class RobosuiteEnv(gym.Env):
 
 
 def make_env(task, seed, **kwargs):
-    """Thunk for gymnasium's vector envs (kwargs: RobosuiteEnv's): the simulator is built in the worker. A
-    spawned worker ignores Ctrl-C (the parent handles it and closes its workers) and exits as soon as its
-    parent is gone, however the parent ended (even SIGKILL): no orphaned simulator holds a gigabyte."""
+    """Thunk for vector envs: a spawned worker ignores Ctrl-C (the parent closes it) and exits as soon as its
+    parent is gone, however it ended (even SIGKILL): no orphaned simulator holds a gigabyte."""
 
     def exit_with_parent(parent):
         while os.getppid() == parent:
@@ -355,10 +348,8 @@ CLOSE_TIMEOUT = 10.0  # envs.close(timeout=): after Ctrl-C between two workers' 
 
 
 def make_vector_env(task, seed, num_envs, **kwargs):
-    """num_envs workers (in-process when 1) that never reset themselves: `run_episodes` resets each with the
-    next fixed seed, the same episodes whatever the worker count. Spawned (a forked child inherits OpenGL
-    state broken), with the env code by value (cloudpickle) and the main module hidden: workers import
-    robosuite, never torch (about 0.2 GiB less each; docs/faults.md)."""
+    """num_envs workers (in-process when 1), no autoreset. Spawned (a forked child inherits OpenGL state
+    broken), env code by value, the main module hidden: workers never import torch (docs/faults.md)."""
     fns = [make_env(task, seed + i, **kwargs) for i in range(num_envs)]
     mode = gym.vector.AutoresetMode.DISABLED
     if num_envs == 1:
@@ -409,9 +400,8 @@ def duration(seconds):  # 05:07, 1:02:03; infinite or NaN: ?
 
 
 class Progress:
-    """done/total, rate and ETA of a long loop: on a terminal a tqdm bar (disable=None: off elsewhere), the
-    caller's line as postfix; in logs and pipes the line + ` | RATE UNIT/s | ETA T`, at most one per
-    `interval` seconds and always the last. `initial` counts work done before this process (a resumed run)."""
+    """A tqdm bar on a terminal; in logs the caller's line + ` | RATE UNIT/s | ETA T`, at most one per
+    `interval` s and always the last. `initial`: work done before this process (a resumed run)."""
 
     def __init__(self, total, unit, initial=0, interval=0.0):
         from tqdm import tqdm

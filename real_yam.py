@@ -1260,8 +1260,7 @@ ACTION_DIM, CHUNK, FEATURE_DIM = 7, 8, 128
 
 
 def resolve_device(name="auto"):
-    """--device auto (CUDA when available, else CPU) | cpu | cuda | cuda:N -> torch.device, CUDA always with
-    its index (set_device and the checkpoints' recorded device need it); a device not here: a ValueError."""
+    """--device auto | cpu | cuda | cuda:N -> torch.device, CUDA with its index (set_device needs it)."""
     name, device = {"auto": "cuda" if torch.cuda.is_available() else "cpu"}.get(str(name), str(name)), None
     with contextlib.suppress(RuntimeError):  # not a device name ("cuda:x")
         device = torch.device(name)
@@ -1277,8 +1276,7 @@ def resolve_device(name="auto"):
 
 
 def setup_torch(device, threads=0):
-    """Process-wide speed settings, once at start-up: CPU threads; on CUDA TF32 matmuls and convolutions
-    (float32 storage, 10-bit-mantissa products); on the CPU keep_freed_memory."""
+    """Process-wide speed settings: CPU threads; on CUDA TF32 matmuls and convolutions; keep_freed_memory."""
     if threads:
         torch.set_num_threads(threads)
     if device.type == "cuda":
@@ -1289,10 +1287,9 @@ def setup_torch(device, threads=0):
 
 
 def keep_freed_memory():
-    """glibc's allocator keeps freed memory (-> True if glibc accepted): blocks up to 32 MiB (its maximum)
-    from the heap, never mmap, the heap trimmed only above 1 GiB free. Else every gradient step hands its
-    activations back to the OS and page-faults them in again (benchmarks/update_cost.py --cpu-scale: 55,000-
-    80,000 minor faults/s -> 600-12,000, the step 4-12 % faster on the project's 2-core machine)."""
+    """glibc keeps freed memory (-> True if accepted): up to 32 MiB from the heap, trimmed above 1 GiB free.
+    Else every gradient step page-faults its activations in again (benchmarks/update_cost.py --cpu-scale:
+    55,000-80,000 minor faults/s -> 600-12,000, the step 4-12 % faster on the 2-core machine)."""
     import ctypes
 
     try:
@@ -1325,8 +1322,7 @@ class BasicBlock(nn.Module):
 
 
 def resnet18(w=64):
-    """torchvision's resnet18 without pooling and classifier, one Sequential (the release's `backbone.0..7`):
-    x [B, 3, H, W] -> [B, 8 w, H / 32, W / 32]."""
+    """torchvision's resnet18 trunk (the release's `backbone.0..7`): [B, 3, H, W] -> [B, 8w, H/32, W/32]."""
     layers, c = [nn.Conv2d(3, w, 7, 2, 3, bias=False), nn.BatchNorm2d(w), nn.ReLU(), nn.MaxPool2d(3, 2, 1)], w
     for i, c_out in enumerate((w, 2 * w, 4 * w, 8 * w)):
         layers.append(nn.Sequential(BasicBlock(c, c_out, 1 if i == 0 else 2), BasicBlock(c_out, c_out, 1)))
@@ -1335,9 +1331,8 @@ def resnet18(w=64):
 
 
 class SpatialSoftmax(nn.Module):
-    """robomimic's spatial softmax: [B, C, h, w] -> keypoints [B, 2K], interleaved (x0, y0, x1, y1, ...). The
-    grids are buffers of the release's file (pos_x [1, h * w]: x = linspace(-1, 1, w) along each row), so
-    their size also checks that a file was made for this crop."""
+    """robomimic's spatial softmax: [B, C, h, w] -> keypoints [B, 2K] (x0, y0, x1, ...). The grids are buffers
+    of the release's file (pos_x [1, h * w]), so their size also checks that a file fits this crop."""
 
     def __init__(self, channels, h, w, keypoints=32):
         super().__init__()
@@ -1383,8 +1378,7 @@ class CameraEncoder(nn.Module):
 
 
 class SinusoidalEmbedding(nn.Module):
-    """t [B] (integer diffusion step, or raw flow time in [0, 1]) -> [B, dim]: [sin(t f_i), cos(t f_i)],
-    f_i = exp(-i ln(1e4) / (dim / 2 - 1))."""
+    """t [B] (diffusion step, flow time) -> [B, dim]: [sin(t f_i), cos(t f_i)], f_i = 1e4^(-i/(dim/2 - 1))."""
 
     def __init__(self, dim):
         super().__init__()
@@ -1467,8 +1461,7 @@ class PolicyNetwork(nn.Module):
 
 
 def cosine_alpha_bar(steps, s=0.008):
-    """alpha_bar_t, t < steps, as the release computes it (squared cosine, Nichol & Dhariwal): betas in
-    float64 on linspace(0, T + 1, T + 1) / (T + 1), clipped to [0, 0.999], cast, cumulated in float32."""
+    """alpha_bar_t, t < steps, as the release (Nichol & Dhariwal): float64 betas, cumulated in float32."""
     n = steps + 1
     f = np.cos((np.linspace(0, n, n) / n + s) / (1 + s) * np.pi * 0.5) ** 2
     betas = np.clip(1 - (f / f[0])[1:] / (f / f[0])[:-1], 0, 0.999)
@@ -1476,12 +1469,10 @@ def cosine_alpha_bar(steps, s=0.008):
 
 
 class BasePolicy(nn.Module):
-    """pi_b(s, z): images + proprio -> 137-D state s; (s, initial noise chunk z) -> action chunk. cfg keys:
-    policy ('diffusion' | 'flow'), cameras, image_size, crop, dropout, resnet_width (64), unet_base (128),
-    ddpm_steps (50), ddim_steps (10), denoised_clip (1.0), flow_steps (20), camera_overrides (tool_hang's
-    modified cameras, or None). Buffers obs_min/obs_max (9), action_min/action_max (7): the min-max
-    normaliser, float64 as the release's normalization.npz; the policy's actions live in the normalised
-    space (the env de-normalises them, env_side()), so the residual actor does too."""
+    """pi_b(s, z): images + proprio -> 137-D state s; (s, initial noise chunk z) -> action chunk. cfg: policy
+    ('diffusion' | 'flow'), cameras, image_size, crop, dropout, resnet_width, unet_base, ddpm_steps,
+    ddim_steps, denoised_clip, flow_steps, camera_overrides. Buffers: the release's float64 min-max
+    normaliser; actions live in the normalised space (the env maps them back), the residual actor's too."""
 
     def __init__(self, cfg):
         super().__init__()
@@ -1527,8 +1518,7 @@ class BasePolicy(nn.Module):
 
     # -- state
     def features(self, rgb, proprio, train=False):
-        """rgb uint8 [B, n_cam, H, W, 3], proprio [B, 9] -> s = cat(normalised proprio, v) [B, 137]; proprio
-        normalised in float64 as 2 ((x - min) / (max - min + 1e-6) - 0.5), as the release's numpy float64."""
+        """rgb uint8 [B, n_cam, H, W, 3], proprio [B, 9] -> s = cat(normalised proprio, v) [B, 137]."""
         self._mode(train)
         dtype = self.network.cond_proj[0].weight.dtype
         x = torch.as_tensor(rgb, device=self.device).permute(0, 1, 4, 2, 3).to(dtype)
@@ -1544,10 +1534,8 @@ class BasePolicy(nn.Module):
 
     @torch.no_grad()
     def sample(self, s, z):
-        """s [B, 137], z [B, 8, 7] initial noise -> chunk [B, 8, 7] in the policy's (normalised) action space.
-        diffusion: DDIM (eta = 0), x0 clamped to +-denoised_clip and epsilon recomputed from the clamped x0
-        (without, outputs differ by up to 2.0); flow: Euler on the float32 grid linspace(0, 1, n + 1), the
-        raw time fed to the embedding, no final clamp."""
+        """s [B, 137], z [B, 8, 7] initial noise -> chunk [B, 8, 7] (policy space). diffusion: DDIM (eta = 0),
+        x0 clamped, epsilon recomputed from it (without, outputs differ by up to 2.0); flow: Euler steps."""
         self._mode(False)
         x, b = z, z.shape[0]
         if self.cfg["policy"] == "flow":
@@ -1577,8 +1565,7 @@ class CheckpointError(ValueError):
 
 
 def load_base_policy(path, task=None, cameras=None, image_size=None, fast_render=None, device="cpu"):
-    """A bc_pretrain.py checkpoint's EMA policy (eval mode, frozen, on `device`) -> (policy, checkpoint dict).
-    Read onto the CPU first (one saved on any device loads anywhere); one made for other settings: refused."""
+    """A bc_pretrain.py checkpoint's frozen EMA policy on `device` -> (policy, checkpoint), read on CPU."""
     retrain = f"`python bc_pretrain.py --task {task or 'TASK'}`"
     not_bc = f"{path} is not a bc_pretrain.py checkpoint"
     if not Path(path).is_file():
@@ -1605,8 +1592,7 @@ def load_base_policy(path, task=None, cameras=None, image_size=None, fast_render
 
 
 def write_atomic(path, write):
-    """write(f) into a temp file beside `path`, flushed to disk, then renamed over `path`: a crash or a full
-    disk never leaves half a file, the previous file stays as it was and the temp file is removed."""
+    """write(f) into a temp file beside `path`, fsynced, renamed over it: a crash never leaves half a file."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
@@ -1699,9 +1685,8 @@ class EnsembleCritic(nn.Module):
 def base_chunks(base, s, z):
     """pi_b(s, z) (frozen, deterministic) for K noises per state: s [B, 137], z [B, K, 56] -> [B, K, 56]."""
     b, k = z.shape[:2]
-    return base.sample(s.repeat_interleave(k, 0), z.reshape(b * k, CHUNK, ACTION_DIM)).reshape(
-        b, k, NOISE_DIM
-    )
+    chunks = base.sample(s.repeat_interleave(k, 0), z.reshape(b * k, CHUNK, ACTION_DIM))
+    return chunks.reshape(b, k, NOISE_DIM)
 
 
 def candidate_chunks(actor, s, z, base_a):
@@ -1717,8 +1702,7 @@ def select_max_q_min(critics, s, cand):
 
 @torch.no_grad()
 def act(base, actor, critics, s, z, random_z=False):
-    """One chunk per state from K noises each: s [B, 137], z [B, K, 56] -> (chunk [B, 56], base chunks
-    [B, K, 56] for the cache); max_q_min, or with random_z the first candidate (the first iterations)."""
+    """max_q_min (random_z: candidate 0): s [B, 137], z [B, K, 56] -> (chunk [B, 56], pi_b(s, z))."""
     base_a = base_chunks(base, s, z)
     cand, _ = candidate_chunks(actor, s, z, base_a)
     pick = 0 if random_z else select_max_q_min(critics, s, cand)
@@ -1768,11 +1752,9 @@ def chunk_noises(seed, nid, k):
 
 # ---------------------------------------------------------------- replay of chunk transitions
 class ChunkReplay:
-    """Chunk transitions in a ring of [T, num_envs] rows: an env's consecutive chunks are consecutive rows;
-    row g (counted from the first) lives at physical row g mod T. Per chunk see `layout`; the base-action
-    cache holds pi_b(s, z_k) in float16 (z_k regenerated from the noise id); an `invalid` row (`holes`) is
-    never sampled nor inside a window (every-step chunk starts: a hole only follows a done). np.zeros: an
-    unused capacity costs no memory. Checkpoints: append-only segment files, a save writes the new rows."""
+    """Chunk transitions in a ring of [T, num_envs] rows (row g at g mod T; fields: `layout`). The base-action
+    cache holds pi_b(s, z_k) in float16; an `invalid` row (`holes`) is never sampled nor inside a window.
+    np.zeros: unused capacity costs no memory. Checkpoints: append-only segment files of the new rows."""
 
     def __init__(self, capacity, num_envs, state_dim, cache_k, cache_dtype=np.float16, holes=False):
         t = max(1, capacity // num_envs)
@@ -1827,8 +1809,8 @@ class ChunkReplay:
         return self.n_step_window(t, e, n_step, gamma)
 
     def n_step_window(self, t, e, n_step, gamma):
-        """Chunk-level n-step transitions from logical rows t [B] of envs e [B]: R = sum_{k<m} gamma^k r_{t+k}
-        over the next m <= n chunks, up to the first done (module docstring); s' = row t+m, disc = gamma^m."""
+        """n-step transitions at logical rows t [B], envs e [B]: R = sum_{k<m} gamma^k r_{t+k}, m <= n chunks
+        up to the first done; s' = row t+m, disc = gamma^m."""
         ret, disc = np.zeros(len(t), np.float32), np.ones(len(t), np.float32)
         alive, m = np.ones(len(t), bool), np.zeros(len(t), int)
         for k in range(n_step):
@@ -1843,8 +1825,7 @@ class ChunkReplay:
 
     # ------------------------------------------------------------ checkpoints: append-only segment files
     def write_segment(self, directory, segments):
-        """Rows added since `segments` (a list of (file, first row, end row)) -> one new atomic .npy file in
-        `directory`; -> the segment list that holds the kept rows (those lost to the ring are dropped)."""
+        """Rows since `segments` [(file, first, end)] -> a new .npy in `directory`; -> the kept segments."""
         lo = max(0, self.total - self.capacity)
         segments = [seg for seg in segments if seg[2] > lo]
         first = max([lo] + [seg[2] for seg in segments])
@@ -1880,8 +1861,7 @@ class ChunkReplay:
 
     @staticmethod
     def prune(directory, segments):
-        """Remove the segment files `segments` does not list (rows lost to the ring, or written by a save
-        whose checkpoint never landed); run after the checkpoint that lists them is written."""
+        """Remove the segment files `segments` does not list (after the checkpoint listing them landed)."""
         for path in set(Path(directory).glob("rows_*.npy")) - {Path(directory) / seg[0] for seg in segments}:
             path.unlink(missing_ok=True)
 
