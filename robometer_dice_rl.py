@@ -1219,13 +1219,8 @@ def need(ok, message):
 
 
 class ExpertDemos:
-    """The demonstrations as chunk transitions (non-overlapping chunks t = 0, 8, 16, ... of each demo).
-
-    Each demo is one successful episode: its last chunk has reward 1 and done; a last chunk shorter than 8
-    repeats the final action (never executed: the episode ended inside the chunk). States are the frozen
-    encoder's features of the chunk-start frames, computed once here. With `lanes` = T_a (every-step chunk
-    starts) a chunk starts at every step t, in column t mod T_a of the replay (see ChunkStarts).
-    """
+    """The demos as chunk transitions (chunks t = 0, 8, ...; with `lanes` = T_a every t, in column t mod T_a):
+    a successful episode's last chunk has reward 1 and done, its missing actions repeat the final one."""
 
     def __init__(self, path, task, num_demos, base, render, lanes=1):
         env_name = get_task(task).env_name
@@ -1277,8 +1272,7 @@ class ExpertDemos:
 
     @staticmethod
     def read_demo(path, g, n, cams, base, render, lanes):
-        """One demo group -> (states [N, 137], chunks [N, 56] in the policy's space, done [N], its length):
-        the chunks starting every T_a / lanes steps, checked as a dataset of collect_demos.py."""
+        """One demo group -> (states [N, 137], chunks [N, 56] (policy space), done [N], length), checked."""
         missing = [k for k in ("actions", "obs") if k not in g]
         missing += [f"obs/{k}" for k in PROPRIO_KEYS if "obs" in g and k not in g["obs"]]
         need(not missing, f"{path}: {n} has no {', '.join(missing)}: not a dataset of collect_demos.py")
@@ -1313,17 +1307,11 @@ class ExpertDemos:
 
 
 class ChunkStarts:
-    """The replay rows one executed chunk adds, and the recipe's rewards for them.
-
-    per-chunk (lanes = 1): one row per env, the executed chunk s_t -> s_{t+T_a}. every-step (lanes = T_a, the
-    release's replay): a chunk from every simulator step t, in lane o = t mod T_a (replay column e T_a + o), so
-    each column is a sequence of non-overlapping chunks and the n-step target stays this project's. The chunk
-    starting at step T_a (c - 1) + o (o >= 1) spans executed chunks c - 1 and c: its row is written after chunk
-    c. An episode that ends at step T inside chunk c leaves the starts T_a c + o < T: their rows (done; the
-    actions after the last commanded one repeat it, as in a demo's last chunk) fill the lane's slot of the next
-    episode's first chunk, which has none of its own; a slot with no row is a hole. The recipe sees each lane
-    as an env of its own (lane v = e T_a + o) and fills its buffers from lane 0, the executed chunks.
-    """
+    """The replay rows one executed chunk adds, and the recipe's rewards for them (docs/DESIGN.md §2, "Chunk
+    starts"). per-chunk (lanes = 1): one row per env. every-step (lanes = T_a): lane o = t mod T_a (column
+    e T_a + o) holds the chunks starting at steps t; the row of a start inside chunk c - 1 is written after c;
+    an episode's final starts fill the lane's slot of the next episode's first chunk (none: a hole). The
+    recipe sees each lane as an env (v = e T_a + o) and fills its buffers from lane 0, the executed chunks."""
 
     def __init__(self, num_envs, lanes, state_dim):
         self.num_envs, self.lanes, e = num_envs, lanes, num_envs
@@ -1335,8 +1323,7 @@ class ChunkStarts:
         self.pending |= dict(r=np.zeros((e, lanes), np.float32), hole=np.ones((e, lanes), bool))
 
     def spread(self, obs, idx, values=True):
-        """Frames obs["rgb" / "proprio"] [N, ...] at lanes idx [N] of all E * T_a lanes (zeros elsewhere),
-        and the mask [E * T_a] with `values` there: the arguments of recipe.reset."""
+        """obs [N, ...] at lanes idx [N] of E * T_a (zeros elsewhere), mask [E * T_a]: recipe.reset's args."""
         n = self.num_envs * self.lanes
         wide = {k: np.zeros((n, *obs[k].shape[1:]), obs[k].dtype) for k in ("rgb", "proprio")}
         mask = np.zeros(n, bool)
@@ -1360,10 +1347,8 @@ class ChunkStarts:
         return np.concatenate([s, np.zeros_like(s[:, :1])], 1)  # [:, o - 1]: the state after step o
 
     def __call__(self, recipe, s, chunk, step_s, obs, terminated, truncated, steps):
-        """Rows of this chunk -> (s, a, r, done, hole) for ChunkReplay.add [E * lanes, ...], lane-0 rewards [E].
-
-        s [E, 137] and chunk [E, 56]: the executed chunk's start state and actions; step_s from step_states;
-        obs: the env's observation after the chunk (before any reset); steps [E]: actions executed."""
+        """s [E, 137], chunk [E, 56] executed, step_s (step_states), obs after it (before resets), steps [E]
+        -> (s, a, r, done, hole) [E * lanes, ...] for ChunkReplay.add, lane-0 rewards [E]."""
         r_sparse = terminated.astype(np.float32)  # success inside the chunk (episodes end at success)
         if self.lanes == 1:
             r = recipe(obs, r_sparse, terminated, truncated)
@@ -1930,10 +1915,8 @@ def stage_summary(fractions):
 
 
 def reward_landscape(writer, tag, step, curves, success):
-    """A recipe's reward along the first evaluation episode (the paper's reward-landscape figure).
-
-    curves: {label: values [T] at the episode's chunk-boundary frames}, drawn on one labelled axis; written
-    as `{tag}_{step}.png` (tag's "/" -> "_") in the run directory and logged as a TensorBoard image."""
+    """The paper's reward-landscape figure of the first evaluation episode: curves {label: values [T] at its
+    chunk-boundary frames}, written as `{tag}_{step}.png` ("/" -> "_") in the run directory and logged."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg  # here: every start of a script is faster
     from matplotlib.figure import Figure
 
@@ -1954,9 +1937,8 @@ def reward_landscape(writer, tag, step, curves, success):
 
 
 class EpisodeRecorder:
-    """on_step hook of run_episodes: the chunk-boundary frames (and video) of the first evaluation episode,
-    the stages every episode reached (the envs' info["stages"], {stage: held at some step so far}) and the
-    last `keep_last` chunk-boundary frames of every episode (the recipe's buffers may take them)."""
+    """on_step hook of run_episodes: the first episode's frames (and video), the stages every episode reached
+    and the last `keep_last` chunk-boundary frames of every episode (the recipe's buffers may take them)."""
 
     def __init__(self, first_seed, keep_last=0):
         self.first_seed, self.frames, self.video, self.done = first_seed, [], [], False
@@ -1989,9 +1971,8 @@ class EpisodeRecorder:
 
 # ---------------------------------------------------------------- checkpoints and logging
 def make_writer(args, run_name, purge_step=None):
-    """The run's TensorBoard writer (purge_step: a resumed run drops the events after its checkpoint) with the
-    hyperparameter table; with --track also a W&B run mirroring it (as CleanRL does), ended on close. A W&B
-    that does not start is one line."""
+    """The run's TensorBoard writer with the hyperparameter table; with --track also a W&B run mirroring it
+    (as CleanRL's), ended on close; purge_step: a resumed run drops the events after its checkpoint."""
     from torch.utils.tensorboard import SummaryWriter
 
     run = None
@@ -2024,16 +2005,13 @@ def finish_tracking(run, timeout=60.0):
     done.join(timeout)
     if done.is_alive():
         print(
-            f"--track: W&B still uploading after {timeout:.0f} s; its files stay in {run.dir}",
-            "(`wandb sync`)",
+            f"--track: W&B still uploading after {timeout:.0f} s; its files stay in {run.dir} (`wandb sync`)"
         )
 
 
 def finalize_args(args):
-    """Fill the defaults that depend on the task (TASK_DEFAULTS, then the recipe's DEFAULTS), after
-    --cpu-scale put its values into the fields left at their defaults; resolves --device.
-
-    Returns the settings that differ from the paper's for this task (printed and logged)."""
+    """--cpu-scale's values, then the task's defaults (fill_task_defaults); resolves --device. -> the settings
+    that differ from the paper's for this task (printed and logged)."""
     if args.cpu_scale:  # first: the task defaults below must not pre-empt CPU_SCALE's values
         for k, v in CPU_SCALE.items():
             if getattr(args, k) in (getattr(Args, k), None):  # flags given explicitly win
@@ -2053,8 +2031,7 @@ log_dir""".split()
 
 
 def fill_task_defaults(args):
-    """Every field still None gets its value from TASK_DEFAULTS or the recipe's DEFAULTS (in that order: a
-    recipe's rule may read a backbone value); returns args."""
+    """Fields still None from TASK_DEFAULTS, then the recipe's DEFAULTS (which may read the first) -> args."""
     for name, rule in {**TASK_DEFAULTS, **RewardRecipe.DEFAULTS}.items():
         if getattr(args, name) is None:
             setattr(args, name, rule(args) if callable(rule) else rule[1].get(args.task, rule[0]))
@@ -2095,21 +2072,16 @@ ARG_RANGES = (  # (flags, range) of every numeric flag of the backbone, checked 
 
 
 def check_args(args):
-    """Every setting of a run at the door, after finalize_args and before anything is loaded or built; the
-    recipe checks its own (RewardRecipe.check_args). Raises one ArgumentError listing every bad flag."""
+    """Every flag at the door, the recipe's too, before anything is built: one ArgumentError lists the bad."""
     problems = [p for names, rule in ARG_RANGES for p in check_range(args, names.split(), **rule)]
     if not problems and args.num_target_samples > args.num_candidates:
-        problems.append(
-            f"--num-target-samples {args.num_target_samples}: at most --num-candidates "
-            f"({args.num_candidates}), the distinct cached noises per state"
-        )
+        most = f"at most --num-candidates ({args.num_candidates}), the distinct cached noises per state"
+        problems.append(f"--num-target-samples {args.num_target_samples}: {most}")
     if args.chunk_starts not in CHUNK_STARTS:
         problems.append(f"--chunk-starts {args.chunk_starts}: choose from {', '.join(CHUNK_STARTS)}")
     elif args.chunk_starts == "every-step" and args.base_action_cache:
-        problems.append(
-            "--chunk-starts every-step draws fresh noises (a cache would hold K base chunks per step): "
-            "add --no-base-action-cache, or use --chunk-starts per-chunk"
-        )
+        why = "draws fresh noises (a cache would hold K base chunks per step): add --no-base-action-cache"
+        problems.append(f"--chunk-starts every-step {why}, or use --chunk-starts per-chunk")
     problems += RewardRecipe.check_args(args)
     if problems:
         raise ArgumentError("; ".join(problems))
@@ -2141,14 +2113,12 @@ def resumed_args(args, ckpt):
     for name in Args.__dataclass_fields__:
         given, default = getattr(args, name), getattr(Args, name)
         if name not in free and given != default and given != getattr(run, name):
-            raise ArgumentError(
-                f"{args.resume} is a run with {flag(name)} {getattr(run, name)}, not {given}: a resumed run "
-                f"keeps its settings (drop {flag(name)}, or start a new run without --resume)"
-            )
+            opt, was = flag(name), getattr(run, name)
+            keeps = f"{args.resume} is a run with {opt} {was}, not {given}: a resumed run keeps its settings"
+            raise ArgumentError(f"{keeps} (drop {opt}, or start a new run without --resume)")
     if args.total_iterations is not None and args.total_iterations < ckpt["iteration"]:
-        raise ArgumentError(
-            f"--total-iterations {args.total_iterations}: {args.resume} is at iteration {ckpt['iteration']} already"
-        )
+        at = f"{args.resume} is at iteration {ckpt['iteration']} already"
+        raise ArgumentError(f"--total-iterations {args.total_iterations}: {at}")
     run.total_iterations = args.total_iterations or run.total_iterations
     run.resume, run.output = args.resume, args.output or args.resume  # it continues in its own checkpoint
     run.device, run.compile, run.threads = args.device, args.compile, args.threads
@@ -2162,18 +2132,16 @@ def read_checkpoint(path, what, hint=""):
     try:
         ckpt = torch.load(path, map_location="cpu", weights_only=False)
     except Exception as e:  # truncated, empty or not a torch file at all
-        raise CheckpointError(
-            f"{path} is not a readable checkpoint (truncated or another file?): {type(e).__name__}"
-        ) from None
+        why = f"is not a readable checkpoint (truncated or another file?): {type(e).__name__}"
+        raise CheckpointError(f"{path} {why}") from None
     if not isinstance(ckpt, dict) or "meta" not in ckpt:
         raise CheckpointError(f"{path} is not a checkpoint of this project (it has no meta)")
     return ckpt
 
 
 def print_row(it, env_steps, sps, timers, stats, extra, total=None):
-    """One log line; with a shaping recipe it carries the gate: mean |shaping summed over an episode| (the
-    recipe's `reward/episode_shaping_abs`) over mean |Q| of the last batch (near 0 the shaping cannot matter).
-    ETA: the remaining iterations at this run's mean env steps per iteration and its current SPS."""
+    """One log line; with a shaping recipe the gate: mean |episode shaping| (`reward/episode_shaping_abs`)
+    over the last batch's mean |Q| (near 0 the shaping cannot matter). ETA at this run's steps/iter and SPS."""
     eta = (total - it) * env_steps / max(1, it) / sps if total and sps > 0 else math.inf
     done = f" / {total} | ETA {duration(eta)}" if total else ""
     learner = "no update yet (the replay holds less than one batch)"
@@ -2189,8 +2157,7 @@ def print_row(it, env_steps, sps, timers, stats, extra, total=None):
 
 
 def prepare_prerequisites(args):
-    """A missing default dataset or base policy is made first, by bc_pretrain.prepare (the tool that makes
-    them); --no-prepare turns this off, a resumed run never prepares."""
+    """A missing default dataset or base policy is made first (bc_pretrain.prepare); not with --no-prepare."""
     if not args.prepare or args.resume:
         return
     try:
@@ -2207,8 +2174,7 @@ LAST_CHECKPOINT = {}  # {"path": the checkpoint this process last wrote or resum
 
 
 def eval_policy(base, learner, num_candidates, gen, use_base=False):
-    """The evaluation policy s [B, 137] -> chunks [B, 56]: the finetuned one (max_q_min over num_candidates
-    fresh noises of `gen`), or the base policy alone; gen is its own (the training RNG stays untouched)."""
+    """s [B, 137] -> chunks [B, 56]: max_q_min over fresh noises of its own `gen`, or the base policy alone."""
 
     def policy_fn(s):
         if use_base:
@@ -2221,9 +2187,8 @@ def eval_policy(base, learner, num_candidates, gen, use_base=False):
 
 
 class Run:
-    """One training run: what it learns from (base policy, expert replay, recipe), what it learns (Learner),
-    its online replay and counters, and the loop's steps as methods. Everything a checkpoint holds is read
-    before the envs exist (`envs` is set by train, which closes them on every way out)."""
+    """One training run: base policy, expert replay, recipe, Learner, online replay, counters, the loop's
+    steps. A checkpoint is read before the envs exist (`envs`: set by train, which closes them)."""
 
     def __init__(self, args, resume, departures):
         self.args, self.envs = args, None
@@ -2242,10 +2207,11 @@ class Run:
         self.expert = ExpertDemos(dataset, args.task, demos, self.base, self.render, self.lanes)
         n_exp = int(round(args.expert_share_start * args.batch_size))
         if self.expert.num_chunks < max(1, n_exp):
-            raise DatasetError(
-                f"{dataset}: {self.expert.num_chunks} expert chunks from {len(self.expert.names)} demos, fewer "
-                f"than the {n_exp} expert rows of one batch: use more demos (--num-demos) or a smaller --batch-size"
+            few = (
+                f"{self.expert.num_chunks} expert chunks from {len(self.expert.names)} demos, fewer than the"
             )
+            fix = "use more demos (--num-demos) or a smaller --batch-size"
+            raise DatasetError(f"{dataset}: {few} {n_exp} expert rows of one batch: {fix}")
         self.k_cache = args.num_candidates if args.base_action_cache else 0
         if self.k_cache:
             self.expert.fill_cache(self.base, self.k_cache, args.seed)
@@ -2309,8 +2275,7 @@ class Run:
         LAST_CHECKPOINT["path"] = str(self.args.resume)
 
     def save(self):
-        """The rows added since the last save as a segment file, then the checkpoint that lists them (a crash
-        in between loses nothing), then the segments no checkpoint lists any more are removed."""
+        """New rows as a segment file, then the checkpoint listing them (a crash between loses nothing), prune."""
         self.segments = self.replay.write_segment(self.replay_dir, self.segments)
         replay = dict(dir=self.replay_dir.name, segments=self.segments, total=self.replay.total)
         snapshot = dict(meta=self.meta, replay=dict(replay, capacity=self.replay.capacity))
@@ -2335,8 +2300,7 @@ class Run:
             self.evaluate(use_base=True)  # the base policy once, on the same seeds
 
     def evaluate(self, use_base=False):
-        """Evaluation episodes of the finetuned policy (max_q_min), or of the base policy alone: logged,
-        printed, shown to the recipe (its buffers may take them) -> success rate."""
+        """Evaluate the finetuned (or base) policy: logged, printed, shown to the recipe -> success rate."""
         args, writer, env_steps = self.args, self.writer, self.env_steps
         recorder = EpisodeRecorder(args.seed + 10000, self.recipe.eval_frames)
         egen = torch.Generator().manual_seed(args.seed + self.iteration)  # own noises: training RNG untouched
@@ -2372,8 +2336,7 @@ class Run:
         return out
 
     def iterate(self):
-        """One iteration: act (one chunk per env), update (while the envs step, with --overlap-env), store
-        the chunk transitions with the recipe's rewards, reset ended episodes -> (stats, share)."""
+        """Act one chunk per env, update (while the envs step), store the rows, reset ended episodes."""
         args, base, envs, clock, it = self.args, self.base, self.envs, self.clock, self.iteration
         share = expert_share(it, args.expert_share_start, args.expert_share_end, args.expert_share_iterations)
         clock()
@@ -2501,8 +2464,7 @@ def evaluate_checkpoint(args):
 
 
 def parse_args(argv=None):
-    """tyro.cli(Args), with tyro's boxed parse error (a flag that does not parse, an unknown flag) turned
-    into the one `error: ...` line of every other bad input, exit status 2 as tyro's; --help unchanged."""
+    """tyro.cli(Args), tyro's boxed parse error turned into one `error: ...` line (exit status 2)."""
     captured = io.StringIO()
     try:
         with contextlib.redirect_stderr(captured):
