@@ -2037,17 +2037,23 @@ def sample_batch(online_replay, expert_replay, share, args, rng):
 
 
 # ---------------------------------------------------------------- evaluation
-def evaluate(policy_fn, base, task, episodes, seed, num_envs, render, on_step=None):
-    """Episodes on fixed seeds seed + 10000 + i; policy_fn(s [B, 137]) -> chunks [B, 56]. -> results."""
+def evaluate(args, base, learner, render, gen, num_candidates, keep_last=0, use_base=False):
+    """Episodes on seeds seed + 10000 + i: max_q_min over num_candidates fresh noises of its own `gen` (the
+    training RNG stays untouched), or the base policy alone -> (results, EpisodeRecorder)."""
+    episodes, first = args.eval_episodes, args.seed + 10000
     kwargs = {k: render.get(k) for k in ("cameras", "image_size", "fast_render", "video_camera")}
     kwargs |= dict(chunk=CHUNK, policy_env=base.env_side(), track_stages=True)
-    envs = make_vector_env(task, seed + 10000, min(num_envs, episodes), **kwargs)
-    start, bar = time.time(), Progress(episodes, "episodes")
+    envs = make_vector_env(args.task, first, min(args.num_eval_envs, episodes), **kwargs)
+    start, bar, recorder = time.time(), Progress(episodes, "episodes"), EpisodeRecorder(first, keep_last)
 
+    @torch.no_grad()
     def act_fn(obs):
-        with torch.no_grad():
-            s = base.features(obs["rgb"], obs["proprio"])
-        return policy_fn(s).reshape(-1, CHUNK, ACTION_DIM).cpu().numpy()
+        s = base.features(obs["rgb"], obs["proprio"])
+        if use_base:
+            z = torch.randn((len(s), CHUNK, ACTION_DIM), generator=gen).to(base.device)
+            return base.sample(s, z).cpu().numpy()
+        z = torch.randn((len(s), num_candidates, NOISE_DIM), generator=gen).to(base.device)
+        return act(base, learner.actor, learner.critics, s, z)[0].reshape(-1, CHUNK, ACTION_DIM).cpu().numpy()
 
     def progress(results):
         n, rate = len(results), success_rate(results)
@@ -2055,7 +2061,7 @@ def evaluate(policy_fn, base, task, episodes, seed, num_envs, render, on_step=No
             bar.update(n, f"  eval {n}/{episodes} success {rate:.2f} | {time.time() - start:.0f} s")
 
     try:
-        return run_episodes(envs, act_fn, [seed + 10000 + i for i in range(episodes)], progress, on_step)
+        return run_episodes(envs, act_fn, [first + i for i in range(episodes)], progress, recorder), recorder
     finally:
         bar.close()
         envs.close(timeout=CLOSE_TIMEOUT)
@@ -2330,19 +2336,6 @@ def prepare_prerequisites(args):
 LAST_CHECKPOINT = {}  # {"path": the checkpoint this process last wrote or resumed}: what Ctrl-C can point at
 
 
-def eval_policy(base, learner, num_candidates, gen, use_base=False):
-    """s [B, 137] -> chunks [B, 56]: max_q_min over fresh noises of its own `gen`, or the base policy alone."""
-
-    def policy_fn(s):
-        if use_base:
-            z = torch.randn((len(s), CHUNK, ACTION_DIM), generator=gen)
-            return base.sample(s, z.to(base.device)).reshape(len(s), -1)
-        z = torch.randn((len(s), num_candidates, NOISE_DIM), generator=gen).to(base.device)
-        return act(base, learner.actor, learner.critics, s, z)[0]
-
-    return policy_fn
-
-
 class Run:
     """One training run: base policy, expert replay, recipe, Learner, online replay, counters, the loop's
     steps. A checkpoint is read before the envs exist (`envs`: set by train, which closes them)."""
@@ -2459,12 +2452,10 @@ class Run:
     def evaluate(self, use_base=False):
         """Evaluate the finetuned (or base) policy: logged, printed, shown to the recipe -> success rate."""
         args, writer, env_steps = self.args, self.writer, self.env_steps
-        recorder = EpisodeRecorder(args.seed + 10000, self.recipe.eval_frames)
         egen = torch.Generator().manual_seed(args.seed + self.iteration)  # own noises: training RNG untouched
-        policy_fn = eval_policy(self.base, self.learner, args.num_candidates, egen, use_base)
         render = dict(self.render, video_camera=self.render["cameras"][0] if args.capture_video else None)
-        episodes = (args.eval_episodes, args.seed, args.num_eval_envs, render, recorder)
-        results = evaluate(policy_fn, self.base, args.task, *episodes)
+        policy = (self.base, self.learner, render, egen, args.num_candidates, self.recipe.eval_frames)
+        results, recorder = evaluate(args, *policy, use_base=use_base)
         rate, stages = success_rate(results), recorder.stage_fractions()
         writer.add_scalar("charts/base_success_rate" if use_base else "charts/success_rate", rate, env_steps)
         for name, fraction in stages.items():  # partial progress: report.py --metric NAME reads these
@@ -2611,10 +2602,8 @@ def evaluate_checkpoint(args):
     base, _ = load_base_policy(run_args.base_policy, task=args.task, device=device)
     learner = Learner(run_args, base.state_dim)
     learner.load_state_dict(ckpt["learner"])
-    policy_fn = eval_policy(base, learner, run_args.num_candidates, torch.Generator().manual_seed(args.seed))
-    recorder = EpisodeRecorder(args.seed + 10000)
-    episodes = (args.eval_episodes, args.seed, args.num_eval_envs, ckpt["meta"]["render"], recorder)
-    results = evaluate(policy_fn, base, args.task, *episodes)
+    gen = torch.Generator().manual_seed(args.seed)
+    results, recorder = evaluate(args, base, learner, ckpt["meta"]["render"], gen, run_args.num_candidates)
     rate, stages = success_rate(results), stage_summary(recorder.stage_fractions())
     print(f"success rate: {rate:.2f} ({sum(r[1] for r in results)}/{len(results)}){stages}", flush=True)
     return rate
