@@ -516,9 +516,8 @@ def setup_torch(device, threads=0):
 
 
 def keep_freed_memory():
-    """glibc keeps freed memory (-> True if accepted): up to 32 MiB from the heap, trimmed above 1 GiB free.
-    Else every gradient step page-faults its activations in again (benchmarks/update_cost.py --cpu-scale:
-    55,000-80,000 minor faults/s -> 600-12,000, the step 4-12 % faster on the 2-core machine)."""
+    """glibc keeps freed memory (-> True if accepted), else every gradient step page-faults its activations in
+    again (benchmarks/update_cost.py --cpu-scale: 55,000-80,000 faults/s -> 600-12,000, 4-12 % faster)."""
     import ctypes
 
     try:
@@ -698,10 +697,9 @@ def cosine_alpha_bar(steps, s=0.008):
 
 
 class BasePolicy(nn.Module):
-    """pi_b(s, z): images + proprio -> 137-D state s; (s, initial noise chunk z) -> action chunk. cfg: policy
-    ('diffusion' | 'flow'), cameras, image_size, crop, dropout, resnet_width, unet_base, ddpm_steps,
-    ddim_steps, denoised_clip, flow_steps, camera_overrides. Buffers: the release's float64 min-max
-    normaliser; actions live in the normalised space (the env maps them back), the residual actor's too."""
+    """pi_b(s, z): images + proprio -> 137-D state s; (s, noise chunk z) -> action chunk. cfg: policy, cameras,
+    image_size, crop, dropout, resnet_width, unet_base, ddpm/ddim/flow_steps, denoised_clip, camera_overrides.
+    Buffers: the release's float64 min-max normaliser (actions live in the normalised space: env_side())."""
 
     def __init__(self, cfg):
         super().__init__()

@@ -193,8 +193,7 @@ CPU_SCALE = dict(  # what --cpu-scale changes, each printed and logged as a depa
 )  # fmt: skip
 
 TASK_DEFAULTS = {
-    # field: (paper value, {task: paper value where it differs}), for the fields Args leaves at None; read
-    # by finalize_args only (appendix table "DICE-RL finetuning hyperparameters": tool_hang differs)
+    # field: (paper value, {task: its value where it differs}) of the appendix's DICE-RL table, for Args' None
     "total_iterations": (30_000, {}),
     "policy": ("diffusion", {"tool_hang": "flow"}),
     "updates_per_iteration": (20, {"tool_hang": 10}),
@@ -578,9 +577,8 @@ def setup_torch(device, threads=0):
 
 
 def keep_freed_memory():
-    """glibc keeps freed memory (-> True if accepted): up to 32 MiB from the heap, trimmed above 1 GiB free.
-    Else every gradient step page-faults its activations in again (benchmarks/update_cost.py --cpu-scale:
-    55,000-80,000 minor faults/s -> 600-12,000, the step 4-12 % faster on the 2-core machine)."""
+    """glibc keeps freed memory (-> True if accepted), else every gradient step page-faults its activations in
+    again (benchmarks/update_cost.py --cpu-scale: 55,000-80,000 faults/s -> 600-12,000, 4-12 % faster)."""
     import ctypes
 
     try:
@@ -760,10 +758,9 @@ def cosine_alpha_bar(steps, s=0.008):
 
 
 class BasePolicy(nn.Module):
-    """pi_b(s, z): images + proprio -> 137-D state s; (s, initial noise chunk z) -> action chunk. cfg: policy
-    ('diffusion' | 'flow'), cameras, image_size, crop, dropout, resnet_width, unet_base, ddpm_steps,
-    ddim_steps, denoised_clip, flow_steps, camera_overrides. Buffers: the release's float64 min-max
-    normaliser; actions live in the normalised space (the env maps them back), the residual actor's too."""
+    """pi_b(s, z): images + proprio -> 137-D state s; (s, noise chunk z) -> action chunk. cfg: policy, cameras,
+    image_size, crop, dropout, resnet_width, unet_base, ddpm/ddim/flow_steps, denoised_clip, camera_overrides.
+    Buffers: the release's float64 min-max normaliser (actions live in the normalised space: env_side())."""
 
     def __init__(self, cfg):
         super().__init__()
@@ -910,8 +907,7 @@ def save_atomic(obj, path):
 
 
 # ==== DICE-RL ====
-# The DICE-RL backbone (actor, critics, acting, replay, schedules) that every RL script and real_yam.py
-# carry byte-identically (tests/test_shared_blocks.py).
+# The DICE-RL backbone (actor, critics, acting, replay, schedules) of every RL script and real_yam.py.
 # ---------------------------------------------------------------- actor and critics (paper Table "DICE-RL")
 NOISE_DIM = CHUNK * ACTION_DIM  # z and action chunks are flattened to 56 numbers
 
@@ -1001,11 +997,9 @@ def act(base, actor, critics, s, z, random_z=False):
 
 
 # ---------------------------------------------------------------- counter-based noises
-# The replay does not store the K noises of a chunk: noise k of the chunk with id n is a pure function of
-# (seed, n, k), Philox4x32-10 (Salmon et al. 2011) on the counter (block, n_lo, n_hi, 0), block = 14 k + j
-# for the 14 blocks of 4 words that Box-Muller turns into 56 normals. Integer arithmetic is exact on every
-# device and the Box-Muller step runs in float64 before rounding to float32, so the noises regenerated for
-# an update are the ones the chunk was acted with (tests: Random123's known answers, the round trip).
+# The replay does not store a chunk's K noises: noise k of chunk id n is Philox4x32-10 (Salmon et al. 2011)
+# of (seed, n, k) on the counter (14 k + j, n_lo, n_hi, 0), j < 14 blocks of 4 words -> 56 Box-Muller normals
+# in float64: exact on every device, so an update regenerates the noises the chunk was acted with.
 PHILOX_M, PHILOX_W, MASK32 = (0xD2511F53, 0xCD9E8D57), (0x9E3779B9, 0xBB67AE85), 0xFFFFFFFF
 EXPERT_NOISE_IDS = 1 << 40  # demo chunk i has noise id 2^40 + i; online chunks count up from 0
 
@@ -2229,10 +2223,9 @@ def critic_loss(critics, target, actor, batch, z_next, base_next):
 
 
 def actor_loss(actor, critics, batch, z, base_a, online, bc_weight):
-    """L = L_Q + beta * L_BC, weighed as both releases' `actor_loss` (distill_residual_rl.py): L_Q = -(1/B)
-    sum_rows online * mean_k min_i Q_i(s, A_k) / mean|Q| over the online rows (detached), a mean over the
-    whole batch, so the online fraction scales it; L_BC = mu(s, z_k)^2 averaged per element (the 8 x 7
-    chunk), over k and every row. z, base_a [B, K, 56]; online [B] bool -> (loss, L_Q, L_BC)."""
+    """L = L_Q + beta * L_BC as both releases' `actor_loss` (distill_residual_rl.py): L_Q = -(1/B) sum_rows
+    online * mean_k min_i Q_i(s, A_k) / mean|Q| of the online rows (detached); L_BC = mean of mu(s, z_k)^2
+    per element. z, base_a [B, K, 56]; online [B] bool -> (loss, L_Q, L_BC)."""
     cand, mu = candidate_chunks(actor, batch["s"], z, base_a)
     q = critics(batch["s"][:, None].expand(-1, z.shape[1], -1), cand).min(0).values  # [B, K]
     w = online.to(q.dtype)[:, None].expand_as(q)  # masked sums: boolean indexing would wait for the GPU
@@ -2588,7 +2581,7 @@ def read_checkpoint(path, what, hint=""):
 
 def print_row(it, env_steps, sps, timers, stats, extra, total=None):
     """One log line; with a shaping recipe the gate: mean |episode shaping| (`reward/episode_shaping_abs`)
-    over the last batch's mean |Q| (near 0 the shaping cannot matter). ETA at this run's steps/iter and SPS."""
+    over the last batch's mean |Q| (near 0 the shaping cannot matter). ETA at this run's steps/iter, SPS."""
     eta = (total - it) * env_steps / max(1, it) / sps if total and sps > 0 else math.inf
     done = f" / {total} | ETA {duration(eta)}" if total else ""
     learner = "no update yet (the replay holds less than one batch)"
@@ -2709,7 +2702,7 @@ class Run:
         LAST_CHECKPOINT["path"] = str(self.args.resume)
 
     def save(self):
-        """New rows as a segment file, then the checkpoint listing them (a crash between loses nothing), prune."""
+        """New rows as a segment file, then the checkpoint listing them (a crash between loses nothing)."""
         self.segments = self.replay.write_segment(self.replay_dir, self.segments)
         replay = dict(dir=self.replay_dir.name, segments=self.segments, total=self.replay.total)
         snapshot = dict(meta=self.meta, replay=dict(replay, capacity=self.replay.capacity))
