@@ -734,10 +734,6 @@ class BasePolicy(nn.Module):
         lo, hi = self.action_min.to(a.device), self.action_max.to(a.device)
         return (2 * (a.double() - lo) / (hi - lo + 1e-6) - 1).to(a.dtype)
 
-    def policy_actions(self, a):
-        """Dataset actions numpy [..., 7] -> the same in the policy's action space (numpy float32)."""
-        return self.normalize_actions(torch.as_tensor(np.asarray(a, np.float32))).numpy()
-
     def env_side(self):
         """RobosuiteEnv's policy_env: actions de-normalised as (a + 1) / 2 (max - min) + min; the cameras."""
         lo, hi, cams = self.action_min.tolist(), self.action_max.tolist(), self.cfg.get("camera_overrides")

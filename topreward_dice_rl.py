@@ -786,10 +786,6 @@ class BasePolicy(nn.Module):
         lo, hi = self.action_min.to(a.device), self.action_max.to(a.device)
         return (2 * (a.double() - lo) / (hi - lo + 1e-6) - 1).to(a.dtype)
 
-    def policy_actions(self, a):
-        """Dataset actions numpy [..., 7] -> the same in the policy's action space (numpy float32)."""
-        return self.normalize_actions(torch.as_tensor(np.asarray(a, np.float32))).numpy()
-
     def env_side(self):
         """RobosuiteEnv's policy_env: actions de-normalised as (a + 1) / 2 (max - min) + min; the cameras."""
         lo, hi, cams = self.action_min.tolist(), self.action_max.tolist(), self.cfg.get("camera_overrides")
@@ -1245,7 +1241,7 @@ class ExpertDemos:
         px = render["image_size"]
         need(rgb.shape[2] == px, f"{path} has {rgb.shape[2]} px images, the base policy {px} px")
         proprio = np.concatenate([np.array(g["obs"][k][starts], np.float32) for k in PROPRIO_KEYS], 1)
-        chunks = base.policy_actions(actions[idx]).reshape(len(starts), NOISE_DIM)  # the policy's space
+        chunks = base.normalize_actions(torch.from_numpy(actions[idx])).numpy().reshape(-1, NOISE_DIM)
         with torch.no_grad():
             s = [base.features(rgb[i : i + 64], proprio[i : i + 64]).cpu() for i in range(0, len(rgb), 64)]
         done = starts + CHUNK >= len(actions)  # the chunk holds the demo's last (success) step
@@ -2127,9 +2123,8 @@ def finish_tracking(run, timeout=60.0):
     done.start()
     done.join(timeout)
     if done.is_alive():
-        print(
-            f"--track: W&B still uploading after {timeout:.0f} s; its files stay in {run.dir} (`wandb sync`)"
-        )
+        stay = f"its files stay in {run.dir} (`wandb sync`)"
+        print(f"--track: W&B still uploading after {timeout:.0f} s; {stay}")
 
 
 def finalize_args(args):
@@ -2317,11 +2312,9 @@ class Run:
         self.expert = ExpertDemos(dataset, args.task, demos, self.base, self.render, self.lanes)
         n_exp = int(round(args.expert_share_start * args.batch_size))
         if self.expert.num_chunks < max(1, n_exp):
-            few = (
-                f"{self.expert.num_chunks} expert chunks from {len(self.expert.names)} demos, fewer than the"
-            )
+            have = f"{self.expert.num_chunks} expert chunks from {len(self.expert.names)} demos"
             fix = "use more demos (--num-demos) or a smaller --batch-size"
-            raise DatasetError(f"{dataset}: {few} {n_exp} expert rows of one batch: {fix}")
+            raise DatasetError(f"{dataset}: {have}, fewer than the {n_exp} expert rows of one batch: {fix}")
         self.k_cache = args.num_candidates if args.base_action_cache else 0
         if self.k_cache:
             self.expert.fill_cache(self.base, self.k_cache, args.seed)
@@ -2598,9 +2591,7 @@ if __name__ == "__main__":
         # (SystemError: the interrupt landed inside the simulator's compiled code, an in-process env)
         if isinstance(e, SystemError) and not isinstance(e.__cause__ or e.__context__, KeyboardInterrupt):
             raise
-        path = LAST_CHECKPOINT.get("path")
+        path, first = LAST_CHECKPOINT.get("path"), "interrupted before the run's first checkpoint"
         if path is None:
-            sys.exit(
-                "interrupted before the run's first checkpoint: nothing to resume; run the command again"
-            )
+            sys.exit(f"{first}: nothing to resume; run the command again")
         sys.exit(f"interrupted: the run stopped; its last checkpoint resumes it (--resume {path})")
