@@ -834,7 +834,6 @@ def write_atomic(path, write):
 
 
 def save_atomic(obj, path):
-    """torch.save through write_atomic."""
     write_atomic(path, lambda f: torch.save(obj, f))
 
 

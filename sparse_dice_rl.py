@@ -20,10 +20,8 @@ Departures, all deliberate (docs/DESIGN.md has the reasons and the measurements)
 - The residual actor's output layer starts at zero, so finetuning starts exactly at the base policy.
 - Critic and actor each have their own cosine schedule, counted in their own updates.
 - `--total-iterations` (default 30,000, ~1.9M env steps with 8 envs) is ours; the paper gives curves only.
-- Training episodes draw their reset seeds from the run's generator; evaluation uses seed + 10000 + i.
 - `--overlap-env` (default): the envs simulate while the learner updates (one chunk stale); off: sequential.
-- The replay is checkpointed as append-only segment files; a resumed run continues its own run, bit-exactly.
-- `--device auto|cpu|cuda[:N]`, TF32 on CUDA, `--compile`.
+- The replay is checkpointed as append-only segment files: a resumed run continues bit-exactly, on any device.
 """
 
 import contextlib
@@ -853,7 +851,6 @@ def write_atomic(path, write):
 
 
 def save_atomic(obj, path):
-    """torch.save through write_atomic."""
     write_atomic(path, lambda f: torch.save(obj, f))
 
 
@@ -1133,7 +1130,6 @@ class DatasetError(ValueError):
 
 
 def need(ok, message):
-    """The one-line DatasetError `message` unless ok."""
     if not ok:
         raise DatasetError(message)
 
@@ -1874,8 +1870,7 @@ class Run:
             self.timers[phase] += now - self.last
         self.last = now
 
-    def restore(self, resume):
-        """The state of a checkpoint's run (what `save` wrote)."""
+    def restore(self, resume):  # what `save` wrote
         self.learner.load_state_dict(resume["learner"])
         state = resume["replay"]
         loaded_dir = Path(self.args.resume).parent / state["dir"]
@@ -2008,7 +2003,6 @@ class Run:
         return stats, share
 
     def log(self, stats, share, sps):
-        """The log line and the TensorBoard scalars of this iteration."""
         stats = {k: float(v) for k, v in stats.items()}  # the one wait for the GPU per log line
         success = float(np.mean(self.recent)) if self.recent else 0.0
         extra = f"train success {success:.2f} ({len(self.recent)} eps) | expert share {share:.2f}"

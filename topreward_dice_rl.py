@@ -886,7 +886,6 @@ def write_atomic(path, write):
 
 
 def save_atomic(obj, path):
-    """torch.save through write_atomic."""
     write_atomic(path, lambda f: torch.save(obj, f))
 
 
@@ -1166,7 +1165,6 @@ class DatasetError(ValueError):
 
 
 def need(ok, message):
-    """The one-line DatasetError `message` unless ok."""
     if not ok:
         raise DatasetError(message)
 
@@ -2359,8 +2357,7 @@ class Run:
             self.timers[phase] += now - self.last
         self.last = now
 
-    def restore(self, resume):
-        """The state of a checkpoint's run (what `save` wrote)."""
+    def restore(self, resume):  # what `save` wrote
         self.learner.load_state_dict(resume["learner"])
         state = resume["replay"]
         loaded_dir = Path(self.args.resume).parent / state["dir"]
@@ -2493,7 +2490,6 @@ class Run:
         return stats, share
 
     def log(self, stats, share, sps):
-        """The log line and the TensorBoard scalars of this iteration."""
         stats = {k: float(v) for k, v in stats.items()}  # the one wait for the GPU per log line
         success = float(np.mean(self.recent)) if self.recent else 0.0
         extra = f"train success {success:.2f} ({len(self.recent)} eps) | expert share {share:.2f}"
