@@ -588,11 +588,10 @@ def keep_freed_memory():
     return bool(libc.mallopt(-3, 32 << 20)) and bool(libc.mallopt(-1, 1 << 30))  # M_MMAP_, M_TRIM_THRESHOLD
 
 
-# The network is the HiRE release's (paper Table "Policy architecture"; stack_three, three_piece_assembly,
-# threading: diffusion; tool_hang: flow matching). Module names are the release's own, so a release state
-# dict (without its `network.` prefix) loads strictly (344 entries, 25,932,423 parameters at 84 px crops,
-# bc_pretrain.py --import-release), and every operation keeps the release's order, so float32 outputs are
-# the release's. `resnet_width` and `unet_base` (64 and 128 in the release) shrink it at --cpu-scale.
+# The network is the HiRE release's (tool_hang: flow matching, the others diffusion), its module names and its
+# order of operations: a release state dict (without `network.`) loads strictly (344 entries, 25,932,423
+# parameters at 84 px crops; bc_pretrain.py --import-release) and float32 outputs are the release's.
+# `resnet_width` and `unet_base` (64 and 128 in the release) shrink it at --cpu-scale.
 class BasicBlock(nn.Module):
     """torchvision's ResNet basic block, its names: [B, c_in, H, W] -> [B, c_out, H / stride, W / stride]."""
 
@@ -758,7 +757,7 @@ def cosine_alpha_bar(steps, s=0.008):
 
 
 class BasePolicy(nn.Module):
-    """pi_b(s, z): images + proprio -> 137-D state s; (s, noise chunk z) -> action chunk. cfg: policy, cameras,
+    """pi_b(s, z): images, proprio -> 137-D state s; (s, noise chunk z) -> action chunk; cfg: policy, cameras,
     image_size, crop, dropout, resnet_width, unet_base, ddpm/ddim/flow_steps, denoised_clip, camera_overrides.
     Buffers: the release's float64 min-max normaliser (actions live in the normalised space: env_side())."""
 
