@@ -74,72 +74,48 @@ import tyro
 
 @dataclass
 class Args:
-    task: str = "stack_three"
-    """task id (TASKS)"""
+    task: str = "stack_three"  # task id (TASKS)
     seed: int = 1
     """seed of the run (networks, noises, training episodes); evaluation seeds are seed + 10000 + i"""
     exp_name: str = os.path.basename(__file__)[: -len(".py")]
     """name of this experiment (run directory runs/{task}__{exp_name}__{seed}__{time})"""
-    track: bool = False
-    """also log to Weights & Biases (if installed)"""
-    wandb_project_name: Annotated[str, tyro.conf.arg(aliases=["--wandb-project"])] = "hire"
-    """W&B project"""
+    track: bool = False  # also log to Weights & Biases (if installed)
+    wandb_project_name: Annotated[str, tyro.conf.arg(aliases=["--wandb-project"])] = "hire"  # W&B project
     wandb_mode: Optional[Literal["online", "offline", "disabled"]] = None
     """W&B mode with --track (default: $WANDB_MODE, else online; offline runs sync later with `wandb sync`)"""
     base_policy: Optional[str] = None
     """frozen base policy from bc_pretrain.py (default: checkpoints/{task}_{policy}_bc.pt)"""
     policy: Optional[Literal["diffusion", "flow"]] = None
     """base policy type, for the default path (default: flow for tool_hang, else diffusion)"""
-    dataset: Optional[str] = None
-    """demonstrations for the expert replay (default: the base policy's dataset)"""
-    num_demos: Optional[int] = None
-    """use the first N training demos (default: the base policy's demo count)"""
+    dataset: Optional[str] = None  # demonstrations for the expert replay (default: the base policy's dataset)
+    num_demos: Optional[int] = None  # use the first N training demos (default: the base policy's demo count)
     total_iterations: Optional[int] = None
     """iterations: one chunk in every env, then the gradient steps (default: 30,000; resumed: the run's)"""
-    num_envs: int = 8
-    """parallel training envs (spawned worker processes)"""
-    num_eval_envs: int = 8
-    """parallel evaluation envs (their own workers)"""
-    gamma: float = 0.99
-    """discount per chunk"""
-    n_step: int = 5
-    """n-step returns over n non-overlapping chunks"""
-    tau: float = 0.01
-    """Polyak rate of the target critic"""
-    num_critics: int = 10
-    """critic ensemble size"""
+    num_envs: int = 8  # parallel training envs (spawned worker processes)
+    num_eval_envs: int = 8  # parallel evaluation envs (their own workers)
+    gamma: float = 0.99  # discount per chunk
+    n_step: int = 5  # n-step returns over n non-overlapping chunks
+    tau: float = 0.01  # Polyak rate of the target critic
+    num_critics: int = 10  # critic ensemble size
     num_candidates: int = 16
     """candidate chunks scored per state (max_q_min selection) and noises per state in the actor loss"""
-    num_target_samples: int = 4
-    """next-state chunks averaged in the critic target"""
-    random_z_iterations: int = 3000
-    """iterations at the start that act with one random z instead of max_q_min"""
+    num_target_samples: int = 4  # next-state chunks averaged in the critic target
+    random_z_iterations: int = 3000  # iterations at the start that act with one random z instead of max_q_min
     updates_per_iteration: Optional[int] = None
     """gradient steps per iteration (default: 10 for tool_hang, else 20)"""
-    batch_size: int = 256
-    """transitions per gradient step"""
-    actor_every: int = 2
-    """actor and target updates every N critic updates (the paper's 1:2)"""
-    lr: float = 1e-4
-    """Adam learning rate (actor and critic)"""
-    min_lr: float = 1e-6
-    """learning rate at the end of each cosine cycle"""
-    weight_decay: float = 1e-5
-    """Adam weight decay"""
-    lr_warmup: int = 10
-    """linear warm-up updates at the start of each cosine cycle"""
-    lr_period: int = 1000
-    """updates per cosine cycle (the schedule restarts)"""
-    max_grad_norm: float = 1.0
-    """gradient-norm clip"""
-    hidden_dim: int = 1024
-    """width of the three hidden layers of actor and critics"""
+    batch_size: int = 256  # transitions per gradient step
+    actor_every: int = 2  # actor and target updates every N critic updates (the paper's 1:2)
+    lr: float = 1e-4  # Adam learning rate (actor and critic)
+    min_lr: float = 1e-6  # learning rate at the end of each cosine cycle
+    weight_decay: float = 1e-5  # Adam weight decay
+    lr_warmup: int = 10  # linear warm-up updates at the start of each cosine cycle
+    lr_period: int = 1000  # updates per cosine cycle (the schedule restarts)
+    max_grad_norm: float = 1.0  # gradient-norm clip
+    hidden_dim: int = 1024  # width of the three hidden layers of actor and critics
     bc_weight: Optional[float] = None
     """beta, weight of the residual-size penalty (default: 100 for tool_hang, else 50)"""
-    buffer_size: int = 2_000_000
-    """online replay capacity in chunks"""
-    expert_share_start: float = 0.5
-    """share of expert chunks in a batch at the start ..."""
+    buffer_size: int = 2_000_000  # online replay capacity in chunks
+    expert_share_start: float = 0.5  # share of expert chunks in a batch at the start ...
     expert_share_end: float = 0.1
     """... decaying linearly to this share ..."""
     expert_share_iterations: int = 10_000
@@ -148,22 +124,15 @@ class Args:
     """reuse acting's (z, pi_b(s, z)) in the updates (default: off, as the releases; on at --cpu-scale)"""
     chunk_starts: Optional[str] = None
     """every-step: a chunk from every simulator step, as the release; per-chunk: one per executed chunk"""
-    eval_every: int = 200
-    """evaluate every N iterations (0: only at the start and the end)"""
-    eval_episodes: int = 100
-    """episodes per evaluation, fixed seeds seed + 10000 + i"""
-    log_every: int = 10
-    """print and log every N iterations"""
-    save_every: int = 1000
-    """write the resumable checkpoint every N iterations"""
+    eval_every: int = 200  # evaluate every N iterations (0: only at the start and the end)
+    eval_episodes: int = 100  # episodes per evaluation, fixed seeds seed + 10000 + i
+    log_every: int = 10  # print and log every N iterations
+    save_every: int = 1000  # write the resumable checkpoint every N iterations
     capture_video: bool = False
     """save the first evaluation episode of every evaluation (videos/{run}/iter_N.npz, uint8 frames)"""
-    output: Optional[str] = None
-    """checkpoint path (default: runs/{run}/checkpoint.pt)"""
-    threads: int = 0
-    """torch CPU threads (0: torch's default)"""
-    device: str = "auto"
-    """where the networks run: auto (CUDA when available, else CPU), cpu, cuda or cuda:N"""
+    output: Optional[str] = None  # checkpoint path (default: runs/{run}/checkpoint.pt)
+    threads: int = 0  # torch CPU threads (0: torch's default)
+    device: str = "auto"  # where the networks run: auto (CUDA when available, else CPU), cpu, cuda or cuda:N
     compile: bool = False
     """torch.compile the actor, the critics and the base policy's UNet (pays off on CUDA at paper scale)"""
     overlap_env: bool = True
@@ -180,10 +149,8 @@ class Args:
     """TensorBoard run directory (default: runs/{run}; a resumed run keeps its own)"""
     resume: Optional[str] = None
     """continue this checkpoint's run (its settings; --total-iterations may extend it)"""
-    evaluate: bool = False
-    """only evaluate --checkpoint (the finetuned policy with max_q_min)"""
-    checkpoint: Optional[str] = None
-    """RL checkpoint to evaluate"""
+    evaluate: bool = False  # only evaluate --checkpoint (the finetuned policy with max_q_min)
+    checkpoint: Optional[str] = None  # RL checkpoint to evaluate
     # ==== REWARD RECIPE ARGS: TOPReward ====
     vlm_model: str = "Qwen/Qwen3-VL-8B-Instruct"
     """the frozen VLM: a local directory (config.json, weights, tokenizer.json) or a Hugging Face id (from the cache, or downloaded when online)"""
@@ -217,8 +184,7 @@ CPU_SCALE = dict(  # what --cpu-scale changes, each printed and logged as a depa
 )  # fmt: skip
 
 TASK_DEFAULTS = {
-    # field: (paper value, {task: paper value where it differs}), for the fields Args leaves at None; read
-    # by finalize_args only (appendix table "DICE-RL finetuning hyperparameters": tool_hang differs)
+    # field: (paper value, {task: its value where it differs}) of the appendix's DICE-RL table, for Args' None
     "total_iterations": (30_000, {}),
     "policy": ("diffusion", {"tool_hang": "flow"}),
     "updates_per_iteration": (20, {"tool_hang": 10}),
@@ -291,8 +257,7 @@ def register_task_env(task):
 
 
 def task_stages(env):
-    """{sub-goal: holds now} in task order, then success (alone for a task without known stages): hooks that
-    NVlabs MimicGen's classes share with robosuite_tasks.py."""
+    """{sub-goal: holds now} in task order, then success: MimicGen's hooks (robosuite_tasks.py's too)."""
 
     def grasp(obj):
         return env._check_grasp(gripper=env.robots[0].gripper, object_geoms=obj)
@@ -313,8 +278,7 @@ def task_stages(env):
 
 
 def fast_render_xml(xml):
-    """Cheaper rendering (no multisample anti-aliasing, no reflections, 1024 shadow maps): other images, so
-    the setting is stored with image datasets and checkpoints; idempotent, for XMLs stored either way."""
+    """Cheaper rendering (no MSAA, no reflections, 1024 shadow maps): other images, so datasets store it."""
     import xml.etree.ElementTree as ET
 
     node = root = ET.fromstring(xml)
@@ -327,11 +291,9 @@ def fast_render_xml(xml):
 
 
 class RobosuiteEnv(gym.Env):
-    """A task of TASKS as a gymnasium env (images + proprio, sparse success reward), its simulator built here
-    so that vector-env workers build their own (an OpenGL context created before fork crashes the children).
-    `cameras=()`: physics only. `video_camera` adds info["video"]; `track_stages` info["stages"], the
-    task_stages held at any step of the episode (partial progress where success is rare); `step_obs` each
-    step's frame and proprio (rgb_steps, proprio_steps). `policy_env`: a base policy's env_side()."""
+    """A task of TASKS as a gymnasium env, its simulator built here so that each vector-env worker builds its
+    own. `cameras=()`: physics only; `video_camera` adds info["video"]; `track_stages` info["stages"] (the
+    task_stages held at any step so far); `step_obs` each step's rgb and proprio; `policy_env`: env_side()."""
 
     def __init__(self, task, cameras=None, image_size=None, fast_render=False, chunk=1, video_camera=None,
                  track_stages=False, step_obs=False, policy_env=None):  # fmt: skip
@@ -408,8 +370,7 @@ class RobosuiteEnv(gym.Env):
         return self.with_steps([obs]) if self.step_obs else obs, {"success": False}
 
     def step(self, action, render=True):
-        """One action (7,) or chunk (chunk, 7), rendered once, at the end; stops at success or the horizon:
-        info["steps"] actions ran, info["rewards"] their sparse rewards, 0-padded (vector envs stack them)."""
+        """Action (7,) or chunk (chunk, 7), rendered at the end: info["steps"] ran, their 0-padded rewards."""
         actions = np.asarray(action, dtype=np.float64).reshape(-1, 7)
         if self.policy_env:
             actions = (actions + 1) / 2 * (self.action_max - self.action_min) + self.action_min
@@ -441,9 +402,8 @@ class RobosuiteEnv(gym.Env):
 
     @property
     def snapshot_state(self):
-        """What continues the episode bit-identically (RL resume; the setter restores it, per worker with
-        set_attr): MuJoCo's integration state (warm start too), the step counters, the Panda gripper's
-        integrated command and what OSC drew at reset (its nullspace term pulls toward the initial joints)."""
+        """What continues the episode bit-identically (RL resume, via set_attr): MuJoCo's integration state,
+        the step counters, the gripper's integrated command and OSC's reset draws (its nullspace target)."""
         import mujoco
 
         m, d, kind = self.env.sim.model._model, self.env.sim.data._data, mujoco.mjtState.mjSTATE_INTEGRATION
@@ -471,9 +431,8 @@ class RobosuiteEnv(gym.Env):
 
 
 def make_env(task, seed, **kwargs):
-    """Thunk for gymnasium's vector envs (kwargs: RobosuiteEnv's): the simulator is built in the worker. A
-    spawned worker ignores Ctrl-C (the parent handles it and closes its workers) and exits as soon as its
-    parent is gone, however the parent ended (even SIGKILL): no orphaned simulator holds a gigabyte."""
+    """Thunk for vector envs: a spawned worker ignores Ctrl-C (the parent closes it) and exits as soon as its
+    parent is gone, however it ended (even SIGKILL): no orphaned simulator holds a gigabyte."""
 
     def exit_with_parent(parent):
         while os.getppid() == parent:
@@ -495,10 +454,8 @@ CLOSE_TIMEOUT = 10.0  # envs.close(timeout=): after Ctrl-C between two workers' 
 
 
 def make_vector_env(task, seed, num_envs, **kwargs):
-    """num_envs workers (in-process when 1) that never reset themselves: `run_episodes` resets each with the
-    next fixed seed, the same episodes whatever the worker count. Spawned (a forked child inherits OpenGL
-    state broken), with the env code by value (cloudpickle) and the main module hidden: workers import
-    robosuite, never torch (about 0.2 GiB less each; docs/faults.md)."""
+    """num_envs workers (in-process when 1), no autoreset. Spawned (a forked child inherits OpenGL state
+    broken), env code by value, the main module hidden: workers never import torch (docs/faults.md)."""
     fns = [make_env(task, seed + i, **kwargs) for i in range(num_envs)]
     mode = gym.vector.AutoresetMode.DISABLED
     if num_envs == 1:
@@ -549,9 +506,8 @@ def duration(seconds):  # 05:07, 1:02:03; infinite or NaN: ?
 
 
 class Progress:
-    """done/total, rate and ETA of a long loop: on a terminal a tqdm bar (disable=None: off elsewhere), the
-    caller's line as postfix; in logs and pipes the line + ` | RATE UNIT/s | ETA T`, at most one per
-    `interval` seconds and always the last. `initial` counts work done before this process (a resumed run)."""
+    """A tqdm bar on a terminal; in logs the caller's line + ` | RATE UNIT/s | ETA T`, at most one per
+    `interval` s and always the last. `initial`: work done before this process (a resumed run)."""
 
     def __init__(self, total, unit, initial=0, interval=0.0):
         from tqdm import tqdm
@@ -585,8 +541,7 @@ ACTION_DIM, CHUNK, FEATURE_DIM = 7, 8, 128
 
 
 def resolve_device(name="auto"):
-    """--device auto (CUDA when available, else CPU) | cpu | cuda | cuda:N -> torch.device, CUDA always with
-    its index (set_device and the checkpoints' recorded device need it); a device not here: a ValueError."""
+    """--device auto | cpu | cuda | cuda:N -> torch.device, CUDA with its index (set_device needs it)."""
     name, device = {"auto": "cuda" if torch.cuda.is_available() else "cpu"}.get(str(name), str(name)), None
     with contextlib.suppress(RuntimeError):  # not a device name ("cuda:x")
         device = torch.device(name)
@@ -602,8 +557,7 @@ def resolve_device(name="auto"):
 
 
 def setup_torch(device, threads=0):
-    """Process-wide speed settings, once at start-up: CPU threads; on CUDA TF32 matmuls and convolutions
-    (float32 storage, 10-bit-mantissa products); on the CPU keep_freed_memory."""
+    """Process-wide speed settings: CPU threads; on CUDA TF32 matmuls and convolutions; keep_freed_memory."""
     if threads:
         torch.set_num_threads(threads)
     if device.type == "cuda":
@@ -614,10 +568,8 @@ def setup_torch(device, threads=0):
 
 
 def keep_freed_memory():
-    """glibc's allocator keeps freed memory (-> True if glibc accepted): blocks up to 32 MiB (its maximum)
-    from the heap, never mmap, the heap trimmed only above 1 GiB free. Else every gradient step hands its
-    activations back to the OS and page-faults them in again (benchmarks/update_cost.py --cpu-scale: 55,000-
-    80,000 minor faults/s -> 600-12,000, the step 4-12 % faster on the project's 2-core machine)."""
+    """glibc keeps freed memory (-> True if accepted), else every gradient step page-faults its activations in
+    again (benchmarks/update_cost.py --cpu-scale: 55,000-80,000 faults/s -> 600-12,000, 4-12 % faster)."""
     import ctypes
 
     try:
@@ -627,11 +579,10 @@ def keep_freed_memory():
     return bool(libc.mallopt(-3, 32 << 20)) and bool(libc.mallopt(-1, 1 << 30))  # M_MMAP_, M_TRIM_THRESHOLD
 
 
-# The network is the HiRE release's (paper Table "Policy architecture"; stack_three, three_piece_assembly,
-# threading: diffusion; tool_hang: flow matching). Module names are the release's own, so a release state
-# dict (without its `network.` prefix) loads strictly (344 entries, 25,932,423 parameters at 84 px crops,
-# bc_pretrain.py --import-release), and every operation keeps the release's order, so float32 outputs are
-# the release's. `resnet_width` and `unet_base` (64 and 128 in the release) shrink it at --cpu-scale.
+# The network is the HiRE release's (tool_hang: flow matching, the others diffusion), its module names and its
+# order of operations: a release state dict (without `network.`) loads strictly (344 entries, 25,932,423
+# parameters at 84 px crops; bc_pretrain.py --import-release) and float32 outputs are the release's.
+# `resnet_width` and `unet_base` (64 and 128 in the release) shrink it at --cpu-scale.
 class BasicBlock(nn.Module):
     """torchvision's ResNet basic block, its names: [B, c_in, H, W] -> [B, c_out, H / stride, W / stride]."""
 
@@ -650,8 +601,7 @@ class BasicBlock(nn.Module):
 
 
 def resnet18(w=64):
-    """torchvision's resnet18 without pooling and classifier, one Sequential (the release's `backbone.0..7`):
-    x [B, 3, H, W] -> [B, 8 w, H / 32, W / 32]."""
+    """torchvision's resnet18 trunk (the release's `backbone.0..7`): [B, 3, H, W] -> [B, 8w, H/32, W/32]."""
     layers, c = [nn.Conv2d(3, w, 7, 2, 3, bias=False), nn.BatchNorm2d(w), nn.ReLU(), nn.MaxPool2d(3, 2, 1)], w
     for i, c_out in enumerate((w, 2 * w, 4 * w, 8 * w)):
         layers.append(nn.Sequential(BasicBlock(c, c_out, 1 if i == 0 else 2), BasicBlock(c_out, c_out, 1)))
@@ -660,9 +610,8 @@ def resnet18(w=64):
 
 
 class SpatialSoftmax(nn.Module):
-    """robomimic's spatial softmax: [B, C, h, w] -> keypoints [B, 2K], interleaved (x0, y0, x1, y1, ...). The
-    grids are buffers of the release's file (pos_x [1, h * w]: x = linspace(-1, 1, w) along each row), so
-    their size also checks that a file was made for this crop."""
+    """robomimic's spatial softmax: [B, C, h, w] -> keypoints [B, 2K] (x0, y0, x1, ...). The grids are buffers
+    of the release's file (pos_x [1, h * w]), so their size also checks that a file fits this crop."""
 
     def __init__(self, channels, h, w, keypoints=32):
         super().__init__()
@@ -708,8 +657,7 @@ class CameraEncoder(nn.Module):
 
 
 class SinusoidalEmbedding(nn.Module):
-    """t [B] (integer diffusion step, or raw flow time in [0, 1]) -> [B, dim]: [sin(t f_i), cos(t f_i)],
-    f_i = exp(-i ln(1e4) / (dim / 2 - 1))."""
+    """t [B] (diffusion step, flow time) -> [B, dim]: [sin(t f_i), cos(t f_i)], f_i = 1e4^(-i/(dim/2 - 1))."""
 
     def __init__(self, dim):
         super().__init__()
@@ -792,8 +740,7 @@ class PolicyNetwork(nn.Module):
 
 
 def cosine_alpha_bar(steps, s=0.008):
-    """alpha_bar_t, t < steps, as the release computes it (squared cosine, Nichol & Dhariwal): betas in
-    float64 on linspace(0, T + 1, T + 1) / (T + 1), clipped to [0, 0.999], cast, cumulated in float32."""
+    """alpha_bar_t, t < steps, as the release (Nichol & Dhariwal): float64 betas, cumulated in float32."""
     n = steps + 1
     f = np.cos((np.linspace(0, n, n) / n + s) / (1 + s) * np.pi * 0.5) ** 2
     betas = np.clip(1 - (f / f[0])[1:] / (f / f[0])[:-1], 0, 0.999)
@@ -801,12 +748,9 @@ def cosine_alpha_bar(steps, s=0.008):
 
 
 class BasePolicy(nn.Module):
-    """pi_b(s, z): images + proprio -> 137-D state s; (s, initial noise chunk z) -> action chunk. cfg keys:
-    policy ('diffusion' | 'flow'), cameras, image_size, crop, dropout, resnet_width (64), unet_base (128),
-    ddpm_steps (50), ddim_steps (10), denoised_clip (1.0), flow_steps (20), camera_overrides (tool_hang's
-    modified cameras, or None). Buffers obs_min/obs_max (9), action_min/action_max (7): the min-max
-    normaliser, float64 as the release's normalization.npz; the policy's actions live in the normalised
-    space (the env de-normalises them, env_side()), so the residual actor does too."""
+    """pi_b(s, z): images, proprio -> 137-D state s; (s, noise chunk z) -> action chunk; cfg: policy, cameras,
+    image_size, crop, dropout, resnet_width, unet_base, ddpm/ddim/flow_steps, denoised_clip, camera_overrides.
+    Buffers: the release's float64 min-max normaliser (actions live in the normalised space: env_side())."""
 
     def __init__(self, cfg):
         super().__init__()
@@ -841,10 +785,6 @@ class BasePolicy(nn.Module):
         lo, hi = self.action_min.to(a.device), self.action_max.to(a.device)
         return (2 * (a.double() - lo) / (hi - lo + 1e-6) - 1).to(a.dtype)
 
-    def policy_actions(self, a):
-        """Dataset actions numpy [..., 7] -> the same in the policy's action space (numpy float32)."""
-        return self.normalize_actions(torch.as_tensor(np.asarray(a, np.float32))).numpy()
-
     def env_side(self):
         """RobosuiteEnv's policy_env: actions de-normalised as (a + 1) / 2 (max - min) + min; the cameras."""
         lo, hi, cams = self.action_min.tolist(), self.action_max.tolist(), self.cfg.get("camera_overrides")
@@ -852,8 +792,7 @@ class BasePolicy(nn.Module):
 
     # -- state
     def features(self, rgb, proprio, train=False):
-        """rgb uint8 [B, n_cam, H, W, 3], proprio [B, 9] -> s = cat(normalised proprio, v) [B, 137]; proprio
-        normalised in float64 as 2 ((x - min) / (max - min + 1e-6) - 0.5), as the release's numpy float64."""
+        """rgb uint8 [B, n_cam, H, W, 3], proprio [B, 9] -> s = cat(normalised proprio, v) [B, 137]."""
         self._mode(train)
         dtype = self.network.cond_proj[0].weight.dtype
         x = torch.as_tensor(rgb, device=self.device).permute(0, 1, 4, 2, 3).to(dtype)
@@ -869,10 +808,8 @@ class BasePolicy(nn.Module):
 
     @torch.no_grad()
     def sample(self, s, z):
-        """s [B, 137], z [B, 8, 7] initial noise -> chunk [B, 8, 7] in the policy's (normalised) action space.
-        diffusion: DDIM (eta = 0), x0 clamped to +-denoised_clip and epsilon recomputed from the clamped x0
-        (without, outputs differ by up to 2.0); flow: Euler on the float32 grid linspace(0, 1, n + 1), the
-        raw time fed to the embedding, no final clamp."""
+        """s [B, 137], z [B, 8, 7] initial noise -> chunk [B, 8, 7] (policy space). diffusion: DDIM (eta = 0),
+        x0 clamped, epsilon recomputed from it (without, outputs differ by up to 2.0); flow: Euler steps."""
         self._mode(False)
         x, b = z, z.shape[0]
         if self.cfg["policy"] == "flow":
@@ -902,8 +839,7 @@ class CheckpointError(ValueError):
 
 
 def load_base_policy(path, task=None, cameras=None, image_size=None, fast_render=None, device="cpu"):
-    """A bc_pretrain.py checkpoint's EMA policy (eval mode, frozen, on `device`) -> (policy, checkpoint dict).
-    Read onto the CPU first (one saved on any device loads anywhere); one made for other settings: refused."""
+    """A bc_pretrain.py checkpoint's frozen EMA policy on `device` -> (policy, checkpoint), read on CPU."""
     retrain = f"`python bc_pretrain.py --task {task or 'TASK'}`"
     not_bc = f"{path} is not a bc_pretrain.py checkpoint"
     if not Path(path).is_file():
@@ -930,8 +866,7 @@ def load_base_policy(path, task=None, cameras=None, image_size=None, fast_render
 
 
 def write_atomic(path, write):
-    """write(f) into a temp file beside `path`, flushed to disk, then renamed over `path`: a crash or a full
-    disk never leaves half a file, the previous file stays as it was and the temp file is removed."""
+    """write(f) into a temp file beside `path`, fsynced, renamed over it: a crash never leaves half a file."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
@@ -950,7 +885,6 @@ def write_atomic(path, write):
 
 
 def save_atomic(obj, path):
-    """torch.save through write_atomic."""
     write_atomic(path, lambda f: torch.save(obj, f))
 
 
@@ -958,8 +892,7 @@ def save_atomic(obj, path):
 
 
 # ==== DICE-RL ====
-# The DICE-RL backbone (actor, critics, acting, replay, schedules) that every RL script and real_yam.py
-# carry byte-identically (tests/test_shared_blocks.py).
+# The DICE-RL backbone (actor, critics, acting, replay, schedules) of every RL script and real_yam.py.
 # ---------------------------------------------------------------- actor and critics (paper Table "DICE-RL")
 NOISE_DIM = CHUNK * ACTION_DIM  # z and action chunks are flattened to 56 numbers
 
@@ -1024,9 +957,8 @@ class EnsembleCritic(nn.Module):
 def base_chunks(base, s, z):
     """pi_b(s, z) (frozen, deterministic) for K noises per state: s [B, 137], z [B, K, 56] -> [B, K, 56]."""
     b, k = z.shape[:2]
-    return base.sample(s.repeat_interleave(k, 0), z.reshape(b * k, CHUNK, ACTION_DIM)).reshape(
-        b, k, NOISE_DIM
-    )
+    chunks = base.sample(s.repeat_interleave(k, 0), z.reshape(b * k, CHUNK, ACTION_DIM))
+    return chunks.reshape(b, k, NOISE_DIM)
 
 
 def candidate_chunks(actor, s, z, base_a):
@@ -1042,8 +974,7 @@ def select_max_q_min(critics, s, cand):
 
 @torch.no_grad()
 def act(base, actor, critics, s, z, random_z=False):
-    """One chunk per state from K noises each: s [B, 137], z [B, K, 56] -> (chunk [B, 56], base chunks
-    [B, K, 56] for the cache); max_q_min, or with random_z the first candidate (the first iterations)."""
+    """max_q_min (random_z: candidate 0): s [B, 137], z [B, K, 56] -> (chunk [B, 56], pi_b(s, z))."""
     base_a = base_chunks(base, s, z)
     cand, _ = candidate_chunks(actor, s, z, base_a)
     pick = 0 if random_z else select_max_q_min(critics, s, cand)
@@ -1051,11 +982,9 @@ def act(base, actor, critics, s, z, random_z=False):
 
 
 # ---------------------------------------------------------------- counter-based noises
-# The replay does not store the K noises of a chunk: noise k of the chunk with id n is a pure function of
-# (seed, n, k), Philox4x32-10 (Salmon et al. 2011) on the counter (block, n_lo, n_hi, 0), block = 14 k + j
-# for the 14 blocks of 4 words that Box-Muller turns into 56 normals. Integer arithmetic is exact on every
-# device and the Box-Muller step runs in float64 before rounding to float32, so the noises regenerated for
-# an update are the ones the chunk was acted with (tests: Random123's known answers, the round trip).
+# The replay does not store a chunk's K noises: noise k of chunk id n is Philox4x32-10 (Salmon et al. 2011)
+# of (seed, n, k) on the counter (14 k + j, n_lo, n_hi, 0), j < 14 blocks of 4 words -> 56 Box-Muller normals
+# in float64: exact on every device, so an update regenerates the noises the chunk was acted with.
 PHILOX_M, PHILOX_W, MASK32 = (0xD2511F53, 0xCD9E8D57), (0x9E3779B9, 0xBB67AE85), 0xFFFFFFFF
 EXPERT_NOISE_IDS = 1 << 40  # demo chunk i has noise id 2^40 + i; online chunks count up from 0
 
@@ -1093,11 +1022,9 @@ def chunk_noises(seed, nid, k):
 
 # ---------------------------------------------------------------- replay of chunk transitions
 class ChunkReplay:
-    """Chunk transitions in a ring of [T, num_envs] rows: an env's consecutive chunks are consecutive rows;
-    row g (counted from the first) lives at physical row g mod T. Per chunk see `layout`; the base-action
-    cache holds pi_b(s, z_k) in float16 (z_k regenerated from the noise id); an `invalid` row (`holes`) is
-    never sampled nor inside a window (every-step chunk starts: a hole only follows a done). np.zeros: an
-    unused capacity costs no memory. Checkpoints: append-only segment files, a save writes the new rows."""
+    """Chunk transitions in a ring of [T, num_envs] rows (row g at g mod T; fields: `layout`). The base-action
+    cache holds pi_b(s, z_k) in float16; an `invalid` row (`holes`) is never sampled nor inside a window.
+    np.zeros: unused capacity costs no memory. Checkpoints: append-only segment files of the new rows."""
 
     def __init__(self, capacity, num_envs, state_dim, cache_k, cache_dtype=np.float16, holes=False):
         t = max(1, capacity // num_envs)
@@ -1152,8 +1079,8 @@ class ChunkReplay:
         return self.n_step_window(t, e, n_step, gamma)
 
     def n_step_window(self, t, e, n_step, gamma):
-        """Chunk-level n-step transitions from logical rows t [B] of envs e [B]: R = sum_{k<m} gamma^k r_{t+k}
-        over the next m <= n chunks, up to the first done (module docstring); s' = row t+m, disc = gamma^m."""
+        """n-step transitions at logical rows t [B], envs e [B]: R = sum_{k<m} gamma^k r_{t+k}, m <= n chunks
+        up to the first done; s' = row t+m, disc = gamma^m."""
         ret, disc = np.zeros(len(t), np.float32), np.ones(len(t), np.float32)
         alive, m = np.ones(len(t), bool), np.zeros(len(t), int)
         for k in range(n_step):
@@ -1168,8 +1095,7 @@ class ChunkReplay:
 
     # ------------------------------------------------------------ checkpoints: append-only segment files
     def write_segment(self, directory, segments):
-        """Rows added since `segments` (a list of (file, first row, end row)) -> one new atomic .npy file in
-        `directory`; -> the segment list that holds the kept rows (those lost to the ring are dropped)."""
+        """Rows since `segments` [(file, first, end)] -> a new .npy in `directory`; -> the kept segments."""
         lo = max(0, self.total - self.capacity)
         segments = [seg for seg in segments if seg[2] > lo]
         first = max([lo] + [seg[2] for seg in segments])
@@ -1205,8 +1131,7 @@ class ChunkReplay:
 
     @staticmethod
     def prune(directory, segments):
-        """Remove the segment files `segments` does not list (rows lost to the ring, or written by a save
-        whose checkpoint never landed); run after the checkpoint that lists them is written."""
+        """Remove the segment files `segments` does not list (after the checkpoint listing them landed)."""
         for path in set(Path(directory).glob("rows_*.npy")) - {Path(directory) / seg[0] for seg in segments}:
             path.unlink(missing_ok=True)
 
@@ -1239,19 +1164,13 @@ class DatasetError(ValueError):
 
 
 def need(ok, message):
-    """The one-line DatasetError `message` unless ok."""
     if not ok:
         raise DatasetError(message)
 
 
 class ExpertDemos:
-    """The demonstrations as chunk transitions (non-overlapping chunks t = 0, 8, 16, ... of each demo).
-
-    Each demo is one successful episode: its last chunk has reward 1 and done; a last chunk shorter than 8
-    repeats the final action (never executed: the episode ended inside the chunk). States are the frozen
-    encoder's features of the chunk-start frames, computed once here. With `lanes` = T_a (every-step chunk
-    starts) a chunk starts at every step t, in column t mod T_a of the replay (see ChunkStarts).
-    """
+    """The demos as chunk transitions (chunks t = 0, 8, ...; with `lanes` = T_a every t, in column t mod T_a):
+    a successful episode's last chunk has reward 1 and done, its missing actions repeat the final one."""
 
     def __init__(self, path, task, num_demos, base, render, lanes=1):
         env_name = get_task(task).env_name
@@ -1303,8 +1222,7 @@ class ExpertDemos:
 
     @staticmethod
     def read_demo(path, g, n, cams, base, render, lanes):
-        """One demo group -> (states [N, 137], chunks [N, 56] in the policy's space, done [N], its length):
-        the chunks starting every T_a / lanes steps, checked as a dataset of collect_demos.py."""
+        """One demo group -> (states [N, 137], chunks [N, 56] (policy space), done [N], length), checked."""
         missing = [k for k in ("actions", "obs") if k not in g]
         missing += [f"obs/{k}" for k in PROPRIO_KEYS if "obs" in g and k not in g["obs"]]
         need(not missing, f"{path}: {n} has no {', '.join(missing)}: not a dataset of collect_demos.py")
@@ -1320,7 +1238,7 @@ class ExpertDemos:
         px = render["image_size"]
         need(rgb.shape[2] == px, f"{path} has {rgb.shape[2]} px images, the base policy {px} px")
         proprio = np.concatenate([np.array(g["obs"][k][starts], np.float32) for k in PROPRIO_KEYS], 1)
-        chunks = base.policy_actions(actions[idx]).reshape(len(starts), NOISE_DIM)  # the policy's space
+        chunks = base.normalize_actions(torch.from_numpy(actions[idx])).numpy().reshape(-1, NOISE_DIM)
         with torch.no_grad():
             s = [base.features(rgb[i : i + 64], proprio[i : i + 64]).cpu() for i in range(0, len(rgb), 64)]
         done = starts + CHUNK >= len(actions)  # the chunk holds the demo's last (success) step
@@ -1339,17 +1257,11 @@ class ExpertDemos:
 
 
 class ChunkStarts:
-    """The replay rows one executed chunk adds, and the recipe's rewards for them.
-
-    per-chunk (lanes = 1): one row per env, the executed chunk s_t -> s_{t+T_a}. every-step (lanes = T_a, the
-    release's replay): a chunk from every simulator step t, in lane o = t mod T_a (replay column e T_a + o), so
-    each column is a sequence of non-overlapping chunks and the n-step target stays this project's. The chunk
-    starting at step T_a (c - 1) + o (o >= 1) spans executed chunks c - 1 and c: its row is written after chunk
-    c. An episode that ends at step T inside chunk c leaves the starts T_a c + o < T: their rows (done; the
-    actions after the last commanded one repeat it, as in a demo's last chunk) fill the lane's slot of the next
-    episode's first chunk, which has none of its own; a slot with no row is a hole. The recipe sees each lane
-    as an env of its own (lane v = e T_a + o) and fills its buffers from lane 0, the executed chunks.
-    """
+    """The replay rows one executed chunk adds, and the recipe's rewards for them (docs/DESIGN.md §2, "Chunk
+    starts"). per-chunk (lanes = 1): one row per env. every-step (lanes = T_a): lane o = t mod T_a (column
+    e T_a + o) holds the chunks starting at steps t; the row of a start inside chunk c - 1 is written after c;
+    an episode's final starts fill the lane's slot of the next episode's first chunk (none: a hole). The
+    recipe sees each lane as an env (v = e T_a + o) and fills its buffers from lane 0, the executed chunks."""
 
     def __init__(self, num_envs, lanes, state_dim):
         self.num_envs, self.lanes, e = num_envs, lanes, num_envs
@@ -1361,8 +1273,7 @@ class ChunkStarts:
         self.pending |= dict(r=np.zeros((e, lanes), np.float32), hole=np.ones((e, lanes), bool))
 
     def spread(self, obs, idx, values=True):
-        """Frames obs["rgb" / "proprio"] [N, ...] at lanes idx [N] of all E * T_a lanes (zeros elsewhere),
-        and the mask [E * T_a] with `values` there: the arguments of recipe.reset."""
+        """obs [N, ...] at lanes idx [N] of E * T_a (zeros elsewhere), mask [E * T_a]: recipe.reset's args."""
         n = self.num_envs * self.lanes
         wide = {k: np.zeros((n, *obs[k].shape[1:]), obs[k].dtype) for k in ("rgb", "proprio")}
         mask = np.zeros(n, bool)
@@ -1386,10 +1297,8 @@ class ChunkStarts:
         return np.concatenate([s, np.zeros_like(s[:, :1])], 1)  # [:, o - 1]: the state after step o
 
     def __call__(self, recipe, s, chunk, step_s, obs, terminated, truncated, steps):
-        """Rows of this chunk -> (s, a, r, done, hole) for ChunkReplay.add [E * lanes, ...], lane-0 rewards [E].
-
-        s [E, 137] and chunk [E, 56]: the executed chunk's start state and actions; step_s from step_states;
-        obs: the env's observation after the chunk (before any reset); steps [E]: actions executed."""
+        """s [E, 137], chunk [E, 56] executed, step_s (step_states), obs after it (before resets), steps [E]
+        -> (s, a, r, done, hole) [E * lanes, ...] for ChunkReplay.add, lane-0 rewards [E]."""
         r_sparse = terminated.astype(np.float32)  # success inside the chunk (episodes end at success)
         if self.lanes == 1:
             r = recipe(obs, r_sparse, terminated, truncated)
@@ -1990,10 +1899,9 @@ def critic_loss(critics, target, actor, batch, z_next, base_next):
 
 
 def actor_loss(actor, critics, batch, z, base_a, online, bc_weight):
-    """L = L_Q + beta * L_BC, weighed as both releases' `actor_loss` (distill_residual_rl.py): L_Q = -(1/B)
-    sum_rows online * mean_k min_i Q_i(s, A_k) / mean|Q| over the online rows (detached), a mean over the
-    whole batch, so the online fraction scales it; L_BC = mu(s, z_k)^2 averaged per element (the 8 x 7
-    chunk), over k and every row. z, base_a [B, K, 56]; online [B] bool -> (loss, L_Q, L_BC)."""
+    """L = L_Q + beta * L_BC as both releases' `actor_loss` (distill_residual_rl.py): L_Q = -(1/B) sum_rows
+    online * mean_k min_i Q_i(s, A_k) / mean|Q| of the online rows (detached); L_BC = mean of mu(s, z_k)^2
+    per element. z, base_a [B, K, 56]; online [B] bool -> (loss, L_Q, L_BC)."""
     cand, mu = candidate_chunks(actor, batch["s"], z, base_a)
     q = critics(batch["s"][:, None].expand(-1, z.shape[1], -1), cand).min(0).values  # [B, K]
     w = online.to(q.dtype)[:, None].expand_as(q)  # masked sums: boolean indexing would wait for the GPU
@@ -2082,17 +1990,23 @@ def sample_batch(online_replay, expert_replay, share, args, rng):
 
 
 # ---------------------------------------------------------------- evaluation
-def evaluate(policy_fn, base, task, episodes, seed, num_envs, render, on_step=None):
-    """Episodes on fixed seeds seed + 10000 + i; policy_fn(s [B, 137]) -> chunks [B, 56]. -> results."""
+def evaluate(args, base, learner, render, gen, num_candidates, keep_last=0, use_base=False):
+    """Episodes on seeds seed + 10000 + i: max_q_min over num_candidates fresh noises of its own `gen` (the
+    training RNG stays untouched), or the base policy alone -> (results, EpisodeRecorder)."""
+    episodes, first = args.eval_episodes, args.seed + 10000
     kwargs = {k: render.get(k) for k in ("cameras", "image_size", "fast_render", "video_camera")}
     kwargs |= dict(chunk=CHUNK, policy_env=base.env_side(), track_stages=True)
-    envs = make_vector_env(task, seed + 10000, min(num_envs, episodes), **kwargs)
-    start, bar = time.time(), Progress(episodes, "episodes")
+    envs = make_vector_env(args.task, first, min(args.num_eval_envs, episodes), **kwargs)
+    start, bar, recorder = time.time(), Progress(episodes, "episodes"), EpisodeRecorder(first, keep_last)
 
+    @torch.no_grad()
     def act_fn(obs):
-        with torch.no_grad():
-            s = base.features(obs["rgb"], obs["proprio"])
-        return policy_fn(s).reshape(-1, CHUNK, ACTION_DIM).cpu().numpy()
+        s = base.features(obs["rgb"], obs["proprio"])
+        if use_base:
+            z = torch.randn((len(s), CHUNK, ACTION_DIM), generator=gen).to(base.device)
+            return base.sample(s, z).cpu().numpy()
+        z = torch.randn((len(s), num_candidates, NOISE_DIM), generator=gen).to(base.device)
+        return act(base, learner.actor, learner.critics, s, z)[0].reshape(-1, CHUNK, ACTION_DIM).cpu().numpy()
 
     def progress(results):
         n, rate = len(results), success_rate(results)
@@ -2100,7 +2014,7 @@ def evaluate(policy_fn, base, task, episodes, seed, num_envs, render, on_step=No
             bar.update(n, f"  eval {n}/{episodes} success {rate:.2f} | {time.time() - start:.0f} s")
 
     try:
-        return run_episodes(envs, act_fn, [seed + 10000 + i for i in range(episodes)], progress, on_step)
+        return run_episodes(envs, act_fn, [first + i for i in range(episodes)], progress, recorder), recorder
     finally:
         bar.close()
         envs.close(timeout=CLOSE_TIMEOUT)
@@ -2117,10 +2031,8 @@ def stage_summary(fractions):
 
 
 def reward_landscape(writer, tag, step, curves, success):
-    """A recipe's reward along the first evaluation episode (the paper's reward-landscape figure).
-
-    curves: {label: values [T] at the episode's chunk-boundary frames}, drawn on one labelled axis; written
-    as `{tag}_{step}.png` (tag's "/" -> "_") in the run directory and logged as a TensorBoard image."""
+    """The paper's reward-landscape figure of the first evaluation episode: curves {label: values [T] at its
+    chunk-boundary frames}, written as `{tag}_{step}.png` ("/" -> "_") in the run directory and logged."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg  # here: every start of a script is faster
     from matplotlib.figure import Figure
 
@@ -2141,9 +2053,8 @@ def reward_landscape(writer, tag, step, curves, success):
 
 
 class EpisodeRecorder:
-    """on_step hook of run_episodes: the chunk-boundary frames (and video) of the first evaluation episode,
-    the stages every episode reached (the envs' info["stages"], {stage: held at some step so far}) and the
-    last `keep_last` chunk-boundary frames of every episode (the recipe's buffers may take them)."""
+    """on_step hook of run_episodes: the first episode's frames (and video), the stages every episode reached
+    and the last `keep_last` chunk-boundary frames of every episode (the recipe's buffers may take them)."""
 
     def __init__(self, first_seed, keep_last=0):
         self.first_seed, self.frames, self.video, self.done = first_seed, [], [], False
@@ -2176,9 +2087,8 @@ class EpisodeRecorder:
 
 # ---------------------------------------------------------------- checkpoints and logging
 def make_writer(args, run_name, purge_step=None):
-    """The run's TensorBoard writer (purge_step: a resumed run drops the events after its checkpoint) with the
-    hyperparameter table; with --track also a W&B run mirroring it (as CleanRL does), ended on close. A W&B
-    that does not start is one line."""
+    """The run's TensorBoard writer with the hyperparameter table; with --track also a W&B run mirroring it
+    (as CleanRL's), ended on close; purge_step: a resumed run drops the events after its checkpoint."""
     from torch.utils.tensorboard import SummaryWriter
 
     run = None
@@ -2210,17 +2120,13 @@ def finish_tracking(run, timeout=60.0):
     done.start()
     done.join(timeout)
     if done.is_alive():
-        print(
-            f"--track: W&B still uploading after {timeout:.0f} s; its files stay in {run.dir}",
-            "(`wandb sync`)",
-        )
+        stay = f"its files stay in {run.dir} (`wandb sync`)"
+        print(f"--track: W&B still uploading after {timeout:.0f} s; {stay}")
 
 
 def finalize_args(args):
-    """Fill the defaults that depend on the task (TASK_DEFAULTS, then the recipe's DEFAULTS), after
-    --cpu-scale put its values into the fields left at their defaults; resolves --device.
-
-    Returns the settings that differ from the paper's for this task (printed and logged)."""
+    """--cpu-scale's values, then the task's defaults (fill_task_defaults); resolves --device. -> the settings
+    that differ from the paper's for this task (printed and logged)."""
     if args.cpu_scale:  # first: the task defaults below must not pre-empt CPU_SCALE's values
         for k, v in CPU_SCALE.items():
             if getattr(args, k) in (getattr(Args, k), None):  # flags given explicitly win
@@ -2240,8 +2146,7 @@ log_dir""".split()
 
 
 def fill_task_defaults(args):
-    """Every field still None gets its value from TASK_DEFAULTS or the recipe's DEFAULTS (in that order: a
-    recipe's rule may read a backbone value); returns args."""
+    """Fields still None from TASK_DEFAULTS, then the recipe's DEFAULTS (which may read the first) -> args."""
     for name, rule in {**TASK_DEFAULTS, **RewardRecipe.DEFAULTS}.items():
         if getattr(args, name) is None:
             setattr(args, name, rule(args) if callable(rule) else rule[1].get(args.task, rule[0]))
@@ -2282,21 +2187,16 @@ ARG_RANGES = (  # (flags, range) of every numeric flag of the backbone, checked 
 
 
 def check_args(args):
-    """Every setting of a run at the door, after finalize_args and before anything is loaded or built; the
-    recipe checks its own (RewardRecipe.check_args). Raises one ArgumentError listing every bad flag."""
+    """Every flag at the door, the recipe's too, before anything is built: one ArgumentError lists the bad."""
     problems = [p for names, rule in ARG_RANGES for p in check_range(args, names.split(), **rule)]
     if not problems and args.num_target_samples > args.num_candidates:
-        problems.append(
-            f"--num-target-samples {args.num_target_samples}: at most --num-candidates "
-            f"({args.num_candidates}), the distinct cached noises per state"
-        )
+        most = f"at most --num-candidates ({args.num_candidates}), the distinct cached noises per state"
+        problems.append(f"--num-target-samples {args.num_target_samples}: {most}")
     if args.chunk_starts not in CHUNK_STARTS:
         problems.append(f"--chunk-starts {args.chunk_starts}: choose from {', '.join(CHUNK_STARTS)}")
     elif args.chunk_starts == "every-step" and args.base_action_cache:
-        problems.append(
-            "--chunk-starts every-step draws fresh noises (a cache would hold K base chunks per step): "
-            "add --no-base-action-cache, or use --chunk-starts per-chunk"
-        )
+        why = "draws fresh noises (a cache would hold K base chunks per step): add --no-base-action-cache"
+        problems.append(f"--chunk-starts every-step {why}, or use --chunk-starts per-chunk")
     problems += RewardRecipe.check_args(args)
     if problems:
         raise ArgumentError("; ".join(problems))
@@ -2328,14 +2228,12 @@ def resumed_args(args, ckpt):
     for name in Args.__dataclass_fields__:
         given, default = getattr(args, name), getattr(Args, name)
         if name not in free and given != default and given != getattr(run, name):
-            raise ArgumentError(
-                f"{args.resume} is a run with {flag(name)} {getattr(run, name)}, not {given}: a resumed run "
-                f"keeps its settings (drop {flag(name)}, or start a new run without --resume)"
-            )
+            opt, was = flag(name), getattr(run, name)
+            keeps = f"{args.resume} is a run with {opt} {was}, not {given}: a resumed run keeps its settings"
+            raise ArgumentError(f"{keeps} (drop {opt}, or start a new run without --resume)")
     if args.total_iterations is not None and args.total_iterations < ckpt["iteration"]:
-        raise ArgumentError(
-            f"--total-iterations {args.total_iterations}: {args.resume} is at iteration {ckpt['iteration']} already"
-        )
+        at = f"{args.resume} is at iteration {ckpt['iteration']} already"
+        raise ArgumentError(f"--total-iterations {args.total_iterations}: {at}")
     run.total_iterations = args.total_iterations or run.total_iterations
     run.resume, run.output = args.resume, args.output or args.resume  # it continues in its own checkpoint
     run.device, run.compile, run.threads = args.device, args.compile, args.threads
@@ -2349,18 +2247,16 @@ def read_checkpoint(path, what, hint=""):
     try:
         ckpt = torch.load(path, map_location="cpu", weights_only=False)
     except Exception as e:  # truncated, empty or not a torch file at all
-        raise CheckpointError(
-            f"{path} is not a readable checkpoint (truncated or another file?): {type(e).__name__}"
-        ) from None
+        why = f"is not a readable checkpoint (truncated or another file?): {type(e).__name__}"
+        raise CheckpointError(f"{path} {why}") from None
     if not isinstance(ckpt, dict) or "meta" not in ckpt:
         raise CheckpointError(f"{path} is not a checkpoint of this project (it has no meta)")
     return ckpt
 
 
 def print_row(it, env_steps, sps, timers, stats, extra, total=None):
-    """One log line; with a shaping recipe it carries the gate: mean |shaping summed over an episode| (the
-    recipe's `reward/episode_shaping_abs`) over mean |Q| of the last batch (near 0 the shaping cannot matter).
-    ETA: the remaining iterations at this run's mean env steps per iteration and its current SPS."""
+    """One log line; with a shaping recipe the gate: mean |episode shaping| (`reward/episode_shaping_abs`)
+    over the last batch's mean |Q| (near 0 the shaping cannot matter). ETA at this run's steps/iter, SPS."""
     eta = (total - it) * env_steps / max(1, it) / sps if total and sps > 0 else math.inf
     done = f" / {total} | ETA {duration(eta)}" if total else ""
     learner = "no update yet (the replay holds less than one batch)"
@@ -2376,8 +2272,7 @@ def print_row(it, env_steps, sps, timers, stats, extra, total=None):
 
 
 def prepare_prerequisites(args):
-    """A missing default dataset or base policy is made first, by bc_pretrain.prepare (the tool that makes
-    them); --no-prepare turns this off, a resumed run never prepares."""
+    """A missing default dataset or base policy is made first (bc_pretrain.prepare); not with --no-prepare."""
     if not args.prepare or args.resume:
         return
     try:
@@ -2393,24 +2288,9 @@ def prepare_prerequisites(args):
 LAST_CHECKPOINT = {}  # {"path": the checkpoint this process last wrote or resumed}: what Ctrl-C can point at
 
 
-def eval_policy(base, learner, num_candidates, gen, use_base=False):
-    """The evaluation policy s [B, 137] -> chunks [B, 56]: the finetuned one (max_q_min over num_candidates
-    fresh noises of `gen`), or the base policy alone; gen is its own (the training RNG stays untouched)."""
-
-    def policy_fn(s):
-        if use_base:
-            z = torch.randn((len(s), CHUNK, ACTION_DIM), generator=gen)
-            return base.sample(s, z.to(base.device)).reshape(len(s), -1)
-        z = torch.randn((len(s), num_candidates, NOISE_DIM), generator=gen).to(base.device)
-        return act(base, learner.actor, learner.critics, s, z)[0]
-
-    return policy_fn
-
-
 class Run:
-    """One training run: what it learns from (base policy, expert replay, recipe), what it learns (Learner),
-    its online replay and counters, and the loop's steps as methods. Everything a checkpoint holds is read
-    before the envs exist (`envs` is set by train, which closes them on every way out)."""
+    """One training run: base policy, expert replay, recipe, Learner, online replay, counters, the loop's
+    steps. A checkpoint is read before the envs exist (`envs`: set by train, which closes them)."""
 
     def __init__(self, args, resume, departures):
         self.args, self.envs = args, None
@@ -2429,10 +2309,9 @@ class Run:
         self.expert = ExpertDemos(dataset, args.task, demos, self.base, self.render, self.lanes)
         n_exp = int(round(args.expert_share_start * args.batch_size))
         if self.expert.num_chunks < max(1, n_exp):
-            raise DatasetError(
-                f"{dataset}: {self.expert.num_chunks} expert chunks from {len(self.expert.names)} demos, fewer "
-                f"than the {n_exp} expert rows of one batch: use more demos (--num-demos) or a smaller --batch-size"
-            )
+            have = f"{self.expert.num_chunks} expert chunks from {len(self.expert.names)} demos"
+            fix = "use more demos (--num-demos) or a smaller --batch-size"
+            raise DatasetError(f"{dataset}: {have}, fewer than the {n_exp} expert rows of one batch: {fix}")
         self.k_cache = args.num_candidates if args.base_action_cache else 0
         if self.k_cache:
             self.expert.fill_cache(self.base, self.k_cache, args.seed)
@@ -2477,8 +2356,7 @@ class Run:
             self.timers[phase] += now - self.last
         self.last = now
 
-    def restore(self, resume):
-        """The state of a checkpoint's run (what `save` wrote)."""
+    def restore(self, resume):  # what `save` wrote
         self.learner.load_state_dict(resume["learner"])
         state = resume["replay"]
         loaded_dir = Path(self.args.resume).parent / state["dir"]
@@ -2496,8 +2374,7 @@ class Run:
         LAST_CHECKPOINT["path"] = str(self.args.resume)
 
     def save(self):
-        """The rows added since the last save as a segment file, then the checkpoint that lists them (a crash
-        in between loses nothing), then the segments no checkpoint lists any more are removed."""
+        """New rows as a segment file, then the checkpoint listing them (a crash between loses nothing)."""
         self.segments = self.replay.write_segment(self.replay_dir, self.segments)
         replay = dict(dir=self.replay_dir.name, segments=self.segments, total=self.replay.total)
         snapshot = dict(meta=self.meta, replay=dict(replay, capacity=self.replay.capacity))
@@ -2522,15 +2399,12 @@ class Run:
             self.evaluate(use_base=True)  # the base policy once, on the same seeds
 
     def evaluate(self, use_base=False):
-        """Evaluation episodes of the finetuned policy (max_q_min), or of the base policy alone: logged,
-        printed, shown to the recipe (its buffers may take them) -> success rate."""
+        """Evaluate the finetuned (or base) policy: logged, printed, shown to the recipe -> success rate."""
         args, writer, env_steps = self.args, self.writer, self.env_steps
-        recorder = EpisodeRecorder(args.seed + 10000, self.recipe.eval_frames)
         egen = torch.Generator().manual_seed(args.seed + self.iteration)  # own noises: training RNG untouched
-        policy_fn = eval_policy(self.base, self.learner, args.num_candidates, egen, use_base)
         render = dict(self.render, video_camera=self.render["cameras"][0] if args.capture_video else None)
-        episodes = (args.eval_episodes, args.seed, args.num_eval_envs, render, recorder)
-        results = evaluate(policy_fn, self.base, args.task, *episodes)
+        policy = (self.base, self.learner, render, egen, args.num_candidates, self.recipe.eval_frames)
+        results, recorder = evaluate(args, *policy, use_base=use_base)
         rate, stages = success_rate(results), recorder.stage_fractions()
         writer.add_scalar("charts/base_success_rate" if use_base else "charts/success_rate", rate, env_steps)
         for name, fraction in stages.items():  # partial progress: report.py --metric NAME reads these
@@ -2559,8 +2433,7 @@ class Run:
         return out
 
     def iterate(self):
-        """One iteration: act (one chunk per env), update (while the envs step, with --overlap-env), store
-        the chunk transitions with the recipe's rewards, reset ended episodes -> (stats, share)."""
+        """Act one chunk per env, update (while the envs step), store the rows, reset ended episodes."""
         args, base, envs, clock, it = self.args, self.base, self.envs, self.clock, self.iteration
         share = expert_share(it, args.expert_share_start, args.expert_share_end, args.expert_share_iterations)
         clock()
@@ -2616,7 +2489,6 @@ class Run:
         return stats, share
 
     def log(self, stats, share, sps):
-        """The log line and the TensorBoard scalars of this iteration."""
         stats = {k: float(v) for k, v in stats.items()}  # the one wait for the GPU per log line
         success = float(np.mean(self.recent)) if self.recent else 0.0
         extra = f"train success {success:.2f} ({len(self.recent)} eps) | expert share {share:.2f}"
@@ -2678,18 +2550,15 @@ def evaluate_checkpoint(args):
     base, _ = load_base_policy(run_args.base_policy, task=args.task, device=device)
     learner = Learner(run_args, base.state_dim)
     learner.load_state_dict(ckpt["learner"])
-    policy_fn = eval_policy(base, learner, run_args.num_candidates, torch.Generator().manual_seed(args.seed))
-    recorder = EpisodeRecorder(args.seed + 10000)
-    episodes = (args.eval_episodes, args.seed, args.num_eval_envs, ckpt["meta"]["render"], recorder)
-    results = evaluate(policy_fn, base, args.task, *episodes)
+    gen = torch.Generator().manual_seed(args.seed)
+    results, recorder = evaluate(args, base, learner, ckpt["meta"]["render"], gen, run_args.num_candidates)
     rate, stages = success_rate(results), stage_summary(recorder.stage_fractions())
     print(f"success rate: {rate:.2f} ({sum(r[1] for r in results)}/{len(results)}){stages}", flush=True)
     return rate
 
 
 def parse_args(argv=None):
-    """tyro.cli(Args), with tyro's boxed parse error (a flag that does not parse, an unknown flag) turned
-    into the one `error: ...` line of every other bad input, exit status 2 as tyro's; --help unchanged."""
+    """tyro.cli(Args), tyro's boxed parse error turned into one `error: ...` line (exit status 2)."""
     captured = io.StringIO()
     try:
         with contextlib.redirect_stderr(captured):
@@ -2717,9 +2586,7 @@ if __name__ == "__main__":
         # (SystemError: the interrupt landed inside the simulator's compiled code, an in-process env)
         if isinstance(e, SystemError) and not isinstance(e.__cause__ or e.__context__, KeyboardInterrupt):
             raise
-        path = LAST_CHECKPOINT.get("path")
+        path, first = LAST_CHECKPOINT.get("path"), "interrupted before the run's first checkpoint"
         if path is None:
-            sys.exit(
-                "interrupted before the run's first checkpoint: nothing to resume; run the command again"
-            )
+            sys.exit(f"{first}: nothing to resume; run the command again")
         sys.exit(f"interrupted: the run stopped; its last checkpoint resumes it (--resume {path})")
