@@ -74,48 +74,72 @@ import tyro
 
 @dataclass
 class Args:
-    task: str = "stack_three"  # task id (TASKS)
+    task: str = "stack_three"
+    """task id (TASKS)"""
     seed: int = 1
     """seed of the run (networks, noises, training episodes); evaluation seeds are seed + 10000 + i"""
     exp_name: str = os.path.basename(__file__)[: -len(".py")]
     """name of this experiment (run directory runs/{task}__{exp_name}__{seed}__{time})"""
-    track: bool = False  # also log to Weights & Biases (if installed)
-    wandb_project_name: Annotated[str, tyro.conf.arg(aliases=["--wandb-project"])] = "hire"  # W&B project
+    track: bool = False
+    """also log to Weights & Biases (if installed)"""
+    wandb_project_name: Annotated[str, tyro.conf.arg(aliases=["--wandb-project"])] = "hire"
+    """W&B project"""
     wandb_mode: Optional[Literal["online", "offline", "disabled"]] = None
     """W&B mode with --track (default: $WANDB_MODE, else online; offline runs sync later with `wandb sync`)"""
     base_policy: Optional[str] = None
     """frozen base policy from bc_pretrain.py (default: checkpoints/{task}_{policy}_bc.pt)"""
     policy: Optional[Literal["diffusion", "flow"]] = None
     """base policy type, for the default path (default: flow for tool_hang, else diffusion)"""
-    dataset: Optional[str] = None  # demonstrations for the expert replay (default: the base policy's dataset)
-    num_demos: Optional[int] = None  # use the first N training demos (default: the base policy's demo count)
+    dataset: Optional[str] = None
+    """demonstrations for the expert replay (default: the base policy's dataset)"""
+    num_demos: Optional[int] = None
+    """use the first N training demos (default: the base policy's demo count)"""
     total_iterations: Optional[int] = None
     """iterations: one chunk in every env, then the gradient steps (default: 30,000; resumed: the run's)"""
-    num_envs: int = 8  # parallel training envs (spawned worker processes)
-    num_eval_envs: int = 8  # parallel evaluation envs (their own workers)
-    gamma: float = 0.99  # discount per chunk
-    n_step: int = 5  # n-step returns over n non-overlapping chunks
-    tau: float = 0.01  # Polyak rate of the target critic
-    num_critics: int = 10  # critic ensemble size
+    num_envs: int = 8
+    """parallel training envs (spawned worker processes)"""
+    num_eval_envs: int = 8
+    """parallel evaluation envs (their own workers)"""
+    gamma: float = 0.99
+    """discount per chunk"""
+    n_step: int = 5
+    """n-step returns over n non-overlapping chunks"""
+    tau: float = 0.01
+    """Polyak rate of the target critic"""
+    num_critics: int = 10
+    """critic ensemble size"""
     num_candidates: int = 16
     """candidate chunks scored per state (max_q_min selection) and noises per state in the actor loss"""
-    num_target_samples: int = 4  # next-state chunks averaged in the critic target
-    random_z_iterations: int = 3000  # iterations at the start that act with one random z instead of max_q_min
+    num_target_samples: int = 4
+    """next-state chunks averaged in the critic target"""
+    random_z_iterations: int = 3000
+    """iterations at the start that act with one random z instead of max_q_min"""
     updates_per_iteration: Optional[int] = None
     """gradient steps per iteration (default: 10 for tool_hang, else 20)"""
-    batch_size: int = 256  # transitions per gradient step
-    actor_every: int = 2  # actor and target updates every N critic updates (the paper's 1:2)
-    lr: float = 1e-4  # Adam learning rate (actor and critic)
-    min_lr: float = 1e-6  # learning rate at the end of each cosine cycle
-    weight_decay: float = 1e-5  # Adam weight decay
-    lr_warmup: int = 10  # linear warm-up updates at the start of each cosine cycle
-    lr_period: int = 1000  # updates per cosine cycle (the schedule restarts)
-    max_grad_norm: float = 1.0  # gradient-norm clip
-    hidden_dim: int = 1024  # width of the three hidden layers of actor and critics
+    batch_size: int = 256
+    """transitions per gradient step"""
+    actor_every: int = 2
+    """actor and target updates every N critic updates (the paper's 1:2)"""
+    lr: float = 1e-4
+    """Adam learning rate (actor and critic)"""
+    min_lr: float = 1e-6
+    """learning rate at the end of each cosine cycle"""
+    weight_decay: float = 1e-5
+    """Adam weight decay"""
+    lr_warmup: int = 10
+    """linear warm-up updates at the start of each cosine cycle"""
+    lr_period: int = 1000
+    """updates per cosine cycle (the schedule restarts)"""
+    max_grad_norm: float = 1.0
+    """gradient-norm clip"""
+    hidden_dim: int = 1024
+    """width of the three hidden layers of actor and critics"""
     bc_weight: Optional[float] = None
     """beta, weight of the residual-size penalty (default: 100 for tool_hang, else 50)"""
-    buffer_size: int = 2_000_000  # online replay capacity in chunks
-    expert_share_start: float = 0.5  # share of expert chunks in a batch at the start ...
+    buffer_size: int = 2_000_000
+    """online replay capacity in chunks"""
+    expert_share_start: float = 0.5
+    """share of expert chunks in a batch at the start ..."""
     expert_share_end: float = 0.1
     """... decaying linearly to this share ..."""
     expert_share_iterations: int = 10_000
@@ -124,15 +148,22 @@ class Args:
     """reuse acting's (z, pi_b(s, z)) in the updates (default: off, as the releases; on at --cpu-scale)"""
     chunk_starts: Optional[str] = None
     """every-step: a chunk from every simulator step, as the release; per-chunk: one per executed chunk"""
-    eval_every: int = 200  # evaluate every N iterations (0: only at the start and the end)
-    eval_episodes: int = 100  # episodes per evaluation, fixed seeds seed + 10000 + i
-    log_every: int = 10  # print and log every N iterations
-    save_every: int = 1000  # write the resumable checkpoint every N iterations
+    eval_every: int = 200
+    """evaluate every N iterations (0: only at the start and the end)"""
+    eval_episodes: int = 100
+    """episodes per evaluation, fixed seeds seed + 10000 + i"""
+    log_every: int = 10
+    """print and log every N iterations"""
+    save_every: int = 1000
+    """write the resumable checkpoint every N iterations"""
     capture_video: bool = False
     """save the first evaluation episode of every evaluation (videos/{run}/iter_N.npz, uint8 frames)"""
-    output: Optional[str] = None  # checkpoint path (default: runs/{run}/checkpoint.pt)
-    threads: int = 0  # torch CPU threads (0: torch's default)
-    device: str = "auto"  # where the networks run: auto (CUDA when available, else CPU), cpu, cuda or cuda:N
+    output: Optional[str] = None
+    """checkpoint path (default: runs/{run}/checkpoint.pt)"""
+    threads: int = 0
+    """torch CPU threads (0: torch's default)"""
+    device: str = "auto"
+    """where the networks run: auto (CUDA when available, else CPU), cpu, cuda or cuda:N"""
     compile: bool = False
     """torch.compile the actor, the critics and the base policy's UNet (pays off on CUDA at paper scale)"""
     overlap_env: bool = True
@@ -149,8 +180,10 @@ class Args:
     """TensorBoard run directory (default: runs/{run}; a resumed run keeps its own)"""
     resume: Optional[str] = None
     """continue this checkpoint's run (its settings; --total-iterations may extend it)"""
-    evaluate: bool = False  # only evaluate --checkpoint (the finetuned policy with max_q_min)
-    checkpoint: Optional[str] = None  # RL checkpoint to evaluate
+    evaluate: bool = False
+    """only evaluate --checkpoint (the finetuned policy with max_q_min)"""
+    checkpoint: Optional[str] = None
+    """RL checkpoint to evaluate"""
     # ==== REWARD RECIPE ARGS: TOPReward ====
     vlm_model: str = "Qwen/Qwen3-VL-8B-Instruct"
     """the frozen VLM: a local directory (config.json, weights, tokenizer.json) or a Hugging Face id (from the cache, or downloaded when online)"""
